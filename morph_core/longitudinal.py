@@ -1,0 +1,128 @@
+"""Longitudinal equations of motion of the variable-span aircraft (paper eqs. 1-4).
+
+State x_n = [V, alpha, theta, q, h] (m/s, rad, rad, rad/s, m), inputs
+u_n = [delta_e, delta_t] (rad, %), morphing ratio xi in [0, 1].
+
+    x_n' = f_n(x_n, xi) + g_n(x_n) u_n
+
+The functions take plain floats and a math library argument ``lib``: ``math``
+for speed in the integrator, ``cmath`` for complex-step derivatives, which
+give the Jacobians to machine precision from this one implementation.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import astuple, dataclass
+from typing import Sequence
+
+from .airframe import Airframe
+
+# The one index map of the state and input vectors; lengths are derived from it.
+STATE_NAMES = ("V", "alpha", "theta", "q", "h")
+STATE_UNITS = ("m/s", "rad", "rad", "rad/s", "m")
+INPUT_NAMES = ("elevator", "throttle")
+INPUT_UNITS = ("rad", "%")
+N_STATE = len(STATE_NAMES)
+N_INPUT = len(INPUT_NAMES)
+
+
+@dataclass(frozen=True)
+class AircraftState:
+    """Longitudinal state, SI units; field order is :data:`STATE_NAMES`."""
+
+    airspeed_m_s: float
+    alpha_rad: float
+    theta_rad: float
+    q_rad_s: float
+    alt_m: float
+
+    def as_tuple(self) -> tuple[float, ...]:
+        return astuple(self)
+
+    @classmethod
+    def from_sequence(cls, values: Sequence[float]) -> "AircraftState":
+        if len(values) != N_STATE:
+            raise ValueError(f"state needs {N_STATE} values {STATE_NAMES}, got {len(values)}")
+        return cls(*(float(v) for v in values))
+
+
+def atmosphere(af: Airframe, alt_m, lib=math):
+    """Air density (kg/m^3) and speed of sound (m/s) from the paper's troposphere fit.
+
+    The fit takes the altitude in KILOMETRES (DESIGN decision 8.1); this is the
+    only place that converts.
+    """
+    h_km = alt_m / 1000.0
+    rho = af.rho0_kg_m3 * (1.0 - h_km / af.h_scale_km) ** af.rho_exponent
+    sound = af.a_coeff * lib.sqrt(af.T0_K - af.lapse_K_km * h_km)
+    return rho, sound
+
+
+def _fits(af: Airframe, alt_m, mach, xi):
+    """Evaluate every Table III fit; h enters in km (DESIGN decision 8.1)."""
+    h_km = alt_m / 1000.0
+    return {k: c.const + c.h_km * h_km + c.mach * mach + c.xi * xi for k, c in af.aero.items()}
+
+
+def forces(af: Airframe, x, elevator_rad, throttle_pct, xi, lib=math):
+    """Thrust, lift, drag (N) and pitching moment (N m), paper eqs. (2)-(3)."""
+    V, alpha, _theta, q, h = x
+    rho, sound = atmosphere(af, h, lib)
+    c = _fits(af, h, V / sound, xi)
+    qbar_S = 0.5 * rho * V * V * af.wing_area_m2
+    rate = af.chord_m / (2.0 * V) * q
+    CL = c["CL0"] + c["CLa"] * alpha + c["CLde"] * elevator_rad + c["CLq"] * rate
+    CD = c["CD0"] + c["CDa"] * alpha + c["CDa2"] * alpha * alpha
+    CM = c["CM0"] + c["CMa"] * alpha + c["CMde"] * elevator_rad + c["CMq"] * rate
+    return (af.thrust_per_pct_N * throttle_pct, qbar_S * CL, qbar_S * CD,
+            qbar_S * af.chord_m * CM)
+
+
+def derivatives(af: Airframe, x, elevator_rad, throttle_pct, xi, lib=math):
+    """x_n' for state ``x`` (sequence in :data:`STATE_NAMES` order), paper eq. (1)."""
+    V, alpha, theta, q, _h = x
+    thrust, lift, drag, moment = forces(af, x, elevator_rad, throttle_pct, xi, lib)
+    m, g = af.mass_kg, af.gravity_m_s2
+    gamma = theta - alpha
+    return (
+        (thrust * lib.cos(alpha) - drag) / m - g * lib.sin(gamma),
+        -(thrust * lib.sin(alpha) + lift) / (m * V) + q + g * lib.cos(gamma) / V,
+        q,
+        moment / af.Iy_kg_m2,
+        V * lib.sin(gamma),
+    )
+
+
+def specific_force_body(af: Airframe, x, elevator_rad, throttle_pct, xi) -> tuple[float, float, float]:
+    """Accelerometer reading (m/s^2, body x forward, z down): non-gravity force / mass."""
+    alpha = x[1]
+    thrust, lift, drag, _ = forces(af, x, elevator_rad, throttle_pct, xi)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    m = af.mass_kg
+    return ((thrust + lift * sa - drag * ca) / m, 0.0, (-lift * ca - drag * sa) / m)
+
+
+def control_matrix(af: Airframe, x, lib=math):
+    """g_n(x_n), 5x2 as nested tuples: the input-affine part of eq. (4) (the "known g")."""
+    V, alpha, _theta, _q, h = x
+    rho, sound = atmosphere(af, h, lib)
+    c = _fits(af, h, V / sound, 0.0)
+    m, T = af.mass_kg, af.thrust_per_pct_N
+    qbar_S = 0.5 * rho * V * V * af.wing_area_m2
+    return (
+        (0.0, T * lib.cos(alpha) / m),
+        (-qbar_S * c["CLde"] / (m * V), -T * lib.sin(alpha) / (m * V)),
+        (0.0, 0.0),
+        (qbar_S * af.chord_m * c["CMde"] / af.Iy_kg_m2, 0.0),
+        (0.0, 0.0),
+    )
+
+
+def drift(af: Airframe, x, xi, lib=math):
+    """f_n(x_n, xi): the dynamics with zero inputs (what DAIML learns)."""
+    return derivatives(af, x, 0.0, 0.0, xi, lib)
+
+
+def flight_path_rad(x) -> float:
+    """Flight-path angle gamma = theta - alpha (rad)."""
+    return x[2] - x[1]
