@@ -1,0 +1,173 @@
+"""The truth plant: actuators, RK4 integration of the paper's model, sensors. No I/O.
+
+One :meth:`Plant.step` advances one physics step of ``settings.step_s`` with the
+actuator demand held over the step (zero-order hold, as a real servo loop).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from morph_core.airframe import Airframe
+from morph_core.longitudinal import atmosphere, derivatives, specific_force_body
+from morph_core.simlink import (ActuatorCommand, SimState, indicated_airspeed_m_s,
+                                latlon_on_track, state_velocity_ned)
+
+from morph_core.errors import MorphError
+
+from .settings import PlantSettings
+
+
+class PlantDiverged(MorphError):
+    """The simulated aircraft left the model's domain (crashed, stalled to V <= 0, NaN)."""
+
+
+@dataclass
+class FaultCounters:
+    """Bad input the plant has seen and survived; each kind is logged once."""
+
+    bad_bytes: int = 0            # unparsable frames, bad CRC, garbage
+    unknown_messages: int = 0     # valid MAVLink the plant does not handle
+    nonfinite_commands: int = 0   # commands with a NaN/inf channel (that channel held)
+    out_of_range_commands: int = 0  # commands clamped into the actuator limits
+    no_lockstep_flag: int = 0     # lockstep commands lacking flags bit 0 (stepped anyway)
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(vars(self))
+
+
+def rk4_step(f, y, h):
+    """One classical Runge-Kutta step of y' = f(y) for a tuple y."""
+    k1 = f(y)
+    k2 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k1)))
+    k3 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k2)))
+    k4 = f(tuple(a + h * b for a, b in zip(y, k3)))
+    return tuple(a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+
+
+def _lag(position: float, demand: float, tau_s: float, dt_s: float) -> float:
+    if tau_s <= 0.0:
+        return demand
+    return position + (demand - position) * (1.0 - math.exp(-dt_s / tau_s))
+
+
+@dataclass
+class Plant:
+    """Truth simulation of the aircraft. ``state`` is [V, alpha, theta, q, h] (SI)."""
+
+    airframe: Airframe
+    settings: PlantSettings
+    faults: FaultCounters = field(default_factory=FaultCounters)
+
+    def __post_init__(self) -> None:
+        s = self.settings
+        self.rng = np.random.default_rng(s.seed)
+        self.state = s.initial.state
+        self.track_m = 0.0
+        self.steps = 0
+        span0 = s.span_fixed if s.span_fixed is not None else s.initial.span
+        # Elevator and throttle start where the first command puts them.
+        self.actuators = ActuatorCommand(math.nan, math.nan, span0)
+        self.applied = self.actuators
+        self.demand = ActuatorCommand(0.0, 0.0, span0)
+        self._noisy = any(v > 0 for v in vars(s.noise).values())
+        self._sensor_noise = (0.0,) * 5
+
+    @property
+    def time_us(self) -> int:
+        return self.steps * self.settings.step_us
+
+    # --- commands -------------------------------------------------------
+    def set_demand(self, cmd: ActuatorCommand) -> ActuatorCommand:
+        """Accept a command: non-finite channels hold their last value, the rest are clamped."""
+        a = self.settings.actuators
+        last = self.demand
+        values = []
+        nonfinite = clamped = False
+        for value, previous, lo, hi in (
+            (cmd.elevator_rad, last.elevator_rad, -a.elevator_limit_rad, a.elevator_limit_rad),
+            (cmd.throttle_pct, last.throttle_pct, a.throttle_min_pct, a.throttle_max_pct),
+            (cmd.span_ratio, last.span_ratio, 0.0, 1.0),
+        ):
+            if not math.isfinite(value):
+                nonfinite = True
+                values.append(previous)
+            elif value < lo or value > hi:
+                clamped = True
+                values.append(min(hi, max(lo, value)))
+            else:
+                values.append(value)
+        self.faults.nonfinite_commands += nonfinite
+        self.faults.out_of_range_commands += clamped
+        self.demand = ActuatorCommand(*values)
+        return self.demand
+
+    # --- physics --------------------------------------------------------
+    def _move_actuators(self, dt: float) -> None:
+        s, a, d = self.settings, self.settings.actuators, self.demand
+        pos = self.actuators
+        elevator = d.elevator_rad if math.isnan(pos.elevator_rad) else _lag(pos.elevator_rad, d.elevator_rad, a.elevator_lag_s, dt)
+        throttle = d.throttle_pct if math.isnan(pos.throttle_pct) else _lag(pos.throttle_pct, d.throttle_pct, a.throttle_lag_s, dt)
+        if s.span_fixed is not None:
+            span = s.span_fixed
+        else:
+            target = _lag(pos.span_ratio, d.span_ratio, a.span_lag_s, dt)
+            max_move = a.span_rate_limit_per_s * dt
+            span = pos.span_ratio + min(max_move, max(-max_move, target - pos.span_ratio))
+        self.actuators = ActuatorCommand(elevator, throttle, span)
+        if self._noisy:
+            draws = self.rng.standard_normal(8)
+            n = s.noise
+            e_std, t_std, x_std = n.actuator_std
+            self.applied = ActuatorCommand(
+                min(a.elevator_limit_rad, max(-a.elevator_limit_rad, elevator + e_std * draws[0])),
+                min(a.throttle_max_pct, max(a.throttle_min_pct, throttle + t_std * draws[1])),
+                min(1.0, max(0.0, span + x_std * draws[2])),
+            )
+            self._sensor_noise = tuple(sd * w for sd, w in zip(n.sensor_std, draws[3:]))
+        else:
+            self.applied = self.actuators
+
+    def step(self) -> None:
+        """Advance one physics step with the current demand."""
+        dt = self.settings.step_s
+        self._move_actuators(dt)
+        af, u = self.airframe, self.applied
+        de, dt_pct, xi = u.elevator_rad, u.throttle_pct, u.span_ratio
+
+        def f(y):
+            d = derivatives(af, y[:5], de, dt_pct, xi)
+            return (*d, y[0] * math.cos(y[2] - y[1]))   # along-track ground distance
+
+        y = rk4_step(f, (*self.state, self.track_m), dt)
+        if not all(math.isfinite(v) for v in y) or y[0] <= 0.0 or y[4] < 0.0:
+            what = "hit the ground" if y[4] < 0.0 else "left the flight envelope"
+            raise PlantDiverged(f"aircraft {what} at t = {self.time_us / 1e6:.2f} s "
+                                f"(V, alpha, theta, q, h = {', '.join(f'{v:.4g}' for v in y[:5])})")
+        self.state, self.track_m = y[:5], y[5]
+        self.steps += 1
+
+    # --- sensors --------------------------------------------------------
+    def sample(self) -> SimState:
+        """Sensor view of the current state (noise included) for the sim link."""
+        s = self.settings
+        V, alpha, theta, q, h = self.state
+        nV, na, nt, nq, nh = self._sensor_noise
+        u = self.applied
+        rho, _ = atmosphere(self.airframe, h)
+        lat, lon = latlon_on_track(s.home_lat_deg, s.home_lon_deg, self.track_m, s.heading_rad)
+        known = (u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0,
+                 u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0)
+        return SimState(
+            time_us=self.time_us,
+            airspeed_m_s=V + nV, alpha_rad=alpha + na, theta_rad=theta + nt,
+            q_rad_s=q + nq, alt_m=h + nh,
+            heading_rad=s.heading_rad, lat_deg=lat, lon_deg=lon,
+            vel_ned_m_s=state_velocity_ned(V, theta - alpha, s.heading_rad),
+            accel_body_m_s2=specific_force_body(self.airframe, self.state, *known, u.span_ratio),
+            ind_airspeed_m_s=indicated_airspeed_m_s(V, rho),
+            actuators=ActuatorCommand(known[0], known[1], u.span_ratio),
+        )
