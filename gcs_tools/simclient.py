@@ -1,0 +1,88 @@
+"""A minimal sim-link client: what an autopilot (or a test) needs to drive the plant.
+
+Plain UDP plus pymavlink's codec, one object per connection, explicit
+timeouts on the monotonic clock.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import time
+from dataclasses import dataclass, field
+
+from morph_core.errors import SimLinkError
+from morph_core.simlink import (STEP_CLOSING_MESSAGE, ActuatorCommand, SimState, decode_state,
+                                encode_command, new_mavlink)
+
+CLIENT_SYSTEM_ID = 1
+CLIENT_COMPONENT_ID = 1
+
+
+@dataclass
+class SimClient:
+    """Connects to a plant at (host, port) and exchanges lockstep frames."""
+
+    host: str
+    port: int
+    timeout_s: float = 2.0
+    statustexts: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1" if self.host.startswith("127.") else "", 0))
+        self.sock.setblocking(False)
+        self.mav = new_mavlink(CLIENT_SYSTEM_ID, CLIENT_COMPONENT_ID)
+        self._pending: dict[str, object] = {}
+        self.last: SimState | None = None
+
+    @classmethod
+    def from_endpoint(cls, endpoint: str, **kw) -> "SimClient":
+        """From the plant's ``udpin:HOST:PORT`` endpoint."""
+        _, _, rest = endpoint.partition(":")
+        host, _, port = rest.rpartition(":")
+        return cls(host, int(port), **kw)
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "SimClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, (self.host, self.port))
+
+    def hello(self) -> SimState:
+        """Announce ourselves with a HEARTBEAT; the plant answers with its current state."""
+        self.send(self.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(self.mav))
+        return self.receive_step()
+
+    def step(self, cmd: ActuatorCommand, *, armed: bool = True, lockstep: bool = True) -> SimState:
+        """Send one command and wait for the step it causes."""
+        time_us = self.last.time_us if self.last is not None else 0
+        self.send(encode_command(self.mav, time_us, cmd, armed=armed, lockstep=lockstep))
+        return self.receive_step()
+
+    def receive_step(self) -> SimState:
+        """Block until a whole step (ending in HIL_STATE_QUATERNION) has arrived."""
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise SimLinkError(f"no state from the plant at {self.host}:{self.port} within {self.timeout_s} s")
+            readable, _, _ = select.select([self.sock], [], [], remaining)
+            if not readable:
+                continue
+            data = self.sock.recv(65535)
+            for msg in self.mav.parse_buffer(data) or []:
+                kind = msg.get_type()
+                if kind == "STATUSTEXT":
+                    self.statustexts.append(msg.text)
+                self._pending[kind] = msg
+                if kind == STEP_CLOSING_MESSAGE:
+                    p = self._pending
+                    if "AOA_SSA" in p and "ACTUATOR_OUTPUT_STATUS" in p:
+                        self.last = decode_state(p[STEP_CLOSING_MESSAGE], p["AOA_SSA"], p["ACTUATOR_OUTPUT_STATUS"])
+                        return self.last

@@ -1,0 +1,212 @@
+"""The sim-link wire contract between the plant and the autopilot.
+
+This module is the single place where sim-link MAVLink fields are converted
+to and from SI units, and where the actuator index map is written down.
+
+Autopilot -> plant: ``HIL_ACTUATOR_CONTROLS``
+    controls[ELEVATOR] in [-1, 1]  -> elevator = value * 0.7 rad
+    controls[THROTTLE] in [0, 1]   -> throttle = value * 100 %
+    controls[SPAN]     in [0, 1]   -> morphing ratio xi (span command)
+    flags bit 0 (HIL_LOCKSTEP_FLAG) marks lockstep; ``mode`` carries
+    MAV_MODE_FLAG_SAFETY_ARMED when armed.
+
+Plant -> autopilot, after every physics step, in one UDP datagram, in this order:
+    ``AOA_SSA`` (alpha), ``ACTUATOR_OUTPUT_STATUS`` (actual actuator positions,
+    same index map and scaling as the command), then ``HIL_STATE_QUATERNION``,
+    which closes the step: a client that has it has the whole step.
+Plus a ``HEARTBEAT`` at 1 Hz (wall clock) and ``STATUSTEXT`` for faults.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .geo import along_track_offset_m, offset_latlon_deg
+
+# --- actuator index map (HIL_ACTUATOR_CONTROLS.controls, ACTUATOR_OUTPUT_STATUS.actuator)
+ACTUATOR_CHANNELS = ("elevator", "throttle", "span")
+ELEVATOR, THROTTLE, SPAN = (ACTUATOR_CHANNELS.index(n) for n in ("elevator", "throttle", "span"))
+N_CONTROLS = 16                  # length of HIL_ACTUATOR_CONTROLS.controls
+ELEVATOR_FULL_SCALE_RAD = 0.7    # controls[ELEVATOR] = +-1 <-> +-0.7 rad
+THROTTLE_FULL_SCALE_PCT = 100.0  # controls[THROTTLE] = 1 <-> 100 %
+HIL_LOCKSTEP_FLAG = 1            # HIL_ACTUATOR_CONTROLS.flags bit 0
+ACTIVE_MASK = (1 << len(ACTUATOR_CHANNELS)) - 1
+
+PLANT_SYSTEM_ID = 1
+PLANT_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1  # MAVLink reserves no id for simulators
+STEP_CLOSING_MESSAGE = "HIL_STATE_QUATERNION"
+
+_G0 = 9.80665            # m/s^2 per g, for the milli-g acceleration fields
+_RHO_SEA_LEVEL = 1.225   # kg/m^3, for indicated airspeed
+
+
+def new_mavlink(system_id: int, component_id: int) -> mavlink.MAVLink:
+    """A MAVLink 2 (ardupilotmega) codec that reports bad bytes instead of raising."""
+    mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True
+    return mav
+
+
+@dataclass(frozen=True)
+class ActuatorCommand:
+    """Actuator demand in SI units (elevator rad, throttle %, span ratio 0..1)."""
+
+    elevator_rad: float
+    throttle_pct: float
+    span_ratio: float
+
+
+@dataclass(frozen=True)
+class WireCommand:
+    """A decoded HIL_ACTUATOR_CONTROLS, not yet checked: values may be NaN or out of range."""
+
+    time_us: int
+    command: ActuatorCommand
+    armed: bool
+    lockstep: bool
+
+
+def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *,
+                   armed: bool, lockstep: bool) -> bytes:
+    """Pack a command as HIL_ACTUATOR_CONTROLS."""
+    controls = [0.0] * N_CONTROLS
+    controls[ELEVATOR] = cmd.elevator_rad / ELEVATOR_FULL_SCALE_RAD
+    controls[THROTTLE] = cmd.throttle_pct / THROTTLE_FULL_SCALE_PCT
+    controls[SPAN] = cmd.span_ratio
+    mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
+    flags = HIL_LOCKSTEP_FLAG if lockstep else 0
+    return mav.hil_actuator_controls_encode(int(time_us), controls, mode, flags).pack(mav)
+
+
+def decode_command(msg) -> WireCommand:
+    """Unpack HIL_ACTUATOR_CONTROLS into SI units (no range checks here)."""
+    c = msg.controls
+    cmd = ActuatorCommand(
+        elevator_rad=c[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
+        throttle_pct=c[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
+        span_ratio=c[SPAN],
+    )
+    return WireCommand(int(msg.time_usec), cmd,
+                       armed=bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                       lockstep=bool(msg.flags & HIL_LOCKSTEP_FLAG))
+
+
+@dataclass(frozen=True)
+class SimState:
+    """What the plant reports after a step, SI units (sensor values, noise included)."""
+
+    time_us: int
+    airspeed_m_s: float
+    alpha_rad: float
+    theta_rad: float
+    q_rad_s: float
+    alt_m: float
+    heading_rad: float
+    lat_deg: float
+    lon_deg: float
+    vel_ned_m_s: tuple[float, float, float]
+    accel_body_m_s2: tuple[float, float, float]   # specific force, body axes
+    ind_airspeed_m_s: float
+    actuators: ActuatorCommand                    # actual positions
+
+    @property
+    def state(self) -> tuple[float, float, float, float, float]:
+        """[V, alpha, theta, q, h] in the model's index-map order."""
+        return (self.airspeed_m_s, self.alpha_rad, self.theta_rad, self.q_rad_s, self.alt_m)
+
+
+def pitch_heading_quaternion(theta_rad: float, heading_rad: float) -> list[float]:
+    """Quaternion [w, x, y, z] (body to NED) for zero roll, pitch theta, yaw heading."""
+    ct, st = math.cos(theta_rad / 2), math.sin(theta_rad / 2)
+    cp, sp = math.cos(heading_rad / 2), math.sin(heading_rad / 2)
+    return [ct * cp, -st * sp, st * cp, ct * sp]
+
+
+def quaternion_pitch_heading(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float]:
+    """Pitch and yaw (rad) of a body-to-NED quaternion (ZYX Euler angles)."""
+    sin_pitch = max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx)))
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return math.asin(sin_pitch), yaw
+
+
+def state_velocity_ned(airspeed_m_s: float, gamma_rad: float, heading_rad: float) -> tuple[float, float, float]:
+    """NED velocity for flight along ``heading`` at flight-path angle gamma (no wind)."""
+    horizontal = airspeed_m_s * math.cos(gamma_rad)
+    north, east = along_track_offset_m(horizontal, heading_rad)
+    return north, east, -airspeed_m_s * math.sin(gamma_rad)
+
+
+def indicated_airspeed_m_s(true_airspeed_m_s: float, rho_kg_m3: float) -> float:
+    """Equivalent (indicated) airspeed from true airspeed and density."""
+    return true_airspeed_m_s * math.sqrt(rho_kg_m3 / _RHO_SEA_LEVEL)
+
+
+def _clamp_int(v: float, lo: int, hi: int) -> int:
+    if not math.isfinite(v):
+        return 0
+    return int(max(lo, min(hi, round(v))))
+
+
+def encode_state(mav: mavlink.MAVLink, s: SimState) -> list[bytes]:
+    """The step's messages, in wire order (HIL_STATE_QUATERNION last)."""
+    a = s.actuators
+    actuator = [0.0] * 32
+    actuator[ELEVATOR] = a.elevator_rad / ELEVATOR_FULL_SCALE_RAD
+    actuator[THROTTLE] = a.throttle_pct / THROTTLE_FULL_SCALE_PCT
+    actuator[SPAN] = a.span_ratio
+    vn, ve, vd = s.vel_ned_m_s
+    ax, ay, az = s.accel_body_m_s2
+    milli_g = 1000.0 / _G0
+    return [
+        mav.aoa_ssa_encode(s.time_us, math.degrees(s.alpha_rad), 0.0).pack(mav),
+        mav.actuator_output_status_encode(s.time_us, ACTIVE_MASK, actuator).pack(mav),
+        mav.hil_state_quaternion_encode(
+            s.time_us,
+            pitch_heading_quaternion(s.theta_rad, s.heading_rad),
+            0.0, s.q_rad_s, 0.0,
+            _clamp_int(s.lat_deg * 1e7, -900000000, 900000000),
+            _clamp_int(s.lon_deg * 1e7, -1800000000, 1800000000),
+            _clamp_int(s.alt_m * 1000.0, -2**31, 2**31 - 1),
+            _clamp_int(vn * 100.0, -32768, 32767),
+            _clamp_int(ve * 100.0, -32768, 32767),
+            _clamp_int(vd * 100.0, -32768, 32767),
+            _clamp_int(s.ind_airspeed_m_s * 100.0, 0, 65535),
+            _clamp_int(s.airspeed_m_s * 100.0, 0, 65535),
+            _clamp_int(ax * milli_g, -32768, 32767),
+            _clamp_int(ay * milli_g, -32768, 32767),
+            _clamp_int(az * milli_g, -32768, 32767),
+        ).pack(mav),
+    ]
+
+
+def decode_state(hil, aoa, actuator_status) -> SimState:
+    """SI state from one step's HIL_STATE_QUATERNION, AOA_SSA and ACTUATOR_OUTPUT_STATUS."""
+    theta, heading = quaternion_pitch_heading(*hil.attitude_quaternion)
+    act = actuator_status.actuator
+    g_per_milli = _G0 / 1000.0
+    return SimState(
+        time_us=int(hil.time_usec),
+        airspeed_m_s=hil.true_airspeed / 100.0,
+        alpha_rad=math.radians(aoa.AOA),
+        theta_rad=theta,
+        q_rad_s=hil.pitchspeed,
+        alt_m=hil.alt / 1000.0,
+        heading_rad=heading,
+        lat_deg=hil.lat / 1e7,
+        lon_deg=hil.lon / 1e7,
+        vel_ned_m_s=(hil.vx / 100.0, hil.vy / 100.0, hil.vz / 100.0),
+        accel_body_m_s2=(hil.xacc * g_per_milli, hil.yacc * g_per_milli, hil.zacc * g_per_milli),
+        ind_airspeed_m_s=hil.ind_airspeed / 100.0,
+        actuators=ActuatorCommand(act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
+                                  act[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
+                                  act[SPAN]),
+    )
+
+
+def latlon_on_track(home_lat_deg: float, home_lon_deg: float, distance_m: float,
+                    heading_rad: float) -> tuple[float, float]:
+    """Position after flying ``distance_m`` along ``heading`` from home."""
+    north, east = along_track_offset_m(distance_m, heading_rad)
+    return offset_latlon_deg(home_lat_deg, home_lon_deg, north, east)

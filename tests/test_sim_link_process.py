@@ -1,0 +1,144 @@
+"""The plant as a process behind its sim link, driven over loopback UDP."""
+import json
+import math
+import os
+import random
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from gcs_tools.simclient import SimClient
+from morph_core.simlink import ActuatorCommand, encode_command, new_mavlink
+from sitl_plant.recorder import load_truth_log
+
+pytestmark = pytest.mark.process
+
+TRIM = ActuatorCommand(-0.28904, 42.619, 0.2)
+
+
+def test_pymavlink_script_gets_one_state_per_command(plant_process):
+    plant = plant_process()
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{plant.port}", source_system=1,
+                                      source_component=1, dialect="ardupilotmega")
+    try:
+        times = []
+        controls = [-0.41, 0.43, 0.2] + [0.0] * 13
+        for _ in range(50):
+            conn.mav.hil_actuator_controls_send(0, controls, 128, 1)
+            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=2)
+            assert msg is not None
+            times.append(msg.time_usec)
+        # no extra state arrives without a command
+        assert conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.3) is None
+    finally:
+        conn.close()
+    assert times == [10_000 * (i + 1) for i in range(50)]
+
+
+def test_hello_returns_initial_state_without_stepping(plant_process):
+    plant = plant_process()
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        s = c.hello()
+        assert s.time_us == 0
+        assert s.state == pytest.approx((35.0, 0.1968, 0.1729, 0.0, 4990.0), abs=1e-3)
+        assert c.step(TRIM).time_us == 10_000
+
+
+def _stream(plant_process, tmp_path, seed):
+    cfg = tmp_path / "noise.toml"
+    cfg.write_text('[actuator_noise]\nelevator_rad = { value = 0.02, unit = "rad", source = "test" }\n'
+                   '[sensor_noise]\nalpha_rad = { value = 0.002, unit = "rad", source = "test" }\n')
+    plant = plant_process("--seed", str(seed), "--config", str(cfg))
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        return [c.step(TRIM) for _ in range(300)]
+
+
+def test_same_seed_gives_identical_state_streams(plant_process, tmp_path):
+    a = _stream(plant_process, tmp_path, 3)
+    b = _stream(plant_process, tmp_path, 3)
+    c = _stream(plant_process, tmp_path, 4)
+    assert a == b
+    assert a != c
+
+
+def test_realtime_speedup_10(plant_process):
+    plant = plant_process("--speedup", "10")
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=3.0) as c:
+        first = c.step(TRIM)
+        wall0 = time.monotonic()
+        s = first
+        while s.time_us - first.time_us < 10_000_000:
+            s = c.receive_step()
+        wall = time.monotonic() - wall0
+    assert 0.85 < wall < 1.3, f"10 simulated seconds took {wall:.2f} s at speedup 10"
+
+
+def test_garbage_and_nan_leave_the_plant_stepping(plant_process, tmp_path):
+    stats = tmp_path / "stats.json"
+    plant = plant_process("--stats-json", str(stats))
+    rng = random.Random(1)
+    mav = new_mavlink(1, 1)
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        good = encode_command(mav, 0, TRIM, armed=True, lockstep=True)
+        bad_crc = bytearray(good)
+        bad_crc[-1] ^= 0xFF
+        attacks = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))) for _ in range(30)]
+        attacks += [good[:n] for n in (1, 5, 11, 20)]        # truncated frames
+        attacks += [bytes(bad_crc), b"\xfd" * 400, b"", b"\xfe\xff" + bytes(300)]
+        attacks += [mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav)]   # unknown here
+        for junk in attacks:
+            c.send(junk)
+        # commands with NaN and absurd values are held / clamped, still one step each
+        for cmd in (ActuatorCommand(math.nan, math.nan, math.nan), ActuatorCommand(math.inf, -1e30, 5.0),
+                    ActuatorCommand(-0.1, 1e9, -3.0)):
+            s = c.step(cmd)
+            assert all(math.isfinite(v) for v in s.state)
+        t = s.time_us
+        assert c.step(TRIM).time_us == t + 10_000
+        assert any("plant:" in text for text in c.statustexts)
+    assert plant.alive()
+    code, err = plant.stop()
+    assert code == 0
+    faults = json.loads(stats.read_text())["faults"]
+    assert faults["bad_bytes"] >= 30
+    assert faults["unknown_messages"] >= 1   # random bytes can also frame unknown ids
+    assert faults["nonfinite_commands"] == 2
+    assert faults["out_of_range_commands"] == 2
+    assert err.count("further ones are counted") <= 6   # each kind logged once, not per packet
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".npz"])
+def test_truth_log(plant_process, tmp_path, suffix):
+    path = tmp_path / f"truth{suffix}"
+    plant = plant_process("--log", str(path))
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        states = [c.step(TRIM) for _ in range(120)]
+    code, _ = plant.stop()
+    assert code == 0
+    log = load_truth_log(path)
+    assert len(log["time_s"]) == 121                       # the initial row plus one per step
+    assert log["time_s"][-1] == pytest.approx(1.2)
+    assert log["V_m_s"][-1] == pytest.approx(states[-1].airspeed_m_s, abs=0.006)
+    assert np.all(np.diff(log["time_s"]) > 0)
+
+
+def test_xi_fixed_and_initial_state_flags(plant_process):
+    plant = plant_process("--xi-fixed", "0.8", "--airspeed", "40", "--altitude", "3000")
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        s0 = c.hello()
+        assert s0.airspeed_m_s == pytest.approx(40.0) and s0.alt_m == pytest.approx(3000.0)
+        s = c.step(ActuatorCommand(-0.2, 40.0, 0.0))
+        assert s.actuators.span_ratio == pytest.approx(0.8)
+
+
+def test_bad_flags_give_errors_not_tracebacks():
+    import subprocess
+    import sys
+    for args in (["--sim", "udpout:1.2.3.4:5"], ["--speedup", "-1"], ["--xi-fixed", "2"],
+                 ["--log", "/tmp/x.txt"]):
+        r = subprocess.run([sys.executable, "-m", "sitl_plant.cli", "run", *args],
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "error:" in r.stderr and "Traceback" not in r.stderr
