@@ -1,8 +1,8 @@
 """The plant as a process behind its sim link, driven over loopback UDP."""
 import json
 import math
-import os
 import random
+import select
 import time
 
 import numpy as np
@@ -142,3 +142,32 @@ def test_bad_flags_give_errors_not_tracebacks():
                            capture_output=True, text=True, timeout=30)
         assert r.returncode == 2, (args, r.stderr)
         assert "error:" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_heartbeat_and_clean_sigterm(plant_process, tmp_path):
+    path = tmp_path / "t.csv"
+    plant = plant_process("--log", str(path))
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        c.hello()
+        for _ in range(250):      # 250 rows: more than one flush block, not a multiple of it
+            c.step(TRIM)
+        mav = new_mavlink(2, 2)
+        beats = 0
+        deadline = time.monotonic() + 2.5
+        while time.monotonic() < deadline:
+            if select.select([c.sock], [], [], 0.1)[0]:
+                beats += sum(m.get_type() == "HEARTBEAT" for m in mav.parse_buffer(c.sock.recv(65535)) or [])
+    assert 2 <= beats <= 3       # 1 Hz on the wall clock while idle
+    code, err = plant.stop()
+    assert code == 0 and "stopped after 250 steps" in err
+    assert len(load_truth_log(path)["time_s"]) == 251
+
+
+def test_realtime_holds_the_last_command(plant_process):
+    plant = plant_process("--speedup", "20")
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        c.step(ActuatorCommand(-0.3, 60.0, 0.2))
+        for _ in range(100):
+            s = c.receive_step()
+    assert s.actuators.throttle_pct == pytest.approx(60.0, rel=1e-6)
+    assert s.time_us >= 100 * 10_000

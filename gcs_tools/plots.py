@@ -1,0 +1,35 @@
+"""PNG plots of flights (states, controls, span) with matplotlib's file-only backend."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display on SITL machines
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+STATE_PANELS = (("V_m_s", "airspeed V (m/s)"), ("alpha_rad", "angle of attack (rad)"),
+                ("theta_rad", "pitch theta (rad)"), ("q_rad_s", "pitch rate q (rad/s)"),
+                ("alt_m", "altitude h (m)"))
+CONTROL_PANELS = (("elevator_rad", "elevator (rad)"), ("throttle_pct", "throttle (%)"),
+                  ("span", "span ratio xi"))
+
+
+def plot_flight(columns: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
+    """States and actuators against time in one figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    panels = STATE_PANELS + CONTROL_PANELS
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 1.6 * len(panels)), sharex=True)
+    t = columns["time_s"]
+    for ax, (key, label) in zip(axes, panels):
+        ax.plot(t, columns[key], lw=1.2)
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
