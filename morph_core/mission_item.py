@@ -1,0 +1,70 @@
+"""A mission item as stored and exchanged: the fields of MISSION_ITEM_INT, in wire units.
+
+Kept wire-shaped on purpose (x, y in degE7 for global frames) so an upload
+downloads bit-identical; :mod:`autopilot.mission` interprets items in SI.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+# Frames whose x/y are latitude/longitude and whose z is an altitude.
+GLOBAL_FRAMES = {
+    mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+}
+RELATIVE_ALT_FRAMES = {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    seq: int
+    frame: int
+    command: int
+    current: int = 0
+    autocontinue: int = 1
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int = 0          # latitude degE7 in global frames, else param5 as sent
+    y: int = 0          # longitude degE7 in global frames, else param6 as sent
+    z: float = 0.0      # altitude (m) or param7
+    mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x / 1e7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y / 1e7
+
+    def renumbered(self, seq: int) -> "MissionItem":
+        return replace(self, seq=seq)
+
+    @classmethod
+    def from_float_position(cls, seq: int, frame: int, command: int, params4, lat_or_x: float,
+                            lon_or_y: float, z: float, **kw) -> "MissionItem":
+        """From the float x/y of MISSION_ITEM or a mission file: degrees in global frames."""
+        if frame in GLOBAL_FRAMES:
+            x, y = round(lat_or_x * 1e7), round(lon_or_y * 1e7)
+        else:
+            x, y = round(lat_or_x), round(lon_or_y)
+        p = [0.0 if v is None else float(v) for v in params4]
+        return cls(seq, frame, command, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
+                   x=x, y=y, z=float(z), **kw)
+
+    def float_position(self) -> tuple[float, float]:
+        """x/y as MISSION_ITEM (float) carries them: degrees in global frames."""
+        if self.frame in GLOBAL_FRAMES:
+            return self.x / 1e7, self.y / 1e7
+        return float(self.x), float(self.y)
+
+
+def is_finite_item(item: MissionItem) -> bool:
+    """NaN is allowed in params (means 'unused'), never in z."""
+    return math.isfinite(item.z)
