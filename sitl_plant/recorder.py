@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import csv
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
 
+from morph_core.atomic import write_atomic
 from morph_core.simlink import ActuatorCommand
 
 COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m", "track_m",
@@ -54,15 +54,9 @@ class TruthRecorder:
         if self._rows is None:
             return
         data = np.array(self._rows, dtype=float).reshape(-1, len(COLUMNS))
-        # Write beside the target and rename, so a reader never sees half a file.
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **{c: data[:, i] for i, c in enumerate(COLUMNS)})
-            os.replace(tmp, self.path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        buf = io.BytesIO()
+        np.savez(buf, **{c: data[:, i] for i, c in enumerate(COLUMNS)})
+        write_atomic(self.path, buf.getvalue())   # a reader never sees half a file
         self._rows = None
 
 
