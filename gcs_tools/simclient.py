@@ -8,11 +8,10 @@ from __future__ import annotations
 import select
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from morph_core.errors import SimLinkError
-from morph_core.simlink import (STEP_CLOSING_MESSAGE, ActuatorCommand, SimState, decode_state,
-                                encode_command, new_mavlink)
+from morph_core.simlink import ActuatorCommand, SimState, StepAssembler, encode_command, new_mavlink
 
 CLIENT_SYSTEM_ID = 1
 CLIENT_COMPONENT_ID = 1
@@ -25,14 +24,13 @@ class SimClient:
     host: str
     port: int
     timeout_s: float = 2.0
-    statustexts: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1" if self.host.startswith("127.") else "", 0))
         self.sock.setblocking(False)
         self.mav = new_mavlink(CLIENT_SYSTEM_ID, CLIENT_COMPONENT_ID)
-        self._pending: dict[str, object] = {}
+        self.assembler = StepAssembler()
         self.last: SimState | None = None
 
     @classmethod
@@ -75,14 +73,11 @@ class SimClient:
             readable, _, _ = select.select([self.sock], [], [], remaining)
             if not readable:
                 continue
-            data = self.sock.recv(65535)
-            for msg in self.mav.parse_buffer(data) or []:
-                kind = msg.get_type()
-                if kind == "STATUSTEXT":
-                    self.statustexts.append(msg.text)
-                self._pending[kind] = msg
-                if kind == STEP_CLOSING_MESSAGE:
-                    p = self._pending
-                    if "AOA_SSA" in p and "ACTUATOR_OUTPUT_STATUS" in p:
-                        self.last = decode_state(p[STEP_CLOSING_MESSAGE], p["AOA_SSA"], p["ACTUATOR_OUTPUT_STATUS"])
-                        return self.last
+            steps = self.assembler.feed(self.sock.recv(65535))
+            if steps:
+                self.last = steps[-1]
+                return self.last
+
+    @property
+    def statustexts(self) -> list[str]:
+        return self.assembler.statustexts

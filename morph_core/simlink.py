@@ -210,3 +210,44 @@ def latlon_on_track(home_lat_deg: float, home_lon_deg: float, distance_m: float,
     """Position after flying ``distance_m`` along ``heading`` from home."""
     north, east = along_track_offset_m(distance_m, heading_rad)
     return offset_latlon_deg(home_lat_deg, home_lon_deg, north, east)
+
+
+class StepAssembler:
+    """Collects one step's sim-link messages; returns the SimState when the step closes.
+
+    Also keeps the plant's STATUSTEXTs and counts bad frames, so a receiver
+    in any loop (blocking client, autopilot select loop) shares one parser.
+    """
+
+    def __init__(self, mav: mavlink.MAVLink | None = None):
+        self.mav = mav or new_mavlink(1, 1)
+        self._pending: dict[str, object] = {}
+        self.statustexts: list[str] = []
+        self.bad_frames = 0
+        self.last_heartbeat = None
+
+    def feed(self, data: bytes) -> list[SimState]:
+        """Parse a datagram; return the steps it completed (usually zero or one)."""
+        steps = []
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:   # pymavlink raises on some malformed input even when robust
+            self.mav.buf, self.mav.buf_index = bytearray(), 0
+            self.bad_frames += 1
+            return steps
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.bad_frames += 1
+            elif kind == "STATUSTEXT":
+                self.statustexts.append(msg.text)
+            elif kind == "HEARTBEAT":
+                self.last_heartbeat = msg
+            elif kind == STEP_CLOSING_MESSAGE:
+                p = self._pending
+                if "AOA_SSA" in p and "ACTUATOR_OUTPUT_STATUS" in p:
+                    steps.append(decode_state(msg, p["AOA_SSA"], p["ACTUATOR_OUTPUT_STATUS"]))
+                p.clear()
+            elif kind in ("AOA_SSA", "ACTUATOR_OUTPUT_STATUS"):
+                self._pending[kind] = msg
+        return steps
