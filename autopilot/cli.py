@@ -1,0 +1,90 @@
+"""``morph-autopilot``: the vehicle process (sim link to the plant, GCS links to ground stations)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from morph_core.airframe import load_airframe
+from morph_core.errors import MorphError
+
+from . import DEFAULT_AIRFRAME, data_path
+from .gcs.links import TelemetryLog, open_link
+from .loop import AutopilotLoop
+from .mission import MissionStore
+from .params import ParamStore
+from .vehicle import Vehicle
+
+DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="morph-autopilot", description=__doc__)
+    ap.add_argument("--sim", default="udpout:127.0.0.1:14560", help="the plant's sim link (default udpout:127.0.0.1:14560)")
+    ap.add_argument("--gcs", action="append", default=[], metavar="URL",
+                    help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT")
+    ap.add_argument("--no-default-gcs", action="store_true",
+                    help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}")
+    ap.add_argument("--state-dir", type=Path, default=Path("autopilot-state"),
+                    help="where parameters and the mission persist (default ./autopilot-state)")
+    ap.add_argument("--airframe", type=Path, default=None, help="the autopilot's own airframe TOML")
+    ap.add_argument("--tlog", type=Path, default=None, help="write a MAVLink telemetry log (.tlog) of all GCS traffic")
+    ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(name)s: %(levelname)s: %(message)s")
+    tlog = None
+    try:
+        airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
+        args.state_dir.mkdir(parents=True, exist_ok=True)
+        params = ParamStore(args.state_dir / "params.json")
+        missions = MissionStore(args.state_dir / "mission.json")
+        if args.tlog:
+            args.tlog.parent.mkdir(parents=True, exist_ok=True)
+            tlog = TelemetryLog(args.tlog.open("ab"))
+        urls = ([] if args.no_default_gcs else list(DEFAULT_GCS)) + args.gcs
+        if not urls:
+            raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
+        links = [open_link(u, tlog) for u in urls]
+        vehicle = Vehicle(airframe, params, missions)
+        loop = AutopilotLoop(vehicle, links, args.sim)
+    except (MorphError, OSError) as exc:
+        print(f"morph-autopilot: error: {exc}", file=sys.stderr)
+        return 2
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: loop.stop())
+    for link in links:
+        addr = ""
+        if hasattr(link, "sock") and link.url.startswith("udpin"):
+            host, port = link.sock.getsockname()
+            addr = f" (listening on udpin:{host}:{port})"
+        elif hasattr(link, "listener"):
+            host, port = link.listener.getsockname()
+            addr = f" (listening on tcpin:{host}:{port})"
+        print(f"morph-autopilot: GCS link {link.url}{addr}", flush=True)
+    print(f"morph-autopilot: sim link {args.sim}; {len(params)} parameters; "
+          f"controller {vehicle.controller.name if vehicle.controller else 'none'}; ready", flush=True)
+    try:
+        loop.run()
+    finally:
+        loop.close()
+        if tlog is not None:
+            tlog.close()
+    stats = {"latency": loop.latency_stats(), "commands_sent": loop.commands_sent,
+             "controller": vehicle.controller.stats() if vehicle.controller else None}
+    if args.stats_json:
+        args.stats_json.write_text(json.dumps(stats, indent=2))
+    print(f"morph-autopilot: stopped; {loop.steps} control steps", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

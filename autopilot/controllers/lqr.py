@@ -1,0 +1,73 @@
+"""LQR at a fixed span around the trim of the active target (the paper's baseline)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from morph_core.simlink import ActuatorCommand
+from morph_core.trim import TrimPoint
+
+from ..trim_cache import TrimCache
+from . import FlightTarget
+
+# The paper's fixed-span comparison (Section V).
+PAPER_Q = (200.0, 8000.0, 8000.0, 30000.0, 200.0)
+PAPER_R = (3000.0, 0.5)
+PAPER_SPAN = 0.2
+
+
+@dataclass(frozen=True)
+class LqrWeights:
+    q: tuple[float, float, float, float, float] = PAPER_Q
+    r: tuple[float, float] = PAPER_R
+
+    def __post_init__(self) -> None:
+        if len(self.q) != 5 or len(self.r) != 2:
+            raise ValueError("LQR needs 5 state weights and 2 input weights")
+        if min(self.q) < 0 or min(self.r) <= 0:
+            raise ValueError("LQR weights: Q >= 0 and R > 0 on the diagonal")
+
+
+def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """K = R^-1 B^T P with P the stabilizing solution of the CARE."""
+    P = solve_continuous_are(A, B, Q, R)
+    return np.linalg.solve(R, B.T @ P)
+
+
+class LqrFixedSpan:
+    """u = u_e - K (x - x_e) with K from the Jacobians at the target's trim, span held."""
+
+    name = "lqr_fixed_span"
+
+    def __init__(self, trims: TrimCache, weights: LqrWeights = LqrWeights(), span: float = PAPER_SPAN):
+        self.trims = trims
+        self.weights = weights
+        self.span = span
+        self.Q = np.diag(weights.q)
+        self.R = np.diag(weights.r)
+        self._gains: dict[tuple, np.ndarray] = {}
+        self.trim: TrimPoint | None = None
+        self.retrims = 0
+
+    def set_target(self, target: FlightTarget) -> TrimPoint:
+        xi = self.span if target.span is None else target.span
+        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi)
+        key = (lin.trim.airspeed_m_s, lin.trim.alt_m, xi)
+        if key not in self._gains:
+            self._gains[key] = lqr_gain(lin.A, lin.B, self.Q, self.R)
+        self.K = self._gains[key]
+        self.trim = lin.trim
+        self.x_e = np.array(lin.trim.state)
+        self.u_e = np.array(lin.trim.inputs)
+        self.retrims += 1
+        return lin.trim
+
+    def command(self, x: Sequence[float]) -> ActuatorCommand:
+        du = self.K @ (np.asarray(x, dtype=float) - self.x_e)
+        return ActuatorCommand(float(self.u_e[0] - du[0]), float(self.u_e[1] - du[1]), self.trim.xi)
+
+    def stats(self) -> dict:
+        return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0}

@@ -1,0 +1,1 @@
+"""The GCS side: transports, the MAVLink microservices, and telemetry."""

@@ -1,0 +1,214 @@
+"""COMMAND_LONG / COMMAND_INT (always answered with COMMAND_ACK) and the other inputs.
+
+Unused command params may be NaN: handlers read only the params they need.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.gcs_wire import MODE_NAMES, PWM_MAX_US, PWM_MID_US, PWM_MIN_US
+
+from ..vehicle import FORCE_MAGIC, Result
+
+M = mavlink
+ACCEPTED, DENIED, UNSUPPORTED, FAILED = (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED,
+                                          M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED)
+FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7   # MAVFTP opcode and error code
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+class CommandService:
+    def __init__(self, vehicle, outbox, schedule, telemetry, system_id: int):
+        self.v = vehicle
+        self.out = outbox
+        self.schedule = schedule
+        self.telemetry = telemetry
+        self.system_id = system_id
+        self._table = {
+            M.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
+            M.MAV_CMD_DO_SET_MODE: self._set_mode,
+            M.MAV_CMD_DO_CHANGE_SPEED: self._change_speed,
+            M.MAV_CMD_DO_CHANGE_ALTITUDE: self._change_altitude,
+            M.MAV_CMD_MISSION_START: self._mission_start,
+            M.MAV_CMD_DO_SET_ACTUATOR: self._set_actuator,
+            M.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda m: self.v.set_mode(11),
+            M.MAV_CMD_NAV_LOITER_UNLIM: lambda m: self.v.set_mode(12),
+            M.MAV_CMD_REQUEST_MESSAGE: self._request_message,
+            M.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
+            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda m: self._send_msg(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+            M.MAV_CMD_GET_HOME_POSITION: lambda m: self._send_msg(M.MAVLINK_MSG_ID_HOME_POSITION),
+        }
+
+    def _for_us(self, msg) -> bool:
+        target = getattr(msg, "target_system", 0)
+        return target in (0, self.system_id)
+
+    def handle(self, link, msg) -> bool:
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._for_us(msg):
+                self._command(link, msg)
+        elif kind == "SET_MODE":
+            if msg.target_system == self.system_id:
+                self._report(link, self.v.set_mode(msg.custom_mode))
+        elif kind == "MANUAL_CONTROL":
+            if msg.target == self.system_id:
+                self.v.manual_input(-msg.x / 1000.0 if _finite(msg.x) else 0.0,
+                                    max(0.0, msg.z) / 1000.0 if _finite(msg.z) else 0.0)
+        elif kind == "RC_CHANNELS_OVERRIDE":
+            if msg.target_system == self.system_id:
+                self._rc_override(msg)
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:
+                self.out.reply(link, M.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_nak(link, msg)
+        elif kind == "REQUEST_DATA_STREAM":
+            if msg.target_system == self.system_id:
+                self._data_stream(msg)
+        else:
+            return False
+        return True
+
+    # --- COMMAND_LONG / COMMAND_INT ------------------------------------------
+    def _command(self, link, msg) -> None:
+        handler = self._table.get(msg.command)
+        if handler is None:
+            result, reason = UNSUPPORTED, ""
+        else:
+            try:
+                r = handler(msg)
+            except (ValueError, OverflowError) as exc:
+                r = Result(False, f"bad parameter: {exc}")
+            if isinstance(r, int):
+                result, reason = r, ""
+            else:
+                result, reason = (ACCEPTED, "") if r.ok else (DENIED, r.reason)
+        if reason:
+            self.out.statustext(M.MAV_SEVERITY_WARNING, reason[:50], link)
+        self.out.reply(link, M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                           msg.get_srcComponent()))
+
+    def _report(self, link, r: Result) -> None:
+        if not r.ok:
+            self.out.statustext(M.MAV_SEVERITY_WARNING, r.reason[:50], link)
+
+    def _arm(self, msg) -> Result:
+        force = _finite(msg.param2) and int(msg.param2) == FORCE_MAGIC
+        if not _finite(msg.param1):
+            return Result(False, "arm: param1 must be 0 or 1")
+        return self.v.arm(force) if msg.param1 >= 0.5 else self.v.disarm(force)
+
+    def _set_mode(self, msg) -> Result:
+        if not (_finite(msg.param1) and int(msg.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and _finite(msg.param2)):
+            return Result(False, "DO_SET_MODE: only custom modes are supported")
+        return self.v.set_mode(int(msg.param2))
+
+    def _change_speed(self, msg) -> Result:
+        if _finite(msg.param1) and int(msg.param1) not in (0, 1):   # 0 airspeed, 1 ground speed (= airspeed here)
+            return Result(False, "DO_CHANGE_SPEED: only airspeed is supported")
+        if not _finite(msg.param2) or msg.param2 <= 0:
+            return Result(True)   # -1 (or NaN): no change
+        return self.v.change_speed(float(msg.param2))
+
+    def _change_altitude(self, msg) -> Result:
+        if not _finite(msg.param1):
+            return Result(False, "DO_CHANGE_ALTITUDE: param1 altitude missing")
+        alt = float(msg.param1)
+        frame = int(msg.param2) if _finite(msg.param2) else M.MAV_FRAME_GLOBAL
+        if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            if self.v.home is None:
+                return Result(False, "relative altitude needs a home (arm first)")
+            alt += self.v.home.alt_m
+        return self.v.change_altitude(alt)
+
+    def _mission_start(self, msg) -> Result:
+        first = int(msg.param1) if _finite(msg.param1) else 1
+        return self.v.mission_start(first)
+
+    def _set_actuator(self, msg) -> Result:
+        """Actuator 1 (param1) is the span: -1..1 -> xi 0..1; NaN leaves it; param7 must be 0."""
+        if _finite(msg.param7) and int(msg.param7) != 0:
+            return Result(False, "DO_SET_ACTUATOR: only actuator set 0 (span on actuator 1)")
+        if not _finite(msg.param1):
+            return Result(True)
+        if not -1.0 <= msg.param1 <= 1.0:
+            return Result(False, "DO_SET_ACTUATOR: value must be in [-1, 1]")
+        return self.v.set_span((msg.param1 + 1.0) / 2.0)
+
+    def _send_msg(self, msg_id: int) -> int:
+        out = self.telemetry.build(msg_id)
+        if out is None:
+            return M.MAV_RESULT_TEMPORARILY_REJECTED if self.telemetry.can_build(msg_id) else UNSUPPORTED
+        self.out.broadcast(out)
+        return ACCEPTED
+
+    def _request_message(self, msg) -> int:
+        if not _finite(msg.param1):
+            return DENIED
+        return self._send_msg(int(msg.param1))
+
+    def _set_interval(self, msg) -> int:
+        if not (_finite(msg.param1) and _finite(msg.param2)):
+            return DENIED
+        msg_id, interval_us = int(msg.param1), msg.param2
+        if not self.telemetry.can_build(msg_id) or msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return UNSUPPORTED
+        if interval_us == 0:
+            self.schedule.reset(msg_id)
+        elif interval_us < 0:
+            self.schedule.set_interval(msg_id, None)
+        else:
+            self.schedule.set_interval(msg_id, max(interval_us / 1e6, 0.005))
+        return ACCEPTED
+
+    # --- other inputs ------------------------------------------------------
+    def _rc_override(self, msg) -> None:
+        pitch, thr = msg.chan2_raw, msg.chan3_raw
+        if pitch in (0, 65535) and thr in (0, 65535):
+            return
+        cur = self.v.manual
+        lim = self.v.params.get("ELEV_LIMIT")
+        e = cur.elevator_rad / lim
+        t = cur.throttle_pct / 100.0
+        if pitch not in (0, 65535):
+            e = (pitch - PWM_MID_US) / (PWM_MAX_US - PWM_MID_US)
+        if thr not in (0, 65535):
+            t = (thr - PWM_MIN_US) / (PWM_MAX_US - PWM_MIN_US)
+        self.v.manual_input(e, t)
+
+    def _data_stream(self, msg) -> None:
+        from .telemetry import STREAM_GROUPS
+        for msg_id in STREAM_GROUPS.get(msg.req_stream_id, ()):
+            if msg.start_stop and msg.req_message_rate > 0:
+                self.schedule.set_interval(msg_id, 1.0 / msg.req_message_rate)
+            elif msg.start_stop:
+                self.schedule.reset(msg_id)
+            else:
+                self.schedule.set_interval(msg_id, None)
+
+    def _ftp_nak(self, link, msg) -> None:
+        """Every MAVFTP request gets a NAK, so a GCS falls back to the parameter protocol at once."""
+        p = bytes(msg.payload)
+        if len(p) < 12:
+            return
+        payload = bytearray(251)
+        payload[0:2] = p[0:2]           # seq (echoed; spec says seq + 1)
+        seq = (int.from_bytes(p[0:2], "little") + 1) & 0xFFFF
+        payload[0:2] = seq.to_bytes(2, "little")
+        payload[2] = p[2]               # session
+        payload[3] = FTP_NAK
+        payload[4] = 1                  # size of data
+        payload[5] = p[3]               # req_opcode
+        payload[12] = FTP_ERR_UNKNOWN_COMMAND
+        self.out.reply(link, M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
+                                                                      msg.get_srcComponent(), list(payload)))
+
+
+__all__ = ["CommandService", "MODE_NAMES"]

@@ -1,0 +1,230 @@
+"""GCS transports: ``udpout:``, ``udpin:`` and ``tcpin:`` links, each with its own parser.
+
+Every link keeps its own MAVLink codec (sequence numbers are per link) and
+reports the frames it received; the vehicle loop selects on all of them.
+"""
+from __future__ import annotations
+
+import logging
+import socket
+import struct
+import time
+from typing import BinaryIO
+
+from morph_core.errors import MorphError
+from morph_core.simlink import new_mavlink
+
+log = logging.getLogger("autopilot.gcs")
+
+VEHICLE_SYSTEM_ID = 1
+VEHICLE_COMPONENT_ID = 1
+_MAX_UDP_PEERS = 8
+_PEER_TTL_S = 30.0
+
+
+class LinkError(MorphError):
+    """A GCS link URL is malformed or cannot be opened."""
+
+
+def _split(url: str) -> tuple[str, str, int]:
+    scheme, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if scheme not in ("udpout", "udpin", "tcpin") or not host or not port.isdigit() or int(port) > 65535:
+        raise LinkError(f"GCS link must be udpout:HOST:PORT, udpin:HOST:PORT or tcpin:HOST:PORT, got {url!r}")
+    return scheme, host, int(port)
+
+
+class TelemetryLog:
+    """A .tlog: every frame in and out, each after an 8-byte big-endian microsecond timestamp."""
+
+    def __init__(self, fh: BinaryIO):
+        self.fh = fh
+
+    def write(self, data: bytes) -> None:
+        self.fh.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class Link:
+    """One GCS endpoint. ``sockets()`` for select, ``read(sock)`` for frames, ``send(data)``."""
+
+    def __init__(self, url: str, tlog: TelemetryLog | None = None):
+        self.url = url
+        self.tlog = tlog
+        self.mav = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+        self.last_heartbeat_s: float | None = None
+        self.bad_frames = 0
+        self.sent = 0
+
+    def pack(self, msg) -> bytes:
+        data = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return data
+
+    def send_msg(self, msg) -> None:
+        self.send(self.pack(msg))
+
+    def _log(self, data: bytes) -> None:
+        if self.tlog is not None and data:
+            self.tlog.write(data)
+
+    def parse(self, data: bytes, mav=None) -> list:
+        self._log(data)
+        mav = mav or self.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:   # pymavlink raises on some malformed frames even when robust
+            mav.buf, mav.buf_index = bytearray(), 0
+            self.bad_frames += 1
+            return []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.bad_frames += 1
+            else:
+                good.append(m)
+        return good
+
+    def close(self) -> None:
+        for s in self.sockets():
+            s.close()
+
+
+class UdpOutLink(Link):
+    """Sends to a fixed address (a GCS listening there); takes replies from it."""
+
+    def __init__(self, url: str, host: str, port: int, tlog=None):
+        super().__init__(url, tlog)
+        self.dest = (host, port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1" if host.startswith("127.") else "", 0))
+        self.sock.setblocking(False)
+
+    def sockets(self):
+        return [self.sock]
+
+    def read(self, sock) -> list:
+        out = []
+        while True:
+            try:
+                data = sock.recv(65535)
+            except (BlockingIOError, ConnectionRefusedError):
+                return out
+            except OSError:
+                return out
+            out += self.parse(data)
+
+    def send(self, data: bytes) -> None:
+        self._log(data)
+        try:
+            self.sock.sendto(data, self.dest)
+            self.sent += 1
+        except OSError:
+            pass   # nobody listening yet: UDP semantics
+
+
+class UdpInLink(Link):
+    """Listens; answers every peer heard from in the last 30 s."""
+
+    def __init__(self, url: str, host: str, port: int, tlog=None):
+        super().__init__(url, tlog)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as exc:
+            self.sock.close()
+            raise LinkError(f"cannot listen on {url}: {exc.strerror}") from None
+        self.sock.setblocking(False)
+        self.peers: dict[tuple, float] = {}
+
+    def sockets(self):
+        return [self.sock]
+
+    def read(self, sock) -> list:
+        out = []
+        while True:
+            try:
+                data, addr = sock.recvfrom(65535)
+            except OSError:
+                return out
+            if addr not in self.peers and len(self.peers) >= _MAX_UDP_PEERS:
+                oldest = min(self.peers, key=self.peers.get)
+                del self.peers[oldest]
+            self.peers[addr] = time.monotonic()
+            out += self.parse(data)
+
+    def send(self, data: bytes) -> None:
+        self._log(data)
+        now = time.monotonic()
+        for addr, seen in list(self.peers.items()):
+            if now - seen > _PEER_TTL_S:
+                del self.peers[addr]
+                continue
+            try:
+                self.sock.sendto(data, addr)
+                self.sent += 1
+            except OSError:
+                pass
+
+
+class TcpInLink(Link):
+    """Listens for TCP clients; each connection gets its own stream parser."""
+
+    def __init__(self, url: str, host: str, port: int, tlog=None):
+        super().__init__(url, tlog)
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.listener.bind((host, port))
+        except OSError as exc:
+            self.listener.close()
+            raise LinkError(f"cannot listen on {url}: {exc.strerror}") from None
+        self.listener.listen(4)
+        self.listener.setblocking(False)
+        self.conns: dict[socket.socket, object] = {}
+
+    def sockets(self):
+        return [self.listener, *self.conns]
+
+    def read(self, sock) -> list:
+        if sock is self.listener:
+            try:
+                conn, addr = sock.accept()
+            except OSError:
+                return []
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.conns[conn] = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+            log.info("%s: client %s:%d connected", self.url, *addr)
+            return []
+        try:
+            data = sock.recv(65535)
+        except BlockingIOError:
+            return []
+        except OSError:
+            data = b""
+        if not data:
+            self._drop(sock)
+            return []
+        return self.parse(data, self.conns[sock])
+
+    def _drop(self, conn) -> None:
+        self.conns.pop(conn, None)
+        conn.close()
+
+    def send(self, data: bytes) -> None:
+        self._log(data)
+        for conn in list(self.conns):
+            try:
+                conn.sendall(data)
+                self.sent += 1
+            except OSError:
+                self._drop(conn)
+
+
+def open_link(url: str, tlog: TelemetryLog | None = None) -> Link:
+    scheme, host, port = _split(url)
+    cls = {"udpout": UdpOutLink, "udpin": UdpInLink, "tcpin": TcpInLink}[scheme]
+    return cls(url, host, port, tlog)

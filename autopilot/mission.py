@@ -1,0 +1,139 @@
+"""Missions on the straight track of the longitudinal model.
+
+The aircraft flies along the home heading, so a mission is a sequence of
+airspeed and altitude targets:
+
+- NAV_WAYPOINT: its altitude is the target. It is reached once the
+  along-track position has passed the waypoint's projection on the track
+  (no position: passed at once) and the altitude is within WP_ALT_ACCEPT,
+  or once its hold time (param1, s) has run out after passing.
+- DO_CHANGE_SPEED: the airspeed target (param2, m/s; -1 keeps it).
+- NAV_LOITER_TIME: hold the current targets for param1 seconds.
+- Item 0 is home, as ArduPilot keeps it; the mission runs from item 1.
+Other commands are skipped with a warning.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.atomic import write_atomic
+from morph_core.geo import EARTH_RADIUS_M
+from morph_core.mission_item import GLOBAL_FRAMES, RELATIVE_ALT_FRAMES, MissionItem
+
+log = logging.getLogger("autopilot.mission")
+
+MAX_ITEMS = 500
+NAV_WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
+NAV_LOITER_TIME = mavlink.MAV_CMD_NAV_LOITER_TIME
+DO_CHANGE_SPEED = mavlink.MAV_CMD_DO_CHANGE_SPEED
+SUPPORTED = {NAV_WAYPOINT, NAV_LOITER_TIME, DO_CHANGE_SPEED}
+
+
+@dataclass(frozen=True)
+class Home:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    heading_rad: float
+
+    def along_track_m(self, lat_deg: float, lon_deg: float) -> float:
+        """Projection of a point on the track through home along the heading (flat earth)."""
+        north = math.radians(lat_deg - self.lat_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_deg - self.lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))
+        return north * math.cos(self.heading_rad) + east * math.sin(self.heading_rad)
+
+
+class MissionStore:
+    """The stored mission (item 0 = home), persisted atomically as JSON."""
+
+    def __init__(self, path: str | Path | None):
+        self.path = Path(path) if path is not None else None
+        self.items: list[MissionItem] = []
+        if self.path is not None and self.path.exists():
+            try:
+                self.items = [MissionItem(**d) for d in json.loads(self.path.read_text())]
+            except (OSError, ValueError, TypeError) as exc:
+                log.warning("mission file %s unreadable (%s): starting empty", self.path, exc)
+
+    def replace(self, items: list[MissionItem]) -> None:
+        items = [it.renumbered(i) for i, it in enumerate(items)]
+        if self.path is not None:
+            write_atomic(self.path, json.dumps([asdict(it) for it in items]).encode())
+        self.items = items
+
+
+@dataclass
+class Targets:
+    airspeed_m_s: float
+    alt_m: float
+
+
+class MissionRunner:
+    """Walks the mission items, turning them into targets and reached events."""
+
+    def __init__(self, items: list[MissionItem], home: Home, start_targets: Targets,
+                 alt_accept_m: float, first: int = 1):
+        self.items = items
+        self.home = home
+        self.targets = Targets(start_targets.airspeed_m_s, start_targets.alt_m)
+        self.alt_accept_m = alt_accept_m
+        self.current = max(1, first) if len(items) > 1 else len(items)
+        self.reached: list[tuple[int, float]] = []   # (seq, time_s)
+        self.skipped: list[int] = []
+        self._entered_s: float | None = None
+        self._passed_s: float | None = None
+        self.finished = self.current >= len(items)
+        self.announced = False   # "mission complete" told once
+
+    def item_altitude_m(self, item: MissionItem) -> float:
+        return item.z + (self.home.alt_m if item.frame in RELATIVE_ALT_FRAMES else 0.0)
+
+    def update(self, t_s: float, alt_m: float, lat_deg: float, lon_deg: float) -> list[int]:
+        """Advance through the items; returns the seqs reached in this call."""
+        events = []
+        while not self.finished:
+            item = self.items[self.current]
+            if self._entered_s is None:
+                self._entered_s = t_s
+                self._passed_s = None
+                self._enter(item)
+            if not self._done(item, t_s, alt_m, lat_deg, lon_deg):
+                break
+            if item.command in SUPPORTED:
+                events.append(item.seq)
+                self.reached.append((item.seq, t_s))
+            self.current += 1
+            self._entered_s = None
+            self.finished = self.current >= len(self.items)
+        return events
+
+    def _enter(self, item: MissionItem) -> None:
+        if item.command == NAV_WAYPOINT and math.isfinite(item.z):
+            self.targets.alt_m = self.item_altitude_m(item)
+        elif item.command == DO_CHANGE_SPEED and math.isfinite(item.param2) and item.param2 > 0:
+            self.targets.airspeed_m_s = item.param2
+        elif item.command not in SUPPORTED:
+            log.warning("mission item %d: command %d not supported, skipped", item.seq, item.command)
+            self.skipped.append(item.seq)
+
+    def _done(self, item: MissionItem, t_s: float, alt_m: float, lat_deg: float, lon_deg: float) -> bool:
+        if item.command == NAV_LOITER_TIME:
+            hold = item.param1 if math.isfinite(item.param1) else 0.0
+            return t_s - self._entered_s >= hold
+        if item.command != NAV_WAYPOINT:
+            return True
+        if self._passed_s is None:
+            has_position = item.frame in GLOBAL_FRAMES and (item.x != 0 or item.y != 0)
+            if has_position and self.home.along_track_m(lat_deg, lon_deg) < self.home.along_track_m(item.lat_deg, item.lon_deg):
+                return False
+            self._passed_s = t_s
+        if abs(alt_m - self.targets.alt_m) <= self.alt_accept_m:
+            return True
+        hold = item.param1 if math.isfinite(item.param1) else 0.0
+        return hold > 0 and t_s - self._passed_s >= hold

@@ -1,0 +1,166 @@
+"""The vehicle's parameters: a typed table, range checks, and atomic persistence.
+
+Parameter names follow MAVLink's 16-character limit. Values are SI; the unit
+of each is in its spec (and in the README's parameter table).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.atomic import write_atomic
+from morph_core.errors import MorphError
+
+log = logging.getLogger("autopilot.params")
+
+REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+INT32 = mavlink.MAV_PARAM_TYPE_INT32
+
+
+class ParamError(MorphError):
+    """A parameter set was refused (unknown name, wrong type, out of range)."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: float
+    minimum: float
+    maximum: float
+    unit: str
+    description: str
+    type: int = REAL32
+
+    def __post_init__(self) -> None:
+        if not 0 < len(self.name) <= 16:
+            raise ValueError(f"parameter name {self.name!r} must be 1..16 characters")
+        if not self.minimum <= self.default <= self.maximum:
+            raise ValueError(f"{self.name}: default outside [{self.minimum}, {self.maximum}]")
+
+
+CONTROLLERS = ("lqr_fixed_span",)
+
+SPECS = (
+    ParamSpec("CTRL_TYPE", 0, 0, len(CONTROLLERS) - 1, "enum",
+              "controller: " + ", ".join(f"{i} {n}" for i, n in enumerate(CONTROLLERS)), INT32),
+    ParamSpec("LQR_Q_V", 200.0, 0.0, 1e7, "1/(m/s)^2", "LQR state weight on airspeed"),
+    ParamSpec("LQR_Q_ALPHA", 8000.0, 0.0, 1e7, "1/rad^2", "LQR state weight on angle of attack"),
+    ParamSpec("LQR_Q_THETA", 8000.0, 0.0, 1e7, "1/rad^2", "LQR state weight on pitch"),
+    ParamSpec("LQR_Q_Q", 30000.0, 0.0, 1e7, "1/(rad/s)^2", "LQR state weight on pitch rate"),
+    ParamSpec("LQR_Q_H", 200.0, 0.0, 1e7, "1/m^2", "LQR state weight on altitude"),
+    ParamSpec("LQR_R_ELEV", 3000.0, 1e-6, 1e7, "1/rad^2", "LQR input weight on elevator"),
+    ParamSpec("LQR_R_THR", 0.5, 1e-6, 1e7, "1/%^2", "LQR input weight on throttle"),
+    ParamSpec("LQR_XI", 0.2, 0.0, 1.0, "-", "span ratio held by fixed-span controllers"),
+    ParamSpec("AIRSPEED_CRUISE", 40.0, 20.0, 100.0, "m/s", "cruise airspeed (RTL, AUTO default)"),
+    ParamSpec("AIRSPEED_MIN", 30.0, 20.0, 100.0, "m/s", "lowest airspeed target accepted"),
+    ParamSpec("AIRSPEED_MAX", 70.0, 20.0, 100.0, "m/s", "highest airspeed target accepted"),
+    ParamSpec("ALT_MIN", 100.0, 0.0, 10000.0, "m", "lowest altitude target accepted"),
+    ParamSpec("ALT_MAX", 9000.0, 0.0, 10000.0, "m", "highest altitude target accepted"),
+    ParamSpec("ELEV_LIMIT", 0.7, 0.05, 0.7, "rad", "elevator command limit"),
+    ParamSpec("THR_MIN", 0.0, 0.0, 100.0, "%", "throttle command minimum"),
+    ParamSpec("THR_MAX", 100.0, 0.0, 100.0, "%", "throttle command maximum"),
+    ParamSpec("ERR_MAX_ALT", 10.0, 0.0, 1000.0, "m", "altitude error seen by the controller is clipped to this (0: off)"),
+    ParamSpec("ERR_MAX_SPD", 3.0, 0.0, 100.0, "m/s", "airspeed error seen by the controller is clipped to this (0: off)"),
+    ParamSpec("WP_ALT_ACCEPT", 5.0, 0.1, 1000.0, "m", "waypoint altitude acceptance radius"),
+    ParamSpec("WP_SPD_ACCEPT", 1.0, 0.05, 50.0, "m/s", "airspeed acceptance for reporting reached targets"),
+    ParamSpec("INITIAL_MODE", 12, 0, 15, "mode", "mode at boot (ArduPlane numbers: 0 MANUAL, 12 LOITER, 15 GUIDED)", INT32),
+    ParamSpec("FS_GCS_ENABL", 1, 0, 1, "enum", "GCS link lost: 0 continue, 1 RTL", INT32),
+    ParamSpec("FS_GCS_TIMEOUT", 5.0, 1.0, 120.0, "s", "GCS heartbeat silence before the GCS failsafe"),
+    ParamSpec("FS_PLANT_TIMEOUT", 1.0, 0.1, 30.0, "s", "sim-link silence before the plant failsafe"),
+    ParamSpec("ARMING_CHECK", 1, 0, 1, "bool", "run the pre-arm checks", INT32),
+    ParamSpec("TELEM_RATE", 4.0, 0.0, 50.0, "Hz", "default rate of the periodic telemetry"),
+)
+
+
+def encode_value(spec: ParamSpec, value: float, bytewise: bool) -> float:
+    """The float that goes in PARAM_VALUE.param_value for this parameter."""
+    if spec.type == REAL32:
+        return float(value)
+    if bytewise:   # PX4 style: the int32's bytes reinterpreted as a float
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(int(value))   # ArduPilot style: a C cast
+
+
+def decode_value(spec: ParamSpec, wire: float, wire_type: int, bytewise: bool) -> float:
+    """The value a PARAM_SET carries for this parameter (int params accept either encoding's REAL32)."""
+    if spec.type == REAL32 or wire_type == REAL32 or not bytewise:
+        return float(wire)
+    return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+
+
+class ParamStore:
+    """Values by name, in a fixed index order, persisted to a JSON file on every change."""
+
+    def __init__(self, path: str | Path | None, specs: tuple[ParamSpec, ...] = SPECS):
+        self.specs = specs
+        self.by_name = {s.name: s for s in specs}
+        self.index = {s.name: i for i, s in enumerate(specs)}
+        self.values = {s.name: float(s.default) for s in specs}
+        self.path = Path(path) if path is not None else None
+        self._listeners: list[Callable[[str, float], None]] = []
+        if self.path is not None and self.path.exists():
+            self._load()
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def _load(self) -> None:
+        try:
+            stored = json.loads(self.path.read_text())
+        except (OSError, ValueError) as exc:
+            log.warning("parameter file %s unreadable (%s): using defaults", self.path, exc)
+            return
+        for name, value in stored.items() if isinstance(stored, dict) else ():
+            try:
+                self.check(name, value)
+            except ParamError as exc:
+                log.warning("ignoring stored parameter: %s", exc)
+                continue
+            self.values[name] = float(value)
+
+    def on_change(self, fn: Callable[[str, float], None]) -> None:
+        self._listeners.append(fn)
+
+    def get(self, name: str) -> float:
+        return self.values[name]
+
+    def check(self, name: str, value) -> float:
+        spec = self.by_name.get(name)
+        if spec is None:
+            raise ParamError(f"unknown parameter {name!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ParamError(f"{name}: value must be a finite number, got {value!r}")
+        if spec.type == INT32 and value != int(value):
+            raise ParamError(f"{name} is an integer parameter, got {value}")
+        if not spec.minimum <= value <= spec.maximum:
+            raise ParamError(f"{name} = {value:g} is outside [{spec.minimum:g}, {spec.maximum:g}] {spec.unit}")
+        return float(value)
+
+    def set(self, name: str, value) -> float:
+        """Set, persist and notify; raises ParamError leaving everything unchanged."""
+        value = self.check(name, value)
+        if value == self.values[name]:
+            return value
+        old = self.values[name]
+        self.values[name] = value
+        try:
+            self.save()
+        except OSError as exc:
+            self.values[name] = old
+            raise ParamError(f"cannot persist {name}: {exc}") from None
+        for fn in self._listeners:
+            fn(name, value)
+        return value
+
+    def save(self) -> None:
+        if self.path is None:
+            return
+        changed = {n: v for n, v in self.values.items() if v != self.by_name[n].default}
+        write_atomic(self.path, (json.dumps(changed, indent=1, sort_keys=True) + "\n").encode())

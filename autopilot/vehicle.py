@@ -1,0 +1,397 @@
+"""The vehicle's flight logic: arming, modes, targets, missions, failsafes, outputs.
+
+No sockets here. The loop (:mod:`autopilot.loop`) feeds sim-link steps and
+wall-clock ticks in, and sends what comes out; GCS services call the
+command methods, which return (ok, reason) so every command gets an answer.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.airframe import Airframe
+from morph_core.errors import MorphError, TrimError
+from morph_core.gcs_wire import MODE_NAMES, MODES
+from morph_core.simlink import ActuatorCommand, SimState
+
+from .controllers import Controller, FlightTarget
+from .controllers.lqr import LqrFixedSpan, LqrWeights
+from .estimator import EstimatedState, PassThroughEstimator
+from .mission import Home, MissionRunner, MissionStore, Targets
+from .params import CONTROLLERS, ParamStore
+from .trim_cache import TrimCache
+
+log = logging.getLogger("autopilot")
+
+MANUAL, AUTO, RTL, LOITER, GUIDED = (MODES[n] for n in ("MANUAL", "AUTO", "RTL", "LOITER", "GUIDED"))
+FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
+PLANT_IDLE_TIMEOUT_S = 3.0   # disarmed, the plant only sends 1 Hz heartbeats
+_LQR_PARAMS = ("LQR_Q_V", "LQR_Q_ALPHA", "LQR_Q_THETA", "LQR_Q_Q", "LQR_Q_H", "LQR_R_ELEV", "LQR_R_THR")
+
+
+@dataclass
+class Result:
+    ok: bool
+    reason: str = ""
+
+
+def build_controller(params: ParamStore, trims: TrimCache) -> Controller:
+    name = CONTROLLERS[int(params.get("CTRL_TYPE"))]
+    if name == "lqr_fixed_span":
+        q = tuple(params.get(n) for n in _LQR_PARAMS[:5])
+        r = tuple(params.get(n) for n in _LQR_PARAMS[5:])
+        return LqrFixedSpan(trims, LqrWeights(q, r), span=params.get("LQR_XI"))
+    raise MorphError(f"unknown controller {name!r}")
+
+
+class Vehicle:
+    def __init__(self, airframe: Airframe, params: ParamStore, missions: MissionStore,
+                 notify: Callable[[int, str], None] = lambda sev, text: None,
+                 on_reached: Callable[[int], None] = lambda seq: None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.airframe = airframe
+        self.params = params
+        self.missions = missions
+        self.notify = notify
+        self.on_reached = on_reached
+        self.clock = clock
+        self.trims = TrimCache(airframe)
+        self.estimator = PassThroughEstimator()
+        self.controller: Controller | None = None
+        self.controller_error = ""
+        self._rebuild_controller()
+        params.on_change(self._param_changed)
+        self.armed = False
+        mode = int(params.get("INITIAL_MODE"))
+        self.mode = mode if mode in MODE_NAMES else LOITER
+        self.home: Home | None = None
+        self.target: FlightTarget | None = None
+        self.guided: FlightTarget | None = None
+        self.span_override: float | None = None
+        self.runner: MissionRunner | None = None
+        self.mission_current = 1
+        self.manual = ActuatorCommand(0.0, 0.0, math.nan)   # elevator rad, throttle %, span (NaN: hold)
+        self.last_command: ActuatorCommand | None = None
+        self.last_step_wall: float | None = None
+        self.last_any_plant_wall: float | None = None
+        self.plant_failsafe = False
+        self.gcs_failsafe = False
+        self.boot_wall = clock()
+
+    # --- helpers --------------------------------------------------------
+    @property
+    def state(self) -> EstimatedState | None:
+        return self.estimator.last
+
+    @property
+    def mode_name(self) -> str:
+        return MODE_NAMES.get(self.mode, str(self.mode))
+
+    def _say(self, severity: int, text: str) -> None:
+        log.info("%s", text)
+        self.notify(severity, text)
+
+    def _rebuild_controller(self) -> None:
+        try:
+            self.controller = build_controller(self.params, self.trims)
+            self.controller_error = ""
+        except (MorphError, ValueError) as exc:
+            self.controller, self.controller_error = None, str(exc)
+
+    def _param_changed(self, name: str, _value: float) -> None:
+        if name == "CTRL_TYPE" or name in _LQR_PARAMS or name == "LQR_XI":
+            self._rebuild_controller()
+            if self.controller is not None and self.target is not None:
+                try:
+                    self.controller.set_target(self.target)
+                except TrimError as exc:
+                    self._say(mavlink.MAV_SEVERITY_WARNING, f"retrim failed: {exc}")
+
+    def plant_alive(self, now: float | None = None) -> bool:
+        now = self.clock() if now is None else now
+        limit = self.params.get("FS_PLANT_TIMEOUT") if self.armed else PLANT_IDLE_TIMEOUT_S
+        last = self.last_step_wall if self.armed else self.last_any_plant_wall
+        return last is not None and now - last <= limit and self.state is not None
+
+    def _check_target(self, target: FlightTarget) -> FlightTarget:
+        p = self.params
+        v, h = target.airspeed_m_s, target.alt_m
+        if not (math.isfinite(v) and p.get("AIRSPEED_MIN") <= v <= p.get("AIRSPEED_MAX")):
+            raise TrimError(f"airspeed {v:g} m/s outside AIRSPEED_MIN..AIRSPEED_MAX")
+        if not (math.isfinite(h) and p.get("ALT_MIN") <= h <= p.get("ALT_MAX")):
+            raise TrimError(f"altitude {h:g} m outside ALT_MIN..ALT_MAX")
+        if target.span is None and self.span_override is not None:
+            target = replace(target, span=self.span_override)
+        return target
+
+    def set_target(self, target: FlightTarget) -> Result:
+        """Make ``target`` active: a new trim (cached) and controller re-target."""
+        try:
+            target = self._check_target(target)
+            if self.controller is None:
+                raise TrimError(f"no controller: {self.controller_error}")
+            self.controller.set_target(target)
+        except TrimError as exc:
+            return Result(False, str(exc))
+        self.target = target
+        return Result(True)
+
+    def _current_targets(self) -> FlightTarget | None:
+        s = self.state
+        return None if s is None else FlightTarget(s.airspeed_m_s, s.alt_m)
+
+    def _mode_target(self, mode: int) -> FlightTarget | None:
+        if mode == LOITER:
+            return self._current_targets()
+        if mode == GUIDED:
+            return self.guided or self._current_targets()
+        if mode == RTL:
+            home_alt = self.home.alt_m if self.home else (self.state.alt_m if self.state else None)
+            return None if home_alt is None else FlightTarget(self.params.get("AIRSPEED_CRUISE"), home_alt)
+        if mode == AUTO:
+            return self.target or self._current_targets()
+        return None
+
+    # --- commands (from GCS services) -------------------------------------
+    def arm(self, force: bool = False) -> Result:
+        if self.armed:
+            return Result(True)
+        if self.params.get("ARMING_CHECK") and not force:
+            if not self.plant_alive():
+                return Result(False, "PreArm: no plant data")
+            if self.controller is None:
+                return Result(False, f"PreArm: model missing ({self.controller_error})")
+            if self.mode == AUTO and len(self.missions.items) < 2:
+                return Result(False, "PreArm: no mission for AUTO")
+            target = self._mode_target(self.mode)
+            if self.mode != MANUAL:
+                if target is None:
+                    return Result(False, "PreArm: no target for this mode")
+                ok = self.set_target(target)
+                if not ok.ok:
+                    return Result(False, f"PreArm: no trim for the target: {ok.reason}")
+        s = self.state
+        if s is not None:
+            self.home = Home(s.lat_deg, s.lon_deg, s.alt_m, s.heading_rad)
+        self.armed = True
+        self.last_step_wall = self.clock()   # the first step is still to come
+        self._enter_mode(self.mode)
+        self._say(mavlink.MAV_SEVERITY_INFO, f"Armed in {self.mode_name}")
+        return Result(True)
+
+    def disarm(self, force: bool = False) -> Result:
+        if not self.armed:
+            return Result(True)
+        if not force:
+            return Result(False, "Disarm refused in flight (force with param2 = 21196)")
+        self.armed = False
+        self.runner = None
+        self._say(mavlink.MAV_SEVERITY_WARNING, "Disarmed in flight (forced)")
+        return Result(True)
+
+    def set_mode(self, mode: int) -> Result:
+        if mode not in MODE_NAMES:
+            return Result(False, f"unknown mode {mode}")
+        if mode == AUTO and len(self.missions.items) < 2:
+            return Result(False, "AUTO needs a mission")
+        if self.armed:
+            ok = self._enter_mode(mode)
+            if not ok.ok:
+                return ok
+        self.mode = mode
+        self._say(mavlink.MAV_SEVERITY_INFO, f"Mode {self.mode_name}")
+        return Result(True)
+
+    def _enter_mode(self, mode: int) -> Result:
+        if mode == MANUAL:
+            self.runner = None
+            return Result(True)
+        if mode == AUTO:
+            return self._start_mission(self.mission_current)
+        self.runner = None
+        target = self._mode_target(mode)
+        if target is None:
+            return Result(False, "no state yet")
+        return self.set_target(target)
+
+    def _start_mission(self, first: int) -> Result:
+        items = self.missions.items
+        if len(items) < 2:
+            return Result(False, "AUTO needs a mission")
+        start = self._current_targets() or self.target
+        if self.target is not None:
+            start = self.target
+        if start is None or self.home is None:
+            return Result(False, "no state yet")
+        first = first if 1 <= first < len(items) else 1
+        self.runner = MissionRunner(items, self.home, Targets(start.airspeed_m_s, start.alt_m),
+                                    self.params.get("WP_ALT_ACCEPT"), first)
+        self.mission_current = self.runner.current
+        return Result(True)
+
+    def mission_start(self, first: int) -> Result:
+        if len(self.missions.items) < 2:
+            return Result(False, "no mission")
+        self.mission_current = first if first >= 1 else 1
+        if self.mode != AUTO:
+            return self.set_mode(AUTO)
+        return self._start_mission(self.mission_current) if self.armed else Result(True)
+
+    def set_mission_current(self, seq: int) -> Result:
+        if not 0 <= seq < len(self.missions.items):
+            return Result(False, f"no mission item {seq}")
+        self.mission_current = max(1, seq)
+        if self.mode == AUTO and self.armed:
+            return self._start_mission(self.mission_current)
+        return Result(True)
+
+    def mission_replaced(self) -> None:
+        if self.runner is not None:
+            if len(self.missions.items) < 2:
+                self.runner = None
+                self._say(mavlink.MAV_SEVERITY_WARNING, "Mission cleared: holding targets")
+            else:
+                self._start_mission(min(self.mission_current, len(self.missions.items) - 1))
+
+    def change_speed(self, airspeed_m_s: float) -> Result:
+        base = self.target or self._current_targets()
+        if base is None:
+            return Result(False, "no state yet")
+        return self._change(FlightTarget(airspeed_m_s, base.alt_m, base.span))
+
+    def change_altitude(self, alt_m: float) -> Result:
+        base = self.target or self._current_targets()
+        if base is None:
+            return Result(False, "no state yet")
+        return self._change(FlightTarget(base.airspeed_m_s, alt_m, base.span))
+
+    def _change(self, target: FlightTarget) -> Result:
+        try:
+            self._check_target(target)
+        except TrimError as exc:
+            return Result(False, str(exc))
+        self.guided = target
+        if self.armed and self.mode in (GUIDED, AUTO, LOITER):
+            if self.runner is not None:
+                self.runner.targets = Targets(target.airspeed_m_s, target.alt_m)
+            return self.set_target(target)
+        return Result(True)
+
+    def set_span(self, span: float | None) -> Result:
+        """Manual span command (DO_SET_ACTUATOR); None releases it."""
+        if span is not None and not (math.isfinite(span) and 0.0 <= span <= 1.0):
+            return Result(False, "span must be in [0, 1]")
+        old = self.span_override
+        self.span_override = span
+        if self.armed and self.target is not None and self.mode != MANUAL:
+            ok = self.set_target(replace(self.target, span=span))
+            if not ok.ok:
+                self.span_override = old
+                return ok
+        return Result(True)
+
+    def manual_input(self, elevator_frac: float, throttle_frac: float) -> None:
+        """Pilot sticks: elevator in [-1, 1] (+ = nose down, as the servo), throttle in [0, 1]."""
+        lim = self.params.get("ELEV_LIMIT")
+        span = self.manual.span_ratio
+        self.manual = ActuatorCommand(max(-1.0, min(1.0, elevator_frac)) * lim,
+                                      max(0.0, min(1.0, throttle_frac)) * 100.0, span)
+
+    # --- the control step ---------------------------------------------------
+    def on_plant_message(self, now: float) -> None:
+        self.last_any_plant_wall = now
+
+    def on_step(self, sim: SimState, now: float) -> ActuatorCommand | None:
+        """One physics step arrived: estimate, run the mode, return the command (None if disarmed)."""
+        self.last_any_plant_wall = self.last_step_wall = now
+        restarts = self.estimator.restarts
+        est = self.estimator.update(sim)
+        if self.estimator.restarts != restarts:
+            self._say(mavlink.MAV_SEVERITY_WARNING, "Plant restarted (time went back)")
+        if self.plant_failsafe:
+            self.plant_failsafe = False
+            self._say(mavlink.MAV_SEVERITY_NOTICE, "Plant data back: failsafe cleared")
+        if not self.armed:
+            return None
+        if self.runner is not None:
+            for seq in self.runner.update(est.time_s, est.alt_m, est.lat_deg, est.lon_deg):
+                self.on_reached(seq)
+            self.mission_current = self.runner.current if not self.runner.finished else len(self.missions.items) - 1
+            t = self.runner.targets
+            if self.target is None or (t.airspeed_m_s, t.alt_m) != (self.target.airspeed_m_s, self.target.alt_m):
+                ok = self.set_target(FlightTarget(t.airspeed_m_s, t.alt_m))
+                if not ok.ok:
+                    self._say(mavlink.MAV_SEVERITY_ERROR, f"mission target refused: {ok.reason}")
+                    self.runner.targets = Targets(self.target.airspeed_m_s, self.target.alt_m)
+            if self.runner.finished and not self.runner.announced:
+                self.runner.announced = True
+                self._say(mavlink.MAV_SEVERITY_INFO, "Mission complete: holding last targets")
+        if self.mode == MANUAL:
+            m = self.manual
+            span = m.span_ratio if math.isfinite(m.span_ratio) else (
+                self.span_override if self.span_override is not None else est.actuators.span_ratio)
+            cmd = ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
+        else:
+            cmd = self.controller.command(self._shaped(est.x))
+        return self.saturate(cmd)
+
+    def _shaped(self, x):
+        """Clip the airspeed and altitude errors the controller sees.
+
+        A linear law given a 50 m altitude step trades airspeed for height
+        down towards the stall; clipping the error makes it climb at a
+        bounded rate instead (the role TECS limits play in ArduPlane).
+        """
+        trim = getattr(self.controller, "trim", None)
+        if trim is None:
+            return x
+        x = list(x)
+        for i, ref, name in ((0, trim.airspeed_m_s, "ERR_MAX_SPD"), (4, trim.alt_m, "ERR_MAX_ALT")):
+            lim = self.params.get(name)
+            if lim > 0:
+                x[i] = ref + max(-lim, min(lim, x[i] - ref))
+        return x
+
+    def saturate(self, cmd: ActuatorCommand) -> ActuatorCommand:
+        p = self.params
+        lim = p.get("ELEV_LIMIT")
+        e = cmd.elevator_rad if math.isfinite(cmd.elevator_rad) else 0.0
+        t = cmd.throttle_pct if math.isfinite(cmd.throttle_pct) else p.get("THR_MIN")
+        s = cmd.span_ratio if math.isfinite(cmd.span_ratio) else 0.2
+        out = ActuatorCommand(min(lim, max(-lim, e)), min(p.get("THR_MAX"), max(p.get("THR_MIN"), t)),
+                              min(1.0, max(0.0, s)))
+        self.last_command = out
+        return out
+
+    def safe_command(self) -> ActuatorCommand:
+        """What to hold while the plant is silent: the trim of the active target."""
+        trim = getattr(self.controller, "trim", None)
+        if trim is not None:
+            return self.saturate(ActuatorCommand(trim.elevator_rad, trim.throttle_pct, trim.xi))
+        if self.last_command is not None:
+            return self.last_command
+        return self.saturate(ActuatorCommand(0.0, self.params.get("THR_MIN"), 0.2))
+
+    # --- failsafes (wall clock) -------------------------------------------
+    def check_failsafes(self, now: float, last_gcs_heartbeat: float | None) -> None:
+        if self.armed and not self.plant_failsafe and not self.plant_alive(now):
+            self.plant_failsafe = True
+            self._say(mavlink.MAV_SEVERITY_CRITICAL, "Plant silent: failsafe, holding trim outputs")
+        if not self.armed or last_gcs_heartbeat is None:
+            return
+        silent = now - last_gcs_heartbeat > self.params.get("FS_GCS_TIMEOUT")
+        if silent and not self.gcs_failsafe:
+            self.gcs_failsafe = True
+            if int(self.params.get("FS_GCS_ENABL")) == 1 and self.mode not in (RTL, MANUAL):
+                self._say(mavlink.MAV_SEVERITY_CRITICAL, "GCS link lost: RTL")
+                self.set_mode(RTL)
+            else:
+                self._say(mavlink.MAV_SEVERITY_CRITICAL, "GCS link lost: continuing")
+        elif not silent and self.gcs_failsafe:
+            self.gcs_failsafe = False
+            self._say(mavlink.MAV_SEVERITY_NOTICE, "GCS link back")
