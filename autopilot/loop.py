@@ -157,9 +157,13 @@ class AutopilotLoop:
                 if msg.type == M.MAV_TYPE_GCS:
                     link.last_heartbeat_s = now
                 continue
+            armed_mode = (self.v.armed, self.v.mode)
             for service in self.services:
                 if service.handle(link, msg):
                     break
+            if (self.v.armed, self.v.mode) != armed_mode:
+                # Ground stations read arming and mode from HEARTBEAT only: say it now.
+                self.out.broadcast(self.telemetry.heartbeat())
         self._kick()
         if len(link.sockets()) != sum(1 for l in self._sockets.values() if l is link):
             self._refresh_sockets()   # a TCP client came or went

@@ -8,27 +8,25 @@ import sys
 from morph_core.errors import MorphError
 
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
+_GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
 
 
 class ChildError(MorphError):
     """A SITL child process failed to start."""
 
 
-class PlantProcess:
-    """A ``sitl-plant run`` child listening on a free port (``--sim udpin:127.0.0.1:0``)."""
+class Child:
+    """A child process whose stdout announces its endpoints; stopped on exit, always."""
 
-    def __init__(self, *args: str, stderr=subprocess.PIPE):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_plant.cli", "run", "--sim", "udpin:127.0.0.1:0", *args],
-            stdout=subprocess.PIPE, stderr=stderr, text=True)
-        line = self.proc.stdout.readline()
-        match = _LISTENING.search(line)
-        if not match:
-            _, err = self.stop()
-            raise ChildError(f"sitl-plant did not start: {line.strip() or err.strip()}")
+    name = "child"
+
+    def _start(self, argv: list[str], stderr) -> None:
         self._result: tuple[int, str] | None = None
-        self.endpoint = match.group(1)
-        self.port = int(self.endpoint.rsplit(":", 1)[1])
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=stderr, text=True)
+
+    def _fail(self, line: str) -> None:
+        _, err = self.stop()
+        raise ChildError(f"{self.name} did not start: {line.strip() or (err or '').strip()}")
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -38,7 +36,7 @@ class PlantProcess:
 
         Safe to call again: later calls return the first result.
         """
-        if getattr(self, "_result", None) is not None:
+        if self._result is not None:
             return self._result
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -54,8 +52,48 @@ class PlantProcess:
         self._result = (self.proc.returncode, err)
         return self._result
 
-    def __enter__(self) -> "PlantProcess":
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class PlantProcess(Child):
+    """A ``sitl-plant run`` child listening on a free port (``--sim udpin:127.0.0.1:0``)."""
+
+    name = "sitl-plant"
+
+    def __init__(self, *args: str, sim: str = "udpin:127.0.0.1:0", stderr=subprocess.PIPE):
+        self._start([sys.executable, "-m", "sitl_plant.cli", "run", "--sim", sim, *args], stderr)
+        line = self.proc.stdout.readline()
+        match = _LISTENING.search(line)
+        if not match:
+            self._fail(line)
+        self.endpoint = match.group(1)
+        self.port = int(self.endpoint.rsplit(":", 1)[1])
+
+
+class AutopilotProcess(Child):
+    """A ``morph-autopilot`` child; ``gcs_links`` lists (url, listening endpoint or None)."""
+
+    name = "morph-autopilot"
+
+    def __init__(self, plant_port: int, state_dir, *args: str, stderr=subprocess.PIPE):
+        self._start([sys.executable, "-m", "autopilot.cli", "--sim", f"udpout:127.0.0.1:{plant_port}",
+                     "--state-dir", str(state_dir), *args], stderr)
+        self.gcs_links: list[tuple[str, str | None]] = []
+        while True:
+            line = self.proc.stdout.readline()
+            match = _GCS_LINE.search(line)
+            if match:
+                self.gcs_links.append((match.group(1), match.group(2)))
+            elif "ready" in line:
+                break
+            else:
+                self._fail(line)
+
+    def listening_port(self, index: int = 0) -> int:
+        """Port of the index-th listening (udpin/tcpin) GCS link."""
+        listening = [ep for _, ep in self.gcs_links if ep]
+        return int(listening[index].rsplit(":", 1)[1])

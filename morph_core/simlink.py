@@ -49,6 +49,24 @@ def new_mavlink(system_id: int, component_id: int) -> mavlink.MAVLink:
     return mav
 
 
+def parse_datagram(mav: mavlink.MAVLink, data: bytes) -> list:
+    """All messages in one UDP datagram, parsed from a clean parser state.
+
+    A frame never spans datagrams, so a truncated or garbage datagram must not
+    leave half a frame that would swallow the next, valid one. Returns [] when
+    pymavlink raises on malformed input (it does, even when robust).
+    """
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+    try:
+        return mav.parse_buffer(data) or []
+    except Exception:
+        mav.buf, mav.buf_index = bytearray(), 0
+        return [mavlink.MAVLink_bad_data(bytearray(data[:32]), "unparsable datagram")]
+
+
 @dataclass(frozen=True)
 class ActuatorCommand:
     """Actuator demand in SI units (elevator rad, throttle %, span ratio 0..1)."""
@@ -229,13 +247,7 @@ class StepAssembler:
     def feed(self, data: bytes) -> list[SimState]:
         """Parse a datagram; return the steps it completed (usually zero or one)."""
         steps = []
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:   # pymavlink raises on some malformed input even when robust
-            self.mav.buf, self.mav.buf_index = bytearray(), 0
-            self.bad_frames += 1
-            return steps
-        for msg in msgs:
+        for msg in parse_datagram(self.mav, data):
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 self.bad_frames += 1

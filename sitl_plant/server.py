@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.errors import SimLinkError
 from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, decode_command,
-                                encode_state, new_mavlink)
+                                encode_state, new_mavlink, parse_datagram)
 
 from .plant import Plant
 from .recorder import TruthRecorder
@@ -162,13 +162,7 @@ class SimLinkServer:
 
     def _handle(self, data: bytes, addr) -> None:
         t0 = time.perf_counter()
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception as exc:  # pymavlink can raise on some malformed frames
-            self.mav.buf, self.mav.buf_index = bytearray(), 0
-            self.plant.faults.bad_bytes += 1
-            self._report("bad_bytes", f"unparsable bytes ({exc.__class__.__name__})")
-            msgs = []
+        msgs = parse_datagram(self.mav, data)
         self.stats.parse_s += time.perf_counter() - t0
         for msg in msgs:
             kind = msg.get_type()

@@ -27,3 +27,44 @@ def plant_process():
         if p.proc.returncode is None:
             p.stop()
 
+
+
+class Sitl:
+    """A plant and an autopilot on free loopback ports, with a GcsClient connected."""
+
+    def __init__(self, state_dir, *autopilot_args, plant_args=(), connect: bool = True):
+        from gcs_tools.gcs_client import GcsClient
+        from gcs_tools.launch import AutopilotProcess
+        self.state_dir = state_dir
+        self.plant = PlantProcess(*plant_args)
+        self.gcs = GcsClient("udpin:127.0.0.1:0") if connect else None
+        extra = ["--gcs", f"udpout:127.0.0.1:{self.gcs.local_port}"] if connect else []
+        self.autopilot_args = ["--no-default-gcs", *extra, *autopilot_args]
+        self.autopilot = AutopilotProcess(self.plant.port, state_dir, *self.autopilot_args)
+        if connect:
+            self.gcs.wait_ready(5.0)
+
+    def restart_autopilot(self):
+        from gcs_tools.launch import AutopilotProcess
+        self.autopilot.stop()
+        self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *self.autopilot_args)
+
+    def close(self):
+        if self.gcs is not None:
+            self.gcs.close()
+        self.autopilot.stop()
+        self.plant.stop()
+
+
+@pytest.fixture
+def sitl(tmp_path):
+    made = []
+
+    def start(*autopilot_args, plant_args=(), connect=True):
+        s = Sitl(tmp_path / f"state{len(made)}", *autopilot_args, plant_args=plant_args, connect=connect)
+        made.append(s)
+        return s
+
+    yield start
+    for s in made:
+        s.close()

@@ -30,6 +30,7 @@ class CommandService:
         self.schedule = schedule
         self.telemetry = telemetry
         self.system_id = system_id
+        self._after: list = []
         self._table = {
             M.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
             M.MAV_CMD_DO_SET_MODE: self._set_mode,
@@ -94,6 +95,9 @@ class CommandService:
             self.out.statustext(M.MAV_SEVERITY_WARNING, reason[:50], link)
         self.out.reply(link, M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
                                                            msg.get_srcComponent()))
+        for out in self._after:      # requested messages follow their ACK
+            self.out.broadcast(out)
+        self._after.clear()
 
     def _report(self, link, r: Result) -> None:
         if not r.ok:
@@ -146,7 +150,7 @@ class CommandService:
         out = self.telemetry.build(msg_id)
         if out is None:
             return M.MAV_RESULT_TEMPORARILY_REJECTED if self.telemetry.can_build(msg_id) else UNSUPPORTED
-        self.out.broadcast(out)
+        self._after.append(out)
         return ACCEPTED
 
     def _request_message(self, msg) -> int:

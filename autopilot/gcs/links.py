@@ -12,7 +12,7 @@ import time
 from typing import BinaryIO
 
 from morph_core.errors import MorphError
-from morph_core.simlink import new_mavlink
+from morph_core.simlink import new_mavlink, parse_datagram
 
 log = logging.getLogger("autopilot.gcs")
 
@@ -71,14 +71,17 @@ class Link:
             self.tlog.write(data)
 
     def parse(self, data: bytes, mav=None) -> list:
+        """Messages of one datagram (UDP: parsed from a clean state) or stream chunk (TCP)."""
         self._log(data)
-        mav = mav or self.mav
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except Exception:   # pymavlink raises on some malformed frames even when robust
-            mav.buf, mav.buf_index = bytearray(), 0
-            self.bad_frames += 1
-            return []
+        if mav is None:
+            msgs = parse_datagram(self.mav, data)
+        else:
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:   # pymavlink raises on some malformed frames even when robust
+                mav.buf, mav.buf_index = bytearray(), 0
+                self.bad_frames += 1
+                return []
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":

@@ -1,0 +1,266 @@
+"""A small ground station on pymavlink: what ``morph-gcs`` and the tests use to talk to the vehicle.
+
+Every request retries on a timeout (UDP loses packets) and every wait has a
+deadline on the monotonic clock. The client sends a GCS heartbeat each
+second while it waits, as a ground station must.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.errors import MorphError
+from morph_core.gcs_wire import MODES
+from morph_core.mission_item import MissionItem
+
+M = mavlink
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = M.MAV_COMP_ID_MISSIONPLANNER
+
+
+class GcsError(MorphError):
+    """The vehicle did not answer, or refused."""
+
+
+@dataclass(frozen=True)
+class ParamValue:
+    name: str
+    value: float
+    type: int
+    index: int
+    count: int
+
+
+class GcsClient:
+    def __init__(self, url: str, *, target_system: int = 1, target_component: int = 1, timeout_s: float = 5.0):
+        # A per-connection dialect object: MAVLink 2 from the first byte.
+        self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSTEM_ID,
+                                               source_component=GCS_COMPONENT_ID, dialect="ardupilotmega",
+                                               autoreconnect=True)
+        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
+        self.conn.mav = M.MAVLink(self.conn, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
+        self.conn.mav.robust_parsing = True
+        self.mav = self.conn.mav
+        self.ts, self.tc = target_system, target_component
+        self.timeout_s = timeout_s
+        self._next_heartbeat = 0.0
+        self.statustexts: list[str] = []
+        self._text_cursor = 0
+        self.last: dict[str, object] = {}
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> "GcsClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def local_port(self) -> int:
+        return self.conn.port.getsockname()[1]
+
+    # --- receiving ------------------------------------------------------------
+    def _beat(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+            self._next_heartbeat = now + 1.0
+
+    def recv(self, types: str | tuple[str, ...] | None = None, timeout_s: float | None = None, cond=None):
+        """The next message of ``types`` from the vehicle (and matching ``cond``), or None at the deadline."""
+        if isinstance(types, str):
+            types = (types,)
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        while True:
+            self._beat()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            msg = self.conn.recv_match(blocking=True, timeout=min(remaining, 0.2))
+            if msg is None or msg.get_type() == "BAD_DATA":
+                continue
+            if msg.get_srcSystem() != self.ts:
+                continue
+            kind = msg.get_type()
+            self.last[kind] = msg
+            if kind == "STATUSTEXT":
+                self.statustexts.append(msg.text)
+            if (types is None or kind in types) and (cond is None or cond(msg)):
+                return msg
+
+    def wait_statustext(self, fragment: str, timeout_s: float = 5.0) -> str | None:
+        """The next STATUSTEXT containing ``fragment`` (texts already received count, once each)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            while self._text_cursor < len(self.statustexts):
+                text = self.statustexts[self._text_cursor]
+                self._text_cursor += 1
+                if fragment in text:
+                    return text
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self.recv("STATUSTEXT", remaining)
+
+    def wait_ready(self, timeout_s: float = 10.0) -> None:
+        """Heartbeat, then a position (sent only once the vehicle has plant data)."""
+        self.wait_heartbeat(timeout_s)
+        if self.recv("GLOBAL_POSITION_INT", timeout_s) is None:
+            raise GcsError("the vehicle reports no position: is the plant running?")
+
+    def wait_heartbeat(self, timeout_s: float = 10.0):
+        hb = self.recv("HEARTBEAT", timeout_s)
+        if hb is None:
+            raise GcsError(f"no heartbeat from system {self.ts} within {timeout_s:g} s")
+        self._next_heartbeat = 0.0   # a listening socket knows the vehicle now: announce ourselves
+        self._beat()
+        return hb
+
+    # --- commands -------------------------------------------------------------
+    def command(self, command: int, *params: float, retries: int = 3, timeout_s: float = 1.5) -> int:
+        """COMMAND_LONG with up to 7 params (NaN for the rest); returns the MAV_RESULT."""
+        p = list(params) + [math.nan] * (7 - len(params))
+        for attempt in range(retries + 1):
+            self.mav.command_long_send(self.ts, self.tc, command, attempt, *p)
+            ack = self.recv("COMMAND_ACK", timeout_s, cond=lambda m: m.command == command)
+            if ack is not None:
+                return ack.result
+        raise GcsError(f"no COMMAND_ACK for command {command}")
+
+    def _require(self, result: int, what: str) -> None:
+        if result != M.MAV_RESULT_ACCEPTED:
+            reason = self.statustexts[-1] if self.statustexts else ""
+            name = M.enums["MAV_RESULT"][result].name if result in M.enums["MAV_RESULT"] else str(result)
+            raise GcsError(f"{what} refused: {name} {reason}".strip())
+
+    def arm(self, force: bool = False) -> None:
+        self._require(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0), "arm")
+
+    def disarm(self, force: bool = False) -> None:
+        self._require(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0), "disarm")
+
+    def set_mode(self, name: str) -> None:
+        name = name.upper()
+        if name not in MODES:
+            raise GcsError(f"unknown mode {name!r}; modes: {', '.join(MODES)}")
+        self._require(self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name]),
+                      f"mode {name}")
+
+    # --- parameters ------------------------------------------------------------
+    @staticmethod
+    def _pv(msg) -> ParamValue:
+        return ParamValue(msg.param_id, msg.param_value, msg.param_type, msg.param_index, msg.param_count)
+
+    def param_list(self, timeout_s: float = 10.0) -> dict[str, ParamValue]:
+        """All parameters; missing indices are re-requested one by one."""
+        got: dict[int, ParamValue] = {}
+        count = None
+        self.mav.param_request_list_send(self.ts, self.tc)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.recv("PARAM_VALUE", 0.5)
+            if msg is not None:
+                pv = self._pv(msg)
+                count = pv.count
+                if 0 <= pv.index < pv.count:
+                    got[pv.index] = pv
+            if count is not None and len(got) >= count:
+                return {pv.name: pv for pv in sorted(got.values(), key=lambda p: p.index)}
+            if msg is None:
+                if count is None:
+                    self.mav.param_request_list_send(self.ts, self.tc)
+                else:
+                    for i in range(count):
+                        if i not in got:
+                            self.mav.param_request_read_send(self.ts, self.tc, b"", i)
+        raise GcsError(f"parameter list incomplete: {len(got)} of {count}")
+
+    def param_get(self, name: str, retries: int = 3) -> ParamValue:
+        for _ in range(retries + 1):
+            self.mav.param_request_read_send(self.ts, self.tc, name.encode(), -1)
+            msg = self.recv("PARAM_VALUE", 1.0, cond=lambda m: m.param_id == name)
+            if msg is not None:
+                return self._pv(msg)
+        raise GcsError(f"no value for parameter {name!r} (unknown to the vehicle?)")
+
+    def param_set(self, name: str, value: float, retries: int = 3) -> ParamValue:
+        """Set and return the echoed value (unchanged if the vehicle refused it)."""
+        ptype = self.param_get(name).type
+        for _ in range(retries + 1):
+            self.mav.param_set_send(self.ts, self.tc, name.encode(), float(value), ptype)
+            msg = self.recv("PARAM_VALUE", 1.0, cond=lambda m: m.param_id == name)
+            if msg is not None:
+                return self._pv(msg)
+        raise GcsError(f"no echo for parameter {name!r}")
+
+    # --- missions --------------------------------------------------------------
+    def mission_upload(self, items: list[MissionItem], timeout_s: float = 30.0) -> None:
+        n = len(items)
+        deadline = time.monotonic() + timeout_s
+        self.mav.mission_count_send(self.ts, self.tc, n, M.MAV_MISSION_TYPE_MISSION)
+        last_sent = -1
+        while time.monotonic() < deadline:
+            msg = self.recv(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), 1.5)
+            if msg is None:
+                if last_sent < 0:
+                    self.mav.mission_count_send(self.ts, self.tc, n, M.MAV_MISSION_TYPE_MISSION)
+                elif last_sent == n - 1:
+                    self._send_item(items[last_sent], False)   # the ACK may be lost: offer the last again
+                continue
+            if msg.get_type() == "MISSION_ACK":
+                if msg.type == M.MAV_MISSION_ACCEPTED and (last_sent == n - 1 or n == 0):
+                    return
+                if msg.type != M.MAV_MISSION_ACCEPTED:
+                    raise GcsError(f"mission upload refused: {M.enums['MAV_MISSION_RESULT'][msg.type].name}")
+                continue
+            if 0 <= msg.seq < n:
+                self._send_item(items[msg.seq], msg.get_type() == "MISSION_REQUEST")
+                last_sent = max(last_sent, msg.seq)
+        raise GcsError("mission upload timed out")
+
+    def _send_item(self, it: MissionItem, legacy: bool) -> None:
+        if legacy:
+            x, y = it.float_position()
+            self.mav.mission_item_send(self.ts, self.tc, it.seq, it.frame, it.command, it.current,
+                                       it.autocontinue, it.param1, it.param2, it.param3, it.param4, x, y, it.z,
+                                       M.MAV_MISSION_TYPE_MISSION)
+        else:
+            self.mav.mission_item_int_send(self.ts, self.tc, it.seq, it.frame, it.command, it.current,
+                                           it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                                           it.x, it.y, it.z, M.MAV_MISSION_TYPE_MISSION)
+
+    def mission_download(self, timeout_s: float = 30.0) -> list[MissionItem]:
+        deadline = time.monotonic() + timeout_s
+        count = None
+        while count is None and time.monotonic() < deadline:
+            self.mav.mission_request_list_send(self.ts, self.tc, M.MAV_MISSION_TYPE_MISSION)
+            msg = self.recv("MISSION_COUNT", 1.5)
+            if msg is not None:
+                count = msg.count
+        if count is None:
+            raise GcsError("no MISSION_COUNT")
+        items: list[MissionItem | None] = [None] * count
+        for seq in range(count):
+            while items[seq] is None:
+                if time.monotonic() > deadline:
+                    raise GcsError(f"mission download timed out at item {seq}")
+                self.mav.mission_request_int_send(self.ts, self.tc, seq, M.MAV_MISSION_TYPE_MISSION)
+                msg = self.recv("MISSION_ITEM_INT", 1.5, cond=lambda m, s=seq: m.seq == s)
+                if msg is not None:
+                    items[seq] = MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
+                                             msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
+        return items
+
+    def mission_clear(self, retries: int = 3) -> None:
+        for _ in range(retries + 1):
+            self.mav.mission_clear_all_send(self.ts, self.tc, M.MAV_MISSION_TYPE_MISSION)
+            if self.recv("MISSION_ACK", 1.5) is not None:
+                return
+        raise GcsError("no MISSION_ACK for MISSION_CLEAR_ALL")

@@ -1,0 +1,201 @@
+"""The autopilot as a MAVLink vehicle, driven over loopback by a pymavlink ground station."""
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from autopilot.params import SPECS
+from morph_core.mission_item import MissionItem
+
+pytestmark = pytest.mark.process
+
+REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+
+def home_item(lat=47.397742, lon=8.545594, alt=4990.0):
+    return MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=round(lat * 1e7), y=round(lon * 1e7), z=alt)
+
+
+def test_heartbeat_within_2s_with_ardupilot_identity(plant_process, tmp_path):
+    from gcs_tools.gcs_client import GcsClient
+    from gcs_tools.launch import AutopilotProcess
+    plant = plant_process()
+    with GcsClient("udpin:127.0.0.1:0") as g:
+        with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
+            t0 = time.monotonic()
+            hb = g.wait_heartbeat(2.0)
+            assert time.monotonic() - t0 < 2.0
+    assert hb.type == M.MAV_TYPE_FIXED_WING and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.custom_mode == 12 and hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_udpin_and_tcpin_links(plant_process, tmp_path):
+    from pymavlink import mavutil
+    from gcs_tools.gcs_client import GcsClient
+    from gcs_tools.launch import AutopilotProcess
+    plant = plant_process()
+    with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", "udpin:127.0.0.1:0",
+                          "--gcs", "tcpin:127.0.0.1:0") as ap:
+        with GcsClient(f"udpout:127.0.0.1:{ap.listening_port(0)}") as g:
+            g.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            assert g.wait_heartbeat(3.0).autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+            assert g.param_get("LQR_XI").value == pytest.approx(0.2)
+        tcp = mavutil.mavlink_connection(f"tcp:127.0.0.1:{ap.listening_port(1)}", source_system=254)
+        try:
+            assert tcp.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None
+        finally:
+            tcp.close()
+
+
+def test_full_parameter_list(sitl):
+    params = sitl().gcs.param_list()
+    assert len(params) == len(SPECS)
+    assert sorted(p.index for p in params.values()) == list(range(len(SPECS)))
+    assert all(p.count == len(SPECS) for p in params.values())
+    assert params["LQR_Q_Q"].value == 30000.0
+    assert params["CTRL_TYPE"].type == M.MAV_PARAM_TYPE_INT32
+
+
+def test_param_set_read_back_and_survive_restart(sitl):
+    s = sitl()
+    assert s.gcs.param_set("LQR_Q_V", 250.0).value == 250.0
+    assert s.gcs.param_set("FS_GCS_ENABL", 0).value == 0.0    # an integer, C-cast encoding
+    assert s.gcs.param_get("LQR_Q_V").value == 250.0
+    s.restart_autopilot()
+    s.gcs.wait_heartbeat(5.0)
+    assert s.gcs.param_get("LQR_Q_V").value == 250.0
+    assert s.gcs.param_get("FS_GCS_ENABL").value == 0.0
+
+
+@pytest.mark.parametrize("name, bad", [("LQR_XI", 1.5), ("ELEV_LIMIT", 2.0), ("CTRL_TYPE", 9), ("LQR_R_THR", math.nan)])
+def test_out_of_range_set_answers_the_unchanged_value(sitl, name, bad):
+    s = sitl()
+    before = s.gcs.param_get(name).value
+    assert s.gcs.param_set(name, bad).value == before
+    assert s.gcs.param_get(name).value == before
+
+
+def mission():
+    return [
+        home_item(),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=45.0, param3=-1),
+        MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, param1=0.0, z=50.0),
+        MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=10.0),
+    ]
+
+
+def test_mission_round_trip_and_clear(sitl):
+    g = sitl().gcs
+    g.mission_upload(mission())
+    assert g.mission_download() == mission()
+    g.mission_clear()
+    assert g.mission_download() == []
+
+
+def test_legacy_mission_item_accepted(sitl):
+    """A GCS that answers MISSION_REQUEST_INT with MISSION_ITEM (float lat/lon) still uploads."""
+    g = sitl().gcs
+    items = mission()
+    g.mav.mission_count_send(1, 1, len(items), 0)
+    while True:
+        req = g.recv(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), 3.0)
+        assert req is not None
+        if req.get_type() == "MISSION_ACK":
+            assert req.type == M.MAV_MISSION_ACCEPTED
+            break
+        g._send_item(items[req.seq], legacy=True)
+    got = g.mission_download()
+    # MISSION_ITEM carries lat/lon as float32 degrees: ~1e-6 deg resolution at 47 deg
+    assert [(i.command, i.frame, i.z, i.param1, i.param2) for i in got] == \
+        [(i.command, i.frame, i.z, i.param1, i.param2) for i in items]
+    assert all(abs(a.x - b.x) <= 40 and abs(a.y - b.y) <= 40 for a, b in zip(got, items))
+
+
+def test_unknown_command_is_unsupported_and_nan_params_are_tolerated(sitl):
+    g = sitl().gcs
+    assert g.command(31999, 1.0) == M.MAV_RESULT_UNSUPPORTED
+    # every unused param NaN (the client's default)
+    assert g.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15) == M.MAV_RESULT_ACCEPTED
+    assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, math.nan, 42.0) == M.MAV_RESULT_ACCEPTED
+    assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, math.nan) == M.MAV_RESULT_ACCEPTED   # NaN speed: no change
+    assert g.command(M.MAV_CMD_REQUEST_MESSAGE, math.nan) == M.MAV_RESULT_DENIED
+
+
+def test_autopilot_version_timesync_and_ftp_nak(sitl):
+    g = sitl().gcs
+    assert g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+    av = g.recv("AUTOPILOT_VERSION", 2.0)
+    for cap in (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2, M.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+                M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST):
+        assert av.capabilities & cap
+    assert not av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    g.mav.timesync_send(0, 123456789)
+    ts = g.recv("TIMESYNC", 2.0, cond=lambda m: m.ts1 == 123456789)
+    assert ts is not None and ts.tc1 != 0
+    payload = [0] * 251
+    payload[3] = 4   # OpenFileRO
+    g.mav.file_transfer_protocol_send(0, 1, 1, payload)
+    nak = g.recv("FILE_TRANSFER_PROTOCOL", 2.0)
+    assert nak.payload[3] == 129 and nak.payload[5] == 4
+
+
+def test_set_message_interval_changes_the_rate(sitl):
+    g = sitl().gcs
+    assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_VFR_HUD, 20000) == M.MAV_RESULT_ACCEPTED
+    t0, n = time.monotonic(), 0
+    while time.monotonic() - t0 < 1.0:
+        if g.recv("VFR_HUD", 0.5) is not None:
+            n += 1
+    assert n >= 30      # 50 Hz asked; loopback loses nothing
+    assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_VFR_HUD, -1) == M.MAV_RESULT_ACCEPTED
+    time.sleep(0.3)
+    g.conn.port.setblocking(False)
+    while g.recv("VFR_HUD", 0.05) is not None:
+        pass
+    assert g.recv("VFR_HUD", 1.0) is None
+
+
+def test_arming_refused_without_plant_data(tmp_path):
+    from gcs_tools.gcs_client import GcsClient, GcsError
+    from gcs_tools.launch import AutopilotProcess
+    with GcsClient("udpin:127.0.0.1:0") as g:
+        with AutopilotProcess(9, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
+            g.wait_heartbeat(5.0)
+            with pytest.raises(GcsError, match="no plant data"):
+                g.arm()
+
+
+def test_arming_refused_without_trim(sitl):
+    g = sitl().gcs
+    g.param_set("AIRSPEED_MIN", 20.0)
+    g.set_mode("GUIDED")
+    assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, 21.0) == M.MAV_RESULT_ACCEPTED
+    from gcs_tools.gcs_client import GcsError
+    with pytest.raises(GcsError, match="no trim"):
+        g.arm()
+
+
+def wait_reached(g, seqs, timeout_s):
+    reached = set()
+    deadline = time.monotonic() + timeout_s
+    while reached != set(seqs) and time.monotonic() < deadline:
+        m = g.recv("MISSION_ITEM_REACHED", 1.0)
+        if m is not None:
+            reached.add(m.seq)
+    return reached
+
+
+def test_auto_mission_changes_altitude_and_airspeed(sitl):
+    s = sitl(plant_args=("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "4990"))
+    g = s.gcs
+    g.mission_upload(mission())
+    g.set_mode("AUTO")
+    g.arm()
+    assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
+    hud = g.recv("VFR_HUD", 2.0)
+    assert hud.alt == pytest.approx(4990.0 + 50.0, abs=5.0)      # home altitude + 50 m
+    assert hud.airspeed == pytest.approx(45.0, abs=1.0)
+    g.recv("STATUSTEXT", 1.0)
+    assert any("Mission complete" in t for t in g.statustexts), g.statustexts

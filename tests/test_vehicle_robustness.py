@@ -1,0 +1,202 @@
+"""Failsafes, hostile input and a lossy link: the vehicle keeps flying and answering."""
+import json
+import random
+import socket
+import threading
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from gcs_tools.gcs_client import GcsClient
+from gcs_tools.launch import AutopilotProcess, PlantProcess
+from morph_core.mission_item import MissionItem
+
+pytestmark = pytest.mark.process
+
+TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
+
+
+def small_mission():
+    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
+            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
+
+
+def flying(g, timeout_s=3.0):
+    """Airspeed and altitude from VFR_HUD, after the stream has moved on."""
+    hud = g.recv("VFR_HUD", timeout_s)
+    return (hud.airspeed, hud.alt) if hud else None
+
+
+def test_plant_silent_failsafe_and_recovery(sitl):
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.arm()
+    assert g.wait_statustext("Armed", 3.0)
+    port = s.plant.port
+    s.plant.stop()
+    assert g.wait_statustext("Plant silent", 5.0)
+    st = g.recv("SYS_STATUS", 3.0)
+    assert not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    hb = g.recv("HEARTBEAT", 3.0)
+    assert hb.system_status == M.MAV_STATE_CRITICAL
+    s.plant = PlantProcess(*TRIMMED, sim=f"udpin:127.0.0.1:{port}")
+    assert g.wait_statustext("back", 5.0)
+    st = g.recv("SYS_STATUS", 3.0, cond=lambda m: m.onboard_control_sensors_health & M.MAV_SYS_STATUS_SENSOR_3D_GYRO)
+    assert st is not None
+    assert abs(flying(g)[0] - 40.0) < 2.0
+
+
+def test_gcs_lost_triggers_rtl(sitl):
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.param_set("FS_GCS_TIMEOUT", 1.0)
+    g.set_mode("GUIDED")
+    g.arm()
+    g.recv("NO_SUCH_MESSAGE", 1.5)   # let heartbeats flow, so the vehicle knows a GCS
+    # fall silent: read the vehicle's messages without sending heartbeats
+    g._next_heartbeat = float("inf")
+    hb = g.recv("HEARTBEAT", 6.0, cond=lambda m: m.custom_mode == 11)
+    assert hb is not None, "no RTL after the GCS went silent"
+    g._next_heartbeat = 0.0
+    assert g.wait_statustext("GCS link back", 5.0)
+
+
+def test_gcs_lost_continue_when_configured(sitl):
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.param_set("FS_GCS_TIMEOUT", 1.0)
+    g.param_set("FS_GCS_ENABL", 0)
+    g.set_mode("GUIDED")
+    g.arm()
+    g.recv("NO_SUCH_MESSAGE", 1.5)
+    g._next_heartbeat = float("inf")
+    assert g.wait_statustext("continuing", 6.0)
+    assert g.recv("HEARTBEAT", 2.0).custom_mode == 15
+
+
+def test_disarm_in_flight_needs_force(sitl):
+    from gcs_tools.gcs_client import GcsError
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.arm()
+    with pytest.raises(GcsError, match="Disarm refused"):
+        g.disarm()
+    g.disarm(force=True)
+    assert not g.recv("HEARTBEAT", 2.0).base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_hostile_bytes_leave_vehicle_flying_params_and_mission_intact(sitl):
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.mission_upload(small_mission())
+    g.param_set("LQR_Q_V", 210.0)
+    g.set_mode("GUIDED")
+    g.arm()
+    rng = random.Random(5)
+    mav = M.MAVLink(None, 255, 190)
+    good = mav.param_set_encode(1, 1, b"LQR_Q_V", 999.0, M.MAV_PARAM_TYPE_REAL32).pack(mav)
+    bad_crc = bytearray(good)
+    bad_crc[-2] ^= 0x55
+    attacks = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 280))) for _ in range(200)]
+    attacks += [good[:n] for n in range(1, len(good))]
+    attacks += [bytes(bad_crc)] * 5
+    # MISSION_COUNT.count is a uint16: 65535 is the most absurd count the wire can carry
+    attacks += [mav.mission_count_encode(1, 1, 65535, 0).pack(mav),
+                mav.mission_count_encode(1, 1, 50000, 0).pack(mav),
+                mav.mission_item_int_encode(1, 1, 7, 3, 16, 0, 1, 0, 0, 0, 0, 0, 0, float("nan"), 0).pack(mav),
+                mav.param_request_read_encode(1, 1, b"", 30000).pack(mav),
+                mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9).pack(mav),
+                mav.param_set_encode(1, 1, b"LQR_Q_V", float("inf"), 9).pack(mav),
+                mav.command_long_encode(1, 1, 400, 0, float("nan"), *[float("nan")] * 6).pack(mav),
+                mav.set_mode_encode(1, 1, 99).pack(mav),
+                mav.file_transfer_protocol_encode(0, 1, 1, [0] * 251).pack(mav)]
+    for junk in attacks:
+        g.conn.write(junk)
+    g.conn.write(b"".join(attacks[:50]))
+    nack = g.recv("MISSION_ACK", 3.0, cond=lambda m: m.type == M.MAV_MISSION_NO_SPACE)
+    assert nack is not None
+    assert g.param_get("LQR_Q_V").value == 210.0
+    time.sleep(3.0)   # any half-started upload times out; the stored mission must be untouched
+    assert g.mission_download() == small_mission()
+    hb = g.recv("HEARTBEAT", 2.0)
+    assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 15
+    V, alt = flying(g)
+    assert abs(V - 40.0) < 1.5 and abs(alt - 5000.0) < 10.0
+    assert s.autopilot.alive() and s.plant.alive()
+
+
+class LossyProxy:
+    """UDP proxy between the vehicle's udpout and a GCS, dropping a fraction of packets each way."""
+
+    def __init__(self, drop: float, seed: int = 1):
+        self.drop = drop
+        self.rng = random.Random(seed)
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind(("127.0.0.1", 0))
+        self.gcs_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.gcs_side.bind(("127.0.0.1", 0))
+        self.gcs_addr = None
+        self.vehicle_addr = None
+        self.dropped = self.passed = 0
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    @property
+    def vehicle_port(self):
+        return self.vehicle_side.getsockname()[1]
+
+    @property
+    def gcs_port(self):
+        return self.gcs_side.getsockname()[1]
+
+    def _run(self):
+        import select
+        while not self._stop:
+            r, _, _ = select.select([self.vehicle_side, self.gcs_side], [], [], 0.1)
+            for sock in r:
+                data, addr = sock.recvfrom(65535)
+                if sock is self.vehicle_side:
+                    self.vehicle_addr, dest, out = addr, self.gcs_addr, self.gcs_side
+                else:
+                    self.gcs_addr, dest, out = addr, self.vehicle_addr, self.vehicle_side
+                if dest is None:
+                    continue
+                if self.rng.random() < self.drop:
+                    self.dropped += 1
+                    continue
+                self.passed += 1
+                out.sendto(data, dest)
+
+    def close(self):
+        self._stop = True
+        self.thread.join(2)
+        self.vehicle_side.close()
+        self.gcs_side.close()
+
+
+def test_lossy_link_mission_upload_completes_and_flight_goes_on(tmp_path):
+    proxy = LossyProxy(0.2)
+    plant = PlantProcess(*TRIMMED)
+    try:
+        with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs",
+                              "--gcs", f"udpout:127.0.0.1:{proxy.vehicle_port}") as ap:
+            with GcsClient(f"udpout:127.0.0.1:{proxy.gcs_port}") as g:
+                g.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                g.wait_heartbeat(10.0)
+                g.set_mode("GUIDED")
+                g.arm()
+                items = small_mission() + [MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME,
+                                                       param1=float(i)) for i in range(20)]
+                items = [it.renumbered(i) for i, it in enumerate(items)]
+                g.mission_upload(items, timeout_s=60.0)
+                assert g.mission_download(timeout_s=60.0) == items
+                V, alt = flying(g, 5.0)
+                assert abs(V - 40.0) < 1.5 and abs(alt - 5000.0) < 10.0
+                assert ap.alive()
+        assert proxy.dropped > 10
+    finally:
+        plant.stop()
+        proxy.close()
