@@ -32,6 +32,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="where parameters and the mission persist (default ./autopilot-state)")
     ap.add_argument("--airframe", type=Path, default=None, help="the autopilot's own airframe TOML")
     ap.add_argument("--tlog", type=Path, default=None, help="write a MAVLink telemetry log (.tlog) of all GCS traffic")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)")
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -47,6 +49,12 @@ def main(argv: list[str] | None = None) -> int:
         args.state_dir.mkdir(parents=True, exist_ok=True)
         params = ParamStore(args.state_dir / "params.json")
         missions = MissionStore(args.state_dir / "mission.json")
+        for item in args.param:
+            name, sep, value = item.partition("=")
+            try:
+                params.set(name.strip(), float(value))
+            except ValueError:
+                raise MorphError(f"--param needs NAME=VALUE with a number, got {item!r}") from None
         if args.tlog:
             args.tlog.parent.mkdir(parents=True, exist_ok=True)
             tlog = TelemetryLog(args.tlog.open("ab"))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.atomic import write_atomic
+from morph_core.atomic import remove_stale_temps, write_atomic
 from morph_core.geo import EARTH_RADIUS_M
 from morph_core.mission_item import GLOBAL_FRAMES, RELATIVE_ALT_FRAMES, MissionItem
 
@@ -55,6 +55,8 @@ class MissionStore:
     def __init__(self, path: str | Path | None):
         self.path = Path(path) if path is not None else None
         self.items: list[MissionItem] = []
+        if self.path is not None:
+            remove_stale_temps(self.path)   # left by a writer killed mid-write
         if self.path is not None and self.path.exists():
             try:
                 self.items = [MissionItem(**d) for d in json.loads(self.path.read_text())]

@@ -15,7 +15,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.atomic import write_atomic
+from morph_core.atomic import remove_stale_temps, write_atomic
 from morph_core.errors import MorphError
 
 log = logging.getLogger("autopilot.params")
@@ -105,6 +105,8 @@ class ParamStore:
         self.values = {s.name: float(s.default) for s in specs}
         self.path = Path(path) if path is not None else None
         self._listeners: list[Callable[[str, float], None]] = []
+        if self.path is not None:
+            remove_stale_temps(self.path)   # left by a writer killed mid-write
         if self.path is not None and self.path.exists():
             self._load()
 

@@ -129,10 +129,3 @@ def markdown(r: dict) -> str:
              "", "| measure | time | rate / detail |", "| --- | --- | --- |"]
     lines += [f"| {a} | {b_} | {c} |" for a, b_, c in rows]
     return "\n".join(lines) + "\n"
-
-
-def write(r: dict, json_path: Path | None, md_path: Path | None) -> None:
-    for path, text in ((json_path, json.dumps(r, indent=2)), (md_path, markdown(r))):
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(text)

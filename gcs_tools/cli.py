@@ -2,79 +2,286 @@
 from __future__ import annotations
 
 import argparse
+import json
+import signal
 import sys
+import time
 from pathlib import Path
 
-from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
-from sitl_plant import DEFAULT_AIRFRAME, data_path
+
+DEFAULT_CONNECT = "udpin:127.0.0.1:14540"
 
 
-def _demo(args) -> int:
-    from sitl_plant.recorder import load_truth_log
+def _client(args):
+    from .gcs_client import GcsClient
+    g = GcsClient(args.connect, timeout_s=args.timeout)
+    g.wait_heartbeat(args.timeout)
+    return g
 
-    from .launch import PlantProcess
-    from .openloop import fly_open_loop, script_for_target
-    from .plots import plot_flight
-    from .simclient import SimClient
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "openloop_truth.csv"
-    airframe = load_airframe(data_path(DEFAULT_AIRFRAME))
-    script = script_for_target(airframe, 40.0, 5000.0, 0.2)
-    print(f"open-loop flight, {args.duration:g} s in lockstep: trim inputs for V = 40 m/s, h = 5000 m, "
-          f"xi = 0.2 (elevator {script.elevator_rad:.4f} rad, throttle {script.throttle_pct:.2f} %), "
-          "elevator doublet at 10 s, +10 % throttle 20-30 s, span to 0.6 at 35-50 s")
-    with PlantProcess("--log", str(log_path)) as plant:
-        print(f"plant: {plant.endpoint}")
-        with SimClient.from_endpoint(plant.endpoint) as client:
-            flight = fly_open_loop(client, script, args.duration)
-        code, _ = plant.stop()
-    if code != 0:
-        print(f"morph-gcs: plant exited with code {code}", file=sys.stderr)
-        return 1
-    truth = load_truth_log(log_path)
-    png = plot_flight(truth, out / "openloop.png", "open-loop response from the paper's x_n(0)")
-    print(f"{'t (s)':>6} {'V (m/s)':>8} {'alpha':>7} {'theta':>7} {'q':>7} {'h (m)':>8} {'xi':>5}")
-    for state, _cmd in flight[:: max(1, (len(flight) - 1) // 12)]:
-        print(f"{state.time_us / 1e6:6.1f} {state.airspeed_m_s:8.2f} {state.alpha_rad:7.4f} "
-              f"{state.theta_rad:7.4f} {state.q_rad_s:7.4f} {state.alt_m:8.1f} {state.actuators.span_ratio:5.2f}")
-    print(f"wrote {log_path} ({len(truth['time_s'])} rows) and {png}")
-    print("no controller flies here: the drift away from 40 m/s / 5000 m is the aircraft's own response")
+# --- sitl -------------------------------------------------------------------------
+def _sitl(args) -> int:
+    from .sitl import SitlStack
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.append(1))
+    with SitlStack(sim_port=args.sim_port, speedup=args.speedup, seed=args.seed, gcs=args.gcs,
+                   default_gcs=not args.no_default_gcs, controller=args.controller,
+                   state_dir=args.state_dir, quiet=False) as stack:
+        print(f"sitl: plant {stack.plant.endpoint} "
+              f"({'lockstep' if args.speedup is None else f'real time x{args.speedup:g}'})")
+        for url, listening in stack.autopilot.gcs_links:
+            print(f"sitl: GCS link {url}" + (f" (listening on {listening})" if listening else ""))
+        print(f"sitl: parameters and mission in {stack.state_dir}; Ctrl-C stops both", flush=True)
+        while not stop:
+            why = stack.dead()
+            if why:
+                print(f"sitl: {why}; stopping the rest", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+    print("sitl: stopped")
     return 0
 
 
+# --- vehicle commands ---------------------------------------------------------
+def _status(args) -> int:
+    from morph_core.gcs_wire import MODE_NAMES, pwm_to_span
+    with _client(args) as g:
+        hb = g.last["HEARTBEAT"]
+        hud = g.recv("VFR_HUD", args.timeout)
+        att = g.recv("ATTITUDE", args.timeout)
+        servo = g.recv("SERVO_OUTPUT_RAW", args.timeout)
+        doc = {"mode": MODE_NAMES.get(hb.custom_mode, str(hb.custom_mode)),
+               "armed": bool(hb.base_mode & 128), "system_status": hb.system_status,
+               "airspeed_m_s": hud.airspeed if hud else None, "alt_m": hud.alt if hud else None,
+               "pitch_rad": att.pitch if att else None, "span": pwm_to_span(servo.servo5_raw) if servo else None}
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        for k, v in doc.items():
+            print(f"{k:>14}: {v}")
+    return 0
+
+
+def _watch(args) -> int:
+    from morph_core.gcs_wire import MODE_NAMES, pwm_to_span
+    with _client(args) as g:
+        n = 0
+        next_line = time.monotonic()
+        print(f"{'time':>8} {'mode':>7} {'armed':>5} {'V (m/s)':>8} {'h (m)':>9} {'pitch':>7} {'span':>5}")
+        while args.count is None or n < args.count:
+            g.recv(None, 0.1)
+            if time.monotonic() < next_line:
+                continue
+            next_line += 1.0 / args.rate
+            hb, hud, att, servo = (g.last.get(k) for k in ("HEARTBEAT", "VFR_HUD", "ATTITUDE", "SERVO_OUTPUT_RAW"))
+            if not (hb and hud and att):
+                continue
+            span = pwm_to_span(servo.servo5_raw) if servo else float("nan")
+            print(f"{time.strftime('%H:%M:%S')} {MODE_NAMES.get(hb.custom_mode, '?'):>7} "
+                  f"{'yes' if hb.base_mode & 128 else 'no':>5} {hud.airspeed:8.2f} {hud.alt:9.1f} "
+                  f"{att.pitch:7.4f} {span:5.2f}", flush=True)
+            n += 1
+    return 0
+
+
+def _params(args) -> int:
+    with _client(args) as g:
+        if args.action == "list":
+            for name, pv in g.param_list().items():
+                print(f"{name:<16} {pv.value:g}")
+        elif args.action == "get":
+            for name in args.names:
+                print(f"{name:<16} {g.param_get(name).value:g}")
+        else:
+            if len(args.names) != 2:
+                raise MorphError("params set needs NAME VALUE")
+            name, value = args.names[0], float(args.names[1])
+            got = g.param_set(name, value).value
+            print(f"{name:<16} {got:g}")
+            if got != value:
+                print(f"morph-gcs: the vehicle kept {name} = {got:g} (refused {value:g}: "
+                      f"{g.statustexts[-1] if g.statustexts else 'out of range'})", file=sys.stderr)
+                return 1
+    return 0
+
+
+def _mission(args) -> int:
+    from .missionfile import load_mission, save_mission
+    with _client(args) as g:
+        if args.action == "upload":
+            items = load_mission(args.file)
+            g.mission_upload(items)
+            print(f"uploaded {len(items)} items from {args.file}")
+        elif args.action == "download":
+            items = g.mission_download()
+            if not items:
+                raise MorphError("the vehicle has no mission to download")
+            save_mission(items, args.file)
+            print(f"downloaded {len(items)} items to {args.file}")
+        else:
+            g.mission_clear()
+            print("mission cleared")
+    return 0
+
+
+def _arm(args) -> int:
+    with _client(args) as g:
+        g.arm(force=args.force)
+    print("armed")
+    return 0
+
+
+def _disarm(args) -> int:
+    with _client(args) as g:
+        g.disarm(force=args.force)
+    print("disarmed")
+    return 0
+
+
+def _mode(args) -> int:
+    with _client(args) as g:
+        g.set_mode(args.name)
+    print(f"mode {args.name.upper()}")
+    return 0
+
+
+def _fly(args) -> int:
+    from .fly import fly_mission
+    from .missionfile import load_mission
+    items = load_mission(args.file)
+    with _client(args) as g:
+        summary = fly_mission(g, items, timeout_s=args.flight_timeout)
+    f = summary.final
+    print(f"items reached: {len(summary.reached)}; missing: {summary.missing or 'none'}")
+    for r in summary.reached:
+        print(f"  item {r['seq']:>3} {r['command']:<16} t = {r['sim_time_s']:8.1f} s simulated, "
+              f"{r['wall_time_s']:6.1f} s wall")
+    print(f"final airspeed {f['airspeed_m_s']:.2f} m/s (target {f['airspeed_target_m_s']}), "
+          f"altitude {f['alt_m']:.1f} m (target {f['alt_target_m']})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary.as_dict(), indent=2))
+    return 0 if not summary.missing else 1
+
+
+def _plot(args) -> int:
+    from .plots import plot_flight
+    from .tlog import load_flight_columns
+    cols = load_flight_columns(args.log)
+    out = Path(args.out) if args.out else Path(args.log).with_suffix(".png")
+    plot_flight(cols, out, f"flight {Path(args.log).name}")
+    print(f"wrote {out}")
+    return 0
+
+
+# --- demo and benchmarks -------------------------------------------------------
+def _demo(args) -> int:
+    from .demo import run_demo
+    return run_demo(Path(args.out))
+
+
+def _openloop(args) -> int:
+    from .demo import run_openloop
+    return run_openloop(Path(args.out), args.duration)
+
+
 def _bench(args) -> int:
-    if args.which == "plant":
-        from . import bench_plant
-        result = bench_plant.run(args.steps)
-        bench_plant.write(result, args.json, args.markdown)
-        print(bench_plant.markdown(result))
+    from . import bench_autopilot, bench_plant
+    results = {}
+    if args.which in ("plant", "all"):
+        results["plant"] = bench_plant.run(args.steps)
+    if args.which in ("autopilot", "all"):
+        results["autopilot"] = bench_autopilot.run(args.seconds)
+    md = "\n".join(m.markdown(results[k]) for k, m in (("plant", bench_plant), ("autopilot", bench_autopilot))
+                   if k in results)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2))
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(md)
+    print(md)
     return 0
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="morph-gcs", description=__doc__)
+    ap.add_argument("--connect", default=DEFAULT_CONNECT,
+                    help=f"how to reach the vehicle (default {DEFAULT_CONNECT}, where the autopilot sends by default)")
+    ap.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle (default 10)")
     sub = ap.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="fly the plant open loop through the sim link and plot it")
-    d.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
-    d.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
+
+    s = sub.add_parser("sitl", help="start plant and autopilot; Ctrl-C stops both")
+    s.add_argument("--speedup", type=float, default=None, help="real time at this factor (default: lockstep)")
+    s.add_argument("--gcs", action="append", default=[], metavar="URL", help="extra autopilot GCS link (repeatable)")
+    s.add_argument("--no-default-gcs", action="store_true", help="no udpout links to 14550 and 14540")
+    s.add_argument("--controller", default=None, help="controller (parameter CTRL_TYPE), e.g. lqr_fixed_span")
+    s.add_argument("--seed", type=int, default=0, help="plant noise seed")
+    s.add_argument("--sim-port", type=int, default=14560, help="plant sim-link port (default 14560; 0 = free)")
+    s.add_argument("--state-dir", type=Path, default=None, help="autopilot parameters/mission (default: a temp dir)")
+
+    st = sub.add_parser("status", help="one look at the vehicle")
+    st.add_argument("--json", action="store_true")
+    w = sub.add_parser("watch", help="a live line of airspeed, altitude, pitch, span, mode")
+    w.add_argument("--rate", type=float, default=1.0, help="lines per second")
+    w.add_argument("--count", type=int, default=None, help="stop after this many lines")
+    p = sub.add_parser("params", help="parameters: list | get NAME... | set NAME VALUE")
+    p.add_argument("action", choices=["list", "get", "set"])
+    p.add_argument("names", nargs="*")
+    m = sub.add_parser("mission", help="mission upload|download FILE (QGC WPL 110 or .plan) | clear")
+    m.add_argument("action", choices=["upload", "download", "clear"])
+    m.add_argument("file", nargs="?", default=None)
+    for name, fn_help in (("arm", "arm (pre-arm checks answer with a reason)"), ("disarm", "disarm")):
+        a = sub.add_parser(name, help=fn_help)
+        a.add_argument("--force", action="store_true", help="skip checks / disarm in flight (param2 21196)")
+    md = sub.add_parser("mode", help="set the mode: MANUAL, AUTO, RTL, LOITER, GUIDED")
+    md.add_argument("name")
+    f = sub.add_parser("fly", help="upload a mission, arm, AUTO, wait to the end, summarize")
+    f.add_argument("file")
+    f.add_argument("--flight-timeout", type=float, default=600.0, help="wall seconds to wait (default 600)")
+    f.add_argument("--json", default=None, help="write the summary as JSON here")
+    pl = sub.add_parser("plot", help="PNG of states, controls and span from a .tlog or a plant truth log")
+    pl.add_argument("log")
+    pl.add_argument("--out", default=None, help="PNG path (default: beside the log)")
+
+    d = sub.add_parser("demo", help="fly a scripted mission in SITL with the default controller and plot it")
+    d.add_argument("--out", default="out/demo")
+    o = sub.add_parser("openloop", help="fly the plant open loop through the sim link and plot it")
+    o.add_argument("--out", default="out/openloop")
+    o.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant"], help="what to benchmark")
-    b.add_argument("--json", type=Path, default=None, help="write the results as JSON here")
-    b.add_argument("--markdown", type=Path, default=None, help="write a Markdown table here")
-    b.add_argument("--steps", type=int, default=20000, help="steps per measurement (default 20000)")
+    b.add_argument("which", choices=["plant", "autopilot", "all"])
+    b.add_argument("--json", type=Path, default=None)
+    b.add_argument("--markdown", type=Path, default=None)
+    b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
+    b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
     return ap
+
+
+_COMMANDS = {"sitl": _sitl, "status": _status, "watch": _watch, "params": _params, "mission": _mission,
+             "arm": _arm, "disarm": _disarm, "mode": _mode, "fly": _fly, "plot": _plot, "demo": _demo,
+             "openloop": _openloop, "bench": _bench}
+
+
+def _terminate(*_):
+    raise SystemExit(143)   # unwind, so every launched child is stopped on the way out
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command != "sitl":
+        signal.signal(signal.SIGTERM, _terminate)
+    if args.command == "mission" and args.action != "clear" and not args.file:
+        print(f"morph-gcs: error: mission {args.action} needs a FILE", file=sys.stderr)
+        return 2
     try:
-        return {"demo": _demo, "bench": _bench}[args.command](args)
+        return _COMMANDS[args.command](args)
     except MorphError as exc:
         print(f"morph-gcs: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

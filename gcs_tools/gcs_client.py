@@ -50,6 +50,8 @@ class GcsClient:
         self._next_heartbeat = 0.0
         self.statustexts: list[str] = []
         self._text_cursor = 0
+        # every MISSION_ITEM_REACHED seen: [seq, vehicle time (s) from the SYSTEM_TIME that follows]
+        self.reached: list[list] = []
         self.last: dict[str, object] = {}
 
     def close(self) -> None:
@@ -91,6 +93,12 @@ class GcsClient:
             self.last[kind] = msg
             if kind == "STATUSTEXT":
                 self.statustexts.append(msg.text)
+            elif kind == "MISSION_ITEM_REACHED":
+                self.reached.append([msg.seq, None])
+            elif kind == "SYSTEM_TIME":
+                for r in self.reached:
+                    if r[1] is None:
+                        r[1] = msg.time_boot_ms / 1000.0
             if (types is None or kind in types) and (cond is None or cond(msg)):
                 return msg
 

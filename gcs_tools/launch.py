@@ -1,7 +1,9 @@
 """Start SITL processes as children on free loopback ports, and always stop them."""
 from __future__ import annotations
 
+import ctypes
 import re
+import signal
 import subprocess
 import sys
 
@@ -9,6 +11,15 @@ from morph_core.errors import MorphError
 
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM when the parent dies, so no SITL process outlives its launcher."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except OSError:
+        pass   # not Linux: the parent's own cleanup has to do
 
 
 class ChildError(MorphError):
@@ -22,7 +33,8 @@ class Child:
 
     def _start(self, argv: list[str], stderr) -> None:
         self._result: tuple[int, str] | None = None
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=stderr, text=True)
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                                     preexec_fn=_die_with_parent)
 
     def _fail(self, line: str) -> None:
         _, err = self.stop()

@@ -280,7 +280,9 @@ def _format_plan(items: list[MissionItem], cruise_speed_m_s: float,
     if not items:
         raise MissionFileError("a .plan needs at least item 0, the home position")
     home = items[0]
-    if home.command != mavlink.MAV_CMD_NAV_WAYPOINT or home.frame != mavlink.MAV_FRAME_GLOBAL:
+    # GLOBAL and GLOBAL_INT say the same (absolute altitude); only the wire encoding differs.
+    if home.command != mavlink.MAV_CMD_NAV_WAYPOINT or home.frame not in (mavlink.MAV_FRAME_GLOBAL,
+                                                                          mavlink.MAV_FRAME_GLOBAL_INT):
         raise MissionFileError(
             f"item 0 (command {home.command}, frame {home.frame}) must be the home position, "
             "a MAV_CMD_NAV_WAYPOINT (16) in MAV_FRAME_GLOBAL (0): a .plan stores home only as "

@@ -22,12 +22,13 @@ def plot_flight(columns: dict[str, np.ndarray], path: str | Path, title: str) ->
     path.parent.mkdir(parents=True, exist_ok=True)
     panels = STATE_PANELS + CONTROL_PANELS
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 1.6 * len(panels)), sharex=True)
-    t = columns["time_s"]
+    # A tlog carries the vehicle's clock (simulated time here) as well as the wall-clock stamps.
+    t = columns.get("vehicle_time_s", columns["time_s"])
     for ax, (key, label) in zip(axes, panels):
         ax.plot(t, columns[key], lw=1.2)
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel("vehicle time (s)" if "vehicle_time_s" in columns else "time (s)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

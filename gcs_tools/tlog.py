@@ -20,7 +20,7 @@ from sitl_plant.recorder import load_truth_log
 FLIGHT_COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
                   "elevator_rad", "throttle_pct", "span")
 # The messages read, and how many values each gives (see _values).
-_MESSAGE_WIDTHS = {"ATTITUDE": 2, "VFR_HUD": 1, "GLOBAL_POSITION_INT": 1, "AOA_SSA": 1,
+_MESSAGE_WIDTHS = {"ATTITUDE": 3, "VFR_HUD": 1, "GLOBAL_POSITION_INT": 1, "AOA_SSA": 1,
                    "SERVO_OUTPUT_RAW": 3}
 _MESSAGE_TYPES = tuple(_MESSAGE_WIDTHS)
 # Suffixes pymavlink would hand to a DataFlash reader instead of the tlog reader.
@@ -41,7 +41,7 @@ def _values(msg) -> tuple[float, ...]:
     """The fields of one message this module uses, already in SI units."""
     kind = msg.get_type()
     if kind == "ATTITUDE":
-        return (msg.pitch, msg.pitchspeed)
+        return (msg.pitch, msg.pitchspeed, msg.time_boot_ms / 1000.0)
     if kind == "VFR_HUD":
         return (msg.airspeed,)
     if kind == "GLOBAL_POSITION_INT":
@@ -130,6 +130,8 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
 
     return {
         "time_s": t_att - t0,
+        # the vehicle's own clock; in this SITL it is simulated time (lockstep runs faster than the wall)
+        "vehicle_time_s": att[:, 2].copy(),
         "V_m_s": held("VFR_HUD"),
         "alpha_rad": held("AOA_SSA"),
         "theta_rad": att[:, 0].copy(),

@@ -31,3 +31,16 @@ def write_atomic(path: str | Path, data: bytes) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def remove_stale_temps(path: str | Path) -> int:
+    """Delete temp files a killed writer left beside ``path``; returns how many."""
+    path = Path(path)
+    n = 0
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        try:
+            stale.unlink()
+            n += 1
+        except OSError:
+            pass
+    return n

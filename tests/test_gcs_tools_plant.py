@@ -9,8 +9,8 @@ from sitl_plant.recorder import load_truth_log
 pytestmark = pytest.mark.process
 
 
-def test_demo_flies_and_plots(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--duration", "5"]) == 0
+def test_openloop_flies_and_plots(tmp_path, capsys):
+    assert main(["openloop", "--out", str(tmp_path), "--duration", "5"]) == 0
     out = capsys.readouterr().out
     assert "open-loop" in out and "wrote" in out
     truth = load_truth_log(tmp_path / "openloop_truth.csv")
@@ -22,7 +22,7 @@ def test_demo_flies_and_plots(tmp_path, capsys):
 def test_bench_plant_writes_json_and_markdown(tmp_path, capsys):
     j, md = tmp_path / "b.json", tmp_path / "b.md"
     assert main(["bench", "plant", "--steps", "400", "--json", str(j), "--markdown", str(md)]) == 0
-    r = json.loads(j.read_text())
+    r = json.loads(j.read_text())["plant"]
     assert r["in_process"]["plant_own_steps_per_s"] > 0
     udp = r["udp_lockstep"]
     assert udp["steps"] == 400 and udp["plant_busy_us"] < udp["round_trip_us"]

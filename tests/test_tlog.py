@@ -77,8 +77,10 @@ def last_at_or_before(times_us, t_us):
 
 def test_columns_are_resampled_onto_attitude_by_zero_order_hold(tmp_path):
     c = load_tlog_columns(write_tlog(tmp_path / "flight.tlog"))
-    assert set(c) == set(FLIGHT_COLUMNS)
+    assert set(c) == set(FLIGHT_COLUMNS) | {"vehicle_time_s"}
     assert all(v.shape == (N_ATT,) for v in c.values())
+    # the vehicle's clock comes from ATTITUDE.time_boot_ms (ms, so to 1 ms)
+    np.testing.assert_allclose(c["vehicle_time_s"], np.array(ATT_US) // 1000 / 1000.0, atol=1e-9)
     # time counts from the first message used (VFR_HUD at 0 s), not the first ATTITUDE
     np.testing.assert_allclose(c["time_s"], np.array(ATT_US) / 1e6, atol=1e-6)
     np.testing.assert_allclose(c["theta_rad"], 0.01 * np.arange(N_ATT), rtol=1e-6)

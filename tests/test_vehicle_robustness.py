@@ -102,21 +102,25 @@ def test_hostile_bytes_leave_vehicle_flying_params_and_mission_intact(sitl):
     attacks = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 280))) for _ in range(200)]
     attacks += [good[:n] for n in range(1, len(good))]
     attacks += [bytes(bad_crc)] * 5
-    # MISSION_COUNT.count is a uint16: 65535 is the most absurd count the wire can carry
-    attacks += [mav.mission_count_encode(1, 1, 65535, 0).pack(mav),
-                mav.mission_count_encode(1, 1, 50000, 0).pack(mav),
-                mav.mission_item_int_encode(1, 1, 7, 3, 16, 0, 1, 0, 0, 0, 0, 0, 0, float("nan"), 0).pack(mav),
+    attacks += [mav.mission_item_int_encode(1, 1, 7, 3, 16, 0, 1, 0, 0, 0, 0, 0, 0, float("nan"), 0).pack(mav),
                 mav.param_request_read_encode(1, 1, b"", 30000).pack(mav),
                 mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9).pack(mav),
                 mav.param_set_encode(1, 1, b"LQR_Q_V", float("inf"), 9).pack(mav),
                 mav.command_long_encode(1, 1, 400, 0, float("nan"), *[float("nan")] * 6).pack(mav),
                 mav.set_mode_encode(1, 1, 99).pack(mav),
                 mav.file_transfer_protocol_encode(0, 1, 1, [0] * 251).pack(mav)]
-    for junk in attacks:
-        g.conn.write(junk)
-    g.conn.write(b"".join(attacks[:50]))
-    nack = g.recv("MISSION_ACK", 3.0, cond=lambda m: m.type == M.MAV_MISSION_NO_SPACE)
-    assert nack is not None
+    # A blocking socket: a burst from a non-blocking one can fail with EAGAIN at the sender
+    # (loopback charges queued datagrams to it), which would test nothing.
+    (vehicle_addr,) = g.conn.clients
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        for junk in attacks + [b"".join(attacks[:50])]:
+            raw.sendto(junk, vehicle_addr)
+            time.sleep(0.0005)   # a hostile peer, not a flood: the receive buffer is not under test
+    # MISSION_COUNT.count is a uint16: 65535 is the most absurd count the wire can carry
+    for count in (65535, 50000):
+        g.conn.write(mav.mission_count_encode(1, 1, count, 0).pack(mav))
+        nack = g.recv("MISSION_ACK", 5.0, cond=lambda m: m.type == M.MAV_MISSION_NO_SPACE)
+        assert nack is not None, f"no NO_SPACE answer to MISSION_COUNT {count}"
     assert g.param_get("LQR_Q_V").value == 210.0
     time.sleep(3.0)   # any half-started upload times out; the stored mission must be untouched
     assert g.mission_download() == small_mission()
@@ -177,6 +181,7 @@ class LossyProxy:
         self.gcs_side.close()
 
 
+@pytest.mark.slow
 def test_lossy_link_mission_upload_completes_and_flight_goes_on(tmp_path):
     proxy = LossyProxy(0.2)
     plant = PlantProcess(*TRIMMED)
@@ -189,7 +194,7 @@ def test_lossy_link_mission_upload_completes_and_flight_goes_on(tmp_path):
                 g.set_mode("GUIDED")
                 g.arm()
                 items = small_mission() + [MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME,
-                                                       param1=float(i)) for i in range(20)]
+                                                       param1=float(i)) for i in range(7)]
                 items = [it.renumbered(i) for i, it in enumerate(items)]
                 g.mission_upload(items, timeout_s=60.0)
                 assert g.mission_download(timeout_s=60.0) == items

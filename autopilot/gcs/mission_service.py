@@ -200,4 +200,6 @@ class MissionService:
         self.out.broadcast(self.out.telemetry.mission_current())
 
     def reached(self, seq: int) -> None:
+        # SYSTEM_TIME right after it carries the simulated time of the event (time_boot_ms).
         self.out.broadcast(M.MAVLink_mission_item_reached_message(seq))
+        self.out.broadcast(self.out.telemetry.system_time())

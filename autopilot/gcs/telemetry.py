@@ -95,7 +95,9 @@ class TelemetryBuilder:
         self.boot_wall = boot_wall
 
     def boot_ms(self) -> int:
-        return int((time.monotonic() - self.boot_wall) * 1000) & 0xFFFFFFFF
+        """Milliseconds of *simulated* time, as SITL autopilots count: plots and logs line up with physics."""
+        s = self.v.state
+        return int(s.time_s * 1000) & 0xFFFFFFFF if s is not None else 0
 
     def heartbeat(self):
         v = self.v
