@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import logging
 import select
-import socket
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from morph_core.endpoints import client_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import StepAssembler, encode_command, new_mavlink
 
@@ -54,23 +54,13 @@ class Outbox:
             self.reply(link, msg)
 
 
-def parse_sim_url(url: str) -> tuple[str, int]:
-    scheme, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    if scheme != "udpout" or not host or not port.isdigit() or int(port) > 65535:
-        raise SimLinkError(f"sim link must look like udpout:HOST:PORT (the plant's udpin), got {url!r}")
-    return host, int(port)
-
-
 class AutopilotLoop:
     def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str):
         self.v = vehicle
         self.links = links
-        host, port = parse_sim_url(sim_url)
+        _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
-        self.sim = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sim.bind(("127.0.0.1" if host.startswith("127.") else "", 0))
-        self.sim.setblocking(False)
+        self.sim = client_udp(host)
         self.sim_mav = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
         self.assembler = StepAssembler()
         self.telemetry = TelemetryBuilder(vehicle, vehicle.boot_wall)

@@ -69,13 +69,11 @@ SPECS = (
     ParamSpec("ERR_MAX_ALT", 10.0, 0.0, 1000.0, "m", "altitude error seen by the controller is clipped to this (0: off)"),
     ParamSpec("ERR_MAX_SPD", 3.0, 0.0, 100.0, "m/s", "airspeed error seen by the controller is clipped to this (0: off)"),
     ParamSpec("WP_ALT_ACCEPT", 5.0, 0.1, 1000.0, "m", "waypoint altitude acceptance radius"),
-    ParamSpec("WP_SPD_ACCEPT", 1.0, 0.05, 50.0, "m/s", "airspeed acceptance for reporting reached targets"),
     ParamSpec("INITIAL_MODE", 12, 0, 15, "mode", "mode at boot (ArduPlane numbers: 0 MANUAL, 12 LOITER, 15 GUIDED)", INT32),
     ParamSpec("FS_GCS_ENABL", 1, 0, 1, "enum", "GCS link lost: 0 continue, 1 RTL", INT32),
     ParamSpec("FS_GCS_TIMEOUT", 5.0, 1.0, 120.0, "s", "GCS heartbeat silence before the GCS failsafe"),
     ParamSpec("FS_PLANT_TIMEOUT", 1.0, 0.1, 30.0, "s", "sim-link silence before the plant failsafe"),
     ParamSpec("ARMING_CHECK", 1, 0, 1, "bool", "run the pre-arm checks", INT32),
-    ParamSpec("TELEM_RATE", 4.0, 0.0, 50.0, "Hz", "default rate of the periodic telemetry"),
 )
 
 

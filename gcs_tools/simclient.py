@@ -6,10 +6,10 @@ timeouts on the monotonic clock.
 from __future__ import annotations
 
 import select
-import socket
 import time
 from dataclasses import dataclass
 
+from morph_core.endpoints import client_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, SimState, StepAssembler, encode_command, new_mavlink
 
@@ -26,9 +26,7 @@ class SimClient:
     timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1" if self.host.startswith("127.") else "", 0))
-        self.sock.setblocking(False)
+        self.sock = client_udp(self.host)
         self.mav = new_mavlink(CLIENT_SYSTEM_ID, CLIENT_COMPONENT_ID)
         self.assembler = StepAssembler()
         self.last: SimState | None = None
@@ -36,9 +34,8 @@ class SimClient:
     @classmethod
     def from_endpoint(cls, endpoint: str, **kw) -> "SimClient":
         """From the plant's ``udpin:HOST:PORT`` endpoint."""
-        _, _, rest = endpoint.partition(":")
-        host, _, port = rest.rpartition(":")
-        return cls(host, int(port), **kw)
+        _, host, port = parse_endpoint(endpoint, ("udpin",), SimLinkError, "a plant endpoint")
+        return cls(host, port, **kw)
 
     def close(self) -> None:
         self.sock.close()

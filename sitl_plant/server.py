@@ -13,12 +13,12 @@ from __future__ import annotations
 import logging
 import math
 import select
-import socket
 import time
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from morph_core.endpoints import bound_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, decode_command,
                                 encode_state, new_mavlink, parse_datagram)
@@ -34,11 +34,8 @@ _MAX_LAG_S = 0.25   # real time: further behind than this, the plant skips ahead
 
 def parse_udpin(url: str) -> tuple[str, int]:
     """``udpin:HOST:PORT`` -> (host, port); port 0 picks a free port."""
-    scheme, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    if scheme != "udpin" or not host or not port.isdigit() or int(port) > 65535:
-        raise SimLinkError(f"sim link endpoint must look like udpin:HOST:PORT, got {url!r}")
-    return host, int(port)
+    _, host, port = parse_endpoint(url, ("udpin",), SimLinkError, "sim link endpoint")
+    return host, port
 
 
 @dataclass
@@ -72,13 +69,7 @@ class SimLinkServer:
         self.speedup = speedup
         self.recorder = recorder
         host, port = parse_udpin(endpoint)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise SimLinkError(f"cannot listen on {endpoint}: {exc.strerror}") from None
-        self.sock.setblocking(False)
+        self.sock = bound_udp(host, port, SimLinkError, endpoint)
         self.address = self.sock.getsockname()
         self.mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
         self.peer: tuple[str, int] | None = None

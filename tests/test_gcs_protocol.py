@@ -199,3 +199,19 @@ def test_auto_mission_changes_altitude_and_airspeed(sitl):
     assert hud.airspeed == pytest.approx(45.0, abs=1.0)
     g.recv("STATUSTEXT", 1.0)
     assert any("Mission complete" in t for t in g.statustexts), g.statustexts
+
+
+def test_manual_mode_passes_sticks_to_the_surfaces(sitl):
+    s = sitl(plant_args=("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000"))
+    g = s.gcs
+    g.set_mode("MANUAL")
+    g.arm()
+    for _ in range(5):
+        g.mav.manual_control_send(1, 250, 0, 800, 0, 0)           # x = 250: pitch stick, z = 800: throttle
+        g.recv("NO_SUCH_MESSAGE", 0.1)
+    servo = g.recv("SERVO_OUTPUT_RAW", 2.0, cond=lambda m: m.servo3_raw == 1800)
+    assert servo is not None, "throttle stick did not reach servo3"
+    assert servo.servo2_raw == 1500 + 125                        # stick forward: nose-down (+) elevator, 1/4 scale
+    g.mav.rc_channels_override_send(1, 1, 0, 1900, 1100, 0, 0, 0, 0, 0)
+    servo = g.recv("SERVO_OUTPUT_RAW", 2.0, cond=lambda m: m.servo3_raw == 1100)
+    assert servo is not None and servo.servo2_raw == 1900

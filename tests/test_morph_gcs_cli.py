@@ -5,10 +5,12 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from autopilot.params import SPECS
 from gcs_tools.cli import main
 from gcs_tools.gcs_client import GcsClient
 from gcs_tools.missionfile import load_mission, save_mission
@@ -40,7 +42,7 @@ def test_params_list_get_set(vehicle, capsys):
     s, cli = vehicle
     assert main([*cli, "params", "list"]) == 0
     out = capsys.readouterr().out
-    assert re.search(r"^LQR_Q_Q\s+30000$", out, re.M) and len(out.strip().splitlines()) == 27
+    assert re.search(r"^LQR_Q_Q\s+30000$", out, re.M) and len(out.strip().splitlines()) == len(SPECS)
     assert main([*cli, "params", "set", "LQR_Q_H", "250"]) == 0
     assert main([*cli, "params", "get", "LQR_Q_H"]) == 0
     assert re.search(r"LQR_Q_H\s+250", capsys.readouterr().out)
@@ -88,6 +90,9 @@ def test_fly_prints_a_summary_and_plot_reads_the_tlog(vehicle, tmp_path, capsys)
     final = json.loads(summary.read_text())["final"]
     assert abs(final["alt_error_m"]) < 5.0 and abs(final["airspeed_error_m_s"]) < 1.0
     s.autopilot.stop()                          # closes the tlog
+    dump = subprocess.run([str(Path(sys.executable).with_name("mavlogdump.py")), "--types", "MISSION_ITEM_REACHED",
+                           str(tmp_path / "flight.tlog")], capture_output=True, text=True, timeout=60)
+    assert dump.stdout.count("MISSION_ITEM_REACHED") >= 3     # pymavlink's own reader takes our tlog
     png = tmp_path / "flight.png"
     assert main(["plot", str(tmp_path / "flight.tlog"), "--out", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"

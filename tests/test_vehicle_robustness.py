@@ -1,5 +1,4 @@
 """Failsafes, hostile input and a lossy link: the vehicle keeps flying and answering."""
-import json
 import random
 import socket
 import threading

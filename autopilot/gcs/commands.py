@@ -60,7 +60,8 @@ class CommandService:
                 self._report(link, self.v.set_mode(msg.custom_mode))
         elif kind == "MANUAL_CONTROL":
             if msg.target == self.system_id:
-                self.v.manual_input(-msg.x / 1000.0 if _finite(msg.x) else 0.0,
+                # x > 0 is stick forward, nose down: positive elevator in this model (C_M_de < 0)
+                self.v.manual_input(msg.x / 1000.0 if _finite(msg.x) else 0.0,
                                     max(0.0, msg.z) / 1000.0 if _finite(msg.z) else 0.0)
         elif kind == "RC_CHANNELS_OVERRIDE":
             if msg.target_system == self.system_id:

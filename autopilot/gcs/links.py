@@ -11,6 +11,7 @@ import struct
 import time
 from typing import BinaryIO
 
+from morph_core.endpoints import bound_udp, client_udp, parse_endpoint
 from morph_core.errors import MorphError
 from morph_core.simlink import new_mavlink, parse_datagram
 
@@ -24,14 +25,6 @@ _PEER_TTL_S = 30.0
 
 class LinkError(MorphError):
     """A GCS link URL is malformed or cannot be opened."""
-
-
-def _split(url: str) -> tuple[str, str, int]:
-    scheme, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    if scheme not in ("udpout", "udpin", "tcpin") or not host or not port.isdigit() or int(port) > 65535:
-        raise LinkError(f"GCS link must be udpout:HOST:PORT, udpin:HOST:PORT or tcpin:HOST:PORT, got {url!r}")
-    return scheme, host, int(port)
 
 
 class TelemetryLog:
@@ -101,9 +94,7 @@ class UdpOutLink(Link):
     def __init__(self, url: str, host: str, port: int, tlog=None):
         super().__init__(url, tlog)
         self.dest = (host, port)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1" if host.startswith("127.") else "", 0))
-        self.sock.setblocking(False)
+        self.sock = client_udp(host)
 
     def sockets(self):
         return [self.sock]
@@ -133,13 +124,7 @@ class UdpInLink(Link):
 
     def __init__(self, url: str, host: str, port: int, tlog=None):
         super().__init__(url, tlog)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise LinkError(f"cannot listen on {url}: {exc.strerror}") from None
-        self.sock.setblocking(False)
+        self.sock = bound_udp(host, port, LinkError, url)
         self.peers: dict[tuple, float] = {}
 
     def sockets(self):
@@ -228,6 +213,6 @@ class TcpInLink(Link):
 
 
 def open_link(url: str, tlog: TelemetryLog | None = None) -> Link:
-    scheme, host, port = _split(url)
+    scheme, host, port = parse_endpoint(url, ("udpout", "udpin", "tcpin"), LinkError, "a GCS link")
     cls = {"udpout": UdpOutLink, "udpin": UdpInLink, "tcpin": TcpInLink}[scheme]
     return cls(url, host, port, tlog)
