@@ -70,14 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: loop.stop())
     for link in links:
-        addr = ""
-        if hasattr(link, "sock") and link.url.startswith("udpin"):
-            host, port = link.sock.getsockname()
-            addr = f" (listening on udpin:{host}:{port})"
-        elif hasattr(link, "listener"):
-            host, port = link.listener.getsockname()
-            addr = f" (listening on tcpin:{host}:{port})"
-        print(f"morph-autopilot: GCS link {link.url}{addr}", flush=True)
+        bound = link.listening()
+        print(f"morph-autopilot: GCS link {link.url}" + (f" (listening on {bound})" if bound else ""), flush=True)
     print(f"morph-autopilot: sim link {args.sim}; {len(params)} parameters; "
           f"controller {vehicle.controller.name if vehicle.controller else 'none'}; ready", flush=True)
     try:

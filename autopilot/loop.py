@@ -63,7 +63,7 @@ class AutopilotLoop:
         self.sim = client_udp(host)
         self.sim_mav = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
         self.assembler = StepAssembler()
-        self.telemetry = TelemetryBuilder(vehicle, vehicle.boot_wall)
+        self.telemetry = TelemetryBuilder(vehicle)
         self.schedule = Schedule()
         self.out = Outbox(links, self.telemetry)
         vehicle.notify = lambda sev, text: self.out.statustext(sev, text)

@@ -81,7 +81,6 @@ class Vehicle:
         self.last_any_plant_wall: float | None = None
         self.plant_failsafe = False
         self.gcs_failsafe = False
-        self.boot_wall = clock()
 
     # --- helpers --------------------------------------------------------
     @property
@@ -223,9 +222,7 @@ class Vehicle:
         items = self.missions.items
         if len(items) < 2:
             return Result(False, "AUTO needs a mission")
-        start = self._current_targets() or self.target
-        if self.target is not None:
-            start = self.target
+        start = self.target or self._current_targets()
         if start is None or self.home is None:
             return Result(False, "no state yet")
         first = first if 1 <= first < len(items) else 1

@@ -5,7 +5,6 @@ downloads bit-identical; :mod:`autopilot.mission` interprets items in SI.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -64,7 +63,3 @@ class MissionItem:
             return self.x / 1e7, self.y / 1e7
         return float(self.x), float(self.y)
 
-
-def is_finite_item(item: MissionItem) -> bool:
-    """NaN is allowed in params (means 'unused'), never in z."""
-    return math.isfinite(item.z)

@@ -9,9 +9,10 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.gcs_wire import MODE_NAMES, PWM_MAX_US, PWM_MID_US, PWM_MIN_US
+from morph_core.gcs_wire import PWM_MAX_US, PWM_MID_US, PWM_MIN_US
 
 from ..vehicle import FORCE_MAGIC, Result
+from .telemetry import STREAM_GROUPS
 
 M = mavlink
 ACCEPTED, DENIED, UNSUPPORTED, FAILED = (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED,
@@ -189,7 +190,6 @@ class CommandService:
         self.v.manual_input(e, t)
 
     def _data_stream(self, msg) -> None:
-        from .telemetry import STREAM_GROUPS
         for msg_id in STREAM_GROUPS.get(msg.req_stream_id, ()):
             if msg.start_stop and msg.req_message_rate > 0:
                 self.schedule.set_interval(msg_id, 1.0 / msg.req_message_rate)
@@ -215,5 +215,3 @@ class CommandService:
         self.out.reply(link, M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
                                                                       msg.get_srcComponent(), list(payload)))
 
-
-__all__ = ["CommandService", "MODE_NAMES"]

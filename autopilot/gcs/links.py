@@ -83,6 +83,10 @@ class Link:
                 good.append(m)
         return good
 
+    def listening(self) -> str | None:
+        """The bound ``scheme:host:port`` of a listening link (port 0 resolved), else None."""
+        return None
+
     def close(self) -> None:
         for s in self.sockets():
             s.close()
@@ -126,6 +130,10 @@ class UdpInLink(Link):
         super().__init__(url, tlog)
         self.sock = bound_udp(host, port, LinkError, url)
         self.peers: dict[tuple, float] = {}
+
+    def listening(self) -> str:
+        host, port = self.sock.getsockname()
+        return f"udpin:{host}:{port}"
 
     def sockets(self):
         return [self.sock]
@@ -172,6 +180,10 @@ class TcpInLink(Link):
         self.listener.listen(4)
         self.listener.setblocking(False)
         self.conns: dict[socket.socket, object] = {}
+
+    def listening(self) -> str:
+        host, port = self.listener.getsockname()
+        return f"tcpin:{host}:{port}"
 
     def sockets(self):
         return [self.listener, *self.conns]

@@ -90,9 +90,8 @@ def _i(v: float, lo: int, hi: int) -> int:
 class TelemetryBuilder:
     """Builds each telemetry message from the vehicle's current view."""
 
-    def __init__(self, vehicle, boot_wall: float):
+    def __init__(self, vehicle):
         self.v = vehicle
-        self.boot_wall = boot_wall
 
     def boot_ms(self) -> int:
         """Milliseconds of *simulated* time, as SITL autopilots count: plots and logs line up with physics."""
