@@ -12,6 +12,7 @@ from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 
 from . import DEFAULT_AIRFRAME, data_path
+from .flightlog import FlightLog
 from .gcs.links import TelemetryLog, open_link
 from .loop import AutopilotLoop
 from .mission import MissionStore
@@ -34,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--tlog", type=Path, default=None, help="write a MAVLink telemetry log (.tlog) of all GCS traffic")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)")
+    ap.add_argument("--flight-log", type=Path, default=None,
+                    help="log state, actual actuators and commands at every control step (.csv or .npz)")
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -43,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
-    tlog = None
+    tlog = flight_log = None
     try:
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         args.state_dir.mkdir(parents=True, exist_ok=True)
@@ -63,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
             raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
         links = [open_link(u, tlog) for u in urls]
         vehicle = Vehicle(airframe, params, missions)
-        loop = AutopilotLoop(vehicle, links, args.sim)
-    except (MorphError, OSError) as exc:
+        flight_log = FlightLog(args.flight_log) if args.flight_log else None
+        loop = AutopilotLoop(vehicle, links, args.sim, flight_log)
+    except (MorphError, OSError, ValueError) as exc:
         print(f"morph-autopilot: error: {exc}", file=sys.stderr)
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -78,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         loop.run()
     finally:
         loop.close()
+        if flight_log is not None:
+            flight_log.close()
         if tlog is not None:
             tlog.close()
     stats = {"latency": loop.latency_stats(), "commands_sent": loop.commands_sent,

@@ -55,8 +55,9 @@ class Outbox:
 
 
 class AutopilotLoop:
-    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str):
+    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None):
         self.v = vehicle
+        self.flight_log = flight_log
         self.links = links
         _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
@@ -129,6 +130,8 @@ class AutopilotLoop:
         self._awaiting_step = cmd is not None
         if cmd is not None:
             self._send_command(cmd, armed=True)
+            if self.flight_log is not None:
+                self.flight_log.record(step, cmd)
             self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
             self.steps += 1
 

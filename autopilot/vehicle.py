@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Callable
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.airframe import Airframe
@@ -81,6 +82,7 @@ class Vehicle:
         self.last_any_plant_wall: float | None = None
         self.plant_failsafe = False
         self.gcs_failsafe = False
+        self._exc_slot, self._exc = None, (0.0, 0.0)
 
     # --- helpers --------------------------------------------------------
     @property
@@ -334,8 +336,22 @@ class Vehicle:
                 self.span_override if self.span_override is not None else est.actuators.span_ratio)
             cmd = ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
         else:
-            cmd = self.controller.command(self._shaped(est.x))
+            cmd = self._excited(self.controller.command(self._shaped(est.x)), est.time_s)
         return self.saturate(cmd)
+
+    def _excited(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
+        """Add the data campaigns' excitation: piecewise-constant Gaussian offsets, seeded,
+        changing every EXC_PERIOD of simulated time (so a lockstep run is reproducible)."""
+        p = self.params
+        e_std, t_std = p.get("EXC_ELEV"), p.get("EXC_THR")
+        if e_std <= 0 and t_std <= 0:
+            return cmd
+        slot = int(t_s / p.get("EXC_PERIOD"))
+        if slot != self._exc_slot:
+            rng = np.random.default_rng((int(p.get("EXC_SEED")), slot))
+            self._exc_slot, self._exc = slot, rng.standard_normal(2)
+        return ActuatorCommand(cmd.elevator_rad + e_std * self._exc[0],
+                               cmd.throttle_pct + t_std * self._exc[1], cmd.span_ratio)
 
     def _shaped(self, x):
         """Clip the airspeed and altitude errors the controller sees.

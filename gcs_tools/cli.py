@@ -186,6 +186,51 @@ def _openloop(args) -> int:
     return run_openloop(Path(args.out), args.duration)
 
 
+def _collect(args) -> int:
+    from .collect import collect
+    spans = [float(s) for s in args.spans.split(",")]
+    meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed)
+    total = sum(e["samples"] for e in meta["spans"].values())
+    print(f"dataset {args.out}: {total} samples at spans {', '.join(sorted(meta['spans']))}")
+    return 0
+
+
+def _key(path):
+    return Path(path).read_bytes().strip() if path else None
+
+
+def _train(args) -> int:
+    from autopilot.learning.daiml import DaimlConfig
+    from .train import report_markdown, train
+    cfg = DaimlConfig(iterations=args.iterations, seed=args.seed, threads=args.threads,
+                      classifier_iterations=args.classifier_iterations)
+    report = train(Path(args.data), Path(args.out), cfg, _key(args.key_file),
+                   Path(args.report) if args.report else None)
+    print(report_markdown(report))
+    print(f"wrote {args.out} (sha256 {report['bundle']['sha256'][:16]}...)"
+          + (f" and the report in {args.report}" if args.report else ""))
+    return 0
+
+
+def _evaluate(args) -> int:
+    from autopilot.learning.dataset import load_dataset
+    from autopilot.learning.evaluate import score
+    from autopilot.learning.model import LearnedModel
+    from autopilot.learning.defaults import default_bundle_path
+    bundle = Path(args.bundle) if args.bundle else default_bundle_path()
+    model = LearnedModel.from_file(bundle, _key(args.key_file))
+    result = score(model, load_dataset(args.data))
+    result["bundle"] = {"path": str(bundle), "sha256": model.digest}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        from .train import COMPONENTS
+        print(f"{'xi':>5} " + " ".join(f"{c:>8}" for c in COMPONENTS) + "  samples   (nRMSE)")
+        for xi, s in result["spans"].items():
+            print(f"{xi:>5} " + " ".join(f"{v:8.3f}" for v in s["nrmse"]) + f"  {s['samples']:>7}")
+    return 0
+
+
 def _bench(args) -> int:
     from . import bench_autopilot, bench_plant
     results = {}
@@ -250,6 +295,25 @@ def _parser() -> argparse.ArgumentParser:
     o = sub.add_parser("openloop", help="fly the plant open loop through the sim link and plot it")
     o.add_argument("--out", default="out/openloop")
     o.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
+    c = sub.add_parser("collect", help="fixed-span data flights in SITL, recorded as a dataset")
+    c.add_argument("--out", required=True, help="dataset directory (resumable)")
+    c.add_argument("--minutes-per-span", type=float, default=5.0)
+    c.add_argument("--spans", default="0,0.2,0.4,0.6,0.8,1.0", help="comma-separated spans xi")
+    c.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("train", help="DAIML + classifier on a dataset: a model bundle and a report")
+    t.add_argument("--data", required=True)
+    t.add_argument("--out", required=True, help="bundle file to write")
+    t.add_argument("--report", default=None, help="directory for report.json, report.md, fit.png")
+    t.add_argument("--iterations", type=int, default=6000)
+    t.add_argument("--classifier-iterations", type=int, default=3000)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
+    t.add_argument("--key-file", default=None, help="sign the bundle with this shared key (HMAC-SHA256)")
+    e = sub.add_parser("evaluate", help="score a bundle on recorded data (adapt early, score later)")
+    e.add_argument("--bundle", default=None, help="bundle file (default: the shipped one)")
+    e.add_argument("--data", required=True)
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
     b.add_argument("which", choices=["plant", "autopilot", "all"])
     b.add_argument("--json", type=Path, default=None)
@@ -261,7 +325,8 @@ def _parser() -> argparse.ArgumentParser:
 
 _COMMANDS = {"sitl": _sitl, "status": _status, "watch": _watch, "params": _params, "mission": _mission,
              "arm": _arm, "disarm": _disarm, "mode": _mode, "fly": _fly, "plot": _plot, "demo": _demo,
-             "openloop": _openloop, "bench": _bench}
+             "openloop": _openloop, "bench": _bench, "collect": _collect, "train": _train,
+             "evaluate": _evaluate}
 
 
 def _terminate(*_):

@@ -127,9 +127,10 @@ def unpack_bundle(blob: bytes, key: bytes | None = None) -> tuple[dict, dict[str
 
 
 def save_bundle(path: str | Path, meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None) -> str:
+    """Write atomically; returns the bundle's content SHA-256 (the one loading reports)."""
     blob = pack_bundle(meta, arrays, key)
     write_atomic(path, blob)
-    return hashlib.sha256(blob).hexdigest()
+    return unpack_bundle(blob, key)[2]
 
 
 def load_bundle(path: str | Path, key: bytes | None = None):

@@ -1,0 +1,29 @@
+"""The autopilot's flight log: what it measured and commanded at every control step.
+
+This is the flight data of the learning stage: states and actual actuator
+positions as they came over the sim link (the MAVLink path of a real flight).
+"""
+from __future__ import annotations
+
+from morph_core.columnlog import ColumnLog, load_columns
+
+COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
+           "elevator_rad", "throttle_pct", "span",          # actual positions, applied over the last step
+           "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span")
+
+
+class FlightLog:
+    def __init__(self, path):
+        self._log = ColumnLog(path, COLUMNS)
+
+    def record(self, step, cmd) -> None:
+        a = step.actuators
+        self._log.record((step.time_us / 1e6, *step.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
+                          cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+
+    def close(self) -> None:
+        self._log.close()
+
+
+def load_flight_log(path):
+    return load_columns(path, COLUMNS)
