@@ -205,7 +205,8 @@ def _train(args) -> int:
     cfg = DaimlConfig(iterations=args.iterations, seed=args.seed, threads=args.threads,
                       classifier_iterations=args.classifier_iterations)
     report = train(Path(args.data), Path(args.out), cfg, _key(args.key_file),
-                   Path(args.report) if args.report else None)
+                   Path(args.report) if args.report else None, compare=args.compare,
+                   test_dir=Path(args.test_data) if args.test_data else None)
     print(report_markdown(report))
     print(f"wrote {args.out} (sha256 {report['bundle']['sha256'][:16]}...)"
           + (f" and the report in {args.report}" if args.report else ""))
@@ -309,6 +310,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
     t.add_argument("--key-file", default=None, help="sign the bundle with this shared key (HMAC-SHA256)")
+    t.add_argument("--compare", action="store_true",
+                   help="also train alpha = 0, a plain f(x) and an f(x, xi) network, scored the same way")
+    t.add_argument("--test-data", default=None, help="a dataset of spans training never saw, scored in the report")
     e = sub.add_parser("evaluate", help="score a bundle on recorded data (adapt early, score later)")
     e.add_argument("--bundle", default=None, help="bundle file (default: the shipped one)")
     e.add_argument("--data", required=True)

@@ -18,7 +18,8 @@ HELD_OUT_FRACTION = 0.25      # the last quarter of every flight: never trained 
 
 
 def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = None,
-          report_dir: Path | None = None, log=print) -> dict:
+          report_dir: Path | None = None, log=print, compare: bool = False,
+          test_dir: Path | None = None) -> dict:
     datasets = load_dataset(data_dir)
     train_parts, held = [], []
     for d in datasets:
@@ -46,10 +47,30 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
                  "metrics": {k: v for k, v in report.items() if k != "samples_needed_span_0.2"}})
     digest = save_bundle(out, meta, arrays, key)
     report["bundle"] = {"path": str(out), "sha256": digest}
+    if test_dir is not None:
+        unseen = load_dataset(test_dir)
+        report["unseen_spans"] = score(model, unseen)
+        log(f"scored spans training never saw: {', '.join(report['unseen_spans']['spans'])}")
+    if compare:
+        report["comparisons"] = _compare(train_parts, held, result.norm, config, log)
     if report_dir is not None:
         write_report(report, report_dir)
         plot_fit(model, held, report_dir / "fit.png")
     return report
+
+
+def _compare(train_parts, held, norm, config: DaimlConfig, log) -> dict:
+    """The same data and scored windows for: no discriminator, a plain f(x), a network given xi."""
+    from autopilot.learning.baselines import score_predictor, train_regressor
+    from autopilot.learning.evaluate import ADAPT_FRACTION
+    log("comparison 1/3: DAIML with alpha = 0 (no discriminator)")
+    no_disc = train_daiml(train_parts, DaimlConfig(**{**config.__dict__, "classifier_iterations": 0}), alpha=0.0)
+    out = {"alpha_0": score(LearnedModel(*export_arrays(no_disc)), held)["spans"]}
+    log("comparison 2/3: one network f(x) for every span")
+    out["plain_f_of_x"] = score_predictor(train_regressor(train_parts, norm, False, config), held, ADAPT_FRACTION)
+    log("comparison 3/3: a network f(x, xi)")
+    out["xi_input"] = score_predictor(train_regressor(train_parts, norm, True, config), held, ADAPT_FRACTION)
+    return out
 
 
 def _xi_error(model: LearnedModel, held: list[dict]) -> dict:
@@ -70,8 +91,20 @@ def report_markdown(report: dict) -> str:
     lines += ["", "Adaptation: " + report["held_out"]["adaptation"] + "; held out: the last quarter of every flight.",
               "", "| adaptation samples | mean nRMSE |", "| --- | --- |"]
     lines += [f"| {r['adapt_samples']} | {r['nrmse_mean']:.3f} |" for r in report.get("samples_needed_span_0.2", [])]
-    lines += ["", f"classifier mean |xi_hat - xi|: " + ", ".join(
+    lines += ["", "classifier mean |xi_hat - xi|: " + ", ".join(
         f"{k}: {v:.3f}" for k, v in report.get("classifier_xi_error", {}).items())]
+    if "unseen_spans" in report:
+        lines += ["", "Spans training never saw:", "", "| span xi | " + " | ".join(COMPONENTS) + " |",
+                  "| --- |" + " --- |" * len(COMPONENTS)]
+        lines += [f"| {xi} | " + " | ".join(f"{v:.3f}" for v in s["nrmse"]) + " |"
+                  for xi, s in report["unseen_spans"]["spans"].items()]
+    if "comparisons" in report:
+        lines += ["", "Mean nRMSE over the five components, same scored windows:", "",
+                  "| span xi | DAIML | alpha = 0 | plain f(x) | f(x, xi) |", "| --- | --- | --- | --- | --- |"]
+        c = report["comparisons"]
+        for xi, s in report["held_out"]["spans"].items():
+            row = [np.mean(s["nrmse"])] + [np.mean(c[k][xi]["nrmse"]) for k in ("alpha_0", "plain_f_of_x", "xi_input")]
+            lines.append(f"| {xi} | " + " | ".join(f"{v:.3f}" for v in row) + " |")
     return "\n".join(lines) + "\n"
 
 

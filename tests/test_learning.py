@@ -54,16 +54,16 @@ def test_spectral_bound_and_gamma_hold_after_every_step(airframe):
     res = train_daiml(data, cfg, progress=check)
     for m in res.phi.modules():
         if isinstance(m, torch.nn.Linear):
-            assert torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 + 1e-9
+            assert torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 * (1 + 1e-7)
     assert np.all(np.linalg.norm(res.a, axis=1) <= 10.0 + 1e-9)
     # the clip runs after every step: check by stepping a net by hand
-    net = mlp(PHI_SIZES).double()
+    net = mlp(PHI_SIZES)
     for _ in range(5):
         with torch.no_grad():
             for p in net.parameters():
                 p.add_(torch.randn_like(p))
         spectral_clip_(net, 1.5)
-        assert all(torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 + 1e-9
+        assert all(torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 * (1 + 1e-7)
                    for m in net.modules() if isinstance(m, torch.nn.Linear))
 
 

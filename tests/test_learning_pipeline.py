@@ -66,9 +66,13 @@ def test_altered_dataset_is_refused(dataset, tmp_path):
 def test_train_then_evaluate(dataset, tmp_path, capsys):
     bundle, report = tmp_path / "m.morph", tmp_path / "report"
     assert main(["train", "--data", str(dataset), "--out", str(bundle), "--report", str(report),
-                 "--iterations", "60", "--classifier-iterations", "30"]) == 0
+                 "--iterations", "60", "--classifier-iterations", "30", "--compare",
+                 "--test-data", str(dataset)]) == 0
     rep = json.loads((report / "report.json").read_text())
     assert set(rep["held_out"]["spans"]) == {"0.2", "0.8"}
+    for name in ("alpha_0", "plain_f_of_x", "xi_input"):
+        assert set(rep["comparisons"][name]) == {"0.2", "0.8"}
+    assert "f(x, xi)" in (report / "report.md").read_text() and "never saw" in (report / "report.md").read_text()
     assert (report / "fit.png").read_bytes()[:4] == b"\x89PNG" and "nRMSE" in (report / "report.md").read_text()
     capsys.readouterr()
     assert main(["evaluate", "--bundle", str(bundle), "--data", str(dataset), "--json"]) == 0

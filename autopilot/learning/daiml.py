@@ -86,7 +86,7 @@ def spectral_clip_(net: nn.Module, bound: float) -> None:
             if isinstance(m, nn.Linear):
                 s = torch.linalg.matrix_norm(m.weight, ord=2)
                 if s > bound:
-                    m.weight.mul_(bound / s)
+                    m.weight.mul_(bound / s * (1.0 - 1e-6))   # margin: float32 rounding stays under
 
 
 @dataclass
@@ -113,9 +113,13 @@ class DaimlResult:
     seconds: float = 0.0
 
 
+# float32: 1.6x faster per iteration than float64 here; the bundle stores float64 anyway.
+DTYPE = torch.float32
+
+
 def _tensors(datasets, norm):
-    X = [torch.tensor((d["x"] - norm.x_mean) / norm.x_std, dtype=torch.float64) for d in datasets]
-    Y = [torch.tensor(d["y"] / norm.y_scale, dtype=torch.float64) for d in datasets]
+    X = [torch.tensor((d["x"] - norm.x_mean) / norm.x_std, dtype=DTYPE) for d in datasets]
+    Y = [torch.tensor(d["y"] / norm.y_scale, dtype=DTYPE) for d in datasets]
     return X, Y
 
 
@@ -130,8 +134,8 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     norm = Normalization.fit(np.vstack([d["x"] for d in datasets]), np.vstack([d["y"] for d in datasets]))
     X, Y = _tensors(datasets, norm)
     n = len(datasets)
-    phi = mlp(PHI_SIZES).double()
-    h = mlp(H_SIZES, out=n).double()
+    phi = mlp(PHI_SIZES).to(DTYPE)
+    h = mlp(H_SIZES, out=n).to(DTYPE)
     opt_phi = torch.optim.Adam(phi.parameters(), lr=config.lr_phi)
     opt_h = torch.optim.Adam(h.parameters(), lr=config.lr_h)
     ce = nn.CrossEntropyLoss()
@@ -165,8 +169,11 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
             history.append({"iteration": it, "mse": mse.item(), "disc_ce": adv.item()})
             if progress:
                 progress(it, config.iterations, mse.item(), adv.item())
-    with torch.no_grad():
-        a = np.stack([a_from_W(adapt(phi(X[k]), Y[k], config.ridge, config.gamma)) for k in range(n)])
+    with torch.no_grad():   # the final a_k in float64, from every training sample of the span
+        phi64 = phi.to(torch.float64)
+        a = np.stack([a_from_W(adapt(phi64(X[k].double()), Y[k].double(), config.ridge, config.gamma))
+                      for k in range(n)])
+        phi.to(DTYPE)
     xi = np.array([float(d["xi"]) for d in datasets])
     result = DaimlResult(phi, h, None, norm, xi, a, history, config)
     if config.classifier_iterations > 0:
@@ -181,9 +188,9 @@ def train_classifier(result: DaimlResult, datasets, config: DaimlConfig) -> nn.M
     X, _ = _tensors(datasets, result.norm)
     n = len(datasets)
     with torch.no_grad():
-        chi = [torch.cat([result.phi(X[k]) @ torch.tensor(result.a[k].reshape(5, 5).T), X[k]], dim=1)
+        chi = [torch.cat([result.phi(X[k]) @ torch.tensor(result.a[k].reshape(5, 5).T, dtype=DTYPE), X[k]], dim=1)
                for k in range(n)]
-    rho = mlp(RHO_SIZES, out=n).double()
+    rho = mlp(RHO_SIZES, out=n).to(DTYPE)
     opt = torch.optim.Adam(rho.parameters(), lr=config.lr_rho)
     ce = nn.CrossEntropyLoss()
     for _ in range(config.classifier_iterations):
