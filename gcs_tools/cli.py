@@ -233,14 +233,16 @@ def _evaluate(args) -> int:
 
 
 def _bench(args) -> int:
-    from . import bench_autopilot, bench_plant
+    from . import bench_autopilot, bench_learning, bench_plant
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = bench_plant.run(args.steps)
     if args.which in ("autopilot", "all"):
         results["autopilot"] = bench_autopilot.run(args.seconds)
-    md = "\n".join(m.markdown(results[k]) for k, m in (("plant", bench_plant), ("autopilot", bench_autopilot))
-                   if k in results)
+    if args.which in ("learning", "all"):
+        results["learning"] = bench_learning.run(args.iterations)
+    parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning))
+    md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
@@ -319,11 +321,12 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "all"])
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "all"])
     b.add_argument("--json", type=Path, default=None)
     b.add_argument("--markdown", type=Path, default=None)
     b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
+    b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
     return ap
 
 

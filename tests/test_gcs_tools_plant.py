@@ -27,3 +27,15 @@ def test_bench_plant_writes_json_and_markdown(tmp_path, capsys):
     udp = r["udp_lockstep"]
     assert udp["steps"] == 400 and udp["plant_busy_us"] < udp["round_trip_us"]
     assert "| lockstep over UDP, round trip |" in md.read_text()
+
+
+@pytest.mark.slow
+def test_bench_learning_small(tmp_path, capsys, monkeypatch):
+    from gcs_tools import bench_learning
+    monkeypatch.setattr(bench_learning, "TARGET_SAMPLES", 1200)
+    j = tmp_path / "b.json"
+    assert main(["bench", "learning", "--iterations", "20", "--json", str(j)]) == 0
+    r = json.loads(j.read_text())["learning"]
+    assert r["samples"] > 300 and r["daiml_and_classifier_s"] > 0
+    assert set(r["report"]["held_out"]["spans"]) == {"0", "0.2", "0.4", "0.6", "0.8", "1"}
+    assert "Learning benchmark" in capsys.readouterr().out

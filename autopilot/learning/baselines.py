@@ -34,7 +34,7 @@ def train_regressor(datasets: list[dict], norm: Normalization, with_xi: bool, co
     for _ in range(config.iterations):
         loss = 0.0
         for k in range(len(X)):
-            idx = torch.as_tensor(rng.choice(len(X[k]), config.B, replace=False))
+            idx = torch.as_tensor(rng.choice(len(X[k]), min(config.B, len(X[k])), replace=False))
             loss = loss + ((net(X[k][idx]) - Y[k][idx]) ** 2).mean()
         opt.zero_grad()
         (loss / len(X)).backward()

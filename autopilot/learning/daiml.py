@@ -145,8 +145,11 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     for it in range(config.iterations):
         feats, labels, mse = [], [], 0.0
         for k in range(n):
-            idx = rng.choice(len(X[k]), config.K + config.B, replace=False)
-            ia, ib = idx[:config.K], idx[config.K:]
+            # a small span gets smaller batches (half each), never overlapping ones
+            nk = len(X[k])
+            ka = min(config.K, nk // 2)
+            idx = rng.choice(nk, ka + min(config.B, nk - ka), replace=False)
+            ia, ib = idx[:ka], idx[ka:]
             W = adapt(phi(X[k][ia]), Y[k][ia], config.ridge, config.gamma)
             fb = phi(X[k][ib])
             mse = mse + ((fb @ W - Y[k][ib]) ** 2).mean()
