@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
 
 from .daiml import DTYPE, DaimlConfig, Normalization, mlp
 
