@@ -12,38 +12,13 @@ give the Jacobians to machine precision from this one implementation.
 from __future__ import annotations
 
 import math
-from dataclasses import astuple, dataclass
-from typing import Sequence
-
 from .airframe import Airframe
 
 # The one index map of the state and input vectors; lengths are derived from it.
-STATE_NAMES = ("V", "alpha", "theta", "q", "h")
-STATE_UNITS = ("m/s", "rad", "rad", "rad/s", "m")
-INPUT_NAMES = ("elevator", "throttle")
-INPUT_UNITS = ("rad", "%")
+STATE_NAMES = ("V", "alpha", "theta", "q", "h")      # m/s, rad, rad, rad/s, m
+INPUT_NAMES = ("elevator", "throttle")                # rad, %
 N_STATE = len(STATE_NAMES)
 N_INPUT = len(INPUT_NAMES)
-
-
-@dataclass(frozen=True)
-class AircraftState:
-    """Longitudinal state, SI units; field order is :data:`STATE_NAMES`."""
-
-    airspeed_m_s: float
-    alpha_rad: float
-    theta_rad: float
-    q_rad_s: float
-    alt_m: float
-
-    def as_tuple(self) -> tuple[float, ...]:
-        return astuple(self)
-
-    @classmethod
-    def from_sequence(cls, values: Sequence[float]) -> "AircraftState":
-        if len(values) != N_STATE:
-            raise ValueError(f"state needs {N_STATE} values {STATE_NAMES}, got {len(values)}")
-        return cls(*(float(v) for v in values))
 
 
 def atmosphere(af: Airframe, alt_m, lib=math):
@@ -122,7 +97,3 @@ def drift(af: Airframe, x, xi, lib=math):
     """f_n(x_n, xi): the dynamics with zero inputs (what DAIML learns)."""
     return derivatives(af, x, 0.0, 0.0, xi, lib)
 
-
-def flight_path_rad(x) -> float:
-    """Flight-path angle gamma = theta - alpha (rad)."""
-    return x[2] - x[1]

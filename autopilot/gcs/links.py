@@ -83,6 +83,18 @@ class Link:
                 good.append(m)
         return good
 
+    def _read_datagrams(self, sock, on_sender=None) -> list:
+        """Every datagram waiting on a UDP socket, parsed one by one."""
+        out = []
+        while True:
+            try:
+                data, addr = sock.recvfrom(65535)
+            except OSError:   # EAGAIN: drained; ECONNREFUSED: an ICMP echo of an earlier send
+                return out
+            if on_sender is not None:
+                on_sender(addr)
+            out += self.parse(data)
+
     def listening(self) -> str | None:
         """The bound ``scheme:host:port`` of a listening link (port 0 resolved), else None."""
         return None
@@ -104,15 +116,7 @@ class UdpOutLink(Link):
         return [self.sock]
 
     def read(self, sock) -> list:
-        out = []
-        while True:
-            try:
-                data = sock.recv(65535)
-            except (BlockingIOError, ConnectionRefusedError):
-                return out
-            except OSError:
-                return out
-            out += self.parse(data)
+        return self._read_datagrams(sock)
 
     def send(self, data: bytes) -> None:
         self._log(data)
@@ -139,17 +143,13 @@ class UdpInLink(Link):
         return [self.sock]
 
     def read(self, sock) -> list:
-        out = []
-        while True:
-            try:
-                data, addr = sock.recvfrom(65535)
-            except OSError:
-                return out
-            if addr not in self.peers and len(self.peers) >= _MAX_UDP_PEERS:
-                oldest = min(self.peers, key=self.peers.get)
-                del self.peers[oldest]
-            self.peers[addr] = time.monotonic()
-            out += self.parse(data)
+        return self._read_datagrams(sock, self._heard)
+
+    def _heard(self, addr) -> None:
+        if addr not in self.peers and len(self.peers) >= _MAX_UDP_PEERS:
+            oldest = min(self.peers, key=self.peers.get)
+            del self.peers[oldest]
+        self.peers[addr] = time.monotonic()
 
     def send(self, data: bytes) -> None:
         self._log(data)
