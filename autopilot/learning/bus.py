@@ -13,6 +13,7 @@ arrays, never pickles, so nothing received can run code.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,8 @@ def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("adminspace/enabled", "true")
+    # Payloads over 3 KB would otherwise go through /dev/shm files that a killed process leaves behind.
+    c.insert_json5("transport/shared_memory/enabled", "false")
     return c
 
 
@@ -74,8 +77,90 @@ class Keys:
     def model_current(self) -> str:
         return f"{self.root}/model/current"
 
+    @property
+    def learner_status(self) -> str:
+        return f"{self.root}/learner/status"
+
+    @property
+    def learner_retrain(self) -> str:
+        return f"{self.root}/learner/retrain"
+
     def alive(self, role: str) -> str:
+        """Liveliness token of a process: gone within ms of a crash, but not of a hang."""
         return f"{self.root}/alive/{role}"
+
+    def heartbeat(self, role: str) -> str:
+        """Application heartbeat (JSON, 1 Hz): what tells a hung process from a live one."""
+        return f"{self.root}/heartbeat/{role}"
+
+
+HEARTBEAT_PERIOD_S = 1.0
+HEARTBEAT_LOST_S = 3.5
+
+
+class Presence:
+    """This process on the bus: a liveliness token plus a 1 Hz heartbeat (call ``tick``)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str):
+        self.role = role
+        self._token = session.liveliness().declare_token(keys.alive(role))
+        self._pub = session.declare_publisher(keys.heartbeat(role))
+        self._next = 0.0
+        self._count = 0
+
+    def tick(self, now: float, info: dict | None = None) -> None:
+        if now < self._next:
+            return
+        self._next = now + HEARTBEAT_PERIOD_S
+        self._count += 1
+        self._pub.put(json.dumps({"role": self.role, "count": self._count, **(info or {})}))
+
+    def close(self) -> None:
+        for entity in (self._pub, self._token):
+            try:
+                entity.undeclare()
+            except Exception:   # the session may already be closed
+                pass
+
+
+class PeerWatch:
+    """Whether another process is there: its liveliness token and its heartbeat's age.
+
+    Zenoh calls back on its own threads; the callbacks only store times and flags.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str, clock=time.monotonic):
+        self.role = role
+        self._clock = clock
+        self.token = False
+        self.token_since: float | None = None
+        self.last_beat: float | None = None
+        self._sub_token = session.liveliness().declare_subscriber(keys.alive(role), self._on_token, history=True)
+        self._sub_beat = session.declare_subscriber(keys.heartbeat(role), self._on_beat)
+
+    def _on_token(self, sample) -> None:
+        self.token = sample.kind == zenoh.SampleKind.PUT
+        self.token_since = self._clock() if self.token else None
+
+    def _on_beat(self, _sample) -> None:
+        self.last_beat = self._clock()
+
+    def state(self, now: float | None = None) -> str:
+        """"absent" (no token), "hung" (token but no heartbeat for HEARTBEAT_LOST_S) or "alive"."""
+        now = self._clock() if now is None else now
+        if not self.token:
+            return "absent"
+        heard = max(t for t in (self.last_beat, self.token_since) if t is not None)
+        if now - heard > HEARTBEAT_LOST_S:
+            return "hung"
+        return "alive"
+
+    def close(self) -> None:
+        for entity in (self._sub_token, self._sub_beat):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
 
 
 def pack_flight_batch(columns: dict[str, np.ndarray], meta: dict) -> bytes:

@@ -13,15 +13,16 @@ from .model import LearnedModel
 ADAPT_FRACTION = 0.2
 
 
-def adapt_a(model: LearnedModel, x: np.ndarray, y: np.ndarray, ridge: float = 0.1, gamma: float = 10.0) -> np.ndarray:
+def adapt_a(model: LearnedModel, x: np.ndarray, y: np.ndarray, ridge: float = 0.1, gamma: float = 10.0,
+            prior: np.ndarray | None = None) -> np.ndarray:
     """Ridge least squares for a (25) on samples, in the model's normalized output units.
 
-    The ridge pulls towards the mean of the training spans' a_k, not towards 0: with a short
-    window (few, similar states) the data barely constrain some directions of a, and 0 is
-    the one value a real span never has.
+    The ridge pulls towards ``prior`` (default: the mean of the training spans' a_k), not
+    towards 0: with a short window (few, similar states) the data barely constrain some
+    directions of a, and 0 is the one value a real span never has.
     """
     p = model.features(x)
-    prior = model.a.mean(axis=0).reshape(5, 5).T          # columns w_i
+    prior = (model.a.mean(axis=0) if prior is None else np.asarray(prior)).reshape(5, 5).T   # columns w_i
     G = p.T @ p + ridge * np.eye(p.shape[1])
     W = np.linalg.solve(G, p.T @ (y / model.y_scale) + ridge * prior)
     if np.linalg.norm(W) > gamma:

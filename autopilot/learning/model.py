@@ -82,6 +82,22 @@ class LearnedModel:
         W = np.asarray(a, dtype=float).reshape(N, N).T     # columns w_i
         return (self.features(x) @ W) * self.y_scale
 
+    def a_at(self, xi) -> np.ndarray:
+        """a for span(s) ``xi``: piecewise linear between the adapted a_k, held beyond the ends.
+
+        One span gives (25,); an array of spans gives (M, 25).
+        """
+        order = np.argsort(self.xi)
+        xs, A = self.xi[order], self.a[order]
+        q = np.atleast_1d(np.asarray(xi, dtype=float))
+        out = np.stack([np.interp(q, xs, A[:, j]) for j in range(A.shape[1])], axis=-1)
+        return out[0] if np.ndim(xi) == 0 else out
+
+    def f_as_flown(self, x, xi) -> np.ndarray:
+        """Phi(x) a(xi) per sample, with a interpolated at each sample's span (M x 5)."""
+        W = self.a_at(np.asarray(xi, dtype=float)).reshape(-1, N, N)       # rows: output i
+        return np.einsum("mk,mik->mi", self.features(x), W) * self.y_scale
+
     def xi_estimate(self, f, x) -> float:
         """Classifier estimate sum_k xi_k rho_k([f; x]) (f physical, scaled like training)."""
         if not self.rho_layers:
