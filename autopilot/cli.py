@@ -8,18 +8,25 @@ import signal
 import sys
 from pathlib import Path
 
+import zenoh
+
 from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 
 from . import DEFAULT_AIRFRAME, data_path
 from .flightlog import FlightLog
-from .gcs.links import TelemetryLog, open_link
+from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
+from .learning.bus import Keys, listening_locators, zenoh_config
+from .learning.defaults import default_bundle_path
+from .model_link import ModelLink, ModelValidator, load_initial_model
 from .loop import AutopilotLoop
 from .mission import MissionStore
 from .params import ParamStore
 from .vehicle import Vehicle
 
 DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
+DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+MODEL_FILE = "model.morph"      # in --state-dir: the last accepted model
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -37,16 +44,62 @@ def _parser() -> argparse.ArgumentParser:
                     help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)")
     ap.add_argument("--flight-log", type=Path, default=None,
                     help="log state, actual actuators and commands at every control step (.csv or .npz)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="learned model bundle (default: the last accepted one in --state-dir, else the shipped one)")
+    ap.add_argument("--model-key-file", type=Path, default=None,
+                    help="file with the shared HMAC key: every model (initial and updates) must be signed with it")
+    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                    help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)")
+    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh router or peer to join, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    ap.add_argument("--no-zenoh", action="store_true", help="no learning loop: no flight data out, no model updates in")
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
+
+
+def read_key(path: Path) -> bytes:
+    key = path.read_bytes().strip()
+    if not key:
+        raise MorphError(f"key file {path} is empty")
+    return key
+
+
+def open_model_link(args, blob: bytes, model, key, airframe, params):
+    listen = tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,))
+    session = zenoh.open(zenoh_config(listen=listen, connect=tuple(args.zenoh_connect)))
+    try:
+        validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
+                                   min_samples=int(params.get("MDL_MIN_SAMPLES")))
+        link = ModelLink(session, Keys(VEHICLE_SYSTEM_ID), blob, model, validator,
+                         persist_path=args.state_dir / MODEL_FILE)
+    except Exception:
+        session.close()
+        raise
+    params.on_change(lambda name, value: _model_param(validator, name, value))
+    return session, link
+
+
+def _model_param(validator: ModelValidator, name: str, value: float) -> None:
+    if name == "MDL_MARGIN":
+        validator.margin = value
+    elif name == "MDL_MIN_SAMPLES":
+        validator.min_samples = int(value)
+
+
+def _close_zenoh(model_link, session) -> None:
+    """A zenoh session left open at exit hangs the interpreter: always close it."""
+    if model_link is not None:
+        model_link.close()
+    if session is not None:
+        session.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
-    tlog = flight_log = None
+    tlog = flight_log = session = model_link = None
     try:
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         args.state_dir.mkdir(parents=True, exist_ok=True)
@@ -65,17 +118,28 @@ def main(argv: list[str] | None = None) -> int:
         if not urls:
             raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
         links = [open_link(u, tlog) for u in urls]
-        vehicle = Vehicle(airframe, params, missions)
+        key = read_key(args.model_key_file) if args.model_key_file else None
+        blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
+        vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
-        loop = AutopilotLoop(vehicle, links, args.sim, flight_log)
-    except (MorphError, OSError, ValueError) as exc:
+        if not args.no_zenoh:
+            session, model_link = open_model_link(args, blob, model, key, airframe, params)
+        loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link)
+        if model_link is not None:
+            model_link.notify = lambda sev, text: loop.out.statustext(sev, text)
+    except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
         print(f"morph-autopilot: error: {exc}", file=sys.stderr)
+        _close_zenoh(model_link, session)
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: loop.stop())
     for link in links:
         bound = link.listening()
         print(f"morph-autopilot: GCS link {link.url}" + (f" (listening on {bound})" if bound else ""), flush=True)
+    print(f"morph-autopilot: model {model.digest[:12]} ({origin})", flush=True)
+    if session is not None:
+        print(f"morph-autopilot: zenoh listening on {' '.join(listening_locators(session)) or 'nothing'}"
+              + (f", connecting to {' '.join(args.zenoh_connect)}" if args.zenoh_connect else ""), flush=True)
     print(f"morph-autopilot: sim link {args.sim}; {len(params)} parameters; "
           f"controller {vehicle.controller.name if vehicle.controller else 'none'}; ready", flush=True)
     try:
@@ -86,8 +150,10 @@ def main(argv: list[str] | None = None) -> int:
             flight_log.close()
         if tlog is not None:
             tlog.close()
-    stats = {"latency": loop.latency_stats(), "commands_sent": loop.commands_sent,
-             "controller": vehicle.controller.stats() if vehicle.controller else None}
+        stats = {"latency": loop.latency_stats(), "commands_sent": loop.commands_sent,
+                 "controller": vehicle.controller.stats() if vehicle.controller else None,
+                 "model": model_link.stats() if model_link else {"model": vehicle.model.digest}}
+        _close_zenoh(model_link, session)
     if args.stats_json:
         args.stats_json.write_text(json.dumps(stats, indent=2))
     print(f"morph-autopilot: stopped; {loop.steps} control steps", file=sys.stderr)

@@ -12,14 +12,19 @@ COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
            "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span")
 
 
+def flight_row(step, cmd) -> tuple[float, ...]:
+    """One control step in COLUMNS order."""
+    a = step.actuators
+    return (step.time_us / 1e6, *step.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
+            cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio)
+
+
 class FlightLog:
     def __init__(self, path):
         self._log = ColumnLog(path, COLUMNS)
 
     def record(self, step, cmd) -> None:
-        a = step.actuators
-        self._log.record((step.time_us / 1e6, *step.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
-                          cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+        self._log.record(flight_row(step, cmd))
 
     def close(self) -> None:
         self._log.close()

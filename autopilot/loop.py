@@ -55,9 +55,10 @@ class Outbox:
 
 
 class AutopilotLoop:
-    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None):
+    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None):
         self.v = vehicle
         self.flight_log = flight_log
+        self.model_link = model_link
         self.links = links
         _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
@@ -132,6 +133,8 @@ class AutopilotLoop:
             self._send_command(cmd, armed=True)
             if self.flight_log is not None:
                 self.flight_log.record(step, cmd)
+            if self.model_link is not None:
+                self.model_link.record(step, cmd, {"sysid": VEHICLE_SYSTEM_ID, "mode": self.v.mode_name})
             self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
             self.steps += 1
 
@@ -180,11 +183,21 @@ class AutopilotLoop:
             if msg is not None:
                 self.out.broadcast(msg)
         self.missions.tick(now)
+        if self.model_link is not None:
+            self._model_housekeeping(now)
         self.v.check_failsafes(now, self.last_gcs_heartbeat())
         if self.v.armed and self.v.plant_failsafe and now - self._last_resend >= FAILSAFE_RESEND_S:
             # Hold safe outputs; in lockstep this also restarts a plant that came back.
             self._send_command(self.v.safe_command(), armed=True)
             self._last_resend = now
+
+    def _model_housekeeping(self, now: float) -> None:
+        """Runs between two control steps, so a model swap can never split one."""
+        self.model_link.tick(now)
+        t = self.v.state.time_s if self.v.state else 0.0
+        model = self.model_link.poll(self.v.armed, self.steps, t)
+        if model is not None:
+            self.v.set_model(model)
 
     def run(self, max_steps: int | None = None) -> None:
         while not self._stop and (max_steps is None or self.steps < max_steps):

@@ -41,7 +41,7 @@ class Result:
     reason: str = ""
 
 
-def build_controller(params: ParamStore, trims: TrimCache) -> Controller:
+def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Controller:
     name = CONTROLLERS[int(params.get("CTRL_TYPE"))]
     if name == "lqr_fixed_span":
         q = tuple(params.get(n) for n in _LQR_PARAMS[:5])
@@ -54,8 +54,9 @@ class Vehicle:
     def __init__(self, airframe: Airframe, params: ParamStore, missions: MissionStore,
                  notify: Callable[[int, str], None] = lambda sev, text: None,
                  on_reached: Callable[[int], None] = lambda seq: None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, model=None):
         self.airframe = airframe
+        self.model = model          # the learned model (LearnedModel) or None
         self.params = params
         self.missions = missions
         self.notify = notify
@@ -99,10 +100,16 @@ class Vehicle:
 
     def _rebuild_controller(self) -> None:
         try:
-            self.controller = build_controller(self.params, self.trims)
+            self.controller = build_controller(self.params, self.trims, self.model)
             self.controller_error = ""
         except (MorphError, ValueError) as exc:
             self.controller, self.controller_error = None, str(exc)
+
+    def set_model(self, model) -> None:
+        """A new learned model, between two control steps; controllers that use one re-target with it."""
+        self.model = model
+        if hasattr(self.controller, "set_model"):
+            self.controller.set_model(model)
 
     def _param_changed(self, name: str, _value: float) -> None:
         if name == "CTRL_TYPE" or name in _LQR_PARAMS or name == "LQR_XI":

@@ -1,0 +1,269 @@
+"""The autopilot's end of the learning loop on zenoh.
+
+- Flight data: every control step is recorded; each ``batch_steps`` steps go out
+  as one flight batch (congestion control DROP: a slow learner loses data, the
+  control loop never waits).
+- Model updates: received latest-wins (``RingChannel(1)``), validated on a worker
+  thread (hash, HMAC if a key is configured, shapes, finite values, accuracy on
+  this vehicle's own recent flight data against the current model), and handed
+  to the control thread, which swaps it in between two control steps. The
+  verdict goes to ``model/status`` and to the ground stations as STATUSTEXT.
+- The current model answers queries on ``model/current``; an accepted model is
+  also written to the state directory, so a restart flies the last accepted one.
+- The learner's liveliness token and heartbeat are watched only to report on it:
+  whether a learner is there never changes how the aircraft flies.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from morph_core.airframe import Airframe
+from morph_core.atomic import write_atomic
+from morph_core.errors import MorphError
+
+from .flightlog import COLUMNS, flight_row
+from .learning.bundle import BundleError, unpack_bundle
+from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch
+from .learning.dataset import samples_from_flight
+from .learning.model import LearnedModel
+
+log = logging.getLogger("autopilot.model")
+_RECENT_STEPS = 6000          # 60 s at 100 Hz: the data a candidate model is judged on
+
+
+@dataclass
+class Verdict:
+    accepted: bool
+    reason: str
+    digest: str = ""
+    model: LearnedModel | None = None
+    blob: bytes = b""
+    metrics: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "reason": self.reason, "digest": self.digest, "metrics": self.metrics}
+
+
+class ModelValidator:
+    """Decides whether a received bundle may replace the current model.
+
+    Accuracy is judged as the model would be flown: each recent sample predicted
+    with a interpolated at the span the aircraft actually had, no re-adaptation,
+    so a new a_k counts as much as a new basis. The error is the RMSE per
+    component divided by the current model's output scale (steady flight has
+    almost no spread in y, so dividing by std(y) would amplify noise), averaged
+    over the five components. The candidate may be worse by at most ``margin``
+    (relative). With fewer than ``min_samples`` usable recent samples there is
+    nothing to judge on: accepted on the ground, refused in flight.
+    """
+
+    def __init__(self, airframe: Airframe, key: bytes | None = None, margin: float = 0.1, min_samples: int = 1000):
+        self.airframe, self.key, self.margin, self.min_samples = airframe, key, margin, min_samples
+
+    @staticmethod
+    def _score(model: LearnedModel, samples: dict, scale: np.ndarray) -> float:
+        err = model.f_as_flown(samples["x"], samples["xi"]) - samples["y"]
+        return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / scale))
+
+    def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool) -> Verdict:
+        try:
+            meta, arrays, digest = unpack_bundle(blob, self.key)
+            candidate = LearnedModel(meta, arrays, digest)
+        except BundleError as exc:
+            return Verdict(False, str(exc))
+        if current is not None and digest == current.digest:
+            return Verdict(False, "same model as the current one", digest)
+        samples = None
+        if recent is not None and len(recent["time_s"]):
+            try:
+                samples = samples_from_flight(recent, self.airframe)
+            except MorphError:
+                samples = None
+        n = 0 if samples is None else len(samples["t"])
+        if current is None or n < self.min_samples:
+            if armed:
+                return Verdict(False, f"only {n} recent flight samples to judge it on (need {self.min_samples})",
+                               digest, metrics={"samples": n})
+            return Verdict(True, f"accepted on the ground without a flight comparison ({n} samples)", digest,
+                           candidate, blob, {"samples": n})
+        try:
+            old = self._score(current, samples, current.y_scale)
+            new = self._score(candidate, samples, current.y_scale)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            return Verdict(False, f"could not score the candidate: {exc}", digest)
+        metrics = {"samples": n, "current_error": old, "candidate_error": new, "margin": self.margin}
+        if not np.isfinite(new) or new > old * (1.0 + self.margin):
+            return Verdict(False, f"less accurate on recent flight data: error {new:.3g} vs {old:.3g}",
+                           digest, metrics=metrics)
+        return Verdict(True, f"error {new:.3g} vs {old:.3g} on {n} recent samples", digest, candidate, blob, metrics)
+
+
+class FlightRing:
+    """The last ``capacity`` control steps, in flight-log columns."""
+
+    def __init__(self, capacity: int = _RECENT_STEPS):
+        self._data = np.zeros((capacity, len(COLUMNS)))
+        self._n = 0
+
+    def append(self, row) -> None:
+        self._data[self._n % len(self._data)] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._data))
+
+    def columns(self) -> dict[str, np.ndarray]:
+        cap = len(self._data)
+        rows = self._data[:self._n] if self._n <= cap else np.roll(self._data, -(self._n % cap), axis=0)
+        return {name: rows[:, i].copy() for i, name in enumerate(COLUMNS)}
+
+
+class ModelLink:
+    """Flight data out, model updates in; everything zenoh-facing of the autopilot."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, blob: bytes, model: LearnedModel,
+                 validator: ModelValidator, *, persist_path: Path | None = None, batch_steps: int = 100,
+                 notify=lambda severity, text: None):
+        self.session, self.keys = session, keys
+        self.blob, self.model = blob, model
+        self.validator = validator
+        self.persist_path = persist_path
+        self.notify = notify
+        self.batch_steps = batch_steps
+        self.recent = FlightRing()
+        self._batch: list[tuple] = []
+        self.steps = 0
+        self.batches_sent = 0
+        self.accepted = 0
+        self.rejected = 0
+        self.last_verdict: Verdict | None = None
+        self._worker: threading.Thread | None = None
+        self._done: Verdict | None = None
+        self._lock = threading.Lock()
+        self._data_pub = session.declare_publisher(keys.flight_data, congestion_control=zenoh.CongestionControl.DROP)
+        self._status_pub = session.declare_publisher(keys.model_status, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._updates = session.declare_subscriber(keys.model_update, zenoh.handlers.RingChannel(1))
+        self._current = session.declare_queryable(keys.model_current, self._answer_current)
+        self.presence = Presence(session, keys, "autopilot")
+        self.learner = PeerWatch(session, keys, "learner")
+        self._learner_state = "absent"
+
+    # --- flight data (control thread) -------------------------------------------
+    def record(self, step, cmd, meta: dict) -> None:
+        row = flight_row(step, cmd)
+        self.recent.append(row)
+        self._batch.append(row)
+        self.steps += 1
+        if len(self._batch) >= self.batch_steps:
+            self._publish_batch(meta)
+
+    def _publish_batch(self, meta: dict) -> None:
+        rows = np.array(self._batch)
+        self._batch.clear()
+        cols = {name: rows[:, i] for i, name in enumerate(COLUMNS)}
+        self._data_pub.put(pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent}))
+        self.batches_sent += 1
+
+    # --- model updates ----------------------------------------------------------
+    def _answer_current(self, query) -> None:
+        try:
+            query.reply(self.keys.model_current, self.blob)
+        except Exception:   # zenoh swallows callback exceptions: say it ourselves
+            log.exception("answering a model/current query failed")
+
+    def _validate(self, blob: bytes, recent: dict, armed: bool) -> None:
+        try:
+            verdict = self.validator.check(blob, self.model, recent, armed)
+        except Exception as exc:   # never let a bad bundle kill the worker silently
+            log.exception("model validation failed")
+            verdict = Verdict(False, f"validation error: {exc}")
+        with self._lock:
+            self._done = verdict
+
+    def poll(self, armed: bool, step_index: int, time_s: float) -> LearnedModel | None:
+        """Between two control steps: start validating a new update, or return an accepted model."""
+        with self._lock:
+            verdict, self._done = self._done, None
+        if verdict is not None:
+            self._worker = None
+            return self._conclude(verdict, step_index, time_s)
+        if self._worker is None:
+            sample = self._updates.try_recv()
+            if sample is not None:
+                blob = bytes(sample.payload.to_bytes())
+                self._worker = threading.Thread(target=self._validate, args=(blob, self.recent.columns(), armed),
+                                                name="model-validation", daemon=True)
+                self._worker.start()
+        return None
+
+    def _conclude(self, verdict: Verdict, step_index: int, time_s: float) -> LearnedModel | None:
+        self.last_verdict = verdict
+        status = {**verdict.as_dict(), "step": step_index, "time_s": time_s}
+        short = verdict.digest[:8] or "?"
+        if verdict.accepted:
+            self.accepted += 1
+            self.model, self.blob = verdict.model, verdict.blob
+            if self.persist_path is not None:
+                write_atomic(self.persist_path, verdict.blob)
+            self.notify(6, f"model {short} accepted")
+        else:
+            self.rejected += 1
+            self.notify(4, f"model {short} rejected: {verdict.reason}"[:50])
+        log.info("model %s %s: %s", short, "accepted" if verdict.accepted else "rejected", verdict.reason)
+        status["current"] = self.model.digest
+        self._status_pub.put(json.dumps(status))
+        return verdict.model if verdict.accepted else None
+
+    # --- presence ---------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        self.presence.tick(now, {"model": self.model.digest, "steps": self.steps})
+        state = self.learner.state(now)
+        if state != self._learner_state:
+            if state == "alive":
+                self.notify(6, "learner connected")
+            elif self._learner_state == "alive":
+                self.notify(4, "learner lost" if state == "absent" else "learner not responding")
+            self._learner_state = state
+
+    def stats(self) -> dict:
+        return {"model": self.model.digest, "batches_sent": self.batches_sent, "accepted": self.accepted,
+                "rejected": self.rejected, "learner": self._learner_state,
+                "last_verdict": self.last_verdict.as_dict() if self.last_verdict else None}
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+        for entity in (self._data_pub, self._status_pub, self._updates, self._current):
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+        self.presence.close()
+        self.learner.close()
+
+
+def load_initial_model(explicit: Path | None, persisted: Path | None, default: Path,
+                       key: bytes | None) -> tuple[bytes, LearnedModel, str]:
+    """(blob, model, where from): --model, else the last accepted model, else the shipped one."""
+    candidates = [(explicit, "--model")] if explicit else []
+    if persisted is not None and persisted.exists():
+        candidates.append((persisted, "last accepted model"))
+    candidates.append((default, "shipped default model"))
+    problems = []
+    for path, origin in candidates:
+        try:
+            blob = Path(path).read_bytes()
+            return blob, LearnedModel(*unpack_bundle(blob, key)), f"{origin} {path}"
+        except (OSError, BundleError) as exc:
+            if origin == "--model":
+                raise MorphError(f"--model {path}: {exc}") from None
+            problems.append(f"{origin} {path}: {exc}")
+            log.warning("cannot use %s %s: %s", origin, path, exc)
+    raise MorphError("no usable model: " + "; ".join(problems))
