@@ -26,14 +26,20 @@ def _sitl(args) -> int:
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
+    zenoh_args = ["--zenoh-listen", args.zenoh_listen]
+    router = [a for endpoint in args.zenoh_connect for a in ("--zenoh-connect", endpoint)]
     with SitlStack(sim_port=args.sim_port, speedup=args.speedup, seed=args.seed, gcs=args.gcs,
                    default_gcs=not args.no_default_gcs, controller=args.controller,
-                   state_dir=args.state_dir, quiet=False) as stack:
+                   state_dir=args.state_dir, autopilot_args=zenoh_args + router, learner=not args.no_learner,
+                   learner_args=router,
+                   quiet=False) as stack:
         print(f"sitl: plant {stack.plant.endpoint} "
               f"({'lockstep' if args.speedup is None else f'real time x{args.speedup:g}'})")
         for url, listening in stack.autopilot.gcs_links:
             print(f"sitl: GCS link {url}" + (f" (listening on {listening})" if listening else ""))
-        print(f"sitl: parameters and mission in {stack.state_dir}; Ctrl-C stops both", flush=True)
+        print(f"sitl: zenoh {' '.join(stack.autopilot.zenoh_locators)}; learner "
+              + ("running" if stack.learner else "off"))
+        print(f"sitl: parameters and mission in {stack.state_dir}; Ctrl-C stops all", flush=True)
         while not stop:
             why = stack.dead()
             if why:
@@ -253,6 +259,58 @@ def _bench(args) -> int:
     return 0
 
 
+# --- the learning loop on zenoh ------------------------------------------------------
+def _model(args) -> int:
+    from . import bus_tools
+    if args.action == "current":
+        info = bus_tools.model_current(args.zenoh, args.sysid, args.out, args.timeout)
+        print(json.dumps(info, indent=2) if args.json else
+              f"model {info['sha256'][:12]}: spans {', '.join(f'{x:g}' for x in info['spans'])}, "
+              f"{info['bytes']} bytes" + (f", saved to {info['saved']}" if info["saved"] else ""))
+        return 0
+    if args.action == "push":
+        if args.bundle is None:
+            raise MorphError("model push needs BUNDLE")
+        verdict = bus_tools.model_push(args.zenoh, args.sysid, args.bundle, args.timeout)
+        print(json.dumps(verdict, indent=2) if args.json else
+              f"{'accepted' if verdict['accepted'] else 'rejected'}: {verdict['reason']}")
+        return 0 if verdict["accepted"] else 1
+    emit = (lambda v: print(json.dumps(v), flush=True)) if args.json else \
+        (lambda v: print(f"{v.get('digest', '')[:12] or '?':12}  {'accepted' if v['accepted'] else 'rejected'}: "
+                         f"{v['reason']}", flush=True))
+    bus_tools.model_status(args.zenoh, args.sysid, args.seconds, emit)
+    return 0
+
+
+def _learner(args) -> int:
+    from . import bus_tools
+    if args.action == "retrain":
+        bus_tools.learner_retrain(args.zenoh, args.sysid, args.iterations, args.timeout)
+        print("retrain requested; the new model arrives as a model update (watch: morph-gcs model status)")
+        return 0
+    status = bus_tools.learner_status(args.zenoh, args.sysid, args.timeout)
+    if args.json:
+        print(json.dumps(status, indent=2))
+    else:
+        print(f"learner on model {status['model'][:12]}: {status['batches']} batches, "
+              f"{status['adaptations']} adaptations, {status['retrains']} retrains, {status['published']} published")
+        print("buffered per span: " + ", ".join(f"{k}: {v}" for k, v in status["buffered"].items()))
+        if status.get("training"):
+            print(f"training: {status['training']}")
+        if status.get("last_error"):
+            print(f"last error: {status['last_error']}")
+    return 0
+
+
+def _router(args) -> int:
+    from . import bus_tools
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.append(1))
+    bus_tools.run_router(args.listen, lambda: bool(stop))
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="morph-gcs", description=__doc__)
     ap.add_argument("--connect", default=DEFAULT_CONNECT,
@@ -260,7 +318,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle (default 10)")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("sitl", help="start plant and autopilot; Ctrl-C stops both")
+    s = sub.add_parser("sitl", help="start plant, autopilot and learner; Ctrl-C stops all")
     s.add_argument("--speedup", type=float, default=None, help="real time at this factor (default: lockstep)")
     s.add_argument("--gcs", action="append", default=[], metavar="URL", help="extra autopilot GCS link (repeatable)")
     s.add_argument("--no-default-gcs", action="store_true", help="no udpout links to 14550 and 14540")
@@ -268,6 +326,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="plant noise seed")
     s.add_argument("--sim-port", type=int, default=14560, help="plant sim-link port (default 14560; 0 = free)")
     s.add_argument("--state-dir", type=Path, default=None, help="autopilot parameters/mission (default: a temp dir)")
+    s.add_argument("--no-learner", action="store_true", help="do not start morph-learner")
+    s.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447",
+                   help="the autopilot's zenoh endpoint (default tcp/127.0.0.1:7447; port 0 = free)")
+    s.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="a zenoh router for the autopilot and learner to join (repeatable)")
 
     st = sub.add_parser("status", help="one look at the vehicle")
     st.add_argument("--json", action="store_true")
@@ -327,13 +390,31 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
     b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
+    zen = argparse.ArgumentParser(add_help=False)
+    zen.add_argument("--zenoh", default="tcp/127.0.0.1:7447",
+                     help="the autopilot's zenoh endpoint or a router (default tcp/127.0.0.1:7447)")
+    zen.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    zen.add_argument("--json", action="store_true")
+    mo = sub.add_parser("model", parents=[zen], help="the vehicle's learned model over zenoh")
+    mo.add_argument("action", choices=["current", "push", "status"],
+                    help="current: show/save the flying model; push BUNDLE: offer an update and print the verdict; "
+                         "status: print verdicts as they come")
+    mo.add_argument("bundle", nargs="?", type=Path, default=None)
+    mo.add_argument("--out", type=Path, default=None, help="current: save the bundle here")
+    mo.add_argument("--seconds", type=float, default=0.0, help="status: stop after this long (0: Ctrl-C)")
+    le = sub.add_parser("learner", parents=[zen], help="ask the learner (status, retrain)")
+    le.add_argument("action", choices=["status", "retrain"])
+    le.add_argument("--iterations", type=int, default=None, help="retrain: DAIML iterations")
+    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine)")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
     return ap
 
 
 _COMMANDS = {"sitl": _sitl, "status": _status, "watch": _watch, "params": _params, "mission": _mission,
              "arm": _arm, "disarm": _disarm, "mode": _mode, "fly": _fly, "plot": _plot, "demo": _demo,
              "openloop": _openloop, "bench": _bench, "collect": _collect, "train": _train,
-             "evaluate": _evaluate}
+             "evaluate": _evaluate, "model": _model, "learner": _learner, "router": _router}
 
 
 def _terminate(*_):
@@ -342,7 +423,9 @@ def _terminate(*_):
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.command != "sitl":
+    if args.command == "router" and not args.listen:
+        args.listen = ["tcp/0.0.0.0:7447"]
+    if args.command not in ("sitl", "router"):
         signal.signal(signal.SIGTERM, _terminate)
     if args.command == "mission" and args.action != "clear" and not args.file:
         print(f"morph-gcs: error: mission {args.action} needs a FILE", file=sys.stderr)

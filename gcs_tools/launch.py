@@ -11,6 +11,8 @@ from morph_core.errors import MorphError
 
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
+_ZENOH_LINE = re.compile(r"zenoh listening on (.*?)(?:,|$)")
+_INFO_LINE = re.compile(r"^morph-autopilot: model ")
 
 
 def _die_with_parent() -> None:
@@ -92,14 +94,21 @@ class AutopilotProcess(Child):
     name = "morph-autopilot"
 
     def __init__(self, plant_port: int, state_dir, *args: str, stderr=subprocess.PIPE):
+        zenoh = [] if ("--no-zenoh" in args or "--zenoh-listen" in args) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
         self._start([sys.executable, "-m", "autopilot.cli", "--sim", f"udpout:127.0.0.1:{plant_port}",
-                     "--state-dir", str(state_dir), *args], stderr)
+                     "--state-dir", str(state_dir), *zenoh, *args], stderr)
         self.gcs_links: list[tuple[str, str | None]] = []
+        self.zenoh_locators: list[str] = []
         while True:
             line = self.proc.stdout.readline()
             match = _GCS_LINE.search(line)
+            zmatch = _ZENOH_LINE.search(line)
             if match:
                 self.gcs_links.append((match.group(1), match.group(2)))
+            elif zmatch:
+                self.zenoh_locators = [ep for ep in zmatch.group(1).split() if ep != "nothing"]
+            elif _INFO_LINE.search(line):
+                continue
             elif "ready" in line:
                 break
             else:
@@ -109,3 +118,21 @@ class AutopilotProcess(Child):
         """Port of the index-th listening (udpin/tcpin) GCS link."""
         listening = [ep for _, ep in self.gcs_links if ep]
         return int(listening[index].rsplit(":", 1)[1])
+
+
+class LearnerProcess(Child):
+    """A ``morph-learner`` child joined to the autopilot's zenoh endpoints."""
+
+    name = "morph-learner"
+
+    def __init__(self, connect: list[str], *args: str, stderr=subprocess.PIPE):
+        if not connect:
+            raise ChildError("the learner needs the autopilot's zenoh endpoint (is zenoh off there?)")
+        argv = [sys.executable, "-m", "autopilot.learning.learner_node"]
+        for endpoint in connect:
+            argv += ["--zenoh-connect", endpoint]
+        self._start([*argv, *args], stderr)
+        line = self.proc.stdout.readline()
+        if "ready" not in line:
+            self._fail(line)
+        self.banner = line.strip()

@@ -1,4 +1,4 @@
-"""Start the whole SITL (plant + autopilot) as children, and stop them together."""
+"""Start the whole SITL (plant, autopilot, learner) as children, and stop them together."""
 from __future__ import annotations
 
 import subprocess
@@ -8,7 +8,7 @@ from pathlib import Path
 
 from autopilot.params import CONTROLLERS
 
-from .launch import AutopilotProcess, ChildError, PlantProcess
+from .launch import AutopilotProcess, ChildError, LearnerProcess, PlantProcess
 
 
 def controller_param(name: str) -> str:
@@ -18,12 +18,12 @@ def controller_param(name: str) -> str:
 
 
 class SitlStack:
-    """Plant and autopilot; ``stop()`` ends both, ``dead()`` names a child that exited."""
+    """Plant, autopilot and optionally the learner; ``stop()`` ends all, ``dead()`` names a child that exited."""
 
     def __init__(self, *, sim_port: int = 14560, speedup: float | None = None, seed: int = 0,
                  gcs: list[str] = (), default_gcs: bool = True, controller: str | None = None,
                  state_dir: Path | None = None, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 quiet: bool = True):
+                 learner: bool = False, learner_args: list[str] = (), quiet: bool = True):
         self._tmp = None
         if state_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
@@ -45,9 +45,21 @@ class SitlStack:
         except ChildError:
             self.plant.stop()
             raise
+        self.learner = None
+        if learner:
+            try:
+                self.learner = LearnerProcess(self.autopilot.zenoh_locators, *learner_args, stderr=stderr)
+            except ChildError:
+                self.autopilot.stop()
+                self.plant.stop()
+                raise
+
+    @property
+    def children(self):
+        return [c for c in (self.plant, self.autopilot, self.learner) if c is not None]
 
     def dead(self) -> str | None:
-        for child in (self.plant, self.autopilot):
+        for child in self.children:
             if not child.alive():
                 return f"{child.name} exited with code {child.proc.returncode}"
         return None
@@ -61,6 +73,8 @@ class SitlStack:
             time.sleep(poll_s)
 
     def stop(self) -> None:
+        if self.learner is not None:
+            self.learner.stop()
         self.autopilot.stop()
         self.plant.stop()
         if self._tmp is not None:

@@ -105,7 +105,7 @@ def test_no_vehicle_is_a_clear_error(capsys):
 
 def _sitl_cli(*args):
     return subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "sitl", "--sim-port", "0", "--no-default-gcs",
-                             "--gcs", "udpin:127.0.0.1:0", *args],
+                             "--gcs", "udpin:127.0.0.1:0", "--zenoh-listen", "tcp/127.0.0.1:0", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -132,12 +132,13 @@ def _alive(pid):
         return False
 
 
-def test_sitl_starts_both_and_ctrl_c_stops_both():
+def test_sitl_starts_all_three_and_ctrl_c_stops_them():
     proc = _sitl_cli()
     try:
         port = _listening_port(proc)
         children = _children(proc)
-        assert len(children) == 2             # plant and autopilot
+        names = sorted(open(f"/proc/{pid}/cmdline").read().split("\0")[2] for pid in children)
+        assert names == ["autopilot.cli", "autopilot.learning.learner_node", "sitl_plant.cli"]
         with GcsClient(f"udpout:127.0.0.1:{port}") as g:
             g.wait_ready(5.0)
         proc.send_signal(signal.SIGINT)
