@@ -42,14 +42,15 @@ def trims(autopilot_airframe):
 
 @pytest.fixture(scope="module")
 def paper(model, autopilot_airframe, trims):
-    s = SdcModel(model, autopilot_airframe, "paper")
+    """With the network's own kinematic rows: the factorization of the learned F alone."""
+    s = SdcModel(model, autopilot_airframe, "paper", kinematics="learned")
     s.set_trim_point(trims.get(*TARGET).trim)
     return s
 
 
 @pytest.fixture(scope="module")
 def manifold(model, autopilot_airframe, trims):
-    s = SdcModel(model, autopilot_airframe, "manifold")
+    s = SdcModel(model, autopilot_airframe, "manifold", kinematics="learned")
     s.set_trim_point(trims.get(*TARGET).trim)
     return s
 
@@ -127,6 +128,31 @@ def test_A_times_x_equals_F_near_trim(paper, manifold, model, autopilot_airframe
             assert np.allclose(pt.x, x_n - tr.x_e, rtol=0, atol=0)
             assert np.linalg.norm(pt.F - F_ref) <= 1e-12 * np.linalg.norm(F_ref)
             assert np.linalg.norm(pt.A @ pt.x - pt.F) <= 1e-10 * np.linalg.norm(pt.F)
+
+
+def hybrid_reference(model, af, a, u_e, x_n):
+    """The learned F with theta' = q and h' = V sin(theta - alpha) from geometry."""
+    F = f_reference(model, af, a, u_e, x_n)
+    lib = cmath if np.iscomplexobj(x_n) else math
+    F[2] = x_n[3]
+    F[4] = x_n[0] * lib.sin(x_n[2] - x_n[1])
+    return F
+
+
+def test_known_kinematics_replace_the_learned_rows_exactly(model, autopilot_airframe, trims):
+    s = SdcModel(model, autopilot_airframe, "manifold")          # kinematics="known" by default
+    tr = s.set_trim_point(trims.get(*TARGET).trim)
+    J = complex_step_jacobian(lambda x: hybrid_reference(model, autopilot_airframe, tr.a_e, tr.u_e, x), tr.x_e)
+    assert np.max(np.abs(s.at(tr.x_e).A - J)) < 1e-10 * np.max(np.abs(J))
+    assert np.allclose(J[4], [0.0, -40.0, 40.0, 0.0, 0.0], atol=1e-9)     # level trim at 40 m/s
+    for x_n in states_near_trim(tr.x_e, 30, seed=4):
+        pt = s.at(x_n)
+        F_ref = hybrid_reference(model, autopilot_airframe, tr.a_e, tr.u_e, x_n)
+        assert np.linalg.norm(pt.F - F_ref) <= 1e-12 * np.linalg.norm(F_ref)
+        assert np.linalg.norm(pt.A @ pt.x - pt.F) <= 1e-10 * np.linalg.norm(pt.F)
+        assert not pt.Ba[[2, 4]].any(), "the morphing player cannot act on kinematics"
+    with pytest.raises(SdcError, match="kinematics"):
+        SdcModel(model, autopilot_airframe, "manifold", kinematics="guessed")
 
 
 def test_A_at_trim_is_the_jacobian_of_F(paper, model, autopilot_airframe):

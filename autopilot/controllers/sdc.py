@@ -96,6 +96,10 @@ class SdcError(MorphError):
     """The SDC model was asked for something it cannot give (mode, bundle, state, trim)."""
 
 
+KINEMATICS = ("known", "learned")
+_KINEMATIC_ROWS = [2, 4]           # theta' and h': geometry, no xi dependence
+
+
 @dataclass(frozen=True)
 class SdcPoint:
     """The factorization at one state; arrays in the STATE_NAMES / INPUT_NAMES order."""
@@ -262,13 +266,19 @@ class SdcModel:
     manifold mode (:func:`build_manifold`); ``bias_removal``: span command relative
     to the reading at delta = 0; ``a_weight``: (25,) positive weights of the trim
     correction's metric sum w_j (a_j - a_ref_j)^2 (None: Euclidean);
-    ``metric``: the rank-one term's metric, "normalized" or "euclidean".
+    ``metric``: the rank-one term's metric, "normalized" or "euclidean";
+    ``kinematics``: "known" (default) takes the rows theta' = q and h' = V sin(theta - alpha)
+    from geometry instead of the network (and the morphing player cannot act on them),
+    "learned" keeps the network's rows (see the module docstring for what that costs).
     """
 
     def __init__(self, model: LearnedModel, airframe: Airframe, mode: str = "paper", *,
                  nodes: int = DEFAULT_NODES, rank: int | None = None, variance: float = DEFAULT_VARIANCE,
                  max_rank: int = DEFAULT_MAX_RANK, span_map: str = "linear", bias_removal: bool = True,
-                 a_weight=None, metric: str = "normalized"):
+                 a_weight=None, metric: str = "normalized", kinematics: str = "known"):
+        if kinematics not in KINEMATICS:
+            raise SdcError(f"unknown kinematics {kinematics!r}; choose one of {', '.join(KINEMATICS)}")
+        self.kinematics = kinematics
         if mode not in MODES:
             raise SdcError(f"unknown SDC mode {mode!r}; choose one of {', '.join(MODES)}")
         if metric not in METRICS:
@@ -472,6 +482,9 @@ class SdcModel:
         F[1] += g10 * self._de + g11 * self._dt
         F[3] += g30 * self._de
 
+        if self.kinematics == "known":
+            self._known_kinematics(tr.x_e, x, A, F)
+
         wx = self._metric_w * x
         xwx = float(x @ wx)
         size2 = xwx if self.metric == "normalized" else float(x @ (self._inv_var * x))
@@ -482,8 +495,22 @@ class SdcModel:
             Ba = (self._e3 * p).reshape(N_STATE, _N_A)
         else:
             Ba = (p @ self._e_manifold).reshape(N_STATE, -1)
+        if self.kinematics == "known":
+            Ba[_KINEMATIC_ROWS] = 0.0
         self._last_xn, self._last_p = xn, p
         return SdcPoint(x, A, Bu, Ba, F)
+
+    def _known_kinematics(self, x_e: np.ndarray, x: np.ndarray, A: np.ndarray, F: np.ndarray) -> None:
+        """Rows theta' = q and h' = V sin(theta - alpha) of F and of its line integral, exactly."""
+        V_e, gam_e = x_e[0], x_e[2] - x_e[1]
+        F[2] = x_e[3] + x[3]
+        F[4] = (V_e + x[0]) * math.sin(gam_e + x[2] - x[1]) - V_e * math.sin(gam_e)
+        A[2] = (0.0, 0.0, 0.0, 1.0, 0.0)
+        s = self._s[:-1]
+        V = V_e + s * x[0]
+        gam = gam_e + s * (x[2] - x[1])
+        sin_w, vcos_w = float(self._w @ np.sin(gam)), float(self._w @ (V * np.cos(gam)))
+        A[4] = (sin_w, -vcos_w, vcos_w, 0.0, 0.0)
 
     def span_command(self, x_n: Sequence[float], delta: Sequence[float]) -> float:
         """Span in [0, 1] for the morphing player's output ``delta`` (length m_a) at x_n.
