@@ -493,3 +493,29 @@ def test_time_budget_overrun_is_counted_not_converged(lin):
     assert online.counters["not_converged"] == 1 and online.last is good
     online.reset()
     assert online.last is None and online.counters["solves"] == 0
+
+
+def test_a_cold_start_gets_its_own_budget(lin):
+    """A warm step's budget would cut a cold start's two CAREs short, forever."""
+    pr = aircraft_game(lin)
+    generous = OnlineNash(cold_budget_s=1.0)
+    assert generous.solve(pr, time_budget_s=1e-6).usable
+    assert generous.counters["cold_starts"] == 1
+    starved = OnlineNash(cold_budget_s=1e-6)
+    first = starved.solve(pr, time_budget_s=1e-6)
+    assert not first.usable and first.status == "deadline"
+
+
+def test_an_unfinished_stabilizing_iterate_seeds_the_next_solve_but_is_never_used(lin):
+    pr = aircraft_game(lin)
+    online = OnlineNash(cold_budget_s=1e-6)
+    first = online.solve(pr, time_budget_s=1e-6)           # stopped after one iterate
+    assert not first.usable and first.stabilizing and online.last is None
+    assert online.seed is not None
+    for _ in range(200):
+        sol = online.solve(pr, time_budget_s=1e-6)
+        assert not sol.cold_start, "the seed was not used as the start"
+        if sol.usable:
+            break
+    assert sol.usable and online.seed is None and online.last is sol
+    assert online.counters["cold_starts"] == 1

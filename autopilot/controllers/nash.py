@@ -516,7 +516,7 @@ def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, 
                deadline: float | None = None, newton: bool = True,
                newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
                callback: Callable[[int, np.ndarray, np.ndarray, str], None] | None = None,
-               ) -> NashSolution:
+               residuals: bool = True) -> NashSolution:
     """Stabilizing Nash pair of ``problem`` by Lyapunov sweeps (Algorithm 2), then Newton.
 
     start: None for a cold start from :func:`auxiliary_start`, or (P_u, P_a),
@@ -532,6 +532,8 @@ def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, 
         Newton's error is then ~step^2, and the cheaper sweep confirms it.
     callback: called with (iteration, P_u, P_a, "sweep" | "newton") after each
         iterate, for convergence studies and logging.
+    residuals: compute the returned pair's residuals (~20 us); the online solver
+        skips them (NaN) since ``usable`` does not depend on them.
 
     Iterations that stop without converging (max_iter, deadline, non-finite)
     return a solution with ``converged`` False. Raises NashSolveError when no
@@ -596,7 +598,7 @@ def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, 
 
     Pu, Pa = P[0].copy(), P[1].copy()
     finite = bool(np.isfinite(P).all())
-    res_u, res_a = _relative_residuals(problem, P, Ac, Y) if finite else (float("nan"), float("nan"))
+    res_u, res_a = _relative_residuals(problem, P, Ac, Y) if finite and residuals else (float("nan"), float("nan"))
     return NashSolution(Pu, Pa, problem.gain_u @ Pu, problem.gain_a @ Pa, iterations, newton_steps,
                         status == "converged", cold, res_u, res_a, _max_real_eig(Ac), status, rejected,
                         time.perf_counter() - t0)
@@ -618,7 +620,9 @@ class OnlineNash:
     Holds the last usable pair and warm-starts from it while it keeps A_c
     Hurwitz; otherwise the solve starts cold from A3-A4. Cold restarts (cold
     starts while a pair is held) can land on another Nash branch and make the
-    gains jump, so they are counted apart.
+    gains jump, so they are counted apart. A cold solve gets at least
+    ``cold_budget_s``; a solve that stopped stabilizing but unconverged (the
+    deadline) leaves its iterate as the next start (``seed``), never as gains.
 
     ``solve`` never raises for numerical trouble: an exception of the solver
     (LinAlgError, NashSolveError, FloatingPointError, ValueError) is caught,
@@ -639,8 +643,11 @@ class OnlineNash:
 
     def __init__(self, *, max_iter: int = DEFAULT_MAX_ITER, newton: bool = True,
                  newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
-                 solver: Callable[..., NashSolution] = solve_nash, history: int = 100_000):
+                 solver: Callable[..., NashSolution] = solve_nash, history: int = 100_000,
+                 residuals: bool = True, cold_budget_s: float = 0.02):
         self.max_iter = max_iter
+        self.residuals = residuals
+        self.cold_budget_s = cold_budget_s
         self.newton = newton
         self.newton_switch = newton_switch
         self.newton_after = newton_after
@@ -652,6 +659,7 @@ class OnlineNash:
     def reset(self) -> None:
         """Forget the held pair and zero the counters."""
         self.last: NashSolution | None = None
+        self.seed: tuple[np.ndarray, np.ndarray] | None = None    # stabilizing, not converged
         self.counters = dict.fromkeys(self.COUNTERS, 0)
         self.last_error = ""
         self.iteration_history.clear()
@@ -666,12 +674,17 @@ class OnlineNash:
         t0 = time.perf_counter()
         held = self.last is not None and self.last.Pu.shape == (problem.n, problem.n)
         start = (self.last.Pu, self.last.Pa) if held else None
+        if start is None and self.seed is not None and self.seed[0].shape == (problem.n, problem.n):
+            start = self.seed
+        # A cold start's two CAREs alone take ~1 ms: cut off by a warm step's budget, it would
+        # never leave a pair to warm-start from, and every later step would start cold again.
+        budget = time_budget_s if start is not None else max(time_budget_s, self.cold_budget_s)
         c = self.counters
         c["solves"] += 1
         try:
-            sol = self.solver(problem, start, eps=eps, max_iter=self.max_iter, deadline=t0 + time_budget_s,
+            sol = self.solver(problem, start, eps=eps, max_iter=self.max_iter, deadline=t0 + budget,
                               newton=self.newton, newton_switch=self.newton_switch,
-                              newton_after=self.newton_after)
+                              newton_after=self.newton_after, residuals=self.residuals)
         except (np.linalg.LinAlgError, NashSolveError, FloatingPointError, ValueError) as exc:
             c["exceptions"] += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -690,7 +703,9 @@ class OnlineNash:
             c["not_stabilizing"] += 1
         else:
             c["usable"] += 1
-            self.last = sol
+            self.last, self.seed = sol, None
+        if not sol.usable and sol.finite and sol.stabilizing:
+            self.seed = (sol.Pu, sol.Pa)      # never applied; only the next solve's start
         return sol
 
     def _count_start(self, sol: NashSolution, held: bool) -> None:
