@@ -137,6 +137,7 @@ class AutopilotLoop:
                 self.model_link.record(step, cmd, {"sysid": VEHICLE_SYSTEM_ID, "mode": self.v.mode_name})
             self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
             self.steps += 1
+            self.v.after_command()
 
     def _kick(self) -> None:
         """Just armed (or the plant came back): in lockstep nothing moves until we command."""

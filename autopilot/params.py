@@ -45,7 +45,7 @@ class ParamSpec:
             raise ValueError(f"{self.name}: default outside [{self.minimum}, {self.maximum}]")
 
 
-CONTROLLERS = ("lqr_fixed_span",)
+CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold")
 
 SPECS = (
     ParamSpec("CTRL_TYPE", 0, 0, len(CONTROLLERS) - 1, "enum",
@@ -58,6 +58,21 @@ SPECS = (
     ParamSpec("LQR_R_ELEV", 3000.0, 1e-6, 1e7, "1/rad^2", "LQR input weight on elevator"),
     ParamSpec("LQR_R_THR", 0.5, 1e-6, 1e7, "1/%^2", "LQR input weight on throttle"),
     ParamSpec("LQR_XI", 0.2, 0.0, 1.0, "-", "span ratio held by fixed-span controllers"),
+    ParamSpec("LQRS_R_SPAN", 100.0, 1e-6, 1e7, "1", "lqr_span_input: input weight on the span ratio"),
+    ParamSpec("GAME_Q_V", 20.0, 0.0, 1e7, "1/(m/s)^2", "game: state weight on airspeed (Q_u = Q_a)"),
+    ParamSpec("GAME_Q_ALPHA", 2000.0, 0.0, 1e7, "1/rad^2", "game: state weight on angle of attack"),
+    ParamSpec("GAME_Q_THETA", 700.0, 0.0, 1e7, "1/rad^2", "game: state weight on pitch"),
+    ParamSpec("GAME_Q_Q", 200.0, 0.0, 1e7, "1/(rad/s)^2", "game: state weight on pitch rate"),
+    ParamSpec("GAME_Q_H", 2.0, 0.0, 1e7, "1/m^2", "game: state weight on altitude"),
+    ParamSpec("GAME_R_ELEV", 1500.0, 1e-6, 1e7, "1/rad^2", "game: flight player's weight on elevator (R_u)"),
+    ParamSpec("GAME_R_THR", 0.25, 1e-6, 1e7, "1/%^2", "game: flight player's weight on throttle (R_u)"),
+    ParamSpec("GAME_RA_PAPER", 100.0, 1e-6, 1e7, "1", "csdre_paper: morphing player's weight R_a = value * I25"),
+    ParamSpec("GAME_RA_MANI", 10.0, 1e-6, 1e7, "1", "csdre_manifold: morphing player's weight R_a = value * I"),
+    ParamSpec("GAME_XI_E", 0.2, 0.0, 1.0, "-", "game: span of the trim the game is played about"),
+    ParamSpec("NASH_EPS", 1e-6, 1e-14, 1e-2, "-", "Nash solver: relative convergence threshold"),
+    ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step"),
+    ParamSpec("NASH_PIPELINE", 1, 0, 1, "bool",
+              "1: solve the game after the command is out, for the next step (gains one sample old)", INT32),
     ParamSpec("AIRSPEED_CRUISE", 40.0, 20.0, 100.0, "m/s", "cruise airspeed (RTL, AUTO default)"),
     ParamSpec("AIRSPEED_MIN", 30.0, 20.0, 100.0, "m/s", "lowest airspeed target accepted"),
     ParamSpec("AIRSPEED_MAX", 70.0, 20.0, 100.0, "m/s", "highest airspeed target accepted"),

@@ -21,7 +21,8 @@ from morph_core.gcs_wire import MODE_NAMES, MODES
 from morph_core.simlink import ActuatorCommand, SimState
 
 from .controllers import Controller, FlightTarget
-from .controllers.lqr import LqrFixedSpan, LqrWeights
+from .controllers.csdre import CsdreController, GameWeights
+from .controllers.lqr import LqrFixedSpan, LqrSpanInput, LqrWeights
 from .estimator import EstimatedState, PassThroughEstimator
 from .mission import Home, MissionRunner, MissionStore, Targets
 from .params import CONTROLLERS, ParamStore
@@ -33,6 +34,8 @@ MANUAL, AUTO, RTL, LOITER, GUIDED = (MODES[n] for n in ("MANUAL", "AUTO", "RTL",
 FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 PLANT_IDLE_TIMEOUT_S = 3.0   # disarmed, the plant only sends 1 Hz heartbeats
 _LQR_PARAMS = ("LQR_Q_V", "LQR_Q_ALPHA", "LQR_Q_THETA", "LQR_Q_Q", "LQR_Q_H", "LQR_R_ELEV", "LQR_R_THR")
+_GAME_PARAMS = ("GAME_Q_V", "GAME_Q_ALPHA", "GAME_Q_THETA", "GAME_Q_Q", "GAME_Q_H", "GAME_R_ELEV", "GAME_R_THR")
+_CONTROLLER_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_")
 
 
 @dataclass
@@ -47,6 +50,16 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
         q = tuple(params.get(n) for n in _LQR_PARAMS[:5])
         r = tuple(params.get(n) for n in _LQR_PARAMS[5:])
         return LqrFixedSpan(trims, LqrWeights(q, r), span=params.get("LQR_XI"))
+    q = tuple(params.get(n) for n in _GAME_PARAMS[:5])
+    r = tuple(params.get(n) for n in _GAME_PARAMS[5:])
+    if name == "lqr_span_input":
+        return LqrSpanInput(trims, q, r, params.get("LQRS_R_SPAN"), params.get("GAME_XI_E"))
+    if name in ("csdre_paper", "csdre_manifold"):
+        mode = name.split("_", 1)[1]
+        r_a = params.get("GAME_RA_PAPER" if mode == "paper" else "GAME_RA_MANI")
+        return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
+                               eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
+                               pipelined=bool(params.get("NASH_PIPELINE")))
     raise MorphError(f"unknown controller {name!r}")
 
 
@@ -84,6 +97,7 @@ class Vehicle:
         self.plant_failsafe = False
         self.gcs_failsafe = False
         self._exc_slot, self._exc = None, (0.0, 0.0)
+        self._bad_state = False
 
     # --- helpers --------------------------------------------------------
     @property
@@ -105,6 +119,12 @@ class Vehicle:
         except (MorphError, ValueError) as exc:
             self.controller, self.controller_error = None, str(exc)
 
+    def after_command(self) -> None:
+        """The command is out: a controller may now prepare the next step (a pipelined solve)."""
+        refresh = getattr(self.controller, "refresh", None)
+        if refresh is not None:
+            refresh()
+
     def set_model(self, model) -> None:
         """A new learned model, between two control steps; controllers that use one re-target with it."""
         self.model = model
@@ -112,7 +132,7 @@ class Vehicle:
             self.controller.set_model(model)
 
     def _param_changed(self, name: str, _value: float) -> None:
-        if name == "CTRL_TYPE" or name in _LQR_PARAMS or name == "LQR_XI":
+        if name.startswith(_CONTROLLER_PREFIXES):
             self._rebuild_controller()
             if self.controller is not None and self.target is not None:
                 try:
@@ -264,14 +284,19 @@ class Vehicle:
             else:
                 self._start_mission(min(self.mission_current, len(self.missions.items) - 1))
 
+    def _change_base(self) -> FlightTarget | None:
+        """What a speed or altitude change modifies: on the ground the pending GUIDED target
+        (so speed then altitude keeps both), in flight the active one."""
+        return (None if self.armed else self.guided) or self.target or self._current_targets()
+
     def change_speed(self, airspeed_m_s: float) -> Result:
-        base = self.target or self._current_targets()
+        base = self._change_base()
         if base is None:
             return Result(False, "no state yet")
         return self._change(FlightTarget(airspeed_m_s, base.alt_m, base.span))
 
     def change_altitude(self, alt_m: float) -> Result:
-        base = self.target or self._current_targets()
+        base = self._change_base()
         if base is None:
             return Result(False, "no state yet")
         return self._change(FlightTarget(base.airspeed_m_s, alt_m, base.span))
@@ -343,6 +368,12 @@ class Vehicle:
                 self.span_override if self.span_override is not None else est.actuators.span_ratio)
             cmd = ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
         else:
+            if not all(math.isfinite(v) for v in est.x):
+                if not self._bad_state:
+                    self._say(mavlink.MAV_SEVERITY_ERROR, "Non-finite state from the plant: holding trim")
+                self._bad_state = True
+                return self.safe_command()
+            self._bad_state = False
             cmd = self._excited(self.controller.command(self._shaped(est.x)), est.time_s)
         return self.saturate(cmd)
 

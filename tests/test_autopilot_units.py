@@ -28,12 +28,15 @@ def trims():
 
 
 def test_every_controller_implements_the_interface(trims):
+    from autopilot.learning.defaults import default_bundle_path
+    from autopilot.learning.model import LearnedModel
     from autopilot.params import CONTROLLERS
     from autopilot.vehicle import build_controller
+    model = LearnedModel.from_file(default_bundle_path())
     for i, name in enumerate(CONTROLLERS):
         store = ParamStore(None)
         store.set("CTRL_TYPE", i)
-        c = build_controller(store, trims)
+        c = build_controller(store, trims, model)
         assert isinstance(c, Controller) and c.name == name
         trim = c.set_target(FlightTarget(40.0, 5000.0))
         cmd = c.command(trim.state)
@@ -150,3 +153,16 @@ def test_schedule_rates_and_disable():
             if m in count:
                 count[m] += 1
     assert count[M.MAVLINK_MSG_ID_VFR_HUD] == 10 and count[M.MAVLINK_MSG_ID_ATTITUDE] == 0
+
+
+def test_guided_speed_then_altitude_on_the_ground_keeps_both(trims):
+    """Set before arming (as a script does for a scenario), the second change must not undo the first."""
+    from autopilot.mission import MissionStore
+    from autopilot.vehicle import GUIDED, Vehicle
+    from morph_core.simlink import ActuatorCommand, SimState
+    v = Vehicle(trims.airframe, ParamStore(None), MissionStore(None))
+    v.on_step(SimState(0, 35.0, 0.1968, 0.1729, 0.0, 4990.0, 0.0, 47.4, 8.5, (35.0, 0.0, 0.0), (0.0, 0.0, -9.8),
+                       35.0, ActuatorCommand(0.0, 40.0, 0.2)), time.monotonic())
+    assert v.set_mode(GUIDED).ok
+    assert v.change_speed(40.0).ok and v.change_altitude(5000.0).ok
+    assert (v.guided.airspeed_m_s, v.guided.alt_m) == (40.0, 5000.0)

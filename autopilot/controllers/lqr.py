@@ -71,3 +71,36 @@ class LqrFixedSpan:
 
     def stats(self) -> dict:
         return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0}
+
+
+class LqrSpanInput:
+    """LQR on the airframe's linearization with the span as a third input: what a control
+    engineer would try first. u = u_e - K (x - x_e), span = xi_e - k_xi (x - x_e)."""
+
+    name = "lqr_span_input"
+
+    def __init__(self, trims: TrimCache, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
+        if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0:
+            raise ValueError("LQR with span input: 5 weights Q >= 0, 2 weights R > 0 and R_span > 0")
+        self.trims, self.xi_e = trims, xi_e
+        self.Q = np.diag(q)
+        self.R = np.diag([*r, r_span])
+        self.trim: TrimPoint | None = None
+        self.retrims = 0
+
+    def set_target(self, target: FlightTarget) -> TrimPoint:
+        xi = self.xi_e if target.span is None else target.span
+        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi)
+        self.K = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)
+        self.trim = lin.trim
+        self.x_e = np.array(lin.trim.state)
+        self.u_e = np.array([*lin.trim.inputs, xi])
+        self.retrims += 1
+        return lin.trim
+
+    def command(self, x: Sequence[float]) -> ActuatorCommand:
+        u = self.u_e - self.K @ (np.asarray(x, dtype=float) - self.x_e)
+        return ActuatorCommand(float(u[0]), float(u[1]), float(u[2]))
+
+    def stats(self) -> dict:
+        return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0}
