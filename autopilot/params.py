@@ -48,7 +48,8 @@ class ParamSpec:
 CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold")
 
 SPECS = (
-    ParamSpec("CTRL_TYPE", 0, 0, len(CONTROLLERS) - 1, "enum",
+    # default: the best of the paper benchmark (README, "The coordinated controller")
+    ParamSpec("CTRL_TYPE", CONTROLLERS.index("lqr_span_input"), 0, len(CONTROLLERS) - 1, "enum",
               "controller: " + ", ".join(f"{i} {n}" for i, n in enumerate(CONTROLLERS)), INT32),
     ParamSpec("LQR_Q_V", 200.0, 0.0, 1e7, "1/(m/s)^2", "LQR state weight on airspeed"),
     ParamSpec("LQR_Q_ALPHA", 8000.0, 0.0, 1e7, "1/rad^2", "LQR state weight on angle of attack"),
@@ -58,7 +59,7 @@ SPECS = (
     ParamSpec("LQR_R_ELEV", 3000.0, 1e-6, 1e7, "1/rad^2", "LQR input weight on elevator"),
     ParamSpec("LQR_R_THR", 0.5, 1e-6, 1e7, "1/%^2", "LQR input weight on throttle"),
     ParamSpec("LQR_XI", 0.2, 0.0, 1.0, "-", "span ratio held by fixed-span controllers"),
-    ParamSpec("LQRS_R_SPAN", 100.0, 1e-6, 1e7, "1", "lqr_span_input: input weight on the span ratio"),
+    ParamSpec("LQRS_R_SPAN", 250.0, 1e-6, 1e7, "1", "lqr_span_input: input weight on the span ratio"),
     ParamSpec("GAME_Q_V", 20.0, 0.0, 1e7, "1/(m/s)^2", "game: state weight on airspeed (Q_u = Q_a)"),
     ParamSpec("GAME_Q_ALPHA", 2000.0, 0.0, 1e7, "1/rad^2", "game: state weight on angle of attack"),
     ParamSpec("GAME_Q_THETA", 700.0, 0.0, 1e7, "1/rad^2", "game: state weight on pitch"),

@@ -239,7 +239,7 @@ def _evaluate(args) -> int:
 
 
 def _bench(args) -> int:
-    from . import bench_autopilot, bench_learning, bench_plant
+    from . import bench_autopilot, bench_learning, bench_paper, bench_plant
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = bench_plant.run(args.steps)
@@ -247,8 +247,17 @@ def _bench(args) -> int:
         results["autopilot"] = bench_autopilot.run(args.seconds)
     if args.which in ("learning", "all"):
         results["learning"] = bench_learning.run(args.iterations)
-    parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning))
-    md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
+    if args.which in ("paper", "all"):
+        results["paper"] = bench_paper.run(args.through, args.noise, plots=args.plots)
+        if args.which == "all" and args.noise == "none":     # make bench: both noise settings
+            results["paper_noise"] = bench_paper.run(args.through, "paper")
+    if args.which == "paper":
+        results = results["paper"]                            # the documented shape, at the top level
+        md = bench_paper.markdown(results)
+    else:
+        parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
+                 ("paper", bench_paper), ("paper_noise", bench_paper))
+        md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
@@ -356,7 +365,7 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("log")
     pl.add_argument("--out", default=None, help="PNG path (default: beside the log)")
 
-    d = sub.add_parser("demo", help="fly a scripted mission in SITL with the default controller and plot it")
+    d = sub.add_parser("demo", help="the paper's scenario for every controller, then a mission with the default one")
     d.add_argument("--out", default="out/demo")
     o = sub.add_parser("openloop", help="fly the plant open loop through the sim link and plot it")
     o.add_argument("--out", default="out/openloop")
@@ -384,12 +393,17 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "all"])
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "paper", "all"])
     b.add_argument("--json", type=Path, default=None)
     b.add_argument("--markdown", type=Path, default=None)
     b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
     b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
+    b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
+                   help="paper: full SITL over MAVLink (default) or the controllers in process")
+    b.add_argument("--noise", choices=["none", "paper"], default="none",
+                   help="paper: plant actuator noise (paper = sitl_plant/data/noise_paper.toml)")
+    b.add_argument("--plots", type=Path, default=None, help="paper: write controls.png and states.png here")
     zen = argparse.ArgumentParser(add_help=False)
     zen.add_argument("--zenoh", default="tcp/127.0.0.1:7447",
                      help="the autopilot's zenoh endpoint or a router (default tcp/127.0.0.1:7447)")

@@ -51,7 +51,9 @@ def fly_span(xi: float, duration_s: float, seed: int, workdir: Path, log=print) 
     args = [a for k, v in params.items() for a in ("--param", f"{k}={v}")] + ["--flight-log", str(flight)]
     steps = int(round(duration_s / 0.01))
     with GcsClient("udpin:127.0.0.1:0") as g:
+        # the fixed-span controller at the held span, whatever the vehicle's default controller is
         with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=seed,
+                       controller="lqr_fixed_span",
                        state_dir=workdir / f"state_{span_key(xi)}", plant_args=["--xi-fixed", str(xi),
                        "--xi0", str(xi), "--max-steps", str(steps)], autopilot_args=args) as stack:
             g.wait_ready(10.0)

@@ -41,15 +41,31 @@ def demo_mission(home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=4990.
 
 
 def run_demo(out: Path) -> int:
+    """The paper's scenario for every controller (table and plots), then a mission with the default one."""
+    from autopilot.params import CONTROLLERS, SPECS
+
+    from . import bench_paper
     out.mkdir(parents=True, exist_ok=True)
+    default = CONTROLLERS[int(next(s for s in SPECS if s.name == "CTRL_TYPE").default)]
+    print("demo: the paper's scenario (x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] to 40 m/s, 5000 m, 60 s) "
+          "for every controller, through the full MAVLink SITL in lockstep")
+    paper = bench_paper.run("mavlink", "none", plots=out)
+    (out / "paper.json").write_text(json.dumps(paper, indent=2))
+    print()
+    print(bench_paper.markdown(paper))
+    code = _fly_demo_mission(out, default)
+    print(f"demo: wrote {', '.join(paper['plots'])} (every controller on one set of axes), {out / 'paper.json'}")
+    return code
+
+
+def _fly_demo_mission(out: Path, controller: str) -> int:
     truth_path, tlog_path = out / "mission_truth.csv", out / "mission.tlog"
     tlog_path.unlink(missing_ok=True)
     mission = demo_mission()
     save_mission(mission, out / "demo_mission.waypoints")
-    print("demo: SITL in lockstep, controller lqr_fixed_span, from the paper's x_n(0) = "
-          "[35 m/s, 0.1968, 0.1729, 0, 4990 m]")
+    print(f"demo: a mission with the default controller {controller}, from the paper's x_n(0)")
     with GcsClient("udpin:127.0.0.1:0") as g:
-        with SitlStack(sim_port=0, gcs=[f"udpout:127.0.0.1:{g.local_port}"], controller="lqr_fixed_span",
+        with SitlStack(sim_port=0, gcs=[f"udpout:127.0.0.1:{g.local_port}"], controller=controller,
                        plant_args=["--log", str(truth_path)],
                        autopilot_args=["--tlog", str(tlog_path)]) as stack:
             print(f"demo: plant {stack.plant.endpoint}; autopilot also on udpout 14550/14540 for QGC/MAVProxy")
@@ -57,9 +73,9 @@ def run_demo(out: Path) -> int:
             summary = fly_mission(g, mission, timeout_s=300.0, log=lambda s: print(f"demo: {s}"))
     f = summary.final
     truth = load_truth_log(truth_path)
-    png1 = plot_flight(truth, out / "mission_truth.png", "mission with lqr_fixed_span (plant truth)")
+    png1 = plot_flight(truth, out / "mission_truth.png", f"mission with {controller} (plant truth)")
     png2 = plot_flight(load_tlog_columns(tlog_path), out / "mission_tlog.png",
-                       "mission with lqr_fixed_span (as the ground station saw it)")
+                       f"mission with {controller} (as the ground station saw it)")
     (out / "mission_summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     print()
     print("| item | command | reached at (sim s) |")

@@ -34,3 +34,27 @@ def plot_flight(columns: dict[str, np.ndarray], path: str | Path, title: str) ->
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_comparison(flights: dict[str, dict[str, np.ndarray]], directory: str | Path, subtitle: str) -> list[Path]:
+    """Like the paper's Fig. 4 (controls and span) and Fig. 5 (states): every controller on one set of axes."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, panels, title in (("controls.png", CONTROL_PANELS, "controls and span"),
+                                ("states.png", STATE_PANELS, "states")):
+        fig, axes = plt.subplots(len(panels), 1, figsize=(8, 1.9 * len(panels)), sharex=True)
+        for ax, (key, label) in zip(axes, panels):
+            for ctl, cols in flights.items():
+                ax.plot(cols["time_s"], cols[key], lw=1.1, label=ctl)
+            ax.set_ylabel(label, fontsize=8)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7, ncol=2)
+        axes[-1].set_xlabel("time (s)")
+        fig.suptitle(f"paper scenario: {title} ({subtitle})")
+        fig.tight_layout()
+        path = directory / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        out.append(path)
+    return out

@@ -1,0 +1,218 @@
+"""The paper's comparison (Section V): every controller from x_n(0) to the target, one cost J.
+
+Scenario: x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] (the plant's default
+initial state), target V = 40 m/s, h = 5000 m at xi_e = 0.2, 60 s, elevator
+|delta_e| <= 0.7 rad, throttle 0..100 %. For every controller the same
+
+    J = 1/2 integral_0^60 ( ||x_n - x_e||^2_Qu + ||u_n - u_e||^2_Ru ) dt,
+    Qu = diag(20, 2000, 700, 200, 2), Ru = diag(1500, 0.25),
+
+over the plant's truth at 100 Hz (u_n: the actual actuator positions, noise
+included). The autopilot's error clipping (ERR_MAX_ALT, ERR_MAX_SPD) is off
+here for every controller: the paper's controllers see the true errors.
+
+``through="mavlink"`` flies each controller in the full SITL (plant and
+autopilot processes, lockstep); ``"inprocess"`` runs the same controller
+objects against the plant in one process, without MAVLink.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from autopilot import DEFAULT_AIRFRAME as AUTOPILOT_AIRFRAME
+from autopilot import data_path as autopilot_data
+from autopilot.controllers import FlightTarget
+from autopilot.controllers.csdre import GAME_Q, GAME_R
+from autopilot.learning.defaults import default_bundle_path
+from autopilot.learning.model import LearnedModel
+from autopilot.params import CONTROLLERS, ParamStore
+from autopilot.trim_cache import TrimCache
+from autopilot.vehicle import build_controller
+from morph_core.airframe import load_airframe
+from morph_core.simlink import ActuatorCommand
+from sitl_plant import DEFAULT_AIRFRAME as PLANT_AIRFRAME
+from sitl_plant import data_path as plant_data
+from sitl_plant.plant import Plant
+from sitl_plant.recorder import load_truth_log
+from sitl_plant.settings import load_settings
+
+from .gcs_client import GcsClient
+from .sitl import SitlStack
+
+TARGET = FlightTarget(40.0, 5000.0)
+XI_E = 0.2
+SECONDS = 60.0
+DT_S = 0.01
+SETTLE_V_M_S, SETTLE_H_M = 0.5, 1.0
+PAPER_SAVING_PCT = 40.26
+GOAL_SAVING_PCT = 45.0
+NOISE = {"none": None, "paper": "noise_paper.toml"}
+BASELINE = "lqr_fixed_span"
+NO_CLIPPING = ("ERR_MAX_ALT=0", "ERR_MAX_SPD=0")
+
+
+def noise_file(noise: str) -> Path | None:
+    if noise not in NOISE:
+        raise ValueError(f"noise must be one of {', '.join(NOISE)}, got {noise!r}")
+    return plant_data(NOISE[noise]) if NOISE[noise] else None
+
+
+def cost(cols: dict[str, np.ndarray], trim, seconds: float = SECONDS) -> dict:
+    """J, settle time and final state from truth columns (time_s, states, actuator positions)."""
+    t = cols["time_s"]
+    keep = t <= seconds + 1e-9
+    x = np.column_stack([cols[k] for k in ("V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m")])[keep]
+    u = np.column_stack([cols["elevator_rad"], cols["throttle_pct"]])[keep]
+    dx = x - np.array(trim.state)
+    du = u - np.array(trim.inputs)
+    du[~np.isfinite(du)] = 0.0          # before the first command there is no actuator position
+    per_step = 0.5 * ((dx ** 2) @ np.array(GAME_Q) + (du ** 2) @ np.array(GAME_R))
+    J = float(per_step[1:].sum() * DT_S)
+    outside = (np.abs(dx[:, 0]) > SETTLE_V_M_S) | (np.abs(dx[:, 4]) > SETTLE_H_M)
+    last_out = np.flatnonzero(outside)
+    settle = 0.0 if not len(last_out) else (None if last_out[-1] == len(dx) - 1 else float(t[keep][last_out[-1] + 1]))
+    return {"cost": J, "final_state": [float(v) for v in x[-1]], "final_span": float(cols["span"][keep][-1]),
+            "final_error": {"airspeed_m_s": float(dx[-1, 0]), "alt_m": float(dx[-1, 4])}, "settle_time_s": settle,
+            "samples": int(keep.sum())}
+
+
+def _params(tmp: Path, controller: str) -> ParamStore:
+    params = ParamStore(tmp / f"{controller}.json")
+    params.set("CTRL_TYPE", CONTROLLERS.index(controller))
+    return params
+
+
+def fly_inprocess(controller: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
+    """The controller object against the plant, no MAVLink; columns like a truth log."""
+    truth = load_airframe(plant_data(PLANT_AIRFRAME))
+    design = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
+    settings = load_settings(noise_file(noise)).with_changes(seed=seed)
+    plant = Plant(truth, settings)
+    with tempfile.TemporaryDirectory() as tmp:
+        ctl = build_controller(_params(Path(tmp), controller), TrimCache(design),
+                               LearnedModel.from_file(default_bundle_path()))
+    trim = ctl.set_target(TARGET)
+    rows, step_s, solve_s = [], [], []
+    for _ in range(int(round(seconds / DT_S)) + 1):
+        s = plant.sample()
+        a = s.actuators
+        rows.append((s.time_us / 1e6, *s.state, a.elevator_rad, a.throttle_pct, a.span_ratio))
+        t0 = time.perf_counter()
+        c = ctl.command(s.state)
+        step_s.append(time.perf_counter() - t0)
+        refresh = getattr(ctl, "refresh", None)
+        if refresh is not None:          # what the autopilot's loop does once the command is out
+            refresh()
+            solve_s.append(time.perf_counter() - t0)
+        plant.set_demand(ActuatorCommand(min(0.7, max(-0.7, c.elevator_rad)), min(100.0, max(0.0, c.throttle_pct)),
+                                         min(1.0, max(0.0, c.span_ratio))))
+        plant.step()
+    data = np.array(rows)
+    names = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m", "elevator_rad", "throttle_pct", "span")
+    cols = {k: data[:, i] for i, k in enumerate(names)}
+    ms = np.array(step_s) * 1e3
+    step = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "what": "controller.command() alone"}
+    if solve_s:
+        total = np.array(solve_s) * 1e3
+        step["with_solve"] = {"median": float(np.median(total)), "p99": float(np.percentile(total, 99))}
+    return {"columns": cols, "trim": trim, "stats": ctl.stats(), "step_time_ms": step}
+
+
+def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
+    """Plant and autopilot processes in lockstep, GUIDED to the target, truth log from the plant."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        truth_path, stats_path = tmp / "truth.csv", tmp / "autopilot.json"
+        plant_args = ["--log", str(truth_path), "--max-steps", str(int(round(seconds / DT_S)))]
+        if noise_file(noise):
+            plant_args += ["--config", str(noise_file(noise))]
+        autopilot_args = ["--stats-json", str(stats_path)]
+        for p in NO_CLIPPING:
+            autopilot_args += ["--param", p]
+        with GcsClient("udpin:127.0.0.1:0") as g:
+            with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=seed,
+                           controller=controller, state_dir=tmp / "state", plant_args=plant_args,
+                           autopilot_args=autopilot_args) as stack:
+                g.wait_ready(10.0)
+                g.set_mode("GUIDED")
+                g.command(178, 0, TARGET.airspeed_m_s)   # MAV_CMD_DO_CHANGE_SPEED
+                g.command(186, TARGET.alt_m)             # MAV_CMD_DO_CHANGE_ALTITUDE
+                t0 = time.monotonic()
+                g.arm()
+                while stack.plant.alive():               # the plant exits after --max-steps
+                    g.recv(None, 0.05)
+                wall = time.monotonic() - t0
+                stack.autopilot.stop()
+        stats = json.loads(stats_path.read_text())
+        cols = load_truth_log(truth_path)
+    design = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
+    trim = TrimCache(design).get(TARGET.airspeed_m_s, TARGET.alt_m, XI_E).trim
+    lat = stats["latency"]
+    return {"columns": cols, "trim": trim, "stats": stats["controller"], "wall_s": wall,
+            "realtime_factor": seconds / wall,
+            "step_time_ms": {"median": lat["median_us"] / 1e3, "p99": lat["p99_us"] / 1e3,
+                             "what": "sim-link state in to command out, in the autopilot"}}
+
+
+def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, plots: Path | None = None,
+        seconds: float = SECONDS) -> dict:
+    if through not in ("mavlink", "inprocess"):
+        raise ValueError(f"through must be mavlink or inprocess, got {through!r}")
+    fly = fly_mavlink if through == "mavlink" else fly_inprocess
+    out, flights = {}, {}
+    for name in controllers:
+        r = fly(name, noise, seconds)
+        flights[name] = r["columns"]
+        s = r["stats"] or {}
+        it = s.get("iterations") or {}
+        out[name] = {**cost(r["columns"], r["trim"], seconds), "step_time_ms": r["step_time_ms"],
+                     "fallbacks": int(s.get("fallbacks", 0)),
+                     "iterations": {"median": it.get("median"), "max": it.get("max")},
+                     "solver": s.get("solver"), "realtime_factor": r.get("realtime_factor")}
+    base = out[BASELINE]["cost"] if BASELINE in out else None
+    saving = {n: (100.0 * (1.0 - v["cost"] / base) if base else None) for n, v in out.items() if n != BASELINE}
+    result = {"benchmark": "paper", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                          "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
+              "through": through, "noise": noise, "seconds": seconds, "target": [TARGET.airspeed_m_s, TARGET.alt_m],
+              "xi_e": XI_E, "error_clipping": "off", "cost_weights": {"Qu": list(GAME_Q), "Ru": list(GAME_R)},
+              "controllers": out, "saving_vs_lqr_fixed_span_pct": saving,
+              "paper_saving_pct": PAPER_SAVING_PCT, "goal_saving_pct": GOAL_SAVING_PCT}
+    if plots is not None:
+        from .plots import plot_comparison
+        result["plots"] = [str(p) for p in plot_comparison(flights, plots, f"{through}, noise {noise}")]
+    return result
+
+
+def markdown(r: dict) -> str:
+    speed = r["through"] == "mavlink"
+    head = ("| controller | J | saving vs lqr_fixed_span | settle (0.5 m/s, 1 m) | final V error | final h error "
+            "| step median / p99 (ms) | Nash solve median (ms) | fallbacks | Nash iterations median / max |"
+            + (" x real time |" if speed else ""))
+    lines = [f"Paper scenario ({r['through']}, noise {r['noise']}), {r['date']}, {r['machine']['cpus']} CPUs: "
+             f"J over {r['seconds']:g} s, error clipping off", "", head,
+             "|" + " --- |" * (head.count("|") - 1)]
+    for name, c in r["controllers"].items():
+        sav = r["saving_vs_lqr_fixed_span_pct"].get(name)
+        it = c["iterations"]
+        settle = "never" if c["settle_time_s"] is None else f"{c['settle_time_s']:.1f} s"
+        its = "-" if it["median"] is None else f"{it['median']:g} / {it['max']}"
+        solve = (c.get("solver") or {}).get("solve_time_median_s")
+        row = (f"| {name} | {c['cost']:.0f} | {'-' if sav is None else f'{sav:.1f} %'} | {settle} "
+               f"| {c['final_error']['airspeed_m_s']:+.3f} m/s | {c['final_error']['alt_m']:+.2f} m "
+               f"| {c['step_time_ms']['median']:.3f} / {c['step_time_ms']['p99']:.3f} "
+               f"| {'-' if solve is None else f'{solve * 1e3:.3f}'} | {c['fallbacks']} | {its} |")
+        if speed:
+            row += f" {c['realtime_factor']:.1f} |"
+        lines.append(row)
+    lines += ["", f"Step time: {next(iter(r['controllers'].values()))['step_time_ms']['what']}. "
+              f"The paper reports a {r['paper_saving_pct']} % saving of its coordinated controller over "
+              f"fixed-span LQR; our goal is {r['goal_saving_pct']:g} %."]
+    return "\n".join(lines) + "\n"
