@@ -28,7 +28,7 @@ demo: venv
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/morph-gcs demo --out $(OUT)/demo
 
 bench: venv
-	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/morph-gcs bench all --json $(OUT)/bench/bench.json --markdown $(OUT)/bench/bench.md
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/morph-gcs bench all --json $(OUT)/bench/bench.json --markdown $(OUT)/bench/bench.md --plots $(OUT)/bench
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

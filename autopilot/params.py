@@ -70,7 +70,7 @@ SPECS = (
     ParamSpec("GAME_RA_PAPER", 100.0, 1e-6, 1e7, "1", "csdre_paper: morphing player's weight R_a = value * I25"),
     ParamSpec("GAME_RA_MANI", 10.0, 1e-6, 1e7, "1", "csdre_manifold: morphing player's weight R_a = value * I"),
     ParamSpec("GAME_XI_E", 0.2, 0.0, 1.0, "-", "game: span of the trim the game is played about"),
-    ParamSpec("NASH_EPS", 1e-6, 1e-14, 1e-2, "-", "Nash solver: relative convergence threshold"),
+    ParamSpec("NASH_EPS", 1e-5, 1e-14, 1e-2, "-", "Nash solver: relative convergence threshold"),
     ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step"),
     ParamSpec("NASH_PIPELINE", 1, 0, 1, "bool",
               "1: solve the game after the command is out, for the next step (gains one sample old)", INT32),

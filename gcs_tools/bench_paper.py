@@ -155,7 +155,7 @@ def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int
     design = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
     trim = TrimCache(design).get(TARGET.airspeed_m_s, TARGET.alt_m, XI_E).trim
     lat = stats["latency"]
-    return {"columns": cols, "trim": trim, "stats": stats["controller"], "wall_s": wall,
+    return {"columns": cols, "trim": trim, "stats": stats["controller"], "wall_s": wall, "latency_us": lat,
             "realtime_factor": seconds / wall,
             "step_time_ms": {"median": lat["median_us"] / 1e3, "p99": lat["p99_us"] / 1e3,
                              "what": "sim-link state in to command out, in the autopilot"}}

@@ -24,7 +24,7 @@ from autopilot.controllers.nash import (
 from autopilot.learning.bundle import unpack_bundle
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
-from autopilot.params import CONTROLLERS, ParamStore
+from autopilot.params import CONTROLLERS, SPECS, ParamStore
 from autopilot.trim_cache import TrimCache
 from autopilot.vehicle import build_controller
 from morph_core.airframe import load_airframe
@@ -313,7 +313,10 @@ def test_non_finite_state_gives_a_finite_command(tmp_path, trims, model, mode, p
 
 # NASH_EPS bounds the relative step of the iterations, not the residual: sweeps converge
 # linearly, so the residual may exceed eps by the contraction's 1 / (1 - rho).
-@pytest.mark.parametrize("eps, bound", [(None, 2e-5), (1e-10, 1e-8)], ids=["default_eps", "tight_eps"])
+DEFAULT_EPS = next(s.default for s in SPECS if s.name == "NASH_EPS")
+
+
+@pytest.mark.parametrize("eps, bound", [(None, 20 * DEFAULT_EPS), (1e-10, 1e-8)], ids=["default_eps", "tight_eps"])
 @pytest.mark.parametrize("mode", ["manifold", "paper"])
 def test_gains_solve_the_coupled_riccati_equations(tmp_path, trims, model, mode, eps, bound):
     extra = {} if eps is None else {"NASH_EPS": eps}

@@ -519,3 +519,16 @@ def test_an_unfinished_stabilizing_iterate_seeds_the_next_solve_but_is_never_use
             break
     assert sol.usable and online.seed is None and online.last is sol
     assert online.counters["cold_starts"] == 1
+
+
+def test_with_dynamics_equals_a_fresh_problem(lin):
+    pr = aircraft_game(lin)
+    rng = np.random.default_rng(3)
+    A2, Bu2, Ba2 = lin.A * 1.01, lin.B * 0.99, regressor_ba(rng)
+    fresh = GameProblem(A2, Bu2, Ba2, Q_GAME, Q_GAME, RU_GAME, 100.0 * np.eye(25))
+    swapped = pr.with_dynamics(A2, Bu2, Ba2)
+    for name in ("A", "Bu", "Ba", "S", "S_cross", "Q", "gain_u", "gain_a"):
+        assert np.array_equal(getattr(fresh, name), getattr(swapped, name)), name
+    assert np.array_equal(pr.A, lin.A), "the template must not change"
+    with pytest.raises(NashInputError, match="shapes"):
+        pr.with_dynamics(A2, Bu2, Ba2[:, :3])

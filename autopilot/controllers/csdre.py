@@ -68,7 +68,7 @@ class CsdreController:
     """``csdre_paper`` or ``csdre_manifold`` behind the one controller interface."""
 
     def __init__(self, trims: TrimCache, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
-                 xi_e: float = GAME_XI_E, eps: float = 1e-6, budget_s: float = 0.002, nodes: int = 4,
+                 xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
                  manifold_rank: int = 1, pipelined: bool = True, newton: bool = False):
         if model is None:
             raise MorphError("the coordinated controller needs a learned model (bundle)")
@@ -100,6 +100,7 @@ class CsdreController:
         rank = self.manifold_rank if self.mode == "manifold" else None
         self.sdc = SdcModel(model, self.trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank)
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
+        self._template: GameProblem | None = None
         self.solver.last = None
         self._last_good = None
         self._held = self._pending = None
@@ -125,7 +126,9 @@ class CsdreController:
         """(K_u, K_a or None, source) for this state; source "nash", "last_good" or "lqr"."""
         try:
             pt = self.sdc.at(x_n)
-            problem = GameProblem(pt.A, pt.Bu, pt.Ba, self.Q, self.Q, self.R, self.Ra, check=False)
+            if self._template is None:       # weights checked once; each step only swaps the dynamics
+                self._template = GameProblem(pt.A, pt.Bu, pt.Ba, self.Q, self.Q, self.R, self.Ra)
+            problem = self._template.with_dynamics(pt.A, pt.Bu, pt.Ba)
             sol = self.solver.solve(problem, self.budget_s, self.eps)
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             if isinstance(exc, NashInputError):

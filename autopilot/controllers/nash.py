@@ -273,6 +273,7 @@ class GameProblem:
     Q: np.ndarray = field(init=False, repr=False)       # (2, n, n): Q_u, Q_a
     gain_u: np.ndarray = field(init=False, repr=False)  # R_u^-1 B_u^T, m_u x n
     gain_a: np.ndarray = field(init=False, repr=False)  # R_a^-1 B_a^T, m_a x n
+    _diag: tuple = field(init=False, repr=False)         # diagonals of R_u, R_a (None: full)
 
     def __post_init__(self, check: bool) -> None:
         A = np.asarray(self.A, dtype=float)
@@ -290,14 +291,33 @@ class GameProblem:
         Ra, da = _as_weight("Ra", self.Ra, Ba.shape[1])
         if check:
             Qu, Qa, Ru, Ra = self._checked_values(A, Bu, Ba, Qu, Qa, Ru, Ra, du, da)
-        gain_u = _inverse_times_transpose(Ru, du, Bu)
-        gain_a = _inverse_times_transpose(Ra, da, Ba)
+        for name, value in (("Qu", Qu), ("Qa", Qa), ("Ru", Ru), ("Ra", Ra), ("Q", np.stack((Qu, Qa))),
+                            ("_diag", (du, da))):
+            object.__setattr__(self, name, value)
+        self._set_dynamics(A, Bu, Ba)
+
+    def _set_dynamics(self, A: np.ndarray, Bu: np.ndarray, Ba: np.ndarray) -> None:
+        du, da = self._diag
+        gain_u = _inverse_times_transpose(self.Ru, du, Bu)
+        gain_a = _inverse_times_transpose(self.Ra, da, Ba)
         S = np.stack((Bu @ gain_u, Ba @ gain_a))
         S = 0.5 * (S + S.transpose(0, 2, 1))
-        for name, value in (("A", A), ("Bu", Bu), ("Ba", Ba), ("Qu", Qu), ("Qa", Qa), ("Ru", Ru),
-                            ("Ra", Ra), ("S", S), ("S_cross", S[::-1].copy()), ("Q", np.stack((Qu, Qa))),
+        for name, value in (("A", A), ("Bu", Bu), ("Ba", Ba), ("S", S), ("S_cross", S[::-1].copy()),
                             ("gain_u", gain_u), ("gain_a", gain_a)):
             object.__setattr__(self, name, value)
+
+    def with_dynamics(self, A: np.ndarray, Bu: np.ndarray, Ba: np.ndarray) -> "GameProblem":
+        """The same weights (already converted and checked) with new A, B_u, B_a of the same
+        shapes: what a control step needs, without re-reading four constant matrices."""
+        A, Bu, Ba = (np.asarray(M, dtype=float) for M in (A, Bu, Ba))
+        if A.shape != self.A.shape or Bu.shape != self.Bu.shape or Ba.shape != self.Ba.shape:
+            raise NashInputError(f"with_dynamics needs shapes {self.A.shape}, {self.Bu.shape}, {self.Ba.shape}, "
+                                 f"got {A.shape}, {Bu.shape}, {Ba.shape}")
+        new = object.__new__(GameProblem)
+        for name in ("Qu", "Qa", "Ru", "Ra", "Q", "_diag"):
+            object.__setattr__(new, name, getattr(self, name))
+        new._set_dynamics(A, Bu, Ba)
+        return new
 
     @staticmethod
     def _checked_values(A, Bu, Ba, Qu, Qa, Ru, Ra, du, da):
