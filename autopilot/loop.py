@@ -197,8 +197,8 @@ class AutopilotLoop:
         self.model_link.tick(now)
         t = self.v.state.time_s if self.v.state else 0.0
         model = self.model_link.poll(self.v.armed, self.steps, t)
-        if model is not None:
-            self.v.set_model(model)
+        if model is not None and not self.v.set_model(model):
+            self.model_link.refuse_last(f"not usable by the controller {self.v.controller.name}", self.steps, t)
 
     def run(self, max_steps: int | None = None) -> None:
         while not self._stop and (max_steps is None or self.steps < max_steps):

@@ -35,6 +35,7 @@ from .learning.dataset import samples_from_flight
 from .learning.model import LearnedModel
 
 log = logging.getLogger("autopilot.model")
+_INFO, _WARNING = 6, 4           # MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
 _RECENT_STEPS = 6000          # 60 s at 100 Hz: the data a candidate model is judged on
 
 
@@ -144,6 +145,7 @@ class ModelLink:
         self.accepted = 0
         self.rejected = 0
         self.last_verdict: Verdict | None = None
+        self._previous: tuple[LearnedModel, bytes] | None = None
         self._worker: threading.Thread | None = None
         self._done: Verdict | None = None
         self._lock = threading.Lock()
@@ -209,17 +211,30 @@ class ModelLink:
         short = verdict.digest[:8] or "?"
         if verdict.accepted:
             self.accepted += 1
+            self._previous = (self.model, self.blob)
             self.model, self.blob = verdict.model, verdict.blob
             if self.persist_path is not None:
                 write_atomic(self.persist_path, verdict.blob)
-            self.notify(6, f"model {short} accepted")
+            self.notify(_INFO, f"model {short} accepted")
         else:
             self.rejected += 1
-            self.notify(4, f"model {short} rejected: {verdict.reason}"[:50])
+            self.notify(_WARNING, f"model {short} rejected: {verdict.reason}"[:50])
         log.info("model %s %s: %s", short, "accepted" if verdict.accepted else "rejected", verdict.reason)
         status["current"] = self.model.digest
         self._status_pub.put(json.dumps(status))
         return verdict.model if verdict.accepted else None
+
+    def refuse_last(self, reason: str, step_index: int, time_s: float) -> None:
+        """The vehicle could not fly the model just accepted: back to the previous one, and say so."""
+        if self._previous is None:
+            return
+        digest = self.model.digest
+        self.model, self.blob = self._previous
+        self._previous = None
+        self.accepted -= 1
+        self._conclude(Verdict(False, reason, digest), step_index, time_s)
+        if self.persist_path is not None:
+            write_atomic(self.persist_path, self.blob)
 
     # --- presence ---------------------------------------------------------------
     def tick(self, now: float) -> None:
@@ -227,9 +242,9 @@ class ModelLink:
         state = self.learner.state(now)
         if state != self._learner_state:
             if state == "alive":
-                self.notify(6, "learner connected")
+                self.notify(_INFO, "learner connected")
             elif self._learner_state == "alive":
-                self.notify(4, "learner lost" if state == "absent" else "learner not responding")
+                self.notify(_WARNING, "learner lost" if state == "absent" else "learner not responding")
             self._learner_state = state
 
     def stats(self) -> dict:

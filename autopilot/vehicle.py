@@ -125,11 +125,20 @@ class Vehicle:
         if refresh is not None:
             refresh()
 
-    def set_model(self, model) -> None:
-        """A new learned model, between two control steps; controllers that use one re-target with it."""
-        self.model = model
+    def set_model(self, model) -> bool:
+        """A new learned model, between two control steps; controllers that use one re-target with it.
+
+        A model the active controller cannot use (say, no classifier for csdre_paper) is refused
+        here and the controller keeps flying on the one it has."""
         if hasattr(self.controller, "set_model"):
-            self.controller.set_model(model)
+            try:
+                self.controller.set_model(model)
+            except (MorphError, ValueError) as exc:
+                self._say(mavlink.MAV_SEVERITY_WARNING, f"model unusable by {self.controller.name}: {exc}"[:50])
+                log.warning("model unusable by %s: %s", self.controller.name, exc)
+                return False
+        self.model = model
+        return True
 
     def _param_changed(self, name: str, _value: float) -> None:
         if name.startswith(_CONTROLLER_PREFIXES):

@@ -166,3 +166,26 @@ def test_guided_speed_then_altitude_on_the_ground_keeps_both(trims):
     assert v.set_mode(GUIDED).ok
     assert v.change_speed(40.0).ok and v.change_altitude(5000.0).ok
     assert (v.guided.airspeed_m_s, v.guided.alt_m) == (40.0, 5000.0)
+
+
+def test_a_model_the_controller_cannot_use_is_refused_and_the_old_one_kept(trims):
+    from autopilot.learning.bundle import unpack_bundle
+    from autopilot.learning.defaults import default_bundle_path
+    from autopilot.learning.model import LearnedModel
+    from autopilot.mission import MissionStore
+    from autopilot.params import CONTROLLERS
+    from autopilot.vehicle import Vehicle
+    meta, arrays, digest = unpack_bundle(default_bundle_path().read_bytes())
+    model = LearnedModel(meta, arrays, digest)
+    params = ParamStore(None)
+    params.set("CTRL_TYPE", CONTROLLERS.index("csdre_paper"))
+    v = Vehicle(trims.airframe, params, MissionStore(None), model=model)
+    said = []
+    v.notify = lambda sev, text: said.append(text)
+    v.set_target(FlightTarget(40.0, 5000.0))
+    sdc = v.controller.sdc
+    no_classifier = LearnedModel(meta, {k: a for k, a in arrays.items() if not k.startswith("rho.")}, "x" * 64)
+    assert v.set_model(no_classifier) is False
+    assert v.model is model and v.controller.sdc is sdc
+    assert any("model unusable by csdre_paper" in t for t in said)
+    assert v.set_model(LearnedModel(meta, arrays, "y" * 64)) is True and v.controller.sdc is not sdc

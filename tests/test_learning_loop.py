@@ -319,3 +319,26 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
                 learner.stop()
             sitl.close()
     assert gcs(["--timeout", "0.5", "learner", "status", "--zenoh", endpoint]) == 2
+
+
+def test_an_update_the_vehicle_cannot_fly_is_rolled_back(tmp_path, design, shipped):
+    from autopilot.model_link import ModelLink, Verdict
+    blob, meta, arrays, model = shipped
+    new_blob = pack_bundle({**meta, "note": "new"}, arrays)
+    new_model = LearnedModel(*unpack_bundle(new_blob))
+    with zenoh.open(zenoh_config()) as s:
+        seen = []
+        sub = s.declare_subscriber(Keys(1).model_status, lambda smp: seen.append(json.loads(smp.payload.to_string())))
+        link = ModelLink(s, Keys(1), blob, model, ModelValidator(design), persist_path=tmp_path / "model.morph")
+        try:
+            assert link._conclude(Verdict(True, "ok", new_model.digest, new_model, new_blob), 10, 0.1) is new_model
+            assert (tmp_path / "model.morph").read_bytes() == new_blob
+            link.refuse_last("not usable by the controller csdre_paper", 11, 0.11)
+            assert link.model is model and link.blob == blob
+            assert (tmp_path / "model.morph").read_bytes() == blob
+            assert wait_for(lambda: len(seen) == 2, 3.0)
+            assert seen[1]["accepted"] is False and seen[1]["digest"] == new_model.digest
+            assert seen[1]["current"] == model.digest and link.stats()["accepted"] == 0
+        finally:
+            link.close()
+            sub.undeclare()

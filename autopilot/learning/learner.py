@@ -199,12 +199,12 @@ class Learner:
         """DAIML on the buffered data (runs for minutes at full size: call it off the bus threads)."""
         from .daiml import DaimlConfig, export_arrays, train_daiml   # torch only when retraining
 
+        self.since_retrain = 0          # counted from this attempt, so a failing one is not retried at once
         sets = self.training_sets()
         if len(sets) < 2:
             raise MorphError(f"retraining needs data at two spans at least, have {len(sets)}")
         cfg = DaimlConfig(iterations=iterations or self.config.iterations,
                           classifier_iterations=self.config.classifier_iterations)
-        self.since_retrain = 0
         result = train_daiml(sets, cfg, progress=progress)
         meta, arrays = export_arrays(result)
         meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
