@@ -29,6 +29,7 @@ airframe model (span held at xi_e). Each fallback is counted.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -42,8 +43,10 @@ from morph_core.trim import TrimPoint
 from ..trim_cache import TrimCache
 from . import FlightTarget
 from .lqr import lqr_gain
-from .nash import GameProblem, NashInputError, OnlineNash
+from .nash import GameProblem, OnlineNash
 from .sdc import SdcModel
+
+log = logging.getLogger("autopilot.csdre")
 
 # The game's weights (paper Section V): Q_u = Q_a, R_u.
 GAME_Q = (20.0, 2000.0, 700.0, 200.0, 2.0)
@@ -89,6 +92,7 @@ class CsdreController:
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
         self.fallbacks = {"last_good": 0, "lqr": 0, "non_finite_command": 0}
+        self.last_error = ""
         self.retrims = 0
         self.model_swaps = 0
         self._last_good: tuple[np.ndarray, np.ndarray] | None = None
@@ -131,8 +135,10 @@ class CsdreController:
             problem = self._template.with_dynamics(pt.A, pt.Bu, pt.Ba)
             sol = self.solver.solve(problem, self.budget_s, self.eps)
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-            if isinstance(exc, NashInputError):
-                raise
+            # a state the model refuses, or a bug: in flight either means fall back, never stop
+            if str(exc) != self.last_error:
+                log.warning("game step failed, falling back: %s", exc)
+            self.last_error = str(exc)
             sol = None
         if sol is not None and sol.usable:
             self._last_good = (sol.Ku, sol.Ka)
