@@ -16,6 +16,7 @@ from morph_core.errors import MorphError
 from . import DEFAULT_AIRFRAME, data_path
 from .flightlog import FlightLog
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
+from .learning.bundle import read_key
 from .learning.bus import Keys, listening_locators, zenoh_config
 from .learning.defaults import default_bundle_path
 from .model_link import ModelLink, ModelValidator, load_initial_model
@@ -56,13 +57,6 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
-
-
-def read_key(path: Path) -> bytes:
-    key = path.read_bytes().strip()
-    if not key:
-        raise MorphError(f"key file {path} is empty")
-    return key
 
 
 def open_model_link(args, blob: bytes, model, key, airframe, params):
@@ -118,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         if not urls:
             raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
         links = [open_link(u, tlog) for u in urls]
-        key = read_key(args.model_key_file) if args.model_key_file else None
+        key = read_key(args.model_key_file)
         blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
         vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None

@@ -5,6 +5,8 @@ positions as they came over the sim link (the MAVLink path of a real flight).
 """
 from __future__ import annotations
 
+import numpy as np
+
 from morph_core.columnlog import ColumnLog, load_columns
 
 COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
@@ -28,6 +30,37 @@ class FlightLog:
 
     def close(self) -> None:
         self._log.close()
+
+
+class FlightRing:
+    """The last ``capacity`` rows in COLUMNS order, oldest dropped, without copying on append."""
+
+    def __init__(self, capacity: int):
+        self._data = np.zeros((capacity, len(COLUMNS)))
+        self._n = 0
+
+    def append(self, row) -> None:
+        self._data[self._n % len(self._data)] = row
+        self._n += 1
+
+    def extend(self, rows: np.ndarray) -> None:
+        cap = len(self._data)
+        rows = np.asarray(rows, dtype=float)[-cap:]
+        idx = (self._n + np.arange(len(rows))) % cap
+        self._data[idx] = rows
+        self._n += len(rows)
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._data))
+
+    def rows(self) -> np.ndarray:
+        """The rows held, oldest first (a copy)."""
+        cap = len(self._data)
+        return self._data[:self._n].copy() if self._n <= cap else np.roll(self._data, -(self._n % cap), axis=0)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        rows = self.rows()
+        return {name: rows[:, i] for i, name in enumerate(COLUMNS)}
 
 
 def load_flight_log(path):

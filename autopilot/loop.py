@@ -59,6 +59,8 @@ class AutopilotLoop:
         self.v = vehicle
         self.flight_log = flight_log
         self.model_link = model_link
+        if model_link is not None:   # what each flight batch says of the vehicle, asked once per batch
+            model_link.describe = lambda: {"sysid": VEHICLE_SYSTEM_ID, "mode": self.v.mode_name}
         self.links = links
         _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
@@ -134,7 +136,7 @@ class AutopilotLoop:
             if self.flight_log is not None:
                 self.flight_log.record(step, cmd)
             if self.model_link is not None:
-                self.model_link.record(step, cmd, {"sysid": VEHICLE_SYSTEM_ID, "mode": self.v.mode_name})
+                self.model_link.record(step, cmd)
             self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
             self.steps += 1
             self.v.after_command()

@@ -28,9 +28,9 @@ from morph_core.airframe import Airframe
 from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
-from .flightlog import COLUMNS, flight_row
+from .flightlog import COLUMNS, FlightRing, flight_row
 from .learning.bundle import BundleError, unpack_bundle
-from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch
+from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, undeclare_all
 from .learning.dataset import samples_from_flight
 from .learning.model import LearnedModel
 
@@ -106,26 +106,6 @@ class ModelValidator:
         return Verdict(True, f"error {new:.3g} vs {old:.3g} on {n} recent samples", digest, candidate, blob, metrics)
 
 
-class FlightRing:
-    """The last ``capacity`` control steps, in flight-log columns."""
-
-    def __init__(self, capacity: int = _RECENT_STEPS):
-        self._data = np.zeros((capacity, len(COLUMNS)))
-        self._n = 0
-
-    def append(self, row) -> None:
-        self._data[self._n % len(self._data)] = row
-        self._n += 1
-
-    def __len__(self) -> int:
-        return min(self._n, len(self._data))
-
-    def columns(self) -> dict[str, np.ndarray]:
-        cap = len(self._data)
-        rows = self._data[:self._n] if self._n <= cap else np.roll(self._data, -(self._n % cap), axis=0)
-        return {name: rows[:, i].copy() for i, name in enumerate(COLUMNS)}
-
-
 class ModelLink:
     """Flight data out, model updates in; everything zenoh-facing of the autopilot."""
 
@@ -138,7 +118,8 @@ class ModelLink:
         self.persist_path = persist_path
         self.notify = notify
         self.batch_steps = batch_steps
-        self.recent = FlightRing()
+        self.describe = lambda: {}      # metadata of each flight batch (the loop sets it)
+        self.recent = FlightRing(_RECENT_STEPS)
         self._batch: list[tuple] = []
         self.steps = 0
         self.batches_sent = 0
@@ -158,13 +139,13 @@ class ModelLink:
         self._learner_state = "absent"
 
     # --- flight data (control thread) -------------------------------------------
-    def record(self, step, cmd, meta: dict) -> None:
+    def record(self, step, cmd) -> None:
         row = flight_row(step, cmd)
         self.recent.append(row)
         self._batch.append(row)
         self.steps += 1
         if len(self._batch) >= self.batch_steps:
-            self._publish_batch(meta)
+            self._publish_batch(self.describe())
 
     def _publish_batch(self, meta: dict) -> None:
         rows = np.array(self._batch)
@@ -255,11 +236,7 @@ class ModelLink:
     def close(self) -> None:
         if self._worker is not None:
             self._worker.join(timeout=5.0)
-        for entity in (self._data_pub, self._status_pub, self._updates, self._current):
-            try:
-                entity.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self._data_pub, self._status_pub, self._updates, self._current)
         self.presence.close()
         self.learner.close()
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import zenoh
 
 from autopilot.learning.bundle import BundleError, unpack_bundle
-from autopilot.learning.bus import Keys, listening_locators, zenoh_config
+from autopilot.learning.bus import Keys, listening_locators, wait_matching, zenoh_config
 from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
@@ -37,11 +37,8 @@ def joined(endpoint: str):
 
 
 def _wait_matching(entity, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not entity.matching_status.matching:
-        if time.monotonic() > deadline:
-            raise BusError(f"no {what} on the zenoh network (is it running, is --zenoh right?)")
-        time.sleep(0.02)
+    if not wait_matching(entity, timeout_s):
+        raise BusError(f"no {what} on the zenoh network (is it running, is --zenoh right?)")
 
 
 def query(session: zenoh.Session, key: str, timeout_s: float, what: str) -> bytes:

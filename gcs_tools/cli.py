@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from autopilot.learning.bundle import read_key
 from morph_core.errors import MorphError
 
 DEFAULT_CONNECT = "udpin:127.0.0.1:14540"
@@ -201,16 +202,12 @@ def _collect(args) -> int:
     return 0
 
 
-def _key(path):
-    return Path(path).read_bytes().strip() if path else None
-
-
 def _train(args) -> int:
     from autopilot.learning.daiml import DaimlConfig
     from .train import report_markdown, train
     cfg = DaimlConfig(iterations=args.iterations, seed=args.seed, threads=args.threads,
                       classifier_iterations=args.classifier_iterations)
-    report = train(Path(args.data), Path(args.out), cfg, _key(args.key_file),
+    report = train(Path(args.data), Path(args.out), cfg, read_key(args.key_file),
                    Path(args.report) if args.report else None, compare=args.compare,
                    test_dir=Path(args.test_data) if args.test_data else None)
     print(report_markdown(report))
@@ -225,7 +222,7 @@ def _evaluate(args) -> int:
     from autopilot.learning.model import LearnedModel
     from autopilot.learning.defaults import default_bundle_path
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()
-    model = LearnedModel.from_file(bundle, _key(args.key_file))
+    model = LearnedModel.from_file(bundle, read_key(args.key_file))
     result = score(model, load_dataset(args.data))
     result["bundle"] = {"path": str(bundle), "sha256": model.digest}
     if args.json:

@@ -300,9 +300,6 @@ class SdcModel:
                 raise SdcError("a_weight entries must be positive")
             self._a_winv = 1.0 / w
         self.manifold = build_manifold(model.a, model.xi, rank, variance, max_rank, span_map)
-        self._order = np.argsort(model.xi)
-        self._xi_sorted = model.xi[self._order].astype(float)
-        self._a_sorted = model.a[self._order].astype(float)
         self.m_a = _N_A if mode == "paper" else self.manifold.rank
 
         t, w = np.polynomial.legendre.leggauss(nodes)
@@ -375,13 +372,11 @@ class SdcModel:
             xi = float(xi)
         except (TypeError, ValueError):
             raise SdcError(f"span must be a number, got {xi!r}") from None
-        lo, hi = self._xi_sorted[0], self._xi_sorted[-1]
+        lo, hi = float(self.model.xi.min()), float(self.model.xi.max())
         if not math.isfinite(xi) or not lo <= xi <= hi:
             raise SdcError(f"span {xi} is outside the bundle's spans {lo:g}..{hi:g}; "
                            "the learned model is not extrapolated")
-        j = int(np.clip(np.searchsorted(self._xi_sorted, xi, side="right") - 1, 0, len(self._xi_sorted) - 2))
-        t = (xi - self._xi_sorted[j]) / (self._xi_sorted[j + 1] - self._xi_sorted[j])
-        return (1.0 - t) * self._a_sorted[j] + t * self._a_sorted[j + 1]
+        return self.model.a_at(xi)
 
     def set_trim(self, x_e: Sequence[float], u_e: Sequence[float], xi_e: float) -> SdcTrim:
         """Anchor the factorization at the airframe trim; computes a_e (see module docstring)."""

@@ -42,6 +42,18 @@ def _mac(key: bytes, header_wo: dict, data: bytes) -> str:
     return hmac.new(key, _canonical(header_wo) + data, hashlib.sha256).hexdigest()
 
 
+def read_key(path: str | Path | None) -> bytes | None:
+    """The shared HMAC key from a file (surrounding whitespace dropped); None without a file.
+
+    An empty key file is an error: signing with it would silently mean no signature."""
+    if path is None:
+        return None
+    key = Path(path).read_bytes().strip()
+    if not key:
+        raise BundleError(f"key file {path} is empty")
+    return key
+
+
 def pack_bundle(meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None) -> bytes:
     """The bytes of a bundle holding ``meta`` (JSON-able) and ``arrays`` (finite numbers)."""
     tensors, chunks, offset = {}, [], 0

@@ -94,6 +94,25 @@ class Keys:
         return f"{self.root}/heartbeat/{role}"
 
 
+def wait_matching(entity, timeout_s: float) -> bool:
+    """Wait until a publisher/querier has a match: a put or get before that is lost."""
+    deadline = time.monotonic() + timeout_s
+    while not entity.matching_status.matching:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def undeclare_all(*entities) -> None:
+    """Undeclare zenoh entities, tolerating ones whose session is already closed."""
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except Exception:
+            pass
+
+
 HEARTBEAT_PERIOD_S = 1.0
 HEARTBEAT_LOST_S = 3.5
 
@@ -116,11 +135,7 @@ class Presence:
         self._pub.put(json.dumps({"role": self.role, "count": self._count, **(info or {})}))
 
     def close(self) -> None:
-        for entity in (self._pub, self._token):
-            try:
-                entity.undeclare()
-            except Exception:   # the session may already be closed
-                pass
+        undeclare_all(self._pub, self._token)
 
 
 class PeerWatch:
@@ -156,11 +171,7 @@ class PeerWatch:
         return "alive"
 
     def close(self) -> None:
-        for entity in (self._sub_token, self._sub_beat):
-            try:
-                entity.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self._sub_token, self._sub_beat)
 
 
 def pack_flight_batch(columns: dict[str, np.ndarray], meta: dict) -> bytes:

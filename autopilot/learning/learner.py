@@ -20,7 +20,7 @@ import numpy as np
 from morph_core.airframe import Airframe
 from morph_core.errors import MorphError
 
-from ..flightlog import COLUMNS
+from ..flightlog import COLUMNS, FlightRing
 from .bundle import pack_bundle
 from .dataset import samples_from_flight, span_key
 from .evaluate import adapt_a
@@ -37,7 +37,7 @@ class SpanBuffers:
         self.bins = np.asarray(bins, dtype=float)
         self.capacity = capacity
         self.directory = directory
-        self._rows = [np.zeros((0, len(COLUMNS))) for _ in self.bins]
+        self._rings = [FlightRing(capacity) for _ in self.bins]
         self.received = np.zeros(len(self.bins), dtype=int)     # rows ever received per bin
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
@@ -52,7 +52,7 @@ class SpanBuffers:
             if path.exists() and path.stat().st_size:
                 rows = np.loadtxt(path, delimiter=",", ndmin=2)
                 rows = rows[np.all(np.isfinite(rows), axis=1)] if rows.shape[1] == len(COLUMNS) else rows[:0]
-                self._rows[k] = rows[-self.capacity:]
+                self._rings[k].extend(rows)
                 self.received[k] = len(rows)
 
     def bin_of(self, span) -> np.ndarray:
@@ -68,7 +68,7 @@ class SpanBuffers:
         which = self.bin_of(rows[:, _SPAN])
         for k in np.unique(which):
             part = rows[which == k]
-            self._rows[k] = np.vstack([self._rows[k], part])[-self.capacity:]
+            self._rings[k].extend(part)
             self.received[k] += len(part)
             counts[k] = len(part)
             if self.directory is not None:
@@ -77,12 +77,12 @@ class SpanBuffers:
         return counts
 
     def rows(self, k: int) -> np.ndarray:
-        return self._rows[k]
+        return self._rings[k].rows()
 
     def columns(self, k: int, last: int | None = None, near: float | None = None) -> dict[str, np.ndarray]:
         """Bin k's rows in time order as flight-log columns; optionally only the last ``last``
         rows and only those within ``near`` of the bin's span."""
-        rows = self._rows[k]
+        rows = self._rings[k].rows()
         if last is not None:
             rows = rows[-last:]
         if near is not None:
@@ -91,7 +91,7 @@ class SpanBuffers:
         return {c: rows[:, i] for i, c in enumerate(COLUMNS)}
 
     def counts(self) -> dict[str, int]:
-        return {span_key(float(x)): int(len(r)) for x, r in zip(self.bins, self._rows)}
+        return {span_key(float(x)): len(r) for x, r in zip(self.bins, self._rings)}
 
 
 @dataclass

@@ -24,8 +24,8 @@ from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
-from .bundle import BundleError, unpack_bundle
-from .bus import Keys, Presence, listening_locators, unpack_flight_batch, zenoh_config
+from .bundle import BundleError, read_key, unpack_bundle
+from .bus import Keys, Presence, listening_locators, undeclare_all, unpack_flight_batch, wait_matching, zenoh_config
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
@@ -75,9 +75,7 @@ class LearnerNode:
         """Adopt the model the vehicle flies now (if it answers)."""
         querier = self.session.declare_querier(self.keys.model_current, timeout=timeout_s)
         try:
-            deadline = time.monotonic() + timeout_s
-            while not querier.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.02)
+            wait_matching(querier, timeout_s)
             for reply in querier.get():
                 if reply.ok is None:
                     continue
@@ -173,11 +171,7 @@ class LearnerNode:
         self._stop = True
 
     def close(self) -> None:
-        for entity in (*self._subs, self._status_q, self._updates):
-            try:
-                entity.undeclare()
-            except Exception:
-                pass
+        undeclare_all(*self._subs, self._status_q, self._updates)
         self.presence.close()
 
 
@@ -211,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
     try:
-        key = args.key_file.read_bytes().strip() if args.key_file else None
+        key = read_key(args.key_file)
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         base = unpack_bundle((args.model or default_bundle_path()).read_bytes(), key)
         config = LearnerConfig(adapt_every=max(1, int(args.adapt_every * 100)),
