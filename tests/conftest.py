@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from gcs_tools.launch import PlantProcess
+from gcs_tools.sitl.launch import PlantProcess
 from morph_core.airframe import load_airframe
 from sitl_plant import DEFAULT_AIRFRAME, data_path
 
@@ -33,8 +33,8 @@ class Sitl:
     """A plant and an autopilot on free loopback ports, with a GcsClient connected."""
 
     def __init__(self, state_dir, *autopilot_args, plant_args=(), connect: bool = True):
-        from gcs_tools.gcs_client import GcsClient
-        from gcs_tools.launch import AutopilotProcess
+        from gcs_tools.client.gcs_client import GcsClient
+        from gcs_tools.sitl.launch import AutopilotProcess
         self.state_dir = state_dir
         self.plant = PlantProcess(*plant_args)
         self.gcs = GcsClient("udpin:127.0.0.1:0") if connect else None
@@ -45,7 +45,7 @@ class Sitl:
             self.gcs.wait_ready(5.0)
 
     def restart_autopilot(self):
-        from gcs_tools.launch import AutopilotProcess
+        from gcs_tools.sitl.launch import AutopilotProcess
         self.autopilot.stop()
         self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *self.autopilot_args)
 

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from gcs_tools import bench_paper
+from gcs_tools.bench import paper as bench_paper
 
 
 def test_cost_matches_a_hand_computation():

@@ -18,8 +18,8 @@ def home_item(lat=47.397742, lon=8.545594, alt=4990.0):
 
 
 def test_heartbeat_within_2s_with_ardupilot_identity(plant_process, tmp_path):
-    from gcs_tools.gcs_client import GcsClient
-    from gcs_tools.launch import AutopilotProcess
+    from gcs_tools.client.gcs_client import GcsClient
+    from gcs_tools.sitl.launch import AutopilotProcess
     plant = plant_process()
     with GcsClient("udpin:127.0.0.1:0") as g:
         with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
@@ -33,8 +33,8 @@ def test_heartbeat_within_2s_with_ardupilot_identity(plant_process, tmp_path):
 
 def test_udpin_and_tcpin_links(plant_process, tmp_path):
     from pymavlink import mavutil
-    from gcs_tools.gcs_client import GcsClient
-    from gcs_tools.launch import AutopilotProcess
+    from gcs_tools.client.gcs_client import GcsClient
+    from gcs_tools.sitl.launch import AutopilotProcess
     plant = plant_process()
     with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", "udpin:127.0.0.1:0",
                           "--gcs", "tcpin:127.0.0.1:0") as ap:
@@ -158,8 +158,8 @@ def test_set_message_interval_changes_the_rate(sitl):
 
 
 def test_arming_refused_without_plant_data(tmp_path):
-    from gcs_tools.gcs_client import GcsClient, GcsError
-    from gcs_tools.launch import AutopilotProcess
+    from gcs_tools.client.gcs_client import GcsClient, GcsError
+    from gcs_tools.sitl.launch import AutopilotProcess
     with GcsClient("udpin:127.0.0.1:0") as g:
         with AutopilotProcess(9, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
             g.wait_heartbeat(5.0)
@@ -172,7 +172,7 @@ def test_arming_refused_without_trim(sitl):
     g.param_set("AIRSPEED_MIN", 20.0)
     g.set_mode("GUIDED")
     assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, 21.0) == M.MAV_RESULT_ACCEPTED
-    from gcs_tools.gcs_client import GcsError
+    from gcs_tools.client.gcs_client import GcsError
     with pytest.raises(GcsError, match="no trim"):
         g.arm()
 

@@ -31,7 +31,7 @@ def test_bench_plant_writes_json_and_markdown(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_bench_learning_small(tmp_path, capsys, monkeypatch):
-    from gcs_tools import bench_learning
+    from gcs_tools.bench import learning as bench_learning
     monkeypatch.setattr(bench_learning, "TARGET_SAMPLES", 1200)
     j = tmp_path / "b.json"
     assert main(["bench", "learning", "--iterations", "20", "--json", str(j)]) == 0

@@ -200,7 +200,7 @@ def wait_for(predicate, timeout_s=10.0, poll_s=0.05):
 @pytest.fixture
 def loop(tmp_path):
     from conftest import Sitl
-    from gcs_tools.launch import LearnerProcess
+    from gcs_tools.sitl.launch import LearnerProcess
     log_path = tmp_path / "flight.csv"
     sitl = Sitl(tmp_path / "state", "--flight-log", str(log_path))
     started = []
@@ -295,7 +295,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
     """Autopilot and learner each join only a router (as on two machines); morph-gcs talks to it too."""
     from conftest import Sitl
     from gcs_tools.cli import main as gcs
-    from gcs_tools.launch import LearnerProcess
+    from gcs_tools.sitl.launch import LearnerProcess
     with zenoh.open(zenoh_config(mode="router")) as router:
         endpoint = listening_locators(router)[0]
         sitl = Sitl(tmp_path / "state", "--zenoh-connect", endpoint)

@@ -8,7 +8,7 @@ from dataclasses import astuple, replace
 
 import pytest
 
-from gcs_tools.missionfile import MissionFileError, load_mission, save_mission
+from gcs_tools.client.missionfile import MissionFileError, load_mission, save_mission
 from morph_core.errors import MorphError
 from morph_core.mission_item import MissionItem
 

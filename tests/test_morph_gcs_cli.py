@@ -12,8 +12,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import SPECS
 from gcs_tools.cli import main
-from gcs_tools.gcs_client import GcsClient
-from gcs_tools.missionfile import load_mission, save_mission
+from gcs_tools.client.gcs_client import GcsClient
+from gcs_tools.client.missionfile import load_mission, save_mission
 from morph_core.mission_item import MissionItem
 
 pytestmark = pytest.mark.process

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from gcs_tools.simclient import SimClient
+from gcs_tools.sitl.simclient import SimClient
 from morph_core.simlink import ActuatorCommand, encode_command, new_mavlink
 from sitl_plant.recorder import load_truth_log
 

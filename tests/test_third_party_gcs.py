@@ -24,7 +24,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import INT32, SPECS
-from gcs_tools.missionfile import save_mission
+from gcs_tools.client.missionfile import save_mission
 from morph_core.mission_item import MissionItem
 
 pytestmark = pytest.mark.process

@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from gcs_tools.plots import plot_flight
-from gcs_tools.tlog import FLIGHT_COLUMNS, LogError, load_flight_columns, load_tlog_columns
+from gcs_tools.client.tlog import FLIGHT_COLUMNS, LogError, load_flight_columns, load_tlog_columns
 from morph_core.gcs_wire import pwm_to_elevator
 from sitl_plant.recorder import COLUMNS
 

@@ -7,8 +7,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs_tools.gcs_client import GcsClient
-from gcs_tools.launch import AutopilotProcess, PlantProcess
+from gcs_tools.client.gcs_client import GcsClient
+from gcs_tools.sitl.launch import AutopilotProcess, PlantProcess
 from morph_core.mission_item import MissionItem
 
 pytestmark = pytest.mark.process
@@ -76,7 +76,7 @@ def test_gcs_lost_continue_when_configured(sitl):
 
 
 def test_disarm_in_flight_needs_force(sitl):
-    from gcs_tools.gcs_client import GcsError
+    from gcs_tools.client.gcs_client import GcsError
     s = sitl(plant_args=TRIMMED)
     g = s.gcs
     g.arm()

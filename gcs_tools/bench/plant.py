@@ -18,8 +18,8 @@ from sitl_plant import DEFAULT_AIRFRAME, data_path
 from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
 
-from .launch import PlantProcess
-from .simclient import SimClient
+from ..sitl.launch import PlantProcess
+from ..sitl.simclient import SimClient
 
 GOAL_PLANT_STEPS_PER_S = 5000
 

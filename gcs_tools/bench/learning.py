@@ -8,8 +8,8 @@ from pathlib import Path
 
 from autopilot.learning.daiml import DaimlConfig
 
-from .collect import collect
-from .train import report_markdown, train
+from ..learning.collect import collect
+from ..learning.train import report_markdown, train
 
 GOAL_TRAINING_S = 180.0
 TARGET_SAMPLES = 30000

@@ -43,8 +43,8 @@ from sitl_plant.plant import Plant
 from sitl_plant.recorder import load_truth_log
 from sitl_plant.settings import load_settings
 
-from .gcs_client import GcsClient
-from .sitl import SitlStack
+from ..client.gcs_client import GcsClient
+from ..sitl.stack import SitlStack
 
 TARGET = FlightTarget(40.0, 5000.0)
 XI_E = 0.2
@@ -186,7 +186,7 @@ def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, 
               "controllers": out, "saving_vs_lqr_fixed_span_pct": saving,
               "paper_saving_pct": PAPER_SAVING_PCT, "goal_saving_pct": GOAL_SAVING_PCT}
     if plots is not None:
-        from .plots import plot_comparison
+        from ..plots import plot_comparison
         result["plots"] = [str(p) for p in plot_comparison(flights, plots, f"{through}, noise {noise}")]
     return result
 

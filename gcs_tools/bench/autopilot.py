@@ -5,7 +5,7 @@ import os
 import platform
 import time
 
-from .bench_paper import fly_mavlink
+from .paper import fly_mavlink
 
 GOAL_REALTIME_FACTOR = 20.0
 

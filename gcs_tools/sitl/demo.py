@@ -12,15 +12,15 @@ from morph_core.mission_item import MissionItem
 from sitl_plant import DEFAULT_AIRFRAME, data_path
 from sitl_plant.recorder import load_truth_log
 
-from .fly import fly_mission
-from .gcs_client import GcsClient
+from ..client.fly import fly_mission
+from ..client.gcs_client import GcsClient
+from ..client.missionfile import save_mission
+from ..client.tlog import load_tlog_columns
+from ..plots import plot_flight
 from .launch import PlantProcess
-from .missionfile import save_mission
 from .openloop import fly_open_loop, script_for_target
-from .plots import plot_flight
 from .simclient import SimClient
-from .sitl import SitlStack
-from .tlog import load_tlog_columns
+from .stack import SitlStack
 
 REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
@@ -44,7 +44,7 @@ def run_demo(out: Path) -> int:
     """The paper's scenario for every controller (table and plots), then a mission with the default one."""
     from autopilot.params import CONTROLLERS, SPECS
 
-    from . import bench_paper
+    from ..bench import paper as bench_paper
     out.mkdir(parents=True, exist_ok=True)
     default = CONTROLLERS[int(next(s for s in SPECS if s.name == "CTRL_TYPE").default)]
     print("demo: the paper's scenario (x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] to 40 m/s, 5000 m, 60 s) "

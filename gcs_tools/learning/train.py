@@ -111,7 +111,7 @@ def report_markdown(report: dict) -> str:
 def plot_fit(model: LearnedModel, held: list[dict], path: Path) -> Path:
     """Measured y against the adapted prediction, per component and span (like the paper's Fig. 3)."""
     from autopilot.learning.evaluate import adapt_a
-    from .plots import plt
+    from ..plots import plt
     fig, axes = plt.subplots(len(COMPONENTS), len(held), figsize=(3 * len(held), 9), squeeze=False)
     for j, d in enumerate(held):
         early, late = split_in_time(d, 0.2)

@@ -21,8 +21,8 @@ from autopilot.learning.dataset import read_meta, samples_from_flight, save_span
 from morph_core.airframe import load_airframe
 from morph_core.mission_item import MissionItem
 
-from .gcs_client import GcsClient
-from .sitl import SitlStack
+from ..client.gcs_client import GcsClient
+from ..sitl.stack import SitlStack
 
 DEFAULT_SPANS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 AIRSPEEDS_M_S = (35.0, 50.0)

@@ -1,0 +1,1 @@
+"""Benchmarks: the plant, the whole loop, learning and the paper's controller comparison."""
