@@ -30,6 +30,16 @@ DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 MODEL_FILE = "model.morph"      # in --state-dir: the last accepted model
 
 
+def _system_id(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"a system id is an integer 1..255, got {text!r}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="morph-autopilot", description=__doc__)
     ap.add_argument("--sim", default="udpout:127.0.0.1:14560", help="the plant's sim link (default udpout:127.0.0.1:14560)")
@@ -37,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT")
     ap.add_argument("--no-default-gcs", action="store_true",
                     help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}")
+    ap.add_argument("--sysid", type=_system_id, default=VEHICLE_SYSTEM_ID,
+                    help=f"MAVLink system id of the vehicle, 1..255 (default {VEHICLE_SYSTEM_ID}); also its zenoh key prefix morph/<sysid>/")
     ap.add_argument("--state-dir", type=Path, default=Path("autopilot-state"),
                     help="where parameters and the mission persist (default ./autopilot-state)")
     ap.add_argument("--airframe", type=Path, default=None, help="the autopilot's own airframe TOML")
@@ -65,7 +77,7 @@ def open_model_link(args, blob: bytes, model, key, airframe, params):
     try:
         validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
                                    min_samples=int(params.get("MDL_MIN_SAMPLES")))
-        link = ModelLink(session, Keys(VEHICLE_SYSTEM_ID), blob, model, validator,
+        link = ModelLink(session, Keys(args.sysid), blob, model, validator,
                          persist_path=args.state_dir / MODEL_FILE)
     except Exception:
         session.close()
@@ -111,14 +123,14 @@ def main(argv: list[str] | None = None) -> int:
         urls = ([] if args.no_default_gcs else list(DEFAULT_GCS)) + args.gcs
         if not urls:
             raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
-        links = [open_link(u, tlog) for u in urls]
+        links = [open_link(u, tlog, args.sysid) for u in urls]
         key = read_key(args.model_key_file)
         blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
         vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
         if not args.no_zenoh:
             session, model_link = open_model_link(args, blob, model, key, airframe, params)
-        loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link)
+        loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid)
         if model_link is not None:
             model_link.notify = lambda sev, text: loop.out.statustext(sev, text)
     except (MorphError, OSError, ValueError, zenoh.ZError) as exc:

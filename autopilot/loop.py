@@ -55,17 +55,19 @@ class Outbox:
 
 
 class AutopilotLoop:
-    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None):
+    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None,
+                 system_id: int = VEHICLE_SYSTEM_ID):
         self.v = vehicle
+        self.system_id = system_id
         self.flight_log = flight_log
         self.model_link = model_link
         if model_link is not None:   # what each flight batch says of the vehicle, asked once per batch
-            model_link.describe = lambda: {"sysid": VEHICLE_SYSTEM_ID, "mode": self.v.mode_name}
+            model_link.describe = lambda: {"sysid": system_id, "mode": self.v.mode_name}
         self.links = links
         _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
         self.sim = client_udp(host)
-        self.sim_mav = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+        self.sim_mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)
         self.assembler = StepAssembler()
         self.telemetry = TelemetryBuilder(vehicle)
         self.schedule = Schedule()
@@ -74,7 +76,7 @@ class AutopilotLoop:
         self.params = ParamService(vehicle.params, self.out)
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         vehicle.on_reached = self.missions.reached
-        self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, VEHICLE_SYSTEM_ID)
+        self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, system_id)
         self.services = (self.commands, self.params, self.missions)
         self.latency_s = np.zeros(_LATENCY_RING)
         self.steps = 0
@@ -150,7 +152,7 @@ class AutopilotLoop:
     def _read_gcs(self, link: Link, sock) -> None:
         now = time.monotonic()
         for msg in link.read(sock):
-            if msg.get_srcSystem() == VEHICLE_SYSTEM_ID and msg.get_srcComponent() == VEHICLE_COMPONENT_ID:
+            if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == VEHICLE_COMPONENT_ID:
                 continue   # our own echo (e.g. a GCS forwarding)
             if msg.get_type() == "HEARTBEAT":
                 if msg.type == M.MAV_TYPE_GCS:

@@ -215,3 +215,28 @@ def test_manual_mode_passes_sticks_to_the_surfaces(sitl):
     g.mav.rc_channels_override_send(1, 1, 0, 1900, 1100, 0, 0, 0, 0, 0)
     servo = g.recv("SERVO_OUTPUT_RAW", 2.0, cond=lambda m: m.servo3_raw == 1100)
     assert servo is not None and servo.servo2_raw == 1900
+
+
+def test_system_id_is_settable_and_commands_for_others_are_ignored(plant_process, tmp_path):
+    """--sysid N: the vehicle speaks as system N and ignores commands aimed at system 1."""
+    from gcs_tools.client.gcs_client import GcsClient
+    from gcs_tools.sitl.launch import AutopilotProcess
+    plant = plant_process()
+    with GcsClient("udpin:127.0.0.1:0", target_system=7) as g:
+        with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}",
+                              "--sysid", "7"):
+            hb = g.wait_heartbeat(3.0)
+            assert hb.get_srcSystem() == 7
+            g.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15,
+                                    0, 0, 0, 0, 0)
+            assert g.recv("COMMAND_ACK", 1.0) is None
+            g.set_mode("GUIDED")
+            assert g.recv("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 15) is not None
+
+
+def test_bad_system_id_is_refused_in_one_line(tmp_path):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--sysid", "300", "--state-dir", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "system id" in r.stderr and "Traceback" not in r.stderr

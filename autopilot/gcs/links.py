@@ -17,7 +17,7 @@ from morph_core.simlink import new_mavlink, parse_datagram
 
 log = logging.getLogger("autopilot.gcs")
 
-VEHICLE_SYSTEM_ID = 1
+VEHICLE_SYSTEM_ID = 1          # the default; --sysid sets another
 VEHICLE_COMPONENT_ID = 1
 _MAX_UDP_PEERS = 8
 _PEER_TTL_S = 30.0
@@ -43,10 +43,11 @@ class TelemetryLog:
 class Link:
     """One GCS endpoint. ``sockets()`` for select, ``read(sock)`` for frames, ``send(data)``."""
 
-    def __init__(self, url: str, tlog: TelemetryLog | None = None):
+    def __init__(self, url: str, tlog: TelemetryLog | None = None, system_id: int = VEHICLE_SYSTEM_ID):
         self.url = url
         self.tlog = tlog
-        self.mav = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+        self.system_id = system_id
+        self.mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)
         self.last_heartbeat_s: float | None = None
         self.bad_frames = 0
         self.sent = 0
@@ -107,8 +108,8 @@ class Link:
 class UdpOutLink(Link):
     """Sends to a fixed address (a GCS listening there); takes replies from it."""
 
-    def __init__(self, url: str, host: str, port: int, tlog=None):
-        super().__init__(url, tlog)
+    def __init__(self, url: str, host: str, port: int, tlog=None, system_id: int = VEHICLE_SYSTEM_ID):
+        super().__init__(url, tlog, system_id)
         self.dest = (host, port)
         self.sock = client_udp(host)
 
@@ -130,8 +131,8 @@ class UdpOutLink(Link):
 class UdpInLink(Link):
     """Listens; answers every peer heard from in the last 30 s."""
 
-    def __init__(self, url: str, host: str, port: int, tlog=None):
-        super().__init__(url, tlog)
+    def __init__(self, url: str, host: str, port: int, tlog=None, system_id: int = VEHICLE_SYSTEM_ID):
+        super().__init__(url, tlog, system_id)
         self.sock = bound_udp(host, port, LinkError, url)
         self.peers: dict[tuple, float] = {}
 
@@ -168,8 +169,8 @@ class UdpInLink(Link):
 class TcpInLink(Link):
     """Listens for TCP clients; each connection gets its own stream parser."""
 
-    def __init__(self, url: str, host: str, port: int, tlog=None):
-        super().__init__(url, tlog)
+    def __init__(self, url: str, host: str, port: int, tlog=None, system_id: int = VEHICLE_SYSTEM_ID):
+        super().__init__(url, tlog, system_id)
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -196,7 +197,7 @@ class TcpInLink(Link):
                 return []
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self.conns[conn] = new_mavlink(VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+            self.conns[conn] = new_mavlink(self.system_id, VEHICLE_COMPONENT_ID)
             log.info("%s: client %s:%d connected", self.url, *addr)
             return []
         try:
@@ -224,7 +225,7 @@ class TcpInLink(Link):
                 self._drop(conn)
 
 
-def open_link(url: str, tlog: TelemetryLog | None = None) -> Link:
+def open_link(url: str, tlog: TelemetryLog | None = None, system_id: int = VEHICLE_SYSTEM_ID) -> Link:
     scheme, host, port = parse_endpoint(url, ("udpout", "udpin", "tcpin"), LinkError, "a GCS link")
     cls = {"udpout": UdpOutLink, "udpin": UdpInLink, "tcpin": TcpInLink}[scheme]
-    return cls(url, host, port, tlog)
+    return cls(url, host, port, tlog, system_id)
