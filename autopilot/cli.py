@@ -11,6 +11,7 @@ from pathlib import Path
 import zenoh
 
 from morph_core.airframe import load_airframe
+from morph_core.atomic import BackgroundWriter
 from morph_core.errors import MorphError
 
 from . import DEFAULT_AIRFRAME, data_path
@@ -71,14 +72,14 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def open_model_link(args, blob: bytes, model, key, airframe, params):
+def open_model_link(args, blob: bytes, model, key, airframe, params, writer):
     listen = tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,))
     session = zenoh.open(zenoh_config(listen=listen, connect=tuple(args.zenoh_connect)))
     try:
         validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
                                    min_samples=int(params.get("MDL_MIN_SAMPLES")))
         link = ModelLink(session, Keys(args.sysid), blob, model, validator,
-                         persist_path=args.state_dir / MODEL_FILE)
+                         persist_path=args.state_dir / MODEL_FILE, writer=writer)
     except Exception:
         session.close()
         raise
@@ -106,11 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
     tlog = flight_log = session = model_link = None
+    # Parameters, mission and model are persisted off the control thread: a fsync never delays a step.
+    writer = BackgroundWriter(on_error=lambda path, exc: logging.getLogger("autopilot").error(
+        "could not persist %s: %s", path, exc))
     try:
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         args.state_dir.mkdir(parents=True, exist_ok=True)
-        params = ParamStore(args.state_dir / "params.json")
-        missions = MissionStore(args.state_dir / "mission.json")
+        params = ParamStore(args.state_dir / "params.json", writer=writer)
+        missions = MissionStore(args.state_dir / "mission.json", writer=writer)
         for item in args.param:
             name, sep, value = item.partition("=")
             try:
@@ -129,13 +133,14 @@ def main(argv: list[str] | None = None) -> int:
         vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
         if not args.no_zenoh:
-            session, model_link = open_model_link(args, blob, model, key, airframe, params)
+            session, model_link = open_model_link(args, blob, model, key, airframe, params, writer)
         loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid)
         if model_link is not None:
             model_link.notify = lambda sev, text: loop.out.statustext(sev, text)
     except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
         print(f"morph-autopilot: error: {exc}", file=sys.stderr)
         _close_zenoh(model_link, session)
+        writer.close()
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: loop.stop())
@@ -156,10 +161,11 @@ def main(argv: list[str] | None = None) -> int:
             flight_log.close()
         if tlog is not None:
             tlog.close()
-        stats = {"latency": loop.latency_stats(), "commands_sent": loop.commands_sent,
+        stats = {**loop.stats(),
                  "controller": vehicle.controller.stats() if vehicle.controller else None,
                  "model": model_link.stats() if model_link else {"model": vehicle.model.digest}}
         _close_zenoh(model_link, session)
+        writer.close()
     if args.stats_json:
         args.stats_json.write_text(json.dumps(stats, indent=2))
     print(f"morph-autopilot: stopped; {loop.steps} control steps", file=sys.stderr)

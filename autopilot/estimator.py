@@ -1,8 +1,9 @@
 """State estimate from the sim link: the sensors are trusted as they come.
 
 The plant's sensors carry their own (configured) noise; this estimator only
-converts and keeps the along-track position. It detects a restarted plant
-(time going backwards) so modes can re-initialize.
+converts and keeps the along-track position. It notices a restarted plant by
+its run id (every step carries it) and keeps a flight clock that runs on
+across restarts, so timed mission items never start over.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from morph_core.simlink import ActuatorCommand, SimState
 
 @dataclass(frozen=True)
 class EstimatedState:
-    time_s: float
+    time_s: float                 # the plant's simulated time (starts again at 0 in a new plant run)
     x: tuple[float, float, float, float, float]   # [V, alpha, theta, q, h], SI
     lat_deg: float
     lon_deg: float
@@ -22,6 +23,7 @@ class EstimatedState:
     climb_rate_m_s: float
     vel_ned_m_s: tuple[float, float, float]
     actuators: ActuatorCommand
+    flight_time_s: float = 0.0    # simulated time of this flight, continuous across plant restarts
 
     @property
     def airspeed_m_s(self) -> float:
@@ -36,13 +38,20 @@ class PassThroughEstimator:
     def __init__(self) -> None:
         self.last: EstimatedState | None = None
         self.restarts = 0
+        self._run_id: int | None = None
+        self._clock_offset_s = 0.0    # flight time minus plant time in this run
 
     def update(self, s: SimState) -> EstimatedState:
-        if self.last is not None and s.time_us / 1e6 < self.last.time_s:
+        t = s.time_us / 1e6
+        run = s.plant.run_id if s.plant is not None else None
+        if self.last is not None and run != self._run_id:
             self.restarts += 1
+            self._clock_offset_s = self.last.flight_time_s - t   # the flight clock goes on from where it was
+        self._run_id = run
         vn, ve, vd = s.vel_ned_m_s
         self.last = EstimatedState(
-            time_s=s.time_us / 1e6, x=s.state, lat_deg=s.lat_deg, lon_deg=s.lon_deg,
+            time_s=t, x=s.state, lat_deg=s.lat_deg, lon_deg=s.lon_deg,
             heading_rad=s.heading_rad, ground_speed_m_s=(vn * vn + ve * ve) ** 0.5,
-            climb_rate_m_s=-vd, vel_ned_m_s=s.vel_ned_m_s, actuators=s.actuators)
+            climb_rate_m_s=-vd, vel_ned_m_s=s.vel_ned_m_s, actuators=s.actuators,
+            flight_time_s=t + self._clock_offset_s)
         return self.last

@@ -1,34 +1,43 @@
 """The autopilot process: one select loop over the sim link and every GCS link.
 
-A completed sim-link step is turned into a command and sent back at once
-(lockstep runs as fast as both processes allow); GCS traffic is served as it
-arrives; telemetry, heartbeats, failsafes and protocol retries run on the
-wall clock.
+The control step has priority. Each turn of the loop first takes what the
+plant sent and answers a completed step with its command at once (lockstep
+runs as fast as both processes allow); only then does it serve GCS traffic,
+and at most GCS_MESSAGES_PER_TURN messages of it, so no burst from a ground
+station can delay a control step by more than one small slice of work.
+GCS datagrams are parsed into a bounded inbox per link (round robin between
+links, overflow dropped and counted); telemetry, heartbeats, failsafes,
+parameter streams and protocol retries run on the wall clock.
+
+No exception from a link handler leaves its service: it is counted, reported
+once by STATUSTEXT, and the message dropped (:class:`autopilot.faults.FaultLog`).
 """
 from __future__ import annotations
 
 import logging
 import select
 import time
+from collections import deque
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.endpoints import client_udp, parse_endpoint
-from morph_core.errors import SimLinkError
-from morph_core.simlink import StepAssembler, encode_command, new_mavlink
-
+from .faults import FaultLog
 from .gcs.commands import CommandService
 from .gcs.links import VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, Link
 from .gcs.mission_service import MissionService
 from .gcs.params_service import ParamService
 from .gcs.telemetry import Schedule, TelemetryBuilder
+from .plant_link import PlantLink
 from .vehicle import Vehicle
 
 log = logging.getLogger("autopilot")
 M = mavlink
 HOUSEKEEPING_PERIOD_S = 0.002
 FAILSAFE_RESEND_S = 0.5
+GCS_MESSAGES_PER_TURN = 16     # GCS messages served between two looks at the sim link
+GCS_DATAGRAMS_PER_READ = 8     # datagrams taken from one GCS socket per turn
+GCS_INBOX_CAP = 128            # parsed GCS messages waiting per link; beyond, dropped and counted
 _LATENCY_RING = 1 << 17
 
 
@@ -64,23 +73,20 @@ class AutopilotLoop:
         if model_link is not None:   # what each flight batch says of the vehicle, asked once per batch
             model_link.describe = lambda: {"sysid": system_id, "mode": self.v.mode_name}
         self.links = links
-        _, host, port = parse_endpoint(sim_url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
-        self.plant_addr = (host, port)
-        self.sim = client_udp(host)
-        self.sim_mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)
-        self.assembler = StepAssembler()
+        self.plant = PlantLink(sim_url, system_id, VEHICLE_COMPONENT_ID)
         self.telemetry = TelemetryBuilder(vehicle)
         self.schedule = Schedule()
         self.out = Outbox(links, self.telemetry)
+        self.faults = FaultLog(lambda sev, text: self.out.statustext(sev, text))
         vehicle.notify = lambda sev, text: self.out.statustext(sev, text)
         self.params = ParamService(vehicle.params, self.out)
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         vehicle.on_reached = self.missions.reached
         self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, system_id)
         self.services = (self.commands, self.params, self.missions)
+        self.inbox: dict[Link, deque] = {link: deque() for link in links}
         self.latency_s = np.zeros(_LATENCY_RING)
         self.steps = 0
-        self.commands_sent = 0
         self._last_step = None
         self._awaiting_step = False
         self._stop = False
@@ -91,57 +97,56 @@ class AutopilotLoop:
         self._sockets: dict = {}
         self._refresh_sockets()
 
+    @property
+    def commands_sent(self) -> int:
+        return self.plant.commands_sent
+
     def stop(self) -> None:
         self._stop = True
 
     def close(self) -> None:
-        self.sim.close()
+        self.plant.close()
         for link in self.links:
             link.close()
 
     def _refresh_sockets(self) -> None:
-        self._sockets = {self.sim: None}
+        self._sockets = {self.plant.sock: None}
         for link in self.links:
             for s in link.sockets():
                 self._sockets[s] = link
 
     # --- sim link -----------------------------------------------------------
-    def _send_plant(self, data: bytes) -> None:
-        try:
-            self.sim.sendto(data, self.plant_addr)
-        except OSError:
-            pass
-
-    def _send_command(self, cmd, armed: bool) -> None:
-        t = self.v.state.time_s if self.v.state else 0.0
-        self._send_plant(encode_command(self.sim_mav, int(t * 1e6), cmd, armed=armed, lockstep=True))
-        self.commands_sent += 1
+    def _send_command(self, cmd, answering_time_us: int, now: float) -> None:
+        self.plant.send_command(cmd, answering_time_us, now, armed=True)
 
     def _read_sim(self) -> None:
-        while True:
-            try:
-                data = self.sim.recv(65535)
-            except OSError:
-                return
-            t_in = time.perf_counter()
-            now = time.monotonic()
+        t_in = time.perf_counter()
+        now = time.monotonic()
+        steps, heard = self.plant.read(now)
+        if heard:
             self.v.on_plant_message(now)
-            for step in self.assembler.feed(data):
-                self._last_step = step
-                self._control(step, now, t_in)
+        for step in steps:
+            self._last_step = step
+            self._control(step, now, t_in)
 
     def _control(self, step, now: float, t_in: float) -> None:
-        cmd = self.v.on_step(step, now)
+        try:
+            cmd = self.v.on_step(step, now)
+        except Exception as exc:   # a bug or an input nobody foresaw: hold the trim, keep flying
+            self.faults.count(f"control step: {type(exc).__name__}", "control step failed: holding trim outputs",
+                              severity=M.MAV_SEVERITY_ERROR, exc=exc)
+            cmd = self.v.safe_command() if self.v.armed else None
         self._awaiting_step = cmd is not None
-        if cmd is not None:
-            self._send_command(cmd, armed=True)
-            if self.flight_log is not None:
-                self.flight_log.record(step, cmd)
-            if self.model_link is not None:
-                self.model_link.record(step, cmd)
-            self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
-            self.steps += 1
-            self.v.after_command()
+        if cmd is None:
+            return
+        self._send_command(cmd, step.time_us, now)
+        if self.flight_log is not None:
+            self.faults.guard("flight log", self.flight_log.record, step, cmd)
+        if self.model_link is not None:
+            self.faults.guard("flight data", self.model_link.record, step, cmd)
+        self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
+        self.steps += 1
+        self.faults.guard("controller refresh", self.v.after_command)
 
     def _kick(self) -> None:
         """Just armed (or the plant came back): in lockstep nothing moves until we command."""
@@ -149,25 +154,58 @@ class AutopilotLoop:
             self._control(self._last_step, time.monotonic(), time.perf_counter())
 
     # --- GCS ------------------------------------------------------------------
-    def _read_gcs(self, link: Link, sock) -> None:
+    def _pump_gcs(self, link: Link, sock) -> None:
+        """Parse what one GCS socket holds into the link's inbox (bounded)."""
+        box = self.inbox[link]
+        if len(box) >= GCS_INBOX_CAP:
+            return   # served first; the kernel buffer holds (or drops) the rest
         now = time.monotonic()
-        for msg in link.read(sock):
+        for msg in link.read(sock, GCS_DATAGRAMS_PER_READ):
             if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == VEHICLE_COMPONENT_ID:
                 continue   # our own echo (e.g. a GCS forwarding)
             if msg.get_type() == "HEARTBEAT":
                 if msg.type == M.MAV_TYPE_GCS:
                     link.last_heartbeat_s = now
                 continue
-            armed_mode = (self.v.armed, self.v.mode)
-            for service in self.services:
-                if service.handle(link, msg):
-                    break
-            if (self.v.armed, self.v.mode) != armed_mode:
-                # Ground stations read arming and mode from HEARTBEAT only: say it now.
-                self.out.broadcast(self.telemetry.heartbeat())
-        self._kick()
+            if len(box) >= GCS_INBOX_CAP:
+                self.faults.count("gcs overflow", f"GCS input faster than served on {link.url}: dropped")
+                continue
+            box.append(msg)
         if len(link.sockets()) != sum(1 for l in self._sockets.values() if l is link):
             self._refresh_sockets()   # a TCP client came or went
+
+    def _serve_gcs(self) -> None:
+        """At most GCS_MESSAGES_PER_TURN queued messages, one link at a time in turn."""
+        served = 0
+        while served < GCS_MESSAGES_PER_TURN:
+            progressed = False
+            for link, box in self.inbox.items():
+                if box and served < GCS_MESSAGES_PER_TURN:
+                    self._handle_gcs(link, box.popleft())
+                    served += 1
+                    progressed = True
+            if not progressed:
+                break
+        if served:
+            self._kick()
+
+    def _handle_gcs(self, link: Link, msg) -> None:
+        armed_mode = (self.v.armed, self.v.mode)
+        for service in self.services:
+            try:
+                if service.handle(link, msg):
+                    break
+            except Exception as exc:
+                kind = msg.get_type()
+                self.faults.count(f"{kind}: {type(exc).__name__}", f"bad {kind} dropped ({type(exc).__name__})",
+                                  exc=exc)
+                break
+        if (self.v.armed, self.v.mode) != armed_mode:
+            # Ground stations read arming and mode from HEARTBEAT only: say it now.
+            self.out.broadcast(self.telemetry.heartbeat())
+
+    def _gcs_pending(self) -> bool:
+        return any(self.inbox.values())
 
     def last_gcs_heartbeat(self) -> float | None:
         beats = [l.last_heartbeat_s for l in self.links if l.last_heartbeat_s is not None]
@@ -179,21 +217,21 @@ class AutopilotLoop:
             self.out.broadcast(self.telemetry.heartbeat())
             self._next_heartbeat = now + 1.0
         if now >= self._next_plant_hello:
-            # The plant answers a new peer's heartbeat with its current state.
-            self._send_plant(self.sim_mav.heartbeat_encode(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                           0, 0, M.MAV_STATE_ACTIVE).pack(self.sim_mav))
+            self.plant.hello()   # the plant answers with its current state
             self._next_plant_hello = now + 1.0
         for msg_id in self.schedule.due(now):
-            msg = self.telemetry.build(msg_id)
+            msg = self.faults.guard("telemetry", self.telemetry.build, msg_id)
             if msg is not None:
                 self.out.broadcast(msg)
-        self.missions.tick(now)
+        self.faults.guard("parameter stream", self.params.tick)
+        self.faults.guard("mission protocol", self.missions.tick, now)
         if self.model_link is not None:
-            self._model_housekeeping(now)
+            self.faults.guard("model link", self._model_housekeeping, now)
         self.v.check_failsafes(now, self.last_gcs_heartbeat())
         if self.v.armed and self.v.plant_failsafe and now - self._last_resend >= FAILSAFE_RESEND_S:
             # Hold safe outputs; in lockstep this also restarts a plant that came back.
-            self._send_command(self.v.safe_command(), armed=True)
+            t_us = self._last_step.time_us if self._last_step is not None else 0
+            self._send_command(self.v.safe_command(), t_us, now)
             self._last_resend = now
 
     def _model_housekeeping(self, now: float) -> None:
@@ -210,19 +248,24 @@ class AutopilotLoop:
             if now >= self._next_housekeeping:
                 self._housekeeping(now)
                 self._next_housekeeping = now + HOUSEKEEPING_PERIOD_S
-            timeout = max(0.0, min(self._next_housekeeping, self._next_heartbeat) - now)
+            self.plant.resend_due(now)
+            wake = min(self._next_housekeeping, self._next_heartbeat)
+            deadline = self.plant.next_deadline()
+            if deadline is not None:
+                wake = min(wake, deadline)
+            timeout = 0.0 if self._gcs_pending() else max(0.0, wake - now)
             try:
                 readable, _, _ = select.select(list(self._sockets), [], [], timeout)
             except (OSError, ValueError):   # a TCP client socket closed under us
                 self._refresh_sockets()
                 continue
+            if self.plant.sock in readable:
+                self._read_sim()
             for sock in readable:
-                if sock is self.sim:
-                    self._read_sim()
-                else:
-                    link = self._sockets.get(sock)
-                    if link is not None:
-                        self._read_gcs(link, sock)
+                link = self._sockets.get(sock)
+                if link is not None:
+                    self._pump_gcs(link, sock)
+            self._serve_gcs()
 
     def latency_stats(self) -> dict:
         n = min(self.steps, _LATENCY_RING)
@@ -231,3 +274,7 @@ class AutopilotLoop:
         lat = self.latency_s[:n] * 1e6
         return {"steps": self.steps, "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99)),
                 "max_us": float(lat.max())}
+
+    def stats(self) -> dict:
+        return {"latency": self.latency_stats(), "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
+                "faults": self.faults.as_dict(), "gcs": {l.url: l.stats() for l in self.links}}

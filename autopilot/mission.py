@@ -52,7 +52,8 @@ class Home:
 class MissionStore:
     """The stored mission (item 0 = home), persisted atomically as JSON."""
 
-    def __init__(self, path: str | Path | None):
+    def __init__(self, path: str | Path | None, writer=None):
+        self.writer = writer            # a BackgroundWriter: persist off the caller's thread
         self.path = Path(path) if path is not None else None
         self.items: list[MissionItem] = []
         if self.path is not None:
@@ -66,7 +67,11 @@ class MissionStore:
     def replace(self, items: list[MissionItem]) -> None:
         items = [it.renumbered(i) for i, it in enumerate(items)]
         if self.path is not None:
-            write_atomic(self.path, json.dumps([asdict(it) for it in items]).encode())
+            data = json.dumps([asdict(it) for it in items]).encode()
+            if self.writer is not None:
+                self.writer.submit(self.path, data)
+            else:
+                write_atomic(self.path, data)
         self.items = items
 
 

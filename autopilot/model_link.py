@@ -3,11 +3,15 @@
 - Flight data: every control step is recorded; each ``batch_steps`` steps go out
   as one flight batch (congestion control DROP: a slow learner loses data, the
   control loop never waits).
-- Model updates: received latest-wins (``RingChannel(1)``), validated on a worker
-  thread (hash, HMAC if a key is configured, shapes, finite values, accuracy on
-  this vehicle's own recent flight data against the current model), and handed
-  to the control thread, which swaps it in between two control steps. The
-  verdict goes to ``model/status`` and to the ground stations as STATUSTEXT.
+- Model updates: received latest-wins (``RingChannel(1)``); one larger than
+  MODEL_MAX_BYTES is refused from its length alone, before it is copied. The
+  bytes are taken and validated on a worker thread (hash, HMAC if a key is
+  configured, shapes, finite values, accuracy on this vehicle's own recent
+  flight data against the current model) and handed to the control thread,
+  which swaps it in between two control steps; the accepted bundle is written
+  to disk by a background writer. Nothing of it runs on the control thread but
+  the swap. The verdict goes to ``model/status`` and to the ground stations as
+  STATUSTEXT.
 - The current model answers queries on ``model/current``; an accepted model is
   also written to the state directory, so a restart flies the last accepted one.
 - The learner's liveliness token and heartbeat are watched only to report on it:
@@ -37,6 +41,7 @@ from .learning.model import LearnedModel
 log = logging.getLogger("autopilot.model")
 _INFO, _WARNING = 6, 4           # MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
 _RECENT_STEPS = 6000          # 60 s at 100 Hz: the data a candidate model is judged on
+MODEL_MAX_BYTES = 8 << 20     # a model update (or --model file) larger than this is refused unread
 
 
 @dataclass
@@ -111,11 +116,12 @@ class ModelLink:
 
     def __init__(self, session: zenoh.Session, keys: Keys, blob: bytes, model: LearnedModel,
                  validator: ModelValidator, *, persist_path: Path | None = None, batch_steps: int = 100,
-                 notify=lambda severity, text: None):
+                 notify=lambda severity, text: None, writer=None):
         self.session, self.keys = session, keys
         self.blob, self.model = blob, model
         self.validator = validator
         self.persist_path = persist_path
+        self.writer = writer            # BackgroundWriter for the accepted bundle (None: write in place)
         self.notify = notify
         self.batch_steps = batch_steps
         self.describe = lambda: {}      # metadata of each flight batch (the loop sets it)
@@ -123,6 +129,7 @@ class ModelLink:
         self._batch: list[tuple] = []
         self.steps = 0
         self.batches_sent = 0
+        self.rows_dropped = 0           # non-finite flight rows kept out of the batches
         self.accepted = 0
         self.rejected = 0
         self.last_verdict: Verdict | None = None
@@ -150,6 +157,12 @@ class ModelLink:
     def _publish_batch(self, meta: dict) -> None:
         rows = np.array(self._batch)
         self._batch.clear()
+        finite = np.isfinite(rows).all(axis=1)
+        if not finite.all():            # a bundle carries finite numbers only
+            self.rows_dropped += int((~finite).sum())
+            rows = rows[finite]
+            if not len(rows):
+                return
         cols = {name: rows[:, i] for i, name in enumerate(COLUMNS)}
         self._data_pub.put(pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent}))
         self.batches_sent += 1
@@ -161,8 +174,9 @@ class ModelLink:
         except Exception:   # zenoh swallows callback exceptions: say it ourselves
             log.exception("answering a model/current query failed")
 
-    def _validate(self, blob: bytes, recent: dict, armed: bool) -> None:
+    def _validate(self, payload, recent: dict, armed: bool) -> None:
         try:
+            blob = bytes(payload.to_bytes())
             verdict = self.validator.check(blob, self.model, recent, armed)
         except Exception as exc:   # never let a bad bundle kill the worker silently
             log.exception("model validation failed")
@@ -180,11 +194,24 @@ class ModelLink:
         if self._worker is None:
             sample = self._updates.try_recv()
             if sample is not None:
-                blob = bytes(sample.payload.to_bytes())
-                self._worker = threading.Thread(target=self._validate, args=(blob, self.recent.columns(), armed),
+                size = len(sample.payload)
+                if size > MODEL_MAX_BYTES:
+                    return self._conclude(Verdict(False, f"update of {size} bytes is over the "
+                                                         f"{MODEL_MAX_BYTES} byte limit: not read"),
+                                          step_index, time_s)
+                self._worker = threading.Thread(target=self._validate,
+                                                args=(sample.payload, self.recent.columns(), armed),
                                                 name="model-validation", daemon=True)
                 self._worker.start()
         return None
+
+    def _persist(self) -> None:
+        if self.persist_path is None:
+            return
+        if self.writer is not None:
+            self.writer.submit(self.persist_path, self.blob)
+        else:
+            write_atomic(self.persist_path, self.blob)
 
     def _conclude(self, verdict: Verdict, step_index: int, time_s: float) -> LearnedModel | None:
         self.last_verdict = verdict
@@ -194,8 +221,7 @@ class ModelLink:
             self.accepted += 1
             self._previous = (self.model, self.blob)
             self.model, self.blob = verdict.model, verdict.blob
-            if self.persist_path is not None:
-                write_atomic(self.persist_path, verdict.blob)
+            self._persist()
             self.notify(_INFO, f"model {short} accepted")
         else:
             self.rejected += 1
@@ -214,8 +240,7 @@ class ModelLink:
         self._previous = None
         self.accepted -= 1
         self._conclude(Verdict(False, reason, digest), step_index, time_s)
-        if self.persist_path is not None:
-            write_atomic(self.persist_path, self.blob)
+        self._persist()
 
     # --- presence ---------------------------------------------------------------
     def tick(self, now: float) -> None:
@@ -229,7 +254,8 @@ class ModelLink:
             self._learner_state = state
 
     def stats(self) -> dict:
-        return {"model": self.model.digest, "batches_sent": self.batches_sent, "accepted": self.accepted,
+        return {"model": self.model.digest, "batches_sent": self.batches_sent, "rows_dropped": self.rows_dropped,
+                "accepted": self.accepted,
                 "rejected": self.rejected, "learner": self._learner_state,
                 "last_verdict": self.last_verdict.as_dict() if self.last_verdict else None}
 
@@ -251,6 +277,9 @@ def load_initial_model(explicit: Path | None, persisted: Path | None, default: P
     problems = []
     for path, origin in candidates:
         try:
+            size = Path(path).stat().st_size
+            if size > MODEL_MAX_BYTES:
+                raise BundleError(f"{size} bytes is over the {MODEL_MAX_BYTES} byte limit for a model")
             blob = Path(path).read_bytes()
             return blob, LearnedModel(*unpack_bundle(blob, key)), f"{origin} {path}"
         except (OSError, BundleError) as exc:

@@ -71,7 +71,9 @@ SPECS = (
     ParamSpec("GAME_RA_MANI", 10.0, 1e-6, 1e7, "1", "csdre_manifold: morphing player's weight R_a = value * I"),
     ParamSpec("GAME_XI_E", 0.2, 0.0, 1.0, "-", "game: span of the trim the game is played about"),
     ParamSpec("NASH_EPS", 1e-5, 1e-14, 1e-2, "-", "Nash solver: relative convergence threshold"),
-    ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step"),
+    ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step (real time only)"),
+    ParamSpec("NASH_MAX_ITER", 20, 1, 200, "int",
+              "Nash solver: iterations per control step (lockstep's only budget: deterministic)", INT32),
     ParamSpec("NASH_PIPELINE", 1, 0, 1, "bool",
               "1: solve the game after the command is out, for the next step (gains one sample old)", INT32),
     ParamSpec("AIRSPEED_CRUISE", 40.0, 20.0, 100.0, "m/s", "cruise airspeed (RTL, AUTO default)"),
@@ -120,7 +122,8 @@ def decode_value(spec: ParamSpec, wire: float, wire_type: int, bytewise: bool) -
 class ParamStore:
     """Values by name, in a fixed index order, persisted to a JSON file on every change."""
 
-    def __init__(self, path: str | Path | None, specs: tuple[ParamSpec, ...] = SPECS):
+    def __init__(self, path: str | Path | None, specs: tuple[ParamSpec, ...] = SPECS, writer=None):
+        self.writer = writer            # a BackgroundWriter: persist off the caller's thread
         self.specs = specs
         self.by_name = {s.name: s for s in specs}
         self.index = {s.name: i for i, s in enumerate(specs)}
@@ -187,4 +190,8 @@ class ParamStore:
         if self.path is None:
             return
         changed = {n: v for n, v in self.values.items() if v != self.by_name[n].default}
-        write_atomic(self.path, (json.dumps(changed, indent=1, sort_keys=True) + "\n").encode())
+        data = (json.dumps(changed, indent=1, sort_keys=True) + "\n").encode()
+        if self.writer is not None:
+            self.writer.submit(self.path, data)
+        else:
+            write_atomic(self.path, data)

@@ -59,6 +59,7 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
         r_a = params.get("GAME_RA_PAPER" if mode == "paper" else "GAME_RA_MANI")
         return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
                                eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
+                               max_iter=int(params.get("NASH_MAX_ITER")),
                                pipelined=bool(params.get("NASH_PIPELINE")))
     raise MorphError(f"unknown controller {name!r}")
 
@@ -77,6 +78,7 @@ class Vehicle:
         self.clock = clock
         self.trims = TrimCache(airframe)
         self.estimator = PassThroughEstimator()
+        self.lockstep = True        # what the plant's steps say; controllers budget by it
         self.controller: Controller | None = None
         self.controller_error = ""
         self._rebuild_controller()
@@ -118,6 +120,13 @@ class Vehicle:
             self.controller_error = ""
         except (MorphError, ValueError) as exc:
             self.controller, self.controller_error = None, str(exc)
+        self._apply_timing()
+
+    def _apply_timing(self) -> None:
+        """Tell the controller whether the plant runs in lockstep (budgets in iterations only)."""
+        set_lockstep = getattr(self.controller, "set_lockstep", None)
+        if set_lockstep is not None:
+            set_lockstep(self.lockstep)
 
     def after_command(self) -> None:
         """The command is out: a controller may now prepare the next step (a pipelined solve)."""
@@ -349,17 +358,20 @@ class Vehicle:
     def on_step(self, sim: SimState, now: float) -> ActuatorCommand | None:
         """One physics step arrived: estimate, run the mode, return the command (None if disarmed)."""
         self.last_any_plant_wall = self.last_step_wall = now
+        if sim.plant is not None and sim.plant.lockstep != self.lockstep:
+            self.lockstep = sim.plant.lockstep
+            self._apply_timing()
         restarts = self.estimator.restarts
         est = self.estimator.update(sim)
         if self.estimator.restarts != restarts:
-            self._say(mavlink.MAV_SEVERITY_WARNING, "Plant restarted (time went back)")
+            self._say(mavlink.MAV_SEVERITY_WARNING, "Plant restarted (new run)")
         if self.plant_failsafe:
             self.plant_failsafe = False
             self._say(mavlink.MAV_SEVERITY_NOTICE, "Plant data back: failsafe cleared")
         if not self.armed:
             return None
         if self.runner is not None:
-            for seq in self.runner.update(est.time_s, est.alt_m, est.lat_deg, est.lon_deg):
+            for seq in self.runner.update(est.flight_time_s, est.alt_m, est.lat_deg, est.lon_deg):
                 self.on_reached(seq)
             self.mission_current = self.runner.current if not self.runner.finished else len(self.missions.items) - 1
             t = self.runner.targets

@@ -51,3 +51,70 @@ def remove_stale_temps(path: str | Path) -> int:
         except OSError:
             pass
     return n
+
+
+class BackgroundWriter:
+    """Atomic writes on a thread of their own, so a fsync never delays the caller's loop.
+
+    ``submit(path, data)`` keeps only the newest content per path (a burst of
+    changes costs one write); every write is :func:`write_atomic`, so a crash
+    leaves the previous or the new file whole. ``flush()`` waits until all
+    submitted content is on disk; ``close()`` flushes and stops the thread.
+    Write errors are kept in ``errors`` (newest last) and passed to ``on_error``.
+    """
+
+    def __init__(self, on_error=None):
+        import threading
+        self._pending: dict[Path, bytes] = {}
+        self._cond = threading.Condition()
+        self._busy = False
+        self._closed = False
+        self.on_error = on_error
+        self.errors: list[str] = []
+        self.writes = 0
+        self._thread = threading.Thread(target=self._run, name="background-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, path: str | Path, data: bytes) -> None:
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("BackgroundWriter is closed")
+            self._pending[Path(path)] = bytes(data)
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._closed:
+                    self._cond.wait()
+                if not self._pending and self._closed:
+                    return
+                path, data = next(iter(self._pending.items()))
+                del self._pending[path]
+                self._busy = True
+            try:
+                write_atomic(path, data)
+                self.writes += 1
+            except OSError as exc:
+                self.errors = (self.errors + [f"{path}: {exc}"])[-10:]
+                if self.on_error is not None:
+                    try:
+                        self.on_error(path, exc)
+                    except Exception:
+                        pass
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until everything submitted is written; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout_s)
+
+    def close(self, timeout_s: float | None = 10.0) -> None:
+        self.flush(timeout_s)
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout_s)

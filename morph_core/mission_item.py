@@ -5,6 +5,7 @@ downloads bit-identical; :mod:`autopilot.mission` interprets items in SI.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -48,7 +49,12 @@ class MissionItem:
     @classmethod
     def from_float_position(cls, seq: int, frame: int, command: int, params4, lat_or_x: float,
                             lon_or_y: float, z: float, **kw) -> "MissionItem":
-        """From the float x/y of MISSION_ITEM or a mission file: degrees in global frames."""
+        """From the float x/y of MISSION_ITEM or a mission file: degrees in global frames.
+
+        Raises ValueError for a non-finite x or y (there is no integer to store)."""
+        for name, v in (("x (latitude)", lat_or_x), ("y (longitude)", lon_or_y)):
+            if not math.isfinite(v):
+                raise ValueError(f"mission item {seq}: {name} is {v}")
         if frame in GLOBAL_FRAMES:
             x, y = round(lat_or_x * 1e7), round(lon_or_y * 1e7)
         else:

@@ -10,16 +10,26 @@ Autopilot -> plant: ``HIL_ACTUATOR_CONTROLS``
     flags bit 0 (HIL_LOCKSTEP_FLAG) marks lockstep; ``mode`` carries
     MAV_MODE_FLAG_SAFETY_ARMED when armed.
 
+    ``time_usec`` is the plant time of the state the command answers: in
+    lockstep the plant steps only for a command that answers its current state,
+    and answers any other (a duplicate, a re-send, one from before a plant
+    restart) with its current state and no step. So a command or a step lost on
+    the way can be re-sent at once, and a duplicate never double-steps.
+
 Plant -> autopilot, after every physics step, in one UDP datagram, in this order:
-    ``AOA_SSA`` (alpha), ``ACTUATOR_OUTPUT_STATUS`` (actual actuator positions,
-    same index map and scaling as the command), then ``HIL_STATE_QUATERNION``,
-    which closes the step: a client that has it has the whole step.
-Plus a ``HEARTBEAT`` at 1 Hz (wall clock) and ``STATUSTEXT`` for faults.
+    ``HEARTBEAT`` (the plant's identity: ``custom_mode`` holds a random run id in
+    bits 0-30 and the lockstep flag in bit 31), ``AOA_SSA`` (alpha),
+    ``ACTUATOR_OUTPUT_STATUS`` (actual actuator positions, same index map and
+    scaling as the command), then ``HIL_STATE_QUATERNION``, which closes the
+    step: a client that has it has the whole step. Within one run a step's
+    time only grows; a new run id is a restarted plant.
+Plus the identity ``HEARTBEAT`` at 1 Hz (wall clock) and ``STATUSTEXT`` for faults.
+All of it from system PLANT_SYSTEM_ID, component PLANT_COMPONENT_ID.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -38,6 +48,13 @@ PLANT_SYSTEM_ID = 1
 PLANT_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1  # MAVLink reserves no id for simulators
 STEP_CLOSING_MESSAGE = "HIL_STATE_QUATERNION"
 
+RUN_ID_BITS = 31                 # HEARTBEAT.custom_mode bits 0-30: the plant's run id
+LOCKSTEP_BIT = 1 << RUN_ID_BITS  # HEARTBEAT.custom_mode bit 31: the plant runs in lockstep
+# A frame never spans datagrams and a step is four frames: more than this many
+# frames in one datagram is not a peer speaking MAVLink over UDP, so the rest is
+# dropped unparsed (parsing 5000 packed frames would take ~100 ms of the loop).
+MAX_FRAMES_PER_DATAGRAM = 64
+
 _G0 = 9.80665            # m/s^2 per g, for the milli-g acceleration fields
 _RHO_SEA_LEVEL = 1.225   # kg/m^3, for indicated airspeed
 
@@ -49,22 +66,37 @@ def new_mavlink(system_id: int, component_id: int) -> mavlink.MAVLink:
     return mav
 
 
-def parse_datagram(mav: mavlink.MAVLink, data: bytes) -> list:
-    """All messages in one UDP datagram, parsed from a clean parser state.
-
-    A frame never spans datagrams, so a truncated or garbage datagram must not
-    leave half a frame that would swallow the next, valid one. Returns [] when
-    pymavlink raises on malformed input (it does, even when robust).
-    """
+def _reset_parser(mav: mavlink.MAVLink) -> None:
     mav.buf = bytearray()
     mav.buf_index = 0
     mav.expected_length = mavlink.HEADER_LEN_V1 + 2
     mav.have_prefix_error = False
+
+
+def parse_datagram(mav: mavlink.MAVLink, data: bytes, max_frames: int = MAX_FRAMES_PER_DATAGRAM) -> list:
+    """The messages of one UDP datagram, parsed from a clean parser state.
+
+    A frame never spans datagrams, so a truncated or garbage datagram must not
+    leave half a frame that would swallow the next, valid one. At most
+    ``max_frames`` messages are parsed; if more remain, the rest of the datagram
+    is dropped and a BAD_DATA entry says so. pymavlink raises on some malformed
+    input even when robust: that datagram yields one BAD_DATA entry.
+    """
+    _reset_parser(mav)
+    out = []
     try:
-        return mav.parse_buffer(data) or []
+        m = mav.parse_char(data)
+        while m is not None:
+            out.append(m)
+            if len(out) >= max_frames:
+                if mav.buf_len() > 0:
+                    out.append(mavlink.MAVLink_bad_data(bytearray(), f"more than {max_frames} frames in one datagram"))
+                break
+            m = mav.parse_char(b"")
     except Exception:
-        mav.buf, mav.buf_index = bytearray(), 0
-        return [mavlink.MAVLink_bad_data(bytearray(data[:32]), "unparsable datagram")]
+        out.append(mavlink.MAVLink_bad_data(bytearray(data[:32]), "unparsable datagram"))
+    _reset_parser(mav)
+    return out
 
 
 @dataclass(frozen=True)
@@ -112,6 +144,28 @@ def decode_command(msg) -> WireCommand:
 
 
 @dataclass(frozen=True)
+class PlantIdentity:
+    """Who sends the steps: a random id per plant run, and whether it runs in lockstep."""
+
+    run_id: int
+    lockstep: bool
+
+    @property
+    def custom_mode(self) -> int:
+        return (self.run_id & (LOCKSTEP_BIT - 1)) | (LOCKSTEP_BIT if self.lockstep else 0)
+
+    @classmethod
+    def from_heartbeat(cls, hb) -> "PlantIdentity":
+        return cls(int(hb.custom_mode) & (LOCKSTEP_BIT - 1), bool(int(hb.custom_mode) & LOCKSTEP_BIT))
+
+
+def encode_identity(mav: mavlink.MAVLink, identity: PlantIdentity) -> bytes:
+    """The plant's HEARTBEAT: its identity, at 1 Hz and at the head of every step."""
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_INVALID, 0,
+                                identity.custom_mode, mavlink.MAV_STATE_ACTIVE).pack(mav)
+
+
+@dataclass(frozen=True)
 class SimState:
     """What the plant reports after a step, SI units (sensor values, noise included)."""
 
@@ -128,6 +182,8 @@ class SimState:
     accel_body_m_s2: tuple[float, float, float]   # specific force, body axes
     ind_airspeed_m_s: float
     actuators: ActuatorCommand                    # actual positions
+    # who sent it (the step's HEARTBEAT); not part of the state, so two runs' states compare equal
+    plant: PlantIdentity | None = field(default=None, compare=False)
 
     @property
     def state(self) -> tuple[float, float, float, float, float]:
@@ -167,8 +223,9 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(v))))
 
 
-def encode_state(mav: mavlink.MAVLink, s: SimState) -> list[bytes]:
-    """The step's messages, in wire order (HIL_STATE_QUATERNION last)."""
+def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> list[bytes]:
+    """The step's messages, in wire order: ``identity`` (the plant's packed HEARTBEAT,
+    see :func:`encode_identity`), then the three state messages (HIL_STATE_QUATERNION last)."""
     a = s.actuators
     actuator = [0.0] * 32
     actuator[ELEVATOR] = a.elevator_rad / ELEVATOR_FULL_SCALE_RAD
@@ -178,6 +235,7 @@ def encode_state(mav: mavlink.MAVLink, s: SimState) -> list[bytes]:
     ax, ay, az = s.accel_body_m_s2
     milli_g = 1000.0 / _G0
     return [
+        identity,
         mav.aoa_ssa_encode(s.time_us, math.degrees(s.alpha_rad), 0.0).pack(mav),
         mav.actuator_output_status_encode(s.time_us, ACTIVE_MASK, actuator).pack(mav),
         mav.hil_state_quaternion_encode(
@@ -199,7 +257,7 @@ def encode_state(mav: mavlink.MAVLink, s: SimState) -> list[bytes]:
     ]
 
 
-def decode_state(hil, aoa, actuator_status) -> SimState:
+def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) -> SimState:
     """SI state from one step's HIL_STATE_QUATERNION, AOA_SSA and ACTUATOR_OUTPUT_STATUS."""
     theta, heading = quaternion_pitch_heading(*hil.attitude_quaternion)
     act = actuator_status.actuator
@@ -220,6 +278,7 @@ def decode_state(hil, aoa, actuator_status) -> SimState:
         actuators=ActuatorCommand(act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
                                   act[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
                                   act[SPAN]),
+        plant=plant,
     )
 
 
@@ -233,32 +292,49 @@ def latlon_on_track(home_lat_deg: float, home_lon_deg: float, distance_m: float,
 class StepAssembler:
     """Collects one step's sim-link messages; returns the SimState when the step closes.
 
-    Also keeps the plant's STATUSTEXTs and counts bad frames, so a receiver
-    in any loop (blocking client, autopilot select loop) shares one parser.
+    Only frames from the plant's system and component count; a step is whole
+    when its datagram carried the identity HEARTBEAT, AOA_SSA and
+    ACTUATOR_OUTPUT_STATUS before HIL_STATE_QUATERNION. It also keeps the
+    plant's STATUSTEXTs and counts what it dropped, so a receiver in any loop
+    (blocking client, autopilot select loop) shares one parser.
     """
 
-    def __init__(self, mav: mavlink.MAVLink | None = None):
+    def __init__(self, mav: mavlink.MAVLink | None = None,
+                 source: tuple[int, int] | None = (PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)):
         self.mav = mav or new_mavlink(1, 1)
+        self.source = source
         self._pending: dict[str, object] = {}
         self.statustexts: list[str] = []
         self.bad_frames = 0
+        self.foreign_frames = 0        # valid frames from another system/component
+        self.incomplete_steps = 0      # a closing message without the rest of its step
         self.last_heartbeat = None
 
     def feed(self, data: bytes) -> list[SimState]:
         """Parse a datagram; return the steps it completed (usually zero or one)."""
         steps = []
+        self._pending.clear()          # a step never spans datagrams
         for msg in parse_datagram(self.mav, data):
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 self.bad_frames += 1
-            elif kind == "STATUSTEXT":
+                continue
+            if self.source is not None and (msg.get_srcSystem(), msg.get_srcComponent()) != self.source:
+                self.foreign_frames += 1
+                continue
+            if kind == "STATUSTEXT":
                 self.statustexts.append(msg.text)
+                del self.statustexts[:-100]
             elif kind == "HEARTBEAT":
                 self.last_heartbeat = msg
+                self._pending[kind] = msg
             elif kind == STEP_CLOSING_MESSAGE:
                 p = self._pending
-                if "AOA_SSA" in p and "ACTUATOR_OUTPUT_STATUS" in p:
-                    steps.append(decode_state(msg, p["AOA_SSA"], p["ACTUATOR_OUTPUT_STATUS"]))
+                if "AOA_SSA" in p and "ACTUATOR_OUTPUT_STATUS" in p and "HEARTBEAT" in p:
+                    steps.append(decode_state(msg, p["AOA_SSA"], p["ACTUATOR_OUTPUT_STATUS"],
+                                              PlantIdentity.from_heartbeat(p["HEARTBEAT"])))
+                else:
+                    self.incomplete_steps += 1
                 p.clear()
             elif kind in ("AOA_SSA", "ACTUATOR_OUTPUT_STATUS"):
                 self._pending[kind] = msg

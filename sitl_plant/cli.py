@@ -5,6 +5,7 @@ import argparse
 import json
 import logging
 import signal
+import socket
 import sys
 import time
 from dataclasses import replace
@@ -47,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the plant behind its MAVLink sim link")
     r.add_argument("--sim", default="udpin:127.0.0.1:14560",
                    help="sim-link endpoint (default udpin:127.0.0.1:14560; port 0 = any free port)")
+    r.add_argument("--peer", default=None, metavar="HOST:PORT",
+                   help="serve only the autopilot at this address (default: the first that commands the plant)")
     r.add_argument("--speedup", type=float, default=None,
                    help="real time at this factor (default: lockstep, one step per command)")
     r.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -95,11 +98,23 @@ def _settings_from_args(args):
     return s.with_changes(**changes)
 
 
+def _peer(text: str | None) -> tuple[str, int] | None:
+    if text is None:
+        return None
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise MorphError(f"--peer must look like HOST:PORT, got {text!r}")
+    try:
+        return socket.gethostbyname(host), int(port)   # datagrams come from an address, not a name
+    except OSError as exc:
+        raise MorphError(f"--peer {text}: {exc}") from None
+
+
 def _run(args, airframe) -> int:
     settings = _settings_from_args(args)
     plant = Plant(airframe, settings)
     recorder = TruthRecorder(args.log) if args.log else None
-    server = SimLinkServer(plant, args.sim, speedup=args.speedup, recorder=recorder)
+    server = SimLinkServer(plant, args.sim, speedup=args.speedup, recorder=recorder, peer=_peer(args.peer))
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())
     print(f"sitl-plant: listening on {server.endpoint} ({server.mode}, step {settings.step_s * 1e3:g} ms, "

@@ -1,9 +1,19 @@
 """The sim link: the plant behind a MAVLink/UDP socket, lockstep or real time.
 
-Lockstep (default): each HIL_ACTUATOR_CONTROLS advances exactly one physics
-step, then the step's messages go back to the sender. Real time
-(``speedup``): the plant steps on the wall clock times ``speedup`` from the
-first command on, holding the last command.
+Lockstep (default): a HIL_ACTUATOR_CONTROLS that answers the current state
+(its ``time_usec`` is the plant's time) advances exactly one physics step, then
+the step's messages go back to the sender; any other command (a duplicate, a
+re-send after a lost step, one from before a restart) is answered with the
+current state and no step. So the autopilot may re-send freely and a lossy
+link changes the speed, never the flight. Real time (``speedup``): the plant
+steps on the wall clock times ``speedup`` from the first command on, holding
+the last command; a command older than one already applied is dropped.
+
+Peer: the plant serves one autopilot, the first that commands it (or the one
+named by ``peer``), and pins its address and MAVLink ids; traffic from anyone
+else is dropped, counted and reported once. A pin taken from a command is
+released after PEER_TIMEOUT_S of silence, so a restarted autopilot (a new
+port) is served again.
 
 Bad bytes, unknown messages and bad commands are counted, reported once per
 kind (log and STATUSTEXT), and never stop the loop.
@@ -12,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import select
 import time
 from dataclasses import dataclass
@@ -20,8 +31,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.endpoints import bound_udp, parse_endpoint
 from morph_core.errors import SimLinkError
-from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, decode_command,
-                                encode_state, new_mavlink, parse_datagram)
+from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity, decode_command,
+                                encode_identity, encode_state, new_mavlink, parse_datagram)
 
 from .plant import Plant
 from .recorder import TruthRecorder
@@ -29,6 +40,7 @@ from .recorder import TruthRecorder
 log = logging.getLogger("sitl_plant")
 
 HEARTBEAT_PERIOD_S = 1.0
+PEER_TIMEOUT_S = 3.0   # a pinned autopilot silent this long is let go (it sends at least 1 Hz while alive)
 _MAX_LAG_S = 0.25   # real time: further behind than this, the plant skips ahead and counts it
 
 
@@ -45,6 +57,9 @@ class LinkStats:
     commands: int = 0
     steps_sent: int = 0
     lag_skips: int = 0
+    resent_states: int = 0       # lockstep: a command that did not answer the current state
+    stale_commands: int = 0      # real time: older than a command already applied
+    foreign_datagrams: int = 0   # from another address or MAVLink ids than the pinned peer
     parse_s: float = 0.0
     physics_s: float = 0.0
     encode_s: float = 0.0
@@ -62,7 +77,8 @@ class SimLinkServer:
     """Owns the socket and the loop; the plant itself stays free of I/O."""
 
     def __init__(self, plant: Plant, endpoint: str = "udpin:127.0.0.1:14560", *,
-                 speedup: float | None = None, recorder: TruthRecorder | None = None):
+                 speedup: float | None = None, recorder: TruthRecorder | None = None,
+                 peer: tuple[str, int] | None = None):
         if speedup is not None and not (math.isfinite(speedup) and speedup > 0):
             raise SimLinkError(f"speedup must be a positive number, got {speedup}")
         self.plant = plant
@@ -72,7 +88,12 @@ class SimLinkServer:
         self.sock = bound_udp(host, port, SimLinkError, endpoint)
         self.address = self.sock.getsockname()
         self.mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
-        self.peer: tuple[str, int] | None = None
+        self.identity = PlantIdentity(secrets.randbits(31), lockstep=speedup is None)
+        self.fixed_peer = peer is not None
+        self.peer: tuple[str, int] | None = peer
+        self.peer_ids: tuple[int, int] | None = None   # (system, component) of the pinned peer
+        self._peer_heard = 0.0
+        self._last_command_us = -1
         self.stats = LinkStats()
         self._reported: set[str] = set()
         self._running = False
@@ -100,11 +121,12 @@ class SimLinkServer:
             self.recorder.close()
 
     # --- output ---------------------------------------------------------
-    def _send(self, data: bytes) -> None:
-        if self.peer is None:
+    def _send(self, data: bytes, addr=None) -> None:
+        addr = addr or self.peer
+        if addr is None:
             return
         try:
-            self.sock.sendto(data, self.peer)
+            self.sock.sendto(data, addr)
         except OSError:
             pass  # peer gone (ICMP port unreachable) or buffer full: UDP semantics
 
@@ -117,17 +139,15 @@ class SimLinkServer:
         self._send(self.mav.statustext_encode(severity, ("plant: " + text)[:50].encode()).pack(self.mav))
 
     def _heartbeat(self) -> None:
-        self._send(self.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-            mavlink.MAV_STATE_ACTIVE).pack(self.mav))
+        self._send(encode_identity(self.mav, self.identity))
 
-    def _send_state(self) -> None:
+    def _send_state(self, addr=None) -> None:
         t0 = time.perf_counter()
         # One datagram per step: MAVLink parsers take several frames per datagram,
-        # and one syscall instead of three is most of the send cost.
-        frames = b"".join(encode_state(self.mav, self.plant.sample()))
+        # and one syscall instead of four is most of the send cost.
+        frames = b"".join(encode_state(self.mav, self.plant.sample(), encode_identity(self.mav, self.identity)))
         t1 = time.perf_counter()
-        self._send(frames)
+        self._send(frames, addr)
         self.stats.encode_s += t1 - t0
         self.stats.send_s += time.perf_counter() - t1
         self.stats.steps_sent += 1
@@ -143,39 +163,72 @@ class SimLinkServer:
         self._send_state()
 
     # --- input ----------------------------------------------------------
-    def _set_peer(self, addr) -> bool:
-        if addr == self.peer:
-            return False
-        log.info("sim-link peer is now %s:%d", *addr)
-        self.peer = addr
-        self._heartbeat()
-        return True
+    def _release_silent_peer(self, now: float) -> None:
+        if self.peer is not None and not self.fixed_peer and now - self._peer_heard > PEER_TIMEOUT_S:
+            log.info("sim-link peer %s:%d silent for %g s: released", *self.peer, PEER_TIMEOUT_S)
+            self.peer, self.peer_ids = None, None
+
+    def _is_peer(self, addr, msg) -> bool:
+        """Pinned: only the pinned address and ids. Not yet pinned: anyone may ask (a HEARTBEAT)."""
+        if self.peer is None:
+            return True
+        return addr == self.peer and (self.peer_ids is None
+                                      or (msg.get_srcSystem(), msg.get_srcComponent()) == self.peer_ids)
+
+    def _pin(self, addr, msg) -> None:
+        if self.peer_ids is None or self.peer != addr:
+            log.info("sim-link peer is now %s:%d (system %d, component %d)", *addr, msg.get_srcSystem(),
+                     msg.get_srcComponent())
+            self.peer, self.peer_ids = addr, (msg.get_srcSystem(), msg.get_srcComponent())
+            self._heartbeat()
 
     def _handle(self, data: bytes, addr) -> None:
         t0 = time.perf_counter()
         msgs = parse_datagram(self.mav, data)
         self.stats.parse_s += time.perf_counter() - t0
+        now = time.monotonic()
+        self._release_silent_peer(now)
         for msg in msgs:
             kind = msg.get_type()
-            if kind == "HIL_ACTUATOR_CONTROLS":
-                self._command(msg, addr)
-            elif kind == "HEARTBEAT":
-                if self._set_peer(addr):
-                    self._send_state()   # the current state, not a step: lets a new peer start
-            elif kind == "BAD_DATA":
+            if kind == "BAD_DATA":
                 self.plant.faults.bad_bytes += 1
                 self._report("bad_bytes", f"bad MAVLink data: {msg.reason}"[:80])
+                continue
+            if not self._is_peer(addr, msg):
+                self.stats.foreign_datagrams += 1
+                self._report("foreign", f"ignoring sim-link traffic from {addr[0]}:{addr[1]} "
+                                        f"(serving {self.peer[0]}:{self.peer[1]})")
+                return
+            if kind == "HIL_ACTUATOR_CONTROLS":
+                self._pin(addr, msg)
+                self._peer_heard = now
+                self._command(msg)
+            elif kind == "HEARTBEAT":
+                if self.peer is not None:
+                    self._peer_heard = now
+                self._send_state(addr)   # the current state, not a step: lets a new peer start
             else:
                 self.plant.faults.unknown_messages += 1
                 self._report("unknown", f"ignoring unexpected {kind}")
 
-    def _command(self, msg, addr) -> None:
-        self._set_peer(addr)
+    def _command(self, msg) -> None:
         self.stats.commands += 1
         wire = decode_command(msg)
-        faults = self.plant.faults
+        p = self.plant
+        if self.speedup is None:
+            if wire.time_us != p.time_us:
+                # Not an answer to the current state: a duplicate, a re-send after our step was
+                # lost, or from before a restart. Say where we are; never step twice.
+                self.stats.resent_states += 1
+                self._send_state()
+                return
+        elif not self._last_command_us <= wire.time_us <= p.time_us:
+            self.stats.stale_commands += 1
+            return
+        self._last_command_us = wire.time_us
+        faults = p.faults
         before = (faults.nonfinite_commands, faults.out_of_range_commands)
-        self.plant.set_demand(wire.command)
+        p.set_demand(wire.command)
         if faults.nonfinite_commands > before[0]:
             self._report("nonfinite", "non-finite command channel held at last value")
         if faults.out_of_range_commands > before[1]:

@@ -43,9 +43,10 @@ X_OFF2 = np.array([41.5, 0.11, 0.135, -0.02, 5006.0])
 # Paper Section V: the cost J is weighed with the game's Q_u and R_u.
 QU_COST = np.diag([20.0, 2000.0, 700.0, 200.0, 2.0])
 RU_COST = np.diag([1500.0, 0.25])
-# A budget no solve here comes near (a cold start takes ~3 ms), so the tests below check the
-# algorithm, not the speed of a loaded machine (the default NASH_BUDGET is 2 ms).
-GENEROUS_BUDGET_S = 0.05
+# Controllers built here run as in lockstep: their solves are bounded by iterations alone, so
+# these tests check the algorithm, never the speed of the machine. An iteration budget no solve
+# here comes near (the default NASH_MAX_ITER is 20).
+GENEROUS_ITERATIONS = 200
 
 
 @pytest.fixture(scope="module")
@@ -145,11 +146,9 @@ def fly(ctl, truth_airframe, seconds):
 
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_each_controller_holds_the_trim(tmp_path, trims, model, name):
-    # Default parameters. For the game the budget is raised: a cold solve takes 2-3 ms here,
-    # about the default 2 ms, and a first step past it falls back to LQR, which holds u_e
-    # and xi_e without the game's delta = 0 -> xi_e being exercised.
-    extra = {"NASH_BUDGET": GENEROUS_BUDGET_S} if name.startswith("csdre") else {}
-    ctl = build(tmp_path, trims, model, name, **extra)
+    # Default parameters: in lockstep the budget is iterations, so no fallback (which holds u_e and
+    # xi_e without the game's delta = 0 -> xi_e being exercised) can come from a slow machine.
+    ctl = build(tmp_path, trims, model, name)
     assert isinstance(ctl, Controller)
     assert ctl.name == name
     trim = ctl.set_target(TARGET)
@@ -200,7 +199,7 @@ PIPELINE = [0, 1]
 @pytest.mark.parametrize("pipeline", PIPELINE)
 @pytest.mark.parametrize("kind", FAILURES)
 def test_failed_solve_without_good_gains_falls_back_to_lqr(tmp_path, trims, model, kind, pipeline):
-    params = params_for(tmp_path, "csdre_manifold", NASH_BUDGET=GENEROUS_BUDGET_S, NASH_PIPELINE=pipeline)
+    params = params_for(tmp_path, "csdre_manifold", NASH_MAX_ITER=GENEROUS_ITERATIONS, NASH_PIPELINE=pipeline)
     ctl = build_controller(params, trims, model)
     trim = ctl.set_target(TARGET)
     ctl.solver.solver = FAILURES[kind]
@@ -219,7 +218,7 @@ def test_failed_solve_without_good_gains_falls_back_to_lqr(tmp_path, trims, mode
 @pytest.mark.parametrize("pipeline", PIPELINE)
 @pytest.mark.parametrize("kind", ["exceptions", "non_finite", "not_converged"])
 def test_failed_solve_after_good_step_uses_last_good_gains(tmp_path, trims, model, kind, pipeline):
-    params = params_for(tmp_path, "csdre_manifold", NASH_BUDGET=GENEROUS_BUDGET_S, NASH_PIPELINE=pipeline)
+    params = params_for(tmp_path, "csdre_manifold", NASH_MAX_ITER=GENEROUS_ITERATIONS, NASH_PIPELINE=pipeline)
     ctl = build_controller(params, trims, model)
     trim = ctl.set_target(TARGET)
     x_e, u_e = np.array(trim.state), np.array(trim.inputs)
@@ -274,7 +273,7 @@ def reference_nash_gains(ctl, params, mode, x_n):
 @pytest.mark.parametrize("pipeline", PIPELINE)
 @pytest.mark.parametrize("mode", ["manifold", "paper"])
 def test_non_finite_state_gives_a_finite_command(tmp_path, trims, model, mode, pipeline):
-    params = params_for(tmp_path, f"csdre_{mode}", NASH_BUDGET=GENEROUS_BUDGET_S, NASH_PIPELINE=pipeline)
+    params = params_for(tmp_path, f"csdre_{mode}", NASH_MAX_ITER=GENEROUS_ITERATIONS, NASH_PIPELINE=pipeline)
     ctl = build_controller(params, trims, model)
     trim = ctl.set_target(TARGET)
     u_e = np.array(trim.inputs)
@@ -320,7 +319,7 @@ DEFAULT_EPS = next(s.default for s in SPECS if s.name == "NASH_EPS")
 @pytest.mark.parametrize("mode", ["manifold", "paper"])
 def test_gains_solve_the_coupled_riccati_equations(tmp_path, trims, model, mode, eps, bound):
     extra = {} if eps is None else {"NASH_EPS": eps}
-    params = params_for(tmp_path, f"csdre_{mode}", NASH_BUDGET=GENEROUS_BUDGET_S, **extra)
+    params = params_for(tmp_path, f"csdre_{mode}", NASH_MAX_ITER=GENEROUS_ITERATIONS, **extra)
     ctl = build_controller(params, trims, model)
     ctl.set_target(TARGET)
     Q, R, r_a = game_weights(params, mode)
@@ -355,7 +354,7 @@ def test_warm_start_along_a_trajectory(tmp_path, trims, model, airframe):
     # the plant starts where the paper does
     init = load_settings().initial
     assert [init.airspeed_m_s, init.alpha_rad, init.theta_rad, init.q_rad_s, init.alt_m] == X0.tolist()
-    ctl = build(tmp_path, trims, model, NASH_BUDGET=GENEROUS_BUDGET_S)
+    ctl = build(tmp_path, trims, model, NASH_MAX_ITER=GENEROUS_ITERATIONS)
     _, x_final, _ = fly(ctl, airframe, 3.0)
     s = ctl.stats()["solver"]
     assert s["solves"] == 300            # one per 10 ms step
@@ -372,7 +371,7 @@ def test_warm_start_along_a_trajectory(tmp_path, trims, model, airframe):
 def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
     def controller(name, m):
         (tmp_path / name).mkdir()
-        c = build(tmp_path / name, trims, m, NASH_BUDGET=GENEROUS_BUDGET_S, NASH_PIPELINE=pipeline)
+        c = build(tmp_path / name, trims, m, NASH_MAX_ITER=GENEROUS_ITERATIONS, NASH_PIPELINE=pipeline)
         c.set_target(TARGET)
         return c
 
@@ -405,7 +404,7 @@ def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
 
 
 def test_model_swap_drops_the_old_models_gains(tmp_path, trims, model, other_model):
-    params = params_for(tmp_path, "csdre_manifold", NASH_BUDGET=GENEROUS_BUDGET_S)
+    params = params_for(tmp_path, "csdre_manifold", NASH_MAX_ITER=GENEROUS_ITERATIONS)
     ctl = build_controller(params, trims, model)
     trim = ctl.set_target(TARGET)
     ctl.command(X0)
@@ -423,7 +422,7 @@ def test_model_swap_drops_the_old_models_gains(tmp_path, trims, model, other_mod
 
 def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airframe):
     lqr = build(tmp_path, trims, model, "lqr_fixed_span")
-    game = build(tmp_path, trims, model, "csdre_manifold", NASH_BUDGET=GENEROUS_BUDGET_S)
+    game = build(tmp_path, trims, model, "csdre_manifold", NASH_MAX_ITER=GENEROUS_ITERATIONS)
     assert isinstance(game, CsdreController)
     J_lqr, _, _ = fly(lqr, airframe, 60.0)
     J_game, x_game, act = fly(game, airframe, 60.0)

@@ -250,7 +250,8 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
     sitl.gcs.arm()
     blob = default_bundle_path().read_bytes()
     meta, arrays, _ = unpack_bundle(blob)
-    time.sleep(1.0)                         # lockstep: ~30 s of flight data in the autopilot's ring
+    # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
+    assert sitl.gcs.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 15_000) is not None
     bus.publish_update(scrambled(meta, arrays))
     assert wait_for(lambda: bus.status, 20), "no verdict on the update"
     verdict = bus.status[-1]

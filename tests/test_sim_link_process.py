@@ -19,22 +19,48 @@ TRIM = ActuatorCommand(-0.28904, 42.619, 0.2)
 
 
 def test_pymavlink_script_gets_one_state_per_command(plant_process):
+    """A command answers a state by carrying its time_usec; each such command is one step."""
     plant = plant_process()
     conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{plant.port}", source_system=1,
                                       source_component=1, dialect="ardupilotmega")
     try:
         times = []
         controls = [-0.41, 0.43, 0.2] + [0.0] * 13
+        t = 0
         for _ in range(50):
-            conn.mav.hil_actuator_controls_send(0, controls, 128, 1)
+            conn.mav.hil_actuator_controls_send(t, controls, 128, 1)
             msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=2)
             assert msg is not None
-            times.append(msg.time_usec)
+            t = msg.time_usec
+            times.append(t)
         # no extra state arrives without a command
         assert conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.3) is None
+        # a duplicate (or a re-send after a lost step) gets the current state back, never a second step
+        for stale in (t - 10_000, 0, t + 10_000):
+            conn.mav.hil_actuator_controls_send(stale, controls, 128, 1)
+            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=2)
+            assert msg is not None and msg.time_usec == t
     finally:
         conn.close()
     assert times == [10_000 * (i + 1) for i in range(50)]
+
+
+def test_plant_serves_the_first_autopilot_and_ignores_others(plant_process):
+    """Once commanded, the plant is pinned to that peer: another socket can neither step it nor steal its steps."""
+    plant = plant_process()
+    with SimClient.from_endpoint(plant.endpoint) as pilot, SimClient.from_endpoint(plant.endpoint) as intruder:
+        pilot.hello()
+        s = pilot.step(TRIM)
+        intruder.timeout_s = 0.3
+        intruder.send(intruder.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(intruder.mav))
+        intruder.send(encode_command(intruder.mav, s.time_us, ActuatorCommand(0.7, 100.0, 1.0),
+                                     armed=True, lockstep=True))
+        with pytest.raises(Exception):
+            intruder.receive_step()       # nothing comes back to it
+        s2 = pilot.step(TRIM)
+        assert s2.time_us == s.time_us + 10_000   # the intruder's command did not step the plant
+        assert s2.actuators.elevator_rad == pytest.approx(TRIM.elevator_rad, abs=1e-3)
+        assert any("ignoring sim-link traffic" in t for t in pilot.statustexts)
 
 
 def test_hello_returns_initial_state_without_stepping(plant_process):

@@ -72,7 +72,7 @@ class CsdreController:
 
     def __init__(self, trims: TrimCache, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
                  xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
-                 manifold_rank: int = 1, pipelined: bool = True, newton: bool = False):
+                 manifold_rank: int = 1, pipelined: bool = True, newton: bool = False, max_iter: int = 20):
         if model is None:
             raise MorphError("the coordinated controller needs a learned model (bundle)")
         self.name = f"csdre_{mode}"
@@ -82,6 +82,10 @@ class CsdreController:
         self.xi_e_default = xi_e
         self.eps, self.budget_s, self.nodes, self.manifold_rank = eps, budget_s, nodes, manifold_rank
         self.pipelined = pipelined
+        self.max_iter = max_iter
+        # Lockstep (the default, and every in-process run): the solve is bounded by iterations only,
+        # so a flight repeats exactly on an idle or a loaded machine. Real time adds the wall-clock budget.
+        self.realtime = False
         self._held: tuple[np.ndarray, np.ndarray | None] | None = None   # gains solved at the last state
         self._pending: np.ndarray | None = None                            # the state to solve at next
         self.Q = np.diag(weights.q)
@@ -97,6 +101,10 @@ class CsdreController:
         self.model_swaps = 0
         self._last_good: tuple[np.ndarray, np.ndarray] | None = None
         self.set_model(model, retarget=False)
+
+    def set_lockstep(self, lockstep: bool) -> None:
+        """The plant runs in lockstep (iteration budget only) or real time (also ``budget_s``)."""
+        self.realtime = not lockstep
 
     # --- model and target -----------------------------------------------------
     def set_model(self, model, retarget: bool = True) -> None:
@@ -133,7 +141,8 @@ class CsdreController:
             if self._template is None:       # weights checked once; each step only swaps the dynamics
                 self._template = GameProblem(pt.A, pt.Bu, pt.Ba, self.Q, self.Q, self.R, self.Ra)
             problem = self._template.with_dynamics(pt.A, pt.Bu, pt.Ba)
-            sol = self.solver.solve(problem, self.budget_s, self.eps)
+            sol = self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps,
+                                    max_iter=self.max_iter)
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             # a state the model refuses, or a bug: in flight either means fall back, never stop
             if str(exc) != self.last_error:

@@ -635,7 +635,12 @@ def lyapunov_step(problem: GameProblem, Pu: np.ndarray, Pa: np.ndarray) -> tuple
 # --------------------------------------------------------------------------- Algorithm 3
 
 class OnlineNash:
-    """Algorithm 3 around :func:`solve_nash`: warm starts, a time budget, counters.
+    """Algorithm 3 around :func:`solve_nash`: warm starts, a budget, counters.
+
+    The budget of a solve is a wall-clock time (real time) or only an iteration
+    count (``time_budget_s`` None: lockstep, where the result must not depend on
+    how loaded the machine is): ``max_iter`` for a warm start, ``cold_max_iter``
+    for a cold one.
 
     Holds the last usable pair and warm-starts from it while it keeps A_c
     Hurwitz; otherwise the solve starts cold from A3-A4. Cold restarts (cold
@@ -664,8 +669,9 @@ class OnlineNash:
     def __init__(self, *, max_iter: int = DEFAULT_MAX_ITER, newton: bool = True,
                  newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
                  solver: Callable[..., NashSolution] = solve_nash, history: int = 100_000,
-                 residuals: bool = True, cold_budget_s: float = 0.02):
+                 residuals: bool = True, cold_budget_s: float = 0.02, cold_max_iter: int = DEFAULT_MAX_ITER):
         self.max_iter = max_iter
+        self.cold_max_iter = cold_max_iter
         self.residuals = residuals
         self.cold_budget_s = cold_budget_s
         self.newton = newton
@@ -685,12 +691,17 @@ class OnlineNash:
         self.iteration_history.clear()
         self.solve_time_history_s.clear()
 
-    def solve(self, problem: GameProblem, time_budget_s: float, eps: float = DEFAULT_EPS) -> NashSolution:
-        """One control step's solve within ``time_budget_s`` (Algorithm 3 steps 2-6)."""
+    def solve(self, problem: GameProblem, time_budget_s: float | None, eps: float = DEFAULT_EPS,
+              max_iter: int | None = None) -> NashSolution:
+        """One control step's solve (Algorithm 3 steps 2-6) within ``time_budget_s`` of wall clock, or,
+        with None, within ``max_iter`` iterations alone (default ``self.max_iter``; cold starts
+        ``self.cold_max_iter``), so the same problem always gives the same answer."""
         if not isinstance(problem, GameProblem):
             raise NashInputError(f"OnlineNash.solve needs a GameProblem, got {type(problem).__name__}")
-        if not time_budget_s > 0 or not eps > 0:
-            raise NashInputError(f"time_budget_s and eps must be > 0, got {time_budget_s}, {eps}")
+        if (time_budget_s is not None and not time_budget_s > 0) or not eps > 0:
+            raise NashInputError(f"time_budget_s (or None) and eps must be > 0, got {time_budget_s}, {eps}")
+        if max_iter is not None and max_iter < 1:
+            raise NashInputError(f"max_iter must be >= 1, got {max_iter}")
         t0 = time.perf_counter()
         held = self.last is not None and self.last.Pu.shape == (problem.n, problem.n)
         start = (self.last.Pu, self.last.Pa) if held else None
@@ -698,11 +709,14 @@ class OnlineNash:
             start = self.seed
         # A cold start's two CAREs alone take ~1 ms: cut off by a warm step's budget, it would
         # never leave a pair to warm-start from, and every later step would start cold again.
-        budget = time_budget_s if start is not None else max(time_budget_s, self.cold_budget_s)
+        iterations = (max_iter or self.max_iter) if start is not None else max(max_iter or 0, self.cold_max_iter)
+        deadline = None
+        if time_budget_s is not None:
+            deadline = t0 + (time_budget_s if start is not None else max(time_budget_s, self.cold_budget_s))
         c = self.counters
         c["solves"] += 1
         try:
-            sol = self.solver(problem, start, eps=eps, max_iter=self.max_iter, deadline=t0 + budget,
+            sol = self.solver(problem, start, eps=eps, max_iter=iterations, deadline=deadline,
                               newton=self.newton, newton_switch=self.newton_switch,
                               newton_after=self.newton_after, residuals=self.residuals)
         except (np.linalg.LinAlgError, NashSolveError, FloatingPointError, ValueError) as exc:

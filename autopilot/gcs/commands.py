@@ -1,11 +1,14 @@
 """COMMAND_LONG / COMMAND_INT (always answered with COMMAND_ACK) and the other inputs.
 
-Unused command params may be NaN: handlers read only the params they need.
+Both command forms become one :class:`CommandArgs` (param1..param7 and the
+frame), so every handler serves both. Unused command params may be NaN:
+handlers read only the params they need, and check those.
 """
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -22,6 +25,30 @@ FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7   # MAVFTP opcode and error code
 
 def _finite(v) -> bool:
     return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class CommandArgs:
+    """A COMMAND_LONG or COMMAND_INT as one shape: param5/param6 are COMMAND_INT's x/y (as sent,
+    degE7 in global frames), param7 its z; ``frame`` is None for COMMAND_LONG."""
+
+    command: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    param5: float
+    param6: float
+    param7: float
+    frame: int | None
+
+    @classmethod
+    def from_msg(cls, msg) -> "CommandArgs":
+        if msg.get_type() == "COMMAND_INT":
+            return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
+                       msg.z, msg.frame)
+        return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                   msg.param7, None)
 
 
 class CommandService:
@@ -86,7 +113,7 @@ class CommandService:
             result, reason = UNSUPPORTED, ""
         else:
             try:
-                r = handler(msg)
+                r = handler(CommandArgs.from_msg(msg))
             except (ValueError, OverflowError) as exc:
                 r = Result(False, f"bad parameter: {exc}")
             if isinstance(r, int):
@@ -127,7 +154,10 @@ class CommandService:
         if not _finite(msg.param1):
             return Result(False, "DO_CHANGE_ALTITUDE: param1 altitude missing")
         alt = float(msg.param1)
-        frame = int(msg.param2) if _finite(msg.param2) else M.MAV_FRAME_GLOBAL
+        if msg.frame is not None:
+            frame = msg.frame
+        else:
+            frame = int(msg.param2) if _finite(msg.param2) else M.MAV_FRAME_GLOBAL
         if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
             if self.v.home is None:
                 return Result(False, "relative altitude needs a home (arm first)")
@@ -135,8 +165,12 @@ class CommandService:
         return self.v.change_altitude(alt)
 
     def _mission_start(self, msg) -> Result:
-        first = int(msg.param1) if _finite(msg.param1) else 1
-        return self.v.mission_start(first)
+        """param1 is the first item (0 = the start, item 1); it must be an item of the mission."""
+        n = len(self.v.missions.items)
+        first = msg.param1
+        if not (_finite(first) and first == int(first) and 0 <= first < max(n, 1)):
+            return Result(False, f"MISSION_START: first item {first:g} is not in the mission (0..{max(n - 1, 0)})")
+        return self.v.mission_start(max(1, int(first)))
 
     def _set_actuator(self, msg) -> Result:
         """Actuator 1 (param1) is the span: -1..1 -> xi 0..1; NaN leaves it; param7 must be 0."""

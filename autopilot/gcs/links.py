@@ -21,6 +21,7 @@ VEHICLE_SYSTEM_ID = 1          # the default; --sysid sets another
 VEHICLE_COMPONENT_ID = 1
 _MAX_UDP_PEERS = 8
 _PEER_TTL_S = 30.0
+_TCP_READ_BYTES = 2048     # per connection and turn: bounds the frames one read can hold
 
 
 class LinkError(MorphError):
@@ -50,6 +51,7 @@ class Link:
         self.mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)
         self.last_heartbeat_s: float | None = None
         self.bad_frames = 0
+        self.received = 0
         self.sent = 0
 
     def pack(self, msg) -> bytes:
@@ -82,12 +84,13 @@ class Link:
                 self.bad_frames += 1
             else:
                 good.append(m)
+        self.received += len(good)
         return good
 
-    def _read_datagrams(self, sock, on_sender=None) -> list:
-        """Every datagram waiting on a UDP socket, parsed one by one."""
+    def _read_datagrams(self, sock, max_datagrams: int, on_sender=None) -> list:
+        """Up to ``max_datagrams`` datagrams waiting on a UDP socket, parsed one by one."""
         out = []
-        while True:
+        for _ in range(max_datagrams):
             try:
                 data, addr = sock.recvfrom(65535)
             except OSError:   # EAGAIN: drained; ECONNREFUSED: an ICMP echo of an earlier send
@@ -95,6 +98,10 @@ class Link:
             if on_sender is not None:
                 on_sender(addr)
             out += self.parse(data)
+        return out
+
+    def stats(self) -> dict:
+        return {"received": self.received, "sent": self.sent, "bad_frames": self.bad_frames}
 
     def listening(self) -> str | None:
         """The bound ``scheme:host:port`` of a listening link (port 0 resolved), else None."""
@@ -116,8 +123,8 @@ class UdpOutLink(Link):
     def sockets(self):
         return [self.sock]
 
-    def read(self, sock) -> list:
-        return self._read_datagrams(sock)
+    def read(self, sock, max_datagrams: int = 64) -> list:
+        return self._read_datagrams(sock, max_datagrams)
 
     def send(self, data: bytes) -> None:
         self._log(data)
@@ -143,8 +150,8 @@ class UdpInLink(Link):
     def sockets(self):
         return [self.sock]
 
-    def read(self, sock) -> list:
-        return self._read_datagrams(sock, self._heard)
+    def read(self, sock, max_datagrams: int = 64) -> list:
+        return self._read_datagrams(sock, max_datagrams, self._heard)
 
     def _heard(self, addr) -> None:
         if addr not in self.peers and len(self.peers) >= _MAX_UDP_PEERS:
@@ -189,7 +196,7 @@ class TcpInLink(Link):
     def sockets(self):
         return [self.listener, *self.conns]
 
-    def read(self, sock) -> list:
+    def read(self, sock, max_datagrams: int = 64) -> list:
         if sock is self.listener:
             try:
                 conn, addr = sock.accept()
@@ -201,7 +208,7 @@ class TcpInLink(Link):
             log.info("%s: client %s:%d connected", self.url, *addr)
             return []
         try:
-            data = sock.recv(65535)
+            data = sock.recv(_TCP_READ_BYTES)
         except BlockingIOError:
             return []
         except OSError:

@@ -23,6 +23,7 @@ MISSION = M.MAV_MISSION_TYPE_MISSION
 ITEM_TIMEOUT_S = 1.5     # the mission protocol's default retry timeout
 MAX_RETRIES = 5
 _VALID_FRAMES = set(M.enums["MAV_FRAME"])
+_INT32_MAX = 2**31 - 1      # MISSION_ITEM_INT.x/y: an item must download as it came
 
 
 @dataclass
@@ -115,8 +116,11 @@ class MissionService:
         if msg.seq != up.next_seq:
             self._request_item()        # duplicate or out of order: ask for what we need
             return
-        item = self._to_item(msg)
-        error = self._validate(item)
+        try:
+            item = self._to_item(msg)
+        except (ValueError, OverflowError):   # a legacy item with a NaN or infinite x/y
+            item = None
+        error = M.MAV_MISSION_INVALID_PARAM5_X if item is None else self._validate(item)
         if error is not None:
             self.upload = None
             self._ack(link, up, error)
@@ -148,8 +152,10 @@ class MissionService:
             return M.MAV_MISSION_UNSUPPORTED_FRAME
         if not math.isfinite(item.z):
             return M.MAV_MISSION_INVALID_PARAM7
-        if item.frame in GLOBAL_FRAMES and (abs(item.x) > 900000000 or abs(item.y) > 1800000000):
+        if item.frame in GLOBAL_FRAMES and abs(item.x) > 900000000 or abs(item.x) > _INT32_MAX:
             return M.MAV_MISSION_INVALID_PARAM5_X
+        if item.frame in GLOBAL_FRAMES and abs(item.y) > 1800000000 or abs(item.y) > _INT32_MAX:
+            return M.MAV_MISSION_INVALID_PARAM6_Y
         return None
 
     def _commit(self, link, sysid, items) -> None:

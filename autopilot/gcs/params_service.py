@@ -1,11 +1,18 @@
-"""The parameter microservice: list, read by name or index, set with echo."""
+"""The parameter microservice: list (streamed), read by name or index, set with echo.
+
+A list request starts a stream on its link: PARAM_STREAM_PER_TICK values per
+housekeeping tick (2 ms), so a 48-parameter list takes ~50 ms and never
+delays a control step; a repeated request restarts that link's stream
+instead of queueing another copy.
+"""
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from ..params import ParamError, ParamStore, encode_value, decode_value
+from ..params import ParamError, ParamStore, decode_value, encode_value
 
 M = mavlink
+PARAM_STREAM_PER_TICK = 2
 
 
 class ParamService:
@@ -16,6 +23,7 @@ class ParamService:
     def __init__(self, params: ParamStore, outbox):
         self.params = params
         self.out = outbox
+        self.streams: dict = {}        # link -> index of the next parameter to send
 
     def value_msg(self, name: str):
         spec = self.params.by_name[name]
@@ -26,8 +34,7 @@ class ParamService:
     def handle(self, link, msg) -> bool:
         kind = msg.get_type()
         if kind == "PARAM_REQUEST_LIST":
-            for spec in self.params.specs:
-                self.out.reply(link, self.value_msg(spec.name))
+            self.streams[link] = 0
         elif kind == "PARAM_REQUEST_READ":
             name = self._name_of(msg)
             if name is not None:
@@ -38,18 +45,33 @@ class ParamService:
             return False
         return True
 
+    def tick(self) -> None:
+        """Send the next values of every running list stream."""
+        specs = self.params.specs
+        for link, index in list(self.streams.items()):
+            end = min(index + PARAM_STREAM_PER_TICK, len(specs))
+            for spec in specs[index:end]:
+                self.out.reply(link, self.value_msg(spec.name))
+            if end >= len(specs):
+                del self.streams[link]
+            else:
+                self.streams[link] = end
+
+    @staticmethod
+    def _decoded_name(raw) -> str:
+        name = raw if isinstance(raw, str) else bytes(raw).decode(errors="replace")
+        return name.split("\x00", 1)[0]
+
     def _name_of(self, msg) -> str | None:
         if 0 <= msg.param_index < len(self.params):
             return self.params.specs[msg.param_index].name
         if msg.param_index == -1 or msg.param_index >= len(self.params):
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-            name = name.rstrip("\x00")
+            name = self._decoded_name(msg.param_id)
             return name if name in self.params.by_name else None
         return None
 
     def _set(self, link, msg) -> None:
-        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-        name = name.rstrip("\x00")
+        name = self._decoded_name(msg.param_id)
         spec = self.params.by_name.get(name)
         if spec is None:
             self.out.statustext(M.MAV_SEVERITY_WARNING, f"unknown parameter {name[:30]}", link)

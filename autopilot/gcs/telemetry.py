@@ -96,7 +96,7 @@ class TelemetryBuilder:
     def boot_ms(self) -> int:
         """Milliseconds of *simulated* time, as SITL autopilots count: plots and logs line up with physics."""
         s = self.v.state
-        return int(s.time_s * 1000) & 0xFFFFFFFF if s is not None else 0
+        return int(s.flight_time_s * 1000) & 0xFFFFFFFF if s is not None else 0
 
     def heartbeat(self):
         v = self.v

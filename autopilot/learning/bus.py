@@ -21,6 +21,8 @@ import zenoh
 
 from .bundle import pack_bundle, unpack_bundle
 
+MAX_MESSAGE_BYTES = 64 << 20
+
 
 def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (),
                  mode: str = "peer") -> zenoh.Config:
@@ -33,6 +35,9 @@ def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[
     c.insert_json5("adminspace/enabled", "true")
     # Payloads over 3 KB would otherwise go through /dev/shm files that a killed process leaves behind.
     c.insert_json5("transport/shared_memory/enabled", "false")
+    # The transport drops any message larger than this (zenoh's default is 1 GiB): bounds what a peer can
+    # make us hold in memory; the autopilot refuses model updates far smaller (model_link.MODEL_MAX_BYTES).
+    c.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return c
 
 
