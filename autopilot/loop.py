@@ -36,7 +36,8 @@ M = mavlink
 HOUSEKEEPING_PERIOD_S = 0.002
 FAILSAFE_RESEND_S = 0.5
 GCS_MESSAGES_PER_TURN = 16     # GCS messages served between two looks at the sim link
-GCS_DATAGRAMS_PER_READ = 8     # datagrams taken from one GCS socket per turn
+GCS_DATAGRAMS_PER_READ = 8     # datagrams taken from one GCS socket per turn ...
+GCS_FRAMES_PER_READ = 32       # ... or fewer, once this many frames are parsed (a frame costs ~20 us)
 GCS_INBOX_CAP = 128            # parsed GCS messages waiting per link; beyond, dropped and counted
 _LATENCY_RING = 1 << 17
 
@@ -85,7 +86,11 @@ class AutopilotLoop:
         self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, system_id)
         self.services = (self.commands, self.params, self.missions)
         self.inbox: dict[Link, deque] = {link: deque() for link in links}
+        self.not_for_us = 0
         self.latency_s = np.zeros(_LATENCY_RING)
+        self.gap_s = np.zeros(_LATENCY_RING)       # wall time between consecutive commands (real time)
+        self.gaps = 0
+        self._last_command_perf: float | None = None
         self.steps = 0
         self._last_step = None
         self._awaiting_step = False
@@ -138,8 +143,14 @@ class AutopilotLoop:
             cmd = self.v.safe_command() if self.v.armed else None
         self._awaiting_step = cmd is not None
         if cmd is None:
+            self._last_command_perf = None     # disarmed: the next command starts a new run of steps
             return
         self._send_command(cmd, step.time_us, now)
+        t_out = time.perf_counter()
+        if self._last_command_perf is not None:
+            self.gap_s[self.gaps % _LATENCY_RING] = t_out - self._last_command_perf
+            self.gaps += 1
+        self._last_command_perf = t_out
         if self.flight_log is not None:
             self.faults.guard("flight log", self.flight_log.record, step, cmd)
         if self.model_link is not None:
@@ -157,10 +168,10 @@ class AutopilotLoop:
     def _pump_gcs(self, link: Link, sock) -> None:
         """Parse what one GCS socket holds into the link's inbox (bounded)."""
         box = self.inbox[link]
-        if len(box) >= GCS_INBOX_CAP:
-            return   # served first; the kernel buffer holds (or drops) the rest
+        if len(box) >= GCS_MESSAGES_PER_TURN:
+            return   # a turn's worth is waiting: serve it first; the kernel buffer holds (or drops) the rest
         now = time.monotonic()
-        for msg in link.read(sock, GCS_DATAGRAMS_PER_READ):
+        for msg in link.read(sock, GCS_DATAGRAMS_PER_READ, GCS_FRAMES_PER_READ):
             if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == VEHICLE_COMPONENT_ID:
                 continue   # our own echo (e.g. a GCS forwarding)
             if msg.get_type() == "HEARTBEAT":
@@ -189,7 +200,17 @@ class AutopilotLoop:
         if served:
             self._kick()
 
+    def _for_us(self, msg) -> bool:
+        """MAVLink routing: a message with a target is ours if it names our system (or broadcast 0)
+        and our component (or 0). One for another vehicle on a shared link is not an error."""
+        system = getattr(msg, "target_system", getattr(msg, "target", 0))
+        component = getattr(msg, "target_component", 0)
+        return system in (0, self.system_id) and component in (0, VEHICLE_COMPONENT_ID)
+
     def _handle_gcs(self, link: Link, msg) -> None:
+        if not self._for_us(msg):
+            self.not_for_us += 1
+            return
         armed_mode = (self.v.armed, self.v.mode)
         for service in self.services:
             try:
@@ -275,6 +296,17 @@ class AutopilotLoop:
         return {"steps": self.steps, "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99)),
                 "max_us": float(lat.max())}
 
+    def gap_stats(self) -> dict:
+        """Wall time between consecutive commands (in real time: the control step's regularity)."""
+        n = min(self.gaps, _LATENCY_RING)
+        if n == 0:
+            return {"gaps": 0}
+        gap = self.gap_s[:n] * 1e3
+        return {"gaps": self.gaps, "median_ms": float(np.median(gap)), "p99_ms": float(np.percentile(gap, 99)),
+                "max_ms": float(gap.max())}
+
     def stats(self) -> dict:
-        return {"latency": self.latency_stats(), "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
-                "faults": self.faults.as_dict(), "gcs": {l.url: l.stats() for l in self.links}}
+        return {"latency": self.latency_stats(), "command_gap": self.gap_stats(),
+                "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
+                "faults": self.faults.as_dict(), "not_for_us": self.not_for_us,
+                "gcs": {l.url: l.stats() for l in self.links}}

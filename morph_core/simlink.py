@@ -192,7 +192,9 @@ class SimState:
 
 
 def pitch_heading_quaternion(theta_rad: float, heading_rad: float) -> list[float]:
-    """Quaternion [w, x, y, z] (body to NED) for zero roll, pitch theta, yaw heading."""
+    """Quaternion [w, x, y, z] (body to NED) for zero roll, pitch theta, yaw heading (NaN if either is not finite)."""
+    if not (math.isfinite(theta_rad) and math.isfinite(heading_rad)):
+        return [math.nan] * 4
     ct, st = math.cos(theta_rad / 2), math.sin(theta_rad / 2)
     cp, sp = math.cos(heading_rad / 2), math.sin(heading_rad / 2)
     return [ct * cp, -st * sp, st * cp, ct * sp]
@@ -223,25 +225,42 @@ def _clamp_int(v: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(v))))
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+
+
+def f32(v: float) -> float:
+    """``v`` as a MAVLink float field can carry it: beyond float32's range it becomes +-inf."""
+    return v if abs(v) <= FLOAT32_MAX or v != v else math.copysign(math.inf, v)
+
+
+def sanitized(msg):
+    """``msg`` with every float field in float32 range (see :func:`f32`), so that it packs."""
+    for name, ftype in zip(msg.fieldnames, msg.fieldtypes):
+        if ftype in ("float", "double"):
+            value = getattr(msg, name)
+            setattr(msg, name, [f32(v) for v in value] if isinstance(value, list) else f32(value))
+    return msg
+
+
 def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> list[bytes]:
     """The step's messages, in wire order: ``identity`` (the plant's packed HEARTBEAT,
     see :func:`encode_identity`), then the three state messages (HIL_STATE_QUATERNION last)."""
     a = s.actuators
     actuator = [0.0] * 32
-    actuator[ELEVATOR] = a.elevator_rad / ELEVATOR_FULL_SCALE_RAD
-    actuator[THROTTLE] = a.throttle_pct / THROTTLE_FULL_SCALE_PCT
-    actuator[SPAN] = a.span_ratio
+    actuator[ELEVATOR] = f32(a.elevator_rad / ELEVATOR_FULL_SCALE_RAD)
+    actuator[THROTTLE] = f32(a.throttle_pct / THROTTLE_FULL_SCALE_PCT)
+    actuator[SPAN] = f32(a.span_ratio)
     vn, ve, vd = s.vel_ned_m_s
     ax, ay, az = s.accel_body_m_s2
     milli_g = 1000.0 / _G0
     return [
         identity,
-        mav.aoa_ssa_encode(s.time_us, math.degrees(s.alpha_rad), 0.0).pack(mav),
+        mav.aoa_ssa_encode(s.time_us, f32(math.degrees(s.alpha_rad)), 0.0).pack(mav),
         mav.actuator_output_status_encode(s.time_us, ACTIVE_MASK, actuator).pack(mav),
         mav.hil_state_quaternion_encode(
             s.time_us,
-            pitch_heading_quaternion(s.theta_rad, s.heading_rad),
-            0.0, s.q_rad_s, 0.0,
+            [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)],
+            0.0, f32(s.q_rad_s), 0.0,
             _clamp_int(s.lat_deg * 1e7, -900000000, 900000000),
             _clamp_int(s.lon_deg * 1e7, -1800000000, 1800000000),
             _clamp_int(s.alt_m * 1000.0, -2**31, 2**31 - 1),

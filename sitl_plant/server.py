@@ -94,6 +94,7 @@ class SimLinkServer:
         self.peer_ids: tuple[int, int] | None = None   # (system, component) of the pinned peer
         self._peer_heard = 0.0
         self._last_command_us = -1
+        self.max_steps: int | None = None
         self.stats = LinkStats()
         self._reported: set[str] = set()
         self._running = False
@@ -154,6 +155,9 @@ class SimLinkServer:
 
     # --- physics --------------------------------------------------------
     def _step(self) -> None:
+        if self.max_steps is not None and self.plant.steps >= self.max_steps:
+            self._stop = True
+            return
         t0 = time.perf_counter()
         p = self.plant
         p.step()
@@ -256,7 +260,8 @@ class SimLinkServer:
             self._handle(data, addr)
 
     def serve(self, max_steps: int | None = None) -> None:
-        """Run until :meth:`stop` (or ``max_steps`` physics steps)."""
+        """Run until :meth:`stop` (or ``max_steps`` physics steps: never one more, however fast they come)."""
+        self.max_steps = max_steps
         self._next_heartbeat = time.monotonic()
         while not self._stop and (max_steps is None or self.plant.steps < max_steps):
             now = time.monotonic()

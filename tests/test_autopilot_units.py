@@ -189,3 +189,34 @@ def test_a_model_the_controller_cannot_use_is_refused_and_the_old_one_kept(trims
     assert v.model is model and v.controller.sdc is sdc
     assert any("model unusable by csdre_paper" in t for t in said)
     assert v.set_model(LearnedModel(meta, arrays, "y" * 64)) is True and v.controller.sdc is not sdc
+
+
+def test_timed_mission_item_runs_on_flight_time_across_a_plant_restart(trims):
+    """A 15 s NAV_LOITER_TIME with a plant restart after 5 s ends after 15 s of flight, not 20."""
+    from autopilot.mission import MissionStore
+    from autopilot.vehicle import AUTO, Vehicle
+    from morph_core.simlink import ActuatorCommand, PlantIdentity, SimState
+    from pymavlink.dialects.v20 import ardupilotmega as M
+    missions = MissionStore(None)
+    missions.replace([MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+                      MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=15.0)])
+    v = Vehicle(trims.airframe, ParamStore(None), missions)
+    reached = []
+    v.on_reached = reached.append
+
+    def step(run: int, t_s: float):
+        return SimState(round(t_s * 1e6), 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0),
+                        (0.0, 0.0, -9.8), 35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=PlantIdentity(run, True))
+
+    v.on_step(step(1, 0.0), time.monotonic())
+    assert v.set_mode(AUTO).ok and v.arm().ok
+    for k in range(1, 501):                      # 5 s in the first plant run
+        v.on_step(step(1, k * 0.01), time.monotonic())
+    for k in range(0, 1200):                     # a restarted plant: its time starts again at 0
+        v.on_step(step(2, k * 0.01), time.monotonic())
+        if reached:
+            break
+    assert reached == [1]
+    assert v.state.flight_time_s == pytest.approx(15.0, abs=0.02)
+    assert v.state.time_s == pytest.approx(10.0, abs=0.02)
+    assert v.estimator.restarts == 1

@@ -3,6 +3,7 @@ import json
 import math
 import random
 import select
+import socket
 import time
 
 import numpy as np
@@ -197,3 +198,23 @@ def test_realtime_holds_the_last_command(plant_process):
             s = c.receive_step()
     assert s.actuators.throttle_pct == pytest.approx(60.0, rel=1e-6)
     assert s.time_us >= 100 * 10_000
+
+
+def test_plant_with_peer_flag_serves_only_that_address(plant_process):
+    pilot_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    pilot_sock.bind(("127.0.0.1", 0))
+    pilot_port = pilot_sock.getsockname()[1]
+    pilot_sock.close()                       # SimClient binds its own; reserve the port via the flag below
+    plant = plant_process("--peer", f"127.0.0.1:{pilot_port}")
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=0.5) as stranger:
+        stranger.send(stranger.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(stranger.mav))
+        with pytest.raises(Exception):
+            stranger.receive_step()          # not the named peer: no answer at all
+
+
+def test_bad_peer_flag_is_one_line(tmp_path):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "sitl_plant.cli", "run", "--peer", "nohost"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--peer must look like HOST:PORT" in r.stderr and "Traceback" not in r.stderr

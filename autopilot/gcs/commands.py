@@ -133,14 +133,16 @@ class CommandService:
             self.out.statustext(M.MAV_SEVERITY_WARNING, r.reason[:50], link)
 
     def _arm(self, msg) -> Result:
-        force = _finite(msg.param2) and int(msg.param2) == FORCE_MAGIC
-        if not _finite(msg.param1):
-            return Result(False, "arm: param1 must be 0 or 1")
-        return self.v.arm(force) if msg.param1 >= 0.5 else self.v.disarm(force)
+        force = _finite(msg.param2) and msg.param2 == FORCE_MAGIC
+        if msg.param1 not in (0.0, 1.0):
+            return Result(False, "arm: param1 must be 0 (disarm) or 1 (arm)")
+        return self.v.arm(force) if msg.param1 == 1.0 else self.v.disarm(force)
 
     def _set_mode(self, msg) -> Result:
-        if not (_finite(msg.param1) and int(msg.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and _finite(msg.param2)):
+        if not (_finite(msg.param1) and int(msg.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
             return Result(False, "DO_SET_MODE: only custom modes are supported")
+        if not (_finite(msg.param2) and msg.param2 == int(msg.param2)):
+            return Result(False, f"DO_SET_MODE: {msg.param2:g} is not a mode number")
         return self.v.set_mode(int(msg.param2))
 
     def _change_speed(self, msg) -> Result:
@@ -200,6 +202,8 @@ class CommandService:
         msg_id, interval_us = int(msg.param1), msg.param2
         if not self.telemetry.can_build(msg_id) or msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             return UNSUPPORTED
+        if interval_us < -1:   # -1 disables, 0 restores the default, > 0 is an interval
+            return DENIED
         if interval_us == 0:
             self.schedule.reset(msg_id)
         elif interval_us < 0:

@@ -13,7 +13,7 @@ from typing import BinaryIO
 
 from morph_core.endpoints import bound_udp, client_udp, parse_endpoint
 from morph_core.errors import MorphError
-from morph_core.simlink import new_mavlink, parse_datagram
+from morph_core.simlink import new_mavlink, parse_datagram, sanitized
 
 log = logging.getLogger("autopilot.gcs")
 
@@ -55,7 +55,10 @@ class Link:
         self.sent = 0
 
     def pack(self, msg) -> bytes:
-        data = msg.pack(self.mav)
+        try:
+            data = msg.pack(self.mav)
+        except struct.error:     # a float beyond float32 (an absurd state): send it as +-inf
+            data = sanitized(msg).pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         return data
 
@@ -87,10 +90,13 @@ class Link:
         self.received += len(good)
         return good
 
-    def _read_datagrams(self, sock, max_datagrams: int, on_sender=None) -> list:
-        """Up to ``max_datagrams`` datagrams waiting on a UDP socket, parsed one by one."""
+    def _read_datagrams(self, sock, max_datagrams: int, max_frames: int, on_sender=None) -> list:
+        """Datagrams waiting on a UDP socket, parsed one by one, until ``max_datagrams`` of them or
+        ``max_frames`` parsed frames (the last datagram may add up to MAX_FRAMES_PER_DATAGRAM more)."""
         out = []
         for _ in range(max_datagrams):
+            if len(out) >= max_frames:
+                return out
             try:
                 data, addr = sock.recvfrom(65535)
             except OSError:   # EAGAIN: drained; ECONNREFUSED: an ICMP echo of an earlier send
@@ -123,8 +129,8 @@ class UdpOutLink(Link):
     def sockets(self):
         return [self.sock]
 
-    def read(self, sock, max_datagrams: int = 64) -> list:
-        return self._read_datagrams(sock, max_datagrams)
+    def read(self, sock, max_datagrams: int = 64, max_frames: int = 1 << 30) -> list:
+        return self._read_datagrams(sock, max_datagrams, max_frames)
 
     def send(self, data: bytes) -> None:
         self._log(data)
@@ -150,8 +156,8 @@ class UdpInLink(Link):
     def sockets(self):
         return [self.sock]
 
-    def read(self, sock, max_datagrams: int = 64) -> list:
-        return self._read_datagrams(sock, max_datagrams, self._heard)
+    def read(self, sock, max_datagrams: int = 64, max_frames: int = 1 << 30) -> list:
+        return self._read_datagrams(sock, max_datagrams, max_frames, self._heard)
 
     def _heard(self, addr) -> None:
         if addr not in self.peers and len(self.peers) >= _MAX_UDP_PEERS:
@@ -196,7 +202,7 @@ class TcpInLink(Link):
     def sockets(self):
         return [self.listener, *self.conns]
 
-    def read(self, sock, max_datagrams: int = 64) -> list:
+    def read(self, sock, max_datagrams: int = 64, max_frames: int = 1 << 30) -> list:
         if sock is self.listener:
             try:
                 conn, addr = sock.accept()

@@ -22,7 +22,7 @@ M = mavlink
 MISSION = M.MAV_MISSION_TYPE_MISSION
 ITEM_TIMEOUT_S = 1.5     # the mission protocol's default retry timeout
 MAX_RETRIES = 5
-_VALID_FRAMES = set(M.enums["MAV_FRAME"])
+_VALID_FRAMES = {v for v, e in M.enums["MAV_FRAME"].items() if not e.name.endswith(("_ENUM_END",)) and "RESERVED" not in e.name}
 _INT32_MAX = 2**31 - 1      # MISSION_ITEM_INT.x/y: an item must download as it came
 
 

@@ -10,6 +10,7 @@ def _bench(args) -> int:
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
+    from . import reliability as bench_reliability
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = bench_plant.run(args.steps)
@@ -17,6 +18,8 @@ def _bench(args) -> int:
         results["autopilot"] = bench_autopilot.run(args.seconds)
     if args.which in ("learning", "all"):
         results["learning"] = bench_learning.run(args.iterations)
+    if args.which in ("reliability", "all"):
+        results["reliability"] = bench_reliability.run(args.datagrams)
     if args.which in ("paper", "all"):
         results["paper"] = bench_paper.run(args.through, args.noise, plots=args.plots)
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
@@ -26,7 +29,7 @@ def _bench(args) -> int:
         md = bench_paper.markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
-                 ("paper", bench_paper), ("paper_noise", bench_paper))
+                 ("reliability", bench_reliability), ("paper", bench_paper), ("paper_noise", bench_paper))
         md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -40,12 +43,15 @@ def _bench(args) -> int:
 
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "paper", "all"])
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "paper", "all"],
+                   help="which benchmark (all: every one, as make bench runs them)")
     b.add_argument("--json", type=Path, default=None)
     b.add_argument("--markdown", type=Path, default=None)
     b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
     b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
+    b.add_argument("--datagrams", type=int, default=100_000,
+                   help="reliability: hostile datagrams per link (default 100000)")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
                    help="paper: full SITL over MAVLink (default) or the controllers in process")
     b.add_argument("--noise", choices=["none", "paper"], default="none",

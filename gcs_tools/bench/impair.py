@@ -1,0 +1,120 @@
+"""A UDP proxy that impairs a link: loss, duplication and reordering, seeded.
+
+Put between the autopilot and its plant (the autopilot's ``--sim`` points at
+:attr:`ImpairedLink.port`, the proxy forwards to the plant), it shows what a
+lossy sim link does to lockstep: the speed changes, the flight must not.
+Reordering delays a datagram by ``delay_s`` so that later ones overtake it.
+"""
+from __future__ import annotations
+
+import heapq
+import random
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ImpairCounts:
+    passed: int = 0
+    dropped: int = 0
+    duplicated: int = 0
+    delayed: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+@dataclass
+class Impairment:
+    loss: float = 0.0          # probability a datagram is dropped (each direction)
+    duplicate: float = 0.0     # probability a passed datagram is sent twice
+    reorder: float = 0.0       # probability a passed datagram is held back by delay_s
+    delay_s: float = 0.003
+    seed: int = 0
+    counts: ImpairCounts = field(default_factory=ImpairCounts)
+
+
+class ImpairedLink:
+    """Forwards between one client (the first that sends) and ``target``, impairing both directions."""
+
+    def __init__(self, target_port: int, impairment: Impairment, target_host: str = "127.0.0.1"):
+        self.target = (target_host, target_port)
+        self.imp = impairment
+        self.rng = random.Random(impairment.seed)
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", 0))
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.client = None
+        self._held: list[tuple[float, int, bytes, socket.socket, tuple]] = []
+        self._n = 0
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, name="impaired-link", daemon=True)
+        self.thread.start()
+
+    @property
+    def port(self) -> int:
+        return self.front.getsockname()[1]
+
+    @property
+    def counts(self) -> ImpairCounts:
+        return self.imp.counts
+
+    def _forward(self, data: bytes, out: socket.socket, dest, now: float) -> None:
+        c, r = self.imp.counts, self.rng
+        if r.random() < self.imp.loss:
+            c.dropped += 1
+            return
+        copies = 2 if r.random() < self.imp.duplicate else 1
+        c.duplicated += copies - 1
+        c.passed += 1
+        if r.random() < self.imp.reorder:
+            c.delayed += 1
+            for _ in range(copies):
+                self._n += 1
+                heapq.heappush(self._held, (now + self.imp.delay_s, self._n, data, out, dest))
+            return
+        for _ in range(copies):
+            self._send(out, data, dest)
+
+    @staticmethod
+    def _send(out, data, dest) -> None:
+        try:
+            out.sendto(data, dest)
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        while not self._stop:
+            now = time.monotonic()
+            while self._held and self._held[0][0] <= now:
+                _, _, data, out, dest = heapq.heappop(self._held)
+                self._send(out, data, dest)
+            timeout = 0.05 if not self._held else max(0.0, self._held[0][0] - now)
+            readable, _, _ = select.select([self.front, self.back], [], [], timeout)
+            now = time.monotonic()
+            for sock in readable:
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except OSError:
+                    continue
+                if sock is self.front:
+                    self.client = addr
+                    self._forward(data, self.back, self.target, now)
+                elif self.client is not None:
+                    self._forward(data, self.front, self.client, now)
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join(2.0)
+        self.front.close()
+        self.back.close()
+
+    def __enter__(self) -> "ImpairedLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

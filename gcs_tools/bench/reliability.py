@@ -1,0 +1,398 @@
+"""Reliability benchmark: hostile input on every link, floods, a lossy sim link, lockstep under load.
+
+What it measures (``morph-gcs bench reliability``, also part of ``bench all``):
+
+- **hostile datagrams**: ``datagrams`` per link (GCS udpin, the socket of a GCS
+  udpout link, the plant's sim link, the autopilot's sim link) from
+  :mod:`gcs_tools.bench.hostile`, at least 1 000 valid-CRC frames of each
+  handled type among them; then: is every process alive, are parameters and
+  mission unchanged, is the vehicle still armed and flying;
+- **floods** in a real-time flight (plant at x1) of a short mission: one datagram
+  packed with 4 642 PARAM_REQUEST_LIST frames three times 3 s apart, and a
+  full-speed stream of hostile datagrams; the largest wall-clock gap between
+  two control steps, the largest altitude difference to the same flight
+  unattacked, and whether the mission completed;
+- **lossy lockstep**: the paper scenario through a sim link with 20 % loss,
+  5 % duplication and 5 % reordering each way, against the clean link: speed
+  ratio and whether the truth logs are bit-identical;
+- **determinism**: the same lockstep flight on an idle machine and beside two
+  CPU-burning processes: bit-identical truth logs and equal fallback counts.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from autopilot.params import CONTROLLERS
+from morph_core.mission_item import MissionItem
+from sitl_plant.recorder import load_truth_log
+
+from ..client.gcs_client import GcsClient
+from ..sitl.launch import AutopilotProcess, PlantProcess
+from .hostile import GCS_TYPES, HostileGcs, HostilePlant
+from .impair import ImpairedLink, Impairment
+from .paper import NO_CLIPPING, TARGET, noise_file
+
+TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
+LOSSY = Impairment(loss=0.2, duplicate=0.05, reorder=0.05, seed=1)
+GOAL_GAP_MS = 20.0
+GOAL_ALT_M = 0.5
+GOAL_LOSSY_SPEED = 0.3
+
+
+def identical_logs(a: dict, b: dict) -> bool:
+    """Two truth logs equal bit for bit (NaN where the other has NaN)."""
+    return a.keys() == b.keys() and all(
+        a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+def cpu_hogs(n: int) -> list[subprocess.Popen]:
+    """``n`` processes that burn a core each, until killed."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def _stop(procs) -> None:
+    for p in procs:
+        p.kill()
+        p.wait()
+
+
+def lockstep_flight(workdir: Path, *, controller: str = "csdre_manifold", seconds: float = 20.0, seed: int = 0,
+                    noise: str = "none", impairment: Impairment | None = None, hogs: int = 0) -> dict:
+    """The paper scenario (GUIDED to 40 m/s, 5000 m) in lockstep; truth columns, wall time, autopilot stats."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    truth, stats = workdir / "truth.csv", workdir / "autopilot.json"
+    plant_args = ["--seed", str(seed), "--log", str(truth), "--max-steps", str(int(round(seconds / 0.01)))]
+    if noise_file(noise):
+        plant_args += ["--config", str(noise_file(noise))]
+    burners = cpu_hogs(hogs)
+    proxy = None
+    try:
+        with PlantProcess(*plant_args) as plant, GcsClient("udpin:127.0.0.1:0") as g:
+            proxy = ImpairedLink(plant.port, impairment) if impairment else None
+            sim_port = proxy.port if proxy else plant.port
+            args = ["--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}", "--no-zenoh",
+                    "--stats-json", str(stats), "--param", f"CTRL_TYPE={CONTROLLERS.index(controller)}"]
+            for p in NO_CLIPPING:
+                args += ["--param", p]
+            with AutopilotProcess(sim_port, workdir / "state", *args) as ap:
+                g.wait_ready(20.0)
+                g.set_mode("GUIDED")
+                g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, TARGET.airspeed_m_s)
+                g.command(M.MAV_CMD_DO_CHANGE_ALTITUDE, TARGET.alt_m)
+                t0 = time.monotonic()
+                g.arm()
+                while plant.alive():                   # it exits after --max-steps
+                    g.recv(None, 0.05)
+                wall = time.monotonic() - t0
+                ap.stop()
+    finally:
+        _stop(burners)
+        if proxy is not None:
+            proxy.close()
+    doc = json.loads(stats.read_text())
+    return {"columns": load_truth_log(truth), "wall_s": wall, "stats": doc, "seconds": seconds,
+            "impairment": proxy.counts.as_dict() if proxy else None}
+
+
+# --- hostile datagrams per link ---------------------------------------------------------------
+def _small_mission() -> list[MissionItem]:
+    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
+            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
+
+
+def _send_all(send, make, n: int, pace_every: int = 64) -> dict:
+    kinds: dict[str, int] = {}
+    for i in range(n):
+        data, kind = make()
+        kinds[kind] = kinds.get(kind, 0) + 1
+        send(data)
+        if i % pace_every == 0:
+            time.sleep(0.0005)     # hostile, not a flood: the receive buffers are not under test here
+    return kinds
+
+
+def hostile_gcs(workdir: Path, datagrams: int) -> dict:
+    """``datagrams`` at the udpin link and as many at the udpout link's socket (from the GCS's address)."""
+    out = {}
+    with PlantProcess(*TRIMMED) as plant, GcsClient("udpin:127.0.0.1:0") as g:
+        with AutopilotProcess(plant.port, workdir / "state", "--no-default-gcs", "--no-zenoh",
+                              "--gcs", f"udpout:127.0.0.1:{g.local_port}", "--gcs", "udpin:127.0.0.1:0") as ap:
+            g.wait_ready(10.0)
+            g.mission_upload(_small_mission())
+            g.set_mode("GUIDED")
+            g.arm()
+            before = {n: pv.value for n, pv in g.param_list().items()}
+            hostile = HostileGcs(seed=21)
+            t0 = time.monotonic()
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+                udpin = ("127.0.0.1", ap.listening_port())
+                out["udpin"] = _send_all(lambda d: raw.sendto(d, udpin), hostile.datagram, datagrams)
+            (vehicle_addr,) = g.conn.clients
+            out["udpout"] = _send_all(lambda d: g.conn.port.sendto(d, vehicle_addr), hostile.datagram, datagrams)
+            wall = time.monotonic() - t0
+            time.sleep(2.0)
+            after = {n: pv.value for n, pv in g.param_list().items()}
+            hud = g.recv("VFR_HUD", 5.0)
+            hb = g.recv("HEARTBEAT", 5.0)
+            result = {
+                "per_link": {link: {"datagrams": sum(k.values()),
+                                    "valid_frames_min_per_type": min(k.get(t, 0) for t in GCS_TYPES)}
+                             for link, k in out.items()},
+                "wall_s": wall, "autopilot_alive": ap.alive(), "plant_alive": plant.alive(),
+                "params_unchanged": after == before, "mission_unchanged": g.mission_download() == _small_mission(),
+                "armed_and_flying": bool(hb and hb.base_mode & 128 and hud and abs(hud.alt - 5000.0) < 10.0)}
+    return result
+
+
+def hostile_plant_side(datagrams: int) -> dict:
+    """Commands with hostile channels and times, and junk, from the pinned peer and from a stranger."""
+    from ..sitl.simclient import SimClient
+    from morph_core.simlink import ActuatorCommand
+    hostile = HostilePlant(seed=22)
+    with PlantProcess() as plant, SimClient.from_endpoint(plant.endpoint) as c, \
+            SimClient.from_endpoint(plant.endpoint) as stranger:
+        s = c.hello()
+        c.step(ActuatorCommand(-0.289, 42.62, 0.2))
+        n = 0
+        while n < datagrams:
+            c.send(hostile.command(c.mav, s.time_us))
+            c.send(hostile.junk())
+            stranger.send(hostile.command(stranger.mav, s.time_us))
+            n += 3
+            if n % 192 == 0:
+                time.sleep(0.0005)
+        time.sleep(0.2)
+        alive = plant.alive()
+    return {"datagrams": n, "plant_alive": alive}
+
+
+def hostile_autopilot_sim_side(workdir: Path, datagrams: int) -> dict:
+    """A fake plant answers every command with hostile steps, replays and junk."""
+    from morph_core.simlink import PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity, SimState
+    from morph_core.simlink import encode_identity, encode_state, new_mavlink
+    hostile = HostilePlant(seed=23)
+    mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
+    ident = PlantIdentity(5, True)
+
+    def good(t_us: int) -> bytes:
+        s = SimState(t_us, 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0), (0.0, 0.0, -9.8),
+                     35.0, ActuatorCommand(-0.289, 42.62, 0.2))
+        return b"".join(encode_state(mav, s, encode_identity(mav, ident)))
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as fake, GcsClient("udpin:127.0.0.1:0") as g:
+        fake.bind(("127.0.0.1", 0))
+        fake.settimeout(0.05)
+        with AutopilotProcess(fake.getsockname()[1], workdir / "state", "--no-default-gcs",
+                              "--gcs", f"udpout:127.0.0.1:{g.local_port}") as ap:
+            peer, t, sent = None, 0, 0
+            deadline = time.monotonic() + 120.0
+            g.wait_heartbeat(10.0)
+            armed = False
+            while sent < datagrams and time.monotonic() < deadline:
+                try:
+                    _, peer = fake.recvfrom(65535)
+                except socket.timeout:
+                    if peer is not None:
+                        fake.sendto(good(t), peer)
+                    continue
+                if not armed:
+                    fake.sendto(good(t), peer)
+                    g.set_mode("GUIDED")
+                    g.arm(force=True)
+                    armed = True
+                    continue
+                t += 10_000
+                for data in (hostile.step(t), good(max(0, t - 30_000)), hostile.junk(), good(t)):
+                    fake.sendto(data, peer)
+                    sent += 1
+            hb = g.recv("HEARTBEAT", 3.0)
+            return {"datagrams": sent, "autopilot_alive": ap.alive(),
+                    "still_armed": bool(hb and hb.base_mode & 128)}
+
+
+# --- floods in a real-time flight -----------------------------------------------------------
+def _flood_mission() -> list[MissionItem]:
+    rel = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+            MissionItem(1, rel, M.MAV_CMD_NAV_WAYPOINT, z=0.0),
+            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=12.0),
+            MissionItem(3, rel, M.MAV_CMD_NAV_WAYPOINT, z=0.0)]
+
+
+def packed_param_requests(sysid: int = 1, frames: int = 4642) -> bytes:
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    one = mav.param_request_list_encode(sysid, 1).pack(mav)
+    return one * frames
+
+
+class _Flood:
+    """A thread that attacks ``target`` from 2 s on: "packed" datagrams 3 s apart, or "random" at full speed."""
+
+    def __init__(self, target, attack: str):
+        self.target, self.attack, self.sent = target, attack, 0
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="flood", daemon=True)
+
+    def _run(self) -> None:
+        hostile = HostileGcs(seed=31)
+        packed = packed_param_requests()
+        t0 = time.monotonic()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            while not self._stop:
+                t = time.monotonic() - t0
+                if self.attack == "packed" and t >= 2.0 + 3.0 * self.sent and self.sent < 3:
+                    raw.sendto(packed, self.target)
+                    self.sent += 1
+                elif self.attack == "random" and 2.0 <= t <= 12.0:
+                    raw.sendto(hostile.datagram()[0], self.target)
+                    self.sent += 1
+                else:
+                    time.sleep(0.01)
+
+    def __enter__(self) -> "_Flood":
+        if self.attack != "none":
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop = True
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+
+def realtime_flight(workdir: Path, attack: str, seconds: float = 16.0) -> dict:
+    """A mission flown in real time (x1) while ``attack`` ("none", "packed", "random") hits the udpin link."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    truth, stats = workdir / "truth.csv", workdir / "autopilot.json"
+    with PlantProcess(*TRIMMED, "--speedup", "1", "--log", str(truth)) as plant, \
+            GcsClient("udpin:127.0.0.1:0") as g:
+        with AutopilotProcess(plant.port, workdir / "state", "--no-default-gcs", "--no-zenoh",
+                              "--gcs", f"udpout:127.0.0.1:{g.local_port}", "--gcs", "udpin:127.0.0.1:0",
+                              "--stats-json", str(stats)) as ap:
+            g.wait_ready(10.0)
+            g.mission_upload(_flood_mission())
+            g.set_mode("AUTO")
+            g.arm()
+            flood = _Flood(("127.0.0.1", ap.listening_port()), attack)
+            t0 = time.monotonic()
+            with flood:                                # the ground station keeps reading meanwhile
+                while time.monotonic() - t0 < seconds:
+                    g.recv(None, 0.02)
+            sent = flood.sent
+            reached = sorted({seq for seq, _ in g.reached})
+            texts = list(g.statustexts)
+            ap.stop()
+    doc = json.loads(stats.read_text())
+    return {"columns": load_truth_log(truth), "gap": doc.get("command_gap", {}), "reached": reached,
+            "statustexts": texts, "sent": sent, "faults": doc.get("faults", {})}
+
+
+def floods(workdir: Path) -> dict:
+    clean = realtime_flight(workdir / "clean", "none")
+    out = {}
+    for attack in ("packed", "random"):
+        r = realtime_flight(workdir / attack, attack)
+        n = min(len(r["columns"]["alt_m"]), len(clean["columns"]["alt_m"]))
+        dh = float(np.nanmax(np.abs(r["columns"]["alt_m"][:n] - clean["columns"]["alt_m"][:n])))
+        out[attack] = {"datagrams": r["sent"], "gap_max_ms": r["gap"].get("max_ms"),
+                       "gap_p99_ms": r["gap"].get("p99_ms"), "alt_diff_max_m": dh,
+                       "mission_completed": 3 in r["reached"],
+                       "failsafes": [t for t in r["statustexts"] if "failsafe" in t.lower() or "lost" in t.lower()]}
+    out["clean"] = {"gap_max_ms": clean["gap"].get("max_ms"), "gap_p99_ms": clean["gap"].get("p99_ms"),
+                    "mission_completed": 3 in clean["reached"]}
+    return out
+
+
+# --- lossy lockstep and determinism ---------------------------------------------------------
+def lossy_lockstep(workdir: Path, seconds: float = 20.0) -> dict:
+    clean = lockstep_flight(workdir / "clean", seconds=seconds)
+    lossy = lockstep_flight(workdir / "lossy", seconds=seconds, impairment=Impairment(**{
+        k: getattr(LOSSY, k) for k in ("loss", "duplicate", "reorder", "delay_s", "seed")}))
+    return {"impairment": {"loss": LOSSY.loss, "duplicate": LOSSY.duplicate, "reorder": LOSSY.reorder},
+            "clean_steps_per_s": seconds / 0.01 / clean["wall_s"], "lossy_steps_per_s": seconds / 0.01 / lossy["wall_s"],
+            "speed_ratio": clean["wall_s"] / lossy["wall_s"], "identical_truth": identical_logs(clean["columns"],
+                                                                                               lossy["columns"]),
+            "resends": lossy["stats"]["sim_link"]["resends"], "counts": lossy["impairment"]}
+
+
+def determinism(workdir: Path, seconds: float = 60.0) -> dict:
+    idle = lockstep_flight(workdir / "idle", seconds=seconds, noise="paper")
+    loaded = lockstep_flight(workdir / "loaded", seconds=seconds, noise="paper", hogs=2)
+    fb = lambda r: (r["stats"].get("controller") or {}).get("fallbacks")
+    return {"controller": "csdre_manifold", "noise": "paper", "seconds": seconds,
+            "identical_truth": identical_logs(idle["columns"], loaded["columns"]),
+            "fallbacks_idle": fb(idle), "fallbacks_loaded": fb(loaded),
+            "wall_idle_s": idle["wall_s"], "wall_loaded_s": loaded["wall_s"]}
+
+
+def run(datagrams: int = 100_000) -> dict:
+    with tempfile.TemporaryDirectory(prefix="morph-reliability-") as tmp:
+        tmp = Path(tmp)
+        print("bench reliability: hostile datagrams on the GCS links", flush=True)
+        gcs = hostile_gcs(tmp / "gcs", datagrams)
+        print("bench reliability: hostile datagrams on the sim link, both ends", flush=True)
+        plant_side = hostile_plant_side(datagrams)
+        ap_side = hostile_autopilot_sim_side(tmp / "sim", datagrams)
+        print("bench reliability: floods in a real-time flight", flush=True)
+        flood = floods(tmp / "flood")
+        print("bench reliability: lossy lockstep", flush=True)
+        lossy = lossy_lockstep(tmp / "lossy")
+        print("bench reliability: lockstep on an idle and a loaded machine", flush=True)
+        det = determinism(tmp / "det")
+    return {"benchmark": "reliability", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+            "hostile": {"gcs": gcs, "plant_side": plant_side, "autopilot_sim_side": ap_side},
+            "floods": flood, "lossy_lockstep": lossy, "determinism": det,
+            "goals": {"gap_max_ms": GOAL_GAP_MS, "alt_diff_m": GOAL_ALT_M, "lossy_speed_ratio": GOAL_LOSSY_SPEED}}
+
+
+def markdown(r: dict) -> str:
+    h = r["hostile"]
+    g = h["gcs"]
+    lines = [f"Reliability benchmark, {r['date']}, {r['machine']['cpus']} CPUs", "",
+             "| link | hostile datagrams | valid-CRC frames per handled type (min) | survived |",
+             "| --- | --- | --- | --- |"]
+    for link, v in g["per_link"].items():
+        lines.append(f"| GCS {link} | {v['datagrams']} | {v['valid_frames_min_per_type']} | "
+                     f"{'yes' if g['autopilot_alive'] else 'NO'} |")
+    lines.append(f"| sim link, plant end | {h['plant_side']['datagrams']} | - | "
+                 f"{'yes' if h['plant_side']['plant_alive'] else 'NO'} |")
+    lines.append(f"| sim link, autopilot end | {h['autopilot_sim_side']['datagrams']} | - | "
+                 f"{'yes' if h['autopilot_sim_side']['autopilot_alive'] else 'NO'} |")
+    lines += ["", f"After the GCS barrage: parameters unchanged {g['params_unchanged']}, mission unchanged "
+              f"{g['mission_unchanged']}, armed and flying {g['armed_and_flying']}.", "",
+              "| flood (real time, x1) | datagrams | largest gap between control steps | p99 gap "
+              "| altitude vs unattacked | mission completed | failsafes |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    f = r["floods"]
+    lines.append(f"| none | 0 | {f['clean']['gap_max_ms']:.1f} ms | {f['clean']['gap_p99_ms']:.1f} ms | - | "
+                 f"{f['clean']['mission_completed']} | - |")
+    for name in ("packed", "random"):
+        v = f[name]
+        lines.append(f"| {name} | {v['datagrams']} | {v['gap_max_ms']:.1f} ms | {v['gap_p99_ms']:.1f} ms | "
+                     f"{v['alt_diff_max_m']:.3f} m | {v['mission_completed']} | {', '.join(v['failsafes']) or 'none'} |")
+    ls, d = r["lossy_lockstep"], r["determinism"]
+    lines += ["", f"Flood goals: gap <= {r['goals']['gap_max_ms']:g} ms, altitude within "
+              f"{r['goals']['alt_diff_m']:g} m. 'packed': one datagram of 4642 PARAM_REQUEST_LIST frames, three "
+              "times 3 s apart; 'random': hostile datagrams at full speed for 10 s.", "",
+              "| lockstep | steps/s | speed vs clean | truth log identical |", "| --- | --- | --- | --- |",
+              f"| clean | {ls['clean_steps_per_s']:.0f} | 1 | - |",
+              f"| {ls['impairment']['loss']:.0%} loss, {ls['impairment']['duplicate']:.0%} duplicated, "
+              f"{ls['impairment']['reorder']:.0%} reordered | {ls['lossy_steps_per_s']:.0f} | "
+              f"{ls['speed_ratio']:.2f} | {ls['identical_truth']} |", "",
+              f"Determinism ({d['controller']}, noise {d['noise']}, {d['seconds']:g} s): idle vs two CPU-burning "
+              f"processes beside it: truth logs identical {d['identical_truth']}, fallbacks {d['fallbacks_idle']} "
+              f"and {d['fallbacks_loaded']} (wall {d['wall_idle_s']:.1f} s and {d['wall_loaded_s']:.1f} s)."]
+    return "\n".join(lines) + "\n"

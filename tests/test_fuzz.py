@@ -1,0 +1,279 @@
+"""Hostile input on every link: no handler raises, the vehicle keeps flying, parameters and mission stay.
+
+The frames come from :mod:`gcs_tools.bench.hostile` (the reliability benchmark sends 100 000
+per link; the suite sends fewer). Each valid-CRC frame of a handled type carries at least one
+field that is hostile for it, so none may change a parameter or the stored mission.
+"""
+import math
+import socket
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from gcs_tools.bench.hostile import GCS_TYPES, HostileGcs, HostilePlant
+from morph_core.mission_item import MissionItem
+from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity, SimState,
+                                encode_identity, encode_state, new_mavlink)
+
+TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
+
+
+def _readable(sock) -> bool:
+    import select
+    return bool(select.select([sock], [], [], 0)[0])
+
+
+def small_mission():
+    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
+            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
+
+
+def trim_step(t_us: int, identity: PlantIdentity) -> SimState:
+    return SimState(t_us, 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0), (0.0, 0.0, -9.8),
+                    35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=identity)
+
+
+@pytest.fixture(scope="module")
+def trims():
+    from autopilot import DEFAULT_AIRFRAME, data_path
+    from autopilot.trim_cache import TrimCache
+    from morph_core.airframe import load_airframe
+    return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME)))
+
+
+@pytest.fixture
+def loop_in_process(tmp_path, trims):
+    """The real vehicle loop and services, in process, with a udpin link nobody listens to."""
+    from autopilot.gcs.links import open_link
+    from autopilot.loop import AutopilotLoop
+    from autopilot.mission import MissionStore
+    from autopilot.params import ParamStore
+    from autopilot.vehicle import Vehicle
+    params = ParamStore(tmp_path / "params.json")
+    missions = MissionStore(tmp_path / "mission.json")
+    vehicle = Vehicle(trims.airframe, params, missions)
+    link = open_link("udpin:127.0.0.1:0")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        plant_port = s.getsockname()[1]
+    loop = AutopilotLoop(vehicle, [link], f"udpout:127.0.0.1:{plant_port}")
+    yield loop, link
+    loop.close()
+
+
+def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_process):
+    """1000 valid-CRC frames of each handled type, plus damaged frames and junk: no handler raises."""
+    loop, link = loop_in_process
+    v = loop.v
+    v.missions.replace(small_mission())
+    v.params.set("LQR_Q_V", 210.0)
+    identity = PlantIdentity(7, True)
+    t_us = 0
+    loop._control(trim_step(t_us, identity), time.monotonic(), time.perf_counter())
+    assert v.set_mode(15).ok and v.arm().ok
+    params_before = dict(v.params.values)
+    hostile = HostileGcs(seed=11)
+    parser = new_mavlink(255, 190)
+
+    def feed(data: bytes) -> None:
+        for msg in link.parse(data):
+            loop._handle_gcs(link, msg)
+
+    from morph_core.simlink import parse_datagram
+    for kind in GCS_TYPES:
+        for _ in range(1000):
+            frame = hostile.frame(kind)
+            assert parse_datagram(parser, frame)[0].get_type() == kind
+            feed(frame)
+        t_us += 10_000
+        loop._control(trim_step(t_us, identity), time.monotonic(), time.perf_counter())
+        loop._housekeeping(time.monotonic())
+    for _ in range(3000):
+        feed(hostile.damaged())
+        feed(hostile.junk())
+    for _ in range(200):                          # let any started upload or parameter stream run out
+        loop._housekeeping(time.monotonic() + 10.0)
+    assert loop.faults.as_dict() == {}, "a handler raised"
+    assert v.params.values == params_before
+    assert v.missions.items == small_mission()
+    assert v.armed and v.mode == 15, "a hostile frame disarmed the vehicle or changed its mode"
+
+
+def test_command_int_forms_of_every_command(loop_in_process):
+    """COMMAND_INT carries x, y, z instead of param5..7: each handled command works in that form."""
+    loop, link = loop_in_process
+    v = loop.v
+    loop._control(trim_step(0, PlantIdentity(3, True)), time.monotonic(), time.perf_counter())
+    mav = M.MAVLink(None, 255, 190)
+    v.set_mode(15)
+    v.arm()
+    for span_value, expected in ((0.0, 0.5), (1.0, 1.0), (-1.0, 0.0)):
+        frame = mav.command_int_encode(1, 1, 0, M.MAV_CMD_DO_SET_ACTUATOR, 0, 0, span_value, math.nan, math.nan,
+                                       math.nan, 0, 0, 0.0).pack(mav)
+        for msg in link.parse(frame):
+            loop._handle_gcs(link, msg)
+        assert v.span_override == pytest.approx(expected)
+    frame = mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 0,
+                                   30.0, 0, 0, 0, 0, 0, 0.0).pack(mav)
+    for msg in link.parse(frame):
+        loop._handle_gcs(link, msg)
+    assert v.target.alt_m == pytest.approx(5030.0)
+    assert loop.faults.as_dict() == {}
+
+
+def _wait_armed_flying(g, timeout_s=10.0):
+    hud = g.recv("VFR_HUD", timeout_s)
+    return hud is not None and abs(hud.airspeed - 40.0) < 1.5 and abs(hud.alt - 5000.0) < 10.0
+
+
+@pytest.mark.process
+@pytest.mark.slow
+def test_hostile_datagrams_on_both_gcs_socket_kinds(sitl):
+    """20 000 hostile datagrams at the udpin link and 20 000 at a udpout link's socket, in flight."""
+    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
+    g = s.gcs
+    g.mission_upload(small_mission())
+    g.param_set("LQR_Q_V", 210.0)
+    g.set_mode("GUIDED")
+    g.arm()
+    before = {name: pv.value for name, pv in g.param_list().items()}
+    hostile = HostileGcs(seed=3)
+    udpin = ("127.0.0.1", s.autopilot.listening_port())
+    (udpout_addr,) = g.conn.clients if hasattr(g.conn, "clients") else (None,)
+    # A blocking socket: a burst from a non-blocking one can fail with EAGAIN at the sender.
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        for i in range(20_000):
+            raw.sendto(hostile.datagram()[0], udpin)
+            if i % 64 == 0:
+                time.sleep(0.001)        # hostile, not a flood: the flood test is elsewhere
+    for i in range(20_000):               # from the GCS's own address to the vehicle's udpout socket
+        g.conn.port.sendto(hostile.datagram()[0], udpout_addr)
+        if i % 64 == 0:
+            time.sleep(0.001)
+    time.sleep(2.0)                       # half-started uploads time out, parameter streams finish
+    assert s.autopilot.alive() and s.plant.alive()
+    after = {name: pv.value for name, pv in g.param_list().items()}
+    assert after == before
+    assert g.mission_download() == small_mission()
+    hb = g.recv("HEARTBEAT", 3.0)
+    assert hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert _wait_armed_flying(g)
+
+
+class FakePlant:
+    """A socket the autopilot takes for its plant: it answers commands with hostile steps."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
+        self.identity = PlantIdentity(42, True)
+        self.peer = None
+
+    def good_step(self, t_us: int) -> bytes:
+        return b"".join(encode_state(self.mav, trim_step(t_us, self.identity), encode_identity(self.mav, self.identity)))
+
+    def recv(self):
+        try:
+            data, self.peer = self.sock.recvfrom(65535)
+            return data
+        except socket.timeout:
+            return None
+
+    def send(self, data: bytes) -> None:
+        if self.peer is not None:
+            self.sock.sendto(data, self.peer)
+
+    def close(self):
+        self.sock.close()
+
+
+@pytest.mark.process
+def test_hostile_steps_from_the_plant_side_never_stop_the_autopilot(tmp_path):
+    """NaN, infinite and absurd states, incomplete and replayed steps, junk, with zenoh on (flight batches)."""
+    from gcs_tools.client.gcs_client import GcsClient
+    from gcs_tools.sitl.launch import AutopilotProcess
+    plant = FakePlant()
+    hostile = HostilePlant(seed=5)
+    try:
+        with GcsClient("udpin:127.0.0.1:0") as g, \
+                AutopilotProcess(plant.port, tmp_path, "--no-default-gcs",
+                                 "--gcs", f"udpout:127.0.0.1:{g.local_port}") as ap:
+            assert plant.recv() is not None            # its hello
+            t = 0
+            plant.send(plant.good_step(t))
+            g.wait_heartbeat(5.0)
+            g.set_mode("GUIDED")
+            g.arm(force=True)
+            sent = 0
+            deadline = time.monotonic() + 60.0
+            while sent < 2000 and time.monotonic() < deadline:
+                data = plant.recv()
+                if data is None:
+                    plant.send(plant.good_step(t))
+                    continue
+                t += 10_000
+                kind = sent % 4
+                if kind == 0:
+                    plant.send(hostile.step(t))           # hostile values (NaN, inf, absurd), some incomplete
+                elif kind == 1:
+                    plant.send(plant.good_step(max(0, t - 50_000)))   # a replayed old step: dropped
+                    plant.send(plant.good_step(t))
+                elif kind == 2:
+                    plant.send(hostile.junk())
+                    plant.send(plant.good_step(t))
+                else:
+                    plant.send(plant.good_step(t))
+                sent += 1
+            assert sent == 2000, f"the autopilot stopped answering after {sent} steps"
+            assert ap.alive()
+            hb = g.recv("HEARTBEAT", 3.0)
+            assert hb is not None and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+            assert not any("restarted" in text for text in g.statustexts), "a replayed step read as a restart"
+    finally:
+        plant.close()
+
+
+@pytest.mark.process
+def test_hostile_commands_to_the_plant(plant_process):
+    """The pinned peer sends commands with NaN/inf/absurd channels, times, flags, and junk: the plant
+    keeps stepping exactly once per answer to its current state."""
+    from gcs_tools.sitl.simclient import SimClient
+    plant = plant_process()
+    hostile = HostilePlant(seed=9)
+    with SimClient.from_endpoint(plant.endpoint) as c:
+        s = c.hello()
+        for i in range(3000):
+            c.send(hostile.command(c.mav, s.time_us))
+            c.send(hostile.junk())
+            if i % 10 == 0:
+                s = c.step(ActuatorCommand(-0.289, 42.62, 0.2))
+        time.sleep(0.2)
+        while c.sock.recv_into(bytearray(65535)) if _readable(c.sock) else False:
+            pass                                   # drop the replies to the barrage
+        now = c.hello()
+        after = c.step(ActuatorCommand(-0.289, 42.62, 0.2))
+        assert after.time_us == now.time_us + 10_000, "one answer to the current state, one step"
+        assert all(math.isfinite(v) for v in after.state)
+    assert plant.alive()
+
+
+def test_mission_start_accepts_only_items_of_the_mission(loop_in_process):
+    loop, link = loop_in_process
+    v = loop.v
+    v.missions.replace(small_mission())
+    acks = []
+    loop.out.reply = lambda l, m: acks.append(m) if m.get_type() == "COMMAND_ACK" else None
+    mav = M.MAVLink(None, 255, 190)
+    for first, ok in ((1e38, False), (math.nan, False), (-5.0, False), (3.0, False), (1.5, False),
+                      (2.0, True), (0.0, True)):
+        frame = mav.command_long_encode(1, 1, M.MAV_CMD_MISSION_START, 0, first, 0, 0, 0, 0, 0, 0).pack(mav)
+        for msg in link.parse(frame):
+            loop._handle_gcs(link, msg)
+        result = acks[-1].result
+        assert (result == M.MAV_RESULT_ACCEPTED) == ok, f"MISSION_START {first}: result {result}"
+    assert v.mission_current == 1
