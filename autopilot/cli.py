@@ -11,13 +11,15 @@ from pathlib import Path
 import zenoh
 
 from morph_core.airframe import load_airframe
+from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, check_output_files, describe_os_error,
+                                mavlink_url, run_guarded, system_id, zenoh_endpoint)
 from morph_core.errors import MorphError
 
 from . import DEFAULT_AIRFRAME, data_path
 from .flightlog import FlightLog
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
 from .learning.bundle import read_key
-from .learning.bus import Keys, listening_locators, zenoh_config
+from .learning.bus import Keys, listening_locators, open_session
 from .learning.defaults import default_bundle_path
 from .model_link import ModelLink, ModelValidator, load_initial_model
 from .loop import AutopilotLoop
@@ -30,30 +32,22 @@ DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 MODEL_FILE = "model.morph"      # in --state-dir: the last accepted model
 
 
-def _system_id(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if not 1 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"a system id is an integer 1..255, got {text!r}")
-    return value
-
-
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="morph-autopilot", description=__doc__)
-    ap.add_argument("--sim", default="udpout:127.0.0.1:14560", help="the plant's sim link (default udpout:127.0.0.1:14560)")
-    ap.add_argument("--gcs", action="append", default=[], metavar="URL",
+    ap = OneLineParser(prog="morph-autopilot", description=__doc__.replace("``", ""))
+    add_version(ap)
+    ap.add_argument("--sim", default="udpout:127.0.0.1:14560", type=mavlink_url(("udpout",)), metavar="URL",
+                    help="the plant's sim link, udpout:HOST:PORT (default udpout:127.0.0.1:14560)")
+    ap.add_argument("--gcs", action="append", default=[], metavar="URL", type=mavlink_url(("udpout", "udpin", "tcpin")),
                     help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT")
     ap.add_argument("--no-default-gcs", action="store_true",
                     help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}")
-    ap.add_argument("--sysid", type=_system_id, default=VEHICLE_SYSTEM_ID,
+    ap.add_argument("--sysid", type=system_id, default=VEHICLE_SYSTEM_ID,
                     help=f"MAVLink system id of the vehicle, 1..255 (default {VEHICLE_SYSTEM_ID}); also its zenoh key prefix morph/<sysid>/")
     ap.add_argument("--state-dir", type=Path, default=Path("autopilot-state"),
                     help="where parameters and the mission persist (default ./autopilot-state)")
     ap.add_argument("--airframe", type=Path, default=None, help="the autopilot's own airframe TOML")
     ap.add_argument("--tlog", type=Path, default=None, help="write a MAVLink telemetry log (.tlog) of all GCS traffic")
-    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", type=_param_assignment,
                     help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)")
     ap.add_argument("--flight-log", type=Path, default=None,
                     help="log state, actual actuators and commands at every control step (.csv or .npz)")
@@ -61,19 +55,32 @@ def _parser() -> argparse.ArgumentParser:
                     help="learned model bundle (default: the last accepted one in --state-dir, else the shipped one)")
     ap.add_argument("--model-key-file", type=Path, default=None,
                     help="file with the shared HMAC key: every model (initial and updates) must be signed with it")
-    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
                     help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)")
-    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", type=zenoh_endpoint,
                     help="zenoh router or peer to join, e.g. tcp/10.0.0.2:7447 (repeatable)")
     ap.add_argument("--no-zenoh", action="store_true", help="no learning loop: no flight data out, no model updates in")
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
-    ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
+    add_traceback_flag(ap)
     return ap
+
+
+def _param_assignment(text: str) -> tuple[str, float]:
+    """``NAME=VALUE`` with a finite number; the name is checked against the table when the store opens."""
+    name, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = None
+    if not sep or not name.strip() or number is None or number != number or abs(number) == float("inf"):
+        raise argparse.ArgumentTypeError(f"needs NAME=VALUE with a finite number, got {text!r}")
+    return name.strip(), number
 
 
 def open_model_link(args, blob: bytes, model, key, airframe, params):
     listen = tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,))
-    session = zenoh.open(zenoh_config(listen=listen, connect=tuple(args.zenoh_connect)))
+    session = open_session(listen=listen, connect=tuple(args.zenoh_connect))
     try:
         validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
                                    min_samples=int(params.get("MDL_MIN_SAMPLES")))
@@ -105,18 +112,20 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
+    return run_guarded("morph-autopilot", _run, args, show_traceback=args.traceback)
+
+
+def _run(args) -> int:
     tlog = flight_log = session = model_link = None
     try:
+        check_output_files(("--stats-json", args.stats_json), ("--flight-log", args.flight_log),
+                           ("--tlog", args.tlog))
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         args.state_dir.mkdir(parents=True, exist_ok=True)
         params = ParamStore(args.state_dir / "params.json")
         missions = MissionStore(args.state_dir / "mission.json")
-        for item in args.param:
-            name, sep, value = item.partition("=")
-            try:
-                params.set(name.strip(), float(value))
-            except ValueError:
-                raise MorphError(f"--param needs NAME=VALUE with a number, got {item!r}") from None
+        for name, value in args.param:
+            params.set(name, value)
         if args.tlog:
             args.tlog.parent.mkdir(parents=True, exist_ok=True)
             tlog = TelemetryLog(args.tlog.open("ab"))
@@ -134,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         if model_link is not None:
             model_link.notify = lambda sev, text: loop.out.statustext(sev, text)
     except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
-        print(f"morph-autopilot: error: {exc}", file=sys.stderr)
+        print(f"morph-autopilot: error: {describe_os_error(exc) if isinstance(exc, OSError) else exc}",
+              file=sys.stderr)
         _close_zenoh(model_link, session)
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -11,44 +11,52 @@ import argparse
 import signal
 import sys
 
-from morph_core.errors import MorphError
+from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, mavlink_url, positive_float,
+                                run_guarded, system_id)
 
 from .bench import commands as bench_commands
 from .client import commands as client_commands
 from .learning import commands as learning_commands
 from .sitl import commands as sitl_commands
 
-DEFAULT_CONNECT = "udpin:127.0.0.1:14540"
 DEFAULT_TIMEOUT_S = 10.0
+CONNECT_SCHEMES = ("udpin", "udpout", "tcp")
+CONNECT_HELP = (f"how to reach the vehicle: udpin:HOST:PORT (listen; port 0 = free), udpout:HOST:PORT (an "
+                f"autopilot udpin link) or tcp:HOST:PORT (a tcpin link); default: the vehicle a running "
+                f"morph-gcs sitl recorded in its run file, else {client_commands.DEFAULT_CONNECT}")
+SYSID_HELP = ("the vehicle's MAVLink system id, 1..255 (default: the only vehicle of a running morph-gcs sitl, "
+              "else the first heard; zenoh commands: else 1)")
+TIMEOUT_HELP = f"seconds to wait for the vehicle or a zenoh peer (default {DEFAULT_TIMEOUT_S:g})"
 
 
 def _connection_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
-    """(timeout, vehicle): flags accepted before or after the subcommand.
+    """(zenoh, vehicle): flags accepted before or after the subcommand.
 
     Given after it, the subparser's value wins; its default is SUPPRESS so that
     a value given before the subcommand is not overwritten by a default.
     """
-    timeout = argparse.ArgumentParser(add_help=False)
-    timeout.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
-                         help=f"seconds to wait for the vehicle or a zenoh peer (default {DEFAULT_TIMEOUT_S:g})")
-    vehicle = argparse.ArgumentParser(add_help=False, parents=[timeout])
-    vehicle.add_argument("--connect", default=argparse.SUPPRESS,
-                         help=f"how to reach the vehicle (default {DEFAULT_CONNECT}, where the autopilot "
-                              "sends by default)")
-    return timeout, vehicle
+    zenoh = argparse.ArgumentParser(add_help=False)
+    zenoh.add_argument("--timeout", type=positive_float, default=argparse.SUPPRESS, metavar="S", help=TIMEOUT_HELP)
+    zenoh.add_argument("--sysid", type=system_id, default=argparse.SUPPRESS, help=SYSID_HELP)
+    vehicle = argparse.ArgumentParser(add_help=False, parents=[zenoh])
+    vehicle.add_argument("--connect", default=argparse.SUPPRESS, type=mavlink_url(CONNECT_SCHEMES), metavar="URL",
+                         help=CONNECT_HELP)
+    return zenoh, vehicle
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="morph-gcs", description=__doc__.split("\n\n")[0].replace("``", ""))
-    ap.add_argument("--connect", default=DEFAULT_CONNECT,
-                    help=f"how to reach the vehicle (default {DEFAULT_CONNECT}, where the autopilot sends by default)")
-    ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
-                    help=f"seconds to wait for the vehicle (default {DEFAULT_TIMEOUT_S:g})")
-    sub = ap.add_subparsers(dest="command", required=True)
-    timeout, vehicle = _connection_parents()
+    ap = OneLineParser(prog="morph-gcs", description=__doc__.split("\n\n")[0].replace("``", ""))
+    add_version(ap)
+    add_traceback_flag(ap)
+    ap.add_argument("--connect", default=None, type=mavlink_url(CONNECT_SCHEMES), metavar="URL", help=CONNECT_HELP)
+    ap.add_argument("--timeout", type=positive_float, default=DEFAULT_TIMEOUT_S, metavar="S", help=TIMEOUT_HELP)
+    ap.add_argument("--sysid", type=system_id, default=None, help=SYSID_HELP)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                            help="what to do (morph-gcs COMMAND --help for its own flags)")
+    zenoh, vehicle = _connection_parents()
     sitl_commands.add_commands(sub)
     client_commands.add_commands(sub, vehicle)
-    learning_commands.add_commands(sub, timeout)
+    learning_commands.add_commands(sub, zenoh)
     bench_commands.add_commands(sub)
     return ap
 
@@ -61,13 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not getattr(args, "own_signals", False):
         signal.signal(signal.SIGTERM, _terminate)
-    try:
-        return args.func(args)
-    except MorphError as exc:
-        print(f"morph-gcs: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_guarded("morph-gcs", args.func, args, show_traceback=args.traceback)
 
 
 if __name__ == "__main__":

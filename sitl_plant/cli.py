@@ -11,6 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from morph_core.airframe import load_airframe
+from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, check_output_files, finite_float,
+                                mavlink_url, non_negative_int, positive_float, positive_int, run_guarded, unit_interval)
 from morph_core.errors import MorphError
 from morph_core.trim import linearize, trim_level
 
@@ -26,14 +28,16 @@ EXIT_USAGE, EXIT_DIVERGED = 2, 3
 
 
 def _target_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--airspeed", type=float, required=True, metavar="M_S", help="airspeed, m/s")
-    p.add_argument("--altitude", type=float, required=True, metavar="M", help="altitude, m")
-    p.add_argument("--xi", type=float, required=True, help="morphing ratio xi in [0, 1]")
+    p.add_argument("--airspeed", type=positive_float, required=True, metavar="M_S", help="airspeed, m/s")
+    p.add_argument("--altitude", type=finite_float, required=True, metavar="M", help="altitude, m")
+    p.add_argument("--xi", type=unit_interval, required=True, help="morphing ratio xi in [0, 1]")
     p.add_argument("--json", action="store_true", help="print JSON")
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="sitl-plant", description=__doc__)
+    ap = OneLineParser(prog="sitl-plant", description=__doc__.replace("``", ""))
+    add_version(ap)
+    add_traceback_flag(ap)
     ap.add_argument("--airframe", type=Path, default=None,
                     help=f"airframe TOML (default: the shipped {DEFAULT_AIRFRAME})")
     ap.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
@@ -45,25 +49,26 @@ def _parser() -> argparse.ArgumentParser:
     _target_args(lz)
 
     r = sub.add_parser("run", help="run the plant behind its MAVLink sim link")
-    r.add_argument("--sim", default="udpin:127.0.0.1:14560",
+    r.add_argument("--sim", default="udpin:127.0.0.1:14560", type=mavlink_url(("udpin",)), metavar="URL",
                    help="sim-link endpoint (default udpin:127.0.0.1:14560; port 0 = any free port)")
-    r.add_argument("--speedup", type=float, default=None,
+    r.add_argument("--speedup", type=positive_float, default=None, metavar="S",
                    help="real time at this factor (default: lockstep, one step per command)")
-    r.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    r.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (default 0)")
     r.add_argument("--config", type=Path, default=None, help="plant settings TOML overriding the defaults")
-    r.add_argument("--xi-fixed", type=float, default=None, metavar="XI",
+    r.add_argument("--xi-fixed", type=unit_interval, default=None, metavar="XI",
                    help="hold the span at XI, ignoring span commands")
-    r.add_argument("--span-rate", type=float, default=None, metavar="PER_S",
+    r.add_argument("--span-rate", type=positive_float, default=None, metavar="PER_S",
                    help="span rate limit, 1/s (default from settings: 0.25)")
-    r.add_argument("--step", type=float, default=None, metavar="S", help="physics step, s (default 0.01)")
+    r.add_argument("--step", type=positive_float, default=None, metavar="S", help="physics step, s (default 0.01)")
     for flag, unit, field in (("--airspeed", "m/s", "airspeed_m_s"), ("--alpha", "rad", "alpha_rad"),
                               ("--theta", "rad", "theta_rad"), ("--q", "rad/s", "q_rad_s"),
                               ("--altitude", "m", "alt_m"), ("--xi0", "-", "span")):
-        r.add_argument(flag, dest=f"init_{field}", type=float, default=None,
+        r.add_argument(flag, dest=f"init_{field}", type=finite_float, default=None,
                        help=f"initial {field} ({unit}); default: the paper's x_n(0)")
     r.add_argument("--log", type=Path, default=None, metavar="PATH",
                    help="truth log, .csv (written as it goes) or .npz (written at exit)")
-    r.add_argument("--max-steps", type=int, default=None, help="exit after this many physics steps")
+    r.add_argument("--max-steps", type=positive_int, default=None, metavar="N",
+                   help="exit after this many physics steps")
     r.add_argument("--stats-json", type=Path, default=None, help="write link statistics here at exit")
     return ap
 
@@ -96,6 +101,7 @@ def _settings_from_args(args):
 
 
 def _run(args, airframe) -> int:
+    check_output_files(("--log", args.log), ("--stats-json", args.stats_json))   # found now, not at the end
     settings = _settings_from_args(args)
     plant = Plant(airframe, settings)
     recorder = TruthRecorder(args.log) if args.log else None
@@ -124,10 +130,7 @@ def _run(args, airframe) -> int:
     return code
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(name)s: %(levelname)s: %(message)s")
+def _command(args) -> int:
     try:
         airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
         if args.command == "trim":
@@ -136,13 +139,16 @@ def main(argv: list[str] | None = None) -> int:
             _print_result(linearize(airframe, args.airspeed, args.altitude, args.xi).as_dict(), args.json)
         else:
             return _run(args, airframe)
-    except MorphError as exc:
-        print(f"sitl-plant: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
     except ValueError as exc:   # e.g. a truth-log path with the wrong suffix
-        print(f"sitl-plant: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        raise MorphError(str(exc)) from None
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(name)s: %(levelname)s: %(message)s")
+    return run_guarded("sitl-plant", _command, args, show_traceback=args.traceback)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,20 @@ arrays, never pickles, so nothing received can run code.
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
+from morph_core.errors import MorphError
+
 from .bundle import pack_bundle, unpack_bundle
+
+
+class ZenohError(MorphError):
+    """A zenoh session could not be opened; the message is zenoh's, without its Rust source locations."""
 
 
 def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (),
@@ -34,6 +41,37 @@ def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[
     # Payloads over 3 KB would otherwise go through /dev/shm files that a killed process leaves behind.
     c.insert_json5("transport/shared_memory/enabled", "false")
     return c
+
+
+_RUST_LOCATION = re.compile(r" at /\S+?\.rs:\d+\.?")
+_OS_ERROR = re.compile(r"([A-Za-z][^:\[\]]*?) \(os error \d+\)")
+_JSON5_MESSAGE = re.compile(r'msg: "(.*?)"', re.S)
+
+
+def describe_zenoh_error(exc: Exception) -> str:
+    """Zenoh's error text made readable: the innermost OS reason where there is one."""
+    text = _RUST_LOCATION.sub("", str(exc))
+    os_error = _OS_ERROR.search(text)
+    if os_error:
+        return os_error.group(1)[0].lower() + os_error.group(1)[1:]
+    json5 = _JSON5_MESSAGE.search(text)
+    if json5:
+        text = json5.group(1)
+    return text.strip().rstrip(".")
+
+
+def open_session(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (),
+                 mode: str = "peer") -> zenoh.Session:
+    """``zenoh.open`` of :func:`zenoh_config`, raising :class:`ZenohError` with a message a user can act on."""
+    try:
+        return zenoh.open(zenoh_config(listen=listen, connect=connect, mode=mode))
+    except zenoh.ZError as exc:
+        reason = describe_zenoh_error(exc)
+        if "address already in use" in reason.lower():
+            reason += " (another autopilot, learner or router listens there; choose another port, 0 = a free one)"
+        where = "; ".join(f"{verb} {' '.join(eps)}" for verb, eps in (("listen on", listen), ("join", connect))
+                          if eps)
+        raise ZenohError(f"cannot open zenoh ({where}): {reason}") from None
 
 
 def listening_locators(session: zenoh.Session, timeout_s: float = 1.0) -> list[str]:

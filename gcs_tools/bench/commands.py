@@ -2,7 +2,27 @@
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
+
+from morph_core.cliargs import check_output_files, positive_float, positive_int
+
+from ..progress import Ticker
+
+
+def _say(line: str) -> None:
+    """Progress on stderr: stdout is the Markdown report."""
+    print(f"bench: {line}", file=sys.stderr, flush=True)
+
+
+def _stage(name: str, about: str, fn, *args, **kw):
+    _say(f"{name}: {about}")
+    t0 = time.monotonic()
+    with Ticker(f"bench: {name}"):
+        result = fn(*args, **kw)
+    _say(f"{name}: done in {time.monotonic() - t0:.0f} s")
+    return result
 
 
 def _bench(args) -> int:
@@ -10,17 +30,24 @@ def _bench(args) -> int:
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
+    check_output_files(("--json", args.json), ("--markdown", args.markdown))   # before minutes of work
     results = {}
     if args.which in ("plant", "all"):
-        results["plant"] = bench_plant.run(args.steps)
+        results["plant"] = _stage("plant", f"{args.steps} steps in process, then over UDP", bench_plant.run,
+                                  args.steps)
     if args.which in ("autopilot", "all"):
-        results["autopilot"] = bench_autopilot.run(args.seconds)
+        results["autopilot"] = _stage("autopilot", f"{args.seconds:g} s of lockstep flight", bench_autopilot.run,
+                                      args.seconds)
     if args.which in ("learning", "all"):
-        results["learning"] = bench_learning.run(args.iterations)
+        results["learning"] = _stage("learning", f"a data campaign, then {args.iterations} DAIML iterations "
+                                     "(minutes)", bench_learning.run, args.iterations)
     if args.which in ("paper", "all"):
-        results["paper"] = bench_paper.run(args.through, args.noise, plots=args.plots)
+        results["paper"] = _stage("paper", f"every controller through the scenario ({args.through}, noise "
+                                  f"{args.noise})", bench_paper.run, args.through, args.noise, plots=args.plots,
+                                  log=_say)
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
-            results["paper_noise"] = bench_paper.run(args.through, "paper")
+            results["paper_noise"] = _stage("paper", f"again with the paper noise ({args.through})",
+                                            bench_paper.run, args.through, "paper", log=_say)
     if args.which == "paper":
         results = results["paper"]                            # the documented shape, at the top level
         md = bench_paper.markdown(results)
@@ -39,16 +66,19 @@ def _bench(args) -> int:
 
 
 def add_commands(sub) -> None:
-    b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "paper", "all"])
-    b.add_argument("--json", type=Path, default=None)
-    b.add_argument("--markdown", type=Path, default=None)
-    b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
-    b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
-    b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
+    b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown (progress on stderr)")
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "paper", "all"],
+                   help="which benchmark: plant, autopilot (whole loop), learning, paper (the controllers' "
+                        "comparison) or all of them")
+    b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON here")
+    b.add_argument("--markdown", type=Path, default=None, metavar="PATH", help="write the Markdown tables here")
+    b.add_argument("--steps", type=positive_int, default=20000, help="plant: steps per measurement")
+    b.add_argument("--seconds", type=positive_float, default=60.0, help="autopilot: simulated seconds of flight")
+    b.add_argument("--iterations", type=positive_int, default=6000, help="learning: DAIML meta-iterations")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
                    help="paper: full SITL over MAVLink (default) or the controllers in process")
     b.add_argument("--noise", choices=["none", "paper"], default="none",
                    help="paper: plant actuator noise (paper = sitl_plant/data/noise_paper.toml)")
-    b.add_argument("--plots", type=Path, default=None, help="paper: write controls.png and states.png here")
+    b.add_argument("--plots", type=Path, default=None, metavar="DIR",
+                   help="paper: write controls.png and states.png (with the trim as target lines) here")
     b.set_defaults(func=_bench)

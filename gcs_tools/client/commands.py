@@ -2,17 +2,36 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
+from morph_core import runfile
+from morph_core.cliargs import positive_float, positive_int
 from morph_core.errors import MorphError
+
+DEFAULT_CONNECT = "udpin:127.0.0.1:14540"
+
+
+def vehicle_url(connect: str | None, sysid: int | None) -> str:
+    """``--connect`` if given, else the running SITL's link to the vehicle (``--sysid``), else the default."""
+    if connect:
+        return connect
+    hit = runfile.find_vehicle(sysid)
+    if hit is not None and hit[1].get("client"):
+        return hit[1]["client"]
+    return DEFAULT_CONNECT
 
 
 def client(args):
     from .gcs_client import GcsClient
-    g = GcsClient(args.connect, timeout_s=args.timeout)
-    g.wait_heartbeat(args.timeout)
+    g = GcsClient(vehicle_url(args.connect, args.sysid), target_system=args.sysid, timeout_s=args.timeout)
+    try:
+        g.wait_heartbeat(args.timeout)
+    except BaseException:
+        g.close()
+        raise
     return g
 
 
@@ -58,6 +77,11 @@ def _watch(args) -> int:
 
 
 def _params(args) -> int:
+    if args.action == "set" and len(args.names) != 2:
+        raise MorphError("params set needs NAME VALUE")
+    if args.action == "get" and not args.names:
+        raise MorphError("params get needs at least one NAME")
+    value = _param_value(args.names[1]) if args.action == "set" else None    # checked before connecting
     with client(args) as g:
         if args.action == "list":
             for name, pv in g.param_list().items():
@@ -66,9 +90,7 @@ def _params(args) -> int:
             for name in args.names:
                 print(f"{name:<16} {g.param_get(name).value:g}")
         else:
-            if len(args.names) != 2:
-                raise MorphError("params set needs NAME VALUE")
-            name, value = args.names[0], float(args.names[1])
+            name = args.names[0]
             got = g.param_set(name, value).value
             print(f"{name:<16} {got:g}")
             if got != value:
@@ -78,13 +100,23 @@ def _params(args) -> int:
     return 0
 
 
+def _param_value(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise MorphError(f"params set: VALUE must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise MorphError(f"params set: VALUE must be a finite number, got {text!r}")
+    return value
+
+
 def _mission(args) -> int:
     from .missionfile import load_mission, save_mission
     if args.action != "clear" and not args.file:
         raise MorphError(f"mission {args.action} needs a FILE")
+    items = load_mission(args.file) if args.action == "upload" else None    # a bad file fails before connecting
     with client(args) as g:
         if args.action == "upload":
-            items = load_mission(args.file)
             g.mission_upload(items)
             print(f"uploaded {len(items)} items from {args.file}")
         elif args.action == "download":
@@ -125,7 +157,8 @@ def _fly(args) -> int:
     from .missionfile import load_mission
     items = load_mission(args.file)
     with client(args) as g:
-        summary = fly_mission(g, items, timeout_s=args.flight_timeout)
+        summary = fly_mission(g, items, timeout_s=args.flight_timeout, stall_s=args.stall_timeout,
+                              item_timeout_s=args.item_timeout, log=lambda s: print(s, flush=True))
     f = summary.final
     print(f"items reached: {len(summary.reached)}; missing: {summary.missing or 'none'}")
     for r in summary.reached:
@@ -135,15 +168,23 @@ def _fly(args) -> int:
           f"altitude {f['alt_m']:.1f} m (target {f['alt_target_m']})")
     if args.json:
         Path(args.json).write_text(json.dumps(summary.as_dict(), indent=2))
+    if summary.failure:
+        print(f"morph-gcs: fly: {summary.failure}", file=sys.stderr)
     return 0 if not summary.missing else 1
 
 
 def _plot(args) -> int:
     from ..plots import plot_flight
-    from .tlog import load_flight_columns
+    from .tlog import load_flight_columns, load_tlog_marks, marks_from_summary
     cols = load_flight_columns(args.log)
     out = Path(args.out) if args.out else Path(args.log).with_suffix(".png")
-    plot_flight(cols, out, f"flight {Path(args.log).name}")
+    if args.summary:
+        marks = marks_from_summary(args.summary)
+    elif Path(args.log).suffix.lower() == ".tlog":
+        marks = load_tlog_marks(args.log)
+    else:
+        marks = []
+    plot_flight(cols, out, f"flight {Path(args.log).name}", marks=marks)
     print(f"wrote {out}")
     return 0
 
@@ -151,20 +192,25 @@ def _plot(args) -> int:
 def add_commands(sub, vehicle) -> None:
     """The ground-station subcommands; ``vehicle`` is the parent parser of the connection flags."""
     st = sub.add_parser("status", parents=[vehicle], help="one look at the vehicle")
-    st.add_argument("--json", action="store_true")
+    st.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     st.set_defaults(func=_status)
     w = sub.add_parser("watch", parents=[vehicle], help="a live line of airspeed, altitude, pitch, span, mode")
-    w.add_argument("--rate", type=float, default=1.0, help="lines per second")
-    w.add_argument("--count", type=int, default=None, help="stop after this many lines")
+    w.add_argument("--rate", type=positive_float, default=1.0, metavar="HZ", help="lines per second (default 1)")
+    w.add_argument("--count", type=positive_int, default=None, metavar="N",
+                   help="stop after this many lines (default: until Ctrl-C)")
     w.set_defaults(func=_watch)
     p = sub.add_parser("params", parents=[vehicle], help="parameters: list | get NAME... | set NAME VALUE")
-    p.add_argument("action", choices=["list", "get", "set"])
-    p.add_argument("names", nargs="*")
+    p.add_argument("action", choices=["list", "get", "set"],
+                   help="list: every parameter; get: the named ones; set: one NAME to a VALUE")
+    p.add_argument("names", nargs="*", metavar="NAME [VALUE]",
+                   help="get: parameter names; set: a name and a finite number")
     p.set_defaults(func=_params)
     m = sub.add_parser("mission", parents=[vehicle],
                        help="mission upload|download FILE (QGC WPL 110 or .plan) | clear")
-    m.add_argument("action", choices=["upload", "download", "clear"])
-    m.add_argument("file", nargs="?", default=None)
+    m.add_argument("action", choices=["upload", "download", "clear"],
+                   help="upload FILE to the vehicle, download it to FILE, or clear the vehicle's mission")
+    m.add_argument("file", nargs="?", default=None, metavar="FILE",
+                   help="mission file: QGC WPL 110 (.waypoints, .txt) or a QGroundControl .plan")
     m.set_defaults(func=_mission)
     for name, fn, fn_help in (("arm", _arm, "arm (pre-arm checks answer with a reason)"),
                               ("disarm", _disarm, "disarm")):
@@ -172,14 +218,24 @@ def add_commands(sub, vehicle) -> None:
         a.add_argument("--force", action="store_true", help="skip checks / disarm in flight (param2 21196)")
         a.set_defaults(func=fn)
     md = sub.add_parser("mode", parents=[vehicle], help="set the mode: MANUAL, AUTO, RTL, LOITER, GUIDED")
-    md.add_argument("name")
+    md.add_argument("name", metavar="MODE", help="ArduPlane mode name: MANUAL, AUTO, RTL, LOITER or GUIDED")
     md.set_defaults(func=_mode)
-    f = sub.add_parser("fly", parents=[vehicle], help="upload a mission, arm, AUTO, wait to the end, summarize")
-    f.add_argument("file")
-    f.add_argument("--flight-timeout", type=float, default=600.0, help="wall seconds to wait (default 600)")
-    f.add_argument("--json", default=None, help="write the summary as JSON here")
+    f = sub.add_parser("fly", parents=[vehicle],
+                       help="upload a mission, make item 1 current, AUTO, arm, wait to the end, summarize")
+    f.add_argument("file", metavar="FILE", help="mission file to fly (QGC WPL 110 or .plan)")
+    f.add_argument("--flight-timeout", type=positive_float, default=600.0, metavar="S",
+                   help="wall seconds to wait for the whole mission at most (default 600)")
+    f.add_argument("--stall-timeout", type=positive_float, default=15.0, metavar="S",
+                   help="give up when the vehicle is silent, its clock stands still, or it is not flying "
+                        "the mission for this many wall seconds (default 15)")
+    f.add_argument("--item-timeout", type=positive_float, default=300.0, metavar="S",
+                   help="give up when one item is not reached after this many simulated seconds plus its "
+                        "hold time (default 300)")
+    f.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON here")
     f.set_defaults(func=_fly)
     pl = sub.add_parser("plot", help="PNG of states, controls and span from a .tlog or a plant truth log")
-    pl.add_argument("log")
-    pl.add_argument("--out", default=None, help="PNG path (default: beside the log)")
+    pl.add_argument("log", metavar="LOG", help="a telemetry log (.tlog) or a plant truth log (.csv, .npz)")
+    pl.add_argument("--out", default=None, metavar="PNG", help="PNG path (default: beside the log)")
+    pl.add_argument("--summary", default=None, metavar="JSON",
+                    help="mark the items of this fly --json summary (a .tlog brings its own marks)")
     pl.set_defaults(func=_plot)

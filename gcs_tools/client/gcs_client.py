@@ -6,6 +6,7 @@ second while it waits, as a ground station must.
 """
 from __future__ import annotations
 
+import errno
 import math
 import time
 from dataclasses import dataclass
@@ -26,6 +27,25 @@ class GcsError(MorphError):
     """The vehicle did not answer, or refused."""
 
 
+def open_connection(url: str):
+    """pymavlink's connection for ``url``, or a GcsError saying why it cannot be opened."""
+    scheme, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if scheme not in ("udpin", "udpout", "tcp") or not host or not port.isdigit() or int(port) > 65535:
+        raise GcsError(f"cannot open {url!r}: give udpin:HOST:PORT, udpout:HOST:PORT or tcp:HOST:PORT")
+    try:
+        # retries=0: a refused TCP connection is reported at once, not after pymavlink's sleeps
+        extra = {"retries": 0} if scheme == "tcp" else {}
+        return mavutil.mavlink_connection(url, source_system=GCS_SYSTEM_ID, source_component=GCS_COMPONENT_ID,
+                                          dialect="ardupilotmega", autoreconnect=True, **extra)
+    except OSError as exc:
+        hint = (" (another ground station may hold it; udpin:127.0.0.1:0 takes a free port)"
+                if exc.errno == errno.EADDRINUSE else "")
+        raise GcsError(f"cannot open {url}: {exc.strerror or exc}{hint}") from None
+    except (ValueError, OverflowError) as exc:
+        raise GcsError(f"cannot open {url}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class ParamValue:
     name: str
@@ -36,11 +56,10 @@ class ParamValue:
 
 
 class GcsClient:
-    def __init__(self, url: str, *, target_system: int = 1, target_component: int = 1, timeout_s: float = 5.0):
-        # A per-connection dialect object: MAVLink 2 from the first byte.
-        self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSTEM_ID,
-                                               source_component=GCS_COMPONENT_ID, dialect="ardupilotmega",
-                                               autoreconnect=True)
+    def __init__(self, url: str, *, target_system: int | None = 1, target_component: int = 1,
+                 timeout_s: float = 5.0):
+        """``target_system`` None: the first vehicle whose heartbeat arrives (see :meth:`wait_heartbeat`)."""
+        self.conn = open_connection(url)
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.mav = M.MAVLink(self.conn, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
         self.conn.mav.robust_parsing = True
@@ -87,7 +106,7 @@ class GcsClient:
             msg = self.conn.recv_match(blocking=True, timeout=min(remaining, 0.2))
             if msg is None or msg.get_type() == "BAD_DATA":
                 continue
-            if msg.get_srcSystem() != self.ts:
+            if self.ts is not None and msg.get_srcSystem() != self.ts:
                 continue
             kind = msg.get_type()
             self.last[kind] = msg
@@ -123,9 +142,17 @@ class GcsClient:
             raise GcsError("the vehicle reports no position: is the plant running?")
 
     def wait_heartbeat(self, timeout_s: float = 10.0):
-        hb = self.recv("HEARTBEAT", timeout_s)
+        """The vehicle's next HEARTBEAT; without a target system, the first vehicle heard becomes it."""
+        if self.ts is None:
+            hb = self.recv("HEARTBEAT", timeout_s, cond=lambda m: m.type != M.MAV_TYPE_GCS
+                           and m.get_srcComponent() == self.tc)
+            if hb is not None:
+                self.ts = hb.get_srcSystem()
+        else:
+            hb = self.recv("HEARTBEAT", timeout_s)
         if hb is None:
-            raise GcsError(f"no heartbeat from system {self.ts} within {timeout_s:g} s")
+            who = "a vehicle" if self.ts is None else f"system {self.ts}"
+            raise GcsError(f"no heartbeat from {who} within {timeout_s:g} s")
         self._next_heartbeat = 0.0   # a listening socket knows the vehicle now: announce ourselves
         self._beat()
         return hb
@@ -272,3 +299,11 @@ class GcsClient:
             if self.recv("MISSION_ACK", 1.5) is not None:
                 return
         raise GcsError("no MISSION_ACK for MISSION_CLEAR_ALL")
+
+    def mission_set_current(self, seq: int, retries: int = 3) -> None:
+        """MISSION_SET_CURRENT; the vehicle answers with MISSION_CURRENT showing ``seq``."""
+        for _ in range(retries + 1):
+            self.mav.mission_set_current_send(self.ts, self.tc, seq)
+            if self.recv("MISSION_CURRENT", 1.5, cond=lambda m: m.seq == seq) is not None:
+                return
+        raise GcsError(f"the vehicle did not make mission item {seq} current")

@@ -15,7 +15,7 @@ from pathlib import Path
 import zenoh
 
 from autopilot.learning.bundle import BundleError, unpack_bundle
-from autopilot.learning.bus import Keys, listening_locators, wait_matching, zenoh_config
+from autopilot.learning.bus import Keys, listening_locators, open_session, wait_matching
 from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
@@ -25,11 +25,10 @@ class BusError(MorphError):
 
 
 @contextmanager
-def joined(endpoint: str):
-    try:
-        session = zenoh.open(zenoh_config(connect=(endpoint,)))
-    except zenoh.ZError as exc:
-        raise BusError(f"cannot join zenoh at {endpoint}: {exc}") from None
+def joined(endpoints: str | list[str]):
+    """A zenoh session joined to ``endpoints`` (the autopilot's, or a router), closed on exit."""
+    endpoints = [endpoints] if isinstance(endpoints, str) else list(endpoints)
+    session = open_session(connect=tuple(endpoints))
     try:
         yield session
     finally:
@@ -38,7 +37,7 @@ def joined(endpoint: str):
 
 def _wait_matching(entity, timeout_s: float, what: str) -> None:
     if not wait_matching(entity, timeout_s):
-        raise BusError(f"no {what} on the zenoh network (is it running, is --zenoh right?)")
+        raise BusError(f"no {what} on the zenoh network within {timeout_s:g} s (is it running, is --zenoh right?)")
 
 
 def query(session: zenoh.Session, key: str, timeout_s: float, what: str) -> bytes:
@@ -63,9 +62,24 @@ def model_current(endpoint: str, sysid: int, out: Path | None, timeout_s: float)
             "update": meta.get("update"), "created": meta.get("created"), "saved": str(out) if out else None}
 
 
+def _verdict(sample) -> dict | None:
+    """A model/status payload as a dict, or None for bytes that are not a verdict."""
+    try:
+        doc = json.loads(sample.payload.to_bytes())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(doc, dict) or not isinstance(doc.get("accepted"), bool):
+        return None
+    doc.setdefault("reason", "")
+    return doc
+
+
 def model_push(endpoint: str, sysid: int, bundle: Path, timeout_s: float) -> dict:
     """Publish a bundle as a model update and return the vehicle's verdict."""
-    blob = bundle.read_bytes()
+    try:
+        blob = bundle.read_bytes()
+    except OSError as exc:
+        raise BusError(f"model push: cannot read {bundle}: {exc.strerror or exc}") from None
     try:
         digest = unpack_bundle(blob)[2]
     except BundleError as exc:
@@ -74,14 +88,14 @@ def model_push(endpoint: str, sysid: int, bundle: Path, timeout_s: float) -> dic
     keys = Keys(sysid)
     verdicts: list[dict] = []
     with joined(endpoint) as s:
-        sub = s.declare_subscriber(keys.model_status, lambda smp: verdicts.append(json.loads(smp.payload.to_string())))
+        sub = s.declare_subscriber(keys.model_status, lambda smp: verdicts.append(_verdict(smp)))
         pub = s.declare_publisher(keys.model_update, congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             _wait_matching(pub, timeout_s, "vehicle subscribed to model updates")
             pub.put(blob)
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
-                mine = [v for v in verdicts if not digest or v.get("digest") == digest]
+                mine = [v for v in verdicts if v is not None and (not digest or v.get("digest") == digest)]
                 if mine:
                     return mine[-1]
                 time.sleep(0.05)
@@ -96,8 +110,10 @@ def model_status(endpoint: str, sysid: int, seconds: float, emit) -> int:
     count = [0]
 
     def on_status(sample):
-        count[0] += 1
-        emit(json.loads(sample.payload.to_string()))
+        verdict = _verdict(sample)
+        if verdict is not None:
+            count[0] += 1
+            emit(verdict)
 
     with joined(endpoint) as s:
         sub = s.declare_subscriber(Keys(sysid).model_status, on_status)
@@ -110,9 +126,19 @@ def model_status(endpoint: str, sysid: int, seconds: float, emit) -> int:
     return count[0]
 
 
+LEARNER_STATUS_KEYS = ("model", "batches", "adaptations", "retrains", "published", "buffered")
+
+
 def learner_status(endpoint: str, sysid: int, timeout_s: float) -> dict:
     with joined(endpoint) as s:
-        return json.loads(query(s, Keys(sysid).learner_status, timeout_s, "learner"))
+        reply = query(s, Keys(sysid).learner_status, timeout_s, "learner")
+    try:
+        doc = json.loads(reply)
+    except (ValueError, UnicodeDecodeError):
+        doc = None
+    if not isinstance(doc, dict) or any(k not in doc for k in LEARNER_STATUS_KEYS):
+        raise BusError(f"the learner's answer on {Keys(sysid).learner_status} is not a learner status")
+    return doc
 
 
 def learner_retrain(endpoint: str, sysid: int, iterations: int | None, timeout_s: float) -> None:
@@ -128,10 +154,7 @@ def learner_retrain(endpoint: str, sysid: int, iterations: int | None, timeout_s
 
 def run_router(listen: list[str], stop) -> None:
     """A zenoh router (a Python session in router mode) until ``stop()`` is true."""
-    try:
-        session = zenoh.open(zenoh_config(listen=tuple(listen), mode="router"))
-    except zenoh.ZError as exc:
-        raise BusError(f"cannot start a router on {' '.join(listen)}: {exc}") from None
+    session = open_session(listen=tuple(listen), mode="router")
     try:
         print(f"router: listening on {' '.join(listening_locators(session))}; Ctrl-C stops", flush=True)
         while not stop():

@@ -7,12 +7,41 @@ import signal
 from pathlib import Path
 
 from autopilot.learning.bundle import read_key
+from morph_core import runfile
+from morph_core.cliargs import non_negative_float, positive_float, positive_int, zenoh_endpoint
 from morph_core.errors import MorphError
+
+DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+
+
+def zenoh_target(args) -> tuple[list[str], int]:
+    """(endpoints, sysid) for the zenoh commands: ``--zenoh`` if given, else the running SITL's, else the default.
+
+    Without ``--sysid`` the vehicle is the running SITL's only one, else 1.
+    """
+    sysid = getattr(args, "sysid", None)
+    if args.zenoh:
+        return [args.zenoh], sysid or 1
+    hit = runfile.find_vehicle(sysid)
+    if hit is None:
+        return [DEFAULT_ZENOH], sysid or 1
+    run, vehicle = hit
+    return ([run["router"]] if run.get("router") else list(vehicle.get("zenoh") or [DEFAULT_ZENOH])), vehicle["sysid"]
+
+
+def _spans(text: str) -> list[float]:
+    try:
+        spans = [float(s) for s in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of spans like 0,0.2,0.4") from None
+    if not spans or any(not 0.0 <= x <= 1.0 for x in spans):
+        raise argparse.ArgumentTypeError(f"every span must be within 0 .. 1, got {text!r}")
+    return spans
 
 
 def _collect(args) -> int:
     from .collect import collect
-    spans = [float(s) for s in args.spans.split(",")]
+    spans = args.spans
     meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed)
     total = sum(e["samples"] for e in meta["spans"].values())
     print(f"dataset {args.out}: {total} samples at spans {', '.join(sorted(meta['spans']))}")
@@ -54,8 +83,9 @@ def _evaluate(args) -> int:
 
 def _model(args) -> int:
     from . import bus_tools
+    endpoints, sysid = zenoh_target(args)
     if args.action == "current":
-        info = bus_tools.model_current(args.zenoh, args.sysid, args.out, args.timeout)
+        info = bus_tools.model_current(endpoints, sysid, args.out, args.timeout)
         print(json.dumps(info, indent=2) if args.json else
               f"model {info['sha256'][:12]}: spans {', '.join(f'{x:g}' for x in info['spans'])}, "
               f"{info['bytes']} bytes" + (f", saved to {info['saved']}" if info["saved"] else ""))
@@ -63,30 +93,32 @@ def _model(args) -> int:
     if args.action == "push":
         if args.bundle is None:
             raise MorphError("model push needs BUNDLE")
-        verdict = bus_tools.model_push(args.zenoh, args.sysid, args.bundle, args.timeout)
+        verdict = bus_tools.model_push(endpoints, sysid, args.bundle, args.timeout)
         print(json.dumps(verdict, indent=2) if args.json else
               f"{'accepted' if verdict['accepted'] else 'rejected'}: {verdict['reason']}")
         return 0 if verdict["accepted"] else 1
     emit = (lambda v: print(json.dumps(v), flush=True)) if args.json else \
         (lambda v: print(f"{v.get('digest', '')[:12] or '?':12}  {'accepted' if v['accepted'] else 'rejected'}: "
                          f"{v['reason']}", flush=True))
-    bus_tools.model_status(args.zenoh, args.sysid, args.seconds, emit)
+    bus_tools.model_status(endpoints, sysid, args.seconds, emit)
     return 0
 
 
 def _learner(args) -> int:
     from . import bus_tools
+    endpoints, sysid = zenoh_target(args)
     if args.action == "retrain":
-        bus_tools.learner_retrain(args.zenoh, args.sysid, args.iterations, args.timeout)
+        bus_tools.learner_retrain(endpoints, sysid, args.iterations, args.timeout)
         print("retrain requested; the new model arrives as a model update (watch: morph-gcs model status)")
         return 0
-    status = bus_tools.learner_status(args.zenoh, args.sysid, args.timeout)
+    status = bus_tools.learner_status(endpoints, sysid, args.timeout)
     if args.json:
         print(json.dumps(status, indent=2))
     else:
-        print(f"learner on model {status['model'][:12]}: {status['batches']} batches, "
+        print(f"learner for vehicle {sysid} on model {str(status['model'])[:12]}: {status['batches']} batches, "
               f"{status['adaptations']} adaptations, {status['retrains']} retrains, {status['published']} published")
-        print("buffered per span: " + ", ".join(f"{k}: {v}" for k, v in status["buffered"].items()))
+        buffered = status["buffered"] if isinstance(status["buffered"], dict) else {}
+        print("buffered per span: " + ", ".join(f"{k}: {v}" for k, v in buffered.items()))
         if status.get("training"):
             print(f"training: {status['training']}")
         if status.get("last_error"):
@@ -103,51 +135,59 @@ def _router(args) -> int:
     return 0
 
 
-def add_commands(sub, timeout) -> None:
-    """The learning subcommands; ``timeout`` is the parent parser of ``--timeout``."""
+def add_commands(sub, zenoh_parent) -> None:
+    """The learning subcommands; ``zenoh_parent`` is the parent parser of ``--timeout`` and ``--sysid``."""
     c = sub.add_parser("collect", help="fixed-span data flights in SITL, recorded as a dataset")
-    c.add_argument("--out", required=True, help="dataset directory (resumable)")
-    c.add_argument("--minutes-per-span", type=float, default=5.0)
-    c.add_argument("--spans", default="0,0.2,0.4,0.6,0.8,1.0", help="comma-separated spans xi")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", required=True, metavar="DIR", help="dataset directory (resumable)")
+    c.add_argument("--minutes-per-span", type=positive_float, default=5.0, metavar="MIN",
+                   help="simulated minutes of flight per span (default 5)")
+    c.add_argument("--spans", type=_spans, default=_spans("0,0.2,0.4,0.6,0.8,1.0"), metavar="LIST",
+                   help="comma-separated spans xi in 0..1 (default 0,0.2,0.4,0.6,0.8,1.0)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the targets and the excitation (default 0)")
     c.set_defaults(func=_collect)
     t = sub.add_parser("train", help="DAIML + classifier on a dataset: a model bundle and a report")
-    t.add_argument("--data", required=True)
-    t.add_argument("--out", required=True, help="bundle file to write")
-    t.add_argument("--report", default=None, help="directory for report.json, report.md, fit.png")
-    t.add_argument("--iterations", type=int, default=6000)
-    t.add_argument("--classifier-iterations", type=int, default=3000)
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
-    t.add_argument("--key-file", default=None, help="sign the bundle with this shared key (HMAC-SHA256)")
+    t.add_argument("--data", required=True, metavar="DIR", help="a dataset written by collect")
+    t.add_argument("--out", required=True, metavar="BUNDLE", help="bundle file to write")
+    t.add_argument("--report", default=None, metavar="DIR", help="directory for report.json, report.md, fit.png")
+    t.add_argument("--iterations", type=positive_int, default=6000, help="DAIML meta-iterations (default 6000)")
+    t.add_argument("--classifier-iterations", type=positive_int, default=3000,
+                   help="span classifier iterations (default 3000)")
+    t.add_argument("--seed", type=int, default=0, help="torch and batch seed (default 0)")
+    t.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1: fastest here)")
+    t.add_argument("--key-file", default=None, metavar="FILE",
+                   help="sign the bundle with this shared key (HMAC-SHA256)")
     t.add_argument("--compare", action="store_true",
                    help="also train alpha = 0, a plain f(x) and an f(x, xi) network, scored the same way")
-    t.add_argument("--test-data", default=None, help="a dataset of spans training never saw, scored in the report")
+    t.add_argument("--test-data", default=None, metavar="DIR",
+                   help="a dataset of spans training never saw, scored in the report")
     t.set_defaults(func=_train)
     e = sub.add_parser("evaluate", help="score a bundle on recorded data (adapt early, score later)")
-    e.add_argument("--bundle", default=None, help="bundle file (default: the shipped one)")
-    e.add_argument("--data", required=True)
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
+    e.add_argument("--bundle", default=None, metavar="BUNDLE", help="bundle file (default: the shipped one)")
+    e.add_argument("--data", required=True, metavar="DIR", help="a dataset written by collect")
+    e.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    e.add_argument("--key-file", default=None, metavar="FILE", help="require a valid HMAC with this key")
     e.set_defaults(func=_evaluate)
-    zen = argparse.ArgumentParser(add_help=False, parents=[timeout])
-    zen.add_argument("--zenoh", default="tcp/127.0.0.1:7447",
-                     help="the autopilot's zenoh endpoint or a router (default tcp/127.0.0.1:7447)")
-    zen.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
-    zen.add_argument("--json", action="store_true")
+    zen = argparse.ArgumentParser(add_help=False, parents=[zenoh_parent])
+    zen.add_argument("--zenoh", default=None, type=zenoh_endpoint, metavar="ENDPOINT",
+                     help="the autopilot's zenoh endpoint or a router (default: what a running morph-gcs sitl "
+                          f"wrote in its run file, else {DEFAULT_ZENOH})")
+    zen.add_argument("--json", action="store_true", help="print JSON")
     mo = sub.add_parser("model", parents=[zen], help="the vehicle's learned model over zenoh")
     mo.add_argument("action", choices=["current", "push", "status"],
                     help="current: show/save the flying model; push BUNDLE: offer an update and print the verdict; "
                          "status: print verdicts as they come")
-    mo.add_argument("bundle", nargs="?", type=Path, default=None)
-    mo.add_argument("--out", type=Path, default=None, help="current: save the bundle here")
-    mo.add_argument("--seconds", type=float, default=0.0, help="status: stop after this long (0: Ctrl-C)")
+    mo.add_argument("bundle", nargs="?", type=Path, default=None, metavar="BUNDLE",
+                    help="push: the model bundle (.morph) to offer")
+    mo.add_argument("--out", type=Path, default=None, metavar="PATH", help="current: save the bundle here")
+    mo.add_argument("--seconds", type=non_negative_float, default=0.0, metavar="S",
+                    help="status: stop after this long (0: Ctrl-C)")
     mo.set_defaults(func=_model)
     le = sub.add_parser("learner", parents=[zen], help="ask the learner (status, retrain)")
-    le.add_argument("action", choices=["status", "retrain"])
-    le.add_argument("--iterations", type=int, default=None, help="retrain: DAIML iterations")
+    le.add_argument("action", choices=["status", "retrain"],
+                    help="status: what the learner holds for the vehicle; retrain: start a retrain now")
+    le.add_argument("--iterations", type=positive_int, default=None, help="retrain: DAIML iterations")
     le.set_defaults(func=_learner)
-    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine)")
-    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine, or a fleet)")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
                     help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
     ro.set_defaults(func=_router, own_signals=True)
