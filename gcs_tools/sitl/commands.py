@@ -1,37 +1,64 @@
-"""``morph-gcs`` SITL commands: sitl (start everything), demo, openloop."""
+"""``morph-gcs`` SITL commands: sitl (start everything, one vehicle or several), demo, openloop."""
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 import time
 from pathlib import Path
 
+from morph_core.cliargs import (mavlink_url, non_negative_int, port_number, positive_float, positive_int,
+                                system_id, zenoh_endpoint)
+
+from autopilot.params import CONTROLLERS
+
+from .ports import MAX_INSTANCE, SIM_PORT, ZENOH_LISTEN
+
 
 def _sitl(args) -> int:
-    from .stack import SitlStack
+    from morph_core import runfile
+
+    from .ports import fleet_ports
+    from .stack import Fleet
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
-    zenoh_args = ["--zenoh-listen", args.zenoh_listen]
-    router = [a for endpoint in args.zenoh_connect for a in ("--zenoh-connect", endpoint)]
-    with SitlStack(sim_port=args.sim_port, speedup=args.speedup, seed=args.seed, gcs=args.gcs,
-                   default_gcs=not args.no_default_gcs, controller=args.controller,
-                   state_dir=args.state_dir, autopilot_args=zenoh_args + router, learner=not args.no_learner,
-                   learner_args=router,
-                   quiet=False) as stack:
-        print(f"sitl: plant {stack.plant.endpoint} "
-              f"({'lockstep' if args.speedup is None else f'real time x{args.speedup:g}'})")
-        for url, listening in stack.autopilot.gcs_links:
-            print(f"sitl: GCS link {url}" + (f" (listening on {listening})" if listening else ""))
-        print(f"sitl: zenoh {' '.join(stack.autopilot.zenoh_locators)}; learner "
-              + ("running" if stack.learner else "off"))
-        print(f"sitl: parameters and mission in {stack.state_dir}; Ctrl-C stops all", flush=True)
-        while not stop:
-            why = stack.dead()
-            if why:
-                print(f"sitl: {why}; stopping the rest", file=sys.stderr)
-                return 1
-            time.sleep(0.2)
+    vehicles = fleet_ports(count=args.count, instance=args.instance, sim_port=args.sim_port, gcs=tuple(args.gcs),
+                           default_gcs=not args.no_default_gcs, zenoh_listen=args.zenoh_listen,
+                           sysid=getattr(args, "sysid", None))
+    mode = "lockstep" if args.speedup is None else f"real time x{args.speedup:g}"
+    print(f"sitl: starting {len(vehicles)} vehicle(s), {mode}", flush=True)
+    with Fleet(vehicles, speedup=args.speedup, seed=args.seed, controller=args.controller,
+               state_dir=args.state_dir, learner=not args.no_learner, zenoh_connect=args.zenoh_connect,
+               router_listen=args.router_listen, tlog=args.tlog, truth_log=args.truth_log,
+               flight_log=args.flight_log, quiet=False) as fleet:
+        described = fleet.describe()
+        run_path = runfile.write_run_file(described, fleet.router.endpoint if fleet.router else None)
+        try:
+            for v, stack in zip(described, fleet.stacks):
+                head = f"sitl: vehicle {v['sysid']} (instance {v['instance']})" if len(described) > 1 else "sitl:"
+                print(f"{head} plant {v['sim']}; system id {v['sysid']}", flush=True)
+                for url, listening in stack.autopilot.gcs_links:
+                    print(f"{head} GCS link {url}" + (f" (listening on {listening})" if listening else ""))
+                print(f"{head} zenoh {' '.join(v['zenoh']) or 'off'}; morph-gcs reaches it with --connect "
+                      f"{v['client'] or '(no link it can use)'}")
+                for key in ("tlog", "truth_log", "flight_log"):
+                    if v[key]:
+                        print(f"{head} {key.replace('_', ' ')} {v[key]}")
+            if fleet.router is not None:
+                print(f"sitl: zenoh router {fleet.router.endpoint} (every autopilot and the learner joined it)")
+            print(f"sitl: learner {'running' if fleet.learner else 'off'}"
+                  + (" for the whole fleet" if fleet.learner and len(described) > 1 else ""))
+            print(f"sitl: parameters and mission in {fleet.state_dir}; run file {run_path}; Ctrl-C stops all",
+                  flush=True)
+            while not stop:
+                why = fleet.dead()
+                if why:
+                    print(f"sitl: {why}; stopping the rest", file=sys.stderr)
+                    return 1
+                time.sleep(0.2)
+        finally:
+            run_path.unlink(missing_ok=True)
     print("sitl: stopped")
     return 0
 
@@ -47,24 +74,51 @@ def _openloop(args) -> int:
 
 
 def add_commands(sub) -> None:
-    s = sub.add_parser("sitl", help="start plant, autopilot and learner; Ctrl-C stops all")
-    s.add_argument("--speedup", type=float, default=None, help="real time at this factor (default: lockstep)")
-    s.add_argument("--gcs", action="append", default=[], metavar="URL", help="extra autopilot GCS link (repeatable)")
-    s.add_argument("--no-default-gcs", action="store_true", help="no udpout links to 14550 and 14540")
-    s.add_argument("--controller", default=None, help="controller (parameter CTRL_TYPE), e.g. lqr_fixed_span")
-    s.add_argument("--seed", type=int, default=0, help="plant noise seed")
-    s.add_argument("--sim-port", type=int, default=14560, help="plant sim-link port (default 14560; 0 = free)")
-    s.add_argument("--state-dir", type=Path, default=None, help="autopilot parameters/mission (default: a temp dir)")
+    s = sub.add_parser("sitl", help="start plant, autopilot and learner (or a fleet of them); Ctrl-C stops all")
+    s.add_argument("--speedup", type=positive_float, default=None, metavar="S",
+                   help="real time at this factor (default: lockstep)")
+    s.add_argument("--gcs", action="append", default=[], metavar="URL",
+                   type=mavlink_url(("udpout", "udpin", "tcpin")),
+                   help="extra autopilot GCS link (repeatable; with --instance/--count its port is offset too)")
+    s.add_argument("--no-default-gcs", action="store_true", help="no udpout links to 14550 + N and 14540 + N")
+    s.add_argument("--controller", default=None, choices=CONTROLLERS, metavar="NAME",
+                   help=f"controller (parameter CTRL_TYPE): {', '.join(CONTROLLERS)} (default: the vehicle's)")
+    s.add_argument("--seed", type=non_negative_int, default=0,
+                   help="plant noise seed (default 0; vehicle k of a fleet: seed + k)")
+    s.add_argument("--sim-port", type=port_number, default=SIM_PORT, metavar="PORT",
+                   help=f"plant sim-link port of instance 0 (default {SIM_PORT}; 0 = a free one per vehicle)")
+    s.add_argument("--instance", type=non_negative_int, default=0, metavar="N",
+                   help=f"instance number 0..{MAX_INSTANCE}: adds N to every port and flies as system id N + 1 "
+                        "(as ArduPilot's -I; see the README's ports table)")
+    s.add_argument("--count", type=positive_int, default=1, metavar="N",
+                   help="start N vehicles, instances --instance .. --instance + N - 1, each with its own plant, "
+                        "and one learner for all over a zenoh router")
+    s.add_argument("--sysid", type=system_id, default=argparse.SUPPRESS,
+                   help="system id of the first vehicle (default instance + 1; the next ones count up)")
+    s.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
+                   help="autopilot parameters/mission (default: a temp dir; a fleet: DIR/vehicle<sysid>)")
+    s.add_argument("--tlog", type=Path, default=None, metavar="PATH",
+                   help="telemetry log of every GCS frame (a fleet: one per vehicle, PATH with -<sysid>)")
+    s.add_argument("--truth-log", type=Path, default=None, metavar="PATH",
+                   help="the plant's truth log, .csv or .npz (a fleet: one per vehicle, PATH with -<sysid>)")
+    s.add_argument("--flight-log", type=Path, default=None, metavar="PATH",
+                   help="the autopilot's control-step log, .csv or .npz (a fleet: PATH with -<sysid>)")
     s.add_argument("--no-learner", action="store_true", help="do not start morph-learner")
-    s.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447",
-                   help="the autopilot's zenoh endpoint (default tcp/127.0.0.1:7447; port 0 = free)")
-    s.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="a zenoh router for the autopilot and learner to join (repeatable)")
+    s.add_argument("--zenoh-listen", default=ZENOH_LISTEN, type=zenoh_endpoint, metavar="ENDPOINT",
+                   help=f"the autopilot's zenoh endpoint for instance 0 (default {ZENOH_LISTEN}, offset by the "
+                        "instance; port 0 = free)")
+    s.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", type=zenoh_endpoint,
+                   help="a zenoh router for the autopilots and the learner to join (repeatable; a fleet then "
+                        "starts no router of its own)")
+    s.add_argument("--router-listen", default="tcp/127.0.0.1:0", type=zenoh_endpoint, metavar="ENDPOINT",
+                   help="where a fleet's own zenoh router listens (default tcp/127.0.0.1:0, a free port; "
+                        "printed and in the run file)")
     s.set_defaults(func=_sitl, own_signals=True)
     d = sub.add_parser("demo", help="the paper's scenario for every controller, then a mission with the default one")
-    d.add_argument("--out", default="out/demo")
+    d.add_argument("--out", default="out/demo", metavar="DIR", help="where tables, plots and logs go (default out/demo)")
     d.set_defaults(func=_demo)
     o = sub.add_parser("openloop", help="fly the plant open loop through the sim link and plot it")
-    o.add_argument("--out", default="out/openloop")
-    o.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
+    o.add_argument("--out", default="out/openloop", metavar="DIR", help="output directory (default out/openloop)")
+    o.add_argument("--duration", type=positive_float, default=60.0, metavar="S",
+                   help="simulated seconds (default 60)")
     o.set_defaults(func=_openloop)

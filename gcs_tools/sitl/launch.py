@@ -1,11 +1,13 @@
 """Start SITL processes as children on free loopback ports, and always stop them."""
 from __future__ import annotations
 
+import collections
 import ctypes
 import re
 import signal
 import subprocess
 import sys
+import threading
 
 from morph_core.errors import MorphError
 
@@ -13,6 +15,11 @@ _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
 _ZENOH_LINE = re.compile(r"zenoh listening on (.*?)(?:,|$)")
 _INFO_LINE = re.compile(r"^morph-autopilot: model ")
+_ROUTER_LINE = re.compile(r"router: listening on ([^\s;]+)")
+# stderr mode: hold the child's stderr while it starts (a failure is reported in one line that quotes
+# it), then pass it through to ours. With subprocess.PIPE it is only kept, for stop() to return.
+RELAY = "relay"
+_KEPT_LINES = 1000
 
 
 def _die_with_parent() -> None:
@@ -35,15 +42,47 @@ class Child:
 
     def _start(self, argv: list[str], stderr) -> None:
         self._result: tuple[int, str] | None = None
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=stderr, text=True,
-                                     preexec_fn=_die_with_parent)
+        self._relay, self._echo = stderr == RELAY, False
+        self._kept: collections.deque = collections.deque(maxlen=_KEPT_LINES)
+        self._lock = threading.Lock()
+        piped = stderr in (RELAY, subprocess.PIPE)
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE if piped else stderr,
+                                     text=True, preexec_fn=_die_with_parent)
+        self._reader = None
+        if piped:   # always drained: a child never blocks on a full stderr pipe
+            self._reader = threading.Thread(target=self._read_stderr, name=f"{self.name} stderr", daemon=True)
+            self._reader.start()
+
+    def _read_stderr(self) -> None:
+        for line in self.proc.stderr:
+            with self._lock:
+                self._kept.append(line)
+                if self._echo:
+                    sys.stderr.write(line)
+                    sys.stderr.flush()
+
+    def _started(self) -> None:
+        """The child announced itself: from now on (RELAY) its stderr is ours too, held lines first."""
+        if self._relay:
+            with self._lock:
+                sys.stderr.write("".join(self._kept))
+                sys.stderr.flush()
+                self._echo = True
 
     def _fail(self, line: str) -> None:
-        _, err = self.stop()
-        raise ChildError(f"{self.name} did not start: {line.strip() or (err or '').strip()}")
+        code, err = self.stop()
+        lines = [ln.strip() for ln in (err or "").splitlines() if ln.strip()]
+        errors = [ln for ln in lines if "error" in ln.lower()]
+        why = line.strip() or (errors or lines or [""])[-1]
+        raise ChildError(f"{self.name} did not start: " + (why or f"exit code {code}"))
 
     def alive(self) -> bool:
         return self.proc.poll() is None
+
+    def terminate(self) -> None:
+        """Ask the child to stop (SIGTERM) without waiting: :func:`stop_all` stops many at once."""
+        if self._result is None and self.proc.poll() is None:
+            self.proc.terminate()
 
     def stop(self, timeout_s: float = 5.0) -> tuple[int, str]:
         """SIGTERM (then SIGKILL after ``timeout_s``); return (exit code, stderr text).
@@ -59,10 +98,16 @@ class Child:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        err = self.proc.stderr.read() if self.proc.stderr else ""
+        if self._reader is not None:
+            self._reader.join(2.0)
+        with self._lock:
+            err = "".join(self._kept)
         for stream in (self.proc.stdout, self.proc.stderr):
             if stream:
-                stream.close()
+                try:
+                    stream.close()
+                except OSError:
+                    pass
         self._result = (self.proc.returncode, err)
         return self._result
 
@@ -71,6 +116,15 @@ class Child:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def stop_all(children, timeout_s: float = 5.0) -> None:
+    """SIGTERM to every child first, then wait for each: N children stop in the time of one."""
+    children = [c for c in children if c is not None]
+    for child in children:
+        child.terminate()
+    for child in children:
+        child.stop(timeout_s)
 
 
 class PlantProcess(Child):
@@ -86,6 +140,7 @@ class PlantProcess(Child):
             self._fail(line)
         self.endpoint = match.group(1)
         self.port = int(self.endpoint.rsplit(":", 1)[1])
+        self._started()
 
 
 class AutopilotProcess(Child):
@@ -113,6 +168,7 @@ class AutopilotProcess(Child):
                 break
             else:
                 self._fail(line)
+        self._started()
 
     def listening_port(self, index: int = 0) -> int:
         """Port of the index-th listening (udpin/tcpin) GCS link."""
@@ -136,3 +192,19 @@ class LearnerProcess(Child):
         if "ready" not in line:
             self._fail(line)
         self.banner = line.strip()
+        self._started()
+
+
+class RouterProcess(Child):
+    """A zenoh router (``morph-gcs router``) as a child; ``endpoint`` is where it listens."""
+
+    name = "zenoh router"
+
+    def __init__(self, listen: str = "tcp/127.0.0.1:0", stderr=subprocess.PIPE):
+        self._start([sys.executable, "-m", "gcs_tools.cli", "router", "--listen", listen], stderr)
+        line = self.proc.stdout.readline()
+        match = _ROUTER_LINE.search(line)
+        if not match:
+            self._fail(line)
+        self.endpoint = match.group(1)
+        self._started()

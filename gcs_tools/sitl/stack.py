@@ -1,4 +1,4 @@
-"""Start the whole SITL (plant, autopilot, learner) as children, and stop them together."""
+"""Start the whole SITL as children and stop it together: one vehicle (``SitlStack``) or several (``Fleet``)."""
 from __future__ import annotations
 
 import subprocess
@@ -8,7 +8,8 @@ from pathlib import Path
 
 from autopilot.params import CONTROLLERS
 
-from .launch import AutopilotProcess, ChildError, LearnerProcess, PlantProcess
+from .launch import RELAY, AutopilotProcess, ChildError, LearnerProcess, PlantProcess, RouterProcess, stop_all
+from .ports import VehiclePorts, client_url
 
 
 def controller_param(name: str) -> str:
@@ -18,41 +19,49 @@ def controller_param(name: str) -> str:
 
 
 class SitlStack:
-    """Plant, autopilot and optionally the learner; ``stop()`` ends all, ``dead()`` names a child that exited."""
+    """Plant, autopilot and optionally the learner; ``stop()`` ends all, ``dead()`` names a child that exited.
+
+    ``sysid`` sets the vehicle's MAVLink system id (and zenoh prefix) and the
+    learner's; ``zenoh_listen`` the autopilot's zenoh endpoint (default a free
+    loopback port).
+    """
 
     def __init__(self, *, sim_port: int = 14560, speedup: float | None = None, seed: int = 0,
                  gcs: list[str] = (), default_gcs: bool = True, controller: str | None = None,
                  state_dir: Path | None = None, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 learner: bool = False, learner_args: list[str] = (), quiet: bool = True):
+                 learner: bool = False, learner_args: list[str] = (), quiet: bool = True,
+                 sysid: int | None = None, zenoh_listen: str | None = None):
         self._tmp = None
         if state_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
             state_dir = Path(self._tmp.name)
         self.state_dir = Path(state_dir)
-        stderr = subprocess.DEVNULL if quiet else None
+        self.sysid = 1 if sysid is None else sysid
+        stderr = subprocess.DEVNULL if quiet else RELAY
         p_args = ["--seed", str(seed), *plant_args]
         if speedup is not None:
             p_args += ["--speedup", str(speedup)]
-        self.plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
+        self.plant = self.autopilot = self.learner = None
         a_args = [] if default_gcs else ["--no-default-gcs"]
         for url in gcs:
             a_args += ["--gcs", url]
         if controller is not None:
             a_args += ["--param", controller_param(controller)]
+        if sysid is not None:
+            a_args += ["--sysid", str(sysid)]
+        if zenoh_listen is not None:
+            a_args += ["--zenoh-listen", zenoh_listen]
         try:
+            self.plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
             self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *a_args, *autopilot_args,
                                               stderr=stderr)
-        except ChildError:
-            self.plant.stop()
+            if learner:
+                sys_args = ["--sysid", str(sysid)] if sysid is not None else []
+                self.learner = LearnerProcess(self.autopilot.zenoh_locators, *sys_args, *learner_args,
+                                              stderr=stderr)
+        except BaseException:
+            self.stop()
             raise
-        self.learner = None
-        if learner:
-            try:
-                self.learner = LearnerProcess(self.autopilot.zenoh_locators, *learner_args, stderr=stderr)
-            except ChildError:
-                self.autopilot.stop()
-                self.plant.stop()
-                raise
 
     @property
     def children(self):
@@ -73,14 +82,119 @@ class SitlStack:
             time.sleep(poll_s)
 
     def stop(self) -> None:
-        if self.learner is not None:
-            self.learner.stop()
-        self.autopilot.stop()
-        self.plant.stop()
+        for child in (self.learner, self.autopilot, self.plant):
+            if child is not None:
+                child.stop()
         if self._tmp is not None:
             self._tmp.cleanup()
+            self._tmp = None
 
     def __enter__(self) -> "SitlStack":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def per_vehicle_path(path: Path | None, sysid: int, many: bool) -> Path | None:
+    """A log path for one vehicle: ``flight.tlog`` stays as given for one vehicle, ``flight-2.tlog`` in a fleet."""
+    if path is None or not many:
+        return path
+    return path.with_name(f"{path.stem}-{sysid}{path.suffix}")
+
+
+class Fleet:
+    """Several vehicles on one machine, each a plant and an autopilot, with one learner for all.
+
+    With more than one vehicle (and no ``zenoh_connect``), a zenoh router is
+    started and every autopilot and the learner join it; the learner then
+    serves the whole fleet (``morph-learner --fleet``). Vehicle k's plant is
+    seeded ``seed + k``. ``tlog``, ``truth_log`` and ``flight_log`` name one
+    file per vehicle (``-<sysid>`` before the suffix when there are several).
+    """
+
+    def __init__(self, vehicles: list[VehiclePorts], *, speedup: float | None = None, seed: int = 0,
+                 controller: str | None = None, state_dir: Path | None = None, learner: bool = True,
+                 learner_args: list[str] = (), zenoh_connect: list[str] = (), router_listen: str = "tcp/127.0.0.1:0",
+                 plant_args: list[str] = (), autopilot_args: list[str] = (), tlog: Path | None = None,
+                 truth_log: Path | None = None, flight_log: Path | None = None, quiet: bool = True):
+        self.ports = list(vehicles)
+        many = len(self.ports) > 1
+        self._tmp = None
+        if state_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
+            state_dir = Path(self._tmp.name)
+        self.state_dir = Path(state_dir)
+        self.router: RouterProcess | None = None
+        self.stacks: list[SitlStack] = []
+        self.learner: LearnerProcess | None = None
+        self.logs: list[dict] = []
+        stderr = subprocess.DEVNULL if quiet else RELAY
+        try:
+            connect = list(zenoh_connect)
+            if many and not connect:
+                self.router = RouterProcess(router_listen, stderr=stderr)
+                connect = [self.router.endpoint]
+            joins = [a for endpoint in connect for a in ("--zenoh-connect", endpoint)]
+            for k, p in enumerate(self.ports):
+                logs = {"tlog": per_vehicle_path(tlog, p.sysid, many),
+                        "truth_log": per_vehicle_path(truth_log, p.sysid, many),
+                        "flight_log": per_vehicle_path(flight_log, p.sysid, many)}
+                self.logs.append(logs)
+                p_args = [*plant_args] + (["--log", str(logs["truth_log"])] if logs["truth_log"] else [])
+                a_args = [*joins, *autopilot_args]
+                for flag, key in (("--tlog", "tlog"), ("--flight-log", "flight_log")):
+                    if logs[key]:
+                        a_args += [flag, str(logs[key])]
+                self.stacks.append(SitlStack(
+                    sim_port=p.sim_port, speedup=speedup, seed=seed + k, gcs=list(p.gcs), default_gcs=False,
+                    controller=controller, state_dir=self.state_dir / f"vehicle{p.sysid}" if many else self.state_dir,
+                    plant_args=p_args, autopilot_args=a_args, quiet=quiet, sysid=p.sysid,
+                    zenoh_listen=p.zenoh_listen))
+            if learner:
+                serve = ["--fleet"] if many else ["--sysid", str(self.ports[0].sysid)]
+                where = connect or self.stacks[0].autopilot.zenoh_locators
+                self.learner = LearnerProcess(where, *serve, *learner_args, stderr=stderr)
+        except BaseException:
+            self.stop()
+            raise
+
+    def client_urls(self) -> list[str | None]:
+        """How ``morph-gcs`` (or a GcsClient) reaches each vehicle."""
+        return [client_url(s.autopilot.gcs_links, p.scripts_output) for s, p in zip(self.stacks, self.ports)]
+
+    def describe(self) -> list[dict]:
+        """The vehicles as the run file records them."""
+        out = []
+        for s, p, client, logs in zip(self.stacks, self.ports, self.client_urls(), self.logs):
+            out.append({"instance": p.instance, "sysid": p.sysid, "sim": s.plant.endpoint, "client": client,
+                        "gcs": [list(link) for link in s.autopilot.gcs_links],
+                        "zenoh": list(s.autopilot.zenoh_locators), "state_dir": str(s.state_dir),
+                        **{k: (str(v) if v else None) for k, v in logs.items()}})
+        return out
+
+    def dead(self) -> str | None:
+        many = len(self.stacks) > 1
+        for stack in self.stacks:
+            why = stack.dead()
+            if why:
+                return f"vehicle {stack.sysid}: {why}" if many else why
+        for child in (self.router, self.learner):
+            if child is not None and not child.alive():
+                return f"{child.name} exited with code {child.proc.returncode}"
+        return None
+
+    def stop(self) -> None:
+        stop_all([self.learner])
+        stop_all([s.autopilot for s in self.stacks])
+        stop_all([s.plant for s in self.stacks] + [self.router])
+        for s in self.stacks:
+            s.stop()                       # already stopped: cleans up its own temp dir, if any
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> "Fleet":
         return self
 
     def __exit__(self, *exc) -> None:
