@@ -195,12 +195,13 @@ class Learner:
             out.append({"xi": xi, **{k: np.concatenate([p[k] for p in parts]) for k in ("t", "x", "y")}})
         return out
 
-    def retrain(self, iterations: int | None = None, progress=None) -> bytes:
-        """DAIML on the buffered data (runs for minutes at full size: call it off the bus threads)."""
+    def retrain(self, iterations: int | None = None, progress=None, sets: list[dict] | None = None) -> bytes:
+        """DAIML on the buffered data, or on ``sets`` (a fleet's pooled data); runs for minutes at full
+        size: call it off the bus threads."""
         from .daiml import DaimlConfig, export_arrays, train_daiml   # torch only when retraining
 
         self.since_retrain = 0          # counted from this attempt, so a failing one is not retried at once
-        sets = self.training_sets()
+        sets = self.training_sets() if sets is None else sets
         if len(sets) < 2:
             raise MorphError(f"retraining needs data at two spans at least, have {len(sets)}")
         cfg = DaimlConfig(iterations=iterations or self.config.iterations,

@@ -1,16 +1,25 @@
 """``morph-learner``: collects flight data from zenoh, adapts and retrains the model, publishes updates.
 
-It starts from the model the vehicle flies (asked on ``model/current``; else
-``--model`` or the shipped one) and follows the vehicle's verdicts on
-``model/status``. Zenoh calls back on its own threads: callbacks only queue,
-the main thread does the work, and a retrain runs on a worker thread so the
-learner keeps buffering and heartbeating meanwhile.
+It serves one vehicle (``--sysid N``, repeatable) or every vehicle it hears
+(``--fleet``, usually over a zenoh router). Per vehicle it keeps its own
+buffers and base model: it starts from the model that vehicle flies (asked on
+``model/current``; else ``--model`` or the shipped one), adapts that vehicle's
+model to that vehicle's flight data, and follows that vehicle's verdicts. A
+retrain learns from every served vehicle's data at once (plus ``--data``) and
+is proposed to each of them; each vehicle judges it on its own flight.
+
+Zenoh calls back on its own threads: callbacks only queue, the main thread
+does the work, and a retrain runs on a worker thread so the learner keeps
+buffering and heartbeating meanwhile. Stopping cancels a retrain at its next
+progress report; a process is never left to exit with torch still running.
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
+import os
 import queue
 import signal
 import sys
@@ -18,150 +27,308 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
+from morph_core import runfile
 from morph_core.airframe import load_airframe
+from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, non_negative_float,
+                                non_negative_int, positive_float, positive_int, run_guarded, system_id,
+                                zenoh_endpoint)
 from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
 from .bundle import BundleError, read_key, unpack_bundle
-from .bus import Keys, Presence, listening_locators, undeclare_all, unpack_flight_batch, wait_matching, zenoh_config
+from .bus import Keys, Presence, listening_locators, open_session, undeclare_all, unpack_flight_batch, wait_matching
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
 
 log = logging.getLogger("learner")
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+SUMMARY_PERIOD_S = 60.0          # routine adaptations are logged as one summary per vehicle per period
+CANCEL_WAIT_S = 5.0
+
+
+class RetrainCancelled(Exception):
+    """Raised from the training progress callback when the learner stops."""
+
+
+def sysid_of(key: str) -> int | None:
+    """The system id in a key ``morph/<sysid>/...``; None for any other key."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != "morph" or not parts[1].isdigit():
+        return None
+    sysid = int(parts[1])
+    return sysid if 1 <= sysid <= 255 else None
+
+
+def pool_training_sets(groups: list[list[dict]]) -> list[dict]:
+    """Training sets of several sources (vehicles, an offline dataset) merged per span."""
+    by_span: dict[float, list[dict]] = {}
+    for sets in groups:
+        for d in sets:
+            by_span.setdefault(round(float(d["xi"]), 6), []).append(d)
+    return [{"xi": xi, **{k: np.concatenate([p[k] for p in parts]) for k in ("t", "x", "y")}}
+            for xi, parts in sorted(by_span.items())]
+
+
+class Tally:
+    """Routine proposals and verdicts since the last summary line."""
+
+    def __init__(self):
+        self.proposed = 0
+        self.accepted = 0
+        self.rejected: collections.Counter = collections.Counter()
+
+    def line(self) -> str | None:
+        if not (self.proposed or self.accepted or self.rejected):
+            return None
+        rejected = sum(self.rejected.values())
+        why = "; ".join(f"{n}x {reason}" for reason, n in self.rejected.most_common(2))
+        return (f"{self.proposed} online adaptations proposed, {self.accepted} accepted, {rejected} rejected"
+                + (f" ({why})" if why else ""))
+
+
+class VehicleLearning:
+    """One vehicle the learner serves: its learner core, update publisher, presence and open proposals."""
+
+    def __init__(self, session: zenoh.Session, sysid: int, learner: Learner):
+        self.sysid, self.keys, self.learner = sysid, Keys(sysid), learner
+        self.updates = session.declare_publisher(self.keys.model_update,
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        self.presence = Presence(session, self.keys, "learner")
+        self.proposals: dict[str, tuple[str, bytes]] = {}     # digest -> (kind, bundle) awaiting a verdict
+        self.published = 0
+        self.synced = False
+        self.tally = Tally()
+
+    def close(self) -> None:
+        undeclare_all(self.updates)
+        self.presence.close()
 
 
 class LearnerNode:
-    def __init__(self, session: zenoh.Session, keys: Keys, learner: Learner):
-        self.session, self.keys, self.learner = session, keys, learner
+    """The learner on the bus for the vehicles in ``serve`` (None: every vehicle heard)."""
+
+    def __init__(self, session: zenoh.Session, make_learner, serve: set[int] | None,
+                 offline: list[dict] | None = None, summary_period_s: float = SUMMARY_PERIOD_S):
+        self.session, self.make_learner, self.serve = session, make_learner, serve
+        self.offline = offline or []
+        self.vehicles: dict[int, VehicleLearning] = {}
         self.events: queue.Queue = queue.Queue(maxsize=10_000)
         self.dropped = 0
         self._stop = False
+        self._cancel = threading.Event()
         self._training: threading.Thread | None = None
         self._trained: list = []
         self.training_progress = ""
-        self.published = 0
         self.last_error = ""
-        self._proposals: dict[str, tuple[str, bytes]] = {}     # digest -> (kind, bundle) awaiting a verdict
+        self.summary_period_s = summary_period_s
+        self._next_summary = time.monotonic() + summary_period_s
         self._subs = [
-            session.declare_subscriber(keys.flight_data, lambda s: self._queue("data", s)),
-            session.declare_subscriber(keys.model_status, lambda s: self._queue("status", s)),
-            session.declare_subscriber(keys.learner_retrain, lambda s: self._queue("retrain", s)),
+            session.declare_subscriber("morph/*/flight_data", lambda s: self._queue("data", s)),
+            session.declare_subscriber("morph/*/model/status", lambda s: self._queue("status", s)),
+            session.declare_subscriber("morph/*/learner/retrain", lambda s: self._queue("retrain", s)),
+            session.liveliness().declare_subscriber("morph/*/alive/autopilot", self._on_autopilot, history=True),
         ]
-        self._status_q = session.declare_queryable(keys.learner_status, self._answer_status)
-        self._updates = session.declare_publisher(keys.model_update, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.presence = Presence(session, keys, "learner")
+        self._status_q = session.declare_queryable("morph/*/learner/status", self._answer_status)
+
+    # --- zenoh threads: only queue ---------------------------------------------------------
+    def _wanted(self, sysid: int | None) -> bool:
+        return sysid is not None and (self.serve is None or sysid in self.serve)
 
     def _queue(self, kind: str, sample) -> None:
+        sysid = sysid_of(sample.key_expr)
+        if not self._wanted(sysid):
+            return
         try:
-            self.events.put_nowait((kind, bytes(sample.payload.to_bytes())))
+            self.events.put_nowait((kind, sysid, bytes(sample.payload.to_bytes())))
         except queue.Full:
             self.dropped += 1
 
+    def _on_autopilot(self, sample) -> None:
+        sysid = sysid_of(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT and self._wanted(sysid):
+            try:
+                self.events.put_nowait(("vehicle", sysid, b""))
+            except queue.Full:
+                self.dropped += 1
+
     def _answer_status(self, query) -> None:
         try:
-            query.reply(self.keys.learner_status, json.dumps(self.status()))
+            asked = zenoh.KeyExpr(str(query.key_expr))
+            for sysid in sorted(list(self.vehicles)):
+                key = Keys(sysid).learner_status
+                if asked.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, json.dumps(self.status(sysid)))
         except Exception:
             log.exception("answering a status query failed")
 
-    def status(self) -> dict:
-        return {**self.learner.status(), "published": self.published, "dropped_events": self.dropped,
-                "training": self.training_progress if self._training else "", "last_error": self.last_error}
+    # --- main thread ---------------------------------------------------------------------
+    def status(self, sysid: int) -> dict:
+        v = self.vehicles[sysid]
+        return {**v.learner.status(), "sysid": sysid, "published": v.published, "dropped_events": self.dropped,
+                "training": self.training_progress if self._training else "", "last_error": self.last_error,
+                "fleet": sorted(self.vehicles)}
 
-    def sync_with_vehicle(self, timeout_s: float = 2.0) -> bool:
+    def vehicle(self, sysid: int) -> VehicleLearning:
+        """The vehicle's state, created (and synced with the vehicle's model) on first use."""
+        v = self.vehicles.get(sysid)
+        if v is None:
+            v = VehicleLearning(self.session, sysid, self.make_learner(sysid))
+            self.vehicles[sysid] = v
+            self.sync_with_vehicle(v)
+            log.info("serving vehicle %d (model %s)", sysid, v.learner.model.digest[:12])
+        return v
+
+    def sync_with_vehicle(self, v: VehicleLearning, timeout_s: float = 2.0) -> bool:
         """Adopt the model the vehicle flies now (if it answers)."""
-        querier = self.session.declare_querier(self.keys.model_current, timeout=timeout_s)
+        querier = self.session.declare_querier(v.keys.model_current, timeout=timeout_s)
         try:
             wait_matching(querier, timeout_s)
             for reply in querier.get():
                 if reply.ok is None:
                     continue
                 try:
-                    meta, arrays, digest = unpack_bundle(bytes(reply.ok.payload.to_bytes()), self.learner.key)
-                    self.learner.set_base(meta, arrays, digest)
-                    log.info("following the vehicle's model %s", digest[:12])
+                    meta, arrays, digest = unpack_bundle(bytes(reply.ok.payload.to_bytes()), v.learner.key)
+                    v.learner.set_base(meta, arrays, digest)
+                    v.synced = True
+                    log.debug("vehicle %d: following its model %s", v.sysid, digest[:12])
                     return True
                 except BundleError as exc:
-                    log.warning("the vehicle's current model is unusable here: %s", exc)
+                    log.warning("vehicle %d: its current model is unusable here: %s", v.sysid, exc)
         finally:
             querier.undeclare()
         return False
 
-    def _propose(self, blob: bytes, kind: str) -> None:
-        digest = unpack_bundle(blob, self.learner.key)[2]
-        self._proposals[digest] = (kind, blob)
-        if len(self._proposals) > 16:          # verdicts that never came (vehicle away)
-            self._proposals.pop(next(iter(self._proposals)))
-        self._updates.put(blob)
-        self.published += 1
-        log.info("published %s %s", kind, digest[:12])
+    def _propose(self, v: VehicleLearning, blob: bytes, kind: str) -> None:
+        digest = unpack_bundle(blob, v.learner.key)[2]
+        v.proposals[digest] = (kind, blob)
+        if len(v.proposals) > 16:          # verdicts that never came (vehicle away)
+            v.proposals.pop(next(iter(v.proposals)))
+        v.updates.put(blob)
+        v.published += 1
+        if kind == "online adaptation":
+            v.tally.proposed += 1
+            log.debug("vehicle %d: published %s %s", v.sysid, kind, digest[:12])
+        else:
+            log.info("vehicle %d: published %s %s", v.sysid, kind, digest[:12])
 
-    def _on_status(self, payload: bytes) -> None:
+    def _on_status(self, v: VehicleLearning, payload: bytes) -> None:
         try:
             status = json.loads(payload)
         except ValueError:
             return
-        digest = status.get("digest", "")
-        kind, blob = self._proposals.pop(digest, (None, b""))
-        if status.get("accepted"):
+        if not isinstance(status, dict):
+            return
+        digest = str(status.get("digest", ""))
+        accepted = status.get("accepted") is True
+        kind, blob = v.proposals.pop(digest, (None, b""))
+        if accepted:
             if kind is not None:
-                self.learner.set_base(*unpack_bundle(blob, self.learner.key))
-            elif digest != self.learner.model.digest:
-                self.sync_with_vehicle()          # someone else's model: fetch it
-        if kind is not None:
-            log.info("vehicle %s our %s %s: %s", "accepted" if status.get("accepted") else "rejected",
+                v.learner.set_base(*unpack_bundle(blob, v.learner.key))
+            elif digest != v.learner.model.digest:
+                self.sync_with_vehicle(v)          # someone else's model: fetch it
+        if kind == "online adaptation":
+            if accepted:
+                v.tally.accepted += 1
+            else:
+                v.tally.rejected[str(status.get("reason", "")).split(" (")[0]] += 1
+        elif kind is not None:
+            log.info("vehicle %d %s our %s %s: %s", v.sysid, "accepted" if accepted else "rejected",
                      kind, digest[:12], status.get("reason", ""))
 
     def _start_retrain(self, iterations: int | None) -> None:
         if self._training is not None:
             log.info("retrain requested while one runs: ignored")
             return
+        if not self.vehicles:
+            log.info("retrain requested before any vehicle was heard: ignored")
+            return
+        learners = [v.learner for v in self.vehicles.values()]
+        for learner in learners:
+            learner.since_retrain = 0          # counted from this attempt: a failing one is not retried at once
+        offline = [{k: d[k] for k in ("xi", "t", "x", "y")} for d in self.offline]
+        sets = pool_training_sets([offline] + [learner.training_sets() for learner in learners])
+        lead = learners[0]
 
         def progress(it, total, mse, ce):
+            if self._cancel.is_set():
+                raise RetrainCancelled()
             self.training_progress = f"{it + 1}/{total} mse {mse:.4g}"
 
         def work():
             try:
-                self._trained.append(self.learner.retrain(iterations, progress))
+                self._trained.append(lead.retrain(iterations, progress, sets=sets))
+            except RetrainCancelled:
+                pass
             except Exception as exc:   # report, keep the learner alive
                 self.last_error = f"retrain failed: {exc}"
                 log.error("%s", self.last_error)
 
         self._training = threading.Thread(target=work, name="retrain", daemon=True)
         self._training.start()
-        log.info("retraining started")
+        log.info("retraining on %d vehicle(s)' data%s started", len(learners), " and --data" if offline else "")
+
+    def _on_data(self, v: VehicleLearning, payload: bytes) -> None:
+        try:
+            _, cols = unpack_flight_batch(payload)
+            for blob in v.learner.add_batch(cols):
+                self._propose(v, blob, "online adaptation")
+        except (BundleError, ValueError, KeyError, MorphError) as exc:
+            self.last_error = f"vehicle {v.sysid}: bad flight batch: {exc}"
 
     def step(self, timeout_s: float = 0.1) -> None:
         try:
-            kind, payload = self.events.get(timeout=timeout_s)
+            kind, sysid, payload = self.events.get(timeout=timeout_s)
         except queue.Empty:
             kind = None
-        if kind == "data":
-            try:
-                _, cols = unpack_flight_batch(payload)
-                for blob in self.learner.add_batch(cols):
-                    self._propose(blob, "online adaptation")
-            except (BundleError, ValueError, KeyError) as exc:
-                self.last_error = f"bad flight batch: {exc}"
+        if kind == "vehicle":
+            v = self.vehicle(sysid)
+            if not v.synced:
+                self.sync_with_vehicle(v)
+        elif kind == "data":
+            self._on_data(self.vehicle(sysid), payload)
         elif kind == "status":
-            self._on_status(payload)
+            self._on_status(self.vehicle(sysid), payload)
         elif kind == "retrain":
+            self.vehicle(sysid)
             try:
                 request = json.loads(payload or b"{}")
             except ValueError:
                 request = {}
             iterations = request.get("iterations") if isinstance(request, dict) else None
-            self._start_retrain(int(iterations) if isinstance(iterations, (int, float)) and iterations > 0 else None)
+            ok = isinstance(iterations, (int, float)) and not isinstance(iterations, bool) and 0 < iterations < 1e7
+            self._start_retrain(int(iterations) if ok else None)
+        self._after_training()
+        now = time.monotonic()
+        for v in self.vehicles.values():
+            v.presence.tick(now, {"model": v.learner.model.digest})
+        if now >= self._next_summary:
+            self._next_summary = now + self.summary_period_s
+            self.log_summary()
+
+    def _after_training(self) -> None:
         if self._training is not None and not self._training.is_alive():
             self._training = None
             if self._trained:
-                self._propose(self._trained.pop(), "retrain")
-        elif self._training is None and self.learner.retrain_due():
-            self._start_retrain(None)
-        self.presence.tick(time.monotonic(), {"model": self.learner.model.digest})
+                blob = self._trained.pop()
+                for v in self.vehicles.values():
+                    self._propose(v, blob, "retrain")
+        elif self._training is None and self.vehicles:
+            cfg = next(iter(self.vehicles.values())).learner.config
+            due = sum(v.learner.since_retrain for v in self.vehicles.values())
+            if cfg.retrain_every > 0 and due >= cfg.retrain_every:
+                self._start_retrain(None)
+
+    def log_summary(self) -> None:
+        for v in self.vehicles.values():
+            line = v.tally.line()
+            if line:
+                log.info("vehicle %d, last %.0f s: %s; model %s", v.sysid, self.summary_period_s, line,
+                         v.learner.model.digest[:12])
+            v.tally = Tally()
 
     def run(self) -> None:
         while not self._stop:
@@ -170,17 +337,32 @@ class LearnerNode:
     def stop(self) -> None:
         self._stop = True
 
-    def close(self) -> None:
-        undeclare_all(*self._subs, self._status_q, self._updates)
-        self.presence.close()
+    def close(self) -> bool:
+        """Undeclare everything and cancel a running retrain; False if it did not stop in time."""
+        self._cancel.set()
+        stopped = True
+        if self._training is not None:
+            self._training.join(CANCEL_WAIT_S)
+            stopped = not self._training.is_alive()
+        self.log_summary()
+        undeclare_all(*self._subs, self._status_q)
+        for v in self.vehicles.values():
+            v.close()
+        return stopped
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="morph-learner", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sysid", type=int, default=1, help="the vehicle's MAVLink system id (keys morph/<sysid>/...)")
-    ap.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                    help=f"the autopilot's zenoh endpoint or a router (repeatable; default {DEFAULT_CONNECT})")
-    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+    ap = OneLineParser(prog="morph-learner", description=__doc__.split("\n\n")[0])
+    add_version(ap)
+    ap.add_argument("--sysid", type=system_id, action="append", default=None,
+                    help="a vehicle to serve, by MAVLink system id (keys morph/<sysid>/...; repeatable; "
+                         "default 1, or the only vehicle of a running morph-gcs sitl)")
+    ap.add_argument("--fleet", action="store_true",
+                    help="serve every vehicle heard on the zenoh network (a fleet behind a router)")
+    ap.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
+                    help="the autopilot's zenoh endpoint or a router (repeatable; default: what a running "
+                         f"morph-gcs sitl wrote in its run file, else {DEFAULT_CONNECT})")
+    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
                     help="listen here too, so peers that learn of it can connect directly (repeatable; "
                          "default tcp/127.0.0.1:0, a free loopback port)")
     ap.add_argument("--model", type=Path, default=None,
@@ -189,53 +371,102 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--airframe", type=Path, default=None, help="the known g(x) (default: the autopilot's airframe)")
     ap.add_argument("--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too")
     ap.add_argument("--buffer-dir", type=Path, default=None,
-                    help="append received flight data here (CSV per span) and reload it at start")
-    ap.add_argument("--adapt-every", type=float, default=10.0,
+                    help="append received flight data here (CSV per span; a subdirectory per vehicle when "
+                         "serving several) and reload it at start")
+    ap.add_argument("--adapt-every", type=positive_float, default=10.0, metavar="S",
                     help="seconds of new flight data at a span before it is re-adapted (default 10)")
-    ap.add_argument("--retrain-every", type=float, default=300.0,
-                    help="seconds of new flight data before retraining by itself (0: only on request; default 300)")
-    ap.add_argument("--iterations", type=int, default=6000, help="DAIML iterations of a retrain (default 6000)")
-    ap.add_argument("--classifier-iterations", type=int, default=2000, help="classifier iterations of a retrain")
-    ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--retrain-every", type=non_negative_float, default=300.0, metavar="S",
+                    help="seconds of new flight data (all vehicles) before retraining by itself "
+                         "(0: only on request; default 300)")
+    ap.add_argument("--iterations", type=positive_int, default=6000, help="DAIML iterations of a retrain (default 6000)")
+    ap.add_argument("--classifier-iterations", type=non_negative_int, default=2000,
+                    help="classifier iterations of a retrain (default 2000)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log every proposal and verdict (debug level)")
+    add_traceback_flag(ap)
     return ap
+
+
+def _endpoints(args) -> tuple[str, ...]:
+    if args.zenoh_connect:
+        return tuple(args.zenoh_connect)
+    if args.fleet:
+        found = runfile.fleet_router()
+        return (found,) if found else (DEFAULT_CONNECT,)
+    found = runfile.zenoh_endpoints(args.sysid[0] if args.sysid else None)
+    return tuple(found) if found else (DEFAULT_CONNECT,)
+
+
+def _serve(args) -> set[int] | None:
+    if args.fleet:
+        return None
+    if args.sysid:
+        return set(args.sysid)
+    hit = runfile.find_vehicle(None) if not args.zenoh_connect else None
+    return {hit[1]["sysid"]} if hit else {1}
+
+
+def _run(args) -> int:
+    if args.fleet and args.sysid:
+        raise MorphError("give --sysid or --fleet, not both")
+    key = read_key(args.key_file)
+    airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
+    model_path = args.model or default_bundle_path()
+    try:
+        base = unpack_bundle(model_path.read_bytes(), key)
+    except BundleError as exc:
+        raise MorphError(f"--model {model_path}: {exc}") from None
+    config = LearnerConfig(adapt_every=max(1, int(args.adapt_every * 100)),
+                           retrain_every=max(0, int(args.retrain_every * 100)),
+                           iterations=args.iterations, classifier_iterations=args.classifier_iterations)
+    offline = load_dataset(args.data) if args.data else None
+    serve = _serve(args)
+    connect = _endpoints(args)
+    one = serve is not None and len(serve) == 1
+
+    def make_learner(sysid: int) -> Learner:
+        buffers = args.buffer_dir if (args.buffer_dir is None or one) else args.buffer_dir / f"vehicle{sysid}"
+        return Learner(airframe, base, config, key, buffers, None)
+
+    listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
+    session = open_session(listen=listen, connect=connect)
+    node = None
+    finished = True
+    try:
+        node = LearnerNode(session, make_learner, serve, offline)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: node.stop())
+        vehicles = [node.vehicle(s) for s in sorted(serve)] if serve is not None else []
+        listening = " ".join(listening_locators(session))
+        if serve is None:
+            who = "every vehicle on the network (fleet)"
+        else:
+            who = "vehicle " + ", ".join(
+                f"{v.sysid} on model {v.learner.model.digest[:12]}"
+                + (" (the vehicle's)" if v.synced else " (vehicle not heard yet)") for v in vehicles)
+        buffered = sum(sum(v.learner.buffers.counts().values()) for v in vehicles)
+        print(f"morph-learner: connected to {' '.join(connect)}" + (f", listening on {listening}" if listening else "")
+              + f"; serving {who}; buffered {buffered} samples; ready", flush=True)
+        node.run()
+    finally:
+        if node is not None:
+            finished = node.close()
+        session.close()
+    batches = sum(v.learner.batches for v in node.vehicles.values())
+    published = sum(v.published for v in node.vehicles.values())
+    print(f"morph-learner: stopped; {batches} batches, {published} updates published", file=sys.stderr, flush=True)
+    if not finished:
+        # A retrain still inside torch: interpreter shutdown would abort in torch's C++ threads
+        # ("terminate called without an active exception"). Everything is closed; leave at once.
+        sys.stdout.flush()
+        os._exit(0)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(name)s: %(levelname)s: %(message)s")
-    try:
-        key = read_key(args.key_file)
-        airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
-        base = unpack_bundle((args.model or default_bundle_path()).read_bytes(), key)
-        config = LearnerConfig(adapt_every=max(1, int(args.adapt_every * 100)),
-                               retrain_every=max(0, int(args.retrain_every * 100)),
-                               iterations=args.iterations, classifier_iterations=args.classifier_iterations)
-        offline = load_dataset(args.data) if args.data else None
-        learner = Learner(airframe, base, config, key, args.buffer_dir, offline)
-        connect = tuple(args.zenoh_connect or (DEFAULT_CONNECT,))
-        listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
-        session = zenoh.open(zenoh_config(listen=listen, connect=connect))
-    except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
-        print(f"morph-learner: error: {exc}", file=sys.stderr)
-        return 2
-    node = None
-    try:
-        node = LearnerNode(session, Keys(args.sysid), learner)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: node.stop())
-        synced = node.sync_with_vehicle()
-        listening = " ".join(listening_locators(session))
-        print(f"morph-learner: connected to {' '.join(connect)}" + (f", listening on {listening}" if listening else "")
-              + f"; model {learner.model.digest[:12]}" + (" (the vehicle's)" if synced else " (vehicle not heard yet)")
-              + f"; buffered {sum(learner.buffers.counts().values())} samples; ready", flush=True)
-        node.run()
-    finally:
-        if node is not None:
-            node.close()
-        session.close()
-    print(f"morph-learner: stopped; {learner.batches} batches, {node.published} updates published", file=sys.stderr)
-    return 0
+    return run_guarded("morph-learner", _run, args, show_traceback=args.traceback)
 
 
 if __name__ == "__main__":
