@@ -162,13 +162,18 @@ def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int
 
 
 def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, plots: Path | None = None,
-        seconds: float = SECONDS) -> dict:
+        seconds: float = SECONDS, log=lambda line: None) -> dict:
+    """Every controller through the scenario; ``log`` gets a line before and after each flight."""
     if through not in ("mavlink", "inprocess"):
         raise ValueError(f"through must be mavlink or inprocess, got {through!r}")
     fly = fly_mavlink if through == "mavlink" else fly_inprocess
     out, flights = {}, {}
-    for name in controllers:
+    trim = None
+    for k, name in enumerate(controllers, start=1):
+        log(f"paper scenario ({through}, noise {noise}): {name} ({k}/{len(controllers)})")
+        t0 = time.monotonic()
         r = fly(name, noise, seconds)
+        trim = r["trim"]
         flights[name] = r["columns"]
         s = r["stats"] or {}
         it = s.get("iterations") or {}
@@ -176,6 +181,7 @@ def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, 
                      "fallbacks": int(s.get("fallbacks", 0)),
                      "iterations": {"median": it.get("median"), "max": it.get("max")},
                      "solver": s.get("solver"), "realtime_factor": r.get("realtime_factor")}
+        log(f"  {name}: J {out[name]['cost']:.0f} in {time.monotonic() - t0:.1f} s wall")
     base = out[BASELINE]["cost"] if BASELINE in out else None
     saving = {n: (100.0 * (1.0 - v["cost"] / base) if base else None) for n, v in out.items() if n != BASELINE}
     result = {"benchmark": "paper", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -186,8 +192,9 @@ def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, 
               "controllers": out, "saving_vs_lqr_fixed_span_pct": saving,
               "paper_saving_pct": PAPER_SAVING_PCT, "goal_saving_pct": GOAL_SAVING_PCT}
     if plots is not None:
-        from ..plots import plot_comparison
-        result["plots"] = [str(p) for p in plot_comparison(flights, plots, f"{through}, noise {noise}")]
+        from ..plots import plot_comparison, trim_targets
+        targets = trim_targets(trim, XI_E) if trim is not None else None
+        result["plots"] = [str(p) for p in plot_comparison(flights, plots, f"{through}, noise {noise}", targets)]
     return result
 
 

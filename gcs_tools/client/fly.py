@@ -1,4 +1,11 @@
-"""Fly a mission from a ground station: upload, AUTO, arm, wait for every item, summarize."""
+"""Fly a mission from a ground station: upload, AUTO, arm, wait for every item, summarize.
+
+The wait is never silent and never longer than it has to be: a progress line
+every ``progress_s`` of wall time, and :class:`MissionWatch` ends it with one
+reason as soon as the flight cannot complete (the vehicle did not start, left
+AUTO, disarmed, stopped its clock, went quiet, skipped the mission's start,
+reported it complete with items missing, or spent too long on one item).
+"""
 from __future__ import annotations
 
 import math
@@ -7,11 +14,21 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from morph_core.gcs_wire import MODE_NAMES, MODES
 from morph_core.mission_item import RELATIVE_ALT_FRAMES, MissionItem
 
 from .gcs_client import GcsClient, GcsError
 
 NAV_ITEMS = {M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_DO_CHANGE_SPEED}
+ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED
+STALL_S = 15.0              # wall seconds without news (or with the vehicle's clock standing still)
+ITEM_TIMEOUT_S = 300.0      # simulated seconds on one item (plus its own hold time)
+PROGRESS_S = 10.0           # wall seconds between progress lines
+
+
+def command_name(command: int) -> str:
+    entry = M.enums["MAV_CMD"].get(command)
+    return entry.name.replace("MAV_CMD_", "") if entry is not None else str(command)
 
 
 @dataclass
@@ -19,9 +36,10 @@ class FlightSummary:
     reached: list[dict] = field(default_factory=list)    # seq, command, sim_time_s, wall_time_s
     missing: list[int] = field(default_factory=list)
     final: dict = field(default_factory=dict)
+    failure: str | None = None                           # why the wait ended early (None: it did not)
 
     def as_dict(self) -> dict:
-        return {"reached": self.reached, "missing": self.missing, "final": self.final}
+        return {"reached": self.reached, "missing": self.missing, "final": self.final, "failure": self.failure}
 
 
 def final_targets(items: list[MissionItem], home_alt_m: float) -> tuple[float | None, float | None]:
@@ -35,44 +53,225 @@ def final_targets(items: list[MissionItem], home_alt_m: float) -> tuple[float | 
     return v, h
 
 
-def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0, log=print) -> FlightSummary:
+class MissionWatch:
+    """Whether a mission flight is still going somewhere, from the vehicle's messages.
+
+    ``feed`` every message received after arming, ``reached`` every item
+    reached; ``failure()`` is None while the flight can still complete, else
+    one line saying why it cannot. ``clock`` is the wall clock (monotonic);
+    the vehicle's own clock (``time_boot_ms``, simulated time in SITL) comes
+    from its messages.
+    """
+
+    def __init__(self, items: list[MissionItem], expected: list[int], *, stall_s: float = STALL_S,
+                 item_timeout_s: float = ITEM_TIMEOUT_S, clock=time.monotonic):
+        self.items = {it.seq: it for it in items}
+        self.expected = list(expected)
+        self.stall_s, self.item_timeout_s, self.clock = stall_s, item_timeout_s, clock
+        now = clock()
+        self.since = now                 # when the watch began (arming)
+        self.heard = now                 # last message of any kind
+        self.started = False             # seen armed in AUTO
+        self.armed = self.mode = None
+        self.vehicle_s: float | None = None
+        self.clock_moved = now           # wall time the vehicle's clock last advanced
+        self.current: int | None = None
+        self.state: int | None = None
+        self.airspeed_m_s = self.alt_m = None
+        self.last_text = ""
+        self.done: set[int] = set()          # reached, with the vehicle time it happened
+        self.announced: set[int] = set()     # MISSION_ITEM_REACHED seen (its time may still be on the way)
+        self._current_since_start = False
+        self.item_since_s: float | None = None   # vehicle time the current item began
+        self._failure: str | None = None
+
+    # --- input -------------------------------------------------------------------------
+    def feed(self, msg) -> None:
+        now = self.clock()
+        self.heard = now
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self.armed, self.mode = bool(msg.base_mode & ARMED), msg.custom_mode
+            if self.armed and self.mode == MODES["AUTO"]:
+                self.started = True
+            elif self.started and self._failure is None:
+                self._failure = (f"the vehicle disarmed{self._said()}" if not self.armed else
+                                 f"the vehicle left AUTO for {MODE_NAMES.get(self.mode, self.mode)}{self._said()}")
+        elif kind in ("ATTITUDE", "SYSTEM_TIME"):
+            t = msg.time_boot_ms / 1000.0
+            if self.vehicle_s is None or t > self.vehicle_s:
+                self.vehicle_s, self.clock_moved = t, now
+                if self.item_since_s is None:
+                    self.item_since_s = t
+        elif kind == "MISSION_CURRENT":
+            self._on_current(msg)
+        elif kind == "VFR_HUD":
+            self.airspeed_m_s, self.alt_m = msg.airspeed, msg.alt
+        elif kind == "STATUSTEXT":
+            self.last_text = msg.text
+        elif kind == "MISSION_ITEM_REACHED":
+            self.announced.add(msg.seq)
+
+    def _on_current(self, msg) -> None:
+        if msg.seq != self.current and self.vehicle_s is not None:
+            self.item_since_s = self.vehicle_s
+        self.current, self.state = msg.seq, getattr(msg, "mission_state", None)
+        if not self.started or self._failure is not None:
+            return
+        first, self._current_since_start = not self._current_since_start, True
+        unseen = [s for s in self.expected if s not in self.announced]
+        skipped = [s for s in self.expected if s < msg.seq]
+        if first and skipped and all(s in unseen for s in skipped):
+            self._failure = (f"the vehicle began the mission at item {msg.seq}, not item {self.expected[0]}: "
+                             f"items {skipped} will not be flown")
+        elif self.state == M.MISSION_STATE_COMPLETE and unseen:
+            self._failure = f"the vehicle reports the mission complete, but items {unseen} were not reached"
+
+    def reached(self, seq: int, vehicle_s: float | None) -> None:
+        self.done.add(seq)
+        self.announced.add(seq)
+        if vehicle_s is not None:
+            self.item_since_s = vehicle_s
+
+    # --- verdicts --------------------------------------------------------------------------
+    def missing(self) -> list[int]:
+        return [s for s in self.expected if s not in self.done]
+
+    def _said(self) -> str:
+        return f" (last message: {self.last_text!r})" if self.last_text else ""
+
+    def _item_text(self) -> str:
+        it = self.items.get(self.current)
+        return f"item {self.current}" + (f" ({command_name(it.command)})" if it is not None else "")
+
+    def failure(self) -> str | None:
+        if self._failure is not None:
+            return self._failure
+        now = self.clock()
+        if now - self.heard >= self.stall_s:
+            return f"nothing heard from the vehicle for {self.stall_s:g} s"
+        if not self.started:
+            if now - self.since >= self.stall_s:
+                mode = MODE_NAMES.get(self.mode, self.mode) if self.mode is not None else "unknown"
+                return (f"the vehicle did not fly the mission: not armed in AUTO {self.stall_s:g} s after arming "
+                        f"(mode {mode}, {'armed' if self.armed else 'disarmed'}){self._said()}")
+            return None
+        if now - self.clock_moved >= self.stall_s:
+            return (f"the vehicle's clock has stood still for {self.stall_s:g} s: the plant is not stepping"
+                    f"{self._said()}")
+        if self.vehicle_s is not None and self.item_since_s is not None and self.current is not None:
+            it = self.items.get(self.current)
+            hold = it.param1 if it is not None and it.command in (M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_WAYPOINT) \
+                and math.isfinite(it.param1) and it.param1 > 0 else 0.0
+            spent = self.vehicle_s - self.item_since_s
+            if self.current in self.missing() and spent > self.item_timeout_s + hold:
+                return (f"{self._item_text()} not reached after {spent:.0f} s of flight on it ("
+                        f"{self._where()}){self._said()}")
+        return None
+
+    def _where(self) -> str:
+        parts = []
+        if self.airspeed_m_s is not None:
+            parts.append(f"V {self.airspeed_m_s:.1f} m/s")
+        if self.alt_m is not None:
+            parts.append(f"h {self.alt_m:.1f} m")
+        return ", ".join(parts) or "no telemetry"
+
+    def progress_line(self) -> str:
+        t = f"t = {self.vehicle_s:.1f} s simulated" if self.vehicle_s is not None else "vehicle clock not heard"
+        doing = f"flying {self._item_text()}" if self.current is not None else "waiting for the mission to start"
+        return f"{doing}: {t}, {self._where()}; {len(self.done)} of {len(self.expected)} items reached"
+
+
+def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0, log=print, *,
+                progress_s: float = PROGRESS_S, stall_s: float = STALL_S,
+                item_timeout_s: float = ITEM_TIMEOUT_S) -> FlightSummary:
+    """Upload, make item 1 current, AUTO, arm; wait for every item; ``summary.failure`` says why it stopped early."""
     g.mission_upload(items)
     log(f"uploaded {len(items)} items")
     g.reached.clear()
+    if len(items) > 1:
+        g.mission_set_current(1)       # from the start, whatever the vehicle flew before
     g.set_mode("AUTO")
     g.arm()
     log("armed in AUTO")
+    watch = MissionWatch(items, [it.seq for it in items[1:] if it.command in NAV_ITEMS], stall_s=stall_s,
+                         item_timeout_s=item_timeout_s)
     home = g.recv("HOME_POSITION", 5.0)
     if home is None and g.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED:
         home = g.recv("HOME_POSITION", 3.0)
     if home is None:
         raise GcsError("no HOME_POSITION from the vehicle")
     home_alt = home.altitude / 1000.0
-    expected = [it.seq for it in items[1:] if it.command in NAV_ITEMS]
     summary = FlightSummary()
     wall0 = time.monotonic()
     deadline = wall0 + timeout_s
-    seen: set[int] = set()
+    next_progress = wall0 + progress_s
     cursor = 0
-    while set(expected) - seen and time.monotonic() < deadline:
-        if cursor >= len(g.reached) or g.reached[cursor][1] is None:
-            g.recv(("MISSION_ITEM_REACHED", "SYSTEM_TIME"), 1.0)
-            continue
-        seq, sim_t = g.reached[cursor]
-        cursor += 1
-        if seq in seen:
-            continue
-        seen.add(seq)
-        cmd = next((it.command for it in items if it.seq == seq), -1)
-        name = M.enums["MAV_CMD"][cmd].name.replace("MAV_CMD_", "") if cmd in M.enums["MAV_CMD"] else str(cmd)
-        summary.reached.append({"seq": seq, "command": name, "sim_time_s": sim_t,
-                                "wall_time_s": time.monotonic() - wall0})
-        log(f"reached item {seq} ({name}) at t = {sim_t:.1f} s simulated")
-    summary.missing = sorted(set(expected) - seen)
-    hud = g.recv("VFR_HUD", 3.0)
+    while watch.missing():
+        now = time.monotonic()
+        if now >= deadline:
+            summary.failure = (f"flight timeout: {timeout_s:g} s wall with items {watch.missing()} not reached "
+                               f"({watch.progress_line()})")
+            break
+        msg = g.recv(None, min(0.5, deadline - now))
+        if msg is not None:
+            watch.feed(msg)
+        while cursor < len(g.reached) and g.reached[cursor][1] is not None:
+            seq, sim_t = g.reached[cursor]
+            cursor += 1
+            if seq in watch.done or seq not in watch.expected:
+                continue
+            watch.reached(seq, sim_t)
+            name = command_name(next((it.command for it in items if it.seq == seq), -1))
+            summary.reached.append({"seq": seq, "command": name, "sim_time_s": sim_t,
+                                    "wall_time_s": time.monotonic() - wall0})
+            log(f"reached item {seq} ({name}) at t = {sim_t:.1f} s simulated")
+            next_progress = time.monotonic() + progress_s
+        why = watch.failure() if watch.missing() else None
+        if why:
+            summary.failure = why
+            break
+        if time.monotonic() >= next_progress:
+            log(watch.progress_line())
+            next_progress = time.monotonic() + progress_s
+    summary.missing = watch.missing()
+    hud = g.recv("VFR_HUD", 3.0) or g.last.get("VFR_HUD")
     v_target, h_target = final_targets(items, home_alt)
-    summary.final = {"airspeed_m_s": hud.airspeed, "alt_m": hud.alt,
+    v_now, h_now = (hud.airspeed, hud.alt) if hud is not None else (math.nan, math.nan)
+    summary.final = {"airspeed_m_s": v_now, "alt_m": h_now,
                      "airspeed_target_m_s": v_target, "alt_target_m": h_target,
-                     "airspeed_error_m_s": None if v_target is None else hud.airspeed - v_target,
-                     "alt_error_m": None if h_target is None else hud.alt - h_target}
+                     "airspeed_error_m_s": None if v_target is None else v_now - v_target,
+                     "alt_error_m": None if h_target is None else h_now - h_target}
     return summary
+
+
+def mission_targets(items: list[MissionItem], reached: list[dict], home_alt_m: float, start_s: float = 0.0,
+                    end_s: float | None = None) -> dict[str, tuple[list[float], list[float]]]:
+    """The airspeed and altitude targets a mission flew, as steps (times, values) for the plots.
+
+    Item k is entered when the item before it was reached (the first at
+    ``start_s``); a DO_CHANGE_SPEED sets the airspeed target from then on and a
+    NAV_WAYPOINT the altitude target. Items never entered add nothing; the
+    last targets hold to ``end_s`` (default: the last item reached).
+    """
+    times = {r["seq"]: r["sim_time_s"] for r in reached if r.get("sim_time_s") is not None}
+    entered = start_s
+    v_t, v, h_t, h = [], [], [], []
+    for it in items[1:]:
+        if entered is None:
+            break
+        if it.command == M.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2) and it.param2 > 0:
+            v_t.append(entered)
+            v.append(it.param2)
+        elif it.command == M.MAV_CMD_NAV_WAYPOINT:
+            h_t.append(entered)
+            h.append(it.z + (home_alt_m if it.frame in RELATIVE_ALT_FRAMES else 0.0))
+        if it.command in NAV_ITEMS:
+            entered = times.get(it.seq)
+    end = max(times.values(), default=start_s) if end_s is None else end_s
+    for t, values in ((v_t, v), (h_t, h)):
+        if values:                      # hold the last target to the end of the flight
+            t.append(max(end, t[-1]))
+            values.append(values[-1])
+    return {"V_m_s": (v_t, v), "alt_m": (h_t, h)}

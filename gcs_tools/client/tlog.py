@@ -7,6 +7,7 @@ zero-order hold, which is what a ground station display shows at that instant.
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -21,7 +22,8 @@ FLIGHT_COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m
                   "elevator_rad", "throttle_pct", "span")
 # The messages read, and how many values each gives (see _values).
 _MESSAGE_WIDTHS = {"ATTITUDE": 3, "VFR_HUD": 1, "GLOBAL_POSITION_INT": 1, "AOA_SSA": 1,
-                   "SERVO_OUTPUT_RAW": 3}
+                   "SERVO_OUTPUT_RAW": 3, "HEARTBEAT": 1, "MISSION_ITEM_REACHED": 1, "SYSTEM_TIME": 1}
+_ARMED = 128   # MAV_MODE_FLAG_SAFETY_ARMED
 _MESSAGE_TYPES = tuple(_MESSAGE_WIDTHS)
 # Suffixes pymavlink would hand to a DataFlash reader instead of the tlog reader.
 _DATAFLASH_SUFFIXES = (".bin", ".px4log")
@@ -48,6 +50,12 @@ def _values(msg) -> tuple[float, ...]:
         return (msg.alt / 1000.0,)                      # mm AMSL -> m
     if kind == "AOA_SSA":
         return (math.radians(msg.AOA),)                 # degrees -> rad
+    if kind == "HEARTBEAT":
+        return (1.0 if msg.base_mode & _ARMED else 0.0,)
+    if kind == "MISSION_ITEM_REACHED":
+        return (float(msg.seq),)
+    if kind == "SYSTEM_TIME":
+        return (msg.time_boot_ms / 1000.0,)
     return (_pwm(pwm_to_elevator, msg.servo2_raw), _pwm(pwm_to_throttle, msg.servo3_raw),
             _pwm(pwm_to_span, msg.servo5_raw))
 
@@ -74,6 +82,8 @@ def _read(path: Path) -> dict[str, list[tuple]]:
             kind = msg.get_type()
             if kind == "SERVO_OUTPUT_RAW" and msg.port != 0:
                 continue  # port 1 carries servos 9-16; ours are on port 0
+            if kind == "HEARTBEAT" and msg.type == 6:
+                continue  # MAV_TYPE_GCS: a ground station's own heartbeat
             out[kind].append((msg._timestamp, msg.get_srcSystem(), _values(msg)))
         return out
     finally:
@@ -93,14 +103,8 @@ def _hold(t_src: np.ndarray, v_src: np.ndarray, t_out: np.ndarray) -> np.ndarray
     return out
 
 
-def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
-    """A .tlog as the columns of :func:`gcs_tools.plots.plot_flight`, on the ATTITUDE time base.
-
-    Only the vehicle that sent the first ATTITUDE is used (a tlog may also hold
-    the ground station's own traffic).  ``time_s`` counts from the first message
-    used.  A column whose message the log lacks (e.g. AOA_SSA) is all NaN.
-    """
-    path = Path(path)
+def _samples(path: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]:
+    """(timestamps, values) per message type of the vehicle that sent the first ATTITUDE, and its sysid."""
     if not path.is_file():
         raise LogError(f"telemetry log {path} does not exist or is not a file")
     try:
@@ -119,6 +123,19 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
         t = np.array([r[0] for r in rows], dtype=float)
         v = np.array([r[2] for r in rows], dtype=float).reshape(len(rows), _MESSAGE_WIDTHS[kind])
         series[kind] = (t, v)
+    return series, sysid
+
+
+def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
+    """A .tlog as the columns of :func:`gcs_tools.plots.plot_flight`, on the ATTITUDE time base.
+
+    Only the vehicle that sent the first ATTITUDE is used (a tlog may also hold
+    the ground station's own traffic).  ``time_s`` counts from the first message
+    used.  A column whose message the log lacks (e.g. AOA_SSA) is all NaN, and
+    the servo columns are NaN while the vehicle is disarmed (a disarmed
+    vehicle reports its idle outputs, which are not flight data).
+    """
+    series, _ = _samples(Path(path))
     t_att, att = series["ATTITUDE"]
     order = np.argsort(t_att, kind="stable")
     t_att, att = t_att[order], att[order]
@@ -128,6 +145,11 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
         t, v = series[kind]
         return _hold(t, v[:, col], t_att)
 
+    servos = [held("SERVO_OUTPUT_RAW", k) for k in range(3)]
+    if series["HEARTBEAT"][0].size:
+        disarmed = held("HEARTBEAT") != 1.0          # NaN (before the first heartbeat) counts as not armed
+        for column in servos:
+            column[disarmed] = np.nan
     return {
         "time_s": t_att - t0,
         # the vehicle's own clock; in this SITL it is simulated time (lockstep runs faster than the wall)
@@ -137,10 +159,37 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
         "theta_rad": att[:, 0].copy(),
         "q_rad_s": att[:, 1].copy(),
         "alt_m": held("GLOBAL_POSITION_INT"),
-        "elevator_rad": held("SERVO_OUTPUT_RAW", 0),
-        "throttle_pct": held("SERVO_OUTPUT_RAW", 1),
-        "span": held("SERVO_OUTPUT_RAW", 2),
+        "elevator_rad": servos[0],
+        "throttle_pct": servos[1],
+        "span": servos[2],
     }
+
+
+def load_tlog_marks(path: str | Path) -> list[tuple[float, str]]:
+    """(vehicle time s, label) of every MISSION_ITEM_REACHED in a .tlog, timed by the SYSTEM_TIME after it."""
+    series, _ = _samples(Path(path))
+    t_r, seqs = series["MISSION_ITEM_REACHED"]
+    t_s, clock = series["SYSTEM_TIME"]
+    marks = []
+    for t, seq in zip(t_r, seqs[:, 0]):
+        after = np.flatnonzero(t_s >= t)
+        if after.size:
+            marks.append((float(clock[after[0], 0]), f"item {int(seq)}"))
+    return marks
+
+
+def marks_from_summary(path: str | Path) -> list[tuple[float, str]]:
+    """(simulated time s, label) of the items a ``morph-gcs fly --json`` summary reached."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+        reached = doc["reached"]
+        return [(float(r["sim_time_s"]), f"item {int(r['seq'])}") for r in reached
+                if r.get("sim_time_s") is not None and math.isfinite(float(r["sim_time_s"]))]
+    except OSError as e:
+        raise LogError(f"cannot read summary {path}: {e.strerror or e}") from None
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise LogError(f"{path} is not a fly --json summary (needs a \"reached\" list of seq and sim_time_s)") from None
 
 
 def load_flight_columns(path: str | Path) -> dict[str, np.ndarray]:
@@ -152,6 +201,15 @@ def load_flight_columns(path: str | Path) -> dict[str, np.ndarray]:
     if suffix in _TRUTH_SUFFIXES:
         if not path.is_file():
             raise LogError(f"truth log {path} does not exist or is not a file")
-        return load_truth_log(path)
+        try:
+            cols = load_truth_log(path)
+        except OSError as e:
+            raise LogError(f"cannot read truth log {path}: {e.strerror or e}") from None
+        except Exception as e:     # numpy's CSV and npz readers raise many kinds on a file that is not one
+            raise LogError(f"{path} is not a plant truth log ({type(e).__name__}: {e})") from None
+        lengths = {len(v) for v in cols.values()}
+        if len(lengths) != 1 or lengths == {0} or not all(np.issubdtype(v.dtype, np.number) for v in cols.values()):
+            raise LogError(f"{path} is not a plant truth log (no rows, or columns of unequal length)")
+        return cols
     raise LogError(f"{path}: unknown log type {path.suffix!r}; give a telemetry log (.tlog) "
                    "or a plant truth log (.csv or .npz)")

@@ -12,7 +12,7 @@ from morph_core.mission_item import MissionItem
 from sitl_plant import DEFAULT_AIRFRAME, data_path
 from sitl_plant.recorder import load_truth_log
 
-from ..client.fly import fly_mission
+from ..client.fly import fly_mission, mission_targets
 from ..client.gcs_client import GcsClient
 from ..client.missionfile import save_mission
 from ..client.tlog import load_tlog_columns
@@ -48,8 +48,8 @@ def run_demo(out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     default = CONTROLLERS[int(next(s for s in SPECS if s.name == "CTRL_TYPE").default)]
     print("demo: the paper's scenario (x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] to 40 m/s, 5000 m, 60 s) "
-          "for every controller, through the full MAVLink SITL in lockstep")
-    paper = bench_paper.run("mavlink", "none", plots=out)
+          "for every controller, through the full MAVLink SITL in lockstep", flush=True)
+    paper = bench_paper.run("mavlink", "none", plots=out, log=lambda s: print(f"demo: {s}", flush=True))
     (out / "paper.json").write_text(json.dumps(paper, indent=2))
     print()
     print(bench_paper.markdown(paper))
@@ -63,19 +63,23 @@ def _fly_demo_mission(out: Path, controller: str) -> int:
     tlog_path.unlink(missing_ok=True)
     mission = demo_mission()
     save_mission(mission, out / "demo_mission.waypoints")
-    print(f"demo: a mission with the default controller {controller}, from the paper's x_n(0)")
+    print(f"demo: a mission with the default controller {controller}, from the paper's x_n(0)", flush=True)
     with GcsClient("udpin:127.0.0.1:0") as g:
         with SitlStack(sim_port=0, gcs=[f"udpout:127.0.0.1:{g.local_port}"], controller=controller,
                        plant_args=["--log", str(truth_path)],
                        autopilot_args=["--tlog", str(tlog_path)]) as stack:
-            print(f"demo: plant {stack.plant.endpoint}; autopilot also on udpout 14550/14540 for QGC/MAVProxy")
+            print(f"demo: plant {stack.plant.endpoint}; autopilot also on udpout 14550/14540 for QGC/MAVProxy",
+                  flush=True)
             g.wait_ready(10.0)
-            summary = fly_mission(g, mission, timeout_s=300.0, log=lambda s: print(f"demo: {s}"))
+            summary = fly_mission(g, mission, timeout_s=300.0, log=lambda s: print(f"demo: {s}", flush=True))
     f = summary.final
     truth = load_truth_log(truth_path)
-    png1 = plot_flight(truth, out / "mission_truth.png", f"mission with {controller} (plant truth)")
+    marks = [(r["sim_time_s"], f"item {r['seq']}") for r in summary.reached]
+    targets = mission_targets(mission, summary.reached, mission[0].z, end_s=float(truth["time_s"][-1]))
+    png1 = plot_flight(truth, out / "mission_truth.png", f"mission with {controller} (plant truth)",
+                       marks=marks, targets=targets)
     png2 = plot_flight(load_tlog_columns(tlog_path), out / "mission_tlog.png",
-                       f"mission with {controller} (as the ground station saw it)")
+                       f"mission with {controller} (as the ground station saw it)", marks=marks, targets=targets)
     (out / "mission_summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     print()
     print("| item | command | reached at (sim s) |")
@@ -88,7 +92,8 @@ def _fly_demo_mission(out: Path, controller: str) -> int:
           f"(target {f['alt_target_m']:g}, error {f['alt_error_m']:+.2f})")
     print(f"demo: {len(truth['time_s']) - 1} physics steps; wrote {png1}, {png2}, {truth_path}, {tlog_path}")
     if summary.missing:
-        print(f"demo: items not reached: {summary.missing}", file=sys.stderr)
+        print(f"demo: items not reached: {summary.missing}" + (f" ({summary.failure})" if summary.failure else ""),
+              file=sys.stderr)
         return 1
     return 0
 
