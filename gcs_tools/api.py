@@ -1,0 +1,194 @@
+"""The SITL from Python: one ``with`` block starts a plant and an autopilot and hands back a client.
+
+    from gcs_tools import Sitl
+    with Sitl(controller="lqr_span_input") as sitl:
+        result = sitl.fly_scenario()          # the paper's scenario from x_n(0)
+        summary = sitl.fly_mission("mission.waypoints")
+    truth = sitl.truth()                      # the plant's truth log as numpy arrays
+
+Everything runs on free loopback ports in a temporary directory, so several
+``Sitl`` objects (and tests) never collide; leaving the block stops every
+process, also on an exception, and keeps the truth log in memory.
+"""
+from __future__ import annotations
+
+import io
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from morph_core.errors import MorphError
+from morph_core.mission_item import MissionItem
+from sitl_plant.recorder import COLUMNS as TRUTH_COLUMNS
+
+from .client.fly import FlightSummary, fly_mission
+from .client.gcs_client import GcsClient, GcsError
+from .sitl.stack import SitlStack
+
+READY_TIMEOUT_S = 15.0
+STALL_S = 15.0
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """The paper's scenario as flown: the cost J of DESIGN section 7 and the truth it was computed on."""
+
+    controller: str
+    seconds: float
+    cost: float                                # J over [0, seconds], the benchmark's weights
+    settle_time_s: float | None                # within 0.5 m/s and 1 m from then on (None: never)
+    final_error: dict                          # airspeed_m_s, alt_m
+    truth: dict[str, np.ndarray]               # truth-log columns over [0, seconds]
+
+
+def read_truth_rows(path: Path) -> dict[str, np.ndarray]:
+    """The complete rows of a truth CSV that the plant is still writing (a partial last line is left out)."""
+    data = path.read_bytes() if path.exists() else b""
+    lines = data[: data.rfind(b"\n") + 1].splitlines()[1:]
+    if not lines:
+        return {c: np.zeros(0) for c in TRUTH_COLUMNS}
+    table = np.loadtxt(io.BytesIO(b"\n".join(lines)), delimiter=",", ndmin=2)
+    return {c: table[:, i] for i, c in enumerate(TRUTH_COLUMNS)}
+
+
+def _scenario_trim():
+    """The target's trim in the autopilot's own airframe file, as the benchmark takes it."""
+    from autopilot import DEFAULT_AIRFRAME, data_path
+    from autopilot.trim_cache import TrimCache
+    from morph_core.airframe import load_airframe
+
+    from .bench import paper
+    return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME))).get(
+        paper.TARGET.airspeed_m_s, paper.TARGET.alt_m, paper.XI_E).trim
+
+
+class Sitl:
+    """A plant, an autopilot (and optionally the learner) as children, with a connected :class:`GcsClient`.
+
+    ``controller``: a CTRL_TYPE name (default: the vehicle's default);
+    ``params``: parameters set at start; ``seed``: the plant's noise seed;
+    ``speedup``: real time at that factor (default lockstep); ``learner``:
+    also start morph-learner; ``ground_stations``: also send to 14550/14540
+    (QGroundControl, MAVProxy); ``plant_args``/``autopilot_args``: more flags
+    of ``sitl-plant run`` / ``morph-autopilot``.
+    """
+
+    def __init__(self, *, controller: str | None = None, params: dict[str, float] | None = None, seed: int = 0,
+                 speedup: float | None = None, learner: bool = False, sysid: int = 1,
+                 ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = ()):
+        self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
+        self.directory = Path(self._tmp.name)
+        self.truth_path = self.directory / "truth.csv"
+        self.controller = controller
+        self._final_truth: dict[str, np.ndarray] | None = None
+        self.stack: SitlStack | None = None
+        self.client: GcsClient | None = None
+        try:
+            self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid)
+            a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
+            self.stack = SitlStack(sim_port=0, speedup=speedup, seed=seed, controller=controller,
+                                   gcs=[f"udpout:127.0.0.1:{self.client.local_port}"], default_gcs=ground_stations,
+                                   state_dir=self.directory / "state", learner=learner, sysid=sysid,
+                                   zenoh_listen="tcp/127.0.0.1:0",
+                                   plant_args=["--log", str(self.truth_path), *plant_args],
+                                   autopilot_args=[*a_args, *autopilot_args])
+            self.client.wait_ready(READY_TIMEOUT_S)
+        except BaseException:
+            self.stop()
+            raise
+
+    # --- the flight --------------------------------------------------------------------
+    def truth(self) -> dict[str, np.ndarray]:
+        """The plant's truth log so far (after the block: all of it), one array per column."""
+        if self._final_truth is not None:
+            return self._final_truth
+        return read_truth_rows(self.truth_path)
+
+    def fly_mission(self, mission: str | Path | list[MissionItem], timeout_s: float = 600.0,
+                    log=lambda line: None) -> FlightSummary:
+        """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize."""
+        from .client.missionfile import load_mission
+        items = load_mission(mission) if isinstance(mission, (str, Path)) else list(mission)
+        return fly_mission(self.client, items, timeout_s=timeout_s, log=log)
+
+    def fly_scenario(self, seconds: float = 60.0) -> ScenarioResult:
+        """The paper's scenario (DESIGN section 7): from x_n(0) to 40 m/s, 5000 m in GUIDED, ``seconds`` long.
+
+        Only on a vehicle that has not flown yet (the plant still at x_n(0)).
+        The error clipping is off while it flies, as in ``morph-gcs bench
+        paper``; afterwards the vehicle keeps flying GUIDED.
+        """
+        from .bench import paper
+        g = self.client
+        hb = g.wait_heartbeat(5.0)
+        if hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED or len(self.truth()["time_s"]) > 1:
+            raise MorphError("the paper's scenario starts from x_n(0): fly it first, on a Sitl that has not flown")
+        saved = {name: g.param_get(name).value for name, _ in (p.split("=") for p in paper.NO_CLIPPING)}
+        for name in saved:
+            g.param_set(name, 0.0)
+        g.set_mode("GUIDED")
+        g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, paper.TARGET.airspeed_m_s)
+        g.command(M.MAV_CMD_DO_CHANGE_ALTITUDE, paper.TARGET.alt_m)
+        g.arm()
+        self._wait_vehicle_time(seconds + 1.5)
+        cols = self._truth_until(seconds)
+        for name, value in saved.items():
+            g.param_set(name, value)
+        keep = cols["time_s"] <= seconds + 1e-9
+        cols = {k: v[keep] for k, v in cols.items()}
+        c = paper.cost(cols, _scenario_trim(), seconds)
+        return ScenarioResult(controller=self.controller or "default", seconds=seconds, cost=c["cost"],
+                              settle_time_s=c["settle_time_s"], final_error=c["final_error"], truth=cols)
+
+    def _wait_vehicle_time(self, t_s: float) -> None:
+        """Until the vehicle's clock (simulated time) reaches ``t_s``; an error if it stops moving."""
+        g = self.client
+        last, moved = -1.0, time.monotonic()
+        while True:
+            msg = g.recv("ATTITUDE", 1.0)
+            now = time.monotonic()
+            if msg is not None and msg.time_boot_ms / 1000.0 > last:
+                last, moved = msg.time_boot_ms / 1000.0, now
+                if last >= t_s:
+                    return
+            if now - moved > STALL_S:
+                raise GcsError(f"the vehicle's clock stood still at {max(last, 0.0):.1f} s for {STALL_S:g} s")
+
+    def _truth_until(self, t_s: float) -> dict[str, np.ndarray]:
+        deadline = time.monotonic() + STALL_S
+        while True:
+            cols = self.truth()
+            if len(cols["time_s"]) and cols["time_s"][-1] >= t_s - 1e-9:
+                return cols
+            if time.monotonic() > deadline:
+                raise MorphError(f"the truth log stops before {t_s:g} s")
+            time.sleep(0.1)
+
+    # --- the processes -------------------------------------------------------------------------
+    def stop(self) -> None:
+        """Stop every process and keep the whole truth log; safe to call again."""
+        if self.stack is not None:
+            self.stack.stop()
+            self.stack = None
+            if self.truth_path.exists():
+                self._final_truth = read_truth_rows(self.truth_path)
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> "Sitl":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def __del__(self):
+        if getattr(self, "stack", None) is not None:     # never leave children behind, even without ``with``
+            self.stop()
