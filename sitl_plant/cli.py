@@ -41,7 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--airframe", type=Path, default=None,
                     help=f"airframe TOML (default: the shipped {DEFAULT_AIRFRAME})")
     ap.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
-    sub = ap.add_subparsers(dest="command", required=True)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                            help="trim, linearize or run (sitl-plant COMMAND --help for its flags)")
 
     t = sub.add_parser("trim", help="level-flight trim for a target")
     _target_args(t)

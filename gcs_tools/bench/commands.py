@@ -26,11 +26,11 @@ def _stage(name: str, about: str, fn, *args, **kw):
 
 
 def _bench(args) -> int:
+    check_output_files(("--json", args.json), ("--markdown", args.markdown))   # before minutes of work
     from . import autopilot as bench_autopilot
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
-    check_output_files(("--json", args.json), ("--markdown", args.markdown))   # before minutes of work
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = _stage("plant", f"{args.steps} steps in process, then over UDP", bench_plant.run,

@@ -176,14 +176,11 @@ def _fly(args) -> int:
 def _plot(args) -> int:
     from ..plots import plot_flight
     from .tlog import load_flight_columns, load_tlog_marks, marks_from_summary
+    marks = marks_from_summary(args.summary) if args.summary else []
     cols = load_flight_columns(args.log)
     out = Path(args.out) if args.out else Path(args.log).with_suffix(".png")
-    if args.summary:
-        marks = marks_from_summary(args.summary)
-    elif Path(args.log).suffix.lower() == ".tlog":
+    if not args.summary and Path(args.log).suffix.lower() == ".tlog":
         marks = load_tlog_marks(args.log)
-    else:
-        marks = []
     plot_flight(cols, out, f"flight {Path(args.log).name}", marks=marks)
     print(f"wrote {out}")
     return 0
