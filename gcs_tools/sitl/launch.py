@@ -177,15 +177,16 @@ class AutopilotProcess(Child):
 
 
 class LearnerProcess(Child):
-    """A ``morph-learner`` child joined to the autopilot's zenoh endpoints."""
+    """A ``morph-learner`` child joined to the autopilot's zenoh endpoints (or a router)."""
 
     name = "morph-learner"
 
-    def __init__(self, connect: list[str], *args: str, stderr=subprocess.PIPE):
-        if not connect:
+    def __init__(self, connect: list[str] | None, *args: str, stderr=subprocess.PIPE):
+        """``connect`` None: the learner finds the endpoint itself (a run file, else its default)."""
+        if connect is not None and not connect:
             raise ChildError("the learner needs the autopilot's zenoh endpoint (is zenoh off there?)")
         argv = [sys.executable, "-m", "autopilot.learning.learner_node"]
-        for endpoint in connect:
+        for endpoint in connect or ():
             argv += ["--zenoh-connect", endpoint]
         self._start([*argv, *args], stderr)
         line = self.proc.stdout.readline()
