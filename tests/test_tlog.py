@@ -156,3 +156,45 @@ def test_load_flight_columns_picks_the_reader_by_suffix(tmp_path):
     assert set(FLIGHT_COLUMNS) <= set(from_truth)
     with pytest.raises(LogError, match="unknown log type"):
         load_flight_columns(tmp_path / "flight.ulg")
+
+
+def write_armed_tlog(path):
+    """ATTITUDE and servos at 10 Hz for 2 s; armed from 0.6 s to 1.5 s; item 3 reached at 0.7 s."""
+    m = mavlink.MAVLink(None)
+    events = []
+    for i in range(20):
+        t = 100_000 * i
+        events.append((t, m.attitude_encode(t // 1000, 0, 0.1, 0, 0, 0, 0), 1))
+        events.append((t + 1, m.servo_output_raw_encode(t, 0, 1500, 1500, 1000, 1500, 1500, 0, 0, 0), 1))
+    for k, armed in enumerate([0, 0, 0, 1, 1, 1, 1, 1, 0, 0]):         # 5 Hz heartbeats
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        events.append((200_000 * k + 2, m.heartbeat_encode(1, 3, base, 10, 4), 1))
+    events.append((700_003, m.mission_item_reached_encode(3), 1))
+    events.append((710_000, m.system_time_encode(0, 12_345), 1))
+    w = TlogWriter(path)
+    for t, msg, sysid in sorted(events, key=lambda e: e[0]):
+        w.write(t, msg, sysid)
+    w.close()
+    return path
+
+
+def test_servo_values_of_a_disarmed_vehicle_are_not_flight_data(tmp_path):
+    """A disarmed vehicle reports idle outputs (elevator centred, throttle 0): the plot must not draw them."""
+    c = load_tlog_columns(write_armed_tlog(tmp_path / "armed.tlog"))
+    t = np.round(c["time_s"], 3)
+    armed = (t >= 0.7) & (t <= 1.6)          # heartbeats are stamped just after the ATTITUDE of 0.6 s and 1.6 s
+    for name in ("elevator_rad", "throttle_pct", "span"):
+        assert np.isfinite(c[name][armed]).all() and np.isnan(c[name][~armed]).all(), name
+    assert np.isfinite(c["theta_rad"]).all()             # states are flight data armed or not
+
+
+def test_reached_items_are_marked_at_the_vehicle_time_that_follows_them(tmp_path):
+    from gcs_tools.client.tlog import load_tlog_marks, marks_from_summary
+    assert load_tlog_marks(write_armed_tlog(tmp_path / "armed.tlog")) == [(12.345, "item 3")]
+    summary = tmp_path / "summary.json"
+    summary.write_text('{"reached": [{"seq": 2, "sim_time_s": 4.5}, {"seq": 3, "sim_time_s": null}]}')
+    assert marks_from_summary(summary) == [(4.5, "item 2")]
+    for bad in ('{"reached": 3}', '[]', 'not json', '{"reached": [{"seq": "x", "sim_time_s": 1}]}'):
+        summary.write_text(bad)
+        with pytest.raises(LogError, match="not a fly --json summary"):
+            marks_from_summary(summary)

@@ -121,11 +121,12 @@ class MissionWatch:
         first, self._current_since_start = not self._current_since_start, True
         unseen = [s for s in self.expected if s not in self.announced]
         skipped = [s for s in self.expected if s < msg.seq]
-        if first and skipped and all(s in unseen for s in skipped):
+        if self.state == M.MISSION_STATE_COMPLETE and unseen:
+            self._failure = (f"the vehicle reports the mission complete, but items {unseen} were not reached"
+                             + (" (it did not restart the mission)" if first else ""))
+        elif first and skipped and all(s in unseen for s in skipped):
             self._failure = (f"the vehicle began the mission at item {msg.seq}, not item {self.expected[0]}: "
                              f"items {skipped} will not be flown")
-        elif self.state == M.MISSION_STATE_COMPLETE and unseen:
-            self._failure = f"the vehicle reports the mission complete, but items {unseen} were not reached"
 
     def reached(self, seq: int, vehicle_s: float | None) -> None:
         self.done.add(seq)

@@ -1,0 +1,188 @@
+"""Flying a mission from the ground: the watch that ends a wait as soon as the flight cannot complete,
+the targets and marks the plots draw, and ``morph-gcs fly`` against a live SITL."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from gcs_tools.cli import main
+from gcs_tools.client.fly import MissionWatch, mission_targets
+from gcs_tools.client.missionfile import save_mission
+from gcs_tools.plots import plot_flight
+from morph_core.gcs_wire import MODES
+from morph_core.mission_item import MissionItem
+
+REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+ITEMS = [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+         MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=44.0, param3=-1),
+         MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=30.0),
+         MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=5.0)]
+
+
+class Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def hb(mode="AUTO", armed=True):
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                       ARMED if armed else M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[mode], 4, 3)
+
+
+def att(t_s):
+    return M.MAVLink_attitude_message(int(t_s * 1000), 0, 0.1, 0, 0, 0, 0)
+
+
+def current(seq, state=M.MISSION_STATE_ACTIVE):
+    return M.MAVLink_mission_current_message(seq, 4, state, 0)
+
+
+def text(s):
+    return M.MAVLink_statustext_message(M.MAV_SEVERITY_WARNING, s.encode())
+
+
+@pytest.fixture
+def watch():
+    clock = Clock()
+    w = MissionWatch(ITEMS, [1, 2, 3], stall_s=10.0, item_timeout_s=60.0, clock=clock)
+    w.clock_ = clock
+    return w
+
+
+def flying(w, t_s=1.0):
+    w.feed(hb())
+    w.feed(att(t_s))
+
+
+def test_a_flight_that_goes_on_has_no_failure_and_says_where_it_is(watch):
+    flying(watch)
+    watch.feed(current(1))
+    watch.feed(M.MAVLink_vfr_hud_message(40.2, 40.0, 90, 50, 5003.1, 0.5))
+    for k in range(1, 12):
+        watch.clock_.t += 1.0
+        watch.feed(att(1.0 + 5 * k))
+        assert watch.failure() is None
+    assert watch.progress_line() == ("flying item 1 (DO_CHANGE_SPEED): t = 56.0 s simulated, V 40.2 m/s, "
+                                     "h 5003.1 m; 0 of 3 items reached")
+
+
+@pytest.mark.parametrize("events,reason", [
+    ([hb("RTL"), text("GCS link lost: RTL")], "left AUTO for RTL"),
+    ([text("Disarmed"), hb("AUTO", armed=False)], "disarmed (last message: 'Disarmed')"),
+    ([current(3)], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
+    ([current(3, M.MISSION_STATE_COMPLETE)], "complete, but items [1, 2, 3] were not reached"),
+])
+def test_the_flight_ends_with_the_reason(watch, events, reason):
+    flying(watch)
+    for msg in events:
+        watch.feed(msg)
+    assert reason in watch.failure()
+
+
+def test_a_mission_that_starts_at_item_one_after_reports_is_not_a_skip(watch):
+    flying(watch)
+    watch.feed(M.MAVLink_mission_item_reached_message(1))     # its SYSTEM_TIME still on the way
+    watch.feed(current(2))
+    assert watch.failure() is None
+
+
+def test_a_vehicle_that_never_flies_the_mission_is_named_after_the_stall_time(watch):
+    for _ in range(9):
+        watch.clock_.t += 1.0
+        watch.feed(hb("LOITER", armed=False))
+        assert watch.failure() is None
+    watch.clock_.t += 1.5
+    watch.feed(hb("LOITER", armed=False))
+    assert "did not fly the mission" in watch.failure() and "mode LOITER, disarmed" in watch.failure()
+
+
+def test_a_clock_that_stands_still_or_silence_ends_the_wait(watch):
+    flying(watch, 20.0)
+    watch.feed(text("Plant silent: holding trim outputs"))
+    for _ in range(9):
+        watch.clock_.t += 1.0
+        watch.feed(att(20.0))                                 # telemetry goes on, simulated time does not
+        assert watch.failure() is None
+    watch.clock_.t += 1.0
+    watch.feed(att(20.0))
+    assert "clock has stood still for 10 s" in watch.failure() and "Plant silent" in watch.failure()
+    quiet = MissionWatch(ITEMS, [1, 2, 3], stall_s=10.0, clock=watch.clock_)
+    flying(quiet)
+    watch.clock_.t += 10.0
+    assert quiet.failure() == "nothing heard from the vehicle for 10 s"
+
+
+def test_one_item_may_take_its_timeout_plus_its_hold_time(watch):
+    flying(watch, 0.0)
+    watch.reached(1, 0.0)
+    watch.reached(2, 0.0)
+    watch.feed(current(3))
+    for t in (30.0, 64.9):            # loiter item: hold 5 s + timeout 60 s
+        watch.clock_.t += 1.0
+        watch.feed(att(t))
+        assert watch.failure() is None
+    watch.clock_.t += 1.0
+    watch.feed(att(65.5))
+    assert "item 3 (NAV_LOITER_TIME) not reached after 66 s" in watch.failure()
+
+
+def test_mission_targets_step_when_the_item_before_is_reached():
+    reached = [{"seq": 1, "sim_time_s": 0.5}, {"seq": 2, "sim_time_s": 40.0}, {"seq": 3, "sim_time_s": 45.0}]
+    targets = mission_targets(ITEMS, reached, home_alt_m=4990.0, end_s=60.0)
+    assert targets["V_m_s"] == ([0.0, 60.0], [44.0, 44.0])
+    assert targets["alt_m"] == ([0.5, 60.0], [5020.0, 5020.0])     # relative to home
+    assert mission_targets(ITEMS, [], 4990.0)["alt_m"] == ([], [])  # item 2 never entered
+
+
+def test_plots_take_targets_and_marks(tmp_path):
+    cols = {k: [0.0, 1.0, 2.0] for k in ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
+                                         "elevator_rad", "throttle_pct", "span")}
+    png = plot_flight(cols, tmp_path / "p.png", "t", marks=[(1.0, "item 1")],
+                      targets={"V_m_s": ([0.0, 2.0], [40.0, 40.0]), "span": 0.2})
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+# --- against a live SITL ----------------------------------------------------------------------
+
+TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
+
+
+@pytest.fixture
+def vehicle(sitl):
+    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
+    return s, ["--connect", f"udpout:127.0.0.1:{s.autopilot.listening_port()}", "--timeout", "5"]
+
+
+@pytest.mark.process
+def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp_path, capsys):
+    s, cli = vehicle
+    path = tmp_path / "m.waypoints"
+    save_mission(ITEMS, path)
+    assert main([*cli, "fly", str(path)]) == 0
+    assert main([*cli, "mission", "clear"]) == 0
+    capsys.readouterr()
+    assert main([*cli, "fly", str(path)]) == 0, capsys.readouterr().err    # again: from item 1, not the last
+    assert "items reached: 3; missing: none" in capsys.readouterr().out
+    longer = ITEMS[:3] + [MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3000.0)]
+    save_mission(longer, path)
+    freeze = threading.Timer(3.0, lambda: os.kill(s.plant.proc.pid, signal.SIGSTOP))   # mid-flight
+    freeze.start()
+    t0 = time.monotonic()
+    try:
+        code = main([*cli, "fly", str(path), "--stall-timeout", "4", "--flight-timeout", "120"])
+        waited = time.monotonic() - t0
+    finally:
+        freeze.join()
+        os.kill(s.plant.proc.pid, signal.SIGCONT)
+    err = capsys.readouterr().err
+    assert code == 1 and "clock has stood still for 4 s" in err, err
+    assert waited < 60, f"fly waited {waited:.0f} s"
