@@ -158,8 +158,9 @@ def test_load_flight_columns_picks_the_reader_by_suffix(tmp_path):
         load_flight_columns(tmp_path / "flight.ulg")
 
 
-def write_armed_tlog(path):
-    """ATTITUDE and servos at 10 Hz for 2 s; armed from 0.6 s to 1.5 s; item 3 reached at 0.7 s."""
+def write_armed_tlog(path, acks=False):
+    """ATTITUDE and servos at 10 Hz for 2 s; heartbeats say armed from 0.6 s to 1.4 s; item 3 reached at 0.7 s.
+    ``acks``: the arm and disarm were acknowledged at 0.45 s and 1.55 s (heartbeats come only at 5 Hz)."""
     m = mavlink.MAVLink(None)
     events = []
     for i in range(20):
@@ -169,6 +170,9 @@ def write_armed_tlog(path):
     for k, armed in enumerate([0, 0, 0, 1, 1, 1, 1, 1, 0, 0]):         # 5 Hz heartbeats
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         events.append((200_000 * k + 2, m.heartbeat_encode(1, 3, base, 10, 4), 1))
+    if acks:
+        events += [(450_000, m.command_ack_encode(400, 0), 1), (1_550_000, m.command_ack_encode(400, 0), 1),
+                   (1_000_000, m.command_ack_encode(400, 4), 1)]          # a refused one changes nothing
     events.append((700_003, m.mission_item_reached_encode(3), 1))
     events.append((710_000, m.system_time_encode(0, 12_345), 1))
     w = TlogWriter(path)
@@ -178,13 +182,16 @@ def write_armed_tlog(path):
     return path
 
 
-def test_servo_values_of_a_disarmed_vehicle_are_not_flight_data(tmp_path):
-    """A disarmed vehicle reports idle outputs (elevator centred, throttle 0): the plot must not draw them."""
-    c = load_tlog_columns(write_armed_tlog(tmp_path / "armed.tlog"))
+@pytest.mark.parametrize("acks,first,last", [(False, 0.8, 1.7), (True, 0.6, 1.6)])
+def test_servo_values_of_a_disarmed_vehicle_are_not_flight_data(tmp_path, acks, first, last):
+    """A disarmed vehicle reports idle outputs (elevator centred, throttle 0): the plot must not draw them,
+    nor hold the last idle value into the flight. Each servo sample is judged at the time it was sent (just
+    after its ATTITUDE), by the heartbeats, or by the arm/disarm acknowledgement when the log has it."""
+    c = load_tlog_columns(write_armed_tlog(tmp_path / "armed.tlog", acks))
     t = np.round(c["time_s"], 3)
-    armed = (t >= 0.7) & (t <= 1.6)          # heartbeats are stamped just after the ATTITUDE of 0.6 s and 1.6 s
+    armed = (t >= first) & (t <= last)
     for name in ("elevator_rad", "throttle_pct", "span"):
-        assert np.isfinite(c[name][armed]).all() and np.isnan(c[name][~armed]).all(), name
+        assert np.isfinite(c[name][armed]).all() and np.isnan(c[name][~armed]).all(), (name, t[np.isfinite(c[name])])
     assert np.isfinite(c["theta_rad"]).all()             # states are flight data armed or not
 
 

@@ -22,8 +22,10 @@ FLIGHT_COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m
                   "elevator_rad", "throttle_pct", "span")
 # The messages read, and how many values each gives (see _values).
 _MESSAGE_WIDTHS = {"ATTITUDE": 3, "VFR_HUD": 1, "GLOBAL_POSITION_INT": 1, "AOA_SSA": 1,
-                   "SERVO_OUTPUT_RAW": 3, "HEARTBEAT": 1, "MISSION_ITEM_REACHED": 1, "SYSTEM_TIME": 1}
-_ARMED = 128   # MAV_MODE_FLAG_SAFETY_ARMED
+                   "SERVO_OUTPUT_RAW": 3, "HEARTBEAT": 1, "MISSION_ITEM_REACHED": 1, "SYSTEM_TIME": 1,
+                   "COMMAND_ACK": 2}
+_ARMED = 128          # MAV_MODE_FLAG_SAFETY_ARMED
+_ARM_DISARM = 400     # MAV_CMD_COMPONENT_ARM_DISARM
 _MESSAGE_TYPES = tuple(_MESSAGE_WIDTHS)
 # Suffixes pymavlink would hand to a DataFlash reader instead of the tlog reader.
 _DATAFLASH_SUFFIXES = (".bin", ".px4log")
@@ -56,6 +58,8 @@ def _values(msg) -> tuple[float, ...]:
         return (float(msg.seq),)
     if kind == "SYSTEM_TIME":
         return (msg.time_boot_ms / 1000.0,)
+    if kind == "COMMAND_ACK":
+        return (float(msg.command), float(msg.result))
     return (_pwm(pwm_to_elevator, msg.servo2_raw), _pwm(pwm_to_throttle, msg.servo3_raw),
             _pwm(pwm_to_span, msg.servo5_raw))
 
@@ -126,6 +130,28 @@ def _samples(path: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]
     return series, sysid
 
 
+def _armed_at(series, t: np.ndarray) -> np.ndarray:
+    """Whether the vehicle was armed at each time ``t``, from its heartbeats (1 Hz).
+
+    A heartbeat reports a change up to a second late, and in lockstep a second
+    of wall time is many of flight: a change is dated to the accepted
+    ARM_DISARM acknowledgement between the two heartbeats that show it, when
+    the log has one. Before the first heartbeat the state is unknown: not armed.
+    """
+    t_hb, hb = series["HEARTBEAT"]
+    order = np.argsort(t_hb, kind="stable")
+    t_hb, armed = t_hb[order], hb[order, 0] == 1.0
+    t_ack, ack = series["COMMAND_ACK"]
+    arm_acks = np.sort(t_ack[(ack[:, 0] == _ARM_DISARM) & (ack[:, 1] == 0)]) if t_ack.size else t_ack
+    change_t, change_to = [t_hb[0]], [armed[0]]
+    for k in np.flatnonzero(armed[1:] != armed[:-1]) + 1:
+        between = arm_acks[(arm_acks > t_hb[k - 1]) & (arm_acks <= t_hb[k])]
+        change_t.append(between[-1] if between.size else t_hb[k])
+        change_to.append(armed[k])
+    idx = np.searchsorted(np.array(change_t), t, side="right") - 1
+    return (idx >= 0) & np.array(change_to)[np.clip(idx, 0, None)]
+
+
 def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
     """A .tlog as the columns of :func:`gcs_tools.plots.plot_flight`, on the ATTITUDE time base.
 
@@ -145,11 +171,11 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
         t, v = series[kind]
         return _hold(t, v[:, col], t_att)
 
-    servos = [held("SERVO_OUTPUT_RAW", k) for k in range(3)]
-    if series["HEARTBEAT"][0].size:
-        disarmed = held("HEARTBEAT") != 1.0          # NaN (before the first heartbeat) counts as not armed
-        for column in servos:
-            column[disarmed] = np.nan
+    t_srv, srv = series["SERVO_OUTPUT_RAW"]
+    if series["HEARTBEAT"][0].size:               # blank what was sent while disarmed, then hold
+        srv = srv.copy()
+        srv[~_armed_at(series, t_srv)] = np.nan
+    servos = [_hold(t_srv, srv[:, k], t_att) for k in range(3)]
     return {
         "time_s": t_att - t0,
         # the vehicle's own clock; in this SITL it is simulated time (lockstep runs faster than the wall)
