@@ -97,57 +97,29 @@ def _integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
 
 
-def finite_float(text: str) -> float:
-    return _number(text)
+def _checked(convert, accept, requirement: str, name: str):
+    """An argparse type: ``convert`` the text, then refuse values ``accept`` says no to."""
+
+    def check(text: str):
+        value = convert(text)
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"{requirement}, got {text}")
+        return value
+
+    check.__name__ = name
+    return check
 
 
-def positive_float(text: str) -> float:
-    value = _number(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be greater than 0, got {text}")
-    return value
+finite_float = _checked(_number, lambda v: True, "", "finite_float")
+positive_float = _checked(_number, lambda v: v > 0, "must be greater than 0", "positive_float")
+non_negative_float = _checked(_number, lambda v: v >= 0, "must be 0 or more", "non_negative_float")
+positive_int = _checked(_integer, lambda v: v > 0, "must be an integer of 1 or more", "positive_int")
+non_negative_int = _checked(_integer, lambda v: v >= 0, "must be an integer of 0 or more", "non_negative_int")
+unit_interval = _checked(_number, lambda v: 0.0 <= v <= 1.0, "must be within 0 .. 1", "unit_interval")
+system_id = _checked(_integer, lambda v: 1 <= v <= 255, "a MAVLink system id is an integer 1..255", "system_id")
 
 
-def non_negative_float(text: str) -> float:
-    value = _number(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value
-
-
-def positive_int(text: str) -> int:
-    value = _integer(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be an integer of 1 or more, got {text}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    value = _integer(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer of 0 or more, got {text}")
-    return value
-
-
-def unit_interval(text: str) -> float:
-    value = _number(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be within 0 .. 1, got {text}")
-    return value
-
-
-def system_id(text: str) -> int:
-    value = _integer(text)
-    if not 1 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"a MAVLink system id is an integer 1..255, got {text}")
-    return value
-
-
-def port_number(text: str) -> int:
-    value = _integer(text)
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is 0..65535, got {text}")
-    return value
+port_number = _checked(_integer, lambda v: 0 <= v <= 65535, "a port is 0..65535", "port_number")
 
 
 def mavlink_url(schemes: tuple[str, ...]):

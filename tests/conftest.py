@@ -8,6 +8,15 @@ from morph_core.airframe import load_airframe
 from sitl_plant import DEFAULT_AIRFRAME, data_path
 
 
+def alive(pid: int) -> bool:
+    """Whether a process runs (a zombie, waiting for its parent to reap it, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
 @pytest.fixture(scope="session")
 def airframe():
     return load_airframe(data_path(DEFAULT_AIRFRAME))

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import alive
 from gcs_tools import Sitl
 from morph_core.errors import MorphError
 
@@ -56,14 +57,6 @@ def test_the_scenario_is_the_benchmark_flight(tmp_path):
     assert result.truth["time_s"][-1] == pytest.approx(60.0)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split()[2] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def test_an_exception_in_the_block_stops_everything_and_keeps_the_truth():
     pids = []
     with pytest.raises(RuntimeError, match="a script's own bug"):
@@ -76,7 +69,7 @@ def test_an_exception_in_the_block_stops_everything_and_keeps_the_truth():
             with pytest.raises(MorphError, match="starts from x_n"):
                 sitl.fly_scenario()                   # it has flown already
             raise RuntimeError("a script's own bug")
-    assert not any(_alive(pid) for pid in pids), "a SITL process outlived the block"
+    assert not any(alive(pid) for pid in pids), "a SITL process outlived the block"
     truth = sitl.truth()
     assert len(truth["time_s"]) > 1 and np.isfinite(truth["alt_m"]).all()
     assert sitl.client is None and not sitl.directory.exists()

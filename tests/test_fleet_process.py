@@ -23,17 +23,9 @@ from gcs_tools.sitl.ports import fleet_ports
 from gcs_tools.sitl.stack import Fleet
 from morph_core.runfile import RUN_DIR_ENV
 from sitl_plant.recorder import load_truth_log
+from test_learning_loop import wait_for
 
 pytestmark = pytest.mark.process
-
-
-def wait_for(predicate, timeout_s=20.0, poll_s=0.1):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return False
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import SPECS
+from conftest import alive
 from gcs_tools.cli import main
 from gcs_tools.client.gcs_client import GcsClient
 from gcs_tools.client.missionfile import load_mission, save_mission
@@ -124,14 +125,6 @@ def _children(proc):
     return [int(p) for p in out]
 
 
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split()[2] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def test_sitl_starts_all_three_and_ctrl_c_stops_them():
     proc = _sitl_cli()
     try:
@@ -146,7 +139,7 @@ def test_sitl_starts_all_three_and_ctrl_c_stops_them():
     finally:
         proc.kill()
     time.sleep(0.2)
-    assert not any(_alive(pid) for pid in children), "a SITL child outlived the launcher"
+    assert not any(alive(pid) for pid in children), "a SITL child outlived the launcher"
 
 
 def test_sitl_says_which_child_died():
