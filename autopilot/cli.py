@@ -147,6 +147,9 @@ def _run(args) -> int:
               file=sys.stderr)
         _close_zenoh(model_link, session)
         return 2
+    except BaseException:      # Ctrl-C before the handlers below: an open zenoh session would hang the exit
+        _close_zenoh(model_link, session)
+        raise
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: loop.stop())
     for link in links:

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from autopilot.learning.bundle import unpack_bundle
@@ -194,5 +195,31 @@ def test_the_node_answers_status_for_each_vehicle_it_serves(design, base):
             one = [json.loads(r.ok.payload.to_bytes()) for r in session.get(Keys(5).learner_status, timeout=2.0)
                    if r.ok is not None]
             assert [r["sysid"] for r in one] == [5]
+        finally:
+            node.close()
+
+
+def test_hostile_flight_batches_are_dropped_counted_and_reported_once(design, base, caplog):
+    from autopilot.flightlog import COLUMNS
+    from autopilot.learning.bundle import pack_bundle
+    good = {c: np.full(100, 0.2) for c in COLUMNS}
+    hostile = [b"", b"\x00" * 64, default_bundle_path().read_bytes()[:500],
+               default_bundle_path().read_bytes(),                                   # a model, not a batch
+               pack_flight_batch({c: np.zeros(100) for c in COLUMNS[:3]}, {}),        # columns missing
+               pack_flight_batch({c: np.zeros((50, 2)) for c in COLUMNS}, {}),        # not one-dimensional
+               pack_bundle({"kind": "flight_batch"}, {**good, "time_s": np.arange(7.0)})]   # unequal lengths
+    with open_session() as session:
+        node = LearnerNode(session, lambda sysid: Learner(design, base), serve={4})
+        try:
+            v = node.vehicle(4)
+            caplog.set_level(logging.WARNING, logger="learner")
+            for blob in hostile * 3:
+                node._on_data(v, blob)
+            node.events.put(("data", 4, b"garbage"))
+            node.step(timeout_s=0.5)
+            assert node.bad_batches >= 3 * 7 + 1 and node.status(4)["bad_batches"] == node.bad_batches
+            warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+            assert len(warnings) == len({r.getMessage().split(":")[2] for r in warnings}) <= 4
+            assert v.learner.batches == 0
         finally:
             node.close()

@@ -118,6 +118,8 @@ class LearnerNode:
         self.vehicles: dict[int, VehicleLearning] = {}
         self.events: queue.Queue = queue.Queue(maxsize=10_000)
         self.dropped = 0
+        self.bad_batches = 0
+        self._reported: set[str] = set()
         self._stop = False
         self._cancel = threading.Event()
         self._training: threading.Thread | None = None
@@ -169,6 +171,7 @@ class LearnerNode:
     def status(self, sysid: int) -> dict:
         v = self.vehicles[sysid]
         return {**v.learner.status(), "sysid": sysid, "published": v.published, "dropped_events": self.dropped,
+                "bad_batches": self.bad_batches,
                 "training": self.training_progress if self._training else "", "last_error": self.last_error,
                 "fleet": sorted(self.vehicles)}
 
@@ -272,12 +275,27 @@ class LearnerNode:
         log.info("retraining on %d vehicle(s)' data%s started", len(learners), " and --data" if offline else "")
 
     def _on_data(self, v: VehicleLearning, payload: bytes) -> None:
+        """One flight batch off the bus; one that cannot be used is dropped, counted and reported once."""
         try:
             _, cols = unpack_flight_batch(payload)
+            if any(np.ndim(c) != 1 for c in cols.values()):
+                raise ValueError("columns must be one-dimensional")
+        except (BundleError, ValueError, KeyError, MorphError) as exc:
+            self._bad_batch(v, exc)
+            return
+        try:
             for blob in v.learner.add_batch(cols):
                 self._propose(v, blob, "online adaptation")
-        except (BundleError, ValueError, KeyError, MorphError) as exc:
-            self.last_error = f"vehicle {v.sysid}: bad flight batch: {exc}"
+        except Exception as exc:   # bytes from the bus never stop the learner
+            self._bad_batch(v, exc)
+
+    def _bad_batch(self, v: VehicleLearning, exc: Exception) -> None:
+        self.bad_batches += 1
+        self.last_error = f"vehicle {v.sysid}: bad flight batch: {exc}"
+        kind = type(exc).__name__
+        if kind not in self._reported:
+            self._reported.add(kind)
+            log.warning("%s (dropped; further ones are counted in learner status)", self.last_error)
 
     def step(self, timeout_s: float = 0.1) -> None:
         try:
