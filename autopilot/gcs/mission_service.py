@@ -21,7 +21,9 @@ log = logging.getLogger("autopilot.mission")
 M = mavlink
 MISSION = M.MAV_MISSION_TYPE_MISSION
 ITEM_TIMEOUT_S = 1.5     # the mission protocol's default retry timeout
-MAX_RETRIES = 5
+# Re-requests of one item before the upload is abandoned. On a link that loses 20 % each way an
+# exchange fails 36 % of the time: 5 retries abandon ~0.2 % of items, 10 retries ~1e-5.
+MAX_RETRIES = 10
 _VALID_FRAMES = {v for v, e in M.enums["MAV_FRAME"].items() if not e.name.endswith(("_ENUM_END",)) and "RESERVED" not in e.name}
 _INT32_MAX = 2**31 - 1      # MISSION_ITEM_INT.x/y: an item must download as it came
 
