@@ -45,7 +45,7 @@ class ParamSpec:
             raise ValueError(f"{self.name}: default outside [{self.minimum}, {self.maximum}]")
 
 
-CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold")
+CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold", "adp")
 
 SPECS = (
     # default: the best of the paper benchmark (README, "The coordinated controller")
@@ -74,6 +74,24 @@ SPECS = (
     ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step"),
     ParamSpec("NASH_PIPELINE", 1, 0, 1, "bool",
               "1: solve the game after the command is out, for the next step (gains one sample old)", INT32),
+    ParamSpec("ADP_MODEL", 1, 0, 1, "enum", "adp: model for the Bellman errors: 0 airframe file, 1 learned (DAIML)", INT32),
+    ParamSpec("ADP_INIT", 1, 0, 1, "enum", "adp: initial weights: 0 zero, 1 the LQR (CARE) solution of the same weights", INT32),
+    ParamSpec("ADP_R_SPAN", 250.0, 1e-6, 1e7, "1", "adp: input weight on the span ratio (Q, R_u: the GAME_ weights)"),
+    ParamSpec("ADP_DEGREE", 3, 2, 4, "int", "adp: critic basis, monomials of the scaled error of degree 2 up to this", INT32),
+    ParamSpec("ADP_POINTS", 24, 2, 200, "int", "adp: extrapolation errors per iteration", INT32),
+    ParamSpec("ADP_ITERS", 1, 0, 50, "int", "adp: online learning iterations per control step", INT32),
+    ParamSpec("ADP_PRE", 3000, 0, 100000, "int", "adp: pre-convergence iterations per new target", INT32),
+    ParamSpec("ADP_PRE_STEP", 10, 1, 1000, "int", "adp: pre-convergence iterations per control step", INT32),
+    ParamSpec("ADP_RADIUS", 0.3, 1e-3, 10.0, "scales", "adp: online sampling radius around the current error"),
+    ParamSpec("ADP_RAD_PRE", 1.0, 1e-3, 10.0, "scales", "adp: sampling radius around the trim"),
+    ParamSpec("ADP_KC", 1e-6, 0.0, 1.0, "-", "adp: critic gain eta_c (it scales the actor's cross term)"),
+    ParamSpec("ADP_KA1", 0.01, 0.0, 1.0, "-", "adp: actor gain towards the critic per iteration"),
+    ParamSpec("ADP_KA2", 0.0, 0.0, 1.0, "-", "adp: actor leakage per iteration"),
+    ParamSpec("ADP_BETA", 0.01, 0.0, 0.99, "-", "adp: critic forgetting factor per iteration"),
+    ParamSpec("ADP_NU", 1e-3, 0.0, 1e3, "-", "adp: normalization of the Bellman-error regressors"),
+    ParamSpec("ADP_W_MAX", 1e7, 1.0, 1e12, "-", "adp: norm bound on the critic and actor weights"),
+    ParamSpec("ADP_MARGIN", 0.02, 0.0, 10.0, "1/s", "adp: the actor flies only if its linearization's poles are left of -this"),
+    ParamSpec("ADP_SEED", 0, 0, 1000000, "int", "adp: seed of the extrapolation samples", INT32),
     ParamSpec("AIRSPEED_CRUISE", 40.0, 20.0, 100.0, "m/s", "cruise airspeed (RTL, AUTO default)"),
     ParamSpec("AIRSPEED_MIN", 30.0, 20.0, 100.0, "m/s", "lowest airspeed target accepted"),
     ParamSpec("AIRSPEED_MAX", 70.0, 20.0, 100.0, "m/s", "highest airspeed target accepted"),

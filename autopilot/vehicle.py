@@ -21,6 +21,7 @@ from morph_core.gcs_wire import MODE_NAMES, MODES
 from morph_core.simlink import ActuatorCommand, SimState
 
 from .controllers import Controller, FlightTarget
+from .controllers.adp import adp_from_params
 from .controllers.csdre import CsdreController, GameWeights
 from .controllers.lqr import LqrFixedSpan, LqrSpanInput, LqrWeights
 from .estimator import EstimatedState, PassThroughEstimator
@@ -35,7 +36,7 @@ FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 PLANT_IDLE_TIMEOUT_S = 3.0   # disarmed, the plant only sends 1 Hz heartbeats
 _LQR_PARAMS = ("LQR_Q_V", "LQR_Q_ALPHA", "LQR_Q_THETA", "LQR_Q_Q", "LQR_Q_H", "LQR_R_ELEV", "LQR_R_THR")
 _GAME_PARAMS = ("GAME_Q_V", "GAME_Q_ALPHA", "GAME_Q_THETA", "GAME_Q_Q", "GAME_Q_H", "GAME_R_ELEV", "GAME_R_THR")
-_CONTROLLER_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_")
+_CONTROLLER_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_", "ADP_")
 
 
 @dataclass
@@ -60,6 +61,8 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
         return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
                                eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
                                pipelined=bool(params.get("NASH_PIPELINE")))
+    if name == "adp":
+        return adp_from_params(params.get, trims, model)
     raise MorphError(f"unknown controller {name!r}")
 
 

@@ -1,0 +1,359 @@
+"""The ADP baseline: morphing as a third input of a model-based actor-critic.
+
+The paper's second comparison ("deformation auxiliary maneuver control by
+ADP"): the span joins the flight controls as a third input, u_m = [delta_e,
+delta_t, xi], and the model-based reinforcement learning of Greene, Bell,
+Nivison and Dixon (IEEE TAC 68(5), 2023) approximates the optimal feedback:
+
+1. tracking error e = x_n - x_e about the target's trim (x_e, u_e, xi_e) of the
+   airframe file; mu = u_m - [u_e, xi_e]; e' = F(e) + G(e) mu through a model
+   (:mod:`.adp_model`: the airframe file, or the learned DAIML model with the
+   span entering through its learned xi-dependence). The target is a set point,
+   so the paper's concatenated state [e; x_d] reduces to e;
+2. critic V(e) = W_c^T sigma(e) on a polynomial basis (:mod:`.adp_basis`),
+   actor mu = -1/2 R^-1 G(e)^T grad sigma(e)^T W_a, cost rate r = e^T Q e + mu^T R mu
+   with the game's Q and R_u and ``r_span`` on the span;
+3. the paper's update laws with Bellman-error extrapolation
+   (:mod:`.adp_learning`) at the current error and at errors of virtual aircraft
+   flown through the model (:mod:`.adp_experience`): simulation of experience.
+
+Phases, per target:
+
+- initialization: "lqr" puts the CARE solution of the model's linearization with
+  the same weights into the quadratic weights of critic and actor (higher-order
+  weights 0: the actor is then LQR with G(e) taken at the state); "zero" starts
+  both at 0. From zero the plain laws converged, on the aircraft's linearization,
+  to a non-stabilizing solution of the Riccati equation (a closed-loop pole at
+  +0.197 1/s, the mirror image of the LQR's -0.197): every solution zeroes the
+  Bellman error, and the zero policy is only marginally stable (the altitude
+  mode's pole is -3.5e-6 1/s). So a zero start anneals a discount: the Bellman
+  error of the discounted problem, delta - lambda V, with lambda falling from
+  ``ZERO_START_DISCOUNT`` to 0 over the first ``ANNEAL_FRACTION`` of
+  pre-convergence. With a large lambda every policy is admissible and the
+  solution unique; it is followed continuously to the undiscounted one;
+- pre-convergence by simulation of experience (offline in the sense that no
+  flight data enters it): ``pre_iterations`` iterations about the trim, on the
+  schedule of :mod:`.adp_experience`, ``pre_per_step`` of them after each
+  command (:meth:`refresh`), so a new target never stalls the loop. Meanwhile
+  the current weights fly (an LQR start flies its LQR actor). The result is
+  cached per target;
+- online adaptation: then ``iterations`` per step, the current error's Bellman
+  error included.
+
+The command (:meth:`command`) evaluates the actor at the fresh state with the
+input matrix G of the previous step (computed in :meth:`refresh`, one 10 ms
+sample old, as the game's gains are): a polynomial gradient and two small
+products.
+
+Safeguards, after every update: weights that are not finite or exceed
+``w_max`` in norm are replaced by the last good ones; the actor is flown only
+if its linearization about the trim, A - G(0) R^-1 G(0)^T P_a, has every pole
+left of -``margin``, and if the critic decreases along the actor's model
+flight at the current error (V > 0 and dV/dt = W_c^T omega < 0 there: the
+Bellman equation says dV/dt = -r). Otherwise, and when a command is not
+finite, the command comes from LQR on the airframe's linearization with the
+same weights (span as a third input), and the fallback is counted by kind. No
+failure stops the loop.
+
+Nothing here reads the clock except for statistics; the work per step is a
+count of iterations, so a lockstep flight is reproducible.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from morph_core.errors import MorphError, TrimError
+from morph_core.simlink import ActuatorCommand
+from morph_core.trim import TrimPoint
+
+from ..trim_cache import TrimCache
+from . import FlightTarget
+from .adp_basis import PolynomialBasis
+from .adp_experience import NEAR_FRACTION, Experience
+from .adp_learning import ActorCritic, AdpGains
+from .adp_model import MODEL_KINDS, AdpModel, ErrorDynamics, make_model
+from .csdre import GAME_Q, GAME_R, GAME_XI_E
+from .lqr import lqr_gain
+
+log = logging.getLogger("autopilot.adp")
+
+INITS = ("zero", "lqr")
+# Basis scales of e = [V, alpha, theta, q, h]: about the largest errors of a target change
+# (the paper's start is 5 m/s and 10 m from its target), so each monomial is O(1) there.
+ERROR_SCALE = (5.0, 0.1, 0.1, 0.1, 10.0)
+ZERO_START_DISCOUNT = 1.0      # 1/s: lambda at the start of a zero start's pre-convergence
+ANNEAL_FRACTION = 0.4          # ... falling linearly to 0 over this part of it
+_BE_WINDOW = 200               # iterations in each Bellman-error statistic
+_STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
+_LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
+FALLBACK_KINDS = ("unstable_linearization", "value_not_decreasing", "non_finite_weights", "weight_norm",
+                  "non_finite_command", "model_error")
+
+
+@dataclass(frozen=True)
+class AdpSettings:
+    q: tuple[float, ...] = GAME_Q             # state weights on [V, alpha, theta, q, h]
+    r: tuple[float, float] = GAME_R           # input weights on [elevator rad, throttle %]
+    r_span: float = 250.0                     # input weight on the span ratio
+    model: str = "learned"                    # "airframe" or "learned"
+    init: str = "lqr"                         # "lqr" or "zero"
+    degree: int = 3                           # basis: monomials of degree 2..degree
+    points: int = 24                          # extrapolation errors (virtual aircraft) per iteration
+    iterations: int = 1                       # online iterations per control step
+    pre_iterations: int = 3000                # pre-convergence iterations per target
+    pre_per_step: int = 10                    # ... of them per control step
+    radius: float = 0.3                       # online starts around the current error (basis scales)
+    radius_pre: float = 1.0                   # starts around the trim (basis scales)
+    gains: AdpGains = AdpGains()
+    w_max: float = 1e7                        # norm bound on either weight vector
+    margin: float = 0.02                      # 1/s: stability margin of the actor's linearization
+    xi_e: float = GAME_XI_E                   # span of the trim (and the span input's zero)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.q) != 5 or len(self.r) != 2 or min(self.q) < 0 or min(self.r) <= 0 or not self.r_span > 0:
+            raise ValueError("ADP weights: 5 state weights >= 0, 2 input weights > 0 and a span weight > 0")
+        if self.init not in INITS:
+            raise ValueError(f"ADP init must be one of {', '.join(INITS)}, got {self.init!r}")
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"ADP model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        if self.points < 2 or self.iterations < 0 or self.pre_iterations < 0 or self.pre_per_step < 1:
+            raise ValueError("ADP: at least 2 points, iterations >= 0, pre-iterations >= 0, 1 per step")
+        if not (self.radius > 0 and self.radius_pre > 0 and self.w_max > 0 and self.margin >= 0):
+            raise ValueError("ADP: radii and the norm bound must be positive, the margin >= 0")
+
+
+class AdpController:
+    """``adp`` behind the one controller interface."""
+
+    name = "adp"
+
+    def __init__(self, trims: TrimCache, learned=None, settings: AdpSettings = AdpSettings()):
+        self.trims = trims
+        self.settings = settings
+        self.model: AdpModel = make_model(settings.model, trims.airframe, learned)
+        self.basis = PolynomialBasis(ERROR_SCALE, settings.degree)
+        self.Q = np.diag(settings.q)
+        self.R = np.diag([*settings.r, settings.r_span])
+        self.trim: TrimPoint | None = None
+        self.target: FlightTarget | None = None
+        self.learner: ActorCritic | None = None
+        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.fallbacks = dict.fromkeys(FALLBACK_KINDS, 0)
+        self.retrims = 0
+        self.model_swaps = 0
+        self.skipped_updates = 0
+        self.last_error = ""
+        self.policy_ok = False
+        self._update_s: deque[float] = deque(maxlen=_STAT_RING)
+        self._be_first: list[float] = []
+        self._be_recent: deque[float] = deque(maxlen=_BE_WINDOW)
+        self._pending: np.ndarray | None = None
+
+    # --- model and target -----------------------------------------------------
+    def set_model(self, learned) -> None:
+        """A new learned model between two steps; with the learned model the learning restarts."""
+        if self.settings.model != "learned":
+            return
+        model = make_model("learned", self.trims.airframe, learned)
+        if self.target is not None:
+            ErrorDynamics.at_trim(model, self.trim)       # refuse a model unusable here, keep flying
+        self.model = model
+        self._cache.clear()
+        self.model_swaps += 1
+        if self.target is not None:
+            self.set_target(self.target)
+
+    def set_target(self, target: FlightTarget) -> TrimPoint:
+        s = self.settings
+        xi_e = s.xi_e if target.span is None else target.span
+        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+        try:
+            dyn = ErrorDynamics.at_trim(self.model, lin.trim)
+            P = solve_continuous_are(dyn.A, dyn.G0, self.Q, self.R) if s.init == "lqr" else None
+        except (*_LEARN_ERRORS,) as exc:
+            raise TrimError(f"the ADP's {self.model.name} model is unusable at this trim: {exc}") from None
+        self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)   # the fallback
+        self.dyn = dyn
+        self.trim, self.target = lin.trim, target
+        self.x_e = np.array(lin.trim.state)
+        self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
+        self.key = (round(lin.trim.airspeed_m_s * 100), round(lin.trim.alt_m * 100), round(xi_e * 1e6))
+        w0 = self.basis.weights_from_matrix(P) if P is not None else np.zeros(self.basis.p)
+        self.learner = ActorCritic(self.basis, self.Q, self.R, s.gains, w0, w0)
+        self.experience = Experience(s.points, ERROR_SCALE, s.radius_pre, s.radius, s.seed)
+        self.pre_done = 0
+        if self.key in self._cache:
+            self._set_weights(self._cache[self.key])
+            self.pre_done = s.pre_iterations
+        self._G_held = dyn.G0
+        self._pending = None
+        self._last_good = self._weights()
+        self.policy_ok = self._linearization_ok()
+        self.retrims += 1
+        return lin.trim
+
+    # --- control step -----------------------------------------------------------
+    def command(self, x: Sequence[float]) -> ActuatorCommand:
+        """The actor at x with the input matrix of the previous step; LQR when it is not flown."""
+        e = np.asarray(x, dtype=float) - self.x_e
+        self._pending = e
+        u = None
+        if self.policy_ok:
+            with np.errstate(invalid="ignore", over="ignore"):     # a non-finite actor is caught below
+                u = self.u_e + self.learner.actor(self.basis.gradient_dot(e, self.learner.Wa), self._G_held)
+            if not np.isfinite(u).all():
+                self.fallbacks["non_finite_command"] += 1
+                u = None
+        if u is None:
+            u = self.u_e - self.K_lqr @ e
+            if not np.isfinite(u).all():
+                u = self.u_e
+        return ActuatorCommand(float(u[0]), float(u[1]), float(u[2]))
+
+    def refresh(self) -> None:
+        """The command is out: learn (pre-convergence first, then online), check the weights,
+        and prepare G and the policy decision for the next command."""
+        if self._pending is None or self.learner is None:
+            return
+        e, self._pending = self._pending, None
+        t0 = time.perf_counter()
+        if not np.isfinite(e).all():
+            self.skipped_updates += 1
+            return
+        s = self.settings
+        pre = self.pre_done < s.pre_iterations
+        n_iter = min(s.pre_per_step, s.pre_iterations - self.pre_done) if pre else s.iterations
+        try:
+            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):   # the safeguard checks
+                batch = self._learn(e, pre, n_iter)
+        except _LEARN_ERRORS as exc:
+            if str(exc) != self.last_error:
+                log.warning("ADP update failed, back to the last good weights: %s", exc)
+            self.last_error = str(exc)
+            self.fallbacks["model_error"] += 1
+            self._set_weights(self._last_good)
+            batch = None
+        self._safeguard(batch, e)
+        if pre and self.pre_done >= s.pre_iterations and self.policy_ok:
+            self._cache[self.key] = self._weights()
+        self._update_s.append(time.perf_counter() - t0)
+
+    # --- helpers ------------------------------------------------------------------
+    def _learn(self, e: np.ndarray, pre: bool, n_iter: int):
+        """``n_iter`` iterations of the update laws; the batch of the last one (row 0: e)."""
+        s = self.settings
+        batch = None
+        for _ in range(n_iter):
+            f = self.pre_done / s.pre_iterations if pre else None
+            E = self.experience.batch(e, f)
+            F, G = self.dyn.evaluate(E)
+            batch = self.learner.bellman(E, F, G, self._discount(f))
+            active = self.basis.n_quadratic if pre and f < NEAR_FRACTION else None
+            self.learner.update(batch, current=not pre, active=active)
+            self.experience.advance(batch.edot[1:], e, f)
+            self._record_be(float(np.abs(batch.delta[1:]).mean()))
+            self.pre_done += pre
+        if batch is None:                          # no learning this step: G and the checks still
+            F, G = self.dyn.evaluate(e[None, :])
+            batch = self.learner.bellman(e[None, :], F, G)
+        return batch
+
+    def _discount(self, f: float | None) -> float:
+        if f is None or self.settings.init != "zero":
+            return 0.0
+        return ZERO_START_DISCOUNT * max(0.0, 1.0 - f / ANNEAL_FRACTION)
+
+    def _weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ac = self.learner
+        return ac.Wc.copy(), ac.Wa.copy(), ac.info.copy()
+
+    def _set_weights(self, w: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.learner.Wc, self.learner.Wa, self.learner.info = (a.copy() for a in w)
+
+    def _record_be(self, be: float) -> None:
+        if len(self._be_first) < _BE_WINDOW:
+            self._be_first.append(be)
+        self._be_recent.append(be)
+
+    def _weights_bounded(self) -> bool:
+        ac = self.learner
+        return max(np.linalg.norm(ac.Wc), np.linalg.norm(ac.Wa)) <= self.settings.w_max
+
+    def _safeguard(self, batch, e: np.ndarray) -> None:
+        """Bad weights back to the last good ones; decide whether the actor flies the next command."""
+        ac = self.learner
+        if not ac.weights_finite():
+            self.fallbacks["non_finite_weights"] += 1
+            self._set_weights(self._last_good)
+            batch = None
+        elif not self._weights_bounded():
+            self.fallbacks["weight_norm"] += 1
+            self._set_weights(self._last_good)
+            batch = None
+        if batch is not None and np.isfinite(batch.G[0]).all():
+            self._G_held = batch.G[0]
+        lin_ok = self._linearization_ok()
+        if lin_ok:
+            self._last_good = self._weights()
+        decreasing = batch is None or self._value_decreasing(batch, e)
+        self.policy_ok = lin_ok and decreasing
+        if not lin_ok:
+            self.fallbacks["unstable_linearization"] += 1
+        elif not decreasing:
+            self.fallbacks["value_not_decreasing"] += 1
+
+    def _linearization_ok(self) -> bool:
+        """The actor's linearization about the trim has every pole left of -margin."""
+        ac = self.learner
+        if not (ac.weights_finite() and self._weights_bounded()):
+            return False
+        G0 = self.dyn.G0
+        A_cl = self.dyn.A - G0 @ ac.R_inv @ G0.T @ self.basis.matrix_from_weights(ac.Wa)
+        try:
+            return bool(np.linalg.eigvals(A_cl).real.max() < -self.settings.margin)
+        except np.linalg.LinAlgError:
+            return False
+
+    def _value_decreasing(self, batch, e: np.ndarray) -> bool:
+        """At the current error (batch row 0): V > 0 and dV/dt < 0 along the actor's model flight."""
+        ac = self.learner
+        if not float(e @ self.Q @ e) > 1e-9:
+            return True                                # at the trim there is nothing to decrease
+        v_dot = float((batch.grads[0] @ batch.edot[0]) @ ac.Wc)
+        return float(ac.Wc @ self.basis.values(e)) > 0.0 and v_dot < 0.0
+
+    def stats(self) -> dict:
+        ups = np.array(self._update_s) if self._update_s else None
+        return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
+                "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
+                "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
+                "iterations_total": 0 if self.learner is None else self.learner.iterations,
+                "pre_iterations_done": getattr(self, "pre_done", 0), "skipped_updates": self.skipped_updates,
+                "bellman_error": {"first": float(np.mean(self._be_first)) if self._be_first else None,
+                                  "recent": float(np.mean(self._be_recent)) if self._be_recent else None},
+                "solver": None if ups is None else {"solve_time_median_s": float(np.median(ups)),
+                                                    "solve_time_p99_s": float(np.percentile(ups, 99))},
+                "iterations": {"median": None, "max": None}}
+
+
+def adp_from_params(get: Callable[[str], float], trims: TrimCache, learned=None) -> AdpController:
+    """The controller from the vehicle's parameters (``get(name)``: ADP_*, and the GAME_ weights)."""
+    gains = AdpGains(kc=get("ADP_KC"), ka1=get("ADP_KA1"), ka2=get("ADP_KA2"), beta=get("ADP_BETA"),
+                     nu=get("ADP_NU"))
+    settings = AdpSettings(
+        q=tuple(get(n) for n in ("GAME_Q_V", "GAME_Q_ALPHA", "GAME_Q_THETA", "GAME_Q_Q", "GAME_Q_H")),
+        r=(get("GAME_R_ELEV"), get("GAME_R_THR")), r_span=get("ADP_R_SPAN"),
+        model=MODEL_KINDS[int(get("ADP_MODEL"))], init=INITS[int(get("ADP_INIT"))],
+        degree=int(get("ADP_DEGREE")), points=int(get("ADP_POINTS")), iterations=int(get("ADP_ITERS")),
+        pre_iterations=int(get("ADP_PRE")), pre_per_step=int(get("ADP_PRE_STEP")), radius=get("ADP_RADIUS"),
+        radius_pre=get("ADP_RAD_PRE"), gains=gains, w_max=get("ADP_W_MAX"), margin=get("ADP_MARGIN"),
+        xi_e=get("GAME_XI_E"), seed=int(get("ADP_SEED")))
+    return AdpController(trims, learned, settings)
