@@ -49,12 +49,20 @@ def test_bench_paper_cli_writes_the_documented_json(tmp_path):
                            "--json", str(out), "--plots", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     r = json.loads(out.read_text())
-    assert set(r["controllers"]) == {"lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold"}
+    assert set(r["controllers"]) == set(bench_paper.ROWS)
+    assert {"adp", "adp_zero_init", "adp_airframe"} <= set(r["controllers"])
     for name, c in r["controllers"].items():
         assert {"cost", "final_state", "settle_time_s", "step_time_ms", "fallbacks", "iterations"} <= set(c)
         assert len(c["final_state"]) == 5 and {"median", "p99"} <= set(c["step_time_ms"])
         assert {"median", "max"} <= set(c["iterations"])
-    assert set(r["saving_vs_lqr_fixed_span_pct"]) == {"lqr_span_input", "csdre_paper", "csdre_manifold"}
+    assert set(r["saving_vs_lqr_fixed_span_pct"]) == set(bench_paper.ROWS) - {"lqr_fixed_span"}
     assert r["saving_vs_lqr_fixed_span_pct"]["csdre_manifold"] > 0
+    assert set(r["csdre_manifold_saving_vs_adp_pct"]) == {"adp", "adp_zero_init", "adp_airframe"}
+    assert r["step_time_ratio_vs_lqr_fixed_span"]["lqr_fixed_span"] == {"median": 1.0, "p99": 1.0}
+    for name in ("adp", "adp_zero_init", "adp_airframe"):       # stable, settled, nothing non-finite
+        c = r["controllers"][name]
+        assert c["settle_time_s"] is not None and c["settle_time_s"] < 60
+        assert all(np.isfinite(c["final_state"]))
     assert (tmp_path / "states.png").stat().st_size > 10_000 and (tmp_path / "controls.png").exists()
-    assert "| csdre_manifold |" in proc.stdout
+    assert "| csdre_manifold |" in proc.stdout and "| adp_zero_init |" in proc.stdout
+    assert "csdre_manifold saves" in proc.stdout and "against adp" in proc.stdout

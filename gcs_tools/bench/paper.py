@@ -13,7 +13,9 @@ here for every controller: the paper's controllers see the true errors.
 
 ``through="mavlink"`` flies each controller in the full SITL (plant and
 autopilot processes, lockstep); ``"inprocess"`` runs the same controller
-objects against the plant in one process, without MAVLink.
+objects against the plant in one process, without MAVLink. Rows are the
+controllers with their default parameters plus the ADP's zero start and its
+airframe-model variant (:data:`ROWS`).
 """
 from __future__ import annotations
 
@@ -56,6 +58,21 @@ GOAL_SAVING_PCT = 45.0
 NOISE = {"none": None, "paper": "noise_paper.toml"}
 BASELINE = "lqr_fixed_span"
 NO_CLIPPING = ("ERR_MAX_ALT=0", "ERR_MAX_SPD=0")
+COORDINATED = "csdre_manifold"
+PAPER_SAVING_VS_ADP_PCT = 25.35
+# Rows of the table: every controller with its defaults, and the ADP's other start and model.
+# (row name: controller, parameters). The airframe variant takes its own best span weight
+# (README, "The ADP baseline"), as the default takes the best for the learned model.
+ROWS = {**{name: (name, ()) for name in CONTROLLERS},
+        "adp_zero_init": ("adp", ("ADP_INIT=0",)),
+        "adp_airframe": ("adp", ("ADP_MODEL=0", "ADP_R_SPAN=60"))}
+
+
+def row_setup(row: str) -> tuple[str, tuple[str, ...]]:
+    """(controller, NAME=VALUE parameters) of a table row."""
+    if row not in ROWS:
+        raise ValueError(f"unknown row {row!r}; choose from {', '.join(ROWS)}")
+    return ROWS[row]
 
 
 def noise_file(noise: str) -> Path | None:
@@ -83,20 +100,24 @@ def cost(cols: dict[str, np.ndarray], trim, seconds: float = SECONDS) -> dict:
             "samples": int(keep.sum())}
 
 
-def _params(tmp: Path, controller: str) -> ParamStore:
-    params = ParamStore(tmp / f"{controller}.json")
+def _params(tmp: Path, row: str) -> ParamStore:
+    controller, extra = row_setup(row)
+    params = ParamStore(tmp / f"{row}.json")
     params.set("CTRL_TYPE", CONTROLLERS.index(controller))
+    for item in extra:
+        name, value = item.split("=")
+        params.set(name, float(value))
     return params
 
 
-def fly_inprocess(controller: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
-    """The controller object against the plant, no MAVLink; columns like a truth log."""
+def fly_inprocess(row: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
+    """The row's controller object against the plant, no MAVLink; columns like a truth log."""
     truth = load_airframe(plant_data(PLANT_AIRFRAME))
     design = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
     settings = load_settings(noise_file(noise)).with_changes(seed=seed)
     plant = Plant(truth, settings)
     with tempfile.TemporaryDirectory() as tmp:
-        ctl = build_controller(_params(Path(tmp), controller), TrimCache(design),
+        ctl = build_controller(_params(Path(tmp), row), TrimCache(design),
                                LearnedModel.from_file(default_bundle_path()))
     trim = ctl.set_target(TARGET)
     rows, step_s, solve_s = [], [], []
@@ -125,8 +146,9 @@ def fly_inprocess(controller: str, noise: str, seconds: float = SECONDS, seed: i
     return {"columns": cols, "trim": trim, "stats": ctl.stats(), "step_time_ms": step}
 
 
-def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
+def fly_mavlink(row: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
     """Plant and autopilot processes in lockstep, GUIDED to the target, truth log from the plant."""
+    controller, extra = row_setup(row)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         truth_path, stats_path = tmp / "truth.csv", tmp / "autopilot.json"
@@ -134,7 +156,7 @@ def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int
         if noise_file(noise):
             plant_args += ["--config", str(noise_file(noise))]
         autopilot_args = ["--stats-json", str(stats_path)]
-        for p in NO_CLIPPING:
+        for p in (*NO_CLIPPING, *extra):
             autopilot_args += ["--param", p]
         with GcsClient("udpin:127.0.0.1:0") as g:
             with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=seed,
@@ -161,7 +183,7 @@ def fly_mavlink(controller: str, noise: str, seconds: float = SECONDS, seed: int
                              "what": "sim-link state in to command out, in the autopilot"}}
 
 
-def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, plots: Path | None = None,
+def run(through: str = "mavlink", noise: str = "none", controllers=tuple(ROWS), plots: Path | None = None,
         seconds: float = SECONDS) -> dict:
     if through not in ("mavlink", "inprocess"):
         raise ValueError(f"through must be mavlink or inprocess, got {through!r}")
@@ -178,13 +200,20 @@ def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, 
                      "solver": s.get("solver"), "realtime_factor": r.get("realtime_factor")}
     base = out[BASELINE]["cost"] if BASELINE in out else None
     saving = {n: (100.0 * (1.0 - v["cost"] / base) if base else None) for n, v in out.items() if n != BASELINE}
+    coordinated = out[COORDINATED]["cost"] if COORDINATED in out else None
+    vs_adp = {n: 100.0 * (1.0 - coordinated / v["cost"]) for n, v in out.items()
+              if coordinated is not None and row_setup(n)[0] == "adp"}
+    step_ratio = {n: {q: v["step_time_ms"][q] / out[BASELINE]["step_time_ms"][q] for q in ("median", "p99")}
+                  for n, v in out.items() if base is not None}
     result = {"benchmark": "paper", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
               "through": through, "noise": noise, "seconds": seconds, "target": [TARGET.airspeed_m_s, TARGET.alt_m],
               "xi_e": XI_E, "error_clipping": "off", "cost_weights": {"Qu": list(GAME_Q), "Ru": list(GAME_R)},
               "controllers": out, "saving_vs_lqr_fixed_span_pct": saving,
-              "paper_saving_pct": PAPER_SAVING_PCT, "goal_saving_pct": GOAL_SAVING_PCT}
+              "csdre_manifold_saving_vs_adp_pct": vs_adp, "step_time_ratio_vs_lqr_fixed_span": step_ratio,
+              "paper_saving_pct": PAPER_SAVING_PCT, "paper_saving_vs_adp_pct": PAPER_SAVING_VS_ADP_PCT,
+              "goal_saving_pct": GOAL_SAVING_PCT}
     if plots is not None:
         from ..plots import plot_comparison
         result["plots"] = [str(p) for p in plot_comparison(flights, plots, f"{through}, noise {noise}")]
@@ -194,7 +223,7 @@ def run(through: str = "mavlink", noise: str = "none", controllers=CONTROLLERS, 
 def markdown(r: dict) -> str:
     speed = r["through"] == "mavlink"
     head = ("| controller | J | saving vs lqr_fixed_span | settle (0.5 m/s, 1 m) | final V error | final h error "
-            "| step median / p99 (ms) | Nash solve median (ms) | fallbacks | Nash iterations median / max |"
+            "| step median / p99 (ms) | solve / update median (ms) | fallbacks | Nash iterations median / max |"
             + (" x real time |" if speed else ""))
     lines = [f"Paper scenario ({r['through']}, noise {r['noise']}), {r['date']}, {r['machine']['cpus']} CPUs: "
              f"J over {r['seconds']:g} s, error clipping off", "", head,
@@ -215,4 +244,12 @@ def markdown(r: dict) -> str:
     lines += ["", f"Step time: {next(iter(r['controllers'].values()))['step_time_ms']['what']}. "
               f"The paper reports a {r['paper_saving_pct']} % saving of its coordinated controller over "
               f"fixed-span LQR; our goal is {r['goal_saving_pct']:g} %."]
+    ratios = r.get("step_time_ratio_vs_lqr_fixed_span", {})
+    for name, pct in r.get("csdre_manifold_saving_vs_adp_pct", {}).items():
+        q = ratios.get(name)
+        budget = ", budget 2x" if r["through"] == "mavlink" else ", controller.command() alone"
+        step = "" if q is None else (f"; its step time is {q['median']:.2f}x / {q['p99']:.2f}x fixed-span LQR's "
+                                     f"(median / p99{budget})")
+        lines.append(f"csdre_manifold saves {pct:.1f} % against {name} (the paper: "
+                     f"{r.get('paper_saving_vs_adp_pct', PAPER_SAVING_VS_ADP_PCT)} % against its ADP){step}.")
     return "\n".join(lines) + "\n"
