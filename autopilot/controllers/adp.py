@@ -32,10 +32,14 @@ Phases, per target:
   pre-convergence. With a large lambda every policy is admissible and the
   solution unique; it is followed continuously to the undiscounted one;
 - pre-convergence by simulation of experience (offline in the sense that no
-  flight data enters it): ``pre_iterations`` iterations about the trim, on the
-  schedule of :mod:`.adp_experience`, ``pre_per_step`` of them after each
-  command (:meth:`refresh`), so a new target never stalls the loop. Meanwhile
-  the current weights fly (an LQR start flies its LQR actor). The result is
+  flight data enters it): ``pre_iterations`` iterations about the trim,
+  ``pre_per_step`` of them after each command (:meth:`refresh`), so a new target
+  never stalls the loop. Meanwhile the current weights fly (an LQR start flies
+  its LQR actor). A zero start walks the schedule of :mod:`.adp_experience`
+  (near the trim with the quadratic weights only and a fast-forgetting critic,
+  ``NEAR_BETA``, then outwards); an LQR start already has the quadratic part
+  right (for a smooth system the CARE solution is the quadratic term of the
+  optimal value) and learns at the full radius from the start. The result is
   cached per target;
 - online adaptation: then ``iterations`` per step, the current error's Bellman
   error included.
@@ -45,15 +49,19 @@ input matrix G of the previous step (computed in :meth:`refresh`, one 10 ms
 sample old, as the game's gains are): a polynomial gradient and two small
 products.
 
-Safeguards, after every update: weights that are not finite or exceed
-``w_max`` in norm are replaced by the last good ones; the actor is flown only
-if its linearization about the trim, A - G(0) R^-1 G(0)^T P_a, has every pole
-left of -``margin``, and if the critic decreases along the actor's model
-flight at the current error (V > 0 and dV/dt = W_c^T omega < 0 there: the
-Bellman equation says dV/dt = -r). Otherwise, and when a command is not
-finite, the command comes from LQR on the airframe's linearization with the
-same weights (span as a third input), and the fallback is counted by kind. No
-failure stops the loop.
+Safeguards, after every update (:meth:`_safeguard`): weights that are not
+finite or exceed ``w_max`` in norm are replaced by the last good ones and LQR
+flies the next command. The actor must keep its linearization about the trim,
+A - G(0) R^-1 G(0)^T P_a, with every pole left of -``margin``: once an actor has
+passed, an update that breaks this is undone (counted as rejected), because
+learning left to itself drifted, in some flights, to a non-stabilizing solution
+of the HJB equation and stayed there; before any actor has passed (a zero start)
+LQR flies. The actor flies a command only if the critic also decreases along
+its model flight at the current error (V > 0 and dV/dt < 0 there: the Bellman
+equation says dV/dt = -r). Otherwise, and when a command is not finite, the
+command comes from LQR on the airframe's linearization with the same weights
+(span as a third input); every such command is counted as a fallback, by kind.
+No failure stops the loop.
 
 Nothing here reads the clock except for statistics; the work per step is a
 count of iterations, so a lockstep flight is reproducible.
@@ -90,6 +98,7 @@ INITS = ("zero", "lqr")
 ERROR_SCALE = (5.0, 0.1, 0.1, 0.1, 10.0)
 ZERO_START_DISCOUNT = 1.0      # 1/s: lambda at the start of a zero start's pre-convergence
 ANNEAL_FRACTION = 0.4          # ... falling linearly to 0 over this part of it
+NEAR_BETA = 0.3                # critic forgetting near the trim, where the fit is nearly exact (module docstring)
 _BE_WINDOW = 200               # iterations in each Bellman-error statistic
 _STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
 _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
@@ -150,6 +159,8 @@ class AdpController:
         self.retrims = 0
         self.model_swaps = 0
         self.skipped_updates = 0
+        self.rejected_updates = 0
+        self._good_found = False
         self.last_error = ""
         self.policy_ok = False
         self._update_s: deque[float] = deque(maxlen=_STAT_RING)
@@ -196,7 +207,7 @@ class AdpController:
         self._G_held = dyn.G0
         self._pending = None
         self._last_good = self._weights()
-        self.policy_ok = self._linearization_ok()
+        self.policy_ok = self._good_found = self._linearization_ok()
         self.retrims += 1
         return lin.trim
 
@@ -252,12 +263,14 @@ class AdpController:
         s = self.settings
         batch = None
         for _ in range(n_iter):
-            f = self.pre_done / s.pre_iterations if pre else None
+            # the schedule's fraction: a zero start walks it, an LQR start is at the full radius at once
+            f = (self.pre_done / s.pre_iterations if s.init == "zero" else 1.0) if pre else None
             E = self.experience.batch(e, f)
             F, G = self.dyn.evaluate(E)
             batch = self.learner.bellman(E, F, G, self._discount(f))
-            active = self.basis.n_quadratic if pre and f < NEAR_FRACTION else None
-            self.learner.update(batch, current=not pre, active=active)
+            near = pre and f < NEAR_FRACTION
+            self.learner.update(batch, current=not pre, active=self.basis.n_quadratic if near else None,
+                                beta=NEAR_BETA if near else None)
             self.experience.advance(batch.edot[1:], e, f)
             self._record_be(float(np.abs(batch.delta[1:]).mean()))
             self.pre_done += pre
@@ -288,21 +301,33 @@ class AdpController:
         return max(np.linalg.norm(ac.Wc), np.linalg.norm(ac.Wa)) <= self.settings.w_max
 
     def _safeguard(self, batch, e: np.ndarray) -> None:
-        """Bad weights back to the last good ones; decide whether the actor flies the next command."""
+        """Check the weights after an update and decide what flies the next command.
+
+        Non-finite or unbounded weights: back to the last good ones, and LQR flies the next
+        command. An update that makes a good actor fail the stability check is undone (counted
+        as rejected; the restored actor flies), so learning cannot wander off to a
+        non-stabilizing solution; before any actor has passed (a zero start), LQR flies."""
         ac = self.learner
+        bad = None
         if not ac.weights_finite():
-            self.fallbacks["non_finite_weights"] += 1
-            self._set_weights(self._last_good)
-            batch = None
+            bad = "non_finite_weights"
         elif not self._weights_bounded():
-            self.fallbacks["weight_norm"] += 1
+            bad = "weight_norm"
+        if bad is not None:
             self._set_weights(self._last_good)
-            batch = None
+            self.fallbacks[bad] += 1
+            self.policy_ok = False
+            return
         if batch is not None and np.isfinite(batch.G[0]).all():
             self._G_held = batch.G[0]
         lin_ok = self._linearization_ok()
+        if not lin_ok and self._good_found:
+            self._set_weights(self._last_good)
+            self.rejected_updates += 1
+            lin_ok, batch = True, None                 # the restored weights passed when they were kept
         if lin_ok:
             self._last_good = self._weights()
+            self._good_found = True
         decreasing = batch is None or self._value_decreasing(batch, e)
         self.policy_ok = lin_ok and decreasing
         if not lin_ok:
@@ -337,6 +362,7 @@ class AdpController:
                 "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
                 "iterations_total": 0 if self.learner is None else self.learner.iterations,
                 "pre_iterations_done": getattr(self, "pre_done", 0), "skipped_updates": self.skipped_updates,
+                "rejected_updates": self.rejected_updates,
                 "bellman_error": {"first": float(np.mean(self._be_first)) if self._be_first else None,
                                   "recent": float(np.mean(self._be_recent)) if self._be_recent else None},
                 "solver": None if ups is None else {"solve_time_median_s": float(np.median(ups)),

@@ -132,17 +132,20 @@ class ActorCritic:
         return BellmanBatch(omega @ self.Wc + r, omega, grads, grad_va, G, mu, edot)
 
     # --- one iteration of the update laws -----------------------------------------
-    def update(self, batch: BellmanBatch, current: bool = True, active: int | None = None) -> None:
+    def update(self, batch: BellmanBatch, current: bool = True, active: int | None = None,
+               beta: float | None = None) -> None:
         """One iteration on batch rows 1.. (the extrapolation points, weight 1 / N each) and,
         with ``current``, row 0 (the current error, weight 1). With ``active``
-        only the first that many weights learn (the others keep their values)."""
+        only the first that many weights learn (the others keep their values); ``beta``
+        overrides the forgetting factor for this iteration."""
         g = self.gains
+        beta = g.beta if beta is None else beta
         c = np.full(len(batch.delta), 1.0 / max(len(batch.delta) - 1, 1))
         c[0] = 1.0 if current else 0.0
         om, delta = batch.omega, batch.delta
         wgt = c / (1.0 + g.nu * (om * om).sum(axis=1))
-        info = (1.0 - g.beta) * self.info + (om.T * wgt) @ om
-        info[np.diag_indices_from(info)] += g.beta / g.gamma_max
+        info = (1.0 - beta) * self.info + (om.T * wgt) @ om
+        info[np.diag_indices_from(info)] += beta / g.gamma_max
         self.info = 0.5 * (info + info.T)
         k = self.basis.p if active is None else active
         step = np.zeros(self.basis.p)
