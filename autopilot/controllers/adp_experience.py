@@ -16,10 +16,12 @@ order: lockstep runs repeat exactly.
 
 Pre-convergence schedule (fraction f of the pre-convergence iterations done):
 
-- f < ``NEAR_FRACTION``: starts within ``NEAR_RADIUS`` of the full radius, where the
+- f < ``NEAR_FRACTION``: errors within ``NEAR_RADIUS`` of the full radius, where the
   dynamics are nearly linear and the higher-order monomials too small to be
   identified: only the quadratic weights learn (their ideal values there are the
-  CARE solution). A zero start also anneals the discount (see :mod:`.adp`);
+  CARE solution), and the errors are drawn independently rather than flown, since
+  flights of a poor early actor follow its slow modes and excite little else. A
+  zero start also anneals the discount (see :mod:`.adp`);
 - up to ``GROW_END``: the radius grows geometrically to the full one and every
   weight learns;
 - then: the full radius.
@@ -63,8 +65,10 @@ class Experience:
         return NEAR_RADIUS ** (1.0 - (f - NEAR_FRACTION) / (GROW_END - NEAR_FRACTION))
 
     def batch(self, e: np.ndarray, f: float | None) -> np.ndarray:
-        """Row 0 the current error, then the virtual aircraft's errors. ``f``: the pre-convergence
-        fraction, or None online."""
+        """Row 0 the current error, then the virtual aircraft's errors (near the trim: errors drawn
+        independently). ``f``: the pre-convergence fraction, or None online."""
+        if f is not None and f < NEAR_FRACTION:
+            return np.vstack([e, self._draw(self.n) * (self.radius_pre * NEAR_RADIUS * self.scale)])
         if not self._started:
             self._start(np.ones(self.n, dtype=bool), e, f)
             self._started = True
@@ -72,20 +76,26 @@ class Experience:
 
     def advance(self, edot: np.ndarray, e: np.ndarray, f: float | None) -> None:
         """One Euler step of every virtual aircraft with its closed-loop rates (N, n); restarts."""
+        if f is not None and f < NEAR_FRACTION:
+            return                                     # the near-trim errors were drawn, not flown
         self.errors = self.errors + VIRTUAL_STEP_S * edot
         self.age += 1
         with np.errstate(invalid="ignore"):
             z = np.abs(self.errors / self.scale).max(axis=1)
         self._start((self.age >= EPISODE_ITERATIONS) | ~np.isfinite(z) | (z > RESEED_BOUND), e, f)
 
+    def _draw(self, k: int) -> np.ndarray:
+        """The next k rows of the table of normal deviates."""
+        if self.row + k > TABLE_ROWS:
+            self.row = 0
+        self.row += k
+        return self.table[self.row - k:self.row]
+
     def _start(self, which: np.ndarray, e: np.ndarray, f: float | None) -> None:
         idx = np.flatnonzero(which)
         if not len(idx):
             return
-        if self.row + len(idx) > TABLE_ROWS:
-            self.row = 0
-        Z = self.table[self.row:self.row + len(idx)]
-        self.row += len(idx)
+        Z = self._draw(len(idx))
         if f is not None:
             new = Z * (self.radius_pre * self.radius_factor(f) * self.scale)
         else:
