@@ -76,7 +76,7 @@ SPECS = (
               "1: solve the game after the command is out, for the next step (gains one sample old)", INT32),
     ParamSpec("ADP_MODEL", 1, 0, 1, "enum", "adp: model for the Bellman errors: 0 airframe file, 1 learned (DAIML)", INT32),
     ParamSpec("ADP_INIT", 1, 0, 1, "enum", "adp: initial weights: 0 zero, 1 the LQR (CARE) solution of the same weights", INT32),
-    ParamSpec("ADP_R_SPAN", 250.0, 1e-6, 1e7, "1", "adp: input weight on the span ratio (Q, R_u: the GAME_ weights)"),
+    ParamSpec("ADP_R_SPAN", 500.0, 1e-6, 1e7, "1", "adp: input weight on the span ratio (Q, R_u: the GAME_ weights)"),
     ParamSpec("ADP_DEGREE", 3, 2, 4, "int", "adp: critic basis, monomials of the scaled error of degree 2 up to this", INT32),
     ParamSpec("ADP_POINTS", 24, 2, 200, "int", "adp: extrapolation errors per iteration", INT32),
     ParamSpec("ADP_ITERS", 1, 0, 50, "int", "adp: online learning iterations per control step", INT32),

@@ -110,7 +110,7 @@ FALLBACK_KINDS = ("unstable_linearization", "value_not_decreasing", "non_finite_
 class AdpSettings:
     q: tuple[float, ...] = GAME_Q             # state weights on [V, alpha, theta, q, h]
     r: tuple[float, float] = GAME_R           # input weights on [elevator rad, throttle %]
-    r_span: float = 250.0                     # input weight on the span ratio
+    r_span: float = 500.0                     # input weight on the span ratio
     model: str = "learned"                    # "airframe" or "learned"
     init: str = "lqr"                         # "lqr" or "zero"
     degree: int = 3                           # basis: monomials of degree 2..degree

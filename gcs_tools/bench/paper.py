@@ -65,7 +65,7 @@ PAPER_SAVING_VS_ADP_PCT = 25.35
 # (README, "The ADP baseline"), as the default takes the best for the learned model.
 ROWS = {**{name: (name, ()) for name in CONTROLLERS},
         "adp_zero_init": ("adp", ("ADP_INIT=0",)),
-        "adp_airframe": ("adp", ("ADP_MODEL=0", "ADP_R_SPAN=60"))}
+        "adp_airframe": ("adp", ("ADP_MODEL=0", "ADP_R_SPAN=30"))}
 
 
 def row_setup(row: str) -> tuple[str, tuple[str, ...]]:
