@@ -126,9 +126,16 @@ class AutopilotLoop:
             t_in = time.perf_counter()
             now = time.monotonic()
             self.v.on_plant_message(now)
+            stepped = False
             for step in self.assembler.feed(data):
                 self._last_step = step
                 self._control(step, now, t_in)
+                stepped = True
+            if stepped:
+                # Back to select after a control step: when a controller's work after the command
+                # outlasts the plant's lockstep reply, the next step is always waiting here, and
+                # draining it would starve the GCS sockets (heartbeats unread: GCS failsafe).
+                return
 
     def _control(self, step, now: float, t_in: float) -> None:
         cmd = self.v.on_step(step, now)

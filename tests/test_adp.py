@@ -185,8 +185,15 @@ def test_a_model_with_drift_and_its_span_derivative_is_used_directly(airframe, l
 
 
 class BrokenModel:
-    def f_as_flown(self, x, xi):
+    """Runs, but gives NaN everywhere."""
+
+    def features(self, x):
         return np.full((len(np.atleast_2d(x)), 5), np.nan)
+
+    def a_at(self, xi):
+        return np.ones(25)
+
+    y_scale = np.ones(5)
 
 
 def test_a_model_that_is_not_finite_at_the_trim_is_refused(trims):
@@ -313,6 +320,7 @@ def test_bellman_error_at_the_extrapolation_points_falls_during_learning(trims, 
         if ctl.pre_done % 100 == 0:
             curve.append(mean_bellman_error(ctl, E))
     tail = float(np.mean(curve[-10:]))               # the last 1000 iterations
+    print([round(c) for c in curve])
     print(f"\n{init}: mean |delta| on {len(E)} fixed errors: {curve[0]:.0f} at the start, "
           f"{tail:.0f} over the last 1000 of {ctl.settings.pre_iterations} iterations")
     assert tail < 0.6 * curve[0]
@@ -507,3 +515,15 @@ def test_adp_settles_in_the_paper_scenario(trims, learned, model, init):
     print(f"\n{model}/{init}: settled (0.5 m/s, 1 m) at {settle:.1f} s, fallbacks {ctl.fallbacks}")
     assert settle < 40.0 and abs(final[0]) < 0.05 and abs(final[4]) < 0.1
     assert worst_alpha < 0.15
+
+
+def test_learned_drift_is_the_model_as_flown_with_the_geometry_rows(airframe, learned, lin):
+    model = LearnedAdpModel(learned, airframe)
+    X = np.array(lin.trim.state) + np.random.default_rng(12).standard_normal((6, 5)) * SCALE * 0.5
+    for xi in (0.2, 0.3):
+        f = model.drift(X, xi)
+        ref = learned.f_as_flown(X, np.full(len(X), xi))
+        assert f[:, [0, 1, 3]] == pytest.approx(ref[:, [0, 1, 3]], rel=1e-12, abs=1e-12)
+        h = 1e-4
+        slope = (learned.f_as_flown(X, np.full(6, xi + h)) - learned.f_as_flown(X, np.full(6, xi - h))) / (2 * h)
+        assert model.span_column(X, xi)[:, [0, 1, 3]] == pytest.approx(slope[:, [0, 1, 3]], rel=1e-6, abs=1e-9)

@@ -15,12 +15,13 @@ for the ADP controller is three batched functions of the state (an
 - :class:`LearnedAdpModel`: the learned DAIML model (the paper's setting), the
   span entering through the learned xi-dependence of a(xi). With a model that
   offers ``drift(x, xi)`` and ``drift_span_derivative(x, xi)`` (5 rows, physical
-  units) those are used; otherwise ``f_as_flown`` (a interpolated at the span),
-  with the span column the central difference of f in xi (exact on the
-  piecewise-linear a(xi) within a segment, the mean of the two slopes at a node)
-  and the kinematic rows theta' = q, h' = V sin(theta - alpha) from geometry,
-  as the coordinated controller takes them. g(x_n) is the airframe's, the
-  "known g" of the paper.
+  units) those are used; otherwise Phi(x) a(xi) from its ``features`` and
+  ``a_at`` (what ``f_as_flown`` computes, a interpolated at the span), with the
+  span column Phi(x) da/dxi, da/dxi the central difference of a(xi) (exact on
+  the piecewise-linear a(xi) within a segment, the mean of the two slopes at a
+  node), and the kinematic rows theta' = q, h' = V sin(theta - alpha) from
+  geometry, as the coordinated controller takes them. g(x_n) is the airframe's,
+  the "known g" of the paper.
 
 :class:`ErrorDynamics` turns a model and a trim (x_e, u_e, xi_e) into the
 tracking-error dynamics the ADP method works with, e = x_n - x_e,
@@ -108,8 +109,12 @@ class AirframeAdpModel:
         return self.drift_and_span_column(X, xi)[1]
 
     def drift_and_span_column(self, X: np.ndarray, xi: float) -> tuple[np.ndarray, np.ndarray]:
-        # f is affine in xi (every fit is const + ... + xi * c_xi): two evaluations give both, exactly.
-        f0, f1 = self.drift(X, 0.0), self.drift(X, 1.0)
+        # f is affine in xi (every fit is const + ... + xi * c_xi): f at xi = 0 and 1 give both,
+        # exactly, in one evaluation of the stacked states.
+        n = len(X)
+        both = np.stack(derivatives(self.airframe, tuple(np.vstack([X, X]).T), 0.0, 0.0,
+                                    np.repeat([0.0, 1.0], n), lib=np), axis=-1)
+        f0, f1 = both[:n], both[n:]
         return f0 + xi * (f1 - f0), f1 - f0
 
     def control_matrix(self, X: np.ndarray) -> np.ndarray:
@@ -136,24 +141,41 @@ class LearnedAdpModel:
         self.airframe = airframe
         self._native = callable(getattr(model, "drift", None)) and callable(
             getattr(model, "drift_span_derivative", None))
-        if not self._native and not callable(getattr(model, "f_as_flown", None)):
-            raise AdpModelError("the learned model offers neither drift() nor f_as_flown()")
+        if not self._native and not all(callable(getattr(model, n, None)) for n in ("features", "a_at")):
+            raise AdpModelError("the learned model offers neither drift() nor features() and a_at()")
+        self._coef: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def drift(self, X: np.ndarray, xi: float) -> np.ndarray:
         if self._native:
             return np.asarray(self.model.drift(X, xi)).reshape(len(X), N_STATE)
-        return self._as_flown(X, xi, geometry=True)
+        return self.drift_and_span_column(X, xi)[0]
 
     def span_column(self, X: np.ndarray, xi: float) -> np.ndarray:
         if self._native:
             return np.asarray(self.model.drift_span_derivative(X, xi)).reshape(len(X), N_STATE)
-        lo, hi = max(0.0, xi - _SPAN_STEP), min(1.0, xi + _SPAN_STEP)
-        d = (self._as_flown(X, hi, geometry=False) - self._as_flown(X, lo, geometry=False)) / (hi - lo)
-        d[:, _KINEMATIC_ROWS] = 0.0
-        return d
+        return self.drift_and_span_column(X, xi)[1]
 
     def drift_and_span_column(self, X: np.ndarray, xi: float) -> tuple[np.ndarray, np.ndarray]:
-        return self.drift(X, xi), self.span_column(X, xi)
+        if self._native:
+            return self.drift(X, xi), self.span_column(X, xi)
+        # f_as_flown with a(xi) and its slope in xi interpolated once per span: one network pass
+        W, dW = self._coefficients(xi)
+        p = self.model.features(X)
+        f = (p @ W.T) * self.model.y_scale
+        d = (p @ dW.T) * self.model.y_scale
+        f[:, 2], f[:, 4] = _geometry_rows(X)
+        d[:, _KINEMATIC_ROWS] = 0.0
+        return f, d
+
+    def _coefficients(self, xi: float) -> tuple[np.ndarray, np.ndarray]:
+        """a(xi) as 5 x 5 (row i: output i) and its central difference in xi (the same shape)."""
+        if xi not in self._coef:
+            m = self.model
+            lo, hi = max(0.0, xi - _SPAN_STEP), min(1.0, xi + _SPAN_STEP)
+            W = np.asarray(m.a_at(xi)).reshape(N_STATE, N_STATE)
+            dW = (np.asarray(m.a_at(hi)) - np.asarray(m.a_at(lo))).reshape(N_STATE, N_STATE) / (hi - lo)
+            self._coef = {xi: (W, dW)}               # one span at a time: the trim's
+        return self._coef[xi]
 
     def control_matrix(self, X: np.ndarray) -> np.ndarray:
         return _airframe_g(self.airframe, X)
@@ -189,11 +211,6 @@ class LearnedAdpModel:
         J[4] = (s, -V * c, V * c, 0.0, 0.0)
         return J
 
-    def _as_flown(self, X: np.ndarray, xi: float, geometry: bool) -> np.ndarray:
-        f = np.array(self.model.f_as_flown(X, np.full(len(X), xi)), dtype=X.dtype).reshape(len(X), N_STATE)
-        if geometry:
-            f[:, 2], f[:, 4] = _geometry_rows(X)
-        return f
 
 
 def make_model(kind: str, airframe: Airframe, learned=None) -> AdpModel:
