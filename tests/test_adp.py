@@ -320,7 +320,6 @@ def test_bellman_error_at_the_extrapolation_points_falls_during_learning(trims, 
         if ctl.pre_done % 100 == 0:
             curve.append(mean_bellman_error(ctl, E))
     tail = float(np.mean(curve[-10:]))               # the last 1000 iterations
-    print([round(c) for c in curve])
     print(f"\n{init}: mean |delta| on {len(E)} fixed errors: {curve[0]:.0f} at the start, "
           f"{tail:.0f} over the last 1000 of {ctl.settings.pre_iterations} iterations")
     assert tail < 0.6 * curve[0]

@@ -55,9 +55,9 @@ class AdpGains:
     """Per-iteration gains of the update laws (module docstring)."""
 
     kc: float = 1e-6           # eta_c: the critic gain (in the actor's cross term; module docstring)
-    ka1: float = 0.01          # actor, pull towards the critic
+    ka1: float = 0.003         # actor, pull towards the critic
     ka2: float = 0.0           # actor, leakage
-    beta: float = 0.01         # forgetting of the critic's least squares
+    beta: float = 0.003        # forgetting of the critic's least squares
     nu: float = 1e-3           # normalization of the regressors
     gamma_max: float = 1e10    # bound on the scaled critic gain eta_c Gamma
     gamma0: float = 1e3        # its initial value (times I)
