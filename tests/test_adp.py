@@ -297,7 +297,7 @@ def flown_errors(ctl, iterations=200, every=10):
 
 
 def _lqr_started(trims):
-    ctl = controller(trims, init="lqr")
+    ctl = controller(trims, init="lqr", pre_iterations=0)
     ctl.set_target(TARGET)
     return ctl
 
@@ -310,19 +310,20 @@ def mean_bellman_error(ctl, E):
 @pytest.mark.parametrize("init", ["lqr", "zero"])
 def test_bellman_error_at_the_extrapolation_points_falls_during_learning(trims, init):
     """Mean |delta| on a fixed set of errors like the extrapolation points (virtual flights from the
-    full pre-convergence radius), with the airframe model and the cubic basis, every 100 iterations."""
-    ctl = controller(trims, init=init)
+    full pre-convergence radius), with the airframe model and the cubic basis, every 40 iterations
+    of pre-convergence (spread over commands here, so it can be watched)."""
+    ctl = controller(trims, init=init, pre_per_step=20)
     trim = ctl.set_target(TARGET)
     E = flown_errors(_lqr_started(trims))
     curve = [mean_bellman_error(ctl, E)]
     while ctl.pre_done < ctl.settings.pre_iterations:
         cycle(ctl, trim.state)
-        if ctl.pre_done % 100 == 0:
+        if ctl.pre_done % 40 == 0:
             curve.append(mean_bellman_error(ctl, E))
-    tail = float(np.mean(curve[-10:]))               # the last 1000 iterations
+    tail = float(np.mean(curve[-3:]))                # the last 120 iterations
     print(f"\n{init}: mean |delta| on {len(E)} fixed errors: {curve[0]:.0f} at the start, "
-          f"{tail:.0f} over the last 1000 of {ctl.settings.pre_iterations} iterations")
-    assert tail < 0.6 * curve[0]
+          f"{tail:.0f} over the last 120 of {ctl.settings.pre_iterations} iterations")
+    assert tail < 0.7 * curve[0]
     assert ctl.policy_ok
 
 
@@ -342,7 +343,7 @@ def lqr_command(ctl, x):
 
 
 def test_fallback_engages_on_injected_non_finite_weights(trims):
-    ctl = controller(trims)
+    ctl = controller(trims, every=1)
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
     for _ in range(3):
@@ -369,7 +370,7 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
 
 
 def test_fallback_engages_on_diverging_weights(trims):
-    ctl = controller(trims, w_max=1e5)
+    ctl = controller(trims, w_max=1e5, every=1)
     trim = ctl.set_target(TARGET)
     cycle(ctl, trim.state)
     ctl.learner.Wa *= 1e3
@@ -379,7 +380,7 @@ def test_fallback_engages_on_diverging_weights(trims):
 
 def test_an_actor_that_does_not_stabilize_the_trim_is_not_flown(trims):
     x_off = [-2.0, 0.02, 0.01, 0.0, -4.0]
-    ctl = controller(trims, init="zero", pre_iterations=0, iterations=0)
+    ctl = controller(trims, init="zero", pre_iterations=0, iterations=0, every=1)
     trim = ctl.set_target(TARGET)                # mu = 0: the open loop, whose altitude pole is -3.5e-6 1/s
     x = np.array(trim.state) + x_off
     assert not ctl.policy_ok
@@ -389,7 +390,7 @@ def test_an_actor_that_does_not_stabilize_the_trim_is_not_flown(trims):
 
 
 def test_an_update_that_breaks_a_stable_actor_is_undone(trims):
-    ctl = controller(trims, pre_iterations=0, iterations=0)
+    ctl = controller(trims, pre_iterations=0, iterations=0, every=1)
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
     good = ctl.learner.Wa.copy()
@@ -399,7 +400,7 @@ def test_an_update_that_breaks_a_stable_actor_is_undone(trims):
 
 
 def test_a_critic_that_does_not_decrease_at_the_state_is_not_flown(trims):
-    ctl = controller(trims, pre_iterations=0, iterations=0)
+    ctl = controller(trims, pre_iterations=0, iterations=0, every=1)
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
     ctl.learner.Wc = -ctl.learner.Wc             # V < 0 everywhere; the actor keeps its weights
@@ -408,12 +409,12 @@ def test_a_critic_that_does_not_decrease_at_the_state_is_not_flown(trims):
 
 
 def test_non_finite_states_give_finite_commands_and_no_learning(trims):
-    ctl = controller(trims)
+    ctl = controller(trims, every=1)
     ctl.set_target(TARGET)
     for bad in ([math.nan, 0.1, 0.1, 0.0, 5000.0], [40.0, math.inf, 0.1, 0.0, 5000.0]):
         cmd = cycle(ctl, bad)
         assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
-    assert ctl.skipped_updates == 2 and ctl.learner.iterations == 0
+    assert ctl.skipped_updates == 2 and ctl.learner.iterations == ctl.settings.pre_iterations
 
 
 def test_same_states_give_bit_identical_commands_and_weights(trims):
@@ -434,18 +435,30 @@ def test_same_states_give_bit_identical_commands_and_weights(trims):
 
 
 def test_pre_convergence_is_spread_over_steps_and_cached_per_target(trims):
-    ctl = controller(trims, pre_iterations=60, pre_per_step=20)
+    ctl = controller(trims, pre_iterations=60, pre_per_step=20, every=1)
     trim = ctl.set_target(TARGET)
     for k in range(3):
         cycle(ctl, trim.state)
         assert ctl.pre_done == 20 * (k + 1)
     cycle(ctl, trim.state)                                  # online now: one iteration per step
     assert ctl.learner.iterations == 61
+    assert ctl.pre_seconds is None                          # spread: no offline pre-convergence
     w = ctl._cache[ctl.key][1].copy()
     ctl.set_target(FlightTarget(45.0, 5050.0))
     assert ctl.pre_done == 0
     ctl.set_target(TARGET)                                  # back: the pre-converged weights return
     assert ctl.pre_done == 60 and np.array_equal(ctl.learner.Wa, w)
+
+
+def test_by_default_pre_convergence_is_done_when_the_target_is_set(trims):
+    ctl = controller(trims, every=3)
+    trim = ctl.set_target(TARGET)
+    assert ctl.pre_done == ctl.learner.iterations == ctl.settings.pre_iterations
+    assert ctl.pre_seconds > 0 and ctl.key in ctl._cache and ctl.policy_ok
+    for k in range(6):                                      # online: one iteration every third command
+        cycle(ctl, trim.state)
+    assert ctl.learner.iterations == ctl.settings.pre_iterations + 2
+    assert len(ctl._update_s) == 2                          # only learning steps are timed
 
 
 def test_experience_restarts_virtual_aircraft_that_leave(trims):

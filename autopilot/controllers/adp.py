@@ -86,7 +86,7 @@ from . import FlightTarget
 from .adp_basis import PolynomialBasis
 from .adp_experience import NEAR_FRACTION, Experience
 from .adp_learning import ActorCritic, AdpGains
-from .adp_model import MODEL_KINDS, AdpModel, ErrorDynamics, make_model
+from .adp_model import MODEL_KINDS, N_STATE, AdpModel, ErrorDynamics, make_model
 from .csdre import GAME_Q, GAME_R, GAME_XI_E
 from .lqr import lqr_gain
 
@@ -99,6 +99,7 @@ ERROR_SCALE = (5.0, 0.1, 0.1, 0.1, 10.0)
 ZERO_START_DISCOUNT = 1.0      # 1/s: lambda at the start of a zero start's pre-convergence
 ANNEAL_FRACTION = 0.4          # ... falling linearly to 0 over this part of it
 NEAR_BETA = 0.3                # critic forgetting near the trim, where the fit is nearly exact (module docstring)
+MAX_BETA = 0.5                 # cap on a scaled forgetting factor
 _BE_WINDOW = 200               # iterations in each Bellman-error statistic
 _STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
 _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
@@ -114,10 +115,12 @@ class AdpSettings:
     model: str = "learned"                    # "airframe" or "learned"
     init: str = "lqr"                         # "lqr" or "zero"
     degree: int = 3                           # basis: monomials of degree 2..degree
-    points: int = 24                          # extrapolation errors (virtual aircraft) per iteration
-    iterations: int = 1                       # online iterations per control step
-    pre_iterations: int = 3000                # pre-convergence iterations per target
-    pre_per_step: int = 10                    # ... of them per control step
+    points: int = 24                          # online: extrapolation errors (virtual aircraft) per iteration
+    iterations: int = 1                       # online: iterations per learning step
+    every: int = 5                            # online: a learning step after every this many commands
+    pre_iterations: int = 400                 # pre-convergence iterations per target
+    pre_points: int = 200                     # pre-convergence: extrapolation errors per iteration
+    pre_per_step: int = 0                     # 0: pre-converge in set_target; else this many per command
     radius: float = 0.3                       # online starts around the current error (basis scales)
     radius_pre: float = 1.0                   # starts around the trim (basis scales)
     gains: AdpGains = AdpGains()
@@ -133,8 +136,10 @@ class AdpSettings:
             raise ValueError(f"ADP init must be one of {', '.join(INITS)}, got {self.init!r}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"ADP model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
-        if self.points < 2 or self.iterations < 0 or self.pre_iterations < 0 or self.pre_per_step < 1:
-            raise ValueError("ADP: at least 2 points, iterations >= 0, pre-iterations >= 0, 1 per step")
+        if min(self.points, self.pre_points) < 2 or min(self.iterations, self.pre_iterations, self.pre_per_step) < 0:
+            raise ValueError("ADP: at least 2 points per iteration, iteration counts >= 0")
+        if self.every < 1:
+            raise ValueError(f"ADP: a learning step every {self.every} commands is not possible")
         if not (self.radius > 0 and self.radius_pre > 0 and self.w_max > 0 and self.margin >= 0):
             raise ValueError("ADP: radii and the norm bound must be positive, the margin >= 0")
 
@@ -159,6 +164,7 @@ class AdpController:
         self.retrims = 0
         self.model_swaps = 0
         self.skipped_updates = 0
+        self.pre_seconds: float | None = None
         self.rejected_updates = 0
         self._good_found = False
         self.last_error = ""
@@ -200,7 +206,9 @@ class AdpController:
         w0 = self.basis.weights_from_matrix(P) if P is not None else np.zeros(self.basis.p)
         self.learner = ActorCritic(self.basis, self.Q, self.R, s.gains, w0, w0)
         self.experience = Experience(s.points, ERROR_SCALE, s.radius_pre, s.radius, s.seed)
+        self.pre_experience = Experience(s.pre_points, ERROR_SCALE, s.radius_pre, s.radius, s.seed + 1)
         self.pre_done = 0
+        self.commands = 0
         if self.key in self._cache:
             self._set_weights(self._cache[self.key])
             self.pre_done = s.pre_iterations
@@ -208,6 +216,9 @@ class AdpController:
         self._pending = None
         self._last_good = self._weights()
         self.policy_ok = self._good_found = self._linearization_ok()
+        if s.pre_per_step == 0 and self.pre_done < s.pre_iterations:
+            self._pending = np.zeros(N_STATE)           # offline: before the first command here
+            self.refresh()
         self.retrims += 1
         return lin.trim
 
@@ -230,18 +241,23 @@ class AdpController:
         return ActuatorCommand(float(u[0]), float(u[1]), float(u[2]))
 
     def refresh(self) -> None:
-        """The command is out: learn (pre-convergence first, then online), check the weights,
-        and prepare G and the policy decision for the next command."""
+        """The command is out: learn (pre-convergence first, then online every ``every`` commands),
+        check the weights, and prepare G and the policy decision for the next command."""
         if self._pending is None or self.learner is None:
             return
         e, self._pending = self._pending, None
+        s = self.settings
+        pre = self.pre_done < s.pre_iterations
+        if not pre:
+            self.commands += 1
+            if self.commands % s.every:
+                return                                  # no learning step: nothing to do
         t0 = time.perf_counter()
         if not np.isfinite(e).all():
             self.skipped_updates += 1
             return
-        s = self.settings
-        pre = self.pre_done < s.pre_iterations
-        n_iter = min(s.pre_per_step, s.pre_iterations - self.pre_done) if pre else s.iterations
+        remaining = s.pre_iterations - self.pre_done
+        n_iter = (remaining if s.pre_per_step == 0 else min(s.pre_per_step, remaining)) if pre else s.iterations
         try:
             with np.errstate(invalid="ignore", over="ignore", divide="ignore"):   # the safeguard checks
                 batch = self._learn(e, pre, n_iter)
@@ -255,26 +271,35 @@ class AdpController:
         self._safeguard(batch, e)
         if pre and self.pre_done >= s.pre_iterations and self.policy_ok:
             self._cache[self.key] = self._weights()
-        self._update_s.append(time.perf_counter() - t0)
+        if pre and s.pre_per_step == 0:
+            self.pre_seconds = time.perf_counter() - t0      # offline: not a control step's work
+        else:
+            self._update_s.append(time.perf_counter() - t0)
 
     # --- helpers ------------------------------------------------------------------
     def _learn(self, e: np.ndarray, pre: bool, n_iter: int):
-        """``n_iter`` iterations of the update laws; the batch of the last one (row 0: e)."""
-        s = self.settings
+        """``n_iter`` iterations of the update laws; the batch of the last one (row 0: e).
+
+        Pre-convergence uses its own, larger batch of virtual aircraft; its per-iteration gains
+        (forgetting, actor) are the online ones scaled by the ratio of the batch sizes."""
+        s, g = self.settings, self.settings.gains
+        exp = self.pre_experience if pre else self.experience
+        scale = s.pre_points / s.points if pre else 1.0
+        beta, ka1 = min(MAX_BETA, g.beta * scale), min(1.0, g.ka1 * scale)
         batch = None
         for _ in range(n_iter):
             # the schedule's fraction: a zero start walks it, an LQR start is at the full radius at once
             f = (self.pre_done / s.pre_iterations if s.init == "zero" else 1.0) if pre else None
-            E = self.experience.batch(e, f)
+            E = exp.batch(e, f)
             F, G = self.dyn.evaluate(E)
             batch = self.learner.bellman(E, F, G, self._discount(f))
             near = pre and f < NEAR_FRACTION
             self.learner.update(batch, current=not pre, active=self.basis.n_quadratic if near else None,
-                                beta=NEAR_BETA if near else None)
-            self.experience.advance(batch.edot[1:], e, f)
+                                beta=NEAR_BETA if near else beta, ka1=ka1)
+            exp.advance(batch.edot[1:], e, f)
             self._record_be(float(np.abs(batch.delta[1:]).mean()))
             self.pre_done += pre
-        if batch is None:                          # no learning this step: G and the checks still
+        if batch is None or pre:                   # G and the checks at the current error
             F, G = self.dyn.evaluate(e[None, :])
             batch = self.learner.bellman(e[None, :], F, G)
         return batch
@@ -362,6 +387,7 @@ class AdpController:
                 "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
                 "iterations_total": 0 if self.learner is None else self.learner.iterations,
                 "pre_iterations_done": getattr(self, "pre_done", 0), "skipped_updates": self.skipped_updates,
+                "pre_convergence_s": self.pre_seconds,
                 "rejected_updates": self.rejected_updates,
                 "bellman_error": {"first": float(np.mean(self._be_first)) if self._be_first else None,
                                   "recent": float(np.mean(self._be_recent)) if self._be_recent else None},
@@ -379,7 +405,8 @@ def adp_from_params(get: Callable[[str], float], trims: TrimCache, learned=None)
         r=(get("GAME_R_ELEV"), get("GAME_R_THR")), r_span=get("ADP_R_SPAN"),
         model=MODEL_KINDS[int(get("ADP_MODEL"))], init=INITS[int(get("ADP_INIT"))],
         degree=int(get("ADP_DEGREE")), points=int(get("ADP_POINTS")), iterations=int(get("ADP_ITERS")),
-        pre_iterations=int(get("ADP_PRE")), pre_per_step=int(get("ADP_PRE_STEP")), radius=get("ADP_RADIUS"),
+        every=int(get("ADP_EVERY")), pre_iterations=int(get("ADP_PRE")), pre_points=int(get("ADP_PRE_PTS")),
+        pre_per_step=int(get("ADP_PRE_STEP")), radius=get("ADP_RADIUS"),
         radius_pre=get("ADP_RAD_PRE"), gains=gains, w_max=get("ADP_W_MAX"), margin=get("ADP_MARGIN"),
         xi_e=get("GAME_XI_E"), seed=int(get("ADP_SEED")))
     return AdpController(trims, learned, settings)

@@ -133,13 +133,14 @@ class ActorCritic:
 
     # --- one iteration of the update laws -----------------------------------------
     def update(self, batch: BellmanBatch, current: bool = True, active: int | None = None,
-               beta: float | None = None) -> None:
+               beta: float | None = None, ka1: float | None = None) -> None:
         """One iteration on batch rows 1.. (the extrapolation points, weight 1 / N each) and,
         with ``current``, row 0 (the current error, weight 1). With ``active``
-        only the first that many weights learn (the others keep their values); ``beta``
-        overrides the forgetting factor for this iteration."""
+        only the first that many weights learn (the others keep their values); ``beta`` and
+        ``ka1`` override the forgetting factor and the actor gain for this iteration."""
         g = self.gains
         beta = g.beta if beta is None else beta
+        ka1 = g.ka1 if ka1 is None else ka1
         c = np.full(len(batch.delta), 1.0 / max(len(batch.delta) - 1, 1))
         c[0] = 1.0 if current else 0.0
         om, delta = batch.omega, batch.delta
@@ -157,7 +158,7 @@ class ActorCritic:
         cross = g.kc * (wgt * (om @ self.Wc) / 4.0) @ g_sigma_wa
         Wc_old = self.Wc
         self.Wc = Wc_old - step
-        dWa = -g.ka1 * (self.Wa - Wc_old) - g.ka2 * self.Wa + cross
+        dWa = -ka1 * (self.Wa - Wc_old) - g.ka2 * self.Wa + cross
         dWa[k:] = 0.0
         self.Wa = self.Wa + dWa
         self.iterations += 1
