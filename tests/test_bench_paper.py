@@ -1,6 +1,7 @@
 """The paper's comparison: the cost and settling of the coordinated controller through the full
 MAVLink SITL, and the benchmark command's documented JSON."""
 import json
+import re
 import subprocess
 import sys
 
@@ -65,4 +66,5 @@ def test_bench_paper_cli_writes_the_documented_json(tmp_path):
         assert all(np.isfinite(c["final_state"]))
     assert (tmp_path / "states.png").stat().st_size > 10_000 and (tmp_path / "controls.png").exists()
     assert "| csdre_manifold |" in proc.stdout and "| adp_zero_init |" in proc.stdout
-    assert "csdre_manifold saves" in proc.stdout and "against adp" in proc.stdout
+    assert re.search(r"csdre_manifold (saves|costs) [0-9.]+ % (of|more than) adp.s J", proc.stdout)
+    assert r["controllers"]["adp"]["adp"]["pre_convergence_s"] > 0

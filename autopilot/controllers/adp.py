@@ -31,23 +31,26 @@ Phases, per target:
   ``ZERO_START_DISCOUNT`` to 0 over the first ``ANNEAL_FRACTION`` of
   pre-convergence. With a large lambda every policy is admissible and the
   solution unique; it is followed continuously to the undiscounted one;
-- pre-convergence by simulation of experience (offline in the sense that no
-  flight data enters it): ``pre_iterations`` iterations about the trim,
-  ``pre_per_step`` of them after each command (:meth:`refresh`), so a new target
-  never stalls the loop. Meanwhile the current weights fly (an LQR start flies
-  its LQR actor). A zero start walks the schedule of :mod:`.adp_experience`
-  (near the trim with the quadratic weights only and a fast-forgetting critic,
+- pre-convergence by simulation of experience, offline: ``pre_iterations``
+  iterations about the trim with a batch of ``pre_points`` virtual aircraft
+  (per-iteration gains scaled by the batch size) when the target is set, before
+  its first command, and cached per target (``pre_per_step`` > 0 spreads them
+  over that many after each command instead, flying the current weights
+  meanwhile). A zero start walks the schedule of :mod:`.adp_experience` (near
+  the trim with the quadratic weights only and a fast-forgetting critic,
   ``NEAR_BETA``, then outwards); an LQR start already has the quadratic part
   right (for a smooth system the CARE solution is the quadratic term of the
-  optimal value) and learns at the full radius from the start. The result is
-  cached per target;
-- online adaptation: then ``iterations`` per step, the current error's Bellman
-  error included.
+  optimal value) and learns at the full radius from the start;
+- online adaptation: ``iterations`` after every ``every``-th command, around the
+  current error as well as the trim, the current error's Bellman error
+  included. Work after the command is out still costs command time: it keeps
+  the autopilot busy between lockstep steps, and the plant's wake-up then
+  preempts the autopilot inside the next command's sendto (ten iterations
+  after every command made the median step 3.4x fixed-span LQR's).
 
 The command (:meth:`command`) evaluates the actor at the fresh state with the
-input matrix G of the previous step (computed in :meth:`refresh`, one 10 ms
-sample old, as the game's gains are): a polynomial gradient and two small
-products.
+input matrix G of the last learning step (up to ``every`` samples old): a
+polynomial gradient and two small products.
 
 Safeguards, after every update (:meth:`_safeguard`): weights that are not
 finite or exceed ``w_max`` in norm are replaced by the last good ones and LQR
@@ -84,7 +87,7 @@ from morph_core.trim import TrimPoint
 from ..trim_cache import TrimCache
 from . import FlightTarget
 from .adp_basis import PolynomialBasis
-from .adp_experience import NEAR_FRACTION, Experience
+from .adp_experience import NEAR_FRACTION, NEAR_RADIUS, Experience
 from .adp_learning import ActorCritic, AdpGains
 from .adp_model import MODEL_KINDS, N_STATE, AdpModel, ErrorDynamics, make_model
 from .csdre import GAME_Q, GAME_R, GAME_XI_E
@@ -117,7 +120,7 @@ class AdpSettings:
     degree: int = 3                           # basis: monomials of degree 2..degree
     points: int = 24                          # online: extrapolation errors (virtual aircraft) per iteration
     iterations: int = 1                       # online: iterations per learning step
-    every: int = 5                            # online: a learning step after every this many commands
+    every: int = 20                           # online: a learning step after every this many commands
     pre_iterations: int = 400                 # pre-convergence iterations per target
     pre_points: int = 200                     # pre-convergence: extrapolation errors per iteration
     pre_per_step: int = 0                     # 0: pre-converge in set_target; else this many per command
@@ -373,10 +376,14 @@ class AdpController:
             return False
 
     def _value_decreasing(self, batch, e: np.ndarray) -> bool:
-        """At the current error (batch row 0): V > 0 and dV/dt < 0 along the actor's model flight."""
+        """At the current error (batch row 0): V > 0 and dV/dt < 0 along the actor's model flight.
+
+        Only beyond ``NEAR_RADIUS`` basis scales of the trim: nearer, the linearization check
+        already decides, and a critic that is a Lyapunov function there only to within its fit
+        would turn sensor noise into fallbacks."""
         ac = self.learner
-        if not float(e @ self.Q @ e) > 1e-9:
-            return True                                # at the trim there is nothing to decrease
+        if not np.abs(e / self.basis.scale).max() > NEAR_RADIUS:
+            return True
         v_dot = float((batch.grads[0] @ batch.edot[0]) @ ac.Wc)
         return float(ac.Wc @ self.basis.values(e)) > 0.0 and v_dot < 0.0
 

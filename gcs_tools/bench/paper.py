@@ -68,6 +68,9 @@ ROWS = {**{name: (name, ()) for name in CONTROLLERS},
         "adp_airframe": ("adp", ("ADP_MODEL=0", "ADP_R_SPAN=30"))}
 
 
+ADP_STATS = ("model", "init", "basis", "pre_convergence_s", "bellman_error", "rejected_updates", "iterations_total")
+
+
 def row_setup(row: str) -> tuple[str, tuple[str, ...]]:
     """(controller, NAME=VALUE parameters) of a table row."""
     if row not in ROWS:
@@ -195,9 +198,11 @@ def run(through: str = "mavlink", noise: str = "none", controllers=tuple(ROWS), 
         s = r["stats"] or {}
         it = s.get("iterations") or {}
         out[name] = {**cost(r["columns"], r["trim"], seconds), "step_time_ms": r["step_time_ms"],
-                     "fallbacks": int(s.get("fallbacks", 0)),
+                     "fallbacks": int(s.get("fallbacks", 0)), "fallback_kinds": s.get("fallback_kinds"),
                      "iterations": {"median": it.get("median"), "max": it.get("max")},
                      "solver": s.get("solver"), "realtime_factor": r.get("realtime_factor")}
+        if row_setup(name)[0] == "adp":
+            out[name]["adp"] = {k: s.get(k) for k in ADP_STATS}
     base = out[BASELINE]["cost"] if BASELINE in out else None
     saving = {n: (100.0 * (1.0 - v["cost"] / base) if base else None) for n, v in out.items() if n != BASELINE}
     coordinated = out[COORDINATED]["cost"] if COORDINATED in out else None
@@ -248,8 +253,9 @@ def markdown(r: dict) -> str:
     for name, pct in r.get("csdre_manifold_saving_vs_adp_pct", {}).items():
         q = ratios.get(name)
         budget = ", budget 2x" if r["through"] == "mavlink" else ", controller.command() alone"
-        step = "" if q is None else (f"; its step time is {q['median']:.2f}x / {q['p99']:.2f}x fixed-span LQR's "
-                                     f"(median / p99{budget})")
-        lines.append(f"csdre_manifold saves {pct:.1f} % against {name} (the paper: "
+        step = "" if q is None else (f"; {name}'s step time is {q['median']:.2f}x / {q['p99']:.2f}x fixed-span "
+                                     f"LQR's (median / p99{budget})")
+        verb = f"saves {pct:.1f} % of" if pct >= 0 else f"costs {-pct:.1f} % more than"
+        lines.append(f"csdre_manifold {verb} {name}'s J (the paper: it saves "
                      f"{r.get('paper_saving_vs_adp_pct', PAPER_SAVING_VS_ADP_PCT)} % against its ADP){step}.")
     return "\n".join(lines) + "\n"
