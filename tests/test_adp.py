@@ -350,9 +350,7 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
         cycle(ctl, x)
     good = ctl.learner.Wa.copy()
     ctl.learner.Wa[7] = math.nan
-    cmd = ctl.command(x)                         # the actor gives NaN: this command is LQR's
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
-    assert ctl.fallbacks["non_finite_command"] == 1
+    ctl.command(x)
     ctl.refresh()                                # the update sees NaN weights: back to the last good
     assert ctl.fallbacks["non_finite_weights"] == 1
     assert np.array_equal(ctl.learner.Wa, good) and np.all(np.isfinite(ctl.learner.Wc))
@@ -367,6 +365,16 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
     cmd = cycle(ctl, x)
     assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
     assert ctl.policy_ok
+
+
+def test_a_command_that_overflows_is_replaced(trims):
+    ctl = controller(trims, every=1)
+    trim = ctl.set_target(TARGET)
+    x = np.array(trim.state) + [1e300, 0.0, 0.0, 0.0, 0.0]
+    cmd = ctl.command(x)                         # the actor's cubic terms overflow; LQR's product does not
+    assert ctl.fallbacks["non_finite_command"] == 1
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
+    assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
 
 
 def test_fallback_engages_on_diverging_weights(trims):
@@ -539,3 +547,23 @@ def test_learned_drift_is_the_model_as_flown_with_the_geometry_rows(airframe, le
         h = 1e-4
         slope = (learned.f_as_flown(X, np.full(6, xi + h)) - learned.f_as_flown(X, np.full(6, xi - h))) / (2 * h)
         assert model.span_column(X, xi)[:, [0, 1, 3]] == pytest.approx(slope[:, [0, 1, 3]], rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("degree", [2, 3, 4])
+def test_the_tensor_form_has_the_basis_gradient(degree):
+    b = PolynomialBasis(SCALE, degree)
+    rng = np.random.default_rng(degree)
+    w = rng.standard_normal(b.p)
+    form = b.form(w)
+    for e in rng.standard_normal((5, 5)) * SCALE:
+        assert form.gradient(e) == pytest.approx(b.gradient_dot(e, w), rel=1e-12, abs=1e-12)
+
+
+def test_the_command_is_the_actor_of_the_method(trims):
+    ctl = controller(trims, every=1)
+    trim = ctl.set_target(TARGET)
+    x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
+    cycle(ctl, x)
+    cmd = ctl.command(x)                                     # mu = -1/2 R^-1 G^T grad(sigma)^T W_a
+    mu = ctl.learner.actor(ctl.basis.gradient_dot(x - ctl.x_e, ctl.learner.Wa), ctl._G_held)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(ctl.u_e + mu, rel=1e-12)

@@ -49,8 +49,9 @@ Phases, per target:
   after every command made the median step 3.4x fixed-span LQR's).
 
 The command (:meth:`command`) evaluates the actor at the fresh state with the
-input matrix G of the last learning step (up to ``every`` samples old): a
-polynomial gradient and two small products.
+input matrix G of the last learning step (up to ``every`` samples old): the
+gradient of the actor's value, kept as symmetric tensors (a few 5-element
+products), and one 3 x 5 product.
 
 Safeguards, after every update (:meth:`_safeguard`): weights that are not
 finite or exceed ``w_max`` in norm are replaced by the last good ones and LQR
@@ -219,6 +220,7 @@ class AdpController:
         self._pending = None
         self._last_good = self._weights()
         self.policy_ok = self._good_found = self._linearization_ok()
+        self._prepare_actor()
         if s.pre_per_step == 0 and self.pre_done < s.pre_iterations:
             self._pending = np.zeros(N_STATE)           # offline: before the first command here
             self.refresh()
@@ -233,7 +235,7 @@ class AdpController:
         u = None
         if self.policy_ok:
             with np.errstate(invalid="ignore", over="ignore"):     # a non-finite actor is caught below
-                u = self.u_e + self.learner.actor(self.basis.gradient_dot(e, self.learner.Wa), self._G_held)
+                u = self.u_e + self._actor_gain @ self._actor_form.gradient(e)
             if not np.isfinite(u).all():
                 self.fallbacks["non_finite_command"] += 1
                 u = None
@@ -345,6 +347,7 @@ class AdpController:
             self._set_weights(self._last_good)
             self.fallbacks[bad] += 1
             self.policy_ok = False
+            self._prepare_actor()
             return
         if batch is not None and np.isfinite(batch.G[0]).all():
             self._G_held = batch.G[0]
@@ -358,10 +361,16 @@ class AdpController:
             self._good_found = True
         decreasing = batch is None or self._value_decreasing(batch, e)
         self.policy_ok = lin_ok and decreasing
+        self._prepare_actor()
         if not lin_ok:
             self.fallbacks["unstable_linearization"] += 1
         elif not decreasing:
             self.fallbacks["value_not_decreasing"] += 1
+
+    def _prepare_actor(self) -> None:
+        """What the command needs of the actor: its value as tensors and -1/2 R^-1 G^T."""
+        self._actor_form = self.basis.form(self.learner.Wa)
+        self._actor_gain = -0.5 * self.learner.R_inv @ self._G_held.T
 
     def _linearization_ok(self) -> bool:
         """The actor's linearization about the trim has every pole left of -margin."""

@@ -46,6 +46,25 @@ def monomial_exponents(n: int, degree: int, lowest: int = 2) -> np.ndarray:
     return np.array(rows, dtype=np.int64)
 
 
+class PolynomialForm:
+    """sum_d T_d[z, ..., z] with z = e / s and T_d symmetric: its gradient costs a few tiny products."""
+
+    def __init__(self, scale: np.ndarray, tensors: list[np.ndarray]):
+        self.scale = scale
+        self.tensors = tensors                # degrees 2, 3, ... in order
+
+    def gradient(self, e: np.ndarray) -> np.ndarray:
+        """d/de of the form at one error e (n,)."""
+        z = e / self.scale
+        g = np.zeros_like(z)
+        for T in self.tensors:
+            d, v = T.ndim, T
+            for _ in range(d - 1):
+                v = v @ z
+            g = g + d * v
+        return g / self.scale
+
+
 class PolynomialBasis:
     """sigma(e) and its gradient d sigma / d e for one error or a batch of them.
 
@@ -87,6 +106,19 @@ class PolynomialBasis:
         self._grad_index = lower
         self._grad_coef_scaled = self._grad_coef / scale                          # chain rule: z = e / s
         self._quad_ij = [tuple(np.repeat(np.arange(n), row)) for row in self.E[:self.n_quadratic]]
+        # For :meth:`form`: per degree, each tensor entry's monomial and its share 1 / (permutations)
+        self._tensor_index = {}
+        for d in range(2, degree + 1):
+            monomial, flat, share = [], [], []
+            for j, row in enumerate(self.E):
+                if row.sum() != d:
+                    continue
+                perms = set(itertools.permutations(np.repeat(np.arange(n), row)))
+                for idx in perms:
+                    monomial.append(j)
+                    flat.append(int(np.ravel_multi_index(idx, (n,) * d)))
+                    share.append(1.0 / len(perms))
+            self._tensor_index[d] = (np.array(monomial), np.array(flat), np.array(share))
 
     def _monomials(self, Z: np.ndarray) -> np.ndarray:
         """Every monomial of degree 0..degree at each z: (M, table size)."""
@@ -111,6 +143,18 @@ class PolynomialBasis:
     def gradient_dot(self, e, w) -> np.ndarray:
         """grad sigma(e)^T w = d (w^T sigma) / d e for one error: (n,)."""
         return self.gradients(e).T @ w
+
+    def form(self, w) -> "PolynomialForm":
+        """w^T sigma as symmetric tensors, for fast gradients at single errors (the actor)."""
+        w = np.asarray(w, dtype=float)
+        if w.shape != (self.p,):
+            raise BasisError(f"weights must have {self.p} entries, got shape {w.shape}")
+        tensors = []
+        for d, (monomial, flat, share) in sorted(self._tensor_index.items()):
+            T = np.zeros(self.n ** d)
+            T[flat] = w[monomial] * share        # every entry belongs to exactly one monomial
+            tensors.append(T.reshape((self.n,) * d))
+        return PolynomialForm(self.scale, tensors)
 
     def _scaled(self, e) -> tuple[np.ndarray, bool]:
         e = np.asarray(e, dtype=float)
