@@ -555,8 +555,11 @@ def test_the_tensor_form_has_the_basis_gradient(degree):
     rng = np.random.default_rng(degree)
     w = rng.standard_normal(b.p)
     form = b.form(w)
+    M = rng.standard_normal((3, 5))
+    actor = form.times_gradient(M)
     for e in rng.standard_normal((5, 5)) * SCALE:
         assert form.gradient(e) == pytest.approx(b.gradient_dot(e, w), rel=1e-12, abs=1e-12)
+        assert actor(e) == pytest.approx(M @ b.gradient_dot(e, w), rel=1e-10, abs=1e-10)
 
 
 def test_the_command_is_the_actor_of_the_method(trims):

@@ -49,9 +49,10 @@ Phases, per target:
   after every command made the median step 3.4x fixed-span LQR's).
 
 The command (:meth:`command`) evaluates the actor at the fresh state with the
-input matrix G of the last learning step (up to ``every`` samples old): the
-gradient of the actor's value, kept as symmetric tensors (a few 5-element
-products), and one 3 x 5 product.
+input matrix G of the last learning step (up to ``every`` samples old), kept as
+-1/2 R^-1 G^T times the gradient of the actor's value folded into one tensor per
+degree (a few 5-element products per command: the step time through MAVLink is
+sensitive to every microsecond of command work, see :meth:`refresh`).
 
 Safeguards, after every update (:meth:`_safeguard`): weights that are not
 finite or exceed ``w_max`` in norm are replaced by the last good ones and LQR
@@ -73,6 +74,7 @@ count of iterations, so a lockstep flight is reproducible.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -229,21 +231,19 @@ class AdpController:
 
     # --- control step -----------------------------------------------------------
     def command(self, x: Sequence[float]) -> ActuatorCommand:
-        """The actor at x with the input matrix of the previous step; LQR when it is not flown."""
+        """The actor at x with the input matrix of the last learning step; LQR when it is not flown."""
         e = np.asarray(x, dtype=float) - self.x_e
         self._pending = e
-        u = None
         if self.policy_ok:
             with np.errstate(invalid="ignore", over="ignore"):     # a non-finite actor is caught below
-                u = self.u_e + self._actor_gain @ self._actor_form.gradient(e)
-            if not np.isfinite(u).all():
-                self.fallbacks["non_finite_command"] += 1
-                u = None
-        if u is None:
-            u = self.u_e - self.K_lqr @ e
-            if not np.isfinite(u).all():
-                u = self.u_e
-        return ActuatorCommand(float(u[0]), float(u[1]), float(u[2]))
+                u = (self.u_e + self._actor(e)).tolist()
+            if all(map(math.isfinite, u)):
+                return ActuatorCommand(*u)
+            self.fallbacks["non_finite_command"] += 1
+        u = (self.u_e - self.K_lqr @ e).tolist()
+        if not all(map(math.isfinite, u)):
+            u = self.u_e.tolist()
+        return ActuatorCommand(*u)
 
     def refresh(self) -> None:
         """The command is out: learn (pre-convergence first, then online every ``every`` commands),
@@ -368,9 +368,8 @@ class AdpController:
             self.fallbacks["value_not_decreasing"] += 1
 
     def _prepare_actor(self) -> None:
-        """What the command needs of the actor: its value as tensors and -1/2 R^-1 G^T."""
-        self._actor_form = self.basis.form(self.learner.Wa)
-        self._actor_gain = -0.5 * self.learner.R_inv @ self._G_held.T
+        """The actor for the command: e -> -1/2 R^-1 G^T grad V_a(e) as folded tensors."""
+        self._actor = self.basis.form(self.learner.Wa).times_gradient(-0.5 * self.learner.R_inv @ self._G_held.T)
 
     def _linearization_ok(self) -> bool:
         """The actor's linearization about the trim has every pole left of -margin."""

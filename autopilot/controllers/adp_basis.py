@@ -64,6 +64,33 @@ class PolynomialForm:
             g = g + d * v
         return g / self.scale
 
+    def times_gradient(self, M: np.ndarray) -> "GradientMap":
+        """e -> M grad(e) for a fixed matrix M (m, n), with the scales and M folded into the tensors."""
+        terms = []
+        for T in self.tensors:
+            d = T.ndim
+            Te = d * T
+            for axis in range(d):                  # z = e / s on every index
+                shape = [1] * d
+                shape[axis] = -1
+                Te = Te / self.scale.reshape(shape)
+            terms.append(np.tensordot(M, Te, axes=(1, 0)))     # (m, n, ..., n): d - 1 trailing indices
+        return GradientMap(terms)
+
+
+class GradientMap:
+    """e -> sum_d K_d[e, ..., e]: a vector polynomial of one error, evaluated by tiny products."""
+
+    def __init__(self, terms: list[np.ndarray]):
+        self.terms = terms
+
+    def __call__(self, e: np.ndarray) -> np.ndarray:
+        # Horner: ((K_4 e + K_3) e + K_2) e, one product per degree
+        v = self.terms[-1]
+        for K in self.terms[-2::-1]:
+            v = v @ e + K
+        return v @ e
+
 
 class PolynomialBasis:
     """sigma(e) and its gradient d sigma / d e for one error or a batch of them.
