@@ -80,7 +80,7 @@ SPECS = (
     ParamSpec("ADP_DEGREE", 3, 2, 4, "int", "adp: critic basis, monomials of the scaled error of degree 2 up to this", INT32),
     ParamSpec("ADP_POINTS", 24, 2, 1000, "int", "adp: extrapolation errors per online iteration", INT32),
     ParamSpec("ADP_ITERS", 1, 0, 50, "int", "adp: iterations per online learning step", INT32),
-    ParamSpec("ADP_EVERY", 20, 1, 1000, "int", "adp: an online learning step after every this many commands", INT32),
+    ParamSpec("ADP_EVERY", 50, 1, 1000, "int", "adp: an online learning step after every this many commands", INT32),
     ParamSpec("ADP_PRE", 400, 0, 100000, "int", "adp: pre-convergence iterations per new target", INT32),
     ParamSpec("ADP_PRE_PTS", 200, 2, 1000, "int", "adp: extrapolation errors per pre-convergence iteration", INT32),
     ParamSpec("ADP_PRE_STEP", 0, 0, 1000, "int",

@@ -123,7 +123,7 @@ class AdpSettings:
     degree: int = 3                           # basis: monomials of degree 2..degree
     points: int = 24                          # online: extrapolation errors (virtual aircraft) per iteration
     iterations: int = 1                       # online: iterations per learning step
-    every: int = 20                           # online: a learning step after every this many commands
+    every: int = 50                           # online: a learning step after every this many commands
     pre_iterations: int = 400                 # pre-convergence iterations per target
     pre_points: int = 200                     # pre-convergence: extrapolation errors per iteration
     pre_per_step: int = 0                     # 0: pre-converge in set_target; else this many per command
