@@ -24,7 +24,7 @@ Phases, per target:
   weights 0: the actor is then LQR with G(e) taken at the state); "zero" starts
   both at 0. From zero the plain laws converged, on the aircraft's linearization,
   to a non-stabilizing solution of the Riccati equation (a closed-loop pole at
-  +0.197 1/s, the mirror image of the LQR's -0.197): every solution zeroes the
+  +0.196 1/s, the mirror image of the LQR's -0.196): every solution zeroes the
   Bellman error, and the zero policy is only marginally stable (the altitude
   mode's pole is -3.5e-6 1/s). So a zero start anneals a discount: the Bellman
   error of the discounted problem, delta - lambda V, with lambda falling from
@@ -52,7 +52,7 @@ The command (:meth:`command`) evaluates the actor at the fresh state with the
 input matrix G of the last learning step (up to ``every`` samples old), kept as
 -1/2 R^-1 G^T times the gradient of the actor's value folded into one tensor per
 degree (a few 5-element products per command: the step time through MAVLink is
-sensitive to every microsecond of command work, see :meth:`refresh`).
+sensitive to every microsecond of work per step, see above).
 
 Safeguards, after every update (:meth:`_safeguard`): weights that are not
 finite or exceed ``w_max`` in norm are replaced by the last good ones and LQR
@@ -62,7 +62,8 @@ passed, an update that breaks this is undone (counted as rejected), because
 learning left to itself drifted, in some flights, to a non-stabilizing solution
 of the HJB equation and stayed there; before any actor has passed (a zero start)
 LQR flies. The actor flies a command only if the critic also decreases along
-its model flight at the current error (V > 0 and dV/dt < 0 there: the Bellman
+its model flight at the current error, beyond ``NEAR_RADIUS`` basis scales of the
+trim (V > 0 and dV/dt < 0 there: the Bellman
 equation says dV/dt = -r). Otherwise, and when a command is not finite, the
 command comes from LQR on the airframe's linearization with the same weights
 (span as a third input); every such command is counted as a fallback, by kind.
@@ -172,6 +173,7 @@ class AdpController:
         self.skipped_updates = 0
         self.pre_seconds: float | None = None
         self.rejected_updates = 0
+        self.iterations_total = 0                       # over every target, pre-convergence included
         self._good_found = False
         self.last_error = ""
         self.policy_ok = False
@@ -304,6 +306,7 @@ class AdpController:
             exp.advance(batch.edot[1:], e, f)
             self._record_be(float(np.abs(batch.delta[1:]).mean()))
             self.pre_done += pre
+            self.iterations_total += 1
         if batch is None or pre:                   # G and the checks at the current error
             F, G = self.dyn.evaluate(e[None, :])
             batch = self.learner.bellman(e[None, :], F, G)
@@ -400,7 +403,7 @@ class AdpController:
         return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
                 "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
                 "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
-                "iterations_total": 0 if self.learner is None else self.learner.iterations,
+                "iterations_total": self.iterations_total,
                 "pre_iterations_done": getattr(self, "pre_done", 0), "skipped_updates": self.skipped_updates,
                 "pre_convergence_s": self.pre_seconds,
                 "rejected_updates": self.rejected_updates,
