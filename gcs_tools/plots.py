@@ -46,8 +46,8 @@ def plot_comparison(flights: dict[str, dict[str, np.ndarray]], directory: str | 
         fig, axes = plt.subplots(len(panels), 1, figsize=(8, 1.9 * len(panels)), sharex=True)
         for ax, (key, label) in zip(axes, panels):
             for ctl, cols in flights.items():
-                # the ADP rows dashed: seven controllers on one set of axes stay apart
-                ax.plot(cols["time_s"], cols[key], lw=1.1, label=ctl, ls="--" if ctl.startswith("adp") else "-")
+                # the ADP rows dash-dotted: seven controllers on one set of axes stay apart
+                ax.plot(cols["time_s"], cols[key], lw=1.1, label=ctl, ls="-." if ctl.startswith("adp") else "-")
             ax.set_ylabel(label, fontsize=8)
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7, ncol=2)
