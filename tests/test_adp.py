@@ -23,6 +23,7 @@ from autopilot.controllers.adp_model import (
     ErrorDynamics,
     LearnedAdpModel,
 )
+from autopilot.learning.bundle import unpack_bundle
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
 from autopilot.params import CONTROLLERS, ParamError, ParamStore
@@ -570,3 +571,22 @@ def test_the_command_is_the_actor_of_the_method(trims):
     cmd = ctl.command(x)                                     # mu = -1/2 R^-1 G^T grad(sigma)^T W_a
     mu = ctl.learner.actor(ctl.basis.gradient_dot(x - ctl.x_e, ctl.learner.Wa), ctl._G_held)
     assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(ctl.u_e + mu, rel=1e-12)
+
+
+def test_a_model_update_keeps_the_weights_and_learns_on(trims, learned):
+    ctl = AdpController(trims, learned, AdpSettings(every=1))
+    trim = ctl.set_target(TARGET)
+    n = ctl.iterations_total
+    w = ctl.learner.Wa.copy()
+    meta, arrays, digest = unpack_bundle(default_bundle_path().read_bytes())
+    arrays = dict(arrays)
+    arrays["a"] = arrays["a"] * (1.0 + 0.01 * np.random.default_rng(7).standard_normal(arrays["a"].shape))
+    ctl.set_model(LearnedModel(meta, arrays, digest + "-perturbed"))
+    assert ctl.model_swaps == 1 and ctl.iterations_total == n and np.array_equal(ctl.learner.Wa, w)
+    assert ctl.policy_ok and not ctl._cache
+    cycle(ctl, trim.state)
+    assert ctl.iterations_total == n + 1
+    flying = ctl.model
+    with pytest.raises(MorphError):                          # unusable here: refused, the old one flies
+        ctl.set_model(BrokenModel())
+    assert ctl.model_swaps == 1 and ctl.model is flying

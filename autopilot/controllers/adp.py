@@ -184,17 +184,22 @@ class AdpController:
 
     # --- model and target -----------------------------------------------------
     def set_model(self, learned) -> None:
-        """A new learned model between two steps; with the learned model the learning restarts."""
+        """A new learned model between two steps. The weights stay and keep learning online on
+        the new model (no new pre-convergence: model updates arrive in flight, and a
+        pre-convergence would hold the loop); pre-converged weights of other targets are dropped.
+        A model unusable at the current trim raises, and the old one keeps flying."""
         if self.settings.model != "learned":
             return
         model = make_model("learned", self.trims.airframe, learned)
-        if self.target is not None:
-            ErrorDynamics.at_trim(model, self.trim)       # refuse a model unusable here, keep flying
+        dyn = ErrorDynamics.at_trim(model, self.trim) if self.target is not None else None
         self.model = model
         self._cache.clear()
         self.model_swaps += 1
-        if self.target is not None:
-            self.set_target(self.target)
+        if dyn is not None:
+            self.dyn = dyn
+            self._G_held = dyn.G0
+            self.policy_ok = self._linearization_ok()
+            self._prepare_actor()
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         s = self.settings
