@@ -590,3 +590,18 @@ def test_a_model_update_keeps_the_weights_and_learns_on(trims, learned):
     with pytest.raises(MorphError):                          # unusable here: refused, the old one flies
         ctl.set_model(BrokenModel())
     assert ctl.model_swaps == 1 and ctl.model is flying
+
+
+def test_in_real_time_a_new_target_is_never_one_long_stall(trims):
+    """Lockstep: the whole pre-convergence runs before the first command. Real time: a few iterations
+    after each command, so setting a target does not hold the loop."""
+    from autopilot.controllers.adp import REALTIME_PRE_ITERATIONS_PER_STEP
+    lockstep = controller(trims)
+    lockstep.set_target(TARGET)
+    assert lockstep.pre_done == lockstep.settings.pre_iterations
+    realtime = controller(trims)
+    realtime.set_lockstep(False)
+    realtime.set_target(TARGET)
+    assert realtime.pre_done == 0
+    cycle(realtime, realtime.x_e)
+    assert realtime.pre_done == REALTIME_PRE_ITERATIONS_PER_STEP

@@ -108,6 +108,9 @@ ANNEAL_FRACTION = 0.4          # ... falling linearly to 0 over this part of it
 NEAR_BETA = 0.3                # critic forgetting near the trim, where the fit is nearly exact (module docstring)
 MAX_BETA = 0.5                 # cap on a scaled forgetting factor
 _BE_WINDOW = 200               # iterations in each Bellman-error statistic
+# Real time: a new target's pre-convergence runs this many iterations after each command (~1-2 ms),
+# so 400 take 4 s of flight on the LQR-started weights instead of one 0.4-0.9 s stall of the loop.
+REALTIME_PRE_ITERATIONS_PER_STEP = 10
 _STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
 _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
 FALLBACK_KINDS = ("unstable_linearization", "value_not_decreasing", "non_finite_weights", "weight_norm",
@@ -157,6 +160,7 @@ class AdpController:
     name = "adp"
 
     def __init__(self, trims: TrimCache, learned=None, settings: AdpSettings = AdpSettings()):
+        self.realtime = False       # lockstep until the vehicle says otherwise (set_lockstep)
         self.trims = trims
         self.settings = settings
         self.model: AdpModel = make_model(settings.model, trims.airframe, learned)
@@ -230,11 +234,20 @@ class AdpController:
         self._last_good = self._weights()
         self.policy_ok = self._good_found = self._linearization_ok()
         self._prepare_actor()
-        if s.pre_per_step == 0 and self.pre_done < s.pre_iterations:
+        if self._pre_chunk() == 0 and self.pre_done < s.pre_iterations:
             self._pending = np.zeros(N_STATE)           # offline: before the first command here
             self.refresh()
         self.retrims += 1
         return lin.trim
+
+    def set_lockstep(self, lockstep: bool) -> None:
+        """In real time a new target's pre-convergence is spread over the steps (never one long stall)."""
+        self.realtime = not lockstep
+
+    def _pre_chunk(self) -> int:
+        """Pre-convergence iterations per step; 0: all of them before the first command (lockstep)."""
+        s = self.settings
+        return s.pre_per_step or (REALTIME_PRE_ITERATIONS_PER_STEP if self.realtime else 0)
 
     # --- control step -----------------------------------------------------------
     def command(self, x: Sequence[float]) -> ActuatorCommand:
@@ -269,7 +282,8 @@ class AdpController:
             self.skipped_updates += 1
             return
         remaining = s.pre_iterations - self.pre_done
-        n_iter = (remaining if s.pre_per_step == 0 else min(s.pre_per_step, remaining)) if pre else s.iterations
+        chunk = self._pre_chunk()
+        n_iter = (remaining if chunk == 0 else min(chunk, remaining)) if pre else s.iterations
         try:
             with np.errstate(invalid="ignore", over="ignore", divide="ignore"):   # the safeguard checks
                 batch = self._learn(e, pre, n_iter)
@@ -283,7 +297,7 @@ class AdpController:
         self._safeguard(batch, e)
         if pre and self.pre_done >= s.pre_iterations and self.policy_ok:
             self._cache[self.key] = self._weights()
-        if pre and s.pre_per_step == 0:
+        if pre and chunk == 0:
             self.pre_seconds = time.perf_counter() - t0      # offline: not a control step's work
         else:
             self._update_s.append(time.perf_counter() - t0)
