@@ -1,9 +1,14 @@
 """The autopilot's flight log: what it measured and commanded at every control step.
 
-This is the flight data of the learning stage: states and actual actuator
-positions as they came over the sim link (the MAVLink path of a real flight).
+This is the flight data of the learning stage: states, actual actuator
+positions and the body specific force (accelerometer) as they came over the sim
+link (the MAVLink path of a real flight). The specific force is what the
+learning stage measures V' and alpha' from (:mod:`autopilot.learning.dataset`).
 """
 from __future__ import annotations
+
+import csv
+from pathlib import Path
 
 import numpy as np
 
@@ -11,14 +16,20 @@ from morph_core.columnlog import ColumnLog, load_columns
 
 COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
            "elevator_rad", "throttle_pct", "span",          # actual positions, applied over the last step
-           "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span")
+           "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span",
+           "accel_x_m_s2", "accel_z_m_s2")                  # body specific force, x forward, z down
+# Logs written before the accelerometer columns existed still load; without them the
+# learning stage falls back to the derivative for V' and alpha' (and says so).
+SPECIFIC_FORCE_COLUMNS = ("accel_x_m_s2", "accel_z_m_s2")
+REQUIRED_COLUMNS = tuple(c for c in COLUMNS if c not in SPECIFIC_FORCE_COLUMNS)
 
 
 def flight_row(step, cmd) -> tuple[float, ...]:
     """One control step in COLUMNS order."""
     a = step.actuators
+    ax, _ay, az = step.accel_body_m_s2
     return (step.time_us / 1e6, *step.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
-            cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio)
+            cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio, ax, az)
 
 
 class FlightLog:
@@ -63,5 +74,22 @@ class FlightRing:
         return {name: rows[:, i] for i, name in enumerate(COLUMNS)}
 
 
-def load_flight_log(path):
-    return load_columns(path, COLUMNS)
+def load_flight_log(path) -> dict[str, np.ndarray]:
+    """A flight log's columns; the specific-force columns only if the log has them."""
+    path = Path(path)
+    if path.suffix.lower() == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            present = set(z.files)
+    else:
+        with path.open(newline="") as fh:
+            present = set(next(csv.reader(fh), []))
+    missing = [c for c in REQUIRED_COLUMNS if c not in present]
+    if missing:
+        raise ValueError(f"{path} is not a flight log: no column(s) {', '.join(missing)}")
+    wanted = COLUMNS if all(c in present for c in SPECIFIC_FORCE_COLUMNS) else REQUIRED_COLUMNS
+    if path.suffix.lower() == ".npz":
+        return load_columns(path, wanted)
+    with path.open(newline="") as fh:
+        header = next(csv.reader(fh))
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2).reshape(-1, len(header))
+    return {c: data[:, header.index(c)] for c in wanted}

@@ -13,7 +13,7 @@ import zenoh
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers.lqr import LqrFixedSpan
-from autopilot.flightlog import COLUMNS, load_flight_log
+from autopilot.flightlog import COLUMNS, flight_row, load_flight_log
 from autopilot.learning.bundle import pack_bundle, unpack_bundle
 from autopilot.learning.bus import Keys, listening_locators, zenoh_config
 from autopilot.learning.defaults import default_bundle_path
@@ -53,9 +53,7 @@ def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[st
             offset = (rng.normal(0, 0.02), rng.normal(0, 5.0))
         c = ctl.command(s.state)
         cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], span)
-        a = s.actuators
-        rows.append((s.time_us / 1e6, *s.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
-                     cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+        rows.append(flight_row(s, cmd))
         plant.set_demand(cmd)
         plant.step()
     data = np.array(rows[1:])          # the first sample has no actuator position yet

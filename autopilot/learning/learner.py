@@ -20,7 +20,7 @@ import numpy as np
 from morph_core.airframe import Airframe
 from morph_core.errors import MorphError
 
-from ..flightlog import COLUMNS, FlightRing
+from ..flightlog import COLUMNS, REQUIRED_COLUMNS, SPECIFIC_FORCE_COLUMNS, FlightRing
 from .bundle import pack_bundle
 from .dataset import samples_from_flight, span_key
 from .evaluate import adapt_a
@@ -28,6 +28,15 @@ from .model import LearnedModel
 
 _SPAN = COLUMNS.index("span")
 _TIME = COLUMNS.index("time_s")
+_REQUIRED = [COLUMNS.index(c) for c in REQUIRED_COLUMNS]
+_SF = [COLUMNS.index(c) for c in SPECIFIC_FORCE_COLUMNS]
+
+
+def _pad_to_columns(rows: np.ndarray) -> np.ndarray:
+    """Rows of an older flight log (no specific-force columns, which come last) widened with NaN."""
+    if rows.shape[1] == len(REQUIRED_COLUMNS) and list(COLUMNS[:len(REQUIRED_COLUMNS)]) == list(REQUIRED_COLUMNS):
+        rows = np.hstack([rows, np.full((len(rows), len(SPECIFIC_FORCE_COLUMNS)), np.nan)])
+    return rows
 
 
 class SpanBuffers:
@@ -50,8 +59,9 @@ class SpanBuffers:
         for k in range(len(self.bins)):
             path = self._path(k)
             if path.exists() and path.stat().st_size:
-                rows = np.loadtxt(path, delimiter=",", ndmin=2)
-                rows = rows[np.all(np.isfinite(rows), axis=1)] if rows.shape[1] == len(COLUMNS) else rows[:0]
+                rows = _pad_to_columns(np.loadtxt(path, delimiter=",", ndmin=2))
+                rows = rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)] if rows.shape[1] == len(COLUMNS) \
+                    else rows[:0]
                 self._rings[k].extend(rows)
                 self.received[k] = len(rows)
 
@@ -59,9 +69,14 @@ class SpanBuffers:
         return np.abs(np.asarray(span)[:, None] - self.bins[None, :]).argmin(axis=1)
 
     def add(self, cols: dict[str, np.ndarray]) -> np.ndarray:
-        """Append a batch; returns how many rows went to each bin."""
-        rows = np.column_stack([np.asarray(cols[c], dtype=float) for c in COLUMNS])
-        rows = rows[np.all(np.isfinite(rows), axis=1)]
+        """Append a batch; returns how many rows went to each bin.
+
+        A batch without the specific-force columns (an older autopilot) is kept with NaN there.
+        """
+        n = len(np.asarray(cols["time_s"]))
+        rows = np.column_stack([np.asarray(cols[c], dtype=float).reshape(n) if c in cols or c in REQUIRED_COLUMNS
+                                else np.full(n, np.nan) for c in COLUMNS])
+        rows = rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)]
         counts = np.zeros(len(self.bins), dtype=int)
         if not len(rows):
             return counts
@@ -81,14 +96,16 @@ class SpanBuffers:
 
     def columns(self, k: int, last: int | None = None, near: float | None = None) -> dict[str, np.ndarray]:
         """Bin k's rows in time order as flight-log columns; optionally only the last ``last``
-        rows and only those within ``near`` of the bin's span."""
+        rows and only those within ``near`` of the bin's span. The specific-force columns are
+        left out unless every selected row has them (then the derivative measures every row)."""
         rows = self._rings[k].rows()
         if last is not None:
             rows = rows[-last:]
         if near is not None:
             rows = rows[np.abs(rows[:, _SPAN] - self.bins[k]) <= near]
         rows = rows[np.argsort(rows[:, _TIME], kind="stable")]
-        return {c: rows[:, i] for i, c in enumerate(COLUMNS)}
+        with_sf = bool(np.all(np.isfinite(rows[:, _SF])))
+        return {c: rows[:, i] for i, c in enumerate(COLUMNS) if with_sf or c not in SPECIFIC_FORCE_COLUMNS}
 
     def counts(self) -> dict[str, int]:
         return {span_key(float(x)): len(r) for x, r in zip(self.bins, self._rings)}
@@ -102,8 +119,9 @@ class LearnerConfig:
     span_tolerance: float = 0.05     # rows farther than this from the bin's span are not used to adapt it
     retrain_every: int = 30_000      # new rows (all bins) before a retrain starts by itself (0: only on request)
     retrain_min_samples: int = 1000  # usable samples a bin needs to take part in a retrain
-    iterations: int = 6000
+    iterations: int | None = None    # meta-iterations of a retrain (None: the preset's)
     classifier_iterations: int = 2000
+    adapt_ridge: float = 0.1         # weight of the pull towards the bin's current a_k (normalized units)
 
 
 def with_a(meta: dict, arrays: dict, k: int, a_k: np.ndarray, info: dict, key: bytes | None) -> bytes:
@@ -162,7 +180,7 @@ class Learner:
         if n < cfg.adapt_min_samples:
             return None
         # pulled towards this span's current a_k: steady flight pins down only some directions of a
-        a_k = adapt_a(self.model, s["x"], s["y"], prior=self.model.a[k])
+        a_k = adapt_a(self.model, s["x"], s["y"], prior=self.model.a[k], weight=cfg.adapt_ridge)
         if not np.all(np.isfinite(a_k)):
             return None
         xi = float(self.model.xi[k])
@@ -197,16 +215,20 @@ class Learner:
 
     def retrain(self, iterations: int | None = None, progress=None) -> bytes:
         """DAIML on the buffered data (runs for minutes at full size: call it off the bus threads)."""
-        from .daiml import DaimlConfig, export_arrays, train_daiml   # torch only when retraining
+        from .daiml import ALL_ROWS, DaimlConfig, export_arrays, train_daiml   # torch only when retraining
 
         self.since_retrain = 0          # counted from this attempt, so a failing one is not retried at once
         sets = self.training_sets()
         if len(sets) < 2:
             raise MorphError(f"retraining needs data at two spans at least, have {len(sets)}")
-        cfg = DaimlConfig(iterations=iterations or self.config.iterations,
-                          classifier_iterations=self.config.classifier_iterations)
+        # the layout of the model being flown: a retrain never changes what is learned
+        rows, p = tuple(self.model.learned_rows), self.model.p
+        preset = "paper" if rows == ALL_ROWS and p == 5 else "dynamic"
+        its = iterations or self.config.iterations
+        cfg = DaimlConfig.preset(preset, rows=rows, features=p, classifier_iterations=self.config.classifier_iterations,
+                                 **({"iterations": its} if its else {}))
         result = train_daiml(sets, cfg, progress=progress)
-        meta, arrays = export_arrays(result)
+        meta, arrays = export_arrays(result, span_map=self.model.span_map)
         meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                      "update": {"kind": "retrain", "parent": self.model.digest,
                                 "samples": {f"{d['xi']:g}": int(len(d["t"])) for d in sets}}})

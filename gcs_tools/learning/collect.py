@@ -3,8 +3,9 @@
 For each span the plant holds the span (``--xi-fixed``); the autopilot flies
 AUTO through a seeded spread of airspeed/altitude targets with random
 excitation added to its controller, and logs every control step; the log is
-turned into (x, u, xi, xdot, y) samples. Resumable: spans already recorded with
-the same settings are skipped.
+turned into (x, u, xi, xdot, y, specific force) samples. Resumable: spans
+already recorded with the same settings (and the accelerometer measurement) are
+skipped.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.flightlog import load_flight_log
-from autopilot.learning.dataset import read_meta, samples_from_flight, save_span, span_key
+from autopilot.learning.dataset import measurement_of, read_meta, samples_from_flight, save_span, span_key
 from morph_core.airframe import load_airframe
 from morph_core.mission_item import MissionItem
 
@@ -79,14 +80,17 @@ def collect(out: Path, spans=DEFAULT_SPANS, minutes_per_span: float = 5.0, seed:
     done = read_meta(out)["spans"] if (out / "dataset.json").exists() else {}
     for i, xi in enumerate(spans):
         prior = done.get(span_key(xi))
-        if prior and prior.get("minutes") == minutes_per_span and prior.get("seed") == seed:
+        if prior and prior.get("minutes") == minutes_per_span and prior.get("seed") == seed \
+                and prior.get("measurement") == "specific_force":
             log(f"span {xi:g}: already recorded ({prior['samples']} samples), skipped")
             continue
         t0 = time.monotonic()
         with tempfile.TemporaryDirectory() as tmp:
             flight = fly_span(xi, minutes_per_span * 60.0, seed * 100 + i, Path(tmp), log)
-            samples = samples_from_flight(load_flight_log(flight), airframe)
-        entry = save_span(out, xi, samples, settings)
+            cols = load_flight_log(flight)
+            measurement = measurement_of(cols)
+            samples = samples_from_flight(cols, airframe, measurement=measurement)
+        entry = save_span(out, xi, samples, settings, measurement)
         x = samples["x"]
         log(f"span {xi:g}: {entry['samples']} samples in {time.monotonic() - t0:.1f} s wall; "
             f"V {x[:, 0].min():.1f}..{x[:, 0].max():.1f} m/s, h {x[:, 4].min():.0f}..{x[:, 4].max():.0f} m, "
