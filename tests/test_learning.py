@@ -46,7 +46,9 @@ def test_gamma_cap():
 
 def test_spectral_bound_and_gamma_hold_after_every_step(airframe):
     data = [synthetic(airframe, xi, 600, i) for i, xi in enumerate(SPANS)]
-    cfg = DaimlConfig(iterations=30, K=64, B=64, classifier_iterations=0, spectral_bound=1.5, gamma=10.0)
+    # the bound holds through both phases: the Adam steps and the L-BFGS polish
+    cfg = DaimlConfig(iterations=30, K=64, B=64, classifier_iterations=0, spectral_bound=1.5, gamma=10.0,
+                      polish_iterations=20)
     seen = []
 
     def check(it, total, mse, ce):
@@ -75,9 +77,9 @@ def nrmse(model, a, d):
 def test_a_short_training_lowers_the_held_out_error(airframe):
     train = [synthetic(airframe, xi, 1500, i) for i, xi in enumerate(SPANS)]
     held = [synthetic(airframe, xi, 500, 100 + i) for i, xi in enumerate(SPANS)]
-    cfg = DaimlConfig(iterations=1, K=128, B=128, classifier_iterations=0)
+    cfg = DaimlConfig(iterations=1, K=128, B=128, classifier_iterations=0, polish_iterations=0)
     before = train_daiml(train, cfg)
-    after = train_daiml(train, DaimlConfig(iterations=400, K=128, B=128, classifier_iterations=0))
+    after = train_daiml(train, DaimlConfig(iterations=400, K=128, B=128, classifier_iterations=0, polish_iterations=0))
     m0 = LearnedModel(*export_arrays(before))
     m1 = LearnedModel(*export_arrays(after))
     e0 = np.mean([nrmse(m0, before.a[k], held[k])[[0, 1, 3]].mean() for k in range(6)])
@@ -88,7 +90,7 @@ def test_a_short_training_lowers_the_held_out_error(airframe):
 @pytest.fixture(scope="module")
 def small_model(airframe):
     data = [synthetic(airframe, xi, 400, i) for i, xi in enumerate(SPANS)]
-    res = train_daiml(data, DaimlConfig(iterations=20, K=64, B=64, classifier_iterations=20))
+    res = train_daiml(data, DaimlConfig(iterations=20, K=64, B=64, classifier_iterations=20, polish_iterations=0))
     return export_arrays(res)
 
 
@@ -133,7 +135,7 @@ def test_bad_bundles_are_rejected_with_a_reason(small_model):
     with pytest.raises(BundleError, match="non-finite"):
         pack_bundle(meta, bad)
     wrong = dict(arrays)
-    wrong["a"] = np.zeros((6, 24))
+    wrong["a"] = np.zeros((6, 17))
     with pytest.raises(BundleError, match="shape"):
         LearnedModel(*unpack_bundle(pack_bundle(meta, wrong)))
     with pytest.raises(BundleError, match="pickle"):
@@ -145,3 +147,17 @@ def test_bad_bundles_are_rejected_with_a_reason(small_model):
     missing = {k: v for k, v in arrays.items() if k != "xi"}
     with pytest.raises(BundleError, match="lacks"):
         LearnedModel(*unpack_bundle(pack_bundle(meta, missing)))
+
+
+def test_the_lbfgs_polish_lowers_the_held_out_error(airframe):
+    """Adam's batches stall at a few per cent; the full-batch phase takes the fit further."""
+    train = [synthetic(airframe, xi, 800, i) for i, xi in enumerate(SPANS)]
+    held = [synthetic(airframe, xi, 400, 100 + i) for i, xi in enumerate(SPANS)]
+    errs = []
+    for polish in (0, 60):
+        res = train_daiml(train, DaimlConfig(iterations=300, K=128, B=128, classifier_iterations=0,
+                                             polish_iterations=polish))
+        m = LearnedModel(*export_arrays(res))
+        errs.append(np.mean([nrmse(m, res.a[k], held[k])[[0, 1, 3]].mean() for k in range(6)]))
+        assert res.history[-1].get("polish_iterations", 0) == polish
+    assert errs[1] < 0.7 * errs[0], errs

@@ -1,7 +1,27 @@
 """DAIML (paper Algorithm 1): a span-invariant basis phi(x) with per-span coefficients a_k.
 
-f(x, xi) ~ Phi(x) a(xi), Phi(x) = I5 (x) phi(x)^T, phi: 5 -> 64 -> 64 -> 32 -> 5
-(tanh between layers, the last layer linear), a = vec(W) with f_i = phi^T w_i.
+f_R(x, xi) ~ Phi(x) a(xi) on the learned rows R, Phi(x) = I_|R| (x) phi(x)^T,
+phi: 5 -> 64 -> 64 -> 32 -> p (tanh between layers, the last layer linear),
+a = vec(W) with f_i = phi^T w_i for each learned row i.
+
+What is learned (``DaimlConfig.rows``, ``features``):
+- default: the dynamic rows V', alpha', q' (R = 0, 1, 3) with p = 6 features. theta' = q
+  and h' = V sin(theta - alpha) are geometry, known exactly, and carry no span
+  dependence: the runtime model takes them from geometry (:mod:`.model`). Over the states
+  of a real campaign the best linear basis of the truth drift leaves 0.0026 nRMSE with
+  p = 5 and is exact with p = 6 for these three rows; the default p is the held-out
+  best of a sweep (README, "The learning stage").
+- preset ``paper``: the paper's architecture exactly, all five rows with p = 5 (a in
+  R^25), with the paper's training constants (constant learning rate, ||a|| <= 10). There
+  the best possible 5-feature basis leaves 0.24 nRMSE on the worst row.
+
+How the default trains (measured on a 6 x 5 min campaign, README): the gamma cap is off
+(the adapted a_k reached the cap and were scaled down, a systematic error of 0.1-0.3
+nRMSE), the learning rate falls from 3e-3 to 1e-5 (cosine), and the meta-training ends
+with ``polish_iterations`` full-batch L-BFGS steps in float64 (:func:`_polish`): Adam's
+batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error to
+about 0.01. With the polish the adversarial weight alpha no longer changes the error
+(0.1 and 0 within 10 %), so the paper's 0.1 stays.
 
 Decisions (DESIGN section 5):
 - inputs are normalized globally (mean/std); outputs only scaled (y / std),
@@ -11,10 +31,10 @@ Decisions (DESIGN section 5):
 - the adversarial term is -alpha * min(CE, ln 6): it stops pushing once the
   discriminator is at chance (CE alone has no lower bound);
 - the per-condition least squares is ridge (the Gram matrix of phi can be
-  badly conditioned under the adversarial term), solved as five K x 5
-  problems that share one Gram matrix;
-- after every step each phi layer's spectral norm is clipped to
-  ``spectral_bound``, and every adapted a is capped at ||a|| <= gamma.
+  badly conditioned under the adversarial term), solved as one K x p
+  problem per learned row, all sharing one Gram matrix;
+- after every Adam step each phi layer's spectral norm is clipped to
+  ``spectral_bound``, and every adapted a is capped at ||a|| <= gamma (if set).
 """
 from __future__ import annotations
 
@@ -26,28 +46,73 @@ import numpy as np
 import torch
 from torch import nn
 
+from .model import DYNAMIC_ROWS, LAYOUT_VERSION
+
 N_STATE = 5
-PHI_SIZES = (5, 64, 64, 32, 5)
-H_SIZES = (5, 128)          # discriminator 5 -> 128 -> n_conditions
-RHO_SIZES = (10, 200, 200, 128)   # classifier 10 -> 200 -> 200 -> 128 -> n_conditions
+PHI_HIDDEN = (64, 64, 32)
+H_HIDDEN = 128              # discriminator p -> 128 -> n_conditions
+RHO_HIDDEN = (200, 200, 128)      # classifier (|R| + 5) -> 200 -> 200 -> 128 -> n_conditions
+ALL_ROWS = (0, 1, 2, 3, 4)
+DEFAULT_FEATURES = 6
+PRESETS = {
+    # the default: the rows a span changes, trained to the accuracy the measurement allows
+    "dynamic": {"rows": DYNAMIC_ROWS, "features": DEFAULT_FEATURES, "iterations": 3000, "gamma": None,
+                "lr_phi": 3e-3, "lr_final": 0.003, "polish_iterations": 200},
+    # paper Algorithm 1 exactly: all five rows, p = 5, ||a|| <= 10, constant learning rate
+    "paper": {"rows": ALL_ROWS, "features": 5, "iterations": 6000, "gamma": 10.0, "lr_phi": 1e-3,
+              "lr_final": 1.0, "polish_iterations": 0, "span_structure": "free"},
+}
+PHI_SIZES = (N_STATE, *PHI_HIDDEN, 5)      # the paper's phi
+SPAN_STRUCTURES = ("affine", "free")
+
+
+def phi_sizes(features: int) -> tuple[int, ...]:
+    return (N_STATE, *PHI_HIDDEN, features)
 
 
 @dataclass(frozen=True)
 class DaimlConfig:
-    iterations: int = 6000
+    """Training settings; the defaults are the ``dynamic`` preset (:data:`PRESETS`)."""
+
+    rows: tuple[int, ...] = DYNAMIC_ROWS   # learned rows of x_n' (the others from geometry)
+    features: int = DEFAULT_FEATURES       # p, the width of phi
+    iterations: int = 3000                 # meta-iterations (Adam)
     K: int = 256                 # adaptation batch per condition
     B: int = 256                 # training batch per condition (disjoint from K)
     alpha: float = 0.1
     eta: float = 0.5
-    gamma: float = 10.0
+    gamma: float | None = None         # cap on ||a|| (None: no cap)
     ridge: float = 0.1
     spectral_bound: float = 2.0
-    lr_phi: float = 1e-3
+    lr_phi: float = 3e-3
+    lr_final: float = 0.003            # the learning rates fall to this fraction by the end (cosine; 1: constant)
     lr_h: float = 1e-3
     classifier_iterations: int = 3000
     lr_rho: float = 1e-3
+    polish_iterations: int = 200       # full-batch L-BFGS steps on phi after the meta-training (0: none)
+    polish_samples: int = 4000         # samples per span in that phase
+    span_structure: str = "affine"     # final a_k (and the polish): "affine" a_k = a0 + xi_k a1, "free" per span
     seed: int = 0
     threads: int = 1
+
+    def __post_init__(self) -> None:
+        rows = tuple(int(r) for r in self.rows)
+        object.__setattr__(self, "rows", rows)
+        if sorted(set(rows)) != list(rows) or not set(DYNAMIC_ROWS) <= set(rows) or not set(rows) <= set(ALL_ROWS):
+            raise ValueError(f"learned rows must include 0, 1, 3 (V', alpha', q') and be a sorted subset of 0..4, "
+                             f"got {rows}")
+        if not 1 <= int(self.features) <= 64:
+            raise ValueError(f"features must be 1..64, got {self.features}")
+        if self.span_structure not in SPAN_STRUCTURES:
+            raise ValueError(f"span structure must be one of {', '.join(SPAN_STRUCTURES)}, got {self.span_structure!r}")
+        if self.iterations < 0 or self.classifier_iterations < 0 or self.K < 1 or self.B < 1:
+            raise ValueError("iterations must be >= 0 and batch sizes >= 1")
+
+    @classmethod
+    def preset(cls, name: str, **changes) -> "DaimlConfig":
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **changes})
 
 
 def mlp(sizes, out: int | None = None) -> nn.Sequential:
@@ -61,23 +126,41 @@ def mlp(sizes, out: int | None = None) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float) -> torch.Tensor:
-    """W (5 x 5) of the ridge least squares Y ~ phi W: the 25-unknown problem, block by block.
+def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | None) -> torch.Tensor:
+    """W (p x |R|) of the ridge least squares Y ~ phi W: the |R| p-unknown problem, block by block.
 
-    The columns of W are the w_i; a = vec(W) = [w_1; ...; w_5]. One Gram matrix serves
-    all five output components. ||a|| is capped at gamma.
+    The columns of W are the w_i; a = vec(W) = [w_1; ...]. One Gram matrix serves
+    every learned row. ||a|| is capped at gamma (None: no cap).
     """
     p = phi_K.shape[1]
     G = phi_K.T @ phi_K + ridge * torch.eye(p, dtype=phi_K.dtype)
     W = torch.linalg.solve(G, phi_K.T @ Y_K)
     norm = torch.linalg.norm(W)
-    if norm > gamma:
+    if gamma is not None and norm > gamma:
         W = W * (gamma / norm)
     return W
 
 
+def adapt_line(feats, Ys, xi, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(W0, W1), each p x |R|: the least squares Y_k ~ phi_k (W0 + xi_k W1) over every span at once.
+
+    The span structure the Table III fits have (f = f0 + xi f1): the spans share one line of
+    coefficients, so what each span's data leave open the others pin down. Each span weighs
+    the same (its squared errors are averaged over its own samples).
+    """
+    p = feats[0].shape[1]
+    G = ridge * torch.eye(2 * p, dtype=feats[0].dtype)
+    b = 0.0
+    for f, y, x in zip(feats, Ys, xi):
+        z = torch.cat([f, float(x) * f], dim=1)
+        G = G + z.T @ z / len(z)
+        b = b + z.T @ y / len(z)
+    W = torch.linalg.solve(G, b)
+    return W[:p], W[p:]
+
+
 def a_from_W(W) -> np.ndarray:
-    return np.asarray(W, dtype=float).T.reshape(-1)   # [w_1; ...; w_5]
+    return np.asarray(W, dtype=float).T.reshape(-1)   # [w_1; ...] one block of p per learned row
 
 
 def spectral_clip_(net: nn.Module, bound: float) -> None:
@@ -107,7 +190,7 @@ class DaimlResult:
     rho: nn.Module | None
     norm: Normalization
     xi: np.ndarray
-    a: np.ndarray                 # (n_conditions, 25), physical-unit scaling is in norm.y_scale
+    a: np.ndarray                 # (n_conditions, |R| p), physical-unit scaling is in norm.y_scale
     history: list = field(default_factory=list)
     config: DaimlConfig | None = None
     seconds: float = 0.0
@@ -117,32 +200,41 @@ class DaimlResult:
 DTYPE = torch.float32
 
 
-def _tensors(datasets, norm):
+def _tensors(datasets, norm, rows):
     X = [torch.tensor((d["x"] - norm.x_mean) / norm.x_std, dtype=DTYPE) for d in datasets]
-    Y = [torch.tensor(d["y"] / norm.y_scale, dtype=DTYPE) for d in datasets]
+    Y = [torch.tensor(d["y"][:, list(rows)] / norm.y_scale, dtype=DTYPE) for d in datasets]
     return X, Y
 
 
 def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progress=None,
                 alpha: float | None = None) -> DaimlResult:
-    """``datasets``: one dict per span with arrays x (N x 5), y (N x 5) and float xi."""
+    """``datasets``: one dict per span with arrays x (N x 5), y (N x 5) and float xi.
+
+    Only the rows ``config.rows`` of y are learned.
+    """
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     alpha = config.alpha if alpha is None else alpha
     t0 = time.monotonic()
-    norm = Normalization.fit(np.vstack([d["x"] for d in datasets]), np.vstack([d["y"] for d in datasets]))
-    X, Y = _tensors(datasets, norm)
+    rows = list(config.rows)
+    norm = Normalization.fit(np.vstack([d["x"] for d in datasets]), np.vstack([d["y"][:, rows] for d in datasets]))
+    X, Y = _tensors(datasets, norm, rows)
     n = len(datasets)
-    phi = mlp(PHI_SIZES).to(DTYPE)
-    h = mlp(H_SIZES, out=n).to(DTYPE)
+    phi = mlp(phi_sizes(config.features)).to(DTYPE)
+    h = mlp((config.features, H_HIDDEN), out=n).to(DTYPE)
     opt_phi = torch.optim.Adam(phi.parameters(), lr=config.lr_phi)
     opt_h = torch.optim.Adam(h.parameters(), lr=config.lr_h)
+    total = max(config.iterations - 1, 1)
+    schedule = lambda it: config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * it / total))
     ce = nn.CrossEntropyLoss()
     chance = math.log(n)
     history = []
     spectral_clip_(phi, config.spectral_bound)
     for it in range(config.iterations):
+        for opt, lr in ((opt_phi, config.lr_phi), (opt_h, config.lr_h)):
+            for group in opt.param_groups:
+                group["lr"] = lr * schedule(it)
         feats, labels, mse = [], [], 0.0
         for k in range(n):
             # a small span gets smaller batches (half each), never overlapping ones
@@ -172,12 +264,19 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
             history.append({"iteration": it, "mse": mse.item(), "disc_ce": adv.item()})
             if progress:
                 progress(it, config.iterations, mse.item(), adv.item())
-    with torch.no_grad():   # the final a_k in float64, from every training sample of the span
-        phi64 = phi.to(torch.float64)
-        a = np.stack([a_from_W(adapt(phi64(X[k].double()), Y[k].double(), config.ridge, config.gamma))
-                      for k in range(n)])
-        phi.to(DTYPE)
+    if config.polish_iterations > 0:
+        history.append({"polish_iterations": config.polish_iterations,
+                        "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng)})
     xi = np.array([float(d["xi"]) for d in datasets])
+    with torch.no_grad():   # the final a_k in float64, from every training sample
+        phi64 = phi.to(torch.float64)
+        feats = [phi64(X[k].double()) for k in range(n)]
+        if config.span_structure == "affine":
+            W0, W1 = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge)
+            a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
+        else:
+            a = np.stack([a_from_W(adapt(feats[k], Y[k].double(), config.ridge, config.gamma)) for k in range(n)])
+        phi.to(DTYPE)
     result = DaimlResult(phi, h, None, norm, xi, a, history, config)
     if config.classifier_iterations > 0:
         result.rho = train_classifier(result, datasets, config)
@@ -185,15 +284,73 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     return result
 
 
+class _SpectralCap(nn.Module):
+    """Weight parametrization W -> W * min(1, bound / ||W||_2): the spectral bound held during L-BFGS."""
+
+    def __init__(self, bound: float):
+        super().__init__()
+        self.bound = bound
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        # margin: the weights are rounded to float32 afterwards and must stay under the bound
+        return w * torch.clamp(self.bound * (1.0 - 1e-5) / torch.linalg.matrix_norm(w, ord=2), max=1.0)
+
+
+def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng) -> float:
+    """Full-batch L-BFGS in float64 on sum_k mean ||Y_k - phi_k W_k(phi)||^2 (variable projection).
+
+    W_k is the least squares of span k ("free"), or W0 + xi_k W1 from the line through all
+    spans at once ("affine", :func:`adapt_line`). The meta-training's objective with every
+    sample both adapting and scored: Adam's noisy batches stop improving at an nRMSE of a
+    few per cent, this phase takes the fit to what the features can represent. The spectral
+    bound of every layer holds throughout (a parametrization, baked into the weights at the end).
+    """
+    from torch.nn.utils import parametrize
+    phi.to(torch.float64)
+    linears = [m for m in phi.modules() if isinstance(m, nn.Linear)]
+    for m in linears:
+        parametrize.register_parametrization(m, "weight", _SpectralCap(config.spectral_bound))
+    picks = [rng.choice(len(x), min(config.polish_samples, len(x)), replace=False) for x in X]
+    Xs = [X[k][i].double() for k, i in enumerate(picks)]
+    Ys = [Y[k][i].double() for k, i in enumerate(picks)]
+    opt = torch.optim.LBFGS(phi.parameters(), lr=1.0, max_iter=config.polish_iterations, history_size=50,
+                            line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0)
+
+    def objective():
+        feats = [phi(x) for x in Xs]
+        if config.span_structure == "affine":
+            W0, W1 = adapt_line(feats, Ys, xi, config.ridge)
+            Ws = [W0 + float(x) * W1 for x in xi]
+        else:
+            Ws = [adapt(f, y, config.ridge, None) for f, y in zip(feats, Ys)]
+        return sum(((f @ W - y) ** 2).mean() for f, W, y in zip(feats, Ws, Ys)) / len(Xs)
+
+    def closure():
+        opt.zero_grad()
+        loss = objective()
+        loss.backward()
+        return loss
+    try:
+        opt.step(closure)
+        with torch.no_grad():
+            final = float(objective())
+    finally:
+        for m in linears:
+            parametrize.remove_parametrizations(m, "weight", leave_parametrized=True)
+        phi.to(DTYPE)
+    return final
+
+
 def train_classifier(result: DaimlResult, datasets, config: DaimlConfig) -> nn.Module:
-    """rho: [f; x] (normalized) -> span class, with f the adapted model's prediction for its span."""
+    """rho: [f; x] (normalized) -> span class, with f the adapted model's prediction for its span
+    (learned rows only)."""
     rng = np.random.default_rng(config.seed + 1)
-    X, _ = _tensors(datasets, result.norm)
-    n = len(datasets)
+    X, _ = _tensors(datasets, result.norm, config.rows)
+    n, n_r = len(datasets), len(config.rows)
     with torch.no_grad():
-        chi = [torch.cat([result.phi(X[k]) @ torch.tensor(result.a[k].reshape(5, 5).T, dtype=DTYPE), X[k]], dim=1)
-               for k in range(n)]
-    rho = mlp(RHO_SIZES, out=n).to(DTYPE)
+        chi = [torch.cat([result.phi(X[k]) @ torch.tensor(result.a[k].reshape(n_r, config.features).T, dtype=DTYPE),
+                          X[k]], dim=1) for k in range(n)]
+    rho = mlp((n_r + N_STATE, *RHO_HIDDEN), out=n).to(DTYPE)
     opt = torch.optim.Adam(rho.parameters(), lr=config.lr_rho)
     ce = nn.CrossEntropyLoss()
     for _ in range(config.classifier_iterations):
@@ -209,8 +366,11 @@ def train_classifier(result: DaimlResult, datasets, config: DaimlConfig) -> nn.M
     return rho
 
 
-def export_arrays(result: DaimlResult) -> tuple[dict, dict[str, np.ndarray]]:
-    """(meta, arrays) for a bundle: every weight as float64, plus normalization, a_k and xi_k."""
+def export_arrays(result: DaimlResult, span_map: str = "affine") -> tuple[dict, dict[str, np.ndarray]]:
+    """(meta, arrays) for a bundle: every weight as float64, plus normalization, a_k and xi_k.
+
+    ``meta["layout"]`` records the learned rows, p and the span map (:func:`.model.layout_of`).
+    """
     arrays = {}
     for prefix, net in (("phi", result.phi), ("h", result.h), ("rho", result.rho)):
         if net is None:
@@ -221,7 +381,10 @@ def export_arrays(result: DaimlResult) -> tuple[dict, dict[str, np.ndarray]]:
             arrays[f"{prefix}.{i}.bias"] = m.bias.detach().numpy().astype(np.float64)
     arrays.update({"norm.x_mean": result.norm.x_mean, "norm.x_std": result.norm.x_std,
                    "norm.y_scale": result.norm.y_scale, "a": result.a, "xi": result.xi})
-    meta = {"kind": "daiml", "phi_sizes": list(PHI_SIZES), "n_conditions": int(len(result.xi)),
-            "config": asdict(result.config) if result.config else None,
+    cfg = result.config or DaimlConfig()
+    meta = {"kind": "daiml", "phi_sizes": list(phi_sizes(cfg.features)), "n_conditions": int(len(result.xi)),
+            "layout": {"version": LAYOUT_VERSION, "learned_rows": list(cfg.rows), "features": int(cfg.features),
+                       "span_map": span_map},
+            "config": {**asdict(result.config), "rows": list(result.config.rows)} if result.config else None,
             "training_seconds": result.seconds, "history": result.history[-5:]}
     return meta, arrays
