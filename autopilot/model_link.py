@@ -56,11 +56,12 @@ class ModelValidator:
     """Decides whether a received bundle may replace the current model.
 
     Accuracy is judged as the model would be flown: each recent sample predicted
-    with a interpolated at the span the aircraft actually had, no re-adaptation,
-    so a new a_k counts as much as a new basis. The error is the RMSE per
-    component divided by the current model's output scale (steady flight has
-    almost no spread in y, so dividing by std(y) would amplify noise), averaged
-    over the five components. The candidate may be worse by at most ``margin``
+    with a(xi) at the span the aircraft actually had, no re-adaptation, so a new
+    a_k counts as much as a new basis. The error is the RMSE per row divided by
+    the current model's output scale (steady flight has almost no spread in y, so
+    dividing by std(y) would amplify noise), averaged over the rows the current
+    model learns (every layout learns V', alpha', q'; rows a model takes from
+    geometry are the same for every candidate). The candidate may be worse by at most ``margin``
     (relative). With fewer than ``min_samples`` usable recent samples there is
     nothing to judge on: accepted on the ground, refused in flight.
     """
@@ -69,9 +70,10 @@ class ModelValidator:
         self.airframe, self.key, self.margin, self.min_samples = airframe, key, margin, min_samples
 
     @staticmethod
-    def _score(model: LearnedModel, samples: dict, scale: np.ndarray) -> float:
-        err = model.f_as_flown(samples["x"], samples["xi"]) - samples["y"]
-        return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / scale))
+    def _score(model: LearnedModel, samples: dict, current: LearnedModel) -> float:
+        rows = list(current.learned_rows)
+        err = (model.f_as_flown(samples["x"], samples["xi"]) - samples["y"])[:, rows]
+        return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / current.y_scale))
 
     def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool) -> Verdict:
         try:
@@ -95,8 +97,8 @@ class ModelValidator:
             return Verdict(True, f"accepted on the ground without a flight comparison ({n} samples)", digest,
                            candidate, blob, {"samples": n})
         try:
-            old = self._score(current, samples, current.y_scale)
-            new = self._score(candidate, samples, current.y_scale)
+            old = self._score(current, samples, current)
+            new = self._score(candidate, samples, current)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
             return Verdict(False, f"could not score the candidate: {exc}", digest)
         metrics = {"samples": n, "current_error": old, "candidate_error": new, "margin": self.margin}

@@ -23,6 +23,7 @@ from morph_core.simlink import ActuatorCommand, SimState
 from .controllers import Controller, FlightTarget
 from .controllers.csdre import CsdreController, GameWeights
 from .controllers.lqr import LqrFixedSpan, LqrSpanInput, LqrWeights
+from .controllers.sdc import SPAN_ESTIMATORS
 from .estimator import EstimatedState, PassThroughEstimator
 from .mission import Home, MissionRunner, MissionStore, Targets
 from .params import CONTROLLERS, ParamStore
@@ -59,7 +60,8 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
         r_a = params.get("GAME_RA_PAPER" if mode == "paper" else "GAME_RA_MANI")
         return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
                                eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
-                               pipelined=bool(params.get("NASH_PIPELINE")))
+                               pipelined=bool(params.get("NASH_PIPELINE")),
+                               span_estimator=SPAN_ESTIMATORS[int(params.get("GAME_SPAN_EST"))])
     raise MorphError(f"unknown controller {name!r}")
 
 

@@ -179,6 +179,7 @@ def test_a_model_the_controller_cannot_use_is_refused_and_the_old_one_kept(trims
     model = LearnedModel(meta, arrays, digest)
     params = ParamStore(None)
     params.set("CTRL_TYPE", CONTROLLERS.index("csdre_paper"))
+    params.set("GAME_SPAN_EST", 1)          # the paper's classifier: a bundle without one is unusable
     v = Vehicle(trims.airframe, params, MissionStore(None), model=model)
     said = []
     v.notify = lambda sev, text: said.append(text)

@@ -42,15 +42,14 @@ def trims(autopilot_airframe):
 
 @pytest.fixture(scope="module")
 def paper(model, autopilot_airframe, trims):
-    """With the network's own kinematic rows: the factorization of the learned F alone."""
-    s = SdcModel(model, autopilot_airframe, "paper", kinematics="learned")
+    s = SdcModel(model, autopilot_airframe, "paper")
     s.set_trim_point(trims.get(*TARGET).trim)
     return s
 
 
 @pytest.fixture(scope="module")
 def manifold(model, autopilot_airframe, trims):
-    s = SdcModel(model, autopilot_airframe, "manifold", kinematics="learned")
+    s = SdcModel(model, autopilot_airframe, "manifold")
     s.set_trim_point(trims.get(*TARGET).trim)
     return s
 
@@ -61,15 +60,19 @@ def states_near_trim(x_e, n, seed):
 
 
 def f_reference(model, af, a, u_e, x_n):
-    """Phi(x_n) a + g(x_n) u_e through LearnedModel and control_matrix, real or complex x_n."""
+    """The learned drift at a plus g(x_n) u_e, from the bundle's arrays and control_matrix, real or
+    complex x_n: the network on the learned rows, theta' = q and h' = V sin(theta - alpha) on the others."""
     z = (np.asarray(x_n) - model.x_mean) / model.x_std
     last = len(model.phi_layers) - 1
     for i, (w, b) in enumerate(model.phi_layers):
         z = z @ w.T + b
         if i < last:
             z = np.tanh(z)
-    drift = (a.reshape(5, 5) @ z) * model.y_scale
     lib = cmath if np.iscomplexobj(x_n) else math
+    drift = np.zeros(5, dtype=z.dtype)
+    drift[list(model.learned_rows)] = (a.reshape(len(model.learned_rows), model.p) @ z) * model.y_scale
+    drift[2] = x_n[3] if 2 in model.kinematic_rows else drift[2]
+    drift[4] = x_n[0] * lib.sin(x_n[2] - x_n[1]) if 4 in model.kinematic_rows else drift[4]
     return drift + np.array(control_matrix(af, list(x_n), lib)) @ u_e
 
 
@@ -82,15 +85,15 @@ def complex_step_jacobian(fun, x_n):
     return np.column_stack(cols)
 
 
-def test_protocol(paper, manifold):
+def test_protocol(paper, manifold, model):
     assert isinstance(paper, SdcProvider) and isinstance(manifold, SdcProvider)
-    assert paper.m_a == 25 and manifold.m_a == manifold.manifold.rank
+    assert paper.m_a == model.n_a and manifold.m_a == manifold.manifold.rank
 
 
 def test_trim_correction_makes_the_airframe_trim_an_equilibrium(paper, model, autopilot_airframe):
     tr = paper.trim
-    # the learned model with the reference a does not hold the trim: the correction is needed
-    assert np.max(np.abs(tr.residual_ref)) > 1e-3
+    # the learned model with the reference a misses the airframe trim by little, but not by nothing
+    assert 1e-6 < np.max(np.abs(tr.residual_ref)) < 1e-2
     scale = np.max(np.abs(np.array(control_matrix(autopilot_airframe, tr.x_e)) @ tr.u_e))
     assert np.max(np.abs(tr.residual_e)) < 1e-13 * scale
     assert np.max(np.abs(f_reference(model, autopilot_airframe, tr.a_e, tr.u_e, tr.x_e))) < 1e-12 * scale
@@ -102,21 +105,22 @@ def test_trim_correction_makes_the_airframe_trim_an_equilibrium(paper, model, au
 
 
 def test_weighted_correction_is_the_weighted_minimum(model, autopilot_airframe, trims):
-    w = np.linspace(1.0, 5.0, 25)
+    w = np.linspace(1.0, 5.0, model.n_a)
     s = SdcModel(model, autopilot_airframe, "manifold", a_weight=w)
     tr = s.set_trim_point(trims.get(*TARGET).trim)
     assert np.max(np.abs(tr.residual_e)) < 1e-12
-    # min sum w da^2 s.t. Phi da = -r  <=>  da = W^-1 Phi^T (Phi W^-1 Phi^T)^-1 (-r)
-    P, winv = model.Phi(tr.x_e), np.diag(1.0 / w)
-    da = winv @ P.T @ np.linalg.solve(P @ winv @ P.T, -tr.residual_ref)
+    # min sum w da^2 s.t. Phi da = -r  <=>  da = W^-1 Phi^T (Phi W^-1 Phi^T)^-1 (-r), on the learned rows
+    rows = list(model.learned_rows)
+    P, winv = model.Phi(tr.x_e)[rows], np.diag(1.0 / w)
+    da = winv @ P.T @ np.linalg.solve(P @ winv @ P.T, -tr.residual_ref[rows])
     assert np.allclose(tr.a_e - tr.a_ref, da, rtol=1e-9, atol=1e-12)
 
 
-def test_a_between_spans_is_linear_interpolation(paper, model):
-    k2, k4 = (int(np.argmin(abs(model.xi - v))) for v in (0.2, 0.4))
-    assert np.allclose(paper.a_of_span(0.3), 0.5 * (model.a[k2] + model.a[k4]), rtol=1e-14, atol=1e-14)
-    for xi, a in zip(model.xi, model.a):
-        assert np.array_equal(paper.a_of_span(xi), a)
+def test_a_of_the_trim_span_is_the_models_span_map(paper, model):
+    for xi in (0.0, 0.2, 0.3, 0.55, 1.0):
+        assert np.array_equal(paper.a_of_span(xi), model.a_at(xi))
+    assert model.span_map == "affine"          # the shipped model: the line through its a_k
+    assert np.allclose(paper.a_of_span(0.3), 0.5 * (model.a_at(0.2) + model.a_at(0.4)), rtol=1e-12)
 
 
 def test_A_times_x_equals_F_near_trim(paper, manifold, model, autopilot_airframe):
@@ -131,7 +135,7 @@ def test_A_times_x_equals_F_near_trim(paper, manifold, model, autopilot_airframe
 
 
 def hybrid_reference(model, af, a, u_e, x_n):
-    """The learned F with theta' = q and h' = V sin(theta - alpha) from geometry."""
+    """The learned F with theta' = q and h' = V sin(theta - alpha) from geometry (whatever the model learns)."""
     F = f_reference(model, af, a, u_e, x_n)
     lib = cmath if np.iscomplexobj(x_n) else math
     F[2] = x_n[3]
@@ -153,6 +157,8 @@ def test_known_kinematics_replace_the_learned_rows_exactly(model, autopilot_airf
         assert not pt.Ba[[2, 4]].any(), "the morphing player cannot act on kinematics"
     with pytest.raises(SdcError, match="kinematics"):
         SdcModel(model, autopilot_airframe, "manifold", kinematics="guessed")
+    with pytest.raises(SdcError, match="does not learn"):      # nothing learned to keep
+        SdcModel(model, autopilot_airframe, "manifold", kinematics="learned")
 
 
 def test_A_at_trim_is_the_jacobian_of_F(paper, model, autopilot_airframe):
@@ -178,12 +184,22 @@ def test_A_is_the_line_integral_of_the_jacobian(paper, model, autopilot_airframe
 def test_network_jacobian_matches_finite_differences(paper, model):
     tr = paper.trim
     step = 1e-6 * model.x_std
+    rows = list(model.learned_rows)
     for x_n in states_near_trim(tr.x_e, 5, seed=2):
         J = paper.network_jacobian(x_n, tr.a_e)
         fd = np.column_stack([(model.f(x_n + step[j] * np.eye(5)[j], tr.a_e)
                                - model.f(x_n - step[j] * np.eye(5)[j], tr.a_e)) / (2 * step[j]) for j in range(5)])
-        assert np.max(np.abs(J - fd)) < 1e-6 * np.max(np.abs(fd))
+        assert np.max(np.abs(J[rows] - fd[rows])) < 1e-6 * np.max(np.abs(fd[rows]))
+        assert not J[list(model.kinematic_rows)].any()
+        # the model's own Jacobian (what a trim solver would use) agrees on every row
+        assert np.max(np.abs(model.drift_jacobian(x_n, 0.2) - fd_drift(model, x_n, 0.2))) < 1e-6 * np.max(np.abs(fd))
     assert np.allclose(paper.features(x_n), model.features(x_n), rtol=1e-12, atol=1e-12)
+
+
+def fd_drift(model, x_n, xi):
+    step = 1e-6 * model.x_std
+    return np.column_stack([(model.drift(x_n + step[j] * np.eye(5)[j], xi)
+                             - model.drift(x_n - step[j] * np.eye(5)[j], xi)) / (2 * step[j]) for j in range(5)])
 
 
 def test_Bu_is_g_and_Ba_is_Phi(paper, manifold, model, autopilot_airframe):
@@ -230,25 +246,32 @@ def test_manifold_coordinates_are_signed_to_grow_with_span():
 
 def test_span_command_at_equilibrium_is_the_trim_span(paper, manifold):
     xi_e = paper.trim.xi_e
-    assert paper.span_command(paper.trim.x_e, np.zeros(25)) == pytest.approx(xi_e, abs=1e-12)
+    assert paper.span_command(paper.trim.x_e, np.zeros(paper.m_a)) == pytest.approx(xi_e, abs=1e-12)
     assert manifold.span_command(manifold.trim.x_e, np.zeros(manifold.m_a)) == pytest.approx(xi_e, abs=1e-12)
-    # with delta = 0 the paper command is xi_e at any state, not the classifier's reading of a_e there
+    # with delta = 0 the paper command is xi_e at any state, not the estimator's reading of a_e there
     x_n = paper.trim.x_e + np.array([-3.0, 0.04, 0.02, 0.05, -8.0])
     paper.at(x_n)
-    assert paper.span_command(x_n, np.zeros(25)) == pytest.approx(xi_e, abs=1e-12)
+    assert paper.span_command(x_n, np.zeros(paper.m_a)) == pytest.approx(xi_e, abs=1e-12)
 
 
 def test_bias_removal_between_spans(model, autopilot_airframe, trims):
     """Off the six trained spans the classifier misreads a_e; bias removal keeps the command at xi_e."""
     trim = trims.get(40.0, 5000.0, 0.3).trim
-    on = SdcModel(model, autopilot_airframe, "paper")
-    off = SdcModel(model, autopilot_airframe, "paper", bias_removal=False)
+    on = SdcModel(model, autopilot_airframe, "paper", span_estimator="classifier")
+    off = SdcModel(model, autopilot_airframe, "paper", bias_removal=False, span_estimator="classifier")
     tr = on.set_trim_point(trim)
     off.set_trim_point(trim)
-    assert on.span_command(trim.state, np.zeros(25)) == pytest.approx(0.3, abs=1e-12)
-    raw = off.span_command(trim.state, np.zeros(25))
+    zero = np.zeros(on.m_a)
+    assert on.span_command(trim.state, zero) == pytest.approx(0.3, abs=1e-12)
+    raw = off.span_command(trim.state, zero)
     assert raw == pytest.approx(tr.xi_hat_e, abs=1e-12)
     assert raw == pytest.approx(model.xi_estimate(model.f(trim.state, tr.a_e), trim.state), abs=1e-12)
+    # the projection reads the trim span of a_ref exactly, and a_e (the trim correction) nearly
+    proj = SdcModel(model, autopilot_airframe, "paper", bias_removal=False)
+    tp = proj.set_trim_point(trim)
+    assert tp.xi_proj_ref == pytest.approx(0.3, abs=1e-9)
+    assert proj.span_command(trim.state, zero) == pytest.approx(tp.xi_proj_e, abs=1e-12)
+    assert abs(tp.xi_proj_e - 0.3) < 0.02
     m = SdcModel(model, autopilot_airframe, "manifold")
     m.set_trim_point(trim)
     assert m.span_command(trim.state, np.zeros(m.m_a)) == pytest.approx(0.3, abs=1e-12)
@@ -257,16 +280,24 @@ def test_bias_removal_between_spans(model, autopilot_airframe, trims):
 def test_span_command_follows_the_classifier_and_the_manifold(paper, manifold, model, autopilot_airframe, trims):
     tr = paper.trim
     x_n = tr.x_e + np.array([2.0, -0.03, 0.01, -0.04, 5.0])
-    delta = 0.05 * np.random.default_rng(4).standard_normal(25)
+    delta = 0.05 * np.random.default_rng(4).standard_normal(paper.m_a)
+    clip = lambda v: min(max(v, 0.0), 1.0)
     est = lambda a: model.xi_estimate(model.f(x_n, a), x_n)
-    raw = SdcModel(model, autopilot_airframe, "paper", bias_removal=False)
+    raw = SdcModel(model, autopilot_airframe, "paper", bias_removal=False, span_estimator="classifier")
     raw.set_trim_point(trims.get(*TARGET).trim)
-    assert raw.span_command(x_n, delta) == pytest.approx(min(max(est(tr.a_e + delta), 0), 1), abs=1e-12)
-    want = tr.xi_e + est(tr.a_e + delta) - est(tr.a_e)
-    assert paper.span_command(x_n, delta) == pytest.approx(min(max(want, 0), 1), abs=1e-12)
+    assert raw.span_command(x_n, delta) == pytest.approx(clip(est(tr.a_e + delta)), abs=1e-12)
+    cls = SdcModel(model, autopilot_airframe, "paper", span_estimator="classifier")
+    cls.set_trim_point(trims.get(*TARGET).trim)
+    assert cls.span_command(x_n, delta) == pytest.approx(clip(tr.xi_e + est(tr.a_e + delta) - est(tr.a_e)), abs=1e-12)
+    # the default, the projection, equals the model's span estimate at x_n (one state), and is linear in delta
+    proj = lambda a: model.span_estimate(x_n, model.f(x_n, a))
+    want = tr.xi_e + proj(tr.a_e + delta) - proj(tr.a_e)
+    assert paper.span_command(x_n, delta) == pytest.approx(clip(want), abs=1e-9)
+    half = paper.span_command(x_n, 0.5 * delta)
+    assert half - tr.xi_e == pytest.approx(0.5 * (paper.span_command(x_n, delta) - tr.xi_e), abs=1e-9)
     # the cached features of the last at() and fresh ones give the same command
     paper.at(x_n)
-    assert paper.span_command(x_n, delta) == pytest.approx(min(max(want, 0), 1), abs=1e-12)
+    assert paper.span_command(x_n, delta) == pytest.approx(clip(want), abs=1e-9)
     mf = manifold.manifold
     dc = np.array([0.3] + [0.0] * (mf.rank - 1))
     want = tr.xi_e + mf.xi_of(manifold.trim.c_ref + dc) - mf.xi_of(manifold.trim.c_ref)
@@ -286,7 +317,9 @@ def test_bad_inputs_raise_the_projects_error(model, autopilot_airframe, paper):
     raises(SdcModel, model, autopilot_airframe, "manifold", span_map="spline")
     meta, arrays, _ = load_bundle(default_bundle_path())
     bare = LearnedModel(meta, {k: v for k, v in arrays.items() if not k.startswith("rho.")})
-    raises(SdcModel, bare, autopilot_airframe, "paper")
+    raises(SdcModel, bare, autopilot_airframe, "paper", span_estimator="classifier")
+    raises(SdcModel, model, autopilot_airframe, "paper", span_estimator="psychic")
+    SdcModel(bare, autopilot_airframe, "paper")                           # the projection needs none
     no_classifier = SdcModel(bare, autopilot_airframe, "manifold")      # manifold mode needs none
     raises(no_classifier.at, paper.trim.x_e)                               # no trim set yet
     tr = no_classifier.set_trim(paper.trim.x_e, paper.trim.u_e, 0.2)
@@ -295,9 +328,9 @@ def test_bad_inputs_raise_the_projects_error(model, autopilot_airframe, paper):
                 [40.0, 0.1, 0.1, 0.0], [-1.0, 0.1, 0.1, 0.0, 5000.0], [40.0, 0.1, 0.1, 0.0, 1e6],
                 ["fast", 0.1, 0.1, 0.0, 5000.0]):
         raises(paper.at, bad)
-    raises(paper.span_command, [np.nan, 0.1, 0.1, 0.0, 5000.0], np.zeros(25))
+    raises(paper.span_command, [np.nan, 0.1, 0.1, 0.0, 5000.0], np.zeros(paper.m_a))
     raises(paper.span_command, paper.trim.x_e, np.zeros(3))
-    raises(paper.span_command, paper.trim.x_e, np.full(25, np.nan))
+    raises(paper.span_command, paper.trim.x_e, np.full(paper.m_a, np.nan))
     raises(paper.set_trim, paper.trim.x_e, paper.trim.u_e, 1.5)
     raises(paper.set_trim, paper.trim.x_e, [np.nan, 40.0], 0.2)
     raises(paper.set_trim, paper.trim.x_e[:4], paper.trim.u_e, 0.2)

@@ -7,8 +7,9 @@ Per control step (DESIGN section 6, paper Algorithm 3):
    from the learned model (:mod:`.sdc`);
 3. the stabilizing Nash pair (P_u, P_a) of the coupled SDREs by Lyapunov
    iterations warm-started from the last step, within a time budget (:mod:`.nash`);
-4. u = u_e - K_u x, delta = -K_a x, the span from delta (the classifier in paper
-   mode, the manifold coordinate otherwise).
+4. u = u_e - K_u x, delta = -K_a x, the span from delta (in paper mode the continuous
+   projection of Phi(x_n)(a_e + delta) onto the model's span line, or the paper's
+   classifier with ``span_estimator="classifier"``; the manifold coordinate otherwise).
 
 Pipelined (the default): the command for x_k uses the gains solved at x_(k-1),
 and the solve at x_k runs after the command has gone out (:meth:`refresh`),
@@ -58,7 +59,7 @@ GAME_XI_E = 0.2
 class GameWeights:
     q: tuple[float, ...] = GAME_Q          # Q_u = Q_a, on [V, alpha, theta, q, h]
     r: tuple[float, float] = GAME_R        # R_u on [elevator rad, throttle %]
-    r_a: float = 100.0                     # R_a = r_a * I (25 in paper mode, r in manifold mode)
+    r_a: float = 100.0                     # R_a = r_a * I (n_a in paper mode, r in manifold mode)
 
     def __post_init__(self) -> None:
         if len(self.q) != 5 or len(self.r) != 2:
@@ -72,7 +73,8 @@ class CsdreController:
 
     def __init__(self, trims: TrimCache, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
                  xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
-                 manifold_rank: int = 1, pipelined: bool = True, newton: bool = False):
+                 manifold_rank: int = 1, pipelined: bool = True, newton: bool = False,
+                 span_estimator: str = "projection"):
         if model is None:
             raise MorphError("the coordinated controller needs a learned model (bundle)")
         self.name = f"csdre_{mode}"
@@ -81,6 +83,7 @@ class CsdreController:
         self.weights = weights
         self.xi_e_default = xi_e
         self.eps, self.budget_s, self.nodes, self.manifold_rank = eps, budget_s, nodes, manifold_rank
+        self.span_estimator = span_estimator
         self.pipelined = pipelined
         self._held: tuple[np.ndarray, np.ndarray | None] | None = None   # gains solved at the last state
         self._pending: np.ndarray | None = None                            # the state to solve at next
@@ -102,7 +105,8 @@ class CsdreController:
     def set_model(self, model, retarget: bool = True) -> None:
         """A new learned model (between two steps): new SDC model, the solver starts afresh."""
         rank = self.manifold_rank if self.mode == "manifold" else None
-        self.sdc = SdcModel(model, self.trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank)
+        self.sdc = SdcModel(model, self.trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
+                            span_estimator=self.span_estimator)
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
         self._template: GameProblem | None = None
         self.solver.last = None

@@ -5,8 +5,14 @@ estimated state x_n (SI, [V m/s, alpha rad, theta rad, q rad/s, h m]):
 
     x' = A(x) x + B_u(x) (u - u_e) + B_a(x) delta,    x = x_n - x_e,
 
-built from the learned model x_n' = Phi(x_n) a + g(x_n) u. This module provides
+built from the learned model x_n' = f(x_n, a) + g(x_n) u. This module provides
 that factorization; a separate solver turns it into gains.
+
+The learned model's rows (:mod:`autopilot.learning.model`): the learned rows R (by
+default V', alpha', q') are Phi_R(x_n) a with Phi_R = I_|R| (x) (s phi(x~)^T), a in R^(|R| p);
+theta' = q and h' = V sin(theta - alpha) come from geometry (``kinematics`` "known", the
+only choice when the model does not learn them). The paper's layout (all five rows,
+p = 5, a in R^25) is the special case R = 0..4.
 
 Trim of the learned model (:meth:`SdcModel.set_trim`)
     a_ref(xi_e) interpolates the bundle's six adapted a_k linearly between the two
@@ -16,8 +22,8 @@ Trim of the learned model (:meth:`SdcModel.set_trim`)
     would overshoot between spans. Then a_e is the a closest to
     a_ref (optionally in a diagonal metric) with Phi(x_e) a_e + g(x_e) u_e = 0, which
     makes x = 0 an equilibrium of the learned model at the airframe trim. Phi(x_e)
-    is block diagonal (row i is s_i phi(x_e)^T), so the correction is one rank-one
-    step per output channel. Its size (:attr:`SdcTrim.correction_norm`) says how
+    is block diagonal (learned row i is s_i phi(x_e)^T), so the correction is one
+    rank-one step per learned row (the kinematic rows hold at a level trim exactly). Its size (:attr:`SdcTrim.correction_norm`) says how
     far the learned model's equilibrium is from the airframe's.
 
 A(x) (:meth:`SdcModel.at`)
@@ -34,15 +40,22 @@ A(x) (:meth:`SdcModel.at`)
     to rounding, and dividing rounding noise by a tiny x^T W x would only add noise.
     At x = 0 every node sits at the trim, so A(0) = dF/dx(0).
 
-B_u(x) = g(x_n) (throttle column per %). B_a(x) = Phi(x_n) (mode "paper", 25
-columns) or Phi(x_n) D (mode "manifold"): D (25 x r, orthonormal columns) spans
+B_u(x) = g(x_n) (throttle column per %). B_a(x) = Phi(x_n) (mode "paper", one
+column per entry of a) or Phi(x_n) D (mode "manifold"): D (n_a x r, orthonormal columns) spans
 the directions in which the adapted a_k move with xi (SVD of the centred a_k; r
 from the variance kept, capped). Columns are signed so that each coordinate
 c = D^T (a - a_bar) correlates positively with xi.
 
 Span command (:meth:`SdcModel.span_command`)
-    paper: xi_hat = sum_k xi_k rho_k([Phi(x_n)(a_e + delta); x_n]) (Algorithm 3,
-    step 6). With ``bias_removal`` (default) the command is
+    paper, ``span_estimator`` "projection" (default): xi_hat(a) = the span whose drift
+    at x_n is closest to Phi(x_n) a (:meth:`LearnedModel.span_estimate`, each learned
+    row scaled by its output scale): linear in a, so the span moves continuously with
+    the morphing player's output. With the affine span map and bias removal the command
+    is xi_e + (Phi(x_n) delta . Phi(x_n) a1) / |Phi(x_n) a1|^2 (scaled rows).
+    paper, ``span_estimator`` "classifier" (the paper's Algorithm 3, step 6):
+    xi_hat = sum_k xi_k rho_k([Phi(x_n)(a_e + delta); x_n]), a softmax over the training
+    spans, which is flat between them (|d xi_hat / d a| ~ 1e-4 measured): the span it
+    commands is a staircase. With ``bias_removal`` (default) the command is
     xi_e + xi_hat(a_e + delta) - xi_hat(a_e), both at the same x_n in one classifier
     pass: with delta = 0 it is exactly xi_e at any state. Without it the span
     commanded at the equilibrium is the classifier's reading of a_e (a corrected,
@@ -83,13 +96,13 @@ from morph_core.trim import TrimPoint
 from ..learning.model import LearnedModel
 
 MODES = ("paper", "manifold")
+SPAN_ESTIMATORS = ("projection", "classifier")
 METRICS = ("normalized", "euclidean")
 SPAN_MAPS = ("linear", "polyline")
 DEFAULT_NODES = 4
 DEFAULT_VARIANCE = 0.99
 DEFAULT_MAX_RANK = 3
 RANK_ONE_MIN_NORM = 1e-6      # normalized ||x|| below which the rank-one term is skipped
-_N_A = N_STATE * N_STATE       # length of a (five 5-vectors, one per output channel)
 
 
 class SdcError(MorphError):
@@ -118,8 +131,8 @@ class SdcTrim:
     x_e: np.ndarray              # (5,) SI
     u_e: np.ndarray              # (2,) rad, %
     xi_e: float
-    a_ref: np.ndarray            # (25,) a_k interpolated at xi_e
-    a_e: np.ndarray              # (25,) nearest a with F(0) = 0
+    a_ref: np.ndarray            # (n_a,) a(xi_e) of the model's span map
+    a_e: np.ndarray              # (n_a,) nearest a with F(0) = 0
     residual_ref: np.ndarray     # (5,) Phi(x_e) a_ref + g(x_e) u_e, physical units of x_n'
     residual_e: np.ndarray       # (5,) the same with a_e (rounding)
     correction_norm: float       # ||a_e - a_ref|| (Euclidean, normalized output units of a)
@@ -127,6 +140,8 @@ class SdcTrim:
     c_e: np.ndarray              # (r,) manifold coordinate of a_e
     xi_hat_ref: float            # classifier at (x_e, a_ref); nan without a classifier
     xi_hat_e: float              # classifier at (x_e, a_e); nan without a classifier
+    xi_proj_ref: float = math.nan   # projection span estimate at (x_e, a_ref)
+    xi_proj_e: float = math.nan     # projection span estimate at (x_e, a_e)
 
     @property
     def correction_rel(self) -> float:
@@ -136,16 +151,17 @@ class SdcTrim:
         return {"xi_e": self.xi_e, "correction_norm": self.correction_norm,
                 "correction_rel": self.correction_rel,
                 "residual_ref": dict(zip(STATE_NAMES, map(float, self.residual_ref))),
-                "xi_hat_ref": self.xi_hat_ref, "xi_hat_e": self.xi_hat_e}
+                "xi_hat_ref": self.xi_hat_ref, "xi_hat_e": self.xi_hat_e,
+                "xi_proj_ref": self.xi_proj_ref, "xi_proj_e": self.xi_proj_e}
 
 
 @dataclass(frozen=True)
 class Manifold:
     """Directions of a that the six spans use, and the map from coordinate back to span."""
 
-    D: np.ndarray                  # (25, r) orthonormal columns
-    a_bar: np.ndarray              # (25,) mean of the a_k
-    singular_values: np.ndarray    # (min(6, 25),) of the centred a_k
+    D: np.ndarray                  # (n_a, r) orthonormal columns
+    a_bar: np.ndarray              # (n_a,) mean of the a_k
+    singular_values: np.ndarray    # (min(n_spans, n_a),) of the centred a_k
     variance_kept: float           # sum of the r largest s^2 / sum of all s^2
     c_k: np.ndarray                # (n_spans, r) coordinates of the a_k, spans ascending
     xi_k: np.ndarray               # (n_spans,) ascending
@@ -259,48 +275,58 @@ class SdcModel:
     """SDC factorization of a learned model about the airframe trim (see module docstring).
 
     ``model``: the learned model (bundle); ``airframe``: the autopilot's own airframe
-    (its g(x)); ``mode``: "paper" (B_a = Phi, 25 columns) or "manifold" (B_a = Phi D);
+    (its g(x)); ``mode``: "paper" (B_a = Phi, one column per entry of a) or "manifold" (B_a = Phi D);
     ``nodes``: Gauss-Legendre nodes of the line integral; ``rank``/``variance``/
     ``max_rank``: manifold size (rank None: the fewest directions keeping ``variance``
     of the a_k's spread, at most ``max_rank``); ``span_map``: coordinate -> span map of
     manifold mode (:func:`build_manifold`); ``bias_removal``: span command relative
-    to the reading at delta = 0; ``a_weight``: (25,) positive weights of the trim
+    to the reading at delta = 0; ``span_estimator``: paper mode's span from a,
+    "projection" (continuous) or "classifier" (the paper's); ``a_weight``: (n_a,) positive weights of the trim
     correction's metric sum w_j (a_j - a_ref_j)^2 (None: Euclidean);
     ``metric``: the rank-one term's metric, "normalized" or "euclidean";
     ``kinematics``: "known" (default) takes the rows theta' = q and h' = V sin(theta - alpha)
     from geometry instead of the network (and the morphing player cannot act on them),
-    "learned" keeps the network's rows (see the module docstring for what that costs).
+    "learned" keeps the network's rows, for a model that learns them (the paper's layout).
     """
 
     def __init__(self, model: LearnedModel, airframe: Airframe, mode: str = "paper", *,
                  nodes: int = DEFAULT_NODES, rank: int | None = None, variance: float = DEFAULT_VARIANCE,
                  max_rank: int = DEFAULT_MAX_RANK, span_map: str = "linear", bias_removal: bool = True,
-                 a_weight=None, metric: str = "normalized", kinematics: str = "known"):
+                 a_weight=None, metric: str = "normalized", kinematics: str = "known",
+                 span_estimator: str = "projection"):
         if kinematics not in KINEMATICS:
             raise SdcError(f"unknown kinematics {kinematics!r}; choose one of {', '.join(KINEMATICS)}")
-        self.kinematics = kinematics
+        if kinematics == "learned" and model.kinematic_rows:
+            raise SdcError("this model does not learn theta' and h' (they come from geometry): "
+                           "kinematics must be 'known'")
+        if span_estimator not in SPAN_ESTIMATORS:
+            raise SdcError(f"unknown span estimator {span_estimator!r}; choose one of {', '.join(SPAN_ESTIMATORS)}")
+        self.kinematics, self.span_estimator = kinematics, span_estimator
         if mode not in MODES:
             raise SdcError(f"unknown SDC mode {mode!r}; choose one of {', '.join(MODES)}")
         if metric not in METRICS:
             raise SdcError(f"unknown rank-one metric {metric!r}; choose one of {', '.join(METRICS)}")
-        if mode == "paper" and not model.rho_layers:
-            raise SdcError("paper mode reads the span command from the classifier, and this bundle has "
-                           "none; use mode 'manifold' or a bundle trained with a classifier")
+        if mode == "paper" and span_estimator == "classifier" and not model.rho_layers:
+            raise SdcError("the classifier span estimator needs a bundle with a classifier, and this one has "
+                           "none; use span_estimator 'projection', mode 'manifold' or a bundle trained with one")
         if isinstance(nodes, bool) or not isinstance(nodes, int) or not 1 <= nodes <= 16:
             raise SdcError(f"Gauss-Legendre nodes must be an integer 1..16, got {nodes!r}")
         if len(model.phi_layers) < 2:
             raise SdcError("the feature network must have at least one hidden tanh layer")
         self.model, self.airframe, self.mode = model, airframe, mode
         self.nodes, self.bias_removal, self.metric = nodes, bool(bias_removal), metric
+        n_a = model.n_a
+        self._rows = np.array(model.learned_rows)
+        self._n_r, self._p = len(model.learned_rows), model.p
         if a_weight is None:
-            self._a_winv = np.ones(_N_A)
+            self._a_winv = np.ones(n_a)
         else:
-            w = _vector(a_weight, _N_A, "a_weight")
+            w = _vector(a_weight, n_a, "a_weight")
             if np.any(w <= 0):
                 raise SdcError("a_weight entries must be positive")
             self._a_winv = 1.0 / w
         self.manifold = build_manifold(model.a, model.xi, rank, variance, max_rank, span_map)
-        self.m_a = _N_A if mode == "paper" else self.manifold.rank
+        self.m_a = n_a if mode == "paper" else self.manifold.rank
 
         t, w = np.polynomial.legendre.leggauss(nodes)
         self._s = np.append(0.5 * (t + 1.0), 1.0)          # nodes on [0, 1], then x_n itself
@@ -337,26 +363,33 @@ class SdcModel:
         self._grad_first = self._grad[0].reshape(N_STATE, nodes * widths[0])
         self._w1_tiled = np.tile(self._hidden[0][0], (nodes, 1))
 
-        # B_a from the features p: paper Phi = E3 * p (block diagonal), manifold Phi D = p @ E
-        e3 = np.zeros((N_STATE, N_STATE, 1))
-        e3[np.arange(N_STATE), np.arange(N_STATE), 0] = ys
+        # B_a from the features p: paper Phi = E3 * p (block diagonal on the learned rows),
+        # manifold Phi D = p @ E
+        n_r, n_p = self._n_r, self._p
+        e3 = np.zeros((N_STATE, n_r, 1))
+        e3[self._rows, np.arange(n_r), 0] = ys
         self._e3 = e3
         D = self.manifold.D
-        self._e_manifold = np.ascontiguousarray(
-            (ys[:, None, None] * D.reshape(N_STATE, N_STATE, -1)).transpose(1, 0, 2).reshape(N_STATE, -1))
+        r = D.shape[1]
+        e_m = np.zeros((n_p, N_STATE, r))
+        e_m[:, self._rows, :] = (ys[:, None, None] * D.reshape(n_r, n_p, r)).transpose(1, 0, 2)
+        self._e_manifold = np.ascontiguousarray(e_m.reshape(n_p, N_STATE * r))
+        # the span line of the projection estimator, as weights (n_r, p) in normalized units
+        self._a0_rows = model.a0.reshape(n_r, n_p)
+        self._a1_rows = model.a1.reshape(n_r, n_p)
 
         if model.rho_layers:
             # classifier input [f / y_scale; (x_n - mean) / std]: the state half's normalization
             # folded into the first layer, applied to the raw state
             rho = [(np.asarray(wt, dtype=float), np.asarray(b, dtype=float)) for wt, b in model.rho_layers]
-            w_f, w_x = rho[0][0][:, :N_STATE], rho[0][0][:, N_STATE:] / model.x_std
+            w_f, w_x = rho[0][0][:, :n_r], rho[0][0][:, n_r:] / model.x_std
             self._rho_f_T = np.ascontiguousarray(w_f.T)
             self._rho_x_T = np.ascontiguousarray(w_x.T)
             self._rho_b0 = rho[0][1] - w_x @ model.x_mean
             self._rho_T = [(np.ascontiguousarray(wt.T), b) for wt, b in rho[1:]]
         else:
             self._rho_T = []
-        self._pair = np.empty((2, N_STATE, N_STATE))      # rows of a as 5x5 blocks: a_e + delta, a_e
+        self._pair = np.empty((2, n_r, n_p))      # a as (learned row, feature) blocks: a_e + delta, a_e
         self._xi_model = model.xi.astype(float)
 
         self._aero_constants()
@@ -367,7 +400,7 @@ class SdcModel:
     # ------------------------------------------------------------------ trim
 
     def a_of_span(self, xi: float) -> np.ndarray:
-        """a_ref(xi): the a_k interpolated linearly between the neighbouring spans."""
+        """a_ref(xi): the model's a(xi) (its span line, or the a_k interpolated between spans)."""
         try:
             xi = float(xi)
         except (TypeError, ValueError):
@@ -387,32 +420,35 @@ class SdcModel:
         p_e = self.features(x_e)
         g_e = np.array(control_matrix(self.airframe, x_e), dtype=float)
         gu = g_e @ u_e
-        res_ref = self._drift(p_e, a_ref) + gu
-        # per output channel i: min sum w (a_i - a_ref_i)^2 s.t. s_i p_e . a_i = -(g u_e)_i
-        winv = self._a_winv.reshape(N_STATE, N_STATE)
+        res_ref = self._drift_at(x_e, p_e, a_ref) + gu
+        # per learned row i: min sum w (a_i - a_ref_i)^2 s.t. s_i p_e . a_i = -(g u_e)_i
+        winv = self._a_winv.reshape(self._n_r, self._p)
         if not float(p_e @ p_e) > 1e-24:
             raise SdcError(f"features vanish at the trim state {x_e.tolist()}: the learned model cannot "
                            "be made to hold this equilibrium")
         den = self._ys * np.einsum("ij,j,j->i", winv, p_e, p_e)
-        a_e = (a_ref.reshape(N_STATE, N_STATE) - (res_ref / den)[:, None] * winv * p_e).reshape(-1)
-        res_e = self._drift(p_e, a_e) + gu
+        a_e = (a_ref.reshape(self._n_r, self._p)
+               - (res_ref[self._rows] / den)[:, None] * winv * p_e).reshape(-1)
+        res_e = self._drift_at(x_e, p_e, a_e) + gu
         c_ref, c_e = self.manifold.coordinate(a_ref), self.manifold.coordinate(a_e)
         if self.model.rho_layers:
             xi_hat_ref, xi_hat_e = self._classify(np.stack([self._drift(p_e, a_ref), self._drift(p_e, a_e)]), x_e)
         else:
             xi_hat_ref = xi_hat_e = math.nan
+        xi_proj_ref, xi_proj_e = (self.model.span_estimate(x_e, self.model.f(x_e, a)) for a in (a_ref, a_e))
         self.trim = SdcTrim(x_e, u_e, float(xi_e), a_ref, a_e, res_ref, res_e,
-                            float(np.linalg.norm(a_e - a_ref)), c_ref, c_e, float(xi_hat_ref), float(xi_hat_e))
+                            float(np.linalg.norm(a_e - a_ref)), c_ref, c_e, float(xi_hat_ref), float(xi_hat_e),
+                            float(xi_proj_ref), float(xi_proj_e))
 
         # pieces that depend on the trim only: first layer at x_e, output layer folded with a_e,
         # node weights folded into the reverse pass
         self._c1 = x_e @ self._hidden_T[0][0] + self._hidden_T[0][1]
-        self._ce = a_e.reshape(N_STATE, N_STATE).T * self._ys          # features -> x_n'
+        self._ce = self._features_to_rates(a_e)                          # features -> x_n'
         lam = (self._w_out_T @ self._ce).T                                # (5, last hidden width)
         self._lam_w = lam[:, None, :] * self._w[None, :, None]
         self._xe_list = x_e.tolist()
         self._de, self._dt = float(u_e[0]), float(u_e[1])
-        self._pair[1] = self._pair[0] = a_e.reshape(N_STATE, N_STATE)
+        self._pair[1] = self._pair[0] = a_e.reshape(self._n_r, self._p)
         self._xi_anchor = self.manifold.xi_of(c_ref)
         self._last_xn = self._last_p = None
         return self.trim
@@ -487,7 +523,7 @@ class SdcModel:
             A += np.multiply.outer((F - A @ x) / xwx, wx)
 
         if self.mode == "paper":
-            Ba = (self._e3 * p).reshape(N_STATE, _N_A)
+            Ba = (self._e3 * p).reshape(N_STATE, self.m_a)
         else:
             Ba = (p @ self._e_manifold).reshape(N_STATE, -1)
         if self.kinematics == "known":
@@ -520,13 +556,31 @@ class SdcModel:
                 xi += tr.xi_e - self._xi_anchor
             return min(max(xi, 0.0), 1.0)
         xn, p = self._features_at(x_n)
-        np.add(self._pair[1], delta.reshape(N_STATE, N_STATE), out=self._pair[0])
+        if self.span_estimator == "projection":
+            return min(max(self._projected_span(xn, p, delta), 0.0), 1.0)
+        np.add(self._pair[1], delta.reshape(self._n_r, self._p), out=self._pair[0])
         if self.bias_removal:
             xi_new, xi_zero = self._classify_normalized(self._pair @ p, xn)
             xi = tr.xi_e + xi_new - xi_zero
         else:
             xi = self._classify_normalized((self._pair[0] @ p)[None, :], xn)[0]
         return min(max(float(xi), 0.0), 1.0)
+
+    def _projected_span(self, xn: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
+        """The projection estimate for a_e + delta at x_n (features p), with bias removal if set."""
+        tr = self.trim
+        if self.model.span_map != "affine":          # piecewise map: the model's general estimator
+            est = lambda a: self.model.span_estimate(xn, self.model.f(xn, a))
+            xi = est(tr.a_e + delta)
+            return tr.xi_e + xi - est(tr.a_e) if self.bias_removal else xi
+        d = self._a1_rows @ p                          # d f~ / d xi at x_n, normalized rows
+        dd = float(d @ d)
+        if not dd > 0.0:
+            return tr.xi_e
+        if self.bias_removal:
+            return tr.xi_e + float((delta.reshape(self._n_r, self._p) @ p) @ d) / dd
+        f = (self._pair[1] + delta.reshape(self._n_r, self._p)) @ p - self._a0_rows @ p
+        return float(f @ d) / dd
 
     def a_of(self, delta: Sequence[float]) -> np.ndarray:
         """The full a the morphing player asks for: a_e + delta (paper) or a_e + D delta (manifold)."""
@@ -550,14 +604,30 @@ class SdcModel:
         for w, b in self._hidden:
             z = np.tanh(z @ w.T + b)
             hs.append(z)
-        ce = np.asarray(a, dtype=float).reshape(N_STATE, N_STATE).T * self._ys
-        grad = (self._w_out_T @ ce).T
+        grad = (self._w_out_T @ self._features_to_rates(a)).T
         for (w, _), h in zip(self._hidden[::-1], hs[::-1]):
             grad = (grad * (1.0 - h * h)) @ w
         return grad
 
+    def _features_to_rates(self, a) -> np.ndarray:
+        """(p, 5): features -> the network's part of x_n' for coefficients a (zero on unlearned rows)."""
+        ce = np.zeros((self._p, N_STATE))
+        ce[:, self._rows] = np.asarray(a, dtype=float).reshape(self._n_r, self._p).T * self._ys
+        return ce
+
     def _drift(self, p, a) -> np.ndarray:
-        return (a.reshape(N_STATE, N_STATE) @ p) * self._ys
+        """The network's rows of the drift (5,), zero where the model does not learn."""
+        out = np.zeros(N_STATE)
+        out[self._rows] = (a.reshape(self._n_r, self._p) @ p) * self._ys
+        return out
+
+    def _drift_at(self, x_n, p, a) -> np.ndarray:
+        """The drift (5,) as the factorization sees it: the network's rows, geometry for known kinematics."""
+        out = self._drift(p, a)
+        if self.kinematics == "known":
+            out[2] = x_n[3]
+            out[4] = x_n[0] * math.sin(x_n[2] - x_n[1])
+        return out
 
     def _features_at(self, x_n):
         """(x_n, phi(x_n~)), the features reused from the last :meth:`at` at the same state."""
@@ -569,10 +639,10 @@ class SdcModel:
 
     def _classify(self, f_rows: np.ndarray, x_n: np.ndarray) -> np.ndarray:
         """sum_k xi_k rho_k([f; x_n]) per row of f (physical units), as LearnedModel.xi_estimate."""
-        return self._classify_normalized(f_rows / self._ys, x_n)
+        return self._classify_normalized(f_rows[:, self._rows] / self._ys, x_n)
 
     def _classify_normalized(self, fn_rows: np.ndarray, x_n: np.ndarray) -> np.ndarray:
-        """The classifier for rows of f / y_scale (M, 5) at one raw state x_n."""
+        """The classifier for rows of f / y_scale (M, n_r; learned rows) at one raw state x_n."""
         z = fn_rows @ self._rho_f_T
         z += x_n @ self._rho_x_T + self._rho_b0
         np.tanh(z, out=z)
