@@ -47,7 +47,7 @@ def model(bundles):
 
 def test_default_layout_learns_the_dynamic_rows_and_takes_kinematics_from_geometry(model):
     assert model.learned_rows == (0, 1, 3) and model.kinematic_rows == (2, 4)
-    assert model.p == 6 and model.n_a == 18 and model.a.shape == (6, 18)
+    assert model.p == 10 and model.n_a == 30 and model.a.shape == (6, 30)
     x = states(50, 1)
     f = model.drift(x, 0.3)
     assert np.array_equal(f[:, 2], x[:, 3])
@@ -141,6 +141,21 @@ def test_adaptation_on_the_span_line_finds_an_unseen_span_from_few_samples(model
     assert np.all(np.isfinite(a0))
 
 
+def test_adaptation_corrects_a_model_whose_aircraft_differs(model):
+    """Data that leave the span line (an aircraft unlike the training data): the fitted a follows
+    them, and the more samples the closer, while the line alone stays wrong."""
+    x = states(3000, 8)
+    rng = np.random.default_rng(8)
+    a_true = model.a_at(0.4) + 0.3 * np.abs(model.a_at(0.4)).mean() * rng.standard_normal(model.n_a)
+    y = model.f(x, a_true)
+    late = slice(1500, None)
+    err = lambda a: np.sqrt(((model.f(x[late], a) - y[late]) ** 2).mean(0))[[0, 1, 3]].max()
+    e_line = min(err(model.a_at(xi)) for xi in np.linspace(0, 1, 101))
+    # (this short training's features are small, so the default prior weight would dominate longer)
+    e = [err(adapt_with_span(model, x[spread(1500, n)], y[spread(1500, n)], weight=1.0)[0]) for n in (5, 100, 1500)]
+    assert e[2] < 0.05 * e_line and e[2] < e[1] < e[0] <= 1.05 * e_line, (e_line, e)
+
+
 def test_scores_report_every_case(model, airframe):
     d = synthetic(airframe, 0.3, 3000, 9)
     r = score(model, [d], truth=lambda x, xi: np.array([drift(airframe, r, 0.3) for r in x]))
@@ -168,10 +183,10 @@ def test_older_bundle_without_a_layout_loads_as_the_papers_layout(bundles):
     ({"version": 2, "learned_rows": [3, 1, 0], "features": 6}, "learned rows"),
     ({"version": 2, "learned_rows": [0, 1, 3, 7], "features": 6}, "learned rows"),
     ({"version": 2, "learned_rows": "all", "features": 6}, "learned rows"),
-    ({"version": 2, "learned_rows": [0, 1, 3], "features": 5}, "5 features, phi has 6"),
+    ({"version": 2, "learned_rows": [0, 1, 3], "features": 5}, "5 features, phi has 10"),
     ({"version": 2, "learned_rows": [0, 1, 3], "features": True}, "features"),
     ({"version": 2, "learned_rows": [0, 1, 3], "features": 6, "span_map": "spline"}, "span map"),
-    ({"version": 2, "learned_rows": [0, 1, 2, 3, 4], "features": 6}, "shape"),
+    ({"version": 2, "learned_rows": [0, 1, 2, 3, 4], "features": 10}, "shape"),
     ("rows 0 1 3", "table"),
 ])
 def test_unknown_row_layouts_are_refused_with_the_reason(bundles, layout, match):
@@ -192,7 +207,7 @@ def test_hostile_arrays_are_refused(bundles):
     meta, arrays = bundles[0]
     for name, value in (("xi", np.array([0.0, 0.0, 0.4, 0.6, 0.8, 1.0])), ("xi", np.array([0, .2, .4, .6, .8, 1.5])),
                         ("norm.y_scale", np.array([1.0, -1.0, 1.0])), ("norm.y_scale", np.ones(5)),
-                        ("a", np.zeros((6, 25)))):
+                        ("a", np.zeros((6, 25))), ("norm.x_std", np.zeros(5))):
         bad = {**arrays, name: value}
         with pytest.raises(BundleError):
             LearnedModel(meta, bad)

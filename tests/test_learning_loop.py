@@ -248,7 +248,12 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
     sitl.gcs.arm()
     blob = default_bundle_path().read_bytes()
     meta, arrays, _ = unpack_bundle(blob)
-    time.sleep(1.0)                         # lockstep: ~30 s of flight data in the autopilot's ring
+    # enough flight data in the autopilot's ring to judge the update on: 40 s of simulated time
+    # (counted in flight time, not wall time: a loaded machine flies lockstep slower)
+    def flown_s():
+        m = sitl.gcs.recv("SYSTEM_TIME", 2.0)
+        return m.time_boot_ms / 1000.0 if m is not None else 0.0
+    assert wait_for(lambda: flown_s() > 40.0, 60), "the flight does not advance"
     bus.publish_update(scrambled(meta, arrays))
     assert wait_for(lambda: bus.status, 20), "no verdict on the update"
     verdict = bus.status[-1]

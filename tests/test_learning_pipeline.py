@@ -70,17 +70,26 @@ def test_train_then_evaluate(dataset, tmp_path, capsys):
                  "--test-data", str(dataset)]) == 0
     rep = json.loads((report / "report.json").read_text())
     assert set(rep["held_out"]["spans"]) == {"0.2", "0.8"}
-    for name in ("alpha_0", "plain_f_of_x", "xi_input"):
+    for name in ("paper_preset", "alpha_0", "plain_f_of_x"):
         assert set(rep["comparisons"][name]) == {"0.2", "0.8"}
-    assert "f(x, xi)" in (report / "report.md").read_text() and "never saw" in (report / "report.md").read_text()
-    assert (report / "fit.png").read_bytes()[:4] == b"\x89PNG" and "nRMSE" in (report / "report.md").read_text()
+    assert rep["measurement"] == {"0.2": "specific_force", "0.8": "specific_force"}
+    assert rep["layout"]["learned_rows"] == [0, 1, 3] and rep["span_effect"]["airframe"][0] < 0
+    md = (report / "report.md").read_text()
+    assert "reference network f(x, xi)" in md and "never saw" in md and "floor" in md and "paper_preset" in md
+    assert (report / "fit.png").read_bytes()[:4] == b"\x89PNG" and "nRMSE" in md
     capsys.readouterr()
     assert main(["evaluate", "--bundle", str(bundle), "--data", str(dataset), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     for xi in ("0.2", "0.8"):
-        assert len(ev["spans"][xi]["nrmse"]) == 5 and ev["spans"][xi]["samples"] > 0
-        assert all(np.isfinite(ev["spans"][xi]["nrmse"]))
-    assert ev["bundle"]["sha256"] == rep["bundle"]["sha256"]
+        s = ev["spans"][xi]
+        assert len(s["nrmse"]) == 5 and s["samples"] > 0 and all(np.isfinite(s["nrmse"]))
+        assert [r["adapt_samples"] for r in s["by_samples"]][:3] == [5, 10, 30]
+        for case in ("no_adaptation", "reference", "floor"):
+            assert len(s[case]["nrmse"]) == 5 and all(np.isfinite(s[case]["nrmse"]))
+        assert 0.0 <= s["span_estimate"]["projection"] <= 1.0 and "classifier" in s["span_estimate"]
+    assert set(ev["summary"]) >= {"adapted", "no_adaptation", "reference", "floor", "by_samples", "span_error_max"}
+    assert ev["bundle"]["sha256"] == rep["bundle"]["sha256"] and ev["bundle"]["features"] == 10
+    assert ev["measurement"] == {"0.2": "specific_force", "0.8": "specific_force"}
     key = tmp_path / "key"
     key.write_bytes(b"k3y")
     assert main(["evaluate", "--bundle", str(bundle), "--data", str(dataset), "--key-file", str(key)]) == 2
@@ -91,13 +100,20 @@ def test_the_shipped_bundle_loads_and_scores(dataset, capsys):
     from autopilot.learning.defaults import default_bundle_path
     from autopilot.learning.model import LearnedModel
     model = LearnedModel.from_file(default_bundle_path())
-    assert model.a.shape == (6, 25) and list(model.xi) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    assert model.learned_rows == (0, 1, 3) and model.p == 10 and model.a.shape == (6, 30)
+    assert list(model.xi) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
     assert model.meta["data_sha256"] and model.meta["config"]["iterations"] >= 1000
     assert main(["evaluate", "--data", str(dataset), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["bundle"]["sha256"] == model.digest
-    # trained on other flights of the same spans: the drift is predicted far better than its spread
-    assert np.mean(ev["spans"]["0.8"]["nrmse"]) < 0.5
+    # trained on other flights of the same spans: within the learning stage's goal on V', alpha', q'
+    for xi in ("0.2", "0.8"):
+        assert max(ev["spans"][xi]["nrmse"][i] for i in (0, 1, 3)) < 0.02, ev["spans"][xi]["nrmse"]
+        assert abs(ev["spans"][xi]["span_estimate"]["projection"] - float(xi)) < 0.02
+    # the span effect the controllers use: within 10 % of the airframe's, with its sign
+    se = ev["span_effect"]
+    for learned, truth in zip(se["learned"], se["airframe"]):
+        assert abs(learned - truth) <= 0.1 * abs(truth) + 1e-9
 
 
 def test_atomic_writes_keep_normal_permissions(tmp_path):

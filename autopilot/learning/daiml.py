@@ -5,12 +5,13 @@ phi: 5 -> 64 -> 64 -> 32 -> p (tanh between layers, the last layer linear),
 a = vec(W) with f_i = phi^T w_i for each learned row i.
 
 What is learned (``DaimlConfig.rows``, ``features``):
-- default: the dynamic rows V', alpha', q' (R = 0, 1, 3) with p = 6 features. theta' = q
+- default: the dynamic rows V', alpha', q' (R = 0, 1, 3) with p = 10 features. theta' = q
   and h' = V sin(theta - alpha) are geometry, known exactly, and carry no span
   dependence: the runtime model takes them from geometry (:mod:`.model`). Over the states
   of a real campaign the best linear basis of the truth drift leaves 0.0026 nRMSE with
-  p = 5 and is exact with p = 6 for these three rows; the default p is the held-out
-  best of a sweep (README, "The learning stage").
+  p = 5 and is exact with p = 6 for these three rows; a network has to find that basis,
+  and spare features make it find a better one: the held-out error falls up to p = 10
+  and not beyond (a sweep over 4, 5, 6, 8, 10, 12; README, "The learning stage").
 - preset ``paper``: the paper's architecture exactly, all five rows with p = 5 (a in
   R^25), with the paper's training constants (constant learning rate, ||a|| <= 10). There
   the best possible 5-feature basis leaves 0.24 nRMSE on the worst row.
@@ -19,9 +20,13 @@ How the default trains (measured on a 6 x 5 min campaign, README): the gamma cap
 (the adapted a_k reached the cap and were scaled down, a systematic error of 0.1-0.3
 nRMSE), the learning rate falls from 3e-3 to 1e-5 (cosine), and the meta-training ends
 with ``polish_iterations`` full-batch L-BFGS steps in float64 (:func:`_polish`): Adam's
-batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error to
-about 0.01. With the polish the adversarial weight alpha no longer changes the error
-(0.1 and 0 within 10 %), so the paper's 0.1 stays.
+batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error below
+0.01. With the polish the adversarial weight alpha no longer changes the error (0.1 and
+0 within 10 %), so the paper's 0.1 stays. The polish and the final a_k use the span
+structure of the Table III fits, a_k = a0 + xi_k a1 (``span_structure`` "affine",
+:func:`adapt_line`): the six spans share one line of coefficients, which halved the
+held-out error where a span's last flight minutes left the states its own data covered
+(0.030 -> 0.014 worst, p = 6). The paper preset keeps one free a_k per span.
 
 Decisions (DESIGN section 5):
 - inputs are normalized globally (mean/std); outputs only scaled (y / std),
@@ -53,7 +58,7 @@ PHI_HIDDEN = (64, 64, 32)
 H_HIDDEN = 128              # discriminator p -> 128 -> n_conditions
 RHO_HIDDEN = (200, 200, 128)      # classifier (|R| + 5) -> 200 -> 200 -> 128 -> n_conditions
 ALL_ROWS = (0, 1, 2, 3, 4)
-DEFAULT_FEATURES = 6
+DEFAULT_FEATURES = 10
 PRESETS = {
     # the default: the rows a span changes, trained to the accuracy the measurement allows
     "dynamic": {"rows": DYNAMIC_ROWS, "features": DEFAULT_FEATURES, "iterations": 3000, "gamma": None,
@@ -149,7 +154,8 @@ def adapt_line(feats, Ys, xi, ridge: float) -> tuple[torch.Tensor, torch.Tensor]
     the same (its squared errors are averaged over its own samples).
     """
     p = feats[0].shape[1]
-    G = ridge * torch.eye(2 * p, dtype=feats[0].dtype)
+    # the ridge as in :func:`adapt` (on a sum of squares), so it weighs the same per sample
+    G = ridge / (sum(len(f) for f in feats) / len(feats)) * torch.eye(2 * p, dtype=feats[0].dtype)
     b = 0.0
     for f, y, x in zip(feats, Ys, xi):
         z = torch.cat([f, float(x) * f], dim=1)
@@ -194,6 +200,7 @@ class DaimlResult:
     history: list = field(default_factory=list)
     config: DaimlConfig | None = None
     seconds: float = 0.0
+    phase_seconds: dict = field(default_factory=dict)    # meta-training, polish, classifier
 
 
 # float32: 1.6x faster per iteration than float64 here; the bundle stores float64 anyway.
@@ -264,9 +271,12 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
             history.append({"iteration": it, "mse": mse.item(), "disc_ce": adv.item()})
             if progress:
                 progress(it, config.iterations, mse.item(), adv.item())
+    phases = {"meta_training": time.monotonic() - t0}
     if config.polish_iterations > 0:
+        t1 = time.monotonic()
         history.append({"polish_iterations": config.polish_iterations,
                         "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng)})
+        phases["polish"] = time.monotonic() - t1
     xi = np.array([float(d["xi"]) for d in datasets])
     with torch.no_grad():   # the final a_k in float64, from every training sample
         phi64 = phi.to(torch.float64)
@@ -279,8 +289,11 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
         phi.to(DTYPE)
     result = DaimlResult(phi, h, None, norm, xi, a, history, config)
     if config.classifier_iterations > 0:
+        t1 = time.monotonic()
         result.rho = train_classifier(result, datasets, config)
+        phases["classifier"] = time.monotonic() - t1
     result.seconds = time.monotonic() - t0
+    result.phase_seconds = phases
     return result
 
 
@@ -386,5 +399,6 @@ def export_arrays(result: DaimlResult, span_map: str = "affine") -> tuple[dict, 
             "layout": {"version": LAYOUT_VERSION, "learned_rows": list(cfg.rows), "features": int(cfg.features),
                        "span_map": span_map},
             "config": {**asdict(result.config), "rows": list(result.config.rows)} if result.config else None,
-            "training_seconds": result.seconds, "history": result.history[-5:]}
+            "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
+            "history": result.history[-5:]}
     return meta, arrays

@@ -45,7 +45,8 @@ def add_commands(sub) -> None:
     b.add_argument("--markdown", type=Path, default=None)
     b.add_argument("--steps", type=int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=float, default=60.0, help="autopilot: simulated seconds of flight")
-    b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
+    b.add_argument("--iterations", type=int, default=None,
+                   help="learning: DAIML meta-iterations (default: the training default)")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
                    help="paper: full SITL over MAVLink (default) or the controllers in process")
     b.add_argument("--noise", choices=["none", "paper"], default="none",

@@ -22,11 +22,18 @@ def _collect(args) -> int:
 def _train(args) -> int:
     from autopilot.learning.daiml import DaimlConfig
     from .train import report_markdown, train
-    cfg = DaimlConfig(iterations=args.iterations, seed=args.seed, threads=args.threads,
-                      classifier_iterations=args.classifier_iterations)
+    changes = {"seed": args.seed, "threads": args.threads, "classifier_iterations": args.classifier_iterations}
+    if args.iterations is not None:
+        changes["iterations"] = args.iterations
+    if args.features is not None:
+        changes["features"] = args.features
+    try:
+        cfg = DaimlConfig.preset(args.preset, **changes)
+    except ValueError as exc:
+        raise MorphError(str(exc)) from None
     report = train(Path(args.data), Path(args.out), cfg, read_key(args.key_file),
                    Path(args.report) if args.report else None, compare=args.compare,
-                   test_dir=Path(args.test_data) if args.test_data else None)
+                   test_dir=Path(args.test_data) if args.test_data else None, reference=not args.no_reference)
     print(report_markdown(report))
     print(f"wrote {args.out} (sha256 {report['bundle']['sha256'][:16]}...)"
           + (f" and the report in {args.report}" if args.report else ""))
@@ -34,21 +41,37 @@ def _train(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from autopilot.learning.dataset import load_dataset
+    import sys
+    from autopilot import DEFAULT_AIRFRAME, data_path
+    from autopilot.learning.dataset import load_dataset, measurement_notice
     from autopilot.learning.defaults import default_bundle_path
     from autopilot.learning.evaluate import score
     from autopilot.learning.model import LearnedModel
+    from morph_core.airframe import load_airframe
+    from .train import airframe_truth, span_effect
     bundle = Path(args.bundle) if args.bundle else default_bundle_path()
     model = LearnedModel.from_file(bundle, read_key(args.key_file))
-    result = score(model, load_dataset(args.data))
-    result["bundle"] = {"path": str(bundle), "sha256": model.digest}
+    airframe = load_airframe(Path(args.airframe) if args.airframe else data_path(DEFAULT_AIRFRAME))
+    datasets = load_dataset(args.data)
+    notice = measurement_notice(datasets)
+    if notice:
+        print(f"morph-gcs evaluate: note: {notice}", file=sys.stderr)
+    result = score(model, datasets, truth=airframe_truth(airframe))
+    result["bundle"] = {"path": str(bundle), "sha256": model.digest, "learned_rows": list(model.learned_rows),
+                        "features": model.p, "span_map": model.span_map, "legacy_layout": model.legacy_layout}
+    result["measurement"] = {f"{d['xi']:g}": d["measurement"] for d in datasets}
+    result["span_effect"] = span_effect(model, airframe)
     if args.json:
         print(json.dumps(result))
     else:
-        from .train import COMPONENTS
-        print(f"{'xi':>5} " + " ".join(f"{c:>8}" for c in COMPONENTS) + "  samples   (nRMSE)")
+        from .train import COMPONENTS, _cases_table
+        print(f"bundle {model.digest[:12]}: rows {', '.join(COMPONENTS[i] for i in model.learned_rows)} learned, "
+              f"p = {model.p}; {result['protocol']}")
+        print(f"{'xi':>5} " + " ".join(f"{c:>8}" for c in COMPONENTS) + "  samples  xi_hat   (nRMSE, adapted)")
         for xi, s in result["spans"].items():
-            print(f"{xi:>5} " + " ".join(f"{v:8.3f}" for v in s["nrmse"]) + f"  {s['samples']:>7}")
+            print(f"{xi:>5} " + " ".join(f"{v:8.4f}" for v in s["nrmse"])
+                  + f"  {s['samples']:>7}  {s['span_estimate']['projection']:.4f}")
+        print("\n".join(_cases_table(result)))
     return 0
 
 
@@ -115,7 +138,12 @@ def add_commands(sub, timeout) -> None:
     t.add_argument("--data", required=True)
     t.add_argument("--out", required=True, help="bundle file to write")
     t.add_argument("--report", default=None, help="directory for report.json, report.md, fit.png")
-    t.add_argument("--iterations", type=int, default=6000)
+    t.add_argument("--preset", default="dynamic", choices=["dynamic", "paper"],
+                   help="dynamic (default): learn V', alpha', q' with p features, theta' and h' from geometry; "
+                        "paper: the paper's network exactly, all five rows with p = 5")
+    t.add_argument("--features", type=int, default=None, help="p, the feature width (default: the preset's)")
+    t.add_argument("--iterations", type=int, default=None,
+                   help="meta-iterations (default: the preset's, 3000 for dynamic, 6000 for paper)")
     t.add_argument("--classifier-iterations", type=int, default=3000)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch threads (default 1: fastest here)")
@@ -123,12 +151,16 @@ def add_commands(sub, timeout) -> None:
     t.add_argument("--compare", action="store_true",
                    help="also train alpha = 0, a plain f(x) and an f(x, xi) network, scored the same way")
     t.add_argument("--test-data", default=None, help="a dataset of spans training never saw, scored in the report")
+    t.add_argument("--no-reference", action="store_true",
+                   help="skip the reference f(x, xi) network (trained and shipped in the bundle for scoring only)")
     t.set_defaults(func=_train)
     e = sub.add_parser("evaluate", help="score a bundle on recorded data (adapt early, score later)")
     e.add_argument("--bundle", default=None, help="bundle file (default: the shipped one)")
     e.add_argument("--data", required=True)
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--json", action="store_true", help="every score as JSON (keys: README, 'The learning stage')")
     e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
+    e.add_argument("--airframe", default=None,
+                   help="airframe file whose drift is the truth for the measurement floor (default: the autopilot's)")
     e.set_defaults(func=_evaluate)
     zen = argparse.ArgumentParser(add_help=False, parents=[timeout])
     zen.add_argument("--zenoh", default="tcp/127.0.0.1:7447",

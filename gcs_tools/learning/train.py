@@ -7,27 +7,57 @@ from pathlib import Path
 
 import numpy as np
 
+from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.learning.bundle import save_bundle
 from autopilot.learning.daiml import DaimlConfig, export_arrays, train_daiml
-from autopilot.learning.dataset import dataset_hash, load_dataset
-from autopilot.learning.evaluate import samples_needed, score, split_in_time
+from autopilot.learning.dataset import dataset_hash, load_dataset, measurement_notice
+from autopilot.learning.evaluate import ADAPT_FRACTION, adapt_a, score, split_in_time
 from autopilot.learning.model import LearnedModel
+from morph_core.airframe import Airframe, load_airframe
+from morph_core.longitudinal import drift
+from morph_core.trim import linearize
 
 COMPONENTS = ("V", "alpha", "theta", "q", "h")
+DYNAMIC = (0, 1, 3)
 HELD_OUT_FRACTION = 0.25      # the last quarter of every flight: never trained on
+PAPER_TRIM = (40.0, 5000.0, 0.2)   # V m/s, h m, xi: where the span effect B_xi is compared
+
+
+def airframe_truth(airframe: Airframe):
+    """truth(x (M, 5), xi scalar or (M,)) -> the airframe file's drift (M, 5): the floor's reference."""
+    def truth(x, xi):
+        xi = np.broadcast_to(np.asarray(xi, dtype=float), (len(x),))
+        return np.array([drift(airframe, row, s) for row, s in zip(x, xi)]).reshape(len(x), 5)
+    return truth
+
+
+def span_effect(model: LearnedModel, airframe: Airframe, target=PAPER_TRIM) -> dict:
+    """The learned d x_n'/d xi at the airframe's trim against the airframe's own B_xi."""
+    lin = linearize(airframe, *target)
+    learned = model.drift_span_derivative(np.array(lin.trim.state), target[2])
+    truth = lin.B_xi[:, 0]
+    rel = [float((l - t) / t) if abs(t) > 1e-9 else None for l, t in zip(learned, truth)]
+    return {"trim": {"airspeed_m_s": target[0], "alt_m": target[1], "xi": target[2]},
+            "learned": [float(v) for v in learned], "airframe": [float(v) for v in truth], "relative_error": rel}
 
 
 def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = None,
           report_dir: Path | None = None, log=print, compare: bool = False,
-          test_dir: Path | None = None) -> dict:
+          test_dir: Path | None = None, reference: bool = True, airframe: Airframe | None = None) -> dict:
+    airframe = airframe or load_airframe(data_path(DEFAULT_AIRFRAME))
+    truth = airframe_truth(airframe)
     datasets = load_dataset(data_dir)
+    notice = measurement_notice(datasets)
+    if notice:
+        log(f"note: {notice}")
     train_parts, held = [], []
     for d in datasets:
         early, late = split_in_time(d, 1.0 - HELD_OUT_FRACTION)
         train_parts.append(early)
         held.append(late)
     spans = ", ".join(f"{d['xi']:g}" for d in datasets)
-    log(f"training on {sum(len(d['t']) for d in train_parts)} samples at spans {spans}; "
+    log(f"training on {sum(len(d['t']) for d in train_parts)} samples at spans {spans}; rows "
+        f"{', '.join(COMPONENTS[i] for i in config.rows)} learned with p = {config.features}; "
         f"{config.iterations} iterations, {config.threads} torch thread(s)")
     last = [0.0]
 
@@ -39,18 +69,29 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
 
     result = train_daiml(train_parts, config, progress=progress)
     meta, arrays = export_arrays(result)
+    ref_seconds = None
+    if reference:
+        from autopilot.learning.baselines import train_regressor
+        log("reference: a network f(x, xi) on the same samples (shipped in the bundle for scoring only)")
+        t0 = time.monotonic()
+        _, ref_arrays = train_regressor(train_parts, result.norm.x_mean, result.norm.x_std, True, config)
+        ref_seconds = time.monotonic() - t0
+        arrays.update(ref_arrays)
     model = LearnedModel(meta, arrays)
-    report = {"held_out": score(model, held), "training_seconds": result.seconds,
-              "samples_needed_span_0.2": samples_needed(model, held[min(1, len(held) - 1)]),
-              "data_sha256": dataset_hash(data_dir), "classifier_xi_error": _xi_error(model, held)}
-    meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "data_sha256": report["data_sha256"],
-                 "metrics": {k: v for k, v in report.items() if k != "samples_needed_span_0.2"}})
-    digest = save_bundle(out, meta, arrays, key)
-    report["bundle"] = {"path": str(out), "sha256": digest}
+    report = {"layout": meta["layout"], "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
+              "reference_seconds": ref_seconds,
+              "data_sha256": dataset_hash(data_dir),
+              "measurement": {f"{d['xi']:g}": d["measurement"] for d in datasets},
+              "held_out": score(model, held, truth=truth),
+              "span_effect": span_effect(model, airframe), "line_residual": model.line_residual}
     if test_dir is not None:
         unseen = load_dataset(test_dir)
-        report["unseen_spans"] = score(model, unseen)
+        report["unseen_spans"] = score(model, unseen, truth=truth)
         log(f"scored spans training never saw: {', '.join(report['unseen_spans']['spans'])}")
+    meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "data_sha256": report["data_sha256"],
+                 "metrics": _metrics(report)})
+    digest = save_bundle(out, meta, arrays, key)
+    report["bundle"] = {"path": str(out), "sha256": digest}
     if compare:
         report["comparisons"] = _compare(train_parts, held, result.norm, config, log)
     if report_dir is not None:
@@ -59,68 +100,121 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
     return report
 
 
+def _metrics(report: dict) -> dict:
+    """What the bundle carries about itself: the compact summaries, not the whole report."""
+    out = {"held_out": {"summary": report["held_out"]["summary"],
+                        "nrmse": {xi: s["nrmse"] for xi, s in report["held_out"]["spans"].items()}},
+           "span_effect": report["span_effect"], "training_seconds": report["training_seconds"]}
+    if "unseen_spans" in report:
+        out["unseen_spans"] = {"summary": report["unseen_spans"]["summary"],
+                               "nrmse": {xi: s["nrmse"] for xi, s in report["unseen_spans"]["spans"].items()}}
+    return out
+
+
 def _compare(train_parts, held, norm, config: DaimlConfig, log) -> dict:
-    """The same data and scored windows for: no discriminator, a plain f(x), a network given xi."""
+    """The same data and scored windows for: the paper preset, no discriminator, a plain f(x)."""
     from autopilot.learning.baselines import score_predictor, train_regressor
-    from autopilot.learning.evaluate import ADAPT_FRACTION
-    log("comparison 1/3: DAIML with alpha = 0 (no discriminator)")
-    no_disc = train_daiml(train_parts, DaimlConfig(**{**config.__dict__, "classifier_iterations": 0}), alpha=0.0)
-    out = {"alpha_0": score(LearnedModel(*export_arrays(no_disc)), held)["spans"]}
-    log("comparison 2/3: one network f(x) for every span")
-    out["plain_f_of_x"] = score_predictor(train_regressor(train_parts, norm, False, config), held, ADAPT_FRACTION)
-    log("comparison 3/3: a network f(x, xi)")
-    out["xi_input"] = score_predictor(train_regressor(train_parts, norm, True, config), held, ADAPT_FRACTION)
-    return out
-
-
-def _xi_error(model: LearnedModel, held: list[dict]) -> dict:
-    """Mean |xi_hat - xi| per span, the classifier fed [Phi(x) a_k; x] as in the controller."""
     out = {}
-    for k, d in enumerate(held):
-        idx = np.linspace(0, len(d["t"]) - 1, min(300, len(d["t"]))).astype(int)
-        est = [model.xi_estimate(model.f(d["x"][i], model.a[k]), d["x"][i]) for i in idx]
-        out[f"{d['xi']:g}"] = float(np.mean(np.abs(np.array(est) - d["xi"])))
+    alternatives = [("paper_preset", DaimlConfig.preset("paper", iterations=config.iterations, seed=config.seed,
+                                                        classifier_iterations=0), None)]
+    if config.alpha > 0:
+        alternatives.append(("alpha_0", DaimlConfig(**{**config.__dict__, "classifier_iterations": 0}), 0.0))
+    else:
+        alternatives.append(("alpha_0.1", DaimlConfig(**{**config.__dict__, "classifier_iterations": 0}), 0.1))
+    for i, (name, cfg, alpha) in enumerate(alternatives):
+        log(f"comparison {i + 1}/{len(alternatives) + 1}: {name}")
+        res = train_daiml(train_parts, cfg, alpha=alpha)
+        out[name] = score(LearnedModel(*export_arrays(res)), held)["spans"]
+    log(f"comparison {len(alternatives) + 1}/{len(alternatives) + 1}: one network f(x) for every span")
+    predict, _ = train_regressor(train_parts, norm.x_mean, norm.x_std, False, config)
+    out["plain_f_of_x"] = score_predictor(predict, held, ADAPT_FRACTION)
     return out
+
+
+def _row(values, rows=DYNAMIC) -> str:
+    return " / ".join(f"{values[i]:.4f}" for i in rows)
+
+
+def _cases_table(result: dict) -> list[str]:
+    """Mean and worst nRMSE over spans and the rows V', alpha', q' for every case."""
+    s = result["summary"]
+    lines = ["| case | mean nRMSE (V', alpha', q') | worst |", "| --- | --- | --- |",
+             f"| no adaptation (a at the true span) | {s['no_adaptation']['mean']:.4f} | "
+             f"{s['no_adaptation']['max']:.4f} |"]
+    lines += [f"| adapted on {r['adapt_samples']} samples | {r['mean']:.4f} | {r['max']:.4f} |"
+              for r in s["by_samples"]]
+    lines.append(f"| adapted on the whole window | {s['adapted']['mean']:.4f} | {s['adapted']['max']:.4f} |")
+    if "reference" in s:
+        lines.append(f"| reference network f(x, xi) | {s['reference']['mean']:.4f} | {s['reference']['max']:.4f} |")
+    if "floor" in s:
+        lines.append(f"| measurement floor (y against the truth drift) | {s['floor']['mean']:.4f} | "
+                     f"{s['floor']['max']:.4f} |")
+    return lines
+
+
+def _span_table(result: dict) -> list[str]:
+    first = next(iter(result["spans"].values()))
+    kinds = [k for k in ("projection", "classifier") if k in first["span_estimate"]]
+    lines = ["| span xi | " + " | ".join(f"{k} xi_hat" for k in kinds) + " |", "| --- |" + " --- |" * len(kinds)]
+    for xi, s in result["spans"].items():
+        lines.append(f"| {xi} | " + " | ".join(f"{s['span_estimate'][k]:.4f}" for k in kinds) + " |")
+    return lines
+
+
+def _span_rows(result: dict) -> list[str]:
+    lines = ["| span xi | " + " | ".join(f"nRMSE {c}" for c in COMPONENTS) + " | no adaptation V' / alpha' / q' "
+             "| floor V' / alpha' / q' | scored samples |", "| --- |" + " --- |" * (len(COMPONENTS) + 3)]
+    for xi, s in result["spans"].items():
+        floor = _row(s["floor"]["nrmse"]) if s.get("floor", {}).get("nrmse") else "-"
+        lines.append(f"| {xi} | " + " | ".join(f"{v:.4f}" for v in s["nrmse"])
+                     + f" | {_row(s['no_adaptation']['nrmse'])} | {floor} | {s['samples']} |")
+    return lines
 
 
 def report_markdown(report: dict) -> str:
-    lines = ["| span xi | " + " | ".join(f"nRMSE {c}" for c in COMPONENTS) + " | scored samples |",
-             "| --- |" + " --- |" * (len(COMPONENTS) + 1)]
-    for xi, s in report["held_out"]["spans"].items():
-        lines.append(f"| {xi} | " + " | ".join(f"{v:.3f}" for v in s["nrmse"]) + f" | {s['samples']} |")
-    lines += ["", "Adaptation: " + report["held_out"]["adaptation"] + "; held out: the last quarter of every flight.",
-              "", "| adaptation samples | mean nRMSE |", "| --- | --- |"]
-    lines += [f"| {r['adapt_samples']} | {r['nrmse_mean']:.3f} |" for r in report.get("samples_needed_span_0.2", [])]
-    lines += ["", "classifier mean |xi_hat - xi|: " + ", ".join(
-        f"{k}: {v:.3f}" for k, v in report.get("classifier_xi_error", {}).items())]
+    lay = report.get("layout", {})
+    rows = ", ".join(COMPONENTS[i] for i in lay.get("learned_rows", range(5)))
+    lines = [f"Learned rows: {rows}; p = {lay.get('features')}; span map {lay.get('span_map')}. "
+             f"Protocol: {report['held_out']['protocol']}; held out: the last quarter of every flight.", "",
+             "Held out, trained spans (adapted on the whole window):", ""]
+    lines += _span_rows(report["held_out"]) + ["", "Cases, trained spans:", ""] + _cases_table(report["held_out"])
     if "unseen_spans" in report:
-        lines += ["", "Spans training never saw:", "", "| span xi | " + " | ".join(COMPONENTS) + " |",
-                  "| --- |" + " --- |" * len(COMPONENTS)]
-        lines += [f"| {xi} | " + " | ".join(f"{v:.3f}" for v in s["nrmse"]) + " |"
-                  for xi, s in report["unseen_spans"]["spans"].items()]
+        lines += ["", "Spans training never saw (adapted on the whole window):", ""] + _span_rows(report["unseen_spans"])
+        lines += ["", "Cases, unseen spans:", ""] + _cases_table(report["unseen_spans"])
+        lines += ["", "Span estimate from the adapted a, unseen spans:", ""] + _span_table(report["unseen_spans"])
+    se = report.get("span_effect")
+    if se:
+        lines += ["", f"Span effect d x_n'/d xi at the trim V = {se['trim']['airspeed_m_s']:g} m/s, "
+                      f"h = {se['trim']['alt_m']:g} m, xi = {se['trim']['xi']:g}:", "",
+                  "| | " + " | ".join(COMPONENTS) + " |", "| --- |" + " --- |" * len(COMPONENTS),
+                  "| learned | " + " | ".join(f"{v:+.4f}" for v in se["learned"]) + " |",
+                  "| airframe | " + " | ".join(f"{v:+.4f}" for v in se["airframe"]) + " |",
+                  "| relative error | " + " | ".join("-" if v is None else f"{100 * v:+.1f} %"
+                                                     for v in se["relative_error"]) + " |"]
     if "comparisons" in report:
-        lines += ["", "Mean nRMSE over the five components, same scored windows:", "",
-                  "| span xi | DAIML | alpha = 0 | plain f(x) | f(x, xi) |", "| --- | --- | --- | --- | --- |"]
         c = report["comparisons"]
+        names = list(c)
+        lines += ["", "Mean nRMSE over V', alpha', q', same scored windows (trained spans, held out):", "",
+                  "| span xi | this model | " + " | ".join(names) + " |", "| --- |" + " --- |" * (len(names) + 1)]
         for xi, s in report["held_out"]["spans"].items():
-            row = [np.mean(s["nrmse"])] + [np.mean(c[k][xi]["nrmse"]) for k in ("alpha_0", "plain_f_of_x", "xi_input")]
-            lines.append(f"| {xi} | " + " | ".join(f"{v:.3f}" for v in row) + " |")
+            vals = [np.mean([s["nrmse"][i] for i in DYNAMIC])] + [np.mean([c[k][xi]["nrmse"][i] for i in DYNAMIC])
+                                                                   for k in names]
+            lines.append(f"| {xi} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
     return "\n".join(lines) + "\n"
 
 
 def plot_fit(model: LearnedModel, held: list[dict], path: Path) -> Path:
     """Measured y against the adapted prediction, per component and span (like the paper's Fig. 3)."""
-    from autopilot.learning.evaluate import adapt_a
     from ..plots import plt
     fig, axes = plt.subplots(len(COMPONENTS), len(held), figsize=(3 * len(held), 9), squeeze=False)
     for j, d in enumerate(held):
-        early, late = split_in_time(d, 0.2)
+        early, late = split_in_time(d, ADAPT_FRACTION)
         a = adapt_a(model, early["x"], early["y"])
         pred = model.f(late["x"], a)
         for i, c in enumerate(COMPONENTS):
             ax = axes[i][j]
             ax.plot(late["t"], late["y"][:, i], lw=0.8, label="measured y")
-            ax.plot(late["t"], pred[:, i], lw=0.8, label="Phi(x) a")
+            ax.plot(late["t"], pred[:, i], lw=0.8, label="model (adapted)")
             if j == 0:
                 ax.set_ylabel(f"f_{i + 1} ({c})", fontsize=8)
             if i == 0:
