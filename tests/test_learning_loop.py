@@ -133,8 +133,30 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     verdict = ModelValidator(design, min_samples=500).check(proposals[-1], model, later, armed=True)
     assert verdict.accepted, verdict.reason
     assert verdict.metrics["candidate_error"] < verdict.metrics["current_error"]
-    meta2, _, _ = unpack_bundle(proposals[-1])
+    meta2, arrays2, _ = unpack_bundle(proposals[-1])
     assert meta2["update"]["kind"] == "online adaptation" and meta2["update"]["parent"] == model.digest
+    # the adapted a_k is what flies at its span (not a line refitted through it)
+    adapted = LearnedModel(meta2, arrays2)
+    k = int(np.argmin(abs(model.xi - 0.2)))
+    assert adapted.span_map == "interpolate" and np.array_equal(adapted.a_at(0.2), arrays2["a"][k])
+
+
+def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_nothing(design, shipped, flight):
+    """No specific-force columns: buffered, adapted from the derivative. A batch whose samples all sit
+    next to input steps: no proposal and no error (it used to end in an einsum error)."""
+    _, meta, arrays, model = shipped
+    learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
+    old = {k: v for k, v in flight.items() if not k.startswith("accel_")}
+    proposals = []
+    for i in range(0, 2000, 100):
+        proposals += learner.add_batch({k: v[i:i + 100] for k, v in old.items()})
+    assert len(proposals) == 2
+    cols = learner.buffers.columns(int(np.argmin(abs(model.xi - 0.2))))
+    assert "accel_x_m_s2" not in cols and len(cols["time_s"]) == 2000
+    jumpy = {k: v[2000:3200].copy() for k, v in flight.items()}
+    jumpy["elevator_rad"] += np.where(np.arange(1200) % 4 < 2, 0.05, -0.05)
+    fresh = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
+    assert fresh.add_batch(jumpy) == [] and fresh.adaptations == 0
 
 
 def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, flight, airframe):

@@ -125,11 +125,18 @@ class LearnerConfig:
 
 
 def with_a(meta: dict, arrays: dict, k: int, a_k: np.ndarray, info: dict, key: bytes | None) -> bytes:
-    """A bundle equal to (meta, arrays) but with condition k's a replaced."""
+    """A bundle equal to (meta, arrays) but with condition k's a replaced.
+
+    The span map becomes "interpolate", so the adapted a_k is what flies at its span (a line
+    refitted through it would move it, and every other span's a with it).
+    """
     arrays = dict(arrays)
     a = np.array(arrays["a"], dtype=float)
     a[k] = a_k
     arrays["a"] = a
+    meta = dict(meta)
+    if isinstance(meta.get("layout"), dict):
+        meta["layout"] = {**meta["layout"], "span_map": "interpolate"}
     return pack_bundle({**meta, "update": info}, arrays, key)
 
 
@@ -228,7 +235,7 @@ class Learner:
         cfg = DaimlConfig.preset(preset, rows=rows, features=p, classifier_iterations=self.config.classifier_iterations,
                                  **({"iterations": its} if its else {}))
         result = train_daiml(sets, cfg, progress=progress)
-        meta, arrays = export_arrays(result, span_map=self.model.span_map)
+        meta, arrays = export_arrays(result, span_map="affine" if cfg.span_structure == "affine" else "interpolate")
         meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                      "update": {"kind": "retrain", "parent": self.model.digest,
                                 "samples": {f"{d['xi']:g}": int(len(d["t"])) for d in sets}}})
