@@ -261,11 +261,20 @@ def test_failed_solve_after_good_step_uses_last_good_gains(tmp_path, trims, mode
     assert ctl.fallbacks == {"last_good": 2, "lqr": 1, "non_finite_command": 0}
 
 
+def morphing_weight(ctl, params, mode) -> np.ndarray:
+    """R_a as the game uses it: GAME_RA_PAPER per coefficient of a; GAME_RA_MANI per unit of span ratio
+    squared, so the manifold coordinate c gets r_a (d xi / d c)^2."""
+    _, _, r_a = game_weights(params, mode)
+    if mode == "paper":
+        return r_a * np.eye(ctl.sdc.m_a)
+    return np.diag(r_a * ctl.sdc.manifold.line_coef[:-1] ** 2)
+
+
 def reference_nash_gains(ctl, params, mode, x_n):
     """(K_u, K_a) of the stabilizing Nash pair at x_n, solved cold and tight, apart from the controller."""
-    Q, R, r_a = game_weights(params, mode)
+    Q, R, _ = game_weights(params, mode)
     pt = ctl.sdc.at(x_n)
-    sol = solve_nash(GameProblem(pt.A, pt.Bu, pt.Ba, Q, Q, R, r_a * np.eye(pt.Ba.shape[1])), eps=1e-12)
+    sol = solve_nash(GameProblem(pt.A, pt.Bu, pt.Ba, Q, Q, R, morphing_weight(ctl, params, mode)), eps=1e-12)
     assert sol.usable
     return sol.Ku, sol.Ka
 
@@ -323,7 +332,8 @@ def test_gains_solve_the_coupled_riccati_equations(tmp_path, trims, model, mode,
     params = params_for(tmp_path, f"csdre_{mode}", NASH_BUDGET=GENEROUS_BUDGET_S, **extra)
     ctl = build_controller(params, trims, model)
     ctl.set_target(TARGET)
-    Q, R, r_a = game_weights(params, mode)
+    Q, R, _ = game_weights(params, mode)
+    Ra = morphing_weight(ctl, params, mode)
     for x_n in (X0, X_OFF, X_OFF2):
         Ku, Ka, source = ctl.gains(x_n)
         assert source == "nash"
@@ -331,15 +341,14 @@ def test_gains_solve_the_coupled_riccati_equations(tmp_path, trims, model, mode,
         assert np.array_equal(Ku, sol.Ku) and np.array_equal(Ka, sol.Ka)
         Pu, Pa = sol.Pu, sol.Pa
         pt = ctl.sdc.at(x_n)
-        Ra = r_a * np.eye(pt.Ba.shape[1])
         problem = GameProblem(pt.A, pt.Bu, pt.Ba, Q, Q, R, Ra)      # checked: Q >= 0, R > 0
         res_u, res_a = coupled_residuals(problem, Pu, Pa)
         assert res_u <= bound and res_a <= bound, (res_u, res_a)
 
         # the same in the paper's form (A1, A2), with the gains the controller applies
         np.testing.assert_allclose(Ku, np.linalg.solve(R, pt.Bu.T @ Pu), rtol=1e-10, atol=1e-12 * np.abs(Ku).max())
-        np.testing.assert_allclose(Ka, pt.Ba.T @ Pa / r_a, rtol=1e-10, atol=1e-12 * np.abs(Ka).max())
-        Su, Sa = pt.Bu @ np.linalg.solve(R, pt.Bu.T), pt.Ba @ pt.Ba.T / r_a
+        np.testing.assert_allclose(Ka, np.linalg.solve(Ra, pt.Ba.T @ Pa), rtol=1e-10, atol=1e-12 * np.abs(Ka).max())
+        Su, Sa = pt.Bu @ np.linalg.solve(R, pt.Bu.T), pt.Ba @ np.linalg.solve(Ra, pt.Ba.T)
         for P, A_other, S in ((Pu, pt.A - Sa @ Pa, Su), (Pa, pt.A - Su @ Pu, Sa)):
             sym = P @ A_other + (P @ A_other).T
             PSP = P @ S @ P
@@ -435,3 +444,14 @@ def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airfr
     assert J_game <= 0.7 * J_lqr, (J_game, J_lqr)
     assert game.stats()["fallbacks"] == 0
     assert 0.0 <= act.span_ratio <= 1.0
+
+
+def test_manifold_weight_is_per_unit_of_span(tmp_path, trims, model):
+    """GAME_RA_MANI weighs the span ratio, not the manifold coordinate, whose scale each model sets."""
+    ctl = build(tmp_path, trims, model, "csdre_manifold", GAME_RA_MANI=125.0)
+    slope = ctl.sdc.manifold.line_coef[0]                     # d xi / d c of this model
+    assert ctl.Ra.shape == (1,) and ctl.Ra[0] == pytest.approx(125.0 * slope ** 2, rel=1e-12)
+    # a span change of d costs the same whatever the coordinate's scale: R_c (d / slope)^2 = 125 d^2
+    assert ctl.Ra[0] * (0.1 / slope) ** 2 == pytest.approx(125.0 * 0.1 ** 2, rel=1e-12)
+    paper = build(tmp_path, trims, model, "csdre_paper", GAME_RA_PAPER=50.0)
+    assert np.array_equal(paper.Ra, np.full(model.n_a, 50.0))

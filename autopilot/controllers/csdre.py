@@ -59,7 +59,7 @@ GAME_XI_E = 0.2
 class GameWeights:
     q: tuple[float, ...] = GAME_Q          # Q_u = Q_a, on [V, alpha, theta, q, h]
     r: tuple[float, float] = GAME_R        # R_u on [elevator rad, throttle %]
-    r_a: float = 100.0                     # R_a = r_a * I (n_a in paper mode, r in manifold mode)
+    r_a: float = 100.0                     # R_a = r_a * I (n_a, paper mode); per span ratio^2 (manifold mode)
 
     def __post_init__(self) -> None:
         if len(self.q) != 5 or len(self.r) != 2:
@@ -108,6 +108,11 @@ class CsdreController:
         self.sdc = SdcModel(model, self.trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
                             span_estimator=self.span_estimator)
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
+        if self.mode == "manifold":
+            # r_a is per unit of span ratio squared: the coordinate's weight is r_a (d xi / d c)^2, so a
+            # retrained model (another scale of c) keeps the same morphing effort per unit of span
+            slope = self.sdc.manifold.line_coef[:-1]
+            self.Ra = self.weights.r_a * slope ** 2
         self._template: GameProblem | None = None
         self.solver.last = None
         self._last_good = None
