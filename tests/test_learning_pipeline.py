@@ -4,6 +4,8 @@ import json
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow          # a two-span campaign in SITL and two short trainings: about a minute
+
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.learning.dataset import DatasetError, load_dataset, samples_from_flight
 from gcs_tools.cli import main
@@ -66,7 +68,7 @@ def test_altered_dataset_is_refused(dataset, tmp_path):
 def test_train_then_evaluate(dataset, tmp_path, capsys):
     bundle, report = tmp_path / "m.morph", tmp_path / "report"
     assert main(["train", "--data", str(dataset), "--out", str(bundle), "--report", str(report),
-                 "--iterations", "60", "--classifier-iterations", "30", "--compare",
+                 "--iterations", "60", "--classifier-iterations", "30", "--polish", "20", "--compare",
                  "--test-data", str(dataset)]) == 0
     rep = json.loads((report / "report.json").read_text())
     assert set(rep["held_out"]["spans"]) == {"0.2", "0.8"}

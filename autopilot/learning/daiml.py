@@ -21,8 +21,8 @@ How the default trains (measured on a 6 x 5 min campaign, README): the gamma cap
 nRMSE), the learning rate falls from 3e-3 to 1e-5 (cosine), and the meta-training ends
 with ``polish_iterations`` full-batch L-BFGS steps in float64 (:func:`_polish`): Adam's
 batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error below
-0.01. With the polish the adversarial weight alpha no longer changes the error (0.1 and
-0 within 10 %), so the paper's 0.1 stays. The polish and the final a_k use the span
+0.01. With the polish the adversarial weight alpha matters less than the spans differ
+(alpha 0.1: 0.0033-0.0049 per span, alpha 0: 0.0037-0.0064), so the paper's 0.1 stays. The polish and the final a_k use the span
 structure of the Table III fits, a_k = a0 + xi_k a1 (``span_structure`` "affine",
 :func:`adapt_line`): the six spans share one line of coefficients, which halved the
 held-out error where a span's last flight minutes left the states its own data covered

@@ -27,6 +27,8 @@ def _train(args) -> int:
         changes["iterations"] = args.iterations
     if args.features is not None:
         changes["features"] = args.features
+    if args.polish is not None:
+        changes["polish_iterations"] = args.polish
     try:
         cfg = DaimlConfig.preset(args.preset, **changes)
     except ValueError as exc:
@@ -142,6 +144,8 @@ def add_commands(sub, timeout) -> None:
                    help="dynamic (default): learn V', alpha', q' with p features, theta' and h' from geometry; "
                         "paper: the paper's network exactly, all five rows with p = 5")
     t.add_argument("--features", type=int, default=None, help="p, the feature width (default: the preset's)")
+    t.add_argument("--polish", type=int, default=None, metavar="STEPS",
+                   help="full-batch L-BFGS steps after the meta-training (default: the preset's, 200 for dynamic)")
     t.add_argument("--iterations", type=int, default=None,
                    help="meta-iterations (default: the preset's, 3000 for dynamic, 6000 for paper)")
     t.add_argument("--classifier-iterations", type=int, default=3000)
