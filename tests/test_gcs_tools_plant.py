@@ -1,4 +1,5 @@
 """The plant-facing tools: the open-loop demo and the plant benchmark, called as CLIs."""
+import functools
 import json
 
 import pytest
@@ -32,10 +33,18 @@ def test_bench_plant_writes_json_and_markdown(tmp_path, capsys):
 @pytest.mark.slow
 def test_bench_learning_small(tmp_path, capsys, monkeypatch):
     from gcs_tools.bench import learning as bench_learning
-    monkeypatch.setattr(bench_learning, "TARGET_SAMPLES", 1200)
+    monkeypatch.setattr(bench_learning, "MINUTES_PER_SPAN", 0.2)
+    monkeypatch.setattr(bench_learning, "UNSEEN_SPANS", (0.5,))
+    monkeypatch.setattr(bench_learning, "UNSEEN_MINUTES", 0.2)
+    monkeypatch.setattr(bench_learning, "TIMED_SAMPLES", 1200)
+    # short phases: this checks the benchmark's plumbing, not the model
+    monkeypatch.setattr(bench_learning, "DaimlConfig", functools.partial(
+        bench_learning.DaimlConfig, classifier_iterations=50, polish_iterations=10))
     j = tmp_path / "b.json"
     assert main(["bench", "learning", "--iterations", "20", "--json", str(j)]) == 0
     r = json.loads(j.read_text())["learning"]
-    assert r["samples"] > 300 and r["daiml_and_classifier_s"] > 0
+    assert r["samples"] > 300 and r["daiml_and_classifier_s"] > 0 and r["timed"]["samples"] == 1200
     assert set(r["report"]["held_out"]["spans"]) == {"0", "0.2", "0.4", "0.6", "0.8", "1"}
+    assert set(r["report"]["unseen_spans"]["spans"]) == {"0.5"}
+    assert {"training_s_on_30000_samples", "trained_adapted_nrmse_max", "unseen_span_error_max"} <= set(r["goals"])
     assert "Learning benchmark" in capsys.readouterr().out

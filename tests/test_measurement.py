@@ -18,7 +18,7 @@ from autopilot.trim_cache import TrimCache
 from gcs_tools.cli import main as gcs
 from morph_core.airframe import load_airframe
 from morph_core.longitudinal import derivatives, drift, specific_force_body
-from morph_core.simlink import ActuatorCommand, StepAssembler, encode_state, new_mavlink
+from morph_core.simlink import ActuatorCommand, decode_state, encode_state, new_mavlink, parse_datagram
 from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
 
@@ -53,12 +53,12 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
     plant = Plant(airframe, settings.with_changes(span_fixed=SPAN, seed=seed))
     ctl = LqrFixedSpan(TrimCache(design), span=SPAN)
     ctl.set_target(FlightTarget(40.0, 5000.0, SPAN))
-    mav, asm = new_mavlink(1, 1), StepAssembler()
+    tx, rx = new_mavlink(1, 1), new_mavlink(1, 1)
     rng = np.random.default_rng(seed)
     rows, truth, offset = [], [], (0.0, 0.0)
     for k in range(steps):
-        wire = [s for b in encode_state(mav, plant.sample()) for s in asm.feed(b)]
-        step = wire[0]
+        msgs = {m.get_type(): m for m in parse_datagram(rx, b"".join(encode_state(tx, plant.sample())))}
+        step = decode_state(msgs["HIL_STATE_QUATERNION"], msgs["AOA_SSA"], msgs["ACTUATOR_OUTPUT_STATUS"])
         if k % 50 == 0:
             offset = (rng.normal(0, 0.02), rng.normal(0, 5.0))
         if k % 1000 == 0:

@@ -284,6 +284,9 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
         if config.span_structure == "affine":
             W0, W1 = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge)
             a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
+            largest = float(np.linalg.norm(a, axis=1).max())
+            if config.gamma is not None and largest > config.gamma:
+                a *= config.gamma / largest          # the cap, with the a_k kept on one line
         else:
             a = np.stack([a_from_W(adapt(feats[k], Y[k].double(), config.ridge, config.gamma)) for k in range(n)])
         phi.to(DTYPE)

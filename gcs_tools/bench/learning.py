@@ -32,8 +32,10 @@ UNSEEN_SPANS = (0.1, 0.3, 0.5, 0.7, 0.9)
 UNSEEN_MINUTES = 2.0
 
 
-def timed_training(data: Path, config: DaimlConfig, samples: int = TIMED_SAMPLES) -> dict:
-    """DAIML + classifier on ``samples`` of the campaign's training part, spread evenly over each span."""
+def timed_training(data: Path, config: DaimlConfig, samples: int | None = None) -> dict:
+    """DAIML + classifier on ``samples`` (default TIMED_SAMPLES) of the campaign's training part,
+    spread evenly over each span."""
+    samples = TIMED_SAMPLES if samples is None else samples
     parts = [split_in_time(d, 1.0 - HELD_OUT_FRACTION)[0] for d in load_dataset(data)]
     per_span = samples // len(parts)
     subsets = [{k: (v[spread(len(d["t"]), per_span)] if isinstance(v, np.ndarray) and len(v) == len(d["t"]) else v)
