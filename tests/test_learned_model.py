@@ -207,7 +207,8 @@ def test_hostile_arrays_are_refused(bundles):
     meta, arrays = bundles[0]
     for name, value in (("xi", np.array([0.0, 0.0, 0.4, 0.6, 0.8, 1.0])), ("xi", np.array([0, .2, .4, .6, .8, 1.5])),
                         ("norm.y_scale", np.array([1.0, -1.0, 1.0])), ("norm.y_scale", np.ones(5)),
-                        ("a", np.zeros((6, 25))), ("norm.x_std", np.zeros(5))):
+                        ("a", np.zeros((6, 25))), ("norm.x_std", np.zeros(5)), ("xi", np.array(0.5)),
+                        ("a", np.zeros(30)), ("xi", np.arange(6)), ("norm.x_mean", np.zeros((5, 1)))):
         bad = {**arrays, name: value}
         with pytest.raises(BundleError):
             LearnedModel(meta, bad)

@@ -111,6 +111,11 @@ class LearnedModel:
             self.xi = arrays["xi"]
         except KeyError as exc:
             raise BundleError(f"bundle lacks array {exc.args[0]!r}") from None
+        for name, v in (("xi", self.xi), ("a", self.a), ("norm.x_mean", self.x_mean), ("norm.x_std", self.x_std),
+                        ("norm.y_scale", self.y_scale)):
+            if v.ndim != (2 if name == "a" else 1) or v.dtype.kind != "f":
+                raise BundleError(f"array {name!r} must be a {'matrix' if name == 'a' else 'vector'} of floats, "
+                                  f"has shape {v.shape} ({v.dtype})")
         self.learned_rows = tuple(lay["learned_rows"])
         self.kinematic_rows = tuple(r for r in range(N) if r not in self.learned_rows)
         self.span_map = lay["span_map"]
