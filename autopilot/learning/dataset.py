@@ -163,8 +163,15 @@ def span_key(xi: float) -> str:
     return f"{xi:.3f}".rstrip("0").rstrip(".") if xi not in (0.0, 1.0) else f"{xi:.1f}"
 
 
-def save_span(directory: Path, xi: float, samples: dict, info: dict, measurement: str) -> dict:
-    """Write one span's arrays (npz, no pickles) and record it in dataset.json."""
+def save_span(directory: Path, xi: float, samples: dict, info: dict, measurement: str | None = None) -> dict:
+    """Write one span's arrays (npz, no pickles) and record it in dataset.json.
+
+    ``measurement`` None: "specific_force" if the samples carry it, else "derivative".
+    """
+    if measurement is None:
+        measurement = "specific_force" if "specific_force" in samples else "derivative"
+    if measurement not in MEASUREMENTS:
+        raise DatasetError(f"unknown measurement {measurement!r}; choose one of {', '.join(MEASUREMENTS)}")
     directory.mkdir(parents=True, exist_ok=True)
     name = f"span_{span_key(xi)}.npz"
     buf = io.BytesIO()
