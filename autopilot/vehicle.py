@@ -24,6 +24,7 @@ from .controllers import Controller, FlightTarget
 from .controllers.adp import adp_from_params
 from .controllers.csdre import CsdreController, GameWeights
 from .controllers.lqr import LqrFixedSpan, LqrSpanInput, LqrWeights
+from .controllers.sdc import SPAN_ESTIMATORS
 from .estimator import EstimatedState, PassThroughEstimator
 from .mission import Home, MissionRunner, MissionStore, Targets
 from .params import CONTROLLERS, ParamStore
@@ -61,7 +62,8 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
         return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
                                eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
                                max_iter=int(params.get("NASH_MAX_ITER")),
-                               pipelined=bool(params.get("NASH_PIPELINE")))
+                               pipelined=bool(params.get("NASH_PIPELINE")),
+                               span_estimator=SPAN_ESTIMATORS[int(params.get("GAME_SPAN_EST"))])
     if name == "adp":
         return adp_from_params(params.get, trims, model)
     raise MorphError(f"unknown controller {name!r}")

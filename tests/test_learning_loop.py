@@ -13,7 +13,7 @@ import zenoh
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers.lqr import LqrFixedSpan
-from autopilot.flightlog import COLUMNS, load_flight_log
+from autopilot.flightlog import COLUMNS, flight_row, load_flight_log
 from autopilot.learning.bundle import pack_bundle, unpack_bundle
 from autopilot.learning.bus import Keys, listening_locators, zenoh_config
 from autopilot.learning.defaults import default_bundle_path
@@ -53,9 +53,7 @@ def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[st
             offset = (rng.normal(0, 0.02), rng.normal(0, 5.0))
         c = ctl.command(s.state)
         cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], span)
-        a = s.actuators
-        rows.append((s.time_us / 1e6, *s.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
-                     cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+        rows.append(flight_row(s, cmd))
         plant.set_demand(cmd)
         plant.step()
     data = np.array(rows[1:])          # the first sample has no actuator position yet
@@ -135,8 +133,30 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     verdict = ModelValidator(design, min_samples=500).check(proposals[-1], model, later, armed=True)
     assert verdict.accepted, verdict.reason
     assert verdict.metrics["candidate_error"] < verdict.metrics["current_error"]
-    meta2, _, _ = unpack_bundle(proposals[-1])
+    meta2, arrays2, _ = unpack_bundle(proposals[-1])
     assert meta2["update"]["kind"] == "online adaptation" and meta2["update"]["parent"] == model.digest
+    # the adapted a_k is what flies at its span (not a line refitted through it)
+    adapted = LearnedModel(meta2, arrays2)
+    k = int(np.argmin(abs(model.xi - 0.2)))
+    assert adapted.span_map == "interpolate" and np.array_equal(adapted.a_at(0.2), arrays2["a"][k])
+
+
+def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_nothing(design, shipped, flight):
+    """No specific-force columns: buffered, adapted from the derivative. A batch whose samples all sit
+    next to input steps: no proposal and no error (it used to end in an einsum error)."""
+    _, meta, arrays, model = shipped
+    learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
+    old = {k: v for k, v in flight.items() if not k.startswith("accel_")}
+    proposals = []
+    for i in range(0, 2000, 100):
+        proposals += learner.add_batch({k: v[i:i + 100] for k, v in old.items()})
+    assert len(proposals) == 2
+    cols = learner.buffers.columns(int(np.argmin(abs(model.xi - 0.2))))
+    assert "accel_x_m_s2" not in cols and len(cols["time_s"]) == 2000
+    jumpy = {k: v[2000:3200].copy() for k, v in flight.items()}
+    jumpy["elevator_rad"] += np.where(np.arange(1200) % 4 < 2, 0.05, -0.05)
+    fresh = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
+    assert fresh.add_batch(jumpy) == [] and fresh.adaptations == 0
 
 
 def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, flight, airframe):
@@ -251,7 +271,7 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
     blob = default_bundle_path().read_bytes()
     meta, arrays, _ = unpack_bundle(blob)
     # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
-    assert sitl.gcs.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 15_000) is not None
+    assert sitl.gcs.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 40_000) is not None
     bus.publish_update(scrambled(meta, arrays))
     assert wait_for(lambda: bus.status, 20), "no verdict on the update"
     verdict = bus.status[-1]

@@ -40,7 +40,7 @@ def _bench(args) -> int:
         results["autopilot"] = _stage("autopilot", f"{args.seconds:g} s of lockstep flight", bench_autopilot.run,
                                       args.seconds)
     if args.which in ("learning", "all"):
-        results["learning"] = _stage("learning", f"a data campaign, then {args.iterations} DAIML iterations "
+        results["learning"] = _stage("learning", f"a data campaign, then {args.iterations or 'the default'} DAIML iterations "
                                      "(minutes)", bench_learning.run, args.iterations)
     if args.which in ("reliability", "all"):
         results["reliability"] = _stage("reliability", f"hostile datagrams ({args.datagrams} per link), floods, "
@@ -79,7 +79,8 @@ def add_commands(sub) -> None:
     b.add_argument("--markdown", type=Path, default=None, metavar="PATH", help="write the Markdown tables here")
     b.add_argument("--steps", type=positive_int, default=20000, help="plant: steps per measurement")
     b.add_argument("--seconds", type=positive_float, default=60.0, help="autopilot: simulated seconds of flight")
-    b.add_argument("--iterations", type=positive_int, default=6000, help="learning: DAIML meta-iterations")
+    b.add_argument("--iterations", type=positive_int, default=None,
+                   help="learning: DAIML meta-iterations (default: the training default)")
     b.add_argument("--datagrams", type=positive_int, default=100_000,
                    help="reliability: hostile datagrams per link (default 100000)")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
