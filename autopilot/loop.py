@@ -22,12 +22,14 @@ from collections import deque
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from morph_core.gcs_wire import statustext_chunks
+
 from .faults import FaultLog
 from .gcs.commands import CommandService
 from .gcs.links import VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, Link
 from .gcs.mission_service import MissionService
 from .gcs.params_service import ParamService
-from .gcs.telemetry import Schedule, TelemetryBuilder
+from .gcs.telemetry import LinkSchedules, TelemetryBuilder
 from .plant_link import PlantLink
 from .vehicle import Vehicle
 
@@ -48,6 +50,7 @@ class Outbox:
     def __init__(self, links: list[Link], telemetry: TelemetryBuilder):
         self.links = links
         self.telemetry = telemetry
+        self._text_id = 0        # id of the last chunked STATUSTEXT (1..65535; 0 means "one chunk")
 
     def reply(self, link: Link, msg) -> None:
         link.send_msg(msg)
@@ -57,11 +60,18 @@ class Outbox:
             link.send_msg(msg)
 
     def statustext(self, severity: int, text: str, link: Link | None = None) -> None:
-        msg = M.MAVLink_statustext_message(severity, text.encode()[:50])
-        if link is None:
-            self.broadcast(msg)
-        else:
-            self.reply(link, msg)
+        """One text; beyond 50 bytes in chunks sharing a non-zero id (MAVLink 2 ``id``/``chunk_seq``)."""
+        chunks = statustext_chunks(text)
+        text_id = 0
+        if len(chunks) > 1:
+            self._text_id = self._text_id % 0xFFFF + 1
+            text_id = self._text_id
+        for seq, chunk in enumerate(chunks):
+            msg = M.MAVLink_statustext_message(severity, chunk, text_id, seq)
+            if link is None:
+                self.broadcast(msg)
+            else:
+                self.reply(link, msg)
 
 
 class AutopilotLoop:
@@ -76,14 +86,14 @@ class AutopilotLoop:
         self.links = links
         self.plant = PlantLink(sim_url, system_id, VEHICLE_COMPONENT_ID)
         self.telemetry = TelemetryBuilder(vehicle)
-        self.schedule = Schedule()
+        self.schedules = LinkSchedules()     # stream rates per link, as ArduPilot keeps them per channel
         self.out = Outbox(links, self.telemetry)
         self.faults = FaultLog(lambda sev, text: self.out.statustext(sev, text))
         vehicle.notify = lambda sev, text: self.out.statustext(sev, text)
         self.params = ParamService(vehicle.params, self.out)
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         vehicle.on_reached = self.missions.reached
-        self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, system_id)
+        self.commands = CommandService(vehicle, self.out, self.schedules, self.telemetry, system_id)
         self.services = (self.commands, self.params, self.missions)
         self.inbox: dict[Link, deque] = {link: deque() for link in links}
         self.not_for_us = 0
@@ -240,10 +250,13 @@ class AutopilotLoop:
         if now >= self._next_plant_hello:
             self.plant.hello()   # the plant answers with its current state
             self._next_plant_hello = now + 1.0
-        for msg_id in self.schedule.due(now):
-            msg = self.faults.guard("telemetry", self.telemetry.build, msg_id)
-            if msg is not None:
-                self.out.broadcast(msg)
+        built: dict[int, object] = {}         # each message built once per tick, sent on every link due
+        for link, due in self.schedules.due(self.links, now):
+            for msg_id in due:
+                if msg_id not in built:
+                    built[msg_id] = self.faults.guard("telemetry", self.telemetry.build, msg_id)
+                if built[msg_id] is not None:
+                    link.send_msg(built[msg_id])
         self.faults.guard("parameter stream", self.params.tick)
         self.faults.guard("mission protocol", self.missions.tick, now)
         if self.model_link is not None:

@@ -225,7 +225,7 @@ class ModelLink:
             self.notify(_INFO, f"model {short} accepted")
         else:
             self.rejected += 1
-            self.notify(_WARNING, f"model {short} rejected: {verdict.reason}"[:50])
+            self.notify(_WARNING, f"model {short} rejected: {verdict.reason}")
         log.info("model %s %s: %s", short, "accepted" if verdict.accepted else "rejected", verdict.reason)
         status["current"] = self.model.digest
         self._status_pub.put(json.dumps(status))

@@ -92,7 +92,10 @@ class Vehicle:
         self.span_override: float | None = None
         self.runner: MissionRunner | None = None
         self.mission_current = 1
+        self.mission_complete = False     # the last run reached its end: AUTO starts it again
+        self.nav_point: tuple[float, float] | None = None   # a DO_REPOSITION's (lat, lon), deg
         self.manual = ActuatorCommand(0.0, 0.0, math.nan)   # elevator rad, throttle %, span (NaN: hold)
+        self.pilot_input_heard = False    # a ground station has sent sticks (RC_CHANNELS reports them)
         self.last_command: ActuatorCommand | None = None
         self.last_step_wall: float | None = None
         self.last_any_plant_wall: float | None = None
@@ -143,7 +146,7 @@ class Vehicle:
             try:
                 self.controller.set_model(model)
             except (MorphError, ValueError) as exc:
-                self._say(mavlink.MAV_SEVERITY_WARNING, f"model unusable by {self.controller.name}: {exc}"[:50])
+                self._say(mavlink.MAV_SEVERITY_WARNING, f"model unusable by {self.controller.name}: {exc}")
                 log.warning("model unusable by %s: %s", self.controller.name, exc)
                 return False
         self.model = model
@@ -204,21 +207,30 @@ class Vehicle:
         return None
 
     # --- commands (from GCS services) -------------------------------------
+    def prearm_failure(self) -> str:
+        """The first pre-arm check that fails now ("" if none), without side effects: the trim of the
+        mode's target is checked only when arming, since it may need a solve."""
+        if not self.params.get("ARMING_CHECK") or self.armed:
+            return ""
+        if not self.plant_alive():
+            return "PreArm: no plant data"
+        if self.controller is None:
+            return f"PreArm: model missing ({self.controller_error})"
+        if self.mode == AUTO and len(self.missions.items) < 2:
+            return "PreArm: no mission for AUTO"
+        if self.mode != MANUAL and self._mode_target(self.mode) is None:
+            return "PreArm: no target for this mode"
+        return ""
+
     def arm(self, force: bool = False) -> Result:
         if self.armed:
             return Result(True)
         if self.params.get("ARMING_CHECK") and not force:
-            if not self.plant_alive():
-                return Result(False, "PreArm: no plant data")
-            if self.controller is None:
-                return Result(False, f"PreArm: model missing ({self.controller_error})")
-            if self.mode == AUTO and len(self.missions.items) < 2:
-                return Result(False, "PreArm: no mission for AUTO")
-            target = self._mode_target(self.mode)
+            failure = self.prearm_failure()
+            if failure:
+                return Result(False, failure)
             if self.mode != MANUAL:
-                if target is None:
-                    return Result(False, "PreArm: no target for this mode")
-                ok = self.set_target(target)
+                ok = self.set_target(self._mode_target(self.mode))
                 if not ok.ok:
                     return Result(False, f"PreArm: no trim for the target: {ok.reason}")
         s = self.state
@@ -250,6 +262,8 @@ class Vehicle:
             if not ok.ok:
                 return ok
         self.mode = mode
+        if mode != GUIDED:
+            self.nav_point = None
         self._say(mavlink.MAV_SEVERITY_INFO, f"Mode {self.mode_name}")
         return Result(True)
 
@@ -258,7 +272,8 @@ class Vehicle:
             self.runner = None
             return Result(True)
         if mode == AUTO:
-            return self._start_mission(self.mission_current)
+            restart = self.mission_complete or int(self.params.get("MIS_RESTART")) == 1
+            return self._start_mission(1 if restart else self.mission_current)
         self.runner = None
         target = self._mode_target(mode)
         if target is None:
@@ -276,12 +291,14 @@ class Vehicle:
         self.runner = MissionRunner(items, self.home, Targets(start.airspeed_m_s, start.alt_m),
                                     self.params.get("WP_ALT_ACCEPT"), first)
         self.mission_current = self.runner.current
+        self.mission_complete = False
         return Result(True)
 
     def mission_start(self, first: int) -> Result:
         if len(self.missions.items) < 2:
             return Result(False, "no mission")
         self.mission_current = first if first >= 1 else 1
+        self.mission_complete = False     # an explicit start item: fly from it, not from item 1
         if self.mode != AUTO:
             return self.set_mode(AUTO)
         return self._start_mission(self.mission_current) if self.armed else Result(True)
@@ -290,17 +307,23 @@ class Vehicle:
         if not 0 <= seq < len(self.missions.items):
             return Result(False, f"no mission item {seq}")
         self.mission_current = max(1, seq)
+        self.mission_complete = False     # AUTO resumes at the item set, as ArduPlane does
         if self.mode == AUTO and self.armed:
             return self._start_mission(self.mission_current)
         return Result(True)
 
     def mission_replaced(self) -> None:
+        """A new (or no) mission is stored. One being flown goes on at the same item number; otherwise
+        the next AUTO starts the new mission from item 1."""
         if self.runner is not None:
             if len(self.missions.items) < 2:
                 self.runner = None
+                self.mission_current, self.mission_complete = 1, False
                 self._say(mavlink.MAV_SEVERITY_WARNING, "Mission cleared: holding targets")
             else:
                 self._start_mission(min(self.mission_current, len(self.missions.items) - 1))
+        else:
+            self.mission_current, self.mission_complete = 1, False
 
     def _change_base(self) -> FlightTarget | None:
         """What a speed or altitude change modifies: on the ground the pending GUIDED target
@@ -324,12 +347,59 @@ class Vehicle:
             self._check_target(target)
         except TrimError as exc:
             return Result(False, str(exc))
-        self.guided = target
         if self.armed and self.mode in (GUIDED, AUTO, LOITER):
+            ok = self.set_target(target)
+            if not ok.ok:
+                return ok
             if self.runner is not None:
                 self.runner.targets = Targets(target.airspeed_m_s, target.alt_m)
-            return self.set_target(target)
+        self.guided = target
         return Result(True)
+
+    def reposition(self, lat_deg: float, lon_deg: float, alt_m: float | None, airspeed_m_s: float | None,
+                   change_mode: bool) -> Result:
+        """DO_REPOSITION on the straight track: the altitude (None keeps it) and airspeed become the
+        GUIDED target, and the point, like a mission waypoint's, is flown to along the track (its
+        projection is passed; the heading is kept). Everything is checked before the mode changes."""
+        if self.mode != GUIDED and not change_mode:
+            return Result(False, "DO_REPOSITION: not in GUIDED (set param2 bit 0 to switch)")
+        base = self._change_base()
+        if base is None:
+            return Result(False, "no state yet")
+        target = FlightTarget(airspeed_m_s if airspeed_m_s is not None else base.airspeed_m_s,
+                              alt_m if alt_m is not None else base.alt_m, base.span)
+        try:
+            self._check_target(target)
+        except TrimError as exc:
+            return Result(False, str(exc))
+        if self.mode == GUIDED:
+            ok = self._change(target)
+        else:
+            old = self.guided
+            self.guided = target
+            ok = self.set_mode(GUIDED)          # no mode change if the target cannot be trimmed
+            if not ok.ok:
+                self.guided = old
+        if ok.ok:
+            self.nav_point = (lat_deg, lon_deg)
+        return ok
+
+    def distance_to_nav_point_m(self) -> float | None:
+        """Along-track distance still to go to the point being flown to (AUTO waypoint, GUIDED
+        reposition), 0 once passed; None without one."""
+        s, home = self.state, self.home
+        if s is None or home is None or not self.armed:
+            return None
+        point = None
+        if self.mode == AUTO and self.runner is not None and not self.runner.finished:
+            item = self.missions.items[self.runner.current] if self.runner.current < len(self.missions.items) else None
+            if item is not None and item.command == mavlink.MAV_CMD_NAV_WAYPOINT and (item.x or item.y):
+                point = (item.lat_deg, item.lon_deg)
+        elif self.mode == GUIDED:
+            point = self.nav_point
+        if point is None:
+            return None
+        return max(0.0, home.along_track_m(*point) - home.along_track_m(s.lat_deg, s.lon_deg))
 
     def set_span(self, span: float | None) -> Result:
         """Manual span command (DO_SET_ACTUATOR); None releases it."""
@@ -346,6 +416,7 @@ class Vehicle:
 
     def manual_input(self, elevator_frac: float, throttle_frac: float) -> None:
         """Pilot sticks: elevator in [-1, 1] (+ = nose down, as the servo), throttle in [0, 1]."""
+        self.pilot_input_heard = True
         lim = self.params.get("ELEV_LIMIT")
         span = self.manual.span_ratio
         self.manual = ActuatorCommand(max(-1.0, min(1.0, elevator_frac)) * lim,
@@ -382,6 +453,7 @@ class Vehicle:
                     self.runner.targets = Targets(self.target.airspeed_m_s, self.target.alt_m)
             if self.runner.finished and not self.runner.announced:
                 self.runner.announced = True
+                self.mission_complete = True
                 self._say(mavlink.MAV_SEVERITY_INFO, "Mission complete: holding last targets")
         if self.mode == MANUAL:
             m = self.manual
@@ -451,19 +523,26 @@ class Vehicle:
 
     # --- failsafes (wall clock) -------------------------------------------
     def check_failsafes(self, now: float, last_gcs_heartbeat: float | None) -> None:
+        """The plant failsafe always; the GCS failsafe, as in ArduPlane, only with FS_GCS_ENABL set
+        (it is off by default) and only once a ground station has been heard."""
         if self.armed and not self.plant_failsafe and not self.plant_alive(now):
             self.plant_failsafe = True
             self._say(mavlink.MAV_SEVERITY_CRITICAL, "Plant silent: failsafe, holding trim outputs")
+        if not int(self.params.get("FS_GCS_ENABL")):
+            if self.gcs_failsafe:
+                self.gcs_failsafe = False
+                self._say(mavlink.MAV_SEVERITY_NOTICE, "GCS failsafe off")
+            return
         if not self.armed or last_gcs_heartbeat is None:
             return
         silent = now - last_gcs_heartbeat > self.params.get("FS_GCS_TIMEOUT")
         if silent and not self.gcs_failsafe:
             self.gcs_failsafe = True
-            if int(self.params.get("FS_GCS_ENABL")) == 1 and self.mode not in (RTL, MANUAL):
+            if self.mode not in (RTL, MANUAL):
                 self._say(mavlink.MAV_SEVERITY_CRITICAL, "GCS link lost: RTL")
                 self.set_mode(RTL)
             else:
-                self._say(mavlink.MAV_SEVERITY_CRITICAL, "GCS link lost: continuing")
+                self._say(mavlink.MAV_SEVERITY_CRITICAL, f"GCS link lost: staying in {self.mode_name}")
         elif not silent and self.gcs_failsafe:
             self.gcs_failsafe = False
             self._say(mavlink.MAV_SEVERITY_NOTICE, "GCS link back")

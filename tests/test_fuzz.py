@@ -12,9 +12,9 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs_tools.bench.hostile import GCS_TYPES, HostileGcs, HostilePlant
-from morph_core.mission_item import MissionItem
-from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity, SimState,
+from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity,
                                 encode_identity, encode_state, new_mavlink)
+from vehicle_doubles import small_mission, trim_step
 
 TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
 
@@ -22,17 +22,6 @@ TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--alti
 def _readable(sock) -> bool:
     import select
     return bool(select.select([sock], [], [], 0)[0])
-
-
-def small_mission():
-    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
-            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
-            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
-
-
-def trim_step(t_us: int, identity: PlantIdentity) -> SimState:
-    return SimState(t_us, 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0), (0.0, 0.0, -9.8),
-                    35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=identity)
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +63,8 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     loop._control(trim_step(t_us, identity), time.monotonic(), time.perf_counter())
     assert v.set_mode(15).ok and v.arm().ok
     params_before = dict(v.params.values)
+    target_before, span_before = v.target, v.span_override
+    rates_before = dict(loop.schedules.for_link(link).interval_s)
     hostile = HostileGcs(seed=11)
     parser = new_mavlink(255, 190)
 
@@ -99,6 +90,8 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     assert v.params.values == params_before
     assert v.missions.items == small_mission()
     assert v.armed and v.mode == 15, "a hostile frame disarmed the vehicle or changed its mode"
+    assert (v.target, v.span_override) == (target_before, span_before), "a hostile frame moved a target"
+    assert loop.schedules.for_link(link).interval_s == rates_before, "a hostile frame changed a stream rate"
 
 
 def test_command_int_forms_of_every_command(loop_in_process):

@@ -240,3 +240,110 @@ def test_bad_system_id_is_refused_in_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--sysid", "300", "--state-dir", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "system id" in r.stderr and "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------------ what ground stations see (per link, ACKs, clock)
+
+TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
+
+
+def count(g, kind: str, seconds: float) -> int:
+    n, deadline = 0, time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if g.recv(kind, deadline - time.monotonic()) is not None:
+            n += 1
+    return n
+
+
+def test_stream_rates_are_per_link(sitl):
+    """One ground station stops ATTITUDE on its link; the other link keeps its 10 Hz."""
+    from gcs_tools.client.gcs_client import GcsClient
+    s = sitl("--gcs", "udpin:127.0.0.1:0")
+    g = s.gcs
+    with GcsClient(f"udpout:127.0.0.1:{s.autopilot.listening_port()}") as other:
+        other.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        other.wait_heartbeat(3.0)
+        assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
+        g.recv("NO_SUCH_MESSAGE", 0.3)          # what was already on the way
+        assert count(g, "ATTITUDE", 1.0) == 0
+        assert count(other, "ATTITUDE", 1.0) >= 7          # 10 Hz asked; loopback loses nothing
+        assert other.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE) == M.MAV_RESULT_ACCEPTED
+        assert other.recv("MESSAGE_INTERVAL", 2.0).interval_us == 100_000
+        assert g.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE) == M.MAV_RESULT_ACCEPTED
+        assert g.recv("MESSAGE_INTERVAL", 2.0).interval_us == -1
+
+
+def test_set_mode_message_is_acknowledged(sitl):
+    g = sitl().gcs
+    g.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15)
+    ack = g.recv("COMMAND_ACK", 2.0, cond=lambda m: m.command == M.MAVLINK_MSG_ID_SET_MODE)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    assert g.recv("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 15) is not None
+    g.mav.set_mode_send(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99)
+    ack = g.recv("COMMAND_ACK", 2.0, cond=lambda m: m.command == M.MAVLINK_MSG_ID_SET_MODE)
+    assert ack is not None and ack.result == M.MAV_RESULT_DENIED
+    assert g.wait_statustext("unknown mode 99", 2.0)
+
+
+def test_time_boot_ms_runs_while_disarmed(sitl):
+    """The lockstep plant is held until the first arm; the vehicle's clock still runs."""
+    g = sitl(plant_args=TRIMMED).gcs
+    first = g.recv("ATTITUDE", 2.0).time_boot_ms
+    time.sleep(1.0)
+    later = g.recv("ATTITUDE", 2.0, cond=lambda m: m.time_boot_ms > first + 500)
+    assert later is not None, "time_boot_ms stood still"
+    st = g.recv("SYSTEM_TIME", 6.0)
+    assert st is not None and st.time_boot_ms >= later.time_boot_ms
+
+
+def test_long_statustext_arrives_whole_in_chunks(sitl):
+    from gcs_tools.client.gcs_client import GcsError
+    s = sitl(plant_args=TRIMMED)
+    g = s.gcs
+    g.arm()
+    with pytest.raises(GcsError, match=r"Disarm refused in flight \(force with param2 = 21196\)"):
+        g.disarm()
+
+
+def short_mission():
+    return [home_item(alt=5000.0),
+            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=42.0, param3=-1),
+            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3.0)]
+
+
+def test_a_completed_mission_flies_again(sitl):
+    """Entering AUTO again restarts a completed mission, also after a clear and a new upload."""
+    g = sitl(plant_args=TRIMMED).gcs
+    g.mission_upload(short_mission())
+    g.set_mode("AUTO")
+    g.arm()
+    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+    assert g.recv("MISSION_CURRENT", 3.0, cond=lambda m: m.mission_state == M.MISSION_STATE_COMPLETE)
+    g.set_mode("LOITER")
+    g.set_mode("AUTO")
+    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+    g.set_mode("LOITER")
+    g.mission_clear()
+    g.mission_upload(short_mission())
+    g.set_mode("AUTO")
+    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+
+
+def test_one_shot_commands_do_not_trip_the_gcs_failsafe(sitl):
+    """arm and mode AUTO from a ground station that then goes away: the mission goes on (FS_GCS_ENABL 0)."""
+    from gcs_tools.client.gcs_client import GcsClient
+    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
+    g = s.gcs
+    g._next_heartbeat = float("inf")           # the observer never sends a heartbeat
+    items = short_mission()[:2] + [MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=900.0)]
+    g.mission_upload(items)
+    with GcsClient(f"udpout:127.0.0.1:{s.autopilot.listening_port()}") as once:
+        once.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        once.wait_heartbeat(3.0)
+        once.arm()
+        once.set_mode("AUTO")
+    g.param_set("FS_GCS_TIMEOUT", 1.0)
+    g.recv("NO_SUCH_MESSAGE", 3.0)
+    hb = g.recv("HEARTBEAT", 2.0)
+    assert hb.custom_mode == 10 and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert not any("GCS link lost" in t for t in g.statustexts)

@@ -50,6 +50,7 @@ def test_plant_silent_failsafe_and_recovery(sitl):
 def test_gcs_lost_triggers_rtl(sitl):
     s = sitl(plant_args=TRIMMED)
     g = s.gcs
+    g.param_set("FS_GCS_ENABL", 1)         # off by default, as in ArduPlane
     g.param_set("FS_GCS_TIMEOUT", 1.0)
     g.set_mode("GUIDED")
     g.arm()
@@ -62,17 +63,20 @@ def test_gcs_lost_triggers_rtl(sitl):
     assert g.wait_statustext("GCS link back", 5.0)
 
 
-def test_gcs_lost_continue_when_configured(sitl):
+def test_gcs_lost_with_the_failsafe_off_changes_nothing(sitl):
+    """The default: a ground station that goes away (a one-shot command) leaves the flight alone."""
     s = sitl(plant_args=TRIMMED)
     g = s.gcs
+    assert g.param_get("FS_GCS_ENABL").value == 0
     g.param_set("FS_GCS_TIMEOUT", 1.0)
-    g.param_set("FS_GCS_ENABL", 0)
     g.set_mode("GUIDED")
     g.arm()
     g.recv("NO_SUCH_MESSAGE", 1.5)
     g._next_heartbeat = float("inf")
-    assert g.wait_statustext("continuing", 6.0)
-    assert g.recv("HEARTBEAT", 2.0).custom_mode == 15
+    g.recv("NO_SUCH_MESSAGE", 3.0)         # three timeouts of silence
+    assert not any("GCS link lost" in t for t in g.statustexts), g.statustexts
+    hb = g.recv("HEARTBEAT", 2.0)
+    assert hb.custom_mode == 15 and hb.system_status == M.MAV_STATE_ACTIVE
 
 
 def test_disarm_in_flight_needs_force(sitl):

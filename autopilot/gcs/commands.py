@@ -2,7 +2,10 @@
 
 Both command forms become one :class:`CommandArgs` (param1..param7 and the
 frame), so every handler serves both. Unused command params may be NaN:
-handlers read only the params they need, and check those.
+handlers read only the params they need, and check those. SET_MODE is
+answered with a COMMAND_ACK too, for command 11 (its message id), as
+ArduPilot answers it. Requested messages and stream-rate changes belong to
+the link the request came on.
 """
 from __future__ import annotations
 
@@ -12,7 +15,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.gcs_wire import PWM_MAX_US, PWM_MID_US, PWM_MIN_US
+from morph_core.gcs_wire import (ELEVATOR_SERVO, PWM_MAX_US, PWM_MIN_US, SPAN_SERVO, THROTTLE_SERVO, pwm_to_lever,
+                                 pwm_to_span, pwm_to_stick)
 
 from ..vehicle import FORCE_MAGIC, Result
 from .telemetry import STREAM_GROUPS
@@ -21,6 +25,10 @@ M = mavlink
 ACCEPTED, DENIED, UNSUPPORTED, FAILED = (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED,
                                           M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED)
 FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7   # MAVFTP opcode and error code
+SET_MODE_ACK_COMMAND = M.MAVLINK_MSG_ID_SET_MODE   # ArduPilot acknowledges SET_MODE as "command 11"
+ABSOLUTE_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
+RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+SERVO_DRIVEN = {ELEVATOR_SERVO: "elevator", THROTTLE_SERVO: "throttle"}
 
 
 def _finite(v) -> bool:
@@ -50,14 +58,21 @@ class CommandArgs:
         return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
                    msg.param7, None)
 
+    def position_deg(self) -> tuple[float, float]:
+        """(lat, lon) in degrees: COMMAND_INT carries degE7 integers, COMMAND_LONG degrees."""
+        if self.frame is not None:
+            return self.param5 / 1e7, self.param6 / 1e7
+        return self.param5, self.param6
+
 
 class CommandService:
-    def __init__(self, vehicle, outbox, schedule, telemetry, system_id: int):
+    def __init__(self, vehicle, outbox, schedules, telemetry, system_id: int):
         self.v = vehicle
         self.out = outbox
-        self.schedule = schedule
+        self.schedules = schedules       # LinkSchedules: each link's stream rates
         self.telemetry = telemetry
         self.system_id = system_id
+        self._link = None                # the link of the command being served
         self._after: list = []
         self._table = {
             M.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
@@ -66,10 +81,13 @@ class CommandService:
             M.MAV_CMD_DO_CHANGE_ALTITUDE: self._change_altitude,
             M.MAV_CMD_MISSION_START: self._mission_start,
             M.MAV_CMD_DO_SET_ACTUATOR: self._set_actuator,
+            M.MAV_CMD_DO_SET_SERVO: self._set_servo,
+            M.MAV_CMD_DO_REPOSITION: self._reposition,
             M.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda m: self.v.set_mode(11),
             M.MAV_CMD_NAV_LOITER_UNLIM: lambda m: self.v.set_mode(12),
             M.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             M.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
+            M.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_interval,
             M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda m: self._send_msg(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
             M.MAV_CMD_GET_HOME_POSITION: lambda m: self._send_msg(M.MAVLINK_MSG_ID_HOME_POSITION),
         }
@@ -85,7 +103,7 @@ class CommandService:
                 self._command(link, msg)
         elif kind == "SET_MODE":
             if msg.target_system == self.system_id:
-                self._report(link, self.v.set_mode(msg.custom_mode))
+                self._set_mode_msg(link, msg)
         elif kind == "MANUAL_CONTROL":
             if msg.target == self.system_id:
                 # x > 0 is stick forward, nose down: positive elevator in this model (C_M_de < 0)
@@ -101,7 +119,7 @@ class CommandService:
             self._ftp_nak(link, msg)
         elif kind == "REQUEST_DATA_STREAM":
             if msg.target_system == self.system_id:
-                self._data_stream(msg)
+                self._data_stream(link, msg)
         else:
             return False
         return True
@@ -112,25 +130,35 @@ class CommandService:
         if handler is None:
             result, reason = UNSUPPORTED, ""
         else:
+            self._link = link
             try:
                 r = handler(CommandArgs.from_msg(msg))
             except (ValueError, OverflowError) as exc:
                 r = Result(False, f"bad parameter: {exc}")
+            finally:
+                self._link = None
             if isinstance(r, int):
                 result, reason = r, ""
             else:
                 result, reason = (ACCEPTED, "") if r.ok else (DENIED, r.reason)
-        if reason:
-            self.out.statustext(M.MAV_SEVERITY_WARNING, reason[:50], link)
-        self.out.reply(link, M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                                           msg.get_srcComponent()))
-        for out in self._after:      # requested messages follow their ACK
-            self.out.broadcast(out)
+        self._ack(link, msg, msg.command, result, reason)
+        for out in self._after:      # requested messages follow their ACK, on the asking link
+            self.out.reply(link, out)
         self._after.clear()
 
-    def _report(self, link, r: Result) -> None:
-        if not r.ok:
-            self.out.statustext(M.MAV_SEVERITY_WARNING, r.reason[:50], link)
+    def _ack(self, link, msg, command: int, result: int, reason: str = "") -> None:
+        if reason:
+            self.out.statustext(M.MAV_SEVERITY_WARNING, reason, link)
+        self.out.reply(link, M.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
+                                                           msg.get_srcComponent()))
+
+    def _set_mode_msg(self, link, msg) -> None:
+        """SET_MODE: only custom modes (ArduPlane numbers), answered like a command."""
+        if not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            r = Result(False, "SET_MODE: only custom modes are supported")
+        else:
+            r = self.v.set_mode(msg.custom_mode)
+        self._ack(link, msg, SET_MODE_ACK_COMMAND, ACCEPTED if r.ok else DENIED, r.reason)
 
     def _arm(self, msg) -> Result:
         force = _finite(msg.param2) and msg.param2 == FORCE_MAGIC
@@ -184,6 +212,47 @@ class CommandService:
             return Result(False, "DO_SET_ACTUATOR: value must be in [-1, 1]")
         return self.v.set_span((msg.param1 + 1.0) / 2.0)
 
+    def _set_servo(self, msg) -> Result:
+        """Servo param1 to PWM param2 (ArduPilot's numbering, what MAVSDK's set_actuator sends to an
+        ArduPilot): servo 5 is the span, 1000..2000 us = xi 0..1, 0 hands it back to the controller."""
+        servo, pwm = msg.param1, msg.param2
+        if not (_finite(servo) and servo == int(servo)):
+            return Result(False, "DO_SET_SERVO: param1 must be a servo number")
+        servo = int(servo)
+        if servo in SERVO_DRIVEN:
+            return Result(False, f"DO_SET_SERVO: servo {servo} is the {SERVO_DRIVEN[servo]}, driven by the autopilot")
+        if servo != SPAN_SERVO:
+            return Result(False, f"DO_SET_SERVO: no actuator on servo {servo} (the span is servo {SPAN_SERVO})")
+        if not _finite(pwm):
+            return Result(False, "DO_SET_SERVO: param2 PWM missing")
+        if pwm == 0:
+            return self.v.set_span(None)
+        if not PWM_MIN_US <= pwm <= PWM_MAX_US:
+            return Result(False, f"DO_SET_SERVO: PWM {pwm:g} outside {PWM_MIN_US}..{PWM_MAX_US} us (0 releases)")
+        return self.v.set_span(pwm_to_span(pwm))
+
+    def _reposition(self, msg) -> Result:
+        """Fly to a point: its altitude (NaN keeps it) and param1 speed become the GUIDED target; the
+        point is flown to along the track. param2 bit 0 switches to GUIDED (after every check)."""
+        lat, lon = msg.position_deg()
+        if not (_finite(lat) and _finite(lon) and abs(lat) <= 90.0 and abs(lon) <= 180.0):
+            return Result(False, "DO_REPOSITION: latitude/longitude missing or out of range")
+        frame = msg.frame if msg.frame is not None else M.MAV_FRAME_GLOBAL
+        if frame not in ABSOLUTE_FRAMES + RELATIVE_FRAMES:
+            return Result(False, f"DO_REPOSITION: frame {frame} not supported (global frames only)")
+        alt = None
+        if _finite(msg.param7):
+            alt = float(msg.param7)
+            if frame in RELATIVE_FRAMES:
+                if self.v.home is None:
+                    return Result(False, "relative altitude needs a home (arm first)")
+                alt += self.v.home.alt_m
+        elif not math.isnan(msg.param7):
+            return Result(False, "DO_REPOSITION: altitude must be finite (NaN keeps it)")
+        speed = float(msg.param1) if _finite(msg.param1) and msg.param1 > 0 else None
+        flags = int(msg.param2) if _finite(msg.param2) and 0 <= msg.param2 < 2**31 else 0
+        return self.v.reposition(lat, lon, alt, speed, bool(flags & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE))
+
     def _send_msg(self, msg_id: int) -> int:
         out = self.telemetry.build(msg_id)
         if out is None:
@@ -204,12 +273,28 @@ class CommandService:
             return UNSUPPORTED
         if interval_us < -1:   # -1 disables, 0 restores the default, > 0 is an interval
             return DENIED
+        schedule = self.schedules.for_link(self._link)
         if interval_us == 0:
-            self.schedule.reset(msg_id)
+            schedule.reset(msg_id)
         elif interval_us < 0:
-            self.schedule.set_interval(msg_id, None)
+            schedule.set_interval(msg_id, None)
         else:
-            self.schedule.set_interval(msg_id, max(interval_us / 1e6, 0.005))
+            schedule.set_interval(msg_id, max(interval_us / 1e6, 0.005))
+        return ACCEPTED
+
+    def _get_interval(self, msg) -> int:
+        """MESSAGE_INTERVAL for param1 on this link: -1 not streamed, 0 not available, else us."""
+        if not (_finite(msg.param1) and 0 <= msg.param1 < 2**24):
+            return DENIED
+        msg_id = int(msg.param1)
+        if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+            interval_us = 1_000_000
+        elif not self.telemetry.can_build(msg_id):
+            interval_us = 0
+        else:
+            iv = self.schedules.for_link(self._link).interval(msg_id)
+            interval_us = round(iv * 1e6) if iv > 0 else -1
+        self._after.append(M.MAVLink_message_interval_message(msg_id & 0xFFFF, interval_us))
         return ACCEPTED
 
     # --- other inputs ------------------------------------------------------
@@ -222,19 +307,20 @@ class CommandService:
         e = cur.elevator_rad / lim
         t = cur.throttle_pct / 100.0
         if pitch not in (0, 65535):
-            e = (pitch - PWM_MID_US) / (PWM_MAX_US - PWM_MID_US)
+            e = pwm_to_stick(pitch)
         if thr not in (0, 65535):
-            t = (thr - PWM_MIN_US) / (PWM_MAX_US - PWM_MIN_US)
+            t = pwm_to_lever(thr)
         self.v.manual_input(e, t)
 
-    def _data_stream(self, msg) -> None:
+    def _data_stream(self, link, msg) -> None:
+        schedule = self.schedules.for_link(link)
         for msg_id in STREAM_GROUPS.get(msg.req_stream_id, ()):
             if msg.start_stop and msg.req_message_rate > 0:
-                self.schedule.set_interval(msg_id, 1.0 / msg.req_message_rate)
+                schedule.set_interval(msg_id, 1.0 / msg.req_message_rate)
             elif msg.start_stop:
-                self.schedule.reset(msg_id)
+                schedule.reset(msg_id)
             else:
-                self.schedule.set_interval(msg_id, None)
+                schedule.set_interval(msg_id, None)
 
     def _ftp_nak(self, link, msg) -> None:
         """Every MAVFTP request gets a NAK, so a GCS falls back to the parameter protocol at once."""

@@ -162,7 +162,7 @@ class MissionService:
         try:
             self.store.replace(items)
         except OSError as exc:
-            self.out.statustext(M.MAV_SEVERITY_ERROR, f"Mission not saved: {exc}"[:50], link)
+            self.out.statustext(M.MAV_SEVERITY_ERROR, f"Mission not saved: {exc}", link)
             return
         self.vehicle.mission_replaced()
         self.out.statustext(M.MAV_SEVERITY_INFO, f"Mission: {len(items)} items stored", link)
@@ -202,7 +202,7 @@ class MissionService:
     def _set_current(self, link, msg) -> None:
         ok = self.vehicle.set_mission_current(msg.seq)
         if not ok.ok:
-            self.out.statustext(M.MAV_SEVERITY_WARNING, ok.reason[:50], link)
+            self.out.statustext(M.MAV_SEVERITY_WARNING, ok.reason, link)
         self.out.broadcast(self.out.telemetry.mission_current())
 
     def reached(self, seq: int) -> None:

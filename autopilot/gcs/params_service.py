@@ -81,7 +81,7 @@ class ParamService:
             self.params.set(name, value)
         except (ParamError, ValueError, OverflowError) as exc:
             # Answer with the unchanged value: that is how a GCS learns the set failed.
-            self.out.statustext(M.MAV_SEVERITY_WARNING, str(exc)[:50], link)
+            self.out.statustext(M.MAV_SEVERITY_WARNING, str(exc), link)
             self.out.reply(link, self.value_msg(name))
             return
         self.out.broadcast(self.value_msg(name))

@@ -1,7 +1,11 @@
-"""Telemetry messages built from the vehicle, and their rates.
+"""Telemetry messages built from the vehicle, and their rates on each link.
 
 This is the GCS side's one wire-unit boundary: degE7, mm, cm/s, cdeg and
 PWM appear here and nowhere else in the autopilot.
+
+Rates are kept per link, as ArduPilot keeps them per channel: a
+SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM changes the rates of the link it
+came on, never another ground station's.
 """
 from __future__ import annotations
 
@@ -10,53 +14,70 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.gcs_wire import (ELEVATOR_SERVO, PWM_MID_US, SPAN_SERVO, THROTTLE_SERVO, elevator_to_pwm,
-                                 span_to_pwm, throttle_to_pwm)
+from morph_core.gcs_wire import (ELEVATOR_SERVO, PWM_MID_US, RC_UNUSED, SPAN_SERVO, THROTTLE_SERVO,
+                                 elevator_to_pwm, lever_to_pwm, span_to_pwm, stick_to_pwm, throttle_to_pwm)
+
+from .boot_clock import BootClock
 
 M = mavlink
 # The identity ground stations key their mode tables and parameter encoding on.
 AUTOPILOT_TYPE = M.MAV_AUTOPILOT_ARDUPILOTMEGA
 VEHICLE_TYPE = M.MAV_TYPE_FIXED_WING
 FIRMWARE_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, official release
-CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+# What is served, bit by bit: MAVLink 2 framing; MISSION_ITEM_INT and the legacy MISSION_ITEM both
+# ways; COMMAND_INT; integers C-cast in PARAM_VALUE. Not: fence or rally lists (only empty ones),
+# MAVFTP (every request gets a NAK), position or attitude targets, terrain, flight termination.
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+# The plant's simulated sensors: rate gyro and accelerometer (pitch rate, specific force), static
+# and differential pressure (altitude, airspeed), GPS. No magnetometer, battery or RC receiver.
 SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
            | M.MAV_SYS_STATUS_SENSOR_GPS)
-# Geofence "healthy" (no fence here) so MAVProxy reports no breach; PREARM_CHECK set in health
-# when arming would pass, which is what MAVSDK's is_armable reads.
-CONTROL = (M.MAV_SYS_STATUS_GEOFENCE | M.MAV_SYS_STATUS_PREARM_CHECK | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-           | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-           | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+# The control loops of a longitudinal autopilot: pitch rate and attitude, altitude (and airspeed,
+# which has no bit of its own). No XY position control (the track is fixed), no geofence.
+CONTROL_LOOPS = (M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+                 | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL)
+OUTPUTS = M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+PREARM = M.MAV_SYS_STATUS_PREARM_CHECK     # healthy when arming would pass: what MAVSDK's is_armable reads
+UNKNOWN_U16 = 65535
 
 # message id -> default interval in s (0: only on request); the streams REQUEST_DATA_STREAM groups
 DEFAULT_INTERVALS_S = {
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     M.MAVLINK_MSG_ID_ATTITUDE: 0.1,
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.2,
     M.MAVLINK_MSG_ID_VFR_HUD: 0.25,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 0.5,
     M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 0.25,
+    M.MAVLINK_MSG_ID_RC_CHANNELS: 0.25,
+    M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: 0.5,
     M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     M.MAVLINK_MSG_ID_AOA_SSA: 0.25,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 5.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 5.0,
 }
+# ArduPlane's stream groups, restricted to the messages this vehicle has.
 STREAM_GROUPS = {
-    M.MAV_DATA_STREAM_RAW_SENSORS: (M.MAVLINK_MSG_ID_GPS_RAW_INT,),
-    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT,
-                                        M.MAVLINK_MSG_ID_MISSION_CURRENT),
-    M.MAV_DATA_STREAM_RC_CHANNELS: (M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,),
+    M.MAV_DATA_STREAM_RAW_SENSORS: (),
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                                        M.MAVLINK_MSG_ID_MISSION_CURRENT, M.MAVLINK_MSG_ID_GPS_RAW_INT,
+                                        M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT),
+    M.MAV_DATA_STREAM_RC_CHANNELS: (M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, M.MAVLINK_MSG_ID_RC_CHANNELS),
+    M.MAV_DATA_STREAM_RAW_CONTROLLER: (),
     M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
-    M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
+    M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_AOA_SSA),
     M.MAV_DATA_STREAM_EXTRA2: (M.MAVLINK_MSG_ID_VFR_HUD,),
-    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_AOA_SSA, M.MAVLINK_MSG_ID_SYSTEM_TIME),
+    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_BATTERY_STATUS),
 }
 STREAM_GROUPS[M.MAV_DATA_STREAM_ALL] = tuple(sorted({m for g in STREAM_GROUPS.values() for m in g}))
 
 
 class Schedule:
-    """Per-message intervals (wall clock) and when each is next due."""
+    """Per-message intervals (wall clock) and when each is next due, for one link."""
 
     def __init__(self) -> None:
         self.interval_s = dict(DEFAULT_INTERVALS_S)
@@ -70,17 +91,44 @@ class Schedule:
     def reset(self, msg_id: int) -> None:
         self.set_interval(msg_id, DEFAULT_INTERVALS_S.get(msg_id))
 
+    def interval(self, msg_id: int) -> float:
+        """The current interval in s (0: not streamed)."""
+        return self.interval_s.get(msg_id, 0.0)
+
     def due(self, now: float) -> list[int]:
         out = []
         for m, iv in self.interval_s.items():
             if iv > 0 and now >= self.next_s[m]:
                 out.append(m)
-                self.next_s[m] = max(self.next_s[m] + iv, now)
+                nxt = self.next_s[m] + iv          # keeps the phase; late by a whole interval: no burst
+                self.next_s[m] = nxt if nxt > now else now + iv
         return out
 
     def next_due(self) -> float:
         active = [self.next_s[m] for m, iv in self.interval_s.items() if iv > 0]
         return min(active) if active else math.inf
+
+
+class LinkSchedules:
+    """One :class:`Schedule` per link, made with the default rates when the link is first asked for."""
+
+    def __init__(self) -> None:
+        self._by_link: dict = {}
+
+    def for_link(self, link) -> Schedule:
+        sched = self._by_link.get(link)
+        if sched is None:
+            sched = self._by_link[link] = Schedule()
+        return sched
+
+    def due(self, links, now: float) -> list[tuple[object, list[int]]]:
+        """(link, message ids due on it) for every link with something due."""
+        out = []
+        for link in links:
+            ids = self.for_link(link).due(now)
+            if ids:
+                out.append((link, ids))
+        return out
 
 
 def _i(v: float, lo: int, hi: int) -> int:
@@ -90,13 +138,18 @@ def _i(v: float, lo: int, hi: int) -> int:
 class TelemetryBuilder:
     """Builds each telemetry message from the vehicle's current view."""
 
-    def __init__(self, vehicle):
+    def __init__(self, vehicle, clock: BootClock | None = None):
         self.v = vehicle
+        self.clock = clock or BootClock(lambda: vehicle.params.get("FS_PLANT_TIMEOUT"))
 
     def boot_ms(self) -> int:
-        """Milliseconds of *simulated* time, as SITL autopilots count: plots and logs line up with physics."""
+        """Milliseconds since boot (:mod:`.boot_clock`): simulated time while the plant steps."""
         s = self.v.state
-        return int(s.flight_time_s * 1000) & 0xFFFFFFFF if s is not None else 0
+        return self.clock.ms(s.flight_time_s if s is not None else None)
+
+    def boot_us(self) -> int:
+        s = self.v.state
+        return int(self.clock.seconds(s.flight_time_s if s is not None else None) * 1e6)
 
     def heartbeat(self):
         v = self.v
@@ -124,10 +177,62 @@ class TelemetryBuilder:
         return msg_id in self._builders
 
     def sys_status(self):
-        healthy = self.v.plant_alive()
-        health = (SENSORS | CONTROL) if healthy else CONTROL & ~M.MAV_SYS_STATUS_PREARM_CHECK
-        return M.MAVLink_sys_status_message(SENSORS | CONTROL, SENSORS | CONTROL, health, 0,
-                                            12600, -1, -1, 0, 0, 0, 0, 0, 0)
+        v = self.v
+        present = SENSORS | CONTROL_LOOPS | OUTPUTS | PREARM
+        enabled = SENSORS | (CONTROL_LOOPS if v.mode != 0 else 0) | (OUTPUTS if v.armed else 0)
+        if v.params.get("ARMING_CHECK"):
+            enabled |= PREARM
+        health = CONTROL_LOOPS | OUTPUTS
+        if v.plant_alive():
+            health |= SENSORS
+        if not v.prearm_failure():
+            health |= PREARM
+        # no battery is modelled: voltage, current and charge say "not measured"
+        return M.MAVLink_sys_status_message(present, enabled, health, 0, UNKNOWN_U16, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def extended_sys_state(self):
+        """In the air while armed, or while simulated time still advances (a real-time plant flies on)."""
+        v = self.v
+        if v.state is None:
+            landed = M.MAV_LANDED_STATE_UNDEFINED
+        else:
+            self.boot_ms()   # brings the clock's view of the plant up to date
+            landed = M.MAV_LANDED_STATE_IN_AIR if v.armed or self.clock.stepping() else M.MAV_LANDED_STATE_ON_GROUND
+        return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed)
+
+    def battery_status(self):
+        """The model has no energy store (thrust is a throttle percentage): every field says "not measured"."""
+        return M.MAVLink_battery_status_message(0, M.MAV_BATTERY_FUNCTION_UNKNOWN, M.MAV_BATTERY_TYPE_UNKNOWN,
+                                                32767, [UNKNOWN_U16] * 10, -1, -1, -1, -1, 0,
+                                                M.MAV_BATTERY_CHARGE_STATE_UNDEFINED, [0] * 4, 0, 0)
+
+    def rc_channels(self):
+        """The pilot input the vehicle holds (from RC_CHANNELS_OVERRIDE or MANUAL_CONTROL); no RC
+        receiver, so no channels until a ground station has sent sticks."""
+        v = self.v
+        chans = [RC_UNUSED] * 18
+        count = 0
+        if v.pilot_input_heard:
+            count = 4
+            chans[0:4] = [PWM_MID_US, stick_to_pwm(v.manual.elevator_rad / v.params.get("ELEV_LIMIT")),
+                          lever_to_pwm(v.manual.throttle_pct / 100.0), PWM_MID_US]
+        return M.MAVLink_rc_channels_message(self.boot_ms(), count, *chans, 255)
+
+    def nav_controller_output(self):
+        """What the controller aims at: the trim pitch, the track, the target errors (target - now)."""
+        v, s = self.v, self.v.state
+        if s is None:
+            return None
+        hdg = _i(math.degrees(s.heading_rad) % 360.0, 0, 359)
+        target = v.target if v.armed and v.mode != 0 else None
+        trim = getattr(v.controller, "trim", None) if target is not None else None
+        pitch_deg = math.degrees(trim.theta_rad if trim is not None else s.x[2])
+        alt_err = target.alt_m - s.alt_m if target is not None else 0.0
+        spd_err = target.airspeed_m_s - s.airspeed_m_s if target is not None else 0.0
+        dist = v.distance_to_nav_point_m()
+        return M.MAVLink_nav_controller_output_message(0.0, pitch_deg, hdg, hdg,
+                                                       _i(dist if dist is not None else 0.0, 0, 65535),
+                                                       alt_err, spd_err, 0.0)
 
     def attitude(self):
         s = self.v.state
@@ -162,7 +267,7 @@ class TelemetryBuilder:
         if s is None:
             return M.MAVLink_gps_raw_int_message(0, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
         return M.MAVLink_gps_raw_int_message(
-            int(s.time_s * 1e6), M.GPS_FIX_TYPE_3D_FIX, _i(s.lat_deg * 1e7, -900000000, 900000000),
+            self.boot_us(), M.GPS_FIX_TYPE_3D_FIX, _i(s.lat_deg * 1e7, -900000000, 900000000),
             _i(s.lon_deg * 1e7, -1800000000, 1800000000), _i(s.alt_m * 1000, -2**31, 2**31 - 1),
             80, 120, _i(s.ground_speed_m_s * 100, 0, 65534), _i(math.degrees(s.heading_rad) % 360 * 100, 0, 35999), 14)
 
@@ -177,19 +282,19 @@ class TelemetryBuilder:
             servos[SPAN_SERVO - 1] = span_to_pwm(a.span_ratio)
         elif cmd is None:
             servos[THROTTLE_SERVO - 1] = throttle_to_pwm(0.0)
-        return M.MAVLink_servo_output_raw_message(int((s.time_s if s else 0) * 1e6) & 0xFFFFFFFF, 0, *servos)
+        return M.MAVLink_servo_output_raw_message(self.boot_us() & 0xFFFFFFFF, 0, *servos)
 
     def mission_current(self):
         v = self.v
         n = len(v.missions.items)
         state = (M.MISSION_STATE_NO_MISSION if n < 2 else
                  M.MISSION_STATE_ACTIVE if v.runner is not None and not v.runner.finished else
-                 M.MISSION_STATE_COMPLETE if v.runner is not None else M.MISSION_STATE_NOT_STARTED)
+                 M.MISSION_STATE_COMPLETE if v.mission_complete else M.MISSION_STATE_NOT_STARTED)
         return M.MAVLink_mission_current_message(v.mission_current if n else 0, n, state, 0)
 
     def aoa_ssa(self):
         s = self.v.state
-        return None if s is None else M.MAVLink_aoa_ssa_message(int(s.time_s * 1e6), math.degrees(s.x[1]), 0.0)
+        return None if s is None else M.MAVLink_aoa_ssa_message(self.boot_us(), math.degrees(s.x[1]), 0.0)
 
     def home_position(self):
         h = self.v.home
@@ -215,6 +320,10 @@ class TelemetryBuilder:
     _builders = {
         M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
         M.MAVLINK_MSG_ID_SYS_STATUS: sys_status,
+        M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
+        M.MAVLINK_MSG_ID_BATTERY_STATUS: battery_status,
+        M.MAVLINK_MSG_ID_RC_CHANNELS: rc_channels,
+        M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: nav_controller_output,
         M.MAVLINK_MSG_ID_ATTITUDE: attitude,
         M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
         M.MAVLINK_MSG_ID_VFR_HUD: vfr_hud,

@@ -23,8 +23,9 @@ import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from autopilot.gcs.telemetry import STREAM_GROUPS
 from autopilot.params import INT32, SPECS
-from morph_core.gcs_wire import MODE_NAMES
+from morph_core.gcs_wire import MODE_NAMES, PWM_MAX_US, PWM_MIN_US, SPAN_SERVO
 from morph_core.simlink import (N_CONTROLS, PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity,
                                 SimState, encode_command, encode_identity, encode_state, new_mavlink)
 
@@ -37,14 +38,15 @@ HANDLED_COMMANDS = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE, M.MAV
                     M.MAV_CMD_DO_CHANGE_ALTITUDE, M.MAV_CMD_MISSION_START, M.MAV_CMD_DO_SET_ACTUATOR,
                     M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_REQUEST_MESSAGE,
                     M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-                    M.MAV_CMD_GET_HOME_POSITION)
+                    M.MAV_CMD_GET_HOME_POSITION, M.MAV_CMD_DO_SET_SERVO, M.MAV_CMD_DO_REPOSITION,
+                    M.MAV_CMD_GET_MESSAGE_INTERVAL)
 # Message types the GCS side handles (the fuzz sends at least this many valid-CRC frames of each).
 GCS_TYPES = ("HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_MODE", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE",
              "TIMESYNC", "FILE_TRANSFER_PROTOCOL", "REQUEST_DATA_STREAM", "PARAM_REQUEST_LIST",
              "PARAM_REQUEST_READ", "PARAM_SET", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
              "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
              "MISSION_SET_CURRENT", "MISSION_ACK")
-_STREAM_IDS_UNUSED = tuple(i for i in range(256) if i not in (0, 1, 2, 3, 6, 10, 11, 12))
+_STREAM_IDS_UNUSED = tuple(i for i in range(256) if not STREAM_GROUPS.get(i))   # requests that change no rate
 _NOT_A_MODE = tuple(float(m) for m in (1, 2, 3, 4, 5, 6, 7, 8, 9, 13, 14, 16, 17, 99, 255)) + (
     math.nan, math.inf, -1.0, 10.5, 1e38)
 _PARAMS = {s.name: s for s in SPECS}
@@ -116,12 +118,12 @@ class HostileGcs:
         f["mavlink_version"] = 3
 
     def _fix_command_long(self, f) -> None:
-        self._fix_command(f, "param")
+        self._fix_command(f, ("param5", "param6", "param7"))
 
     def _fix_command_int(self, f) -> None:
-        self._fix_command(f, "param")
+        self._fix_command(f, ("x", "y", "z"))
 
-    def _fix_command(self, f, _prefix) -> None:
+    def _fix_command(self, f, xyz) -> None:
         r = self.rng
         f["command"] = r.choice(HANDLED_COMMANDS + (r.randrange(65536),))
         c = f["command"]
@@ -132,7 +134,8 @@ class HostileGcs:
         elif c == M.MAV_CMD_DO_SET_MODE:
             f["param2"] = r.choice(_NOT_A_MODE)
         elif c == M.MAV_CMD_DO_CHANGE_ALTITUDE:
-            f["param1"] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, -1.0, 0.0, 20000.0))
+            # out of ALT_MIN..ALT_MAX in an absolute frame and in a relative one (home added) alike
+            f["param1"] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, -20000.0, 20000.0))
         elif c == M.MAV_CMD_DO_CHANGE_SPEED:
             f["param2"] = r.choice((math.nan, math.inf, -1.0, 1e38, -1e38, 0.0, 5.0, 500.0))
         elif c == M.MAV_CMD_MISSION_START:
@@ -144,6 +147,34 @@ class HostileGcs:
             f["param2"] = r.choice((math.nan, math.inf, -math.inf, -5.0, -1e38))
         elif c in (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LOITER_UNLIM):
             f["command"] = M.MAV_CMD_REQUEST_MESSAGE   # mode changes are legitimate: not ours to send here
+        elif c == M.MAV_CMD_DO_SET_SERVO:
+            self._fix_set_servo(f)
+        elif c == M.MAV_CMD_DO_REPOSITION:
+            self._fix_reposition(f, *xyz)
+
+    def _fix_set_servo(self, f) -> None:
+        """Another servo, or the span servo with a PWM that is neither 0 (release) nor in range."""
+        r = self.rng
+        if f["param1"] == SPAN_SERVO or r.random() < 0.5:
+            f["param1"] = float(SPAN_SERVO)
+            f["param2"] = r.choice((math.nan, math.inf, -math.inf, -1.0, 1e38, -1e38, 0.5,
+                                    PWM_MIN_US - 1.0, PWM_MAX_US + 0.5, 65535.0))
+
+    def _fix_reposition(self, f, x: str, y: str, z: str) -> None:
+        """One of position, frame or altitude is always hostile (so no target and no mode change)."""
+        r = self.rng
+        which = r.randrange(3 if x == "x" else 2)
+        if which == 0:        # the position: NaN, infinite or out of range (degrees, or degE7 integers)
+            if x == "x":
+                f[r.choice((x, y))] = r.choice((2**31 - 1, -2**31, 1_800_000_001, -900_000_001))
+                if abs(f[x]) <= 900_000_000 and abs(f[y]) <= 1_800_000_000:
+                    f[x] = 900_000_001
+            else:
+                f[r.choice((x, y))] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, 200.0, -200.0))
+        elif which == 1:      # the altitude: infinite, or out of ALT_MIN..ALT_MAX
+            f[z] = r.choice((math.inf, -math.inf, 1e38, -1e38, 20000.0, -20000.0))   # relative: still out
+        else:                 # COMMAND_INT: a frame that is not global
+            f["frame"] = r.choice((M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION, M.MAV_FRAME_BODY_FRD, 99, 255))
 
     def _fix_set_mode(self, f) -> None:
         while f["custom_mode"] in MODE_NAMES:

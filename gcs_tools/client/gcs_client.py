@@ -14,7 +14,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.errors import MorphError
-from morph_core.gcs_wire import MODES
+from morph_core.gcs_wire import MODES, StatustextAssembler
 from morph_core.mission_item import MissionItem
 
 M = mavlink
@@ -48,7 +48,8 @@ class GcsClient:
         self.ts, self.tc = target_system, target_component
         self.timeout_s = timeout_s
         self._next_heartbeat = 0.0
-        self.statustexts: list[str] = []
+        self.statustexts: list[str] = []          # whole texts (chunked STATUSTEXTs put back together)
+        self._chunks = StatustextAssembler()
         self._text_cursor = 0
         # every MISSION_ITEM_REACHED seen: [seq, vehicle time (s) from the SYSTEM_TIME that follows]
         self.reached: list[list] = []
@@ -92,7 +93,9 @@ class GcsClient:
             kind = msg.get_type()
             self.last[kind] = msg
             if kind == "STATUSTEXT":
-                self.statustexts.append(msg.text)
+                text = self._chunks.add(msg)
+                if text is not None:
+                    self.statustexts.append(text)
             elif kind == "MISSION_ITEM_REACHED":
                 self.reached.append([msg.seq, None])
             elif kind == "SYSTEM_TIME":
