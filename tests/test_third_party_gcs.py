@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import re
 import subprocess
@@ -71,6 +72,14 @@ def wait_reached(g, seqs, timeout_s: float) -> set[int]:
         if m is not None:
             reached.add(m.seq)
     return reached
+
+
+def count_messages(g, kind: str, seconds: float) -> int:
+    n, deadline = 0, time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if g.recv(kind, max(0.0, deadline - time.monotonic())) is not None:
+            n += 1
+    return n
 
 
 def settled_hud(g, alt_m: float, airspeed_m_s: float, timeout_s: float = 10.0):
@@ -203,15 +212,17 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mark = mp.send("param show LQR_Q_V")
     mp.expect(r"LQR_Q_V\s+200\.0\b", mark)
     mark = mp.send("param show FS_GCS_ENABL")
-    mp.expect(r"FS_GCS_ENABL\s+1\.0\b", mark)
+    mp.expect(r"FS_GCS_ENABL\s+0\.0\b", mark)          # the GCS failsafe is off by default, as in ArduPlane
     mp.send("param set LQR_Q_V 250")        # silent on success
-    mp.send("param set FS_GCS_ENABL 0")     # INT32 on the vehicle; MAVProxy sends param_type REAL32
+    mp.send("param set MIS_RESTART 1")      # INT32 on the vehicle; MAVProxy sends param_type REAL32
     assert wait_param(g, "LQR_Q_V", 250.0) == 250.0
-    assert wait_param(g, "FS_GCS_ENABL", 0.0) == 0.0
+    assert wait_param(g, "MIS_RESTART", 1.0) == 1.0
     mark = mp.send("param fetch LQR_Q_V")
     mp.expect(r"LQR_Q_V = 250\.0+\b", mark)
-    mark = mp.send("param fetch FS_GCS_ENABL")
-    mp.expect(r"FS_GCS_ENABL = 0\.0+\b", mark)
+    mark = mp.send("param fetch MIS_RESTART")
+    mp.expect(r"MIS_RESTART = 1\.0+\b", mark)
+    mp.send("param set MIS_RESTART 0")
+    assert wait_param(g, "MIS_RESTART", 0.0) == 0.0
     mark = mp.send("param show LQR_Q_V")
     mp.expect(r"LQR_Q_V\s+250\.0\b", mark)
     # Out of range: the vehicle echoes the unchanged value and MAVProxy tells the user.
@@ -219,7 +230,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"Failed to set LQR_XI to 1\.5", mark, timeout_s=8.0)
     drain(g)
     assert g.param_get("LQR_XI").value == pytest.approx(0.2)
-    assert "Failed to set LQR_Q_V" not in mp.output and "Failed to set FS_GCS_ENABL" not in mp.output
+    assert "Failed to set LQR_Q_V" not in mp.output and "Failed to set MIS_RESTART" not in mp.output
 
     # Mission: a QGC WPL 110 file, item 0 = home, uploaded by `wp load` and downloaded by us.
     items = mission(pos, climb_m=60.0, speed_m_s=45.0, loiter_s=20.0, home_frame=M.MAV_FRAME_GLOBAL)
@@ -257,6 +268,57 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     assert hud.alt == pytest.approx(pos.alt / 1000.0 + 60.0, abs=5.0)
     assert hud.airspeed == pytest.approx(45.0, abs=1.0)
     mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+
+    # A long text comes whole (two STATUSTEXT chunks), not cut at 50 characters.
+    mark = mp.send("disarm")
+    mp.expect(r"AP: Disarm refused in flight \(force with param2 = 21196\)", mark)
+
+    # A completed mission flies again when AUTO is entered again, and after `wp clear` and a new load.
+    mark = mp.send("mode LOITER")
+    mp.expect(r"(?<!AP: )Mode LOITER", mark)
+    mark = mp.send("mode AUTO")
+    mp.expect(r"(?<!AP: )Mode AUTO", mark)
+    assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
+    mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+    mark = mp.send("mode LOITER")
+    mp.expect(r"(?<!AP: )Mode LOITER", mark)
+    mark = mp.send("wp clear")
+    mp.expect(r"AP: Mission: 0 items stored", mark)
+    mark = mp.send(f"wp load {path}")
+    mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
+    mark = mp.send("mode AUTO")
+    mp.expect(r"(?<!AP: )Mode AUTO", mark)
+    assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
+    mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+    assert mp.proc.poll() is None, "MAVProxy exited early"
+
+
+def attitude_time_ms(mp: "MavProxy") -> int:
+    """time_boot_ms of the last ATTITUDE MAVProxy has (its ``status ATTITUDE``)."""
+    mark = mp.send("status ATTITUDE")
+    return int(mp.expect(r"ATTITUDE \{time_boot_ms : (\d+)", mark).group(1))
+
+
+def test_mavproxy_keeps_its_rates_and_sees_no_fence_and_a_running_clock(sitl, mavproxy):
+    """Another ground station stops ATTITUDE on its own link: MAVProxy's ATTITUDE goes on. Before
+    arming (a lockstep plant is held) time_boot_ms runs, and no geofence is announced."""
+    s, port, pos = start_sitl(sitl)
+    g = s.gcs
+    mp = mavproxy(port)
+    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    mp.expect(rf"Received {len(SPECS)} parameters", timeout_s=15.0)
+    assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
+    g.recv("NO_SUCH_MESSAGE", 0.3)
+    first_ms = attitude_time_ms(mp)
+    time.sleep(1.5)
+    later_ms = attitude_time_ms(mp)
+    assert later_ms >= first_ms + 1000, "MAVProxy's ATTITUDE stopped, or time_boot_ms stood still"
+    assert g.recv("ATTITUDE", 1.0) is None, "our link still gets ATTITUDE"
+    g.recv("NO_SUCH_MESSAGE", 1.5)              # SYS_STATUS at 1 Hz (4 Hz as MAVProxy asked): seen several times
+    assert "fence present" not in mp.output and "fence enabled" not in mp.output
+    mark = mp.send("status SYS_STATUS")
+    present = int(mp.expect(r"onboard_control_sensors_present : (\d+)", mark).group(1))
+    assert not present & M.MAV_SYS_STATUS_GEOFENCE
     assert mp.proc.poll() is None, "MAVProxy exited early"
 
 
@@ -292,7 +354,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
     from mavsdk.asyncio.plugins.mission_raw import MissionItem as SdkItem
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
     from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
-    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
     sdk_log: list[str] = []
     log_subscribe(lambda level, msg, file, line: sdk_log.append(f"{level}: {msg}") or True)
@@ -310,22 +372,33 @@ async def mavsdk_session(port: int, g, pos) -> None:
             # Telemetry before arming (the plant does not step yet: exact values).
             assert await first(tel.subscribe_flight_mode()) == FlightMode.HOLD      # LOITER
             assert await first(tel.subscribe_armed()) is False
+            # EXTENDED_SYS_STATE streamed: on the ground (held) until armed
+            assert await first(tel.subscribe_landed_state(),
+                               lambda s: s != LandedState.UNKNOWN) == LandedState.ON_GROUND
+            assert await first(tel.subscribe_in_air()) is False
+            # no battery is modelled: BATTERY_STATUS says "not measured"; no RC receiver
+            bat = await first(tel.subscribe_battery())
+            assert bat is not None, "no BATTERY_STATUS"
+            assert math.isnan(bat.current_battery_a) and math.isnan(bat.temperature_degc)
+            assert bat.voltage_v == 0.0            # MAVSDK sums the cells it is given: none
+            rc = await first(tel.subscribe_rc_status())
+            assert rc is not None and not rc.is_available
             p = await first(tel.subscribe_position())
             assert p.latitude_deg == pytest.approx(pos.lat / 1e7, abs=1e-7)
             assert p.longitude_deg == pytest.approx(pos.lon / 1e7, abs=1e-7)
             assert p.absolute_altitude_m == pytest.approx(pos.alt / 1000.0, abs=0.01)
 
             # Parameters: int and float, C-cast int encoding, the whole list.
-            assert await par.get_param_int("FS_GCS_ENABL") == 1
+            assert await par.get_param_int("FS_GCS_ENABL") == 0        # off by default, as in ArduPlane
             assert await par.get_param_float("LQR_Q_V") == 200.0
             assert await par.get_param_float("LQR_XI") == pytest.approx(0.2)
             with pytest.raises(ParamError):
                 await par.get_param_int("LQR_Q_V")          # a REAL32 param: WRONG_TYPE
-            await par.set_param_int("FS_GCS_ENABL", 0)
+            await par.set_param_int("MIS_RESTART", 1)
             await par.set_param_float("LQR_Q_V", 250.5)
-            assert await par.get_param_int("FS_GCS_ENABL") == 0
+            assert await par.get_param_int("MIS_RESTART") == 1
             assert await par.get_param_float("LQR_Q_V") == 250.5
-            assert await asyncio.to_thread(wait_param, g, "FS_GCS_ENABL", 0.0) == 0.0
+            assert await asyncio.to_thread(wait_param, g, "MIS_RESTART", 1.0) == 1.0
             assert await asyncio.to_thread(wait_param, g, "LQR_Q_V", 250.5) == 250.5
             allp = await par.get_all_params()
             ints = {x.name: x.value for x in allp.int_params}
@@ -333,8 +406,9 @@ async def mavsdk_session(port: int, g, pos) -> None:
             assert len(ints) + len(floats) == len(SPECS)
             assert set(ints) == {sp.name for sp in SPECS if sp.type == INT32}
             assert set(floats) == {sp.name for sp in SPECS if sp.type != INT32}
-            assert ints["FS_GCS_ENABL"] == 0 and ints["INITIAL_MODE"] == LOITER
+            assert ints["MIS_RESTART"] == 1 and ints["INITIAL_MODE"] == LOITER
             assert floats["LQR_Q_V"] == 250.5
+            await par.set_param_int("MIS_RESTART", 0)
 
             # mission_raw: item 0 = home goes up and comes back as sent; our client sees the same.
             ours = mission(pos, climb_m=80.0, speed_m_s=45.0, loiter_s=30.0, home_frame=M.MAV_FRAME_GLOBAL_INT)
@@ -349,6 +423,10 @@ async def mavsdk_session(port: int, g, pos) -> None:
             # Actions: arm, start the mission, see it fly; hold; RTL; refused and forced disarm.
             await act.arm()
             assert await first(tel.subscribe_armed(), bool) is True
+            assert await first(tel.subscribe_in_air(), bool) is True
+            # MAVSDK's own rate requests stay on its link: ours keeps VFR_HUD at 4 Hz
+            await tel.set_rate_fixedwing_metrics(1.0)
+            assert await asyncio.to_thread(count_messages, g, "VFR_HUD", 1.0) >= 3
             await mr.start_mission()          # DO_SET_MODE AUTO, then MISSION_START
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION) == FlightMode.MISSION
             progress = await first(mr.subscribe_mission_progress(), lambda m: m.total == 4 and m.current == 4,
@@ -359,6 +437,31 @@ async def mavsdk_session(port: int, g, pos) -> None:
             fw = await first(tel.subscribe_fixedwing_metrics(), lambda f: abs(f.airspeed_m_s - 45.0) <= 1.0)
             assert fw.airspeed_m_s == pytest.approx(45.0, abs=1.0)
 
+            # the completed mission flies again when started again
+            await act.hold()
+            assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD) == FlightMode.HOLD
+            await mr.start_mission()
+            assert await asyncio.to_thread(wait_reached, g, [1, 2, 3], 20.0) == {1, 2, 3}
+
+            # set_actuator on servo 5 moves the span (its documented -1..1: 0.5 is xi 0.75, servo5 1750 us)
+            await act.set_actuator(5, 0.5)
+            servo = await asyncio.to_thread(g.recv, "SERVO_OUTPUT_RAW", 10.0, lambda m: abs(m.servo5_raw - 1750) <= 2)
+            assert servo is not None, "the span did not move to 0.75"
+            with pytest.raises(ActionError):
+                await act.set_actuator(2, 0.1)              # the elevator is the autopilot's
+
+            # goto_location: GUIDED, then DO_REPOSITION; the altitude is flown, the track kept
+            p = await first(tel.subscribe_position())
+            goal = p.absolute_altitude_m + 30.0
+            await act.goto_location(p.latitude_deg, p.longitude_deg, goal, 0.0)
+            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None     # GUIDED (MAVSDK: UNKNOWN)
+            p = await first(tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0,
+                            timeout_s=20.0)
+            assert p.absolute_altitude_m == pytest.approx(goal, abs=3.0)
+            with pytest.raises(ActionError):
+                await act.goto_location(p.latitude_deg, p.longitude_deg, 20000.0, 0.0)   # above ALT_MAX
+            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None     # still GUIDED
+
             await act.hold()
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD) == FlightMode.HOLD
             await act.return_to_launch()
@@ -366,8 +469,12 @@ async def mavsdk_session(port: int, g, pos) -> None:
                                lambda m: m == FlightMode.RETURN_TO_LAUNCH) == FlightMode.RETURN_TO_LAUNCH
             assert await asyncio.to_thread(wait_heartbeat, g, RTL, True) is not None
 
+            refused = asyncio.ensure_future(first(tel.subscribe_status_text(), lambda t: "Disarm" in t.text))
+            await asyncio.sleep(0.2)
             with pytest.raises(ActionError):
                 await act.disarm()            # in flight: refused without the force code
+            text = await refused               # 52 characters: two STATUSTEXT chunks, put together by MAVSDK
+            assert text is not None and text.text == "Disarm refused in flight (force with param2 = 21196)"
             assert await first(tel.subscribe_armed()) is True
             await act.kill()                  # ARM_DISARM p1=0 p2=21196
             assert await first(tel.subscribe_armed(), lambda a: not a) is False
@@ -380,4 +487,4 @@ async def mavsdk_session(port: int, g, pos) -> None:
 def test_mavsdk_telemetry_params_mission_and_actions(sitl):
     pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python 4.x is not installed: pip install -e '.[test]'")
     s, port, pos = start_sitl(sitl)
-    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.gcs, pos), 50.0))
+    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.gcs, pos), 90.0))

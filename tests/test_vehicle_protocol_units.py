@@ -250,13 +250,15 @@ def test_do_set_servo_moves_the_span_on_servo_5_only(two_links):
     v = loop.v
     assert command(a, loop, M.MAV_CMD_DO_SET_SERVO, 5, 1750) == M.MAV_RESULT_ACCEPTED
     assert v.span_override == pytest.approx(pwm_to_span(1750)) == pytest.approx(0.75)
-    for servo, pwm in ((2, 1600), (3, 1200), (1, 1500), (6, 1500), (5, 2500), (5, 999), (5, math.nan),
+    for servo, pwm in ((2, 1600), (3, 1200), (1, 1500), (6, 1500), (5, 2500), (5, 999), (5, 1.01), (5, math.nan),
                        (math.nan, 1500), (5.5, 1500), (5, math.inf)):
         assert command(a, loop, M.MAV_CMD_DO_SET_SERVO, servo, pwm) == M.MAV_RESULT_DENIED, (servo, pwm)
         assert v.span_override == pytest.approx(0.75)
     assert "DO_SET_SERVO: servo 2 is the elevator, driven by the autopilot" in a.texts()
-    assert command(a, loop, M.MAV_CMD_DO_SET_SERVO, 5, 0) == M.MAV_RESULT_ACCEPTED    # back to the controller
-    assert v.span_override is None
+    # MAVSDK's set_actuator sends its documented -1..1 unchanged: the same travel
+    for value, span in ((-1.0, 0.0), (0.0, 0.5), (0.5, 0.75), (1.0, 1.0)):
+        assert command(a, loop, M.MAV_CMD_DO_SET_SERVO, 5, value) == M.MAV_RESULT_ACCEPTED
+        assert v.span_override == pytest.approx(span)
 
 
 def test_do_reposition_checks_everything_before_it_changes_mode(two_links):

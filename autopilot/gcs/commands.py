@@ -213,9 +213,11 @@ class CommandService:
         return self.v.set_span((msg.param1 + 1.0) / 2.0)
 
     def _set_servo(self, msg) -> Result:
-        """Servo param1 to PWM param2 (ArduPilot's numbering, what MAVSDK's set_actuator sends to an
-        ArduPilot): servo 5 is the span, 1000..2000 us = xi 0..1, 0 hands it back to the controller."""
-        servo, pwm = msg.param1, msg.param2
+        """Servo param1 (ArduPilot's numbering) to param2. Servo 5 is the span: a PWM of 1000..2000 us
+        is xi 0..1 (as SERVO_OUTPUT_RAW reports it), and -1..1 is the same travel in the range MAVSDK's
+        ``set_actuator`` documents (it sends that value unchanged to an ArduPilot). The span then stays
+        pinned, as with DO_SET_ACTUATOR."""
+        servo, value = msg.param1, msg.param2
         if not (_finite(servo) and servo == int(servo)):
             return Result(False, "DO_SET_SERVO: param1 must be a servo number")
         servo = int(servo)
@@ -223,13 +225,13 @@ class CommandService:
             return Result(False, f"DO_SET_SERVO: servo {servo} is the {SERVO_DRIVEN[servo]}, driven by the autopilot")
         if servo != SPAN_SERVO:
             return Result(False, f"DO_SET_SERVO: no actuator on servo {servo} (the span is servo {SPAN_SERVO})")
-        if not _finite(pwm):
-            return Result(False, "DO_SET_SERVO: param2 PWM missing")
-        if pwm == 0:
-            return self.v.set_span(None)
-        if not PWM_MIN_US <= pwm <= PWM_MAX_US:
-            return Result(False, f"DO_SET_SERVO: PWM {pwm:g} outside {PWM_MIN_US}..{PWM_MAX_US} us (0 releases)")
-        return self.v.set_span(pwm_to_span(pwm))
+        if not _finite(value):
+            return Result(False, "DO_SET_SERVO: param2 (PWM) missing")
+        if -1.0 <= value <= 1.0:
+            return self.v.set_span((value + 1.0) / 2.0)
+        if PWM_MIN_US <= value <= PWM_MAX_US:
+            return self.v.set_span(pwm_to_span(value))
+        return Result(False, f"DO_SET_SERVO: {value:g} is neither a PWM of {PWM_MIN_US}..{PWM_MAX_US} us nor -1..1")
 
     def _reposition(self, msg) -> Result:
         """Fly to a point: its altitude (NaN keeps it) and param1 speed become the GUIDED target; the

@@ -153,11 +153,11 @@ class HostileGcs:
             self._fix_reposition(f, *xyz)
 
     def _fix_set_servo(self, f) -> None:
-        """Another servo, or the span servo with a PWM that is neither 0 (release) nor in range."""
+        """Another servo, or the span servo with a value in neither of its ranges (-1..1, PWM)."""
         r = self.rng
         if f["param1"] == SPAN_SERVO or r.random() < 0.5:
             f["param1"] = float(SPAN_SERVO)
-            f["param2"] = r.choice((math.nan, math.inf, -math.inf, -1.0, 1e38, -1e38, 0.5,
+            f["param2"] = r.choice((math.nan, math.inf, -math.inf, -1.5, 1.5, 1e38, -1e38, 500.0,
                                     PWM_MIN_US - 1.0, PWM_MAX_US + 0.5, 65535.0))
 
     def _fix_reposition(self, f, x: str, y: str, z: str) -> None:
