@@ -93,6 +93,7 @@ class Vehicle:
         self.runner: MissionRunner | None = None
         self.mission_current = 1
         self.mission_complete = False     # the last run reached its end: AUTO starts it again
+        self._force_resume = False        # an item was chosen (set current, MISSION_START): AUTO starts there
         self.nav_point: tuple[float, float] | None = None   # a DO_REPOSITION's (lat, lon), deg
         self.manual = ActuatorCommand(0.0, 0.0, math.nan)   # elevator rad, throttle %, span (NaN: hold)
         self.pilot_input_heard = False    # a ground station has sent sticks (RC_CHANNELS reports them)
@@ -272,7 +273,7 @@ class Vehicle:
             self.runner = None
             return Result(True)
         if mode == AUTO:
-            restart = self.mission_complete or int(self.params.get("MIS_RESTART")) == 1
+            restart = not self._force_resume and (self.mission_complete or int(self.params.get("MIS_RESTART")) == 1)
             return self._start_mission(1 if restart else self.mission_current)
         self.runner = None
         target = self._mode_target(mode)
@@ -291,14 +292,14 @@ class Vehicle:
         self.runner = MissionRunner(items, self.home, Targets(start.airspeed_m_s, start.alt_m),
                                     self.params.get("WP_ALT_ACCEPT"), first)
         self.mission_current = self.runner.current
-        self.mission_complete = False
+        self.mission_complete = self._force_resume = False
         return Result(True)
 
     def mission_start(self, first: int) -> Result:
         if len(self.missions.items) < 2:
             return Result(False, "no mission")
         self.mission_current = first if first >= 1 else 1
-        self.mission_complete = False     # an explicit start item: fly from it, not from item 1
+        self.mission_complete, self._force_resume = False, True     # fly from the item asked for
         if self.mode != AUTO:
             return self.set_mode(AUTO)
         return self._start_mission(self.mission_current) if self.armed else Result(True)
@@ -307,7 +308,7 @@ class Vehicle:
         if not 0 <= seq < len(self.missions.items):
             return Result(False, f"no mission item {seq}")
         self.mission_current = max(1, seq)
-        self.mission_complete = False     # AUTO resumes at the item set, as ArduPlane does
+        self.mission_complete, self._force_resume = False, True     # AUTO resumes there, as ArduPlane does
         if self.mode == AUTO and self.armed:
             return self._start_mission(self.mission_current)
         return Result(True)

@@ -345,6 +345,9 @@ def test_a_mission_left_half_way_resumes_unless_mis_restart(two_links):
     v.params.set("MIS_RESTART", 1)
     assert v.set_mode(12).ok and v.set_mode(10).ok
     assert v.runner.current == 1
+    assert v.set_mode(12).ok and v.set_mission_current(2).ok       # an item chosen wins over MIS_RESTART
+    assert v.set_mode(10).ok and v.runner.current == 2
+    assert v.set_mode(12).ok and v.mission_start(2).ok and v.runner.current == 2
 
 
 def test_gcs_failsafe_is_off_by_default_and_needs_a_heard_gcs(two_links):

@@ -6,8 +6,9 @@ Three kinds, mixed by :meth:`HostileGcs.datagram`:
   least one field hostile for it: NaN, +-inf, +-1e38, out of range, the wrong
   integer where a float is meant, a name that is not a parameter. They are
   built so that none is a legitimate request to change a parameter, the stored
-  mission, the arming state or the stream rates: after any number of them the
-  vehicle must still fly with its parameters and mission unchanged;
+  mission, the arming state, the mode, a target, the span or the stream rates:
+  after any number of them the vehicle must still fly with its parameters and
+  mission unchanged;
 - damaged frames: truncated, one byte flipped (bad CRC), MAVLink 1, unknown ids;
 - junk: random bytes, and datagrams packed with hundreds of frames.
 
