@@ -292,7 +292,8 @@ def test_time_boot_ms_runs_while_disarmed(sitl):
     time.sleep(1.0)
     later = g.recv("ATTITUDE", 2.0, cond=lambda m: m.time_boot_ms > first + 500)
     assert later is not None, "time_boot_ms stood still"
-    st = g.recv("SYSTEM_TIME", 6.0)
+    assert g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME) == M.MAV_RESULT_ACCEPTED
+    st = g.recv("SYSTEM_TIME", 2.0)
     assert st is not None and st.time_boot_ms >= later.time_boot_ms
 
 

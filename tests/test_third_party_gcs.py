@@ -284,8 +284,9 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"(?<!AP: )Mode LOITER", mark)
     mark = mp.send("wp clear")
     mp.expect(r"AP: Mission: 0 items stored", mark)
-    mark = mp.send(f"wp load {path}")
     mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
+    mark = mp.send(f"wp load {path}")
+    mp.expect(r"AP: Mission: 4 items stored", mark)       # this upload's, not the clear's ACK
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
     assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
