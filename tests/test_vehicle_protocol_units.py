@@ -233,6 +233,10 @@ def test_boot_clock_runs_on_the_wall_while_held_and_on_simulated_time_while_step
     assert clock.seconds(1.0) == pytest.approx(7.6) and not clock.stepping()
     values = [clock.seconds(f) for f in (1.0, 0.5, 1.2, 1.2)]  # a flight time that went back is ignored
     assert values == sorted(values)
+    v = clock.seconds(1.2, armed=True)                         # armed, the plant not stepping: it stands still
+    wall[0] += 5.0
+    assert clock.seconds(1.2, armed=True) == pytest.approx(v)
+    assert clock.seconds(1.3, armed=True) == pytest.approx(v + 0.1)
 
 
 def test_time_boot_ms_runs_while_disarmed(two_links):

@@ -142,14 +142,16 @@ class TelemetryBuilder:
         self.v = vehicle
         self.clock = clock or BootClock(lambda: vehicle.params.get("FS_PLANT_TIMEOUT"))
 
-    def boot_ms(self) -> int:
-        """Milliseconds since boot (:mod:`.boot_clock`): simulated time while the plant steps."""
+    def _boot_s(self) -> float:
+        """Seconds since boot (:mod:`.boot_clock`): simulated time while the plant steps."""
         s = self.v.state
-        return self.clock.ms(s.flight_time_s if s is not None else None)
+        return self.clock.seconds(s.flight_time_s if s is not None else None, self.v.armed)
+
+    def boot_ms(self) -> int:
+        return int(self._boot_s() * 1000.0) & 0xFFFFFFFF
 
     def boot_us(self) -> int:
-        s = self.v.state
-        return int(self.clock.seconds(s.flight_time_s if s is not None else None) * 1e6)
+        return int(self._boot_s() * 1e6)
 
     def heartbeat(self):
         v = self.v
@@ -196,7 +198,7 @@ class TelemetryBuilder:
         if v.state is None:
             landed = M.MAV_LANDED_STATE_UNDEFINED
         else:
-            self.boot_ms()   # brings the clock's view of the plant up to date
+            self._boot_s()   # brings the clock's view of the plant up to date
             landed = M.MAV_LANDED_STATE_IN_AIR if v.armed or self.clock.stepping() else M.MAV_LANDED_STATE_ON_GROUND
         return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed)
 
