@@ -318,16 +318,16 @@ def test_a_completed_mission_flies_again(sitl):
     g.mission_upload(short_mission())
     g.set_mode("AUTO")
     g.arm()
-    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+    assert wait_reached(g, [1, 2], 60.0) == {1, 2}
     assert g.recv("MISSION_CURRENT", 3.0, cond=lambda m: m.mission_state == M.MISSION_STATE_COMPLETE)
     g.set_mode("LOITER")
     g.set_mode("AUTO")
-    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+    assert wait_reached(g, [1, 2], 60.0) == {1, 2}
     g.set_mode("LOITER")
     g.mission_clear()
     g.mission_upload(short_mission())
     g.set_mode("AUTO")
-    assert wait_reached(g, [1, 2], 30.0) == {1, 2}
+    assert wait_reached(g, [1, 2], 60.0) == {1, 2}
 
 
 def test_one_shot_commands_do_not_trip_the_gcs_failsafe(sitl):

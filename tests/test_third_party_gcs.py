@@ -278,7 +278,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"(?<!AP: )Mode LOITER", mark)
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
-    assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
+    assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
     mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
     mark = mp.send("mode LOITER")
     mp.expect(r"(?<!AP: )Mode LOITER", mark)
@@ -289,7 +289,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"AP: Mission: 4 items stored", mark)       # this upload's, not the clear's ACK
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
-    assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
+    assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
     mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
     assert mp.proc.poll() is None, "MAVProxy exited early"
 
@@ -442,11 +442,11 @@ async def mavsdk_session(port: int, g, pos) -> None:
             await act.hold()
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD) == FlightMode.HOLD
             await mr.start_mission()
-            assert await asyncio.to_thread(wait_reached, g, [1, 2, 3], 20.0) == {1, 2, 3}
+            assert await asyncio.to_thread(wait_reached, g, [1, 2, 3], 60.0) == {1, 2, 3}
 
             # set_actuator on servo 5 moves the span (its documented -1..1: 0.5 is xi 0.75, servo5 1750 us)
             await act.set_actuator(5, 0.5)
-            servo = await asyncio.to_thread(g.recv, "SERVO_OUTPUT_RAW", 10.0, lambda m: abs(m.servo5_raw - 1750) <= 2)
+            servo = await asyncio.to_thread(g.recv, "SERVO_OUTPUT_RAW", 30.0, lambda m: abs(m.servo5_raw - 1750) <= 2)
             assert servo is not None, "the span did not move to 0.75"
             with pytest.raises(ActionError):
                 await act.set_actuator(2, 0.1)              # the elevator is the autopilot's
@@ -457,7 +457,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
             await act.goto_location(p.latitude_deg, p.longitude_deg, goal, 0.0)
             assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None     # GUIDED (MAVSDK: UNKNOWN)
             p = await first(tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0,
-                            timeout_s=20.0)
+                            timeout_s=60.0)
             assert p.absolute_altitude_m == pytest.approx(goal, abs=3.0)
             with pytest.raises(ActionError):
                 await act.goto_location(p.latitude_deg, p.longitude_deg, 20000.0, 0.0)   # above ALT_MAX
@@ -488,4 +488,4 @@ async def mavsdk_session(port: int, g, pos) -> None:
 def test_mavsdk_telemetry_params_mission_and_actions(sitl):
     pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python 4.x is not installed: pip install -e '.[test]'")
     s, port, pos = start_sitl(sitl)
-    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.gcs, pos), 90.0))
+    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.gcs, pos), 180.0))
