@@ -15,6 +15,7 @@ import contextlib
 import math
 import os
 import re
+import socket
 import subprocess
 import sys
 import threading
@@ -95,6 +96,9 @@ def settled_hud(g, alt_m: float, airspeed_m_s: float, timeout_s: float = 10.0):
 
 def start_sitl(sitl):
     s = sitl(*EXTRA_LINK, plant_args=TRIMMED)
+    # Our client is not read while MAVProxy or MAVSDK are being waited for; its link keeps its own
+    # rates (~45 datagrams/s), which would fill the default receive buffer in about 4 s.
+    s.gcs.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     pos = s.gcs.recv("GLOBAL_POSITION_INT", 3.0)
     assert pos is not None
     return s, s.autopilot.listening_port(0), pos
