@@ -193,8 +193,10 @@ class HostileGcs:
         legal = (math.isfinite(v) and spec.minimum <= v <= spec.maximum
                  and (spec.type != INT32 or v == int(v)))
         if legal:
-            f["param_value"] = self.rng.choice((math.nan, math.inf, -math.inf, spec.maximum + 1.0 + abs(v),
-                                                spec.minimum - 1.0 - abs(v)))
+            # out of range by at least the bound's own size, so float32 on the wire cannot round it back in
+            f["param_value"] = self.rng.choice((math.nan, math.inf, -math.inf,
+                                                spec.maximum + max(1.0, abs(spec.maximum)) + abs(v),
+                                                spec.minimum - max(1.0, abs(spec.minimum)) - abs(v)))
 
     def _fix_mission_count(self, f) -> None:
         f["count"] = max(1, f["count"])        # 0 would be a legitimate clear
