@@ -17,6 +17,7 @@ from morph_core.errors import MorphError
 from . import DEFAULT_AIRFRAME, data_path
 from .flightlog import FlightLog
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
+from .gcs.signing import SIGNING_FILE, Signing, key_id, read_key_file
 from .learning.bundle import read_key
 from .learning.bus import Keys, listening_locators, zenoh_config
 from .learning.defaults import default_bundle_path
@@ -48,6 +49,13 @@ def _parser() -> argparse.ArgumentParser:
                     help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT")
     ap.add_argument("--no-default-gcs", action="store_true",
                     help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}")
+    ap.add_argument("--secure-gcs", action="append", default=[], metavar="URL",
+                    help="a GCS link declared secure (loopback only, repeatable): SETUP_SIGNING and unsigned "
+                         "frames are accepted on it; open it only for setting up")
+    ap.add_argument("--signing-key-file", type=Path, default=None,
+                    help="MAVLink 2 signing key (64 hex digits) to use and persist in --state-dir")
+    ap.add_argument("--no-signing", action="store_true",
+                    help="this run neither signs nor checks MAVLink frames, even with a key in --state-dir")
     ap.add_argument("--sysid", type=_system_id, default=VEHICLE_SYSTEM_ID,
                     help=f"MAVLink system id of the vehicle, 1..255 (default {VEHICLE_SYSTEM_ID}); also its zenoh key prefix morph/<sysid>/")
     ap.add_argument("--state-dir", type=Path, default=Path("autopilot-state"),
@@ -70,6 +78,23 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
+
+
+def open_signing(args, writer) -> Signing:
+    """The vehicle's signing state from --state-dir, with the command line's key or choice applied."""
+    signing = Signing.load(args.state_dir / SIGNING_FILE, writer)
+    if args.signing_key_file is not None:
+        signing.set_key(read_key_file(args.signing_key_file))
+    signing.disabled_on_purpose = args.no_signing
+    return signing
+
+
+def signing_summary(signing: Signing) -> str:
+    if signing.key is None:
+        return "MAVLink signing off (no key: any frame is accepted)"
+    if signing.disabled_on_purpose:
+        return f"MAVLink signing OFF on purpose (--no-signing; key {key_id(signing.key)} kept)"
+    return f"MAVLink signing on, key {key_id(signing.key)}: unsigned, wrongly signed and replayed frames refused"
 
 
 def open_model_link(args, blob: bytes, model, key, airframe, params, writer):
@@ -125,16 +150,19 @@ def main(argv: list[str] | None = None) -> int:
             args.tlog.parent.mkdir(parents=True, exist_ok=True)
             tlog = TelemetryLog(args.tlog.open("ab"))
         urls = ([] if args.no_default_gcs else list(DEFAULT_GCS)) + args.gcs
-        if not urls:
+        if not urls and not args.secure_gcs:
             raise MorphError("no GCS link: give --gcs URL or drop --no-default-gcs")
-        links = [open_link(u, tlog, args.sysid) for u in urls]
+        signing = open_signing(args, writer)
+        links = [open_link(u, tlog, args.sysid, signing=signing, link_id=i, secure=i >= len(urls))
+                 for i, u in enumerate(urls + args.secure_gcs)]
         key = read_key(args.model_key_file)
         blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
         vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
         if not args.no_zenoh:
             session, model_link = open_model_link(args, blob, model, key, airframe, params, writer)
-        loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid)
+        loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid,
+                             signing=signing)
         if model_link is not None:
             model_link.notify = lambda sev, text: loop.out.statustext(sev, text)
     except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
@@ -146,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: loop.stop())
     for link in links:
         bound = link.listening()
-        print(f"morph-autopilot: GCS link {link.url}" + (f" (listening on {bound})" if bound else ""), flush=True)
+        print(f"morph-autopilot: {'secure ' if link.secure else ''}GCS link {link.url}"
+              + (f" (listening on {bound})" if bound else ""), flush=True)
+    print(f"morph-autopilot: {signing_summary(signing)}", flush=True)
     print(f"morph-autopilot: model {model.digest[:12]} ({origin})", flush=True)
     if session is not None:
         print(f"morph-autopilot: zenoh listening on {' '.join(listening_locators(session)) or 'nothing'}"

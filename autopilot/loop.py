@@ -27,6 +27,7 @@ from .gcs.commands import CommandService
 from .gcs.links import VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, Link
 from .gcs.mission_service import MissionService
 from .gcs.params_service import ParamService
+from .gcs.signing import Signing, SigningService
 from .gcs.telemetry import Schedule, TelemetryBuilder
 from .plant_link import PlantLink
 from .vehicle import Vehicle
@@ -66,7 +67,7 @@ class Outbox:
 
 class AutopilotLoop:
     def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None,
-                 system_id: int = VEHICLE_SYSTEM_ID):
+                 system_id: int = VEHICLE_SYSTEM_ID, signing: Signing | None = None):
         self.v = vehicle
         self.system_id = system_id
         self.flight_log = flight_log
@@ -84,7 +85,12 @@ class AutopilotLoop:
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         vehicle.on_reached = self.missions.reached
         self.commands = CommandService(vehicle, self.out, self.schedule, self.telemetry, system_id)
-        self.services = (self.commands, self.params, self.missions)
+        self.signing = signing
+        services = [self.commands, self.params, self.missions]
+        if signing is not None:
+            signing.on_refused = lambda kind, text: self.faults.count(f"signing: {kind}", text)
+            services.insert(0, SigningService(signing, self.out))
+        self.services = tuple(services)
         self.inbox: dict[Link, deque] = {link: deque() for link in links}
         self.not_for_us = 0
         self.latency_s = np.zeros(_LATENCY_RING)
@@ -113,6 +119,8 @@ class AutopilotLoop:
         self.plant.close()
         for link in self.links:
             link.close()
+        if self.signing is not None:
+            self.faults.guard("signing state", self.signing.flush)
 
     def _refresh_sockets(self) -> None:
         self._sockets = {self.plant.sock: None}
@@ -245,6 +253,8 @@ class AutopilotLoop:
             if msg is not None:
                 self.out.broadcast(msg)
         self.faults.guard("parameter stream", self.params.tick)
+        if self.signing is not None:
+            self.faults.guard("signing state", self.signing.tick, now)
         self.faults.guard("mission protocol", self.missions.tick, now)
         if self.model_link is not None:
             self.faults.guard("model link", self._model_housekeeping, now)
@@ -309,4 +319,5 @@ class AutopilotLoop:
         return {"latency": self.latency_stats(), "command_gap": self.gap_stats(),
                 "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
                 "faults": self.faults.as_dict(), "not_for_us": self.not_for_us,
-                "gcs": {l.url: l.stats() for l in self.links}}
+                "gcs": {l.url: l.stats() for l in self.links},
+                "signing": self.signing.stats() if self.signing is not None else None}

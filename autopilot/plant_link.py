@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.endpoints import client_udp, parse_endpoint
+from morph_core.endpoints import connected_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, SimState, StepAssembler, encode_command, new_mavlink
 
@@ -34,12 +34,8 @@ class PlantLink:
     def __init__(self, url: str, system_id: int, component_id: int):
         _, host, port = parse_endpoint(url, ("udpout",), SimLinkError, "the sim link (the plant's udpin)")
         self.plant_addr = (host, port)
-        self.sock = client_udp(host)
-        try:
-            self.sock.connect(self.plant_addr)    # only the plant's datagrams reach this socket
-        except OSError as exc:
-            self.sock.close()
-            raise SimLinkError(f"cannot reach the plant at {host}:{port}: {exc.strerror}") from None
+        # connected: only the plant's datagrams reach this socket
+        self.sock = connected_udp(host, port, SimLinkError, f"the plant at {host}:{port}")
         self.mav = new_mavlink(system_id, component_id)
         self.assembler = StepAssembler()
         self.run_id: int | None = None

@@ -15,6 +15,7 @@ from morph_core.errors import MorphError
 
 from .bench import commands as bench_commands
 from .client import commands as client_commands
+from .client import signing as signing_commands
 from .learning import commands as learning_commands
 from .sitl import commands as sitl_commands
 
@@ -35,6 +36,9 @@ def _connection_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentPar
     vehicle.add_argument("--connect", default=argparse.SUPPRESS,
                          help=f"how to reach the vehicle (default {DEFAULT_CONNECT}, where the autopilot "
                               "sends by default)")
+    vehicle.add_argument("--signing-key", default=argparse.SUPPRESS, metavar="FILE",
+                         help="sign every frame with this MAVLink 2 key (64 hex digits) and take only frames "
+                              "signed with it")
     return timeout, vehicle
 
 
@@ -44,10 +48,14 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"how to reach the vehicle (default {DEFAULT_CONNECT}, where the autopilot sends by default)")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                     help=f"seconds to wait for the vehicle (default {DEFAULT_TIMEOUT_S:g})")
+    ap.add_argument("--signing-key", default=None, metavar="FILE",
+                    help="sign every frame with this MAVLink 2 key (64 hex digits) and take only frames signed "
+                         "with it (see morph-gcs signing)")
     sub = ap.add_subparsers(dest="command", required=True)
     timeout, vehicle = _connection_parents()
     sitl_commands.add_commands(sub)
     client_commands.add_commands(sub, vehicle)
+    signing_commands.add_commands(sub, vehicle)
     learning_commands.add_commands(sub, timeout)
     bench_commands.add_commands(sub)
     return ap

@@ -6,19 +6,22 @@ import tempfile
 from pathlib import Path
 
 
-def write_atomic(path: str | Path, data: bytes) -> None:
+def write_atomic(path: str | Path, data: bytes, mode: int | None = None) -> None:
     """Write ``data`` to a temp file beside ``path``, fsync it, rename over ``path``, fsync the dir.
 
     A kill -9 at any point leaves either the previous content or the new one.
+    ``mode`` sets the permissions (0o600 for a secret); by default an existing
+    file keeps its own, a new one gets what open() would give it.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        mode = path.stat().st_mode & 0o7777          # keep an existing file's permissions
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask                         # as open() would create it (mkstemp uses 0600)
+    if mode is None:
+        try:
+            mode = path.stat().st_mode & 0o7777          # keep an existing file's permissions
+        except FileNotFoundError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask                     # as open() would create it (mkstemp uses 0600)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, mode)
@@ -65,7 +68,7 @@ class BackgroundWriter:
 
     def __init__(self, on_error=None):
         import threading
-        self._pending: dict[Path, bytes] = {}
+        self._pending: dict[Path, tuple[bytes, int | None]] = {}
         self._cond = threading.Condition()
         self._busy = False
         self._closed = False
@@ -75,11 +78,11 @@ class BackgroundWriter:
         self._thread = threading.Thread(target=self._run, name="background-writer", daemon=True)
         self._thread.start()
 
-    def submit(self, path: str | Path, data: bytes) -> None:
+    def submit(self, path: str | Path, data: bytes, mode: int | None = None) -> None:
         with self._cond:
             if self._closed:
                 raise RuntimeError("BackgroundWriter is closed")
-            self._pending[Path(path)] = bytes(data)
+            self._pending[Path(path)] = (bytes(data), mode)
             self._cond.notify_all()
 
     def _run(self) -> None:
@@ -89,11 +92,11 @@ class BackgroundWriter:
                     self._cond.wait()
                 if not self._pending and self._closed:
                     return
-                path, data = next(iter(self._pending.items()))
+                path, (data, mode) = next(iter(self._pending.items()))
                 del self._pending[path]
                 self._busy = True
             try:
-                write_atomic(path, data)
+                write_atomic(path, data, mode)
                 self.writes += 1
             except OSError as exc:
                 self.errors = (self.errors + [f"{path}: {exc}"])[-10:]

@@ -28,9 +28,18 @@ def bound_udp(host: str, port: int, error: type[MorphError], url: str) -> socket
     return sock
 
 
-def client_udp(dest_host: str) -> socket.socket:
-    """A non-blocking UDP socket on a free local port, on loopback when the destination is."""
+def connected_udp(host: str, port: int, error: type[MorphError], url: str) -> socket.socket:
+    """A non-blocking UDP socket connected to (host, port).
+
+    The kernel then delivers only datagrams from that address and port, and the
+    socket is bound to the one local address that routes there (loopback for a
+    loopback peer), never to every interface.
+    """
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1" if dest_host.startswith("127.") else "", 0))
+    try:
+        sock.connect((host, port))
+    except OSError as exc:
+        sock.close()
+        raise error(f"cannot reach {url}: {exc.strerror or exc}") from None
     sock.setblocking(False)
     return sock

@@ -11,6 +11,12 @@ Three kinds, mixed by :meth:`HostileGcs.datagram`:
 - damaged frames: truncated, one byte flipped (bad CRC), MAVLink 1, unknown ids;
 - junk: random bytes, and datagrams packed with hundreds of frames.
 
+SETUP_SIGNING is among the hostile types (hostile keys and timestamps; from a
+link that is not secure it must be refused). :class:`SignedGcs` makes what a
+key holder sends to change the vehicle (arming, modes, targets, parameters,
+mission edits), signed with the key, and the forms an attacker has of it:
+unsigned, signed with another key, and replays of frames the vehicle took.
+
 :class:`HostilePlant` does the same for the sim link, from a plant's side
 (steps with non-finite or absurd fields, incomplete steps, replays) and from
 an autopilot's side (commands with bad channels or times).
@@ -23,6 +29,7 @@ import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from autopilot.gcs.signing import clock_ticks
 from autopilot.params import INT32, SPECS
 from morph_core.gcs_wire import MODE_NAMES
 from morph_core.simlink import (N_CONTROLS, PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity,
@@ -43,7 +50,7 @@ GCS_TYPES = ("HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_MODE", "MANUAL_CON
              "TIMESYNC", "FILE_TRANSFER_PROTOCOL", "REQUEST_DATA_STREAM", "PARAM_REQUEST_LIST",
              "PARAM_REQUEST_READ", "PARAM_SET", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
              "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
-             "MISSION_SET_CURRENT", "MISSION_ACK")
+             "MISSION_SET_CURRENT", "MISSION_ACK", "SETUP_SIGNING")
 _STREAM_IDS_UNUSED = tuple(i for i in range(256) if i not in (0, 1, 2, 3, 6, 10, 11, 12))
 _NOT_A_MODE = tuple(float(m) for m in (1, 2, 3, 4, 5, 6, 7, 8, 9, 13, 14, 16, 17, 99, 255)) + (
     math.nan, math.inf, -1.0, 10.5, 1e38)
@@ -196,6 +203,11 @@ class HostileGcs:
     def _fix_file_transfer_protocol(self, f) -> None:
         f["payload"] = list(self.rng.randbytes(251))
 
+    def _fix_setup_signing(self, f) -> None:
+        r = self.rng
+        f["secret_key"] = r.choice(([0] * 32, [255] * 32, list(r.randbytes(32))))
+        f["initial_timestamp"] = r.choice(INT_EXTREMES["uint64_t"] + (clock_ticks(), 1 << 48))
+
     # --- damaged frames and junk ------------------------------------------------------------
     def damaged(self) -> bytes:
         r = self.rng
@@ -228,6 +240,104 @@ class HostileGcs:
         if r < valid_share + (1 - valid_share) / 2:
             return self.damaged(), "damaged"
         return self.junk(), "junk"
+
+
+# What a key holder sends to change the vehicle: every one of these has an effect when admitted.
+EFFECTIVE_KINDS = ("COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "MISSION_COUNT", "MISSION_CLEAR_ALL",
+                   "MISSION_SET_CURRENT", "MISSION_ITEM_INT")
+_EFFECTIVE_MODES = (0.0, 10.0, 11.0, 12.0, 15.0)
+
+
+class SignedGcs:
+    """Frames of a ground station that holds ``key`` (or an attacker who has seen them).
+
+    ``request(kind)`` is a legitimate request that changes the vehicle (arm or
+    disarm with force, a mode, a speed, an altitude or span target, a parameter
+    within its range, a mission count, clear or current item); ``signed``,
+    ``unsigned`` and ``wrong_key`` pack it as the key holder, a keyless sender
+    and a holder of another key would. ``taken`` holds every signed frame made,
+    for replays. Timestamps start at the wall clock's and rise by one per frame,
+    as a ground station's do.
+    """
+
+    def __init__(self, key: bytes, seed: int = 0, sysid: int = 1, link_id: int = 0,
+                 source: tuple[int, int] = (255, 190), other_key: bytes | None = None):
+        self.rng = random.Random(seed)
+        self.sysid = sysid
+        self.key = key
+        self.mav = self._codec(source, key, link_id)
+        self.other = self._codec(source, other_key or bytes(self.rng.randbytes(32)), link_id)
+        self.plain = M.MAVLink(None, srcSystem=source[0], srcComponent=source[1])
+        self.taken: list[bytes] = []
+
+    @staticmethod
+    def _codec(source, key: bytes, link_id: int):
+        mav = M.MAVLink(None, srcSystem=source[0], srcComponent=source[1])
+        mav.signing.secret_key, mav.signing.sign_outgoing = key, True
+        mav.signing.link_id, mav.signing.timestamp = link_id, clock_ticks()
+        return mav
+
+    def request(self, kind: str):
+        r, ts = self.rng, self.sysid
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            command, params = r.choice((
+                (M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0)),
+                (M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0)),
+                (M.MAV_CMD_DO_SET_MODE, (float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), r.choice(_EFFECTIVE_MODES))),
+                (M.MAV_CMD_DO_CHANGE_SPEED, (0.0, r.uniform(31.0, 60.0), -1.0)),
+                (M.MAV_CMD_DO_CHANGE_ALTITUDE, (r.uniform(4000.0, 6000.0), float(M.MAV_FRAME_GLOBAL))),
+                (M.MAV_CMD_DO_SET_ACTUATOR, (r.uniform(-1.0, 1.0),)),
+                (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, ()),
+                (M.MAV_CMD_MISSION_START, (0.0, 0.0))))
+            p = list(params) + [0.0] * (7 - len(params))
+            if kind == "COMMAND_LONG":
+                return M.MAVLink_command_long_message(ts, 1, command, 0, *p)
+            frame = M.MAV_FRAME_GLOBAL if command == M.MAV_CMD_DO_CHANGE_ALTITUDE else 0
+            if command == M.MAV_CMD_DO_CHANGE_ALTITUDE:
+                p[1] = 0.0
+            return M.MAVLink_command_int_message(ts, 1, frame, command, 0, 0, *p[:4], 0, 0, 0.0)
+        if kind == "PARAM_SET":
+            spec = r.choice(SPECS)
+            value = float(r.randint(int(spec.minimum), int(spec.maximum))) if spec.type == INT32 else \
+                r.uniform(spec.minimum, spec.maximum)
+            return M.MAVLink_param_set_message(ts, 1, spec.name.encode(), value, spec.type)
+        if kind == "MISSION_COUNT":
+            return M.MAVLink_mission_count_message(ts, 1, r.randrange(1, 6), M.MAV_MISSION_TYPE_MISSION)
+        if kind == "MISSION_CLEAR_ALL":
+            return M.MAVLink_mission_clear_all_message(ts, 1, M.MAV_MISSION_TYPE_MISSION)
+        if kind == "MISSION_SET_CURRENT":
+            return M.MAVLink_mission_set_current_message(ts, 1, r.randrange(1, 3))
+        if kind == "MISSION_ITEM_INT":
+            return M.MAVLink_mission_item_int_message(ts, 1, 0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT,
+                                                      1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 5000.0,
+                                                      M.MAV_MISSION_TYPE_MISSION)
+        raise ValueError(f"no effective request of kind {kind!r}")
+
+    def signed(self, msg) -> bytes:
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.taken.append(frame)
+        return frame
+
+    def unsigned(self, msg) -> bytes:
+        return msg.pack(self.plain)
+
+    def wrong_key(self, msg) -> bytes:
+        return msg.pack(self.other)
+
+    def replay(self) -> bytes:
+        """A frame the key holder sent before (the vehicle saw it already, or a newer one of its stream)."""
+        return self.rng.choice(self.taken)
+
+    def forged_future(self, msg) -> bytes:
+        """Signed with another key and a timestamp a year ahead: must not move the stream's clock."""
+        mav = self.other
+        saved = mav.signing.timestamp
+        mav.signing.timestamp = saved + 365 * 86400 * 100_000
+        try:
+            return msg.pack(mav)
+        finally:
+            mav.signing.timestamp = saved
 
 
 class HostilePlant:

@@ -10,8 +10,10 @@ from morph_core.errors import MorphError
 
 
 def client(args):
+    from autopilot.gcs.signing import read_key_file
     from .gcs_client import GcsClient
-    g = GcsClient(args.connect, timeout_s=args.timeout)
+    key = read_key_file(args.signing_key) if getattr(args, "signing_key", None) else None
+    g = GcsClient(args.connect, timeout_s=args.timeout, signing_key=key)
     g.wait_heartbeat(args.timeout)
     return g
 

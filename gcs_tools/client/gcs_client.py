@@ -7,12 +7,14 @@ second while it waits, as a ground station must.
 from __future__ import annotations
 
 import math
+import secrets
 import time
 from dataclasses import dataclass
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from autopilot.gcs.signing import clock_ticks
 from morph_core.errors import MorphError
 from morph_core.gcs_wire import MODES
 from morph_core.mission_item import MissionItem
@@ -26,6 +28,23 @@ class GcsError(MorphError):
     """The vehicle did not answer, or refused."""
 
 
+class ClockedSigning(M.MAVLinkSigning):
+    """pymavlink's signing state with a timestamp never behind the wall clock.
+
+    Every ``morph-gcs`` command is a new process on the same stream (link id,
+    system, component): starting each from the clock, and keeping up with it,
+    is what keeps its timestamps newer than any frame the vehicle saw before.
+    """
+
+    @property
+    def timestamp(self) -> int:
+        return max(self._timestamp, clock_ticks())
+
+    @timestamp.setter
+    def timestamp(self, value: int) -> None:
+        self._timestamp = int(value)
+
+
 @dataclass(frozen=True)
 class ParamValue:
     name: str
@@ -36,7 +55,8 @@ class ParamValue:
 
 
 class GcsClient:
-    def __init__(self, url: str, *, target_system: int = 1, target_component: int = 1, timeout_s: float = 5.0):
+    def __init__(self, url: str, *, target_system: int = 1, target_component: int = 1, timeout_s: float = 5.0,
+                 signing_key: bytes | None = None):
         # A per-connection dialect object: MAVLink 2 from the first byte.
         self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSTEM_ID,
                                                source_component=GCS_COMPONENT_ID, dialect="ardupilotmega",
@@ -44,7 +64,10 @@ class GcsClient:
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.mav = M.MAVLink(self.conn, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
         self.conn.mav.robust_parsing = True
+        self.conn.mav.signing = ClockedSigning()
         self.mav = self.conn.mav
+        if signing_key is not None:
+            self.sign_with(signing_key)
         self.ts, self.tc = target_system, target_component
         self.timeout_s = timeout_s
         self._next_heartbeat = 0.0
@@ -53,6 +76,20 @@ class GcsClient:
         # every MISSION_ITEM_REACHED seen: [seq, vehicle time (s) from the SYSTEM_TIME that follows]
         self.reached: list[list] = []
         self.last: dict[str, object] = {}
+
+    def sign_with(self, key: bytes | None, accept_unsigned: bool = False) -> None:
+        """Sign every frame with ``key`` from now on and take only frames signed with it (and, with
+        ``accept_unsigned``, unsigned ones too); None: neither sign nor check."""
+        if key is None:
+            self.conn.disable_signing()
+            return
+        self.conn.setup_signing(key, sign_outgoing=True, initial_timestamp=clock_ticks(),
+                                allow_unsigned_callback=(lambda mav, msg_id: True) if accept_unsigned else None,
+                                link_id=secrets.randbelow(256))   # two ground stations rarely share a stream
+
+    @property
+    def signing_key(self) -> bytes | None:
+        return self.mav.signing.secret_key
 
     def close(self) -> None:
         self.conn.close()
@@ -125,7 +162,9 @@ class GcsClient:
     def wait_heartbeat(self, timeout_s: float = 10.0):
         hb = self.recv("HEARTBEAT", timeout_s)
         if hb is None:
-            raise GcsError(f"no heartbeat from system {self.ts} within {timeout_s:g} s")
+            hint = (" signed with this key (does the vehicle hold it? morph-gcs signing status)"
+                    if self.signing_key is not None else "")
+            raise GcsError(f"no heartbeat{hint} from system {self.ts} within {timeout_s:g} s")
         self._next_heartbeat = 0.0   # a listening socket knows the vehicle now: announce ourselves
         self._beat()
         return hb

@@ -12,7 +12,7 @@ from morph_core.errors import MorphError
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
 _ZENOH_LINE = re.compile(r"zenoh listening on (.*?)(?:,|$)")
-_INFO_LINE = re.compile(r"^morph-autopilot: model ")
+_INFO_LINE = re.compile(r"^morph-autopilot: (model |MAVLink signing )")
 
 
 def _die_with_parent() -> None:

@@ -9,7 +9,7 @@ import select
 import time
 from dataclasses import dataclass
 
-from morph_core.endpoints import client_udp, parse_endpoint
+from morph_core.endpoints import connected_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, SimState, StepAssembler, encode_command, new_mavlink
 
@@ -26,7 +26,7 @@ class SimClient:
     timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
-        self.sock = client_udp(self.host)
+        self.sock = connected_udp(self.host, self.port, SimLinkError, f"the plant at {self.host}:{self.port}")
         self.mav = new_mavlink(CLIENT_SYSTEM_ID, CLIENT_COMPONENT_ID)
         self.assembler = StepAssembler()
         self.last: SimState | None = None
@@ -47,7 +47,10 @@ class SimClient:
         self.close()
 
     def send(self, data: bytes) -> None:
-        self.sock.sendto(data, (self.host, self.port))
+        try:
+            self.sock.send(data)
+        except ConnectionRefusedError:   # an ICMP echo of an earlier send: no plant there (yet)
+            pass
 
     def hello(self) -> SimState:
         """Announce ourselves with a HEARTBEAT; the plant answers with its current state."""
@@ -70,7 +73,12 @@ class SimClient:
             readable, _, _ = select.select([self.sock], [], [], remaining)
             if not readable:
                 continue
-            steps = self.assembler.feed(self.sock.recv(65535))
+            try:
+                data = self.sock.recv(65535)
+            except ConnectionRefusedError:   # nothing listens at the plant's address: keep waiting
+                time.sleep(min(remaining, 0.05))
+                continue
+            steps = self.assembler.feed(data)
             if steps:
                 self.last = steps[-1]
                 return self.last
