@@ -6,6 +6,7 @@ field that is hostile for it, so none may change a parameter or the stored missi
 """
 import math
 import socket
+import struct
 import time
 
 import pytest
@@ -277,3 +278,73 @@ def test_mission_start_accepts_only_items_of_the_mission(loop_in_process):
         result = acks[-1].result
         assert (result == M.MAV_RESULT_ACCEPTED) == ok, f"MISSION_START {first}: result {result}"
     assert v.mission_current == 1
+
+
+@pytest.fixture
+def signed_loop_in_process(tmp_path, trims):
+    """The vehicle loop with MAVLink signing on, one ordinary udpin link."""
+    from autopilot.gcs.links import open_link
+    from autopilot.gcs.signing import Signing
+    from autopilot.loop import AutopilotLoop
+    from autopilot.mission import MissionStore
+    from autopilot.params import ParamStore
+    from autopilot.vehicle import Vehicle
+    vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "params.json"), MissionStore(tmp_path / "mission.json"))
+    signing = Signing(tmp_path / "signing.json")
+    signing.set_key(SIGNING_KEY)
+    link = open_link("udpin:127.0.0.1:0", signing=signing)
+    loop = AutopilotLoop(vehicle, [link], "udpout:127.0.0.1:9", signing=signing)
+    yield loop, link
+    loop.close()
+
+
+SIGNING_KEY = bytes(range(200, 232))
+
+
+def test_hostile_frames_signed_unsigned_wrong_key_and_replayed(signed_loop_in_process):
+    """Every handled type with hostile fields (SETUP_SIGNING included), signed with the key, unsigned,
+    with another key, replayed, and signed frames cut or bit-flipped in the signature: no handler
+    raises, only the key holder's frames reach the handlers, and no refused one changes anything."""
+    from gcs_tools.bench.hostile import SignedGcs
+    loop, link = signed_loop_in_process
+    v = loop.v
+    v.missions.replace(small_mission())
+    v.params.set("LQR_Q_V", 210.0)
+    identity = PlantIdentity(9, True)
+    loop._control(trim_step(0, identity), time.monotonic(), time.perf_counter())
+    assert v.set_mode(15).ok and v.arm().ok
+    params_before = dict(v.params.values)
+    hostile = HostileGcs(seed=21)
+    holder = SignedGcs(SIGNING_KEY, seed=22)
+    admitted = 0
+
+    def feed(data: bytes) -> int:
+        msgs = link.parse(data)
+        for msg in msgs:
+            loop._handle_gcs(link, msg)
+        return len(msgs)
+
+    for kind in GCS_TYPES:
+        for _ in range(200):
+            msg = hostile.message(kind)
+            try:
+                signed = holder.signed(msg)
+            except (struct.error, OverflowError, ValueError, TypeError):
+                continue                          # a field pymavlink cannot pack: no frame to send
+            admitted += feed(signed)
+            assert feed(holder.unsigned(msg)) == 0
+            assert feed(holder.wrong_key(msg)) == 0
+            assert feed(holder.replay()) == 0
+            cut = bytearray(signed)
+            cut[-1 - hostile.rng.randrange(6)] ^= 1 << hostile.rng.randrange(8)
+            assert feed(bytes(cut)) == 0                              # one bit of the signature flipped
+            assert feed(signed[:-hostile.rng.randrange(1, 13)]) == 0   # signature block cut short
+    assert admitted > 3000
+    for _ in range(200):
+        loop._housekeeping(time.monotonic() + 10.0)
+    faults = {k: n for k, n in loop.faults.as_dict().items() if not k.startswith("signing: ")}
+    assert faults == {}, "a handler raised"
+    assert v.params.values == params_before
+    assert v.missions.items == small_mission()
+    assert v.armed and v.mode == 15
+    assert loop.signing.key == SIGNING_KEY, "a SETUP_SIGNING from an ordinary link changed the key"
