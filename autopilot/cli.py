@@ -19,9 +19,9 @@ from .flightlog import FlightLog
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
 from .gcs.signing import SIGNING_FILE, Signing, key_id, read_key_file
 from .learning.bundle import read_key
-from .learning.bus import Keys, listening_locators, zenoh_config
+from .learning.bus import Keys, check_key_policy, listening_locators, one_line, zenoh_config
 from .learning.defaults import default_bundle_path
-from .model_link import ModelLink, ModelValidator, load_initial_model
+from .model_link import ModelLink, ModelValidator, load_initial_model, load_revision_floor
 from .loop import AutopilotLoop
 from .mission import MissionStore
 from .params import ParamStore
@@ -69,7 +69,13 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", type=Path, default=None,
                     help="learned model bundle (default: the last accepted one in --state-dir, else the shipped one)")
     ap.add_argument("--model-key-file", type=Path, default=None,
-                    help="file with the shared HMAC key: every model (initial and updates) must be signed with it")
+                    help="file with the shared HMAC key: every model (initial and updates), flight batch and "
+                         "verdict is signed with it; required when zenoh reaches beyond this machine")
+    ap.add_argument("--allow-unsigned-models", action="store_true",
+                    help="take model updates without a key even when zenoh reaches beyond this machine")
+    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                    help="zenoh session config (JSON5: a router to join with TLS and user/password, as "
+                         "morph-gcs router --generate writes it); --zenoh-listen/--zenoh-connect add to it")
     ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
                     help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)")
     ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -97,14 +103,29 @@ def signing_summary(signing: Signing) -> str:
     return f"MAVLink signing on, key {key_id(signing.key)}: unsigned, wrongly signed and replayed frames refused"
 
 
-def open_model_link(args, blob: bytes, model, key, airframe, params, writer):
-    listen = tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,))
-    session = zenoh.open(zenoh_config(listen=listen, connect=tuple(args.zenoh_connect)))
+def zenoh_endpoints(args) -> tuple[tuple | None, tuple | None]:
+    """(listen, connect) for the session: the flags, else the defaults, else (with --zenoh-config and
+    no flags) whatever the config file says."""
+    if args.zenoh_config is not None:
+        return (tuple(args.zenoh_listen) if args.zenoh_listen else None,
+                tuple(args.zenoh_connect) if args.zenoh_connect else None)
+    return tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,)), tuple(args.zenoh_connect)
+
+
+def open_model_link(args, blob: bytes, model, key, airframe, params, writer, floor: int):
+    listen, connect = zenoh_endpoints(args)
+    check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-autopilot")
+    config = zenoh_config(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
+                          config_file=args.zenoh_config)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise MorphError(f"cannot open zenoh: {one_line(exc)}") from None
     try:
         validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
                                    min_samples=int(params.get("MDL_MIN_SAMPLES")))
         link = ModelLink(session, Keys(args.sysid), blob, model, validator,
-                         persist_path=args.state_dir / MODEL_FILE, writer=writer)
+                         persist_path=args.state_dir / MODEL_FILE, writer=writer, revision_floor=floor)
     except Exception:
         session.close()
         raise
@@ -157,10 +178,13 @@ def main(argv: list[str] | None = None) -> int:
                  for i, u in enumerate(urls + args.secure_gcs)]
         key = read_key(args.model_key_file)
         blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
+        # An explicit --model is the operator's choice, older or not; otherwise nothing older than any
+        # model accepted here before is ever taken again.
+        floor = 0 if args.model else load_revision_floor(args.state_dir / MODEL_FILE)
         vehicle = Vehicle(airframe, params, missions, model=model)
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
         if not args.no_zenoh:
-            session, model_link = open_model_link(args, blob, model, key, airframe, params, writer)
+            session, model_link = open_model_link(args, blob, model, key, airframe, params, writer, floor)
         loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid,
                              signing=signing)
         if model_link is not None:
@@ -177,7 +201,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"morph-autopilot: {'secure ' if link.secure else ''}GCS link {link.url}"
               + (f" (listening on {bound})" if bound else ""), flush=True)
     print(f"morph-autopilot: {signing_summary(signing)}", flush=True)
-    print(f"morph-autopilot: model {model.digest[:12]} ({origin})", flush=True)
+    print(f"morph-autopilot: model {model.digest[:12]} ({origin})"
+          + ("" if key is not None or session is None else "; model updates are not authenticated (no "
+             "--model-key-file)"), flush=True)
     if session is not None:
         print(f"morph-autopilot: zenoh listening on {' '.join(listening_locators(session)) or 'nothing'}"
               + (f", connecting to {' '.join(args.zenoh_connect)}" if args.zenoh_connect else ""), flush=True)

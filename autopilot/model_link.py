@@ -6,14 +6,19 @@
 - Model updates: received latest-wins (``RingChannel(1)``); one larger than
   MODEL_MAX_BYTES is refused from its length alone, before it is copied. The
   bytes are taken and validated on a worker thread (hash, HMAC if a key is
-  configured, shapes, finite values, accuracy on this vehicle's own recent
-  flight data against the current model) and handed to the control thread,
+  configured, a revision newer than any model accepted before, shapes, finite
+  values, accuracy on this vehicle's own recent flight data against the
+  current model) and handed to the control thread,
   which swaps it in between two control steps; the accepted bundle is written
   to disk by a background writer. Nothing of it runs on the control thread but
   the swap. The verdict goes to ``model/status`` and to the ground stations as
   STATUSTEXT.
 - The current model answers queries on ``model/current``; an accepted model is
   also written to the state directory, so a restart flies the last accepted one.
+- Rollback: the newest revision ever accepted (the floor) is kept beside it
+  (``model_revision.json``) and survives a return to an older model (one the
+  controller could not fly): a replayed older bundle is never taken again.
+- With a key, flight batches and verdicts are signed too (:mod:`.learning.bus`).
 - The learner's liveliness token and heartbeat are watched only to report on it:
   whether a learner is there never changes how the aircraft flies.
 """
@@ -33,8 +38,8 @@ from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
 from .flightlog import COLUMNS, FlightRing, flight_row
-from .learning.bundle import BundleError, unpack_bundle
-from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, undeclare_all
+from .learning.bundle import BundleError, read_bundle, unpack_bundle
+from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, sign_json, undeclare_all
 from .learning.dataset import samples_from_flight
 from .learning.model import LearnedModel
 
@@ -42,6 +47,7 @@ log = logging.getLogger("autopilot.model")
 _INFO, _WARNING = 6, 4           # MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
 _RECENT_STEPS = 6000          # 60 s at 100 Hz: the data a candidate model is judged on
 MODEL_MAX_BYTES = 8 << 20     # a model update (or --model file) larger than this is refused unread
+FLOOR_FILE = "model_revision.json"   # beside the accepted model: the newest revision ever accepted
 
 
 @dataclass
@@ -52,9 +58,11 @@ class Verdict:
     model: LearnedModel | None = None
     blob: bytes = b""
     metrics: dict = field(default_factory=dict)
+    revision: int = 0
 
     def as_dict(self) -> dict:
-        return {"accepted": self.accepted, "reason": self.reason, "digest": self.digest, "metrics": self.metrics}
+        return {"accepted": self.accepted, "reason": self.reason, "digest": self.digest, "metrics": self.metrics,
+                "model_revision": self.revision}
 
 
 class ModelValidator:
@@ -78,14 +86,27 @@ class ModelValidator:
         err = model.f_as_flown(samples["x"], samples["xi"]) - samples["y"]
         return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / scale))
 
-    def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool) -> Verdict:
+    def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool,
+              floor: int = 0) -> Verdict:
+        """The verdict on ``blob``; ``floor`` is the newest revision accepted before: only newer ones pass."""
         try:
-            meta, arrays, digest = unpack_bundle(blob, self.key)
-            candidate = LearnedModel(meta, arrays, digest)
+            b = read_bundle(blob, self.key)
+            candidate = LearnedModel(b.meta, b.arrays, b.digest)
         except BundleError as exc:
             return Verdict(False, str(exc))
+        digest = b.digest
         if current is not None and digest == current.digest:
-            return Verdict(False, "same model as the current one", digest)
+            return Verdict(False, "same model as the current one", digest, revision=b.revision)
+        if b.revision <= floor:
+            return Verdict(False, f"revision {b.revision} is not newer than {floor}: an older or replayed bundle",
+                           digest, revision=b.revision)
+        verdict = self._judge(blob, candidate, current, recent, armed)
+        return Verdict(verdict.accepted, verdict.reason, verdict.digest, verdict.model, verdict.blob,
+                       verdict.metrics, b.revision)
+
+    def _judge(self, blob: bytes, candidate: LearnedModel, current: LearnedModel | None, recent: dict | None,
+               armed: bool) -> Verdict:
+        digest = candidate.digest
         samples = None
         if recent is not None and len(recent["time_s"]):
             try:
@@ -116,11 +137,13 @@ class ModelLink:
 
     def __init__(self, session: zenoh.Session, keys: Keys, blob: bytes, model: LearnedModel,
                  validator: ModelValidator, *, persist_path: Path | None = None, batch_steps: int = 100,
-                 notify=lambda severity, text: None, writer=None):
+                 notify=lambda severity, text: None, writer=None, revision_floor: int = 0):
         self.session, self.keys = session, keys
         self.blob, self.model = blob, model
         self.validator = validator
         self.persist_path = persist_path
+        self.floor = max(revision_floor, read_bundle(blob).revision)
+        self.floor_path = persist_path.with_name(FLOOR_FILE) if persist_path is not None else None
         self.writer = writer            # BackgroundWriter for the accepted bundle (None: write in place)
         self.notify = notify
         self.batch_steps = batch_steps
@@ -164,7 +187,8 @@ class ModelLink:
             if not len(rows):
                 return
         cols = {name: rows[:, i] for i, name in enumerate(COLUMNS)}
-        self._data_pub.put(pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent}))
+        self._data_pub.put(pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent},
+                                             self.validator.key))
         self.batches_sent += 1
 
     # --- model updates ----------------------------------------------------------
@@ -177,7 +201,7 @@ class ModelLink:
     def _validate(self, payload, recent: dict, armed: bool) -> None:
         try:
             blob = bytes(payload.to_bytes())
-            verdict = self.validator.check(blob, self.model, recent, armed)
+            verdict = self.validator.check(blob, self.model, recent, armed, self.floor)
         except Exception as exc:   # never let a bad bundle kill the worker silently
             log.exception("model validation failed")
             verdict = Verdict(False, f"validation error: {exc}")
@@ -208,10 +232,13 @@ class ModelLink:
     def _persist(self) -> None:
         if self.persist_path is None:
             return
+        floor = json.dumps({"revision_floor": self.floor}).encode()
         if self.writer is not None:
             self.writer.submit(self.persist_path, self.blob)
+            self.writer.submit(self.floor_path, floor)
         else:
             write_atomic(self.persist_path, self.blob)
+            write_atomic(self.floor_path, floor)
 
     def _conclude(self, verdict: Verdict, step_index: int, time_s: float) -> LearnedModel | None:
         self.last_verdict = verdict
@@ -221,6 +248,7 @@ class ModelLink:
             self.accepted += 1
             self._previous = (self.model, self.blob)
             self.model, self.blob = verdict.model, verdict.blob
+            self.floor = max(self.floor, verdict.revision)
             self._persist()
             self.notify(_INFO, f"model {short} accepted")
         else:
@@ -228,7 +256,8 @@ class ModelLink:
             self.notify(_WARNING, f"model {short} rejected: {verdict.reason}"[:50])
         log.info("model %s %s: %s", short, "accepted" if verdict.accepted else "rejected", verdict.reason)
         status["current"] = self.model.digest
-        self._status_pub.put(json.dumps(status))
+        status["revision_floor"] = self.floor
+        self._status_pub.put(sign_json(status, self.validator.key))
         return verdict.model if verdict.accepted else None
 
     def refuse_last(self, reason: str, step_index: int, time_s: float) -> None:
@@ -254,7 +283,8 @@ class ModelLink:
             self._learner_state = state
 
     def stats(self) -> dict:
-        return {"model": self.model.digest, "batches_sent": self.batches_sent, "rows_dropped": self.rows_dropped,
+        return {"model": self.model.digest, "revision_floor": self.floor, "signed": self.validator.key is not None,
+                "batches_sent": self.batches_sent, "rows_dropped": self.rows_dropped,
                 "accepted": self.accepted,
                 "rejected": self.rejected, "learner": self._learner_state,
                 "last_verdict": self.last_verdict.as_dict() if self.last_verdict else None}
@@ -265,6 +295,22 @@ class ModelLink:
         undeclare_all(self._data_pub, self._status_pub, self._updates, self._current)
         self.presence.close()
         self.learner.close()
+
+
+def load_revision_floor(persisted_model: Path) -> int:
+    """The newest revision accepted in this state directory (0 if none). A damaged file is an error:
+    forgetting it would let an older bundle be replayed."""
+    path = persisted_model.with_name(FLOOR_FILE)
+    if not path.exists():
+        return 0
+    try:
+        floor = json.loads(path.read_text())["revision_floor"]
+        if type(floor) is not int or floor < 0:
+            raise ValueError(f"{floor!r} is not a revision")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise MorphError(f"{path} is unreadable ({exc}); remove it (and {persisted_model.name}) to start "
+                         f"over") from None
+    return floor
 
 
 def load_initial_model(explicit: Path | None, persisted: Path | None, default: Path,

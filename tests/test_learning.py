@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from autopilot.learning.bundle import BundleError, pack_bundle, unpack_bundle
+from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle, unpack_bundle
 from autopilot.learning.daiml import (DaimlConfig, a_from_W, adapt, export_arrays, mlp, spectral_clip_,
                                       train_daiml, PHI_SIZES)
 from autopilot.learning.model import LearnedModel
@@ -99,7 +99,8 @@ def test_bundle_round_trip_is_bit_exact(small_model):
     assert meta2 == meta and set(arrays2) == set(arrays)
     for k in arrays:
         assert arrays2[k].dtype == arrays[k].dtype and arrays2[k].tobytes() == arrays[k].tobytes()
-    assert pack_bundle(meta2, arrays2) == blob
+    assert pack_bundle(meta2, arrays2, revision=read_bundle(blob).revision) == blob
+    assert read_bundle(pack_bundle(meta2, arrays2)).revision > read_bundle(blob).revision
     model = LearnedModel(meta2, arrays2, digest)
     x = np.array([40.0, 0.12, 0.12, 0.0, 5000.0])
     assert model.Phi(x) @ model.a[1] == pytest.approx(model.f(x, model.a[1]), rel=1e-12)

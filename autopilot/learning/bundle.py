@@ -2,10 +2,16 @@
 
 Layout: ``MAGIC`` (8 bytes), header length (8 bytes, little-endian), the
 header (UTF-8 JSON), then the array bytes. The header lists every array's
-dtype, shape and byte range, the metadata, a SHA-256 over header-less-digest
-and data, and optionally an HMAC-SHA256 with a shared key. Loading parses
-JSON and copies bytes into numpy arrays of allow-listed dtypes: a bundle
-from the network cannot run code.
+dtype, shape and byte range, the metadata, a revision, a SHA-256 over
+header-less-digest and data, and optionally an HMAC-SHA256 with a shared key.
+Loading parses JSON and copies bytes into numpy arrays of allow-listed dtypes:
+a bundle from the network cannot run code.
+
+The revision is the wall clock in nanoseconds when the bundle was packed,
+strictly increasing within a process (:func:`next_revision`); it is covered by
+the digest and the HMAC, so whoever holds the key orders the bundles, and a
+receiver that keeps the newest revision it took refuses a replay of an older
+one. Bundles from before revisions read as revision 0.
 """
 from __future__ import annotations
 
@@ -13,6 +19,9 @@ import hashlib
 import hmac
 import json
 import struct
+import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +35,35 @@ MAX_HEADER_BYTES = 1 << 20
 _DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "int64": np.dtype("<i8")}
 
 
+MAX_REVISION = (1 << 63) - 1
+
+
 class BundleError(MorphError):
     """A bundle is malformed, truncated, tampered with, unsigned when it must be, or not finite."""
+
+
+class BundleAuthError(BundleError):
+    """A bundle is not signed with the configured key (no HMAC, or a wrong one)."""
+
+
+_revision_lock = threading.Lock()
+_last_revision = 0
+
+
+def next_revision() -> int:
+    """Nanoseconds of the wall clock, strictly increasing within this process."""
+    global _last_revision
+    with _revision_lock:
+        _last_revision = max(_last_revision + 1, time.time_ns())
+        return _last_revision
+
+
+@dataclass(frozen=True)
+class Bundle:
+    meta: dict
+    arrays: dict
+    digest: str
+    revision: int          # 0: packed before bundles had revisions
 
 
 def _canonical(header: dict) -> bytes:
@@ -54,8 +90,10 @@ def read_key(path: str | Path | None) -> bytes | None:
     return key
 
 
-def pack_bundle(meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None) -> bytes:
-    """The bytes of a bundle holding ``meta`` (JSON-able) and ``arrays`` (finite numbers)."""
+def pack_bundle(meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None,
+                revision: int | None = None) -> bytes:
+    """The bytes of a bundle holding ``meta`` (JSON-able) and ``arrays`` (finite numbers), with
+    ``revision`` (default: :func:`next_revision`)."""
     tensors, chunks, offset = {}, [], 0
     for name in sorted(arrays):
         a = np.asarray(arrays[name])
@@ -70,7 +108,10 @@ def pack_bundle(meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = N
         chunks.append(raw)
         offset += len(raw)
     data = b"".join(chunks)
-    header = {"format": FORMAT_VERSION, "meta": meta, "tensors": tensors}
+    revision = next_revision() if revision is None else int(revision)
+    if not 0 <= revision <= MAX_REVISION:
+        raise BundleError(f"revision {revision} out of range")
+    header = {"format": FORMAT_VERSION, "meta": meta, "tensors": tensors, "revision": revision}
     header["sha256"] = _digest(header, data)
     if key is not None:
         header["hmac_sha256"] = _mac(key, {k: v for k, v in header.items() if k != "sha256"}, data)
@@ -83,6 +124,12 @@ def unpack_bundle(blob: bytes, key: bytes | None = None) -> tuple[dict, dict[str
 
     With ``key`` the bundle must carry a valid HMAC.
     """
+    b = read_bundle(blob, key)
+    return b.meta, b.arrays, b.digest
+
+
+def read_bundle(blob: bytes, key: bytes | None = None) -> Bundle:
+    """The whole bundle, its revision too (see :func:`unpack_bundle`)."""
     if not isinstance(blob, (bytes, bytearray, memoryview)):
         raise BundleError("a bundle is bytes")
     blob = bytes(blob)
@@ -110,9 +157,9 @@ def unpack_bundle(blob: bytes, key: bytes | None = None) -> tuple[dict, dict[str
         raise BundleError("SHA-256 mismatch: the bundle was altered or truncated")
     if key is not None:
         if mac is None:
-            raise BundleError("bundle is not signed, and a key is configured")
+            raise BundleAuthError("bundle is not signed, and a key is configured")
         if not hmac.compare_digest(str(mac), _mac(key, header, data)):
-            raise BundleError("HMAC mismatch: wrong key or altered bundle")
+            raise BundleAuthError("HMAC mismatch: wrong key or altered bundle")
     arrays, end = {}, 0
     tensors = header["tensors"]
     if not isinstance(tensors, dict):
@@ -135,7 +182,10 @@ def unpack_bundle(blob: bytes, key: bytes | None = None) -> tuple[dict, dict[str
         arrays[name] = a
     if end != len(data):
         raise BundleError("bundle has trailing bytes")
-    return header["meta"], arrays, digest
+    revision = header.get("revision", 0)
+    if type(revision) is not int or not 0 <= revision <= MAX_REVISION:
+        raise BundleError(f"bundle revision {revision!r} is not a whole number 0..2^63-1")
+    return Bundle(header["meta"], arrays, digest, revision)
 
 
 def save_bundle(path: str | Path, meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None) -> str:

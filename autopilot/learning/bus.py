@@ -9,29 +9,68 @@ closed (``with`` block): one left open at exit hangs the interpreter.
 
 Payloads are bundles (:mod:`autopilot.learning.bundle`): JSON plus raw
 arrays, never pickles, so nothing received can run code.
+
+Authentication: with a shared key every write topic carries an HMAC-SHA256
+and a revision (wall-clock nanoseconds, strictly increasing per sender):
+bundles (flight data, model updates) in their header, JSON messages (model
+verdicts, retrain requests) as ``revision`` and ``hmac`` fields beside the
+rest (:func:`sign_json`). A receiver with the key refuses anything without a
+valid HMAC and anything not newer than the newest it took on that topic
+(:class:`Freshness`): a replay changes nothing. Without a key JSON messages
+still carry a revision, unchecked.
+
+A session config file (``--zenoh-config``: TLS, user and password, a router
+to join; ``morph-gcs router --generate`` writes them) is read as it is; only
+the settings this loop relies on are laid over it (scouting off, no shared
+memory, the message size cap).
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
+import ipaddress
 import json
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from .bundle import pack_bundle, unpack_bundle
+from morph_core.errors import MorphError
+
+from .bundle import MAX_REVISION, next_revision, pack_bundle, read_bundle
 
 MAX_MESSAGE_BYTES = 64 << 20
 
 
-def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] = (),
-                 mode: str = "peer") -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
+class AuthError(MorphError):
+    """A message on the bus is not signed with the key, or not newer than one already taken."""
+
+
+class BusConfigError(MorphError):
+    """A zenoh session config file is missing or malformed."""
+
+
+def zenoh_config(listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] | None = (),
+                 mode: str | None = "peer", config_file: str | Path | None = None) -> zenoh.Config:
+    """A session config: ``config_file`` as it is (None: zenoh's defaults), then ``mode``,
+    ``listen`` and ``connect`` unless None, then the settings the loop relies on."""
+    if config_file is not None:
+        try:
+            c = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise BusConfigError(f"zenoh config {config_file}: {one_line(exc)}") from None
+    else:
+        c = zenoh.Config()
+    if mode is not None:
+        c.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/delay", "0")
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("adminspace/enabled", "true")
     # Payloads over 3 KB would otherwise go through /dev/shm files that a killed process leaves behind.
     c.insert_json5("transport/shared_memory/enabled", "false")
@@ -39,6 +78,85 @@ def zenoh_config(listen: tuple[str, ...] = ("tcp/127.0.0.1:0",), connect: tuple[
     # make us hold in memory; the autopilot refuses model updates far smaller (model_link.MODEL_MAX_BYTES).
     c.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return c
+
+
+def one_line(exc: BaseException) -> str:
+    """A zenoh error (several lines, a source location) as one line for a CLI."""
+    text = " ".join(str(exc).split())
+    return text.split(" at /")[0][:300]
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of a zenoh endpoint ``proto/host:port[?metadata][#config]``."""
+    address = endpoint.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
+    host = address.rpartition(":")[0] or address
+    return host.strip("[]")
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    host = endpoint_host(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_key_policy(listen, connect, config_file, key: bytes | None, allow_unsigned: bool, who: str) -> None:
+    """A key is required as soon as the learning loop leaves this machine: any endpoint off loopback,
+    or a session config file (a router elsewhere). ``allow_unsigned`` is the deliberate way out."""
+    away = [e for e in (*(listen or ()), *(connect or ())) if not is_loopback_endpoint(e)]
+    if key is not None or allow_unsigned or not (away or config_file is not None):
+        return
+    where = f"zenoh endpoint {away[0]}" if away else f"zenoh config {config_file}"
+    raise AuthError(f"{who}: {where} reaches beyond this machine: model updates and learner requests need a "
+                    f"shared key there (give the key file, or --allow-unsigned-models to go without one)")
+
+
+def _json_mac(key: bytes, doc: dict) -> str:
+    canonical = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+    return hmac.new(key, canonical, hashlib.sha256).hexdigest()
+
+
+def sign_json(doc: dict, key: bytes | None) -> bytes:
+    """``doc`` with a fresh ``revision``, and with ``key`` an ``hmac`` over both."""
+    out = {k: v for k, v in doc.items() if k not in ("revision", "hmac")}
+    out["revision"] = next_revision()
+    if key is not None:
+        out["hmac"] = _json_mac(key, out)
+    return json.dumps(out).encode()
+
+
+class Freshness:
+    """The newest revision taken on each topic: a message not newer is a replay (or a stale one)."""
+
+    def __init__(self):
+        self.newest: dict[str, int] = {}
+
+    def take(self, topic: str, revision) -> None:
+        if type(revision) is not int or not 0 < revision <= MAX_REVISION:
+            raise AuthError(f"{topic}: no valid revision")
+        last = self.newest.get(topic, 0)
+        if revision <= last:
+            raise AuthError(f"{topic}: revision {revision} is not newer than {last} (a replay?)")
+        self.newest[topic] = revision
+
+
+def open_json(payload: bytes, key: bytes | None, fresh: Freshness | None = None, topic: str = "") -> dict:
+    """A JSON message as a dict; with ``key`` only if its HMAC is valid (and, with ``fresh``, its
+    revision newer than the last one on ``topic``). AuthError or ValueError otherwise."""
+    doc = json.loads(payload)
+    if not isinstance(doc, dict):
+        raise ValueError("a bus message is a JSON object")
+    mac = doc.pop("hmac", None)
+    if key is None:
+        return doc
+    if not isinstance(mac, str) or not hmac.compare_digest(mac, _json_mac(key, doc)):
+        raise AuthError(f"{topic or 'message'}: not signed with the key")
+    if fresh is not None:
+        fresh.take(topic, doc.get("revision"))
+    return doc
 
 
 def listening_locators(session: zenoh.Session, timeout_s: float = 1.0) -> list[str]:
@@ -179,16 +297,22 @@ class PeerWatch:
         undeclare_all(self._sub_token, self._sub_beat)
 
 
-def pack_flight_batch(columns: dict[str, np.ndarray], meta: dict) -> bytes:
-    """A batch of flight samples (equal-length float columns) as bundle bytes."""
+def pack_flight_batch(columns: dict[str, np.ndarray], meta: dict, key: bytes | None = None) -> bytes:
+    """A batch of flight samples (equal-length float columns) as bundle bytes (signed with ``key``)."""
     n = {len(v) for v in columns.values()}
     if len(n) != 1:
         raise ValueError("flight batch columns must have one length")
-    return pack_bundle({"kind": "flight_batch", **meta}, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()})
+    return pack_bundle({"kind": "flight_batch", **meta},
+                       {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()}, key)
 
 
-def unpack_flight_batch(blob: bytes) -> tuple[dict, dict[str, np.ndarray]]:
-    meta, arrays, _ = unpack_bundle(blob)
-    if meta.get("kind") != "flight_batch":
-        raise ValueError(f"not a flight batch: kind {meta.get('kind')!r}")
-    return meta, arrays
+def unpack_flight_batch(blob: bytes, key: bytes | None = None, fresh: Freshness | None = None,
+                        topic: str = "flight_data") -> tuple[dict, dict[str, np.ndarray]]:
+    """(meta, columns); with ``key`` it must be signed, and with ``fresh`` newer than the last batch
+    taken on ``topic``."""
+    b = read_bundle(blob, key)
+    if b.meta.get("kind") != "flight_batch":
+        raise ValueError(f"not a flight batch: kind {b.meta.get('kind')!r}")
+    if key is not None and fresh is not None:
+        fresh.take(topic, b.revision)
+    return b.meta, b.arrays

@@ -5,6 +5,12 @@ It starts from the model the vehicle flies (asked on ``model/current``; else
 ``model/status``. Zenoh calls back on its own threads: callbacks only queue,
 the main thread does the work, and a retrain runs on a worker thread so the
 learner keeps buffering and heartbeating meanwhile.
+
+With ``--key-file`` it signs its updates and takes flight batches, verdicts
+and retrain requests only when they are signed with the same key and newer
+than the last of their kind (a retrain request also at most
+RETRAIN_MAX_AGE_S old by this machine's clock); each refused kind is counted
+in its status and logged once.
 """
 from __future__ import annotations
 
@@ -24,14 +30,16 @@ from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
-from .bundle import BundleError, read_key, unpack_bundle
-from .bus import Keys, Presence, listening_locators, undeclare_all, unpack_flight_batch, wait_matching, zenoh_config
+from .bundle import BundleAuthError, BundleError, read_key, unpack_bundle
+from .bus import (AuthError, Freshness, Keys, Presence, check_key_policy, listening_locators, one_line, open_json,
+                  undeclare_all, unpack_flight_batch, wait_matching, zenoh_config)
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
 
 log = logging.getLogger("learner")
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+RETRAIN_MAX_AGE_S = 120.0      # a signed retrain request older than this is stale (or replayed after a restart)
 
 
 class LearnerNode:
@@ -45,6 +53,8 @@ class LearnerNode:
         self.training_progress = ""
         self.published = 0
         self.last_error = ""
+        self.fresh = Freshness()
+        self.refused: dict[str, int] = {}
         self._proposals: dict[str, tuple[str, bytes]] = {}     # digest -> (kind, bundle) awaiting a verdict
         self._subs = [
             session.declare_subscriber(keys.flight_data, lambda s: self._queue("data", s)),
@@ -69,7 +79,13 @@ class LearnerNode:
 
     def status(self) -> dict:
         return {**self.learner.status(), "published": self.published, "dropped_events": self.dropped,
-                "training": self.training_progress if self._training else "", "last_error": self.last_error}
+                "training": self.training_progress if self._training else "", "last_error": self.last_error,
+                "signed": self.learner.key is not None, "refused": dict(self.refused)}
+
+    def _refuse(self, kind: str, reason: str) -> None:
+        if kind not in self.refused:
+            log.warning("refused %s: %s (further ones are counted)", kind, reason)
+        self.refused[kind] = self.refused.get(kind, 0) + 1
 
     def sync_with_vehicle(self, timeout_s: float = 2.0) -> bool:
         """Adopt the model the vehicle flies now (if it answers)."""
@@ -101,7 +117,10 @@ class LearnerNode:
 
     def _on_status(self, payload: bytes) -> None:
         try:
-            status = json.loads(payload)
+            status = open_json(payload, self.learner.key, self.fresh, self.keys.model_status)
+        except AuthError as exc:
+            self._refuse("model/status", str(exc))
+            return
         except ValueError:
             return
         digest = status.get("digest", "")
@@ -114,6 +133,40 @@ class LearnerNode:
         if kind is not None:
             log.info("vehicle %s our %s %s: %s", "accepted" if status.get("accepted") else "rejected",
                      kind, digest[:12], status.get("reason", ""))
+
+    def _on_data(self, payload: bytes) -> None:
+        key = self.learner.key
+        try:
+            _, cols = unpack_flight_batch(payload, key, self.fresh, self.keys.flight_data)
+        except (AuthError, BundleAuthError) as exc:
+            self._refuse("flight_data", str(exc))
+            return
+        except (BundleError, ValueError) as exc:
+            self.last_error = f"bad flight batch: {exc}"
+            return
+        try:
+            for blob in self.learner.add_batch(cols):
+                self._propose(blob, "online adaptation")
+        except (BundleError, ValueError, KeyError) as exc:
+            self.last_error = f"bad flight batch: {exc}"
+
+    def _on_retrain(self, payload: bytes) -> None:
+        key = self.learner.key
+        try:
+            request = open_json(payload or b"{}", key, self.fresh, self.keys.learner_retrain)
+            if key is not None and time.time_ns() - request["revision"] > RETRAIN_MAX_AGE_S * 1e9:
+                raise AuthError(f"a retrain request more than {RETRAIN_MAX_AGE_S:g} s old")
+        except AuthError as exc:
+            self._refuse("learner/retrain", str(exc))
+            return
+        except ValueError:
+            if key is not None:
+                self._refuse("learner/retrain", "not a signed JSON request")
+                return
+            request = {}
+        iterations = request.get("iterations")
+        self._start_retrain(int(iterations) if isinstance(iterations, (int, float)) and not isinstance(
+            iterations, bool) and 0 < iterations < 1e7 else None)
 
     def _start_retrain(self, iterations: int | None) -> None:
         if self._training is not None:
@@ -140,21 +193,11 @@ class LearnerNode:
         except queue.Empty:
             kind = None
         if kind == "data":
-            try:
-                _, cols = unpack_flight_batch(payload)
-                for blob in self.learner.add_batch(cols):
-                    self._propose(blob, "online adaptation")
-            except (BundleError, ValueError, KeyError) as exc:
-                self.last_error = f"bad flight batch: {exc}"
+            self._on_data(payload)
         elif kind == "status":
             self._on_status(payload)
         elif kind == "retrain":
-            try:
-                request = json.loads(payload or b"{}")
-            except ValueError:
-                request = {}
-            iterations = request.get("iterations") if isinstance(request, dict) else None
-            self._start_retrain(int(iterations) if isinstance(iterations, (int, float)) and iterations > 0 else None)
+            self._on_retrain(payload)
         if self._training is not None and not self._training.is_alive():
             self._training = None
             if self._trained:
@@ -185,7 +228,14 @@ def _parser() -> argparse.ArgumentParser:
                          "default tcp/127.0.0.1:0, a free loopback port)")
     ap.add_argument("--model", type=Path, default=None,
                     help="model to start from when the vehicle does not answer (default: the shipped one)")
-    ap.add_argument("--key-file", type=Path, default=None, help="shared HMAC key: sign updates, require signed models")
+    ap.add_argument("--key-file", type=Path, default=None,
+                    help="shared HMAC key: sign updates; take only signed models, flight data, verdicts and "
+                         "retrain requests (required when zenoh reaches beyond this machine)")
+    ap.add_argument("--allow-unsigned-models", action="store_true",
+                    help="run without a key even when zenoh reaches beyond this machine")
+    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                    help="zenoh session config (a router with TLS and user/password, as morph-gcs router "
+                         "--generate writes it); --zenoh-connect/--zenoh-listen add to it")
     ap.add_argument("--airframe", type=Path, default=None, help="the known g(x) (default: the autopilot's airframe)")
     ap.add_argument("--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too")
     ap.add_argument("--buffer-dir", type=Path, default=None,
@@ -213,10 +263,19 @@ def main(argv: list[str] | None = None) -> int:
                                iterations=args.iterations, classifier_iterations=args.classifier_iterations)
         offline = load_dataset(args.data) if args.data else None
         learner = Learner(airframe, base, config, key, args.buffer_dir, offline)
-        connect = tuple(args.zenoh_connect or (DEFAULT_CONNECT,))
-        listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
-        session = zenoh.open(zenoh_config(listen=listen, connect=connect))
-    except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
+        if args.zenoh_config is not None:
+            connect = tuple(args.zenoh_connect) if args.zenoh_connect else None
+            listen = tuple(args.zenoh_listen) if args.zenoh_listen else None
+        else:
+            connect = tuple(args.zenoh_connect or (DEFAULT_CONNECT,))
+            listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
+        check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-learner")
+        session = zenoh.open(zenoh_config(listen=listen, connect=connect,
+                                          mode=None if args.zenoh_config else "peer", config_file=args.zenoh_config))
+    except zenoh.ZError as exc:
+        print(f"morph-learner: error: cannot open zenoh: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except (MorphError, OSError, ValueError) as exc:
         print(f"morph-learner: error: {exc}", file=sys.stderr)
         return 2
     node = None
@@ -226,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(sig, lambda *_: node.stop())
         synced = node.sync_with_vehicle()
         listening = " ".join(listening_locators(session))
-        print(f"morph-learner: connected to {' '.join(connect)}" + (f", listening on {listening}" if listening else "")
+        joined = " ".join(connect) if connect else f"the endpoints of {args.zenoh_config}"
+        print(f"morph-learner: connected to {joined}" + (f", listening on {listening}" if listening else "")
               + f"; model {learner.model.digest[:12]}" + (" (the vehicle's)" if synced else " (vehicle not heard yet)")
               + f"; buffered {sum(learner.buffers.counts().values())} samples; ready", flush=True)
         node.run()

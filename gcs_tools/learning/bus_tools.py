@@ -2,20 +2,24 @@
 
 ``morph-gcs model current|push|status`` and ``morph-gcs learner status|retrain``
 join the vehicle's zenoh network (``--zenoh tcp/HOST:PORT``, the autopilot's
-endpoint or a router); ``morph-gcs router`` runs a zenoh router, for a learner
-on another machine when no ``zenohd`` is installed.
+endpoint or a router; or ``--zenoh-config FILE`` for a secured router);
+``morph-gcs router`` runs a zenoh router, for a learner on another machine when
+no ``zenohd`` is installed, plain or from a config (:mod:`.router_config`).
+With ``--key-file`` verdicts are checked and retrain requests signed.
 """
 from __future__ import annotations
 
 import json
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from autopilot.learning.bundle import BundleError, unpack_bundle
-from autopilot.learning.bus import Keys, listening_locators, wait_matching, zenoh_config
+from autopilot.learning.bus import (AuthError, Keys, listening_locators, one_line, open_json, sign_json,
+                                    wait_matching, zenoh_config)
 from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
@@ -25,15 +29,41 @@ class BusError(MorphError):
 
 
 @contextmanager
-def joined(endpoint: str):
+def joined(endpoint: str | None, config_file: Path | None = None):
+    """A session on ``endpoint``, or on what ``config_file`` says (its connect endpoints, its credentials)."""
+    if config_file is not None:
+        config = zenoh_config(listen=None, connect=(endpoint,) if endpoint else None, mode=None,
+                              config_file=config_file)
+    else:
+        config = zenoh_config(connect=(endpoint,))
     try:
-        session = zenoh.open(zenoh_config(connect=(endpoint,)))
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
-        raise BusError(f"cannot join zenoh at {endpoint}: {exc}") from None
+        raise BusError(f"cannot join zenoh at {endpoint or config_file}: {one_line(exc)}") from None
     try:
         yield session
     finally:
         session.close()
+
+
+@dataclass(frozen=True)
+class Bus:
+    """Where and how ``morph-gcs`` joins: an endpoint, or a config file; the shared key if any."""
+
+    endpoint: str | None = "tcp/127.0.0.1:7447"
+    config_file: Path | None = None
+    key: bytes | None = None
+
+    def join(self):
+        return joined(self.endpoint, self.config_file)
+
+
+def verdict(payload: bytes, key: bytes | None) -> dict | None:
+    """A model verdict; None if a key is set and it is not signed with it."""
+    try:
+        return open_json(payload, key)
+    except (AuthError, ValueError):
+        return None
 
 
 def _wait_matching(entity, timeout_s: float, what: str) -> None:
@@ -53,19 +83,25 @@ def query(session: zenoh.Session, key: str, timeout_s: float, what: str) -> byte
     raise BusError(f"the {what} did not answer on {key}")
 
 
-def model_current(endpoint: str, sysid: int, out: Path | None, timeout_s: float) -> dict:
-    with joined(endpoint) as s:
+def model_current(bus: Bus, sysid: int, out: Path | None, timeout_s: float) -> dict:
+    with bus.join() as s:
         blob = query(s, Keys(sysid).model_current, timeout_s, "vehicle")
-    meta, arrays, digest = unpack_bundle(blob)
+    try:
+        meta, arrays, digest = unpack_bundle(blob, bus.key)
+    except BundleError as exc:
+        raise BusError(f"the model the vehicle answered with is unusable: {exc}") from None
     if out is not None:
         write_atomic(out, blob)
     return {"sha256": digest, "spans": [float(x) for x in arrays["xi"]], "bytes": len(blob),
             "update": meta.get("update"), "created": meta.get("created"), "saved": str(out) if out else None}
 
 
-def model_push(endpoint: str, sysid: int, bundle: Path, timeout_s: float) -> dict:
+def model_push(bus: Bus, sysid: int, bundle: Path, timeout_s: float) -> dict:
     """Publish a bundle as a model update and return the vehicle's verdict."""
-    blob = bundle.read_bytes()
+    try:
+        blob = bundle.read_bytes()
+    except OSError as exc:
+        raise BusError(f"cannot read {bundle}: {exc.strerror}") from None
     try:
         digest = unpack_bundle(blob)[2]
     except BundleError as exc:
@@ -73,8 +109,14 @@ def model_push(endpoint: str, sysid: int, bundle: Path, timeout_s: float) -> dic
         print(f"note: {bundle} does not unpack here ({exc})")
     keys = Keys(sysid)
     verdicts: list[dict] = []
-    with joined(endpoint) as s:
-        sub = s.declare_subscriber(keys.model_status, lambda smp: verdicts.append(json.loads(smp.payload.to_string())))
+
+    def on_status(sample):
+        v = verdict(bytes(sample.payload.to_bytes()), bus.key)
+        if v is not None:
+            verdicts.append(v)
+
+    with bus.join() as s:
+        sub = s.declare_subscriber(keys.model_status, on_status)
         pub = s.declare_publisher(keys.model_update, congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             _wait_matching(pub, timeout_s, "vehicle subscribed to model updates")
@@ -91,15 +133,18 @@ def model_push(endpoint: str, sysid: int, bundle: Path, timeout_s: float) -> dic
     raise BusError(f"no verdict from the vehicle within {timeout_s:g} s")
 
 
-def model_status(endpoint: str, sysid: int, seconds: float, emit) -> int:
-    """Print every verdict the vehicle publishes for ``seconds`` (0: until interrupted)."""
+def model_status(bus: Bus, sysid: int, seconds: float, emit) -> int:
+    """Print every verdict the vehicle publishes for ``seconds`` (0: until interrupted); with a key,
+    only verdicts signed with it."""
     count = [0]
 
     def on_status(sample):
-        count[0] += 1
-        emit(json.loads(sample.payload.to_string()))
+        v = verdict(bytes(sample.payload.to_bytes()), bus.key)
+        if v is not None:
+            count[0] += 1
+            emit(v)
 
-    with joined(endpoint) as s:
+    with bus.join() as s:
         sub = s.declare_subscriber(Keys(sysid).model_status, on_status)
         try:
             end = time.monotonic() + seconds if seconds > 0 else float("inf")
@@ -110,28 +155,36 @@ def model_status(endpoint: str, sysid: int, seconds: float, emit) -> int:
     return count[0]
 
 
-def learner_status(endpoint: str, sysid: int, timeout_s: float) -> dict:
-    with joined(endpoint) as s:
-        return json.loads(query(s, Keys(sysid).learner_status, timeout_s, "learner"))
+def learner_status(bus: Bus, sysid: int, timeout_s: float) -> dict:
+    with bus.join() as s:
+        reply = query(s, Keys(sysid).learner_status, timeout_s, "learner")
+    try:
+        return json.loads(reply)
+    except ValueError:
+        raise BusError("the learner's status is not JSON") from None
 
 
-def learner_retrain(endpoint: str, sysid: int, iterations: int | None, timeout_s: float) -> None:
-    with joined(endpoint) as s:
+def learner_retrain(bus: Bus, sysid: int, iterations: int | None, timeout_s: float) -> None:
+    with bus.join() as s:
         pub = s.declare_publisher(Keys(sysid).learner_retrain, congestion_control=zenoh.CongestionControl.BLOCK)
         try:
             _wait_matching(pub, timeout_s, "learner")
-            pub.put(json.dumps({"iterations": iterations} if iterations else {}))
+            pub.put(sign_json({"iterations": iterations} if iterations else {}, bus.key))
             time.sleep(0.2)        # let the put leave before the session closes
         finally:
             pub.undeclare()
 
 
-def run_router(listen: list[str], stop) -> None:
-    """A zenoh router (a Python session in router mode) until ``stop()`` is true."""
+def run_router(listen: list[str] | None, stop, config_file: Path | None = None) -> None:
+    """A zenoh router (a Python session in router mode) until ``stop()`` is true: on ``listen``, or
+    as ``config_file`` says (listen endpoints, TLS, users, access control)."""
+    config = zenoh_config(listen=tuple(listen) if listen else None, connect=None if config_file else (),
+                          mode="router", config_file=config_file)
     try:
-        session = zenoh.open(zenoh_config(listen=tuple(listen), mode="router"))
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
-        raise BusError(f"cannot start a router on {' '.join(listen)}: {exc}") from None
+        where = " ".join(listen or ()) or str(config_file)
+        raise BusError(f"cannot start a router on {where}: {one_line(exc)}") from None
     try:
         print(f"router: listening on {' '.join(listening_locators(session))}; Ctrl-C stops", flush=True)
         while not stop():

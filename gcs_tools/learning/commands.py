@@ -9,6 +9,9 @@ from pathlib import Path
 from autopilot.learning.bundle import read_key
 from morph_core.errors import MorphError
 
+DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
 
 def _collect(args) -> int:
     from .collect import collect
@@ -52,10 +55,18 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _bus(args):
+    """Where ``morph-gcs`` joins zenoh (--zenoh, or --zenoh-config) and the shared key (--key-file)."""
+    from .bus_tools import Bus
+    endpoint = args.zenoh or (None if args.zenoh_config else DEFAULT_ZENOH)
+    return Bus(endpoint, Path(args.zenoh_config) if args.zenoh_config else None, read_key(args.key_file))
+
+
 def _model(args) -> int:
     from . import bus_tools
+    bus = _bus(args)
     if args.action == "current":
-        info = bus_tools.model_current(args.zenoh, args.sysid, args.out, args.timeout)
+        info = bus_tools.model_current(bus, args.sysid, args.out, args.timeout)
         print(json.dumps(info, indent=2) if args.json else
               f"model {info['sha256'][:12]}: spans {', '.join(f'{x:g}' for x in info['spans'])}, "
               f"{info['bytes']} bytes" + (f", saved to {info['saved']}" if info["saved"] else ""))
@@ -63,24 +74,25 @@ def _model(args) -> int:
     if args.action == "push":
         if args.bundle is None:
             raise MorphError("model push needs BUNDLE")
-        verdict = bus_tools.model_push(args.zenoh, args.sysid, args.bundle, args.timeout)
+        verdict = bus_tools.model_push(bus, args.sysid, args.bundle, args.timeout)
         print(json.dumps(verdict, indent=2) if args.json else
               f"{'accepted' if verdict['accepted'] else 'rejected'}: {verdict['reason']}")
         return 0 if verdict["accepted"] else 1
     emit = (lambda v: print(json.dumps(v), flush=True)) if args.json else \
         (lambda v: print(f"{v.get('digest', '')[:12] or '?':12}  {'accepted' if v['accepted'] else 'rejected'}: "
                          f"{v['reason']}", flush=True))
-    bus_tools.model_status(args.zenoh, args.sysid, args.seconds, emit)
+    bus_tools.model_status(bus, args.sysid, args.seconds, emit)
     return 0
 
 
 def _learner(args) -> int:
     from . import bus_tools
+    bus = _bus(args)
     if args.action == "retrain":
-        bus_tools.learner_retrain(args.zenoh, args.sysid, args.iterations, args.timeout)
+        bus_tools.learner_retrain(bus, args.sysid, args.iterations, args.timeout)
         print("retrain requested; the new model arrives as a model update (watch: morph-gcs model status)")
         return 0
-    status = bus_tools.learner_status(args.zenoh, args.sysid, args.timeout)
+    status = bus_tools.learner_status(bus, args.sysid, args.timeout)
     if args.json:
         print(json.dumps(status, indent=2))
     else:
@@ -96,10 +108,25 @@ def _learner(args) -> int:
 
 def _router(args) -> int:
     from . import bus_tools
+    if args.generate:
+        from .router_config import generate
+        missing = [f"--{n}" for n in ("host", "cert", "key", "ca") if getattr(args, n) is None]
+        if missing:
+            raise MorphError(f"router --generate needs {', '.join(missing)}")
+        written = generate(Path(args.generate), host=args.host, cert=Path(args.cert), key=Path(args.key),
+                           ca=Path(args.ca), port=args.port, listen=(args.listen or [None])[0])
+        for name, path in written.items():
+            print(f"{name:>12}: {path}")
+        print(f"run the router:  morph-gcs router --config {written['router']}\n"
+              f"then each machine its own file (mode 0600, it holds a password): morph-autopilot --zenoh-config "
+              f"autopilot.json5 --model-key-file KEY; morph-learner --zenoh-config learner.json5 --key-file KEY; "
+              f"morph-gcs model|learner ... --zenoh-config gcs.json5 --key-file KEY")
+        return 0
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
-    bus_tools.run_router(args.listen or ["tcp/0.0.0.0:7447"], lambda: bool(stop))
+    listen = args.listen or ([] if args.config else [DEFAULT_ROUTER_LISTEN])
+    bus_tools.run_router(listen, lambda: bool(stop), Path(args.config) if args.config else None)
     return 0
 
 
@@ -131,8 +158,12 @@ def add_commands(sub, timeout) -> None:
     e.add_argument("--key-file", default=None, help="require a valid HMAC with this key")
     e.set_defaults(func=_evaluate)
     zen = argparse.ArgumentParser(add_help=False, parents=[timeout])
-    zen.add_argument("--zenoh", default="tcp/127.0.0.1:7447",
-                     help="the autopilot's zenoh endpoint or a router (default tcp/127.0.0.1:7447)")
+    zen.add_argument("--zenoh", default=None,
+                     help=f"the autopilot's zenoh endpoint or a router (default {DEFAULT_ZENOH})")
+    zen.add_argument("--zenoh-config", default=None, metavar="FILE",
+                     help="zenoh session config (a secured router: morph-gcs router --generate writes gcs.json5)")
+    zen.add_argument("--key-file", default=None,
+                     help="the loop's shared key: take only verdicts signed with it, sign retrain requests")
     zen.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     zen.add_argument("--json", action="store_true")
     mo = sub.add_parser("model", parents=[zen], help="the vehicle's learned model over zenoh")
@@ -147,7 +178,18 @@ def add_commands(sub, timeout) -> None:
     le.add_argument("action", choices=["status", "retrain"])
     le.add_argument("--iterations", type=int, default=None, help="retrain: DAIML iterations")
     le.set_defaults(func=_learner)
-    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine)")
+    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine), plain or secured")
     ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                    help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+                    help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_LISTEN}, or the config's; "
+                         "tcp/0.0.0.0:7447 serves every interface, to anyone who reaches it)")
+    ro.add_argument("--config", default=None, metavar="FILE",
+                    help="run with this router config (TLS, users, access control: from --generate)")
+    ro.add_argument("--generate", default=None, metavar="DIR",
+                    help="write a secured router's config and one client config per role into DIR, then exit")
+    ro.add_argument("--host", default=None, help="generate: the router's host name or address, as the other "
+                                                 "machines reach it and its certificate names it")
+    ro.add_argument("--port", type=int, default=7447, help="generate: TLS port (default 7447)")
+    ro.add_argument("--cert", default=None, help="generate: the router's certificate (PEM, signed by --ca)")
+    ro.add_argument("--key", default=None, help="generate: the router's private key (PEM)")
+    ro.add_argument("--ca", default=None, help="generate: the CA certificate the clients check the router with")
     ro.set_defaults(func=_router, own_signals=True)

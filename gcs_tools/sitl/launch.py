@@ -94,7 +94,8 @@ class AutopilotProcess(Child):
     name = "morph-autopilot"
 
     def __init__(self, plant_port: int, state_dir, *args: str, stderr=subprocess.PIPE):
-        zenoh = [] if ("--no-zenoh" in args or "--zenoh-listen" in args) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
+        own = ("--no-zenoh", "--zenoh-listen", "--zenoh-config")
+        zenoh = [] if any(flag in args for flag in own) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
         self._start([sys.executable, "-m", "autopilot.cli", "--sim", f"udpout:127.0.0.1:{plant_port}",
                      "--state-dir", str(state_dir), *zenoh, *args], stderr)
         self.gcs_links: list[tuple[str, str | None]] = []
@@ -126,7 +127,7 @@ class LearnerProcess(Child):
     name = "morph-learner"
 
     def __init__(self, connect: list[str], *args: str, stderr=subprocess.PIPE):
-        if not connect:
+        if not connect and "--zenoh-config" not in args:
             raise ChildError("the learner needs the autopilot's zenoh endpoint (is zenoh off there?)")
         argv = [sys.executable, "-m", "autopilot.learning.learner_node"]
         for endpoint in connect:
