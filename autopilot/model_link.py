@@ -65,6 +65,15 @@ class Verdict:
                 "model_revision": self.revision}
 
 
+def _digest_of(blob: bytes) -> str:
+    """The content digest of a refused bundle, if it has one (so its sender can tell the verdict is
+    about it), else ""."""
+    try:
+        return read_bundle(blob).digest
+    except BundleError:
+        return ""
+
+
 class ModelValidator:
     """Decides whether a received bundle may replace the current model.
 
@@ -93,7 +102,7 @@ class ModelValidator:
             b = read_bundle(blob, self.key)
             candidate = LearnedModel(b.meta, b.arrays, b.digest)
         except BundleError as exc:
-            return Verdict(False, str(exc))
+            return Verdict(False, str(exc), _digest_of(blob))
         digest = b.digest
         if current is not None and digest == current.digest:
             return Verdict(False, "same model as the current one", digest, revision=b.revision)

@@ -1,0 +1,199 @@
+"""The secured multi-machine setup on loopback: a throwaway CA made here, ``morph-gcs router --generate``,
+the router from its config, and the autopilot, the learner and ``morph-gcs`` each joining with one flag.
+A peer without credentials cannot open a session; a role with credentials cannot write another's keys."""
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from autopilot.learning.bundle import pack_bundle, read_bundle, save_bundle, unpack_bundle
+from autopilot.learning.bus import Keys, zenoh_config
+from autopilot.learning.defaults import default_bundle_path
+from gcs_tools.cli import main as gcs
+from gcs_tools.learning.router_config import ROLES
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
+KEY = b"the loop's shared key"
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> Path:
+    """A CA valid for a day and a router certificate it signed for localhost / 127.0.0.1."""
+    d = tmp_path_factory.mktemp("pki")
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
+             "-subj", "/CN=throwaway test CA", cwd=d)
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr",
+             "-subj", "/CN=localhost", cwd=d)
+    (d / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+             "-out", "router.pem", "-days", "1", "-extfile", "san.cnf", cwd=d)
+    return d
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def configs(pki, tmp_path) -> dict[str, Path]:
+    out = tmp_path / "router"
+    port = _free_port()
+    assert gcs(["router", "--generate", str(out), "--host", "localhost", "--port", str(port),
+                "--cert", str(pki / "router.pem"), "--key", str(pki / "router.key"), "--ca", str(pki / "ca.pem")]) == 0
+    files = {name: out / f"{name}.json5" for name in ("router", *ROLES)}
+    files["credentials"] = out / "credentials.txt"
+    files["port"] = port
+    return files
+
+
+def _session(config: Path | None, **kw) -> zenoh.Session:
+    return zenoh.open(zenoh_config(listen=None, connect=None, mode=None, config_file=config, **kw))
+
+
+def test_generated_files_are_private_and_name_the_router(configs, pki):
+    for name in ("router", *ROLES, "credentials"):
+        assert stat.S_IMODE(configs[name].stat().st_mode) == 0o600, name
+    client = json.loads(configs["learner"].read_text())
+    assert client["connect"]["endpoints"] == [f"tls/localhost:{configs['port']}"]
+    assert client["transport"]["auth"]["usrpwd"]["user"] == "learner"
+    assert Path(client["transport"]["link"]["tls"]["root_ca_certificate"]).is_absolute()
+    users = dict(line.split(":", 1) for line in configs["credentials"].read_text().split())
+    assert set(users) == set(ROLES) and len(set(users.values())) == 3
+    assert gcs(["router", "--generate", str(pki / "x"), "--host", "localhost", "--cert", str(pki / "missing.pem"),
+                "--key", str(pki / "router.key"), "--ca", str(pki / "ca.pem")]) == 2
+    assert gcs(["router", "--generate", str(pki / "x"), "--cert", str(pki / "router.pem")]) == 2
+
+
+def test_no_credentials_no_session_and_each_role_writes_only_its_own_keys(configs, pki, tmp_path):
+    with _session(configs["router"]) as router:
+        endpoint = f"tls/localhost:{configs['port']}"
+        keyless = tmp_path / "keyless.json5"
+        keyless.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                       "transport": {"link": {"tls": {"root_ca_certificate": str(pki / "ca.pem")}}}}))
+        wrong = json.loads(configs["gcs"].read_text())
+        wrong["transport"]["auth"]["usrpwd"]["password"] = "guessed"
+        (tmp_path / "wrong.json5").write_text(json.dumps(wrong))
+        no_ca = json.loads(configs["gcs"].read_text())
+        del no_ca["transport"]["link"]["tls"]
+        (tmp_path / "no_ca.json5").write_text(json.dumps(no_ca))
+        for bad in (keyless, tmp_path / "wrong.json5", tmp_path / "no_ca.json5"):
+            with pytest.raises(zenoh.ZError):
+                _session(bad)
+        with pytest.raises(zenoh.ZError):         # plain TCP to the TLS port
+            zenoh.open(zenoh_config(mode="client", connect=(f"tcp/127.0.0.1:{configs['port']}",)))
+
+        autopilot, learner, ground = (_session(configs[r]) for r in ROLES)
+        # A peer without credentials opens (peers retry in the background) but is never connected.
+        stranger = zenoh.open(zenoh_config(mode="peer", connect=(endpoint,), listen=()))
+        try:
+            got: dict[str, list] = {"update": [], "data": [], "retrain": []}
+            keys = Keys(1)
+            autopilot.declare_subscriber(keys.model_update, lambda s: got["update"].append(s.payload.to_string()))
+            learner.declare_subscriber(keys.flight_data, lambda s: got["data"].append(s.payload.to_string()))
+            learner.declare_subscriber(keys.learner_retrain, lambda s: got["retrain"].append(s.payload.to_string()))
+            autopilot.declare_queryable(keys.model_current, lambda q: q.reply(keys.model_current, "the model"))
+            time.sleep(0.5)
+            assert list(stranger.info.routers_zid()) == []
+            stranger.put(keys.model_update, "stranger")
+            assert [r for r in stranger.get(keys.model_current, timeout=1.0) if r.ok is not None] == []
+            autopilot.put(keys.flight_data, "autopilot data")
+            ground.put(keys.flight_data, "forged data")         # gcs may not write flight data
+            autopilot.put(keys.learner_retrain, "forged retrain")   # the autopilot may not ask for retrains
+            learner.put(keys.model_update, "learner update")
+            ground.put(keys.model_update, "gcs update")
+            ground.put(keys.learner_retrain, "gcs retrain")
+            ground.declare_queryable(keys.model_current, lambda q: q.reply(keys.model_current, "a fake model"))
+            time.sleep(0.5)
+            answers = [r.ok.payload.to_string() for r in learner.get(keys.model_current, timeout=1.0) if r.ok]
+            assert {k: sorted(v) for k, v in got.items()} == {
+                "update": ["gcs update", "learner update"], "data": ["autopilot data"], "retrain": ["gcs retrain"]}
+            assert answers == ["the model"]
+        finally:
+            for s in (stranger, autopilot, learner, ground):
+                s.close()
+
+
+class RouterProcess:
+    def __init__(self, config: Path):
+        self.proc = subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "router", "--config", str(config)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if "listening on" not in line:
+            self.stop()
+            raise AssertionError(f"router did not start: {line}{self.proc.stderr.read()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()
+        self.proc.stderr.close()
+
+
+@pytest.mark.process
+def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_path, capsys):
+    from conftest import Sitl
+    from gcs_tools.sitl.launch import LearnerProcess
+    from test_learning_loop import wait_for
+    key_file = tmp_path / "loop.key"
+    key_file.write_bytes(KEY)
+    meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
+    initial = tmp_path / "initial.morph"
+    save_bundle(initial, {**meta, "note": "initial"}, arrays, KEY)
+    router = RouterProcess(configs["router"])
+    sitl = learner = None
+    try:
+        sitl = Sitl(tmp_path / "state", "--zenoh-config", str(configs["autopilot"]), "--model-key-file",
+                    str(key_file), "--model", str(initial))
+        learner = LearnerProcess([], "--zenoh-config", str(configs["learner"]), "--key-file", str(key_file),
+                                 "--model", str(initial), "--adapt-every", "1000", "--retrain-every", "0")
+        assert "the vehicle's" in learner.banner
+        ground = ["--zenoh-config", str(configs["gcs"]), "--key-file", str(key_file)]
+        sitl.gcs.arm()
+        def learner_status() -> dict:
+            assert gcs(["learner", "status", "--json", *ground]) == 0
+            out = capsys.readouterr().out
+            return json.loads(out[out.index("{"):])
+        assert wait_for(lambda: learner_status()["batches"] > 3, 30.0), "no flight data at the learner"
+        assert gcs(["model", "current", "--out", str(tmp_path / "flying.morph"), *ground]) == 0
+        assert read_bundle((tmp_path / "flying.morph").read_bytes(), KEY).digest == read_bundle(initial.read_bytes()).digest
+        capsys.readouterr()
+        assert gcs(["learner", "retrain", "--iterations", "2", *ground]) == 0
+
+        def retrain_taken() -> bool:       # taken: it ran and failed (one span in the buffers), never refused
+            status = learner_status()
+            assert status["refused"] == {}
+            return "retrain failed" in status["last_error"]
+        assert wait_for(retrain_taken, 30.0), "the signed retrain request did not reach the learner"
+        (tmp_path / "unsigned.morph").write_bytes(pack_bundle({**meta, "note": "unsigned"}, arrays))
+        assert gcs(["model", "push", str(tmp_path / "unsigned.morph"), *ground]) == 1
+        assert "not signed" in capsys.readouterr().out
+        # Without credentials morph-gcs cannot even join.
+        assert gcs(["--timeout", "2", "model", "current", "--zenoh", f"tls/localhost:{configs['port']}"]) == 2
+        assert "no vehicle on the zenoh network" in capsys.readouterr().err
+        assert sitl.autopilot.alive() and learner.alive()
+    finally:
+        if learner is not None:
+            learner.stop()
+        if sitl is not None:
+            sitl.close()
+        router.stop()
