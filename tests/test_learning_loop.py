@@ -307,7 +307,8 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
             sitl.gcs.arm()
             assert gcs(["model", "current", "--zenoh", endpoint, "--out", str(tmp_path / "m.morph")]) == 0
             assert unpack_bundle((tmp_path / "m.morph").read_bytes())[2] == default_digest()
-            time.sleep(1.0)
+            # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
+            assert sitl.gcs.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 15_000) is not None
             capsys.readouterr()
             meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
             (tmp_path / "bad.morph").write_bytes(scrambled(meta, arrays))
