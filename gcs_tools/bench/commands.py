@@ -7,6 +7,7 @@ from pathlib import Path
 
 def _bench(args) -> int:
     from . import autopilot as bench_autopilot
+    from . import bus as bench_bus
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
@@ -20,6 +21,8 @@ def _bench(args) -> int:
         results["learning"] = bench_learning.run(args.iterations)
     if args.which in ("reliability", "all"):
         results["reliability"] = bench_reliability.run(args.datagrams)
+    if args.which in ("bus", "all"):
+        results["bus"] = bench_bus.run(args.batches)
     if args.which in ("paper", "all"):
         results["paper"] = bench_paper.run(args.through, args.noise, plots=args.plots)
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
@@ -29,7 +32,8 @@ def _bench(args) -> int:
         md = bench_paper.markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
-                 ("reliability", bench_reliability), ("paper", bench_paper), ("paper_noise", bench_paper))
+                 ("reliability", bench_reliability), ("bus", bench_bus), ("paper", bench_paper),
+                 ("paper_noise", bench_paper))
         md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -43,7 +47,7 @@ def _bench(args) -> int:
 
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "paper", "all"],
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "paper", "all"],
                    help="which benchmark (all: every one, as make bench runs them)")
     b.add_argument("--json", type=Path, default=None)
     b.add_argument("--markdown", type=Path, default=None)
@@ -52,6 +56,8 @@ def add_commands(sub) -> None:
     b.add_argument("--iterations", type=int, default=6000, help="learning: DAIML meta-iterations")
     b.add_argument("--datagrams", type=int, default=100_000,
                    help="reliability: hostile datagrams per link (default 100000)")
+    b.add_argument("--batches", type=int, default=300,
+                   help="bus: flight batches per setup (default 300; and a third as many model/current queries)")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
                    help="paper: full SITL over MAVLink (default) or the controllers in process")
     b.add_argument("--noise", choices=["none", "paper"], default="none",
