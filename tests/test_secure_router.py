@@ -197,3 +197,21 @@ def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_pat
         if sitl is not None:
             sitl.close()
         router.stop()
+
+
+@pytest.mark.parametrize("content", [None, b"{mode: ", b'{"modex": 1}', b'{"mode": 5}', b"\xff\xfe\x00junk",
+                                     b'{"connect": {"endpoints": "tcp/1.2.3.4:1"}}'])
+def test_a_bad_zenoh_config_is_one_line_and_exit_2(tmp_path, content):
+    path = tmp_path / "bad.json5"
+    if content is not None:
+        path.write_bytes(content)
+    runs = [[sys.executable, "-m", "autopilot.cli", "--state-dir", str(tmp_path / "s"), "--no-default-gcs",
+             "--gcs", "udpin:127.0.0.1:0", "--zenoh-config", str(path), "--allow-unsigned-models"],
+            [sys.executable, "-m", "autopilot.learning.learner_node", "--zenoh-config", str(path),
+             "--allow-unsigned-models"],
+            [sys.executable, "-m", "gcs_tools.cli", "--timeout", "1", "model", "current", "--zenoh-config", str(path)],
+            [sys.executable, "-m", "gcs_tools.cli", "router", "--config", str(path)]]
+    for argv in runs:
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1 and "bad.json5" in lines[0], (argv[2], done.stderr)

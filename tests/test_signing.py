@@ -389,3 +389,31 @@ def test_a_secure_link_must_be_on_loopback():
     with pytest.raises(LinkError, match="loopback"):
         open_link("udpout:10.1.2.3:14550", secure=True)
     open_link("udpin:127.0.0.1:0", secure=True).close()
+
+
+def test_the_telemetry_log_keeps_no_signature_and_no_key(tmp_path):
+    import io
+    from autopilot.gcs.links import TelemetryLog
+    s = Signing(None)
+    s.set_key(KEY)
+    buf = io.BytesIO()
+    link = open_link("udpin:127.0.0.1:0", TelemetryLog(buf), signing=s, secure=True)
+    try:
+        link.send(link.pack(M.MAVLink_heartbeat_message(1, 3, 0, 0, 4, 3)))
+        holder = SignedGcs(KEY, seed=11)
+        link.parse(holder.signed(M.MAVLink_param_set_message(1, 1, b"LQR_Q_V", 250.0, 9)))
+        link.parse(M.MAVLink_setup_signing_message(1, 1, list(OTHER), 5).pack(M.MAVLink(None, 255, 190)))
+    finally:
+        link.close()
+    data = buf.getvalue()
+    assert OTHER not in data and KEY not in data
+    frames = []
+    reader = new_mavlink(255, 190)
+    i = 0
+    while i < len(data):                       # '>Q' stamp, then one frame
+        frame_len = 12 + data[i + 9]
+        frames.append(data[i + 8:i + 8 + frame_len])
+        i += 8 + frame_len
+    kinds = [parse_datagram(reader, f)[0].get_type() for f in frames]
+    assert kinds == ["HEARTBEAT", "PARAM_SET"], "SETUP_SIGNING is never logged"
+    assert not any(f[2] & M.MAVLINK_IFLAG_SIGNED for f in frames)
