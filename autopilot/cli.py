@@ -19,7 +19,8 @@ from .flightlog import FlightLog
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
 from .gcs.signing import SIGNING_FILE, Signing, key_id, read_key_file
 from .learning.bundle import read_key
-from .learning.bus import Keys, check_key_policy, listening_locators, one_line, zenoh_config
+from .learning.bus import (Keys, add_session_args, check_key_policy, listening_locators, one_line,
+                           session_endpoints, zenoh_config)
 from .learning.defaults import default_bundle_path
 from .model_link import ModelLink, ModelValidator, load_initial_model, load_revision_floor
 from .loop import AutopilotLoop
@@ -71,11 +72,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--model-key-file", type=Path, default=None,
                     help="file with the shared HMAC key: every model (initial and updates), flight batch and "
                          "verdict is signed with it; required when zenoh reaches beyond this machine")
-    ap.add_argument("--allow-unsigned-models", action="store_true",
-                    help="take model updates without a key even when zenoh reaches beyond this machine")
-    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
-                    help="zenoh session config (JSON5: a router to join with TLS and user/password, as "
-                         "morph-gcs router --generate writes it); --zenoh-listen/--zenoh-connect add to it")
+    add_session_args(ap, "--model-key-file")
     ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
                     help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)")
     ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -103,17 +100,8 @@ def signing_summary(signing: Signing) -> str:
     return f"MAVLink signing on, key {key_id(signing.key)}: unsigned, wrongly signed and replayed frames refused"
 
 
-def zenoh_endpoints(args) -> tuple[tuple | None, tuple | None]:
-    """(listen, connect) for the session: the flags, else the defaults, else (with --zenoh-config and
-    no flags) whatever the config file says."""
-    if args.zenoh_config is not None:
-        return (tuple(args.zenoh_listen) if args.zenoh_listen else None,
-                tuple(args.zenoh_connect) if args.zenoh_connect else None)
-    return tuple(args.zenoh_listen or (DEFAULT_ZENOH_LISTEN,)), tuple(args.zenoh_connect)
-
-
 def open_model_link(args, blob: bytes, model, key, airframe, params, writer, floor: int):
-    listen, connect = zenoh_endpoints(args)
+    listen, connect = session_endpoints(args, (DEFAULT_ZENOH_LISTEN,), ())
     check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-autopilot")
     config = zenoh_config(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
                           config_file=args.zenoh_config)

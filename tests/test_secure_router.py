@@ -18,6 +18,7 @@ import zenoh
 from autopilot.learning.bundle import pack_bundle, read_bundle, save_bundle, unpack_bundle
 from autopilot.learning.bus import Keys, zenoh_config
 from autopilot.learning.defaults import default_bundle_path
+from gcs_tools.bench.bus import throwaway_pki
 from gcs_tools.cli import main as gcs
 from gcs_tools.learning.router_config import ROLES
 
@@ -25,21 +26,12 @@ pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs t
 KEY = b"the loop's shared key"
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
-    """A CA valid for a day and a router certificate it signed for localhost / 127.0.0.1."""
+    """A throwaway CA valid for a day and a router certificate it signed for localhost / 127.0.0.1."""
     d = tmp_path_factory.mktemp("pki")
-    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
-             "-subj", "/CN=throwaway test CA", cwd=d)
-    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr",
-             "-subj", "/CN=localhost", cwd=d)
-    (d / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    _openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-             "-out", "router.pem", "-days", "1", "-extfile", "san.cnf", cwd=d)
+    ca, cert, key = throwaway_pki(d)
+    assert (ca.name, cert.name, key.name) == ("ca.pem", "router.pem", "router.key")
     return d
 
 

@@ -114,6 +114,24 @@ def check_key_policy(listen, connect, config_file, key: bytes | None, allow_unsi
                     f"shared key there (give the key file, or --allow-unsigned-models to go without one)")
 
 
+def add_session_args(ap, key_flag: str) -> None:
+    """The flags every process of the loop shares for joining securely (``key_flag`` names its key file flag)."""
+    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                    help="zenoh session config (JSON5: a router to join with TLS and user/password, as "
+                         "morph-gcs router --generate writes it); --zenoh-listen/--zenoh-connect add to it")
+    ap.add_argument("--allow-unsigned-models", action="store_true",
+                    help=f"run without {key_flag} even when zenoh reaches beyond this machine")
+
+
+def session_endpoints(args, default_listen: tuple, default_connect: tuple) -> tuple[tuple | None, tuple | None]:
+    """(listen, connect) from ``--zenoh-listen``/``--zenoh-connect``; without them the defaults, or, with
+    ``--zenoh-config``, None: what the config file says."""
+    if args.zenoh_config is not None:
+        return (tuple(args.zenoh_listen) if args.zenoh_listen else None,
+                tuple(args.zenoh_connect) if args.zenoh_connect else None)
+    return tuple(args.zenoh_listen or default_listen), tuple(args.zenoh_connect or default_connect)
+
+
 def _json_mac(key: bytes, doc: dict) -> str:
     canonical = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
     return hmac.new(key, canonical, hashlib.sha256).hexdigest()

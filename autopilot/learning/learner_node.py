@@ -31,8 +31,9 @@ from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
 from .bundle import BundleAuthError, BundleError, read_key, unpack_bundle
-from .bus import (AuthError, Freshness, Keys, Presence, check_key_policy, listening_locators, one_line, open_json,
-                  undeclare_all, unpack_flight_batch, wait_matching, zenoh_config)
+from .bus import (AuthError, Freshness, Keys, Presence, add_session_args, check_key_policy, listening_locators,
+                  one_line, open_json, session_endpoints, undeclare_all, unpack_flight_batch, wait_matching,
+                  zenoh_config)
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
@@ -231,11 +232,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--key-file", type=Path, default=None,
                     help="shared HMAC key: sign updates; take only signed models, flight data, verdicts and "
                          "retrain requests (required when zenoh reaches beyond this machine)")
-    ap.add_argument("--allow-unsigned-models", action="store_true",
-                    help="run without a key even when zenoh reaches beyond this machine")
-    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
-                    help="zenoh session config (a router with TLS and user/password, as morph-gcs router "
-                         "--generate writes it); --zenoh-connect/--zenoh-listen add to it")
+    add_session_args(ap, "--key-file")
     ap.add_argument("--airframe", type=Path, default=None, help="the known g(x) (default: the autopilot's airframe)")
     ap.add_argument("--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too")
     ap.add_argument("--buffer-dir", type=Path, default=None,
@@ -263,12 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                                iterations=args.iterations, classifier_iterations=args.classifier_iterations)
         offline = load_dataset(args.data) if args.data else None
         learner = Learner(airframe, base, config, key, args.buffer_dir, offline)
-        if args.zenoh_config is not None:
-            connect = tuple(args.zenoh_connect) if args.zenoh_connect else None
-            listen = tuple(args.zenoh_listen) if args.zenoh_listen else None
-        else:
-            connect = tuple(args.zenoh_connect or (DEFAULT_CONNECT,))
-            listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
+        listen, connect = session_endpoints(args, ("tcp/127.0.0.1:0",), (DEFAULT_CONNECT,))
         check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-learner")
         session = zenoh.open(zenoh_config(listen=listen, connect=connect,
                                           mode=None if args.zenoh_config else "peer", config_file=args.zenoh_config))

@@ -41,8 +41,9 @@ GOAL_SECURED_OVER_PLAIN = 2.0
 _KEY = b"benchmark key"
 
 
-def _throwaway_pki(d: Path) -> tuple[Path, Path, Path] | None:
-    """(ca, cert, key) for localhost, made with the openssl command; None without it."""
+def throwaway_pki(d: Path) -> tuple[Path, Path, Path] | None:
+    """(ca, cert, key) for localhost / 127.0.0.1, a CA valid for a day, made with the openssl command;
+    None without it. For benchmarks and tests only: a real setup's CA is the operator's."""
     if shutil.which("openssl") is None:
         return None
 
@@ -130,7 +131,7 @@ def _plain_router(batches, queries) -> dict:
 
 
 def _secured_router(batches, queries, d: Path) -> dict | None:
-    pki = _throwaway_pki(d)
+    pki = throwaway_pki(d)
     if pki is None:
         return None
     ca, cert, key = pki
