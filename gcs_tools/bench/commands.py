@@ -8,6 +8,7 @@ from pathlib import Path
 def _bench(args) -> int:
     from . import autopilot as bench_autopilot
     from . import bus as bench_bus
+    from . import signing as bench_signing
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
@@ -23,6 +24,8 @@ def _bench(args) -> int:
         results["reliability"] = bench_reliability.run(args.datagrams)
     if args.which in ("bus", "all"):
         results["bus"] = bench_bus.run(args.batches)
+    if args.which in ("signing", "all"):
+        results["signing"] = bench_signing.run()
     if args.which in ("paper", "all"):
         results["paper"] = bench_paper.run(args.through, args.noise, plots=args.plots)
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
@@ -32,7 +35,8 @@ def _bench(args) -> int:
         md = bench_paper.markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
-                 ("reliability", bench_reliability), ("bus", bench_bus), ("paper", bench_paper),
+                 ("reliability", bench_reliability), ("bus", bench_bus), ("signing", bench_signing),
+                 ("paper", bench_paper),
                  ("paper_noise", bench_paper))
         md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
@@ -47,7 +51,8 @@ def _bench(args) -> int:
 
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "paper", "all"],
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper",
+                                            "all"],
                    help="which benchmark (all: every one, as make bench runs them)")
     b.add_argument("--json", type=Path, default=None)
     b.add_argument("--markdown", type=Path, default=None)
