@@ -272,3 +272,21 @@ def test_the_autopilot_and_learner_refuse_an_unkeyed_loop_off_the_machine(tmp_pa
         assert done.returncode == 2
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and "beyond this machine" in lines[0], done.stderr
+
+
+def test_model_sign_gives_a_bundle_the_key_and_a_new_revision(tmp_path, capsys):
+    from gcs_tools.cli import main as gcs
+    key_file = tmp_path / "k"
+    key_file.write_bytes(KEY)
+    out = tmp_path / "signed.morph"
+    assert gcs(["model", "sign", str(default_bundle_path()), "--out", str(out), "--key-file", str(key_file)]) == 0
+    signed = read_bundle(out.read_bytes(), KEY)
+    shipped = read_bundle(default_bundle_path().read_bytes())
+    assert signed.revision > shipped.revision and signed.meta == shipped.meta
+    assert all((signed.arrays[k] == shipped.arrays[k]).all() for k in shipped.arrays)
+    (tmp_path / "junk.morph").write_bytes(b"\x80\x04pickle")
+    for argv in (["model", "sign", str(tmp_path / "missing.morph"), "--out", str(out), "--key-file", str(key_file)],
+                 ["model", "sign", str(tmp_path / "junk.morph"), "--out", str(out), "--key-file", str(key_file)],
+                 ["model", "sign", str(default_bundle_path()), "--out", str(out)]):
+        assert gcs(argv) == 2
+    assert read_bundle(out.read_bytes(), KEY).digest == signed.digest, "a failed sign leaves the output alone"

@@ -62,8 +62,30 @@ def _bus(args):
     return Bus(endpoint, Path(args.zenoh_config) if args.zenoh_config else None, read_key(args.key_file))
 
 
+def _sign(args) -> int:
+    """Re-pack a bundle with the loop's HMAC (and a new revision): an initial model for a vehicle that
+    requires the key, such as the shipped one."""
+    from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle
+    from morph_core.atomic import write_atomic
+    if args.bundle is None or args.out is None or args.key_file is None:
+        raise MorphError("model sign needs BUNDLE, --out and --key-file")
+    try:
+        b = read_bundle(args.bundle.read_bytes())
+    except OSError as exc:
+        raise MorphError(f"cannot read {args.bundle}: {exc.strerror}") from None
+    except BundleError as exc:
+        raise MorphError(f"{args.bundle}: {exc}") from None
+    blob = pack_bundle(b.meta, b.arrays, read_key(args.key_file))
+    write_atomic(args.out, blob)
+    signed = read_bundle(blob)
+    print(f"wrote {args.out}: model {signed.digest[:12]}, revision {signed.revision}, signed")
+    return 0
+
+
 def _model(args) -> int:
     from . import bus_tools
+    if args.action == "sign":
+        return _sign(args)
     bus = _bus(args)
     if args.action == "current":
         info = bus_tools.model_current(bus, args.sysid, args.out, args.timeout)
@@ -167,11 +189,12 @@ def add_commands(sub, timeout) -> None:
     zen.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
     zen.add_argument("--json", action="store_true")
     mo = sub.add_parser("model", parents=[zen], help="the vehicle's learned model over zenoh")
-    mo.add_argument("action", choices=["current", "push", "status"],
+    mo.add_argument("action", choices=["current", "push", "status", "sign"],
                     help="current: show/save the flying model; push BUNDLE: offer an update and print the verdict; "
-                         "status: print verdicts as they come")
+                         "status: print verdicts as they come; sign BUNDLE --out FILE --key-file KEY: the same "
+                         "model with the loop's HMAC and a new revision")
     mo.add_argument("bundle", nargs="?", type=Path, default=None)
-    mo.add_argument("--out", type=Path, default=None, help="current: save the bundle here")
+    mo.add_argument("--out", type=Path, default=None, help="current: save the bundle here; sign: write it here")
     mo.add_argument("--seconds", type=float, default=0.0, help="status: stop after this long (0: Ctrl-C)")
     mo.set_defaults(func=_model)
     le = sub.add_parser("learner", parents=[zen], help="ask the learner (status, retrain)")
