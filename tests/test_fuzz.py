@@ -75,6 +75,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     loop._control(trim_step(t_us, identity), time.monotonic(), time.perf_counter())
     assert v.set_mode(15).ok and v.arm().ok
     params_before = dict(v.params.values)
+    target_before = v.target
     hostile = HostileGcs(seed=11)
     parser = new_mavlink(255, 190)
 
@@ -100,6 +101,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     assert v.params.values == params_before
     assert v.missions.items == small_mission()
     assert v.armed and v.mode == 15, "a hostile frame disarmed the vehicle or changed its mode"
+    assert v.target == target_before and v.span_override is None, "a hostile frame changed a target"
 
 
 def test_command_int_forms_of_every_command(loop_in_process):

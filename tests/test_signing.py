@@ -417,3 +417,13 @@ def test_the_telemetry_log_keeps_no_signature_and_no_key(tmp_path):
     kinds = [parse_datagram(reader, f)[0].get_type() for f in frames]
     assert kinds == ["HEARTBEAT", "PARAM_SET"], "SETUP_SIGNING is never logged"
     assert not any(f[2] & M.MAVLINK_IFLAG_SIGNED for f in frames)
+
+
+def test_a_flood_of_setup_signing_gets_one_answer_per_second(signed_loop):
+    loop = signed_loop
+    holder = SignedGcs(KEY, seed=12)
+    before = sum("SETUP_SIGNING refused" in t for t in loop.texts)
+    for _ in range(500):
+        _feed(loop, loop.links[0], holder.signed(M.MAVLink_setup_signing_message(1, 1, list(OTHER), 0)))
+    assert sum("SETUP_SIGNING refused" in t for t in loop.texts) - before <= 1
+    assert loop.signing.key == KEY

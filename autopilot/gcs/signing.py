@@ -328,19 +328,29 @@ class Signing:
 
 
 class SigningService:
-    """SETUP_SIGNING: taken from a secure link only, as the spec allows."""
+    """SETUP_SIGNING: taken from a secure link only, as the spec allows.
 
-    def __init__(self, signing: Signing, out):
+    A refusal is answered on its link at most once per REFUSAL_REPLY_PERIOD_S, so a
+    flood of SETUP_SIGNING cannot turn the vehicle into a STATUSTEXT source."""
+
+    REFUSAL_REPLY_PERIOD_S = 1.0
+
+    def __init__(self, signing: Signing, out, clock: Callable[[], float] = time.monotonic):
         self.signing = signing
         self.out = out
+        self.clock = clock
         self.refused = 0
+        self._next_reply: dict[int, float] = {}
 
     def handle(self, link, msg) -> bool:
         if msg.get_type() != "SETUP_SIGNING":
             return False
         if not getattr(link, "secure", False):
             self.refused += 1
-            self.out.statustext(_MAV_SEVERITY_WARNING, "SETUP_SIGNING refused: not a secure link", link)
+            now = self.clock()
+            if now >= self._next_reply.get(id(link), 0.0):
+                self._next_reply[id(link)] = now + self.REFUSAL_REPLY_PERIOD_S
+                self.out.statustext(_MAV_SEVERITY_WARNING, "SETUP_SIGNING refused: not a secure link", link)
             return True
         key = bytes(msg.secret_key)
         ts = int(msg.initial_timestamp)

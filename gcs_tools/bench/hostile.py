@@ -139,7 +139,8 @@ class HostileGcs:
         elif c == M.MAV_CMD_DO_SET_MODE:
             f["param2"] = r.choice(_NOT_A_MODE)
         elif c == M.MAV_CMD_DO_CHANGE_ALTITUDE:
-            f["param1"] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, -1.0, 0.0, 20000.0))
+            # out of ALT_MIN..ALT_MAX in every frame: in a relative one, -1 or 0 m is a legitimate target
+            f["param1"] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, -20000.0, 20000.0))
         elif c == M.MAV_CMD_DO_CHANGE_SPEED:
             f["param2"] = r.choice((math.nan, math.inf, -1.0, 1e38, -1e38, 0.0, 5.0, 500.0))
         elif c == M.MAV_CMD_MISSION_START:
