@@ -136,7 +136,9 @@ def _status(args) -> int:
 
 def add_commands(sub, vehicle) -> None:
     s = sub.add_parser("signing", parents=[vehicle], help="MAVLink 2 signing: setup | remove | status")
-    s.add_argument("action", choices=["setup", "remove", "status"])
+    s.add_argument("action", choices=["setup", "remove", "status"],
+                   help="setup: the key on both ends; remove: signing off on the vehicle (a secure link); "
+                        "status: how the vehicle's heartbeats are signed")
     s.add_argument("--key-file", default=None,
                    help="the ground's key file (64 hex digits; setup makes it, mode 0600, if missing)")
     s.add_argument("--passphrase", default=None,
