@@ -191,9 +191,23 @@ def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_pat
         router.stop()
 
 
-@pytest.mark.parametrize("content", [None, b"{mode: ", b'{"modex": 1}', b'{"mode": 5}', b"\xff\xfe\x00junk",
-                                     b'{"connect": {"endpoints": "tcp/1.2.3.4:1"}}'])
-def test_a_bad_zenoh_config_is_one_line_and_exit_2(tmp_path, content):
+HOSTILE_CONFIGS = [None, b"{mode: ", b'{"modex": 1}', b'{"mode": 5}', b"\xff\xfe\x00junk",
+                   b'{"connect": {"endpoints": "tcp/1.2.3.4:1"}}']
+
+
+@pytest.mark.parametrize("content", HOSTILE_CONFIGS)
+def test_a_bad_zenoh_config_is_refused_in_one_line(tmp_path, content):
+    from autopilot.learning.bus import BusConfigError
+    path = tmp_path / "bad.json5"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(BusConfigError) as info:
+        zenoh_config(listen=None, connect=None, mode=None, config_file=path)
+    assert "\n" not in str(info.value) and "bad.json5" in str(info.value) and ".rs:" not in str(info.value)
+
+
+@pytest.mark.parametrize("content", HOSTILE_CONFIGS[:2])
+def test_a_bad_zenoh_config_ends_every_cli_in_one_line_and_exit_2(tmp_path, content):
     path = tmp_path / "bad.json5"
     if content is not None:
         path.write_bytes(content)
