@@ -16,6 +16,7 @@ from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, 
 
 from .bench import commands as bench_commands
 from .client import commands as client_commands
+from .client import signing as signing_commands
 from .learning import commands as learning_commands
 from .sitl import commands as sitl_commands
 
@@ -26,6 +27,8 @@ CONNECT_HELP = (f"how to reach the vehicle: udpin:HOST:PORT (listen; port 0 = fr
                 f"morph-gcs sitl recorded in its run file, else {client_commands.DEFAULT_CONNECT}")
 SYSID_HELP = ("the vehicle's MAVLink system id, 1..255 (default: the only vehicle of a running morph-gcs sitl, "
               "else the first heard; zenoh commands: else 1)")
+SIGNING_KEY_HELP = ("sign every frame with this MAVLink 2 key file (64 hex digits) and take only frames signed "
+                    "with it (see morph-gcs signing)")
 TIMEOUT_HELP = f"seconds to wait for the vehicle or a zenoh peer (default {DEFAULT_TIMEOUT_S:g})"
 
 
@@ -41,6 +44,7 @@ def _connection_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentPar
     vehicle = argparse.ArgumentParser(add_help=False, parents=[zenoh])
     vehicle.add_argument("--connect", default=argparse.SUPPRESS, type=mavlink_url(CONNECT_SCHEMES), metavar="URL",
                          help=CONNECT_HELP)
+    vehicle.add_argument("--signing-key", default=argparse.SUPPRESS, metavar="FILE", help=SIGNING_KEY_HELP)
     return zenoh, vehicle
 
 
@@ -51,11 +55,13 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", default=None, type=mavlink_url(CONNECT_SCHEMES), metavar="URL", help=CONNECT_HELP)
     ap.add_argument("--timeout", type=positive_float, default=DEFAULT_TIMEOUT_S, metavar="S", help=TIMEOUT_HELP)
     ap.add_argument("--sysid", type=system_id, default=None, help=SYSID_HELP)
+    ap.add_argument("--signing-key", default=None, metavar="FILE", help=SIGNING_KEY_HELP)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND",
                             help="what to do (morph-gcs COMMAND --help for its own flags)")
     zenoh, vehicle = _connection_parents()
     sitl_commands.add_commands(sub)
     client_commands.add_commands(sub, vehicle)
+    signing_commands.add_commands(sub, vehicle)
     learning_commands.add_commands(sub, zenoh)
     bench_commands.add_commands(sub)
     return ap

@@ -12,6 +12,12 @@ Zenoh calls back on its own threads: callbacks only queue, the main thread
 does the work, and a retrain runs on a worker thread so the learner keeps
 buffering and heartbeating meanwhile. Stopping cancels a retrain at its next
 progress report; a process is never left to exit with torch still running.
+
+With ``--key-file`` it signs its updates and takes flight batches, verdicts
+and retrain requests only when they are signed with the same key and newer
+than the last of their kind from that vehicle (a retrain request also at most
+RETRAIN_MAX_AGE_S old by this machine's clock); each refused kind is counted
+in that vehicle's status and logged once per vehicle.
 """
 from __future__ import annotations
 
@@ -38,8 +44,9 @@ from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, 
 from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
-from .bundle import BundleError, read_key, unpack_bundle
-from .bus import Keys, Presence, listening_locators, open_session, undeclare_all, unpack_flight_batch, wait_matching
+from .bundle import BundleAuthError, BundleError, read_key, unpack_bundle
+from .bus import (AuthError, Freshness, Keys, Presence, add_session_args, check_key_policy, listening_locators,
+                  open_json, open_session, session_endpoints, undeclare_all, unpack_flight_batch, wait_matching)
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
@@ -48,6 +55,7 @@ log = logging.getLogger("learner")
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 SUMMARY_PERIOD_S = 60.0          # routine adaptations are logged as one summary per vehicle per period
 CANCEL_WAIT_S = 5.0
+RETRAIN_MAX_AGE_S = 120.0      # a signed retrain request older than this is stale (or replayed after a restart)
 
 
 class RetrainCancelled(Exception):
@@ -91,7 +99,8 @@ class Tally:
 
 
 class VehicleLearning:
-    """One vehicle the learner serves: its learner core, update publisher, presence and open proposals."""
+    """One vehicle the learner serves: its learner core, update publisher, presence, open proposals, and
+    (with a key) the newest revision taken on each of its topics and the count of refused messages."""
 
     def __init__(self, session: zenoh.Session, sysid: int, learner: Learner):
         self.sysid, self.keys, self.learner = sysid, Keys(sysid), learner
@@ -102,6 +111,8 @@ class VehicleLearning:
         self.published = 0
         self.synced = False
         self.tally = Tally()
+        self.fresh = Freshness()
+        self.refused: dict[str, int] = {}
 
     def close(self) -> None:
         undeclare_all(self.updates)
@@ -173,7 +184,13 @@ class LearnerNode:
         return {**v.learner.status(), "sysid": sysid, "published": v.published, "dropped_events": self.dropped,
                 "bad_batches": self.bad_batches,
                 "training": self.training_progress if self._training else "", "last_error": self.last_error,
-                "fleet": sorted(self.vehicles)}
+                "fleet": sorted(self.vehicles), "signed": v.learner.key is not None, "refused": dict(v.refused)}
+
+    def _refuse(self, v: VehicleLearning, kind: str, reason: str) -> None:
+        """A message not signed with the key, or not fresh: dropped, counted, and logged once per vehicle and kind."""
+        if kind not in v.refused:
+            log.warning("vehicle %d: refused %s: %s (further ones are counted)", v.sysid, kind, reason)
+        v.refused[kind] = v.refused.get(kind, 0) + 1
 
     def vehicle(self, sysid: int) -> VehicleLearning:
         """The vehicle's state, created (and synced with the vehicle's model) on first use."""
@@ -220,10 +237,11 @@ class LearnerNode:
 
     def _on_status(self, v: VehicleLearning, payload: bytes) -> None:
         try:
-            status = json.loads(payload)
-        except ValueError:
+            status = open_json(payload, v.learner.key, v.fresh, v.keys.model_status)
+        except AuthError as exc:
+            self._refuse(v, "model/status", str(exc))
             return
-        if not isinstance(status, dict):
+        except ValueError:
             return
         digest = str(status.get("digest", ""))
         accepted = status.get("accepted") is True
@@ -277,17 +295,40 @@ class LearnerNode:
     def _on_data(self, v: VehicleLearning, payload: bytes) -> None:
         """One flight batch off the bus; one that cannot be used is dropped, counted and reported once."""
         try:
-            _, cols = unpack_flight_batch(payload)
-            if any(np.ndim(c) != 1 for c in cols.values()):
-                raise ValueError("columns must be one-dimensional")
+            _, cols = unpack_flight_batch(payload, v.learner.key, v.fresh, v.keys.flight_data)
+        except (AuthError, BundleAuthError) as exc:
+            self._refuse(v, "flight_data", str(exc))
+            return
         except (BundleError, ValueError, KeyError, MorphError) as exc:
             self._bad_batch(v, exc)
+            return
+        if any(np.ndim(c) != 1 for c in cols.values()):
+            self._bad_batch(v, ValueError("columns must be one-dimensional"))
             return
         try:
             for blob in v.learner.add_batch(cols):
                 self._propose(v, blob, "online adaptation")
         except Exception as exc:   # bytes from the bus never stop the learner
             self._bad_batch(v, exc)
+
+    def _on_retrain(self, v: VehicleLearning, payload: bytes) -> None:
+        """A retrain request from the ground; with a key only a signed, fresh and recent one starts a retrain."""
+        key = v.learner.key
+        try:
+            request = open_json(payload or b"{}", key, v.fresh, v.keys.learner_retrain)
+            if key is not None and time.time_ns() - request["revision"] > RETRAIN_MAX_AGE_S * 1e9:
+                raise AuthError(f"a retrain request more than {RETRAIN_MAX_AGE_S:g} s old")
+        except AuthError as exc:
+            self._refuse(v, "learner/retrain", str(exc))
+            return
+        except ValueError:
+            if key is not None:
+                self._refuse(v, "learner/retrain", "not a signed JSON request")
+                return
+            request = {}
+        iterations = request.get("iterations")
+        ok = isinstance(iterations, (int, float)) and not isinstance(iterations, bool) and 0 < iterations < 1e7
+        self._start_retrain(int(iterations) if ok else None)
 
     def _bad_batch(self, v: VehicleLearning, exc: Exception) -> None:
         self.bad_batches += 1
@@ -311,14 +352,7 @@ class LearnerNode:
         elif kind == "status":
             self._on_status(self.vehicle(sysid), payload)
         elif kind == "retrain":
-            self.vehicle(sysid)
-            try:
-                request = json.loads(payload or b"{}")
-            except ValueError:
-                request = {}
-            iterations = request.get("iterations") if isinstance(request, dict) else None
-            ok = isinstance(iterations, (int, float)) and not isinstance(iterations, bool) and 0 < iterations < 1e7
-            self._start_retrain(int(iterations) if ok else None)
+            self._on_retrain(self.vehicle(sysid), payload)
         self._after_training()
         now = time.monotonic()
         for v in self.vehicles.values():
@@ -385,7 +419,10 @@ def _parser() -> argparse.ArgumentParser:
                          "default tcp/127.0.0.1:0, a free loopback port)")
     ap.add_argument("--model", type=Path, default=None,
                     help="model to start from when the vehicle does not answer (default: the shipped one)")
-    ap.add_argument("--key-file", type=Path, default=None, help="shared HMAC key: sign updates, require signed models")
+    ap.add_argument("--key-file", type=Path, default=None, metavar="FILE",
+                    help="shared HMAC key: sign updates; take only signed models, flight data, verdicts and "
+                         "retrain requests (required when zenoh reaches beyond this machine)")
+    add_session_args(ap, "--key-file")
     ap.add_argument("--airframe", type=Path, default=None, help="the known g(x) (default: the autopilot's airframe)")
     ap.add_argument("--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too")
     ap.add_argument("--buffer-dir", type=Path, default=None,
@@ -404,14 +441,18 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _endpoints(args) -> tuple[str, ...]:
-    if args.zenoh_connect:
-        return tuple(args.zenoh_connect)
-    if args.fleet:
+def _endpoints(args) -> tuple[tuple[str, ...] | None, tuple[str, ...] | None]:
+    """(listen, connect): the flags; without them a free loopback port and the running SITL's endpoints (its
+    run file) or DEFAULT_CONNECT; with ``--zenoh-config``, None for what the config file says."""
+    if args.zenoh_config is not None or args.zenoh_connect:
+        connect = (DEFAULT_CONNECT,)
+    elif args.fleet:
         found = runfile.fleet_router()
-        return (found,) if found else (DEFAULT_CONNECT,)
-    found = runfile.zenoh_endpoints(args.sysid[0] if args.sysid else None)
-    return tuple(found) if found else (DEFAULT_CONNECT,)
+        connect = (found,) if found else (DEFAULT_CONNECT,)
+    else:
+        found = runfile.zenoh_endpoints(args.sysid[0] if args.sysid else None)
+        connect = tuple(found) if found else (DEFAULT_CONNECT,)
+    return session_endpoints(args, ("tcp/127.0.0.1:0",), connect)
 
 
 def _serve(args) -> set[int] | None:
@@ -419,7 +460,7 @@ def _serve(args) -> set[int] | None:
         return None
     if args.sysid:
         return set(args.sysid)
-    hit = runfile.find_vehicle(None) if not args.zenoh_connect else None
+    hit = runfile.find_vehicle(None) if not (args.zenoh_connect or args.zenoh_config) else None
     return {hit[1]["sysid"]} if hit else {1}
 
 
@@ -438,15 +479,16 @@ def _run(args) -> int:
                            iterations=args.iterations, classifier_iterations=args.classifier_iterations)
     offline = load_dataset(args.data) if args.data else None
     serve = _serve(args)
-    connect = _endpoints(args)
+    listen, connect = _endpoints(args)
+    check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-learner")
     one = serve is not None and len(serve) == 1
 
     def make_learner(sysid: int) -> Learner:
         buffers = args.buffer_dir if (args.buffer_dir is None or one) else args.buffer_dir / f"vehicle{sysid}"
         return Learner(airframe, base, config, key, buffers, None)
 
-    listen = tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",))
-    session = open_session(listen=listen, connect=connect)
+    session = open_session(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
+                           config_file=args.zenoh_config)
     node = None
     finished = True
     try:
@@ -462,7 +504,8 @@ def _run(args) -> int:
                 f"{v.sysid} on model {v.learner.model.digest[:12]}"
                 + (" (the vehicle's)" if v.synced else " (vehicle not heard yet)") for v in vehicles)
         buffered = sum(sum(v.learner.buffers.counts().values()) for v in vehicles)
-        print(f"morph-learner: connected to {' '.join(connect)}" + (f", listening on {listening}" if listening else "")
+        joined = " ".join(connect) if connect else f"the endpoints of {args.zenoh_config}"
+        print(f"morph-learner: connected to {joined}" + (f", listening on {listening}" if listening else "")
               + f"; serving {who}; buffered {buffered} samples; ready", flush=True)
         node.run()
     finally:

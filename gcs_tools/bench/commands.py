@@ -28,10 +28,12 @@ def _stage(name: str, about: str, fn, *args, **kw):
 def _bench(args) -> int:
     check_output_files(("--json", args.json), ("--markdown", args.markdown))   # before minutes of work
     from . import autopilot as bench_autopilot
+    from . import bus as bench_bus
     from . import learning as bench_learning
     from . import paper as bench_paper
     from . import plant as bench_plant
     from . import reliability as bench_reliability
+    from . import signing as bench_signing
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = _stage("plant", f"{args.steps} steps in process, then over UDP", bench_plant.run,
@@ -46,6 +48,11 @@ def _bench(args) -> int:
         results["reliability"] = _stage("reliability", f"hostile datagrams ({args.datagrams} per link), floods, "
                                         "a lossy sim link, lockstep under load (minutes)", bench_reliability.run,
                                         args.datagrams)
+    if args.which in ("bus", "all"):
+        results["bus"] = _stage("bus", f"{args.batches} flight batches and model/current queries through direct "
+                                "peers, a plain router and the secured router", bench_bus.run, args.batches)
+    if args.which in ("signing", "all"):
+        results["signing"] = _stage("signing", "signing a frame out and checking one in", bench_signing.run)
     if args.which in ("paper", "all"):
         results["paper"] = _stage("paper", f"every controller through the scenario ({args.through}, noise "
                                   f"{args.noise})", bench_paper.run, args.through, args.noise, plots=args.plots,
@@ -58,7 +65,8 @@ def _bench(args) -> int:
         md = bench_paper.markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
-                 ("reliability", bench_reliability), ("paper", bench_paper), ("paper_noise", bench_paper))
+                 ("reliability", bench_reliability), ("bus", bench_bus), ("signing", bench_signing),
+                 ("paper", bench_paper), ("paper_noise", bench_paper))
         md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -72,9 +80,12 @@ def _bench(args) -> int:
 
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown (progress on stderr)")
-    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "paper", "all"],
+    b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper",
+                                     "all"],
                    help="which benchmark: plant, autopilot (whole loop), learning, reliability (hostile input, "
-                        "floods, a lossy sim link, load), paper (the controllers' comparison) or all of them")
+                        "floods, a lossy sim link, load), bus (the learning loop's transport, plain and secured), "
+                        "signing (MAVLink signing's cost per frame), paper (the controllers' comparison) or all of "
+                        "them")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON here")
     b.add_argument("--markdown", type=Path, default=None, metavar="PATH", help="write the Markdown tables here")
     b.add_argument("--steps", type=positive_int, default=20000, help="plant: steps per measurement")
@@ -82,6 +93,8 @@ def add_commands(sub) -> None:
     b.add_argument("--iterations", type=positive_int, default=6000, help="learning: DAIML meta-iterations")
     b.add_argument("--datagrams", type=positive_int, default=100_000,
                    help="reliability: hostile datagrams per link (default 100000)")
+    b.add_argument("--batches", type=positive_int, default=300,
+                   help="bus: flight batches per setup (default 300; and a third as many model/current queries)")
     b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
                    help="paper: full SITL over MAVLink (default) or the controllers in process")
     b.add_argument("--noise", choices=["none", "paper"], default="none",

@@ -8,20 +8,24 @@ from pathlib import Path
 
 from autopilot.learning.bundle import read_key
 from morph_core import runfile
-from morph_core.cliargs import non_negative_float, positive_float, positive_int, zenoh_endpoint
+from morph_core.cliargs import non_negative_float, port_number, positive_float, positive_int, zenoh_endpoint
 from morph_core.errors import MorphError
 
 DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def zenoh_target(args) -> tuple[list[str], int]:
-    """(endpoints, sysid) for the zenoh commands: ``--zenoh`` if given, else the running SITL's, else the default.
+def zenoh_target(args) -> tuple[list[str] | None, int]:
+    """(endpoints, sysid) for the zenoh commands: ``--zenoh`` if given; else, with ``--zenoh-config``, None
+    (the config's own endpoints); else the running SITL's; else the default.
 
     Without ``--sysid`` the vehicle is the running SITL's only one, else 1.
     """
     sysid = getattr(args, "sysid", None)
     if args.zenoh:
         return [args.zenoh], sysid or 1
+    if getattr(args, "zenoh_config", None) is not None:
+        return None, sysid or 1
     hit = runfile.find_vehicle(sysid)
     if hit is None:
         return [DEFAULT_ZENOH], sysid or 1
@@ -81,11 +85,40 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _bus(args):
+    """(bus, sysid): where ``morph-gcs`` joins zenoh (:func:`zenoh_target`), with the shared key (--key-file)."""
+    from .bus_tools import Bus
+    endpoints, sysid = zenoh_target(args)
+    return Bus(tuple(endpoints) if endpoints is not None else None, args.zenoh_config, read_key(args.key_file)), sysid
+
+
+def _sign(args) -> int:
+    """Re-pack a bundle with the loop's HMAC (and a new revision): an initial model for a vehicle that
+    requires the key, such as the shipped one."""
+    from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle
+    from morph_core.atomic import write_atomic
+    if args.bundle is None or args.out is None or args.key_file is None:
+        raise MorphError("model sign needs BUNDLE, --out and --key-file")
+    try:
+        b = read_bundle(args.bundle.read_bytes())
+    except OSError as exc:
+        raise MorphError(f"cannot read {args.bundle}: {exc.strerror}") from None
+    except BundleError as exc:
+        raise MorphError(f"{args.bundle}: {exc}") from None
+    blob = pack_bundle(b.meta, b.arrays, read_key(args.key_file))
+    write_atomic(args.out, blob)
+    signed = read_bundle(blob)
+    print(f"wrote {args.out}: model {signed.digest[:12]}, revision {signed.revision}, signed")
+    return 0
+
+
 def _model(args) -> int:
     from . import bus_tools
-    endpoints, sysid = zenoh_target(args)
+    if args.action == "sign":
+        return _sign(args)
+    bus, sysid = _bus(args)
     if args.action == "current":
-        info = bus_tools.model_current(endpoints, sysid, args.out, args.timeout)
+        info = bus_tools.model_current(bus, sysid, args.out, args.timeout)
         print(json.dumps(info, indent=2) if args.json else
               f"model {info['sha256'][:12]}: spans {', '.join(f'{x:g}' for x in info['spans'])}, "
               f"{info['bytes']} bytes" + (f", saved to {info['saved']}" if info["saved"] else ""))
@@ -93,25 +126,25 @@ def _model(args) -> int:
     if args.action == "push":
         if args.bundle is None:
             raise MorphError("model push needs BUNDLE")
-        verdict = bus_tools.model_push(endpoints, sysid, args.bundle, args.timeout)
+        verdict = bus_tools.model_push(bus, sysid, args.bundle, args.timeout)
         print(json.dumps(verdict, indent=2) if args.json else
               f"{'accepted' if verdict['accepted'] else 'rejected'}: {verdict['reason']}")
         return 0 if verdict["accepted"] else 1
     emit = (lambda v: print(json.dumps(v), flush=True)) if args.json else \
         (lambda v: print(f"{v.get('digest', '')[:12] or '?':12}  {'accepted' if v['accepted'] else 'rejected'}: "
                          f"{v['reason']}", flush=True))
-    bus_tools.model_status(endpoints, sysid, args.seconds, emit)
+    bus_tools.model_status(bus, sysid, args.seconds, emit)
     return 0
 
 
 def _learner(args) -> int:
     from . import bus_tools
-    endpoints, sysid = zenoh_target(args)
+    bus, sysid = _bus(args)
     if args.action == "retrain":
-        bus_tools.learner_retrain(endpoints, sysid, args.iterations, args.timeout)
+        bus_tools.learner_retrain(bus, sysid, args.iterations, args.timeout)
         print("retrain requested; the new model arrives as a model update (watch: morph-gcs model status)")
         return 0
-    status = bus_tools.learner_status(endpoints, sysid, args.timeout)
+    status = bus_tools.learner_status(bus, sysid, args.timeout)
     if args.json:
         print(json.dumps(status, indent=2))
     else:
@@ -128,10 +161,25 @@ def _learner(args) -> int:
 
 def _router(args) -> int:
     from . import bus_tools
+    if args.generate:
+        from .router_config import generate
+        missing = [f"--{n}" for n in ("host", "cert", "key", "ca") if getattr(args, n) is None]
+        if missing:
+            raise MorphError(f"router --generate needs {', '.join(missing)}")
+        written = generate(Path(args.generate), host=args.host, cert=Path(args.cert), key=Path(args.key),
+                           ca=Path(args.ca), port=args.port, listen=(args.listen or [None])[0])
+        for name, path in written.items():
+            print(f"{name:>12}: {path}")
+        print(f"run the router:  morph-gcs router --config {written['router']}\n"
+              f"then each machine its own file (mode 0600, it holds a password): morph-autopilot --zenoh-config "
+              f"autopilot.json5 --model-key-file KEY; morph-learner --zenoh-config learner.json5 --key-file KEY; "
+              f"morph-gcs model|learner ... --zenoh-config gcs.json5 --key-file KEY")
+        return 0
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
-    bus_tools.run_router(args.listen or ["tcp/0.0.0.0:7447"], lambda: bool(stop))
+    listen = args.listen or ([] if args.config else [DEFAULT_ROUTER_LISTEN])
+    bus_tools.run_router(listen, lambda: bool(stop), Path(args.config) if args.config else None)
     return 0
 
 
@@ -171,14 +219,22 @@ def add_commands(sub, zenoh_parent) -> None:
     zen.add_argument("--zenoh", default=None, type=zenoh_endpoint, metavar="ENDPOINT",
                      help="the autopilot's zenoh endpoint or a router (default: what a running morph-gcs sitl "
                           f"wrote in its run file, else {DEFAULT_ZENOH})")
+    zen.add_argument("--zenoh-config", default=None, type=Path, metavar="FILE",
+                     help="zenoh session config (a secured router: morph-gcs router --generate writes gcs.json5); "
+                          "without --zenoh its endpoints are used and --sysid defaults to 1")
+    zen.add_argument("--key-file", default=None, type=Path, metavar="FILE",
+                     help="the loop's shared key: take only verdicts signed with it, sign retrain requests; "
+                          "model sign: the key to sign with")
     zen.add_argument("--json", action="store_true", help="print JSON")
     mo = sub.add_parser("model", parents=[zen], help="the vehicle's learned model over zenoh")
-    mo.add_argument("action", choices=["current", "push", "status"],
+    mo.add_argument("action", choices=["current", "push", "status", "sign"],
                     help="current: show/save the flying model; push BUNDLE: offer an update and print the verdict; "
-                         "status: print verdicts as they come")
+                         "status: print verdicts as they come; sign BUNDLE --out FILE --key-file KEY: the same "
+                         "model with the loop's HMAC and a new revision")
     mo.add_argument("bundle", nargs="?", type=Path, default=None, metavar="BUNDLE",
-                    help="push: the model bundle (.morph) to offer")
-    mo.add_argument("--out", type=Path, default=None, metavar="PATH", help="current: save the bundle here")
+                    help="push: the model bundle (.morph) to offer; sign: the bundle to sign")
+    mo.add_argument("--out", type=Path, default=None, metavar="PATH",
+                    help="current: save the bundle here; sign: write the signed bundle here")
     mo.add_argument("--seconds", type=non_negative_float, default=0.0, metavar="S",
                     help="status: stop after this long (0: Ctrl-C)")
     mo.set_defaults(func=_model)
@@ -187,7 +243,22 @@ def add_commands(sub, zenoh_parent) -> None:
                     help="status: what the learner holds for the vehicle; retrain: start a retrain now")
     le.add_argument("--iterations", type=positive_int, default=None, help="retrain: DAIML iterations")
     le.set_defaults(func=_learner)
-    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine, or a fleet)")
+    ro = sub.add_parser("router", help="run a zenoh router (for a learner on another machine, or a fleet), "
+                                       "plain or secured")
     ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
-                    help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+                    help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_LISTEN}, or the config's; "
+                         "tcp/0.0.0.0:7447 serves every interface, to anyone who reaches it)")
+    ro.add_argument("--config", default=None, type=Path, metavar="FILE",
+                    help="run with this router config (TLS, users, access control: from --generate)")
+    ro.add_argument("--generate", default=None, type=Path, metavar="DIR",
+                    help="write a secured router's config and one client config per role into DIR, then exit")
+    ro.add_argument("--host", default=None, metavar="HOST",
+                    help="generate: the router's host name or address, as the other machines reach it and its "
+                         "certificate names it")
+    ro.add_argument("--port", type=port_number, default=7447, metavar="PORT", help="generate: TLS port (default 7447)")
+    ro.add_argument("--cert", default=None, type=Path, metavar="FILE",
+                    help="generate: the router's certificate (PEM, signed by --ca)")
+    ro.add_argument("--key", default=None, type=Path, metavar="FILE", help="generate: the router's private key (PEM)")
+    ro.add_argument("--ca", default=None, type=Path, metavar="FILE",
+                    help="generate: the CA certificate the clients check the router with")
     ro.set_defaults(func=_router, own_signals=True)

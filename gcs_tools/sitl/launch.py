@@ -14,7 +14,7 @@ from morph_core.errors import MorphError
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
 _ZENOH_LINE = re.compile(r"zenoh listening on (.*?)(?:,|$)")
-_INFO_LINE = re.compile(r"^morph-autopilot: model ")
+_INFO_LINE = re.compile(r"^morph-autopilot: (model |MAVLink signing )")
 _ROUTER_LINE = re.compile(r"router: listening on ([^\s;]+)")
 # stderr mode: hold the child's stderr while it starts (a failure is reported in one line that quotes
 # it), then pass it through to ours. With subprocess.PIPE it is only kept, for stop() to return.
@@ -149,7 +149,8 @@ class AutopilotProcess(Child):
     name = "morph-autopilot"
 
     def __init__(self, plant_port: int, state_dir, *args: str, stderr=subprocess.PIPE):
-        zenoh = [] if ("--no-zenoh" in args or "--zenoh-listen" in args) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
+        own = ("--no-zenoh", "--zenoh-listen", "--zenoh-config")
+        zenoh = [] if any(flag in args for flag in own) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
         self._start([sys.executable, "-m", "autopilot.cli", "--sim", f"udpout:127.0.0.1:{plant_port}",
                      "--state-dir", str(state_dir), *zenoh, *args], stderr)
         self.gcs_links: list[tuple[str, str | None]] = []
@@ -182,8 +183,9 @@ class LearnerProcess(Child):
     name = "morph-learner"
 
     def __init__(self, connect: list[str] | None, *args: str, stderr=subprocess.PIPE):
-        """``connect`` None: the learner finds the endpoint itself (a run file, else its default)."""
-        if connect is not None and not connect:
+        """``connect`` None: the learner finds the endpoint itself (a run file, else its default, or what
+        ``--zenoh-config`` in ``args`` says)."""
+        if connect is not None and not connect and "--zenoh-config" not in args:
             raise ChildError("the learner needs the autopilot's zenoh endpoint (is zenoh off there?)")
         argv = [sys.executable, "-m", "autopilot.learning.learner_node"]
         for endpoint in connect or ():
