@@ -114,6 +114,8 @@ GCS_CASES = [
     (["sitl", "--gcs", "serial:/dev/ttyS0"], "--gcs"),
     (["sitl", "--zenoh-listen", "7447"], "not a zenoh endpoint"),
     (["sitl", "--sim-port", "{udp}", "--no-learner", "--no-default-gcs"], "Address already in use"),
+    (["sitl", "--signing-key-file", "{garbage}"], "64 hexadecimal"),
+    (["sitl", "--model-key-file", "/nonexistent.key"], "No such file"),
     (["--signing-key", "{garbage}", "status"], "64 hexadecimal"),
     (["signing", "setup"], "needs --key-file"),
     (["signing", "status", "--key-file", "/nonexistent.key"], "cannot read"),

@@ -13,14 +13,17 @@ import time
 import numpy as np
 import pytest
 
+from autopilot.gcs.signing import signature_ok, write_key_file
+from autopilot.learning.bundle import read_bundle
 from autopilot.learning.bus import Keys, open_session
 from autopilot.learning.dataset import save_span
+from autopilot.learning.defaults import default_bundle_path
 from gcs_tools.cli import main as gcs
 from gcs_tools.client.gcs_client import GcsClient
 from gcs_tools.client.tlog import load_tlog_columns
 from gcs_tools.sitl.launch import LearnerProcess
 from gcs_tools.sitl.ports import fleet_ports
-from gcs_tools.sitl.stack import Fleet
+from gcs_tools.sitl.stack import Fleet, Security
 from morph_core.runfile import RUN_DIR_ENV
 from sitl_plant.recorder import load_truth_log
 from test_learning_loop import wait_for
@@ -121,6 +124,41 @@ def test_three_vehicles_and_one_learner_over_a_router(tmp_path):
             assert stack.autopilot.alive() and stack.plant.alive()
     assert all(not s.plant.alive() and not s.autopilot.alive() for s in fleet.stacks)
     assert not fleet.router.alive() and not fleet.learner.alive()
+
+
+def test_a_signed_fleet_with_a_keyed_learning_loop(tmp_path, capsys):
+    """The security of morph-gcs sitl reaches every vehicle and the fleet learner: each vehicle signs with the
+    MAVLink key, flies the signed model, and the learner takes its signed flight data and refuses nothing."""
+    signing_key, loop_key = bytes(range(32)), b"the fleet's loop key"
+    write_key_file(tmp_path / "gcs.key", signing_key)
+    (tmp_path / "loop.key").write_bytes(loop_key)
+    signed = tmp_path / "signed.morph"
+    assert gcs(["model", "sign", str(default_bundle_path()), "--out", str(signed), "--key-file",
+                str(tmp_path / "loop.key")]) == 0
+    capsys.readouterr()
+    security = Security(signing_key_file=tmp_path / "gcs.key", model_key_file=tmp_path / "loop.key", model=signed)
+    vehicles = fleet_ports(count=2, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False,
+                           zenoh_listen="tcp/127.0.0.1:0", sysid=4)
+    with Fleet(vehicles, learner_args=["--adapt-every", "1000", "--retrain-every", "0"], state_dir=tmp_path / "s",
+               security=security) as fleet:
+        with GcsClient(fleet.client_urls()[1], target_system=None, signing_key=signing_key) as g:
+            hb = g.wait_heartbeat(10.0)
+            assert g.ts == 5 and signature_ok(signing_key, hb.get_msgbuf()), "the first vehicle heard, signing"
+            g.wait_ready(10.0)
+            g.arm()
+            ground = ["--zenoh", fleet.router.endpoint, "--sysid", "5", "--key-file", str(tmp_path / "loop.key")]
+
+            def learner_status() -> dict:
+                assert gcs(["--timeout", "5", "learner", "status", "--json", *ground]) == 0
+                return json.loads(capsys.readouterr().out)
+
+            assert wait_for(lambda: learner_status()["batches"] >= 3, 60.0), "no signed flight data at the learner"
+            status = learner_status()
+            assert status["signed"] and status["refused"] == {} and status["fleet"] == [4, 5]
+            assert gcs(["--timeout", "5", "model", "current", "--json", *ground]) == 0
+            assert json.loads(capsys.readouterr().out)["sha256"] == read_bundle(signed.read_bytes()).digest
+        for stack in fleet.stacks:
+            assert stack.autopilot.alive() and stack.plant.alive()
 
 
 def _dataset(directory, spans=(0.2, 0.6), n=4000):

@@ -191,6 +191,42 @@ def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_pat
         router.stop()
 
 
+@pytest.mark.process
+def test_a_sitl_fleet_joins_the_secured_router_with_its_configs(configs, tmp_path, capsys):
+    """morph-gcs sitl --zenoh-config/--learner-zenoh-config: every autopilot and the learner join the secured
+    router in client mode, no router of the fleet's own is started, and the ground reaches both through it."""
+    from gcs_tools.sitl.ports import fleet_ports
+    from gcs_tools.sitl.stack import Fleet, Security
+    from test_learning_loop import wait_for
+    key_file = tmp_path / "loop.key"
+    key_file.write_bytes(KEY)
+    meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
+    initial = tmp_path / "initial.morph"
+    save_bundle(initial, meta, arrays, KEY)
+    security = Security(model_key_file=key_file, model=initial, zenoh_config=configs["autopilot"],
+                        learner_zenoh_config=configs["learner"])
+    vehicles = fleet_ports(count=2, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False,
+                           zenoh_listen="tcp/127.0.0.1:0")
+    router = RouterProcess(configs["router"])
+    try:
+        with Fleet(vehicles, learner_args=["--adapt-every", "1000", "--retrain-every", "0"],
+                   state_dir=tmp_path / "s", security=security) as fleet:
+            assert fleet.router is None and "fleet" in fleet.learner.banner
+            assert all(s.autopilot.zenoh_locators == [] for s in fleet.stacks), "client mode: nothing listens"
+            ground = ["--zenoh-config", str(configs["gcs"]), "--key-file", str(key_file), "--sysid", "2"]
+
+            def learner_status() -> dict:
+                assert gcs(["--timeout", "5", "learner", "status", "--json", *ground]) == 0
+                return json.loads(capsys.readouterr().out)
+
+            assert wait_for(lambda: learner_status()["fleet"] == [1, 2], 30.0), "the learner did not hear both"
+            assert learner_status()["refused"] == {} and learner_status()["signed"]
+            assert gcs(["--timeout", "5", "model", "current", "--json", *ground]) == 0
+            assert json.loads(capsys.readouterr().out)["sha256"] == read_bundle(initial.read_bytes()).digest
+    finally:
+        router.stop()
+
+
 HOSTILE_CONFIGS = [None, b"{mode: ", b'{"modex": 1}', b'{"mode": 5}', b"\xff\xfe\x00junk",
                    b'{"connect": {"endpoints": "tcp/1.2.3.4:1"}}']
 

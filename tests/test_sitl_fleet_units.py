@@ -6,6 +6,7 @@ import logging
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.learner import Learner, LearnerConfig
 from autopilot.learning.learner_node import LearnerNode, Tally, pool_training_sets, sysid_of
 from gcs_tools.sitl.ports import InstanceError, client_url, fleet_ports, offset_port
+from gcs_tools.sitl.stack import Security
 from morph_core import runfile
 
 from test_learning_loop import fly
@@ -58,6 +60,33 @@ def test_the_client_url_prefers_a_listening_link_then_the_scripts_output():
     assert client_url(links, "udpout:127.0.0.1:14541") == "udpout:127.0.0.1:40001"
     assert client_url(links[:2], "udpout:127.0.0.1:14541") == "udpin:127.0.0.1:14541"
     assert client_url([("tcpin:127.0.0.1:5760", "tcpin:127.0.0.1:5760")], None) is None
+
+
+
+def test_sitl_security_reaches_each_child_as_its_own_flags():
+    """morph-gcs sitl used to start its vehicles without any key: the flags must reach each child by its name."""
+    full = Security(signing_key_file=Path("gcs.key"), no_signing=True, model_key_file=Path("loop.key"),
+                    model=Path("signed.morph"), zenoh_config=Path("autopilot.json5"),
+                    learner_zenoh_config=Path("learner.json5"), allow_unsigned_models=True)
+    assert full.autopilot_args() == ["--signing-key-file", "gcs.key", "--no-signing", "--model-key-file", "loop.key",
+                                     "--model", "signed.morph", "--zenoh-config", "autopilot.json5",
+                                     "--allow-unsigned-models"]
+    assert full.learner_args() == ["--key-file", "loop.key", "--model", "signed.morph", "--zenoh-config",
+                                   "learner.json5", "--allow-unsigned-models"]
+    assert Security().autopilot_args() == [] == Security().learner_args()
+    shared = Security(zenoh_config=Path("client.json5"))
+    assert shared.learner_args() == ["--zenoh-config", "client.json5"], "the learner joins the same router by default"
+    assert Security(signing_key_file=Path("gcs.key")).learner_args() == [], "the learner speaks no MAVLink"
+
+
+def test_morph_gcs_sitl_takes_the_security_flags():
+    from gcs_tools.cli import _parser
+    args = _parser().parse_args(["sitl", "--signing-key-file", "g.key", "--model-key-file", "l.key", "--model",
+                                 "m.morph", "--zenoh-config", "a.json5", "--learner-zenoh-config", "l.json5",
+                                 "--allow-unsigned-models", "--no-signing"])
+    assert (args.signing_key_file, args.model_key_file, args.model, args.zenoh_config, args.learner_zenoh_config) == (
+        Path("g.key"), Path("l.key"), Path("m.morph"), Path("a.json5"), Path("l.json5"))
+    assert args.allow_unsigned_models and args.no_signing
 
 
 # --- run files ---------------------------------------------------------------------------

@@ -19,19 +19,30 @@ def _sitl(args) -> int:
     from morph_core import runfile
 
     from .ports import fleet_ports
-    from .stack import Fleet
+    from .stack import Fleet, Security
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(1))
     vehicles = fleet_ports(count=args.count, instance=args.instance, sim_port=args.sim_port, gcs=tuple(args.gcs),
                            default_gcs=not args.no_default_gcs, zenoh_listen=args.zenoh_listen,
                            sysid=getattr(args, "sysid", None))
+    # Keys are read now, so a bad file is one line before any child starts.
+    from autopilot.gcs.signing import read_key_file
+    from autopilot.learning.bundle import read_key
+    if args.signing_key_file is not None:
+        read_key_file(args.signing_key_file)
+    read_key(args.model_key_file)
+    security = Security(signing_key_file=args.signing_key_file, no_signing=args.no_signing,
+                        model_key_file=args.model_key_file, model=args.model, zenoh_config=args.zenoh_config,
+                        learner_zenoh_config=args.learner_zenoh_config,
+                        allow_unsigned_models=args.allow_unsigned_models)
+    signed = f" --signing-key {args.signing_key_file}" if args.signing_key_file and not args.no_signing else ""
     mode = "lockstep" if args.speedup is None else f"real time x{args.speedup:g}"
     print(f"sitl: starting {len(vehicles)} vehicle(s), {mode}", flush=True)
     with Fleet(vehicles, speedup=args.speedup, seed=args.seed, controller=args.controller,
                state_dir=args.state_dir, learner=not args.no_learner, zenoh_connect=args.zenoh_connect,
                router_listen=args.router_listen, tlog=args.tlog, truth_log=args.truth_log,
-               flight_log=args.flight_log, quiet=False) as fleet:
+               flight_log=args.flight_log, quiet=False, security=security) as fleet:
         described = fleet.describe()
         run_path = runfile.write_run_file(described, fleet.router.endpoint if fleet.router else None)
         try:
@@ -40,8 +51,10 @@ def _sitl(args) -> int:
                 print(f"{head} plant {v['sim']}; system id {v['sysid']}", flush=True)
                 for url, listening in stack.autopilot.gcs_links:
                     print(f"{head} GCS link {url}" + (f" (listening on {listening})" if listening else ""))
-                print(f"{head} zenoh {' '.join(v['zenoh']) or 'off'}; morph-gcs reaches it with --connect "
-                      f"{v['client'] or '(no link it can use)'}")
+                zenoh = " ".join(v["zenoh"]) or (f"through the router of {args.zenoh_config}" if args.zenoh_config
+                                                 else "off")
+                print(f"{head} zenoh {zenoh}; morph-gcs reaches it with --connect "
+                      f"{v['client'] or '(no link it can use)'}{signed}")
                 for key in ("tlog", "truth_log", "flight_log"):
                     if v[key]:
                         print(f"{head} {key.replace('_', ' ')} {v[key]}")
@@ -113,6 +126,24 @@ def add_commands(sub) -> None:
     s.add_argument("--router-listen", default="tcp/127.0.0.1:0", type=zenoh_endpoint, metavar="ENDPOINT",
                    help="where a fleet's own zenoh router listens (default tcp/127.0.0.1:0, a free port; "
                         "printed and in the run file)")
+    s.add_argument("--signing-key-file", type=Path, default=None, metavar="FILE",
+                   help="every autopilot signs and checks its MAVLink frames with this key (64 hex digits; "
+                        "morph-gcs --signing-key FILE then talks to it)")
+    s.add_argument("--no-signing", action="store_true",
+                   help="the autopilots neither sign nor check frames, even with a key in their --state-dir")
+    s.add_argument("--model-key-file", type=Path, default=None, metavar="FILE",
+                   help="the learning loop's shared HMAC key (autopilot --model-key-file, learner --key-file); "
+                        "every model must then be signed: give --model a bundle morph-gcs model sign made")
+    s.add_argument("--model", type=Path, default=None, metavar="BUNDLE",
+                   help="the initial model of every autopilot and the learner (default: the shipped one)")
+    s.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="the autopilots join zenoh with this session config (a secured router's autopilot.json5) "
+                        "instead of listening; a fleet then starts no router of its own")
+    s.add_argument("--learner-zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="the learner's session config (a secured router's learner.json5; default --zenoh-config)")
+    s.add_argument("--allow-unsigned-models", action="store_true",
+                   help="let the autopilots and the learner run without --model-key-file where zenoh leaves "
+                        "this machine")
     s.set_defaults(func=_sitl, own_signals=True)
     d = sub.add_parser("demo", help="the paper's scenario for every controller, then a mission with the default one")
     d.add_argument("--out", default="out/demo", metavar="DIR", help="where tables, plots and logs go (default out/demo)")

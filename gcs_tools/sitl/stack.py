@@ -4,6 +4,7 @@ from __future__ import annotations
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.params import CONTROLLERS
@@ -18,19 +19,55 @@ def controller_param(name: str) -> str:
     return f"CTRL_TYPE={CONTROLLERS.index(name)}"
 
 
+@dataclass(frozen=True)
+class Security:
+    """What secures the vehicles a SITL starts: MAVLink signing of their GCS links, and the learning loop's
+    shared key, initial model and zenoh session configs. Each field is one flag of the children."""
+
+    signing_key_file: Path | None = None        # autopilot --signing-key-file: sign and check every GCS frame
+    no_signing: bool = False                    # autopilot --no-signing
+    model_key_file: Path | None = None          # autopilot --model-key-file, learner --key-file
+    model: Path | None = None                   # autopilot and learner --model (signed, with a model key)
+    zenoh_config: Path | None = None            # the autopilots' --zenoh-config (a secured router's client file)
+    learner_zenoh_config: Path | None = None    # the learner's --zenoh-config (default: zenoh_config)
+    allow_unsigned_models: bool = False         # autopilot and learner --allow-unsigned-models
+
+    def autopilot_args(self) -> list[str]:
+        return [*_flag("--signing-key-file", self.signing_key_file), *(["--no-signing"] if self.no_signing else []),
+                *_flag("--model-key-file", self.model_key_file), *_flag("--model", self.model),
+                *_flag("--zenoh-config", self.zenoh_config), *self._unsigned()]
+
+    def learner_args(self) -> list[str]:
+        return [*_flag("--key-file", self.model_key_file), *_flag("--model", self.model),
+                *_flag("--zenoh-config", self.learner_config), *self._unsigned()]
+
+    @property
+    def learner_config(self) -> Path | None:
+        return self.learner_zenoh_config if self.learner_zenoh_config is not None else self.zenoh_config
+
+    def _unsigned(self) -> list[str]:
+        return ["--allow-unsigned-models"] if self.allow_unsigned_models else []
+
+
+def _flag(name: str, value) -> list[str]:
+    return [] if value is None else [name, str(value)]
+
+
 class SitlStack:
     """Plant, autopilot and optionally the learner; ``stop()`` ends all, ``dead()`` names a child that exited.
 
     ``sysid`` sets the vehicle's MAVLink system id (and zenoh prefix) and the
     learner's; ``zenoh_listen`` the autopilot's zenoh endpoint (default a free
-    loopback port).
+    loopback port; none with ``security.zenoh_config``, whose router both
+    the autopilot and the learner join); ``security`` the signing key, the
+    loop's key and model and the zenoh configs of both.
     """
 
     def __init__(self, *, sim_port: int = 14560, speedup: float | None = None, seed: int = 0,
                  gcs: list[str] = (), default_gcs: bool = True, controller: str | None = None,
                  state_dir: Path | None = None, plant_args: list[str] = (), autopilot_args: list[str] = (),
                  learner: bool = False, learner_args: list[str] = (), quiet: bool = True,
-                 sysid: int | None = None, zenoh_listen: str | None = None):
+                 sysid: int | None = None, zenoh_listen: str | None = None, security: Security = Security()):
         self._tmp = None
         if state_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
@@ -49,15 +86,17 @@ class SitlStack:
             a_args += ["--param", controller_param(controller)]
         if sysid is not None:
             a_args += ["--sysid", str(sysid)]
-        if zenoh_listen is not None:
+        if zenoh_listen is not None and security.zenoh_config is None:
             a_args += ["--zenoh-listen", zenoh_listen]
+        a_args += security.autopilot_args()
         try:
             self.plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
             self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *a_args, *autopilot_args,
                                               stderr=stderr)
             if learner:
                 sys_args = ["--sysid", str(sysid)] if sysid is not None else []
-                self.learner = LearnerProcess(self.autopilot.zenoh_locators, *sys_args, *learner_args,
+                where = None if security.learner_config is not None else self.autopilot.zenoh_locators
+                self.learner = LearnerProcess(where, *sys_args, *security.learner_args(), *learner_args,
                                               stderr=stderr)
         except BaseException:
             self.stop()
@@ -111,13 +150,16 @@ class Fleet:
     serves the whole fleet (``morph-learner --fleet``). Vehicle k's plant is
     seeded ``seed + k``. ``tlog``, ``truth_log`` and ``flight_log`` name one
     file per vehicle (``-<sysid>`` before the suffix when there are several).
+    ``security`` applies to every vehicle and the learner; with its
+    ``zenoh_config`` they all join that config's router and none is started.
     """
 
     def __init__(self, vehicles: list[VehiclePorts], *, speedup: float | None = None, seed: int = 0,
                  controller: str | None = None, state_dir: Path | None = None, learner: bool = True,
                  learner_args: list[str] = (), zenoh_connect: list[str] = (), router_listen: str = "tcp/127.0.0.1:0",
                  plant_args: list[str] = (), autopilot_args: list[str] = (), tlog: Path | None = None,
-                 truth_log: Path | None = None, flight_log: Path | None = None, quiet: bool = True):
+                 truth_log: Path | None = None, flight_log: Path | None = None, quiet: bool = True,
+                 security: Security = Security()):
         self.ports = list(vehicles)
         many = len(self.ports) > 1
         self._tmp = None
@@ -132,7 +174,7 @@ class Fleet:
         stderr = subprocess.DEVNULL if quiet else RELAY
         try:
             connect = list(zenoh_connect)
-            if many and not connect:
+            if many and not connect and security.zenoh_config is None:
                 self.router = RouterProcess(router_listen, stderr=stderr)
                 connect = [self.router.endpoint]
             joins = [a for endpoint in connect for a in ("--zenoh-connect", endpoint)]
@@ -150,11 +192,14 @@ class Fleet:
                     sim_port=p.sim_port, speedup=speedup, seed=seed + k, gcs=list(p.gcs), default_gcs=False,
                     controller=controller, state_dir=self.state_dir / f"vehicle{p.sysid}" if many else self.state_dir,
                     plant_args=p_args, autopilot_args=a_args, quiet=quiet, sysid=p.sysid,
-                    zenoh_listen=p.zenoh_listen))
+                    zenoh_listen=p.zenoh_listen, security=security))
             if learner:
                 serve = ["--fleet"] if many else ["--sysid", str(self.ports[0].sysid)]
                 where = connect or self.stacks[0].autopilot.zenoh_locators
-                self.learner = LearnerProcess(where, *serve, *learner_args, stderr=stderr)
+                if security.learner_config is not None:
+                    where = connect or None              # the config's own router
+                self.learner = LearnerProcess(where, *serve, *security.learner_args(), *learner_args,
+                                              stderr=stderr)
         except BaseException:
             self.stop()
             raise
