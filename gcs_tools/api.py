@@ -27,7 +27,7 @@ from sitl_plant.recorder import COLUMNS as TRUTH_COLUMNS
 
 from .client.fly import FlightSummary, fly_mission
 from .client.gcs_client import GcsClient, GcsError
-from .sitl.stack import SitlStack
+from .sitl.stack import Security, SitlStack
 
 READY_TIMEOUT_S = 15.0
 STALL_S = 15.0
@@ -74,12 +74,15 @@ class Sitl:
     ``speedup``: real time at that factor (default lockstep); ``learner``:
     also start morph-learner; ``ground_stations``: also send to 14550/14540
     (QGroundControl, MAVProxy); ``plant_args``/``autopilot_args``: more flags
-    of ``sitl-plant run`` / ``morph-autopilot``.
+    of ``sitl-plant run`` / ``morph-autopilot``; ``signing_key_file``: the
+    autopilot signs and checks every MAVLink frame with this key, and so
+    does the client.
     """
 
     def __init__(self, *, controller: str | None = None, params: dict[str, float] | None = None, seed: int = 0,
                  speedup: float | None = None, learner: bool = False, sysid: int = 1,
-                 ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = ()):
+                 ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = (),
+                 signing_key_file: str | Path | None = None):
         self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
         self.directory = Path(self._tmp.name)
         self.truth_path = self.directory / "truth.csv"
@@ -88,14 +91,20 @@ class Sitl:
         self.stack: SitlStack | None = None
         self.client: GcsClient | None = None
         try:
-            self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid)
+            key = None
+            if signing_key_file is not None:
+                from autopilot.gcs.signing import read_key_file
+                signing_key_file = Path(signing_key_file)
+                key = read_key_file(signing_key_file)
+            self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key)
             a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
             self.stack = SitlStack(sim_port=0, speedup=speedup, seed=seed, controller=controller,
                                    gcs=[f"udpout:127.0.0.1:{self.client.local_port}"], default_gcs=ground_stations,
                                    state_dir=self.directory / "state", learner=learner, sysid=sysid,
                                    zenoh_listen="tcp/127.0.0.1:0",
                                    plant_args=["--log", str(self.truth_path), *plant_args],
-                                   autopilot_args=[*a_args, *autopilot_args])
+                                   autopilot_args=[*a_args, *autopilot_args],
+                                   security=Security(signing_key_file=signing_key_file))
             self.client.wait_ready(READY_TIMEOUT_S)
         except BaseException:
             self.stop()

@@ -73,3 +73,13 @@ def test_an_exception_in_the_block_stops_everything_and_keeps_the_truth():
     truth = sitl.truth()
     assert len(truth["time_s"]) > 1 and np.isfinite(truth["alt_m"]).all()
     assert sitl.client is None and not sitl.directory.exists()
+
+
+def test_a_signed_sitl_signs_both_ends(tmp_path):
+    from autopilot.gcs.signing import signature_ok, write_key_file
+    key = bytes(range(1, 33))
+    write_key_file(tmp_path / "gcs.key", key)
+    with Sitl(sysid=3, signing_key_file=tmp_path / "gcs.key") as sitl:
+        hb = sitl.client.wait_heartbeat(5.0)
+        assert hb.get_srcSystem() == 3 and signature_ok(key, hb.get_msgbuf()), "the vehicle signs with the key"
+        assert sitl.client.param_set("LQR_Q_H", 300.0).value == 300.0, "the client's signed frames are taken"
