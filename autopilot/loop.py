@@ -29,6 +29,7 @@ from .gcs.commands import CommandService
 from .gcs.links import VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, Link
 from .gcs.mission_service import MissionService
 from .gcs.params_service import ParamService
+from .gcs.signing import Signing, SigningService
 from .gcs.telemetry import LinkSchedules, TelemetryBuilder
 from .plant_link import PlantLink
 from .vehicle import Vehicle
@@ -76,7 +77,7 @@ class Outbox:
 
 class AutopilotLoop:
     def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None,
-                 system_id: int = VEHICLE_SYSTEM_ID):
+                 system_id: int = VEHICLE_SYSTEM_ID, signing: Signing | None = None):
         self.v = vehicle
         self.system_id = system_id
         self.flight_log = flight_log
@@ -94,7 +95,12 @@ class AutopilotLoop:
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         vehicle.on_reached = self.missions.reached
         self.commands = CommandService(vehicle, self.out, self.schedules, self.telemetry, system_id)
-        self.services = (self.commands, self.params, self.missions)
+        self.signing = signing
+        services = [self.commands, self.params, self.missions]
+        if signing is not None:
+            signing.on_refused = lambda kind, text: self.faults.count(f"signing: {kind}", text)
+            services.insert(0, SigningService(signing, self.out))
+        self.services = tuple(services)
         self.inbox: dict[Link, deque] = {link: deque() for link in links}
         self.not_for_us = 0
         self.latency_s = np.zeros(_LATENCY_RING)
@@ -123,6 +129,8 @@ class AutopilotLoop:
         self.plant.close()
         for link in self.links:
             link.close()
+        if self.signing is not None:
+            self.faults.guard("signing state", self.signing.flush)
 
     def _refresh_sockets(self) -> None:
         self._sockets = {self.plant.sock: None}
@@ -258,6 +266,8 @@ class AutopilotLoop:
                 if built[msg_id] is not None:
                     link.send_msg(built[msg_id])
         self.faults.guard("parameter stream", self.params.tick)
+        if self.signing is not None:
+            self.faults.guard("signing state", self.signing.tick, now)
         self.faults.guard("mission protocol", self.missions.tick, now)
         if self.model_link is not None:
             self.faults.guard("model link", self._model_housekeeping, now)
@@ -322,4 +332,5 @@ class AutopilotLoop:
         return {"latency": self.latency_stats(), "command_gap": self.gap_stats(),
                 "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
                 "faults": self.faults.as_dict(), "not_for_us": self.not_for_us,
-                "gcs": {l.url: l.stats() for l in self.links}}
+                "gcs": {l.url: l.stats() for l in self.links},
+                "signing": self.signing.stats() if self.signing is not None else None}
