@@ -13,6 +13,7 @@ process, also on an exception, and keeps the truth log in memory.
 from __future__ import annotations
 
 import io
+import math
 import tempfile
 import time
 from dataclasses import dataclass
@@ -154,14 +155,14 @@ class Sitl:
                               settle_time_s=c["settle_time_s"], final_error=c["final_error"], truth=cols)
 
     def _wait_vehicle_time(self, t_s: float) -> None:
-        """Until the vehicle's clock (simulated time) reaches ``t_s``; an error if it stops moving."""
+        """Until ``t_s`` simulated seconds have flown since arming; an error if the clock stops moving."""
         g = self.client
-        last, moved = -1.0, time.monotonic()
+        last, moved = -math.inf, time.monotonic()
         while True:
             msg = g.recv("ATTITUDE", 1.0)
             now = time.monotonic()
-            if msg is not None and msg.time_boot_ms / 1000.0 > last:
-                last, moved = msg.time_boot_ms / 1000.0, now
+            if msg is not None and g.flight_time_s(msg.time_boot_ms) > last:
+                last, moved = g.flight_time_s(msg.time_boot_ms), now
                 if last >= t_s:
                     return
             if now - moved > STALL_S:

@@ -64,7 +64,7 @@ def plot_flight(columns: dict[str, np.ndarray], path: str | Path, title: str, *,
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3)
     _marks(axes, marks)
-    axes[-1].set_xlabel("vehicle time (s)" if "vehicle_time_s" in columns else "time (s)")
+    axes[-1].set_xlabel("vehicle time since arming (s)" if "vehicle_time_s" in columns else "time (s)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

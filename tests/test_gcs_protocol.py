@@ -297,6 +297,29 @@ def test_time_boot_ms_runs_while_disarmed(sitl):
     assert st is not None and st.time_boot_ms >= later.time_boot_ms
 
 
+def test_flight_time_counts_from_the_arming(sitl):
+    """The boot clock ran on the wall clock while the plant was held; a client arming the vehicle gets
+    the boot time of the arming (SYSTEM_TIME ahead of the ACK), and from it the simulated flight time:
+    a plant stopping after 150 steps leaves the vehicle's clock at 1.5 s of flight."""
+    g = sitl(plant_args=(*TRIMMED, "--max-steps", "150")).gcs
+    held = g.recv("ATTITUDE", 2.0, cond=lambda m: m.time_boot_ms > 1500)
+    assert held is not None
+    g.set_mode("MANUAL")
+    g.arm()
+    assert g.armed_boot_s is not None and g.armed_boot_s >= held.time_boot_ms / 1000.0
+    deadline = time.monotonic() + 10.0
+    last = None
+    while time.monotonic() < deadline:
+        m = g.recv("ATTITUDE", 1.0)
+        if m is None:
+            break                                   # the plant has stopped: the clock stands
+        if last is not None and m.time_boot_ms == last.time_boot_ms and g.flight_time_s(m.time_boot_ms) > 1.0:
+            break
+        last = m
+    assert last is not None
+    assert g.flight_time_s(last.time_boot_ms) == pytest.approx(1.5, abs=0.015)
+
+
 def test_long_statustext_arrives_whole_in_chunks(sitl):
     from gcs_tools.client.gcs_client import GcsError
     s = sitl(plant_args=TRIMMED)

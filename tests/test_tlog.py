@@ -205,3 +205,31 @@ def test_reached_items_are_marked_at_the_vehicle_time_that_follows_them(tmp_path
         summary.write_text(bad)
         with pytest.raises(LogError, match="not a fly --json summary"):
             marks_from_summary(summary)
+
+
+def test_vehicle_time_counts_from_the_arming(tmp_path):
+    """Held before arming, the vehicle's boot clock ran on the wall clock; from the arming it follows
+    simulated time. The SYSTEM_TIME the vehicle sends just ahead of the accepted arm ACK dates the
+    arming, so the tlog's vehicle time (and its item marks) are flight time, like the truth log's."""
+    from gcs_tools.client.tlog import load_tlog_marks
+    path = write_armed_tlog(tmp_path / "armed.tlog", acks=False)
+    m = mavlink.MAVLink(None)
+    w = TlogWriter(tmp_path / "epoch.tlog")
+    events = []
+    for i in range(20):
+        t = 100_000 * i
+        events.append((t, m.attitude_encode(5_000 + t // 1000, 0, 0.1, 0, 0, 0, 0), 1))
+    for k, armed in enumerate([0, 0, 0, 1, 1, 1, 1, 1, 1, 1]):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        events.append((200_000 * k + 2, m.heartbeat_encode(1, 3, base, 10, 4), 1))
+    events += [(449_999, m.system_time_encode(0, 5_450), 1), (450_000, m.command_ack_encode(400, 0), 1),
+               (300_000, m.system_time_encode(0, 5_300), 1),             # streamed before: not the arming
+               (700_003, m.mission_item_reached_encode(3), 1), (710_000, m.system_time_encode(0, 5_700), 1)]
+    for t, msg, sysid in sorted(events, key=lambda e: e[0]):
+        w.write(t, msg, sysid)
+    w.close()
+    c = load_tlog_columns(tmp_path / "epoch.tlog")
+    np.testing.assert_allclose(c["vehicle_time_s"], np.arange(20) * 0.1 - 0.45, atol=1e-9)
+    assert load_tlog_marks(tmp_path / "epoch.tlog") == [(pytest.approx(0.25), "item 3")]
+    # no arm acknowledgement in the log: the boot clock as it is
+    assert load_tlog_marks(path) == [(12.345, "item 3")]

@@ -164,7 +164,14 @@ class CommandService:
         force = _finite(msg.param2) and msg.param2 == FORCE_MAGIC
         if msg.param1 not in (0.0, 1.0):
             return Result(False, "arm: param1 must be 0 (disarm) or 1 (arm)")
-        return self.v.arm(force) if msg.param1 == 1.0 else self.v.disarm(force)
+        if msg.param1 == 0.0:
+            return self.v.disarm(force)
+        was_armed = self.v.armed
+        r = self.v.arm(force)
+        if r.ok and not was_armed:
+            # the boot time of the arming, ahead of the ACK: a client counts flight time from it
+            self.out.broadcast(self.telemetry.system_time())
+        return r
 
     def _set_mode(self, msg) -> Result:
         if not (_finite(msg.param1) and int(msg.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):

@@ -59,12 +59,15 @@ class MissionWatch:
     ``feed`` every message received after arming, ``reached`` every item
     reached; ``failure()`` is None while the flight can still complete, else
     one line saying why it cannot. ``clock`` is the wall clock (monotonic);
-    the vehicle's own clock (``time_boot_ms``, simulated time in SITL) comes
-    from its messages.
+    the vehicle's own clock comes from its messages: ``flight_time`` turns a
+    ``time_boot_ms`` into simulated seconds since arming
+    (:meth:`GcsClient.flight_time_s`).
     """
 
     def __init__(self, items: list[MissionItem], expected: list[int], *, stall_s: float = STALL_S,
-                 item_timeout_s: float = ITEM_TIMEOUT_S, clock=time.monotonic):
+                 item_timeout_s: float = ITEM_TIMEOUT_S, clock=time.monotonic,
+                 flight_time=lambda time_boot_ms: time_boot_ms / 1000.0):
+        self.flight_time = flight_time
         self.items = {it.seq: it for it in items}
         self.expected = list(expected)
         self.stall_s, self.item_timeout_s, self.clock = stall_s, item_timeout_s, clock
@@ -98,7 +101,7 @@ class MissionWatch:
                 self._failure = (f"the vehicle disarmed{self._said()}" if not self.armed else
                                  f"the vehicle left AUTO for {MODE_NAMES.get(self.mode, self.mode)}{self._said()}")
         elif kind in ("ATTITUDE", "SYSTEM_TIME"):
-            t = msg.time_boot_ms / 1000.0
+            t = self.flight_time(msg.time_boot_ms)
             if self.vehicle_s is None or t > self.vehicle_s:
                 self.vehicle_s, self.clock_moved = t, now
                 if self.item_since_s is None:
@@ -197,7 +200,7 @@ def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0
     g.arm()
     log("armed in AUTO")
     watch = MissionWatch(items, [it.seq for it in items[1:] if it.command in NAV_ITEMS], stall_s=stall_s,
-                         item_timeout_s=item_timeout_s)
+                         item_timeout_s=item_timeout_s, flight_time=g.flight_time_s)
     home = g.recv("HOME_POSITION", 5.0)
     if home is None and g.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED:
         home = g.recv("HOME_POSITION", 3.0)

@@ -93,8 +93,10 @@ class GcsClient:
         self.statustexts: list[str] = []          # whole texts (chunked STATUSTEXTs put back together)
         self._chunks = StatustextAssembler()
         self._text_cursor = 0
-        # every MISSION_ITEM_REACHED seen: [seq, vehicle time (s) from the SYSTEM_TIME that follows]
+        # every MISSION_ITEM_REACHED seen: [seq, flight time (s, see flight_time_s) from the SYSTEM_TIME that follows]
         self.reached: list[list] = []
+        # the vehicle's time_boot_ms (s) when this client last armed it (see arm); None: not armed by us
+        self.armed_boot_s: float | None = None
         self.last: dict[str, object] = {}
 
     def sign_with(self, key: bytes | None, accept_unsigned: bool = False) -> None:
@@ -157,7 +159,7 @@ class GcsClient:
             elif kind == "SYSTEM_TIME":
                 for r in self.reached:
                     if r[1] is None:
-                        r[1] = msg.time_boot_ms / 1000.0
+                        r[1] = self.flight_time_s(msg.time_boot_ms)
             if (types is None or kind in types) and (cond is None or cond(msg)):
                 return msg
 
@@ -217,7 +219,24 @@ class GcsClient:
             raise GcsError(f"{what} refused: {name} {reason}".strip())
 
     def arm(self, force: bool = False) -> None:
+        """Arm; the vehicle answers a real arming with a SYSTEM_TIME ahead of its ACK, which sets
+        :attr:`armed_boot_s` (the clock :meth:`flight_time_s` counts from)."""
+        before, hb = self.last.get("SYSTEM_TIME"), self.last.get("HEARTBEAT")
+        was_armed = hb is not None and bool(hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         self._require(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0), "arm")
+        st = self.last.get("SYSTEM_TIME")
+        if not was_armed and st is not None and st is not before:
+            self.armed_boot_s = st.time_boot_ms / 1000.0
+
+    def flight_time_s(self, time_boot_ms: int) -> float:
+        """Simulated seconds since this client armed the vehicle, from a message's ``time_boot_ms``.
+
+        While disarmed and held, the vehicle's boot clock runs on the wall clock; armed, it follows
+        simulated time step for step. So time_boot_ms minus its value at the arming is the flight
+        time; on a freshly started SITL it is the plant's (truth log's) time. Not armed by this
+        client: the boot time itself.
+        """
+        return time_boot_ms / 1000.0 - (self.armed_boot_s or 0.0)
 
     def disarm(self, force: bool = False) -> None:
         self._require(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0), "disarm")

@@ -152,6 +152,25 @@ def _armed_at(series, t: np.ndarray) -> np.ndarray:
     return (idx >= 0) & np.array(change_to)[np.clip(idx, 0, None)]
 
 
+def _arm_epoch_s(series) -> float:
+    """The vehicle's boot time (s) at the log's first arming, else 0.
+
+    The vehicle answers an arming with a SYSTEM_TIME just ahead of the accepted
+    ARM_DISARM acknowledgement, and from then its boot clock follows simulated
+    time step for step (before, while held, it ran on the wall clock): boot
+    time minus this is the flight time, the truth log's time on a fresh SITL.
+    """
+    t_ack, ack = series["COMMAND_ACK"]
+    t_st, st = series["SYSTEM_TIME"]
+    if not t_ack.size or not t_st.size or not series["HEARTBEAT"][0].size:
+        return 0.0
+    for t in np.sort(t_ack[(ack[:, 0] == _ARM_DISARM) & (ack[:, 1] == 0)]):
+        before = np.flatnonzero(t_st <= t)
+        if before.size and not _armed_at(series, np.array([t - 1e-6]))[0] and _armed_at(series, np.array([t]))[0]:
+            return float(st[before[-1], 0])
+    return 0.0
+
+
 def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
     """A .tlog as the columns of :func:`gcs_tools.plots.plot_flight`, on the ATTITUDE time base.
 
@@ -178,8 +197,8 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
     servos = [_hold(t_srv, srv[:, k], t_att) for k in range(3)]
     return {
         "time_s": t_att - t0,
-        # the vehicle's own clock; in this SITL it is simulated time (lockstep runs faster than the wall)
-        "vehicle_time_s": att[:, 2].copy(),
+        # the vehicle's own clock from the first arming: simulated time (lockstep runs faster than the wall)
+        "vehicle_time_s": att[:, 2] - _arm_epoch_s(series),
         "V_m_s": held("VFR_HUD"),
         "alpha_rad": held("AOA_SSA"),
         "theta_rad": att[:, 0].copy(),
@@ -196,11 +215,12 @@ def load_tlog_marks(path: str | Path) -> list[tuple[float, str]]:
     series, _ = _samples(Path(path))
     t_r, seqs = series["MISSION_ITEM_REACHED"]
     t_s, clock = series["SYSTEM_TIME"]
+    epoch = _arm_epoch_s(series)
     marks = []
     for t, seq in zip(t_r, seqs[:, 0]):
         after = np.flatnonzero(t_s >= t)
         if after.size:
-            marks.append((float(clock[after[0], 0]), f"item {int(seq)}"))
+            marks.append((float(clock[after[0], 0]) - epoch, f"item {int(seq)}"))
     return marks
 
 

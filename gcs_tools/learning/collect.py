@@ -65,7 +65,7 @@ def fly_span(xi: float, duration_s: float, seed: int, workdir: Path, log=print) 
             while stack.plant.alive():
                 g.recv(None, 0.2)
                 att = g.last.get("ATTITUDE")
-                pct = int(100 * att.time_boot_ms / 1000 / duration_s) if att else 0
+                pct = max(0, int(100 * g.flight_time_s(att.time_boot_ms) / duration_s)) if att else 0
                 if pct // 10 != last:
                     last = pct // 10
                     log(f"  span {xi:g}: {min(pct, 100):3d} % [{'#' * (pct // 5):<20}]")
