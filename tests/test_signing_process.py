@@ -12,31 +12,13 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from autopilot.gcs.signing import key_from_passphrase, key_id, signature_ok, write_key_file
 from gcs_tools.client.gcs_client import GcsClient, GcsError
 from gcs_tools.client.missionfile import save_mission
-from test_third_party_gcs import MAVPROXY, TRIMMED, MavProxy, mission, wait_heartbeat, wait_reached
+from test_third_party_gcs import TRIMMED, mavproxy, mission, wait_heartbeat, wait_reached  # noqa: F401 (a fixture)
 
 pytestmark = pytest.mark.process
 
 KEY = bytes(range(7, 39))
 OTHER = bytes(range(70, 102))
 GUIDED, AUTO = 15, 10
-
-
-@pytest.fixture
-def mavproxy(tmp_path):
-    """MAVProxy processes, each with a home of its own; all closed at the end."""
-    if not MAVPROXY.exists():
-        pytest.skip(f"MAVProxy is not installed ({MAVPROXY}): pip install -e '.[test]'")
-    started: list[MavProxy] = []
-
-    def start(port: int) -> MavProxy:
-        workdir = tmp_path / f"mavproxy{len(started)}"
-        workdir.mkdir()
-        started.append(MavProxy(port, workdir))
-        return started[-1]
-
-    yield start
-    for mp in started:
-        mp.close()
 
 
 def _recorded(g: GcsClient) -> list[bytes]:

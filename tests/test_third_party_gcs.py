@@ -188,14 +188,16 @@ class MavProxy:
 
 @pytest.fixture
 def mavproxy(tmp_path):
+    """MAVProxy processes, each with a home of its own; all closed at the end."""
     if not MAVPROXY.exists():
         pytest.skip(f"MAVProxy is not installed ({MAVPROXY}): pip install -e '.[test]'")
     started: list[MavProxy] = []
 
     def start(port: int) -> MavProxy:
-        mp = MavProxy(port, tmp_path)
-        started.append(mp)
-        return mp
+        workdir = tmp_path / f"mavproxy{len(started)}"
+        workdir.mkdir()
+        started.append(MavProxy(port, workdir))
+        return started[-1]
 
     yield start
     for mp in started:
