@@ -18,6 +18,7 @@ from morph_core.errors import MorphError
 
 from . import DEFAULT_AIRFRAME, data_path
 from .flightlog import FlightLog
+from .flyable import ControllerCheck
 from .gcs.links import VEHICLE_SYSTEM_ID, TelemetryLog, open_link
 from .gcs.signing import SIGNING_FILE, Signing, key_id, read_key_file
 from .learning.bundle import read_key
@@ -107,20 +108,26 @@ def signing_summary(signing: Signing) -> str:
     return f"MAVLink signing on, key {key_id(signing.key)}: unsigned, wrongly signed and replayed frames refused"
 
 
-def open_model_link(args, blob: bytes, model, key, airframe, params, writer, floor: int):
+def make_validator(airframe, key, params) -> ModelValidator:
+    """The judge of every model: at start (--model, the last accepted one) and of every update."""
+    validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
+                               min_samples=int(params.get("MDL_MIN_SAMPLES")),
+                               controller_check=ControllerCheck(params, airframe))
+    params.on_change(lambda name, value: _model_param(validator, name, value))
+    return validator
+
+
+def open_model_link(args, blob: bytes, model, key, validator, writer, floor: int):
     listen, connect = session_endpoints(args, (DEFAULT_ZENOH_LISTEN,), ())
     check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-autopilot")
     session = open_session(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
                            config_file=args.zenoh_config)
     try:
-        validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
-                                   min_samples=int(params.get("MDL_MIN_SAMPLES")))
         link = ModelLink(session, Keys(args.sysid), blob, model, validator,
                          persist_path=args.state_dir / MODEL_FILE, writer=writer, revision_floor=floor)
     except Exception:
         session.close()
         raise
-    params.on_change(lambda name, value: _model_param(validator, name, value))
     return session, link
 
 
@@ -170,14 +177,16 @@ def _run(args) -> int:
         links = [open_link(u, tlog, args.sysid, signing=signing, link_id=i, secure=i >= len(urls))
                  for i, u in enumerate(urls + args.secure_gcs)]
         key = read_key(args.model_key_file)
-        blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key)
-        # An explicit --model is the operator's choice, older or not; otherwise nothing older than any
-        # model accepted here before is ever taken again.
-        floor = 0 if args.model else load_revision_floor(args.state_dir / MODEL_FILE)
+        # Nothing older than any model accepted here before is ever taken again, --model neither.
+        floor = load_revision_floor(args.state_dir / MODEL_FILE)
+        validator = make_validator(airframe, key, params)
+        blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key,
+                                                 validator, floor)
         vehicle = Vehicle(airframe, params, missions, model=model)
+        validator.controller_check.vehicle = vehicle      # updates are judged at the vehicle's own target
         flight_log = FlightLog(args.flight_log) if args.flight_log else None
         if not args.no_zenoh:
-            session, model_link = open_model_link(args, blob, model, key, airframe, params, writer, floor)
+            session, model_link = open_model_link(args, blob, model, key, validator, writer, floor)
         loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid,
                              signing=signing)
         if model_link is not None:

@@ -41,6 +41,7 @@ from .flightlog import COLUMNS, FlightRing, flight_row
 from .learning.bundle import BundleError, read_bundle, unpack_bundle
 from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, sign_json, undeclare_all
 from .learning.dataset import samples_from_flight
+from .learning.acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, compare_errors, offline_verdict
 from .learning.model import LearnedModel
 
 log = logging.getLogger("autopilot.model")
@@ -77,32 +78,34 @@ def _digest_of(blob: bytes) -> str:
 class ModelValidator:
     """Decides whether a received bundle may replace the current model.
 
-    Accuracy is judged as the model would be flown: each recent sample predicted
-    with a(xi) at the span the aircraft actually had, no re-adaptation, so a new
-    a_k counts as much as a new basis. The error is the RMSE per row divided by
-    the current model's output scale (steady flight has almost no spread in y, so
-    dividing by std(y) would amplify noise), averaged over the rows the current
-    model learns (every layout learns V', alpha', q'; rows a model takes from
-    geometry are the same for every candidate). The candidate may be worse by at most ``margin``
-    (relative). With fewer than ``min_samples`` usable recent samples there is
-    nothing to judge on: accepted on the ground, refused in flight.
+    In order, the first failing check being the reason (README, "Model acceptance"): the bundle
+    (hash, HMAC with a key, shapes, finite values), a revision newer than ``floor``, bounded
+    values, coverage, drift at the envelope's trims and the current model's stored validation set
+    (:func:`.learning.acceptance.offline_verdict`, the checks the learner applies too), the active
+    controller solving with it (``controller_check``, set by the vehicle), then accuracy on this
+    vehicle's recent flight data.
+
+    Accuracy is judged as the model would be flown: each sample predicted with a(xi) at the span
+    the aircraft actually had, no re-adaptation, so a new a_k counts as much as a new basis. The
+    error is the RMSE per row divided by the current model's output scale (steady flight has almost
+    no spread in y, so dividing by std(y) would amplify noise), averaged over the rows the current
+    model learns (every layout learns V', alpha', q'; rows a model takes from geometry are the same
+    for every candidate). The candidate may be worse by at most ``margin`` (relative). With fewer
+    than ``min_samples`` usable recent samples there is no flight to judge on: accepted on the
+    ground (on the other checks), refused in flight.
     """
 
-    def __init__(self, airframe: Airframe, key: bytes | None = None, margin: float = 0.1, min_samples: int = 1000):
+    def __init__(self, airframe: Airframe, key: bytes | None = None, margin: float = DEFAULT_MARGIN,
+                 min_samples: int = 1000, controller_check=None):
         self.airframe, self.key, self.margin, self.min_samples = airframe, key, margin, min_samples
-
-    @staticmethod
-    def _score(model: LearnedModel, samples: dict, current: LearnedModel) -> float:
-        rows = list(current.learned_rows)
-        err = (model.f_as_flown(samples["x"], samples["xi"]) - samples["y"])[:, rows]
-        return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / current.y_scale))
+        self.envelope = Envelope(airframe)
+        self.controller_check = controller_check    # model -> Check, or None: no controller to ask
 
     def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool,
               floor: int = 0) -> Verdict:
         """The verdict on ``blob``; ``floor`` is the newest revision accepted before: only newer ones pass."""
         try:
             b = read_bundle(blob, self.key)
-            candidate = LearnedModel(b.meta, b.arrays, b.digest)
         except BundleError as exc:
             return Verdict(False, str(exc), _digest_of(blob))
         digest = b.digest
@@ -111,13 +114,30 @@ class ModelValidator:
         if b.revision <= floor:
             return Verdict(False, f"revision {b.revision} is not newer than {floor}: an older or replayed bundle",
                            digest, revision=b.revision)
+        try:
+            candidate = candidate_model(b.meta, b.arrays, digest)
+        except BundleError as exc:
+            return Verdict(False, str(exc), digest, revision=b.revision)
         verdict = self._judge(blob, candidate, current, recent, armed)
         return Verdict(verdict.accepted, verdict.reason, verdict.digest, verdict.model, verdict.blob,
                        verdict.metrics, b.revision)
 
+    def flyable(self, candidate: LearnedModel, current: LearnedModel | None) -> Check:
+        """Every check that needs no flight data (the start of the vehicle applies these alone)."""
+        static = offline_verdict(candidate, current, self.envelope, self.margin)
+        if not static.passed or self.controller_check is None:
+            return static
+        flies = self.controller_check(candidate)
+        return Check(flies.reason, {**(static.metrics or {}), **({"controller": flies.metrics}
+                                                                  if flies.metrics else {})})
+
     def _judge(self, blob: bytes, candidate: LearnedModel, current: LearnedModel | None, recent: dict | None,
                armed: bool) -> Verdict:
         digest = candidate.digest
+        static = self.flyable(candidate, current)
+        metrics = dict(static.metrics or {})
+        if not static.passed:
+            return Verdict(False, static.reason, digest, metrics=metrics)
         samples = None
         if recent is not None and len(recent["time_s"]):
             try:
@@ -125,22 +145,19 @@ class ModelValidator:
             except MorphError:
                 samples = None
         n = 0 if samples is None else len(samples["t"])
+        metrics["samples"] = n
         if current is None or n < self.min_samples:
             if armed:
                 return Verdict(False, f"only {n} recent flight samples to judge it on (need {self.min_samples})",
-                               digest, metrics={"samples": n})
+                               digest, metrics=metrics)
             return Verdict(True, f"accepted on the ground without a flight comparison ({n} samples)", digest,
-                           candidate, blob, {"samples": n})
-        try:
-            old = self._score(current, samples, current)
-            new = self._score(candidate, samples, current)
-        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
-            return Verdict(False, f"could not score the candidate: {exc}", digest)
-        metrics = {"samples": n, "current_error": old, "candidate_error": new, "margin": self.margin}
-        if not np.isfinite(new) or new > old * (1.0 + self.margin):
-            return Verdict(False, f"less accurate on recent flight data: error {new:.3g} vs {old:.3g}",
-                           digest, metrics=metrics)
-        return Verdict(True, f"error {new:.3g} vs {old:.3g} on {n} recent samples", digest, candidate, blob, metrics)
+                           candidate, blob, metrics)
+        flight = compare_errors(candidate, current, samples, self.margin, "recent flight data")
+        metrics.update(flight.metrics or {})
+        if not flight.passed:
+            return Verdict(False, flight.reason, digest, metrics=metrics)
+        return Verdict(True, f"error {metrics['candidate_error']:.3g} vs {metrics['current_error']:.3g} on {n} "
+                             "recent samples", digest, candidate, blob, metrics)
 
 
 class ModelLink:
@@ -324,9 +341,31 @@ def load_revision_floor(persisted_model: Path) -> int:
     return floor
 
 
-def load_initial_model(explicit: Path | None, persisted: Path | None, default: Path,
-                       key: bytes | None) -> tuple[bytes, LearnedModel, str]:
-    """(blob, model, where from): --model, else the last accepted model, else the shipped one."""
+def _read_model(path: Path, key: bytes | None) -> tuple[bytes, int, LearnedModel]:
+    size = Path(path).stat().st_size
+    if size > MODEL_MAX_BYTES:
+        raise BundleError(f"{size} bytes is over the {MODEL_MAX_BYTES} byte limit for a model")
+    blob = Path(path).read_bytes()
+    b = read_bundle(blob, key)
+    return blob, b.revision, candidate_model(b.meta, b.arrays, b.digest)
+
+
+def load_initial_model(explicit: Path | None, persisted: Path | None, default: Path, key: bytes | None,
+                       validator: ModelValidator | None = None, floor: int = 0) -> tuple[bytes, LearnedModel, str]:
+    """(blob, model, where from): --model, else the last accepted model, else the shipped one.
+
+    With a ``validator`` each must be flyable (:meth:`ModelValidator.flyable`) against the shipped model
+    as the current one: a failing --model is an error (MorphError, one line), a failing last accepted
+    model is skipped with a warning. A --model older than ``floor`` (the newest revision accepted in
+    the state directory) is a replay, refused too.
+    """
+    reference = None
+    if validator is not None:
+        try:
+            reference = _read_model(default, None)[2]
+        except (OSError, BundleError) as exc:
+            log.warning("the shipped model %s is unusable as the reference (%s): start checks without it",
+                        default, exc)
     candidates = [(explicit, "--model")] if explicit else []
     if persisted is not None and persisted.exists():
         candidates.append((persisted, "last accepted model"))
@@ -334,11 +373,21 @@ def load_initial_model(explicit: Path | None, persisted: Path | None, default: P
     problems = []
     for path, origin in candidates:
         try:
-            size = Path(path).stat().st_size
-            if size > MODEL_MAX_BYTES:
-                raise BundleError(f"{size} bytes is over the {MODEL_MAX_BYTES} byte limit for a model")
-            blob = Path(path).read_bytes()
-            return blob, LearnedModel(*unpack_bundle(blob, key)), f"{origin} {path}"
+            blob, revision, model = _read_model(path, key)
+            if origin == "--model" and revision < floor:
+                raise BundleError(f"revision {revision} is older than {floor}, the newest accepted in this state "
+                                  f"directory (a replay; remove "
+                                  f"{Path(persisted).with_name(FLOOR_FILE) if persisted else FLOOR_FILE} to go back "
+                                  "on purpose)")
+            if validator is not None:
+                verdict = validator.flyable(model, reference if origin != "shipped default model" else None)
+                if not verdict.passed:
+                    if origin == "shipped default model":
+                        log.warning("the shipped default model fails a check (%s): flown as the last resort",
+                                    verdict.reason)
+                    else:
+                        raise BundleError(f"not flyable: {verdict.reason}")
+            return blob, model, f"{origin} {path}"
         except (OSError, BundleError) as exc:
             if origin == "--model":
                 raise MorphError(f"--model {path}: {exc}") from None

@@ -7,7 +7,11 @@
   least squares, microseconds per sample) on its most recent window, and a
   bundle with that span's a_k replaced is proposed.
 - Retraining: DAIML on everything buffered (plus an optional offline dataset),
-  on request or when enough new data has come.
+  on request or when enough new data has come. A retrain keeps the current bundle's
+  validation set (an adaptation keeps every array but a).
+- Screening (:meth:`Learner.screen`): every candidate passes the vehicle's offline checks
+  (:func:`.acceptance.offline_verdict`: coverage, drift at the envelope's trims, the
+  current model's validation set) before it is proposed.
 """
 from __future__ import annotations
 
@@ -21,7 +25,8 @@ from morph_core.airframe import Airframe
 from morph_core.errors import MorphError
 
 from ..flightlog import COLUMNS, REQUIRED_COLUMNS, SPECIFIC_FORCE_COLUMNS, FlightRing
-from .bundle import pack_bundle
+from .acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, carried_validation, offline_verdict
+from .bundle import BundleError, pack_bundle, unpack_bundle
 from .dataset import samples_from_flight, span_key
 from .evaluate import adapt_a
 from .model import LearnedModel
@@ -122,6 +127,7 @@ class LearnerConfig:
     iterations: int | None = None    # meta-iterations of a retrain (None: the preset's)
     classifier_iterations: int = 2000
     adapt_ridge: float = 0.1         # weight of the pull towards the bin's current a_k (normalized units)
+    margin: float = DEFAULT_MARGIN   # how much worse than the current model on its validation set (MDL_MARGIN)
 
 
 def with_a(meta: dict, arrays: dict, k: int, a_k: np.ndarray, info: dict, key: bytes | None) -> bytes:
@@ -154,7 +160,10 @@ class Learner:
         self.batches = 0
         self.adaptations = 0
         self.retrains = 0
+        self.withheld = 0                # candidates the vehicle would refuse: never proposed
+        self.last_withheld = ""
         self.last_adaptation: dict | None = None
+        self.envelope = Envelope(airframe)
 
     def set_base(self, meta: dict, arrays: dict, digest: str) -> None:
         self.meta, self.arrays = meta, arrays
@@ -197,6 +206,20 @@ class Learner:
         self.last_adaptation = {"xi": xi, "samples": n, "change": float(np.linalg.norm(a_k - self.model.a[k]))}
         return with_a(self.meta, self.arrays, k, a_k, info, self.key)
 
+    def screen(self, blob: bytes) -> Check:
+        """Whether the vehicle flying ``self.model`` would take ``blob`` on the checks that need no flight;
+        a refusal is counted (``withheld``) with its reason."""
+        try:
+            meta, arrays, digest = unpack_bundle(blob, self.key)
+            verdict = offline_verdict(candidate_model(meta, arrays, digest), self.model, self.envelope,
+                                      self.config.margin)
+        except BundleError as exc:
+            verdict = Check(str(exc))
+        if not verdict.passed:
+            self.withheld += 1
+            self.last_withheld = verdict.reason
+        return verdict
+
     def retrain_due(self) -> bool:
         return self.config.retrain_every > 0 and self.since_retrain >= self.config.retrain_every
 
@@ -237,6 +260,9 @@ class Learner:
                                  **({"iterations": its} if its else {}))
         result = train_daiml(sets, cfg, progress=progress)
         meta, arrays = export_arrays(result, span_map="affine" if cfg.span_structure == "affine" else "interpolate")
+        arrays.update(carried_validation(self.arrays))      # judged on the same held-out data as its parent
+        if "validation" in self.meta:
+            meta["validation"] = self.meta["validation"]
         meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                      "update": {"kind": "retrain", "parent": self.model.digest,
                                 "samples": {f"{d['xi']:g}": int(len(d["t"])) for d in sets}}})
@@ -247,5 +273,6 @@ class Learner:
         return {"model": self.model.digest, "batches": self.batches, "buffered": self.buffers.counts(),
                 "received": {span_key(float(x)): int(n) for x, n in zip(self.buffers.bins, self.buffers.received)},
                 "adaptations": self.adaptations, "retrains": self.retrains,
+                "withheld": self.withheld, "last_withheld": self.last_withheld,
                 "since_retrain": self.since_retrain, "last_adaptation": self.last_adaptation}
 

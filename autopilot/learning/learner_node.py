@@ -13,6 +13,17 @@ does the work, and a retrain runs on a worker thread so the learner keeps
 buffering and heartbeating meanwhile. Stopping cancels a retrain at its next
 progress report; a process is never left to exit with torch still running.
 
+Nothing is proposed that the vehicle would refuse without flying it: every
+candidate is screened first (:meth:`Learner.screen`: coverage, drift at the
+envelope's trims, the current model's validation set); a withheld one is
+counted in ``learner status`` (``withheld``, ``last_withheld``).
+
+CPU share: retrains are spaced (``--retrain-min-interval``, wall seconds from
+the end of one to the start of the next; a request that comes sooner waits),
+the retrain thread runs at nice 10 below the learner's other work (Linux:
+``os.setpriority`` on the thread; elsewhere it keeps the process's priority)
+and torch uses one thread.
+
 With ``--key-file`` it signs its updates and takes flight batches, verdicts
 and retrain requests only when they are signed with the same key and newer
 than the last of their kind from that vehicle (a retrain request also at most
@@ -56,6 +67,25 @@ DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 SUMMARY_PERIOD_S = 60.0          # routine adaptations are logged as one summary per vehicle per period
 CANCEL_WAIT_S = 5.0
 RETRAIN_MAX_AGE_S = 120.0      # a signed retrain request older than this is stale (or replayed after a restart)
+RETRAIN_MIN_INTERVAL_S = 600.0  # wall seconds between the end of one retrain and the start of the next
+RETRAIN_NICE = 10               # the retrain thread's niceness above the learner's
+
+
+def lower_thread_priority(nice: int = RETRAIN_NICE) -> bool:
+    """Make the calling thread ``nice`` steps less urgent (Linux: the thread id is a process id for
+    ``setpriority``); False where that is not possible. Torch is held to one thread as well."""
+    try:
+        import torch
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+        return True
+    except (AttributeError, OSError) as exc:
+        log.debug("retrain thread keeps its priority: %s", exc)
+        return False
 
 
 class RetrainCancelled(Exception):
@@ -123,7 +153,8 @@ class LearnerNode:
     """The learner on the bus for the vehicles in ``serve`` (None: every vehicle heard)."""
 
     def __init__(self, session: zenoh.Session, make_learner, serve: set[int] | None,
-                 offline: list[dict] | None = None, summary_period_s: float = SUMMARY_PERIOD_S):
+                 offline: list[dict] | None = None, summary_period_s: float = SUMMARY_PERIOD_S,
+                 retrain_min_interval_s: float = RETRAIN_MIN_INTERVAL_S, clock=time.monotonic):
         self.session, self.make_learner, self.serve = session, make_learner, serve
         self.offline = offline or []
         self.vehicles: dict[int, VehicleLearning] = {}
@@ -135,6 +166,10 @@ class LearnerNode:
         self._cancel = threading.Event()
         self._training: threading.Thread | None = None
         self._trained: list = []
+        self.retrain_min_interval_s = retrain_min_interval_s
+        self.clock = clock
+        self._last_retrain_end: float | None = None
+        self._retrain_waiting: tuple[int | None] | None = None     # (iterations,) of a request that came too soon
         self.training_progress = ""
         self.last_error = ""
         self.summary_period_s = summary_period_s
@@ -184,6 +219,7 @@ class LearnerNode:
         return {**v.learner.status(), "sysid": sysid, "published": v.published, "dropped_events": self.dropped,
                 "bad_batches": self.bad_batches,
                 "training": self.training_progress if self._training else "", "last_error": self.last_error,
+                "next_retrain_in_s": self.retrain_wait_s(),
                 "fleet": sorted(self.vehicles), "signed": v.learner.key is not None, "refused": dict(v.refused)}
 
     def _refuse(self, v: VehicleLearning, kind: str, reason: str) -> None:
@@ -223,6 +259,11 @@ class LearnerNode:
         return False
 
     def _propose(self, v: VehicleLearning, blob: bytes, kind: str) -> None:
+        screened = v.learner.screen(blob)
+        if not screened.passed:
+            log.log(logging.DEBUG if kind == "online adaptation" else logging.INFO,
+                    "vehicle %d: %s withheld, the vehicle would refuse it: %s", v.sysid, kind, screened.reason)
+            return
         digest = unpack_bundle(blob, v.learner.key)[2]
         v.proposals[digest] = (kind, blob)
         if len(v.proposals) > 16:          # verdicts that never came (vehicle away)
@@ -260,6 +301,12 @@ class LearnerNode:
             log.info("vehicle %d %s our %s %s: %s", v.sysid, "accepted" if accepted else "rejected",
                      kind, digest[:12], status.get("reason", ""))
 
+    def retrain_wait_s(self) -> float:
+        """Wall seconds until a retrain may start (0: now)."""
+        if self._last_retrain_end is None:
+            return 0.0
+        return max(0.0, self._last_retrain_end + self.retrain_min_interval_s - self.clock())
+
     def _start_retrain(self, iterations: int | None) -> None:
         if self._training is not None:
             log.info("retrain requested while one runs: ignored")
@@ -267,6 +314,13 @@ class LearnerNode:
         if not self.vehicles:
             log.info("retrain requested before any vehicle was heard: ignored")
             return
+        wait = self.retrain_wait_s()
+        if wait > 0:
+            if self._retrain_waiting is None:
+                log.info("retrain waits %.0f s (at least %.0f s between retrains)", wait, self.retrain_min_interval_s)
+            self._retrain_waiting = (iterations,)
+            return
+        self._retrain_waiting = None
         learners = [v.learner for v in self.vehicles.values()]
         for learner in learners:
             learner.since_retrain = 0          # counted from this attempt: a failing one is not retried at once
@@ -280,6 +334,7 @@ class LearnerNode:
             self.training_progress = f"{it + 1}/{total} mse {mse:.4g}"
 
         def work():
+            lower_thread_priority()
             try:
                 self._trained.append(lead.retrain(iterations, progress, sets=sets))
             except RetrainCancelled:
@@ -364,14 +419,17 @@ class LearnerNode:
     def _after_training(self) -> None:
         if self._training is not None and not self._training.is_alive():
             self._training = None
+            self._last_retrain_end = self.clock()
             if self._trained:
                 blob = self._trained.pop()
                 for v in self.vehicles.values():
                     self._propose(v, blob, "retrain")
-        elif self._training is None and self.vehicles:
+        elif self._training is None and self.vehicles and self.retrain_wait_s() <= 0:
             cfg = next(iter(self.vehicles.values())).learner.config
             due = sum(v.learner.since_retrain for v in self.vehicles.values())
-            if cfg.retrain_every > 0 and due >= cfg.retrain_every:
+            if self._retrain_waiting is not None:
+                self._start_retrain(self._retrain_waiting[0])
+            elif cfg.retrain_every > 0 and due >= cfg.retrain_every:
                 self._start_retrain(None)
 
     def log_summary(self) -> None:
@@ -433,6 +491,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--retrain-every", type=non_negative_float, default=300.0, metavar="S",
                     help="seconds of new flight data (all vehicles) before retraining by itself "
                          "(0: only on request; default 300)")
+    ap.add_argument("--retrain-min-interval", type=non_negative_float, default=RETRAIN_MIN_INTERVAL_S, metavar="S",
+                    help="wall seconds from the end of one retrain to the start of the next; a request that comes "
+                         f"sooner waits (default {RETRAIN_MIN_INTERVAL_S:g})")
     ap.add_argument("--iterations", type=positive_int, default=6000, help="DAIML iterations of a retrain (default 6000)")
     ap.add_argument("--classifier-iterations", type=non_negative_int, default=2000,
                     help="classifier iterations of a retrain (default 2000)")
@@ -492,7 +553,7 @@ def _run(args) -> int:
     node = None
     finished = True
     try:
-        node = LearnerNode(session, make_learner, serve, offline)
+        node = LearnerNode(session, make_learner, serve, offline, retrain_min_interval_s=args.retrain_min_interval)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: node.stop())
         vehicles = [node.vehicle(s) for s in sorted(serve)] if serve is not None else []

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot import DEFAULT_AIRFRAME, data_path
+from autopilot.learning.acceptance import VALIDATION_PER_SPAN, validation_arrays
 from autopilot.learning.bundle import save_bundle
 from autopilot.learning.daiml import DaimlConfig, export_arrays, train_daiml
 from autopilot.learning.dataset import dataset_hash, load_dataset, measurement_notice
@@ -77,6 +78,10 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
         _, ref_arrays = train_regressor(train_parts, result.norm.x_mean, result.norm.x_std, True, config)
         ref_seconds = time.monotonic() - t0
         arrays.update(ref_arrays)
+    # The held-out samples travel with the model: a vehicle scores every later candidate on them.
+    arrays.update(validation_arrays(held))
+    meta["validation"] = {"samples_per_span": VALIDATION_PER_SPAN, "source": "the held-out last quarter of "
+                          "every flight, spread evenly", "samples": int(len(arrays["validation.xi"]))}
     model = LearnedModel(meta, arrays)
     report = {"layout": meta["layout"], "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
               "reference_seconds": ref_seconds,
