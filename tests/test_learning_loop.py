@@ -84,7 +84,13 @@ def test_validator_rejects_bad_bundles_with_a_reason(design, shipped, flight):
     assert not truncated.accepted and truncated.reason
     assert v.check(blob, model, flight, armed=True).reason == "same model as the current one"
     worse = v.check(scrambled(meta, arrays), model, flight, armed=True)
-    assert not worse.accepted and "less accurate" in worse.reason
+    assert not worse.accepted and "less accurate on the current model's validation set" in worse.reason
+    assert worse.metrics["validation"]["candidate_error"] > worse.metrics["validation"]["current_error"] * 1.1
+    # A current model without a validation set (an older bundle): the recent flight data still judge.
+    old = {k: a for k, a in arrays.items() if not k.startswith("validation.")}
+    older_model = LearnedModel(meta, old, "older")
+    worse = v.check(scrambled(meta, old), older_model, flight, armed=True)
+    assert not worse.accepted and "less accurate on recent flight data" in worse.reason
     assert worse.metrics["candidate_error"] > worse.metrics["current_error"] * 1.1
 
 

@@ -59,7 +59,14 @@ def test_revisions_rise_and_are_covered_by_the_digest_and_the_hmac(shipped):
     header["sha256"] = "0" * 64
     with pytest.raises(BundleError):
         read_bundle(_with_header(b, header))
-    assert read_bundle(default_bundle_path().read_bytes()).revision == 0, "bundles before revisions read as 0"
+    assert read_bundle(default_bundle_path().read_bytes()).revision > 0, "the shipped model has a revision"
+    _, header = _header(a)
+    header.pop("sha256"), header.pop("hmac_sha256"), header.pop("revision")
+    import hashlib
+    data = a[16 + _header(a)[0]:]
+    canonical = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    header["sha256"] = hashlib.sha256(canonical + data).hexdigest()
+    assert read_bundle(_with_header(a, header)).revision == 0, "bundles before revisions read as 0"
 
 
 @pytest.mark.parametrize("revision", [-1, 1.5, "7", True, None, 2**63, math.inf])
