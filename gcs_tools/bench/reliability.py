@@ -16,7 +16,10 @@ What it measures (``morph-gcs bench reliability``, also part of ``bench all``):
   5 % duplication and 5 % reordering each way, against the clean link: speed
   ratio and whether the truth logs are bit-identical;
 - **determinism**: the same lockstep flight on an idle machine and beside two
-  CPU-burning processes: bit-identical truth logs and equal fallback counts.
+  CPU-burning processes: bit-identical truth logs and equal fallback counts;
+- **bad bundles**: every kind of :mod:`.bundle_corpus` as ``--model`` at start and over
+  zenoh to a vehicle on the ground (:mod:`.model_acceptance`): accepted 0, each refused
+  with its reason, and a good bundle accepted both ways.
 """
 from __future__ import annotations
 
@@ -41,6 +44,7 @@ from sitl_plant.recorder import load_truth_log
 from ..client.gcs_client import GcsClient
 from ..sitl.launch import AutopilotProcess, PlantProcess
 from .hostile import GCS_TYPES, HostileGcs, HostilePlant
+from . import model_acceptance
 from .impair import ImpairedLink, Impairment
 from .paper import NO_CLIPPING, TARGET, noise_file
 
@@ -352,10 +356,12 @@ def run(datagrams: int = 100_000) -> dict:
         lossy = lossy_lockstep(tmp / "lossy")
         print("bench reliability: lockstep on an idle and a loaded machine", flush=True)
         det = determinism(tmp / "det")
+        print("bench reliability: the bad-bundle corpus, at start and over zenoh", flush=True)
+        bundles = model_acceptance.run(tmp / "bundles")
     return {"benchmark": "reliability", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
             "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
             "hostile": {"gcs": gcs, "plant_side": plant_side, "autopilot_sim_side": ap_side},
-            "floods": flood, "lossy_lockstep": lossy, "determinism": det,
+            "floods": flood, "lossy_lockstep": lossy, "determinism": det, "bad_bundles": bundles,
             "goals": {"gap_max_ms": GOAL_GAP_MS, "alt_diff_m": GOAL_ALT_M, "lossy_speed_ratio": GOAL_LOSSY_SPEED}}
 
 
@@ -395,4 +401,6 @@ def markdown(r: dict) -> str:
               f"Determinism ({d['controller']}, noise {d['noise']}, {d['seconds']:g} s): idle vs two CPU-burning "
               f"processes beside it: truth logs identical {d['identical_truth']}, fallbacks {d['fallbacks_idle']} "
               f"and {d['fallbacks_loaded']} (wall {d['wall_idle_s']:.1f} s and {d['wall_loaded_s']:.1f} s)."]
+    if "bad_bundles" in r:
+        lines += [""] + model_acceptance.markdown(r["bad_bundles"])
     return "\n".join(lines) + "\n"

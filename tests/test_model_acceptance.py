@@ -1,0 +1,279 @@
+"""A model must be flyable before it is flown: every kind of bad bundle refused at start and over zenoh,
+a good one accepted; the learner never proposes what the vehicle would refuse; retrains are spaced."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import warnings
+
+import numpy as np
+import pytest
+import zenoh
+
+from autopilot import DEFAULT_AIRFRAME, data_path
+from autopilot.flyable import ControllerCheck
+from autopilot.learning import acceptance
+from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle, unpack_bundle
+from autopilot.learning.bus import Keys, zenoh_config
+from autopilot.learning.defaults import default_bundle_path
+from autopilot.learning.learner import Learner, LearnerConfig
+from autopilot.learning.learner_node import LearnerNode, lower_thread_priority
+from autopilot.learning.model import LearnedModel
+from autopilot.model_link import FLOOR_FILE, MODEL_MAX_BYTES, ModelLink, ModelValidator, load_initial_model
+from autopilot.params import CONTROLLERS, ParamStore
+from gcs_tools.bench.bundle_corpus import KINDS, VEHICLE_PARAMS, bad_bundles, good_bundle
+from morph_core.airframe import load_airframe
+from morph_core.errors import MorphError
+
+KEY = b"acceptance tests: the loop key"
+
+
+@pytest.fixture(scope="module")
+def design():
+    return load_airframe(data_path(DEFAULT_AIRFRAME))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
+    return meta, arrays
+
+
+def _params(tmp_path, *assignments: str) -> ParamStore:
+    params = ParamStore(tmp_path / "params.json")
+    for a in assignments:
+        name, value = a.split("=")
+        params.set(name, float(value))
+    return params
+
+
+@pytest.fixture()
+def corpus(shipped):
+    """(the vehicle's current blob and model, every bad kind, a good bundle)."""
+    meta, arrays = shipped
+    older = pack_bundle({**meta, "note": "older"}, arrays, KEY)
+    current = pack_bundle({**meta, "note": "current"}, arrays, KEY)
+    return current, LearnedModel(*unpack_bundle(current, KEY)), bad_bundles(meta, arrays, KEY, older), \
+        good_bundle(meta, arrays, KEY)
+
+
+def test_the_shipped_model_carries_a_bounded_validation_set_and_passes_every_check(design, shipped, tmp_path):
+    meta, arrays = shipped
+    model = LearnedModel(meta, arrays)
+    val = acceptance.validation_set(model)
+    assert val is not None and len(val["x"]) == 6 * acceptance.VALIDATION_PER_SPAN
+    assert sorted(np.unique(val["xi"]).round(6).tolist()) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    assert default_bundle_path().stat().st_size < MODEL_MAX_BYTES / 4
+    env = acceptance.Envelope(design)
+    assert len(env.x) == 4 * 3 * 6
+    check = acceptance.offline_verdict(model, model, env)
+    assert check.passed, check.reason
+    # held-out data, not training data: the error on it is that of the README's held-out table
+    assert 0.001 < check.metrics["validation"]["current_error"] < 0.01
+    assert ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS), design)(model).passed
+
+
+def test_every_bad_kind_is_refused_over_the_link_and_a_good_one_accepted(design, corpus, tmp_path):
+    current, model, bad, good = corpus
+    v = ModelValidator(design, KEY, controller_check=ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS), design))
+    floor = read_bundle(current).revision
+    assert set(bad) == set(KINDS)
+    expected = {"tampered": "SHA-256", "truncated": "SHA-256", "nan": "non-finite", "wrong shapes": "shape",
+                "pickle": "pickle", "1e300 weights": "absurd weights", "1e30 weights": "absurd weights",
+                "absurd drift": "beyond the physical bound", "fewer spans": "fewer than the current",
+                "narrower span range": "narrower than the current", "worse on validation": "validation set",
+                "replayed older revision": "not newer", "unsigned with a key set": "not signed",
+                "controller cannot solve": "classifier"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")         # no arithmetic overflows into warnings either
+        for kind, blob in bad.items():
+            if kind == "oversized":
+                assert len(blob) > MODEL_MAX_BYTES     # refused unread by the link: see the test below
+                continue
+            verdict = v.check(blob, model, None, armed=False, floor=floor)
+            assert not verdict.accepted, kind
+            assert expected[kind] in verdict.reason, (kind, verdict.reason)
+        ok = v.check(good, model, None, armed=False, floor=floor)
+    assert ok.accepted, ok.reason
+    assert ok.metrics["validation"]["candidate_error"] == ok.metrics["validation"]["current_error"]
+
+
+def test_every_bad_kind_is_refused_as_model_at_start_and_a_failing_last_model_falls_back(design, corpus, tmp_path,
+                                                                                          caplog):
+    current, _, bad, good = corpus
+    validator = ModelValidator(design, KEY, controller_check=ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS),
+                                                                             design))
+    floor = read_bundle(current).revision
+    signed_default = tmp_path / "shipped_signed.morph"
+    signed_default.write_bytes(current)
+    for kind, blob in bad.items():
+        path = tmp_path / f"{kind.replace(' ', '_')}.morph"
+        path.write_bytes(blob)
+        with pytest.raises(MorphError, match="--model") as info:
+            load_initial_model(path, None, signed_default, KEY, validator, floor)
+        assert "\n" not in str(info.value)
+    (tmp_path / "good.morph").write_bytes(good)
+    _, model, origin = load_initial_model(tmp_path / "good.morph", None, signed_default, KEY, validator, floor)
+    assert origin.startswith("--model") and model.digest == read_bundle(good).digest
+    # A last accepted model that fails now is skipped with a warning: the shipped one flies.
+    persisted = tmp_path / "state" / "model.morph"
+    persisted.parent.mkdir()
+    persisted.write_bytes(bad["fewer spans"])
+    with caplog.at_level(logging.WARNING):
+        _, model, origin = load_initial_model(None, persisted, signed_default, KEY, validator, floor)
+    assert origin.startswith("shipped default model") and "fewer than" in caplog.text
+
+
+def test_an_oversized_update_is_refused_unread_by_the_link(design, corpus):
+    current, model, bad, _ = corpus
+    with zenoh.open(zenoh_config()) as s:
+        link = ModelLink(s, Keys(1), current, model, ModelValidator(design, KEY))
+        try:
+            with s.declare_publisher(Keys(1).model_update) as pub:
+                pub.put(bad["oversized"])
+                for _ in range(200):
+                    if link.poll(False, 0, 0.0) is None and link.rejected:
+                        break
+                    threading.Event().wait(0.01)
+            assert link.rejected == 1 and "limit: not read" in link.last_verdict.reason
+            assert link.model is model
+        finally:
+            link.close()
+
+
+def test_old_bundles_without_a_validation_set_still_load_and_a_candidate_must_carry_it(design, shipped):
+    meta, arrays = shipped
+    old_arrays = {k: a for k, a in arrays.items() if not k.startswith("validation.")}
+    old = LearnedModel(meta, old_arrays, "old")
+    env = acceptance.Envelope(design)
+    assert acceptance.validation_set(old) is None
+    assert acceptance.offline_verdict(old, old, env).passed, "no validation set: no validation check"
+    new = LearnedModel(meta, arrays, "new")
+    assert acceptance.offline_verdict(new, old, env).passed
+    dropped = acceptance.offline_verdict(old, new, env)
+    assert not dropped.passed and "no validation set" in dropped.reason
+    broken = LearnedModel(meta, {**arrays, "validation.y": arrays["validation.y"][:, :3]}, "broken")
+    assert "validation set shapes" in acceptance.offline_verdict(broken, new, env).reason
+
+
+def test_drift_overflow_is_a_reason_not_a_warning(design, shipped):
+    meta, arrays = shipped
+    env = acceptance.Envelope(design)
+    with pytest.raises(BundleError, match="absurd"):
+        acceptance.candidate_model(meta, {**arrays, "a": arrays["a"] * 1e300})
+    # Past the magnitude check (built directly): the drift itself overflows, and says so.
+    with np.errstate(all="ignore"):
+        huge = LearnedModel(meta, {**arrays, "phi.3.weight": arrays["phi.3.weight"] * 1e200,
+                                   "a": arrays["a"] * 1e200}, "huge")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check = acceptance.check_drift(huge, env)
+    assert not check.passed and ("overflow" in check.reason or "not finite" in check.reason), check.reason
+
+
+def test_the_learner_withholds_what_the_vehicle_would_refuse(design, shipped, corpus):
+    meta, arrays = shipped
+    learner = Learner(design, (meta, arrays, "base"), LearnerConfig())
+    _, _, bad, good = corpus
+    for kind in ("fewer spans", "narrower span range", "worse on validation", "absurd drift", "1e300 weights"):
+        assert not learner.screen(bad[kind]).passed, kind
+    assert learner.withheld == 5 and "validation" not in learner.last_withheld
+    assert learner.screen(pack_bundle({**meta, "note": "same"}, arrays)).passed
+    with zenoh.open(zenoh_config()) as s:
+        node = LearnerNode(s, lambda sysid: Learner(design, (meta, arrays, "base"), LearnerConfig()), serve={1})
+        try:
+            v = node.vehicle(1)
+            node._propose(v, pack_bundle({**meta, "note": "fewer"}, {**arrays, "a": arrays["a"][:3],
+                                                                     "xi": arrays["xi"][:3]}), "retrain")
+            assert v.published == 0 and v.learner.withheld == 1 and node.status(1)["withheld"] == 1
+            node._propose(v, pack_bundle({**meta, "note": "fine"}, arrays), "retrain")
+            assert v.published == 1
+        finally:
+            node.close()
+
+
+def test_proposals_keep_the_validation_set(design, shipped):
+    from test_learning_loop import fly
+    meta, arrays = shipped
+    learner = Learner(design, (meta, arrays, "base"), LearnerConfig(adapt_every=1000, adapt_window=2000))
+    flight = fly(design, design, 0.2, 25.0)
+    proposals = []
+    for i in range(0, 2000, 100):
+        proposals += learner.add_batch({k: c[i:i + 100] for k, c in flight.items()})
+    assert proposals
+    _, adapted, _ = unpack_bundle(proposals[-1])
+    for k in acceptance.VALIDATION_KEYS:
+        assert np.array_equal(adapted[k], arrays[k])
+    assert learner.screen(proposals[-1]).passed, learner.last_withheld
+
+
+class _QuickLearner(Learner):
+    """Training replaced by a copy of the base model (these tests are about when retrains run)."""
+
+    def retrain(self, iterations=None, progress=None, sets=None) -> bytes:
+        self.retrains += 1
+        return pack_bundle({**self.meta, "note": f"retrain {self.retrains}"}, self.arrays)
+
+
+def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
+    meta, arrays = shipped
+    now = [1000.0]
+    with zenoh.open(zenoh_config()) as s:
+        node = LearnerNode(s, lambda sysid: _QuickLearner(design, (meta, arrays, "base"), LearnerConfig()),
+                           serve={1}, retrain_min_interval_s=600.0, clock=lambda: now[0])
+        try:
+            v = node.vehicle(1)
+
+            def settle():
+                while node._training is not None:
+                    node._training.join()
+                    node._after_training()
+            node._start_retrain(None)
+            settle()
+            assert v.learner.retrains == 1 and v.published == 1
+            node._start_retrain(None)               # at once: waits
+            node._after_training()
+            assert node._training is None and v.learner.retrains == 1
+            assert node.status(1)["next_retrain_in_s"] == pytest.approx(600.0)
+            now[0] += 599.0
+            node._after_training()
+            assert node._training is None and v.learner.retrains == 1
+            now[0] += 2.0
+            node._after_training()                   # the waiting request starts now
+            settle()
+            assert v.learner.retrains == 2 and v.published == 2
+        finally:
+            node.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no setpriority on this system")
+def test_the_retrain_thread_runs_at_a_lower_priority():
+    seen = {}
+
+    def work():
+        tid = threading.get_native_id()
+        before = os.getpriority(os.PRIO_PROCESS, tid)
+        seen["lowered"] = lower_thread_priority(5)
+        seen["change"] = os.getpriority(os.PRIO_PROCESS, tid) - before
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert seen["lowered"] and seen["change"] == min(5, 19 - os.getpriority(os.PRIO_PROCESS, 0))
+    assert os.getpriority(os.PRIO_PROCESS, 0) == os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), \
+        "only the retrain thread is lowered"
+
+
+@pytest.mark.process
+@pytest.mark.slow
+def test_the_corpus_against_a_live_vehicle_at_start_and_over_zenoh(tmp_path):
+    from gcs_tools.bench.model_acceptance import run
+    r = run(tmp_path)
+    assert r["bad_accepted"] == 0, json.dumps(r["kinds"], indent=1)
+    assert set(r["kinds"]) == set(KINDS) and r["bad_total"] == 2 * len(KINDS)
+    for kind, row in r["kinds"].items():
+        assert row["at_start"]["reason"] and row["over_zenoh"]["reason"], kind
+    assert r["good"]["at_start"]["accepted"] and r["good"]["over_zenoh"]["accepted"]
+    assert r["vehicle_alive"]
+    assert (tmp_path / "zenoh_state" / FLOOR_FILE).exists()
