@@ -283,6 +283,8 @@ class AutopilotLoop:
         self.model_link.tick(now)
         t = self.v.state.time_s if self.v.state else 0.0
         model = self.model_link.poll(self.v.armed, self.steps, t)
+        # The validator built this controller with the model on its worker thread already
+        # (autopilot.flyable); this refusal is the backstop for what changed since.
         if model is not None and not self.v.set_model(model):
             self.model_link.refuse_last(f"not usable by the controller {self.v.controller.name}", self.steps, t)
 

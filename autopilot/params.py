@@ -127,7 +127,8 @@ SPECS = (
     ParamSpec("FS_PLANT_TIMEOUT", 1.0, 0.1, 30.0, "s", "sim-link silence before the plant failsafe"),
     ParamSpec("ARMING_CHECK", 1, 0, 1, "bool", "run the pre-arm checks", INT32),
     ParamSpec("MDL_MARGIN", 0.1, 0.0, 10.0, "-",
-              "a model update may be at most this much (relative) less accurate on recent flight data"),
+              "a model update may be at most this much (relative) less accurate on the current "
+              "model's validation set and on recent flight data"),
     ParamSpec("MDL_MIN_SAMPLES", 1000, 100, 6000, "int",
               "recent flight samples needed to judge a model update in flight", INT32),
 )
