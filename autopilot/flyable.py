@@ -23,6 +23,19 @@ from .trim_cache import TrimCache
 from .vehicle import Vehicle, build_controller
 
 DEFAULT_TARGET = FlightTarget(40.0, 5000.0)     # the paper's trim: when the vehicle has no target nor state
+#: what the check changes of the vehicle's parameters: the ADP's pre-convergence is learning, not solving (and
+#: seconds of CPU); whether its model is usable at the trim (linearization, Riccati) is checked without it
+_CHECK_OVERRIDES = {"ADP_PRE": 0.0}
+
+
+class _CheckParams:
+    """The vehicle's parameters as the build path reads them (``get``), with ``_CHECK_OVERRIDES``."""
+
+    def __init__(self, params: ParamStore):
+        self._params = params
+
+    def get(self, name: str) -> float:
+        return _CHECK_OVERRIDES[name] if name in _CHECK_OVERRIDES else self._params.get(name)
 
 
 class ControllerCheck:
@@ -49,7 +62,7 @@ class ControllerCheck:
         target = self.target()
         where = f"V = {target.airspeed_m_s:g} m/s, h = {target.alt_m:g} m"
         try:
-            ctrl = build_controller(self.params, TrimCache(self.airframe), model)
+            ctrl = build_controller(_CheckParams(self.params), TrimCache(self.airframe), model)
         except (MorphError, ValueError) as exc:
             return Check(f"the controller cannot be built with it: {exc}")
         if not hasattr(ctrl, "set_model"):

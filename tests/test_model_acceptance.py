@@ -248,6 +248,19 @@ def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
             node.close()
 
 
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_every_controller_flies_the_shipped_model_and_the_check_leaves_the_vehicle_alone(design, shipped, tmp_path,
+                                                                                       controller):
+    meta, arrays = shipped
+    params = _params(tmp_path, f"CTRL_TYPE={CONTROLLERS.index(controller)}")
+    before = dict(params.values)
+    check = ControllerCheck(params, design)(LearnedModel(meta, arrays))
+    assert check.passed, check.reason
+    assert check.metrics["uses_model"] == (controller not in ("lqr_fixed_span", "lqr_span_input"))
+    assert params.get("ADP_PRE") > 0 and dict(params.values) == before, \
+        "the check reads the vehicle's parameters, never changes them"
+
+
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no setpriority on this system")
 def test_the_retrain_thread_runs_at_a_lower_priority():
     seen = {}
