@@ -7,14 +7,18 @@
   MODEL_MAX_BYTES is refused from its length alone, before it is copied. The
   bytes are taken and validated on a worker thread (hash, HMAC if a key is
   configured, a revision newer than any model accepted before, shapes, finite
-  values, accuracy on this vehicle's own recent flight data against the
-  current model) and handed to the control thread,
+  and bounded values, coverage, drift at the envelope's trims, the current
+  model's validation set, the active controller solving with it, accuracy on
+  this vehicle's own recent flight data against the current model) and
+  handed to the control thread,
   which swaps it in between two control steps; the accepted bundle is written
   to disk by a background writer. Nothing of it runs on the control thread but
   the swap. The verdict goes to ``model/status`` and to the ground stations as
   STATUSTEXT.
 - The current model answers queries on ``model/current``; an accepted model is
   also written to the state directory, so a restart flies the last accepted one.
+  At start (:func:`load_initial_model`) ``--model`` and the last accepted model
+  pass the same checks but the flight's.
 - Rollback: the newest revision ever accepted (the floor) is kept beside it
   (``model_revision.json``) and survives a return to an older model (one the
   controller could not fly): a replayed older bundle is never taken again.
