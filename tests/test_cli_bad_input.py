@@ -42,6 +42,14 @@ def files(tmp_path):
     truncated = tmp_path / "half.morph"
     blob = default_bundle_path().read_bytes()
     truncated.write_bytes(blob[: len(blob) // 2])
+    from autopilot.learning.bundle import pack_bundle, unpack_bundle
+    meta, arrays, _ = unpack_bundle(blob)
+    absurd = tmp_path / "absurd.morph"          # finite, well formed, and weights of 1e300
+    absurd.write_bytes(pack_bundle(meta, {**arrays, "phi.0.weight": arrays["phi.0.weight"] * 1e300}))
+    fewer = tmp_path / "fewer.morph"            # a model of two spans, where the shipped one has six
+    fewer.write_bytes(pack_bundle(meta, {**arrays, "a": arrays["a"][:2], "xi": arrays["xi"][:2],
+                                         "rho.3.weight": arrays["rho.3.weight"][:2],
+                                         "rho.3.bias": arrays["rho.3.bias"][:2]}))
     csv = tmp_path / "truth.csv"
     csv.write_text("time_s,V_m_s\n0,nan,inf,abc\n")
     tlog = tmp_path / "junk.tlog"
@@ -60,6 +68,7 @@ def files(tmp_path):
     closed_port = closed.getsockname()[1]
     closed.close()
     yield {"garbage": str(garbage), "toml": str(toml), "truncated": str(truncated), "csv": str(csv),
+           "absurd": str(absurd), "fewer": str(fewer),
            "tlog": str(tlog), "summary": str(summary), "dir": str(tmp_path), "notdir": str(notdir),
            "udp": udp.getsockname()[1], "tcp": tcp.getsockname()[1], "closed": closed_port}
     udp.close()
@@ -178,6 +187,8 @@ AUTOPILOT_CASES = [
     ([*AUTOPILOT_RUNTIME, "--model", "/nonexistent.morph"], "--model"),
     ([*AUTOPILOT_RUNTIME, "--model", "{truncated}"], "--model"),
     ([*AUTOPILOT_RUNTIME, "--model", "{garbage}"], "--model"),
+    ([*AUTOPILOT_RUNTIME, "--model", "{absurd}"], "absurd weights"),
+    ([*AUTOPILOT_RUNTIME, "--model", "{fewer}"], "fewer than the current model"),
     ([*AUTOPILOT_RUNTIME, "--model-key-file", "/nonexistent.key"], "No such file"),
     ([*AUTOPILOT_RUNTIME, "--flight-log", "log.txt"], ".csv or .npz"),
     ([*AUTOPILOT_RUNTIME, "--stats-json", "{dir}"], "is a directory"),
@@ -207,6 +218,8 @@ LEARNER_CASES = [
     (["--airframe", "{garbage}"], "error"),
     (["--data", "/nonexistent"], "error"),
     (["--adapt-every", "0"], "greater than 0"),
+    (["--retrain-min-interval", "-1"], "0 or more"),
+    (["--retrain-min-interval", "nan"], "finite"),
     (["--adapt-every", "nan"], "finite"),
     (["--retrain-every", "-1"], "0 or more"),
     (["--iterations", "0"], "1 or more"),
