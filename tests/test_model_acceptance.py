@@ -158,6 +158,36 @@ def test_old_bundles_without_a_validation_set_still_load_and_a_candidate_must_ca
     assert "validation set shapes" in acceptance.offline_verdict(broken, new, env).reason
 
 
+def test_a_chain_of_updates_cannot_drift_margin_by_margin_from_the_validation_sets_own_model(design, shipped):
+    meta, arrays = shipped
+    current = LearnedModel(meta, arrays, "current")
+    anchor = acceptance.anchor_error(current)
+    val = acceptance.validation_set(current)
+    assert anchor == pytest.approx(acceptance.as_flown_error(current, val["x"], val["xi"], val["y"], current),
+                                   rel=1e-9), "the shipped model records its own error on its set"
+    rng = np.random.default_rng(3)
+    direction = rng.standard_normal(arrays["a"].shape)
+
+    def nudged(base_meta, t):
+        return LearnedModel(base_meta, {**arrays, "a": arrays["a"] * (1.0 + t * direction)}, f"t={t}")
+
+    def error(model):
+        return acceptance.as_flown_error(model, val["x"], val["xi"], val["y"], current)
+    # t such that the error is 1.06x and 1.13x the anchor (the error grows with |t|)
+    ts = np.linspace(0.0, 5e-4, 101)
+    ratios = np.array([error(nudged(meta, t)) / anchor for t in ts])
+    t1, t2 = ts[np.argmax(ratios > 1.06)], ts[np.argmax(ratios > 1.13)]
+    step1 = nudged(meta, t1)
+    assert acceptance.check_validation(step1, current, 0.1).passed
+    step2 = nudged(meta, t2)
+    assert error(step2) < error(step1) * 1.1, "within the margin of the last step"
+    refused = acceptance.check_validation(step2, step1, 0.1)
+    assert not refused.passed and "the set's own model" in refused.reason
+    unanchored = {**meta, "validation": {k: v for k, v in meta["validation"].items() if k != "error"}}
+    assert acceptance.check_validation(step2, nudged(unanchored, t1), 0.1).passed, \
+        "without an anchor only the last step counts (older bundles)"
+
+
 def test_drift_overflow_is_a_reason_not_a_warning(design, shipped):
     meta, arrays = shipped
     env = acceptance.Envelope(design)

@@ -10,7 +10,8 @@ the learner never proposes what the vehicle would refuse on these grounds:
    and within ``DRIFT_BOUNDS`` on V', alpha', q';
 4. a stored validation set, if present, is well formed; one must be present if the current model has one;
 5. on the CURRENT model's validation set: the candidate's as-flown error at most ``margin`` (relative)
-   above the current model's.
+   above the current model's, and above the error the set's own model scored on it (its anchor,
+   ``meta.validation.error``), so a chain of updates cannot drift away from it margin by margin.
 
 The error, here and on the vehicle's recent flight data, is :func:`as_flown_error`: each sample
 predicted with a(xi) at its span, RMSE per row divided by the current model's output scale,
@@ -160,16 +161,22 @@ def as_flown_error(model: LearnedModel, x: np.ndarray, xi: np.ndarray, y: np.nda
 
 
 def compare_errors(candidate: LearnedModel, current: LearnedModel, samples: dict, margin: float,
-                   what: str) -> Check:
-    """The candidate against the current model on ``samples`` (x, y, xi): at most ``margin`` worse."""
+                   what: str, anchor: float | None = None) -> Check:
+    """The candidate against the current model on ``samples`` (x, y, xi): at most ``margin`` worse than the
+    current model, and than ``anchor`` (an error recorded earlier on the same samples) if given."""
     try:
         old = as_flown_error(current, samples["x"], samples["xi"], samples["y"], current)
         new = as_flown_error(candidate, samples["x"], samples["xi"], samples["y"], current)
     except (FloatingPointError, ValueError, np.linalg.LinAlgError) as exc:
         return Check(f"could not score the candidate on {what}: {exc}")
+    base = old if anchor is None else min(old, anchor)
     metrics = {"samples": int(len(samples["x"])), "current_error": old, "candidate_error": new, "margin": margin}
-    if not math.isfinite(new) or new > old * (1.0 + margin):
-        return Check(f"less accurate on {what}: error {new:.3g} vs {old:.3g} (margin {margin:.0%})", metrics)
+    if anchor is not None:
+        metrics["anchor_error"] = anchor
+    if not math.isfinite(new) or new > base * (1.0 + margin):
+        against = f"{old:.3g}" + (f" (the set's own model: {anchor:.3g})" if anchor is not None and anchor < old
+                                  else "")
+        return Check(f"less accurate on {what}: error {new:.3g} vs {against}, margin {margin:.0%}", metrics)
     return Check(metrics=metrics)
 
 
@@ -183,8 +190,21 @@ def check_validation(candidate: LearnedModel, current: LearnedModel | None, marg
         return Check()              # an older current bundle without one: nothing to score on
     if own is None:
         return Check("carries no validation set, and the current model has one (it must be copied forward)")
-    check = compare_errors(candidate, current, reference, margin, "the current model's validation set")
+    check = compare_errors(candidate, current, reference, margin, "the current model's validation set",
+                           anchor=anchor_error(current))
     return Check(check.reason, {"validation": check.metrics} if check.metrics else None)
+
+
+def anchor_error(model: LearnedModel) -> float | None:
+    """The error the model that made the validation set scored on it (``meta.validation.error``), if recorded.
+
+    Each candidate is compared with min(this, the current model's error): without the anchor, a chain of
+    updates each within the margin of the last could drift without bound from the model that made the set."""
+    info = model.meta.get("validation") if isinstance(model.meta, dict) else None
+    value = info.get("error") if isinstance(info, dict) else None
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+        return float(value)
+    return None
 
 
 def candidate_model(meta: dict, arrays: dict, digest: str = "") -> LearnedModel:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from autopilot import DEFAULT_AIRFRAME, data_path
-from autopilot.learning.acceptance import VALIDATION_PER_SPAN, validation_arrays
+from autopilot.learning.acceptance import VALIDATION_PER_SPAN, as_flown_error, validation_arrays, validation_set
 from autopilot.learning.bundle import save_bundle
 from autopilot.learning.daiml import DaimlConfig, export_arrays, train_daiml
 from autopilot.learning.dataset import dataset_hash, load_dataset, measurement_notice
@@ -83,6 +83,8 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
     meta["validation"] = {"samples_per_span": VALIDATION_PER_SPAN, "source": "the held-out last quarter of "
                           "every flight, spread evenly", "samples": int(len(arrays["validation.xi"]))}
     model = LearnedModel(meta, arrays)
+    val = validation_set(model)
+    meta["validation"]["error"] = as_flown_error(model, val["x"], val["xi"], val["y"], model)   # the anchor
     report = {"layout": meta["layout"], "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
               "reference_seconds": ref_seconds,
               "data_sha256": dataset_hash(data_dir),
