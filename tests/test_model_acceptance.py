@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.flyable import ControllerCheck
 from autopilot.learning import acceptance
 from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle, unpack_bundle
@@ -24,21 +23,11 @@ from autopilot.learning.model import LearnedModel
 from autopilot.model_link import FLOOR_FILE, MODEL_MAX_BYTES, ModelLink, ModelValidator, load_initial_model
 from autopilot.params import CONTROLLERS, ParamStore
 from gcs_tools.bench.bundle_corpus import KINDS, VEHICLE_PARAMS, bad_bundles, good_bundle
-from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 
+from test_model_security import design, shipped  # noqa: F401  (fixtures: the autopilot's airframe, the shipped model)
+
 KEY = b"acceptance tests: the loop key"
-
-
-@pytest.fixture(scope="module")
-def design():
-    return load_airframe(data_path(DEFAULT_AIRFRAME))
-
-
-@pytest.fixture(scope="module")
-def shipped():
-    meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
-    return meta, arrays
 
 
 def _params(tmp_path, *assignments: str) -> ParamStore:
