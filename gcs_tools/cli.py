@@ -14,6 +14,7 @@ import sys
 from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, mavlink_url, positive_float,
                                 run_guarded, system_id)
 
+from .airframe import commands as airframe_commands
 from .bench import commands as bench_commands
 from .client import commands as client_commands
 from .client import signing as signing_commands
@@ -63,6 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     client_commands.add_commands(sub, vehicle)
     signing_commands.add_commands(sub, vehicle)
     learning_commands.add_commands(sub, zenoh)
+    airframe_commands.add_commands(sub)
     bench_commands.add_commands(sub)
     return ap
 

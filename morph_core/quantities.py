@@ -22,6 +22,8 @@ def read_toml(path: str | Path, error: type[MorphError]) -> dict:
         raise error(f"file not found: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{path} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise error(f"{path} is not valid TOML: not UTF-8 text") from None
 
 
 def as_number(where: str, value: object, error: type[MorphError]) -> float:
