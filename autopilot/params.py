@@ -45,7 +45,7 @@ class ParamSpec:
             raise ValueError(f"{self.name}: default outside [{self.minimum}, {self.maximum}]")
 
 
-CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold", "adp")
+CONTROLLERS = ("lqr_fixed_span", "lqr_span_input", "csdre_paper", "csdre_manifold", "adp", "lqr_learned")
 
 SPECS = (
     # default: the best of the paper benchmark (README, "The coordinated controller")
@@ -74,6 +74,9 @@ SPECS = (
     ParamSpec("GAME_RA_MANI", 125.0, 1e-6, 1e7, "1",
               "csdre_manifold: morphing player's weight per unit of span ratio squared"),
     ParamSpec("GAME_XI_E", 0.2, 0.0, 1.0, "-", "game: span of the trim the game is played about"),
+    ParamSpec("TRIM_SRC", 1, 0, 1, "enum",
+              "trim of the learned-model controllers (csdre_*, adp with ADP_MODEL 1): 0 the airframe file's "
+              "(the model's a bent to hold it), 1 the learned model's own", INT32),
     ParamSpec("NASH_EPS", 1e-5, 1e-14, 1e-2, "-", "Nash solver: relative convergence threshold"),
     ParamSpec("NASH_BUDGET", 0.002, 1e-4, 0.05, "s", "Nash solver: time budget per control step (real time only)"),
     ParamSpec("NASH_MAX_ITER", 20, 1, 200, "int",

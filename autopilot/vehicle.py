@@ -23,12 +23,13 @@ from morph_core.simlink import ActuatorCommand, SimState
 from .controllers import Controller, FlightTarget
 from .controllers.adp import adp_from_params
 from .controllers.csdre import CsdreController, GameWeights
-from .controllers.lqr import LqrFixedSpan, LqrSpanInput, LqrWeights
+from .controllers.lqr import LqrFixedSpan, LqrLearned, LqrSpanInput, LqrWeights
 from .controllers.sdc import SPAN_ESTIMATORS
 from .estimator import EstimatedState, PassThroughEstimator
 from .mission import Home, MissionRunner, MissionStore, Targets
 from .params import CONTROLLERS, ParamStore
-from .trim_cache import TrimCache
+from .learned_trim import LearnedTrimCache
+from .trim_cache import TRIM_SOURCES, TrimCache, TrimSource
 
 log = logging.getLogger("autopilot")
 
@@ -37,7 +38,7 @@ FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 PLANT_IDLE_TIMEOUT_S = 3.0   # disarmed, the plant only sends 1 Hz heartbeats
 _LQR_PARAMS = ("LQR_Q_V", "LQR_Q_ALPHA", "LQR_Q_THETA", "LQR_Q_Q", "LQR_Q_H", "LQR_R_ELEV", "LQR_R_THR")
 _GAME_PARAMS = ("GAME_Q_V", "GAME_Q_ALPHA", "GAME_Q_THETA", "GAME_Q_Q", "GAME_Q_H", "GAME_R_ELEV", "GAME_R_THR")
-_CONTROLLER_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_", "ADP_")
+_CONTROLLER_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_", "ADP_", "TRIM_SRC")
 
 
 @dataclass
@@ -46,8 +47,15 @@ class Result:
     reason: str = ""
 
 
+def learned_trims(trims: TrimSource, model) -> TrimSource:
+    """The learned model's own trims (the airframe's ``trims`` without a model)."""
+    return trims if model is None else LearnedTrimCache(model, trims.airframe)
+
+
 def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Controller:
+    """The CTRL_TYPE controller; those that fly the learned model take its trims with TRIM_SRC 1."""
     name = CONTROLLERS[int(params.get("CTRL_TYPE"))]
+    model_trims = learned_trims(trims, model) if TRIM_SOURCES[int(params.get("TRIM_SRC"))] == "learned" else trims
     if name == "lqr_fixed_span":
         q = tuple(params.get(n) for n in _LQR_PARAMS[:5])
         r = tuple(params.get(n) for n in _LQR_PARAMS[5:])
@@ -56,16 +64,20 @@ def build_controller(params: ParamStore, trims: TrimCache, model=None) -> Contro
     r = tuple(params.get(n) for n in _GAME_PARAMS[5:])
     if name == "lqr_span_input":
         return LqrSpanInput(trims, q, r, params.get("LQRS_R_SPAN"), params.get("GAME_XI_E"))
+    if name == "lqr_learned":
+        if model is None:
+            raise MorphError("lqr_learned needs a learned model (bundle)")
+        return LqrLearned(learned_trims(trims, model), q, r, params.get("LQRS_R_SPAN"), params.get("GAME_XI_E"))
     if name in ("csdre_paper", "csdre_manifold"):
         mode = name.split("_", 1)[1]
         r_a = params.get("GAME_RA_PAPER" if mode == "paper" else "GAME_RA_MANI")
-        return CsdreController(trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
+        return CsdreController(model_trims, model, mode, GameWeights(q, r, r_a), xi_e=params.get("GAME_XI_E"),
                                eps=params.get("NASH_EPS"), budget_s=params.get("NASH_BUDGET"),
                                max_iter=int(params.get("NASH_MAX_ITER")),
                                pipelined=bool(params.get("NASH_PIPELINE")),
                                span_estimator=SPAN_ESTIMATORS[int(params.get("GAME_SPAN_EST"))])
     if name == "adp":
-        return adp_from_params(params.get, trims, model)
+        return adp_from_params(params.get, model_trims if params.get("ADP_MODEL") == 1 else trims, model)
     raise MorphError(f"unknown controller {name!r}")
 
 

@@ -28,6 +28,7 @@ from autopilot.params import CONTROLLERS, SPECS, ParamStore
 from autopilot.trim_cache import TrimCache
 from autopilot.vehicle import build_controller
 from morph_core.airframe import load_airframe
+from morph_core.longitudinal import control_matrix
 from morph_core.simlink import ActuatorCommand
 from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
@@ -37,6 +38,7 @@ XI_E = 0.2
 # The autopilot airframe's trim at 40 m/s, 5000 m, xi = 0.2.
 TRIM_ELEVATOR_RAD = -0.289036
 TRIM_THROTTLE_PCT = 42.6191
+LEARNED_TRIM = ("csdre_paper", "csdre_manifold", "adp", "lqr_learned")   # the learned model's trim by default
 X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])      # the paper's initial state x_n(0)
 X_OFF = np.array([38.0, 0.15, 0.14, 0.03, 4995.0])       # another state off trim
 X_OFF2 = np.array([41.5, 0.11, 0.135, -0.02, 5006.0])
@@ -153,13 +155,21 @@ def test_each_controller_holds_the_trim(tmp_path, trims, model, name):
     assert ctl.name == name
     trim = ctl.set_target(TARGET)
     assert trim.xi == pytest.approx(XI_E, abs=1e-12)
-    assert trim.inputs[0] == pytest.approx(TRIM_ELEVATOR_RAD, abs=1e-6)
-    assert trim.inputs[1] == pytest.approx(TRIM_THROTTLE_PCT, abs=1e-4)
+    if name in LEARNED_TRIM:
+        # the learned model's own equilibrium (TRIM_SRC 1), which on the nominal aircraft the model
+        # was trained on lies within its error of the airframe's
+        x, u = np.array(trim.state), np.array(trim.inputs)
+        g = np.array(control_matrix(trims.airframe, x))
+        assert np.max(np.abs(model.drift(x, XI_E) + g @ u)) < 1e-9
+        assert trim.inputs[0] == pytest.approx(TRIM_ELEVATOR_RAD, abs=1e-3)
+        assert trim.inputs[1] == pytest.approx(TRIM_THROTTLE_PCT, abs=0.05)
+        assert (trim.inputs[0], trim.inputs[1]) != pytest.approx((TRIM_ELEVATOR_RAD, TRIM_THROTTLE_PCT), abs=1e-6)
+    else:
+        assert trim.inputs[0] == pytest.approx(TRIM_ELEVATOR_RAD, abs=1e-6)
+        assert trim.inputs[1] == pytest.approx(TRIM_THROTTLE_PCT, abs=1e-4)
     cmd = ctl.command(trim.state)
     assert isinstance(cmd, ActuatorCommand)
     # x = 0: u = u_e and, for the game, delta = 0 maps back to the span xi_e
-    assert cmd.elevator_rad == pytest.approx(TRIM_ELEVATOR_RAD, abs=1e-6)
-    assert cmd.throttle_pct == pytest.approx(TRIM_THROTTLE_PCT, abs=1e-4)
     assert cmd.elevator_rad == pytest.approx(trim.inputs[0], abs=1e-12)
     assert cmd.throttle_pct == pytest.approx(trim.inputs[1], abs=1e-10)
     assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-9)
@@ -204,7 +214,7 @@ def test_failed_solve_without_good_gains_falls_back_to_lqr(tmp_path, trims, mode
     trim = ctl.set_target(TARGET)
     ctl.solver.solver = FAILURES[kind]
     x_e, u_e = np.array(trim.state), np.array(trim.inputs)
-    K = reference_lqr_gain(trims, params)
+    K = reference_lqr_gain(ctl.trims, params)   # the controller's trim source: the learned model's
     for k, x in enumerate((X0, X_OFF, X_OFF2), start=1):
         cmd = step(ctl, x)
         assert np.isfinite(as_array(cmd)).all()
@@ -247,7 +257,7 @@ def test_failed_solve_after_good_step_uses_last_good_gains(tmp_path, trims, mode
     ctl.set_target(TARGET)
     cmd = step(ctl, X_OFF)
     np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct],
-                               u_e - reference_lqr_gain(trims, params) @ (X_OFF - x_e),
+                               u_e - reference_lqr_gain(ctl.trims, params) @ (X_OFF - x_e),
                                rtol=1e-7, atol=1e-9)
     assert ctl.fallbacks == {"last_good": 2, "lqr": 1, "non_finite_command": 0}
 
@@ -386,7 +396,8 @@ def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
 
     # what a controller built for either model commands on its first step at X_OFF
     ref_old = as_array(controller("old", model).command(X_OFF))
-    ref_new = as_array(controller("new", other_model).command(X_OFF))
+    new_ctl = controller("new", other_model)
+    ref_new = as_array(new_ctl.command(X_OFF))
     assert not np.allclose(ref_new, ref_old, rtol=1e-7, atol=0)      # the models differ visibly
 
     ctl = controller("swapped", model)
@@ -399,7 +410,9 @@ def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
     ctl.set_model(other_model)
     assert ctl.model_swaps == 1 and ctl.stats()["model_swaps"] == 1
     assert ctl.retrims == retrims + 1
-    assert ctl.trim == trim and ctl.target == TARGET        # the airframe trim is the target's
+    # the target's trim is the new model's own (TRIM_SRC 1), as a controller built on it has
+    assert ctl.trim == new_ctl.trim != trim and ctl.target == TARGET
+    trim = ctl.trim
     assert ctl.sdc.model is other_model
     assert not np.allclose(ctl.sdc.trim.a_e, old_a_e)     # re-anchored on the new model
     new_cmd = as_array(step(ctl, X_OFF))
@@ -421,7 +434,8 @@ def test_model_swap_drops_the_old_models_gains(tmp_path, trims, model, other_mod
     ctl.set_model(other_model)
     ctl.solver.solver = raise_linalg
     cmd = ctl.command(X_OFF)
-    K = reference_lqr_gain(trims, params)
+    K = reference_lqr_gain(ctl.trims, params)   # the controller's trim source: the learned model's
+    trim = ctl.trim                             # the new model's own
     np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct],
                                np.array(trim.inputs) - K @ (X_OFF - np.array(trim.state)), rtol=1e-7, atol=1e-9)
     assert ctl.fallbacks == {"last_good": 0, "lqr": 1, "non_finite_command": 0}

@@ -88,7 +88,7 @@ from morph_core.errors import MorphError, TrimError
 from morph_core.simlink import ActuatorCommand
 from morph_core.trim import TrimPoint
 
-from ..trim_cache import TrimCache
+from ..trim_cache import TrimSource
 from . import FlightTarget
 from .adp_basis import PolynomialBasis
 from .adp_experience import NEAR_FRACTION, NEAR_RADIUS, Experience
@@ -159,7 +159,7 @@ class AdpController:
 
     name = "adp"
 
-    def __init__(self, trims: TrimCache, learned=None, settings: AdpSettings = AdpSettings()):
+    def __init__(self, trims: TrimSource, learned=None, settings: AdpSettings = AdpSettings()):
         self.realtime = False       # lockstep until the vehicle says otherwise (set_lockstep)
         self.trims = trims
         self.settings = settings
@@ -194,9 +194,19 @@ class AdpController:
         A model unusable at the current trim raises, and the old one keeps flying."""
         if self.settings.model != "learned":
             return
-        model = make_model("learned", self.trims.airframe, learned)
-        dyn = ErrorDynamics.at_trim(model, self.trim) if self.target is not None else None
-        self.model = model
+        trims = self.trims.with_model(learned)
+        model = make_model("learned", trims.airframe, learned)
+        lin = dyn = None
+        if self.target is not None:
+            xi_e = self.settings.xi_e if self.target.span is None else self.target.span
+            lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)   # the new model's trim, if its own
+            dyn = ErrorDynamics.at_trim(model, lin.trim)
+        self.model, self.trims = model, trims
+        if lin is not None and lin.trim != self.trim:     # trims from the learned model move with it
+            self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)
+            self.trim = lin.trim
+            self.x_e = np.array(lin.trim.state)
+            self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
         self._cache.clear()
         self.model_swaps += 1
         if dyn is not None:
@@ -433,7 +443,7 @@ class AdpController:
                 "iterations": {"median": None, "max": None}}
 
 
-def adp_from_params(get: Callable[[str], float], trims: TrimCache, learned=None) -> AdpController:
+def adp_from_params(get: Callable[[str], float], trims: TrimSource, learned=None) -> AdpController:
     """The controller from the vehicle's parameters (``get(name)``: ADP_*, and the GAME_ weights)."""
     gains = AdpGains(kc=get("ADP_KC"), ka1=get("ADP_KA1"), ka2=get("ADP_KA2"), beta=get("ADP_BETA"),
                      nu=get("ADP_NU"))

@@ -2,7 +2,9 @@
 
 Per control step (DESIGN section 6, paper Algorithm 3):
 
-1. x = x_n - x_e about the airframe trim of the target (x_e, u_e at xi_e);
+1. x = x_n - x_e about the target's trim (x_e, u_e at xi_e): the learned model's own
+   (``trims`` a :class:`~autopilot.learned_trim.LearnedTrimCache`, parameter TRIM_SRC 1) or
+   the airframe file's, the learned model's a then bent to hold it (:mod:`.sdc`);
 2. A(x), B_u = g(x_n), B_a = Phi(x_n) ("paper") or Phi(x_n) D ("manifold")
    from the learned model (:mod:`.sdc`);
 3. the stabilizing Nash pair (P_u, P_a) of the coupled SDREs by Lyapunov
@@ -41,7 +43,7 @@ from morph_core.errors import MorphError
 from morph_core.simlink import ActuatorCommand
 from morph_core.trim import TrimPoint
 
-from ..trim_cache import TrimCache
+from ..trim_cache import TrimSource
 from . import FlightTarget
 from .lqr import lqr_gain
 from .nash import GameProblem, OnlineNash
@@ -71,7 +73,7 @@ class GameWeights:
 class CsdreController:
     """``csdre_paper`` or ``csdre_manifold`` behind the one controller interface."""
 
-    def __init__(self, trims: TrimCache, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
+    def __init__(self, trims: TrimSource, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
                  xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
                  manifold_rank: int = 1, pipelined: bool = True, newton: bool = False, max_iter: int = 20,
                  span_estimator: str = "projection"):
@@ -111,10 +113,17 @@ class CsdreController:
 
     # --- model and target -----------------------------------------------------
     def set_model(self, model, retarget: bool = True) -> None:
-        """A new learned model (between two steps): new SDC model, the solver starts afresh."""
+        """A new learned model (between two steps): new SDC model, the solver starts afresh.
+
+        With trims from the learned model the target's trim is the new model's: a model without
+        one there raises TrimError before anything changes, and the old model keeps flying."""
         rank = self.manifold_rank if self.mode == "manifold" else None
-        self.sdc = SdcModel(model, self.trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
-                            span_estimator=self.span_estimator)
+        trims = self.trims.with_model(model)
+        sdc = SdcModel(model, trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
+                       span_estimator=self.span_estimator)
+        if retarget and self.target is not None:
+            self._target_trim(trims, self.target)       # raises if the new model has no trim here
+        self.trims, self.sdc = trims, sdc
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
         if self.mode == "manifold":
             # r_a is per unit of span ratio squared: the coordinate's weight is r_a (d xi / d c)^2, so a
@@ -129,9 +138,12 @@ class CsdreController:
         if retarget and self.target is not None:
             self.set_target(self.target)
 
-    def set_target(self, target: FlightTarget) -> TrimPoint:
+    def _target_trim(self, trims, target: FlightTarget):
         xi_e = self.xi_e_default if target.span is None else target.span
-        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+        return trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+
+    def set_target(self, target: FlightTarget) -> TrimPoint:
+        lin = self._target_trim(self.trims, target)
         self.sdc.set_trim_point(lin.trim)
         self.K_lqr = lqr_gain(lin.A, lin.B, self.Q, self.R)
         self.trim, self.target = lin.trim, target

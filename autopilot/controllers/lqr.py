@@ -1,4 +1,5 @@
-"""LQR at a fixed span around the trim of the active target (the paper's baseline)."""
+"""LQR about the trim of the active target: at a fixed span (the paper's baseline), with the span
+as a third input on the airframe file, and the same on the learned model's trim and Jacobians."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -10,7 +11,7 @@ from scipy.linalg import solve_continuous_are
 from morph_core.simlink import ActuatorCommand
 from morph_core.trim import TrimPoint
 
-from ..trim_cache import TrimCache
+from ..trim_cache import TrimSource
 from . import FlightTarget
 
 # The paper's fixed-span comparison (Section V).
@@ -42,7 +43,7 @@ class LqrFixedSpan:
 
     name = "lqr_fixed_span"
 
-    def __init__(self, trims: TrimCache, weights: LqrWeights = LqrWeights(), span: float = PAPER_SPAN):
+    def __init__(self, trims: TrimSource, weights: LqrWeights = LqrWeights(), span: float = PAPER_SPAN):
         self.trims = trims
         self.weights = weights
         self.span = span
@@ -79,7 +80,7 @@ class LqrSpanInput:
 
     name = "lqr_span_input"
 
-    def __init__(self, trims: TrimCache, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
+    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
         if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0:
             raise ValueError("LQR with span input: 5 weights Q >= 0, 2 weights R > 0 and R_span > 0")
         self.trims, self.xi_e = trims, xi_e
@@ -104,3 +105,38 @@ class LqrSpanInput:
 
     def stats(self) -> dict:
         return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0}
+
+
+class LqrLearned(LqrSpanInput):
+    """LQR with the span input on the learned model: its own level trim and its Jacobians there
+    (A = d(f + g u_e)/dx, B = g, B_xi = the learned d f/d xi; :mod:`autopilot.learned_trim`).
+    The same weights as ``lqr_span_input``: beside it, it tells the model's effect from the
+    game's (beside ``csdre_manifold``)."""
+
+    name = "lqr_learned"
+
+    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
+        if trims.kind != "learned":
+            raise ValueError("lqr_learned flies the learned model's trim: give it a learned trim source")
+        super().__init__(trims, q, r, r_span, xi_e)
+        self.model_swaps = 0
+        self.target: FlightTarget | None = None
+
+    def set_target(self, target: FlightTarget) -> TrimPoint:
+        trim = super().set_target(target)
+        self.target = target
+        return trim
+
+    def set_model(self, model) -> None:
+        """A new learned model between two steps: its trim and gains, or TrimError and the old one flies."""
+        trims = self.trims.with_model(model)
+        if self.target is not None:
+            xi = self.xi_e if self.target.span is None else self.target.span
+            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi)     # raises before anything changes
+        self.trims = trims
+        self.model_swaps += 1
+        if self.target is not None:
+            self.set_target(self.target)
+
+    def stats(self) -> dict:
+        return {**super().stats(), "model_swaps": self.model_swaps}
