@@ -57,6 +57,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="serve only the autopilot at this address (default: the first that commands the plant)")
     r.add_argument("--speedup", type=positive_float, default=None, metavar="S",
                    help="real time at this factor (default: lockstep, one step per command)")
+    r.add_argument("--airframe", type=Path, default=argparse.SUPPRESS,
+                   help="airframe TOML, also accepted after run (the one before it otherwise)")
     r.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (default 0)")
     r.add_argument("--config", type=Path, default=None, help="plant settings TOML overriding the defaults")
     r.add_argument("--xi-fixed", type=unit_interval, default=None, metavar="XI",

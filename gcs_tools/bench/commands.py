@@ -1,12 +1,17 @@
 """``morph-gcs bench``: benchmarks written as JSON and Markdown."""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-from morph_core.cliargs import check_output_files, positive_float, positive_int
+from morph_core.cliargs import check_output_files, non_negative_int, positive_float, positive_int
+from morph_core.perturb import CASES
+
+from .unknown_defaults import (FAMILY as UNKNOWN_FAMILY, ITERATIONS as UNKNOWN_ITERATIONS,
+                               MINUTES_PER_SPAN as UNKNOWN_MINUTES, POLISH as UNKNOWN_POLISH)
 
 from ..progress import Ticker
 
@@ -34,6 +39,9 @@ def _bench(args) -> int:
     from . import plant as bench_plant
     from . import reliability as bench_reliability
     from . import signing as bench_signing
+    from . import unknown as bench_unknown
+    if args.which in ("unknown", "all"):
+        family = bench_unknown.check_family(args.family)          # before minutes of work
     results = {}
     if args.which in ("plant", "all"):
         results["plant"] = _stage("plant", f"{args.steps} steps in process, then over UDP", bench_plant.run,
@@ -60,13 +68,18 @@ def _bench(args) -> int:
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
             results["paper_noise"] = _stage("paper", f"again with the paper noise ({args.through})",
                                             bench_paper.run, args.through, "paper", log=_say)
-    if args.which == "paper":
-        results = results["paper"]                            # the documented shape, at the top level
-        md = bench_paper.markdown(results)
+    if args.which in ("unknown", "all"):
+        results["unknown"] = _stage("unknown", f"{len(family)} unknown aircraft: a campaign, training and every "
+                                    f"controller on each (minutes)", bench_unknown.run, family,
+                                    through=args.through, minutes_per_span=args.minutes_per_span,
+                                    iterations=args.train_iterations, polish=args.polish, plots=args.plots, log=_say)
+    if args.which in ("paper", "unknown"):
+        results = results[args.which]                         # the documented shape, at the top level
+        md = (bench_paper if args.which == "paper" else bench_unknown).markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
                  ("reliability", bench_reliability), ("bus", bench_bus), ("signing", bench_signing),
-                 ("paper", bench_paper), ("paper_noise", bench_paper))
+                 ("paper", bench_paper), ("paper_noise", bench_paper), ("unknown", bench_unknown))
         md = "\n".join(m.markdown(results[k]) for k, m in parts if k in results)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -81,10 +94,11 @@ def _bench(args) -> int:
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown (progress on stderr)")
     b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper",
-                                     "all"],
+                                     "unknown", "all"],
                    help="which benchmark: plant, autopilot (whole loop), learning, reliability (hostile input, "
                         "floods, a lossy sim link, load), bus (the learning loop's transport, plain and secured), "
-                        "signing (MAVLink signing's cost per frame), paper (the controllers' comparison) or all of "
+                        "signing (MAVLink signing's cost per frame), paper (the controllers' comparison), unknown "
+                        "(aircraft that differ from the autopilot's file, each learned from its flights) or all of "
                         "them")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON here")
     b.add_argument("--markdown", type=Path, default=None, metavar="PATH", help="write the Markdown tables here")
@@ -102,4 +116,26 @@ def add_commands(sub) -> None:
                    help="paper: plant actuator noise (paper = sitl_plant/data/noise_paper.toml)")
     b.add_argument("--plots", type=Path, default=None, metavar="DIR",
                    help="paper: write controls.png and states.png (with the trim as target lines) here")
+    b.add_argument("--family", type=_family, default=list(UNKNOWN_FAMILY), metavar="LIST",
+                   help="unknown: comma-separated variants, named cases (" + ", ".join(CASES) + ") or seed:N "
+                        f"(default {','.join(UNKNOWN_FAMILY)})")
+    b.add_argument("--minutes-per-span", type=positive_float, default=UNKNOWN_MINUTES, metavar="MIN",
+                   help=f"unknown: campaign minutes per span and variant (default {UNKNOWN_MINUTES:g})")
+    b.add_argument("--train-iterations", type=positive_int, default=UNKNOWN_ITERATIONS, metavar="N",
+                   help=f"unknown: DAIML meta-iterations per variant (default {UNKNOWN_ITERATIONS})")
+    b.add_argument("--polish", type=non_negative_int, default=UNKNOWN_POLISH, metavar="N",
+                   help=f"unknown: L-BFGS polish steps per variant (default {UNKNOWN_POLISH})")
     b.set_defaults(func=_bench)
+
+
+def _family(text: str) -> list[str]:
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"{text!r} names no variant")
+    for s in items:
+        if s.startswith("seed:"):
+            if not s[5:].isdigit():
+                raise argparse.ArgumentTypeError(f"{s!r}: seed:N needs an integer N of 0 or more")
+        elif s not in CASES:
+            raise argparse.ArgumentTypeError(f"unknown variant {s!r}; give seed:N or one of {', '.join(CASES)}")
+    return items

@@ -103,8 +103,8 @@ def cost(cols: dict[str, np.ndarray], trim, seconds: float = SECONDS) -> dict:
             "samples": int(keep.sum())}
 
 
-def _params(tmp: Path, row: str) -> ParamStore:
-    controller, extra = row_setup(row)
+def _params(tmp: Path, row: str, setup=None) -> ParamStore:
+    controller, extra = setup or row_setup(row)
     params = ParamStore(tmp / f"{row}.json")
     params.set("CTRL_TYPE", CONTROLLERS.index(controller))
     for item in extra:
@@ -113,15 +113,19 @@ def _params(tmp: Path, row: str) -> ParamStore:
     return params
 
 
-def fly_inprocess(row: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
-    """The row's controller object against the plant, no MAVLink; columns like a truth log."""
-    truth = load_airframe(plant_data(PLANT_AIRFRAME))
+def fly_inprocess(row: str, noise: str, seconds: float = SECONDS, seed: int = 0, *, setup=None,
+                  plant_airframe: Path | None = None, model: Path | None = None) -> dict:
+    """The row's controller object against the plant, no MAVLink; columns like a truth log.
+
+    ``setup``: (controller, parameters) instead of the row's; ``plant_airframe``: the plant's airframe
+    file (default its own); ``model``: the bundle the controller gets (default the shipped one)."""
+    truth = load_airframe(plant_airframe or plant_data(PLANT_AIRFRAME))
     design = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
     settings = load_settings(noise_file(noise)).with_changes(seed=seed)
     plant = Plant(truth, settings)
     with tempfile.TemporaryDirectory() as tmp:
-        ctl = build_controller(_params(Path(tmp), row), TrimCache(design),
-                               LearnedModel.from_file(default_bundle_path()))
+        ctl = build_controller(_params(Path(tmp), row, setup), TrimCache(design),
+                               LearnedModel.from_file(model or default_bundle_path()))
     trim = ctl.set_target(TARGET)
     rows, step_s, solve_s = [], [], []
     for _ in range(int(round(seconds / DT_S)) + 1):
@@ -149,16 +153,22 @@ def fly_inprocess(row: str, noise: str, seconds: float = SECONDS, seed: int = 0)
     return {"columns": cols, "trim": trim, "stats": ctl.stats(), "step_time_ms": step}
 
 
-def fly_mavlink(row: str, noise: str, seconds: float = SECONDS, seed: int = 0) -> dict:
-    """Plant and autopilot processes in lockstep, GUIDED to the target, truth log from the plant."""
-    controller, extra = row_setup(row)
+def fly_mavlink(row: str, noise: str, seconds: float = SECONDS, seed: int = 0, *, setup=None,
+                plant_airframe: Path | None = None, model: Path | None = None) -> dict:
+    """Plant and autopilot processes in lockstep, GUIDED to the target, truth log from the plant
+    (``setup``, ``plant_airframe``, ``model``: as :func:`fly_inprocess`)."""
+    controller, extra = setup or row_setup(row)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         truth_path, stats_path = tmp / "truth.csv", tmp / "autopilot.json"
         plant_args = ["--log", str(truth_path), "--max-steps", str(int(round(seconds / DT_S)))]
         if noise_file(noise):
             plant_args += ["--config", str(noise_file(noise))]
+        if plant_airframe is not None:
+            plant_args += ["--airframe", str(plant_airframe)]
         autopilot_args = ["--stats-json", str(stats_path)]
+        if model is not None:
+            autopilot_args += ["--model", str(model)]
         for p in (*NO_CLIPPING, *extra):
             autopilot_args += ["--param", p]
         with GcsClient("udpin:127.0.0.1:0") as g:

@@ -9,6 +9,7 @@ skipped.
 """
 from __future__ import annotations
 
+import hashlib
 import tempfile
 import time
 from pathlib import Path
@@ -45,18 +46,21 @@ def campaign_mission(seed: int, duration_s: float) -> list[MissionItem]:
     return items
 
 
-def fly_span(xi: float, duration_s: float, seed: int, workdir: Path, log=print) -> Path:
-    """One fixed-span flight; returns the autopilot's flight log."""
+def fly_span(xi: float, duration_s: float, seed: int, workdir: Path, log=print,
+             plant_airframe: Path | None = None) -> Path:
+    """One fixed-span flight; returns the autopilot's flight log. ``plant_airframe``: the plant flies
+    this airframe file (the autopilot keeps its own)."""
     flight = workdir / f"flight_{span_key(xi)}.npz"
     params = {**EXCITATION, "EXC_SEED": seed, "LQR_XI": xi}
     args = [a for k, v in params.items() for a in ("--param", f"{k}={v}")] + ["--flight-log", str(flight)]
     steps = int(round(duration_s / 0.01))
+    plant = [] if plant_airframe is None else ["--airframe", str(plant_airframe)]
     with GcsClient("udpin:127.0.0.1:0") as g:
         # the fixed-span controller at the held span, whatever the vehicle's default controller is
         with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=seed,
                        controller="lqr_fixed_span",
                        state_dir=workdir / f"state_{span_key(xi)}", plant_args=["--xi-fixed", str(xi),
-                       "--xi0", str(xi), "--max-steps", str(steps)], autopilot_args=args) as stack:
+                       "--xi0", str(xi), "--max-steps", str(steps), *plant], autopilot_args=args) as stack:
             g.wait_ready(10.0)
             g.mission_upload(campaign_mission(seed, duration_s))
             g.set_mode("AUTO")
@@ -73,20 +77,27 @@ def fly_span(xi: float, duration_s: float, seed: int, workdir: Path, log=print) 
     return flight
 
 
-def collect(out: Path, spans=DEFAULT_SPANS, minutes_per_span: float = 5.0, seed: int = 0, log=print) -> dict:
+def collect(out: Path, spans=DEFAULT_SPANS, minutes_per_span: float = 5.0, seed: int = 0, log=print,
+            plant_airframe: Path | None = None) -> dict:
+    """The campaign into ``out``. ``plant_airframe``: the plant flies this airframe file instead of its own
+    (an aircraft that differs from the autopilot's file, which still computes y with its own g)."""
     out.mkdir(parents=True, exist_ok=True)
     airframe = load_airframe(data_path(DEFAULT_AIRFRAME))
     settings = {"minutes": minutes_per_span, "seed": seed}
+    if plant_airframe is not None:
+        load_airframe(plant_airframe)                   # a bad file is refused before any flight
+        settings["plant_airframe_sha256"] = hashlib.sha256(Path(plant_airframe).read_bytes()).hexdigest()
     done = read_meta(out)["spans"] if (out / "dataset.json").exists() else {}
     for i, xi in enumerate(spans):
         prior = done.get(span_key(xi))
         if prior and prior.get("minutes") == minutes_per_span and prior.get("seed") == seed \
+                and prior.get("plant_airframe_sha256") == settings.get("plant_airframe_sha256") \
                 and prior.get("measurement") == "specific_force":
             log(f"span {xi:g}: already recorded ({prior['samples']} samples), skipped")
             continue
         t0 = time.monotonic()
         with tempfile.TemporaryDirectory() as tmp:
-            flight = fly_span(xi, minutes_per_span * 60.0, seed * 100 + i, Path(tmp), log)
+            flight = fly_span(xi, minutes_per_span * 60.0, seed * 100 + i, Path(tmp), log, plant_airframe)
             cols = load_flight_log(flight)
             measurement = measurement_of(cols)
             samples = samples_from_flight(cols, airframe, measurement=measurement)

@@ -47,7 +47,7 @@ def _spans(text: str) -> list[float]:
 def _collect(args) -> int:
     from .collect import collect
     spans = args.spans
-    meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed)
+    meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed, plant_airframe=args.plant_airframe)
     total = sum(e["samples"] for e in meta["spans"].values())
     print(f"dataset {args.out}: {total} samples at spans {', '.join(sorted(meta['spans']))}")
     return 0
@@ -218,6 +218,9 @@ def add_commands(sub, zenoh_parent) -> None:
     c.add_argument("--spans", type=_spans, default=_spans("0,0.2,0.4,0.6,0.8,1.0"), metavar="LIST",
                    help="comma-separated spans xi in 0..1 (default 0,0.2,0.4,0.6,0.8,1.0)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the excitation (default 0)")
+    c.add_argument("--plant-airframe", type=Path, default=None, metavar="FILE",
+                   help="the plant flies this airframe file (e.g. from morph-gcs airframe perturb); the autopilot "
+                        "keeps its own (default: the plant's shipped file)")
     c.set_defaults(func=_collect)
     t = sub.add_parser("train", help="DAIML + classifier on a dataset: a model bundle and a report")
     t.add_argument("--data", required=True, metavar="DIR", help="a dataset written by collect")
