@@ -8,7 +8,7 @@ from autopilot import DEFAULT_AIRFRAME, data_path
 from morph_core.airframe import load_airframe
 from morph_core.atomic import write_atomic
 from morph_core.cliargs import check_output_files, non_negative_float, non_negative_int, positive_float
-from morph_core.errors import TrimError
+from morph_core.errors import MorphError, TrimError
 from morph_core.perturb import CASES, DEFAULT_MASS_SCALE, DEFAULT_SCALE, airframe_toml, perturb
 from morph_core.trim import trim_level
 
@@ -52,7 +52,8 @@ def _perturb(args) -> int:
 
 def add_commands(sub) -> None:
     a = sub.add_parser("airframe", help="airframe variants: the aircraft as it may really be")
-    asub = a.add_subparsers(dest="airframe_command", required=True, metavar="ACTION")
+    asub = a.add_subparsers(dest="airframe_command", required=True, metavar="ACTION",
+                            help="perturb (morph-gcs airframe ACTION --help for its flags)")
     p = asub.add_parser("perturb", help="write a seeded (or named) variant of the airframe as a TOML file that "
                         "sitl-plant --airframe takes")
     p.add_argument("--seed", type=non_negative_int, default=None,
@@ -75,7 +76,6 @@ def add_commands(sub) -> None:
 
 
 def _check_seed_or_case(args) -> int:
-    from morph_core.errors import MorphError
     if args.seed is None and args.case is None:
         raise MorphError("give --seed N (a random variant) or --case NAME (a named one)")
     return _perturb(args)

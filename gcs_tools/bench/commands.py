@@ -40,6 +40,7 @@ def _bench(args) -> int:
     from . import reliability as bench_reliability
     from . import signing as bench_signing
     from . import unknown as bench_unknown
+    from . import adapt as bench_adapt
     if args.which in ("unknown", "all"):
         family = bench_unknown.check_family(args.family)          # before minutes of work
     results = {}
@@ -63,19 +64,23 @@ def _bench(args) -> int:
         results["signing"] = _stage("signing", "signing a frame out and checking one in", bench_signing.run)
     if args.which in ("paper", "all"):
         results["paper"] = _stage("paper", f"every controller through the scenario ({args.through}, noise "
-                                  f"{args.noise})", bench_paper.run, args.through, args.noise, plots=args.plots,
+                                  f"{args.noise})", bench_paper.run, args.through or "mavlink", args.noise, plots=args.plots,
                                   log=_say)
         if args.which == "all" and args.noise == "none":     # make bench: both noise settings
-            results["paper_noise"] = _stage("paper", f"again with the paper noise ({args.through})",
-                                            bench_paper.run, args.through, "paper", log=_say)
+            results["paper_noise"] = _stage("paper", f"again with the paper noise ({args.through or 'mavlink'})",
+                                            bench_paper.run, args.through or "mavlink", "paper", log=_say)
     if args.which in ("unknown", "all"):
         results["unknown"] = _stage("unknown", f"{len(family)} unknown aircraft: a campaign, training and every "
                                     f"controller on each (minutes)", bench_unknown.run, family,
-                                    through=args.through, minutes_per_span=args.minutes_per_span,
+                                    through=args.through or "inprocess", minutes_per_span=args.minutes_per_span,
                                     iterations=args.train_iterations, polish=args.polish, plots=args.plots, log=_say)
-    if args.which in ("paper", "unknown"):
+    if args.which == "adapt":                                 # minutes of real-time flight: not in "all"
+        results["adapt"] = _stage("adapt", f"the shipped model adapting in flight on {args.variant} "
+                                  f"({args.speedup:g}x real time), then the same plant learned offline",
+                                  bench_adapt.run, args.variant, speedup=args.speedup, log=_say)
+    if args.which in ("paper", "unknown", "adapt"):
         results = results[args.which]                         # the documented shape, at the top level
-        md = (bench_paper if args.which == "paper" else bench_unknown).markdown(results)
+        md = {"paper": bench_paper, "unknown": bench_unknown, "adapt": bench_adapt}[args.which].markdown(results)
     else:
         parts = (("plant", bench_plant), ("autopilot", bench_autopilot), ("learning", bench_learning),
                  ("reliability", bench_reliability), ("bus", bench_bus), ("signing", bench_signing),
@@ -94,12 +99,12 @@ def _bench(args) -> int:
 def add_commands(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks, written as JSON and Markdown (progress on stderr)")
     b.add_argument("which", choices=["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper",
-                                     "unknown", "all"],
+                                     "unknown", "adapt", "all"],
                    help="which benchmark: plant, autopilot (whole loop), learning, reliability (hostile input, "
                         "floods, a lossy sim link, load), bus (the learning loop's transport, plain and secured), "
                         "signing (MAVLink signing's cost per frame), paper (the controllers' comparison), unknown "
-                        "(aircraft that differ from the autopilot's file, each learned from its flights) or all of "
-                        "them")
+                        "(aircraft that differ from the autopilot's file, each learned from its flights), adapt (the "
+                        "shipped model adapting in flight on one of them; not part of all) or all of the others")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON here")
     b.add_argument("--markdown", type=Path, default=None, metavar="PATH", help="write the Markdown tables here")
     b.add_argument("--steps", type=positive_int, default=20000, help="plant: steps per measurement")
@@ -110,8 +115,10 @@ def add_commands(sub) -> None:
                    help="reliability: hostile datagrams per link (default 100000)")
     b.add_argument("--batches", type=positive_int, default=300,
                    help="bus: flight batches per setup (default 300; and a third as many model/current queries)")
-    b.add_argument("--through", choices=["mavlink", "inprocess"], default="mavlink",
-                   help="paper: full SITL over MAVLink (default) or the controllers in process")
+    b.add_argument("--through", choices=["mavlink", "inprocess"], default=None,
+                   help="paper and unknown: fly the scenario in the full SITL over MAVLink or the controllers in "
+                        "process (default: paper mavlink, unknown inprocess; unknown's campaigns are always "
+                        "through MAVLink)")
     b.add_argument("--noise", choices=["none", "paper"], default="none",
                    help="paper: plant actuator noise (paper = sitl_plant/data/noise_paper.toml)")
     b.add_argument("--plots", type=Path, default=None, metavar="DIR",
@@ -125,7 +132,18 @@ def add_commands(sub) -> None:
                    help=f"unknown: DAIML meta-iterations per variant (default {UNKNOWN_ITERATIONS})")
     b.add_argument("--polish", type=non_negative_int, default=UNKNOWN_POLISH, metavar="N",
                    help=f"unknown: L-BFGS polish steps per variant (default {UNKNOWN_POLISH})")
+    b.add_argument("--variant", type=_variant, default="more-drag", metavar="NAME",
+                   help="adapt: the plant's variant, a named case or seed:N (default more-drag)")
+    b.add_argument("--speedup", type=positive_float, default=4.0, metavar="S",
+                   help="adapt: the plant's real-time factor during the adapted flight (default 4)")
     b.set_defaults(func=_bench)
+
+
+def _variant(text: str) -> str:
+    items = _family(text)
+    if len(items) != 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: one variant, not a list")
+    return items[0]
 
 
 def _family(text: str) -> list[str]:

@@ -1,0 +1,184 @@
+"""What the in-flight learning loop buys: the shipped model adapting over zenoh on an unknown aircraft.
+
+One variant of the airframe (:mod:`morph_core.perturb`) as the plant; the autopilot on its nominal file
+with the shipped (nominal-trained) model, ``csdre_manifold``, GUIDED at the paper's target with the data
+campaign's excitation; ``morph-learner`` adapting as it does by default (a refit of the nearest span's
+a_k on the last 30 s, proposed to the vehicle, which accepts it only if it predicts the recent flight
+better). The plant runs in real time at ``speedup`` (not lockstep: the learner works on the wall
+clock, and in lockstep the flight would outrun it), so this benchmark is not bit-repeatable.
+
+At each checkpoint (simulated seconds of adapted flight) the vehicle's model is fetched
+(``model/current``) and the paper scenario flown with it in process on the same plant, J against the
+plant's own trim. The offline reference: the same plant learned from a campaign, as in ``bench unknown``.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from autopilot import DEFAULT_AIRFRAME as AUTOPILOT_AIRFRAME
+from autopilot import data_path as autopilot_data
+from autopilot.learning.bus import Keys
+from autopilot.learning.defaults import default_bundle_path
+from morph_core.airframe import load_airframe
+from morph_core.atomic import write_atomic
+from morph_core.errors import MorphError, TrimError
+from morph_core.perturb import airframe_toml
+from morph_core.trim import trim_level
+
+from ..client.gcs_client import GcsClient
+from ..learning.bus_tools import joined, query, verdict
+from ..learning.collect import EXCITATION
+from ..sitl.stack import SitlStack
+from . import paper, unknown
+
+VARIANT = "more-drag"
+CHECKPOINTS_S = (0.0, 60.0, 180.0)
+SPEEDUP = 4.0
+ADAPT_EVERY_S = 3.0
+GOAL_WITHIN_PCT = 10.0
+CONTROLLER = "csdre_manifold"
+
+
+def _fly(snapshot: Path, plant_file: Path, truth) -> dict:
+    try:
+        r = paper.fly_inprocess(CONTROLLER, "none", setup=(CONTROLLER, ()), plant_airframe=plant_file,
+                                model=snapshot)
+    except TrimError as exc:
+        return {"no_trim": str(exc)}
+    return {**paper.cost(r["columns"], truth), "fallbacks": int((r["stats"] or {}).get("fallbacks", 0))}
+
+
+def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S, speedup: float = SPEEDUP,
+                   adapt_every_s: float = ADAPT_EVERY_S, log=lambda line: None) -> tuple[list[dict], list[dict]]:
+    """(snapshots [{t_s, path}], verdicts [{t_wall_s, accepted, reason, metrics, ...}]) of one adapted flight."""
+    snaps = [{"t_s": 0.0, "path": str(default_bundle_path())}] if checkpoints_s and checkpoints_s[0] == 0 else []
+    pending = [t for t in checkpoints_s if t > 0]
+    verdicts: list[dict] = []
+    t_start = time.monotonic()
+    params = {**EXCITATION, "EXC_SEED": 7}
+    args = [a for k, v in params.items() for a in ("--param", f"{k}={v}")]
+    with GcsClient("udpin:127.0.0.1:0") as g:
+        with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=0,
+                       controller=CONTROLLER, state_dir=workdir / "state",
+                       plant_args=["--airframe", str(plant_file), "--speedup", str(speedup)],
+                       autopilot_args=args, learner=True,
+                       learner_args=["--adapt-every", str(adapt_every_s), "--retrain-every", "0"]) as stack:
+            keys = Keys(1)
+
+            def on_status(sample):
+                v = verdict(bytes(sample.payload.to_bytes()), None)
+                if v is not None:
+                    verdicts.append({**v, "t_wall_s": time.monotonic() - t_start})
+
+            with joined(stack.autopilot.zenoh_locators) as session:
+                sub = session.declare_subscriber(keys.model_status, on_status)
+                try:
+                    g.wait_ready(10.0)
+                    g.set_mode("GUIDED")
+                    g.command(178, 0, paper.TARGET.airspeed_m_s)
+                    g.command(186, paper.TARGET.alt_m)
+                    g.arm()
+                    t0_ms = None
+                    while pending:
+                        why = stack.dead()
+                        if why:
+                            raise MorphError(f"the adapted flight stopped: {why}")
+                        g.recv(None, 0.2)
+                        att = g.last.get("ATTITUDE")
+                        if att is None:
+                            continue
+                        t0_ms = att.time_boot_ms if t0_ms is None else t0_ms
+                        t = (att.time_boot_ms - t0_ms) / 1000.0
+                        if t >= pending[0]:
+                            path = workdir / f"model_{int(pending[0])}s.morph"
+                            write_atomic(path, query(session, keys.model_current, 10.0, "vehicle"))
+                            accepted = sum(1 for v in verdicts if v["accepted"])
+                            log(f"  {pending[0]:g} s of adapted flight: {accepted} updates accepted, "
+                                f"{len(verdicts) - accepted} refused")
+                            snaps.append({"t_s": pending.pop(0), "path": str(path), "verdicts": len(verdicts)})
+                finally:
+                    sub.undeclare()
+            stack.autopilot.stop()
+    return snaps, verdicts
+
+
+def run(variant: str = VARIANT, checkpoints_s=CHECKPOINTS_S, speedup: float = SPEEDUP,
+        adapt_every_s: float = ADAPT_EVERY_S, offline: bool = True, log=lambda line: None) -> dict:
+    base = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
+    unknown.check_family([variant])
+    v = unknown.variant_of(variant, base)
+    truth = trim_level(v.airframe, paper.TARGET.airspeed_m_s, paper.TARGET.alt_m, paper.XI_E)
+    out = {"benchmark": "adapt", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+           "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+           "variant": variant, "how": v.how, "controller": CONTROLLER, "speedup": speedup,
+           "adapt_every_s": adapt_every_s, "checkpoints_s": list(checkpoints_s), "trim": truth.as_dict()}
+    with tempfile.TemporaryDirectory(prefix="morph-adapt-") as tmp:
+        tmp = Path(tmp)
+        plant_file = tmp / "airframe.toml"
+        plant_file.write_text(airframe_toml(v))
+        t0 = time.monotonic()
+        snaps, verdicts = adapted_flight(plant_file, tmp, checkpoints_s, speedup, adapt_every_s, log)
+        out["adapted_flight_wall_s"] = time.monotonic() - t0
+        baseline = paper.fly_inprocess("lqr_fixed_span", "none", plant_airframe=plant_file)
+        base_j = paper.cost(baseline["columns"], truth)["cost"]
+        out["lqr_fixed_span_cost"] = base_j
+        out["checkpoints"] = []
+        for s in snaps:
+            c = _fly(Path(s["path"]), plant_file, truth)
+            upto = verdicts[:s.get("verdicts", 0)]
+            errors = [vd["metrics"].get("current_error") for vd in upto if vd.get("metrics", {}).get("current_error")]
+            row = {"t_s": s["t_s"], **c, "accepted": sum(1 for vd in upto if vd["accepted"]),
+                   "refused": sum(1 for vd in upto if not vd["accepted"]),
+                   "as_flown_error": errors[-1] if errors else None}
+            if "cost" in c:
+                row["saving_pct"] = 100.0 * (1.0 - c["cost"] / base_j)
+            out["checkpoints"].append(row)
+            log(f"  after {s['t_s']:g} s: " + (f"J {c['cost']:.0f}" if "cost" in c else str(c)))
+        out["verdicts"] = [{k: vd.get(k) for k in ("t_wall_s", "accepted", "reason", "metrics", "time_s")}
+                           for vd in verdicts]
+    if offline:
+        log("  offline reference: a campaign on the same plant and training, as bench unknown")
+        with tempfile.TemporaryDirectory(prefix="morph-adapt-offline-") as tmp:
+            ref = unknown.run_variant(variant, Path(tmp), 0, rows=("lqr_fixed_span", CONTROLLER), log=log,
+                                      through="inprocess")
+        c = ref.get("controllers", {}).get(CONTROLLER, {})
+        out["offline"] = {k: c.get(k) for k in ("cost", "final_error", "settle_time_s", "saving_pct", "no_trim")}
+        last = out["checkpoints"][-1] if out["checkpoints"] else {}
+        if "cost" in c and "cost" in last:
+            gap = 100.0 * (last["cost"] / c["cost"] - 1.0)
+            out["goal"] = {"within_pct": GOAL_WITHIN_PCT, "gap_pct": gap, "met": gap <= GOAL_WITHIN_PCT,
+                           "after_s": last["t_s"]}
+    return out
+
+
+def markdown(r: dict) -> str:
+    lines = [f"In-flight adaptation ({r['variant']}: {r['how']}), {r['date']}, {r['machine']['cpus']} CPUs: the "
+             f"shipped model, {r['controller']}, morph-learner adapting every {r['adapt_every_s']:g} s of data, plant "
+             f"at {r['speedup']:g}x real time; the paper scenario flown in process with the vehicle's model at each "
+             f"checkpoint, J against the plant's own trim (lqr_fixed_span on the nominal file: "
+             f"{r['lqr_fixed_span_cost']:.0f})", "",
+             "| adapted flight | J | saving vs lqr_fixed_span | final V error | final h error | updates accepted "
+             "| refused | as-flown error (of the output scale) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in r["checkpoints"]:
+        err = "-" if c["as_flown_error"] is None else f"{c['as_flown_error']:.4f}"
+        if "cost" not in c:
+            lines.append(f"| {c['t_s']:g} s | no trim | | | | {c['accepted']} | {c['refused']} | {err} |")
+            continue
+        lines.append(f"| {c['t_s']:g} s | {c['cost']:.0f} | {c['saving_pct']:.1f} % "
+                     f"| {c['final_error']['airspeed_m_s']:+.3f} m/s | {c['final_error']['alt_m']:+.2f} m "
+                     f"| {c['accepted']} | {c['refused']} | {err} |")
+    off = r.get("offline")
+    if off and off.get("cost") is not None:
+        lines.append(f"| offline (campaign + training) | {off['cost']:.0f} | {off['saving_pct']:.1f} % "
+                     f"| {off['final_error']['airspeed_m_s']:+.3f} m/s | {off['final_error']['alt_m']:+.2f} m | | | |")
+    g = r.get("goal")
+    if g:
+        lines += ["", f"After {g['after_s']:g} s of adapted flight J is {g['gap_pct']:+.1f} % from the offline "
+                  f"model's (goal: within {g['within_pct']:g} %): {'met' if g['met'] else 'not met'}."]
+    return "\n".join(lines) + "\n"
