@@ -101,3 +101,37 @@ def test_one_small_variant_end_to_end(tmp_path):
     for row in ("lqr_learned", "csdre_manifold"):
         assert abs(c[row]["final_error"]["airspeed_m_s"]) < 0.15, (row, c[row])
         assert c[row]["cost"] < 0.7 * c["lqr_fixed_span"]["cost"]
+
+
+def test_adapt_markdown_and_goal():
+    from gcs_tools.bench import adapt
+    r = {"variant": "more-drag", "how": "case more-drag", "date": "d", "machine": {"cpus": 2},
+         "controller": "csdre_manifold", "flight_controller": "lqr_fixed_span", "adapt_every_s": 10.0,
+         "speedup": 4.0, "lqr_fixed_span_cost": 5647.0,
+         "checkpoints": [{"t_s": 0.0, "cost": 3471.0, "saving_pct": 38.5, "accepted": 0, "refused": 0,
+                          "as_flown_error": None, "final_error": {"airspeed_m_s": -0.77, "alt_m": -1.48}},
+                         {"t_s": 60.0, "no_trim": "the learned model has no level-flight trim", "accepted": 1,
+                          "refused": 2, "as_flown_error": 0.05}],
+         "offline": {"cost": 2377.0, "saving_pct": 57.9, "final_error": {"airspeed_m_s": 0.01, "alt_m": -0.03}},
+         "goal": {"within_pct": 10.0, "gap_pct": 46.0, "met": False, "after_s": 60.0}}
+    md = adapt.markdown(r)
+    assert "| 60 s | no trim |" in md and "not met" in md and "| 0 s | 3471 |" in md
+
+
+@pytest.mark.slow
+@pytest.mark.process
+def test_adapted_flight_hands_back_the_vehicles_models(tmp_path):
+    """The shipped model adapting on the more-drag plant: a snapshot of the vehicle's model at each
+    checkpoint (a bundle that loads), every verdict recorded. How many updates the vehicle accepts
+    depends on how fast the learner runs beside the flight, so it is not asserted."""
+    from autopilot.learning.model import LearnedModel
+    from gcs_tools.bench import adapt
+    from morph_core.perturb import airframe_toml, perturb
+    plant = tmp_path / "drag.toml"
+    plant.write_text(airframe_toml(perturb(NOMINAL, case="more-drag")))
+    snaps, verdicts = adapt.adapted_flight(plant, tmp_path, checkpoints_s=(0.0, 15.0, 30.0), speedup=8.0,
+                                           adapt_every_s=3.0)
+    assert [s["t_s"] for s in snaps] == [0.0, 15.0, 30.0]
+    for s in snaps:
+        LearnedModel.from_file(s["path"])
+    assert all(isinstance(v["accepted"], bool) and v["reason"] for v in verdicts)

@@ -1,8 +1,10 @@
 """What the in-flight learning loop buys: the shipped model adapting over zenoh on an unknown aircraft.
 
 One variant of the airframe (:mod:`morph_core.perturb`) as the plant; the autopilot on its nominal file
-with the shipped (nominal-trained) model, ``csdre_manifold``, GUIDED at the paper's target with the data
-campaign's excitation; ``morph-learner`` adapting as it does by default (a refit of the nearest span's
+with the shipped (nominal-trained) model, GUIDED at the paper's target with the data campaign's
+excitation, flown by ``flight_controller`` (default ``lqr_fixed_span``: the span held at 0.2, one of the
+model's spans; with ``csdre_manifold`` the span wanders between them and the adaptation of one span's a_k
+is refused or buys nothing, README); ``morph-learner`` adapting as it does by default (a refit of the nearest span's
 a_k on the last 30 s, proposed to the vehicle, which accepts it only if it predicts the recent flight
 better). The plant runs in real time at ``speedup`` (not lockstep: the learner works on the wall
 clock, and in lockstep the flight would outrun it), so this benchmark is not bit-repeatable.
@@ -40,9 +42,10 @@ from . import paper, unknown
 VARIANT = "more-drag"
 CHECKPOINTS_S = (0.0, 60.0, 180.0)
 SPEEDUP = 4.0
-ADAPT_EVERY_S = 3.0
+ADAPT_EVERY_S = 10.0          # morph-learner's default
 GOAL_WITHIN_PCT = 10.0
-CONTROLLER = "csdre_manifold"
+CONTROLLER = "csdre_manifold"          # flies the scenario
+FLIGHT_CONTROLLER = "lqr_fixed_span"    # flies the adapted flight: the span held at LQR_XI (0.2), a training span
 
 
 def _fly(snapshot: Path, plant_file: Path, truth) -> dict:
@@ -55,8 +58,10 @@ def _fly(snapshot: Path, plant_file: Path, truth) -> dict:
 
 
 def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S, speedup: float = SPEEDUP,
-                   adapt_every_s: float = ADAPT_EVERY_S, log=lambda line: None) -> tuple[list[dict], list[dict]]:
-    """(snapshots [{t_s, path}], verdicts [{t_wall_s, accepted, reason, metrics, ...}]) of one adapted flight."""
+                   adapt_every_s: float = ADAPT_EVERY_S, log=lambda line: None,
+                   controller: str = FLIGHT_CONTROLLER) -> tuple[list[dict], list[dict]]:
+    """(snapshots [{t_s, path}], verdicts [{t_wall_s, accepted, reason, metrics, ...}]) of one adapted flight
+    with ``controller`` flying it."""
     snaps = [{"t_s": 0.0, "path": str(default_bundle_path())}] if checkpoints_s and checkpoints_s[0] == 0 else []
     pending = [t for t in checkpoints_s if t > 0]
     verdicts: list[dict] = []
@@ -65,7 +70,7 @@ def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S,
     args = [a for k, v in params.items() for a in ("--param", f"{k}={v}")]
     with GcsClient("udpin:127.0.0.1:0") as g:
         with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=0,
-                       controller=CONTROLLER, state_dir=workdir / "state",
+                       controller=controller, state_dir=workdir / "state",
                        plant_args=["--airframe", str(plant_file), "--speedup", str(speedup)],
                        autopilot_args=args, learner=True,
                        learner_args=["--adapt-every", str(adapt_every_s), "--retrain-every", "0"]) as stack:
@@ -109,21 +114,25 @@ def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S,
 
 
 def run(variant: str = VARIANT, checkpoints_s=CHECKPOINTS_S, speedup: float = SPEEDUP,
-        adapt_every_s: float = ADAPT_EVERY_S, offline: bool = True, log=lambda line: None) -> dict:
+        adapt_every_s: float = ADAPT_EVERY_S, offline: bool = True, log=lambda line: None,
+        flight_controller: str = FLIGHT_CONTROLLER) -> dict:
+    """``flight_controller`` flies the adapted flight; the scenario is always flown with :data:`CONTROLLER`."""
     base = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
     unknown.check_family([variant])
     v = unknown.variant_of(variant, base)
     truth = trim_level(v.airframe, paper.TARGET.airspeed_m_s, paper.TARGET.alt_m, paper.XI_E)
     out = {"benchmark": "adapt", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
            "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-           "variant": variant, "how": v.how, "controller": CONTROLLER, "speedup": speedup,
+           "variant": variant, "how": v.how, "controller": CONTROLLER, "flight_controller": flight_controller,
+           "speedup": speedup,
            "adapt_every_s": adapt_every_s, "checkpoints_s": list(checkpoints_s), "trim": truth.as_dict()}
     with tempfile.TemporaryDirectory(prefix="morph-adapt-") as tmp:
         tmp = Path(tmp)
         plant_file = tmp / "airframe.toml"
         plant_file.write_text(airframe_toml(v))
         t0 = time.monotonic()
-        snaps, verdicts = adapted_flight(plant_file, tmp, checkpoints_s, speedup, adapt_every_s, log)
+        snaps, verdicts = adapted_flight(plant_file, tmp, checkpoints_s, speedup, adapt_every_s, log,
+                                         flight_controller)
         out["adapted_flight_wall_s"] = time.monotonic() - t0
         baseline = paper.fly_inprocess("lqr_fixed_span", "none", plant_airframe=plant_file)
         base_j = paper.cost(baseline["columns"], truth)["cost"]
@@ -159,9 +168,10 @@ def run(variant: str = VARIANT, checkpoints_s=CHECKPOINTS_S, speedup: float = SP
 
 def markdown(r: dict) -> str:
     lines = [f"In-flight adaptation ({r['variant']}: {r['how']}), {r['date']}, {r['machine']['cpus']} CPUs: the "
-             f"shipped model, {r['controller']}, morph-learner adapting every {r['adapt_every_s']:g} s of data, plant "
+             f"shipped model, the adapted flight flown by {r.get('flight_controller', r['controller'])}, "
+             f"morph-learner adapting every {r['adapt_every_s']:g} s of data, plant "
              f"at {r['speedup']:g}x real time; the paper scenario flown in process with the vehicle's model at each "
-             f"checkpoint, J against the plant's own trim (lqr_fixed_span on the nominal file: "
+             f"checkpoint ({r['controller']}), J against the plant's own trim (lqr_fixed_span on the nominal file: "
              f"{r['lqr_fixed_span_cost']:.0f})", "",
              "| adapted flight | J | saving vs lqr_fixed_span | final V error | final h error | updates accepted "
              "| refused | as-flown error (of the output scale) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -77,7 +77,8 @@ def _bench(args) -> int:
     if args.which == "adapt":                                 # minutes of real-time flight: not in "all"
         results["adapt"] = _stage("adapt", f"the shipped model adapting in flight on {args.variant} "
                                   f"({args.speedup:g}x real time), then the same plant learned offline",
-                                  bench_adapt.run, args.variant, speedup=args.speedup, log=_say)
+                                  bench_adapt.run, args.variant, speedup=args.speedup, log=_say,
+                                  flight_controller=args.flight_controller)
     if args.which in ("paper", "unknown", "adapt"):
         results = results[args.which]                         # the documented shape, at the top level
         md = {"paper": bench_paper, "unknown": bench_unknown, "adapt": bench_adapt}[args.which].markdown(results)
@@ -136,6 +137,9 @@ def add_commands(sub) -> None:
                    help="adapt: the plant's variant, a named case or seed:N (default more-drag)")
     b.add_argument("--speedup", type=positive_float, default=4.0, metavar="S",
                    help="adapt: the plant's real-time factor during the adapted flight (default 4)")
+    b.add_argument("--flight-controller", choices=["lqr_fixed_span", "lqr_span_input", "csdre_manifold",
+                                                   "lqr_learned"], default="lqr_fixed_span",
+                   help="adapt: who flies the adapted flight (default lqr_fixed_span: the span held at a training span)")
     b.set_defaults(func=_bench)
 
 

@@ -210,7 +210,7 @@ def _cell_error(c: dict) -> str:
 
 
 def markdown(r: dict) -> str:
-    lines = [f"Unknown aircraft ({r['through']}), {r['date']}, {r['machine']['cpus']} CPUs: per variant a "
+    lines = [f"Unknown aircraft (flights {r['through']}), {r['date']}, {r['machine']['cpus']} CPUs: per variant a "
              f"{r['minutes_per_span']:g} min x {len(r['spans'])} span campaign through MAVLink, DAIML "
              f"{r['iterations']} iterations + {r['polish_iterations']} L-BFGS steps; J over 60 s against the "
              f"plant's own trim; {r['wall_s']:.0f} s wall", "",
