@@ -10,7 +10,7 @@
 - A command carries the plant time of the state it answers. In lockstep the
   plant steps only for an answer to its current state and re-sends that state
   for anything else, so re-sending a command is always safe: when no newer
-  step has arrived within the re-send timeout (a few round trips, 2 to 50 ms),
+  step has arrived within the re-send timeout (a smoothed round trip plus two deviations, 1 to 50 ms),
   the same command goes out again. A lossy link then costs speed, never the
   flight: the truth log is the same as on a clean link.
 """
@@ -22,9 +22,16 @@ from morph_core.endpoints import connected_udp, parse_endpoint
 from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, SimState, StepAssembler, encode_command, new_mavlink
 
-RESEND_MIN_S = 0.002
+RESEND_MIN_S = 0.001
 RESEND_MAX_S = 0.05
 RESEND_INITIAL_S = 0.02
+# Loss on a sim link is random, not congestion: the first re-sends of a command go out at the base timeout;
+# only a longer silence (a plant paused or gone) backs off, doubling per re-send up to RESEND_MAX_S.
+RESENDS_BEFORE_BACKOFF = 3
+# The timeout is the smoothed round trip plus this many deviations (TCP takes 4): a re-send is idempotent
+# here (the plant answers a command for an older state with that state again, dropped as a duplicate), so
+# one too early costs a datagram, one too late the whole wait.
+RTTVAR_FACTOR = 2.0
 MAX_DATAGRAMS_PER_READ = 256   # the plant sends one per step; more at once is a backlog, read next turn
 
 
@@ -50,6 +57,7 @@ class PlantLink:
         self._pending_sent_s = 0.0
         self._deadline_s = 0.0
         self._backoff = 1.0
+        self._resends_of_pending = 0
         self._retransmitted = False
         self._srtt: float | None = None
         self._rttvar = 0.0
@@ -60,7 +68,7 @@ class PlantLink:
         if self._srtt is None:
             base = RESEND_INITIAL_S
         else:
-            base = self._srtt + 4.0 * self._rttvar
+            base = self._srtt + RTTVAR_FACTOR * self._rttvar
         return min(RESEND_MAX_S, max(RESEND_MIN_S, base) * self._backoff)
 
     def _rtt_sample(self, rtt: float) -> None:
@@ -93,6 +101,7 @@ class PlantLink:
                 self._rtt_sample(now - self._pending_sent_s)   # Karn: no sample from a re-sent command
             self._pending = None
             self._backoff = 1.0
+            self._resends_of_pending = 0
         return steps, heard
 
     def _accept(self, step: SimState) -> bool:
@@ -122,6 +131,7 @@ class PlantLink:
         if self.lockstep:
             self._pending, self._pending_sent_s, self._retransmitted = data, now, False
             self._backoff = 1.0
+            self._resends_of_pending = 0
             self._deadline_s = now + self.resend_timeout_s
 
     def resend_due(self, now: float) -> None:
@@ -131,7 +141,9 @@ class PlantLink:
         self._send(self._pending)
         self.resends += 1
         self._retransmitted = True
-        self._backoff = min(self._backoff * 2.0, RESEND_MAX_S / RESEND_MIN_S)
+        self._resends_of_pending += 1
+        if self._resends_of_pending >= RESENDS_BEFORE_BACKOFF:
+            self._backoff = min(self._backoff * 2.0, RESEND_MAX_S / RESEND_MIN_S)
         self._deadline_s = now + self.resend_timeout_s
 
     def hello(self) -> None:

@@ -73,3 +73,27 @@ def test_a_command_is_resent_until_a_newer_step_comes(link):
     assert len(read(pl)) == 1
     pl.resend_due(time.monotonic() + 1.0)                            # answered: nothing pending
     assert pl.resends == 1 and pl.next_deadline() is None
+
+
+def test_random_loss_is_resent_at_the_base_timeout_and_only_a_long_silence_backs_off(link):
+    """Loss on a sim link is random: the first re-sends keep the round-trip timeout; from the
+    RESENDS_BEFORE_BACKOFF-th one on it doubles (a paused or vanished plant), up to RESEND_MAX_S."""
+    from autopilot.plant_link import RESENDS_BEFORE_BACKOFF
+    pl, plant, addr = link
+    plant.sendto(step_bytes(0), addr)
+    read(pl)
+    now = 100.0
+    pl.send_command(ActuatorCommand(-0.289, 42.62, 0.2), 0, now, armed=True)
+    base = pl.resend_timeout_s
+    timeouts = []
+    for _ in range(12):
+        now = pl.next_deadline()
+        pl.resend_due(now)
+        timeouts.append(pl.resend_timeout_s)
+    k = RESENDS_BEFORE_BACKOFF - 1
+    assert timeouts[:k] == [base] * k
+    assert timeouts[k] == pytest.approx(min(2 * base, RESEND_MAX_S))
+    assert timeouts[-1] == RESEND_MAX_S and pl.resends == 12
+    plant.sendto(step_bytes(10_000), addr)                          # answered: back to the base
+    read(pl)
+    assert pl.resend_timeout_s == base
