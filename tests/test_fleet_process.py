@@ -149,10 +149,13 @@ def test_a_signed_fleet_with_a_keyed_learning_loop(tmp_path, capsys):
             ground = ["--zenoh", fleet.router.endpoint, "--sysid", "5", "--key-file", str(tmp_path / "loop.key")]
 
             def learner_status() -> dict:
-                assert gcs(["--timeout", "5", "learner", "status", "--json", *ground]) == 0
-                return json.loads(capsys.readouterr().out)
+                """The learner's status for vehicle 5 ({} while it has not heard that vehicle: no answer yet)."""
+                rc = gcs(["--timeout", "5", "learner", "status", "--json", *ground])
+                out = capsys.readouterr().out
+                return json.loads(out) if rc == 0 else {}
 
-            assert wait_for(lambda: learner_status()["batches"] >= 3, 60.0), "no signed flight data at the learner"
+            assert wait_for(lambda: learner_status().get("batches", 0) >= 3, 60.0), \
+                "no signed flight data at the learner"
             status = learner_status()
             assert status["signed"] and status["refused"] == {} and status["fleet"] == [4, 5]
             assert gcs(["--timeout", "5", "model", "current", "--json", *ground]) == 0

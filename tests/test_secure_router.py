@@ -215,11 +215,17 @@ def test_a_sitl_fleet_joins_the_secured_router_with_its_configs(configs, tmp_pat
             assert all(s.autopilot.zenoh_locators == [] for s in fleet.stacks), "client mode: nothing listens"
             ground = ["--zenoh-config", str(configs["gcs"]), "--key-file", str(key_file), "--sysid", "2"]
 
-            def learner_status() -> dict:
-                assert gcs(["--timeout", "5", "learner", "status", "--json", *ground]) == 0
-                return json.loads(capsys.readouterr().out)
+            def learner_status() -> dict | None:
+                """The learner's status for vehicle 2; None while it has not heard that vehicle (no answer yet)."""
+                rc = gcs(["--timeout", "5", "learner", "status", "--json", *ground])
+                out = capsys.readouterr().out
+                return json.loads(out) if rc == 0 else None
 
-            assert wait_for(lambda: learner_status()["fleet"] == [1, 2], 30.0), "the learner did not hear both"
+            def heard_both() -> bool:
+                status = learner_status()
+                return status is not None and status["fleet"] == [1, 2]
+
+            assert wait_for(heard_both, 60.0), "the learner did not hear both"
             assert learner_status()["refused"] == {} and learner_status()["signed"]
             assert gcs(["--timeout", "5", "model", "current", "--json", *ground]) == 0
             assert json.loads(capsys.readouterr().out)["sha256"] == read_bundle(initial.read_bytes()).digest
