@@ -21,6 +21,7 @@ from autopilot.learning.defaults import default_bundle_path
 from gcs_tools.bench.bus import throwaway_pki
 from gcs_tools.cli import main as gcs
 from gcs_tools.learning.router_config import ROLES
+from gcs_tools.sitl.launch import RouterProcess
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
 KEY = b"the loop's shared key"
@@ -120,26 +121,6 @@ def test_no_credentials_no_session_and_each_role_writes_only_its_own_keys(config
                 s.close()
 
 
-class RouterProcess:
-    def __init__(self, config: Path):
-        self.proc = subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "router", "--config", str(config)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()
-        if "listening on" not in line:
-            self.stop()
-            raise AssertionError(f"router did not start: {line}{self.proc.stderr.read()}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.proc.stdout.close()
-        self.proc.stderr.close()
-
 
 @pytest.mark.process
 def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_path, capsys):
@@ -151,7 +132,7 @@ def test_the_loop_through_the_secured_router_with_one_flag_each(configs, tmp_pat
     meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
     initial = tmp_path / "initial.morph"
     save_bundle(initial, {**meta, "note": "initial"}, arrays, KEY)
-    router = RouterProcess(configs["router"])
+    router = RouterProcess(config=configs["router"])
     sitl = learner = None
     try:
         sitl = Sitl(tmp_path / "state", "--zenoh-config", str(configs["autopilot"]), "--model-key-file",
@@ -207,7 +188,7 @@ def test_a_sitl_fleet_joins_the_secured_router_with_its_configs(configs, tmp_pat
                         learner_zenoh_config=configs["learner"])
     vehicles = fleet_ports(count=2, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False,
                            zenoh_listen="tcp/127.0.0.1:0")
-    router = RouterProcess(configs["router"])
+    router = RouterProcess(config=configs["router"])
     try:
         with Fleet(vehicles, learner_args=["--adapt-every", "1000", "--retrain-every", "0"],
                    state_dir=tmp_path / "s", security=security) as fleet:

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 from morph_core.errors import MorphError
 
@@ -199,12 +200,14 @@ class LearnerProcess(Child):
 
 
 class RouterProcess(Child):
-    """A zenoh router (``morph-gcs router``) as a child; ``endpoint`` is where it listens."""
+    """A zenoh router (``morph-gcs router``) as a child; ``endpoint`` is where it listens. ``config``: a
+    router config file (``morph-gcs router --config``, e.g. the secured router's) instead of ``listen``."""
 
     name = "zenoh router"
 
-    def __init__(self, listen: str = "tcp/127.0.0.1:0", stderr=subprocess.PIPE):
-        self._start([sys.executable, "-m", "gcs_tools.cli", "router", "--listen", listen], stderr)
+    def __init__(self, listen: str = "tcp/127.0.0.1:0", stderr=subprocess.PIPE, *, config: Path | None = None):
+        where = ["--config", str(config)] if config is not None else ["--listen", listen]
+        self._start([sys.executable, "-m", "gcs_tools.cli", "router", *where], stderr)
         line = self.proc.stdout.readline()
         match = _ROUTER_LINE.search(line)
         if not match:
