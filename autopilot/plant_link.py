@@ -56,8 +56,7 @@ class PlantLink:
         self._pending: bytes | None = None     # the last command, while no newer step has come
         self._pending_sent_s = 0.0
         self._deadline_s = 0.0
-        self._backoff = 1.0
-        self._resends_of_pending = 0
+        self._resends_of_pending = 0           # re-sends of the pending command: the backoff
         self._retransmitted = False
         self._srtt: float | None = None
         self._rttvar = 0.0
@@ -69,7 +68,8 @@ class PlantLink:
             base = RESEND_INITIAL_S
         else:
             base = self._srtt + RTTVAR_FACTOR * self._rttvar
-        return min(RESEND_MAX_S, max(RESEND_MIN_S, base) * self._backoff)
+        doublings = min(max(0, self._resends_of_pending - RESENDS_BEFORE_BACKOFF + 1), 16)
+        return min(RESEND_MAX_S, max(RESEND_MIN_S, base) * 2.0 ** doublings)
 
     def _rtt_sample(self, rtt: float) -> None:
         if self._srtt is None:
@@ -100,7 +100,6 @@ class PlantLink:
             if not self._retransmitted:
                 self._rtt_sample(now - self._pending_sent_s)   # Karn: no sample from a re-sent command
             self._pending = None
-            self._backoff = 1.0
             self._resends_of_pending = 0
         return steps, heard
 
@@ -130,7 +129,6 @@ class PlantLink:
         self.commands_sent += 1
         if self.lockstep:
             self._pending, self._pending_sent_s, self._retransmitted = data, now, False
-            self._backoff = 1.0
             self._resends_of_pending = 0
             self._deadline_s = now + self.resend_timeout_s
 
@@ -142,8 +140,6 @@ class PlantLink:
         self.resends += 1
         self._retransmitted = True
         self._resends_of_pending += 1
-        if self._resends_of_pending >= RESENDS_BEFORE_BACKOFF:
-            self._backoff = min(self._backoff * 2.0, RESEND_MAX_S / RESEND_MIN_S)
         self._deadline_s = now + self.resend_timeout_s
 
     def hello(self) -> None:
