@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import cmath
 import math
-from functools import lru_cache
 
 import numpy as np
 
@@ -37,6 +36,8 @@ from morph_core.errors import TrimError
 from morph_core.longitudinal import control_matrix
 from morph_core.trim import (ALPHA_LIMIT_RAD, ELEVATOR_LIMIT_RAD, THROTTLE_MAX_PCT, Linearization, TrimPoint,
                              _check_target, trim_level)
+
+from .trim_cache import TrimCache
 
 _ROWS = (0, 1, 3)                 # V', alpha', q': theta' = q = 0 and h' = 0 hold at a level trim
 _COMPLEX_STEP = 1e-30
@@ -132,8 +133,8 @@ def learned_linearize(model, af: Airframe, airspeed_m_s: float, alt_m: float, xi
     return Linearization(tp, A, B, B_xi)
 
 
-class LearnedTrimCache:
-    """Learned-model linearizations keyed like :class:`TrimCache` (1 cm/s, 1 cm, 1e-6 in xi)."""
+class LearnedTrimCache(TrimCache):
+    """Learned-model linearizations, cached and keyed as :class:`TrimCache` keys them (1 cm/s, 1 cm, 1e-6 in xi)."""
 
     kind = "learned"
 
@@ -143,15 +144,12 @@ class LearnedTrimCache:
         for name in ("drift", "drift_jacobian", "drift_span_derivative"):
             if not callable(getattr(model, name, None)):
                 raise TrimError(f"this learned model has no {name}(): its own trim cannot be solved")
-        self.model, self.airframe = model, airframe
-        self._get = lru_cache(maxsize=size)(self._solve)
+        self.model = model
+        super().__init__(airframe, size)
 
     def _solve(self, key: tuple[int, int, int]) -> Linearization:
         v_cm, h_cm, xi_u = key
         return learned_linearize(self.model, self.airframe, v_cm / 100.0, h_cm / 100.0, xi_u / 1e6)
-
-    def get(self, airspeed_m_s: float, alt_m: float, xi: float) -> Linearization:
-        return self._get((round(airspeed_m_s * 100), round(alt_m * 100), round(xi * 1e6)))
 
     def with_model(self, model) -> "LearnedTrimCache":
         return LearnedTrimCache(model, self.airframe)

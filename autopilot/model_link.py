@@ -31,7 +31,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
 from .flightlog import COLUMNS, FlightRing, flight_row
-from .learning.bundle import BundleError, read_bundle, unpack_bundle
+from .learning.bundle import BundleError, read_bundle
 from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, sign_json, undeclare_all
 from .learning.dataset import samples_from_flight
 from .learning.acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, compare_errors, offline_verdict
@@ -123,8 +123,7 @@ class ModelValidator:
         except BundleError as exc:
             return Verdict(False, str(exc), digest, revision=b.revision)
         verdict = self._judge(blob, candidate, current, recent, armed)
-        return Verdict(verdict.accepted, verdict.reason, verdict.digest, verdict.model, verdict.blob,
-                       verdict.metrics, b.revision)
+        return replace(verdict, revision=b.revision)
 
     def flyable(self, candidate: LearnedModel, current: LearnedModel | None) -> Check:
         """Every check that needs no flight data (the start of the vehicle applies these alone)."""

@@ -164,9 +164,11 @@ def _arm_epoch_s(series) -> float:
     t_st, st = series["SYSTEM_TIME"]
     if not t_ack.size or not t_st.size or not series["HEARTBEAT"][0].size:
         return 0.0
-    for t in np.sort(t_ack[(ack[:, 0] == _ARM_DISARM) & (ack[:, 1] == 0)]):
+    acks = np.sort(t_ack[(ack[:, 0] == _ARM_DISARM) & (ack[:, 1] == 0)])
+    armed = _armed_at(series, np.concatenate([acks - 1e-6, acks])).reshape(2, -1)
+    for t, was, now in zip(acks, armed[0], armed[1]):
         before = np.flatnonzero(t_st <= t)
-        if before.size and not _armed_at(series, np.array([t - 1e-6]))[0] and _armed_at(series, np.array([t]))[0]:
+        if before.size and not was and now:
             return float(st[before[-1], 0])
     return 0.0
 
