@@ -59,7 +59,8 @@ def add_commands(sub) -> None:
     p.add_argument("--seed", type=non_negative_int, default=None,
                    help="seed of the random factors (required unless --case is given)")
     p.add_argument("--case", choices=list(CASES), default=None,
-                   help="a named variant instead of a random one: " + "; ".join(f"{k}: {v[2]}"
+                   # argparse %-formats help: the cases' "30 % higher" must reach it as "%%"
+                   help="a named variant instead of a random one: " + "; ".join(f"{k}: {v[2]}".replace("%", "%%")
                                                                            for k, v in CASES.items()))
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the variant's airframe TOML")
     p.add_argument("--scale", type=non_negative_float, default=DEFAULT_SCALE,
