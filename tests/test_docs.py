@@ -139,3 +139,36 @@ def test_the_site_builds_strict(tmp_path):
     done = subprocess.run([str(mkdocs), "build", "--strict", "--site-dir", str(tmp_path / "site")], cwd=ROOT,
                           capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+FLAG = re.compile(r"^--[a-z][a-z0-9-]*(?:=.*)?$")
+
+
+def test_every_flag_in_the_docs_command_examples_exists():
+    """A command line in a shell block of the docs or the README uses only flags its (sub)command has."""
+    scripts = docgen.console_scripts()
+    parsers = {prog: docgen.script_parser(prog, target) for prog, target in scripts.items()}
+    pages = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]
+    checked, unknown = 0, []
+    for page in pages:
+        in_code = False
+        for lineno, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1):
+            if line.startswith("```"):
+                in_code = not in_code
+                continue
+            words = re.sub(r"^\.venv/bin/", "", line.split(" #")[0].strip()).split()
+            if not in_code or not words or words[0] not in parsers:
+                continue
+            chain = [parsers[words[0]]]
+            for word in words[1:]:
+                sub = dict(docgen._subcommands(chain[-1])).get(word)
+                if sub is not None:
+                    chain.append(sub)
+            known = {flag for parser in chain for action in parser._actions for flag in action.option_strings}
+            for word in words[1:]:
+                if FLAG.match(word):
+                    checked += 1
+                    if word.split("=")[0] not in known:
+                        unknown.append(f"{page.relative_to(ROOT)}:{lineno}: {word} ({' '.join(words[:3])} ...)")
+    assert checked > 100, f"expected the docs' command examples, checked {checked} flags"
+    assert not unknown, "flags the commands do not have:\n" + "\n".join(unknown)
