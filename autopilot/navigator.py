@@ -166,7 +166,11 @@ class Navigator:
             ok = self.set_target(FlightTarget(t.airspeed_m_s, t.alt_m))
             if not ok.ok:
                 self.events.say(mavlink.MAV_SEVERITY_ERROR, f"mission target refused: {ok.reason}")
-                runner.targets = Targets(self.target.airspeed_m_s, self.target.alt_m)
+                # hold what is flown; before any target that is the state the mission started from
+                held = self.target or FlightTarget(est.airspeed_m_s, est.alt_m)
+                if self.target is None:
+                    self.set_target(held)
+                runner.targets = Targets(held.airspeed_m_s, held.alt_m)
         if runner.finished and not runner.announced:
             runner.announced = True
             self.mission_complete = True

@@ -163,6 +163,8 @@ class StepPipeline:
     def step(self, x: Sequence[float], t_s: float) -> ActuatorCommand:
         """The command for estimated state ``x`` at simulated time ``t_s``."""
         c = self.controller
+        if c is None or self.target is None:        # armed by force with nothing to fly: hold
+            return self.hold()
         demand = c.command(self.reference.shape(x, self.target, c.trim, t_s))
         return self.saturate(self.excitation.shape(demand, t_s))
 

@@ -98,6 +98,10 @@ def test_kill_9_during_writes_loses_nothing(tmp_path):
     rng = np.random.default_rng(0)
     for _ in range(8):
         child = subprocess.Popen([sys.executable, "-c", code, str(path)])
+        deadline = time.monotonic() + 120.0          # start-up is slow on a loaded machine: wait for writes
+        while not path.exists() and child.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert path.exists(), "the child never wrote its parameters"
         time.sleep(0.3 + 0.2 * rng.random())
         os.kill(child.pid, signal.SIGKILL)
         child.wait()
@@ -220,3 +224,33 @@ def test_timed_mission_item_runs_on_flight_time_across_a_plant_restart(trims):
     assert v.state.flight_time_s == pytest.approx(15.0, abs=0.02)
     assert v.state.time_s == pytest.approx(10.0, abs=0.02)
     assert v.estimator.restarts == 1
+
+
+def test_a_refused_first_mission_target_holds_the_state_instead_of_failing_every_step(trims):
+    """A mission whose first target is refused (limits changed after the upload) while no target
+    was ever active: the vehicle says so once and holds, it does not fail on every step."""
+    from autopilot.events import Text
+    from autopilot.mission import MissionStore
+    from autopilot.vehicle import AUTO, Vehicle
+    from morph_core.simlink import ActuatorCommand, PlantIdentity, SimState
+    from pymavlink.dialects.v20 import ardupilotmega as M
+    missions = MissionStore(None)
+    missions.replace([MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+                      MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0.0, param2=500.0),
+                      MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=15.0)])
+    v = Vehicle(trims.airframe, ParamStore(None), missions)
+
+    def step(t_s: float):
+        return SimState(round(t_s * 1e6), 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0),
+                        (0.0, 0.0, -9.8), 35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=PlantIdentity(1, True))
+
+    v.on_step(step(0.0), time.monotonic())
+    assert v.set_mode(AUTO).ok and v.arm(force=True).ok     # a forced arm sets no target before the mission
+    assert v.nav.target is None
+    texts = []
+    for k in range(1, 301):
+        v.on_step(step(k * 0.01), time.monotonic())
+        texts += [e.text for e in v.events.drain() if isinstance(e, Text)]
+    refused = [t for t in texts if t.startswith("mission target refused: airspeed 500 m/s")]
+    assert len(refused) == 1, texts
+    assert v.nav.target is not None and v.nav.target.airspeed_m_s == pytest.approx(40.0)
