@@ -23,9 +23,13 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.details
 
+# The result files are reached from results/index.md, not the nav.
+not_in_nav: |
+  /results/**
+
 # A broken link or a page missing from the files fails `mkdocs build --strict` (make docs, .ci/run).
 validation:
-  omitted_files: info      # result files are reached from results/index.md, not the nav
+  omitted_files: warn      # a page missing from the nav fails the build
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
