@@ -59,4 +59,4 @@ nav:
   - Development:
       - Design: design.md
       - Architecture: architecture.md
-      - Dependencies and repository: development.md
+      - Dependencies and repository: repository.md
