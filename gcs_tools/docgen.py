@@ -9,6 +9,7 @@ pure function of the code: no dates, sorted where order is not the code's own, a
 formatted at a fixed width with colour off, so the same tree gives the same bytes on any terminal
 (tests/test_docs.py regenerates them in memory and compares).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,7 @@ PARAMS_PAGE = Path("docs/reference/parameters.md")
 RESULTS_DIR = Path("docs/results")
 RESULTS_PAGE = RESULTS_DIR / "index.md"
 DATED = re.compile(r"\b\d{4}-\d{2}-\d{2}\b")
-HELP_WIDTH = 100          # COLUMNS for argparse: the help text wraps the same on every terminal
+HELP_WIDTH = 100  # COLUMNS for argparse: the help text wraps the same on every terminal
 REGENERATE = "python -m gcs_tools.docgen --write"
 
 
@@ -76,7 +77,7 @@ def script_parser(prog: str, target: str) -> argparse.ArgumentParser:
 def _subcommands(parser: argparse.ArgumentParser) -> list[tuple[str, argparse.ArgumentParser]]:
     """(name, parser) of each subcommand, aliases left out, sorted by name."""
     found: dict[str, argparse.ArgumentParser] = {}
-    for action in parser._actions:                        # argparse has no public walk over subparsers
+    for action in parser._actions:  # argparse has no public walk over subparsers
         if isinstance(action, argparse._SubParsersAction):
             seen: set[int] = set()
             for name, sub in action.choices.items():
@@ -100,8 +101,10 @@ def _render_command(lines: list[str], path: str, parser: argparse.ArgumentParser
     subs = _subcommands(parser)
     lines += [f"{'#' * min(depth, 6)} `{path}` {{#{_anchor(path)}}}", ""]
     if subs:
-        lines += ["Subcommands: " + ", ".join(f"[`{name}`](#{_anchor(f'{path} {name}')})" for name, _ in subs) + ".",
-                  ""]
+        lines += [
+            "Subcommands: " + ", ".join(f"[`{name}`](#{_anchor(f'{path} {name}')})" for name, _ in subs) + ".",
+            "",
+        ]
     lines += ["```text", _help_text(parser, path.split()[0]), "```", ""]
     for name, sub in subs:
         _render_command(lines, f"{path} {name}", sub, depth + 1)
@@ -110,11 +113,16 @@ def _render_command(lines: list[str], path: str, parser: argparse.ArgumentParser
 def cli_page() -> str:
     """The CLI reference: every console script's ``--help``, then every subcommand's, depth first."""
     scripts = console_scripts()
-    lines = ["# Command-line reference", "",
-             "Generated from the argparse parsers of every console script; do not edit by hand: after "
-             f"changing a command line, run `{REGENERATE}` (a test fails while this page is stale).", "",
-             "Every command prints one line and exits 2 on bad input; `--version` and `--traceback` are "
-             "accepted by each script.", ""]
+    lines = [
+        "# Command-line reference",
+        "",
+        "Generated from the argparse parsers of every console script; do not edit by hand: after "
+        f"changing a command line, run `{REGENERATE}` (a test fails while this page is stale).",
+        "",
+        "Every command prints one line and exits 2 on bad input; `--version` and `--traceback` are "
+        "accepted by each script.",
+        "",
+    ]
     lines += [f"- [`{prog}`](#{_anchor(prog)})" for prog in scripts] + [""]
     for prog, target in scripts.items():
         _render_command(lines, prog, script_parser(prog, target), 2)
@@ -135,21 +143,29 @@ def parameters_page() -> str:
     """The parameter reference from ``autopilot.params.SPECS``, one row per parameter, sorted by name."""
     from autopilot.params import INT32, SPECS
 
-    lines = ["# Parameter reference", "",
-             "Generated from `autopilot.params.SPECS`; do not edit by hand: after changing a parameter, run "
-             f"`{REGENERATE}` (a test fails while this page is stale).", "",
-             "Every parameter is read and set over MAVLink's parameter protocol (`morph-gcs params`, "
-             "QGroundControl, MAVProxy) or given at start with `morph-autopilot --param NAME=VALUE`; values "
-             "are SI. A set outside the range, or a non-finite one, is answered with the unchanged value and a "
-             "STATUSTEXT saying why. Type `int` parameters travel as MAVLink INT32 (C-cast encoding), the "
-             "others as REAL32. Parameters persist in `--state-dir`/`params.json`.", "",
-             f"{len(SPECS)} parameters.", "",
-             "| name | default | range | unit | type | description |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "# Parameter reference",
+        "",
+        "Generated from `autopilot.params.SPECS`; do not edit by hand: after changing a parameter, run "
+        f"`{REGENERATE}` (a test fails while this page is stale).",
+        "",
+        "Every parameter is read and set over MAVLink's parameter protocol (`morph-gcs params`, "
+        "QGroundControl, MAVProxy) or given at start with `morph-autopilot --param NAME=VALUE`; values "
+        "are SI. A set outside the range, or a non-finite one, is answered with the unchanged value and a "
+        "STATUSTEXT saying why. Type `int` parameters travel as MAVLink INT32 (C-cast encoding), the "
+        "others as REAL32. Parameters persist in `--state-dir`/`params.json`.",
+        "",
+        f"{len(SPECS)} parameters.",
+        "",
+        "| name | default | range | unit | type | description |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for spec in sorted(SPECS, key=lambda s: s.name):
         kind = "int" if spec.type == INT32 else "float"
-        lines.append(f"| `{spec.name}` | {_number(spec.default)} | {_number(spec.minimum)} .. "
-                     f"{_number(spec.maximum)} | {_cell(spec.unit)} | {kind} | {_cell(spec.description)} |")
+        lines.append(
+            f"| `{spec.name}` | {_number(spec.default)} | {_number(spec.minimum)} .. "
+            f"{_number(spec.maximum)} | {_cell(spec.unit)} | {kind} | {_cell(spec.description)} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -164,27 +180,36 @@ def _dated_line(path: Path) -> str:
 def results_page(root: Path | None = None) -> str:
     """The index of ``docs/results/``: per folder, its Markdown files with their dated line, then its plots."""
     base = (root or ROOT) / RESULTS_DIR
-    lines = ["# Result files", "",
-             "The Markdown tables and plots that the benchmark commands wrote, as committed. Each file carries "
-             "the date and the machine of its run; numbers of one run are compared with numbers of the same "
-             "run. `make bench` copies its tables and plots here (`bench/`, `campaign-quick/`) and regenerates "
-             f"this list (`{REGENERATE}`); the commands that write the other files are named on the pages "
-             "that discuss them ([Benchmarks](../benchmarks.md), [Performance](../performance.md)).", ""]
+    lines = [
+        "# Result files",
+        "",
+        "The Markdown tables and plots that the benchmark commands wrote, as committed. Each file carries "
+        "the date and the machine of its run; numbers of one run are compared with numbers of the same "
+        "run. `make bench` copies its tables and plots here (`bench/`, `campaign-quick/`) and regenerates "
+        f"this list (`{REGENERATE}`); the commands that write the other files are named on the pages "
+        "that discuss them ([Benchmarks](../benchmarks.md), [Performance](../performance.md)).",
+        "",
+    ]
     folders = sorted({p.parent for p in base.rglob("*") if p.suffix in (".md", ".png") and p != base / "index.md"})
     for folder in folders:
         rel = folder.relative_to(base).as_posix()
         lines += [f"## `{rel}/`" if rel != "." else "## Single files", ""]
         docs = sorted(p for p in folder.glob("*.md") if p != base / "index.md")
         for doc in docs:
-            lines.append(f"- [`{doc.relative_to(base).as_posix()}`]({doc.relative_to(base).as_posix()}): "
-                         f"{_cell(_dated_line(doc))}")
+            lines.append(
+                f"- [`{doc.relative_to(base).as_posix()}`]({doc.relative_to(base).as_posix()}): "
+                f"{_cell(_dated_line(doc))}"
+            )
         plots = sorted(folder.glob("*.png"))
         if docs:
             lines.append("")
         for plot in plots:
             name = plot.relative_to(base).as_posix()
-            run = (f"from the run of `{docs[0].relative_to(base).as_posix()}`: {_cell(_dated_line(docs[0]))}" if docs
-                   else "its run is not recorded here")
+            run = (
+                f"from the run of `{docs[0].relative_to(base).as_posix()}`: {_cell(_dated_line(docs[0]))}"
+                if docs
+                else "its run is not recorded here"
+            )
             lines += [f"![{name}]({name})", "", f"*`{name}`, {run}.*", ""]
     if not folders:
         lines += ["No result files yet: `make bench` writes them.", ""]
