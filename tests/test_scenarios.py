@@ -228,7 +228,8 @@ def test_an_inprocess_flight_repeats_exactly_and_the_seed_only_moves_noise():
     a, b = fly(s, "lqr_span_input", 3), fly(s, "lqr_span_input", 3)
     assert a.metrics == b.metrics
     assert fly(s, "lqr_span_input", 4).metrics["J"] != a.metrics["J"]
-    clean = replace(load_scenario("paper"), duration_s=5.0)
+    clean = replace(load_scenario("paper"), duration_s=5.0, dispersion=())     # no noise, no dispersion
+    assert not clean.seeded
     assert fly(clean, "lqr_span_input", 3).metrics == fly(clean, "lqr_span_input", 4).metrics
 
 
@@ -287,7 +288,8 @@ def test_an_inline_wind_reaches_the_plant_process_as_the_same_wind(tmp_path):
     assert w.turbulence == "light" and w.gusts[0].amplitude_m_s == 2.0
     path = wind_file(s, tmp_path)
     assert load_wind(path) == w
-    assert s.seeded and not load_scenario("gust-1cos").seeded and not load_scenario("paper").seeded
+    assert s.seeded and not replace(load_scenario("gust-1cos"), dispersion=()).seeded
+    assert load_scenario("gust-1cos").seeded and load_scenario("paper").seeded      # their [dispersion]
     assert load_scenario("noise-1pct").seeded and load_scenario("turbulence-light").seeded
 
 

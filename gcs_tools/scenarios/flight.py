@@ -165,6 +165,7 @@ def fly(scenario: Scenario, controller: str, seed: int, *, through: str = "inpro
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2 ** 31:
         raise MorphError(f"seed must be an integer in [0, 2^31), got {seed!r}")
     seed = int(seed)
+    scenario = scenario.dispersed(seed)             # the seed's initial state ([dispersion]; seed 0: nominal)
     controller_setup(controller)                    # an unknown name fails before any work
     params = flight_params(scenario, controller, seed)
     external = outside_controller(controller)

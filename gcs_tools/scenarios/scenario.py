@@ -28,7 +28,7 @@ from .airframes import check_airframe_spec
 
 REFERENCES = ("off", "clip")         # the controller sees the true errors, or ERR_MAX_ALT/ERR_MAX_SPD clip them
 PLANT_SECTIONS = ("initial", "actuators", "actuator_noise", "sensor_noise")
-SECTIONS = ("scenario", *PLANT_SECTIONS, "target", "span", "wind", "vehicle")
+SECTIONS = ("scenario", *PLANT_SECTIONS, "dispersion", "target", "span", "wind", "vehicle")
 SCENARIO_KEYS = ("name", "class", "description", "airframe", "reference", "duration_s", "xi_e")
 TARGET_KEYS = ("time_s", "airspeed_m_s", "alt_m", "source")
 WIND_KINDS = ("name", "file", "settings")
@@ -41,6 +41,12 @@ MAX_ALT_STEP_M = 900.0
 # Parameters a scenario may not set: the flight sets them (the controller, the seed, the mission's timing).
 RESERVED_PARAMS = ("CTRL_TYPE", "EXC_SEED", "WP_ALT_ACCEPT", "MIS_RESTART")
 CLIP_PARAMS = ("ERR_MAX_ALT", "ERR_MAX_SPD")
+# [dispersion]: per-seed Gaussian offsets of the initial state, key -> (unit, the largest standard deviation
+# accepted). The bounds keep a dispersed start a start of the same scenario, not another manoeuvre.
+DISPERSION_KEYS = {"airspeed_m_s": ("m/s", 5.0), "alpha_rad": ("rad", 0.05), "theta_rad": ("rad", 0.05),
+                   "q_rad_s": ("rad/s", 0.2), "alt_m": ("m", 50.0)}
+DISPERSION_TRUNCATION = 3.0          # draws are clipped to +-3 sigma: no seed starts in a far tail
+_DISPERSION_STREAM = 0x0D15_9E75     # the dispersion's own random stream, apart from the plant's noise
 _NAME = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 _GRID_TOL = 1e-9
 
@@ -83,6 +89,7 @@ class Scenario:
     reference: str = "clip"
     vehicle_params: tuple[tuple[str, float], ...] = ()
     source: str = ""                                # the file it was read from ("" if made in code)
+    dispersion: tuple[tuple[str, float], ...] = ()  # [dispersion]: (initial-state key, standard deviation)
 
     @property
     def step_s(self) -> float:
@@ -101,7 +108,24 @@ class Scenario:
         w = wind_settings(self.wind, self.name)
         params = dict(self.vehicle_params)
         return (any(v > 0 for v in vars(self.plant.noise).values()) or (w is not None and w.turbulence is not None)
-                or params.get("EXC_ELEV", 0.0) > 0 or params.get("EXC_THR", 0.0) > 0)
+                or params.get("EXC_ELEV", 0.0) > 0 or params.get("EXC_THR", 0.0) > 0
+                or any(sigma > 0 for _, sigma in self.dispersion))
+
+    def dispersed(self, seed: int) -> "Scenario":
+        """This scenario as seed ``seed`` flies it: the initial state offset by the ``[dispersion]`` draw of
+        that seed (seed 0, or no dispersion: the scenario itself, bit for bit). The draw comes from a stream
+        of its own (the seed and a fixed tag), so it leaves the plant's noise stream untouched, and every
+        key draws whether its sigma is zero or not, so adding a key does not move the others' draws."""
+        if seed == 0 or not any(sigma > 0 for _, sigma in self.dispersion):
+            return self
+        import numpy as np
+        z = np.random.default_rng([int(seed), _DISPERSION_STREAM]).standard_normal(len(DISPERSION_KEYS))
+        z = np.clip(z, -DISPERSION_TRUNCATION, DISPERSION_TRUNCATION)
+        sigma = dict(self.dispersion)
+        start = self.plant.initial
+        changes = {key: getattr(start, key) + float(zk) * sigma.get(key, 0.0)
+                   for key, zk in zip(DISPERSION_KEYS, z) if sigma.get(key, 0.0) > 0}
+        return replace(self, plant=self.plant.with_changes(initial=replace(start, **changes)))
 
     @property
     def span_fixed(self) -> float | None:
@@ -150,6 +174,20 @@ def _plant_settings(doc: dict) -> PlantSettings:
         except SettingsError as exc:
             raise ScenarioError(f"[span] {exc}") from None
     return settings
+
+
+def _dispersion(doc: dict) -> tuple[tuple[str, float], ...]:
+    """The ``[dispersion]`` table: standard deviations of the initial state's per-seed offsets."""
+    table = _table("[dispersion]", doc.get("dispersion", {}), DISPERSION_KEYS)
+    out = []
+    for key, (unit, largest) in DISPERSION_KEYS.items():
+        if key in table:
+            sigma = quantity(doc, "dispersion", key, unit, ScenarioError)
+            if not 0.0 <= sigma <= largest:
+                raise ScenarioError(f"[dispersion] {key} is a standard deviation in [0, {largest:g}] {unit}, "
+                                    f"got {sigma:g}")
+            out.append((key, sigma))
+    return tuple(out)
 
 
 def _on_grid(value: float, step_s: float) -> bool:
@@ -294,6 +332,7 @@ def _scenario(doc, folder: Path | None, default_name: str | None, where: str) ->
     if not 0.0 <= xi_e <= 1.0:
         raise ScenarioError(f"[scenario] xi_e must be in [0, 1], got {xi_e:g}")
     targets = _targets(doc, duration, plant.step_s)
+    dispersion = _dispersion(doc)
     vehicle = _vehicle(doc, reference)
     _check_limits(targets, dict(vehicle))
     wind = _wind(doc, folder)
@@ -301,7 +340,8 @@ def _scenario(doc, folder: Path | None, default_name: str | None, where: str) ->
     wind_settings(wind, name)                       # the plant's own checks, now rather than in flight
     return Scenario(name=name, scenario_class=scenario_class, description=description, duration_s=duration,
                     airframe=airframe, targets=targets, xi_e=xi_e, plant=plant, wind=wind,
-                    reference=reference, vehicle_params=vehicle, source=where if folder is not None else "")
+                    reference=reference, vehicle_params=vehicle, source=where if folder is not None else "",
+                    dispersion=dispersion)
 
 
 def read_scenario_file(path: str | Path) -> Scenario:
