@@ -212,7 +212,41 @@ def test_nash_pair_to_rounding(setup, flight_states):
                         assert max(t.residual_u, t.residual_a) <= max(10 * s.residual_u, 10 * s.residual_a, 1e-12)
 
 
-@pytest.mark.parametrize("row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold"])
+def test_joint_riccati_to_rounding(setup, flight_states):
+    """sdre_coop's Kleinman iterations: compiled against numpy on recorded states, cold, warm (one that
+    stabilizes and one that does not), under an iteration budget and with a deadline."""
+    import time
+    from autopilot.controllers.sdre_coop import solve_joint, solve_joint_compiled
+    trims, model = setup
+    ctl = _controller("sdre_coop", trims, model, False)
+    assert ctl.solver.solver is solve_joint and _controller("sdre_coop", trims, model, True).solver.solver is \
+        solve_joint_compiled
+    for x in flight_states:
+        pt = ctl.sdc.at(x)
+        problem = (ctl._template or _joint_problem(ctl, pt)).with_dynamics(pt.A, pt.Bu, pt.Ba)
+        a = solve_joint(problem, None, eps=1e-10)
+        cases = [(None, {}), ((a.Pu * 1.01, None), {}), ((a.Pu * 1.01, None), {"max_iter": 1}),
+                 ((-100.0 * np.eye(5), None), {}), ((np.full((5, 5), np.nan), None), {}),
+                 ((a.Pu * 1.01, None), {"deadline": time.perf_counter() + 60.0})]
+        for start, options in cases:
+            s, t = solve_joint(problem, start, eps=1e-10, **options), solve_joint_compiled(problem, start, eps=1e-10,
+                                                                                         **options)
+            assert (s.status, s.iterations, s.cold_start, s.converged) == (t.status, t.iterations, t.cold_start,
+                                                                           t.converged)
+            for name in ("Pu", "Ku", "Ka"):
+                u, v = getattr(s, name), getattr(t, name)
+                assert np.abs(u - v).max() <= 1e-10 * np.abs(u).max(), name
+            assert abs(s.max_real_eig - t.max_real_eig) <= 1e-10 * abs(s.max_real_eig)
+            assert t.residual_u <= max(10 * s.residual_u, 1e-12)
+
+
+def _joint_problem(ctl, pt):
+    from autopilot.controllers.nash import GameProblem
+    return GameProblem(pt.A, pt.Bu, pt.Ba, ctl.Q, ctl.Q, ctl.R, ctl.Ra)
+
+
+@pytest.mark.parametrize("row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold",
+                                 "sdre_coop"])
 def test_commands_to_rounding(setup, flight_states, row):
     trims, model = setup
     a, b = (_controller(row, trims, model, compiled) for compiled in (False, True))
@@ -223,7 +257,7 @@ def test_commands_to_rounding(setup, flight_states, row):
         np.testing.assert_allclose(v, u, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("row", ["lqr_fixed_span", "csdre_manifold"])
+@pytest.mark.parametrize("row", ["lqr_fixed_span", "csdre_manifold", "sdre_coop"])
 def test_whole_flight_to_rounding_and_each_path_repeats_exactly(setup, row):
     trims, model = setup
     runs = {}

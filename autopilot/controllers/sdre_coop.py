@@ -24,10 +24,13 @@ to ``lqr_learned``'s span weight the gains are that LQR's (the test checks it).
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
 from scipy.linalg import solve_continuous_are
+
+from morph_core import kernels
 
 from .csdre import CsdreController, GameWeights, GAME_XI_E
 from .nash import GameProblem, NashSolution, NashSolveError, OnlineNash, lyapunov_sym
@@ -49,6 +52,19 @@ def joint_residual(problem: GameProblem, P: np.ndarray) -> float:
     return res / scale if scale > 0 else res
 
 
+def _cold_start(problem: GameProblem) -> np.ndarray:
+    """The joint Riccati equation's stabilizing solution from scipy's CARE (symmetrized)."""
+    B = np.hstack([problem.Bu, problem.Ba])
+    R = np.zeros((B.shape[1], B.shape[1]))
+    m = problem.Bu.shape[1]
+    R[:m, :m], R[m:, m:] = problem.Ru, problem.Ra
+    try:
+        P = solve_continuous_are(problem.A, B, problem.Qu, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise NashSolveError(f"the joint Riccati equation has no stabilizing solution: {exc}") from exc
+    return 0.5 * (P + P.T)
+
+
 def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter: int = 100,
                 deadline: float | None = None, residuals: bool = True, **_solver_options) -> NashSolution:
     """The stabilizing solution of the joint Riccati equation (module docstring), as a :class:`NashSolution`
@@ -64,15 +80,7 @@ def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter
             P = P0
     cold = P is None
     if cold:
-        B = np.hstack([problem.Bu, problem.Ba])
-        R = np.zeros((B.shape[1], B.shape[1]))
-        m = problem.Bu.shape[1]
-        R[:m, :m], R[m:, m:] = problem.Ru, problem.Ra
-        try:
-            P = solve_continuous_are(problem.A, B, Q, R)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise NashSolveError(f"the joint Riccati equation has no stabilizing solution: {exc}") from exc
-        P = 0.5 * (P + P.T)
+        P = _cold_start(problem)
     iterations, status = 0, None
     while status is None:
         P_new = lyapunov_sym(problem.A - S @ P, Q + P @ S @ P)
@@ -88,6 +96,57 @@ def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter
                         cold, res, res, _max_real_eig(problem.A - S @ P), status, 0, time.perf_counter() - t0)
 
 
+_local = threading.local()      # per-thread work arrays (as the game's compiled solver)
+
+
+def _joint_buffers(n: int):
+    from morph_core.kernels import joint as _kj
+    cache = getattr(_local, "buffers", None)
+    if cache is None:
+        cache = _local.buffers = {}
+    if n not in cache:
+        cache[n] = _kj.Buffers(n)
+    return cache[n]
+
+
+def solve_joint_compiled(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter: int = 100,
+                         deadline: float | None = None, residuals: bool = True, **_solver_options) -> NashSolution:
+    """:func:`solve_joint` with the Hurwitz tests and Kleinman's iterations on the compiled kernel
+    (:mod:`morph_core.kernels.joint`): the same control flow and stopping rules, the same iterates to
+    rounding. The cold start stays scipy's CARE (:func:`_cold_start`)."""
+    from morph_core.kernels import joint as _kj
+    t0 = time.perf_counter()
+    b = _joint_buffers(problem.n)
+    A, Q = problem.A, problem.Qu
+    np.add(problem.S[0], problem.S[1], out=b.S)
+    P = None
+    if start is not None:
+        P0 = np.asarray(start[0], dtype=float)
+        if P0.shape == Q.shape and _kj.hurwitz_margin(A, b.S, P0, b.work) < 0.0:   # NaN (non-finite) fails
+            P = P0
+    cold = P is None
+    b.P[...] = _cold_start(problem) if cold else P
+    limit = 1 if deadline is not None else max_iter
+    iterations = 0
+    while True:
+        code = _kj.kleinman(A, b.S, Q, b.P, b.table, b.iu, b.ju, b.work, min(limit, max_iter - iterations), eps,
+                            b.out)
+        iterations += int(b.out[0])
+        if code == _kj.SINGULAR:
+            raise NashSolveError("singular linear system (dgesv info != 0): A_c has eigenvalues summing to "
+                                 "zero, so the Lyapunov equation has no unique solution")
+        status = ("non_finite" if code == _kj.NON_FINITE else "converged" if code == _kj.CONVERGED else
+                  "deadline" if deadline is not None and time.perf_counter() > deadline else
+                  "max_iter" if iterations >= max_iter else None)
+        if status is not None:
+            break
+    P = b.P.copy()
+    res = joint_residual(problem, P) if residuals and np.isfinite(P).all() else math.nan
+    return NashSolution(P, P.copy(), problem.gain_u @ P, problem.gain_a @ P, iterations, 0, status == "converged",
+                        cold, res, res, float(_kj.hurwitz_margin(A, b.S, P, b.work)), status, 0,
+                        time.perf_counter() - t0)
+
+
 class SdreCoop(CsdreController):
     """``sdre_coop`` behind the one controller interface (module docstring)."""
 
@@ -96,4 +155,6 @@ class SdreCoop(CsdreController):
         super().__init__(trims, model, "manifold", weights, xi_e=xi_e, eps=eps, budget_s=budget_s,
                          pipelined=pipelined, max_iter=max_iter)
         self.name = "sdre_coop"
-        self.solver = OnlineNash(solver=solve_joint, newton=False, residuals=False)
+        # MORPH_COMPILED (read here, when the controller is built): the compiled Kleinman iterations
+        solver = solve_joint_compiled if kernels.enabled() else solve_joint
+        self.solver = OnlineNash(solver=solver, newton=False, residuals=False)
