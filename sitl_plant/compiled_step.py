@@ -14,10 +14,15 @@ so a seed gives the same applied positions and sensor noise as the step by step 
 """
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
 from morph_core.kernels import Preload
-from morph_core.kernels.physics import (B_DRAWS, B_WORK, DRAW_BLOCK, N_DRAWS, N_WORK, W_APPLIED, W_DEMAND,
-                                        W_NOISE, W_POS, W_Y, new_buffer, step)
-from morph_core.simlink import actuator_command
+from morph_core.kernels.physics import (B_ACTUATOR, B_AIRFRAME, B_DRAWS, B_WORK, DRAW_BLOCK, IO_HEADING,
+                                        IO_HOME_LAT, IO_HOME_LON, N_DRAWS, N_IO, N_WORK, W_APPLIED, W_DEMAND,
+                                        W_NOISE, W_POS, W_Y, new_buffer, sensors, step)
+from morph_core.simlink import SimState, actuator_command
 
 from .plant import diverged
 
@@ -34,7 +39,13 @@ class CompiledStep:
         self._row = DRAW_BLOCK
         self._state = self._track = self._pos = self._demand = None   # what was last written or read
         self._sync(plant)
-        self._loading = Preload((step, (self.buf, 0)))    # on a copy of the buffer holding the initial state
+        self.airframe_c = self.buf[B_AIRFRAME:B_ACTUATOR]
+        self.io = np.zeros(N_IO)                          # sensors(): the home and heading in, the outputs out
+        self.io[IO_HOME_LAT], self.io[IO_HOME_LON], self.io[IO_HEADING] = s.home_lat_deg, s.home_lon_deg, s.heading_rad
+        V, alpha, theta, q, h = plant.state               # on copies of the buffers holding the initial state
+        self._loading = Preload((step, (self.buf, 0)),
+                                (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0,
+                                           0.0, 0.2)))
 
     def loaded(self) -> None:
         """Wait until the kernel is loaded (the first step does; a real-time clock should start after)."""
@@ -85,3 +96,26 @@ class CompiledStep:
         plant.state = self._state = tuple(v[W_Y:W_Y + 5])
         plant.track_m = self._track = v[W_Y + 5]
         plant.steps += 1
+
+    def sample(self, plant) -> SimState:
+        """``Plant.sample`` with its derived sensors (position, velocity, specific force, indicated
+        airspeed) from the kernel (:func:`morph_core.kernels.physics.sensors`), bit for bit. The plant
+        takes this path in still air only, where the inertial state is the air-relative one."""
+        if self._loading is not None:
+            self.loaded()
+        s = plant.settings
+        V, alpha, theta, q, h = plant.state
+        nV, na, nt, nq, nh = plant._sensor_noise
+        u = plant.applied
+        de = u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0
+        thr = u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0
+        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, plant.track_m, de, thr, u.span_ratio)
+        _, _, _, lat, lon, vn, ve, vd, ax, ay, az, ias = self.io.tolist()
+        # SimState(...) equal in every way, filled directly instead of through the frozen dataclass's
+        # fourteen object.__setattr__ calls (as actuator_command does)
+        out = object.__new__(SimState)
+        out.__dict__.update(time_us=plant.time_us, airspeed_m_s=V + nV, alpha_rad=alpha + na, theta_rad=theta + nt,
+                            q_rad_s=q + nq, alt_m=h + nh, heading_rad=s.heading_rad, lat_deg=lat, lon_deg=lon,
+                            vel_ned_m_s=(vn, ve, vd), accel_body_m_s2=(ax, ay, az), ind_airspeed_m_s=ias,
+                            actuators=actuator_command(de, thr, u.span_ratio), plant=None)
+        return out

@@ -234,6 +234,8 @@ class Plant:
     def sample(self) -> SimState:
         """Sensor view of the current state (noise included) for the sim link: the pitot and the vane
         read the air-relative V and alpha, the GPS velocity is the inertial one."""
+        if self._compiled is not None:               # the same numbers from the kernel (still air)
+            return self._compiled.sample(self)
         s = self.settings
         V, alpha, theta, q, h = self.state
         V_k, alpha_k = self.inertial_state[:2]

@@ -102,17 +102,27 @@ def test_plant_step_is_bit_for_bit(noise):
     rng = np.random.default_rng(1)
     commands = [ActuatorCommand(-0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(),
                                 0.2 + 0.5 * rng.standard_normal()) for _ in range(2000)]
-    runs = []
+    runs, samples = [], []
     for compiled in (False, True):
         plant = _plant(compiled, noise, seed=7)
-        rows = []
+        rows, sims = [], [plant.sample()]                  # the first before any step: actuators not yet moved
         for cmd in commands:
             plant.set_demand(cmd)
             plant.step()
             rows.append((*plant.state, plant.track_m, *vars(plant.applied).values(), *vars(plant.actuators).values(),
                          *plant.sample().state))
+            sims.append(plant.sample())
         runs.append(np.array(rows))
+        samples.append(sims)
     assert np.array_equal(runs[0], runs[1])
+    # the whole sensor view (position, velocity, specific force, indicated airspeed) bit for bit
+    assert all(vars(a) == vars(b) for a, b in zip(*samples)) and samples[0] == samples[1]
+
+
+def test_the_sensor_kernel_uses_the_products_constants():
+    from morph_core import geo, simlink
+    from morph_core.kernels import physics
+    assert physics.RHO_SEA_LEVEL == simlink._RHO_SEA_LEVEL and physics.EARTH_RADIUS_M == geo.EARTH_RADIUS_M
 
 
 def test_plant_divergence_is_reported_alike():

@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from ..airframe import AERO_COEFFICIENTS, Airframe
+from ..geo import EARTH_RADIUS_M
 
 AIRFRAME_FIELDS = ("mass_kg", "gravity_m_s2", "Iy_kg_m2", "wing_area_m2", "chord_m", "thrust_per_pct_N",
                    "rho0_kg_m3", "h_scale_km", "rho_exponent", "a_coeff", "T0_K", "lapse_K_km")
@@ -109,11 +110,17 @@ def _fit(c, k, h_km, mach, xi):
 
 
 @njit(cache=True)
-def derivatives(c, V, alpha, theta, q, h, de, thr, xi):
-    """x_n' (5 values) and the along-track ground speed: longitudinal.derivatives, term by term."""
+def _atmosphere(c, h):
+    """Density and speed of sound: longitudinal.atmosphere, term by term."""
     h_km = h / 1000.0
-    rho = c[_RHO0] * (1.0 - h_km / c[_HS]) ** c[_NEXP]
-    sound = c[_AC] * math.sqrt(c[_T0] - c[_LAPSE] * h_km)
+    return c[_RHO0] * (1.0 - h_km / c[_HS]) ** c[_NEXP], c[_AC] * math.sqrt(c[_T0] - c[_LAPSE] * h_km)
+
+
+@njit(cache=True)
+def _forces(c, V, alpha, q, h, de, thr, xi):
+    """Thrust, lift, drag, moment and the density: longitudinal.forces, term by term."""
+    h_km = h / 1000.0
+    rho, sound = _atmosphere(c, h)
     mach = V / sound
     qbar_S = 0.5 * rho * V * V * c[_S]
     rate = c[_C] / (2.0 * V) * q
@@ -123,10 +130,40 @@ def derivatives(c, V, alpha, theta, q, h, de, thr, xi):
         _fit(c, _CDA2, h_km, mach, xi) * alpha * alpha
     CM = (_fit(c, _CM0, h_km, mach, xi) + _fit(c, _CMA, h_km, mach, xi) * alpha
           + _fit(c, _CMDE, h_km, mach, xi) * de + _fit(c, _CMQ, h_km, mach, xi) * rate)
-    thrust = c[_T] * thr
-    lift = qbar_S * CL
-    drag = qbar_S * CD
-    moment = qbar_S * c[_C] * CM
+    return c[_T] * thr, qbar_S * CL, qbar_S * CD, qbar_S * c[_C] * CM, rho
+
+
+# sensors(): io[0:3] the inputs home latitude, longitude (deg) and heading (rad); io[3:12] the outputs
+IO_HOME_LAT, IO_HOME_LON, IO_HEADING = 0, 1, 2
+N_IO = 12
+RHO_SEA_LEVEL = 1.225            # kg/m^3: morph_core.simlink's, for the indicated airspeed (a test checks)
+
+
+@njit(cache=True)
+def sensors(c, io, V, alpha, theta, q, h, V_k, alpha_k, track, de, thr, xi):
+    """What Plant.sample derives from the state beside the noisy state itself, term by term as its
+    Python: io[3:12] = latitude, longitude (deg), NED velocity (m/s, inertial), body specific force
+    (m/s^2, from the air-relative state and the applied inputs ``de``, ``thr``, ``xi``) and the
+    indicated airspeed (m/s)."""
+    heading = io[IO_HEADING]
+    lat0 = io[IO_HOME_LAT]
+    north, east = track * math.cos(heading), track * math.sin(heading)
+    io[3] = lat0 + math.degrees(north / EARTH_RADIUS_M)
+    io[4] = io[IO_HOME_LON] + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    gamma = theta - alpha_k
+    horizontal = V_k * math.cos(gamma)
+    io[5], io[6], io[7] = horizontal * math.cos(heading), horizontal * math.sin(heading), -V_k * math.sin(gamma)
+    thrust, lift, drag, _moment, rho = _forces(c, V, alpha, q, h, de, thr, xi)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    m = c[_M]
+    io[8], io[9], io[10] = (thrust + lift * sa - drag * ca) / m, 0.0, (-lift * ca - drag * sa) / m
+    io[11] = V * math.sqrt(rho / RHO_SEA_LEVEL)
+
+
+@njit(cache=True)
+def derivatives(c, V, alpha, theta, q, h, de, thr, xi):
+    """x_n' (5 values) and the along-track ground speed: longitudinal.derivatives, term by term."""
+    thrust, lift, drag, moment, _rho = _forces(c, V, alpha, q, h, de, thr, xi)
     m, g = c[_M], c[_G]
     gamma = theta - alpha
     return ((thrust * math.cos(alpha) - drag) / m - g * math.sin(gamma),
