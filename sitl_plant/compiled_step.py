@@ -21,7 +21,8 @@ import numpy as np
 from morph_core.kernels import Preload
 from morph_core.kernels.physics import (B_ACTUATOR, B_AIRFRAME, B_DRAWS, B_WORK, DRAW_BLOCK, IO_HEADING,
                                         IO_HOME_LAT, IO_HOME_LON, N_DRAWS, N_IO, N_WORK, W_APPLIED, W_DEMAND,
-                                        W_NOISE, W_POS, W_Y, new_buffer, sensors, step)
+                                        W_NOISE, W_POS, W_Y, airframe_constants, new_buffer, rk4_in_wind,
+                                        sensors, step)
 from morph_core.simlink import SimState, actuator_command
 
 from .plant import diverged
@@ -119,3 +120,25 @@ class CompiledStep:
                             vel_ned_m_s=(vn, ve, vd), accel_body_m_s2=(ax, ay, az), ind_airspeed_m_s=ias,
                             actuators=actuator_command(de, thr, u.span_ratio), plant=None)
         return out
+
+
+class WindRk4:
+    """The RK4 step of a plant in a wind on the kernel (:func:`morph_core.kernels.physics.rk4_in_wind`):
+    the inertial state through the air-relative forces, the wind held over the step. The actuators
+    and the wind model (Dryden filters, gusts) stay the plant's Python."""
+
+    def __init__(self, airframe):
+        self.c = airframe_constants(airframe)
+        self.y = np.zeros(6)
+        self.out = np.zeros(6)
+        self._loading = Preload((rk4_in_wind, (self.c, np.array([40.0, 0.1, 0.1, 0.0, 5000.0, 0.0]), 0.0, 50.0, 0.2,
+                                               0.0, 0.0, 0.01, self.out)))
+
+    def step(self, y, de, thr, xi, wx, wz, dt) -> tuple:
+        """y (V_k, alpha_k, theta, q, h, track) after one step of ``dt`` s."""
+        if self._loading is not None:
+            self._loading.wait()
+            self._loading = None
+        self.y[:] = y
+        rk4_in_wind(self.c, self.y, de, thr, xi, wx, wz, dt, self.out)
+        return tuple(self.out.tolist())

@@ -106,11 +106,16 @@ class Plant:
         self._noisy = any(v > 0 for v in vars(s.noise).values())
         self._sensor_noise = (0.0,) * 5
         self._compiled = None
+        self._wind_rk4 = None
         # the same step on the compiled kernel (MORPH_COMPILED=0: the code below); it holds the
-        # no-wind physics only, so a plant given a wind takes the Python step until that is compiled
-        if kernels.enabled() and self.wind_model is None:
-            from .compiled_step import CompiledStep
-            self._compiled = CompiledStep(self)
+        # still-air step only; in a wind the actuators and the wind model stay Python and the
+        # integration is compiled (sitl_plant.compiled_step.WindRk4)
+        if kernels.enabled():
+            from .compiled_step import CompiledStep, WindRk4
+            if self.wind_model is None:
+                self._compiled = CompiledStep(self)
+            else:
+                self._wind_rk4 = WindRk4(self.airframe)
 
     @property
     def time_us(self) -> int:
@@ -200,7 +205,10 @@ class Plant:
             d = derivatives_in_wind(af, y[:5], de, dt_pct, xi, wx, wz)
             return (*d, y[0] * math.cos(y[2] - y[1]))   # along-track ground distance
 
-        y = rk4_step(f, (*self._inertial, self.track_m), dt)
+        if self._wind_rk4 is not None:
+            y = self._wind_rk4.step((*self._inertial, self.track_m), de, dt_pct, xi, wx, wz, dt)
+        else:
+            y = rk4_step(f, (*self._inertial, self.track_m), dt)
         self._check(y)
         airspeed, alt = self.state[0], self.state[4]
         self.wind_model.advance(airspeed, alt, dt)

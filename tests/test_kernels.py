@@ -119,6 +119,37 @@ def test_plant_step_is_bit_for_bit(noise):
     assert all(vars(a) == vars(b) for a, b in zip(*samples)) and samples[0] == samples[1]
 
 
+@pytest.mark.parametrize("wind", ["moderate", "shear", "headwind_gust"])
+def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
+    """In a wind the integration is compiled (the actuators and the wind model stay Python): the same to
+    rounding (numba's hypot may differ from CPython's in the last bit), each path repeats bit for bit."""
+    from morph_core.simlink import ActuatorCommand
+    from sitl_plant import DEFAULT_AIRFRAME, data_path
+    from sitl_plant.plant import Plant
+    from sitl_plant.settings import load_settings
+    from sitl_plant.wind import load_wind
+    from morph_core.airframe import load_airframe
+    af = load_airframe(data_path(DEFAULT_AIRFRAME))
+    rng = np.random.default_rng(2)
+    commands = [ActuatorCommand(-0.29 + 0.02 * rng.standard_normal(), 42 + 5 * rng.standard_normal(),
+                                0.2 + 0.1 * rng.standard_normal()) for _ in range(1500)]
+    runs = []
+    for compiled in (False, True, True):
+        with kernels.forced(compiled):
+            plant = Plant(af, load_settings(data_path("noise_paper.toml")).with_changes(seed=5), wind=load_wind(wind))
+        assert (plant._wind_rk4 is not None) == compiled and plant._compiled is None
+        rows = []
+        for cmd in commands:
+            plant.set_demand(cmd)
+            plant.step()
+            w = plant.wind_sample
+            rows.append((*plant.state, *plant.inertial_state, plant.track_m, w.x_m_s, w.z_m_s, *plant.sample().state))
+        runs.append(np.array(rows))
+    assert np.array_equal(runs[1], runs[2])
+    scale = np.abs(runs[0]).max(axis=0) + 1e-300
+    assert (np.abs(runs[0] - runs[1]).max(axis=0) <= 1e-9 * scale).all()
+
+
 def test_the_sensor_kernel_uses_the_products_constants():
     from morph_core import geo, simlink
     from morph_core.kernels import physics

@@ -193,6 +193,45 @@ def rk4(c, y0, y1, y2, y3, y4, de, thr, xi, h):
 
 
 @njit(cache=True)
+def derivatives_in_wind(c, V, alpha, theta, q, h, de, thr, xi, wx, wz):
+    """x_k' of the inertial state in a wind held over the step (5 values) and the along-track ground
+    speed: longitudinal.derivatives_in_wind, term by term (``math.hypot`` is numba's, which may differ
+    from CPython's correctly rounded one in the last bit: the wind step is the same to rounding)."""
+    gamma = theta - alpha
+    cg, sg = math.cos(gamma), math.sin(gamma)
+    vx, vz = V * cg - wx, V * sg - wz
+    V_a = math.hypot(vx, vz)
+    thrust, lift, drag, moment, _rho = _forces(c, V_a, theta - math.atan2(vz, vx), q, h, de, thr, xi)
+    m, g = c[_M], c[_G]
+    ca, sa = vx / V_a, vz / V_a
+    ax = (thrust * math.cos(theta) - drag * ca - lift * sa) / m
+    az = (thrust * math.sin(theta) - drag * sa + lift * ca) / m - g
+    gamma_dot = (az * cg - ax * sg) / V
+    return ax * cg + az * sg, q - gamma_dot, q, moment / c[_IY], V * sg, V * math.cos(theta - alpha)
+
+
+@njit(cache=True)
+def rk4_in_wind(c, y, de, thr, xi, wx, wz, h, out):
+    """One RK4 step of the inertial state and track ``y`` (6 values) in the held wind (wx, wz), into
+    ``out`` (6 values), in plant.rk4_step's order of operations."""
+    half = 0.5 * h
+    a0, a1, a2, a3, a4, a5 = derivatives_in_wind(c, y[0], y[1], y[2], y[3], y[4], de, thr, xi, wx, wz)
+    b0, b1, b2, b3, b4, b5 = derivatives_in_wind(c, y[0] + half * a0, y[1] + half * a1, y[2] + half * a2,
+                                                 y[3] + half * a3, y[4] + half * a4, de, thr, xi, wx, wz)
+    c0, c1, c2, c3, c4, c5 = derivatives_in_wind(c, y[0] + half * b0, y[1] + half * b1, y[2] + half * b2,
+                                                 y[3] + half * b3, y[4] + half * b4, de, thr, xi, wx, wz)
+    d0, d1, d2, d3, d4, d5 = derivatives_in_wind(c, y[0] + h * c0, y[1] + h * c1, y[2] + h * c2, y[3] + h * c3,
+                                                 y[4] + h * c4, de, thr, xi, wx, wz)
+    s = h / 6.0
+    out[0] = y[0] + s * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+    out[1] = y[1] + s * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+    out[2] = y[2] + s * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+    out[3] = y[3] + s * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+    out[4] = y[4] + s * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+    out[5] = y[5] + s * (a5 + 2.0 * b5 + 2.0 * c5 + d5)
+
+
+@njit(cache=True)
 def _lag(position, demand, tau_s, dt_s):
     if tau_s <= 0.0:
         return demand
