@@ -38,12 +38,15 @@ def _plant() -> None:
     from sitl_plant.settings import load_settings
     from morph_core.airframe import load_airframe
 
+    from sitl_plant.wind import load_wind
+
     af = load_airframe(data_path(DEFAULT_AIRFRAME))
-    for noise in (None, data_path("noise_paper.toml")):
-        plant = Plant(af, load_settings(noise))
+    for noise, wind in ((None, None), (data_path("noise_paper.toml"), None), (None, load_wind("moderate"))):
+        plant = Plant(af, load_settings(noise), wind=wind)
         plant.set_demand(ActuatorCommand(-0.289, 42.6, 0.2))
         for _ in range(3):
             plant.step()
+            plant.sample()
 
 
 def _controllers() -> None:
