@@ -17,6 +17,8 @@ import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from autopilot.params import ParamError, ParamStore
 from morph_core.errors import MorphError
 from morph_core.quantities import as_number, quantity, read_toml
@@ -118,7 +120,6 @@ class Scenario:
         key draws whether its sigma is zero or not, so adding a key does not move the others' draws."""
         if seed == 0 or not any(sigma > 0 for _, sigma in self.dispersion):
             return self
-        import numpy as np
         z = np.random.default_rng([int(seed), _DISPERSION_STREAM]).standard_normal(len(DISPERSION_KEYS))
         z = np.clip(z, -DISPERSION_TRUNCATION, DISPERSION_TRUNCATION)
         sigma = dict(self.dispersion)
