@@ -96,3 +96,16 @@ def test_the_same_seed_flies_the_same_flight_and_another_seed_another():
     assert all(np.array_equal(a.trajectory[k], b.trajectory[k], equal_nan=True) for k in a.trajectory)
     assert a.metrics["J"] != c.metrics["J"] and a.metrics["J"] != zero.metrics["J"]
     assert a.trajectory["V_m_s"][0] == s.dispersed(3).plant.initial.airspeed_m_s
+
+
+@pytest.mark.slow
+def test_a_dispersed_seed_flies_the_same_start_through_mavlink():
+    """The MAVLink plant gets the seed's dispersed start in its settings file: the truth log starts there,
+    and J agrees with the in-process flight as for any cell (the sim link's quantization only)."""
+    s = replace(load_scenario("speed-step-30-50"), duration_s=6.0)
+    a = fly(s, "lqr_span_input", 3)
+    b = fly(s, "lqr_span_input", 3, through="mavlink", trajectory=True)
+    start = s.dispersed(3).plant.initial
+    assert start.airspeed_m_s != s.plant.initial.airspeed_m_s
+    assert (b.trajectory["V_m_s"][0], b.trajectory["alt_m"][0]) == (start.airspeed_m_s, start.alt_m)
+    assert b.metrics["J"] == pytest.approx(a.metrics["J"], rel=5e-3)
