@@ -9,18 +9,8 @@ import pytest
 from gcs_tools.scenarios import ScenarioError, fly, load_scenario, load_suite
 from gcs_tools.scenarios.scenario import DISPERSION_KEYS, DISPERSION_TRUNCATION, read_scenario_file, settings_text
 from sitl_plant.settings import load_settings
+from test_scenarios import PAPER
 
-PAPER = """
-[scenario]
-class = "paper"
-reference = "off"
-duration_s = { value = 2.0, unit = "s", source = "test" }
-[[target]]
-time_s = 0.0
-airspeed_m_s = 40.0
-alt_m = 5000.0
-source = "paper Sec. V"
-"""
 GOOD = '\n[dispersion]\nairspeed_m_s = { value = 0.5, unit = "m/s", source = "x" }\n'
 
 HOSTILE = {

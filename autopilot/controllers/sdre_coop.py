@@ -96,17 +96,22 @@ def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter
                         cold, res, res, _max_real_eig(problem.A - S @ P), status, 0, time.perf_counter() - t0)
 
 
-_local = threading.local()      # per-thread work arrays (as the game's compiled solver)
+class _PerThread(threading.local):
+    """Work arrays per thread and problem size (a flyable check solves on a worker thread)."""
+
+    def __init__(self):
+        self.buffers = {}
+
+
+_local = _PerThread()
 
 
 def _joint_buffers(n: int):
     from morph_core.kernels import joint as _kj
-    cache = getattr(_local, "buffers", None)
-    if cache is None:
-        cache = _local.buffers = {}
-    if n not in cache:
-        cache[n] = _kj.Buffers(n)
-    return cache[n]
+    b = _local.buffers.get(n)
+    if b is None:
+        b = _local.buffers[n] = _kj.Buffers(n)
+    return b
 
 
 def solve_joint_compiled(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter: int = 100,
