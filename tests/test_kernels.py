@@ -102,17 +102,58 @@ def test_plant_step_is_bit_for_bit(noise):
     rng = np.random.default_rng(1)
     commands = [ActuatorCommand(-0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(),
                                 0.2 + 0.5 * rng.standard_normal()) for _ in range(2000)]
-    runs = []
+    runs, samples = [], []
     for compiled in (False, True):
         plant = _plant(compiled, noise, seed=7)
-        rows = []
+        rows, sims = [], [plant.sample()]                  # the first before any step: actuators not yet moved
         for cmd in commands:
             plant.set_demand(cmd)
             plant.step()
             rows.append((*plant.state, plant.track_m, *vars(plant.applied).values(), *vars(plant.actuators).values(),
                          *plant.sample().state))
+            sims.append(plant.sample())
         runs.append(np.array(rows))
+        samples.append(sims)
     assert np.array_equal(runs[0], runs[1])
+    # the whole sensor view (position, velocity, specific force, indicated airspeed) bit for bit
+    assert all(vars(a) == vars(b) for a, b in zip(*samples)) and samples[0] == samples[1]
+
+
+@pytest.mark.parametrize("wind", ["moderate", "shear", "headwind_gust"])
+def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
+    """In a wind the integration is compiled (the actuators and the wind model stay Python): the same to
+    rounding (numba's hypot may differ from CPython's in the last bit), each path repeats bit for bit."""
+    from morph_core.simlink import ActuatorCommand
+    from sitl_plant import DEFAULT_AIRFRAME, data_path
+    from sitl_plant.plant import Plant
+    from sitl_plant.settings import load_settings
+    from sitl_plant.wind import load_wind
+    from morph_core.airframe import load_airframe
+    af = load_airframe(data_path(DEFAULT_AIRFRAME))
+    rng = np.random.default_rng(2)
+    commands = [ActuatorCommand(-0.29 + 0.02 * rng.standard_normal(), 42 + 5 * rng.standard_normal(),
+                                0.2 + 0.1 * rng.standard_normal()) for _ in range(1500)]
+    runs = []
+    for compiled in (False, True, True):
+        with kernels.forced(compiled):
+            plant = Plant(af, load_settings(data_path("noise_paper.toml")).with_changes(seed=5), wind=load_wind(wind))
+        assert (plant._wind_rk4 is not None) == compiled and plant._compiled is None
+        rows = []
+        for cmd in commands:
+            plant.set_demand(cmd)
+            plant.step()
+            w = plant.wind_sample
+            rows.append((*plant.state, *plant.inertial_state, plant.track_m, w.x_m_s, w.z_m_s, *plant.sample().state))
+        runs.append(np.array(rows))
+    assert np.array_equal(runs[1], runs[2])
+    scale = np.abs(runs[0]).max(axis=0) + 1e-300
+    assert (np.abs(runs[0] - runs[1]).max(axis=0) <= 1e-9 * scale).all()
+
+
+def test_the_sensor_kernel_uses_the_products_constants():
+    from morph_core import geo, simlink
+    from morph_core.kernels import physics
+    assert physics.RHO_SEA_LEVEL == simlink._RHO_SEA_LEVEL and physics.EARTH_RADIUS_M == geo.EARTH_RADIUS_M
 
 
 def test_plant_divergence_is_reported_alike():
@@ -212,7 +253,41 @@ def test_nash_pair_to_rounding(setup, flight_states):
                         assert max(t.residual_u, t.residual_a) <= max(10 * s.residual_u, 10 * s.residual_a, 1e-12)
 
 
-@pytest.mark.parametrize("row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold"])
+def test_joint_riccati_to_rounding(setup, flight_states):
+    """sdre_coop's Kleinman iterations: compiled against numpy on recorded states, cold, warm (one that
+    stabilizes and one that does not), under an iteration budget and with a deadline."""
+    import time
+    from autopilot.controllers.sdre_coop import solve_joint, solve_joint_compiled
+    trims, model = setup
+    ctl = _controller("sdre_coop", trims, model, False)
+    assert ctl.solver.solver is solve_joint and _controller("sdre_coop", trims, model, True).solver.solver is \
+        solve_joint_compiled
+    for x in flight_states:
+        pt = ctl.sdc.at(x)
+        problem = (ctl._template or _joint_problem(ctl, pt)).with_dynamics(pt.A, pt.Bu, pt.Ba)
+        a = solve_joint(problem, None, eps=1e-10)
+        cases = [(None, {}), ((a.Pu * 1.01, None), {}), ((a.Pu * 1.01, None), {"max_iter": 1}),
+                 ((-100.0 * np.eye(5), None), {}), ((np.full((5, 5), np.nan), None), {}),
+                 ((a.Pu * 1.01, None), {"deadline": time.perf_counter() + 60.0})]
+        for start, options in cases:
+            s, t = solve_joint(problem, start, eps=1e-10, **options), solve_joint_compiled(problem, start, eps=1e-10,
+                                                                                         **options)
+            assert (s.status, s.iterations, s.cold_start, s.converged) == (t.status, t.iterations, t.cold_start,
+                                                                           t.converged)
+            for name in ("Pu", "Ku", "Ka"):
+                u, v = getattr(s, name), getattr(t, name)
+                assert np.abs(u - v).max() <= 1e-10 * np.abs(u).max(), name
+            assert abs(s.max_real_eig - t.max_real_eig) <= 1e-10 * abs(s.max_real_eig)
+            assert t.residual_u <= max(10 * s.residual_u, 1e-12)
+
+
+def _joint_problem(ctl, pt):
+    from autopilot.controllers.nash import GameProblem
+    return GameProblem(pt.A, pt.Bu, pt.Ba, ctl.Q, ctl.Q, ctl.R, ctl.Ra)
+
+
+@pytest.mark.parametrize("row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold",
+                                 "sdre_coop"])
 def test_commands_to_rounding(setup, flight_states, row):
     trims, model = setup
     a, b = (_controller(row, trims, model, compiled) for compiled in (False, True))
@@ -223,7 +298,7 @@ def test_commands_to_rounding(setup, flight_states, row):
         np.testing.assert_allclose(v, u, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("row", ["lqr_fixed_span", "csdre_manifold"])
+@pytest.mark.parametrize("row", ["lqr_fixed_span", "csdre_manifold", "sdre_coop"])
 def test_whole_flight_to_rounding_and_each_path_repeats_exactly(setup, row):
     trims, model = setup
     runs = {}
