@@ -8,6 +8,7 @@ be built leaves the slot empty with the reason, which the pre-arm check shows.
 from __future__ import annotations
 
 import logging
+from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -28,8 +29,10 @@ class ControllerSlot:
     """``controller`` (or None, ``error`` saying why) of ``pipeline``, flying ``model``."""
 
     def __init__(self, params: ParamStore, airframe: Airframe, model, pipeline: StepPipeline,
-                 events: VehicleEvents, external: Registration | None = None):
+                 events: VehicleEvents, external: Registration | None = None,
+                 span_now: Callable[[], float | None] = lambda: None):
         self.params, self.pipeline, self.events, self.external = params, pipeline, events, external
+        self.span_now = span_now        # where the span is measured now (a design with the span as a state starts there)
         self.trims = TrimCache(airframe)
         self.model = model              # the learned model (LearnedModel) or None
         self.lockstep = True            # what the plant's steps say; controllers budget by it
@@ -46,7 +49,8 @@ class ControllerSlot:
 
     def rebuild(self) -> None:
         try:
-            controller, why = build_controller(self.params, self.trims, self.model, self.external), ""
+            controller, why = build_controller(self.params, self.trims, self.model, self.external,
+                                               span_now=self.span_now()), ""
         except MorphError as exc:
             controller, why = None, str(exc)
         if controller is not None:

@@ -151,7 +151,15 @@ class StepPipeline:
         self.reference = reference if reference is not None else NoShaping()
         self.excitation = excitation if excitation is not None else NoShaping()
         self.target: FlightTarget | None = None
+        self.span_held: float | None = None
         self.last_command: ActuatorCommand | None = None
+
+    def designed_for(self, target: FlightTarget) -> FlightTarget:
+        """The target as the controller is given it: with the span where the vehicle holds it (a span found
+        stuck: the design for the input as it is), else as asked (a span pinned by a command included)."""
+        if self.span_held is None:
+            return target
+        return FlightTarget(target.airspeed_m_s, target.alt_m, self.span_held)
 
     def install(self, controller: Controller | None, unavailable: str = "") -> str:
         """Fly ``controller`` from now on, re-targeted at the active target: "" or why that failed."""
@@ -159,7 +167,7 @@ class StepPipeline:
         if controller is None or self.target is None:
             return ""
         try:
-            controller.set_target(self.target)
+            controller.set_target(self.designed_for(self.target))
         except TrimError as exc:
             return str(exc)
         return ""
@@ -168,9 +176,22 @@ class StepPipeline:
         """Make ``target`` active (the controller re-trims); TrimError, nothing changed, when it cannot."""
         if self.controller is None:
             raise TrimError(f"no controller: {self.unavailable}")
-        trim = self.controller.set_target(target)
+        trim = self.controller.set_target(self.designed_for(target))
         self.target = target
         return trim
+
+    def hold_span(self, span: float | None) -> str:
+        """The designs fly the span held at ``span`` (None: free again), re-targeted now: "" or why not (no trim
+        there: the controller keeps its design)."""
+        old, self.span_held = self.span_held, span
+        if self.controller is None or self.target is None:
+            return ""
+        try:
+            self.controller.set_target(self.designed_for(self.target))
+        except TrimError as exc:
+            self.span_held = old
+            return str(exc)
+        return ""
 
     def step(self, x: Sequence[float], t_s: float) -> ActuatorCommand:
         """The command for estimated state ``x`` at simulated time ``t_s``."""

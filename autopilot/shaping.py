@@ -17,10 +17,14 @@ clip. Here the target is reached through a **moving reference** the controller f
   minus the target's (elevator, throttle, alpha), the thrust of the demanded energy rate,
   m (V_r' + g sin gamma_r) / (T/% cos alpha_r) % of throttle, and the climb angle gamma_r = asin(h_r' / V_r) in
   the pitch demand; the reference state x_r = [V_r, alpha_r, alpha_r + gamma_r, gamma_r', h_r];
-- **integral action** (TECS's integrators): while a channel's demand rests on its target and neither elevator
-  nor throttle was saturated, I' = (r - y) / TECS_INT_TAU on V and h (clamped to +-INT_MAX), so the flight's
+- **integral action** (TECS's integrators): while a channel's demand rests on its target, neither elevator
+  nor throttle was saturated and the errors are small (INT_BAND), I' = (r - y) / TECS_INT_TAU on V and h
+  (clamped to +-INT_MAX), so the flight's
   equilibrium is the target's even when the controller's trim is not the aircraft's (another airframe, a
-  span stuck away from the design's, an actuator bias).
+  span stuck away from the design's, an actuator bias);
+- **bounded errors**: the errors from the demands the controller sees are clipped to ERR_MAX_SPD and
+  ERR_MAX_ALT, so a gust's large error is answered as one of that size (a linear law given a 30 m altitude
+  error in severe turbulence trades its airspeed down to the stall).
 
 The controller sees x_c = x - x_r + x_e - I (x_e its own trim): the error from the moving reference, as if it
 were the error from its trim, and the pipeline adds the feed-forward u_r - u_e to its demand
@@ -54,8 +58,10 @@ REF_MODES = ("off", "clip", "shape")
 #: this is a fault, not an offset to integrate away)
 INT_MAX_V_M_S = 3.0
 INT_MAX_H_M = 20.0
-#: ... and they integrate only while the error from the demand is within this band: a steady offset is
-#: small and lasting, a gust's error large and passing (integrating gusts made moderate turbulence cost 60 % more)
+#: ... and they integrate only while the errors from the demands lie inside the ellipse of these half-axes
+#: (both at once: a drag the file does not know shows as a 1.2 m/s airspeed error with the altitude held, and
+#: must still be integrated): a steady offset is small and lasting, a gust's error large and passing
+#: (integrating every error made moderate turbulence cost 60 % more)
 INT_BAND_V_M_S = 2.0
 INT_BAND_H_M = 5.0
 #: trim table grid of the feed-forward (bilinear between nodes): airspeed, altitude
@@ -81,7 +87,7 @@ class ShaperLimits:
     vert_acc_m_s2: float = 0.5
     speed_weight: float = 1.0
     throttle_margin: float = 0.3
-    integrator_tau_s: float = 20.0
+    integrator_tau_s: float = 30.0
     throttle_min_pct: float = 0.0
     throttle_max_pct: float = 100.0
     elevator_limit_rad: float = 0.7
@@ -276,10 +282,11 @@ class TecsShaper:
         tau = lim.integrator_tau_s
         if tau > 0 and dt > 0 and not self._saturated:
             e_v, e_h = sp.r - x[V], al.r - x[H]
-            if sp.at(v_t) and abs(e_v) < INT_BAND_V_M_S:
-                self._i_v = max(-INT_MAX_V_M_S, min(INT_MAX_V_M_S, self._i_v + e_v * dt / tau))
-            if al.at(h_t) and abs(e_h) < INT_BAND_H_M:
-                self._i_h = max(-INT_MAX_H_M, min(INT_MAX_H_M, self._i_h + e_h * dt / tau))
+            if (e_v / INT_BAND_V_M_S) ** 2 + (e_h / INT_BAND_H_M) ** 2 < 1.0:
+                if sp.at(v_t):
+                    self._i_v = max(-INT_MAX_V_M_S, min(INT_MAX_V_M_S, self._i_v + e_v * dt / tau))
+                if al.at(h_t):
+                    self._i_h = max(-INT_MAX_H_M, min(INT_MAX_H_M, self._i_h + e_h * dt / tau))
         elif tau <= 0:
             self._i_v = self._i_h = 0.0
         x_ref = (sp.r, alpha_r, alpha_r + gamma_r, gamma_rate, al.r)

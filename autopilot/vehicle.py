@@ -27,6 +27,7 @@ from morph_core.airframe import Airframe
 from morph_core.gcs_wire import MODE_NAMES
 from morph_core.simlink import ActuatorCommand, SimState
 
+from .actuators import ActuatorMonitor
 from .controller_slot import ControllerSlot
 from .controllers import Registration
 from .controllers import build_controller  # noqa: F401  (the build path code written before the registry imports)
@@ -59,7 +60,9 @@ class Vehicle:
         self.estimator = PassThroughEstimator()
         self.pipeline = StepPipeline(None, Saturation(params.get), excitation=Excitation(params.get),
                                      reference=reference if reference is not None else ReferenceSelect(params.get, airframe))
-        self.slot = ControllerSlot(params, airframe, model, self.pipeline, self.events, external)
+        self.slot = ControllerSlot(params, airframe, model, self.pipeline, self.events, external,
+                                   span_now=self._span_now)
+        self.actuators = ActuatorMonitor(params, self.events.say, self._hold_span)
         self.nav = Navigator(params, missions, self.status, self.estimator, self.pipeline, self.events)
         self.failsafes = Failsafes(params, self.status, self.estimator, self.events, clock)
         self.manual = ActuatorCommand(0.0, 0.0, math.nan)   # elevator rad, throttle %, span (NaN: hold)
@@ -87,7 +90,6 @@ class Vehicle:
     set_target = property(lambda self: self.nav.set_target)
     change_speed = property(lambda self: self.nav.change_speed)
     change_altitude = property(lambda self: self.nav.change_altitude)
-    set_span = property(lambda self: self.nav.set_span)
     set_mission_current = property(lambda self: self.nav.set_mission_current)
     mission_replaced = property(lambda self: self.nav.mission_replaced)
     distance_to_nav_point_m = property(lambda self: self.nav.distance_to_nav_point_m)
@@ -97,6 +99,24 @@ class Vehicle:
     safe_command = property(lambda self: self.pipeline.hold)         # what to hold while the plant is silent
 
     # --- commands (from GCS services) -------------------------------------
+    def set_span(self, span: float | None) -> Result:
+        """Manual span command (DO_SET_ACTUATOR, DO_SET_SERVO; None releases it): the navigator pins it in the
+        target, the designs fly it as it is, the actuator monitor says so."""
+        result = self.nav.set_span(span)
+        if result.ok:
+            self.actuators.span_pinned(span)
+        return result
+
+    def _span_now(self) -> float | None:
+        s = self.estimator.last
+        return None if s is None else s.actuators.span_ratio
+
+    def _hold_span(self, span: float | None) -> None:
+        """The actuator monitor found the span stuck at ``span`` (None: it follows again)."""
+        why = self.pipeline.hold_span(span)
+        if why:
+            self.events.say(mavlink.MAV_SEVERITY_WARNING, f"no design for the span at {span:.2f}: {why}")
+
     def prearm_failure(self) -> str:
         """The first pre-arm check that fails now ("" if none), without side effects: the trim of the
         mode's target is checked only when arming, since it may need a solve."""
@@ -196,9 +216,13 @@ class Vehicle:
         self.nav.follow(est)
         if self.mode == MANUAL:
             return self.pipeline.saturate(self._manual_command(est))
+        self.actuators.observe(est.time_s, self.pipeline.last_command, est.actuators)
         if not self.failsafes.state_finite(est.x):
             return self.pipeline.hold()
-        return self.pipeline.step(est.x, est.time_s)
+        cmd = self.pipeline.step(est.x, est.time_s)
+        if self.actuators.probe is not None:           # the stuck span's probe: does it follow again?
+            cmd = self.pipeline.saturate(ActuatorCommand(cmd.elevator_rad, cmd.throttle_pct, self.actuators.probe))
+        return cmd
 
     def _manual_command(self, est: EstimatedState) -> ActuatorCommand:
         """The sticks; the span from the sticks, else the manual span command, else where it is."""

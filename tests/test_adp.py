@@ -12,6 +12,7 @@ from scipy.linalg import solve_continuous_are
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import Controller, FlightTarget
+from autopilot.controllers.base import ActuatorLimits
 from autopilot.controllers.adp import AdpController, AdpSettings
 from autopilot.controllers.adp_basis import BasisError, PolynomialBasis
 from autopilot.controllers.adp_experience import Experience
@@ -63,8 +64,13 @@ def lin(trims):
     return trims.get(TARGET.airspeed_m_s, TARGET.alt_m, 0.2)
 
 
+# the method's own tests: a span that moves at once, so its command is the actor's (the rate-limited span
+# command is tested in tests/test_span_designs.py)
+INSTANT_SPAN = ActuatorLimits(span_rate_per_s=1e6)
+
+
 def controller(trims, learned=None, **kw):
-    return AdpController(trims, learned, AdpSettings(**{"model": "airframe", **kw}))
+    return AdpController(trims, learned, AdpSettings(**{"model": "airframe", **kw}), INSTANT_SPAN)
 
 
 def cycle(ctl, x):
@@ -202,7 +208,7 @@ def test_a_model_that_is_not_finite_at_the_trim_is_refused(trims):
         LearnedAdpModel(object(), trims.airframe)
     with pytest.raises(AdpModelError):
         LearnedAdpModel(None, trims.airframe)
-    ctl = AdpController(trims, BrokenModel(), AdpSettings(model="learned"))
+    ctl = AdpController(trims, BrokenModel(), AdpSettings(model="learned"), INSTANT_SPAN)
     with pytest.raises(TrimError):                     # the vehicle answers a target it cannot trim
         ctl.set_target(TARGET)
 
@@ -374,7 +380,8 @@ def test_a_command_that_overflows_is_replaced(trims):
     x = np.array(trim.state) + [1e300, 0.0, 0.0, 0.0, 0.0]
     cmd = ctl.command(x)                         # the actor's cubic terms overflow; LQR's product does not
     assert ctl.fallbacks["non_finite_command"] == 1
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
+    assert (cmd.elevator_rad, cmd.throttle_pct) == pytest.approx(lqr_command(ctl, x)[:2], rel=1e-12)
+    assert 0.0 <= cmd.span_ratio <= 1.0                # the span command stays within the travel
     assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
 
 
@@ -531,7 +538,7 @@ def fly(ctl, seconds=60.0):
 @pytest.mark.slow
 @pytest.mark.parametrize("model, init", [("learned", "lqr"), ("learned", "zero"), ("airframe", "zero")])
 def test_adp_settles_in_the_paper_scenario(trims, learned, model, init):
-    ctl = AdpController(trims, learned, AdpSettings(model=model, init=init))
+    ctl = AdpController(trims, learned, AdpSettings(model=model, init=init), INSTANT_SPAN)
     settle, final, worst_alpha = fly(ctl)
     print(f"\n{model}/{init}: settled (0.5 m/s, 1 m) at {settle:.1f} s, fallbacks {ctl.fallbacks}")
     assert settle < 40.0 and abs(final[0]) < 0.05 and abs(final[4]) < 0.1
@@ -574,7 +581,7 @@ def test_the_command_is_the_actor_of_the_method(trims):
 
 
 def test_a_model_update_keeps_the_weights_and_learns_on(trims, learned):
-    ctl = AdpController(trims, learned, AdpSettings(every=1))
+    ctl = AdpController(trims, learned, AdpSettings(every=1), INSTANT_SPAN)
     trim = ctl.set_target(TARGET)
     n = ctl.iterations_total
     w = ctl.learner.Wa.copy()

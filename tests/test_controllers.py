@@ -77,8 +77,11 @@ def other_model():
 
 
 def params_for(tmp_path, name, **values):
+    """The games here are the paper's static-span form (GAME_SPAN_STATE 0) unless a test asks otherwise: the
+    span-state form has tests of its own (tests/test_span_designs.py)."""
     p = ParamStore(tmp_path / f"params_{name}.json")
     p.set("CTRL_TYPE", CONTROLLERS.index(name))
+    values.setdefault("GAME_SPAN_STATE", 0)
     for k, v in values.items():
         p.set(k, v)
     return p

@@ -31,8 +31,10 @@ def model():
 
 
 def build(trims, model, name="sdre_coop", **values):
+    """The static-span form (GAME_SPAN_STATE 0; the span-state form: tests/test_span_designs.py)."""
     p = ParamStore(None)
     p.set("CTRL_TYPE", CONTROLLERS.index(name))
+    values.setdefault("GAME_SPAN_STATE", 0)
     for k, v in values.items():
         p.set(k, v)
     return build_controller(p, trims, model)
@@ -76,23 +78,6 @@ def test_warm_starts_converge_in_a_few_newton_steps(trims, model):
     assert not warm.cold_start and warm.converged and warm.iterations <= 3
     unstable = solve_joint(prob0, (-100.0 * np.eye(5), None), eps=1e-9)     # a start that does not stabilize
     assert unstable.cold_start and unstable.converged
-
-
-def test_at_the_trim_it_is_the_span_input_lqr_of_the_learned_model(trims, model):
-    """x = 0: A(0), B_u and B_a are the learned model's linearization, the span enters through the manifold
-    coordinate (d xi / d c = the line's slope). With R_a equal to lqr_learned's span weight the gains agree."""
-    coop = build(trims, model, GAME_RA_MANI=250.0, LQRS_R_SPAN=250.0, NASH_EPS=1e-12, NASH_MAX_ITER=200)
-    lqr = build(trims, model, "lqr_learned", LQRS_R_SPAN=250.0)
-    trim = coop.set_target(TARGET)
-    assert lqr.set_target(TARGET) == trim
-    Ku, Ka, source = coop.gains(np.array(trim.state))
-    assert source == "nash"
-    np.testing.assert_allclose(Ku, lqr.K[:2], rtol=1e-6, atol=1e-9)
-    slope = coop.sdc.manifold.line_coef[:-1]
-    np.testing.assert_allclose(slope @ Ka, lqr.K[2], rtol=1e-6, atol=1e-9)
-    # away from the trim it is state-dependent: the gains move
-    Ku_off, _, _ = coop.gains(X0)
-    assert np.abs(Ku_off - Ku).max() > 1e-3 * np.abs(Ku).max()
 
 
 def raise_solve(problem, start, **kw):

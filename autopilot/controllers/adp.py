@@ -69,6 +69,13 @@ command comes from LQR on the airframe's linearization with the same weights
 (span as a third input); every such command is counted as a fallback, by kind.
 No failure stops the loop.
 
+The span's limits: its command moves towards the actor's span within the rate limit and the travel
+(:class:`~.span_state.SpanCommand`, so nothing winds up past the wing), and its weight follows the rate limit
+by Bryson's rule from the rate ADP_R_SPAN was chosen for (0.25 /s): r_span (0.25 / rate)^2 on a slower span.
+A target that pins the span (a manual span command, a span found stuck) is learned and flown with the span's
+weight at PINNED_SPAN_WEIGHT: the actor then leaves the span where it is and elevator and throttle do the
+work (the design for the input as it is), with its own pre-converged weights.
+
 Nothing here reads the clock except for statistics; the work per step is a
 count of iterations, so a lockstep flight is reproducible.
 """
@@ -90,7 +97,8 @@ from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint
 
 from ..trim_cache import TrimSource
-from .base import ControllerBase, FlightTarget
+from .base import ActuatorLimits, ControllerBase, FlightTarget
+from .span_state import CONTROL_STEP_S, SpanCommand
 from .adp_basis import PolynomialBasis
 from .adp_experience import NEAR_FRACTION, NEAR_RADIUS, Experience
 from .adp_learning import ActorCritic, AdpGains
@@ -114,6 +122,10 @@ _BE_WINDOW = 200               # iterations in each Bellman-error statistic
 REALTIME_PRE_ITERATIONS_PER_STEP = 10
 _STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
 _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
+#: the span rate ADP_R_SPAN is a weight for (the plant's default): a slower span costs (this / rate)^2 more
+REFERENCE_SPAN_RATE_PER_S = 0.25
+#: the span's weight when it is pinned: a span input no actor moves
+PINNED_SPAN_WEIGHT = 1e9
 FALLBACK_KINDS = ("unstable_linearization", "value_not_decreasing", "non_finite_weights", "weight_norm",
                   "non_finite_command", "model_error")
 
@@ -161,14 +173,20 @@ class AdpController(ControllerBase):
     name = "adp"
     uses_model = True
 
-    def __init__(self, trims: TrimSource, learned=None, settings: AdpSettings = AdpSettings()):
+    def __init__(self, trims: TrimSource, learned=None, settings: AdpSettings = AdpSettings(),
+                 limits: ActuatorLimits = ActuatorLimits(), span_now: float | None = None):
         self.realtime = False       # lockstep until the vehicle says otherwise (set_lockstep)
+        self.span = SpanCommand(settings.xi_e if span_now is None else span_now, limits)
+        slow = max(1.0, (REFERENCE_SPAN_RATE_PER_S / limits.span_rate_per_s) ** 2)
+        self._R_free = np.diag([*settings.r, settings.r_span * slow])
+        self._R_pinned = np.diag([*settings.r, PINNED_SPAN_WEIGHT])
+        self.pinned: float | None = None
         self.trims = trims
         self.settings = settings
         self.model: AdpModel = make_model(settings.model, trims.airframe, learned)
         self.basis = PolynomialBasis(ERROR_SCALE, settings.degree)
         self.Q = np.diag(settings.q)
-        self.R = np.diag([*settings.r, settings.r_span])
+        self.R = self._R_free
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
         self.learner: ActorCritic | None = None
@@ -224,6 +242,10 @@ class AdpController(ControllerBase):
         s = self.settings
         xi_e = s.xi_e if target.span is None else target.span
         lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+        self.pinned = target.span
+        self.R = self._R_free if target.span is None else self._R_pinned
+        if self.pinned is not None:
+            self.span.hold(self.pinned)
         try:
             dyn = ErrorDynamics.at_trim(self.model, lin.trim)
             P = solve_continuous_are(dyn.A, dyn.G0, self.Q, self.R) if s.init == "lqr" else None
@@ -234,7 +256,8 @@ class AdpController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
-        self.key = (round(lin.trim.airspeed_m_s * 100), round(lin.trim.alt_m * 100), round(xi_e * 1e6))
+        self.key = (round(lin.trim.airspeed_m_s * 100), round(lin.trim.alt_m * 100), round(xi_e * 1e6),
+                    self.pinned is not None)
         w0 = self.basis.weights_from_matrix(P) if P is not None else np.zeros(self.basis.p)
         self.learner = ActorCritic(self.basis, self.Q, self.R, s.gains, w0, w0)
         self.experience = Experience(s.points, ERROR_SCALE, s.radius_pre, s.radius, s.seed)
@@ -278,12 +301,19 @@ class AdpController(ControllerBase):
                 with np.errstate(invalid="ignore", over="ignore"):     # a non-finite actor is caught below
                     u = (self.u_e + self._actor(e)).tolist()
             if all(map(math.isfinite, u)):
-                return actuator_command(*u)
+                return self._with_span(*u)
             self.fallbacks["non_finite_command"] += 1
         u = (self.u_e - self.K_lqr @ e).tolist()
         if not all(map(math.isfinite, u)):
             u = self.u_e.tolist()
-        return ActuatorCommand(*u)
+        return self._with_span(*u)
+
+    def _with_span(self, elevator: float, throttle: float, span: float) -> ActuatorCommand:
+        """The span moved towards the one asked for, within its rate and travel; held where it is pinned."""
+        if self.pinned is not None:
+            return actuator_command(elevator, throttle, self.pinned)
+        return actuator_command(elevator, throttle,
+                                self.span.step((span - self.span.position) / CONTROL_STEP_S))
 
     def refresh(self) -> None:
         """The command is out: learn (pre-convergence first, then online every ``every`` commands),

@@ -44,25 +44,35 @@ class FlightTarget:
 
 @dataclass(frozen=True)
 class ActuatorLimits:
-    """The travel the vehicle saturates every command to: elevator +-``elevator_rad``, throttle in
-    [``throttle_min_pct``, ``throttle_max_pct``], span ratio in [``span_min``, ``span_max``]. Limits that
-    cross (THR_MIN above THR_MAX) are kept as set: the saturation then gives the maximum, as it always has."""
+    """The actuators as the designs take them: the travel the vehicle saturates every command to (elevator
+    +-``elevator_rad``, throttle in [``throttle_min_pct``, ``throttle_max_pct``], span ratio in [``span_min``,
+    ``span_max``]) and the span's speed: ``span_rate_per_s`` (the most it moves per second, 1/s) and ``span_lag_s``
+    (its first-order lag, s). Limits that cross (THR_MIN above THR_MAX) are kept as set: the saturation then gives
+    the maximum, as it always has."""
 
     elevator_rad: float = 0.7
     throttle_min_pct: float = 0.0
     throttle_max_pct: float = 100.0
     span_min: float = 0.0
     span_max: float = 1.0
+    span_rate_per_s: float = 0.25
+    span_lag_s: float = 0.0
 
     def __post_init__(self) -> None:
-        values = (self.elevator_rad, self.throttle_min_pct, self.throttle_max_pct, self.span_min, self.span_max)
-        if not (all(map(math.isfinite, values)) and self.elevator_rad > 0):
-            raise ConfigurationError(f"actuator limits must be finite, the elevator's positive, got {values}")
+        values = (self.elevator_rad, self.throttle_min_pct, self.throttle_max_pct, self.span_min, self.span_max,
+                  self.span_rate_per_s, self.span_lag_s)
+        if not (all(map(math.isfinite, values)) and self.elevator_rad > 0 and self.span_rate_per_s > 0
+                and self.span_lag_s >= 0):
+            raise ConfigurationError(f"actuator limits must be finite, the elevator's and the span rate positive, "
+                                     f"the span lag not negative, got {values}")
 
     @classmethod
     def from_params(cls, param: Callable[[str], float]) -> "ActuatorLimits":
-        """The vehicle's parameters ELEV_LIMIT (rad), THR_MIN and THR_MAX (%); the span's full travel."""
-        return cls(param("ELEV_LIMIT"), param("THR_MIN"), param("THR_MAX"))
+        """The vehicle's parameters ELEV_LIMIT (rad), THR_MIN and THR_MAX (%); the span's full travel; its rate
+        SPAN_RATE_MAX (1/s), or the slower one the vehicle measured (ACT_SPAN_RATE, when not 0); SPAN_LAG (s)."""
+        rate, measured = param("SPAN_RATE_MAX"), param("ACT_SPAN_RATE")
+        return cls(param("ELEV_LIMIT"), param("THR_MIN"), param("THR_MAX"),
+                   span_rate_per_s=min(rate, measured) if measured > 0 else rate, span_lag_s=param("SPAN_LAG"))
 
 
 @runtime_checkable

@@ -19,7 +19,8 @@ _GAME_Q = ("GAME_Q_V", "GAME_Q_ALPHA", "GAME_Q_THETA", "GAME_Q_Q", "GAME_Q_H")
 _GAME_R = ("GAME_R_ELEV", "GAME_R_THR")
 
 #: the parameter names (and prefixes) a controller is built from: a change to one rebuilds it
-CONTROLLER_PARAM_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_", "ADP_", "TRIM_SRC")
+CONTROLLER_PARAM_PREFIXES = ("CTRL_TYPE", "LQR", "GAME_", "NASH_", "ADP_", "TRIM_SRC", "SPAN_RATE", "ACT_SPAN_RATE",
+                             "ELEV_LIMIT", "THR_M")
 
 
 def _weights(ctx: ControllerContext, q_names, r_names) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -35,14 +36,22 @@ def lqr_fixed_span(ctx: ControllerContext):
 def lqr_span_input(ctx: ControllerContext):
     from .lqr import LqrSpanInput
     q, r = _weights(ctx, _GAME_Q, _GAME_R)
-    return LqrSpanInput(ctx.trims, q, r, ctx.param("LQRS_R_SPAN"), ctx.param("GAME_XI_E"))
+    return LqrSpanInput(ctx.trims, q, r, ctx.param("LQRS_R_SPAN"), ctx.param("GAME_XI_E"), ctx.limits,
+                        ctx.param("SPAN_RATE_W"), ctx.span_now)
 
 
 def lqr_learned(ctx: ControllerContext):
     from .lqr import LqrLearned
     ctx.require_model("lqr_learned")
     q, r = _weights(ctx, _GAME_Q, _GAME_R)
-    return LqrLearned(ctx.learned_trims(), q, r, ctx.param("LQRS_R_SPAN"), ctx.param("GAME_XI_E"))
+    return LqrLearned(ctx.learned_trims(), q, r, ctx.param("LQRS_R_SPAN"), ctx.param("GAME_XI_E"), ctx.limits,
+                      ctx.param("SPAN_RATE_W"), ctx.span_now)
+
+
+def _game_limits(ctx: ControllerContext) -> dict:
+    """The span's place in the games (GAME_SPAN_STATE), its limits and where it is."""
+    return dict(span_state=bool(ctx.param("GAME_SPAN_STATE")), limits=ctx.limits, rate_w=ctx.param("SPAN_RATE_W"),
+                span_now=ctx.span_now)
 
 
 def _csdre(mode: str):
@@ -51,23 +60,26 @@ def _csdre(mode: str):
         from .sdc import SPAN_ESTIMATORS
         q, r = _weights(ctx, _GAME_Q, _GAME_R)
         r_a = ctx.param("GAME_RA_PAPER" if mode == "paper" else "GAME_RA_MANI")
-        return CsdreController(ctx.model_trims(), ctx.model, mode, GameWeights(q, r, r_a),
+        return CsdreController(ctx.model_trims(), ctx.model, mode, GameWeights(q, r, r_a, ctx.param("GAME_RA_MANI")),
                                xi_e=ctx.param("GAME_XI_E"), eps=ctx.param("NASH_EPS"),
                                budget_s=ctx.param("NASH_BUDGET"), max_iter=int(ctx.param("NASH_MAX_ITER")),
                                pipelined=bool(ctx.param("NASH_PIPELINE")),
-                               span_estimator=SPAN_ESTIMATORS[int(ctx.param("GAME_SPAN_EST"))])
+                               span_estimator=SPAN_ESTIMATORS[int(ctx.param("GAME_SPAN_EST"))],
+                               own_throttle=ctx.param("GAME_OWN_THR"), **_game_limits(ctx))
     factory.__name__ = f"csdre_{mode}"
     return factory
 
 
 def sdre_coop(ctx: ControllerContext):
-    """The cooperative SDRE on the game's model, factorization and weights (GAME_, NASH_ as csdre_manifold)."""
+    """The cooperative SDRE on the game's model, factorization and weights (GAME_, NASH_ as csdre_manifold); with
+    a morphing player's own objective (GAME_OWN_THR) the team's cost is the total: R_thr + GAME_OWN_THR."""
     from .csdre import GameWeights
     from .sdre_coop import SdreCoop
-    q, r = _weights(ctx, _GAME_Q, _GAME_R)
-    return SdreCoop(ctx.model_trims(), ctx.model, GameWeights(q, r, ctx.param("GAME_RA_MANI")),
-                    xi_e=ctx.param("GAME_XI_E"), eps=ctx.param("NASH_EPS"), budget_s=ctx.param("NASH_BUDGET"),
-                    max_iter=int(ctx.param("NASH_MAX_ITER")), pipelined=bool(ctx.param("NASH_PIPELINE")))
+    q, (r_e, r_t) = _weights(ctx, _GAME_Q, _GAME_R)
+    weights = GameWeights(q, (r_e, r_t + ctx.param("GAME_OWN_THR")), ctx.param("GAME_RA_MANI"), ctx.param("GAME_RA_MANI"))
+    return SdreCoop(ctx.model_trims(), ctx.model, weights, xi_e=ctx.param("GAME_XI_E"), eps=ctx.param("NASH_EPS"),
+                    budget_s=ctx.param("NASH_BUDGET"), max_iter=int(ctx.param("NASH_MAX_ITER")),
+                    pipelined=bool(ctx.param("NASH_PIPELINE")), **_game_limits(ctx))
 
 
 def adp(ctx: ControllerContext):
@@ -85,7 +97,7 @@ def adp(ctx: ControllerContext):
         pre_per_step=int(p("ADP_PRE_STEP")), radius=p("ADP_RADIUS"), radius_pre=p("ADP_RAD_PRE"), gains=gains,
         w_max=p("ADP_W_MAX"), margin=p("ADP_MARGIN"), xi_e=p("GAME_XI_E"), seed=int(p("ADP_SEED")))
     trims = ctx.model_trims() if p("ADP_MODEL") == 1 else ctx.trims
-    return AdpController(trims, ctx.model, settings)
+    return AdpController(trims, ctx.model, settings, ctx.limits, ctx.span_now)
 
 
 BUILTINS = {"lqr_fixed_span": lqr_fixed_span, "lqr_span_input": lqr_span_input, "csdre_paper": _csdre("paper"),

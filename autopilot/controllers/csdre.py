@@ -29,6 +29,23 @@ have: in the paper's scenario J rose from 2601 (rank 1) to 4626 (rank 2).
 A pair that did not converge, does not stabilize or is not finite is never
 applied: the last good gains are, and without any, LQR at the trim of the
 airframe model (span held at xi_e). Each fallback is counted.
+
+The span's limits in the game (``span_state``, GAME_SPAN_STATE 1, the default): the span is a state of the
+game and the morphing player's input is its rate v (:mod:`.span_state`), so its travel and rate limits are
+the design's: z = [x; xi], A_z(z) = [[A(x), b_xi(x)], [0, 0]] with b_xi(x) = d f / d xi at x_n (exact: the
+learned f is affine in a, a affine in xi along the span line), B_u,z = [g; 0], B_a,z = [0; 1], Q_z =
+blkdiag(Q, r_span), R_a = SPAN_RATE_W / rate^2; the span command integrates v within the rate limit and the
+travel. In manifold mode b_xi = Phi(x_n) D / (d xi / d c); in paper mode (``csdre_paper``) the morphing player's
+input is limited the same way to what the wing can do, b_xi = Phi(x_n) d a / d xi: the paper's free a in R^25
+asks for drifts no span produces (DESIGN 8.7), so the design for the input as it is is the game over the span.
+GAME_SPAN_STATE 0 flies the static span of the paper (delta = -K_a x, the span from delta), for comparison.
+
+A target that pins the span (``target.span``: a manual span command or a span the vehicle found stuck) is
+flown by the flight player alone: the morphing player has no input left, and the flight player's SDRE at that
+span is the design for the input as it is.
+
+A morphing player with an objective of its own (``own_throttle`` > 0, GAME_OWN_THR): its cost also charges the
+flight player's throttle, J_a = 1/2 int z'Q z + R_a v^2 + w_T (delta_t - delta_t,e)^2 (:mod:`.nash`'s ``Rau``).
 """
 from __future__ import annotations
 
@@ -45,9 +62,10 @@ from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint
 
 from ..trim_cache import TrimSource
-from .base import ControllerBase, FlightTarget
+from .base import ActuatorLimits, ControllerBase, FlightTarget
 from .lqr import lqr_gain
-from .nash import GameProblem, OnlineNash, solve_nash_compiled
+from .nash import GameProblem, OnlineNash, solve_nash, solve_nash_compiled
+from .span_state import SpanCommand, augment, rate_weight
 from .sdc import SdcModel
 
 log = logging.getLogger("autopilot.csdre")
@@ -63,12 +81,13 @@ class GameWeights:
     q: tuple[float, ...] = GAME_Q          # Q_u = Q_a, on [V, alpha, theta, q, h]
     r: tuple[float, float] = GAME_R        # R_u on [elevator rad, throttle %]
     r_a: float = 100.0                     # R_a = r_a * I (n_a, paper mode); per span ratio^2 (manifold mode)
+    r_span: float = 125.0                  # the span state's weight per span ratio^2 (span_state designs)
 
     def __post_init__(self) -> None:
         if len(self.q) != 5 or len(self.r) != 2:
             raise ConfigurationError("the game needs 5 state weights and 2 input weights")
-        if min(self.q) < 0 or min(self.r) <= 0 or not self.r_a > 0:
-            raise ConfigurationError("game weights: Q >= 0, R_u > 0 and R_a > 0")
+        if min(self.q) < 0 or min(self.r) <= 0 or not self.r_a > 0 or not self.r_span > 0:
+            raise ConfigurationError("game weights: Q >= 0, R_u > 0, R_a > 0 and the span's weight > 0")
 
 
 class CsdreController(ControllerBase):
@@ -79,9 +98,18 @@ class CsdreController(ControllerBase):
     def __init__(self, trims: TrimSource, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
                  xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
                  manifold_rank: int = 1, pipelined: bool = True, newton: bool = False, max_iter: int = 20,
-                 span_estimator: str = "projection"):
+                 span_estimator: str = "projection", span_state: bool = True, limits: ActuatorLimits = ActuatorLimits(),
+                 rate_w: float = 20.0, span_now: float | None = None, own_throttle: float = 0.0):
         if model is None:
             raise ModelUnusableError("the coordinated controller needs a learned model (bundle)")
+        if not (own_throttle >= 0 and math.isfinite(own_throttle)) or not rate_w > 0:
+            raise ConfigurationError("the morphing player's own throttle weight must be >= 0 and the rate weight > 0")
+        self.span_state = span_state and (mode == "paper" or manifold_rank == 1)
+        self.limits = limits
+        self.r_v = rate_weight(limits, rate_w)
+        self.own_throttle = float(own_throttle)
+        self.span = SpanCommand(xi_e if span_now is None else span_now, limits)
+        self.pinned: float | None = None
         self.name = f"csdre_{mode}"
         self.mode = mode
         self.trims = trims
@@ -100,7 +128,8 @@ class CsdreController(ControllerBase):
         self.R = np.diag(weights.r)
         # Online, Newton's extra 30-unknown solve and checks cost more than the sweeps it saves
         # (warm starts converge in ~3 sweeps), and nothing reads the residuals.
-        self.solver = OnlineNash(newton=newton, residuals=False)
+        self.solver = OnlineNash(newton=newton, residuals=False,
+                                 solver=solve_nash if (self.span_state and self.own_throttle > 0) else None)
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
         self.fallbacks = {"last_good": 0, "lqr": 0, "non_finite_command": 0}
@@ -134,9 +163,15 @@ class CsdreController(ControllerBase):
             slope = self.sdc.manifold.line_coef[:-1]
             self.Ra = self.weights.r_a * slope ** 2
         self._template: GameProblem | None = None
-        # compiled kernels (MORPH_COMPILED): the whole gains() in one call, and the command
+        self._template_pinned: GameProblem | None = None
+        self._a1 = None
+        if self.span_state and self.mode == "paper":     # d a / d xi of the model's span line, about xi_e
+            lo, hi = float(model.xi.min()), float(model.xi.max())
+            self._a1 = (model.a_at(hi) - model.a_at(lo)) / (hi - lo)
+        # compiled kernels (MORPH_COMPILED): the whole gains() in one call, and the command (the static span's
+        # 5-state game only; the span-state game takes the SDC kernel and the n-generic Nash kernel)
         self._compiled = None
-        if sdc.kernel is not None:
+        if sdc.kernel is not None and not self.span_state:
             from .compiled_game import CompiledGame
             self._compiled = CompiledGame(sdc, self.Q, self.R, self.Ra)
         self._law = None
@@ -158,6 +193,18 @@ class CsdreController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array(lin.trim.inputs)
+        self.pinned = target.span
+        if self.pinned is not None:
+            self.span.hold(self.pinned)
+        if self.span_state and self.mode == "manifold":
+            self._slope = float(self.sdc.manifold.line_coef[0])     # d xi / d c of the span line
+        self._law = None
+        if self.span_state or self.pinned is not None:
+            self._last_good = None
+            self._held = self._pending = None
+            self.solver.last = None                  # another game's shape: no warm start across
+            self.retrims += 1
+            return lin.trim
         sdc = self.sdc
         if self._compiled is not None and self.mode == "manifold" and sdc.manifold.kind == "linear":
             from morph_core.kernels.command import game, game_buffer
@@ -175,7 +222,9 @@ class CsdreController(ControllerBase):
     def gains(self, x_n: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
         """(K_u, K_a or None, source) for this state; source "nash", "last_good" or "lqr"."""
         try:
-            if self._compiled is not None and self.solver.solver is solve_nash_compiled:
+            if self.span_state or self.pinned is not None:
+                sol = self._solve_span_game(x_n)
+            elif self._compiled is not None and self.solver.solver is solve_nash_compiled:
                 self.sdc._require_trim()
                 sol = self._compiled.solve(self.solver, self.sdc.checked_state(x_n),
                                            self.budget_s if self.realtime else None, self.eps, self.max_iter)
@@ -201,10 +250,59 @@ class CsdreController(ControllerBase):
         self.fallbacks["lqr"] += 1
         return self.K_lqr, None, "lqr"
 
+    def _solve_span_game(self, x_n: np.ndarray):
+        """The game at x_n with the span as a state (or, pinned, the flight player alone)."""
+        pt = self.sdc.at(x_n)
+        if self.pinned is not None:
+            if self._template_pinned is None:
+                self._template_pinned = GameProblem(pt.A, pt.Bu, np.zeros((5, 1)), self.Q, self.Q, self.R, [1.0])
+            problem = self._template_pinned.with_dynamics(pt.A, pt.Bu, np.zeros((5, 1)))
+            return self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps,
+                                     max_iter=self.max_iter)
+        b_xi = pt.Ba[:, 0] / self._slope if self.mode == "manifold" else pt.Ba @ self._a1
+        Az, Bz = augment(pt.A, pt.Bu, b_xi)
+        Buz, Baz = Bz[:, :2], Bz[:, 2:]
+        if self._template is None:
+            Qz = np.diag([*self.weights.q, self.weights.r_span])
+            Rau = np.diag([0.0, self.own_throttle]) if self.own_throttle > 0 else None
+            self._template = GameProblem(Az, Buz, Baz, Qz, Qz, self.R, [self.r_v], Rau=Rau)
+        problem = self._template.with_dynamics(Az, Buz, Baz)
+        return self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps, max_iter=self.max_iter)
+
+    def _span_state_command(self, x_n: np.ndarray) -> ActuatorCommand:
+        """u = u_e - K_u z, v = -K_a z, z = [x; xi - xi_e]; the span moved by v within its limits."""
+        if self.pipelined and self._held is not None:
+            Ku, Ka = self._held
+            self._pending = x_n
+        else:
+            Ku, Ka, _ = self.gains(x_n)
+            self._held, self._pending = (Ku, Ka), None
+        dx = x_n - self.x_e
+        if self.pinned is not None or Ka is None or Ku.shape[1] == 5:    # pinned, or LQR's fallback: span held
+            u = self.u_e - Ku[:, :5] @ dx
+            span, v = self.span.position, 0.0
+        else:
+            z = np.append(dx, self.span.position - self.trim.xi)
+            u = self.u_e - Ku @ z
+            v = -float(Ka[0] @ z)
+            span = None
+        if not (np.isfinite(u).all() and math.isfinite(v)):
+            self.fallbacks["non_finite_command"] += 1
+            u = self.u_e - self.K_lqr @ dx
+            if not np.isfinite(u).all():
+                u = self.u_e
+            v = 0.0
+            span = self.span.position
+        if span is None:
+            span = self.span.step(v)
+        return actuator_command(float(u[0]), float(u[1]), float(span))
+
     def command(self, x: Sequence[float]) -> ActuatorCommand:
         """The command for x. Pipelined, it applies the gains solved at the previous state and
         leaves the solve at x to :meth:`refresh`, which the loop calls once the command is out."""
         x_n = np.asarray(x, dtype=float)
+        if self.span_state or self.pinned is not None:
+            return self._span_state_command(x_n)
         compiled = self._law is not None and x_n.shape == (5,)
         dx = None if compiled else x_n - self.x_e               # the compiled command takes x_n itself
         if self.pipelined and self._held is not None:

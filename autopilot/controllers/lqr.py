@@ -2,6 +2,7 @@
 as a third input on the airframe file, and the same on the learned model's trim and Jacobians."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -14,7 +15,8 @@ from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint
 
 from ..trim_cache import TrimSource
-from .base import ControllerBase, FlightTarget
+from .base import ActuatorLimits, ControllerBase, FlightTarget
+from .span_state import SpanCommand, augment, rate_weight
 
 # The paper's fixed-span comparison (Section V).
 PAPER_Q = (200.0, 8000.0, 8000.0, 30000.0, 200.0)
@@ -107,41 +109,100 @@ class LqrFixedSpan(ControllerBase):
 
 
 class LqrSpanInput(ControllerBase):
-    """LQR on the airframe's linearization with the span as a third input: what a control
-    engineer would try first. u = u_e - K (x - x_e), span = xi_e - k_xi (x - x_e)."""
+    """LQR on the airframe's linearization with the span as a state and its rate as the third input
+    (:mod:`.span_state`): what a control engineer would try first, with the actuator's travel and rate in the
+    design. [u; v] = -K_z (z - z_e), z = [x; xi]; the span command integrates v within the rate limit and the
+    travel. The span's deviation weight ``r_span`` (LQRS_R_SPAN) is the state weight on xi, the rate's weight
+    ``SPAN_RATE_W / rate^2``.
+
+    Limits of elevator and throttle: when the law's demand for one of them is beyond its travel, the other
+    inputs fly the gains designed without it (``reduced``, solved once per target) while it sits on its limit.
+    A target that pins the span (``target.span``: a manual span command, or a span the vehicle found stuck) is
+    flown by the fixed-span LQR of elevator and throttle at that span: the design for the input as it is."""
 
     name = "lqr_span_input"
 
-    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
-        if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0:
-            raise ConfigurationError("LQR with span input: 5 weights Q >= 0, 2 weights R > 0 and R_span > 0")
-        self.trims, self.xi_e = trims, xi_e
+    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float,
+                 limits: ActuatorLimits = ActuatorLimits(), rate_w: float = 20.0, span_now: float | None = None):
+        if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0 or not rate_w > 0:
+            raise ConfigurationError("LQR with span input: 5 weights Q >= 0, 2 weights R > 0, R_span > 0 and a "
+                                     "rate weight > 0")
+        self.trims, self.xi_e, self.limits = trims, xi_e, limits
         self.Q = np.diag(q)
-        self.R = np.diag([*r, r_span])
+        self.R = np.diag(r)
+        self.Qz = np.diag([*q, r_span])
+        self.Rz = np.diag([*r, rate_weight(limits, rate_w)])
+        self.span = SpanCommand(xi_e if span_now is None else span_now, limits)
+        self.pinned: float | None = None
         self.trim: TrimPoint | None = None
         self.retrims = 0
+        self.reduced_steps = {"elevator": 0, "throttle": 0}
         self._compiled = AffineLaw.wanted()
         self._law: AffineLaw | None = None
 
+    def _linearization(self, target: FlightTarget):
+        return self.trims.get(target.airspeed_m_s, target.alt_m, self.xi_e if target.span is None else target.span)
+
     def set_target(self, target: FlightTarget) -> TrimPoint:
-        xi = self.xi_e if target.span is None else target.span
-        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi)
-        self.K = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)
+        lin = self._linearization(target)
+        self.pinned = target.span
         self.trim = lin.trim
         self.x_e = np.array(lin.trim.state)
-        self.u_e = np.array([*lin.trim.inputs, xi])
-        self._law = AffineLaw(self.x_e, self.u_e, self.K) if self._compiled else None
+        self.u_e = np.array(lin.trim.inputs)
+        if self.pinned is not None:                  # the span as it is: elevator and throttle alone
+            self.span.hold(self.pinned)
+            self.K = lqr_gain(lin.A, lin.B, self.Q, self.R)
+            self.reduced = {}
+        else:
+            Az, Bz = augment(lin.A, lin.B, lin.B_xi)
+            self.K = lqr_gain(Az, Bz, self.Qz, self.Rz)
+            # without elevator (column 0) or throttle (1): the gains of the other two, that input on its limit
+            self.reduced = {i: lqr_gain(Az, np.delete(Bz, i, axis=1), self.Qz, np.delete(np.delete(self.Rz, i, 0), i, 1))
+                            for i in (0, 1)}
+        self._law = AffineLaw(self.x_e, self._u0(), self.K[:, :5]) if self._compiled else None
         self.retrims += 1
         return lin.trim
 
+    def _u0(self) -> np.ndarray:
+        """The law's constant part this step: u_e, and the span state's share of the feedback."""
+        if self.pinned is not None:
+            return self.u_e
+        return np.append(self.u_e, 0.0) - self.K[:, 5] * (self.span.position - self.trim.xi)
+
     def command(self, x: Sequence[float]) -> ActuatorCommand:
+        if self.pinned is not None:
+            if self._law is not None:
+                e, t, _ = self._law(x)
+            else:
+                e, t = self.u_e - self.K @ (np.asarray(x, dtype=float) - self.x_e)
+            return actuator_command(float(e), float(t), self.pinned)
         if self._law is not None:
-            return actuator_command(*self._law(x))
-        u = self.u_e - self.K @ (np.asarray(x, dtype=float) - self.x_e)
-        return ActuatorCommand(float(u[0]), float(u[1]), float(u[2]))
+            self._law._cb[6:9] = self._u0()          # the span state moved: the law's constant part with it
+            e, t, v = self._law(x)
+        else:
+            e, t, v = self._u0() - self.K[:, :5] @ (np.asarray(x, dtype=float) - self.x_e)
+        lim = self.limits
+        for i, value, lo, hi in ((0, e, -lim.elevator_rad, lim.elevator_rad),
+                                 (1, t, lim.throttle_min_pct, lim.throttle_max_pct)):
+            if not lo <= value <= hi and math.isfinite(value):
+                e, t, v = self._reduced(i, min(hi, max(lo, value)), x)
+                break
+        return actuator_command(float(e), float(t), self.span.step(float(v)))
+
+    def _reduced(self, i: int, held: float, x) -> tuple[float, float, float]:
+        """Input ``i`` on its limit ``held``; the other two from the gains designed without it."""
+        self.reduced_steps[("elevator", "throttle")[i]] += 1
+        z = np.append(np.asarray(x, dtype=float) - self.x_e, self.span.position - self.trim.xi)
+        other = -self.reduced[i] @ z
+        free = 1 - i
+        out = [0.0, 0.0, float(other[1])]
+        out[i] = held
+        out[free] = float(self.u_e[free] + other[0])
+        return out[0], out[1], out[2]
 
     def stats(self) -> dict:
-        return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0}
+        return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0,
+                "span_rate_limited_steps": self.span.saturated_steps, "reduced_design_steps": dict(self.reduced_steps)}
 
 
 class LqrLearned(LqrSpanInput):
@@ -153,10 +214,11 @@ class LqrLearned(LqrSpanInput):
     name = "lqr_learned"
     uses_model = True
 
-    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float):
+    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float,
+                 limits: ActuatorLimits = ActuatorLimits(), rate_w: float = 20.0, span_now: float | None = None):
         if trims.kind != "learned":
             raise ConfigurationError("lqr_learned flies the learned model's trim: give it a learned trim source")
-        super().__init__(trims, q, r, r_span, xi_e)
+        super().__init__(trims, q, r, r_span, xi_e, limits, rate_w, span_now)
         self.model_swaps = 0
         self.target: FlightTarget | None = None
 

@@ -12,7 +12,12 @@ A_c = A - S_u P_u - S_a P_a,
     A2:  sym(P_a (A - S_u P_u)) - P_a S_a P_a + Q_a = 0,      sym(X) = X + X^T,
 
 or equivalently F_l = sym(P_l A_c) + P_l S_l P_l + Q_l = 0 (the form the
-iterations use). The stabilizing pair makes A_c Hurwitz; then P_l >= 0 follows
+iterations use).
+
+A morphing player with an objective of its own (``Rau``, the two-objective game) also pays for the flight
+player's inputs, J_a = 1/2 int x'Q_a x + a'R_a a + u'R_au u; with u = -K_u x that is x'(K_u' R_au K_u)x, so
+A2 gains the term P_u S_own P_u, S_own = B_u R_u^-1 R_au R_u^-1 B_u^T, and player a's Y_l with it (the
+flight player's A1 is unchanged). The stabilizing pair makes A_c Hurwitz; then P_l >= 0 follows
 from the Lyapunov form, so no separate definiteness test is needed.
 
 Solver (Algorithm 2 with Algorithm 3's stopping rules):
@@ -270,11 +275,13 @@ class GameProblem:
     Ru: np.ndarray
     Ra: np.ndarray
     check: InitVar[bool] = True
+    Rau: np.ndarray | None = None                        # m_u x m_u: the morphing player's own weight on u
     S: np.ndarray = field(init=False, repr=False)       # (2, n, n): S_u, S_a
     S_cross: np.ndarray = field(init=False, repr=False)  # (2, n, n): S_a, S_u (Newton's coupling)
     Q: np.ndarray = field(init=False, repr=False)       # (2, n, n): Q_u, Q_a
     gain_u: np.ndarray = field(init=False, repr=False)  # R_u^-1 B_u^T, m_u x n
     gain_a: np.ndarray = field(init=False, repr=False)  # R_a^-1 B_a^T, m_a x n
+    S_own: np.ndarray | None = field(init=False, repr=False)  # gain_u^T R_au gain_u (None without Rau)
     _diag: tuple = field(init=False, repr=False)         # diagonals of R_u, R_a (None: full)
 
     def __post_init__(self, check: bool) -> None:
@@ -293,8 +300,15 @@ class GameProblem:
         Ra, da = _as_weight("Ra", self.Ra, Ba.shape[1])
         if check:
             Qu, Qa, Ru, Ra = self._checked_values(A, Bu, Ba, Qu, Qa, Ru, Ra, du, da)
+        Rau = None
+        if self.Rau is not None:
+            Rau = _as_matrix("Rau", np.diag(self.Rau) if np.ndim(self.Rau) == 1 else self.Rau, (Bu.shape[1],) * 2)
+            if not np.isfinite(Rau).all():
+                raise NashInputError("Rau has non-finite entries (NaN or inf)")
+            _check_symmetric("Rau", Rau)
+            _check_psd("Rau", Rau, _diagonal_or_none(Rau))
         for name, value in (("Qu", Qu), ("Qa", Qa), ("Ru", Ru), ("Ra", Ra), ("Q", np.stack((Qu, Qa))),
-                            ("_diag", (du, da))):
+                            ("_diag", (du, da)), ("Rau", Rau)):
             object.__setattr__(self, name, value)
         self._set_dynamics(A, Bu, Ba)
 
@@ -304,8 +318,9 @@ class GameProblem:
         gain_a = _inverse_times_transpose(self.Ra, da, Ba)
         S = np.stack((Bu @ gain_u, Ba @ gain_a))
         S = 0.5 * (S + S.transpose(0, 2, 1))
+        S_own = None if self.Rau is None else gain_u.T @ self.Rau @ gain_u
         for name, value in (("A", A), ("Bu", Bu), ("Ba", Ba), ("S", S), ("S_cross", S[::-1].copy()),
-                            ("gain_u", gain_u), ("gain_a", gain_a)):
+                            ("gain_u", gain_u), ("gain_a", gain_a), ("S_own", S_own)):
             object.__setattr__(self, name, value)
 
     def with_dynamics(self, A: np.ndarray, Bu: np.ndarray, Ba: np.ndarray) -> "GameProblem":
@@ -316,7 +331,7 @@ class GameProblem:
             raise NashInputError(f"with_dynamics needs shapes {self.A.shape}, {self.Bu.shape}, {self.Ba.shape}, "
                                  f"got {A.shape}, {Bu.shape}, {Ba.shape}")
         new = object.__new__(GameProblem)
-        for name in ("Qu", "Qa", "Ru", "Ra", "Q", "_diag"):
+        for name in ("Qu", "Qa", "Ru", "Ra", "Q", "_diag", "Rau"):
             object.__setattr__(new, name, getattr(self, name))
         new._set_dynamics(A, Bu, Ba)
         return new
@@ -390,14 +405,36 @@ def _care(A, B, Q, R, label: str) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+def _stabilizable(A: np.ndarray, B: np.ndarray) -> bool:
+    """PBH test: every eigenvalue with real part >= 0 is controllable through B."""
+    n = A.shape[0]
+    for lam in np.linalg.eigvals(A):
+        if lam.real >= -1e-9 and np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-9 * max(1.0, np.abs(A).max())) < n:
+            return False
+    return True
+
+
 def auxiliary_start(problem: GameProblem) -> tuple[np.ndarray, np.ndarray]:
     """Cold start of Algorithm 2: P_u0 from A3 (CARE of A, B_u), P_a0 from A4 (CARE of A - S_u P_u0, B_a).
 
     A_c(P_u0, P_a0) is then Hurwitz by construction. Each CARE costs ~0.4 ms
     (scipy), so this is for cold starts only.
+
+    When the flight player alone cannot stabilize the system (a state only the morphing player moves: the
+    span of the span-state game, whose rate is the morphing input), A3 has no solution; then both start from
+    the cooperative solution P of A, [B_u, B_a] (A_c = A - (S_u + S_a) P, Hurwitz), and the sweeps go on
+    from there to the Nash pair.
     """
+    if not _stabilizable(problem.A, problem.Bu):
+        B = np.hstack([problem.Bu, problem.Ba])
+        m = problem.Bu.shape[1]
+        R = np.zeros((B.shape[1], B.shape[1]))
+        R[:m, :m], R[m:, m:] = problem.Ru, problem.Ra
+        P0 = _care(problem.A, B, problem.Qu, R, "the cooperative start (the flight player alone cannot stabilize)")
+        return P0, P0.copy()
     Pu0 = _care(problem.A, problem.Bu, problem.Qu, problem.Ru, "A3 (flight player alone)")
-    Pa0 = _care(problem.A - problem.S[0] @ Pu0, problem.Ba, problem.Qa, problem.Ra,
+    Qa = problem.Qa if problem.S_own is None else problem.Qa + Pu0 @ problem.S_own @ Pu0
+    Pa0 = _care(problem.A - problem.S[0] @ Pu0, problem.Ba, 0.5 * (Qa + Qa.T), problem.Ra,
                 "A4 (morphing player against the flight player's gain)")
     return Pu0, Pa0
 
@@ -460,9 +497,12 @@ class NashSolution:
 
 
 def _evaluate(problem: GameProblem, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A_c and Y_l = P_l S_l P_l + Q_l for the stacked pair P (2, n, n)."""
+    """A_c and Y_l = P_l S_l P_l + Q_l for the stacked pair P (2, n, n) (player a's with P_u S_own P_u)."""
     SP = problem.S @ P
-    return problem.A - SP[0] - SP[1], P @ SP + problem.Q
+    Y = P @ SP + problem.Q
+    if problem.S_own is not None:
+        Y[1] += P[0] @ problem.S_own @ P[0]
+    return problem.A - SP[0] - SP[1], Y
 
 
 def _coupled_residual(P: np.ndarray, Ac: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -672,8 +712,9 @@ def solve_nash_compiled(problem: GameProblem, start: Sequence[np.ndarray] | None
                         residuals: bool = True) -> NashSolution:
     """:func:`solve_nash` with its iterations on the compiled kernel (:mod:`morph_core.kernels.nash`):
     the same control flow, the same iterates to rounding, the same errors. The cold start's
-    CAREs stay scipy's. With a ``callback`` (a hook per iterate) this is :func:`solve_nash` itself."""
-    if callback is not None:
+    CAREs stay scipy's. With a ``callback`` (a hook per iterate), or a morphing player with an objective of its
+    own (``Rau``, which the kernel does not know), this is :func:`solve_nash` itself."""
+    if callback is not None or problem.S_own is not None:
         return solve_nash(problem, start, eps=eps, max_iter=max_iter, deadline=deadline, newton=newton,
                           newton_switch=newton_switch, newton_after=newton_after, callback=callback,
                           residuals=residuals)

@@ -92,8 +92,9 @@ class SdreCoop(CsdreController):
     """``sdre_coop`` behind the one controller interface (module docstring)."""
 
     def __init__(self, trims, model, weights: GameWeights = GameWeights(), xi_e: float = GAME_XI_E,
-                 eps: float = 1e-5, budget_s: float = 0.002, pipelined: bool = True, max_iter: int = 20):
+                 eps: float = 1e-5, budget_s: float = 0.002, pipelined: bool = True, max_iter: int = 20,
+                 **span_design):
         super().__init__(trims, model, "manifold", weights, xi_e=xi_e, eps=eps, budget_s=budget_s,
-                         pipelined=pipelined, max_iter=max_iter)
+                         pipelined=pipelined, max_iter=max_iter, **span_design)
         self.name = "sdre_coop"
         self.solver = OnlineNash(solver=solve_joint, newton=False, residuals=False)

@@ -1,0 +1,289 @@
+"""Do the actuators follow their commands? The vehicle's actuator monitor, and what it tells the designs.
+
+Every step the plant reports where the actuators are (the sim link's measured positions) and the vehicle knows
+what it commanded. The monitor runs a model of each actuator as the designs take it (the span: the rate limit
+SPAN_RATE_MAX and the lag SPAN_LAG; elevator and throttle: instant) driven by the commands, and compares what the
+model says with what is measured:
+
+- **displacement test**: over the last ``WINDOW_S`` the model moved by dm and the (low-passed) measurement by dy.
+  Only windows where the model moved clearly (|dm| >= max(``MOVE_MIN``, 6 sigma), sigma the measurement's noise
+  after the filter, estimated online) are judged: a measurement that did not move (|dy| below a quarter of
+  ``MOVE_MIN`` and 4 sigma) is a stuck actuator, one that moved with dy/dm below ``SLOW_RATIO`` a slow one (its
+  rate estimated as |dy| / ``WINDOW_S``). A healthy rate-limited span moves as the
+  model does (dy/dm = 1), so the test never fires on it; white noise of up to 30 % of travel leaves no window
+  judged (a 0.25 /s span cannot move 6 sigma in a window), so noise does not make a jam either;
+- **gap test**: the measurement stays more than ``GAP_MIN`` (or 5 sigma) away from the model for ``CONFIRM_S``:
+  the actuator does not follow (stuck if it does not move, else slow).
+
+Evidence must hold for ``CONFIRM_S`` (stuck) or ``SLOW_CONFIRM_S`` (slow) before the monitor says so. Then, once:
+
+- a stuck span: STATUSTEXT "Span stuck at X ...", ACT_STATE bit 2, ACT_SPAN_HELD = X; the vehicle's designs are
+  re-made for the span held at X (the step pipeline re-targets the controller with ``span = X``). Every
+  ``PROBE_EVERY_S`` the span is commanded ``PROBE_STEP`` towards mid-travel for ``PROBE_S``: if it moves at least
+  half as the model says, it follows again ("Span follows again", the bit and the hold cleared);
+- a slow span: STATUSTEXT "Span slow ...", ACT_STATE bit 4, ACT_SPAN_RATE = the measured rate: the designs take it
+  as the span's rate limit (``ActuatorLimits``), so the controller is rebuilt for it, starting where the span is;
+- elevator or throttle not following: STATUSTEXT and ACT_STATE bit 8 / 16 (the plant this vehicle flies cannot
+  jam them; no design holds a target with a stuck elevator, so nothing is re-made for it).
+
+A span pinned by a command (DO_SET_SERVO, DO_SET_ACTUATOR) is said the same way (bit 1, ACT_SPAN_HELD) and the
+designs fly it as it is (its target carries the span). Writing ACT_STATE = 0 clears what was found and tests
+afresh (a slow span then flies at SPAN_RATE_MAX again until it shows otherwise).
+
+Only simulated time enters (``t_s``): a lockstep flight repeats exactly.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from morph_core.simlink import ActuatorCommand
+
+STATE_PINNED, STATE_STUCK, STATE_SLOW, STATE_ELEVATOR, STATE_THROTTLE = 1, 2, 4, 8, 16
+WINDOW_S = 0.5
+FILTER_S = 0.1            # low-pass of the measured positions
+NOISE_S = 2.0             # time constant of the noise estimate
+MOVE_MIN = {"elevator": 0.05, "throttle": 5.0, "span": 0.04}    # rad, %, span ratio: a clear move in a window
+GAP_MIN = {"elevator": 0.1, "throttle": 10.0, "span": 0.08}
+SLOW_RATIO = 0.6
+CONFIRM_S = 0.3
+SLOW_CONFIRM_S = 1.0
+PROBE_EVERY_S = 10.0
+PROBE_S = 1.0
+PROBE_STEP = 0.05
+_SPAN_MID = 0.5
+
+
+@dataclass(frozen=True)
+class Finding:
+    """What the monitor found on one channel: ``kind`` "stuck" or "slow", the ``position`` it sits at (stuck) or
+    its ``rate_per_s`` (slow; span ratio, rad or % per second)."""
+
+    channel: str
+    kind: str
+    position: float
+    rate_per_s: float
+
+
+class _Channel:
+    """The model of one actuator and the two tests (module docstring)."""
+
+    def __init__(self, name: str, rate_per_s: float, lag_s: float):
+        self.name, self.rate, self.lag = name, rate_per_s, lag_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.model: float | None = None
+        self.filtered: float | None = None
+        self.var = 0.0
+        self.history: deque[tuple[float, float, float]] = deque()
+        self.stuck_since: float | None = None
+        self.slow_since: float | None = None
+        self.gap_since: float | None = None
+
+    def sigma(self) -> float:
+        """The filtered measurement's noise (its raw noise through the low-pass)."""
+        return math.sqrt(self.var) * math.sqrt(0.5 * 0.01 / FILTER_S)
+
+    def step(self, t_s: float, dt: float, command: float, measured: float) -> Finding | None:
+        if self.model is None:
+            self.model = self.filtered = measured
+            self.history.append((t_s, measured, measured))
+            return None
+        # the model: the lag, then the rate limit, as the plant moves an actuator
+        target = command if self.lag <= 0 else self.model + (command - self.model) * (1 - math.exp(-dt / self.lag))
+        move = target - self.model
+        if math.isfinite(self.rate):
+            move = max(-self.rate * dt, min(self.rate * dt, move))
+        self.model += move
+        a = dt / (FILTER_S + dt)
+        resid = measured - self.filtered
+        self.filtered += a * resid
+        self.var += dt / (NOISE_S + dt) * (resid * resid - self.var)
+        self.history.append((t_s, self.model, self.filtered))
+        while self.history and self.history[0][0] < t_s - WINDOW_S - 1e-9:
+            self.history.popleft()
+        return self._judge(t_s)
+
+    def _judge(self, t_s: float) -> Finding | None:
+        t0, m0, y0 = self.history[0]
+        _, m1, y1 = self.history[-1]
+        if t_s - t0 < WINDOW_S - 1e-9:
+            return None
+        sigma = self.sigma()
+        dm, dy = m1 - m0, y1 - y0
+        judged = abs(dm) >= max(MOVE_MIN[self.name], 6.0 * sigma * math.sqrt(2.0))
+        ratio = dy / dm if judged else 1.0
+        gap = abs(y1 - m1) > max(GAP_MIN[self.name], 5.0 * sigma)
+        self.gap_since = (self.gap_since if self.gap_since is not None else t_s) if gap else None
+        still = abs(dy) < max(0.25 * MOVE_MIN[self.name], 4.0 * sigma * math.sqrt(2.0))
+        stuck = still and (judged or self.gap_since is not None)
+        slow = not still and ((judged and ratio < SLOW_RATIO) or self.gap_since is not None)
+        self.stuck_since = (self.stuck_since if self.stuck_since is not None else t_s) if stuck else None
+        self.slow_since = (self.slow_since if self.slow_since is not None else t_s) if slow else None
+        if self.stuck_since is not None and t_s - self.stuck_since >= CONFIRM_S:
+            return Finding(self.name, "stuck", y1, 0.0)
+        if self.slow_since is not None and t_s - self.slow_since >= SLOW_CONFIRM_S:
+            return Finding(self.name, "slow", y1, abs(dy) / WINDOW_S)
+        return None
+
+
+class ActuatorMonitor:
+    """The vehicle's monitor (module docstring). ``params`` is the vehicle's ParamStore (read: SPAN_RATE_MAX,
+    SPAN_LAG; written: ACT_STATE, ACT_SPAN_HELD, ACT_SPAN_RATE), ``say(severity, text)`` queues a STATUSTEXT,
+    ``hold(span or None)`` makes the designs fly the span held there (or free again)."""
+
+    def __init__(self, params, say: Callable[[int, str], None], hold: Callable[[float | None], None]):
+        self.params, self.say, self.hold = params, say, hold
+        self._writing = False
+        self.pinned: float | None = None
+        self.findings: list[Finding] = []
+        self.probe: float | None = None          # the span command of a probe running now
+        self._reset_state()
+        for name, value in (("ACT_STATE", 0.0), ("ACT_SPAN_HELD", -1.0), ("ACT_SPAN_RATE", 0.0)):
+            self._set(name, value)                # a stale finding is never read back at boot
+        params.on_change(self._param_changed)
+
+    def _reset_state(self) -> None:
+        p = self.params
+        measured_rate = p.get("ACT_SPAN_RATE")
+        rate = min(p.get("SPAN_RATE_MAX"), measured_rate) if measured_rate > 0 else p.get("SPAN_RATE_MAX")
+        self.channels = {"elevator": _Channel("elevator", math.inf, 0.0),
+                         "throttle": _Channel("throttle", math.inf, 0.0),
+                         "span": _Channel("span", rate, p.get("SPAN_LAG"))}
+        self.stuck: float | None = None
+        self.state = STATE_PINNED if self.pinned is not None else 0
+        self._t: float | None = None
+        self._next_probe: float | None = None
+        self._probe_end: float | None = None
+        self._probe_from = 0.0
+        self.probe = None
+
+    # --- parameters ------------------------------------------------------------------
+    def _set(self, name: str, value: float) -> None:
+        self._writing = True
+        try:
+            self.params.set(name, value)
+        finally:
+            self._writing = False
+
+    def _param_changed(self, name: str, value: float) -> None:
+        if self._writing:
+            return
+        if name == "ACT_STATE" and value == 0:       # the user: forget what was found and test afresh
+            was_stuck = self.stuck is not None
+            self._set("ACT_SPAN_RATE", 0.0)
+            self._reset_state()
+            self._set("ACT_STATE", float(self.state))
+            self._set("ACT_SPAN_HELD", -1.0 if self.pinned is None else self.pinned)
+            if was_stuck:
+                self.hold(None)
+            self.say(mavlink.MAV_SEVERITY_INFO, "Actuators: findings cleared, testing afresh")
+        elif name in ("SPAN_RATE_MAX", "SPAN_LAG"):
+            ch = self.channels["span"]
+            ch.lag = self.params.get("SPAN_LAG")
+            measured = self.params.get("ACT_SPAN_RATE")
+            ch.rate = min(self.params.get("SPAN_RATE_MAX"), measured) if measured > 0 else self.params.get("SPAN_RATE_MAX")
+
+    def _publish(self) -> None:
+        self._set("ACT_STATE", float(self.state))
+        held = self.stuck if self.stuck is not None else self.pinned
+        self._set("ACT_SPAN_HELD", -1.0 if held is None else round(held, 4))
+
+    # --- the pin ----------------------------------------------------------------------
+    def span_pinned(self, span: float | None) -> None:
+        """A command pinned the span at ``span`` (None: released): said once, shown in ACT_STATE."""
+        if span == self.pinned:
+            return
+        self.pinned = span
+        if span is None:
+            self.state &= ~STATE_PINNED
+            self.say(mavlink.MAV_SEVERITY_INFO, "Span released: the designs move it again")
+        else:
+            self.state |= STATE_PINNED
+            self.say(mavlink.MAV_SEVERITY_NOTICE,
+                     f"Span pinned at {span:.2f}: elevator and throttle re-designed for it")
+        self._publish()
+
+    # --- every step -------------------------------------------------------------------
+    def observe(self, t_s: float, command: ActuatorCommand | None, measured: ActuatorCommand) -> None:
+        """One step: what was commanded for it (``command``, saturated; None before the first) and where the
+        actuators were during it (``measured``)."""
+        if command is None or not math.isfinite(t_s):
+            return
+        if self._t is not None and not 0.0 < t_s - self._t <= 1.0:     # a restart or a gap: start the models again
+            for ch in self.channels.values():
+                ch.reset()
+        dt = 0.0 if self._t is None else t_s - self._t
+        self._t = t_s
+        for name, cmd, pos in (("elevator", command.elevator_rad, measured.elevator_rad),
+                               ("throttle", command.throttle_pct, measured.throttle_pct),
+                               ("span", command.span_ratio, measured.span_ratio)):
+            if not (math.isfinite(cmd) and math.isfinite(pos)):
+                continue                          # a hostile or missing reading: judged again from the next one
+            finding = self.channels[name].step(t_s, dt, cmd, pos)
+            if finding is not None:
+                self._found(finding, cmd, t_s)
+        self._probe(t_s, measured.span_ratio)
+
+    def _found(self, f: Finding, command: float, t_s: float) -> None:
+        ch = self.channels[f.channel]
+        if f.channel != "span":
+            bit = STATE_ELEVATOR if f.channel == "elevator" else STATE_THROTTLE
+            if not self.state & bit:
+                self.state |= bit
+                self.findings.append(f)
+                unit = "rad" if f.channel == "elevator" else "%"
+                self.say(mavlink.MAV_SEVERITY_CRITICAL,
+                         f"{f.channel.capitalize()} not following its command ({f.kind} at {f.position:.3g} {unit})")
+                self._publish()
+            return
+        if f.kind == "stuck" and self.stuck is None:
+            self.stuck = f.position
+            self.state = (self.state | STATE_STUCK) & ~STATE_SLOW
+            self.findings.append(f)
+            self.say(mavlink.MAV_SEVERITY_CRITICAL,
+                     f"Span stuck at {f.position:.2f} (commanded {command:.2f}): elevator and throttle re-designed for it")
+            self._publish()
+            self.hold(f.position)
+            ch.reset()
+            self._next_probe = t_s + PROBE_EVERY_S
+        elif f.kind == "slow" and self.stuck is None:
+            rate = max(1e-3, f.rate_per_s)
+            if rate < 0.8 * ch.rate:
+                self.state |= STATE_SLOW
+                self.findings.append(f)
+                self.say(mavlink.MAV_SEVERITY_WARNING,
+                         f"Span slow: {rate:.3f} /s against {ch.rate:.3f} /s: the designs take {rate:.3f} /s")
+                ch.rate = rate
+                ch.reset()
+                self._set("ACT_SPAN_RATE", round(rate, 4))     # the slot rebuilds the controller for it
+                self._publish()
+
+    def _probe(self, t_s: float, measured_span: float) -> None:
+        """While the span is taken as stuck: every PROBE_EVERY_S a small step, and its answer."""
+        if self.stuck is None or self._next_probe is None:
+            return
+        if self.probe is None and t_s >= self._next_probe:
+            self.probe = self.stuck + (PROBE_STEP if self.stuck <= _SPAN_MID else -PROBE_STEP)
+            self._probe_end = t_s + PROBE_S
+            self._probe_from = self.channels["span"].filtered if self.channels["span"].filtered is not None else self.stuck
+            return
+        if self.probe is not None and t_s >= self._probe_end:
+            moved = (self.channels["span"].filtered or self.stuck) - self._probe_from
+            asked = self.probe - self.stuck
+            self.probe = None
+            if math.isfinite(moved) and moved / asked >= 0.5:
+                self.stuck = None
+                self.state &= ~STATE_STUCK
+                self.say(mavlink.MAV_SEVERITY_INFO, "Span follows again: the designs move it again")
+                self._publish()
+                self.hold(None)
+                self.channels["span"].reset()
+                self._next_probe = None
+            else:
+                self._next_probe = t_s + PROBE_EVERY_S
