@@ -23,7 +23,7 @@ from morph_core.errors import TrimError
 from .controllers import FlightTarget
 from .estimator import EstimatedState, PassThroughEstimator
 from .events import VehicleEvents
-from .mission import MissionRunner, MissionStore, Targets
+from .mission import MissionRunner, MissionStore, TargetLimits, Targets, target_problem
 from .params import ParamStore
 from .pipeline import StepPipeline
 from .status import AUTO, GUIDED, LOITER, MANUAL, RTL, Result, VehicleStatus
@@ -56,12 +56,9 @@ class Navigator:
     # --- setpoints -----------------------------------------------------------------------
     def checked(self, target: FlightTarget) -> FlightTarget:
         """``target`` within the airspeed and altitude limits, with the manual span; TrimError if outside."""
-        p = self.params
-        v, h = target.airspeed_m_s, target.alt_m
-        if not (math.isfinite(v) and p.get("AIRSPEED_MIN") <= v <= p.get("AIRSPEED_MAX")):
-            raise TrimError(f"airspeed {v:g} m/s outside AIRSPEED_MIN..AIRSPEED_MAX")
-        if not (math.isfinite(h) and p.get("ALT_MIN") <= h <= p.get("ALT_MAX")):
-            raise TrimError(f"altitude {h:g} m outside ALT_MIN..ALT_MAX")
+        why = target_problem(target.airspeed_m_s, target.alt_m, TargetLimits.from_params(self.params))
+        if why:
+            raise TrimError(why)
         if target.span is None and self.span_override is not None:
             target = replace(target, span=self.span_override)
         return target

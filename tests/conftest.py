@@ -41,12 +41,13 @@ def plant_process():
 
 @pytest.fixture
 def sitl():
-    """``sitl(*autopilot_args, plant_args=())``: a :class:`gcs_tools.Sitl` (plant, autopilot, connected client)."""
+    """``sitl(*autopilot_args, plant_args=(), connect=True)``: a :class:`gcs_tools.Sitl` (plant, autopilot and,
+    unless ``connect=False``, a connected client)."""
     from gcs_tools import Sitl
     made = []
 
-    def start(*autopilot_args, plant_args=()):
-        s = Sitl(autopilot_args=list(autopilot_args), plant_args=list(plant_args))
+    def start(*autopilot_args, plant_args=(), connect=True):
+        s = Sitl(autopilot_args=list(autopilot_args), plant_args=list(plant_args), connect=connect)
         made.append(s)
         return s
 

@@ -117,7 +117,7 @@ def fly_inprocess(row: str, noise: str, seconds: float = SECONDS, seed: int = 0,
     if r.metrics["failure_reason"].startswith("no trim"):         # as the controller's set_target says it
         raise TrimError(r.metrics["failure_reason"])
     return {"columns": r.trajectory, "trim": _trim(), "stats": r.stats, "step_time_ms": r.step_time_ms,
-            "metrics": r.metrics}
+            "metrics": r.metrics, "wall_s": r.flight_wall_s, "realtime_factor": s.duration_s / r.flight_wall_s}
 
 
 def _trim():
