@@ -370,3 +370,33 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
         assert [repr(s) for s in fast_steps] == [repr(s) for s in slow_steps]
     assert (fast_asm.bad_frames, fast_asm.foreign_frames, fast_asm.incomplete_steps) == \
         (slow_asm.bad_frames, slow_asm.foreign_frames, slow_asm.incomplete_steps)
+
+
+def test_hostile_actuator_positions_from_the_plant_in_process(tmp_path, trims):
+    """NaN, infinite and absurd measured actuator positions: the actuator monitor neither raises nor makes the
+    commands non-finite, and what it publishes stays finite (a healthy span after them is not called stuck)."""
+    import dataclasses
+    import random
+
+    from autopilot.mission import MissionStore
+    from autopilot.params import ParamStore
+    from autopilot.status import GUIDED
+    from autopilot.vehicle import Vehicle
+    v = Vehicle(trims.airframe, ParamStore(tmp_path / "p.json"), MissionStore(tmp_path / "m.json"))
+    ident = PlantIdentity(7, True)
+    rng = random.Random(11)
+    bad = (math.nan, math.inf, -math.inf, 1e300, -1e300, 5.0, -5.0)
+    base = trim_step(0, ident)
+    assert v.on_step(base, 0.0) is None
+    assert v.set_mode(GUIDED).ok and v.arm(force=True).ok
+    for k in range(1, 1500):
+        t_us = k * 10_000
+        pos = [-0.289, 42.62, 0.2]
+        if k < 1000 and rng.random() < 0.4:
+            pos[rng.randrange(3)] = rng.choice(bad)
+        sim = dataclasses.replace(base, time_us=t_us, actuators=ActuatorCommand(*pos))
+        cmd = v.on_step(sim, k * 0.01)
+        assert cmd is not None
+        assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio)), (k, cmd)
+    for name in ("ACT_STATE", "ACT_SPAN_HELD", "ACT_SPAN_RATE"):
+        assert math.isfinite(v.params.get(name))
