@@ -123,3 +123,49 @@ def test_hostile_positions(bad):
     assert math.isfinite(state) and math.isfinite(rig.params.get("ACT_SPAN_HELD"))
     for h in rig.holds:
         assert h is None or math.isfinite(h)
+
+
+def test_paper_flight_with_the_span_jammed_in_the_plant_is_found_and_flown():
+    """bench paper --span-jam 0.2: the plant ignores span commands, nothing tells the autopilot; its monitor
+    finds the jam once within a second or two, and lqr_span_input flies the target with the span as it is."""
+    import autopilot.actuators as A
+    from gcs_tools.bench import paper
+    from gcs_tools.scenarios import fly
+
+    said = []
+    orig = A.ActuatorMonitor.__init__
+
+    def init(self, params, say, hold):
+        orig(self, params, lambda sev, text: (said.append((self._t, text)), say(sev, text)), hold)
+
+    s = paper.paper_scenario("none", 60.0, span_jam=0.2)
+    assert s.span_fixed == 0.2
+    try:
+        A.ActuatorMonitor.__init__ = init
+        r = fly(s, "lqr_span_input", 0)
+    finally:
+        A.ActuatorMonitor.__init__ = orig
+    stuck = [(t, text) for t, text in said if "stuck" in text]
+    assert len(stuck) == 1 and stuck[0][0] < 2.0 and "0.20" in stuck[0][1], said
+    assert not any("follows again" in text for _, text in said)
+    assert r.metrics["failure_reason"] == ""
+    assert abs(r.metrics["final_airspeed_error_m_s"]) < 0.05 and abs(r.metrics["final_alt_error_m"]) < 0.1
+
+
+def test_paper_flight_healthy_span_says_nothing():
+    import autopilot.actuators as A
+    from gcs_tools.bench import paper
+    from gcs_tools.scenarios import fly
+
+    said = []
+    orig = A.ActuatorMonitor.__init__
+
+    def init(self, params, say, hold):
+        orig(self, params, lambda sev, text: (said.append(text), say(sev, text)), hold)
+
+    try:
+        A.ActuatorMonitor.__init__ = init
+        fly(paper.paper_scenario("none", 30.0), "lqr_span_input", 0)
+    finally:
+        A.ActuatorMonitor.__init__ = orig
+    assert said == []

@@ -81,6 +81,9 @@ OPTIONS = {
     "noise": (("--noise",), dict(choices=["none", "paper"], default="none",
                                  help="plant actuator noise (paper = sitl_plant/data/noise_paper.toml; bench all "
                                       "with none flies the paper benchmark with both)")),
+    "span_jam": (("--span-jam",), dict(type=float, default=None, metavar="XI",
+                                       help="paper: the plant's span jammed at XI (0..1) whatever is commanded, no "
+                                            "word to the autopilot (its actuator monitor has to find it)")),
     "plots": (("--plots",), dict(type=Path, default=None, metavar="DIR",
                                  help="write the plots here (paper: controls.png and states.png with the trim as "
                                       "target lines)")),
@@ -123,7 +126,7 @@ def _run_paper(m, a, noise=None):
     rows = (*m.ROWS, *a.controller)
     return _stage("paper", f"every controller through the scenario ({a.through or 'mavlink'}, noise {noise})", m.run,
                   a.through or "mavlink", noise, controllers=rows, plots=a.plots if noise == a.noise else None,
-                  log=_say)
+                  log=_say, span_jam=getattr(a, "span_jam", None))
 
 
 BENCHMARKS = {
@@ -146,7 +149,7 @@ BENCHMARKS = {
     "signing": Benchmark("signing", "MAVLink signing's cost per frame", (),
                          lambda m, a: _stage("signing", "signing a frame out and checking one in", m.run)),
     "paper": Benchmark("paper", "the controllers' comparison on the paper's scenario",
-                       ("through", "noise", "plots", "controller"), _run_paper),
+                       ("through", "noise", "span_jam", "plots", "controller"), _run_paper),
     "unknown": Benchmark("unknown", "aircraft that differ from the autopilot's file, each learned from its flights",
                          ("family", "minutes_per_span", "train_iterations", "polish", "through", "plots"),
                          lambda m, a: _stage("unknown", f"{len(a.family)} unknown aircraft: a campaign, training and "

@@ -80,12 +80,17 @@ def noise_file(noise: str) -> Path | None:
 
 
 def paper_scenario(noise: str = "none", seconds: float = SECONDS, plant_airframe: Path | None = None,
-                   params: tuple[str, ...] = ()):
+                   params: tuple[str, ...] = (), span_jam: float | None = None):
     """The shipped paper scenario, ``seconds`` long, with the bench's noise setting, plant airframe file and
-    extra NAME=VALUE vehicle parameters."""
+    extra NAME=VALUE vehicle parameters; ``span_jam``: the plant holds the span there whatever is commanded,
+    and nothing tells the autopilot (its actuator monitor has to find it)."""
     from ..scenarios import load_scenario
     s = load_scenario("paper")
     plant = s.plant if noise_file(noise) is None else s.plant.with_changes(noise=load_settings(noise_file(noise)).noise)
+    if span_jam is not None:
+        if not 0.0 <= span_jam <= 1.0:
+            raise ValueError(f"span_jam must be in [0, 1], got {span_jam!r}")
+        plant = plant.with_changes(span_fixed=float(span_jam))
     extra = tuple((p.split("=")[0], float(p.split("=")[1])) for p in params)
     s = replace(s, duration_s=seconds, plant=plant, vehicle_params=s.vehicle_params + extra)
     return s if plant_airframe is None else s.with_airframe(str(plant_airframe))
@@ -164,12 +169,13 @@ def fly_mavlink(row: str, noise: str, seconds: float = SECONDS, seed: int = 0, *
 
 
 def run(through: str = "mavlink", noise: str = "none", controllers=tuple(ROWS), plots: Path | None = None,
-        seconds: float = SECONDS, log=lambda line: None) -> dict:
-    """Every row through the paper scenario; ``log`` gets a line before and after each flight."""
+        seconds: float = SECONDS, log=lambda line: None, span_jam: float | None = None) -> dict:
+    """Every row through the paper scenario; ``log`` gets a line before and after each flight. ``span_jam``: the
+    plant's span jammed there, no word to the autopilot (:func:`paper_scenario`)."""
     from ..scenarios import fly
     if through not in ("mavlink", "inprocess"):
         raise ValueError(f"through must be mavlink or inprocess, got {through!r}")
-    scenario = paper_scenario(noise, seconds)
+    scenario = paper_scenario(noise, seconds, span_jam=span_jam)
     out, flights = {}, {}
     for k, name in enumerate(controllers, start=1):
         log(f"paper scenario ({through}, noise {noise}): {name} ({k}/{len(controllers)})")
@@ -203,7 +209,7 @@ def run(through: str = "mavlink", noise: str = "none", controllers=tuple(ROWS), 
     result = {"benchmark": "paper", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
-              "through": through, "noise": noise, "seconds": seconds, "target": [TARGET.airspeed_m_s, TARGET.alt_m],
+              "through": through, "noise": noise, "span_jam": span_jam, "seconds": seconds, "target": [TARGET.airspeed_m_s, TARGET.alt_m],
               "xi_e": XI_E, "error_clipping": "off", "cost_weights": {"Qu": list(GAME_Q), "Ru": list(GAME_R)},
               "metric_keys": list(METRIC_KEYS), "controllers": out,
               "saving_vs_lqr_fixed_span_pct": saving.get(BASELINE, {}),
@@ -227,7 +233,9 @@ def markdown(r: dict) -> str:
             "| settle (0.5 m/s, 1 m) | final V error | final h error | span at 0 / 1 (s) "
             "| step median / p99 (ms) | solve / update median (ms) | fallbacks | iterations median / max |"
             " x real time |")
-    lines = [f"Paper scenario ({r['through']}, noise {r['noise']}), {r['date']}, {r['machine']['cpus']} CPUs: "
+    jam = r.get("span_jam")
+    jam = "" if jam is None else f", span jammed at {jam:g} in the plant (no word to the autopilot)"
+    lines = [f"Paper scenario ({r['through']}, noise {r['noise']}{jam}), {r['date']}, {r['machine']['cpus']} CPUs: "
              f"J over {r['seconds']:g} s, error clipping off; J_total = J + the span's effort "
              f"(docs/metrics.md)", "", head, "|" + " --- |" * (head.count("|") - 1)]
     fair = r.get("saving_vs_lqr_fixed_span_jw_pct", {})
