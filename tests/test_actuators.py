@@ -169,3 +169,11 @@ def test_paper_flight_healthy_span_says_nothing():
     finally:
         A.ActuatorMonitor.__init__ = orig
     assert said == []
+
+
+def test_span_jam_outside_the_travel_is_refused():
+    from gcs_tools.bench import paper
+    with pytest.raises(ValueError):
+        paper.paper_scenario("none", 60.0, span_jam=1.5)
+    with pytest.raises(ValueError):
+        paper.paper_scenario("none", 60.0, span_jam=math.nan)

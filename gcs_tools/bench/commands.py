@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from morph_core.cliargs import check_output_files, non_negative_int, positive_float, positive_int
+from morph_core.cliargs import check_output_files, non_negative_int, positive_float, positive_int, unit_interval
 from morph_core.perturb import CASES
 
 from ..progress import Ticker
@@ -81,7 +81,7 @@ OPTIONS = {
     "noise": (("--noise",), dict(choices=["none", "paper"], default="none",
                                  help="plant actuator noise (paper = sitl_plant/data/noise_paper.toml; bench all "
                                       "with none flies the paper benchmark with both)")),
-    "span_jam": (("--span-jam",), dict(type=float, default=None, metavar="XI",
+    "span_jam": (("--span-jam",), dict(type=unit_interval, default=None, metavar="XI",
                                        help="paper: the plant's span jammed at XI (0..1) whatever is commanded, no "
                                             "word to the autopilot (its actuator monitor has to find it)")),
     "plots": (("--plots",), dict(type=Path, default=None, metavar="DIR",
