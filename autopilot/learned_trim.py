@@ -153,3 +153,21 @@ class LearnedTrimCache(TrimCache):
 
     def with_model(self, model) -> "LearnedTrimCache":
         return LearnedTrimCache(model, self.airframe)
+
+
+def trim_or_file(trims, airspeed_m_s: float, alt_m: float, xi: float):
+    """(linearization, from_file): the learned model's own trim and linearization at a target, or, where the
+    model has none (outside the flights it was taught on: at 8700 m the shipped model needs alpha = 1.02 rad to
+    hold level flight), the airframe file's (``from_file`` True). A learned-model controller then flies its design
+    about the file's trim (the model's drift bent to hold it, as with TRIM_SRC 0) instead of refusing the target;
+    any other trim source raises as before. Model acceptance does not use this: a candidate model is still
+    judged by its own trims."""
+    try:
+        return trims.get(airspeed_m_s, alt_m, xi), False
+    except TrimError:
+        if getattr(trims, "kind", "") != "learned":
+            raise
+    file_trims = getattr(trims, "_file_trims", None)
+    if file_trims is None:
+        file_trims = trims._file_trims = TrimCache(trims.airframe)
+    return file_trims.get(airspeed_m_s, alt_m, xi), True

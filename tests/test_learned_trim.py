@@ -137,14 +137,19 @@ def _vehicle(tmp_path, airframe, model, controller, **params):
 
 
 @pytest.mark.parametrize("controller", ["csdre_manifold", "csdre_paper", "adp", "lqr_learned"])
-def test_vehicle_refuses_a_target_the_learned_model_cannot_trim(tmp_path, airframe, model, controller):
+def test_a_target_the_learned_model_cannot_trim_is_flown_about_the_files_trim(tmp_path, airframe, model, controller):
+    """Outside the learned model's domain (no level trim at 70 m/s, 8000 m) the learned-model controllers no longer
+    refuse the target: they fly about the airframe file's trim there (autopilot.learned_trim.trim_or_file), counted
+    in stats()["file_trim_targets"]; a model update is still judged by its own trims (next test)."""
+    from autopilot.learned_trim import learned_linearize
+    with pytest.raises(TrimError, match="learned model has no level-flight trim"):
+        learned_linearize(model, airframe, 70.0, 8000.0, 0.2)
     v, _ = _vehicle(tmp_path, airframe, model, controller, ADP_PRE=2, ADP_PRE_PTS=4)
-    ok = v.set_target(FlightTarget(40.0, 5000.0))
+    assert v.set_target(FlightTarget(40.0, 5000.0)).ok
+    ok = v.set_target(FlightTarget(70.0, 8000.0))
     assert ok.ok, ok.reason
+    assert v.controller.stats()["file_trim_targets"] == 1
     x_e = np.array(v.controller.trim.state)
-    bad = v.set_target(FlightTarget(70.0, 8000.0))
-    assert not bad.ok and "learned model has no level-flight trim" in bad.reason
-    assert v.target == FlightTarget(40.0, 5000.0)                       # the old target is kept
     cmd = v.controller.command(x_e)
     assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
 

@@ -96,3 +96,16 @@ def test_the_two_objective_game_changes_the_morphing_players_design(trims, model
     t0 = [coop0.command(X0).throttle_pct for _ in range(5)][-1]
     t1 = [coop1.command(X0).throttle_pct for _ in range(5)][-1]
     assert abs(t1 - coop1.trim.inputs[1]) < abs(t0 - coop0.trim.inputs[1])   # the team spares the throttle
+
+
+@pytest.mark.parametrize("name", ("lqr_learned", "sdre_coop", "csdre_manifold", "csdre_paper", "adp"))
+def test_outside_the_learned_models_domain_the_file_trim_is_flown(trims, model, name):
+    """At 8700 m the shipped model has no level trim (it needs alpha = 1.02 rad): the learned-model controllers fly
+    about the airframe file's trim instead of refusing the target, and count it."""
+    ctl = build(trims, model, name)
+    trim = ctl.set_target(FlightTarget(45.0, 8700.0))
+    file_trim = trims.get(45.0, 8700.0, 0.2).trim
+    assert np.allclose(trim.state, file_trim.state) and np.allclose(trim.inputs, file_trim.inputs)
+    assert ctl.stats()["file_trim_targets"] == 1
+    c = ctl.command(np.asarray(trim.state))
+    assert all(map(math.isfinite, (c.elevator_rad, c.throttle_pct, c.span_ratio)))

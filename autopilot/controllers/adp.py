@@ -241,7 +241,9 @@ class AdpController(ControllerBase):
     def set_target(self, target: FlightTarget) -> TrimPoint:
         s = self.settings
         xi_e = s.xi_e if target.span is None else target.span
-        lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+        from ..learned_trim import trim_or_file
+        lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m, xi_e)   # none: the file's
+        self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
         self.pinned = target.span
         self.R = self._R_free if target.span is None else self._R_pinned
         if self.pinned is not None:
@@ -476,6 +478,7 @@ class AdpController(ControllerBase):
     def stats(self) -> dict:
         ups = np.array(self._update_s) if self._update_s else None
         return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
+                "file_trim_targets": getattr(self, "file_trim_targets", 0),
                 "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
                 "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
                 "iterations_total": self.iterations_total,

@@ -154,7 +154,8 @@ class CsdreController(ControllerBase):
         sdc = SdcModel(model, trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
                        span_estimator=self.span_estimator)
         if retarget and self.target is not None:
-            self._target_trim(trims, self.target)       # raises if the new model has no trim here
+            xi_e = self.xi_e_default if self.target.span is None else self.target.span
+            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)   # raises if the new model has no trim here
         self.trims, self.sdc = trims, sdc
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
         if self.mode == "manifold":
@@ -183,8 +184,16 @@ class CsdreController(ControllerBase):
             self.set_target(self.target)
 
     def _target_trim(self, trims, target: FlightTarget):
+        """The target's trim: the learned model's own, or where it has none the airframe file's
+        (:func:`~autopilot.learned_trim.trim_or_file`, counted in ``file_trim_targets``)."""
+        from ..learned_trim import trim_or_file
         xi_e = self.xi_e_default if target.span is None else target.span
-        return trims.get(target.airspeed_m_s, target.alt_m, xi_e)
+        lin, from_file = trim_or_file(trims, target.airspeed_m_s, target.alt_m, xi_e)
+        if from_file:
+            self.file_trim_targets = getattr(self, "file_trim_targets", 0) + 1
+            log.warning("%s: the learned model has no trim at %.1f m/s, %.0f m: flying about the airframe file's",
+                        self.name, target.airspeed_m_s, target.alt_m)
+        return lin
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         lin = self._target_trim(self.trims, target)
@@ -347,6 +356,7 @@ class CsdreController(ControllerBase):
     def stats(self) -> dict:
         s = self.solver.stats()
         return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
+                "file_trim_targets": getattr(self, "file_trim_targets", 0),
                 "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
                 "solver": s, "iterations": {"median": s.get("iterations_median"), "max": s.get("iterations_max")}}
 

@@ -141,7 +141,12 @@ class LqrSpanInput(ControllerBase):
         self._law: AffineLaw | None = None
 
     def _linearization(self, target: FlightTarget):
-        return self.trims.get(target.airspeed_m_s, target.alt_m, self.xi_e if target.span is None else target.span)
+        """The target's linearization (a learned source without a trim there: the airframe file's, counted)."""
+        from ..learned_trim import trim_or_file
+        lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m,
+                                      self.xi_e if target.span is None else target.span)
+        self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
+        return lin
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         lin = self._linearization(target)
@@ -202,7 +207,8 @@ class LqrSpanInput(ControllerBase):
 
     def stats(self) -> dict:
         return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0,
-                "span_rate_limited_steps": self.span.saturated_steps, "reduced_design_steps": dict(self.reduced_steps)}
+                "span_rate_limited_steps": self.span.saturated_steps, "reduced_design_steps": dict(self.reduced_steps),
+                "file_trim_targets": getattr(self, "file_trim_targets", 0)}
 
 
 class LqrLearned(LqrSpanInput):
