@@ -21,6 +21,19 @@ class HoldTrim(ControllerBase):
         return ActuatorCommand(self.trim.elevator_rad, self.trim.throttle_pct, self.trim.xi)
 
 
+class NoTrimAboveFl260(HoldTrim):
+    """Holds the trim, but has none above 8000 m (as a controller on a model taught lower down): the flight's
+    refusal path."""
+
+    name = "no_trim_above_8000"
+
+    def set_target(self, target):
+        from morph_core.errors import TrimError
+        if target.alt_m > 8000.0:
+            raise TrimError(f"no trim above 8000 m (asked {target.alt_m:g} m)")
+        return super().set_target(target)
+
+
 def make_hold_trim(context):
     """A factory function instead of a class."""
     return HoldTrim(context)

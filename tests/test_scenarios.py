@@ -243,7 +243,9 @@ def test_the_vehicle_flies_the_paper_scenario_like_the_bare_controller():
 
 
 def test_a_target_the_controller_cannot_trim_fails_the_flight_at_once():
-    r = fly(load_scenario("high-altitude"), "lqr_learned", 0)
+    """(The learned-model controllers now fly about the airframe file's trim where their model has none, so the
+    refusal is tested with an outside controller that has no trim up there.)"""
+    r = fly(load_scenario("high-altitude"), "outside_controllers:NoTrimAboveFl260", 0)
     m = r.metrics
     assert m["failed"] and m["failure_reason"].startswith("no trim:") and m["flown_s"] < 10.0
 
