@@ -46,6 +46,7 @@ nav:
   - The method:
       - The learning stage: learning-stage.md
       - The controllers: controllers-overview.md
+      - Designs, limits, shaper, jams: controllers.md
       - The controllers' API: controllers-api.md
       - Metrics and fair baselines: metrics.md
       - Where the paper is ambiguous or wrong: paper.md

@@ -1,10 +1,12 @@
 """The control step as a pipeline of stages, from the estimated state to the actuator command.
 
     x --reference.shape(x, target, trim, t_s)--> x_c --controller.command(x_c)--> u
-      --excitation.shape(u, t_s)--> u_x --saturation.apply(u_x)--> command
+      --reference.feed_forward(u, t_s)--> u_r --excitation.shape(u_r, t_s)--> u_x --saturation.apply(u_x)--> command
 
-- the reference stage decides what the controller sees of the state about the active target
-  (:class:`ErrorClip`: today's ERR_MAX_SPD / ERR_MAX_ALT clipping; any :class:`ReferenceShaper` fits);
+- the reference stage decides what the controller sees of the state about the active target and what it
+  adds to the controller's demand (:class:`autopilot.shaping.ReferenceSelect`: by REF_MODE the TECS-like
+  moving reference of :mod:`autopilot.shaping`, the ERR_MAX_SPD / ERR_MAX_ALT clipping of :class:`ErrorClip`,
+  or nothing; any :class:`ReferenceShaper` fits);
 - the controller is any :class:`~autopilot.controllers.Controller`;
 - the excitation stage adds the data campaigns' seeded offsets (:class:`Excitation`, EXC_*);
 - saturation clips to the actuators' travel (ELEV_LIMIT, THR_MIN, THR_MAX, span 0..1) and replaces a
@@ -50,6 +52,10 @@ class ReferenceShaper(Protocol):
     def shape(self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None,
               t_s: float) -> Sequence[float]: ...
 
+    def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
+        """The controller's demand for the state this stage shaped at ``t_s``, plus what the reference adds
+        (a moving reference's feed-forward); the identity for a stage that only changes what is seen."""
+
 
 class CommandShaper(Protocol):
     """A change to the controller's demand at simulated time ``t_s``, before saturation."""
@@ -62,6 +68,9 @@ class NoShaping:
 
     def shape(self, value, *_):
         return value
+
+    def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
+        return cmd
 
 
 class ErrorClip:
@@ -83,6 +92,9 @@ class ErrorClip:
             if lim > 0:
                 x[i] = ref + max(-lim, min(lim, x[i] - ref))
         return x
+
+    def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
+        return cmd
 
 
 class Excitation:
@@ -139,7 +151,15 @@ class StepPipeline:
         self.reference = reference if reference is not None else NoShaping()
         self.excitation = excitation if excitation is not None else NoShaping()
         self.target: FlightTarget | None = None
+        self.span_held: float | None = None
         self.last_command: ActuatorCommand | None = None
+
+    def designed_for(self, target: FlightTarget) -> FlightTarget:
+        """The target as the controller is given it: with the span where the vehicle holds it (a span found
+        stuck: the design for the input as it is), else as asked (a span pinned by a command included)."""
+        if self.span_held is None:
+            return target
+        return FlightTarget(target.airspeed_m_s, target.alt_m, self.span_held)
 
     def install(self, controller: Controller | None, unavailable: str = "") -> str:
         """Fly ``controller`` from now on, re-targeted at the active target: "" or why that failed."""
@@ -147,7 +167,7 @@ class StepPipeline:
         if controller is None or self.target is None:
             return ""
         try:
-            controller.set_target(self.target)
+            controller.set_target(self.designed_for(self.target))
         except TrimError as exc:
             return str(exc)
         return ""
@@ -156,16 +176,30 @@ class StepPipeline:
         """Make ``target`` active (the controller re-trims); TrimError, nothing changed, when it cannot."""
         if self.controller is None:
             raise TrimError(f"no controller: {self.unavailable}")
-        trim = self.controller.set_target(target)
+        trim = self.controller.set_target(self.designed_for(target))
         self.target = target
         return trim
+
+    def hold_span(self, span: float | None) -> str:
+        """The designs fly the span held at ``span`` (None: free again), re-targeted now: "" or why not (no trim
+        there: the controller keeps its design)."""
+        old, self.span_held = self.span_held, span
+        if self.controller is None or self.target is None:
+            return ""
+        try:
+            self.controller.set_target(self.designed_for(self.target))
+        except TrimError as exc:
+            self.span_held = old
+            return str(exc)
+        return ""
 
     def step(self, x: Sequence[float], t_s: float) -> ActuatorCommand:
         """The command for estimated state ``x`` at simulated time ``t_s``."""
         c = self.controller
         if c is None or self.target is None:        # armed by force with nothing to fly: hold
             return self.hold()
-        demand = c.command(self.reference.shape(x, self.target, c.trim, t_s))
+        ref = self.reference
+        demand = ref.feed_forward(c.command(ref.shape(x, self.target, c.trim, t_s)), t_s)
         return self.saturate(self.excitation.shape(demand, t_s))
 
     def after_command(self) -> None:
