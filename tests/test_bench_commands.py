@@ -54,7 +54,7 @@ def test_bench_all_runs_what_make_bench_runs(tmp_path, monkeypatch, capsys):
     out = tmp_path / "bench.json"
     assert gcs_cli.main(["bench", "all", "--json", str(out), "--plots", str(tmp_path / "plots")]) == 0
     assert [r[0] for r in ran] == ["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper", "paper",
-                                   "unknown"]
+                                   "unknown", "mpc"]
     assert ran[6][1:] == (tmp_path / "plots", "none") and ran[7][1:] == (None, "paper")    # both noise settings
     assert set(json.loads(out.read_text())) == {*commands.ALL, "paper_noise"}
-    assert "adapt" not in commands.ALL and capsys.readouterr().out.count("table of") == 9
+    assert "adapt" not in commands.ALL and capsys.readouterr().out.count("table of") == 10

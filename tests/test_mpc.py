@@ -362,3 +362,25 @@ def test_compiled_preparation_is_the_numpy_one_to_rounding(airframe, model):
     for dt_s in (0.01, 0.1, 0.5):
         for a, b in zip(numpy_path.along(X, U, x_e, u_e, dt_s), compiled.along(X, U, x_e, u_e, dt_s)):
             assert np.allclose(a, b, rtol=1e-11, atol=1e-12)
+
+
+def test_bench_mpc_report_is_read_from_its_results():
+    from gcs_tools.bench import mpc as bench
+    row = {"J": 2500.0, "failed": False, "fallbacks": 0, "step_ms": {"median": 0.01, "p99": 1.5}, "cpu_s": 1.2,
+           "flown_s": 60.0, "cpu_per_simulated_s": 0.02, "iterations": {"median": 20.0, "max": 90},
+           "solver": {"solve_time_p99_s": 0.001, "solve_cpu_p99_s": 0.0009, "prepare_time_p99_s": 0.0004,
+                      "prepare_cpu_p99_s": 0.0003}, "load_average": [1.0, 1.1]}
+    ref = {**row, "step_ms": {"median": 0.01, "p99": 0.05}, "solver": None, "iterations": None}
+    link = {"J": 2500.0, "latency_ms": {"median": 0.2, "p99": 2.0}, "fallbacks": 0, "solver": None,
+            "iterations": None, "load_average": [1.0, 1.0]}
+    r = {"date": "2026-12-20", "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"}, "seconds": 60.0,
+         "goal_p99_ms": 5.0, "in_process": {"paper": {"mpc": row, "lqr_learned": ref}},
+         "mavlink_lockstep": {"mpc": link}, "real_time": {"mpc": {**link, "latency_ms": {"median": 0.3, "p99": 6.0}}}}
+    r["campaign_cost"] = bench._campaign_cost(r["in_process"])
+    r["goals"] = {"p99_ms": {"real_time": 6.0}, "p99_met": {"real_time": False}}
+    text = bench.markdown(r)
+    assert "| paper | mpc | 2500 | 0.010 / 1.500 |" in text and "1.00 / 0.90" in text
+    assert "real_time 6.00 ms (NOT met)" in text
+    c = r["campaign_cost"]["per_controller"]["mpc"]
+    assert c["cpu_s_per_60_s_flight"] == pytest.approx(1.2)
+    assert c["full_suite_cpu_s"] == pytest.approx(0.02 * r["campaign_cost"]["full_suite_simulated_s_per_controller"])
