@@ -26,7 +26,7 @@ from morph_core.mission_item import MissionItem
 from sitl_plant.recorder import ALL_COLUMNS, truth_columns_from_csv
 
 from .client.fly import FlightSummary, fly_mission
-from .client.gcs_client import GcsClient, GcsError
+from .client.gcs_client import LOST_AFTER_S, GcsClient, GcsError
 from .sitl.stack import Security, SitlStack
 
 READY_TIMEOUT_S = 15.0
@@ -68,14 +68,17 @@ class Sitl:
     more flags of ``sitl-plant run`` / ``morph-autopilot``; ``signing_key_file``:
     the autopilot signs and checks every MAVLink frame with this key, and so
     does the client; ``truth_log``: where the plant writes its truth log (.csv,
-    kept after the block; default a temporary file). ``plant``, ``autopilot``
-    and ``learner`` are the child processes, ``state_dir`` the autopilot's.
+    kept after the block; default a temporary file); ``connect=False``: no
+    client (``client`` is None), the autopilot has only the GCS links of
+    ``autopilot_args``. ``plant``, ``autopilot`` and ``learner`` are the child
+    processes, ``state_dir`` the autopilot's.
     """
 
     def __init__(self, *, controller: str | None = None, params: dict[str, float] | None = None, seed: int = 0,
                  speedup: float | None = None, learner: bool = False, learner_args: list[str] = (), sysid: int = 1,
                  ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 signing_key_file: str | Path | None = None, truth_log: str | Path | None = None):
+                 signing_key_file: str | Path | None = None, truth_log: str | Path | None = None,
+                 connect: bool = True):
         self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
         self.directory = Path(self._tmp.name)
         self.truth_path = Path(truth_log) if truth_log is not None else self.directory / "truth.csv"
@@ -89,15 +92,20 @@ class Sitl:
                 from morph_core.signing import read_key_file
                 signing_key_file = Path(signing_key_file)
                 key = read_key_file(signing_key_file)
-            self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key)
+            # a client that knows when the vehicle is gone: any wait raises VehicleLost then
+            if connect:
+                self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key,
+                                        lost_after_s=LOST_AFTER_S)
+            gcs = [f"udpout:127.0.0.1:{self.client.local_port}"] if connect else []
             a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
             self.stack = SitlStack(sim_port=0, speedup=speedup, seed=seed, controller=controller,
-                                   gcs=[f"udpout:127.0.0.1:{self.client.local_port}"], default_gcs=ground_stations,
+                                   gcs=gcs, default_gcs=ground_stations,
                                    state_dir=self.directory / "state", learner=learner, learner_args=learner_args,
                                    sysid=sysid, plant_args=["--log", str(self.truth_path), *plant_args],
                                    autopilot_args=[*a_args, *autopilot_args],
                                    security=Security(signing_key_file=signing_key_file))
-            self.client.wait_ready(READY_TIMEOUT_S)
+            if connect:
+                self.client.wait_ready(READY_TIMEOUT_S)
         except BaseException:
             self.stop()
             raise
@@ -123,7 +131,8 @@ class Sitl:
         """A new autopilot process on the same plant and state directory (``autopilot_args``: these extra
         flags instead of the ones given at start); the client waits until it is heard."""
         self.stack.restart_autopilot(autopilot_args)
-        self.client.wait_ready(READY_TIMEOUT_S)
+        if self.client is not None:
+            self.client.wait_ready(READY_TIMEOUT_S)
 
     def guided_to(self, airspeed_m_s: float, alt_m: float) -> None:
         """GUIDED at this target (DO_CHANGE_SPEED, DO_CHANGE_ALTITUDE), then armed: the flight starts."""
@@ -146,7 +155,9 @@ class Sitl:
 
     def fly_mission(self, mission: str | Path | list[MissionItem], timeout_s: float = 600.0,
                     log=lambda line: None) -> FlightSummary:
-        """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize."""
+        """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize; a refused upload
+        raises GcsRefused with the vehicle's reason, a flight that cannot complete (the vehicle lost, a target
+        refused) says why in ``summary.failure``."""
         from .client.missionfile import load_mission
         items = load_mission(mission) if isinstance(mission, (str, Path)) else list(mission)
         return fly_mission(self.client, items, timeout_s=timeout_s, log=log)

@@ -3,6 +3,7 @@ the targets and marks the plots draw, and ``morph-gcs fly`` against a live SITL.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import threading
 import time
@@ -42,8 +43,8 @@ def att(t_s):
     return M.MAVLink_attitude_message(int(t_s * 1000), 0, 0.1, 0, 0, 0, 0)
 
 
-def current(seq, state=M.MISSION_STATE_ACTIVE):
-    return M.MAVLink_mission_current_message(seq, 4, state, 0)
+def current(seq, state=M.MISSION_STATE_ACTIVE, total=4):
+    return M.MAVLink_mission_current_message(seq, total, state, 0)
 
 
 def text(s):
@@ -71,7 +72,7 @@ def test_a_flight_that_goes_on_has_no_failure_and_says_where_it_is(watch):
         watch.clock_.t += 1.0
         watch.feed(att(1.0 + 5 * k))
         assert watch.failure() is None
-    assert watch.progress_line() == ("flying item 1 (DO_CHANGE_SPEED): t = 56.0 s simulated, V 40.2 m/s, "
+    assert watch.progress_line() == ("flying item 1 (DO_CHANGE_SPEED): flight time 56.0 s, V 40.2 m/s, "
                                      "h 5003.1 m; 0 of 3 items reached")
 
 
@@ -80,12 +81,25 @@ def test_a_flight_that_goes_on_has_no_failure_and_says_where_it_is(watch):
     ([text("Disarmed"), hb("AUTO", armed=False)], "disarmed (last message: 'Disarmed')"),
     ([current(3)], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
     ([current(3, M.MISSION_STATE_COMPLETE)], "complete, but items [1, 2, 3] were not reached"),
+    ([current(1), text("mission target refused: airspeed 60 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..50 m/s)")],
+     "the vehicle refused a target of the mission: mission target refused: airspeed 60 m/s"),
+    ([text("Mission cleared: holding targets")], "mission was cleared during the flight (not by this fly"),
+    ([current(0, M.MISSION_STATE_NO_MISSION, total=0)] * 2, "replaced during the flight: it holds 0 items, "
+                                                             "this flight uploaded 4"),
 ])
 def test_the_flight_ends_with_the_reason(watch, events, reason):
     flying(watch)
     for msg in events:
         watch.feed(msg)
     assert reason in watch.failure()
+
+
+def test_one_late_mission_current_of_another_size_is_not_a_replaced_mission(watch):
+    flying(watch)
+    watch.feed(current(1, total=7))              # sent before the upload, delayed
+    watch.feed(current(1))
+    watch.feed(current(1, total=7))
+    assert watch.failure() is None
 
 
 def test_a_mission_that_starts_at_item_one_after_reports_is_not_a_skip(watch):
@@ -136,7 +150,7 @@ def test_one_item_may_take_its_timeout_plus_its_hold_time(watch):
 
 
 def test_mission_targets_step_when_the_item_before_is_reached():
-    reached = [{"seq": 1, "sim_time_s": 0.5}, {"seq": 2, "sim_time_s": 40.0}, {"seq": 3, "sim_time_s": 45.0}]
+    reached = [{"seq": 1, "truth_time_s": 0.5}, {"seq": 2, "truth_time_s": 40.0}, {"seq": 3, "truth_time_s": 45.0}]
     targets = mission_targets(ITEMS, reached, home_alt_m=4990.0, end_s=60.0)
     assert targets["V_m_s"] == ([0.0, 60.0], [44.0, 44.0])
     assert targets["alt_m"] == ([0.5, 60.0], [5020.0, 5020.0])     # relative to home
@@ -157,21 +171,36 @@ TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--alti
 
 
 @pytest.fixture
-def vehicle(sitl):
-    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
+def vehicle(sitl, tmp_path):
+    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=(*TRIMMED, "--log", str(tmp_path / "truth.csv")))
     return s, ["--connect", f"udpout:127.0.0.1:{s.autopilot.listening_port()}", "--timeout", "5"]
 
 
 @pytest.mark.process
 def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp_path, capsys):
+    """The second fly, on a vehicle still armed from the first, counts its flight time from its own start,
+    and its marks land on the truth log's clock, inside the truth log (not after its end)."""
+    import json
+
+    from gcs_tools.api import read_truth_rows
+    from gcs_tools.client.tlog import marks_from_summary
     s, cli = vehicle
     path = tmp_path / "m.waypoints"
     save_mission(ITEMS, path)
-    assert main([*cli, "fly", str(path)]) == 0
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    assert main([*cli, "fly", str(path), "--json", str(first)]) == 0
     assert main([*cli, "mission", "clear"]) == 0
     capsys.readouterr()
-    assert main([*cli, "fly", str(path)]) == 0, capsys.readouterr().err    # again: from item 1, not the last
-    assert "items reached: 3; missing: none" in capsys.readouterr().out
+    assert main([*cli, "fly", str(path), "--json", str(second)]) == 0, capsys.readouterr().err   # again: from item 1
+    out = capsys.readouterr().out
+    assert "items reached: 3; missing: none" in out and "flying in AUTO from item 1 (the vehicle was armed" in out
+    a, b = (json.loads(f.read_text()) for f in (first, second))
+    last_first = a["reached"][-1]
+    assert b["reached"][-1]["flight_time_s"] <= last_first["flight_time_s"] + 15.0, "counted from an older arming"
+    assert b["reached"][0]["truth_time_s"] > last_first["truth_time_s"], "truth time goes on from the first flight"
+    truth_end = read_truth_rows(tmp_path / "truth.csv")["time_s"][-1]
+    assert all(0.0 <= t <= truth_end for t, _ in marks_from_summary(second)), "a mark after the end of the data"
+    assert re.search(r"item\s+3 NAV_LOITER_TIME\s+flight time\s+[\d.]+ s, truth time\s+[\d.]+ s", out), out
     longer = ITEMS[:3] + [MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3000.0)]
     save_mission(longer, path)
     freeze = threading.Timer(3.0, lambda: os.kill(s.plant.proc.pid, signal.SIGSTOP))   # mid-flight
