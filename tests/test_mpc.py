@@ -384,3 +384,26 @@ def test_bench_mpc_report_is_read_from_its_results():
     c = r["campaign_cost"]["per_controller"]["mpc"]
     assert c["cpu_s_per_60_s_flight"] == pytest.approx(1.2)
     assert c["full_suite_cpu_s"] == pytest.approx(0.02 * r["campaign_cost"]["full_suite_simulated_s_per_controller"])
+
+
+def test_versus_the_mpc_from_a_campaign_table(tmp_path):
+    from gcs_tools.bench import mpc as bench
+    rows = []
+    for seed in range(8):
+        for ctl, j in (("mpc", 100.0 + seed), ("better", 90.0 + seed), ("worse", 120.0 + seed)):
+            rows.append({"scenario": "s", "class": "k", "seed": seed, "airframe": "nominal", "controller": ctl,
+                         "J": j, "failed": ctl == "worse" and seed == 0, "failure_reason": ""})
+    path = tmp_path / "cells.csv"
+    import csv
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    read = bench.read_cells(path)
+    assert read[0]["J"] == 100.0 and read[2]["failed"] is True and read[3]["seed"] == 1
+    v = bench.versus(read, n_boot=200)["k"]
+    assert v["beat_mpc_clearly"] == ["better"] and v["best_against_mpc"] == "better"
+    assert v["rivals"]["better"]["win_rate"]["rate"] == 1.0 and v["rivals"]["worse"]["win_rate"]["rate"] == 0.0
+    assert v["rivals"]["worse"]["saving"]["excluded"] == 1 and v["ranking"] == ["better", "mpc", "worse"]
+    text = bench.versus_markdown({"k": v})
+    assert "Clearly better than the MPC (win-rate CI above 50 %): `better`." in text and "| better | 94 [" in text

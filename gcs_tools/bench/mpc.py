@@ -205,3 +205,88 @@ def markdown(r: dict) -> str:
     lines += ["", "Goal p99 < 5 ms: " + ", ".join(f"{k} {v:.2f} ms ({'met' if g['p99_met'][k] else 'NOT met'})"
                                                  for k, v in g["p99_ms"].items())]
     return "\n".join(lines)
+
+
+# -- the MPC against the others, from a campaign's table ---------------------------------------------------------
+
+def read_cells(path) -> list[dict]:
+    """The rows of a campaign's ``cells.csv`` with the fields :func:`versus` needs typed (J float, failed bool,
+    seed int); the rest as read."""
+    import csv
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        r["J"] = float(r["J"]) if r["J"] not in ("", None) else math.nan
+        r["failed"] = str(r["failed"]).strip().lower() in ("true", "1")
+        r["seed"] = int(r["seed"])
+    return rows
+
+
+def versus(rows: list[dict], mpc: str = "mpc", n_boot: int = 2000) -> dict:
+    """Per class: every controller against the MPC on the paired cells (same scenario, seed, airframe), with the
+    campaign's own statistics (:func:`gcs_tools.campaign.analysis.analyse_class` with the MPC as the baseline):
+    the median J with its CI, the win rate against the MPC (Wilson CI), the median paired saving against it
+    (bootstrap CI); and who wins against the MPC: the controllers whose win-rate CI lies above 50 %, else the
+    best win rate (with "not clear")."""
+    from ..campaign.analysis import analyse_class, ordered
+    controllers = ordered(r["controller"] for r in rows)
+    out = {}
+    for k in ordered(r["class"] for r in rows):
+        cls = analyse_class([r for r in rows if r["class"] == k], controllers, k, mpc, n_boot)
+        if mpc not in cls["controllers"]:
+            continue
+        rival = {c: {"median": cls["controllers"][c]["median"], "median_ci": cls["controllers"][c]["median_ci"],
+                     "failure_rate": cls["controllers"][c]["failure_rate"], **v}
+                 for c, v in cls["vs_baseline"].items()}
+        clear = [c for c, v in rival.items() if v["win_rate"]["pairs"] and v["win_rate"]["ci"][0] > 0.5]
+        best = max(rival, key=lambda c: (rival[c]["win_rate"]["rate"], -rival[c]["median"]), default=None)
+        out[k] = {"cells": cls["cells"], "scenarios": cls["scenarios"], "mpc": cls["controllers"][mpc],
+                  "ranking": cls["ranking"], "rivals": rival, "beat_mpc_clearly": clear, "best_against_mpc": best}
+    return out
+
+
+def versus_markdown(v: dict, mpc: str = "mpc") -> str:
+    def pct(x):
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f} %"
+
+    def j(x):
+        return "∞" if x == math.inf else ("-" if x is None or math.isnan(x) else f"{x:.0f}")
+
+    lines = []
+    for k, c in v.items():
+        m = c["mpc"]
+        lines += [f"**{k}** ({', '.join(c['scenarios'])}; {c['cells']} cells): `{mpc}` median J {j(m['median'])} "
+                  f"(95 % CI [{j(m['median_ci'][0])}, {j(m['median_ci'][1])}]), rank "
+                  f"{c['ranking'].index(mpc) + 1} of {len(c['ranking'])}. "
+                  + (f"Clearly better than the MPC (win-rate CI above 50 %): {', '.join(f'`{x}`' for x in c['beat_mpc_clearly'])}."
+                     if c["beat_mpc_clearly"] else
+                     f"No controller is clearly better than the MPC; the best win rate against it: `{c['best_against_mpc']}`."),
+                  "", "| controller | median J [95 % CI] | win rate vs mpc [95 % CI] (pairs) | median saving vs mpc [95 % CI] |",
+                  "| --- | --- | --- | --- |"]
+        for name in sorted(c["rivals"], key=lambda x: -c["rivals"][x]["win_rate"]["rate"]):
+            r = c["rivals"][name]
+            w, s = r["win_rate"], r["saving"]
+            lines.append(f"| {name} | {j(r['median'])} [{j(r['median_ci'][0])}, {j(r['median_ci'][1])}] | "
+                         f"{pct(w['rate'])} [{pct(w['ci'][0])}, {pct(w['ci'][1])}] ({w['pairs']}) | "
+                         f"{pct(s.get('median'))} [{pct(s['ci'][0])}, {pct(s['ci'][1])}] |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``python -m gcs_tools.bench.mpc CAMPAIGN_DIR``: the MPC against the others, per class, from its cells.csv."""
+    import argparse
+    p = argparse.ArgumentParser(prog="python -m gcs_tools.bench.mpc", description=main.__doc__)
+    p.add_argument("campaign", type=Path, help="a campaign's --out folder (with cells.csv) or the csv itself")
+    p.add_argument("--json", type=Path, help="also write the statistics here")
+    a = p.parse_args(argv)
+    path = a.campaign / "cells.csv" if a.campaign.is_dir() else a.campaign
+    v = versus(read_cells(path))
+    print(versus_markdown(v))
+    if a.json:
+        a.json.write_text(json.dumps(v, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
