@@ -380,7 +380,15 @@ def test_bench_mpc_report_is_read_from_its_results():
     r["goals"] = {"p99_ms": {"real_time": 6.0}, "p99_met": {"real_time": False}}
     text = bench.markdown(r)
     assert "| paper | mpc | 2500 | 0.010 / 1.500 |" in text and "1.00 / 0.90" in text
-    assert "real_time 6.00 ms (NOT met)" in text
+    assert "real_time 6.00 ms (NOT met)" in text and "In CPU time" not in text
+    solver = {"solve_cpu_p99_s": 0.002, "prepare_cpu_p99_s": 0.001}
+    r["mavlink_lockstep"]["mpc"]["solver"] = solver
+    r["real_time"]["mpc"]["solver"] = {"solve_cpu_p99_s": 0.005, "prepare_cpu_p99_s": 0.001}
+    cpu = bench.cpu_goals(r)
+    assert cpu["cpu_p99_ms"] == pytest.approx({"in_process_lockstep": 0.9, "mavlink_lockstep": 2.0, "real_time": 5.0})
+    assert cpu["cpu_p99_met"] == {"in_process_lockstep": True, "mavlink_lockstep": True, "real_time": False}   # 5.0: not under
+    r["goals"].update(cpu)
+    assert "In CPU time (the larger of the solve's and the preparation's p99): in_process_lockstep 0.90 ms (met)" in bench.markdown(r)
     c = r["campaign_cost"]["per_controller"]["mpc"]
     assert c["cpu_s_per_60_s_flight"] == pytest.approx(1.2)
     assert c["full_suite_cpu_s"] == pytest.approx(0.02 * r["campaign_cost"]["full_suite_simulated_s_per_controller"])

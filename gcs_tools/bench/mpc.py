@@ -153,7 +153,22 @@ def run(seconds: float = 60.0, log=lambda line: None) -> dict:
            "mavlink_lockstep": result["mavlink_lockstep"]["mpc"]["latency_ms"]["p99"],
            "real_time": result["real_time"]["mpc"]["latency_ms"]["p99"]}
     result["goals"] = {"p99_ms": p99, "p99_met": {k: v < GOAL_P99_MS for k, v in p99.items()}}
+    result["goals"].update(cpu_goals(result))
     return result
+
+
+def cpu_goals(r: dict) -> dict:
+    """The work the MPC asks of a core in one physics step at its worst percentile, per part: the larger of its
+    solve's CPU p99 and its preparation's (they run in different 10 ms steps: the preparation in the step before
+    a control instant, after its command is out; the solve at the instant), against the same goal. On a machine
+    shared with other jobs the wall-clock p99 measures the scheduler as much as the controller; this measures
+    the controller."""
+    parts = {"in_process_lockstep": [v["mpc"].get("solver") for v in r["in_process"].values()],
+             "mavlink_lockstep": [r["mavlink_lockstep"]["mpc"].get("solver")],
+             "real_time": [r["real_time"]["mpc"].get("solver")]}
+    ms = {k: max((1e3 * max(s["solve_cpu_p99_s"], s["prepare_cpu_p99_s"]) for s in v if s), default=math.nan)
+          for k, v in parts.items()}
+    return {"cpu_p99_ms": ms, "cpu_p99_met": {k: bool(v < GOAL_P99_MS) for k, v in ms.items()}}
 
 
 def _f(v, fmt=".3f") -> str:
@@ -204,6 +219,9 @@ def markdown(r: dict) -> str:
     g = r["goals"]
     lines += ["", "Goal p99 < 5 ms: " + ", ".join(f"{k} {v:.2f} ms ({'met' if g['p99_met'][k] else 'NOT met'})"
                                                  for k, v in g["p99_ms"].items())]
+    if "cpu_p99_ms" in g:
+        lines += ["", "In CPU time (the larger of the solve's and the preparation's p99): " + ", ".join(
+            f"{k} {v:.2f} ms ({'met' if g['cpu_p99_met'][k] else 'NOT met'})" for k, v in g["cpu_p99_ms"].items())]
     return "\n".join(lines)
 
 
