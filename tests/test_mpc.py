@@ -415,3 +415,14 @@ def test_versus_the_mpc_from_a_campaign_table(tmp_path):
     assert v["rivals"]["worse"]["saving"]["excluded"] == 1 and v["ranking"] == ["better", "mpc", "worse"]
     text = bench.versus_markdown({"k": v})
     assert "Clearly better than the MPC (win-rate CI above 50 %): `better`." in text and "| better | 94 [" in text
+
+
+def test_design_variants_fly_their_parameters():
+    from gcs_tools.bench import mpc as bench
+    r = bench.variants(names=("default", "MPC_DT=0.05"), scenarios=(("paper", (0,)),), duration_s=3.0)
+    by = {f["variant"]: f for f in r["flights"]}
+    assert set(by) == {"default", "MPC_DT=0.05", "lqr_learned"}
+    assert by["default"]["J"] != by["MPC_DT=0.05"]["J"]            # the parameter reached the controller
+    assert by["lqr_learned"]["solve_cpu_p99_ms"] is None and by["default"]["solve_cpu_p99_ms"] > 0
+    text = bench.variants_markdown(r)
+    assert text.count("\n| ") == 5 and "| MPC_DT=0.05 | " in text and "paper J" in text

@@ -291,18 +291,99 @@ def versus_markdown(v: dict, mpc: str = "mpc") -> str:
     return "\n".join(lines)
 
 
+# -- design variants: what each MPC_* lever does to J, fallbacks and the solve's CPU ---------------------------------
+
+#: name -> MPC_* parameters over the defaults: the control period, the actuator rates, the span's weight and the
+#: iteration budget (docs/mpc.md, "Design experiments")
+VARIANTS: dict[str, tuple[tuple[str, float], ...]] = {
+    "default": (),
+    "MPC_DT=0.05": (("MPC_DT", 0.05),),
+    "MPC_DT=0.02": (("MPC_DT", 0.02),),
+    "rates x10/x20": (("MPC_ELEV_RATE", 10.0), ("MPC_THR_RATE", 1000.0)),
+    "MPC_R_SPAN=50": (("MPC_R_SPAN", 50.0),),
+    "MPC_R_SPAN=25": (("MPC_R_SPAN", 25.0),),
+    "MPC_MAX_ITER=250": (("MPC_MAX_ITER", 250),),
+}
+VARIANT_SCENARIOS = (("turbulence-moderate", (0, 1, 2, 3, 4)), ("paper", (0,)), ("span-jam-0.2", (0,)))
+
+
+def variants(log=lambda line: None, names=tuple(VARIANTS), scenarios=VARIANT_SCENARIOS,
+             duration_s: float | None = None) -> dict:
+    """Fly ``mpc`` with each variant's parameters (set as the scenario's vehicle parameters) on each scenario and
+    seed, in process: J, fallbacks, the solve's CPU p99 and the iterations; ``lqr_learned`` beside it.
+    ``duration_s`` shortens every flight (the scenario's own duration by default)."""
+    from ..scenarios import fly, load_scenario
+    out = {"benchmark": "mpc variants", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True),
+                       "python": platform.python_version()}, "load_average": [_load()], "flights": []}
+    for name, seeds in scenarios:
+        base = load_scenario(name)
+        if duration_s is not None:
+            base = replace(base, duration_s=min(duration_s, base.duration_s))
+        for v in (*names, REFERENCE):
+            extra = VARIANTS.get(v, ())
+            s = replace(base, vehicle_params=(*base.vehicle_params, *extra))
+            for seed in seeds:
+                log(f"variants: {name}, seed {seed}, {v}")
+                r = fly(s, "mpc" if v in VARIANTS else v, seed)
+                sol = r.stats.get("solver") or {}
+                out["flights"].append({"scenario": name, "seed": seed, "variant": v, "J": r.metrics["J"],
+                                       "failed": r.metrics["failed"], "fallbacks": r.metrics["fallbacks"],
+                                       "solve_cpu_p99_ms": 1e3 * sol["solve_cpu_p99_s"] if sol else None,
+                                       "iterations_max": (r.stats.get("iterations") or {}).get("max")})
+    out["load_average"].append(_load())
+    return out
+
+
+def variants_markdown(r: dict) -> str:
+    import numpy as np
+    fl = r["flights"]
+    scen = list(dict.fromkeys(f["scenario"] for f in fl))
+    names = list(dict.fromkeys(f["variant"] for f in fl))
+    lines = [f"MPC design variants, {r['date']}, {r['machine']['cpus']} CPUs ({r['machine']['platform']}, Python "
+             f"{r['machine']['python']}), load average {r['load_average'][0]:.1f}-{r['load_average'][-1]:.1f}; "
+             "J per seed (median over seeds), fallbacks per flight, the solve's CPU p99 per flight", "",
+             "| variant | " + " | ".join(f"{s} J" for s in scen) + " | fallbacks | solve CPU p99 (ms) |",
+             "| --- | " + " | ".join("---" for _ in scen) + " | --- | --- |"]
+    for v in names:
+        mine = [f for f in fl if f["variant"] == v]
+        cells = []
+        for s in scen:
+            j = [f["J"] for f in mine if f["scenario"] == s]
+            txt = ", ".join(f"{x:.0f}" for x in j)
+            cells.append(txt + (f" ({float(np.median(j)):.0f})" if len(j) > 1 else ""))
+        fb = [f["fallbacks"] for f in mine]
+        cpu = [f["solve_cpu_p99_ms"] for f in mine if f["solve_cpu_p99_ms"] is not None]
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | {min(fb)}-{max(fb)} | "
+                     + (f"{min(cpu):.2f}-{max(cpu):.2f}" if cpu else "-") + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
-    """``python -m gcs_tools.bench.mpc CAMPAIGN_DIR``: the MPC against the others, per class, from its cells.csv."""
+    """``python -m gcs_tools.bench.mpc versus CAMPAIGN_DIR``: the MPC against the others, per class, from a
+    campaign's cells.csv; ``python -m gcs_tools.bench.mpc variants``: the design variants (:data:`VARIANTS`)."""
     import argparse
     p = argparse.ArgumentParser(prog="python -m gcs_tools.bench.mpc", description=main.__doc__)
-    p.add_argument("campaign", type=Path, help="a campaign's --out folder (with cells.csv) or the csv itself")
-    p.add_argument("--json", type=Path, help="also write the statistics here")
+    sub = p.add_subparsers(dest="what", required=True)
+    vs = sub.add_parser("versus", help="per class, every controller against the MPC, from a campaign")
+    vs.add_argument("campaign", type=Path, help="a campaign's --out folder (with cells.csv) or the csv itself")
+    va = sub.add_parser("variants", help="fly the MPC's design variants (minutes)")
+    for q in (vs, va):
+        q.add_argument("--json", type=Path, help="also write the results here")
+        q.add_argument("--markdown", type=Path, help="also write the table here")
     a = p.parse_args(argv)
-    path = a.campaign / "cells.csv" if a.campaign.is_dir() else a.campaign
-    v = versus(read_cells(path))
-    print(versus_markdown(v))
+    if a.what == "versus":
+        path = a.campaign / "cells.csv" if a.campaign.is_dir() else a.campaign
+        result = versus(read_cells(path))
+        text = versus_markdown(result)
+    else:
+        result = variants(log=lambda line: print(line, flush=True))
+        text = variants_markdown(result)
+    print(text)
     if a.json:
-        a.json.write_text(json.dumps(v, indent=1, default=str) + "\n")
+        a.json.write_text(json.dumps(result, indent=1, default=str) + "\n")
+    if a.markdown:
+        a.markdown.write_text(text + "\n")
     return 0
 
 
