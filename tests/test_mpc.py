@@ -5,6 +5,7 @@ conditions, lockstep determinism, the iteration and time budgets, and every fall
 Controllers here run as in lockstep (the default): a verdict never depends on the machine's speed. The one
 real-time budget used is a nanosecond, which no solve meets on any machine.
 """
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -415,6 +416,12 @@ def test_versus_the_mpc_from_a_campaign_table(tmp_path):
     assert v["rivals"]["worse"]["saving"]["excluded"] == 1 and v["ranking"] == ["better", "mpc", "worse"]
     text = bench.versus_markdown({"k": v})
     assert "Clearly better than the MPC (win-rate CI above 50 %): `better`." in text and "| better | 94 [" in text
+    assert "no date" in bench.campaign_header(tmp_path)
+    (tmp_path / "summary.json").write_text(json.dumps({"date": "2026-12-20 21:16:37 UTC", "plan": {"suite": "quick"},
+                                                       "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"}}))
+    out = tmp_path / "v.md"
+    assert bench.main(["versus", str(tmp_path), "--markdown", str(out)]) == 0
+    assert out.read_text().startswith("The MPC against the others per class, campaign `quick` of 2026-12-20 21:16:37")
 
 
 def test_design_variants_fly_their_parameters():

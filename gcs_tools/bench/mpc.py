@@ -263,14 +263,25 @@ def versus(rows: list[dict], mpc: str = "mpc", n_boot: int = 2000) -> dict:
     return out
 
 
-def versus_markdown(v: dict, mpc: str = "mpc") -> str:
+def campaign_header(campaign_dir: Path) -> str:
+    """The dated first line of the versus report: the campaign's date and machine (its summary.json)."""
+    try:
+        summary = json.loads((campaign_dir / "summary.json").read_text())
+        m = summary["machine"]
+        return (f"The MPC against the others per class, campaign `{summary['plan']['suite']}` of {summary['date']}, "
+                f"{m['cpus']} CPUs ({m['platform']}, Python {m['python']})")
+    except (OSError, KeyError, ValueError, TypeError):
+        return "The MPC against the others per class (the campaign's summary.json was not found: no date)"
+
+
+def versus_markdown(v: dict, mpc: str = "mpc", header: str | None = None) -> str:
     def pct(x):
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f} %"
 
     def j(x):
         return "∞" if x == math.inf else ("-" if x is None or math.isnan(x) else f"{x:.0f}")
 
-    lines = []
+    lines = [header, ""] if header else []
     for k, c in v.items():
         m = c["mpc"]
         lines += [f"**{k}** ({', '.join(c['scenarios'])}; {c['cells']} cells): `{mpc}` median J {j(m['median'])} "
@@ -375,7 +386,7 @@ def main(argv=None) -> int:
     if a.what == "versus":
         path = a.campaign / "cells.csv" if a.campaign.is_dir() else a.campaign
         result = versus(read_cells(path))
-        text = versus_markdown(result)
+        text = versus_markdown(result, header=campaign_header(path.parent))
     else:
         result = variants(log=lambda line: print(line, flush=True))
         text = variants_markdown(result)
