@@ -47,6 +47,7 @@ nav:
       - The learning stage: learning-stage.md
       - The controllers: controllers-overview.md
       - Designs, limits, shaper, jams: controllers.md
+      - The predictive baseline (MPC): mpc.md
       - The controllers' API: controllers-api.md
       - Metrics and fair baselines: metrics.md
       - Where the paper is ambiguous or wrong: paper.md
