@@ -5,8 +5,10 @@ The candidate controller is made by the vehicle's own build path (the controller
 trim cache of its own, so nothing the control thread uses is touched. It must re-target at the vehicle's
 current target (or, with none yet, the target the current state gives, else the paper's trim) and solve
 its own problem there (``solve_check``: for the coordinated controllers the Nash game) in lockstep budget
-(iterations only: the verdict never depends on the machine's load). A controller that does not use the
-learned model (``uses_model`` False: the LQR ones) flies any model: passed.
+(iterations only: the verdict never depends on the machine's load), and the trim there must lie within
+reach of the model's data (its coverage, :mod:`.learning.coverage`: a model never flown near a target is
+not trusted there). A controller that does not use the learned model (``uses_model`` False: the LQR ones)
+flies any model: passed.
 """
 from __future__ import annotations
 
@@ -80,6 +82,10 @@ class ControllerCheck:
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             return Check(f"{ctrl.name} cannot fly it at {where}: {exc}")
         metrics = {"controller": ctrl.name, "uses_model": True, "target": [target.airspeed_m_s, target.alt_m]}
+        coverage = getattr(model, "coverage", None)
+        outside = coverage.outside(target.airspeed_m_s, target.alt_m, trim.alpha_rad, trim.xi) if coverage else ""
+        if outside:         # the trim may be the file's (TRIM_SRC 0): the model's own data decide
+            return Check(f"{ctrl.name} cannot fly it at {where}: the trim there, {outside}", metrics)
         if why:
             return Check(f"{ctrl.name} cannot solve its own problem at {where}: {why}", metrics)
         if not all(map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))):

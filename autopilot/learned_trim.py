@@ -8,8 +8,9 @@ at (V, h, xi) solves, for (alpha, delta_e, delta_t) with theta = alpha, q = 0,
 
 where f is the learned drift at a(xi) (the rows the model learns, and geometry for
 theta' = q and h' = V sin(theta - alpha), which hold at a level trim by
-construction) and g(x) is the airframe file's input matrix, the "known g" every
-learned-model controller uses. Newton's method with the analytic Jacobian of the
+construction) and g(x) the model's learned input matrix: the airframe file's (the "known g" of
+the paper) with the model's control-effectiveness residual (:meth:`LearnedModel.control_airframe`),
+the B_u every learned-model controller uses. Newton's method with the analytic Jacobian of the
 network (:meth:`LearnedModel.drift_jacobian`) and a complex-step Jacobian of
 g(x) u, started from the airframe's trim when it has one. The same limits as the
 airframe trim apply (alpha, elevator, throttle); a model whose equations have no
@@ -65,10 +66,18 @@ def _state(V: float, alpha: float, h: float) -> np.ndarray:
     return np.array([V, alpha, alpha, 0.0, h])
 
 
+def _g_airframe(model, af: Airframe) -> Airframe:
+    """The airframe whose g is the model's (the file's g for a model without a residual)."""
+    scale = getattr(model, "control_airframe", None)
+    return scale(af) if callable(scale) else af
+
+
 def learned_trim_level(model, af: Airframe, airspeed_m_s: float, alt_m: float, xi: float,
                        start: tuple[float, float, float] | None = None) -> TrimPoint:
-    """The learned model's level trim at the target (module docstring); raises TrimError if none."""
+    """The learned model's level trim at the target (module docstring); raises TrimError if none, or if the
+    trim lies farther from the model's data than its coverage allows (:mod:`.learning.coverage`)."""
     _check_target(airspeed_m_s, alt_m, xi)
+    gaf = _g_airframe(model, af)
     if start is None:
         try:
             t = trim_level(af, airspeed_m_s, alt_m, xi)
@@ -80,14 +89,14 @@ def learned_trim_level(model, af: Airframe, airspeed_m_s: float, alt_m: float, x
 
     def residual(z):
         x = _state(airspeed_m_s, z[0], alt_m)
-        return (np.asarray(model.drift(x, xi), dtype=float) + _g(af, x) @ z[1:])[list(_ROWS)], x
+        return (np.asarray(model.drift(x, xi), dtype=float) + _g(gaf, x) @ z[1:])[list(_ROWS)], x
 
     r, x = residual(z)
     for _ in range(MAX_ITER):
         if not np.all(np.isfinite(r)) or np.max(np.abs(r)) < RESIDUAL_TOL * 1e-3:
             break
-        Jx = np.asarray(model.drift_jacobian(x, xi), dtype=float) + _gu_jacobian(af, x, z[1:])
-        g = _g(af, x)
+        Jx = np.asarray(model.drift_jacobian(x, xi), dtype=float) + _gu_jacobian(gaf, x, z[1:])
+        g = _g(gaf, x)
         J = np.column_stack([Jx[:, 1] + Jx[:, 2], g[:, 0], g[:, 1]])[list(_ROWS)]
         try:
             step = np.linalg.solve(J, -r)
@@ -117,6 +126,10 @@ def learned_trim_level(model, af: Airframe, airspeed_m_s: float, alt_m: float, x
                        f"throttle = {throttle:.1f} %, outside 0..{THROTTLE_MAX_PCT:g} %")):
         if bad:
             raise TrimError(f"the learned model has no level-flight trim for {target}: it needs {what}")
+    coverage = getattr(model, "coverage", None)
+    outside = coverage.outside(airspeed_m_s, alt_m, alpha, xi) if coverage is not None else ""
+    if outside:
+        raise TrimError(f"target {target} refused: its learned trim at {outside}")
     return TrimPoint(airspeed_m_s, alt_m, xi, alpha, alpha, elevator, throttle, res)
 
 
@@ -124,8 +137,9 @@ def learned_linearize(model, af: Airframe, airspeed_m_s: float, alt_m: float, xi
     """The learned trim and the learned model's Jacobians there (module docstring)."""
     tp = learned_trim_level(model, af, airspeed_m_s, alt_m, xi)
     x, u = np.array(tp.state), np.array(tp.inputs)
-    A = np.asarray(model.drift_jacobian(x, xi), dtype=float) + _gu_jacobian(af, x, u)
-    B = _g(af, x)
+    gaf = _g_airframe(model, af)
+    A = np.asarray(model.drift_jacobian(x, xi), dtype=float) + _gu_jacobian(gaf, x, u)
+    B = _g(gaf, x)
     B_xi = np.asarray(model.drift_span_derivative(x, xi), dtype=float).reshape(5, 1)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B_xi))):
         raise TrimError(f"the learned model's Jacobians are not finite at its trim for V = {airspeed_m_s:g} m/s, "

@@ -125,9 +125,10 @@ class ModelValidator:
         verdict = self._judge(blob, candidate, current, recent, armed)
         return replace(verdict, revision=b.revision)
 
-    def flyable(self, candidate: LearnedModel, current: LearnedModel | None) -> Check:
-        """Every check that needs no flight data (the start of the vehicle applies these alone)."""
-        static = offline_verdict(candidate, current, self.envelope, self.margin)
+    def flyable(self, candidate: LearnedModel, current: LearnedModel | None, flight_judged: bool = False) -> Check:
+        """Every check that needs no flight data (the start of the vehicle applies these alone);
+        ``flight_judged``: the recent flight will judge it too (:func:`offline_verdict`)."""
+        static = offline_verdict(candidate, current, self.envelope, self.margin, flight_judged)
         if not static.passed or self.controller_check is None:
             return static
         flies = self.controller_check(candidate)
@@ -137,10 +138,6 @@ class ModelValidator:
     def _judge(self, blob: bytes, candidate: LearnedModel, current: LearnedModel | None, recent: dict | None,
                armed: bool) -> Verdict:
         digest = candidate.digest
-        static = self.flyable(candidate, current)
-        metrics = dict(static.metrics or {})
-        if not static.passed:
-            return Verdict(False, static.reason, digest, metrics=metrics)
         samples = None
         if recent is not None and len(recent["time_s"]):
             try:
@@ -148,6 +145,10 @@ class ModelValidator:
             except MorphError:
                 samples = None
         n = 0 if samples is None else len(samples["t"])
+        static = self.flyable(candidate, current, flight_judged=armed and current is not None and n >= self.min_samples)
+        metrics = dict(static.metrics or {})
+        if not static.passed:
+            return Verdict(False, static.reason, digest, metrics=metrics)
         metrics["samples"] = n
         if current is None or n < self.min_samples:
             if armed:
@@ -155,7 +156,8 @@ class ModelValidator:
                                digest, metrics=metrics)
             return Verdict(True, f"accepted on the ground without a flight comparison ({n} samples)", digest,
                            candidate, blob, metrics)
-        flight = compare_errors(candidate, current, samples, self.margin, "recent flight data")
+        flight = compare_errors(candidate, current, samples, self.margin, "recent flight data",
+                                airframe=self.airframe)
         metrics.update(flight.metrics or {})
         if not flight.passed:
             return Verdict(False, flight.reason, digest, metrics=metrics)

@@ -157,8 +157,15 @@ def test_adaptation_corrects_a_model_whose_aircraft_differs(model):
 
 
 def test_scores_report_every_case(model, airframe):
+    from autopilot.learning.model import input_matrix
+    from morph_core.longitudinal import derivatives
     d = synthetic(airframe, 0.3, 3000, 9)
-    r = score(model, [d], truth=lambda x, xi: np.array([drift(airframe, r, 0.3) for r in x]))
+    rng = np.random.default_rng(9)
+    d["u"] = np.column_stack([rng.uniform(-0.4, 0.0, 3000), rng.uniform(20, 80, 3000)])
+    d["xdot"] = d["y"] + np.einsum("mij,mj->mi", input_matrix(airframe, d["x"]), d["u"])
+    # the truth's x' with the inputs each row was formed with: y is the truth here
+    truth = lambda x, U, xi: np.column_stack(derivatives(airframe, tuple(x.T), U[:, 0, 0], U[:, 0, 1], xi, lib=np))
+    r = score(model, [d], truth=truth, airframe=airframe)
     s = r["spans"]["0.3"]
     assert [c["adapt_samples"] for c in s["by_samples"]] == [5, 10, 30, 100, 300]
     assert len(s["nrmse"]) == 5 and len(s["no_adaptation"]["nrmse"]) == 5

@@ -29,7 +29,8 @@ def test_block_least_squares_equals_the_full_25_unknown_solve():
     rng = np.random.default_rng(0)
     phi = torch.tensor(rng.standard_normal((40, 5)))
     Y = torch.tensor(rng.standard_normal((40, 5)))
-    W = adapt(phi, Y, ridge=0.3, gamma=1e9)
+    W, c = adapt(phi, Y, ridge=0.3, gamma=1e9)
+    assert c is None                      # no regressors: no g residual
     # full system: rows Phi(x_i) = I5 (x) phi_i^T, unknown a = [w1; ...; w5]
     P = np.vstack([np.kron(np.eye(5), p[None, :]) for p in phi.numpy()])
     y = Y.numpy().reshape(-1)
@@ -39,8 +40,8 @@ def test_block_least_squares_equals_the_full_25_unknown_solve():
 
 def test_gamma_cap():
     rng = np.random.default_rng(1)
-    W = adapt(torch.tensor(rng.standard_normal((30, 5))), torch.tensor(100 * rng.standard_normal((30, 5))),
-              ridge=1e-6, gamma=10.0)
+    W, _ = adapt(torch.tensor(rng.standard_normal((30, 5))), torch.tensor(100 * rng.standard_normal((30, 5))),
+                 ridge=1e-6, gamma=10.0)
     assert torch.linalg.norm(W) <= 10.0 + 1e-9
 
 

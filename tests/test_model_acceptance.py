@@ -225,7 +225,8 @@ def test_proposals_keep_the_validation_set(design, shipped):
     _, adapted, _ = unpack_bundle(proposals[-1])
     for k in acceptance.VALIDATION_KEYS:
         assert np.array_equal(adapted[k], arrays[k])
-    assert learner.screen(proposals[-1]).passed, learner.last_withheld
+    # an adaptation is judged on the recent flight (the node screens it so), a retrain on the validation set
+    assert learner.screen(proposals[-1], in_flight=True).passed, learner.last_withheld
 
 
 class _QuickLearner(Learner):

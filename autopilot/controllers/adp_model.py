@@ -21,7 +21,7 @@ for the ADP controller is three batched functions of the state (an
   the piecewise-linear a(xi) within a segment, the mean of the two slopes at a
   node), and the kinematic rows theta' = q, h' = V sin(theta - alpha) from
   geometry, as the coordinated controller takes them. g(x_n) is the airframe's,
-  the "known g" of the paper.
+  the "known g" of the paper, with the model's control-effectiveness residual if it has one.
 
 :class:`ErrorDynamics` turns a model and a trim (x_e, u_e, xi_e) into the
 tracking-error dynamics the ADP method works with, e = x_n - x_e,
@@ -141,7 +141,9 @@ class LearnedAdpModel:
         if model is None:
             raise AdpModelError("ADP with the learned model needs a model bundle")
         self.model = model
-        self.airframe = airframe
+        # g(x_n): the model's learned g (the file's with its control-effectiveness residual, if it has one)
+        scale = getattr(model, "control_airframe", None)
+        self.airframe = scale(airframe) if callable(scale) else airframe
         self._native = callable(getattr(model, "drift", None)) and callable(
             getattr(model, "drift_span_derivative", None))
         if not self._native and not all(callable(getattr(model, n, None)) for n in ("features", "a_at")):

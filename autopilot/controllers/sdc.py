@@ -40,7 +40,8 @@ A(x) (:meth:`SdcModel.at`)
     to rounding, and dividing rounding noise by a tiny x^T W x would only add noise.
     At x = 0 every node sits at the trim, so A(0) = dF/dx(0).
 
-B_u(x) = g(x_n) (throttle column per %). B_a(x) = Phi(x_n) (mode "paper", one
+B_u(x) = g(x_n) (throttle column per %), the learned g: the airframe file's with the model's
+control-effectiveness residual (:meth:`LearnedModel.control_airframe`). B_a(x) = Phi(x_n) (mode "paper", one
 column per entry of a) or Phi(x_n) D (mode "manifold"): D (n_a x r, orthonormal columns) spans
 the directions in which the adapted a_k move with xi (SVD of the centred a_k; r
 from the variance kept, capped). Columns are signed so that each coordinate
@@ -315,6 +316,9 @@ class SdcModel:
         if len(model.phi_layers) < 2:
             raise SdcError("the feature network must have at least one hidden tanh layer")
         self.model, self.airframe, self.mode = model, airframe, mode
+        # B_u = the learned g: the file's with the model's control-effectiveness residual (the file itself
+        # for a model without one), in the numpy and the compiled path alike
+        self.g_airframe = model.control_airframe(airframe)
         self.nodes, self.bias_removal, self.metric = nodes, bool(bias_removal), metric
         n_a = model.n_a
         self._rows = np.array(model.learned_rows)
@@ -426,7 +430,7 @@ class SdcModel:
         self._check_state(x_e, "trim state x_e")
         a_ref = self.a_of_span(xi_e)
         p_e = self.features(x_e)
-        g_e = np.array(control_matrix(self.airframe, x_e), dtype=float)
+        g_e = np.array(control_matrix(self.g_airframe, x_e), dtype=float)
         gu = g_e @ u_e
         res_ref = self._drift_at(x_e, p_e, a_ref) + gu
         # per learned row i: min sum w (a_i - a_ref_i)^2 s.t. s_i p_e . a_i = -(g u_e)_i
@@ -689,7 +693,7 @@ class SdcModel:
             raise SdcError(f"{what}: altitude {xn[4]} m is outside the atmosphere fit")
 
     def _aero_constants(self) -> None:
-        af = self.airframe
+        af = self.g_airframe
         cl, cm = af.aero["CLde"], af.aero["CMde"]
         self._k = (af.rho0_kg_m3, af.h_scale_km, af.rho_exponent, af.a_coeff, af.T0_K, af.lapse_K_km,
                    0.5 * af.wing_area_m2, af.mass_kg, af.thrust_per_pct_N, af.chord_m / af.Iy_kg_m2,

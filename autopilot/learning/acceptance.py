@@ -11,11 +11,13 @@ the learner never proposes what the vehicle would refuse on these grounds:
 4. a stored validation set, if present, is well formed; one must be present if the current model has one;
 5. on the CURRENT model's validation set: the candidate's as-flown error at most ``margin`` (relative)
    above the current model's, and above the error the set's own model scored on it (its anchor,
-   ``meta.validation.error``), so a chain of updates cannot drift away from it margin by margin.
+   ``meta.validation.error``), so a chain of updates cannot drift away from it margin by margin; an
+   online adaptation (new coefficients, the same basis) judged on the recent flight instead
+   (:func:`offline_verdict`'s ``flight_judged``).
 
 The error, here and on the vehicle's recent flight data, is :func:`as_flown_error`: each sample
-predicted with a(xi) at its span, RMSE per row divided by the current model's output scale,
-averaged over the rows the current model learns.
+predicted with a(xi) at its span (and the model's g residual, where the samples carry their inputs),
+RMSE per row divided by the current model's output scale, averaged over the rows the current model learns.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from morph_core.errors import MorphError
 from morph_core.trim import linearize
 
 from .bundle import BundleError
+from .dataset import row_inputs
 from .model import LearnedModel
 
 MAX_ABS_VALUE = 1e6
@@ -40,6 +43,9 @@ ENVELOPE_SPANS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 #: (1.14, 0.035, 1.66), room for an aircraft that differs from its file, none for a broken model
 DRIFT_BOUNDS = {0: ("V'", 10.0, "m/s^2"), 1: ("alpha'", 1.0, "rad/s"), 3: ("q'", 10.0, "rad/s^2")}
 VALIDATION_KEYS = ("validation.x", "validation.y", "validation.xi")
+#: optional: the inputs of the validation samples (``u``; ``u_sf`` those of the specific-force rows), without
+#: which a g residual cannot be judged there (sets recorded before the residual existed)
+VALIDATION_INPUT_KEYS = ("validation.u", "validation.u_sf")
 VALIDATION_PER_SPAN = 2000          # what `morph-gcs train` stores per span
 VALIDATION_MAX_SAMPLES = 50_000     # what a bundle may carry at most (about 2 MB in float32)
 DEFAULT_MARGIN = 0.1                # MDL_MARGIN's default
@@ -75,6 +81,7 @@ class Envelope:
                     where.append((v, h, xi))
         if not states:
             raise MorphError("no level-flight trim anywhere in the model acceptance envelope")
+        self.airframe = airframe
         self.x = np.array(states, dtype=float)
         self.xi = np.array(xis, dtype=float)
         self.where = where
@@ -148,25 +155,38 @@ def validation_set(model: LearnedModel) -> dict | None:
                          f"1 <= M <= {VALIDATION_MAX_SAMPLES}")
     if np.any((xi < 0) | (xi > 1)):
         raise MorphError("validation set spans must lie in [0, 1]")
-    return {"x": x.astype(float), "y": y.astype(float), "xi": xi.astype(float)}
+    out = {"x": x.astype(float), "y": y.astype(float), "xi": xi.astype(float)}
+    for key in VALIDATION_INPUT_KEYS:
+        if key in model.arrays:
+            u = np.asarray(model.arrays[key])
+            if u.shape != (m, 2):
+                raise MorphError(f"validation set {key} has shape {u.shape}, needs ({m}, 2)")
+            out[key.split(".", 1)[1]] = u.astype(float)
+    if "u_sf" in out and "u" not in out:
+        raise MorphError("validation set has validation.u_sf without validation.u")
+    return out
 
 
 def as_flown_error(model: LearnedModel, x: np.ndarray, xi: np.ndarray, y: np.ndarray,
-                   current: LearnedModel) -> float:
-    """Mean over the current model's learned rows of RMSE / the current model's output scale."""
+                   current: LearnedModel, U=None, airframe: Airframe | None = None) -> float:
+    """Mean over the current model's learned rows of RMSE / the current model's output scale; with the
+    samples' inputs ``U`` (per row, :func:`.dataset.row_inputs`) and the file ``airframe`` the model's g
+    residual is in the prediction."""
     rows = list(current.learned_rows)
     with _errstate():
-        err = (model.f_as_flown(x, xi) - y)[:, rows]
+        err = (model.y_as_flown(x, xi, U, airframe) - y)[:, rows]
         return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / current.y_scale))
 
 
 def compare_errors(candidate: LearnedModel, current: LearnedModel, samples: dict, margin: float,
-                   what: str, anchor: float | None = None) -> Check:
-    """The candidate against the current model on ``samples`` (x, y, xi): at most ``margin`` worse than the
-    current model, and than ``anchor`` (an error recorded earlier on the same samples) if given."""
+                   what: str, anchor: float | None = None, airframe: Airframe | None = None) -> Check:
+    """The candidate against the current model on ``samples`` (x, y, xi, and u if recorded): at most
+    ``margin`` worse than the current model, and than ``anchor`` (an error recorded earlier on the same
+    samples) if given. ``airframe``: the file whose g made y (the g residuals are judged with it)."""
+    U = row_inputs(samples) if "u" in samples else None
     try:
-        old = as_flown_error(current, samples["x"], samples["xi"], samples["y"], current)
-        new = as_flown_error(candidate, samples["x"], samples["xi"], samples["y"], current)
+        old = as_flown_error(current, samples["x"], samples["xi"], samples["y"], current, U, airframe)
+        new = as_flown_error(candidate, samples["x"], samples["xi"], samples["y"], current, U, airframe)
     except (FloatingPointError, ValueError, np.linalg.LinAlgError) as exc:
         return Check(f"could not score the candidate on {what}: {exc}")
     base = old if anchor is None else min(old, anchor)
@@ -180,7 +200,8 @@ def compare_errors(candidate: LearnedModel, current: LearnedModel, samples: dict
     return Check(metrics=metrics)
 
 
-def check_validation(candidate: LearnedModel, current: LearnedModel | None, margin: float) -> Check:
+def check_validation(candidate: LearnedModel, current: LearnedModel | None, margin: float,
+                     airframe: Airframe | None = None) -> Check:
     try:
         own = validation_set(candidate)
         reference = validation_set(current) if current is not None else None
@@ -191,7 +212,7 @@ def check_validation(candidate: LearnedModel, current: LearnedModel | None, marg
     if own is None:
         return Check("carries no validation set, and the current model has one (it must be copied forward)")
     check = compare_errors(candidate, current, reference, margin, "the current model's validation set",
-                           anchor=anchor_error(current))
+                           anchor=anchor_error(current), airframe=airframe)
     return Check(check.reason, {"validation": check.metrics} if check.metrics else None)
 
 
@@ -220,13 +241,35 @@ def candidate_model(meta: dict, arrays: dict, digest: str = "") -> LearnedModel:
         raise BundleError(f"the model's arrays overflow: {exc}") from None
 
 
+def same_basis(candidate: LearnedModel, current: LearnedModel | None) -> bool:
+    """Whether the candidate only changes the current model's coefficients (a, the g residual): the same
+    layout, spans, feature network and normalization, array for array."""
+    if current is None or candidate.meta.get("layout") != current.meta.get("layout") \
+            or not np.array_equal(candidate.xi, current.xi):
+        return False
+    names = {k for k in (*candidate.arrays, *current.arrays) if k.startswith(("phi.", "norm."))}
+    return all(k in candidate.arrays and k in current.arrays and np.array_equal(candidate.arrays[k], current.arrays[k])
+               for k in names)
+
+
 def offline_verdict(candidate: LearnedModel, current: LearnedModel | None, envelope: Envelope,
-                    margin: float = DEFAULT_MARGIN) -> Check:
+                    margin: float = DEFAULT_MARGIN, flight_judged: bool = False) -> Check:
     """Checks 2-5 of the module docstring, in order (check 1 is :func:`candidate_model`'s); the first that
-    fails is the reason."""
+    fails is the reason.
+
+    ``flight_judged``: the candidate will be judged on the vehicle's recent flight as well (armed, with
+    enough samples). A candidate that changes only coefficients (:func:`same_basis`: an online adaptation)
+    is then not held to the validation set (check 5): that set is the aircraft as it was when the model was
+    trained, the recent flight is the aircraft as it is, and adapting to the difference is the point. A new
+    basis (a retrain) is held to both."""
     metrics: dict = {}
+    skip_validation = flight_judged and same_basis(candidate, current)
+    if skip_validation:
+        metrics["validation"] = {"skipped": "coefficients only: judged on the recent flight"}
     for check in (lambda: check_coverage(candidate, current),
-                  lambda: check_drift(candidate, envelope), lambda: check_validation(candidate, current, margin)):
+                  lambda: check_drift(candidate, envelope),
+                  lambda: Check() if skip_validation else check_validation(candidate, current, margin,
+                                                                           envelope.airframe)):
         result = check()
         metrics.update(result.metrics or {})
         if not result.passed:
@@ -237,18 +280,29 @@ def offline_verdict(candidate: LearnedModel, current: LearnedModel | None, envel
 def validation_arrays(held: list[dict], per_span: int = VALIDATION_PER_SPAN) -> dict[str, np.ndarray]:
     """A bundle's validation set from held-out samples per span (dicts with x, y, xi): at most ``per_span``
     samples of each, spread evenly in time, stored as float32."""
-    xs, ys, xis = [], [], []
+    xs, ys, xis, us, usf = [], [], [], [], []
+    with_u = all("u" in d for d in held)
+    with_sf = with_u and all("u_sf" in d for d in held)
     for d in held:
         n = len(d["x"])
         idx = np.round(np.linspace(0, n - 1, min(n, per_span))).astype(int) if n else np.zeros(0, dtype=int)
         xs.append(np.asarray(d["x"])[idx])
         ys.append(np.asarray(d["y"])[idx])
         xis.append(np.full(len(idx), float(d["xi"])))
-    return {"validation.x": np.concatenate(xs).astype(np.float32),
-            "validation.y": np.concatenate(ys).astype(np.float32),
-            "validation.xi": np.concatenate(xis).astype(np.float32)}
+        if with_u:
+            us.append(np.asarray(d["u"])[idx])
+        if with_sf:
+            usf.append(np.asarray(d["u_sf"])[idx])
+    out = {"validation.x": np.concatenate(xs).astype(np.float32),
+           "validation.y": np.concatenate(ys).astype(np.float32),
+           "validation.xi": np.concatenate(xis).astype(np.float32)}
+    if with_u:
+        out["validation.u"] = np.concatenate(us).astype(np.float32)
+    if with_sf:
+        out["validation.u_sf"] = np.concatenate(usf).astype(np.float32)
+    return out
 
 
 def carried_validation(arrays: dict) -> dict[str, np.ndarray]:
     """The validation arrays of a bundle's arrays, to copy into a bundle made from it."""
-    return {k: arrays[k] for k in VALIDATION_KEYS if k in arrays}
+    return {k: arrays[k] for k in VALIDATION_KEYS + VALIDATION_INPUT_KEYS if k in arrays}

@@ -51,7 +51,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .model import DYNAMIC_ROWS, LAYOUT_VERSION
+from .dataset import row_inputs
+from .model import DYNAMIC_ROWS, G_TERMS, LAYOUT_VERSION, g_regressors, input_matrix
 
 N_STATE = 5
 PHI_HIDDEN = (64, 64, 32)
@@ -63,9 +64,9 @@ PRESETS = {
     # the default: the rows a span changes, trained to the accuracy the measurement allows
     "dynamic": {"rows": DYNAMIC_ROWS, "features": DEFAULT_FEATURES, "iterations": 3000, "gamma": None,
                 "lr_phi": 3e-3, "lr_final": 0.003, "polish_iterations": 200},
-    # paper Algorithm 1 exactly: all five rows, p = 5, ||a|| <= 10, constant learning rate
+    # paper Algorithm 1 exactly: all five rows, p = 5, ||a|| <= 10, constant learning rate, the file's g
     "paper": {"rows": ALL_ROWS, "features": 5, "iterations": 6000, "gamma": 10.0, "lr_phi": 1e-3,
-              "lr_final": 1.0, "polish_iterations": 0, "span_structure": "free"},
+              "lr_final": 1.0, "polish_iterations": 0, "span_structure": "free", "g_residual": False},
 }
 PHI_SIZES = (N_STATE, *PHI_HIDDEN, 5)      # the paper's phi
 SPAN_STRUCTURES = ("affine", "free")
@@ -97,6 +98,7 @@ class DaimlConfig:
     polish_iterations: int = 200       # full-batch L-BFGS steps on phi after the meta-training (0: none)
     polish_samples: int = 4000         # samples per span in that phase
     span_structure: str = "affine"     # final a_k (and the polish): "affine" a_k = a0 + xi_k a1, "free" per span
+    g_residual: bool = True            # learn the control-effectiveness residual c (model.G_TERMS) with a
     seed: int = 0
     threads: int = 1
 
@@ -131,23 +133,47 @@ def mlp(sizes, out: int | None = None) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | None) -> torch.Tensor:
-    """W (p x |R|) of the ridge least squares Y ~ phi W: the |R| p-unknown problem, block by block.
+def _solve_with_residual(G, PY, PZ=None, ZZ=None, ZY=None, ridge_c: float = 0.0):
+    """(W, c) of the normal equations [G x I, B; B^T, ZZ] [vec W; c] = [PY; ZY] with B from PZ.
+
+    G (q x q) is the features' Gram matrix, shared by the |R| learned rows; PY (q x |R|); PZ
+    (q x |R| x T), ZZ (T x T), ZY (T,) the cross terms of the g residual's T regressors (None: no
+    residual, c is None). c by its Schur complement, then W.
+    """
+    Ginv_PY = torch.linalg.solve(G, PY)
+    if PZ is None:
+        return Ginv_PY, None
+    q, n_r, T = PZ.shape
+    Ginv_PZ = torch.linalg.solve(G, PZ.reshape(q, n_r * T)).reshape(q, n_r, T)
+    S = ZZ - torch.einsum("qrt,qrs->ts", PZ, Ginv_PZ) + ridge_c * torch.eye(T, dtype=G.dtype)
+    c = torch.linalg.solve(S, ZY - torch.einsum("qrt,qr->t", PZ, Ginv_PY))
+    return Ginv_PY - torch.einsum("qrt,t->qr", Ginv_PZ, c), c
+
+
+def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | None,
+          Z_K: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(W, c): W (p x |R|) of the ridge least squares Y ~ phi W + Z c, c (T,) the g residual (None without
+    ``Z_K``, (K x |R| x T): the regressors of :func:`.model.g_regressors`, scaled as Y).
 
     The columns of W are the w_i; a = vec(W) = [w_1; ...]. One Gram matrix serves
     every learned row. ||a|| is capped at gamma (None: no cap).
     """
     p = phi_K.shape[1]
     G = phi_K.T @ phi_K + ridge * torch.eye(p, dtype=phi_K.dtype)
-    W = torch.linalg.solve(G, phi_K.T @ Y_K)
+    if Z_K is None:
+        W, c = _solve_with_residual(G, phi_K.T @ Y_K)
+    else:
+        W, c = _solve_with_residual(G, phi_K.T @ Y_K, torch.einsum("kq,krt->qrt", phi_K, Z_K),
+                                    torch.einsum("krt,krs->ts", Z_K, Z_K), torch.einsum("krt,kr->t", Z_K, Y_K), ridge)
     norm = torch.linalg.norm(W)
     if gamma is not None and norm > gamma:
         W = W * (gamma / norm)
-    return W
+    return W, c
 
 
-def adapt_line(feats, Ys, xi, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(W0, W1), each p x |R|: the least squares Y_k ~ phi_k (W0 + xi_k W1) over every span at once.
+def adapt_line(feats, Ys, xi, ridge: float, Zs=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """(W0, W1, c): W0, W1 each p x |R|, the least squares Y_k ~ phi_k (W0 + xi_k W1) + Z_k c over every
+    span at once (c None without ``Zs``: the g residual is one for the aircraft, whatever the span).
 
     The span structure the Table III fits have (f = f0 + xi f1): the spans share one line of
     coefficients, so what each span's data leave open the others pin down. Each span weighs
@@ -155,14 +181,23 @@ def adapt_line(feats, Ys, xi, ridge: float) -> tuple[torch.Tensor, torch.Tensor]
     """
     p = feats[0].shape[1]
     # the ridge as in :func:`adapt` (on a sum of squares), so it weighs the same per sample
-    G = ridge / (sum(len(f) for f in feats) / len(feats)) * torch.eye(2 * p, dtype=feats[0].dtype)
-    b = 0.0
-    for f, y, x in zip(feats, Ys, xi):
+    ridge_n = ridge / (sum(len(f) for f in feats) / len(feats))
+    G = ridge_n * torch.eye(2 * p, dtype=feats[0].dtype)
+    PY, PZ, ZZ, ZY = 0.0, 0.0, 0.0, 0.0
+    for k, (f, y, x) in enumerate(zip(feats, Ys, xi)):
         z = torch.cat([f, float(x) * f], dim=1)
         G = G + z.T @ z / len(z)
-        b = b + z.T @ y / len(z)
-    W = torch.linalg.solve(G, b)
-    return W[:p], W[p:]
+        PY = PY + z.T @ y / len(z)
+        if Zs is not None:
+            Z = Zs[k]
+            PZ = PZ + torch.einsum("kq,krt->qrt", z, Z) / len(z)
+            ZZ = ZZ + torch.einsum("krt,krs->ts", Z, Z) / len(z)
+            ZY = ZY + torch.einsum("krt,kr->t", Z, y) / len(z)
+    if Zs is None:
+        W, c = _solve_with_residual(G, PY)
+    else:
+        W, c = _solve_with_residual(G, PY, PZ, ZZ, ZY, ridge_n)
+    return W[:p], W[p:], c
 
 
 def a_from_W(W) -> np.ndarray:
@@ -197,6 +232,7 @@ class DaimlResult:
     norm: Normalization
     xi: np.ndarray
     a: np.ndarray                 # (n_conditions, |R| p), physical-unit scaling is in norm.y_scale
+    g_residual: np.ndarray | None = None    # (len(G_TERMS),) c, None when not learned
     history: list = field(default_factory=list)
     config: DaimlConfig | None = None
     seconds: float = 0.0
@@ -213,12 +249,28 @@ def _tensors(datasets, norm, rows):
     return X, Y
 
 
-def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progress=None,
-                alpha: float | None = None) -> DaimlResult:
-    """``datasets``: one dict per span with arrays x (N x 5), y (N x 5) and float xi.
+def residual_regressors(datasets, airframe, norm, rows) -> list[torch.Tensor]:
+    """Per span, the g residual's regressors Z (N x |R| x T) from its x and u and the file's g, scaled as Y."""
+    out = []
+    for d in datasets:
+        Z = g_regressors(input_matrix(airframe, d["x"]), row_inputs(d))[:, list(rows), :] / norm.y_scale[None, :, None]
+        out.append(torch.tensor(Z, dtype=DTYPE))
+    return out
 
-    Only the rows ``config.rows`` of y are learned.
+
+def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progress=None,
+                alpha: float | None = None, airframe=None) -> DaimlResult:
+    """``datasets``: one dict per span with arrays x (N x 5), y (N x 5), u (N x 2) and float xi.
+
+    Only the rows ``config.rows`` of y are learned. With ``config.g_residual`` and inputs u in every
+    dataset the control-effectiveness residual c is learned with the a (data without inputs say nothing
+    about g); ``airframe`` is the file whose g computed y (default: the autopilot's, as collect uses).
     """
+    learn_g = config.g_residual and all("u" in d for d in datasets)
+    if learn_g and airframe is None:
+        from morph_core.airframe import load_airframe
+        from .. import DEFAULT_AIRFRAME, data_path
+        airframe = load_airframe(data_path(DEFAULT_AIRFRAME))
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
@@ -227,6 +279,7 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     rows = list(config.rows)
     norm = Normalization.fit(np.vstack([d["x"] for d in datasets]), np.vstack([d["y"][:, rows] for d in datasets]))
     X, Y = _tensors(datasets, norm, rows)
+    Z = residual_regressors(datasets, airframe, norm, rows) if learn_g else None
     n = len(datasets)
     phi = mlp(phi_sizes(config.features)).to(DTYPE)
     h = mlp((config.features, H_HIDDEN), out=n).to(DTYPE)
@@ -249,9 +302,10 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
             ka = min(config.K, nk // 2)
             idx = rng.choice(nk, ka + min(config.B, nk - ka), replace=False)
             ia, ib = idx[:ka], idx[ka:]
-            W = adapt(phi(X[k][ia]), Y[k][ia], config.ridge, config.gamma)
+            W, c = adapt(phi(X[k][ia]), Y[k][ia], config.ridge, config.gamma, None if Z is None else Z[k][ia])
             fb = phi(X[k][ib])
-            mse = mse + ((fb @ W - Y[k][ib]) ** 2).mean()
+            pred = fb @ W if c is None else fb @ W + Z[k][ib] @ c
+            mse = mse + ((pred - Y[k][ib]) ** 2).mean()
             feats.append(fb)
             labels.append(torch.full((len(ib),), k, dtype=torch.long))
         mse = mse / n
@@ -275,22 +329,29 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     if config.polish_iterations > 0:
         t1 = time.monotonic()
         history.append({"polish_iterations": config.polish_iterations,
-                        "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng)})
+                        "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng, Z)})
         phases["polish"] = time.monotonic() - t1
     xi = np.array([float(d["xi"]) for d in datasets])
-    with torch.no_grad():   # the final a_k in float64, from every training sample
+    g_res = None
+    with torch.no_grad():   # the final a_k (and c) in float64, from every training sample
         phi64 = phi.to(torch.float64)
         feats = [phi64(X[k].double()) for k in range(n)]
+        Z64 = None if Z is None else [z.double() for z in Z]
         if config.span_structure == "affine":
-            W0, W1 = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge)
+            W0, W1, c = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge, Z64)
             a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
             largest = float(np.linalg.norm(a, axis=1).max())
             if config.gamma is not None and largest > config.gamma:
                 a *= config.gamma / largest          # the cap, with the a_k kept on one line
         else:
-            a = np.stack([a_from_W(adapt(feats[k], Y[k].double(), config.ridge, config.gamma)) for k in range(n)])
+            fits = [adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None if Z64 is None else Z64[k])
+                    for k in range(n)]
+            a = np.stack([a_from_W(W) for W, _ in fits])
+            c = None if Z64 is None else torch.stack([c for _, c in fits]).mean(0)   # one aircraft: their mean
+        if c is not None:
+            g_res = c.numpy().astype(np.float64)
         phi.to(DTYPE)
-    result = DaimlResult(phi, h, None, norm, xi, a, history, config)
+    result = DaimlResult(phi, h, None, norm, xi, a, g_res, history, config)
     if config.classifier_iterations > 0:
         t1 = time.monotonic()
         result.rho = train_classifier(result, datasets, config)
@@ -312,7 +373,7 @@ class _SpectralCap(nn.Module):
         return w * torch.clamp(self.bound * (1.0 - 1e-5) / torch.linalg.matrix_norm(w, ord=2), max=1.0)
 
 
-def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng) -> float:
+def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float:
     """Full-batch L-BFGS in float64 on sum_k mean ||Y_k - phi_k W_k(phi)||^2 (variable projection).
 
     W_k is the least squares of span k ("free"), or W0 + xi_k W1 from the line through all
@@ -329,17 +390,19 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng) -> float:
     picks = [rng.choice(len(x), min(config.polish_samples, len(x)), replace=False) for x in X]
     Xs = [X[k][i].double() for k, i in enumerate(picks)]
     Ys = [Y[k][i].double() for k, i in enumerate(picks)]
+    Zs = None if Z is None else [Z[k][i].double() for k, i in enumerate(picks)]
     opt = torch.optim.LBFGS(phi.parameters(), lr=1.0, max_iter=config.polish_iterations, history_size=50,
                             line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0)
 
     def objective():
         feats = [phi(x) for x in Xs]
         if config.span_structure == "affine":
-            W0, W1 = adapt_line(feats, Ys, xi, config.ridge)
-            Ws = [W0 + float(x) * W1 for x in xi]
+            W0, W1, c = adapt_line(feats, Ys, xi, config.ridge, Zs)
+            fits = [(W0 + float(x) * W1, c) for x in xi]
         else:
-            Ws = [adapt(f, y, config.ridge, None) for f, y in zip(feats, Ys)]
-        return sum(((f @ W - y) ** 2).mean() for f, W, y in zip(feats, Ws, Ys)) / len(Xs)
+            fits = [adapt(f, y, config.ridge, None, None if Zs is None else Zs[k]) for k, (f, y) in enumerate(zip(feats, Ys))]
+        preds = [f @ W if c is None else f @ W + Zs[k] @ c for k, (f, (W, c)) in enumerate(zip(feats, fits))]
+        return sum(((pr - y) ** 2).mean() for pr, y in zip(preds, Ys)) / len(Xs)
 
     def closure():
         opt.zero_grad()
@@ -397,10 +460,12 @@ def export_arrays(result: DaimlResult, span_map: str = "affine") -> tuple[dict, 
             arrays[f"{prefix}.{i}.bias"] = m.bias.detach().numpy().astype(np.float64)
     arrays.update({"norm.x_mean": result.norm.x_mean, "norm.x_std": result.norm.x_std,
                    "norm.y_scale": result.norm.y_scale, "a": result.a, "xi": result.xi})
+    if result.g_residual is not None:
+        arrays["g.residual"] = np.asarray(result.g_residual, dtype=np.float64)
     cfg = result.config or DaimlConfig()
     meta = {"kind": "daiml", "phi_sizes": list(phi_sizes(cfg.features)), "n_conditions": int(len(result.xi)),
             "layout": {"version": LAYOUT_VERSION, "learned_rows": list(cfg.rows), "features": int(cfg.features),
-                       "span_map": span_map},
+                       "span_map": span_map, **({"g_terms": list(G_TERMS)} if result.g_residual is not None else {})},
             "config": {**asdict(result.config), "rows": list(result.config.rows)} if result.config else None,
             "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
             "history": result.history[-5:]}

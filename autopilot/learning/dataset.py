@@ -95,7 +95,9 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
     ``measurement``: "specific_force", "derivative" or None (the best the log allows,
     :func:`measurement_of`). With the specific force the samples also carry it
     (``specific_force``, (M, 2): a_x, a_z in m/s^2), and rows 0 and 1 of xdot and y come
-    from it. Raises DatasetError when nothing usable remains.
+    from it, with the inputs the accelerometer saw (``u_sf``, (M, 2): the positions reported with the
+    sample; ``u`` is centred on the sample for the derivative's rows). Raises DatasetError when nothing
+    usable remains.
     """
     if measurement is None:
         measurement = measurement_of(cols)
@@ -110,7 +112,7 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
     act = np.column_stack([np.asarray(cols["elevator_rad"], dtype=float), np.asarray(cols["throttle_pct"], dtype=float)])
     span = np.asarray(cols["span"], dtype=float)
     SF = np.column_stack([np.asarray(cols[c], dtype=float) for c in SPECIFIC_FORCE_COLUMNS]) if with_sf else None
-    keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force",) if with_sf else ())
+    keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force", "u_sf") if with_sf else ())
     out = {k: [] for k in keys}
     half = SG_WINDOW // 2
     for seg in _segments(t, dt):
@@ -140,6 +142,7 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
             xdot_k[:, :2] = derivative_from_specific_force(airframe, xk, sf)
             y[:, :2] = xdot_k[:, :2] - np.einsum("mij,mj->mi", G[:, :2], ak)
             out["specific_force"].append(sf)
+            out["u_sf"].append(ak)
         out["t"].append(t[seg][keep])
         out["x"].append(xk)
         out["u"].append(uk)
@@ -256,7 +259,7 @@ def load_dataset(directory: str | Path, spans: list[float] | None = None) -> lis
 
 
 def _check_span_arrays(path, d: dict) -> None:
-    widths = {"t": 0, "x": 5, "u": 2, "xi": 0, "xdot": 5, "y": 5, "specific_force": 2}
+    widths = {"t": 0, "x": 5, "u": 2, "xi": 0, "xdot": 5, "y": 5, "specific_force": 2, "u_sf": 2, "sortie": 0}
     missing = [k for k in ("t", "x", "u", "xi", "xdot", "y") if k not in d]
     if missing:
         raise DatasetError(f"{path} lacks array(s) {', '.join(missing)}")
@@ -270,6 +273,15 @@ def _check_span_arrays(path, d: dict) -> None:
             raise DatasetError(f"{path}: array {k!r} has shape {v.shape} ({v.dtype}), expected {shape} floats")
         if not np.all(np.isfinite(v)):
             raise DatasetError(f"{path}: array {k!r} has non-finite values")
+
+
+def row_inputs(d: dict) -> np.ndarray:
+    """The inputs (M, 5, 2) each row of y was formed with: ``u_sf`` for the specific-force rows V' and alpha'
+    where the samples have it, ``u`` elsewhere."""
+    U = np.repeat(np.asarray(d["u"], dtype=float)[:, None, :], 5, axis=1)
+    if "u_sf" in d:
+        U[:, :2, :] = np.asarray(d["u_sf"], dtype=float)[:, None, :]
+    return U
 
 
 def measurement_notice(datasets: list[dict]) -> str | None:

@@ -3,9 +3,12 @@
 - ``SpanBuffers``: raw flight-log rows kept per span bin (the nearest span of the
   model's conditions), bounded, optionally appended to CSV files so a restarted
   learner keeps what it had.
-- Online adaptation: when a bin has enough new samples, a is refitted (ridge
-  least squares, microseconds per sample) on its most recent window, and a
-  bundle with that span's a_k replaced is proposed.
+- Online adaptation: every ``adapt_every`` new rows, the model's whole span map (the line
+  a(xi) = a0 + xi a1 of an affine bundle, the a_k of an interpolated one) and its g residual
+  are refitted (ridge least squares towards the current ones) to the most recent
+  ``adapt_window`` rows at whatever spans they were flown, each sample predicted at its own
+  span (:func:`.evaluate.adapt_span_map`), and that bundle is proposed. The vehicle judges it
+  on its own recent flight: the spans actually flown.
 - Retraining: DAIML on everything buffered (plus an optional offline dataset),
   on request or when enough new data has come. A retrain keeps the current bundle's
   validation set (an adaptation keeps every array but a).
@@ -27,8 +30,8 @@ from morph_core.errors import MorphError
 from ..flightlog import COLUMNS, REQUIRED_COLUMNS, SPECIFIC_FORCE_COLUMNS, FlightRing
 from .acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, carried_validation, offline_verdict
 from .bundle import BundleError, pack_bundle, unpack_bundle
-from .dataset import samples_from_flight, span_key
-from .evaluate import adapt_a
+from .dataset import row_inputs, samples_from_flight, span_key
+from .evaluate import PRIOR_WEIGHT, adapt_span_map, span_basis, span_coefficients
 from .model import LearnedModel
 
 _SPAN = COLUMNS.index("span")
@@ -42,6 +45,23 @@ def _pad_to_columns(rows: np.ndarray) -> np.ndarray:
     if rows.shape[1] == len(REQUIRED_COLUMNS) and list(COLUMNS[:len(REQUIRED_COLUMNS)]) == list(REQUIRED_COLUMNS):
         rows = np.hstack([rows, np.full((len(rows), len(SPECIFIC_FORCE_COLUMNS)), np.nan)])
     return rows
+
+
+def flight_rows(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """A flight batch's columns as rows in COLUMNS order, rows lacking a required value dropped; missing
+    specific-force columns (an older autopilot) are NaN."""
+    n = len(np.asarray(cols["time_s"]))
+    rows = np.column_stack([np.asarray(cols[c], dtype=float).reshape(n) if c in cols or c in REQUIRED_COLUMNS
+                            else np.full(n, np.nan) for c in COLUMNS])
+    return rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)]
+
+
+def rows_as_columns(rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Rows in time order as flight-log columns; the specific-force columns are left out unless every row
+    has them (then the derivative measures every row)."""
+    rows = rows[np.argsort(rows[:, _TIME], kind="stable")]
+    with_sf = bool(np.all(np.isfinite(rows[:, _SF])))
+    return {c: rows[:, i] for i, c in enumerate(COLUMNS) if with_sf or c not in SPECIFIC_FORCE_COLUMNS}
 
 
 class SpanBuffers:
@@ -78,10 +98,10 @@ class SpanBuffers:
 
         A batch without the specific-force columns (an older autopilot) is kept with NaN there.
         """
-        n = len(np.asarray(cols["time_s"]))
-        rows = np.column_stack([np.asarray(cols[c], dtype=float).reshape(n) if c in cols or c in REQUIRED_COLUMNS
-                                else np.full(n, np.nan) for c in COLUMNS])
-        rows = rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)]
+        return self.add_rows(flight_rows(cols))
+
+    def add_rows(self, rows: np.ndarray) -> np.ndarray:
+        """:meth:`add` for rows in COLUMNS order (:func:`flight_rows`)."""
         counts = np.zeros(len(self.bins), dtype=int)
         if not len(rows):
             return counts
@@ -101,16 +121,13 @@ class SpanBuffers:
 
     def columns(self, k: int, last: int | None = None, near: float | None = None) -> dict[str, np.ndarray]:
         """Bin k's rows in time order as flight-log columns; optionally only the last ``last``
-        rows and only those within ``near`` of the bin's span. The specific-force columns are
-        left out unless every selected row has them (then the derivative measures every row)."""
+        rows and only those within ``near`` of the bin's span (:func:`rows_as_columns`)."""
         rows = self._rings[k].rows()
         if last is not None:
             rows = rows[-last:]
         if near is not None:
             rows = rows[np.abs(rows[:, _SPAN] - self.bins[k]) <= near]
-        rows = rows[np.argsort(rows[:, _TIME], kind="stable")]
-        with_sf = bool(np.all(np.isfinite(rows[:, _SF])))
-        return {c: rows[:, i] for i, c in enumerate(COLUMNS) if with_sf or c not in SPECIFIC_FORCE_COLUMNS}
+        return rows_as_columns(rows)
 
     def counts(self) -> dict[str, int]:
         return {span_key(float(x)): len(r) for x, r in zip(self.bins, self._rings)}
@@ -118,31 +135,27 @@ class SpanBuffers:
 
 @dataclass
 class LearnerConfig:
-    adapt_every: int = 1000          # new rows in a bin before it is re-adapted (10 s at 100 Hz)
-    adapt_window: int = 3000         # the most recent rows used for the fit
+    adapt_every: int = 1000          # new rows (any span) before the span map is re-adapted (10 s at 100 Hz)
+    adapt_window: int = 6000         # the most recent rows used for the fit (60 s: what the vehicle judges on)
     adapt_min_samples: int = 300     # usable samples (after differentiation) needed for a fit
-    span_tolerance: float = 0.05     # rows farther than this from the bin's span are not used to adapt it
+    span_tolerance: float = 0.05     # a retrain's span sets take the rows within this of their span
     retrain_every: int = 30_000      # new rows (all bins) before a retrain starts by itself (0: only on request)
     retrain_min_samples: int = 1000  # usable samples a bin needs to take part in a retrain
     iterations: int | None = None    # meta-iterations of a retrain (None: the preset's)
     classifier_iterations: int = 2000
-    adapt_ridge: float = 0.1         # weight of the pull towards the bin's current a_k (normalized units)
+    adapt_ridge: float = PRIOR_WEIGHT   # pull towards the current span map and g residual (normalized units)
     margin: float = DEFAULT_MARGIN   # how much worse than the current model on its validation set (MDL_MARGIN)
 
 
-def with_a(meta: dict, arrays: dict, k: int, a_k: np.ndarray, info: dict, key: bytes | None) -> bytes:
-    """A bundle equal to (meta, arrays) but with condition k's a replaced.
-
-    The span map becomes "interpolate", so the adapted a_k is what flies at its span (a line
-    refitted through it would move it, and every other span's a with it).
-    """
+def with_span_map(meta: dict, arrays: dict, model: LearnedModel, theta: np.ndarray, c: np.ndarray, info: dict,
+                  key: bytes | None) -> bytes:
+    """A bundle equal to (meta, arrays) but with the span map's coefficients ``theta`` (:func:`.evaluate.span_basis`)
+    and, for a model that learns one, the g residual ``c``. The a_k become a(xi_k) of the new map, so the
+    bundle's own map (a line through points on a line, or the points themselves) flies exactly ``theta``."""
     arrays = dict(arrays)
-    a = np.array(arrays["a"], dtype=float)
-    a[k] = a_k
-    arrays["a"] = a
-    meta = dict(meta)
-    if isinstance(meta.get("layout"), dict):
-        meta["layout"] = {**meta["layout"], "span_map": "interpolate"}
+    arrays["a"] = span_basis(model, model.xi) @ theta
+    if model.learns_g:
+        arrays["g.residual"] = np.asarray(c, dtype=float)
     return pack_bundle({**meta, "update": info}, arrays, key)
 
 
@@ -155,7 +168,8 @@ class Learner:
         self.offline = offline or []
         self.set_base(*base)
         self.buffers = SpanBuffers(self.model.xi, directory=buffer_dir)
-        self._since_adapt = np.zeros(len(self.model.xi), dtype=int)
+        self.recent = FlightRing(config.adapt_window)          # the last rows at any span: what adapts
+        self._since_adapt = 0
         self.since_retrain = 0
         self.batches = 0
         self.adaptations = 0
@@ -171,48 +185,52 @@ class Learner:
 
     def add_batch(self, cols: dict[str, np.ndarray]) -> list[bytes]:
         """Buffer one batch; return the bundles (if any) an online adaptation proposes."""
-        counts = self.buffers.add(cols)
+        rows = flight_rows(cols)
+        counts = self.buffers.add_rows(rows)
+        self.recent.extend(rows)
         self.batches += 1
-        self._since_adapt += counts
+        self._since_adapt += len(rows)
         self.since_retrain += int(counts.sum())
-        proposals = []
-        for k in np.flatnonzero(self._since_adapt >= self.config.adapt_every):
-            self._since_adapt[k] = 0
-            blob = self.adapt(int(k))
-            if blob is not None:
-                proposals.append(blob)
-        return proposals
+        if self._since_adapt < self.config.adapt_every:
+            return []
+        self._since_adapt = 0
+        blob = self.adapt()
+        return [] if blob is None else [blob]
 
-    def adapt(self, k: int) -> bytes | None:
+    def adapt(self) -> bytes | None:
+        """The span map and g residual refitted to the recent rows (module docstring), as a bundle; None when
+        they hold too few usable samples."""
         cfg = self.config
-        cols = self.buffers.columns(k, last=cfg.adapt_window, near=cfg.span_tolerance)
-        if len(cols["time_s"]) < cfg.adapt_min_samples:
+        if len(self.recent) < cfg.adapt_min_samples:
             return None
         try:
-            s = samples_from_flight(cols, self.airframe)
+            s = samples_from_flight(rows_as_columns(self.recent.rows()), self.airframe)
         except MorphError:
             return None
         n = len(s["t"])
         if n < cfg.adapt_min_samples:
             return None
-        # pulled towards this span's current a_k: steady flight pins down only some directions of a
-        a_k = adapt_a(self.model, s["x"], s["y"], prior=self.model.a[k], weight=cfg.adapt_ridge)
-        if not np.all(np.isfinite(a_k)):
+        theta, c = adapt_span_map(self.model, s["x"], s["y"], s["xi"], row_inputs(s), self.airframe, cfg.adapt_ridge)
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(c))):
             return None
-        xi = float(self.model.xi[k])
-        info = {"kind": "online adaptation", "xi": xi, "samples": n, "parent": self.model.digest,
-                "flight_time_s": [float(s["t"][0]), float(s["t"][-1])], "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        spans = [float(s["xi"].min()), float(s["xi"].max())]
+        info = {"kind": "online adaptation", "span_map": self.model.span_map, "spans": spans, "samples": n,
+                "parent": self.model.digest, "flight_time_s": [float(s["t"].min()), float(s["t"].max())],
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
         self.adaptations += 1
-        self.last_adaptation = {"xi": xi, "samples": n, "change": float(np.linalg.norm(a_k - self.model.a[k]))}
-        return with_a(self.meta, self.arrays, k, a_k, info, self.key)
+        self.last_adaptation = {"spans": spans, "samples": n,
+                                "change": float(np.linalg.norm(theta - span_coefficients(self.model))),
+                                "g_residual": [float(v) for v in c]}
+        return with_span_map(self.meta, self.arrays, self.model, theta, c, info, self.key)
 
-    def screen(self, blob: bytes) -> Check:
-        """Whether the vehicle flying ``self.model`` would take ``blob`` on the checks that need no flight;
-        a refusal is counted (``withheld``) with its reason."""
+    def screen(self, blob: bytes, in_flight: bool = False) -> Check:
+        """Whether the vehicle flying ``self.model`` would take ``blob`` on the checks that need no flight
+        (``in_flight``: an online adaptation, which the vehicle judges on its recent flight); a refusal is
+        counted (``withheld``) with its reason."""
         try:
             meta, arrays, digest = unpack_bundle(blob, self.key)
             verdict = offline_verdict(candidate_model(meta, arrays, digest), self.model, self.envelope,
-                                      self.config.margin)
+                                      self.config.margin, flight_judged=in_flight)
         except BundleError as exc:
             verdict = Check(str(exc))
         if not verdict.passed:

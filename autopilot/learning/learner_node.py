@@ -259,7 +259,7 @@ class LearnerNode:
         return False
 
     def _propose(self, v: VehicleLearning, blob: bytes, kind: str) -> None:
-        screened = v.learner.screen(blob)
+        screened = v.learner.screen(blob, in_flight=kind == "online adaptation")
         if not screened.passed:
             log.log(logging.DEBUG if kind == "online adaptation" else logging.INFO,
                     "vehicle %d: %s withheld, the vehicle would refuse it: %s", v.sysid, kind, screened.reason)

@@ -12,6 +12,17 @@ The paper's layout (``paper`` preset: all five rows learned, p = 5, a in R^25) i
 same machinery with no kinematic rows. Older bundles, written before the layout was
 recorded, are that layout and load as such.
 
+Control effectiveness: x_n' = f(x_n, xi) + g(x_n) u with g the autopilot's airframe file's
+input matrix, corrected by three learned factors (``g_residual`` c, :data:`G_TERMS`): thrust over
+mass (the throttle column, V' and alpha' rows) x (1 + c_thrust), elevator lift (alpha' row) x
+(1 + c_lift), elevator moment (q' row) x (1 + c_moment). An aircraft whose thrust, mass or
+elevator derivatives CLde, CMde differ from its data sheet has exactly this g (up to the
+h- and Mach-terms of the derivative fits, scaled with the rest); it is control-affine, so
+the trims, the SDC factorization and the games take it as B_u = g (:meth:`control_airframe`:
+the file with those three quantities scaled). What it cannot represent: input effects the
+file has no entry for (elevator drag on V', a thrust-line moment on q'). Bundles without a
+residual (older ones, the paper preset) have c = 0: the file's g.
+
 Span dependence: ``a(xi)`` comes from the adapted a_k of the training spans, either the
 least-squares line a0 + xi a1 through them (span map "affine", the default: the
 Table III fits are affine in xi, so the truth drift is f0(x) + xi f1(x) and the ideal
@@ -33,15 +44,22 @@ spans (M,) or one span -> (M, 5); physical units, STATE_NAMES order):
 - :meth:`xi_estimate` (f, x): the paper's classifier (a softmax over the training spans),
   kept for ``csdre_paper``.
 - :meth:`f_as_flown` (x, xi): the drift with a at each sample's span, any number of
-  samples (the vehicle's validator and the learner use it).
+  samples (the vehicle's validator and the learner use it); :meth:`y_as_flown` (x, xi, u,
+  airframe) adds the g residual's part c Z(x, u) of y = x' - g_file(x) u.
+- :meth:`control_airframe` (airframe): the airframe whose ``control_matrix`` is the learned g.
 - Attributes: ``learned_rows`` (tuple of row indices), ``kinematic_rows``, ``p``
-  (features), ``n_a`` (length of a), ``span_map``, ``a`` (n_spans, n_a), ``xi``.
+  (features), ``n_a`` (length of a), ``span_map``, ``a`` (n_spans, n_a), ``xi``,
+  ``g_residual`` (3,), ``coverage`` (:class:`.coverage.Coverage` or None).
 """
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
+
+from morph_core.airframe import Airframe
+from morph_core.longitudinal import control_matrix
 
 from .bundle import BundleError, load_bundle, unpack_bundle
 from .defaults import REGENERATE
@@ -51,6 +69,10 @@ LAYOUT_VERSION = 2
 DYNAMIC_ROWS = (0, 1, 3)           # V', alpha', q': what a span changes
 KINEMATIC_ROWS = (2, 4)            # theta' = q, h' = V sin(theta - alpha): geometry
 SPAN_MAPS = ("affine", "interpolate")
+#: the control-effectiveness residual's terms, and the (row, input) entries of g each one scales
+G_TERMS = ("thrust", "elevator_lift", "elevator_moment")
+G_TERM_ENTRIES = {"thrust": ((0, 1), (1, 1)), "elevator_lift": ((1, 0),), "elevator_moment": ((3, 0),)}
+G_RESIDUAL_LIMIT = 0.9             # |c| < this: a factor 1 + c stays positive (a sign flip is another aircraft)
 _REGENERATE_HINT = "regenerate it with: " + " && ".join(REGENERATE)
 
 
@@ -67,7 +89,7 @@ def layout_of(meta: dict) -> dict:
     lay = meta.get("layout") if isinstance(meta, dict) else None
     if lay is None:
         return {"version": LAYOUT_VERSION, "learned_rows": list(range(N)), "features": None,
-                "span_map": "interpolate", "legacy": True}
+                "span_map": "interpolate", "legacy": True, "g_terms": None}
     if not isinstance(lay, dict):
         raise BundleError(f"bundle layout must be a table, got {type(lay).__name__}; {_REGENERATE_HINT}")
     if lay.get("version") != LAYOUT_VERSION:
@@ -84,7 +106,54 @@ def layout_of(meta: dict) -> dict:
     span_map = lay.get("span_map", "affine")
     if span_map not in SPAN_MAPS:
         raise BundleError(f"bundle layout: unknown span map {span_map!r} (known: {', '.join(SPAN_MAPS)})")
-    return {"version": LAYOUT_VERSION, "learned_rows": rows, "features": p, "span_map": span_map, "legacy": False}
+    g_terms = lay.get("g_terms")
+    if g_terms is not None and g_terms != list(G_TERMS):
+        raise BundleError(f"bundle layout: unknown g residual terms {g_terms!r} (this autopilot knows "
+                          f"{', '.join(G_TERMS)})")
+    return {"version": LAYOUT_VERSION, "learned_rows": rows, "features": p, "span_map": span_map, "legacy": False,
+            "g_terms": g_terms}
+
+
+def input_matrix(af: Airframe, x) -> np.ndarray:
+    """g(x) of an airframe for states (M, 5): (M, 5, 2), elevator column per rad, throttle column per %."""
+    x2 = np.asarray(x, dtype=float).reshape(-1, N)
+    rows = control_matrix(af, tuple(x2.T), lib=np)
+    out = np.zeros((len(x2), N, 2))
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            out[:, i, j] = v
+    return out
+
+
+def g_regressors(G: np.ndarray, u) -> np.ndarray:
+    """Z (M, 5, len(G_TERMS)): the part of g(x) u each term of the residual scales, for the file's g
+    ``G`` (M, 5, 2) and inputs ``u`` (M, 2) (elevator rad, throttle %) or per row (M, 5, 2) (a dataset's
+    :func:`.dataset.row_inputs`); c Z is the residual's x'."""
+    u = np.asarray(u, dtype=float)
+    U = u.reshape(-1, 1, 2) if u.ndim < 3 else u
+    U = np.broadcast_to(U, (len(G), N, 2))
+    Z = np.zeros((len(G), N, len(G_TERMS)))
+    for t, name in enumerate(G_TERMS):
+        for i, j in G_TERM_ENTRIES[name]:
+            Z[:, i, t] = G[:, i, j] * U[:, i, j]
+    return Z
+
+
+def scaled_airframe(af: Airframe, c) -> Airframe:
+    """``af`` with thrust per % x (1 + c_thrust), the CLde fit x (1 + c_lift), the CMde fit x (1 + c_moment):
+    its g(x) is the file's g with the residual c (G_TERMS order); the drift terms are not touched."""
+    c = [float(v) for v in c]
+    if not any(c):
+        return af
+
+    def scale(fit, k):
+        return replace(fit, const=fit.const * k, h_km=fit.h_km * k, mach=fit.mach * k, xi=fit.xi * k)
+    aero = dict(af.aero)
+    aero["CLde"] = scale(aero["CLde"], 1.0 + c[1])
+    aero["CMde"] = scale(aero["CMde"], 1.0 + c[2])
+    return replace(af, name=f"{af.name} [learned g: thrust x {1 + c[0]:.4f}, elevator lift x {1 + c[1]:.4f}, "
+                            f"elevator moment x {1 + c[2]:.4f}]",
+                   thrust_per_pct_N=af.thrust_per_pct_N * (1.0 + c[0]), aero=aero)
 
 
 def _mlp(layers, z: np.ndarray) -> np.ndarray:
@@ -144,6 +213,24 @@ class LearnedModel:
             raise BundleError("normalization scales must be positive")
         if self.rho_layers and (self.rho_layers[0][0].shape[1] != n_r + N or self.rho_layers[-1][0].shape[0] != n):
             raise BundleError(f"classifier must map {n_r + N} -> ... -> number of spans")
+        c = arrays.get("g.residual")
+        if (c is None) != (lay["g_terms"] is None):
+            raise BundleError("bundle layout and arrays disagree on the g residual (layout g_terms and array "
+                              "'g.residual' go together)")
+        if c is None:
+            c = np.zeros(len(G_TERMS))
+        elif c.shape != (len(G_TERMS),) or c.dtype.kind != "f":
+            raise BundleError(f"array 'g.residual' must be {len(G_TERMS)} floats ({', '.join(G_TERMS)}), has shape "
+                              f"{c.shape} ({c.dtype})")
+        elif np.any(np.abs(c) >= G_RESIDUAL_LIMIT):
+            raise BundleError(f"g residual {c.tolist()}: each factor must stay within +-{G_RESIDUAL_LIMIT:g} of 1 "
+                              "(a larger change is another aircraft, not this one mislabelled)")
+        #: control-effectiveness residual c (G_TERMS order): g = the file's g with these relative changes
+        self.g_residual = np.asarray(c, dtype=float)
+        #: whether the bundle's layout learns the residual (adaptation fits it only then)
+        self.learns_g = lay["g_terms"] is not None
+        from .coverage import Coverage       # (import here: coverage imports nothing of this module at load)
+        self.coverage = Coverage.from_bundle(meta, arrays)
         order = np.argsort(self.xi)
         self._xs, self._as = self.xi[order].astype(float), self.a[order].astype(float)
         # the least-squares line a0 + xi a1 through the a_k (used by span map "affine")
@@ -289,6 +376,25 @@ class LearnedModel:
             V, gam = x[0], x[2] - x[1]
             J[4] = (math.sin(gam), -V * math.cos(gam), V * math.cos(gam), 0.0, 0.0)
         return J
+
+    def control_airframe(self, af: Airframe) -> Airframe:
+        """The airframe whose g(x) is this model's learned g (``af`` itself when the residual is zero)."""
+        return scaled_airframe(af, self.g_residual)
+
+    def g_effect(self, x, u, af: Airframe) -> np.ndarray:
+        """(g_learned(x) - g_file(x)) u for states (M, 5) and inputs (M, 2) or per row (M, 5, 2): (M, 5)."""
+        x2 = np.asarray(x, dtype=float).reshape(-1, N)
+        if not len(x2) or not np.any(self.g_residual):
+            return np.zeros((len(x2), N))
+        return g_regressors(input_matrix(af, x2), u) @ self.g_residual
+
+    def y_as_flown(self, x, xi, u=None, af: Airframe | None = None) -> np.ndarray:
+        """What the model predicts for y = x' - g_file(x) u, with a at each sample's span: the drift plus
+        the g residual's part (left out without ``u`` and ``af``, e.g. a validation set recorded without u)."""
+        f = self.f_as_flown(x, xi)
+        if u is None or af is None:
+            return f
+        return f + self.g_effect(x, u, af)
 
     def f_as_flown(self, x, xi) -> np.ndarray:
         """The drift with a at each sample's span, (M, 5) for any M >= 0 (one state (5,) -> (1, 5))."""

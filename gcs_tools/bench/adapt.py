@@ -34,7 +34,7 @@ from morph_core.trim import trim_level
 
 from ..api import Sitl
 from ..learning.bus_tools import joined, query, verdict
-from ..learning.collect import EXCITATION
+from ..learning.plan import load_plan
 from . import paper, unknown
 
 VARIANT = "more-drag"
@@ -64,7 +64,7 @@ def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S,
     pending = [t for t in checkpoints_s if t > 0]
     verdicts: list[dict] = []
     t_start = time.monotonic()
-    with Sitl(controller=controller, params={**EXCITATION, "EXC_SEED": 7}, seed=0, speedup=speedup,
+    with Sitl(controller=controller, params=load_plan().excitation.params(7), seed=0, speedup=speedup,
               plant_args=["--airframe", str(plant_file)], learner=True,
               learner_args=["--adapt-every", str(adapt_every_s), "--retrain-every", "0"]) as sitl:
         g, keys = sitl.client, Keys(1)

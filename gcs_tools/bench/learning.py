@@ -16,10 +16,10 @@ import numpy as np
 
 from autopilot.learning.daiml import DaimlConfig, train_daiml
 from autopilot.learning.dataset import load_dataset
-from autopilot.learning.evaluate import split_in_time, spread
+from autopilot.learning.evaluate import hold_out, spread
 
 from ..learning.collect import DEFAULT_SPANS, collect
-from ..learning.train import HELD_OUT_FRACTION, report_markdown, train
+from ..learning.train import report_markdown, train
 
 GOAL_TRAINING_S = 180.0
 GOAL_TRAINED_NRMSE = 0.02      # adapted, held out, V' alpha' q', trained spans (data: 6 spans x 5 min)
@@ -36,7 +36,7 @@ def timed_training(data: Path, config: DaimlConfig, samples: int | None = None) 
     """DAIML + classifier on ``samples`` (default TIMED_SAMPLES) of the campaign's training part,
     spread evenly over each span."""
     samples = TIMED_SAMPLES if samples is None else samples
-    parts = [split_in_time(d, 1.0 - HELD_OUT_FRACTION)[0] for d in load_dataset(data)]
+    parts = [hold_out(d)[0] for d in load_dataset(data)]
     per_span = samples // len(parts)
     subsets = [{k: (v[spread(len(d["t"]), per_span)] if isinstance(v, np.ndarray) and len(v) == len(d["t"]) else v)
                 for k, v in d.items()} for d in parts]

@@ -11,24 +11,31 @@ from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.learning.acceptance import VALIDATION_PER_SPAN, as_flown_error, validation_arrays, validation_set
 from autopilot.learning.bundle import save_bundle
 from autopilot.learning.daiml import DaimlConfig, export_arrays, train_daiml
-from autopilot.learning.dataset import dataset_hash, load_dataset, measurement_notice
-from autopilot.learning.evaluate import ADAPT_FRACTION, adapt_a, score, split_in_time
-from autopilot.learning.model import LearnedModel
+from autopilot.learning.dataset import dataset_hash, load_dataset, measurement_notice, row_inputs
+from autopilot.learning.evaluate import ADAPT_FRACTION, HOLD_OUT_BLOCK_S, HOLD_OUT_EVERY, adapt, hold_out, score, split_in_time
+from autopilot.learning.coverage import Coverage
+from autopilot.learning.model import G_TERMS, LearnedModel
 from morph_core.airframe import Airframe, load_airframe
-from morph_core.longitudinal import drift
+from morph_core.longitudinal import derivatives
 from morph_core.trim import linearize
 
 COMPONENTS = ("V", "alpha", "theta", "q", "h")
 DYNAMIC = (0, 1, 3)
-HELD_OUT_FRACTION = 0.25      # the last quarter of every flight: never trained on
 PAPER_TRIM = (40.0, 5000.0, 0.2)   # V m/s, h m, xi: where the span effect B_xi is compared
 
 
 def airframe_truth(airframe: Airframe):
-    """truth(x (M, 5), xi scalar or (M,)) -> the airframe file's drift (M, 5): the floor's reference."""
-    def truth(x, xi):
+    """truth(x (M, 5), inputs per row (M, 5, 2), xi scalar or (M,)) -> x' of the airframe file's equations
+    (M, 5): the floor's reference (with the plant's own file, the true-g floor)."""
+    def truth(x, U, xi):
+        x = np.asarray(x, dtype=float).reshape(-1, 5)
         xi = np.broadcast_to(np.asarray(xi, dtype=float), (len(x),))
-        return np.array([drift(airframe, row, s) for row, s in zip(x, xi)]).reshape(len(x), 5)
+        out = np.empty((len(x), 5))
+        for rows, u in (((0, 1), U[:, 0, :]), ((2, 3, 4), U[:, 2, :])):   # each row with the inputs it was formed with
+            d = derivatives(airframe, tuple(x.T), u[:, 0], u[:, 1], xi, lib=np)
+            for i in rows:
+                out[:, i] = d[i]
+        return out
     return truth
 
 
@@ -45,7 +52,13 @@ def span_effect(model: LearnedModel, airframe: Airframe, target=PAPER_TRIM) -> d
 def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = None,
           report_dir: Path | None = None, log=print, compare: bool = False,
           test_dir: Path | None = None, reference: bool = True, airframe: Airframe | None = None) -> dict:
-    airframe = airframe or load_airframe(data_path(DEFAULT_AIRFRAME))
+    """DAIML on the dataset ``data_dir`` into the bundle ``out``; the report (held-out scores, coverage, ...).
+
+    ``airframe``: the plant's true airframe when the benchmark knows it (the floor is then the true-g
+    floor); default the autopilot's file, which is also the g that made y and that the g residual corrects.
+    """
+    design = load_airframe(data_path(DEFAULT_AIRFRAME))
+    airframe = airframe or design
     truth = airframe_truth(airframe)
     datasets = load_dataset(data_dir)
     notice = measurement_notice(datasets)
@@ -53,9 +66,9 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
         log(f"note: {notice}")
     train_parts, held = [], []
     for d in datasets:
-        early, late = split_in_time(d, 1.0 - HELD_OUT_FRACTION)
-        train_parts.append(early)
-        held.append(late)
+        trained, out_ = hold_out(d)
+        train_parts.append(trained)
+        held.append(out_)
     spans = ", ".join(f"{d['xi']:g}" for d in datasets)
     log(f"training on {sum(len(d['t']) for d in train_parts)} samples at spans {spans}; rows "
         f"{', '.join(COMPONENTS[i] for i in config.rows)} learned with p = {config.features}; "
@@ -68,7 +81,7 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
             bar = "#" * int(20 * (it + 1) / total)
             log(f"  [{bar:<20}] {it + 1}/{total}  mse {mse:.4g}  discriminator CE {ce:.3f}")
 
-    result = train_daiml(train_parts, config, progress=progress)
+    result = train_daiml(train_parts, config, progress=progress, airframe=design)
     meta, arrays = export_arrays(result)
     ref_seconds = None
     if reference:
@@ -80,20 +93,27 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
         arrays.update(ref_arrays)
     # The held-out samples travel with the model: a vehicle scores every later candidate on them.
     arrays.update(validation_arrays(held))
-    meta["validation"] = {"samples_per_span": VALIDATION_PER_SPAN, "source": "the held-out last quarter of "
-                          "every flight, spread evenly", "samples": int(len(arrays["validation.xi"]))}
+    meta["validation"] = {"samples_per_span": VALIDATION_PER_SPAN, "source": f"the held-out blocks (every "
+                          f"{HOLD_OUT_EVERY}th {HOLD_OUT_BLOCK_S:g} s of every flight), spread evenly",
+                          "samples": int(len(arrays["validation.xi"]))}
+    # where the model has data: the vehicle refuses targets far from it
+    meta["coverage"], cov_arrays = Coverage.from_datasets(train_parts).to_bundle()
+    arrays.update(cov_arrays)
     model = LearnedModel(meta, arrays)
     val = validation_set(model)
-    meta["validation"]["error"] = as_flown_error(model, val["x"], val["xi"], val["y"], model)   # the anchor
+    meta["validation"]["error"] = as_flown_error(model, val["x"], val["xi"], val["y"], model,   # the anchor
+                                                 row_inputs(val) if "u" in val else None, design)
     report = {"layout": meta["layout"], "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
               "reference_seconds": ref_seconds,
               "data_sha256": dataset_hash(data_dir),
               "measurement": {f"{d['xi']:g}": d["measurement"] for d in datasets},
-              "held_out": score(model, held, truth=truth),
-              "span_effect": span_effect(model, airframe), "line_residual": model.line_residual}
+              "held_out": score(model, held, truth=truth, airframe=design),
+              "span_effect": span_effect(model, airframe), "line_residual": model.line_residual,
+              "g_residual": dict(zip(G_TERMS, map(float, model.g_residual))),
+              "coverage": model.coverage.summary() if model.coverage is not None else None}
     if test_dir is not None:
         unseen = load_dataset(test_dir)
-        report["unseen_spans"] = score(model, unseen, truth=truth)
+        report["unseen_spans"] = score(model, unseen, truth=truth, airframe=design)
         log(f"scored spans training never saw: {', '.join(report['unseen_spans']['spans'])}")
     meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "data_sha256": report["data_sha256"],
                  "metrics": _metrics(report)})
@@ -103,7 +123,7 @@ def train(data_dir: Path, out: Path, config: DaimlConfig, key: bytes | None = No
         report["comparisons"] = _compare(train_parts, held, result.norm, config, log)
     if report_dir is not None:
         write_report(report, report_dir)
-        plot_fit(model, held, report_dir / "fit.png")
+        plot_fit(model, held, report_dir / "fit.png", design)
     return report
 
 
@@ -131,7 +151,7 @@ def _compare(train_parts, held, norm, config: DaimlConfig, log) -> dict:
     for i, (name, cfg, alpha) in enumerate(alternatives):
         log(f"comparison {i + 1}/{len(alternatives) + 1}: {name}")
         res = train_daiml(train_parts, cfg, alpha=alpha)
-        out[name] = score(LearnedModel(*export_arrays(res)), held)["spans"]
+        out[name] = score(LearnedModel(*export_arrays(res)), held, airframe=load_airframe(data_path(DEFAULT_AIRFRAME)))["spans"]
     log(f"comparison {len(alternatives) + 1}/{len(alternatives) + 1}: one network f(x) for every span")
     predict, _ = train_regressor(train_parts, norm.x_mean, norm.x_std, False, config)
     out["plain_f_of_x"] = score_predictor(predict, held, ADAPT_FRACTION)
@@ -182,7 +202,8 @@ def report_markdown(report: dict) -> str:
     lay = report.get("layout", {})
     rows = ", ".join(COMPONENTS[i] for i in lay.get("learned_rows", range(5)))
     lines = [f"Learned rows: {rows}; p = {lay.get('features')}; span map {lay.get('span_map')}. "
-             f"Protocol: {report['held_out']['protocol']}; held out: the last quarter of every flight.", "",
+             f"Protocol: {report['held_out']['protocol']}; held out: every {HOLD_OUT_EVERY}th block of "
+             f"{HOLD_OUT_BLOCK_S:g} s of every flight.", "",
              "Held out, trained spans (adapted on the whole window):", ""]
     lines += _span_rows(report["held_out"]) + ["", "Cases, trained spans:", ""] + _cases_table(report["held_out"])
     if "unseen_spans" in report:
@@ -210,14 +231,15 @@ def report_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_fit(model: LearnedModel, held: list[dict], path: Path) -> Path:
-    """Measured y against the adapted prediction, per component and span (like the paper's Fig. 3)."""
+def plot_fit(model: LearnedModel, held: list[dict], path: Path, airframe: Airframe | None = None) -> Path:
+    """Measured y against the adapted prediction, per component and span (like the paper's Fig. 3);
+    ``airframe``: the file whose g made y (for the g residual)."""
     from ..plots import plt
     fig, axes = plt.subplots(len(COMPONENTS), len(held), figsize=(3 * len(held), 9), squeeze=False)
     for j, d in enumerate(held):
         early, late = split_in_time(d, ADAPT_FRACTION)
-        a = adapt_a(model, early["x"], early["y"])
-        pred = model.f(late["x"], a)
+        fit = adapt(model, early["x"], early["y"], row_inputs(early), airframe)
+        pred = fit.predict(model, late["x"], row_inputs(late), airframe)
         for i, c in enumerate(COMPONENTS):
             ax = axes[i][j]
             ax.plot(late["t"], late["y"][:, i], lw=0.8, label="measured y")
