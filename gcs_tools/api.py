@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from morph_core.mission_item import MissionItem
 from sitl_plant.recorder import ALL_COLUMNS, truth_columns_from_csv
 
 from .client.fly import FlightSummary, fly_mission
-from .client.gcs_client import GcsClient, GcsError
+from .client.gcs_client import LOST_AFTER_S, GcsClient, GcsError
 from .sitl.stack import Security, SitlStack
 
 READY_TIMEOUT_S = 15.0
@@ -35,7 +35,8 @@ STALL_S = 15.0
 
 @dataclass(frozen=True)
 class ScenarioResult:
-    """The paper's scenario as flown: the cost J of DESIGN section 7 and the truth it was computed on."""
+    """A scenario as flown on a :class:`Sitl`: the cost J of DESIGN section 7, every metric of the one
+    extractor (docs/metrics.md), and the truth they were computed on."""
 
     controller: str
     seconds: float
@@ -43,6 +44,7 @@ class ScenarioResult:
     settle_time_s: float | None                # within 0.5 m/s and 1 m from then on (None: never)
     final_error: dict                          # airspeed_m_s, alt_m
     truth: dict[str, np.ndarray]               # truth-log columns over [0, seconds]
+    metrics: dict                              # gcs_tools.scenarios.metrics.extract: J, J_total, limits, failure
 
 
 def read_truth_rows(path: Path) -> dict[str, np.ndarray]:
@@ -52,17 +54,6 @@ def read_truth_rows(path: Path) -> dict[str, np.ndarray]:
     if not complete:
         return {c: np.zeros(0) for c in ALL_COLUMNS}
     return truth_columns_from_csv(complete, str(path))
-
-
-def _scenario_trim():
-    """The target's trim in the autopilot's own airframe file, as the benchmark takes it."""
-    from autopilot import DEFAULT_AIRFRAME, data_path
-    from autopilot.trim_cache import TrimCache
-    from morph_core.airframe import load_airframe
-
-    from .bench import paper
-    return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME))).get(
-        paper.TARGET.airspeed_m_s, paper.TARGET.alt_m, paper.XI_E).trim
 
 
 class Sitl:
@@ -77,14 +68,17 @@ class Sitl:
     more flags of ``sitl-plant run`` / ``morph-autopilot``; ``signing_key_file``:
     the autopilot signs and checks every MAVLink frame with this key, and so
     does the client; ``truth_log``: where the plant writes its truth log (.csv,
-    kept after the block; default a temporary file). ``plant``, ``autopilot``
-    and ``learner`` are the child processes, ``state_dir`` the autopilot's.
+    kept after the block; default a temporary file); ``connect=False``: no
+    client (``client`` is None), the autopilot has only the GCS links of
+    ``autopilot_args``. ``plant``, ``autopilot`` and ``learner`` are the child
+    processes, ``state_dir`` the autopilot's.
     """
 
     def __init__(self, *, controller: str | None = None, params: dict[str, float] | None = None, seed: int = 0,
                  speedup: float | None = None, learner: bool = False, learner_args: list[str] = (), sysid: int = 1,
                  ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 signing_key_file: str | Path | None = None, truth_log: str | Path | None = None):
+                 signing_key_file: str | Path | None = None, truth_log: str | Path | None = None,
+                 connect: bool = True):
         self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
         self.directory = Path(self._tmp.name)
         self.truth_path = Path(truth_log) if truth_log is not None else self.directory / "truth.csv"
@@ -98,15 +92,20 @@ class Sitl:
                 from morph_core.signing import read_key_file
                 signing_key_file = Path(signing_key_file)
                 key = read_key_file(signing_key_file)
-            self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key)
+            # a client that knows when the vehicle is gone: any wait raises VehicleLost then
+            if connect:
+                self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key,
+                                        lost_after_s=LOST_AFTER_S)
+            gcs = [f"udpout:127.0.0.1:{self.client.local_port}"] if connect else []
             a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
             self.stack = SitlStack(sim_port=0, speedup=speedup, seed=seed, controller=controller,
-                                   gcs=[f"udpout:127.0.0.1:{self.client.local_port}"], default_gcs=ground_stations,
+                                   gcs=gcs, default_gcs=ground_stations,
                                    state_dir=self.directory / "state", learner=learner, learner_args=learner_args,
                                    sysid=sysid, plant_args=["--log", str(self.truth_path), *plant_args],
                                    autopilot_args=[*a_args, *autopilot_args],
                                    security=Security(signing_key_file=signing_key_file))
-            self.client.wait_ready(READY_TIMEOUT_S)
+            if connect:
+                self.client.wait_ready(READY_TIMEOUT_S)
         except BaseException:
             self.stop()
             raise
@@ -132,7 +131,8 @@ class Sitl:
         """A new autopilot process on the same plant and state directory (``autopilot_args``: these extra
         flags instead of the ones given at start); the client waits until it is heard."""
         self.stack.restart_autopilot(autopilot_args)
-        self.client.wait_ready(READY_TIMEOUT_S)
+        if self.client is not None:
+            self.client.wait_ready(READY_TIMEOUT_S)
 
     def guided_to(self, airspeed_m_s: float, alt_m: float) -> None:
         """GUIDED at this target (DO_CHANGE_SPEED, DO_CHANGE_ALTITUDE), then armed: the flight starts."""
@@ -155,36 +155,66 @@ class Sitl:
 
     def fly_mission(self, mission: str | Path | list[MissionItem], timeout_s: float = 600.0,
                     log=lambda line: None) -> FlightSummary:
-        """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize."""
+        """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize; a refused upload
+        raises GcsRefused with the vehicle's reason, a flight that cannot complete (the vehicle lost, a target
+        refused) says why in ``summary.failure``."""
         from .client.missionfile import load_mission
         items = load_mission(mission) if isinstance(mission, (str, Path)) else list(mission)
         return fly_mission(self.client, items, timeout_s=timeout_s, log=log)
 
-    def fly_scenario(self, seconds: float = 60.0) -> ScenarioResult:
-        """The paper's scenario (DESIGN section 7): from x_n(0) to 40 m/s, 5000 m in GUIDED, ``seconds`` long.
+    def fly_scenario(self, seconds: float | None = None, scenario="paper") -> ScenarioResult:
+        """Fly a scenario on this SITL: its targets as the timed mission of :func:`gcs_tools.scenarios.fly`,
+        in AUTO, with its reference (error clipping) and vehicle parameters, ``seconds`` long (default its
+        duration); J and every metric by the one extractor.
 
-        Only on a vehicle that has not flown yet (the plant still at x_n(0)).
-        The error clipping is off while it flies, as in ``morph-gcs bench
-        paper``; afterwards the vehicle keeps flying GUIDED.
+        ``scenario``: a shipped name, a file or a :class:`gcs_tools.scenarios.Scenario`. The plant is this
+        SITL's own (its settings, noise and airframe): the scenario must start where this plant does, so
+        only on a vehicle that has not flown yet. Afterwards the parameters the flight set are put back and
+        the vehicle holds the last target in GUIDED (the scenario's mission stays uploaded). For a scenario
+        with plant settings, a wind or an airframe of its own use :func:`gcs_tools.scenarios.fly`.
         """
-        from .bench import paper
+        from .scenarios import Scenario, load_scenario, mission_items
+        from .scenarios.airframes import load_plant_airframe
+        from .scenarios.flight import scenario_params, truth_trims
+        from .scenarios.metrics import extract
+        s = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        if seconds is not None:
+            s = replace(s, duration_s=float(seconds))
         g = self.client
         hb = g.wait_heartbeat(5.0)
-        if hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED or len(self.truth()["time_s"]) > 1:
-            raise MorphError("the paper's scenario starts from x_n(0): fly it first, on a Sitl that has not flown")
-        saved = {name: g.param_get(name).value for name, _ in (p.split("=") for p in paper.NO_CLIPPING)}
-        for name in saved:
-            g.param_set(name, 0.0)
-        self.guided_to(paper.TARGET.airspeed_m_s, paper.TARGET.alt_m)
-        self._wait_vehicle_time(seconds + 1.5)
-        cols = self._truth_until(seconds)
+        start = self.truth()
+        if hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED or len(start["time_s"]) > 1:
+            raise MorphError(f"a scenario starts from x_n(0), the plant's initial state: fly {s.name} first, on a "
+                             "Sitl that has not flown")
+        here = tuple(float(start[c][0]) for c in ("V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m")
+                     if len(start[c]))     # the plant writes its log by the hundred rows: it may show none yet
+        if here and not np.allclose(here, s.plant.initial.state, rtol=0, atol=1e-9):
+            raise MorphError(f"this SITL's plant starts at {here}, the scenario {s.name} at "
+                             f"{s.plant.initial.state}: fly it with gcs_tools.scenarios.fly instead")
+        trims = truth_trims(s, load_plant_airframe(s.airframe))
+        own = scenario_params(s)
+        saved = {name: g.param_get(name).value for name in own}
+        for name, value in own.items():
+            g.param_set(name, value)
+        g.mission_upload(mission_items(s))
+        g.set_mode("AUTO")
+        g.arm(force=True)
+        self._wait_vehicle_time(s.duration_s + 1.5)
+        cols = self._truth_until(s.duration_s)
         for name, value in saved.items():
             g.param_set(name, value)
-        keep = cols["time_s"] <= seconds + 1e-9
+        last = s.targets[-1]                      # after the window: hold the last target in GUIDED
+        g.set_mode("GUIDED")
+        g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, last.airspeed_m_s)
+        g.command(M.MAV_CMD_DO_CHANGE_ALTITUDE, last.alt_m)
+        keep = cols["time_s"] <= s.duration_s + 1e-9
         cols = {k: v[keep] for k, v in cols.items()}
-        c = paper.cost(cols, _scenario_trim(), seconds)
-        return ScenarioResult(controller=self.controller or "default", seconds=seconds, cost=c["cost"],
-                              settle_time_s=c["settle_time_s"], final_error=c["final_error"], truth=cols)
+        m = extract(cols, s, trims)
+        settle = m["settle_time_s"]
+        return ScenarioResult(controller=self.controller or "default", seconds=s.duration_s, cost=m["J"],
+                              settle_time_s=None if math.isnan(settle) else settle,
+                              final_error={"airspeed_m_s": m["final_airspeed_error_m_s"],
+                                           "alt_m": m["final_alt_error_m"]}, truth=cols, metrics=m)
 
     def _wait_vehicle_time(self, t_s: float) -> None:
         """Until ``t_s`` simulated seconds have flown since arming; an error if the clock stops moving."""
