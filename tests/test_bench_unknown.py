@@ -66,6 +66,22 @@ def test_summary_and_goals():
                       "variants": variants, "summary": s, "goals": g})
 
 
+
+def test_the_floor_goal_takes_the_worst_row_of_every_learned_variant():
+    def learned(name, ratios):
+        rows = {r: {"adapted_max": 0.1 * k, "floor_max": 0.1 * k / k2, "ratio": k2} for r, k, k2 in
+                zip(("V", "alpha", "q"), (1, 2, 3), ratios)}
+        return {"variant": name, "model": {"held_out_nrmse": {"per_row": rows}},
+                "controllers": {"csdre_manifold": _flown(2400, 52, 0.01, 0.02)}}
+    variants = [learned("a", (1.2, 1.9, 1.5)), learned("b", (1.0, 1.1, 1.3))]
+    g = unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]
+    assert g["met"] and g["worst_ratio"] == {"a": 1.9, "b": 1.3}
+    variants[1]["model"]["held_out_nrmse"]["per_row"]["q"]["ratio"] = 2.01
+    assert not unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]["met"]
+    del variants[1]["model"]                 # a variant without the floor cannot meet it
+    assert not unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]["met"]
+
+
 @pytest.mark.parametrize("spec", ["nope", "seed:x", "seed:", ""])
 def test_bad_family_refused(spec):
     with pytest.raises(MorphError):

@@ -172,6 +172,9 @@ def test_scores_report_every_case(model, airframe):
     assert s["floor"]["nrmse"] == pytest.approx([0.0] * 5, abs=1e-12)      # y is the truth here
     assert set(s["span_estimate"]) >= {"projection", "classifier"} and r["learned_rows"] == [0, 1, 3]
     assert r["summary"]["adapted"]["max"] >= r["summary"]["adapted"]["mean"]
+    per_row = r["summary"]["per_row"]
+    assert set(per_row) == {"V", "alpha", "q"} and per_row["q"]["adapted_max"] == pytest.approx(s["nrmse"][3])
+    assert per_row["V"]["floor_max"] == pytest.approx(0.0, abs=1e-12) and per_row["V"]["ratio"] == float("inf")
 
 
 def test_older_bundle_without_a_layout_loads_as_the_papers_layout(bundles):

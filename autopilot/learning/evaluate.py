@@ -310,12 +310,26 @@ def summarize(spans: dict, rows) -> dict:
         out["reference"] = agg([[s["reference"]["nrmse"][i] for i in dyn] for s in spans.values()])
     if all(s.get("floor", {}).get("nrmse") for s in spans.values()) and spans:
         out["floor"] = agg([[s["floor"]["nrmse"][i] for i in dyn] for s in spans.values()])
+        out["per_row"] = per_row_against_floor(spans, dyn)
     counts = sorted({r["adapt_samples"] for s in spans.values() for r in s["by_samples"]})
     out["by_samples"] = [{"adapt_samples": n, **agg([[r["nrmse"][i] for i in dyn] for s in spans.values()
                                                      for r in s["by_samples"] if r["adapt_samples"] == n])}
                          for n in counts]
     out["span_error_max"] = {k: float(max(s["span_error"][k] for s in spans.values()))
                              for k in next(iter(spans.values()))["span_error"]} if spans else {}
+    return out
+
+
+def per_row_against_floor(spans: dict, rows, names=("V", "alpha", "theta", "q", "h")) -> dict:
+    """Per learned row: the adapted nRMSE's and the floor's max over spans, and their ratio (the model's
+    error in units of what the measurement alone leaves: 1 is as good as the truth model scored on the
+    same samples)."""
+    out = {}
+    for i in rows:
+        adapted = max(s["nrmse"][i] for s in spans.values())
+        floor = max(s["floor"]["nrmse"][i] for s in spans.values())
+        out[names[i]] = {"adapted_max": float(adapted), "floor_max": float(floor),
+                         "ratio": float(adapted / floor) if floor > 0 else float("inf")}
     return out
 
 

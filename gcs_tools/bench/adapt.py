@@ -2,11 +2,11 @@
 
 One variant of the airframe (:mod:`morph_core.perturb`) as the plant; the autopilot on its nominal file
 with the shipped (nominal-trained) model, GUIDED at the paper's target with the data campaign's
-excitation, flown by ``flight_controller`` (default ``lqr_fixed_span``: the span held at 0.2, one of the
-model's spans; with ``csdre_manifold`` the span wanders between them and the adaptation of one span's a_k
-is refused or buys nothing, README); ``morph-learner`` adapting as it does by default (a refit of the nearest span's
-a_k on the last 30 s, proposed to the vehicle, which accepts it only if it predicts the recent flight
-better). The plant runs in real time at ``speedup`` (not lockstep: the learner works on the wall
+excitation, flown by ``flight_controller`` (default ``csdre_manifold``: the span moves with the game, between
+the model's training spans; ``lqr_fixed_span`` holds it at 0.2); ``morph-learner`` adapting as it does by
+default (the whole span map and the g residual refitted to the recent rows at whatever spans they were
+flown, proposed to the vehicle, which accepts it only if it predicts its recent flight, at the spans
+actually flown, better). The plant runs in real time at ``speedup`` (not lockstep: the learner works on the wall
 clock, and in lockstep the flight would outrun it), so this benchmark is not bit-repeatable.
 
 At each checkpoint (simulated seconds of adapted flight) the vehicle's model is fetched
@@ -41,9 +41,10 @@ VARIANT = "more-drag"
 CHECKPOINTS_S = (0.0, 60.0, 180.0)
 SPEEDUP = 4.0
 ADAPT_EVERY_S = 10.0          # morph-learner's default
-GOAL_WITHIN_PCT = 10.0
+GOAL_WITHIN_PCT = 5.0
+GOAL_ACCEPTED = 0.8            # at least this share of the proposals accepted
 CONTROLLER = "csdre_manifold"          # flies the scenario
-FLIGHT_CONTROLLER = "lqr_fixed_span"    # flies the adapted flight: the span held at LQR_XI (0.2), a training span
+FLIGHT_CONTROLLER = "csdre_manifold"    # flies the adapted flight: the span moves
 
 
 def _fly(snapshot: Path, plant_file: Path, truth) -> dict:
@@ -149,8 +150,10 @@ def run(variant: str = VARIANT, checkpoints_s=CHECKPOINTS_S, speedup: float = SP
         last = out["checkpoints"][-1] if out["checkpoints"] else {}
         if "cost" in c and "cost" in last:
             gap = 100.0 * (last["cost"] / c["cost"] - 1.0)
-            out["goal"] = {"within_pct": GOAL_WITHIN_PCT, "gap_pct": gap, "met": gap <= GOAL_WITHIN_PCT,
-                           "after_s": last["t_s"]}
+            share = last["accepted"] / max(1, last["accepted"] + last["refused"])
+            out["goal"] = {"within_pct": GOAL_WITHIN_PCT, "gap_pct": gap, "after_s": last["t_s"],
+                           "accepted_share": share, "accepted_goal": GOAL_ACCEPTED,
+                           "met": gap <= GOAL_WITHIN_PCT and share >= GOAL_ACCEPTED}
     return out
 
 
@@ -177,6 +180,12 @@ def markdown(r: dict) -> str:
                      f"| {off['final_error']['airspeed_m_s']:+.3f} m/s | {off['final_error']['alt_m']:+.2f} m | | | |")
     g = r.get("goal")
     if g:
+        share = g.get("accepted_share")
         lines += ["", f"After {g['after_s']:g} s of adapted flight J is {g['gap_pct']:+.1f} % from the offline "
-                  f"model's (goal: within {g['within_pct']:g} %): {'met' if g['met'] else 'not met'}."]
+                  f"model's (goal: within {g['within_pct']:g} %)"
+                  + ("" if share is None else f", {100 * share:.0f} % of the proposals accepted (goal: at least "
+                     f"{100 * g['accepted_goal']:.0f} %)") + f": {'met' if g['met'] else 'not met'}."]
+    refused = [vd for vd in r.get("verdicts", []) if not vd.get("accepted")]
+    if refused:
+        lines += ["", "Refused proposals:", ""] + [f"- {vd.get('reason')}" for vd in refused[:20]]
     return "\n".join(lines) + "\n"

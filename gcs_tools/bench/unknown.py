@@ -37,6 +37,7 @@ from . import paper
 from .unknown_defaults import FAMILY, ITERATIONS, MINUTES_PER_SPAN, POLISH
 
 GOAL_SAVING_PCT = 45.0
+GOAL_FLOOR_RATIO = 2.0      # held-out adapted nRMSE at most this times the true-g floor, every learned row
 GOAL_V_M_S, GOAL_H_M = 0.05, 0.1
 BASELINE = "lqr_fixed_span"
 COORDINATED = "csdre_manifold"
@@ -108,8 +109,9 @@ def learn_model(plant_file: Path, airframe, workdir: Path, seed: int, minutes_pe
     out["train_wall_s"] = time.monotonic() - t0
     held = report["held_out"]["summary"]
     out["model"] = {"held_out_nrmse": {"adapted": held["adapted"], "no_adaptation": held["no_adaptation"],
-                                       "floor": held.get("floor")},
-                    "span_effect": report["span_effect"]}
+                                       "floor": held.get("floor"), "per_row": held.get("per_row")},
+                    "span_effect": report["span_effect"], "g_residual": report.get("g_residual"),
+                    "coverage": report.get("coverage")}
     return bundle, out
 
 
@@ -179,7 +181,13 @@ def goals(variants: list[dict], summary: dict) -> dict:
                                and abs(c["final_error"]["alt_m"]) <= GOAL_H_M for c in game)
     s_game, s_lqrs = summary.get(COORDINATED, {}), summary.get("lqr_span_input", {})
     beats = ("cost" in s_game and "cost" in s_lqrs and s_game["cost"]["median"] < s_lqrs["cost"]["median"])
-    return {"csdre_manifold_every_variant": {"met": every, "goal": f">= {GOAL_SAVING_PCT:g} % saving, within "
+    ratios = {v["variant"]: max(r["ratio"] for r in v["model"]["held_out_nrmse"]["per_row"].values())
+              for v in learned if (v.get("model") or {}).get("held_out_nrmse", {}).get("per_row")}
+    return {"held_out_within_floor": {"met": bool(ratios) and len(ratios) == len(learned)
+                                      and max(ratios.values()) <= GOAL_FLOOR_RATIO,
+                                      "goal": f"adapted held-out nRMSE <= {GOAL_FLOOR_RATIO:g} x the true-g floor on "
+                                              "every learned row (max over spans)", "worst_ratio": ratios},
+            "csdre_manifold_every_variant": {"met": every, "goal": f">= {GOAL_SAVING_PCT:g} % saving, within "
                                              f"{GOAL_V_M_S} m/s and {GOAL_H_M} m"},
             "csdre_manifold_beats_lqr_span_input_median": {
                 "met": beats, "values": [s_game.get("cost", {}).get("median"), s_lqrs.get("cost", {}).get("median")]}}
@@ -264,7 +272,15 @@ def markdown(r: dict) -> str:
             m = v["model"]["held_out_nrmse"]["adapted"]
             lines.append(f"| {v['variant']} | {v['samples']} | {v['collect_wall_s']:.0f} | {v['train_wall_s']:.0f} "
                          f"| {m['mean']:.4f} / {m['max']:.4f} |")
+    lines += ["", "Held out against the true-g floor (the plant's own file scored on the same samples), max over "
+              "spans, adapted:", "", "| variant | row | model nRMSE | floor nRMSE | ratio |", "| --- | --- | --- | --- | --- |"]
+    for v in r["variants"]:
+        for row, e in ((v.get("model") or {}).get("held_out_nrmse", {}).get("per_row") or {}).items():
+            lines.append(f"| {v['variant']} | {row}' | {e['adapted_max']:.4f} | {e['floor_max']:.4f} | {e['ratio']:.2f} |")
     g = r["goals"]
+    if "held_out_within_floor" in g:
+        lines += ["", f"Goal: {g['held_out_within_floor']['goal']}: "
+                  f"{'met' if g['held_out_within_floor']['met'] else 'not met'}."]
     lines += ["", f"Goals: csdre_manifold {g['csdre_manifold_every_variant']['goal']} on every variant: "
               f"{'met' if g['csdre_manifold_every_variant']['met'] else 'not met'}; beats lqr_span_input (nominal "
               f"airframe) in median J: {'met' if g['csdre_manifold_beats_lqr_span_input_median']['met'] else 'not met'}."]

@@ -47,7 +47,10 @@ def _spans(text: str) -> list[float]:
 def _collect(args) -> int:
     from .collect import collect
     spans = args.spans
-    meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed, plant_airframe=args.plant_airframe)
+    from .plan import load_plan
+    plan = load_plan(args.plan) if args.plan is not None else None      # a bad file: PlanError, one line
+    meta = collect(Path(args.out), spans, args.minutes_per_span, args.seed, plant_airframe=args.plant_airframe,
+                   plan=plan)
     total = sum(e["samples"] for e in meta["spans"].values())
     print(f"dataset {args.out}: {total} samples at spans {', '.join(sorted(meta['spans']))}")
     return 0
@@ -213,8 +216,11 @@ def add_commands(sub, zenoh_parent) -> None:
     """The learning subcommands; ``zenoh_parent`` is the parent parser of ``--timeout`` and ``--sysid``."""
     c = sub.add_parser("collect", help="fixed-span data flights in SITL, recorded as a dataset")
     c.add_argument("--out", required=True, metavar="DIR", help="dataset directory (resumable)")
-    c.add_argument("--minutes-per-span", type=positive_float, default=5.0, metavar="MIN",
-                   help="simulated minutes of flight per span (default 5)")
+    c.add_argument("--minutes-per-span", type=positive_float, default=None, metavar="MIN",
+                   help="simulated minutes of flight per span (default: the plan's, 3 in the shipped one)")
+    c.add_argument("--plan", type=Path, default=None, metavar="FILE",
+                   help="a campaign plan file: altitude bands, airspeed range, legs, excitation (default: the shipped "
+                        "gcs_tools/learning/data/campaign.toml; docs/learning.md)")
     c.add_argument("--spans", type=_spans, default=_spans("0,0.2,0.4,0.6,0.8,1.0"), metavar="LIST",
                    help="comma-separated spans xi in 0..1 (default 0,0.2,0.4,0.6,0.8,1.0)")
     c.add_argument("--seed", type=int, default=0, help="seed of the targets and the excitation (default 0)")
