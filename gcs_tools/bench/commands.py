@@ -102,9 +102,9 @@ OPTIONS = {
                                      help="the plant's variant, a named case or seed:N (default more-drag)")),
     "speedup": (("--speedup",), dict(type=positive_float, default=4.0, metavar="S",
                                      help="the plant's real-time factor during the adapted flight (default 4)")),
-    "flight_controller": (("--flight-controller",), dict(choices=FLIGHT_CONTROLLERS, default="lqr_fixed_span",
-                                                         help="who flies the adapted flight (default lqr_fixed_span: "
-                                                              "the span held at a training span)")),
+    "flight_controller": (("--flight-controller",), dict(choices=FLIGHT_CONTROLLERS, default="csdre_manifold",
+                                                         help="who flies the adapted flight (default csdre_manifold: "
+                                                              "the span moves; lqr_fixed_span holds it at 0.2)")),
 }
 
 

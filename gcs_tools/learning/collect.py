@@ -48,11 +48,17 @@ def fly_sortie(sortie: Sortie, plan: CampaignPlan, seed: int, workdir: Path, log
               plant_args=[*sortie.plant_args(), "--max-steps", str(steps), *plant],
               autopilot_args=["--flight-log", str(flight)]) as sitl:
         g = sitl.client
+        # lockstep: the vehicle falls silent whenever the plant does (its last step, or a loaded machine), so
+        # the processes' own liveness decides, not the wall-clock silence
+        g.lost_after_s = None
         g.mission_upload(mission(sortie, plan.leg_s))
         g.set_mode("AUTO")
         g.arm()
         last = -1
         while sitl.plant.alive():
+            why = sitl.stack.dead()
+            if why and sitl.plant.alive():
+                raise MorphError(f"span {xi:g}, {sortie.band} band: the flight stopped: {why}")
             g.recv(None, 0.2)
             att = g.last.get("ATTITUDE")
             pct = max(0, int(100 * g.flight_time_s(att.time_boot_ms) / sortie.duration_s)) if att else 0
