@@ -381,10 +381,13 @@ class ModelLink:
         self.presence.tick(now, {"model": self.model.digest, "steps": self.steps})
         state = self.learner.state(now)
         if state != self._learner_state:
+            # a killed learner usually stops beating before its token is gone (hung, then absent): both are said
             if state == "alive":
                 self.notify(_INFO, "learner connected")
+            elif state == "absent":
+                self.notify(_WARNING, "learner lost")
             elif self._learner_state == "alive":
-                self.notify(_WARNING, "learner lost" if state == "absent" else "learner not responding")
+                self.notify(_WARNING, "learner not responding")
             self._learner_state = state
 
     def stats(self) -> dict:

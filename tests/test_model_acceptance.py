@@ -403,3 +403,24 @@ def test_the_corpus_against_a_live_vehicle_at_start_and_over_zenoh(tmp_path):
     assert r["good"]["at_start"]["accepted"] and r["good"]["over_zenoh"]["accepted"]
     assert r["vehicle_alive"]
     assert (tmp_path / "zenoh_state" / FLOOR_FILE).exists()
+
+
+def test_a_learner_that_stops_beating_then_goes_is_said_lost(design, shipped):
+    """kill -9: the heartbeats stop before the liveliness token goes (alive, hung, absent); "learner lost" is
+    said either way, and a restarted learner is "connected" again."""
+    meta, arrays = shipped
+    model = LearnedModel(meta, arrays)
+    texts = []
+    with zenoh.open(zenoh_config()) as s:
+        link = ModelLink(s, Keys(1), pack_bundle(meta, arrays, KEY), model, ModelValidator(design, KEY),
+                         notify=lambda sev, text: texts.append(text))
+        try:
+            states = iter(["alive", "hung", "absent", "alive", "absent"])
+            link.learner.state = lambda now: next(states)
+            for t in range(5):
+                link.tick(float(t))
+        finally:
+            link.close()
+    said = [t for t in texts if t.startswith("learner")]
+    assert said == ["learner connected", "learner not responding", "learner lost", "learner connected",
+                    "learner lost"]

@@ -69,6 +69,7 @@ def adapted_flight(plant_file: Path, workdir: Path, checkpoints_s=CHECKPOINTS_S,
               plant_args=["--airframe", str(plant_file)], learner=True,
               learner_args=["--adapt-every", str(adapt_every_s), "--retrain-every", "0"]) as sitl:
         g, keys = sitl.client, Keys(1)
+        g.lost_after_s = None       # a loaded machine stalls the real-time plant; the processes' liveness decides
 
         def on_status(sample):
             v = verdict(bytes(sample.payload.to_bytes()), None)
