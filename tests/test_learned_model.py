@@ -228,3 +228,17 @@ def test_hostile_arrays_are_refused(bundles):
     with pytest.raises(BundleError, match="phi layer 1"):
         LearnedModel(meta, no_bias)
     assert math.isfinite(LearnedModel(meta, arrays).line_residual)
+
+
+def test_hold_out_takes_every_fourth_leg_and_a_part_of_short_sorties():
+    from autopilot.learning.evaluate import HOLD_OUT_BLOCK_S, HOLD_OUT_EVERY, hold_out
+    t = np.concatenate([np.arange(0, 64, 0.01), np.arange(0, 9, 0.01)])          # a 64 s and a 9 s sortie
+    sortie = np.concatenate([np.zeros(6400), np.ones(900)])
+    d = {"t": t, "sortie": sortie, "x": np.zeros((len(t), 5)), "y": np.zeros((len(t), 5)), "xi": 0.2}
+    trained, held = hold_out(d)
+    assert len(trained["t"]) + len(held["t"]) == len(t)
+    long_held = held["t"][held["sortie"] == 0]
+    block = np.floor(long_held / HOLD_OUT_BLOCK_S).astype(int)
+    assert np.all(block % HOLD_OUT_EVERY == HOLD_OUT_EVERY - 1) and len(long_held) == 1600
+    short_held = held["t"][held["sortie"] == 1]                  # 9 s < 4 blocks of 8 s: blocks of 2.25 s
+    assert 200 <= len(short_held) <= 230 and short_held.min() >= 6.7

@@ -15,8 +15,20 @@ from morph_core.longitudinal import control_matrix, drift
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
+    """Two spans flown with a plan of the shipped model's own region (one band around 5000 m, 36-44 m/s:
+    where its campaign flew), so that model is scored where it has data; through --plan."""
+    import re
+    from gcs_tools.learning.plan import DEFAULT_PLAN
     out = tmp_path_factory.mktemp("campaign")
-    assert main(["collect", "--out", str(out), "--minutes-per-span", "1", "--spans", "0.2,0.8", "--seed", "3"]) == 0
+    text = DEFAULT_PLAN.read_text().split("[[band]]")
+    text = "[[band]]".join(text[:2])
+    text = re.sub(r"(airspeed_min_m_s\s*=\s*\{ value = )[0-9.]+", r"\g<1>36.0", text)
+    text = re.sub(r"(airspeed_max_m_s\s*=\s*\{ value = )[0-9.]+", r"\g<1>44.0", text)
+    text = re.sub(r"(share\s*=\s*\{ value = )[0-9.]+", r"\g<1>1.0", text)
+    plan = out.parent / "plan.toml"
+    plan.write_text(text)
+    assert main(["collect", "--out", str(out), "--minutes-per-span", "1", "--spans", "0.2,0.8", "--seed", "3",
+                 "--plan", str(plan)]) == 0
     return out
 
 
@@ -49,7 +61,7 @@ def test_collect_writes_a_dataset_and_resumes(dataset, capsys):
         assert np.allclose(d["xi_actual"], d["xi"])          # the plant held the span
         assert d["x"][:, 0].max() - d["x"][:, 0].min() > 3.0  # a spread of airspeeds, not one trim
     assert main(["collect", "--out", str(dataset), "--minutes-per-span", "1", "--spans", "0.2,0.8",
-                 "--seed", "3"]) == 0
+                 "--seed", "3", "--plan", str(dataset.parent / "plan.toml")]) == 0
     assert capsys.readouterr().out.count("already recorded") == 2
 
 

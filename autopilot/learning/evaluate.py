@@ -217,7 +217,10 @@ def hold_out(d: dict, every: int = HOLD_OUT_EVERY, block_s: float = HOLD_OUT_BLO
     held = np.zeros(n, dtype=bool)
     for s in np.unique(sortie):
         m = sortie == s
-        block = np.floor((d["t"][m] - d["t"][m].min()) / block_s).astype(int)
+        t = d["t"][m] - d["t"][m].min()
+        # a sortie shorter than ``every`` blocks gets shorter blocks: each holds out a part of itself
+        b = min(block_s, float(t.max()) / every) if len(t) and t.max() > 0 else block_s
+        block = np.floor(t / b).astype(int)
         held[m] = block % every == every - 1
     pick = lambda mask: {k: (v[mask] if isinstance(v, np.ndarray) and len(v) == n else v) for k, v in d.items()}
     return pick(~held), pick(held)
