@@ -24,7 +24,7 @@ def test_coverage_counts_cells_and_measures_the_distance_in_cells():
     cov = Coverage.from_samples(x, xi)
     assert len(cov.cells) and np.all(cov.counts >= cov.min_samples) and cov.counts.sum() <= len(x)
     assert cov.distance(40.0, 5000.0, 0.12, 0.2)[0] == 0.0 and cov.outside(40.0, 5000.0, 0.12, 0.2) == ""
-    # one airspeed cell beyond the flown 37.5..42.5 m/s box: within reach; three: refused, nearest named
+    # under one airspeed cell beyond the flown 37.5..42.5 m/s box: within reach; three: refused, nearest named
     assert cov.distance(44.0, 5000.0, 0.12, 0.2)[0] == pytest.approx((44.0 - 42.5) / CELL[0])
     why = cov.outside(50.0, 5000.0, 0.12, 0.2)
     assert "cells from the learned model's data" in why and "the nearest flown: V = 41.2" in why

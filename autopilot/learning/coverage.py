@@ -4,8 +4,11 @@ The envelope is cut into cells of ``CELL`` (airspeed 2.5 m/s, altitude 500 m, al
 0.2: one training span per cell), aligned on multiples of the cell size. A cell with at least
 ``MIN_SAMPLES`` training samples is covered. The distance of a flight condition to the data is the
 Euclidean norm, in cell sizes, of its distance to the box of the nearest covered cell (0 inside one):
-a trim one cell away from everything flown is a modest extrapolation of a smooth network, two cells
-away it is a guess. :data:`REACH` is where the vehicle draws the line: a target whose learned trim is
+a trim a cell or two (5 m/s, 1000 m, 0.06 rad) away from everything flown is a modest extrapolation of a
+smooth network, farther it is a guess; a short campaign's legs leave gaps of a cell between them, and along
+the trim line V and alpha move together, so one step in each is already 1.4 cells (with a reach of one, a
+1.5 min/span campaign refused the paper's own target, 1.01 cells from its data). :data:`REACH` is where
+the vehicle draws the line: a target whose learned trim is
 farther than that from the data is refused (:func:`autopilot.learned_trim.learned_trim_level`,
 :mod:`autopilot.flyable`), with the nearest covered condition in the reason.
 
@@ -25,7 +28,7 @@ from .bundle import BundleError
 DIMENSIONS = ("airspeed_m_s", "alt_m", "alpha_rad", "xi")
 CELL = (2.5, 500.0, 0.03, 0.2)       # m/s, m, rad, -
 MIN_SAMPLES = 50                     # 0.5 s at 100 Hz: a cell flown through once, not grazed
-REACH = 1.0                          # cells: farther than this from every covered cell is "outside"
+REACH = 2.0                          # cells: farther than this from every covered cell is "outside"
 # a cell's centre is (index + OFFSET) * size: airspeed, altitude and alpha cells start at multiples of their
 # size, a span cell is centred on a training span (0, 0.2, ... 1)
 OFFSET = np.array([0.5, 0.5, 0.5, 0.0])
