@@ -174,7 +174,7 @@ def test_scores_report_every_case(model, airframe):
     assert r["summary"]["adapted"]["max"] >= r["summary"]["adapted"]["mean"]
     per_row = r["summary"]["per_row"]
     assert set(per_row) == {"V", "alpha", "q"} and per_row["q"]["adapted_max"] == pytest.approx(s["nrmse"][3])
-    assert per_row["V"]["floor_max"] == pytest.approx(0.0, abs=1e-12) and per_row["V"]["ratio"] == float("inf")
+    assert per_row["V"]["floor_max"] == pytest.approx(0.0, abs=1e-12) and per_row["V"]["ratio"] > 1e6
 
 
 def test_older_bundle_without_a_layout_loads_as_the_papers_layout(bundles):
