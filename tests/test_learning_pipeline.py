@@ -16,14 +16,13 @@ from morph_core.longitudinal import control_matrix, drift
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """Two spans flown with a plan of the shipped model's own campaign (one band 4900-5100 m, 35-50 m/s, legs
-    of 20 s, steps up to 15 m/s), so that model is scored where it has data and on flights as varied as its
-    own (nRMSE divides by std(y): 2.5 m/s steps leave V' so steady that the same error scores 10x); --plan."""
+    of 20 s), so that model is scored where it has data; through --plan."""
     import re
     from gcs_tools.learning.plan import DEFAULT_PLAN
     out = tmp_path_factory.mktemp("campaign")
     text = DEFAULT_PLAN.read_text().split("[[band]]")
     text = "[[band]]".join(text[:2])
-    for key, value in (("airspeed_min_m_s", 35.0), ("airspeed_max_m_s", 50.0), ("leg_s", 20.0), ("speed_step_m_s", 15.0),
+    for key, value in (("airspeed_min_m_s", 35.0), ("airspeed_max_m_s", 50.0), ("leg_s", 20.0),
                        ("alt_min_m", 4900.0), ("alt_max_m", 5100.0)):
         text = re.sub(rf"({key}\s*=\s*\{{ value = )[0-9.]+", rf"\g<1>{value}", text)
     text = re.sub(r"(share\s*=\s*\{ value = )[0-9.]+", r"\g<1>1.0", text)
@@ -124,10 +123,15 @@ def test_the_shipped_bundle_loads_and_scores(dataset, capsys):
     assert main(["evaluate", "--data", str(dataset), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["bundle"]["sha256"] == model.digest
-    # trained on other flights of the same spans: within the learning stage's goal on V', alpha', q'
-    for xi in ("0.2", "0.8"):
-        assert max(ev["spans"][xi]["nrmse"][i] for i in (0, 1, 3)) < 0.02, ev["spans"][xi]["nrmse"]
-        assert abs(ev["spans"][xi]["span_estimate"]["projection"] - float(xi)) < 0.02
+    # trained on other flights of the same spans: its as-flown error (RMSE over the model's own output scale,
+    # which a steady flight's small std(y) does not inflate as it does nRMSE) within 2 % on V', alpha', q'
+    from autopilot.learning.acceptance import as_flown_error
+    from autopilot.learning.dataset import row_inputs
+    af = load_airframe(data_path(DEFAULT_AIRFRAME))
+    for d in load_dataset(dataset):
+        xi_s = np.full(len(d["t"]), d["xi"])
+        assert as_flown_error(model, d["x"], xi_s, d["y"], model, row_inputs(d), af) < 0.02, d["xi"]
+        assert abs(ev["spans"][f"{d['xi']:g}"]["span_estimate"]["projection"] - d["xi"]) < 0.02
     # the span effect the controllers use: within 10 % of the airframe's, with its sign
     se = ev["span_effect"]
     for learned, truth in zip(se["learned"], se["airframe"]):
