@@ -87,9 +87,14 @@ def test_validator_rejects_bad_bundles_with_a_reason(design, shipped, flight):
     truncated = v.check(blob[: len(blob) // 2], model, flight, armed=True)
     assert not truncated.accepted and truncated.reason
     assert v.check(blob, model, flight, armed=True).reason == "same model as the current one"
-    worse = v.check(scrambled(meta, arrays), model, flight, armed=True)
+    # on the ground the validation set judges; in flight a change of coefficients only (an online
+    # adaptation's kind) is judged on the recent flight instead, and is refused there just the same
+    worse = v.check(scrambled(meta, arrays), model, flight, armed=False)
     assert not worse.accepted and "less accurate on the current model's validation set" in worse.reason
     assert worse.metrics["validation"]["candidate_error"] > worse.metrics["validation"]["current_error"] * 1.1
+    worse = v.check(scrambled(meta, arrays), model, flight, armed=True)
+    assert not worse.accepted and "less accurate on recent flight data" in worse.reason
+    assert "skipped" in worse.metrics["validation"]
     # A current model without a validation set (an older bundle): the recent flight data still judge.
     old = {k: a for k, a in arrays.items() if not k.startswith("validation.")}
     older_model = LearnedModel(meta, old, "older")
@@ -145,10 +150,13 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     assert verdict.metrics["candidate_error"] < verdict.metrics["current_error"]
     meta2, arrays2, _ = unpack_bundle(proposals[-1])
     assert meta2["update"]["kind"] == "online adaptation" and meta2["update"]["parent"] == model.digest
-    # the adapted a_k is what flies at its span (not a line refitted through it)
+    # the whole span map refitted, kept as the bundle's own map: the a_k lie on the new line, so the line
+    # refitted through them at load is that line, and every span's a moved with it
     adapted = LearnedModel(meta2, arrays2)
-    k = int(np.argmin(abs(model.xi - 0.2)))
-    assert adapted.span_map == "interpolate" and np.array_equal(adapted.a_at(0.2), arrays2["a"][k])
+    assert adapted.span_map == model.span_map == "affine" and meta2["update"]["span_map"] == "affine"
+    for k, xi in enumerate(model.xi):
+        assert np.allclose(adapted.a_at(xi), arrays2["a"][k], rtol=1e-9, atol=1e-12)
+    assert not np.allclose(arrays2["a"][-1], arrays["a"][-1])       # a span far from the flown 0.2 moved too
 
 
 def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_nothing(design, shipped, flight):
