@@ -157,14 +157,24 @@ def test_adaptation_corrects_a_model_whose_aircraft_differs(model):
 
 
 def test_scores_report_every_case(model, airframe):
+    from autopilot.learning.model import input_matrix
+    from morph_core.longitudinal import derivatives
     d = synthetic(airframe, 0.3, 3000, 9)
-    r = score(model, [d], truth=lambda x, xi: np.array([drift(airframe, r, 0.3) for r in x]))
+    rng = np.random.default_rng(9)
+    d["u"] = np.column_stack([rng.uniform(-0.4, 0.0, 3000), rng.uniform(20, 80, 3000)])
+    d["xdot"] = d["y"] + np.einsum("mij,mj->mi", input_matrix(airframe, d["x"]), d["u"])
+    # the truth's x' with the inputs each row was formed with: y is the truth here
+    truth = lambda x, U, xi: np.column_stack(derivatives(airframe, tuple(x.T), U[:, 0, 0], U[:, 0, 1], xi, lib=np))
+    r = score(model, [d], truth=truth, airframe=airframe)
     s = r["spans"]["0.3"]
     assert [c["adapt_samples"] for c in s["by_samples"]] == [5, 10, 30, 100, 300]
     assert len(s["nrmse"]) == 5 and len(s["no_adaptation"]["nrmse"]) == 5
     assert s["floor"]["nrmse"] == pytest.approx([0.0] * 5, abs=1e-12)      # y is the truth here
     assert set(s["span_estimate"]) >= {"projection", "classifier"} and r["learned_rows"] == [0, 1, 3]
     assert r["summary"]["adapted"]["max"] >= r["summary"]["adapted"]["mean"]
+    per_row = r["summary"]["per_row"]
+    assert set(per_row) == {"V", "alpha", "q"} and per_row["q"]["adapted_max"] == pytest.approx(s["nrmse"][3])
+    assert per_row["V"]["floor_max"] == pytest.approx(0.0, abs=1e-12) and per_row["V"]["ratio"] > 1e6
 
 
 def test_older_bundle_without_a_layout_loads_as_the_papers_layout(bundles):
@@ -218,3 +228,17 @@ def test_hostile_arrays_are_refused(bundles):
     with pytest.raises(BundleError, match="phi layer 1"):
         LearnedModel(meta, no_bias)
     assert math.isfinite(LearnedModel(meta, arrays).line_residual)
+
+
+def test_hold_out_takes_every_fourth_leg_and_a_part_of_short_sorties():
+    from autopilot.learning.evaluate import HOLD_OUT_BLOCK_S, HOLD_OUT_EVERY, hold_out
+    t = np.concatenate([np.arange(0, 64, 0.01), np.arange(0, 9, 0.01)])          # a 64 s and a 9 s sortie
+    sortie = np.concatenate([np.zeros(6400), np.ones(900)])
+    d = {"t": t, "sortie": sortie, "x": np.zeros((len(t), 5)), "y": np.zeros((len(t), 5)), "xi": 0.2}
+    trained, held = hold_out(d)
+    assert len(trained["t"]) + len(held["t"]) == len(t)
+    long_held = held["t"][held["sortie"] == 0]
+    block = np.floor(long_held / HOLD_OUT_BLOCK_S).astype(int)
+    assert np.all(block % HOLD_OUT_EVERY == HOLD_OUT_EVERY - 1) and len(long_held) == 1600
+    short_held = held["t"][held["sortie"] == 1]                  # 9 s < 4 blocks of 8 s: blocks of 2.25 s
+    assert 200 <= len(short_held) <= 230 and short_held.min() >= 6.7
