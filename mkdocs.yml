@@ -45,6 +45,7 @@ nav:
       - Wind: wind.md
   - The method:
       - The learning stage: learning-stage.md
+      - Unknown aircraft, coverage, adaptation: learning.md
       - The controllers: controllers-overview.md
       - Designs, limits, shaper, jams: controllers.md
       - The predictive baseline (MPC): mpc.md
