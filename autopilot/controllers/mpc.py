@@ -143,7 +143,7 @@ class MpcController(ControllerBase):
         self._u_prev: np.ndarray | None = None        # the last command (absolute), for the rate constraints
         self._held: ActuatorCommand | None = None
         self._tick = 0
-        self.trims, self.dynamics = trims, LearnedDynamics(model, trims.airframe)
+        self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self._reset_plan()
 
     # --- model and target -----------------------------------------------------
@@ -155,7 +155,7 @@ class MpcController(ControllerBase):
         """A new learned model between two steps: its trim and dynamics, or TrimError and the old one flies."""
         trims = self.trims.with_model(model)
         lin = self._linearization(trims, self.target) if self.target is not None else None   # raises first
-        self.trims, self.dynamics = trims, LearnedDynamics(model, trims.airframe)
+        self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self.model_swaps += 1
         if lin is not None:
             self._retarget(self.target, lin)

@@ -5,7 +5,8 @@ The model every learned-model controller flies (:mod:`autopilot.learning.model`,
     x' = f(x, xi) + g(x) [delta_e, delta_t],
 
 f the learned drift at a(xi) (learned rows from the network, theta' = q and h' = V sin(theta - alpha) from
-geometry when the bundle does not learn them), g the airframe file's input matrix (the "known g"). The span
+geometry when the bundle does not learn them), g the input matrix of the airframe the controller is given:
+the file's with the model's learned control-effectiveness factors (``model.control_airframe``). The span
 ratio xi is the third input: u = [delta_e rad, delta_t %, xi]. Along a horizon of M points (x_k, u_k) one
 call gives
 
