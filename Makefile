@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: venv test test-fast demo bench clean
+.PHONY: venv test test-fast lint demo bench clean
 
 venv: $(STAMP)
 
@@ -20,11 +20,21 @@ $(STAMP): pyproject.toml
 	OPENBLAS_NUM_THREADS=1 $(PY) -m gcs_tools.warm
 	touch $(STAMP)
 
+# Test processes mostly wait on the plant, autopilot and learner processes they start: more workers
+# than cores keeps both cores busy (docs/development.md, "Parallel tests"). JOBS=0 runs in one process.
+JOBS ?= 3
+XDIST = $(if $(filter 0,$(JOBS)),-p no:xdist,-n $(JOBS) --dist worksteal)
+
 test: venv
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST)
 
 test-fast: venv
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m "not slow"
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST) -m "not slow"
+
+lint: venv
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 demo: venv
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/morph-gcs demo --out $(OUT)/demo
