@@ -5,6 +5,7 @@ actuator commands with a controller behind one interface, and speaks the
 GCS protocols. It never imports :mod:`sitl_plant`: what it knows of the
 aircraft is its own airframe file (``data/airframe.toml``).
 """
+
 from importlib import resources
 from pathlib import Path
 

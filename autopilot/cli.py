@@ -1,4 +1,5 @@
 """``morph-autopilot``: the vehicle process (sim link to the plant, GCS links to ground stations)."""
+
 from __future__ import annotations
 
 import argparse
@@ -14,8 +15,17 @@ import zenoh
 
 from morph_core.airframe import load_airframe
 from morph_core.atomic import BackgroundWriter
-from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, check_output_files, describe_os_error,
-                                mavlink_url, run_guarded, system_id, zenoh_endpoint)
+from morph_core.cliargs import (
+    OneLineParser,
+    add_traceback_flag,
+    add_version,
+    check_output_files,
+    describe_os_error,
+    mavlink_url,
+    run_guarded,
+    system_id,
+    zenoh_endpoint,
+)
 from morph_core.errors import MorphError
 from morph_core.signing import key_id, read_key_file
 
@@ -29,58 +39,127 @@ from .gcs.signing import SIGNING_FILE, Signing
 from .learning.bundle import read_key
 from .learning.bus import Keys, add_session_args, check_key_policy, listening_locators, open_session, session_endpoints
 from .learning.defaults import default_bundle_path
-from .model_link import ModelLink, ModelValidator, load_initial_model, load_revision_floor
 from .loop import AutopilotLoop
 from .mission import MissionStore
+from .model_link import ModelLink, ModelValidator, load_initial_model, load_revision_floor
 from .params import EXTERNAL_CTRL_TYPE, ParamStore
 from .vehicle import Vehicle
 
 DEFAULT_GCS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
-MODEL_FILE = "model.morph"      # in --state-dir: the last accepted model
+MODEL_FILE = "model.morph"  # in --state-dir: the last accepted model
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog="morph-autopilot", description=__doc__.replace("``", ""))
     add_version(ap)
-    ap.add_argument("--sim", default="udpout:127.0.0.1:14560", type=mavlink_url(("udpout",)), metavar="URL",
-                    help="the plant's sim link, udpout:HOST:PORT (default udpout:127.0.0.1:14560)")
-    ap.add_argument("--gcs", action="append", default=[], metavar="URL", type=mavlink_url(("udpout", "udpin", "tcpin")),
-                    help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT")
-    ap.add_argument("--no-default-gcs", action="store_true",
-                    help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}")
-    ap.add_argument("--secure-gcs", action="append", default=[], metavar="URL",
-                    type=mavlink_url(("udpout", "udpin", "tcpin")),
-                    help="a GCS link declared secure (loopback only, repeatable): SETUP_SIGNING and unsigned "
-                         "frames are accepted on it; open it only for setting up")
-    ap.add_argument("--signing-key", dest="signing_key_file", type=Path, default=None, metavar="FILE",
-                    help="MAVLink 2 signing key (64 hex digits) to use and persist in --state-dir")
-    ap.add_argument("--no-signing", action="store_true",
-                    help="this run neither signs nor checks MAVLink frames, even with a key in --state-dir")
-    ap.add_argument("--sysid", type=system_id, default=VEHICLE_SYSTEM_ID,
-                    help=f"MAVLink system id of the vehicle, 1..255 (default {VEHICLE_SYSTEM_ID}); also its zenoh key prefix morph/<sysid>/")
-    ap.add_argument("--state-dir", type=Path, default=Path("autopilot-state"),
-                    help="where parameters and the mission persist (default ./autopilot-state)")
+    ap.add_argument(
+        "--sim",
+        default="udpout:127.0.0.1:14560",
+        type=mavlink_url(("udpout",)),
+        metavar="URL",
+        help="the plant's sim link, udpout:HOST:PORT (default udpout:127.0.0.1:14560)",
+    )
+    ap.add_argument(
+        "--gcs",
+        action="append",
+        default=[],
+        metavar="URL",
+        type=mavlink_url(("udpout", "udpin", "tcpin")),
+        help="extra GCS link (repeatable): udpout:HOST:PORT, udpin:HOST:PORT (port 0 = free), tcpin:HOST:PORT",
+    )
+    ap.add_argument(
+        "--no-default-gcs", action="store_true", help=f"do not open the default GCS links {', '.join(DEFAULT_GCS)}"
+    )
+    ap.add_argument(
+        "--secure-gcs",
+        action="append",
+        default=[],
+        metavar="URL",
+        type=mavlink_url(("udpout", "udpin", "tcpin")),
+        help="a GCS link declared secure (loopback only, repeatable): SETUP_SIGNING and unsigned "
+        "frames are accepted on it; open it only for setting up",
+    )
+    ap.add_argument(
+        "--signing-key",
+        dest="signing_key_file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing key (64 hex digits) to use and persist in --state-dir",
+    )
+    ap.add_argument(
+        "--no-signing",
+        action="store_true",
+        help="this run neither signs nor checks MAVLink frames, even with a key in --state-dir",
+    )
+    ap.add_argument(
+        "--sysid",
+        type=system_id,
+        default=VEHICLE_SYSTEM_ID,
+        help=f"MAVLink system id of the vehicle, 1..255 (default {VEHICLE_SYSTEM_ID}); "
+        "also its zenoh key prefix morph/<sysid>/",
+    )
+    ap.add_argument(
+        "--state-dir",
+        type=Path,
+        default=Path("autopilot-state"),
+        help="where parameters and the mission persist (default ./autopilot-state)",
+    )
     ap.add_argument("--airframe", type=Path, default=None, help="the autopilot's own airframe TOML")
     ap.add_argument("--tlog", type=Path, default=None, help="write a MAVLink telemetry log (.tlog) of all GCS traffic")
-    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", type=_param_assignment,
-                    help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)")
-    ap.add_argument("--controller", default=None, metavar="SPEC",
-                    help="the controller to fly: a built-in name (sets CTRL_TYPE), an installed morph_sitl.controllers "
-                         "entry point, module:Class or FILE.py:Class (flown with CTRL_TYPE -1); see "
-                         "docs/controllers-api.md")
-    ap.add_argument("--flight-log", type=Path, default=None,
-                    help="log state, actual actuators and commands at every control step (.csv or .npz)")
-    ap.add_argument("--model", type=Path, default=None,
-                    help="learned model bundle (default: the last accepted one in --state-dir, else the shipped one)")
-    ap.add_argument("--model-key-file", type=Path, default=None,
-                    help="file with the shared HMAC key: every model (initial and updates), flight batch and "
-                         "verdict is signed with it; required when zenoh reaches beyond this machine")
+    ap.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        type=_param_assignment,
+        help="set (and persist) a parameter at start, e.g. CTRL_TYPE=0 (repeatable)",
+    )
+    ap.add_argument(
+        "--controller",
+        default=None,
+        metavar="SPEC",
+        help="the controller to fly: a built-in name (sets CTRL_TYPE), an installed morph_sitl.controllers "
+        "entry point, module:Class or FILE.py:Class (flown with CTRL_TYPE -1); see "
+        "docs/controllers-api.md",
+    )
+    ap.add_argument(
+        "--flight-log",
+        type=Path,
+        default=None,
+        help="log state, actual actuators and commands at every control step (.csv or .npz)",
+    )
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="learned model bundle (default: the last accepted one in --state-dir, else the shipped one)",
+    )
+    ap.add_argument(
+        "--model-key-file",
+        type=Path,
+        default=None,
+        help="file with the shared HMAC key: every model (initial and updates), flight batch and "
+        "verdict is signed with it; required when zenoh reaches beyond this machine",
+    )
     add_session_args(ap, "--model-key-file")
-    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
-                    help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)")
-    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", type=zenoh_endpoint,
-                    help="zenoh router or peer to join, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    ap.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        type=zenoh_endpoint,
+        help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_ZENOH_LISTEN}; port 0 = free)",
+    )
+    ap.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        type=zenoh_endpoint,
+        help="zenoh router or peer to join, e.g. tcp/10.0.0.2:7447 (repeatable)",
+    )
     ap.add_argument("--no-zenoh", action="store_true", help="no learning loop: no flight data out, no model updates in")
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
@@ -120,25 +199,49 @@ def signing_summary(signing: Signing) -> str:
 def make_validator(airframe, key, params, vehicle=None, external=None) -> ModelValidator:
     """The judge of models: without ``vehicle`` of the start's (--model, the last accepted one, at the paper's
     trim), with it of every update (at the vehicle's own target, MDL_MARGIN and MDL_MIN_SAMPLES as they change)."""
-    validator = ModelValidator(airframe, key, margin=params.get("MDL_MARGIN"),
-                               min_samples=int(params.get("MDL_MIN_SAMPLES")),
-                               controller_check=ControllerCheck(params, airframe, vehicle, external))
+    validator = ModelValidator(
+        airframe,
+        key,
+        margin=params.get("MDL_MARGIN"),
+        min_samples=int(params.get("MDL_MIN_SAMPLES")),
+        controller_check=ControllerCheck(params, airframe, vehicle, external),
+    )
     if vehicle is not None:
         params.on_change(lambda name, value: _model_param(validator, name, value))
     return validator
 
 
-def open_model_link(args, stack: ExitStack, blob: bytes, model, key, validator, writer, floor: int,
-                    events: VehicleEvents, vehicle: Vehicle) -> ModelLink:
+def open_model_link(
+    args,
+    stack: ExitStack,
+    blob: bytes,
+    model,
+    key,
+    validator,
+    writer,
+    floor: int,
+    events: VehicleEvents,
+    vehicle: Vehicle,
+) -> ModelLink:
     """The learning loop's link; it and its zenoh session close with ``stack`` (an open session hangs the exit)."""
     listen, connect = session_endpoints(args, (DEFAULT_ZENOH_LISTEN,), ())
     check_key_policy(listen, connect, args.zenoh_config, key, args.allow_unsigned_models, "morph-autopilot")
-    session = open_session(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
-                           config_file=args.zenoh_config)
+    session = open_session(
+        listen=listen, connect=connect, mode=None if args.zenoh_config else "peer", config_file=args.zenoh_config
+    )
     stack.callback(session.close)
-    link = ModelLink(session, Keys(args.sysid), blob, model, validator, persist_path=args.state_dir / MODEL_FILE,
-                     writer=writer, revision_floor=floor, notify=events.send,
-                     describe=lambda: {"sysid": args.sysid, "mode": vehicle.mode_name})
+    link = ModelLink(
+        session,
+        Keys(args.sysid),
+        blob,
+        model,
+        validator,
+        persist_path=args.state_dir / MODEL_FILE,
+        writer=writer,
+        revision_floor=floor,
+        notify=events.send,
+        describe=lambda: {"sysid": args.sysid, "mode": vehicle.mode_name},
+    )
     stack.callback(link.close)
     return link
 
@@ -152,22 +255,26 @@ def _model_param(validator: ModelValidator, name: str, value: float) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(name)s: %(levelname)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
+    )
     return run_guarded("morph-autopilot", _run, args, show_traceback=args.traceback)
 
 
 def _run(args) -> int:
     with ExitStack() as stack:
         # Parameters, mission and model are persisted off the control thread: a fsync never delays a step.
-        writer = BackgroundWriter(on_error=lambda path, exc: logging.getLogger("autopilot").error(
-            "could not persist %s: %s", path, exc))
-        stack.callback(writer.close)          # the last to close: it persists what the others leave
+        writer = BackgroundWriter(
+            on_error=lambda path, exc: logging.getLogger("autopilot").error("could not persist %s: %s", path, exc)
+        )
+        stack.callback(writer.close)  # the last to close: it persists what the others leave
         try:
             started = _start(args, stack, writer)
         except (MorphError, OSError, ValueError, zenoh.ZError) as exc:
-            print(f"morph-autopilot: error: {describe_os_error(exc) if isinstance(exc, OSError) else exc}",
-                  file=sys.stderr)
+            print(
+                f"morph-autopilot: error: {describe_os_error(exc) if isinstance(exc, OSError) else exc}",
+                file=sys.stderr,
+            )
             return 2
         loop, vehicle, model_link = started.loop, started.vehicle, started.model_link
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -176,8 +283,11 @@ def _run(args) -> int:
         try:
             loop.run()
         finally:
-            stats = {**loop.stats(), "controller": vehicle.controller.stats() if vehicle.controller else None,
-                     "model": model_link.stats() if model_link else {"model": vehicle.model.digest}}
+            stats = {
+                **loop.stats(),
+                "controller": vehicle.controller.stats() if vehicle.controller else None,
+                "model": model_link.stats() if model_link else {"model": vehicle.model.digest},
+            }
     if args.stats_json:
         args.stats_json.write_text(json.dumps(stats, indent=2))
     print(f"morph-autopilot: stopped; {loop.steps} control steps", file=sys.stderr)
@@ -199,7 +309,7 @@ def _start(args, stack: ExitStack, writer: BackgroundWriter) -> _Started:
     """Every part of the process, each built from the ones before it and closed by ``stack`` in reverse."""
     check_output_files(("--stats-json", args.stats_json), ("--flight-log", args.flight_log), ("--tlog", args.tlog))
     external = None
-    if args.controller is not None:        # resolved before anything opens: a bad spec is one line
+    if args.controller is not None:  # resolved before anything opens: a bad spec is one line
         reg = resolve_controller(args.controller)
         external = reg if reg.ctrl_type is None else None
     airframe = load_airframe(args.airframe or data_path(DEFAULT_AIRFRAME))
@@ -220,13 +330,22 @@ def _start(args, stack: ExitStack, writer: BackgroundWriter) -> _Started:
     signing = open_signing(args, writer)
     links = []
     for i, url in enumerate(urls + args.secure_gcs):
-        links.append(stack.enter_context(closing(open_link(url, tlog, args.sysid, signing=signing, link_id=i,
-                                                           secure=i >= len(urls)))))
+        links.append(
+            stack.enter_context(
+                closing(open_link(url, tlog, args.sysid, signing=signing, link_id=i, secure=i >= len(urls)))
+            )
+        )
     key = read_key(args.model_key_file)
     # Nothing older than any model accepted here before is ever taken again, --model neither.
     floor = load_revision_floor(args.state_dir / MODEL_FILE)
-    blob, model, origin = load_initial_model(args.model, args.state_dir / MODEL_FILE, default_bundle_path(), key,
-                                             make_validator(airframe, key, params, external=external), floor)
+    blob, model, origin = load_initial_model(
+        args.model,
+        args.state_dir / MODEL_FILE,
+        default_bundle_path(),
+        key,
+        make_validator(airframe, key, params, external=external),
+        floor,
+    )
     events = VehicleEvents()
     vehicle = Vehicle(airframe, params, missions, model=model, events=events, external=external)
     if args.controller is not None and vehicle.controller is None:
@@ -245,18 +364,33 @@ def _start(args, stack: ExitStack, writer: BackgroundWriter) -> _Started:
 def _announce(args, s: _Started) -> None:
     for link in s.links:
         bound = link.listening()
-        print(f"morph-autopilot: {'secure ' if link.secure else ''}GCS link {link.url}"
-              + (f" (listening on {bound})" if bound else ""), flush=True)
+        print(
+            f"morph-autopilot: {'secure ' if link.secure else ''}GCS link {link.url}"
+            + (f" (listening on {bound})" if bound else ""),
+            flush=True,
+        )
     print(f"morph-autopilot: {signing_summary(s.signing)}", flush=True)
-    print(f"morph-autopilot: model {s.vehicle.model.digest[:12]} ({s.origin})"
-          + ("" if s.key is not None or s.model_link is None else "; model updates are not authenticated (no "
-             "--model-key-file)"), flush=True)
+    print(
+        f"morph-autopilot: model {s.vehicle.model.digest[:12]} ({s.origin})"
+        + (
+            ""
+            if s.key is not None or s.model_link is None
+            else "; model updates are not authenticated (no --model-key-file)"
+        ),
+        flush=True,
+    )
     if s.model_link is not None:
-        print(f"morph-autopilot: zenoh listening on {' '.join(listening_locators(s.model_link.session)) or 'nothing'}"
-              + (f", connecting to {' '.join(args.zenoh_connect)}" if args.zenoh_connect else ""), flush=True)
+        print(
+            f"morph-autopilot: zenoh listening on {' '.join(listening_locators(s.model_link.session)) or 'nothing'}"
+            + (f", connecting to {' '.join(args.zenoh_connect)}" if args.zenoh_connect else ""),
+            flush=True,
+        )
     c = s.vehicle.controller
-    print(f"morph-autopilot: sim link {args.sim}; {len(s.vehicle.params)} parameters; "
-          f"controller {c.name if c else 'none'}; ready", flush=True)
+    print(
+        f"morph-autopilot: sim link {args.sim}; {len(s.vehicle.params)} parameters; "
+        f"controller {c.name if c else 'none'}; ready",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

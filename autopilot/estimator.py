@@ -5,6 +5,7 @@ converts and keeps the along-track position. It notices a restarted plant by
 its run id (every step carries it) and keeps a flight clock that runs on
 across restarts, so timed mission items never start over.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,8 +15,8 @@ from morph_core.simlink import ActuatorCommand, SimState
 
 @dataclass(frozen=True)
 class EstimatedState:
-    time_s: float                 # the plant's simulated time (starts again at 0 in a new plant run)
-    x: tuple[float, float, float, float, float]   # [V, alpha, theta, q, h], SI
+    time_s: float  # the plant's simulated time (starts again at 0 in a new plant run)
+    x: tuple[float, float, float, float, float]  # [V, alpha, theta, q, h], SI
     lat_deg: float
     lon_deg: float
     heading_rad: float
@@ -23,7 +24,7 @@ class EstimatedState:
     climb_rate_m_s: float
     vel_ned_m_s: tuple[float, float, float]
     actuators: ActuatorCommand
-    flight_time_s: float = 0.0    # simulated time of this flight, continuous across plant restarts
+    flight_time_s: float = 0.0  # simulated time of this flight, continuous across plant restarts
 
     @property
     def airspeed_m_s(self) -> float:
@@ -39,19 +40,26 @@ class PassThroughEstimator:
         self.last: EstimatedState | None = None
         self.restarts = 0
         self._run_id: int | None = None
-        self._clock_offset_s = 0.0    # flight time minus plant time in this run
+        self._clock_offset_s = 0.0  # flight time minus plant time in this run
 
     def update(self, s: SimState) -> EstimatedState:
         t = s.time_us / 1e6
         run = s.plant.run_id if s.plant is not None else None
         if self.last is not None and run != self._run_id:
             self.restarts += 1
-            self._clock_offset_s = self.last.flight_time_s - t   # the flight clock goes on from where it was
+            self._clock_offset_s = self.last.flight_time_s - t  # the flight clock goes on from where it was
         self._run_id = run
         vn, ve, vd = s.vel_ned_m_s
         self.last = EstimatedState(
-            time_s=t, x=s.state, lat_deg=s.lat_deg, lon_deg=s.lon_deg,
-            heading_rad=s.heading_rad, ground_speed_m_s=(vn * vn + ve * ve) ** 0.5,
-            climb_rate_m_s=-vd, vel_ned_m_s=s.vel_ned_m_s, actuators=s.actuators,
-            flight_time_s=t + self._clock_offset_s)
+            time_s=t,
+            x=s.state,
+            lat_deg=s.lat_deg,
+            lon_deg=s.lon_deg,
+            heading_rad=s.heading_rad,
+            ground_speed_m_s=(vn * vn + ve * ve) ** 0.5,
+            climb_rate_m_s=-vd,
+            vel_ned_m_s=s.vel_ned_m_s,
+            actuators=s.actuators,
+            flight_time_s=t + self._clock_offset_s,
+        )
         return self.last

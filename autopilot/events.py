@@ -6,6 +6,7 @@ each event on the GCS links. So nothing is wired into the vehicle after it is bu
 runs the same with no loop at all (an in-process flight, a test reading the queue). This is the
 publish-and-poll of PX4's navigator and mavlink modules, and ArduPilot's queued ``send_text``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -17,13 +18,13 @@ log = logging.getLogger("autopilot")
 
 @dataclass(frozen=True)
 class Text:
-    severity: int            # MAV_SEVERITY
+    severity: int  # MAV_SEVERITY
     text: str
 
 
 @dataclass(frozen=True)
 class Reached:
-    seq: int                 # the mission item reached
+    seq: int  # the mission item reached
 
 
 class VehicleEvents:

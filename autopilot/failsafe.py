@@ -10,10 +10,11 @@
 The wall clock comes in as ``now`` (and ``clock`` for the pre-arm check): nothing here changes a lockstep
 flight, which never loses the plant.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -22,14 +23,20 @@ from .events import VehicleEvents
 from .params import ParamStore
 from .status import MANUAL, RTL, VehicleStatus
 
-PLANT_IDLE_TIMEOUT_S = 3.0   # disarmed, the plant only sends 1 Hz heartbeats
+PLANT_IDLE_TIMEOUT_S = 3.0  # disarmed, the plant only sends 1 Hz heartbeats
 
 
 class Failsafes:
     """``plant_failsafe`` and ``gcs_failsafe`` with the sim link's wall-clock times they are judged on."""
 
-    def __init__(self, params: ParamStore, status: VehicleStatus, estimator: PassThroughEstimator,
-                 events: VehicleEvents, clock: Callable[[], float]):
+    def __init__(
+        self,
+        params: ParamStore,
+        status: VehicleStatus,
+        estimator: PassThroughEstimator,
+        events: VehicleEvents,
+        clock: Callable[[], float],
+    ):
         self.params, self.status, self.estimator, self.events, self.clock = params, status, estimator, events, clock
         self.plant_failsafe = False
         self.gcs_failsafe = False

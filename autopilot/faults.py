@@ -4,11 +4,12 @@ Every service boundary (a GCS message handler, the sim link, the flight-data
 recorder, housekeeping) runs behind :meth:`FaultLog.guard`: an exception there
 is a fault of its kind, never the end of the loop or the process.
 """
+
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from typing import Callable
+from collections.abc import Callable
 
 log = logging.getLogger("autopilot.faults")
 MAV_SEVERITY_WARNING = 4
@@ -19,7 +20,9 @@ class FaultLog:
         self.report = report
         self.counts: Counter[str] = Counter()
 
-    def count(self, kind: str, text: str, severity: int = MAV_SEVERITY_WARNING, exc: BaseException | None = None) -> None:
+    def count(
+        self, kind: str, text: str, severity: int = MAV_SEVERITY_WARNING, exc: BaseException | None = None
+    ) -> None:
         """One more fault of ``kind``; the first is logged (with its traceback) and reported."""
         first = kind not in self.counts
         self.counts[kind] += 1
@@ -27,7 +30,7 @@ class FaultLog:
             log.warning("%s (further ones are counted, not reported)", text, exc_info=exc)
             try:
                 self.report(severity, text)
-            except Exception:   # reporting must not become a fault of its own
+            except Exception:  # reporting must not become a fault of its own
                 log.exception("could not report a fault")
 
     def guard(self, kind: str, fn: Callable, *args, **kwargs):

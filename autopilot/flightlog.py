@@ -5,6 +5,7 @@ positions and the body specific force (accelerometer) as they came over the sim
 link (the MAVLink path of a real flight). The specific force is what the
 learning stage measures V' and alpha' from (:mod:`autopilot.learning.dataset`).
 """
+
 from __future__ import annotations
 
 import csv
@@ -14,10 +15,22 @@ import numpy as np
 
 from morph_core.columnlog import ColumnLog, load_columns
 
-COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
-           "elevator_rad", "throttle_pct", "span",          # actual positions, applied over the last step
-           "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span",
-           "accel_x_m_s2", "accel_z_m_s2")                  # body specific force, x forward, z down
+COLUMNS = (
+    "time_s",
+    "V_m_s",
+    "alpha_rad",
+    "theta_rad",
+    "q_rad_s",
+    "alt_m",
+    "elevator_rad",
+    "throttle_pct",
+    "span",  # actual positions, applied over the last step
+    "cmd_elevator_rad",
+    "cmd_throttle_pct",
+    "cmd_span",
+    "accel_x_m_s2",
+    "accel_z_m_s2",
+)  # body specific force, x forward, z down
 # Logs written before the accelerometer columns existed still load; without them the
 # learning stage falls back to the derivative for V' and alpha' (and says so).
 SPECIFIC_FORCE_COLUMNS = ("accel_x_m_s2", "accel_z_m_s2")
@@ -28,8 +41,18 @@ def flight_row(step, cmd) -> tuple[float, ...]:
     """One control step in COLUMNS order."""
     a = step.actuators
     ax, _ay, az = step.accel_body_m_s2
-    return (step.time_us / 1e6, *step.state, a.elevator_rad, a.throttle_pct, a.span_ratio,
-            cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio, ax, az)
+    return (
+        step.time_us / 1e6,
+        *step.state,
+        a.elevator_rad,
+        a.throttle_pct,
+        a.span_ratio,
+        cmd.elevator_rad,
+        cmd.throttle_pct,
+        cmd.span_ratio,
+        ax,
+        az,
+    )
 
 
 class FlightLog:
@@ -67,7 +90,7 @@ class FlightRing:
     def rows(self) -> np.ndarray:
         """The rows held, oldest first (a copy)."""
         cap = len(self._data)
-        return self._data[:self._n].copy() if self._n <= cap else np.roll(self._data, -(self._n % cap), axis=0)
+        return self._data[: self._n].copy() if self._n <= cap else np.roll(self._data, -(self._n % cap), axis=0)
 
     def columns(self) -> dict[str, np.ndarray]:
         rows = self.rows()

@@ -12,6 +12,7 @@ parameter streams and protocol retries run on the wall clock.
 No exception from a link handler leaves its service: it is counted, reported
 once by STATUSTEXT, and the message dropped (:class:`autopilot.faults.FaultLog`).
 """
+
 from __future__ import annotations
 
 import logging
@@ -39,10 +40,10 @@ log = logging.getLogger("autopilot")
 M = mavlink
 HOUSEKEEPING_PERIOD_S = 0.002
 FAILSAFE_RESEND_S = 0.5
-GCS_MESSAGES_PER_TURN = 16     # GCS messages served between two looks at the sim link
-GCS_DATAGRAMS_PER_READ = 8     # datagrams taken from one GCS socket per turn ...
-GCS_FRAMES_PER_READ = 32       # ... or fewer, once this many frames are parsed (a frame costs ~20 us)
-GCS_INBOX_CAP = 128            # parsed GCS messages waiting per link; beyond, dropped and counted
+GCS_MESSAGES_PER_TURN = 16  # GCS messages served between two looks at the sim link
+GCS_DATAGRAMS_PER_READ = 8  # datagrams taken from one GCS socket per turn ...
+GCS_FRAMES_PER_READ = 32  # ... or fewer, once this many frames are parsed (a frame costs ~20 us)
+GCS_INBOX_CAP = 128  # parsed GCS messages waiting per link; beyond, dropped and counted
 _LATENCY_RING = 1 << 17
 
 
@@ -52,7 +53,7 @@ class Outbox:
     def __init__(self, links: list[Link], telemetry: TelemetryBuilder):
         self.links = links
         self.telemetry = telemetry
-        self._text_id = 0        # id of the last chunked STATUSTEXT (1..65535; 0 means "one chunk")
+        self._text_id = 0  # id of the last chunked STATUSTEXT (1..65535; 0 means "one chunk")
 
     def reply(self, link: Link, msg) -> None:
         link.send_msg(msg)
@@ -77,8 +78,16 @@ class Outbox:
 
 
 class AutopilotLoop:
-    def __init__(self, vehicle: Vehicle, links: list[Link], sim_url: str, flight_log=None, model_link=None,
-                 system_id: int = VEHICLE_SYSTEM_ID, signing: Signing | None = None):
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        links: list[Link],
+        sim_url: str,
+        flight_log=None,
+        model_link=None,
+        system_id: int = VEHICLE_SYSTEM_ID,
+        signing: Signing | None = None,
+    ):
         self.v = vehicle
         self.system_id = system_id
         self.flight_log = flight_log
@@ -86,7 +95,7 @@ class AutopilotLoop:
         self.links = links
         self.plant = PlantLink(sim_url, system_id, VEHICLE_COMPONENT_ID)
         self.telemetry = TelemetryBuilder(vehicle)
-        self.schedules = LinkSchedules()     # stream rates per link, as ArduPilot keeps them per channel
+        self.schedules = LinkSchedules()  # stream rates per link, as ArduPilot keeps them per channel
         self.out = Outbox(links, self.telemetry)
         self.faults = FaultLog(lambda sev, text: self.out.statustext(sev, text))
         self.params = ParamService(vehicle.params, self.out)
@@ -101,7 +110,7 @@ class AutopilotLoop:
         self.inbox: dict[Link, deque] = {link: deque() for link in links}
         self.not_for_us = 0
         self.latency_s = np.zeros(_LATENCY_RING)
-        self.gap_s = np.zeros(_LATENCY_RING)       # wall time between consecutive commands (real time)
+        self.gap_s = np.zeros(_LATENCY_RING)  # wall time between consecutive commands (real time)
         self.gaps = 0
         self._last_command_perf: float | None = None
         self.steps = 0
@@ -152,15 +161,19 @@ class AutopilotLoop:
     def _control(self, step, now: float, t_in: float) -> None:
         try:
             cmd = self.v.on_step(step, now)
-        except Exception as exc:   # a bug or an input nobody foresaw: hold the trim, keep flying
-            self.faults.count(f"control step: {type(exc).__name__}", "control step failed: holding trim outputs",
-                              severity=M.MAV_SEVERITY_ERROR, exc=exc)
+        except Exception as exc:  # a bug or an input nobody foresaw: hold the trim, keep flying
+            self.faults.count(
+                f"control step: {type(exc).__name__}",
+                "control step failed: holding trim outputs",
+                severity=M.MAV_SEVERITY_ERROR,
+                exc=exc,
+            )
             cmd = self.v.safe_command() if self.v.armed else None
         if self.v.events:
-            self._send_events()        # what the step said (a mission item reached) goes before its command
+            self._send_events()  # what the step said (a mission item reached) goes before its command
         self._awaiting_step = cmd is not None
         if cmd is None:
-            self._last_command_perf = None     # disarmed: the next command starts a new run of steps
+            self._last_command_perf = None  # disarmed: the next command starts a new run of steps
             return
         self._send_command(cmd, step.time_us, now)
         t_out = time.perf_counter()
@@ -186,22 +199,22 @@ class AutopilotLoop:
         """Parse what one GCS socket holds into the link's inbox (bounded)."""
         box = self.inbox[link]
         if len(box) >= GCS_MESSAGES_PER_TURN:
-            return   # a turn's worth is waiting: serve it first; the kernel buffer holds (or drops) the rest
+            return  # a turn's worth is waiting: serve it first; the kernel buffer holds (or drops) the rest
         now = time.monotonic()
         for msg in link.read(sock, GCS_DATAGRAMS_PER_READ, GCS_FRAMES_PER_READ):
             if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == VEHICLE_COMPONENT_ID:
-                continue   # our own echo (e.g. a GCS forwarding)
+                continue  # our own echo (e.g. a GCS forwarding)
             if msg.get_type() == "HEARTBEAT":
                 if msg.type == M.MAV_TYPE_GCS:
                     link.last_heartbeat_s = now
-                self.missions.heartbeat(link, msg)     # a restarted ground station numbers frames from 0
+                self.missions.heartbeat(link, msg)  # a restarted ground station numbers frames from 0
                 continue
             if len(box) >= GCS_INBOX_CAP:
                 self.faults.count("gcs overflow", f"GCS input faster than served on {link.url}: dropped")
                 continue
             box.append(msg)
         if len(link.sockets()) != sum(1 for l in self._sockets.values() if l is link):
-            self._refresh_sockets()   # a TCP client came or went
+            self._refresh_sockets()  # a TCP client came or went
 
     def _serve_gcs(self) -> None:
         """At most GCS_MESSAGES_PER_TURN queued messages, one link at a time in turn."""
@@ -236,8 +249,9 @@ class AutopilotLoop:
                     break
             except Exception as exc:
                 kind = msg.get_type()
-                self.faults.count(f"{kind}: {type(exc).__name__}", f"bad {kind} dropped ({type(exc).__name__})",
-                                  exc=exc)
+                self.faults.count(
+                    f"{kind}: {type(exc).__name__}", f"bad {kind} dropped ({type(exc).__name__})", exc=exc
+                )
                 break
         self._send_events()
         if (self.v.armed, self.v.mode) != armed_mode:
@@ -265,9 +279,9 @@ class AutopilotLoop:
             self.out.broadcast(self.telemetry.heartbeat())
             self._next_heartbeat = now + 1.0
         if now >= self._next_plant_hello:
-            self.plant.hello()   # the plant answers with its current state
+            self.plant.hello()  # the plant answers with its current state
             self._next_plant_hello = now + 1.0
-        built: dict[int, object] = {}         # each message built once per tick, sent on every link due
+        built: dict[int, object] = {}  # each message built once per tick, sent on every link due
         for link, due in self.schedules.due(self.links, now):
             for msg_id in due:
                 if msg_id not in built:
@@ -312,7 +326,7 @@ class AutopilotLoop:
             timeout = 0.0 if self._gcs_pending() else max(0.0, wake - now)
             try:
                 readable, _, _ = select.select(list(self._sockets), [], [], timeout)
-            except (OSError, ValueError):   # a TCP client socket closed under us
+            except (OSError, ValueError):  # a TCP client socket closed under us
                 self._refresh_sockets()
                 continue
             if self.plant.sock in readable:
@@ -328,8 +342,12 @@ class AutopilotLoop:
         if n == 0:
             return {"steps": 0}
         lat = self.latency_s[:n] * 1e6
-        return {"steps": self.steps, "median_us": float(np.median(lat)), "p99_us": float(np.percentile(lat, 99)),
-                "max_us": float(lat.max())}
+        return {
+            "steps": self.steps,
+            "median_us": float(np.median(lat)),
+            "p99_us": float(np.percentile(lat, 99)),
+            "max_us": float(lat.max()),
+        }
 
     def gap_stats(self) -> dict:
         """Wall time between consecutive commands (in real time: the control step's regularity)."""
@@ -337,12 +355,22 @@ class AutopilotLoop:
         if n == 0:
             return {"gaps": 0}
         gap = self.gap_s[:n] * 1e3
-        return {"gaps": self.gaps, "median_ms": float(np.median(gap)), "p99_ms": float(np.percentile(gap, 99)),
-                "max_ms": float(gap.max())}
+        return {
+            "gaps": self.gaps,
+            "median_ms": float(np.median(gap)),
+            "p99_ms": float(np.percentile(gap, 99)),
+            "max_ms": float(gap.max()),
+        }
 
     def stats(self) -> dict:
-        return {"latency": self.latency_stats(), "command_gap": self.gap_stats(),
-                "commands_sent": self.commands_sent, "sim_link": self.plant.stats(),
-                "faults": self.faults.as_dict(), "not_for_us": self.not_for_us, "missions": self.missions.stats(),
-                "gcs": {l.url: l.stats() for l in self.links},
-                "signing": self.signing.stats() if self.signing is not None else None}
+        return {
+            "latency": self.latency_stats(),
+            "command_gap": self.gap_stats(),
+            "commands_sent": self.commands_sent,
+            "sim_link": self.plant.stats(),
+            "faults": self.faults.as_dict(),
+            "not_for_us": self.not_for_us,
+            "missions": self.missions.stats(),
+            "gcs": {l.url: l.stats() for l in self.links},
+            "signing": self.signing.stats() if self.signing is not None else None,
+        }

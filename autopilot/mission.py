@@ -18,6 +18,7 @@ checks the items it is sent: an upload with a target the vehicle would refuse
 in flight is refused whole with the matching MISSION_ACK error. The same
 check refuses a target in flight (:func:`target_problem`).
 """
+
 from __future__ import annotations
 
 import json
@@ -65,7 +66,7 @@ class TargetLimits:
     alt_max_m: float
 
     @classmethod
-    def from_params(cls, params) -> "TargetLimits":
+    def from_params(cls, params) -> TargetLimits:
         g = params.get
         return cls(g("AIRSPEED_MIN"), g("AIRSPEED_MAX"), g("ALT_MIN"), g("ALT_MAX"))
 
@@ -73,8 +74,10 @@ class TargetLimits:
 def airspeed_problem(airspeed_m_s: float, limits: TargetLimits) -> str | None:
     if math.isfinite(airspeed_m_s) and limits.airspeed_min_m_s <= airspeed_m_s <= limits.airspeed_max_m_s:
         return None
-    return (f"airspeed {airspeed_m_s:g} m/s outside AIRSPEED_MIN..AIRSPEED_MAX "
-            f"({limits.airspeed_min_m_s:g}..{limits.airspeed_max_m_s:g} m/s)")
+    return (
+        f"airspeed {airspeed_m_s:g} m/s outside AIRSPEED_MIN..AIRSPEED_MAX "
+        f"({limits.airspeed_min_m_s:g}..{limits.airspeed_max_m_s:g} m/s)"
+    )
 
 
 def altitude_problem(alt_m: float, limits: TargetLimits) -> str | None:
@@ -121,11 +124,11 @@ class MissionStore:
     """The stored mission (item 0 = home), persisted atomically as JSON."""
 
     def __init__(self, path: str | Path | None, writer=None):
-        self.writer = writer            # a BackgroundWriter: persist off the caller's thread
+        self.writer = writer  # a BackgroundWriter: persist off the caller's thread
         self.path = Path(path) if path is not None else None
         self.items: list[MissionItem] = []
         if self.path is not None:
-            remove_stale_temps(self.path)   # left by a writer killed mid-write
+            remove_stale_temps(self.path)  # left by a writer killed mid-write
         if self.path is not None and self.path.exists():
             try:
                 self.items = [MissionItem(**d) for d in json.loads(self.path.read_text())]
@@ -180,19 +183,20 @@ class Targets:
 class MissionRunner:
     """Walks the mission items, turning them into targets and reached events."""
 
-    def __init__(self, items: list[MissionItem], home: Home, start_targets: Targets,
-                 alt_accept_m: float, first: int = 1):
+    def __init__(
+        self, items: list[MissionItem], home: Home, start_targets: Targets, alt_accept_m: float, first: int = 1
+    ):
         self.items = items
         self.home = home
         self.targets = Targets(start_targets.airspeed_m_s, start_targets.alt_m)
         self.alt_accept_m = alt_accept_m
         self.current = max(1, first) if len(items) > 1 else len(items)
-        self.reached: list[tuple[int, float]] = []   # (seq, time_s)
+        self.reached: list[tuple[int, float]] = []  # (seq, time_s)
         self.skipped: list[int] = []
         self._entered_s: float | None = None
         self._passed_s: float | None = None
         self.finished = self.current >= len(items)
-        self.announced = False   # "mission complete" told once
+        self.announced = False  # "mission complete" told once
 
     def item_altitude_m(self, item: MissionItem) -> float:
         return item_altitude_m(item, self.home.alt_m)
@@ -233,7 +237,9 @@ class MissionRunner:
             return True
         if self._passed_s is None:
             has_position = item.frame in GLOBAL_FRAMES and (item.x != 0 or item.y != 0)
-            if has_position and self.home.along_track_m(lat_deg, lon_deg) < self.home.along_track_m(item.lat_deg, item.lon_deg):
+            if has_position and self.home.along_track_m(lat_deg, lon_deg) < self.home.along_track_m(
+                item.lat_deg, item.lon_deg
+            ):
                 return False
             self._passed_s = t_s
         if abs(alt_m - self.targets.alt_m) <= self.alt_accept_m:

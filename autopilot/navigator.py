@@ -10,11 +10,12 @@
 The commander (:class:`autopilot.vehicle.Vehicle`) switches modes and arms; the navigator reads that from
 the shared :class:`~autopilot.status.VehicleStatus` and answers each request with a Result.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -32,17 +33,24 @@ from .status import AUTO, GUIDED, LOITER, MANUAL, RTL, Result, VehicleStatus
 class Navigator:
     """The mode targets, the GUIDED target and point, the manual span and the mission's progress."""
 
-    def __init__(self, params: ParamStore, missions: MissionStore, status: VehicleStatus,
-                 estimator: PassThroughEstimator, pipeline: StepPipeline, events: VehicleEvents):
+    def __init__(
+        self,
+        params: ParamStore,
+        missions: MissionStore,
+        status: VehicleStatus,
+        estimator: PassThroughEstimator,
+        pipeline: StepPipeline,
+        events: VehicleEvents,
+    ):
         self.params, self.missions, self.status = params, missions, status
         self.estimator, self.pipeline, self.events = estimator, pipeline, events
         self.guided: FlightTarget | None = None
         self.span_override: float | None = None
         self.runner: MissionRunner | None = None
         self.mission_current = 1
-        self.mission_complete = False     # the last run reached its end: AUTO starts it again
-        self._force_resume = False        # an item was chosen (set current, MISSION_START): AUTO starts there
-        self.nav_point: tuple[float, float] | None = None   # a DO_REPOSITION's (lat, lon), deg
+        self.mission_complete = False  # the last run reached its end: AUTO starts it again
+        self._force_resume = False  # an item was chosen (set current, MISSION_START): AUTO starts there
+        self.nav_point: tuple[float, float] | None = None  # a DO_REPOSITION's (lat, lon), deg
 
     @property
     def target(self) -> FlightTarget | None:
@@ -116,8 +124,9 @@ class Navigator:
         if start is None or self.status.home is None:
             return Result(False, "no state yet")
         first = first if 1 <= first < len(items) else 1
-        self.runner = MissionRunner(items, self.status.home, Targets(start.airspeed_m_s, start.alt_m),
-                                    self.params.get("WP_ALT_ACCEPT"), first)
+        self.runner = MissionRunner(
+            items, self.status.home, Targets(start.airspeed_m_s, start.alt_m), self.params.get("WP_ALT_ACCEPT"), first
+        )
         self.mission_current = self.runner.current
         self.mission_complete = self._force_resume = False
         return Result(True)
@@ -135,7 +144,7 @@ class Navigator:
         if not 0 <= seq < len(self.missions.items):
             return Result(False, f"no mission item {seq}")
         self.mission_current = max(1, seq)
-        self.mission_complete, self._force_resume = False, True     # AUTO resumes there, as ArduPlane does
+        self.mission_complete, self._force_resume = False, True  # AUTO resumes there, as ArduPlane does
         if self.status.mode == AUTO and self.status.armed:
             return self.start_mission(self.mission_current)
         return Result(True)
@@ -204,8 +213,15 @@ class Navigator:
         self.guided = target
         return Result(True)
 
-    def reposition(self, lat_deg: float, lon_deg: float, alt_m: float | None, airspeed_m_s: float | None,
-                   change_mode: bool, enter_guided: Callable[[], Result]) -> Result:
+    def reposition(
+        self,
+        lat_deg: float,
+        lon_deg: float,
+        alt_m: float | None,
+        airspeed_m_s: float | None,
+        change_mode: bool,
+        enter_guided: Callable[[], Result],
+    ) -> Result:
         """DO_REPOSITION on the straight track: the altitude (None keeps it) and airspeed become the
         GUIDED target, and the point, like a mission waypoint's, is flown to along the track (its
         projection is passed; the heading is kept). Everything is checked before ``enter_guided``
@@ -215,8 +231,11 @@ class Navigator:
         base = self._change_base()
         if base is None:
             return Result(False, "no state yet")
-        target = FlightTarget(airspeed_m_s if airspeed_m_s is not None else base.airspeed_m_s,
-                              alt_m if alt_m is not None else base.alt_m, base.span)
+        target = FlightTarget(
+            airspeed_m_s if airspeed_m_s is not None else base.airspeed_m_s,
+            alt_m if alt_m is not None else base.alt_m,
+            base.span,
+        )
         try:
             self.checked(target)
         except TrimError as exc:
@@ -226,7 +245,7 @@ class Navigator:
         else:
             old = self.guided
             self.guided = target
-            ok = enter_guided()                 # no mode change if the target cannot be trimmed
+            ok = enter_guided()  # no mode change if the target cannot be trimmed
             if not ok.ok:
                 self.guided = old
         if ok.ok:

@@ -14,6 +14,7 @@
   the same command goes out again. A lossy link then costs speed, never the
   flight: the truth log is the same as on a clean link.
 """
+
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -32,7 +33,7 @@ RESENDS_BEFORE_BACKOFF = 3
 # here (the plant answers a command for an older state with that state again, dropped as a duplicate), so
 # one too early costs a datagram, one too late the whole wait.
 RTTVAR_FACTOR = 2.0
-MAX_DATAGRAMS_PER_READ = 256   # the plant sends one per step; more at once is a backlog, read next turn
+MAX_DATAGRAMS_PER_READ = 256  # the plant sends one per step; more at once is a backlog, read next turn
 
 
 class PlantLink:
@@ -53,10 +54,10 @@ class PlantLink:
         self.commands_sent = 0
         self.resends = 0
         self.datagrams = 0
-        self._pending: bytes | None = None     # the last command, while no newer step has come
+        self._pending: bytes | None = None  # the last command, while no newer step has come
         self._pending_sent_s = 0.0
         self._deadline_s = 0.0
-        self._resends_of_pending = 0           # re-sends of the pending command: the backoff
+        self._resends_of_pending = 0  # re-sends of the pending command: the backoff
         self._retransmitted = False
         self._srtt: float | None = None
         self._rttvar = 0.0
@@ -69,7 +70,7 @@ class PlantLink:
         else:
             base = self._srtt + RTTVAR_FACTOR * self._rttvar
         doublings = min(max(0, self._resends_of_pending - RESENDS_BEFORE_BACKOFF + 1), 16)
-        return min(RESEND_MAX_S, max(RESEND_MIN_S, base) * 2.0 ** doublings)
+        return min(RESEND_MAX_S, max(RESEND_MIN_S, base) * 2.0**doublings)
 
     def _rtt_sample(self, rtt: float) -> None:
         if self._srtt is None:
@@ -89,7 +90,7 @@ class PlantLink:
         for _ in range(MAX_DATAGRAMS_PER_READ):
             try:
                 data = self.sock.recv(65535)
-            except OSError:   # drained, or ECONNREFUSED: no plant there (yet)
+            except OSError:  # drained, or ECONNREFUSED: no plant there (yet)
                 break
             heard = True
             self.datagrams += 1
@@ -98,7 +99,7 @@ class PlantLink:
                     steps.append(step)
         if steps and self._pending is not None:
             if not self._retransmitted:
-                self._rtt_sample(now - self._pending_sent_s)   # Karn: no sample from a re-sent command
+                self._rtt_sample(now - self._pending_sent_s)  # Karn: no sample from a re-sent command
             self._pending = None
             self._resends_of_pending = 0
         return steps, heard
@@ -120,7 +121,7 @@ class PlantLink:
         try:
             self.sock.send(data)
         except OSError:
-            pass   # no plant listening yet, or buffer full: UDP semantics
+            pass  # no plant listening yet, or buffer full: UDP semantics
 
     def send_command(self, cmd: ActuatorCommand, answering_time_us: int, now: float, *, armed: bool) -> None:
         """Command the plant; ``answering_time_us`` is the time of the state it was computed from."""
@@ -144,15 +145,25 @@ class PlantLink:
 
     def hello(self) -> None:
         """A HEARTBEAT: the plant answers with its current state (no step)."""
-        self._send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                             0, 0, mavlink.MAV_STATE_ACTIVE).pack(self.mav))
+        self._send(
+            self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mavlink.MAV_STATE_ACTIVE
+            ).pack(self.mav)
+        )
 
     def stats(self) -> dict:
-        return {"commands_sent": self.commands_sent, "resends": self.resends, "restarts": self.restarts,
-                "stale_steps": self.stale_steps, "datagrams": self.datagrams,
-                "bad_frames": self.assembler.bad_frames, "foreign_frames": self.assembler.foreign_frames,
-                "incomplete_steps": self.assembler.incomplete_steps, "lockstep": self.lockstep,
-                "resend_timeout_ms": 1e3 * self.resend_timeout_s}
+        return {
+            "commands_sent": self.commands_sent,
+            "resends": self.resends,
+            "restarts": self.restarts,
+            "stale_steps": self.stale_steps,
+            "datagrams": self.datagrams,
+            "bad_frames": self.assembler.bad_frames,
+            "foreign_frames": self.assembler.foreign_frames,
+            "incomplete_steps": self.assembler.incomplete_steps,
+            "lockstep": self.lockstep,
+            "resend_timeout_ms": 1e3 * self.resend_timeout_s,
+        }
 
     def close(self) -> None:
         self.sock.close()

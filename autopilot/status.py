@@ -4,6 +4,7 @@ answer every command gets.
 The commander (:class:`autopilot.vehicle.Vehicle`) writes :class:`VehicleStatus`; the navigator, the
 failsafes and the telemetry read it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

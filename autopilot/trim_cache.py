@@ -1,4 +1,5 @@
 """Trim points of the autopilot's own model, cached per target; the one interface of a trim source."""
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -7,7 +8,7 @@ from typing import Protocol, runtime_checkable
 from morph_core.airframe import Airframe
 from morph_core.trim import Linearization, linearize
 
-TRIM_SOURCES = ("airframe", "learned")       # parameter TRIM_SRC: 0, 1
+TRIM_SOURCES = ("airframe", "learned")  # parameter TRIM_SRC: 0, 1
 
 
 @runtime_checkable
@@ -24,7 +25,7 @@ class TrimSource(Protocol):
 
     def get(self, airspeed_m_s: float, alt_m: float, xi: float) -> Linearization: ...
 
-    def with_model(self, model) -> "TrimSource": ...
+    def with_model(self, model) -> TrimSource: ...
 
 
 class TrimCache:
@@ -43,6 +44,6 @@ class TrimCache:
     def get(self, airspeed_m_s: float, alt_m: float, xi: float) -> Linearization:
         return self._get((round(airspeed_m_s * 100), round(alt_m * 100), round(xi * 1e6)))
 
-    def with_model(self, model) -> "TrimCache":
+    def with_model(self, model) -> TrimCache:
         """The airframe's trims do not depend on the learned model."""
         return self

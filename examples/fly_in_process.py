@@ -9,6 +9,7 @@ and flown by :func:`gcs_tools.scenarios.fly`: the truth plant and the vehicle's 
 scenario's targets as a timed mission, reference stage, controller, saturation) in one process. The numbers
 are the one metric extractor's (docs/metrics.md), the same a campaign and ``bench paper`` report.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,13 @@ HERE = Path(__file__).resolve().parent
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--controller", action="append", type=controller_spec, metavar="SPEC",
-                    help="a controller spec (repeatable; default: the example controller and lqr_span_input)")
+    ap.add_argument(
+        "--controller",
+        action="append",
+        type=controller_spec,
+        metavar="SPEC",
+        help="a controller spec (repeatable; default: the example controller and lqr_span_input)",
+    )
     ap.add_argument("--scenario", default="paper", help="a shipped scenario name or a scenario file (default paper)")
     ap.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=0, help="the flight's seed (plant noise, turbulence; default 0)")
@@ -41,8 +47,11 @@ def main(argv=None) -> int:
         r = fly(scenario, spec, args.seed)
         m, name = r.metrics, (r.stats or {}).get("controller", spec)
         settle = "never" if math.isnan(m["settle_time_s"]) else f"{m['settle_time_s']:.1f}"
-        print(f"| {name} | {m['J']:.0f} | {m['final_airspeed_error_m_s']:+.3f} | {m['final_alt_error_m']:+.2f} "
-              f"| {settle} | {m['failure_reason'] or 'no'} |", flush=True)
+        print(
+            f"| {name} | {m['J']:.0f} | {m['final_airspeed_error_m_s']:+.3f} | {m['final_alt_error_m']:+.2f} "
+            f"| {settle} | {m['failure_reason'] or 'no'} |",
+            flush=True,
+        )
     return 0
 
 

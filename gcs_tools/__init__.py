@@ -4,6 +4,7 @@
 ``with`` block; ``demo_mission()`` is the mission ``make demo`` flies. Both are
 imported on first use, so the command line does not pay for them.
 """
+
 from __future__ import annotations
 
 __all__ = ["Sitl", "ScenarioResult", "demo_mission"]
@@ -12,8 +13,10 @@ __all__ = ["Sitl", "ScenarioResult", "demo_mission"]
 def __getattr__(name: str):
     if name in ("Sitl", "ScenarioResult"):
         from . import api
+
         return getattr(api, name)
     if name == "demo_mission":
         from .sitl.demo import demo_mission
+
         return demo_mission
     raise AttributeError(f"module 'gcs_tools' has no attribute {name!r}")

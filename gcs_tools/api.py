@@ -10,6 +10,7 @@ Everything runs on free loopback ports in a temporary directory, so several
 ``Sitl`` objects (and tests) never collide; leaving the block stops every
 process, also on an exception, and keeps the truth log in memory.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,11 +41,11 @@ class ScenarioResult:
 
     controller: str
     seconds: float
-    cost: float                                # J over [0, seconds], the benchmark's weights
-    settle_time_s: float | None                # within 0.5 m/s and 1 m from then on (None: never)
-    final_error: dict                          # airspeed_m_s, alt_m
-    truth: dict[str, np.ndarray]               # truth-log columns over [0, seconds]
-    metrics: dict                              # gcs_tools.scenarios.metrics.extract: J, J_total, limits, failure
+    cost: float  # J over [0, seconds], the benchmark's weights
+    settle_time_s: float | None  # within 0.5 m/s and 1 m from then on (None: never)
+    final_error: dict  # airspeed_m_s, alt_m
+    truth: dict[str, np.ndarray]  # truth-log columns over [0, seconds]
+    metrics: dict  # gcs_tools.scenarios.metrics.extract: J, J_total, limits, failure
 
 
 def read_truth_rows(path: Path) -> dict[str, np.ndarray]:
@@ -74,11 +75,23 @@ class Sitl:
     processes, ``state_dir`` the autopilot's.
     """
 
-    def __init__(self, *, controller: str | None = None, params: dict[str, float] | None = None, seed: int = 0,
-                 speedup: float | None = None, learner: bool = False, learner_args: list[str] = (), sysid: int = 1,
-                 ground_stations: bool = False, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 signing_key_file: str | Path | None = None, truth_log: str | Path | None = None,
-                 connect: bool = True):
+    def __init__(
+        self,
+        *,
+        controller: str | None = None,
+        params: dict[str, float] | None = None,
+        seed: int = 0,
+        speedup: float | None = None,
+        learner: bool = False,
+        learner_args: list[str] = (),
+        sysid: int = 1,
+        ground_stations: bool = False,
+        plant_args: list[str] = (),
+        autopilot_args: list[str] = (),
+        signing_key_file: str | Path | None = None,
+        truth_log: str | Path | None = None,
+        connect: bool = True,
+    ):
         self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
         self.directory = Path(self._tmp.name)
         self.truth_path = Path(truth_log) if truth_log is not None else self.directory / "truth.csv"
@@ -90,20 +103,31 @@ class Sitl:
             key = None
             if signing_key_file is not None:
                 from morph_core.signing import read_key_file
+
                 signing_key_file = Path(signing_key_file)
                 key = read_key_file(signing_key_file)
             # a client that knows when the vehicle is gone: any wait raises VehicleLost then
             if connect:
-                self.client = GcsClient("udpin:127.0.0.1:0", target_system=sysid, signing_key=key,
-                                        lost_after_s=LOST_AFTER_S)
+                self.client = GcsClient(
+                    "udpin:127.0.0.1:0", target_system=sysid, signing_key=key, lost_after_s=LOST_AFTER_S
+                )
             gcs = [f"udpout:127.0.0.1:{self.client.local_port}"] if connect else []
             a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
-            self.stack = SitlStack(sim_port=0, speedup=speedup, seed=seed, controller=controller,
-                                   gcs=gcs, default_gcs=ground_stations,
-                                   state_dir=self.directory / "state", learner=learner, learner_args=learner_args,
-                                   sysid=sysid, plant_args=["--log", str(self.truth_path), *plant_args],
-                                   autopilot_args=[*a_args, *autopilot_args],
-                                   security=Security(signing_key_file=signing_key_file))
+            self.stack = SitlStack(
+                sim_port=0,
+                speedup=speedup,
+                seed=seed,
+                controller=controller,
+                gcs=gcs,
+                default_gcs=ground_stations,
+                state_dir=self.directory / "state",
+                learner=learner,
+                learner_args=learner_args,
+                sysid=sysid,
+                plant_args=["--log", str(self.truth_path), *plant_args],
+                autopilot_args=[*a_args, *autopilot_args],
+                security=Security(signing_key_file=signing_key_file),
+            )
             if connect:
                 self.client.wait_ready(READY_TIMEOUT_S)
         except BaseException:
@@ -153,12 +177,14 @@ class Sitl:
             return self._final_truth
         return read_truth_rows(self.truth_path)
 
-    def fly_mission(self, mission: str | Path | list[MissionItem], timeout_s: float = 600.0,
-                    log=lambda line: None) -> FlightSummary:
+    def fly_mission(
+        self, mission: str | Path | list[MissionItem], timeout_s: float = 600.0, log=lambda line: None
+    ) -> FlightSummary:
         """Upload ``mission`` (a file or items), fly it in AUTO from item 1, and summarize; a refused upload
         raises GcsRefused with the vehicle's reason, a flight that cannot complete (the vehicle lost, a target
         refused) says why in ``summary.failure``."""
         from .client.missionfile import load_mission
+
         items = load_mission(mission) if isinstance(mission, (str, Path)) else list(mission)
         return fly_mission(self.client, items, timeout_s=timeout_s, log=log)
 
@@ -177,6 +203,7 @@ class Sitl:
         from .scenarios.airframes import load_plant_airframe
         from .scenarios.flight import scenario_params, truth_trims
         from .scenarios.metrics import extract
+
         s = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         if seconds is not None:
             s = replace(s, duration_s=float(seconds))
@@ -184,13 +211,18 @@ class Sitl:
         hb = g.wait_heartbeat(5.0)
         start = self.truth()
         if hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED or len(start["time_s"]) > 1:
-            raise MorphError(f"a scenario starts from x_n(0), the plant's initial state: fly {s.name} first, on a "
-                             "Sitl that has not flown")
-        here = tuple(float(start[c][0]) for c in ("V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m")
-                     if len(start[c]))     # the plant writes its log by the hundred rows: it may show none yet
+            raise MorphError(
+                f"a scenario starts from x_n(0), the plant's initial state: fly {s.name} first, on a "
+                "Sitl that has not flown"
+            )
+        here = tuple(
+            float(start[c][0]) for c in ("V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m") if len(start[c])
+        )  # the plant writes its log by the hundred rows: it may show none yet
         if here and not np.allclose(here, s.plant.initial.state, rtol=0, atol=1e-9):
-            raise MorphError(f"this SITL's plant starts at {here}, the scenario {s.name} at "
-                             f"{s.plant.initial.state}: fly it with gcs_tools.scenarios.fly instead")
+            raise MorphError(
+                f"this SITL's plant starts at {here}, the scenario {s.name} at "
+                f"{s.plant.initial.state}: fly it with gcs_tools.scenarios.fly instead"
+            )
         trims = truth_trims(s, load_plant_airframe(s.airframe))
         own = scenario_params(s)
         saved = {name: g.param_get(name).value for name in own}
@@ -203,7 +235,7 @@ class Sitl:
         cols = self._truth_until(s.duration_s)
         for name, value in saved.items():
             g.param_set(name, value)
-        last = s.targets[-1]                      # after the window: hold the last target in GUIDED
+        last = s.targets[-1]  # after the window: hold the last target in GUIDED
         g.set_mode("GUIDED")
         g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, last.airspeed_m_s)
         g.command(M.MAV_CMD_DO_CHANGE_ALTITUDE, last.alt_m)
@@ -211,10 +243,15 @@ class Sitl:
         cols = {k: v[keep] for k, v in cols.items()}
         m = extract(cols, s, trims)
         settle = m["settle_time_s"]
-        return ScenarioResult(controller=self.controller or "default", seconds=s.duration_s, cost=m["J"],
-                              settle_time_s=None if math.isnan(settle) else settle,
-                              final_error={"airspeed_m_s": m["final_airspeed_error_m_s"],
-                                           "alt_m": m["final_alt_error_m"]}, truth=cols, metrics=m)
+        return ScenarioResult(
+            controller=self.controller or "default",
+            seconds=s.duration_s,
+            cost=m["J"],
+            settle_time_s=None if math.isnan(settle) else settle,
+            final_error={"airspeed_m_s": m["final_airspeed_error_m_s"], "alt_m": m["final_alt_error_m"]},
+            truth=cols,
+            metrics=m,
+        )
 
     def _wait_vehicle_time(self, t_s: float) -> None:
         """Until ``t_s`` simulated seconds have flown since arming; an error if the clock stops moving."""
@@ -255,12 +292,12 @@ class Sitl:
             self._tmp.cleanup()
             self._tmp = None
 
-    def __enter__(self) -> "Sitl":
+    def __enter__(self) -> Sitl:
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
 
     def __del__(self):
-        if getattr(self, "stack", None) is not None:     # never leave children behind, even without ``with``
+        if getattr(self, "stack", None) is not None:  # never leave children behind, even without ``with``
             self.stop()

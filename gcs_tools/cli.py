@@ -5,14 +5,22 @@ commands in :mod:`gcs_tools.client.commands`, SITL launching in
 :mod:`gcs_tools.sitl.commands`, the learning stage and loop in
 :mod:`gcs_tools.learning.commands`, benchmarks in :mod:`gcs_tools.bench.commands`.
 """
+
 from __future__ import annotations
 
 import argparse
 import signal
 import sys
 
-from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, mavlink_url, positive_float,
-                                run_guarded, system_id)
+from morph_core.cliargs import (
+    OneLineParser,
+    add_traceback_flag,
+    add_version,
+    mavlink_url,
+    positive_float,
+    run_guarded,
+    system_id,
+)
 
 from .airframe import commands as airframe_commands
 from .bench import commands as bench_commands
@@ -25,13 +33,19 @@ from .sitl import commands as sitl_commands
 
 DEFAULT_TIMEOUT_S = 10.0
 CONNECT_SCHEMES = ("udpin", "udpout", "tcp")
-CONNECT_HELP = (f"how to reach the vehicle: udpin:HOST:PORT (listen; port 0 = free), udpout:HOST:PORT (an "
-                f"autopilot udpin link) or tcp:HOST:PORT (a tcpin link); default: the vehicle a running "
-                f"morph-gcs sitl recorded in its run file, else {client_commands.DEFAULT_CONNECT}")
-SYSID_HELP = ("the vehicle's MAVLink system id, 1..255 (default: the only vehicle of a running morph-gcs sitl, "
-              "else the first heard; zenoh commands: else 1)")
-SIGNING_KEY_HELP = ("sign every frame with this MAVLink 2 key file (64 hex digits) and take only frames signed "
-                    "with it (see morph-gcs signing)")
+CONNECT_HELP = (
+    f"how to reach the vehicle: udpin:HOST:PORT (listen; port 0 = free), udpout:HOST:PORT (an "
+    f"autopilot udpin link) or tcp:HOST:PORT (a tcpin link); default: the vehicle a running "
+    f"morph-gcs sitl recorded in its run file, else {client_commands.DEFAULT_CONNECT}"
+)
+SYSID_HELP = (
+    "the vehicle's MAVLink system id, 1..255 (default: the only vehicle of a running morph-gcs sitl, "
+    "else the first heard; zenoh commands: else 1)"
+)
+SIGNING_KEY_HELP = (
+    "sign every frame with this MAVLink 2 key file (64 hex digits) and take only frames signed "
+    "with it (see morph-gcs signing)"
+)
 TIMEOUT_HELP = f"seconds to wait for the vehicle or a zenoh peer (default {DEFAULT_TIMEOUT_S:g})"
 
 
@@ -45,8 +59,9 @@ def _connection_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentPar
     zenoh.add_argument("--timeout", type=positive_float, default=argparse.SUPPRESS, metavar="S", help=TIMEOUT_HELP)
     zenoh.add_argument("--sysid", type=system_id, default=argparse.SUPPRESS, help=SYSID_HELP)
     vehicle = argparse.ArgumentParser(add_help=False, parents=[zenoh])
-    vehicle.add_argument("--connect", default=argparse.SUPPRESS, type=mavlink_url(CONNECT_SCHEMES), metavar="URL",
-                         help=CONNECT_HELP)
+    vehicle.add_argument(
+        "--connect", default=argparse.SUPPRESS, type=mavlink_url(CONNECT_SCHEMES), metavar="URL", help=CONNECT_HELP
+    )
     vehicle.add_argument("--signing-key", default=argparse.SUPPRESS, metavar="FILE", help=SIGNING_KEY_HELP)
     return zenoh, vehicle
 
@@ -59,8 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=positive_float, default=DEFAULT_TIMEOUT_S, metavar="S", help=TIMEOUT_HELP)
     ap.add_argument("--sysid", type=system_id, default=None, help=SYSID_HELP)
     ap.add_argument("--signing-key", default=None, metavar="FILE", help=SIGNING_KEY_HELP)
-    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                            help="what to do (morph-gcs COMMAND --help for its own flags)")
+    sub = ap.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", help="what to do (morph-gcs COMMAND --help for its own flags)"
+    )
     zenoh, vehicle = _connection_parents()
     sitl_commands.add_commands(sub)
     client_commands.add_commands(sub, vehicle)
@@ -74,7 +90,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _terminate(*_):
-    raise SystemExit(143)   # unwind, so every launched child is stopped on the way out
+    raise SystemExit(143)  # unwind, so every launched child is stopped on the way out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ on (a mission's targets). Marks are dotted vertical lines with a label, e.g.
 where mission items were reached; labels are staggered so that close ones do
 not overlap.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,18 +40,33 @@ PNG_DPI = 300
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#000000", "#F0E442")
 LINE_STYLES = ("-", "--", "-.", ":", (0, (5, 1.5)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 1)), (0, (8, 2, 2, 2)))
 MARKERS = ("o", "s", "^", "v", "D", "X", "P", "*")
-STATE_PANELS = (("V_m_s", "airspeed\n$V$ (m/s)"), ("alpha_rad", "angle of attack\n$\\alpha$ (rad)"),
-                ("theta_rad", "pitch\n$\\theta$ (rad)"), ("q_rad_s", "pitch rate\n$q$ (rad/s)"),
-                ("alt_m", "altitude\n$h$ (m)"))
-CONTROL_PANELS = (("elevator_rad", "elevator\n$\\delta_e$ (rad)"), ("throttle_pct", "throttle\n$\\delta_t$ (%)"),
-                  ("span", "span ratio\n$\\xi$ (–)"))
+STATE_PANELS = (
+    ("V_m_s", "airspeed\n$V$ (m/s)"),
+    ("alpha_rad", "angle of attack\n$\\alpha$ (rad)"),
+    ("theta_rad", "pitch\n$\\theta$ (rad)"),
+    ("q_rad_s", "pitch rate\n$q$ (rad/s)"),
+    ("alt_m", "altitude\n$h$ (m)"),
+)
+CONTROL_PANELS = (
+    ("elevator_rad", "elevator\n$\\delta_e$ (rad)"),
+    ("throttle_pct", "throttle\n$\\delta_t$ (%)"),
+    ("span", "span ratio\n$\\xi$ (–)"),
+)
 TARGET_STYLE = {"color": "black", "ls": "--", "lw": 0.9, "alpha": 0.7}
 MARK_STYLE = {"color": "0.45", "ls": ":", "lw": 0.8}
-TRUTH_CLOCK = "truth time (s)"                      # the plant's simulated time: the truth log's time_s
-VEHICLE_CLOCK = "vehicle time since arming (s)"     # the vehicle's time_boot_ms, from its first arming
-STYLE = {"font.size": 8, "axes.labelsize": 8, "legend.fontsize": 7, "xtick.labelsize": 7, "ytick.labelsize": 7,
-         "axes.prop_cycle": matplotlib.cycler(color=PALETTE), "savefig.bbox": "tight", "pdf.fonttype": 42,
-         "svg.fonttype": "none"}
+TRUTH_CLOCK = "truth time (s)"  # the plant's simulated time: the truth log's time_s
+VEHICLE_CLOCK = "vehicle time since arming (s)"  # the vehicle's time_boot_ms, from its first arming
+STYLE = {
+    "font.size": 8,
+    "axes.labelsize": 8,
+    "legend.fontsize": 7,
+    "xtick.labelsize": 7,
+    "ytick.labelsize": 7,
+    "axes.prop_cycle": matplotlib.cycler(color=PALETTE),
+    "savefig.bbox": "tight",
+    "pdf.fonttype": 42,
+    "svg.fonttype": "none",
+}
 
 
 @dataclass(frozen=True)
@@ -63,15 +79,16 @@ class FlightSeries:
     clock: str = TRUTH_CLOCK
 
     @classmethod
-    def from_columns(cls, columns: dict[str, np.ndarray], clock: str = TRUTH_CLOCK) -> "FlightSeries":
+    def from_columns(cls, columns: dict[str, np.ndarray], clock: str = TRUTH_CLOCK) -> FlightSeries:
         """Truth-log shaped columns (``time_s`` and one array per quantity); a ``vehicle_time_s`` column
         (telemetry on the ATTITUDE base) is taken as the time base instead."""
         if "vehicle_time_s" in columns:
             t, clock = np.asarray(columns["vehicle_time_s"], float), VEHICLE_CLOCK
         else:
             t = np.asarray(columns["time_s"], float)
-        return cls({k: (t, np.asarray(v, float)) for k, v in columns.items() if k not in ("time_s", "vehicle_time_s")},
-                   clock)
+        return cls(
+            {k: (t, np.asarray(v, float)) for k, v in columns.items() if k not in ("time_s", "vehicle_time_s")}, clock
+        )
 
 
 def figure_paths(path: str | Path, formats=()) -> list[Path]:
@@ -123,12 +140,27 @@ def _marks(axes, marks) -> None:
     for k, (t, label) in enumerate(sorted(marks)):
         for ax in axes:
             ax.axvline(t, **MARK_STYLE)
-        axes[0].annotate(label, (t, 1.03 + 0.14 * (k % 3)), xycoords=("data", "axes fraction"), fontsize=6,
-                         va="bottom", ha="center", color="0.3", annotation_clip=False)
+        axes[0].annotate(
+            label,
+            (t, 1.03 + 0.14 * (k % 3)),
+            xycoords=("data", "axes fraction"),
+            fontsize=6,
+            va="bottom",
+            ha="center",
+            color="0.3",
+            annotation_clip=False,
+        )
 
 
-def plot_flight(flight, path: str | Path, title: str | None = None, *, marks: list[tuple[float, str]] = (),
-                targets: dict | None = None, formats=()) -> Path:
+def plot_flight(
+    flight,
+    path: str | Path,
+    title: str | None = None,
+    *,
+    marks: list[tuple[float, str]] = (),
+    targets: dict | None = None,
+    formats=(),
+) -> Path:
     """States and actuators against time in one figure, with optional targets and marks.
 
     ``flight``: a :class:`FlightSeries`, or truth-log shaped columns. Returns ``path`` (``formats``: also
@@ -154,8 +186,13 @@ def plot_flight(flight, path: str | Path, title: str | None = None, *, marks: li
     return Path(path)
 
 
-def plot_comparison(flights: dict[str, dict[str, np.ndarray]], directory: str | Path, subtitle: str,
-                    targets: dict | None = None, formats=("png", "pdf")) -> list[Path]:
+def plot_comparison(
+    flights: dict[str, dict[str, np.ndarray]],
+    directory: str | Path,
+    subtitle: str,
+    targets: dict | None = None,
+    formats=("png", "pdf"),
+) -> list[Path]:
     """Like the paper's Fig. 4 (controls and span) and Fig. 5 (states): every controller on one set of axes.
 
     Each controller has a colour, a line style and a marker of its own (markers spaced and offset per
@@ -171,18 +208,30 @@ def plot_comparison(flights: dict[str, dict[str, np.ndarray]], directory: str | 
                 for k, (ctl, cols) in enumerate(flights.items()):
                     t = np.asarray(cols["time_s"], float)
                     every = max(1, len(t) // 12)
-                    ax.plot(t, cols[key], lw=1.0, label=ctl, color=PALETTE[k % len(PALETTE)],
-                            ls=LINE_STYLES[k % len(LINE_STYLES)], marker=MARKERS[k % len(MARKERS)], ms=3.5,
-                            markevery=(k * every // max(1, len(flights)), every), fillstyle="none")
+                    ax.plot(
+                        t,
+                        cols[key],
+                        lw=1.0,
+                        label=ctl,
+                        color=PALETTE[k % len(PALETTE)],
+                        ls=LINE_STYLES[k % len(LINE_STYLES)],
+                        marker=MARKERS[k % len(MARKERS)],
+                        ms=3.5,
+                        markevery=(k * every // max(1, len(flights)), every),
+                        fillstyle="none",
+                    )
                 _target(ax, targets.get(key))
                 ax.set_ylabel(label)
                 ax.grid(alpha=0.3)
-            axes[0].legend(ncol=min(4, len(flights) + 1), loc="lower left", bbox_to_anchor=(0.0, 1.02),
-                           frameon=False)
+            axes[0].legend(ncol=min(4, len(flights) + 1), loc="lower left", bbox_to_anchor=(0.0, 1.02), frameon=False)
             axes[-1].set_xlabel(TRUTH_CLOCK)
             fig.align_ylabels(axes)
-            out += save_figure(fig, directory / f"{name}.{formats[0]}", formats[1:],
-                               {"title": f"paper scenario: {what}", "description": subtitle})
+            out += save_figure(
+                fig,
+                directory / f"{name}.{formats[0]}",
+                formats[1:],
+                {"title": f"paper scenario: {what}", "description": subtitle},
+            )
     return out
 
 
@@ -191,17 +240,27 @@ def plot_fit(panels: list[dict], path: str | Path, formats=()) -> Path:
 
     ``panels``: one dict per span with ``xi``, ``t_s`` (the flight's time, s), ``measured`` and
     ``predicted`` (n x 5: the learned dynamics' rows V', alpha', theta', q', h' in SI units)."""
-    rows = ((r"$\dot V$ (m/s$^2$)"), (r"$\dot\alpha$ (rad/s)"), (r"$\dot\theta$ (rad/s)"),
-            (r"$\dot q$ (rad/s$^2$)"), (r"$\dot h$ (m/s)"))
+    rows = (
+        (r"$\dot V$ (m/s$^2$)"),
+        (r"$\dot\alpha$ (rad/s)"),
+        (r"$\dot\theta$ (rad/s)"),
+        (r"$\dot q$ (rad/s$^2$)"),
+        (r"$\dot h$ (m/s)"),
+    )
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(len(rows), len(panels), figsize=(2.4 * len(panels), 7.5), squeeze=False,
-                                 sharex="col")
+        fig, axes = plt.subplots(len(rows), len(panels), figsize=(2.4 * len(panels), 7.5), squeeze=False, sharex="col")
         for j, d in enumerate(panels):
             for i, row in enumerate(rows):
                 ax = axes[i][j]
                 ax.plot(d["t_s"], d["measured"][:, i], lw=0.8, color=PALETTE[0], label="measured $y$")
-                ax.plot(d["t_s"], d["predicted"][:, i], lw=0.8, color=PALETTE[1], ls="--",
-                        label=r"model $\Phi(x)\,a(\xi)$, adapted")
+                ax.plot(
+                    d["t_s"],
+                    d["predicted"][:, i],
+                    lw=0.8,
+                    color=PALETTE[1],
+                    ls="--",
+                    label=r"model $\Phi(x)\,a(\xi)$, adapted",
+                )
                 ax.grid(alpha=0.3)
                 if j == 0:
                     ax.set_ylabel(f"$y_{i + 1}$: {row}")
@@ -218,5 +277,13 @@ def trim_targets(trim, xi_e: float) -> dict[str, float]:
     """The paper scenario's target lines: the trim state, trim inputs and the game's span xi_e."""
     v, alpha, theta, q, h = trim.state
     elevator, throttle = trim.inputs
-    return {"V_m_s": v, "alpha_rad": alpha, "theta_rad": theta, "q_rad_s": q, "alt_m": h,
-            "elevator_rad": elevator, "throttle_pct": throttle, "span": xi_e}
+    return {
+        "V_m_s": v,
+        "alpha_rad": alpha,
+        "theta_rad": theta,
+        "q_rad_s": q,
+        "alt_m": h,
+        "elevator_rad": elevator,
+        "throttle_pct": throttle,
+        "span": xi_e,
+    }

@@ -1,4 +1,5 @@
 """A line now and then while something long and quiet runs, so a terminal is never silent for a minute."""
+
 from __future__ import annotations
 
 import sys
@@ -20,7 +21,7 @@ class Ticker:
         while not self._done.wait(self.period_s):
             print(f"{self.what}: still running, {time.monotonic() - t0:.0f} s", file=self.stream, flush=True)
 
-    def __enter__(self) -> "Ticker":
+    def __enter__(self) -> Ticker:
         self._thread = threading.Thread(target=self._run, name="ticker", daemon=True)
         self._thread.start()
         return self
@@ -48,8 +49,16 @@ class ProgressBar:
     already done (``skip``) move the bar but not the rate.
     """
 
-    def __init__(self, what: str, total: int, unit: str = "cells", stream=None, period_s: float = 20.0,
-                 redraw_s: float = 0.5, width: int = 24):
+    def __init__(
+        self,
+        what: str,
+        total: int,
+        unit: str = "cells",
+        stream=None,
+        period_s: float = 20.0,
+        redraw_s: float = 0.5,
+        width: int = 24,
+    ):
         self.what, self.total, self.unit, self.width = what, total, unit, width
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
@@ -87,7 +96,9 @@ class ProgressBar:
         eta = self.eta_s()
         tail = f", ETA {_duration(eta)}" if eta is not None and n < self.total else f", {_duration(elapsed)}"
         note = f" ({self.note})" if self.note else ""
-        return f"{self.what}: [{'#' * filled}{'.' * (self.width - filled)}] {n}/{self.total} {self.unit}{rate}{tail}{note}"
+        return (
+            f"{self.what}: [{'#' * filled}{'.' * (self.width - filled)}] {n}/{self.total} {self.unit}{rate}{tail}{note}"
+        )
 
     def _draw(self, force: bool = False) -> None:
         now = time.monotonic()

@@ -10,6 +10,7 @@ It prints how long it took and exits 0; with ``MORPH_COMPILED=0`` or without num
 says so and does nothing. A failure is reported and exits 1 (the flight would still run: the
 kernels compile on first use instead).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,11 +33,11 @@ def warm(log=print) -> float:
 
 
 def _plant() -> None:
+    from morph_core.airframe import load_airframe
     from morph_core.simlink import ActuatorCommand
     from sitl_plant import DEFAULT_AIRFRAME, data_path
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
-    from morph_core.airframe import load_airframe
 
     af = load_airframe(data_path(DEFAULT_AIRFRAME))
     for noise in (None, data_path("noise_paper.toml")):
@@ -66,7 +67,7 @@ def _controllers() -> None:
             params = ParamStore(Path(tmp) / f"{name}.json")
             params.set("CTRL_TYPE", CONTROLLERS.index(name))
             if name == "adp":
-                params.set("ADP_PRE", 2)          # the kernels, not the learning, are being warmed
+                params.set("ADP_PRE", 2)  # the kernels, not the learning, are being warmed
             ctl = build_controller(params, trims, model)
             ctl.set_target(FlightTarget(40.0, 5000.0))
             for x in (x0, list(x0), np.array(x0)):
@@ -79,8 +80,15 @@ def _solver() -> None:
 
     from autopilot.controllers.nash import GameProblem, OnlineNash, solve_nash_compiled
 
-    A = np.array([[-0.1, 0.5, 0.0, 0.0, 0.0], [-0.2, -1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0],
-                  [0.1, -3.0, 0.0, -2.0, 0.0], [0.1, -40.0, 40.0, 0.0, 0.0]])
+    A = np.array(
+        [
+            [-0.1, 0.5, 0.0, 0.0, 0.0],
+            [-0.2, -1.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0, 0.0],
+            [0.1, -3.0, 0.0, -2.0, 0.0],
+            [0.1, -40.0, 40.0, 0.0, 0.0],
+        ]
+    )
     Bu = np.array([[0.0, 0.1], [-0.05, 0.0], [0.0, 0.0], [-8.0, 0.0], [0.0, 0.0]])
     Ba = np.array([[0.5], [0.1], [0.0], [0.3], [0.0]])
     problem = GameProblem(A, Bu, Ba, np.eye(5), np.eye(5), np.eye(2), np.eye(1))
@@ -90,8 +98,9 @@ def _solver() -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m gcs_tools.warm",
-                                     description="compile the numba kernels into their cache")
+    parser = argparse.ArgumentParser(
+        prog="python -m gcs_tools.warm", description="compile the numba kernels into their cache"
+    )
     parser.parse_args(argv)
     if not requested():
         print(f"kernels: {ENV_VAR}=0, the numpy path is used: nothing to compile")
@@ -101,9 +110,8 @@ def main(argv=None) -> int:
         return 0
     try:
         seconds = warm()
-    except Exception as exc:      # the flight still runs: kernels compile on first use instead
-        print(f"kernels: warm-up failed ({type(exc).__name__}: {exc}); they will compile on first use",
-              file=sys.stderr)
+    except Exception as exc:  # the flight still runs: kernels compile on first use instead
+        print(f"kernels: warm-up failed ({type(exc).__name__}: {exc}); they will compile on first use", file=sys.stderr)
         return 1
     print(f"kernels: compiled or loaded from the cache in {seconds:.1f} s")
     return 0

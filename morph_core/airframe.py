@@ -4,6 +4,7 @@ Loaded into a frozen :class:`Airframe`. Units are checked against the unit the
 equations expect, so a file that gives (say) mass in pounds is refused instead
 of silently flying a different aircraft.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,15 +15,31 @@ from .quantities import as_number, entry, quantity, read_toml
 
 # Names of the aerodynamic coefficient fits, in the order the equations use.
 AERO_COEFFICIENTS = (
-    "CL0", "CLa", "CLde", "CLq",
-    "CD0", "CDa", "CDa2",
-    "CM0", "CMa", "CMde", "CMq",
+    "CL0",
+    "CLa",
+    "CLde",
+    "CLq",
+    "CD0",
+    "CDa",
+    "CDa2",
+    "CM0",
+    "CMa",
+    "CMde",
+    "CMq",
 )
 _AERO_TERMS = ("const", "h_km", "mach", "xi")
 _AERO_UNITS = {
-    "CL0": "-", "CLa": "1/rad", "CLde": "1/rad", "CLq": "1/rad",
-    "CD0": "-", "CDa": "1/rad", "CDa2": "1/rad^2",
-    "CM0": "-", "CMa": "1/rad", "CMde": "1/rad", "CMq": "1/rad",
+    "CL0": "-",
+    "CLa": "1/rad",
+    "CLde": "1/rad",
+    "CLq": "1/rad",
+    "CD0": "-",
+    "CDa": "1/rad",
+    "CDa2": "1/rad^2",
+    "CM0": "-",
+    "CMa": "1/rad",
+    "CMde": "1/rad",
+    "CMq": "1/rad",
 }
 
 
@@ -79,9 +96,20 @@ _SCALARS = (
     ("atmosphere", "T0_K", "K"),
     ("atmosphere", "lapse_K_km", "K/km"),
 )
-_POSITIVE = {"mass_kg", "gravity_m_s2", "Iy_kg_m2", "span_min_m", "span_max_m",
-             "wing_area_m2", "chord_m", "thrust_per_pct_N", "rho0_kg_m3",
-             "h_scale_km", "a_coeff", "T0_K"}
+_POSITIVE = {
+    "mass_kg",
+    "gravity_m_s2",
+    "Iy_kg_m2",
+    "span_min_m",
+    "span_max_m",
+    "wing_area_m2",
+    "chord_m",
+    "thrust_per_pct_N",
+    "rho0_kg_m3",
+    "h_scale_km",
+    "a_coeff",
+    "T0_K",
+}
 
 
 def airframe_from_dict(doc: dict) -> Airframe:
@@ -97,8 +125,7 @@ def airframe_from_dict(doc: dict) -> Airframe:
     aero = {}
     for name in AERO_COEFFICIENTS:
         item = entry(doc, "aero", name, _AERO_UNITS[name], AirframeError)
-        aero[name] = LinearFit(*(as_number(f"[aero] {name}.{t}", item.get(t), AirframeError)
-                                 for t in _AERO_TERMS))
+        aero[name] = LinearFit(*(as_number(f"[aero] {name}.{t}", item.get(t), AirframeError) for t in _AERO_TERMS))
     for name in ("CLde", "CMde"):
         if aero[name].xi != 0.0:
             # g(x) must not depend on the span: the model is input-affine in u

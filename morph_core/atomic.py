@@ -1,4 +1,5 @@
 """Atomic file replacement: a reader (or a crash) sees the old file or the new one, never half."""
+
 from __future__ import annotations
 
 import os
@@ -17,11 +18,11 @@ def write_atomic(path: str | Path, data: bytes, mode: int | None = None) -> None
     path.parent.mkdir(parents=True, exist_ok=True)
     if mode is None:
         try:
-            mode = path.stat().st_mode & 0o7777          # keep an existing file's permissions
+            mode = path.stat().st_mode & 0o7777  # keep an existing file's permissions
         except FileNotFoundError:
             umask = os.umask(0)
             os.umask(umask)
-            mode = 0o666 & ~umask                     # as open() would create it (mkstemp uses 0600)
+            mode = 0o666 & ~umask  # as open() would create it (mkstemp uses 0600)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, mode)
@@ -75,15 +76,16 @@ class BackgroundWriter:
 
     def __init__(self, on_error=None):
         import threading
-        self._pending: dict[Path, tuple[bytes, int | None, int]] = {}   # path -> (data, mode, serial)
+
+        self._pending: dict[Path, tuple[bytes, int | None, int]] = {}  # path -> (data, mode, serial)
         self._cond = threading.Condition()
         self._busy = False
         self._closed = False
-        self._serial = 0                                   # one number per submit, increasing
-        self._latest: dict[Path, int] = {}                 # path -> serial of its newest submit
-        self._finished: dict[Path, tuple[int, str | None]] = {}   # path -> (serial, error) of its last write
-        self._waiting: list[tuple[Path, int, object]] = []        # (path, serial, callback), oldest first
-        self._due: list[tuple[object, str | None]] = []           # callbacks ready for deliver()
+        self._serial = 0  # one number per submit, increasing
+        self._latest: dict[Path, int] = {}  # path -> serial of its newest submit
+        self._finished: dict[Path, tuple[int, str | None]] = {}  # path -> (serial, error) of its last write
+        self._waiting: list[tuple[Path, int, object]] = []  # (path, serial, callback), oldest first
+        self._due: list[tuple[object, str | None]] = []  # callbacks ready for deliver()
         self.on_error = on_error
         self.errors: list[str] = []
         self.writes = 0

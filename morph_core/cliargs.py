@@ -5,6 +5,7 @@ takes, and exit code 2 (argparse's usage error code); a failure while the
 command runs gets one line and a non-zero exit, never a traceback
 (:func:`run_guarded`). The value checkers are argparse ``type=`` functions.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,19 +32,26 @@ class OneLineParser(argparse.ArgumentParser):
 def version_text(prog: str) -> str:
     try:
         version = metadata.version(DISTRIBUTION)
-    except metadata.PackageNotFoundError:     # run from a source tree that was never installed
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
         version = "unknown (not installed)"
     return f"{prog} {version}"
 
 
 def add_version(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--version", action="version", version=version_text(parser.prog),
-                        help="print the program's version (from the installed package) and exit")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=version_text(parser.prog),
+        help="print the program's version (from the installed package) and exit",
+    )
 
 
 def add_traceback_flag(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--traceback", action="store_true",
-                        help="on an unexpected error print the Python traceback too (for bug reports)")
+    parser.add_argument(
+        "--traceback",
+        action="store_true",
+        help="on an unexpected error print the Python traceback too (for bug reports)",
+    )
 
 
 def run_guarded(prog: str, fn, args, *, show_traceback: bool = False) -> int:
@@ -64,11 +72,13 @@ def run_guarded(prog: str, fn, args, *, show_traceback: bool = False) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:   # the last net: a bug, still one line
+    except Exception as exc:  # the last net: a bug, still one line
         if show_traceback:
             traceback.print_exc()
-        print(f"{prog}: error: unexpected {type(exc).__name__}: {exc} (rerun with --traceback for details)",
-              file=sys.stderr)
+        print(
+            f"{prog}: error: unexpected {type(exc).__name__}: {exc} (rerun with --traceback for details)",
+            file=sys.stderr,
+        )
         return EXIT_FAILED
 
 
@@ -153,8 +163,8 @@ def zenoh_endpoint(text: str) -> str:
     match = _ZENOH_HOST_PORT.match(address)
     if not sep or proto not in ZENOH_PROTOCOLS or not match:
         raise argparse.ArgumentTypeError(
-            f"{text!r} is not a zenoh endpoint like tcp/127.0.0.1:7447 "
-            f"(protocol one of {', '.join(ZENOH_PROTOCOLS)})")
+            f"{text!r} is not a zenoh endpoint like tcp/127.0.0.1:7447 (protocol one of {', '.join(ZENOH_PROTOCOLS)})"
+        )
     if int(match.group("port")) > 65535:
         raise argparse.ArgumentTypeError(f"{text!r}: the port must be 0..65535")
     return text

@@ -1,5 +1,6 @@
 """A log of numeric columns, one row per step: CSV written as it goes (a crash loses at most
 the last ``flush_every`` rows) or npz written atomically at close. Readers never see half a file."""
+
 from __future__ import annotations
 
 import csv

@@ -1,4 +1,5 @@
 """Endpoint URLs (``scheme:HOST:PORT``) and UDP sockets, one way for every process."""
+
 from __future__ import annotations
 
 import socket

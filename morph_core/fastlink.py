@@ -24,6 +24,7 @@ The wire contract does not change:
 Frames carry sequence number 0, as the sim link's ``pack`` calls always have (nothing there
 calls ``mav.send``, which is what advances pymavlink's counter).
 """
+
 from __future__ import annotations
 
 import struct
@@ -34,15 +35,21 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 try:
     from fastcrc.crc16 import mcrf4xx as _crc16
-except Exception:        # pragma: no cover - fastcrc is a dependency; without it pymavlink does the work
+except Exception:  # pragma: no cover - fastcrc is a dependency; without it pymavlink does the work
     _crc16 = None
 
-MESSAGES = ("HEARTBEAT", "AOA_SSA", "ACTUATOR_OUTPUT_STATUS", "SERVO_OUTPUT_RAW", "HIL_STATE_QUATERNION",
-            "HIL_ACTUATOR_CONTROLS")
+MESSAGES = (
+    "HEARTBEAT",
+    "AOA_SSA",
+    "ACTUATOR_OUTPUT_STATUS",
+    "SERVO_OUTPUT_RAW",
+    "HIL_STATE_QUATERNION",
+    "HIL_ACTUATOR_CONTROLS",
+)
 MAGIC_V2 = 0xFD
 HEADER_LEN = 10
 CRC_LEN = 2
-_HEADER = struct.Struct("<BBBBBBBHB")      # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
+_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
 _CRC = struct.Struct("<H")
 
 
@@ -74,7 +81,7 @@ class _Spec:
         self.size = self.struct.size
         self.fieldnames = list(cls.fieldnames)
         ordered = list(cls.ordered_fieldnames)
-        lengths = list(cls.array_lengths)        # per ordered field; 0: scalar
+        lengths = list(cls.array_lengths)  # per ordered field; 0: scalar
         # wire slot of every value in the unpacked tuple, per field in constructor order
         starts, at = {}, 0
         for name, n in zip(ordered, lengths):
@@ -88,8 +95,9 @@ class _Spec:
         for name, n in zip(ordered, lengths):
             self.pack_order.append((self.fieldnames.index(name), n))
         base = namedtuple(f"Fast_{self.name}", ["src_system", "src_component", *self.fieldnames])
-        self.tuple = type(f"Fast{self.name.title().replace('_', '')}", (_FastBase, base),
-                          {"__slots__": (), "msgname": self.name})
+        self.tuple = type(
+            f"Fast{self.name.title().replace('_', '')}", (_FastBase, base), {"__slots__": (), "msgname": self.name}
+        )
         self.header_tail = bytes((self.id & 0xFF, (self.id >> 8) & 0xFF, (self.id >> 16) & 0xFF))
         self.extra_byte = bytes((self.crc_extra,))
 
@@ -100,7 +108,7 @@ class _Spec:
         if n < self.size:
             payload = payload + bytes(self.size - n)
         elif n > self.size:
-            payload = payload[:self.size]
+            payload = payload[: self.size]
         return self._fields(self.struct.unpack(payload))
 
 
@@ -127,7 +135,7 @@ def frame(name: str, system_id: int, component_id: int, payload_values: tuple, s
     s = _SPECS[name]
     payload = s.struct.pack(*payload_values)
     n = len(payload)
-    while n > 1 and payload[n - 1] == 0:       # MAVLink 2 strips trailing zeros, keeping one byte
+    while n > 1 and payload[n - 1] == 0:  # MAVLink 2 strips trailing zeros, keeping one byte
         n -= 1
     head = bytes((MAGIC_V2, n, 0, 0, seq, system_id, component_id)) + s.header_tail
     body = head + payload[:n]
@@ -155,7 +163,7 @@ def parse(data: bytes, max_frames: int) -> list | None:
     crc16, by_id, new = _crc16, _BY_ID, tuple.__new__
     while at < end:
         if end - at < HEADER_LEN + CRC_LEN or data[at] != MAGIC_V2 or data[at + 2] != 0:
-            return None              # MAVLink 1, signed (or unknown incompat flags), garbage, truncated
+            return None  # MAVLink 1, signed (or unknown incompat flags), garbage, truncated
         n = data[at + 1]
         stop = at + HEADER_LEN + n
         if stop + CRC_LEN > end:
@@ -163,10 +171,10 @@ def parse(data: bytes, max_frames: int) -> list | None:
         s = by_id.get(data[at + 7] | (data[at + 8] << 8) | (data[at + 9] << 16))
         if s is None:
             return None
-        if crc16(s.extra_byte, crc16(data[at + 1:stop], 0xFFFF)) != data[stop] | (data[stop + 1] << 8):
+        if crc16(s.extra_byte, crc16(data[at + 1 : stop], 0xFFFF)) != data[stop] | (data[stop + 1] << 8):
             return None
         if len(out) >= max_frames:
-            return None              # pymavlink's path counts and reports what is dropped
-        out.append(new(s.tuple, (data[at + 5], data[at + 6], *s.values(data[at + HEADER_LEN:stop]))))
+            return None  # pymavlink's path counts and reports what is dropped
+        out.append(new(s.tuple, (data[at + 5], data[at + 6], *s.values(data[at + HEADER_LEN : stop]))))
         at = stop + CRC_LEN
     return out if out else None

@@ -12,6 +12,7 @@ Modes are ArduPlane's custom_mode numbers so every ground station names them.
 Pilot input (RC channels 2 pitch, 3 throttle) uses the same PWM range, and
 STATUSTEXTs longer than 50 bytes go out in chunks that both sides agree on.
 """
+
 from __future__ import annotations
 
 from .simlink import ELEVATOR_FULL_SCALE_RAD
@@ -71,12 +72,12 @@ def pwm_to_span(pwm_us: int) -> float:
 
 # --- pilot input (RC channels): the sticks a GCS sends by RC_CHANNELS_OVERRIDE or MANUAL_CONTROL ---
 ROLL_CHANNEL, PITCH_CHANNEL, THROTTLE_CHANNEL, YAW_CHANNEL = 1, 2, 3, 4
-RC_UNUSED = 65535   # RC_CHANNELS: a channel that is not received
+RC_UNUSED = 65535  # RC_CHANNELS: a channel that is not received
 
 
 # --- STATUSTEXT: texts longer than one frame go out in chunks (MAVLink 2 id / chunk_seq) ---
-STATUSTEXT_CHUNK = 50          # bytes of text in one STATUSTEXT
-STATUSTEXT_MAX = 250           # longer texts are cut (five chunks)
+STATUSTEXT_CHUNK = 50  # bytes of text in one STATUSTEXT
+STATUSTEXT_MAX = 250  # longer texts are cut (five chunks)
 
 
 def statustext_chunks(text: str) -> list[bytes]:
@@ -86,7 +87,7 @@ def statustext_chunks(text: str) -> list[bytes]:
     data = text.encode("ascii", "replace")[:STATUSTEXT_MAX]
     if len(data) <= STATUSTEXT_CHUNK:
         return [data]
-    chunks = [data[i:i + STATUSTEXT_CHUNK] for i in range(0, len(data), STATUSTEXT_CHUNK)]
+    chunks = [data[i : i + STATUSTEXT_CHUNK] for i in range(0, len(data), STATUSTEXT_CHUNK)]
     if len(chunks[-1]) == STATUSTEXT_CHUNK:
         chunks.append(b"")
     return chunks

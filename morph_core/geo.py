@@ -1,4 +1,5 @@
 """Flat-earth geodesy for the straight track flown by the longitudinal model."""
+
 from __future__ import annotations
 
 import math

@@ -12,14 +12,16 @@ give the Jacobians to machine precision from this one implementation.
 In a wind the plant integrates the inertial state instead (:func:`derivatives_in_wind`,
 real floats only); :func:`relative_state` converts between inertial and air-relative.
 """
+
 from __future__ import annotations
 
 import math
+
 from .airframe import Airframe
 
 # The one index map of the state and input vectors; lengths are derived from it.
-STATE_NAMES = ("V", "alpha", "theta", "q", "h")      # m/s, rad, rad, rad/s, m
-INPUT_NAMES = ("elevator", "throttle")                # rad, %
+STATE_NAMES = ("V", "alpha", "theta", "q", "h")  # m/s, rad, rad, rad/s, m
+INPUT_NAMES = ("elevator", "throttle")  # rad, %
 N_STATE = len(STATE_NAMES)
 N_INPUT = len(INPUT_NAMES)
 
@@ -52,8 +54,7 @@ def forces(af: Airframe, x, elevator_rad, throttle_pct, xi, lib=math):
     CL = c["CL0"] + c["CLa"] * alpha + c["CLde"] * elevator_rad + c["CLq"] * rate
     CD = c["CD0"] + c["CDa"] * alpha + c["CDa2"] * alpha * alpha
     CM = c["CM0"] + c["CMa"] * alpha + c["CMde"] * elevator_rad + c["CMq"] * rate
-    return (af.thrust_per_pct_N * throttle_pct, qbar_S * CL, qbar_S * CD,
-            qbar_S * af.chord_m * CM)
+    return (af.thrust_per_pct_N * throttle_pct, qbar_S * CL, qbar_S * CD, qbar_S * af.chord_m * CM)
 
 
 def derivatives(af: Airframe, x, elevator_rad, throttle_pct, xi, lib=math):
@@ -101,10 +102,11 @@ def derivatives_in_wind(af: Airframe, x_k, elevator_rad, throttle_pct, xi, wind_
     V, _alpha, theta, q, _h = x_k
     vx, vz, cg, sg = _velocity_in_wind(x_k, wind_x_m_s, wind_z_m_s)
     V_a = math.hypot(vx, vz)
-    thrust, lift, drag, moment = forces(af, (V_a, theta - math.atan2(vz, vx), theta, q, x_k[4]),
-                                        elevator_rad, throttle_pct, xi)
+    thrust, lift, drag, moment = forces(
+        af, (V_a, theta - math.atan2(vz, vx), theta, q, x_k[4]), elevator_rad, throttle_pct, xi
+    )
     m, g = af.mass_kg, af.gravity_m_s2
-    ca, sa = vx / V_a, vz / V_a                      # cos, sin of the air-relative path angle
+    ca, sa = vx / V_a, vz / V_a  # cos, sin of the air-relative path angle
     ax = (thrust * math.cos(theta) - drag * ca - lift * sa) / m
     az = (thrust * math.sin(theta) - drag * sa + lift * ca) / m - g
     gamma_dot = (az * cg - ax * sg) / V
@@ -142,4 +144,3 @@ def control_matrix(af: Airframe, x, lib=math):
 def drift(af: Airframe, x, xi, lib=math):
     """f_n(x_n, xi): the dynamics with zero inputs (what DAIML learns)."""
     return derivatives(af, x, 0.0, 0.0, xi, lib)
-

@@ -3,6 +3,7 @@
 Kept wire-shaped on purpose (x, y in degE7 for global frames) so an upload
 downloads bit-identical; :mod:`autopilot.mission` interprets items in SI.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,9 +13,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 # Frames whose x/y are latitude/longitude and whose z is an altitude.
 GLOBAL_FRAMES = {
-    mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-    mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 }
 RELATIVE_ALT_FRAMES = {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
 
@@ -30,9 +34,9 @@ class MissionItem:
     param2: float = 0.0
     param3: float = 0.0
     param4: float = 0.0
-    x: int = 0          # latitude degE7 in global frames, else param5 as sent
-    y: int = 0          # longitude degE7 in global frames, else param6 as sent
-    z: float = 0.0      # altitude (m) or param7
+    x: int = 0  # latitude degE7 in global frames, else param5 as sent
+    y: int = 0  # longitude degE7 in global frames, else param6 as sent
+    z: float = 0.0  # altitude (m) or param7
     mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION
 
     @property
@@ -43,12 +47,13 @@ class MissionItem:
     def lon_deg(self) -> float:
         return self.y / 1e7
 
-    def renumbered(self, seq: int) -> "MissionItem":
+    def renumbered(self, seq: int) -> MissionItem:
         return replace(self, seq=seq)
 
     @classmethod
-    def from_float_position(cls, seq: int, frame: int, command: int, params4, lat_or_x: float,
-                            lon_or_y: float, z: float, **kw) -> "MissionItem":
+    def from_float_position(
+        cls, seq: int, frame: int, command: int, params4, lat_or_x: float, lon_or_y: float, z: float, **kw
+    ) -> MissionItem:
         """From the float x/y of MISSION_ITEM or a mission file: degrees in global frames.
 
         Raises ValueError for a non-finite x or y (there is no integer to store)."""
@@ -60,12 +65,10 @@ class MissionItem:
         else:
             x, y = round(lat_or_x), round(lon_or_y)
         p = [0.0 if v is None else float(v) for v in params4]
-        return cls(seq, frame, command, param1=p[0], param2=p[1], param3=p[2], param4=p[3],
-                   x=x, y=y, z=float(z), **kw)
+        return cls(seq, frame, command, param1=p[0], param2=p[1], param3=p[2], param4=p[3], x=x, y=y, z=float(z), **kw)
 
     def float_position(self) -> tuple[float, float]:
         """x/y as MISSION_ITEM (float) carries them: degrees in global frames."""
         if self.frame in GLOBAL_FRAMES:
             return self.x / 1e7, self.y / 1e7
         return float(self.x), float(self.y)
-

@@ -3,6 +3,7 @@
 Shared by every data file of the project (airframes, plant settings): each
 value must carry the unit the code expects and a source, or it is refused.
 """
+
 from __future__ import annotations
 
 import math

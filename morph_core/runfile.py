@@ -15,6 +15,7 @@ else ``/tmp/morph-sitl-<uid>``. Readers skip files of launchers that are gone
 (and delete them) and files they cannot parse: a run file is a hint, never a
 reason to fail.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,8 +50,14 @@ def write_run_file(vehicles: list[dict], router: str | None) -> Path:
     directory = run_dir()
     directory.mkdir(parents=True, exist_ok=True, mode=0o700)
     path = directory / f"sitl-{os.getpid()}.json"
-    doc = {"format": FORMAT, "version": VERSION, "pid": os.getpid(),
-           "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "router": router, "vehicles": vehicles}
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "router": router,
+        "vehicles": vehicles,
+    }
     write_atomic(path, (json.dumps(doc, indent=2) + "\n").encode())
     return path
 
@@ -123,8 +130,10 @@ def find_vehicle(sysid: int | None) -> tuple[dict, dict] | None:
     if len(found) > 1:
         what = f"vehicle {sysid}" if sysid is not None else "vehicles " + ", ".join(str(v["sysid"]) for _, v in found)
         pids = sorted({run["pid"] for run, _ in found})
-        raise RunFileError(f"running SITLs (launcher pids {', '.join(map(str, pids))}) have {what}: "
-                           + ("give the endpoint explicitly" if sysid is not None else "say which with --sysid"))
+        raise RunFileError(
+            f"running SITLs (launcher pids {', '.join(map(str, pids))}) have {what}: "
+            + ("give the endpoint explicitly" if sysid is not None else "say which with --sysid")
+        )
     return found[0]
 
 
@@ -143,6 +152,8 @@ def fleet_router() -> str | None:
     """The router of the only running fleet SITL (several: ambiguous)."""
     routers = [run for run in live_runs() if run.get("router")]
     if len(routers) > 1:
-        raise RunFileError(f"several running SITLs have a zenoh router (launcher pids "
-                           f"{', '.join(str(r['pid']) for r in routers)}): give --zenoh-connect")
+        raise RunFileError(
+            f"several running SITLs have a zenoh router (launcher pids "
+            f"{', '.join(str(r['pid']) for r in routers)}): give --zenoh-connect"
+        )
     return routers[0]["router"] if routers else None

@@ -5,6 +5,7 @@ The vehicle's signing state (its stream table, persistence, SETUP_SIGNING) is th
 imports the autopilot. Everything follows the MAVLink signing spec: a 32-byte secret, a 48-bit timestamp in
 10 us ticks since 2015-01-01, and the first 6 bytes of SHA-256(key + frame) as the signature.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -19,9 +20,9 @@ from .atomic import write_atomic
 from .errors import MorphError
 
 KEY_BYTES = 32
-TICKS_PER_S = 100_000                 # signing timestamps count 10 us
-EPOCH_2015_UNIX_S = 1_420_070_400     # their zero, 2015-01-01 GMT
-MAX_TIMESTAMP = (1 << 48) - 1         # 48 bits on the wire
+TICKS_PER_S = 100_000  # signing timestamps count 10 us
+EPOCH_2015_UNIX_S = 1_420_070_400  # their zero, 2015-01-01 GMT
+MAX_TIMESTAMP = (1 << 48) - 1  # 48 bits on the wire
 SECRET_FILE_MODE = 0o600
 _SIGNATURE_LEN = M.MAVLINK_SIGNATURE_BLOCK_LEN
 _V2_HEADER_LEN = 10
@@ -66,8 +67,7 @@ def read_key_file(path: str | Path) -> bytes:
     except ValueError:
         key = b""
     if len(key) != KEY_BYTES:
-        raise SigningError(f"signing key file {path} must hold {KEY_BYTES} bytes as {2 * KEY_BYTES} hexadecimal "
-                           f"digits")
+        raise SigningError(f"signing key file {path} must hold {KEY_BYTES} bytes as {2 * KEY_BYTES} hexadecimal digits")
     if key == bytes(KEY_BYTES):
         raise SigningError(f"signing key file {path} holds the all-zero key, which means 'no signing'")
     return key
@@ -82,9 +82,13 @@ def write_key_file(path: str | Path, key: bytes) -> None:
 
 # --- frames ---------------------------------------------------------------------
 
+
 def is_signed_v2(frame) -> bool:
-    return (len(frame) > _V2_HEADER_LEN + 2 + _SIGNATURE_LEN and frame[0] == M.PROTOCOL_MARKER_V2
-            and bool(frame[2] & M.MAVLINK_IFLAG_SIGNED))
+    return (
+        len(frame) > _V2_HEADER_LEN + 2 + _SIGNATURE_LEN
+        and frame[0] == M.PROTOCOL_MARKER_V2
+        and bool(frame[2] & M.MAVLINK_IFLAG_SIGNED)
+    )
 
 
 def signature_fields(frame) -> tuple[int, int]:
@@ -106,7 +110,7 @@ def loggable(frame: bytes) -> bytes | None:
         return None
     if not is_signed_v2(frame) or msg_id not in M.mavlink_map:
         return bytes(frame)
-    body = bytearray(frame[:-(_SIGNATURE_LEN + 2)])
+    body = bytearray(frame[: -(_SIGNATURE_LEN + 2)])
     body[2] &= ~M.MAVLINK_IFLAG_SIGNED & 0xFF
     crc = M.x25crc(body[1:])
     crc.accumulate(bytes([M.mavlink_map[msg_id].crc_extra]))

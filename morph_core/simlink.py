@@ -33,6 +33,7 @@ All of it from system PLANT_SYSTEM_ID, component PLANT_COMPONENT_ID.
 Both ends pack and parse these frames with :mod:`morph_core.fastlink` (byte for byte
 pymavlink's encoding; pymavlink parses whatever is not a clean sim-link datagram).
 """
+
 from __future__ import annotations
 
 import math
@@ -46,26 +47,26 @@ from .geo import along_track_offset_m, offset_latlon_deg
 # --- actuator index map (HIL_ACTUATOR_CONTROLS.controls, ACTUATOR_OUTPUT_STATUS.actuator)
 ACTUATOR_CHANNELS = ("elevator", "throttle", "span")
 ELEVATOR, THROTTLE, SPAN = (ACTUATOR_CHANNELS.index(n) for n in ("elevator", "throttle", "span"))
-N_CONTROLS = 16                  # length of HIL_ACTUATOR_CONTROLS.controls
-ELEVATOR_FULL_SCALE_RAD = 0.7    # controls[ELEVATOR] = +-1 <-> +-0.7 rad
+N_CONTROLS = 16  # length of HIL_ACTUATOR_CONTROLS.controls
+ELEVATOR_FULL_SCALE_RAD = 0.7  # controls[ELEVATOR] = +-1 <-> +-0.7 rad
 THROTTLE_FULL_SCALE_PCT = 100.0  # controls[THROTTLE] = 1 <-> 100 %
-HIL_LOCKSTEP_FLAG = 1            # HIL_ACTUATOR_CONTROLS.flags bit 0
+HIL_LOCKSTEP_FLAG = 1  # HIL_ACTUATOR_CONTROLS.flags bit 0
 ACTIVE_MASK = (1 << len(ACTUATOR_CHANNELS)) - 1
 
 PLANT_SYSTEM_ID = 1
 PLANT_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1  # MAVLink reserves no id for simulators
 STEP_CLOSING_MESSAGE = "HIL_STATE_QUATERNION"
-IDENTITY_EVERY_STEPS = 100       # a step carries the identity HEARTBEAT at least this often (1 s at 10 ms)
+IDENTITY_EVERY_STEPS = 100  # a step carries the identity HEARTBEAT at least this often (1 s at 10 ms)
 
-RUN_ID_BITS = 31                 # HEARTBEAT.custom_mode bits 0-30: the plant's run id
+RUN_ID_BITS = 31  # HEARTBEAT.custom_mode bits 0-30: the plant's run id
 LOCKSTEP_BIT = 1 << RUN_ID_BITS  # HEARTBEAT.custom_mode bit 31: the plant runs in lockstep
 # A frame never spans datagrams and a step is four frames: more than this many
 # frames in one datagram is not a peer speaking MAVLink over UDP, so the rest is
 # dropped unparsed (parsing 5000 packed frames would take ~100 ms of the loop).
 MAX_FRAMES_PER_DATAGRAM = 64
 
-_G0 = 9.80665            # m/s^2 per g, for the milli-g acceleration fields
-_RHO_SEA_LEVEL = 1.225   # kg/m^3, for indicated airspeed
+_G0 = 9.80665  # m/s^2 per g, for the milli-g acceleration fields
+_RHO_SEA_LEVEL = 1.225  # kg/m^3, for indicated airspeed
 
 
 def new_mavlink(system_id: int, component_id: int) -> mavlink.MAVLink:
@@ -117,8 +118,7 @@ def _fast(mav: mavlink.MAVLink) -> bool:
     """The precompiled codec (:mod:`morph_core.fastlink`) may stand in for ``mav``: made by
     :func:`new_mavlink` with the fast path on, and neither signing nor checking signatures (the
     sim link never does). Any other codec object goes through pymavlink."""
-    return (getattr(mav, "fast_codec", False) and not mav.signing.sign_outgoing
-            and mav.signing.secret_key is None)
+    return getattr(mav, "fast_codec", False) and not mav.signing.sign_outgoing and mav.signing.secret_key is None
 
 
 def parse_sim_datagram(mav: mavlink.MAVLink, data: bytes, max_frames: int = MAX_FRAMES_PER_DATAGRAM) -> list:
@@ -166,8 +166,7 @@ class WireCommand:
     lockstep: bool
 
 
-def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *,
-                   armed: bool, lockstep: bool) -> bytes:
+def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *, armed: bool, lockstep: bool) -> bytes:
     """Pack a command as HIL_ACTUATOR_CONTROLS."""
     controls = [0.0] * N_CONTROLS
     controls[ELEVATOR] = cmd.elevator_rad / ELEVATOR_FULL_SCALE_RAD
@@ -176,8 +175,9 @@ def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *,
     mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
     flags = HIL_LOCKSTEP_FLAG if lockstep else 0
     if _fast(mav):
-        return fastlink.pack("HIL_ACTUATOR_CONTROLS", mav.srcSystem, mav.srcComponent,
-                             (int(time_us), controls, mode, flags), mav.seq)
+        return fastlink.pack(
+            "HIL_ACTUATOR_CONTROLS", mav.srcSystem, mav.srcComponent, (int(time_us), controls, mode, flags), mav.seq
+        )
     return mav.hil_actuator_controls_encode(int(time_us), controls, mode, flags).pack(mav)
 
 
@@ -189,9 +189,12 @@ def decode_command(msg) -> WireCommand:
         throttle_pct=c[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
         span_ratio=c[SPAN],
     )
-    return WireCommand(int(msg.time_usec), cmd,
-                       armed=bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
-                       lockstep=bool(msg.flags & HIL_LOCKSTEP_FLAG))
+    return WireCommand(
+        int(msg.time_usec),
+        cmd,
+        armed=bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+        lockstep=bool(msg.flags & HIL_LOCKSTEP_FLAG),
+    )
 
 
 @dataclass(frozen=True)
@@ -206,14 +209,20 @@ class PlantIdentity:
         return (self.run_id & (LOCKSTEP_BIT - 1)) | (LOCKSTEP_BIT if self.lockstep else 0)
 
     @classmethod
-    def from_heartbeat(cls, hb) -> "PlantIdentity":
+    def from_heartbeat(cls, hb) -> PlantIdentity:
         return cls(int(hb.custom_mode) & (LOCKSTEP_BIT - 1), bool(int(hb.custom_mode) & LOCKSTEP_BIT))
 
 
 def encode_identity(mav: mavlink.MAVLink, identity: PlantIdentity) -> bytes:
     """The plant's HEARTBEAT: its identity, at 1 Hz and at the head of the steps that carry it."""
-    fields = (mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_INVALID, 0, identity.custom_mode,
-              mavlink.MAV_STATE_ACTIVE, 3)      # mavlink_version 3: heartbeat_encode's default
+    fields = (
+        mavlink.MAV_TYPE_FIXED_WING,
+        mavlink.MAV_AUTOPILOT_INVALID,
+        0,
+        identity.custom_mode,
+        mavlink.MAV_STATE_ACTIVE,
+        3,
+    )  # mavlink_version 3: heartbeat_encode's default
     if _fast(mav):
         return fastlink.pack("HEARTBEAT", mav.srcSystem, mav.srcComponent, fields, mav.seq)
     return mav.heartbeat_encode(*fields).pack(mav)
@@ -233,9 +242,9 @@ class SimState:
     lat_deg: float
     lon_deg: float
     vel_ned_m_s: tuple[float, float, float]
-    accel_body_m_s2: tuple[float, float, float]   # specific force, body axes
+    accel_body_m_s2: tuple[float, float, float]  # specific force, body axes
     ind_airspeed_m_s: float
-    actuators: ActuatorCommand                    # actual positions
+    actuators: ActuatorCommand  # actual positions
     # who sent it (the step's HEARTBEAT); not part of the state, so two runs' states compare equal
     plant: PlantIdentity | None = field(default=None, compare=False)
 
@@ -310,25 +319,32 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
     milli_g = 1000.0 / _G0
     aoa = (s.time_us, f32(math.degrees(s.alpha_rad)), 0.0)
     status = (s.time_us, ACTIVE_MASK, actuator)
-    hil = (s.time_us,
-           [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)],
-           0.0, f32(s.q_rad_s), 0.0,
-           _clamp_int(s.lat_deg * 1e7, -900000000, 900000000),
-           _clamp_int(s.lon_deg * 1e7, -1800000000, 1800000000),
-           _clamp_int(s.alt_m * 1000.0, -2**31, 2**31 - 1),
-           _clamp_int(vn * 100.0, -32768, 32767),
-           _clamp_int(ve * 100.0, -32768, 32767),
-           _clamp_int(vd * 100.0, -32768, 32767),
-           _clamp_int(s.ind_airspeed_m_s * 100.0, 0, 65535),
-           _clamp_int(s.airspeed_m_s * 100.0, 0, 65535),
-           _clamp_int(ax * milli_g, -32768, 32767),
-           _clamp_int(ay * milli_g, -32768, 32767),
-           _clamp_int(az * milli_g, -32768, 32767))
+    hil = (
+        s.time_us,
+        [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)],
+        0.0,
+        f32(s.q_rad_s),
+        0.0,
+        _clamp_int(s.lat_deg * 1e7, -900000000, 900000000),
+        _clamp_int(s.lon_deg * 1e7, -1800000000, 1800000000),
+        _clamp_int(s.alt_m * 1000.0, -(2**31), 2**31 - 1),
+        _clamp_int(vn * 100.0, -32768, 32767),
+        _clamp_int(ve * 100.0, -32768, 32767),
+        _clamp_int(vd * 100.0, -32768, 32767),
+        _clamp_int(s.ind_airspeed_m_s * 100.0, 0, 65535),
+        _clamp_int(s.airspeed_m_s * 100.0, 0, 65535),
+        _clamp_int(ax * milli_g, -32768, 32767),
+        _clamp_int(ay * milli_g, -32768, 32767),
+        _clamp_int(az * milli_g, -32768, 32767),
+    )
     if _fast(mav):
         sys_id, comp, seq = mav.srcSystem, mav.srcComponent, mav.seq
-        return [identity, fastlink.pack("AOA_SSA", sys_id, comp, aoa, seq),
-                fastlink.pack("ACTUATOR_OUTPUT_STATUS", sys_id, comp, status, seq),
-                fastlink.pack("HIL_STATE_QUATERNION", sys_id, comp, hil, seq)]
+        return [
+            identity,
+            fastlink.pack("AOA_SSA", sys_id, comp, aoa, seq),
+            fastlink.pack("ACTUATOR_OUTPUT_STATUS", sys_id, comp, status, seq),
+            fastlink.pack("HIL_STATE_QUATERNION", sys_id, comp, hil, seq),
+        ]
     return [
         identity,
         mav.aoa_ssa_encode(*aoa).pack(mav),
@@ -355,15 +371,16 @@ def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) 
         vel_ned_m_s=(hil.vx / 100.0, hil.vy / 100.0, hil.vz / 100.0),
         accel_body_m_s2=(hil.xacc * g_per_milli, hil.yacc * g_per_milli, hil.zacc * g_per_milli),
         ind_airspeed_m_s=hil.ind_airspeed / 100.0,
-        actuators=ActuatorCommand(act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
-                                  act[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
-                                  act[SPAN]),
+        actuators=ActuatorCommand(
+            act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD, act[THROTTLE] * THROTTLE_FULL_SCALE_PCT, act[SPAN]
+        ),
         plant=plant,
     )
 
 
-def latlon_on_track(home_lat_deg: float, home_lon_deg: float, distance_m: float,
-                    heading_rad: float) -> tuple[float, float]:
+def latlon_on_track(
+    home_lat_deg: float, home_lon_deg: float, distance_m: float, heading_rad: float
+) -> tuple[float, float]:
     """Position after flying ``distance_m`` along ``heading`` from home."""
     north, east = along_track_offset_m(distance_m, heading_rad)
     return offset_latlon_deg(home_lat_deg, home_lon_deg, north, east)
@@ -382,22 +399,23 @@ class StepAssembler:
     Clean datagrams go through the precompiled parser (:func:`parse_sim_datagram`).
     """
 
-    def __init__(self, mav: mavlink.MAVLink | None = None,
-                 source: tuple[int, int] | None = (PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)):
+    def __init__(
+        self, mav: mavlink.MAVLink | None = None, source: tuple[int, int] | None = (PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
+    ):
         self.mav = mav or new_mavlink(1, 1)
         self.source = source
         self._pending: dict[str, object] = {}
         self.statustexts: list[str] = []
         self.bad_frames = 0
-        self.foreign_frames = 0        # valid frames from another system/component
-        self.incomplete_steps = 0      # a closing message without the rest of its step (or no identity yet)
+        self.foreign_frames = 0  # valid frames from another system/component
+        self.incomplete_steps = 0  # a closing message without the rest of its step (or no identity yet)
         self.last_heartbeat = None
         self.identity: PlantIdentity | None = None
 
     def feed(self, data: bytes) -> list[SimState]:
         """Parse a datagram; return the steps it completed (usually zero or one)."""
         steps = []
-        self._pending.clear()          # a step never spans datagrams
+        self._pending.clear()  # a step never spans datagrams
         for msg in parse_sim_datagram(self.mav, data):
             kind = msg.get_type()
             if kind == "BAD_DATA":

@@ -5,6 +5,7 @@ and q = 0 for (alpha, delta_e, delta_t) by Newton's method. Jacobians come from
 complex-step differentiation of :func:`longitudinal.derivatives`, exact to
 rounding, so the residual and the Jacobians need no finite-difference step.
 """
+
 from __future__ import annotations
 
 import cmath
@@ -73,8 +74,9 @@ def _level_residual(af: Airframe, z, airspeed_m_s, alt_m, xi, lib):
     return (d[0], d[1], d[3])  # V', alpha', q'; theta' = q = 0 and h' = 0 hold by construction
 
 
-def trim_level(af: Airframe, airspeed_m_s: float, alt_m: float, xi: float,
-               *, tol: float = 1e-12, max_iter: int = 50) -> TrimPoint:
+def trim_level(
+    af: Airframe, airspeed_m_s: float, alt_m: float, xi: float, *, tol: float = 1e-12, max_iter: int = 50
+) -> TrimPoint:
     """Level-flight trim at the given airspeed, altitude and span; raises TrimError if none."""
     _check_target(airspeed_m_s, alt_m, xi)
     z = np.array([0.05, -0.1, 30.0])
@@ -103,14 +105,18 @@ def trim_level(af: Airframe, airspeed_m_s: float, alt_m: float, xi: float,
     if not residual < 1e-8:
         raise TrimError(f"no level-flight trim for {target}: the equilibrium equations have no solution")
     if abs(alpha) > ALPHA_LIMIT_RAD:
-        raise TrimError(f"no level-flight trim for {target}: needs alpha = {alpha:.3f} rad, "
-                        f"beyond the model's +-{ALPHA_LIMIT_RAD} rad")
+        raise TrimError(
+            f"no level-flight trim for {target}: needs alpha = {alpha:.3f} rad, "
+            f"beyond the model's +-{ALPHA_LIMIT_RAD} rad"
+        )
     if abs(elevator) > ELEVATOR_LIMIT_RAD:
-        raise TrimError(f"no level-flight trim for {target}: needs elevator = {elevator:.3f} rad, "
-                        f"beyond +-{ELEVATOR_LIMIT_RAD} rad")
+        raise TrimError(
+            f"no level-flight trim for {target}: needs elevator = {elevator:.3f} rad, beyond +-{ELEVATOR_LIMIT_RAD} rad"
+        )
     if not 0.0 <= throttle <= THROTTLE_MAX_PCT:
-        raise TrimError(f"no level-flight trim for {target}: needs throttle = {throttle:.1f} %, "
-                        f"outside 0..{THROTTLE_MAX_PCT:g} %")
+        raise TrimError(
+            f"no level-flight trim for {target}: needs throttle = {throttle:.1f} %, outside 0..{THROTTLE_MAX_PCT:g} %"
+        )
     return TrimPoint(airspeed_m_s, alt_m, xi, alpha, alpha, elevator, throttle, residual)
 
 
@@ -119,9 +125,9 @@ class Linearization:
     """x' = A dx + B du + B_xi dxi about a trim; rows/columns in the index-map order."""
 
     trim: TrimPoint
-    A: np.ndarray      # (N_STATE, N_STATE)
-    B: np.ndarray      # (N_STATE, N_INPUT), throttle column per %
-    B_xi: np.ndarray   # (N_STATE, 1)
+    A: np.ndarray  # (N_STATE, N_STATE)
+    B: np.ndarray  # (N_STATE, N_INPUT), throttle column per %
+    B_xi: np.ndarray  # (N_STATE, 1)
 
     def as_dict(self) -> dict:
         return {
@@ -144,7 +150,7 @@ def jacobians(af: Airframe, x, u, xi):
         d = derivatives(af, p[:N_STATE], p[N_STATE], p[N_STATE + 1], p[-1], cmath)
         cols.append([v.imag / _COMPLEX_STEP for v in d])
     J = np.array(cols).T
-    return J[:, :N_STATE], J[:, N_STATE:N_STATE + N_INPUT], J[:, -1:]
+    return J[:, :N_STATE], J[:, N_STATE : N_STATE + N_INPUT], J[:, -1:]
 
 
 def linearize(af: Airframe, airspeed_m_s: float, alt_m: float, xi: float) -> Linearization:

@@ -5,6 +5,7 @@ It knows nothing of the controller. Library entry points: :class:`Plant`
 (a wind to fly through), and :mod:`sitl_plant.server` (the sim link).
 Command line: ``sitl-plant``.
 """
+
 from importlib import resources
 from pathlib import Path
 

@@ -12,11 +12,24 @@ blocks of ``DRAW_BLOCK`` steps; a block of k x 8 draws is the same stream as k d
 so a seed gives the same applied positions and sensor noise as the step by step draws.
 (Only the generator's position after the flight differs: up to a block ahead.)
 """
+
 from __future__ import annotations
 
 from morph_core.kernels import Preload
-from morph_core.kernels.physics import (B_DRAWS, B_WORK, DRAW_BLOCK, N_DRAWS, N_WORK, W_APPLIED, W_DEMAND,
-                                        W_NOISE, W_POS, W_Y, new_buffer, step)
+from morph_core.kernels.physics import (
+    B_DRAWS,
+    B_WORK,
+    DRAW_BLOCK,
+    N_DRAWS,
+    N_WORK,
+    W_APPLIED,
+    W_DEMAND,
+    W_NOISE,
+    W_POS,
+    W_Y,
+    new_buffer,
+    step,
+)
 from morph_core.simlink import actuator_command
 
 from .plant import diverged
@@ -28,13 +41,13 @@ class CompiledStep:
     def __init__(self, plant):
         s = plant.settings
         self.buf = new_buffer(plant.airframe, s.actuators, s.noise, s.span_fixed, s.step_s)
-        self.w = self.buf[B_WORK:B_WORK + N_WORK]
-        self.draws = self.buf[B_DRAWS:B_DRAWS + DRAW_BLOCK * N_DRAWS]
+        self.w = self.buf[B_WORK : B_WORK + N_WORK]
+        self.draws = self.buf[B_DRAWS : B_DRAWS + DRAW_BLOCK * N_DRAWS]
         self.noisy = bool(plant._noisy)
         self._row = DRAW_BLOCK
-        self._state = self._track = self._pos = self._demand = None   # what was last written or read
+        self._state = self._track = self._pos = self._demand = None  # what was last written or read
         self._sync(plant)
-        self._loading = Preload((step, (self.buf, 0)))    # on a copy of the buffer holding the initial state
+        self._loading = Preload((step, (self.buf, 0)))  # on a copy of the buffer holding the initial state
 
     def loaded(self) -> None:
         """Wait until the kernel is loaded (the first step does; a real-time clock should start after)."""
@@ -46,7 +59,7 @@ class CompiledStep:
         """Reload what the plant holds now where it is not what this object last wrote or read."""
         w = self.w
         if plant.state != self._state or plant.track_m != self._track:
-            w[W_Y:W_Y + 5] = plant.state
+            w[W_Y : W_Y + 5] = plant.state
             w[W_Y + 5] = plant.track_m
             self._state, self._track = plant.state, plant.track_m
         if plant.actuators is not self._pos:
@@ -77,11 +90,11 @@ class CompiledStep:
         plant.actuators = self._pos = pos
         if self.noisy:
             plant.applied = actuator_command(v[W_APPLIED], v[W_APPLIED + 1], v[W_APPLIED + 2])
-            plant._sensor_noise = tuple(v[W_NOISE:W_NOISE + 5])
+            plant._sensor_noise = tuple(v[W_NOISE : W_NOISE + 5])
         else:
             plant.applied = pos
         if not ok:
-            raise diverged(plant.time_us, v[W_Y + 6:W_Y + 12])
-        plant.state = self._state = tuple(v[W_Y:W_Y + 5])
+            raise diverged(plant.time_us, v[W_Y + 6 : W_Y + 12])
+        plant.state = self._state = tuple(v[W_Y : W_Y + 5])
         plant.track_m = self._track = v[W_Y + 5]
         plant.steps += 1

@@ -9,6 +9,7 @@ forces (:func:`morph_core.longitudinal.derivatives_in_wind`), the wind held over
 each step; ``state`` stays the air-relative [V_a, alpha_a, theta, q, h] that the
 pitot, the vane, the controllers and the cost are about.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,13 +17,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from morph_core.airframe import Airframe
-from morph_core.longitudinal import atmosphere, derivatives, derivatives_in_wind, relative_state, specific_force_body
-from morph_core.simlink import (ActuatorCommand, SimState, actuator_command, indicated_airspeed_m_s,
-                                latlon_on_track, state_velocity_ned)
-
 from morph_core import kernels
+from morph_core.airframe import Airframe
 from morph_core.errors import MorphError
+from morph_core.longitudinal import atmosphere, derivatives, derivatives_in_wind, relative_state, specific_force_body
+from morph_core.simlink import (
+    ActuatorCommand,
+    SimState,
+    actuator_command,
+    indicated_airspeed_m_s,
+    latlon_on_track,
+    state_velocity_ned,
+)
 
 from .settings import PlantSettings
 from .wind import WindModel, WindSample, WindSettings
@@ -35,19 +41,20 @@ class PlantDiverged(MorphError):
 def diverged(time_us: int, y) -> PlantDiverged:
     """The error for a step that ended at ``y`` = [V, alpha, theta, q, h, ...] outside the domain."""
     what = "hit the ground" if y[4] < 0.0 else "left the flight envelope"
-    return PlantDiverged(f"aircraft {what} at t = {time_us / 1e6:.2f} s "
-                         f"(V, alpha, theta, q, h = {', '.join(f'{v:.4g}' for v in y[:5])})")
+    return PlantDiverged(
+        f"aircraft {what} at t = {time_us / 1e6:.2f} s (V, alpha, theta, q, h = {', '.join(f'{v:.4g}' for v in y[:5])})"
+    )
 
 
 @dataclass
 class FaultCounters:
     """Bad input the plant has seen and survived; each kind is logged once."""
 
-    bad_bytes: int = 0            # unparsable frames, bad CRC, garbage
-    unknown_messages: int = 0     # valid MAVLink the plant does not handle
-    nonfinite_commands: int = 0   # commands with a NaN/inf channel (that channel held)
+    bad_bytes: int = 0  # unparsable frames, bad CRC, garbage
+    unknown_messages: int = 0  # valid MAVLink the plant does not handle
+    nonfinite_commands: int = 0  # commands with a NaN/inf channel (that channel held)
     out_of_range_commands: int = 0  # commands clamped into the actuator limits
-    no_lockstep_flag: int = 0     # lockstep commands lacking flags bit 0 (stepped anyway)
+    no_lockstep_flag: int = 0  # lockstep commands lacking flags bit 0 (stepped anyway)
 
     def as_dict(self) -> dict[str, int]:
         return dict(vars(self))
@@ -59,8 +66,7 @@ def rk4_step(f, y, h):
     k2 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k1)))
     k3 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k2)))
     k4 = f(tuple(a + h * b for a, b in zip(y, k3)))
-    return tuple(a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                 for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+    return tuple(a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 
 def _lag(position: float, demand: float, tau_s: float, dt_s: float) -> float:
@@ -92,8 +98,8 @@ class Plant:
         self.track_m = 0.0
         self.steps = 0
         self.wind_model = None if self.wind is None else WindModel(self.wind, s.seed)
-        self.wind_sample: WindSample | None = None    # the wind now, held over the next step
-        self._inertial = self.state                  # [V_k, alpha_k, theta, q, h], kept in a wind only
+        self.wind_sample: WindSample | None = None  # the wind now, held over the next step
+        self._inertial = self.state  # [V_k, alpha_k, theta, q, h], kept in a wind only
         if self.wind_model is not None:
             _, _, theta, _, h = self.state
             self.wind_sample = w = self.wind_model.sample(0, h, theta)
@@ -110,6 +116,7 @@ class Plant:
         # no-wind physics only, so a plant given a wind takes the Python step until that is compiled
         if kernels.enabled() and self.wind_model is None:
             from .compiled_step import CompiledStep
+
             self._compiled = CompiledStep(self)
 
     @property
@@ -139,15 +146,23 @@ class Plant:
         if nonfinite or clamped:
             self.faults.nonfinite_commands += nonfinite
             self.faults.out_of_range_commands += clamped
-        self.demand = actuator_command(*values)       # ActuatorCommand(*values), made faster (once per step)
+        self.demand = actuator_command(*values)  # ActuatorCommand(*values), made faster (once per step)
         return self.demand
 
     # --- physics --------------------------------------------------------
     def _move_actuators(self, dt: float) -> None:
         s, a, d = self.settings, self.settings.actuators, self.demand
         pos = self.actuators
-        elevator = d.elevator_rad if math.isnan(pos.elevator_rad) else _lag(pos.elevator_rad, d.elevator_rad, a.elevator_lag_s, dt)
-        throttle = d.throttle_pct if math.isnan(pos.throttle_pct) else _lag(pos.throttle_pct, d.throttle_pct, a.throttle_lag_s, dt)
+        elevator = (
+            d.elevator_rad
+            if math.isnan(pos.elevator_rad)
+            else _lag(pos.elevator_rad, d.elevator_rad, a.elevator_lag_s, dt)
+        )
+        throttle = (
+            d.throttle_pct
+            if math.isnan(pos.throttle_pct)
+            else _lag(pos.throttle_pct, d.throttle_pct, a.throttle_lag_s, dt)
+        )
         if s.span_fixed is not None:
             span = s.span_fixed
         else:
@@ -183,7 +198,7 @@ class Plant:
 
         def f(y):
             d = derivatives(af, y[:5], de, dt_pct, xi)
-            return (*d, y[0] * math.cos(y[2] - y[1]))   # along-track ground distance
+            return (*d, y[0] * math.cos(y[2] - y[1]))  # along-track ground distance
 
         y = rk4_step(f, (*self.state, self.track_m), dt)
         self._check(y)
@@ -198,7 +213,7 @@ class Plant:
 
         def f(y):
             d = derivatives_in_wind(af, y[:5], de, dt_pct, xi, wx, wz)
-            return (*d, y[0] * math.cos(y[2] - y[1]))   # along-track ground distance
+            return (*d, y[0] * math.cos(y[2] - y[1]))  # along-track ground distance
 
         y = rk4_step(f, (*self._inertial, self.track_m), dt)
         self._check(y)
@@ -241,13 +256,20 @@ class Plant:
         u = self.applied
         rho, _ = atmosphere(self.airframe, h)
         lat, lon = latlon_on_track(s.home_lat_deg, s.home_lon_deg, self.track_m, s.heading_rad)
-        known = (u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0,
-                 u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0)
+        known = (
+            u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0,
+            u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0,
+        )
         return SimState(
             time_us=self.time_us,
-            airspeed_m_s=V + nV, alpha_rad=alpha + na, theta_rad=theta + nt,
-            q_rad_s=q + nq, alt_m=h + nh,
-            heading_rad=s.heading_rad, lat_deg=lat, lon_deg=lon,
+            airspeed_m_s=V + nV,
+            alpha_rad=alpha + na,
+            theta_rad=theta + nt,
+            q_rad_s=q + nq,
+            alt_m=h + nh,
+            heading_rad=s.heading_rad,
+            lat_deg=lat,
+            lon_deg=lon,
             vel_ned_m_s=state_velocity_ned(V_k, theta - alpha_k, s.heading_rad),
             accel_body_m_s2=specific_force_body(self.airframe, self.state, *known, u.span_ratio),
             ind_airspeed_m_s=indicated_airspeed_m_s(V, rho),

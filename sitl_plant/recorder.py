@@ -7,6 +7,7 @@ axes (``gust_u_m_s`` along body x, ``gust_w_m_s`` along body z, down), all at th
 time. Without a wind the log has the original columns only, byte for byte; the readers
 give both kinds the wind columns (zero for a log without them).
 """
+
 from __future__ import annotations
 
 import io
@@ -19,9 +20,21 @@ from morph_core.simlink import ActuatorCommand
 
 from .wind import WindSample
 
-COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m", "track_m",
-           "elevator_rad", "throttle_pct", "span",
-           "cmd_elevator_rad", "cmd_throttle_pct", "cmd_span")
+COLUMNS = (
+    "time_s",
+    "V_m_s",
+    "alpha_rad",
+    "theta_rad",
+    "q_rad_s",
+    "alt_m",
+    "track_m",
+    "elevator_rad",
+    "throttle_pct",
+    "span",
+    "cmd_elevator_rad",
+    "cmd_throttle_pct",
+    "cmd_span",
+)
 WIND_COLUMNS = ("wind_x_m_s", "wind_z_m_s", "gust_u_m_s", "gust_w_m_s")
 ALL_COLUMNS = COLUMNS + WIND_COLUMNS
 
@@ -38,11 +51,26 @@ class TruthRecorder:
     def count(self) -> int:
         return self._log.count
 
-    def record(self, time_us: int, state, track_m: float, applied: ActuatorCommand,
-               demand: ActuatorCommand, wind: WindSample | None = None) -> None:
-        row = (time_us / 1e6, *state, track_m,
-               applied.elevator_rad, applied.throttle_pct, applied.span_ratio,
-               demand.elevator_rad, demand.throttle_pct, demand.span_ratio)
+    def record(
+        self,
+        time_us: int,
+        state,
+        track_m: float,
+        applied: ActuatorCommand,
+        demand: ActuatorCommand,
+        wind: WindSample | None = None,
+    ) -> None:
+        row = (
+            time_us / 1e6,
+            *state,
+            track_m,
+            applied.elevator_rad,
+            applied.throttle_pct,
+            applied.span_ratio,
+            demand.elevator_rad,
+            demand.throttle_pct,
+            demand.span_ratio,
+        )
         if self.wind:
             w = wind or WindSample(0.0, 0.0, 0.0, 0.0)
             row += (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)

@@ -27,6 +27,7 @@ on the other side).
 Bad bytes, unknown messages and bad commands are counted, reported once per
 kind (log and STATUSTEXT), and never stop the loop.
 """
+
 from __future__ import annotations
 
 import logging
@@ -41,9 +42,18 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from morph_core import kernels
 from morph_core.endpoints import bound_udp, parse_endpoint
 from morph_core.errors import SimLinkError
-from morph_core.simlink import (IDENTITY_EVERY_STEPS, PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand,
-                                PlantIdentity, decode_command, encode_identity, encode_state, new_mavlink,
-                                parse_sim_datagram)
+from morph_core.simlink import (
+    IDENTITY_EVERY_STEPS,
+    PLANT_COMPONENT_ID,
+    PLANT_SYSTEM_ID,
+    ActuatorCommand,
+    PlantIdentity,
+    decode_command,
+    encode_identity,
+    encode_state,
+    new_mavlink,
+    parse_sim_datagram,
+)
 
 from .plant import Plant
 from .recorder import TruthRecorder
@@ -51,8 +61,8 @@ from .recorder import TruthRecorder
 log = logging.getLogger("sitl_plant")
 
 HEARTBEAT_PERIOD_S = 1.0
-PEER_TIMEOUT_S = 3.0   # a pinned autopilot silent this long is let go (it sends at least 1 Hz while alive)
-_MAX_LAG_S = 0.25   # real time: further behind than this, the plant skips ahead and counts it
+PEER_TIMEOUT_S = 3.0  # a pinned autopilot silent this long is let go (it sends at least 1 Hz while alive)
+_MAX_LAG_S = 0.25  # real time: further behind than this, the plant skips ahead and counts it
 
 
 def parse_udpin(url: str) -> tuple[str, int]:
@@ -68,10 +78,10 @@ class LinkStats:
     commands: int = 0
     steps_sent: int = 0
     lag_skips: int = 0
-    resent_states: int = 0       # lockstep: a command that did not answer the current state
-    stale_commands: int = 0      # real time: older than a command already applied
-    foreign_datagrams: int = 0   # from another address or MAVLink ids than the pinned peer
-    identity_states: int = 0     # states sent with the identity HEARTBEAT in their datagram
+    resent_states: int = 0  # lockstep: a command that did not answer the current state
+    stale_commands: int = 0  # real time: older than a command already applied
+    foreign_datagrams: int = 0  # from another address or MAVLink ids than the pinned peer
+    identity_states: int = 0  # states sent with the identity HEARTBEAT in their datagram
     parse_s: float = 0.0
     physics_s: float = 0.0
     encode_s: float = 0.0
@@ -88,9 +98,15 @@ class LinkStats:
 class SimLinkServer:
     """Owns the socket and the loop; the plant itself stays free of I/O."""
 
-    def __init__(self, plant: Plant, endpoint: str = "udpin:127.0.0.1:14560", *,
-                 speedup: float | None = None, recorder: TruthRecorder | None = None,
-                 peer: tuple[str, int] | None = None):
+    def __init__(
+        self,
+        plant: Plant,
+        endpoint: str = "udpin:127.0.0.1:14560",
+        *,
+        speedup: float | None = None,
+        recorder: TruthRecorder | None = None,
+        peer: tuple[str, int] | None = None,
+    ):
         if speedup is not None and not (math.isfinite(speedup) and speedup > 0):
             raise SimLinkError(f"speedup must be a positive number, got {speedup}")
         self.plant = plant
@@ -101,12 +117,12 @@ class SimLinkServer:
         self.address = self.sock.getsockname()
         self.mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
         self.identity = PlantIdentity(secrets.randbits(31), lockstep=speedup is None)
-        self._identity_frame = encode_identity(self.mav, self.identity)   # constant: the codec's seq stays 0
+        self._identity_frame = encode_identity(self.mav, self.identity)  # constant: the codec's seq stays 0
         self.fixed_peer = peer is not None
         self.peer: tuple[str, int] | None = peer
-        self.peer_ids: tuple[int, int] | None = None   # (system, component) of the pinned peer
+        self.peer_ids: tuple[int, int] | None = None  # (system, component) of the pinned peer
         self._peer_heard = 0.0
-        self._identity_acked = False   # the pinned peer has answered a state of this run
+        self._identity_acked = False  # the pinned peer has answered a state of this run
         # MORPH_COMPILED=0 keeps the old path whole, to measure against: the identity on every step
         self._identity_every = IDENTITY_EVERY_STEPS if kernels.requested() else 1
         self._last_command_us = -1
@@ -116,7 +132,7 @@ class SimLinkServer:
         self._running = False
         self._stop = False
         self._next_heartbeat = 0.0
-        if recorder is not None:   # the initial state; no actuator position before a command
+        if recorder is not None:  # the initial state; no actuator position before a command
             none = ActuatorCommand(math.nan, math.nan, math.nan)
             recorder.record(plant.time_us, plant.state, plant.track_m, none, none, plant.wind_sample)
 
@@ -194,13 +210,18 @@ class SimLinkServer:
         """Pinned: only the pinned address and ids. Not yet pinned: anyone may ask (a HEARTBEAT)."""
         if self.peer is None:
             return True
-        return addr == self.peer and (self.peer_ids is None
-                                      or (msg.get_srcSystem(), msg.get_srcComponent()) == self.peer_ids)
+        return addr == self.peer and (
+            self.peer_ids is None or (msg.get_srcSystem(), msg.get_srcComponent()) == self.peer_ids
+        )
 
     def _pin(self, addr, msg) -> None:
         if self.peer_ids is None or self.peer != addr:
-            log.info("sim-link peer is now %s:%d (system %d, component %d)", *addr, msg.get_srcSystem(),
-                     msg.get_srcComponent())
+            log.info(
+                "sim-link peer is now %s:%d (system %d, component %d)",
+                *addr,
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+            )
             self.peer, self.peer_ids = addr, (msg.get_srcSystem(), msg.get_srcComponent())
             self._identity_acked = False
             self._heartbeat()
@@ -219,8 +240,10 @@ class SimLinkServer:
                 continue
             if not self._is_peer(addr, msg):
                 self.stats.foreign_datagrams += 1
-                self._report("foreign", f"ignoring sim-link traffic from {addr[0]}:{addr[1]} "
-                                        f"(serving {self.peer[0]}:{self.peer[1]})")
+                self._report(
+                    "foreign",
+                    f"ignoring sim-link traffic from {addr[0]}:{addr[1]} (serving {self.peer[0]}:{self.peer[1]})",
+                )
                 return
             if kind == "HIL_ACTUATOR_CONTROLS":
                 self._pin(addr, msg)
@@ -229,7 +252,7 @@ class SimLinkServer:
             elif kind == "HEARTBEAT":
                 if self.peer is not None:
                     self._peer_heard = now
-                self._send_state(addr)   # the current state, not a step: lets a new peer start
+                self._send_state(addr)  # the current state, not a step: lets a new peer start
             else:
                 self.plant.faults.unknown_messages += 1
                 self._report("unknown", f"ignoring unexpected {kind}")
@@ -249,7 +272,7 @@ class SimLinkServer:
             self.stats.stale_commands += 1
             return
         self._last_command_us = wire.time_us
-        self._identity_acked = True        # it answers a state of this run (module docstring)
+        self._identity_acked = True  # it answers a state of this run (module docstring)
         faults = p.faults
         before = (faults.nonfinite_commands, faults.out_of_range_commands)
         p.set_demand(wire.command)
@@ -264,7 +287,7 @@ class SimLinkServer:
             self._step()
         elif not self._running:
             if p._compiled is not None:
-                p._compiled.loaded()      # the clock starts once the compiled step can run
+                p._compiled.loaded()  # the clock starts once the compiled step can run
             self._running = True
             self._clock0 = time.monotonic()
             self._steps0 = self.plant.steps
@@ -309,7 +332,7 @@ class SimLinkServer:
         dt_wall = self.plant.settings.step_s / self.speedup
         due = int((now - self._clock0) / dt_wall) - (self.plant.steps - self._steps0)
         max_due = max(1, int(_MAX_LAG_S / dt_wall))
-        if due > max_due:   # too slow for this speedup: drop the backlog, keep pace from now
+        if due > max_due:  # too slow for this speedup: drop the backlog, keep pace from now
             self.stats.lag_skips += 1
             self._clock0 = now - (self.plant.steps - self._steps0 + max_due) * dt_wall
             due = max_due

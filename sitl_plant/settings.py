@@ -1,4 +1,5 @@
 """Typed plant settings loaded from TOML (``data/plant.toml`` plus an optional override file)."""
+
 from __future__ import annotations
 
 import math
@@ -72,28 +73,39 @@ class PlantSettings:
     home_lon_deg: float
     heading_rad: float
     seed: int = 0
-    span_fixed: float | None = None   # hold the span here, ignoring span commands
+    span_fixed: float | None = None  # hold the span here, ignoring span commands
 
     @property
     def step_us(self) -> int:
         return int(round(self.step_s * 1e6))
 
-    def with_changes(self, **changes) -> "PlantSettings":
+    def with_changes(self, **changes) -> PlantSettings:
         """A copy with top-level fields changed, re-validated."""
         return validate(replace(self, **changes))
 
 
 _SECTIONS = {
-    "actuators": (ActuatorSettings, {
-        "elevator_limit_rad": "rad", "throttle_min_pct": "%", "throttle_max_pct": "%",
-        "span_rate_limit_per_s": "1/s", "elevator_lag_s": "s", "throttle_lag_s": "s", "span_lag_s": "s"}),
-    "initial": (InitialState, {
-        "airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s",
-        "alt_m": "m", "span": "-"}),
+    "actuators": (
+        ActuatorSettings,
+        {
+            "elevator_limit_rad": "rad",
+            "throttle_min_pct": "%",
+            "throttle_max_pct": "%",
+            "span_rate_limit_per_s": "1/s",
+            "elevator_lag_s": "s",
+            "throttle_lag_s": "s",
+            "span_lag_s": "s",
+        },
+    ),
+    "initial": (
+        InitialState,
+        {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s", "alt_m": "m", "span": "-"},
+    ),
 }
-_NOISE = {"actuator_noise": {"elevator_rad": "rad", "throttle_pct": "%", "span": "-"},
-          "sensor_noise": {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad",
-                           "q_rad_s": "rad/s", "alt_m": "m"}}
+_NOISE = {
+    "actuator_noise": {"elevator_rad": "rad", "throttle_pct": "%", "span": "-"},
+    "sensor_noise": {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s", "alt_m": "m"},
+}
 _TRACK = {"home_lat_deg": "deg", "home_lon_deg": "deg", "heading_deg": "deg"}
 
 
@@ -143,15 +155,21 @@ def settings_from_dict(doc: dict) -> PlantSettings:
         return {k: quantity(doc, name, k, u, SettingsError) for k, u in units.items()}
 
     parts = {name: cls(**section(name, units)) for name, (cls, units) in _SECTIONS.items()}
-    noise = NoiseSettings(**section("actuator_noise", _NOISE["actuator_noise"]),
-                          **section("sensor_noise", _NOISE["sensor_noise"]))
+    noise = NoiseSettings(
+        **section("actuator_noise", _NOISE["actuator_noise"]), **section("sensor_noise", _NOISE["sensor_noise"])
+    )
     track = section("track", _TRACK)
-    return validate(PlantSettings(
-        step_s=quantity(doc, "integration", "step_s", "s", SettingsError),
-        actuators=parts["actuators"], noise=noise, initial=parts["initial"],
-        home_lat_deg=track["home_lat_deg"], home_lon_deg=track["home_lon_deg"],
-        heading_rad=math.radians(track["heading_deg"]),
-    ))
+    return validate(
+        PlantSettings(
+            step_s=quantity(doc, "integration", "step_s", "s", SettingsError),
+            actuators=parts["actuators"],
+            noise=noise,
+            initial=parts["initial"],
+            home_lat_deg=track["home_lat_deg"],
+            home_lon_deg=track["home_lon_deg"],
+            heading_rad=math.radians(track["heading_deg"]),
+        )
+    )
 
 
 def load_settings(override: str | Path | None = None) -> PlantSettings:

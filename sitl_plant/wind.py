@@ -55,6 +55,7 @@ there and nowhere else. The altitude is clipped below at 10 ft, where L_w = h wo
 The rotational gust q_g and the lateral components are not modelled; w_g enters through the angle
 of attack the same along the whole aircraft.
 """
+
 from __future__ import annotations
 
 import math
@@ -74,13 +75,12 @@ class WindError(MorphError):
     """A wind file or name is unusable."""
 
 
-FT_M = 0.3048                  # m per ft (exact)
-KNOT_M_S = 1852.0 / 3600.0     # m/s per knot (exact)
+FT_M = 0.3048  # m per ft (exact)
+KNOT_M_S = 1852.0 / 3600.0  # m/s per knot (exact)
 
 # MIL-F-8785C Fig. 7: medium/high-altitude turbulence intensity sigma (ft/s) against altitude (ft),
 # one curve per probability of exceedance (as digitized in JSBSim's FGWinds, 12 altitudes).
-_POE_ALT_FT = (500.0, 1750.0, 3750.0, 7500.0, 15000.0, 25000.0, 35000.0, 45000.0, 55000.0, 65000.0,
-               75000.0, 80000.0)
+_POE_ALT_FT = (500.0, 1750.0, 3750.0, 7500.0, 15000.0, 25000.0, 35000.0, 45000.0, 55000.0, 65000.0, 75000.0, 80000.0)
 POE_SIGMA_FT_S = {
     2e-1: (3.2, 2.2, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
     1e-1: (4.2, 3.6, 3.3, 1.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
@@ -96,8 +96,8 @@ POE_SIGMA_FT_S = {
 class Severity:
     """One turbulence level of MIL-F-8785C: an exceedance curve above 2000 ft, W_20 below 1000 ft."""
 
-    exceedance: float          # probability of exceedance of the Fig. 7 curve
-    wind_20ft_m_s: float       # W_20, the wind speed at 20 ft of the low-altitude model
+    exceedance: float  # probability of exceedance of the Fig. 7 curve
+    wind_20ft_m_s: float  # W_20, the wind speed at 20 ft of the low-altitude model
 
 
 SEVERITIES = {
@@ -138,7 +138,7 @@ def _low_altitude(h_ft: float, w20_m_s: float) -> tuple[float, float, float, flo
     The fits take h in feet."""
     k = 0.177 + 0.000823 * h_ft
     sigma_w = 0.1 * w20_m_s
-    return sigma_w / k ** 0.4, sigma_w, h_ft / k ** 1.2 * FT_M, h_ft * FT_M
+    return sigma_w / k**0.4, sigma_w, h_ft / k**1.2 * FT_M, h_ft * FT_M
 
 
 def _high_altitude(h_ft: float, exceedance: float) -> tuple[float, float, float, float]:
@@ -164,11 +164,12 @@ def dryden_parameters(alt_m: float, severity: str | Severity) -> DrydenParameter
 
 # --- the gust filters: pure functions of (state, step, noise) ---------------------------------
 SQRT3 = math.sqrt(3.0)
-_W_MIX = (SQRT3, 1.0 - SQRT3)            # w_g / sigma_w = sqrt(3) z1 + (1 - sqrt(3)) z2
+_W_MIX = (SQRT3, 1.0 - SQRT3)  # w_g / sigma_w = sqrt(3) z1 + (1 - sqrt(3)) z2
 
 
-def dryden_step(eta: tuple[float, float, float], beta_u: float, beta_w: float,
-                n: tuple[float, float, float]) -> tuple[float, float, float]:
+def dryden_step(
+    eta: tuple[float, float, float], beta_u: float, beta_w: float, n: tuple[float, float, float]
+) -> tuple[float, float, float]:
     """Advance the normalised Dryden states ``(eta_u, z1, z2)`` exactly over ``beta = V_a dt / L``.
 
     ``n``: three independent standard normal draws. The increments have the exact covariance of
@@ -182,7 +183,7 @@ def dryden_step(eta: tuple[float, float, float], beta_u: float, beta_w: float,
     e = math.exp(-beta_w)
     e2 = e * e
     one_minus_e2 = -math.expm1(-2.0 * beta_w)
-    q11 = 0.5 * one_minus_e2                                   # P0 - Phi P0 Phi', entry by entry
+    q11 = 0.5 * one_minus_e2  # P0 - Phi P0 Phi', entry by entry
     q12 = 0.25 * one_minus_e2 - 0.5 * beta_w * e2
     q22 = 0.25 * one_minus_e2 - e2 * beta_w * (0.5 * beta_w + 0.5)
     l11 = math.sqrt(q11)
@@ -210,18 +211,24 @@ def one_minus_cosine(amplitude_m_s: float, fraction: float) -> float:
     return 0.5 * amplitude_m_s * (1.0 - math.cos(2.0 * math.pi * fraction))
 
 
-def earth_wind(steady_x_m_s: float, steady_z_m_s: float, gust_u_m_s: float, gust_w_m_s: float,
-               theta_rad: float) -> tuple[float, float]:
+def earth_wind(
+    steady_x_m_s: float, steady_z_m_s: float, gust_u_m_s: float, gust_w_m_s: float, theta_rad: float
+) -> tuple[float, float]:
     """Total (w_x, w_z) in earth axes from the earth-axis part and the body-axis Dryden components."""
     c, s = math.cos(theta_rad), math.sin(theta_rad)
     return (steady_x_m_s + gust_u_m_s * c + gust_w_m_s * s, steady_z_m_s + gust_u_m_s * s - gust_w_m_s * c)
 
 
 # --- settings ----------------------------------------------------------------------------------
-_LIMITS = {                      # catch typos and unit slips, not physics
-    "along_track_m_s": (-60.0, 60.0), "vertical_m_s": (-30.0, 30.0), "gradient_per_s": (-0.5, 0.5),
-    "reference_alt_m": (0.0, 11000.0), "amplitude_m_s": (-50.0, 50.0), "start_s": (0.0, 1e6),
-    "length_m": (1.0, 1e5), "duration_s": (0.01, 3600.0),
+_LIMITS = {  # catch typos and unit slips, not physics
+    "along_track_m_s": (-60.0, 60.0),
+    "vertical_m_s": (-30.0, 30.0),
+    "gradient_per_s": (-0.5, 0.5),
+    "reference_alt_m": (0.0, 11000.0),
+    "amplitude_m_s": (-50.0, 50.0),
+    "start_s": (0.0, 1e6),
+    "length_m": (1.0, 1e5),
+    "duration_s": (0.01, 3600.0),
 }
 
 
@@ -242,11 +249,11 @@ class Gust:
     elsewhere. Its peak A is reached halfway, at the standard's half-length d_m = length / 2.
     """
 
-    axis: str                         # "x": along track (+ tailwind), "z": vertical (+ up)
-    amplitude_m_s: float              # peak A (negative: a headwind or a downdraft)
+    axis: str  # "x": along track (+ tailwind), "z": vertical (+ up)
+    amplitude_m_s: float  # peak A (negative: a headwind or a downdraft)
     start_s: float
-    length_m: float | None = None     # full length 2 d_m, flown at the air-relative speed
-    duration_s: float | None = None   # or the full duration
+    length_m: float | None = None  # full length 2 d_m, flown at the air-relative speed
+    duration_s: float | None = None  # or the full duration
 
     def __post_init__(self) -> None:
         if self.axis not in GUST_AXES:
@@ -267,18 +274,22 @@ class WindSettings:
     """A wind for one flight; every part may be off (zero, None, no gusts)."""
 
     name: str = "calm"
-    along_track_m_s: float = 0.0      # steady w_x at shear_ref_alt_m (+ tailwind)
-    vertical_m_s: float = 0.0         # steady w_z (+ up)
-    shear_per_s: float = 0.0          # d w_x / d h, (m/s)/m: w_x = along_track + shear (h - ref)
+    along_track_m_s: float = 0.0  # steady w_x at shear_ref_alt_m (+ tailwind)
+    vertical_m_s: float = 0.0  # steady w_z (+ up)
+    shear_per_s: float = 0.0  # d w_x / d h, (m/s)/m: w_x = along_track + shear (h - ref)
     shear_ref_alt_m: float = 0.0
-    turbulence: str | None = None     # a key of SEVERITIES, or None: no Dryden turbulence
+    turbulence: str | None = None  # a key of SEVERITIES, or None: no Dryden turbulence
     gusts: tuple[Gust, ...] = ()
 
     def __post_init__(self) -> None:
         if self.turbulence is not None and self.turbulence not in SEVERITIES:
             raise WindError(f"turbulence must be one of {', '.join(SEVERITIES)} or None, got {self.turbulence!r}")
-        for field, key in (("along_track_m_s", "along_track_m_s"), ("vertical_m_s", "vertical_m_s"),
-                           ("shear_per_s", "gradient_per_s"), ("shear_ref_alt_m", "reference_alt_m")):
+        for field, key in (
+            ("along_track_m_s", "along_track_m_s"),
+            ("vertical_m_s", "vertical_m_s"),
+            ("shear_per_s", "gradient_per_s"),
+            ("shear_ref_alt_m", "reference_alt_m"),
+        ):
             _in_range(key, getattr(self, field), f"wind {field}")
         if not all(isinstance(g, Gust) for g in self.gusts):
             raise WindError("gusts must be a tuple of Gust")
@@ -324,10 +335,12 @@ def _gust(item: object, k: int) -> Gust:
     if ("length_m" in item) == ("duration_s" in item):
         raise WindError(f"[{where}] needs exactly one of length_m and duration_s")
     extent = "length_m" if "length_m" in item else "duration_s"
-    return Gust(axis=_choice(doc, where, "axis", GUST_AXES),
-                amplitude_m_s=_number(doc, where, "amplitude_m_s", "m/s"),
-                start_s=_number(doc, where, "start_s", "s"),
-                **{extent: _number(doc, where, extent, _GUST_NUMBERS[extent])})
+    return Gust(
+        axis=_choice(doc, where, "axis", GUST_AXES),
+        amplitude_m_s=_number(doc, where, "amplitude_m_s", "m/s"),
+        start_s=_number(doc, where, "start_s", "s"),
+        **{extent: _number(doc, where, extent, _GUST_NUMBERS[extent])},
+    )
 
 
 def _optional(doc: dict, section: str, key: str, unit: str) -> float:
@@ -399,7 +412,7 @@ def turbulence_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x77696E64,)))
 
 
-_NOISE_BLOCK = 3 * 512                 # normal draws fetched at a time (3 per physics step)
+_NOISE_BLOCK = 3 * 512  # normal draws fetched at a time (3 per physics step)
 _FLOWN = ("sigma_u_m_s", "sigma_w_m_s", "L_u_m", "L_w_m", "tau_u_s", "tau_w_s")
 
 
@@ -412,7 +425,7 @@ class WindModel:
 
     def __init__(self, settings: WindSettings, seed: int):
         self.settings = settings
-        self.air_distance_m = 0.0            # air flown through, for gusts given by length
+        self.air_distance_m = 0.0  # air flown through, for gusts given by length
         self._entry_m: list[float | None] = [None] * len(settings.gusts)
         self._rng = turbulence_rng(seed) if settings.turbulence else None
         self._noise: list[float] = []
@@ -438,7 +451,7 @@ class WindModel:
         """The Dryden model's sigma and L at this altitude (None without turbulence)."""
         if self.settings.turbulence is None:
             return None
-        if self._params[0] != alt_m:      # sample() and advance() ask at the same altitude
+        if self._params[0] != alt_m:  # sample() and advance() ask at the same altitude
             self._params = (alt_m, dryden_parameters(alt_m, self.settings.turbulence))
         return self._params[1]
 
@@ -453,8 +466,11 @@ class WindModel:
                 if self._entry_m[k] is None and time_us >= g.start_us:
                     self._entry_m[k] = self.air_distance_m
                 entered = self._entry_m[k]
-                v = 0.0 if entered is None else one_minus_cosine(
-                    g.amplitude_m_s, (self.air_distance_m - entered) / g.length_m)
+                v = (
+                    0.0
+                    if entered is None
+                    else one_minus_cosine(g.amplitude_m_s, (self.air_distance_m - entered) / g.length_m)
+                )
             if g.axis == "x":
                 wx += v
             else:
@@ -472,8 +488,7 @@ class WindModel:
         p = self.parameters(alt_m)
         if p is None:
             return
-        self._eta = dryden_step(self._eta, airspeed_m_s * dt_s / p.L_u_m, airspeed_m_s * dt_s / p.L_w_m,
-                                self._draw())
+        self._eta = dryden_step(self._eta, airspeed_m_s * dt_s / p.L_u_m, airspeed_m_s * dt_s / p.L_w_m, self._draw())
         flown = (p.sigma_u_m_s, p.sigma_w_m_s, p.L_u_m, p.L_w_m, p.L_u_m / airspeed_m_s, p.L_w_m / airspeed_m_s)
         if self._start is None:
             self._start = flown
@@ -489,16 +504,29 @@ class WindModel:
         """What was flown: the Dryden sigma, L and L/V_a (``tau``) at the first step, their mean over
         the steps (time-weighted: every step is as long), min and max; the RMS of the logged u_g, w_g."""
         s = self.settings
-        out = {"name": s.name, "turbulence": s.turbulence, "steady_along_track_m_s": s.along_track_m_s,
-               "steady_vertical_m_s": s.vertical_m_s, "shear_per_s": s.shear_per_s,
-               "shear_ref_alt_m": s.shear_ref_alt_m, "gusts": len(s.gusts), "air_distance_m": self.air_distance_m}
+        out = {
+            "name": s.name,
+            "turbulence": s.turbulence,
+            "steady_along_track_m_s": s.along_track_m_s,
+            "steady_vertical_m_s": s.vertical_m_s,
+            "shear_per_s": s.shear_per_s,
+            "shear_ref_alt_m": s.shear_ref_alt_m,
+            "gusts": len(s.gusts),
+            "air_distance_m": self.air_distance_m,
+        }
         if self._steps:
             named = lambda values: dict(zip(_FLOWN, values))  # noqa: E731
-            out["dryden"] = {"steps": self._steps, "start": named(self._start),
-                             "mean": named(v / self._steps for v in self._sums),
-                             "min": named(self._low), "max": named(self._high)}
+            out["dryden"] = {
+                "steps": self._steps,
+                "start": named(self._start),
+                "mean": named(v / self._steps for v in self._sums),
+                "min": named(self._low),
+                "max": named(self._high),
+            }
         if self._samples:
-            out["gust_rms_m_s"] = {"u": math.sqrt(self._square_sums[0] / self._samples),
-                                   "w": math.sqrt(self._square_sums[1] / self._samples),
-                                   "samples": self._samples}
+            out["gust_rms_m_s"] = {
+                "u": math.sqrt(self._square_sums[0] / self._samples),
+                "w": math.sqrt(self._square_sums[1] / self._samples),
+                "samples": self._samples,
+            }
         return out

@@ -10,6 +10,7 @@ relative standard error of sqrt(2 T_u / D) for u_g (exponential autocorrelation,
 and sqrt(1.25 T_w / D) for w_g (the Dryden w form, T_w = L_w / V): the integral of rho^2 is
 T_u and 5 T_w / 8.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,16 @@ def lag_steps(params: DrydenParameters, airspeed_m_s: float, dt_s: float) -> tup
     return (round(2.5 * params.L_u_m / airspeed_m_s / dt_s), round(2.5 * params.L_w_m / airspeed_m_s / dt_s))
 
 
-def measure(params: DrydenParameters, airspeed_m_s: float, *, dt_s: float = 0.01, runs: int = 256,
-            steps: int = 32768, seed: int = 1, batch: int = 64) -> dict:
+def measure(
+    params: DrydenParameters,
+    airspeed_m_s: float,
+    *,
+    dt_s: float = 0.01,
+    runs: int = 256,
+    steps: int = 32768,
+    seed: int = 1,
+    batch: int = 64,
+) -> dict:
     """Variances and autocorrelations (lags 0 .. 2.5 L/V) of u_g and w_g over ``runs`` x ``steps`` steps."""
     rng = np.random.default_rng(seed)
     beta_u, beta_w = airspeed_m_s * dt_s / params.L_u_m, airspeed_m_s * dt_s / params.L_w_m
@@ -59,18 +68,28 @@ def measure(params: DrydenParameters, airspeed_m_s: float, *, dt_s: float = 0.01
             eta = dryden_step(eta, beta_u, beta_w, tuple(rng.standard_normal((3, n))))
         for i, x in enumerate((u, w)):
             spectrum = np.fft.rfft(x, 2 * steps, axis=0)
-            sums[i] += np.fft.irfft(spectrum * np.conj(spectrum), axis=0)[:lags[i]].sum(axis=1)
+            sums[i] += np.fft.irfft(spectrum * np.conj(spectrum), axis=0)[: lags[i]].sum(axis=1)
         done += n
     cov_u, cov_w = (s / (runs * (steps - np.arange(len(s)))) for s in sums)
-    return {"var_u": float(cov_u[0]), "var_w": float(cov_w[0]), "rho_u": cov_u / cov_u[0],
-            "rho_w": cov_w / cov_w[0], "duration_s": runs * steps * dt_s, "dt_s": dt_s}
+    return {
+        "var_u": float(cov_u[0]),
+        "var_w": float(cov_w[0]),
+        "rho_u": cov_u / cov_u[0],
+        "rho_w": cov_w / cov_w[0],
+        "duration_s": runs * steps * dt_s,
+        "dt_s": dt_s,
+    }
 
 
 def fitted_time_constant(rho: np.ndarray, dt_s: float, shape, guess_s: float) -> float:
     """The T of ``rho(tau) = shape(tau / T)`` fitting the measured autocorrelation best (least squares)."""
     tau = np.arange(len(rho)) * dt_s
-    fit = minimize_scalar(lambda T: float(np.sum((rho - shape(tau / T)) ** 2)),
-                          bounds=(0.2 * guess_s, 5.0 * guess_s), method="bounded", options={"xatol": 1e-6})
+    fit = minimize_scalar(
+        lambda T: float(np.sum((rho - shape(tau / T)) ** 2)),
+        bounds=(0.2 * guess_s, 5.0 * guess_s),
+        method="bounded",
+        options={"xatol": 1e-6},
+    )
     return float(fit.x)
 
 
@@ -80,10 +99,16 @@ def check(params: DrydenParameters, airspeed_m_s: float, seed: int = 1, **kw) ->
     T_u, T_w = params.L_u_m / airspeed_m_s, params.L_w_m / airspeed_m_s
     se_u, se_w = variance_standard_errors(T_u, T_w, m["duration_s"])
     return {
-        "seed": seed, "duration_s": m["duration_s"], "T_u_s": T_u, "T_w_s": T_w,
-        "var_u_ratio": m["var_u"] / params.sigma_u_m_s ** 2, "var_w_ratio": m["var_w"] / params.sigma_w_m_s ** 2,
-        "var_u_standard_error": se_u, "var_w_standard_error": se_w,
+        "seed": seed,
+        "duration_s": m["duration_s"],
+        "T_u_s": T_u,
+        "T_w_s": T_w,
+        "var_u_ratio": m["var_u"] / params.sigma_u_m_s**2,
+        "var_w_ratio": m["var_w"] / params.sigma_w_m_s**2,
+        "var_u_standard_error": se_u,
+        "var_w_standard_error": se_w,
         "T_u_ratio": fitted_time_constant(m["rho_u"], m["dt_s"], dryden_u_shape, T_u) / T_u,
         "T_w_ratio": fitted_time_constant(m["rho_w"], m["dt_s"], dryden_w_shape, T_w) / T_w,
-        "rho_u": m["rho_u"], "rho_w": m["rho_w"],
+        "rho_u": m["rho_u"],
+        "rho_w": m["rho_w"],
     }

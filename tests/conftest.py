@@ -1,4 +1,5 @@
 """Shared fixtures: the truth airframe, plant processes and whole SITLs on free loopback ports."""
+
 from __future__ import annotations
 
 import pytest
@@ -37,13 +38,12 @@ def plant_process():
             p.stop()
 
 
-
-
 @pytest.fixture
 def sitl():
     """``sitl(*autopilot_args, plant_args=(), connect=True)``: a :class:`gcs_tools.Sitl` (plant, autopilot and,
     unless ``connect=False``, a connected client)."""
     from gcs_tools import Sitl
+
     made = []
 
     def start(*autopilot_args, plant_args=(), connect=True):

@@ -1,4 +1,5 @@
 """Controllers from outside the package, for the registry's tests: good ones in two shapes, and bad ones."""
+
 from __future__ import annotations
 
 from autopilot.controllers import ControllerBase
@@ -39,8 +40,11 @@ class NoCommand:
     def refresh(self): ...
     def set_lockstep(self, lockstep): ...
     def set_model(self, model): ...
-    def solve_check(self, x): return ""
-    def stats(self): return {}
+    def solve_check(self, x):
+        return ""
+
+    def stats(self):
+        return {}
 
 
 class RaisesOnBuild(HoldTrim):

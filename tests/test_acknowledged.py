@@ -2,6 +2,7 @@
 once the value is on disk; an upload with a target the vehicle would refuse is refused whole, with the
 matching MISSION_ACK error; a stale mission frame (sent before one already acted on) cannot undo an upload.
 The same against processes, with kill -9 right after each acknowledgement: ``test_durable_process.py``."""
+
 from __future__ import annotations
 
 import threading
@@ -9,6 +10,7 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
+from vehicle_doubles import RecordingLink, free_udp_port, small_mission, step
 
 import morph_core.atomic as atomic
 from autopilot.gcs.mission_service import FrameOrder
@@ -17,7 +19,6 @@ from autopilot.params import ParamStore
 from morph_core.atomic import BackgroundWriter
 from morph_core.mission_item import MissionItem
 from morph_core.simlink import PlantIdentity
-from vehicle_doubles import RecordingLink, free_udp_port, small_mission, step
 
 RUN = PlantIdentity(3, True)
 REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
@@ -28,6 +29,7 @@ def trims():
     from autopilot import DEFAULT_AIRFRAME, data_path
     from autopilot.trim_cache import TrimCache
     from morph_core.airframe import load_airframe
+
     return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME)))
 
 
@@ -60,10 +62,14 @@ def held_loop(tmp_path, trims, monkeypatch):
     """The vehicle loop with a background writer whose writes are held; yields (loop, link, disk, writer)."""
     from autopilot.loop import AutopilotLoop
     from autopilot.vehicle import Vehicle
+
     disk = HeldDisk(monkeypatch)
     writer = BackgroundWriter()
-    vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "params.json", writer=writer),
-                      MissionStore(tmp_path / "mission.json", writer=writer))
+    vehicle = Vehicle(
+        trims.airframe,
+        ParamStore(tmp_path / "params.json", writer=writer),
+        MissionStore(tmp_path / "mission.json", writer=writer),
+    )
     link = RecordingLink("gcs")
     loop = AutopilotLoop(vehicle, [link], f"udpout:127.0.0.1:{free_udp_port()}")
     step(loop, 0, RUN)
@@ -85,7 +91,7 @@ def test_the_writer_calls_back_once_the_content_is_on_disk_and_only_when_deliver
         assert w.deliver() == 1 and done == [("never", None)], "nothing pending: due at once"
         w.submit(tmp_path / "a.json", b"1")
         w.when_written(tmp_path / "a.json", lambda e: done.append(("a1", e)))
-        w.submit(tmp_path / "a.json", b"2")                         # coalesced with the first
+        w.submit(tmp_path / "a.json", b"2")  # coalesced with the first
         w.when_written(tmp_path / "a.json", lambda e: done.append(("a2", e)))
         time.sleep(0.2)
         assert w.deliver() == 0 and not (tmp_path / "a.json").exists(), "held: nothing is acknowledged"
@@ -141,6 +147,7 @@ def test_a_refused_set_is_answered_at_once_with_the_value_kept(held_loop):
 def test_a_parameter_that_cannot_be_saved_is_said_so(tmp_path, trims, monkeypatch):
     from autopilot.loop import AutopilotLoop
     from autopilot.vehicle import Vehicle
+
     disk = HeldDisk(monkeypatch, fail="No space left on device")
     disk.release()
     writer = BackgroundWriter()
@@ -177,8 +184,25 @@ def upload(link, loop, items, *, seq0: int = 0):
         if not req or req[-1].seq != it.seq:
             break
         link.sent.remove(req[-1])
-        send(M.MAVLink_mission_item_int_message(1, 1, it.seq, it.frame, it.command, 0, 1, it.param1, it.param2,
-                                                it.param3, it.param4, it.x, it.y, it.z, 0))
+        send(
+            M.MAVLink_mission_item_int_message(
+                1,
+                1,
+                it.seq,
+                it.frame,
+                it.command,
+                0,
+                1,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x,
+                it.y,
+                it.z,
+                0,
+            )
+        )
     return gcs
 
 
@@ -197,6 +221,7 @@ def test_a_mission_ack_waits_for_the_disk_and_the_new_mission_is_flown_only_then
 def test_a_mission_that_cannot_be_saved_is_refused_and_the_old_one_kept(tmp_path, trims, monkeypatch):
     from autopilot.loop import AutopilotLoop
     from autopilot.vehicle import Vehicle
+
     writer = BackgroundWriter()
     missions = MissionStore(tmp_path / "m.json", writer=writer)
     vehicle = Vehicle(trims.airframe, ParamStore(None), missions)
@@ -225,29 +250,47 @@ def test_a_mission_that_cannot_be_saved_is_refused_and_the_old_one_kept(tmp_path
 LIMITS = TargetLimits(30.0, 70.0, 100.0, 9000.0)
 
 
-@pytest.mark.parametrize("item,result,why", [
-    (MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=500.0), M.MAV_MISSION_INVALID_PARAM2,
-     "airspeed 500 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..70 m/s)"),
-    (MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=20.0), M.MAV_MISSION_INVALID_PARAM2,
-     "airspeed 20 m/s"),
-    (MissionItem(1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=9500.0), M.MAV_MISSION_INVALID_PARAM7,
-     "altitude 9500 m outside ALT_MIN..ALT_MAX (100..9000 m)"),
-    (MissionItem(1, REL, M.MAV_CMD_NAV_WAYPOINT, z=4500.0), M.MAV_MISSION_INVALID_PARAM7,
-     "altitude 9500 m outside ALT_MIN..ALT_MAX (100..9000 m) (4500 m above home)"),
-])
+@pytest.mark.parametrize(
+    "item,result,why",
+    [
+        (
+            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=500.0),
+            M.MAV_MISSION_INVALID_PARAM2,
+            "airspeed 500 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..70 m/s)",
+        ),
+        (
+            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=20.0),
+            M.MAV_MISSION_INVALID_PARAM2,
+            "airspeed 20 m/s",
+        ),
+        (
+            MissionItem(1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=9500.0),
+            M.MAV_MISSION_INVALID_PARAM7,
+            "altitude 9500 m outside ALT_MIN..ALT_MAX (100..9000 m)",
+        ),
+        (
+            MissionItem(1, REL, M.MAV_CMD_NAV_WAYPOINT, z=4500.0),
+            M.MAV_MISSION_INVALID_PARAM7,
+            "altitude 9500 m outside ALT_MIN..ALT_MAX (100..9000 m) (4500 m above home)",
+        ),
+    ],
+)
 def test_a_target_the_vehicle_would_refuse_is_an_invalid_item(item, result, why):
     got = item_problem(item, LIMITS, home_alt_m=5000.0)
     assert got is not None and got[0] == result and why in got[1]
 
 
-@pytest.mark.parametrize("item", [
-    MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=0.0),                # home is no target
-    MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=-1.0),          # keep the speed
-    MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=float("nan")),
-    MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=45.0),
-    MissionItem(1, REL, M.MAV_CMD_NAV_WAYPOINT, z=40.0),
-    MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=30.0),
-])
+@pytest.mark.parametrize(
+    "item",
+    [
+        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=0.0),  # home is no target
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=-1.0),  # keep the speed
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=float("nan")),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=45.0),
+        MissionItem(1, REL, M.MAV_CMD_NAV_WAYPOINT, z=40.0),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=30.0),
+    ],
+)
 def test_a_target_within_the_limits_is_fine(item):
     assert item_problem(item, LIMITS, home_alt_m=5000.0) is None
 
@@ -259,15 +302,18 @@ def test_a_relative_altitude_without_a_home_is_left_to_the_flight():
 def test_an_upload_with_a_refused_target_ends_with_its_error_and_reason_and_changes_nothing(held_loop):
     loop, link, disk, writer = held_loop
     disk.release()
-    items = small_mission()[:1] + [MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=500.0),
-                                   MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=40.0)]
+    items = small_mission()[:1] + [
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param2=500.0),
+        MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=40.0),
+    ]
     upload(link, loop, items)
     ack = link.of("MISSION_ACK")
     assert [a.type for a in ack] == [M.MAV_MISSION_INVALID_PARAM2]
     text = link.texts()[-1]
     assert text.startswith("Mission item 1 refused: airspeed 500 m/s outside AIRSPEED_MIN..AIRSPEED_MAX")
-    assert link.sent.index(ack[0]) > max(i for i, m in enumerate(link.sent) if m.get_type() == "STATUSTEXT"), \
+    assert link.sent.index(ack[0]) > max(i for i, m in enumerate(link.sent) if m.get_type() == "STATUSTEXT"), (
         "the reason comes before the ACK, so a ground station has it when the refusal arrives"
+    )
     settle(writer)
     assert loop.v.missions.items == [] and not link.of("MISSION_REQUEST_INT")[2:], "no item asked after it"
 
@@ -298,13 +344,13 @@ def test_frame_order_tells_a_frame_sent_before_the_newest_acted_on():
     order.acted("link", frame(clear, 250))
     assert order.stale("link", frame(clear, 200)) and not order.stale("link", frame(clear, 3)), "8-bit wrap"
     order.acted("link", frame(clear, 100))
-    order.heartbeat("link", frame(HEARTBEAT, 0))                # it started again: numbers from 0
+    order.heartbeat("link", frame(HEARTBEAT, 0))  # it started again: numbers from 0
     assert not order.stale("link", frame(clear, 2))
     order.acted("link", frame(clear, 100))
     clock[0] = 2.5
-    order.heartbeat("link", frame(HEARTBEAT, 99))               # one the link delayed: the record stays
+    order.heartbeat("link", frame(HEARTBEAT, 99))  # one the link delayed: the record stays
     assert order.stale("link", frame(clear, 98))
-    order.heartbeat("link", frame(HEARTBEAT, 120))              # a heartbeat after the op changes nothing
+    order.heartbeat("link", frame(HEARTBEAT, 120))  # a heartbeat after the op changes nothing
     clock[0] = 10.5
     assert not order.stale("link", frame(clear, 50)), "a record is forgotten after the window"
 
@@ -314,25 +360,26 @@ def test_a_stale_clear_cannot_undo_the_upload_that_followed_it(tmp_path, trims):
     past the upload that followed (frames 2..); arriving now, it was sent before frames already acted on."""
     from autopilot.loop import AutopilotLoop
     from autopilot.vehicle import Vehicle
+
     vehicle = Vehicle(trims.airframe, ParamStore(None), MissionStore(None))
     link = RecordingLink("gcs")
     loop = AutopilotLoop(vehicle, [link], f"udpout:127.0.0.1:{free_udp_port()}")
     step(loop, 0, RUN)
     try:
-        for parsed in link.parse(frame_bytes(HEARTBEAT, 0)):     # a ground station: it announces itself
-            loop.missions.heartbeat(link, parsed)                # (what the loop does with each heartbeat)
+        for parsed in link.parse(frame_bytes(HEARTBEAT, 0)):  # a ground station: it announces itself
+            loop.missions.heartbeat(link, parsed)  # (what the loop does with each heartbeat)
         for parsed in link.parse(frame_bytes(M.MAVLink_mission_clear_all_message(1, 1, 0), 0)):
             loop._handle_gcs(link, parsed)
         upload(link, loop, small_mission(), seq0=2)
         assert len(vehicle.missions.items) == 3
-        for seq in (1, 0):                                   # the re-sent copy, then the original delayed
+        for seq in (1, 0):  # the re-sent copy, then the original delayed
             for parsed in link.parse(frame_bytes(M.MAVLink_mission_clear_all_message(1, 1, 0), seq)):
                 loop._handle_gcs(link, parsed)
         assert len(vehicle.missions.items) == 3, "a stale CLEAR_ALL undid the upload"
         assert loop.missions.stale == 2 and any("stale MISSION_CLEAR_ALL dropped" in t for t in link.texts())
         assert sum("stale" in t for t in link.texts()) == 1, "reported once, counted always"
         for parsed in link.parse(frame_bytes(M.MAVLink_mission_clear_all_message(1, 1, 0), 8)):
-            loop._handle_gcs(link, parsed)                   # a new clear, numbered after the upload
+            loop._handle_gcs(link, parsed)  # a new clear, numbered after the upload
         assert vehicle.missions.items == []
     finally:
         loop.close()

@@ -4,6 +4,7 @@ Checked against quantities computed here: finite differences of the basis, the a
 trim Jacobians, scipy's CARE on a linear system, Bellman errors on a fixed set of errors, and
 closed-loop flights of the truth plant in process.
 """
+
 import math
 
 import numpy as np
@@ -39,8 +40,8 @@ from sitl_plant.settings import load_settings
 
 TARGET = FlightTarget(40.0, 5000.0)
 SCALE = np.array([5.0, 0.1, 0.1, 0.1, 10.0])
-Q = np.diag([20.0, 2000.0, 700.0, 200.0, 2.0])        # the game's weights (paper Section V)
-R = np.diag([1500.0, 0.25, 250.0])                    # R_u and the span weight
+Q = np.diag([20.0, 2000.0, 700.0, 200.0, 2.0])  # the game's weights (paper Section V)
+R = np.diag([1500.0, 0.25, 250.0])  # R_u and the span weight
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,7 @@ def cycle(ctl, x):
 
 # --------------------------------------------------------------------------- the basis
 
+
 @pytest.mark.parametrize("degree, p", [(2, 15), (3, 50), (4, 120)])
 def test_basis_gradients_match_central_differences(degree, p):
     b = PolynomialBasis(SCALE, degree)
@@ -83,8 +85,10 @@ def test_basis_gradients_match_central_differences(degree, p):
     E = np.random.default_rng(3).standard_normal((7, 5)) * SCALE
     G = b.gradients(E)
     h = 1e-6 * SCALE
-    numeric = np.stack([(b.values(E + h[i] * np.eye(5)[i]) - b.values(E - h[i] * np.eye(5)[i])) / (2 * h[i])
-                        for i in range(5)], axis=-1)
+    numeric = np.stack(
+        [(b.values(E + h[i] * np.eye(5)[i]) - b.values(E - h[i] * np.eye(5)[i])) / (2 * h[i]) for i in range(5)],
+        axis=-1,
+    )
     assert np.abs(G - numeric).max() <= 1e-7 * np.abs(G).max()
     Z = E / SCALE
     assert b.values(E) == pytest.approx(np.prod(Z[:, None, :] ** b.E[None], axis=2), rel=1e-12)
@@ -99,12 +103,19 @@ def test_quadratic_weights_are_the_matrix_they_come_from():
     w = b.weights_from_matrix(P)
     e = np.random.default_rng(6).standard_normal(5) * SCALE
     assert w @ b.values(e) == pytest.approx(e @ P @ e, rel=1e-12)
-    assert np.all(w[b.n_quadratic:] == 0)
+    assert np.all(w[b.n_quadratic :] == 0)
     assert b.matrix_from_weights(w) == pytest.approx(P, rel=1e-12)
 
 
-@pytest.mark.parametrize("scale, degree", [([5, 0.1, 0.1, 0.1, 0], 2), ([5, 0.1, 0.1, 0.1, math.nan], 2),
-                                           ([5, 0.1, 0.1, 0.1, 10], 5), ([5, 0.1, 0.1, 0.1, 10], 1)])
+@pytest.mark.parametrize(
+    "scale, degree",
+    [
+        ([5, 0.1, 0.1, 0.1, 0], 2),
+        ([5, 0.1, 0.1, 0.1, math.nan], 2),
+        ([5, 0.1, 0.1, 0.1, 10], 5),
+        ([5, 0.1, 0.1, 0.1, 10], 1),
+    ],
+)
 def test_basis_refuses_what_it_cannot_scale(scale, degree):
     with pytest.raises(BasisError):
         PolynomialBasis(scale, degree)
@@ -121,11 +132,12 @@ def test_basis_refuses_errors_of_the_wrong_shape():
 
 # --------------------------------------------------------------------------- the models
 
+
 def test_airframe_error_dynamics_are_the_trim_jacobians(airframe, lin):
     model = AirframeAdpModel(airframe)
     assert isinstance(model, AdpModel)
     dyn = ErrorDynamics.at_trim(model, lin.trim)
-    assert np.abs(dyn.F0).max() < 1e-12                              # its own trim is an equilibrium
+    assert np.abs(dyn.F0).max() < 1e-12  # its own trim is an equilibrium
     assert np.abs(dyn.A - lin.A).max() < 1e-12
     assert np.abs(dyn.G0 - np.hstack([lin.B, lin.B_xi])).max() < 1e-12
     F, G = dyn.evaluate(np.zeros((1, 5)))
@@ -135,9 +147,11 @@ def test_airframe_error_dynamics_are_the_trim_jacobians(airframe, lin):
 def test_the_span_column_is_exact_because_the_fits_are_affine_in_xi(airframe, lin):
     x = np.array(lin.trim.state) + [2.0, 0.03, -0.02, 0.05, 7.0]
     col = AirframeAdpModel(airframe).span_column(x[None, :], 0.2)[0]
-    h = 1e-30                                                          # complex step in xi
-    ref = [v.imag / h for v in derivatives(airframe, [complex(v) for v in x], 0.0, 0.0, 0.2 + 1j * h,
-                                           lib=__import__("cmath"))]
+    h = 1e-30  # complex step in xi
+    ref = [
+        v.imag / h
+        for v in derivatives(airframe, [complex(v) for v in x], 0.0, 0.0, 0.2 + 1j * h, lib=__import__("cmath"))
+    ]
     assert col == pytest.approx(ref, rel=1e-10, abs=1e-12)
 
 
@@ -151,6 +165,7 @@ def test_learned_model_jacobian_matches_central_differences(airframe, learned, l
 
     def f(X):
         return model.drift(X, 0.2) + model.control_matrix(X) @ u
+
     numeric = ((f(x + np.diag(h)) - f(x - np.diag(h))) / (2 * h[:, None])).T
     assert np.abs(J - numeric).max() < 1e-6 * np.abs(J).max()
     # the kinematic rows come from geometry: theta' = q, h' = V sin(theta - alpha)
@@ -182,7 +197,7 @@ def test_a_model_with_drift_and_its_span_derivative_is_used_directly(airframe, l
     E = np.random.default_rng(8).standard_normal((4, 5)) * SCALE * 0.3
     for a, b in zip(dyn.evaluate(E), ref.evaluate(E)):
         assert a == pytest.approx(b, rel=1e-12, abs=1e-12)
-    assert np.abs(dyn.A - ref.A).max() < 1e-6 * np.abs(ref.A).max()     # central differences there
+    assert np.abs(dyn.A - ref.A).max() < 1e-6 * np.abs(ref.A).max()  # central differences there
 
 
 class BrokenModel:
@@ -203,11 +218,12 @@ def test_a_model_that_is_not_finite_at_the_trim_is_refused(trims):
     with pytest.raises(AdpModelError):
         LearnedAdpModel(None, trims.airframe)
     ctl = AdpController(trims, BrokenModel(), AdpSettings(model="learned"))
-    with pytest.raises(TrimError):                     # the vehicle answers a target it cannot trim
+    with pytest.raises(TrimError):  # the vehicle answers a target it cannot trim
         ctl.set_target(TARGET)
 
 
 # --------------------------------------------------------------------------- the update laws
+
 
 class LinearModel:
     """x' = A x + B_m [u; xi] about x = 0: the aircraft's linearization as a model."""
@@ -268,7 +284,7 @@ def test_critic_converges_to_the_care_solution_from_zero_with_the_annealed_disco
 def test_from_zero_without_the_discount_the_laws_find_a_non_stabilizing_solution(lin):
     # Why a zero start anneals a discount: every Riccati solution zeroes the Bellman error.
     rel, pole, _, _ = learn_linear(lin, np.zeros(15), 3000)
-    assert rel > 0.1 and pole > 0.1          # the LQR pole -0.196 1/s mirrored to +0.196
+    assert rel > 0.1 and pole > 0.1  # the LQR pole -0.196 1/s mirrored to +0.196
 
 
 def test_gains_are_checked():
@@ -282,6 +298,7 @@ def test_gains_are_checked():
 
 
 # --------------------------------------------------------------------------- the controller
+
 
 def flown_errors(ctl, iterations=200, every=10):
     """Errors like the extrapolation points at the full radius: virtual aircraft flown through the
@@ -321,9 +338,11 @@ def test_bellman_error_at_the_extrapolation_points_falls_during_learning(trims, 
         cycle(ctl, trim.state)
         if ctl.pre_done % 40 == 0:
             curve.append(mean_bellman_error(ctl, E))
-    tail = float(np.mean(curve[-3:]))                # the last 120 iterations
-    print(f"\n{init}: mean |delta| on {len(E)} fixed errors: {curve[0]:.0f} at the start, "
-          f"{tail:.0f} over the last 120 of {ctl.settings.pre_iterations} iterations")
+    tail = float(np.mean(curve[-3:]))  # the last 120 iterations
+    print(
+        f"\n{init}: mean |delta| on {len(E)} fixed errors: {curve[0]:.0f} at the start, "
+        f"{tail:.0f} over the last 120 of {ctl.settings.pre_iterations} iterations"
+    )
     assert tail < 0.7 * curve[0]
     assert ctl.policy_ok
 
@@ -352,14 +371,14 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
     good = ctl.learner.Wa.copy()
     ctl.learner.Wa[7] = math.nan
     ctl.command(x)
-    ctl.refresh()                                # the update sees NaN weights: back to the last good
+    ctl.refresh()  # the update sees NaN weights: back to the last good
     assert ctl.fallbacks["non_finite_weights"] == 1
     assert np.array_equal(ctl.learner.Wa, good) and np.all(np.isfinite(ctl.learner.Wc))
-    cmd = ctl.command(x)                         # and the next command is LQR's
+    cmd = ctl.command(x)  # and the next command is LQR's
     assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
     ctl.refresh()
-    assert ctl.policy_ok                         # a clean update: the actor flies again
-    ctl.learner.Wc[:] = math.inf                 # the critic too
+    assert ctl.policy_ok  # a clean update: the actor flies again
+    ctl.learner.Wc[:] = math.inf  # the critic too
     cycle(ctl, x)
     assert ctl.fallbacks["non_finite_weights"] == 2 and np.all(np.isfinite(ctl.learner.Wc))
     assert not ctl.policy_ok
@@ -372,7 +391,7 @@ def test_a_command_that_overflows_is_replaced(trims):
     ctl = controller(trims, every=1)
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [1e300, 0.0, 0.0, 0.0, 0.0]
-    cmd = ctl.command(x)                         # the actor's cubic terms overflow; LQR's product does not
+    cmd = ctl.command(x)  # the actor's cubic terms overflow; LQR's product does not
     assert ctl.fallbacks["non_finite_command"] == 1
     assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
     assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
@@ -390,7 +409,7 @@ def test_fallback_engages_on_diverging_weights(trims):
 def test_an_actor_that_does_not_stabilize_the_trim_is_not_flown(trims):
     x_off = [-2.0, 0.02, 0.01, 0.0, -4.0]
     ctl = controller(trims, init="zero", pre_iterations=0, iterations=0, every=1)
-    trim = ctl.set_target(TARGET)                # mu = 0: the open loop, whose altitude pole is -3.5e-6 1/s
+    trim = ctl.set_target(TARGET)  # mu = 0: the open loop, whose altitude pole is -3.5e-6 1/s
     x = np.array(trim.state) + x_off
     assert not ctl.policy_ok
     cmd = cycle(ctl, x)
@@ -412,7 +431,7 @@ def test_a_critic_that_does_not_decrease_at_the_state_is_not_flown(trims):
     ctl = controller(trims, pre_iterations=0, iterations=0, every=1)
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
-    ctl.learner.Wc = -ctl.learner.Wc             # V < 0 everywhere; the actor keeps its weights
+    ctl.learner.Wc = -ctl.learner.Wc  # V < 0 everywhere; the actor keeps its weights
     cycle(ctl, x)
     assert not ctl.policy_ok and ctl.fallbacks["value_not_decreasing"] == 1
 
@@ -449,13 +468,13 @@ def test_pre_convergence_is_spread_over_steps_and_cached_per_target(trims):
     for k in range(3):
         cycle(ctl, trim.state)
         assert ctl.pre_done == 20 * (k + 1)
-    cycle(ctl, trim.state)                                  # online now: one iteration per step
+    cycle(ctl, trim.state)  # online now: one iteration per step
     assert ctl.learner.iterations == 61
-    assert ctl.pre_seconds is None                          # spread: no offline pre-convergence
+    assert ctl.pre_seconds is None  # spread: no offline pre-convergence
     w = ctl._cache[ctl.key][1].copy()
     ctl.set_target(FlightTarget(45.0, 5050.0))
     assert ctl.pre_done == 0
-    ctl.set_target(TARGET)                                  # back: the pre-converged weights return
+    ctl.set_target(TARGET)  # back: the pre-converged weights return
     assert ctl.pre_done == 60 and np.array_equal(ctl.learner.Wa, w)
 
 
@@ -464,24 +483,25 @@ def test_by_default_pre_convergence_is_done_when_the_target_is_set(trims):
     trim = ctl.set_target(TARGET)
     assert ctl.pre_done == ctl.learner.iterations == ctl.settings.pre_iterations
     assert ctl.pre_seconds > 0 and ctl.key in ctl._cache and ctl.policy_ok
-    for k in range(6):                                      # online: one iteration every third command
+    for _k in range(6):  # online: one iteration every third command
         cycle(ctl, trim.state)
     assert ctl.learner.iterations == ctl.settings.pre_iterations + 2
-    assert len(ctl._update_s) == 2                          # only learning steps are timed
+    assert len(ctl._update_s) == 2  # only learning steps are timed
 
 
 def test_experience_restarts_virtual_aircraft_that_leave(trims):
     exp = Experience(6, SCALE, 1.0, 0.3, seed=2)
     e = np.zeros(5)
     exp.batch(e, 0.9)
-    exp.advance(np.full((6, 5), np.nan), e, 0.9)              # non-finite: all start again
+    exp.advance(np.full((6, 5), np.nan), e, 0.9)  # non-finite: all start again
     assert np.all(np.isfinite(exp.errors)) and np.all(exp.age == 0)
-    exp.advance(np.tile(1000 * SCALE, (6, 1)), e, 0.9)        # far beyond the bound
+    exp.advance(np.tile(1000 * SCALE, (6, 1)), e, 0.9)  # far beyond the bound
     assert np.all(exp.age == 0)
     assert Experience.radius_factor(0.1) == pytest.approx(0.05) and Experience.radius_factor(0.9) == 1.0
 
 
 # --------------------------------------------------------------------------- parameters
+
 
 def test_build_controller_takes_the_adp_parameters(tmp_path, trims, learned):
     p = ParamStore(tmp_path / "p.json")
@@ -497,7 +517,7 @@ def test_build_controller_takes_the_adp_parameters(tmp_path, trims, learned):
         with pytest.raises(ParamError):
             p.set(name, bad)
     p.set("ADP_MODEL", 1)
-    with pytest.raises(ModelUnusableError):                 # the learned model, but none loaded
+    with pytest.raises(ModelUnusableError):  # the learned model, but none loaded
         build_controller(p, trims, None)
 
 
@@ -509,6 +529,7 @@ def test_settings_are_checked():
 
 # --------------------------------------------------------------------------- closed loop
 
+
 def fly(ctl, seconds=60.0):
     plant = Plant(load_airframe(plant_data(PLANT_AIRFRAME)), load_settings())
     trim = ctl.set_target(TARGET)
@@ -518,8 +539,13 @@ def fly(ctl, seconds=60.0):
     for k in range(round(seconds / 0.01)):
         cmd = cycle(ctl, plant.sample().state)
         assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
-        plant.set_demand(type(cmd)(min(0.7, max(-0.7, cmd.elevator_rad)), min(100.0, max(0.0, cmd.throttle_pct)),
-                                   min(1.0, max(0.0, cmd.span_ratio))))
+        plant.set_demand(
+            type(cmd)(
+                min(0.7, max(-0.7, cmd.elevator_rad)),
+                min(100.0, max(0.0, cmd.throttle_pct)),
+                min(1.0, max(0.0, cmd.span_ratio)),
+            )
+        )
         plant.step()
         dx = np.array(plant.state) - x_e
         worst = max(worst, abs(dx[1]))
@@ -568,7 +594,7 @@ def test_the_command_is_the_actor_of_the_method(trims):
     trim = ctl.set_target(TARGET)
     x = np.array(trim.state) + [-2.0, 0.02, 0.01, 0.0, -4.0]
     cycle(ctl, x)
-    cmd = ctl.command(x)                                     # mu = -1/2 R^-1 G^T grad(sigma)^T W_a
+    cmd = ctl.command(x)  # mu = -1/2 R^-1 G^T grad(sigma)^T W_a
     mu = ctl.learner.actor(ctl.basis.gradient_dot(x - ctl.x_e, ctl.learner.Wa), ctl._G_held)
     assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(ctl.u_e + mu, rel=1e-12)
 
@@ -587,7 +613,7 @@ def test_a_model_update_keeps_the_weights_and_learns_on(trims, learned):
     cycle(ctl, trim.state)
     assert ctl.iterations_total == n + 1
     flying = ctl.model
-    with pytest.raises(MorphError):                          # unusable here: refused, the old one flies
+    with pytest.raises(MorphError):  # unusable here: refused, the old one flies
         ctl.set_model(BrokenModel())
     assert ctl.model_swaps == 1 and ctl.model is flying
 
@@ -596,6 +622,7 @@ def test_in_real_time_a_new_target_is_never_one_long_stall(trims):
     """Lockstep: the whole pre-convergence runs before the first command. Real time: a few iterations
     after each command, so setting a target does not hold the loop."""
     from autopilot.controllers.adp import REALTIME_PRE_ITERATIONS_PER_STEP
+
     lockstep = controller(trims)
     lockstep.set_target(TARGET)
     assert lockstep.pre_done == lockstep.settings.pre_iterations

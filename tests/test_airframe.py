@@ -1,4 +1,5 @@
 """Airframe files: every value needs the expected unit and a source."""
+
 import tomllib
 
 import pytest
@@ -16,7 +17,7 @@ def doc():
 
 def test_shipped_airframe_is_the_papers(airframe):
     assert airframe.mass_kg == 1247.0
-    assert airframe.span_m(0.2) == pytest.approx(12.22, abs=0.01)   # Table I
+    assert airframe.span_m(0.2) == pytest.approx(12.22, abs=0.01)  # Table I
     assert airframe.span_m(1.0) == pytest.approx(20.36)
 
 

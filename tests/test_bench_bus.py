@@ -1,4 +1,5 @@
 """The learning-loop transport benchmark runs end to end (its numbers are for the README, not checked here)."""
+
 import shutil
 
 from gcs_tools.bench import bus

@@ -1,4 +1,5 @@
 """``morph-gcs bench``: one subcommand per benchmark, each with its own options; ``bench all`` is make bench's set."""
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,17 @@ def test_bench_all_runs_what_make_bench_runs(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(commands, "_module", lambda name: Fake(name))
     out = tmp_path / "bench.json"
     assert gcs_cli.main(["bench", "all", "--json", str(out), "--plots", str(tmp_path / "plots")]) == 0
-    assert [r[0] for r in ran] == ["plant", "autopilot", "learning", "reliability", "bus", "signing", "paper", "paper",
-                                   "unknown"]
-    assert ran[6][1:] == (tmp_path / "plots", "none") and ran[7][1:] == (None, "paper")    # both noise settings
+    assert [r[0] for r in ran] == [
+        "plant",
+        "autopilot",
+        "learning",
+        "reliability",
+        "bus",
+        "signing",
+        "paper",
+        "paper",
+        "unknown",
+    ]
+    assert ran[6][1:] == (tmp_path / "plots", "none") and ran[7][1:] == (None, "paper")  # both noise settings
     assert set(json.loads(out.read_text())) == {*commands.ALL, "paper_noise"}
     assert "adapt" not in commands.ALL and capsys.readouterr().out.count("table of") == 9

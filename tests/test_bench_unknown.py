@@ -1,5 +1,6 @@
 """The unknown-aircraft benchmark: a variant without a trim is a row saying so, the family's summary and
 goals, the command's bad input; and one small variant end to end (campaign, training, flights)."""
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ def _no_trim_variant(spec, base):
 def test_variant_without_a_trim_is_a_row_and_the_bench_goes_on(tmp_path, monkeypatch):
     monkeypatch.setattr(unknown, "variant_of", _no_trim_variant)
     r = unknown.run(["more-drag", "less-lift"], rows=("lqr_fixed_span", "csdre_manifold"))
-    assert [v["variant"] for v in r["variants"]] == ["more-drag", "less-lift"]     # both reported
+    assert [v["variant"] for v in r["variants"]] == ["more-drag", "less-lift"]  # both reported
     assert all("no level-flight trim" in v["no_trim"] and "throttle" in v["no_trim"] for v in r["variants"])
     assert r["summary"]["csdre_manifold"]["flown"] == 0
     assert not r["goals"]["csdre_manifold_every_variant"]["met"]
@@ -35,18 +36,33 @@ def test_variant_without_a_trim_is_a_row_and_the_bench_goes_on(tmp_path, monkeyp
 
 
 def _flown(cost, saving, dv, dh):
-    return {"cost": cost, "saving_pct": saving, "final_error": {"airspeed_m_s": dv, "alt_m": dh},
-            "settle_time_s": 20.0, "fallbacks": 0}
+    return {
+        "cost": cost,
+        "saving_pct": saving,
+        "final_error": {"airspeed_m_s": dv, "alt_m": dh},
+        "settle_time_s": 20.0,
+        "fallbacks": 0,
+    }
 
 
 def test_summary_and_goals():
     variants = [
-        {"variant": "a", "controllers": {"lqr_fixed_span": _flown(5000, 0, -0.6, -0.2),
-                                         "lqr_span_input": _flown(3000, 40, -0.7, -1.4),
-                                         "csdre_manifold": _flown(2400, 52, 0.01, 0.02)}},
-        {"variant": "b", "controllers": {"lqr_fixed_span": _flown(6000, 0, -0.2, -0.8),
-                                         "lqr_span_input": _flown(3500, 41.7, -0.3, -1.0),
-                                         "csdre_manifold": {"no_trim": "the learned model has no trim"}}},
+        {
+            "variant": "a",
+            "controllers": {
+                "lqr_fixed_span": _flown(5000, 0, -0.6, -0.2),
+                "lqr_span_input": _flown(3000, 40, -0.7, -1.4),
+                "csdre_manifold": _flown(2400, 52, 0.01, 0.02),
+            },
+        },
+        {
+            "variant": "b",
+            "controllers": {
+                "lqr_fixed_span": _flown(6000, 0, -0.2, -0.8),
+                "lqr_span_input": _flown(3500, 41.7, -0.3, -1.0),
+                "csdre_manifold": {"no_trim": "the learned model has no trim"},
+            },
+        },
         {"variant": "c", "no_trim": "no level-flight trim"},
     ]
     rows = ("lqr_fixed_span", "lqr_span_input", "csdre_manifold")
@@ -55,15 +71,27 @@ def test_summary_and_goals():
     assert s["lqr_span_input"]["final_error_abs"]["alt_m"] == {"median": pytest.approx(1.2), "worst": 1.4}
     assert s["csdre_manifold"]["flown"] == 1 and s["csdre_manifold"]["no_trim"] == 1
     g = unknown.goals(variants, s)
-    assert not g["csdre_manifold_every_variant"]["met"]          # one variant refused: not "every"
+    assert not g["csdre_manifold_every_variant"]["met"]  # one variant refused: not "every"
     variants[1]["controllers"]["csdre_manifold"] = _flown(2900, 51.7, 0.04, -0.09)
     g = unknown.goals(variants, unknown._summary(variants, rows))
     assert g["csdre_manifold_every_variant"]["met"] and g["csdre_manifold_beats_lqr_span_input_median"]["met"]
-    variants[1]["controllers"]["csdre_manifold"] = _flown(2900, 51.7, 0.06, -0.09)    # 0.06 m/s off
+    variants[1]["controllers"]["csdre_manifold"] = _flown(2900, 51.7, 0.06, -0.09)  # 0.06 m/s off
     assert not unknown.goals(variants, unknown._summary(variants, rows))["csdre_manifold_every_variant"]["met"]
-    unknown.markdown({"through": "inprocess", "date": "d", "machine": {"cpus": 2}, "minutes_per_span": 1,
-                      "spans": [0, 1], "iterations": 1, "polish_iterations": 0, "wall_s": 1.0,
-                      "variants": variants, "summary": s, "goals": g})
+    unknown.markdown(
+        {
+            "through": "inprocess",
+            "date": "d",
+            "machine": {"cpus": 2},
+            "minutes_per_span": 1,
+            "spans": [0, 1],
+            "iterations": 1,
+            "polish_iterations": 0,
+            "wall_s": 1.0,
+            "variants": variants,
+            "summary": s,
+            "goals": g,
+        }
+    )
 
 
 @pytest.mark.parametrize("spec", ["nope", "seed:x", "seed:", ""])
@@ -74,12 +102,17 @@ def test_bad_family_refused(spec):
         unknown.check_family(["seed:1", "seed:1"])
 
 
-@pytest.mark.parametrize("argv", [["bench", "unknown", "--family", "nope"],
-                                  ["bench", "unknown", "--family", "seed:-1"],
-                                  ["bench", "unknown", "--family", ","],
-                                  ["bench", "unknown", "--minutes-per-span", "0"],
-                                  ["bench", "unknown", "--train-iterations", "nan"],
-                                  ["bench", "unknown", "--polish", "-1"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["bench", "unknown", "--family", "nope"],
+        ["bench", "unknown", "--family", "seed:-1"],
+        ["bench", "unknown", "--family", ","],
+        ["bench", "unknown", "--minutes-per-span", "0"],
+        ["bench", "unknown", "--train-iterations", "nan"],
+        ["bench", "unknown", "--polish", "-1"],
+    ],
+)
 def test_cli_bad_arguments_one_line(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         gcs_cli.main(argv)
@@ -93,9 +126,17 @@ def test_cli_bad_arguments_one_line(argv, capsys):
 def test_one_small_variant_end_to_end(tmp_path):
     """A campaign on the more-drag plant through MAVLink, a quick model, and three rows in process: the
     learned model's trim removes the nominal LQR's offset (the nominal LQR ends 0.6 m/s slow here)."""
-    r = unknown.run_variant("more-drag", tmp_path, 0, rows=("lqr_fixed_span", "lqr_learned", "csdre_manifold"),
-                            through="inprocess", minutes_per_span=0.75, iterations=300, polish=20)
-    assert r["samples"] > 10000 and r["trim"]["throttle_pct"] > 50.0      # more drag: more throttle
+    r = unknown.run_variant(
+        "more-drag",
+        tmp_path,
+        0,
+        rows=("lqr_fixed_span", "lqr_learned", "csdre_manifold"),
+        through="inprocess",
+        minutes_per_span=0.75,
+        iterations=300,
+        polish=20,
+    )
+    assert r["samples"] > 10000 and r["trim"]["throttle_pct"] > 50.0  # more drag: more throttle
     c = r["controllers"]
     assert abs(c["lqr_fixed_span"]["final_error"]["airspeed_m_s"]) > 0.3
     for row in ("lqr_learned", "csdre_manifold"):
@@ -105,15 +146,38 @@ def test_one_small_variant_end_to_end(tmp_path):
 
 def test_adapt_markdown_and_goal():
     from gcs_tools.bench import adapt
-    r = {"variant": "more-drag", "how": "case more-drag", "date": "d", "machine": {"cpus": 2},
-         "controller": "csdre_manifold", "flight_controller": "lqr_fixed_span", "adapt_every_s": 10.0,
-         "speedup": 4.0, "lqr_fixed_span_cost": 5647.0,
-         "checkpoints": [{"t_s": 0.0, "cost": 3471.0, "saving_pct": 38.5, "accepted": 0, "refused": 0,
-                          "as_flown_error": None, "final_error": {"airspeed_m_s": -0.77, "alt_m": -1.48}},
-                         {"t_s": 60.0, "no_trim": "the learned model has no level-flight trim", "accepted": 1,
-                          "refused": 2, "as_flown_error": 0.05}],
-         "offline": {"cost": 2377.0, "saving_pct": 57.9, "final_error": {"airspeed_m_s": 0.01, "alt_m": -0.03}},
-         "goal": {"within_pct": 10.0, "gap_pct": 46.0, "met": False, "after_s": 60.0}}
+
+    r = {
+        "variant": "more-drag",
+        "how": "case more-drag",
+        "date": "d",
+        "machine": {"cpus": 2},
+        "controller": "csdre_manifold",
+        "flight_controller": "lqr_fixed_span",
+        "adapt_every_s": 10.0,
+        "speedup": 4.0,
+        "lqr_fixed_span_cost": 5647.0,
+        "checkpoints": [
+            {
+                "t_s": 0.0,
+                "cost": 3471.0,
+                "saving_pct": 38.5,
+                "accepted": 0,
+                "refused": 0,
+                "as_flown_error": None,
+                "final_error": {"airspeed_m_s": -0.77, "alt_m": -1.48},
+            },
+            {
+                "t_s": 60.0,
+                "no_trim": "the learned model has no level-flight trim",
+                "accepted": 1,
+                "refused": 2,
+                "as_flown_error": 0.05,
+            },
+        ],
+        "offline": {"cost": 2377.0, "saving_pct": 57.9, "final_error": {"airspeed_m_s": 0.01, "alt_m": -0.03}},
+        "goal": {"within_pct": 10.0, "gap_pct": 46.0, "met": False, "after_s": 60.0},
+    }
     md = adapt.markdown(r)
     assert "| 60 s | no trim |" in md and "not met" in md and "| 0 s | 3471 |" in md
 
@@ -127,10 +191,12 @@ def test_adapted_flight_hands_back_the_vehicles_models(tmp_path):
     from autopilot.learning.model import LearnedModel
     from gcs_tools.bench import adapt
     from morph_core.perturb import airframe_toml, perturb
+
     plant = tmp_path / "drag.toml"
     plant.write_text(airframe_toml(perturb(NOMINAL, case="more-drag")))
-    snaps, verdicts = adapt.adapted_flight(plant, tmp_path, checkpoints_s=(0.0, 15.0, 30.0), speedup=8.0,
-                                           adapt_every_s=3.0)
+    snaps, verdicts = adapt.adapted_flight(
+        plant, tmp_path, checkpoints_s=(0.0, 15.0, 30.0), speedup=8.0, adapt_every_s=3.0
+    )
     assert [s["t_s"] for s in snaps] == [0.0, 15.0, 30.0]
     for s in snaps:
         LearnedModel.from_file(s["path"])

@@ -1,10 +1,12 @@
 """The zenoh bus on loopback: discovery without multicast, safe payloads, latest-wins updates."""
+
 import time
 
 import numpy as np
 import pytest
 import zenoh
 
+from autopilot.learning.bundle import BundleError
 from autopilot.learning.bus import Keys, listening_locators, pack_flight_batch, unpack_flight_batch, zenoh_config
 
 pytestmark = pytest.mark.process
@@ -78,5 +80,5 @@ def test_queryable_current_model_and_liveliness(pair):
 
 
 def test_flight_batch_refuses_other_payloads():
-    with pytest.raises(Exception):
+    with pytest.raises(BundleError):
         unpack_flight_batch(b"\x80\x04pickle")

@@ -1,9 +1,9 @@
 """Campaigns of real flights (gcs_tools.scenarios.fly): the pool, a second flight and Ray agree bit for
 bit; a variant airframe's model is learned once, cached and flown by its cells."""
+
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -52,6 +52,7 @@ def _metrics(out: Path) -> dict:
 def test_ray_and_the_pool_fly_the_same_cells_bit_for_bit(tmp_path):
     ray = pytest.importorskip("ray")
     from gcs_tools.campaign.ray_engine import RayEngine
+
     suite = _suite(tmp_path / "suite")
     assert load_scenario(suite / "noisy-step.toml").seeded and not load_scenario(suite / "step.toml").seeded
     plan = Plan(str(suite), ("lqr_fixed_span", "lqr_span_input", "csdre_manifold"), (0, 1, 2))
@@ -63,9 +64,10 @@ def test_ray_and_the_pool_fly_the_same_cells_bit_for_bit(tmp_path):
     def local_ray():
         engines.append(RayEngine("local", cpus=2))
         return engines[-1]
+
     on_ray = run_campaign(side, plan, tmp_path / "ray", local_ray, formats=(), n_boot=100)
-    assert engines[0].slots == 2 and not ray.is_initialized()          # shut down with its processes
-    again = run_campaign(side, plan, tmp_path / "again", InProcess, formats=(), n_boot=100)
+    assert engines[0].slots == 2 and not ray.is_initialized()  # shut down with its processes
+    run_campaign(side, plan, tmp_path / "again", InProcess, formats=(), n_boot=100)
     a, b, c = _metrics(tmp_path / "pool"), _metrics(tmp_path / "ray"), _metrics(tmp_path / "again")
     assert a == b == c and len(a) == 12
     # 3 controllers x (the clean step once + the noisy one at 3 seeds): with seeds that did not move the
@@ -79,19 +81,26 @@ def test_a_variant_model_is_learned_once_and_flown(tmp_path):
     learning = Learning(minutes_per_span=0.05, iterations=30, polish=2)
     plan = Plan(str(suite), ("lqr_fixed_span", "lqr_learned"), (0,), ("nominal", "more-drag"), learning=learning)
     side = scenario_side()
-    first = run_campaign(side, plan, tmp_path / "a", lambda: ProcessPool(2), formats=(), n_boot=50, cache_dir=tmp_path / "m")
+    first = run_campaign(
+        side, plan, tmp_path / "a", lambda: ProcessPool(2), formats=(), n_boot=50, cache_dir=tmp_path / "m"
+    )
     assert first["counts"]["errors"] == 0, first["errors"]
     assert [(m["airframe"], m["cached"]) for m in first["models"].values()] == [("more-drag", False)]
     assert len(list((tmp_path / "m").glob("*.morph"))) == 1
     # a rerun with the cache learns nothing and flies the same numbers
     again = run_campaign(side, plan, tmp_path / "b", InProcess, formats=(), n_boot=50, cache_dir=tmp_path / "m")
-    assert [m["cached"] for m in again["models"].values()] == [True] and _metrics(tmp_path / "a") == \
-        _metrics(tmp_path / "b")
+    assert [m["cached"] for m in again["models"].values()] == [True] and _metrics(tmp_path / "a") == _metrics(
+        tmp_path / "b"
+    )
     # the variant cells flew the learned bundle, not the shipped one
     import csv
+
     with open(tmp_path / "a" / "cells.csv", newline="") as fh:
-        row = next(r for r in csv.DictReader(fh) if r["airframe"] == "more-drag" and r["controller"] == "lqr_learned"
-                   and r["scenario"] == "step")
+        row = next(
+            r
+            for r in csv.DictReader(fh)
+            if r["airframe"] == "more-drag" and r["controller"] == "lqr_learned" and r["scenario"] == "step"
+        )
     scenario = load_scenario(suite / "step.toml").with_airframe("more-drag")
     bundle = next((tmp_path / "m").glob("*.morph"))
     assert fly(scenario, "lqr_learned", 0, model=bundle).metrics["J"] == float(row["J"])
@@ -103,7 +112,13 @@ def test_an_outside_controller_flies_in_a_campaign(tmp_path):
     root = Path(__file__).resolve().parents[1]
     spec = f"{root / 'examples' / 'pid_controller.py'}:CascadedPd"
     suite = _suite(tmp_path / "suite", seconds=5.0)
-    s = run_campaign(scenario_side(), Plan(str(suite), ("lqr_fixed_span", spec), (0,)), tmp_path / "out", InProcess,
-                     formats=(), n_boot=50)
+    s = run_campaign(
+        scenario_side(),
+        Plan(str(suite), ("lqr_fixed_span", spec), (0,)),
+        tmp_path / "out",
+        InProcess,
+        formats=(),
+        n_boot=50,
+    )
     assert s["counts"]["flown"] == 2 * 2 and s["counts"]["errors"] == 0, s["errors"]
     assert spec in s["analysis"]["classes"]["step"]["controllers"]

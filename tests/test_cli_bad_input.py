@@ -1,5 +1,6 @@
 """Every command line: bad input ends in one clear line and a non-zero exit, never a traceback;
 every argument has help; every program has --version."""
+
 from __future__ import annotations
 
 import argparse
@@ -18,8 +19,12 @@ from gcs_tools import cli as gcs_cli
 from morph_core.runfile import RUN_DIR_ENV
 from sitl_plant import cli as plant_cli
 
-PROGRAMS = {"morph-gcs": gcs_cli, "sitl-plant": plant_cli, "morph-autopilot": autopilot_cli,
-            "morph-learner": learner_node}
+PROGRAMS = {
+    "morph-gcs": gcs_cli,
+    "sitl-plant": plant_cli,
+    "morph-autopilot": autopilot_cli,
+    "morph-learner": learner_node,
+}
 
 
 @pytest.fixture(autouse=True)
@@ -38,18 +43,28 @@ def files(tmp_path):
     garbage = tmp_path / "garbage.bin"
     garbage.write_bytes(bytes(range(256)) * 4)
     toml = tmp_path / "bad.toml"
-    toml.write_text("[integration]\nstep_s = { value = nan, unit = \"s\" }\n[[[\n")
+    toml.write_text('[integration]\nstep_s = { value = nan, unit = "s" }\n[[[\n')
     truncated = tmp_path / "half.morph"
     blob = default_bundle_path().read_bytes()
     truncated.write_bytes(blob[: len(blob) // 2])
     from autopilot.learning.bundle import pack_bundle, unpack_bundle
+
     meta, arrays, _ = unpack_bundle(blob)
-    absurd = tmp_path / "absurd.morph"          # finite, well formed, and weights of 1e300
+    absurd = tmp_path / "absurd.morph"  # finite, well formed, and weights of 1e300
     absurd.write_bytes(pack_bundle(meta, {**arrays, "phi.0.weight": arrays["phi.0.weight"] * 1e300}))
-    fewer = tmp_path / "fewer.morph"            # a model of two spans, where the shipped one has six
-    fewer.write_bytes(pack_bundle(meta, {**arrays, "a": arrays["a"][:2], "xi": arrays["xi"][:2],
-                                         "rho.3.weight": arrays["rho.3.weight"][:2],
-                                         "rho.3.bias": arrays["rho.3.bias"][:2]}))
+    fewer = tmp_path / "fewer.morph"  # a model of two spans, where the shipped one has six
+    fewer.write_bytes(
+        pack_bundle(
+            meta,
+            {
+                **arrays,
+                "a": arrays["a"][:2],
+                "xi": arrays["xi"][:2],
+                "rho.3.weight": arrays["rho.3.weight"][:2],
+                "rho.3.bias": arrays["rho.3.bias"][:2],
+            },
+        )
+    )
     wind = tmp_path / "wind.toml"
     wind.write_text('[steady]\nalong_track_m_s = { value = nan, unit = "m/s", source = "hostile" }\n')
     csv = tmp_path / "truth.csv"
@@ -60,7 +75,7 @@ def files(tmp_path):
     summary.write_text('{"reached": "all of them"}')
     notdir = tmp_path / "a_file"
     notdir.write_text("x")
-    empty = tmp_path / "empty.waypoints"                  # a QGC WPL file of no items
+    empty = tmp_path / "empty.waypoints"  # a QGC WPL file of no items
     empty.write_text("QGC WPL 110\n")
     home_only = tmp_path / "home.waypoints"
     home_only.write_text("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.4\t8.5\t5000\t1\n")
@@ -73,11 +88,24 @@ def files(tmp_path):
     closed.bind(("127.0.0.1", 0))
     closed_port = closed.getsockname()[1]
     closed.close()
-    yield {"garbage": str(garbage), "toml": str(toml), "truncated": str(truncated), "csv": str(csv), "wind": str(wind),
-           "absurd": str(absurd), "fewer": str(fewer),
-           "tlog": str(tlog), "summary": str(summary), "dir": str(tmp_path), "notdir": str(notdir),
-           "empty": str(empty), "home_only": str(home_only),
-           "udp": udp.getsockname()[1], "tcp": tcp.getsockname()[1], "closed": closed_port}
+    yield {
+        "garbage": str(garbage),
+        "toml": str(toml),
+        "truncated": str(truncated),
+        "csv": str(csv),
+        "wind": str(wind),
+        "absurd": str(absurd),
+        "fewer": str(fewer),
+        "tlog": str(tlog),
+        "summary": str(summary),
+        "dir": str(tmp_path),
+        "notdir": str(notdir),
+        "empty": str(empty),
+        "home_only": str(home_only),
+        "udp": udp.getsockname()[1],
+        "tcp": tcp.getsockname()[1],
+        "closed": closed_port,
+    }
     udp.close()
     tcp.close()
 
@@ -104,7 +132,7 @@ GCS_CASES = [
     (["mission", "upload", "/nonexistent/m.waypoints"], "cannot read mission file"),
     (["mission", "upload", "{garbage}"], "not a text file"),
     (["fly", "{garbage}"], "not a text file"),
-    (["mission", "upload", "{empty}"], "holds no items: nothing to upload"),      # it would clear the mission
+    (["mission", "upload", "{empty}"], "holds no items: nothing to upload"),  # it would clear the mission
     (["mission", "upload", "{home_only}"], "holds only home (item 0)"),
     (["fly", "{empty}"], "holds no items: nothing to fly"),
     (["plot", "{tlog}", "--format", "jpg"], "formats are png, pdf, svg"),
@@ -116,8 +144,10 @@ GCS_CASES = [
     (["plot", "{csv}"], "not a plant truth log"),
     (["plot", "{garbage}"], "unknown log type"),
     (["plot", "{tlog}", "--summary", "{summary}"], "not a fly --json summary"),
-    (["model", "push", "/nonexistent.morph", "--zenoh", "tcp/127.0.0.1:{closed}", "--timeout", "1"],
-     "cannot read /nonexistent.morph"),
+    (
+        ["model", "push", "/nonexistent.morph", "--zenoh", "tcp/127.0.0.1:{closed}", "--timeout", "1"],
+        "cannot read /nonexistent.morph",
+    ),
     (["model", "push", "--zenoh", "tcp/127.0.0.1:{closed}"], "needs BUNDLE"),
     (["model", "current", "--zenoh", "bad"], "not a zenoh endpoint"),
     (["model", "current", "--zenoh", "tcp/127.0.0.1:99999"], "0..65535"),
@@ -234,8 +264,10 @@ AUTOPILOT_CASES = [
     (["--zenoh-listen", "bad"], "not a zenoh endpoint"),
     (["--zenoh-connect", "tcp/127.0.0.1:99999"], "0..65535"),
     ([*AUTOPILOT_RUNTIME, "--zenoh-listen", "tcp/127.0.0.1:{tcp}"], "address already in use"),
-    ([*AUTOPILOT_RUNTIME, "--zenoh-listen", "tcp/8.8.8.8:7447", "--allow-unsigned-models"],
-     "cannot assign requested address"),
+    (
+        [*AUTOPILOT_RUNTIME, "--zenoh-listen", "tcp/8.8.8.8:7447", "--allow-unsigned-models"],
+        "cannot assign requested address",
+    ),
     ([*AUTOPILOT_RUNTIME, "--zenoh-listen", "tcp/8.8.8.8:7447"], "beyond this machine"),
     ([*AUTOPILOT_RUNTIME, "--zenoh-config", "/nonexistent.json5"], "/nonexistent.json5"),
     ([*AUTOPILOT_RUNTIME, "--secure-gcs", "udpin:10.0.0.5:0"], "loopback"),
@@ -269,14 +301,18 @@ LEARNER_CASES = [
     (["--classifier-iterations", "-1"], "0 or more"),
     (["--buffer-dir", "{notdir}"], "error"),
 ]
-TABLE = ([("morph-gcs", *c) for c in GCS_CASES] + [("sitl-plant", *c) for c in PLANT_CASES]
-         + [("morph-autopilot", *c) for c in AUTOPILOT_CASES] + [("morph-learner", *c) for c in LEARNER_CASES])
+TABLE = (
+    [("morph-gcs", *c) for c in GCS_CASES]
+    + [("sitl-plant", *c) for c in PLANT_CASES]
+    + [("morph-autopilot", *c) for c in AUTOPILOT_CASES]
+    + [("morph-learner", *c) for c in LEARNER_CASES]
+)
 
 
 def _call(module, argv) -> int:
     try:
         return module.main(argv)
-    except SystemExit as exc:            # argparse's usage errors
+    except SystemExit as exc:  # argparse's usage errors
         return exc.code if isinstance(exc.code, int) else 1
 
 
@@ -311,8 +347,12 @@ def _walk(parser: argparse.ArgumentParser, path: str):
 
 
 def test_every_argument_and_positional_has_help():
-    missing = [f"{where}: {name}" for prog, parser in _parsers() for where, name, text in _walk(parser, prog)
-               if not text or text == argparse.SUPPRESS]
+    missing = [
+        f"{where}: {name}"
+        for prog, parser in _parsers()
+        for where, name, text in _walk(parser, prog)
+        if not text or text == argparse.SUPPRESS
+    ]
     assert not missing, "arguments without help:\n" + "\n".join(missing)
 
 
@@ -322,9 +362,21 @@ def test_version_comes_from_the_package(prog, capsys):
     assert capsys.readouterr().out.strip() == f"{prog} {metadata.version('morph-sitl')}"
 
 
-@pytest.mark.parametrize("argv", [["status"], ["watch", "--rate", "2"], ["params", "list"], ["mission", "clear"],
-                                  ["arm"], ["disarm"], ["mode", "AUTO"], ["fly", "m.plan"],
-                                  ["model", "current"], ["learner", "status"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["status"],
+        ["watch", "--rate", "2"],
+        ["params", "list"],
+        ["mission", "clear"],
+        ["arm"],
+        ["disarm"],
+        ["mode", "AUTO"],
+        ["fly", "m.plan"],
+        ["model", "current"],
+        ["learner", "status"],
+    ],
+)
 def test_connection_flags_work_before_and_after_the_subcommand(argv):
     vehicle = "model" not in argv and "learner" not in argv
     flags = ["--timeout", "3", "--sysid", "2"] + (["--connect", "udpout:127.0.0.1:14555"] if vehicle else [])
@@ -336,19 +388,38 @@ def test_connection_flags_work_before_and_after_the_subcommand(argv):
 
 
 @pytest.mark.process
-@pytest.mark.parametrize("argv", [
-    [sys.executable, "-m", "autopilot.cli", "--no-default-gcs", "--gcs", "udpin:127.0.0.1:0",
-     "--zenoh-listen", "tcp/127.0.0.1:{tcp}", "--state-dir", "{dir}/state"],
-    [sys.executable, "-m", "autopilot.learning.learner_node", "--zenoh-listen", "tcp/127.0.0.1:{tcp}"],
-    [sys.executable, "-m", "gcs_tools.cli", "router", "--listen", "tcp/127.0.0.1:{tcp}"],
-    [sys.executable, "-m", "gcs_tools.cli", "--connect", "udpin:127.0.0.1:99999", "status"],
-    [sys.executable, "-m", "sitl_plant.cli", "run", "--sim", "udpin:127.0.0.1:{udp}"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [
+            sys.executable,
+            "-m",
+            "autopilot.cli",
+            "--no-default-gcs",
+            "--gcs",
+            "udpin:127.0.0.1:0",
+            "--zenoh-listen",
+            "tcp/127.0.0.1:{tcp}",
+            "--state-dir",
+            "{dir}/state",
+        ],
+        [sys.executable, "-m", "autopilot.learning.learner_node", "--zenoh-listen", "tcp/127.0.0.1:{tcp}"],
+        [sys.executable, "-m", "gcs_tools.cli", "router", "--listen", "tcp/127.0.0.1:{tcp}"],
+        [sys.executable, "-m", "gcs_tools.cli", "--connect", "udpin:127.0.0.1:99999", "status"],
+        [sys.executable, "-m", "sitl_plant.cli", "run", "--sim", "udpin:127.0.0.1:{udp}"],
+    ],
+)
 def test_the_installed_programs_print_one_line_for_a_taken_port(argv, files, tmp_path):
     """As a user runs them: zenoh's own logging or a Rust panic would show here, not in-process."""
     argv = [a.format(**files) for a in argv]
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=tmp_path,
-                          env={**__import__("os").environ, RUN_DIR_ENV: str(tmp_path / "run")})
+    done = subprocess.run(
+        argv,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+        env={**__import__("os").environ, RUN_DIR_ENV: str(tmp_path / "run")},
+    )
     lines = [ln for ln in done.stderr.splitlines() if ln.strip()]
     assert done.returncode == 2 and len(lines) == 1 and ": error:" in lines[0], done.stderr
     assert ".rs:" not in done.stderr and "Traceback" not in done.stderr

@@ -1,6 +1,7 @@
 """A client that never reports what did not happen, against live processes: the autopilot killed under
 ``watch``, ``fly`` and the Python API is reported lost within 3 s; a refused target fails the upload (our
 client and MAVProxy); a signing vehicle is named as the problem; the exit codes of refusals and bad input."""
+
 from __future__ import annotations
 
 import os
@@ -27,10 +28,12 @@ LOST_WITHIN_S = 3.0
 
 
 def mission(speed_m_s: float = 45.0, loiter_s: float = 5.0, climb_m: float = 30.0) -> list[MissionItem]:
-    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=473977420, y=85455940, z=5000.0),
-            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=speed_m_s, param3=-1),
-            MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=climb_m),
-            MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=loiter_s)]
+    return [
+        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=473977420, y=85455940, z=5000.0),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=speed_m_s, param3=-1),
+        MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=climb_m),
+        MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=loiter_s),
+    ]
 
 
 @pytest.fixture
@@ -57,13 +60,13 @@ def test_watch_says_the_vehicle_is_lost_within_3_s_and_exits_1(vehicle):
     s, cli = vehicle
     proc = gcs_cli(*cli, "watch", "--rate", "5")
     try:
-        assert until_line(proc, "LOITER")                         # it shows the vehicle live
+        assert until_line(proc, "LOITER")  # it shows the vehicle live
         waited, code, err = killed_and_reported(s, proc)
     finally:
         proc.kill()
     assert code == 1 and "vehicle lost: nothing heard from system 1" in err, err
     assert len(err.strip().splitlines()) == 1, err
-    assert waited < LOST_WITHIN_S + 0.5, f"reported {waited:.1f} s after the kill"   # + the process's own exit
+    assert waited < LOST_WITHIN_S + 0.5, f"reported {waited:.1f} s after the kill"  # + the process's own exit
 
 
 def test_fly_says_the_vehicle_is_lost_within_3_s_with_what_was_flown(vehicle, tmp_path):
@@ -78,6 +81,7 @@ def test_fly_says_the_vehicle_is_lost_within_3_s_with_what_was_flown(vehicle, tm
     assert code == 1 and "fly: vehicle lost" in err, err
     assert waited < LOST_WITHIN_S + 1.0, f"reported {waited:.1f} s after the kill"
     import json
+
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert [r["seq"] for r in doc["reached"]] == [1, 2] and doc["missing"] == [3] and "lost" in doc["failure"]
 
@@ -85,6 +89,7 @@ def test_fly_says_the_vehicle_is_lost_within_3_s_with_what_was_flown(vehicle, tm
 def test_the_api_raises_vehicle_lost_within_3_s():
     from gcs_tools import Sitl
     from gcs_tools.client.gcs_client import VehicleLost
+
     with Sitl(plant_args=list(TRIMMED)) as sitl:
         sitl.client.set_mode("GUIDED")
         sitl.client.arm()
@@ -96,7 +101,7 @@ def test_the_api_raises_vehicle_lost_within_3_s():
         assert time.monotonic() - t0 < LOST_WITHIN_S
         summary = None
         with pytest.raises(VehicleLost):
-            summary = sitl.fly_mission(mission())          # a request to a lost vehicle fails at once
+            summary = sitl.fly_mission(mission())  # a request to a lost vehicle fails at once
         assert summary is None
 
 
@@ -105,12 +110,13 @@ def test_status_names_the_state_and_rounds_what_float32_carries(vehicle, capsys)
     assert main([*cli, "status"]) == 0
     out = capsys.readouterr().out
     assert re.search(r"system_status: STANDBY$", out, re.M), out
-    assert re.search(r"alt_m: 5000\.0$", out, re.M), out                 # not 4999.99951171875
+    assert re.search(r"alt_m: 5000\.0$", out, re.M), out  # not 4999.99951171875
 
 
 def test_status_and_watch_say_when_telemetry_stops_though_heartbeats_come(vehicle, capsys, monkeypatch):
     """Streams switched off on the CLI's own link (rates are per link): heartbeats go on, values do not."""
     from gcs_tools.client import commands
+
     s, cli = vehicle
     connect = commands.client
 
@@ -118,7 +124,7 @@ def test_status_and_watch_say_when_telemetry_stops_though_heartbeats_come(vehicl
         g = connect(args)
         for msg_id in (M.MAVLINK_MSG_ID_VFR_HUD, M.MAVLINK_MSG_ID_ATTITUDE):
             assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == M.MAV_RESULT_ACCEPTED
-        g.recv("NO_SUCH_MESSAGE", 0.5)                   # what was on the way before
+        g.recv("NO_SUCH_MESSAGE", 0.5)  # what was on the way before
         return g
 
     monkeypatch.setattr(commands, "client", quiet)
@@ -142,7 +148,7 @@ def test_a_refused_target_fails_the_upload_and_fly_with_the_vehicles_reason(vehi
     assert main([*cli, "fly", str(path)]) == 1
     out, err = capsys.readouterr()
     assert "airspeed 500 m/s" in err and "armed" not in out, "fly went on after a refused upload"
-    high = save_mission(mission(climb_m=5000.0), tmp_path / "high.waypoints")       # 10 km: above ALT_MAX
+    high = save_mission(mission(climb_m=5000.0), tmp_path / "high.waypoints")  # 10 km: above ALT_MAX
     assert main([*cli, "mission", "upload", str(high)]) == 1
     assert "INVALID_PARAM7" in capsys.readouterr().err
     assert s.client.mission_download() == [], "a refused upload changed the stored mission"
@@ -154,7 +160,8 @@ def test_limits_lowered_after_the_upload_end_fly_with_the_vehicles_reason(vehicl
     s, cli = vehicle
     items = mission(climb_m=300.0)[:3] + [
         MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=60.0, param3=-1),
-        MissionItem(4, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=30.0)]
+        MissionItem(4, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=30.0),
+    ]
     path = save_mission(items, tmp_path / "m.waypoints")
     assert s.client.param_set("AIRSPEED_MAX", 50.0).value == 50.0
     assert main([*cli, "fly", str(path)]) == 1
@@ -164,7 +171,7 @@ def test_limits_lowered_after_the_upload_end_fly_with_the_vehicles_reason(vehicl
     proc = gcs_cli(*cli, "fly", str(path))
     try:
         assert until_line(proc, "armed in AUTO")
-        s.client.param_set("AIRSPEED_MAX", 50.0)           # during the climb: item 3's 60 m/s is met under it
+        s.client.param_set("AIRSPEED_MAX", 50.0)  # during the climb: item 3's 60 m/s is met under it
         code = proc.wait(60.0)
         err = proc.stderr.read()
     finally:
@@ -175,20 +182,21 @@ def test_limits_lowered_after_the_upload_end_fly_with_the_vehicles_reason(vehicl
 
 def test_exit_codes_refused_is_1_bad_input_is_2(vehicle, capsys):
     s, cli = vehicle
-    assert main([*cli, "params", "set", "LQR_XI", "3"]) == 1          # the vehicle kept its value
-    assert main([*cli, "mode", "AUTO"]) == 1                          # no mission: refused
+    assert main([*cli, "params", "set", "LQR_XI", "3"]) == 1  # the vehicle kept its value
+    assert main([*cli, "mode", "AUTO"]) == 1  # no mission: refused
     assert "mode AUTO refused: MAV_RESULT_DENIED: AUTO needs a mission" in capsys.readouterr().err
     assert main([*cli, "arm"]) == 0
-    assert main([*cli, "disarm"]) == 1                                # in flight
+    assert main([*cli, "disarm"]) == 1  # in flight
     assert "disarm refused: the vehicle is flying; give --force to disarm in flight" in capsys.readouterr().err
-    assert main([*cli, "mode", "FLYING"]) == 2                        # not a mode
+    assert main([*cli, "mode", "FLYING"]) == 2  # not a mode
     assert main([*cli, "params", "set", "LQR_XI", "x"]) == 2
-    assert main(["--connect", "udpin:127.0.0.1:0", "--timeout", "0.5", "status"]) == 2      # nobody there
+    assert main(["--connect", "udpin:127.0.0.1:0", "--timeout", "0.5", "status"]) == 2  # nobody there
     assert main([*cli, "disarm", "--force"]) == 0
 
 
 def test_a_signing_vehicle_is_named_as_the_problem_at_once(sitl, tmp_path, capsys):
     from morph_core.signing import write_key_file
+
     key = tmp_path / "gcs.key"
     write_key_file(key, bytes(range(32)))
     s = sitl("--gcs", "udpin:127.0.0.1:0", "--signing-key", str(key), connect=False, plant_args=TRIMMED)
@@ -212,6 +220,7 @@ def test_a_signing_vehicle_is_named_as_the_problem_at_once(sitl, tmp_path, capsy
 
 def test_mavproxy_is_told_a_refused_item_at_upload(sitl, tmp_path):
     from test_third_party_gcs import MAVPROXY, MavProxy
+
     if not MAVPROXY.exists():
         pytest.skip("MAVProxy is not installed")
     s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
@@ -245,12 +254,13 @@ def test_ctrl_c_in_fly_says_the_vehicle_flies_on(vehicle, tmp_path):
     finally:
         proc.kill()
     assert code == 130 and "the vehicle flies on, armed in AUTO" in err and "mode LOITER" in err, err
-    hb = s.client.recv("HEARTBEAT", 5.0, cond=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)   # past old ones
+    hb = s.client.recv("HEARTBEAT", 5.0, cond=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)  # past old ones
     assert hb is not None and hb.custom_mode == 10, "fly changed the flight on its way out"
 
 
 def test_a_vehicle_found_through_the_run_file_is_named(vehicle, tmp_path, monkeypatch, capsys):
     from morph_core import runfile
+
     s, cli = vehicle
     monkeypatch.setenv(runfile.RUN_DIR_ENV, str(tmp_path / "run"))
     url = f"udpout:127.0.0.1:{s.autopilot.listening_port()}"
@@ -265,9 +275,13 @@ def test_a_vehicle_found_through_the_run_file_is_named(vehicle, tmp_path, monkey
 
 def test_waiting_for_a_vehicle_that_is_not_there_names_the_ones_heard():
     import socket
+
     from gcs_tools.client.gcs_client import GcsClient, GcsError
-    with GcsClient("udpin:127.0.0.1:0", target_system=2) as g, \
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+
+    with (
+        GcsClient("udpin:127.0.0.1:0", target_system=2) as g,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other,
+    ):
         mav = M.MAVLink(None, 8, 1)
         beat = mav.heartbeat_encode(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 12, 3, 3)
 

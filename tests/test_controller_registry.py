@@ -4,6 +4,7 @@ Guards: a controller the vehicle would probe for a method it lacks (a new built-
 without ``refresh``); an outside spec that crashes a process instead of one line and exit 2; CTRL_TYPE -1
 flying nothing; a getattr/hasattr on a controller creeping back into the code that drives them.
 """
+
 from __future__ import annotations
 
 import ast
@@ -15,8 +16,18 @@ import numpy as np
 import pytest
 
 from autopilot import DEFAULT_AIRFRAME, data_path
-from autopilot.controllers import (EXTERNAL_CTRL_TYPE, REGISTRY, Controller, ControllerContext, ControllerRegistry,
-                                   FlightTarget, build, controller_for_params, missing_members, resolve)
+from autopilot.controllers import (
+    EXTERNAL_CTRL_TYPE,
+    REGISTRY,
+    Controller,
+    ControllerContext,
+    ControllerRegistry,
+    FlightTarget,
+    build,
+    controller_for_params,
+    missing_members,
+    resolve,
+)
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
 from autopilot.mission import MissionStore
@@ -45,13 +56,14 @@ def model():
 
 def context(design, model, **values) -> ControllerContext:
     params = ParamStore(None)
-    for name, value in {"ADP_PRE": 2, "ADP_PRE_PTS": 4, **values}.items():     # a short ADP pre-convergence
+    for name, value in {"ADP_PRE": 2, "ADP_PRE_PTS": 4, **values}.items():  # a short ADP pre-convergence
         params.set(name, value)
     return ControllerContext.from_params(params.get, design, model)
 
 
-@pytest.mark.parametrize("spec", [*REGISTRY.names(), EXAMPLE, "outside_controllers:HoldTrim",
-                                  "outside_controllers:make_hold_trim"])
+@pytest.mark.parametrize(
+    "spec", [*REGISTRY.names(), EXAMPLE, "outside_controllers:HoldTrim", "outside_controllers:make_hold_trim"]
+)
 def test_every_controller_implements_the_protocol(design, model, spec):
     c = build(spec, context(design, model))
     assert isinstance(c, Controller) and missing_members(c) == []
@@ -60,19 +72,20 @@ def test_every_controller_implements_the_protocol(design, model, spec):
     assert isinstance(trim, TrimPoint) and c.trim == trim
     c.set_lockstep(True)
     x = np.array(trim.state)
-    assert c.solve_check(x) == ""                  # every controller solves at its own trim
+    assert c.solve_check(x) == ""  # every controller solves at its own trim
     cmd = c.command(x)
-    assert isinstance(cmd, ActuatorCommand) and all(map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct,
-                                                                         cmd.span_ratio)))
+    assert isinstance(cmd, ActuatorCommand) and all(
+        map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+    )
     assert c.refresh() is None
     stats = c.stats()
     assert isinstance(stats, dict) and stats["controller"] == c.name
-    c.set_model(model)                             # the same model: every controller takes it
+    c.set_model(model)  # the same model: every controller takes it
     assert c.trim is not None
 
 
 def test_the_builtins_are_the_ctrl_type_table():
-    assert REGISTRY.names()[:len(CONTROLLERS)] == CONTROLLERS
+    assert REGISTRY.names()[: len(CONTROLLERS)] == CONTROLLERS
     for value, name in enumerate(CONTROLLERS):
         reg = REGISTRY.for_ctrl_type(value)
         assert (reg.spec, reg.ctrl_type, reg.origin) == (name, value, "built-in")
@@ -85,7 +98,7 @@ def test_a_module_path_and_a_file_path_resolve(design, model):
     reg = resolve("outside_controllers:HoldTrim")
     assert reg.ctrl_type is None and reg.spec == "outside_controllers:HoldTrim"
     relative = resolve("examples/pid_controller.py:CascadedPd") if Path.cwd() == ROOT else resolve(EXAMPLE)
-    assert relative.spec == EXAMPLE                # a file spec becomes absolute: a child resolves it anywhere
+    assert relative.spec == EXAMPLE  # a file spec becomes absolute: a child resolves it anywhere
     assert build(relative, context(design, model)).name == "cascaded_pd"
 
 
@@ -101,27 +114,33 @@ def test_an_entry_point_of_an_installed_distribution_resolves(tmp_path, monkeypa
     assert build("hold_trim", context(design, model)).name == "hold_trim"
 
 
-@pytest.mark.parametrize("spec, why", [
-    ("", "empty controller spec"),
-    ("nosuch", "unknown controller 'nosuch'"),
-    ("no_such_module_anywhere:Foo", "no module named 'no_such_module_anywhere'"),
-    ("outside_controllers:Missing", "has no 'Missing'"),
-    ("outside_controllers:NotAController", "not a controller: the class lacks set_target, command"),
-    ("outside_controllers:NoCommand", "lacks command"),
-    ("outside_controllers:NOT_CALLABLE", "neither a class nor a factory"),
-    ("/no/such/dir/ctl.py:Foo", "no file /no/such/dir/ctl.py"),
-    (":Foo", "give module:Class"),
-])
+@pytest.mark.parametrize(
+    "spec, why",
+    [
+        ("", "empty controller spec"),
+        ("nosuch", "unknown controller 'nosuch'"),
+        ("no_such_module_anywhere:Foo", "no module named 'no_such_module_anywhere'"),
+        ("outside_controllers:Missing", "has no 'Missing'"),
+        ("outside_controllers:NotAController", "not a controller: the class lacks set_target, command"),
+        ("outside_controllers:NoCommand", "lacks command"),
+        ("outside_controllers:NOT_CALLABLE", "neither a class nor a factory"),
+        ("/no/such/dir/ctl.py:Foo", "no file /no/such/dir/ctl.py"),
+        (":Foo", "give module:Class"),
+    ],
+)
 def test_a_spec_that_names_no_controller_is_one_error(spec, why):
     with pytest.raises(ControllerSpecError, match="^[^\n]*$") as err:
         resolve(spec)
     assert why in str(err.value)
 
 
-@pytest.mark.parametrize("spec, why", [
-    ("outside_controllers:RaisesOnBuild", "building it raised RuntimeError: refuses to be built"),
-    ("outside_controllers:makes_nothing", "made a int, which is not a controller: it lacks name"),
-])
+@pytest.mark.parametrize(
+    "spec, why",
+    [
+        ("outside_controllers:RaisesOnBuild", "building it raised RuntimeError: refuses to be built"),
+        ("outside_controllers:makes_nothing", "made a int, which is not a controller: it lacks name"),
+    ],
+)
 def test_a_factory_that_fails_or_makes_no_controller_is_one_error(design, model, spec, why):
     with pytest.raises(ControllerSpecError) as err:
         build(spec, context(design, model))
@@ -156,9 +175,11 @@ def test_names_register_once():
 
 def test_the_vehicle_flies_an_outside_controller_in_process(design, model):
     """The example, named at start, flown by the vehicle's own step: GUIDED to the paper's target."""
-    from sitl_plant import DEFAULT_AIRFRAME as PLANT_AIRFRAME, data_path as plant_data
+    from sitl_plant import DEFAULT_AIRFRAME as PLANT_AIRFRAME
+    from sitl_plant import data_path as plant_data
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
+
     params = ParamStore(None)
     params.set("CTRL_TYPE", EXTERNAL_CTRL_TYPE)
     v = Vehicle(design, params, MissionStore(None), model=model, external=resolve(EXAMPLE))
@@ -173,7 +194,7 @@ def test_the_vehicle_flies_an_outside_controller_in_process(design, model):
         plant.step()
     s = v.state
     assert abs(s.airspeed_m_s - 40.0) < 0.3 and abs(s.alt_m - 5000.0) < 1.0
-    params.set("CTRL_TYPE", CONTROLLERS.index("lqr_fixed_span"))      # switched away and back, in flight
+    params.set("CTRL_TYPE", CONTROLLERS.index("lqr_fixed_span"))  # switched away and back, in flight
     assert v.controller.name == "lqr_fixed_span"
     params.set("CTRL_TYPE", EXTERNAL_CTRL_TYPE)
     assert v.controller.name == "cascaded_pd" and v.controller.trim is not None
@@ -202,23 +223,29 @@ def _probes(source: str, where: str) -> list[str]:
 def test_nothing_probes_a_controller_for_what_it_has():
     """The protocol says what every controller has; only its own check (base.missing_members) looks."""
     protocol_check = ROOT / "autopilot" / "controllers" / "base.py"
-    files = [p for d in ("autopilot", "gcs_tools", "morph_core", "sitl_plant", "examples")
-             for p in (ROOT / d).rglob("*.py") if p != protocol_check]
+    files = [
+        p
+        for d in ("autopilot", "gcs_tools", "morph_core", "sitl_plant", "examples")
+        for p in (ROOT / d).rglob("*.py")
+        if p != protocol_check
+    ]
     assert len(files) > 50
     assert [f for p in files for f in _probes(p.read_text(), str(p.relative_to(ROOT)))] == []
-    assert _probes("trim = getattr(self.v.controller, 'trim', None)", "x")     # the scan sees one where there is one
+    assert _probes("trim = getattr(self.v.controller, 'trim', None)", "x")  # the scan sees one where there is one
 
 
 def test_the_launcher_passes_a_spec_on_in_a_form_a_child_resolves(monkeypatch):
     """morph-gcs sitl --controller and Sitl(controller=...) resolve first, then hand the canonical spec on."""
     from gcs_tools.sitl.commands import add_commands
     from gcs_tools.sitl.stack import controller_args
+
     monkeypatch.chdir(ROOT)
     assert controller_args("examples/pid_controller.py:CascadedPd") == ["--controller", EXAMPLE]
     assert controller_args("adp") == ["--controller", "adp"]
     with pytest.raises(ControllerSpecError):
         controller_args("nosuch")
     import argparse
+
     parser = argparse.ArgumentParser()
     add_commands(parser.add_subparsers(dest="command"))
     assert parser.parse_args(["sitl", "--controller", "examples/pid_controller.py:CascadedPd"]).controller == EXAMPLE

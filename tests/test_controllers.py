@@ -5,6 +5,7 @@ checked against quantities computed here: the trim inputs, scipy's CARE for the
 LQR fallback, the coupled Riccati equations of the game in the paper's form, and
 closed-loop flights of the truth plant in process.
 """
+
 import dataclasses
 import math
 
@@ -38,9 +39,15 @@ XI_E = 0.2
 # The autopilot airframe's trim at 40 m/s, 5000 m, xi = 0.2.
 TRIM_ELEVATOR_RAD = -0.289036
 TRIM_THROTTLE_PCT = 42.6191
-LEARNED_TRIM = ("csdre_paper", "csdre_manifold", "adp", "lqr_learned", "sdre_coop")   # the learned model's trim by default
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])      # the paper's initial state x_n(0)
-X_OFF = np.array([38.0, 0.15, 0.14, 0.03, 4995.0])       # another state off trim
+LEARNED_TRIM = (
+    "csdre_paper",
+    "csdre_manifold",
+    "adp",
+    "lqr_learned",
+    "sdre_coop",
+)  # the learned model's trim by default
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper's initial state x_n(0)
+X_OFF = np.array([38.0, 0.15, 0.14, 0.03, 4995.0])  # another state off trim
 X_OFF2 = np.array([41.5, 0.11, 0.135, -0.02, 5006.0])
 # Paper Section V: the cost J is weighed with the game's Q_u and R_u.
 QU_COST = np.diag([20.0, 2000.0, 700.0, 200.0, 2.0])
@@ -108,8 +115,11 @@ def as_array(cmd: ActuatorCommand) -> np.ndarray:
 
 
 def saturate(cmd: ActuatorCommand) -> ActuatorCommand:
-    return ActuatorCommand(min(0.7, max(-0.7, cmd.elevator_rad)), min(100.0, max(0.0, cmd.throttle_pct)),
-                           min(1.0, max(0.0, cmd.span_ratio)))
+    return ActuatorCommand(
+        min(0.7, max(-0.7, cmd.elevator_rad)),
+        min(100.0, max(0.0, cmd.throttle_pct)),
+        min(1.0, max(0.0, cmd.span_ratio)),
+    )
 
 
 def step(ctl, x):
@@ -146,6 +156,7 @@ def fly(ctl, truth_airframe, seconds):
 
 # --------------------------------------------------------------------------- every controller
 
+
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_each_controller_holds_the_trim(tmp_path, trims, model, name):
     # Default parameters: in lockstep the budget is iterations, so no fallback (which holds u_e and
@@ -176,10 +187,11 @@ def test_each_controller_holds_the_trim(tmp_path, trims, model, name):
     stats = ctl.stats()
     assert stats["controller"] == name and stats["fallbacks"] == 0
     if name.startswith("csdre"):
-        assert stats["solver"]["usable"] == 1          # the command came from the Nash pair
+        assert stats["solver"]["usable"] == 1  # the command came from the Nash pair
 
 
 # --------------------------------------------------------------------------- CSDRE fallbacks
+
 
 def raise_linalg(problem, start, **kw):
     raise np.linalg.LinAlgError("injected: Schur decomposition failed")
@@ -191,7 +203,7 @@ def return_nan(problem, start, **kw):
 
 def return_not_converged(problem, start, **kw):
     sol = solve_nash(problem, start, **{**kw, "max_iter": 1, "deadline": None})
-    assert not sol.converged and sol.finite      # finite gains, but not a Nash pair yet
+    assert not sol.converged and sol.finite  # finite gains, but not a Nash pair yet
     return sol
 
 
@@ -199,8 +211,12 @@ def return_not_stabilizing(problem, start, **kw):
     return dataclasses.replace(solve_nash(problem, start, **kw), max_real_eig=0.5)
 
 
-FAILURES = {"exceptions": raise_linalg, "non_finite": return_nan, "not_converged": return_not_converged,
-            "not_stabilizing": return_not_stabilizing}
+FAILURES = {
+    "exceptions": raise_linalg,
+    "non_finite": return_nan,
+    "not_converged": return_not_converged,
+    "not_stabilizing": return_not_stabilizing,
+}
 # NASH_PIPELINE 0: each command solves at its own state; 1: the solve runs after the command,
 # for the next one. The fallback gains do not depend on the state, so both give the same commands.
 PIPELINE = [0, 1]
@@ -214,12 +230,12 @@ def test_failed_solve_without_good_gains_falls_back_to_lqr(tmp_path, trims, mode
     trim = ctl.set_target(TARGET)
     ctl.solver.solver = FAILURES[kind]
     x_e, u_e = np.array(trim.state), np.array(trim.inputs)
-    K = reference_lqr_gain(ctl.trims, params)   # the controller's trim source: the learned model's
+    K = reference_lqr_gain(ctl.trims, params)  # the controller's trim source: the learned model's
     for k, x in enumerate((X0, X_OFF, X_OFF2), start=1):
         cmd = step(ctl, x)
         assert np.isfinite(as_array(cmd)).all()
         np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - K @ (x - x_e), rtol=1e-7, atol=1e-9)
-        assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-12)     # span held at xi_e
+        assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-12)  # span held at xi_e
         assert ctl.fallbacks == {"last_good": 0, "lqr": k, "non_finite_command": 0}
         assert ctl.solver.counters[kind] == k and ctl.solver.counters["usable"] == 0
     assert ctl.stats()["fallbacks"] == 3
@@ -250,15 +266,18 @@ def test_failed_solve_after_good_step_uses_last_good_gains(tmp_path, trims, mode
         dx = x - x_e
         np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - Ku @ dx, rtol=1e-12, atol=1e-12)
         assert cmd.span_ratio == pytest.approx(ctl.sdc.span_command(x, -Ka @ dx), abs=1e-12)
-        assert cmd.span_ratio != pytest.approx(XI_E, abs=1e-6)      # the morphing player acts
+        assert cmd.span_ratio != pytest.approx(XI_E, abs=1e-6)  # the morphing player acts
         assert ctl.fallbacks == {"last_good": k, "lqr": 0, "non_finite_command": 0}
 
     # gains of an earlier trim are no fallback: after a re-target only LQR is left
     ctl.set_target(TARGET)
     cmd = step(ctl, X_OFF)
-    np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct],
-                               u_e - reference_lqr_gain(ctl.trims, params) @ (X_OFF - x_e),
-                               rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(
+        [cmd.elevator_rad, cmd.throttle_pct],
+        u_e - reference_lqr_gain(ctl.trims, params) @ (X_OFF - x_e),
+        rtol=1e-7,
+        atol=1e-9,
+    )
     assert ctl.fallbacks == {"last_good": 2, "lqr": 1, "non_finite_command": 0}
 
     # the held pair survived the failures: a working solver resumes from it, warm
@@ -296,8 +315,11 @@ def test_non_finite_state_gives_a_finite_command(tmp_path, trims, model, mode, p
     ctl = build_controller(params, trims, model)
     trim = ctl.set_target(TARGET)
     u_e = np.array(trim.inputs)
-    bad_states = [np.full(5, np.nan), np.array([38.0, np.nan, 0.14, 0.03, 4995.0]),
-                  np.array([38.0, 0.15, 0.14, 0.03, np.inf])]
+    bad_states = [
+        np.full(5, np.nan),
+        np.array([38.0, np.nan, 0.14, 0.03, 4995.0]),
+        np.array([38.0, 0.15, 0.14, 0.03, np.inf]),
+    ]
 
     def check_held_trim(x):
         cmd = step(ctl, x)
@@ -350,7 +372,7 @@ def test_gains_solve_the_coupled_riccati_equations(tmp_path, trims, model, mode,
         assert np.array_equal(Ku, sol.Ku) and np.array_equal(Ka, sol.Ka)
         Pu, Pa = sol.Pu, sol.Pa
         pt = ctl.sdc.at(x_n)
-        problem = GameProblem(pt.A, pt.Bu, pt.Ba, Q, Q, R, Ra)      # checked: Q >= 0, R > 0
+        problem = GameProblem(pt.A, pt.Bu, pt.Ba, Q, Q, R, Ra)  # checked: Q >= 0, R > 0
         res_u, res_a = coupled_residuals(problem, Pu, Pa)
         assert res_u <= bound and res_a <= bound, (res_u, res_a)
 
@@ -376,7 +398,7 @@ def test_warm_start_along_a_trajectory(tmp_path, trims, model, airframe):
     ctl = build(tmp_path, trims, model, NASH_MAX_ITER=GENEROUS_ITERATIONS)
     _, x_final, _ = fly(ctl, airframe, 3.0)
     s = ctl.stats()["solver"]
-    assert s["solves"] == 300            # one per 10 ms step
+    assert s["solves"] == 300  # one per 10 ms step
     assert s["usable"] == s["solves"], s
     assert s["cold_starts"] == 1 and s["cold_restarts"] == 0, s
     assert s["iterations_median"] <= 6, s
@@ -385,6 +407,7 @@ def test_warm_start_along_a_trajectory(tmp_path, trims, model, airframe):
 
 
 # --------------------------------------------------------------------------- model swap
+
 
 @pytest.mark.parametrize("pipeline", PIPELINE)
 def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
@@ -398,7 +421,7 @@ def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
     ref_old = as_array(controller("old", model).command(X_OFF))
     new_ctl = controller("new", other_model)
     ref_new = as_array(new_ctl.command(X_OFF))
-    assert not np.allclose(ref_new, ref_old, rtol=1e-7, atol=0)      # the models differ visibly
+    assert not np.allclose(ref_new, ref_old, rtol=1e-7, atol=0)  # the models differ visibly
 
     ctl = controller("swapped", model)
     trim = ctl.trim
@@ -414,7 +437,7 @@ def test_model_swap_retargets(tmp_path, trims, model, other_model, pipeline):
     assert ctl.trim == new_ctl.trim != trim and ctl.target == TARGET
     trim = ctl.trim
     assert ctl.sdc.model is other_model
-    assert not np.allclose(ctl.sdc.trim.a_e, old_a_e)     # re-anchored on the new model
+    assert not np.allclose(ctl.sdc.trim.a_e, old_a_e)  # re-anchored on the new model
     new_cmd = as_array(step(ctl, X_OFF))
     assert np.isfinite(new_cmd).all()
     # nothing of the old model is used: the new model's gains, from a fresh (not a restarted) solve
@@ -434,14 +457,19 @@ def test_model_swap_drops_the_old_models_gains(tmp_path, trims, model, other_mod
     ctl.set_model(other_model)
     ctl.solver.solver = raise_linalg
     cmd = ctl.command(X_OFF)
-    K = reference_lqr_gain(ctl.trims, params)   # the controller's trim source: the learned model's
-    trim = ctl.trim                             # the new model's own
-    np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct],
-                               np.array(trim.inputs) - K @ (X_OFF - np.array(trim.state)), rtol=1e-7, atol=1e-9)
+    K = reference_lqr_gain(ctl.trims, params)  # the controller's trim source: the learned model's
+    trim = ctl.trim  # the new model's own
+    np.testing.assert_allclose(
+        [cmd.elevator_rad, cmd.throttle_pct],
+        np.array(trim.inputs) - K @ (X_OFF - np.array(trim.state)),
+        rtol=1e-7,
+        atol=1e-9,
+    )
     assert ctl.fallbacks == {"last_good": 0, "lqr": 1, "non_finite_command": 0}
 
 
 # --------------------------------------------------------------------------- closed loop
+
 
 def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airframe):
     lqr = build(tmp_path, trims, model, "lqr_fixed_span")
@@ -449,8 +477,10 @@ def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airfr
     assert isinstance(game, CsdreController)
     J_lqr, _, _ = fly(lqr, airframe, 60.0)
     J_game, x_game, act = fly(game, airframe, 60.0)
-    print(f"\npaper scenario, 60 s: J lqr_fixed_span = {J_lqr:.1f}, J csdre_manifold = {J_game:.1f} "
-          f"({100 * (1 - J_game / J_lqr):.1f} % lower)")
+    print(
+        f"\npaper scenario, 60 s: J lqr_fixed_span = {J_lqr:.1f}, J csdre_manifold = {J_game:.1f} "
+        f"({100 * (1 - J_game / J_lqr):.1f} % lower)"
+    )
     assert abs(x_game[0] - TARGET.airspeed_m_s) < 0.5, x_game
     assert abs(x_game[4] - TARGET.alt_m) < 1.0, x_game
     assert math.isfinite(J_lqr) and math.isfinite(J_game)
@@ -462,9 +492,9 @@ def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airfr
 def test_manifold_weight_is_per_unit_of_span(tmp_path, trims, model):
     """GAME_RA_MANI weighs the span ratio, not the manifold coordinate, whose scale each model sets."""
     ctl = build(tmp_path, trims, model, "csdre_manifold", GAME_RA_MANI=125.0)
-    slope = ctl.sdc.manifold.line_coef[0]                     # d xi / d c of this model
-    assert ctl.Ra.shape == (1,) and ctl.Ra[0] == pytest.approx(125.0 * slope ** 2, rel=1e-12)
+    slope = ctl.sdc.manifold.line_coef[0]  # d xi / d c of this model
+    assert ctl.Ra.shape == (1,) and ctl.Ra[0] == pytest.approx(125.0 * slope**2, rel=1e-12)
     # a span change of d costs the same whatever the coordinate's scale: R_c (d / slope)^2 = 125 d^2
-    assert ctl.Ra[0] * (0.1 / slope) ** 2 == pytest.approx(125.0 * 0.1 ** 2, rel=1e-12)
+    assert ctl.Ra[0] * (0.1 / slope) ** 2 == pytest.approx(125.0 * 0.1**2, rel=1e-12)
     paper = build(tmp_path, trims, model, "csdre_paper", GAME_RA_PAPER=50.0)
     assert np.array_equal(paper.Ra, np.full(model.n_a, 50.0))

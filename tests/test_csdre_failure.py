@@ -1,4 +1,5 @@
 """csdre_paper's failure explained from the shipped model: the numbers docs/metrics.md quotes."""
+
 import json
 import subprocess
 import sys
@@ -14,7 +15,7 @@ def test_the_game_asks_for_drift_the_span_cannot_deliver_and_believes_in_a_loop_
     assert a["nash_converged"] and r["at_trim"]["nash_converged"]
     lo, hi = a["deliverable_range_dx_dt"]["V_m_s2"]
     req = a["requested_dx_dt"]["V_m_s2"]
-    assert req > 20 * max(abs(lo), abs(hi))                     # far beyond the span's whole travel
+    assert req > 20 * max(abs(lo), abs(hi))  # far beyond the span's whole travel
     assert lo <= a["delivered_dx_dt"]["V_m_s2"] <= hi
     assert a["throttle_gain_pct_per_m_s"] < 0.1 * a["lqr_throttle_gain_pct_per_m_s"]
     assert a["believed_loop"]["time_constant_s"] < 2.0 < 10.0 < a["flown_loop"]["time_constant_s"]
@@ -27,8 +28,12 @@ def test_the_game_asks_for_drift_the_span_cannot_deliver_and_believes_in_a_loop_
 
 def test_the_command_prints_and_writes_them(tmp_path):
     out = tmp_path / "explain.json"
-    proc = subprocess.run([sys.executable, "-m", "gcs_tools.cli", "scenario", "explain-csdre", "--json", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "gcs_tools.cli", "scenario", "explain-csdre", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "morphing player asks for" in proc.stdout
     assert json.loads(out.read_text())["at_x0"]["span_command"] > 0.2

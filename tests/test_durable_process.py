@@ -2,6 +2,7 @@
 echo of a PARAM_SET burst and right after each MISSION_ACK keeps every acknowledged value
 (``morph-gcs bench reliability`` runs the same 50 times). With the echo sent before the write had reached
 the disk, the same campaign lost the last value or two of most bursts."""
+
 from __future__ import annotations
 
 import pytest

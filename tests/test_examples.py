@@ -1,4 +1,5 @@
 """Every script in examples/ runs, and the outside controller flies the same J in process and through MAVLink."""
+
 from __future__ import annotations
 
 import re
@@ -14,8 +15,9 @@ SECONDS = "15"
 
 
 def run(script: str, *args: str) -> str:
-    done = subprocess.run([sys.executable, str(EXAMPLES / script), *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=240)
+    done = subprocess.run(
+        [sys.executable, str(EXAMPLES / script), *args], cwd=ROOT, capture_output=True, text=True, timeout=240
+    )
     assert done.returncode == 0, done.stderr
     return done.stdout
 

@@ -5,6 +5,7 @@ pymavlink to the same fields; pymavlink's bytes parse fast to the same fields), 
 that stress the struct formats: NaN, +-inf, -0.0, float32 extremes, integer extremes and
 trailing zeros (which MAVLink 2 truncates). Hostile bytes must fall back to pymavlink.
 """
+
 import math
 import re
 import struct
@@ -14,8 +15,18 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from morph_core import fastlink
-from morph_core.simlink import (ActuatorCommand, PlantIdentity, SimState, StepAssembler, encode_command,
-                                encode_identity, encode_state, new_mavlink, parse_datagram, parse_sim_datagram)
+from morph_core.simlink import (
+    ActuatorCommand,
+    PlantIdentity,
+    SimState,
+    StepAssembler,
+    encode_command,
+    encode_identity,
+    encode_state,
+    new_mavlink,
+    parse_datagram,
+    parse_sim_datagram,
+)
 
 F32_MAX = 3.4028234663852886e38
 SPECIAL_FLOATS = [0.0, -0.0, 1.0, -1.0, math.nan, math.inf, -math.inf, F32_MAX, -F32_MAX, 1e-45, 1e-38]
@@ -32,11 +43,11 @@ def _random_fields(spec, rng):
     for index, n in spec.pack_order:
         codes[index] = flat_codes[wire]
         wire += max(n, 1)
-    for index, name in enumerate(spec.fieldnames):
+    for index, _name in enumerate(spec.fieldnames):
         code = codes[index]
         n = dict(spec.pack_order)[index]
 
-        def one():
+        def one(code=code):
             if code in "fd":
                 return float(rng.choice(SPECIAL_FLOATS)) if rng.random() < 0.3 else float(rng.normal(0, 1e3))
             bits = {"B": 8, "b": 8, "H": 16, "h": 16, "I": 32, "i": 32, "Q": 64, "q": 64}[code]
@@ -50,6 +61,7 @@ def _random_fields(spec, rng):
             if pick < 0.2:
                 return hi
             return 0 if pick < 0.4 else lo + int(rng.random() * (hi - lo))
+
         out.append([one() for _ in range(n)] if n else one())
     return out
 
@@ -97,10 +109,21 @@ def test_out_of_range_values_raise_as_pymavlink():
 
 
 def _state(rng) -> SimState:
-    return SimState(int(rng.integers(0, 1 << 40)), rng.normal(40, 20), rng.normal(0, 1), rng.normal(0, 1),
-                    rng.normal(0, 2), rng.normal(5000, 1e4), rng.uniform(-4, 4), rng.uniform(-95, 95),
-                    rng.uniform(-200, 200), tuple(rng.normal(0, 1e3, 3)), tuple(rng.normal(0, 1e3, 3)),
-                    rng.normal(40, 1e3), ActuatorCommand(*rng.normal(0, 100, 3)))
+    return SimState(
+        int(rng.integers(0, 1 << 40)),
+        rng.normal(40, 20),
+        rng.normal(0, 1),
+        rng.normal(0, 1),
+        rng.normal(0, 2),
+        rng.normal(5000, 1e4),
+        rng.uniform(-4, 4),
+        rng.uniform(-95, 95),
+        rng.uniform(-200, 200),
+        tuple(rng.normal(0, 1e3, 3)),
+        tuple(rng.normal(0, 1e3, 3)),
+        rng.normal(40, 1e3),
+        ActuatorCommand(*rng.normal(0, 100, 3)),
+    )
 
 
 def test_step_and_command_encoding_is_the_pymavlink_encoding(monkeypatch):
@@ -112,7 +135,7 @@ def test_step_and_command_encoding_is_the_pymavlink_encoding(monkeypatch):
         fast_step = b"".join(encode_state(mav, s, encode_identity(mav, ident)))
         fast_cmd = encode_command(mav, s.time_us, s.actuators, armed=bool(i % 3), lockstep=bool(i % 2))
         with monkeypatch.context() as m:
-            m.setattr(mav, "fast_codec", False)                  # the pymavlink path
+            m.setattr(mav, "fast_codec", False)  # the pymavlink path
             assert b"".join(encode_state(mav, s, encode_identity(mav, ident))) == fast_step
             assert encode_command(mav, s.time_us, s.actuators, armed=bool(i % 3), lockstep=bool(i % 2)) == fast_cmd
         assert mav.fast_codec
@@ -129,7 +152,7 @@ def test_step_decodes_the_same_through_either_parser(monkeypatch):
             m.setattr(fastlink, "parse", lambda data, max_frames: None)
             slow = StepAssembler().feed(data)
         assert len(fast) == len(slow) == 1
-        assert repr(fast[0]) == repr(slow[0]) and fast[0].plant == slow[0].plant     # repr: NaN-safe equality
+        assert repr(fast[0]) == repr(slow[0]) and fast[0].plant == slow[0].plant  # repr: NaN-safe equality
 
 
 def test_a_step_without_its_heartbeat_takes_the_identity_last_heard():
@@ -137,12 +160,12 @@ def test_a_step_without_its_heartbeat_takes_the_identity_last_heard():
     s = _state(np.random.default_rng(5))
     bare = b"".join(encode_state(mav, s))
     a = StepAssembler()
-    assert a.feed(bare) == [] and a.incomplete_steps == 1           # no identity heard yet: not a step
-    a.feed(encode_identity(mav, PlantIdentity(9, True)))             # the 1 Hz identity datagram
+    assert a.feed(bare) == [] and a.incomplete_steps == 1  # no identity heard yet: not a step
+    a.feed(encode_identity(mav, PlantIdentity(9, True)))  # the 1 Hz identity datagram
     (step,) = a.feed(bare)
     assert step.plant == PlantIdentity(9, True)
     (step,) = a.feed(b"".join(encode_state(mav, s, encode_identity(mav, PlantIdentity(10, False)))))
-    assert step.plant == PlantIdentity(10, False)                    # a new run's identity replaces it
+    assert step.plant == PlantIdentity(10, False)  # a new run's identity replaces it
 
 
 def test_hostile_datagrams_take_pymavlinks_path_and_verdict():
@@ -154,9 +177,19 @@ def test_hostile_datagrams_take_pymavlinks_path_and_verdict():
     other = M.MAVLink_statustext_message(4, b"plant: hello").pack(mav)
     v1 = M.MAVLink(None, 1, 25)
     v1.WIRE_PROTOCOL_VERSION = "1.0"
-    cases = [b"", b"\xfd", good[:-1], good[:15], good + b"\x00", b"\x00" + good, other, good + other,
-             bytes(rng.integers(0, 256, 300, dtype=np.uint8)), good * 20]
-    for k in range(300):
+    cases = [
+        b"",
+        b"\xfd",
+        good[:-1],
+        good[:15],
+        good + b"\x00",
+        b"\x00" + good,
+        other,
+        good + other,
+        bytes(rng.integers(0, 256, 300, dtype=np.uint8)),
+        good * 20,
+    ]
+    for _k in range(300):
         damaged = bytearray(good)
         damaged[int(rng.integers(0, len(good)))] ^= int(rng.integers(1, 256))
         cases.append(bytes(damaged))
@@ -166,12 +199,12 @@ def test_hostile_datagrams_take_pymavlinks_path_and_verdict():
     for data in cases:
         reference = parse_datagram(new_mavlink(1, 1), data, 64)
         got = parse_sim_datagram(new_mavlink(1, 1), data, 64)
-        if fastlink.parse(data, 64) is not None:       # clean frames only (a flipped bit in a float may be)
+        if fastlink.parse(data, 64) is not None:  # clean frames only (a flipped bit in a float may be)
             assert [m.get_type() for m in got] == [m.get_type() for m in reference]
             continue
         assert [m.get_type() for m in got] == [m.get_type() for m in reference]
         assert all(g is not None for g in got)
-    many = good * 20                                      # 80 frames > 64: pymavlink's path truncates and says so
+    many = good * 20  # 80 frames > 64: pymavlink's path truncates and says so
     assert fastlink.parse(many, 64) is None
     assert parse_sim_datagram(new_mavlink(1, 1), many, 64)[-1].get_type() == "BAD_DATA"
 
@@ -182,7 +215,7 @@ def test_fast_parse_never_raises_on_junk():
     for _ in range(20000):
         n = int(rng.integers(0, 120))
         junk = bytearray(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
-        if rng.random() < 0.5 and n >= 12:                 # keep a plausible header so the checks run deeper
+        if rng.random() < 0.5 and n >= 12:  # keep a plausible header so the checks run deeper
             junk[:12] = frame[:12]
         out = fastlink.parse(bytes(junk), 64)
         assert out is None or all(m.get_type() in fastlink.MESSAGES for m in out)

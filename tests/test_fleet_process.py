@@ -1,5 +1,6 @@
 """Several vehicles and the tools that find them, as processes on loopback: morph-gcs sitl --instance,
 a 3-vehicle fleet with one learner over a router, and a learner stopped in the middle of a retrain."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,8 @@ import time
 
 import numpy as np
 import pytest
+from test_learning_loop import wait_for
 
-from morph_core.signing import signature_ok, write_key_file
 from autopilot.learning.bundle import read_bundle
 from autopilot.learning.bus import Keys, open_session
 from autopilot.learning.dataset import save_span
@@ -25,8 +26,8 @@ from gcs_tools.sitl.launch import LearnerProcess
 from gcs_tools.sitl.ports import fleet_ports
 from gcs_tools.sitl.stack import Fleet, Security
 from morph_core.runfile import RUN_DIR_ENV
+from morph_core.signing import signature_ok, write_key_file
 from sitl_plant.recorder import load_truth_log
-from test_learning_loop import wait_for
 
 pytestmark = pytest.mark.process
 
@@ -52,10 +53,30 @@ def _lines_until(proc, pattern: str, timeout_s: float = 30.0) -> list[str]:
 
 def test_an_instance_is_found_by_the_tools_and_records_its_logs(tmp_path, run_env, capsys):
     tlog, truth = tmp_path / "flight.tlog", tmp_path / "truth.csv"
-    sitl = subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "sitl", "--instance", "2", "--sim-port", "0",
-                             "--zenoh-listen", "tcp/127.0.0.1:0", "--no-learner", "--tlog", str(tlog),
-                             "--truth-log", str(truth)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=run_env, start_new_session=True)
+    sitl = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gcs_tools.cli",
+            "sitl",
+            "--instance",
+            "2",
+            "--sim-port",
+            "0",
+            "--zenoh-listen",
+            "tcp/127.0.0.1:0",
+            "--no-learner",
+            "--tlog",
+            str(tlog),
+            "--truth-log",
+            str(truth),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=run_env,
+        start_new_session=True,
+    )
     learner = None
     try:
         out = "".join(_lines_until(sitl, "Ctrl-C stops all"))
@@ -69,7 +90,7 @@ def test_an_instance_is_found_by_the_tools_and_records_its_logs(tmp_path, run_en
         assert gcs(["--timeout", "5", "status", "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["mode"] == "LOITER"
         assert gcs(["--timeout", "5", "mode", "GUIDED"]) == 0 and gcs(["--timeout", "5", "arm"]) == 0
-        learner = LearnerProcess(None)                                # as a user starts it: no endpoint given
+        learner = LearnerProcess(None)  # as a user starts it: no endpoint given
         assert "serving vehicle 3 on model" in learner.banner and "(the vehicle's)" in learner.banner, learner.banner
         assert gcs(["--timeout", "5", "model", "current"]) == 0
         assert "model " in capsys.readouterr().out
@@ -77,7 +98,7 @@ def test_an_instance_is_found_by_the_tools_and_records_its_logs(tmp_path, run_en
     finally:
         if learner is not None:
             learner.stop()
-        os.killpg(sitl.pid, signal.SIGINT)                          # Ctrl-C in a terminal: the whole group
+        os.killpg(sitl.pid, signal.SIGINT)  # Ctrl-C in a terminal: the whole group
         code = sitl.wait(20)
         err = sitl.stderr.read()
     assert code == 0 and "terminate called" not in err, err
@@ -90,17 +111,21 @@ def test_an_instance_is_found_by_the_tools_and_records_its_logs(tmp_path, run_en
 
 
 def test_three_vehicles_and_one_learner_over_a_router(tmp_path):
-    vehicles = fleet_ports(count=3, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False,
-                           zenoh_listen="tcp/127.0.0.1:0")
+    vehicles = fleet_ports(
+        count=3, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False, zenoh_listen="tcp/127.0.0.1:0"
+    )
     with Fleet(vehicles, learner_args=["--adapt-every", "3", "--retrain-every", "0"], state_dir=tmp_path) as fleet:
         assert fleet.router is not None and "fleet" in fleet.learner.banner
         clients = [GcsClient(url, target_system=v.sysid) for url, v in zip(fleet.client_urls(), vehicles)]
         verdicts: dict[int, list[dict]] = {v.sysid: [] for v in vehicles}
         try:
             with open_session(connect=(fleet.router.endpoint,)) as bus:
-                subs = [bus.declare_subscriber(Keys(s).model_status,
-                                               lambda smp, s=s: verdicts[s].append(json.loads(smp.payload.to_bytes())))
-                        for s in verdicts]
+                subs = [
+                    bus.declare_subscriber(
+                        Keys(s).model_status, lambda smp, s=s: verdicts[s].append(json.loads(smp.payload.to_bytes()))
+                    )
+                    for s in verdicts
+                ]
                 for g in clients:
                     g.wait_ready(10.0)
                     g.arm()
@@ -109,8 +134,9 @@ def test_three_vehicles_and_one_learner_over_a_router(tmp_path):
                     replies = [r.ok for r in bus.get(Keys(sysid).learner_status, timeout=3.0) if r.ok is not None]
                     return json.loads(replies[0].payload.to_bytes()) if replies else {}
 
-                assert wait_for(lambda: all(status(s).get("batches", 0) >= 10 for s in verdicts), 60), \
+                assert wait_for(lambda: all(status(s).get("batches", 0) >= 10 for s in verdicts), 60), (
                     "flight data of some vehicle does not reach the learner"
+                )
                 assert status(2)["fleet"] == [1, 2, 3]
                 # the learner proposes to each vehicle, and each vehicle judges the proposals made to it
                 assert wait_for(lambda: all(verdicts.values()), 90), {s: len(v) for s, v in verdicts.items()}
@@ -133,14 +159,31 @@ def test_a_signed_fleet_with_a_keyed_learning_loop(tmp_path, capsys):
     write_key_file(tmp_path / "gcs.key", signing_key)
     (tmp_path / "loop.key").write_bytes(loop_key)
     signed = tmp_path / "signed.morph"
-    assert gcs(["model", "sign", str(default_bundle_path()), "--out", str(signed), "--key-file",
-                str(tmp_path / "loop.key")]) == 0
+    assert (
+        gcs(
+            [
+                "model",
+                "sign",
+                str(default_bundle_path()),
+                "--out",
+                str(signed),
+                "--key-file",
+                str(tmp_path / "loop.key"),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     security = Security(signing_key_file=tmp_path / "gcs.key", model_key_file=tmp_path / "loop.key", model=signed)
-    vehicles = fleet_ports(count=2, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False,
-                           zenoh_listen="tcp/127.0.0.1:0", sysid=4)
-    with Fleet(vehicles, learner_args=["--adapt-every", "1000", "--retrain-every", "0"], state_dir=tmp_path / "s",
-               security=security) as fleet:
+    vehicles = fleet_ports(
+        count=2, sim_port=0, gcs=("udpin:127.0.0.1:0",), default_gcs=False, zenoh_listen="tcp/127.0.0.1:0", sysid=4
+    )
+    with Fleet(
+        vehicles,
+        learner_args=["--adapt-every", "1000", "--retrain-every", "0"],
+        state_dir=tmp_path / "s",
+        security=security,
+    ) as fleet:
         with GcsClient(fleet.client_urls()[1], target_system=None, signing_key=signing_key) as g:
             hb = g.wait_heartbeat(10.0)
             assert g.ts == 5 and signature_ok(signing_key, hb.get_msgbuf()), "the first vehicle heard, signing"
@@ -154,8 +197,9 @@ def test_a_signed_fleet_with_a_keyed_learning_loop(tmp_path, capsys):
                 out = capsys.readouterr().out
                 return json.loads(out) if rc == 0 else {}
 
-            assert wait_for(lambda: learner_status().get("batches", 0) >= 3, 60.0), \
+            assert wait_for(lambda: learner_status().get("batches", 0) >= 3, 60.0), (
                 "no signed flight data at the learner"
+            )
             status = learner_status()
             assert status["signed"] and status["refused"] == {} and status["fleet"] == [4, 5]
             assert gcs(["--timeout", "5", "model", "current", "--json", *ground]) == 0
@@ -167,11 +211,22 @@ def test_a_signed_fleet_with_a_keyed_learning_loop(tmp_path, capsys):
 def _dataset(directory, spans=(0.2, 0.6), n=4000):
     rng = np.random.default_rng(0)
     for xi in spans:
-        x = np.column_stack([rng.normal(40, 2, n), rng.normal(0.12, 0.02, n), rng.normal(0.12, 0.02, n),
-                             rng.normal(0, 0.05, n), rng.normal(5000, 10, n)])
+        x = np.column_stack(
+            [
+                rng.normal(40, 2, n),
+                rng.normal(0.12, 0.02, n),
+                rng.normal(0.12, 0.02, n),
+                rng.normal(0, 0.05, n),
+                rng.normal(5000, 10, n),
+            ]
+        )
         y = rng.normal(0, 1, (n, 5))
-        save_span(directory, xi, {"t": np.arange(n) * 0.01, "x": x, "u": np.zeros((n, 2)), "xi": np.full(n, xi),
-                                  "xdot": y, "y": y}, {"minutes": n / 6000, "seed": 0})
+        save_span(
+            directory,
+            xi,
+            {"t": np.arange(n) * 0.01, "x": x, "u": np.zeros((n, 2)), "xi": np.full(n, xi), "xdot": y, "y": y},
+            {"minutes": n / 6000, "seed": 0},
+        )
 
 
 @pytest.mark.slow

@@ -1,5 +1,6 @@
 """Flying a mission from the ground: the watch that ends a wait as soon as the flight cannot complete,
 the targets and marks the plots draw, and ``morph-gcs fly`` against a live SITL."""
+
 from __future__ import annotations
 
 import os
@@ -20,10 +21,12 @@ from morph_core.mission_item import MissionItem
 
 REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-ITEMS = [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
-         MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=44.0, param3=-1),
-         MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=30.0),
-         MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=5.0)]
+ITEMS = [
+    MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+    MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=44.0, param3=-1),
+    MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=30.0),
+    MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=5.0),
+]
 
 
 class Clock:
@@ -35,8 +38,14 @@ class Clock:
 
 
 def hb(mode="AUTO", armed=True):
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                       ARMED if armed else M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[mode], 4, 3)
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_FIXED_WING,
+        M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        ARMED if armed else M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        MODES[mode],
+        4,
+        3,
+    )
 
 
 def att(t_s):
@@ -72,21 +81,32 @@ def test_a_flight_that_goes_on_has_no_failure_and_says_where_it_is(watch):
         watch.clock_.t += 1.0
         watch.feed(att(1.0 + 5 * k))
         assert watch.failure() is None
-    assert watch.progress_line() == ("flying item 1 (DO_CHANGE_SPEED): flight time 56.0 s, V 40.2 m/s, "
-                                     "h 5003.1 m; 0 of 3 items reached")
+    assert watch.progress_line() == (
+        "flying item 1 (DO_CHANGE_SPEED): flight time 56.0 s, V 40.2 m/s, h 5003.1 m; 0 of 3 items reached"
+    )
 
 
-@pytest.mark.parametrize("events,reason", [
-    ([hb("RTL"), text("GCS link lost: RTL")], "left AUTO for RTL"),
-    ([text("Disarmed"), hb("AUTO", armed=False)], "disarmed (last message: 'Disarmed')"),
-    ([current(3)], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
-    ([current(3, M.MISSION_STATE_COMPLETE)], "complete, but items [1, 2, 3] were not reached"),
-    ([current(1), text("mission target refused: airspeed 60 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..50 m/s)")],
-     "the vehicle refused a target of the mission: mission target refused: airspeed 60 m/s"),
-    ([text("Mission cleared: holding targets")], "mission was cleared during the flight (not by this fly"),
-    ([current(0, M.MISSION_STATE_NO_MISSION, total=0)] * 2, "replaced during the flight: it holds 0 items, "
-                                                             "this flight uploaded 4"),
-])
+@pytest.mark.parametrize(
+    "events,reason",
+    [
+        ([hb("RTL"), text("GCS link lost: RTL")], "left AUTO for RTL"),
+        ([text("Disarmed"), hb("AUTO", armed=False)], "disarmed (last message: 'Disarmed')"),
+        ([current(3)], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
+        ([current(3, M.MISSION_STATE_COMPLETE)], "complete, but items [1, 2, 3] were not reached"),
+        (
+            [
+                current(1),
+                text("mission target refused: airspeed 60 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..50 m/s)"),
+            ],
+            "the vehicle refused a target of the mission: mission target refused: airspeed 60 m/s",
+        ),
+        ([text("Mission cleared: holding targets")], "mission was cleared during the flight (not by this fly"),
+        (
+            [current(0, M.MISSION_STATE_NO_MISSION, total=0)] * 2,
+            "replaced during the flight: it holds 0 items, this flight uploaded 4",
+        ),
+    ],
+)
 def test_the_flight_ends_with_the_reason(watch, events, reason):
     flying(watch)
     for msg in events:
@@ -96,7 +116,7 @@ def test_the_flight_ends_with_the_reason(watch, events, reason):
 
 def test_one_late_mission_current_of_another_size_is_not_a_replaced_mission(watch):
     flying(watch)
-    watch.feed(current(1, total=7))              # sent before the upload, delayed
+    watch.feed(current(1, total=7))  # sent before the upload, delayed
     watch.feed(current(1))
     watch.feed(current(1, total=7))
     assert watch.failure() is None
@@ -104,7 +124,7 @@ def test_one_late_mission_current_of_another_size_is_not_a_replaced_mission(watc
 
 def test_a_mission_that_starts_at_item_one_after_reports_is_not_a_skip(watch):
     flying(watch)
-    watch.feed(M.MAVLink_mission_item_reached_message(1))     # its SYSTEM_TIME still on the way
+    watch.feed(M.MAVLink_mission_item_reached_message(1))  # its SYSTEM_TIME still on the way
     watch.feed(current(2))
     assert watch.failure() is None
 
@@ -124,7 +144,7 @@ def test_a_clock_that_stands_still_or_silence_ends_the_wait(watch):
     watch.feed(text("Plant silent: holding trim outputs"))
     for _ in range(9):
         watch.clock_.t += 1.0
-        watch.feed(att(20.0))                                 # telemetry goes on, simulated time does not
+        watch.feed(att(20.0))  # telemetry goes on, simulated time does not
         assert watch.failure() is None
     watch.clock_.t += 1.0
     watch.feed(att(20.0))
@@ -140,7 +160,7 @@ def test_one_item_may_take_its_timeout_plus_its_hold_time(watch):
     watch.reached(1, 0.0)
     watch.reached(2, 0.0)
     watch.feed(current(3))
-    for t in (30.0, 64.9):            # loiter item: hold 5 s + timeout 60 s
+    for t in (30.0, 64.9):  # loiter item: hold 5 s + timeout 60 s
         watch.clock_.t += 1.0
         watch.feed(att(t))
         assert watch.failure() is None
@@ -153,15 +173,32 @@ def test_mission_targets_step_when_the_item_before_is_reached():
     reached = [{"seq": 1, "truth_time_s": 0.5}, {"seq": 2, "truth_time_s": 40.0}, {"seq": 3, "truth_time_s": 45.0}]
     targets = mission_targets(ITEMS, reached, home_alt_m=4990.0, end_s=60.0)
     assert targets["V_m_s"] == ([0.0, 60.0], [44.0, 44.0])
-    assert targets["alt_m"] == ([0.5, 60.0], [5020.0, 5020.0])     # relative to home
+    assert targets["alt_m"] == ([0.5, 60.0], [5020.0, 5020.0])  # relative to home
     assert mission_targets(ITEMS, [], 4990.0)["alt_m"] == ([], [])  # item 2 never entered
 
 
 def test_plots_take_targets_and_marks(tmp_path):
-    cols = {k: [0.0, 1.0, 2.0] for k in ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
-                                         "elevator_rad", "throttle_pct", "span")}
-    png = plot_flight(cols, tmp_path / "p.png", "t", marks=[(1.0, "item 1")],
-                      targets={"V_m_s": ([0.0, 2.0], [40.0, 40.0]), "span": 0.2})
+    cols = {
+        k: [0.0, 1.0, 2.0]
+        for k in (
+            "time_s",
+            "V_m_s",
+            "alpha_rad",
+            "theta_rad",
+            "q_rad_s",
+            "alt_m",
+            "elevator_rad",
+            "throttle_pct",
+            "span",
+        )
+    }
+    png = plot_flight(
+        cols,
+        tmp_path / "p.png",
+        "t",
+        marks=[(1.0, "item 1")],
+        targets={"V_m_s": ([0.0, 2.0], [40.0, 40.0]), "span": 0.2},
+    )
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
@@ -184,6 +221,7 @@ def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp
 
     from gcs_tools.api import read_truth_rows
     from gcs_tools.client.tlog import marks_from_summary
+
     s, cli = vehicle
     path = tmp_path / "m.waypoints"
     save_mission(ITEMS, path)
@@ -191,7 +229,7 @@ def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp
     assert main([*cli, "fly", str(path), "--json", str(first)]) == 0
     assert main([*cli, "mission", "clear"]) == 0
     capsys.readouterr()
-    assert main([*cli, "fly", str(path), "--json", str(second)]) == 0, capsys.readouterr().err   # again: from item 1
+    assert main([*cli, "fly", str(path), "--json", str(second)]) == 0, capsys.readouterr().err  # again: from item 1
     out = capsys.readouterr().out
     assert "items reached: 3; missing: none" in out and "flying in AUTO from item 1 (the vehicle was armed" in out
     a, b = (json.loads(f.read_text()) for f in (first, second))
@@ -203,7 +241,7 @@ def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp
     assert re.search(r"item\s+3 NAV_LOITER_TIME\s+flight time\s+[\d.]+ s, truth time\s+[\d.]+ s", out), out
     longer = ITEMS[:3] + [MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3000.0)]
     save_mission(longer, path)
-    freeze = threading.Timer(3.0, lambda: os.kill(s.plant.proc.pid, signal.SIGSTOP))   # mid-flight
+    freeze = threading.Timer(3.0, lambda: os.kill(s.plant.proc.pid, signal.SIGSTOP))  # mid-flight
     freeze.start()
     t0 = time.monotonic()
     try:

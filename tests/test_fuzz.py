@@ -4,6 +4,7 @@ The frames come from :mod:`gcs_tools.bench.hostile` (the reliability benchmark s
 per link; the suite sends fewer). Each valid-CRC frame of a handled type carries at least one
 field that is hostile for it, so none may change a parameter or the stored mission.
 """
+
 import math
 import socket
 import struct
@@ -11,17 +12,25 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
+from vehicle_doubles import small_mission, trim_step
 
 from gcs_tools.bench.hostile import GCS_TYPES, HostileGcs, HostilePlant
-from morph_core.simlink import (PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity,
-                                encode_identity, encode_state, new_mavlink)
-from vehicle_doubles import small_mission, trim_step
+from morph_core.simlink import (
+    PLANT_COMPONENT_ID,
+    PLANT_SYSTEM_ID,
+    ActuatorCommand,
+    PlantIdentity,
+    encode_identity,
+    encode_state,
+    new_mavlink,
+)
 
 TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
 
 
 def _readable(sock) -> bool:
     import select
+
     return bool(select.select([sock], [], [], 0)[0])
 
 
@@ -30,6 +39,7 @@ def trims():
     from autopilot import DEFAULT_AIRFRAME, data_path
     from autopilot.trim_cache import TrimCache
     from morph_core.airframe import load_airframe
+
     return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME)))
 
 
@@ -41,6 +51,7 @@ def loop_in_process(tmp_path, trims):
     from autopilot.mission import MissionStore
     from autopilot.params import ParamStore
     from autopilot.vehicle import Vehicle
+
     params = ParamStore(tmp_path / "params.json")
     missions = MissionStore(tmp_path / "mission.json")
     vehicle = Vehicle(trims.airframe, params, missions)
@@ -74,6 +85,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
             loop._handle_gcs(link, msg)
 
     from morph_core.simlink import parse_datagram
+
     for kind in GCS_TYPES:
         for _ in range(1000):
             frame = hostile.frame(kind)
@@ -85,7 +97,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     for _ in range(3000):
         feed(hostile.damaged())
         feed(hostile.junk())
-    for _ in range(200):                          # let any started upload or parameter stream run out
+    for _ in range(200):  # let any started upload or parameter stream run out
         loop._housekeeping(time.monotonic() + 10.0)
     assert loop.faults.as_dict() == {}, "a handler raised"
     assert v.params.values == params_before
@@ -104,13 +116,15 @@ def test_command_int_forms_of_every_command(loop_in_process):
     v.set_mode(15)
     v.arm()
     for span_value, expected in ((0.0, 0.5), (1.0, 1.0), (-1.0, 0.0)):
-        frame = mav.command_int_encode(1, 1, 0, M.MAV_CMD_DO_SET_ACTUATOR, 0, 0, span_value, math.nan, math.nan,
-                                       math.nan, 0, 0, 0.0).pack(mav)
+        frame = mav.command_int_encode(
+            1, 1, 0, M.MAV_CMD_DO_SET_ACTUATOR, 0, 0, span_value, math.nan, math.nan, math.nan, 0, 0, 0.0
+        ).pack(mav)
         for msg in link.parse(frame):
             loop._handle_gcs(link, msg)
         assert v.span_override == pytest.approx(expected)
-    frame = mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 0,
-                                   30.0, 0, 0, 0, 0, 0, 0.0).pack(mav)
+    frame = mav.command_int_encode(
+        1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 0, 30.0, 0, 0, 0, 0, 0, 0.0
+    ).pack(mav)
     for msg in link.parse(frame):
         loop._handle_gcs(link, msg)
     assert v.target.alt_m == pytest.approx(5030.0)
@@ -141,12 +155,12 @@ def test_hostile_datagrams_on_both_gcs_socket_kinds(sitl):
         for i in range(20_000):
             raw.sendto(hostile.datagram()[0], udpin)
             if i % 64 == 0:
-                time.sleep(0.001)        # hostile, not a flood: the flood test is elsewhere
-    for i in range(20_000):               # from the GCS's own address to the vehicle's udpout socket
+                time.sleep(0.001)  # hostile, not a flood: the flood test is elsewhere
+    for i in range(20_000):  # from the GCS's own address to the vehicle's udpout socket
         g.conn.port.sendto(hostile.datagram()[0], udpout_addr)
         if i % 64 == 0:
             time.sleep(0.001)
-    time.sleep(2.0)                       # half-started uploads time out, parameter streams finish
+    time.sleep(2.0)  # half-started uploads time out, parameter streams finish
     assert s.autopilot.alive() and s.plant.alive()
     after = {name: pv.value for name, pv in g.param_list().items()}
     assert after == before
@@ -169,13 +183,15 @@ class FakePlant:
         self.peer = None
 
     def good_step(self, t_us: int) -> bytes:
-        return b"".join(encode_state(self.mav, trim_step(t_us, self.identity), encode_identity(self.mav, self.identity)))
+        return b"".join(
+            encode_state(self.mav, trim_step(t_us, self.identity), encode_identity(self.mav, self.identity))
+        )
 
     def recv(self):
         try:
             data, self.peer = self.sock.recvfrom(65535)
             return data
-        except socket.timeout:
+        except TimeoutError:
             return None
 
     def send(self, data: bytes) -> None:
@@ -191,13 +207,17 @@ def test_hostile_steps_from_the_plant_side_never_stop_the_autopilot(tmp_path):
     """NaN, infinite and absurd states, incomplete and replayed steps, junk, with zenoh on (flight batches)."""
     from gcs_tools.client.gcs_client import GcsClient
     from gcs_tools.sitl.launch import AutopilotProcess
+
     plant = FakePlant()
     hostile = HostilePlant(seed=5)
     try:
-        with GcsClient("udpin:127.0.0.1:0") as g, \
-                AutopilotProcess(plant.port, tmp_path, "--no-default-gcs",
-                                 "--gcs", f"udpout:127.0.0.1:{g.local_port}") as ap:
-            assert plant.recv() is not None            # its hello
+        with (
+            GcsClient("udpin:127.0.0.1:0") as g,
+            AutopilotProcess(
+                plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"
+            ) as ap,
+        ):
+            assert plant.recv() is not None  # its hello
             t = 0
             plant.send(plant.good_step(t))
             g.wait_heartbeat(5.0)
@@ -213,9 +233,9 @@ def test_hostile_steps_from_the_plant_side_never_stop_the_autopilot(tmp_path):
                 t += 10_000
                 kind = sent % 4
                 if kind == 0:
-                    plant.send(hostile.step(t))           # hostile values (NaN, inf, absurd), some incomplete
+                    plant.send(hostile.step(t))  # hostile values (NaN, inf, absurd), some incomplete
                 elif kind == 1:
-                    plant.send(plant.good_step(max(0, t - 50_000)))   # a replayed old step: dropped
+                    plant.send(plant.good_step(max(0, t - 50_000)))  # a replayed old step: dropped
                     plant.send(plant.good_step(t))
                 elif kind == 2:
                     plant.send(hostile.junk())
@@ -237,6 +257,7 @@ def test_hostile_commands_to_the_plant(plant_process):
     """The pinned peer sends commands with NaN/inf/absurd channels, times, flags, and junk: the plant
     keeps stepping exactly once per answer to its current state."""
     from gcs_tools.sitl.simclient import SimClient
+
     plant = plant_process()
     hostile = HostilePlant(seed=9)
     with SimClient.from_endpoint(plant.endpoint) as c:
@@ -248,7 +269,7 @@ def test_hostile_commands_to_the_plant(plant_process):
                 s = c.step(ActuatorCommand(-0.289, 42.62, 0.2))
         time.sleep(0.2)
         while c.sock.recv_into(bytearray(65535)) if _readable(c.sock) else False:
-            pass                                   # drop the replies to the barrage
+            pass  # drop the replies to the barrage
         now = c.hello()
         after = c.step(ActuatorCommand(-0.289, 42.62, 0.2))
         assert after.time_us == now.time_us + 10_000, "one answer to the current state, one step"
@@ -263,8 +284,15 @@ def test_mission_start_accepts_only_items_of_the_mission(loop_in_process):
     acks = []
     loop.out.reply = lambda l, m: acks.append(m) if m.get_type() == "COMMAND_ACK" else None
     mav = M.MAVLink(None, 255, 190)
-    for first, ok in ((1e38, False), (math.nan, False), (-5.0, False), (3.0, False), (1.5, False),
-                      (2.0, True), (0.0, True)):
+    for first, ok in (
+        (1e38, False),
+        (math.nan, False),
+        (-5.0, False),
+        (3.0, False),
+        (1.5, False),
+        (2.0, True),
+        (0.0, True),
+    ):
         frame = mav.command_long_encode(1, 1, M.MAV_CMD_MISSION_START, 0, first, 0, 0, 0, 0, 0, 0).pack(mav)
         for msg in link.parse(frame):
             loop._handle_gcs(link, msg)
@@ -282,6 +310,7 @@ def signed_loop_in_process(tmp_path, trims):
     from autopilot.mission import MissionStore
     from autopilot.params import ParamStore
     from autopilot.vehicle import Vehicle
+
     vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "params.json"), MissionStore(tmp_path / "mission.json"))
     signing = Signing(tmp_path / "signing.json")
     signing.set_key(SIGNING_KEY)
@@ -299,6 +328,7 @@ def test_hostile_frames_signed_unsigned_wrong_key_and_replayed(signed_loop_in_pr
     with another key, replayed, and signed frames cut or bit-flipped in the signature: no handler
     raises, only the key holder's frames reach the handlers, and no refused one changes anything."""
     from gcs_tools.bench.hostile import SignedGcs
+
     loop, link = signed_loop_in_process
     v = loop.v
     v.missions.replace(small_mission())
@@ -323,15 +353,15 @@ def test_hostile_frames_signed_unsigned_wrong_key_and_replayed(signed_loop_in_pr
             try:
                 signed = holder.signed(msg)
             except (struct.error, OverflowError, ValueError, TypeError):
-                continue                          # a field pymavlink cannot pack: no frame to send
+                continue  # a field pymavlink cannot pack: no frame to send
             admitted += feed(signed)
             assert feed(holder.unsigned(msg)) == 0
             assert feed(holder.wrong_key(msg)) == 0
             assert feed(holder.replay()) == 0
             cut = bytearray(signed)
             cut[-1 - hostile.rng.randrange(6)] ^= 1 << hostile.rng.randrange(8)
-            assert feed(bytes(cut)) == 0                              # one bit of the signature flipped
-            assert feed(signed[:-hostile.rng.randrange(1, 13)]) == 0   # signature block cut short
+            assert feed(bytes(cut)) == 0  # one bit of the signature flipped
+            assert feed(signed[: -hostile.rng.randrange(1, 13)]) == 0  # signature block cut short
     assert admitted > 3000
     for _ in range(200):
         loop._housekeeping(time.monotonic() + 10.0)
@@ -349,6 +379,7 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
     the step assembler must count them as before."""
     from morph_core import fastlink
     from morph_core.simlink import StepAssembler, parse_datagram, parse_sim_datagram
+
     hostile = HostilePlant(seed=13)
     mav = new_mavlink(1, 1)
     fast_asm, slow_asm = StepAssembler(), StepAssembler()
@@ -356,8 +387,13 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
     identity = PlantIdentity(4, True)
     for k in range(3000):
         kind = k % 3
-        data = (hostile.step(k * 10_000, identity) if kind == 0 else hostile.command(mav, k * 10_000) if kind == 1
-                else hostile.junk())
+        data = (
+            hostile.step(k * 10_000, identity)
+            if kind == 0
+            else hostile.command(mav, k * 10_000)
+            if kind == 1
+            else hostile.junk()
+        )
         fast = parse_sim_datagram(new_mavlink(1, 25), data)
         slow = parse_datagram(new_mavlink(1, 25), data)
         assert [m.get_type() for m in fast] == [m.get_type() for m in slow]
@@ -368,5 +404,8 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
         finally:
             fastlink.parse = slow_parse
         assert [repr(s) for s in fast_steps] == [repr(s) for s in slow_steps]
-    assert (fast_asm.bad_frames, fast_asm.foreign_frames, fast_asm.incomplete_steps) == \
-        (slow_asm.bad_frames, slow_asm.foreign_frames, slow_asm.incomplete_steps)
+    assert (fast_asm.bad_frames, fast_asm.foreign_frames, fast_asm.incomplete_steps) == (
+        slow_asm.bad_frames,
+        slow_asm.foreign_frames,
+        slow_asm.incomplete_steps,
+    )

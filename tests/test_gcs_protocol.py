@@ -1,4 +1,5 @@
 """The autopilot as a MAVLink vehicle, driven over loopback by a pymavlink ground station."""
+
 import math
 import time
 
@@ -20,12 +21,15 @@ def home_item(lat=47.397742, lon=8.545594, alt=4990.0):
 def test_heartbeat_within_2s_with_ardupilot_identity(plant_process, tmp_path):
     from gcs_tools.client.gcs_client import GcsClient
     from gcs_tools.sitl.launch import AutopilotProcess
+
     plant = plant_process()
-    with GcsClient("udpin:127.0.0.1:0") as g:
-        with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
-            t0 = time.monotonic()
-            hb = g.wait_heartbeat(2.0)
-            assert time.monotonic() - t0 < 2.0
+    with (
+        GcsClient("udpin:127.0.0.1:0") as g,
+        AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"),
+    ):
+        t0 = time.monotonic()
+        hb = g.wait_heartbeat(2.0)
+        assert time.monotonic() - t0 < 2.0
     assert hb.type == M.MAV_TYPE_FIXED_WING and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
     assert hb.custom_mode == 12 and hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
@@ -33,11 +37,14 @@ def test_heartbeat_within_2s_with_ardupilot_identity(plant_process, tmp_path):
 
 def test_udpin_and_tcpin_links(plant_process, tmp_path):
     from pymavlink import mavutil
+
     from gcs_tools.client.gcs_client import GcsClient
     from gcs_tools.sitl.launch import AutopilotProcess
+
     plant = plant_process()
-    with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", "udpin:127.0.0.1:0",
-                          "--gcs", "tcpin:127.0.0.1:0") as ap:
+    with AutopilotProcess(
+        plant.port, tmp_path, "--no-default-gcs", "--gcs", "udpin:127.0.0.1:0", "--gcs", "tcpin:127.0.0.1:0"
+    ) as ap:
         with GcsClient(f"udpout:127.0.0.1:{ap.listening_port(0)}") as g:
             g.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             assert g.wait_heartbeat(3.0).autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -61,7 +68,7 @@ def test_full_parameter_list(sitl):
 def test_param_set_read_back_and_survive_restart(sitl):
     s = sitl()
     assert s.client.param_set("LQR_Q_V", 250.0).value == 250.0
-    assert s.client.param_set("FS_GCS_ENABL", 0).value == 0.0    # an integer, C-cast encoding
+    assert s.client.param_set("FS_GCS_ENABL", 0).value == 0.0  # an integer, C-cast encoding
     assert s.client.param_get("LQR_Q_V").value == 250.0
     s.restart_autopilot()
     s.client.wait_heartbeat(5.0)
@@ -108,8 +115,9 @@ def test_legacy_mission_item_accepted(sitl):
         g._send_item(items[req.seq], legacy=True)
     got = g.mission_download()
     # MISSION_ITEM carries lat/lon as float32 degrees: ~1e-6 deg resolution at 47 deg
-    assert [(i.command, i.frame, i.z, i.param1, i.param2) for i in got] == \
-        [(i.command, i.frame, i.z, i.param1, i.param2) for i in items]
+    assert [(i.command, i.frame, i.z, i.param1, i.param2) for i in got] == [
+        (i.command, i.frame, i.z, i.param1, i.param2) for i in items
+    ]
     assert all(abs(a.x - b.x) <= 40 and abs(a.y - b.y) <= 40 for a, b in zip(got, items))
 
 
@@ -119,7 +127,7 @@ def test_unknown_command_is_unsupported_and_nan_params_are_tolerated(sitl):
     # every unused param NaN (the client's default)
     assert g.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15) == M.MAV_RESULT_ACCEPTED
     assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, math.nan, 42.0) == M.MAV_RESULT_ACCEPTED
-    assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, math.nan) == M.MAV_RESULT_ACCEPTED   # NaN speed: no change
+    assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, math.nan) == M.MAV_RESULT_ACCEPTED  # NaN speed: no change
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, math.nan) == M.MAV_RESULT_DENIED
 
 
@@ -127,15 +135,19 @@ def test_autopilot_version_timesync_and_ftp_nak(sitl):
     g = sitl().client
     assert g.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
     av = g.recv("AUTOPILOT_VERSION", 2.0)
-    for cap in (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2, M.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
-                M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST):
+    for cap in (
+        M.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+        M.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+        M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+        M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+    ):
         assert av.capabilities & cap
     assert not av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     g.mav.timesync_send(0, 123456789)
     ts = g.recv("TIMESYNC", 2.0, cond=lambda m: m.ts1 == 123456789)
     assert ts is not None and ts.tc1 != 0
     payload = [0] * 251
-    payload[3] = 4   # OpenFileRO
+    payload[3] = 4  # OpenFileRO
     g.mav.file_transfer_protocol_send(0, 1, 1, payload)
     nak = g.recv("FILE_TRANSFER_PROTOCOL", 2.0)
     assert nak.payload[3] == 129 and nak.payload[5] == 4
@@ -148,7 +160,7 @@ def test_set_message_interval_changes_the_rate(sitl):
     while time.monotonic() - t0 < 1.0:
         if g.recv("VFR_HUD", 0.5) is not None:
             n += 1
-    assert n >= 30      # 50 Hz asked; loopback loses nothing
+    assert n >= 30  # 50 Hz asked; loopback loses nothing
     assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_VFR_HUD, -1) == M.MAV_RESULT_ACCEPTED
     time.sleep(0.3)
     g.conn.port.setblocking(False)
@@ -160,11 +172,14 @@ def test_set_message_interval_changes_the_rate(sitl):
 def test_arming_refused_without_plant_data(tmp_path):
     from gcs_tools.client.gcs_client import GcsClient, GcsError
     from gcs_tools.sitl.launch import AutopilotProcess
-    with GcsClient("udpin:127.0.0.1:0") as g:
-        with AutopilotProcess(9, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"):
-            g.wait_heartbeat(5.0)
-            with pytest.raises(GcsError, match="no plant data"):
-                g.arm()
+
+    with (
+        GcsClient("udpin:127.0.0.1:0") as g,
+        AutopilotProcess(9, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}"),
+    ):
+        g.wait_heartbeat(5.0)
+        with pytest.raises(GcsError, match="no plant data"):
+            g.arm()
 
 
 def test_arming_refused_without_trim(sitl):
@@ -173,6 +188,7 @@ def test_arming_refused_without_trim(sitl):
     g.set_mode("GUIDED")
     assert g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, 21.0) == M.MAV_RESULT_ACCEPTED
     from gcs_tools.client.gcs_client import GcsError
+
     with pytest.raises(GcsError, match="no trim"):
         g.arm()
 
@@ -195,7 +211,7 @@ def test_auto_mission_changes_altitude_and_airspeed(sitl):
     g.arm()
     assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
     hud = g.recv("VFR_HUD", 2.0)
-    assert hud.alt == pytest.approx(4990.0 + 50.0, abs=5.0)      # home altitude + 50 m
+    assert hud.alt == pytest.approx(4990.0 + 50.0, abs=5.0)  # home altitude + 50 m
     assert hud.airspeed == pytest.approx(45.0, abs=1.0)
     g.recv("STATUSTEXT", 1.0)
     assert any("Mission complete" in t for t in g.statustexts), g.statustexts
@@ -207,11 +223,11 @@ def test_manual_mode_passes_sticks_to_the_surfaces(sitl):
     g.set_mode("MANUAL")
     g.arm()
     for _ in range(5):
-        g.mav.manual_control_send(1, 250, 0, 800, 0, 0)           # x = 250: pitch stick, z = 800: throttle
+        g.mav.manual_control_send(1, 250, 0, 800, 0, 0)  # x = 250: pitch stick, z = 800: throttle
         g.recv("NO_SUCH_MESSAGE", 0.1)
     servo = g.recv("SERVO_OUTPUT_RAW", 2.0, cond=lambda m: m.servo3_raw == 1800)
     assert servo is not None, "throttle stick did not reach servo3"
-    assert servo.servo2_raw == 1500 + 125                        # stick forward: nose-down (+) elevator, 1/4 scale
+    assert servo.servo2_raw == 1500 + 125  # stick forward: nose-down (+) elevator, 1/4 scale
     g.mav.rc_channels_override_send(1, 1, 0, 1900, 1100, 0, 0, 0, 0, 0)
     servo = g.recv("SERVO_OUTPUT_RAW", 2.0, cond=lambda m: m.servo3_raw == 1100)
     assert servo is not None and servo.servo2_raw == 1900
@@ -221,24 +237,32 @@ def test_system_id_is_settable_and_commands_for_others_are_ignored(plant_process
     """--sysid N: the vehicle speaks as system N and ignores commands aimed at system 1."""
     from gcs_tools.client.gcs_client import GcsClient
     from gcs_tools.sitl.launch import AutopilotProcess
+
     plant = plant_process()
-    with GcsClient("udpin:127.0.0.1:0", target_system=7) as g:
-        with AutopilotProcess(plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}",
-                              "--sysid", "7"):
-            hb = g.wait_heartbeat(3.0)
-            assert hb.get_srcSystem() == 7
-            g.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15,
-                                    0, 0, 0, 0, 0)
-            assert g.recv("COMMAND_ACK", 1.0) is None
-            g.set_mode("GUIDED")
-            assert g.recv("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 15) is not None
+    with (
+        GcsClient("udpin:127.0.0.1:0", target_system=7) as g,
+        AutopilotProcess(
+            plant.port, tmp_path, "--no-default-gcs", "--gcs", f"udpout:127.0.0.1:{g.local_port}", "--sysid", "7"
+        ),
+    ):
+        hb = g.wait_heartbeat(3.0)
+        assert hb.get_srcSystem() == 7
+        g.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15, 0, 0, 0, 0, 0)
+        assert g.recv("COMMAND_ACK", 1.0) is None
+        g.set_mode("GUIDED")
+        assert g.recv("HEARTBEAT", 3.0, cond=lambda m: m.custom_mode == 15) is not None
 
 
 def test_bad_system_id_is_refused_in_one_line(tmp_path):
     import subprocess
     import sys
-    r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--sysid", "300", "--state-dir", str(tmp_path)],
-                       capture_output=True, text=True, timeout=60)
+
+    r = subprocess.run(
+        [sys.executable, "-m", "autopilot.cli", "--sysid", "300", "--state-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "system id" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -258,15 +282,16 @@ def count(g, kind: str, seconds: float) -> int:
 def test_stream_rates_are_per_link(sitl):
     """One ground station stops ATTITUDE on its link; the other link keeps its 10 Hz."""
     from gcs_tools.client.gcs_client import GcsClient
+
     s = sitl("--gcs", "udpin:127.0.0.1:0")
     g = s.client
     with GcsClient(f"udpout:127.0.0.1:{s.autopilot.listening_port()}") as other:
         other.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         other.wait_heartbeat(3.0)
         assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
-        g.recv("NO_SUCH_MESSAGE", 0.3)          # what was already on the way
+        g.recv("NO_SUCH_MESSAGE", 0.3)  # what was already on the way
         assert count(g, "ATTITUDE", 1.0) == 0
-        assert count(other, "ATTITUDE", 1.0) >= 7          # 10 Hz asked; loopback loses nothing
+        assert count(other, "ATTITUDE", 1.0) >= 7  # 10 Hz asked; loopback loses nothing
         assert other.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE) == M.MAV_RESULT_ACCEPTED
         assert other.recv("MESSAGE_INTERVAL", 2.0).interval_us == 100_000
         assert g.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE) == M.MAV_RESULT_ACCEPTED
@@ -312,7 +337,7 @@ def test_flight_time_counts_from_the_arming(sitl):
     while time.monotonic() < deadline:
         m = g.recv("ATTITUDE", 1.0)
         if m is None:
-            break                                   # the plant has stopped: the clock stands
+            break  # the plant has stopped: the clock stands
         if last is not None and m.time_boot_ms == last.time_boot_ms and g.flight_time_s(m.time_boot_ms) > 1.0:
             break
         last = m
@@ -322,18 +347,21 @@ def test_flight_time_counts_from_the_arming(sitl):
 
 def test_long_statustext_arrives_whole_in_chunks(sitl):
     from gcs_tools.client.gcs_client import GcsError
+
     s = sitl(plant_args=TRIMMED)
     g = s.client
     g.arm()
     with pytest.raises(GcsError, match=r"disarm refused: the vehicle is flying; give --force"):
         g.disarm()
-    assert "Disarm refused in flight (force with param2 = 21196)" in g.statustexts    # 52 characters, whole
+    assert "Disarm refused in flight (force with param2 = 21196)" in g.statustexts  # 52 characters, whole
 
 
 def short_mission():
-    return [home_item(alt=5000.0),
-            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=42.0, param3=-1),
-            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3.0)]
+    return [
+        home_item(alt=5000.0),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=42.0, param3=-1),
+        MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=3.0),
+    ]
 
 
 def test_a_completed_mission_flies_again(sitl):
@@ -357,9 +385,10 @@ def test_a_completed_mission_flies_again(sitl):
 def test_one_shot_commands_do_not_trip_the_gcs_failsafe(sitl):
     """arm and mode AUTO from a ground station that then goes away: the mission goes on (FS_GCS_ENABL 0)."""
     from gcs_tools.client.gcs_client import GcsClient
+
     s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
     g = s.client
-    g._next_heartbeat = float("inf")           # the observer never sends a heartbeat
+    g._next_heartbeat = float("inf")  # the observer never sends a heartbeat
     items = short_mission()[:2] + [MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=900.0)]
     g.mission_upload(items)
     with GcsClient(f"udpout:127.0.0.1:{s.autopilot.listening_port()}") as once:

@@ -1,4 +1,5 @@
 """The plant-facing tools: the open-loop demo and the plant benchmark, called as CLIs."""
+
 import functools
 import json
 
@@ -34,13 +35,17 @@ def test_bench_plant_writes_json_and_markdown(tmp_path, capsys):
 @pytest.mark.slow
 def test_bench_learning_small(tmp_path, capsys, monkeypatch):
     from gcs_tools.bench import learning as bench_learning
+
     monkeypatch.setattr(bench_learning, "MINUTES_PER_SPAN", 0.2)
     monkeypatch.setattr(bench_learning, "UNSEEN_SPANS", (0.5,))
     monkeypatch.setattr(bench_learning, "UNSEEN_MINUTES", 0.2)
     monkeypatch.setattr(bench_learning, "TIMED_SAMPLES", 1200)
     # short phases: this checks the benchmark's plumbing, not the model
-    monkeypatch.setattr(bench_learning, "DaimlConfig", functools.partial(
-        bench_learning.DaimlConfig, classifier_iterations=50, polish_iterations=10))
+    monkeypatch.setattr(
+        bench_learning,
+        "DaimlConfig",
+        functools.partial(bench_learning.DaimlConfig, classifier_iterations=50, polish_iterations=10),
+    )
     j = tmp_path / "b.json"
     assert main(["bench", "learning", "--iterations", "20", "--json", str(j)]) == 0
     r = json.loads(j.read_text())["learning"]

@@ -13,6 +13,7 @@ Tolerances, and why:
   differences of 1e-13 in the commands stay that small in the stable closed loop; measured
   ~1e-13).
 """
+
 import math
 import tempfile
 from pathlib import Path
@@ -24,9 +25,12 @@ from morph_core import kernels
 
 pytestmark = pytest.mark.skipif(not kernels.numba_available(), reason="numba not installed")
 
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])      # the paper scenario's x_n(0)
-FAR = [np.array([25.0, 0.30, 0.50, 0.30, 4000.0]), np.array([60.0, -0.05, -0.20, -0.40, 7000.0]),
-       np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0]) + 1e-9]
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper scenario's x_n(0)
+FAR = [
+    np.array([25.0, 0.30, 0.50, 0.30, 4000.0]),
+    np.array([60.0, -0.05, -0.20, -0.40, 7000.0]),
+    np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0]) + 1e-9,
+]
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +40,7 @@ def setup():
     from autopilot.learning.model import LearnedModel
     from autopilot.trim_cache import TrimCache
     from morph_core.airframe import load_airframe
+
     design = load_airframe(data_path(DEFAULT_AIRFRAME))
     return TrimCache(design), LearnedModel.from_file(default_bundle_path())
 
@@ -44,6 +49,7 @@ def _controller(row, trims, model, compiled):
     from autopilot.params import CONTROLLERS, ParamStore
     from autopilot.vehicle import build_controller
     from gcs_tools.bench.paper import TARGET
+
     with tempfile.TemporaryDirectory() as tmp, kernels.forced(compiled):
         params = ParamStore(Path(tmp) / "p.json")
         params.set("CTRL_TYPE", CONTROLLERS.index(row))
@@ -53,25 +59,34 @@ def _controller(row, trims, model, compiled):
 
 
 def _plant(compiled, noise=False, seed=0):
+    from morph_core.airframe import load_airframe
     from sitl_plant import DEFAULT_AIRFRAME, data_path
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
-    from morph_core.airframe import load_airframe
+
     with kernels.forced(compiled):
-        return Plant(load_airframe(data_path(DEFAULT_AIRFRAME)),
-                     load_settings(data_path("noise_paper.toml") if noise else None).with_changes(seed=seed))
+        return Plant(
+            load_airframe(data_path(DEFAULT_AIRFRAME)),
+            load_settings(data_path("noise_paper.toml") if noise else None).with_changes(seed=seed),
+        )
 
 
 def _fly(ctl, plant, steps):
     from morph_core.simlink import ActuatorCommand
+
     rows = []
     for _ in range(steps):
         c = ctl.command(plant.state)
         refresh = getattr(ctl, "refresh", None)
         if refresh is not None:
             refresh()
-        plant.set_demand(ActuatorCommand(min(0.7, max(-0.7, c.elevator_rad)), min(100.0, max(0.0, c.throttle_pct)),
-                                         min(1.0, max(0.0, c.span_ratio))))
+        plant.set_demand(
+            ActuatorCommand(
+                min(0.7, max(-0.7, c.elevator_rad)),
+                min(100.0, max(0.0, c.throttle_pct)),
+                min(1.0, max(0.0, c.span_ratio)),
+            )
+        )
         plant.step()
         rows.append((*plant.state, plant.track_m, *vars(plant.applied).values()))
     return np.array(rows)
@@ -91,6 +106,7 @@ def test_the_switch_builds_the_numpy_path(monkeypatch, setup):
     assert not kernels.enabled()
     assert _plant(kernels.enabled())._compiled is None
     from autopilot.controllers.nash import OnlineNash, solve_nash
+
     assert OnlineNash().solver is solve_nash
     monkeypatch.setenv(kernels.ENV_VAR, "1")
     assert kernels.enabled() and _plant(True)._compiled is not None
@@ -99,9 +115,14 @@ def test_the_switch_builds_the_numpy_path(monkeypatch, setup):
 @pytest.mark.parametrize("noise", [False, True])
 def test_plant_step_is_bit_for_bit(noise):
     from morph_core.simlink import ActuatorCommand
+
     rng = np.random.default_rng(1)
-    commands = [ActuatorCommand(-0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(),
-                                0.2 + 0.5 * rng.standard_normal()) for _ in range(2000)]
+    commands = [
+        ActuatorCommand(
+            -0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(), 0.2 + 0.5 * rng.standard_normal()
+        )
+        for _ in range(2000)
+    ]
     runs = []
     for compiled in (False, True):
         plant = _plant(compiled, noise, seed=7)
@@ -109,8 +130,15 @@ def test_plant_step_is_bit_for_bit(noise):
         for cmd in commands:
             plant.set_demand(cmd)
             plant.step()
-            rows.append((*plant.state, plant.track_m, *vars(plant.applied).values(), *vars(plant.actuators).values(),
-                         *plant.sample().state))
+            rows.append(
+                (
+                    *plant.state,
+                    plant.track_m,
+                    *vars(plant.applied).values(),
+                    *vars(plant.actuators).values(),
+                    *plant.sample().state,
+                )
+            )
         runs.append(np.array(rows))
     assert np.array_equal(runs[0], runs[1])
 
@@ -118,11 +146,12 @@ def test_plant_step_is_bit_for_bit(noise):
 def test_plant_divergence_is_reported_alike():
     from morph_core.simlink import ActuatorCommand
     from sitl_plant.plant import PlantDiverged
+
     messages = []
     for compiled in (False, True):
         plant = _plant(compiled)
-        plant.state = (40.0, 0.1, -0.4, 0.0, 30.0)              # set from outside: the kernel must take it
-        plant.set_demand(ActuatorCommand(0.7, 0.0, 0.0))       # nose down, no throttle, 30 m up: it crashes
+        plant.state = (40.0, 0.1, -0.4, 0.0, 30.0)  # set from outside: the kernel must take it
+        plant.set_demand(ActuatorCommand(0.7, 0.0, 0.0))  # nose down, no throttle, 30 m up: it crashes
         with pytest.raises(PlantDiverged) as exc:
             for _ in range(2000):
                 plant.step()
@@ -133,6 +162,7 @@ def test_plant_divergence_is_reported_alike():
 @pytest.mark.parametrize("mode, rank", [("manifold", 1), ("paper", None)])
 def test_sdc_factorization_to_rounding(setup, flight_states, mode, rank):
     from autopilot.controllers.sdc import SdcModel
+
     trims, model = setup
     lin = trims.get(40.0, 5000.0, 0.2)
     models = []
@@ -155,9 +185,16 @@ def test_sdc_factorization_to_rounding(setup, flight_states, mode, rank):
 
 def test_tanh_within_two_ulp_of_the_c_library():
     from morph_core.kernels.fastmath import tanh_inplace
+
     rng = np.random.default_rng(2)
-    v = np.concatenate([rng.normal(0, 3, 200_000), rng.uniform(-0.7, 0.7, 100_000), rng.uniform(-45, 45, 50_000),
-                        [0.0, -0.0, 0.625, -0.625, np.nextafter(0.625, 0), 5e-324, 1e-300, 19.1, 40.0, 1e300]])
+    v = np.concatenate(
+        [
+            rng.normal(0, 3, 200_000),
+            rng.uniform(-0.7, 0.7, 100_000),
+            rng.uniform(-45, 45, 50_000),
+            [0.0, -0.0, 0.625, -0.625, np.nextafter(0.625, 0), 5e-324, 1e-300, 19.1, 40.0, 1e300],
+        ]
+    )
     out = v.copy()
     tanh_inplace(out, np.empty(v.size, dtype=np.int64))
     ref = np.array([math.tanh(t) for t in v])
@@ -171,6 +208,7 @@ def test_tanh_within_two_ulp_of_the_c_library():
 
 def test_eigenvalues_match_lapack():
     from morph_core.kernels.nash import max_real_eig
+
     rng = np.random.default_rng(3)
     work, wr, wi = np.zeros((6, 5)), np.zeros(5), np.zeros(5)
     for k in range(3000):
@@ -184,6 +222,7 @@ def test_nash_pair_to_rounding(setup, flight_states):
     from autopilot.controllers.csdre import GAME_Q, GAME_R
     from autopilot.controllers.nash import GameProblem, solve_nash, solve_nash_compiled
     from autopilot.controllers.sdc import SdcModel
+
     trims, model = setup
     lin = trims.get(40.0, 5000.0, 0.2)
     Q, R = np.diag(GAME_Q), np.diag(GAME_R)
@@ -202,13 +241,17 @@ def test_nash_pair_to_rounding(setup, flight_states):
                 c = solve_nash(problem, warm, eps=1e-10, newton=newton, max_iter=3)
                 d = solve_nash_compiled(problem, warm, eps=1e-10, newton=newton, max_iter=3)
                 for s, t in ((a, b), (c, d)):
-                    assert (s.status, s.iterations, s.newton_steps, s.cold_start) == \
-                        (t.status, t.iterations, t.newton_steps, t.cold_start)
+                    assert (s.status, s.iterations, s.newton_steps, s.cold_start) == (
+                        t.status,
+                        t.iterations,
+                        t.newton_steps,
+                        t.cold_start,
+                    )
                     for name in ("Pu", "Pa", "Ku", "Ka"):
                         u, v = getattr(s, name), getattr(t, name)
                         assert np.abs(u - v).max() <= 1e-10 * np.abs(u).max(), (mode, name)
                     assert abs(s.max_real_eig - t.max_real_eig) <= 1e-10 * abs(s.max_real_eig)
-                    if s.converged:     # residuals are themselves at rounding level: both small, not equal
+                    if s.converged:  # residuals are themselves at rounding level: both small, not equal
                         assert max(t.residual_u, t.residual_a) <= max(10 * s.residual_u, 10 * s.residual_a, 1e-12)
 
 
@@ -228,9 +271,10 @@ def test_whole_flight_to_rounding_and_each_path_repeats_exactly(setup, row):
     trims, model = setup
     runs = {}
     for compiled in (False, True, True):
-        runs.setdefault(compiled, []).append(_fly(_controller(row, trims, model, compiled), _plant(compiled, True, 3),
-                                                  2000))
-    assert np.array_equal(runs[True][0], runs[True][1])          # same seed, same truth log, bit for bit
+        runs.setdefault(compiled, []).append(
+            _fly(_controller(row, trims, model, compiled), _plant(compiled, True, 3), 2000)
+        )
+    assert np.array_equal(runs[True][0], runs[True][1])  # same seed, same truth log, bit for bit
     a, b = runs[False][0], runs[True][0]
     scale = np.abs(a).max(axis=0) + 1e-300
     assert (np.abs(a - b).max(axis=0) <= 1e-8 * scale).all()

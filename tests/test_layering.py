@@ -4,6 +4,7 @@ morph_core is shared by all and imports none of them; the plant knows only morph
 never imports the plant nor the ground tools (it must fly a plant it knows only through the sim link);
 the ground-station client speaks MAVLink with morph_core's codecs and never imports the autopilot.
 """
+
 from __future__ import annotations
 
 import ast
@@ -19,8 +20,11 @@ def imported(path: Path) -> set[str]:
     """The top-level packages of this project a file imports (absolute imports; relative ones stay inside)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-            [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+        names = (
+            [a.name for a in node.names]
+            if isinstance(node, ast.Import)
+            else ([node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+        )
         found |= {n.split(".")[0] for n in names if n.split(".")[0] in PACKAGES}
     return found
 
@@ -46,4 +50,4 @@ def test_a_package_imports_only_what_is_below_it(where, forbidden):
 
 def test_the_scan_sees_an_import():
     probe = ROOT / "gcs_tools" / "sitl" / "stack.py"
-    assert "autopilot" in imported(probe)          # the launcher resolves controller specs through the registry
+    assert "autopilot" in imported(probe)  # the launcher resolves controller specs through the registry

@@ -2,6 +2,7 @@
 
 Checked against geometry, finite differences and the model's own definitions, not stored numbers.
 """
+
 import math
 
 import numpy as np
@@ -19,8 +20,15 @@ X_TRIM = np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0])
 
 def states(n, seed):
     rng = np.random.default_rng(seed)
-    return np.column_stack([rng.uniform(32, 50, n), rng.uniform(0.0, 0.2, n), rng.uniform(-0.05, 0.3, n),
-                            rng.uniform(-0.1, 0.1, n), rng.uniform(4900, 5100, n)])
+    return np.column_stack(
+        [
+            rng.uniform(32, 50, n),
+            rng.uniform(0.0, 0.2, n),
+            rng.uniform(-0.05, 0.3, n),
+            rng.uniform(-0.1, 0.1, n),
+            rng.uniform(4900, 5100, n),
+        ]
+    )
 
 
 def synthetic(airframe, xi, n, seed):
@@ -33,10 +41,12 @@ def synthetic(airframe, xi, n, seed):
 def bundles(airframe):
     """(meta, arrays) of a short dynamic-rows training and of the paper preset."""
     data = [synthetic(airframe, xi, 500, i) for i, xi in enumerate(SPANS)]
-    dyn = export_arrays(train_daiml(data, DaimlConfig(iterations=40, K=64, B=64, classifier_iterations=20,
-                                                      polish_iterations=10)))
-    paper = export_arrays(train_daiml(data, DaimlConfig.preset("paper", iterations=20, K=64, B=64,
-                                                               classifier_iterations=10)))
+    dyn = export_arrays(
+        train_daiml(data, DaimlConfig(iterations=40, K=64, B=64, classifier_iterations=20, polish_iterations=10))
+    )
+    paper = export_arrays(
+        train_daiml(data, DaimlConfig.preset("paper", iterations=20, K=64, B=64, classifier_iterations=10))
+    )
     return dyn, paper
 
 
@@ -96,8 +106,13 @@ def test_span_derivative_and_state_jacobian_match_finite_differences(model):
     step = 1e-6 * model.x_std
     for xs in x:
         J = model.drift_jacobian(xs, 0.35)
-        fdj = np.column_stack([(model.drift(xs + step[j] * np.eye(5)[j], 0.35)
-                                - model.drift(xs - step[j] * np.eye(5)[j], 0.35)) / (2 * step[j]) for j in range(5)])
+        fdj = np.column_stack(
+            [
+                (model.drift(xs + step[j] * np.eye(5)[j], 0.35) - model.drift(xs - step[j] * np.eye(5)[j], 0.35))
+                / (2 * step[j])
+                for j in range(5)
+            ]
+        )
         assert np.max(np.abs(J - fdj)) < 1e-6 * np.max(np.abs(fdj))
 
 
@@ -112,9 +127,9 @@ def test_span_estimate_is_exact_on_the_models_own_drift_and_monotone(model):
     x = states(200, 4)
     grid = np.linspace(0.0, 1.0, 41)
     est = np.array([model.span_estimate(x, model.drift(x, xi)) for xi in grid])
-    assert np.allclose(est, grid, atol=1e-9)                    # any span, not only the trained six
+    assert np.allclose(est, grid, atol=1e-9)  # any span, not only the trained six
     one = np.array([model.span_estimate(x[0], model.drift(x[0], xi)) for xi in grid])
-    assert np.allclose(one, grid, atol=1e-8)                     # one state is enough
+    assert np.allclose(one, grid, atol=1e-8)  # one state is enough
     # continuous in a: along the segment between two coefficient vectors the estimate moves linearly
     a_lo, a_hi = model.a[1], model.a[4]
     path = [model.span_estimate(x, model.f(x, a_lo + t * (a_hi - a_lo))) for t in np.linspace(0, 1, 11)]
@@ -137,7 +152,7 @@ def test_adaptation_on_the_span_line_finds_an_unseen_span_from_few_samples(model
         a, xi = adapt_with_span(model, x[spread(1000, n)], y[spread(1000, n)])
         assert xi == pytest.approx(0.37, abs=1e-3)
         assert np.max(np.abs(model.f(x, a) - y)) < 1e-3 * np.max(np.abs(y))
-    a0, _ = adapt_with_span(model, np.zeros((0, 5)), np.zeros((0, 5)))        # no data: a point on the line
+    a0, _ = adapt_with_span(model, np.zeros((0, 5)), np.zeros((0, 5)))  # no data: a point on the line
     assert np.all(np.isfinite(a0))
 
 
@@ -162,7 +177,7 @@ def test_scores_report_every_case(model, airframe):
     s = r["spans"]["0.3"]
     assert [c["adapt_samples"] for c in s["by_samples"]] == [5, 10, 30, 100, 300]
     assert len(s["nrmse"]) == 5 and len(s["no_adaptation"]["nrmse"]) == 5
-    assert s["floor"]["nrmse"] == pytest.approx([0.0] * 5, abs=1e-12)      # y is the truth here
+    assert s["floor"]["nrmse"] == pytest.approx([0.0] * 5, abs=1e-12)  # y is the truth here
     assert set(s["span_estimate"]) >= {"projection", "classifier"} and r["learned_rows"] == [0, 1, 3]
     assert r["summary"]["adapted"]["max"] >= r["summary"]["adapted"]["mean"]
 
@@ -177,18 +192,21 @@ def test_older_bundle_without_a_layout_loads_as_the_papers_layout(bundles):
     assert m.drift(x, 0.2).shape == (3, 5)
 
 
-@pytest.mark.parametrize("layout, match", [
-    ({"version": 3, "learned_rows": [0, 1, 3], "features": 6}, "version 3.*regenerate it with: morph-gcs collect"),
-    ({"version": 2, "learned_rows": [0, 1], "features": 6}, "learned rows \\[0, 1\\]"),
-    ({"version": 2, "learned_rows": [3, 1, 0], "features": 6}, "learned rows"),
-    ({"version": 2, "learned_rows": [0, 1, 3, 7], "features": 6}, "learned rows"),
-    ({"version": 2, "learned_rows": "all", "features": 6}, "learned rows"),
-    ({"version": 2, "learned_rows": [0, 1, 3], "features": 5}, "5 features, phi has 10"),
-    ({"version": 2, "learned_rows": [0, 1, 3], "features": True}, "features"),
-    ({"version": 2, "learned_rows": [0, 1, 3], "features": 6, "span_map": "spline"}, "span map"),
-    ({"version": 2, "learned_rows": [0, 1, 2, 3, 4], "features": 10}, "shape"),
-    ("rows 0 1 3", "table"),
-])
+@pytest.mark.parametrize(
+    "layout, match",
+    [
+        ({"version": 3, "learned_rows": [0, 1, 3], "features": 6}, "version 3.*regenerate it with: morph-gcs collect"),
+        ({"version": 2, "learned_rows": [0, 1], "features": 6}, "learned rows \\[0, 1\\]"),
+        ({"version": 2, "learned_rows": [3, 1, 0], "features": 6}, "learned rows"),
+        ({"version": 2, "learned_rows": [0, 1, 3, 7], "features": 6}, "learned rows"),
+        ({"version": 2, "learned_rows": "all", "features": 6}, "learned rows"),
+        ({"version": 2, "learned_rows": [0, 1, 3], "features": 5}, "5 features, phi has 10"),
+        ({"version": 2, "learned_rows": [0, 1, 3], "features": True}, "features"),
+        ({"version": 2, "learned_rows": [0, 1, 3], "features": 6, "span_map": "spline"}, "span map"),
+        ({"version": 2, "learned_rows": [0, 1, 2, 3, 4], "features": 10}, "shape"),
+        ("rows 0 1 3", "table"),
+    ],
+)
 def test_unknown_row_layouts_are_refused_with_the_reason(bundles, layout, match):
     meta, arrays = bundles[0]
     with pytest.raises(BundleError, match=match):
@@ -205,10 +223,18 @@ def test_layoutless_bundle_must_be_the_paper_network(bundles):
 
 def test_hostile_arrays_are_refused(bundles):
     meta, arrays = bundles[0]
-    for name, value in (("xi", np.array([0.0, 0.0, 0.4, 0.6, 0.8, 1.0])), ("xi", np.array([0, .2, .4, .6, .8, 1.5])),
-                        ("norm.y_scale", np.array([1.0, -1.0, 1.0])), ("norm.y_scale", np.ones(5)),
-                        ("a", np.zeros((6, 25))), ("norm.x_std", np.zeros(5)), ("xi", np.array(0.5)),
-                        ("a", np.zeros(30)), ("xi", np.arange(6)), ("norm.x_mean", np.zeros((5, 1)))):
+    for name, value in (
+        ("xi", np.array([0.0, 0.0, 0.4, 0.6, 0.8, 1.0])),
+        ("xi", np.array([0, 0.2, 0.4, 0.6, 0.8, 1.5])),
+        ("norm.y_scale", np.array([1.0, -1.0, 1.0])),
+        ("norm.y_scale", np.ones(5)),
+        ("a", np.zeros((6, 25))),
+        ("norm.x_std", np.zeros(5)),
+        ("xi", np.array(0.5)),
+        ("a", np.zeros(30)),
+        ("xi", np.arange(6)),
+        ("norm.x_mean", np.zeros((5, 1))),
+    ):
         bad = {**arrays, name: value}
         with pytest.raises(BundleError):
             LearnedModel(meta, bad)

@@ -1,4 +1,5 @@
 """The learned model's own trim: an equilibrium of the model, its Jacobians, refusals with the reason."""
+
 from __future__ import annotations
 
 import math
@@ -65,7 +66,7 @@ def test_trim_is_an_equilibrium_of_the_learned_model(model, airframe):
         t = learned_trim_level(model, airframe, V, h, xi)
         r = residual(model, airframe, t)
         assert np.max(np.abs(r)) < 1e-9, r
-        assert t.theta_rad == t.alpha_rad and t.state[3] == 0.0           # level: gamma = 0, q = 0
+        assert t.theta_rad == t.alpha_rad and t.state[3] == 0.0  # level: gamma = 0, q = 0
         # on the aircraft it was trained on, the model trims where the file does, to its error
         a = linearize(airframe, V, h, xi).trim
         assert abs(t.alpha_rad - a.alpha_rad) < 2e-3 and abs(t.throttle_pct - a.throttle_pct) < 0.5
@@ -95,12 +96,15 @@ def test_a_different_aircraft_trims_elsewhere(model, airframe):
     assert dragged.throttle_pct - nominal.throttle_pct == pytest.approx(dthr, rel=0.1)
 
 
-@pytest.mark.parametrize("target, match", [
-    ((70.0, 8000.0, 0.2), "learned model has no level-flight trim"),     # far outside the data
-    ((40.0, 5000.0, math.nan), "must be finite"),
-    ((-1.0, 5000.0, 0.2), "airspeed must be positive"),
-    ((40.0, 5000.0, 1.5), "xi must be in"),
-])
+@pytest.mark.parametrize(
+    "target, match",
+    [
+        ((70.0, 8000.0, 0.2), "learned model has no level-flight trim"),  # far outside the data
+        ((40.0, 5000.0, math.nan), "must be finite"),
+        ((-1.0, 5000.0, 0.2), "airspeed must be positive"),
+        ((40.0, 5000.0, 1.5), "xi must be in"),
+    ],
+)
 def test_no_trim_is_refused_with_the_reason(model, airframe, target, match):
     with pytest.raises(TrimError, match=match):
         learned_linearize(model, airframe, *target)
@@ -109,14 +113,14 @@ def test_no_trim_is_refused_with_the_reason(model, airframe, target, match):
 def test_non_finite_model_is_no_trim(model, airframe):
     with pytest.raises(TrimError, match="no level-flight trim"):
         learned_trim_level(Shifted(model, nan_above=0.0), airframe, *TARGET)
-    with pytest.raises(TrimError, match="no level-flight trim"):     # a drag no throttle overcomes
+    with pytest.raises(TrimError, match="no level-flight trim"):  # a drag no throttle overcomes
         learned_trim_level(Shifted(model, dv=30.0), airframe, *TARGET)
 
 
 def test_caches_share_one_interface(model, airframe):
     for src in (TrimCache(airframe), LearnedTrimCache(model, airframe)):
         assert isinstance(src, TrimSource)
-        assert src.get(*TARGET) is src.get(40.001, 5000.001, 0.2)        # cached on the rounded target
+        assert src.get(*TARGET) is src.get(40.001, 5000.001, 0.2)  # cached on the rounded target
     af = TrimCache(airframe)
     assert af.with_model(model) is af
     other = LearnedTrimCache(model, airframe).with_model(Shifted(model, dv=0.3))
@@ -144,7 +148,7 @@ def test_vehicle_refuses_a_target_the_learned_model_cannot_trim(tmp_path, airfra
     x_e = np.array(v.controller.trim.state)
     bad = v.set_target(FlightTarget(70.0, 8000.0))
     assert not bad.ok and "learned model has no level-flight trim" in bad.reason
-    assert v.target == FlightTarget(40.0, 5000.0)                       # the old target is kept
+    assert v.target == FlightTarget(40.0, 5000.0)  # the old target is kept
     cmd = v.controller.command(x_e)
     assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
 
@@ -163,7 +167,7 @@ def test_model_update_without_a_trim_here_is_refused(tmp_path, airframe, model, 
     assert v.set_target(FlightTarget(40.0, 5000.0)).ok
     trim, sdc = v.controller.trim, getattr(v.controller, "sdc", None)
     assert not v.set_model(untrimmable)
-    assert v.model is model and v.controller.trim == trim             # the old model keeps flying
+    assert v.model is model and v.controller.trim == trim  # the old model keeps flying
     if sdc is not None:
         assert v.controller.sdc is sdc
     assert any("model unusable" in s and "no level-flight trim" in s for s in said.texts())
@@ -175,17 +179,17 @@ def test_trim_source_parameter(tmp_path, airframe, model):
     trims = TrimCache(airframe)
     p = ParamStore(tmp_path / "p.json")
     p.set("CTRL_TYPE", CONTROLLERS.index("csdre_manifold"))
-    assert build_controller(p, trims, model).trims.kind == "learned"        # the default
+    assert build_controller(p, trims, model).trims.kind == "learned"  # the default
     p.set("TRIM_SRC", 0)
     assert build_controller(p, trims, model).trims is trims
     p.set("CTRL_TYPE", CONTROLLERS.index("adp"))
     p.set("TRIM_SRC", 1)
-    p.set("ADP_MODEL", 0)                                                   # the airframe model: its trim
+    p.set("ADP_MODEL", 0)  # the airframe model: its trim
     assert build_controller(p, trims, model).trims is trims
     p.set("CTRL_TYPE", CONTROLLERS.index("lqr_span_input"))
     assert build_controller(p, trims, model).trims is trims
     p.set("CTRL_TYPE", CONTROLLERS.index("lqr_learned"))
     p.set("TRIM_SRC", 0)
-    assert build_controller(p, trims, model).trims.kind == "learned"        # what it is
+    assert build_controller(p, trims, model).trims.kind == "learned"  # what it is
     with pytest.raises(Exception, match="needs a learned model"):
         build_controller(p, trims, None)

@@ -1,4 +1,5 @@
 """DAIML numerics and model bundles (paper Algorithm 1; DESIGN section 5)."""
+
 import io
 import math
 import pickle
@@ -8,8 +9,16 @@ import pytest
 import torch
 
 from autopilot.learning.bundle import BundleError, pack_bundle, read_bundle, unpack_bundle
-from autopilot.learning.daiml import (DaimlConfig, a_from_W, adapt, export_arrays, mlp, spectral_clip_,
-                                      train_daiml, PHI_SIZES)
+from autopilot.learning.daiml import (
+    PHI_SIZES,
+    DaimlConfig,
+    a_from_W,
+    adapt,
+    export_arrays,
+    mlp,
+    spectral_clip_,
+    train_daiml,
+)
 from autopilot.learning.model import LearnedModel
 from morph_core.longitudinal import drift
 
@@ -19,8 +28,15 @@ SPANS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 def synthetic(airframe, xi, n, seed):
     """States scattered around the envelope and the exact drift y = f_n(x, xi) plus small noise."""
     rng = np.random.default_rng(seed)
-    x = np.column_stack([rng.uniform(32, 50, n), rng.uniform(0.0, 0.2, n), rng.uniform(-0.05, 0.3, n),
-                         rng.uniform(-0.1, 0.1, n), rng.uniform(4900, 5100, n)])
+    x = np.column_stack(
+        [
+            rng.uniform(32, 50, n),
+            rng.uniform(0.0, 0.2, n),
+            rng.uniform(-0.05, 0.3, n),
+            rng.uniform(-0.1, 0.1, n),
+            rng.uniform(4900, 5100, n),
+        ]
+    )
     y = np.array([drift(airframe, xs, xi) for xs in x]) + 1e-4 * rng.standard_normal((n, 5))
     return {"x": x, "y": y, "xi": xi}
 
@@ -39,20 +55,26 @@ def test_block_least_squares_equals_the_full_25_unknown_solve():
 
 def test_gamma_cap():
     rng = np.random.default_rng(1)
-    W = adapt(torch.tensor(rng.standard_normal((30, 5))), torch.tensor(100 * rng.standard_normal((30, 5))),
-              ridge=1e-6, gamma=10.0)
+    W = adapt(
+        torch.tensor(rng.standard_normal((30, 5))),
+        torch.tensor(100 * rng.standard_normal((30, 5))),
+        ridge=1e-6,
+        gamma=10.0,
+    )
     assert torch.linalg.norm(W) <= 10.0 + 1e-9
 
 
 def test_spectral_bound_and_gamma_hold_after_every_step(airframe):
     data = [synthetic(airframe, xi, 600, i) for i, xi in enumerate(SPANS)]
     # the bound holds through both phases: the Adam steps and the L-BFGS polish
-    cfg = DaimlConfig(iterations=30, K=64, B=64, classifier_iterations=0, spectral_bound=1.5, gamma=10.0,
-                      polish_iterations=20)
+    cfg = DaimlConfig(
+        iterations=30, K=64, B=64, classifier_iterations=0, spectral_bound=1.5, gamma=10.0, polish_iterations=20
+    )
     seen = []
 
     def check(it, total, mse, ce):
         seen.append(it)
+
     res = train_daiml(data, cfg, progress=check)
     for m in res.phi.modules():
         if isinstance(m, torch.nn.Linear):
@@ -65,13 +87,16 @@ def test_spectral_bound_and_gamma_hold_after_every_step(airframe):
             for p in net.parameters():
                 p.add_(torch.randn_like(p))
         spectral_clip_(net, 1.5)
-        assert all(torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 * (1 + 1e-7)
-                   for m in net.modules() if isinstance(m, torch.nn.Linear))
+        assert all(
+            torch.linalg.matrix_norm(m.weight, ord=2) <= 1.5 * (1 + 1e-7)
+            for m in net.modules()
+            if isinstance(m, torch.nn.Linear)
+        )
 
 
 def nrmse(model, a, d):
     err = model.f(d["x"], a) - d["y"]
-    return np.sqrt((err ** 2).mean(0)) / d["y"].std(0)
+    return np.sqrt((err**2).mean(0)) / d["y"].std(0)
 
 
 def test_a_short_training_lowers_the_held_out_error(airframe):
@@ -156,8 +181,9 @@ def test_the_lbfgs_polish_lowers_the_held_out_error(airframe):
     held = [synthetic(airframe, xi, 400, 100 + i) for i, xi in enumerate(SPANS)]
     errs = []
     for polish in (0, 60):
-        res = train_daiml(train, DaimlConfig(iterations=300, K=128, B=128, classifier_iterations=0,
-                                             polish_iterations=polish))
+        res = train_daiml(
+            train, DaimlConfig(iterations=300, K=128, B=128, classifier_iterations=0, polish_iterations=polish)
+        )
         m = LearnedModel(*export_arrays(res))
         errs.append(np.mean([nrmse(m, res.a[k], held[k])[[0, 1, 3]].mean() for k in range(6)]))
         assert res.history[-1].get("polish_iterations", 0) == polish

@@ -1,5 +1,6 @@
 """The learning loop: validation of model updates, the learner's buffers and adaptation, and the
 whole loop over zenoh between live processes (autopilot, plant, learner) on free loopback ports."""
+
 from __future__ import annotations
 
 import json
@@ -12,6 +13,7 @@ import pytest
 import zenoh
 
 from autopilot import DEFAULT_AIRFRAME, data_path
+from autopilot.controllers import FlightTarget
 from autopilot.controllers.lqr import LqrFixedSpan
 from autopilot.flightlog import COLUMNS, flight_row, load_flight_log
 from autopilot.learning.bundle import pack_bundle, unpack_bundle
@@ -21,7 +23,6 @@ from autopilot.learning.learner import Learner, LearnerConfig, SpanBuffers
 from autopilot.learning.model import LearnedModel
 from autopilot.model_link import ModelValidator
 from autopilot.trim_cache import TrimCache
-from autopilot.controllers import FlightTarget
 from morph_core.airframe import load_airframe
 from morph_core.simlink import ActuatorCommand
 from sitl_plant.plant import Plant
@@ -60,7 +61,7 @@ def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[st
         rows.append(flight_row(s, cmd))
         plant.set_demand(cmd)
         plant.step()
-    data = np.array(rows[1:])          # the first sample has no actuator position yet
+    data = np.array(rows[1:])  # the first sample has no actuator position yet
     return {c: data[:, i] for i, c in enumerate(COLUMNS)}
 
 
@@ -76,6 +77,7 @@ def scrambled(meta, arrays, factor=3.0) -> bytes:
 
 
 # --- validation ----------------------------------------------------------------
+
 
 def test_validator_rejects_bad_bundles_with_a_reason(design, shipped, flight):
     blob, meta, arrays, model = shipped
@@ -120,6 +122,7 @@ def test_validator_requires_the_signature_when_a_key_is_set(design, shipped, fli
 
 # --- learner -----------------------------------------------------------------------
 
+
 def test_span_buffers_bin_cap_and_survive_a_restart(tmp_path, flight):
     bins = np.array([0.0, 0.2, 0.4])
     b = SpanBuffers(bins, capacity=1000, directory=tmp_path)
@@ -137,9 +140,9 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
     proposals = []
     for i in range(0, 2000, 100):
-        proposals += learner.add_batch({k: v[i:i + 100] for k, v in flight.items()})
+        proposals += learner.add_batch({k: v[i : i + 100] for k, v in flight.items()})
     assert len(proposals) == 2 and learner.adaptations == 2
-    later = {k: v[2000:] for k, v in flight.items()}           # data the adaptation never saw
+    later = {k: v[2000:] for k, v in flight.items()}  # data the adaptation never saw
     verdict = ModelValidator(design, min_samples=500).check(proposals[-1], model, later, armed=True)
     assert verdict.accepted, verdict.reason
     assert verdict.metrics["candidate_error"] < verdict.metrics["current_error"]
@@ -159,7 +162,7 @@ def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_n
     old = {k: v for k, v in flight.items() if not k.startswith("accel_")}
     proposals = []
     for i in range(0, 2000, 100):
-        proposals += learner.add_batch({k: v[i:i + 100] for k, v in old.items()})
+        proposals += learner.add_batch({k: v[i : i + 100] for k, v in old.items()})
     assert len(proposals) == 2
     cols = learner.buffers.columns(int(np.argmin(abs(model.xi - 0.2))))
     assert "accel_x_m_s2" not in cols and len(cols["time_s"]) == 2000
@@ -171,8 +174,9 @@ def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_n
 
 def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, flight, airframe):
     _, meta, arrays, model = shipped
-    learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(retrain_min_samples=500,
-                                                                          classifier_iterations=5))
+    learner = Learner(
+        design, (meta, arrays, model.digest), LearnerConfig(retrain_min_samples=500, classifier_iterations=5)
+    )
     learner.add_batch(flight)
     with pytest.raises(Exception, match="two spans"):
         learner.retrain(iterations=3)
@@ -184,6 +188,7 @@ def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, fl
 
 # --- the live loop --------------------------------------------------------------------
 
+
 class Bus:
     """A test's own zenoh session on the autopilot's endpoint, collecting model verdicts."""
 
@@ -191,8 +196,9 @@ class Bus:
         self.session = zenoh.open(zenoh_config(connect=tuple(locators)))
         self.keys = Keys(1)
         self.status: list[dict] = []
-        self._sub = self.session.declare_subscriber(self.keys.model_status,
-                                                    lambda s: self.status.append(json.loads(s.payload.to_string())))
+        self._sub = self.session.declare_subscriber(
+            self.keys.model_status, lambda s: self.status.append(json.loads(s.payload.to_string()))
+        )
 
     def query(self, key: str, timeout_s: float = 3.0):
         q = self.session.declare_querier(key, timeout=timeout_s)
@@ -231,6 +237,7 @@ def wait_for(predicate, timeout_s=10.0, poll_s=0.05):
 def loop(tmp_path):
     from gcs_tools import Sitl
     from gcs_tools.sitl.launch import LearnerProcess
+
     log_path = tmp_path / "flight.csv"
     sitl = Sitl(autopilot_args=["--flight-log", str(log_path)])
     started = []
@@ -258,15 +265,18 @@ def test_flight_data_reaches_the_learner_and_updates_swap_without_a_missed_step(
     assert wait_for(lambda: bus.learner_status().get("batches", 0) >= 20, 30), "no flight data at the learner"
     assert wait_for(lambda: any(s["accepted"] for s in bus.status), 60), f"no update accepted: {bus.status}"
     accepted = next(s for s in bus.status if s["accepted"])
-    assert unpack_bundle(bus.query(bus.keys.model_current))[2] != default_digest(), \
+    assert unpack_bundle(bus.query(bus.keys.model_current))[2] != default_digest(), (
         "model/current still serves the initial model"
+    )
     sitl.client.disarm(force=True)
     sitl.autopilot.stop()
     t = load_flight_log(log_path)["time_s"]
     assert 0 < accepted["step"] < len(t)
     steps = np.diff(t)
     # every physics step got its command, before, at and after the swap
-    assert np.allclose(steps, 0.01, atol=1e-6), f"gaps in the control record at {np.flatnonzero(abs(steps - 0.01) > 1e-6)}"
+    assert np.allclose(steps, 0.01, atol=1e-6), (
+        f"gaps in the control record at {np.flatnonzero(abs(steps - 0.01) > 1e-6)}"
+    )
     assert (sitl.state_dir / "model.morph").exists()
 
 
@@ -316,7 +326,9 @@ def test_killing_and_restarting_the_learner_does_not_disturb_the_autopilot(loop)
     second = learner()
     assert "the vehicle's" in second.banner
     assert sitl.client.wait_statustext("learner connected", LEARNER_START_S)
-    assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S), "data stopped after the restart"
+    assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S), (
+        "data stopped after the restart"
+    )
     assert sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms > t0
     assert sitl.client.wait_heartbeat().base_mode & 128
 
@@ -327,6 +339,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
     from gcs_tools import Sitl
     from gcs_tools.cli import main as gcs
     from gcs_tools.sitl.launch import LearnerProcess
+
     with zenoh.open(zenoh_config(mode="router")) as router:
         endpoint = listening_locators(router)[0]
         sitl = Sitl(autopilot_args=["--zenoh-connect", endpoint])
@@ -355,6 +368,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
 
 def test_an_update_the_vehicle_cannot_fly_is_rolled_back(tmp_path, design, shipped):
     from autopilot.model_link import ModelLink, Verdict
+
     blob, meta, arrays, model = shipped
     new_blob = pack_bundle({**meta, "note": "new"}, arrays)
     new_model = LearnedModel(*unpack_bundle(new_blob))

@@ -1,16 +1,17 @@
 """Data campaign -> dataset -> training -> bundle -> evaluation, through the real SITL and CLIs."""
+
 import json
 
 import numpy as np
 import pytest
-
-pytestmark = pytest.mark.slow          # a two-span campaign in SITL and two short trainings: about a minute
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.learning.dataset import DatasetError, load_dataset, samples_from_flight
 from gcs_tools.cli import main
 from morph_core.airframe import load_airframe
 from morph_core.longitudinal import control_matrix, drift
+
+pytestmark = pytest.mark.slow  # a two-span campaign in SITL and two short trainings: about a minute
 
 
 @pytest.fixture(scope="module")
@@ -25,15 +26,20 @@ def test_samples_recover_the_drift_from_a_known_trajectory():
     af = load_airframe(data_path(DEFAULT_AIRFRAME))
     from morph_core.longitudinal import derivatives
     from sitl_plant.plant import rk4_step
+
     x, t, rows = (40.0, 0.1257, 0.1257, 0.0, 5000.0), 0.0, []
-    for k in range(600):
+    for _k in range(600):
         u = (-0.289 + 0.02 * np.sin(0.7 * t), 42.6 + 5 * np.sin(0.3 * t))
-        x = rk4_step(lambda y: derivatives(af, y, *u, 0.4), x, 0.01)
+        x = rk4_step(lambda y, u=u: derivatives(af, y, *u, 0.4), x, 0.01)
         t += 0.01
         rows.append((t, *x, *u, 0.4))
     a = np.array(rows)
-    cols = dict(zip(("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
-                     "elevator_rad", "throttle_pct", "span"), a.T))
+    cols = dict(
+        zip(
+            ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m", "elevator_rad", "throttle_pct", "span"),
+            a.T,
+        )
+    )
     s = samples_from_flight(cols, af)
     truth = np.array([drift(af, xs, 0.4) for xs in s["x"]])
     assert np.max(np.abs(s["y"] - truth), axis=0) == pytest.approx(np.zeros(5), abs=2e-3)
@@ -45,16 +51,16 @@ def test_collect_writes_a_dataset_and_resumes(dataset, capsys):
     spans = load_dataset(dataset)
     assert [d["xi"] for d in spans] == [0.2, 0.8]
     for d in spans:
-        assert d["x"].shape[1] == 5 and len(d["t"]) > 2000   # of 6000 steps; those near input steps dropped
-        assert np.allclose(d["xi_actual"], d["xi"])          # the plant held the span
+        assert d["x"].shape[1] == 5 and len(d["t"]) > 2000  # of 6000 steps; those near input steps dropped
+        assert np.allclose(d["xi_actual"], d["xi"])  # the plant held the span
         assert d["x"][:, 0].max() - d["x"][:, 0].min() > 3.0  # a spread of airspeeds, not one trim
-    assert main(["collect", "--out", str(dataset), "--minutes-per-span", "1", "--spans", "0.2,0.8",
-                 "--seed", "3"]) == 0
+    assert main(["collect", "--out", str(dataset), "--minutes-per-span", "1", "--spans", "0.2,0.8", "--seed", "3"]) == 0
     assert capsys.readouterr().out.count("already recorded") == 2
 
 
 def test_altered_dataset_is_refused(dataset, tmp_path):
     import shutil
+
     copy = tmp_path / "copy"
     shutil.copytree(dataset, copy)
     f = next(copy.glob("span_0.8.npz"))
@@ -67,9 +73,29 @@ def test_altered_dataset_is_refused(dataset, tmp_path):
 
 def test_train_then_evaluate(dataset, tmp_path, capsys):
     bundle, report = tmp_path / "m.morph", tmp_path / "report"
-    assert main(["train", "--data", str(dataset), "--out", str(bundle), "--report", str(report),
-                 "--iterations", "60", "--classifier-iterations", "30", "--polish", "20", "--compare",
-                 "--test-data", str(dataset)]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(dataset),
+                "--out",
+                str(bundle),
+                "--report",
+                str(report),
+                "--iterations",
+                "60",
+                "--classifier-iterations",
+                "30",
+                "--polish",
+                "20",
+                "--compare",
+                "--test-data",
+                str(dataset),
+            ]
+        )
+        == 0
+    )
     rep = json.loads((report / "report.json").read_text())
     assert set(rep["held_out"]["spans"]) == {"0.2", "0.8"}
     for name in ("paper_preset", "alpha_0", "plain_f_of_x"):
@@ -101,6 +127,7 @@ def test_train_then_evaluate(dataset, tmp_path, capsys):
 def test_the_shipped_bundle_loads_and_scores(dataset, capsys):
     from autopilot.learning.defaults import default_bundle_path
     from autopilot.learning.model import LearnedModel
+
     model = LearnedModel.from_file(default_bundle_path())
     assert model.learned_rows == (0, 1, 3) and model.p == 10 and model.a.shape == (6, 30)
     assert list(model.xi) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
@@ -120,7 +147,9 @@ def test_the_shipped_bundle_loads_and_scores(dataset, capsys):
 
 def test_atomic_writes_keep_normal_permissions(tmp_path):
     import os
+
     from morph_core.atomic import write_atomic
+
     p = tmp_path / "f.bin"
     write_atomic(p, b"x")
     umask = os.umask(0)

@@ -1,5 +1,6 @@
 """The measured drift y: from the body specific force (V', alpha') and the derivative, against the truth;
 flight logs and datasets that keep (or predate) the specific-force columns; hostile dataset files."""
+
 import io
 import json
 import math
@@ -12,8 +13,15 @@ from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import FlightTarget
 from autopilot.controllers.lqr import LqrFixedSpan
 from autopilot.flightlog import COLUMNS, REQUIRED_COLUMNS, FlightLog, flight_row, load_flight_log
-from autopilot.learning.dataset import (DatasetError, derivative_from_specific_force, load_dataset,
-                                        measurement_notice, measurement_of, samples_from_flight, save_span)
+from autopilot.learning.dataset import (
+    DatasetError,
+    derivative_from_specific_force,
+    load_dataset,
+    measurement_notice,
+    measurement_of,
+    samples_from_flight,
+    save_span,
+)
 from autopilot.trim_cache import TrimCache
 from gcs_tools.cli import main as gcs
 from morph_core.airframe import load_airframe
@@ -35,8 +43,13 @@ def test_specific_force_identities_give_the_equations_of_motion(airframe):
     """Body axes, z down: the two rows recovered from (a_x, a_z) are eq. (1)'s V' and alpha'."""
     rng = np.random.default_rng(0)
     for _ in range(50):
-        x = (rng.uniform(30, 55), rng.uniform(-0.1, 0.2), rng.uniform(-0.2, 0.3), rng.uniform(-0.2, 0.2),
-             rng.uniform(4800, 5200))
+        x = (
+            rng.uniform(30, 55),
+            rng.uniform(-0.1, 0.2),
+            rng.uniform(-0.2, 0.3),
+            rng.uniform(-0.2, 0.2),
+            rng.uniform(4800, 5200),
+        )
         de, dt, xi = rng.uniform(-0.7, 0.7), rng.uniform(0, 100), rng.uniform(0, 1)
         ax, _, az = specific_force_body(airframe, x, de, dt, xi)
         got = derivative_from_specific_force(airframe, np.array([x]), np.array([[ax, az]]))[0]
@@ -65,7 +78,7 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
             ctl.set_target(FlightTarget(rng.uniform(36, 48), rng.uniform(4950, 5050), SPAN))
         c = ctl.command(step.state)
         cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], SPAN)
-        if k:                                    # the first sample has no actuator position yet
+        if k:  # the first sample has no actuator position yet
             rows.append(flight_row(step, cmd))
             if log is not None:
                 log.record(step, cmd)
@@ -90,7 +103,7 @@ def test_y_from_the_specific_force_matches_the_truth_drift(airframe, design):
     # the 1 mG accelerometer quantum against the 1 cm/s airspeed quantum through the derivative
     assert sf[0] < 0.006 and sf[0] < deriv[0] / 5, (sf, deriv)
     assert sf[1] < 0.003 and sf[3] < 0.002 and sf[2] < 1e-3 and sf[4] < 1e-3, sf
-    assert np.array_equal(sf[2:], deriv[2:])           # theta', q', h' come from the derivative either way
+    assert np.array_equal(sf[2:], deriv[2:])  # theta', q', h' come from the derivative either way
 
 
 def test_with_sensor_noise_the_specific_force_still_measures_v_and_alpha(airframe, design):
@@ -98,8 +111,8 @@ def test_with_sensor_noise_the_specific_force_still_measures_v_and_alpha(airfram
     sf, deriv = errors(airframe, cols, truth, "specific_force"), errors(airframe, cols, truth, "derivative")
     # the accelerometer itself is noise-free here; the noisy alpha, V, q enter only through the identities
     assert sf[0] < 0.03 and sf[1] < 0.04, sf
-    assert sf[0] < deriv[0] / 10 and sf[1] < deriv[1] / 4, (sf, deriv)   # differentiated noise: why not
-    assert sf[3] < 0.06, sf                                  # q' from the derivative of a noisy gyro
+    assert sf[0] < deriv[0] / 10 and sf[1] < deriv[1] / 4, (sf, deriv)  # differentiated noise: why not
+    assert sf[3] < 0.06, sf  # q' from the derivative of a noisy gyro
 
 
 def test_flight_logs_keep_the_specific_force_and_older_logs_still_load(airframe, design, tmp_path):
@@ -110,8 +123,13 @@ def test_flight_logs_keep_the_specific_force_and_older_logs_still_load(airframe,
         back = load_flight_log(tmp_path / f"f.{suffix}")
         assert set(back) == set(COLUMNS) and np.allclose(back["accel_z_m_s2"], cols["accel_z_m_s2"])
     old = tmp_path / "old.csv"
-    np.savetxt(old, np.column_stack([cols[c] for c in REQUIRED_COLUMNS]), delimiter=",",
-               header=",".join(REQUIRED_COLUMNS), comments="")
+    np.savetxt(
+        old,
+        np.column_stack([cols[c] for c in REQUIRED_COLUMNS]),
+        delimiter=",",
+        header=",".join(REQUIRED_COLUMNS),
+        comments="",
+    )
     back = load_flight_log(old)
     assert set(back) == set(REQUIRED_COLUMNS) and measurement_of(back) == "derivative"
     assert samples_from_flight(back, airframe)["y"].shape[1] == 5
@@ -127,11 +145,11 @@ def test_segments_that_keep_no_sample_are_skipped(airframe, design):
     'einstein sum subscripts' failure) still gives the samples of the other segments."""
     cols, _ = recorded_flight(airframe, design, steps=400)
     cols = {k: v.copy() for k, v in cols.items()}
-    cols["elevator_rad"][:150] += np.where(np.arange(150) % 4 < 2, 0.05, -0.05)   # a step every 2 samples
-    cols["time_s"][150:] += 5.0                                                   # a gap: two segments
+    cols["elevator_rad"][:150] += np.where(np.arange(150) % 4 < 2, 0.05, -0.05)  # a step every 2 samples
+    cols["time_s"][150:] += 5.0  # a gap: two segments
     s = samples_from_flight(cols, airframe)
     assert len(s["t"]) > 100 and s["t"].min() > 5.0
-    one = {k: v[300:300 + 23].copy() for k, v in cols.items()}     # the shortest usable segment (window + 2)
+    one = {k: v[300 : 300 + 23].copy() for k, v in cols.items()}  # the shortest usable segment (window + 2)
     one["elevator_rad"][:] = one["elevator_rad"][0]
     one["throttle_pct"][:] = one["throttle_pct"][0]
     assert len(samples_from_flight(one, airframe)["t"]) == 2
@@ -149,7 +167,7 @@ def write_dataset(directory, airframe, design, fmt=2):
     if fmt == 1:
         s.pop("specific_force", None)
     save_span(directory, SPAN, s, {"minutes": 0.1, "seed": 3}, meas)
-    if fmt == 1:          # what a campaign recorded before the accelerometer columns looks like
+    if fmt == 1:  # what a campaign recorded before the accelerometer columns looks like
         meta = json.loads((directory / "dataset.json").read_text())
         meta["format"] = 1
         for e in meta["spans"].values():
@@ -185,6 +203,7 @@ def _npz(arrays) -> bytes:
 
 def _replace_span(d, arrays):
     import hashlib
+
     blob = _npz(arrays) if isinstance(arrays, dict) else arrays
     meta = json.loads((d / "dataset.json").read_text())
     entry = next(iter(meta["spans"].values()))
@@ -209,10 +228,12 @@ CASES = {
     "not_utf8": lambda d: (d / "dataset.json").write_bytes(b"\xff\xfe\x00"),
     "wrong_format": lambda d: _edit_meta(d, lambda m: m.update(format=7)),
     "nan_span": lambda d: (d / "dataset.json").write_text(
-        (d / "dataset.json").read_text().replace('"xi": 0.4', '"xi": NaN')),
+        (d / "dataset.json").read_text().replace('"xi": 0.4', '"xi": NaN')
+    ),
     "string_span": lambda d: _edit_meta(d, lambda m: next(iter(m["spans"].values())).update(xi="0.4")),
-    "unknown_measurement": lambda d: _edit_meta(d, lambda m: next(iter(m["spans"].values())).update(
-        measurement="psychic")),
+    "unknown_measurement": lambda d: _edit_meta(
+        d, lambda m: next(iter(m["spans"].values())).update(measurement="psychic")
+    ),
     "missing_file": lambda d: next(d.glob("span_*.npz")).unlink(),
     "truncated_npz": lambda d: _replace_span(d, next(d.glob("span_*.npz")).read_bytes()[:300]),
     "pickled_npz": lambda d: _replace_span(d, {**_span_arrays(d), "t": np.array([object()] * 3, dtype=object)}),
@@ -240,9 +261,17 @@ def test_bad_number_from_the_link_is_dropped_not_raised(airframe):
     n = 300
     cols = {c: np.zeros(n) for c in COLUMNS}
     cols["time_s"] = np.arange(n) * 0.01
-    cols.update(V_m_s=np.full(n, 40.0), alpha_rad=np.full(n, 0.12), theta_rad=np.full(n, 0.12), alt_m=np.full(n, 5e3),
-                throttle_pct=np.full(n, 42.0), elevator_rad=np.full(n, -0.29), span=np.full(n, 0.2),
-                accel_x_m_s2=rng.normal(0, 0.1, n), accel_z_m_s2=np.full(n, -9.8))
+    cols.update(
+        V_m_s=np.full(n, 40.0),
+        alpha_rad=np.full(n, 0.12),
+        theta_rad=np.full(n, 0.12),
+        alt_m=np.full(n, 5e3),
+        throttle_pct=np.full(n, 42.0),
+        elevator_rad=np.full(n, -0.29),
+        span=np.full(n, 0.2),
+        accel_x_m_s2=rng.normal(0, 0.1, n),
+        accel_z_m_s2=np.full(n, -9.8),
+    )
     for c, v in (("V_m_s", math.nan), ("accel_z_m_s2", math.inf), ("q_rad_s", -math.inf)):
         cols[c][100] = v
     s = samples_from_flight(cols, airframe)

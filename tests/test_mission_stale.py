@@ -12,6 +12,7 @@ The same undoing from one ground station alone, on a lossy link: a CLEAR_ALL re-
 the way, delayed past the upload that followed. The vehicle drops it now: it was numbered before frames
 already acted on (:class:`autopilot.gcs.mission_service.FrameOrder`).
 """
+
 from __future__ import annotations
 
 import json
@@ -37,10 +38,12 @@ TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--alti
 
 def flown_mission(loiter_s: float) -> list[MissionItem]:
     """Home, DO_CHANGE_SPEED 45, a waypoint 300 m north at +40 m, NAV_LOITER_TIME: the mission it happened to."""
-    return [MissionItem(0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, current=1, x=473977420, y=85455940, z=5000.0),
-            MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=45.0, param3=-1),
-            MissionItem(2, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_WAYPOINT, x=474004400, y=85455940, z=40.0),
-            MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=loiter_s)]
+    return [
+        MissionItem(0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, current=1, x=473977420, y=85455940, z=5000.0),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=45.0, param3=-1),
+        MissionItem(2, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_NAV_WAYPOINT, x=474004400, y=85455940, z=40.0),
+        MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=loiter_s),
+    ]
 
 
 def free_port() -> int:
@@ -51,12 +54,25 @@ def free_port() -> int:
 
 def test_a_second_ground_station_on_fly_s_port_cannot_clear_its_flight(sitl, tmp_path, capsys):
     port = free_port()
-    s = sitl("--gcs", f"udpout:127.0.0.1:{port}", plant_args=TRIMMED)     # as sitl's default 14540 output
+    s = sitl("--gcs", f"udpout:127.0.0.1:{port}", plant_args=TRIMMED)  # as sitl's default 14540 output
     path = save_mission(flown_mission(loiter_s=60.0), tmp_path / "m.waypoints")
     summary = tmp_path / "summary.json"
-    fly = subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "--connect", f"udpin:127.0.0.1:{port}", "fly",
-                            str(path), "--json", str(summary)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
+    fly = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gcs_tools.cli",
+            "--connect",
+            f"udpin:127.0.0.1:{port}",
+            "fly",
+            str(path),
+            "--json",
+            str(summary),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert until_line(fly, "armed in AUTO")
         # a bare command of another job, on the same default port
@@ -102,19 +118,24 @@ def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_uplo
     stats = tmp_path / "autopilot.json"
     s = sitl("--gcs", "udpin:127.0.0.1:0", "--stats-json", str(stats), plant_args=TRIMMED)
     rule = LateClear()
-    hogs = cpu_hogs(1)                          # loaded: the verdict must not depend on it
+    hogs = cpu_hogs(1)  # loaded: the verdict must not depend on it
     try:
-        with ImpairedLink(s.autopilot.listening_port(), Impairment(loss=0.05, duplicate=0.05, reorder=0.05,
-                                                                   delay_s=0.02, seed=5), rule=rule) as radio, \
-                GcsClient(f"udpout:127.0.0.1:{radio.port}", lost_after_s=LOST_AFTER_S) as g:
+        with (
+            ImpairedLink(
+                s.autopilot.listening_port(),
+                Impairment(loss=0.05, duplicate=0.05, reorder=0.05, delay_s=0.02, seed=5),
+                rule=rule,
+            ) as radio,
+            GcsClient(f"udpout:127.0.0.1:{radio.port}", lost_after_s=LOST_AFTER_S) as g,
+        ):
             g.wait_ready(10.0)
-            g.mission_clear(retries=8)          # ACK lost, re-sent (parked), re-sent again: acknowledged
+            g.mission_clear(retries=8)  # ACK lost, re-sent (parked), re-sent again: acknowledged
             assert rule.clears >= 3 and len(radio.parked) == 1
             released = []
 
             def log(line):
                 if line.startswith("armed in AUTO"):
-                    released.append(radio.release_parked())      # now, mid-flight, the stale copy arrives
+                    released.append(radio.release_parked())  # now, mid-flight, the stale copy arrives
 
             summary = fly_mission(g, flown_mission(loiter_s=20.0), timeout_s=120.0, log=log)
             stored = g.mission_download()

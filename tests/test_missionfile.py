@@ -1,4 +1,5 @@
 """Mission files: QGC WPL 110 and .plan, read, written and round-tripped bit for bit."""
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,9 @@ SAMPLE_ITEMS = [
     MissionItem(0, GLOBAL, WAYPOINT, current=1, x=-353632620, y=1491652370, z=584.090027),
     MissionItem(1, RELATIVE_ALT, WAYPOINT, x=-353594540, y=1491647960, z=100.0),
     MissionItem(2, MISSION, DO_CHANGE_SPEED, param2=20.0, param3=-1.0),
-    MissionItem(3, RELATIVE_ALT, LOITER_TIME, param1=30.0, param3=50.0, param4=1.0,
-                x=-353615070, y=1491612010, z=120.0),
+    MissionItem(
+        3, RELATIVE_ALT, LOITER_TIME, param1=30.0, param3=50.0, param4=1.0, x=-353615070, y=1491612010, z=120.0
+    ),
     MissionItem(4, MISSION, RTL),
 ]
 
@@ -42,21 +44,35 @@ def bits(item: MissionItem) -> tuple:
 
 def realistic_mission() -> list[MissionItem]:
     """Home, then a survey-like leg of waypoints with speed changes and timed loiters."""
-    items = [MissionItem.from_float_position(0, GLOBAL, WAYPOINT, (0, 0, 0, 0),
-                                             -35.3632621, 149.1652374, 584.09)]
+    items = [MissionItem.from_float_position(0, GLOBAL, WAYPOINT, (0, 0, 0, 0), -35.3632621, 149.1652374, 584.09)]
     for k in range(1, 40):
         seq = len(items)
         if k % 7 == 0:
-            items.append(MissionItem(seq, MISSION, DO_CHANGE_SPEED, param1=0.0,
-                                     param2=30.0 + k / 3, param3=-1.0))
+            items.append(MissionItem(seq, MISSION, DO_CHANGE_SPEED, param1=0.0, param2=30.0 + k / 3, param3=-1.0))
         elif k % 11 == 0:
-            items.append(MissionItem.from_float_position(
-                seq, RELATIVE_ALT, LOITER_TIME, (45.0, 0.0, -80.0, 1.0),
-                -35.3632621 + k * 1.234567e-4, 149.1652374 - k * 7.654321e-5, 150.0 + k * 0.1))
+            items.append(
+                MissionItem.from_float_position(
+                    seq,
+                    RELATIVE_ALT,
+                    LOITER_TIME,
+                    (45.0, 0.0, -80.0, 1.0),
+                    -35.3632621 + k * 1.234567e-4,
+                    149.1652374 - k * 7.654321e-5,
+                    150.0 + k * 0.1,
+                )
+            )
         else:
-            items.append(MissionItem.from_float_position(
-                seq, RELATIVE_ALT, WAYPOINT, (0.0, 0.0, 0.0, 0.0),
-                -35.3632621 + k * 1.234567e-4, 149.1652374 - k * 7.654321e-5, 100.0 + k / 7))
+            items.append(
+                MissionItem.from_float_position(
+                    seq,
+                    RELATIVE_ALT,
+                    WAYPOINT,
+                    (0.0, 0.0, 0.0, 0.0),
+                    -35.3632621 + k * 1.234567e-4,
+                    149.1652374 - k * 7.654321e-5,
+                    100.0 + k / 7,
+                )
+            )
     return items
 
 
@@ -101,9 +117,10 @@ def test_plan_is_qgc_shaped(tmp_path):
 
 
 def test_nan_params_survive_both_formats(tmp_path):
-    items = [MissionItem(0, GLOBAL, WAYPOINT, x=-353632620, y=1491652370, z=584.0),
-             MissionItem(1, RELATIVE_ALT, WAYPOINT, param1=math.nan, param4=math.nan,
-                         x=-353594540, y=1491647960, z=100.0)]
+    items = [
+        MissionItem(0, GLOBAL, WAYPOINT, x=-353632620, y=1491652370, z=584.0),
+        MissionItem(1, RELATIVE_ALT, WAYPOINT, param1=math.nan, param4=math.nan, x=-353594540, y=1491647960, z=100.0),
+    ]
     wpl = save_mission(items, tmp_path / "m.waypoints")
     assert "\tnan\t" in wpl.read_text()
     plan = save_mission(items, tmp_path / "m.plan")
@@ -125,22 +142,54 @@ def test_format_is_told_by_content(tmp_path):
 
 
 PLAN = {
-    "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+    "fileType": "Plan",
+    "version": 1,
+    "groundStation": "QGroundControl",
     "geoFence": {"circles": [], "polygons": [], "version": 2},
     "rallyPoints": {"points": [], "version": 2},
     "mission": {
-        "cruiseSpeed": 15, "firmwareType": 3, "hoverSpeed": 5, "vehicleType": 1, "version": 2,
+        "cruiseSpeed": 15,
+        "firmwareType": 3,
+        "hoverSpeed": 5,
+        "vehicleType": 1,
+        "version": 2,
         "plannedHomePosition": [-35.363262, 149.165237, 584.09],
         "items": [
-            {"autoContinue": True, "command": 16, "doJumpId": 5, "frame": 3, "type": "SimpleItem",
-             "params": [0, 0, 0, None, -35.359454, 149.164796, 100],
-             "AMSLAltAboveTerrain": None, "Altitude": 100, "AltitudeMode": 1},
-            {"autoContinue": True, "command": 178, "doJumpId": 6, "frame": 2, "type": "SimpleItem",
-             "params": [1, 22.5, -1, 0, None, None, 0]},
-            {"autoContinue": False, "command": 19, "doJumpId": 7, "frame": 3, "type": "SimpleItem",
-             "params": [30, 0, 50, 1, -35.361507, 149.161201, 120]},
-            {"autoContinue": True, "command": 177, "doJumpId": 8, "frame": 2, "type": "SimpleItem",
-             "params": [5, 3, 0, 0, 0, 0, 0]},
+            {
+                "autoContinue": True,
+                "command": 16,
+                "doJumpId": 5,
+                "frame": 3,
+                "type": "SimpleItem",
+                "params": [0, 0, 0, None, -35.359454, 149.164796, 100],
+                "AMSLAltAboveTerrain": None,
+                "Altitude": 100,
+                "AltitudeMode": 1,
+            },
+            {
+                "autoContinue": True,
+                "command": 178,
+                "doJumpId": 6,
+                "frame": 2,
+                "type": "SimpleItem",
+                "params": [1, 22.5, -1, 0, None, None, 0],
+            },
+            {
+                "autoContinue": False,
+                "command": 19,
+                "doJumpId": 7,
+                "frame": 3,
+                "type": "SimpleItem",
+                "params": [30, 0, 50, 1, -35.361507, 149.161201, 120],
+            },
+            {
+                "autoContinue": True,
+                "command": 177,
+                "doJumpId": 8,
+                "frame": 2,
+                "type": "SimpleItem",
+                "params": [5, 3, 0, 0, 0, 0, 0],
+            },
         ],
     },
 }
@@ -156,34 +205,35 @@ def test_plan_home_becomes_item_0_and_items_follow_from_1(tmp_path):
     items = load_mission(write_plan(tmp_path, PLAN))
     assert [it.seq for it in items] == [0, 1, 2, 3, 4]
     home = items[0]
-    assert (home.command, home.frame, home.x, home.y, home.z) == (
-        WAYPOINT, GLOBAL, -353632620, 1491652370, 584.09)
+    assert (home.command, home.frame, home.x, home.y, home.z) == (WAYPOINT, GLOBAL, -353632620, 1491652370, 584.09)
     assert (home.param1, home.param2, home.param3, home.param4) == (0.0, 0.0, 0.0, 0.0)
     wp = items[1]
     assert (wp.frame, wp.x, wp.y, wp.z) == (RELATIVE_ALT, -353594540, 1491647960, 100.0)
-    assert math.isnan(wp.param4) and wp.param1 == 0.0          # null param -> NaN
+    assert math.isnan(wp.param4) and wp.param1 == 0.0  # null param -> NaN
     speed = items[2]
     assert (speed.param1, speed.param2, speed.x, speed.y) == (1.0, 22.5, 0, 0)  # null x/y -> 0
     assert items[3].autocontinue == 0 and items[3].param1 == 30.0
-    assert items[4].param1 == 1.0   # DO_JUMP to doJumpId 5 re-aimed at seq 1
+    assert items[4].param1 == 1.0  # DO_JUMP to doJumpId 5 re-aimed at seq 1
 
 
 def test_plan_complex_item_is_rejected_by_name(tmp_path):
     doc = json.loads(json.dumps(PLAN))
-    doc["mission"]["items"].insert(1, {"type": "ComplexItem", "complexItemType": "survey",
-                                       "version": 5})
+    doc["mission"]["items"].insert(1, {"type": "ComplexItem", "complexItemType": "survey", "version": 5})
     with pytest.raises(MissionFileError, match=r"mission\.items\[1\].*ComplexItem.*survey"):
         load_mission(write_plan(tmp_path, doc))
 
 
-@pytest.mark.parametrize("mutate, match", [
-    (lambda d: d["mission"].pop("plannedHomePosition"), "plannedHomePosition"),
-    (lambda d: d["mission"]["items"][0]["params"].__setitem__(6, None), r"items\[0\].*params\[6\]"),
-    (lambda d: d["mission"]["items"][2].__setitem__("frame", 42), r"items\[2\].*frame 42"),
-    (lambda d: d["mission"]["items"][1]["params"].pop(), r"items\[1\]\.params.*7"),
-    (lambda d: d["mission"].__setitem__("version", 1), "mission version 1"),
-    (lambda d: d.__setitem__("fileType", "GeoFence"), "fileType"),
-])
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda d: d["mission"].pop("plannedHomePosition"), "plannedHomePosition"),
+        (lambda d: d["mission"]["items"][0]["params"].__setitem__(6, None), r"items\[0\].*params\[6\]"),
+        (lambda d: d["mission"]["items"][2].__setitem__("frame", 42), r"items\[2\].*frame 42"),
+        (lambda d: d["mission"]["items"][1]["params"].pop(), r"items\[1\]\.params.*7"),
+        (lambda d: d["mission"].__setitem__("version", 1), "mission version 1"),
+        (lambda d: d.__setitem__("fileType", "GeoFence"), "fileType"),
+    ],
+)
 def test_bad_plans_are_rejected(tmp_path, mutate, match):
     doc = json.loads(json.dumps(PLAN))
     mutate(doc)
@@ -207,19 +257,22 @@ def wpl_with(tmp_path, bad_line: str, at: int = 2):
     return p
 
 
-@pytest.mark.parametrize("at, bad, match", [
-    (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\t100", r"line 3: 11 fields, expected 12"),
-    (4, "2\t0\t2\t178\t0\t20\t-1\t0\t0\t0\t0\t1\t7", r"line 4: 13 fields"),
-    (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\tnan\t1", r"line 3: altitude/z is nan"),
-    (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\tinf\t1", r"line 3: altitude/z is inf"),
-    (3, "1\t0\t99\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: frame 99 is not a MAV_FRAME"),
-    (3, "1\t0\t13\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: frame 13 is not a MAV_FRAME"),
-    (3, "2\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: index 2, expected 1"),
-    (2, "1\t1\t0\t16\t0\t0\t0\t0\t-35.3\t149.1\t584\t1", r"line 2: index 1, expected 0"),
-    (3, "1\t0\t3\tsixteen\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: .*integers"),
-    (3, "1\t0\t3\t16\t0\t0\t0\t0\t-95.3\t149.1\t100\t1", r"line 3: latitude -95.3"),
-    (1, "QGC WPL 120", r"line 1: header 'QGC WPL 120' is not supported"),
-])
+@pytest.mark.parametrize(
+    "at, bad, match",
+    [
+        (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\t100", r"line 3: 11 fields, expected 12"),
+        (4, "2\t0\t2\t178\t0\t20\t-1\t0\t0\t0\t0\t1\t7", r"line 4: 13 fields"),
+        (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\tnan\t1", r"line 3: altitude/z is nan"),
+        (3, "1\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\tinf\t1", r"line 3: altitude/z is inf"),
+        (3, "1\t0\t99\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: frame 99 is not a MAV_FRAME"),
+        (3, "1\t0\t13\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: frame 13 is not a MAV_FRAME"),
+        (3, "2\t0\t3\t16\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: index 2, expected 1"),
+        (2, "1\t1\t0\t16\t0\t0\t0\t0\t-35.3\t149.1\t584\t1", r"line 2: index 1, expected 0"),
+        (3, "1\t0\t3\tsixteen\t0\t0\t0\t0\t-35.3\t149.1\t100\t1", r"line 3: .*integers"),
+        (3, "1\t0\t3\t16\t0\t0\t0\t0\t-95.3\t149.1\t100\t1", r"line 3: latitude -95.3"),
+        (1, "QGC WPL 120", r"line 1: header 'QGC WPL 120' is not supported"),
+    ],
+)
 def test_bad_wpl_lines_name_their_line(tmp_path, at, bad, match):
     with pytest.raises(MissionFileError, match=match):
         load_mission(wpl_with(tmp_path, bad, at))

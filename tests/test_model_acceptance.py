@@ -1,5 +1,6 @@
 """A model must be flyable before it is flown: every kind of bad bundle refused at start and over zenoh,
 a good one accepted; the learner never proposes what the vehicle would refuse; retrains are spaced."""
+
 from __future__ import annotations
 
 import json
@@ -11,6 +12,7 @@ import warnings
 import numpy as np
 import pytest
 import zenoh
+from test_model_security import design, shipped  # noqa: F401  (fixtures: the autopilot's airframe, the shipped model)
 
 from autopilot.flyable import ControllerCheck
 from autopilot.learning import acceptance
@@ -24,8 +26,6 @@ from autopilot.model_link import FLOOR_FILE, MODEL_MAX_BYTES, ModelLink, ModelVa
 from autopilot.params import CONTROLLERS, ParamStore
 from gcs_tools.bench.bundle_corpus import KINDS, VEHICLE_PARAMS, bad_bundles, good_bundle
 from morph_core.errors import MorphError
-
-from test_model_security import design, shipped  # noqa: F401  (fixtures: the autopilot's airframe, the shipped model)
 
 KEY = b"acceptance tests: the loop key"
 
@@ -44,8 +44,12 @@ def corpus(shipped):
     meta, arrays = shipped
     older = pack_bundle({**meta, "note": "older"}, arrays, KEY)
     current = pack_bundle({**meta, "note": "current"}, arrays, KEY)
-    return current, LearnedModel(*unpack_bundle(current, KEY)), bad_bundles(meta, arrays, KEY, older), \
-        good_bundle(meta, arrays, KEY)
+    return (
+        current,
+        LearnedModel(*unpack_bundle(current, KEY)),
+        bad_bundles(meta, arrays, KEY, older),
+        good_bundle(meta, arrays, KEY),
+    )
 
 
 def test_the_shipped_model_carries_a_bounded_validation_set_and_passes_every_check(design, shipped, tmp_path):
@@ -69,17 +73,27 @@ def test_every_bad_kind_is_refused_over_the_link_and_a_good_one_accepted(design,
     v = ModelValidator(design, KEY, controller_check=ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS), design))
     floor = read_bundle(current).revision
     assert set(bad) == set(KINDS)
-    expected = {"tampered": "SHA-256", "truncated": "SHA-256", "nan": "non-finite", "wrong shapes": "shape",
-                "pickle": "pickle", "1e300 weights": "absurd weights", "1e30 weights": "absurd weights",
-                "absurd drift": "beyond the physical bound", "fewer spans": "fewer than the current",
-                "narrower span range": "narrower than the current", "worse on validation": "validation set",
-                "replayed older revision": "not newer", "unsigned with a key set": "not signed",
-                "controller cannot solve": "classifier"}
+    expected = {
+        "tampered": "SHA-256",
+        "truncated": "SHA-256",
+        "nan": "non-finite",
+        "wrong shapes": "shape",
+        "pickle": "pickle",
+        "1e300 weights": "absurd weights",
+        "1e30 weights": "absurd weights",
+        "absurd drift": "beyond the physical bound",
+        "fewer spans": "fewer than the current",
+        "narrower span range": "narrower than the current",
+        "worse on validation": "validation set",
+        "replayed older revision": "not newer",
+        "unsigned with a key set": "not signed",
+        "controller cannot solve": "classifier",
+    }
     with warnings.catch_warnings():
-        warnings.simplefilter("error")         # no arithmetic overflows into warnings either
+        warnings.simplefilter("error")  # no arithmetic overflows into warnings either
         for kind, blob in bad.items():
             if kind == "oversized":
-                assert len(blob) > MODEL_MAX_BYTES     # refused unread by the link: see the test below
+                assert len(blob) > MODEL_MAX_BYTES  # refused unread by the link: see the test below
                 continue
             verdict = v.check(blob, model, None, armed=False, floor=floor)
             assert not verdict.accepted, kind
@@ -89,11 +103,13 @@ def test_every_bad_kind_is_refused_over_the_link_and_a_good_one_accepted(design,
     assert ok.metrics["validation"]["candidate_error"] == ok.metrics["validation"]["current_error"]
 
 
-def test_every_bad_kind_is_refused_as_model_at_start_and_a_failing_last_model_falls_back(design, corpus, tmp_path,
-                                                                                          caplog):
+def test_every_bad_kind_is_refused_as_model_at_start_and_a_failing_last_model_falls_back(
+    design, corpus, tmp_path, caplog
+):
     current, _, bad, good = corpus
-    validator = ModelValidator(design, KEY, controller_check=ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS),
-                                                                             design))
+    validator = ModelValidator(
+        design, KEY, controller_check=ControllerCheck(_params(tmp_path, *VEHICLE_PARAMS), design)
+    )
     floor = read_bundle(current).revision
     signed_default = tmp_path / "shipped_signed.morph"
     signed_default.write_bytes(current)
@@ -136,13 +152,15 @@ def test_every_refused_update_gets_a_verdict_the_oversized_one_by_its_size(desig
     """The sender of an update refused unread (no digest can be computed without reading it) recognizes
     its verdict by the size it carries."""
     from gcs_tools.learning.bus_tools import verdict, verdict_is_for
+
     current, model, bad, _ = corpus
     blob = bad["oversized"]
     got = []
     with zenoh.open(zenoh_config()) as s:
         link = ModelLink(s, Keys(1), current, model, ModelValidator(design, KEY))
-        sub = s.declare_subscriber(Keys(1).model_status, lambda sample: got.append(
-            verdict(bytes(sample.payload.to_bytes()), KEY)))
+        sub = s.declare_subscriber(
+            Keys(1).model_status, lambda sample: got.append(verdict(bytes(sample.payload.to_bytes()), KEY))
+        )
         try:
             with s.declare_publisher(Keys(1).model_update) as pub:
                 pub.put(blob)
@@ -156,26 +174,37 @@ def test_every_refused_update_gets_a_verdict_the_oversized_one_by_its_size(desig
             link.close()
     assert len(got) == 1 and got[0]["accepted"] is False and "limit: not read" in got[0]["reason"]
     assert got[0]["digest"] == "" and got[0]["size_bytes"] == len(blob)
-    own_digest = read_bundle(bad["fewer spans"]).digest           # any digest the sender computed itself
+    own_digest = read_bundle(bad["fewer spans"]).digest  # any digest the sender computed itself
     assert verdict_is_for(got[0], own_digest, len(blob)) and not verdict_is_for(got[0], own_digest, len(blob) + 1)
     assert verdict_is_for({"digest": own_digest}, own_digest, 1) and not verdict_is_for({"digest": "x"}, own_digest, 1)
 
 
 def test_an_acceptance_is_announced_only_once_the_bundle_is_on_disk(design, corpus, tmp_path, monkeypatch):
+    from test_acknowledged import HeldDisk
+
     from autopilot.model_link import FLOOR_FILE
     from gcs_tools.learning.bus_tools import verdict
     from morph_core.atomic import BackgroundWriter
-    from test_acknowledged import HeldDisk
+
     current, model, _, good = corpus
     disk = HeldDisk(monkeypatch)
     writer = BackgroundWriter()
     got, texts = [], []
     persist = tmp_path / "state" / "model.morph"
     with zenoh.open(zenoh_config()) as s:
-        link = ModelLink(s, Keys(1), current, model, ModelValidator(design, KEY), persist_path=persist,
-                         writer=writer, notify=lambda sev, text: texts.append(text))
-        sub = s.declare_subscriber(Keys(1).model_status, lambda sample: got.append(
-            verdict(bytes(sample.payload.to_bytes()), KEY)))
+        link = ModelLink(
+            s,
+            Keys(1),
+            current,
+            model,
+            ModelValidator(design, KEY),
+            persist_path=persist,
+            writer=writer,
+            notify=lambda sev, text: texts.append(text),
+        )
+        sub = s.declare_subscriber(
+            Keys(1).model_status, lambda sample: got.append(verdict(bytes(sample.payload.to_bytes()), KEY))
+        )
         try:
             with s.declare_publisher(Keys(1).model_update) as pub:
                 pub.put(good)
@@ -191,7 +220,7 @@ def test_an_acceptance_is_announced_only_once_the_bundle_is_on_disk(design, corp
             assert got == [] and texts == [] and not persist.exists(), "announced before it was stored"
             disk.release()
             assert writer.flush(5.0)
-            for _ in range(3):                       # the floor file's callback comes on the next delivery
+            for _ in range(3):  # the floor file's callback comes on the next delivery
                 link.tick(0.0)
             for _ in range(100):
                 if got:
@@ -207,16 +236,17 @@ def test_an_acceptance_is_announced_only_once_the_bundle_is_on_disk(design, corp
 
 def test_verdict_notices_do_not_flood_ground_stations():
     from autopilot.model_link import NoticeThrottle
+
     said, clock = [], [0.0]
     n = NoticeThrottle(lambda sev, text: said.append(text), interval_s=60.0, clock=lambda: clock[0])
-    for k in range(5):                               # an update every 5 s: the first is said at once
+    for k in range(5):  # an update every 5 s: the first is said at once
         n.say("accepted", 6, f"model m{k} accepted")
         clock[0] += 5.0
         n.tick()
     n.say("rejected", 4, "model r0 rejected: less accurate")
     assert said == ["model m0 accepted", "model r0 rejected: less accurate"]
     clock[0] = 61.0
-    n.tick()                                         # what was held back is said once its minute is over
+    n.tick()  # what was held back is said once its minute is over
     assert said[-1] == "model m4 accepted (3 more accepted before it)"
     clock[0] = 70.0
     n.say("accepted", 6, "model m5 accepted")
@@ -245,8 +275,9 @@ def test_a_chain_of_updates_cannot_drift_margin_by_margin_from_the_validation_se
     current = LearnedModel(meta, arrays, "current")
     anchor = acceptance.anchor_error(current)
     val = acceptance.validation_set(current)
-    assert anchor == pytest.approx(acceptance.as_flown_error(current, val["x"], val["xi"], val["y"], current),
-                                   rel=1e-9), "the shipped model records its own error on its set"
+    assert anchor == pytest.approx(
+        acceptance.as_flown_error(current, val["x"], val["xi"], val["y"], current), rel=1e-9
+    ), "the shipped model records its own error on its set"
     rng = np.random.default_rng(3)
     direction = rng.standard_normal(arrays["a"].shape)
 
@@ -255,6 +286,7 @@ def test_a_chain_of_updates_cannot_drift_margin_by_margin_from_the_validation_se
 
     def error(model):
         return acceptance.as_flown_error(model, val["x"], val["xi"], val["y"], current)
+
     # t such that the error is 1.06x and 1.13x the anchor (the error grows with |t|)
     ts = np.linspace(0.0, 5e-4, 101)
     ratios = np.array([error(nudged(meta, t)) / anchor for t in ts])
@@ -266,8 +298,9 @@ def test_a_chain_of_updates_cannot_drift_margin_by_margin_from_the_validation_se
     refused = acceptance.check_validation(step2, step1, 0.1)
     assert not refused.passed and "the set's own model" in refused.reason
     unanchored = {**meta, "validation": {k: v for k, v in meta["validation"].items() if k != "error"}}
-    assert acceptance.check_validation(step2, nudged(unanchored, t1), 0.1).passed, \
+    assert acceptance.check_validation(step2, nudged(unanchored, t1), 0.1).passed, (
         "without an anchor only the last step counts (older bundles)"
+    )
 
 
 def test_drift_overflow_is_a_reason_not_a_warning(design, shipped):
@@ -277,8 +310,9 @@ def test_drift_overflow_is_a_reason_not_a_warning(design, shipped):
         acceptance.candidate_model(meta, {**arrays, "a": arrays["a"] * 1e300})
     # Past the magnitude check (built directly): the drift itself overflows, and says so.
     with np.errstate(all="ignore"):
-        huge = LearnedModel(meta, {**arrays, "phi.3.weight": arrays["phi.3.weight"] * 1e200,
-                                   "a": arrays["a"] * 1e200}, "huge")
+        huge = LearnedModel(
+            meta, {**arrays, "phi.3.weight": arrays["phi.3.weight"] * 1e200, "a": arrays["a"] * 1e200}, "huge"
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check = acceptance.check_drift(huge, env)
@@ -297,8 +331,11 @@ def test_the_learner_withholds_what_the_vehicle_would_refuse(design, shipped, co
         node = LearnerNode(s, lambda sysid: Learner(design, (meta, arrays, "base"), LearnerConfig()), serve={1})
         try:
             v = node.vehicle(1)
-            node._propose(v, pack_bundle({**meta, "note": "fewer"}, {**arrays, "a": arrays["a"][:3],
-                                                                     "xi": arrays["xi"][:3]}), "retrain")
+            node._propose(
+                v,
+                pack_bundle({**meta, "note": "fewer"}, {**arrays, "a": arrays["a"][:3], "xi": arrays["xi"][:3]}),
+                "retrain",
+            )
             assert v.published == 0 and v.learner.withheld == 1 and node.status(1)["withheld"] == 1
             node._propose(v, pack_bundle({**meta, "note": "fine"}, arrays), "retrain")
             assert v.published == 1
@@ -308,12 +345,13 @@ def test_the_learner_withholds_what_the_vehicle_would_refuse(design, shipped, co
 
 def test_proposals_keep_the_validation_set(design, shipped):
     from test_learning_loop import fly
+
     meta, arrays = shipped
     learner = Learner(design, (meta, arrays, "base"), LearnerConfig(adapt_every=1000, adapt_window=2000))
     flight = fly(design, design, 0.2, 25.0)
     proposals = []
     for i in range(0, 2000, 100):
-        proposals += learner.add_batch({k: c[i:i + 100] for k, c in flight.items()})
+        proposals += learner.add_batch({k: c[i : i + 100] for k, c in flight.items()})
     assert proposals
     _, adapted, _ = unpack_bundle(proposals[-1])
     for k in acceptance.VALIDATION_KEYS:
@@ -333,8 +371,13 @@ def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
     meta, arrays = shipped
     now = [1000.0]
     with zenoh.open(zenoh_config()) as s:
-        node = LearnerNode(s, lambda sysid: _QuickLearner(design, (meta, arrays, "base"), LearnerConfig()),
-                           serve={1}, retrain_min_interval_s=600.0, clock=lambda: now[0])
+        node = LearnerNode(
+            s,
+            lambda sysid: _QuickLearner(design, (meta, arrays, "base"), LearnerConfig()),
+            serve={1},
+            retrain_min_interval_s=600.0,
+            clock=lambda: now[0],
+        )
         try:
             v = node.vehicle(1)
 
@@ -342,10 +385,11 @@ def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
                 while node._training is not None:
                     node._training.join()
                     node._after_training()
+
             node._start_retrain(None)
             settle()
             assert v.learner.retrains == 1 and v.published == 1
-            node._start_retrain(None)               # at once: waits
+            node._start_retrain(None)  # at once: waits
             node._after_training()
             assert node._training is None and v.learner.retrains == 1
             assert node.status(1)["next_retrain_in_s"] == pytest.approx(600.0)
@@ -353,7 +397,7 @@ def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
             node._after_training()
             assert node._training is None and v.learner.retrains == 1
             now[0] += 2.0
-            node._after_training()                   # the waiting request starts now
+            node._after_training()  # the waiting request starts now
             settle()
             assert v.learner.retrains == 2 and v.published == 2
         finally:
@@ -361,16 +405,18 @@ def test_retrains_are_spaced_by_the_minimum_interval(design, shipped):
 
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
-def test_every_controller_flies_the_shipped_model_and_the_check_leaves_the_vehicle_alone(design, shipped, tmp_path,
-                                                                                       controller):
+def test_every_controller_flies_the_shipped_model_and_the_check_leaves_the_vehicle_alone(
+    design, shipped, tmp_path, controller
+):
     meta, arrays = shipped
     params = _params(tmp_path, f"CTRL_TYPE={CONTROLLERS.index(controller)}")
     before = dict(params.values)
     check = ControllerCheck(params, design)(LearnedModel(meta, arrays))
     assert check.passed, check.reason
     assert check.metrics["uses_model"] == (controller not in ("lqr_fixed_span", "lqr_span_input"))
-    assert params.get("ADP_PRE") > 0 and dict(params.values) == before, \
+    assert params.get("ADP_PRE") > 0 and dict(params.values) == before, (
         "the check reads the vehicle's parameters, never changes them"
+    )
 
 
 @pytest.mark.skipif(not hasattr(os, "setpriority"), reason="no setpriority on this system")
@@ -382,18 +428,21 @@ def test_the_retrain_thread_runs_at_a_lower_priority():
         before = os.getpriority(os.PRIO_PROCESS, tid)
         seen["lowered"] = lower_thread_priority(5)
         seen["change"] = os.getpriority(os.PRIO_PROCESS, tid) - before
+
     t = threading.Thread(target=work)
     t.start()
     t.join()
     assert seen["lowered"] and seen["change"] == min(5, 19 - os.getpriority(os.PRIO_PROCESS, 0))
-    assert os.getpriority(os.PRIO_PROCESS, 0) == os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), \
+    assert os.getpriority(os.PRIO_PROCESS, 0) == os.getpriority(os.PRIO_PROCESS, threading.get_native_id()), (
         "only the retrain thread is lowered"
+    )
 
 
 @pytest.mark.process
 @pytest.mark.slow
 def test_the_corpus_against_a_live_vehicle_at_start_and_over_zenoh(tmp_path):
     from gcs_tools.bench.model_acceptance import run
+
     r = run(tmp_path)
     assert r["bad_accepted"] == 0, json.dumps(r["kinds"], indent=1)
     assert set(r["kinds"]) == set(KINDS) and r["bad_total"] == 2 * len(KINDS)

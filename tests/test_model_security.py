@@ -1,5 +1,6 @@
 """Authenticated and fresh model updates: signed revisions, the vehicle's revision floor, signed write
 topics, the key policy; and, live, 0 updates from a peer without the key and 0 rollbacks."""
+
 from __future__ import annotations
 
 import json
@@ -10,10 +11,19 @@ import pytest
 import zenoh
 
 from autopilot import DEFAULT_AIRFRAME, data_path
-from autopilot.learning.bundle import (BundleAuthError, BundleError, pack_bundle, read_bundle, save_bundle,
-                                       unpack_bundle)
-from autopilot.learning.bus import (AuthError, Freshness, Keys, check_key_policy, endpoint_host, open_json,
-                                    pack_flight_batch, sign_json, unpack_flight_batch, zenoh_config)
+from autopilot.learning.bundle import BundleAuthError, BundleError, pack_bundle, read_bundle, save_bundle, unpack_bundle
+from autopilot.learning.bus import (
+    AuthError,
+    Freshness,
+    Keys,
+    check_key_policy,
+    endpoint_host,
+    open_json,
+    pack_flight_batch,
+    sign_json,
+    unpack_flight_batch,
+    zenoh_config,
+)
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
 from autopilot.model_link import FLOOR_FILE, ModelLink, ModelValidator, Verdict, load_revision_floor
@@ -36,16 +46,17 @@ def shipped():
 
 def _header(blob: bytes) -> tuple[int, dict]:
     n = int.from_bytes(blob[8:16], "little")
-    return n, json.loads(blob[16:16 + n])
+    return n, json.loads(blob[16 : 16 + n])
 
 
 def _with_header(blob: bytes, header: dict) -> bytes:
     n, _ = _header(blob)
     raw = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
-    return blob[:8] + len(raw).to_bytes(8, "little") + raw + blob[16 + n:]
+    return blob[:8] + len(raw).to_bytes(8, "little") + raw + blob[16 + n :]
 
 
 # --- revisions ---------------------------------------------------------------------------
+
 
 def test_revisions_rise_and_are_covered_by_the_digest_and_the_hmac(shipped):
     meta, arrays = shipped
@@ -53,7 +64,7 @@ def test_revisions_rise_and_are_covered_by_the_digest_and_the_hmac(shipped):
     ra, rb = read_bundle(a, KEY).revision, read_bundle(b, KEY).revision
     assert rb > ra > 1_600_000_000 * 10**9, "revisions are wall-clock nanoseconds, strictly rising"
     _, header = _header(b)
-    header["revision"] = ra + 10**18                  # an attacker moving an old bundle forward
+    header["revision"] = ra + 10**18  # an attacker moving an old bundle forward
     with pytest.raises(BundleError, match="SHA-256"):
         read_bundle(_with_header(b, header), KEY)
     header["sha256"] = "0" * 64
@@ -63,7 +74,8 @@ def test_revisions_rise_and_are_covered_by_the_digest_and_the_hmac(shipped):
     _, header = _header(a)
     header.pop("sha256"), header.pop("hmac_sha256"), header.pop("revision")
     import hashlib
-    data = a[16 + _header(a)[0]:]
+
+    data = a[16 + _header(a)[0] :]
     canonical = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     header["sha256"] = hashlib.sha256(canonical + data).hexdigest()
     assert read_bundle(_with_header(a, header)).revision == 0, "bundles before revisions read as 0"
@@ -77,9 +89,10 @@ def test_hostile_revisions_are_refused(shipped, revision):
     header.pop("sha256")
     header["revision"] = revision
     import hashlib
-    data = blob[16 + _header(blob)[0]:]
+
+    data = blob[16 + _header(blob)[0] :]
     canonical = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
-    header["sha256"] = hashlib.sha256(canonical + data).hexdigest()     # a consistent digest: only the value is bad
+    header["sha256"] = hashlib.sha256(canonical + data).hexdigest()  # a consistent digest: only the value is bad
     with pytest.raises(BundleError):
         read_bundle(_with_header(blob, header))
 
@@ -95,8 +108,10 @@ def test_the_validator_takes_only_newer_revisions(design, shipped):
     assert not v.check(newer, None, None, armed=False, floor=floor).accepted, "equal is not newer"
     assert v.check(newer, None, None, armed=False, floor=floor - 1).accepted
     for blob in (pack_bundle({**meta, "note": "x"}, arrays), pack_bundle({**meta, "note": "x"}, arrays, b"other")):
-        assert "HMAC" in v.check(blob, None, None, armed=False).reason or \
-            "not signed" in v.check(blob, None, None, armed=False).reason
+        assert (
+            "HMAC" in v.check(blob, None, None, armed=False).reason
+            or "not signed" in v.check(blob, None, None, armed=False).reason
+        )
 
 
 def test_the_floor_survives_a_rollback_and_a_restart(tmp_path, design, shipped):
@@ -108,8 +123,9 @@ def test_the_floor_survives_a_rollback_and_a_restart(tmp_path, design, shipped):
         link = ModelLink(s, Keys(1), base, base_model, ModelValidator(design, KEY), persist_path=tmp_path / "m.morph")
         try:
             assert link.floor == read_bundle(base).revision
-            link._conclude(Verdict(True, "ok", new_model.digest, new_model, new, revision=read_bundle(new).revision),
-                           1, 0.0)
+            link._conclude(
+                Verdict(True, "ok", new_model.digest, new_model, new, revision=read_bundle(new).revision), 1, 0.0
+            )
             link.refuse_last("the controller cannot fly it", 2, 0.0)
             assert link.model is base_model, "back to the previous model"
             assert link.floor == read_bundle(new).revision, "but the floor stays: the refused one is never retaken"
@@ -125,6 +141,7 @@ def test_the_floor_survives_a_rollback_and_a_restart(tmp_path, design, shipped):
 
 # --- signed write topics ---------------------------------------------------------------------
 
+
 def test_signed_json_messages_are_authentic_and_fresh():
     fresh = Freshness()
     a = sign_json({"iterations": 3000}, KEY)
@@ -132,12 +149,16 @@ def test_signed_json_messages_are_authentic_and_fresh():
     assert open_json(a, KEY, fresh, "t")["iterations"] == 3000
     assert open_json(b, KEY, fresh, "t")["iterations"] == 10
     with pytest.raises(AuthError, match="not newer"):
-        open_json(a, KEY, fresh, "t")                      # a replay
+        open_json(a, KEY, fresh, "t")  # a replay
     assert open_json(a, KEY, fresh, "other topic")["iterations"] == 3000, "freshness is per topic"
     doc = json.loads(sign_json({"iterations": 5}, KEY))
     doc["iterations"] = 500000
-    for forged in (json.dumps(doc).encode(), sign_json({"iterations": 5}, b"wrong key"),
-                   sign_json({"iterations": 5}, None), json.dumps({"iterations": 5}).encode()):
+    for forged in (
+        json.dumps(doc).encode(),
+        sign_json({"iterations": 5}, b"wrong key"),
+        sign_json({"iterations": 5}, None),
+        json.dumps({"iterations": 5}).encode(),
+    ):
         with pytest.raises(AuthError, match="not signed"):
             open_json(forged, KEY, fresh, "t")
     assert open_json(sign_json({"x": 1}, KEY), None)["x"] == 1, "without a key the fields are still readable"
@@ -150,13 +171,15 @@ def test_signed_json_messages_are_authentic_and_fresh():
 def test_signed_json_with_a_hostile_revision_is_refused(revision):
     doc = {"iterations": 1, "revision": revision}
     from autopilot.learning.bus import _json_mac
-    doc["hmac"] = _json_mac(KEY, doc)                    # signed by a key holder, revision nonsense
+
+    doc["hmac"] = _json_mac(KEY, doc)  # signed by a key holder, revision nonsense
     with pytest.raises(AuthError, match="revision"):
         open_json(json.dumps(doc).encode(), KEY, Freshness(), "t")
 
 
 def test_flight_batches_are_signed_and_fresh():
     import numpy as np
+
     cols = {"time_s": np.arange(3.0), "V_m_s": np.full(3, 40.0)}
     fresh = Freshness()
     first, second = pack_flight_batch(cols, {"seq": 0}, KEY), pack_flight_batch(cols, {"seq": 1}, KEY)
@@ -175,8 +198,11 @@ def test_a_key_is_required_once_zenoh_leaves_the_machine(tmp_path):
     assert endpoint_host("tls/[::1]:7447#iface=lo") == "::1"
     assert endpoint_host("tcp/localhost:7447?x=1") == "localhost"
     check_key_policy(("tcp/127.0.0.1:7447",), ("tcp/localhost:7447", "tcp/[::1]:1"), None, None, False, "t")
-    for listen, connect, config in ((("tcp/0.0.0.0:7447",), (), None), ((), ("tcp/10.0.0.5:7447",), None),
-                                    (None, None, tmp_path / "c.json5")):
+    for listen, connect, config in (
+        (("tcp/0.0.0.0:7447",), (), None),
+        ((), ("tcp/10.0.0.5:7447",), None),
+        (None, None, tmp_path / "c.json5"),
+    ):
         with pytest.raises(AuthError, match="beyond this machine"):
             check_key_policy(listen, connect, config, None, False, "t")
         check_key_policy(listen, connect, config, KEY, False, "t")
@@ -186,6 +212,7 @@ def test_a_key_is_required_once_zenoh_leaves_the_machine(tmp_path):
 def test_the_learner_takes_only_signed_fresh_requests_data_and_verdicts(design, shipped):
     from autopilot.learning.learner import Learner, LearnerConfig
     from autopilot.learning.learner_node import LearnerNode
+
     meta, arrays = shipped
     base = unpack_bundle(pack_bundle(meta, arrays, KEY), KEY)
     with zenoh.open(zenoh_config()) as s:
@@ -194,21 +221,29 @@ def test_the_learner_takes_only_signed_fresh_requests_data_and_verdicts(design, 
         node._start_retrain = started.append
         try:
             v, other = node.vehicle(1), node.vehicle(2)
-            for payload in (b"", b"{}", json.dumps({"iterations": 5}).encode(), sign_json({"iterations": 5}, b"x"),
-                            b"\x80\x04junk", b"[]"):
+            for payload in (
+                b"",
+                b"{}",
+                json.dumps({"iterations": 5}).encode(),
+                sign_json({"iterations": 5}, b"x"),
+                b"\x80\x04junk",
+                b"[]",
+            ):
                 node._on_retrain(v, payload)
             request = sign_json({"iterations": 5}, KEY)
             node._on_retrain(v, request)
-            node._on_retrain(v, request)                     # replayed
+            node._on_retrain(v, request)  # replayed
             doc = json.loads(sign_json({"iterations": 5}, KEY))
-            doc["revision"] -= int(10 * 60 * 1e9)            # ten minutes old: re-signed by a key holder
+            doc["revision"] -= int(10 * 60 * 1e9)  # ten minutes old: re-signed by a key holder
             from autopilot.learning.bus import _json_mac
+
             doc.pop("hmac")
             doc["hmac"] = _json_mac(KEY, doc)
             node._on_retrain(v, json.dumps(doc).encode())
             assert started == [5], "only the one fresh signed request starts a retrain"
             assert v.refused["learner/retrain"] == 8
             import numpy as np
+
             cols = {c: np.zeros(3) for c in ("time_s", "V_m_s")}
             node._on_data(v, pack_flight_batch(cols, {"seq": 0}))
             node._on_data(v, pack_flight_batch(cols, {"seq": 0}, b"other"))
@@ -226,10 +261,13 @@ def test_the_learner_takes_only_signed_fresh_requests_data_and_verdicts(design, 
 
 # --- live: the vehicle and a peer without the key ------------------------------------------
 
+
 @pytest.mark.process
 def test_no_update_from_a_peer_without_the_key_and_no_rollback_to_an_older_signed_bundle(tmp_path, shipped):
-    from gcs_tools import Sitl
     from test_learning_loop import Bus, wait_for
+
+    from gcs_tools import Sitl
+
     meta, arrays = shipped
     key_file = tmp_path / "model.key"
     key_file.write_bytes(KEY + b"\n")
@@ -238,6 +276,7 @@ def test_no_update_from_a_peer_without_the_key_and_no_rollback_to_an_older_signe
     sitl = Sitl(autopilot_args=["--model", str(initial), "--model-key-file", str(key_file)])
     bus = Bus(sitl.autopilot.zenoh_locators)
     try:
+
         def push(blob: bytes) -> dict:
             n = len(bus.status)
             bus.publish_update(blob)
@@ -251,8 +290,14 @@ def test_no_update_from_a_peer_without_the_key_and_no_rollback_to_an_older_signe
         current = bus.query(bus.keys.model_current)
         _, header = _header(current)
         header["meta"]["note"] = "a copy of model/current, changed"
-        forged = [pack_bundle({**meta, "note": "no key"}, arrays), pack_bundle({**meta, "note": "k"}, arrays, b"x"),
-                  bytes(tampered), signed_v1[:-100], _with_header(current, header), current]
+        forged = [
+            pack_bundle({**meta, "note": "no key"}, arrays),
+            pack_bundle({**meta, "note": "k"}, arrays, b"x"),
+            bytes(tampered),
+            signed_v1[:-100],
+            _with_header(current, header),
+            current,
+        ]
         verdicts = [push(blob) for blob in forged for _ in range(3)]
         assert [v["accepted"] for v in verdicts].count(True) == 0, "an update without the key was accepted"
         assert push(signed_v1)["accepted"] and push(signed_v2)["accepted"]
@@ -277,9 +322,22 @@ def test_no_update_from_a_peer_without_the_key_and_no_rollback_to_an_older_signe
 def test_the_autopilot_and_learner_refuse_an_unkeyed_loop_off_the_machine(tmp_path):
     import subprocess
     import sys
-    for argv in ([sys.executable, "-m", "autopilot.cli", "--state-dir", str(tmp_path / "s"), "--no-default-gcs",
-                  "--gcs", "udpin:127.0.0.1:0", "--zenoh-connect", "tcp/192.0.2.1:7447"],
-                 [sys.executable, "-m", "autopilot.learning.learner_node", "--zenoh-connect", "tcp/192.0.2.1:7447"]):
+
+    for argv in (
+        [
+            sys.executable,
+            "-m",
+            "autopilot.cli",
+            "--state-dir",
+            str(tmp_path / "s"),
+            "--no-default-gcs",
+            "--gcs",
+            "udpin:127.0.0.1:0",
+            "--zenoh-connect",
+            "tcp/192.0.2.1:7447",
+        ],
+        [sys.executable, "-m", "autopilot.learning.learner_node", "--zenoh-connect", "tcp/192.0.2.1:7447"],
+    ):
         done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert done.returncode == 2
         lines = done.stderr.strip().splitlines()
@@ -288,6 +346,7 @@ def test_the_autopilot_and_learner_refuse_an_unkeyed_loop_off_the_machine(tmp_pa
 
 def test_model_sign_gives_a_bundle_the_key_and_a_new_revision(tmp_path, capsys):
     from gcs_tools.cli import main as gcs
+
     key_file = tmp_path / "k"
     key_file.write_bytes(KEY)
     out = tmp_path / "signed.morph"
@@ -297,8 +356,10 @@ def test_model_sign_gives_a_bundle_the_key_and_a_new_revision(tmp_path, capsys):
     assert signed.revision > shipped.revision and signed.meta == shipped.meta
     assert all((signed.arrays[k] == shipped.arrays[k]).all() for k in shipped.arrays)
     (tmp_path / "junk.morph").write_bytes(b"\x80\x04pickle")
-    for argv in (["model", "sign", str(tmp_path / "missing.morph"), "--out", str(out), "--key-file", str(key_file)],
-                 ["model", "sign", str(tmp_path / "junk.morph"), "--out", str(out), "--key-file", str(key_file)],
-                 ["model", "sign", str(default_bundle_path()), "--out", str(out)]):
+    for argv in (
+        ["model", "sign", str(tmp_path / "missing.morph"), "--out", str(out), "--key-file", str(key_file)],
+        ["model", "sign", str(tmp_path / "junk.morph"), "--out", str(out), "--key-file", str(key_file)],
+        ["model", "sign", str(default_bundle_path()), "--out", str(out)],
+    ):
         assert gcs(argv) == 2
     assert read_bundle(out.read_bytes(), KEY).digest == signed.digest, "a failed sign leaves the output alone"

@@ -1,4 +1,5 @@
 """``morph-gcs`` subcommands, called as a user would, against a SITL on loopback."""
+
 import json
 import re
 import signal
@@ -8,10 +9,10 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import alive
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import SPECS
-from conftest import alive
 from gcs_tools.cli import main
 from gcs_tools.client.gcs_client import GcsClient
 from gcs_tools.client.missionfile import load_mission, save_mission
@@ -30,10 +31,12 @@ def vehicle(sitl, tmp_path):
 
 
 def mission_file(tmp_path, name="m.waypoints"):
-    items = [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=473977420, y=85455940, z=5000.0),
-             MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=44.0, param3=-1),
-             MissionItem(2, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=30.0),
-             MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=5.0)]
+    items = [
+        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=473977420, y=85455940, z=5000.0),
+        MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=44.0, param3=-1),
+        MissionItem(2, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=30.0),
+        MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=5.0),
+    ]
     path = tmp_path / name
     save_mission(items, path)
     return path, items
@@ -47,7 +50,7 @@ def test_params_list_get_set(vehicle, capsys):
     assert main([*cli, "params", "set", "LQR_Q_H", "250"]) == 0
     assert main([*cli, "params", "get", "LQR_Q_H"]) == 0
     assert re.search(r"LQR_Q_H\s+250", capsys.readouterr().out)
-    assert main([*cli, "params", "set", "LQR_XI", "3"]) == 1       # refused: the value stays
+    assert main([*cli, "params", "set", "LQR_XI", "3"]) == 1  # refused: the value stays
     assert "kept LQR_XI = 0.2" in capsys.readouterr().err
 
 
@@ -77,7 +80,7 @@ def test_mode_arm_status_watch(vehicle, capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and "GUIDED" in lines[-1] and "yes" in lines[-1]
     assert main([*cli, "mode", "FLYING"]) == 2
-    assert main([*cli, "disarm"]) == 1        # in flight: refused (1), with what to do about it
+    assert main([*cli, "disarm"]) == 1  # in flight: refused (1), with what to do about it
     assert "disarm refused: the vehicle is flying; give --force" in capsys.readouterr().err
 
 
@@ -90,10 +93,19 @@ def test_fly_prints_a_summary_and_plot_reads_the_tlog(vehicle, tmp_path, capsys)
     assert "items reached: 3; missing: none" in out
     final = json.loads(summary.read_text())["final"]
     assert abs(final["alt_error_m"]) < 5.0 and abs(final["airspeed_error_m_s"]) < 1.0
-    s.autopilot.stop()                          # closes the tlog
-    dump = subprocess.run([str(Path(sys.executable).with_name("mavlogdump.py")), "--types", "MISSION_ITEM_REACHED",
-                           str(tmp_path / "flight.tlog")], capture_output=True, text=True, timeout=60)
-    assert dump.stdout.count("MISSION_ITEM_REACHED") >= 3     # pymavlink's own reader takes our tlog
+    s.autopilot.stop()  # closes the tlog
+    dump = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("mavlogdump.py")),
+            "--types",
+            "MISSION_ITEM_REACHED",
+            str(tmp_path / "flight.tlog"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert dump.stdout.count("MISSION_ITEM_REACHED") >= 3  # pymavlink's own reader takes our tlog
     png = tmp_path / "flight.png"
     assert main(["plot", str(tmp_path / "flight.tlog"), "--out", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -105,9 +117,25 @@ def test_no_vehicle_is_a_clear_error(capsys):
 
 
 def _sitl_cli(*args):
-    return subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "sitl", "--sim-port", "0", "--no-default-gcs",
-                             "--gcs", "udpin:127.0.0.1:0", "--zenoh-listen", "tcp/127.0.0.1:0", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gcs_tools.cli",
+            "sitl",
+            "--sim-port",
+            "0",
+            "--no-default-gcs",
+            "--gcs",
+            "udpin:127.0.0.1:0",
+            "--zenoh-listen",
+            "tcp/127.0.0.1:0",
+            *args,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _listening_port(proc, lines=None):
@@ -134,7 +162,7 @@ def test_sitl_starts_all_three_and_ctrl_c_stops_them():
         port = _listening_port(proc, said)
         assert any("QGroundControl and MAVProxy show the flight fast-forward" in ln for ln in said), said
         children = _children(proc)
-        names = sorted(open(f"/proc/{pid}/cmdline").read().split("\0")[2] for pid in children)
+        names = sorted(Path(f"/proc/{pid}/cmdline").read_text().split("\0")[2] for pid in children)
         assert names == ["autopilot.cli", "autopilot.learning.learner_node", "sitl_plant.cli"]
         with GcsClient(f"udpout:127.0.0.1:{port}") as g:
             g.wait_ready(5.0)
@@ -150,8 +178,7 @@ def test_sitl_says_which_child_died():
     proc = _sitl_cli()
     try:
         port = _listening_port(proc)
-        autopilot = [pid for pid in _children(proc)
-                     if "autopilot.cli" in open(f"/proc/{pid}/cmdline").read()]
+        autopilot = [pid for pid in _children(proc) if "autopilot.cli" in Path(f"/proc/{pid}/cmdline").read_text()]
         assert len(autopilot) == 1 and port
         subprocess.run(["kill", "-9", str(autopilot[0])])
         assert proc.wait(15) == 1

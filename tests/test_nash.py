@@ -4,6 +4,7 @@ Every check is a residual or an invariant computed here, independently of the
 solver's own bookkeeping: the coupled equations in the paper's form, scipy's
 Lyapunov and Riccati solvers, and a MINPACK root of the 30 unknowns.
 """
+
 import time
 from itertools import pairwise
 
@@ -13,9 +14,18 @@ from scipy.linalg import LinAlgError, solve_continuous_are, solve_continuous_lya
 from scipy.optimize import root
 
 from autopilot.controllers.lqr import PAPER_Q, PAPER_R, lqr_gain
-from autopilot.controllers.nash import (GameProblem, NashInputError, NashSolution, NashSolveError, OnlineNash,
-                                        auxiliary_start, coupled_residuals, lyapunov_step, lyapunov_sym,
-                                        solve_nash)
+from autopilot.controllers.nash import (
+    GameProblem,
+    NashInputError,
+    NashSolution,
+    NashSolveError,
+    OnlineNash,
+    auxiliary_start,
+    coupled_residuals,
+    lyapunov_step,
+    lyapunov_sym,
+    solve_nash,
+)
 from morph_core.trim import linearize
 
 # The game's weights (DESIGN section 7).
@@ -53,8 +63,7 @@ def random_game(seed, ma):
     Bu, Ba = rng.standard_normal((n, 2)), rng.standard_normal((n, ma))
     Cu, Ca = rng.standard_normal((n, n)), rng.standard_normal((n, n))
     Ra = spd(rng, ma) if ma <= 3 else np.diag(rng.uniform(0.5, 2.0, ma))
-    return GameProblem(A, Bu, Ba, Cu @ Cu.T / n + 0.1 * np.eye(n), Ca @ Ca.T / n + 0.1 * np.eye(n),
-                       spd(rng, 2), Ra)
+    return GameProblem(A, Bu, Ba, Cu @ Cu.T / n + 0.1 * np.eye(n), Ca @ Ca.T / n + 0.1 * np.eye(n), spd(rng, 2), Ra)
 
 
 RANDOM_CASES = [(seed, ma) for ma in (1, 3, 25) for seed in range(4)]
@@ -89,6 +98,7 @@ def iterates(pr, start=None, **kw):
 
 # --------------------------------------------------------------------------- Lyapunov in symmetric unknowns
 
+
 @pytest.mark.parametrize("n", [1, 2, 5, 7])
 def test_lyapunov_sym_matches_scipy_for_several_right_hand_sides(n):
     rng = np.random.default_rng(n)
@@ -101,7 +111,7 @@ def test_lyapunov_sym_matches_scipy_for_several_right_hand_sides(n):
         assert rel(P, ref) < 1e-10
         assert np.linalg.norm(Ac.T @ P + P @ Ac + Y) / np.linalg.norm(Y) < 1e-10
         assert np.array_equal(P, P.T)
-    assert rel(lyapunov_sym(Ac, Ys[1]), Ps[1]) < 1e-14        # one matrix in, one out
+    assert rel(lyapunov_sym(Ac, Ys[1]), Ps[1]) < 1e-14  # one matrix in, one out
 
 
 def test_lyapunov_sym_on_the_aircraft_closed_loop(lin):
@@ -116,12 +126,13 @@ def test_lyapunov_sym_on_the_aircraft_closed_loop(lin):
 
 def test_lyapunov_sym_singular_and_misshapen():
     with pytest.raises(NashSolveError, match="singular"):
-        lyapunov_sym(np.diag([1.0, -1.0]), np.eye(2))      # eigenvalues sum to zero
+        lyapunov_sym(np.diag([1.0, -1.0]), np.eye(2))  # eigenvalues sum to zero
     with pytest.raises(NashInputError):
         lyapunov_sym(np.eye(3), np.eye(2))
 
 
 # --------------------------------------------------------------------------- problem and input checks
+
 
 def test_derived_matrices_for_full_diagonal_and_vector_weights(lin):
     rng = np.random.default_rng(3)
@@ -135,8 +146,15 @@ def test_derived_matrices_for_full_diagonal_and_vector_weights(lin):
 
 
 def _bad_inputs():
-    ok = dict(A=np.diag([-1.0, -2.0, -3.0]), Bu=np.ones((3, 2)), Ba=np.ones((3, 1)), Qu=np.eye(3),
-              Qa=np.eye(3), Ru=np.eye(2), Ra=np.eye(1))
+    ok = dict(
+        A=np.diag([-1.0, -2.0, -3.0]),
+        Bu=np.ones((3, 2)),
+        Ba=np.ones((3, 1)),
+        Qu=np.eye(3),
+        Qa=np.eye(3),
+        Ru=np.eye(2),
+        Ra=np.eye(1),
+    )
     asym = np.eye(3)
     asym[0, 1] = 0.5
     nan_a = ok["A"].copy()
@@ -164,16 +182,16 @@ def _bad_inputs():
 def test_bad_input_raises_naming_the_matrix(case):
     ok, cases = _bad_inputs()
     name, change = cases[case]
-    GameProblem(**ok)                                       # the unmodified problem is fine
+    GameProblem(**ok)  # the unmodified problem is fine
     with pytest.raises(NashInputError, match=name):
         GameProblem(**{**ok, **change})
 
 
 def test_shapes_are_checked_even_without_value_checks():
     ok = _bad_inputs()[0]
-    GameProblem(**{**ok, "Qu": np.diag([1.0, 1.0, -1.0])}, check=False)   # values skipped...
+    GameProblem(**{**ok, "Qu": np.diag([1.0, 1.0, -1.0])}, check=False)  # values skipped...
     with pytest.raises(NashInputError, match="Bu"):
-        GameProblem(**{**ok, "Bu": np.ones((4, 2))}, check=False)      # ...shapes not
+        GameProblem(**{**ok, "Bu": np.ones((4, 2))}, check=False)  # ...shapes not
 
 
 def test_solver_settings_are_checked(lin):
@@ -186,6 +204,7 @@ def test_solver_settings_are_checked(lin):
 
 
 # --------------------------------------------------------------------------- start and solution
+
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_auxiliary_start_solves_A3_and_A4(lin, seed):
@@ -204,7 +223,7 @@ def test_auxiliary_start_solves_A3_and_A4(lin, seed):
 
 def test_coupled_residuals_agree_with_the_paper_form_away_from_the_solution(lin):
     pr = aircraft_game(lin, 1)
-    Pu0, Pa0 = auxiliary_start(pr)                          # not a Nash pair: O(1) residuals
+    Pu0, Pa0 = auxiliary_start(pr)  # not a Nash pair: O(1) residuals
     ours, ref = coupled_residuals(pr, Pu0, Pa0), paper_residuals(pr, Pu0, Pa0)
     assert ref[0] > 1e-3
     assert ours == pytest.approx(ref, rel=1e-9)
@@ -217,7 +236,7 @@ def test_aircraft_pair_satisfies_A1_A2_and_stabilizes(lin, seed):
     assert sol.usable and sol.cold_start
     assert max(paper_residuals(pr, sol.Pu, sol.Pa)) < TOL
     assert max(sol.residual_u, sol.residual_a) < TOL
-    assert max_real_eig(pr.A - pr.Bu @ sol.Ku - pr.Ba @ sol.Ka) < 0     # through the gains
+    assert max_real_eig(pr.A - pr.Bu @ sol.Ku - pr.Ba @ sol.Ka) < 0  # through the gains
     assert sol.max_real_eig == pytest.approx(max_real_eig(pr.closed_loop(sol.Pu, sol.Pa)), rel=1e-9)
     assert np.allclose(sol.Ku, np.linalg.solve(pr.Ru, pr.Bu.T @ sol.Pu), rtol=1e-12, atol=0)
     assert np.min(np.linalg.eigvalsh(sol.Pu)) > 0 and np.min(np.linalg.eigvalsh(sol.Pa)) > 0
@@ -244,7 +263,7 @@ def _brute_force_pair(pr):
         out = []
         for k in range(2):
             P = np.zeros((n, n))
-            P[iu] = z[k * len(iu[0]):(k + 1) * len(iu[0])]
+            P[iu] = z[k * len(iu[0]) : (k + 1) * len(iu[0])]
             out.append(P + np.triu(P, 1).T)
         return out
 
@@ -256,19 +275,25 @@ def _brute_force_pair(pr):
         Fa = Pa @ Aa + Aa.T @ Pa - Pa @ Sa @ Pa + pr.Qa
         return np.concatenate([Fu[iu] / np.linalg.norm(pr.Qu), Fa[iu] / np.linalg.norm(pr.Qa)])
 
-    r = root(fun, np.concatenate([P[iu] for P in start]) / scale, method="hybr",
-             options=dict(xtol=1e-13, maxfev=20000))
-    assert np.abs(r.fun).max() < 1e-11, r.message         # MINPACK may stop on xtol at the root
+    r = root(fun, np.concatenate([P[iu] for P in start]) / scale, method="hybr", options=dict(xtol=1e-13, maxfev=20000))
+    assert np.abs(r.fun).max() < 1e-11, r.message  # MINPACK may stop on xtol at the root
     return unpack(r.x * scale)
 
 
-@pytest.mark.parametrize("make", [lambda lin: aircraft_game(lin, 0), lambda lin: aircraft_game(lin, 3),
-                                  lambda lin: random_game(0, 1), lambda lin: random_game(1, 3),
-                                  lambda lin: random_game(2, 25)])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda lin: aircraft_game(lin, 0),
+        lambda lin: aircraft_game(lin, 3),
+        lambda lin: random_game(0, 1),
+        lambda lin: random_game(1, 3),
+        lambda lin: random_game(2, 25),
+    ],
+)
 def test_iterations_match_a_brute_force_root(lin, make):
     pr = make(lin)
     Pu_ref, Pa_ref = _brute_force_pair(pr)
-    assert max_real_eig(pr.closed_loop(Pu_ref, Pa_ref)) < 0        # the same, stabilizing branch
+    assert max_real_eig(pr.closed_loop(Pu_ref, Pa_ref)) < 0  # the same, stabilizing branch
     for newton in (False, True):
         sol = solve_nash(pr, newton=newton)
         assert sol.usable
@@ -308,6 +333,7 @@ def test_deadline_stops_after_one_iterate_and_is_not_usable(lin):
 
 # --------------------------------------------------------------------------- Lemma 1 (monotone iterates)
 
+
 def _loewner_decrease(seq, k):
     """min over steps of the smallest eigenvalue of P^(i) - P^(i+1), relative to ||P^(i)||."""
     return min(np.linalg.eigvalsh(a[k] - b[k]).min() / np.linalg.norm(a[k]) for a, b in pairwise(seq))
@@ -325,15 +351,16 @@ def test_single_player_iterations_decrease_monotonically(lin):
     at P_a = 0 and the sweep for P_u is Kleinman's Newton iteration. Started from the cost of a
     stabilizing gain (here the paper's fixed-span LQR gain, suboptimal for the game's weights),
     Kleinman's iterates satisfy P^(i+1) <= P^(i) in the Loewner order, converging to the CARE."""
-    pr = GameProblem(lin.A, lin.B, regressor_ba(np.random.default_rng(0)), Q_GAME, np.zeros((5, 5)),
-                     RU_GAME, 100 * np.eye(25))
+    pr = GameProblem(
+        lin.A, lin.B, regressor_ba(np.random.default_rng(0)), Q_GAME, np.zeros((5, 5)), RU_GAME, 100 * np.eye(25)
+    )
     K0 = lqr_gain(lin.A, lin.B, np.diag(PAPER_Q), np.diag(PAPER_R))
     Pu0 = _policy_cost(lin.A, lin.B, Q_GAME, RU_GAME, K0)
     sol, seq = iterates(pr, (Pu0, np.zeros((5, 5))), newton=False)
     assert sol.usable and not sol.cold_start and len(seq) > 4
     assert all(not Pa.any() for _, Pa in seq)
     assert _loewner_decrease(seq, 0) >= -1e-10
-    assert np.linalg.eigvalsh(Pu0 - sol.Pu).max() > 1e-3 * np.linalg.norm(Pu0)   # it did move
+    assert np.linalg.eigvalsh(Pu0 - sol.Pu).max() > 1e-3 * np.linalg.norm(Pu0)  # it did move
     assert rel(sol.Pu, solve_continuous_are(lin.A, lin.B, Q_GAME, RU_GAME)) < 1e-8
 
 
@@ -353,7 +380,7 @@ def test_decoupled_players_iterations_decrease_monotonically():
     pr = GameProblem(A, Bu, Ba, Qu, Qa, Ru, Ra)
     starts = []
     for Ak, Bk, Qk, Rk in ((A1, B1, Qu[:3, :3], Ru), (A2, B2, Qa[3:, 3:], Ra)):
-        K = lqr_gain(Ak, Bk, 30 * np.eye(len(Ak)), 0.1 * Rk)      # stabilizing, suboptimal
+        K = lqr_gain(Ak, Bk, 30 * np.eye(len(Ak)), 0.1 * Rk)  # stabilizing, suboptimal
         starts.append(_policy_cost(Ak, Bk, Qk, Rk, K))
     Pu0, Pa0 = np.zeros((5, 5)), np.zeros((5, 5))
     Pu0[:3, :3], Pa0[3:, 3:] = starts
@@ -396,15 +423,17 @@ def test_lyapunov_step_is_one_sweep_of_algorithm_2(lin):
     for P1, P0, S, Q in ((Pu1, Pu0, pr.Su, pr.Qu), (Pa1, Pa0, pr.Sa, pr.Qa)):
         Y = P0 @ S @ P0 + Q
         assert np.linalg.norm(P1 @ Ac + Ac.T @ P1 + Y) / np.linalg.norm(Y) < 1e-10
-    assert rel(Pa1, Pa0) < 1e-10        # A4 makes the first sweep leave P_a where it is
+    assert rel(Pa1, Pa0) < 1e-10  # A4 makes the first sweep leave P_a where it is
 
 
 # --------------------------------------------------------------------------- Algorithm 3 (online)
 
+
 def _perturbed(pr, seed, scale):
     rng = np.random.default_rng(seed)
-    return GameProblem(pr.A * (1 + scale * rng.standard_normal(pr.A.shape)), pr.Bu, pr.Ba,
-                       pr.Qu, pr.Qa, pr.Ru, pr.Ra, check=False)
+    return GameProblem(
+        pr.A * (1 + scale * rng.standard_normal(pr.A.shape)), pr.Bu, pr.Ba, pr.Qu, pr.Qa, pr.Ru, pr.Ra, check=False
+    )
 
 
 def test_warm_start_after_a_small_change_takes_fewer_iterations(lin):
@@ -442,7 +471,7 @@ def test_nan_past_the_checks_is_counted_and_never_raises(lin):
     sol = online.solve(bad, time_budget_s=1.0)
     assert not sol.usable and not sol.finite and sol.status.startswith("error")
     assert online.counters["exceptions"] == 1 and online.counters["usable"] == 1
-    assert online.last is good                                      # the held pair is kept
+    assert online.last is good  # the held pair is kept
 
 
 def _fake_solution(pr, *, nan=False, eig=-1.0):
@@ -454,6 +483,7 @@ def _fake_solution(pr, *, nan=False, eig=-1.0):
 def test_injected_solver_exception_gives_an_unusable_counted_result(lin, exc):
     def raising(problem, start, **kw):
         raise exc
+
     online = OnlineNash(solver=raising)
     sol = online.solve(aircraft_game(lin), time_budget_s=1e-3)
     assert not sol.usable and not sol.finite
@@ -464,24 +494,26 @@ def test_injected_solver_exception_gives_an_unusable_counted_result(lin, exc):
 def test_injected_non_finite_or_unstable_result_is_never_usable(lin):
     pr = aircraft_game(lin)
     starts = []
-    results = iter([solve_nash(pr), _fake_solution(pr, nan=True), _fake_solution(pr, eig=0.5),
-                    _fake_solution(pr, nan=True)])
+    results = iter(
+        [solve_nash(pr), _fake_solution(pr, nan=True), _fake_solution(pr, eig=0.5), _fake_solution(pr, nan=True)]
+    )
 
     def scripted(problem, start, **kw):
         starts.append(start)
         return next(results)
+
     online = OnlineNash(solver=scripted)
     good = online.solve(pr, 1.0)
     assert good.usable
     nan_sol = online.solve(pr, 1.0)
-    assert nan_sol.converged and not nan_sol.usable                 # converged flag alone is not enough
+    assert nan_sol.converged and not nan_sol.usable  # converged flag alone is not enough
     unstable = online.solve(pr, 1.0)
     assert not unstable.usable
     online.solve(pr, 1.0)
     c = online.counters
     assert (c["solves"], c["usable"], c["non_finite"], c["not_stabilizing"]) == (4, 1, 2, 1)
     assert online.last is good
-    assert starts[0] is None and all(s[0] is good.Pu for s in starts[1:])   # warm from the last good pair
+    assert starts[0] is None and all(s[0] is good.Pu for s in starts[1:])  # warm from the last good pair
 
 
 def test_time_budget_overrun_is_counted_not_converged(lin):
@@ -509,7 +541,7 @@ def test_a_cold_start_gets_its_own_budget(lin):
 def test_an_unfinished_stabilizing_iterate_seeds_the_next_solve_but_is_never_used(lin):
     pr = aircraft_game(lin)
     online = OnlineNash(cold_budget_s=1e-6)
-    first = online.solve(pr, time_budget_s=1e-6)           # stopped after one iterate
+    first = online.solve(pr, time_budget_s=1e-6)  # stopped after one iterate
     assert not first.usable and first.stabilizing and online.last is None
     assert online.seed is not None
     for _ in range(200):

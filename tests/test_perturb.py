@@ -1,4 +1,5 @@
 """Airframe variants: seeded and named, written as files the loader and the plant take, bad input refused."""
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ def test_seeded_variant_within_bounds_and_repeatable():
         assert 0.75 <= fc <= 1.25 and 0.75 <= fx <= 1.25
         nom, var = NOMINAL.aero[key], a.airframe.aero[key]
         assert var.const == pytest.approx(nom.const * fc) and var.xi == pytest.approx(nom.xi * fx)
-        assert (var.h_km, var.mach) == (nom.h_km, nom.mach)          # only const and xi move
+        assert (var.h_km, var.mach) == (nom.h_km, nom.mach)  # only const and xi move
     assert 0.9 <= a.mass_factor <= 1.1
     assert a.airframe.mass_kg == pytest.approx(NOMINAL.mass_kg * a.mass_factor)
     assert a.airframe.Iy_kg_m2 == NOMINAL.Iy_kg_m2 and a.airframe.wing_area_m2 == NOMINAL.wing_area_m2
@@ -41,7 +42,7 @@ def test_named_cases(case):
     assert v.mass_factor == mass
     for key in AERO_COEFFICIENTS:
         assert v.factors[key] == factors.get(key, (1.0, 1.0))
-    assert perturb(NOMINAL, case=case, seed=9).airframe == v.airframe     # a case ignores the seed
+    assert perturb(NOMINAL, case=case, seed=9).airframe == v.airframe  # a case ignores the seed
 
 
 def test_file_round_trip_is_exact(tmp_path):
@@ -56,19 +57,22 @@ def test_file_round_trip_is_exact(tmp_path):
     assert t1.alpha_rad == t2.alpha_rad and t1.throttle_pct == t2.throttle_pct
 
 
-@pytest.mark.parametrize("kw, match", [
-    ({"case": "no-such-case"}, "unknown case"),
-    ({"seed": -1}, "seed"),
-    ({"seed": None}, "seed"),
-    ({"seed": 1.5}, "seed"),
-    ({"seed": True}, "seed"),
-    ({"seed": 1, "scale": -0.1}, "scale"),
-    ({"seed": 1, "scale": math.nan}, "scale"),
-    ({"seed": 1, "scale": math.inf}, "scale"),
-    ({"seed": 1, "scale": 1.5}, "scale"),
-    ({"seed": 1, "scale": "x"}, "scale"),
-    ({"seed": 1, "mass_scale": 0.95}, "mass scale"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"case": "no-such-case"}, "unknown case"),
+        ({"seed": -1}, "seed"),
+        ({"seed": None}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"seed": True}, "seed"),
+        ({"seed": 1, "scale": -0.1}, "scale"),
+        ({"seed": 1, "scale": math.nan}, "scale"),
+        ({"seed": 1, "scale": math.inf}, "scale"),
+        ({"seed": 1, "scale": 1.5}, "scale"),
+        ({"seed": 1, "scale": "x"}, "scale"),
+        ({"seed": 1, "mass_scale": 0.95}, "mass scale"),
+    ],
+)
 def test_bad_settings_refused(kw, match):
     with pytest.raises(PerturbError, match=match):
         perturb(NOMINAL, **kw)
@@ -80,30 +84,36 @@ def test_cli_writes_a_file_the_plant_flies(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["out"] == str(out) and "trim" in report
     assert report["mass_factor"] == pytest.approx(perturb(NOMINAL, seed=2).mass_factor)
-    assert plant_cli.main(["--airframe", str(out), "trim", "--airspeed", "40", "--altitude", "5000",
-                           "--xi", "0.2", "--json"]) == 0
+    assert (
+        plant_cli.main(
+            ["--airframe", str(out), "trim", "--airspeed", "40", "--altitude", "5000", "--xi", "0.2", "--json"]
+        )
+        == 0
+    )
     plant = json.loads(capsys.readouterr().out)
     assert plant["alpha_rad"] == pytest.approx(report["trim"]["alpha_rad"], abs=1e-12)
 
 
 def test_cli_reports_no_trim_without_failing(tmp_path, capsys):
     out = tmp_path / "v.toml"
-    assert gcs_cli.main(["airframe", "perturb", "--case", "more-drag", "--out", str(out),
-                         "--airspeed", "5"]) == 0
+    assert gcs_cli.main(["airframe", "perturb", "--case", "more-drag", "--out", str(out), "--airspeed", "5"]) == 0
     line = capsys.readouterr().out
     assert "no trim" in line and out.exists()
 
 
-@pytest.mark.parametrize("argv", [
-    ["airframe", "perturb", "--out", "x.toml"],                         # neither seed nor case
-    ["airframe", "perturb", "--case", "nope", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "-3", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "1", "--scale", "-0.2", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "1", "--scale", "nan", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "1", "--scale", "3", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "1", "--mass-scale", "inf", "--out", "x.toml"],
-    ["airframe", "perturb", "--seed", "1"],                             # no --out
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["airframe", "perturb", "--out", "x.toml"],  # neither seed nor case
+        ["airframe", "perturb", "--case", "nope", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "-3", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "1", "--scale", "-0.2", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "1", "--scale", "nan", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "1", "--scale", "3", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "1", "--mass-scale", "inf", "--out", "x.toml"],
+        ["airframe", "perturb", "--seed", "1"],  # no --out
+    ],
+)
 def test_cli_bad_arguments_one_line(tmp_path, monkeypatch, capsys, argv):
     monkeypatch.chdir(tmp_path)
     try:
@@ -116,8 +126,15 @@ def test_cli_bad_arguments_one_line(tmp_path, monkeypatch, capsys, argv):
     assert not (tmp_path / "x.toml").exists()
 
 
-@pytest.mark.parametrize("content", [b"", b"\x00\xff garbage", b"name = 'x'\n[mass]\nmass_kg = 3\n",
-                                     b"[mass]\nmass_kg = { value = nan, unit = 'kg', source = 's' }\n"])
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"",
+        b"\x00\xff garbage",
+        b"name = 'x'\n[mass]\nmass_kg = 3\n",
+        b"[mass]\nmass_kg = { value = nan, unit = 'kg', source = 's' }\n",
+    ],
+)
 def test_cli_bad_base_file(tmp_path, monkeypatch, capsys, content):
     monkeypatch.chdir(tmp_path)
     base = tmp_path / "base.toml"

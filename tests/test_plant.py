@@ -1,4 +1,5 @@
 """The truth plant's physics, actuators and noise, in process (no sockets)."""
+
 import math
 
 import numpy as np
@@ -50,17 +51,20 @@ def test_rk4_is_fourth_order():
         for _ in range(round(1.0 / h)):
             y = rk4_step(lambda v: (-v[0],), y, h)
         return abs(y[0] - math.exp(-1.0))
+
     assert err(0.1) / err(0.05) == pytest.approx(16.0, rel=0.05)
 
 
 def test_step_convergence_on_the_aircraft(airframe, settings):
     """Halving the step changes the 5 s trajectory by ~1/16 as much (RK4)."""
+
     def run(step_s):
         p = Plant(airframe, settings.with_changes(step_s=step_s))
         p.set_demand(ActuatorCommand(-0.25, 50.0, 0.2))
         for _ in range(round(5.0 / step_s)):
             p.step()
         return np.array(p.state)
+
     a, b, c = run(0.02), run(0.01), run(0.005)
     ratio = np.linalg.norm(a - b) / np.linalg.norm(b - c)
     assert 12 < ratio < 20
@@ -79,7 +83,7 @@ def test_commands_are_clamped_and_nan_holds_last_value(airframe, settings):
 def test_span_rate_limit(airframe, settings):
     p = Plant(airframe, settings)
     p.set_demand(ActuatorCommand(-0.2, 40.0, 1.0))
-    for _ in range(100):   # 1 s at 0.25/s
+    for _ in range(100):  # 1 s at 0.25/s
         p.step()
     assert p.applied.span_ratio == pytest.approx(0.2 + 0.25, abs=1e-12)
 
@@ -93,18 +97,20 @@ def test_fixed_span_ignores_span_commands(airframe, settings):
 
 def test_first_order_lag(airframe, settings):
     from dataclasses import replace
+
     act = replace(settings.actuators, throttle_lag_s=0.5)
     p = Plant(airframe, settings.with_changes(actuators=act))
     p.set_demand(ActuatorCommand(0.0, 0.0, 0.2))
     p.step()
     p.set_demand(ActuatorCommand(0.0, 100.0, 0.2))
-    for _ in range(50):   # one time constant
+    for _ in range(50):  # one time constant
         p.step()
     assert p.applied.throttle_pct == pytest.approx(100 * (1 - math.exp(-1)), rel=1e-9)
 
 
 def noisy(settings, seed):
     from dataclasses import replace
+
     n = replace(settings.noise, elevator_rad=0.01, alpha_rad=0.001)
     return settings.with_changes(noise=n, seed=seed)
 
@@ -117,6 +123,7 @@ def test_noise_is_seeded(airframe, settings, trim):
             p.step()
             out.append(p.sample().alpha_rad)
         return out, p.state
+
     assert run(7) == run(7)
     assert run(7) != run(8)
 
@@ -129,6 +136,7 @@ def test_noise_is_off_by_default(airframe, settings, trim):
 
 def test_sensor_noise_does_not_touch_truth(airframe, settings, trim):
     from dataclasses import replace
+
     only_sensor = settings.with_changes(noise=replace(settings.noise, alt_m=5.0), seed=1)
     a, b = at_trim(airframe, only_sensor, trim), at_trim(airframe, settings, trim)
     for _ in range(100):

@@ -1,5 +1,6 @@
 """Figures a paper can use: 300 dpi PNG, PDF and SVG on request, lines that stay apart where values coincide,
 symbols and SI units on the axes, the clock on the x axis, labelled fit plots, no run details in titles."""
+
 from __future__ import annotations
 
 import re
@@ -8,15 +9,32 @@ import struct
 import numpy as np
 import pytest
 
-from gcs_tools.plots import (CONTROL_PANELS, PALETTE, PNG_DPI, STATE_PANELS, FlightSeries, figure_paths,
-                             plot_comparison, plot_fit, plot_flight)
+from gcs_tools.plots import (
+    CONTROL_PANELS,
+    PALETTE,
+    PNG_DPI,
+    STATE_PANELS,
+    FlightSeries,
+    figure_paths,
+    plot_comparison,
+    plot_fit,
+    plot_flight,
+)
 
 
 def columns(n: int = 200, offset: float = 0.0) -> dict[str, np.ndarray]:
     t = np.linspace(0.0, 20.0, n)
-    return {"time_s": t, "V_m_s": 40 + offset + np.sin(t), "alpha_rad": 0.12 + 0 * t, "theta_rad": 0.12 + 0 * t,
-            "q_rad_s": 0 * t, "alt_m": 5000 + t, "elevator_rad": -0.29 + 0 * t, "throttle_pct": 42 + 0 * t,
-            "span": 0.2 + 0 * t}
+    return {
+        "time_s": t,
+        "V_m_s": 40 + offset + np.sin(t),
+        "alpha_rad": 0.12 + 0 * t,
+        "theta_rad": 0.12 + 0 * t,
+        "q_rad_s": 0 * t,
+        "alt_m": 5000 + t,
+        "elevator_rad": -0.29 + 0 * t,
+        "throttle_pct": 42 + 0 * t,
+        "span": 0.2 + 0 * t,
+    }
 
 
 def png_size(path) -> tuple[int, int]:
@@ -28,8 +46,8 @@ def png_size(path) -> tuple[int, int]:
 def png_dpi(path) -> float:
     data = path.read_bytes()
     at = data.index(b"pHYs")
-    ppm_x, _, unit = struct.unpack(">IIB", data[at + 4: at + 13])
-    assert unit == 1                                   # per metre
+    ppm_x, _, unit = struct.unpack(">IIB", data[at + 4 : at + 13])
+    assert unit == 1  # per metre
     return ppm_x * 0.0254
 
 
@@ -48,17 +66,24 @@ def test_a_flight_figure_is_300_dpi_png_and_vector_pdf_and_svg_on_request(tmp_pa
 
 def test_axis_labels_carry_symbols_and_si_units():
     labels = dict(STATE_PANELS + CONTROL_PANELS)
-    for key, symbol, unit in (("V_m_s", "$V$", "(m/s)"), ("alpha_rad", r"$\alpha$", "(rad)"),
-                              ("theta_rad", r"$\theta$", "(rad)"), ("q_rad_s", "$q$", "(rad/s)"),
-                              ("alt_m", "$h$", "(m)"), ("elevator_rad", r"$\delta_e$", "(rad)"),
-                              ("throttle_pct", r"$\delta_t$", "(%)"), ("span", r"$\xi$", "(–)")):
+    for key, symbol, unit in (
+        ("V_m_s", "$V$", "(m/s)"),
+        ("alpha_rad", r"$\alpha$", "(rad)"),
+        ("theta_rad", r"$\theta$", "(rad)"),
+        ("q_rad_s", "$q$", "(rad/s)"),
+        ("alt_m", "$h$", "(m)"),
+        ("elevator_rad", r"$\delta_e$", "(rad)"),
+        ("throttle_pct", r"$\delta_t$", "(%)"),
+        ("span", r"$\xi$", "(–)"),
+    ):
         assert symbol in labels[key] and labels[key].endswith(unit), labels[key]
         assert "xi" not in labels[key].replace(r"\xi", ""), "a spelled-out symbol"
 
 
 def test_telemetry_series_keep_their_own_samples_on_the_vehicle_clock(tmp_path):
-    sparse = FlightSeries({"V_m_s": (np.array([0.0, 2.0, 4.0]), np.array([40.0, 41.0, 42.0]))},
-                          "vehicle time since arming (s)")
+    sparse = FlightSeries(
+        {"V_m_s": (np.array([0.0, 2.0, 4.0]), np.array([40.0, 41.0, 42.0]))}, "vehicle time since arming (s)"
+    )
     svg = tmp_path / "t.svg"
     plot_flight(sparse, svg)
     assert "vehicle time since arming (s)" in svg.read_text()
@@ -71,8 +96,9 @@ def test_coinciding_controllers_stay_apart_and_titles_carry_no_run_details(tmp_p
     paths = plot_comparison(flights, tmp_path, "mavlink, noise none", formats=("svg", "png"))
     assert sorted(p.name for p in paths) == ["controls.png", "controls.svg", "states.png", "states.svg"]
     svg = (tmp_path / "states.svg").read_text()
-    assert "mavlink, noise none" not in svg.split("<metadata>")[-1].split("</metadata>")[-1], \
+    assert "mavlink, noise none" not in svg.split("<metadata>")[-1].split("</metadata>")[-1], (
         "the setup belongs to the file's metadata, not on the figure"
+    )
     dashes = set(re.findall(r"stroke-dasharray: ([\d.,\s]+);", svg))
     assert len(dashes) >= 2, "the controllers' lines differ only in colour"
     colours = {c.upper() for c in re.findall(r"stroke: (#[0-9a-fA-F]{6})", svg)}
@@ -94,6 +120,7 @@ def test_the_fit_plot_names_its_axes_units_and_spans(tmp_path):
 def test_the_repository_files_agree_with_the_package():
     """LICENSE and CITATION.cff say what pyproject.toml says (licence, version), and cite the paper."""
     from pathlib import Path
+
     root = Path(__file__).resolve().parents[1]
     project = (root / "pyproject.toml").read_text()
     version = re.search(r'^version = "([^"]+)"', project, re.M).group(1)

@@ -5,6 +5,7 @@ flood must not change the flight (a starved control loop shows as a failsafe and
 altitude). Speed and the gaps between control steps are reported by ``morph-gcs bench
 reliability``, not asserted.
 """
+
 import numpy as np
 import pytest
 
@@ -17,8 +18,12 @@ pytestmark = [pytest.mark.process, pytest.mark.slow]
 def test_lossy_sim_link_changes_speed_never_the_flight(tmp_path):
     """20 % loss, 5 % duplication and 5 % reordering each way: the same truth log, bit for bit."""
     clean = lockstep_flight(tmp_path / "clean", controller="lqr_span_input", seconds=10.0)
-    lossy = lockstep_flight(tmp_path / "lossy", controller="lqr_span_input", seconds=10.0,
-                            impairment=Impairment(loss=0.2, duplicate=0.05, reorder=0.05, seed=3))
+    lossy = lockstep_flight(
+        tmp_path / "lossy",
+        controller="lqr_span_input",
+        seconds=10.0,
+        impairment=Impairment(loss=0.2, duplicate=0.05, reorder=0.05, seed=3),
+    )
     counts = lossy["impairment"]
     assert counts["dropped"] > 100 and counts["duplicated"] > 20 and counts["delayed"] > 20
     assert lossy["stats"]["sim_link"]["resends"] > 100
@@ -33,7 +38,7 @@ def test_lockstep_is_exact_beside_cpu_hogs(tmp_path):
     assert identical_logs(idle["columns"], loaded["columns"])
     assert idle["stats"]["controller"]["fallbacks"] == loaded["stats"]["controller"]["fallbacks"]
     counts = lambda r: {k: v for k, v in r["stats"]["controller"]["solver"].items() if "time" not in k}
-    assert counts(idle) == counts(loaded)      # solves, cold starts, iterations: all but wall times
+    assert counts(idle) == counts(loaded)  # solves, cold starts, iterations: all but wall times
 
 
 @pytest.mark.parametrize("attack", ["packed", "random"])

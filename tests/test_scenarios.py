@@ -1,21 +1,30 @@
 """Scenarios as data: the shipped files, the loader's one-line errors on hostile files, the mission that
 carries the target sequence on the vehicle's clock, and in-process flights that repeat exactly."""
+
 import math
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from autopilot.mission import Home, MissionRunner, Targets
 from autopilot.params import ParamStore
-from gcs_tools.scenarios import (ScenarioError, fly, load_scenario, load_suite, mission_items, shipped_scenarios,
-                                 shipped_suites)
+from gcs_tools.scenarios import (
+    ScenarioError,
+    fly,
+    load_scenario,
+    load_suite,
+    mission_items,
+    shipped_scenarios,
+    shipped_suites,
+)
 from gcs_tools.scenarios.airframes import load_plant_airframe, plant_airframe
-from morph_core.errors import MorphError
 from gcs_tools.scenarios.flight import truth_trims
 from gcs_tools.scenarios.scenario import read_scenario_file, settings_text
+from morph_core.errors import MorphError
 from morph_core.trim import trim_level
 from sitl_plant.settings import load_settings
 
@@ -40,6 +49,7 @@ def _write(tmp_path, text, name="s.toml"):
 
 # --------------------------------------------------------------------------- the shipped files
 
+
 def test_every_shipped_scenario_loads_and_every_suite_names_shipped_ones():
     names = shipped_scenarios()
     assert len(names) >= 15 and "paper" in names
@@ -57,8 +67,9 @@ def test_every_shipped_scenario_loads_and_every_suite_names_shipped_ones():
 def test_every_target_has_a_trim_and_is_inside_the_vehicle_limits(name):
     s = load_scenario(name)
     p = ParamStore(None)
-    limits = {k: dict(s.vehicle_params).get(k, p.get(k)) for k in ("AIRSPEED_MIN", "AIRSPEED_MAX", "ALT_MIN",
-                                                                   "ALT_MAX")}
+    limits = {
+        k: dict(s.vehicle_params).get(k, p.get(k)) for k in ("AIRSPEED_MIN", "AIRSPEED_MAX", "ALT_MIN", "ALT_MAX")
+    }
     af = load_plant_airframe(s.airframe)
     for t, trim in zip(s.targets, truth_trims(s, af)):
         assert limits["AIRSPEED_MIN"] <= t.airspeed_m_s <= limits["AIRSPEED_MAX"]
@@ -70,7 +81,7 @@ def test_every_target_has_a_trim_and_is_inside_the_vehicle_limits(name):
 def test_an_initial_state_said_to_be_a_trim_is_one(name):
     s = load_scenario(name)
     i = s.plant.initial
-    text = open(s.source).read()
+    text = Path(s.source).read_text()
     if "level trim of the plant's airframe" not in text:
         return
     t = trim_level(load_plant_airframe("nominal"), i.airspeed_m_s, i.alt_m, i.span)
@@ -79,11 +90,12 @@ def test_an_initial_state_said_to_be_a_trim_is_one(name):
 
 def test_the_noise_classes_say_which_reading_is_which():
     sigma = {n: load_scenario(n).plant.noise for n in ("noise-1pct", "noise-30pct", "noise-30pct-variance")}
-    assert sigma["noise-1pct"] == load_settings(
-        __import__("sitl_plant").data_path("noise_paper.toml")).noise     # the product's reading of the paper
+    assert (
+        sigma["noise-1pct"] == load_settings(__import__("sitl_plant").data_path("noise_paper.toml")).noise
+    )  # the product's reading of the paper
     assert sigma["noise-30pct"].elevator_rad == pytest.approx(0.3 * 1.4)
-    assert sigma["noise-30pct-variance"].elevator_rad ** 2 == pytest.approx(0.3 * 1.4 ** 2, rel=1e-5)
-    assert sigma["noise-30pct-variance"].throttle_pct ** 2 == pytest.approx(0.3 * 100.0 ** 2, rel=1e-5)
+    assert sigma["noise-30pct-variance"].elevator_rad ** 2 == pytest.approx(0.3 * 1.4**2, rel=1e-5)
+    assert sigma["noise-30pct-variance"].throttle_pct ** 2 == pytest.approx(0.3 * 100.0**2, rel=1e-5)
 
 
 def test_the_plant_process_reads_back_exactly_the_scenario_settings(tmp_path):
@@ -119,7 +131,7 @@ HOSTILE = {
     "duration off the step grid": PAPER.replace("value = 2.0", "value = 2.0005"),
     "duration wrong unit": PAPER.replace('unit = "s", source = "test"', 'unit = "min", source = "test"'),
     "duration no source": PAPER.replace(', source = "test"', ""),
-    "duration a string": PAPER.replace("{ value = 2.0, unit = \"s\", source = \"test\" }", '"2 s"'),
+    "duration a string": PAPER.replace('{ value = 2.0, unit = "s", source = "test" }', '"2 s"'),
     "no targets": PAPER.split("[[target]]")[0],
     "target not a table": PAPER.split("[[target]]")[0] + "target = [1, 2]\n",
     "target missing alt": PAPER.replace("alt_m = 5000.0\n", ""),
@@ -131,11 +143,13 @@ HOSTILE = {
     "first target late": PAPER.replace("time_s = 0.0", "time_s = 1.0"),
     "target after the end": PAPER + '[[target]]\ntime_s = 5.0\nairspeed_m_s = 40.0\nalt_m = 5000.0\nsource = "x"\n',
     "targets not increasing": PAPER + '[[target]]\ntime_s = 0.0\nairspeed_m_s = 40.0\nalt_m = 5000.0\nsource = "x"\n',
-    "target off the step grid": PAPER + '[[target]]\ntime_s = 1.0005\nairspeed_m_s = 40.0\nalt_m = 5000.0\nsource = "x"\n',
+    "target off the step grid": PAPER
+    + '[[target]]\ntime_s = 1.0005\nairspeed_m_s = 40.0\nalt_m = 5000.0\nsource = "x"\n',
     "altitude step too big": PAPER + '[[target]]\ntime_s = 1.0\nairspeed_m_s = 40.0\nalt_m = 6000.0\nsource = "x"\n',
     "target no source": PAPER.replace('source = "paper Sec. V"', ""),
     "plant key unknown": PAPER + '\n[actuators]\nwarp = { value = 1.0, unit = "-", source = "x" }\n',
-    "plant value out of range": PAPER + '\n[actuators]\nspan_rate_limit_per_s = { value = -1.0, unit = "1/s", source = "x" }\n',
+    "plant value out of range": PAPER
+    + '\n[actuators]\nspan_rate_limit_per_s = { value = -1.0, unit = "1/s", source = "x" }\n',
     "plant wrong unit": PAPER + '\n[actuators]\nspan_rate_limit_per_s = { value = 1.0, unit = "rad", source = "x" }\n',
     "noise negative": PAPER + '\n[actuator_noise]\nspan = { value = -0.1, unit = "-", source = "x" }\n',
     "initial nan": PAPER + '\n[initial]\nalt_m = { value = nan, unit = "m", source = "x" }\n',
@@ -144,7 +158,7 @@ HOSTILE = {
     "wind two kinds": PAPER + '\n[wind]\nname = "light"\nfile = "x.toml"\n',
     "wind missing file": PAPER + '\n[wind]\nfile = "no-such-wind.toml"\n',
     "wind name path": PAPER + '\n[wind]\nname = "../x"\n',
-    "wind settings not a table": PAPER + '\n[wind]\nsettings = 3\n',
+    "wind settings not a table": PAPER + "\n[wind]\nsettings = 3\n",
     "vehicle unknown param": PAPER + "\n[vehicle]\nNO_SUCH = 1.0\n",
     "vehicle out of range": PAPER + "\n[vehicle]\nELEV_LIMIT = 5.0\n",
     "vehicle wrong type": PAPER + '\n[vehicle]\nELEV_LIMIT = "big"\n',
@@ -153,8 +167,9 @@ HOSTILE = {
     "reference unknown": PAPER.replace('reference = "off"', 'reference = "tecs"'),
     "airframe unknown": PAPER.replace('class = "paper"', 'class = "paper"\nairframe = "stealth"'),
     "airframe bad seed": PAPER.replace('class = "paper"', 'class = "paper"\nairframe = "seed:-1"'),
-    "xi_e out of range": PAPER.replace('reference = "off"', 'reference = "off"\nxi_e = { value = 2.0, unit = "-", '
-                                                             'source = "x" }'),
+    "xi_e out of range": PAPER.replace(
+        'reference = "off"', 'reference = "off"\nxi_e = { value = 2.0, unit = "-", source = "x" }'
+    ),
 }
 
 
@@ -168,7 +183,7 @@ def test_a_hostile_scenario_file_is_one_line_naming_the_file(tmp_path, case):
 
 
 def test_raw_bytes_are_one_line(tmp_path):
-    for data in (b"\xff\xfe\x00\x01garbage", bytes(range(256)), b"[scenario]\nclass = \"\xe9\"\n"):
+    for data in (b"\xff\xfe\x00\x01garbage", bytes(range(256)), b'[scenario]\nclass = "\xe9"\n'):
         p = tmp_path / "raw.toml"
         p.write_bytes(data)
         with pytest.raises(ScenarioError) as info:
@@ -194,15 +209,20 @@ def test_hostile_paths_and_suites(tmp_path):
 
 def test_the_cli_says_one_line_and_exits_2_on_a_bad_file(tmp_path):
     p = _write(tmp_path, HOSTILE["target nan"])
-    for argv in (["scenario", "check", str(p)], ["scenario", "fly", str(p)],
-                 ["scenario", "fly", "paper", "--controller", "no_such_controller"]):
-        proc = subprocess.run([sys.executable, "-m", "gcs_tools.cli", *argv], capture_output=True, text=True,
-                              timeout=120)
+    for argv in (
+        ["scenario", "check", str(p)],
+        ["scenario", "fly", str(p)],
+        ["scenario", "fly", "paper", "--controller", "no_such_controller"],
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "gcs_tools.cli", *argv], capture_output=True, text=True, timeout=120
+        )
         assert proc.returncode == 2, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
 
 
 # --------------------------------------------------------------------------- the flight
+
 
 def test_each_target_becomes_active_on_its_own_physics_step():
     """The mission run by the vehicle's own MissionRunner, at the physics step times: every target is taken
@@ -239,7 +259,7 @@ def test_the_vehicle_flies_the_paper_scenario_like_the_bare_controller():
     m = r.metrics
     assert not m["failed"] and m["J"] == pytest.approx(4911, abs=1.0)
     assert len(r.trajectory["time_s"]) == 6001 and r.trajectory["time_s"][-1] == pytest.approx(60.0)
-    assert m["J_span_dev"] == 0 and m["J_span_rate"] == 0          # the span never leaves 0.2
+    assert m["J_span_dev"] == 0 and m["J_span_rate"] == 0  # the span never leaves 0.2
 
 
 def test_a_target_the_controller_cannot_trim_fails_the_flight_at_once():
@@ -249,8 +269,9 @@ def test_a_target_the_controller_cannot_trim_fails_the_flight_at_once():
 
 
 def test_a_plant_without_trim_at_a_target_is_a_failed_flight_with_no_numbers(tmp_path):
-    s = replace(load_scenario("paper"), targets=(replace(load_scenario("paper").targets[0], alt_m=9000.0,
-                                                         airspeed_m_s=31.0),))
+    s = replace(
+        load_scenario("paper"), targets=(replace(load_scenario("paper").targets[0], alt_m=9000.0, airspeed_m_s=31.0),)
+    )
     m = fly(s, "lqr_fixed_span", 0).metrics
     assert m["failed"] and m["failure_reason"].startswith("no trim: the plant") and math.isnan(m["J"])
 
@@ -258,6 +279,7 @@ def test_a_plant_without_trim_at_a_target_is_a_failed_flight_with_no_numbers(tmp
 def test_bad_arguments_raise():
     s = load_scenario("paper")
     from morph_core.errors import MorphError
+
     for kw in ({"seed": -1}, {"seed": True}, {"seed": 1.5}, {"through": "carrier pigeon"}):
         with pytest.raises(MorphError):
             fly(s, "lqr_fixed_span", **{"seed": 0, **kw})
@@ -268,7 +290,9 @@ def test_bad_arguments_raise():
 
 # --------------------------------------------------------------------------- wind
 
-INLINE_WIND = PAPER + """
+INLINE_WIND = (
+    PAPER
+    + """
 [wind.settings.turbulence]
 severity = { value = "light", unit = "-", source = "test" }
 [[wind.settings.gust]]
@@ -277,11 +301,13 @@ amplitude_m_s = { value = 2.0, unit = "m/s", source = "test" }
 start_s = { value = 0.5, unit = "s", source = "test" }
 duration_s = { value = 1.0, unit = "s", source = "test \\"quoted\\"" }
 """
+)
 
 
 def test_an_inline_wind_reaches_the_plant_process_as_the_same_wind(tmp_path):
     from gcs_tools.scenarios.wind import wind_file, wind_settings
     from sitl_plant.wind import load_wind
+
     s = read_scenario_file(_write(tmp_path, INLINE_WIND))
     w = wind_settings(s.wind, s.name)
     assert w.turbulence == "light" and w.gusts[0].amplitude_m_s == 2.0
@@ -291,9 +317,14 @@ def test_an_inline_wind_reaches_the_plant_process_as_the_same_wind(tmp_path):
     assert load_scenario("noise-1pct").seeded and load_scenario("turbulence-light").seeded
 
 
-@pytest.mark.parametrize("wind", ['name = "hurricane"', "settings = { storm = 1 }",
-                                  'settings = { turbulence = { severity = { value = "apocalyptic", unit = "-", '
-                                  'source = "x" } } }'])
+@pytest.mark.parametrize(
+    "wind",
+    [
+        'name = "hurricane"',
+        "settings = { storm = 1 }",
+        'settings = { turbulence = { severity = { value = "apocalyptic", unit = "-", source = "x" } } }',
+    ],
+)
 def test_a_wind_the_plant_refuses_is_refused_when_the_scenario_is_read(tmp_path, wind):
     with pytest.raises(ScenarioError, match=r"\[wind\]") as info:
         read_scenario_file(_write(tmp_path, PAPER + f"\n[wind]\n{wind}\n"))
@@ -313,8 +344,9 @@ def test_turbulence_repeats_per_seed_and_not_settling_in_it_is_no_failure():
     a, b, c = fly(s, "lqr_fixed_span", 1), fly(s, "lqr_fixed_span", 1), fly(s, "lqr_fixed_span", 2)
     assert a.metrics == b.metrics and a.metrics["J"] != c.metrics["J"]
     cols = dict(a.trajectory or fly(s, "lqr_fixed_span", 1, trajectory=True).trajectory)
-    cols["alt_m"] = cols["alt_m"] + 5.0                   # 5 m off to the end: never in the band
+    cols["alt_m"] = cols["alt_m"] + 5.0  # 5 m off to the end: never in the band
     from gcs_tools.scenarios.metrics import extract
+
     trims = truth_trims(s, load_plant_airframe(s.airframe))
     m = extract(cols, s, trims)
     assert math.isnan(m["settle_time_s"]) and not m["failed"]
@@ -324,6 +356,7 @@ def test_turbulence_repeats_per_seed_and_not_settling_in_it_is_no_failure():
 def test_an_outside_controller_is_flown_by_spec():
     """A registry spec that is no row (here a file:Class) is flown by the vehicle with CTRL_TYPE -1."""
     from pathlib import Path
+
     spec = f"{Path(__file__).resolve().parents[1] / 'examples' / 'pid_controller.py'}:CascadedPd"
     s = replace(load_scenario("paper"), duration_s=20.0)
     r = fly(s, spec, 0)
@@ -335,8 +368,9 @@ def test_an_outside_controller_is_flown_by_spec():
 
 
 def test_the_excitation_is_seeded_by_the_cell(tmp_path):
-    s = replace(read_scenario_file(_write(tmp_path, PAPER + "\n[vehicle]\nEXC_ELEV = 0.01\nEXC_THR = 2.0\n")),
-                duration_s=3.0)
+    s = replace(
+        read_scenario_file(_write(tmp_path, PAPER + "\n[vehicle]\nEXC_ELEV = 0.01\nEXC_THR = 2.0\n")), duration_s=3.0
+    )
     assert s.seeded
     a, b = fly(s, "lqr_fixed_span", 5), fly(s, "lqr_fixed_span", 6)
     assert a.metrics["J"] != b.metrics["J"] and fly(s, "lqr_fixed_span", 5).metrics == a.metrics

@@ -3,6 +3,7 @@
 Checked by residuals and against independent paths: LearnedModel.f / Phi / xi_estimate
 and morph_core.longitudinal.control_matrix, complex-step derivatives of those.
 """
+
 import cmath
 import math
 
@@ -19,9 +20,9 @@ from morph_core.airframe import load_airframe
 from morph_core.errors import MorphError
 from morph_core.longitudinal import control_matrix
 
-TARGET = (40.0, 5000.0, 0.2)                     # V m/s, h m, xi: the paper's benchmark trim
+TARGET = (40.0, 5000.0, 0.2)  # V m/s, h m, xi: the paper's benchmark trim
 X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper's initial state
-BOX = np.array([5.0, 0.1, 0.1, 0.2, 20.0])       # half-widths of the random states about the trim
+BOX = np.array([5.0, 0.1, 0.1, 0.2, 20.0])  # half-widths of the random states about the trim
 H_CS = 1e-30
 
 
@@ -119,7 +120,7 @@ def test_weighted_correction_is_the_weighted_minimum(model, autopilot_airframe, 
 def test_a_of_the_trim_span_is_the_models_span_map(paper, model):
     for xi in (0.0, 0.2, 0.3, 0.55, 1.0):
         assert np.array_equal(paper.a_of_span(xi), model.a_at(xi))
-    assert model.span_map == "affine"          # the shipped model: the line through its a_k
+    assert model.span_map == "affine"  # the shipped model: the line through its a_k
     assert np.allclose(paper.a_of_span(0.3), 0.5 * (model.a_at(0.2) + model.a_at(0.4)), rtol=1e-12)
 
 
@@ -144,11 +145,11 @@ def hybrid_reference(model, af, a, u_e, x_n):
 
 
 def test_known_kinematics_replace_the_learned_rows_exactly(model, autopilot_airframe, trims):
-    s = SdcModel(model, autopilot_airframe, "manifold")          # kinematics="known" by default
+    s = SdcModel(model, autopilot_airframe, "manifold")  # kinematics="known" by default
     tr = s.set_trim_point(trims.get(*TARGET).trim)
     J = complex_step_jacobian(lambda x: hybrid_reference(model, autopilot_airframe, tr.a_e, tr.u_e, x), tr.x_e)
     assert np.max(np.abs(s.at(tr.x_e).A - J)) < 1e-10 * np.max(np.abs(J))
-    assert np.allclose(J[4], [0.0, -40.0, 40.0, 0.0, 0.0], atol=1e-9)     # level trim at 40 m/s
+    assert np.allclose(J[4], [0.0, -40.0, 40.0, 0.0, 0.0], atol=1e-9)  # level trim at 40 m/s
     for x_n in states_near_trim(tr.x_e, 30, seed=4):
         pt = s.at(x_n)
         F_ref = hybrid_reference(model, autopilot_airframe, tr.a_e, tr.u_e, x_n)
@@ -157,7 +158,7 @@ def test_known_kinematics_replace_the_learned_rows_exactly(model, autopilot_airf
         assert not pt.Ba[[2, 4]].any(), "the morphing player cannot act on kinematics"
     with pytest.raises(SdcError, match="kinematics"):
         SdcModel(model, autopilot_airframe, "manifold", kinematics="guessed")
-    with pytest.raises(SdcError, match="does not learn"):      # nothing learned to keep
+    with pytest.raises(SdcError, match="does not learn"):  # nothing learned to keep
         SdcModel(model, autopilot_airframe, "manifold", kinematics="learned")
 
 
@@ -187,8 +188,13 @@ def test_network_jacobian_matches_finite_differences(paper, model):
     rows = list(model.learned_rows)
     for x_n in states_near_trim(tr.x_e, 5, seed=2):
         J = paper.network_jacobian(x_n, tr.a_e)
-        fd = np.column_stack([(model.f(x_n + step[j] * np.eye(5)[j], tr.a_e)
-                               - model.f(x_n - step[j] * np.eye(5)[j], tr.a_e)) / (2 * step[j]) for j in range(5)])
+        fd = np.column_stack(
+            [
+                (model.f(x_n + step[j] * np.eye(5)[j], tr.a_e) - model.f(x_n - step[j] * np.eye(5)[j], tr.a_e))
+                / (2 * step[j])
+                for j in range(5)
+            ]
+        )
         assert np.max(np.abs(J[rows] - fd[rows])) < 1e-6 * np.max(np.abs(fd[rows]))
         assert not J[list(model.kinematic_rows)].any()
         # the model's own Jacobian (what a trim solver would use) agrees on every row
@@ -198,8 +204,13 @@ def test_network_jacobian_matches_finite_differences(paper, model):
 
 def fd_drift(model, x_n, xi):
     step = 1e-6 * model.x_std
-    return np.column_stack([(model.drift(x_n + step[j] * np.eye(5)[j], xi)
-                             - model.drift(x_n - step[j] * np.eye(5)[j], xi)) / (2 * step[j]) for j in range(5)])
+    return np.column_stack(
+        [
+            (model.drift(x_n + step[j] * np.eye(5)[j], xi) - model.drift(x_n - step[j] * np.eye(5)[j], xi))
+            / (2 * step[j])
+            for j in range(5)
+        ]
+    )
 
 
 def test_Bu_is_g_and_Ba_is_Phi(paper, manifold, model, autopilot_airframe):
@@ -236,8 +247,11 @@ def test_manifold_coordinates_are_signed_to_grow_with_span():
     """The SVD's signs are arbitrary: every coordinate is flipped to correlate positively with xi."""
     xi = np.linspace(0.0, 1.0, 6)
     rng = np.random.default_rng(0)
-    a_k = rng.standard_normal(25) + np.outer(xi, rng.standard_normal(25)) \
+    a_k = (
+        rng.standard_normal(25)
+        + np.outer(xi, rng.standard_normal(25))
         + 0.3 * np.outer(np.cos(3.0 * xi), rng.standard_normal(25))
+    )
     mf = build_manifold(a_k, xi, rank=2)
     assert np.allclose(mf.D.T @ mf.D, np.eye(2), atol=1e-12)
     assert np.all(((mf.c_k - mf.c_k.mean(0)) * (xi - xi.mean())[:, None]).sum(0) > 0)
@@ -311,6 +325,7 @@ def test_bad_inputs_raise_the_projects_error(model, autopilot_airframe, paper):
         with pytest.raises(SdcError) as err:
             fn(*args, **kw)
         assert isinstance(err.value, MorphError) and str(err.value)
+
     raises(SdcModel, model, autopilot_airframe, "coordinated")
     raises(SdcModel, model, autopilot_airframe, "paper", nodes=0)
     raises(SdcModel, model, autopilot_airframe, "manifold", rank=9)
@@ -319,14 +334,19 @@ def test_bad_inputs_raise_the_projects_error(model, autopilot_airframe, paper):
     bare = LearnedModel(meta, {k: v for k, v in arrays.items() if not k.startswith("rho.")})
     raises(SdcModel, bare, autopilot_airframe, "paper", span_estimator="classifier")
     raises(SdcModel, model, autopilot_airframe, "paper", span_estimator="psychic")
-    SdcModel(bare, autopilot_airframe, "paper")                           # the projection needs none
-    no_classifier = SdcModel(bare, autopilot_airframe, "manifold")      # manifold mode needs none
-    raises(no_classifier.at, paper.trim.x_e)                               # no trim set yet
+    SdcModel(bare, autopilot_airframe, "paper")  # the projection needs none
+    no_classifier = SdcModel(bare, autopilot_airframe, "manifold")  # manifold mode needs none
+    raises(no_classifier.at, paper.trim.x_e)  # no trim set yet
     tr = no_classifier.set_trim(paper.trim.x_e, paper.trim.u_e, 0.2)
     assert np.isnan(tr.xi_hat_e)
-    for bad in ([np.nan, 0.1, 0.1, 0.0, 5000.0], [40.0, 0.1, np.inf, 0.0, 5000.0],
-                [40.0, 0.1, 0.1, 0.0], [-1.0, 0.1, 0.1, 0.0, 5000.0], [40.0, 0.1, 0.1, 0.0, 1e6],
-                ["fast", 0.1, 0.1, 0.0, 5000.0]):
+    for bad in (
+        [np.nan, 0.1, 0.1, 0.0, 5000.0],
+        [40.0, 0.1, np.inf, 0.0, 5000.0],
+        [40.0, 0.1, 0.1, 0.0],
+        [-1.0, 0.1, 0.1, 0.0, 5000.0],
+        [40.0, 0.1, 0.1, 0.0, 1e6],
+        ["fast", 0.1, 0.1, 0.0, 5000.0],
+    ):
         raises(paper.at, bad)
     raises(paper.span_command, [np.nan, 0.1, 0.1, 0.0, 5000.0], np.zeros(paper.m_a))
     raises(paper.span_command, paper.trim.x_e, np.zeros(3))

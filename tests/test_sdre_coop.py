@@ -1,9 +1,11 @@
 """The cooperative SDRE (sdre_coop): its Riccati residual, its reduction to the learned model's span-input
 LQR at the trim, warm starts, and the game's fallbacks."""
+
 import numpy as np
 import pytest
 from scipy.linalg import solve_continuous_are
 
+from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import FlightTarget
 from autopilot.controllers.nash import GameProblem, NashSolveError
 from autopilot.controllers.sdre_coop import SdreCoop, joint_residual, solve_joint
@@ -13,10 +15,9 @@ from autopilot.params import CONTROLLERS, ParamStore
 from autopilot.trim_cache import TrimCache
 from autopilot.vehicle import build_controller
 from morph_core.airframe import load_airframe
-from autopilot import DEFAULT_AIRFRAME, data_path
 
 TARGET = FlightTarget(40.0, 5000.0)
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])          # the paper's x_n(0)
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper's x_n(0)
 X_OFF = np.array([38.0, 0.15, 0.14, 0.03, 4995.0])
 
 
@@ -74,7 +75,7 @@ def test_warm_starts_converge_in_a_few_newton_steps(trims, model):
     sol = solve_joint(prob0, None, eps=1e-9)
     warm = solve_joint(problem_at(ctl, X0 + np.array([0.05, 0.001, 0.001, 0.001, 0.05])), (sol.Pu, sol.Pa), eps=1e-9)
     assert not warm.cold_start and warm.converged and warm.iterations <= 3
-    unstable = solve_joint(prob0, (-100.0 * np.eye(5), None), eps=1e-9)     # a start that does not stabilize
+    unstable = solve_joint(prob0, (-100.0 * np.eye(5), None), eps=1e-9)  # a start that does not stabilize
     assert unstable.cold_start and unstable.converged
 
 
@@ -110,7 +111,7 @@ def test_fallbacks_as_the_games(trims, model, pipeline):
         ctl.refresh()
         return cmd
 
-    ctl.solver.solver = raise_solve                       # no good gains yet: LQR at the trim, span held
+    ctl.solver.solver = raise_solve  # no good gains yet: LQR at the trim, span held
     cmd = step(X0)
     np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - ctl.K_lqr @ (X0 - x_e), rtol=1e-9)
     assert cmd.span_ratio == pytest.approx(0.2) and ctl.fallbacks["lqr"] >= 1
@@ -120,7 +121,7 @@ def test_fallbacks_as_the_games(trims, model, pipeline):
     step(X0)
     good = ctl._last_good
     assert good is not None
-    ctl.solver.solver = raise_solve                       # then the last good gains fly
+    ctl.solver.solver = raise_solve  # then the last good gains fly
     before = ctl.fallbacks["last_good"]
     cmd = step(X_OFF)
     cmd = step(X_OFF)

@@ -4,6 +4,7 @@ The in-process tests run the real vehicle loop and services; the frames come fro
 :class:`gcs_tools.bench.hostile.SignedGcs`: requests that change the vehicle when admitted,
 signed with the key, unsigned, signed with another key, or replayed.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,10 +18,20 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.gcs.links import LinkError, open_link
 from autopilot.gcs.signing import NEW_STREAM_WINDOW_TICKS, SIGNING_FILE, Signing
-from morph_core.signing import (MAX_TIMESTAMP, SigningError, clock_ticks, key_from_passphrase, key_id, loggable,
-                                read_key_file, signature_fields, signature_ok, write_key_file)
 from gcs_tools.bench.hostile import EFFECTIVE_KINDS, HostileGcs, SignedGcs
 from morph_core.mission_item import MissionItem
+from morph_core.signing import (
+    MAX_TIMESTAMP,
+    SigningError,
+    clock_ticks,
+    key_from_passphrase,
+    key_id,
+    loggable,
+    read_key_file,
+    signature_fields,
+    signature_ok,
+    write_key_file,
+)
 from morph_core.simlink import PlantIdentity, new_mavlink, parse_datagram
 
 KEY = bytes(range(1, 33))
@@ -28,6 +39,7 @@ OTHER = bytes(range(101, 133))
 
 
 # --- keys and the state file -----------------------------------------------------------
+
 
 def test_key_file_round_trip_is_private(tmp_path):
     path = tmp_path / "gcs.key"
@@ -38,8 +50,7 @@ def test_key_file_round_trip_is_private(tmp_path):
     assert len(key_id(KEY)) == 8 and KEY.hex()[:8] not in key_id(KEY)
 
 
-@pytest.mark.parametrize("content", [b"", b"\n", b"00" * 31, b"zz" * 32, b"00" * 32, b"\xff\xfe" * 40,
-                                     b"01" * 33, KEY])
+@pytest.mark.parametrize("content", [b"", b"\n", b"00" * 31, b"zz" * 32, b"00" * 32, b"\xff\xfe" * 40, b"01" * 33, KEY])
 def test_unusable_key_files_are_refused_with_a_reason(tmp_path, content):
     path = tmp_path / "bad.key"
     path.write_bytes(content)
@@ -66,13 +77,25 @@ def test_state_persists_key_timestamp_and_streams(tmp_path):
     assert not again.admit(msg), "a frame accepted before the restart is a replay after it"
 
 
-@pytest.mark.parametrize("doc", [
-    "{", "[]", '{"format": 2}', '{"format": 1, "key": "zz"}', '{"format": 1, "key": "00"}',
-    '{"format": 1, "key": "' + "00" * 32 + '"}', '{"format": 1, "key": null, "timestamp": -1}',
-    '{"format": 1, "key": null, "timestamp": NaN}', '{"format": 1, "key": null, "timestamp": 1e400}',
-    '{"format": 1, "key": null, "streams": [[1, 2]]}', '{"format": 1, "key": null, "streams": [[1, 2, 999, 4]]}',
-    '{"format": 1, "key": null, "streams": "abc"}', '{"format": 1, "key": 5}',
-    '{"format": 1, "key": null, "accepted_max": ' + str(MAX_TIMESTAMP + 1) + "}"])
+@pytest.mark.parametrize(
+    "doc",
+    [
+        "{",
+        "[]",
+        '{"format": 2}',
+        '{"format": 1, "key": "zz"}',
+        '{"format": 1, "key": "00"}',
+        '{"format": 1, "key": "' + "00" * 32 + '"}',
+        '{"format": 1, "key": null, "timestamp": -1}',
+        '{"format": 1, "key": null, "timestamp": NaN}',
+        '{"format": 1, "key": null, "timestamp": 1e400}',
+        '{"format": 1, "key": null, "streams": [[1, 2]]}',
+        '{"format": 1, "key": null, "streams": [[1, 2, 999, 4]]}',
+        '{"format": 1, "key": null, "streams": "abc"}',
+        '{"format": 1, "key": 5}',
+        '{"format": 1, "key": null, "accepted_max": ' + str(MAX_TIMESTAMP + 1) + "}",
+    ],
+)
 def test_a_damaged_state_file_stops_the_start_instead_of_dropping_the_key(tmp_path, doc):
     path = tmp_path / SIGNING_FILE
     path.write_text(doc)
@@ -89,6 +112,7 @@ def test_the_all_zero_key_turns_signing_off(tmp_path):
 
 
 # --- frames out ----------------------------------------------------------------------------
+
 
 def test_every_frame_out_is_signed_and_timestamps_rise_across_links(tmp_path):
     s = Signing(None)
@@ -129,18 +153,35 @@ def test_logs_get_no_signature_and_no_setup_signing():
 
 # --- frames in: the vehicle loop ------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def trims():
     from autopilot import DEFAULT_AIRFRAME, data_path
     from autopilot.trim_cache import TrimCache
     from morph_core.airframe import load_airframe
+
     return TrimCache(load_airframe(data_path(DEFAULT_AIRFRAME)))
 
 
 def _trim_step(t_us: int):
     from morph_core.simlink import ActuatorCommand, SimState
-    return SimState(t_us, 40.0, 0.1257, 0.1257, 0.0, 5000.0, 0.0, 47.4, 8.5, (40.0, 0.0, 0.0), (0.0, 0.0, -9.8),
-                    35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=PlantIdentity(7, True))
+
+    return SimState(
+        t_us,
+        40.0,
+        0.1257,
+        0.1257,
+        0.0,
+        5000.0,
+        0.0,
+        47.4,
+        8.5,
+        (40.0, 0.0, 0.0),
+        (0.0, 0.0, -9.8),
+        35.0,
+        ActuatorCommand(-0.289, 42.62, 0.2),
+        plant=PlantIdentity(7, True),
+    )
 
 
 @pytest.fixture
@@ -150,6 +191,7 @@ def signed_loop(tmp_path, trims):
     from autopilot.mission import MissionStore
     from autopilot.params import ParamStore
     from autopilot.vehicle import Vehicle
+
     vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "params.json"), MissionStore(tmp_path / "mission.json"))
     signing = Signing(tmp_path / SIGNING_FILE)
     signing.set_key(KEY)
@@ -164,6 +206,7 @@ def signed_loop(tmp_path, trims):
     def statustext(severity, text, link=None):
         texts.append(text)
         sent(severity, text, link)
+
     loop.out.statustext = statustext
     loop.texts = texts
     loop._control(_trim_step(0), time.monotonic(), time.perf_counter())
@@ -180,14 +223,24 @@ def _feed(loop, link, frame: bytes) -> int:
 
 def _snapshot(loop) -> tuple:
     v = loop.v
-    return (v.armed, v.mode, dict(v.params.values), list(v.missions.items), v.mission_current, v.target,
-            v.span_override, loop.missions.upload is not None)
+    return (
+        v.armed,
+        v.mode,
+        dict(v.params.values),
+        list(v.missions.items),
+        v.mission_current,
+        v.target,
+        v.span_override,
+        loop.missions.upload is not None,
+    )
 
 
 def _mission():
-    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
-            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
-            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
+    return [
+        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+        MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
+        MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0),
+    ]
 
 
 def test_signed_requests_work_and_unsigned_wrong_key_and_replayed_ones_do_nothing(signed_loop):
@@ -202,14 +255,17 @@ def test_signed_requests_work_and_unsigned_wrong_key_and_replayed_ones_do_nothin
     _feed(loop, a, gcs.signed(M.MAVLink_param_set_message(1, 1, b"LQR_Q_V", 250.0, M.MAV_PARAM_TYPE_REAL32)))
     assert v.params.get("LQR_Q_V") == 250.0
     _feed(loop, a, gcs.signed(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 15, 0, 0, 0, 0, 0)))
-    _feed(loop, a, gcs.signed(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196,
-                                                             0, 0, 0, 0, 0)))
+    _feed(
+        loop,
+        a,
+        gcs.signed(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0)),
+    )
     assert v.armed and v.mode == 15
     changed = set()
     v.missions.replace(_mission())
     for kind in EFFECTIVE_KINDS * 20:
         if kind == "MISSION_SET_CURRENT":
-            v.missions.replace(_mission())          # a clear before it left no item to set
+            v.missions.replace(_mission())  # a clear before it left no item to set
         before = _snapshot(loop)
         _feed(loop, a, gcs.signed(gcs.request(kind)))
         if _snapshot(loop) != before:
@@ -224,7 +280,7 @@ def test_signed_requests_work_and_unsigned_wrong_key_and_replayed_ones_do_nothin
     loop.missions.upload = None
     before = _snapshot(loop)
     refused_before = dict(loop.signing.counts)
-    attacker = SignedGcs(OTHER, seed=8)       # holds another key; also sends unsigned
+    attacker = SignedGcs(OTHER, seed=8)  # holds another key; also sends unsigned
     sent = {"unsigned": 0, "bad signature": 0, "replayed": 0}
     for i in range(400):
         kind = EFFECTIVE_KINDS[i % len(EFFECTIVE_KINDS)]
@@ -232,7 +288,7 @@ def test_signed_requests_work_and_unsigned_wrong_key_and_replayed_ones_do_nothin
         assert _feed(loop, link, gcs.unsigned(gcs.request(kind))) == 0
         assert _feed(loop, link, gcs.wrong_key(gcs.request(kind))) == 0
         assert _feed(loop, link, attacker.signed(attacker.request(kind))) == 0
-        assert _feed(loop, link, gcs.replay()) == 0        # on the link it came on, or the other one
+        assert _feed(loop, link, gcs.replay()) == 0  # on the link it came on, or the other one
         sent["unsigned"] += 1
         sent["bad signature"] += 2
         sent["replayed"] += 1
@@ -259,8 +315,9 @@ def test_a_replay_cannot_undo_a_later_request(signed_loop):
     first = gcs.signed(M.MAVLink_param_set_message(1, 1, b"LQR_Q_H", 300.0, M.MAV_PARAM_TYPE_REAL32))
     second = gcs.signed(M.MAVLink_param_set_message(1, 1, b"LQR_Q_H", 333.0, M.MAV_PARAM_TYPE_REAL32))
     arm = gcs.signed(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0))
-    disarm = gcs.signed(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0,
-                                                       0))
+    disarm = gcs.signed(
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+    )
     clear = gcs.signed(M.MAVLink_mission_clear_all_message(1, 1, M.MAV_MISSION_TYPE_MISSION))
     v.missions.replace(_mission())
     for frame in (first, second, arm, disarm, clear):
@@ -285,10 +342,10 @@ def test_a_forged_future_timestamp_does_not_lock_the_ground_station_out(signed_l
 def test_new_streams_must_be_fresh(signed_loop):
     loop = signed_loop
     old = SignedGcs(KEY, seed=5, source=(250, 1))
-    old.mav.signing.timestamp = clock_ticks() - NEW_STREAM_WINDOW_TICKS - 100_000     # over a minute behind
+    old.mav.signing.timestamp = clock_ticks() - NEW_STREAM_WINDOW_TICKS - 100_000  # over a minute behind
     assert _feed(loop, loop.links[0], old.signed(old.request("PARAM_SET"))) == 0
     recent = SignedGcs(KEY, seed=5, source=(251, 1))
-    recent.mav.signing.timestamp = clock_ticks() - 30 * 100_000                         # 30 s behind: allowed
+    recent.mav.signing.timestamp = clock_ticks() - 30 * 100_000  # 30 s behind: allowed
     assert _feed(loop, loop.links[0], recent.signed(recent.request("PARAM_SET"))) == 1
 
 
@@ -309,8 +366,9 @@ def test_unsigned_heartbeats_do_not_keep_the_gcs_failsafe_away_but_radio_status_
         time.sleep(0.05)
         loop._pump_gcs(link, link.sock)
         assert link.last_heartbeat_s is not None and len(link.trusted) == 1
-    assert [m.get_type() for m in link.parse(M.MAVLink_radio_status_message(200, 190, 50, 40, 30, 0, 0)
-                                             .pack(plain))] == ["RADIO_STATUS"]
+    assert [
+        m.get_type() for m in link.parse(M.MAVLink_radio_status_message(200, 190, 50, 40, 30, 0, 0).pack(plain))
+    ] == ["RADIO_STATUS"]
 
 
 def test_a_flood_of_refused_senders_cannot_push_the_ground_station_out(signed_loop):
@@ -352,8 +410,10 @@ def test_setup_signing_only_from_a_secure_link(signed_loop, tmp_path):
     assert Signing.load(tmp_path / SIGNING_FILE).key == new
     assert _feed(loop, insecure, holder.signed(holder.request("PARAM_SET"))) == 0, "the old key no longer works"
     # Hostile SETUP_SIGNING on the secure link: never a crash, never a 48-bit overflow of the timestamp.
-    for frame in (M.MAVLink_setup_signing_message(1, 1, [0] * 32, 5).pack(plain),
-                  M.MAVLink_setup_signing_message(1, 1, list(new), 2**64 - 1).pack(plain)):
+    for frame in (
+        M.MAVLink_setup_signing_message(1, 1, [0] * 32, 5).pack(plain),
+        M.MAVLink_setup_signing_message(1, 1, list(new), 2**64 - 1).pack(plain),
+    ):
         _feed(loop, secure, frame)
     assert loop.signing.key == new and loop.signing.timestamp <= MAX_TIMESTAMP
     # The all-zero key with timestamp 0 turns it off.
@@ -369,6 +429,7 @@ def test_hostile_setup_signing_from_an_ordinary_link_never_sets_a_key(tmp_path, 
     from autopilot.mission import MissionStore
     from autopilot.params import ParamStore
     from autopilot.vehicle import Vehicle
+
     vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "p.json"), MissionStore(tmp_path / "m.json"))
     signing = Signing(tmp_path / SIGNING_FILE)
     link = open_link("udpin:127.0.0.1:0", signing=signing)
@@ -393,7 +454,9 @@ def test_a_secure_link_must_be_on_loopback():
 
 def test_the_telemetry_log_keeps_no_signature_and_no_key(tmp_path):
     import io
+
     from autopilot.gcs.links import TelemetryLog
+
     s = Signing(None)
     s.set_key(KEY)
     buf = io.BytesIO()
@@ -410,9 +473,9 @@ def test_the_telemetry_log_keeps_no_signature_and_no_key(tmp_path):
     frames = []
     reader = new_mavlink(255, 190)
     i = 0
-    while i < len(data):                       # '>Q' stamp, then one frame
+    while i < len(data):  # '>Q' stamp, then one frame
         frame_len = 12 + data[i + 9]
-        frames.append(data[i + 8:i + 8 + frame_len])
+        frames.append(data[i + 8 : i + 8 + frame_len])
         i += 8 + frame_len
     kinds = [parse_datagram(reader, f)[0].get_type() for f in frames]
     assert kinds == ["HEARTBEAT", "PARAM_SET"], "SETUP_SIGNING is never logged"

@@ -1,5 +1,6 @@
 """Signing between live processes: pymavlink clients with, without and with another key, and MAVProxy's
 ``signing setup`` over a secure link, then a mission flown by MAVProxy holding the key."""
+
 from __future__ import annotations
 
 import json
@@ -9,11 +10,11 @@ import time
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
+from test_third_party_gcs import TRIMMED, mavproxy, mission, wait_heartbeat, wait_reached  # noqa: F401 (a fixture)
 
-from morph_core.signing import key_from_passphrase, key_id, signature_ok, write_key_file
 from gcs_tools.client.gcs_client import GcsClient, GcsError
 from gcs_tools.client.missionfile import save_mission
-from test_third_party_gcs import TRIMMED, mavproxy, mission, wait_heartbeat, wait_reached  # noqa: F401 (a fixture)
+from morph_core.signing import key_from_passphrase, key_id, signature_ok, write_key_file
 
 pytestmark = pytest.mark.process
 
@@ -30,25 +31,36 @@ def _recorded(g: GcsClient) -> list[bytes]:
     def record(buf):
         sent.append(bytes(buf))
         return write(buf)
+
     g.conn.write = record
     return sent
 
 
 def _vehicle_address(g: GcsClient):
-    (address,) = g.conn.clients          # a udpin connection's peers: the vehicle's udpout socket
+    (address,) = g.conn.clients  # a udpin connection's peers: the vehicle's udpout socket
     return address
 
 
 def test_signed_commands_work_unsigned_wrong_key_and_replayed_ones_do_nothing(sitl, tmp_path):
     key_file = tmp_path / "fleet.key"
     write_key_file(key_file, KEY)
-    with GcsClient("udpin:127.0.0.1:0", signing_key=KEY) as owner, \
-            GcsClient("udpin:127.0.0.1:0", signing_key=OTHER) as impostor:
+    with (
+        GcsClient("udpin:127.0.0.1:0", signing_key=KEY) as owner,
+        GcsClient("udpin:127.0.0.1:0", signing_key=OTHER) as impostor,
+    ):
         stats = tmp_path / "stats.json"
-        s = sitl("--signing-key", str(key_file), "--gcs", f"udpout:127.0.0.1:{owner.local_port}",
-                 "--gcs", f"udpout:127.0.0.1:{impostor.local_port}", "--stats-json", str(stats),
-                 plant_args=TRIMMED)
-        keyless = s.client                    # the fixture's client has no key: it reads telemetry only
+        s = sitl(
+            "--signing-key",
+            str(key_file),
+            "--gcs",
+            f"udpout:127.0.0.1:{owner.local_port}",
+            "--gcs",
+            f"udpout:127.0.0.1:{impostor.local_port}",
+            "--stats-json",
+            str(stats),
+            plant_args=TRIMMED,
+        )
+        keyless = s.client  # the fixture's client has no key: it reads telemetry only
         hb = owner.wait_heartbeat(5.0)
         assert signature_ok(KEY, hb.get_msgbuf()), "the vehicle's frames are signed with the key"
         assert keyless.recv("HEARTBEAT", 3.0) is not None, "telemetry stays readable without the key"
@@ -74,7 +86,7 @@ def test_signed_commands_work_unsigned_wrong_key_and_replayed_ones_do_nothing(si
         replays = list(captured)
         assert replays, "the owner's frames were recorded"
         address = _vehicle_address(keyless)
-        for frame in replays:                 # the owner's own frames, again, from the keyless client's socket
+        for frame in replays:  # the owner's own frames, again, from the keyless client's socket
             keyless.conn.port.sendto(frame, address)
         time.sleep(1.0)
         assert owner.param_get("LQR_Q_H").value == 333.0, "a replayed PARAM_SET rolled a parameter back"
@@ -91,15 +103,30 @@ def test_signed_commands_work_unsigned_wrong_key_and_replayed_ones_do_nothing(si
 
 def test_morph_gcs_signing_setup_over_the_secure_link_then_signed_commands(sitl, tmp_path, capsys):
     from gcs_tools.cli import main
+
     s = sitl("--secure-gcs", "udpin:127.0.0.1:0", "--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
     secure_port, ordinary_port = s.autopilot.listening_port(1), s.autopilot.listening_port(0)
     key_file = tmp_path / "gcs.key"
     # Over an ordinary link the vehicle refuses the key.
-    assert main(["signing", "setup", "--signing-key", str(key_file), "--connect", f"udpout:127.0.0.1:{ordinary_port}",
-                 "--timeout", "4"]) == 2
+    assert (
+        main(
+            [
+                "signing",
+                "setup",
+                "--signing-key",
+                str(key_file),
+                "--connect",
+                f"udpout:127.0.0.1:{ordinary_port}",
+                "--timeout",
+                "4",
+            ]
+        )
+        == 2
+    )
     assert "SETUP_SIGNING refused: not a secure link" in capsys.readouterr().err
-    assert main(["signing", "setup", "--signing-key", str(key_file), "--connect",
-                 f"udpout:127.0.0.1:{secure_port}"]) == 0
+    assert (
+        main(["signing", "setup", "--signing-key", str(key_file), "--connect", f"udpout:127.0.0.1:{secure_port}"]) == 0
+    )
     out = capsys.readouterr().out
     assert re.search(r"vehicle: signs with key [0-9a-f]{8}", out)
     ordinary = f"udpout:127.0.0.1:{ordinary_port}"
@@ -118,14 +145,23 @@ def test_morph_gcs_signing_setup_over_the_secure_link_then_signed_commands(sitl,
 @pytest.mark.slow
 def test_mavproxy_signing_setup_then_mavproxy_with_the_key_flies_a_mission(sitl, mavproxy, tmp_path):
     # No GCS failsafe: between the ground stations below no admitted heartbeat comes for longer than its 5 s.
-    s = sitl("--secure-gcs", "udpin:127.0.0.1:0", "--gcs", "udpin:127.0.0.1:0", "--gcs", "udpin:127.0.0.1:0",
-             "--param", "FS_GCS_ENABL=0", plant_args=TRIMMED)
+    s = sitl(
+        "--secure-gcs",
+        "udpin:127.0.0.1:0",
+        "--gcs",
+        "udpin:127.0.0.1:0",
+        "--gcs",
+        "udpin:127.0.0.1:0",
+        "--param",
+        "FS_GCS_ENABL=0",
+        plant_args=TRIMMED,
+    )
     g = s.client
     # not read while the MAVProxy instances run: a buffer that holds it all (the kernel drops the rest)
     g.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     pos = g.recv("GLOBAL_POSITION_INT", 3.0)
     ordinary, keyless_port, secure = (s.autopilot.listening_port(i) for i in range(3))
-    passphrase = "fly-the-morphing-wing"      # MAVProxy takes one word
+    passphrase = "fly-the-morphing-wing"  # MAVProxy takes one word
     key = key_from_passphrase(passphrase)
 
     # MAVProxy on an ordinary link: its signing setup is refused, and the vehicle stays unsigned.

@@ -1,4 +1,5 @@
 """The plant as a process behind its sim link, driven over loopback UDP."""
+
 import json
 import math
 import random
@@ -11,6 +12,7 @@ import pytest
 from pymavlink import mavutil
 
 from gcs_tools.sitl.simclient import SimClient
+from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, encode_command, new_mavlink
 from sitl_plant.recorder import load_truth_log
 
@@ -22,8 +24,9 @@ TRIM = ActuatorCommand(-0.28904, 42.619, 0.2)
 def test_pymavlink_script_gets_one_state_per_command(plant_process):
     """A command answers a state by carrying its time_usec; each such command is one step."""
     plant = plant_process()
-    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{plant.port}", source_system=1,
-                                      source_component=1, dialect="ardupilotmega")
+    conn = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{plant.port}", source_system=1, source_component=1, dialect="ardupilotmega"
+    )
     try:
         times = []
         controls = [-0.41, 0.43, 0.2] + [0.0] * 13
@@ -54,12 +57,13 @@ def test_plant_serves_the_first_autopilot_and_ignores_others(plant_process):
         s = pilot.step(TRIM)
         intruder.timeout_s = 0.3
         intruder.send(intruder.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(intruder.mav))
-        intruder.send(encode_command(intruder.mav, s.time_us, ActuatorCommand(0.7, 100.0, 1.0),
-                                     armed=True, lockstep=True))
-        with pytest.raises(Exception):
-            intruder.receive_step()       # nothing comes back to it
+        intruder.send(
+            encode_command(intruder.mav, s.time_us, ActuatorCommand(0.7, 100.0, 1.0), armed=True, lockstep=True)
+        )
+        with pytest.raises(SimLinkError):
+            intruder.receive_step()  # nothing comes back to it
         s2 = pilot.step(TRIM)
-        assert s2.time_us == s.time_us + 10_000   # the intruder's command did not step the plant
+        assert s2.time_us == s.time_us + 10_000  # the intruder's command did not step the plant
         assert s2.actuators.elevator_rad == pytest.approx(TRIM.elevator_rad, abs=1e-3)
         assert any("ignoring sim-link traffic" in t for t in pilot.statustexts)
 
@@ -75,8 +79,10 @@ def test_hello_returns_initial_state_without_stepping(plant_process):
 
 def _stream(plant_process, tmp_path, seed):
     cfg = tmp_path / "noise.toml"
-    cfg.write_text('[actuator_noise]\nelevator_rad = { value = 0.02, unit = "rad", source = "test" }\n'
-                   '[sensor_noise]\nalpha_rad = { value = 0.002, unit = "rad", source = "test" }\n')
+    cfg.write_text(
+        '[actuator_noise]\nelevator_rad = { value = 0.02, unit = "rad", source = "test" }\n'
+        '[sensor_noise]\nalpha_rad = { value = 0.002, unit = "rad", source = "test" }\n'
+    )
     plant = plant_process("--seed", str(seed), "--config", str(cfg))
     with SimClient.from_endpoint(plant.endpoint) as c:
         return [c.step(TRIM) for _ in range(300)]
@@ -112,14 +118,17 @@ def test_garbage_and_nan_leave_the_plant_stepping(plant_process, tmp_path):
         bad_crc = bytearray(good)
         bad_crc[-1] ^= 0xFF
         attacks = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))) for _ in range(30)]
-        attacks += [good[:n] for n in (1, 5, 11, 20)]        # truncated frames
+        attacks += [good[:n] for n in (1, 5, 11, 20)]  # truncated frames
         attacks += [bytes(bad_crc), b"\xfd" * 400, b"", b"\xfe\xff" + bytes(300)]
-        attacks += [mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav)]   # unknown here
+        attacks += [mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav)]  # unknown here
         for junk in attacks:
             c.send(junk)
         # commands with NaN and absurd values are held / clamped, still one step each
-        for cmd in (ActuatorCommand(math.nan, math.nan, math.nan), ActuatorCommand(math.inf, -1e30, 5.0),
-                    ActuatorCommand(-0.1, 1e9, -3.0)):
+        for cmd in (
+            ActuatorCommand(math.nan, math.nan, math.nan),
+            ActuatorCommand(math.inf, -1e30, 5.0),
+            ActuatorCommand(-0.1, 1e9, -3.0),
+        ):
             s = c.step(cmd)
             assert all(math.isfinite(v) for v in s.state)
         t = s.time_us
@@ -130,10 +139,10 @@ def test_garbage_and_nan_leave_the_plant_stepping(plant_process, tmp_path):
     assert code == 0
     faults = json.loads(stats.read_text())["faults"]
     assert faults["bad_bytes"] >= 30
-    assert faults["unknown_messages"] >= 1   # random bytes can also frame unknown ids
+    assert faults["unknown_messages"] >= 1  # random bytes can also frame unknown ids
     assert faults["nonfinite_commands"] == 2
     assert faults["out_of_range_commands"] == 2
-    assert err.count("further ones are counted") <= 6   # each kind logged once, not per packet
+    assert err.count("further ones are counted") <= 6  # each kind logged once, not per packet
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".npz"])
@@ -145,7 +154,7 @@ def test_truth_log(plant_process, tmp_path, suffix):
     code, _ = plant.stop()
     assert code == 0
     log = load_truth_log(path)
-    assert len(log["time_s"]) == 121                       # the initial row plus one per step
+    assert len(log["time_s"]) == 121  # the initial row plus one per step
     assert log["time_s"][-1] == pytest.approx(1.2)
     assert log["V_m_s"][-1] == pytest.approx(states[-1].airspeed_m_s, abs=0.006)
     assert np.all(np.diff(log["time_s"]) > 0)
@@ -163,10 +172,11 @@ def test_xi_fixed_and_initial_state_flags(plant_process):
 def test_bad_flags_give_errors_not_tracebacks():
     import subprocess
     import sys
-    for args in (["--sim", "udpout:1.2.3.4:5"], ["--speedup", "-1"], ["--xi-fixed", "2"],
-                 ["--log", "/tmp/x.txt"]):
-        r = subprocess.run([sys.executable, "-m", "sitl_plant.cli", "run", *args],
-                           capture_output=True, text=True, timeout=30)
+
+    for args in (["--sim", "udpout:1.2.3.4:5"], ["--speedup", "-1"], ["--xi-fixed", "2"], ["--log", "/tmp/x.txt"]):
+        r = subprocess.run(
+            [sys.executable, "-m", "sitl_plant.cli", "run", *args], capture_output=True, text=True, timeout=30
+        )
         assert r.returncode == 2, (args, r.stderr)
         assert "error:" in r.stderr and "Traceback" not in r.stderr
 
@@ -176,7 +186,7 @@ def test_heartbeat_and_clean_sigterm(plant_process, tmp_path):
     plant = plant_process("--log", str(path))
     with SimClient.from_endpoint(plant.endpoint) as c:
         c.hello()
-        for _ in range(250):      # 250 rows: more than one flush block, not a multiple of it
+        for _ in range(250):  # 250 rows: more than one flush block, not a multiple of it
             c.step(TRIM)
         mav = new_mavlink(2, 2)
         beats = 0
@@ -184,7 +194,7 @@ def test_heartbeat_and_clean_sigterm(plant_process, tmp_path):
         while time.monotonic() < deadline:
             if select.select([c.sock], [], [], 0.1)[0]:
                 beats += sum(m.get_type() == "HEARTBEAT" for m in mav.parse_buffer(c.sock.recv(65535)) or [])
-    assert 2 <= beats <= 3       # 1 Hz on the wall clock while idle
+    assert 2 <= beats <= 3  # 1 Hz on the wall clock while idle
     code, err = plant.stop()
     assert code == 0 and "stopped after 250 steps" in err
     assert len(load_truth_log(path)["time_s"]) == 251
@@ -204,17 +214,19 @@ def test_plant_with_peer_flag_serves_only_that_address(plant_process):
     pilot_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     pilot_sock.bind(("127.0.0.1", 0))
     pilot_port = pilot_sock.getsockname()[1]
-    pilot_sock.close()                       # SimClient binds its own; reserve the port via the flag below
+    pilot_sock.close()  # SimClient binds its own; reserve the port via the flag below
     plant = plant_process("--peer", f"127.0.0.1:{pilot_port}")
     with SimClient.from_endpoint(plant.endpoint, timeout_s=0.5) as stranger:
         stranger.send(stranger.mav.heartbeat_encode(6, 8, 0, 0, 4).pack(stranger.mav))
-        with pytest.raises(Exception):
-            stranger.receive_step()          # not the named peer: no answer at all
+        with pytest.raises(SimLinkError):
+            stranger.receive_step()  # not the named peer: no answer at all
 
 
 def test_bad_peer_flag_is_one_line(tmp_path):
     import subprocess
     import sys
-    r = subprocess.run([sys.executable, "-m", "sitl_plant.cli", "run", "--peer", "nohost"],
-                       capture_output=True, text=True, timeout=60)
+
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl_plant.cli", "run", "--peer", "nohost"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "--peer must look like HOST:PORT" in r.stderr and "Traceback" not in r.stderr

@@ -1,4 +1,5 @@
 """Closed sockets: a udpout link hears only its ground station; every socket binds what its URL names."""
+
 from __future__ import annotations
 
 import os
@@ -47,7 +48,7 @@ def test_a_udpout_link_without_a_listener_keeps_working():
         port = gone.getsockname()[1]
     link = open_link(f"udpout:127.0.0.1:{port}")
     try:
-        for _ in range(5):          # ECONNREFUSED from the ICMP of the last send: never raised
+        for _ in range(5):  # ECONNREFUSED from the ICMP of the last send: never raised
             link.send_msg(HEARTBEAT)
             _read(link, 0.01)
     finally:
@@ -64,7 +65,7 @@ def _route_exists(host: str) -> bool:
 
 
 def test_a_udpout_link_to_another_host_binds_one_interface_not_all():
-    host = "192.0.2.1"             # TEST-NET-1: never answers, but needs a route to connect to
+    host = "192.0.2.1"  # TEST-NET-1: never answers, but needs a route to connect to
     if not _route_exists(host):
         pytest.skip("no route off this machine")
     link = open_link(f"udpout:{host}:14550")
@@ -108,10 +109,11 @@ def _sockets_of(pid: int) -> list[tuple[str, str, int]]:
             if len(addr) == 8:
                 host = socket.inet_ntoa(bytes.fromhex(addr)[::-1])
             else:
-                host = socket.inet_ntop(socket.AF_INET6, b"".join(bytes.fromhex(addr[i:i + 8])[::-1]
-                                                                  for i in range(0, 32, 8)))
+                host = socket.inet_ntop(
+                    socket.AF_INET6, b"".join(bytes.fromhex(addr[i : i + 8])[::-1] for i in range(0, 32, 8))
+                )
             if proto.startswith("tcp") and cols[3] != "0A":
-                continue        # only listening TCP sockets; connections are the peer's business
+                continue  # only listening TCP sockets; connections are the peer's business
             found.append((proto, host, int(port, 16)))
     return found
 
@@ -122,5 +124,5 @@ def test_every_socket_of_the_vehicle_is_on_loopback(sitl):
     """With loopback URLs (udpout and udpin GCS links, the sim link, zenoh): nothing binds every interface."""
     s = sitl("--gcs", "udpin:127.0.0.1:0", "--gcs", "tcpin:127.0.0.1:0")
     found = _sockets_of(s.autopilot.proc.pid)
-    assert len(found) >= 5, found           # sim link, two udp GCS links, tcpin, zenoh
+    assert len(found) >= 5, found  # sim link, two udp GCS links, tcpin, zenoh
     assert all(host in ("127.0.0.1", "::1") for _, host, _ in found), found

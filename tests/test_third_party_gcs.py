@@ -8,6 +8,7 @@ client connects to with ``udpout``.  Before arming the plant does not step
 it the plant runs at tens of times real time, which is why a whole mission
 fits in a second or two of wall time.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -34,9 +35,8 @@ pytestmark = pytest.mark.process
 TRIMMED = ("--airspeed", "40", "--alpha", "0.1257", "--theta", "0.1257", "--altitude", "5000")
 EXTRA_LINK = ("--gcs", "udpin:127.0.0.1:0")
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
-AUTO, RTL, LOITER = 10, 11, 12       # ArduPlane custom_mode numbers
-NAV_WAYPOINT, LOITER_TIME, CHANGE_SPEED = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME,
-                                           M.MAV_CMD_DO_CHANGE_SPEED)
+AUTO, RTL, LOITER = 10, 11, 12  # ArduPlane custom_mode numbers
+NAV_WAYPOINT, LOITER_TIME, CHANGE_SPEED = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_DO_CHANGE_SPEED)
 
 
 # ------------------------------------------------------------------ helpers
@@ -61,8 +61,11 @@ def wait_param(g, name: str, value: float, timeout_s: float = 5.0) -> float:
 
 
 def wait_heartbeat(g, custom_mode: int, armed: bool, timeout_s: float = 5.0):
-    return g.recv("HEARTBEAT", timeout_s, cond=lambda m: m.custom_mode == custom_mode and
-                  bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED) == armed)
+    return g.recv(
+        "HEARTBEAT",
+        timeout_s,
+        cond=lambda m: m.custom_mode == custom_mode and bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED) == armed,
+    )
 
 
 def wait_reached(g, seqs, timeout_s: float) -> set[int]:
@@ -124,10 +127,15 @@ class MavProxy:
         home = workdir / "mavproxy-home"
         home.mkdir()
         env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
-        env["HOME"] = str(home)      # no ~/.mavinit.scr, no ~/.mavproxy
+        env["HOME"] = str(home)  # no ~/.mavinit.scr, no ~/.mavproxy
         self.proc = subprocess.Popen(
             [sys.executable, str(MAVPROXY), f"--master=udpout:127.0.0.1:{port}", "--no-state"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=home, env=env)
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            cwd=home,
+            env=env,
+        )
         self._text = ""
         self._cond = threading.Condition()
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -165,8 +173,10 @@ class MavProxy:
                     return m
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
-                    raise AssertionError(f"MAVProxy printed no {pattern!r} within {timeout_s:g} s; "
-                                         f"its output since:\n{self._text[since:][-3000:]}")
+                    raise AssertionError(
+                        f"MAVProxy printed no {pattern!r} within {timeout_s:g} s; "
+                        f"its output since:\n{self._text[since:][-3000:]}"
+                    )
                 self._cond.wait(min(remaining, 0.2))
 
     def close(self) -> None:
@@ -218,9 +228,9 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mark = mp.send("param show LQR_Q_V")
     mp.expect(r"LQR_Q_V\s+200\.0\b", mark)
     mark = mp.send("param show FS_GCS_ENABL")
-    mp.expect(r"FS_GCS_ENABL\s+0\.0\b", mark)          # the GCS failsafe is off by default, as in ArduPlane
-    mp.send("param set LQR_Q_V 250")        # silent on success
-    mp.send("param set MIS_RESTART 1")      # INT32 on the vehicle; MAVProxy sends param_type REAL32
+    mp.expect(r"FS_GCS_ENABL\s+0\.0\b", mark)  # the GCS failsafe is off by default, as in ArduPlane
+    mp.send("param set LQR_Q_V 250")  # silent on success
+    mp.send("param set MIS_RESTART 1")  # INT32 on the vehicle; MAVProxy sends param_type REAL32
     assert wait_param(g, "LQR_Q_V", 250.0) == 250.0
     assert wait_param(g, "MIS_RESTART", 1.0) == 1.0
     mark = mp.send("param fetch LQR_Q_V")
@@ -247,11 +257,14 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
     got = g.mission_download(timeout_s=10.0)
     # the file holds lat/lon in degrees: allow 1e-7 deg of rounding on the way back to degE7
-    assert [(i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3, i.param4, i.z)
-            for i in got] == [(i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2,
-                               i.param3, i.param4, i.z) for i in items]
+    assert [
+        (i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3, i.param4, i.z) for i in got
+    ] == [
+        (i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3, i.param4, i.z)
+        for i in items
+    ]
     assert all(abs(a.x - b.x) <= 1 and abs(a.y - b.y) <= 1 for a, b in zip(got, items))
-    mark = mp.send("wp list")                # MAVProxy's own download: MISSION_REQUEST_INT for all seqs
+    mark = mp.send("wp list")  # MAVProxy's own download: MISSION_REQUEST_INT for all seqs
     mp.expect(r"Requesting 4 waypoints", mark)
     mp.expect(r"\b178 2 \S+ \S+ \S+ p1=0\.0 p2=45\.0 p3=-1\.0 ", mark)
     mp.expect(r"\b16 3 \S+ \S+ 60\.000000 ", mark)
@@ -292,7 +305,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"AP: Mission: 0 items stored", mark)
     mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
     mark = mp.send(f"wp load {path}")
-    mp.expect(r"AP: Mission: 4 items stored", mark)       # this upload's, not the clear's ACK
+    mp.expect(r"AP: Mission: 4 items stored", mark)  # this upload's, not the clear's ACK
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
     assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
@@ -300,7 +313,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     assert mp.proc.poll() is None, "MAVProxy exited early"
 
 
-def attitude_time_ms(mp: "MavProxy") -> int:
+def attitude_time_ms(mp: MavProxy) -> int:
     """time_boot_ms of the last ATTITUDE MAVProxy has (its ``status ATTITUDE``)."""
     mark = mp.send("status ATTITUDE")
     return int(mp.expect(r"ATTITUDE \{time_boot_ms : (\d+)", mark).group(1))
@@ -321,7 +334,7 @@ def test_mavproxy_keeps_its_rates_and_sees_no_fence_and_a_running_clock(sitl, ma
     later_ms = attitude_time_ms(mp)
     assert later_ms >= first_ms + 1000, "MAVProxy's ATTITUDE stopped, or time_boot_ms stood still"
     assert g.recv("ATTITUDE", 1.0) is None, "our link still gets ATTITUDE"
-    g.recv("NO_SUCH_MESSAGE", 1.5)              # SYS_STATUS at 1 Hz (4 Hz as MAVProxy asked): seen several times
+    g.recv("NO_SUCH_MESSAGE", 1.5)  # SYS_STATUS at 1 Hz (4 Hz as MAVProxy asked): seen several times
     assert "fence present" not in mp.output and "fence enabled" not in mp.output
     assert "fence breach" not in mp.output, "MAVProxy reads a clear geofence health bit as a breach"
     mark = mp.send("status SYS_STATUS")
@@ -344,15 +357,29 @@ async def first(gen, pred=lambda v: True, timeout_s: float = 5.0):
                 last = v
                 if pred(v):
                     return v
+
     try:
         return await asyncio.wait_for(scan(), timeout_s)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         return last
 
 
 def sdk_fields(it) -> tuple:
-    return (it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2, it.param3,
-            it.param4, it.x, it.y, it.z, it.mission_type)
+    return (
+        it.seq,
+        it.frame,
+        it.command,
+        it.current,
+        it.autocontinue,
+        it.param1,
+        it.param2,
+        it.param3,
+        it.param4,
+        it.x,
+        it.y,
+        it.z,
+        it.mission_type,
+    )
 
 
 async def mavsdk_session(port: int, g, pos) -> None:
@@ -369,26 +396,31 @@ async def mavsdk_session(port: int, g, pos) -> None:
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
         await sdk.add_any_connection(f"udpout://127.0.0.1:{port}")
-        system = await sdk.first_autopilot(timeout_s=10.0)     # None on timeout
+        system = await sdk.first_autopilot(timeout_s=10.0)  # None on timeout
         assert system is not None, f"MAVSDK found no autopilot; its log: {sdk_log[-20:]}"
-        plugins = tel, act, par, mr = (TelemetryAsync(system), ActionAsync(system), ParamAsync(system),
-                                       MissionRawAsync(system))
+        plugins = tel, act, par, mr = (
+            TelemetryAsync(system),
+            ActionAsync(system),
+            ParamAsync(system),
+            MissionRawAsync(system),
+        )
         try:
             assert await system.autopilot_type() == Autopilot.ARDUPILOT
             assert await system.vehicle_type() == Vehicle.FIXED_WING
 
             # Telemetry before arming (the plant does not step yet: exact values).
-            assert await first(tel.subscribe_flight_mode()) == FlightMode.HOLD      # LOITER
+            assert await first(tel.subscribe_flight_mode()) == FlightMode.HOLD  # LOITER
             assert await first(tel.subscribe_armed()) is False
             # EXTENDED_SYS_STATE streamed: on the ground (held) until armed
-            assert await first(tel.subscribe_landed_state(),
-                               lambda s: s != LandedState.UNKNOWN) == LandedState.ON_GROUND
+            assert (
+                await first(tel.subscribe_landed_state(), lambda s: s != LandedState.UNKNOWN) == LandedState.ON_GROUND
+            )
             assert await first(tel.subscribe_in_air()) is False
             # no battery is modelled: BATTERY_STATUS says "not measured"; no RC receiver
             bat = await first(tel.subscribe_battery())
             assert bat is not None, "no BATTERY_STATUS"
             assert math.isnan(bat.current_battery_a) and math.isnan(bat.temperature_degc)
-            assert bat.voltage_v == 0.0            # MAVSDK sums the cells it is given: none
+            assert bat.voltage_v == 0.0  # MAVSDK sums the cells it is given: none
             rc = await first(tel.subscribe_rc_status())
             assert rc is not None and not rc.is_available
             p = await first(tel.subscribe_position())
@@ -397,11 +429,11 @@ async def mavsdk_session(port: int, g, pos) -> None:
             assert p.absolute_altitude_m == pytest.approx(pos.alt / 1000.0, abs=0.01)
 
             # Parameters: int and float, C-cast int encoding, the whole list.
-            assert await par.get_param_int("FS_GCS_ENABL") == 0        # off by default, as in ArduPlane
+            assert await par.get_param_int("FS_GCS_ENABL") == 0  # off by default, as in ArduPlane
             assert await par.get_param_float("LQR_Q_V") == 200.0
             assert await par.get_param_float("LQR_XI") == pytest.approx(0.2)
             with pytest.raises(ParamError):
-                await par.get_param_int("LQR_Q_V")          # a REAL32 param: WRONG_TYPE
+                await par.get_param_int("LQR_Q_V")  # a REAL32 param: WRONG_TYPE
             await par.set_param_int("MIS_RESTART", 1)
             await par.set_param_float("LQR_Q_V", 250.5)
             assert await par.get_param_int("MIS_RESTART") == 1
@@ -420,9 +452,24 @@ async def mavsdk_session(port: int, g, pos) -> None:
 
             # mission_raw: item 0 = home goes up and comes back as sent; our client sees the same.
             ours = mission(pos, climb_m=80.0, speed_m_s=45.0, loiter_s=30.0, home_frame=M.MAV_FRAME_GLOBAL_INT)
-            items = [SdkItem(seq=i.seq, frame=i.frame, command=i.command, current=i.current,
-                             autocontinue=i.autocontinue, param1=i.param1, param2=i.param2, param3=i.param3,
-                             param4=i.param4, x=i.x, y=i.y, z=i.z, mission_type=i.mission_type) for i in ours]
+            items = [
+                SdkItem(
+                    seq=i.seq,
+                    frame=i.frame,
+                    command=i.command,
+                    current=i.current,
+                    autocontinue=i.autocontinue,
+                    param1=i.param1,
+                    param2=i.param2,
+                    param3=i.param3,
+                    param4=i.param4,
+                    x=i.x,
+                    y=i.y,
+                    z=i.z,
+                    mission_type=i.mission_type,
+                )
+                for i in ours
+            ]
             await mr.upload_mission(items)
             down = await mr.download_mission()
             assert [sdk_fields(i) for i in down] == [sdk_fields(i) for i in items]
@@ -435,10 +482,11 @@ async def mavsdk_session(port: int, g, pos) -> None:
             # MAVSDK's own rate requests stay on its link: ours keeps VFR_HUD at 4 Hz
             await tel.set_rate_fixedwing_metrics(1.0)
             assert await asyncio.to_thread(count_messages, g, "VFR_HUD", 1.0) >= 3
-            await mr.start_mission()          # DO_SET_MODE AUTO, then MISSION_START
+            await mr.start_mission()  # DO_SET_MODE AUTO, then MISSION_START
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION) == FlightMode.MISSION
-            progress = await first(mr.subscribe_mission_progress(), lambda m: m.total == 4 and m.current == 4,
-                                   timeout_s=20.0)
+            progress = await first(
+                mr.subscribe_mission_progress(), lambda m: m.total == 4 and m.current == 4, timeout_s=20.0
+            )
             assert (progress.current, progress.total) == (4, 4), progress
             p = await first(tel.subscribe_position(), lambda p: abs(p.relative_altitude_m - 80.0) <= 5.0)
             assert p.relative_altitude_m == pytest.approx(80.0, abs=5.0)
@@ -456,35 +504,38 @@ async def mavsdk_session(port: int, g, pos) -> None:
             servo = await asyncio.to_thread(g.recv, "SERVO_OUTPUT_RAW", 30.0, lambda m: abs(m.servo5_raw - 1750) <= 2)
             assert servo is not None, "the span did not move to 0.75"
             with pytest.raises(ActionError):
-                await act.set_actuator(2, 0.1)              # the elevator is the autopilot's
+                await act.set_actuator(2, 0.1)  # the elevator is the autopilot's
 
             # goto_location: GUIDED, then DO_REPOSITION; the altitude is flown, the track kept
             p = await first(tel.subscribe_position())
             goal = p.absolute_altitude_m + 30.0
             await act.goto_location(p.latitude_deg, p.longitude_deg, goal, 0.0)
-            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None     # GUIDED (MAVSDK: UNKNOWN)
-            p = await first(tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0,
-                            timeout_s=60.0)
+            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None  # GUIDED (MAVSDK: UNKNOWN)
+            p = await first(
+                tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0, timeout_s=60.0
+            )
             assert p.absolute_altitude_m == pytest.approx(goal, abs=3.0)
             with pytest.raises(ActionError):
-                await act.goto_location(p.latitude_deg, p.longitude_deg, 20000.0, 0.0)   # above ALT_MAX
-            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None     # still GUIDED
+                await act.goto_location(p.latitude_deg, p.longitude_deg, 20000.0, 0.0)  # above ALT_MAX
+            assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None  # still GUIDED
 
             await act.hold()
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD) == FlightMode.HOLD
             await act.return_to_launch()
-            assert await first(tel.subscribe_flight_mode(),
-                               lambda m: m == FlightMode.RETURN_TO_LAUNCH) == FlightMode.RETURN_TO_LAUNCH
+            assert (
+                await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.RETURN_TO_LAUNCH)
+                == FlightMode.RETURN_TO_LAUNCH
+            )
             assert await asyncio.to_thread(wait_heartbeat, g, RTL, True) is not None
 
             refused = asyncio.ensure_future(first(tel.subscribe_status_text(), lambda t: "Disarm" in t.text))
             await asyncio.sleep(0.2)
             with pytest.raises(ActionError):
-                await act.disarm()            # in flight: refused without the force code
-            text = await refused               # 52 characters: two STATUSTEXT chunks, put together by MAVSDK
+                await act.disarm()  # in flight: refused without the force code
+            text = await refused  # 52 characters: two STATUSTEXT chunks, put together by MAVSDK
             assert text is not None and text.text == "Disarm refused in flight (force with param2 = 21196)"
             assert await first(tel.subscribe_armed()) is True
-            await act.kill()                  # ARM_DISARM p1=0 p2=21196
+            await act.kill()  # ARM_DISARM p1=0 p2=21196
             assert await first(tel.subscribe_armed(), lambda a: not a) is False
             assert await asyncio.to_thread(wait_heartbeat, g, RTL, False) is not None
         finally:

@@ -1,4 +1,5 @@
 """Trim and Jacobians against the paper's own numbers (Section V) and residuals."""
+
 import json
 
 import numpy as np
@@ -10,13 +11,15 @@ from morph_core.trim import jacobians, linearize, trim_level
 from sitl_plant.cli import main
 
 # Paper, Section V: Jacobian linearization at V = 40 m/s, h = 5000 m, xi = 0.2.
-A_PAPER = np.array([
-    [-0.0353, 3.91, -9.8, 0, 7.54e-5],
-    [-0.0127, -1.43, 2.14e-4, 0.95, 2.9e-5],
-    [0, 0, 0, 1, 0],
-    [-0.0614, -8.42, 0, -1.72, 1.32e-4],
-    [-8.73e-4, -40, 40, 0, 0],
-])
+A_PAPER = np.array(
+    [
+        [-0.0353, 3.91, -9.8, 0, 7.54e-5],
+        [-0.0127, -1.43, 2.14e-4, 0.95, 2.9e-5],
+        [0, 0, 0, 1, 0],
+        [-0.0614, -8.42, 0, -1.72, 1.32e-4],
+        [-8.73e-4, -40, 40, 0, 0],
+    ]
+)
 B_PAPER = np.array([[0, 0.0169], [-0.0822, -5.4e-5], [0, 0], [-4.2074, 0], [0, 0]])
 
 
@@ -28,7 +31,7 @@ def lin(airframe):
 def test_trim_matches_design_values_and_has_tiny_residual(lin):
     t = lin.trim
     assert t.alpha_rad == pytest.approx(0.1257, abs=5e-5)
-    assert t.theta_rad == t.alpha_rad            # level flight: gamma = 0
+    assert t.theta_rad == t.alpha_rad  # level flight: gamma = 0
     assert t.elevator_rad == pytest.approx(-0.2890, abs=5e-5)
     assert t.throttle_pct == pytest.approx(42.62, abs=5e-3)
     assert t.residual < 1e-8
@@ -80,8 +83,9 @@ def test_jacobian_matches_central_differences(airframe, lin):
         h = 1e-6 * max(1.0, abs(x[j]))
         e = np.zeros(5)
         e[j] = h
-        A_fd[:, j] = (np.array(derivatives(airframe, x + e, *u, 0.2))
-                      - np.array(derivatives(airframe, x - e, *u, 0.2))) / (2 * h)
+        A_fd[:, j] = (
+            np.array(derivatives(airframe, x + e, *u, 0.2)) - np.array(derivatives(airframe, x - e, *u, 0.2))
+        ) / (2 * h)
     assert np.allclose(lin.A, A_fd, rtol=1e-5, atol=1e-9)
 
 

@@ -1,21 +1,35 @@
 """Wind in the truth plant: the standard's numbers, the Dryden gusts' statistics, the air-relative
 physics, 1-cosine gusts, determinism, wind files, the truth log and the CLI."""
+
 import json
 import math
 
 import numpy as np
 import pytest
+from test_plant import at_trim, settings, trim  # noqa: F401  (the plant tests' fixtures and trimmed plant)
 
 from morph_core.longitudinal import derivatives, derivatives_in_wind, relative_state
 from morph_core.simlink import ActuatorCommand
+from sitl_plant import windcheck
 from sitl_plant.plant import Plant, rk4_step
 from sitl_plant.recorder import COLUMNS, WIND_COLUMNS, TruthRecorder, load_truth_log
-from sitl_plant import windcheck
-from sitl_plant.wind import (FT_M, KNOT_M_S, POE_SIGMA_FT_S, SEVERITIES, Gust, WindError, WindModel,
-                             WindSettings, dryden_output, dryden_parameters, dryden_stationary, dryden_step,
-                             load_wind, shipped_winds, turbulence_rng)
-
-from test_plant import at_trim, settings, trim  # noqa: F401  (the plant tests' fixtures and trimmed plant)
+from sitl_plant.wind import (
+    FT_M,
+    KNOT_M_S,
+    POE_SIGMA_FT_S,
+    SEVERITIES,
+    Gust,
+    WindError,
+    WindModel,
+    WindSettings,
+    dryden_output,
+    dryden_parameters,
+    dryden_stationary,
+    dryden_step,
+    load_wind,
+    shipped_winds,
+    turbulence_rng,
+)
 
 DT_S = 0.01
 
@@ -31,21 +45,23 @@ def test_low_altitude_model_follows_mil_f_8785c():
     h_ft = 500.0
     p = dryden_parameters(h_ft * FT_M, "moderate")
     k = 0.177 + 0.000823 * h_ft
-    assert p.L_w_m == pytest.approx(h_ft * FT_M, rel=1e-12)                      # L_w = h
-    assert p.L_u_m == pytest.approx(h_ft / k ** 1.2 * FT_M, rel=1e-12)           # 944.6 ft
-    assert p.sigma_w_m_s == pytest.approx(0.1 * 30.0 * KNOT_M_S, rel=1e-12)      # 0.1 W20, W20 = 30 kt
-    assert p.sigma_u_m_s == pytest.approx(p.sigma_w_m_s / k ** 0.4, rel=1e-12)
+    assert p.L_w_m == pytest.approx(h_ft * FT_M, rel=1e-12)  # L_w = h
+    assert p.L_u_m == pytest.approx(h_ft / k**1.2 * FT_M, rel=1e-12)  # 944.6 ft
+    assert p.sigma_w_m_s == pytest.approx(0.1 * 30.0 * KNOT_M_S, rel=1e-12)  # 0.1 W20, W20 = 30 kt
+    assert p.sigma_u_m_s == pytest.approx(p.sigma_w_m_s / k**0.4, rel=1e-12)
     # at 1000 ft the fits meet the isotropic values: L_u = L_w = h, sigma_u = sigma_w
     top = dryden_parameters(1000.0 * FT_M, "light")
     assert top.L_u_m == pytest.approx(1000.0 * FT_M, rel=1e-3) and top.L_w_m == pytest.approx(1000.0 * FT_M)
     assert top.sigma_u_m_s == pytest.approx(top.sigma_w_m_s, rel=1e-3)
-    assert top.sigma_w_m_s == pytest.approx(1.5 * KNOT_M_S)                       # 0.1 x 15 kt
+    assert top.sigma_w_m_s == pytest.approx(1.5 * KNOT_M_S)  # 0.1 x 15 kt
     # clipped at 10 ft, where L_w = h would vanish
     assert dryden_parameters(0.0, "severe").L_w_m == pytest.approx(10.0 * FT_M)
 
 
-@pytest.mark.parametrize("alt_ft, severity, sigma_ft_s", [
-    (7500.0, "light", 6.7), (15000.0, "moderate", 8.0), (25000.0, "severe", 20.0), (35000.0, "moderate", 5.0)])
+@pytest.mark.parametrize(
+    "alt_ft, severity, sigma_ft_s",
+    [(7500.0, "light", 6.7), (15000.0, "moderate", 8.0), (25000.0, "severe", 20.0), (35000.0, "moderate", 5.0)],
+)
 def test_medium_high_altitude_intensity_is_the_exceedance_curve(alt_ft, severity, sigma_ft_s):
     p = dryden_parameters(alt_ft * FT_M, severity)
     assert p.sigma_u_m_s == p.sigma_w_m_s == pytest.approx(sigma_ft_s * FT_M, rel=1e-12)
@@ -103,14 +119,16 @@ def test_gust_variance_and_correlation_time_match_the_model(alt_m, airspeed_m_s)
         assert c["rho_u"][round(fraction * T_u / DT_S)] == pytest.approx(math.exp(-fraction), abs=0.05)
     for fraction in (0.5, 1.0, 1.5):
         assert c["rho_w"][round(fraction * T_w / DT_S)] == pytest.approx(
-            (1.0 - 0.5 * fraction) * math.exp(-fraction), abs=0.05)
+            (1.0 - 0.5 * fraction) * math.exp(-fraction), abs=0.05
+        )
 
 
 def test_the_fit_finds_a_wrong_correlation_time():
     """The check can fail: an autocorrelation of the right shape with a 30 % longer time is found so."""
     tau = np.arange(2000) * DT_S
-    assert windcheck.fitted_time_constant(windcheck.dryden_w_shape(tau / 6.5), DT_S, windcheck.dryden_w_shape,
-                                          5.0) == pytest.approx(6.5, rel=1e-4)
+    assert windcheck.fitted_time_constant(
+        windcheck.dryden_w_shape(tau / 6.5), DT_S, windcheck.dryden_w_shape, 5.0
+    ) == pytest.approx(6.5, rel=1e-4)
 
 
 def test_the_plants_wind_model_steps_the_same_filters():
@@ -125,7 +143,7 @@ def test_the_plants_wind_model_steps_the_same_filters():
         p = dryden_parameters(alt, "moderate")
         sample = model.sample(k * 10_000, alt, 0.0)
         assert (sample.gust_u_m_s, sample.gust_w_m_s) == dryden_output(eta, p)
-        assert (sample.x_m_s, sample.z_m_s) == (sample.gust_u_m_s, -sample.gust_w_m_s)   # body = earth at theta = 0
+        assert (sample.x_m_s, sample.z_m_s) == (sample.gust_u_m_s, -sample.gust_w_m_s)  # body = earth at theta = 0
         model.advance(airspeed, alt, DT_S)
         eta = dryden_step(eta, airspeed * DT_S / p.L_u_m, airspeed * DT_S / p.L_w_m, tuple(noise[k]))
 
@@ -134,21 +152,27 @@ def test_the_plants_wind_model_steps_the_same_filters():
 def test_with_no_wind_the_derivative_is_the_papers_eq_1(airframe):
     rng = np.random.default_rng(0)
     for _ in range(200):
-        x = (rng.uniform(25, 55), rng.uniform(-0.1, 0.3), rng.uniform(-0.3, 0.4), rng.uniform(-0.5, 0.5),
-             rng.uniform(100, 10000))
+        x = (
+            rng.uniform(25, 55),
+            rng.uniform(-0.1, 0.3),
+            rng.uniform(-0.3, 0.4),
+            rng.uniform(-0.5, 0.5),
+            rng.uniform(100, 10000),
+        )
         u = (rng.uniform(-0.5, 0.5), rng.uniform(0, 100), rng.uniform(0, 1))
-        assert derivatives_in_wind(airframe, x, *u, 0.0, 0.0) == pytest.approx(derivatives(airframe, x, *u),
-                                                                               rel=1e-12, abs=1e-12)
+        assert derivatives_in_wind(airframe, x, *u, 0.0, 0.0) == pytest.approx(
+            derivatives(airframe, x, *u), rel=1e-12, abs=1e-12
+        )
 
 
 def test_relative_state_round_trips_and_an_updraft_raises_alpha():
     x = (40.0, 0.05, 0.08, 0.01, 5000.0)
     back = relative_state(relative_state(x, 3.0, -2.0), -3.0, 2.0)
     assert back == pytest.approx(x, rel=1e-14, abs=1e-15)
-    level = (40.0, 0.05, 0.05, 0.0, 5000.0)               # gamma = 0
-    V_a, alpha_a, *_ = relative_state(level, 0.0, 2.0)      # 2 m/s updraft
+    level = (40.0, 0.05, 0.05, 0.0, 5000.0)  # gamma = 0
+    V_a, alpha_a, *_ = relative_state(level, 0.0, 2.0)  # 2 m/s updraft
     assert V_a == pytest.approx(math.hypot(40.0, 2.0)) and alpha_a == pytest.approx(0.05 + math.atan(2.0 / 40.0))
-    V_a, alpha_a, *_ = relative_state(level, -5.0, 0.0)     # 5 m/s headwind
+    V_a, alpha_a, *_ = relative_state(level, -5.0, 0.0)  # 5 m/s headwind
     assert V_a == pytest.approx(45.0) and alpha_a == pytest.approx(0.05)
 
 
@@ -161,14 +185,14 @@ def test_a_steady_wind_moves_the_ground_track_and_nothing_else(airframe, setting
             p.set_demand(manoeuvre(k))
             p.step()
         assert windy.state == pytest.approx(still.state, rel=1e-9, abs=1e-9)
-    assert max(abs(a - b) for a, b in zip(windy.state, still.state)) > 0.0   # not the same code path
+    assert max(abs(a - b) for a, b in zip(windy.state, still.state)) > 0.0  # not the same code path
     assert windy.track_m - still.track_m == pytest.approx(-8.0 * 20.0, abs=1e-6)
 
 
 def test_a_vertical_wind_lifts_the_aircraft(airframe, settings, trim):
     """In a steady updraft the aircraft climbs with the air mass: h' = V_a sin(gamma_a) + w_z."""
     plant = at_trim(airframe, settings, trim, wind=WindSettings(vertical_m_s=1.0))
-    assert plant.state == pytest.approx(trim.state, abs=1e-12)     # the initial state is air-relative
+    assert plant.state == pytest.approx(trim.state, abs=1e-12)  # the initial state is air-relative
     plant.step()
     assert plant.state[4] - trim.state[4] == pytest.approx(1.0 * DT_S, rel=1e-3)
 
@@ -188,7 +212,7 @@ def test_a_timed_one_minus_cosine_gust_has_its_shape_peak_and_duration(airframe,
     expected = 1.5 * (1.0 - np.cos(2.0 * np.pi * (t[inside] - 2.0) / 4.0))
     assert wz[inside] == pytest.approx(expected, abs=1e-12)
     assert wz.max() == pytest.approx(3.0, abs=1e-12) and t[wz.argmax()] == pytest.approx(4.0)
-    assert plant.state[1] != trim.state[1]     # the aircraft felt it
+    assert plant.state[1] != trim.state[1]  # the aircraft felt it
 
 
 def test_a_gust_given_by_length_is_flown_through_at_the_airspeed():
@@ -216,8 +240,10 @@ def test_shear_is_linear_in_altitude():
 # --- determinism and the still-air path -------------------------------------------------------------
 def noisy(settings, seed):
     from dataclasses import replace
-    return settings.with_changes(noise=replace(settings.noise, elevator_rad=0.01, throttle_pct=1.0, alpha_rad=0.001),
-                                 seed=seed)
+
+    return settings.with_changes(
+        noise=replace(settings.noise, elevator_rad=0.01, throttle_pct=1.0, alpha_rad=0.001), seed=seed
+    )
 
 
 def flight(airframe, settings, wind, steps=600):
@@ -226,8 +252,15 @@ def flight(airframe, settings, wind, steps=600):
     for k in range(steps):
         plant.set_demand(manoeuvre(k))
         plant.step()
-        rows.append((*plant.state, plant.track_m, *vars(plant.applied).values(), plant.sample().alpha_rad,
-                     *(vars(plant.wind_sample).values() if wind else ())))
+        rows.append(
+            (
+                *plant.state,
+                plant.track_m,
+                *vars(plant.applied).values(),
+                plant.sample().alpha_rad,
+                *(vars(plant.wind_sample).values() if wind else ()),
+            )
+        )
     return rows
 
 
@@ -254,9 +287,12 @@ def test_without_wind_the_plant_integrates_eq_1_bit_for_bit(airframe, settings):
         plant.set_demand(cmd)
         plant.step()
 
-        def f(z):
-            return (*derivatives(airframe, z[:5], cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio),
-                    z[0] * math.cos(z[2] - z[1]))
+        def f(z, cmd=cmd):
+            return (
+                *derivatives(airframe, z[:5], cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio),
+                z[0] * math.cos(z[2] - z[1]),
+            )
+
         y = rk4_step(f, y, DT_S)
         assert (*plant.state, plant.track_m) == y
     assert plant.wind_model is None and plant.wind_sample is None and plant.wind_stats() is None
@@ -278,10 +314,11 @@ def record(path, plant, steps):
 @pytest.mark.parametrize("suffix", [".csv", ".npz"])
 def test_truth_logs_with_and_without_wind_are_read_alike(airframe, settings, tmp_path, suffix):
     from gcs_tools.api import read_truth_rows
+
     old = record(tmp_path / f"old{suffix}", Plant(airframe, settings), 50)
     new = record(tmp_path / f"new{suffix}", Plant(airframe, settings, wind=load_wind("light")), 50)
     if suffix == ".csv":
-        assert old.read_text().splitlines()[0] == ",".join(COLUMNS)          # the original columns, only
+        assert old.read_text().splitlines()[0] == ",".join(COLUMNS)  # the original columns, only
         assert new.read_text().splitlines()[0] == ",".join(COLUMNS + WIND_COLUMNS)
     a, b = load_truth_log(old), load_truth_log(new)
     assert set(a) == set(b) == set(COLUMNS + WIND_COLUMNS)
@@ -297,6 +334,7 @@ def test_truth_logs_with_and_without_wind_are_read_alike(airframe, settings, tmp
 def test_a_wind_truth_log_plots(airframe, settings, tmp_path):
     from gcs_tools.client.tlog import load_flight_columns
     from gcs_tools.plots import plot_flight
+
     path = record(tmp_path / "t.csv", Plant(airframe, settings, wind=load_wind("gust")), 30)
     png = plot_flight(load_flight_columns(path), tmp_path / "t.png", "wind")
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -319,7 +357,7 @@ def test_stats_report_sigma_and_L_as_flown(airframe, settings):
     assert [d["start"][k] for k in keys] == list(flown[0])
     assert [d["mean"][k] for k in keys] == pytest.approx(np.mean(flown, axis=0).tolist(), rel=1e-12)
     assert [d["min"][k] for k in keys] == pytest.approx(np.min(flown, axis=0).tolist(), rel=1e-12)
-    assert d["start"]["tau_u_s"] == pytest.approx(1750.0 * FT_M / 35.0, rel=1e-9)   # the paper's x_n(0): 35 m/s
+    assert d["start"]["tau_u_s"] == pytest.approx(1750.0 * FT_M / 35.0, rel=1e-9)  # the paper's x_n(0): 35 m/s
 
 
 # --- wind files ---------------------------------------------------------------------------------------
@@ -340,7 +378,7 @@ BAD_WINDS = [
     ("[steady]\nalong_track_m_s = " + ENTRY.format("500.0", "m/s"), "outside"),
     ("[steady]\nalong_track_m_s = " + ENTRY.format('"fast"', "m/s"), "expected a number"),
     ("[steady]\nalong_track_m_s = " + ENTRY.format("5.0", "kt"), "unit must be"),
-    ("[steady]\nalong_track_m_s = { value = 5.0, unit = \"m/s\" }", "source"),
+    ('[steady]\nalong_track_m_s = { value = 5.0, unit = "m/s" }', "source"),
     ("[steady]\nalong_track_m_s = 5.0", "expected { value, unit, source }"),
     ("[steady]\nnorth_m_s = " + ENTRY.format("1.0", "m/s"), "unknown keys"),
     ("[storm]\nx = 1", "unknown wind sections"),
@@ -348,14 +386,46 @@ BAD_WINDS = [
     ("[turbulence]\nseverity = " + ENTRY.format('"extreme"', "-"), "one of light, moderate, severe"),
     ("[turbulence]\nseverity = " + ENTRY.format("3", "-"), "one of"),
     ("[shear]\ngradient_per_s = " + ENTRY.format("0.01", "1/s"), "needs both"),
-    ("[[gust]]\naxis = " + ENTRY.format('"z"', "-") + "\namplitude_m_s = " + ENTRY.format("3.0", "m/s")
-     + "\nstart_s = " + ENTRY.format("1.0", "s"), "exactly one of length_m and duration_s"),
-    ("[[gust]]\naxis = " + ENTRY.format('"y"', "-") + "\namplitude_m_s = " + ENTRY.format("3.0", "m/s")
-     + "\nstart_s = " + ENTRY.format("1.0", "s") + "\nduration_s = " + ENTRY.format("2.0", "s"), "one of x, z"),
-    ("[[gust]]\naxis = " + ENTRY.format('"z"', "-") + "\namplitude_m_s = " + ENTRY.format("3.0", "m/s")
-     + "\nstart_s = " + ENTRY.format("-1.0", "s") + "\nduration_s = " + ENTRY.format("2.0", "s"), "outside"),
-    ("[[gust]]\naxis = " + ENTRY.format('"z"', "-") + "\nstart_s = " + ENTRY.format("1.0", "s")
-     + "\nlength_m = " + ENTRY.format("0.0", "m"), "amplitude_m_s"),
+    (
+        "[[gust]]\naxis = "
+        + ENTRY.format('"z"', "-")
+        + "\namplitude_m_s = "
+        + ENTRY.format("3.0", "m/s")
+        + "\nstart_s = "
+        + ENTRY.format("1.0", "s"),
+        "exactly one of length_m and duration_s",
+    ),
+    (
+        "[[gust]]\naxis = "
+        + ENTRY.format('"y"', "-")
+        + "\namplitude_m_s = "
+        + ENTRY.format("3.0", "m/s")
+        + "\nstart_s = "
+        + ENTRY.format("1.0", "s")
+        + "\nduration_s = "
+        + ENTRY.format("2.0", "s"),
+        "one of x, z",
+    ),
+    (
+        "[[gust]]\naxis = "
+        + ENTRY.format('"z"', "-")
+        + "\namplitude_m_s = "
+        + ENTRY.format("3.0", "m/s")
+        + "\nstart_s = "
+        + ENTRY.format("-1.0", "s")
+        + "\nduration_s = "
+        + ENTRY.format("2.0", "s"),
+        "outside",
+    ),
+    (
+        "[[gust]]\naxis = "
+        + ENTRY.format('"z"', "-")
+        + "\nstart_s = "
+        + ENTRY.format("1.0", "s")
+        + "\nlength_m = "
+        + ENTRY.format("0.0", "m"),
+        "amplitude_m_s",
+    ),
     ("gust = [1, 2]", "must be a table"),
     ("gust = 4", "array of tables"),
     ("[steady\n", "not valid TOML"),
@@ -370,16 +440,19 @@ def test_bad_wind_files_are_refused_with_a_message(tmp_path, text, fragment):
         load_wind(path)
 
 
-@pytest.mark.parametrize("make, fragment", [
-    (lambda: WindSettings(turbulence="extreme"), "turbulence must be one of"),
-    (lambda: WindSettings(along_track_m_s=math.nan), "wind along_track_m_s = nan is outside"),
-    (lambda: WindSettings(shear_per_s=2.0), "wind shear_per_s = 2 is outside"),
-    (lambda: WindSettings(gusts=({"axis": "z"},)), "tuple of Gust"),
-    (lambda: Gust(axis="y", amplitude_m_s=1.0, start_s=0.0, duration_s=1.0), "axis must be one of x, z"),
-    (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0), "exactly one of length_m and duration_s"),
-    (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0, length_m=10.0, duration_s=1.0), "exactly one"),
-    (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0, duration_s=math.inf), "outside"),
-])
+@pytest.mark.parametrize(
+    "make, fragment",
+    [
+        (lambda: WindSettings(turbulence="extreme"), "turbulence must be one of"),
+        (lambda: WindSettings(along_track_m_s=math.nan), "wind along_track_m_s = nan is outside"),
+        (lambda: WindSettings(shear_per_s=2.0), "wind shear_per_s = 2 is outside"),
+        (lambda: WindSettings(gusts=({"axis": "z"},)), "tuple of Gust"),
+        (lambda: Gust(axis="y", amplitude_m_s=1.0, start_s=0.0, duration_s=1.0), "axis must be one of x, z"),
+        (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0), "exactly one of length_m and duration_s"),
+        (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0, length_m=10.0, duration_s=1.0), "exactly one"),
+        (lambda: Gust(axis="x", amplitude_m_s=1.0, start_s=0.0, duration_s=math.inf), "outside"),
+    ],
+)
 def test_winds_built_in_python_are_checked_too(make, fragment):
     with pytest.raises(WindError, match=fragment):
         make()
@@ -401,9 +474,17 @@ def fly_plant_process(tmp_path, name: str, steps: int, *args: str) -> list[float
     """``sitl-plant run`` in lockstep for ``steps`` commands; the airspeeds it sent back."""
     from gcs_tools.sitl.launch import PlantProcess
     from gcs_tools.sitl.simclient import SimClient
+
     sensed = []
-    with PlantProcess(*args, "--log", str(tmp_path / f"{name}.csv"), "--stats-json", str(tmp_path / f"{name}.json"),
-                      "--max-steps", str(steps)) as plant:
+    with PlantProcess(
+        *args,
+        "--log",
+        str(tmp_path / f"{name}.csv"),
+        "--stats-json",
+        str(tmp_path / f"{name}.json"),
+        "--max-steps",
+        str(steps),
+    ) as plant:
         with SimClient.from_endpoint(plant.endpoint) as client:
             client.hello()
             for k in range(steps):
@@ -434,10 +515,11 @@ def test_sitl_plant_run_flies_the_wind_logs_it_and_reports_it(tmp_path):
 
 def test_morph_gcs_sitl_hands_the_wind_to_its_plants(tmp_path, monkeypatch):
     from gcs_tools.sitl.commands import _wind_args
+
     monkeypatch.chdir(tmp_path)
     (tmp_path / "mine.toml").write_text("")
     assert _wind_args(None) == []
     assert _wind_args("light") == ["--wind", "light"]
-    assert _wind_args("mine.toml") == ["--wind", str(tmp_path / "mine.toml")]   # the children may run elsewhere
+    assert _wind_args("mine.toml") == ["--wind", str(tmp_path / "mine.toml")]  # the children may run elsewhere
     with pytest.raises(WindError, match="unknown wind"):
         _wind_args("hurricane")

@@ -1,4 +1,5 @@
 """The vehicle loop in process, with links that record what the vehicle sends and a plant step at trim."""
+
 from __future__ import annotations
 
 import socket
@@ -11,18 +12,34 @@ from morph_core.gcs_wire import StatustextAssembler
 from morph_core.mission_item import MissionItem
 from morph_core.simlink import ActuatorCommand, PlantIdentity, SimState
 
-GCS = M.MAVLink(None, 255, 190)     # frames as a ground station (system 255) sends them
+GCS = M.MAVLink(None, 255, 190)  # frames as a ground station (system 255) sends them
 
 
 def trim_step(t_us: int, identity: PlantIdentity, alt_m: float = 5000.0, lat_deg: float = 47.4) -> SimState:
-    return SimState(t_us, 40.0, 0.1257, 0.1257, 0.0, alt_m, 0.0, lat_deg, 8.5, (40.0, 0.0, 0.0), (0.0, 0.0, -9.8),
-                    35.0, ActuatorCommand(-0.289, 42.62, 0.2), plant=identity)
+    return SimState(
+        t_us,
+        40.0,
+        0.1257,
+        0.1257,
+        0.0,
+        alt_m,
+        0.0,
+        lat_deg,
+        8.5,
+        (40.0, 0.0, 0.0),
+        (0.0, 0.0, -9.8),
+        35.0,
+        ActuatorCommand(-0.289, 42.62, 0.2),
+        plant=identity,
+    )
 
 
 def small_mission():
-    return [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
-            MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
-            MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0)]
+    return [
+        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=5000.0),
+        MissionItem(1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, z=20.0),
+        MissionItem(2, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=600.0),
+    ]
 
 
 class RecordingLink(Link):
@@ -65,6 +82,7 @@ def make_loop(tmp_path, trims, links):
     from autopilot.mission import MissionStore
     from autopilot.params import ParamStore
     from autopilot.vehicle import Vehicle
+
     vehicle = Vehicle(trims.airframe, ParamStore(tmp_path / "params.json"), MissionStore(tmp_path / "mission.json"))
     return AutopilotLoop(vehicle, links, f"udpout:127.0.0.1:{free_udp_port()}")
 

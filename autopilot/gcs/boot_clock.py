@@ -13,21 +13,21 @@ stepping"). It starts at 0 when the autopilot starts and never goes back.
 
 Telemetry only: nothing that flies reads it, so lockstep stays exact.
 """
+
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 
 class BootClock:
-    def __init__(self, hold_after_s: Callable[[], float] = lambda: 1.0,
-                 wall: Callable[[], float] = time.monotonic):
+    def __init__(self, hold_after_s: Callable[[], float] = lambda: 1.0, wall: Callable[[], float] = time.monotonic):
         self.hold_after_s = hold_after_s
         self.wall = wall
-        self._value_s = 0.0                 # the clock at the last reading
-        self._read_wall_s = wall()          # wall time of the last reading
-        self._flight_s: float | None = None   # flight time at the last reading
-        self._advanced_wall_s: float | None = None   # wall time the flight clock last advanced
+        self._value_s = 0.0  # the clock at the last reading
+        self._read_wall_s = wall()  # wall time of the last reading
+        self._flight_s: float | None = None  # flight time at the last reading
+        self._advanced_wall_s: float | None = None  # wall time the flight clock last advanced
 
     def seconds(self, flight_time_s: float | None, armed: bool = False) -> float:
         """The boot clock now, given the vehicle's current flight time (None: no plant data yet)."""
@@ -38,7 +38,7 @@ class BootClock:
             self._advanced_wall_s = now
             stepping = True
         elif self._advanced_wall_s is not None and now - self._advanced_wall_s <= self.hold_after_s():
-            stepping = True               # between two steps: simulated time has not moved yet
+            stepping = True  # between two steps: simulated time has not moved yet
         if not stepping and not armed:
             self._value_s += max(0.0, now - self._read_wall_s)
         if flight_time_s is not None and (self._flight_s is None or flight_time_s > self._flight_s):

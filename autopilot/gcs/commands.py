@@ -7,6 +7,7 @@ answered with a COMMAND_ACK too, for command 11 (its message id), as
 ArduPilot answers it. Requested messages and stream-rate changes belong to
 the link the request came on.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,17 +16,29 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.gcs_wire import (ELEVATOR_SERVO, PWM_MAX_US, PWM_MIN_US, SPAN_SERVO, THROTTLE_SERVO, pwm_to_lever,
-                                 pwm_to_span, pwm_to_stick)
+from morph_core.gcs_wire import (
+    ELEVATOR_SERVO,
+    PWM_MAX_US,
+    PWM_MIN_US,
+    SPAN_SERVO,
+    THROTTLE_SERVO,
+    pwm_to_lever,
+    pwm_to_span,
+    pwm_to_stick,
+)
 
 from ..vehicle import FORCE_MAGIC, Result
 from .telemetry import STREAM_GROUPS
 
 M = mavlink
-ACCEPTED, DENIED, UNSUPPORTED, FAILED = (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED,
-                                          M.MAV_RESULT_UNSUPPORTED, M.MAV_RESULT_FAILED)
-FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7   # MAVFTP opcode and error code
-SET_MODE_ACK_COMMAND = M.MAVLINK_MSG_ID_SET_MODE   # ArduPilot acknowledges SET_MODE as "command 11"
+ACCEPTED, DENIED, UNSUPPORTED, FAILED = (
+    M.MAV_RESULT_ACCEPTED,
+    M.MAV_RESULT_DENIED,
+    M.MAV_RESULT_UNSUPPORTED,
+    M.MAV_RESULT_FAILED,
+)
+FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7  # MAVFTP opcode and error code
+SET_MODE_ACK_COMMAND = M.MAVLINK_MSG_ID_SET_MODE  # ArduPilot acknowledges SET_MODE as "command 11"
 ABSOLUTE_FRAMES = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 RELATIVE_FRAMES = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 SERVO_DRIVEN = {ELEVATOR_SERVO: "elevator", THROTTLE_SERVO: "throttle"}
@@ -52,12 +65,22 @@ class CommandArgs:
     frame: int | None
 
     @classmethod
-    def from_msg(cls, msg) -> "CommandArgs":
+    def from_msg(cls, msg) -> CommandArgs:
         if msg.get_type() == "COMMAND_INT":
-            return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
-                       msg.z, msg.frame)
-        return cls(msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
-                   msg.param7, None)
+            return cls(
+                msg.command,
+                msg.param1,
+                msg.param2,
+                msg.param3,
+                msg.param4,
+                float(msg.x),
+                float(msg.y),
+                msg.z,
+                msg.frame,
+            )
+        return cls(
+            msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7, None
+        )
 
     def position_deg(self) -> tuple[float, float]:
         """(lat, lon) in degrees: COMMAND_INT carries degE7 integers, COMMAND_LONG degrees."""
@@ -70,10 +93,10 @@ class CommandService:
     def __init__(self, vehicle, outbox, schedules, telemetry, system_id: int):
         self.v = vehicle
         self.out = outbox
-        self.schedules = schedules       # LinkSchedules: each link's stream rates
+        self.schedules = schedules  # LinkSchedules: each link's stream rates
         self.telemetry = telemetry
         self.system_id = system_id
-        self._link = None                # the link of the command being served
+        self._link = None  # the link of the command being served
         self._after: list = []
         self._table = {
             M.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
@@ -108,8 +131,9 @@ class CommandService:
         elif kind == "MANUAL_CONTROL":
             if msg.target == self.system_id:
                 # x > 0 is stick forward, nose down: positive elevator in this model (C_M_de < 0)
-                self.v.manual_input(msg.x / 1000.0 if _finite(msg.x) else 0.0,
-                                    max(0.0, msg.z) / 1000.0 if _finite(msg.z) else 0.0)
+                self.v.manual_input(
+                    msg.x / 1000.0 if _finite(msg.x) else 0.0, max(0.0, msg.z) / 1000.0 if _finite(msg.z) else 0.0
+                )
         elif kind == "RC_CHANNELS_OVERRIDE":
             if msg.target_system == self.system_id:
                 self._rc_override(msg)
@@ -143,15 +167,16 @@ class CommandService:
             else:
                 result, reason = (ACCEPTED, "") if r.ok else (DENIED, r.reason)
         self._ack(link, msg, msg.command, result, reason)
-        for out in self._after:      # requested messages follow their ACK, on the asking link
+        for out in self._after:  # requested messages follow their ACK, on the asking link
             self.out.reply(link, out)
         self._after.clear()
 
     def _ack(self, link, msg, command: int, result: int, reason: str = "") -> None:
         if reason:
             self.out.statustext(M.MAV_SEVERITY_WARNING, reason, link)
-        self.out.reply(link, M.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
-                                                           msg.get_srcComponent()))
+        self.out.reply(
+            link, M.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
 
     def _set_mode_msg(self, link, msg) -> None:
         """SET_MODE: only custom modes (ArduPlane numbers), answered like a command."""
@@ -185,10 +210,10 @@ class CommandService:
         return self.v.set_mode(int(msg.param2))
 
     def _change_speed(self, msg) -> Result:
-        if _finite(msg.param1) and int(msg.param1) not in (0, 1):   # 0 airspeed, 1 ground speed (= airspeed here)
+        if _finite(msg.param1) and int(msg.param1) not in (0, 1):  # 0 airspeed, 1 ground speed (= airspeed here)
             return Result(False, "DO_CHANGE_SPEED: only airspeed is supported")
         if not _finite(msg.param2) or msg.param2 <= 0:
-            return Result(True)   # -1 (or NaN): no change
+            return Result(True)  # -1 (or NaN): no change
         return self.v.change_speed(float(msg.param2))
 
     def _change_altitude(self, msg) -> Result:
@@ -284,7 +309,7 @@ class CommandService:
         msg_id, interval_us = int(msg.param1), msg.param2
         if not self.telemetry.can_build(msg_id) or msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
             return UNSUPPORTED
-        if interval_us < -1:   # -1 disables, 0 restores the default, > 0 is an interval
+        if interval_us < -1:  # -1 disables, 0 restores the default, > 0 is an interval
             return DENIED
         schedule = self.schedules.for_link(self._link)
         if interval_us == 0:
@@ -341,14 +366,15 @@ class CommandService:
         if len(p) < 12:
             return
         payload = bytearray(251)
-        payload[0:2] = p[0:2]           # seq (echoed; spec says seq + 1)
+        payload[0:2] = p[0:2]  # seq (echoed; spec says seq + 1)
         seq = (int.from_bytes(p[0:2], "little") + 1) & 0xFFFF
         payload[0:2] = seq.to_bytes(2, "little")
-        payload[2] = p[2]               # session
+        payload[2] = p[2]  # session
         payload[3] = FTP_NAK
-        payload[4] = 1                  # size of data
-        payload[5] = p[3]               # req_opcode
+        payload[4] = 1  # size of data
+        payload[5] = p[3]  # req_opcode
         payload[12] = FTP_ERR_UNKNOWN_COMMAND
-        self.out.reply(link, M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
-                                                                      msg.get_srcComponent(), list(payload)))
-
+        self.out.reply(
+            link,
+            M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload)),
+        )

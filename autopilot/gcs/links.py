@@ -10,6 +10,7 @@ kernel delivers only that address's datagrams, and it is bound to the one
 local address that routes there; udpin and tcpin links bind exactly the host
 their URL names (``0.0.0.0`` only when the URL says so).
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -28,11 +29,11 @@ from .signing import Signing
 
 log = logging.getLogger("autopilot.gcs")
 
-VEHICLE_SYSTEM_ID = 1          # the default; --sysid sets another
+VEHICLE_SYSTEM_ID = 1  # the default; --sysid sets another
 VEHICLE_COMPONENT_ID = 1
 _MAX_UDP_PEERS = 8
 _PEER_TTL_S = 30.0
-_TCP_READ_BYTES = 2048     # per connection and turn: bounds the frames one read can hold
+_TCP_READ_BYTES = 2048  # per connection and turn: bounds the frames one read can hold
 
 
 class LinkError(MorphError):
@@ -60,16 +61,24 @@ class Link:
     (SETUP_SIGNING and unsigned frames accepted on it).
     """
 
-    def __init__(self, url: str, tlog: TelemetryLog | None = None, system_id: int = VEHICLE_SYSTEM_ID, *,
-                 signing: Signing | None = None, link_id: int = 0, secure: bool = False):
+    def __init__(
+        self,
+        url: str,
+        tlog: TelemetryLog | None = None,
+        system_id: int = VEHICLE_SYSTEM_ID,
+        *,
+        signing: Signing | None = None,
+        link_id: int = 0,
+        secure: bool = False,
+    ):
         self.url = url
         self.tlog = tlog
         self.system_id = system_id
         self.signing = signing
         self.link_id = link_id
         self.secure = secure
-        self.mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)       # packs (and signs)
-        self._rx = new_mavlink(system_id, VEHICLE_COMPONENT_ID)       # parses; never holds the key
+        self.mav = new_mavlink(system_id, VEHICLE_COMPONENT_ID)  # packs (and signs)
+        self._rx = new_mavlink(system_id, VEHICLE_COMPONENT_ID)  # parses; never holds the key
         self.last_heartbeat_s: float | None = None
         self.bad_frames = 0
         self.received = 0
@@ -81,7 +90,7 @@ class Link:
             self.signing.prepare(self.mav, self.link_id)
         try:
             data = msg.pack(self.mav)
-        except struct.error:     # a float beyond float32 (an absurd state): send it as +-inf
+        except struct.error:  # a float beyond float32 (an absurd state): send it as +-inf
             data = sanitized(msg).pack(self.mav)
         if self.signing is not None:
             self.signing.packed(self.mav)
@@ -109,7 +118,7 @@ class Link:
         else:
             try:
                 msgs = mav.parse_buffer(data) or []
-            except Exception:   # pymavlink raises on some malformed frames even when robust
+            except Exception:  # pymavlink raises on some malformed frames even when robust
                 mav.buf, mav.buf_index = bytearray(), 0
                 self.bad_frames += 1
                 return [], 0
@@ -135,19 +144,24 @@ class Link:
                 return out
             try:
                 data, addr = sock.recvfrom(65535)
-            except OSError:   # EAGAIN: drained; ECONNREFUSED: an ICMP echo of an earlier send
+            except OSError:  # EAGAIN: drained; ECONNREFUSED: an ICMP echo of an earlier send
                 return out
             msgs, refused = self._parse(data)
             if (msgs or refused) and on_sender is not None:
                 on_sender(addr, bool(msgs))
             for m in msgs:
-                m.sender_address = addr       # two ground stations on one link are two senders
+                m.sender_address = addr  # two ground stations on one link are two senders
             out += msgs
         return out
 
     def stats(self) -> dict:
-        return {"received": self.received, "sent": self.sent, "bad_frames": self.bad_frames,
-                "refused": self.refused, "secure": self.secure}
+        return {
+            "received": self.received,
+            "sent": self.sent,
+            "bad_frames": self.bad_frames,
+            "refused": self.refused,
+            "secure": self.secure,
+        }
 
     def listening(self) -> str | None:
         """The bound ``scheme:host:port`` of a listening link (port 0 resolved), else None."""
@@ -178,7 +192,7 @@ class UdpOutLink(Link):
             self.sock.send(data)
             self.sent += 1
         except OSError:
-            pass   # nobody listening yet (ECONNREFUSED from an earlier send): UDP semantics
+            pass  # nobody listening yet (ECONNREFUSED from an earlier send): UDP semantics
 
 
 class UdpInLink(Link):
@@ -193,7 +207,7 @@ class UdpInLink(Link):
     def __init__(self, url: str, host: str, port: int, tlog=None, system_id: int = VEHICLE_SYSTEM_ID, **kw):
         super().__init__(url, tlog, system_id, **kw)
         self.sock = bound_udp(host, port, LinkError, url)
-        self.peers: dict[tuple, float] = {}        # address -> when last heard
+        self.peers: dict[tuple, float] = {}  # address -> when last heard
         self.trusted: set[tuple] = set()
 
     def listening(self) -> str:
@@ -278,7 +292,7 @@ class TcpInLink(Link):
             return []
         msgs = self.parse(data, self.conns[sock])
         for m in msgs:
-            m.sender_address = ("tcp", sock.fileno())     # one sender per connection
+            m.sender_address = ("tcp", sock.fileno())  # one sender per connection
         return msgs
 
     def _drop(self, conn) -> None:
@@ -302,8 +316,15 @@ def is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
-def open_link(url: str, tlog: TelemetryLog | None = None, system_id: int = VEHICLE_SYSTEM_ID, *,
-              signing: Signing | None = None, link_id: int = 0, secure: bool = False) -> Link:
+def open_link(
+    url: str,
+    tlog: TelemetryLog | None = None,
+    system_id: int = VEHICLE_SYSTEM_ID,
+    *,
+    signing: Signing | None = None,
+    link_id: int = 0,
+    secure: bool = False,
+) -> Link:
     """A GCS link. A secure one (SETUP_SIGNING and unsigned frames accepted) must be on loopback:
     only processes on this machine reach it."""
     scheme, host, port = parse_endpoint(url, ("udpout", "udpin", "tcpin"), LinkError, "a GCS link")

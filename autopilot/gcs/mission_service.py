@@ -15,6 +15,7 @@ abandoned upload leaves the stored mission as it was.
   the link delayed) is dropped (:class:`FrameOrder`): a completed upload cannot be
   undone by a stale MISSION_CLEAR_ALL, MISSION_COUNT, item or MISSION_SET_CURRENT.
 """
+
 from __future__ import annotations
 
 import logging
@@ -30,17 +31,19 @@ from ..mission import MAX_ITEMS, MissionStore, TargetLimits, item_problem
 log = logging.getLogger("autopilot.mission")
 M = mavlink
 MISSION = M.MAV_MISSION_TYPE_MISSION
-ITEM_TIMEOUT_S = 1.5     # the mission protocol's default retry timeout
+ITEM_TIMEOUT_S = 1.5  # the mission protocol's default retry timeout
 # Re-requests of one item before the upload is abandoned. On a link that loses 20 % each way an
 # exchange fails 36 % of the time: 5 retries abandon ~0.2 % of items, 10 retries ~1e-5.
 MAX_RETRIES = 10
-_VALID_FRAMES = {v for v, e in M.enums["MAV_FRAME"].items() if not e.name.endswith(("_ENUM_END",)) and "RESERVED" not in e.name}
-_INT32_MAX = 2**31 - 1      # MISSION_ITEM_INT.x/y: an item must download as it came
+_VALID_FRAMES = {
+    v for v, e in M.enums["MAV_FRAME"].items() if not e.name.endswith(("_ENUM_END",)) and "RESERVED" not in e.name
+}
+_INT32_MAX = 2**31 - 1  # MISSION_ITEM_INT.x/y: an item must download as it came
 # How long a ground station's newest acted-on mission frame is remembered: far longer than a link
 # delays a datagram or the protocol's retries last (1.5 s each), far shorter than the 8-bit frame
 # counter takes to come round at the few mission frames a second a ground station sends.
 STALE_WINDOW_S = 10.0
-FRESH_NUMBERS = 16        # a sender that starts again numbers its frames from 0: its first heartbeat is below this
+FRESH_NUMBERS = 16  # a sender that starts again numbers its frames from 0: its first heartbeat is below this
 # The messages that change the mission or where it is flown from.
 CHANGING = ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT")
 
@@ -66,8 +69,8 @@ class FrameOrder:
 
     def __init__(self, clock, window_s: float = STALE_WINDOW_S, beat_s: float = 3.0):
         self.clock, self.window_s, self.beat_s = clock, window_s, beat_s
-        self._acted: dict[tuple, tuple[int, float]] = {}     # (link, address, sysid, compid) -> (seq, when)
-        self._beat: dict[tuple, float] = {}                  # (link, address, sysid, compid) -> its last heartbeat
+        self._acted: dict[tuple, tuple[int, float]] = {}  # (link, address, sysid, compid) -> (seq, when)
+        self._beat: dict[tuple, float] = {}  # (link, address, sysid, compid) -> its last heartbeat
 
     @staticmethod
     def _key(link, msg) -> tuple:
@@ -98,7 +101,7 @@ class FrameOrder:
         # delayed is behind too, but numbered near the record, and leaves it in place.
         if record is not None and _behind(msg.get_seq(), record[0]) and msg.get_seq() < FRESH_NUMBERS:
             del self._acted[key]
-        if len(self._beat) > 64:       # senders come and go: keep the table small
+        if len(self._beat) > 64:  # senders come and go: keep the table small
             oldest = min(self._beat, key=self._beat.get)
             del self._beat[oldest]
             self._acted.pop(oldest, None)
@@ -123,9 +126,9 @@ class MissionService:
         self.out = outbox
         self.clock = clock
         self.upload: Upload | None = None
-        self._completed: tuple | None = None   # (link, sysid, count) of the last upload, to re-ACK
+        self._completed: tuple | None = None  # (link, sysid, count) of the last upload, to re-ACK
         self.order = FrameOrder(clock)
-        self.stale = 0                         # stale mission frames dropped
+        self.stale = 0  # stale mission frames dropped
         self._stale_said: set[str] = set()
 
     def handle(self, link, msg) -> bool:
@@ -134,10 +137,15 @@ class MissionService:
             self._drop_stale(link, kind)
             return True
         handler = {
-            "MISSION_COUNT": self._count, "MISSION_ITEM_INT": self._item, "MISSION_ITEM": self._item,
-            "MISSION_REQUEST_LIST": self._request_list, "MISSION_REQUEST_INT": self._request,
-            "MISSION_REQUEST": self._request, "MISSION_CLEAR_ALL": self._clear,
-            "MISSION_SET_CURRENT": self._set_current, "MISSION_ACK": lambda link, msg: None,
+            "MISSION_COUNT": self._count,
+            "MISSION_ITEM_INT": self._item,
+            "MISSION_ITEM": self._item,
+            "MISSION_REQUEST_LIST": self._request_list,
+            "MISSION_REQUEST_INT": self._request,
+            "MISSION_REQUEST": self._request,
+            "MISSION_CLEAR_ALL": self._clear,
+            "MISSION_SET_CURRENT": self._set_current,
+            "MISSION_ACK": lambda link, msg: None,
         }.get(kind)
         if handler is None:
             return False
@@ -153,15 +161,19 @@ class MissionService:
 
     def _drop_stale(self, link, kind: str) -> None:
         self.stale += 1
-        if kind not in self._stale_said:      # said once per kind; counted always
+        if kind not in self._stale_said:  # said once per kind; counted always
             self._stale_said.add(kind)
-            self.out.statustext(M.MAV_SEVERITY_WARNING, f"stale {kind} dropped: sent before a mission frame "
-                                                        "already acted on", link)
+            self.out.statustext(
+                M.MAV_SEVERITY_WARNING, f"stale {kind} dropped: sent before a mission frame already acted on", link
+            )
 
     # --- helpers ----------------------------------------------------------
     def _ack(self, link, msg_or_up, result: int, mission_type: int = MISSION) -> None:
-        sysid, compid = (msg_or_up.sysid, msg_or_up.compid) if isinstance(msg_or_up, Upload) else (
-            msg_or_up.get_srcSystem(), msg_or_up.get_srcComponent())
+        sysid, compid = (
+            (msg_or_up.sysid, msg_or_up.compid)
+            if isinstance(msg_or_up, Upload)
+            else (msg_or_up.get_srcSystem(), msg_or_up.get_srcComponent())
+        )
         self.out.reply(link, M.MAVLink_mission_ack_message(sysid, compid, result, mission_type))
 
     def _request_item(self) -> None:
@@ -212,21 +224,22 @@ class MissionService:
         if up is None or up.link is not link or mtype != MISSION:
             done = self._completed
             if done and done[0] is link and msg.seq == done[2] - 1:
-                self._ack(link, msg, M.MAV_MISSION_ACCEPTED)   # our ACK was lost: say it again
+                self._ack(link, msg, M.MAV_MISSION_ACCEPTED)  # our ACK was lost: say it again
             return
         if msg.seq != up.next_seq:
-            self._request_item()        # duplicate or out of order: ask for what we need
+            self._request_item()  # duplicate or out of order: ask for what we need
             return
         try:
             item = self._to_item(msg)
-        except (ValueError, OverflowError):   # a legacy item with a NaN or infinite x/y
+        except (ValueError, OverflowError):  # a legacy item with a NaN or infinite x/y
             item = None
         error = (M.MAV_MISSION_INVALID_PARAM5_X, "position not finite") if item is None else self._validate(item)
         if error is not None:
             self.upload = None
             # the reason first: a ground station shows it beside the MISSION_ACK error that follows
-            self.out.statustext(M.MAV_SEVERITY_WARNING, f"Mission item {msg.seq} refused: {error[1]}: mission "
-                                                        "unchanged", link)
+            self.out.statustext(
+                M.MAV_SEVERITY_WARNING, f"Mission item {msg.seq} refused: {error[1]}: mission unchanged", link
+            )
             self._ack(link, up, error[0])
             return
         self.order.acted(link, msg)
@@ -241,12 +254,32 @@ class MissionService:
 
     @staticmethod
     def _to_item(msg) -> MissionItem:
-        if msg.get_type() == "MISSION_ITEM":   # legacy: float lat/lon in degrees
+        if msg.get_type() == "MISSION_ITEM":  # legacy: float lat/lon in degrees
             return MissionItem.from_float_position(
-                msg.seq, msg.frame, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4),
-                msg.x, msg.y, msg.z, current=msg.current, autocontinue=msg.autocontinue)
-        return MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
-                           msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+                msg.seq,
+                msg.frame,
+                msg.command,
+                (msg.param1, msg.param2, msg.param3, msg.param4),
+                msg.x,
+                msg.y,
+                msg.z,
+                current=msg.current,
+                autocontinue=msg.autocontinue,
+            )
+        return MissionItem(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.current,
+            msg.autocontinue,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.x,
+            msg.y,
+            msg.z,
+        )
 
     def _home_alt_m(self) -> float | None:
         """Where relative altitudes count from: home, or before arming (which sets home) where the vehicle is."""
@@ -269,6 +302,7 @@ class MissionService:
 
     def _commit(self, link, ack_to, items, completed: tuple | None = None, mission_type: int = MISSION) -> None:
         """Store ``items``; once on disk fly them and ACK ``ack_to`` (the message or upload to answer)."""
+
         def saved(error: str | None) -> None:
             if error is not None:
                 self.out.statustext(M.MAV_SEVERITY_ERROR, f"Mission not saved ({error}): mission unchanged", link)
@@ -285,8 +319,7 @@ class MissionService:
     def _request_list(self, link, msg) -> None:
         mtype = getattr(msg, "mission_type", MISSION)
         count = len(self.store.items) if mtype == MISSION else 0
-        self.out.reply(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                            count, mtype))
+        self.out.reply(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), count, mtype))
 
     def _request(self, link, msg) -> None:
         mtype = getattr(msg, "mission_type", MISSION)
@@ -298,13 +331,41 @@ class MissionService:
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         if msg.get_type() == "MISSION_REQUEST":
             x, y = it.float_position()
-            out = M.MAVLink_mission_item_message(sysid, compid, it.seq, it.frame, it.command, it.current,
-                                                 it.autocontinue, it.param1, it.param2, it.param3, it.param4,
-                                                 x, y, it.z, MISSION)
+            out = M.MAVLink_mission_item_message(
+                sysid,
+                compid,
+                it.seq,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                x,
+                y,
+                it.z,
+                MISSION,
+            )
         else:
-            out = M.MAVLink_mission_item_int_message(sysid, compid, it.seq, it.frame, it.command, it.current,
-                                                     it.autocontinue, it.param1, it.param2, it.param3, it.param4,
-                                                     it.x, it.y, it.z, MISSION)
+            out = M.MAVLink_mission_item_int_message(
+                sysid,
+                compid,
+                it.seq,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x,
+                it.y,
+                it.z,
+                MISSION,
+            )
         self.out.reply(link, out)
 
     def _clear(self, link, msg) -> None:

@@ -11,6 +11,7 @@ background writer calls back, :func:`morph_core.atomic.after_saved`), while the
 value is in effect at once. A write that fails is said by STATUSTEXT, and the
 echo still tells the value in effect.
 """
+
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -31,13 +32,17 @@ class ParamService:
     def __init__(self, params: ParamStore, outbox):
         self.params = params
         self.out = outbox
-        self.streams: dict = {}        # link -> index of the next parameter to send
+        self.streams: dict = {}  # link -> index of the next parameter to send
 
     def value_msg(self, name: str):
         spec = self.params.by_name[name]
         return M.MAVLink_param_value_message(
-            name.encode(), encode_value(spec, self.params.get(name), self.bytewise),
-            spec.type, len(self.params), self.params.index[name])
+            name.encode(),
+            encode_value(spec, self.params.get(name), self.bytewise),
+            spec.type,
+            len(self.params),
+            self.params.index[name],
+        )
 
     def handle(self, link, msg) -> bool:
         kind = msg.get_type()
@@ -95,7 +100,7 @@ class ParamService:
             self.out.statustext(M.MAV_SEVERITY_WARNING, str(exc), link)
             self.out.reply(link, self.value_msg(name))
             return
-        echo = self.value_msg(name)      # the value acknowledged is the one set now
+        echo = self.value_msg(name)  # the value acknowledged is the one set now
 
         def saved(error: str | None) -> None:
             if error is not None:

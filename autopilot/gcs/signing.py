@@ -29,34 +29,43 @@ ends share (keys, key files, timestamps, the signature of a frame) is :mod:`morp
 - **Logs.** A telemetry log gets frames with the signature removed and never
   a SETUP_SIGNING (the spec's logging rule).
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import time
 from collections import Counter, OrderedDict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
-
-from pymavlink.dialects.v20 import ardupilotmega as M
 
 from morph_core.atomic import write_atomic
-from morph_core.signing import (KEY_BYTES, MAX_TIMESTAMP, SECRET_FILE_MODE, SigningError, is_signed_v2,
-                                clock_ticks, key_id, signature_fields, signature_ok)
+from morph_core.signing import (
+    KEY_BYTES,
+    MAX_TIMESTAMP,
+    SECRET_FILE_MODE,
+    SigningError,
+    clock_ticks,
+    is_signed_v2,
+    key_id,
+    signature_fields,
+    signature_ok,
+)
 
 log = logging.getLogger("autopilot.signing")
 
-NEW_STREAM_WINDOW_TICKS = 6_000_000   # a new stream may be at most one minute behind
+NEW_STREAM_WINDOW_TICKS = 6_000_000  # a new stream may be at most one minute behind
 ALLOWED_UNSIGNED = frozenset({"RADIO_STATUS"})
 SIGNING_FILE = "signing.json"
 STATE_FORMAT = 1
-PERSIST_PERIOD_S = 10.0               # the spec asks for at least once a minute
-MAX_STREAMS = 256                     # streams remembered; the least recently heard is forgotten first
+PERSIST_PERIOD_S = 10.0  # the spec asks for at least once a minute
+MAX_STREAMS = 256  # streams remembered; the least recently heard is forgotten first
 REFUSALS = ("unsigned", "bad signature", "replayed")
 _MAV_SEVERITY_WARNING, _MAV_SEVERITY_NOTICE = 4, 5
 
 
 # --- the vehicle's signing state ----------------------------------------------------
+
 
 def _whole(value) -> int:
     if type(value) is not int:
@@ -75,12 +84,12 @@ class Signing:
 
     def __init__(self, path: Path | None = None, writer=None, clock: Callable[[], float] = time.time):
         self.path = path
-        self.writer = writer             # a BackgroundWriter; None: write in place
+        self.writer = writer  # a BackgroundWriter; None: write in place
         self._clock = clock
         self.key: bytes | None = None
         self.timestamp = clock_ticks(clock())
-        self.floor = 0                   # newest timestamp accepted before the last restart
-        self.accepted_max = 0            # newest timestamp accepted
+        self.floor = 0  # newest timestamp accepted before the last restart
+        self.accepted_max = 0  # newest timestamp accepted
         self.streams: OrderedDict[tuple[int, int, int], int] = OrderedDict()
         self.counts: Counter[str] = Counter()
         self.disabled_on_purpose = False
@@ -91,7 +100,7 @@ class Signing:
 
     # --- persistence -------------------------------------------------------------
     @classmethod
-    def load(cls, path: Path, writer=None, clock: Callable[[], float] = time.time) -> "Signing":
+    def load(cls, path: Path, writer=None, clock: Callable[[], float] = time.time) -> Signing:
         """The state in ``path`` (no file: signing off). A file that does not read is an error:
         running unsigned because a key file was damaged would be a silent downgrade."""
         s = cls(path, writer, clock)
@@ -107,12 +116,14 @@ class Signing:
             stamps = [_whole(doc.get("timestamp", 0)), _whole(doc.get("accepted_max", 0))]
             streams = [tuple(_whole(v) for v in row) for row in doc.get("streams", [])]
             if any(not 0 <= t <= MAX_TIMESTAMP for t in stamps) or any(
-                    len(row) != 4 or not all(0 <= v <= 255 for v in row[:3]) or not 0 <= row[3] <= MAX_TIMESTAMP
-                    for row in streams):
+                len(row) != 4 or not all(0 <= v <= 255 for v in row[:3]) or not 0 <= row[3] <= MAX_TIMESTAMP
+                for row in streams
+            ):
                 raise ValueError("a timestamp or stream is out of range")
         except (OSError, ValueError, TypeError, AttributeError) as exc:
-            raise SigningError(f"signing state {path} is unreadable ({exc}); remove it to start without a "
-                               f"signing key") from None
+            raise SigningError(
+                f"signing state {path} is unreadable ({exc}); remove it to start without a signing key"
+            ) from None
         s.key = key
         s.timestamp = max(s.timestamp, stamps[0])
         s.floor = s.accepted_max = stamps[1]
@@ -121,9 +132,13 @@ class Signing:
         return s
 
     def state_json(self) -> bytes:
-        doc = {"format": STATE_FORMAT, "key": self.key.hex() if self.key is not None else None,
-               "timestamp": self.timestamp, "accepted_max": self.accepted_max,
-               "streams": [[*stream, ts] for stream, ts in self.streams.items()]}
+        doc = {
+            "format": STATE_FORMAT,
+            "key": self.key.hex() if self.key is not None else None,
+            "timestamp": self.timestamp,
+            "accepted_max": self.accepted_max,
+            "streams": [[*stream, ts] for stream, ts in self.streams.items()],
+        }
         return json.dumps(doc).encode()
 
     def persist(self) -> None:
@@ -230,9 +245,14 @@ class Signing:
         return False
 
     def stats(self) -> dict:
-        return {"enabled": self.enabled, "key_id": key_id(self.key) if self.key is not None else None,
-                "disabled_on_purpose": self.disabled_on_purpose, "streams": len(self.streams),
-                "timestamp": self.timestamp, "counts": dict(self.counts)}
+        return {
+            "enabled": self.enabled,
+            "key_id": key_id(self.key) if self.key is not None else None,
+            "disabled_on_purpose": self.disabled_on_purpose,
+            "streams": len(self.streams),
+            "timestamp": self.timestamp,
+            "counts": dict(self.counts),
+        }
 
 
 class SigningService:
@@ -264,8 +284,7 @@ class SigningService:
         ts = int(msg.initial_timestamp)
         if key == bytes(KEY_BYTES):
             if ts != 0:
-                self.out.statustext(_MAV_SEVERITY_WARNING, "SETUP_SIGNING refused: zero key needs timestamp 0",
-                                    link)
+                self.out.statustext(_MAV_SEVERITY_WARNING, "SETUP_SIGNING refused: zero key needs timestamp 0", link)
                 return True
             self.signing.remove_key()
             self.out.statustext(_MAV_SEVERITY_WARNING, "signing off (SETUP_SIGNING)")

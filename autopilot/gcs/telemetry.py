@@ -7,6 +7,7 @@ Rates are kept per link, as ArduPilot keeps them per channel: a
 SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM changes the rates of the link it
 came on, never another ground station's.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,8 +15,19 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.gcs_wire import (ELEVATOR_SERVO, PWM_MID_US, RC_UNUSED, SIM_TIME_NAME, SPAN_SERVO, THROTTLE_SERVO,
-                                 elevator_to_pwm, lever_to_pwm, span_to_pwm, stick_to_pwm, throttle_to_pwm)
+from morph_core.gcs_wire import (
+    ELEVATOR_SERVO,
+    PWM_MID_US,
+    RC_UNUSED,
+    SIM_TIME_NAME,
+    SPAN_SERVO,
+    THROTTLE_SERVO,
+    elevator_to_pwm,
+    lever_to_pwm,
+    span_to_pwm,
+    stick_to_pwm,
+    throttle_to_pwm,
+)
 
 from .boot_clock import BootClock
 
@@ -23,24 +35,35 @@ M = mavlink
 # The identity ground stations key their mode tables and parameter encoding on.
 AUTOPILOT_TYPE = M.MAV_AUTOPILOT_ARDUPILOTMEGA
 VEHICLE_TYPE = M.MAV_TYPE_FIXED_WING
-FIRMWARE_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, official release
+FIRMWARE_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0, official release
 # What is served, bit by bit: MAVLink 2 framing; MISSION_ITEM_INT and the legacy MISSION_ITEM both
 # ways; COMMAND_INT; integers C-cast in PARAM_VALUE. Not: fence or rally lists (only empty ones),
 # MAVFTP (every request gets a NAK), position or attitude targets, terrain, flight termination.
-CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+)
 # The plant's simulated sensors: rate gyro and accelerometer (pitch rate, specific force), static
 # and differential pressure (altitude, airspeed), GPS. No magnetometer, battery or RC receiver.
-SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-           | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
-           | M.MAV_SYS_STATUS_SENSOR_GPS)
+SENSORS = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+)
 # The control loops of a longitudinal autopilot: pitch rate and attitude, altitude (and airspeed,
 # which has no bit of its own). No XY position control (the track is fixed), no geofence.
-CONTROL_LOOPS = (M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-                 | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL)
+CONTROL_LOOPS = (
+    M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+)
 OUTPUTS = M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-PREARM = M.MAV_SYS_STATUS_PREARM_CHECK     # healthy when arming would pass: what MAVSDK's is_armable reads
+PREARM = M.MAV_SYS_STATUS_PREARM_CHECK  # healthy when arming would pass: what MAVSDK's is_armable reads
 UNKNOWN_U16 = 65535
 
 # message id -> default interval in s (0: only on request); the streams REQUEST_DATA_STREAM groups
@@ -63,9 +86,13 @@ DEFAULT_INTERVALS_S = {
 # ArduPlane's stream groups, restricted to the messages this vehicle has.
 STREAM_GROUPS = {
     M.MAV_DATA_STREAM_RAW_SENSORS: (),
-    M.MAV_DATA_STREAM_EXTENDED_STATUS: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-                                        M.MAVLINK_MSG_ID_MISSION_CURRENT, M.MAVLINK_MSG_ID_GPS_RAW_INT,
-                                        M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT),
+    M.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        M.MAVLINK_MSG_ID_SYS_STATUS,
+        M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        M.MAVLINK_MSG_ID_MISSION_CURRENT,
+        M.MAVLINK_MSG_ID_GPS_RAW_INT,
+        M.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT,
+    ),
     M.MAV_DATA_STREAM_RC_CHANNELS: (M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, M.MAVLINK_MSG_ID_RC_CHANNELS),
     M.MAV_DATA_STREAM_RAW_CONTROLLER: (),
     M.MAV_DATA_STREAM_POSITION: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,),
@@ -100,7 +127,7 @@ class Schedule:
         for m, iv in self.interval_s.items():
             if iv > 0 and now >= self.next_s[m]:
                 out.append(m)
-                nxt = self.next_s[m] + iv          # keeps the phase; late by a whole interval: no burst
+                nxt = self.next_s[m] + iv  # keeps the phase; late by a whole interval: no burst
                 self.next_s[m] = nxt if nxt > now else now + iv
         return out
 
@@ -200,15 +227,28 @@ class TelemetryBuilder:
         if v.state is None:
             landed = M.MAV_LANDED_STATE_UNDEFINED
         else:
-            self._boot_s()   # brings the clock's view of the plant up to date
+            self._boot_s()  # brings the clock's view of the plant up to date
             landed = M.MAV_LANDED_STATE_IN_AIR if v.armed or self.clock.stepping() else M.MAV_LANDED_STATE_ON_GROUND
         return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def battery_status(self):
         """The model has no energy store (thrust is a throttle percentage): every field says "not measured"."""
-        return M.MAVLink_battery_status_message(0, M.MAV_BATTERY_FUNCTION_UNKNOWN, M.MAV_BATTERY_TYPE_UNKNOWN,
-                                                32767, [UNKNOWN_U16] * 10, -1, -1, -1, -1, 0,
-                                                M.MAV_BATTERY_CHARGE_STATE_UNDEFINED, [0] * 4, 0, 0)
+        return M.MAVLink_battery_status_message(
+            0,
+            M.MAV_BATTERY_FUNCTION_UNKNOWN,
+            M.MAV_BATTERY_TYPE_UNKNOWN,
+            32767,
+            [UNKNOWN_U16] * 10,
+            -1,
+            -1,
+            -1,
+            -1,
+            0,
+            M.MAV_BATTERY_CHARGE_STATE_UNDEFINED,
+            [0] * 4,
+            0,
+            0,
+        )
 
     def rc_channels(self):
         """The pilot input the vehicle holds (from RC_CHANNELS_OVERRIDE or MANUAL_CONTROL); no RC
@@ -218,8 +258,12 @@ class TelemetryBuilder:
         count = 0
         if v.pilot_input_heard:
             count = 4
-            chans[0:4] = [PWM_MID_US, stick_to_pwm(v.manual.elevator_rad / v.params.get("ELEV_LIMIT")),
-                          lever_to_pwm(v.manual.throttle_pct / 100.0), PWM_MID_US]
+            chans[0:4] = [
+                PWM_MID_US,
+                stick_to_pwm(v.manual.elevator_rad / v.params.get("ELEV_LIMIT")),
+                lever_to_pwm(v.manual.throttle_pct / 100.0),
+                PWM_MID_US,
+            ]
         return M.MAVLink_rc_channels_message(self.boot_ms(), count, *chans, 255)
 
     def nav_controller_output(self):
@@ -234,9 +278,9 @@ class TelemetryBuilder:
         alt_err = target.alt_m - s.alt_m if target is not None else 0.0
         spd_err = target.airspeed_m_s - s.airspeed_m_s if target is not None else 0.0
         dist = v.distance_to_nav_point_m()
-        return M.MAVLink_nav_controller_output_message(0.0, pitch_deg, hdg, hdg,
-                                                       _i(dist if dist is not None else 0.0, 0, 65535),
-                                                       alt_err, spd_err, 0.0)
+        return M.MAVLink_nav_controller_output_message(
+            0.0, pitch_deg, hdg, hdg, _i(dist if dist is not None else 0.0, 0, 65535), alt_err, spd_err, 0.0
+        )
 
     def attitude(self):
         s = self.v.state
@@ -252,28 +296,47 @@ class TelemetryBuilder:
         vn, ve, vd = s.vel_ned_m_s
         hdg = math.degrees(s.heading_rad) % 360.0
         return M.MAVLink_global_position_int_message(
-            self.boot_ms(), _i(s.lat_deg * 1e7, -900000000, 900000000), _i(s.lon_deg * 1e7, -1800000000, 1800000000),
-            _i(s.alt_m * 1000, -2**31, 2**31 - 1), _i((s.alt_m - home_alt) * 1000, -2**31, 2**31 - 1),
-            _i(vn * 100, -32768, 32767), _i(ve * 100, -32768, 32767), _i(vd * 100, -32768, 32767),
-            _i(hdg * 100, 0, 35999))
+            self.boot_ms(),
+            _i(s.lat_deg * 1e7, -900000000, 900000000),
+            _i(s.lon_deg * 1e7, -1800000000, 1800000000),
+            _i(s.alt_m * 1000, -(2**31), 2**31 - 1),
+            _i((s.alt_m - home_alt) * 1000, -(2**31), 2**31 - 1),
+            _i(vn * 100, -32768, 32767),
+            _i(ve * 100, -32768, 32767),
+            _i(vd * 100, -32768, 32767),
+            _i(hdg * 100, 0, 35999),
+        )
 
     def vfr_hud(self):
         s = self.v.state
         if s is None:
             return None
         thr = s.actuators.throttle_pct
-        return M.MAVLink_vfr_hud_message(s.airspeed_m_s, s.ground_speed_m_s,
-                                         _i(math.degrees(s.heading_rad) % 360.0, 0, 359),
-                                         _i(thr, 0, 100), s.alt_m, s.climb_rate_m_s)
+        return M.MAVLink_vfr_hud_message(
+            s.airspeed_m_s,
+            s.ground_speed_m_s,
+            _i(math.degrees(s.heading_rad) % 360.0, 0, 359),
+            _i(thr, 0, 100),
+            s.alt_m,
+            s.climb_rate_m_s,
+        )
 
     def gps_raw_int(self):
         s = self.v.state
         if s is None:
             return M.MAVLink_gps_raw_int_message(0, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
         return M.MAVLink_gps_raw_int_message(
-            self.boot_us(), M.GPS_FIX_TYPE_3D_FIX, _i(s.lat_deg * 1e7, -900000000, 900000000),
-            _i(s.lon_deg * 1e7, -1800000000, 1800000000), _i(s.alt_m * 1000, -2**31, 2**31 - 1),
-            80, 120, _i(s.ground_speed_m_s * 100, 0, 65534), _i(math.degrees(s.heading_rad) % 360 * 100, 0, 35999), 14)
+            self.boot_us(),
+            M.GPS_FIX_TYPE_3D_FIX,
+            _i(s.lat_deg * 1e7, -900000000, 900000000),
+            _i(s.lon_deg * 1e7, -1800000000, 1800000000),
+            _i(s.alt_m * 1000, -(2**31), 2**31 - 1),
+            80,
+            120,
+            _i(s.ground_speed_m_s * 100, 0, 65534),
+            _i(math.degrees(s.heading_rad) % 360 * 100, 0, 35999),
+            14,
+        )
 
     def servo_output_raw(self):
         cmd = self.v.last_command
@@ -291,9 +354,15 @@ class TelemetryBuilder:
     def mission_current(self):
         v = self.v
         n = len(v.missions.items)
-        state = (M.MISSION_STATE_NO_MISSION if n < 2 else
-                 M.MISSION_STATE_ACTIVE if v.runner is not None and not v.runner.finished else
-                 M.MISSION_STATE_COMPLETE if v.mission_complete else M.MISSION_STATE_NOT_STARTED)
+        state = (
+            M.MISSION_STATE_NO_MISSION
+            if n < 2
+            else M.MISSION_STATE_ACTIVE
+            if v.runner is not None and not v.runner.finished
+            else M.MISSION_STATE_COMPLETE
+            if v.mission_complete
+            else M.MISSION_STATE_NOT_STARTED
+        )
         return M.MAVLink_mission_current_message(v.mission_current if n else 0, n, state, 0)
 
     def aoa_ssa(self):
@@ -309,10 +378,19 @@ class TelemetryBuilder:
             lat, lon, alt = s.lat_deg, s.lon_deg, s.alt_m
         else:
             lat, lon, alt = h.lat_deg, h.lon_deg, h.alt_m
-        return M.MAVLink_home_position_message(_i(lat * 1e7, -900000000, 900000000),
-                                               _i(lon * 1e7, -1800000000, 1800000000),
-                                               _i(alt * 1000, -2**31, 2**31 - 1), 0.0, 0.0, 0.0,
-                                               [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0)
+        return M.MAVLink_home_position_message(
+            _i(lat * 1e7, -900000000, 900000000),
+            _i(lon * 1e7, -1800000000, 1800000000),
+            _i(alt * 1000, -(2**31), 2**31 - 1),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            0,
+        )
 
     def system_time(self):
         return M.MAVLink_system_time_message(int(time.time() * 1e6), self.boot_ms())
@@ -327,8 +405,9 @@ class TelemetryBuilder:
         return M.MAVLink_named_value_float_message(self.boot_ms(), SIM_TIME_NAME.encode(), float(s.time_s))
 
     def autopilot_version(self):
-        return M.MAVLink_autopilot_version_message(CAPABILITIES, FIRMWARE_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
-                                                   [0] * 8, 0, 0, 1, [0] * 18)
+        return M.MAVLink_autopilot_version_message(
+            CAPABILITIES, FIRMWARE_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18
+        )
 
     _builders = {
         M.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,

@@ -1,4 +1,5 @@
 """``morph-gcs airframe perturb``: a seeded or named variant of the airframe, as a TOML file."""
+
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ from morph_core.errors import MorphError, TrimError
 from morph_core.perturb import CASES, DEFAULT_MASS_SCALE, DEFAULT_SCALE, airframe_toml, perturb
 from morph_core.trim import trim_level
 
-CHECK_TARGET = (40.0, 5000.0, 0.2)     # the paper scenario's target: V m/s, h m, xi
+CHECK_TARGET = (40.0, 5000.0, 0.2)  # the paper scenario's target: V m/s, h m, xi
 
 
 def trim_report(airframe, target=CHECK_TARGET) -> dict:
@@ -29,7 +30,7 @@ def _perturb(args) -> int:
     variant = perturb(base, seed=args.seed, case=args.case, scale=args.scale, mass_scale=args.mass_scale)
     text = airframe_toml(variant)
     load_check = Path(str(args.out) + ".check")
-    try:                                       # what is written must load as it is: check before replacing
+    try:  # what is written must load as it is: check before replacing
         write_atomic(load_check, text.encode("utf-8"))
         load_airframe(load_check)
     finally:
@@ -42,8 +43,10 @@ def _perturb(args) -> int:
         where = f"V {args.airspeed:g} m/s, h {args.altitude:g} m, xi {args.xi:g}"
         if "trim" in trim:
             t = trim["trim"]
-            check = (f"trim at {where}: alpha {t['alpha_rad']:.4f} rad, elevator {t['elevator_rad']:.4f} rad, "
-                     f"throttle {t['throttle_pct']:.2f} %")
+            check = (
+                f"trim at {where}: alpha {t['alpha_rad']:.4f} rad, elevator {t['elevator_rad']:.4f} rad, "
+                f"throttle {t['throttle_pct']:.2f} %"
+            )
         else:
             check = f"no trim: {trim['no_trim']}"
         print(f"wrote {args.out} ({variant.how}); {check}")
@@ -52,22 +55,48 @@ def _perturb(args) -> int:
 
 def add_commands(sub) -> None:
     a = sub.add_parser("airframe", help="airframe variants: the aircraft as it may really be")
-    asub = a.add_subparsers(dest="airframe_command", required=True, metavar="ACTION",
-                            help="perturb (morph-gcs airframe ACTION --help for its flags)")
-    p = asub.add_parser("perturb", help="write a seeded (or named) variant of the airframe as a TOML file that "
-                        "sitl-plant --airframe takes")
-    p.add_argument("--seed", type=non_negative_int, default=None,
-                   help="seed of the random factors (required unless --case is given)")
-    p.add_argument("--case", choices=list(CASES), default=None,
-                   help="a named variant instead of a random one: " + "; ".join(f"{k}: {v[2]}"
-                                                                           for k, v in CASES.items()))
+    asub = a.add_subparsers(
+        dest="airframe_command",
+        required=True,
+        metavar="ACTION",
+        help="perturb (morph-gcs airframe ACTION --help for its flags)",
+    )
+    p = asub.add_parser(
+        "perturb",
+        help="write a seeded (or named) variant of the airframe as a TOML file that sitl-plant --airframe takes",
+    )
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=None,
+        help="seed of the random factors (required unless --case is given)",
+    )
+    p.add_argument(
+        "--case",
+        choices=list(CASES),
+        default=None,
+        help="a named variant instead of a random one: " + "; ".join(f"{k}: {v[2]}" for k, v in CASES.items()),
+    )
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the variant's airframe TOML")
-    p.add_argument("--scale", type=non_negative_float, default=DEFAULT_SCALE,
-                   help=f"each coefficient's const and xi terms within 1 +- this (default {DEFAULT_SCALE:g})")
-    p.add_argument("--mass-scale", type=non_negative_float, default=DEFAULT_MASS_SCALE,
-                   help=f"mass within 1 +- this (default {DEFAULT_MASS_SCALE:g})")
-    p.add_argument("--base", type=Path, default=None, metavar="FILE",
-                   help="the airframe to perturb (default: the autopilot's nominal file)")
+    p.add_argument(
+        "--scale",
+        type=non_negative_float,
+        default=DEFAULT_SCALE,
+        help=f"each coefficient's const and xi terms within 1 +- this (default {DEFAULT_SCALE:g})",
+    )
+    p.add_argument(
+        "--mass-scale",
+        type=non_negative_float,
+        default=DEFAULT_MASS_SCALE,
+        help=f"mass within 1 +- this (default {DEFAULT_MASS_SCALE:g})",
+    )
+    p.add_argument(
+        "--base",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the airframe to perturb (default: the autopilot's nominal file)",
+    )
     p.add_argument("--airspeed", type=positive_float, default=CHECK_TARGET[0], help="trim check: airspeed, m/s")
     p.add_argument("--altitude", type=non_negative_float, default=CHECK_TARGET[1], help="trim check: altitude, m")
     p.add_argument("--xi", type=non_negative_float, default=CHECK_TARGET[2], help="trim check: span ratio")

@@ -5,6 +5,7 @@ Rows are dicts with at least ``scenario``, ``class``, ``seed``, ``airframe``, ``
 ``failed``. Pairs are the cells of two controllers with the same scenario, seed and airframe; a class's
 pairs pool all its scenarios.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,42 +36,58 @@ def paired(rows: list[dict], a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([ja[k] for k in common]), np.array([jb[k] for k in common])
 
 
-def analyse_class(rows: list[dict], controllers: list[str], name: str, baseline: str | None,
-                  n_boot: int = N_BOOT) -> dict:
+def analyse_class(
+    rows: list[dict], controllers: list[str], name: str, baseline: str | None, n_boot: int = N_BOOT
+) -> dict:
     ctl = [c for c in controllers if any(r["controller"] == c for r in rows)]
     per = {}
     for c in ctl:
         mine = [r for r in rows if r["controller"] == c]
-        per[c] = describe([r["J"] for r in mine], [r["failed"] for r in mine], n_boot=n_boot,
-                          seed=stream_seed(name, c))
+        per[c] = describe([r["J"] for r in mine], [r["failed"] for r in mine], n_boot=n_boot, seed=stream_seed(name, c))
         reasons = ordered(r["failure_reason"] for r in mine if r["failed"])
-        per[c]["failure_reasons"] = {why: sum(1 for r in mine if r["failed"] and r["failure_reason"] == why)
-                                     for why in reasons}
-    wins = {a: {b: paired_win_rate(*paired(rows, a, b)).as_dict()
-                for b in ctl if b != a} for a in ctl}
+        per[c]["failure_reasons"] = {
+            why: sum(1 for r in mine if r["failed"] and r["failure_reason"] == why) for why in reasons
+        }
+    wins = {a: {b: paired_win_rate(*paired(rows, a, b)).as_dict() for b in ctl if b != a} for a in ctl}
     # the ranking: median J (failures as inf), then the worst-decile mean, then the failure rate
     rank = sorted(ctl, key=lambda c: (per[c]["median"], per[c]["cvar90"], per[c]["failure_rate"], c))
-    out = {"class": name, "cells": len(rows), "scenarios": ordered(r["scenario"] for r in rows),
-           "controllers": per, "win_rate": wins, "ranking": rank}
+    out = {
+        "class": name,
+        "cells": len(rows),
+        "scenarios": ordered(r["scenario"] for r in rows),
+        "controllers": per,
+        "win_rate": wins,
+        "ranking": rank,
+    }
     if rank:
         winner = rank[0]
         out["winner"] = {"controller": winner, "median": per[winner]["median"], "median_ci": per[winner]["median_ci"]}
         if len(rank) > 1:
             w = wins[winner][rank[1]]
-            out["winner"].update({"runner_up": rank[1], "win_rate_vs_runner_up": w,
-                                  "clear": bool(w["pairs"] and w["ci"][0] > 0.5)})
+            out["winner"].update(
+                {"runner_up": rank[1], "win_rate_vs_runner_up": w, "clear": bool(w["pairs"] and w["ci"][0] > 0.5)}
+            )
     if baseline in per:
         out["baseline"] = baseline
-        out["vs_baseline"] = {c: {"win_rate": wins[c][baseline],
-                                  "saving": paired_saving(*paired(rows, c, baseline), n_boot=n_boot,
-                                                          seed=stream_seed(name, c, baseline, "saving"))}
-                              for c in ctl if c != baseline}
+        out["vs_baseline"] = {
+            c: {
+                "win_rate": wins[c][baseline],
+                "saving": paired_saving(
+                    *paired(rows, c, baseline), n_boot=n_boot, seed=stream_seed(name, c, baseline, "saving")
+                ),
+            }
+            for c in ctl
+            if c != baseline
+        }
     return out
 
 
 def analyse(rows: list[dict], controllers: list[str], baseline: str | None = None, n_boot: int = N_BOOT) -> dict:
     """Per class (in the order of the rows): :func:`analyse_class`."""
     classes = ordered(r["class"] for r in rows)
-    return {"classes": {k: analyse_class([r for r in rows if r["class"] == k], controllers, k, baseline, n_boot)
-                        for k in classes},
-            "baseline": baseline}
+    return {
+        "classes": {
+            k: analyse_class([r for r in rows if r["class"] == k], controllers, k, baseline, n_boot) for k in classes
+        },
+        "baseline": baseline,
+    }

@@ -4,6 +4,7 @@
 store), ``cells.csv``, ``summary.json``, ``report.md`` and the plots; learned variant models go to
 ``DIR/models`` unless another cache folder is given.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,7 +15,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from . import analysis, plots, report, runner
-from .cells import CampaignError, Task, cell_key, fingerprint, plan as plan_cells
+from .cells import CampaignError, Task, cell_key, fingerprint
+from .cells import plan as plan_cells
 from .flight import FlightSide, is_nominal
 from .models import Learning, ModelCache, ModelJob
 from .stats import N_BOOT
@@ -36,15 +38,25 @@ class Plan:
     learning: Learning = field(default_factory=Learning)
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "controllers": list(self.controllers), "seeds": list(self.seeds),
-                "airframes": None if self.airframes is None else list(self.airframes)}
+        return {
+            **asdict(self),
+            "controllers": list(self.controllers),
+            "seeds": list(self.seeds),
+            "airframes": None if self.airframes is None else list(self.airframes),
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Plan":
+    def from_dict(cls, d: dict) -> Plan:
         try:
-            return cls(str(d["suite"]), tuple(d["controllers"]), tuple(int(s) for s in d["seeds"]),
-                       None if d["airframes"] is None else tuple(d["airframes"]), str(d["through"]),
-                       int(d["campaign_seed"]), Learning(**d["learning"]))
+            return cls(
+                str(d["suite"]),
+                tuple(d["controllers"]),
+                tuple(int(s) for s in d["seeds"]),
+                None if d["airframes"] is None else tuple(d["airframes"]),
+                str(d["through"]),
+                int(d["campaign_seed"]),
+                Learning(**d["learning"]),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise CampaignError(f"{PLAN_FILE}: not a campaign plan ({exc})") from None
 
@@ -56,8 +68,16 @@ def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJ
     scenarios = side.load_suite(plan.suite)
     if not scenarios:
         raise CampaignError(f"suite {plan.suite!r} has no scenario")
-    cells = plan_cells(scenarios, plan.seeds, plan.controllers, plan.airframes, name_of=side.name_of,
-                       class_of=side.class_of, airframe_of=side.airframe_of, seeded=side.seeded)
+    cells = plan_cells(
+        scenarios,
+        plan.seeds,
+        plan.controllers,
+        plan.airframes,
+        name_of=side.name_of,
+        class_of=side.class_of,
+        airframe_of=side.airframe_of,
+        seeded=side.seeded,
+    )
     by_name = {side.name_of(s): s for s in scenarios}
     placed: dict[tuple[str, str], object] = {}
     model_jobs: dict[str, ModelJob] = {}
@@ -83,12 +103,26 @@ def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJ
 
 
 def _machine() -> dict:
-    return {"cpus": os.cpu_count(), "platform": platform.platform(terse=True), "python": platform.python_version(),
-            "processor": platform.processor() or platform.machine()}
+    return {
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(terse=True),
+        "python": platform.python_version(),
+        "processor": platform.processor() or platform.machine(),
+    }
 
 
-def run_campaign(side: FlightSide, plan: Plan, out: Path, make_engine, *, cache_dir: Path | None = None,
-                 formats=("png",), n_boot: int = N_BOOT, progress=None, log=lambda line: None) -> dict:
+def run_campaign(
+    side: FlightSide,
+    plan: Plan,
+    out: Path,
+    make_engine,
+    *,
+    cache_dir: Path | None = None,
+    formats=("png",),
+    n_boot: int = N_BOOT,
+    progress=None,
+    log=lambda line: None,
+) -> dict:
     """Fly ``plan`` into ``out`` on the engine ``make_engine()`` returns (started once the plan is known
     to be sound, closed when done); returns the summary."""
     out = Path(out)
@@ -96,15 +130,27 @@ def run_campaign(side: FlightSide, plan: Plan, out: Path, make_engine, *, cache_
     out.mkdir(parents=True, exist_ok=True)
     report.write_json(plan.as_dict(), out / PLAN_FILE)
     engine = make_engine()
-    log(f"{plan.suite}: {len(tasks)} cells ({len(plan.controllers)} controllers, {len(plan.seeds)} seeds) on "
-        f"{engine.name} ({engine.slots} worker{'s' if engine.slots != 1 else ''}), flown {plan.through}")
+    log(
+        f"{plan.suite}: {len(tasks)} cells ({len(plan.controllers)} controllers, {len(plan.seeds)} seeds) on "
+        f"{engine.name} ({engine.slots} worker{'s' if engine.slots != 1 else ''}), flown {plan.through}"
+    )
     if progress is not None:
         progress.total = len(tasks)
     store = CellStore(out)
     cache = ModelCache(Path(cache_dir) if cache_dir is not None else out / "models")
     workers, engine_name = engine.slots, engine.name
-    result = runner.run(tasks, side.fly, store, engine, model_jobs=model_jobs, model_of=model_of, cache=cache,
-                        progress=progress, log=log, learn=side.learn)
+    result = runner.run(
+        tasks,
+        side.fly,
+        store,
+        engine,
+        model_jobs=model_jobs,
+        model_of=model_of,
+        cache=cache,
+        progress=progress,
+        log=log,
+        learn=side.learn,
+    )
     if progress is not None:
         progress.close()
     rows = report.table_rows(tasks, result)
@@ -112,18 +158,36 @@ def run_campaign(side: FlightSide, plan: Plan, out: Path, make_engine, *, cache_
     baseline = side.baseline if side.baseline in plan.controllers else None
     summary_stats = analysis.analyse(rows, list(plan.controllers), baseline, n_boot=n_boot)
     figures = []
-    if rows and formats:                  # no formats: no figures (the tests, a quick look at the table)
+    if rows and formats:  # no formats: no figures (the tests, a quick look at the table)
         figures += plots.box_plots(rows, summary_stats, list(plan.controllers), out / "box_per_class", formats)
         figures += plots.win_matrix(summary_stats, out / "win_rate_matrix", formats)
-    summary = {"format": "morph-campaign-summary/1", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-               "machine": _machine(), "plan": plan.as_dict(), "engine": engine_name, "workers": workers,
-               "counts": {"cells": len(tasks), "flown": result.flown, "skipped": result.skipped,
-                          "errors": len(result.errors), "store_problems": len(result.store_problems)},
-               "elapsed_s": result.elapsed_s, "worker_busy_s": result.busy_s, "worker_cpu_s": result.busy_cpu_s,
-               "time_by": _time_by(rows), "columns": columns, "models": result.models,
-               "errors": result.errors, "store_problems": result.store_problems, "n_boot": n_boot,
-               "one_seed_scenarios": _one_seed(tasks, plan),
-               "analysis": summary_stats, "plots": [p.name for p in figures]}
+    summary = {
+        "format": "morph-campaign-summary/1",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": _machine(),
+        "plan": plan.as_dict(),
+        "engine": engine_name,
+        "workers": workers,
+        "counts": {
+            "cells": len(tasks),
+            "flown": result.flown,
+            "skipped": result.skipped,
+            "errors": len(result.errors),
+            "store_problems": len(result.store_problems),
+        },
+        "elapsed_s": result.elapsed_s,
+        "worker_busy_s": result.busy_s,
+        "worker_cpu_s": result.busy_cpu_s,
+        "time_by": _time_by(rows),
+        "columns": columns,
+        "models": result.models,
+        "errors": result.errors,
+        "store_problems": result.store_problems,
+        "n_boot": n_boot,
+        "one_seed_scenarios": _one_seed(tasks, plan),
+        "analysis": summary_stats,
+        "plots": [p.name for p in figures],
+    }
     report.write_json(summary, out / "summary.json")
     (out / "report.md").write_text(report.markdown(summary))
     return summary
@@ -155,8 +219,9 @@ def load_plan(out: Path) -> Plan:
     try:
         data = json.loads(p.read_text())
     except FileNotFoundError:
-        raise CampaignError(f"{out}: no {PLAN_FILE}: not a campaign folder (run morph-gcs campaign SUITE --out DIR)") \
-            from None
+        raise CampaignError(
+            f"{out}: no {PLAN_FILE}: not a campaign folder (run morph-gcs campaign SUITE --out DIR)"
+        ) from None
     except (OSError, ValueError, UnicodeDecodeError) as exc:
         raise CampaignError(f"{p}: unreadable ({type(exc).__name__})") from None
     if not isinstance(data, dict):
@@ -164,9 +229,19 @@ def load_plan(out: Path) -> Plan:
     return Plan.from_dict(data)
 
 
-def plot_cell(side: FlightSide, out: Path, *, key: str | None = None, scenario: str | None = None,
-              seed: int | None = None, airframe: str | None = None, controllers=None, formats=("png",),
-              cache_dir: Path | None = None, log=lambda line: None) -> list[Path]:
+def plot_cell(
+    side: FlightSide,
+    out: Path,
+    *,
+    key: str | None = None,
+    scenario: str | None = None,
+    seed: int | None = None,
+    airframe: str | None = None,
+    controllers=None,
+    formats=("png",),
+    cache_dir: Path | None = None,
+    log=lambda line: None,
+) -> list[Path]:
     """Fly again, with trajectories, every controller of one pairing (a cell's scenario, seed and airframe)
     and plot them; a re-flown J that differs from the stored one is reported (cells are deterministic)."""
     out = Path(out)
@@ -177,12 +252,20 @@ def plot_cell(side: FlightSide, out: Path, *, key: str | None = None, scenario: 
         if not match:
             raise CampaignError(f"no cell with key {key!r} in this campaign (see the key column of cells.csv)")
         scenario, seed, airframe = match[0].cell.pairing()
-    chosen = [t for t in tasks if t.cell.scenario == scenario and t.cell.seed == seed
-              and (airframe is None or t.cell.airframe == airframe)
-              and (controllers is None or t.cell.controller in controllers)]
+    chosen = [
+        t
+        for t in tasks
+        if t.cell.scenario == scenario
+        and t.cell.seed == seed
+        and (airframe is None or t.cell.airframe == airframe)
+        and (controllers is None or t.cell.controller in controllers)
+    ]
     if not chosen:
-        raise CampaignError(f"no cell of scenario {scenario!r}, seed {seed}"
-                            + (f", airframe {airframe!r}" if airframe else "") + " in this campaign")
+        raise CampaignError(
+            f"no cell of scenario {scenario!r}, seed {seed}"
+            + (f", airframe {airframe!r}" if airframe else "")
+            + " in this campaign"
+        )
     airframe = chosen[0].cell.airframe
     chosen = [t for t in chosen if t.cell.airframe == airframe]
     cache = ModelCache(Path(cache_dir) if cache_dir is not None else out / "models")
@@ -200,8 +283,9 @@ def plot_cell(side: FlightSide, out: Path, *, key: str | None = None, scenario: 
             log(f"note: {t.cell.label()}: J {metrics['J']!r} flown again, {stored['metrics']['J']!r} stored")
         flights[t.cell.controller] = columns
     stem = f"trajectory_{scenario}_seed{seed}_{airframe}".replace(":", "_").replace("/", "_")
-    return plots.trajectories(flights, out / stem, f"{scenario}, seed {seed}, airframe {airframe} "
-                              f"({plan.through})", formats)
+    return plots.trajectories(
+        flights, out / stem, f"{scenario}, seed {seed}, airframe {airframe} ({plan.through})", formats
+    )
 
 
 def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
@@ -218,10 +302,15 @@ def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
         c["cells"] += 1
         c["simulated_s"] += d
         sim[t.cell.controller] = sim.get(t.cell.controller, 0.0) + d
-    out = {"cells": len(tasks), "classes": per_class, "models_to_learn": sorted(j.airframe for j in model_jobs.values()),
-           "simulated_s": sum(sim.values())}
+    out = {
+        "cells": len(tasks),
+        "classes": per_class,
+        "models_to_learn": sorted(j.airframe for j in model_jobs.values()),
+        "simulated_s": sum(sim.values()),
+    }
     if timings is not None:
         import csv
+
         try:
             with open(timings, newline="") as fh:
                 rows = list(csv.DictReader(fh))
@@ -234,7 +323,10 @@ def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
             raise CampaignError(f"{timings}: not a campaign's cells.csv with cpu_s ({exc})") from None
         rate = {c: cpu[c] / flown[c] for c in cpu if flown[c] > 0}
         per = {c: {"cpu_per_simulated_s": rate[c], "cpu_s": rate[c] * s} for c, s in sim.items() if c in rate}
-        out["cpu_estimate"] = {"from": str(timings), "per_controller": per,
-                               "cpu_s": sum(v["cpu_s"] for v in per.values()),
-                               "controllers_without_timings": sorted(set(sim) - set(rate))}
+        out["cpu_estimate"] = {
+            "from": str(timings),
+            "per_controller": per,
+            "cpu_s": sum(v["cpu_s"] for v in per.values()),
+            "controllers_without_timings": sorted(set(sim) - set(rate)),
+        }
     return out

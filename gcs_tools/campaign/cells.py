@@ -5,6 +5,7 @@ flown by two controllers is a paired comparison. The store key hashes everything
 of a flight: the scenario's content (not only its name), the airframe, the controller, the seed, the way
 it is flown and the model it gets; change any and the cell is flown again.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -55,6 +56,7 @@ class Task:
 
 def fingerprint(obj) -> str:
     """SHA-256 of a canonical JSON of ``obj`` (dataclasses as dicts, paths and other leaves as strings)."""
+
     def plain(o):
         if dataclasses.is_dataclass(o) and not isinstance(o, type):
             return {f.name: plain(getattr(o, f.name)) for f in dataclasses.fields(o)}
@@ -63,21 +65,26 @@ def fingerprint(obj) -> str:
         if isinstance(o, (list, tuple)):
             return [plain(v) for v in o]
         if isinstance(o, float):
-            return repr(o)                       # exact, and NaN/inf are not JSON
+            return repr(o)  # exact, and NaN/inf are not JSON
         if o is None or isinstance(o, (bool, int, str)):
             return o
         return str(o)
+
     return hashlib.sha256(json.dumps(plain(obj), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def cell_key(cell: Cell, scenario_fingerprint: str, through: str, model_digest: str) -> str:
-    what = {"cell": dataclasses.asdict(cell), "scenario": scenario_fingerprint, "through": through,
-            "model": model_digest}
+    what = {
+        "cell": dataclasses.asdict(cell),
+        "scenario": scenario_fingerprint,
+        "through": through,
+        "model": model_digest,
+    }
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:32]
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
-    """"20" (seeds 0..19), "5-9" (5..9 inclusive) or "1,4,7" -> seeds, each >= 0, none twice."""
+    """ "20" (seeds 0..19), "5-9" (5..9 inclusive) or "1,4,7" -> seeds, each >= 0, none twice."""
     text = text.strip()
     try:
         if "," in text:
@@ -94,8 +101,9 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
-def plan(scenarios, seeds, controllers, airframes=None, *, name_of, class_of, airframe_of,
-         seeded=lambda scenario: True) -> list[Cell]:
+def plan(
+    scenarios, seeds, controllers, airframes=None, *, name_of, class_of, airframe_of, seeded=lambda scenario: True
+) -> list[Cell]:
     """Every cell, in a stable order (scenario, airframe, seed, controller).
 
     ``airframes``: fly every scenario on each of these; None: each scenario on its own airframe
@@ -114,8 +122,8 @@ def plan(scenarios, seeds, controllers, airframes=None, *, name_of, class_of, ai
         raise CampaignError(f"an airframe is named twice: {', '.join(airframes)}")
     cells = []
     for s in scenarios:
-        for airframe in (airframes if airframes is not None else (airframe_of(s),)):
-            for seed in (seeds if seeded(s) else seeds[:1]):
+        for airframe in airframes if airframes is not None else (airframe_of(s),):
+            for seed in seeds if seeded(s) else seeds[:1]:
                 for c in controllers:
                     cells.append(Cell(name_of(s), class_of(s), int(seed), str(airframe), c))
     return cells

@@ -6,6 +6,7 @@
 One parser for both forms (the first word ``plot`` selects the second), so ``morph-gcs campaign --help``
 lists every flag.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,6 +41,7 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 def _formats(text: str) -> tuple[str, ...]:
     from .plots import FORMATS
+
     names = _names(text)
     bad = [n for n in names if n not in FORMATS]
     if bad:
@@ -48,44 +50,107 @@ def _formats(text: str) -> tuple[str, ...]:
 
 
 def add_commands(sub) -> None:
-    p = sub.add_parser("campaign", help="fly every scenario x seed x airframe x controller cell of a suite, "
-                       "with statistics, a report and plots (or: campaign plot DIR --cell KEY)",
-                       description=__doc__.split("\n\n")[0].replace("``", ""))
-    p.add_argument("suite", metavar="SUITE|plot", help="a shipped suite (quick, full) or a folder of scenario "
-                   "files; or the word plot, then the campaign folder")
+    p = sub.add_parser(
+        "campaign",
+        help="fly every scenario x seed x airframe x controller cell of a suite, "
+        "with statistics, a report and plots (or: campaign plot DIR --cell KEY)",
+        description=__doc__.split("\n\n")[0].replace("``", ""),
+    )
+    p.add_argument(
+        "suite",
+        metavar="SUITE|plot",
+        help="a shipped suite (quick, full) or a folder of scenario files; or the word plot, then the campaign folder",
+    )
     p.add_argument("folder", nargs="?", metavar="DIR", help="with plot: the campaign's --out folder")
-    p.add_argument("--out", type=Path, metavar="DIR", help="where the store, cells.csv, summary.json, report.md "
-                   "and plots go (a rerun with the same DIR skips the cells already flown)")
-    p.add_argument("--controllers", type=_names, metavar="A,B,...",
-                   help="controllers to fly: rows (morph-gcs scenario lists them) or controller specs "
-                   "(module:Class, path/file.py:Class); default: every row")
-    p.add_argument("--seeds", type=_seeds, metavar="N|A-B|A,B,...",
-                   help="plant seeds per scenario and airframe, paired across controllers: a count (seeds 0..N-1), "
-                   "a range or a list (default: the suite's, quick 5, full 20)")
-    p.add_argument("--airframes", type=_names, metavar="A,B,...", help="fly every scenario on each airframe: "
-                   "nominal, a named variant (more-drag, ...), seed:N, or a file (default: the suite's)")
-    p.add_argument("--through", choices=("inprocess", "mavlink"), default="inprocess",
-                   help="inprocess (default): plant and control pipeline in the worker; mavlink: the full SITL, "
-                   "one stack per worker on free ports")
-    p.add_argument("--workers", type=non_negative_int, metavar="N",
-                   help="worker processes (default: one per core); 0 flies in this process")
-    p.add_argument("--ray", metavar="ADDRESS", help="run the cells as Ray tasks: local (start Ray here) or a "
-                   "cluster's address (needs pip install 'morph-sitl[cluster]')")
-    p.add_argument("--campaign-seed", type=non_negative_int, default=0, metavar="N",
-                   help="the seed of the variant models' data campaigns (default 0); models are cached per seed")
-    p.add_argument("--model-cache", type=Path, metavar="DIR", help="where learned variant models are kept "
-                   "(default DIR/models; share one between campaigns to learn each once)")
-    p.add_argument("--learn-minutes-per-span", type=positive_float, metavar="MIN",
-                   help="data per span for a variant model (default: bench unknown's)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help="where the store, cells.csv, summary.json, report.md "
+        "and plots go (a rerun with the same DIR skips the cells already flown)",
+    )
+    p.add_argument(
+        "--controllers",
+        type=_names,
+        metavar="A,B,...",
+        help="controllers to fly: rows (morph-gcs scenario lists them) or controller specs "
+        "(module:Class, path/file.py:Class); default: every row",
+    )
+    p.add_argument(
+        "--seeds",
+        type=_seeds,
+        metavar="N|A-B|A,B,...",
+        help="plant seeds per scenario and airframe, paired across controllers: a count (seeds 0..N-1), "
+        "a range or a list (default: the suite's, quick 5, full 20)",
+    )
+    p.add_argument(
+        "--airframes",
+        type=_names,
+        metavar="A,B,...",
+        help="fly every scenario on each airframe: "
+        "nominal, a named variant (more-drag, ...), seed:N, or a file (default: the suite's)",
+    )
+    p.add_argument(
+        "--through",
+        choices=("inprocess", "mavlink"),
+        default="inprocess",
+        help="inprocess (default): plant and control pipeline in the worker; mavlink: the full SITL, "
+        "one stack per worker on free ports",
+    )
+    p.add_argument(
+        "--workers",
+        type=non_negative_int,
+        metavar="N",
+        help="worker processes (default: one per core); 0 flies in this process",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run the cells as Ray tasks: local (start Ray here) or a "
+        "cluster's address (needs pip install 'morph-sitl[cluster]')",
+    )
+    p.add_argument(
+        "--campaign-seed",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="the seed of the variant models' data campaigns (default 0); models are cached per seed",
+    )
+    p.add_argument(
+        "--model-cache",
+        type=Path,
+        metavar="DIR",
+        help="where learned variant models are kept "
+        "(default DIR/models; share one between campaigns to learn each once)",
+    )
+    p.add_argument(
+        "--learn-minutes-per-span",
+        type=positive_float,
+        metavar="MIN",
+        help="data per span for a variant model (default: bench unknown's)",
+    )
     p.add_argument("--learn-iterations", type=positive_int, metavar="N", help="DAIML iterations for a variant model")
     p.add_argument("--learn-polish", type=non_negative_int, metavar="N", help="L-BFGS steps for a variant model")
     p.add_argument("--bootstrap", type=positive_int, metavar="N", help="bootstrap resamples per CI (default 2000)")
-    p.add_argument("--dry-run", action="store_true", help="fly nothing: print the cells and simulated seconds "
-                   "per class and the models to learn")
-    p.add_argument("--estimate-from", type=Path, metavar="CSV", help="with --dry-run: estimate the CPU time from "
-                   "the cells.csv of an earlier campaign (its CPU seconds per simulated second, per controller)")
-    p.add_argument("--formats", type=_formats, default=("png",), metavar="png,pdf,svg",
-                   help="figure formats besides the 300 dpi PNG")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="fly nothing: print the cells and simulated seconds per class and the models to learn",
+    )
+    p.add_argument(
+        "--estimate-from",
+        type=Path,
+        metavar="CSV",
+        help="with --dry-run: estimate the CPU time from "
+        "the cells.csv of an earlier campaign (its CPU seconds per simulated second, per controller)",
+    )
+    p.add_argument(
+        "--formats",
+        type=_formats,
+        default=("png",),
+        metavar="png,pdf,svg",
+        help="figure formats besides the 300 dpi PNG",
+    )
     g = p.add_argument_group("plot DIR: trajectories of one pairing (a cell's scenario, seed and airframe)")
     g.add_argument("--cell", metavar="KEY", help="the cell (the key column of cells.csv)")
     g.add_argument("--scenario", metavar="NAME", help="instead of --cell: the scenario ...")
@@ -97,8 +162,10 @@ def add_commands(sub) -> None:
 def _engine(args):
     if args.ray is not None:
         from .ray_engine import RayEngine
+
         return RayEngine(args.ray)
     from .engines import InProcess, ProcessPool
+
     workers = len(os.sched_getaffinity(0)) if args.workers is None else args.workers
     return InProcess() if workers == 0 else ProcessPool(workers)
 
@@ -107,23 +174,35 @@ def _plan(args, side):
     from .campaign import Plan
     from .flight import DEFAULT_SEEDS, SUITE_DEFAULTS
     from .models import Learning
+
     defaults = SUITE_DEFAULTS.get(args.suite, {"seeds": DEFAULT_SEEDS, "airframes": None})
     controllers = args.controllers or side.controllers()
     known = set(side.controllers())
-    for c in controllers:                # a row, or (with the scenarios' side) any spec of the registry
+    for c in controllers:  # a row, or (with the scenarios' side) any spec of the registry
         if side.check_controller is not None:
             side.check_controller(c)
         elif c not in known:
             raise CampaignError(f"unknown controller {c!r}; choose from {', '.join(sorted(known))}")
     base = Learning()
-    learning = Learning(args.learn_minutes_per_span or base.minutes_per_span, args.learn_iterations or base.iterations,
-                        base.polish if args.learn_polish is None else args.learn_polish)
-    return Plan(args.suite, tuple(controllers), args.seeds or tuple(range(defaults["seeds"])),
-                args.airframes or defaults["airframes"], args.through, args.campaign_seed, learning)
+    learning = Learning(
+        args.learn_minutes_per_span or base.minutes_per_span,
+        args.learn_iterations or base.iterations,
+        base.polish if args.learn_polish is None else args.learn_polish,
+    )
+    return Plan(
+        args.suite,
+        tuple(controllers),
+        args.seeds or tuple(range(defaults["seeds"])),
+        args.airframes or defaults["airframes"],
+        args.through,
+        args.campaign_seed,
+        learning,
+    )
 
 
 def _run(args, side=None) -> int:
     from .flight import scenario_side
+
     side = side or scenario_side()
     if args.suite == PLOT:
         return _plot(args, side)
@@ -140,15 +219,27 @@ def _run(args, side=None) -> int:
     from ..progress import ProgressBar
     from .campaign import run_campaign
     from .stats import N_BOOT
+
     plan = _plan(args, side)
     if args.ray is not None and args.workers is not None:
         raise CampaignError("give --ray or --workers, not both (Ray uses the cluster's CPUs)")
     bar = ProgressBar("campaign", 0)
-    summary = run_campaign(side, plan, args.out, lambda: _engine(args), cache_dir=args.model_cache, formats=args.formats,
-                           n_boot=args.bootstrap or N_BOOT, progress=bar, log=_say)
+    summary = run_campaign(
+        side,
+        plan,
+        args.out,
+        lambda: _engine(args),
+        cache_dir=args.model_cache,
+        formats=args.formats,
+        n_boot=args.bootstrap or N_BOOT,
+        progress=bar,
+        log=_say,
+    )
     c = summary["counts"]
-    _say(f"{c['cells']} cells ({c['flown']} flown, {c['skipped']} stored before) in {summary['elapsed_s']:.0f} s; "
-         f"report {args.out / 'report.md'}")
+    _say(
+        f"{c['cells']} cells ({c['flown']} flown, {c['skipped']} stored before) in {summary['elapsed_s']:.0f} s; "
+        f"report {args.out / 'report.md'}"
+    )
     for cls in summary["analysis"]["classes"].values():
         if "winner" in cls:
             w = cls["winner"]
@@ -162,16 +253,21 @@ def _run(args, side=None) -> int:
 
 def _dry_run(side, plan, args) -> int:
     from .campaign import estimate
+
     e = estimate(side, plan, args.estimate_from)
-    print(f"{plan.suite}: {e['cells']} cells, {e['simulated_s']:.0f} s simulated; variant models to learn: "
-          f"{', '.join(e['models_to_learn']) or 'none'}")
+    print(
+        f"{plan.suite}: {e['cells']} cells, {e['simulated_s']:.0f} s simulated; variant models to learn: "
+        f"{', '.join(e['models_to_learn']) or 'none'}"
+    )
     for k, c in e["classes"].items():
         print(f"  {k}: {c['cells']} cells, {c['simulated_s']:.0f} s simulated")
     est = e.get("cpu_estimate")
     if est is not None:
         cores = len(os.sched_getaffinity(0))
-        print(f"CPU estimate from {est['from']}: {est['cpu_s']:.0f} s, so at least {est['cpu_s'] / cores / 60:.1f} min "
-              f"on {cores} cores (without the variant models' learning)")
+        print(
+            f"CPU estimate from {est['from']}: {est['cpu_s']:.0f} s, so at least {est['cpu_s'] / cores / 60:.1f} min "
+            f"on {cores} cores (without the variant models' learning)"
+        )
         for c, v in sorted(est["per_controller"].items(), key=lambda kv: -kv[1]["cpu_s"]):
             print(f"  {c}: {v['cpu_s']:.0f} s ({v['cpu_per_simulated_s'] * 1e3:.1f} ms CPU per simulated s)")
         if est["controllers_without_timings"]:
@@ -181,13 +277,23 @@ def _dry_run(side, plan, args) -> int:
 
 def _plot(args, side) -> int:
     from .campaign import plot_cell
+
     if args.folder is None:
         raise CampaignError("campaign plot needs the campaign's folder: morph-gcs campaign plot DIR --cell KEY")
     if args.cell is None and (args.scenario is None or args.seed is None):
         raise CampaignError("campaign plot needs --cell KEY, or --scenario NAME and --seed N")
-    paths = plot_cell(side, Path(args.folder), key=args.cell, scenario=args.scenario, seed=args.seed,
-                      airframe=args.airframe, controllers=args.controllers, formats=args.formats,
-                      cache_dir=args.model_cache, log=_say)
+    paths = plot_cell(
+        side,
+        Path(args.folder),
+        key=args.cell,
+        scenario=args.scenario,
+        seed=args.seed,
+        airframe=args.airframe,
+        controllers=args.controllers,
+        formats=args.formats,
+        cache_dir=args.model_cache,
+        log=_say,
+    )
     for p in paths:
         print(p)
     return 0

@@ -10,6 +10,7 @@ The pool is ours rather than ``concurrent.futures``: each worker has its own pip
 (killed, out of memory) the parent knows which job it was running, reports it and starts another
 worker, and on Ctrl-C or SIGTERM it ends exactly the processes it started.
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -17,9 +18,10 @@ import os
 import signal
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import wait
-from typing import Any, Callable
+from typing import Any
 
 from morph_core.errors import MorphError
 
@@ -38,9 +40,11 @@ def limit_threads() -> None:
     if _THREADS_LIMITED:
         return
     from threadpoolctl import threadpool_limits
+
     threadpool_limits(1)
     import sys
-    if "torch" in sys.modules:            # learning jobs set it themselves (DaimlConfig.threads)
+
+    if "torch" in sys.modules:  # learning jobs set it themselves (DaimlConfig.threads)
         sys.modules["torch"].set_num_threads(1)
     _THREADS_LIMITED = True
 
@@ -63,13 +67,19 @@ def execute(index: int, fn: Callable, arg) -> Outcome:
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         value = fn(arg)
-    except Exception as exc:          # reported with the job, and the worker goes on with the next one
+    except Exception as exc:  # reported with the job, and the worker goes on with the next one
         last = traceback.extract_tb(exc.__traceback__)[-1:]
         where = f" at {last[0].filename.rsplit('/', 1)[-1]}:{last[0].lineno}" if last else ""
-        return Outcome(index, error=f"{type(exc).__name__}: {exc}{where}", wall_s=time.perf_counter() - t0,
-                       worker=os.getpid(), cpu_s=time.process_time() - c0)
-    return Outcome(index, value=value, wall_s=time.perf_counter() - t0, worker=os.getpid(),
-                   cpu_s=time.process_time() - c0)
+        return Outcome(
+            index,
+            error=f"{type(exc).__name__}: {exc}{where}",
+            wall_s=time.perf_counter() - t0,
+            worker=os.getpid(),
+            cpu_s=time.process_time() - c0,
+        )
+    return Outcome(
+        index, value=value, wall_s=time.perf_counter() - t0, worker=os.getpid(), cpu_s=time.process_time() - c0
+    )
 
 
 class InProcess:
@@ -93,7 +103,7 @@ class InProcess:
 
 
 def _stop(*_):
-    raise SystemExit(143)     # unwind, so a SITL stack the job started is stopped on the way out
+    raise SystemExit(143)  # unwind, so a SITL stack the job started is stopped on the way out
 
 
 def _worker_main(conn) -> None:
@@ -164,9 +174,11 @@ class ProcessPool:
         if self._deaths_in_a_row > 2 * self.slots + 2:
             # workers that die at start (a script without an ``if __name__ == "__main__":`` guard, a broken
             # install) would be replaced for ever
-            raise PoolError(f"{self._deaths_in_a_row} worker processes died in a row, the last with exit code "
-                            f"{w.proc.exitcode}: the workers cannot run (if this is a script, guard its code "
-                            "with if __name__ == '__main__':)")
+            raise PoolError(
+                f"{self._deaths_in_a_row} worker processes died in a row, the last with exit code "
+                f"{w.proc.exitcode}: the workers cannot run (if this is a script, guard its code "
+                "with if __name__ == '__main__':)"
+            )
         if w.job is not None and why is not None:
             self._lost.append(Outcome(w.job, error=why, worker=w.proc.pid or 0))
         w.conn.close()

@@ -6,11 +6,13 @@ file (to learn its model), fly a cell (metrics) and fly it again with its trajec
 to learn a variant model. :func:`scenario_side` binds it to :mod:`gcs_tools.scenarios`; tests bind it to
 a small computation of their own.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from .cells import NOMINAL, Task
 from .models import ModelJob, learn
@@ -35,8 +37,8 @@ class FlightSide:
     fly_trajectory: Callable[[Task], tuple[Mapping, Mapping]]
     controllers: Callable[[], tuple[str, ...]]
     seeded: Callable[[Any], bool] = lambda scenario: True
-    duration_of: Callable[[Any], float] = lambda scenario: 0.0        # simulated seconds of one flight
-    check_controller: Callable[[str], object] | None = None           # raises MorphError for a bad spec
+    duration_of: Callable[[Any], float] = lambda scenario: 0.0  # simulated seconds of one flight
+    check_controller: Callable[[str], object] | None = None  # raises MorphError for a bad spec
     baseline: str | None = None
     learn: Callable[[ModelJob], dict] = learn
 
@@ -47,41 +49,59 @@ def is_nominal(airframe: str) -> bool:
 
 # ---- gcs_tools.scenarios (imported in the functions: a worker imports what its flights need, once)
 
+
 def fly_scenario(task: Task) -> Mapping:
     from ..scenarios import fly
+
     return fly(task.scenario, task.cell.controller, task.cell.seed, through=task.through, model=task.model).metrics
 
 
 def fly_scenario_trajectory(task: Task) -> tuple[Mapping, Mapping]:
     from ..scenarios import fly
-    r = fly(task.scenario, task.cell.controller, task.cell.seed, through=task.through, model=task.model,
-            trajectory=True)
+
+    r = fly(
+        task.scenario, task.cell.controller, task.cell.seed, through=task.through, model=task.model, trajectory=True
+    )
     return r.metrics, r.trajectory
 
 
 def _load_suite(name: str):
     from ..scenarios import load_suite
+
     return load_suite(name)
 
 
 def _airframe_toml(spec: str) -> str:
     from ..scenarios import plant_airframe
+
     return Path(plant_airframe(spec)).read_text()
 
 
 def _controllers() -> tuple[str, ...]:
     from ..scenarios import controller_rows
+
     return tuple(controller_rows())
 
 
 def _check_controller(spec: str):
     from ..scenarios.controllers import controller_setup
+
     return controller_setup(spec)
 
 
 def scenario_side() -> FlightSide:
-    return FlightSide(load_suite=_load_suite, name_of=lambda s: s.name, class_of=lambda s: s.scenario_class,
-                      airframe_of=lambda s: s.airframe, with_airframe=lambda s, a: s.with_airframe(a),
-                      airframe_toml=_airframe_toml, fly=fly_scenario, fly_trajectory=fly_scenario_trajectory,
-                      controllers=_controllers, seeded=lambda s: s.seeded, duration_of=lambda s: s.duration_s,
-                      check_controller=_check_controller, baseline="lqr_fixed_span_jw")
+    return FlightSide(
+        load_suite=_load_suite,
+        name_of=lambda s: s.name,
+        class_of=lambda s: s.scenario_class,
+        airframe_of=lambda s: s.airframe,
+        with_airframe=lambda s, a: s.with_airframe(a),
+        airframe_toml=_airframe_toml,
+        fly=fly_scenario,
+        fly_trajectory=fly_scenario_trajectory,
+        controllers=_controllers,
+        seeded=lambda s: s.seeded,
+        duration_of=lambda s: s.duration_s,
+        check_controller=_check_controller,
+        baseline="lqr_fixed_span_jw",
+    )

@@ -8,6 +8,7 @@ rerun, or another campaign with the same settings and cache, reuses the model. T
 airframe file's text and returns the bundle's bytes, so it runs on any worker, a Ray node included; the
 driver alone writes the cache (atomically).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -41,8 +42,14 @@ class ModelJob:
     learning: Learning
 
     def key(self) -> str:
-        what = json.dumps({"airframe_sha256": hashlib.sha256(self.airframe_toml.encode()).hexdigest(),
-                           "campaign_seed": self.campaign_seed, **asdict(self.learning)}, sort_keys=True)
+        what = json.dumps(
+            {
+                "airframe_sha256": hashlib.sha256(self.airframe_toml.encode()).hexdigest(),
+                "campaign_seed": self.campaign_seed,
+                **asdict(self.learning),
+            },
+            sort_keys=True,
+        )
         stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", self.airframe)[:40]
         return f"{stem}-seed{self.campaign_seed}-{hashlib.sha256(what.encode()).hexdigest()[:16]}"
 
@@ -52,6 +59,7 @@ def learn(job: ModelJob) -> dict:
     from morph_core.airframe import load_airframe
 
     from ..bench.unknown import learn_model
+
     with tempfile.TemporaryDirectory(prefix="morph-campaign-learn-") as tmp:
         tmp = Path(tmp)
         plant_file = tmp / "airframe.toml"
@@ -59,8 +67,15 @@ def learn(job: ModelJob) -> dict:
         # the data campaign's seed: one per (variant, campaign seed), so variants do not share excitation;
         # below 10 000, as collect() flies span k with EXC_SEED = 100 seed + k, at most 1 000 000
         seed = int.from_bytes(hashlib.sha256(job.key().encode()).digest()[:4], "little") % 10_000
-        bundle, report = learn_model(plant_file, load_airframe(plant_file), tmp, seed, job.learning.minutes_per_span,
-                                     job.learning.iterations, job.learning.polish)
+        bundle, report = learn_model(
+            plant_file,
+            load_airframe(plant_file),
+            tmp,
+            seed,
+            job.learning.minutes_per_span,
+            job.learning.iterations,
+            job.learning.polish,
+        )
         return {"bundle": bundle.read_bytes(), "report": {**report, "data_seed": seed}}
 
 
@@ -86,7 +101,12 @@ class ModelCache:
     def put(self, job: ModelJob, learned: dict) -> Path:
         bundle = self.path(job)
         write_atomic(bundle, learned["bundle"])
-        meta = {"airframe": job.airframe, "campaign_seed": job.campaign_seed, "learning": asdict(job.learning),
-                "report": learned["report"], "bundle_sha256": hashlib.sha256(learned["bundle"]).hexdigest()}
+        meta = {
+            "airframe": job.airframe,
+            "campaign_seed": job.campaign_seed,
+            "learning": asdict(job.learning),
+            "report": learned["report"],
+            "bundle_sha256": hashlib.sha256(learned["bundle"]).hexdigest(),
+        }
         write_atomic(self.root / f"{job.key()}.json", json.dumps(meta, indent=1, default=str).encode())
         return bundle

@@ -5,6 +5,7 @@ Colours are the Okabe-Ito palette (distinguishable with every common colour-visi
 controller also has its own marker and line style, so a grey-scale print still tells them apart. 300 dpi
 PNG, and PDF/SVG on request.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")   # files only
+matplotlib.use("Agg")  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -50,12 +51,26 @@ def box_plots(rows: list[dict], analysis: dict, controllers: list[str], path: Pa
     fig, axes = plt.subplots(nr, nc, figsize=(4.2 * nc, 3.4 * nr), squeeze=False)
     for ax, k in zip(axes.flat, classes):
         ctl = [c for c in controllers if c in analysis["classes"][k]["controllers"]]
-        data = [np.array([r["J"] for r in rows if r["class"] == k and r["controller"] == c and not r["failed"]
-                          and math.isfinite(r["J"])]) for c in ctl]
+        data = [
+            np.array(
+                [
+                    r["J"]
+                    for r in rows
+                    if r["class"] == k and r["controller"] == c and not r["failed"] and math.isfinite(r["J"])
+                ]
+            )
+            for c in ctl
+        ]
         keep = [i for i, d in enumerate(data) if d.size]
         if keep:
-            bp = ax.boxplot([data[i] for i in keep], positions=keep, widths=0.6, patch_artist=True,
-                            showfliers=True, medianprops={"color": "black"})
+            bp = ax.boxplot(
+                [data[i] for i in keep],
+                positions=keep,
+                widths=0.6,
+                patch_artist=True,
+                showfliers=True,
+                medianprops={"color": "black"},
+            )
             for j, i in enumerate(keep):
                 st = style(controllers.index(ctl[i]))
                 bp["boxes"][j].set(facecolor=st["color"], alpha=0.55, hatch=("//" if i % 2 else None))
@@ -64,13 +79,14 @@ def box_plots(rows: list[dict], analysis: dict, controllers: list[str], path: Pa
             ax.set_yscale("log")
         fails = [analysis["classes"][k]["controllers"][c]["failure_rate"] for c in ctl]
         ax.set_xticks(range(len(ctl)))
-        ax.set_xticklabels([f"{c}\nfail {100 * f:.0f} %" for c, f in zip(ctl, fails)], rotation=60, ha="right",
-                           fontsize=6)
+        ax.set_xticklabels(
+            [f"{c}\nfail {100 * f:.0f} %" for c, f in zip(ctl, fails)], rotation=60, ha="right", fontsize=6
+        )
         ax.set_title(k, fontsize=9)
         ax.set_ylabel("J (paper's cost, weighted s)", fontsize=7)
         ax.tick_params(axis="y", which="both", labelsize=7)
         ax.grid(axis="y", lw=0.3, alpha=0.6)
-    for ax in list(axes.flat)[len(classes):]:
+    for ax in list(axes.flat)[len(classes) :]:
         ax.set_visible(False)
     fig.suptitle("J per class and controller (failed cells left out; their share under each box)", fontsize=9)
     fig.tight_layout()
@@ -95,23 +111,36 @@ def win_matrix(analysis: dict, path: Path, formats=("png",)) -> list[Path]:
         for i in range(len(ctl)):
             for j in range(len(ctl)):
                 if np.isfinite(m[i, j]):
-                    ax.text(j, i, f"{100 * m[i, j]:.0f}", ha="center", va="center", fontsize=5,
-                            color="white" if m[i, j] < 0.55 else "black")
+                    ax.text(
+                        j,
+                        i,
+                        f"{100 * m[i, j]:.0f}",
+                        ha="center",
+                        va="center",
+                        fontsize=5,
+                        color="white" if m[i, j] < 0.55 else "black",
+                    )
         ax.set_xticks(range(len(ctl)))
         ax.set_yticks(range(len(ctl)))
         ax.set_xticklabels(ctl, rotation=60, ha="right", fontsize=6)
         ax.set_yticklabels(ctl, fontsize=6)
         ax.set_title(f"{k}: row beats column (%)", fontsize=8)
-    for ax in list(axes.flat)[len(classes):]:
+    for ax in list(axes.flat)[len(classes) :]:
         ax.set_visible(False)
     if image is not None:
         fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.6, label="paired win rate (-)")
     return _save(fig, path, formats)
 
 
-PANELS = (("V_m_s", "airspeed V (m/s)"), ("alt_m", "altitude h (m)"), ("alpha_rad", "angle of attack α (rad)"),
-          ("q_rad_s", "pitch rate q (rad/s)"), ("elevator_rad", "elevator δe (rad)"),
-          ("throttle_pct", "throttle δt (%)"), ("span", "span ratio ξ (-)"))
+PANELS = (
+    ("V_m_s", "airspeed V (m/s)"),
+    ("alt_m", "altitude h (m)"),
+    ("alpha_rad", "angle of attack α (rad)"),
+    ("q_rad_s", "pitch rate q (rad/s)"),
+    ("elevator_rad", "elevator δe (rad)"),
+    ("throttle_pct", "throttle δt (%)"),
+    ("span", "span ratio ξ (-)"),
+)
 
 
 def trajectories(flights: dict[str, dict], path: Path, title: str, formats=("png",)) -> list[Path]:
@@ -126,8 +155,17 @@ def trajectories(flights: dict[str, dict], path: Path, title: str, formats=("png
         every = max(1, t.size // 12)
         for ax, (key, _) in zip(axes[:, 0], panels):
             if key in cols:
-                ax.plot(t, cols[key], color=st["color"], ls=st["ls"], lw=1.0, marker=st["marker"], markevery=every,
-                        markersize=3, label=name)
+                ax.plot(
+                    t,
+                    cols[key],
+                    color=st["color"],
+                    ls=st["ls"],
+                    lw=1.0,
+                    marker=st["marker"],
+                    markevery=every,
+                    markersize=3,
+                    label=name,
+                )
     for ax, (_, label) in zip(axes[:, 0], panels):
         ax.set_ylabel(label, fontsize=7)
         ax.tick_params(labelsize=7)

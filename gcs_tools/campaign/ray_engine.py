@@ -8,6 +8,7 @@ through Ray's object store (``ray.put``), not with every task: the worker writes
 named by its digest, so nodes without a shared file system fly it too. Ray is an optional extra:
 ``pip install 'morph-sitl[cluster]'``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -54,9 +55,14 @@ class RayEngine:
         env = {"env_vars": WORKER_ENV}
         try:
             if address == "local":
-                ray.init(num_cpus=cpus, include_dashboard=False, runtime_env=env, logging_level="ERROR",
-                         _node_ip_address="127.0.0.1",
-                         log_to_driver=False)
+                ray.init(
+                    num_cpus=cpus,
+                    include_dashboard=False,
+                    runtime_env=env,
+                    logging_level="ERROR",
+                    _node_ip_address="127.0.0.1",
+                    log_to_driver=False,
+                )
             else:
                 ray.init(address=address, runtime_env=env, logging_level="ERROR", log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -89,7 +95,7 @@ class RayEngine:
             index = self._running.pop(ref)
             try:
                 out.append(self._ray.get(ref))
-            except self._ray.exceptions.RayError as exc:     # the worker died, or the task could not run
+            except self._ray.exceptions.RayError as exc:  # the worker died, or the task could not run
                 out.append(Outcome(index, error=f"Ray: {type(exc).__name__}: {_last_line(exc)}"))
         return out
 

@@ -3,9 +3,11 @@
 ``cells.csv`` has one row per cell: the cell's columns first (scenario, class, seed, airframe,
 controller), then J, failed, failure_reason, then every other metric the flight function reports (in
 sorted order), then the flight's wall and CPU time in its worker (``wall_s``, ``cpu_s``: not metrics, they
-vary from run to run) and the store key (``key``, what ``campaign plot --cell`` takes). Floats are written by repr, so the table holds exactly the
-numbers that were computed; failures keep their J (often NaN). pandas reads it with ``read_csv``.
+vary from run to run) and the store key (``key``, what ``campaign plot --cell`` takes). Floats are
+written by repr, so the table holds exactly the numbers that were computed; failures keep their J
+(often NaN). pandas reads it with ``read_csv``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -28,9 +30,18 @@ def table_rows(tasks, result) -> list[dict]:
         if m is None:
             continue
         c = t.cell
-        rows.append({"scenario": c.scenario, "class": c.scenario_class, "seed": c.seed, "airframe": c.airframe,
-                     "controller": c.controller, **m, **result.timing.get(t.key, {"wall_s": 0.0, "cpu_s": 0.0}),
-                     "key": t.key})
+        rows.append(
+            {
+                "scenario": c.scenario,
+                "class": c.scenario_class,
+                "seed": c.seed,
+                "airframe": c.airframe,
+                "controller": c.controller,
+                **m,
+                **result.timing.get(t.key, {"wall_s": 0.0, "cpu_s": 0.0}),
+                "key": t.key,
+            }
+        )
     return rows
 
 
@@ -97,52 +108,78 @@ def verdict(cls: dict) -> str:
     if "runner_up" in w:
         r = w["win_rate_vs_runner_up"]
         how = "wins" if w["clear"] else "is not clearly ahead: it wins"
-        text += (f"; it {how} {_pct(r['rate'])} (CI {_pct_ci(r['ci'])}) of {r['pairs']} paired cells against "
-                 f"`{w['runner_up']}` (median J {_j(cls['controllers'][w['runner_up']]['median'])})")
+        text += (
+            f"; it {how} {_pct(r['rate'])} (CI {_pct_ci(r['ci'])}) of {r['pairs']} paired cells against "
+            f"`{w['runner_up']}` (median J {_j(cls['controllers'][w['runner_up']]['median'])})"
+        )
     base = cls.get("baseline")
     if base and base != w["controller"] and w["controller"] in cls.get("vs_baseline", {}):
         v = cls["vs_baseline"][w["controller"]]
-        text += (f"; against the weight-matched fixed-span baseline `{base}` it wins {_pct(v['win_rate']['rate'])} "
-                 f"(CI {_pct_ci(v['win_rate']['ci'])}) with a median paired saving of {_pct(v['saving']['median'])} "
-                 f"(CI {_pct_ci(v['saving']['ci'])})")
+        text += (
+            f"; against the weight-matched fixed-span baseline `{base}` it wins {_pct(v['win_rate']['rate'])} "
+            f"(CI {_pct_ci(v['win_rate']['ci'])}) with a median paired saving of {_pct(v['saving']['median'])} "
+            f"(CI {_pct_ci(v['saving']['ci'])})"
+        )
     elif base == w["controller"]:
-        text += f"; the winner is the weight-matched fixed-span baseline itself"
+        text += "; the winner is the weight-matched fixed-span baseline itself"
     return text + "."
 
 
 def markdown(summary: dict) -> str:
     p, m = summary["plan"], summary["machine"]
     base = summary["analysis"]["baseline"]
-    lines = [f"# Campaign `{p['suite']}`", "",
-             f"{summary['date']}, {m['cpus']} CPUs ({m['platform']}, Python {m['python']}); {summary['engine']} "
-             f"with {summary['workers']} worker(s); flown {p['through']}; {summary['counts']['cells']} cells "
-             f"({summary['counts']['flown']} flown now, {summary['counts']['skipped']} from the store, "
-             f"{summary['counts']['errors']} errors) in {summary['elapsed_s']:.0f} s wall.", "",
-             f"Controllers: {', '.join(f'`{c}`' for c in p['controllers'])}. Seeds: {len(p['seeds'])} per scenario "
-             f"and airframe, paired across controllers. Airframes: "
-             f"{', '.join(p['airframes']) if p['airframes'] else 'each scenario its own'}."]
+    lines = [
+        f"# Campaign `{p['suite']}`",
+        "",
+        f"{summary['date']}, {m['cpus']} CPUs ({m['platform']}, Python {m['python']}); {summary['engine']} "
+        f"with {summary['workers']} worker(s); flown {p['through']}; {summary['counts']['cells']} cells "
+        f"({summary['counts']['flown']} flown now, {summary['counts']['skipped']} from the store, "
+        f"{summary['counts']['errors']} errors) in {summary['elapsed_s']:.0f} s wall.",
+        "",
+        f"Controllers: {', '.join(f'`{c}`' for c in p['controllers'])}. Seeds: {len(p['seeds'])} per scenario "
+        f"and airframe, paired across controllers. Airframes: "
+        f"{', '.join(p['airframes']) if p['airframes'] else 'each scenario its own'}.",
+    ]
     if summary.get("one_seed_scenarios"):
-        lines += ["", "Flown at one seed, since no noise or wind makes the seed matter (more seeds would repeat "
-                  "the same numbers): " + ", ".join(f"`{s}`" for s in summary["one_seed_scenarios"]) + "."]
+        lines += [
+            "",
+            "Flown at one seed, since no noise or wind makes the seed matter (more seeds would repeat "
+            "the same numbers): " + ", ".join(f"`{s}`" for s in summary["one_seed_scenarios"]) + ".",
+        ]
     if base:
-        lines += ["", f"Weight-matched fixed-span baseline: `{base}` (a fixed-span LQR designed with J's own "
-                  "weights, the fair reference for what morphing adds)."]
-    lines += ["", "## Which controller wins, per class", "",
-              "The winner has the lowest median J (a failed cell counts as J = ∞); its win rate is the share of "
-              "paired cells (same scenario, seed and airframe) where its J is lower, ties counted half.", ""]
+        lines += [
+            "",
+            f"Weight-matched fixed-span baseline: `{base}` (a fixed-span LQR designed with J's own "
+            "weights, the fair reference for what morphing adds).",
+        ]
+    lines += [
+        "",
+        "## Which controller wins, per class",
+        "",
+        "The winner has the lowest median J (a failed cell counts as J = ∞); its win rate is the share of "
+        "paired cells (same scenario, seed and airframe) where its J is lower, ties counted half.",
+        "",
+    ]
     lines += [f"- {verdict(c)}" for c in summary["analysis"]["classes"].values()]
     for c in summary["analysis"]["classes"].values():
         ctl = c["ranking"]
-        lines += ["", f"## Class `{c['class']}`", "",
-                  f"{c['cells']} cells; scenarios: {', '.join(f'`{s}`' for s in c['scenarios'])}.", "",
-                  "| controller | cells | failure rate [95 % CI] | median J [95 % CI] | IQR (q25-q75) "
-                  "| CVaR 90 % [95 % CI] |" + (f" wins vs `{base}` | saving vs `{base}` [95 % CI] |" if base in ctl else ""),
-                  "| --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if base in ctl else "")]
+        lines += [
+            "",
+            f"## Class `{c['class']}`",
+            "",
+            f"{c['cells']} cells; scenarios: {', '.join(f'`{s}`' for s in c['scenarios'])}.",
+            "",
+            "| controller | cells | failure rate [95 % CI] | median J [95 % CI] | IQR (q25-q75) "
+            "| CVaR 90 % [95 % CI] |" + (f" wins vs `{base}` | saving vs `{base}` [95 % CI] |" if base in ctl else ""),
+            "| --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if base in ctl else ""),
+        ]
         for k in ctl:
             d = c["controllers"][k]
-            row = (f"| `{k}` | {d['cells']} | {_pct(d['failure_rate'])} {_pct_ci(d['failure_rate_ci'])} "
-                   f"| {_j(d['median'])} {_ci(d['median_ci'])} | {_j(d['iqr'])} ({_j(d['q25'])}-{_j(d['q75'])}) "
-                   f"| {_j(d['cvar90'])} {_ci(d['cvar90_ci'])} |")
+            row = (
+                f"| `{k}` | {d['cells']} | {_pct(d['failure_rate'])} {_pct_ci(d['failure_rate_ci'])} "
+                f"| {_j(d['median'])} {_ci(d['median_ci'])} | {_j(d['iqr'])} ({_j(d['q25'])}-{_j(d['q75'])}) "
+                f"| {_j(d['cvar90'])} {_ci(d['cvar90_ci'])} |"
+            )
             if base in ctl:
                 if k == base:
                     row += " - | - |"
@@ -152,29 +189,52 @@ def markdown(summary: dict) -> str:
             lines.append(row)
         reasons = {k: c["controllers"][k]["failure_reasons"] for k in ctl if c["controllers"][k]["failure_reasons"]}
         if reasons:
-            lines += ["", "Failures: " + "; ".join(f"`{k}` " + ", ".join(f"{why or 'unspecified'} x{n}"
-                                                                          for why, n in r.items())
-                                                   for k, r in reasons.items()) + "."]
-        lines += ["", "Paired win rate of the row's controller against the column's:", "",
-                  "| | " + " | ".join(f"`{k}`" for k in ctl) + " |", "|---" * (len(ctl) + 1) + "|"]
+            lines += [
+                "",
+                "Failures: "
+                + "; ".join(
+                    f"`{k}` " + ", ".join(f"{why or 'unspecified'} x{n}" for why, n in r.items())
+                    for k, r in reasons.items()
+                )
+                + ".",
+            ]
+        lines += [
+            "",
+            "Paired win rate of the row's controller against the column's:",
+            "",
+            "| | " + " | ".join(f"`{k}`" for k in ctl) + " |",
+            "|---" * (len(ctl) + 1) + "|",
+        ]
         for a in ctl:
-            lines.append(f"| `{a}` | " + " | ".join("-" if a == b else _pct(c["win_rate"][a][b]["rate"]) for b in ctl)
-                         + " |")
+            lines.append(
+                f"| `{a}` | " + " | ".join("-" if a == b else _pct(c["win_rate"][a][b]["rate"]) for b in ctl) + " |"
+            )
     t = summary.get("time_by", {}).get("controller")
     if t:
-        lines += ["", "## Where the time goes", "",
-                  f"Workers were busy {summary['worker_busy_s']:.0f} s wall and {summary['worker_cpu_s']:.0f} s CPU "
-                  f"in this run ({summary['elapsed_s']:.0f} s elapsed); per controller, over the cells of the table "
-                  "(CPU seconds grow much less than wall seconds when other work shares the cores):", "",
-                  "| controller | cells | CPU (s) | CPU per cell (s) | wall (s) |", "| --- | --- | --- | --- | --- |"]
-        lines += [f"| `{k}` | {v['cells']} | {v['cpu_s']:.0f} | {v['cpu_s'] / v['cells']:.2f} | {v['wall_s']:.0f} |"
-                  for k, v in sorted(t.items(), key=lambda kv: -kv[1]["cpu_s"])]
+        lines += [
+            "",
+            "## Where the time goes",
+            "",
+            f"Workers were busy {summary['worker_busy_s']:.0f} s wall and {summary['worker_cpu_s']:.0f} s CPU "
+            f"in this run ({summary['elapsed_s']:.0f} s elapsed); per controller, over the cells of the table "
+            "(CPU seconds grow much less than wall seconds when other work shares the cores):",
+            "",
+            "| controller | cells | CPU (s) | CPU per cell (s) | wall (s) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        lines += [
+            f"| `{k}` | {v['cells']} | {v['cpu_s']:.0f} | {v['cpu_s'] / v['cells']:.2f} | {v['wall_s']:.0f} |"
+            for k, v in sorted(t.items(), key=lambda kv: -kv[1]["cpu_s"])
+        ]
     if summary.get("errors"):
         lines += ["", f"## Errors ({len(summary['errors'])} cells not flown: they are flown again by a rerun)", ""]
         lines += [f"- {e['cell']}: {e['error']}" for e in summary["errors"][:20]]
     if summary.get("plots"):
         lines += ["", "## Plots", ""] + [f"- [{Path(q).name}]({Path(q).name})" for q in summary["plots"]]
-    lines += ["", "Statistics: medians and quartiles by linear interpolation; 95 % CIs by a seeded percentile "
-              f"bootstrap ({summary['n_boot']} resamples), the failure rate's by Wilson's score interval; CVaR 90 % is "
-              "the mean of the worst tenth of the cells. Definitions: docs/campaigns.md."]
+    lines += [
+        "",
+        "Statistics: medians and quartiles by linear interpolation; 95 % CIs by a seeded percentile "
+        f"bootstrap ({summary['n_boot']} resamples), the failure rate's by Wilson's score interval; CVaR 90 % is "
+        "the mean of the worst tenth of the cells. Definitions: docs/campaigns.md.",
+    ]
     return "\n".join(lines) + "\n"

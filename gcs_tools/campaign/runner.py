@@ -5,12 +5,13 @@ can import it): the campaign's machinery does not know what a flight is. Cells a
 not flown again. Cells that need a variant model wait for it; the models missing from the cache are
 learned first, on the same workers, while the cells that need none already fly.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
 
 from .cells import Task
 from .models import ModelCache, ModelJob, learn
@@ -36,7 +37,7 @@ class RunResult:
     """What a run produced: metrics per task key (flown now or found stored), errors, counts, models."""
 
     metrics: dict[str, dict] = field(default_factory=dict)
-    timing: dict[str, dict] = field(default_factory=dict)     # key -> {"wall_s", "cpu_s"} of its flight
+    timing: dict[str, dict] = field(default_factory=dict)  # key -> {"wall_s", "cpu_s"} of its flight
     errors: list[dict] = field(default_factory=list)
     store_problems: list[str] = field(default_factory=list)
     flown: int = 0
@@ -47,9 +48,19 @@ class RunResult:
     busy_cpu_s: float = 0.0
 
 
-def run(tasks: list[Task], fly: Callable[[Task], Mapping], store: CellStore, engine, *,
-        model_jobs: Mapping[str, ModelJob] = {}, model_of: Mapping[str, str] = {}, cache: ModelCache | None = None,
-        learn: Callable[[ModelJob], dict] = learn, progress=None, log=lambda line: None) -> RunResult:
+def run(
+    tasks: list[Task],
+    fly: Callable[[Task], Mapping],
+    store: CellStore,
+    engine,
+    *,
+    model_jobs: Mapping[str, ModelJob] = {},
+    model_of: Mapping[str, str] = {},
+    cache: ModelCache | None = None,
+    learn: Callable[[ModelJob], dict] = learn,
+    progress=None,
+    log=lambda line: None,
+) -> RunResult:
     """Every task not yet stored, on ``engine``. ``model_of``: task key -> model id (absent: the shipped
     model); ``model_jobs``: model id -> how to learn it; ``cache``: where learned models are kept."""
     t_start = time.monotonic()
@@ -67,8 +78,10 @@ def run(tasks: list[Task], fly: Callable[[Task], Mapping], store: CellStore, eng
             progress.skip()
     res.store_problems = list(store.problems)
     if store.problems:
-        log(f"store: {len(store.problems)} unusable entr{'y' if len(store.problems) == 1 else 'ies'} "
-            f"(flown again): {store.problems[0]}" + (", ..." if len(store.problems) > 1 else ""))
+        log(
+            f"store: {len(store.problems)} unusable entr{'y' if len(store.problems) == 1 else 'ies'} "
+            f"(flown again): {store.problems[0]}" + (", ..." if len(store.problems) > 1 else "")
+        )
     paths: dict[str, object] = {SHIPPED: None}
     blocked: dict[str, list[Task]] = {}
     ready: list[Task] = []
@@ -115,14 +128,25 @@ def run(tasks: list[Task], fly: Callable[[Task], Mapping], store: CellStore, eng
                         log(f"model for {job.airframe}: learning failed: {out.error}")
                         res.models[obj] = {"airframe": job.airframe, "error": out.error}
                         for t in waiting:
-                            res.errors.append({"cell": t.cell.label(), "key": t.key,
-                                               "error": f"no model for {job.airframe}: {out.error}"})
+                            res.errors.append(
+                                {
+                                    "cell": t.cell.label(),
+                                    "key": t.key,
+                                    "error": f"no model for {job.airframe}: {out.error}",
+                                }
+                            )
                             if progress is not None:
                                 progress.advance()
                     else:
                         path = cache.put(job, out.value)
-                        res.models[obj] = {"airframe": job.airframe, "cached": False, "path": str(path),
-                                           "wall_s": out.wall_s, "cpu_s": out.cpu_s, "report": out.value["report"]}
+                        res.models[obj] = {
+                            "airframe": job.airframe,
+                            "cached": False,
+                            "path": str(path),
+                            "wall_s": out.wall_s,
+                            "cpu_s": out.cpu_s,
+                            "report": out.value["report"],
+                        }
                         log(f"model for {job.airframe}: learned in {out.wall_s:.0f} s")
                         jobs += [("fly", dataclasses.replace(t, model=path)) for t in waiting]
                     if progress is not None:

@@ -11,6 +11,7 @@ Conventions (docs/campaigns.md, "Statistics"):
 - A paired win of A over B: for one (scenario, seed, airframe), J_A < J_B; a tie (equal J, or both
   failed) counts half. The win rate is (wins + ties / 2) / pairs.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -74,8 +75,9 @@ def _cvar_rows(m: np.ndarray, level: float) -> np.ndarray:
     return np.sort(m, axis=1)[:, -k:].mean(axis=1)
 
 
-def bootstrap_ci(values, statistic: str = "median", *, level: float = LEVEL, n_boot: int = N_BOOT,
-                 seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    values, statistic: str = "median", *, level: float = LEVEL, n_boot: int = N_BOOT, seed: int = 0
+) -> tuple[float, float]:
     """Percentile bootstrap interval of ``statistic`` ("median", "mean" or "cvar") of the values.
 
     One resample draws n values with replacement; the interval is the (1 - level)/2 and (1 + level)/2
@@ -86,7 +88,7 @@ def bootstrap_ci(values, statistic: str = "median", *, level: float = LEVEL, n_b
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     m = a[rng.integers(0, a.size, size=(n_boot, a.size))]
-    with np.errstate(invalid="ignore"):          # the mean of a resample holding inf is inf, not a warning
+    with np.errstate(invalid="ignore"):  # the mean of a resample holding inf is inf, not a warning
         if statistic == "median":
             s = np.median(m, axis=1)
         elif statistic == "mean":
@@ -125,8 +127,14 @@ class WinRate:
     losses: int
 
     def as_dict(self) -> dict:
-        return {"rate": self.rate, "ci": [self.lo, self.hi], "pairs": self.pairs, "wins": self.wins,
-                "ties": self.ties, "losses": self.losses}
+        return {
+            "rate": self.rate,
+            "ci": [self.lo, self.hi],
+            "pairs": self.pairs,
+            "wins": self.wins,
+            "ties": self.ties,
+            "losses": self.losses,
+        }
 
 
 def paired_win_rate(a, b, *, level: float = LEVEL) -> WinRate:
@@ -134,7 +142,7 @@ def paired_win_rate(a, b, *, level: float = LEVEL) -> WinRate:
     ja, jb = _vector(a), _vector(b)
     if ja.shape != jb.shape:
         raise ValueError(f"paired costs need equal lengths, got {ja.size} and {jb.size}")
-    score = np.where(ja < jb, 1.0, np.where(ja == jb, 0.5, 0.0))     # inf == inf: both failed, a tie
+    score = np.where(ja < jb, 1.0, np.where(ja == jb, 0.5, 0.0))  # inf == inf: both failed, a tie
     n = score.size
     if not n:
         return WinRate(math.nan, math.nan, math.nan, 0, 0, 0, 0)
@@ -153,8 +161,12 @@ def paired_saving(a, b, *, level: float = LEVEL, n_boot: int = N_BOOT, seed: int
     keep = np.isfinite(ja) & np.isfinite(jb) & (jb > 0)
     s = 1.0 - ja[keep] / jb[keep]
     lo, hi = bootstrap_ci(s, "median", level=level, n_boot=n_boot, seed=seed)
-    return {"median": float(np.median(s)) if s.size else math.nan, "ci": [lo, hi], "pairs": int(s.size),
-            "excluded": int((~keep).sum())}
+    return {
+        "median": float(np.median(s)) if s.size else math.nan,
+        "ci": [lo, hi],
+        "pairs": int(s.size),
+        "excluded": int((~keep).sum()),
+    }
 
 
 def describe(values, failed, *, level: float = LEVEL, n_boot: int = N_BOOT, seed: int = 0) -> dict:
@@ -163,11 +175,19 @@ def describe(values, failed, *, level: float = LEVEL, n_boot: int = N_BOOT, seed
     j = _costs(values, failed)
     n, k = j.size, int(np.asarray(failed, dtype=bool).sum())
     q25, q50, q75 = quartiles(j)
-    return {"cells": n, "failed": k, "failure_rate": (k / n) if n else math.nan,
-            "failure_rate_ci": list(wilson_interval(k, n, level)),
-            "median": q50, "median_ci": list(bootstrap_ci(j, "median", level=level, n_boot=n_boot, seed=seed)),
-            "q25": q25, "q75": q75, "iqr": q75 - q25 if math.isfinite(q75) else math.inf,
-            "cvar90": cvar(j), "cvar90_ci": list(bootstrap_ci(j, "cvar", level=level, n_boot=n_boot, seed=seed))}
+    return {
+        "cells": n,
+        "failed": k,
+        "failure_rate": (k / n) if n else math.nan,
+        "failure_rate_ci": list(wilson_interval(k, n, level)),
+        "median": q50,
+        "median_ci": list(bootstrap_ci(j, "median", level=level, n_boot=n_boot, seed=seed)),
+        "q25": q25,
+        "q75": q75,
+        "iqr": q75 - q25 if math.isfinite(q75) else math.inf,
+        "cvar90": cvar(j),
+        "cvar90_ci": list(bootstrap_ci(j, "cvar", level=level, n_boot=n_boot, seed=seed)),
+    }
 
 
 def _costs(values, failed) -> np.ndarray:

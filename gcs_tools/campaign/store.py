@@ -5,6 +5,7 @@ file that cannot be read back whole (truncated, garbage, another key, a wrong di
 and the cell flown again; a killed writer's temp files are removed. Floats go through JSON's repr, which
 round-trips exactly: what is read back is bit for bit what the worker computed.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,7 +30,7 @@ def _scalar(name: str, v):
     """Metrics are flat scalars (the tidy table's columns); numpy scalars become Python ones."""
     if isinstance(v, (bool, str)) or v is None:
         return v
-    if hasattr(v, "item"):           # numpy scalar
+    if hasattr(v, "item"):  # numpy scalar
         v = v.item()
     if isinstance(v, (int, float)):
         return v
@@ -56,7 +57,7 @@ class CellStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.problems: list[str] = []
         self._reported: set[str] = set()
-        for stale in self.dir.glob(".*.tmp"):       # a killed writer's half file; the real one is intact
+        for stale in self.dir.glob(".*.tmp"):  # a killed writer's half file; the real one is intact
             try:
                 stale.unlink()
             except OSError:
@@ -83,8 +84,9 @@ class CellStore:
                 why = "not a cell entry"
             elif entry.get("key") != key or entry.get("cell") != dataclasses.asdict(cell):
                 why = "holds another cell"
-            elif not isinstance(entry.get("metrics"), dict) or entry.get("sha256") != _digest(entry["cell"],
-                                                                                              entry["metrics"]):
+            elif not isinstance(entry.get("metrics"), dict) or entry.get("sha256") != _digest(
+                entry["cell"], entry["metrics"]
+            ):
                 why = "its digest does not match its content"
             else:
                 clean_metrics(entry["metrics"])

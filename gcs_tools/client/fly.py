@@ -18,6 +18,7 @@ Clocks, each named where it is printed:
   the marks of the items reached.
 - **wall**: the ground station's own clock, for timeouts only.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,13 +34,13 @@ from .gcs_client import GcsClient, GcsError, GcsFailed, command_name
 
 NAV_ITEMS = {M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_DO_CHANGE_SPEED}
 ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED
-STALL_S = 15.0              # wall seconds without news (or with the vehicle's clock standing still)
-ITEM_TIMEOUT_S = 300.0      # simulated seconds on one item (plus its own hold time)
-PROGRESS_S = 10.0           # wall seconds between progress lines
+STALL_S = 15.0  # wall seconds without news (or with the vehicle's clock standing still)
+ITEM_TIMEOUT_S = 300.0  # simulated seconds on one item (plus its own hold time)
+PROGRESS_S = 10.0  # wall seconds between progress lines
 
 
-REFUSED_TEXT = "mission target refused"      # the vehicle's STATUSTEXT when a target cannot be flown
-CLEARED_TEXT = "Mission cleared"              # ... when its mission was cleared while flown
+REFUSED_TEXT = "mission target refused"  # the vehicle's STATUSTEXT when a target cannot be flown
+CLEARED_TEXT = "Mission cleared"  # ... when its mission was cleared while flown
 
 
 @dataclass
@@ -48,14 +49,21 @@ class FlightSummary:
     reached: list[dict] = field(default_factory=list)
     missing: list[int] = field(default_factory=list)
     final: dict = field(default_factory=dict)
-    failure: str | None = None                           # why the wait ended early (None: it did not)
-    flight_epoch_s: float | None = None                  # the vehicle's clock (s) when this flight began
+    failure: str | None = None  # why the wait ended early (None: it did not)
+    flight_epoch_s: float | None = None  # the vehicle's clock (s) when this flight began
 
     def as_dict(self) -> dict:
-        return {"reached": self.reached, "missing": self.missing, "final": self.final, "failure": self.failure,
-                "flight_epoch_s": self.flight_epoch_s,
-                "clocks": {"flight_time_s": "the vehicle's clock (time_boot_ms) since this flight began",
-                           "truth_time_s": "the plant's simulated time: the truth log's time_s"}}
+        return {
+            "reached": self.reached,
+            "missing": self.missing,
+            "final": self.final,
+            "failure": self.failure,
+            "flight_epoch_s": self.flight_epoch_s,
+            "clocks": {
+                "flight_time_s": "the vehicle's clock (time_boot_ms) since this flight began",
+                "truth_time_s": "the plant's simulated time: the truth log's time_s",
+            },
+        }
 
 
 class FlightInterrupted(KeyboardInterrupt):
@@ -88,30 +96,37 @@ class MissionWatch:
     ``time_boot_ms`` into the flight time (s since this flight began).
     """
 
-    def __init__(self, items: list[MissionItem], expected: list[int], *, stall_s: float = STALL_S,
-                 item_timeout_s: float = ITEM_TIMEOUT_S, clock=time.monotonic,
-                 flight_time=lambda time_boot_ms: time_boot_ms / 1000.0):
+    def __init__(
+        self,
+        items: list[MissionItem],
+        expected: list[int],
+        *,
+        stall_s: float = STALL_S,
+        item_timeout_s: float = ITEM_TIMEOUT_S,
+        clock=time.monotonic,
+        flight_time=lambda time_boot_ms: time_boot_ms / 1000.0,
+    ):
         self.flight_time = flight_time
         self.items = {it.seq: it for it in items}
         self.count = len(items)
         self.expected = list(expected)
         self.stall_s, self.item_timeout_s, self.clock = stall_s, item_timeout_s, clock
         now = clock()
-        self.since = now                 # when the watch began (arming)
-        self.heard = now                 # last message of any kind
-        self.started = False             # seen armed in AUTO
+        self.since = now  # when the watch began (arming)
+        self.heard = now  # last message of any kind
+        self.started = False  # seen armed in AUTO
         self.armed = self.mode = None
         self.vehicle_s: float | None = None
-        self.clock_moved = now           # wall time the vehicle's clock last advanced
+        self.clock_moved = now  # wall time the vehicle's clock last advanced
         self.current: int | None = None
         self.state: int | None = None
         self.airspeed_m_s = self.alt_m = None
         self.last_text = ""
-        self.done: set[int] = set()          # reached, with the vehicle time it happened
-        self.announced: set[int] = set()     # MISSION_ITEM_REACHED seen (its time may still be on the way)
+        self.done: set[int] = set()  # reached, with the vehicle time it happened
+        self.announced: set[int] = set()  # MISSION_ITEM_REACHED seen (its time may still be on the way)
         self._current_since_start = False
-        self.item_since_s: float | None = None   # vehicle time the current item began
-        self._wrong_count = 0                    # MISSION_CURRENTs in a row with another mission's size
+        self.item_since_s: float | None = None  # vehicle time the current item began
+        self._wrong_count = 0  # MISSION_CURRENTs in a row with another mission's size
         self._failure: str | None = None
 
     # --- input -------------------------------------------------------------------------
@@ -124,8 +139,11 @@ class MissionWatch:
             if self.armed and self.mode == MODES["AUTO"]:
                 self.started = True
             elif self.started and self._failure is None:
-                self._failure = (f"the vehicle disarmed{self._said()}" if not self.armed else
-                                 f"the vehicle left AUTO for {MODE_NAMES.get(self.mode, self.mode)}{self._said()}")
+                self._failure = (
+                    f"the vehicle disarmed{self._said()}"
+                    if not self.armed
+                    else f"the vehicle left AUTO for {MODE_NAMES.get(self.mode, self.mode)}{self._said()}"
+                )
         elif kind in ("ATTITUDE", "SYSTEM_TIME"):
             t = self.flight_time(msg.time_boot_ms)
             if self.vehicle_s is None or t > self.vehicle_s:
@@ -136,7 +154,7 @@ class MissionWatch:
             self._on_current(msg)
         elif kind == "VFR_HUD":
             self.airspeed_m_s, self.alt_m = msg.airspeed, msg.alt
-        elif kind == "STATUSTEXT" and not getattr(msg, "id", 0):      # a text in one piece (else: said())
+        elif kind == "STATUSTEXT" and not getattr(msg, "id", 0):  # a text in one piece (else: said())
             self.said(msg.text)
         elif kind == "MISSION_ITEM_REACHED":
             self.announced.add(msg.seq)
@@ -147,8 +165,10 @@ class MissionWatch:
         if self._failure is None and text.startswith(REFUSED_TEXT):
             self._failure = f"the vehicle refused a target of the mission: {text}"
         elif self._failure is None and text.startswith(CLEARED_TEXT):
-            self._failure = ("the vehicle's mission was cleared during the flight (not by this fly: another "
-                             f"ground station on its link?): {text!r}")
+            self._failure = (
+                "the vehicle's mission was cleared during the flight (not by this fly: another "
+                f"ground station on its link?): {text!r}"
+            )
 
     def _on_current(self, msg) -> None:
         if msg.seq != self.current and self.vehicle_s is not None:
@@ -158,19 +178,24 @@ class MissionWatch:
         # twice in a row: one late MISSION_CURRENT from before the upload is not a replaced mission
         self._wrong_count = self._wrong_count + 1 if total not in (0xFFFF, self.count) else 0
         if self._wrong_count >= 2 and self._failure is None:
-            self._failure = (f"the vehicle's mission was replaced during the flight: it holds {total} items, this "
-                             f"flight uploaded {self.count} (another ground station on its link?)")
+            self._failure = (
+                f"the vehicle's mission was replaced during the flight: it holds {total} items, this "
+                f"flight uploaded {self.count} (another ground station on its link?)"
+            )
         if not self.started or self._failure is not None:
             return
         first, self._current_since_start = not self._current_since_start, True
         unseen = [s for s in self.expected if s not in self.announced]
         skipped = [s for s in self.expected if s < msg.seq]
         if self.state == M.MISSION_STATE_COMPLETE and unseen:
-            self._failure = (f"the vehicle reports the mission complete, but items {unseen} were not reached"
-                             + (" (it did not restart the mission)" if first else ""))
+            self._failure = f"the vehicle reports the mission complete, but items {unseen} were not reached" + (
+                " (it did not restart the mission)" if first else ""
+            )
         elif first and skipped and all(s in unseen for s in skipped):
-            self._failure = (f"the vehicle began the mission at item {msg.seq}, not item {self.expected[0]}: "
-                             f"items {skipped} will not be flown")
+            self._failure = (
+                f"the vehicle began the mission at item {msg.seq}, not item {self.expected[0]}: "
+                f"items {skipped} will not be flown"
+            )
 
     def reached(self, seq: int, vehicle_s: float | None) -> None:
         self.done.add(seq)
@@ -198,20 +223,31 @@ class MissionWatch:
         if not self.started:
             if now - self.since >= self.stall_s:
                 mode = MODE_NAMES.get(self.mode, self.mode) if self.mode is not None else "unknown"
-                return (f"the vehicle did not fly the mission: not armed in AUTO {self.stall_s:g} s after arming "
-                        f"(mode {mode}, {'armed' if self.armed else 'disarmed'}){self._said()}")
+                return (
+                    f"the vehicle did not fly the mission: not armed in AUTO {self.stall_s:g} s after arming "
+                    f"(mode {mode}, {'armed' if self.armed else 'disarmed'}){self._said()}"
+                )
             return None
         if now - self.clock_moved >= self.stall_s:
-            return (f"the vehicle's clock has stood still for {self.stall_s:g} s: the plant is not stepping"
-                    f"{self._said()}")
+            return (
+                f"the vehicle's clock has stood still for {self.stall_s:g} s: the plant is not stepping{self._said()}"
+            )
         if self.vehicle_s is not None and self.item_since_s is not None and self.current is not None:
             it = self.items.get(self.current)
-            hold = it.param1 if it is not None and it.command in (M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_WAYPOINT) \
-                and math.isfinite(it.param1) and it.param1 > 0 else 0.0
+            hold = (
+                it.param1
+                if it is not None
+                and it.command in (M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_WAYPOINT)
+                and math.isfinite(it.param1)
+                and it.param1 > 0
+                else 0.0
+            )
             spent = self.vehicle_s - self.item_since_s
             if self.current in self.missing() and spent > self.item_timeout_s + hold:
-                return (f"{self._item_text()} not reached after {spent:.0f} s of flight time on it ("
-                        f"{self._where()}){self._said()}")
+                return (
+                    f"{self._item_text()} not reached after {spent:.0f} s of flight time on it ("
+                    f"{self._where()}){self._said()}"
+                )
         return None
 
     def _where(self) -> str:
@@ -228,9 +264,16 @@ class MissionWatch:
         return f"{doing}: {t}, {self._where()}; {len(self.done)} of {len(self.expected)} items reached"
 
 
-def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0, log=print, *,
-                progress_s: float = PROGRESS_S, stall_s: float = STALL_S,
-                item_timeout_s: float = ITEM_TIMEOUT_S) -> FlightSummary:
+def fly_mission(
+    g: GcsClient,
+    items: list[MissionItem],
+    timeout_s: float = 600.0,
+    log=print,
+    *,
+    progress_s: float = PROGRESS_S,
+    stall_s: float = STALL_S,
+    item_timeout_s: float = ITEM_TIMEOUT_S,
+) -> FlightSummary:
     """Upload, make item 1 current, AUTO, arm; wait for every item; ``summary.failure`` says why it stopped early.
 
     A refused upload raises :class:`GcsRefused` with the vehicle's reason; a vehicle lost during the
@@ -240,11 +283,11 @@ def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0
         raise GcsError(f"a mission to fly needs home (item 0) and at least one item; this one has {len(items)}")
     hb = g.last.get("HEARTBEAT")
     was_armed = hb is not None and bool(hb.base_mode & ARMED)
-    epoch = g.boot_time_s() if was_armed else None       # an armed vehicle's flight begins now
+    epoch = g.boot_time_s() if was_armed else None  # an armed vehicle's flight begins now
     g.mission_upload(items)
     log(f"uploaded {len(items)} items")
     g.reached.clear()
-    g.mission_set_current(1)           # from the start, whatever the vehicle flew before
+    g.mission_set_current(1)  # from the start, whatever the vehicle flew before
     g.set_mode("AUTO")
     armed_now = g.arm()
     if armed_now:
@@ -252,15 +295,20 @@ def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0
     elif epoch is None:
         epoch = g.boot_time_s()
     summary = FlightSummary(flight_epoch_s=epoch)
-    flight_time = lambda time_boot_ms: time_boot_ms / 1000.0 - epoch   # noqa: E731
-    watch = MissionWatch(items, [it.seq for it in items[1:] if it.command in NAV_ITEMS], stall_s=stall_s,
-                         item_timeout_s=item_timeout_s, flight_time=flight_time)
+    flight_time = lambda time_boot_ms: time_boot_ms / 1000.0 - epoch  # noqa: E731
+    watch = MissionWatch(
+        items,
+        [it.seq for it in items[1:] if it.command in NAV_ITEMS],
+        stall_s=stall_s,
+        item_timeout_s=item_timeout_s,
+        flight_time=flight_time,
+    )
     home_alt = None
-    try:                                   # from here the vehicle flies: Ctrl-C says so (FlightInterrupted)
+    try:  # from here the vehicle flies: Ctrl-C says so (FlightInterrupted)
         log("armed in AUTO" if armed_now else "flying in AUTO from item 1 (the vehicle was armed already)")
         home_alt = _home_alt_m(g)
         _wait(g, items, watch, summary, epoch, timeout_s, progress_s, log)
-    except GcsFailed as exc:               # lost before the wait began
+    except GcsFailed as exc:  # lost before the wait began
         summary.failure = str(exc)
     except KeyboardInterrupt:
         summary.missing = watch.missing()
@@ -269,13 +317,17 @@ def fly_mission(g: GcsClient, items: list[MissionItem], timeout_s: float = 600.0
     try:
         hud = g.recv("VFR_HUD", 3.0) or g.last.get("VFR_HUD")
     except GcsFailed:
-        hud = g.last.get("VFR_HUD")        # lost: the last values it sent
+        hud = g.last.get("VFR_HUD")  # lost: the last values it sent
     v_target, h_target = final_targets(items, home_alt)
     v_now, h_now = (hud.airspeed, hud.alt) if hud is not None else (math.nan, math.nan)
-    summary.final = {"airspeed_m_s": v_now, "alt_m": h_now,
-                     "airspeed_target_m_s": v_target, "alt_target_m": h_target,
-                     "airspeed_error_m_s": None if v_target is None else v_now - v_target,
-                     "alt_error_m": None if h_target is None else h_now - h_target}
+    summary.final = {
+        "airspeed_m_s": v_now,
+        "alt_m": h_now,
+        "airspeed_target_m_s": v_target,
+        "alt_target_m": h_target,
+        "airspeed_error_m_s": None if v_target is None else v_now - v_target,
+        "alt_error_m": None if h_target is None else h_now - h_target,
+    }
     return summary
 
 
@@ -288,8 +340,16 @@ def _home_alt_m(g: GcsClient) -> float:
     return home.altitude / 1000.0
 
 
-def _wait(g: GcsClient, items, watch: MissionWatch, summary: FlightSummary, epoch: float, timeout_s: float,
-          progress_s: float, log) -> None:
+def _wait(
+    g: GcsClient,
+    items,
+    watch: MissionWatch,
+    summary: FlightSummary,
+    epoch: float,
+    timeout_s: float,
+    progress_s: float,
+    log,
+) -> None:
     """Until every item is reached or the watch names why the flight cannot complete (``summary.failure``)."""
     wall0 = time.monotonic()
     deadline = wall0 + timeout_s
@@ -298,17 +358,19 @@ def _wait(g: GcsClient, items, watch: MissionWatch, summary: FlightSummary, epoc
     while watch.missing():
         now = time.monotonic()
         if now >= deadline:
-            summary.failure = (f"flight timeout: {timeout_s:g} s wall with items {watch.missing()} not reached "
-                               f"({watch.progress_line()})")
+            summary.failure = (
+                f"flight timeout: {timeout_s:g} s wall with items {watch.missing()} not reached "
+                f"({watch.progress_line()})"
+            )
             break
         try:
             msg = g.recv(None, min(0.5, deadline - now))
-        except GcsFailed as exc:       # the vehicle was lost: say so with what was flown
+        except GcsFailed as exc:  # the vehicle was lost: say so with what was flown
             summary.failure = str(exc)
             break
         if msg is not None and msg.get_type() != "STATUSTEXT":
             watch.feed(msg)
-        while texts < len(g.statustexts):          # whole texts: a long one comes in 50-byte chunks
+        while texts < len(g.statustexts):  # whole texts: a long one comes in 50-byte chunks
             watch.said(g.statustexts[texts])
             texts += 1
         while cursor < len(g.reached) and g.reached[cursor].boot_s is not None:
@@ -332,8 +394,14 @@ def _wait(g: GcsClient, items, watch: MissionWatch, summary: FlightSummary, epoc
             next_progress = time.monotonic() + progress_s
 
 
-def mission_targets(items: list[MissionItem], reached: list[dict], home_alt_m: float, start_s: float = 0.0,
-                    end_s: float | None = None, clock: str = "truth_time_s") -> dict[str, tuple[list[float], list[float]]]:
+def mission_targets(
+    items: list[MissionItem],
+    reached: list[dict],
+    home_alt_m: float,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    clock: str = "truth_time_s",
+) -> dict[str, tuple[list[float], list[float]]]:
     """The airspeed and altitude targets a mission flew, as steps (times, values) for the plots.
 
     Item k is entered when the item before it was reached (the first at
@@ -359,7 +427,7 @@ def mission_targets(items: list[MissionItem], reached: list[dict], home_alt_m: f
             entered = times.get(it.seq)
     end = max(times.values(), default=start_s) if end_s is None else end_s
     for t, values in ((v_t, v), (h_t, h)):
-        if values:                      # hold the last target to the end of the flight
+        if values:  # hold the last target to the end of the flight
             t.append(max(end, t[-1]))
             values.append(values[-1])
     return {"V_m_s": (v_t, v), "alt_m": (h_t, h)}

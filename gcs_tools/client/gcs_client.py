@@ -21,6 +21,7 @@ It never reports what did not happen:
   the vehicle's datagrams and speak with this one's address; here the port
   is bound exclusively and a second client fails to open it.
 """
+
 from __future__ import annotations
 
 import errno
@@ -33,16 +34,16 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from morph_core.signing import clock_ticks
 from morph_core.errors import MorphError
 from morph_core.gcs_wire import MODES, SIM_TIME_NAME, StatustextAssembler
 from morph_core.mission_item import MissionItem
+from morph_core.signing import clock_ticks
 
 M = mavlink
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = M.MAV_COMP_ID_MISSIONPLANNER
-LOST_AFTER_S = 2.0          # nothing at all from the vehicle this long (it streams ~40 messages/s): lost
-HEARTBEAT_LOST_S = 3.0      # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost, whatever else comes
+LOST_AFTER_S = 2.0  # nothing at all from the vehicle this long (it streams ~40 messages/s): lost
+HEARTBEAT_LOST_S = 3.0  # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost, whatever else comes
 SIGNING_HINT = "the vehicle signs its frames: give --signing-key FILE"
 EXIT_REFUSED = 1
 
@@ -95,12 +96,21 @@ def open_connection(url: str):
         # retries=0: a refused TCP connection is reported at once, not after pymavlink's sleeps
         extra = {"retries": 0} if scheme == "tcp" else {}
         # a udpin connection is made on a free port, then given the exclusive socket
-        conn = mavutil.mavlink_connection(f"udpin:{host}:0" if own is not None else url,
-                                          source_system=GCS_SYSTEM_ID, source_component=GCS_COMPONENT_ID,
-                                          dialect="ardupilotmega", autoreconnect=True, **extra)
+        conn = mavutil.mavlink_connection(
+            f"udpin:{host}:0" if own is not None else url,
+            source_system=GCS_SYSTEM_ID,
+            source_component=GCS_COMPONENT_ID,
+            dialect="ardupilotmega",
+            autoreconnect=True,
+            **extra,
+        )
     except OSError as exc:
-        hint = (" (another ground station holds it: close it, or take a free port with udpin:127.0.0.1:0 "
-                "and --gcs on the autopilot)" if exc.errno == errno.EADDRINUSE else "")
+        hint = (
+            " (another ground station holds it: close it, or take a free port with udpin:127.0.0.1:0 "
+            "and --gcs on the autopilot)"
+            if exc.errno == errno.EADDRINUSE
+            else ""
+        )
         raise GcsError(f"cannot open {url}: {exc.strerror or exc}{hint}") from None
     except (ValueError, OverflowError) as exc:
         raise GcsError(f"cannot open {url}: {exc}") from None
@@ -148,8 +158,16 @@ class ParamValue:
 
 
 class GcsClient:
-    def __init__(self, url: str, *, target_system: int | None = 1, target_component: int = 1,
-                 timeout_s: float = 5.0, signing_key: bytes | None = None, lost_after_s: float | None = None):
+    def __init__(
+        self,
+        url: str,
+        *,
+        target_system: int | None = 1,
+        target_component: int = 1,
+        timeout_s: float = 5.0,
+        signing_key: bytes | None = None,
+        lost_after_s: float | None = None,
+    ):
         """``target_system`` None: the first vehicle whose heartbeat arrives (see :meth:`wait_heartbeat`);
         ``signing_key``: sign every frame and take only frames signed with it (see :meth:`sign_with`);
         ``lost_after_s``: once a heartbeat was heard, raise :class:`VehicleLost` from any wait when the
@@ -165,17 +183,17 @@ class GcsClient:
         self.ts, self.tc = target_system, target_component
         self.timeout_s = timeout_s
         self._next_heartbeat = 0.0
-        self.statustexts: list[str] = []          # whole texts (chunked STATUSTEXTs put back together)
+        self.statustexts: list[str] = []  # whole texts (chunked STATUSTEXTs put back together)
         self._chunks = StatustextAssembler()
         self._text_cursor = 0
-        self.reached: list[Reached] = []          # every MISSION_ITEM_REACHED seen, with its clocks
+        self.reached: list[Reached] = []  # every MISSION_ITEM_REACHED seen, with its clocks
         # the vehicle's time_boot_ms (s) when this client last armed it (see arm); None: not armed by us
         self.armed_boot_s: float | None = None
         self.last: dict[str, object] = {}
         self.lost_after_s = lost_after_s
-        self.heard_s: float | None = None         # monotonic time of the vehicle's last message (None: never)
-        self.heartbeat_s: float | None = None     # ... and of its last HEARTBEAT
-        self.vehicle_signs = False                # a frame of the vehicle carried a signature
+        self.heard_s: float | None = None  # monotonic time of the vehicle's last message (None: never)
+        self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
+        self.vehicle_signs = False  # a frame of the vehicle carried a signature
 
     def sign_with(self, key: bytes | None, accept_unsigned: bool = False) -> None:
         """Sign every frame with ``key`` from now on and take only frames signed with it (and, with
@@ -183,9 +201,13 @@ class GcsClient:
         if key is None:
             self.conn.disable_signing()
             return
-        self.conn.setup_signing(key, sign_outgoing=True, initial_timestamp=clock_ticks(),
-                                allow_unsigned_callback=(lambda mav, msg_id: True) if accept_unsigned else None,
-                                link_id=secrets.randbelow(256))   # two ground stations rarely share a stream
+        self.conn.setup_signing(
+            key,
+            sign_outgoing=True,
+            initial_timestamp=clock_ticks(),
+            allow_unsigned_callback=(lambda mav, msg_id: True) if accept_unsigned else None,
+            link_id=secrets.randbelow(256),
+        )  # two ground stations rarely share a stream
 
     @property
     def signing_key(self) -> bytes | None:
@@ -194,7 +216,7 @@ class GcsClient:
     def close(self) -> None:
         self.conn.close()
 
-    def __enter__(self) -> "GcsClient":
+    def __enter__(self) -> GcsClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -226,7 +248,7 @@ class GcsClient:
                 return None
             msg = self.conn.recv_match(blocking=True, timeout=min(remaining, 0.2))
             if msg is None:
-                self.check_alive()       # judged only with nothing waiting: queued frames are read first
+                self.check_alive()  # judged only with nothing waiting: queued frames are read first
                 continue
             if msg.get_type() == "BAD_DATA":
                 continue
@@ -271,8 +293,11 @@ class GcsClient:
         silent, no_beat = now - self.heard_s, now - self.heartbeat_s
         if silent >= self.lost_after_s or no_beat >= HEARTBEAT_LOST_S:
             who = f"system {self.ts}" if self.ts is not None else "the vehicle"
-            why = (f"nothing heard from {who} for {silent:.1f} s" if silent >= self.lost_after_s
-                   else f"no heartbeat from {who} for {no_beat:.1f} s")
+            why = (
+                f"nothing heard from {who} for {silent:.1f} s"
+                if silent >= self.lost_after_s
+                else f"no heartbeat from {who} for {no_beat:.1f} s"
+            )
             raise VehicleLost(f"vehicle lost: {why} (wall clock)")
 
     def wall_since_heard_s(self) -> float | None:
@@ -302,15 +327,16 @@ class GcsClient:
     def wait_heartbeat(self, timeout_s: float = 10.0):
         """The vehicle's next HEARTBEAT; without a target system, the first vehicle heard becomes it."""
         if self.ts is None:
-            hb = self.recv("HEARTBEAT", timeout_s, cond=lambda m: m.type != M.MAV_TYPE_GCS
-                           and m.get_srcComponent() == self.tc)
+            hb = self.recv(
+                "HEARTBEAT", timeout_s, cond=lambda m: m.type != M.MAV_TYPE_GCS and m.get_srcComponent() == self.tc
+            )
             if hb is not None:
                 self.ts = hb.get_srcSystem()
         else:
             hb = self.recv("HEARTBEAT", timeout_s)
         if hb is None:
             raise GcsError(self._no_heartbeat(timeout_s))
-        self._next_heartbeat = 0.0   # a listening socket knows the vehicle now: announce ourselves
+        self._next_heartbeat = 0.0  # a listening socket knows the vehicle now: announce ourselves
         self._beat()
         return hb
 
@@ -319,16 +345,22 @@ class GcsClient:
         who = "a vehicle" if self.ts is None else f"system {self.ts}"
         signing = self.mav.signing
         if self.signing_key is not None and signing.badsig_count:
-            return (f"no heartbeat from {who} within {timeout_s:g} s: its frames are signed with another key "
-                    f"than --signing-key gives ({signing.badsig_count} refused)")
+            return (
+                f"no heartbeat from {who} within {timeout_s:g} s: its frames are signed with another key "
+                f"than --signing-key gives ({signing.badsig_count} refused)"
+            )
         if self.signing_key is not None and signing.reject_count:
-            return (f"no heartbeat from {who} within {timeout_s:g} s: its frames are not signed "
-                    f"({signing.reject_count} refused); drop --signing-key, or set the key on the vehicle "
-                    f"(morph-gcs signing setup)")
+            return (
+                f"no heartbeat from {who} within {timeout_s:g} s: its frames are not signed "
+                f"({signing.reject_count} refused); drop --signing-key, or set the key on the vehicle "
+                f"(morph-gcs signing setup)"
+            )
         others = sorted(self._other_systems())
         if others:
-            return (f"no heartbeat from {who} within {timeout_s:g} s; heard vehicles: "
-                    f"{', '.join(f'system {n}' for n in others)} (--sysid N picks one)")
+            return (
+                f"no heartbeat from {who} within {timeout_s:g} s; heard vehicles: "
+                f"{', '.join(f'system {n}' for n in others)} (--sysid N picks one)"
+            )
         return f"no heartbeat from {who} within {timeout_s:g} s"
 
     def _other_systems(self) -> set[int]:
@@ -340,9 +372,13 @@ class GcsClient:
                 break
             if msg.type != M.MAV_TYPE_GCS:
                 seen.add(msg.get_srcSystem())
-        return seen | {sysid for sysid, hb in self.conn.sysid_state.items()
-                       if sysid not in (self.ts, GCS_SYSTEM_ID, 0) and "HEARTBEAT" in hb.messages
-                       and hb.messages["HEARTBEAT"].type != M.MAV_TYPE_GCS}
+        return seen | {
+            sysid
+            for sysid, hb in self.conn.sysid_state.items()
+            if sysid not in (self.ts, GCS_SYSTEM_ID, 0)
+            and "HEARTBEAT" in hb.messages
+            and hb.messages["HEARTBEAT"].type != M.MAV_TYPE_GCS
+        }
 
     def _may_request(self) -> None:
         """Before sending a request: a signing vehicle refuses an unsigned one, so say so instead of waiting."""
@@ -359,8 +395,10 @@ class GcsClient:
             ack = self.recv("COMMAND_ACK", timeout_s, cond=lambda m: m.command == command)
             if ack is not None:
                 return ack.result
-        raise GcsFailed(f"no COMMAND_ACK for {command_name(command)} from the vehicle (it answers every "
-                        f"command: is the link one way?)")
+        raise GcsFailed(
+            f"no COMMAND_ACK for {command_name(command)} from the vehicle (it answers every "
+            f"command: is the link one way?)"
+        )
 
     def _require(self, result: int, what: str, texts_before: int, hint: str = "") -> None:
         """Raise :class:`GcsRefused` unless ``result`` is ACCEPTED, with the vehicle's reason (its STATUSTEXT
@@ -376,8 +414,12 @@ class GcsClient:
         :attr:`armed_boot_s` (the clock :meth:`flight_time_s` counts from)."""
         before, hb, n = self.last.get("SYSTEM_TIME"), self.last.get("HEARTBEAT"), len(self.statustexts)
         was_armed = hb is not None and bool(hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-        self._require(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0), "arm", n,
-                      "" if force else " (--force skips the pre-arm checks)")
+        self._require(
+            self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0),
+            "arm",
+            n,
+            "" if force else " (--force skips the pre-arm checks)",
+        )
         if was_armed:
             return False
         st = self.last.get("SYSTEM_TIME")
@@ -420,8 +462,9 @@ class GcsClient:
         if name not in MODES:
             raise GcsError(f"unknown mode {name!r}; modes: {', '.join(MODES)}")
         n = len(self.statustexts)
-        self._require(self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name]),
-                      f"mode {name}", n)
+        self._require(
+            self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name]), f"mode {name}", n
+        )
 
     # --- parameters ------------------------------------------------------------
     @staticmethod
@@ -488,17 +531,19 @@ class GcsClient:
                 if last_sent < 0:
                     self.mav.mission_count_send(self.ts, self.tc, n, M.MAV_MISSION_TYPE_MISSION)
                 elif last_sent == n - 1:
-                    self._send_item(items[last_sent], False)   # the ACK may be lost: offer the last again
+                    self._send_item(items[last_sent], False)  # the ACK may be lost: offer the last again
                 continue
             if msg.get_type() == "MISSION_ACK":
                 if msg.type == M.MAV_MISSION_ACCEPTED and (last_sent == n - 1 or n == 0):
                     return
                 if msg.type != M.MAV_MISSION_ACCEPTED:
                     result = M.enums["MAV_MISSION_RESULT"].get(msg.type)
-                    self.recv("STATUSTEXT", 0.2)        # its reason, if the two crossed on the way
+                    self.recv("STATUSTEXT", 0.2)  # its reason, if the two crossed on the way
                     said = [t for t in self.statustexts[texts_before:] if t.startswith("Mission")]
-                    raise GcsRefused(f"mission upload refused: {result.name if result else msg.type}"
-                                     + (f" ({said[-1]})" if said else ""))
+                    raise GcsRefused(
+                        f"mission upload refused: {result.name if result else msg.type}"
+                        + (f" ({said[-1]})" if said else "")
+                    )
                 continue
             if 0 <= msg.seq < n:
                 self._send_item(items[msg.seq], msg.get_type() == "MISSION_REQUEST")
@@ -508,13 +553,41 @@ class GcsClient:
     def _send_item(self, it: MissionItem, legacy: bool) -> None:
         if legacy:
             x, y = it.float_position()
-            self.mav.mission_item_send(self.ts, self.tc, it.seq, it.frame, it.command, it.current,
-                                       it.autocontinue, it.param1, it.param2, it.param3, it.param4, x, y, it.z,
-                                       M.MAV_MISSION_TYPE_MISSION)
+            self.mav.mission_item_send(
+                self.ts,
+                self.tc,
+                it.seq,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                x,
+                y,
+                it.z,
+                M.MAV_MISSION_TYPE_MISSION,
+            )
         else:
-            self.mav.mission_item_int_send(self.ts, self.tc, it.seq, it.frame, it.command, it.current,
-                                           it.autocontinue, it.param1, it.param2, it.param3, it.param4,
-                                           it.x, it.y, it.z, M.MAV_MISSION_TYPE_MISSION)
+            self.mav.mission_item_int_send(
+                self.ts,
+                self.tc,
+                it.seq,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x,
+                it.y,
+                it.z,
+                M.MAV_MISSION_TYPE_MISSION,
+            )
 
     def mission_download(self, timeout_s: float = 30.0) -> list[MissionItem]:
         self._may_request()
@@ -535,8 +608,20 @@ class GcsClient:
                 self.mav.mission_request_int_send(self.ts, self.tc, seq, M.MAV_MISSION_TYPE_MISSION)
                 msg = self.recv("MISSION_ITEM_INT", 1.5, cond=lambda m, s=seq: m.seq == s)
                 if msg is not None:
-                    items[seq] = MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
-                                             msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+                    items[seq] = MissionItem(
+                        msg.seq,
+                        msg.frame,
+                        msg.command,
+                        msg.current,
+                        msg.autocontinue,
+                        msg.param1,
+                        msg.param2,
+                        msg.param3,
+                        msg.param4,
+                        msg.x,
+                        msg.y,
+                        msg.z,
+                    )
         self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
         return items
 

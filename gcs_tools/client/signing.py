@@ -13,15 +13,24 @@ other command signs with).
 - ``status``: whether the vehicle's heartbeats are unsigned, signed with the
   given key, or signed with another one.
 """
+
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
-from autopilot.gcs.signing import SIGNING_FILE, Signing        # the vehicle's state file, which this edits
+from autopilot.gcs.signing import SIGNING_FILE, Signing  # the vehicle's state file, which this edits
 from morph_core.errors import MorphError
-from morph_core.signing import (SigningError, clock_ticks, key_from_passphrase, key_id, new_key, read_key_file,
-                                signature_ok, write_key_file)
+from morph_core.signing import (
+    SigningError,
+    clock_ticks,
+    key_from_passphrase,
+    key_id,
+    new_key,
+    read_key_file,
+    signature_ok,
+    write_key_file,
+)
 
 from .commands import vehicle_url
 from .gcs_client import GcsClient, GcsError
@@ -76,14 +85,16 @@ def setup_over_link(url: str, key: bytes, timeout_s: float, sysid: int | None = 
         for _ in range(_SETUP_TRIES):
             g.sign_with(None)
             g.mav.setup_signing_send(g.ts, g.tc, list(key), clock_ticks())
-            g.sign_with(key, accept_unsigned=True)        # the vehicle's own refusal comes unsigned
+            g.sign_with(key, accept_unsigned=True)  # the vehicle's own refusal comes unsigned
             if _heartbeat_kind(g, key, "signed with this key", min(timeout_s, 2.5)) == "signed with this key":
                 return
             if _refusal(g):
                 break
     reason = _refusal(g) or "no heartbeat signed with the key came back"
-    raise GcsError(f"the vehicle did not take the key: {reason} (SETUP_SIGNING is accepted only on a link the "
-                   f"autopilot opened with --secure-gcs; or use --state-dir with the vehicle stopped)")
+    raise GcsError(
+        f"the vehicle did not take the key: {reason} (SETUP_SIGNING is accepted only on a link the "
+        f"autopilot opened with --secure-gcs; or use --state-dir with the vehicle stopped)"
+    )
 
 
 def remove_over_link(url: str, key: bytes | None, timeout_s: float, sysid: int | None = 1) -> None:
@@ -97,8 +108,9 @@ def remove_over_link(url: str, key: bytes | None, timeout_s: float, sysid: int |
                 return
             if _refusal(g):
                 break
-    raise GcsError(f"the vehicle still signs: {_refusal(g) or 'no unsigned heartbeat came'} (remove it over a "
-                   f"--secure-gcs link)")
+    raise GcsError(
+        f"the vehicle still signs: {_refusal(g) or 'no unsigned heartbeat came'} (remove it over a --secure-gcs link)"
+    )
 
 
 def _setup(args) -> int:
@@ -113,8 +125,10 @@ def _setup(args) -> int:
         url = vehicle_url(args.connect, args.sysid)
         setup_over_link(url, key, args.timeout, args.sysid)
         print(f"vehicle: signs with key {key_id(key)} (set over {url})")
-    print(f"sign from the ground with: morph-gcs --signing-key {args.key_file} ..."
-          + (f"; MAVProxy: signing key {args.passphrase}" if args.passphrase else ""))
+    print(
+        f"sign from the ground with: morph-gcs --signing-key {args.key_file} ..."
+        + (f"; MAVProxy: signing key {args.passphrase}" if args.passphrase else "")
+    )
     return 0
 
 
@@ -141,23 +155,36 @@ def _status(args) -> int:
 
 
 def add_commands(sub, vehicle) -> None:
-    s = sub.add_parser("signing", parents=[vehicle],
-                       help="MAVLink 2 signing: setup | remove | status, with the key of --signing-key FILE")
-    s.add_argument("action", choices=["setup", "remove", "status"],
-                   help="setup: the key on both ends; remove: signing off on the vehicle (a secure link); "
-                        "status: how the vehicle's heartbeats are signed")
-    s.add_argument("--passphrase", default=None,
-                   help="setup: derive the key as SHA-256 of this (MAVProxy's `signing key PASSPHRASE` gives the "
-                        "same); default: 32 random bytes")
-    s.add_argument("--state-dir", default=None,
-                   help="write the vehicle's end into this autopilot state directory instead of sending it "
-                        "(the vehicle stopped)")
+    s = sub.add_parser(
+        "signing",
+        parents=[vehicle],
+        help="MAVLink 2 signing: setup | remove | status, with the key of --signing-key FILE",
+    )
+    s.add_argument(
+        "action",
+        choices=["setup", "remove", "status"],
+        help="setup: the key on both ends; remove: signing off on the vehicle (a secure link); "
+        "status: how the vehicle's heartbeats are signed",
+    )
+    s.add_argument(
+        "--passphrase",
+        default=None,
+        help="setup: derive the key as SHA-256 of this (MAVProxy's `signing key PASSPHRASE` gives the "
+        "same); default: 32 random bytes",
+    )
+    s.add_argument(
+        "--state-dir",
+        default=None,
+        help="write the vehicle's end into this autopilot state directory instead of sending it (the vehicle stopped)",
+    )
     s.set_defaults(func=_dispatch)
 
 
 def _dispatch(args) -> int:
-    args.key_file = getattr(args, "signing_key", None)     # --signing-key FILE, before or after the subcommand
+    args.key_file = getattr(args, "signing_key", None)  # --signing-key FILE, before or after the subcommand
     if args.action == "setup" and not args.key_file:
-        raise MorphError("signing setup needs --signing-key FILE (where the ground's key is, or is to be written; "
-                         "setup makes it, mode 0600, if missing)")
+        raise MorphError(
+            "signing setup needs --signing-key FILE (where the ground's key is, or is to be written; "
+            "setup makes it, mode 0600, if missing)"
+        )
     return {"setup": _setup, "remove": _remove, "status": _status}[args.action](args)

@@ -15,6 +15,7 @@ plant says happened and what the ground station heard.
   zero-order hold, which is what a ground station display shows at that
   instant.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,14 +29,31 @@ from morph_core.errors import MorphError
 from morph_core.gcs_wire import pwm_to_elevator, pwm_to_span, pwm_to_throttle
 from sitl_plant.recorder import load_truth_log
 
-FLIGHT_COLUMNS = ("time_s", "V_m_s", "alpha_rad", "theta_rad", "q_rad_s", "alt_m",
-                  "elevator_rad", "throttle_pct", "span")
+FLIGHT_COLUMNS = (
+    "time_s",
+    "V_m_s",
+    "alpha_rad",
+    "theta_rad",
+    "q_rad_s",
+    "alt_m",
+    "elevator_rad",
+    "throttle_pct",
+    "span",
+)
 # The messages read, and how many values each gives (see _values).
-_MESSAGE_WIDTHS = {"ATTITUDE": 3, "VFR_HUD": 1, "GLOBAL_POSITION_INT": 2, "AOA_SSA": 2,
-                   "SERVO_OUTPUT_RAW": 3, "HEARTBEAT": 1, "MISSION_ITEM_REACHED": 1, "SYSTEM_TIME": 1,
-                   "COMMAND_ACK": 2}
-_ARMED = 128          # MAV_MODE_FLAG_SAFETY_ARMED
-_ARM_DISARM = 400     # MAV_CMD_COMPONENT_ARM_DISARM
+_MESSAGE_WIDTHS = {
+    "ATTITUDE": 3,
+    "VFR_HUD": 1,
+    "GLOBAL_POSITION_INT": 2,
+    "AOA_SSA": 2,
+    "SERVO_OUTPUT_RAW": 3,
+    "HEARTBEAT": 1,
+    "MISSION_ITEM_REACHED": 1,
+    "SYSTEM_TIME": 1,
+    "COMMAND_ACK": 2,
+}
+_ARMED = 128  # MAV_MODE_FLAG_SAFETY_ARMED
+_ARM_DISARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM
 _MESSAGE_TYPES = tuple(_MESSAGE_WIDTHS)
 # Suffixes pymavlink would hand to a DataFlash reader instead of the tlog reader.
 _DATAFLASH_SUFFIXES = (".bin", ".px4log")
@@ -59,9 +77,9 @@ def _values(msg) -> tuple[float, ...]:
     if kind == "VFR_HUD":
         return (msg.airspeed,)
     if kind == "GLOBAL_POSITION_INT":
-        return (msg.alt / 1000.0, msg.time_boot_ms / 1000.0)   # mm AMSL -> m; its vehicle time
+        return (msg.alt / 1000.0, msg.time_boot_ms / 1000.0)  # mm AMSL -> m; its vehicle time
     if kind == "AOA_SSA":
-        return (math.radians(msg.AOA), msg.time_usec / 1e6)    # degrees -> rad; its vehicle time
+        return (math.radians(msg.AOA), msg.time_usec / 1e6)  # degrees -> rad; its vehicle time
     if kind == "HEARTBEAT":
         return (1.0 if msg.base_mode & _ARMED else 0.0,)
     if kind == "MISSION_ITEM_REACHED":
@@ -70,20 +88,26 @@ def _values(msg) -> tuple[float, ...]:
         return (msg.time_boot_ms / 1000.0,)
     if kind == "COMMAND_ACK":
         return (float(msg.command), float(msg.result))
-    return (_pwm(pwm_to_elevator, msg.servo2_raw), _pwm(pwm_to_throttle, msg.servo3_raw),
-            _pwm(pwm_to_span, msg.servo5_raw))
+    return (
+        _pwm(pwm_to_elevator, msg.servo2_raw),
+        _pwm(pwm_to_throttle, msg.servo3_raw),
+        _pwm(pwm_to_span, msg.servo5_raw),
+    )
 
 
 def _read(path: Path) -> dict[str, list[tuple]]:
     """(timestamp_s, sysid, values) per message type, in file order."""
     name = str(path)
     if path.suffix.lower() in _DATAFLASH_SUFFIXES:
-        raise LogError(f"{path} looks like a DataFlash log (on-board {path.suffix}), not a "
-                       "MAVLink telemetry log; give the ground station's .tlog")
+        raise LogError(
+            f"{path} looks like a DataFlash log (on-board {path.suffix}), not a "
+            "MAVLink telemetry log; give the ground station's .tlog"
+        )
     if ":" in name and path.suffix.lower() not in (".tlog", ".mavlink", ".raw", ".log"):
         # pymavlink would take "host:port"-like names for a UDP address.
-        raise LogError(f"{path}: a ':' in the name makes pymavlink treat it as a network "
-                       "address; rename the file to end in .tlog")
+        raise LogError(
+            f"{path}: a ':' in the name makes pymavlink treat it as a network address; rename the file to end in .tlog"
+        )
     conn = mavutil.mavlink_connection(name, dialect="ardupilotmega")
     try:
         if not isinstance(conn, mavutil.mavlogfile):
@@ -128,8 +152,10 @@ def _samples(path: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], int]
     except OSError as e:
         raise LogError(f"cannot read telemetry log {path}: {e.strerror or e}") from e
     if not samples["ATTITUDE"]:
-        raise LogError(f"{path} has no ATTITUDE messages: it is not a MAVLink telemetry log "
-                       "(.tlog), or the vehicle did not stream ATTITUDE (SR*_EXTRA1 rate 0)")
+        raise LogError(
+            f"{path} has no ATTITUDE messages: it is not a MAVLink telemetry log "
+            "(.tlog), or the vehicle did not stream ATTITUDE (SR*_EXTRA1 rate 0)"
+        )
     sysid = samples["ATTITUDE"][0][1]
     series = {}
     for kind, rows in samples.items():
@@ -203,7 +229,7 @@ def load_tlog_columns(path: str | Path) -> dict[str, np.ndarray]:
         return _hold(t, v[:, col], t_att)
 
     t_srv, srv = series["SERVO_OUTPUT_RAW"]
-    if series["HEARTBEAT"][0].size:               # blank what was sent while disarmed, then hold
+    if series["HEARTBEAT"][0].size:  # blank what was sent while disarmed, then hold
         srv = srv.copy()
         srv[~_armed_at(series, t_srv)] = np.nan
     servos = [_hold(t_srv, srv[:, k], t_att) for k in range(3)]
@@ -228,6 +254,7 @@ def load_tlog_series(path: str | Path):
     Each quantity keeps its own samples (see the module's docstring); the servo samples sent while
     disarmed are left out (idle outputs are not flight data)."""
     from ..plots import VEHICLE_CLOCK, FlightSeries
+
     series, _ = _samples(Path(path))
     epoch = _arm_epoch_s(series)
     t_att, att = series["ATTITUDE"]
@@ -250,7 +277,7 @@ def load_tlog_series(path: str | Path):
     keep = _armed_at(series, t) if series["HEARTBEAT"][0].size else np.ones(t.shape, bool)
     for k, key in enumerate(("elevator_rad", "throttle_pct", "span")):
         out[key] = (at_arrival(t[keep]) - epoch, v[keep, k])
-    for key, (tt, vv) in out.items():                  # in time order (streams interleave in a tlog)
+    for key, (tt, vv) in out.items():  # in time order (streams interleave in a tlog)
         order = np.argsort(tt, kind="stable")
         out[key] = (tt[order], vv[order])
     return FlightSeries(out, VEHICLE_CLOCK)
@@ -287,13 +314,13 @@ def marks_from_summary(path: str | Path) -> list[tuple[float, str]]:
     except OSError as e:
         raise LogError(f"cannot read summary {path}: {e.strerror or e}") from None
     except (ValueError, KeyError, TypeError, AttributeError):
-        raise LogError(f"{path} is not a fly --json summary (needs a \"reached\" list of seq and "
-                       "truth_time_s)") from None
+        raise LogError(f'{path} is not a fly --json summary (needs a "reached" list of seq and truth_time_s)') from None
 
 
 def load_flight_series(path: str | Path):
     """What ``morph-gcs plot`` draws: a .tlog on the vehicle's clock, a truth log on its own (truth time)."""
     from ..plots import TRUTH_CLOCK, FlightSeries
+
     path = Path(path)
     if path.suffix.lower() == ".tlog":
         return load_tlog_series(path)
@@ -313,11 +340,12 @@ def load_flight_columns(path: str | Path) -> dict[str, np.ndarray]:
             cols = load_truth_log(path)
         except OSError as e:
             raise LogError(f"cannot read truth log {path}: {e.strerror or e}") from None
-        except Exception as e:     # numpy's CSV and npz readers raise many kinds on a file that is not one
+        except Exception as e:  # numpy's CSV and npz readers raise many kinds on a file that is not one
             raise LogError(f"{path} is not a plant truth log ({type(e).__name__}: {e})") from None
         lengths = {len(v) for v in cols.values()}
         if len(lengths) != 1 or lengths == {0} or not all(np.issubdtype(v.dtype, np.number) for v in cols.values()):
             raise LogError(f"{path} is not a plant truth log (no rows, or columns of unequal length)")
         return cols
-    raise LogError(f"{path}: unknown log type {path.suffix!r}; give a telemetry log (.tlog) "
-                   "or a plant truth log (.csv or .npz)")
+    raise LogError(
+        f"{path}: unknown log type {path.suffix!r}; give a telemetry log (.tlog) or a plant truth log (.csv or .npz)"
+    )

@@ -7,15 +7,29 @@
 
 The names below are imported on first use, so ``morph-gcs`` does not pay for them at start.
 """
+
 from __future__ import annotations
 
 from importlib import import_module
 
-_WHERE = {"plant_airframe": "airframes", "CONTROLLER_ROWS": "controllers", "controller_rows": "controllers",
-          "FlightResult": "flight", "fly": "flight", "mission_items": "flight", "METRIC_KEYS": "metrics",
-          "extract": "metrics", "Scenario": "scenario", "ScenarioError": "scenario", "TargetStep": "scenario",
-          "WindSpec": "scenario", "load_scenario": "suites", "load_suite": "suites",
-          "shipped_scenarios": "suites", "shipped_suites": "suites"}
+_WHERE = {
+    "plant_airframe": "airframes",
+    "CONTROLLER_ROWS": "controllers",
+    "controller_rows": "controllers",
+    "FlightResult": "flight",
+    "fly": "flight",
+    "mission_items": "flight",
+    "METRIC_KEYS": "metrics",
+    "extract": "metrics",
+    "Scenario": "scenario",
+    "ScenarioError": "scenario",
+    "TargetStep": "scenario",
+    "WindSpec": "scenario",
+    "load_scenario": "suites",
+    "load_suite": "suites",
+    "shipped_scenarios": "suites",
+    "shipped_suites": "suites",
+}
 __all__ = sorted(_WHERE)
 
 

@@ -5,6 +5,7 @@ airframe and written once as an airframe TOML file (content-addressed, in a
 folder of the system's temporary directory), so the in-process flight and the
 plant process of a MAVLink flight read the very same file.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -32,8 +33,9 @@ class AirframeSpecError(MorphError):
 def check_airframe_spec(spec: str, folder: Path | None = None) -> str:
     """``spec`` checked and normalized: a path becomes absolute (relative paths are from ``folder``)."""
     if not isinstance(spec, str) or not spec:
-        raise AirframeSpecError(f"an airframe is nominal, a variant ({', '.join(CASES)}), seed:N or a file; "
-                                f"got {spec!r}")
+        raise AirframeSpecError(
+            f"an airframe is nominal, a variant ({', '.join(CASES)}), seed:N or a file; got {spec!r}"
+        )
     if spec == NOMINAL or spec in CASES or _SEED.match(spec):
         return spec
     if spec.startswith("seed:"):
@@ -42,8 +44,9 @@ def check_airframe_spec(spec: str, folder: Path | None = None) -> str:
     if not path.is_absolute() and folder is not None:
         path = folder / path
     if path.suffix != ".toml" or not path.is_file():
-        raise AirframeSpecError(f"airframe {spec!r} is not nominal, a variant ({', '.join(CASES)}), seed:N or an "
-                                "existing .toml file")
+        raise AirframeSpecError(
+            f"airframe {spec!r} is not nominal, a variant ({', '.join(CASES)}), seed:N or an existing .toml file"
+        )
     return str(path.resolve())
 
 

@@ -11,6 +11,7 @@ flown with CTRL_TYPE -1. This module is the one place that turns a controller
 spec into the vehicle's parameters, for the in-process flight (a
 :class:`ParamStore`) and the MAVLink one (``--param`` flags).
 """
+
 from __future__ import annotations
 
 from autopilot.controllers import Registration, resolve
@@ -43,8 +44,9 @@ def controller_setup(spec: str) -> tuple[str, tuple[tuple[str, float], ...]]:
     try:
         return resolve(spec).spec, ()
     except ControllerSpecError as exc:
-        raise ControllerSpecError(f"unknown controller {spec!r}: not a row ({', '.join(CONTROLLER_ROWS)}); "
-                                  f"{exc}") from None
+        raise ControllerSpecError(
+            f"unknown controller {spec!r}: not a row ({', '.join(CONTROLLER_ROWS)}); {exc}"
+        ) from None
 
 
 def outside_controller(spec: str) -> Registration | None:

@@ -15,6 +15,7 @@ learned model's trim) at the paper's x_n(0) and at the trim:
    same A and K_u with the span's real feedback d f / d xi (d xi / d x) in place of the morphing
    player's: their poles and slowest time constants.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,17 +32,20 @@ from autopilot.trim_cache import TrimCache
 from .controllers import param_store, vehicle_params
 from .flight import _design_airframe, load_model
 
-X0 = (35.0, 0.1968, 0.1729, 0.0, 4990.0)        # the paper's x_n(0)
+X0 = (35.0, 0.1968, 0.1729, 0.0, 4990.0)  # the paper's x_n(0)
 TARGET = FlightTarget(40.0, 5000.0)
-ROWS = ("V_m_s2", "alpha_rad_s", "theta_rad_s", "q_rad_s2", "h_m_s")   # units of x_n' per state
+ROWS = ("V_m_s2", "alpha_rad_s", "theta_rad_s", "q_rad_s2", "h_m_s")  # units of x_n' per state
 
 
 def _poles(A: np.ndarray) -> dict:
     ev = np.linalg.eigvals(A)
     ev = ev[np.argsort(ev.real)]
     slow = float(ev.real.max())
-    return {"poles": [[float(e.real), float(e.imag)] for e in ev], "slowest_real_1_s": slow,
-            "time_constant_s": -1.0 / slow if slow < 0 else float("inf")}
+    return {
+        "poles": [[float(e.real), float(e.imag)] for e in ev],
+        "slowest_real_1_s": slow,
+        "time_constant_s": -1.0 / slow if slow < 0 else float("inf"),
+    }
 
 
 def _at(ctl, model, x_n: np.ndarray) -> dict:
@@ -58,34 +62,50 @@ def _at(ctl, model, x_n: np.ndarray) -> dict:
     # the span command is affine in delta (the projection): its slope, one unit vector at a time
     h = 1e-6
     dxi_ddelta = np.array([(ctl.sdc.span_command(x_n, h * e) - xi_e) / h for e in np.eye(len(delta))])
-    k_span = -(dxi_ddelta @ sol.Ka)                           # the span's realized feedback d xi / d x
+    k_span = -(dxi_ddelta @ sol.Ka)  # the span's realized feedback d xi / d x
     believed = prob.A - prob.S[0] @ sol.Pu - prob.S[1] @ sol.Pa
     flown = pt.A - pt.Bu @ sol.Ku + np.outer(dfdxi, k_span)
     lqr = ctl.K_lqr
-    return {"state": [float(v) for v in x_n], "nash_converged": bool(sol.converged), "nash_iterations": sol.iterations,
-            "requested_dx_dt": dict(zip(ROWS, map(float, pt.Ba @ delta))),
-            "span_command": float(xi_cmd),
-            "delivered_dx_dt": dict(zip(ROWS, map(float, dfdxi * (xi_cmd - xi_e)))),
-            "deliverable_range_dx_dt": {r: sorted((float(d * (0.0 - xi_e)), float(d * (1.0 - xi_e))))
-                                        for r, d in zip(ROWS, dfdxi)},
-            "throttle_gain_pct_per_m_s": float(sol.Ku[1, 0]), "lqr_throttle_gain_pct_per_m_s": float(lqr[1, 0]),
-            "elevator_gain_rad_per_rad": float(sol.Ku[0, 2]), "lqr_elevator_gain_rad_per_rad": float(lqr[0, 2]),
-            "K_u": sol.Ku.tolist(), "K_lqr": lqr.tolist(),
-            "believed_loop": _poles(believed), "flown_loop": _poles(flown),
-            "flight_player_alone_loop": _poles(pt.A - pt.Bu @ sol.Ku)}
+    return {
+        "state": [float(v) for v in x_n],
+        "nash_converged": bool(sol.converged),
+        "nash_iterations": sol.iterations,
+        "requested_dx_dt": dict(zip(ROWS, map(float, pt.Ba @ delta))),
+        "span_command": float(xi_cmd),
+        "delivered_dx_dt": dict(zip(ROWS, map(float, dfdxi * (xi_cmd - xi_e)))),
+        "deliverable_range_dx_dt": {
+            r: sorted((float(d * (0.0 - xi_e)), float(d * (1.0 - xi_e)))) for r, d in zip(ROWS, dfdxi)
+        },
+        "throttle_gain_pct_per_m_s": float(sol.Ku[1, 0]),
+        "lqr_throttle_gain_pct_per_m_s": float(lqr[1, 0]),
+        "elevator_gain_rad_per_rad": float(sol.Ku[0, 2]),
+        "lqr_elevator_gain_rad_per_rad": float(lqr[0, 2]),
+        "K_u": sol.Ku.tolist(),
+        "K_lqr": lqr.tolist(),
+        "believed_loop": _poles(believed),
+        "flown_loop": _poles(flown),
+        "flight_player_alone_loop": _poles(pt.A - pt.Bu @ sol.Ku),
+    }
 
 
 def explain(model: Path | None = None) -> dict:
     """The numbers of the module docstring for the shipped (or the given) model, at x_n(0) and at the trim."""
-    from autopilot.vehicle import build_controller      # the vehicle's own construction of it
+    from autopilot.vehicle import build_controller  # the vehicle's own construction of it
+
     m = load_model(model)
     ctl = build_controller(param_store(vehicle_params("csdre_paper", {})), TrimCache(_design_airframe()), m)
     trim = ctl.set_target(TARGET)
-    return {"what": "csdre_paper at the paper's x_n(0) and at the trim of its target", "model": m.digest[:12],
-            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-            "target": [TARGET.airspeed_m_s, TARGET.alt_m], "trim": trim.as_dict(), "xi_e": trim.xi,
-            "at_x0": _at(ctl, m, np.array(X0)), "at_trim": _at(ctl, m, np.array(trim.state))}
+    return {
+        "what": "csdre_paper at the paper's x_n(0) and at the trim of its target",
+        "model": m.digest[:12],
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "target": [TARGET.airspeed_m_s, TARGET.alt_m],
+        "trim": trim.as_dict(),
+        "xi_e": trim.xi,
+        "at_x0": _at(ctl, m, np.array(X0)),
+        "at_trim": _at(ctl, m, np.array(trim.state)),
+    }
 
 
 def _row(d: dict, key: str) -> str:
@@ -95,18 +115,22 @@ def _row(d: dict, key: str) -> str:
 def markdown(r: dict) -> str:
     a, t = r["at_x0"], r["at_trim"]
     rng = a["deliverable_range_dx_dt"]
-    lines = [f"csdre_paper, model {r['model']}, {r['date']}, {r['machine']['cpus']} CPUs:", "",
-             f"- At x_n(0) the morphing player asks for dV' and dq' = {_row(a, 'requested_dx_dt')}; the span it is "
-             f"turned into ({a['span_command']:.3f}) delivers {_row(a, 'delivered_dx_dt')} (its whole travel, 0 to 1, "
-             f"could deliver dV' in [{rng['V_m_s2'][0]:+.3g}, {rng['V_m_s2'][1]:+.3g}] m/s^2 and dq' in "
-             f"[{rng['q_rad_s2'][0]:+.3g}, {rng['q_rad_s2'][1]:+.3g}] rad/s^2).",
-             f"- The flight player, counting on that help, keeps a throttle gain of "
-             f"{a['throttle_gain_pct_per_m_s']:.3g} %/(m/s) at x_n(0) ({t['throttle_gain_pct_per_m_s']:.3g} at the trim); "
-             f"the LQR of the same weights on the same model has {a['lqr_throttle_gain_pct_per_m_s']:.3g}.",
-             f"- The game believes its closed loop has poles with real parts "
-             f"{', '.join(f'{p[0]:.2f}' for p in a['believed_loop']['poles'])} 1/s (slowest time constant "
-             f"{a['believed_loop']['time_constant_s']:.2f} s); the loop flown with the span's real effect has a "
-             f"slowest time constant of {a['flown_loop']['time_constant_s']:.1f} s with the gains of x_n(0) and "
-             f"{t['flown_loop']['time_constant_s']:.1f} s with the gains of the trim (the game believes "
-             f"{t['believed_loop']['time_constant_s']:.2f} s there).", ""]
+    lines = [
+        f"csdre_paper, model {r['model']}, {r['date']}, {r['machine']['cpus']} CPUs:",
+        "",
+        f"- At x_n(0) the morphing player asks for dV' and dq' = {_row(a, 'requested_dx_dt')}; the span it is "
+        f"turned into ({a['span_command']:.3f}) delivers {_row(a, 'delivered_dx_dt')} (its whole travel, 0 to 1, "
+        f"could deliver dV' in [{rng['V_m_s2'][0]:+.3g}, {rng['V_m_s2'][1]:+.3g}] m/s^2 and dq' in "
+        f"[{rng['q_rad_s2'][0]:+.3g}, {rng['q_rad_s2'][1]:+.3g}] rad/s^2).",
+        f"- The flight player, counting on that help, keeps a throttle gain of "
+        f"{a['throttle_gain_pct_per_m_s']:.3g} %/(m/s) at x_n(0) ({t['throttle_gain_pct_per_m_s']:.3g} at the trim); "
+        f"the LQR of the same weights on the same model has {a['lqr_throttle_gain_pct_per_m_s']:.3g}.",
+        f"- The game believes its closed loop has poles with real parts "
+        f"{', '.join(f'{p[0]:.2f}' for p in a['believed_loop']['poles'])} 1/s (slowest time constant "
+        f"{a['believed_loop']['time_constant_s']:.2f} s); the loop flown with the span's real effect has a "
+        f"slowest time constant of {a['flown_loop']['time_constant_s']:.1f} s with the gains of x_n(0) and "
+        f"{t['flown_loop']['time_constant_s']:.1f} s with the gains of the trim (the game believes "
+        f"{t['believed_loop']['time_constant_s']:.2f} s there).",
+        "",
+    ]
     return "\n".join(lines)

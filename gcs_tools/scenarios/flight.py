@@ -24,6 +24,7 @@ Deterministic per (scenario, controller, seed, model): the seed sets the plant's
 turbulence's, derived from it) and the excitation's EXC_SEED; nothing reads the wall clock but timing
 statistics, which are not metrics.
 """
+
 from __future__ import annotations
 
 import json
@@ -59,11 +60,11 @@ from .scenario import Scenario, ScenarioError, settings_text
 from .wind import plant_wind, wind_file
 
 THROUGH = ("inprocess", "mavlink")
-EXC_SEED_MAX = 1_000_000      # the EXC_SEED parameter's range
-WP_ALT_ACCEPT_M = 1000.0        # waypoints set the altitude target and are reached at once (module docstring)
+EXC_SEED_MAX = 1_000_000  # the EXC_SEED parameter's range
+WP_ALT_ACCEPT_M = 1000.0  # waypoints set the altitude target and are reached at once (module docstring)
 READY_TIMEOUT_S = 20.0
 _F32 = np.float32
-_W = len(STILL_AIR_COLUMNS)     # the truth log's wind columns start here
+_W = len(STILL_AIR_COLUMNS)  # the truth log's wind columns start here
 
 
 @dataclass(frozen=True)
@@ -77,22 +78,30 @@ class FlightResult:
     seed: int
     airframe: str
     through: str
-    metrics: dict                                   # flat: str -> float | int | bool | str
-    trajectory: dict[str, np.ndarray] | None        # truth-log columns (trajectory=True)
-    stats: dict                                     # the controller's own counters (fallbacks, solver, ...)
-    wall_s: float                                   # the whole call (MAVLink: with starting the processes)
-    flight_wall_s: float                            # the flight alone, from arming to its last step
-    step_time_ms: dict                              # median / p99 of the vehicle's control step
+    metrics: dict  # flat: str -> float | int | bool | str
+    trajectory: dict[str, np.ndarray] | None  # truth-log columns (trajectory=True)
+    stats: dict  # the controller's own counters (fallbacks, solver, ...)
+    wall_s: float  # the whole call (MAVLink: with starting the processes)
+    flight_wall_s: float  # the flight alone, from arming to its last step
+    step_time_ms: dict  # median / p99 of the vehicle's control step
 
 
 def mission_items(scenario: Scenario) -> list[MissionItem]:
     """The scenario's targets as the mission the vehicle flies (module docstring); float32 as on the wire."""
-    f32 = lambda v: float(_F32(v))                   # noqa: E731: what MISSION_ITEM_INT carries
+    f32 = lambda v: float(_F32(v))  # what MISSION_ITEM_INT carries
     items = [MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=f32(scenario.plant.initial.alt_m))]
     targets = scenario.targets
     for k, t in enumerate(targets):
-        items.append(MissionItem(len(items), M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0.0,
-                                 param2=f32(t.airspeed_m_s), param3=-1.0))
+        items.append(
+            MissionItem(
+                len(items),
+                M.MAV_FRAME_MISSION,
+                M.MAV_CMD_DO_CHANGE_SPEED,
+                param1=0.0,
+                param2=f32(t.airspeed_m_s),
+                param3=-1.0,
+            )
+        )
         items.append(MissionItem(len(items), M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, z=f32(t.alt_m)))
         if k + 1 < len(targets):
             hold = targets[k + 1].time_s - t.time_s - 0.5 * scenario.step_s
@@ -115,8 +124,9 @@ def flight_params(scenario: Scenario, controller: str, seed: int) -> dict[str, f
     own = scenario_params(scenario)
     if own.get("EXC_ELEV", 0.0) > 0 or own.get("EXC_THR", 0.0) > 0:
         if seed > EXC_SEED_MAX:
-            raise MorphError(f"{scenario.name} excites the inputs, and EXC_SEED takes seeds up to {EXC_SEED_MAX}: "
-                             f"got seed {seed}")
+            raise MorphError(
+                f"{scenario.name} excites the inputs, and EXC_SEED takes seeds up to {EXC_SEED_MAX}: got seed {seed}"
+            )
         own["EXC_SEED"] = float(seed)
     return vehicle_params(controller, own)
 
@@ -152,8 +162,15 @@ def _design_airframe() -> Airframe:
     return load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
 
 
-def fly(scenario: Scenario, controller: str, seed: int, *, through: str = "inprocess", model: Path | None = None,
-        trajectory: bool = False) -> FlightResult:
+def fly(
+    scenario: Scenario,
+    controller: str,
+    seed: int,
+    *,
+    through: str = "inprocess",
+    model: Path | None = None,
+    trajectory: bool = False,
+) -> FlightResult:
     """Fly ``scenario`` with ``controller`` (a row or a registry spec, :mod:`.controllers`) and seed ``seed``.
 
     A flight that fails (no trim, divergence, stall, limits, not settled) returns its metrics with
@@ -162,33 +179,53 @@ def fly(scenario: Scenario, controller: str, seed: int, *, through: str = "inpro
     """
     if through not in THROUGH:
         raise MorphError(f"through must be one of {', '.join(THROUGH)}, got {through!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2 ** 31:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**31:
         raise MorphError(f"seed must be an integer in [0, 2^31), got {seed!r}")
     seed = int(seed)
-    controller_setup(controller)                    # an unknown name fails before any work
+    controller_setup(controller)  # an unknown name fails before any work
     params = flight_params(scenario, controller, seed)
     external = outside_controller(controller)
     if model is not None:
-        load_model(model)                           # a missing or bad bundle fails here, in one line, both ways
+        load_model(model)  # a missing or bad bundle fails here, in one line, both ways
     truth = load_plant_airframe(scenario.airframe)
     t0 = time.perf_counter()
-    head = dict(scenario=scenario.name, scenario_class=scenario.scenario_class, controller=controller, seed=seed,
-                airframe=scenario.airframe, through=through)
+    head = dict(
+        scenario=scenario.name,
+        scenario_class=scenario.scenario_class,
+        controller=controller,
+        seed=seed,
+        airframe=scenario.airframe,
+        through=through,
+    )
     try:
         trims = truth_trims(scenario, truth)
     except TrimError as exc:
-        return FlightResult(**head, metrics=empty_metrics(f"no trim: {exc}"), trajectory=None, stats={},
-                            wall_s=time.perf_counter() - t0, flight_wall_s=0.0, step_time_ms={})
+        return FlightResult(
+            **head,
+            metrics=empty_metrics(f"no trim: {exc}"),
+            trajectory=None,
+            stats={},
+            wall_s=time.perf_counter() - t0,
+            flight_wall_s=0.0,
+            step_time_ms={},
+        )
     fn = _fly_inprocess if through == "inprocess" else _fly_mavlink
     cols, events, stats, step_ms, flight_wall = fn(scenario, params, external, seed, model, truth)
     metrics = extract(cols, scenario, trims, events, stats)
-    return FlightResult(**head, metrics=metrics, trajectory=cols if trajectory else None, stats=stats,
-                        wall_s=time.perf_counter() - t0, flight_wall_s=flight_wall, step_time_ms=step_ms)
+    return FlightResult(
+        **head,
+        metrics=metrics,
+        trajectory=cols if trajectory else None,
+        stats=stats,
+        wall_s=time.perf_counter() - t0,
+        flight_wall_s=flight_wall,
+        step_time_ms=step_ms,
+    )
 
 
 # --------------------------------------------------------------------------- in process
 
-REFUSED = "target refused"          # what the vehicle says when it cannot trim a mission target
+REFUSED = "target refused"  # what the vehicle says when it cannot trim a mission target
 
 
 def _refused(events) -> str:
@@ -202,11 +239,17 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     clock = [0.0]
     missions = MissionStore(None)
     missions.replace(mission_items(scenario))
-    vehicle = Vehicle(_design_airframe(), param_store(params), missions, clock=lambda: clock[0],
-                      model=load_model(model), external=external)
+    vehicle = Vehicle(
+        _design_airframe(),
+        param_store(params),
+        missions,
+        clock=lambda: clock[0],
+        model=load_model(model),
+        external=external,
+    )
     n = scenario.steps
     buf = np.full((n + 1, len(TRUTH_COLUMNS)), np.nan)
-    buf[:, _W:] = 0.0                                # the wind columns, zero in still air (as the log reader gives)
+    buf[:, _W:] = 0.0  # the wind columns, zero in still air (as the log reader gives)
     buf[0, :7] = (0.0, *plant.state, plant.track_m)
     windy = plant.wind_sample is not None
     if windy:
@@ -216,7 +259,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
         return _columns(buf[:1]), FlightEvents(f"no controller: {vehicle.slot.error}", 0.0), {}, {}, 0.0
     step_s = np.empty(n)
     s = plant.sample()
-    vehicle.on_step(s, 0.0)                          # disarmed: the estimator has the state (the plant's hello)
+    vehicle.on_step(s, 0.0)  # disarmed: the estimator has the state (the plant's hello)
     ok = vehicle.set_mode(AUTO)
     if ok.ok:
         ok = vehicle.arm(force=True)
@@ -229,9 +272,9 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     try:
         for k in range(1, n + 1):
             t_in = perf()
-            try:                                      # as the autopilot's loop: a failed step holds trim outputs
+            try:  # as the autopilot's loop: a failed step holds trim outputs
                 cmd = vehicle.on_step(s, clock[0])
-            except Exception as exc:                  # noqa: BLE001: the loop's own policy, counted below
+            except Exception as exc:  # the loop's own policy, counted below
                 control_error = control_error or f"{type(exc).__name__}: {exc}"
                 cmd = vehicle.safe_command()
             plant.set_demand(cmd)
@@ -240,26 +283,48 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
             plant.step()
             clock[0] = plant.time_us / 1e6
             a, d = plant.applied, plant.demand
-            buf[k, :_W] = (clock[0], *plant.state, plant.track_m, a.elevator_rad, a.throttle_pct, a.span_ratio,
-                           d.elevator_rad, d.throttle_pct, d.span_ratio)
+            buf[k, :_W] = (
+                clock[0],
+                *plant.state,
+                plant.track_m,
+                a.elevator_rad,
+                a.throttle_pct,
+                a.span_ratio,
+                d.elevator_rad,
+                d.throttle_pct,
+                d.span_ratio,
+            )
             if windy:
                 w = plant.wind_sample
                 buf[k, _W:] = (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
             s = plant.sample()
             refused = _refused(vehicle.events)
-            if refused:                               # a target it cannot trim: the rest would fly no scenario
+            if refused:  # a target it cannot trim: the rest would fly no scenario
                 break
     except PlantDiverged as exc:
         diverged = str(exc)
         k -= 1
     flight_wall = perf() - t_flight
-    cols = _columns(buf[:k + 1])
-    failure = (f"no trim: the vehicle refused a target ({refused})" if refused else
-               f"diverged: {diverged}" if diverged else f"control step failed: {control_error}" if control_error
-               else "")
+    cols = _columns(buf[: k + 1])
+    failure = (
+        f"no trim: the vehicle refused a target ({refused})"
+        if refused
+        else f"diverged: {diverged}"
+        if diverged
+        else f"control step failed: {control_error}"
+        if control_error
+        else ""
+    )
     ms = step_s[:k] * 1e3
-    step_ms = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
-               "what": "the vehicle's control step (on_step + after_command), in process"} if k else {}
+    step_ms = (
+        {
+            "median": float(np.median(ms)),
+            "p99": float(np.percentile(ms, 99)),
+            "what": "the vehicle's control step (on_step + after_command), in process",
+        }
+        if k
+        else {}
+    )
     return cols, FlightEvents(failure, cols["time_s"][-1]), vehicle.controller.stats(), step_ms, flight_wall
 
 
@@ -269,6 +334,7 @@ def _columns(rows: np.ndarray) -> dict[str, np.ndarray]:
 
 # --------------------------------------------------------------------------- through MAVLink
 
+
 def _fly_mavlink(scenario: Scenario, params: dict, external, seed: int, model: Path | None, truth: Airframe):
     from ..client.gcs_client import GcsClient
     from ..sitl.stack import SitlStack
@@ -277,51 +343,75 @@ def _fly_mavlink(scenario: Scenario, params: dict, external, seed: int, model: P
         tmp = Path(tmp)
         truth_path, stats_path, config = tmp / "truth.csv", tmp / "autopilot.json", tmp / "plant.toml"
         config.write_text(settings_text(scenario.plant))
-        plant_args = ["--config", str(config), "--airframe", str(plant_airframe(scenario.airframe)),
-                      "--log", str(truth_path), "--max-steps", str(scenario.steps)]
+        plant_args = [
+            "--config",
+            str(config),
+            "--airframe",
+            str(plant_airframe(scenario.airframe)),
+            "--log",
+            str(truth_path),
+            "--max-steps",
+            str(scenario.steps),
+        ]
         if scenario.span_fixed is not None:
             plant_args += ["--xi-fixed", repr(scenario.span_fixed)]
         wind = wind_file(scenario, tmp)
         if wind is not None:
-            plant_args += ["--wind", str(wind)]        # a name, or a path (absolute: the plant runs elsewhere)
+            plant_args += ["--wind", str(wind)]  # a name, or a path (absolute: the plant runs elsewhere)
         autopilot_args = ["--stats-json", str(stats_path), "--no-zenoh", *param_flags(params)]
-        if external is not None:                      # an outside controller: CTRL_TYPE -1 flies it
+        if external is not None:  # an outside controller: CTRL_TYPE -1 flies it
             autopilot_args += ["--controller", external.spec]
         if model is not None:
             autopilot_args += ["--model", str(model)]
         refused = ""
-        with GcsClient("udpin:127.0.0.1:0") as g:
-            with SitlStack(sim_port=0, default_gcs=False, gcs=[f"udpout:127.0.0.1:{g.local_port}"], seed=seed,
-                           state_dir=tmp / "state", plant_args=plant_args, autopilot_args=autopilot_args) as stack:
-                g.wait_ready(READY_TIMEOUT_S)
-                g.mission_upload(mission_items(scenario))
-                g.set_mode("AUTO")
-                g.arm(force=True)
-                t_flight = time.monotonic()
-                deadline = time.monotonic() + max(120.0, 20.0 * scenario.duration_s)
-                while stack.plant.alive():            # the plant exits after --max-steps (or when it diverges)
-                    g.recv(None, 0.05)
-                    refused = next((t for t in g.statustexts if REFUSED in t), "")
-                    if refused:                       # as in process: the rest would fly no scenario
-                        break
-                    if stack.autopilot is not None and not stack.autopilot.alive():
-                        raise MorphError(f"{scenario.name}: the autopilot exited during the flight")
-                    if time.monotonic() > deadline:
-                        raise MorphError(f"{scenario.name}: the MAVLink flight did not finish in time")
-                flight_wall = time.monotonic() - t_flight
-                stack.autopilot.stop()
-                stack.plant.stop()
-                code = stack.plant.proc.returncode
+        with (
+            GcsClient("udpin:127.0.0.1:0") as g,
+            SitlStack(
+                sim_port=0,
+                default_gcs=False,
+                gcs=[f"udpout:127.0.0.1:{g.local_port}"],
+                seed=seed,
+                state_dir=tmp / "state",
+                plant_args=plant_args,
+                autopilot_args=autopilot_args,
+            ) as stack,
+        ):
+            g.wait_ready(READY_TIMEOUT_S)
+            g.mission_upload(mission_items(scenario))
+            g.set_mode("AUTO")
+            g.arm(force=True)
+            t_flight = time.monotonic()
+            deadline = time.monotonic() + max(120.0, 20.0 * scenario.duration_s)
+            while stack.plant.alive():  # the plant exits after --max-steps (or when it diverges)
+                g.recv(None, 0.05)
+                refused = next((t for t in g.statustexts if REFUSED in t), "")
+                if refused:  # as in process: the rest would fly no scenario
+                    break
+                if stack.autopilot is not None and not stack.autopilot.alive():
+                    raise MorphError(f"{scenario.name}: the autopilot exited during the flight")
+                if time.monotonic() > deadline:
+                    raise MorphError(f"{scenario.name}: the MAVLink flight did not finish in time")
+            flight_wall = time.monotonic() - t_flight
+            stack.autopilot.stop()
+            stack.plant.stop()
+            code = stack.plant.proc.returncode
         stats = json.loads(stats_path.read_text())
         cols = load_truth_log(truth_path)
     t_end = float(cols["time_s"][-1])
-    failure = (f"no trim: the vehicle refused a target ({refused})" if refused else
-               f"diverged: the plant stopped at t = {t_end:.2f} s (exit {code}: the aircraft left the model's "
-               "domain)" if code != 0 else "")
+    failure = (
+        f"no trim: the vehicle refused a target ({refused})"
+        if refused
+        else f"diverged: the plant stopped at t = {t_end:.2f} s (exit {code}: the aircraft left the model's domain)"
+        if code != 0
+        else ""
+    )
     faults = stats.get("faults", {})
     if not failure and any("control step" in k for k in faults):
         failure = f"control step failed: {next(k for k in faults if 'control step' in k)}"
     lat = stats.get("latency", {})
-    step_ms = {"median": lat.get("median_us", math.nan) / 1e3, "p99": lat.get("p99_us", math.nan) / 1e3,
-               "what": "sim-link state in to command out, in the autopilot"}
+    step_ms = {
+        "median": lat.get("median_us", math.nan) / 1e3,
+        "p99": lat.get("p99_us", math.nan) / 1e3,
+        "what": "sim-link state in to command out, in the autopilot",
+    }
     return cols, FlightEvents(failure, t_end), stats.get("controller") or {}, step_ms, flight_wall

@@ -9,6 +9,7 @@ Extra autopilot parameters (``[vehicle]``) are checked against the
 parameter table. Every problem is one :class:`ScenarioError` line naming the
 file and the key.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,13 +27,13 @@ from sitl_plant.settings import PlantSettings, SettingsError, settings_from_dict
 
 from .airframes import check_airframe_spec
 
-REFERENCES = ("off", "clip")         # the controller sees the true errors, or ERR_MAX_ALT/ERR_MAX_SPD clip them
+REFERENCES = ("off", "clip")  # the controller sees the true errors, or ERR_MAX_ALT/ERR_MAX_SPD clip them
 PLANT_SECTIONS = ("initial", "actuators", "actuator_noise", "sensor_noise")
 SECTIONS = ("scenario", *PLANT_SECTIONS, "target", "span", "wind", "vehicle")
 SCENARIO_KEYS = ("name", "class", "description", "airframe", "reference", "duration_s", "xi_e")
 TARGET_KEYS = ("time_s", "airspeed_m_s", "alt_m", "source")
 WIND_KINDS = ("name", "file", "settings")
-DEFAULT_XI_E = 0.2                   # the paper's xi_e (and GAME_XI_E's default)
+DEFAULT_XI_E = 0.2  # the paper's xi_e (and GAME_XI_E's default)
 MAX_DURATION_S = 3600.0
 MAX_TARGETS = 100
 # A target's altitude is set by a mission waypoint reached at once (WP_ALT_ACCEPT, see flight.py): a step beyond
@@ -75,14 +76,14 @@ class Scenario:
     scenario_class: str
     description: str
     duration_s: float
-    airframe: str                                   # "nominal", a morph_core.perturb case, "seed:N" or a path
+    airframe: str  # "nominal", a morph_core.perturb case, "seed:N" or a path
     targets: tuple[TargetStep, ...]
-    xi_e: float                                     # span of the trims J is measured about (-)
-    plant: PlantSettings                            # initial state, actuators, noise, jam (seed 0: the cell's)
+    xi_e: float  # span of the trims J is measured about (-)
+    plant: PlantSettings  # initial state, actuators, noise, jam (seed 0: the cell's)
     wind: WindSpec | None = None
     reference: str = "clip"
     vehicle_params: tuple[tuple[str, float], ...] = ()
-    source: str = ""                                # the file it was read from ("" if made in code)
+    source: str = ""  # the file it was read from ("" if made in code)
 
     @property
     def step_s(self) -> float:
@@ -98,23 +99,29 @@ class Scenario:
         """Whether the seed changes this flight: actuator or sensor noise, Dryden turbulence, or the
         excitation (EXC_ELEV, EXC_THR). Without any, every seed flies the same cell."""
         from .wind import wind_settings
+
         w = wind_settings(self.wind, self.name)
         params = dict(self.vehicle_params)
-        return (any(v > 0 for v in vars(self.plant.noise).values()) or (w is not None and w.turbulence is not None)
-                or params.get("EXC_ELEV", 0.0) > 0 or params.get("EXC_THR", 0.0) > 0)
+        return (
+            any(v > 0 for v in vars(self.plant.noise).values())
+            or (w is not None and w.turbulence is not None)
+            or params.get("EXC_ELEV", 0.0) > 0
+            or params.get("EXC_THR", 0.0) > 0
+        )
 
     @property
     def span_fixed(self) -> float | None:
         """The jammed span (the plant ignores span commands), or None."""
         return self.plant.span_fixed
 
-    def with_airframe(self, spec: str) -> "Scenario":
+    def with_airframe(self, spec: str) -> Scenario:
         """The same scenario flown on another plant airframe (a campaign's variant cell)."""
         folder = Path(self.source).parent if self.source else None
         return replace(self, airframe=check_airframe_spec(spec, folder))
 
 
 # --------------------------------------------------------------------------- reading
+
 
 def _string(where: str, table: dict, key: str, default: str | None = None) -> str:
     value = table.get(key, default)
@@ -177,17 +184,18 @@ def _targets(doc: dict, duration_s: float, step_s: float) -> tuple[TargetStep, .
             raise ScenarioError(f"{where}: time_s {t:g} is not on the physics step grid ({step_s:g} s)")
         out.append(TargetStep(round(t / step_s) * step_s, v, h))
     if out[0].time_s != 0.0:
-        raise ScenarioError(f"the first target must be at time_s = 0 (what the aircraft flies from arming), "
-                            f"got {out[0].time_s:g}")
+        raise ScenarioError(
+            f"the first target must be at time_s = 0 (what the aircraft flies from arming), got {out[0].time_s:g}"
+        )
     for a, b in zip(out, out[1:]):
         if not b.time_s > a.time_s:
             raise ScenarioError(f"target times must increase, got {a.time_s:g} then {b.time_s:g}")
         if abs(b.alt_m - a.alt_m) > MAX_ALT_STEP_M:
-            raise ScenarioError(f"altitude steps must be at most {MAX_ALT_STEP_M:g} m, got {a.alt_m:g} to "
-                                f"{b.alt_m:g} m")
+            raise ScenarioError(
+                f"altitude steps must be at most {MAX_ALT_STEP_M:g} m, got {a.alt_m:g} to {b.alt_m:g} m"
+            )
     if out[-1].time_s >= duration_s:
-        raise ScenarioError(f"the last target (at {out[-1].time_s:g} s) must start before the end "
-                            f"({duration_s:g} s)")
+        raise ScenarioError(f"the last target (at {out[-1].time_s:g} s) must start before the end ({duration_s:g} s)")
     return tuple(out)
 
 
@@ -196,8 +204,10 @@ def _wind(doc: dict, folder: Path | None) -> WindSpec | None:
         return None
     table = _table("[wind]", doc["wind"], WIND_KINDS)
     if len(table) != 1:
-        raise ScenarioError("[wind] takes exactly one of name (a shipped wind), file (a wind TOML) or settings "
-                            "(an inline table of a wind file's shape)")
+        raise ScenarioError(
+            "[wind] takes exactly one of name (a shipped wind), file (a wind TOML) or settings "
+            "(an inline table of a wind file's shape)"
+        )
     kind, value = next(iter(table.items()))
     if kind == "settings":
         if not isinstance(value, dict):
@@ -225,8 +235,9 @@ def _vehicle(doc: dict, reference: str) -> tuple[tuple[str, float], ...]:
     out = []
     for name, value in table.items():
         if name in RESERVED_PARAMS:
-            raise ScenarioError(f"[vehicle] {name} is set by the flight itself (the cell's controller, seed or "
-                                "mission timing)")
+            raise ScenarioError(
+                f"[vehicle] {name} is set by the flight itself (the cell's controller, seed or mission timing)"
+            )
         if reference == "off" and name in CLIP_PARAMS:
             raise ScenarioError(f'[vehicle] {name} clips the errors, but reference = "off" (use "clip")')
         try:
@@ -243,19 +254,22 @@ def vehicle_limit(scenario_params: dict[str, float], name: str) -> float:
 
 def _check_limits(targets, params: dict[str, float]) -> None:
     """Every target inside the vehicle's AIRSPEED_MIN..MAX and ALT_MIN..MAX: it would refuse it otherwise."""
-    lo_v, hi_v, lo_h, hi_h = (vehicle_limit(params, n) for n in ("AIRSPEED_MIN", "AIRSPEED_MAX", "ALT_MIN",
-                                                                   "ALT_MAX"))
+    lo_v, hi_v, lo_h, hi_h = (vehicle_limit(params, n) for n in ("AIRSPEED_MIN", "AIRSPEED_MAX", "ALT_MIN", "ALT_MAX"))
     for k, t in enumerate(targets, start=1):
         if not lo_v <= t.airspeed_m_s <= hi_v:
-            raise ScenarioError(f"[[target]] {k}: airspeed {t.airspeed_m_s:g} m/s outside the vehicle's "
-                                f"AIRSPEED_MIN..AIRSPEED_MAX ({lo_v:g}..{hi_v:g} m/s)")
+            raise ScenarioError(
+                f"[[target]] {k}: airspeed {t.airspeed_m_s:g} m/s outside the vehicle's "
+                f"AIRSPEED_MIN..AIRSPEED_MAX ({lo_v:g}..{hi_v:g} m/s)"
+            )
         if not lo_h <= t.alt_m <= hi_h:
-            raise ScenarioError(f"[[target]] {k}: altitude {t.alt_m:g} m outside the vehicle's ALT_MIN..ALT_MAX "
-                                f"({lo_h:g}..{hi_h:g} m)")
+            raise ScenarioError(
+                f"[[target]] {k}: altitude {t.alt_m:g} m outside the vehicle's ALT_MIN..ALT_MAX ({lo_h:g}..{hi_h:g} m)"
+            )
 
 
-def scenario_from_dict(doc: dict, where: str = "scenario", folder: Path | None = None,
-                       default_name: str | None = None) -> Scenario:
+def scenario_from_dict(
+    doc: dict, where: str = "scenario", folder: Path | None = None, default_name: str | None = None
+) -> Scenario:
     """A checked :class:`Scenario` from a parsed document; ``where`` (the file) starts every error message,
     ``folder`` anchors relative paths, ``default_name`` is the name when [scenario] gives none."""
     try:
@@ -273,8 +287,7 @@ def _scenario(doc, folder: Path | None, default_name: str | None, where: str) ->
     scenario_class = _string("[scenario]", head, "class")
     for what, value in (("name", name), ("class", scenario_class)):
         if not _NAME.match(value):
-            raise ScenarioError(f"[scenario] {what} {value!r} must be 1-64 lower-case letters, digits, '.', '_' "
-                                "or '-'")
+            raise ScenarioError(f"[scenario] {what} {value!r} must be 1-64 lower-case letters, digits, '.', '_' or '-'")
     description = _string("[scenario]", head, "description", "")
     reference = _string("[scenario]", head, "reference", "clip")
     if reference not in REFERENCES:
@@ -288,8 +301,9 @@ def _scenario(doc, folder: Path | None, default_name: str | None, where: str) ->
     if not 0.0 < duration <= MAX_DURATION_S:
         raise ScenarioError(f"[scenario] duration_s must be in (0, {MAX_DURATION_S:g}] s, got {duration:g}")
     if not _on_grid(duration, plant.step_s):
-        raise ScenarioError(f"[scenario] duration_s {duration:g} is not a whole number of physics steps "
-                            f"({plant.step_s:g} s)")
+        raise ScenarioError(
+            f"[scenario] duration_s {duration:g} is not a whole number of physics steps ({plant.step_s:g} s)"
+        )
     xi_e = quantity(doc, "scenario", "xi_e", "-", ScenarioError) if "xi_e" in head else DEFAULT_XI_E
     if not 0.0 <= xi_e <= 1.0:
         raise ScenarioError(f"[scenario] xi_e must be in [0, 1], got {xi_e:g}")
@@ -298,10 +312,22 @@ def _scenario(doc, folder: Path | None, default_name: str | None, where: str) ->
     _check_limits(targets, dict(vehicle))
     wind = _wind(doc, folder)
     from .wind import wind_settings
-    wind_settings(wind, name)                       # the plant's own checks, now rather than in flight
-    return Scenario(name=name, scenario_class=scenario_class, description=description, duration_s=duration,
-                    airframe=airframe, targets=targets, xi_e=xi_e, plant=plant, wind=wind,
-                    reference=reference, vehicle_params=vehicle, source=where if folder is not None else "")
+
+    wind_settings(wind, name)  # the plant's own checks, now rather than in flight
+    return Scenario(
+        name=name,
+        scenario_class=scenario_class,
+        description=description,
+        duration_s=duration,
+        airframe=airframe,
+        targets=targets,
+        xi_e=xi_e,
+        plant=plant,
+        wind=wind,
+        reference=reference,
+        vehicle_params=vehicle,
+        source=where if folder is not None else "",
+    )
 
 
 def read_scenario_file(path: str | Path) -> Scenario:
@@ -319,13 +345,25 @@ def read_scenario_file(path: str | Path) -> Scenario:
 # --------------------------------------------------------------------------- writing for the plant process
 
 _UNITS = {
-    "actuators": {"elevator_limit_rad": "rad", "throttle_min_pct": "%", "throttle_max_pct": "%",
-                  "span_rate_limit_per_s": "1/s", "elevator_lag_s": "s", "throttle_lag_s": "s", "span_lag_s": "s"},
+    "actuators": {
+        "elevator_limit_rad": "rad",
+        "throttle_min_pct": "%",
+        "throttle_max_pct": "%",
+        "span_rate_limit_per_s": "1/s",
+        "elevator_lag_s": "s",
+        "throttle_lag_s": "s",
+        "span_lag_s": "s",
+    },
     "actuator_noise": {"elevator_rad": "rad", "throttle_pct": "%", "span": "-"},
-    "sensor_noise": {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s",
-                     "alt_m": "m"},
-    "initial": {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s", "alt_m": "m",
-                "span": "-"},
+    "sensor_noise": {"airspeed_m_s": "m/s", "alpha_rad": "rad", "theta_rad": "rad", "q_rad_s": "rad/s", "alt_m": "m"},
+    "initial": {
+        "airspeed_m_s": "m/s",
+        "alpha_rad": "rad",
+        "theta_rad": "rad",
+        "q_rad_s": "rad/s",
+        "alt_m": "m",
+        "span": "-",
+    },
 }
 
 
@@ -341,7 +379,11 @@ def settings_text(s: PlantSettings) -> str:
         for key, unit in units.items():
             lines.append(f'{key} = {{ value = {float(getattr(objects[section], key))!r}, unit = "{unit}", {src} }}')
         lines.append("")
-    lines += ["[track]", f'home_lat_deg = {{ value = {s.home_lat_deg!r}, unit = "deg", {src} }}',
-              f'home_lon_deg = {{ value = {s.home_lon_deg!r}, unit = "deg", {src} }}',
-              f'heading_deg = {{ value = {math.degrees(s.heading_rad)!r}, unit = "deg", {src} }}', ""]
+    lines += [
+        "[track]",
+        f'home_lat_deg = {{ value = {s.home_lat_deg!r}, unit = "deg", {src} }}',
+        f'home_lon_deg = {{ value = {s.home_lon_deg!r}, unit = "deg", {src} }}',
+        f'heading_deg = {{ value = {math.degrees(s.heading_rad)!r}, unit = "deg", {src} }}',
+        "",
+    ]
     return "\n".join(lines)

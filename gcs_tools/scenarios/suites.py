@@ -7,6 +7,7 @@ A suite file (``suites/NAME.toml``) lists shipped scenario names::
 
 A folder given to :func:`load_suite` is a suite of every ``*.toml`` in it.
 """
+
 from __future__ import annotations
 
 from importlib import resources
@@ -43,8 +44,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         return read_scenario_file(name_or_path)
     path = _shipped("data") / f"{text}.toml"
     if not path.is_file():
-        raise ScenarioError(f"no shipped scenario {text!r}; shipped: {', '.join(shipped_scenarios())} "
-                            "(or give a .toml file)")
+        raise ScenarioError(
+            f"no shipped scenario {text!r}; shipped: {', '.join(shipped_scenarios())} (or give a .toml file)"
+        )
     return read_scenario_file(path)
 
 
@@ -55,7 +57,7 @@ def load_suite(name_or_dir: str | Path) -> tuple[Scenario, ...]:
         folder = Path(name_or_dir)
         if not folder.is_dir():
             raise ScenarioError(f"{folder} is not a folder of scenario files")
-        files = sorted(folder.glob("*.toml"))[:MAX_SUITE + 1]
+        files = sorted(folder.glob("*.toml"))[: MAX_SUITE + 1]
         if not files:
             raise ScenarioError(f"{folder} holds no *.toml scenario files")
         if len(files) > MAX_SUITE:
@@ -63,8 +65,9 @@ def load_suite(name_or_dir: str | Path) -> tuple[Scenario, ...]:
         return _unique(str(folder), tuple(read_scenario_file(p) for p in files))
     path = _shipped("suites") / f"{text}.toml"
     if not path.is_file():
-        raise ScenarioError(f"no shipped suite {text!r}; shipped: {', '.join(shipped_suites())} "
-                            "(or give a folder of scenario files)")
+        raise ScenarioError(
+            f"no shipped suite {text!r}; shipped: {', '.join(shipped_suites())} (or give a folder of scenario files)"
+        )
     doc = read_toml(path, ScenarioError)
     names = doc.get("scenarios")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
@@ -76,7 +79,8 @@ def _unique(where: str, scenarios: tuple[Scenario, ...]) -> tuple[Scenario, ...]
     seen: dict[str, str] = {}
     for s in scenarios:
         if s.name in seen:
-            raise ScenarioError(f"{where}: two scenarios are named {s.name!r} ({seen[s.name]} and {s.source}); "
-                                "cells are keyed by name")
+            raise ScenarioError(
+                f"{where}: two scenarios are named {s.name!r} ({seen[s.name]} and {s.source}); cells are keyed by name"
+            )
         seen[s.name] = s.source
     return scenarios

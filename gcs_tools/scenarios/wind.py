@@ -5,6 +5,7 @@ A scenario names a shipped wind (``[wind] name``), a wind file (``file``) or wri
 (``[wind.settings]``, the sections of a wind file: ``steady``, ``shear``, ``turbulence``, ``[[gust]]``).
 An inline wind goes to the plant process as a file written from the table (:func:`wind_toml`).
 """
+
 from __future__ import annotations
 
 import json
@@ -48,7 +49,7 @@ def _toml_value(v) -> str:
     if isinstance(v, (int, float)):
         return repr(v) if isinstance(v, int) else repr(float(v))
     if isinstance(v, str):
-        return json.dumps(v)                 # a JSON string is a TOML basic string
+        return json.dumps(v)  # a JSON string is a TOML basic string
     if isinstance(v, dict):
         return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
     if isinstance(v, list):
@@ -74,11 +75,11 @@ def wind_file(scenario: Scenario, folder: Path) -> Path | str | None:
     spec = scenario.wind
     if spec is None:
         return None
-    wind_settings(spec, scenario.name)       # refused here, in one line, not by the plant process
+    wind_settings(spec, scenario.name)  # refused here, in one line, not by the plant process
     if spec.kind == "name":
         return spec.value
     if spec.kind == "file":
         return Path(spec.value)
-    path = folder / f"{scenario.name}.toml"        # the stem names the wind, as in process
+    path = folder / f"{scenario.name}.toml"  # the stem names the wind, as in process
     path.write_text(wind_toml(json.loads(spec.value)))
     return path

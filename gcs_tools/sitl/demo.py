@@ -1,4 +1,5 @@
 """The demos behind ``make demo``: a scripted mission in SITL, and the open-loop plant."""
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,14 @@ REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 def demo_mission(home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=4990.0) -> list[MissionItem]:
     """From the paper's x_n(0): to 40 m/s and +10 m (its target), hold, then +5 m/s and +50 m."""
     items = [
-        MissionItem(0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT, x=round(home_lat_deg * 1e7),
-                    y=round(home_lon_deg * 1e7), z=home_alt_m),
+        MissionItem(
+            0,
+            M.MAV_FRAME_GLOBAL_INT,
+            M.MAV_CMD_NAV_WAYPOINT,
+            x=round(home_lat_deg * 1e7),
+            y=round(home_lon_deg * 1e7),
+            z=home_alt_m,
+        ),
         MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=40.0, param3=-1),
         MissionItem(2, REL, M.MAV_CMD_NAV_WAYPOINT, z=10.0),
         MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=20.0),
@@ -44,10 +51,14 @@ def run_demo(out: Path) -> int:
     from autopilot.params import CONTROLLERS, SPECS
 
     from ..bench import paper as bench_paper
+
     out.mkdir(parents=True, exist_ok=True)
     default = CONTROLLERS[int(next(s for s in SPECS if s.name == "CTRL_TYPE").default)]
-    print("demo: the paper's scenario (x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] to 40 m/s, 5000 m, 60 s) "
-          "for every controller, through the full MAVLink SITL in lockstep", flush=True)
+    print(
+        "demo: the paper's scenario (x_n(0) = [35 m/s, 0.1968, 0.1729, 0, 4990 m] to 40 m/s, 5000 m, 60 s) "
+        "for every controller, through the full MAVLink SITL in lockstep",
+        flush=True,
+    )
     paper = bench_paper.run("mavlink", "none", plots=out, log=lambda s: print(f"demo: {s}", flush=True))
     (out / "paper.json").write_text(json.dumps(paper, indent=2))
     print()
@@ -63,10 +74,10 @@ def _fly_demo_mission(out: Path, controller: str) -> int:
     mission = demo_mission()
     save_mission(mission, out / "demo_mission.waypoints")
     print(f"demo: a mission with the default controller {controller}, from the paper's x_n(0)", flush=True)
-    with Sitl(controller=controller, ground_stations=True, truth_log=truth_path,
-              autopilot_args=["--tlog", str(tlog_path)]) as sitl:
-        print(f"demo: plant {sitl.plant.endpoint}; autopilot also on udpout 14550/14540 for QGC/MAVProxy",
-              flush=True)
+    with Sitl(
+        controller=controller, ground_stations=True, truth_log=truth_path, autopilot_args=["--tlog", str(tlog_path)]
+    ) as sitl:
+        print(f"demo: plant {sitl.plant.endpoint}; autopilot also on udpout 14550/14540 for QGC/MAVProxy", flush=True)
         summary = sitl.fly_mission(mission, timeout_s=300.0, log=lambda s: print(f"demo: {s}", flush=True))
     f = summary.final
     truth = load_truth_log(truth_path)
@@ -75,12 +86,20 @@ def _fly_demo_mission(out: Path, controller: str) -> int:
     end_s = float(truth["time_s"][-1])
     truth_marks = [(r["truth_time_s"], f"item {r['seq']}") for r in summary.reached if r["truth_time_s"] is not None]
     seen_marks = [(r["flight_time_s"], f"item {r['seq']}") for r in summary.reached]
-    png1 = plot_flight(truth, out / "mission_truth.png", f"mission with {controller} (plant truth)",
-                       marks=truth_marks, targets=mission_targets(mission, summary.reached, mission[0].z, end_s=end_s))
-    png2 = plot_flight(load_tlog_series(tlog_path), out / "mission_tlog.png",
-                       f"mission with {controller} (as the ground station saw it)", marks=seen_marks,
-                       targets=mission_targets(mission, summary.reached, mission[0].z, end_s=end_s,
-                                               clock="flight_time_s"))
+    png1 = plot_flight(
+        truth,
+        out / "mission_truth.png",
+        f"mission with {controller} (plant truth)",
+        marks=truth_marks,
+        targets=mission_targets(mission, summary.reached, mission[0].z, end_s=end_s),
+    )
+    png2 = plot_flight(
+        load_tlog_series(tlog_path),
+        out / "mission_tlog.png",
+        f"mission with {controller} (as the ground station saw it)",
+        marks=seen_marks,
+        targets=mission_targets(mission, summary.reached, mission[0].z, end_s=end_s, clock="flight_time_s"),
+    )
     (out / "mission_summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     print()
     print("| item | command | reached at: flight time (s) | truth time (s) |")
@@ -89,13 +108,17 @@ def _fly_demo_mission(out: Path, controller: str) -> int:
         truth_t = f"{r['truth_time_s']:.1f}" if r["truth_time_s"] is not None else "-"
         print(f"| {r['seq']} | {r['command']} | {r['flight_time_s']:.1f} | {truth_t} |")
     print()
-    print(f"final: airspeed {f['airspeed_m_s']:.2f} m/s (target {f['airspeed_target_m_s']:g}, "
-          f"error {f['airspeed_error_m_s']:+.2f}), altitude {f['alt_m']:.1f} m "
-          f"(target {f['alt_target_m']:g}, error {f['alt_error_m']:+.2f})")
+    print(
+        f"final: airspeed {f['airspeed_m_s']:.2f} m/s (target {f['airspeed_target_m_s']:g}, "
+        f"error {f['airspeed_error_m_s']:+.2f}), altitude {f['alt_m']:.1f} m "
+        f"(target {f['alt_target_m']:g}, error {f['alt_error_m']:+.2f})"
+    )
     print(f"demo: {len(truth['time_s']) - 1} physics steps; wrote {png1}, {png2}, {truth_path}, {tlog_path}")
     if summary.missing:
-        print(f"demo: items not reached: {summary.missing}" + (f" ({summary.failure})" if summary.failure else ""),
-              file=sys.stderr)
+        print(
+            f"demo: items not reached: {summary.missing}" + (f" ({summary.failure})" if summary.failure else ""),
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -105,9 +128,11 @@ def run_openloop(out: Path, duration_s: float) -> int:
     log_path = out / "openloop_truth.csv"
     airframe = load_airframe(data_path(DEFAULT_AIRFRAME))
     script = script_for_target(airframe, 40.0, 5000.0, 0.2)
-    print(f"open-loop flight, {duration_s:g} s in lockstep: trim inputs for V = 40 m/s, h = 5000 m, "
-          f"xi = 0.2 (elevator {script.elevator_rad:.4f} rad, throttle {script.throttle_pct:.2f} %), "
-          "elevator doublet at 10 s, +10 % throttle 20-30 s, span to 0.6 at 35-50 s")
+    print(
+        f"open-loop flight, {duration_s:g} s in lockstep: trim inputs for V = 40 m/s, h = 5000 m, "
+        f"xi = 0.2 (elevator {script.elevator_rad:.4f} rad, throttle {script.throttle_pct:.2f} %), "
+        "elevator doublet at 10 s, +10 % throttle 20-30 s, span to 0.6 at 35-50 s"
+    )
     with PlantProcess("--log", str(log_path)) as plant:
         with SimClient.from_endpoint(plant.endpoint) as client:
             flight = fly_open_loop(client, script, duration_s)
@@ -119,8 +144,10 @@ def run_openloop(out: Path, duration_s: float) -> int:
     png = plot_flight(truth, out / "openloop.png", "open-loop response from the paper's x_n(0)")
     print(f"{'t (s)':>6} {'V (m/s)':>8} {'alpha':>7} {'theta':>7} {'q':>7} {'h (m)':>8} {'xi':>5}")
     for state, _cmd in flight[:: max(1, (len(flight) - 1) // 12)]:
-        print(f"{state.time_us / 1e6:6.1f} {state.airspeed_m_s:8.2f} {state.alpha_rad:7.4f} "
-              f"{state.theta_rad:7.4f} {state.q_rad_s:7.4f} {state.alt_m:8.1f} {state.actuators.span_ratio:5.2f}")
+        print(
+            f"{state.time_us / 1e6:6.1f} {state.airspeed_m_s:8.2f} {state.alpha_rad:7.4f} "
+            f"{state.theta_rad:7.4f} {state.q_rad_s:7.4f} {state.alt_m:8.1f} {state.actuators.span_ratio:5.2f}"
+        )
     print(f"wrote {log_path} ({len(truth['time_s'])} rows) and {png}")
     print("no controller flies here: the drift away from 40 m/s / 5000 m is the aircraft's own response")
     return 0

@@ -1,4 +1,5 @@
 """Start SITL processes as children on free loopback ports, and always stop them."""
+
 from __future__ import annotations
 
 import collections
@@ -27,9 +28,9 @@ def _die_with_parent() -> None:
     """In the child: get SIGTERM when the parent dies, so no SITL process outlives its launcher."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
-        pass   # not Linux: the parent's own cleanup has to do
+        pass  # not Linux: the parent's own cleanup has to do
 
 
 class ChildError(MorphError):
@@ -47,10 +48,15 @@ class Child:
         self._kept: collections.deque = collections.deque(maxlen=_KEPT_LINES)
         self._lock = threading.Lock()
         piped = stderr in (RELAY, subprocess.PIPE)
-        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE if piped else stderr,
-                                     text=True, preexec_fn=_die_with_parent)
+        self.proc = subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE if piped else stderr,
+            text=True,
+            preexec_fn=_die_with_parent,
+        )
         self._reader = None
-        if piped:   # always drained: a child never blocks on a full stderr pipe
+        if piped:  # always drained: a child never blocks on a full stderr pipe
             self._reader = threading.Thread(target=self._read_stderr, name=f"{self.name} stderr", daemon=True)
             self._reader.start()
 
@@ -152,8 +158,20 @@ class AutopilotProcess(Child):
     def __init__(self, plant_port: int, state_dir, *args: str, stderr=subprocess.PIPE):
         own = ("--no-zenoh", "--zenoh-listen", "--zenoh-config")
         zenoh = [] if any(flag in args for flag in own) else ["--zenoh-listen", "tcp/127.0.0.1:0"]
-        self._start([sys.executable, "-m", "autopilot.cli", "--sim", f"udpout:127.0.0.1:{plant_port}",
-                     "--state-dir", str(state_dir), *zenoh, *args], stderr)
+        self._start(
+            [
+                sys.executable,
+                "-m",
+                "autopilot.cli",
+                "--sim",
+                f"udpout:127.0.0.1:{plant_port}",
+                "--state-dir",
+                str(state_dir),
+                *zenoh,
+                *args,
+            ],
+            stderr,
+        )
         self.gcs_links: list[tuple[str, str | None]] = []
         self.zenoh_locators: list[str] = []
         while True:

@@ -4,6 +4,7 @@ It exercises the plant exactly as an autopilot would (lockstep over UDP) and
 shows the aircraft's own response: trim inputs for the paper's target, an
 elevator doublet, a throttle step and a span sweep.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -44,7 +45,9 @@ def script_for_target(airframe: Airframe, airspeed_m_s: float, alt_m: float, xi:
     return OpenLoopScript(t.elevator_rad, t.throttle_pct, xi)
 
 
-def fly_open_loop(client: SimClient, script: OpenLoopScript, duration_s: float) -> list[tuple[SimState, ActuatorCommand]]:
+def fly_open_loop(
+    client: SimClient, script: OpenLoopScript, duration_s: float
+) -> list[tuple[SimState, ActuatorCommand]]:
     """Lockstep flight: one command per received state, from the plant's initial state."""
     state = client.hello()
     out = []

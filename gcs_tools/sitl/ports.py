@@ -13,6 +13,7 @@ stays 0 (each vehicle gets its own free port); a port given explicitly is
 offset by the same rule, so ``--gcs udpin:0.0.0.0:14600 --count 3`` listens on
 14600, 14601 and 14602.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 from morph_core.errors import MorphError
 
 SIM_PORT = 14560
-GCS_OUTPUTS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")   # QGC/MAVProxy, MAVSDK/scripts
+GCS_OUTPUTS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")  # QGC/MAVProxy, MAVSDK/scripts
 ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 MAX_INSTANCE = 9
 
@@ -52,10 +53,10 @@ class VehiclePorts:
     instance: int
     sysid: int
     sim_port: int
-    gcs: tuple[str, ...]                  # autopilot --gcs URLs (the defaults included, when kept)
+    gcs: tuple[str, ...]  # autopilot --gcs URLs (the defaults included, when kept)
     zenoh_listen: str
-    scripts_output: str | None = None     # the default 14540 + N output, when kept
-    secure_gcs: tuple[str, ...] = ()      # autopilot --secure-gcs URLs
+    scripts_output: str | None = None  # the default 14540 + N output, when kept
+    secure_gcs: tuple[str, ...] = ()  # autopilot --secure-gcs URLs
 
 
 def client_url(links: list[tuple[str, str | None]], scripts_output: str | None) -> str | None:
@@ -66,26 +67,36 @@ def client_url(links: list[tuple[str, str | None]], scripts_output: str | None) 
     """
     for _, listening in links:
         if listening and listening.startswith("udpin:"):
-            host, _, port = listening[len("udpin:"):].rpartition(":")
+            host, _, port = listening[len("udpin:") :].rpartition(":")
             return f"udpout:{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}"
     urls = [u for u, _ in links]
     if scripts_output in urls:
-        return "udpin:" + scripts_output[len("udpout:"):]
+        return "udpin:" + scripts_output[len("udpout:") :]
     loopback = [u for u in urls if u.startswith("udpout:127.")]
-    return "udpin:" + loopback[-1][len("udpout:"):] if loopback else None
+    return "udpin:" + loopback[-1][len("udpout:") :] if loopback else None
 
 
-def fleet_ports(*, count: int = 1, instance: int = 0, sim_port: int = SIM_PORT, gcs: tuple[str, ...] = (),
-                default_gcs: bool = True, zenoh_listen: str = ZENOH_LISTEN,
-                sysid: int | None = None, secure_gcs: tuple[str, ...] = ()) -> list[VehiclePorts]:
+def fleet_ports(
+    *,
+    count: int = 1,
+    instance: int = 0,
+    sim_port: int = SIM_PORT,
+    gcs: tuple[str, ...] = (),
+    default_gcs: bool = True,
+    zenoh_listen: str = ZENOH_LISTEN,
+    sysid: int | None = None,
+    secure_gcs: tuple[str, ...] = (),
+) -> list[VehiclePorts]:
     """The ports of ``count`` vehicles from ``instance`` on: vehicle k is instance ``instance + k``."""
     if count < 1:
         raise InstanceError(f"--count must be 1 or more, got {count}")
     if not 0 <= instance <= MAX_INSTANCE or instance + count - 1 > MAX_INSTANCE:
-        raise InstanceError(f"instances {instance}..{instance + count - 1} do not fit the port rule "
-                            f"(instance N adds N to every port; 0..{MAX_INSTANCE} stay apart); for more "
-                            "vehicles give free ports: --sim-port 0 --zenoh-listen tcp/127.0.0.1:0 "
-                            "--no-default-gcs --gcs udpin:127.0.0.1:0")
+        raise InstanceError(
+            f"instances {instance}..{instance + count - 1} do not fit the port rule "
+            f"(instance N adds N to every port; 0..{MAX_INSTANCE} stay apart); for more "
+            "vehicles give free ports: --sim-port 0 --zenoh-listen tcp/127.0.0.1:0 "
+            "--no-default-gcs --gcs udpin:127.0.0.1:0"
+        )
     first_sysid = instance + 1 if sysid is None else sysid
     if first_sysid + count - 1 > 255:
         raise InstanceError(f"system ids {first_sysid}..{first_sysid + count - 1} go beyond 255")
@@ -93,9 +104,15 @@ def fleet_ports(*, count: int = 1, instance: int = 0, sim_port: int = SIM_PORT, 
     for k in range(count):
         n = instance + k
         links = tuple(offset_port(u, n) for u in ((GCS_OUTPUTS if default_gcs else ()) + tuple(gcs)))
-        out.append(VehiclePorts(instance=n, sysid=first_sysid + k,
-                                sim_port=0 if sim_port == 0 else sim_port + n,
-                                gcs=links, zenoh_listen=offset_port(zenoh_listen, n),
-                                scripts_output=offset_port(GCS_OUTPUTS[1], n) if default_gcs else None,
-                                secure_gcs=tuple(offset_port(u, n) for u in secure_gcs)))
+        out.append(
+            VehiclePorts(
+                instance=n,
+                sysid=first_sysid + k,
+                sim_port=0 if sim_port == 0 else sim_port + n,
+                gcs=links,
+                zenoh_listen=offset_port(zenoh_listen, n),
+                scripts_output=offset_port(GCS_OUTPUTS[1], n) if default_gcs else None,
+                secure_gcs=tuple(offset_port(u, n) for u in secure_gcs),
+            )
+        )
     return out

@@ -3,6 +3,7 @@
 Plain UDP plus pymavlink's codec, one object per connection, explicit
 timeouts on the monotonic clock.
 """
+
 from __future__ import annotations
 
 import select
@@ -32,7 +33,7 @@ class SimClient:
         self.last: SimState | None = None
 
     @classmethod
-    def from_endpoint(cls, endpoint: str, **kw) -> "SimClient":
+    def from_endpoint(cls, endpoint: str, **kw) -> SimClient:
         """From the plant's ``udpin:HOST:PORT`` endpoint."""
         _, host, port = parse_endpoint(endpoint, ("udpin",), SimLinkError, "a plant endpoint")
         return cls(host, port, **kw)
@@ -40,7 +41,7 @@ class SimClient:
     def close(self) -> None:
         self.sock.close()
 
-    def __enter__(self) -> "SimClient":
+    def __enter__(self) -> SimClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -49,7 +50,7 @@ class SimClient:
     def send(self, data: bytes) -> None:
         try:
             self.sock.send(data)
-        except ConnectionRefusedError:   # an ICMP echo of an earlier send: no plant there (yet)
+        except ConnectionRefusedError:  # an ICMP echo of an earlier send: no plant there (yet)
             pass
 
     def hello(self) -> SimState:
@@ -75,7 +76,7 @@ class SimClient:
                 continue
             try:
                 data = self.sock.recv(65535)
-            except ConnectionRefusedError:   # nothing listens at the plant's address: keep waiting
+            except ConnectionRefusedError:  # nothing listens at the plant's address: keep waiting
                 time.sleep(min(remaining, 0.05))
                 continue
             steps = self.assembler.feed(data)

@@ -1,4 +1,5 @@
 """Start the whole SITL as children and stop it together: one vehicle (``SitlStack``) or several (``Fleet``)."""
+
 from __future__ import annotations
 
 import subprocess
@@ -24,22 +25,31 @@ class Security:
     """What secures the vehicles a SITL starts: MAVLink signing of their GCS links, and the learning loop's
     shared key, initial model and zenoh session configs. Each field is one flag of the children."""
 
-    signing_key_file: Path | None = None        # autopilot --signing-key: sign and check every GCS frame
-    no_signing: bool = False                    # autopilot --no-signing
-    model_key_file: Path | None = None          # autopilot --model-key-file, learner --key-file
-    model: Path | None = None                   # autopilot and learner --model (signed, with a model key)
-    zenoh_config: Path | None = None            # the autopilots' --zenoh-config (a secured router's client file)
-    learner_zenoh_config: Path | None = None    # the learner's --zenoh-config (default: zenoh_config)
-    allow_unsigned_models: bool = False         # autopilot and learner --allow-unsigned-models
+    signing_key_file: Path | None = None  # autopilot --signing-key: sign and check every GCS frame
+    no_signing: bool = False  # autopilot --no-signing
+    model_key_file: Path | None = None  # autopilot --model-key-file, learner --key-file
+    model: Path | None = None  # autopilot and learner --model (signed, with a model key)
+    zenoh_config: Path | None = None  # the autopilots' --zenoh-config (a secured router's client file)
+    learner_zenoh_config: Path | None = None  # the learner's --zenoh-config (default: zenoh_config)
+    allow_unsigned_models: bool = False  # autopilot and learner --allow-unsigned-models
 
     def autopilot_args(self) -> list[str]:
-        return [*_flag("--signing-key", self.signing_key_file), *(["--no-signing"] if self.no_signing else []),
-                *_flag("--model-key-file", self.model_key_file), *_flag("--model", self.model),
-                *_flag("--zenoh-config", self.zenoh_config), *self._unsigned()]
+        return [
+            *_flag("--signing-key", self.signing_key_file),
+            *(["--no-signing"] if self.no_signing else []),
+            *_flag("--model-key-file", self.model_key_file),
+            *_flag("--model", self.model),
+            *_flag("--zenoh-config", self.zenoh_config),
+            *self._unsigned(),
+        ]
 
     def learner_args(self) -> list[str]:
-        return [*_flag("--key-file", self.model_key_file), *_flag("--model", self.model),
-                *_flag("--zenoh-config", self.learner_config), *self._unsigned()]
+        return [
+            *_flag("--key-file", self.model_key_file),
+            *_flag("--model", self.model),
+            *_flag("--zenoh-config", self.learner_config),
+            *self._unsigned(),
+        ]
 
     @property
     def learner_config(self) -> Path | None:
@@ -65,11 +75,25 @@ class SitlStack:
     else passed through.
     """
 
-    def __init__(self, *, sim_port: int = 14560, speedup: float | None = None, seed: int = 0,
-                 gcs: list[str] = (), default_gcs: bool = True, controller: str | None = None,
-                 state_dir: Path | None = None, plant_args: list[str] = (), autopilot_args: list[str] = (),
-                 learner: bool = False, learner_args: list[str] = (), quiet: bool = True,
-                 sysid: int | None = None, zenoh_listen: str | None = None, security: Security = Security()):
+    def __init__(
+        self,
+        *,
+        sim_port: int = 14560,
+        speedup: float | None = None,
+        seed: int = 0,
+        gcs: list[str] = (),
+        default_gcs: bool = True,
+        controller: str | None = None,
+        state_dir: Path | None = None,
+        plant_args: list[str] = (),
+        autopilot_args: list[str] = (),
+        learner: bool = False,
+        learner_args: list[str] = (),
+        quiet: bool = True,
+        sysid: int | None = None,
+        zenoh_listen: str | None = None,
+        security: Security = Security(),
+    ):
         self._tmp = None
         if state_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
@@ -94,13 +118,11 @@ class SitlStack:
         self._stderr, self._autopilot_args, self._extra_args = stderr, a_args, list(autopilot_args)
         try:
             self.plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
-            self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *a_args, *autopilot_args,
-                                              stderr=stderr)
+            self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *a_args, *autopilot_args, stderr=stderr)
             if learner:
                 sys_args = ["--sysid", str(sysid)] if sysid is not None else []
                 where = None if security.learner_config is not None else self.autopilot.zenoh_locators
-                self.learner = LearnerProcess(where, *sys_args, *security.learner_args(), *learner_args,
-                                              stderr=stderr)
+                self.learner = LearnerProcess(where, *sys_args, *security.learner_args(), *learner_args, stderr=stderr)
         except BaseException:
             self.stop()
             raise
@@ -115,8 +137,9 @@ class SitlStack:
         self.autopilot.stop()
         if autopilot_args is not None:
             self._extra_args = list(autopilot_args)
-        self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *self._autopilot_args, *self._extra_args,
-                                          stderr=self._stderr)
+        self.autopilot = AutopilotProcess(
+            self.plant.port, self.state_dir, *self._autopilot_args, *self._extra_args, stderr=self._stderr
+        )
 
     def dead(self) -> str | None:
         for child in self.children:
@@ -140,7 +163,7 @@ class SitlStack:
             self._tmp.cleanup()
             self._tmp = None
 
-    def __enter__(self) -> "SitlStack":
+    def __enter__(self) -> SitlStack:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -166,12 +189,26 @@ class Fleet:
     ``zenoh_config`` they all join that config's router and none is started.
     """
 
-    def __init__(self, vehicles: list[VehiclePorts], *, speedup: float | None = None, seed: int = 0,
-                 controller: str | None = None, state_dir: Path | None = None, learner: bool = True,
-                 learner_args: list[str] = (), zenoh_connect: list[str] = (), router_listen: str = "tcp/127.0.0.1:0",
-                 plant_args: list[str] = (), autopilot_args: list[str] = (), tlog: Path | None = None,
-                 truth_log: Path | None = None, flight_log: Path | None = None, quiet: bool = True,
-                 security: Security = Security()):
+    def __init__(
+        self,
+        vehicles: list[VehiclePorts],
+        *,
+        speedup: float | None = None,
+        seed: int = 0,
+        controller: str | None = None,
+        state_dir: Path | None = None,
+        learner: bool = True,
+        learner_args: list[str] = (),
+        zenoh_connect: list[str] = (),
+        router_listen: str = "tcp/127.0.0.1:0",
+        plant_args: list[str] = (),
+        autopilot_args: list[str] = (),
+        tlog: Path | None = None,
+        truth_log: Path | None = None,
+        flight_log: Path | None = None,
+        quiet: bool = True,
+        security: Security = Security(),
+    ):
         self.ports = list(vehicles)
         many = len(self.ports) > 1
         self._tmp = None
@@ -191,27 +228,40 @@ class Fleet:
                 connect = [self.router.endpoint]
             joins = [a for endpoint in connect for a in ("--zenoh-connect", endpoint)]
             for k, p in enumerate(self.ports):
-                logs = {"tlog": per_vehicle_path(tlog, p.sysid, many),
-                        "truth_log": per_vehicle_path(truth_log, p.sysid, many),
-                        "flight_log": per_vehicle_path(flight_log, p.sysid, many)}
+                logs = {
+                    "tlog": per_vehicle_path(tlog, p.sysid, many),
+                    "truth_log": per_vehicle_path(truth_log, p.sysid, many),
+                    "flight_log": per_vehicle_path(flight_log, p.sysid, many),
+                }
                 self.logs.append(logs)
                 p_args = [*plant_args] + (["--log", str(logs["truth_log"])] if logs["truth_log"] else [])
                 a_args = [*joins, *(a for url in p.secure_gcs for a in ("--secure-gcs", url)), *autopilot_args]
                 for flag, key in (("--tlog", "tlog"), ("--flight-log", "flight_log")):
                     if logs[key]:
                         a_args += [flag, str(logs[key])]
-                self.stacks.append(SitlStack(
-                    sim_port=p.sim_port, speedup=speedup, seed=seed + k, gcs=list(p.gcs), default_gcs=False,
-                    controller=controller, state_dir=self.state_dir / f"vehicle{p.sysid}" if many else self.state_dir,
-                    plant_args=p_args, autopilot_args=a_args, quiet=quiet, sysid=p.sysid,
-                    zenoh_listen=p.zenoh_listen, security=security))
+                self.stacks.append(
+                    SitlStack(
+                        sim_port=p.sim_port,
+                        speedup=speedup,
+                        seed=seed + k,
+                        gcs=list(p.gcs),
+                        default_gcs=False,
+                        controller=controller,
+                        state_dir=self.state_dir / f"vehicle{p.sysid}" if many else self.state_dir,
+                        plant_args=p_args,
+                        autopilot_args=a_args,
+                        quiet=quiet,
+                        sysid=p.sysid,
+                        zenoh_listen=p.zenoh_listen,
+                        security=security,
+                    )
+                )
             if learner:
                 serve = ["--fleet"] if many else ["--sysid", str(self.ports[0].sysid)]
                 where = connect or self.stacks[0].autopilot.zenoh_locators
                 if security.learner_config is not None:
-                    where = connect or None              # the config's own router
-                self.learner = LearnerProcess(where, *serve, *security.learner_args(), *learner_args,
-                                              stderr=stderr)
+                    where = connect or None  # the config's own router
+                self.learner = LearnerProcess(where, *serve, *security.learner_args(), *learner_args, stderr=stderr)
         except BaseException:
             self.stop()
             raise
@@ -224,10 +274,18 @@ class Fleet:
         """The vehicles as the run file records them."""
         out = []
         for s, p, client, logs in zip(self.stacks, self.ports, self.client_urls(), self.logs):
-            out.append({"instance": p.instance, "sysid": p.sysid, "sim": s.plant.endpoint, "client": client,
-                        "gcs": [list(link) for link in s.autopilot.gcs_links],
-                        "zenoh": list(s.autopilot.zenoh_locators), "state_dir": str(s.state_dir),
-                        **{k: (str(v) if v else None) for k, v in logs.items()}})
+            out.append(
+                {
+                    "instance": p.instance,
+                    "sysid": p.sysid,
+                    "sim": s.plant.endpoint,
+                    "client": client,
+                    "gcs": [list(link) for link in s.autopilot.gcs_links],
+                    "zenoh": list(s.autopilot.zenoh_locators),
+                    "state_dir": str(s.state_dir),
+                    **{k: (str(v) if v else None) for k, v in logs.items()},
+                }
+            )
         return out
 
     def dead(self) -> str | None:
@@ -246,12 +304,12 @@ class Fleet:
         stop_all([s.autopilot for s in self.stacks])
         stop_all([s.plant for s in self.stacks] + [self.router])
         for s in self.stacks:
-            s.stop()                       # already stopped: cleans up its own temp dir, if any
+            s.stop()  # already stopped: cleans up its own temp dir, if any
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
 
-    def __enter__(self) -> "Fleet":
+    def __enter__(self) -> Fleet:
         return self
 
     def __exit__(self, *exc) -> None:

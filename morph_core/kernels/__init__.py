@@ -17,6 +17,7 @@ The cache: every kernel is compiled with ``cache=True``, so numba stores the mac
 beside the source (``__pycache__``) and later processes load it instead of compiling.
 ``make venv`` fills the cache once after installing (``python -m gcs_tools.warm``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -36,8 +37,9 @@ def numba_available() -> bool:
     if _numba_ok is None:
         try:
             import numba  # noqa: F401
+
             _numba_ok = True
-        except Exception as exc:     # not installed, or a broken llvmlite: numpy does the work
+        except Exception as exc:  # not installed, or a broken llvmlite: numpy does the work
             log.warning("numba unavailable (%s): the numpy path is used", exc)
             _numba_ok = False
     return _numba_ok
@@ -76,7 +78,9 @@ class Preload:
 
     def __init__(self, *calls):
         import threading
+
         import numpy as np
+
         self._calls = [(k, tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)) for k, args in calls]
         self._thread = threading.Thread(target=self._run, name="kernel-load", daemon=True)
         self._thread.start()
@@ -100,4 +104,5 @@ def preload(kernel, *args) -> None:
     the first physics or control step: in real time that first step would otherwise stall for
     ~0.1-0.3 s (the plant then races to catch up) and a wall-clock budget would run out."""
     import numpy as np
+
     kernel(*(a.copy() if isinstance(a, np.ndarray) else a for a in args))

@@ -14,6 +14,7 @@ as given (a tuple or a float array) and a constant buffer per controller:
 
 The same results to rounding: numpy's products sum in BLAS's order, these in index order.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,7 @@ def affine(cb, x):
 def affine_buffer(x_e, u_0, K) -> np.ndarray:
     """The buffer of :func:`affine`."""
     K = np.asarray(K, dtype=float)
-    return np.concatenate(([float(K.shape[0])], np.asarray(x_e, dtype=float), np.asarray(u_0, dtype=float),
-                           K.ravel()))
+    return np.concatenate(([float(K.shape[0])], np.asarray(x_e, dtype=float), np.asarray(u_0, dtype=float), K.ravel()))
 
 
 @njit(cache=True, error_model="numpy")
@@ -83,9 +83,15 @@ def game(cb, Ku, Ka, with_span, x):
 def game_buffer(x_e, u_e, xi_e: float, line_coef, bias: float, c_ref) -> np.ndarray:
     """The buffer of :func:`game`: ``line_coef`` = (w, b) of xi ~ w^T c + b, ``bias`` added after it."""
     w = np.asarray(line_coef, dtype=float)
-    return np.concatenate((np.asarray(x_e, dtype=float), np.asarray(u_e, dtype=float),
-                           [float(xi_e), w[-1], float(bias), float(len(w) - 1)], w[:-1],
-                           np.asarray(c_ref, dtype=float)))
+    return np.concatenate(
+        (
+            np.asarray(x_e, dtype=float),
+            np.asarray(u_e, dtype=float),
+            [float(xi_e), w[-1], float(bias), float(len(w) - 1)],
+            w[:-1],
+            np.asarray(c_ref, dtype=float),
+        )
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -114,13 +120,13 @@ def polynomial(cb, x):
         for j in range(n_d):
             acc[j] = cb[base + j]
         for d in range(top, 1, -1):
-            length = n_d // N              # contract the last index with e
+            length = n_d // N  # contract the last index with e
             for j in range(length):
                 s = 0.0
                 for k in range(N):
                     s += acc[j * N + k] * e[k]
                 acc[j] = s
-            if d > 2:                      # then add K_(d-1)'s row
+            if d > 2:  # then add K_(d-1)'s row
                 n_d = length
                 base = offs[d - 1] + i * n_d
                 for j in range(n_d):
@@ -129,9 +135,15 @@ def polynomial(cb, x):
     return out[0], out[1], out[2]
 
 
-def polynomial_buffer(x_e, u_e, terms) -> "np.ndarray":
+def polynomial_buffer(x_e, u_e, terms) -> np.ndarray:
     """The buffer of :func:`polynomial` from adp_basis.GradientMap.terms (degrees 2.. in order)."""
     terms = [np.asarray(K, dtype=float) for K in terms]
     m = terms[0].shape[0]
-    return np.concatenate(([float(m), float(len(terms) + 1)], np.asarray(x_e, dtype=float),
-                           np.asarray(u_e, dtype=float), *[K.ravel() for K in terms]))
+    return np.concatenate(
+        (
+            [float(m), float(len(terms) + 1)],
+            np.asarray(x_e, dtype=float),
+            np.asarray(u_e, dtype=float),
+            *[K.ravel() for K in terms],
+        )
+    )

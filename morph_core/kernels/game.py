@@ -11,14 +11,29 @@ The caller's part of the Nash buffer (``Buffers.extra``), for m_a morphing input
 R_u's diagonal (2), R_a's (m_a), then R_u^-1 B_u^T (2 x 5), R_a^-1 B_a^T (m_a x 5), K_u (2 x 5),
 K_a (m_a x 5) and one flag (K finite). Only diagonal R are handled here (the controller's are).
 """
+
 from __future__ import annotations
 
 import math
 
 from numba import njit
 
-from .nash import (FST_EPS, FST_NEWTON_THRESHOLD, FST_SWITCH, IST_HAS_START, IST_LIMIT, IST_MAX_ITER, IST_NEWTON,
-                   IST_STATUS, IST_WAIT, RUNNING, _views, extra_offset, final_eig, iterate)
+from .nash import (
+    FST_EPS,
+    FST_NEWTON_THRESHOLD,
+    FST_SWITCH,
+    IST_HAS_START,
+    IST_LIMIT,
+    IST_MAX_ITER,
+    IST_NEWTON,
+    IST_STATUS,
+    IST_WAIT,
+    RUNNING,
+    _views,
+    extra_offset,
+    final_eig,
+    iterate,
+)
 from .sdc import L_MA, W_A, W_BA, W_BU, sdc_at
 
 N = 5

@@ -10,6 +10,7 @@ Layout (:class:`Network`): one float buffer with the input normalization (mean, 
 per layer W^T (in x out, contiguous) and b; one int array with the layer count, the widths and
 the offsets.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -42,8 +43,8 @@ class Network:
 @njit(cache=True, error_model="numpy")
 def forward(net, lay, X):
     n_layers = lay[0]
-    widths = lay[1:n_layers + 2]
-    offsets = lay[n_layers + 2:]
+    widths = lay[1 : n_layers + 2]
+    offsets = lay[n_layers + 2 :]
     M, n = X.shape
     z = np.empty((M, n))
     for i in range(M):
@@ -56,8 +57,8 @@ def forward(net, lay, X):
     for li in range(n_layers):
         wi, wo = widths[li], widths[li + 1]
         o = offsets[li]
-        WT = net[o:o + wi * wo].reshape((wi, wo))
-        b = net[o + wi * wo:o + wi * wo + wo]
+        WT = net[o : o + wi * wo].reshape((wi, wo))
+        b = net[o + wi * wo : o + wi * wo + wo]
         nxt = np.empty((M, wo))
         np.dot(z, WT, nxt)
         for i in range(M):

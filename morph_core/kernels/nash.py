@@ -21,6 +21,7 @@ State between calls (so a wall-clock deadline can stop the loop between two iter
 checked in Python): the pair P, its unknowns x, A_c and Y of the last iterate, and the
 counters in ``ist``/``fst`` (``IST_*``/``FST_*``).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,20 @@ import numpy as np
 from numba import njit
 
 # ist: counters and settings (int64)
-(IST_ITERATIONS, IST_NEWTON_STEPS, IST_REJECTED, IST_SWEEPS_SINCE_TRY, IST_WAIT, IST_TRY_NEWTON, IST_NEWTON,
- IST_STATUS, IST_MAX_ITER, IST_LIMIT, IST_PHASE, IST_HAS_START) = range(12)
+(
+    IST_ITERATIONS,
+    IST_NEWTON_STEPS,
+    IST_REJECTED,
+    IST_SWEEPS_SINCE_TRY,
+    IST_WAIT,
+    IST_TRY_NEWTON,
+    IST_NEWTON,
+    IST_STATUS,
+    IST_MAX_ITER,
+    IST_LIMIT,
+    IST_PHASE,
+    IST_HAS_START,
+) = range(12)
 N_IST = 12
 # fst: tolerances and results (float64)
 FST_EPS, FST_SWITCH, FST_NEWTON_THRESHOLD, FST_STEP, FST_MAX_REAL_EIG = range(5)
@@ -38,11 +51,12 @@ N_FST = 5
 # status
 RUNNING, CONVERGED, MAX_ITER, NON_FINITE, DEADLINE, NEED_COLD, SINGULAR = range(7)
 STATUS_NAMES = ("running", "converged", "max_iter", "non_finite", "deadline", "need_cold", "singular")
-MAX_NEWTON_REJECTS = 4        # nash.MAX_NEWTON_REJECTS
-_MAX_QR_ITERATIONS = 60       # per eigenvalue (LAPACK's dhseqr allows 30 per eigenvalue of a larger block)
+MAX_NEWTON_REJECTS = 4  # nash.MAX_NEWTON_REJECTS
+_MAX_QR_ITERATIONS = 60  # per eigenvalue (LAPACK's dhseqr allows 30 per eigenvalue of a larger block)
 
 
 # --------------------------------------------------------------------------- small dense algebra
+
 
 @njit(cache=True, error_model="numpy")
 def lu_solve(M, rhs):
@@ -71,7 +85,7 @@ def lu_solve(M, rhs):
         inv = 1.0 / M[k, k]
         row_k = M[k]
         for i in range(k + 1, n):
-            row_i = M[i]            # row views: the inner loop runs on contiguous memory
+            row_i = M[i]  # row views: the inner loop runs on contiguous memory
             f = row_i[k] * inv
             row_i[k] = f
             for j in range(k + 1, n):
@@ -107,14 +121,14 @@ def _hessenberg(a, v):
             vv += v[i] * v[i]
         if vv == 0.0:
             continue
-        for j in range(k, n):           # a <- (I - 2 v v^T / v^T v) a
+        for j in range(k, n):  # a <- (I - 2 v v^T / v^T v) a
             d = 0.0
             for i in range(k + 1, n):
                 d += v[i] * a[i, j]
             d *= 2.0 / vv
             for i in range(k + 1, n):
                 a[i, j] -= d * v[i]
-        for i in range(n):              # a <- a (I - 2 v v^T / v^T v)
+        for i in range(n):  # a <- a (I - 2 v v^T / v^T v)
             d = 0.0
             for j in range(k + 1, n):
                 d += a[i, j] * v[j]
@@ -175,7 +189,7 @@ def _hqr(a, wr, wi):
         its = 0
         while True:
             l = nn
-            while l >= 1:                       # a small subdiagonal element splits the matrix
+            while l >= 1:  # a small subdiagonal element splits the matrix
                 s = abs(a[l - 1, l - 1]) + abs(a[l, l])
                 if s == 0.0:
                     s = anorm
@@ -184,14 +198,14 @@ def _hqr(a, wr, wi):
                     break
                 l -= 1
             x = a[nn, nn]
-            if l == nn:                         # one root
+            if l == nn:  # one root
                 wr[nn] = x + t
                 wi[nn] = 0.0
                 nn -= 1
                 break
             y = a[nn - 1, nn - 1]
             w = a[nn, nn - 1] * a[nn - 1, nn]
-            if l == nn - 1:                     # two roots
+            if l == nn - 1:  # two roots
                 p = 0.5 * (y - x)
                 q = p * p + w
                 z = math.sqrt(abs(q))
@@ -210,7 +224,7 @@ def _hqr(a, wr, wi):
                 break
             if its >= _MAX_QR_ITERATIONS:
                 return False
-            if its == 10 or its == 20:          # exceptional shift
+            if its == 10 or its == 20:  # exceptional shift
                 t += x
                 for i in range(nn + 1):
                     a[i, i] -= x
@@ -220,7 +234,7 @@ def _hqr(a, wr, wi):
             its += 1
             m = nn - 2
             p = q = r = 0.0
-            while m >= l:                       # two small consecutive subdiagonal elements
+            while m >= l:  # two small consecutive subdiagonal elements
                 z = a[m, m]
                 r = x - z
                 s = y - z
@@ -243,7 +257,7 @@ def _hqr(a, wr, wi):
                 if i != m + 2:
                     a[i, i - 3] = 0.0
             k = m
-            while k <= nn - 1:                  # the double QR step on rows l..nn, columns m..nn
+            while k <= nn - 1:  # the double QR step on rows l..nn, columns m..nn
                 if k != m:
                     p = a[k, k - 1]
                     q = a[k + 1, k - 1]
@@ -320,6 +334,7 @@ def max_real_eig(A, work, wr, wi):
 
 # --------------------------------------------------------------------------- the iteration's pieces
 
+
 def lyapunov_table(n: int) -> np.ndarray:
     """(m, m, 5) int64: for equation r and unknown c of the map P -> A^T P + P A on the symmetric
     unknowns (unknown (i, j) stands for P_ij and P_ji, as nash._sym_maps), how many entries of A
@@ -336,7 +351,7 @@ def lyapunov_table(n: int) -> np.ndarray:
                 if p == k:
                     idx.append(q * n + h)
             table[r, c, 0] = len(idx)
-            table[r, c, 1:1 + len(idx)] = sorted(idx)
+            table[r, c, 1 : 1 + len(idx)] = sorted(idx)
     return table
 
 
@@ -475,9 +490,9 @@ class Buffers:
         self.ib = np.zeros(int_size(n), dtype=np.int64)
         self.ib[I_N] = n
         o_iu = I_IST + N_IST
-        self.ib[o_iu:o_iu + m] = iu
-        self.ib[o_iu + m:o_iu + 2 * m] = ju
-        self.ib[o_iu + 2 * m:] = lyapunov_table(n).ravel()
+        self.ib[o_iu : o_iu + m] = iu
+        self.ib[o_iu + m : o_iu + 2 * m] = ju
+        self.ib[o_iu + 2 * m :] = lyapunov_table(n).ravel()
         fb = self.fb
         self.fst = fb[:N_FST]
         self.A = fb[o_a:o_s].reshape(n, n)
@@ -487,7 +502,7 @@ class Buffers:
         self.x = fb[o_x:o_ac].reshape(m, 2)
         self.Ac = fb[o_ac:o_y].reshape(n, n)
         self.Y = fb[o_y:o_scr].reshape(2, n, n)
-        self.ist = self.ib[I_IST:I_IST + N_IST]
+        self.ist = self.ib[I_IST : I_IST + N_IST]
 
     def run(self) -> None:
         run(self.fb, self.ib)
@@ -504,11 +519,20 @@ def _views(fb, ib):
     o_a, o_s, o_q, o_p, o_x, o_ac, o_y, o_scr, end = float_offsets(n)
     o_iu = I_IST + N_IST
     return (  # A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch
-fb[o_a:o_s].reshape((n, n)), fb[o_s:o_q].reshape((2, n, n)), fb[o_q:o_p].reshape((2, n, n)),
-            fb[o_p:o_x].reshape((2, n, n)), fb[o_x:o_ac].reshape((m, 2)), fb[o_ac:o_y].reshape((n, n)),
-            fb[o_y:o_scr].reshape((2, n, n)), ib[o_iu:o_iu + m], ib[o_iu + m:o_iu + 2 * m],
-            ib[o_iu + 2 * m:o_iu + 2 * m + 5 * m * m].reshape((m, m, 5)), ib[I_IST:I_IST + N_IST], fb[:N_FST],
-            fb[o_scr:end])
+        fb[o_a:o_s].reshape((n, n)),
+        fb[o_s:o_q].reshape((2, n, n)),
+        fb[o_q:o_p].reshape((2, n, n)),
+        fb[o_p:o_x].reshape((2, n, n)),
+        fb[o_x:o_ac].reshape((m, 2)),
+        fb[o_ac:o_y].reshape((n, n)),
+        fb[o_y:o_scr].reshape((2, n, n)),
+        ib[o_iu : o_iu + m],
+        ib[o_iu + m : o_iu + 2 * m],
+        ib[o_iu + 2 * m : o_iu + 2 * m + 5 * m * m].reshape((m, m, 5)),
+        ib[I_IST : I_IST + N_IST],
+        fb[:N_FST],
+        fb[o_scr:end],
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -523,8 +547,12 @@ def final_eig(fb, ib):
     A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch = _views(fb, ib)
     n = A.shape[0]
     at = scratch.size - (n + 1) * n - 2 * n
-    fst[FST_MAX_REAL_EIG] = max_real_eig(Ac, scratch[at:at + (n + 1) * n].reshape((n + 1, n)),
-                                         scratch[at + (n + 1) * n:at + (n + 1) * n + n], scratch[scratch.size - n:])
+    fst[FST_MAX_REAL_EIG] = max_real_eig(
+        Ac,
+        scratch[at : at + (n + 1) * n].reshape((n + 1, n)),
+        scratch[at + (n + 1) * n : at + (n + 1) * n + n],
+        scratch[scratch.size - n :],
+    )
     return fst[FST_MAX_REAL_EIG]
 
 
@@ -544,28 +572,28 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
     n = A.shape[0]
     m = iu.size
     at = 0
-    J = scratch[at:at + 4 * m * m].reshape((2 * m, 2 * m))      # the Newton system
+    J = scratch[at : at + 4 * m * m].reshape((2 * m, 2 * m))  # the Newton system
     at += 4 * m * m
-    M = scratch[at:at + m * m].reshape((m, m))                  # the sweep's system
+    M = scratch[at : at + m * m].reshape((m, m))  # the sweep's system
     at += m * m
-    rhs = scratch[at:at + 4 * m].reshape((2 * m, 2))
+    rhs = scratch[at : at + 4 * m].reshape((2 * m, 2))
     at += 4 * m
-    xn = scratch[at:at + 2 * m].reshape((m, 2))                 # the candidate's unknowns
+    xn = scratch[at : at + 2 * m].reshape((m, 2))  # the candidate's unknowns
     at += 2 * m
-    F = scratch[at:at + 2 * n * n].reshape((2, n, n))
+    F = scratch[at : at + 2 * n * n].reshape((2, n, n))
     at += 2 * n * n
-    tmp = scratch[at:at + 2 * n * n].reshape((2, n, n))
+    tmp = scratch[at : at + 2 * n * n].reshape((2, n, n))
     at += 2 * n * n
-    Pn = scratch[at:at + 2 * n * n].reshape((2, n, n))
+    Pn = scratch[at : at + 2 * n * n].reshape((2, n, n))
     at += 2 * n * n
-    Yn = scratch[at:at + 2 * n * n].reshape((2, n, n))
+    Yn = scratch[at : at + 2 * n * n].reshape((2, n, n))
     at += 2 * n * n
-    Acn = scratch[at:at + n * n].reshape((n, n))
+    Acn = scratch[at : at + n * n].reshape((n, n))
     at += n * n
-    ew = scratch[at:at + (n + 1) * n].reshape((n + 1, n))     # eigenvalue work
+    ew = scratch[at : at + (n + 1) * n].reshape((n + 1, n))  # eigenvalue work
     at += (n + 1) * n
-    wr = scratch[at:at + n]
-    wi = scratch[at + n:at + 2 * n]
+    wr = scratch[at : at + n]
+    wi = scratch[at + n : at + 2 * n]
     rhs1 = rhs[:m]
 
     if ist[IST_PHASE] == 0:
@@ -623,7 +651,7 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
                     _unvech(xn, iu, ju, Pn)
                     evaluate(A, S, Q, Pn, Acn, Yn, tmp)
                     keep = True
-                    if nstep > eps:      # below eps a step is kept unchecked (nash._newton_iterate)
+                    if nstep > eps:  # below eps a step is kept unchecked (nash._newton_iterate)
                         keep = _residual(Pn, Acn, Yn, F) < res0 and max_real_eig(Acn, ew, wr, wi) < 0.0
                     if keep:
                         for l in range(2):
@@ -676,11 +704,12 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
         if kind_newton:
             ist[IST_TRY_NEWTON] = 1 if (ist[IST_NEWTON] and step > fst[FST_NEWTON_THRESHOLD]) else 0
         else:
-            ist[IST_TRY_NEWTON] = 1 if (ist[IST_NEWTON] and (step < fst[FST_SWITCH]
-                                                            or ist[IST_SWEEPS_SINCE_TRY] >= ist[IST_WAIT])) else 0
+            ist[IST_TRY_NEWTON] = (
+                1 if (ist[IST_NEWTON] and (step < fst[FST_SWITCH] or ist[IST_SWEEPS_SINCE_TRY] >= ist[IST_WAIT])) else 0
+            )
         done += 1
         if done >= ist[IST_LIMIT]:
-            return          # paused, RUNNING: the caller checks its deadline (and max_iter) and goes on
+            return  # paused, RUNNING: the caller checks its deadline (and max_iter) and goes on
     if ist[IST_STATUS] == RUNNING:
         ist[IST_STATUS] = MAX_ITER
     fst[FST_MAX_REAL_EIG] = max_real_eig(Ac, ew, wr, wi)

@@ -19,6 +19,7 @@ Layouts (lengths derived from the name tuples, one place):
   (:func:`new_buffer`): one array argument is most of what a call from Python costs here
   (about 0.15 us per array), and the kernel's own work is about 0.6 us.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,35 +29,106 @@ from numba import njit
 
 from ..airframe import AERO_COEFFICIENTS, Airframe
 
-AIRFRAME_FIELDS = ("mass_kg", "gravity_m_s2", "Iy_kg_m2", "wing_area_m2", "chord_m", "thrust_per_pct_N",
-                   "rho0_kg_m3", "h_scale_km", "rho_exponent", "a_coeff", "T0_K", "lapse_K_km")
+AIRFRAME_FIELDS = (
+    "mass_kg",
+    "gravity_m_s2",
+    "Iy_kg_m2",
+    "wing_area_m2",
+    "chord_m",
+    "thrust_per_pct_N",
+    "rho0_kg_m3",
+    "h_scale_km",
+    "rho_exponent",
+    "a_coeff",
+    "T0_K",
+    "lapse_K_km",
+)
 _N_AF = len(AIRFRAME_FIELDS)
 (_M, _G, _IY, _S, _C, _T, _RHO0, _HS, _NEXP, _AC, _T0, _LAPSE) = range(_N_AF)
-_FIT = {name: _N_AF + 4 * i for i, name in enumerate(AERO_COEFFICIENTS)}   # const, h_km, mach, xi
+_FIT = {name: _N_AF + 4 * i for i, name in enumerate(AERO_COEFFICIENTS)}  # const, h_km, mach, xi
 _CL0, _CLA, _CLDE, _CLQ = (_FIT[k] for k in ("CL0", "CLa", "CLde", "CLq"))
 _CD0, _CDA, _CDA2 = (_FIT[k] for k in ("CD0", "CDa", "CDa2"))
 _CM0, _CMA, _CMDE, _CMQ = (_FIT[k] for k in ("CM0", "CMa", "CMde", "CMq"))
 N_AIRFRAME = _N_AF + 4 * len(AERO_COEFFICIENTS)
 
-ACTUATOR_FIELDS = ("elevator_limit_rad", "throttle_min_pct", "throttle_max_pct", "span_rate_limit_per_s",
-                   "elevator_lag_s", "throttle_lag_s", "span_lag_s",
-                   "noise_elevator_rad", "noise_throttle_pct", "noise_span",
-                   "noise_airspeed_m_s", "noise_alpha_rad", "noise_theta_rad", "noise_q_rad_s", "noise_alt_m",
-                   "noisy", "span_fixed", "has_span_fixed", "step_s")
-(_ELIM, _TMIN, _TMAX, _SRATE, _ELAG, _TLAG, _SLAG, _NE, _NT, _NX, _NV, _NA, _NTH, _NQ, _NH,
- _NOISY, _SFIX, _HAS_SFIX, _DT) = range(len(ACTUATOR_FIELDS))
+ACTUATOR_FIELDS = (
+    "elevator_limit_rad",
+    "throttle_min_pct",
+    "throttle_max_pct",
+    "span_rate_limit_per_s",
+    "elevator_lag_s",
+    "throttle_lag_s",
+    "span_lag_s",
+    "noise_elevator_rad",
+    "noise_throttle_pct",
+    "noise_span",
+    "noise_airspeed_m_s",
+    "noise_alpha_rad",
+    "noise_theta_rad",
+    "noise_q_rad_s",
+    "noise_alt_m",
+    "noisy",
+    "span_fixed",
+    "has_span_fixed",
+    "step_s",
+)
+(
+    _ELIM,
+    _TMIN,
+    _TMAX,
+    _SRATE,
+    _ELAG,
+    _TLAG,
+    _SLAG,
+    _NE,
+    _NT,
+    _NX,
+    _NV,
+    _NA,
+    _NTH,
+    _NQ,
+    _NH,
+    _NOISY,
+    _SFIX,
+    _HAS_SFIX,
+    _DT,
+) = range(len(ACTUATOR_FIELDS))
 N_ACTUATOR = len(ACTUATOR_FIELDS)
 
-WORK_FIELDS = ("pos_elevator", "pos_throttle", "pos_span", "demand_elevator", "demand_throttle", "demand_span",
-               "applied_elevator", "applied_throttle", "applied_span",
-               "noise_V", "noise_alpha", "noise_theta", "noise_q", "noise_h",
-               "V", "alpha", "theta", "q", "h", "track",
-               "next_V", "next_alpha", "next_theta", "next_q", "next_h", "next_track")
-W_POS, W_DEMAND, W_APPLIED, W_NOISE, W_Y, W_NEXT = (WORK_FIELDS.index(k) for k in (
-    "pos_elevator", "demand_elevator", "applied_elevator", "noise_V", "V", "next_V"))
+WORK_FIELDS = (
+    "pos_elevator",
+    "pos_throttle",
+    "pos_span",
+    "demand_elevator",
+    "demand_throttle",
+    "demand_span",
+    "applied_elevator",
+    "applied_throttle",
+    "applied_span",
+    "noise_V",
+    "noise_alpha",
+    "noise_theta",
+    "noise_q",
+    "noise_h",
+    "V",
+    "alpha",
+    "theta",
+    "q",
+    "h",
+    "track",
+    "next_V",
+    "next_alpha",
+    "next_theta",
+    "next_q",
+    "next_h",
+    "next_track",
+)
+W_POS, W_DEMAND, W_APPLIED, W_NOISE, W_Y, W_NEXT = (
+    WORK_FIELDS.index(k) for k in ("pos_elevator", "demand_elevator", "applied_elevator", "noise_V", "V", "next_V")
+)
 N_WORK = len(WORK_FIELDS)
-N_DRAWS = 8          # per noisy step: 3 actuator, 5 sensor
-DRAW_BLOCK = 256     # steps of noise draws held in the buffer
+N_DRAWS = 8  # per noisy step: 3 actuator, 5 sensor
+DRAW_BLOCK = 256  # steps of noise draws held in the buffer
 
 B_AIRFRAME = 0
 B_ACTUATOR = B_AIRFRAME + N_AIRFRAME
@@ -76,12 +148,24 @@ def airframe_constants(af: Airframe) -> np.ndarray:
 def actuator_constants(actuators, noise, span_fixed: float | None, step_s: float) -> np.ndarray:
     """``actuators``/``noise``: the plant's ActuatorSettings and NoiseSettings (duck-typed: this
     package does not import the plant)."""
-    a = [actuators.elevator_limit_rad, actuators.throttle_min_pct, actuators.throttle_max_pct,
-         actuators.span_rate_limit_per_s, actuators.elevator_lag_s, actuators.throttle_lag_s, actuators.span_lag_s,
-         *noise.actuator_std, *noise.sensor_std]
+    a = [
+        actuators.elevator_limit_rad,
+        actuators.throttle_min_pct,
+        actuators.throttle_max_pct,
+        actuators.span_rate_limit_per_s,
+        actuators.elevator_lag_s,
+        actuators.throttle_lag_s,
+        actuators.span_lag_s,
+        *noise.actuator_std,
+        *noise.sensor_std,
+    ]
     noisy = any(v > 0 for v in vars(noise).values())
-    a += [1.0 if noisy else 0.0, 0.0 if span_fixed is None else float(span_fixed),
-          0.0 if span_fixed is None else 1.0, float(step_s)]
+    a += [
+        1.0 if noisy else 0.0,
+        0.0 if span_fixed is None else float(span_fixed),
+        0.0 if span_fixed is None else 1.0,
+        float(step_s),
+    ]
     return np.array(a, dtype=np.float64)
 
 
@@ -95,7 +179,7 @@ def new_buffer(af: Airframe, actuators, noise, span_fixed: float | None, step_s:
 
 @njit(cache=True)
 def _py_min(a, b):
-    return b if b < a else a       # Python's min(a, b): a on a tie or when b is NaN
+    return b if b < a else a  # Python's min(a, b): a on a tie or when b is NaN
 
 
 @njit(cache=True)
@@ -117,24 +201,37 @@ def derivatives(c, V, alpha, theta, q, h, de, thr, xi):
     mach = V / sound
     qbar_S = 0.5 * rho * V * V * c[_S]
     rate = c[_C] / (2.0 * V) * q
-    CL = (_fit(c, _CL0, h_km, mach, xi) + _fit(c, _CLA, h_km, mach, xi) * alpha
-          + _fit(c, _CLDE, h_km, mach, xi) * de + _fit(c, _CLQ, h_km, mach, xi) * rate)
-    CD = _fit(c, _CD0, h_km, mach, xi) + _fit(c, _CDA, h_km, mach, xi) * alpha + \
-        _fit(c, _CDA2, h_km, mach, xi) * alpha * alpha
-    CM = (_fit(c, _CM0, h_km, mach, xi) + _fit(c, _CMA, h_km, mach, xi) * alpha
-          + _fit(c, _CMDE, h_km, mach, xi) * de + _fit(c, _CMQ, h_km, mach, xi) * rate)
+    CL = (
+        _fit(c, _CL0, h_km, mach, xi)
+        + _fit(c, _CLA, h_km, mach, xi) * alpha
+        + _fit(c, _CLDE, h_km, mach, xi) * de
+        + _fit(c, _CLQ, h_km, mach, xi) * rate
+    )
+    CD = (
+        _fit(c, _CD0, h_km, mach, xi)
+        + _fit(c, _CDA, h_km, mach, xi) * alpha
+        + _fit(c, _CDA2, h_km, mach, xi) * alpha * alpha
+    )
+    CM = (
+        _fit(c, _CM0, h_km, mach, xi)
+        + _fit(c, _CMA, h_km, mach, xi) * alpha
+        + _fit(c, _CMDE, h_km, mach, xi) * de
+        + _fit(c, _CMQ, h_km, mach, xi) * rate
+    )
     thrust = c[_T] * thr
     lift = qbar_S * CL
     drag = qbar_S * CD
     moment = qbar_S * c[_C] * CM
     m, g = c[_M], c[_G]
     gamma = theta - alpha
-    return ((thrust * math.cos(alpha) - drag) / m - g * math.sin(gamma),
-            -(thrust * math.sin(alpha) + lift) / (m * V) + q + g * math.cos(gamma) / V,
-            q,
-            moment / c[_IY],
-            V * math.sin(gamma),
-            V * math.cos(theta - alpha))
+    return (
+        (thrust * math.cos(alpha) - drag) / m - g * math.sin(gamma),
+        -(thrust * math.sin(alpha) + lift) / (m * V) + q + g * math.cos(gamma) / V,
+        q,
+        moment / c[_IY],
+        V * math.sin(gamma),
+        V * math.cos(theta - alpha),
+    )
 
 
 @njit(cache=True)
@@ -143,16 +240,24 @@ def rk4(c, y0, y1, y2, y3, y4, de, thr, xi, h):
     the track's increment over it (added to the track by the caller, as a + h/6 (...) is)."""
     half = 0.5 * h
     a0, a1, a2, a3, a4, a5 = derivatives(c, y0, y1, y2, y3, y4, de, thr, xi)
-    b0, b1, b2, b3, b4, b5 = derivatives(c, y0 + half * a0, y1 + half * a1, y2 + half * a2, y3 + half * a3,
-                                         y4 + half * a4, de, thr, xi)
-    c0, c1, c2, c3, c4, c5 = derivatives(c, y0 + half * b0, y1 + half * b1, y2 + half * b2, y3 + half * b3,
-                                         y4 + half * b4, de, thr, xi)
-    d0, d1, d2, d3, d4, d5 = derivatives(c, y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3,
-                                         y4 + h * c4, de, thr, xi)
+    b0, b1, b2, b3, b4, b5 = derivatives(
+        c, y0 + half * a0, y1 + half * a1, y2 + half * a2, y3 + half * a3, y4 + half * a4, de, thr, xi
+    )
+    c0, c1, c2, c3, c4, c5 = derivatives(
+        c, y0 + half * b0, y1 + half * b1, y2 + half * b2, y3 + half * b3, y4 + half * b4, de, thr, xi
+    )
+    d0, d1, d2, d3, d4, d5 = derivatives(
+        c, y0 + h * c0, y1 + h * c1, y2 + h * c2, y3 + h * c3, y4 + h * c4, de, thr, xi
+    )
     s = h / 6.0
-    return (y0 + s * (a0 + 2.0 * b0 + 2.0 * c0 + d0), y1 + s * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
-            y2 + s * (a2 + 2.0 * b2 + 2.0 * c2 + d2), y3 + s * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
-            y4 + s * (a4 + 2.0 * b4 + 2.0 * c4 + d4), s * (a5 + 2.0 * b5 + 2.0 * c5 + d5))
+    return (
+        y0 + s * (a0 + 2.0 * b0 + 2.0 * c0 + d0),
+        y1 + s * (a1 + 2.0 * b1 + 2.0 * c1 + d1),
+        y2 + s * (a2 + 2.0 * b2 + 2.0 * c2 + d2),
+        y3 + s * (a3 + 2.0 * b3 + 2.0 * c3 + d3),
+        y4 + s * (a4 + 2.0 * b4 + 2.0 * c4 + d4),
+        s * (a5 + 2.0 * b5 + 2.0 * c5 + d5),
+    )
 
 
 @njit(cache=True)
@@ -175,7 +280,7 @@ def step(buf, row):
     c = buf[B_AIRFRAME:B_ACTUATOR]
     a = buf[B_ACTUATOR:B_WORK]
     w = buf[B_WORK:B_DRAWS]
-    draws = buf[B_DRAWS + row * N_DRAWS:B_DRAWS + (row + 1) * N_DRAWS]
+    draws = buf[B_DRAWS + row * N_DRAWS : B_DRAWS + (row + 1) * N_DRAWS]
     dt = a[_DT]
     pe, pt, ps = w[W_POS], w[W_POS + 1], w[W_POS + 2]
     de, dtp, dxi = w[W_DEMAND], w[W_DEMAND + 1], w[W_DEMAND + 2]
@@ -202,8 +307,14 @@ def step(buf, row):
     n0, n1, n2, n3, n4, dtrack = rk4(c, w[y], w[y + 1], w[y + 2], w[y + 3], w[y + 4], ue, ut, ux, dt)
     n5 = w[y + 5] + dtrack
     w[W_NEXT], w[W_NEXT + 1], w[W_NEXT + 2], w[W_NEXT + 3], w[W_NEXT + 4], w[W_NEXT + 5] = n0, n1, n2, n3, n4, n5
-    finite = (math.isfinite(n0) and math.isfinite(n1) and math.isfinite(n2) and math.isfinite(n3)
-              and math.isfinite(n4) and math.isfinite(n5))
+    finite = (
+        math.isfinite(n0)
+        and math.isfinite(n1)
+        and math.isfinite(n2)
+        and math.isfinite(n3)
+        and math.isfinite(n4)
+        and math.isfinite(n5)
+    )
     ok = finite and n0 > 0.0 and n4 >= 0.0
     if ok:
         for i in range(6):
