@@ -2,11 +2,28 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from gcs_tools.sitl.launch import PlantProcess
 from morph_core.airframe import load_airframe
 from sitl_plant import DEFAULT_AIRFRAME, data_path
+
+# A deadline that only ends a hang: what a process test waits for must come, however loaded the machine
+# (the suite runs its tests side by side under pytest-xdist, beside other jobs). Never a speed check.
+PATIENCE_S = 180.0
+
+
+def eventually(predicate, timeout_s: float = PATIENCE_S, poll_s: float = 0.05) -> bool:
+    """Whether ``predicate()`` becomes true before ``timeout_s`` (wall seconds) run out."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
 
 
 def alive(pid: int) -> bool:

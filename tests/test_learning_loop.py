@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
 import zenoh
+from conftest import PATIENCE_S, eventually
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import FlightTarget
@@ -29,8 +29,8 @@ from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
 
 # A learner process imports torch and opens zenoh before it is heard: seconds on an idle machine,
-# tens of seconds beside other CPU-heavy jobs. A deadline, not a speed check.
-LEARNER_START_S = 90.0
+# tens of seconds beside other CPU-heavy jobs. Every wait below is a deadline, not a speed check.
+LEARNER_START_S = PATIENCE_S
 
 
 @pytest.fixture(scope="module")
@@ -200,10 +200,12 @@ class Bus:
             self.keys.model_status, lambda s: self.status.append(json.loads(s.payload.to_string()))
         )
 
-    def query(self, key: str, timeout_s: float = 3.0):
+    def query(self, key: str, timeout_s: float = 60.0):
+        """The first reply to ``key`` (None if none came within ``timeout_s``: the get returns as soon as
+        the one queryable has answered, so this only bounds a lost reply)."""
         q = self.session.declare_querier(key, timeout=timeout_s)
         try:
-            assert wait_for(lambda: q.matching_status.matching, timeout_s), f"nobody answers {key}"
+            assert wait_for(lambda: q.matching_status.matching), f"nobody answers {key}"
             replies = [r.ok.payload.to_bytes() for r in q.get() if r.ok is not None]
         finally:
             q.undeclare()
@@ -224,13 +226,7 @@ class Bus:
         self.session.close()
 
 
-def wait_for(predicate, timeout_s=10.0, poll_s=0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return False
+wait_for = eventually
 
 
 @pytest.fixture
@@ -262,8 +258,8 @@ def test_flight_data_reaches_the_learner_and_updates_swap_without_a_missed_step(
     sitl, learner, bus, log_path = loop
     learner()
     sitl.client.arm()
-    assert wait_for(lambda: bus.learner_status().get("batches", 0) >= 20, 30), "no flight data at the learner"
-    assert wait_for(lambda: any(s["accepted"] for s in bus.status), 60), f"no update accepted: {bus.status}"
+    assert wait_for(lambda: bus.learner_status().get("batches", 0) >= 20), "no flight data at the learner"
+    assert wait_for(lambda: any(s["accepted"] for s in bus.status)), f"no update accepted: {bus.status}"
     accepted = next(s for s in bus.status if s["accepted"])
     assert unpack_bundle(bus.query(bus.keys.model_current))[2] != default_digest(), (
         "model/current still serves the initial model"
@@ -291,23 +287,25 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
     blob = default_bundle_path().read_bytes()
     meta, arrays, _ = unpack_bundle(blob)
     # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
-    assert sitl.client.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 40_000) is not None
+    assert sitl.client.recv("ATTITUDE", PATIENCE_S, cond=lambda m: m.time_boot_ms > 40_000) is not None
     bus.publish_update(scrambled(meta, arrays))
-    assert wait_for(lambda: bus.status, 20), "no verdict on the update"
+    assert wait_for(lambda: bus.status), "no verdict on the update"
     verdict = bus.status[-1]
     assert not verdict["accepted"] and "less accurate" in verdict["reason"]
-    assert sitl.client.wait_statustext("rejected", 5.0)
+    assert sitl.client.wait_statustext("rejected", PATIENCE_S)
     tampered = bytearray(blob)
     tampered[len(tampered) // 2] ^= 0x01
     bus.publish_update(bytes(tampered))
-    assert wait_for(lambda: len(bus.status) >= 2, 20)
+    assert wait_for(lambda: len(bus.status) >= 2)
     assert not bus.status[-1]["accepted"]
     assert unpack_bundle(bus.query(bus.keys.model_current))[2] == default_digest()
-    hb = sitl.client.wait_heartbeat()
+    hb = sitl.client.wait_heartbeat(PATIENCE_S)
     assert hb.base_mode & 128, "disarmed by a bad model update"
-    t0 = sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms
-    time.sleep(0.5)
-    assert sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms > t0, "the flight stopped"
+    t0 = sitl.client.recv("SYSTEM_TIME", PATIENCE_S).time_boot_ms
+    # half a second more of the vehicle's own time: the flight goes on
+    assert sitl.client.recv("SYSTEM_TIME", PATIENCE_S, cond=lambda m: m.time_boot_ms > t0 + 500) is not None, (
+        "the flight stopped"
+    )
 
 
 @pytest.mark.process
@@ -319,18 +317,18 @@ def test_killing_and_restarting_the_learner_does_not_disturb_the_autopilot(loop)
     assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S)
     os.kill(first.proc.pid, signal.SIGKILL)
     first.proc.wait()
-    assert sitl.client.wait_statustext("learner lost", 10.0)
-    hb = sitl.client.wait_heartbeat()
+    assert sitl.client.wait_statustext("learner lost", PATIENCE_S)
+    hb = sitl.client.wait_heartbeat(PATIENCE_S)
     assert hb.base_mode & 128 and sitl.autopilot.alive()
-    t0 = sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms
+    t0 = sitl.client.recv("SYSTEM_TIME", PATIENCE_S).time_boot_ms
     second = learner()
     assert "the vehicle's" in second.banner
     assert sitl.client.wait_statustext("learner connected", LEARNER_START_S)
     assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S), (
         "data stopped after the restart"
     )
-    assert sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms > t0
-    assert sitl.client.wait_heartbeat().base_mode & 128
+    assert sitl.client.recv("SYSTEM_TIME", PATIENCE_S, cond=lambda m: m.time_boot_ms > t0) is not None
+    assert sitl.client.wait_heartbeat(PATIENCE_S).base_mode & 128
 
 
 @pytest.mark.process
@@ -351,7 +349,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
             assert gcs(["model", "current", "--zenoh", endpoint, "--out", str(tmp_path / "m.morph")]) == 0
             assert unpack_bundle((tmp_path / "m.morph").read_bytes())[2] == default_digest()
             # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
-            assert sitl.client.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 15_000) is not None
+            assert sitl.client.recv("ATTITUDE", PATIENCE_S, cond=lambda m: m.time_boot_ms > 15_000) is not None
             capsys.readouterr()
             meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
             (tmp_path / "bad.morph").write_bytes(scrambled(meta, arrays))
@@ -382,7 +380,7 @@ def test_an_update_the_vehicle_cannot_fly_is_rolled_back(tmp_path, design, shipp
             link.refuse_last("not usable by the controller csdre_paper", 11, 0.11)
             assert link.model is model and link.blob == blob
             assert (tmp_path / "model.morph").read_bytes() == blob
-            assert wait_for(lambda: len(seen) == 2, 3.0)
+            assert wait_for(lambda: len(seen) == 2)
             assert seen[1]["accepted"] is False and seen[1]["digest"] == new_model.digest
             assert seen[1]["current"] == model.digest and link.stats()["accepted"] == 0
         finally:

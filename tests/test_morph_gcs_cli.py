@@ -5,11 +5,10 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from conftest import alive
+from conftest import PATIENCE_S, alive
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import SPECS
@@ -139,9 +138,11 @@ def _sitl_cli(*args):
 
 
 def _listening_port(proc, lines=None):
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
+    # readline blocks until the launcher says something; pytest's timeout ends a launcher that hangs
+    while True:
         line = proc.stdout.readline()
+        if not line:
+            break
         if lines is not None:
             lines.append(line)
         m = re.search(r"listening on udpin:127\.0\.0\.1:(\d+)", line)
@@ -165,12 +166,12 @@ def test_sitl_starts_all_three_and_ctrl_c_stops_them():
         names = sorted(Path(f"/proc/{pid}/cmdline").read_text().split("\0")[2] for pid in children)
         assert names == ["autopilot.cli", "autopilot.learning.learner_node", "sitl_plant.cli"]
         with GcsClient(f"udpout:127.0.0.1:{port}") as g:
-            g.wait_ready(5.0)
+            g.wait_ready(PATIENCE_S)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(15) == 0
+        assert proc.wait(PATIENCE_S) == 0
     finally:
         proc.kill()
-    time.sleep(0.2)
+    # the launcher waits for each child before it exits: none may be left, at once, however slow the machine
     assert not any(alive(pid) for pid in children), "a SITL child outlived the launcher"
 
 
@@ -181,7 +182,7 @@ def test_sitl_says_which_child_died():
         autopilot = [pid for pid in _children(proc) if "autopilot.cli" in Path(f"/proc/{pid}/cmdline").read_text()]
         assert len(autopilot) == 1 and port
         subprocess.run(["kill", "-9", str(autopilot[0])])
-        assert proc.wait(15) == 1
+        assert proc.wait(PATIENCE_S) == 1
         assert "morph-autopilot exited" in proc.stderr.read()
     finally:
         proc.kill()

@@ -9,6 +9,7 @@ import socket
 import time
 
 import pytest
+from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 from test_third_party_gcs import TRIMMED, mavproxy, mission, wait_heartbeat, wait_reached  # noqa: F401 (a fixture)
 
@@ -143,6 +144,7 @@ def test_morph_gcs_signing_setup_over_the_secure_link_then_signed_commands(sitl,
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(4 * PATIENCE_S)
 def test_mavproxy_signing_setup_then_mavproxy_with_the_key_flies_a_mission(sitl, mavproxy, tmp_path):
     # No GCS failsafe: between the ground stations below no admitted heartbeat comes for longer than its 5 s.
     s = sitl(
@@ -159,30 +161,30 @@ def test_mavproxy_signing_setup_then_mavproxy_with_the_key_flies_a_mission(sitl,
     g = s.client
     # not read while the MAVProxy instances run: a buffer that holds it all (the kernel drops the rest)
     g.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    pos = g.recv("GLOBAL_POSITION_INT", 3.0)
+    pos = g.recv("GLOBAL_POSITION_INT", PATIENCE_S)
     ordinary, keyless_port, secure = (s.autopilot.listening_port(i) for i in range(3))
     passphrase = "fly-the-morphing-wing"  # MAVProxy takes one word
     key = key_from_passphrase(passphrase)
 
     # MAVProxy on an ordinary link: its signing setup is refused, and the vehicle stays unsigned.
     mp = mavproxy(ordinary)
-    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    mp.expect(r"Detected vehicle 1:1")
     mark = mp.send(f"signing setup {passphrase}")
     mp.expect(r"SETUP_SIGNING refused: not a secure link", mark)
     mp.close()
 
     # MAVProxy on the secure link sets the key on both ends.
     mp = mavproxy(secure)
-    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    mp.expect(r"Detected vehicle 1:1")
     mark = mp.send(f"signing setup {passphrase}")
     mp.expect(rf"signing on, key {key_id(key)}", mark)
     mp.close()
     signed = lambda m: len(m.get_msgbuf()) > 25 and signature_ok(key, m.get_msgbuf())
-    assert g.recv("HEARTBEAT", 3.0, cond=signed) is not None, "the vehicle does not sign with MAVProxy's key"
+    assert g.recv("HEARTBEAT", PATIENCE_S, cond=signed) is not None, "the vehicle does not sign with MAVProxy's key"
 
     # Without the key: MAVProxy cannot arm the vehicle.
     thief = mavproxy(keyless_port)
-    thief.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    thief.expect(r"Detected vehicle 1:1")
     thief.send("mode GUIDED")
     thief.send("arm throttle")
     time.sleep(2.0)
@@ -192,17 +194,17 @@ def test_mavproxy_signing_setup_then_mavproxy_with_the_key_flies_a_mission(sitl,
 
     # With the key (`signing key`, as an operator's second ground station would): a mission.
     mp = mavproxy(ordinary)
-    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    mp.expect(r"Detected vehicle 1:1")
     mark = mp.send(f"signing key {passphrase}")
     mp.expect(r"Setup signing key", mark)
     items = mission(pos, climb_m=40.0, speed_m_s=45.0, loiter_s=10.0, home_frame=M.MAV_FRAME_GLOBAL)
     path = save_mission(items, tmp_path / "climb.waypoints")
     mark = mp.send(f"wp load {path}")
-    mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark, timeout_s=10.0)
+    mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
     mark = mp.send("mode AUTO")
     mp.expect(r"Got COMMAND_ACK: DO_SET_MODE: ACCEPTED", mark)
     mark = mp.send("arm throttle")
     mp.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", mark)
     assert wait_heartbeat(g, AUTO, armed=True) is not None
-    assert wait_reached(g, [1, 2, 3], 30.0) == {1, 2, 3}, (g.statustexts, mp.output[-3000:])
-    mp.expect(r"AP: Mission complete", mark, timeout_s=10.0)
+    assert wait_reached(g, [1, 2, 3]) == {1, 2, 3}, (g.statustexts, mp.output[-3000:])
+    mp.expect(r"AP: Mission complete", mark)

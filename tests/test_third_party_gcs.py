@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from autopilot.params import INT32, SPECS
@@ -49,7 +50,7 @@ def drain(g, limit_s: float = 1.0) -> None:
         pass
 
 
-def wait_param(g, name: str, value: float, timeout_s: float = 5.0) -> float:
+def wait_param(g, name: str, value: float, timeout_s: float = PATIENCE_S) -> float:
     """The vehicle's value of ``name`` as our own client reads it, once it equals ``value``."""
     drain(g)
     deadline = time.monotonic() + timeout_s
@@ -60,7 +61,7 @@ def wait_param(g, name: str, value: float, timeout_s: float = 5.0) -> float:
     return got
 
 
-def wait_heartbeat(g, custom_mode: int, armed: bool, timeout_s: float = 5.0):
+def wait_heartbeat(g, custom_mode: int, armed: bool, timeout_s: float = PATIENCE_S):
     return g.recv(
         "HEARTBEAT",
         timeout_s,
@@ -68,7 +69,7 @@ def wait_heartbeat(g, custom_mode: int, armed: bool, timeout_s: float = 5.0):
     )
 
 
-def wait_reached(g, seqs, timeout_s: float) -> set[int]:
+def wait_reached(g, seqs, timeout_s: float = PATIENCE_S) -> set[int]:
     reached: set[int] = set()
     deadline = time.monotonic() + timeout_s
     while not set(seqs) <= reached and time.monotonic() < deadline:
@@ -78,15 +79,23 @@ def wait_reached(g, seqs, timeout_s: float) -> set[int]:
     return reached
 
 
-def count_messages(g, kind: str, seconds: float) -> int:
-    n, deadline = 0, time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        if g.recv(kind, max(0.0, deadline - time.monotonic())) is not None:
+def count_per_heartbeat(g, kind: str, heartbeats: int = 4) -> float:
+    """How many ``kind`` messages come per HEARTBEAT interval (1 s on the vehicle's streams) on ``g``'s
+    link, over ``heartbeats`` intervals: a rate relative to another stream of the same link, which a
+    loaded machine slows alike, not a count in wall seconds."""
+    g.recv("HEARTBEAT", PATIENCE_S)
+    n = beats = 0
+    deadline = time.monotonic() + PATIENCE_S
+    while beats < heartbeats and time.monotonic() < deadline:
+        m = g.recv(("HEARTBEAT", kind), 1.0)
+        if m is not None and m.get_type() == "HEARTBEAT":
+            beats += 1
+        elif m is not None:
             n += 1
-    return n
+    return n / max(beats, 1)
 
 
-def settled_hud(g, alt_m: float, airspeed_m_s: float, timeout_s: float = 10.0):
+def settled_hud(g, alt_m: float, airspeed_m_s: float, timeout_s: float = PATIENCE_S):
     """The first VFR_HUD within 5 m / 1 m/s of the targets (or the last one seen, at the deadline)."""
     deadline = time.monotonic() + timeout_s
     hud = None
@@ -102,7 +111,7 @@ def start_sitl(sitl):
     # Our client is not read while MAVProxy or MAVSDK are being waited for; its link keeps its own
     # rates (~45 datagrams/s), which would fill the default receive buffer in about 4 s.
     s.client.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    pos = s.client.recv("GLOBAL_POSITION_INT", 3.0)
+    pos = s.client.recv("GLOBAL_POSITION_INT", PATIENCE_S)
     assert pos is not None
     return s, s.autopilot.listening_port(0), pos
 
@@ -163,7 +172,7 @@ class MavProxy:
         self.proc.stdin.flush()
         return mark
 
-    def expect(self, pattern: str, since: int = 0, timeout_s: float = 5.0) -> re.Match:
+    def expect(self, pattern: str, since: int = 0, timeout_s: float = PATIENCE_S) -> re.Match:
         rx = re.compile(pattern)
         deadline = time.monotonic() + timeout_s
         with self._cond:
@@ -214,15 +223,16 @@ def mavproxy(tmp_path):
         mp.close()
 
 
+@pytest.mark.timeout(4 * PATIENCE_S)
 def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     s, port, pos = start_sitl(sitl)
     g = s.client
     mp = mavproxy(port)
 
     # Connect, and the full parameter download (after our FTP NAK: PARAM_REQUEST_LIST).
-    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
+    mp.expect(r"Detected vehicle 1:1")
     mp.expect(r"(?<!AP: )Mode LOITER")
-    mp.expect(rf"Received {len(SPECS)} parameters", timeout_s=15.0)
+    mp.expect(rf"Received {len(SPECS)} parameters")
 
     # Parameters: show from the cache, set, read back through MAVProxy and through our own link.
     mark = mp.send("param show LQR_Q_V")
@@ -243,7 +253,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"LQR_Q_V\s+250\.0\b", mark)
     # Out of range: the vehicle echoes the unchanged value and MAVProxy tells the user.
     mark = mp.send("param set LQR_XI 1.5")
-    mp.expect(r"Failed to set LQR_XI to 1\.5", mark, timeout_s=8.0)
+    mp.expect(r"Failed to set LQR_XI to 1\.5", mark)
     drain(g)
     assert g.param_get("LQR_XI").value == pytest.approx(0.2)
     assert "Failed to set LQR_Q_V" not in mp.output and "Failed to set MIS_RESTART" not in mp.output
@@ -255,7 +265,7 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(rf"Loaded 4 waypoints from {re.escape(str(path))}", mark)
     mp.expect(r"Sent all 4 waypoints", mark)
     mp.expect(r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", mark)
-    got = g.mission_download(timeout_s=10.0)
+    got = g.mission_download(timeout_s=PATIENCE_S)
     # the file holds lat/lon in degrees: allow 1e-7 deg of rounding on the way back to degE7
     assert [
         (i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3, i.param4, i.z) for i in got
@@ -281,12 +291,12 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     assert wait_heartbeat(g, AUTO, armed=True) is not None
 
     # The mission flies: speed change, climb to home + 60 m, loiter.
-    assert wait_reached(g, [1, 2, 3], 20.0) == {1, 2, 3}
+    assert wait_reached(g, [1, 2, 3]) == {1, 2, 3}
     hud = settled_hud(g, pos.alt / 1000.0 + 60.0, 45.0)
     assert hud is not None
     assert hud.alt == pytest.approx(pos.alt / 1000.0 + 60.0, abs=5.0)
     assert hud.airspeed == pytest.approx(45.0, abs=1.0)
-    mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+    mp.expect(r"AP: Mission complete", mark)
 
     # A long text comes whole (two STATUSTEXT chunks), not cut at 50 characters.
     mark = mp.send("disarm")
@@ -297,8 +307,8 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"(?<!AP: )Mode LOITER", mark)
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
-    assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
-    mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+    assert wait_reached(g, [1, 2, 3]) == {1, 2, 3}
+    mp.expect(r"AP: Mission complete", mark)
     mark = mp.send("mode LOITER")
     mp.expect(r"(?<!AP: )Mode LOITER", mark)
     mark = mp.send("wp clear")
@@ -308,8 +318,8 @@ def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     mp.expect(r"AP: Mission: 4 items stored", mark)  # this upload's, not the clear's ACK
     mark = mp.send("mode AUTO")
     mp.expect(r"(?<!AP: )Mode AUTO", mark)
-    assert wait_reached(g, [1, 2, 3], 60.0) == {1, 2, 3}
-    mp.expect(r"AP: Mission complete", mark, timeout_s=5.0)
+    assert wait_reached(g, [1, 2, 3]) == {1, 2, 3}
+    mp.expect(r"AP: Mission complete", mark)
     assert mp.proc.poll() is None, "MAVProxy exited early"
 
 
@@ -325,8 +335,8 @@ def test_mavproxy_keeps_its_rates_and_sees_no_fence_and_a_running_clock(sitl, ma
     s, port, pos = start_sitl(sitl)
     g = s.client
     mp = mavproxy(port)
-    mp.expect(r"Detected vehicle 1:1", timeout_s=10.0)
-    mp.expect(rf"Received {len(SPECS)} parameters", timeout_s=15.0)
+    mp.expect(r"Detected vehicle 1:1")
+    mp.expect(rf"Received {len(SPECS)} parameters")
     assert g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
     g.recv("NO_SUCH_MESSAGE", 0.3)
     first_ms = attitude_time_ms(mp)
@@ -346,7 +356,7 @@ def test_mavproxy_keeps_its_rates_and_sees_no_fence_and_a_running_clock(sitl, ma
 # ------------------------------------------------------------------ MAVSDK
 
 
-async def first(gen, pred=lambda v: True, timeout_s: float = 5.0):
+async def first(gen, pred=lambda v: True, timeout_s: float = PATIENCE_S):
     """The first value of a MAVSDK subscription satisfying ``pred``; the last seen on timeout."""
     last = None
 
@@ -396,7 +406,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
         await sdk.add_any_connection(f"udpout://127.0.0.1:{port}")
-        system = await sdk.first_autopilot(timeout_s=10.0)  # None on timeout
+        system = await sdk.first_autopilot(timeout_s=PATIENCE_S)  # None on timeout
         assert system is not None, f"MAVSDK found no autopilot; its log: {sdk_log[-20:]}"
         plugins = tel, act, par, mr = (
             TelemetryAsync(system),
@@ -473,7 +483,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
             await mr.upload_mission(items)
             down = await mr.download_mission()
             assert [sdk_fields(i) for i in down] == [sdk_fields(i) for i in items]
-            assert await asyncio.to_thread(g.mission_download, 10.0) == ours
+            assert await asyncio.to_thread(g.mission_download, PATIENCE_S) == ours
 
             # Actions: arm, start the mission, see it fly; hold; RTL; refused and forced disarm.
             await act.arm()
@@ -481,12 +491,11 @@ async def mavsdk_session(port: int, g, pos) -> None:
             assert await first(tel.subscribe_in_air(), bool) is True
             # MAVSDK's own rate requests stay on its link: ours keeps VFR_HUD at 4 Hz
             await tel.set_rate_fixedwing_metrics(1.0)
-            assert await asyncio.to_thread(count_messages, g, "VFR_HUD", 1.0) >= 3
+            # 4 Hz against the 1 Hz heartbeat; MAVSDK's 1 Hz, had it reached our link, would give about 1
+            assert await asyncio.to_thread(count_per_heartbeat, g, "VFR_HUD") >= 2.5
             await mr.start_mission()  # DO_SET_MODE AUTO, then MISSION_START
             assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION) == FlightMode.MISSION
-            progress = await first(
-                mr.subscribe_mission_progress(), lambda m: m.total == 4 and m.current == 4, timeout_s=20.0
-            )
+            progress = await first(mr.subscribe_mission_progress(), lambda m: m.total == 4 and m.current == 4)
             assert (progress.current, progress.total) == (4, 4), progress
             p = await first(tel.subscribe_position(), lambda p: abs(p.relative_altitude_m - 80.0) <= 5.0)
             assert p.relative_altitude_m == pytest.approx(80.0, abs=5.0)
@@ -501,7 +510,9 @@ async def mavsdk_session(port: int, g, pos) -> None:
 
             # set_actuator on servo 5 moves the span (its documented -1..1: 0.5 is xi 0.75, servo5 1750 us)
             await act.set_actuator(5, 0.5)
-            servo = await asyncio.to_thread(g.recv, "SERVO_OUTPUT_RAW", 30.0, lambda m: abs(m.servo5_raw - 1750) <= 2)
+            servo = await asyncio.to_thread(
+                g.recv, "SERVO_OUTPUT_RAW", PATIENCE_S, lambda m: abs(m.servo5_raw - 1750) <= 2
+            )
             assert servo is not None, "the span did not move to 0.75"
             with pytest.raises(ActionError):
                 await act.set_actuator(2, 0.1)  # the elevator is the autopilot's
@@ -511,9 +522,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
             goal = p.absolute_altitude_m + 30.0
             await act.goto_location(p.latitude_deg, p.longitude_deg, goal, 0.0)
             assert await asyncio.to_thread(wait_heartbeat, g, 15, True) is not None  # GUIDED (MAVSDK: UNKNOWN)
-            p = await first(
-                tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0, timeout_s=60.0
-            )
+            p = await first(tel.subscribe_position(), lambda q: abs(q.absolute_altitude_m - goal) <= 3.0)
             assert p.absolute_altitude_m == pytest.approx(goal, abs=3.0)
             with pytest.raises(ActionError):
                 await act.goto_location(p.latitude_deg, p.longitude_deg, 20000.0, 0.0)  # above ALT_MAX
@@ -529,9 +538,10 @@ async def mavsdk_session(port: int, g, pos) -> None:
             assert await asyncio.to_thread(wait_heartbeat, g, RTL, True) is not None
 
             refused = asyncio.ensure_future(first(tel.subscribe_status_text(), lambda t: "Disarm" in t.text))
-            await asyncio.sleep(0.2)
-            with pytest.raises(ActionError):
-                await act.disarm()  # in flight: refused without the force code
+            while not refused.done():  # the subscription may start after a refusal's text: refuse again
+                with pytest.raises(ActionError):
+                    await act.disarm()  # in flight: refused without the force code
+                await asyncio.wait({refused}, timeout=1.0)
             text = await refused  # 52 characters: two STATUSTEXT chunks, put together by MAVSDK
             assert text is not None and text.text == "Disarm refused in flight (force with param2 = 21196)"
             assert await first(tel.subscribe_armed()) is True
@@ -543,7 +553,8 @@ async def mavsdk_session(port: int, g, pos) -> None:
                 plugin.destroy()
 
 
+@pytest.mark.timeout(4 * PATIENCE_S)
 def test_mavsdk_telemetry_params_mission_and_actions(sitl):
     pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python 4.x is not installed: pip install -e '.[test]'")
     s, port, pos = start_sitl(sitl)
-    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.client, pos), 180.0))
+    asyncio.run(asyncio.wait_for(mavsdk_session(port, s.client, pos), 3 * PATIENCE_S))  # a hang, not a pace

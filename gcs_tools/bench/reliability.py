@@ -355,6 +355,7 @@ def determinism(workdir: Path, seconds: float = 60.0) -> dict:
 # --- acknowledged means durable ---------------------------------------------------------------
 BURST = 20                 # PARAM_SETs sent at once, without waiting for their echoes
 BURST_PARAM = "LQR_Q_V"
+PATIENCE_S = 120.0         # deadlines that only end a hang: every verdict here is about the disk, not speed
 
 
 def _kill_after(ap: AutopilotProcess) -> None:
@@ -388,13 +389,13 @@ def _stored_mission(state: Path) -> list | None:
 def _param_burst(g: GcsClient, ap: AutopilotProcess, base: float, rng: random.Random) -> tuple[float | None, list]:
     """BURST sets of BURST_PARAM (base + 1, + 2, ...) sent at once; SIGKILL after a random echo among them.
     Returns (the last value acknowledged, the values sent)."""
-    ptype = g.param_get(BURST_PARAM).type
+    ptype = g.param_get(BURST_PARAM, retries=int(PATIENCE_S)).type
     values = [base + i + 1 for i in range(BURST)]
     kill_after = rng.randint(1, BURST)
     for v in values:
         g.mav.param_set_send(g.ts, g.tc, BURST_PARAM.encode(), v, ptype)
     acked, echoes = None, 0
-    deadline = time.monotonic() + 20.0
+    deadline = time.monotonic() + PATIENCE_S
     while echoes < kill_after and time.monotonic() < deadline:
         msg = g.conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
         if msg is not None and msg.param_id == BURST_PARAM and msg.param_value in values:
@@ -413,7 +414,7 @@ def durable_acks(workdir: Path, kills: int = 50, seed: int = 7) -> dict:
             ap = AutopilotProcess(plant.port, state, "--no-default-gcs", "--no-zenoh", "--gcs", "udpin:127.0.0.1:0")
             try:
                 with GcsClient(f"udpout:127.0.0.1:{ap.listening_port()}") as g:
-                    g.wait_heartbeat(20.0)
+                    g.wait_heartbeat(PATIENCE_S)
                     if k % 2 == 0:
                         acked, sent = _param_burst(g, ap, 1000.0 * (k + 1), rng)
                         stored = _stored_params(state)
