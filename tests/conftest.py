@@ -55,6 +55,14 @@ def plant_process():
             p.stop()
 
 
+def patient(sitl) -> None:
+    """The client of a test's SITL waits on what it expects and never calls the vehicle lost: a loaded
+    machine can hold the vehicle's telemetry for seconds. Loss detection has tests of its own
+    (tests/test_client_truthful.py), on clients of their own."""
+    if sitl.client is not None:
+        sitl.client.lost_after_s = None
+
+
 @pytest.fixture
 def sitl():
     """``sitl(*autopilot_args, plant_args=(), connect=True)``: a :class:`gcs_tools.Sitl` (plant, autopilot and,
@@ -66,6 +74,7 @@ def sitl():
     def start(*autopilot_args, plant_args=(), connect=True):
         s = Sitl(autopilot_args=list(autopilot_args), plant_args=list(plant_args), connect=connect)
         made.append(s)
+        patient(s)
         return s
 
     yield start

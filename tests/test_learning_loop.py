@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 import zenoh
-from conftest import PATIENCE_S, eventually
+from conftest import PATIENCE_S, eventually, patient
 
 from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import FlightTarget
@@ -236,6 +236,7 @@ def loop(tmp_path):
 
     log_path = tmp_path / "flight.csv"
     sitl = Sitl(autopilot_args=["--flight-log", str(log_path)])
+    patient(sitl)
     started = []
 
     def learner(*args):
