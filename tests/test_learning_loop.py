@@ -342,6 +342,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
     with zenoh.open(zenoh_config(mode="router")) as router:
         endpoint = listening_locators(router)[0]
         sitl = Sitl(autopilot_args=["--zenoh-connect", endpoint])
+        patient(sitl)
         learner = None
         try:
             learner = LearnerProcess([endpoint], "--adapt-every", "1000", "--retrain-every", "0")
