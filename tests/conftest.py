@@ -35,6 +35,15 @@ def alive(pid: int) -> bool:
         return False
 
 
+@pytest.fixture(autouse=True)
+def own_run_dir(tmp_path, monkeypatch):
+    """Each test its own run directory: a ``morph-gcs sitl`` of one test (pytest-xdist runs several at
+    once) is never found by another's ``morph-gcs`` looking for a vehicle."""
+    from morph_core.runfile import RUN_DIR_ENV
+
+    monkeypatch.setenv(RUN_DIR_ENV, str(tmp_path / "run"))
+
+
 @pytest.fixture(scope="session")
 def airframe():
     return load_airframe(data_path(DEFAULT_AIRFRAME))
