@@ -310,6 +310,7 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
 
 
 @pytest.mark.process
+@pytest.mark.slow
 def test_killing_and_restarting_the_learner_does_not_disturb_the_autopilot(loop):
     sitl, learner, bus, _ = loop
     first = learner()

@@ -156,6 +156,7 @@ def _children(proc):
     return [int(p) for p in out]
 
 
+@pytest.mark.slow  # the learner's torch import: tens of seconds on a loaded machine
 def test_sitl_starts_all_three_and_ctrl_c_stops_them():
     proc = _sitl_cli()
     try:

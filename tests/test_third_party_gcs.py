@@ -223,6 +223,7 @@ def mavproxy(tmp_path):
         mp.close()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(4 * PATIENCE_S)
 def test_mavproxy_params_mission_mode_and_arm(sitl, mavproxy, tmp_path):
     s, port, pos = start_sitl(sitl)
@@ -553,6 +554,7 @@ async def mavsdk_session(port: int, g, pos) -> None:
                 plugin.destroy()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(4 * PATIENCE_S)
 def test_mavsdk_telemetry_params_mission_and_actions(sitl):
     pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python 4.x is not installed: pip install -e '.[test]'")
