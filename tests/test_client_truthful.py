@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs_tools.bench.reliability import gcs_cli, until_line
@@ -249,12 +250,14 @@ def test_ctrl_c_in_fly_says_the_vehicle_flies_on(vehicle, tmp_path):
     try:
         assert until_line(proc, "armed in AUTO")
         proc.send_signal(signal.SIGINT)
-        code = proc.wait(15.0)
+        code = proc.wait(PATIENCE_S)
         err = proc.stderr.read()
     finally:
         proc.kill()
     assert code == 130 and "the vehicle flies on, armed in AUTO" in err and "mode LOITER" in err, err
-    hb = s.client.recv("HEARTBEAT", 5.0, cond=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)  # past old ones
+    hb = s.client.recv(
+        "HEARTBEAT", PATIENCE_S, cond=lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    )  # past old ones
     assert hb is not None and hb.custom_mode == 10, "fly changed the flight on its way out"
 
 
