@@ -11,6 +11,7 @@ import struct
 import time
 
 import pytest
+from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 from vehicle_doubles import small_mission, trim_step
 
@@ -260,7 +261,7 @@ def test_hostile_commands_to_the_plant(plant_process):
 
     plant = plant_process()
     hostile = HostilePlant(seed=9)
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         s = c.hello()
         for i in range(3000):
             c.send(hostile.command(c.mav, s.time_us))

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import PATIENCE_S
 from pymavlink import mavutil
 
 from gcs_tools.sitl.simclient import SimClient
@@ -52,7 +53,10 @@ def test_pymavlink_script_gets_one_state_per_command(plant_process):
 def test_plant_serves_the_first_autopilot_and_ignores_others(plant_process):
     """Once commanded, the plant is pinned to that peer: another socket can neither step it nor steal its steps."""
     plant = plant_process()
-    with SimClient.from_endpoint(plant.endpoint) as pilot, SimClient.from_endpoint(plant.endpoint) as intruder:
+    with (
+        SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as pilot,
+        SimClient.from_endpoint(plant.endpoint) as intruder,
+    ):
         pilot.hello()
         s = pilot.step(TRIM)
         intruder.timeout_s = 0.3
@@ -70,7 +74,7 @@ def test_plant_serves_the_first_autopilot_and_ignores_others(plant_process):
 
 def test_hello_returns_initial_state_without_stepping(plant_process):
     plant = plant_process()
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         s = c.hello()
         assert s.time_us == 0
         assert s.state == pytest.approx((35.0, 0.1968, 0.1729, 0.0, 4990.0), abs=1e-3)
@@ -84,7 +88,7 @@ def _stream(plant_process, tmp_path, seed):
         '[sensor_noise]\nalpha_rad = { value = 0.002, unit = "rad", source = "test" }\n'
     )
     plant = plant_process("--seed", str(seed), "--config", str(cfg))
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         return [c.step(TRIM) for _ in range(300)]
 
 
@@ -113,7 +117,7 @@ def test_garbage_and_nan_leave_the_plant_stepping(plant_process, tmp_path):
     plant = plant_process("--stats-json", str(stats))
     rng = random.Random(1)
     mav = new_mavlink(1, 1)
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         good = encode_command(mav, 0, TRIM, armed=True, lockstep=True)
         bad_crc = bytearray(good)
         bad_crc[-1] ^= 0xFF
@@ -149,7 +153,7 @@ def test_garbage_and_nan_leave_the_plant_stepping(plant_process, tmp_path):
 def test_truth_log(plant_process, tmp_path, suffix):
     path = tmp_path / f"truth{suffix}"
     plant = plant_process("--log", str(path))
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         states = [c.step(TRIM) for _ in range(120)]
     code, _ = plant.stop()
     assert code == 0
@@ -162,7 +166,7 @@ def test_truth_log(plant_process, tmp_path, suffix):
 
 def test_xi_fixed_and_initial_state_flags(plant_process):
     plant = plant_process("--xi-fixed", "0.8", "--airspeed", "40", "--altitude", "3000")
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         s0 = c.hello()
         assert s0.airspeed_m_s == pytest.approx(40.0) and s0.alt_m == pytest.approx(3000.0)
         s = c.step(ActuatorCommand(-0.2, 40.0, 0.0))
@@ -184,7 +188,7 @@ def test_bad_flags_give_errors_not_tracebacks():
 def test_heartbeat_and_clean_sigterm(plant_process, tmp_path):
     path = tmp_path / "t.csv"
     plant = plant_process("--log", str(path))
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         c.hello()
         for _ in range(250):  # 250 rows: more than one flush block, not a multiple of it
             c.step(TRIM)
@@ -202,7 +206,7 @@ def test_heartbeat_and_clean_sigterm(plant_process, tmp_path):
 
 def test_realtime_holds_the_last_command(plant_process):
     plant = plant_process("--speedup", "20")
-    with SimClient.from_endpoint(plant.endpoint) as c:
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
         c.step(ActuatorCommand(-0.3, 60.0, 0.2))
         for _ in range(100):
             s = c.receive_step()

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import PATIENCE_S
 from test_plant import at_trim, settings, trim  # noqa: F401  (the plant tests' fixtures and trimmed plant)
 
 from morph_core.longitudinal import derivatives, derivatives_in_wind, relative_state
@@ -485,10 +486,11 @@ def fly_plant_process(tmp_path, name: str, steps: int, *args: str) -> list[float
         "--max-steps",
         str(steps),
     ) as plant:
-        with SimClient.from_endpoint(plant.endpoint) as client:
+        with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as client:
             client.hello()
             for k in range(steps):
                 sensed.append(client.step(ActuatorCommand(-0.1, 40.0 + 10.0 * math.sin(k / 50.0), 0.2)).airspeed_m_s)
+        plant.proc.wait(PATIENCE_S)  # it ends on its own after --max-steps; stop() would SIGTERM a slow one
         code, _ = plant.stop()
     assert code == 0
     return sensed
