@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 RESULTS := docs/results
 
-.PHONY: venv test test-fast demo bench docs docs-serve clean
+.PHONY: venv test test-fast lint demo bench docs docs-serve clean
 
 venv: $(STAMP)
 
@@ -21,11 +21,21 @@ $(STAMP): pyproject.toml
 	OPENBLAS_NUM_THREADS=1 $(PY) -m gcs_tools.warm
 	touch $(STAMP)
 
+# Test processes mostly wait on the plant, autopilot and learner processes they start: more workers
+# than cores keeps both cores busy (docs/development.md, "Parallel tests"). JOBS=0 runs in one process.
+JOBS ?= 3
+XDIST = $(if $(filter 0,$(JOBS)),-p no:xdist,-n $(JOBS) --dist worksteal)
+
 test: venv
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST)
 
 test-fast: venv
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m "not slow"
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest $(XDIST) -m "not slow"
+
+lint: venv
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 demo: venv
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/morph-gcs demo --out $(OUT)/demo

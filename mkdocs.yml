@@ -62,4 +62,5 @@ nav:
   - Development:
       - Design: design.md
       - Architecture: architecture.md
+      - Development (tests, lint, extras): development.md
       - Dependencies and repository: repository.md

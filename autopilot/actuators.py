@@ -32,12 +32,13 @@ afresh (a slow span then flies at SPAN_RATE_MAX again until it shows otherwise).
 
 Only simulated time enters (``t_s``): a lockstep flight repeats exactly.
 """
+
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -45,9 +46,9 @@ from morph_core.simlink import ActuatorCommand
 
 STATE_PINNED, STATE_STUCK, STATE_SLOW, STATE_ELEVATOR, STATE_THROTTLE = 1, 2, 4, 8, 16
 WINDOW_S = 0.5
-FILTER_S = 0.1            # low-pass of the measured positions
-NOISE_S = 2.0             # time constant of the noise estimate
-MOVE_MIN = {"elevator": 0.05, "throttle": 5.0, "span": 0.04}    # rad, %, span ratio: a clear move in a window
+FILTER_S = 0.1  # low-pass of the measured positions
+NOISE_S = 2.0  # time constant of the noise estimate
+MOVE_MIN = {"elevator": 0.05, "throttle": 5.0, "span": 0.04}  # rad, %, span ratio: a clear move in a window
 GAP_MIN = {"elevator": 0.1, "throttle": 10.0, "span": 0.08}
 SLOW_RATIO = 0.6
 CONFIRM_S = 0.3
@@ -101,6 +102,7 @@ class _Channel:
             move = max(-self.rate * dt, min(self.rate * dt, move))
         self.model += move
         a = dt / (FILTER_S + dt)
+        assert self.filtered is not None  # set with the model on the first sample
         resid = measured - self.filtered
         self.filtered += a * resid
         self.var += dt / (NOISE_S + dt) * (resid * resid - self.var)
@@ -142,19 +144,21 @@ class ActuatorMonitor:
         self._writing = False
         self.pinned: float | None = None
         self.findings: list[Finding] = []
-        self.probe: float | None = None          # the span command of a probe running now
+        self.probe: float | None = None  # the span command of a probe running now
         self._reset_state()
         for name, value in (("ACT_STATE", 0.0), ("ACT_SPAN_HELD", -1.0), ("ACT_SPAN_RATE", 0.0)):
-            self._set(name, value)                # a stale finding is never read back at boot
+            self._set(name, value)  # a stale finding is never read back at boot
         params.on_change(self._param_changed)
 
     def _reset_state(self) -> None:
         p = self.params
         measured_rate = p.get("ACT_SPAN_RATE")
         rate = min(p.get("SPAN_RATE_MAX"), measured_rate) if measured_rate > 0 else p.get("SPAN_RATE_MAX")
-        self.channels = {"elevator": _Channel("elevator", math.inf, 0.0),
-                         "throttle": _Channel("throttle", math.inf, 0.0),
-                         "span": _Channel("span", rate, p.get("SPAN_LAG"))}
+        self.channels = {
+            "elevator": _Channel("elevator", math.inf, 0.0),
+            "throttle": _Channel("throttle", math.inf, 0.0),
+            "span": _Channel("span", rate, p.get("SPAN_LAG")),
+        }
         self.stuck: float | None = None
         self.state = STATE_PINNED if self.pinned is not None else 0
         self._t: float | None = None
@@ -174,7 +178,7 @@ class ActuatorMonitor:
     def _param_changed(self, name: str, value: float) -> None:
         if self._writing:
             return
-        if name == "ACT_STATE" and value == 0:       # the user: forget what was found and test afresh
+        if name == "ACT_STATE" and value == 0:  # the user: forget what was found and test afresh
             was_stuck = self.stuck is not None
             self._set("ACT_SPAN_RATE", 0.0)
             self._reset_state()
@@ -187,7 +191,9 @@ class ActuatorMonitor:
             ch = self.channels["span"]
             ch.lag = self.params.get("SPAN_LAG")
             measured = self.params.get("ACT_SPAN_RATE")
-            ch.rate = min(self.params.get("SPAN_RATE_MAX"), measured) if measured > 0 else self.params.get("SPAN_RATE_MAX")
+            ch.rate = (
+                min(self.params.get("SPAN_RATE_MAX"), measured) if measured > 0 else self.params.get("SPAN_RATE_MAX")
+            )
 
     def _publish(self) -> None:
         self._set("ACT_STATE", float(self.state))
@@ -205,8 +211,9 @@ class ActuatorMonitor:
             self.say(mavlink.MAV_SEVERITY_INFO, "Span released: the designs move it again")
         else:
             self.state |= STATE_PINNED
-            self.say(mavlink.MAV_SEVERITY_NOTICE,
-                     f"Span pinned at {span:.2f}: elevator and throttle re-designed for it")
+            self.say(
+                mavlink.MAV_SEVERITY_NOTICE, f"Span pinned at {span:.2f}: elevator and throttle re-designed for it"
+            )
         self._publish()
 
     # --- every step -------------------------------------------------------------------
@@ -215,16 +222,18 @@ class ActuatorMonitor:
         actuators were during it (``measured``)."""
         if command is None or not math.isfinite(t_s):
             return
-        if self._t is not None and not 0.0 < t_s - self._t <= 1.0:     # a restart or a gap: start the models again
+        if self._t is not None and not 0.0 < t_s - self._t <= 1.0:  # a restart or a gap: start the models again
             for ch in self.channels.values():
                 ch.reset()
         dt = 0.0 if self._t is None else t_s - self._t
         self._t = t_s
-        for name, cmd, pos in (("elevator", command.elevator_rad, measured.elevator_rad),
-                               ("throttle", command.throttle_pct, measured.throttle_pct),
-                               ("span", command.span_ratio, measured.span_ratio)):
+        for name, cmd, pos in (
+            ("elevator", command.elevator_rad, measured.elevator_rad),
+            ("throttle", command.throttle_pct, measured.throttle_pct),
+            ("span", command.span_ratio, measured.span_ratio),
+        ):
             if not (math.isfinite(cmd) and math.isfinite(pos)):
-                continue                          # a hostile or missing reading: judged again from the next one
+                continue  # a hostile or missing reading: judged again from the next one
             finding = self.channels[name].step(t_s, dt, cmd, pos)
             if finding is not None:
                 self._found(finding, cmd, t_s)
@@ -238,16 +247,20 @@ class ActuatorMonitor:
                 self.state |= bit
                 self.findings.append(f)
                 unit = "rad" if f.channel == "elevator" else "%"
-                self.say(mavlink.MAV_SEVERITY_CRITICAL,
-                         f"{f.channel.capitalize()} not following its command ({f.kind} at {f.position:.3g} {unit})")
+                self.say(
+                    mavlink.MAV_SEVERITY_CRITICAL,
+                    f"{f.channel.capitalize()} not following its command ({f.kind} at {f.position:.3g} {unit})",
+                )
                 self._publish()
             return
         if f.kind == "stuck" and self.stuck is None:
             self.stuck = f.position
             self.state = (self.state | STATE_STUCK) & ~STATE_SLOW
             self.findings.append(f)
-            self.say(mavlink.MAV_SEVERITY_CRITICAL,
-                     f"Span stuck at {f.position:.2f} (commanded {command:.2f}): elevator and throttle re-designed for it")
+            self.say(
+                mavlink.MAV_SEVERITY_CRITICAL,
+                f"Span stuck at {f.position:.2f} (commanded {command:.2f}): elevator and throttle re-designed for it",
+            )
             self._publish()
             self.hold(f.position)
             ch.reset()
@@ -257,11 +270,13 @@ class ActuatorMonitor:
             if rate < 0.8 * ch.rate:
                 self.state |= STATE_SLOW
                 self.findings.append(f)
-                self.say(mavlink.MAV_SEVERITY_WARNING,
-                         f"Span slow: {rate:.3f} /s against {ch.rate:.3f} /s: the designs take {rate:.3f} /s")
+                self.say(
+                    mavlink.MAV_SEVERITY_WARNING,
+                    f"Span slow: {rate:.3f} /s against {ch.rate:.3f} /s: the designs take {rate:.3f} /s",
+                )
                 ch.rate = rate
                 ch.reset()
-                self._set("ACT_SPAN_RATE", round(rate, 4))     # the slot rebuilds the controller for it
+                self._set("ACT_SPAN_RATE", round(rate, 4))  # the slot rebuilds the controller for it
                 self._publish()
 
     def _probe(self, t_s: float, measured_span: float) -> None:
@@ -271,9 +286,11 @@ class ActuatorMonitor:
         if self.probe is None and t_s >= self._next_probe:
             self.probe = self.stuck + (PROBE_STEP if self.stuck <= _SPAN_MID else -PROBE_STEP)
             self._probe_end = t_s + PROBE_S
-            self._probe_from = self.channels["span"].filtered if self.channels["span"].filtered is not None else self.stuck
+            self._probe_from = (
+                self.channels["span"].filtered if self.channels["span"].filtered is not None else self.stuck
+            )
             return
-        if self.probe is not None and t_s >= self._probe_end:
+        if self.probe is not None and self._probe_end is not None and t_s >= self._probe_end:
             moved = (self.channels["span"].filtered or self.stuck) - self._probe_from
             asked = self.probe - self.stuck
             self.probe = None

@@ -5,10 +5,11 @@ in the step pipeline, rebuilds it when a controller parameter changes (re-target
 tells it whether the plant runs in lockstep, and hands it each new learned model. A controller that cannot
 be built leaves the slot empty with the reason, which the pre-arm check shows.
 """
+
 from __future__ import annotations
 
 import logging
-from typing import Callable
+from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -28,14 +29,21 @@ log = logging.getLogger("autopilot")
 class ControllerSlot:
     """``controller`` (or None, ``error`` saying why) of ``pipeline``, flying ``model``."""
 
-    def __init__(self, params: ParamStore, airframe: Airframe, model, pipeline: StepPipeline,
-                 events: VehicleEvents, external: Registration | None = None,
-                 span_now: Callable[[], float | None] = lambda: None):
+    def __init__(
+        self,
+        params: ParamStore,
+        airframe: Airframe,
+        model,
+        pipeline: StepPipeline,
+        events: VehicleEvents,
+        external: Registration | None = None,
+        span_now: Callable[[], float | None] = lambda: None,
+    ):
         self.params, self.pipeline, self.events, self.external = params, pipeline, events, external
-        self.span_now = span_now        # where the span is measured now (a design with the span as a state starts there)
+        self.span_now = span_now  # where the span is measured now (a design with the span as a state starts there)
         self.trims = TrimCache(airframe)
-        self.model = model              # the learned model (LearnedModel) or None
-        self.lockstep = True            # what the plant's steps say; controllers budget by it
+        self.model = model  # the learned model (LearnedModel) or None
+        self.lockstep = True  # what the plant's steps say; controllers budget by it
         self.rebuild()
         params.on_change(self._param_changed)
 
@@ -49,8 +57,10 @@ class ControllerSlot:
 
     def rebuild(self) -> None:
         try:
-            controller, why = build_controller(self.params, self.trims, self.model, self.external,
-                                               span_now=self.span_now()), ""
+            controller, why = (
+                build_controller(self.params, self.trims, self.model, self.external, span_now=self.span_now()),
+                "",
+            )
         except MorphError as exc:
             controller, why = None, str(exc)
         if controller is not None:
@@ -75,7 +85,7 @@ class ControllerSlot:
         if c is not None:
             try:
                 c.set_model(model)
-            except (MorphError, ValueError) as exc:     # ValueError: numpy's and scipy's own (LinAlgError)
+            except (MorphError, ValueError) as exc:  # ValueError: numpy's and scipy's own (LinAlgError)
                 self.events.say(mavlink.MAV_SEVERITY_WARNING, f"model unusable by {c.name}: {exc}")
                 log.warning("model unusable by %s: %s", c.name, exc)
                 return False

@@ -10,6 +10,7 @@ reach of the model's data (its coverage, :mod:`.learning.coverage`: a model neve
 not trusted there). A controller that does not use the learned model (``uses_model`` False: the LQR ones)
 flies any model: passed.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,7 +26,7 @@ from .params import ParamStore
 from .trim_cache import TrimCache
 from .vehicle import Vehicle
 
-DEFAULT_TARGET = FlightTarget(40.0, 5000.0)     # the paper's trim: when the vehicle has no target nor state
+DEFAULT_TARGET = FlightTarget(40.0, 5000.0)  # the paper's trim: when the vehicle has no target nor state
 #: what the check changes of the vehicle's parameters: the ADP's pre-convergence is learning, not solving (and
 #: seconds of CPU); whether its model is usable at the trim (linearization, Riccati) is checked without it
 _CHECK_OVERRIDES = {"ADP_PRE": 0.0}
@@ -46,8 +47,13 @@ class ControllerCheck:
     vehicle's target. Before the vehicle exists (the start's checks) ``vehicle`` is None: the paper's trim.
     ``external``: the controller named at start (CTRL_TYPE -1)."""
 
-    def __init__(self, params: ParamStore, airframe: Airframe, vehicle: Vehicle | None = None,
-                 external: Registration | None = None):
+    def __init__(
+        self,
+        params: ParamStore,
+        airframe: Airframe,
+        vehicle: Vehicle | None = None,
+        external: Registration | None = None,
+    ):
         self.params, self.airframe, self.vehicle, self.external = params, airframe, vehicle, external
 
     def target(self) -> FlightTarget:
@@ -60,8 +66,10 @@ class ControllerCheck:
         if s is None or not (math.isfinite(s.airspeed_m_s) and math.isfinite(s.alt_m)):
             return DEFAULT_TARGET
         p = self.params
-        return FlightTarget(min(max(s.airspeed_m_s, p.get("AIRSPEED_MIN")), p.get("AIRSPEED_MAX")),
-                            min(max(s.alt_m, p.get("ALT_MIN")), p.get("ALT_MAX")))
+        return FlightTarget(
+            min(max(s.airspeed_m_s, p.get("AIRSPEED_MIN")), p.get("AIRSPEED_MAX")),
+            min(max(s.alt_m, p.get("ALT_MIN")), p.get("ALT_MAX")),
+        )
 
     def __call__(self, model) -> Check:
         target = self.target()
@@ -84,7 +92,7 @@ class ControllerCheck:
         metrics = {"controller": ctrl.name, "uses_model": True, "target": [target.airspeed_m_s, target.alt_m]}
         coverage = getattr(model, "coverage", None)
         outside = coverage.outside(target.airspeed_m_s, target.alt_m, trim.alpha_rad, trim.xi) if coverage else ""
-        if outside:         # the trim may be the file's (TRIM_SRC 0): the model's own data decide
+        if outside:  # the trim may be the file's (TRIM_SRC 0): the model's own data decide
             return Check(f"{ctrl.name} cannot fly it at {where}: the trim there, {outside}", metrics)
         if why:
             return Check(f"{ctrl.name} cannot solve its own problem at {where}: {why}", metrics)

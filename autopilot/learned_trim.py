@@ -25,6 +25,7 @@ B_xi = d f / d xi (the learned span effect).
 source takes either; ``with_model`` gives the source for a new model (an
 airframe cache returns itself).
 """
+
 from __future__ import annotations
 
 import cmath
@@ -35,16 +36,23 @@ import numpy as np
 from morph_core.airframe import Airframe
 from morph_core.errors import TrimError
 from morph_core.longitudinal import control_matrix
-from morph_core.trim import (ALPHA_LIMIT_RAD, ELEVATOR_LIMIT_RAD, THROTTLE_MAX_PCT, Linearization, TrimPoint,
-                             _check_target, trim_level)
+from morph_core.trim import (
+    ALPHA_LIMIT_RAD,
+    ELEVATOR_LIMIT_RAD,
+    THROTTLE_MAX_PCT,
+    Linearization,
+    TrimPoint,
+    _check_target,
+    trim_level,
+)
 
 from .trim_cache import TrimCache
 
-_ROWS = (0, 1, 3)                 # V', alpha', q': theta' = q = 0 and h' = 0 hold at a level trim
+_ROWS = (0, 1, 3)  # V', alpha', q': theta' = q = 0 and h' = 0 hold at a level trim
 _COMPLEX_STEP = 1e-30
-RESIDUAL_TOL = 1e-9               # m/s^2, rad/s, rad/s^2: far below the model's error, far above rounding
+RESIDUAL_TOL = 1e-9  # m/s^2, rad/s, rad/s^2: far below the model's error, far above rounding
 MAX_ITER = 50
-_START = (0.05, -0.1, 30.0)       # alpha rad, elevator rad, throttle %: when the airframe has no trim there
+_START = (0.05, -0.1, 30.0)  # alpha rad, elevator rad, throttle %: when the airframe has no trim there
 
 
 def _g(af: Airframe, x) -> np.ndarray:
@@ -72,8 +80,9 @@ def _g_airframe(model, af: Airframe) -> Airframe:
     return scale(af) if callable(scale) else af
 
 
-def learned_trim_level(model, af: Airframe, airspeed_m_s: float, alt_m: float, xi: float,
-                       start: tuple[float, float, float] | None = None) -> TrimPoint:
+def learned_trim_level(
+    model, af: Airframe, airspeed_m_s: float, alt_m: float, xi: float, start: tuple[float, float, float] | None = None
+) -> TrimPoint:
     """The learned model's level trim at the target (module docstring); raises TrimError if none, or if the
     trim lies farther from the model's data than its coverage allows (:mod:`.learning.coverage`)."""
     _check_target(airspeed_m_s, alt_m, xi)
@@ -117,13 +126,15 @@ def learned_trim_level(model, af: Airframe, airspeed_m_s: float, alt_m: float, x
     res = float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
     alpha, elevator, throttle = (float(v) for v in z)
     if not res < RESIDUAL_TOL:
-        raise TrimError(f"the learned model has no level-flight trim for {target}: its equilibrium equations "
-                        f"have no solution near the airframe's (residual {res:.2g})")
-    for bad, what in ((abs(alpha) > ALPHA_LIMIT_RAD, f"alpha = {alpha:.3f} rad, beyond +-{ALPHA_LIMIT_RAD} rad"),
-                      (abs(elevator) > ELEVATOR_LIMIT_RAD,
-                       f"elevator = {elevator:.3f} rad, beyond +-{ELEVATOR_LIMIT_RAD} rad"),
-                      (not 0.0 <= throttle <= THROTTLE_MAX_PCT,
-                       f"throttle = {throttle:.1f} %, outside 0..{THROTTLE_MAX_PCT:g} %")):
+        raise TrimError(
+            f"the learned model has no level-flight trim for {target}: its equilibrium equations "
+            f"have no solution near the airframe's (residual {res:.2g})"
+        )
+    for bad, what in (
+        (abs(alpha) > ALPHA_LIMIT_RAD, f"alpha = {alpha:.3f} rad, beyond +-{ALPHA_LIMIT_RAD} rad"),
+        (abs(elevator) > ELEVATOR_LIMIT_RAD, f"elevator = {elevator:.3f} rad, beyond +-{ELEVATOR_LIMIT_RAD} rad"),
+        (not 0.0 <= throttle <= THROTTLE_MAX_PCT, f"throttle = {throttle:.1f} %, outside 0..{THROTTLE_MAX_PCT:g} %"),
+    ):
         if bad:
             raise TrimError(f"the learned model has no level-flight trim for {target}: it needs {what}")
     coverage = getattr(model, "coverage", None)
@@ -142,8 +153,10 @@ def learned_linearize(model, af: Airframe, airspeed_m_s: float, alt_m: float, xi
     B = _g(gaf, x)
     B_xi = np.asarray(model.drift_span_derivative(x, xi), dtype=float).reshape(5, 1)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B_xi))):
-        raise TrimError(f"the learned model's Jacobians are not finite at its trim for V = {airspeed_m_s:g} m/s, "
-                        f"h = {alt_m:g} m, xi = {xi:g}")
+        raise TrimError(
+            f"the learned model's Jacobians are not finite at its trim for V = {airspeed_m_s:g} m/s, "
+            f"h = {alt_m:g} m, xi = {xi:g}"
+        )
     return Linearization(tp, A, B, B_xi)
 
 
@@ -165,7 +178,7 @@ class LearnedTrimCache(TrimCache):
         v_cm, h_cm, xi_u = key
         return learned_linearize(self.model, self.airframe, v_cm / 100.0, h_cm / 100.0, xi_u / 1e6)
 
-    def with_model(self, model) -> "LearnedTrimCache":
+    def with_model(self, model) -> LearnedTrimCache:
         return LearnedTrimCache(model, self.airframe)
 
 

@@ -34,6 +34,7 @@
 - The learner's liveliness token and heartbeat are watched only to report on it:
   whether a learner is there never changes how the aircraft flies.
 """
+
 from __future__ import annotations
 
 import json
@@ -51,18 +52,18 @@ from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
 from .flightlog import COLUMNS, FlightRing, flight_row
+from .learning.acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, compare_errors, offline_verdict
 from .learning.bundle import BundleError, read_bundle
 from .learning.bus import Keys, PeerWatch, Presence, pack_flight_batch, sign_json, undeclare_all
 from .learning.dataset import samples_from_flight
-from .learning.acceptance import DEFAULT_MARGIN, Check, Envelope, candidate_model, compare_errors, offline_verdict
 from .learning.model import LearnedModel
 
 log = logging.getLogger("autopilot.model")
-_INFO, _WARNING = 6, 4           # MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
-_RECENT_STEPS = 6000          # 60 s at 100 Hz: the data a candidate model is judged on
-MODEL_MAX_BYTES = 8 << 20     # a model update (or --model file) larger than this is refused unread
-FLOOR_FILE = "model_revision.json"   # beside the accepted model: the newest revision ever accepted
-NOTICE_INTERVAL_S = 60.0      # ground stations hear of verdicts of one kind at most this often (wall clock)
+_INFO, _WARNING = 6, 4  # MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
+_RECENT_STEPS = 6000  # 60 s at 100 Hz: the data a candidate model is judged on
+MODEL_MAX_BYTES = 8 << 20  # a model update (or --model file) larger than this is refused unread
+FLOOR_FILE = "model_revision.json"  # beside the accepted model: the newest revision ever accepted
+NOTICE_INTERVAL_S = 60.0  # ground stations hear of verdicts of one kind at most this often (wall clock)
 
 
 @dataclass
@@ -74,11 +75,17 @@ class Verdict:
     blob: bytes = b""
     metrics: dict = field(default_factory=dict)
     revision: int = 0
-    size_bytes: int = 0           # the update's size: what identifies one refused unread (no digest)
+    size_bytes: int = 0  # the update's size: what identifies one refused unread (no digest)
 
     def as_dict(self) -> dict:
-        return {"accepted": self.accepted, "reason": self.reason, "digest": self.digest, "metrics": self.metrics,
-                "model_revision": self.revision, "size_bytes": self.size_bytes}
+        return {
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "digest": self.digest,
+            "metrics": self.metrics,
+            "model_revision": self.revision,
+            "size_bytes": self.size_bytes,
+        }
 
 
 class NoticeThrottle:
@@ -87,8 +94,8 @@ class NoticeThrottle:
 
     def __init__(self, notify, interval_s: float = NOTICE_INTERVAL_S, clock=time.monotonic):
         self.notify, self.interval_s, self.clock = notify, interval_s, clock
-        self._said: dict[str, float] = {}              # kind -> when last said
-        self._held: dict[str, tuple[int, int, str]] = {}   # kind -> (count held back, severity, newest text)
+        self._said: dict[str, float] = {}  # kind -> when last said
+        self._held: dict[str, tuple[int, int, str]] = {}  # kind -> (count held back, severity, newest text)
 
     def say(self, kind: str, severity: int, text: str) -> None:
         now = self.clock()
@@ -139,14 +146,21 @@ class ModelValidator:
     ground (on the other checks), refused in flight.
     """
 
-    def __init__(self, airframe: Airframe, key: bytes | None = None, margin: float = DEFAULT_MARGIN,
-                 min_samples: int = 1000, controller_check=None):
+    def __init__(
+        self,
+        airframe: Airframe,
+        key: bytes | None = None,
+        margin: float = DEFAULT_MARGIN,
+        min_samples: int = 1000,
+        controller_check=None,
+    ):
         self.airframe, self.key, self.margin, self.min_samples = airframe, key, margin, min_samples
         self.envelope = Envelope(airframe)
-        self.controller_check = controller_check    # model -> Check, or None: no controller to ask
+        self.controller_check = controller_check  # model -> Check, or None: no controller to ask
 
-    def check(self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool,
-              floor: int = 0) -> Verdict:
+    def check(
+        self, blob: bytes, current: LearnedModel | None, recent: dict | None, armed: bool, floor: int = 0
+    ) -> Verdict:
         """The verdict on ``blob``; ``floor`` is the newest revision accepted before: only newer ones pass."""
         try:
             b = read_bundle(blob, self.key)
@@ -156,8 +170,12 @@ class ModelValidator:
         if current is not None and digest == current.digest:
             return Verdict(False, "same model as the current one", digest, revision=b.revision)
         if b.revision <= floor:
-            return Verdict(False, f"revision {b.revision} is not newer than {floor}: an older or replayed bundle",
-                           digest, revision=b.revision)
+            return Verdict(
+                False,
+                f"revision {b.revision} is not newer than {floor}: an older or replayed bundle",
+                digest,
+                revision=b.revision,
+            )
         try:
             candidate = candidate_model(b.meta, b.arrays, digest)
         except BundleError as exc:
@@ -172,11 +190,13 @@ class ModelValidator:
         if not static.passed or self.controller_check is None:
             return static
         flies = self.controller_check(candidate)
-        return Check(flies.reason, {**(static.metrics or {}), **({"controller": flies.metrics}
-                                                                  if flies.metrics else {})})
+        return Check(
+            flies.reason, {**(static.metrics or {}), **({"controller": flies.metrics} if flies.metrics else {})}
+        )
 
-    def _judge(self, blob: bytes, candidate: LearnedModel, current: LearnedModel | None, recent: dict | None,
-               armed: bool) -> Verdict:
+    def _judge(
+        self, blob: bytes, candidate: LearnedModel, current: LearnedModel | None, recent: dict | None, armed: bool
+    ) -> Verdict:
         digest = candidate.digest
         samples = None
         if recent is not None and len(recent["time_s"]):
@@ -192,42 +212,69 @@ class ModelValidator:
         metrics["samples"] = n
         if current is None or n < self.min_samples:
             if armed:
-                return Verdict(False, f"only {n} recent flight samples to judge it on (need {self.min_samples})",
-                               digest, metrics=metrics)
-            return Verdict(True, f"accepted on the ground without a flight comparison ({n} samples)", digest,
-                           candidate, blob, metrics)
-        flight = compare_errors(candidate, current, samples, self.margin, "recent flight data",
-                                airframe=self.airframe)
+                return Verdict(
+                    False,
+                    f"only {n} recent flight samples to judge it on (need {self.min_samples})",
+                    digest,
+                    metrics=metrics,
+                )
+            return Verdict(
+                True,
+                f"accepted on the ground without a flight comparison ({n} samples)",
+                digest,
+                candidate,
+                blob,
+                metrics,
+            )
+        flight = compare_errors(candidate, current, samples, self.margin, "recent flight data", airframe=self.airframe)
         metrics.update(flight.metrics or {})
         if not flight.passed:
             return Verdict(False, flight.reason, digest, metrics=metrics)
-        return Verdict(True, f"error {metrics['candidate_error']:.3g} vs {metrics['current_error']:.3g} on {n} "
-                             "recent samples", digest, candidate, blob, metrics)
+        return Verdict(
+            True,
+            f"error {metrics['candidate_error']:.3g} vs {metrics['current_error']:.3g} on {n} recent samples",
+            digest,
+            candidate,
+            blob,
+            metrics,
+        )
 
 
 class ModelLink:
     """Flight data out, model updates in; everything zenoh-facing of the autopilot."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, blob: bytes, model: LearnedModel,
-                 validator: ModelValidator, *, persist_path: Path | None = None, batch_steps: int = 100,
-                 notify=lambda severity, text: None, writer=None, revision_floor: int = 0, describe=dict):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        blob: bytes,
+        model: LearnedModel,
+        validator: ModelValidator,
+        *,
+        persist_path: Path | None = None,
+        batch_steps: int = 100,
+        notify=lambda severity, text: None,
+        writer=None,
+        revision_floor: int = 0,
+        describe=dict,
+    ):
         self.session, self.keys = session, keys
         self.blob, self.model = blob, model
         self.validator = validator
         self.persist_path = persist_path
         self.floor = max(revision_floor, read_bundle(blob).revision)
         self.floor_path = persist_path.with_name(FLOOR_FILE) if persist_path is not None else None
-        self.writer = writer            # BackgroundWriter for the accepted bundle (None: write in place)
+        self.writer = writer  # BackgroundWriter for the accepted bundle (None: write in place)
         self.notices = NoticeThrottle(lambda severity, text: self.notify(severity, text))
         self.notify = notify
-        self._announcing: object | None = None   # the acceptance waiting for its bundle to reach the disk
+        self._announcing: object | None = None  # the acceptance waiting for its bundle to reach the disk
         self.batch_steps = batch_steps
-        self.describe = describe        # () -> metadata of each flight batch, asked once per batch
+        self.describe = describe  # () -> metadata of each flight batch, asked once per batch
         self.recent = FlightRing(_RECENT_STEPS)
         self._batch: list[tuple] = []
         self.steps = 0
         self.batches_sent = 0
-        self.rows_dropped = 0           # non-finite flight rows kept out of the batches
+        self.rows_dropped = 0  # non-finite flight rows kept out of the batches
         self.accepted = 0
         self.rejected = 0
         self.last_verdict: Verdict | None = None
@@ -236,7 +283,9 @@ class ModelLink:
         self._done: Verdict | None = None
         self._lock = threading.Lock()
         self._data_pub = session.declare_publisher(keys.flight_data, congestion_control=zenoh.CongestionControl.DROP)
-        self._status_pub = session.declare_publisher(keys.model_status, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._status_pub = session.declare_publisher(
+            keys.model_status, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._updates = session.declare_subscriber(keys.model_update, zenoh.handlers.RingChannel(1))
         self._current = session.declare_queryable(keys.model_current, self._answer_current)
         self.presence = Presence(session, keys, "autopilot")
@@ -256,21 +305,22 @@ class ModelLink:
         rows = np.array(self._batch)
         self._batch.clear()
         finite = np.isfinite(rows).all(axis=1)
-        if not finite.all():            # a bundle carries finite numbers only
+        if not finite.all():  # a bundle carries finite numbers only
             self.rows_dropped += int((~finite).sum())
             rows = rows[finite]
             if not len(rows):
                 return
         cols = {name: rows[:, i] for i, name in enumerate(COLUMNS)}
-        self._data_pub.put(pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent},
-                                             self.validator.key))
+        self._data_pub.put(
+            pack_flight_batch(cols, {**meta, "model": self.model.digest, "seq": self.batches_sent}, self.validator.key)
+        )
         self.batches_sent += 1
 
     # --- model updates ----------------------------------------------------------
     def _answer_current(self, query) -> None:
         try:
             query.reply(self.keys.model_current, self.blob)
-        except Exception:   # zenoh swallows callback exceptions: say it ourselves
+        except Exception:  # zenoh swallows callback exceptions: say it ourselves
             log.exception("answering a model/current query failed")
 
     def _validate(self, payload, recent: dict, armed: bool) -> None:
@@ -278,7 +328,7 @@ class ModelLink:
         try:
             blob = bytes(payload.to_bytes())
             verdict = replace(self.validator.check(blob, self.model, recent, armed, self.floor), size_bytes=size)
-        except Exception as exc:   # never let a bad bundle kill the worker silently
+        except Exception as exc:  # never let a bad bundle kill the worker silently
             log.exception("model validation failed")
             verdict = Verdict(False, f"validation error: {exc}", size_bytes=size)
         with self._lock:
@@ -296,22 +346,33 @@ class ModelLink:
             if sample is not None:
                 size = len(sample.payload)
                 if size > MODEL_MAX_BYTES:
-                    return self._conclude(Verdict(False, f"update of {size} bytes is over the "
-                                                         f"{MODEL_MAX_BYTES} byte limit: not read",
-                                                  size_bytes=size), step_index, time_s)
-                self._worker = threading.Thread(target=self._validate,
-                                                args=(sample.payload, self.recent.columns(), armed),
-                                                name="model-validation", daemon=True)
+                    return self._conclude(
+                        Verdict(
+                            False,
+                            f"update of {size} bytes is over the {MODEL_MAX_BYTES} byte limit: not read",
+                            size_bytes=size,
+                        ),
+                        step_index,
+                        time_s,
+                    )
+                self._worker = threading.Thread(
+                    target=self._validate,
+                    args=(sample.payload, self.recent.columns(), armed),
+                    name="model-validation",
+                    daemon=True,
+                )
                 self._worker.start()
         return None
 
     def _after_persisted(self, callback) -> None:
         """``callback(error)`` once the model and the revision floor last persisted are on disk."""
         if self.persist_path is None or self.writer is None:
-            callback(None)            # nothing to keep, or written in place already
+            callback(None)  # nothing to keep, or written in place already
             return
-        self.writer.when_written(self.persist_path, lambda first: self.writer.when_written(
-            self.floor_path, lambda second: callback(first or second)))
+        self.writer.when_written(
+            self.persist_path,
+            lambda first: self.writer.when_written(self.floor_path, lambda second: callback(first or second)),
+        )
 
     def _persist(self) -> None:
         if self.persist_path is None:
@@ -344,7 +405,7 @@ class ModelLink:
 
         def saved(error: str | None) -> None:
             if self._announcing is not token:
-                return                # refused by the vehicle since (refuse_last): that verdict went out instead
+                return  # refused by the vehicle since (refuse_last): that verdict went out instead
             self._announcing = None
             if error is not None:
                 status["persisted"] = False
@@ -365,7 +426,7 @@ class ModelLink:
         """The vehicle could not fly the model just accepted: back to the previous one, and say so."""
         if self._previous is None:
             return
-        self._announcing = None          # its acceptance is not announced: this refusal is
+        self._announcing = None  # its acceptance is not announced: this refusal is
         digest = self.model.digest
         self.model, self.blob = self._previous
         self._previous = None
@@ -376,7 +437,7 @@ class ModelLink:
     # --- presence ---------------------------------------------------------------
     def tick(self, now: float) -> None:
         if self.writer is not None:
-            self.writer.deliver()        # acceptances whose bundle reached the disk
+            self.writer.deliver()  # acceptances whose bundle reached the disk
         self.notices.tick()
         self.presence.tick(now, {"model": self.model.digest, "steps": self.steps})
         state = self.learner.state(now)
@@ -391,11 +452,17 @@ class ModelLink:
             self._learner_state = state
 
     def stats(self) -> dict:
-        return {"model": self.model.digest, "revision_floor": self.floor, "signed": self.validator.key is not None,
-                "batches_sent": self.batches_sent, "rows_dropped": self.rows_dropped,
-                "accepted": self.accepted,
-                "rejected": self.rejected, "learner": self._learner_state,
-                "last_verdict": self.last_verdict.as_dict() if self.last_verdict else None}
+        return {
+            "model": self.model.digest,
+            "revision_floor": self.floor,
+            "signed": self.validator.key is not None,
+            "batches_sent": self.batches_sent,
+            "rows_dropped": self.rows_dropped,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "learner": self._learner_state,
+            "last_verdict": self.last_verdict.as_dict() if self.last_verdict else None,
+        }
 
     def close(self) -> None:
         if self._worker is not None:
@@ -416,8 +483,9 @@ def load_revision_floor(persisted_model: Path) -> int:
         if type(floor) is not int or floor < 0:
             raise ValueError(f"{floor!r} is not a revision")
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise MorphError(f"{path} is unreadable ({exc}); remove it (and {persisted_model.name}) to start "
-                         f"over") from None
+        raise MorphError(
+            f"{path} is unreadable ({exc}); remove it (and {persisted_model.name}) to start over"
+        ) from None
     return floor
 
 
@@ -430,8 +498,14 @@ def _read_model(path: Path, key: bytes | None) -> tuple[bytes, int, LearnedModel
     return blob, b.revision, candidate_model(b.meta, b.arrays, b.digest)
 
 
-def load_initial_model(explicit: Path | None, persisted: Path | None, default: Path, key: bytes | None,
-                       validator: ModelValidator | None = None, floor: int = 0) -> tuple[bytes, LearnedModel, str]:
+def load_initial_model(
+    explicit: Path | None,
+    persisted: Path | None,
+    default: Path,
+    key: bytes | None,
+    validator: ModelValidator | None = None,
+    floor: int = 0,
+) -> tuple[bytes, LearnedModel, str]:
     """(blob, model, where from): --model, else the last accepted model, else the shipped one.
 
     With a ``validator`` each must be flyable (:meth:`ModelValidator.flyable`) against the shipped model
@@ -444,8 +518,7 @@ def load_initial_model(explicit: Path | None, persisted: Path | None, default: P
         try:
             reference = _read_model(default, None)[2]
         except (OSError, BundleError) as exc:
-            log.warning("the shipped model %s is unusable as the reference (%s): start checks without it",
-                        default, exc)
+            log.warning("the shipped model %s is unusable as the reference (%s): start checks without it", default, exc)
     candidates = [(explicit, "--model")] if explicit else []
     if persisted is not None and persisted.exists():
         candidates.append((persisted, "last accepted model"))
@@ -455,16 +528,19 @@ def load_initial_model(explicit: Path | None, persisted: Path | None, default: P
         try:
             blob, revision, model = _read_model(path, key)
             if origin == "--model" and revision < floor:
-                raise BundleError(f"revision {revision} is older than {floor}, the newest accepted in this state "
-                                  f"directory (a replay; remove "
-                                  f"{Path(persisted).with_name(FLOOR_FILE) if persisted else FLOOR_FILE} to go back "
-                                  "on purpose)")
+                raise BundleError(
+                    f"revision {revision} is older than {floor}, the newest accepted in this state "
+                    f"directory (a replay; remove "
+                    f"{Path(persisted).with_name(FLOOR_FILE) if persisted else FLOOR_FILE} to go back "
+                    "on purpose)"
+                )
             if validator is not None:
                 verdict = validator.flyable(model, reference if origin != "shipped default model" else None)
                 if not verdict.passed:
                     if origin == "shipped default model":
-                        log.warning("the shipped default model fails a check (%s): flown as the last resort",
-                                    verdict.reason)
+                        log.warning(
+                            "the shipped default model fails a check (%s): flown as the last resort", verdict.reason
+                        )
                     else:
                         raise BundleError(f"not flyable: {verdict.reason}")
             return blob, model, f"{origin} {path}"

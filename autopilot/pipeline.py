@@ -23,10 +23,12 @@ once per sim-link step; an in-process flight (no sockets) drives the same object
 
 Nothing here reads the wall clock: a lockstep flight repeats exactly.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable, Protocol, Sequence
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -49,8 +51,9 @@ class ReferenceShaper(Protocol):
     ``target`` and the ``trim`` the controller holds for it (None before it has one), at simulated
     time ``t_s``. A stage may keep state (a rate-limited reference); it never reads the wall clock."""
 
-    def shape(self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None,
-              t_s: float) -> Sequence[float]: ...
+    def shape(
+        self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None, t_s: float
+    ) -> Sequence[float]: ...
 
     def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
         """The controller's demand for the state this stage shaped at ``t_s``, plus what the reference adds
@@ -82,8 +85,9 @@ class ErrorClip:
     def __init__(self, param: ParamGetter):
         self.param = param
 
-    def shape(self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None,
-              t_s: float) -> Sequence[float]:
+    def shape(
+        self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None, t_s: float
+    ) -> Sequence[float]:
         if trim is None:
             return x
         x = list(x)
@@ -116,8 +120,9 @@ class Excitation:
         if slot != self._slot:
             rng = np.random.default_rng((int(p("EXC_SEED")), slot))
             self._slot, self._offsets = slot, rng.standard_normal(2)
-        return ActuatorCommand(cmd.elevator_rad + e_std * self._offsets[0],
-                               cmd.throttle_pct + t_std * self._offsets[1], cmd.span_ratio)
+        return ActuatorCommand(
+            cmd.elevator_rad + e_std * self._offsets[0], cmd.throttle_pct + t_std * self._offsets[1], cmd.span_ratio
+        )
 
 
 class Saturation:
@@ -133,8 +138,7 @@ class Saturation:
         e = cmd.elevator_rad if math.isfinite(cmd.elevator_rad) else 0.0
         t = cmd.throttle_pct if math.isfinite(cmd.throttle_pct) else p("THR_MIN")
         s = cmd.span_ratio if math.isfinite(cmd.span_ratio) else FALLBACK_SPAN
-        return ActuatorCommand(min(lim, max(-lim, e)), min(p("THR_MAX"), max(p("THR_MIN"), t)),
-                               min(1.0, max(0.0, s)))
+        return ActuatorCommand(min(lim, max(-lim, e)), min(p("THR_MAX"), max(p("THR_MIN"), t)), min(1.0, max(0.0, s)))
 
 
 class StepPipeline:
@@ -143,8 +147,14 @@ class StepPipeline:
     ``controller`` may be None (none could be built: ``unavailable`` says why); then targets are refused.
     ``last_command`` is the last command that left the pipeline (saturated)."""
 
-    def __init__(self, controller: Controller | None, saturation: Saturation, *,
-                 reference: ReferenceShaper | None = None, excitation: CommandShaper | None = None):
+    def __init__(
+        self,
+        controller: Controller | None,
+        saturation: Saturation,
+        *,
+        reference: ReferenceShaper | None = None,
+        excitation: CommandShaper | None = None,
+    ):
         self.controller = controller
         self.unavailable = ""
         self.saturation = saturation
@@ -196,7 +206,7 @@ class StepPipeline:
     def step(self, x: Sequence[float], t_s: float) -> ActuatorCommand:
         """The command for estimated state ``x`` at simulated time ``t_s``."""
         c = self.controller
-        if c is None or self.target is None:        # armed by force with nothing to fly: hold
+        if c is None or self.target is None:  # armed by force with nothing to fly: hold
             return self.hold()
         ref = self.reference
         demand = ref.feed_forward(c.command(ref.shape(x, self.target, c.trim, t_s)), t_s)

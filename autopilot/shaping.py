@@ -35,11 +35,12 @@ Everything runs on the simulated time ``t_s`` the pipeline passes (never the wal
 repeats exactly. The demands depend only on the initial state, the targets and the airframe file, not on
 the controller: every controller flies the same demands.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 from morph_core.airframe import Airframe
 from morph_core.errors import TrimError
@@ -95,10 +96,22 @@ class ShaperLimits:
     err_max_h_m: float = 10.0
 
     @classmethod
-    def from_params(cls, p: ParamGetter) -> "ShaperLimits":
-        return cls(p("TECS_ACC_MAX"), p("TECS_JERK_MAX"), p("TECS_CLMB_MAX"), p("TECS_SINK_MAX"), p("TECS_VERT_ACC"),
-                   p("TECS_SPDWEIGHT"), p("TECS_THR_MARGIN"), p("TECS_INT_TAU"), p("THR_MIN"), p("THR_MAX"),
-                   p("ELEV_LIMIT"), p("ERR_MAX_SPD"), p("ERR_MAX_ALT"))
+    def from_params(cls, p: ParamGetter) -> ShaperLimits:
+        return cls(
+            p("TECS_ACC_MAX"),
+            p("TECS_JERK_MAX"),
+            p("TECS_CLMB_MAX"),
+            p("TECS_SINK_MAX"),
+            p("TECS_VERT_ACC"),
+            p("TECS_SPDWEIGHT"),
+            p("TECS_THR_MARGIN"),
+            p("TECS_INT_TAU"),
+            p("THR_MIN"),
+            p("THR_MAX"),
+            p("ELEV_LIMIT"),
+            p("ERR_MAX_SPD"),
+            p("ERR_MAX_ALT"),
+        )
 
 
 @dataclass(frozen=True)
@@ -148,7 +161,7 @@ class _Channel:
         r_new = self.r + v_new * dt
         arrived = (target - self.r) * (target - r_new) <= 0.0 or abs(target - r_new) <= _ARRIVED * max(1.0, abs(target))
         if arrived and abs(self.v) <= step * (1.0 + 1e-9):
-            self.r, self.v = target, 0.0                # on it, and the rate stops within the acceleration limit
+            self.r, self.v = target, 0.0  # on it, and the rate stops within the acceleration limit
             return
         self.r, self.v = r_new, v_new
 
@@ -187,8 +200,11 @@ class _TrimTable:
         if c00 is not None and c01 is not None and c10 is not None and c11 is not None:
             w00, w01, w10, w11 = (1 - sv) * (1 - sh), (1 - sv) * sh, sv * (1 - sh), sv * sh
             return tuple(w00 * a + w01 * b + w10 * c + w11 * d for a, b, c, d in zip(c00, c01, c10, c11))
-        good = [(c, w) for c, w in zip(self._corners, ((1 - sv) * (1 - sh), (1 - sv) * sh, sv * (1 - sh), sv * sh))
-                if c is not None]
+        good = [
+            (c, w)
+            for c, w in zip(self._corners, ((1 - sv) * (1 - sh), (1 - sv) * sh, sv * (1 - sh), sv * sh))
+            if c is not None
+        ]
         if not good:
             return None
         total = sum(w for _, w in good)
@@ -204,8 +220,8 @@ class TecsShaper:
     def __init__(self, param: ParamGetter, airframe: Airframe):
         self.param, self.airframe = param, airframe
         self._tables: dict[float, _TrimTable] = {}
-        self._there: dict[tuple, tuple | None] = {}          # the target's point in a table
-        self.sample: ReferenceSample | None = None      # the last step's demands (None before the first)
+        self._there: dict[tuple, tuple | None] = {}  # the target's point in a table
+        self.sample: ReferenceSample | None = None  # the last step's demands (None before the first)
         self.restarts = 0
         self._reset()
 
@@ -230,8 +246,9 @@ class TecsShaper:
         return self._tables[key]
 
     # --- the reference stage ------------------------------------------------------------
-    def shape(self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None,
-              t_s: float) -> Sequence[float]:
+    def shape(
+        self, x: Sequence[float], target: FlightTarget | None, trim: TrimPoint | None, t_s: float
+    ) -> Sequence[float]:
         if trim is None or target is None or not math.isfinite(t_s) or not all(map(math.isfinite, x)):
             return x
         self._lim = lim = ShaperLimits.from_params(self.param)
@@ -239,7 +256,7 @@ class TecsShaper:
             if self._t is not None:
                 self.restarts += 1
             self._reset()
-            gamma = x[THETA] - x[ALPHA]                 # air-relative flight path angle
+            gamma = x[THETA] - x[ALPHA]  # air-relative flight path angle
             climb = max(-lim.sink_max_m_s, min(lim.climb_max_m_s, x[V] * math.sin(gamma)))
             self._speed, self._alt = _Channel(x[V]), _Channel(x[H], climb)
             self._t = t_s
@@ -250,7 +267,7 @@ class TecsShaper:
         g = self.airframe.gravity_m_s2
         e_max = math.nan
         d_alpha = d_elev = d_thr = gamma_r = gamma_rate = 0.0
-        if not (sp.at(v_t) and al.at(h_t)):            # at rest on the target nothing below moves
+        if not (sp.at(v_t) and al.at(h_t)):  # at rest on the target nothing below moves
             table = self._table(target.span if target.span is not None else trim.xi)
             m, per_pct = self.airframe.mass_kg, self.airframe.thrust_per_pct_N
             # desired rates, then the energy the throttle can give at the demanded point
@@ -273,7 +290,7 @@ class TecsShaper:
             there = self._there.get((id(table), v_t, h_t), False)
             if there is False:
                 there = self._there[(id(table), v_t, h_t)] = table.at(v_t, h_t)
-            if here is not None and there is not None:      # here: before this step's advance (10 ms old)
+            if here is not None and there is not None:  # here: before this step's advance (10 ms old)
                 d_alpha, d_elev, d_thr = here[0] - there[0], here[1] - there[1], here[2] - there[2]
             d_thr += m * (sp.v + g * math.sin(gamma_r)) / (per_pct * math.cos(trim.alpha_rad + d_alpha))
         alpha_r = trim.alpha_rad + d_alpha
@@ -290,9 +307,17 @@ class TecsShaper:
         elif tau <= 0:
             self._i_v = self._i_h = 0.0
         x_ref = (sp.r, alpha_r, alpha_r + gamma_r, gamma_rate, al.r)
-        self.sample = ReferenceSample(t_s, x_ref, (trim.elevator_rad + d_elev, trim.throttle_pct + d_thr), sp.v, al.v,
-                                      sp.r * sp.v + g * al.v, e_max, (self._i_v, self._i_h),
-                                      sp.at(v_t) and al.at(h_t))
+        self.sample = ReferenceSample(
+            t_s,
+            x_ref,
+            (trim.elevator_rad + d_elev, trim.throttle_pct + d_thr),
+            sp.v,
+            al.v,
+            sp.r * sp.v + g * al.v,
+            e_max,
+            (self._i_v, self._i_h),
+            sp.at(v_t) and al.at(h_t),
+        )
         # the errors from the demands, bounded (ERR_MAX_SPD, ERR_MAX_ALT): a gust's error is answered at most as
         # one of that size, so a linear law never trades the airspeed away for a large altitude error
         e_v, e_h = x[V] - sp.r - self._i_v, x[H] - al.r - self._i_h
@@ -335,6 +360,7 @@ class ReferenceSelect:
 
     def __init__(self, param: ParamGetter, airframe: Airframe):
         from .pipeline import ErrorClip, NoShaping
+
         self.param = param
         self.tecs = TecsShaper(param, airframe)
         self._stages = (NoShaping(), ErrorClip(param), self.tecs)

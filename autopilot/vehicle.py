@@ -15,11 +15,12 @@ what comes out; GCS services call the command methods, which return a Result so 
 answer. The attributes ground stations are told about (``armed``, ``mode``, ``target``, ...) are read
 here and owned by the part named in each property.
 """
+
 from __future__ import annotations
 
 import math
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -29,8 +30,10 @@ from morph_core.simlink import ActuatorCommand, SimState
 
 from .actuators import ActuatorMonitor
 from .controller_slot import ControllerSlot
-from .controllers import Registration
-from .controllers import build_controller  # noqa: F401  (the build path code written before the registry imports)
+from .controllers import (
+    Registration,
+    build_controller,  # noqa: F401  (the build path code written before the registry imports)
+)
 from .estimator import EstimatedState, PassThroughEstimator
 from .events import VehicleEvents
 from .failsafe import Failsafes
@@ -41,32 +44,47 @@ from .pipeline import Excitation, ReferenceShaper, Saturation, StepPipeline
 from .shaping import ReferenceSelect
 from .status import AUTO, GUIDED, LOITER, MANUAL, RTL, Result, VehicleStatus  # noqa: F401  (the mode numbers)
 
-FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 
 
 class Vehicle:
     """One vehicle on ``airframe`` (its own file) with ``params`` and ``missions``, flying ``model``.
 
     ``external``: the controller named at start, flown with CTRL_TYPE -1; ``reference``: the reference
-    stage (default :class:`~autopilot.shaping.ReferenceSelect`: REF_MODE's); ``clock``: the wall clock of the pre-arm check."""
+    stage (default :class:`~autopilot.shaping.ReferenceSelect`: REF_MODE's); ``clock``: the wall clock of the
+    pre-arm check."""
 
-    def __init__(self, airframe: Airframe, params: ParamStore, missions: MissionStore, *, model=None,
-                 events: VehicleEvents | None = None, clock: Callable[[], float] = time.monotonic,
-                 external: Registration | None = None, reference: ReferenceShaper | None = None):
+    def __init__(
+        self,
+        airframe: Airframe,
+        params: ParamStore,
+        missions: MissionStore,
+        *,
+        model=None,
+        events: VehicleEvents | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        external: Registration | None = None,
+        reference: ReferenceShaper | None = None,
+    ):
         self.airframe, self.params, self.missions, self.clock = airframe, params, missions, clock
         self.events = events if events is not None else VehicleEvents()
         mode = int(params.get("INITIAL_MODE"))
         self.status = VehicleStatus(mode=mode if mode in MODE_NAMES else LOITER)
         self.estimator = PassThroughEstimator()
-        self.pipeline = StepPipeline(None, Saturation(params.get), excitation=Excitation(params.get),
-                                     reference=reference if reference is not None else ReferenceSelect(params.get, airframe))
-        self.slot = ControllerSlot(params, airframe, model, self.pipeline, self.events, external,
-                                   span_now=self._span_now)
+        self.pipeline = StepPipeline(
+            None,
+            Saturation(params.get),
+            excitation=Excitation(params.get),
+            reference=reference if reference is not None else ReferenceSelect(params.get, airframe),
+        )
+        self.slot = ControllerSlot(
+            params, airframe, model, self.pipeline, self.events, external, span_now=self._span_now
+        )
         self.actuators = ActuatorMonitor(params, self.events.say, self._hold_span)
         self.nav = Navigator(params, missions, self.status, self.estimator, self.pipeline, self.events)
         self.failsafes = Failsafes(params, self.status, self.estimator, self.events, clock)
-        self.manual = ActuatorCommand(0.0, 0.0, math.nan)   # elevator rad, throttle %, span (NaN: hold)
-        self.pilot_input_heard = False    # a ground station has sent sticks (RC_CHANNELS reports them)
+        self.manual = ActuatorCommand(0.0, 0.0, math.nan)  # elevator rad, throttle %, span (NaN: hold)
+        self.pilot_input_heard = False  # a ground station has sent sticks (RC_CHANNELS reports them)
 
     # --- read by the services and the telemetry; owned by the parts ----------------------
     armed = property(lambda self: self.status.armed)
@@ -94,9 +112,9 @@ class Vehicle:
     mission_replaced = property(lambda self: self.nav.mission_replaced)
     distance_to_nav_point_m = property(lambda self: self.nav.distance_to_nav_point_m)
     plant_alive = property(lambda self: self.failsafes.plant_alive)
-    set_model = property(lambda self: self.slot.set_model)           # a new learned model, between two steps
-    after_command = property(lambda self: self.pipeline.after_command)   # the command is out
-    safe_command = property(lambda self: self.pipeline.hold)         # what to hold while the plant is silent
+    set_model = property(lambda self: self.slot.set_model)  # a new learned model, between two steps
+    after_command = property(lambda self: self.pipeline.after_command)  # the command is out
+    safe_command = property(lambda self: self.pipeline.hold)  # what to hold while the plant is silent
 
     # --- commands (from GCS services) -------------------------------------
     def set_span(self, span: float | None) -> Result:
@@ -179,23 +197,24 @@ class Vehicle:
     def mission_start(self, first: int) -> Result:
         if len(self.missions.items) < 2:
             return Result(False, "no mission")
-        self.nav.choose_item(first)                    # fly from the item asked for
+        self.nav.choose_item(first)  # fly from the item asked for
         if self.mode != AUTO:
             return self.set_mode(AUTO)
         return self.nav.start_mission(self.nav.mission_current) if self.armed else Result(True)
 
-    def reposition(self, lat_deg: float, lon_deg: float, alt_m: float | None, airspeed_m_s: float | None,
-                   change_mode: bool) -> Result:
+    def reposition(
+        self, lat_deg: float, lon_deg: float, alt_m: float | None, airspeed_m_s: float | None, change_mode: bool
+    ) -> Result:
         """DO_REPOSITION (:meth:`Navigator.reposition`), switching to GUIDED with ``change_mode``."""
-        return self.nav.reposition(lat_deg, lon_deg, alt_m, airspeed_m_s, change_mode,
-                                   lambda: self.set_mode(GUIDED))
+        return self.nav.reposition(lat_deg, lon_deg, alt_m, airspeed_m_s, change_mode, lambda: self.set_mode(GUIDED))
 
     def manual_input(self, elevator_frac: float, throttle_frac: float) -> None:
         """Pilot sticks: elevator in [-1, 1] (+ = nose down, as the servo), throttle in [0, 1]."""
         self.pilot_input_heard = True
         lim = self.params.get("ELEV_LIMIT")
-        self.manual = ActuatorCommand(max(-1.0, min(1.0, elevator_frac)) * lim,
-                                      max(0.0, min(1.0, throttle_frac)) * 100.0, self.manual.span_ratio)
+        self.manual = ActuatorCommand(
+            max(-1.0, min(1.0, elevator_frac)) * lim, max(0.0, min(1.0, throttle_frac)) * 100.0, self.manual.span_ratio
+        )
 
     # --- the control step ---------------------------------------------------
     def on_plant_message(self, now: float) -> None:
@@ -220,15 +239,18 @@ class Vehicle:
         if not self.failsafes.state_finite(est.x):
             return self.pipeline.hold()
         cmd = self.pipeline.step(est.x, est.time_s)
-        if self.actuators.probe is not None:           # the stuck span's probe: does it follow again?
+        if self.actuators.probe is not None:  # the stuck span's probe: does it follow again?
             cmd = self.pipeline.saturate(ActuatorCommand(cmd.elevator_rad, cmd.throttle_pct, self.actuators.probe))
         return cmd
 
     def _manual_command(self, est: EstimatedState) -> ActuatorCommand:
         """The sticks; the span from the sticks, else the manual span command, else where it is."""
         m, override = self.manual, self.nav.span_override
-        span = m.span_ratio if math.isfinite(m.span_ratio) else (
-            override if override is not None else est.actuators.span_ratio)
+        span = (
+            m.span_ratio
+            if math.isfinite(m.span_ratio)
+            else (override if override is not None else est.actuators.span_ratio)
+        )
         return ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
 
     # --- failsafes (wall clock) -------------------------------------------

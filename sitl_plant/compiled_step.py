@@ -12,6 +12,7 @@ blocks of ``DRAW_BLOCK`` steps; a block of k x 8 draws is the same stream as k d
 so a seed gives the same applied positions and sensor noise as the step by step draws.
 (Only the generator's position after the flight differs: up to a block ahead.)
 """
+
 from __future__ import annotations
 
 import math
@@ -19,10 +20,29 @@ import math
 import numpy as np
 
 from morph_core.kernels import Preload
-from morph_core.kernels.physics import (B_ACTUATOR, B_AIRFRAME, B_DRAWS, B_WORK, DRAW_BLOCK, IO_HEADING,
-                                        IO_HOME_LAT, IO_HOME_LON, N_DRAWS, N_IO, N_WORK, W_APPLIED, W_DEMAND,
-                                        W_NOISE, W_POS, W_Y, airframe_constants, new_buffer, rk4_in_wind,
-                                        sensors, step)
+from morph_core.kernels.physics import (
+    B_ACTUATOR,
+    B_AIRFRAME,
+    B_DRAWS,
+    B_WORK,
+    DRAW_BLOCK,
+    IO_HEADING,
+    IO_HOME_LAT,
+    IO_HOME_LON,
+    N_DRAWS,
+    N_IO,
+    N_WORK,
+    W_APPLIED,
+    W_DEMAND,
+    W_NOISE,
+    W_POS,
+    W_Y,
+    airframe_constants,
+    new_buffer,
+    rk4_in_wind,
+    sensors,
+    step,
+)
 from morph_core.simlink import SimState, actuator_command
 
 from .plant import diverged
@@ -34,19 +54,20 @@ class CompiledStep:
     def __init__(self, plant):
         s = plant.settings
         self.buf = new_buffer(plant.airframe, s.actuators, s.noise, s.span_fixed, s.step_s)
-        self.w = self.buf[B_WORK:B_WORK + N_WORK]
-        self.draws = self.buf[B_DRAWS:B_DRAWS + DRAW_BLOCK * N_DRAWS]
+        self.w = self.buf[B_WORK : B_WORK + N_WORK]
+        self.draws = self.buf[B_DRAWS : B_DRAWS + DRAW_BLOCK * N_DRAWS]
         self.noisy = bool(plant._noisy)
         self._row = DRAW_BLOCK
-        self._state = self._track = self._pos = self._demand = None   # what was last written or read
+        self._state = self._track = self._pos = self._demand = None  # what was last written or read
         self._sync(plant)
         self.airframe_c = self.buf[B_AIRFRAME:B_ACTUATOR]
-        self.io = np.zeros(N_IO)                          # sensors(): the home and heading in, the outputs out
+        self.io = np.zeros(N_IO)  # sensors(): the home and heading in, the outputs out
         self.io[IO_HOME_LAT], self.io[IO_HOME_LON], self.io[IO_HEADING] = s.home_lat_deg, s.home_lon_deg, s.heading_rad
-        V, alpha, theta, q, h = plant.state               # on copies of the buffers holding the initial state
-        self._loading = Preload((step, (self.buf, 0)),
-                                (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0,
-                                           0.0, 0.2)))
+        V, alpha, theta, q, h = plant.state  # on copies of the buffers holding the initial state
+        self._loading = Preload(
+            (step, (self.buf, 0)),
+            (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.2)),
+        )
 
     def loaded(self) -> None:
         """Wait until the kernel is loaded (the first step does; a real-time clock should start after)."""
@@ -58,7 +79,7 @@ class CompiledStep:
         """Reload what the plant holds now where it is not what this object last wrote or read."""
         w = self.w
         if plant.state != self._state or plant.track_m != self._track:
-            w[W_Y:W_Y + 5] = plant.state
+            w[W_Y : W_Y + 5] = plant.state
             w[W_Y + 5] = plant.track_m
             self._state, self._track = plant.state, plant.track_m
         if plant.actuators is not self._pos:
@@ -89,12 +110,12 @@ class CompiledStep:
         plant.actuators = self._pos = pos
         if self.noisy:
             plant.applied = actuator_command(v[W_APPLIED], v[W_APPLIED + 1], v[W_APPLIED + 2])
-            plant._sensor_noise = tuple(v[W_NOISE:W_NOISE + 5])
+            plant._sensor_noise = tuple(v[W_NOISE : W_NOISE + 5])
         else:
             plant.applied = pos
         if not ok:
-            raise diverged(plant.time_us, v[W_Y + 6:W_Y + 12])
-        plant.state = self._state = tuple(v[W_Y:W_Y + 5])
+            raise diverged(plant.time_us, v[W_Y + 6 : W_Y + 12])
+        plant.state = self._state = tuple(v[W_Y : W_Y + 5])
         plant.track_m = self._track = v[W_Y + 5]
         plant.steps += 1
 
@@ -115,10 +136,22 @@ class CompiledStep:
         # SimState(...) equal in every way, filled directly instead of through the frozen dataclass's
         # fourteen object.__setattr__ calls (as actuator_command does)
         out = object.__new__(SimState)
-        out.__dict__.update(time_us=plant.time_us, airspeed_m_s=V + nV, alpha_rad=alpha + na, theta_rad=theta + nt,
-                            q_rad_s=q + nq, alt_m=h + nh, heading_rad=s.heading_rad, lat_deg=lat, lon_deg=lon,
-                            vel_ned_m_s=(vn, ve, vd), accel_body_m_s2=(ax, ay, az), ind_airspeed_m_s=ias,
-                            actuators=actuator_command(de, thr, u.span_ratio), plant=None)
+        out.__dict__.update(
+            time_us=plant.time_us,
+            airspeed_m_s=V + nV,
+            alpha_rad=alpha + na,
+            theta_rad=theta + nt,
+            q_rad_s=q + nq,
+            alt_m=h + nh,
+            heading_rad=s.heading_rad,
+            lat_deg=lat,
+            lon_deg=lon,
+            vel_ned_m_s=(vn, ve, vd),
+            accel_body_m_s2=(ax, ay, az),
+            ind_airspeed_m_s=ias,
+            actuators=actuator_command(de, thr, u.span_ratio),
+            plant=None,
+        )
         return out
 
 
@@ -131,8 +164,12 @@ class WindRk4:
         self.c = airframe_constants(airframe)
         self.y = np.zeros(6)
         self.out = np.zeros(6)
-        self._loading = Preload((rk4_in_wind, (self.c, np.array([40.0, 0.1, 0.1, 0.0, 5000.0, 0.0]), 0.0, 50.0, 0.2,
-                                               0.0, 0.0, 0.01, self.out)))
+        self._loading = Preload(
+            (
+                rk4_in_wind,
+                (self.c, np.array([40.0, 0.1, 0.1, 0.0, 5000.0, 0.0]), 0.0, 50.0, 0.2, 0.0, 0.0, 0.01, self.out),
+            )
+        )
 
     def step(self, y, de, thr, xi, wx, wz, dt) -> tuple:
         """y (V_k, alpha_k, theta, q, h, track) after one step of ``dt`` s."""

@@ -1,11 +1,29 @@
 """Shared fixtures: the truth airframe, plant processes and whole SITLs on free loopback ports."""
+
 from __future__ import annotations
+
+import time
 
 import pytest
 
 from gcs_tools.sitl.launch import PlantProcess
 from morph_core.airframe import load_airframe
 from sitl_plant import DEFAULT_AIRFRAME, data_path
+
+# A deadline that only ends a hang: what a process test waits for must come, however loaded the machine
+# (the suite runs its tests side by side under pytest-xdist, beside other jobs). Never a speed check.
+PATIENCE_S = 180.0
+
+
+def eventually(predicate, timeout_s: float = PATIENCE_S, poll_s: float = 0.05) -> bool:
+    """Whether ``predicate()`` becomes true before ``timeout_s`` (wall seconds) run out."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
 
 
 def alive(pid: int) -> bool:
@@ -15,6 +33,15 @@ def alive(pid: int) -> bool:
             return fh.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+@pytest.fixture(autouse=True)
+def own_run_dir(tmp_path, monkeypatch):
+    """Each test its own run directory: a ``morph-gcs sitl`` of one test (pytest-xdist runs several at
+    once) is never found by another's ``morph-gcs`` looking for a vehicle."""
+    from morph_core.runfile import RUN_DIR_ENV
+
+    monkeypatch.setenv(RUN_DIR_ENV, str(tmp_path / "run"))
 
 
 @pytest.fixture(scope="session")
@@ -37,6 +64,12 @@ def plant_process():
             p.stop()
 
 
+def patient(sitl) -> None:
+    """The client of a test's SITL waits on what it expects and never calls the vehicle lost: a loaded
+    machine can hold the vehicle's telemetry for seconds. Loss detection has tests of its own
+    (tests/test_client_truthful.py), on clients of their own."""
+    if sitl.client is not None:
+        sitl.client.lost_after_s = None
 
 
 @pytest.fixture
@@ -44,11 +77,13 @@ def sitl():
     """``sitl(*autopilot_args, plant_args=(), connect=True)``: a :class:`gcs_tools.Sitl` (plant, autopilot and,
     unless ``connect=False``, a connected client)."""
     from gcs_tools import Sitl
+
     made = []
 
     def start(*autopilot_args, plant_args=(), connect=True):
         s = Sitl(autopilot_args=list(autopilot_args), plant_args=list(plant_args), connect=connect)
         made.append(s)
+        patient(s)
         return s
 
     yield start

@@ -1,4 +1,5 @@
 """Controllers from outside the package, for the registry's tests: good ones in two shapes, and bad ones."""
+
 from __future__ import annotations
 
 from autopilot.controllers import ControllerBase
@@ -29,6 +30,7 @@ class NoTrimAboveFl260(HoldTrim):
 
     def set_target(self, target):
         from morph_core.errors import TrimError
+
         if target.alt_m > 8000.0:
             raise TrimError(f"no trim above 8000 m (asked {target.alt_m:g} m)")
         return super().set_target(target)
@@ -52,8 +54,11 @@ class NoCommand:
     def refresh(self): ...
     def set_lockstep(self, lockstep): ...
     def set_model(self, model): ...
-    def solve_check(self, x): return ""
-    def stats(self): return {}
+    def solve_check(self, x):
+        return ""
+
+    def stats(self):
+        return {}
 
 
 class RaisesOnBuild(HoldTrim):

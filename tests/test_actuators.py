@@ -1,5 +1,6 @@
 """The actuator monitor: a jammed span is found (once, STATUSTEXT + ACT_STATE), a healthy rate-limited span and a
 noisy one are not, a slow span is measured, hostile positions (NaN/inf) neither crash nor make a finding."""
+
 from __future__ import annotations
 
 import math
@@ -41,6 +42,7 @@ class _Rig:
 def rate_limited(rate):
     def plant(pos, cmd, dt):
         return pos + max(-rate * dt, min(rate * dt, cmd - pos))
+
     return plant
 
 
@@ -116,8 +118,9 @@ def test_hostile_positions(bad):
     for k in range(3000):
         meas = bad if rng.random() < 0.3 else 0.2 + 0.25 * min(k * DT, 2.0)
         cmd = bad if rng.random() < 0.05 else 0.7
-        rig.mon.observe(t if rng.random() > 0.01 else bad, ActuatorCommand(bad, bad, cmd),
-                        ActuatorCommand(bad, 50.0, meas))
+        rig.mon.observe(
+            t if rng.random() > 0.01 else bad, ActuatorCommand(bad, bad, cmd), ActuatorCommand(bad, 50.0, meas)
+        )
         t += DT
     state = rig.params.get("ACT_STATE")
     assert math.isfinite(state) and math.isfinite(rig.params.get("ACT_SPAN_HELD"))
@@ -173,6 +176,7 @@ def test_paper_flight_healthy_span_says_nothing():
 
 def test_span_jam_outside_the_travel_is_refused():
     from gcs_tools.bench import paper
+
     with pytest.raises(ValueError):
         paper.paper_scenario("none", 60.0, span_jam=1.5)
     with pytest.raises(ValueError):

@@ -1,21 +1,22 @@
 """The campaign plan (bands over the scenario suite's altitudes, legs over the airspeeds the file trims at)
 and the coverage a model carries (the (V, h, alpha, xi) cells its data visited), and the flyable check's
 refusal of a target outside it."""
+
 import numpy as np
 import pytest
+from test_model_security import design, shipped  # noqa: F401  (fixtures: the autopilot's airframe, the shipped model)
 
 from autopilot.learning.bundle import BundleError
 from autopilot.learning.coverage import CELL, Coverage
 from gcs_tools.learning.plan import DEFAULT_PLAN, PlanError, airspeed_range, load_plan, mission, sorties
 from morph_core.trim import trim_level
 
-from test_model_security import design, shipped  # noqa: F401  (fixtures: the autopilot's airframe, the shipped model)
-
 
 def _cloud(n=2000, seed=0, v=(38.0, 42.0), h=(4950.0, 5050.0), alpha=(0.10, 0.14), xi=0.2):
     rng = np.random.default_rng(seed)
-    x = np.column_stack([rng.uniform(*v, n), rng.uniform(*alpha, n), rng.uniform(*alpha, n), np.zeros(n),
-                         rng.uniform(*h, n)])
+    x = np.column_stack(
+        [rng.uniform(*v, n), rng.uniform(*alpha, n), rng.uniform(*alpha, n), np.zeros(n), rng.uniform(*h, n)]
+    )
     return x, xi
 
 
@@ -30,7 +31,7 @@ def test_coverage_counts_cells_and_measures_the_distance_in_cells():
     assert "cells from the learned model's data" in why and "the nearest flown: V = 41.2" in why
     assert cov.outside(40.0, 8800.0, 0.12, 0.2) and cov.outside(40.0, 5000.0, 0.12, 0.8)
     # a cell grazed by fewer than min_samples samples does not count
-    few = Coverage.from_samples(x[:cov.min_samples - 1], xi)
+    few = Coverage.from_samples(x[: cov.min_samples - 1], xi)
     assert len(few.cells) == 0 and few.distance(40.0, 5000.0, 0.12, 0.2)[0] == np.inf
     assert "records no coverage cells" in few.outside(40.0, 5000.0, 0.12, 0.2)
 
@@ -41,13 +42,17 @@ def test_coverage_round_trips_through_a_bundle_and_bad_ones_are_refused():
     meta, arrays = cov.to_bundle()
     back = Coverage.from_bundle({"coverage": meta}, arrays)
     assert np.array_equal(back.cells, cov.cells) and back.reach == cov.reach and back.cell == cov.cell
-    assert Coverage.from_bundle({}, {}) is None                  # an older bundle: no coverage, no refusal
+    assert Coverage.from_bundle({}, {}) is None  # an older bundle: no coverage, no refusal
     s = cov.summary()
     assert s[0]["xi"] == pytest.approx(0.2) and s[0]["airspeed_m_s"] == [37.5, 42.5] and s[0]["samples"] > 0
-    bad = [({"coverage": {**meta, "reach": -1.0}}, arrays), ({"coverage": {**meta, "cell": [1, 2]}}, arrays),
-           ({"coverage": meta}, {**arrays, "coverage.cells": arrays["coverage.cells"] + 0.5}),
-           ({"coverage": meta}, {"coverage.cells": arrays["coverage.cells"]}), ({}, arrays),
-           ({"coverage": meta}, {**arrays, "coverage.cells": arrays["coverage.cells"][:, :3]})]
+    bad = [
+        ({"coverage": {**meta, "reach": -1.0}}, arrays),
+        ({"coverage": {**meta, "cell": [1, 2]}}, arrays),
+        ({"coverage": meta}, {**arrays, "coverage.cells": arrays["coverage.cells"] + 0.5}),
+        ({"coverage": meta}, {"coverage.cells": arrays["coverage.cells"]}),
+        ({}, arrays),
+        ({"coverage": meta}, {**arrays, "coverage.cells": arrays["coverage.cells"][:, :3]}),
+    ]
     for m, a in bad:
         with pytest.raises(BundleError):
             Coverage.from_bundle(m, a)
@@ -57,7 +62,7 @@ def test_the_shipped_plan_covers_the_scenario_suites_altitudes_and_speeds(airfra
     plan = load_plan()
     assert plan.minutes_per_span == 3.0 and abs(sum(b.share for b in plan.bands) - 1.0) < 1e-9
     lo, hi = min(b.alt_min_m for b in plan.bands), max(b.alt_max_m for b in plan.bands)
-    assert lo <= 4900.0 and hi >= 8900.0                  # the suite's low band and its high-altitude corner
+    assert lo <= 4900.0 and hi >= 8900.0  # the suite's low band and its high-altitude corner
     assert plan.airspeed_min_m_s <= 30.0 and plan.airspeed_max_m_s >= 50.0
     planned, skipped = sorties(plan, airframe, 0.2, seed=3)
     assert {s.band for s in planned} == {b.name for b in plan.bands} and not skipped
@@ -72,17 +77,21 @@ def test_the_shipped_plan_covers_the_scenario_suites_altitudes_and_speeds(airfra
         assert len(mission(s, plan.leg_s)) == 1 + 3 * len(s.legs)
         assert np.max(np.abs(np.diff([v for v, _ in s.legs]))) <= plan.speed_step_m_s + 1e-9
     again, _ = sorties(plan, airframe, 0.2, seed=3)
-    assert [s.legs for s in again] == [s.legs for s in planned]              # deterministic
+    assert [s.legs for s in again] == [s.legs for s in planned]  # deterministic
     assert [s.legs for s in sorties(plan, airframe, 0.2, seed=4)[0]] != [s.legs for s in planned]
-    assert airspeed_range(plan, airframe, 0.2, plan.bands[-1])[0] > airspeed_range(plan, airframe, 0.2,
-                                                                                    plan.bands[0])[0]
+    assert (
+        airspeed_range(plan, airframe, 0.2, plan.bands[-1])[0] > airspeed_range(plan, airframe, 0.2, plan.bands[0])[0]
+    )
 
 
-@pytest.mark.parametrize("text, why", [
-    ("", "campaign"),
-    ("[campaign]\nminutes_per_span = 3\n", "minutes_per_span"),
-    ("garbage = = =", None),
-])
+@pytest.mark.parametrize(
+    "text, why",
+    [
+        ("", "campaign"),
+        ("[campaign]\nminutes_per_span = 3\n", "minutes_per_span"),
+        ("garbage = = =", None),
+    ],
+)
 def test_bad_plan_files_are_refused_with_a_plan_error(tmp_path, text, why):
     p = tmp_path / "plan.toml"
     p.write_text(text)
@@ -107,6 +116,7 @@ def test_the_flyable_check_refuses_a_target_outside_the_models_data(shipped, des
     from autopilot.flyable import ControllerCheck
     from autopilot.learning.model import LearnedModel
     from autopilot.params import CONTROLLERS, ParamStore
+
     meta, arrays = shipped
     params = ParamStore(tmp_path / "params.json")
     params.set("CTRL_TYPE", float(CONTROLLERS.index("csdre_manifold")))
@@ -115,6 +125,7 @@ def test_the_flyable_check_refuses_a_target_outside_the_models_data(shipped, des
     def with_coverage(h):
         m, a = Coverage.from_samples(*_cloud(h=(h - 50.0, h + 50.0), alpha=(0.09, 0.16))).to_bundle()
         return LearnedModel({**meta, "coverage": m}, {**arrays, **a})
+
     far = check(with_coverage(8800.0))
     assert not far.passed and "from the learned model's data" in far.reason and "h = 8750 m" in far.reason
     near = check(with_coverage(5000.0))

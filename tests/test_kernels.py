@@ -13,6 +13,7 @@ Tolerances, and why:
   differences of 1e-13 in the commands stay that small in the stable closed loop; measured
   ~1e-13).
 """
+
 import math
 import tempfile
 from pathlib import Path
@@ -24,9 +25,12 @@ from morph_core import kernels
 
 pytestmark = pytest.mark.skipif(not kernels.numba_available(), reason="numba not installed")
 
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])      # the paper scenario's x_n(0)
-FAR = [np.array([25.0, 0.30, 0.50, 0.30, 4000.0]), np.array([60.0, -0.05, -0.20, -0.40, 7000.0]),
-       np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0]) + 1e-9]
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper scenario's x_n(0)
+FAR = [
+    np.array([25.0, 0.30, 0.50, 0.30, 4000.0]),
+    np.array([60.0, -0.05, -0.20, -0.40, 7000.0]),
+    np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0]) + 1e-9,
+]
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +40,7 @@ def setup():
     from autopilot.learning.model import LearnedModel
     from autopilot.trim_cache import TrimCache
     from morph_core.airframe import load_airframe
+
     design = load_airframe(data_path(DEFAULT_AIRFRAME))
     return TrimCache(design), LearnedModel.from_file(default_bundle_path())
 
@@ -44,6 +49,7 @@ def _controller(row, trims, model, compiled):
     from autopilot.params import CONTROLLERS, ParamStore
     from autopilot.vehicle import build_controller
     from gcs_tools.bench.paper import TARGET
+
     with tempfile.TemporaryDirectory() as tmp, kernels.forced(compiled):
         params = ParamStore(Path(tmp) / "p.json")
         params.set("CTRL_TYPE", CONTROLLERS.index(row))
@@ -53,25 +59,34 @@ def _controller(row, trims, model, compiled):
 
 
 def _plant(compiled, noise=False, seed=0):
+    from morph_core.airframe import load_airframe
     from sitl_plant import DEFAULT_AIRFRAME, data_path
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
-    from morph_core.airframe import load_airframe
+
     with kernels.forced(compiled):
-        return Plant(load_airframe(data_path(DEFAULT_AIRFRAME)),
-                     load_settings(data_path("noise_paper.toml") if noise else None).with_changes(seed=seed))
+        return Plant(
+            load_airframe(data_path(DEFAULT_AIRFRAME)),
+            load_settings(data_path("noise_paper.toml") if noise else None).with_changes(seed=seed),
+        )
 
 
 def _fly(ctl, plant, steps):
     from morph_core.simlink import ActuatorCommand
+
     rows = []
     for _ in range(steps):
         c = ctl.command(plant.state)
         refresh = getattr(ctl, "refresh", None)
         if refresh is not None:
             refresh()
-        plant.set_demand(ActuatorCommand(min(0.7, max(-0.7, c.elevator_rad)), min(100.0, max(0.0, c.throttle_pct)),
-                                         min(1.0, max(0.0, c.span_ratio))))
+        plant.set_demand(
+            ActuatorCommand(
+                min(0.7, max(-0.7, c.elevator_rad)),
+                min(100.0, max(0.0, c.throttle_pct)),
+                min(1.0, max(0.0, c.span_ratio)),
+            )
+        )
         plant.step()
         rows.append((*plant.state, plant.track_m, *vars(plant.applied).values()))
     return np.array(rows)
@@ -91,6 +106,7 @@ def test_the_switch_builds_the_numpy_path(monkeypatch, setup):
     assert not kernels.enabled()
     assert _plant(kernels.enabled())._compiled is None
     from autopilot.controllers.nash import OnlineNash, solve_nash
+
     assert OnlineNash().solver is solve_nash
     monkeypatch.setenv(kernels.ENV_VAR, "1")
     assert kernels.enabled() and _plant(True)._compiled is not None
@@ -99,18 +115,30 @@ def test_the_switch_builds_the_numpy_path(monkeypatch, setup):
 @pytest.mark.parametrize("noise", [False, True])
 def test_plant_step_is_bit_for_bit(noise):
     from morph_core.simlink import ActuatorCommand
+
     rng = np.random.default_rng(1)
-    commands = [ActuatorCommand(-0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(),
-                                0.2 + 0.5 * rng.standard_normal()) for _ in range(2000)]
+    commands = [
+        ActuatorCommand(
+            -0.29 + 0.2 * rng.standard_normal(), 42 + 30 * rng.standard_normal(), 0.2 + 0.5 * rng.standard_normal()
+        )
+        for _ in range(2000)
+    ]
     runs, samples = [], []
     for compiled in (False, True):
         plant = _plant(compiled, noise, seed=7)
-        rows, sims = [], [plant.sample()]                  # the first before any step: actuators not yet moved
+        rows, sims = [], [plant.sample()]  # the first before any step: actuators not yet moved
         for cmd in commands:
             plant.set_demand(cmd)
             plant.step()
-            rows.append((*plant.state, plant.track_m, *vars(plant.applied).values(), *vars(plant.actuators).values(),
-                         *plant.sample().state))
+            rows.append(
+                (
+                    *plant.state,
+                    plant.track_m,
+                    *vars(plant.applied).values(),
+                    *vars(plant.actuators).values(),
+                    *plant.sample().state,
+                )
+            )
             sims.append(plant.sample())
         runs.append(np.array(rows))
         samples.append(sims)
@@ -123,16 +151,21 @@ def test_plant_step_is_bit_for_bit(noise):
 def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
     """In a wind the integration is compiled (the actuators and the wind model stay Python): the same to
     rounding (numba's hypot may differ from CPython's in the last bit), each path repeats bit for bit."""
+    from morph_core.airframe import load_airframe
     from morph_core.simlink import ActuatorCommand
     from sitl_plant import DEFAULT_AIRFRAME, data_path
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
     from sitl_plant.wind import load_wind
-    from morph_core.airframe import load_airframe
+
     af = load_airframe(data_path(DEFAULT_AIRFRAME))
     rng = np.random.default_rng(2)
-    commands = [ActuatorCommand(-0.29 + 0.02 * rng.standard_normal(), 42 + 5 * rng.standard_normal(),
-                                0.2 + 0.1 * rng.standard_normal()) for _ in range(1500)]
+    commands = [
+        ActuatorCommand(
+            -0.29 + 0.02 * rng.standard_normal(), 42 + 5 * rng.standard_normal(), 0.2 + 0.1 * rng.standard_normal()
+        )
+        for _ in range(1500)
+    ]
     runs = []
     for compiled in (False, True, True):
         with kernels.forced(compiled):
@@ -153,17 +186,19 @@ def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
 def test_the_sensor_kernel_uses_the_products_constants():
     from morph_core import geo, simlink
     from morph_core.kernels import physics
+
     assert physics.RHO_SEA_LEVEL == simlink._RHO_SEA_LEVEL and physics.EARTH_RADIUS_M == geo.EARTH_RADIUS_M
 
 
 def test_plant_divergence_is_reported_alike():
     from morph_core.simlink import ActuatorCommand
     from sitl_plant.plant import PlantDiverged
+
     messages = []
     for compiled in (False, True):
         plant = _plant(compiled)
-        plant.state = (40.0, 0.1, -0.4, 0.0, 30.0)              # set from outside: the kernel must take it
-        plant.set_demand(ActuatorCommand(0.7, 0.0, 0.0))       # nose down, no throttle, 30 m up: it crashes
+        plant.state = (40.0, 0.1, -0.4, 0.0, 30.0)  # set from outside: the kernel must take it
+        plant.set_demand(ActuatorCommand(0.7, 0.0, 0.0))  # nose down, no throttle, 30 m up: it crashes
         with pytest.raises(PlantDiverged) as exc:
             for _ in range(2000):
                 plant.step()
@@ -174,6 +209,7 @@ def test_plant_divergence_is_reported_alike():
 @pytest.mark.parametrize("mode, rank", [("manifold", 1), ("paper", None)])
 def test_sdc_factorization_to_rounding(setup, flight_states, mode, rank):
     from autopilot.controllers.sdc import SdcModel
+
     trims, model = setup
     lin = trims.get(40.0, 5000.0, 0.2)
     models = []
@@ -196,9 +232,16 @@ def test_sdc_factorization_to_rounding(setup, flight_states, mode, rank):
 
 def test_tanh_within_two_ulp_of_the_c_library():
     from morph_core.kernels.fastmath import tanh_inplace
+
     rng = np.random.default_rng(2)
-    v = np.concatenate([rng.normal(0, 3, 200_000), rng.uniform(-0.7, 0.7, 100_000), rng.uniform(-45, 45, 50_000),
-                        [0.0, -0.0, 0.625, -0.625, np.nextafter(0.625, 0), 5e-324, 1e-300, 19.1, 40.0, 1e300]])
+    v = np.concatenate(
+        [
+            rng.normal(0, 3, 200_000),
+            rng.uniform(-0.7, 0.7, 100_000),
+            rng.uniform(-45, 45, 50_000),
+            [0.0, -0.0, 0.625, -0.625, np.nextafter(0.625, 0), 5e-324, 1e-300, 19.1, 40.0, 1e300],
+        ]
+    )
     out = v.copy()
     tanh_inplace(out, np.empty(v.size, dtype=np.int64))
     ref = np.array([math.tanh(t) for t in v])
@@ -212,6 +255,7 @@ def test_tanh_within_two_ulp_of_the_c_library():
 
 def test_eigenvalues_match_lapack():
     from morph_core.kernels.nash import max_real_eig
+
     rng = np.random.default_rng(3)
     work, wr, wi = np.zeros((6, 5)), np.zeros(5), np.zeros(5)
     for k in range(3000):
@@ -225,6 +269,7 @@ def test_nash_pair_to_rounding(setup, flight_states):
     from autopilot.controllers.csdre import GAME_Q, GAME_R
     from autopilot.controllers.nash import GameProblem, solve_nash, solve_nash_compiled
     from autopilot.controllers.sdc import SdcModel
+
     trims, model = setup
     lin = trims.get(40.0, 5000.0, 0.2)
     Q, R = np.diag(GAME_Q), np.diag(GAME_R)
@@ -243,13 +288,17 @@ def test_nash_pair_to_rounding(setup, flight_states):
                 c = solve_nash(problem, warm, eps=1e-10, newton=newton, max_iter=3)
                 d = solve_nash_compiled(problem, warm, eps=1e-10, newton=newton, max_iter=3)
                 for s, t in ((a, b), (c, d)):
-                    assert (s.status, s.iterations, s.newton_steps, s.cold_start) == \
-                        (t.status, t.iterations, t.newton_steps, t.cold_start)
+                    assert (s.status, s.iterations, s.newton_steps, s.cold_start) == (
+                        t.status,
+                        t.iterations,
+                        t.newton_steps,
+                        t.cold_start,
+                    )
                     for name in ("Pu", "Pa", "Ku", "Ka"):
                         u, v = getattr(s, name), getattr(t, name)
                         assert np.abs(u - v).max() <= 1e-10 * np.abs(u).max(), (mode, name)
                     assert abs(s.max_real_eig - t.max_real_eig) <= 1e-10 * abs(s.max_real_eig)
-                    if s.converged:     # residuals are themselves at rounding level: both small, not equal
+                    if s.converged:  # residuals are themselves at rounding level: both small, not equal
                         assert max(t.residual_u, t.residual_a) <= max(10 * s.residual_u, 10 * s.residual_a, 1e-12)
 
 
@@ -257,23 +306,38 @@ def test_joint_riccati_to_rounding(setup, flight_states):
     """sdre_coop's Kleinman iterations: compiled against numpy on recorded states, cold, warm (one that
     stabilizes and one that does not), under an iteration budget and with a deadline."""
     import time
+
     from autopilot.controllers.sdre_coop import solve_joint, solve_joint_compiled
+
     trims, model = setup
     ctl = _controller("sdre_coop", trims, model, False)
-    assert ctl.solver.solver is solve_joint and _controller("sdre_coop", trims, model, True).solver.solver is \
-        solve_joint_compiled
+    assert (
+        ctl.solver.solver is solve_joint
+        and _controller("sdre_coop", trims, model, True).solver.solver is solve_joint_compiled
+    )
     for x in flight_states:
         pt = ctl.sdc.at(x)
         problem = (ctl._template or _joint_problem(ctl, pt)).with_dynamics(pt.A, pt.Bu, pt.Ba)
         a = solve_joint(problem, None, eps=1e-10)
-        cases = [(None, {}), ((a.Pu * 1.01, None), {}), ((a.Pu * 1.01, None), {"max_iter": 1}),
-                 ((-100.0 * np.eye(5), None), {}), ((np.full((5, 5), np.nan), None), {}),
-                 ((a.Pu * 1.01, None), {"deadline": time.perf_counter() + 60.0})]
+        cases = [
+            (None, {}),
+            ((a.Pu * 1.01, None), {}),
+            ((a.Pu * 1.01, None), {"max_iter": 1}),
+            ((-100.0 * np.eye(5), None), {}),
+            ((np.full((5, 5), np.nan), None), {}),
+            ((a.Pu * 1.01, None), {"deadline": time.perf_counter() + 60.0}),
+        ]
         for start, options in cases:
-            s, t = solve_joint(problem, start, eps=1e-10, **options), solve_joint_compiled(problem, start, eps=1e-10,
-                                                                                         **options)
-            assert (s.status, s.iterations, s.cold_start, s.converged) == (t.status, t.iterations, t.cold_start,
-                                                                           t.converged)
+            s, t = (
+                solve_joint(problem, start, eps=1e-10, **options),
+                solve_joint_compiled(problem, start, eps=1e-10, **options),
+            )
+            assert (s.status, s.iterations, s.cold_start, s.converged) == (
+                t.status,
+                t.iterations,
+                t.cold_start,
+                t.converged,
+            )
             for name in ("Pu", "Ku", "Ka"):
                 u, v = getattr(s, name), getattr(t, name)
                 assert np.abs(u - v).max() <= 1e-10 * np.abs(u).max(), name
@@ -283,11 +347,13 @@ def test_joint_riccati_to_rounding(setup, flight_states):
 
 def _joint_problem(ctl, pt):
     from autopilot.controllers.nash import GameProblem
+
     return GameProblem(pt.A, pt.Bu, pt.Ba, ctl.Q, ctl.Q, ctl.R, ctl.Ra)
 
 
-@pytest.mark.parametrize("row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold",
-                                 "sdre_coop"])
+@pytest.mark.parametrize(
+    "row", ["lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold", "sdre_coop"]
+)
 def test_commands_to_rounding(setup, flight_states, row):
     trims, model = setup
     a, b = (_controller(row, trims, model, compiled) for compiled in (False, True))
@@ -303,9 +369,10 @@ def test_whole_flight_to_rounding_and_each_path_repeats_exactly(setup, row):
     trims, model = setup
     runs = {}
     for compiled in (False, True, True):
-        runs.setdefault(compiled, []).append(_fly(_controller(row, trims, model, compiled), _plant(compiled, True, 3),
-                                                  2000))
-    assert np.array_equal(runs[True][0], runs[True][1])          # same seed, same truth log, bit for bit
+        runs.setdefault(compiled, []).append(
+            _fly(_controller(row, trims, model, compiled), _plant(compiled, True, 3), 2000)
+        )
+    assert np.array_equal(runs[True][0], runs[True][1])  # same seed, same truth log, bit for bit
     a, b = runs[False][0], runs[True][0]
     scale = np.abs(a).max(axis=0) + 1e-300
     assert (np.abs(a - b).max(axis=0) <= 1e-8 * scale).all()

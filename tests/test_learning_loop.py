@@ -1,17 +1,19 @@
 """The learning loop: validation of model updates, the learner's buffers and adaptation, and the
 whole loop over zenoh between live processes (autopilot, plant, learner) on free loopback ports."""
+
 from __future__ import annotations
 
 import json
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
 import zenoh
+from conftest import PATIENCE_S, eventually, patient
 
 from autopilot import DEFAULT_AIRFRAME, data_path
+from autopilot.controllers import FlightTarget
 from autopilot.controllers.lqr import LqrFixedSpan
 from autopilot.flightlog import COLUMNS, flight_row, load_flight_log
 from autopilot.learning.bundle import pack_bundle, unpack_bundle
@@ -21,15 +23,14 @@ from autopilot.learning.learner import Learner, LearnerConfig, SpanBuffers
 from autopilot.learning.model import LearnedModel
 from autopilot.model_link import ModelValidator
 from autopilot.trim_cache import TrimCache
-from autopilot.controllers import FlightTarget
 from morph_core.airframe import load_airframe
 from morph_core.simlink import ActuatorCommand
 from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
 
 # A learner process imports torch and opens zenoh before it is heard: seconds on an idle machine,
-# tens of seconds beside other CPU-heavy jobs. A deadline, not a speed check.
-LEARNER_START_S = 90.0
+# tens of seconds beside other CPU-heavy jobs. Every wait below is a deadline, not a speed check.
+LEARNER_START_S = PATIENCE_S
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +61,7 @@ def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[st
         rows.append(flight_row(s, cmd))
         plant.set_demand(cmd)
         plant.step()
-    data = np.array(rows[1:])          # the first sample has no actuator position yet
+    data = np.array(rows[1:])  # the first sample has no actuator position yet
     return {c: data[:, i] for i, c in enumerate(COLUMNS)}
 
 
@@ -76,6 +77,7 @@ def scrambled(meta, arrays, factor=3.0) -> bytes:
 
 
 # --- validation ----------------------------------------------------------------
+
 
 def test_validator_rejects_bad_bundles_with_a_reason(design, shipped, flight):
     blob, meta, arrays, model = shipped
@@ -125,6 +127,7 @@ def test_validator_requires_the_signature_when_a_key_is_set(design, shipped, fli
 
 # --- learner -----------------------------------------------------------------------
 
+
 def test_span_buffers_bin_cap_and_survive_a_restart(tmp_path, flight):
     bins = np.array([0.0, 0.2, 0.4])
     b = SpanBuffers(bins, capacity=1000, directory=tmp_path)
@@ -142,9 +145,9 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(adapt_every=1000, adapt_window=2000))
     proposals = []
     for i in range(0, 2000, 100):
-        proposals += learner.add_batch({k: v[i:i + 100] for k, v in flight.items()})
+        proposals += learner.add_batch({k: v[i : i + 100] for k, v in flight.items()})
     assert len(proposals) == 2 and learner.adaptations == 2
-    later = {k: v[2000:] for k, v in flight.items()}           # data the adaptation never saw
+    later = {k: v[2000:] for k, v in flight.items()}  # data the adaptation never saw
     verdict = ModelValidator(design, min_samples=500).check(proposals[-1], model, later, armed=True)
     assert verdict.accepted, verdict.reason
     assert verdict.metrics["candidate_error"] < verdict.metrics["current_error"]
@@ -156,7 +159,7 @@ def test_online_adaptation_proposes_a_better_model_for_this_flight(design, shipp
     assert adapted.span_map == model.span_map == "affine" and meta2["update"]["span_map"] == "affine"
     for k, xi in enumerate(model.xi):
         assert np.allclose(adapted.a_at(xi), arrays2["a"][k], rtol=1e-9, atol=1e-12)
-    assert not np.allclose(arrays2["a"][-1], arrays["a"][-1])       # a span far from the flown 0.2 moved too
+    assert not np.allclose(arrays2["a"][-1], arrays["a"][-1])  # a span far from the flown 0.2 moved too
 
 
 def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_nothing(design, shipped, flight):
@@ -167,7 +170,7 @@ def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_n
     old = {k: v for k, v in flight.items() if not k.startswith("accel_")}
     proposals = []
     for i in range(0, 2000, 100):
-        proposals += learner.add_batch({k: v[i:i + 100] for k, v in old.items()})
+        proposals += learner.add_batch({k: v[i : i + 100] for k, v in old.items()})
     assert len(proposals) == 2
     cols = learner.buffers.columns(int(np.argmin(abs(model.xi - 0.2))))
     assert "accel_x_m_s2" not in cols and len(cols["time_s"]) == 2000
@@ -179,8 +182,9 @@ def test_the_learner_takes_batches_of_an_older_autopilot_and_batches_that_keep_n
 
 def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, flight, airframe):
     _, meta, arrays, model = shipped
-    learner = Learner(design, (meta, arrays, model.digest), LearnerConfig(retrain_min_samples=500,
-                                                                          classifier_iterations=5))
+    learner = Learner(
+        design, (meta, arrays, model.digest), LearnerConfig(retrain_min_samples=500, classifier_iterations=5)
+    )
     learner.add_batch(flight)
     with pytest.raises(Exception, match="two spans"):
         learner.retrain(iterations=3)
@@ -192,6 +196,7 @@ def test_retraining_on_buffered_data_gives_a_loadable_bundle(design, shipped, fl
 
 # --- the live loop --------------------------------------------------------------------
 
+
 class Bus:
     """A test's own zenoh session on the autopilot's endpoint, collecting model verdicts."""
 
@@ -199,13 +204,16 @@ class Bus:
         self.session = zenoh.open(zenoh_config(connect=tuple(locators)))
         self.keys = Keys(1)
         self.status: list[dict] = []
-        self._sub = self.session.declare_subscriber(self.keys.model_status,
-                                                    lambda s: self.status.append(json.loads(s.payload.to_string())))
+        self._sub = self.session.declare_subscriber(
+            self.keys.model_status, lambda s: self.status.append(json.loads(s.payload.to_string()))
+        )
 
-    def query(self, key: str, timeout_s: float = 3.0):
+    def query(self, key: str, timeout_s: float = 60.0):
+        """The first reply to ``key`` (None if none came within ``timeout_s``: the get returns as soon as
+        the one queryable has answered, so this only bounds a lost reply)."""
         q = self.session.declare_querier(key, timeout=timeout_s)
         try:
-            assert wait_for(lambda: q.matching_status.matching, timeout_s), f"nobody answers {key}"
+            assert wait_for(lambda: q.matching_status.matching), f"nobody answers {key}"
             replies = [r.ok.payload.to_bytes() for r in q.get() if r.ok is not None]
         finally:
             q.undeclare()
@@ -226,21 +234,17 @@ class Bus:
         self.session.close()
 
 
-def wait_for(predicate, timeout_s=10.0, poll_s=0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return False
+wait_for = eventually
 
 
 @pytest.fixture
 def loop(tmp_path):
     from gcs_tools import Sitl
     from gcs_tools.sitl.launch import LearnerProcess
+
     log_path = tmp_path / "flight.csv"
     sitl = Sitl(autopilot_args=["--flight-log", str(log_path)])
+    patient(sitl)
     started = []
 
     def learner(*args):
@@ -263,18 +267,21 @@ def test_flight_data_reaches_the_learner_and_updates_swap_without_a_missed_step(
     sitl, learner, bus, log_path = loop
     learner()
     sitl.client.arm()
-    assert wait_for(lambda: bus.learner_status().get("batches", 0) >= 20, 30), "no flight data at the learner"
-    assert wait_for(lambda: any(s["accepted"] for s in bus.status), 60), f"no update accepted: {bus.status}"
+    assert wait_for(lambda: bus.learner_status().get("batches", 0) >= 20), "no flight data at the learner"
+    assert wait_for(lambda: any(s["accepted"] for s in bus.status)), f"no update accepted: {bus.status}"
     accepted = next(s for s in bus.status if s["accepted"])
-    assert unpack_bundle(bus.query(bus.keys.model_current))[2] != default_digest(), \
+    assert unpack_bundle(bus.query(bus.keys.model_current))[2] != default_digest(), (
         "model/current still serves the initial model"
+    )
     sitl.client.disarm(force=True)
     sitl.autopilot.stop()
     t = load_flight_log(log_path)["time_s"]
     assert 0 < accepted["step"] < len(t)
     steps = np.diff(t)
     # every physics step got its command, before, at and after the swap
-    assert np.allclose(steps, 0.01, atol=1e-6), f"gaps in the control record at {np.flatnonzero(abs(steps - 0.01) > 1e-6)}"
+    assert np.allclose(steps, 0.01, atol=1e-6), (
+        f"gaps in the control record at {np.flatnonzero(abs(steps - 0.01) > 1e-6)}"
+    )
     assert (sitl.state_dir / "model.morph").exists()
 
 
@@ -289,26 +296,29 @@ def test_a_bad_update_is_rejected_and_reported_while_the_flight_goes_on(loop):
     blob = default_bundle_path().read_bytes()
     meta, arrays, _ = unpack_bundle(blob)
     # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
-    assert sitl.client.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 40_000) is not None
+    assert sitl.client.recv("ATTITUDE", PATIENCE_S, cond=lambda m: m.time_boot_ms > 40_000) is not None
     bus.publish_update(scrambled(meta, arrays))
-    assert wait_for(lambda: bus.status, 20), "no verdict on the update"
+    assert wait_for(lambda: bus.status), "no verdict on the update"
     verdict = bus.status[-1]
     assert not verdict["accepted"] and "less accurate" in verdict["reason"]
-    assert sitl.client.wait_statustext("rejected", 5.0)
+    assert sitl.client.wait_statustext("rejected", PATIENCE_S)
     tampered = bytearray(blob)
     tampered[len(tampered) // 2] ^= 0x01
     bus.publish_update(bytes(tampered))
-    assert wait_for(lambda: len(bus.status) >= 2, 20)
+    assert wait_for(lambda: len(bus.status) >= 2)
     assert not bus.status[-1]["accepted"]
     assert unpack_bundle(bus.query(bus.keys.model_current))[2] == default_digest()
-    hb = sitl.client.wait_heartbeat()
+    hb = sitl.client.wait_heartbeat(PATIENCE_S)
     assert hb.base_mode & 128, "disarmed by a bad model update"
-    t0 = sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms
-    time.sleep(0.5)
-    assert sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms > t0, "the flight stopped"
+    t0 = sitl.client.recv("SYSTEM_TIME", PATIENCE_S).time_boot_ms
+    # half a second more of the vehicle's own time: the flight goes on
+    assert sitl.client.recv("SYSTEM_TIME", PATIENCE_S, cond=lambda m: m.time_boot_ms > t0 + 500) is not None, (
+        "the flight stopped"
+    )
 
 
 @pytest.mark.process
+@pytest.mark.slow
 def test_killing_and_restarting_the_learner_does_not_disturb_the_autopilot(loop):
     sitl, learner, bus, _ = loop
     first = learner()
@@ -317,16 +327,18 @@ def test_killing_and_restarting_the_learner_does_not_disturb_the_autopilot(loop)
     assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S)
     os.kill(first.proc.pid, signal.SIGKILL)
     first.proc.wait()
-    assert sitl.client.wait_statustext("learner lost", 10.0)
-    hb = sitl.client.wait_heartbeat()
+    assert sitl.client.wait_statustext("learner lost", PATIENCE_S)
+    hb = sitl.client.wait_heartbeat(PATIENCE_S)
     assert hb.base_mode & 128 and sitl.autopilot.alive()
-    t0 = sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms
+    t0 = sitl.client.recv("SYSTEM_TIME", PATIENCE_S).time_boot_ms
     second = learner()
     assert "the vehicle's" in second.banner
     assert sitl.client.wait_statustext("learner connected", LEARNER_START_S)
-    assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S), "data stopped after the restart"
-    assert sitl.client.recv("SYSTEM_TIME", 5.0).time_boot_ms > t0
-    assert sitl.client.wait_heartbeat().base_mode & 128
+    assert wait_for(lambda: bus.learner_status().get("batches", 0) > 5, LEARNER_START_S), (
+        "data stopped after the restart"
+    )
+    assert sitl.client.recv("SYSTEM_TIME", PATIENCE_S, cond=lambda m: m.time_boot_ms > t0) is not None
+    assert sitl.client.wait_heartbeat(PATIENCE_S).base_mode & 128
 
 
 @pytest.mark.process
@@ -335,9 +347,11 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
     from gcs_tools import Sitl
     from gcs_tools.cli import main as gcs
     from gcs_tools.sitl.launch import LearnerProcess
+
     with zenoh.open(zenoh_config(mode="router")) as router:
         endpoint = listening_locators(router)[0]
         sitl = Sitl(autopilot_args=["--zenoh-connect", endpoint])
+        patient(sitl)
         learner = None
         try:
             learner = LearnerProcess([endpoint], "--adapt-every", "1000", "--retrain-every", "0")
@@ -346,7 +360,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
             assert gcs(["model", "current", "--zenoh", endpoint, "--out", str(tmp_path / "m.morph")]) == 0
             assert unpack_bundle((tmp_path / "m.morph").read_bytes())[2] == default_digest()
             # enough flight behind us (simulated time, however loaded the machine) for the in-flight comparison
-            assert sitl.client.recv("ATTITUDE", 60.0, cond=lambda m: m.time_boot_ms > 15_000) is not None
+            assert sitl.client.recv("ATTITUDE", PATIENCE_S, cond=lambda m: m.time_boot_ms > 15_000) is not None
             capsys.readouterr()
             meta, arrays, _ = unpack_bundle(default_bundle_path().read_bytes())
             (tmp_path / "bad.morph").write_bytes(scrambled(meta, arrays))
@@ -363,6 +377,7 @@ def test_through_a_router_with_the_ground_tools(tmp_path, capsys):
 
 def test_an_update_the_vehicle_cannot_fly_is_rolled_back(tmp_path, design, shipped):
     from autopilot.model_link import ModelLink, Verdict
+
     blob, meta, arrays, model = shipped
     new_blob = pack_bundle({**meta, "note": "new"}, arrays)
     new_model = LearnedModel(*unpack_bundle(new_blob))
@@ -376,7 +391,7 @@ def test_an_update_the_vehicle_cannot_fly_is_rolled_back(tmp_path, design, shipp
             link.refuse_last("not usable by the controller csdre_paper", 11, 0.11)
             assert link.model is model and link.blob == blob
             assert (tmp_path / "model.morph").read_bytes() == blob
-            assert wait_for(lambda: len(seen) == 2, 3.0)
+            assert wait_for(lambda: len(seen) == 2)
             assert seen[1]["accepted"] is False and seen[1]["digest"] == new_model.digest
             assert seen[1]["current"] == model.digest and link.stats()["accepted"] == 0
         finally:

@@ -5,6 +5,7 @@ conditions, lockstep determinism, the iteration and time budgets, and every fall
 Controllers here run as in lockstep (the default): a verdict never depends on the machine's speed. The one
 real-time budget used is a nanosecond, which no solve meets on any machine.
 """
+
 import json
 from dataclasses import replace
 
@@ -16,7 +17,7 @@ from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import ControllerContext, FlightTarget, build
 from autopilot.controllers.mpc import COLD_PASSES, MpcController, MpcSettings
 from autopilot.controllers.mpc_model import LearnedDynamics, zoh
-from autopilot.controllers.mpc_qp import NO_TIME_LIMIT, N_U, N_X
+from autopilot.controllers.mpc_qp import N_U, N_X, NO_TIME_LIMIT
 from autopilot.learned_trim import _gu_jacobian, learned_linearize
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
@@ -27,7 +28,7 @@ from morph_core.errors import ConfigurationError
 from morph_core.longitudinal import control_matrix
 
 TARGET = FlightTarget(40.0, 5000.0)
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])        # the paper's x_n(0): throttle and elevator saturate
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper's x_n(0): throttle and elevator saturate
 GAME_Q = (20.0, 2000.0, 700.0, 200.0, 2.0)
 
 
@@ -58,6 +59,7 @@ def _cmd(ctl, x):
 
 # --------------------------------------------------------------------------- the prediction model
 
+
 def test_batched_model_is_the_learned_model_with_the_known_g(airframe, model):
     rng = np.random.default_rng(3)
     X = np.array([40.0, 0.12, 0.12, 0.0, 5000.0]) + rng.normal(size=(12, 5)) * [4, 0.05, 0.05, 0.1, 50]
@@ -76,9 +78,8 @@ def test_batched_model_is_the_learned_model_with_the_known_g(airframe, model):
 
 def test_at_the_trim_the_model_is_the_learned_linearization(airframe, model):
     lin = learned_linearize(model, airframe, 40.0, 5000.0, 0.2)
-    F, A, B = LearnedDynamics(model, airframe).evaluate(np.array([lin.trim.state]),
-                                                        np.array([[*lin.trim.inputs, 0.2]]))
-    assert np.max(np.abs(F)) < 1e-9                     # the learned trim's own residual tolerance
+    F, A, B = LearnedDynamics(model, airframe).evaluate(np.array([lin.trim.state]), np.array([[*lin.trim.inputs, 0.2]]))
+    assert np.max(np.abs(F)) < 1e-9  # the learned trim's own residual tolerance
     assert np.allclose(A[0], lin.A, rtol=1e-12, atol=1e-14)
     assert np.allclose(B[0], np.hstack([lin.B, lin.B_xi]), rtol=1e-12, atol=1e-15)
 
@@ -94,13 +95,14 @@ def test_hold_discretization_is_the_matrix_exponential(airframe, model, dt_s):
     for k in range(2):
         M = np.zeros((9, 9))
         M[:5, :5], M[:5, 5:8], M[:5, 8] = A[k], B[k], F[k]
-        E = expm(M * dt_s)                               # Van Loan: [[Phi, Gamma B, Gamma F], [0, I]]
+        E = expm(M * dt_s)  # Van Loan: [[Phi, Gamma B, Gamma F], [0, I]]
         assert np.allclose(Phi[k], E[:5, :5], rtol=0, atol=1e-11)
         assert np.allclose(GB[k], E[:5, 5:8], rtol=1e-10, atol=1e-12)
         assert np.allclose(Gamma[k] @ F[k], E[:5, 8], rtol=1e-10, atol=1e-13)
 
 
 # --------------------------------------------------------------------------- the plan
+
 
 def test_plan_meets_every_travel_and_rate_limit_and_the_rates_bind(airframe, model):
     # at the trim, then suddenly at x_n(0) with a slow throttle: the plan wants it moving as fast as it may
@@ -115,13 +117,13 @@ def test_plan_meets_every_travel_and_rate_limit_and_the_rates_bind(airframe, mod
         assert plan is not None and ctl.fallbacks == {"last_good": 0, "lqr": 0, "non_finite_command": 0}
         lo, hi, rate = ctl._bounds()
         U = plan.U + ctl.u_e
-        tol = 1e-5 * np.array([1.0, 100.0, 1.0])        # OSQP meets bounds to its tolerance (in its units)
-        assert np.all(U >= lo - tol) and np.all(U <= hi + tol)
+        tol = 1e-5 * np.array([1.0, 100.0, 1.0])  # OSQP meets bounds to its tolerance (in its units)
+        assert np.all(lo - tol <= U) and np.all(hi + tol >= U)
         steps = np.abs(np.diff(np.vstack([u_prev, U]), axis=0))
         assert np.all(steps <= rate + tol)
-        assert np.sum(np.isclose(steps[:, 1], rate[1], rtol=1e-4)) >= 5     # the throttle's rate limit binds
+        assert np.sum(np.isclose(steps[:, 1], rate[1], rtol=1e-4)) >= 5  # the throttle's rate limit binds
         assert np.all(plan.S >= -1e-8)
-        assert np.all(cmd >= lo) and np.all(cmd <= hi)                     # the applied move: exactly within
+        assert np.all(cmd >= lo) and np.all(cmd <= hi)  # the applied move: exactly within
         assert np.all(np.abs(cmd - u_prev) <= rate * (1 + 1e-12))
         u_prev = cmd
 
@@ -146,7 +148,7 @@ def test_qp_solution_satisfies_its_kkt_conditions(airframe, model):
     scale = 1e-5 * (1.0 + np.abs(Az))
     assert np.all(Az[y > 1e-6] >= u[y > 1e-6] - scale[y > 1e-6])
     assert np.all(Az[y < -1e-6] <= l[y < -1e-6] + scale[y < -1e-6])
-    assert np.any(np.abs(y[ctl.qp.r_u:ctl.qp.r_soft]) > 1e-3)           # some input bound is active
+    assert np.any(np.abs(y[ctl.qp.r_u : ctl.qp.r_soft]) > 1e-3)  # some input bound is active
 
 
 def test_plan_follows_the_model_it_was_linearized_on(airframe, model):
@@ -177,17 +179,19 @@ def test_travel_is_read_from_the_vehicle_parameters_at_every_solve(airframe, mod
     p.set("CTRL_TYPE", CONTROLLERS.index("mpc"))
     ctl = build("mpc", ControllerContext.from_params(p.get, TrimCache(airframe), model))
     ctl.set_target(TARGET)
-    assert _cmd(ctl, X0)[1] > 60.0                       # it wants much throttle from x_n(0)
+    assert _cmd(ctl, X0)[1] > 60.0  # it wants much throttle from x_n(0)
     p.set("THR_MAX", 55.0)
     ctl._tick = 0
     assert _cmd(ctl, X0)[1] <= 55.0
-    assert np.all(ctl._plan.U[:, 1] + ctl.u_e[1] <= 55.0 + 0.05)      # the plan: to OSQP's tolerance
+    assert np.all(ctl._plan.U[:, 1] + ctl.u_e[1] <= 55.0 + 0.05)  # the plan: to OSQP's tolerance
 
 
 # --------------------------------------------------------------------------- determinism and budgets
 
+
 def test_a_lockstep_flight_repeats_exactly():
     from gcs_tools.scenarios import fly, load_scenario
+
     s = replace(load_scenario("turbulence-moderate"), duration_s=12.0)
     a = fly(s, "mpc", 3, trajectory=True)
     b = fly(s, "mpc", 3, trajectory=True)
@@ -196,7 +200,8 @@ def test_a_lockstep_flight_repeats_exactly():
         assert np.array_equal(v, b.trajectory[k], equal_nan=True), k
     assert a.metrics == b.metrics or all(
         a.metrics[k] == b.metrics[k] or (a.metrics[k] != a.metrics[k] and b.metrics[k] != b.metrics[k])
-        for k in a.metrics)
+        for k in a.metrics
+    )
 
 
 def test_lockstep_budgets_iterations_only_and_real_time_adds_the_clock(airframe, model):
@@ -220,6 +225,7 @@ def test_lockstep_budgets_iterations_only_and_real_time_adds_the_clock(airframe,
 
 
 # --------------------------------------------------------------------------- fallbacks
+
 
 def test_unsolved_qp_falls_back_to_the_lqr_without_a_plan(airframe, model):
     ctl = mpc(airframe, model, MPC_MAX_ITER=1)
@@ -254,7 +260,7 @@ def test_unsolved_qp_flies_the_last_good_plan_then_the_lqr(airframe, model, monk
         u_prev = cmd
     assert ctl.fallbacks["last_good"] == ctl.settings.horizon - 1 and ctl.fallbacks["lqr"] == 0
     for _ in range(n):
-        _cmd(ctl, X0)                                      # the plan is spent: the LQR
+        _cmd(ctl, X0)  # the plan is spent: the LQR
     assert ctl.fallbacks["lqr"] == 1 and ctl._plan is None
 
 
@@ -265,7 +271,7 @@ def test_a_state_the_model_cannot_use_flies_the_lqr(airframe, model):
     assert np.all(np.isfinite(cmd))
     assert ctl.fallbacks["lqr"] + ctl.fallbacks["non_finite_command"] >= 1
     ctl._tick = 0
-    cmd = _cmd(ctl, [40.0, 0.1, 0.1, 0.0, 1e12])          # the atmosphere fit has no air there
+    cmd = _cmd(ctl, [40.0, 0.1, 0.1, 0.0, 1e12])  # the atmosphere fit has no air there
     assert np.all(np.isfinite(cmd))
 
 
@@ -276,20 +282,21 @@ def test_a_cold_start_relinearizes_along_its_own_plan(airframe, model):
     assert ctl.cold_starts == 1 and len(ctl._iterations) == COLD_PASSES
     for _ in range(ctl.settings.substeps):
         _cmd(ctl, X0)
-    assert ctl.cold_starts == 1 and len(ctl._iterations) == COLD_PASSES + 1     # warm: one pass
+    assert ctl.cold_starts == 1 and len(ctl._iterations) == COLD_PASSES + 1  # warm: one pass
     assert ctl.solve_check(X0) == ""
-    assert ctl.cold_starts == 2 and ctl._plan is not None                       # the flight's plan kept
+    assert ctl.cold_starts == 2 and ctl._plan is not None  # the flight's plan kept
 
 
 # --------------------------------------------------------------------------- configuration
 
+
 def test_parameters_are_appended_with_units_and_the_design_is_checked(airframe, model):
     names = [s.name for s in SPECS]
     mpc_names = [n for n in names if n.startswith("MPC_")]
-    assert mpc_names and names[-len(mpc_names):] == mpc_names        # appended after every older parameter
+    assert mpc_names and names[-len(mpc_names) :] == mpc_names  # appended after every older parameter
     assert CONTROLLERS[-1] == "mpc"
     assert all(s.unit for s in SPECS if s.name.startswith("MPC_"))
-    assert mpc(airframe, model, MPC_DT=0.026).settings.substeps == 3        # rounded to whole physics steps
+    assert mpc(airframe, model, MPC_DT=0.026).settings.substeps == 3  # rounded to whole physics steps
     with pytest.raises(ConfigurationError, match="whole number"):
         MpcSettings(q=GAME_Q, r=(1500.0, 0.25), dt_s=0.015)
     with pytest.raises(ConfigurationError, match="rate"):
@@ -299,6 +306,7 @@ def test_parameters_are_appended_with_units_and_the_design_is_checked(airframe, 
 
 def test_a_new_model_retrims_and_the_plan_restarts(airframe, model):
     from autopilot.learning.bundle import unpack_bundle
+
     meta, arrays, digest = unpack_bundle(default_bundle_path().read_bytes())
     arrays = dict(arrays)
     arrays["a"] = arrays["a"] * (1.0 + 0.01 * np.random.default_rng(7).standard_normal(arrays["a"].shape))
@@ -321,11 +329,13 @@ def test_shapes_of_the_plan(airframe, model):
 
 # --------------------------------------------------------------------------- through MAVLink
 
+
 @pytest.mark.slow
 @pytest.mark.process
 def test_through_mavlink_the_mpc_flies_the_J_it_flies_in_process():
     from gcs_tools.scenarios import fly, load_scenario
     from gcs_tools.scenarios.parity import GOAL_PCT
+
     s = replace(load_scenario("paper"), duration_s=20.0)
     a = fly(s, "mpc", 0)
     b = fly(s, "mpc", 0, through="mavlink")
@@ -342,13 +352,14 @@ def test_preparing_in_refresh_changes_nothing_but_when_the_work_is_done(airframe
     for step in range(4 * a.settings.substeps):
         x = X0 + rng.normal(size=5) * [0.1, 0.001, 0.001, 0.001, 0.1]
         assert _cmd(a, x) == _cmd(b, x), step
-        a.refresh()                                      # b prepares at its control instants instead
+        a.refresh()  # b prepares at its control instants instead
     assert len(a._prepare_s) == 4 and not b._prepare_s
     assert a.stats()["iterations"] == b.stats()["iterations"]
 
 
 def test_compiled_preparation_is_the_numpy_one_to_rounding(airframe, model):
     from morph_core import kernels
+
     lin = learned_linearize(model, airframe, 40.0, 5000.0, 0.2)
     x_e, u_e = np.array(lin.trim.state), np.array([*lin.trim.inputs, 0.2])
     rng = np.random.default_rng(11)
@@ -367,16 +378,42 @@ def test_compiled_preparation_is_the_numpy_one_to_rounding(airframe, model):
 
 def test_bench_mpc_report_is_read_from_its_results():
     from gcs_tools.bench import mpc as bench
-    row = {"J": 2500.0, "failed": False, "fallbacks": 0, "step_ms": {"median": 0.01, "p99": 1.5}, "cpu_s": 1.2,
-           "flown_s": 60.0, "cpu_per_simulated_s": 0.02, "iterations": {"median": 20.0, "max": 90},
-           "solver": {"solve_time_p99_s": 0.001, "solve_cpu_p99_s": 0.0009, "prepare_time_p99_s": 0.0004,
-                      "prepare_cpu_p99_s": 0.0003}, "load_average": [1.0, 1.1]}
+
+    row = {
+        "J": 2500.0,
+        "failed": False,
+        "fallbacks": 0,
+        "step_ms": {"median": 0.01, "p99": 1.5},
+        "cpu_s": 1.2,
+        "flown_s": 60.0,
+        "cpu_per_simulated_s": 0.02,
+        "iterations": {"median": 20.0, "max": 90},
+        "solver": {
+            "solve_time_p99_s": 0.001,
+            "solve_cpu_p99_s": 0.0009,
+            "prepare_time_p99_s": 0.0004,
+            "prepare_cpu_p99_s": 0.0003,
+        },
+        "load_average": [1.0, 1.1],
+    }
     ref = {**row, "step_ms": {"median": 0.01, "p99": 0.05}, "solver": None, "iterations": None}
-    link = {"J": 2500.0, "latency_ms": {"median": 0.2, "p99": 2.0}, "fallbacks": 0, "solver": None,
-            "iterations": None, "load_average": [1.0, 1.0]}
-    r = {"date": "2026-12-20", "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"}, "seconds": 60.0,
-         "goal_p99_ms": 5.0, "in_process": {"paper": {"mpc": row, "lqr_learned": ref}},
-         "mavlink_lockstep": {"mpc": link}, "real_time": {"mpc": {**link, "latency_ms": {"median": 0.3, "p99": 6.0}}}}
+    link = {
+        "J": 2500.0,
+        "latency_ms": {"median": 0.2, "p99": 2.0},
+        "fallbacks": 0,
+        "solver": None,
+        "iterations": None,
+        "load_average": [1.0, 1.0],
+    }
+    r = {
+        "date": "2026-12-20",
+        "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"},
+        "seconds": 60.0,
+        "goal_p99_ms": 5.0,
+        "in_process": {"paper": {"mpc": row, "lqr_learned": ref}},
+        "mavlink_lockstep": {"mpc": link},
+        "real_time": {"mpc": {**link, "latency_ms": {"median": 0.3, "p99": 6.0}}},
+    }
     r["campaign_cost"] = bench._campaign_cost(r["in_process"])
     r["goals"] = {"p99_ms": {"real_time": 6.0}, "p99_met": {"real_time": False}}
     text = bench.markdown(r)
@@ -387,9 +424,16 @@ def test_bench_mpc_report_is_read_from_its_results():
     r["real_time"]["mpc"]["solver"] = {"solve_cpu_p99_s": 0.005, "prepare_cpu_p99_s": 0.001}
     cpu = bench.cpu_goals(r)
     assert cpu["cpu_p99_ms"] == pytest.approx({"in_process_lockstep": 0.9, "mavlink_lockstep": 2.0, "real_time": 5.0})
-    assert cpu["cpu_p99_met"] == {"in_process_lockstep": True, "mavlink_lockstep": True, "real_time": False}   # 5.0: not under
+    assert cpu["cpu_p99_met"] == {
+        "in_process_lockstep": True,
+        "mavlink_lockstep": True,
+        "real_time": False,
+    }  # 5.0: not under
     r["goals"].update(cpu)
-    assert "In CPU time (the larger of the solve's and the preparation's p99): in_process_lockstep 0.90 ms (met)" in bench.markdown(r)
+    assert (
+        "In CPU time (the larger of the solve's and the preparation's p99): in_process_lockstep 0.90 ms (met)"
+        in bench.markdown(r)
+    )
     c = r["campaign_cost"]["per_controller"]["mpc"]
     assert c["cpu_s_per_60_s_flight"] == pytest.approx(1.2)
     assert c["full_suite_cpu_s"] == pytest.approx(0.02 * r["campaign_cost"]["full_suite_simulated_s_per_controller"])
@@ -397,13 +441,25 @@ def test_bench_mpc_report_is_read_from_its_results():
 
 def test_versus_the_mpc_from_a_campaign_table(tmp_path):
     from gcs_tools.bench import mpc as bench
+
     rows = []
     for seed in range(8):
         for ctl, j in (("mpc", 100.0 + seed), ("better", 90.0 + seed), ("worse", 120.0 + seed)):
-            rows.append({"scenario": "s", "class": "k", "seed": seed, "airframe": "nominal", "controller": ctl,
-                         "J": j, "failed": ctl == "worse" and seed == 0, "failure_reason": ""})
+            rows.append(
+                {
+                    "scenario": "s",
+                    "class": "k",
+                    "seed": seed,
+                    "airframe": "nominal",
+                    "controller": ctl,
+                    "J": j,
+                    "failed": ctl == "worse" and seed == 0,
+                    "failure_reason": "",
+                }
+            )
     path = tmp_path / "cells.csv"
     import csv
+
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -417,8 +473,15 @@ def test_versus_the_mpc_from_a_campaign_table(tmp_path):
     text = bench.versus_markdown({"k": v})
     assert "Clearly better than the MPC (win-rate CI above 50 %): `better`." in text and "| better | 94 [" in text
     assert "no date" in bench.campaign_header(tmp_path)
-    (tmp_path / "summary.json").write_text(json.dumps({"date": "2026-12-20 21:16:37 UTC", "plan": {"suite": "quick"},
-                                                       "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"}}))
+    (tmp_path / "summary.json").write_text(
+        json.dumps(
+            {
+                "date": "2026-12-20 21:16:37 UTC",
+                "plan": {"suite": "quick"},
+                "machine": {"cpus": 2, "platform": "Linux", "python": "3.11"},
+            }
+        )
+    )
     out = tmp_path / "v.md"
     assert bench.main(["versus", str(tmp_path), "--markdown", str(out)]) == 0
     assert out.read_text().startswith("The MPC against the others per class, campaign `quick` of 2026-12-20 21:16:37")
@@ -426,10 +489,11 @@ def test_versus_the_mpc_from_a_campaign_table(tmp_path):
 
 def test_design_variants_fly_their_parameters():
     from gcs_tools.bench import mpc as bench
+
     r = bench.variants(names=("default", "MPC_DT=0.05"), scenarios=(("paper", (0,)),), duration_s=3.0)
     by = {f["variant"]: f for f in r["flights"]}
     assert set(by) == {"default", "MPC_DT=0.05", "lqr_learned"}
-    assert by["default"]["J"] != by["MPC_DT=0.05"]["J"]            # the parameter reached the controller
+    assert by["default"]["J"] != by["MPC_DT=0.05"]["J"]  # the parameter reached the controller
     assert by["lqr_learned"]["solve_cpu_p99_ms"] is None and by["default"]["solve_cpu_p99_ms"] > 0
     text = bench.variants_markdown(r)
     assert text.count("\n| ") == 5 and "| MPC_DT=0.05 | " in text and "paper J" in text

@@ -1,5 +1,6 @@
 """The reference shaper: demands that reach their target exactly within their rate, acceleration and energy
 limits, the feed-forward, the integrators, REF_MODE, hostile inputs, and flights whose equilibrium is the target."""
+
 from __future__ import annotations
 
 import math
@@ -43,9 +44,17 @@ def _run(shaper: TecsShaper, x0, target: FlightTarget, seconds: float, follow: b
     return trim, out
 
 
-@pytest.mark.parametrize("v0, h0, v_t, h_t", [(40.0, 4900.0, 40.0, 5100.0), (40.0, 5000.0, 40.0, 4999.0),
-                                              (30.0, 5000.0, 50.0, 5000.0), (50.0, 5000.0, 30.0, 5000.0),
-                                              (35.0, 4900.0, 50.0, 5150.0), (40.0, 5000.0, 40.3, 5000.2)])
+@pytest.mark.parametrize(
+    "v0, h0, v_t, h_t",
+    [
+        (40.0, 4900.0, 40.0, 5100.0),
+        (40.0, 5000.0, 40.0, 4999.0),
+        (30.0, 5000.0, 50.0, 5000.0),
+        (50.0, 5000.0, 30.0, 5000.0),
+        (35.0, 4900.0, 50.0, 5150.0),
+        (40.0, 5000.0, 40.3, 5000.2),
+    ],
+)
 def test_demands_reach_the_target_exactly_within_their_limits(v0, h0, v_t, h_t):
     p = _params(TECS_INT_TAU=0.0)
     shaper = TecsShaper(p.get, AF)
@@ -59,7 +68,7 @@ def test_demands_reach_the_target_exactly_within_their_limits(v0, h0, v_t, h_t):
     assert np.abs(rates[:, 1]).max() <= acc + 1e-9
     assert np.abs(np.diff(rates[:, 0])).max() <= vacc * DT + 1e-9
     assert np.abs(np.diff(rates[:, 1])).max() <= jerk * DT + 1e-9
-    for _, s, _ in out:                       # the energy rate never beyond what the throttle can give
+    for _, s, _ in out:  # the energy rate never beyond what the throttle can give
         if math.isfinite(s.energy_rate_max_w_kg):
             assert s.energy_rate_w_kg <= s.energy_rate_max_w_kg * (1 + 1e-9) + jerk * v_t * DT
     _, last, seen = out[-1]
@@ -77,26 +86,26 @@ def test_the_energy_goes_where_the_speed_weight_says():
     for w in (0.0, 1.0, 2.0):
         shaper = TecsShaper(_params(TECS_SPDWEIGHT=w).get, AF)
         _, out = _run(shaper, trim_level(AF, 35.0, 4900.0, 0.2).state, FlightTarget(50.0, 5150.0), 60.0)
-        s = out[1500][1]                                     # 15 s in: both demands moving, energy short
+        s = out[1500][1]  # 15 s in: both demands moving, energy short
         assert s.energy_rate_w_kg == pytest.approx(s.energy_rate_max_w_kg, rel=1e-3)
         first[w] = (s.airspeed_rate_m_s2 * s.x_ref[0], 9.8 * s.climb_rate_m_s)
-    assert first[2.0][0] > first[1.0][0] > first[0.0][0]     # the speed's share of the energy rate
-    assert first[0.0][1] > first[1.0][1] > first[2.0][1]     # the height's
+    assert first[2.0][0] > first[1.0][0] > first[0.0][0]  # the speed's share of the energy rate
+    assert first[0.0][1] > first[1.0][1] > first[2.0][1]  # the height's
 
 
 def test_share_energy_keeps_each_share_and_passes_on_what_is_unused():
-    assert _share_energy(10.0, 10.0, 30.0, -30.0, 0.5) == (10.0, 10.0)          # enough for both
+    assert _share_energy(10.0, 10.0, 30.0, -30.0, 0.5) == (10.0, 10.0)  # enough for both
     assert _share_energy(40.0, 40.0, 30.0, -30.0, 0.5) == (15.0, 15.0)
-    assert _share_energy(5.0, 40.0, 30.0, -30.0, 0.5) == (5.0, 25.0)            # speed's unused share to height
+    assert _share_energy(5.0, 40.0, 30.0, -30.0, 0.5) == (5.0, 25.0)  # speed's unused share to height
     assert _share_energy(40.0, 40.0, 30.0, -30.0, 1.0) == (30.0, 0.0)
-    assert _share_energy(-40.0, -40.0, 30.0, -30.0, 0.0) == (0.0, -30.0)        # short of braking: height first
+    assert _share_energy(-40.0, -40.0, 30.0, -30.0, 0.0) == (0.0, -30.0)  # short of braking: height first
 
 
 def test_the_feed_forward_is_the_demanded_points_trim_and_the_thrust_of_its_energy_rate():
     shaper = TecsShaper(_params().get, AF)
     target = FlightTarget(40.0, 5100.0)
     trim, out = _run(shaper, trim_level(AF, 40.0, 4900.0, 0.2).state, target, 30.0)
-    s = out[2000][1]                             # climbing steadily at 20 s
+    s = out[2000][1]  # climbing steadily at 20 s
     assert s.airspeed_rate_m_s2 == 0.0 and s.climb_rate_m_s > 1.0
     level = trim_level(AF, 40.0, s.x_ref[4], 0.2)
     gamma = math.asin(s.climb_rate_m_s / 40.0)
@@ -109,25 +118,25 @@ def test_the_feed_forward_is_the_demanded_points_trim_and_the_thrust_of_its_ener
 
 
 def test_integrators_remove_a_steady_offset_and_hold_while_saturated():
-    shaper = TecsShaper(_params(TECS_INT_TAU=5.0).get, AF)      # errors within the band: integrated
+    shaper = TecsShaper(_params(TECS_INT_TAU=5.0).get, AF)  # errors within the band: integrated
     target = FlightTarget(40.0, 5000.0)
     trim = trim_level(AF, 40.0, 5000.0, 0.2)
-    shaper.shape(trim.state, target, trim, -DT)   # the demands start on the target
+    shaper.shape(trim.state, target, trim, -DT)  # the demands start on the target
     x = list(trim.state)
-    x[4] -= 2.0                                   # then 2 m low, for ever: the integrator grows towards it
+    x[4] -= 2.0  # then 2 m low, for ever: the integrator grows towards it
     for k in range(200):
         shaper.shape(x, target, trim, k * DT)
         shaper.feed_forward(ActuatorCommand(trim.elevator_rad, trim.throttle_pct, 0.2), k * DT)
     i_h = shaper.sample.integrator[1]
     assert i_h == pytest.approx(2.0 * 200 * DT / 5.0, rel=1e-9)
-    for k in range(200, 400):                     # throttle saturated: the integrators hold
+    for k in range(200, 400):  # throttle saturated: the integrators hold
         shaper.shape(x, target, trim, k * DT)
         shaper.feed_forward(ActuatorCommand(trim.elevator_rad, 150.0, 0.2), k * DT)
     assert shaper.sample.integrator[1] == pytest.approx(i_h + 2.0 * DT / 5.0, rel=1e-9)  # one step before it knew
     for k in range(400, 100000):
         shaper.shape(x, target, trim, k * DT)
         shaper.feed_forward(ActuatorCommand(trim.elevator_rad, trim.throttle_pct, 0.2), k * DT)
-    assert shaper.sample.integrator[1] == INT_MAX_H_M          # bounded
+    assert shaper.sample.integrator[1] == INT_MAX_H_M  # bounded
 
 
 def test_hostile_inputs_leave_the_demands_alone():
@@ -142,7 +151,7 @@ def test_hostile_inputs_leave_the_demands_alone():
         assert shaper.sample is before
     assert shaper.shape(x, None, trim, 0.01) is x and shaper.shape(x, target, None, 0.01) is x
     cmd = ActuatorCommand(math.nan, math.nan, math.nan)
-    assert math.isnan(shaper.feed_forward(cmd, 0.0).elevator_rad)      # the saturation stage replaces it
+    assert math.isnan(shaper.feed_forward(cmd, 0.0).elevator_rad)  # the saturation stage replaces it
     # time going backwards (a new plant run) starts the demands afresh from the state
     shaper.shape(x, target, trim, 5.0)
     shaper.shape(x, target, trim, 0.0)
@@ -152,6 +161,7 @@ def test_hostile_inputs_leave_the_demands_alone():
 def test_the_shaper_never_reads_the_wall_clock(monkeypatch):
     def boom(*_):
         raise AssertionError("wall clock read")
+
     shaper = TecsShaper(_params().get, AF)
     target = FlightTarget(45.0, 5100.0)
     trim = trim_level(AF, 45.0, 5100.0, 0.2)
@@ -181,14 +191,17 @@ def test_ref_mode_selects_the_stage_and_a_switch_starts_the_shaper_afresh():
     assert sel.shape(x, target, trim, 1.0)[4] == pytest.approx(5100.0 - p.get("ERR_MAX_ALT"))
     p.set("REF_MODE", 2)
     sel.shape(x, target, trim, 1.01)
-    assert sel.tecs.sample.x_ref[4] == x[4]                  # from the state, not where it was
+    assert sel.tecs.sample.x_ref[4] == x[4]  # from the state, not where it was
 
 
 # --- flights: the equilibrium is the target's --------------------------------------------------------------
 
+
 def _fly(name: str, controller: str, **changes):
     from dataclasses import replace
+
     from gcs_tools.scenarios import fly, load_scenario
+
     s = load_scenario(name)
     return fly(replace(s, **changes) if changes else s, controller, 0, trajectory=True)
 
@@ -198,15 +211,17 @@ def test_a_200_m_climb_follows_the_demands_and_ends_on_the_target():
     m = r.metrics
     assert not m["failed"], m["failure_reason"]
     assert abs(m["final_airspeed_error_m_s"]) < 0.05 and abs(m["final_alt_error_m"]) < 0.3
-    assert m["min_airspeed_m_s"] > 39.0                  # no trading of airspeed for height on the way up
-    assert m["time_throttle_high_s"] == 0.0               # the energy margin left the throttle room
+    assert m["min_airspeed_m_s"] > 39.0  # no trading of airspeed for height on the way up
+    assert m["time_throttle_high_s"] == 0.0  # the energy margin left the throttle room
 
 
 def test_with_the_shaper_an_airframe_the_autopilot_does_not_know_still_ends_on_the_target():
     """More drag than the autopilot's file: without integral action the fixed-span LQR settles slow (the
     old clipping included); the shaper's integrators bring it to the target."""
     from dataclasses import replace
+
     from gcs_tools.scenarios import fly, load_scenario
+
     s = replace(load_scenario("span-jam-0.2"), duration_s=90.0).with_airframe("more-drag")
     off = fly(s, "lqr_fixed_span_jw", 0).metrics
     on = fly(replace(s, reference="shape"), "lqr_fixed_span_jw", 0).metrics
@@ -219,8 +234,8 @@ def test_integrators_leave_a_gusts_large_error_alone_and_the_seen_error_is_bound
     target, trim = FlightTarget(40.0, 5000.0), trim_level(AF, 40.0, 5000.0, 0.2)
     shaper.shape(trim.state, target, trim, 0.0)
     x = list(trim.state)
-    x[4] -= 30.0                                    # a downdraft's 30 m: not an offset to integrate
+    x[4] -= 30.0  # a downdraft's 30 m: not an offset to integrate
     for k in range(1, 300):
         seen = shaper.shape(x, target, trim, k * DT)
     assert shaper.sample.integrator == (0.0, 0.0)
-    assert seen[4] == 5000.0 - _params().get("ERR_MAX_ALT")       # answered as a 10 m error at most
+    assert seen[4] == 5000.0 - _params().get("ERR_MAX_ALT")  # answered as a 10 m error at most

@@ -2,11 +2,13 @@
 span-state form (GAME_SPAN_STATE 1, the default), holds its trim, never asks the span to move faster than its
 rate limit (the one measured slower included) nor beyond its travel, flies a pinned span as it is, and the
 two-objective option changes the game."""
+
 import math
 
 import numpy as np
 import pytest
 
+from autopilot import DEFAULT_AIRFRAME, data_path
 from autopilot.controllers import FlightTarget
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.model import LearnedModel
@@ -14,10 +16,9 @@ from autopilot.params import CONTROLLERS, ParamStore
 from autopilot.trim_cache import TrimCache
 from autopilot.vehicle import build_controller
 from morph_core.airframe import load_airframe
-from autopilot import DEFAULT_AIRFRAME, data_path
 
 TARGET = FlightTarget(40.0, 5000.0)
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])          # the paper's x_n(0)
+X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper's x_n(0)
 SPAN_USERS = ("lqr_span_input", "lqr_learned", "sdre_coop", "csdre_manifold", "csdre_paper", "adp")
 DT = 0.01
 
@@ -68,7 +69,7 @@ def test_the_span_command_keeps_the_rate_and_the_travel(trims, model, name, rate
     s = np.concatenate([[0.2], spans(ctl, X0, 300)])
     assert np.all(np.abs(np.diff(s)) <= rate * DT * (1 + 1e-6) + 1e-12)
     assert np.all((s >= 0.0) & (s <= 1.0))
-    assert np.ptp(s) > 0.0 or name == "adp"         # the span is used (adp may fall back to its LQR here)
+    assert np.ptp(s) > 0.0 or name == "adp"  # the span is used (adp may fall back to its LQR here)
 
 
 @pytest.mark.parametrize("name", SPAN_USERS)
@@ -87,7 +88,7 @@ def test_the_two_objective_game_changes_the_morphing_players_design(trims, model
     own = build(trims, model, "csdre_manifold", GAME_OWN_THR=1.0)
     for c in (shared, own):
         trim = c.set_target(TARGET)
-    near = np.asarray(trim.state) + np.array([0.3, 0.0, 0.0, 0.0, 0.5])   # small: the rate limit not reached
+    near = np.asarray(trim.state) + np.array([0.3, 0.0, 0.0, 0.0, 0.5])  # small: the rate limit not reached
     a, b = spans(shared, near, 100), spans(own, near, 100)
     assert np.all(np.isfinite(b)) and not np.allclose(a, b)
     coop0, coop1 = build(trims, model, "sdre_coop"), build(trims, model, "sdre_coop", GAME_OWN_THR=1.0)
@@ -95,7 +96,7 @@ def test_the_two_objective_game_changes_the_morphing_players_design(trims, model
         c.set_target(TARGET)
     t0 = [coop0.command(X0).throttle_pct for _ in range(5)][-1]
     t1 = [coop1.command(X0).throttle_pct for _ in range(5)][-1]
-    assert abs(t1 - coop1.trim.inputs[1]) < abs(t0 - coop0.trim.inputs[1])   # the team spares the throttle
+    assert abs(t1 - coop1.trim.inputs[1]) < abs(t0 - coop0.trim.inputs[1])  # the team spares the throttle
 
 
 @pytest.mark.parametrize("name", ("lqr_learned", "sdre_coop", "csdre_manifold", "csdre_paper", "adp"))

@@ -79,14 +79,15 @@ work (the design for the input as it is), with its own pre-converged weights.
 Nothing here reads the clock except for statistics; the work per step is a
 count of iterations, so a lockstep flight is reproducible.
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from scipy.linalg import solve_continuous_are
@@ -97,14 +98,14 @@ from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint
 
 from ..trim_cache import TrimSource
-from .base import ActuatorLimits, ControllerBase, FlightTarget
-from .span_state import CONTROL_STEP_S, SpanCommand
 from .adp_basis import PolynomialBasis
 from .adp_experience import NEAR_FRACTION, NEAR_RADIUS, Experience
 from .adp_learning import ActorCritic, AdpGains
 from .adp_model import MODEL_KINDS, N_STATE, AdpModel, ErrorDynamics, make_model
+from .base import ActuatorLimits, ControllerBase, FlightTarget
 from .csdre import GAME_Q, GAME_R, GAME_XI_E
 from .lqr import lqr_gain
+from .span_state import CONTROL_STEP_S, SpanCommand
 
 log = logging.getLogger("autopilot.adp")
 
@@ -112,44 +113,50 @@ INITS = ("zero", "lqr")
 # Basis scales of e = [V, alpha, theta, q, h]: about the largest errors of a target change
 # (the paper's start is 5 m/s and 10 m from its target), so each monomial is O(1) there.
 ERROR_SCALE = (5.0, 0.1, 0.1, 0.1, 10.0)
-ZERO_START_DISCOUNT = 1.0      # 1/s: lambda at the start of a zero start's pre-convergence
-ANNEAL_FRACTION = 0.4          # ... falling linearly to 0 over this part of it
-NEAR_BETA = 0.3                # critic forgetting near the trim, where the fit is nearly exact (module docstring)
-MAX_BETA = 0.5                 # cap on a scaled forgetting factor
-_BE_WINDOW = 200               # iterations in each Bellman-error statistic
+ZERO_START_DISCOUNT = 1.0  # 1/s: lambda at the start of a zero start's pre-convergence
+ANNEAL_FRACTION = 0.4  # ... falling linearly to 0 over this part of it
+NEAR_BETA = 0.3  # critic forgetting near the trim, where the fit is nearly exact (module docstring)
+MAX_BETA = 0.5  # cap on a scaled forgetting factor
+_BE_WINDOW = 200  # iterations in each Bellman-error statistic
 # Real time: a new target's pre-convergence runs this many iterations after each command (~1-2 ms),
 # so 400 take 4 s of flight on the LQR-started weights instead of one 0.4-0.9 s stall of the loop.
 REALTIME_PRE_ITERATIONS_PER_STEP = 10
-_STAT_RING = 60000             # update times kept for statistics (10 min at 100 Hz)
+_STAT_RING = 60000  # update times kept for statistics (10 min at 100 Hz)
 _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError)
 #: the span rate ADP_R_SPAN is a weight for (the plant's default): a slower span costs (this / rate)^2 more
 REFERENCE_SPAN_RATE_PER_S = 0.25
 #: the span's weight when it is pinned: a span input no actor moves
 PINNED_SPAN_WEIGHT = 1e9
-FALLBACK_KINDS = ("unstable_linearization", "value_not_decreasing", "non_finite_weights", "weight_norm",
-                  "non_finite_command", "model_error")
+FALLBACK_KINDS = (
+    "unstable_linearization",
+    "value_not_decreasing",
+    "non_finite_weights",
+    "weight_norm",
+    "non_finite_command",
+    "model_error",
+)
 
 
 @dataclass(frozen=True)
 class AdpSettings:
-    q: tuple[float, ...] = GAME_Q             # state weights on [V, alpha, theta, q, h]
-    r: tuple[float, float] = GAME_R           # input weights on [elevator rad, throttle %]
-    r_span: float = 500.0                     # input weight on the span ratio
-    model: str = "learned"                    # "airframe" or "learned"
-    init: str = "lqr"                         # "lqr" or "zero"
-    degree: int = 3                           # basis: monomials of degree 2..degree
-    points: int = 24                          # online: extrapolation errors (virtual aircraft) per iteration
-    iterations: int = 1                       # online: iterations per learning step
-    every: int = 50                           # online: a learning step after every this many commands
-    pre_iterations: int = 400                 # pre-convergence iterations per target
-    pre_points: int = 200                     # pre-convergence: extrapolation errors per iteration
-    pre_per_step: int = 0                     # 0: pre-converge in set_target; else this many per command
-    radius: float = 0.3                       # online starts around the current error (basis scales)
-    radius_pre: float = 1.0                   # starts around the trim (basis scales)
+    q: tuple[float, ...] = GAME_Q  # state weights on [V, alpha, theta, q, h]
+    r: tuple[float, float] = GAME_R  # input weights on [elevator rad, throttle %]
+    r_span: float = 500.0  # input weight on the span ratio
+    model: str = "learned"  # "airframe" or "learned"
+    init: str = "lqr"  # "lqr" or "zero"
+    degree: int = 3  # basis: monomials of degree 2..degree
+    points: int = 24  # online: extrapolation errors (virtual aircraft) per iteration
+    iterations: int = 1  # online: iterations per learning step
+    every: int = 50  # online: a learning step after every this many commands
+    pre_iterations: int = 400  # pre-convergence iterations per target
+    pre_points: int = 200  # pre-convergence: extrapolation errors per iteration
+    pre_per_step: int = 0  # 0: pre-converge in set_target; else this many per command
+    radius: float = 0.3  # online starts around the current error (basis scales)
+    radius_pre: float = 1.0  # starts around the trim (basis scales)
     gains: AdpGains = AdpGains()
-    w_max: float = 1e7                        # norm bound on either weight vector
-    margin: float = 0.02                      # 1/s: stability margin of the actor's linearization
-    xi_e: float = GAME_XI_E                   # span of the trim (and the span input's zero)
+    w_max: float = 1e7  # norm bound on either weight vector
+    margin: float = 0.02  # 1/s: stability margin of the actor's linearization
+    xi_e: float = GAME_XI_E  # span of the trim (and the span input's zero)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -173,9 +180,15 @@ class AdpController(ControllerBase):
     name = "adp"
     uses_model = True
 
-    def __init__(self, trims: TrimSource, learned=None, settings: AdpSettings = AdpSettings(),
-                 limits: ActuatorLimits = ActuatorLimits(), span_now: float | None = None):
-        self.realtime = False       # lockstep until the vehicle says otherwise (set_lockstep)
+    def __init__(
+        self,
+        trims: TrimSource,
+        learned=None,
+        settings: AdpSettings = AdpSettings(),
+        limits: ActuatorLimits = ActuatorLimits(),
+        span_now: float | None = None,
+    ):
+        self.realtime = False  # lockstep until the vehicle says otherwise (set_lockstep)
         self.span = SpanCommand(settings.xi_e if span_now is None else span_now, limits)
         slow = max(1.0, (REFERENCE_SPAN_RATE_PER_S / limits.span_rate_per_s) ** 2)
         self._R_free = np.diag([*settings.r, settings.r_span * slow])
@@ -190,7 +203,7 @@ class AdpController(ControllerBase):
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
         self.learner: ActorCritic | None = None
-        self.pre_done = 0                               # pre-convergence iterations at this target
+        self.pre_done = 0  # pre-convergence iterations at this target
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.fallbacks = dict.fromkeys(FALLBACK_KINDS, 0)
         self.retrims = 0
@@ -198,7 +211,7 @@ class AdpController(ControllerBase):
         self.skipped_updates = 0
         self.pre_seconds: float | None = None
         self.rejected_updates = 0
-        self.iterations_total = 0                       # over every target, pre-convergence included
+        self.iterations_total = 0  # over every target, pre-convergence included
         self._good_found = False
         self.last_error = ""
         self.policy_ok = False
@@ -206,8 +219,8 @@ class AdpController(ControllerBase):
         self._be_first: list[float] = []
         self._be_recent: deque[float] = deque(maxlen=_BE_WINDOW)
         self._pending: np.ndarray | None = None
-        self._compiled = kernels.enabled()      # the actor's evaluation on the compiled kernel
-        self._actor_law = None                  # (kernel, its buffer) of the current actor
+        self._compiled = kernels.enabled()  # the actor's evaluation on the compiled kernel
+        self._actor_law = None  # (kernel, its buffer) of the current actor
 
     # --- model and target -----------------------------------------------------
     def set_model(self, learned) -> None:
@@ -222,10 +235,10 @@ class AdpController(ControllerBase):
         lin = dyn = None
         if self.target is not None:
             xi_e = self.settings.xi_e if self.target.span is None else self.target.span
-            lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)   # the new model's trim, if its own
+            lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # the new model's trim, if its own
             dyn = ErrorDynamics.at_trim(model, lin.trim)
         self.model, self.trims = model, trims
-        if lin is not None and lin.trim != self.trim:     # trims from the learned model move with it
+        if lin is not None and lin.trim != self.trim:  # trims from the learned model move with it
             self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)
             self.trim = lin.trim
             self.x_e = np.array(lin.trim.state)
@@ -242,7 +255,8 @@ class AdpController(ControllerBase):
         s = self.settings
         xi_e = s.xi_e if target.span is None else target.span
         from ..learned_trim import trim_or_file
-        lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m, xi_e)   # none: the file's
+
+        lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m, xi_e)  # none: the file's
         self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
         self.pinned = target.span
         self.R = self._R_free if target.span is None else self._R_pinned
@@ -253,13 +267,17 @@ class AdpController(ControllerBase):
             P = solve_continuous_are(dyn.A, dyn.G0, self.Q, self.R) if s.init == "lqr" else None
         except (*_LEARN_ERRORS,) as exc:
             raise TrimError(f"the ADP's {self.model.name} model is unusable at this trim: {exc}") from None
-        self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)   # the fallback
+        self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)  # the fallback
         self.dyn = dyn
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
-        self.key = (round(lin.trim.airspeed_m_s * 100), round(lin.trim.alt_m * 100), round(xi_e * 1e6),
-                    self.pinned is not None)
+        self.key = (
+            round(lin.trim.airspeed_m_s * 100),
+            round(lin.trim.alt_m * 100),
+            round(xi_e * 1e6),
+            self.pinned is not None,
+        )
         w0 = self.basis.weights_from_matrix(P) if P is not None else np.zeros(self.basis.p)
         self.learner = ActorCritic(self.basis, self.Q, self.R, s.gains, w0, w0)
         self.experience = Experience(s.points, ERROR_SCALE, s.radius_pre, s.radius, s.seed)
@@ -275,7 +293,7 @@ class AdpController(ControllerBase):
         self.policy_ok = self._good_found = self._linearization_ok()
         self._prepare_actor()
         if self._pre_chunk() == 0 and self.pre_done < s.pre_iterations:
-            self._pending = np.zeros(N_STATE)           # offline: before the first command here
+            self._pending = np.zeros(N_STATE)  # offline: before the first command here
             self.refresh()
         self.retrims += 1
         return lin.trim
@@ -296,11 +314,11 @@ class AdpController(ControllerBase):
         e = x_n - self.x_e
         self._pending = e
         if self.policy_ok:
-            if self._actor_law is not None:          # compiled: the same numbers to rounding
+            if self._actor_law is not None:  # compiled: the same numbers to rounding
                 fn, cb = self._actor_law
                 u = fn(cb, x_n)
             else:
-                with np.errstate(invalid="ignore", over="ignore"):     # a non-finite actor is caught below
+                with np.errstate(invalid="ignore", over="ignore"):  # a non-finite actor is caught below
                     u = (self.u_e + self._actor(e)).tolist()
             if all(map(math.isfinite, u)):
                 return self._with_span(*u)
@@ -314,8 +332,7 @@ class AdpController(ControllerBase):
         """The span moved towards the one asked for, within its rate and travel; held where it is pinned."""
         if self.pinned is not None:
             return actuator_command(elevator, throttle, self.pinned)
-        return actuator_command(elevator, throttle,
-                                self.span.step((span - self.span.position) / CONTROL_STEP_S))
+        return actuator_command(elevator, throttle, self.span.step((span - self.span.position) / CONTROL_STEP_S))
 
     def refresh(self) -> None:
         """The command is out: learn (pre-convergence first, then online every ``every`` commands),
@@ -328,7 +345,7 @@ class AdpController(ControllerBase):
         if not pre:
             self.commands += 1
             if self.commands % s.every:
-                return                                  # no learning step: nothing to do
+                return  # no learning step: nothing to do
         t0 = time.perf_counter()
         if not np.isfinite(e).all():
             self.skipped_updates += 1
@@ -337,7 +354,7 @@ class AdpController(ControllerBase):
         chunk = self._pre_chunk()
         n_iter = (remaining if chunk == 0 else min(chunk, remaining)) if pre else s.iterations
         try:
-            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):   # the safeguard checks
+            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # the safeguard checks
                 batch = self._learn(e, pre, n_iter)
         except _LEARN_ERRORS as exc:
             if str(exc) != self.last_error:
@@ -350,7 +367,7 @@ class AdpController(ControllerBase):
         if pre and self.pre_done >= s.pre_iterations and self.policy_ok:
             self._cache[self.key] = self._weights()
         if pre and chunk == 0:
-            self.pre_seconds = time.perf_counter() - t0      # offline: not a control step's work
+            self.pre_seconds = time.perf_counter() - t0  # offline: not a control step's work
         else:
             self._update_s.append(time.perf_counter() - t0)
 
@@ -372,13 +389,18 @@ class AdpController(ControllerBase):
             F, G = self.dyn.evaluate(E)
             batch = self.learner.bellman(E, F, G, self._discount(f))
             near = pre and f < NEAR_FRACTION
-            self.learner.update(batch, current=not pre, active=self.basis.n_quadratic if near else None,
-                                beta=NEAR_BETA if near else beta, ka1=ka1)
+            self.learner.update(
+                batch,
+                current=not pre,
+                active=self.basis.n_quadratic if near else None,
+                beta=NEAR_BETA if near else beta,
+                ka1=ka1,
+            )
             exp.advance(batch.edot[1:], e, f)
             self._record_be(float(np.abs(batch.delta[1:]).mean()))
             self.pre_done += pre
             self.iterations_total += 1
-        if batch is None or pre:                   # G and the checks at the current error
+        if batch is None or pre:  # G and the checks at the current error
             F, G = self.dyn.evaluate(e[None, :])
             batch = self.learner.bellman(e[None, :], F, G)
         return batch
@@ -429,7 +451,7 @@ class AdpController(ControllerBase):
         if not lin_ok and self._good_found:
             self._set_weights(self._last_good)
             self.rejected_updates += 1
-            lin_ok, batch = True, None                 # the restored weights passed when they were kept
+            lin_ok, batch = True, None  # the restored weights passed when they were kept
         if lin_ok:
             self._last_good = self._weights()
             self._good_found = True
@@ -446,9 +468,10 @@ class AdpController(ControllerBase):
         self._actor = self.basis.form(self.learner.Wa).times_gradient(-0.5 * self.learner.R_inv @ self._G_held.T)
         if self._compiled:
             from morph_core.kernels.command import polynomial, polynomial_buffer
+
             first = self._actor_law is None
             self._actor_law = (polynomial, polynomial_buffer(self.x_e, self.u_e, self._actor.terms))
-            if first:                      # loaded here, not in a flight step
+            if first:  # loaded here, not in a flight step
                 kernels.preload(polynomial, self._actor_law[1], self.x_e)
 
     def _linearization_ok(self) -> bool:
@@ -477,17 +500,27 @@ class AdpController(ControllerBase):
 
     def stats(self) -> dict:
         ups = np.array(self._update_s) if self._update_s else None
-        return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
-                "file_trim_targets": getattr(self, "file_trim_targets", 0),
-                "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
-                "model": self.settings.model, "init": self.settings.init, "basis": self.basis.describe(),
-                "iterations_total": self.iterations_total,
-                "pre_iterations_done": self.pre_done, "skipped_updates": self.skipped_updates,
-                "pre_convergence_s": self.pre_seconds,
-                "rejected_updates": self.rejected_updates,
-                "bellman_error": {"first": float(np.mean(self._be_first)) if self._be_first else None,
-                                  "recent": float(np.mean(self._be_recent)) if self._be_recent else None},
-                "solver": None if ups is None else {"solve_time_median_s": float(np.median(ups)),
-                                                    "solve_time_p99_s": float(np.percentile(ups, 99))},
-                "iterations": {"median": None, "max": None}}
-
+        return {
+            "controller": self.name,
+            "retrims": self.retrims,
+            "model_swaps": self.model_swaps,
+            "file_trim_targets": getattr(self, "file_trim_targets", 0),
+            "fallbacks": sum(self.fallbacks.values()),
+            "fallback_kinds": dict(self.fallbacks),
+            "model": self.settings.model,
+            "init": self.settings.init,
+            "basis": self.basis.describe(),
+            "iterations_total": self.iterations_total,
+            "pre_iterations_done": self.pre_done,
+            "skipped_updates": self.skipped_updates,
+            "pre_convergence_s": self.pre_seconds,
+            "rejected_updates": self.rejected_updates,
+            "bellman_error": {
+                "first": float(np.mean(self._be_first)) if self._be_first else None,
+                "recent": float(np.mean(self._be_recent)) if self._be_recent else None,
+            },
+            "solver": None
+            if ups is None
+            else {"solve_time_median_s": float(np.median(ups)), "solve_time_p99_s": float(np.percentile(ups, 99))},
+            "iterations": {"median": None, "max": None},
+        }

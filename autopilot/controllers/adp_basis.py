@@ -18,6 +18,7 @@ Monomials of degree 3 and more have zero gradient and zero Hessian at e = 0, so
 the linearization of any actor about the trim depends on the quadratic weights
 alone (:func:`matrix_from_weights`); the stability check uses that.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -51,7 +52,7 @@ class PolynomialForm:
 
     def __init__(self, scale: np.ndarray, tensors: list[np.ndarray]):
         self.scale = scale
-        self.tensors = tensors                # degrees 2, 3, ... in order
+        self.tensors = tensors  # degrees 2, 3, ... in order
 
     def gradient(self, e: np.ndarray) -> np.ndarray:
         """d/de of the form at one error e (n,)."""
@@ -64,17 +65,17 @@ class PolynomialForm:
             g = g + d * v
         return g / self.scale
 
-    def times_gradient(self, M: np.ndarray) -> "GradientMap":
+    def times_gradient(self, M: np.ndarray) -> GradientMap:
         """e -> M grad(e) for a fixed matrix M (m, n), with the scales and M folded into the tensors."""
         terms = []
         for T in self.tensors:
             d = T.ndim
             Te = d * T
-            for axis in range(d):                  # z = e / s on every index
+            for axis in range(d):  # z = e / s on every index
                 shape = [1] * d
                 shape[axis] = -1
                 Te = Te / self.scale.reshape(shape)
-            terms.append(np.tensordot(M, Te, axes=(1, 0)))     # (m, n, ..., n): d - 1 trailing indices
+            terms.append(np.tensordot(M, Te, axes=(1, 0)))  # (m, n, ..., n): d - 1 trailing indices
         return GradientMap(terms)
 
 
@@ -110,7 +111,7 @@ class PolynomialBasis:
         n = self.n = len(scale)
         self.scale = scale
         self.degree = degree
-        table = monomial_exponents(n, degree, lowest=0)          # every monomial up to the degree
+        table = monomial_exponents(n, degree, lowest=0)  # every monomial up to the degree
         index = {tuple(row): k for k, row in enumerate(table)}
         # build each monomial of degree >= 1 from a parent (one power less of its last variable)
         self._levels = []
@@ -125,14 +126,14 @@ class PolynomialBasis:
         self.p = len(self.E)
         self.n_quadratic = n * (n + 1) // 2
         # gradient: d sigma_j / d z_i = E_ji * (monomial E_j - e_i), or 0 where E_ji = 0
-        self._grad_coef = self.E.astype(float)                                   # (p, n)
+        self._grad_coef = self.E.astype(float)  # (p, n)
         lower = np.zeros((self.p, n), dtype=np.int64)
         for j, row in enumerate(self.E):
             for i in range(n):
                 lower[j, i] = index[tuple(row - np.eye(n, dtype=np.int64)[i])] if row[i] else 0
         self._grad_index = lower
-        self._grad_coef_scaled = self._grad_coef / scale                          # chain rule: z = e / s
-        self._quad_ij = [tuple(np.repeat(np.arange(n), row)) for row in self.E[:self.n_quadratic]]
+        self._grad_coef_scaled = self._grad_coef / scale  # chain rule: z = e / s
+        self._quad_ij = [tuple(np.repeat(np.arange(n), row)) for row in self.E[: self.n_quadratic]]
         # For :meth:`form`: per degree, each tensor entry's monomial and its share 1 / (permutations)
         self._tensor_index = {}
         for d in range(2, degree + 1):
@@ -171,15 +172,15 @@ class PolynomialBasis:
         """grad sigma(e)^T w = d (w^T sigma) / d e for one error: (n,)."""
         return self.gradients(e).T @ w
 
-    def form(self, w) -> "PolynomialForm":
+    def form(self, w) -> PolynomialForm:
         """w^T sigma as symmetric tensors, for fast gradients at single errors (the actor)."""
         w = np.asarray(w, dtype=float)
         if w.shape != (self.p,):
             raise BasisError(f"weights must have {self.p} entries, got shape {w.shape}")
         tensors = []
         for d, (monomial, flat, share) in sorted(self._tensor_index.items()):
-            T = np.zeros(self.n ** d)
-            T[flat] = w[monomial] * share        # every entry belongs to exactly one monomial
+            T = np.zeros(self.n**d)
+            T[flat] = w[monomial] * share  # every entry belongs to exactly one monomial
             tensors.append(T.reshape((self.n,) * d))
         return PolynomialForm(self.scale, tensors)
 

@@ -29,16 +29,17 @@ Pre-convergence schedule (fraction f of the pre-convergence iterations done):
 Online, even-numbered virtual aircraft start around the trim (the pre-convergence
 radius) and odd-numbered ones around the current error (the online radius).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-EPISODE_ITERATIONS = 100     # iterations a virtual aircraft flies before it starts again
-VIRTUAL_STEP_S = 0.05        # Euler step of the virtual flights (s of model time)
-RESEED_BOUND = 4.0           # basis scales: a virtual aircraft beyond this starts again
-NEAR_FRACTION = 0.5          # first part of pre-convergence: near the trim, quadratic weights only
-NEAR_RADIUS = 0.05           # ... within this fraction of the full radius
-GROW_END = 0.8               # the radius has grown to the full one by this fraction
+EPISODE_ITERATIONS = 100  # iterations a virtual aircraft flies before it starts again
+VIRTUAL_STEP_S = 0.05  # Euler step of the virtual flights (s of model time)
+RESEED_BOUND = 4.0  # basis scales: a virtual aircraft beyond this starts again
+NEAR_FRACTION = 0.5  # first part of pre-convergence: near the trim, quadratic weights only
+NEAR_RADIUS = 0.05  # ... within this fraction of the full radius
+GROW_END = 0.8  # the radius has grown to the full one by this fraction
 TABLE_ROWS = 1 << 14
 
 
@@ -52,7 +53,7 @@ class Experience:
         self.table = np.random.default_rng(seed).standard_normal((TABLE_ROWS, len(self.scale)))
         self.row = 0
         self.errors = np.zeros((n, len(self.scale)))
-        self.age = (np.arange(n) * EPISODE_ITERATIONS) // n      # staggered, so starts spread out
+        self.age = (np.arange(n) * EPISODE_ITERATIONS) // n  # staggered, so starts spread out
         self._started = False
 
     @staticmethod
@@ -77,7 +78,7 @@ class Experience:
     def advance(self, edot: np.ndarray, e: np.ndarray, f: float | None) -> None:
         """One Euler step of every virtual aircraft with its closed-loop rates (N, n); restarts."""
         if f is not None and f < NEAR_FRACTION:
-            return                                     # the near-trim errors were drawn, not flown
+            return  # the near-trim errors were drawn, not flown
         self.errors = self.errors + VIRTUAL_STEP_S * edot
         self.age += 1
         with np.errstate(invalid="ignore"):
@@ -89,7 +90,7 @@ class Experience:
         if self.row + k > TABLE_ROWS:
             self.row = 0
         self.row += k
-        return self.table[self.row - k:self.row]
+        return self.table[self.row - k : self.row]
 
     def _start(self, which: np.ndarray, e: np.ndarray, f: float | None) -> None:
         idx = np.flatnonzero(which)

@@ -35,6 +35,7 @@ eta_c = 1e-4 left the weights 8 % from the CARE solution, 1e-5 0.25 %).
 Everything here is deterministic given the inputs; the sampling of the
 extrapolation errors belongs to the caller.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,13 +55,13 @@ class AdpLearningError(ConfigurationError):
 class AdpGains:
     """Per-iteration gains of the update laws (module docstring)."""
 
-    kc: float = 1e-6           # eta_c: the critic gain (in the actor's cross term; module docstring)
-    ka1: float = 0.003         # actor, pull towards the critic
-    ka2: float = 0.0           # actor, leakage
-    beta: float = 0.003        # forgetting of the critic's least squares
-    nu: float = 1e-3           # normalization of the regressors
-    gamma_max: float = 1e10    # bound on the scaled critic gain eta_c Gamma
-    gamma0: float = 1e3        # its initial value (times I)
+    kc: float = 1e-6  # eta_c: the critic gain (in the actor's cross term; module docstring)
+    ka1: float = 0.003  # actor, pull towards the critic
+    ka2: float = 0.0  # actor, leakage
+    beta: float = 0.003  # forgetting of the critic's least squares
+    nu: float = 1e-3  # normalization of the regressors
+    gamma_max: float = 1e10  # bound on the scaled critic gain eta_c Gamma
+    gamma0: float = 1e3  # its initial value (times I)
 
     def __post_init__(self) -> None:
         for name in ("kc", "ka1", "ka2", "nu"):
@@ -79,20 +80,21 @@ class AdpGains:
 class BellmanBatch:
     """The Bellman errors at one batch of errors, and what the updates need of them."""
 
-    delta: np.ndarray      # (M,) Bellman errors, units of the cost rate
-    omega: np.ndarray      # (M, p) regressors
-    grads: np.ndarray      # (M, p, n) grad sigma at each error
-    grad_va: np.ndarray    # (M, n) grad of the actor's value, grad sigma^T W_a
-    G: np.ndarray          # (M, n, m) input matrices
-    mu: np.ndarray         # (M, m) actor outputs
-    edot: np.ndarray       # (M, n) F + G mu: the model's closed-loop error rate
+    delta: np.ndarray  # (M,) Bellman errors, units of the cost rate
+    omega: np.ndarray  # (M, p) regressors
+    grads: np.ndarray  # (M, p, n) grad sigma at each error
+    grad_va: np.ndarray  # (M, n) grad of the actor's value, grad sigma^T W_a
+    G: np.ndarray  # (M, n, m) input matrices
+    mu: np.ndarray  # (M, m) actor outputs
+    edot: np.ndarray  # (M, n) F + G mu: the model's closed-loop error rate
 
 
 class ActorCritic:
     """Critic and actor weights, the critic's gain, and one iteration of the update laws."""
 
-    def __init__(self, basis: PolynomialBasis, Q: np.ndarray, R: np.ndarray, gains: AdpGains,
-                 w_critic=None, w_actor=None):
+    def __init__(
+        self, basis: PolynomialBasis, Q: np.ndarray, R: np.ndarray, gains: AdpGains, w_critic=None, w_actor=None
+    ):
         n, p = basis.n, basis.p
         Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
         if Q.shape != (n, n) or R.ndim != 2 or R.shape[0] != R.shape[1]:
@@ -107,7 +109,7 @@ class ActorCritic:
         self.Wa = np.zeros(p) if w_actor is None else np.array(w_actor, dtype=float)
         if self.Wc.shape != (p,) or self.Wa.shape != (p,):
             raise AdpLearningError(f"weights must have {p} entries")
-        self.info = np.eye(p) / gains.gamma0    # H = (eta_c Gamma)^-1
+        self.info = np.eye(p) / gains.gamma0  # H = (eta_c Gamma)^-1
         self.iterations = 0
 
     # --- the actor ------------------------------------------------------------------
@@ -121,19 +123,25 @@ class ActorCritic:
     def bellman(self, E: np.ndarray, F: np.ndarray, G: np.ndarray, discount: float = 0.0) -> BellmanBatch:
         """Bellman errors at errors E (M, n) with model values F (M, n), G (M, n, m); with a discount
         lambda > 0 those of the discounted problem, delta - lambda V."""
-        grads = self.basis.gradients(E)                              # (M, p, n)
-        grad_va = grads.transpose(0, 2, 1) @ self.Wa                 # (M, n)
+        grads = self.basis.gradients(E)  # (M, p, n)
+        grad_va = grads.transpose(0, 2, 1) @ self.Wa  # (M, n)
         mu = self.actor(grad_va, G)
         edot = F + (G @ mu[:, :, None])[:, :, 0]
-        omega = (grads @ edot[:, :, None])[:, :, 0]                  # (M, p)
+        omega = (grads @ edot[:, :, None])[:, :, 0]  # (M, p)
         if discount:
             omega = omega - discount * self.basis.values(E)
         r = ((E @ self.Q) * E).sum(axis=1) + ((mu @ self.R) * mu).sum(axis=1)
         return BellmanBatch(omega @ self.Wc + r, omega, grads, grad_va, G, mu, edot)
 
     # --- one iteration of the update laws -----------------------------------------
-    def update(self, batch: BellmanBatch, current: bool = True, active: int | None = None,
-               beta: float | None = None, ka1: float | None = None) -> None:
+    def update(
+        self,
+        batch: BellmanBatch,
+        current: bool = True,
+        active: int | None = None,
+        beta: float | None = None,
+        ka1: float | None = None,
+    ) -> None:
         """One iteration on batch rows 1.. (the extrapolation points, weight 1 / N each) and,
         with ``current``, row 0 (the current error, weight 1). With ``active``
         only the first that many weights learn (the others keep their values); ``beta`` and
@@ -153,8 +161,8 @@ class ActorCritic:
         step[:k] = np.linalg.solve(self.info[:k, :k], om[:, :k].T @ (wgt * delta))
         # the actor's cross term eta_c sum_i c_i G_sigma,i W_a omega_i^T W_c / (4 rho_i)
         G = batch.G
-        v = G @ (self.R_inv @ (G.transpose(0, 2, 1) @ batch.grad_va[:, :, None]))   # G R^-1 G^T grad V_a
-        g_sigma_wa = (batch.grads @ v)[:, :, 0]                                       # G_sigma W_a (M, p)
+        v = G @ (self.R_inv @ (G.transpose(0, 2, 1) @ batch.grad_va[:, :, None]))  # G R^-1 G^T grad V_a
+        g_sigma_wa = (batch.grads @ v)[:, :, 0]  # G_sigma W_a (M, p)
         cross = g.kc * (wgt * (om @ self.Wc) / 4.0) @ g_sigma_wa
         Wc_old = self.Wc
         self.Wc = Wc_old - step

@@ -35,6 +35,7 @@ airframe model at its own trim; for the learned model at the airframe trim its
 mismatch there (a constant the trim inputs are taken to absorb), so that e = 0
 is an equilibrium and the value is zero there.
 """
+
 from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
@@ -49,10 +50,10 @@ from morph_core.trim import TrimPoint
 
 from ..learning.model import LearnedModel
 
-N_MORPH_INPUT = N_INPUT + 1          # u_m = [delta_e, delta_t, xi]
+N_MORPH_INPUT = N_INPUT + 1  # u_m = [delta_e, delta_t, xi]
 _COMPLEX_STEP = 1e-30
-_SPAN_STEP = 1e-3                    # central difference in xi for the learned model's span column
-_KINEMATIC_ROWS = [2, 4]             # theta' = q and h' = V sin(theta - alpha): geometry
+_SPAN_STEP = 1e-3  # central difference in xi for the learned model's span column
+_KINEMATIC_ROWS = [2, 4]  # theta' = q and h' = V sin(theta - alpha): geometry
 MODEL_KINDS = ("airframe", "learned")
 
 
@@ -115,8 +116,9 @@ class AirframeAdpModel:
         # f is affine in xi (every fit is const + ... + xi * c_xi): f at xi = 0 and 1 give both,
         # exactly, in one evaluation of the stacked states.
         n = len(X)
-        both = np.stack(derivatives(self.airframe, tuple(np.vstack([X, X]).T), 0.0, 0.0,
-                                    np.repeat([0.0, 1.0], n), lib=np), axis=-1)
+        both = np.stack(
+            derivatives(self.airframe, tuple(np.vstack([X, X]).T), 0.0, 0.0, np.repeat([0.0, 1.0], n), lib=np), axis=-1
+        )
         f0, f1 = both[:n], both[n:]
         return f0 + xi * (f1 - f0), f1 - f0
 
@@ -145,7 +147,8 @@ class LearnedAdpModel:
         scale = getattr(model, "control_airframe", None)
         self.airframe = scale(airframe) if callable(scale) else airframe
         self._native = callable(getattr(model, "drift", None)) and callable(
-            getattr(model, "drift_span_derivative", None))
+            getattr(model, "drift_span_derivative", None)
+        )
         if not self._native and not all(callable(getattr(model, n, None)) for n in ("features", "a_at")):
             raise AdpModelError("the learned model offers neither drift() nor features() and a_at()")
         self._coef: dict[float, tuple[np.ndarray, np.ndarray]] = {}
@@ -153,8 +156,9 @@ class LearnedAdpModel:
         self._network = None
         if self._native and kernels.enabled() and isinstance(model, LearnedModel):
             from morph_core.kernels.mlp import Network
+
             self._network = Network(model.phi_layers, model.x_mean, model.x_std)
-            self._network(np.asarray(model.x_mean, dtype=float).reshape(1, N_STATE))   # loaded now
+            self._network(np.asarray(model.x_mean, dtype=float).reshape(1, N_STATE))  # loaded now
 
     def drift(self, X: np.ndarray, xi: float) -> np.ndarray:
         if self._native:
@@ -194,14 +198,14 @@ class LearnedAdpModel:
             lo, hi = max(0.0, xi - _SPAN_STEP), min(1.0, xi + _SPAN_STEP)
             W = np.asarray(m.a_at(xi)).reshape(N_STATE, N_STATE)
             dW = (np.asarray(m.a_at(hi)) - np.asarray(m.a_at(lo))).reshape(N_STATE, N_STATE) / (hi - lo)
-            self._coef = {xi: (W, dW)}               # one span at a time: the trim's
+            self._coef = {xi: (W, dW)}  # one span at a time: the trim's
         return self._coef[xi]
 
     def control_matrix(self, X: np.ndarray) -> np.ndarray:
         return _airframe_g(self.airframe, X)
 
     def jacobian(self, x_n: np.ndarray, xi: float, u: np.ndarray) -> np.ndarray:
-        J = _complex_step_jacobian(lambda X: self.control_matrix(X) @ u, x_n)    # the known g part
+        J = _complex_step_jacobian(lambda X: self.control_matrix(X) @ u, x_n)  # the known g part
         native = getattr(self.model, "drift_jacobian", None)
         if callable(native):
             return J + np.asarray(native(x_n, xi)).reshape(N_STATE, N_STATE)
@@ -220,8 +224,8 @@ class LearnedAdpModel:
         for w, b in m.phi_layers[:-1]:
             z = np.tanh(z @ w.T + b)
             hidden.append(z)
-        W = np.asarray(m.a_at(xi)).reshape(N_STATE, N_STATE)          # row i: output i's weights
-        grad = (W * m.y_scale[:, None]) @ m.phi_layers[-1][0]          # d f / d (last hidden)
+        W = np.asarray(m.a_at(xi)).reshape(N_STATE, N_STATE)  # row i: output i's weights
+        grad = (W * m.y_scale[:, None]) @ m.phi_layers[-1][0]  # d f / d (last hidden)
         for (w, _), h in zip(m.phi_layers[-2::-1], hidden[::-1]):
             grad = (grad * (1.0 - h * h)) @ w
         J = grad / m.x_std
@@ -230,7 +234,6 @@ class LearnedAdpModel:
         J[2] = (0.0, 0.0, 0.0, 1.0, 0.0)
         J[4] = (s, -V * c, V * c, 0.0, 0.0)
         return J
-
 
 
 def make_model(kind: str, airframe: Airframe, learned=None) -> AdpModel:
@@ -254,13 +257,13 @@ class ErrorDynamics:
         if not (np.all(np.isfinite(F0)) and np.all(np.isfinite(G0))):
             raise AdpModelError(f"the {model.name} model is not finite at the trim")
         self.F0 = F0[0]
-        self.G0 = G0[0]                                        # (5, 3): B_m of the linearization
+        self.G0 = G0[0]  # (5, 3): B_m of the linearization
         self.A = model.jacobian(self.x_e, self.xi_e, self.u_e)  # (5, 5): dF/de at e = 0
         if not np.all(np.isfinite(self.A)):
             raise AdpModelError(f"the {model.name} model's Jacobian is not finite at the trim")
 
     @classmethod
-    def at_trim(cls, model: AdpModel, trim: TrimPoint) -> "ErrorDynamics":
+    def at_trim(cls, model: AdpModel, trim: TrimPoint) -> ErrorDynamics:
         return cls(model, trim.state, trim.inputs, trim.xi)
 
     def evaluate(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -15,16 +15,18 @@ vehicle calls, and nothing else (no attribute is probed for):
 - ``trim``: the TrimPoint of the active target (None before the first), held while the plant is silent;
 - ``stats()`` for telemetry, the autopilot's ``--stats-json`` and the benchmarks.
 """
+
 from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from morph_core.errors import ConfigurationError
 
-if TYPE_CHECKING:        # types only: importing the controller interface stays cheap (launchers resolve specs)
+if TYPE_CHECKING:  # types only: importing the controller interface stays cheap (launchers resolve specs)
     from morph_core.simlink import ActuatorCommand
     from morph_core.trim import TrimPoint
 
@@ -59,20 +61,38 @@ class ActuatorLimits:
     span_lag_s: float = 0.0
 
     def __post_init__(self) -> None:
-        values = (self.elevator_rad, self.throttle_min_pct, self.throttle_max_pct, self.span_min, self.span_max,
-                  self.span_rate_per_s, self.span_lag_s)
-        if not (all(map(math.isfinite, values)) and self.elevator_rad > 0 and self.span_rate_per_s > 0
-                and self.span_lag_s >= 0):
-            raise ConfigurationError(f"actuator limits must be finite, the elevator's and the span rate positive, "
-                                     f"the span lag not negative, got {values}")
+        values = (
+            self.elevator_rad,
+            self.throttle_min_pct,
+            self.throttle_max_pct,
+            self.span_min,
+            self.span_max,
+            self.span_rate_per_s,
+            self.span_lag_s,
+        )
+        if not (
+            all(map(math.isfinite, values))
+            and self.elevator_rad > 0
+            and self.span_rate_per_s > 0
+            and self.span_lag_s >= 0
+        ):
+            raise ConfigurationError(
+                f"actuator limits must be finite, the elevator's and the span rate positive, "
+                f"the span lag not negative, got {values}"
+            )
 
     @classmethod
-    def from_params(cls, param: Callable[[str], float]) -> "ActuatorLimits":
+    def from_params(cls, param: Callable[[str], float]) -> ActuatorLimits:
         """The vehicle's parameters ELEV_LIMIT (rad), THR_MIN and THR_MAX (%); the span's full travel; its rate
         SPAN_RATE_MAX (1/s), or the slower one the vehicle measured (ACT_SPAN_RATE, when not 0); SPAN_LAG (s)."""
         rate, measured = param("SPAN_RATE_MAX"), param("ACT_SPAN_RATE")
-        return cls(param("ELEV_LIMIT"), param("THR_MIN"), param("THR_MAX"),
-                   span_rate_per_s=min(rate, measured) if measured > 0 else rate, span_lag_s=param("SPAN_LAG"))
+        return cls(
+            param("ELEV_LIMIT"),
+            param("THR_MIN"),
+            param("THR_MAX"),
+            span_rate_per_s=min(rate, measured) if measured > 0 else rate,
+            span_lag_s=param("SPAN_LAG"),
+        )
 
 
 @runtime_checkable
@@ -99,7 +119,7 @@ class Controller(Protocol):
         """Fly a new learned model from the next step on; raises (nothing changed) when it cannot."""
 
     def solve_check(self, x: Sequence[float]) -> str:
-        """"" if the law solves its own problem at x with its present model, else why not."""
+        """ "" if the law solves its own problem at x with its present model, else why not."""
 
     def stats(self) -> dict:
         """Counters and timings for telemetry and benchmarks."""
@@ -144,8 +164,18 @@ class ControllerBase(ABC):
 
 
 #: the protocol's members, in the order a missing one is named
-PROTOCOL_MEMBERS = ("name", "trim", "uses_model", "set_target", "command", "refresh", "set_lockstep", "set_model",
-                    "solve_check", "stats")
+PROTOCOL_MEMBERS = (
+    "name",
+    "trim",
+    "uses_model",
+    "set_target",
+    "command",
+    "refresh",
+    "set_lockstep",
+    "set_model",
+    "solve_check",
+    "stats",
+)
 _METHODS = frozenset(PROTOCOL_MEMBERS[3:])
 
 
@@ -157,7 +187,7 @@ def missing_members(obj) -> list[str]:
     missing = []
     for member in PROTOCOL_MEMBERS:
         if isinstance(obj, type) and member not in _METHODS:
-            continue                        # data members may first be set in __init__
+            continue  # data members may first be set in __init__
         if not hasattr(obj, member) or (member in _METHODS and not callable(getattr(obj, member))):
             missing.append(member)
     return missing

@@ -47,12 +47,13 @@ span is the design for the input as it is.
 A morphing player with an objective of its own (``own_throttle`` > 0, GAME_OWN_THR): its cost also charges the
 flight player's throttle, J_a = 1/2 int z'Q z + R_a v^2 + w_T (delta_t - delta_t,e)^2 (:mod:`.nash`'s ``Rau``).
 """
+
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -65,8 +66,8 @@ from ..trim_cache import TrimSource
 from .base import ActuatorLimits, ControllerBase, FlightTarget
 from .lqr import lqr_gain
 from .nash import GameProblem, OnlineNash, solve_nash, solve_nash_compiled
-from .span_state import SpanCommand, augment, rate_weight
 from .sdc import SdcModel
+from .span_state import SpanCommand, augment, rate_weight
 
 log = logging.getLogger("autopilot.csdre")
 
@@ -78,10 +79,10 @@ GAME_XI_E = 0.2
 
 @dataclass(frozen=True)
 class GameWeights:
-    q: tuple[float, ...] = GAME_Q          # Q_u = Q_a, on [V, alpha, theta, q, h]
-    r: tuple[float, float] = GAME_R        # R_u on [elevator rad, throttle %]
-    r_a: float = 100.0                     # R_a = r_a * I (n_a, paper mode); per span ratio^2 (manifold mode)
-    r_span: float = 125.0                  # the span state's weight per span ratio^2 (span_state designs)
+    q: tuple[float, ...] = GAME_Q  # Q_u = Q_a, on [V, alpha, theta, q, h]
+    r: tuple[float, float] = GAME_R  # R_u on [elevator rad, throttle %]
+    r_a: float = 100.0  # R_a = r_a * I (n_a, paper mode); per span ratio^2 (manifold mode)
+    r_span: float = 125.0  # the span state's weight per span ratio^2 (span_state designs)
 
     def __post_init__(self) -> None:
         if len(self.q) != 5 or len(self.r) != 2:
@@ -95,11 +96,27 @@ class CsdreController(ControllerBase):
 
     uses_model = True
 
-    def __init__(self, trims: TrimSource, model, mode: str = "manifold", weights: GameWeights = GameWeights(),
-                 xi_e: float = GAME_XI_E, eps: float = 1e-5, budget_s: float = 0.002, nodes: int = 4,
-                 manifold_rank: int = 1, pipelined: bool = True, newton: bool = False, max_iter: int = 20,
-                 span_estimator: str = "projection", span_state: bool = True, limits: ActuatorLimits = ActuatorLimits(),
-                 rate_w: float = 20.0, span_now: float | None = None, own_throttle: float = 0.0):
+    def __init__(
+        self,
+        trims: TrimSource,
+        model,
+        mode: str = "manifold",
+        weights: GameWeights = GameWeights(),
+        xi_e: float = GAME_XI_E,
+        eps: float = 1e-5,
+        budget_s: float = 0.002,
+        nodes: int = 4,
+        manifold_rank: int = 1,
+        pipelined: bool = True,
+        newton: bool = False,
+        max_iter: int = 20,
+        span_estimator: str = "projection",
+        span_state: bool = True,
+        limits: ActuatorLimits = ActuatorLimits(),
+        rate_w: float = 20.0,
+        span_now: float | None = None,
+        own_throttle: float = 0.0,
+    ):
         if model is None:
             raise ModelUnusableError("the coordinated controller needs a learned model (bundle)")
         if not (own_throttle >= 0 and math.isfinite(own_throttle)) or not rate_w > 0:
@@ -122,14 +139,15 @@ class CsdreController(ControllerBase):
         # Lockstep (the default, and every in-process run): the solve is bounded by iterations only,
         # so a flight repeats exactly on an idle or a loaded machine. Real time adds the wall-clock budget.
         self.realtime = False
-        self._held: tuple[np.ndarray, np.ndarray | None] | None = None   # gains solved at the last state
-        self._pending: np.ndarray | None = None                            # the state to solve at next
+        self._held: tuple[np.ndarray, np.ndarray | None] | None = None  # gains solved at the last state
+        self._pending: np.ndarray | None = None  # the state to solve at next
         self.Q = np.diag(weights.q)
         self.R = np.diag(weights.r)
         # Online, Newton's extra 30-unknown solve and checks cost more than the sweeps it saves
         # (warm starts converge in ~3 sweeps), and nothing reads the residuals.
-        self.solver = OnlineNash(newton=newton, residuals=False,
-                                 solver=solve_nash if (self.span_state and self.own_throttle > 0) else None)
+        self.solver = OnlineNash(
+            newton=newton, residuals=False, solver=solve_nash if (self.span_state and self.own_throttle > 0) else None
+        )
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
         self.fallbacks = {"last_good": 0, "lqr": 0, "non_finite_command": 0}
@@ -151,22 +169,23 @@ class CsdreController(ControllerBase):
         one there raises TrimError before anything changes, and the old model keeps flying."""
         rank = self.manifold_rank if self.mode == "manifold" else None
         trims = self.trims.with_model(model)
-        sdc = SdcModel(model, trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank,
-                       span_estimator=self.span_estimator)
+        sdc = SdcModel(
+            model, trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank, span_estimator=self.span_estimator
+        )
         if retarget and self.target is not None:
             xi_e = self.xi_e_default if self.target.span is None else self.target.span
-            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)   # raises if the new model has no trim here
+            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # raises if the new model has no trim here
         self.trims, self.sdc = trims, sdc
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
         if self.mode == "manifold":
             # r_a is per unit of span ratio squared: the coordinate's weight is r_a (d xi / d c)^2, so a
             # retrained model (another scale of c) keeps the same morphing effort per unit of span
             slope = self.sdc.manifold.line_coef[:-1]
-            self.Ra = self.weights.r_a * slope ** 2
+            self.Ra = self.weights.r_a * slope**2
         self._template: GameProblem | None = None
         self._template_pinned: GameProblem | None = None
         self._a1 = None
-        if self.span_state and self.mode == "paper":     # d a / d xi of the model's span line, about xi_e
+        if self.span_state and self.mode == "paper":  # d a / d xi of the model's span line, about xi_e
             lo, hi = float(model.xi.min()), float(model.xi.max())
             self._a1 = (model.a_at(hi) - model.a_at(lo)) / (hi - lo)
         # compiled kernels (MORPH_COMPILED): the whole gains() in one call, and the command (the static span's
@@ -174,6 +193,7 @@ class CsdreController(ControllerBase):
         self._compiled = None
         if sdc.kernel is not None and not self.span_state:
             from .compiled_game import CompiledGame
+
             self._compiled = CompiledGame(sdc, self.Q, self.R, self.Ra)
         self._law = None
         self.solver.last = None
@@ -187,12 +207,17 @@ class CsdreController(ControllerBase):
         """The target's trim: the learned model's own, or where it has none the airframe file's
         (:func:`~autopilot.learned_trim.trim_or_file`, counted in ``file_trim_targets``)."""
         from ..learned_trim import trim_or_file
+
         xi_e = self.xi_e_default if target.span is None else target.span
         lin, from_file = trim_or_file(trims, target.airspeed_m_s, target.alt_m, xi_e)
         if from_file:
             self.file_trim_targets = getattr(self, "file_trim_targets", 0) + 1
-            log.warning("%s: the learned model has no trim at %.1f m/s, %.0f m: flying about the airframe file's",
-                        self.name, target.airspeed_m_s, target.alt_m)
+            log.warning(
+                "%s: the learned model has no trim at %.1f m/s, %.0f m: flying about the airframe file's",
+                self.name,
+                target.airspeed_m_s,
+                target.alt_m,
+            )
         return lin
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
@@ -206,23 +231,24 @@ class CsdreController(ControllerBase):
         if self.pinned is not None:
             self.span.hold(self.pinned)
         if self.span_state and self.mode == "manifold":
-            self._slope = float(self.sdc.manifold.line_coef[0])     # d xi / d c of the span line
+            self._slope = float(self.sdc.manifold.line_coef[0])  # d xi / d c of the span line
         self._law = None
         if self.span_state or self.pinned is not None:
             self._last_good = None
             self._held = self._pending = None
-            self.solver.last = None                  # another game's shape: no warm start across
+            self.solver.last = None  # another game's shape: no warm start across
             self.retrims += 1
             return lin.trim
         sdc = self.sdc
         if self._compiled is not None and self.mode == "manifold" and sdc.manifold.kind == "linear":
             from morph_core.kernels.command import game, game_buffer
+
             tr = sdc.trim
             bias = tr.xi_e - sdc._xi_anchor if sdc.bias_removal else 0.0
             self._law = (game, game_buffer(self.x_e, self.u_e, lin.trim.xi, sdc.manifold.line_coef, bias, tr.c_ref))
             K = np.ascontiguousarray(self.K_lqr)
-            Preload((game, (self._law[1], K, K[:1], True, self.x_e))).wait()    # loaded here, not in a flight step
-        self._last_good = None        # gains of another trim are no fallback here
+            Preload((game, (self._law[1], K, K[:1], True, self.x_e))).wait()  # loaded here, not in a flight step
+        self._last_good = None  # gains of another trim are no fallback here
         self._held = self._pending = None
         self.retrims += 1
         return lin.trim
@@ -235,15 +261,21 @@ class CsdreController(ControllerBase):
                 sol = self._solve_span_game(x_n)
             elif self._compiled is not None and self.solver.solver is solve_nash_compiled:
                 self.sdc._require_trim()
-                sol = self._compiled.solve(self.solver, self.sdc.checked_state(x_n),
-                                           self.budget_s if self.realtime else None, self.eps, self.max_iter)
+                sol = self._compiled.solve(
+                    self.solver,
+                    self.sdc.checked_state(x_n),
+                    self.budget_s if self.realtime else None,
+                    self.eps,
+                    self.max_iter,
+                )
             else:
                 pt = self.sdc.at(x_n)
-                if self._template is None:       # weights checked once; each step only swaps the dynamics
+                if self._template is None:  # weights checked once; each step only swaps the dynamics
                     self._template = GameProblem(pt.A, pt.Bu, pt.Ba, self.Q, self.Q, self.R, self.Ra)
                 problem = self._template.with_dynamics(pt.A, pt.Bu, pt.Ba)
-                sol = self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps,
-                                        max_iter=self.max_iter)
+                sol = self.solver.solve(
+                    problem, self.budget_s if self.realtime else None, self.eps, max_iter=self.max_iter
+                )
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
             # a state the model refuses, or a bug: in flight either means fall back, never stop
             if str(exc) != self.last_error:
@@ -266,8 +298,9 @@ class CsdreController(ControllerBase):
             if self._template_pinned is None:
                 self._template_pinned = GameProblem(pt.A, pt.Bu, np.zeros((5, 1)), self.Q, self.Q, self.R, [1.0])
             problem = self._template_pinned.with_dynamics(pt.A, pt.Bu, np.zeros((5, 1)))
-            return self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps,
-                                     max_iter=self.max_iter)
+            return self.solver.solve(
+                problem, self.budget_s if self.realtime else None, self.eps, max_iter=self.max_iter
+            )
         b_xi = pt.Ba[:, 0] / self._slope if self.mode == "manifold" else pt.Ba @ self._a1
         Az, Bz = augment(pt.A, pt.Bu, b_xi)
         Buz, Baz = Bz[:, :2], Bz[:, 2:]
@@ -287,7 +320,7 @@ class CsdreController(ControllerBase):
             Ku, Ka, _ = self.gains(x_n)
             self._held, self._pending = (Ku, Ka), None
         dx = x_n - self.x_e
-        if self.pinned is not None or Ka is None or Ku.shape[1] == 5:    # pinned, or LQR's fallback: span held
+        if self.pinned is not None or Ka is None or Ku.shape[1] == 5:  # pinned, or LQR's fallback: span held
             u = self.u_e - Ku[:, :5] @ dx
             span, v = self.span.position, 0.0
         else:
@@ -313,19 +346,19 @@ class CsdreController(ControllerBase):
         if self.span_state or self.pinned is not None:
             return self._span_state_command(x_n)
         compiled = self._law is not None and x_n.shape == (5,)
-        dx = None if compiled else x_n - self.x_e               # the compiled command takes x_n itself
+        dx = None if compiled else x_n - self.x_e  # the compiled command takes x_n itself
         if self.pipelined and self._held is not None:
             Ku, Ka = self._held
             self._pending = x_n
         else:
             Ku, Ka, _ = self.gains(x_n)
             self._held, self._pending = (Ku, Ka), None
-        if compiled:                                             # the same numbers to rounding
+        if compiled:  # the same numbers to rounding
             fn, cb = self._law
             u0, u1, span = fn(cb, Ku, Ka if Ka is not None else Ku, Ka is not None, x_n)
             if math.isfinite(u0) and math.isfinite(u1) and math.isfinite(span):
                 return actuator_command(u0, u1, span)
-            dx = x_n - self.x_e      # not finite: the code below counts the fallback and flies LQR
+            dx = x_n - self.x_e  # not finite: the code below counts the fallback and flies LQR
         u = self.u_e - Ku @ dx
         span = self.trim.xi
         if Ka is not None:
@@ -342,7 +375,7 @@ class CsdreController(ControllerBase):
         return ActuatorCommand(float(u[0]), float(u[1]), float(span))
 
     def solve_check(self, x: Sequence[float]) -> str:
-        """"" if the game converges to a usable pair at x, else why and what the step would fly instead."""
+        """ "" if the game converges to a usable pair at x, else why and what the step would fly instead."""
         source = self.gains(np.asarray(x, dtype=float))[2]
         return "" if source == "nash" else f"{self.last_error or 'the game did not converge'}: it would fly on {source}"
 
@@ -355,8 +388,13 @@ class CsdreController(ControllerBase):
 
     def stats(self) -> dict:
         s = self.solver.stats()
-        return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
-                "file_trim_targets": getattr(self, "file_trim_targets", 0),
-                "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
-                "solver": s, "iterations": {"median": s.get("iterations_median"), "max": s.get("iterations_max")}}
-
+        return {
+            "controller": self.name,
+            "retrims": self.retrims,
+            "model_swaps": self.model_swaps,
+            "file_trim_targets": getattr(self, "file_trim_targets", 0),
+            "fallbacks": sum(self.fallbacks.values()),
+            "fallback_kinds": dict(self.fallbacks),
+            "solver": s,
+            "iterations": {"median": s.get("iterations_median"), "max": s.get("iterations_max")},
+        }

@@ -1,10 +1,11 @@
 """LQR about the trim of the active target: at a fixed span (the paper's baseline), with the span
 as a third input on the airframe file, and the same on the learned model's trim and Jacobians."""
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from scipy.linalg import solve_continuous_are
@@ -48,8 +49,9 @@ class AffineLaw:
 
     def __init__(self, x_e, u_0, K):
         from morph_core.kernels.command import affine, affine_buffer
+
         self._fn, self._cb = affine, affine_buffer(x_e, u_0, K)
-        self._loading = kernels.Preload((affine, (self._cb, np.asarray(x_e, dtype=float))))   # not in a flight step
+        self._loading = kernels.Preload((affine, (self._cb, np.asarray(x_e, dtype=float))))  # not in a flight step
 
     @staticmethod
     def wanted() -> bool:
@@ -122,11 +124,21 @@ class LqrSpanInput(ControllerBase):
 
     name = "lqr_span_input"
 
-    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float,
-                 limits: ActuatorLimits = ActuatorLimits(), rate_w: float = 20.0, span_now: float | None = None):
+    def __init__(
+        self,
+        trims: TrimSource,
+        q: Sequence[float],
+        r: Sequence[float],
+        r_span: float,
+        xi_e: float,
+        limits: ActuatorLimits = ActuatorLimits(),
+        rate_w: float = 20.0,
+        span_now: float | None = None,
+    ):
         if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0 or not rate_w > 0:
-            raise ConfigurationError("LQR with span input: 5 weights Q >= 0, 2 weights R > 0, R_span > 0 and a "
-                                     "rate weight > 0")
+            raise ConfigurationError(
+                "LQR with span input: 5 weights Q >= 0, 2 weights R > 0, R_span > 0 and a rate weight > 0"
+            )
         self.trims, self.xi_e, self.limits = trims, xi_e, limits
         self.Q = np.diag(q)
         self.R = np.diag(r)
@@ -143,8 +155,10 @@ class LqrSpanInput(ControllerBase):
     def _linearization(self, target: FlightTarget):
         """The target's linearization (a learned source without a trim there: the airframe file's, counted)."""
         from ..learned_trim import trim_or_file
-        lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m,
-                                      self.xi_e if target.span is None else target.span)
+
+        lin, from_file = trim_or_file(
+            self.trims, target.airspeed_m_s, target.alt_m, self.xi_e if target.span is None else target.span
+        )
         self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
         return lin
 
@@ -154,7 +168,7 @@ class LqrSpanInput(ControllerBase):
         self.trim = lin.trim
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array(lin.trim.inputs)
-        if self.pinned is not None:                  # the span as it is: elevator and throttle alone
+        if self.pinned is not None:  # the span as it is: elevator and throttle alone
             self.span.hold(self.pinned)
             self.K = lqr_gain(lin.A, lin.B, self.Q, self.R)
             self.reduced = {}
@@ -162,8 +176,10 @@ class LqrSpanInput(ControllerBase):
             Az, Bz = augment(lin.A, lin.B, lin.B_xi)
             self.K = lqr_gain(Az, Bz, self.Qz, self.Rz)
             # without elevator (column 0) or throttle (1): the gains of the other two, that input on its limit
-            self.reduced = {i: lqr_gain(Az, np.delete(Bz, i, axis=1), self.Qz, np.delete(np.delete(self.Rz, i, 0), i, 1))
-                            for i in (0, 1)}
+            self.reduced = {
+                i: lqr_gain(Az, np.delete(Bz, i, axis=1), self.Qz, np.delete(np.delete(self.Rz, i, 0), i, 1))
+                for i in (0, 1)
+            }
         self._law = AffineLaw(self.x_e, self._u0(), self.K[:, :5]) if self._compiled else None
         self.retrims += 1
         return lin.trim
@@ -182,13 +198,15 @@ class LqrSpanInput(ControllerBase):
                 e, t = self.u_e - self.K @ (np.asarray(x, dtype=float) - self.x_e)
             return actuator_command(float(e), float(t), self.pinned)
         if self._law is not None:
-            self._law._cb[6:9] = self._u0()          # the span state moved: the law's constant part with it
+            self._law._cb[6:9] = self._u0()  # the span state moved: the law's constant part with it
             e, t, v = self._law(x)
         else:
             e, t, v = self._u0() - self.K[:, :5] @ (np.asarray(x, dtype=float) - self.x_e)
         lim = self.limits
-        for i, value, lo, hi in ((0, e, -lim.elevator_rad, lim.elevator_rad),
-                                 (1, t, lim.throttle_min_pct, lim.throttle_max_pct)):
+        for i, value, lo, hi in (
+            (0, e, -lim.elevator_rad, lim.elevator_rad),
+            (1, t, lim.throttle_min_pct, lim.throttle_max_pct),
+        ):
             if not lo <= value <= hi and math.isfinite(value):
                 e, t, v = self._reduced(i, min(hi, max(lo, value)), x)
                 break
@@ -206,9 +224,14 @@ class LqrSpanInput(ControllerBase):
         return out[0], out[1], out[2]
 
     def stats(self) -> dict:
-        return {"controller": self.name, "retrims": self.retrims, "fallbacks": 0,
-                "span_rate_limited_steps": self.span.saturated_steps, "reduced_design_steps": dict(self.reduced_steps),
-                "file_trim_targets": getattr(self, "file_trim_targets", 0)}
+        return {
+            "controller": self.name,
+            "retrims": self.retrims,
+            "fallbacks": 0,
+            "span_rate_limited_steps": self.span.saturated_steps,
+            "reduced_design_steps": dict(self.reduced_steps),
+            "file_trim_targets": getattr(self, "file_trim_targets", 0),
+        }
 
 
 class LqrLearned(LqrSpanInput):
@@ -220,8 +243,17 @@ class LqrLearned(LqrSpanInput):
     name = "lqr_learned"
     uses_model = True
 
-    def __init__(self, trims: TrimSource, q: Sequence[float], r: Sequence[float], r_span: float, xi_e: float,
-                 limits: ActuatorLimits = ActuatorLimits(), rate_w: float = 20.0, span_now: float | None = None):
+    def __init__(
+        self,
+        trims: TrimSource,
+        q: Sequence[float],
+        r: Sequence[float],
+        r_span: float,
+        xi_e: float,
+        limits: ActuatorLimits = ActuatorLimits(),
+        rate_w: float = 20.0,
+        span_now: float | None = None,
+    ):
         if trims.kind != "learned":
             raise ConfigurationError("lqr_learned flies the learned model's trim: give it a learned trim source")
         super().__init__(trims, q, r, r_span, xi_e, limits, rate_w, span_now)
@@ -238,7 +270,7 @@ class LqrLearned(LqrSpanInput):
         trims = self.trims.with_model(model)
         if self.target is not None:
             xi = self.xi_e if self.target.span is None else self.target.span
-            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi)     # raises before anything changes
+            trims.get(self.target.airspeed_m_s, self.target.alt_m, xi)  # raises before anything changes
         self.trims = trims
         self.model_swaps += 1
         if self.target is not None:

@@ -26,13 +26,14 @@ lasts (N periods); then the LQR at the trim (the terminal cost's gain), projecte
 rate bounds. Each fallback is counted by kind. The first move of an accepted plan is projected onto the
 travel and rate bounds exactly (OSQP meets them to its tolerance).
 """
+
 from __future__ import annotations
 
 import logging
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -48,33 +49,33 @@ from .mpc_qp import N_U, N_X, HorizonQp, QpSolution
 
 log = logging.getLogger("autopilot.mpc")
 
-PHYSICS_STEP_S = 0.01        # the vehicle calls command() once per 10 ms physics step (the protocol's 100 Hz)
-COLD_PASSES = 3              # linearizations of a cold start: at the state, then twice along its own plan
+PHYSICS_STEP_S = 0.01  # the vehicle calls command() once per 10 ms physics step (the protocol's 100 Hz)
+COLD_PASSES = 3  # linearizations of a cold start: at the state, then twice along its own plan
 #: the soft airspeed floor sits this far below AIRSPEED_MIN: a target at AIRSPEED_MIN (accepted) is then not on
 #: it, where the kink of the penalty at the optimum made OSQP need hundreds of iterations
 FLOOR_MARGIN_M_S = 1.0
-STATS_WINDOW = 100_000       # solves the iteration and time statistics remember (hours of flight at 10 Hz)
+STATS_WINDOW = 100_000  # solves the iteration and time statistics remember (hours of flight at 10 Hz)
 
 
 @dataclass(frozen=True)
 class MpcSettings:
     """The MPC's design (MPC_* parameters, units as in :data:`autopilot.params.SPECS`)."""
 
-    q: tuple[float, ...]                 # state weights on [V, alpha, theta, q, h] (J's Q_u)
-    r: tuple[float, float]               # elevator 1/rad^2, throttle 1/%^2 (J's R_u)
-    r_span: float = 250.0                # span ratio^-2
-    horizon: int = 20                    # stages
-    dt_s: float = 0.1                    # stage length = control period, s
-    max_iter: int = 500                  # OSQP iterations per solve (lockstep's only budget)
-    budget_s: float = 0.004              # wall clock per solve, real time only
-    eps: float = 3e-3                    # OSQP's absolute and relative tolerance
+    q: tuple[float, ...]  # state weights on [V, alpha, theta, q, h] (J's Q_u)
+    r: tuple[float, float]  # elevator 1/rad^2, throttle 1/%^2 (J's R_u)
+    r_span: float = 250.0  # span ratio^-2
+    horizon: int = 20  # stages
+    dt_s: float = 0.1  # stage length = control period, s
+    max_iter: int = 500  # OSQP iterations per solve (lockstep's only budget)
+    budget_s: float = 0.004  # wall clock per solve, real time only
+    eps: float = 3e-3  # OSQP's absolute and relative tolerance
     elevator_rate_rad_s: float = 1.0
     throttle_rate_pct_s: float = 50.0
     span_rate_per_s: float = 0.25
-    alpha_max_rad: float = 0.3           # soft ceiling
-    airspeed_min_m_s: float = 30.0       # soft floor
+    alpha_max_rad: float = 0.3  # soft ceiling
+    airspeed_min_m_s: float = 30.0  # soft floor
     soft_weight: float = 1e4
-    xi_e: float = 0.2                    # the span of the trim when the target pins none
+    xi_e: float = 0.2  # the span of the trim when the target pins none
 
     def __post_init__(self) -> None:
         if len(self.q) != N_X or len(self.r) != 2 or min(self.q) < 0 or min(self.r) <= 0 or not self.r_span > 0:
@@ -84,8 +85,9 @@ class MpcSettings:
         if not (self.elevator_rate_rad_s > 0 and self.throttle_rate_pct_s > 0 and self.span_rate_per_s > 0):
             raise ConfigurationError("mpc: every actuator rate limit must be positive")
         if self.substeps < 1 or abs(self.substeps * PHYSICS_STEP_S - self.dt_s) > 1e-9:
-            raise ConfigurationError(f"mpc: the step MPC_DT must be a whole number of {PHYSICS_STEP_S} s physics "
-                                     f"steps, got {self.dt_s} s")
+            raise ConfigurationError(
+                f"mpc: the step MPC_DT must be a whole number of {PHYSICS_STEP_S} s physics steps, got {self.dt_s} s"
+            )
 
     @property
     def substeps(self) -> int:
@@ -116,8 +118,9 @@ class MpcController(ControllerBase):
     name = "mpc"
     uses_model = True
 
-    def __init__(self, trims: TrimSource, model, settings: MpcSettings,
-                 limits: Callable[[], ActuatorLimits] = ActuatorLimits):
+    def __init__(
+        self, trims: TrimSource, model, settings: MpcSettings, limits: Callable[[], ActuatorLimits] = ActuatorLimits
+    ):
         if model is None:
             raise ModelUnusableError("mpc predicts with the learned model: it needs a bundle")
         if trims.kind != "learned":
@@ -125,8 +128,9 @@ class MpcController(ControllerBase):
         self.settings = settings
         self.limits = limits
         self.Q, self.R = settings.weights
-        self.qp = HorizonQp(settings.horizon, settings.dt_s, self.Q, self.R, np.eye(N_X), settings.soft_weight,
-                            settings.eps)
+        self.qp = HorizonQp(
+            settings.horizon, settings.dt_s, self.Q, self.R, np.eye(N_X), settings.soft_weight, settings.eps
+        )
         self.realtime = False
         self.trim: TrimPoint | None = None
         self.target: FlightTarget | None = None
@@ -140,7 +144,7 @@ class MpcController(ControllerBase):
         self._prepare_s: deque[float] = deque(maxlen=STATS_WINDOW)
         self._solve_cpu_s: deque[float] = deque(maxlen=STATS_WINDOW)
         self._prepare_cpu_s: deque[float] = deque(maxlen=STATS_WINDOW)
-        self._u_prev: np.ndarray | None = None        # the last command (absolute), for the rate constraints
+        self._u_prev: np.ndarray | None = None  # the last command (absolute), for the rate constraints
         self._held: ActuatorCommand | None = None
         self._tick = 0
         self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
@@ -154,7 +158,7 @@ class MpcController(ControllerBase):
     def set_model(self, model) -> None:
         """A new learned model between two steps: its trim and dynamics, or TrimError and the old one flies."""
         trims = self.trims.with_model(model)
-        lin = self._linearization(trims, self.target) if self.target is not None else None   # raises first
+        lin = self._linearization(trims, self.target) if self.target is not None else None  # raises first
         self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self.model_swaps += 1
         if lin is not None:
@@ -189,10 +193,10 @@ class MpcController(ControllerBase):
         self._reset_plan()
 
     def _reset_plan(self) -> None:
-        self._plan: QpSolution | None = None          # the last good plan (deviations about the present trim)
-        self._plan_age = 0                             # control periods since it was solved
-        self._prepared = None                          # the next instant's warm start, its model in the QP
-        self._tick = 0                                 # the next command() solves
+        self._plan: QpSolution | None = None  # the last good plan (deviations about the present trim)
+        self._plan_age = 0  # control periods since it was solved
+        self._prepared = None  # the next instant's warm start, its model in the QP
+        self._tick = 0  # the next command() solves
 
     # --- control step -----------------------------------------------------------
     def command(self, x: Sequence[float]) -> ActuatorCommand:
@@ -231,7 +235,7 @@ class MpcController(ControllerBase):
         if not np.isfinite(u).all():
             self.fallbacks["non_finite_command"] += 1
             u = self.u_e.copy()
-        if u_prev is not None:                        # exactly within the rate band, then the travel
+        if u_prev is not None:  # exactly within the rate band, then the travel
             u = np.clip(u, u_prev - rate, u_prev + rate)
         return np.clip(u, lo, hi)
 
@@ -240,7 +244,7 @@ class MpcController(ControllerBase):
         good plan: the feedback phase on the model prepared along it (:meth:`_prepare`, normally done by
         :meth:`refresh` a step earlier); without one: a cold start of ``COLD_PASSES`` linearizations."""
         s, N = self.settings, self.settings.horizon
-        t0, c0 = time.perf_counter(), time.thread_time()   # statistics only: never decide anything in lockstep
+        t0, c0 = time.perf_counter(), time.thread_time()  # statistics only: never decide anything in lockstep
         deadline = s.budget_s if self.realtime else None
         dx0 = x - self.x_e
         du_prev = None if u_prev is None else u_prev - self.u_e
@@ -251,17 +255,26 @@ class MpcController(ControllerBase):
                 warm = self._prepared if self._prepared is not None else self._prepare()
                 self._prepared = None
                 passes = 1
-            else:                                      # cold: along the LQR's flight from here
+            else:  # cold: along the LQR's flight from here
                 X, U = self._lqr_rollout(dx0, lo - self.u_e, hi - self.u_e, rate, du_prev)
                 warm, passes = self.qp.pack(X, U), COLD_PASSES
                 self.cold_starts += 1
                 self.qp.set_model(*self._model_along(X[:N], U))
             for i in range(passes):
-                if i:                                  # again along the plan just found
+                if i:  # again along the plan just found
                     self.qp.set_model(*self._model_along(np.vstack([dx0, sol.X[1:N]]), sol.U))
                     warm = (sol.z, sol.y)
-                sol = self.qp.solve(dx0, lo - self.u_e, hi - self.u_e, rate, du_prev, *soft, warm,
-                                    max_iter=s.max_iter, time_limit_s=deadline)
+                sol = self.qp.solve(
+                    dx0,
+                    lo - self.u_e,
+                    hi - self.u_e,
+                    rate,
+                    du_prev,
+                    *soft,
+                    warm,
+                    max_iter=s.max_iter,
+                    time_limit_s=deadline,
+                )
                 self._iterations.append(sol.iterations)
                 if not sol.solved:
                     break
@@ -298,7 +311,7 @@ class MpcController(ControllerBase):
         try:
             self._prepared = self._prepare()
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-            self._failed(exc)                          # the control instant prepares again, or falls back
+            self._failed(exc)  # the control instant prepares again, or falls back
         self._prepare_s.append(time.perf_counter() - t0)
         self._prepare_cpu_s.append(time.thread_time() - c0)
 
@@ -328,7 +341,7 @@ class MpcController(ControllerBase):
     def _model_along(self, Xn: np.ndarray, Un: np.ndarray):
         """Phi, GB, d of the held steps about the nominal points (deviations Xn (N, 5), Un (N, 3)):
         dx_(k+1) = Phi dx + GB du + d."""
-        with np.errstate(all="ignore"):              # a state the model has no numbers for: checked below
+        with np.errstate(all="ignore"):  # a state the model has no numbers for: checked below
             out = self.dynamics.along(Xn + self.x_e, Un + self.u_e, self.x_e, self.u_e, self.settings.dt_s)
         if not all(np.isfinite(v).all() for v in out):
             raise FloatingPointError("the learned model is not finite along the horizon")
@@ -336,7 +349,7 @@ class MpcController(ControllerBase):
 
     # --- checks and statistics -------------------------------------------------------
     def solve_check(self, x: Sequence[float]) -> str:
-        """"" if a cold solve at x reaches a plan within the budgets, else why (the flight's plan is kept; the
+        """ "" if a cold solve at x reaches a plan within the budgets, else why (the flight's plan is kept; the
         next instant prepares its model again)."""
         saved = (self._plan, self._plan_age, self._tick)
         self._plan = self._prepared = None
@@ -350,15 +363,30 @@ class MpcController(ControllerBase):
     def stats(self) -> dict:
         it = np.array(self._iterations) if self._iterations else None
         timing = {}
-        for key, values in (("solve_time", self._solve_s), ("solve_cpu", self._solve_cpu_s),
-                            ("prepare_time", self._prepare_s), ("prepare_cpu", self._prepare_cpu_s)):
+        for key, values in (
+            ("solve_time", self._solve_s),
+            ("solve_cpu", self._solve_cpu_s),
+            ("prepare_time", self._prepare_s),
+            ("prepare_cpu", self._prepare_cpu_s),
+        ):
             v = np.array(values) if values else None
             timing[f"{key}_median_s"] = None if v is None else float(np.median(v))
             timing[f"{key}_p99_s"] = None if v is None else float(np.percentile(v, 99))
-        return {"controller": self.name, "retrims": self.retrims, "model_swaps": self.model_swaps,
-                "fallbacks": sum(self.fallbacks.values()), "fallback_kinds": dict(self.fallbacks),
-                "failures": dict(self.failures), "solves": self.solves, "cold_starts": self.cold_starts,
-                "iterations": {"median": None if it is None else float(np.median(it)),
-                               "max": None if it is None else int(it.max())},
-                "solver": timing, "compiled": self.dynamics.compiled,
-                "horizon": self.settings.horizon, "dt_s": self.settings.dt_s}
+        return {
+            "controller": self.name,
+            "retrims": self.retrims,
+            "model_swaps": self.model_swaps,
+            "fallbacks": sum(self.fallbacks.values()),
+            "fallback_kinds": dict(self.fallbacks),
+            "failures": dict(self.failures),
+            "solves": self.solves,
+            "cold_starts": self.cold_starts,
+            "iterations": {
+                "median": None if it is None else float(np.median(it)),
+                "max": None if it is None else int(it.max()),
+            },
+            "solver": timing,
+            "compiled": self.dynamics.compiled,
+            "horizon": self.settings.horizon,
+            "dt_s": self.settings.dt_s,
+        }

@@ -11,6 +11,7 @@ affine term d. numpy's path costs a few dozen calls of ~5-20 us each; this is on
 The same numbers to rounding, not bit for bit (BLAS sums in another order, tanh by :mod:`morph_core.kernels.
 fastmath` within 2 ulp): ``tests/test_mpc.py`` holds the tolerance. A flight on either path repeats exactly.
 """
+
 from __future__ import annotations
 
 import math
@@ -23,16 +24,50 @@ from morph_core.kernels.fastmath import tanh_inplace
 N = 5
 NU = 3
 #: the airframe's constants of g(x), in this order
-G_FIELDS = ("rho0", "hs_km", "nexp", "ac", "t0", "lapse", "area", "mass", "thr", "c_iy",
-            "cl0", "clh", "clm", "cm0", "cmh", "cmm")
+G_FIELDS = (
+    "rho0",
+    "hs_km",
+    "nexp",
+    "ac",
+    "t0",
+    "lapse",
+    "area",
+    "mass",
+    "thr",
+    "c_iy",
+    "cl0",
+    "clh",
+    "clm",
+    "cm0",
+    "cmh",
+    "cmm",
+)
 
 
 def g_constants(af) -> np.ndarray:
     """The airframe numbers :func:`morph_core.longitudinal.control_matrix` uses, in :data:`G_FIELDS` order."""
     cl, cm = af.aero["CLde"], af.aero["CMde"]
-    return np.array([af.rho0_kg_m3, af.h_scale_km, af.rho_exponent, af.a_coeff, af.T0_K, af.lapse_K_km,
-                     af.wing_area_m2, af.mass_kg, af.thrust_per_pct_N, af.chord_m / af.Iy_kg_m2,
-                     cl.const, cl.h_km, cl.mach, cm.const, cm.h_km, cm.mach], dtype=np.float64)
+    return np.array(
+        [
+            af.rho0_kg_m3,
+            af.h_scale_km,
+            af.rho_exponent,
+            af.a_coeff,
+            af.T0_K,
+            af.lapse_K_km,
+            af.wing_area_m2,
+            af.mass_kg,
+            af.thrust_per_pct_N,
+            af.chord_m / af.Iy_kg_m2,
+            cl.const,
+            cl.h_km,
+            cl.mach,
+            cm.const,
+            cm.h_km,
+            cm.mach,
+        ],
+        dtype=np.float64,
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -70,8 +105,32 @@ def _matmul(P, Q, out):
 
 
 @njit(cache=True, error_model="numpy")
-def horizon(WT, Wf, bias, x_mean, x_std, ys, rows, kin_theta, kin_h, affine, xs, a_k, a0, a1, g,
-            X, U, x_e, u_e, dt, terms, Phi, GB, d):
+def horizon(
+    WT,
+    Wf,
+    bias,
+    x_mean,
+    x_std,
+    ys,
+    rows,
+    kin_theta,
+    kin_h,
+    affine,
+    xs,
+    a_k,
+    a0,
+    a1,
+    g,
+    X,
+    U,
+    x_e,
+    u_e,
+    dt,
+    terms,
+    Phi,
+    GB,
+    d,
+):
     """Phi (M, 5, 5), GB (M, 5, 3), d (M, 5) of the held steps about the points X (M, 5), U (M, 3) (absolute);
     d in deviations from (x_e, u_e). ``WT``/``Wf``: each layer's weights in x out and out x in, ``bias``."""
     M = X.shape[0]
@@ -147,7 +206,7 @@ def horizon(WT, Wf, bias, x_mean, x_std, ys, rows, kin_theta, kin_h, affine, xs,
             A[m, 4, 2] = V * cg
         h_km = h / 1000.0
         base = 1.0 - h_km / hs_km
-        rho = rho0 * base ** nexp
+        rho = rho0 * base**nexp
         tk = t0 - lapse * h_km
         sound = ac * math.sqrt(tk)
         mach = V / sound
@@ -190,7 +249,7 @@ def horizon(WT, Wf, bias, x_mean, x_std, ys, rows, kin_theta, kin_h, affine, xs,
         sq = 0
         if norm > 0.5:
             sq = int(math.ceil(math.log2(norm / 0.5)))
-        tau = dt / 2.0 ** sq
+        tau = dt / 2.0**sq
         fact = 1.0
         for k in range(2, terms + 1):
             fact *= k

@@ -25,6 +25,7 @@ the augmented matrix). Everything is batched: the
 cost of a horizon is a few dozen numpy calls whatever its length (numpy's per-call overhead, not the
 arithmetic, is what a 5-state model costs).
 """
+
 from __future__ import annotations
 
 import math
@@ -35,9 +36,9 @@ from morph_core import kernels
 from morph_core.airframe import Airframe
 from morph_core.longitudinal import N_STATE, control_matrix
 
-N_U = 3                      # [elevator rad, throttle %, span ratio]
-ZOH_TERMS = 10               # series terms of Gamma (module docstring)
-_G_STATES = (0, 1, 4)        # the states g(x) depends on: V, alpha, h
+N_U = 3  # [elevator rad, throttle %, span ratio]
+ZOH_TERMS = 10  # series terms of Gamma (module docstring)
+_G_STATES = (0, 1, 4)  # the states g(x) depends on: V, alpha, h
 _COMPLEX_STEP = 1e-30
 
 
@@ -72,26 +73,57 @@ class LearnedDynamics:
         if kernels.enabled():
             self._kernel = self._kernel_args()
             from .mpc_kernel import horizon
-            self._loading = kernels.Preload((horizon, self._kernel_call(
-                np.array([model.x_mean]), np.array([[0.0, 50.0, 0.2]]), model.x_mean, np.zeros(3), 0.1)[0]))
+
+            self._loading = kernels.Preload(
+                (
+                    horizon,
+                    self._kernel_call(
+                        np.array([model.x_mean]), np.array([[0.0, 50.0, 0.2]]), model.x_mean, np.zeros(3), 0.1
+                    )[0],
+                )
+            )
 
     def _kernel_args(self) -> tuple:
         from .mpc_kernel import g_constants
+
         m = self.model
-        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)          # noqa: E731
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
         WT = tuple(f64(w.T) for w, _ in self._layers)
         Wf = tuple(f64(w) for w, _ in self._layers)
         bias = tuple(f64(b) for _, b in self._layers)
-        return (WT, Wf, bias, f64(m.x_mean), f64(m.x_std), f64(m.y_scale), self._rows.astype(np.int64),
-                2 in self._kinematic, 4 in self._kinematic, m.span_map == "affine", f64(m._xs), f64(m._as),
-                f64(m.a0), f64(m.a1), g_constants(self.airframe))
+        return (
+            WT,
+            Wf,
+            bias,
+            f64(m.x_mean),
+            f64(m.x_std),
+            f64(m.y_scale),
+            self._rows.astype(np.int64),
+            2 in self._kinematic,
+            4 in self._kinematic,
+            m.span_map == "affine",
+            f64(m._xs),
+            f64(m._as),
+            f64(m.a0),
+            f64(m.a1),
+            g_constants(self.airframe),
+        )
 
     def _kernel_call(self, X, U, x_e, u_e, dt_s):
         M = len(X)
         Phi, GB, d = np.empty((M, N_STATE, N_STATE)), np.empty((M, N_STATE, N_U)), np.empty((M, N_STATE))
-        args = (*self._kernel, np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(U, dtype=np.float64),
-                np.asarray(x_e, dtype=np.float64), np.asarray(u_e, dtype=np.float64), float(dt_s), ZOH_TERMS,
-                Phi, GB, d)
+        args = (
+            *self._kernel,
+            np.ascontiguousarray(X, dtype=np.float64),
+            np.ascontiguousarray(U, dtype=np.float64),
+            np.asarray(x_e, dtype=np.float64),
+            np.asarray(u_e, dtype=np.float64),
+            float(dt_s),
+            ZOH_TERMS,
+            Phi,
+            GB,
+            d,
+        )
         return args, (Phi, GB, d)
 
     @property
@@ -103,6 +135,7 @@ class LearnedDynamics:
         x_(k+1) - x_e = Phi (x - x_e) + GB (u - u_e) + d near the k-th point (module docstring)."""
         if self._kernel is not None:
             from .mpc_kernel import horizon
+
             if self._loading is not None:
                 self._loading.wait()
                 self._loading = None
@@ -113,8 +146,7 @@ class LearnedDynamics:
         F, A, B = self.evaluate(X, U)
         Phi, Gamma, GB = zoh(A, B, dt_s)
         Xd, Ud = X - x_e, U - u_e
-        d = Xd + np.einsum("mij,mj->mi", Gamma, F) - np.einsum("mij,mj->mi", Phi, Xd) \
-            - np.einsum("mij,mj->mi", GB, Ud)
+        d = Xd + np.einsum("mij,mj->mi", Gamma, F) - np.einsum("mij,mj->mi", Phi, Xd) - np.einsum("mij,mj->mi", GB, Ud)
         return Phi, GB, d
 
     def evaluate(self, X, U) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -131,8 +163,8 @@ class LearnedDynamics:
             z = np.tanh(z @ w.T + b)
             hidden.append(z)
         w_last, b_last = self._layers[-1]
-        phi = z @ w_last.T + b_last                                         # (M, p)
-        W = m.W_of(m.a_at(xi)) * m.y_scale[None, :, None]                   # (M, n_r, p): row i = s_i w_i(xi_k)
+        phi = z @ w_last.T + b_last  # (M, p)
+        W = m.W_of(m.a_at(xi)) * m.y_scale[None, :, None]  # (M, n_r, p): row i = s_i w_i(xi_k)
         W_xi = m.W_of(m.a_slope(xi)) * m.y_scale[None, :, None]
         F = np.zeros((M, N_STATE))
         A = np.zeros((M, N_STATE, N_STATE))
@@ -140,8 +172,8 @@ class LearnedDynamics:
         F[:, self._rows] = np.einsum("mk,mik->mi", phi, W)
         B[:, self._rows, 2] = np.einsum("mk,mik->mi", phi, W_xi)
         n_r = len(self._rows)
-        grad = (W.reshape(M * n_r, -1) @ w_last).reshape(M, n_r, -1)        # (M, n_r, last hidden)
-        for (w, _), h in zip(self._layers[-2::-1], hidden[::-1]):       # one GEMM per layer for all points
+        grad = (W.reshape(M * n_r, -1) @ w_last).reshape(M, n_r, -1)  # (M, n_r, last hidden)
+        for (w, _), h in zip(self._layers[-2::-1], hidden[::-1]):  # one GEMM per layer for all points
             grad = ((grad * (1.0 - h * h)[:, None, :]).reshape(M * n_r, -1) @ w).reshape(M, n_r, -1)
         A[:, self._rows, :] = grad / m.x_std
         V, alpha, theta, q = X[:, 0], X[:, 1], X[:, 2], X[:, 3]
@@ -157,7 +189,7 @@ class LearnedDynamics:
         # (the real part of each copy is g(x) itself, exactly)
         Xc = np.tile(X.astype(complex), (len(_G_STATES), 1))
         for c, j in enumerate(_G_STATES):
-            Xc[c * M:(c + 1) * M, j] += 1j * _COMPLEX_STEP
+            Xc[c * M : (c + 1) * M, j] += 1j * _COMPLEX_STEP
         Gc = input_matrix(self.airframe, Xc)
         G = Gc[:M].real
         F += np.einsum("mij,mj->mi", G, U[:, :2])
@@ -175,7 +207,7 @@ def zoh(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarr
     n = A.shape[-1]
     norm = float(np.max(np.sum(np.abs(A), axis=-2))) * dt_s if A.size else 0.0
     squarings = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
-    tau = dt_s / 2.0 ** squarings
+    tau = dt_s / 2.0**squarings
     Atau = A * tau
     eye = np.broadcast_to(np.eye(n), A.shape)
     S = eye / math.factorial(ZOH_TERMS)

@@ -25,6 +25,7 @@ every ``adaptive_rho_interval`` iterations; mode 2 would time it by the setup's 
 ``max_iter``, and a ``time_limit`` only in real time. No polishing (its cost is a second factorization;
 the plan's first move is projected onto the travel and rate bounds exactly by the controller).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,17 +34,17 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-N_X, N_U, N_S = 5, 3, 2          # states, inputs, soft constraints per stage (airspeed floor, alpha ceiling)
-V_ROW, ALPHA_ROW = 0, 1          # their state rows
+N_X, N_U, N_S = 5, 3, 2  # states, inputs, soft constraints per stage (airspeed floor, alpha ceiling)
+V_ROW, ALPHA_ROW = 0, 1  # their state rows
 #: the unit OSQP sees each quantity in (variables and constraint rows are scaled by it): 1 m/s, 0.01 rad,
 #: 0.01 rad, 0.01 rad/s, 1 m; 0.01 rad of elevator, 1 % of throttle, 0.01 of span. Without it a cold solve took
 #: ~400 ADMM iterations instead of ~100, and OSQP's tolerance, absolute in these units, would let the plan's
 #: span leave its travel by a few hundredths.
 X_UNIT = (1.0, 0.01, 0.01, 0.01, 1.0)
 U_UNIT = (0.01, 1.0, 0.01)
-INFINITY = 1e30                  # OSQP's infinity
-NO_TIME_LIMIT = 1e10             # OSQP's default: no wall-clock limit (lockstep)
-ADAPTIVE_RHO_ITERATIONS = 1      # OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS
+INFINITY = 1e30  # OSQP's infinity
+NO_TIME_LIMIT = 1e10  # OSQP's default: no wall-clock limit (lockstep)
+ADAPTIVE_RHO_ITERATIONS = 1  # OSQP_ADAPTIVE_RHO_UPDATE_ITERATIONS
 SOLVED = "solved"
 
 
@@ -130,26 +131,26 @@ class HorizonQp:
     as OSQP has it (for its KKT conditions)."""
 
     def __init__(self, N: int, dt_s: float, Q, R, P_f, soft_weight: float, eps: float):
-        import osqp                              # imported here: the controller interface stays cheap to import
+        import osqp  # imported here: the controller interface stays cheap to import
 
         if N < 1 or not dt_s > 0:
             raise ValueError(f"horizon needs N >= 1 stages of dt > 0, got N = {N}, dt = {dt_s}")
         self.N, self.dt_s = N, dt_s
         nx, nu = (N + 1) * N_X, N * N_U
         self.n = nx + nu + N * N_S
-        self.ix, self.iu, self.isl = 0, nx, nx + nu          # variable offsets
+        self.ix, self.iu, self.isl = 0, nx, nx + nu  # variable offsets
         self.xu, self.uu = np.array(X_UNIT), np.array(U_UNIT)
         # --- cost (scaled: Q u_x^2, R u_u^2; a slack's unit is its state's, so its penalty is w dt (s + s^2))
         Pp = _Pattern((self.n, self.n))
         for k in range(1, N):
-            Pp.diagonal(k * N_X, k * N_X, np.asarray(Q, dtype=float) * dt_s * self.xu ** 2)
-        pf = Pp.upper(N * N_X, N * N_X, N_X)                   # values set by set_terminal
-        Pp.diagonal(self.iu, self.iu, np.tile(np.asarray(R, dtype=float) * dt_s * self.uu ** 2, N))
+            Pp.diagonal(k * N_X, k * N_X, np.asarray(Q, dtype=float) * dt_s * self.xu**2)
+        pf = Pp.upper(N * N_X, N * N_X, N_X)  # values set by set_terminal
+        Pp.diagonal(self.iu, self.iu, np.tile(np.asarray(R, dtype=float) * dt_s * self.uu**2, N))
         Pp.diagonal(self.isl, self.isl, np.full(N * N_S, 2.0 * dt_s * soft_weight))
         self.P, p_pos = Pp.build()
         self._pf_pos = p_pos[pf]
         self.q = np.zeros(self.n)
-        self.q[self.isl:] = dt_s * soft_weight
+        self.q[self.isl :] = dt_s * soft_weight
         # --- constraints
         self.r_init, self.r_dyn = 0, N_X
         self.r_u = self.r_dyn + N * N_X
@@ -183,12 +184,27 @@ class HorizonQp:
         self._gb_scale = (self.uu[None, :] / self.xu[:, None]).ravel()
         self.l = np.full(self.m, -INFINITY)
         self.u = np.full(self.m, INFINITY)
-        self.l[self.r_s:] = 0.0
+        self.l[self.r_s :] = 0.0
         self._budget = (None, None)
         self._solver = osqp.OSQP()
-        self._solver.setup(self.P, self.q, self.A, self.l, self.u, verbose=False, eps_abs=eps, eps_rel=eps,
-                           max_iter=100, polishing=False, warm_starting=True, adaptive_rho=ADAPTIVE_RHO_ITERATIONS,
-                           adaptive_rho_interval=25, check_termination=5, time_limit=NO_TIME_LIMIT, scaling=10)
+        self._solver.setup(
+            self.P,
+            self.q,
+            self.A,
+            self.l,
+            self.u,
+            verbose=False,
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=100,
+            polishing=False,
+            warm_starting=True,
+            adaptive_rho=ADAPTIVE_RHO_ITERATIONS,
+            adaptive_rho_interval=25,
+            check_termination=5,
+            time_limit=NO_TIME_LIMIT,
+            scaling=10,
+        )
         self.set_terminal(P_f)
 
     def set_terminal(self, P_f) -> None:
@@ -203,13 +219,26 @@ class HorizonQp:
         """The model along the horizon (Phi (N, 5, 5), GB (N, 5, 3), d (N, 5), physical deviations): written
         into the constraint matrix (OSQP refactors its KKT matrix) and the dynamics rows' bounds."""
         N, xu = self.N, self.xu
-        self.A.data[self._dyn_pos] = np.concatenate([Phi.reshape(N, -1) * self._phi_scale,
-                                                     GB.reshape(N, -1) * self._gb_scale], axis=1).ravel()
-        self.l[self.r_dyn:self.r_u] = self.u[self.r_dyn:self.r_u] = (-np.asarray(d) / xu).ravel()
+        self.A.data[self._dyn_pos] = np.concatenate(
+            [Phi.reshape(N, -1) * self._phi_scale, GB.reshape(N, -1) * self._gb_scale], axis=1
+        ).ravel()
+        self.l[self.r_dyn : self.r_u] = self.u[self.r_dyn : self.r_u] = (-np.asarray(d) / xu).ravel()
         self._solver.update(Ax=self.A.data)
 
-    def solve(self, x0, lo, hi, rate, u_prev, v_floor: float, alpha_ceiling: float, warm=None, *,
-              max_iter: int, time_limit_s: float | None = None) -> QpSolution:
+    def solve(
+        self,
+        x0,
+        lo,
+        hi,
+        rate,
+        u_prev,
+        v_floor: float,
+        alpha_ceiling: float,
+        warm=None,
+        *,
+        max_iter: int,
+        time_limit_s: float | None = None,
+    ) -> QpSolution:
         """Solve, on the model of the last :meth:`set_model`, for deviation state ``x0`` (5,), travel
         ``lo``/``hi`` (3,), ``rate`` (3,) per stage (units per dt), the last command ``u_prev`` (3,) or None,
         the soft bounds (deviations; +-inf: off) and ``warm`` (the ``z``, ``y`` of a solution, e.g.
@@ -218,14 +247,14 @@ class HorizonQp:
         l, u = self.l, self.u
         l[:N_X] = u[:N_X] = x0 / xu
         lo_k, hi_k = np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
-        if u_prev is not None:               # the first move: travel and rate at once (the travel wins)
+        if u_prev is not None:  # the first move: travel and rate at once (the travel wins)
             lo_k[0] = np.minimum(np.maximum(lo, u_prev - rate), hi)
             hi_k[0] = np.maximum(np.minimum(hi, u_prev + rate), lo)
-        l[self.r_u:self.r_du], u[self.r_u:self.r_du] = (lo_k / uu).ravel(), (hi_k / uu).ravel()
-        l[self.r_du:self.r_soft] = np.tile(-rate / uu, N - 1)
-        u[self.r_du:self.r_soft] = np.tile(rate / uu, N - 1)
-        l[self.r_soft:self.r_s:2] = max(v_floor / xu[V_ROW], -INFINITY)
-        u[self.r_soft + 1:self.r_s:2] = min(alpha_ceiling / xu[ALPHA_ROW], INFINITY)
+        l[self.r_u : self.r_du], u[self.r_u : self.r_du] = (lo_k / uu).ravel(), (hi_k / uu).ravel()
+        l[self.r_du : self.r_soft] = np.tile(-rate / uu, N - 1)
+        u[self.r_du : self.r_soft] = np.tile(rate / uu, N - 1)
+        l[self.r_soft : self.r_s : 2] = max(v_floor / xu[V_ROW], -INFINITY)
+        u[self.r_soft + 1 : self.r_s : 2] = min(alpha_ceiling / xu[ALPHA_ROW], INFINITY)
         s = self._solver
         s.update(l=l, u=u)
         budget = (int(max_iter), NO_TIME_LIMIT if time_limit_s is None else float(time_limit_s))
@@ -239,10 +268,18 @@ class HorizonQp:
         r = s.solve(raise_error=False)
         z = np.array(r.x, dtype=float) if r.x is not None else np.full(self.n, math.nan)
         y = np.array(r.y, dtype=float) if r.y is not None else np.full(self.m, math.nan)
-        return QpSolution(r.info.status, int(r.info.iter), z[:self.iu].reshape(N + 1, N_X) * xu,
-                          z[self.iu:self.isl].reshape(N, N_U) * uu,
-                          z[self.isl:].reshape(N, N_S) * np.array([xu[V_ROW], xu[ALPHA_ROW]]), z, y,
-                          float(r.info.prim_res), float(r.info.dual_res), float(r.info.obj_val))
+        return QpSolution(
+            r.info.status,
+            int(r.info.iter),
+            z[: self.iu].reshape(N + 1, N_X) * xu,
+            z[self.iu : self.isl].reshape(N, N_U) * uu,
+            z[self.isl :].reshape(N, N_S) * np.array([xu[V_ROW], xu[ALPHA_ROW]]),
+            z,
+            y,
+            float(r.info.prim_res),
+            float(r.info.dual_res),
+            float(r.info.obj_val),
+        )
 
     def data(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
         """(P (full, symmetric), q, A, l, u) of the last solve as OSQP has it (its units; its z and y satisfy
@@ -255,10 +292,10 @@ class HorizonQp:
         no soft constraint violated: the slacks 0 and their bounds' multipliers -q, what they are at the
         optimum then (so a plan that is optimal is recognized at the first check). A cold start's warm start."""
         z = np.zeros(self.n)
-        z[:self.iu] = (np.asarray(X, dtype=float) / self.xu).ravel()
-        z[self.iu:self.isl] = (np.asarray(U, dtype=float) / self.uu).ravel()
+        z[: self.iu] = (np.asarray(X, dtype=float) / self.xu).ravel()
+        z[self.iu : self.isl] = (np.asarray(U, dtype=float) / self.uu).ravel()
         y = np.zeros(self.m)
-        y[self.r_s:] = -self.q[self.isl:]
+        y[self.r_s :] = -self.q[self.isl :]
         return z, y
 
     def shifted(self, sol: QpSolution, stages: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -267,9 +304,9 @@ class HorizonQp:
         N = self.N
 
         def shift(v, start, count, width):
-            b = v[start:start + count * width].reshape(count, width)
+            b = v[start : start + count * width].reshape(count, width)
             k = min(stages, count - 1)
-            v[start:start + count * width] = np.vstack([b[k:], np.repeat(b[-1:], k, axis=0)]).ravel()
+            v[start : start + count * width] = np.vstack([b[k:], np.repeat(b[-1:], k, axis=0)]).ravel()
 
         z, y = sol.z.copy(), sol.y.copy()
         shift(z, self.ix, N + 1, N_X)

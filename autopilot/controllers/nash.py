@@ -45,6 +45,7 @@ on stacked (2, n, n) arrays (one call for both players) and calls LAPACK's
 dgesv/dgeev directly (3-6 us instead of 10-20 us through numpy.linalg).
 Run the control process with one BLAS thread (DESIGN section 6).
 """
+
 from __future__ import annotations
 
 import math
@@ -89,6 +90,7 @@ class NashSolveError(MorphError):
 
 # --------------------------------------------------------------------------- symmetric unknowns
 
+
 @dataclass(frozen=True, eq=False)
 class _SymMaps:
     """Index maps between a symmetric n x n matrix and its m = n(n+1)/2 upper-triangle unknowns.
@@ -101,10 +103,10 @@ class _SymMaps:
 
     n: int
     m: int
-    vech_idx: np.ndarray       # (m,) flat indices of the upper triangle, row by row
-    full_idx: np.ndarray       # (n, n) index into the unknowns of each entry
-    neg_lyap_map: np.ndarray   # (m*m, n*n)
-    frob_weights: np.ndarray   # (m,)
+    vech_idx: np.ndarray  # (m,) flat indices of the upper triangle, row by row
+    full_idx: np.ndarray  # (n, n) index into the unknowns of each entry
+    neg_lyap_map: np.ndarray  # (m*m, n*n)
+    frob_weights: np.ndarray  # (m,)
 
 
 @lru_cache(maxsize=16)
@@ -123,8 +125,7 @@ def _sym_maps(n: int) -> _SymMaps:
                     G[r, c, p, k] -= 1.0
                 if p == k:
                     G[r, c, q, h] -= 1.0
-    maps = _SymMaps(n, m, iu * n + ju, full_idx, G.reshape(m * m, n * n),
-                    np.where(iu == ju, 1.0, 2.0))
+    maps = _SymMaps(n, m, iu * n + ju, full_idx, G.reshape(m * m, n * n), np.where(iu == ju, 1.0, 2.0))
     for a in (maps.vech_idx, maps.full_idx, maps.neg_lyap_map, maps.frob_weights):
         a.setflags(write=False)
     return maps
@@ -155,8 +156,10 @@ def _solve(M: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """LAPACK dgesv: one LU of M for all columns of rhs."""
     x, info = _dgesv(M, rhs)[2:]
     if info != 0:
-        raise NashSolveError(f"singular linear system (dgesv info {info}): A_c has eigenvalues "
-                             "summing to zero, so the Lyapunov equation has no unique solution")
+        raise NashSolveError(
+            f"singular linear system (dgesv info {info}): A_c has eigenvalues "
+            "summing to zero, so the Lyapunov equation has no unique solution"
+        )
     return x
 
 
@@ -181,14 +184,14 @@ def lyapunov_sym(Ac: np.ndarray, Y) -> np.ndarray:
     Y = np.asarray(Y, dtype=float)
     n = Ac.shape[0] if Ac.ndim == 2 else 0
     if n == 0 or Ac.shape != (n, n) or Y.ndim not in (2, 3) or Y.shape[-2:] != (n, n):
-        raise NashInputError(f"lyapunov_sym: Ac must be n x n and Y n x n or k x n x n, got "
-                             f"{Ac.shape} and {Y.shape}")
+        raise NashInputError(f"lyapunov_sym: Ac must be n x n and Y n x n or k x n x n, got {Ac.shape} and {Y.shape}")
     maps = _sym_maps(n)
     P = _unvech(maps, _solve(_neg_lyap_matrix(maps, Ac), _vech(maps, Y.reshape(-1, n, n))))
     return P[0] if Y.ndim == 2 else P
 
 
 # --------------------------------------------------------------------------- the problem
+
 
 def _as_matrix(name: str, X, shape: tuple[int, int]) -> np.ndarray:
     X = np.asarray(X, dtype=float)
@@ -216,8 +219,10 @@ def _as_weight(name: str, R, m: int) -> tuple[np.ndarray, np.ndarray | None]:
 def _check_symmetric(name: str, X: np.ndarray) -> None:
     scale = np.abs(X).max()
     if np.abs(X - X.T).max() > SYM_RTOL * scale:
-        raise NashInputError(f"{name} is not symmetric (max |{name} - {name}^T| = "
-                             f"{np.abs(X - X.T).max():.3g}, max |{name}| = {scale:.3g})")
+        raise NashInputError(
+            f"{name} is not symmetric (max |{name} - {name}^T| = "
+            f"{np.abs(X - X.T).max():.3g}, max |{name}| = {scale:.3g})"
+        )
 
 
 def _check_psd(name: str, Q: np.ndarray, diag: np.ndarray | None) -> None:
@@ -275,14 +280,14 @@ class GameProblem:
     Ru: np.ndarray
     Ra: np.ndarray
     check: InitVar[bool] = True
-    Rau: np.ndarray | None = None                        # m_u x m_u: the morphing player's own weight on u
-    S: np.ndarray = field(init=False, repr=False)       # (2, n, n): S_u, S_a
+    Rau: np.ndarray | None = None  # m_u x m_u: the morphing player's own weight on u
+    S: np.ndarray = field(init=False, repr=False)  # (2, n, n): S_u, S_a
     S_cross: np.ndarray = field(init=False, repr=False)  # (2, n, n): S_a, S_u (Newton's coupling)
-    Q: np.ndarray = field(init=False, repr=False)       # (2, n, n): Q_u, Q_a
+    Q: np.ndarray = field(init=False, repr=False)  # (2, n, n): Q_u, Q_a
     gain_u: np.ndarray = field(init=False, repr=False)  # R_u^-1 B_u^T, m_u x n
     gain_a: np.ndarray = field(init=False, repr=False)  # R_a^-1 B_a^T, m_a x n
     S_own: np.ndarray | None = field(init=False, repr=False)  # gain_u^T R_au gain_u (None without Rau)
-    _diag: tuple = field(init=False, repr=False)         # diagonals of R_u, R_a (None: full)
+    _diag: tuple = field(init=False, repr=False)  # diagonals of R_u, R_a (None: full)
 
     def __post_init__(self, check: bool) -> None:
         A = np.asarray(self.A, dtype=float)
@@ -307,8 +312,15 @@ class GameProblem:
                 raise NashInputError("Rau has non-finite entries (NaN or inf)")
             _check_symmetric("Rau", Rau)
             _check_psd("Rau", Rau, _diagonal_or_none(Rau))
-        for name, value in (("Qu", Qu), ("Qa", Qa), ("Ru", Ru), ("Ra", Ra), ("Q", np.stack((Qu, Qa))),
-                            ("_diag", (du, da)), ("Rau", Rau)):
+        for name, value in (
+            ("Qu", Qu),
+            ("Qa", Qa),
+            ("Ru", Ru),
+            ("Ra", Ra),
+            ("Q", np.stack((Qu, Qa))),
+            ("_diag", (du, da)),
+            ("Rau", Rau),
+        ):
             object.__setattr__(self, name, value)
         self._set_dynamics(A, Bu, Ba)
 
@@ -319,17 +331,27 @@ class GameProblem:
         S = np.stack((Bu @ gain_u, Ba @ gain_a))
         S = 0.5 * (S + S.transpose(0, 2, 1))
         S_own = None if self.Rau is None else gain_u.T @ self.Rau @ gain_u
-        for name, value in (("A", A), ("Bu", Bu), ("Ba", Ba), ("S", S), ("S_cross", S[::-1].copy()),
-                            ("gain_u", gain_u), ("gain_a", gain_a), ("S_own", S_own)):
+        for name, value in (
+            ("A", A),
+            ("Bu", Bu),
+            ("Ba", Ba),
+            ("S", S),
+            ("S_cross", S[::-1].copy()),
+            ("gain_u", gain_u),
+            ("gain_a", gain_a),
+            ("S_own", S_own),
+        ):
             object.__setattr__(self, name, value)
 
-    def with_dynamics(self, A: np.ndarray, Bu: np.ndarray, Ba: np.ndarray) -> "GameProblem":
+    def with_dynamics(self, A: np.ndarray, Bu: np.ndarray, Ba: np.ndarray) -> GameProblem:
         """The same weights (already converted and checked) with new A, B_u, B_a of the same
         shapes: what a control step needs, without re-reading four constant matrices."""
         A, Bu, Ba = (np.asarray(M, dtype=float) for M in (A, Bu, Ba))
         if A.shape != self.A.shape or Bu.shape != self.Bu.shape or Ba.shape != self.Ba.shape:
-            raise NashInputError(f"with_dynamics needs shapes {self.A.shape}, {self.Bu.shape}, {self.Ba.shape}, "
-                                 f"got {A.shape}, {Bu.shape}, {Ba.shape}")
+            raise NashInputError(
+                f"with_dynamics needs shapes {self.A.shape}, {self.Bu.shape}, {self.Ba.shape}, "
+                f"got {A.shape}, {Bu.shape}, {Ba.shape}"
+            )
         new = object.__new__(GameProblem)
         for name in ("Qu", "Qa", "Ru", "Ra", "Q", "_diag", "Rau"):
             object.__setattr__(new, name, getattr(self, name))
@@ -342,8 +364,12 @@ class GameProblem:
             if not np.isfinite(X).all():
                 raise NashInputError(f"{name} has non-finite entries (NaN or inf)")
         out = []
-        for name, X, diag in (("Qu", Qu, _diagonal_or_none(Qu)), ("Qa", Qa, _diagonal_or_none(Qa)),
-                              ("Ru", Ru, du), ("Ra", Ra, da)):
+        for name, X, diag in (
+            ("Qu", Qu, _diagonal_or_none(Qu)),
+            ("Qa", Qa, _diagonal_or_none(Qa)),
+            ("Ru", Ru, du),
+            ("Ra", Ra, da),
+        ):
             if diag is None:
                 _check_symmetric(name, X)
                 X = 0.5 * (X + X.T)
@@ -369,6 +395,7 @@ class GameProblem:
 
 
 # --------------------------------------------------------------------------- residuals and start
+
 
 def coupled_residuals(problem: GameProblem, Pu: np.ndarray, Pa: np.ndarray) -> tuple[float, float]:
     """Relative residuals of A1 and A2 in the paper's form.
@@ -409,7 +436,10 @@ def _stabilizable(A: np.ndarray, B: np.ndarray) -> bool:
     """PBH test: every eigenvalue with real part >= 0 is controllable through B."""
     n = A.shape[0]
     for lam in np.linalg.eigvals(A):
-        if lam.real >= -1e-9 and np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-9 * max(1.0, np.abs(A).max())) < n:
+        if (
+            lam.real >= -1e-9
+            and np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-9 * max(1.0, np.abs(A).max())) < n
+        ):
             return False
     return True
 
@@ -434,12 +464,18 @@ def auxiliary_start(problem: GameProblem) -> tuple[np.ndarray, np.ndarray]:
         return P0, P0.copy()
     Pu0 = _care(problem.A, problem.Bu, problem.Qu, problem.Ru, "A3 (flight player alone)")
     Qa = problem.Qa if problem.S_own is None else problem.Qa + Pu0 @ problem.S_own @ Pu0
-    Pa0 = _care(problem.A - problem.S[0] @ Pu0, problem.Ba, 0.5 * (Qa + Qa.T), problem.Ra,
-                "A4 (morphing player against the flight player's gain)")
+    Pa0 = _care(
+        problem.A - problem.S[0] @ Pu0,
+        problem.Ba,
+        0.5 * (Qa + Qa.T),
+        problem.Ra,
+        "A4 (morphing player against the flight player's gain)",
+    )
     return Pu0, Pa0
 
 
 # --------------------------------------------------------------------------- the solver
+
 
 @dataclass(frozen=True, eq=False)
 class NashSolution:
@@ -453,9 +489,9 @@ class NashSolution:
 
     Pu: np.ndarray
     Pa: np.ndarray
-    Ku: np.ndarray           # u = -Ku x
-    Ka: np.ndarray           # a = -Ka x
-    iterations: int          # sweeps + accepted Newton steps
+    Ku: np.ndarray  # u = -Ku x
+    Ka: np.ndarray  # a = -Ka x
+    iterations: int  # sweeps + accepted Newton steps
     newton_steps: int
     converged: bool
     cold_start: bool
@@ -473,27 +509,53 @@ class NashSolution:
     @cached_property
     def finite(self) -> bool:
         # computed once: OnlineNash asks it up to three times per solve (it is frozen, so it cannot change)
-        return bool(np.isfinite(self.Pu).all() and np.isfinite(self.Pa).all()
-                    and np.isfinite(self.Ku).all() and np.isfinite(self.Ka).all())
+        return bool(
+            np.isfinite(self.Pu).all()
+            and np.isfinite(self.Pa).all()
+            and np.isfinite(self.Ku).all()
+            and np.isfinite(self.Ka).all()
+        )
 
     @property
     def usable(self) -> bool:
         return self.converged and self.stabilizing and self.finite
 
     @classmethod
-    def failed(cls, problem: GameProblem, reason: str, *, cold_start: bool = False,
-               elapsed_s: float = 0.0) -> NashSolution:
+    def failed(
+        cls, problem: GameProblem, reason: str, *, cold_start: bool = False, elapsed_s: float = 0.0
+    ) -> NashSolution:
         """An unusable placeholder (all NaN) for a solve that raised."""
-        return cls.unusable(problem.n, problem.gain_u.shape[0], problem.gain_a.shape[0], reason,
-                            cold_start=cold_start, elapsed_s=elapsed_s)
+        return cls.unusable(
+            problem.n,
+            problem.gain_u.shape[0],
+            problem.gain_a.shape[0],
+            reason,
+            cold_start=cold_start,
+            elapsed_s=elapsed_s,
+        )
 
     @classmethod
-    def unusable(cls, n: int, m_u: int, m_a: int, reason: str, *, cold_start: bool = False,
-                 elapsed_s: float = 0.0) -> NashSolution:
+    def unusable(
+        cls, n: int, m_u: int, m_a: int, reason: str, *, cold_start: bool = False, elapsed_s: float = 0.0
+    ) -> NashSolution:
         """:meth:`failed` for a game of n states and m_u, m_a inputs."""
         nan = float("nan")
-        return cls(np.full((n, n), nan), np.full((n, n), nan), np.full((m_u, n), nan), np.full((m_a, n), nan),
-                   0, 0, False, cold_start, nan, nan, nan, f"error: {reason}", 0, elapsed_s)
+        return cls(
+            np.full((n, n), nan),
+            np.full((n, n), nan),
+            np.full((m_u, n), nan),
+            np.full((m_a, n), nan),
+            0,
+            0,
+            False,
+            cold_start,
+            nan,
+            nan,
+            nan,
+            f"error: {reason}",
+            0,
+            elapsed_s,
+        )
 
 
 def _evaluate(problem: GameProblem, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -511,8 +573,9 @@ def _coupled_residual(P: np.ndarray, Ac: np.ndarray, Y: np.ndarray) -> np.ndarra
     return PA + PA.transpose(0, 2, 1) + Y
 
 
-def _newton_correction(problem: GameProblem, maps: _SymMaps, P: np.ndarray, Ac: np.ndarray,
-                       F: np.ndarray) -> np.ndarray:
+def _newton_correction(
+    problem: GameProblem, maps: _SymMaps, P: np.ndarray, Ac: np.ndarray, F: np.ndarray
+) -> np.ndarray:
     """Newton correction of (F_u, F_a) = 0 in the unknowns, (m, 2).
 
     dF_u = sym(dP_u A_c) - sym(P_u S_a dP_a) and dF_a = sym(dP_a A_c) - sym(P_a S_u dP_u):
@@ -521,7 +584,7 @@ def _newton_correction(problem: GameProblem, maps: _SymMaps, P: np.ndarray, Ac: 
     Solved as -J d = vech(F).
     """
     m = maps.m
-    W = problem.S_cross @ P                         # S_a P_u, S_u P_a
+    W = problem.S_cross @ P  # S_a P_u, S_u P_a
     blocks = maps.neg_lyap_map @ np.stack((Ac, W[0], W[1])).reshape(3, -1).T
     negJ = np.empty((2 * m, 2 * m))
     negJ[:m, :m] = negJ[m:, m:] = blocks[:, 0].reshape(m, m)
@@ -581,17 +644,26 @@ def _warm_start(problem: GameProblem, start):
 
 def _check_settings(eps: float, max_iter: int, newton_switch: float, newton_after: int) -> None:
     if not eps > 0 or max_iter < 1 or not newton_switch > 0 or newton_after < 0:
-        raise NashInputError(f"solve_nash needs eps > 0, max_iter >= 1, newton_switch > 0 and newton_after >= 0, "
-                             f"got eps={eps}, max_iter={max_iter}, newton_switch={newton_switch}, "
-                             f"newton_after={newton_after}")
+        raise NashInputError(
+            f"solve_nash needs eps > 0, max_iter >= 1, newton_switch > 0 and newton_after >= 0, "
+            f"got eps={eps}, max_iter={max_iter}, newton_switch={newton_switch}, "
+            f"newton_after={newton_after}"
+        )
 
 
-def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, *,
-               eps: float = DEFAULT_EPS, max_iter: int = DEFAULT_MAX_ITER,
-               deadline: float | None = None, newton: bool = True,
-               newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
-               callback: Callable[[int, np.ndarray, np.ndarray, str], None] | None = None,
-               residuals: bool = True) -> NashSolution:
+def solve_nash(
+    problem: GameProblem,
+    start: Sequence[np.ndarray] | None = None,
+    *,
+    eps: float = DEFAULT_EPS,
+    max_iter: int = DEFAULT_MAX_ITER,
+    deadline: float | None = None,
+    newton: bool = True,
+    newton_switch: float = DEFAULT_NEWTON_SWITCH,
+    newton_after: int = DEFAULT_NEWTON_AFTER,
+    callback: Callable[[int, np.ndarray, np.ndarray, str], None] | None = None,
+    residuals: bool = True,
+) -> NashSolution:
     """Stabilizing Nash pair of ``problem`` by Lyapunov sweeps (Algorithm 2), then Newton.
 
     start: None for a cold start from :func:`auxiliary_start`, or (P_u, P_a),
@@ -639,7 +711,7 @@ def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, 
             out = _newton_iterate(problem, maps, P, x, Ac, Y, eps)
             if out is None:
                 rejected += 1
-                switch *= 0.1                       # sweep closer before the next try
+                switch *= 0.1  # sweep closer before the next try
                 wait *= 2
                 newton = rejected < MAX_NEWTON_REJECTS
             else:
@@ -671,9 +743,22 @@ def solve_nash(problem: GameProblem, start: Sequence[np.ndarray] | None = None, 
     Pu, Pa = P[0].copy(), P[1].copy()
     finite = bool(np.isfinite(P).all())
     res_u, res_a = _relative_residuals(problem, P, Ac, Y) if finite and residuals else (float("nan"), float("nan"))
-    return NashSolution(Pu, Pa, problem.gain_u @ Pu, problem.gain_a @ Pa, iterations, newton_steps,
-                        status == "converged", cold, res_u, res_a, _max_real_eig(Ac), status, rejected,
-                        time.perf_counter() - t0)
+    return NashSolution(
+        Pu,
+        Pa,
+        problem.gain_u @ Pu,
+        problem.gain_a @ Pa,
+        iterations,
+        newton_steps,
+        status == "converged",
+        cold,
+        res_u,
+        res_a,
+        _max_real_eig(Ac),
+        status,
+        rejected,
+        time.perf_counter() - t0,
+    )
 
 
 def lyapunov_step(problem: GameProblem, Pu: np.ndarray, Pa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -686,11 +771,12 @@ def lyapunov_step(problem: GameProblem, Pu: np.ndarray, Pa: np.ndarray) -> tuple
 
 # --------------------------------------------------------------------------- compiled
 
-_local = threading.local()      # per-thread work arrays: a flyable check solves on a worker thread
+_local = threading.local()  # per-thread work arrays: a flyable check solves on a worker thread
 
 
 def _compiled_buffers(n: int):
     from morph_core.kernels import nash as _kn
+
     cache = getattr(_local, "buffers", None)
     if cache is None:
         cache = _local.buffers = {}
@@ -700,26 +786,45 @@ def _compiled_buffers(n: int):
 
 
 def _solve_error() -> NashSolveError:
-    return NashSolveError("singular linear system (dgesv info != 0): A_c has eigenvalues "
-                          "summing to zero, so the Lyapunov equation has no unique solution")
+    return NashSolveError(
+        "singular linear system (dgesv info != 0): A_c has eigenvalues "
+        "summing to zero, so the Lyapunov equation has no unique solution"
+    )
 
 
-def solve_nash_compiled(problem: GameProblem, start: Sequence[np.ndarray] | None = None, *,
-                        eps: float = DEFAULT_EPS, max_iter: int = DEFAULT_MAX_ITER,
-                        deadline: float | None = None, newton: bool = True,
-                        newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
-                        callback: Callable[[int, np.ndarray, np.ndarray, str], None] | None = None,
-                        residuals: bool = True) -> NashSolution:
+def solve_nash_compiled(
+    problem: GameProblem,
+    start: Sequence[np.ndarray] | None = None,
+    *,
+    eps: float = DEFAULT_EPS,
+    max_iter: int = DEFAULT_MAX_ITER,
+    deadline: float | None = None,
+    newton: bool = True,
+    newton_switch: float = DEFAULT_NEWTON_SWITCH,
+    newton_after: int = DEFAULT_NEWTON_AFTER,
+    callback: Callable[[int, np.ndarray, np.ndarray, str], None] | None = None,
+    residuals: bool = True,
+) -> NashSolution:
     """:func:`solve_nash` with its iterations on the compiled kernel (:mod:`morph_core.kernels.nash`):
     the same control flow, the same iterates to rounding, the same errors. The cold start's
     CAREs stay scipy's. With a ``callback`` (a hook per iterate), or a morphing player with an objective of its
     own (``Rau``, which the kernel does not know), this is :func:`solve_nash` itself."""
     if callback is not None or problem.S_own is not None:
-        return solve_nash(problem, start, eps=eps, max_iter=max_iter, deadline=deadline, newton=newton,
-                          newton_switch=newton_switch, newton_after=newton_after, callback=callback,
-                          residuals=residuals)
+        return solve_nash(
+            problem,
+            start,
+            eps=eps,
+            max_iter=max_iter,
+            deadline=deadline,
+            newton=newton,
+            newton_switch=newton_switch,
+            newton_after=newton_after,
+            callback=callback,
+            residuals=residuals,
+        )
     _check_settings(eps, max_iter, newton_switch, newton_after)
     from morph_core.kernels import nash as _kn
+
     t0 = time.perf_counter()
     n = problem.n
     b = _compiled_buffers(n)
@@ -751,7 +856,7 @@ def solve_nash_compiled(problem: GameProblem, start: Sequence[np.ndarray] | None
     if cold:
         b.P[0], b.P[1] = auxiliary_start(problem)
         begin(False)
-    while ist[_kn.IST_STATUS] == _kn.RUNNING:        # paused: after each iterate with a deadline, or at max_iter
+    while ist[_kn.IST_STATUS] == _kn.RUNNING:  # paused: after each iterate with a deadline, or at max_iter
         if deadline is not None and time.perf_counter() > deadline:
             ist[_kn.IST_STATUS] = _kn.DEADLINE
         elif ist[_kn.IST_ITERATIONS] >= max_iter:
@@ -766,12 +871,27 @@ def solve_nash_compiled(problem: GameProblem, start: Sequence[np.ndarray] | None
     P = b.P.copy()
     Pu, Pa = P[0], P[1]
     finite = bool(np.isfinite(P).all())
-    res_u, res_a = (_relative_residuals(problem, P, b.Ac.copy(), b.Y.copy()) if finite and residuals
-                    else (float("nan"), float("nan")))
-    return NashSolution(Pu, Pa, problem.gain_u @ Pu, problem.gain_a @ Pa, int(ist[_kn.IST_ITERATIONS]),
-                        int(ist[_kn.IST_NEWTON_STEPS]), status == _kn.CONVERGED, cold, res_u, res_a,
-                        float(fst[_kn.FST_MAX_REAL_EIG]), _kn.STATUS_NAMES[status], int(ist[_kn.IST_REJECTED]),
-                        time.perf_counter() - t0)
+    res_u, res_a = (
+        _relative_residuals(problem, P, b.Ac.copy(), b.Y.copy())
+        if finite and residuals
+        else (float("nan"), float("nan"))
+    )
+    return NashSolution(
+        Pu,
+        Pa,
+        problem.gain_u @ Pu,
+        problem.gain_a @ Pa,
+        int(ist[_kn.IST_ITERATIONS]),
+        int(ist[_kn.IST_NEWTON_STEPS]),
+        status == _kn.CONVERGED,
+        cold,
+        res_u,
+        res_a,
+        float(fst[_kn.FST_MAX_REAL_EIG]),
+        _kn.STATUS_NAMES[status],
+        int(ist[_kn.IST_REJECTED]),
+        time.perf_counter() - t0,
+    )
 
 
 def default_solver() -> Callable[..., NashSolution]:
@@ -780,6 +900,7 @@ def default_solver() -> Callable[..., NashSolution]:
 
 
 # --------------------------------------------------------------------------- Algorithm 3
+
 
 class OnlineNash:
     """Algorithm 3 around :func:`solve_nash`: warm starts, a budget, counters.
@@ -811,13 +932,30 @@ class OnlineNash:
     the compiled one unless ``MORPH_COMPILED=0``.
     """
 
-    COUNTERS = ("solves", "usable", "cold_starts", "cold_restarts", "not_converged",
-                "not_stabilizing", "non_finite", "exceptions")
+    COUNTERS = (
+        "solves",
+        "usable",
+        "cold_starts",
+        "cold_restarts",
+        "not_converged",
+        "not_stabilizing",
+        "non_finite",
+        "exceptions",
+    )
 
-    def __init__(self, *, max_iter: int = DEFAULT_MAX_ITER, newton: bool = True,
-                 newton_switch: float = DEFAULT_NEWTON_SWITCH, newton_after: int = DEFAULT_NEWTON_AFTER,
-                 solver: Callable[..., NashSolution] | None = None, history: int = 100_000,
-                 residuals: bool = True, cold_budget_s: float = 0.02, cold_max_iter: int = DEFAULT_MAX_ITER):
+    def __init__(
+        self,
+        *,
+        max_iter: int = DEFAULT_MAX_ITER,
+        newton: bool = True,
+        newton_switch: float = DEFAULT_NEWTON_SWITCH,
+        newton_after: int = DEFAULT_NEWTON_AFTER,
+        solver: Callable[..., NashSolution] | None = None,
+        history: int = 100_000,
+        residuals: bool = True,
+        cold_budget_s: float = 0.02,
+        cold_max_iter: int = DEFAULT_MAX_ITER,
+    ):
         self.max_iter = max_iter
         self.cold_max_iter = cold_max_iter
         self.residuals = residuals
@@ -833,14 +971,15 @@ class OnlineNash:
     def reset(self) -> None:
         """Forget the held pair and zero the counters."""
         self.last: NashSolution | None = None
-        self.seed: tuple[np.ndarray, np.ndarray] | None = None    # stabilizing, not converged
+        self.seed: tuple[np.ndarray, np.ndarray] | None = None  # stabilizing, not converged
         self.counters = dict.fromkeys(self.COUNTERS, 0)
         self.last_error = ""
         self.iteration_history.clear()
         self.solve_time_history_s.clear()
 
-    def solve(self, problem: GameProblem, time_budget_s: float | None, eps: float = DEFAULT_EPS,
-              max_iter: int | None = None) -> NashSolution:
+    def solve(
+        self, problem: GameProblem, time_budget_s: float | None, eps: float = DEFAULT_EPS, max_iter: int | None = None
+    ) -> NashSolution:
         """One control step's solve (Algorithm 3 steps 2-6) within ``time_budget_s`` of wall clock, or,
         with None, within ``max_iter`` iterations alone (default ``self.max_iter``; cold starts
         ``self.cold_max_iter``), so the same problem always gives the same answer."""
@@ -853,12 +992,26 @@ class OnlineNash:
         t0 = time.perf_counter()
         start, held, iterations, deadline = self.begin(problem.n, time_budget_s, max_iter, t0)
         try:
-            sol = self.solver(problem, start, eps=eps, max_iter=iterations, deadline=deadline,
-                              newton=self.newton, newton_switch=self.newton_switch,
-                              newton_after=self.newton_after, residuals=self.residuals)
+            sol = self.solver(
+                problem,
+                start,
+                eps=eps,
+                max_iter=iterations,
+                deadline=deadline,
+                newton=self.newton,
+                newton_switch=self.newton_switch,
+                newton_after=self.newton_after,
+                residuals=self.residuals,
+            )
         except self.SOLVER_ERRORS as exc:
-            return self.failed(exc, held, lambda reason, elapsed_s: NashSolution.failed(
-                problem, reason, cold_start=start is None, elapsed_s=elapsed_s), t0)
+            return self.failed(
+                exc,
+                held,
+                lambda reason, elapsed_s: NashSolution.failed(
+                    problem, reason, cold_start=start is None, elapsed_s=elapsed_s
+                ),
+                t0,
+            )
         return self.finish(sol, held, t0)
 
     # The solver's numerical trouble: caught, counted, never raised out of a control step.
@@ -908,7 +1061,7 @@ class OnlineNash:
             self.last, self.seed = sol, None
             return sol
         if finite and stabilizing:
-            self.seed = (sol.Pu, sol.Pa)      # never applied; only the next solve's start
+            self.seed = (sol.Pu, sol.Pa)  # never applied; only the next solve's start
         return sol
 
     def _count_start(self, sol: NashSolution, held: bool) -> None:
@@ -922,6 +1075,10 @@ class OnlineNash:
         if self.iteration_history:
             it = np.fromiter(self.iteration_history, dtype=float)
             ts = np.fromiter(self.solve_time_history_s, dtype=float)
-            out.update(iterations_median=float(np.median(it)), iterations_max=int(it.max()),
-                       solve_time_median_s=float(np.median(ts)), solve_time_max_s=float(ts.max()))
+            out.update(
+                iterations_median=float(np.median(it)),
+                iterations_max=int(it.max()),
+                solve_time_median_s=float(np.median(ts)),
+                solve_time_max_s=float(ts.max()),
+            )
         return out

@@ -16,6 +16,7 @@ CTRL_TYPE selects), so an outside controller is flown exactly as a built-in one.
 CTRL_TYPE is an integer parameter: the built-ins are 0.., and :data:`EXTERNAL_CTRL_TYPE` (-1) selects the
 controller named at start (``morph-autopilot --controller SPEC``); with none named it is an error.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,16 +25,17 @@ import importlib.metadata
 import importlib.util
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from morph_core.errors import ConfigurationError, ControllerSpecError, ModelUnusableError, MorphError
 
 from ..params import CONTROLLERS, EXTERNAL_CTRL_TYPE
 from .base import ActuatorLimits, Controller, missing_members
 
-if TYPE_CHECKING:        # the trim sources (numpy, scipy) load when a controller is built, not when a spec is resolved
+if TYPE_CHECKING:  # the trim sources (numpy, scipy) load when a controller is built, not when a spec is resolved
     from morph_core.airframe import Airframe
 
     from ..trim_cache import TrimSource
@@ -60,15 +62,17 @@ class ControllerContext:
     span_now: float | None = None
 
     @classmethod
-    def from_params(cls, param: Callable[[str], float], airframe: Airframe | TrimSource,
-                    model=None, span_now: float | None = None) -> "ControllerContext":
+    def from_params(
+        cls, param: Callable[[str], float], airframe: Airframe | TrimSource, model=None, span_now: float | None = None
+    ) -> ControllerContext:
         """The context of a vehicle with these parameters, this airframe (or its trim source) and model."""
         from morph_core.airframe import Airframe
 
         from ..trim_cache import TrimCache
+
         trims = TrimCache(airframe) if isinstance(airframe, Airframe) else airframe
         if span_now is not None and not (math.isfinite(span_now) and 0.0 <= span_now <= 1.0):
-            span_now = None                         # a position the sensor cannot mean: the trim's span instead
+            span_now = None  # a position the sensor cannot mean: the trim's span instead
         return cls(param, trims, model, ActuatorLimits.from_params(param), span_now)
 
     @property
@@ -78,11 +82,13 @@ class ControllerContext:
     def learned_trims(self) -> TrimSource:
         """The learned model's own trims (the airframe file's when there is no model)."""
         from ..learned_trim import LearnedTrimCache
+
         return self.trims if self.model is None else LearnedTrimCache(self.model, self.trims.airframe)
 
     def model_trims(self) -> TrimSource:
         """The trims of controllers that fly the learned model: TRIM_SRC 1 the model's own, 0 the file's."""
         from ..trim_cache import TRIM_SOURCES
+
         return self.learned_trims() if TRIM_SOURCES[int(self.param("TRIM_SRC"))] == "learned" else self.trims
 
     def require_model(self, who: str):
@@ -112,8 +118,9 @@ class ControllerRegistry:
     def __init__(self) -> None:
         self._by_name: dict[str, Registration] = {}
 
-    def register(self, name: str, factory: Factory, *, ctrl_type: int | None = None,
-                 origin: str = "registered") -> Registration:
+    def register(
+        self, name: str, factory: Factory, *, ctrl_type: int | None = None, origin: str = "registered"
+    ) -> Registration:
         """Make ``name`` a spec of ``factory``; a name is registered once."""
         if not name or ":" in name or name in self._by_name:
             raise ConfigurationError(f"cannot register a controller as {name!r}: empty, with ':' or taken")
@@ -149,9 +156,11 @@ class ControllerRegistry:
         if found:
             return _from_entry_point(found[0])
         installed = ", ".join(self.entry_point_names()) or "none installed"
-        raise ControllerSpecError(f"unknown controller {spec!r}: not a built-in ({', '.join(self._by_name)}), "
-                                  f"no {ENTRY_POINT_GROUP} entry point of that name ({installed}), "
-                                  "nor module:Class or FILE.py:Class")
+        raise ControllerSpecError(
+            f"unknown controller {spec!r}: not a built-in ({', '.join(self._by_name)}), "
+            f"no {ENTRY_POINT_GROUP} entry point of that name ({installed}), "
+            "nor module:Class or FILE.py:Class"
+        )
 
     def build(self, spec: str | Registration, context: ControllerContext) -> Controller:
         """The controller ``spec`` names, made from ``context`` and checked against the protocol.
@@ -164,12 +173,13 @@ class ControllerRegistry:
         except MorphError:
             raise
         except Exception as exc:
-            raise ControllerSpecError(f"controller {reg.spec}: building it raised {type(exc).__name__}: {exc}") \
-                from exc
+            raise ControllerSpecError(f"controller {reg.spec}: building it raised {type(exc).__name__}: {exc}") from exc
         missing = missing_members(controller)
         if missing:
-            raise ControllerSpecError(f"controller {reg.spec} made a {type(controller).__name__}, which is not a "
-                                      f"controller: it lacks {', '.join(missing)}")
+            raise ControllerSpecError(
+                f"controller {reg.spec} made a {type(controller).__name__}, which is not a "
+                f"controller: it lacks {', '.join(missing)}"
+            )
         return controller
 
     def for_params(self, context: ControllerContext, external: Registration | None = None) -> Controller:
@@ -177,8 +187,10 @@ class ControllerRegistry:
         value = int(context.param("CTRL_TYPE"))
         if value == EXTERNAL_CTRL_TYPE:
             if external is None:
-                raise ConfigurationError(f"CTRL_TYPE {EXTERNAL_CTRL_TYPE} flies the controller named at start "
-                                         "(morph-autopilot --controller SPEC), and none was named")
+                raise ConfigurationError(
+                    f"CTRL_TYPE {EXTERNAL_CTRL_TYPE} flies the controller named at start "
+                    "(morph-autopilot --controller SPEC), and none was named"
+                )
             return self.build(external, context)
         return self.build(self.for_ctrl_type(value), context)
 
@@ -207,13 +219,14 @@ def _from_path(spec: str) -> Registration:
         except ModuleNotFoundError as exc:
             raise ControllerSpecError(f"controller spec {spec!r}: no module named {exc.name!r}") from None
         except Exception as exc:
-            raise ControllerSpecError(f"controller spec {spec!r}: importing {where} raised "
-                                      f"{type(exc).__name__}: {exc}") from None
+            raise ControllerSpecError(
+                f"controller spec {spec!r}: importing {where} raised {type(exc).__name__}: {exc}"
+            ) from None
         canonical = spec
     obj = module
     try:
         for part in attribute.split("."):
-            obj = getattr(obj, part)          # a module's attribute: what the spec names
+            obj = getattr(obj, part)  # a module's attribute: what the spec names
     except AttributeError:
         raise ControllerSpecError(f"controller spec {spec!r}: {where} has no {attribute!r}") from None
     _check_factory(obj, spec)
@@ -226,16 +239,17 @@ def _load_file(path: Path, spec: str):
     name = f"morph_sitl_controller_{path.stem}"
     loaded = sys.modules.get(name)
     if loaded is not None and getattr(loaded, "__file__", None) == str(path):
-        return loaded                 # resolved before (a launcher checks a spec, then passes it on)
+        return loaded  # resolved before (a launcher checks a spec, then passes it on)
     loader_spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(loader_spec)
-    sys.modules[name] = module        # dataclasses and pickling look their module up by name
+    sys.modules[name] = module  # dataclasses and pickling look their module up by name
     try:
         loader_spec.loader.exec_module(module)
     except Exception as exc:
         del sys.modules[name]
-        raise ControllerSpecError(f"controller spec {spec!r}: running {path} raised {type(exc).__name__}: {exc}") \
-            from None
+        raise ControllerSpecError(
+            f"controller spec {spec!r}: running {path} raised {type(exc).__name__}: {exc}"
+        ) from None
     return module
 
 
@@ -243,8 +257,9 @@ def _from_entry_point(ep: importlib.metadata.EntryPoint) -> Registration:
     try:
         obj = ep.load()
     except Exception as exc:
-        raise ControllerSpecError(f"entry point {ep.name} ({ep.value}) does not load: "
-                                  f"{type(exc).__name__}: {exc}") from None
+        raise ControllerSpecError(
+            f"entry point {ep.name} ({ep.value}) does not load: {type(exc).__name__}: {exc}"
+        ) from None
     _check_factory(obj, f"entry point {ep.name} ({ep.value})")
     dist = ep.dist.name if ep.dist is not None else "an installed distribution"
     return Registration(ep.name, obj, f"entry point of {dist}")
@@ -252,6 +267,7 @@ def _from_entry_point(ep: importlib.metadata.EntryPoint) -> Registration:
 
 def _builtin_registry() -> ControllerRegistry:
     from .builtin import BUILTINS
+
     registry = ControllerRegistry()
     for name in CONTROLLERS:
         registry.register(name, BUILTINS[name], ctrl_type=CONTROLLERS.index(name), origin="built-in")
@@ -274,8 +290,9 @@ def controller_spec(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def build_controller(params, trims: TrimSource, model=None, external: Registration | None = None,
-                     span_now: float | None = None) -> Controller:
+def build_controller(
+    params, trims: TrimSource, model=None, external: Registration | None = None, span_now: float | None = None
+) -> Controller:
     """The CTRL_TYPE controller of a ParamStore (or anything with ``get``), on these trims and model, the span
     measured at ``span_now`` (None: unknown)."""
     return controller_for_params(ControllerContext.from_params(params.get, trims, model, span_now), external)

@@ -23,7 +23,8 @@ Trim of the learned model (:meth:`SdcModel.set_trim`)
     a_ref (optionally in a diagonal metric) with Phi(x_e) a_e + g(x_e) u_e = 0, which
     makes x = 0 an equilibrium of the learned model at the airframe trim. Phi(x_e)
     is block diagonal (learned row i is s_i phi(x_e)^T), so the correction is one
-    rank-one step per learned row (the kinematic rows hold at a level trim exactly). Its size (:attr:`SdcTrim.correction_norm`) says how
+    rank-one step per learned row (the kinematic rows hold at a level trim exactly). Its size
+    (:attr:`SdcTrim.correction_norm`) says how
     far the learned model's equilibrium is from the airframe's.
 
 A(x) (:meth:`SdcModel.at`)
@@ -80,6 +81,7 @@ Span command (:meth:`SdcModel.span_command`)
     xi_of(c_ref), exactly xi_e at delta = 0 for either map. Both commands are
     clipped to [0, 1]; rate limits belong to the controller.
 """
+
 from __future__ import annotations
 
 import math
@@ -104,7 +106,7 @@ SPAN_MAPS = ("linear", "polyline")
 DEFAULT_NODES = 4
 DEFAULT_VARIANCE = 0.99
 DEFAULT_MAX_RANK = 3
-RANK_ONE_MIN_NORM = 1e-6      # normalized ||x|| below which the rank-one term is skipped
+RANK_ONE_MIN_NORM = 1e-6  # normalized ||x|| below which the rank-one term is skipped
 
 
 class SdcError(ModelUnusableError):
@@ -112,65 +114,70 @@ class SdcError(ModelUnusableError):
 
 
 KINEMATICS = ("known", "learned")
-_KINEMATIC_ROWS = [2, 4]           # theta' and h': geometry, no xi dependence
+_KINEMATIC_ROWS = [2, 4]  # theta' and h': geometry, no xi dependence
 
 
 @dataclass(frozen=True)
 class SdcPoint:
     """The factorization at one state; arrays in the STATE_NAMES / INPUT_NAMES order."""
 
-    x: np.ndarray    # (5,) x_n - x_e, SI
-    A: np.ndarray    # (5, 5) A(x) x = F(x)
-    Bu: np.ndarray   # (5, 2) g(x_n); elevator column per rad, throttle column per %
-    Ba: np.ndarray   # (5, m_a) Phi(x_n) or Phi(x_n) D
-    F: np.ndarray    # (5,) learned x_n' with a = a_e, u = u_e (m/s^2, rad/s, rad/s, rad/s^2, m/s)
+    x: np.ndarray  # (5,) x_n - x_e, SI
+    A: np.ndarray  # (5, 5) A(x) x = F(x)
+    Bu: np.ndarray  # (5, 2) g(x_n); elevator column per rad, throttle column per %
+    Ba: np.ndarray  # (5, m_a) Phi(x_n) or Phi(x_n) D
+    F: np.ndarray  # (5,) learned x_n' with a = a_e, u = u_e (m/s^2, rad/s, rad/s, rad/s^2, m/s)
 
 
 @dataclass(frozen=True)
 class SdcTrim:
     """The learned model's trim for one airframe trim (x_e, u_e, xi_e)."""
 
-    x_e: np.ndarray              # (5,) SI
-    u_e: np.ndarray              # (2,) rad, %
+    x_e: np.ndarray  # (5,) SI
+    u_e: np.ndarray  # (2,) rad, %
     xi_e: float
-    a_ref: np.ndarray            # (n_a,) a(xi_e) of the model's span map
-    a_e: np.ndarray              # (n_a,) nearest a with F(0) = 0
-    residual_ref: np.ndarray     # (5,) Phi(x_e) a_ref + g(x_e) u_e, physical units of x_n'
-    residual_e: np.ndarray       # (5,) the same with a_e (rounding)
-    correction_norm: float       # ||a_e - a_ref|| (Euclidean, normalized output units of a)
-    c_ref: np.ndarray            # (r,) manifold coordinate of a_ref
-    c_e: np.ndarray              # (r,) manifold coordinate of a_e
-    xi_hat_ref: float            # classifier at (x_e, a_ref); nan without a classifier
-    xi_hat_e: float              # classifier at (x_e, a_e); nan without a classifier
-    xi_proj_ref: float = math.nan   # projection span estimate at (x_e, a_ref)
-    xi_proj_e: float = math.nan     # projection span estimate at (x_e, a_e)
+    a_ref: np.ndarray  # (n_a,) a(xi_e) of the model's span map
+    a_e: np.ndarray  # (n_a,) nearest a with F(0) = 0
+    residual_ref: np.ndarray  # (5,) Phi(x_e) a_ref + g(x_e) u_e, physical units of x_n'
+    residual_e: np.ndarray  # (5,) the same with a_e (rounding)
+    correction_norm: float  # ||a_e - a_ref|| (Euclidean, normalized output units of a)
+    c_ref: np.ndarray  # (r,) manifold coordinate of a_ref
+    c_e: np.ndarray  # (r,) manifold coordinate of a_e
+    xi_hat_ref: float  # classifier at (x_e, a_ref); nan without a classifier
+    xi_hat_e: float  # classifier at (x_e, a_e); nan without a classifier
+    xi_proj_ref: float = math.nan  # projection span estimate at (x_e, a_ref)
+    xi_proj_e: float = math.nan  # projection span estimate at (x_e, a_e)
 
     @property
     def correction_rel(self) -> float:
         return self.correction_norm / max(float(np.linalg.norm(self.a_ref)), 1e-300)
 
     def as_dict(self) -> dict:
-        return {"xi_e": self.xi_e, "correction_norm": self.correction_norm,
-                "correction_rel": self.correction_rel,
-                "residual_ref": dict(zip(STATE_NAMES, map(float, self.residual_ref))),
-                "xi_hat_ref": self.xi_hat_ref, "xi_hat_e": self.xi_hat_e,
-                "xi_proj_ref": self.xi_proj_ref, "xi_proj_e": self.xi_proj_e}
+        return {
+            "xi_e": self.xi_e,
+            "correction_norm": self.correction_norm,
+            "correction_rel": self.correction_rel,
+            "residual_ref": dict(zip(STATE_NAMES, map(float, self.residual_ref))),
+            "xi_hat_ref": self.xi_hat_ref,
+            "xi_hat_e": self.xi_hat_e,
+            "xi_proj_ref": self.xi_proj_ref,
+            "xi_proj_e": self.xi_proj_e,
+        }
 
 
 @dataclass(frozen=True)
 class Manifold:
     """Directions of a that the six spans use, and the map from coordinate back to span."""
 
-    D: np.ndarray                  # (n_a, r) orthonormal columns
-    a_bar: np.ndarray              # (n_a,) mean of the a_k
-    singular_values: np.ndarray    # (min(n_spans, n_a),) of the centred a_k
-    variance_kept: float           # sum of the r largest s^2 / sum of all s^2
-    c_k: np.ndarray                # (n_spans, r) coordinates of the a_k, spans ascending
-    xi_k: np.ndarray               # (n_spans,) ascending
-    kind: str                      # "interp", "polyline" or "linear"
-    node_error: float              # max |xi_of(c_k) - xi_k|
-    leave_one_out: np.ndarray      # |xi_of(c_k) - xi_k| with span k left out (interior spans)
-    line_coef: np.ndarray          # (r + 1,) least-squares xi ~ w^T c + b (used for kind "linear")
+    D: np.ndarray  # (n_a, r) orthonormal columns
+    a_bar: np.ndarray  # (n_a,) mean of the a_k
+    singular_values: np.ndarray  # (min(n_spans, n_a),) of the centred a_k
+    variance_kept: float  # sum of the r largest s^2 / sum of all s^2
+    c_k: np.ndarray  # (n_spans, r) coordinates of the a_k, spans ascending
+    xi_k: np.ndarray  # (n_spans,) ascending
+    kind: str  # "interp", "polyline" or "linear"
+    node_error: float  # max |xi_of(c_k) - xi_k|
+    leave_one_out: np.ndarray  # |xi_of(c_k) - xi_k| with span k left out (interior spans)
+    line_coef: np.ndarray  # (r + 1,) least-squares xi ~ w^T c + b (used for kind "linear")
 
     @property
     def rank(self) -> int:
@@ -212,9 +219,14 @@ def _xi_of(kind, c_k, xi_k, line_coef, c) -> float:
     return float(xi_k[j] + t[j] * (xi_k[j + 1] - xi_k[j]))
 
 
-def build_manifold(a_k: np.ndarray, xi_k: np.ndarray, rank: int | None = None,
-                   variance: float = DEFAULT_VARIANCE, max_rank: int = DEFAULT_MAX_RANK,
-                   span_map: str = "linear") -> Manifold:
+def build_manifold(
+    a_k: np.ndarray,
+    xi_k: np.ndarray,
+    rank: int | None = None,
+    variance: float = DEFAULT_VARIANCE,
+    max_rank: int = DEFAULT_MAX_RANK,
+    span_map: str = "linear",
+) -> Manifold:
     """D from the SVD of the centred a_k and the coordinate -> span map (see module docstring).
 
     ``span_map``: "linear" (least squares xi ~ w^T c + b) or "polyline" (projection onto
@@ -230,7 +242,7 @@ def build_manifold(a_k: np.ndarray, xi_k: np.ndarray, rank: int | None = None,
         raise SdcError(f"manifold needs at least two distinct spans, bundle has xi = {xi_k.tolist()}")
     a_bar = a_k.mean(axis=0)
     _, s, vt = np.linalg.svd(a_k - a_bar, full_matrices=False)
-    share = np.cumsum(s ** 2) / np.sum(s ** 2)
+    share = np.cumsum(s**2) / np.sum(s**2)
     usable = int(np.sum(s > s[0] * 1e-9))
     if rank is None:
         if not 0.0 < variance <= 1.0:
@@ -257,8 +269,7 @@ def build_manifold(a_k: np.ndarray, xi_k: np.ndarray, rank: int | None = None,
         keep = np.arange(n) != k
         coef = np.linalg.lstsq(X[keep], xi_k[keep], rcond=None)[0]
         loo.append(abs(_xi_of(kind, c_k[keep], xi_k[keep], coef, c_k[k]) - xi_k[k]))
-    return Manifold(D, a_bar, s, float(share[rank - 1]), c_k, xi_k, kind, float(node_error),
-                    np.array(loo), line_coef)
+    return Manifold(D, a_bar, s, float(share[rank - 1]), c_k, xi_k, kind, float(node_error), np.array(loo), line_coef)
 
 
 def _vector(v, n: int, what: str) -> np.ndarray:
@@ -291,16 +302,29 @@ class SdcModel:
     "learned" keeps the network's rows, for a model that learns them (the paper's layout).
     """
 
-    def __init__(self, model: LearnedModel, airframe: Airframe, mode: str = "paper", *,
-                 nodes: int = DEFAULT_NODES, rank: int | None = None, variance: float = DEFAULT_VARIANCE,
-                 max_rank: int = DEFAULT_MAX_RANK, span_map: str = "linear", bias_removal: bool = True,
-                 a_weight=None, metric: str = "normalized", kinematics: str = "known",
-                 span_estimator: str = "projection"):
+    def __init__(
+        self,
+        model: LearnedModel,
+        airframe: Airframe,
+        mode: str = "paper",
+        *,
+        nodes: int = DEFAULT_NODES,
+        rank: int | None = None,
+        variance: float = DEFAULT_VARIANCE,
+        max_rank: int = DEFAULT_MAX_RANK,
+        span_map: str = "linear",
+        bias_removal: bool = True,
+        a_weight=None,
+        metric: str = "normalized",
+        kinematics: str = "known",
+        span_estimator: str = "projection",
+    ):
         if kinematics not in KINEMATICS:
             raise SdcError(f"unknown kinematics {kinematics!r}; choose one of {', '.join(KINEMATICS)}")
         if kinematics == "learned" and model.kinematic_rows:
-            raise SdcError("this model does not learn theta' and h' (they come from geometry): "
-                           "kinematics must be 'known'")
+            raise SdcError(
+                "this model does not learn theta' and h' (they come from geometry): kinematics must be 'known'"
+            )
         if span_estimator not in SPAN_ESTIMATORS:
             raise SdcError(f"unknown span estimator {span_estimator!r}; choose one of {', '.join(SPAN_ESTIMATORS)}")
         self.kinematics, self.span_estimator = kinematics, span_estimator
@@ -309,8 +333,10 @@ class SdcModel:
         if metric not in METRICS:
             raise SdcError(f"unknown rank-one metric {metric!r}; choose one of {', '.join(METRICS)}")
         if mode == "paper" and span_estimator == "classifier" and not model.rho_layers:
-            raise SdcError("the classifier span estimator needs a bundle with a classifier, and this one has "
-                           "none; use span_estimator 'projection', mode 'manifold' or a bundle trained with one")
+            raise SdcError(
+                "the classifier span estimator needs a bundle with a classifier, and this one has "
+                "none; use span_estimator 'projection', mode 'manifold' or a bundle trained with one"
+            )
         if isinstance(nodes, bool) or not isinstance(nodes, int) or not 1 <= nodes <= 16:
             raise SdcError(f"Gauss-Legendre nodes must be an integer 1..16, got {nodes!r}")
         if len(model.phi_layers) < 2:
@@ -334,7 +360,7 @@ class SdcModel:
         self.m_a = n_a if mode == "paper" else self.manifold.rank
 
         t, w = np.polynomial.legendre.leggauss(nodes)
-        self._s = np.append(0.5 * (t + 1.0), 1.0)          # nodes on [0, 1], then x_n itself
+        self._s = np.append(0.5 * (t + 1.0), 1.0)  # nodes on [0, 1], then x_n itself
         self._w = 0.5 * w
         self._s_list = self._s.tolist()
         self._w_list = self._w.tolist()
@@ -360,8 +386,8 @@ class SdcModel:
         self._dbuf = np.empty_like(self._hbuf)
         self._h, self._d, off = [], [], 0
         for wd in widths:
-            self._h.append(self._hbuf[off:off + rows * wd].reshape(rows, wd))
-            self._d.append(self._dbuf[off:off + rows * wd].reshape(rows, wd)[:nodes])
+            self._h.append(self._hbuf[off : off + rows * wd].reshape(rows, wd))
+            self._d.append(self._dbuf[off : off + rows * wd].reshape(rows, wd)[:nodes])
             off += rows * wd
         self._grad = [np.empty((N_STATE, nodes, wd)) for wd in widths]
         self._grad_2d = [g.reshape(N_STATE * nodes, g.shape[2]) for g in self._grad]
@@ -394,7 +420,7 @@ class SdcModel:
             self._rho_T = [(np.ascontiguousarray(wt.T), b) for wt, b in rho[1:]]
         else:
             self._rho_T = []
-        self._pair = np.empty((2, n_r, n_p))      # a as (learned row, feature) blocks: a_e + delta, a_e
+        self._pair = np.empty((2, n_r, n_p))  # a as (learned row, feature) blocks: a_e + delta, a_e
         self._xi_model = model.xi.astype(float)
 
         self._aero_constants()
@@ -405,9 +431,23 @@ class SdcModel:
         self.kernel = None
         if kernels.enabled():
             from morph_core.kernels.sdc import SdcKernel
-            self.kernel = SdcKernel(self._hidden, self._w_out, self._b_out, self._s, self._w, self._rows, ys,
-                                    self._e_manifold if mode == "manifold" else None, kinematics == "known",
-                                    self._metric_w, self._inv_var, metric == "normalized", self._k, self.m_a)
+
+            self.kernel = SdcKernel(
+                self._hidden,
+                self._w_out,
+                self._b_out,
+                self._s,
+                self._w,
+                self._rows,
+                ys,
+                self._e_manifold if mode == "manifold" else None,
+                kinematics == "known",
+                self._metric_w,
+                self._inv_var,
+                metric == "normalized",
+                self._k,
+                self.m_a,
+            )
 
     # ------------------------------------------------------------------ trim
 
@@ -419,8 +459,9 @@ class SdcModel:
             raise SdcError(f"span must be a number, got {xi!r}") from None
         lo, hi = float(self.model.xi.min()), float(self.model.xi.max())
         if not math.isfinite(xi) or not lo <= xi <= hi:
-            raise SdcError(f"span {xi} is outside the bundle's spans {lo:g}..{hi:g}; "
-                           "the learned model is not extrapolated")
+            raise SdcError(
+                f"span {xi} is outside the bundle's spans {lo:g}..{hi:g}; the learned model is not extrapolated"
+            )
         return self.model.a_at(xi)
 
     def set_trim(self, x_e: Sequence[float], u_e: Sequence[float], xi_e: float) -> SdcTrim:
@@ -436,11 +477,12 @@ class SdcModel:
         # per learned row i: min sum w (a_i - a_ref_i)^2 s.t. s_i p_e . a_i = -(g u_e)_i
         winv = self._a_winv.reshape(self._n_r, self._p)
         if not float(p_e @ p_e) > 1e-24:
-            raise SdcError(f"features vanish at the trim state {x_e.tolist()}: the learned model cannot "
-                           "be made to hold this equilibrium")
+            raise SdcError(
+                f"features vanish at the trim state {x_e.tolist()}: the learned model cannot "
+                "be made to hold this equilibrium"
+            )
         den = self._ys * np.einsum("ij,j,j->i", winv, p_e, p_e)
-        a_e = (a_ref.reshape(self._n_r, self._p)
-               - (res_ref[self._rows] / den)[:, None] * winv * p_e).reshape(-1)
+        a_e = (a_ref.reshape(self._n_r, self._p) - (res_ref[self._rows] / den)[:, None] * winv * p_e).reshape(-1)
         res_e = self._drift_at(x_e, p_e, a_e) + gu
         c_ref, c_e = self.manifold.coordinate(a_ref), self.manifold.coordinate(a_e)
         if self.model.rho_layers:
@@ -448,15 +490,28 @@ class SdcModel:
         else:
             xi_hat_ref = xi_hat_e = math.nan
         xi_proj_ref, xi_proj_e = (self.model.span_estimate(x_e, self.model.f(x_e, a)) for a in (a_ref, a_e))
-        self.trim = SdcTrim(x_e, u_e, float(xi_e), a_ref, a_e, res_ref, res_e,
-                            float(np.linalg.norm(a_e - a_ref)), c_ref, c_e, float(xi_hat_ref), float(xi_hat_e),
-                            float(xi_proj_ref), float(xi_proj_e))
+        self.trim = SdcTrim(
+            x_e,
+            u_e,
+            float(xi_e),
+            a_ref,
+            a_e,
+            res_ref,
+            res_e,
+            float(np.linalg.norm(a_e - a_ref)),
+            c_ref,
+            c_e,
+            float(xi_hat_ref),
+            float(xi_hat_e),
+            float(xi_proj_ref),
+            float(xi_proj_e),
+        )
 
         # pieces that depend on the trim only: first layer at x_e, output layer folded with a_e,
         # node weights folded into the reverse pass
         self._c1 = x_e @ self._hidden_T[0][0] + self._hidden_T[0][1]
-        self._ce = self._features_to_rates(a_e)                          # features -> x_n'
-        lam = (self._w_out_T @ self._ce).T                                # (5, last hidden width)
+        self._ce = self._features_to_rates(a_e)  # features -> x_n'
+        lam = (self._w_out_T @ self._ce).T  # (5, last hidden width)
         self._lam_w = lam[:, None, :] * self._w[None, :, None]
         self._xe_list = x_e.tolist()
         self._de, self._dt = float(u_e[0]), float(u_e[1])
@@ -529,7 +584,7 @@ class SdcModel:
         wx = self._metric_w * x
         xwx = float(x @ wx)
         size2 = xwx if self.metric == "normalized" else float(x @ (self._inv_var * x))
-        if size2 > RANK_ONE_MIN_NORM ** 2:
+        if size2 > RANK_ONE_MIN_NORM**2:
             A += np.multiply.outer((F - A @ x) / xwx, wx)
 
         if self.mode == "paper":
@@ -550,7 +605,7 @@ class SdcModel:
         if xn.shape != (N_STATE,):
             raise SdcError(f"state must have {N_STATE} entries [V, alpha, theta, q, h], got shape {xn.shape}")
         xl = xn.tolist()
-        if not math.isfinite(sum(xl)):     # one test for nan and +-inf in any entry
+        if not math.isfinite(sum(xl)):  # one test for nan and +-inf in any entry
             raise SdcError(f"state must be finite, got {xl}")
         self._check_state(xl, "state")
         return xn
@@ -593,11 +648,11 @@ class SdcModel:
     def _projected_span(self, xn: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
         """The projection estimate for a_e + delta at x_n (features p), with bias removal if set."""
         tr = self.trim
-        if self.model.span_map != "affine":          # piecewise map: the model's general estimator
+        if self.model.span_map != "affine":  # piecewise map: the model's general estimator
             est = lambda a: self.model.span_estimate(xn, self.model.f(xn, a))
             xi = est(tr.a_e + delta)
             return tr.xi_e + xi - est(tr.a_e) if self.bias_removal else xi
-        d = self._a1_rows @ p                          # d f~ / d xi at x_n, normalized rows
+        d = self._a1_rows @ p  # d f~ / d xi at x_n, normalized rows
         dd = float(d @ d)
         if not dd > 0.0:
             return tr.xi_e
@@ -695,9 +750,24 @@ class SdcModel:
     def _aero_constants(self) -> None:
         af = self.g_airframe
         cl, cm = af.aero["CLde"], af.aero["CMde"]
-        self._k = (af.rho0_kg_m3, af.h_scale_km, af.rho_exponent, af.a_coeff, af.T0_K, af.lapse_K_km,
-                   0.5 * af.wing_area_m2, af.mass_kg, af.thrust_per_pct_N, af.chord_m / af.Iy_kg_m2,
-                   cl.const, cl.h_km, cl.mach, cm.const, cm.h_km, cm.mach)
+        self._k = (
+            af.rho0_kg_m3,
+            af.h_scale_km,
+            af.rho_exponent,
+            af.a_coeff,
+            af.T0_K,
+            af.lapse_K_km,
+            0.5 * af.wing_area_m2,
+            af.mass_kg,
+            af.thrust_per_pct_N,
+            af.chord_m / af.Iy_kg_m2,
+            cl.const,
+            cl.h_km,
+            cl.mach,
+            cm.const,
+            cm.h_km,
+            cm.mach,
+        )
 
     def _g_part(self, x: list):
         """g(x_n) nonzeros (g01, g10, g11, g30) and sum_k w_k d(g u_e)/dx at the nodes.
@@ -714,7 +784,7 @@ class SdcModel:
         for k, s in enumerate(self._s_list):
             v, al, h_km = ve + s * xv, ae + s * xa, (he + s * xh) / 1000.0
             base = 1.0 - h_km / hs_km
-            rho = rho0 * base ** nexp
+            rho = rho0 * base**nexp
             tm = t0 - lapse * h_km
             sound = ac * sqrt(tm)
             mach = v / sound
@@ -722,11 +792,11 @@ class SdcModel:
             cmd = cm0 + cmh * h_km + cmm * mach
             qs = half_s * rho * v * v
             sa, ca = sin(al), cos(al)
-            if k == self.nodes:        # the last point is x_n itself: g for B_u and F
+            if k == self.nodes:  # the last point is x_n itself: g for B_u and F
                 break
             w = self._w_list[k]
-            dlnrho = -nexp / (1000.0 * hs_km * base)             # d ln(rho) / dh, 1/m
-            dmach_dh = mach * lapse / (2000.0 * tm)               # 1/m
+            dlnrho = -nexp / (1000.0 * hs_km * base)  # d ln(rho) / dh, 1/m
+            dmach_dh = mach * lapse / (2000.0 * tm)  # 1/m
             p = qs / v
             j01 -= w * thr * dt * sa / mass
             j10 += w * (-(de / mass) * (p / v * cl + p * clm / sound) + thr * dt * sa / (mass * v * v))
@@ -734,5 +804,7 @@ class SdcModel:
             j14 -= w * (de / mass) * p * (dlnrho * cl + clh / 1000.0 + clm * dmach_dh)
             j30 += w * c_iy * de * (2.0 * p * cmd + qs * cmm / sound)
             j34 += w * c_iy * de * qs * (dlnrho * cmd + cmh / 1000.0 + cmm * dmach_dh)
-        return ((thr * ca / mass, -qs * cl / (mass * v), -thr * sa / (mass * v), qs * c_iy * cmd),
-                (j01, j10, j11, j14, j30, j34))
+        return (
+            (thr * ca / mass, -qs * cl / (mass * v), -thr * sa / (mass * v), qs * c_iy * cmd),
+            (j01, j10, j11, j14, j30, j34),
+        )

@@ -21,6 +21,7 @@ P is never applied: the last good gains fly, then LQR at the trim (:class:`Csdre
 At the trim (x = 0) A(0), B_u, B_a are the learned model's linearization there, so with R_a equal
 to ``lqr_learned``'s span weight the gains are that LQR's (the test checks it).
 """
+
 from __future__ import annotations
 
 import math
@@ -32,7 +33,7 @@ from scipy.linalg import solve_continuous_are
 
 from morph_core import kernels
 
-from .csdre import CsdreController, GameWeights, GAME_XI_E
+from .csdre import GAME_XI_E, CsdreController, GameWeights
 from .nash import GameProblem, NashSolution, NashSolveError, OnlineNash, lyapunov_sym
 
 
@@ -65,8 +66,16 @@ def _cold_start(problem: GameProblem) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
-def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter: int = 100,
-                deadline: float | None = None, residuals: bool = True, **_solver_options) -> NashSolution:
+def solve_joint(
+    problem: GameProblem,
+    start=None,
+    *,
+    eps: float = 1e-9,
+    max_iter: int = 100,
+    deadline: float | None = None,
+    residuals: bool = True,
+    **_solver_options,
+) -> NashSolution:
     """The stabilizing solution of the joint Riccati equation (module docstring), as a :class:`NashSolution`
     (P_u = P_a = P; K_u = R_u^-1 B_u^T P, K_a = R_a^-1 B_a^T P) so :class:`OnlineNash` keeps its warm starts,
     budgets and counters. ``start``: (P, anything) from the last step; the game's Newton options do not apply."""
@@ -88,12 +97,34 @@ def solve_joint(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter
         step = float(np.linalg.norm(P_new - P)) / max(1.0, float(np.linalg.norm(P_new)))
         P = P_new
         # the game's stopping rules (Algorithm 3): a relative step below eps, the budget, or trouble
-        status = ("non_finite" if not math.isfinite(step) else "converged" if step <= eps else
-                  "deadline" if deadline is not None and time.perf_counter() > deadline else
-                  "max_iter" if iterations >= max_iter else None)
+        status = (
+            "non_finite"
+            if not math.isfinite(step)
+            else "converged"
+            if step <= eps
+            else "deadline"
+            if deadline is not None and time.perf_counter() > deadline
+            else "max_iter"
+            if iterations >= max_iter
+            else None
+        )
     res = joint_residual(problem, P) if residuals and np.isfinite(P).all() else math.nan
-    return NashSolution(P, P.copy(), problem.gain_u @ P, problem.gain_a @ P, iterations, 0, status == "converged",
-                        cold, res, res, _max_real_eig(problem.A - S @ P), status, 0, time.perf_counter() - t0)
+    return NashSolution(
+        P,
+        P.copy(),
+        problem.gain_u @ P,
+        problem.gain_a @ P,
+        iterations,
+        0,
+        status == "converged",
+        cold,
+        res,
+        res,
+        _max_real_eig(problem.A - S @ P),
+        status,
+        0,
+        time.perf_counter() - t0,
+    )
 
 
 class _PerThread(threading.local):
@@ -108,18 +139,28 @@ _local = _PerThread()
 
 def _joint_buffers(n: int):
     from morph_core.kernels import joint as _kj
+
     b = _local.buffers.get(n)
     if b is None:
         b = _local.buffers[n] = _kj.Buffers(n)
     return b
 
 
-def solve_joint_compiled(problem: GameProblem, start=None, *, eps: float = 1e-9, max_iter: int = 100,
-                         deadline: float | None = None, residuals: bool = True, **_solver_options) -> NashSolution:
+def solve_joint_compiled(
+    problem: GameProblem,
+    start=None,
+    *,
+    eps: float = 1e-9,
+    max_iter: int = 100,
+    deadline: float | None = None,
+    residuals: bool = True,
+    **_solver_options,
+) -> NashSolution:
     """:func:`solve_joint` with the Hurwitz tests and Kleinman's iterations on the compiled kernel
     (:mod:`morph_core.kernels.joint`): the same control flow and stopping rules, the same iterates to
     rounding. The cold start stays scipy's CARE (:func:`_cold_start`)."""
     from morph_core.kernels import joint as _kj
+
     t0 = time.perf_counter()
     b = _joint_buffers(problem.n)
     A, Q = problem.A, problem.Qu
@@ -127,39 +168,80 @@ def solve_joint_compiled(problem: GameProblem, start=None, *, eps: float = 1e-9,
     P = None
     if start is not None:
         P0 = np.asarray(start[0], dtype=float)
-        if P0.shape == Q.shape and _kj.hurwitz_margin(A, b.S, P0, b.work) < 0.0:   # NaN (non-finite) fails
+        if P0.shape == Q.shape and _kj.hurwitz_margin(A, b.S, P0, b.work) < 0.0:  # NaN (non-finite) fails
             P = P0
     cold = P is None
     b.P[...] = _cold_start(problem) if cold else P
     limit = 1 if deadline is not None else max_iter
     iterations = 0
     while True:
-        code = _kj.kleinman(A, b.S, Q, b.P, b.table, b.iu, b.ju, b.work, min(limit, max_iter - iterations), eps,
-                            b.out)
+        code = _kj.kleinman(A, b.S, Q, b.P, b.table, b.iu, b.ju, b.work, min(limit, max_iter - iterations), eps, b.out)
         iterations += int(b.out[0])
         if code == _kj.SINGULAR:
-            raise NashSolveError("singular linear system (dgesv info != 0): A_c has eigenvalues summing to "
-                                 "zero, so the Lyapunov equation has no unique solution")
-        status = ("non_finite" if code == _kj.NON_FINITE else "converged" if code == _kj.CONVERGED else
-                  "deadline" if deadline is not None and time.perf_counter() > deadline else
-                  "max_iter" if iterations >= max_iter else None)
+            raise NashSolveError(
+                "singular linear system (dgesv info != 0): A_c has eigenvalues summing to "
+                "zero, so the Lyapunov equation has no unique solution"
+            )
+        status = (
+            "non_finite"
+            if code == _kj.NON_FINITE
+            else "converged"
+            if code == _kj.CONVERGED
+            else "deadline"
+            if deadline is not None and time.perf_counter() > deadline
+            else "max_iter"
+            if iterations >= max_iter
+            else None
+        )
         if status is not None:
             break
     P = b.P.copy()
     res = joint_residual(problem, P) if residuals and np.isfinite(P).all() else math.nan
-    return NashSolution(P, P.copy(), problem.gain_u @ P, problem.gain_a @ P, iterations, 0, status == "converged",
-                        cold, res, res, float(_kj.hurwitz_margin(A, b.S, P, b.work)), status, 0,
-                        time.perf_counter() - t0)
+    return NashSolution(
+        P,
+        P.copy(),
+        problem.gain_u @ P,
+        problem.gain_a @ P,
+        iterations,
+        0,
+        status == "converged",
+        cold,
+        res,
+        res,
+        float(_kj.hurwitz_margin(A, b.S, P, b.work)),
+        status,
+        0,
+        time.perf_counter() - t0,
+    )
 
 
 class SdreCoop(CsdreController):
     """``sdre_coop`` behind the one controller interface (module docstring)."""
 
-    def __init__(self, trims, model, weights: GameWeights = GameWeights(), xi_e: float = GAME_XI_E,
-                 eps: float = 1e-5, budget_s: float = 0.002, pipelined: bool = True, max_iter: int = 20,
-                 **span_design):
-        super().__init__(trims, model, "manifold", weights, xi_e=xi_e, eps=eps, budget_s=budget_s,
-                         pipelined=pipelined, max_iter=max_iter, **span_design)
+    def __init__(
+        self,
+        trims,
+        model,
+        weights: GameWeights = GameWeights(),
+        xi_e: float = GAME_XI_E,
+        eps: float = 1e-5,
+        budget_s: float = 0.002,
+        pipelined: bool = True,
+        max_iter: int = 20,
+        **span_design,
+    ):
+        super().__init__(
+            trims,
+            model,
+            "manifold",
+            weights,
+            xi_e=xi_e,
+            eps=eps,
+            budget_s=budget_s,
+            pipelined=pipelined,
+            max_iter=max_iter,
+            **span_design,
+        )
         self.name = "sdre_coop"
         # MORPH_COMPILED (read here, when the controller is built): the compiled Kleinman iterations
         solver = solve_joint_compiled if kernels.enabled() else solve_joint

@@ -17,6 +17,7 @@ and the span to its travel as it integrates, so the design's span state never wi
 the wing's as long as the actuator follows (the vehicle's monitor says when it does not, and the design is
 re-made for the span as it is: :mod:`autopilot.actuators`).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,7 @@ CONTROL_STEP_S = 0.01
 
 def rate_weight(limits: ActuatorLimits, w: float) -> float:
     """r_v = w / rate^2: Bryson's rule, a rate at the limit costs as much as w of the span's deviation weight."""
-    return w / limits.span_rate_per_s ** 2
+    return w / limits.span_rate_per_s**2
 
 
 def augment(A: np.ndarray, B: np.ndarray, b_xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +61,7 @@ class SpanCommand:
     def step(self, v: float) -> float:
         """Move by the rate v (1/s) for one control step; the new commanded span."""
         if not math.isfinite(v):
-            return self.position                          # hold: the caller counts the non-finite demand
+            return self.position  # hold: the caller counts the non-finite demand
         lim = self.rate_limit
         if abs(v) > lim:
             self.saturated_steps += 1

@@ -19,6 +19,7 @@ The error, here and on the vehicle's recent flight data, is :func:`as_flown_erro
 predicted with a(xi) at its span (and the model's g residual, where the samples carry their inputs),
 RMSE per row divided by the current model's output scale, averaged over the rows the current model learns.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,9 +47,9 @@ VALIDATION_KEYS = ("validation.x", "validation.y", "validation.xi")
 #: optional: the inputs of the validation samples (``u``; ``u_sf`` those of the specific-force rows), without
 #: which a g residual cannot be judged there (sets recorded before the residual existed)
 VALIDATION_INPUT_KEYS = ("validation.u", "validation.u_sf")
-VALIDATION_PER_SPAN = 2000          # what `morph-gcs train` stores per span
-VALIDATION_MAX_SAMPLES = 50_000     # what a bundle may carry at most (about 2 MB in float32)
-DEFAULT_MARGIN = 0.1                # MDL_MARGIN's default
+VALIDATION_PER_SPAN = 2000  # what `morph-gcs train` stores per span
+VALIDATION_MAX_SAMPLES = 50_000  # what a bundle may carry at most (about 2 MB in float32)
+DEFAULT_MARGIN = 0.1  # MDL_MARGIN's default
 
 
 @dataclass
@@ -66,8 +67,13 @@ class Check:
 class Envelope:
     """The airframe's level-flight trims over the envelope grid: states (M, 5) and spans (M,)."""
 
-    def __init__(self, airframe: Airframe, airspeeds_m_s=ENVELOPE_AIRSPEEDS_M_S, altitudes_m=ENVELOPE_ALTITUDES_M,
-                 spans=ENVELOPE_SPANS):
+    def __init__(
+        self,
+        airframe: Airframe,
+        airspeeds_m_s=ENVELOPE_AIRSPEEDS_M_S,
+        altitudes_m=ENVELOPE_ALTITUDES_M,
+        spans=ENVELOPE_SPANS,
+    ):
         states, xis, where = [], [], []
         for v in airspeeds_m_s:
             for h in altitudes_m:
@@ -75,7 +81,7 @@ class Envelope:
                     try:
                         lin = linearize(airframe, v, h, xi)
                     except MorphError:
-                        continue        # no level trim there: nothing to fly at
+                        continue  # no level trim there: nothing to fly at
                     states.append(lin.trim.state)
                     xis.append(xi)
                     where.append((v, h, xi))
@@ -98,8 +104,10 @@ def check_magnitudes(arrays: dict) -> Check:
         if a.dtype.kind == "f" and a.size:
             worst = float(np.max(np.abs(a)))
             if worst > MAX_ABS_VALUE:
-                return Check(f"array {name!r} holds {worst:.3g}: beyond the {MAX_ABS_VALUE:g} any trained model "
-                             "has (absurd weights)")
+                return Check(
+                    f"array {name!r} holds {worst:.3g}: beyond the {MAX_ABS_VALUE:g} any trained model "
+                    "has (absurd weights)"
+                )
     return Check()
 
 
@@ -109,13 +117,18 @@ def check_coverage(candidate: LearnedModel, current: LearnedModel | None) -> Che
     n_new, n_old = len(candidate.xi), len(current.xi)
     lo_new, hi_new = float(candidate.xi.min()), float(candidate.xi.max())
     lo_old, hi_old = float(current.xi.min()), float(current.xi.max())
-    metrics = {"spans": n_new, "current_spans": n_old, "span_range": [lo_new, hi_new],
-               "current_span_range": [lo_old, hi_old]}
+    metrics = {
+        "spans": n_new,
+        "current_spans": n_old,
+        "span_range": [lo_new, hi_new],
+        "current_span_range": [lo_old, hi_old],
+    }
     if n_new < n_old:
         return Check(f"covers {n_new} spans, fewer than the current model's {n_old}", metrics)
     if lo_new > lo_old + 1e-9 or hi_new < hi_old - 1e-9:
-        return Check(f"covers spans {lo_new:g}..{hi_new:g}, narrower than the current model's {lo_old:g}..{hi_old:g}",
-                     metrics)
+        return Check(
+            f"covers spans {lo_new:g}..{hi_new:g}, narrower than the current model's {lo_old:g}..{hi_old:g}", metrics
+        )
     return Check(metrics=metrics)
 
 
@@ -134,8 +147,11 @@ def check_drift(model: LearnedModel, envelope: Envelope) -> Check:
         worst[name] = abs(value)
         if abs(value) > bound:
             v, h, xi = envelope.where[k]
-            return Check(f"drift {name} = {value:.3g} {unit} at the trim V = {v:g} m/s, h = {h:g} m, xi = {xi:g}: "
-                         f"beyond the physical bound {bound:g} {unit}", {"drift_max": worst})
+            return Check(
+                f"drift {name} = {value:.3g} {unit} at the trim V = {v:g} m/s, h = {h:g} m, xi = {xi:g}: "
+                f"beyond the physical bound {bound:g} {unit}",
+                {"drift_max": worst},
+            )
     return Check(metrics={"drift_max": worst})
 
 
@@ -151,8 +167,10 @@ def validation_set(model: LearnedModel) -> dict | None:
     x, y, xi = (np.asarray(model.arrays[k]) for k in VALIDATION_KEYS)
     m = len(xi)
     if x.shape != (m, 5) or y.shape != (m, 5) or xi.shape != (m,) or not 1 <= m <= VALIDATION_MAX_SAMPLES:
-        raise MorphError(f"validation set shapes {x.shape}, {y.shape}, {xi.shape}: need (M, 5), (M, 5), (M,) with "
-                         f"1 <= M <= {VALIDATION_MAX_SAMPLES}")
+        raise MorphError(
+            f"validation set shapes {x.shape}, {y.shape}, {xi.shape}: need (M, 5), (M, 5), (M,) with "
+            f"1 <= M <= {VALIDATION_MAX_SAMPLES}"
+        )
     if np.any((xi < 0) | (xi > 1)):
         raise MorphError("validation set spans must lie in [0, 1]")
     out = {"x": x.astype(float), "y": y.astype(float), "xi": xi.astype(float)}
@@ -167,19 +185,33 @@ def validation_set(model: LearnedModel) -> dict | None:
     return out
 
 
-def as_flown_error(model: LearnedModel, x: np.ndarray, xi: np.ndarray, y: np.ndarray,
-                   current: LearnedModel, U=None, airframe: Airframe | None = None) -> float:
+def as_flown_error(
+    model: LearnedModel,
+    x: np.ndarray,
+    xi: np.ndarray,
+    y: np.ndarray,
+    current: LearnedModel,
+    U=None,
+    airframe: Airframe | None = None,
+) -> float:
     """Mean over the current model's learned rows of RMSE / the current model's output scale; with the
     samples' inputs ``U`` (per row, :func:`.dataset.row_inputs`) and the file ``airframe`` the model's g
     residual is in the prediction."""
     rows = list(current.learned_rows)
     with _errstate():
         err = (model.y_as_flown(x, xi, U, airframe) - y)[:, rows]
-        return float(np.mean(np.sqrt((err ** 2).mean(axis=0)) / current.y_scale))
+        return float(np.mean(np.sqrt((err**2).mean(axis=0)) / current.y_scale))
 
 
-def compare_errors(candidate: LearnedModel, current: LearnedModel, samples: dict, margin: float,
-                   what: str, anchor: float | None = None, airframe: Airframe | None = None) -> Check:
+def compare_errors(
+    candidate: LearnedModel,
+    current: LearnedModel,
+    samples: dict,
+    margin: float,
+    what: str,
+    anchor: float | None = None,
+    airframe: Airframe | None = None,
+) -> Check:
     """The candidate against the current model on ``samples`` (x, y, xi, and u if recorded): at most
     ``margin`` worse than the current model, and than ``anchor`` (an error recorded earlier on the same
     samples) if given. ``airframe``: the file whose g made y (the g residuals are judged with it)."""
@@ -194,25 +226,34 @@ def compare_errors(candidate: LearnedModel, current: LearnedModel, samples: dict
     if anchor is not None:
         metrics["anchor_error"] = anchor
     if not math.isfinite(new) or new > base * (1.0 + margin):
-        against = f"{old:.3g}" + (f" (the set's own model: {anchor:.3g})" if anchor is not None and anchor < old
-                                  else "")
+        against = f"{old:.3g}" + (
+            f" (the set's own model: {anchor:.3g})" if anchor is not None and anchor < old else ""
+        )
         return Check(f"less accurate on {what}: error {new:.3g} vs {against}, margin {margin:.0%}", metrics)
     return Check(metrics=metrics)
 
 
-def check_validation(candidate: LearnedModel, current: LearnedModel | None, margin: float,
-                     airframe: Airframe | None = None) -> Check:
+def check_validation(
+    candidate: LearnedModel, current: LearnedModel | None, margin: float, airframe: Airframe | None = None
+) -> Check:
     try:
         own = validation_set(candidate)
         reference = validation_set(current) if current is not None else None
     except MorphError as exc:
         return Check(str(exc))
     if reference is None:
-        return Check()              # an older current bundle without one: nothing to score on
+        return Check()  # an older current bundle without one: nothing to score on
     if own is None:
         return Check("carries no validation set, and the current model has one (it must be copied forward)")
-    check = compare_errors(candidate, current, reference, margin, "the current model's validation set",
-                           anchor=anchor_error(current), airframe=airframe)
+    check = compare_errors(
+        candidate,
+        current,
+        reference,
+        margin,
+        "the current model's validation set",
+        anchor=anchor_error(current),
+        airframe=airframe,
+    )
     return Check(check.reason, {"validation": check.metrics} if check.metrics else None)
 
 
@@ -244,16 +285,26 @@ def candidate_model(meta: dict, arrays: dict, digest: str = "") -> LearnedModel:
 def same_basis(candidate: LearnedModel, current: LearnedModel | None) -> bool:
     """Whether the candidate only changes the current model's coefficients (a, the g residual): the same
     layout, spans, feature network and normalization, array for array."""
-    if current is None or candidate.meta.get("layout") != current.meta.get("layout") \
-            or not np.array_equal(candidate.xi, current.xi):
+    if (
+        current is None
+        or candidate.meta.get("layout") != current.meta.get("layout")
+        or not np.array_equal(candidate.xi, current.xi)
+    ):
         return False
     names = {k for k in (*candidate.arrays, *current.arrays) if k.startswith(("phi.", "norm."))}
-    return all(k in candidate.arrays and k in current.arrays and np.array_equal(candidate.arrays[k], current.arrays[k])
-               for k in names)
+    return all(
+        k in candidate.arrays and k in current.arrays and np.array_equal(candidate.arrays[k], current.arrays[k])
+        for k in names
+    )
 
 
-def offline_verdict(candidate: LearnedModel, current: LearnedModel | None, envelope: Envelope,
-                    margin: float = DEFAULT_MARGIN, flight_judged: bool = False) -> Check:
+def offline_verdict(
+    candidate: LearnedModel,
+    current: LearnedModel | None,
+    envelope: Envelope,
+    margin: float = DEFAULT_MARGIN,
+    flight_judged: bool = False,
+) -> Check:
     """Checks 2-5 of the module docstring, in order (check 1 is :func:`candidate_model`'s); the first that
     fails is the reason.
 
@@ -266,10 +317,11 @@ def offline_verdict(candidate: LearnedModel, current: LearnedModel | None, envel
     skip_validation = flight_judged and same_basis(candidate, current)
     if skip_validation:
         metrics["validation"] = {"skipped": "coefficients only: judged on the recent flight"}
-    for check in (lambda: check_coverage(candidate, current),
-                  lambda: check_drift(candidate, envelope),
-                  lambda: Check() if skip_validation else check_validation(candidate, current, margin,
-                                                                           envelope.airframe)):
+    for check in (
+        lambda: check_coverage(candidate, current),
+        lambda: check_drift(candidate, envelope),
+        lambda: Check() if skip_validation else check_validation(candidate, current, margin, envelope.airframe),
+    ):
         result = check()
         metrics.update(result.metrics or {})
         if not result.passed:
@@ -293,9 +345,11 @@ def validation_arrays(held: list[dict], per_span: int = VALIDATION_PER_SPAN) -> 
             us.append(np.asarray(d["u"])[idx])
         if with_sf:
             usf.append(np.asarray(d["u_sf"])[idx])
-    out = {"validation.x": np.concatenate(xs).astype(np.float32),
-           "validation.y": np.concatenate(ys).astype(np.float32),
-           "validation.xi": np.concatenate(xis).astype(np.float32)}
+    out = {
+        "validation.x": np.concatenate(xs).astype(np.float32),
+        "validation.y": np.concatenate(ys).astype(np.float32),
+        "validation.xi": np.concatenate(xis).astype(np.float32),
+    }
     if with_u:
         out["validation.u"] = np.concatenate(us).astype(np.float32)
     if with_sf:

@@ -7,6 +7,7 @@
 Both have the hidden layers of phi, learn all five rows, are trained by plain regression
 on the same samples and scored on the same windows as DAIML.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,8 +17,7 @@ from torch import nn
 from .daiml import DTYPE, PHI_HIDDEN, DaimlConfig, mlp
 
 
-def train_regressor(datasets: list[dict], x_mean: np.ndarray, x_std: np.ndarray, with_xi: bool,
-                    config: DaimlConfig):
+def train_regressor(datasets: list[dict], x_mean: np.ndarray, x_std: np.ndarray, with_xi: bool, config: DaimlConfig):
     """(predict(x, xi) -> f (M, 5) in physical units, arrays for a bundle) of one network."""
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed + 7)
@@ -47,6 +47,7 @@ def train_regressor(datasets: list[dict], x_mean: np.ndarray, x_std: np.ndarray,
     def predict(x, xi):
         with torch.no_grad():
             return net(inputs(x, xi)).double().numpy() * y_scale
+
     arrays = {"reference.y_scale": y_scale.astype(np.float64)}
     for i, m in enumerate(x for x in net.modules() if isinstance(x, nn.Linear)):
         arrays[f"reference.{i}.weight"] = m.weight.detach().numpy().astype(np.float64)
@@ -57,6 +58,7 @@ def train_regressor(datasets: list[dict], x_mean: np.ndarray, x_std: np.ndarray,
 def score_predictor(predict, held: list[dict], skip_fraction: float) -> dict:
     """nRMSE per component on the same scored windows as DAIML (after the adaptation window)."""
     from .evaluate import nrmse, split_in_time
+
     out = {}
     for d in held:
         _, late = split_in_time(d, skip_fraction)

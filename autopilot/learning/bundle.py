@@ -13,6 +13,7 @@ the digest and the HMAC, so whoever holds the key orders the bundles, and a
 receiver that keeps the newest revision it took refuses a replay of an older
 one. Bundles from before revisions read as revision 0.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -63,7 +64,7 @@ class Bundle:
     meta: dict
     arrays: dict
     digest: str
-    revision: int          # 0: packed before bundles had revisions
+    revision: int  # 0: packed before bundles had revisions
 
 
 def _canonical(header: dict) -> bytes:
@@ -90,15 +91,15 @@ def read_key(path: str | Path | None) -> bytes | None:
     return key
 
 
-def pack_bundle(meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None,
-                revision: int | None = None) -> bytes:
+def pack_bundle(
+    meta: dict, arrays: dict[str, np.ndarray], key: bytes | None = None, revision: int | None = None
+) -> bytes:
     """The bytes of a bundle holding ``meta`` (JSON-able) and ``arrays`` (finite numbers), with
     ``revision`` (default: :func:`next_revision`)."""
     tensors, chunks, offset = {}, [], 0
     for name in sorted(arrays):
         a = np.asarray(arrays[name])
-        kind = {np.dtype("float32"): "float32", np.dtype("float64"): "float64",
-                np.dtype("int64"): "int64"}.get(a.dtype)
+        kind = {np.dtype("float32"): "float32", np.dtype("float64"): "float64", np.dtype("int64"): "int64"}.get(a.dtype)
         if kind is None:
             raise BundleError(f"array {name!r}: dtype {a.dtype} not allowed (float32, float64, int64)")
         if kind != "int64" and not np.all(np.isfinite(a)):
@@ -141,8 +142,10 @@ def read_bundle(blob: bytes, key: bytes | None = None) -> Bundle:
     if hlen > MAX_HEADER_BYTES or 16 + hlen > len(blob):
         raise BundleError("bundle truncated or header length absurd")
     try:
-        header = json.loads(blob[16:16 + hlen].decode("utf-8"),
-                            parse_constant=lambda c: (_ for _ in ()).throw(BundleError(f"{c} in header")))
+        header = json.loads(
+            blob[16 : 16 + hlen].decode("utf-8"),
+            parse_constant=lambda c: (_ for _ in ()).throw(BundleError(f"{c} in header")),
+        )
     except (UnicodeDecodeError, ValueError) as exc:
         raise BundleError(f"bundle header is not JSON: {exc}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_VERSION:
@@ -150,7 +153,7 @@ def read_bundle(blob: bytes, key: bytes | None = None) -> Bundle:
     for k in ("meta", "tensors", "sha256"):
         if k not in header:
             raise BundleError(f"bundle header lacks {k!r}")
-    data = blob[16 + hlen:]
+    data = blob[16 + hlen :]
     digest = header.pop("sha256")
     mac = header.pop("hmac_sha256", None)
     if not hmac.compare_digest(str(digest), _digest(header, data)):

@@ -24,6 +24,7 @@ to join; ``morph-gcs router --generate`` writes them) is read as it is; only
 the settings this loop relies on are laid over it (scouting off, no shared
 memory, the message size cap).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -57,8 +58,12 @@ class BusConfigError(MorphError):
     """A zenoh session config file is missing or malformed."""
 
 
-def zenoh_config(listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] | None = (),
-                 mode: str | None = "peer", config_file: str | Path | None = None) -> zenoh.Config:
+def zenoh_config(
+    listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",),
+    connect: tuple[str, ...] | None = (),
+    mode: str | None = "peer",
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
     """A session config: ``config_file`` as it is (None: zenoh's defaults), then ``mode``,
     ``listen`` and ``connect`` unless None, then the settings the loop relies on."""
     if config_file is not None:
@@ -102,8 +107,12 @@ def describe_zenoh_error(exc: Exception) -> str:
     return " ".join(text.split()).rstrip(".")[:300]
 
 
-def open_session(listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",), connect: tuple[str, ...] | None = (),
-                 mode: str | None = "peer", config_file: str | Path | None = None) -> zenoh.Session:
+def open_session(
+    listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",),
+    connect: tuple[str, ...] | None = (),
+    mode: str | None = "peer",
+    config_file: str | Path | None = None,
+) -> zenoh.Session:
     """``zenoh.open`` of :func:`zenoh_config`, raising :class:`ZenohError` (or :class:`BusConfigError`
     for a bad ``config_file``) with a message a user can act on."""
     try:
@@ -112,9 +121,12 @@ def open_session(listen: tuple[str, ...] | None = ("tcp/127.0.0.1:0",), connect:
         reason = describe_zenoh_error(exc)
         if "address already in use" in reason.lower():
             reason += " (another autopilot, learner or router listens there; choose another port, 0 = a free one)"
-        where = "; ".join([*(f"{verb} {' '.join(eps)}" for verb, eps in (("listen on", listen), ("join", connect))
-                             if eps),
-                           *([f"config {config_file}"] if config_file is not None else [])])
+        where = "; ".join(
+            [
+                *(f"{verb} {' '.join(eps)}" for verb, eps in (("listen on", listen), ("join", connect)) if eps),
+                *([f"config {config_file}"] if config_file is not None else []),
+            ]
+        )
         raise ZenohError(f"cannot open zenoh{f' ({where})' if where else ''}: {reason}") from None
 
 
@@ -143,25 +155,37 @@ def check_key_policy(listen, connect, config_file, key: bytes | None, allow_unsi
         return
     where = f"zenoh endpoint {away[0]}" if away else f"zenoh config {config_file}"
     # No "who:" prefix: the program's own one-line error already starts with its name.
-    raise AuthError(f"{where} reaches beyond this machine: {who} needs the loop's shared key there for model "
-                    f"updates and learner requests (give its key file, or --allow-unsigned-models to go without one)")
+    raise AuthError(
+        f"{where} reaches beyond this machine: {who} needs the loop's shared key there for model "
+        f"updates and learner requests (give its key file, or --allow-unsigned-models to go without one)"
+    )
 
 
 def add_session_args(ap, key_flag: str) -> None:
     """The flags every process of the loop shares for joining securely (``key_flag`` names its key file flag)."""
-    ap.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
-                    help="zenoh session config (JSON5: a router to join with TLS and user/password, as "
-                         "morph-gcs router --generate writes it); --zenoh-listen/--zenoh-connect add to it")
-    ap.add_argument("--allow-unsigned-models", action="store_true",
-                    help=f"run without {key_flag} even when zenoh reaches beyond this machine")
+    ap.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="zenoh session config (JSON5: a router to join with TLS and user/password, as "
+        "morph-gcs router --generate writes it); --zenoh-listen/--zenoh-connect add to it",
+    )
+    ap.add_argument(
+        "--allow-unsigned-models",
+        action="store_true",
+        help=f"run without {key_flag} even when zenoh reaches beyond this machine",
+    )
 
 
 def session_endpoints(args, default_listen: tuple, default_connect: tuple) -> tuple[tuple | None, tuple | None]:
     """(listen, connect) from ``--zenoh-listen``/``--zenoh-connect``; without them the defaults, or, with
     ``--zenoh-config``, None: what the config file says."""
     if args.zenoh_config is not None:
-        return (tuple(args.zenoh_listen) if args.zenoh_listen else None,
-                tuple(args.zenoh_connect) if args.zenoh_connect else None)
+        return (
+            tuple(args.zenoh_listen) if args.zenoh_listen else None,
+            tuple(args.zenoh_connect) if args.zenoh_connect else None,
+        )
     return tuple(args.zenoh_listen or default_listen), tuple(args.zenoh_connect or default_connect)
 
 
@@ -335,7 +359,7 @@ class PeerWatch:
         self.last_beat = self._clock()
 
     def state(self, now: float | None = None) -> str:
-        """"absent" (no token), "hung" (token but no heartbeat for HEARTBEAT_LOST_S) or "alive"."""
+        """ "absent" (no token), "hung" (token but no heartbeat for HEARTBEAT_LOST_S) or "alive"."""
         now = self._clock() if now is None else now
         if not self.token:
             return "absent"
@@ -353,12 +377,14 @@ def pack_flight_batch(columns: dict[str, np.ndarray], meta: dict, key: bytes | N
     n = {len(v) for v in columns.values()}
     if len(n) != 1:
         raise ValueError("flight batch columns must have one length")
-    return pack_bundle({"kind": "flight_batch", **meta},
-                       {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()}, key)
+    return pack_bundle(
+        {"kind": "flight_batch", **meta}, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()}, key
+    )
 
 
-def unpack_flight_batch(blob: bytes, key: bytes | None = None, fresh: Freshness | None = None,
-                        topic: str = "flight_data") -> tuple[dict, dict[str, np.ndarray]]:
+def unpack_flight_batch(
+    blob: bytes, key: bytes | None = None, fresh: Freshness | None = None, topic: str = "flight_data"
+) -> tuple[dict, dict[str, np.ndarray]]:
     """(meta, columns); with ``key`` it must be signed, and with ``fresh`` newer than the last batch
     taken on ``topic``."""
     b = read_bundle(blob, key)

@@ -22,7 +22,8 @@ nRMSE), the learning rate falls from 3e-3 to 1e-5 (cosine), and the meta-trainin
 with ``polish_iterations`` full-batch L-BFGS steps in float64 (:func:`_polish`): Adam's
 batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error below
 0.01. With the polish the adversarial weight alpha matters less than the spans differ
-(alpha 0.1: 0.0033-0.0049 per span, alpha 0: 0.0037-0.0064), so the paper's 0.1 stays. The polish and the final a_k use the span
+(alpha 0.1: 0.0033-0.0049 per span, alpha 0: 0.0037-0.0064), so the paper's 0.1 stays. The polish and the
+final a_k use the span
 structure of the Table III fits, a_k = a0 + xi_k a1 (``span_structure`` "affine",
 :func:`adapt_line`): the six spans share one line of coefficients, which halved the
 held-out error where a span's last flight minutes left the states its own data covered
@@ -41,6 +42,7 @@ Decisions (DESIGN section 5):
 - after every Adam step each phi layer's spectral norm is clipped to
   ``spectral_bound``, and every adapted a is capped at ||a|| <= gamma (if set).
 """
+
 from __future__ import annotations
 
 import math
@@ -56,19 +58,35 @@ from .model import DYNAMIC_ROWS, G_TERMS, LAYOUT_VERSION, g_regressors, input_ma
 
 N_STATE = 5
 PHI_HIDDEN = (64, 64, 32)
-H_HIDDEN = 128              # discriminator p -> 128 -> n_conditions
-RHO_HIDDEN = (200, 200, 128)      # classifier (|R| + 5) -> 200 -> 200 -> 128 -> n_conditions
+H_HIDDEN = 128  # discriminator p -> 128 -> n_conditions
+RHO_HIDDEN = (200, 200, 128)  # classifier (|R| + 5) -> 200 -> 200 -> 128 -> n_conditions
 ALL_ROWS = (0, 1, 2, 3, 4)
 DEFAULT_FEATURES = 10
 PRESETS = {
     # the default: the rows a span changes, trained to the accuracy the measurement allows
-    "dynamic": {"rows": DYNAMIC_ROWS, "features": DEFAULT_FEATURES, "iterations": 3000, "gamma": None,
-                "lr_phi": 3e-3, "lr_final": 0.003, "polish_iterations": 200},
+    "dynamic": {
+        "rows": DYNAMIC_ROWS,
+        "features": DEFAULT_FEATURES,
+        "iterations": 3000,
+        "gamma": None,
+        "lr_phi": 3e-3,
+        "lr_final": 0.003,
+        "polish_iterations": 200,
+    },
     # paper Algorithm 1 exactly: all five rows, p = 5, ||a|| <= 10, constant learning rate, the file's g
-    "paper": {"rows": ALL_ROWS, "features": 5, "iterations": 6000, "gamma": 10.0, "lr_phi": 1e-3,
-              "lr_final": 1.0, "polish_iterations": 0, "span_structure": "free", "g_residual": False},
+    "paper": {
+        "rows": ALL_ROWS,
+        "features": 5,
+        "iterations": 6000,
+        "gamma": 10.0,
+        "lr_phi": 1e-3,
+        "lr_final": 1.0,
+        "polish_iterations": 0,
+        "span_structure": "free",
+        "g_residual": False,
+    },
 }
-PHI_SIZES = (N_STATE, *PHI_HIDDEN, 5)      # the paper's phi
+PHI_SIZES = (N_STATE, *PHI_HIDDEN, 5)  # the paper's phi
 SPAN_STRUCTURES = ("affine", "free")
 
 
@@ -80,25 +98,25 @@ def phi_sizes(features: int) -> tuple[int, ...]:
 class DaimlConfig:
     """Training settings; the defaults are the ``dynamic`` preset (:data:`PRESETS`)."""
 
-    rows: tuple[int, ...] = DYNAMIC_ROWS   # learned rows of x_n' (the others from geometry)
-    features: int = DEFAULT_FEATURES       # p, the width of phi
-    iterations: int = 3000                 # meta-iterations (Adam)
-    K: int = 256                 # adaptation batch per condition
-    B: int = 256                 # training batch per condition (disjoint from K)
+    rows: tuple[int, ...] = DYNAMIC_ROWS  # learned rows of x_n' (the others from geometry)
+    features: int = DEFAULT_FEATURES  # p, the width of phi
+    iterations: int = 3000  # meta-iterations (Adam)
+    K: int = 256  # adaptation batch per condition
+    B: int = 256  # training batch per condition (disjoint from K)
     alpha: float = 0.1
     eta: float = 0.5
-    gamma: float | None = None         # cap on ||a|| (None: no cap)
+    gamma: float | None = None  # cap on ||a|| (None: no cap)
     ridge: float = 0.1
     spectral_bound: float = 2.0
     lr_phi: float = 3e-3
-    lr_final: float = 0.003            # the learning rates fall to this fraction by the end (cosine; 1: constant)
+    lr_final: float = 0.003  # the learning rates fall to this fraction by the end (cosine; 1: constant)
     lr_h: float = 1e-3
     classifier_iterations: int = 3000
     lr_rho: float = 1e-3
-    polish_iterations: int = 200       # full-batch L-BFGS steps on phi after the meta-training (0: none)
-    polish_samples: int = 4000         # samples per span in that phase
-    span_structure: str = "affine"     # final a_k (and the polish): "affine" a_k = a0 + xi_k a1, "free" per span
-    g_residual: bool = True            # learn the control-effectiveness residual c (model.G_TERMS) with a
+    polish_iterations: int = 200  # full-batch L-BFGS steps on phi after the meta-training (0: none)
+    polish_samples: int = 4000  # samples per span in that phase
+    span_structure: str = "affine"  # final a_k (and the polish): "affine" a_k = a0 + xi_k a1, "free" per span
+    g_residual: bool = True  # learn the control-effectiveness residual c (model.G_TERMS) with a
     seed: int = 0
     threads: int = 1
 
@@ -106,8 +124,9 @@ class DaimlConfig:
         rows = tuple(int(r) for r in self.rows)
         object.__setattr__(self, "rows", rows)
         if sorted(set(rows)) != list(rows) or not set(DYNAMIC_ROWS) <= set(rows) or not set(rows) <= set(ALL_ROWS):
-            raise ValueError(f"learned rows must include 0, 1, 3 (V', alpha', q') and be a sorted subset of 0..4, "
-                             f"got {rows}")
+            raise ValueError(
+                f"learned rows must include 0, 1, 3 (V', alpha', q') and be a sorted subset of 0..4, got {rows}"
+            )
         if not 1 <= int(self.features) <= 64:
             raise ValueError(f"features must be 1..64, got {self.features}")
         if self.span_structure not in SPAN_STRUCTURES:
@@ -116,7 +135,7 @@ class DaimlConfig:
             raise ValueError("iterations must be >= 0 and batch sizes >= 1")
 
     @classmethod
-    def preset(cls, name: str, **changes) -> "DaimlConfig":
+    def preset(cls, name: str, **changes) -> DaimlConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
         return cls(**{**PRESETS[name], **changes})
@@ -129,7 +148,7 @@ def mlp(sizes, out: int | None = None) -> nn.Sequential:
     if out is not None:
         layers.append(nn.Linear(sizes[-1], out))
     else:
-        layers = layers[:-1]      # the last layer of phi is linear
+        layers = layers[:-1]  # the last layer of phi is linear
     return nn.Sequential(*layers)
 
 
@@ -150,8 +169,9 @@ def _solve_with_residual(G, PY, PZ=None, ZZ=None, ZY=None, ridge_c: float = 0.0)
     return Ginv_PY - torch.einsum("qrt,t->qr", Ginv_PZ, c), c
 
 
-def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | None,
-          Z_K: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+def adapt(
+    phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | None, Z_K: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(W, c): W (p x |R|) of the ridge least squares Y ~ phi W + Z c, c (T,) the g residual (None without
     ``Z_K``, (K x |R| x T): the regressors of :func:`.model.g_regressors`, scaled as Y).
 
@@ -163,8 +183,14 @@ def adapt(phi_K: torch.Tensor, Y_K: torch.Tensor, ridge: float, gamma: float | N
     if Z_K is None:
         W, c = _solve_with_residual(G, phi_K.T @ Y_K)
     else:
-        W, c = _solve_with_residual(G, phi_K.T @ Y_K, torch.einsum("kq,krt->qrt", phi_K, Z_K),
-                                    torch.einsum("krt,krs->ts", Z_K, Z_K), torch.einsum("krt,kr->t", Z_K, Y_K), ridge)
+        W, c = _solve_with_residual(
+            G,
+            phi_K.T @ Y_K,
+            torch.einsum("kq,krt->qrt", phi_K, Z_K),
+            torch.einsum("krt,krs->ts", Z_K, Z_K),
+            torch.einsum("krt,kr->t", Z_K, Y_K),
+            ridge,
+        )
     norm = torch.linalg.norm(W)
     if gamma is not None and norm > gamma:
         W = W * (gamma / norm)
@@ -201,7 +227,7 @@ def adapt_line(feats, Ys, xi, ridge: float, Zs=None) -> tuple[torch.Tensor, torc
 
 
 def a_from_W(W) -> np.ndarray:
-    return np.asarray(W, dtype=float).T.reshape(-1)   # [w_1; ...] one block of p per learned row
+    return np.asarray(W, dtype=float).T.reshape(-1)  # [w_1; ...] one block of p per learned row
 
 
 def spectral_clip_(net: nn.Module, bound: float) -> None:
@@ -210,7 +236,7 @@ def spectral_clip_(net: nn.Module, bound: float) -> None:
             if isinstance(m, nn.Linear):
                 s = torch.linalg.matrix_norm(m.weight, ord=2)
                 if s > bound:
-                    m.weight.mul_(bound / s * (1.0 - 1e-6))   # margin: float32 rounding stays under
+                    m.weight.mul_(bound / s * (1.0 - 1e-6))  # margin: float32 rounding stays under
 
 
 @dataclass
@@ -220,7 +246,7 @@ class Normalization:
     y_scale: np.ndarray
 
     @classmethod
-    def fit(cls, X: np.ndarray, Y: np.ndarray) -> "Normalization":
+    def fit(cls, X: np.ndarray, Y: np.ndarray) -> Normalization:
         return cls(X.mean(0), np.maximum(X.std(0), 1e-9), np.maximum(Y.std(0), 1e-9))
 
 
@@ -231,12 +257,12 @@ class DaimlResult:
     rho: nn.Module | None
     norm: Normalization
     xi: np.ndarray
-    a: np.ndarray                 # (n_conditions, |R| p), physical-unit scaling is in norm.y_scale
-    g_residual: np.ndarray | None = None    # (len(G_TERMS),) c, None when not learned
+    a: np.ndarray  # (n_conditions, |R| p), physical-unit scaling is in norm.y_scale
+    g_residual: np.ndarray | None = None  # (len(G_TERMS),) c, None when not learned
     history: list = field(default_factory=list)
     config: DaimlConfig | None = None
     seconds: float = 0.0
-    phase_seconds: dict = field(default_factory=dict)    # meta-training, polish, classifier
+    phase_seconds: dict = field(default_factory=dict)  # meta-training, polish, classifier
 
 
 # float32: 1.6x faster per iteration than float64 here; the bundle stores float64 anyway.
@@ -258,8 +284,9 @@ def residual_regressors(datasets, airframe, norm, rows) -> list[torch.Tensor]:
     return out
 
 
-def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progress=None,
-                alpha: float | None = None, airframe=None) -> DaimlResult:
+def train_daiml(
+    datasets: list[dict], config: DaimlConfig = DaimlConfig(), progress=None, alpha: float | None = None, airframe=None
+) -> DaimlResult:
     """``datasets``: one dict per span with arrays x (N x 5), y (N x 5), u (N x 2) and float xi.
 
     Only the rows ``config.rows`` of y are learned. With ``config.g_residual`` and inputs u in every
@@ -269,7 +296,9 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     learn_g = config.g_residual and all("u" in d for d in datasets)
     if learn_g and airframe is None:
         from morph_core.airframe import load_airframe
+
         from .. import DEFAULT_AIRFRAME, data_path
+
         airframe = load_airframe(data_path(DEFAULT_AIRFRAME))
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -328,12 +357,16 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
     phases = {"meta_training": time.monotonic() - t0}
     if config.polish_iterations > 0:
         t1 = time.monotonic()
-        history.append({"polish_iterations": config.polish_iterations,
-                        "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng, Z)})
+        history.append(
+            {
+                "polish_iterations": config.polish_iterations,
+                "mse": _polish(phi, X, Y, [float(d["xi"]) for d in datasets], config, rng, Z),
+            }
+        )
         phases["polish"] = time.monotonic() - t1
     xi = np.array([float(d["xi"]) for d in datasets])
     g_res = None
-    with torch.no_grad():   # the final a_k (and c) in float64, from every training sample
+    with torch.no_grad():  # the final a_k (and c) in float64, from every training sample
         phi64 = phi.to(torch.float64)
         feats = [phi64(X[k].double()) for k in range(n)]
         Z64 = None if Z is None else [z.double() for z in Z]
@@ -342,12 +375,14 @@ def train_daiml(datasets: list[dict], config: DaimlConfig = DaimlConfig(), progr
             a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
             largest = float(np.linalg.norm(a, axis=1).max())
             if config.gamma is not None and largest > config.gamma:
-                a *= config.gamma / largest          # the cap, with the a_k kept on one line
+                a *= config.gamma / largest  # the cap, with the a_k kept on one line
         else:
-            fits = [adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None if Z64 is None else Z64[k])
-                    for k in range(n)]
+            fits = [
+                adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None if Z64 is None else Z64[k])
+                for k in range(n)
+            ]
             a = np.stack([a_from_W(W) for W, _ in fits])
-            c = None if Z64 is None else torch.stack([c for _, c in fits]).mean(0)   # one aircraft: their mean
+            c = None if Z64 is None else torch.stack([c for _, c in fits]).mean(0)  # one aircraft: their mean
         if c is not None:
             g_res = c.numpy().astype(np.float64)
         phi.to(DTYPE)
@@ -383,6 +418,7 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float
     bound of every layer holds throughout (a parametrization, baked into the weights at the end).
     """
     from torch.nn.utils import parametrize
+
     phi.to(torch.float64)
     linears = [m for m in phi.modules() if isinstance(m, nn.Linear)]
     for m in linears:
@@ -391,8 +427,15 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float
     Xs = [X[k][i].double() for k, i in enumerate(picks)]
     Ys = [Y[k][i].double() for k, i in enumerate(picks)]
     Zs = None if Z is None else [Z[k][i].double() for k, i in enumerate(picks)]
-    opt = torch.optim.LBFGS(phi.parameters(), lr=1.0, max_iter=config.polish_iterations, history_size=50,
-                            line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0)
+    opt = torch.optim.LBFGS(
+        phi.parameters(),
+        lr=1.0,
+        max_iter=config.polish_iterations,
+        history_size=50,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=0.0,
+        tolerance_change=0.0,
+    )
 
     def objective():
         feats = [phi(x) for x in Xs]
@@ -400,7 +443,10 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float
             W0, W1, c = adapt_line(feats, Ys, xi, config.ridge, Zs)
             fits = [(W0 + float(x) * W1, c) for x in xi]
         else:
-            fits = [adapt(f, y, config.ridge, None, None if Zs is None else Zs[k]) for k, (f, y) in enumerate(zip(feats, Ys))]
+            fits = [
+                adapt(f, y, config.ridge, None, None if Zs is None else Zs[k])
+                for k, (f, y) in enumerate(zip(feats, Ys))
+            ]
         preds = [f @ W if c is None else f @ W + Zs[k] @ c for k, (f, (W, c)) in enumerate(zip(feats, fits))]
         return sum(((pr - y) ** 2).mean() for pr, y in zip(preds, Ys)) / len(Xs)
 
@@ -409,6 +455,7 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float
         loss = objective()
         loss.backward()
         return loss
+
     try:
         opt.step(closure)
         with torch.no_grad():
@@ -427,8 +474,12 @@ def train_classifier(result: DaimlResult, datasets, config: DaimlConfig) -> nn.M
     X, _ = _tensors(datasets, result.norm, config.rows)
     n, n_r = len(datasets), len(config.rows)
     with torch.no_grad():
-        chi = [torch.cat([result.phi(X[k]) @ torch.tensor(result.a[k].reshape(n_r, config.features).T, dtype=DTYPE),
-                          X[k]], dim=1) for k in range(n)]
+        chi = [
+            torch.cat(
+                [result.phi(X[k]) @ torch.tensor(result.a[k].reshape(n_r, config.features).T, dtype=DTYPE), X[k]], dim=1
+            )
+            for k in range(n)
+        ]
     rho = mlp((n_r + N_STATE, *RHO_HIDDEN), out=n).to(DTYPE)
     opt = torch.optim.Adam(rho.parameters(), lr=config.lr_rho)
     ce = nn.CrossEntropyLoss()
@@ -458,15 +509,32 @@ def export_arrays(result: DaimlResult, span_map: str = "affine") -> tuple[dict, 
         for i, m in enumerate(linears):
             arrays[f"{prefix}.{i}.weight"] = m.weight.detach().numpy().astype(np.float64)
             arrays[f"{prefix}.{i}.bias"] = m.bias.detach().numpy().astype(np.float64)
-    arrays.update({"norm.x_mean": result.norm.x_mean, "norm.x_std": result.norm.x_std,
-                   "norm.y_scale": result.norm.y_scale, "a": result.a, "xi": result.xi})
+    arrays.update(
+        {
+            "norm.x_mean": result.norm.x_mean,
+            "norm.x_std": result.norm.x_std,
+            "norm.y_scale": result.norm.y_scale,
+            "a": result.a,
+            "xi": result.xi,
+        }
+    )
     if result.g_residual is not None:
         arrays["g.residual"] = np.asarray(result.g_residual, dtype=np.float64)
     cfg = result.config or DaimlConfig()
-    meta = {"kind": "daiml", "phi_sizes": list(phi_sizes(cfg.features)), "n_conditions": int(len(result.xi)),
-            "layout": {"version": LAYOUT_VERSION, "learned_rows": list(cfg.rows), "features": int(cfg.features),
-                       "span_map": span_map, **({"g_terms": list(G_TERMS)} if result.g_residual is not None else {})},
-            "config": {**asdict(result.config), "rows": list(result.config.rows)} if result.config else None,
-            "training_seconds": result.seconds, "phase_seconds": result.phase_seconds,
-            "history": result.history[-5:]}
+    meta = {
+        "kind": "daiml",
+        "phi_sizes": list(phi_sizes(cfg.features)),
+        "n_conditions": int(len(result.xi)),
+        "layout": {
+            "version": LAYOUT_VERSION,
+            "learned_rows": list(cfg.rows),
+            "features": int(cfg.features),
+            "span_map": span_map,
+            **({"g_terms": list(G_TERMS)} if result.g_residual is not None else {}),
+        },
+        "config": {**asdict(result.config), "rows": list(result.config.rows)} if result.config else None,
+        "training_seconds": result.seconds,
+        "phase_seconds": result.phase_seconds,
+        "history": result.history[-5:],
+    }
     return meta, arrays

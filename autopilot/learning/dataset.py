@@ -20,6 +20,7 @@ g the autopilot's known input matrix. Two measurements of xdot:
 
 Datasets record which one they used (``measurement`` in dataset.json).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -41,11 +42,11 @@ from morph_core.longitudinal import control_matrix
 from ..flightlog import SPECIFIC_FORCE_COLUMNS
 
 FORMAT = 2
-READABLE_FORMATS = (1, 2)          # format 1: no specific-force arrays, y all from the derivative
+READABLE_FORMATS = (1, 2)  # format 1: no specific-force arrays, y all from the derivative
 MEASUREMENTS = ("specific_force", "derivative")
 MEASUREMENT_TEXT = {
     "specific_force": "V' and alpha' from the body specific force (accelerometer); theta', q', h' from a "
-                      "Savitzky-Golay derivative (window {w}, order {o})",
+    "Savitzky-Golay derivative (window {w}, order {o})",
     "derivative": "every row from a Savitzky-Golay derivative (window {w}, order {o})",
 }
 SG_WINDOW, SG_ORDER = 21, 3
@@ -88,8 +89,9 @@ def derivative_from_specific_force(airframe: Airframe, x: np.ndarray, f_xz: np.n
     return np.column_stack([v_dot, alpha_dot])
 
 
-def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: float = 0.01,
-                        measurement: str | None = None) -> dict[str, np.ndarray]:
+def samples_from_flight(
+    cols: dict[str, np.ndarray], airframe: Airframe, dt: float = 0.01, measurement: str | None = None
+) -> dict[str, np.ndarray]:
     """One flight log -> samples with xdot and y; segment edges (half a window) are dropped.
 
     ``measurement``: "specific_force", "derivative" or None (the best the log allows,
@@ -104,12 +106,16 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
     if measurement not in MEASUREMENTS:
         raise DatasetError(f"unknown measurement {measurement!r}; choose one of {', '.join(MEASUREMENTS)}")
     if measurement == "specific_force" and measurement_of(cols) != "specific_force":
-        raise DatasetError("this flight log has no specific-force columns "
-                           f"({', '.join(SPECIFIC_FORCE_COLUMNS)}): use the derivative measurement")
+        raise DatasetError(
+            "this flight log has no specific-force columns "
+            f"({', '.join(SPECIFIC_FORCE_COLUMNS)}): use the derivative measurement"
+        )
     with_sf = measurement == "specific_force"
     t = np.asarray(cols["time_s"], dtype=float)
     X = np.column_stack([np.asarray(cols[c], dtype=float) for c in STATE_COLUMNS])
-    act = np.column_stack([np.asarray(cols["elevator_rad"], dtype=float), np.asarray(cols["throttle_pct"], dtype=float)])
+    act = np.column_stack(
+        [np.asarray(cols["elevator_rad"], dtype=float), np.asarray(cols["throttle_pct"], dtype=float)]
+    )
     span = np.asarray(cols["span"], dtype=float)
     SF = np.column_stack([np.asarray(cols[c], dtype=float) for c in SPECIFIC_FORCE_COLUMNS]) if with_sf else None
     keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force", "u_sf") if with_sf else ())
@@ -123,12 +129,13 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
         xdot = savgol_filter(xs, SG_WINDOW, SG_ORDER, deriv=1, delta=dt, axis=0)
         # the actuators reported with sample k were applied over [k-1, k]: centre them on k
         u = 0.5 * (a[:-1] + a[1:])
-        jumps = np.flatnonzero((np.abs(np.diff(a[:, 0])) > JUMP_ELEVATOR_RAD)
-                               | (np.abs(np.diff(a[:, 1])) > JUMP_THROTTLE_PCT))
+        jumps = np.flatnonzero(
+            (np.abs(np.diff(a[:, 0])) > JUMP_ELEVATOR_RAD) | (np.abs(np.diff(a[:, 1])) > JUMP_THROTTLE_PCT)
+        )
         ok = np.zeros(n, dtype=bool)
-        ok[half:n - half - 1] = True
+        ok[half : n - half - 1] = True
         for j in jumps:
-            ok[max(0, j - half - 1):j + half + 2] = False
+            ok[max(0, j - half - 1) : j + half + 2] = False
         keep = np.flatnonzero(ok)
         if not len(keep):
             continue
@@ -138,7 +145,7 @@ def samples_from_flight(cols: dict[str, np.ndarray], airframe: Airframe, dt: flo
         y = xdot_k - np.einsum("mij,mj->mi", G, uk)
         if with_sf:
             sf = SF[seg][keep]
-            ak = a[keep]                      # the positions the accelerometer reading was taken with
+            ak = a[keep]  # the positions the accelerometer reading was taken with
             xdot_k[:, :2] = derivative_from_specific_force(airframe, xk, sf)
             y[:, :2] = xdot_k[:, :2] - np.einsum("mij,mj->mi", G[:, :2], ak)
             out["specific_force"].append(sf)
@@ -182,12 +189,18 @@ def save_span(directory: Path, xi: float, samples: dict, info: dict, measurement
     blob = buf.getvalue()
     write_atomic(directory / name, blob)
     meta = read_meta(directory) if (directory / "dataset.json").exists() else {"spans": {}}
-    if meta.get("format") == 1:       # an older campaign being extended: its spans keep their own measurement
+    if meta.get("format") == 1:  # an older campaign being extended: its spans keep their own measurement
         for entry in meta["spans"].values():
             entry.setdefault("measurement", "derivative")
     meta["format"] = FORMAT
-    meta["spans"][span_key(xi)] = {"xi": xi, "file": name, "samples": int(len(samples["t"])),
-                                  "sha256": hashlib.sha256(blob).hexdigest(), "measurement": measurement, **info}
+    meta["spans"][span_key(xi)] = {
+        "xi": xi,
+        "file": name,
+        "samples": int(len(samples["t"])),
+        "sha256": hashlib.sha256(blob).hexdigest(),
+        "measurement": measurement,
+        **info,
+    }
     meta["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     meta["derivative"] = f"Savitzky-Golay, window {SG_WINDOW}, order {SG_ORDER}"
     meta["measurements"] = {m: describe_measurement(m) for m in MEASUREMENTS}
@@ -204,16 +217,24 @@ def read_meta(directory: Path) -> dict:
         raise DatasetError(f"{directory}/dataset.json is not JSON: {exc}") from None
     except OSError as exc:
         raise DatasetError(f"{directory}/dataset.json: {exc.strerror}") from None
-    if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS \
-            or not isinstance(meta.get("spans"), dict):
+    if (
+        not isinstance(meta, dict)
+        or meta.get("format") not in READABLE_FORMATS
+        or not isinstance(meta.get("spans"), dict)
+    ):
         raise DatasetError(f"{directory}/dataset.json: unsupported format (readable: {READABLE_FORMATS})")
     for key, entry in meta["spans"].items():
-        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) \
-                or not isinstance(entry.get("sha256"), str) or not _finite_number(entry.get("xi")):
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("file"), str)
+            or not isinstance(entry.get("sha256"), str)
+            or not _finite_number(entry.get("xi"))
+        ):
             raise DatasetError(f"{directory}/dataset.json: span {key!r} lacks a file, SHA-256 or finite xi")
         if entry.get("measurement", "derivative") not in MEASUREMENTS:
-            raise DatasetError(f"{directory}/dataset.json: span {key!r} has unknown measurement "
-                               f"{entry.get('measurement')!r}")
+            raise DatasetError(
+                f"{directory}/dataset.json: span {key!r} has unknown measurement {entry.get('measurement')!r}"
+            )
     return meta
 
 
@@ -231,7 +252,7 @@ def load_dataset(directory: str | Path, spans: list[float] | None = None) -> lis
     directory = Path(directory)
     meta = read_meta(directory)
     out = []
-    for key, entry in sorted(meta["spans"].items(), key=lambda kv: kv[1]["xi"]):
+    for _key, entry in sorted(meta["spans"].items(), key=lambda kv: kv[1]["xi"]):
         if spans is not None and not any(math.isclose(entry["xi"], s, abs_tol=1e-9) for s in spans):
             continue
         path = directory / entry["file"]
@@ -247,7 +268,7 @@ def load_dataset(directory: str | Path, spans: list[float] | None = None) -> lis
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise DatasetError(f"{path} is not a plain npz of arrays: {exc}") from None
         _check_span_arrays(path, d)
-        d["xi_actual"] = d.pop("xi")          # per sample, as the actuator reported it
+        d["xi_actual"] = d.pop("xi")  # per sample, as the actuator reported it
         d["xi"] = float(entry["xi"])
         d["measurement"] = entry.get("measurement", "derivative")
         if d["measurement"] == "specific_force" and "specific_force" not in d:
@@ -289,9 +310,11 @@ def measurement_notice(datasets: list[dict]) -> str | None:
     old = [f"{d['xi']:g}" for d in datasets if d.get("measurement", "derivative") != "specific_force"]
     if not old:
         return None
-    return (f"span(s) {', '.join(old)} have no specific-force columns (an older campaign): handled, with V' and "
-            "alpha' from the derivative, whose 1 cm/s airspeed quantum leaves V' 3-6 % off the truth; "
-            "re-record them with morph-gcs collect for the accelerometer measurement")
+    return (
+        f"span(s) {', '.join(old)} have no specific-force columns (an older campaign): handled, with V' and "
+        "alpha' from the derivative, whose 1 cm/s airspeed quantum leaves V' 3-6 % off the truth; "
+        "re-record them with morph-gcs collect for the accelerometer measurement"
+    )
 
 
 def dataset_hash(directory: str | Path) -> str:

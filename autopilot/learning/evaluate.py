@@ -18,6 +18,7 @@ The adaptation (:func:`adapt_a`) is ridge least squares with the prior "a lies o
 bundle's span line": unknowns a and a span xi, penalty lambda ||a - a0 - xi a1||^2. With few
 samples it returns a(xi_hat), a span fitted in one unknown; with many the data decide.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,8 +31,8 @@ from .model import LearnedModel, g_regressors, input_matrix
 
 ADAPT_FRACTION = 0.2
 ADAPT_COUNTS = (5, 10, 30, 100, 300, 1000)
-PRIOR_WEIGHT = 10.0           # lambda, in normalized output units per unit of ||a||^2 (README: a sweep)
-_SPAN_TIKHONOV = 1e-6         # keeps xi determined when there are no samples at all
+PRIOR_WEIGHT = 10.0  # lambda, in normalized output units per unit of ||a||^2 (README: a sweep)
+_SPAN_TIKHONOV = 1e-6  # keeps xi determined when there are no samples at all
 
 
 def _normalized(model: LearnedModel, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,8 +64,16 @@ def residual_design(model: LearnedModel, x, u, airframe) -> np.ndarray | None:
     return g_regressors(input_matrix(airframe, x), u)[:, list(model.learned_rows), :] / model.y_scale[None, :, None]
 
 
-def adapt_a(model: LearnedModel, x: np.ndarray, y: np.ndarray, prior=None, weight: float = PRIOR_WEIGHT,
-            gamma: float | None = None, u=None, airframe=None) -> np.ndarray:
+def adapt_a(
+    model: LearnedModel,
+    x: np.ndarray,
+    y: np.ndarray,
+    prior=None,
+    weight: float = PRIOR_WEIGHT,
+    gamma: float | None = None,
+    u=None,
+    airframe=None,
+) -> np.ndarray:
     """a (n_a,) fitted to samples (x (M, 5), measured drift y (M, 5)) in normalized output units.
 
     ``prior`` None: the span line (a = a0 + xi a1 with xi free, see the module docstring);
@@ -78,15 +87,17 @@ def adapt_a(model: LearnedModel, x: np.ndarray, y: np.ndarray, prior=None, weigh
     return a
 
 
-def adapt_with_span(model: LearnedModel, x: np.ndarray, y: np.ndarray, prior=None,
-                    weight: float = PRIOR_WEIGHT) -> tuple[np.ndarray, float]:
+def adapt_with_span(
+    model: LearnedModel, x: np.ndarray, y: np.ndarray, prior=None, weight: float = PRIOR_WEIGHT
+) -> tuple[np.ndarray, float]:
     """(a, xi of the prior line) of :func:`adapt` without inputs; xi is nan with an explicit prior."""
     r = adapt(model, x, y, prior=prior, weight=weight)
     return r.a, r.xi
 
 
-def adapt(model: LearnedModel, x: np.ndarray, y: np.ndarray, u=None, airframe=None, prior=None,
-          weight: float = PRIOR_WEIGHT) -> Adapted:
+def adapt(
+    model: LearnedModel, x: np.ndarray, y: np.ndarray, u=None, airframe=None, prior=None, weight: float = PRIOR_WEIGHT
+) -> Adapted:
     """a, the g residual c and the prior line's span, fitted to samples (x (M, 5), y (M, 5), inputs u (M, 2)).
 
     Unknowns a (n_a), c (T: only with ``u`` and ``airframe`` and a model that learns a residual; else the
@@ -107,14 +118,14 @@ def adapt(model: LearnedModel, x: np.ndarray, y: np.ndarray, u=None, airframe=No
     b[:n_a] = (p.T @ Y).T.reshape(-1)
     if T:
         for j in range(n_r):
-            cross = p.T @ Z[:, j, :]                       # (p, T)
-            H[j * k:(j + 1) * k, n_a:n_a + T] += cross
-            H[n_a:n_a + T, j * k:(j + 1) * k] += cross.T
-            H[n_a:n_a + T, n_a:n_a + T] += Z[:, j, :].T @ Z[:, j, :]
-            b[n_a:n_a + T] += Z[:, j, :].T @ Y[:, j]
+            cross = p.T @ Z[:, j, :]  # (p, T)
+            H[j * k : (j + 1) * k, n_a : n_a + T] += cross
+            H[n_a : n_a + T, j * k : (j + 1) * k] += cross.T
+            H[n_a : n_a + T, n_a : n_a + T] += Z[:, j, :].T @ Z[:, j, :]
+            b[n_a : n_a + T] += Z[:, j, :].T @ Y[:, j]
         c0 = model.g_residual
-        H[n_a:n_a + T, n_a:n_a + T] += weight * np.eye(T)
-        b[n_a:n_a + T] += weight * c0
+        H[n_a : n_a + T, n_a : n_a + T] += weight * np.eye(T)
+        b[n_a : n_a + T] += weight * c0
     H[:n_a, :n_a] += weight * np.eye(n_a)
     if line:
         a0, a1 = model.a0, model.a1
@@ -125,7 +136,7 @@ def adapt(model: LearnedModel, x: np.ndarray, y: np.ndarray, u=None, airframe=No
     else:
         b[:n_a] += weight * np.asarray(prior, dtype=float).reshape(n_a)
     z = np.linalg.solve(H, b)
-    c = z[n_a:n_a + T] if T else np.array(model.g_residual, dtype=float)
+    c = z[n_a : n_a + T] if T else np.array(model.g_residual, dtype=float)
     return Adapted(z[:n_a], c, float(z[-1]) if line else math.nan)
 
 
@@ -145,8 +156,9 @@ def span_coefficients(model: LearnedModel) -> np.ndarray:
     return np.stack([model.a0, model.a1]) if model.span_map == "affine" else np.array(model._as)
 
 
-def adapt_span_map(model: LearnedModel, x, y, xi, u=None, airframe=None, weight: float = PRIOR_WEIGHT
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def adapt_span_map(
+    model: LearnedModel, x, y, xi, u=None, airframe=None, weight: float = PRIOR_WEIGHT
+) -> tuple[np.ndarray, np.ndarray]:
     """(theta (K, n_a), c): the bundle's whole span map (and the g residual) refitted to samples flown at any
     spans ``xi`` (M,), each predicted with a(xi_m) at its own span: y_m ~ Phi(x_m) sum_k B_mk theta_k +
     Z_m c (:func:`span_basis`), ridge ``weight`` (||theta - theta_now||^2 + ||c - c_now||^2) in normalized
@@ -161,7 +173,7 @@ def adapt_span_map(model: LearnedModel, x, y, xi, u=None, airframe=None, weight:
         return theta0, c0
     p, Y = _normalized(model, x, y)
     B = span_basis(model, xi)
-    D = np.einsum("mk,mp->mkp", B, p).reshape(len(x), K * k)      # per learned row, unknowns theta_k,row
+    D = np.einsum("mk,mp->mkp", B, p).reshape(len(x), K * k)  # per learned row, unknowns theta_k,row
     Z = residual_design(model, x, u, airframe)
     T = 0 if Z is None else Z.shape[2]
     size = n_r * K * k + T
@@ -184,7 +196,7 @@ def adapt_span_map(model: LearnedModel, x, y, xi, u=None, airframe=None, weight:
         H[-T:, -T:] += weight * np.eye(T)
         b[-T:] += weight * c0
     z = np.linalg.solve(H, b)
-    theta = z[:n_r * K * k].reshape(n_r, K, k).transpose(1, 0, 2).reshape(K, n_a)
+    theta = z[: n_r * K * k].reshape(n_r, K, k).transpose(1, 0, 2).reshape(K, n_a)
     return theta, (z[-T:] if T else c0)
 
 
@@ -203,8 +215,8 @@ def split_in_time(d: dict, fraction: float) -> tuple[dict, dict]:
     return pick(np.concatenate(early)), pick(np.concatenate(late))
 
 
-HOLD_OUT_EVERY = 4            # every 4th block of each flight is held out ...
-HOLD_OUT_BLOCK_S = 8.0        # ... blocks of one campaign leg
+HOLD_OUT_EVERY = 4  # every 4th block of each flight is held out ...
+HOLD_OUT_BLOCK_S = 8.0  # ... blocks of one campaign leg
 
 
 def hold_out(d: dict, every: int = HOLD_OUT_EVERY, block_s: float = HOLD_OUT_BLOCK_S) -> tuple[dict, dict]:
@@ -235,11 +247,18 @@ def spread(n_total: int, n: int) -> np.ndarray:
 
 def nrmse(pred: np.ndarray, y: np.ndarray) -> list[float]:
     err = pred - y
-    return [float(v) for v in np.sqrt((err ** 2).mean(0)) / np.maximum(y.std(0), 1e-12)]
+    return [float(v) for v in np.sqrt((err**2).mean(0)) / np.maximum(y.std(0), 1e-12)]
 
 
-def score_span(model: LearnedModel, d: dict, adapt_fraction: float = ADAPT_FRACTION, counts=ADAPT_COUNTS,
-               truth=None, weight: float = PRIOR_WEIGHT, airframe=None) -> dict:
+def score_span(
+    model: LearnedModel,
+    d: dict,
+    adapt_fraction: float = ADAPT_FRACTION,
+    counts=ADAPT_COUNTS,
+    truth=None,
+    weight: float = PRIOR_WEIGHT,
+    airframe=None,
+) -> dict:
     """Every case of the module docstring for one span's samples ``d`` (keys t, x, y, xi, and u, xdot).
 
     ``truth``: a function (x (M, 5), inputs per row (M, 5, 2), spans (M,)) -> the truth model's x' (M, 5)
@@ -250,8 +269,11 @@ def score_span(model: LearnedModel, d: dict, adapt_fraction: float = ADAPT_FRACT
     xi = float(d["xi"])
     with_u = "u" in d
     U_e, U_l = (row_inputs(early), row_inputs(late)) if with_u else (None, None)
-    out = {"samples": int(len(late["t"])), "adapt_samples": int(len(early["t"])),
-           "no_adaptation": {"nrmse": nrmse(model.y_as_flown(late["x"], xi, U_l, airframe), late["y"])}}
+    out = {
+        "samples": int(len(late["t"])),
+        "adapt_samples": int(len(early["t"])),
+        "no_adaptation": {"nrmse": nrmse(model.y_as_flown(late["x"], xi, U_l, airframe), late["y"])},
+    }
     fit = adapt(model, early["x"], early["y"], U_e, airframe, weight=weight)
     out["nrmse"] = nrmse(fit.predict(model, late["x"], U_l, airframe), late["y"])
     out["g_residual"] = [float(v) for v in fit.c]
@@ -260,10 +282,12 @@ def score_span(model: LearnedModel, d: dict, adapt_fraction: float = ADAPT_FRACT
         if n > len(early["t"]):
             break
         idx = spread(len(early["t"]), n)
-        fit_n = adapt(model, early["x"][idx], early["y"][idx], None if U_e is None else U_e[idx], airframe,
-                      weight=weight)
-        out["by_samples"].append({"adapt_samples": n,
-                                  "nrmse": nrmse(fit_n.predict(model, late["x"], U_l, airframe), late["y"])})
+        fit_n = adapt(
+            model, early["x"][idx], early["y"][idx], None if U_e is None else U_e[idx], airframe, weight=weight
+        )
+        out["by_samples"].append(
+            {"adapt_samples": n, "nrmse": nrmse(fit_n.predict(model, late["x"], U_l, airframe), late["y"])}
+        )
     ref = reference_predictor(model)
     if ref is not None:
         out["reference"] = {"nrmse": nrmse(ref(late["x"], xi), late["y"])}
@@ -283,20 +307,32 @@ def score_span(model: LearnedModel, d: dict, adapt_fraction: float = ADAPT_FRACT
     return out
 
 
-def score(model: LearnedModel, datasets: list[dict], adapt_fraction: float = ADAPT_FRACTION,
-          truth=None, weight: float = PRIOR_WEIGHT, airframe=None) -> dict:
+def score(
+    model: LearnedModel,
+    datasets: list[dict],
+    adapt_fraction: float = ADAPT_FRACTION,
+    truth=None,
+    weight: float = PRIOR_WEIGHT,
+    airframe=None,
+) -> dict:
     """{"spans": {xi: score_span(...) without "a"}, "protocol": ..., "learned_rows": [...]} for every span."""
     spans = {}
     for d in datasets:
         s = score_span(model, d, adapt_fraction, truth=truth, weight=weight, airframe=airframe)
         s.pop("a")
         spans[f"{d['xi']:g}"] = s
-    return {"spans": spans, "learned_rows": list(model.learned_rows), "rows": ["V", "alpha", "theta", "q", "h"],
-            "protocol": (f"first {adapt_fraction:.0%} of each sortie's samples in time adapt a (N samples spread "
-                         "evenly over it, or all of it) and the g residual; the rest is scored; nRMSE = RMSE / "
-                         "std(y) per row; the floor: the truth model's x' against the measured x', over the same "
-                         "std(y)"),
-            "summary": summarize(spans, model.learned_rows)}
+    return {
+        "spans": spans,
+        "learned_rows": list(model.learned_rows),
+        "rows": ["V", "alpha", "theta", "q", "h"],
+        "protocol": (
+            f"first {adapt_fraction:.0%} of each sortie's samples in time adapt a (N samples spread "
+            "evenly over it, or all of it) and the g residual; the rest is scored; nRMSE = RMSE / "
+            "std(y) per row; the floor: the truth model's x' against the measured x', over the same "
+            "std(y)"
+        ),
+        "summary": summarize(spans, model.learned_rows),
+    }
 
 
 def summarize(spans: dict, rows) -> dict:
@@ -307,6 +343,7 @@ def summarize(spans: dict, rows) -> dict:
     def agg(values):
         v = np.array(values)
         return {"max": float(v.max()), "mean": float(v.mean())} if v.size else {}
+
     out["adapted"] = agg([[s["nrmse"][i] for i in dyn] for s in spans.values()])
     out["no_adaptation"] = agg([[s["no_adaptation"]["nrmse"][i] for i in dyn] for s in spans.values()])
     if all("reference" in s for s in spans.values()) and spans:
@@ -315,11 +352,25 @@ def summarize(spans: dict, rows) -> dict:
         out["floor"] = agg([[s["floor"]["nrmse"][i] for i in dyn] for s in spans.values()])
         out["per_row"] = per_row_against_floor(spans, dyn)
     counts = sorted({r["adapt_samples"] for s in spans.values() for r in s["by_samples"]})
-    out["by_samples"] = [{"adapt_samples": n, **agg([[r["nrmse"][i] for i in dyn] for s in spans.values()
-                                                     for r in s["by_samples"] if r["adapt_samples"] == n])}
-                         for n in counts]
-    out["span_error_max"] = {k: float(max(s["span_error"][k] for s in spans.values()))
-                             for k in next(iter(spans.values()))["span_error"]} if spans else {}
+    out["by_samples"] = [
+        {
+            "adapt_samples": n,
+            **agg(
+                [
+                    [r["nrmse"][i] for i in dyn]
+                    for s in spans.values()
+                    for r in s["by_samples"]
+                    if r["adapt_samples"] == n
+                ]
+            ),
+        }
+        for n in counts
+    ]
+    out["span_error_max"] = (
+        {k: float(max(s["span_error"][k] for s in spans.values())) for k in next(iter(spans.values()))["span_error"]}
+        if spans
+        else {}
+    )
     return out
 
 
@@ -331,8 +382,11 @@ def per_row_against_floor(spans: dict, rows, names=("V", "alpha", "theta", "q", 
     for i in rows:
         adapted = max(s["nrmse"][i] for s in spans.values())
         floor = max(s["floor"]["nrmse"][i] for s in spans.values())
-        out[names[i]] = {"adapted_max": float(adapted), "floor_max": float(floor),
-                         "ratio": float(adapted / floor) if floor > 0 else float("inf")}
+        out[names[i]] = {
+            "adapted_max": float(adapted),
+            "floor_max": float(floor),
+            "ratio": float(adapted / floor) if floor > 0 else float("inf"),
+        }
     return out
 
 
@@ -358,4 +412,5 @@ def reference_predictor(model: LearnedModel):
             if k < last:
                 z = np.tanh(z)
         return z * ys
+
     return predict

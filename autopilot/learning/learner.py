@@ -16,6 +16,7 @@
   (:func:`.acceptance.offline_verdict`: coverage, drift at the envelope's trims, the
   current model's validation set) before it is proposed.
 """
+
 from __future__ import annotations
 
 import time
@@ -42,7 +43,7 @@ _SF = [COLUMNS.index(c) for c in SPECIFIC_FORCE_COLUMNS]
 
 def _pad_to_columns(rows: np.ndarray) -> np.ndarray:
     """Rows of an older flight log (no specific-force columns, which come last) widened with NaN."""
-    if rows.shape[1] == len(REQUIRED_COLUMNS) and list(COLUMNS[:len(REQUIRED_COLUMNS)]) == list(REQUIRED_COLUMNS):
+    if rows.shape[1] == len(REQUIRED_COLUMNS) and list(COLUMNS[: len(REQUIRED_COLUMNS)]) == list(REQUIRED_COLUMNS):
         rows = np.hstack([rows, np.full((len(rows), len(SPECIFIC_FORCE_COLUMNS)), np.nan)])
     return rows
 
@@ -51,8 +52,12 @@ def flight_rows(cols: dict[str, np.ndarray]) -> np.ndarray:
     """A flight batch's columns as rows in COLUMNS order, rows lacking a required value dropped; missing
     specific-force columns (an older autopilot) are NaN."""
     n = len(np.asarray(cols["time_s"]))
-    rows = np.column_stack([np.asarray(cols[c], dtype=float).reshape(n) if c in cols or c in REQUIRED_COLUMNS
-                            else np.full(n, np.nan) for c in COLUMNS])
+    rows = np.column_stack(
+        [
+            np.asarray(cols[c], dtype=float).reshape(n) if c in cols or c in REQUIRED_COLUMNS else np.full(n, np.nan)
+            for c in COLUMNS
+        ]
+    )
     return rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)]
 
 
@@ -72,7 +77,7 @@ class SpanBuffers:
         self.capacity = capacity
         self.directory = directory
         self._rings = [FlightRing(capacity) for _ in self.bins]
-        self.received = np.zeros(len(self.bins), dtype=int)     # rows ever received per bin
+        self.received = np.zeros(len(self.bins), dtype=int)  # rows ever received per bin
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
             self._load()
@@ -85,8 +90,9 @@ class SpanBuffers:
             path = self._path(k)
             if path.exists() and path.stat().st_size:
                 rows = _pad_to_columns(np.loadtxt(path, delimiter=",", ndmin=2))
-                rows = rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)] if rows.shape[1] == len(COLUMNS) \
-                    else rows[:0]
+                rows = (
+                    rows[np.all(np.isfinite(rows[:, _REQUIRED]), axis=1)] if rows.shape[1] == len(COLUMNS) else rows[:0]
+                )
                 self._rings[k].extend(rows)
                 self.received[k] = len(rows)
 
@@ -135,20 +141,21 @@ class SpanBuffers:
 
 @dataclass
 class LearnerConfig:
-    adapt_every: int = 1000          # new rows (any span) before the span map is re-adapted (10 s at 100 Hz)
-    adapt_window: int = 6000         # the most recent rows used for the fit (60 s: what the vehicle judges on)
-    adapt_min_samples: int = 300     # usable samples (after differentiation) needed for a fit
-    span_tolerance: float = 0.05     # a retrain's span sets take the rows within this of their span
-    retrain_every: int = 30_000      # new rows (all bins) before a retrain starts by itself (0: only on request)
+    adapt_every: int = 1000  # new rows (any span) before the span map is re-adapted (10 s at 100 Hz)
+    adapt_window: int = 6000  # the most recent rows used for the fit (60 s: what the vehicle judges on)
+    adapt_min_samples: int = 300  # usable samples (after differentiation) needed for a fit
+    span_tolerance: float = 0.05  # a retrain's span sets take the rows within this of their span
+    retrain_every: int = 30_000  # new rows (all bins) before a retrain starts by itself (0: only on request)
     retrain_min_samples: int = 1000  # usable samples a bin needs to take part in a retrain
-    iterations: int | None = None    # meta-iterations of a retrain (None: the preset's)
+    iterations: int | None = None  # meta-iterations of a retrain (None: the preset's)
     classifier_iterations: int = 2000
-    adapt_ridge: float = PRIOR_WEIGHT   # pull towards the current span map and g residual (normalized units)
-    margin: float = DEFAULT_MARGIN   # how much worse than the current model on its validation set (MDL_MARGIN)
+    adapt_ridge: float = PRIOR_WEIGHT  # pull towards the current span map and g residual (normalized units)
+    margin: float = DEFAULT_MARGIN  # how much worse than the current model on its validation set (MDL_MARGIN)
 
 
-def with_span_map(meta: dict, arrays: dict, model: LearnedModel, theta: np.ndarray, c: np.ndarray, info: dict,
-                  key: bytes | None) -> bytes:
+def with_span_map(
+    meta: dict, arrays: dict, model: LearnedModel, theta: np.ndarray, c: np.ndarray, info: dict, key: bytes | None
+) -> bytes:
     """A bundle equal to (meta, arrays) but with the span map's coefficients ``theta`` (:func:`.evaluate.span_basis`)
     and, for a model that learns one, the g residual ``c``. The a_k become a(xi_k) of the new map, so the
     bundle's own map (a line through points on a line, or the points themselves) flies exactly ``theta``."""
@@ -162,19 +169,27 @@ def with_span_map(meta: dict, arrays: dict, model: LearnedModel, theta: np.ndarr
 class Learner:
     """Turns flight batches into proposed bundles. ``base`` is the model the vehicle flies."""
 
-    def __init__(self, airframe: Airframe, base: tuple[dict, dict, str], config: LearnerConfig = LearnerConfig(),
-                 key: bytes | None = None, buffer_dir: Path | None = None, offline: list[dict] | None = None):
+    def __init__(
+        self,
+        airframe: Airframe,
+        base: tuple[dict, dict, str],
+        config: LearnerConfig | None = None,
+        key: bytes | None = None,
+        buffer_dir: Path | None = None,
+        offline: list[dict] | None = None,
+    ):
+        config = config if config is not None else LearnerConfig()  # a fresh one each: it is mutable
         self.airframe, self.config, self.key = airframe, config, key
         self.offline = offline or []
         self.set_base(*base)
         self.buffers = SpanBuffers(self.model.xi, directory=buffer_dir)
-        self.recent = FlightRing(config.adapt_window)          # the last rows at any span: what adapts
+        self.recent = FlightRing(config.adapt_window)  # the last rows at any span: what adapts
         self._since_adapt = 0
         self.since_retrain = 0
         self.batches = 0
         self.adaptations = 0
         self.retrains = 0
-        self.withheld = 0                # candidates the vehicle would refuse: never proposed
+        self.withheld = 0  # candidates the vehicle would refuse: never proposed
         self.last_withheld = ""
         self.last_adaptation: dict | None = None
         self.envelope = Envelope(airframe)
@@ -214,13 +229,22 @@ class Learner:
         if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(c))):
             return None
         spans = [float(s["xi"].min()), float(s["xi"].max())]
-        info = {"kind": "online adaptation", "span_map": self.model.span_map, "spans": spans, "samples": n,
-                "parent": self.model.digest, "flight_time_s": [float(s["t"].min()), float(s["t"].max())],
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        info = {
+            "kind": "online adaptation",
+            "span_map": self.model.span_map,
+            "spans": spans,
+            "samples": n,
+            "parent": self.model.digest,
+            "flight_time_s": [float(s["t"].min()), float(s["t"].max())],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
         self.adaptations += 1
-        self.last_adaptation = {"spans": spans, "samples": n,
-                                "change": float(np.linalg.norm(theta - span_coefficients(self.model))),
-                                "g_residual": [float(v) for v in c]}
+        self.last_adaptation = {
+            "spans": spans,
+            "samples": n,
+            "change": float(np.linalg.norm(theta - span_coefficients(self.model))),
+            "g_residual": [float(v) for v in c],
+        }
         return with_span_map(self.meta, self.arrays, self.model, theta, c, info, self.key)
 
     def screen(self, blob: bytes, in_flight: bool = False) -> Check:
@@ -229,8 +253,13 @@ class Learner:
         counted (``withheld``) with its reason."""
         try:
             meta, arrays, digest = unpack_bundle(blob, self.key)
-            verdict = offline_verdict(candidate_model(meta, arrays, digest), self.model, self.envelope,
-                                      self.config.margin, flight_judged=in_flight)
+            verdict = offline_verdict(
+                candidate_model(meta, arrays, digest),
+                self.model,
+                self.envelope,
+                self.config.margin,
+                flight_judged=in_flight,
+            )
         except BundleError as exc:
             verdict = Check(str(exc))
         if not verdict.passed:
@@ -264,9 +293,9 @@ class Learner:
     def retrain(self, iterations: int | None = None, progress=None, sets: list[dict] | None = None) -> bytes:
         """DAIML on the buffered data, or on ``sets`` (a fleet's pooled data); runs for minutes at full
         size: call it off the bus threads."""
-        from .daiml import ALL_ROWS, DaimlConfig, export_arrays, train_daiml   # torch only when retraining
+        from .daiml import ALL_ROWS, DaimlConfig, export_arrays, train_daiml  # torch only when retraining
 
-        self.since_retrain = 0          # counted from this attempt, so a failing one is not retried at once
+        self.since_retrain = 0  # counted from this attempt, so a failing one is not retried at once
         sets = self.training_sets() if sets is None else sets
         if len(sets) < 2:
             raise MorphError(f"retraining needs data at two spans at least, have {len(sets)}")
@@ -274,23 +303,42 @@ class Learner:
         rows, p = tuple(self.model.learned_rows), self.model.p
         preset = "paper" if rows == ALL_ROWS and p == 5 else "dynamic"
         its = iterations or self.config.iterations
-        cfg = DaimlConfig.preset(preset, rows=rows, features=p, classifier_iterations=self.config.classifier_iterations,
-                                 **({"iterations": its} if its else {}))
+        cfg = DaimlConfig.preset(
+            preset,
+            rows=rows,
+            features=p,
+            classifier_iterations=self.config.classifier_iterations,
+            **({"iterations": its} if its else {}),
+        )
         result = train_daiml(sets, cfg, progress=progress)
         meta, arrays = export_arrays(result, span_map="affine" if cfg.span_structure == "affine" else "interpolate")
-        arrays.update(carried_validation(self.arrays))      # judged on the same held-out data as its parent
+        arrays.update(carried_validation(self.arrays))  # judged on the same held-out data as its parent
         if "validation" in self.meta:
             meta["validation"] = self.meta["validation"]
-        meta.update({"version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                     "update": {"kind": "retrain", "parent": self.model.digest,
-                                "samples": {f"{d['xi']:g}": int(len(d["t"])) for d in sets}}})
+        meta.update(
+            {
+                "version": 1,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "update": {
+                    "kind": "retrain",
+                    "parent": self.model.digest,
+                    "samples": {f"{d['xi']:g}": int(len(d["t"])) for d in sets},
+                },
+            }
+        )
         self.retrains += 1
         return pack_bundle(meta, arrays, self.key)
 
     def status(self) -> dict:
-        return {"model": self.model.digest, "batches": self.batches, "buffered": self.buffers.counts(),
-                "received": {span_key(float(x)): int(n) for x, n in zip(self.buffers.bins, self.buffers.received)},
-                "adaptations": self.adaptations, "retrains": self.retrains,
-                "withheld": self.withheld, "last_withheld": self.last_withheld,
-                "since_retrain": self.since_retrain, "last_adaptation": self.last_adaptation}
-
+        return {
+            "model": self.model.digest,
+            "batches": self.batches,
+            "buffered": self.buffers.counts(),
+            "received": {span_key(float(x)): int(n) for x, n in zip(self.buffers.bins, self.buffers.received)},
+            "adaptations": self.adaptations,
+            "retrains": self.retrains,
+            "withheld": self.withheld,
+            "last_withheld": self.last_withheld,
+            "since_retrain": self.since_retrain,
+            "last_adaptation": self.last_adaptation,
+        }

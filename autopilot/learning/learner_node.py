@@ -30,6 +30,7 @@ than the last of their kind from that vehicle (a retrain request also at most
 RETRAIN_MAX_AGE_S old by this machine's clock); each refused kind is counted
 in that vehicle's status and logged once per vehicle.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,26 +50,48 @@ import zenoh
 
 from morph_core import runfile
 from morph_core.airframe import load_airframe
-from morph_core.cliargs import (OneLineParser, add_traceback_flag, add_version, non_negative_float,
-                                non_negative_int, positive_float, positive_int, run_guarded, system_id,
-                                zenoh_endpoint)
+from morph_core.cliargs import (
+    OneLineParser,
+    add_traceback_flag,
+    add_version,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    run_guarded,
+    system_id,
+    zenoh_endpoint,
+)
 from morph_core.errors import MorphError
 
 from .. import DEFAULT_AIRFRAME, data_path
 from .bundle import BundleAuthError, BundleError, read_key, unpack_bundle
-from .bus import (AuthError, Freshness, Keys, Presence, add_session_args, check_key_policy, listening_locators,
-                  open_json, open_session, session_endpoints, undeclare_all, unpack_flight_batch, wait_matching)
+from .bus import (
+    AuthError,
+    Freshness,
+    Keys,
+    Presence,
+    add_session_args,
+    check_key_policy,
+    listening_locators,
+    open_json,
+    open_session,
+    session_endpoints,
+    undeclare_all,
+    unpack_flight_batch,
+    wait_matching,
+)
 from .dataset import load_dataset
 from .defaults import default_bundle_path
 from .learner import Learner, LearnerConfig
 
 log = logging.getLogger("learner")
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-SUMMARY_PERIOD_S = 60.0          # routine adaptations are logged as one summary per vehicle per period
+SUMMARY_PERIOD_S = 60.0  # routine adaptations are logged as one summary per vehicle per period
 CANCEL_WAIT_S = 5.0
-RETRAIN_MAX_AGE_S = 120.0      # a signed retrain request older than this is stale (or replayed after a restart)
+RETRAIN_MAX_AGE_S = 120.0  # a signed retrain request older than this is stale (or replayed after a restart)
 RETRAIN_MIN_INTERVAL_S = 600.0  # wall seconds between the end of one retrain and the start of the next
-RETRAIN_NICE = 10               # the retrain thread's niceness above the learner's
+RETRAIN_NICE = 10  # the retrain thread's niceness above the learner's
 
 
 def lower_thread_priority(nice: int = RETRAIN_NICE) -> bool:
@@ -76,6 +99,7 @@ def lower_thread_priority(nice: int = RETRAIN_NICE) -> bool:
     ``setpriority``); False where that is not possible. Torch is held to one thread as well."""
     try:
         import torch
+
         torch.set_num_threads(1)
     except ImportError:
         pass
@@ -107,8 +131,10 @@ def pool_training_sets(groups: list[list[dict]]) -> list[dict]:
     for sets in groups:
         for d in sets:
             by_span.setdefault(round(float(d["xi"]), 6), []).append(d)
-    return [{"xi": xi, **{k: np.concatenate([p[k] for p in parts]) for k in ("t", "x", "y")}}
-            for xi, parts in sorted(by_span.items())]
+    return [
+        {"xi": xi, **{k: np.concatenate([p[k] for p in parts]) for k in ("t", "x", "y")}}
+        for xi, parts in sorted(by_span.items())
+    ]
 
 
 class Tally:
@@ -124,8 +150,9 @@ class Tally:
             return None
         rejected = sum(self.rejected.values())
         why = "; ".join(f"{n}x {reason}" for reason, n in self.rejected.most_common(2))
-        return (f"{self.proposed} online adaptations proposed, {self.accepted} accepted, {rejected} rejected"
-                + (f" ({why})" if why else ""))
+        return f"{self.proposed} online adaptations proposed, {self.accepted} accepted, {rejected} rejected" + (
+            f" ({why})" if why else ""
+        )
 
 
 class VehicleLearning:
@@ -134,10 +161,11 @@ class VehicleLearning:
 
     def __init__(self, session: zenoh.Session, sysid: int, learner: Learner):
         self.sysid, self.keys, self.learner = sysid, Keys(sysid), learner
-        self.updates = session.declare_publisher(self.keys.model_update,
-                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        self.updates = session.declare_publisher(
+            self.keys.model_update, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self.presence = Presence(session, self.keys, "learner")
-        self.proposals: dict[str, tuple[str, bytes]] = {}     # digest -> (kind, bundle) awaiting a verdict
+        self.proposals: dict[str, tuple[str, bytes]] = {}  # digest -> (kind, bundle) awaiting a verdict
         self.published = 0
         self.synced = False
         self.tally = Tally()
@@ -152,9 +180,16 @@ class VehicleLearning:
 class LearnerNode:
     """The learner on the bus for the vehicles in ``serve`` (None: every vehicle heard)."""
 
-    def __init__(self, session: zenoh.Session, make_learner, serve: set[int] | None,
-                 offline: list[dict] | None = None, summary_period_s: float = SUMMARY_PERIOD_S,
-                 retrain_min_interval_s: float = RETRAIN_MIN_INTERVAL_S, clock=time.monotonic):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        make_learner,
+        serve: set[int] | None,
+        offline: list[dict] | None = None,
+        summary_period_s: float = SUMMARY_PERIOD_S,
+        retrain_min_interval_s: float = RETRAIN_MIN_INTERVAL_S,
+        clock=time.monotonic,
+    ):
         self.session, self.make_learner, self.serve = session, make_learner, serve
         self.offline = offline or []
         self.vehicles: dict[int, VehicleLearning] = {}
@@ -169,7 +204,7 @@ class LearnerNode:
         self.retrain_min_interval_s = retrain_min_interval_s
         self.clock = clock
         self._last_retrain_end: float | None = None
-        self._retrain_waiting: tuple[int | None] | None = None     # (iterations,) of a request that came too soon
+        self._retrain_waiting: tuple[int | None] | None = None  # (iterations,) of a request that came too soon
         self.training_progress = ""
         self.last_error = ""
         self.summary_period_s = summary_period_s
@@ -216,11 +251,19 @@ class LearnerNode:
     # --- main thread ---------------------------------------------------------------------
     def status(self, sysid: int) -> dict:
         v = self.vehicles[sysid]
-        return {**v.learner.status(), "sysid": sysid, "published": v.published, "dropped_events": self.dropped,
-                "bad_batches": self.bad_batches,
-                "training": self.training_progress if self._training else "", "last_error": self.last_error,
-                "next_retrain_in_s": self.retrain_wait_s(),
-                "fleet": sorted(self.vehicles), "signed": v.learner.key is not None, "refused": dict(v.refused)}
+        return {
+            **v.learner.status(),
+            "sysid": sysid,
+            "published": v.published,
+            "dropped_events": self.dropped,
+            "bad_batches": self.bad_batches,
+            "training": self.training_progress if self._training else "",
+            "last_error": self.last_error,
+            "next_retrain_in_s": self.retrain_wait_s(),
+            "fleet": sorted(self.vehicles),
+            "signed": v.learner.key is not None,
+            "refused": dict(v.refused),
+        }
 
     def _refuse(self, v: VehicleLearning, kind: str, reason: str) -> None:
         """A message not signed with the key, or not fresh: dropped, counted, and logged once per vehicle and kind."""
@@ -261,12 +304,17 @@ class LearnerNode:
     def _propose(self, v: VehicleLearning, blob: bytes, kind: str) -> None:
         screened = v.learner.screen(blob, in_flight=kind == "online adaptation")
         if not screened.passed:
-            log.log(logging.DEBUG if kind == "online adaptation" else logging.INFO,
-                    "vehicle %d: %s withheld, the vehicle would refuse it: %s", v.sysid, kind, screened.reason)
+            log.log(
+                logging.DEBUG if kind == "online adaptation" else logging.INFO,
+                "vehicle %d: %s withheld, the vehicle would refuse it: %s",
+                v.sysid,
+                kind,
+                screened.reason,
+            )
             return
         digest = unpack_bundle(blob, v.learner.key)[2]
         v.proposals[digest] = (kind, blob)
-        if len(v.proposals) > 16:          # verdicts that never came (vehicle away)
+        if len(v.proposals) > 16:  # verdicts that never came (vehicle away)
             v.proposals.pop(next(iter(v.proposals)))
         v.updates.put(blob)
         v.published += 1
@@ -291,15 +339,21 @@ class LearnerNode:
             if kind is not None:
                 v.learner.set_base(*unpack_bundle(blob, v.learner.key))
             elif digest != v.learner.model.digest:
-                self.sync_with_vehicle(v)          # someone else's model: fetch it
+                self.sync_with_vehicle(v)  # someone else's model: fetch it
         if kind == "online adaptation":
             if accepted:
                 v.tally.accepted += 1
             else:
                 v.tally.rejected[str(status.get("reason", "")).split(" (")[0]] += 1
         elif kind is not None:
-            log.info("vehicle %d %s our %s %s: %s", v.sysid, "accepted" if accepted else "rejected",
-                     kind, digest[:12], status.get("reason", ""))
+            log.info(
+                "vehicle %d %s our %s %s: %s",
+                v.sysid,
+                "accepted" if accepted else "rejected",
+                kind,
+                digest[:12],
+                status.get("reason", ""),
+            )
 
     def retrain_wait_s(self) -> float:
         """Wall seconds until a retrain may start (0: now)."""
@@ -323,7 +377,7 @@ class LearnerNode:
         self._retrain_waiting = None
         learners = [v.learner for v in self.vehicles.values()]
         for learner in learners:
-            learner.since_retrain = 0          # counted from this attempt: a failing one is not retried at once
+            learner.since_retrain = 0  # counted from this attempt: a failing one is not retried at once
         offline = [{k: d[k] for k in ("xi", "t", "x", "y")} for d in self.offline]
         sets = pool_training_sets([offline] + [learner.training_sets() for learner in learners])
         lead = learners[0]
@@ -339,7 +393,7 @@ class LearnerNode:
                 self._trained.append(lead.retrain(iterations, progress, sets=sets))
             except RetrainCancelled:
                 pass
-            except Exception as exc:   # report, keep the learner alive
+            except Exception as exc:  # report, keep the learner alive
                 self.last_error = f"retrain failed: {exc}"
                 log.error("%s", self.last_error)
 
@@ -363,7 +417,7 @@ class LearnerNode:
         try:
             for blob in v.learner.add_batch(cols):
                 self._propose(v, blob, "online adaptation")
-        except Exception as exc:   # bytes from the bus never stop the learner
+        except Exception as exc:  # bytes from the bus never stop the learner
             self._bad_batch(v, exc)
 
     def _on_retrain(self, v: VehicleLearning, payload: bytes) -> None:
@@ -436,8 +490,13 @@ class LearnerNode:
         for v in self.vehicles.values():
             line = v.tally.line()
             if line:
-                log.info("vehicle %d, last %.0f s: %s; model %s", v.sysid, self.summary_period_s, line,
-                         v.learner.model.digest[:12])
+                log.info(
+                    "vehicle %d, last %.0f s: %s; model %s",
+                    v.sysid,
+                    self.summary_period_s,
+                    line,
+                    v.learner.model.digest[:12],
+                )
             v.tally = Tally()
 
     def run(self) -> None:
@@ -464,39 +523,92 @@ class LearnerNode:
 def _parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog="morph-learner", description=__doc__.split("\n\n")[0])
     add_version(ap)
-    ap.add_argument("--sysid", type=system_id, action="append", default=None,
-                    help="a vehicle to serve, by MAVLink system id (keys morph/<sysid>/...; repeatable; "
-                         "default 1, or the only vehicle of a running morph-gcs sitl)")
-    ap.add_argument("--fleet", action="store_true",
-                    help="serve every vehicle heard on the zenoh network (a fleet behind a router)")
-    ap.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
-                    help="the autopilot's zenoh endpoint or a router (repeatable; default: what a running "
-                         f"morph-gcs sitl wrote in its run file, else {DEFAULT_CONNECT})")
-    ap.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
-                    help="listen here too, so peers that learn of it can connect directly (repeatable; "
-                         "default tcp/127.0.0.1:0, a free loopback port)")
-    ap.add_argument("--model", type=Path, default=None,
-                    help="model to start from when the vehicle does not answer (default: the shipped one)")
-    ap.add_argument("--key-file", type=Path, default=None, metavar="FILE",
-                    help="shared HMAC key: sign updates; take only signed models, flight data, verdicts and "
-                         "retrain requests (required when zenoh reaches beyond this machine)")
+    ap.add_argument(
+        "--sysid",
+        type=system_id,
+        action="append",
+        default=None,
+        help="a vehicle to serve, by MAVLink system id (keys morph/<sysid>/...; repeatable; "
+        "default 1, or the only vehicle of a running morph-gcs sitl)",
+    )
+    ap.add_argument(
+        "--fleet", action="store_true", help="serve every vehicle heard on the zenoh network (a fleet behind a router)"
+    )
+    ap.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        type=zenoh_endpoint,
+        help="the autopilot's zenoh endpoint or a router (repeatable; default: what a running "
+        f"morph-gcs sitl wrote in its run file, else {DEFAULT_CONNECT})",
+    )
+    ap.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        type=zenoh_endpoint,
+        help="listen here too, so peers that learn of it can connect directly (repeatable; "
+        "default tcp/127.0.0.1:0, a free loopback port)",
+    )
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="model to start from when the vehicle does not answer (default: the shipped one)",
+    )
+    ap.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="shared HMAC key: sign updates; take only signed models, flight data, verdicts and "
+        "retrain requests (required when zenoh reaches beyond this machine)",
+    )
     add_session_args(ap, "--key-file")
     ap.add_argument("--airframe", type=Path, default=None, help="the known g(x) (default: the autopilot's airframe)")
-    ap.add_argument("--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too")
-    ap.add_argument("--buffer-dir", type=Path, default=None,
-                    help="append received flight data here (CSV per span; a subdirectory per vehicle when "
-                         "serving several) and reload it at start")
-    ap.add_argument("--adapt-every", type=positive_float, default=10.0, metavar="S",
-                    help="seconds of new flight data at a span before it is re-adapted (default 10)")
-    ap.add_argument("--retrain-every", type=non_negative_float, default=300.0, metavar="S",
-                    help="seconds of new flight data (all vehicles) before retraining by itself "
-                         "(0: only on request; default 300)")
-    ap.add_argument("--retrain-min-interval", type=non_negative_float, default=RETRAIN_MIN_INTERVAL_S, metavar="S",
-                    help="wall seconds from the end of one retrain to the start of the next; a request that comes "
-                         f"sooner waits (default {RETRAIN_MIN_INTERVAL_S:g})")
-    ap.add_argument("--iterations", type=positive_int, default=6000, help="DAIML iterations of a retrain (default 6000)")
-    ap.add_argument("--classifier-iterations", type=non_negative_int, default=2000,
-                    help="classifier iterations of a retrain (default 2000)")
+    ap.add_argument(
+        "--data", type=Path, default=None, help="an offline dataset (morph-gcs collect) to retrain with too"
+    )
+    ap.add_argument(
+        "--buffer-dir",
+        type=Path,
+        default=None,
+        help="append received flight data here (CSV per span; a subdirectory per vehicle when "
+        "serving several) and reload it at start",
+    )
+    ap.add_argument(
+        "--adapt-every",
+        type=positive_float,
+        default=10.0,
+        metavar="S",
+        help="seconds of new flight data at a span before it is re-adapted (default 10)",
+    )
+    ap.add_argument(
+        "--retrain-every",
+        type=non_negative_float,
+        default=300.0,
+        metavar="S",
+        help="seconds of new flight data (all vehicles) before retraining by itself (0: only on request; default 300)",
+    )
+    ap.add_argument(
+        "--retrain-min-interval",
+        type=non_negative_float,
+        default=RETRAIN_MIN_INTERVAL_S,
+        metavar="S",
+        help="wall seconds from the end of one retrain to the start of the next; a request that comes "
+        f"sooner waits (default {RETRAIN_MIN_INTERVAL_S:g})",
+    )
+    ap.add_argument(
+        "--iterations", type=positive_int, default=6000, help="DAIML iterations of a retrain (default 6000)"
+    )
+    ap.add_argument(
+        "--classifier-iterations",
+        type=non_negative_int,
+        default=2000,
+        help="classifier iterations of a retrain (default 2000)",
+    )
     ap.add_argument("-v", "--verbose", action="store_true", help="log every proposal and verdict (debug level)")
     add_traceback_flag(ap)
     return ap
@@ -535,9 +647,12 @@ def _run(args) -> int:
         base = unpack_bundle(model_path.read_bytes(), key)
     except BundleError as exc:
         raise MorphError(f"--model {model_path}: {exc}") from None
-    config = LearnerConfig(adapt_every=max(1, int(args.adapt_every * 100)),
-                           retrain_every=max(0, int(args.retrain_every * 100)),
-                           iterations=args.iterations, classifier_iterations=args.classifier_iterations)
+    config = LearnerConfig(
+        adapt_every=max(1, int(args.adapt_every * 100)),
+        retrain_every=max(0, int(args.retrain_every * 100)),
+        iterations=args.iterations,
+        classifier_iterations=args.classifier_iterations,
+    )
     offline = load_dataset(args.data) if args.data else None
     serve = _serve(args)
     listen, connect = _endpoints(args)
@@ -548,8 +663,9 @@ def _run(args) -> int:
         buffers = args.buffer_dir if (args.buffer_dir is None or one) else args.buffer_dir / f"vehicle{sysid}"
         return Learner(airframe, base, config, key, buffers, None)
 
-    session = open_session(listen=listen, connect=connect, mode=None if args.zenoh_config else "peer",
-                           config_file=args.zenoh_config)
+    session = open_session(
+        listen=listen, connect=connect, mode=None if args.zenoh_config else "peer", config_file=args.zenoh_config
+    )
     node = None
     finished = True
     try:
@@ -563,11 +679,17 @@ def _run(args) -> int:
         else:
             who = "vehicle " + ", ".join(
                 f"{v.sysid} on model {v.learner.model.digest[:12]}"
-                + (" (the vehicle's)" if v.synced else " (vehicle not heard yet)") for v in vehicles)
+                + (" (the vehicle's)" if v.synced else " (vehicle not heard yet)")
+                for v in vehicles
+            )
         buffered = sum(sum(v.learner.buffers.counts().values()) for v in vehicles)
         joined = " ".join(connect) if connect else f"the endpoints of {args.zenoh_config}"
-        print(f"morph-learner: connected to {joined}" + (f", listening on {listening}" if listening else "")
-              + f"; serving {who}; buffered {buffered} samples; ready", flush=True)
+        print(
+            f"morph-learner: connected to {joined}"
+            + (f", listening on {listening}" if listening else "")
+            + f"; serving {who}; buffered {buffered} samples; ready",
+            flush=True,
+        )
         node.run()
     finally:
         if node is not None:
@@ -586,8 +708,9 @@ def _run(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(name)s: %(levelname)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
+    )
     return run_guarded("morph-learner", _run, args, show_traceback=args.traceback)
 
 

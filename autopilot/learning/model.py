@@ -51,6 +51,7 @@ spans (M,) or one span -> (M, 5); physical units, STATE_NAMES order):
   (features), ``n_a`` (length of a), ``span_map``, ``a`` (n_spans, n_a), ``xi``,
   ``g_residual`` (3,), ``coverage`` (:class:`.coverage.Coverage` or None).
 """
+
 from __future__ import annotations
 
 import math
@@ -66,13 +67,13 @@ from .defaults import REGENERATE
 
 N = 5
 LAYOUT_VERSION = 2
-DYNAMIC_ROWS = (0, 1, 3)           # V', alpha', q': what a span changes
-KINEMATIC_ROWS = (2, 4)            # theta' = q, h' = V sin(theta - alpha): geometry
+DYNAMIC_ROWS = (0, 1, 3)  # V', alpha', q': what a span changes
+KINEMATIC_ROWS = (2, 4)  # theta' = q, h' = V sin(theta - alpha): geometry
 SPAN_MAPS = ("affine", "interpolate")
 #: the control-effectiveness residual's terms, and the (row, input) entries of g each one scales
 G_TERMS = ("thrust", "elevator_lift", "elevator_moment")
 G_TERM_ENTRIES = {"thrust": ((0, 1), (1, 1)), "elevator_lift": ((1, 0),), "elevator_moment": ((3, 0),)}
-G_RESIDUAL_LIMIT = 0.9             # |c| < this: a factor 1 + c stays positive (a sign flip is another aircraft)
+G_RESIDUAL_LIMIT = 0.9  # |c| < this: a factor 1 + c stays positive (a sign flip is another aircraft)
 _REGENERATE_HINT = "regenerate it with: " + " && ".join(REGENERATE)
 
 
@@ -88,18 +89,33 @@ def layout_of(meta: dict) -> dict:
     """
     lay = meta.get("layout") if isinstance(meta, dict) else None
     if lay is None:
-        return {"version": LAYOUT_VERSION, "learned_rows": list(range(N)), "features": None,
-                "span_map": "interpolate", "legacy": True, "g_terms": None}
+        return {
+            "version": LAYOUT_VERSION,
+            "learned_rows": list(range(N)),
+            "features": None,
+            "span_map": "interpolate",
+            "legacy": True,
+            "g_terms": None,
+        }
     if not isinstance(lay, dict):
         raise BundleError(f"bundle layout must be a table, got {type(lay).__name__}; {_REGENERATE_HINT}")
     if lay.get("version") != LAYOUT_VERSION:
-        raise BundleError(f"unknown bundle row layout version {lay.get('version')!r} (this autopilot reads "
-                          f"version {LAYOUT_VERSION}); {_REGENERATE_HINT}")
+        raise BundleError(
+            f"unknown bundle row layout version {lay.get('version')!r} (this autopilot reads "
+            f"version {LAYOUT_VERSION}); {_REGENERATE_HINT}"
+        )
     rows = lay.get("learned_rows")
-    if not isinstance(rows, list) or not all(isinstance(r, int) and not isinstance(r, bool) for r in rows) \
-            or sorted(set(rows)) != rows or not set(DYNAMIC_ROWS) <= set(rows) or not set(rows) <= set(range(N)):
-        raise BundleError(f"unknown row layout: learned rows {rows!r}; V', alpha' and q' (rows 0, 1, 3) must be "
-                          "learned, theta' and h' (rows 2, 4) learned or taken from geometry")
+    if (
+        not isinstance(rows, list)
+        or not all(isinstance(r, int) and not isinstance(r, bool) for r in rows)
+        or sorted(set(rows)) != rows
+        or not set(DYNAMIC_ROWS) <= set(rows)
+        or not set(rows) <= set(range(N))
+    ):
+        raise BundleError(
+            f"unknown row layout: learned rows {rows!r}; V', alpha' and q' (rows 0, 1, 3) must be "
+            "learned, theta' and h' (rows 2, 4) learned or taken from geometry"
+        )
     p = lay.get("features")
     if not isinstance(p, int) or isinstance(p, bool) or not 1 <= p <= 64:
         raise BundleError(f"bundle layout: features must be an integer 1..64, got {p!r}")
@@ -108,10 +124,17 @@ def layout_of(meta: dict) -> dict:
         raise BundleError(f"bundle layout: unknown span map {span_map!r} (known: {', '.join(SPAN_MAPS)})")
     g_terms = lay.get("g_terms")
     if g_terms is not None and g_terms != list(G_TERMS):
-        raise BundleError(f"bundle layout: unknown g residual terms {g_terms!r} (this autopilot knows "
-                          f"{', '.join(G_TERMS)})")
-    return {"version": LAYOUT_VERSION, "learned_rows": rows, "features": p, "span_map": span_map, "legacy": False,
-            "g_terms": g_terms}
+        raise BundleError(
+            f"bundle layout: unknown g residual terms {g_terms!r} (this autopilot knows {', '.join(G_TERMS)})"
+        )
+    return {
+        "version": LAYOUT_VERSION,
+        "learned_rows": rows,
+        "features": p,
+        "span_map": span_map,
+        "legacy": False,
+        "g_terms": g_terms,
+    }
 
 
 def input_matrix(af: Airframe, x) -> np.ndarray:
@@ -148,12 +171,17 @@ def scaled_airframe(af: Airframe, c) -> Airframe:
 
     def scale(fit, k):
         return replace(fit, const=fit.const * k, h_km=fit.h_km * k, mach=fit.mach * k, xi=fit.xi * k)
+
     aero = dict(af.aero)
     aero["CLde"] = scale(aero["CLde"], 1.0 + c[1])
     aero["CMde"] = scale(aero["CMde"], 1.0 + c[2])
-    return replace(af, name=f"{af.name} [learned g: thrust x {1 + c[0]:.4f}, elevator lift x {1 + c[1]:.4f}, "
-                            f"elevator moment x {1 + c[2]:.4f}]",
-                   thrust_per_pct_N=af.thrust_per_pct_N * (1.0 + c[0]), aero=aero)
+    return replace(
+        af,
+        name=f"{af.name} [learned g: thrust x {1 + c[0]:.4f}, elevator lift x {1 + c[1]:.4f}, "
+        f"elevator moment x {1 + c[2]:.4f}]",
+        thrust_per_pct_N=af.thrust_per_pct_N * (1.0 + c[0]),
+        aero=aero,
+    )
 
 
 def _mlp(layers, z: np.ndarray) -> np.ndarray:
@@ -168,7 +196,7 @@ def _mlp(layers, z: np.ndarray) -> np.ndarray:
 class LearnedModel:
     def __init__(self, meta: dict, arrays: dict[str, np.ndarray], digest: str = ""):
         self.meta, self.digest = meta, digest
-        self.arrays = arrays          # every array of the bundle, including ones only tools read
+        self.arrays = arrays  # every array of the bundle, including ones only tools read
         lay = layout_of(meta)
         try:
             self.phi_layers = self._layers(arrays, "phi")
@@ -180,11 +208,18 @@ class LearnedModel:
             self.xi = arrays["xi"]
         except KeyError as exc:
             raise BundleError(f"bundle lacks array {exc.args[0]!r}") from None
-        for name, v in (("xi", self.xi), ("a", self.a), ("norm.x_mean", self.x_mean), ("norm.x_std", self.x_std),
-                        ("norm.y_scale", self.y_scale)):
+        for name, v in (
+            ("xi", self.xi),
+            ("a", self.a),
+            ("norm.x_mean", self.x_mean),
+            ("norm.x_std", self.x_std),
+            ("norm.y_scale", self.y_scale),
+        ):
             if v.ndim != (2 if name == "a" else 1) or v.dtype.kind != "f":
-                raise BundleError(f"array {name!r} must be a {'matrix' if name == 'a' else 'vector'} of floats, "
-                                  f"has shape {v.shape} ({v.dtype})")
+                raise BundleError(
+                    f"array {name!r} must be a {'matrix' if name == 'a' else 'vector'} of floats, "
+                    f"has shape {v.shape} ({v.dtype})"
+                )
         self.learned_rows = tuple(lay["learned_rows"])
         self.kinematic_rows = tuple(r for r in range(N) if r not in self.learned_rows)
         self.span_map = lay["span_map"]
@@ -195,18 +230,26 @@ class LearnedModel:
         if sizes[0] != N:
             raise BundleError(f"phi must map the 5 states to features, bundle has {sizes}")
         if lay["features"] is None and self.p != N:
-            raise BundleError(f"a bundle without a row layout must be the paper's 5 -> ... -> 5 network, has "
-                              f"{sizes}; {_REGENERATE_HINT}")
+            raise BundleError(
+                f"a bundle without a row layout must be the paper's 5 -> ... -> 5 network, has "
+                f"{sizes}; {_REGENERATE_HINT}"
+            )
         if lay["features"] is not None and self.p != lay["features"]:
             raise BundleError(f"bundle layout says {lay['features']} features, phi has {self.p}")
         self.n_a = n_r * self.p
         n = len(self.xi)
-        for name, v, shape in (("norm.x_mean", self.x_mean, (N,)), ("norm.x_std", self.x_std, (N,)),
-                               ("norm.y_scale", self.y_scale, (n_r,)), ("a", self.a, (n, self.n_a)),
-                               ("xi", self.xi, (n,))):
+        for name, v, shape in (
+            ("norm.x_mean", self.x_mean, (N,)),
+            ("norm.x_std", self.x_std, (N,)),
+            ("norm.y_scale", self.y_scale, (n_r,)),
+            ("a", self.a, (n, self.n_a)),
+            ("xi", self.xi, (n,)),
+        ):
             if v.shape != shape:
-                raise BundleError(f"array {name!r} has shape {v.shape}, expected {shape} "
-                                  f"(learned rows {list(self.learned_rows)}, p = {self.p})")
+                raise BundleError(
+                    f"array {name!r} has shape {v.shape}, expected {shape} "
+                    f"(learned rows {list(self.learned_rows)}, p = {self.p})"
+                )
         if n < 2 or np.any(np.diff(np.sort(self.xi)) <= 0) or np.any((self.xi < 0) | (self.xi > 1)):
             raise BundleError(f"bundle spans must be at least two distinct values in [0, 1], got {self.xi.tolist()}")
         if np.any(self.x_std <= 0) or np.any(self.y_scale <= 0):
@@ -215,21 +258,28 @@ class LearnedModel:
             raise BundleError(f"classifier must map {n_r + N} -> ... -> number of spans")
         c = arrays.get("g.residual")
         if (c is None) != (lay["g_terms"] is None):
-            raise BundleError("bundle layout and arrays disagree on the g residual (layout g_terms and array "
-                              "'g.residual' go together)")
+            raise BundleError(
+                "bundle layout and arrays disagree on the g residual (layout g_terms and array "
+                "'g.residual' go together)"
+            )
         if c is None:
             c = np.zeros(len(G_TERMS))
         elif c.shape != (len(G_TERMS),) or c.dtype.kind != "f":
-            raise BundleError(f"array 'g.residual' must be {len(G_TERMS)} floats ({', '.join(G_TERMS)}), has shape "
-                              f"{c.shape} ({c.dtype})")
+            raise BundleError(
+                f"array 'g.residual' must be {len(G_TERMS)} floats ({', '.join(G_TERMS)}), has shape "
+                f"{c.shape} ({c.dtype})"
+            )
         elif np.any(np.abs(c) >= G_RESIDUAL_LIMIT):
-            raise BundleError(f"g residual {c.tolist()}: each factor must stay within +-{G_RESIDUAL_LIMIT:g} of 1 "
-                              "(a larger change is another aircraft, not this one mislabelled)")
+            raise BundleError(
+                f"g residual {c.tolist()}: each factor must stay within +-{G_RESIDUAL_LIMIT:g} of 1 "
+                "(a larger change is another aircraft, not this one mislabelled)"
+            )
         #: control-effectiveness residual c (G_TERMS order): g = the file's g with these relative changes
         self.g_residual = np.asarray(c, dtype=float)
         #: whether the bundle's layout learns the residual (adaptation fits it only then)
         self.learns_g = lay["g_terms"] is not None
-        from .coverage import Coverage       # (import here: coverage imports nothing of this module at load)
+        from .coverage import Coverage  # (import here: coverage imports nothing of this module at load)
+
         self.coverage = Coverage.from_bundle(meta, arrays)
         order = np.argsort(self.xi)
         self._xs, self._as = self.xi[order].astype(float), self.a[order].astype(float)
@@ -238,7 +288,9 @@ class LearnedModel:
         coef = np.linalg.lstsq(X, self._as, rcond=None)[0]
         self.a0, self.a1 = coef[0], coef[1]
         #: how far the a_k lie off that line, relative to the spread they have along it
-        self.line_residual = float(np.linalg.norm(self._as - X @ coef) / max(np.linalg.norm(self._as - self._as.mean(0)), 1e-300))
+        self.line_residual = float(
+            np.linalg.norm(self._as - X @ coef) / max(np.linalg.norm(self._as - self._as.mean(0)), 1e-300)
+        )
         self._rows = np.array(self.learned_rows)
 
     @staticmethod
@@ -246,8 +298,15 @@ class LearnedModel:
         layers, i = [], 0
         while f"{prefix}.{i}.weight" in arrays:
             w, b = arrays[f"{prefix}.{i}.weight"], arrays.get(f"{prefix}.{i}.bias")
-            if b is None or w.ndim != 2 or b.shape != (w.shape[0],) or (layers and layers[-1][0].shape[0] != w.shape[1]):
-                raise BundleError(f"{prefix} layer {i}: shapes {w.shape}, {None if b is None else b.shape} do not chain")
+            if (
+                b is None
+                or w.ndim != 2
+                or b.shape != (w.shape[0],)
+                or (layers and layers[-1][0].shape[0] != w.shape[1])
+            ):
+                raise BundleError(
+                    f"{prefix} layer {i}: shapes {w.shape}, {None if b is None else b.shape} do not chain"
+                )
             layers.append((w, b))
             i += 1
         if not layers:
@@ -255,11 +314,11 @@ class LearnedModel:
         return layers
 
     @classmethod
-    def from_file(cls, path, key: bytes | None = None) -> "LearnedModel":
+    def from_file(cls, path, key: bytes | None = None) -> LearnedModel:
         return cls(*load_bundle(path, key))
 
     @classmethod
-    def from_bytes(cls, blob: bytes, key: bytes | None = None) -> "LearnedModel":
+    def from_bytes(cls, blob: bytes, key: bytes | None = None) -> LearnedModel:
         return cls(*unpack_bundle(blob, key))
 
     # ----------------------------------------------------------------- features and a
@@ -273,7 +332,7 @@ class LearnedModel:
         p = self.features(x)
         out = np.zeros((N, self.n_a))
         for j, i in enumerate(self.learned_rows):
-            out[i, j * self.p:(j + 1) * self.p] = self.y_scale[j] * p
+            out[i, j * self.p : (j + 1) * self.p] = self.y_scale[j] * p
         return out
 
     def W_of(self, a) -> np.ndarray:
@@ -365,7 +424,7 @@ class LearnedModel:
         for w, b in self.phi_layers[:-1]:
             z = np.tanh(z @ w.T + b)
             acts.append(z)
-        grad = (self.W_of(a) * self.y_scale).T @ self.phi_layers[-1][0]      # (n_r, last hidden)
+        grad = (self.W_of(a) * self.y_scale).T @ self.phi_layers[-1][0]  # (n_r, last hidden)
         for (w, _), h in zip(self.phi_layers[-2::-1], acts[::-1]):
             grad = (grad * (1.0 - h * h)) @ w
         J = np.zeros((N, N))
@@ -439,9 +498,15 @@ class LearnedModel:
         if self.span_map == "affine":
             segments = [(self.a0, self.a1, -math.inf, math.inf)]
         else:
-            segments = [(self._as[k] - self._xs[k] * (self._as[k + 1] - self._as[k]) / (self._xs[k + 1] - self._xs[k]),
-                         (self._as[k + 1] - self._as[k]) / (self._xs[k + 1] - self._xs[k]),
-                         self._xs[k], self._xs[k + 1]) for k in range(len(self._xs) - 1)]
+            segments = [
+                (
+                    self._as[k] - self._xs[k] * (self._as[k + 1] - self._as[k]) / (self._xs[k + 1] - self._xs[k]),
+                    (self._as[k + 1] - self._as[k]) / (self._xs[k + 1] - self._xs[k]),
+                    self._xs[k],
+                    self._xs[k + 1],
+                )
+                for k in range(len(self._xs) - 1)
+            ]
         best, best_cost = math.nan, math.inf
         for a_lo, slope, lo, hi in segments:
             r = f2 - p @ self.W_of(a_lo)

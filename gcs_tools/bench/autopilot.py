@@ -13,6 +13,7 @@ game's pipelined solve, the ADP's learning), the vehicle's saturation (its defau
 second, and per CPU second of the process (less sensitive to other load on the machine).
 The controller's set-up (trims, gains, the ADP's pre-convergence) is outside the timing.
 """
+
 from __future__ import annotations
 
 import os
@@ -28,8 +29,13 @@ from .paper import TARGET, fly_mavlink, noise_file, row_setup
 
 GOAL_REALTIME_FACTOR = 20.0
 IN_PROCESS_ROWS = ("lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold")
-IN_PROCESS_GOALS = {"lqr_fixed_span": 1000.0, "lqr_span_input": 1000.0, "lqr_learned": 1000.0, "adp": 1000.0,
-                    "csdre_manifold": 300.0}
+IN_PROCESS_GOALS = {
+    "lqr_fixed_span": 1000.0,
+    "lqr_span_input": 1000.0,
+    "lqr_learned": 1000.0,
+    "adp": 1000.0,
+    "csdre_manifold": 300.0,
+}
 LOCKSTEP_RUNS = (("lqr_fixed_span", "none", 80.0), ("csdre_manifold", "paper", 50.0))
 PATHS = ("numpy", "compiled")
 
@@ -71,8 +77,11 @@ def _parts(row: str, noise: str, seed: int):
         for item in extra:
             name, value = item.split("=")
             params.set(name, float(value))
-        ctl = build_controller(params, TrimCache(load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))),
-                               LearnedModel.from_file(default_bundle_path()))
+        ctl = build_controller(
+            params,
+            TrimCache(load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))),
+            LearnedModel.from_file(default_bundle_path()),
+        )
         limits = (params.get("ELEV_LIMIT"), params.get("THR_MIN"), params.get("THR_MAX"))
     ctl.set_target(TARGET)
     return plant, ctl, limits
@@ -101,9 +110,18 @@ def lean_flight(row: str, noise: str = "none", seconds: float = 60.0, seed: int 
         step()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     sim = steps * plant.settings.step_s
-    return {"row": row, "noise": noise, "seconds": sim, "steps": steps, "wall_s": wall, "cpu_s": cpu,
-            "realtime_factor": sim / wall, "realtime_factor_cpu": sim / cpu, "us_per_step": 1e6 * wall / steps,
-            "final_state": list(plant.state)}
+    return {
+        "row": row,
+        "noise": noise,
+        "seconds": sim,
+        "steps": steps,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "realtime_factor": sim / wall,
+        "realtime_factor_cpu": sim / cpu,
+        "us_per_step": 1e6 * wall / steps,
+        "final_state": list(plant.state),
+    }
 
 
 def in_process(seconds: float = 60.0, rows=IN_PROCESS_ROWS) -> list[dict]:
@@ -125,6 +143,7 @@ def in_process(seconds: float = 60.0, rows=IN_PROCESS_ROWS) -> list[dict]:
 def plant_step_rate(steps: int = 20000) -> list[dict]:
     """The plant's physics step alone (noise on), per path."""
     from morph_core.simlink import ActuatorCommand
+
     out = []
     for name in PATHS:
         with _path(name):
@@ -137,8 +156,16 @@ def plant_step_rate(steps: int = 20000) -> list[dict]:
             plant.step()
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         sim = steps * plant.settings.step_s
-        out.append({"path": name, "steps": steps, "us_per_step": 1e6 * wall / steps,
-                    "realtime_factor": sim / wall, "realtime_factor_cpu": sim / cpu, "goal_realtime_factor": 5000.0})
+        out.append(
+            {
+                "path": name,
+                "steps": steps,
+                "us_per_step": 1e6 * wall / steps,
+                "realtime_factor": sim / wall,
+                "realtime_factor_cpu": sim / cpu,
+                "goal_realtime_factor": 5000.0,
+            }
+        )
     return out
 
 
@@ -154,26 +181,46 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
             link = (r.get("plant_stats") or {}).get("link") or {}
             steps = max(link.get("steps_sent", 0), 1)
             per_step = 1e6 * r["wall_s"] / max(lat.get("steps", 1), 1)
-            plant_us = {k: 1e6 * link[f"{k}_s"] / steps for k in ("parse", "physics", "encode", "send") if f"{k}_s" in link}
-            out.append({"path": name, "row": row, "noise": noise, "seconds": seconds, "wall_s": r["wall_s"],
-                        "realtime_factor": r["realtime_factor"], "goal_realtime_factor": goal,
-                        "round_trip_us": per_step, "plant_us": plant_us,
-                        "autopilot_state_to_command_us": {"median": lat.get("median_us"), "p99": lat.get("p99_us")},
-                        "identity_states": link.get("identity_states"), "steps": lat.get("steps")})
+            plant_us = {
+                k: 1e6 * link[f"{k}_s"] / steps for k in ("parse", "physics", "encode", "send") if f"{k}_s" in link
+            }
+            out.append(
+                {
+                    "path": name,
+                    "row": row,
+                    "noise": noise,
+                    "seconds": seconds,
+                    "wall_s": r["wall_s"],
+                    "realtime_factor": r["realtime_factor"],
+                    "goal_realtime_factor": goal,
+                    "round_trip_us": per_step,
+                    "plant_us": plant_us,
+                    "autopilot_state_to_command_us": {"median": lat.get("median_us"), "p99": lat.get("p99_us")},
+                    "identity_states": link.get("identity_states"),
+                    "steps": lat.get("steps"),
+                }
+            )
     return out
 
 
 def run(sim_seconds: float = 60.0, controller: str = "lqr_fixed_span") -> dict:
     """In process (every row, both paths) and in lockstep (the goal rows, both paths)."""
     flight = lockstep(sim_seconds)
-    ours = next(r for r in flight if r["path"] == "compiled" and r["row"] == controller) if any(
-        r["row"] == controller for r in flight) else flight[-1]
+    ours = (
+        next(r for r in flight if r["path"] == "compiled" and r["row"] == controller)
+        if any(r["row"] == controller for r in flight)
+        else flight[-1]
+    )
     return {
         "benchmark": "autopilot",
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                    "platform": platform.platform(), "load_average": list(os.getloadavg()),
-                    "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "load_average": list(os.getloadavg()),
+            "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        },
         "controller": ours["row"],
         "sim_seconds": sim_seconds,
         "wall_seconds": ours["wall_s"],
@@ -193,36 +240,52 @@ def _ratio(rows, key, row, field="realtime_factor"):
 
 def markdown(r: dict) -> str:
     m = r["machine"]
-    lines = [f"Control-path benchmark, {r['date']}, {m['cpus']} CPUs, Python {m['python']}, load average "
-             f"{m['load_average'][0]:.1f} (ratios are from one run; wall-clock factors move with the load, CPU-time "
-             f"ones less)", "",
-             "| what | path | x real time (wall) | x real time (CPU) | us per step | goal | compiled / numpy |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Control-path benchmark, {r['date']}, {m['cpus']} CPUs, Python {m['python']}, load average "
+        f"{m['load_average'][0]:.1f} (ratios are from one run; wall-clock factors move with the load, CPU-time "
+        f"ones less)",
+        "",
+        "| what | path | x real time (wall) | x real time (CPU) | us per step | goal | compiled / numpy |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     ps = r["plant_step"]
     for p in ps:
-        lines.append(f"| plant step | {p['path']} | {p['realtime_factor']:.0f} | {p['realtime_factor_cpu']:.0f} "
-                     f"| {p['us_per_step']:.1f} | {p['goal_realtime_factor']:.0f} | "
-                     f"{ps[1]['realtime_factor'] / ps[0]['realtime_factor']:.1f} |")
+        lines.append(
+            f"| plant step | {p['path']} | {p['realtime_factor']:.0f} | {p['realtime_factor_cpu']:.0f} "
+            f"| {p['us_per_step']:.1f} | {p['goal_realtime_factor']:.0f} | "
+            f"{ps[1]['realtime_factor'] / ps[0]['realtime_factor']:.1f} |"
+        )
     for p in r["in_process"]:
         ratio = _ratio(r["in_process"], "row", p["row"])
-        lines.append(f"| {p['row']}, in process | {p['path']} | {p['realtime_factor']:.0f} | "
-                     f"{p['realtime_factor_cpu']:.0f} | {p['us_per_step']:.1f} | {p['goal_realtime_factor']:.0f} | "
-                     f"{ratio:.1f} |")
+        lines.append(
+            f"| {p['row']}, in process | {p['path']} | {p['realtime_factor']:.0f} | "
+            f"{p['realtime_factor_cpu']:.0f} | {p['us_per_step']:.1f} | {p['goal_realtime_factor']:.0f} | "
+            f"{ratio:.1f} |"
+        )
     for p in r["lockstep"]:
         ratio = _ratio([q for q in r["lockstep"] if q["noise"] == p["noise"]], "row", p["row"])
-        lines.append(f"| {p['row']}, lockstep MAVLink, noise {p['noise']} | {p['path']} | "
-                     f"{p['realtime_factor']:.1f} | - | {p['round_trip_us']:.0f} | {p['goal_realtime_factor']:.0f} | "
-                     f"{ratio:.1f} |")
-    lines += ["", "Lockstep round trip per step (us): the plant's own work (measured in the plant), the autopilot's "
-              "state in to command out (median), and the rest (UDP, wake-ups, the autopilot's work after the "
-              "command: the pipelined solve, logging, housekeeping).", "",
-              "| run | path | round trip | plant parse | plant physics | plant encode | plant send | autopilot state->command "
-              "| rest | steps with the identity |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines.append(
+            f"| {p['row']}, lockstep MAVLink, noise {p['noise']} | {p['path']} | "
+            f"{p['realtime_factor']:.1f} | - | {p['round_trip_us']:.0f} | {p['goal_realtime_factor']:.0f} | "
+            f"{ratio:.1f} |"
+        )
+    lines += [
+        "",
+        "Lockstep round trip per step (us): the plant's own work (measured in the plant), the autopilot's "
+        "state in to command out (median), and the rest (UDP, wake-ups, the autopilot's work after the "
+        "command: the pipelined solve, logging, housekeeping).",
+        "",
+        "| run | path | round trip | plant parse | plant physics | plant encode | plant send "
+        "| autopilot state->command | rest | steps with the identity |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for p in r["lockstep"]:
         pu = p["plant_us"]
         a = p["autopilot_state_to_command_us"]["median"] or 0.0
         rest = p["round_trip_us"] - sum(pu.values()) - a
-        lines.append(f"| {p['row']}, noise {p['noise']} | {p['path']} | {p['round_trip_us']:.0f} | "
-                     + " | ".join(f"{pu.get(k, float('nan')):.1f}" for k in ("parse", "physics", "encode", "send"))
-                     + f" | {a:.1f} | {rest:.0f} | {p['identity_states']} of {p['steps']} |")
+        lines.append(
+            f"| {p['row']}, noise {p['noise']} | {p['path']} | {p['round_trip_us']:.0f} | "
+            + " | ".join(f"{pu.get(k, float('nan')):.1f}" for k in ("parse", "physics", "encode", "send"))
+            + f" | {a:.1f} | {rest:.0f} | {p['identity_states']} of {p['steps']} |"
+        )
     return "\n".join(lines) + "\n"

@@ -16,6 +16,7 @@ subscriber at the learner's end (one way, timed on one clock), and a query of
 the secured router within 2x the plain router's latency. Ratios come from one
 run; absolute numbers move with load.
 """
+
 from __future__ import annotations
 
 import os
@@ -49,12 +50,41 @@ def throwaway_pki(d: Path) -> tuple[Path, Path, Path] | None:
 
     def run(*args):
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
-        "-subj", "/CN=benchmark CA")
+
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "1",
+        "-subj",
+        "/CN=benchmark CA",
+    )
     run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
     (d / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-        "-out", "router.pem", "-days", "1", "-extfile", "san.cnf")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "router.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "router.pem",
+        "-days",
+        "1",
+        "-extfile",
+        "san.cnf",
+    )
     return d / "ca.pem", d / "router.pem", d / "router.key"
 
 
@@ -99,7 +129,7 @@ def _measure(vehicle: zenoh.Session, learner: zenoh.Session, batches: int, queri
             pub.put(batch)
             if not got.wait(5.0) or len(arrived) <= n:
                 raise RuntimeError("a flight batch was lost")
-            if i >= 5:                      # the first few warm the links up
+            if i >= 5:  # the first few warm the links up
                 one_way.append(arrived[-1] - t0)
         round_trip = []
         for i in range(queries + 2):
@@ -112,21 +142,29 @@ def _measure(vehicle: zenoh.Session, learner: zenoh.Session, batches: int, queri
     finally:
         for entity in (sub, pub, queryable, querier):
             entity.undeclare()
-    return {"flight_batch": _stats_ms(one_way), "model_current": _stats_ms(round_trip),
-            "batch_bytes": len(batch), "bundle_bytes": len(bundle)}
+    return {
+        "flight_batch": _stats_ms(one_way),
+        "model_current": _stats_ms(round_trip),
+        "batch_bytes": len(batch),
+        "bundle_bytes": len(bundle),
+    }
 
 
 def _direct(batches, queries) -> dict:
-    with open_session(listen=("tcp/127.0.0.1:0",)) as vehicle:
-        with open_session(connect=tuple(listening_locators(vehicle))) as learner:
-            return _measure(vehicle, learner, batches, queries)
+    with (
+        open_session(listen=("tcp/127.0.0.1:0",)) as vehicle,
+        open_session(connect=tuple(listening_locators(vehicle))) as learner,
+    ):
+        return _measure(vehicle, learner, batches, queries)
 
 
 def _plain_router(batches, queries) -> dict:
     with open_session(mode="router") as router:
         endpoint = tuple(listening_locators(router))
-        with open_session(mode="client", listen=None, connect=endpoint) as vehicle, \
-                open_session(mode="client", listen=None, connect=endpoint) as learner:
+        with (
+            open_session(mode="client", listen=None, connect=endpoint) as vehicle,
+            open_session(mode="client", listen=None, connect=endpoint) as learner,
+        ):
             return _measure(vehicle, learner, batches, queries)
 
 
@@ -139,12 +177,14 @@ def _secured_router(batches, queries, d: Path) -> dict | None:
 
     def session(name):
         return open_session(listen=None, connect=None, mode=None, config_file=files[name])
+
     with session("router"), session("autopilot") as vehicle, session("learner") as learner:
         return _measure(vehicle, learner, batches, queries)
 
 
 def _zenoh_version() -> str:
     from importlib.metadata import PackageNotFoundError, version
+
     try:
         return version("eclipse-zenoh")
     except PackageNotFoundError:
@@ -153,39 +193,58 @@ def _zenoh_version() -> str:
 
 def run(batches: int = 300, queries: int = 100) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        results = {"direct": _direct(batches, queries), "router": _plain_router(batches, queries),
-                   "secured": _secured_router(batches, queries, Path(tmp))}
+        results = {
+            "direct": _direct(batches, queries),
+            "router": _plain_router(batches, queries),
+            "secured": _secured_router(batches, queries, Path(tmp)),
+        }
     ratios = {}
     if results["secured"] is not None:
         for what in ("flight_batch", "model_current"):
             s = results["secured"][what]["median_ms"]
-            ratios[what] = {"secured_over_router": s / results["router"][what]["median_ms"],
-                            "secured_over_direct": s / results["direct"][what]["median_ms"]}
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "zenoh": _zenoh_version()},
-            "setups": results, "ratios": ratios, "goal_secured_over_router": GOAL_SECURED_OVER_PLAIN}
+            ratios[what] = {
+                "secured_over_router": s / results["router"][what]["median_ms"],
+                "secured_over_direct": s / results["direct"][what]["median_ms"],
+            }
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "zenoh": _zenoh_version()},
+        "setups": results,
+        "ratios": ratios,
+        "goal_secured_over_router": GOAL_SECURED_OVER_PLAIN,
+    }
 
 
 def markdown(r: dict) -> str:
-    lines = [f"Learning-loop transport benchmark, {r['date']}, {r['machine']['cpus']} CPUs, "
-             f"eclipse-zenoh {r['machine']['zenoh']}", "",
-             "| setup | flight batch one way: median / p99 (ms) | model/current round trip: median / p99 (ms) |",
-             "| --- | --- | --- |"]
-    names = {"direct": "direct peers (one machine, default)", "router": "plain TCP router",
-             "secured": "secured router (TLS, user/password, access control)"}
+    lines = [
+        f"Learning-loop transport benchmark, {r['date']}, {r['machine']['cpus']} CPUs, "
+        f"eclipse-zenoh {r['machine']['zenoh']}",
+        "",
+        "| setup | flight batch one way: median / p99 (ms) | model/current round trip: median / p99 (ms) |",
+        "| --- | --- | --- |",
+    ]
+    names = {
+        "direct": "direct peers (one machine, default)",
+        "router": "plain TCP router",
+        "secured": "secured router (TLS, user/password, access control)",
+    }
     for name, label in names.items():
         m = r["setups"][name]
         if m is None:
             lines.append(f"| {label} | skipped (no openssl) | |")
             continue
         fb, mc = m["flight_batch"], m["model_current"]
-        lines.append(f"| {label} | {fb['median_ms']:.3f} / {fb['p99_ms']:.3f} | {mc['median_ms']:.3f} / "
-                     f"{mc['p99_ms']:.3f} |")
+        lines.append(
+            f"| {label} | {fb['median_ms']:.3f} / {fb['p99_ms']:.3f} | {mc['median_ms']:.3f} / {mc['p99_ms']:.3f} |"
+        )
     if r["ratios"]:
         fb, mc = r["ratios"]["flight_batch"], r["ratios"]["model_current"]
-        lines += ["", f"Secured router over plain router: {fb['secured_over_router']:.2f}x (flight batch), "
-                      f"{mc['secured_over_router']:.2f}x (model/current); goal <= {r['goal_secured_over_router']:g}x. "
-                      f"Over direct peers: {fb['secured_over_direct']:.2f}x and {mc['secured_over_direct']:.2f}x. "
-                      f"Flight batch {r['setups']['direct']['batch_bytes']} bytes, bundle "
-                      f"{r['setups']['direct']['bundle_bytes']} bytes."]
+        lines += [
+            "",
+            f"Secured router over plain router: {fb['secured_over_router']:.2f}x (flight batch), "
+            f"{mc['secured_over_router']:.2f}x (model/current); goal <= {r['goal_secured_over_router']:g}x. "
+            f"Over direct peers: {fb['secured_over_direct']:.2f}x and {mc['secured_over_direct']:.2f}x. "
+            f"Flight batch {r['setups']['direct']['batch_bytes']} bytes, bundle "
+            f"{r['setups']['direct']['bundle_bytes']} bytes.",
+        ]
     return "\n".join(lines + [""])

@@ -22,6 +22,7 @@ unsigned, signed with another key, and replays of frames the vehicle took.
 (steps with non-finite or absurd fields, incomplete steps, replays) and from
 an autopilot's side (commands with bad channels or times).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,33 +31,84 @@ import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from morph_core.signing import clock_ticks
 from autopilot.gcs.telemetry import STREAM_GROUPS
 from autopilot.params import INT32, SPECS
 from morph_core.gcs_wire import MODE_NAMES, PWM_MAX_US, PWM_MIN_US, SPAN_SERVO
-from morph_core.simlink import (N_CONTROLS, PLANT_COMPONENT_ID, PLANT_SYSTEM_ID, ActuatorCommand, PlantIdentity,
-                                SimState, encode_command, encode_identity, encode_state, new_mavlink)
+from morph_core.signing import clock_ticks
+from morph_core.simlink import (
+    N_CONTROLS,
+    PLANT_COMPONENT_ID,
+    PLANT_SYSTEM_ID,
+    ActuatorCommand,
+    PlantIdentity,
+    SimState,
+    encode_command,
+    encode_identity,
+    encode_state,
+    new_mavlink,
+)
 
 HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 3.4e38, -1.0, 0.5, 1e-45, -0.0, 7.5, 12345.678)
-INT_EXTREMES = {"uint8_t": (0, 1, 127, 128, 255), "int8_t": (-128, -1, 0, 127),
-                "uint16_t": (0, 1, 65534, 65535), "int16_t": (-32768, -1, 0, 32767),
-                "uint32_t": (0, 1, 2**31, 2**32 - 1), "int32_t": (-2**31, -1, 0, 2**31 - 1),
-                "uint64_t": (0, 1, 2**63, 2**64 - 1), "int64_t": (-2**63, -1, 0, 2**63 - 1)}
-HANDLED_COMMANDS = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_DO_CHANGE_SPEED,
-                    M.MAV_CMD_DO_CHANGE_ALTITUDE, M.MAV_CMD_MISSION_START, M.MAV_CMD_DO_SET_ACTUATOR,
-                    M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_REQUEST_MESSAGE,
-                    M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-                    M.MAV_CMD_GET_HOME_POSITION, M.MAV_CMD_DO_SET_SERVO, M.MAV_CMD_DO_REPOSITION,
-                    M.MAV_CMD_GET_MESSAGE_INTERVAL)
+INT_EXTREMES = {
+    "uint8_t": (0, 1, 127, 128, 255),
+    "int8_t": (-128, -1, 0, 127),
+    "uint16_t": (0, 1, 65534, 65535),
+    "int16_t": (-32768, -1, 0, 32767),
+    "uint32_t": (0, 1, 2**31, 2**32 - 1),
+    "int32_t": (-(2**31), -1, 0, 2**31 - 1),
+    "uint64_t": (0, 1, 2**63, 2**64 - 1),
+    "int64_t": (-(2**63), -1, 0, 2**63 - 1),
+}
+HANDLED_COMMANDS = (
+    M.MAV_CMD_COMPONENT_ARM_DISARM,
+    M.MAV_CMD_DO_SET_MODE,
+    M.MAV_CMD_DO_CHANGE_SPEED,
+    M.MAV_CMD_DO_CHANGE_ALTITUDE,
+    M.MAV_CMD_MISSION_START,
+    M.MAV_CMD_DO_SET_ACTUATOR,
+    M.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    M.MAV_CMD_NAV_LOITER_UNLIM,
+    M.MAV_CMD_REQUEST_MESSAGE,
+    M.MAV_CMD_SET_MESSAGE_INTERVAL,
+    M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    M.MAV_CMD_GET_HOME_POSITION,
+    M.MAV_CMD_DO_SET_SERVO,
+    M.MAV_CMD_DO_REPOSITION,
+    M.MAV_CMD_GET_MESSAGE_INTERVAL,
+)
 # Message types the GCS side handles (the fuzz sends at least this many valid-CRC frames of each).
-GCS_TYPES = ("HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_MODE", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE",
-             "TIMESYNC", "FILE_TRANSFER_PROTOCOL", "REQUEST_DATA_STREAM", "PARAM_REQUEST_LIST",
-             "PARAM_REQUEST_READ", "PARAM_SET", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
-             "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL",
-             "MISSION_SET_CURRENT", "MISSION_ACK", "SETUP_SIGNING")
-_STREAM_IDS_UNUSED = tuple(i for i in range(256) if not STREAM_GROUPS.get(i))   # requests that change no rate
+GCS_TYPES = (
+    "HEARTBEAT",
+    "COMMAND_LONG",
+    "COMMAND_INT",
+    "SET_MODE",
+    "MANUAL_CONTROL",
+    "RC_CHANNELS_OVERRIDE",
+    "TIMESYNC",
+    "FILE_TRANSFER_PROTOCOL",
+    "REQUEST_DATA_STREAM",
+    "PARAM_REQUEST_LIST",
+    "PARAM_REQUEST_READ",
+    "PARAM_SET",
+    "MISSION_COUNT",
+    "MISSION_ITEM_INT",
+    "MISSION_ITEM",
+    "MISSION_REQUEST_LIST",
+    "MISSION_REQUEST_INT",
+    "MISSION_REQUEST",
+    "MISSION_CLEAR_ALL",
+    "MISSION_SET_CURRENT",
+    "MISSION_ACK",
+    "SETUP_SIGNING",
+)
+_STREAM_IDS_UNUSED = tuple(i for i in range(256) if not STREAM_GROUPS.get(i))  # requests that change no rate
 _NOT_A_MODE = tuple(float(m) for m in (1, 2, 3, 4, 5, 6, 7, 8, 9, 13, 14, 16, 17, 99, 255)) + (
-    math.nan, math.inf, -1.0, 10.5, 1e38)
+    math.nan,
+    math.inf,
+    -1.0,
+    10.5,
+    1e38,
+)
 _PARAMS = {s.name: s for s in SPECS}
 
 
@@ -74,15 +126,18 @@ class _FieldFuzzer:
             one = lambda: r.choice(HOSTILE_FLOATS) if r.random() < 0.7 else r.gauss(0.0, 1e3)
             return [one() for _ in range(length)] if length > 1 else one()
         if ftype == "char":
-            return _random_bytes(r, r.randrange(0, length + 1)) if r.random() < 0.5 else r.choice(list(_PARAMS)).encode()
+            return (
+                _random_bytes(r, r.randrange(0, length + 1)) if r.random() < 0.5 else r.choice(list(_PARAMS)).encode()
+            )
         lo_hi = INT_EXTREMES.get(ftype, (0, 1))
         one = lambda: r.choice(lo_hi) if r.random() < 0.6 else r.randint(min(lo_hi), max(lo_hi))
         return [one() for _ in range(length)] if length > 1 else one()
 
     def fields(self, cls) -> dict:
         lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
-        return {name: self.value(ftype, lengths.get(name, 0) or 1)
-                for name, ftype in zip(cls.fieldnames, cls.fieldtypes)}
+        return {
+            name: self.value(ftype, lengths.get(name, 0) or 1) for name, ftype in zip(cls.fieldnames, cls.fieldtypes)
+        }
 
 
 class HostileGcs:
@@ -102,7 +157,7 @@ class HostileGcs:
         f = self.fuzz.fields(cls)
         r = self.rng
         for key in ("target_system", "target"):
-            if key in f:   # mostly for us (so the handlers run), sometimes broadcast or another system
+            if key in f:  # mostly for us (so the handlers run), sometimes broadcast or another system
                 f[key] = r.choice((self.sysid,) * 6 + (0, r.randrange(256)))
         if "target_component" in f:
             f["target_component"] = r.choice((1, 1, 1, 0, r.randrange(256)))
@@ -154,7 +209,7 @@ class HostileGcs:
         elif c == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             f["param2"] = r.choice((math.nan, math.inf, -math.inf, -5.0, -1e38))
         elif c in (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LOITER_UNLIM):
-            f["command"] = M.MAV_CMD_REQUEST_MESSAGE   # mode changes are legitimate: not ours to send here
+            f["command"] = M.MAV_CMD_REQUEST_MESSAGE  # mode changes are legitimate: not ours to send here
         elif c == M.MAV_CMD_DO_SET_SERVO:
             self._fix_set_servo(f)
         elif c == M.MAV_CMD_DO_REPOSITION:
@@ -165,23 +220,36 @@ class HostileGcs:
         r = self.rng
         if f["param1"] == SPAN_SERVO or r.random() < 0.5:
             f["param1"] = float(SPAN_SERVO)
-            f["param2"] = r.choice((math.nan, math.inf, -math.inf, -1.5, 1.5, 1e38, -1e38, 500.0,
-                                    PWM_MIN_US - 1.0, PWM_MAX_US + 0.5, 65535.0))
+            f["param2"] = r.choice(
+                (
+                    math.nan,
+                    math.inf,
+                    -math.inf,
+                    -1.5,
+                    1.5,
+                    1e38,
+                    -1e38,
+                    500.0,
+                    PWM_MIN_US - 1.0,
+                    PWM_MAX_US + 0.5,
+                    65535.0,
+                )
+            )
 
     def _fix_reposition(self, f, x: str, y: str, z: str) -> None:
         """One of position, frame or altitude is always hostile (so no target and no mode change)."""
         r = self.rng
         which = r.randrange(3 if x == "x" else 2)
-        if which == 0:        # the position: NaN, infinite or out of range (degrees, or degE7 integers)
+        if which == 0:  # the position: NaN, infinite or out of range (degrees, or degE7 integers)
             if x == "x":
-                f[r.choice((x, y))] = r.choice((2**31 - 1, -2**31, 1_800_000_001, -900_000_001))
+                f[r.choice((x, y))] = r.choice((2**31 - 1, -(2**31), 1_800_000_001, -900_000_001))
                 if abs(f[x]) <= 900_000_000 and abs(f[y]) <= 1_800_000_000:
                     f[x] = 900_000_001
             else:
                 f[r.choice((x, y))] = r.choice((math.nan, math.inf, -math.inf, 1e38, -1e38, 200.0, -200.0))
-        elif which == 1:      # the altitude: infinite, or out of ALT_MIN..ALT_MAX
-            f[z] = r.choice((math.inf, -math.inf, 1e38, -1e38, 20000.0, -20000.0))   # relative: still out
-        else:                 # COMMAND_INT: a frame that is not global
+        elif which == 1:  # the altitude: infinite, or out of ALT_MIN..ALT_MAX
+            f[z] = r.choice((math.inf, -math.inf, 1e38, -1e38, 20000.0, -20000.0))  # relative: still out
+        else:  # COMMAND_INT: a frame that is not global
             f["frame"] = r.choice((M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION, M.MAV_FRAME_BODY_FRD, 99, 255))
 
     def _fix_set_mode(self, f) -> None:
@@ -197,16 +265,21 @@ class HostileGcs:
         v = f["param_value"]
         if spec is None:
             return
-        legal = (math.isfinite(v) and spec.minimum <= v <= spec.maximum
-                 and (spec.type != INT32 or v == int(v)))
+        legal = math.isfinite(v) and spec.minimum <= v <= spec.maximum and (spec.type != INT32 or v == int(v))
         if legal:
             # out of range by at least the bound's own size, so float32 on the wire cannot round it back in
-            f["param_value"] = self.rng.choice((math.nan, math.inf, -math.inf,
-                                                spec.maximum + max(1.0, abs(spec.maximum)) + abs(v),
-                                                spec.minimum - max(1.0, abs(spec.minimum)) - abs(v)))
+            f["param_value"] = self.rng.choice(
+                (
+                    math.nan,
+                    math.inf,
+                    -math.inf,
+                    spec.maximum + max(1.0, abs(spec.maximum)) + abs(v),
+                    spec.minimum - max(1.0, abs(spec.minimum)) - abs(v),
+                )
+            )
 
     def _fix_mission_count(self, f) -> None:
-        f["count"] = max(1, f["count"])        # 0 would be a legitimate clear
+        f["count"] = max(1, f["count"])  # 0 would be a legitimate clear
 
     def _fix_mission_item_int(self, f) -> None:
         self._fix_item(f)
@@ -232,7 +305,7 @@ class HostileGcs:
             f["mission_type"] = self.rng.randrange(256)
 
     def _fix_mission_set_current(self, f) -> None:
-        f["seq"] = self.rng.choice((600, 1000, 65534, 65535))   # past any mission: setting an item is legitimate
+        f["seq"] = self.rng.choice((600, 1000, 65534, 65535))  # past any mission: setting an item is legitimate
 
     def _fix_file_transfer_protocol(self, f) -> None:
         f["payload"] = list(self.rng.randbytes(251))
@@ -248,20 +321,20 @@ class HostileGcs:
         good = self.frame(r.choice(GCS_TYPES)) or b"\xfd"
         kind = r.randrange(5)
         if kind == 0:
-            return good[:r.randrange(1, len(good))] if len(good) > 1 else good
+            return good[: r.randrange(1, len(good))] if len(good) > 1 else good
         if kind == 1:
             b = bytearray(good)
             b[r.randrange(len(b))] ^= 1 << r.randrange(8)
             return bytes(b)
         if kind == 2:
             return self._pack(self.message(r.choice(GCS_TYPES)), self.mav1) or good
-        if kind == 3:   # an unknown message id with a plausible header
+        if kind == 3:  # an unknown message id with a plausible header
             return bytes([0xFD, 9, 0, 0, r.randrange(256), 255, 190]) + r.randbytes(3) + r.randbytes(11)
         return good + r.randbytes(r.randrange(1, 40))
 
     def junk(self) -> bytes:
         r = self.rng
-        if r.random() < 0.2:   # a datagram packed with hundreds of frames
+        if r.random() < 0.2:  # a datagram packed with hundreds of frames
             return b"".join(self.frame(r.choice(GCS_TYPES)) for _ in range(r.randrange(50, 400)))
         return r.randbytes(r.randrange(1, 1200))
 
@@ -277,8 +350,15 @@ class HostileGcs:
 
 
 # What a key holder sends to change the vehicle: every one of these has an effect when admitted.
-EFFECTIVE_KINDS = ("COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "MISSION_COUNT", "MISSION_CLEAR_ALL",
-                   "MISSION_SET_CURRENT", "MISSION_ITEM_INT")
+EFFECTIVE_KINDS = (
+    "COMMAND_LONG",
+    "COMMAND_INT",
+    "PARAM_SET",
+    "MISSION_COUNT",
+    "MISSION_CLEAR_ALL",
+    "MISSION_SET_CURRENT",
+    "MISSION_ITEM_INT",
+)
 _EFFECTIVE_MODES = (0.0, 10.0, 11.0, 12.0, 15.0)
 
 
@@ -294,8 +374,15 @@ class SignedGcs:
     as a ground station's do.
     """
 
-    def __init__(self, key: bytes, seed: int = 0, sysid: int = 1, link_id: int = 0,
-                 source: tuple[int, int] = (255, 190), other_key: bytes | None = None):
+    def __init__(
+        self,
+        key: bytes,
+        seed: int = 0,
+        sysid: int = 1,
+        link_id: int = 0,
+        source: tuple[int, int] = (255, 190),
+        other_key: bytes | None = None,
+    ):
         self.rng = random.Random(seed)
         self.sysid = sysid
         self.key = key
@@ -314,15 +401,18 @@ class SignedGcs:
     def request(self, kind: str):
         r, ts = self.rng, self.sysid
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            command, params = r.choice((
-                (M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0)),
-                (M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0)),
-                (M.MAV_CMD_DO_SET_MODE, (float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), r.choice(_EFFECTIVE_MODES))),
-                (M.MAV_CMD_DO_CHANGE_SPEED, (0.0, r.uniform(31.0, 60.0), -1.0)),
-                (M.MAV_CMD_DO_CHANGE_ALTITUDE, (r.uniform(4000.0, 6000.0), float(M.MAV_FRAME_GLOBAL))),
-                (M.MAV_CMD_DO_SET_ACTUATOR, (r.uniform(-1.0, 1.0),)),
-                (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, ()),
-                (M.MAV_CMD_MISSION_START, (0.0, 0.0))))
+            command, params = r.choice(
+                (
+                    (M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0)),
+                    (M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0)),
+                    (M.MAV_CMD_DO_SET_MODE, (float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), r.choice(_EFFECTIVE_MODES))),
+                    (M.MAV_CMD_DO_CHANGE_SPEED, (0.0, r.uniform(31.0, 60.0), -1.0)),
+                    (M.MAV_CMD_DO_CHANGE_ALTITUDE, (r.uniform(4000.0, 6000.0), float(M.MAV_FRAME_GLOBAL))),
+                    (M.MAV_CMD_DO_SET_ACTUATOR, (r.uniform(-1.0, 1.0),)),
+                    (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, ()),
+                    (M.MAV_CMD_MISSION_START, (0.0, 0.0)),
+                )
+            )
             p = list(params) + [0.0] * (7 - len(params))
             if kind == "COMMAND_LONG":
                 return M.MAVLink_command_long_message(ts, 1, command, 0, *p)
@@ -332,8 +422,11 @@ class SignedGcs:
             return M.MAVLink_command_int_message(ts, 1, frame, command, 0, 0, *p[:4], 0, 0, 0.0)
         if kind == "PARAM_SET":
             spec = r.choice(SPECS)
-            value = float(r.randint(int(spec.minimum), int(spec.maximum))) if spec.type == INT32 else \
-                r.uniform(spec.minimum, spec.maximum)
+            value = (
+                float(r.randint(int(spec.minimum), int(spec.maximum)))
+                if spec.type == INT32
+                else r.uniform(spec.minimum, spec.maximum)
+            )
             return M.MAVLink_param_set_message(ts, 1, spec.name.encode(), value, spec.type)
         if kind == "MISSION_COUNT":
             return M.MAVLink_mission_count_message(ts, 1, r.randrange(1, 6), M.MAV_MISSION_TYPE_MISSION)
@@ -342,9 +435,23 @@ class SignedGcs:
         if kind == "MISSION_SET_CURRENT":
             return M.MAVLink_mission_set_current_message(ts, 1, r.randrange(1, 3))
         if kind == "MISSION_ITEM_INT":
-            return M.MAVLink_mission_item_int_message(ts, 1, 0, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_NAV_WAYPOINT,
-                                                      1, 1, 0.0, 0.0, 0.0, 0.0, 0, 0, 5000.0,
-                                                      M.MAV_MISSION_TYPE_MISSION)
+            return M.MAVLink_mission_item_int_message(
+                ts,
+                1,
+                0,
+                M.MAV_FRAME_GLOBAL_INT,
+                M.MAV_CMD_NAV_WAYPOINT,
+                1,
+                1,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0,
+                0,
+                5000.0,
+                M.MAV_MISSION_TYPE_MISSION,
+            )
         raise ValueError(f"no effective request of kind {kind!r}")
 
     def signed(self, msg) -> bytes:
@@ -389,13 +496,24 @@ class HostilePlant:
     def step(self, time_us: int, identity: PlantIdentity | None = None) -> bytes:
         """One step datagram whose state fields are hostile (NaN, inf, absurd), valid CRC."""
         f = self._float
-        state = SimState(time_us=time_us, airspeed_m_s=f(), alpha_rad=f(), theta_rad=f(), q_rad_s=f(),
-                         alt_m=f(), heading_rad=f(), lat_deg=f(), lon_deg=f(), vel_ned_m_s=(f(), f(), f()),
-                         accel_body_m_s2=(f(), f(), f()), ind_airspeed_m_s=f(),
-                         actuators=ActuatorCommand(f(), f(), f()))
+        state = SimState(
+            time_us=time_us,
+            airspeed_m_s=f(),
+            alpha_rad=f(),
+            theta_rad=f(),
+            q_rad_s=f(),
+            alt_m=f(),
+            heading_rad=f(),
+            lat_deg=f(),
+            lon_deg=f(),
+            vel_ned_m_s=(f(), f(), f()),
+            accel_body_m_s2=(f(), f(), f()),
+            ind_airspeed_m_s=f(),
+            actuators=ActuatorCommand(f(), f(), f()),
+        )
         frames = encode_state(self.mav, state, encode_identity(self.mav, identity or self.identity))
         r = self.rng
-        if r.random() < 0.2:      # an incomplete step: a piece left out
+        if r.random() < 0.2:  # an incomplete step: a piece left out
             del frames[r.randrange(len(frames) - 1)]
         return b"".join(frames)
 

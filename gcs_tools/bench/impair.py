@@ -10,6 +10,7 @@ radio: ``rule`` picks datagrams to drop or to park (held back until
 :meth:`ImpairedLink.release_parked`), so a test can make one retransmission
 arrive late on purpose.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -34,9 +35,9 @@ class ImpairCounts:
 
 @dataclass
 class Impairment:
-    loss: float = 0.0          # probability a datagram is dropped (each direction)
-    duplicate: float = 0.0     # probability a passed datagram is sent twice
-    reorder: float = 0.0       # probability a passed datagram is held back by delay_s
+    loss: float = 0.0  # probability a datagram is dropped (each direction)
+    duplicate: float = 0.0  # probability a passed datagram is sent twice
+    reorder: float = 0.0  # probability a passed datagram is held back by delay_s
     delay_s: float = 0.003
     seed: int = 0
     counts: ImpairCounts = field(default_factory=ImpairCounts)
@@ -143,7 +144,7 @@ class ImpairedLink:
         self.front.close()
         self.back.close()
 
-    def __enter__(self) -> "ImpairedLink":
+    def __enter__(self) -> ImpairedLink:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -6,6 +6,7 @@ estimator (:data:`.bundle_corpus.VEHICLE_PARAMS`) and starts on the shipped mode
 so its revision floor is that bundle's: the replayed bundle was signed just before it. A good bundle
 (the same model, re-signed) is given both ways too, and must be accepted.
 """
+
 from __future__ import annotations
 
 import json
@@ -93,7 +94,7 @@ def run(workdir: Path) -> dict:
     floor = read_bundle(initial.read_bytes()).revision
     corpus = bad_bundles(meta, arrays, KEY, older)
     rows: dict[str, dict] = {kind: {} for kind in KINDS}
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as no_plant:   # a sim port nobody answers on
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as no_plant:  # a sim port nobody answers on
         no_plant.bind(("127.0.0.1", 0))
         port = no_plant.getsockname()[1]
         for kind, blob in corpus.items():
@@ -111,9 +112,14 @@ def run(workdir: Path) -> dict:
                     pusher.close()
             alive = ap.alive()
     accepted = sum(bool(r[way]["accepted"]) for r in rows.values() for way in r)
-    return {"kinds": rows, "good": {"at_start": good_start, "over_zenoh": good_zenoh},
-            "bad_accepted": accepted, "bad_total": 2 * len(rows), "vehicle_alive": alive,
-            "vehicle": {"params": list(VEHICLE_PARAMS), "signed": True}}
+    return {
+        "kinds": rows,
+        "good": {"at_start": good_start, "over_zenoh": good_zenoh},
+        "bad_accepted": accepted,
+        "bad_total": 2 * len(rows),
+        "vehicle_alive": alive,
+        "vehicle": {"params": list(VEHICLE_PARAMS), "signed": True},
+    }
 
 
 def markdown(r: dict) -> list[str]:
@@ -121,11 +127,15 @@ def markdown(r: dict) -> list[str]:
 
     def cell(v: dict) -> str:
         return ("accepted" if v["accepted"] else "refused") + f": {v['reason']}".replace("|", "/")
+
     for kind, row in r["kinds"].items():
         lines.append(f"| {kind} | {cell(row['at_start'])} | {cell(row['over_zenoh'])} |")
     g = r["good"]
     lines.append(f"| (good: the same model re-signed) | {cell(g['at_start'])} | {cell(g['over_zenoh'])} |")
-    lines += ["", f"Bad bundles accepted: {r['bad_accepted']} of {r['bad_total']}; good one accepted both ways: "
-              f"{bool(g['at_start']['accepted']) and bool(g['over_zenoh']['accepted'])}; vehicle alive after: "
-              f"{r['vehicle_alive']}."]
+    lines += [
+        "",
+        f"Bad bundles accepted: {r['bad_accepted']} of {r['bad_total']}; good one accepted both ways: "
+        f"{bool(g['at_start']['accepted']) and bool(g['over_zenoh']['accepted'])}; vehicle alive after: "
+        f"{r['vehicle_alive']}.",
+    ]
     return lines

@@ -18,6 +18,7 @@ time), beside the other learned-model controllers in the same run, and what one 
 Timings on a shared machine are noisy: the load average before and after each part is recorded, and the
 ratios to ``lqr_learned`` in the same part are given beside the absolute numbers.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,7 +34,7 @@ ROWS = ("mpc", "lqr_learned", "sdre_coop", "csdre_manifold", "lqr_fixed_span_jw"
 SCENARIOS = ("paper", "turbulence-moderate")
 REFERENCE = "lqr_learned"
 GOAL_P99_MS = 5.0
-GOAL_CAMPAIGN_MIN = 30.0          # a full suite (every controller) on 2 cores
+GOAL_CAMPAIGN_MIN = 30.0  # a full suite (every controller) on 2 cores
 CORES = 2
 
 
@@ -43,6 +44,7 @@ def _load() -> float:
 
 def _in_process(seconds: float, log) -> dict:
     from ..scenarios import fly, load_scenario
+
     out = {}
     for name in SCENARIOS:
         s = load_scenario(name)
@@ -54,13 +56,19 @@ def _in_process(seconds: float, log) -> dict:
             cpu = time.process_time() - c0
             st = r.stats
             out.setdefault(name, {})[row] = {
-                "J": r.metrics["J"], "failed": r.metrics["failed"], "fallbacks": r.metrics["fallbacks"],
+                "J": r.metrics["J"],
+                "failed": r.metrics["failed"],
+                "fallbacks": r.metrics["fallbacks"],
                 "step_ms": {"median": r.step_time_ms["median"], "p99": r.step_time_ms["p99"]},
-                "cpu_s": cpu, "flown_s": r.metrics["flown_s"], "cpu_per_simulated_s": cpu / r.metrics["flown_s"],
-                "iterations": st.get("iterations"), "solver": st.get("solver"),
-                "load_average": [load0, _load()]}
+                "cpu_s": cpu,
+                "flown_s": r.metrics["flown_s"],
+                "cpu_per_simulated_s": cpu / r.metrics["flown_s"],
+                "iterations": st.get("iterations"),
+                "solver": st.get("solver"),
+                "load_average": [load0, _load()],
+            }
         ref = out[name].get(REFERENCE)
-        for row, v in out[name].items():
+        for v in out[name].values():
             if ref is not None:
                 v["p99_ratio_to_" + REFERENCE] = v["step_ms"]["p99"] / ref["step_ms"]["p99"]
     return out
@@ -68,16 +76,21 @@ def _in_process(seconds: float, log) -> dict:
 
 def _mavlink(seconds: float, log) -> dict:
     from ..scenarios import fly, load_scenario
+
     s = replace(load_scenario("paper"), duration_s=seconds)
     out = {}
     for row in ("mpc", REFERENCE):
         log(f"through MAVLink, lockstep: paper, {row}")
         load0 = _load()
         r = fly(s, row, 0, through="mavlink")
-        out[row] = {"J": r.metrics["J"], "latency_ms": {"median": r.step_time_ms["median"],
-                                                         "p99": r.step_time_ms["p99"]},
-                    "fallbacks": r.metrics["fallbacks"], "solver": r.stats.get("solver"),
-                    "iterations": r.stats.get("iterations"), "load_average": [load0, _load()]}
+        out[row] = {
+            "J": r.metrics["J"],
+            "latency_ms": {"median": r.step_time_ms["median"], "p99": r.step_time_ms["p99"]},
+            "fallbacks": r.metrics["fallbacks"],
+            "solver": r.stats.get("solver"),
+            "iterations": r.stats.get("iterations"),
+            "load_average": [load0, _load()],
+        }
     return out
 
 
@@ -89,6 +102,7 @@ def _real_time(seconds: float, log) -> dict:
     from ..scenarios.airframes import load_plant_airframe
     from ..scenarios.flight import truth_trims
     from .paper import NO_CLIPPING, TARGET, cost
+
     paper = load_scenario("paper")
     trim = truth_trims(paper, load_plant_airframe(paper.airframe))[0]
     out = {}
@@ -100,8 +114,12 @@ def _real_time(seconds: float, log) -> dict:
             for p in NO_CLIPPING:
                 args += ["--param", p]
             load0 = _load()
-            with Sitl(controller=row, speedup=1.0, autopilot_args=args,
-                      plant_args=["--max-steps", str(int(round(seconds / PHYSICS_STEP_S)))]) as sitl:
+            with Sitl(
+                controller=row,
+                speedup=1.0,
+                autopilot_args=args,
+                plant_args=["--max-steps", str(int(round(seconds / PHYSICS_STEP_S)))],
+            ) as sitl:
                 sitl.guided_to(TARGET.airspeed_m_s, TARGET.alt_m)
                 sitl.wait_plant_exit()
                 sitl.autopilot.stop()
@@ -109,19 +127,24 @@ def _real_time(seconds: float, log) -> dict:
             stats = json.loads(stats_path.read_text())
         c = stats["controller"]
         lat, gap = stats["latency"], stats["command_gap"]
-        out[row] = {"J": cost(cols, trim, seconds)["cost"],
-                    "latency_ms": {"median": lat["median_us"] / 1e3, "p99": lat["p99_us"] / 1e3,
-                                   "max": lat["max_us"] / 1e3},
-                    "command_gap_ms": {"median": gap["median_ms"], "p99": gap["p99_ms"], "max": gap["max_ms"]},
-                    "fallbacks": c.get("fallbacks"), "fallback_kinds": c.get("fallback_kinds"),
-                    "failures": c.get("failures"), "solver": c.get("solver"), "iterations": c.get("iterations"),
-                    "load_average": [load0, _load()]}
+        out[row] = {
+            "J": cost(cols, trim, seconds)["cost"],
+            "latency_ms": {"median": lat["median_us"] / 1e3, "p99": lat["p99_us"] / 1e3, "max": lat["max_us"] / 1e3},
+            "command_gap_ms": {"median": gap["median_ms"], "p99": gap["p99_ms"], "max": gap["max_ms"]},
+            "fallbacks": c.get("fallbacks"),
+            "fallback_kinds": c.get("fallback_kinds"),
+            "failures": c.get("failures"),
+            "solver": c.get("solver"),
+            "iterations": c.get("iterations"),
+            "load_average": [load0, _load()],
+        }
     return out
 
 
 def _campaign_cost(in_process: dict) -> dict:
     from ..campaign.flight import SUITE_DEFAULTS
     from ..scenarios import load_suite
+
     d = SUITE_DEFAULTS["full"]
     suite = load_suite("full")
     simulated = sum(s.duration_s * (d["seeds"] if s.seeded else 1) for s in suite) * len(d["airframes"])
@@ -130,28 +153,46 @@ def _campaign_cost(in_process: dict) -> dict:
         for row, v in rows.items():
             cpu[row] = cpu.get(row, 0.0) + v["cpu_s"]
             flown[row] = flown.get(row, 0.0) + v["flown_s"]
-    per = {row: {"cpu_per_simulated_s": cpu[row] / flown[row],
-                 "full_suite_cpu_s": cpu[row] / flown[row] * simulated,
-                 "full_suite_min_on_2_cores": cpu[row] / flown[row] * simulated / CORES / 60.0,
-                 "cpu_s_per_60_s_flight": cpu[row] / flown[row] * 60.0} for row in cpu}
-    return {"full_suite_simulated_s_per_controller": simulated, "cells_per_controller":
-            sum((d["seeds"] if s.seeded else 1) for s in suite) * len(d["airframes"]), "per_controller": per,
-            "goal_min_every_controller": GOAL_CAMPAIGN_MIN}
+    per = {
+        row: {
+            "cpu_per_simulated_s": cpu[row] / flown[row],
+            "full_suite_cpu_s": cpu[row] / flown[row] * simulated,
+            "full_suite_min_on_2_cores": cpu[row] / flown[row] * simulated / CORES / 60.0,
+            "cpu_s_per_60_s_flight": cpu[row] / flown[row] * 60.0,
+        }
+        for row in cpu
+    }
+    return {
+        "full_suite_simulated_s_per_controller": simulated,
+        "cells_per_controller": sum((d["seeds"] if s.seeded else 1) for s in suite) * len(d["airframes"]),
+        "per_controller": per,
+        "goal_min_every_controller": GOAL_CAMPAIGN_MIN,
+    }
 
 
 def run(seconds: float = 60.0, log=lambda line: None) -> dict:
     """Every part of the module docstring; ``seconds`` of flight in each (real time: of wall clock)."""
-    result = {"benchmark": "mpc", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True),
-                          "python": platform.python_version(), "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
-              "seconds": seconds, "goal_p99_ms": GOAL_P99_MS}
+    result = {
+        "benchmark": "mpc",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(terse=True),
+            "python": platform.python_version(),
+            "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        },
+        "seconds": seconds,
+        "goal_p99_ms": GOAL_P99_MS,
+    }
     result["in_process"] = _in_process(seconds, log)
     result["mavlink_lockstep"] = _mavlink(seconds, log)
     result["real_time"] = _real_time(seconds, log)
     result["campaign_cost"] = _campaign_cost(result["in_process"])
-    p99 = {"in_process_lockstep": max(v["mpc"]["step_ms"]["p99"] for v in result["in_process"].values()),
-           "mavlink_lockstep": result["mavlink_lockstep"]["mpc"]["latency_ms"]["p99"],
-           "real_time": result["real_time"]["mpc"]["latency_ms"]["p99"]}
+    p99 = {
+        "in_process_lockstep": max(v["mpc"]["step_ms"]["p99"] for v in result["in_process"].values()),
+        "mavlink_lockstep": result["mavlink_lockstep"]["mpc"]["latency_ms"]["p99"],
+        "real_time": result["real_time"]["mpc"]["latency_ms"]["p99"],
+    }
     result["goals"] = {"p99_ms": p99, "p99_met": {k: v < GOAL_P99_MS for k, v in p99.items()}}
     result["goals"].update(cpu_goals(result))
     return result
@@ -163,11 +204,15 @@ def cpu_goals(r: dict) -> dict:
     a control instant, after its command is out; the solve at the instant), against the same goal. On a machine
     shared with other jobs the wall-clock p99 measures the scheduler as much as the controller; this measures
     the controller."""
-    parts = {"in_process_lockstep": [v["mpc"].get("solver") for v in r["in_process"].values()],
-             "mavlink_lockstep": [r["mavlink_lockstep"]["mpc"].get("solver")],
-             "real_time": [r["real_time"]["mpc"].get("solver")]}
-    ms = {k: max((1e3 * max(s["solve_cpu_p99_s"], s["prepare_cpu_p99_s"]) for s in v if s), default=math.nan)
-          for k, v in parts.items()}
+    parts = {
+        "in_process_lockstep": [v["mpc"].get("solver") for v in r["in_process"].values()],
+        "mavlink_lockstep": [r["mavlink_lockstep"]["mpc"].get("solver")],
+        "real_time": [r["real_time"]["mpc"].get("solver")],
+    }
+    ms = {
+        k: max((1e3 * max(s["solve_cpu_p99_s"], s["prepare_cpu_p99_s"]) for s in v if s), default=math.nan)
+        for k, v in parts.items()
+    }
     return {"cpu_p99_ms": ms, "cpu_p99_met": {k: bool(v < GOAL_P99_MS) for k, v in ms.items()}}
 
 
@@ -177,60 +222,89 @@ def _f(v, fmt=".3f") -> str:
 
 def markdown(r: dict) -> str:
     m = r["machine"]
-    lines = [f"MPC step time, {r['date']}, {m['cpus']} CPUs ({m['platform']}, Python {m['python']}), "
-             f"{r['seconds']:g} s flights, goal p99 < {r['goal_p99_ms']:g} ms", "",
-             "In process, lockstep (step = on_step + after_command, wall clock):", "",
-             "| scenario | controller | J | step median / p99 (ms) | p99 / lqr_learned's | MPC solve p99 wall / CPU (ms) "
-             "| MPC preparation p99 wall / CPU (ms) | CPU s per 60 s | fallbacks | iterations median / max "
-             "| load average |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"MPC step time, {r['date']}, {m['cpus']} CPUs ({m['platform']}, Python {m['python']}), "
+        f"{r['seconds']:g} s flights, goal p99 < {r['goal_p99_ms']:g} ms",
+        "",
+        "In process, lockstep (step = on_step + after_command, wall clock):",
+        "",
+        "| scenario | controller | J | step median / p99 (ms) | p99 / lqr_learned's | MPC solve p99 wall / CPU (ms) "
+        "| MPC preparation p99 wall / CPU (ms) | CPU s per 60 s | fallbacks | iterations median / max "
+        "| load average |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for name, rows in r["in_process"].items():
         for row, v in rows.items():
             it = v.get("iterations") or {}
             its = "-" if it.get("median") is None else f"{it['median']:g} / {it['max']}"
             sv = v.get("solver") or {}
-            ms = lambda k: _f(None if sv.get(k) is None else sv[k] * 1e3, ".2f")     # noqa: E731
+            ms = lambda k, sv=sv: _f(None if sv.get(k) is None else sv[k] * 1e3, ".2f")  # noqa: E731
             mine = row == "mpc"
-            lines.append(f"| {name} | {row} | {v['J']:.0f} | {_f(v['step_ms']['median'])} / {_f(v['step_ms']['p99'])} "
-                         f"| {_f(v.get('p99_ratio_to_lqr_learned'), '.0f')} "
-                         f"| {ms('solve_time_p99_s') + ' / ' + ms('solve_cpu_p99_s') if mine else '-'} "
-                         f"| {ms('prepare_time_p99_s') + ' / ' + ms('prepare_cpu_p99_s') if mine else '-'} "
-                         f"| {v['cpu_per_simulated_s'] * 60:.2f} "
-                         f"| {v['fallbacks']} | {its} | {v['load_average'][0]:.1f}-{v['load_average'][1]:.1f} |")
+            lines.append(
+                f"| {name} | {row} | {v['J']:.0f} | {_f(v['step_ms']['median'])} / {_f(v['step_ms']['p99'])} "
+                f"| {_f(v.get('p99_ratio_to_lqr_learned'), '.0f')} "
+                f"| {ms('solve_time_p99_s') + ' / ' + ms('solve_cpu_p99_s') if mine else '-'} "
+                f"| {ms('prepare_time_p99_s') + ' / ' + ms('prepare_cpu_p99_s') if mine else '-'} "
+                f"| {v['cpu_per_simulated_s'] * 60:.2f} "
+                f"| {v['fallbacks']} | {its} | {v['load_average'][0]:.1f}-{v['load_average'][1]:.1f} |"
+            )
     for part, title in (("mavlink_lockstep", "Through MAVLink, lockstep"), ("real_time", "Real time (--speedup 1)")):
-        lines += ["", f"{title}, the paper scenario (latency = sim-link state in to command out):", "",
-                  "| controller | J | latency median / p99 (ms) | solve median / p99 (ms) | preparation median / p99 (ms) "
-                  "| fallbacks | load average |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            f"{title}, the paper scenario (latency = sim-link state in to command out):",
+            "",
+            "| controller | J | latency median / p99 (ms) | solve median / p99 (ms) | preparation median / p99 (ms) "
+            "| fallbacks | load average |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
         for row, v in r[part].items():
             s = v.get("solver") or {}
-            ms = lambda k: _f(None if s.get(k) is None else s[k] * 1e3)     # noqa: E731
-            lines.append(f"| {row} | {v['J']:.0f} | {_f(v['latency_ms']['median'])} / {_f(v['latency_ms']['p99'])} "
-                         f"| {ms('solve_time_median_s')} / {ms('solve_time_p99_s')} "
-                         f"| {ms('prepare_time_median_s')} / {ms('prepare_time_p99_s')} | {v['fallbacks']} "
-                         f"| {v['load_average'][0]:.1f}-{v['load_average'][1]:.1f} |")
+            ms = lambda k, s=s: _f(None if s.get(k) is None else s[k] * 1e3)  # noqa: E731
+            lines.append(
+                f"| {row} | {v['J']:.0f} | {_f(v['latency_ms']['median'])} / {_f(v['latency_ms']['p99'])} "
+                f"| {ms('solve_time_median_s')} / {ms('solve_time_p99_s')} "
+                f"| {ms('prepare_time_median_s')} / {ms('prepare_time_p99_s')} | {v['fallbacks']} "
+                f"| {v['load_average'][0]:.1f}-{v['load_average'][1]:.1f} |"
+            )
     c = r["campaign_cost"]
-    lines += ["", f"Campaign cost: the full suite flies {c['full_suite_simulated_s_per_controller']:.0f} simulated s "
-              f"({c['cells_per_controller']} cells) per controller:", "",
-              "| controller | CPU s per simulated s | CPU s per 60 s flight | full suite CPU s | min on 2 cores |",
-              "| --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        f"Campaign cost: the full suite flies {c['full_suite_simulated_s_per_controller']:.0f} simulated s "
+        f"({c['cells_per_controller']} cells) per controller:",
+        "",
+        "| controller | CPU s per simulated s | CPU s per 60 s flight | full suite CPU s | min on 2 cores |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for row, v in c["per_controller"].items():
-        lines.append(f"| {row} | {v['cpu_per_simulated_s']:.4f} | {v['cpu_s_per_60_s_flight']:.2f} "
-                     f"| {v['full_suite_cpu_s']:.0f} | {v['full_suite_min_on_2_cores']:.1f} |")
+        lines.append(
+            f"| {row} | {v['cpu_per_simulated_s']:.4f} | {v['cpu_s_per_60_s_flight']:.2f} "
+            f"| {v['full_suite_cpu_s']:.0f} | {v['full_suite_min_on_2_cores']:.1f} |"
+        )
     g = r["goals"]
-    lines += ["", "Goal p99 < 5 ms: " + ", ".join(f"{k} {v:.2f} ms ({'met' if g['p99_met'][k] else 'NOT met'})"
-                                                 for k, v in g["p99_ms"].items())]
+    lines += [
+        "",
+        "Goal p99 < 5 ms: "
+        + ", ".join(f"{k} {v:.2f} ms ({'met' if g['p99_met'][k] else 'NOT met'})" for k, v in g["p99_ms"].items()),
+    ]
     if "cpu_p99_ms" in g:
-        lines += ["", "In CPU time (the larger of the solve's and the preparation's p99): " + ", ".join(
-            f"{k} {v:.2f} ms ({'met' if g['cpu_p99_met'][k] else 'NOT met'})" for k, v in g["cpu_p99_ms"].items())]
+        lines += [
+            "",
+            "In CPU time (the larger of the solve's and the preparation's p99): "
+            + ", ".join(
+                f"{k} {v:.2f} ms ({'met' if g['cpu_p99_met'][k] else 'NOT met'})" for k, v in g["cpu_p99_ms"].items()
+            ),
+        ]
     return "\n".join(lines)
 
 
 # -- the MPC against the others, from a campaign's table ---------------------------------------------------------
 
+
 def read_cells(path) -> list[dict]:
     """The rows of a campaign's ``cells.csv`` with the fields :func:`versus` needs typed (J float, failed bool,
     seed int); the rest as read."""
     import csv
+
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
@@ -247,19 +321,33 @@ def versus(rows: list[dict], mpc: str = "mpc", n_boot: int = 2000) -> dict:
     (bootstrap CI); and who wins against the MPC: the controllers whose win-rate CI lies above 50 %, else the
     best win rate (with "not clear")."""
     from ..campaign.analysis import analyse_class, ordered
+
     controllers = ordered(r["controller"] for r in rows)
     out = {}
     for k in ordered(r["class"] for r in rows):
         cls = analyse_class([r for r in rows if r["class"] == k], controllers, k, mpc, n_boot)
         if mpc not in cls["controllers"]:
             continue
-        rival = {c: {"median": cls["controllers"][c]["median"], "median_ci": cls["controllers"][c]["median_ci"],
-                     "failure_rate": cls["controllers"][c]["failure_rate"], **v}
-                 for c, v in cls["vs_baseline"].items()}
+        rival = {
+            c: {
+                "median": cls["controllers"][c]["median"],
+                "median_ci": cls["controllers"][c]["median_ci"],
+                "failure_rate": cls["controllers"][c]["failure_rate"],
+                **v,
+            }
+            for c, v in cls["vs_baseline"].items()
+        }
         clear = [c for c, v in rival.items() if v["win_rate"]["pairs"] and v["win_rate"]["ci"][0] > 0.5]
         best = max(rival, key=lambda c: (rival[c]["win_rate"]["rate"], -rival[c]["median"]), default=None)
-        out[k] = {"cells": cls["cells"], "scenarios": cls["scenarios"], "mpc": cls["controllers"][mpc],
-                  "ranking": cls["ranking"], "rivals": rival, "beat_mpc_clearly": clear, "best_against_mpc": best}
+        out[k] = {
+            "cells": cls["cells"],
+            "scenarios": cls["scenarios"],
+            "mpc": cls["controllers"][mpc],
+            "ranking": cls["ranking"],
+            "rivals": rival,
+            "beat_mpc_clearly": clear,
+            "best_against_mpc": best,
+        }
     return out
 
 
@@ -268,8 +356,10 @@ def campaign_header(campaign_dir: Path) -> str:
     try:
         summary = json.loads((campaign_dir / "summary.json").read_text())
         m = summary["machine"]
-        return (f"The MPC against the others per class, campaign `{summary['plan']['suite']}` of {summary['date']}, "
-                f"{m['cpus']} CPUs ({m['platform']}, Python {m['python']})")
+        return (
+            f"The MPC against the others per class, campaign `{summary['plan']['suite']}` of {summary['date']}, "
+            f"{m['cpus']} CPUs ({m['platform']}, Python {m['python']})"
+        )
     except (OSError, KeyError, ValueError, TypeError):
         return "The MPC against the others per class (the campaign's summary.json was not found: no date)"
 
@@ -284,20 +374,29 @@ def versus_markdown(v: dict, mpc: str = "mpc", header: str | None = None) -> str
     lines = [header, ""] if header else []
     for k, c in v.items():
         m = c["mpc"]
-        lines += [f"**{k}** ({', '.join(c['scenarios'])}; {c['cells']} cells): `{mpc}` median J {j(m['median'])} "
-                  f"(95 % CI [{j(m['median_ci'][0])}, {j(m['median_ci'][1])}]), rank "
-                  f"{c['ranking'].index(mpc) + 1} of {len(c['ranking'])}. "
-                  + (f"Clearly better than the MPC (win-rate CI above 50 %): {', '.join(f'`{x}`' for x in c['beat_mpc_clearly'])}."
-                     if c["beat_mpc_clearly"] else
-                     f"No controller is clearly better than the MPC; the best win rate against it: `{c['best_against_mpc']}`."),
-                  "", "| controller | median J [95 % CI] | win rate vs mpc [95 % CI] (pairs) | median saving vs mpc [95 % CI] |",
-                  "| --- | --- | --- | --- |"]
+        lines += [
+            f"**{k}** ({', '.join(c['scenarios'])}; {c['cells']} cells): `{mpc}` median J {j(m['median'])} "
+            f"(95 % CI [{j(m['median_ci'][0])}, {j(m['median_ci'][1])}]), rank "
+            f"{c['ranking'].index(mpc) + 1} of {len(c['ranking'])}. "
+            + (
+                "Clearly better than the MPC (win-rate CI above 50 %): "
+                f"{', '.join(f'`{x}`' for x in c['beat_mpc_clearly'])}."
+                if c["beat_mpc_clearly"]
+                else "No controller is clearly better than the MPC; the best win rate against it: "
+                f"`{c['best_against_mpc']}`."
+            ),
+            "",
+            "| controller | median J [95 % CI] | win rate vs mpc [95 % CI] (pairs) | median saving vs mpc [95 % CI] |",
+            "| --- | --- | --- | --- |",
+        ]
         for name in sorted(c["rivals"], key=lambda x: -c["rivals"][x]["win_rate"]["rate"]):
             r = c["rivals"][name]
             w, s = r["win_rate"], r["saving"]
-            lines.append(f"| {name} | {j(r['median'])} [{j(r['median_ci'][0])}, {j(r['median_ci'][1])}] | "
-                         f"{pct(w['rate'])} [{pct(w['ci'][0])}, {pct(w['ci'][1])}] ({w['pairs']}) | "
-                         f"{pct(s.get('median'))} [{pct(s['ci'][0])}, {pct(s['ci'][1])}] |")
+            lines.append(
+                f"| {name} | {j(r['median'])} [{j(r['median_ci'][0])}, {j(r['median_ci'][1])}] | "
+                f"{pct(w['rate'])} [{pct(w['ci'][0])}, {pct(w['ci'][1])}] ({w['pairs']}) | "
+                f"{pct(s.get('median'))} [{pct(s['ci'][0])}, {pct(s['ci'][1])}] |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -318,15 +417,25 @@ VARIANTS: dict[str, tuple[tuple[str, float], ...]] = {
 VARIANT_SCENARIOS = (("turbulence-moderate", (0, 1, 2, 3, 4)), ("paper", (0,)), ("span-jam-0.2", (0,)))
 
 
-def variants(log=lambda line: None, names=tuple(VARIANTS), scenarios=VARIANT_SCENARIOS,
-             duration_s: float | None = None) -> dict:
+def variants(
+    log=lambda line: None, names=tuple(VARIANTS), scenarios=VARIANT_SCENARIOS, duration_s: float | None = None
+) -> dict:
     """Fly ``mpc`` with each variant's parameters (set as the scenario's vehicle parameters) on each scenario and
     seed, in process: J, fallbacks, the solve's CPU p99 and the iterations; ``lqr_learned`` beside it.
     ``duration_s`` shortens every flight (the scenario's own duration by default)."""
     from ..scenarios import fly, load_scenario
-    out = {"benchmark": "mpc variants", "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(terse=True),
-                       "python": platform.python_version()}, "load_average": [_load()], "flights": []}
+
+    out = {
+        "benchmark": "mpc variants",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(terse=True),
+            "python": platform.python_version(),
+        },
+        "load_average": [_load()],
+        "flights": [],
+    }
     for name, seeds in scenarios:
         base = load_scenario(name)
         if duration_s is not None:
@@ -338,24 +447,36 @@ def variants(log=lambda line: None, names=tuple(VARIANTS), scenarios=VARIANT_SCE
                 log(f"variants: {name}, seed {seed}, {v}")
                 r = fly(s, "mpc" if v in VARIANTS else v, seed)
                 sol = r.stats.get("solver") or {}
-                out["flights"].append({"scenario": name, "seed": seed, "variant": v, "J": r.metrics["J"],
-                                       "failed": r.metrics["failed"], "fallbacks": r.metrics["fallbacks"],
-                                       "solve_cpu_p99_ms": 1e3 * sol["solve_cpu_p99_s"] if sol else None,
-                                       "iterations_max": (r.stats.get("iterations") or {}).get("max")})
+                out["flights"].append(
+                    {
+                        "scenario": name,
+                        "seed": seed,
+                        "variant": v,
+                        "J": r.metrics["J"],
+                        "failed": r.metrics["failed"],
+                        "fallbacks": r.metrics["fallbacks"],
+                        "solve_cpu_p99_ms": 1e3 * sol["solve_cpu_p99_s"] if sol else None,
+                        "iterations_max": (r.stats.get("iterations") or {}).get("max"),
+                    }
+                )
     out["load_average"].append(_load())
     return out
 
 
 def variants_markdown(r: dict) -> str:
     import numpy as np
+
     fl = r["flights"]
     scen = list(dict.fromkeys(f["scenario"] for f in fl))
     names = list(dict.fromkeys(f["variant"] for f in fl))
-    lines = [f"MPC design variants, {r['date']}, {r['machine']['cpus']} CPUs ({r['machine']['platform']}, Python "
-             f"{r['machine']['python']}), load average {r['load_average'][0]:.1f}-{r['load_average'][-1]:.1f}; "
-             "J per seed (median over seeds), fallbacks per flight, the solve's CPU p99 per flight", "",
-             "| variant | " + " | ".join(f"{s} J" for s in scen) + " | fallbacks | solve CPU p99 (ms) |",
-             "| --- | " + " | ".join("---" for _ in scen) + " | --- | --- |"]
+    lines = [
+        f"MPC design variants, {r['date']}, {r['machine']['cpus']} CPUs ({r['machine']['platform']}, Python "
+        f"{r['machine']['python']}), load average {r['load_average'][0]:.1f}-{r['load_average'][-1]:.1f}; "
+        "J per seed (median over seeds), fallbacks per flight, the solve's CPU p99 per flight",
+        "",
+        "| variant | " + " | ".join(f"{s} J" for s in scen) + " | fallbacks | solve CPU p99 (ms) |",
+        "| --- | " + " | ".join("---" for _ in scen) + " | --- | --- |",
+    ]
     for v in names:
         mine = [f for f in fl if f["variant"] == v]
         cells = []
@@ -365,8 +486,13 @@ def variants_markdown(r: dict) -> str:
             cells.append(txt + (f" ({float(np.median(j)):.0f})" if len(j) > 1 else ""))
         fb = [f["fallbacks"] for f in mine]
         cpu = [f["solve_cpu_p99_ms"] for f in mine if f["solve_cpu_p99_ms"] is not None]
-        lines.append(f"| {v} | " + " | ".join(cells) + f" | {min(fb)}-{max(fb)} | "
-                     + (f"{min(cpu):.2f}-{max(cpu):.2f}" if cpu else "-") + " |")
+        lines.append(
+            f"| {v} | "
+            + " | ".join(cells)
+            + f" | {min(fb)}-{max(fb)} | "
+            + (f"{min(cpu):.2f}-{max(cpu):.2f}" if cpu else "-")
+            + " |"
+        )
     return "\n".join(lines)
 
 
@@ -374,6 +500,7 @@ def main(argv=None) -> int:
     """``python -m gcs_tools.bench.mpc versus CAMPAIGN_DIR``: the MPC against the others, per class, from a
     campaign's cells.csv; ``python -m gcs_tools.bench.mpc variants``: the design variants (:data:`VARIANTS`)."""
     import argparse
+
     p = argparse.ArgumentParser(prog="python -m gcs_tools.bench.mpc", description=main.__doc__)
     sub = p.add_subparsers(dest="what", required=True)
     vs = sub.add_parser("versus", help="per class, every controller against the MPC, from a campaign")

@@ -5,6 +5,7 @@ Out: ``Link.pack`` of an ATTITUDE (the most frequent telemetry). In:
 with signing off) or refused (unsigned, wrong key, replayed). Ratios come from
 one run; absolute numbers move with load.
 """
+
 from __future__ import annotations
 
 import os
@@ -44,27 +45,42 @@ def run(frames: int = 20_000) -> dict:
         wrong = holder.wrong_key(request)
         link_on, link_off = links["on"], links["off"]
         link_on.parse(replayed)
-        cases = {"signed, admitted": lambda: link_on.parse(next(fresh)),
-                 "unsigned, refused": lambda: link_on.parse(unsigned),
-                 "wrong key, refused": lambda: link_on.parse(wrong),
-                 "replayed, refused": lambda: link_on.parse(replayed),
-                 "signing off, unsigned admitted": lambda: link_off.parse(unsigned)}
+        cases = {
+            "signed, admitted": lambda: link_on.parse(next(fresh)),
+            "unsigned, refused": lambda: link_on.parse(unsigned),
+            "wrong key, refused": lambda: link_on.parse(wrong),
+            "replayed, refused": lambda: link_on.parse(replayed),
+            "signing off, unsigned admitted": lambda: link_off.parse(unsigned),
+        }
         parse = {name: _per_call_us(fn, frames - 1) for name, fn in cases.items()}
     finally:
         for link in links.values():
             link.close()
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "machine": {"cpus": os.cpu_count(), "python": platform.python_version()}, "frames": frames,
-            "pack_us": out, "parse_us": parse, "counts": dict(on.counts)}
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "frames": frames,
+        "pack_us": out,
+        "parse_us": parse,
+        "counts": dict(on.counts),
+    }
 
 
 def markdown(r: dict) -> str:
     p, q = r["pack_us"], r["parse_us"]
-    lines = [f"Signing benchmark (one GCS link, in process), {r['date']}, {r['machine']['cpus']} CPUs", "",
-             "| frame | time per frame |", "| --- | --- |",
-             f"| out: ATTITUDE packed and signed | {p['on']:.1f} us |",
-             f"| out: ATTITUDE packed, signing off | {p['off']:.1f} us |"]
+    lines = [
+        f"Signing benchmark (one GCS link, in process), {r['date']}, {r['machine']['cpus']} CPUs",
+        "",
+        "| frame | time per frame |",
+        "| --- | --- |",
+        f"| out: ATTITUDE packed and signed | {p['on']:.1f} us |",
+        f"| out: ATTITUDE packed, signing off | {p['off']:.1f} us |",
+    ]
     lines += [f"| in: PARAM_SET {name} | {us:.1f} us |" for name, us in q.items()]
-    lines += ["", f"Signing adds {p['on'] - p['off']:.1f} us to a frame out ({p['on'] / p['off']:.2f}x) and "
-                  f"{q['signed, admitted'] - q['signing off, unsigned admitted']:.1f} us to one in.", ""]
+    lines += [
+        "",
+        f"Signing adds {p['on'] - p['off']:.1f} us to a frame out ({p['on'] / p['off']:.2f}x) and "
+        f"{q['signed, admitted'] - q['signing off, unsigned admitted']:.1f} us to one in.",
+        "",
+    ]
     return "\n".join(lines)

@@ -12,6 +12,7 @@ For every variant of a small seeded family (:mod:`morph_core.perturb`):
 
 Then per controller the median and the worst over the family, and the goals.
 """
+
 from __future__ import annotations
 
 import os
@@ -33,11 +34,10 @@ from morph_core.trim import trim_level
 from ..learning.collect import DEFAULT_SPANS, collect
 from ..learning.train import train
 from . import paper
-
 from .unknown_defaults import FAMILY, ITERATIONS, MINUTES_PER_SPAN, POLISH
 
 GOAL_SAVING_PCT = 45.0
-GOAL_FLOOR_RATIO = 2.0      # held-out adapted nRMSE at most this times the true-g floor, every learned row
+GOAL_FLOOR_RATIO = 2.0  # held-out adapted nRMSE at most this times the true-g floor, every learned row
 GOAL_V_M_S, GOAL_H_M = 0.05, 0.1
 BASELINE = "lqr_fixed_span"
 COORDINATED = "csdre_manifold"
@@ -82,25 +82,36 @@ def _fly(row: str, plant_file: Path, model: Path, through: str, truth_trim) -> d
     fly = paper.fly_mavlink if through == "mavlink" else paper.fly_inprocess
     try:
         r = fly(row, "none", setup=(controller, params), plant_airframe=plant_file, model=model)
-    except TrimError as exc:                          # in process: the learned model has no trim at the target
+    except TrimError as exc:  # in process: the learned model has no trim at the target
         return {"no_trim": str(exc)}
-    except MorphError as exc:                         # through MAVLink: the vehicle refused the target (arming)
+    except MorphError as exc:  # through MAVLink: the vehicle refused the target (arming)
         return {"no_trim": str(exc)} if "trim" in str(exc) else {"failed": str(exc)}
     s = r["stats"] or {}
-    return {**paper.cost(r["columns"], truth_trim), "fallbacks": int(s.get("fallbacks", 0)),
-            "controller_trim": r["trim"].as_dict() if hasattr(r["trim"], "as_dict") else None,
-            "_columns": r["columns"]}
+    return {
+        **paper.cost(r["columns"], truth_trim),
+        "fallbacks": int(s.get("fallbacks", 0)),
+        "controller_trim": r["trim"].as_dict() if hasattr(r["trim"], "as_dict") else None,
+        "_columns": r["columns"],
+    }
 
 
-def learn_model(plant_file: Path, airframe, workdir: Path, seed: int, minutes_per_span: float = MINUTES_PER_SPAN,
-                iterations: int = ITERATIONS, polish: int = POLISH) -> tuple[Path, dict]:
+def learn_model(
+    plant_file: Path,
+    airframe,
+    workdir: Path,
+    seed: int,
+    minutes_per_span: float = MINUTES_PER_SPAN,
+    iterations: int = ITERATIONS,
+    polish: int = POLISH,
+) -> tuple[Path, dict]:
     """Steps 2 and 3 for the plant flying ``plant_file`` (``airframe``: that file loaded, the truth the
     training report scores against): the bundle ``workdir/model.morph`` and what it took. The campaign
     learns its variant models with this too. A failed data campaign raises MorphError, OSError or
     RuntimeError."""
     t0 = time.monotonic()
-    meta = collect(workdir / "data", DEFAULT_SPANS, minutes_per_span, seed=seed, log=lambda s: None,
-                   plant_airframe=plant_file)
+    meta = collect(
+        workdir / "data", DEFAULT_SPANS, minutes_per_span, seed=seed, log=lambda s: None, plant_airframe=plant_file
+    )
     out = {"collect_wall_s": time.monotonic() - t0, "samples": sum(e["samples"] for e in meta["spans"].values())}
     t0 = time.monotonic()
     bundle = workdir / "model.morph"
@@ -108,16 +119,31 @@ def learn_model(plant_file: Path, airframe, workdir: Path, seed: int, minutes_pe
     report = train(workdir / "data", bundle, cfg, log=lambda s: None, reference=False, airframe=airframe)
     out["train_wall_s"] = time.monotonic() - t0
     held = report["held_out"]["summary"]
-    out["model"] = {"held_out_nrmse": {"adapted": held["adapted"], "no_adaptation": held["no_adaptation"],
-                                       "floor": held.get("floor"), "per_row": held.get("per_row")},
-                    "span_effect": report["span_effect"], "g_residual": report.get("g_residual"),
-                    "coverage": report.get("coverage")}
+    out["model"] = {
+        "held_out_nrmse": {
+            "adapted": held["adapted"],
+            "no_adaptation": held["no_adaptation"],
+            "floor": held.get("floor"),
+            "per_row": held.get("per_row"),
+        },
+        "span_effect": report["span_effect"],
+        "g_residual": report.get("g_residual"),
+        "coverage": report.get("coverage"),
+    }
     return bundle, out
 
 
-def run_variant(spec: str, workdir: Path, index: int, rows=tuple(ROWS), through: str = "inprocess",
-                minutes_per_span: float = MINUTES_PER_SPAN, iterations: int = ITERATIONS, polish: int = POLISH,
-                log=lambda line: None) -> dict:
+def run_variant(
+    spec: str,
+    workdir: Path,
+    index: int,
+    rows=tuple(ROWS),
+    through: str = "inprocess",
+    minutes_per_span: float = MINUTES_PER_SPAN,
+    iterations: int = ITERATIONS,
+    polish: int = POLISH,
+    log=lambda line: None,
+) -> dict:
     base = load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))
     variant = variant_of(spec, base)
     out = {"variant": spec, **variant.as_dict()}
@@ -130,15 +156,18 @@ def run_variant(spec: str, workdir: Path, index: int, rows=tuple(ROWS), through:
         return {**out, "no_trim": str(exc)}
     out["trim"] = truth.as_dict()
     try:
-        bundle, learned = learn_model(plant_file, variant.airframe, workdir, index, minutes_per_span, iterations,
-                                      polish)
+        bundle, learned = learn_model(
+            plant_file, variant.airframe, workdir, index, minutes_per_span, iterations, polish
+        )
     except (MorphError, OSError, RuntimeError) as exc:
         log(f"  {spec}: campaign failed ({exc})")
         return {**out, "failed": f"campaign: {exc}"}
     out.update(learned)
     held = learned["model"]["held_out_nrmse"]
-    log(f"  {spec}: {out['samples']} samples in {out['collect_wall_s']:.0f} s, trained in "
-        f"{out['train_wall_s']:.0f} s (held-out nRMSE mean {held['adapted']['mean']:.3f})")
+    log(
+        f"  {spec}: {out['samples']} samples in {out['collect_wall_s']:.0f} s, trained in "
+        f"{out['train_wall_s']:.0f} s (held-out nRMSE mean {held['adapted']['mean']:.3f})"
+    )
     models = {"learned": bundle, "shipped": default_bundle_path(), "-": default_bundle_path()}
     out["controllers"] = {}
     for row in rows:
@@ -146,7 +175,7 @@ def run_variant(spec: str, workdir: Path, index: int, rows=tuple(ROWS), through:
         c = out["controllers"][row]
         log(f"    {row}: " + (f"J {c['cost']:.0f}" if "cost" in c else f"{c}"))
     base_j = out["controllers"].get(BASELINE, {}).get("cost")
-    for row, c in out["controllers"].items():
+    for c in out["controllers"].values():
         if "cost" in c and base_j:
             c["saving_pct"] = 100.0 * (1.0 - c["cost"] / base_j)
     return out
@@ -164,37 +193,65 @@ def _summary(variants: list[dict], rows) -> dict:
         sav = [c["saving_pct"] for c in flown if "saving_pct" in c]
         ev = [abs(c["final_error"]["airspeed_m_s"]) for c in flown]
         eh = [abs(c["final_error"]["alt_m"]) for c in flown]
-        out[row] = {"flown": len(flown), "no_trim": refused,
-                    "cost": {"median": statistics.median(J), "worst": max(J)},
-                    "saving_pct": {"median": statistics.median(sav), "worst": min(sav)} if sav else None,
-                    "final_error_abs": {"airspeed_m_s": {"median": statistics.median(ev), "worst": max(ev)},
-                                        "alt_m": {"median": statistics.median(eh), "worst": max(eh)}},
-                    "fallbacks": sum(c["fallbacks"] for c in flown)}
+        out[row] = {
+            "flown": len(flown),
+            "no_trim": refused,
+            "cost": {"median": statistics.median(J), "worst": max(J)},
+            "saving_pct": {"median": statistics.median(sav), "worst": min(sav)} if sav else None,
+            "final_error_abs": {
+                "airspeed_m_s": {"median": statistics.median(ev), "worst": max(ev)},
+                "alt_m": {"median": statistics.median(eh), "worst": max(eh)},
+            },
+            "fallbacks": sum(c["fallbacks"] for c in flown),
+        }
     return out
 
 
 def goals(variants: list[dict], summary: dict) -> dict:
     learned = [v for v in variants if "controllers" in v]
     game = [v["controllers"].get(COORDINATED, {}) for v in learned]
-    every = bool(game) and all("cost" in c and c.get("saving_pct", -1e9) >= GOAL_SAVING_PCT
-                               and abs(c["final_error"]["airspeed_m_s"]) <= GOAL_V_M_S
-                               and abs(c["final_error"]["alt_m"]) <= GOAL_H_M for c in game)
+    every = bool(game) and all(
+        "cost" in c
+        and c.get("saving_pct", -1e9) >= GOAL_SAVING_PCT
+        and abs(c["final_error"]["airspeed_m_s"]) <= GOAL_V_M_S
+        and abs(c["final_error"]["alt_m"]) <= GOAL_H_M
+        for c in game
+    )
     s_game, s_lqrs = summary.get(COORDINATED, {}), summary.get("lqr_span_input", {})
-    beats = ("cost" in s_game and "cost" in s_lqrs and s_game["cost"]["median"] < s_lqrs["cost"]["median"])
-    ratios = {v["variant"]: max(r["ratio"] for r in v["model"]["held_out_nrmse"]["per_row"].values())
-              for v in learned if (v.get("model") or {}).get("held_out_nrmse", {}).get("per_row")}
-    return {"held_out_within_floor": {"met": bool(ratios) and len(ratios) == len(learned)
-                                      and max(ratios.values()) <= GOAL_FLOOR_RATIO,
-                                      "goal": f"adapted held-out nRMSE <= {GOAL_FLOOR_RATIO:g} x the true-g floor on "
-                                              "every learned row (max over spans)", "worst_ratio": ratios},
-            "csdre_manifold_every_variant": {"met": every, "goal": f">= {GOAL_SAVING_PCT:g} % saving, within "
-                                             f"{GOAL_V_M_S} m/s and {GOAL_H_M} m"},
-            "csdre_manifold_beats_lqr_span_input_median": {
-                "met": beats, "values": [s_game.get("cost", {}).get("median"), s_lqrs.get("cost", {}).get("median")]}}
+    beats = "cost" in s_game and "cost" in s_lqrs and s_game["cost"]["median"] < s_lqrs["cost"]["median"]
+    ratios = {
+        v["variant"]: max(r["ratio"] for r in v["model"]["held_out_nrmse"]["per_row"].values())
+        for v in learned
+        if (v.get("model") or {}).get("held_out_nrmse", {}).get("per_row")
+    }
+    return {
+        "held_out_within_floor": {
+            "met": bool(ratios) and len(ratios) == len(learned) and max(ratios.values()) <= GOAL_FLOOR_RATIO,
+            "goal": f"adapted held-out nRMSE <= {GOAL_FLOOR_RATIO:g} x the true-g floor on "
+            "every learned row (max over spans)",
+            "worst_ratio": ratios,
+        },
+        "csdre_manifold_every_variant": {
+            "met": every,
+            "goal": f">= {GOAL_SAVING_PCT:g} % saving, within {GOAL_V_M_S} m/s and {GOAL_H_M} m",
+        },
+        "csdre_manifold_beats_lqr_span_input_median": {
+            "met": beats,
+            "values": [s_game.get("cost", {}).get("median"), s_lqrs.get("cost", {}).get("median")],
+        },
+    }
 
 
-def run(family=FAMILY, rows=tuple(ROWS), through: str = "inprocess", minutes_per_span: float = MINUTES_PER_SPAN,
-        iterations: int = ITERATIONS, polish: int = POLISH, plots: Path | None = None, log=lambda line: None) -> dict:
+def run(
+    family=FAMILY,
+    rows=tuple(ROWS),
+    through: str = "inprocess",
+    minutes_per_span: float = MINUTES_PER_SPAN,
+    iterations: int = ITERATIONS,
+    polish: int = POLISH,
+    plots: Path | None = None,
+    log=lambda line: None,
+) -> dict:
     if through not in ("mavlink", "inprocess"):
         raise MorphError(f"through must be mavlink or inprocess, got {through!r}")
     family = check_family(family)
@@ -207,22 +264,44 @@ def run(family=FAMILY, rows=tuple(ROWS), through: str = "inprocess", minutes_per
         flights = {row: c.pop("_columns") for row, c in v.get("controllers", {}).items() if "_columns" in c}
         if plots is not None and flights:
             from ..plots import plot_comparison, trim_targets
-            tp = trim_level(variant_of(spec, load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))).airframe,
-                            paper.TARGET.airspeed_m_s, paper.TARGET.alt_m, paper.XI_E)
+
+            tp = trim_level(
+                variant_of(spec, load_airframe(autopilot_data(AUTOPILOT_AIRFRAME))).airframe,
+                paper.TARGET.airspeed_m_s,
+                paper.TARGET.alt_m,
+                paper.XI_E,
+            )
             name = spec.replace(":", "_")
-            v["plots"] = [str(p) for p in plot_comparison(flights, Path(plots) / "unknown" / name,
-                                                          f"unknown aircraft {spec}", trim_targets(tp, paper.XI_E))]
+            v["plots"] = [
+                str(p)
+                for p in plot_comparison(
+                    flights, Path(plots) / "unknown" / name, f"unknown aircraft {spec}", trim_targets(tp, paper.XI_E)
+                )
+            ]
         variants.append(v)
     summary = _summary(variants, rows)
-    return {"benchmark": "unknown", "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")},
-            "through": through, "family": list(family), "minutes_per_span": minutes_per_span,
-            "spans": list(DEFAULT_SPANS), "iterations": iterations, "polish_iterations": polish,
-            "target": [paper.TARGET.airspeed_m_s, paper.TARGET.alt_m], "xi_e": paper.XI_E,
-            "rows": {r: {"controller": ROWS[r][0], "parameters": list(ROWS[r][1]), "model": ROWS[r][2]} for r in rows},
-            "variants": variants, "summary": summary, "goals": goals(variants, summary),
-            "wall_s": time.monotonic() - t_all}
+    return {
+        "benchmark": "unknown",
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        },
+        "through": through,
+        "family": list(family),
+        "minutes_per_span": minutes_per_span,
+        "spans": list(DEFAULT_SPANS),
+        "iterations": iterations,
+        "polish_iterations": polish,
+        "target": [paper.TARGET.airspeed_m_s, paper.TARGET.alt_m],
+        "xi_e": paper.XI_E,
+        "rows": {r: {"controller": ROWS[r][0], "parameters": list(ROWS[r][1]), "model": ROWS[r][2]} for r in rows},
+        "variants": variants,
+        "summary": summary,
+        "goals": goals(variants, summary),
+        "wall_s": time.monotonic() - t_all,
+    }
 
 
 def _cell_error(c: dict) -> str:
@@ -230,12 +309,16 @@ def _cell_error(c: dict) -> str:
 
 
 def markdown(r: dict) -> str:
-    lines = [f"Unknown aircraft (flights {r['through']}), {r['date']}, {r['machine']['cpus']} CPUs: per variant a "
-             f"{r['minutes_per_span']:g} min x {len(r['spans'])} span campaign through MAVLink, DAIML "
-             f"{r['iterations']} iterations + {r['polish_iterations']} L-BFGS steps; J over 60 s against the "
-             f"plant's own trim; {r['wall_s']:.0f} s wall", "",
-             "| variant | controller | J | saving vs lqr_fixed_span | settle (0.5 m/s, 1 m) | final V error "
-             "| final h error | fallbacks |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Unknown aircraft (flights {r['through']}), {r['date']}, {r['machine']['cpus']} CPUs: per variant a "
+        f"{r['minutes_per_span']:g} min x {len(r['spans'])} span campaign through MAVLink, DAIML "
+        f"{r['iterations']} iterations + {r['polish_iterations']} L-BFGS steps; J over 60 s against the "
+        f"plant's own trim; {r['wall_s']:.0f} s wall",
+        "",
+        "| variant | controller | J | saving vs lqr_fixed_span | settle (0.5 m/s, 1 m) | final V error "
+        "| final h error | fallbacks |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for v in r["variants"]:
         if "no_trim" in v:
             lines.append(f"| {v['variant']} | every | no trim: {v['no_trim']} | | | | | |")
@@ -250,38 +333,64 @@ def markdown(r: dict) -> str:
                 continue
             sav = c.get("saving_pct")
             settle = "never" if c["settle_time_s"] is None else f"{c['settle_time_s']:.1f} s"
-            lines.append(f"| {v['variant']} | {row} | {c['cost']:.0f} | {'-' if row == BASELINE else f'{sav:.1f} %'} "
-                         f"| {settle} | {_cell_error(c)} | {c['fallbacks']} |")
-    lines += ["", "Over the family (median / worst; errors as absolute values):", "",
-              "| controller | J | saving vs lqr_fixed_span | final V error | final h error | fallbacks | no trim |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+            lines.append(
+                f"| {v['variant']} | {row} | {c['cost']:.0f} | {'-' if row == BASELINE else f'{sav:.1f} %'} "
+                f"| {settle} | {_cell_error(c)} | {c['fallbacks']} |"
+            )
+    lines += [
+        "",
+        "Over the family (median / worst; errors as absolute values):",
+        "",
+        "| controller | J | saving vs lqr_fixed_span | final V error | final h error | fallbacks | no trim |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for row, s in r["summary"].items():
         if not s["flown"]:
             lines.append(f"| {row} | - | - | - | - | - | {s['no_trim']} |")
             continue
         sav = s["saving_pct"]
         e = s["final_error_abs"]
-        lines.append(f"| {row} | {s['cost']['median']:.0f} / {s['cost']['worst']:.0f} | "
-                     + ("-" if row == BASELINE or sav is None else f"{sav['median']:.1f} / {sav['worst']:.1f} %")
-                     + f" | {e['airspeed_m_s']['median']:.3f} / {e['airspeed_m_s']['worst']:.3f} m/s "
-                     f"| {e['alt_m']['median']:.2f} / {e['alt_m']['worst']:.2f} m | {s['fallbacks']} | {s['no_trim']} |")
-    lines += ["", "| variant | samples | campaign (s wall) | training (s wall) | held-out nRMSE mean / worst "
-              "(V', alpha', q', adapted) |", "| --- | --- | --- | --- | --- |"]
+        lines.append(
+            f"| {row} | {s['cost']['median']:.0f} / {s['cost']['worst']:.0f} | "
+            + ("-" if row == BASELINE or sav is None else f"{sav['median']:.1f} / {sav['worst']:.1f} %")
+            + f" | {e['airspeed_m_s']['median']:.3f} / {e['airspeed_m_s']['worst']:.3f} m/s "
+            f"| {e['alt_m']['median']:.2f} / {e['alt_m']['worst']:.2f} m | {s['fallbacks']} | {s['no_trim']} |"
+        )
+    lines += [
+        "",
+        "| variant | samples | campaign (s wall) | training (s wall) | held-out nRMSE mean / worst "
+        "(V', alpha', q', adapted) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for v in r["variants"]:
         if "model" in v:
             m = v["model"]["held_out_nrmse"]["adapted"]
-            lines.append(f"| {v['variant']} | {v['samples']} | {v['collect_wall_s']:.0f} | {v['train_wall_s']:.0f} "
-                         f"| {m['mean']:.4f} / {m['max']:.4f} |")
-    lines += ["", "Held out against the true-g floor (the plant's own file scored on the same samples), max over "
-              "spans, adapted:", "", "| variant | row | model nRMSE | floor nRMSE | ratio |", "| --- | --- | --- | --- | --- |"]
+            lines.append(
+                f"| {v['variant']} | {v['samples']} | {v['collect_wall_s']:.0f} | {v['train_wall_s']:.0f} "
+                f"| {m['mean']:.4f} / {m['max']:.4f} |"
+            )
+    lines += [
+        "",
+        "Held out against the true-g floor (the plant's own file scored on the same samples), max over spans, adapted:",
+        "",
+        "| variant | row | model nRMSE | floor nRMSE | ratio |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for v in r["variants"]:
         for row, e in ((v.get("model") or {}).get("held_out_nrmse", {}).get("per_row") or {}).items():
-            lines.append(f"| {v['variant']} | {row}' | {e['adapted_max']:.4f} | {e['floor_max']:.4f} | {e['ratio']:.2f} |")
+            lines.append(
+                f"| {v['variant']} | {row}' | {e['adapted_max']:.4f} | {e['floor_max']:.4f} | {e['ratio']:.2f} |"
+            )
     g = r["goals"]
     if "held_out_within_floor" in g:
-        lines += ["", f"Goal: {g['held_out_within_floor']['goal']}: "
-                  f"{'met' if g['held_out_within_floor']['met'] else 'not met'}."]
-    lines += ["", f"Goals: csdre_manifold {g['csdre_manifold_every_variant']['goal']} on every variant: "
-              f"{'met' if g['csdre_manifold_every_variant']['met'] else 'not met'}; beats lqr_span_input (nominal "
-              f"airframe) in median J: {'met' if g['csdre_manifold_beats_lqr_span_input_median']['met'] else 'not met'}."]
+        lines += [
+            "",
+            f"Goal: {g['held_out_within_floor']['goal']}: {'met' if g['held_out_within_floor']['met'] else 'not met'}.",
+        ]
+    lines += [
+        "",
+        f"Goals: csdre_manifold {g['csdre_manifold_every_variant']['goal']} on every variant: "
+        f"{'met' if g['csdre_manifold_every_variant']['met'] else 'not met'}; beats lqr_span_input (nominal "
+        f"airframe) in median J: {'met' if g['csdre_manifold_beats_lqr_span_input_median']['met'] else 'not met'}.",
+    ]
     return "\n".join(lines) + "\n"

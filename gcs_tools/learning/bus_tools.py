@@ -7,6 +7,7 @@ endpoint or a router; or ``--zenoh-config FILE`` for a secured router);
 no ``zenohd`` is installed, plain or from a config (:mod:`.router_config`).
 With ``--key-file`` verdicts are checked and retrain requests signed.
 """
+
 from __future__ import annotations
 
 import json
@@ -18,8 +19,15 @@ from pathlib import Path
 import zenoh
 
 from autopilot.learning.bundle import BundleError, unpack_bundle
-from autopilot.learning.bus import (AuthError, Keys, listening_locators, open_json, open_session, sign_json,
-                                    wait_matching)
+from autopilot.learning.bus import (
+    AuthError,
+    Keys,
+    listening_locators,
+    open_json,
+    open_session,
+    sign_json,
+    wait_matching,
+)
 from morph_core.atomic import write_atomic
 from morph_core.errors import MorphError
 
@@ -95,8 +103,14 @@ def model_current(bus: Bus, sysid: int, out: Path | None, timeout_s: float) -> d
         raise BusError(f"the model the vehicle answered with is unusable: {exc}") from None
     if out is not None:
         write_atomic(out, blob)
-    return {"sha256": digest, "spans": [float(x) for x in arrays["xi"]], "bytes": len(blob),
-            "update": meta.get("update"), "created": meta.get("created"), "saved": str(out) if out else None}
+    return {
+        "sha256": digest,
+        "spans": [float(x) for x in arrays["xi"]],
+        "bytes": len(blob),
+        "update": meta.get("update"),
+        "created": meta.get("created"),
+        "saved": str(out) if out else None,
+    }
 
 
 def verdict_is_for(v: dict, digest: str, size_bytes: int) -> bool:
@@ -116,7 +130,7 @@ def model_push(bus: Bus, sysid: int, bundle: Path, timeout_s: float) -> dict:
     try:
         digest = unpack_bundle(blob)[2]
     except BundleError as exc:
-        digest = ""          # still sent: the vehicle's own refusal is what a user wants to see
+        digest = ""  # still sent: the vehicle's own refusal is what a user wants to see
         print(f"note: {bundle} does not unpack here ({exc})")
     keys = Keys(sysid)
     verdicts: list[dict] = []
@@ -187,7 +201,7 @@ def learner_retrain(bus: Bus, sysid: int, iterations: int | None, timeout_s: flo
         try:
             _wait_matching(pub, timeout_s, "learner")
             pub.put(sign_json({"iterations": iterations} if iterations else {}, bus.key))
-            time.sleep(0.2)        # let the put leave before the session closes
+            time.sleep(0.2)  # let the put leave before the session closes
         finally:
             pub.undeclare()
 
@@ -195,8 +209,12 @@ def learner_retrain(bus: Bus, sysid: int, iterations: int | None, timeout_s: flo
 def run_router(listen: list[str] | None, stop, config_file: Path | None = None) -> None:
     """A zenoh router (a Python session in router mode) until ``stop()`` is true: on ``listen``, or
     as ``config_file`` says (listen endpoints, TLS, users, access control)."""
-    session = open_session(listen=tuple(listen) if listen else None, connect=None if config_file else (),
-                           mode="router", config_file=config_file)
+    session = open_session(
+        listen=tuple(listen) if listen else None,
+        connect=None if config_file else (),
+        mode="router",
+        config_file=config_file,
+    )
     try:
         print(f"router: listening on {' '.join(listening_locators(session))}; Ctrl-C stops", flush=True)
         while not stop():

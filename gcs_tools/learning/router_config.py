@@ -20,6 +20,7 @@ router's certificate all fail at open), so it cannot publish or query
 Paths in the files are absolute, because zenoh resolves them against the
 process's working directory.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,15 +33,30 @@ from morph_core.errors import MorphError
 ROLES = ("autopilot", "learner", "gcs")
 DEFAULT_PORT = 7447
 SECRET_MODE = 0o600
-_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token",
-                 "declare_liveliness_subscriber", "liveliness_query"]
+_ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "declare_queryable",
+    "query",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
 _ASK = ["declare_subscriber", "query", "reply", "declare_liveliness_subscriber", "liveliness_query"]
 # What each role may write (under morph/<sysid>/): puts, its liveliness token, the queryables it answers.
 WRITES = {
-    "autopilot": {"put": ["flight_data", "model/status", "heartbeat/autopilot"],
-                  "liveliness_token": ["alive/autopilot"], "declare_queryable": ["model/current"]},
-    "learner": {"put": ["model/update", "heartbeat/learner"],
-                "liveliness_token": ["alive/learner"], "declare_queryable": ["learner/status"]},
+    "autopilot": {
+        "put": ["flight_data", "model/status", "heartbeat/autopilot"],
+        "liveliness_token": ["alive/autopilot"],
+        "declare_queryable": ["model/current"],
+    },
+    "learner": {
+        "put": ["model/update", "heartbeat/learner"],
+        "liveliness_token": ["alive/learner"],
+        "declare_queryable": ["learner/status"],
+    },
     "gcs": {"put": ["model/update", "learner/retrain"]},
 }
 
@@ -51,20 +67,33 @@ class RouterConfigError(MorphError):
 
 def access_control() -> dict:
     """Default deny; every role reads morph/**; each role writes only its own keys."""
-    rules = [{"id": "see", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
-              "key_exprs": ["morph/**"]},
-             {"id": "ask", "messages": _ASK, "flows": ["ingress"], "permission": "allow", "key_exprs": ["morph/**"]}]
+    rules = [
+        {"id": "see", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow", "key_exprs": ["morph/**"]},
+        {"id": "ask", "messages": _ASK, "flows": ["ingress"], "permission": "allow", "key_exprs": ["morph/**"]},
+    ]
     policies = [{"rules": ["see", "ask"], "subjects": list(ROLES)}]
     for role, writes in WRITES.items():
         ids = []
         for message, keys in writes.items():
             rule_id = f"{role}_{message}"
-            rules.append({"id": rule_id, "messages": [message], "flows": ["ingress"], "permission": "allow",
-                          "key_exprs": [f"morph/*/{k}" for k in keys]})
+            rules.append(
+                {
+                    "id": rule_id,
+                    "messages": [message],
+                    "flows": ["ingress"],
+                    "permission": "allow",
+                    "key_exprs": [f"morph/*/{k}" for k in keys],
+                }
+            )
             ids.append(rule_id)
         policies.append({"rules": ids, "subjects": [role]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": [{"id": role, "usernames": [role]} for role in ROLES], "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": role, "usernames": [role]} for role in ROLES],
+        "policies": policies,
+    }
 
 
 def router_config(listen: str, cert: Path, key: Path, credentials: Path) -> dict:
@@ -72,8 +101,7 @@ def router_config(listen: str, cert: Path, key: Path, credentials: Path) -> dict
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "transport": {
-            "link": {"protocols": ["tls"],
-                     "tls": {"listen_certificate": str(cert), "listen_private_key": str(key)}},
+            "link": {"protocols": ["tls"], "tls": {"listen_certificate": str(cert), "listen_private_key": str(key)}},
             "auth": {"usrpwd": {"dictionary_file": str(credentials)}},
         },
         "access_control": access_control(),
@@ -84,8 +112,10 @@ def client_config(connect: str, ca: Path, user: str, password: str) -> dict:
     return {
         "mode": "client",
         "connect": {"endpoints": [connect]},
-        "transport": {"link": {"protocols": ["tls"], "tls": {"root_ca_certificate": str(ca)}},
-                      "auth": {"usrpwd": {"user": user, "password": password}}},
+        "transport": {
+            "link": {"protocols": ["tls"], "tls": {"root_ca_certificate": str(ca)}},
+            "auth": {"usrpwd": {"user": user, "password": password}},
+        },
     }
 
 
@@ -96,8 +126,9 @@ def _need(path: Path, what: str) -> Path:
     return path
 
 
-def generate(out_dir: Path, *, host: str, cert: Path, key: Path, ca: Path, port: int = DEFAULT_PORT,
-             listen: str | None = None) -> dict[str, Path]:
+def generate(
+    out_dir: Path, *, host: str, cert: Path, key: Path, ca: Path, port: int = DEFAULT_PORT, listen: str | None = None
+) -> dict[str, Path]:
     """Write the router's and every role's config into ``out_dir``; returns {name: path}.
 
     ``host`` is how the other machines reach the router (its certificate must name it);

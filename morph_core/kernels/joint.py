@@ -8,6 +8,7 @@ in index order instead of BLAS, the elimination of :func:`.nash.lu_solve`, the
 eigenvalues of :func:`.nash.max_real_eig`. Nothing is allocated per iteration; a
 wall-clock deadline is checked by the caller between calls of ``limit`` iterations.
 """
+
 from __future__ import annotations
 
 import math
@@ -38,13 +39,13 @@ def _closed_loop(A, S, P, Ac, SP):
 def hurwitz_margin(A, S, P, work):
     """max Re eig(A - S P) (NaN for a non-finite P): negative means P stabilizes the pair."""
     n = A.shape[0]
-    Ac = work[:n * n].reshape((n, n))
-    SP = work[n * n:2 * n * n].reshape((n, n))
+    Ac = work[: n * n].reshape((n, n))
+    SP = work[n * n : 2 * n * n].reshape((n, n))
     at = 2 * n * n
     _closed_loop(A, S, P, Ac, SP)
-    ew = work[at:at + (n + 1) * n].reshape((n + 1, n))
+    ew = work[at : at + (n + 1) * n].reshape((n + 1, n))
     at += (n + 1) * n
-    return max_real_eig(Ac, ew, work[at:at + n], work[at + n:at + 2 * n])
+    return max_real_eig(Ac, ew, work[at : at + n], work[at + n : at + 2 * n])
 
 
 @njit(cache=True, error_model="numpy")
@@ -61,18 +62,18 @@ def kleinman(A, S, Q, P, table, iu, ju, work, limit, eps, out):
     or RUNNING (``limit`` reached: the caller checks its deadline and budget)."""
     n = A.shape[0]
     m = iu.size
-    Ac = work[:n * n].reshape((n, n))
-    SP = work[n * n:2 * n * n].reshape((n, n))
+    Ac = work[: n * n].reshape((n, n))
+    SP = work[n * n : 2 * n * n].reshape((n, n))
     at = 2 * n * n + (n + 1) * n + 2 * n
-    M = work[at:at + m * m].reshape((m, m))
+    M = work[at : at + m * m].reshape((m, m))
     at += m * m
-    rhs = work[at:at + m].reshape((m, 1))
+    rhs = work[at : at + m].reshape((m, 1))
     at += m
-    Pn = work[at:at + n * n].reshape((n, n))
+    Pn = work[at : at + n * n].reshape((n, n))
     done = 0
     while done < limit:
         _closed_loop(A, S, P, Ac, SP)
-        for c in range(m):                       # vech(Q + P S P): P (S P), upper triangle
+        for c in range(m):  # vech(Q + P S P): P (S P), upper triangle
             i, j = iu[c], ju[c]
             v = 0.0
             for k in range(n):
