@@ -11,6 +11,8 @@ from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .wire_units import deg_to_e7, e7_to_deg
+
 # Frames whose x/y are latitude/longitude and whose z is an altitude.
 GLOBAL_FRAMES = {
     mavlink.MAV_FRAME_GLOBAL,
@@ -41,11 +43,11 @@ class MissionItem:
 
     @property
     def lat_deg(self) -> float:
-        return self.x / 1e7
+        return e7_to_deg(self.x)
 
     @property
     def lon_deg(self) -> float:
-        return self.y / 1e7
+        return e7_to_deg(self.y)
 
     def renumbered(self, seq: int) -> MissionItem:
         return replace(self, seq=seq)
@@ -61,7 +63,7 @@ class MissionItem:
             if not math.isfinite(v):
                 raise ValueError(f"mission item {seq}: {name} is {v}")
         if frame in GLOBAL_FRAMES:
-            x, y = round(lat_or_x * 1e7), round(lon_or_y * 1e7)
+            x, y = deg_to_e7(lat_or_x), deg_to_e7(lon_or_y)
         else:
             x, y = round(lat_or_x), round(lon_or_y)
         p = [0.0 if v is None else float(v) for v in params4]
@@ -70,5 +72,5 @@ class MissionItem:
     def float_position(self) -> tuple[float, float]:
         """x/y as MISSION_ITEM (float) carries them: degrees in global frames."""
         if self.frame in GLOBAL_FRAMES:
-            return self.x / 1e7, self.y / 1e7
+            return e7_to_deg(self.x), e7_to_deg(self.y)
         return float(self.x), float(self.y)

@@ -43,6 +43,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from . import fastlink, kernels
 from .geo import along_track_offset_m, offset_latlon_deg
+from .wire_units import UINT16_MAX, clamp_int, cm_s_to_m_s, e7_to_deg, lat_e7, lon_e7, m_s_to_cm_s, m_to_mm, mm_to_m
 
 # --- actuator index map (HIL_ACTUATOR_CONTROLS.controls, ACTUATOR_OUTPUT_STATUS.actuator)
 ACTUATOR_CHANNELS = ("elevator", "throttle", "span")
@@ -282,12 +283,6 @@ def indicated_airspeed_m_s(true_airspeed_m_s: float, rho_kg_m3: float) -> float:
     return true_airspeed_m_s * math.sqrt(rho_kg_m3 / _RHO_SEA_LEVEL)
 
 
-def _clamp_int(v: float, lo: int, hi: int) -> int:
-    if not math.isfinite(v):
-        return 0
-    return int(max(lo, min(hi, round(v))))
-
-
 FLOAT32_MAX = 3.4028234663852886e38
 
 
@@ -325,17 +320,17 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
         0.0,
         f32(s.q_rad_s),
         0.0,
-        _clamp_int(s.lat_deg * 1e7, -900000000, 900000000),
-        _clamp_int(s.lon_deg * 1e7, -1800000000, 1800000000),
-        _clamp_int(s.alt_m * 1000.0, -(2**31), 2**31 - 1),
-        _clamp_int(vn * 100.0, -32768, 32767),
-        _clamp_int(ve * 100.0, -32768, 32767),
-        _clamp_int(vd * 100.0, -32768, 32767),
-        _clamp_int(s.ind_airspeed_m_s * 100.0, 0, 65535),
-        _clamp_int(s.airspeed_m_s * 100.0, 0, 65535),
-        _clamp_int(ax * milli_g, -32768, 32767),
-        _clamp_int(ay * milli_g, -32768, 32767),
-        _clamp_int(az * milli_g, -32768, 32767),
+        lat_e7(s.lat_deg),
+        lon_e7(s.lon_deg),
+        m_to_mm(s.alt_m),
+        m_s_to_cm_s(vn),
+        m_s_to_cm_s(ve),
+        m_s_to_cm_s(vd),
+        m_s_to_cm_s(s.ind_airspeed_m_s, 0, UINT16_MAX),
+        m_s_to_cm_s(s.airspeed_m_s, 0, UINT16_MAX),
+        clamp_int(ax * milli_g, -32768, 32767),
+        clamp_int(ay * milli_g, -32768, 32767),
+        clamp_int(az * milli_g, -32768, 32767),
     )
     if _fast(mav):
         sys_id, comp, seq = mav.srcSystem, mav.srcComponent, mav.seq
@@ -360,17 +355,17 @@ def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) 
     g_per_milli = _G0 / 1000.0
     return SimState(
         time_us=int(hil.time_usec),
-        airspeed_m_s=hil.true_airspeed / 100.0,
+        airspeed_m_s=cm_s_to_m_s(hil.true_airspeed),
         alpha_rad=math.radians(aoa.AOA),
         theta_rad=theta,
         q_rad_s=hil.pitchspeed,
-        alt_m=hil.alt / 1000.0,
+        alt_m=mm_to_m(hil.alt),
         heading_rad=heading,
-        lat_deg=hil.lat / 1e7,
-        lon_deg=hil.lon / 1e7,
-        vel_ned_m_s=(hil.vx / 100.0, hil.vy / 100.0, hil.vz / 100.0),
+        lat_deg=e7_to_deg(hil.lat),
+        lon_deg=e7_to_deg(hil.lon),
+        vel_ned_m_s=(cm_s_to_m_s(hil.vx), cm_s_to_m_s(hil.vy), cm_s_to_m_s(hil.vz)),
         accel_body_m_s2=(hil.xacc * g_per_milli, hil.yacc * g_per_milli, hil.zacc * g_per_milli),
-        ind_airspeed_m_s=hil.ind_airspeed / 100.0,
+        ind_airspeed_m_s=cm_s_to_m_s(hil.ind_airspeed),
         actuators=ActuatorCommand(
             act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD, act[THROTTLE] * THROTTLE_FULL_SCALE_PCT, act[SPAN]
         ),

@@ -26,6 +26,7 @@ from morph_core.gcs_wire import (
     pwm_to_span,
     pwm_to_stick,
 )
+from morph_core.wire_units import e7_to_deg
 
 from ..vehicle import FORCE_MAGIC, Result
 from .telemetry import STREAM_GROUPS
@@ -85,7 +86,7 @@ class CommandArgs:
     def position_deg(self) -> tuple[float, float]:
         """(lat, lon) in degrees: COMMAND_INT carries degE7 integers, COMMAND_LONG degrees."""
         if self.frame is not None:
-            return self.param5 / 1e7, self.param6 / 1e7
+            return e7_to_deg(self.param5), e7_to_deg(self.param6)
         return self.param5, self.param6
 
 

@@ -28,6 +28,7 @@ from morph_core.gcs_wire import (
     stick_to_pwm,
     throttle_to_pwm,
 )
+from morph_core.wire_units import UINT16_MAX, clamp_int, heading_cdeg, heading_deg, lat_e7, lon_e7, m_s_to_cm_s, m_to_mm
 
 from .boot_clock import BootClock
 
@@ -158,10 +159,6 @@ class LinkSchedules:
         return out
 
 
-def _i(v: float, lo: int, hi: int) -> int:
-    return int(max(lo, min(hi, round(v)))) if math.isfinite(v) else 0
-
-
 class TelemetryBuilder:
     """Builds each telemetry message from the vehicle's current view."""
 
@@ -271,7 +268,7 @@ class TelemetryBuilder:
         v, s = self.v, self.v.state
         if s is None:
             return None
-        hdg = _i(math.degrees(s.heading_rad) % 360.0, 0, 359)
+        hdg = heading_deg(s.heading_rad)
         target = v.target if v.armed and v.mode != 0 else None
         trim = v.controller.trim if target is not None and v.controller is not None else None
         pitch_deg = math.degrees(trim.theta_rad if trim is not None else s.x[2])
@@ -279,7 +276,7 @@ class TelemetryBuilder:
         spd_err = target.airspeed_m_s - s.airspeed_m_s if target is not None else 0.0
         dist = v.distance_to_nav_point_m()
         return M.MAVLink_nav_controller_output_message(
-            0.0, pitch_deg, hdg, hdg, _i(dist if dist is not None else 0.0, 0, 65535), alt_err, spd_err, 0.0
+            0.0, pitch_deg, hdg, hdg, clamp_int(dist if dist is not None else 0.0, 0, 65535), alt_err, spd_err, 0.0
         )
 
     def attitude(self):
@@ -294,17 +291,16 @@ class TelemetryBuilder:
             return None
         home_alt = self.v.home.alt_m if self.v.home else s.alt_m
         vn, ve, vd = s.vel_ned_m_s
-        hdg = math.degrees(s.heading_rad) % 360.0
         return M.MAVLink_global_position_int_message(
             self.boot_ms(),
-            _i(s.lat_deg * 1e7, -900000000, 900000000),
-            _i(s.lon_deg * 1e7, -1800000000, 1800000000),
-            _i(s.alt_m * 1000, -(2**31), 2**31 - 1),
-            _i((s.alt_m - home_alt) * 1000, -(2**31), 2**31 - 1),
-            _i(vn * 100, -32768, 32767),
-            _i(ve * 100, -32768, 32767),
-            _i(vd * 100, -32768, 32767),
-            _i(hdg * 100, 0, 35999),
+            lat_e7(s.lat_deg),
+            lon_e7(s.lon_deg),
+            m_to_mm(s.alt_m),
+            m_to_mm(s.alt_m - home_alt),
+            m_s_to_cm_s(vn),
+            m_s_to_cm_s(ve),
+            m_s_to_cm_s(vd),
+            heading_cdeg(s.heading_rad),
         )
 
     def vfr_hud(self):
@@ -315,8 +311,8 @@ class TelemetryBuilder:
         return M.MAVLink_vfr_hud_message(
             s.airspeed_m_s,
             s.ground_speed_m_s,
-            _i(math.degrees(s.heading_rad) % 360.0, 0, 359),
-            _i(thr, 0, 100),
+            heading_deg(s.heading_rad),
+            clamp_int(thr, 0, 100),
             s.alt_m,
             s.climb_rate_m_s,
         )
@@ -328,13 +324,13 @@ class TelemetryBuilder:
         return M.MAVLink_gps_raw_int_message(
             self.boot_us(),
             M.GPS_FIX_TYPE_3D_FIX,
-            _i(s.lat_deg * 1e7, -900000000, 900000000),
-            _i(s.lon_deg * 1e7, -1800000000, 1800000000),
-            _i(s.alt_m * 1000, -(2**31), 2**31 - 1),
+            lat_e7(s.lat_deg),
+            lon_e7(s.lon_deg),
+            m_to_mm(s.alt_m),
             80,
             120,
-            _i(s.ground_speed_m_s * 100, 0, 65534),
-            _i(math.degrees(s.heading_rad) % 360 * 100, 0, 35999),
+            m_s_to_cm_s(s.ground_speed_m_s, 0, UINT16_MAX - 1),  # 65535: unknown
+            heading_cdeg(s.heading_rad),
             14,
         )
 
@@ -379,9 +375,9 @@ class TelemetryBuilder:
         else:
             lat, lon, alt = h.lat_deg, h.lon_deg, h.alt_m
         return M.MAVLink_home_position_message(
-            _i(lat * 1e7, -900000000, 900000000),
-            _i(lon * 1e7, -1800000000, 1800000000),
-            _i(alt * 1000, -(2**31), 2**31 - 1),
+            lat_e7(lat),
+            lon_e7(lon),
+            m_to_mm(alt),
             0.0,
             0.0,
             0.0,

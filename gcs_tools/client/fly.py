@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from morph_core.gcs_wire import MODE_NAMES, MODES
 from morph_core.mission_item import RELATIVE_ALT_FRAMES, MissionItem
+from morph_core.wire_units import mm_to_m
 
 from .gcs_client import GcsClient, GcsError, GcsFailed, command_name
 
@@ -337,7 +338,7 @@ def _home_alt_m(g: GcsClient) -> float:
         home = g.recv("HOME_POSITION", 3.0)
     if home is None:
         raise GcsFailed("no HOME_POSITION from the vehicle")
-    return home.altitude / 1000.0
+    return mm_to_m(home.altitude)
 
 
 def _wait(

@@ -27,6 +27,7 @@ from pymavlink import mavutil
 
 from morph_core.errors import MorphError
 from morph_core.gcs_wire import pwm_to_elevator, pwm_to_span, pwm_to_throttle
+from morph_core.wire_units import mm_to_m
 from sitl_plant.recorder import load_truth_log
 
 FLIGHT_COLUMNS = (
@@ -77,7 +78,7 @@ def _values(msg) -> tuple[float, ...]:
     if kind == "VFR_HUD":
         return (msg.airspeed,)
     if kind == "GLOBAL_POSITION_INT":
-        return (msg.alt / 1000.0, msg.time_boot_ms / 1000.0)  # mm AMSL -> m; its vehicle time
+        return (mm_to_m(msg.alt), msg.time_boot_ms / 1000.0)  # mm AMSL -> m; its vehicle time
     if kind == "AOA_SSA":
         return (math.radians(msg.AOA), msg.time_usec / 1e6)  # degrees -> rad; its vehicle time
     if kind == "HEARTBEAT":

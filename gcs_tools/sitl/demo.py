@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from morph_core.airframe import load_airframe
 from morph_core.mission_item import MissionItem
+from morph_core.wire_units import deg_to_e7
 from sitl_plant import DEFAULT_AIRFRAME, data_path
 from sitl_plant.recorder import load_truth_log
 
@@ -32,8 +33,8 @@ def demo_mission(home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=4990.
             0,
             M.MAV_FRAME_GLOBAL_INT,
             M.MAV_CMD_NAV_WAYPOINT,
-            x=round(home_lat_deg * 1e7),
-            y=round(home_lon_deg * 1e7),
+            x=deg_to_e7(home_lat_deg),
+            y=deg_to_e7(home_lon_deg),
             z=home_alt_m,
         ),
         MissionItem(1, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_CHANGE_SPEED, param1=0, param2=40.0, param3=-1),
