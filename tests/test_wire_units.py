@@ -26,5 +26,6 @@ def test_altitude_speed_and_heading_fields():
     assert w.m_s_to_cm_s(40.004) == 4000 and w.cm_s_to_m_s(4000) == 40.0
     assert w.m_s_to_cm_s(-400.0) == -32768 and w.m_s_to_cm_s(-1.0, 0, w.UINT16_MAX) == 0
     assert w.m_s_to_cm_s(1000.0, 0, w.UINT16_MAX) == 65535
-    assert w.heading_cdeg(math.radians(-90.0)) == 27000 and w.heading_deg(math.radians(359.9)) == 359  # clamped, not wrapped
+    assert w.heading_cdeg(math.radians(-90.0)) == 27000
+    assert w.heading_deg(math.radians(359.9)) == 359  # clamped, not wrapped
     assert w.heading_cdeg(math.radians(359.999)) == 35999
