@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from morph_core.longitudinal import I_H, I_V
 from morph_core.simlink import ActuatorCommand, SimState
 
 
@@ -28,11 +29,11 @@ class EstimatedState:
 
     @property
     def airspeed_m_s(self) -> float:
-        return self.x[0]
+        return self.x[I_V]
 
     @property
     def alt_m(self) -> float:
-        return self.x[4]
+        return self.x[I_H]
 
 
 class PassThroughEstimator:

@@ -23,6 +23,8 @@ from .airframe import Airframe
 STATE_NAMES = ("V", "alpha", "theta", "q", "h")  # m/s, rad, rad, rad/s, m
 INPUT_NAMES = ("elevator", "throttle")  # rad, %
 N_STATE = len(STATE_NAMES)
+#: positions of the states in x, by name
+I_V, I_ALPHA, I_THETA, I_Q, I_H = (STATE_NAMES.index(n) for n in ("V", "alpha", "theta", "q", "h"))
 N_INPUT = len(INPUT_NAMES)
 
 
@@ -74,9 +76,9 @@ def derivatives(af: Airframe, x, elevator_rad, throttle_pct, xi, lib=math):
 
 def _velocity_in_wind(x, wind_x_m_s, wind_z_m_s):
     """(v_x, v_z) of the velocity relative to the wind, and cos, sin of the path angle of x."""
-    gamma = x[2] - x[1]
+    gamma = x[I_THETA] - x[I_ALPHA]
     cg, sg = math.cos(gamma), math.sin(gamma)
-    return x[0] * cg - wind_x_m_s, x[0] * sg - wind_z_m_s, cg, sg
+    return x[I_V] * cg - wind_x_m_s, x[I_V] * sg - wind_z_m_s, cg, sg
 
 
 def relative_state(x, wind_x_m_s: float, wind_z_m_s: float):
@@ -87,7 +89,7 @@ def relative_state(x, wind_x_m_s: float, wind_z_m_s: float):
     ``relative_state(x_a, -w_x, -w_z)`` is the inertial state of the air-relative x_a.
     """
     vx, vz, _, _ = _velocity_in_wind(x, wind_x_m_s, wind_z_m_s)
-    return (math.hypot(vx, vz), x[2] - math.atan2(vz, vx), x[2], x[3], x[4])
+    return (math.hypot(vx, vz), x[I_THETA] - math.atan2(vz, vx), x[I_THETA], x[I_Q], x[I_H])
 
 
 def derivatives_in_wind(af: Airframe, x_k, elevator_rad, throttle_pct, xi, wind_x_m_s: float, wind_z_m_s: float):
@@ -118,7 +120,7 @@ def specific_force_body(af: Airframe, x, elevator_rad, throttle_pct, xi) -> tupl
 
     ``x`` is the air-relative state: the forces and their body-axis directions depend on V_a and
     alpha_a alone, so in a wind this is the reading as well."""
-    alpha = x[1]
+    alpha = x[I_ALPHA]
     thrust, lift, drag, _ = forces(af, x, elevator_rad, throttle_pct, xi)
     ca, sa = math.cos(alpha), math.sin(alpha)
     m = af.mass_kg

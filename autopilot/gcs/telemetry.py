@@ -28,6 +28,7 @@ from morph_core.gcs_wire import (
     stick_to_pwm,
     throttle_to_pwm,
 )
+from morph_core.longitudinal import I_ALPHA
 from morph_core.wire_units import UINT16_MAX, clamp_int, heading_cdeg, heading_deg, lat_e7, lon_e7, m_s_to_cm_s, m_to_mm
 
 from .boot_clock import BootClock
@@ -363,7 +364,7 @@ class TelemetryBuilder:
 
     def aoa_ssa(self):
         s = self.v.state
-        return None if s is None else M.MAVLink_aoa_ssa_message(self.boot_us(), math.degrees(s.x[1]), 0.0)
+        return None if s is None else M.MAVLink_aoa_ssa_message(self.boot_us(), math.degrees(s.x[I_ALPHA]), 0.0)
 
     def home_position(self):
         h = self.v.home

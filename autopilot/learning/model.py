@@ -60,7 +60,7 @@ from dataclasses import replace
 import numpy as np
 
 from morph_core.airframe import Airframe
-from morph_core.longitudinal import control_matrix
+from morph_core.longitudinal import I_ALPHA, I_THETA, I_V, control_matrix
 
 from .bundle import BundleError, load_bundle, unpack_bundle
 from .defaults import REGENERATE
@@ -432,7 +432,7 @@ class LearnedModel:
         if 2 in self.kinematic_rows:
             J[2, 3] = 1.0
         if 4 in self.kinematic_rows:
-            V, gam = x[0], x[2] - x[1]
+            V, gam = x[I_V], x[I_THETA] - x[I_ALPHA]
             J[4] = (math.sin(gam), -V * math.cos(gam), V * math.cos(gam), 0.0, 0.0)
         return J
 
