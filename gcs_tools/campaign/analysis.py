@@ -3,7 +3,9 @@
 
 Rows are dicts with at least ``scenario``, ``class``, ``seed``, ``airframe``, ``controller``, ``J`` and
 ``failed``. Pairs are the cells of two controllers with the same scenario, seed and airframe; a class's
-pairs pool all its scenarios.
+pairs pool all its scenarios. Per scenario of a class, each controller's cells, seeds, median J and
+failure rate say what each scenario contributed (with seeds spread per class, a scenario has only its
+share of the class's seeds).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import math
 
 import numpy as np
 
-from .stats import N_BOOT, describe, paired_saving, paired_win_rate, stream_seed
+from .stats import N_BOOT, describe, paired_saving, paired_win_rate, quartiles, stream_seed
 
 
 def _cost(row: dict) -> float:
@@ -36,6 +38,23 @@ def paired(rows: list[dict], a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([ja[k] for k in common]), np.array([jb[k] for k in common])
 
 
+def per_scenario(rows: list[dict], controllers: list[str]) -> dict:
+    """Scenario -> controller -> cells, the seeds flown (sorted), median J (failed: inf), failure rate."""
+    out: dict = {}
+    for s in ordered(r["scenario"] for r in rows):
+        out[s] = {}
+        for c in controllers:
+            mine = [r for r in rows if r["scenario"] == s and r["controller"] == c]
+            if mine:
+                out[s][c] = {
+                    "cells": len(mine),
+                    "seeds": sorted({int(r["seed"]) for r in mine}),
+                    "median": quartiles([_cost(r) for r in mine])[1],
+                    "failure_rate": sum(1 for r in mine if r["failed"]) / len(mine),
+                }
+    return out
+
+
 def analyse_class(
     rows: list[dict], controllers: list[str], name: str, baseline: str | None, n_boot: int = N_BOOT
 ) -> dict:
@@ -55,7 +74,9 @@ def analyse_class(
         "class": name,
         "cells": len(rows),
         "scenarios": ordered(r["scenario"] for r in rows),
+        "seeds": len({int(r["seed"]) for r in rows}),
         "controllers": per,
+        "per_scenario": per_scenario(rows, ctl),
         "win_rate": wins,
         "ranking": rank,
     }

@@ -27,7 +27,9 @@ PLAN_FILE = "campaign.json"
 
 @dataclass(frozen=True)
 class Plan:
-    """What to fly: the suite, controllers, seeds and airframes (None: each scenario's own), how."""
+    """What to fly: the suite, controllers, seeds and airframes (None: each scenario's own), how; ``spread``:
+    every scenario flies every seed ("scenario") or the seeds are each class's, spread over its
+    scenarios ("class", :func:`.cells.assign_seeds`)."""
 
     suite: str
     controllers: tuple[str, ...]
@@ -36,6 +38,7 @@ class Plan:
     through: str = "inprocess"
     campaign_seed: int = 0
     learning: Learning = field(default_factory=Learning)
+    spread: str = "scenario"
 
     def as_dict(self) -> dict:
         return {
@@ -56,6 +59,7 @@ class Plan:
                 str(d["through"]),
                 int(d["campaign_seed"]),
                 Learning(**d["learning"]),
+                str(d.get("spread", "scenario")),  # a plan written before seeds could be spread per class
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CampaignError(f"{PLAN_FILE}: not a campaign plan ({exc})") from None
@@ -77,6 +81,7 @@ def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJ
         class_of=side.class_of,
         airframe_of=side.airframe_of,
         seeded=side.seeded,
+        spread=plan.spread,
     )
     by_name = {side.name_of(s): s for s in scenarios}
     placed: dict[tuple[str, str], object] = {}
@@ -184,7 +189,7 @@ def run_campaign(
         "errors": result.errors,
         "store_problems": result.store_problems,
         "n_boot": n_boot,
-        "one_seed_scenarios": _one_seed(tasks, plan),
+        "one_seed_scenarios": _one_seed(side, tasks, plan),
         "analysis": summary_stats,
         "plots": [p.name for p in figures],
     }
@@ -193,12 +198,11 @@ def run_campaign(
     return summary
 
 
-def _one_seed(tasks: list[Task], plan: Plan) -> list[str]:
-    """Scenarios the seed cannot change, flown at one seed (:func:`.cells.plan`)."""
-    seeds: dict[str, set] = {}
-    for t in tasks:
-        seeds.setdefault(t.cell.scenario, set()).add(t.cell.seed)
-    return [s for s, v in seeds.items() if len(v) == 1 and len(plan.seeds) > 1]
+def _one_seed(side: FlightSide, tasks: list[Task], plan: Plan) -> list[str]:
+    """Scenarios the seed cannot change, flown at their first seed only (:func:`.cells.plan`)."""
+    if len(plan.seeds) < 2:
+        return []
+    return list(dict.fromkeys(t.cell.scenario for t in tasks if not side.seeded(t.scenario)))
 
 
 def _time_by(rows: list[dict]) -> dict:
@@ -295,18 +299,25 @@ def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
     times the simulated seconds planned. Cells of a controller the table lacks are counted apart."""
     tasks, model_jobs, _ = tasks_of(side, plan)
     per_class: dict[str, dict] = {}
+    seeds: dict[str, set] = {}
     sim = {}
     for t in tasks:
         d = side.duration_of(t.scenario)
         c = per_class.setdefault(t.cell.scenario_class, {"cells": 0, "simulated_s": 0.0})
         c["cells"] += 1
         c["simulated_s"] += d
+        seeds.setdefault(t.cell.scenario_class, set()).add(t.cell.seed)
         sim[t.cell.controller] = sim.get(t.cell.controller, 0.0) + d
+    for k, c in per_class.items():
+        c["seeds"] = len(seeds[k])
+    flown = {t.cell.scenario for t in tasks}
     out = {
         "cells": len(tasks),
         "classes": per_class,
         "models_to_learn": sorted(j.airframe for j in model_jobs.values()),
         "simulated_s": sum(sim.values()),
+        # spread per class with fewer seeds than a class has scenarios: some get none
+        "scenarios_without_seeds": [n for n in map(side.name_of, side.load_suite(plan.suite)) if n not in flown],
     }
     if timings is not None:
         import csv

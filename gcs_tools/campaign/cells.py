@@ -101,15 +101,50 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return seeds
 
 
+SPREADS = ("scenario", "class")
+
+
+def assign_seeds(scenarios, seeds, *, name_of, class_of, spread: str = "scenario") -> dict[str, tuple[int, ...]]:
+    """Scenario name -> the seeds it is flown at.
+
+    ``spread="scenario"``: every scenario every seed. ``spread="class"``: the seeds are the class's, spread
+    over its scenarios: seed s flies the class's scenario number s mod n (n scenarios, in suite order), so
+    a class of n scenarios and 20 seeds 0..19 has 20 paired seeds and each scenario 20 // n or one more.
+    The rule reads the seed's value, not its place in the list: a seed flies the same scenario whatever
+    other seeds are asked for, so a longer range reuses every stored cell of a shorter one."""
+    if spread not in SPREADS:
+        raise CampaignError(f"seeds are spread per {' or per '.join(SPREADS)}, got {spread!r}")
+    if spread == "scenario":
+        return {name_of(s): tuple(int(x) for x in seeds) for s in scenarios}
+    members: dict[str, list[str]] = {}
+    for s in scenarios:
+        members.setdefault(class_of(s), []).append(name_of(s))
+    out = {}
+    for names in members.values():
+        for i, name in enumerate(names):
+            out[name] = tuple(int(x) for x in seeds if int(x) % len(names) == i)
+    return out
+
+
 def plan(
-    scenarios, seeds, controllers, airframes=None, *, name_of, class_of, airframe_of, seeded=lambda scenario: True
+    scenarios,
+    seeds,
+    controllers,
+    airframes=None,
+    *,
+    name_of,
+    class_of,
+    airframe_of,
+    seeded=lambda scenario: True,
+    spread: str = "scenario",
 ) -> list[Cell]:
     """Every cell, in a stable order (scenario, airframe, seed, controller).
 
     ``airframes``: fly every scenario on each of these; None: each scenario on its own airframe
-    (``airframe_of``). ``name_of``/``class_of`` read a scenario's name and class. A scenario that the
-    seed cannot change (``seeded`` false: no noise, no wind) is flown at the first seed only: more
-    seeds would repeat its numbers and shrink its confidence intervals for nothing."""
+    (``airframe_of``). ``name_of``/``class_of`` read a scenario's name and class. ``spread``: which
+    scenarios a seed flies (:func:`assign_seeds`). A scenario that the seed cannot change (``seeded``
+    false: no noise, no wind) is flown at its first seed only: more seeds would repeat its numbers and
+    shrink its confidence intervals for nothing."""
     if not controllers:
         raise CampaignError("no controller to fly")
     if len(set(controllers)) != len(controllers):
@@ -120,10 +155,12 @@ def plan(
         raise CampaignError(f"two scenarios share the name {dup[0]!r}: a cell must name one scenario")
     if airframes is not None and len(set(airframes)) != len(airframes):
         raise CampaignError(f"an airframe is named twice: {', '.join(airframes)}")
+    given = assign_seeds(scenarios, seeds, name_of=name_of, class_of=class_of, spread=spread)
     cells = []
     for s in scenarios:
+        mine = given[name_of(s)]
         for airframe in airframes if airframes is not None else (airframe_of(s),):
-            for seed in seeds if seeded(s) else seeds[:1]:
+            for seed in mine if seeded(s) else mine[:1]:
                 for c in controllers:
                     cells.append(Cell(name_of(s), class_of(s), int(seed), str(airframe), c))
     return cells

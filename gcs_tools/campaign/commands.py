@@ -16,7 +16,7 @@ from pathlib import Path
 
 from morph_core.cliargs import non_negative_int, positive_float, positive_int
 
-from .cells import CampaignError, parse_seeds
+from .cells import SPREADS, CampaignError, parse_seeds
 
 PLOT = "plot"
 
@@ -74,14 +74,21 @@ def add_commands(sub) -> None:
         type=_names,
         metavar="A,B,...",
         help="controllers to fly: rows (morph-gcs scenario lists them) or controller specs "
-        "(module:Class, path/file.py:Class); default: every row",
+        "(module:Class, path/file.py:Class); default: the suite's (full: every built-in, "
+        "without the ablation rows adp_zero_init, adp_airframe), else every row",
     )
     p.add_argument(
         "--seeds",
         type=_seeds,
         metavar="N|A-B|A,B,...",
-        help="plant seeds per scenario and airframe, paired across controllers: a count (seeds 0..N-1), "
-        "a range or a list (default: the suite's, quick 5, full 20)",
+        help="plant seeds, paired across controllers and airframes: a count (seeds 0..N-1), "
+        "a range or a list (default: the suite's, quick 5 per scenario, full 20 per class)",
+    )
+    p.add_argument(
+        "--seeds-per",
+        choices=SPREADS,
+        help="scenario: every scenario flies every seed; class: the seeds are each class's, seed s flying "
+        "the class's scenario s mod n (default: the suite's; full: class, quick and folders: scenario)",
     )
     p.add_argument(
         "--airframes",
@@ -176,7 +183,10 @@ def _plan(args, side):
     from .models import Learning
 
     defaults = SUITE_DEFAULTS.get(args.suite, {"seeds": DEFAULT_SEEDS, "airframes": None})
-    controllers = args.controllers or side.controllers()
+    said = side.suite_campaign(args.suite)
+    per_class = said.get("seeds_per_class")
+    spread = args.seeds_per or ("class" if per_class else "scenario")
+    controllers = args.controllers or said.get("controllers") or side.controllers()
     known = set(side.controllers())
     for c in controllers:  # a row, or (with the scenarios' side) any spec of the registry
         if side.check_controller is not None:
@@ -192,11 +202,12 @@ def _plan(args, side):
     return Plan(
         args.suite,
         tuple(controllers),
-        args.seeds or tuple(range(defaults["seeds"])),
+        args.seeds or tuple(range(per_class or defaults["seeds"])),
         args.airframes or defaults["airframes"],
         args.through,
         args.campaign_seed,
         learning,
+        spread,
     )
 
 
@@ -256,11 +267,14 @@ def _dry_run(side, plan, args) -> int:
 
     e = estimate(side, plan, args.estimate_from)
     print(
-        f"{plan.suite}: {e['cells']} cells, {e['simulated_s']:.0f} s simulated; variant models to learn: "
+        f"{plan.suite}: {e['cells']} cells, {e['simulated_s']:.0f} s simulated; {len(plan.controllers)} "
+        f"controllers, {len(plan.seeds)} seeds per {plan.spread}; variant models to learn: "
         f"{', '.join(e['models_to_learn']) or 'none'}"
     )
     for k, c in e["classes"].items():
-        print(f"  {k}: {c['cells']} cells, {c['simulated_s']:.0f} s simulated")
+        print(f"  {k}: {c['cells']} cells, {c['seeds']} seeds, {c['simulated_s']:.0f} s simulated")
+    if e["scenarios_without_seeds"]:
+        print(f"  no seed falls on: {', '.join(e['scenarios_without_seeds'])} (fewer seeds than scenarios)")
     est = e.get("cpu_estimate")
     if est is not None:
         cores = len(os.sched_getaffinity(0))

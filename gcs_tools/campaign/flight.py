@@ -17,7 +17,8 @@ from typing import Any
 from .cells import NOMINAL, Task
 from .models import ModelJob, learn
 
-# Per shipped suite: seeds per scenario and airframe, and the airframes (None: each scenario its own).
+# Per shipped suite: seeds per scenario and airframe (unless its file says seeds_per_class), and the
+# airframes (None: each scenario its own).
 SUITE_DEFAULTS = {
     "quick": {"seeds": 5, "airframes": None},
     "full": {"seeds": 20, "airframes": ("nominal", "more-drag", "less-lift", "weak-pitch", "seed:1")},
@@ -39,6 +40,8 @@ class FlightSide:
     seeded: Callable[[Any], bool] = lambda scenario: True
     duration_of: Callable[[Any], float] = lambda scenario: 0.0  # simulated seconds of one flight
     check_controller: Callable[[str], object] | None = None  # raises MorphError for a bad spec
+    # what a suite says of its campaign: {"seeds_per_class": int | None, "controllers": tuple | None}
+    suite_campaign: Callable[[str], Mapping] = lambda suite: {}
     baseline: str | None = None
     learn: Callable[[ModelJob], dict] = learn
 
@@ -69,6 +72,12 @@ def _load_suite(name: str):
     from ..scenarios import load_suite
 
     return load_suite(name)
+
+
+def _suite_campaign(name: str) -> Mapping:
+    from ..scenarios.suites import suite_campaign
+
+    return suite_campaign(name)
 
 
 def _airframe_toml(spec: str) -> str:
@@ -103,5 +112,6 @@ def scenario_side() -> FlightSide:
         seeded=lambda s: s.seeded,
         duration_of=lambda s: s.duration_s,
         check_controller=_check_controller,
+        suite_campaign=_suite_campaign,
         baseline="lqr_fixed_span_jw",
     )

@@ -125,6 +125,10 @@ def verdict(cls: dict) -> str:
     return text + "."
 
 
+def _seeds_of(c: dict, scenario: str) -> int:
+    return max((len(v["seeds"]) for v in c["per_scenario"][scenario].values()), default=0)
+
+
 def markdown(summary: dict) -> str:
     p, m = summary["plan"], summary["machine"]
     base = summary["analysis"]["baseline"]
@@ -136,8 +140,13 @@ def markdown(summary: dict) -> str:
         f"({summary['counts']['flown']} flown now, {summary['counts']['skipped']} from the store, "
         f"{summary['counts']['errors']} errors) in {summary['elapsed_s']:.0f} s wall.",
         "",
-        f"Controllers: {', '.join(f'`{c}`' for c in p['controllers'])}. Seeds: {len(p['seeds'])} per scenario "
-        f"and airframe, paired across controllers. Airframes: "
+        f"Controllers: {', '.join(f'`{c}`' for c in p['controllers'])}. Seeds: {len(p['seeds'])} "
+        + (
+            "per class and airframe, spread over the class's scenarios (seed s flies its scenario s mod n)"
+            if p.get("spread") == "class"
+            else "per scenario and airframe"
+        )
+        + ", paired across controllers. Airframes: "
         f"{', '.join(p['airframes']) if p['airframes'] else 'each scenario its own'}.",
     ]
     if summary.get("one_seed_scenarios"):
@@ -167,7 +176,9 @@ def markdown(summary: dict) -> str:
             "",
             f"## Class `{c['class']}`",
             "",
-            f"{c['cells']} cells; scenarios: {', '.join(f'`{s}`' for s in c['scenarios'])}.",
+            f"{c['cells']} cells, {c['seeds']} seeds; scenarios: "
+            + ", ".join(f"`{s}` ({_seeds_of(c, s)} seeds)" for s in c["scenarios"])
+            + ".",
             "",
             "| controller | cells | failure rate [95 % CI] | median J [95 % CI] | IQR (q25-q75) "
             "| CVaR 90 % [95 % CI] |" + (f" wins vs `{base}` | saving vs `{base}` [95 % CI] |" if base in ctl else ""),
@@ -198,6 +209,17 @@ def markdown(summary: dict) -> str:
                 )
                 + ".",
             ]
+        if len(c["scenarios"]) > 1:
+            lines += [
+                "",
+                "Median J per scenario (its cells pooled over seeds and airframes):",
+                "",
+                "| scenario | " + " | ".join(f"`{k}`" for k in ctl) + " |",
+                "|---" * (len(ctl) + 1) + "|",
+            ]
+            for sc in c["scenarios"]:
+                v = c["per_scenario"][sc]
+                lines.append(f"| `{sc}` | " + " | ".join(_j(v[k]["median"]) if k in v else "-" for k in ctl) + " |")
         lines += [
             "",
             "Paired win rate of the row's controller against the column's:",

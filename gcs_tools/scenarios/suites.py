@@ -5,7 +5,10 @@ A suite file (``suites/NAME.toml``) lists shipped scenario names::
     description = "..."
     scenarios = ["paper", "speed-step-30-50", ...]
 
-A folder given to :func:`load_suite` is a suite of every ``*.toml`` in it.
+It may say what its campaign flies by default (:func:`suite_campaign`): ``seeds_per_class = 20``, 20
+paired seeds per class spread over the class's scenarios (seed s flies the class's scenario s mod n)
+instead of 20 seeds per scenario, and ``controllers = [...]``, the controller rows. A folder given to
+:func:`load_suite` is a suite of every ``*.toml`` in it, with the campaign's defaults.
 """
 
 from __future__ import annotations
@@ -73,6 +76,28 @@ def load_suite(name_or_dir: str | Path) -> tuple[Scenario, ...]:
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise ScenarioError(f"{path}: scenarios must be a non-empty list of shipped scenario names")
     return _unique(str(path), tuple(load_scenario(n) for n in names))
+
+
+def suite_campaign(name_or_dir: str | Path) -> dict:
+    """What a shipped suite says of its campaign: ``seeds_per_class`` (None: seeds per scenario) and
+    ``controllers`` (None: every row); both None for a folder of scenario files."""
+    text = str(name_or_dir)
+    path = _shipped("suites") / f"{text}.toml"
+    out: dict = {"seeds_per_class": None, "controllers": None}
+    if isinstance(name_or_dir, Path) or _is_path(text) or Path(text).is_dir() or not path.is_file():
+        return out
+    doc = read_toml(path, ScenarioError)
+    n = doc.get("seeds_per_class")
+    if n is not None:
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 100_000:
+            raise ScenarioError(f"{path}: seeds_per_class must be a whole number from 1 to 100000, got {n!r}")
+        out["seeds_per_class"] = n
+    c = doc.get("controllers")
+    if c is not None:
+        if not isinstance(c, list) or not c or not all(isinstance(x, str) for x in c) or len(set(c)) != len(c):
+            raise ScenarioError(f"{path}: controllers must be a non-empty list of distinct controller rows")
+        out["controllers"] = tuple(c)
+    return out
 
 
 def _unique(where: str, scenarios: tuple[Scenario, ...]) -> tuple[Scenario, ...]:
