@@ -438,7 +438,11 @@ def test_dry_run_plans_and_estimates_from_an_earlier_table(tmp_path, capsys):
 
     s = run_campaign(toy_side(), PLAN, tmp_path, InProcess, formats=(), n_boot=50)
     e = estimate(toy_side(), PLAN, tmp_path / "cells.csv")
-    assert e["cells"] == 60 and e["classes"]["hard"] == {"cells": 40, "simulated_s": pytest.approx(20 * 4 + 20 * 5)}
+    assert e["cells"] == 60 and e["classes"]["hard"] == {
+        "cells": 40,
+        "seeds": 5,
+        "simulated_s": pytest.approx(20 * 4 + 20 * 5),
+    }
     cpu = sum(float(r["cpu_s"]) for r in _cells(tmp_path))  # the same plan: the estimate is its CPU time
     assert e["cpu_estimate"]["cpu_s"] == pytest.approx(cpu) and s["worker_cpu_s"] == pytest.approx(cpu)
     assert (

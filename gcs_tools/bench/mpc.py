@@ -142,12 +142,12 @@ def _real_time(seconds: float, log) -> dict:
 
 
 def _campaign_cost(in_process: dict) -> dict:
-    from ..campaign.flight import SUITE_DEFAULTS
-    from ..scenarios import load_suite
+    from ..campaign.campaign import estimate, suite_plan
+    from ..campaign.flight import scenario_side
 
-    d = SUITE_DEFAULTS["full"]
-    suite = load_suite("full")
-    simulated = sum(s.duration_s * (d["seeds"] if s.seeded else 1) for s in suite) * len(d["airframes"])
+    side = scenario_side()
+    plan = estimate(side, suite_plan(side, "full", controllers=("mpc",)))  # one controller's share
+    simulated = plan["simulated_s"]
     cpu, flown = {}, {}
     for rows in in_process.values():
         for row, v in rows.items():
@@ -164,7 +164,7 @@ def _campaign_cost(in_process: dict) -> dict:
     }
     return {
         "full_suite_simulated_s_per_controller": simulated,
-        "cells_per_controller": sum((d["seeds"] if s.seeded else 1) for s in suite) * len(d["airframes"]),
+        "cells_per_controller": plan["cells"],
         "per_controller": per,
         "goal_min_every_controller": GOAL_CAMPAIGN_MIN,
     }

@@ -17,7 +17,7 @@ from pathlib import Path
 from . import analysis, plots, report, runner
 from .cells import CampaignError, Task, cell_key, fingerprint
 from .cells import plan as plan_cells
-from .flight import FlightSide, is_nominal
+from .flight import DEFAULT_SEEDS, SUITE_DEFAULTS, FlightSide, is_nominal
 from .models import Learning, ModelCache, ModelJob
 from .stats import N_BOOT
 from .store import CellStore
@@ -63,6 +63,36 @@ class Plan:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CampaignError(f"{PLAN_FILE}: not a campaign plan ({exc})") from None
+
+
+def suite_plan(
+    side: FlightSide,
+    suite: str,
+    *,
+    controllers=None,
+    seeds=None,
+    airframes=None,
+    spread: str | None = None,
+    through: str = "inprocess",
+    campaign_seed: int = 0,
+    learning: Learning | None = None,
+) -> Plan:
+    """The plan of ``suite`` with what its file and :data:`.flight.SUITE_DEFAULTS` say, each overridden
+    by the argument given (None: the suite's). A suite with ``seeds_per_class = N`` flies seeds 0..N-1
+    spread per class; one without, the default count of seeds per scenario."""
+    defaults = SUITE_DEFAULTS.get(suite, {"seeds": DEFAULT_SEEDS, "airframes": None})
+    said = side.suite_campaign(suite)
+    per_class = said.get("seeds_per_class")
+    return Plan(
+        suite,
+        tuple(controllers or said.get("controllers") or side.controllers()),
+        tuple(seeds or range(per_class or defaults["seeds"])),
+        tuple(airframes) if airframes else defaults["airframes"],
+        through,
+        campaign_seed,
+        learning or Learning(),
+        spread or ("class" if per_class else "scenario"),
+    )
 
 
 def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJob], dict[str, str]]:

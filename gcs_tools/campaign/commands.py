@@ -178,37 +178,32 @@ def _engine(args):
 
 
 def _plan(args, side):
-    from .campaign import Plan
-    from .flight import DEFAULT_SEEDS, SUITE_DEFAULTS
+    from .campaign import suite_plan
     from .models import Learning
 
-    defaults = SUITE_DEFAULTS.get(args.suite, {"seeds": DEFAULT_SEEDS, "airframes": None})
-    said = side.suite_campaign(args.suite)
-    per_class = said.get("seeds_per_class")
-    spread = args.seeds_per or ("class" if per_class else "scenario")
-    controllers = args.controllers or said.get("controllers") or side.controllers()
+    base = Learning()
+    plan = suite_plan(
+        side,
+        args.suite,
+        controllers=args.controllers,
+        seeds=args.seeds,
+        airframes=args.airframes,
+        spread=args.seeds_per,
+        through=args.through,
+        campaign_seed=args.campaign_seed,
+        learning=Learning(
+            args.learn_minutes_per_span or base.minutes_per_span,
+            args.learn_iterations or base.iterations,
+            base.polish if args.learn_polish is None else args.learn_polish,
+        ),
+    )
     known = set(side.controllers())
-    for c in controllers:  # a row, or (with the scenarios' side) any spec of the registry
+    for c in plan.controllers:  # a row, or (with the scenarios' side) any spec of the registry
         if side.check_controller is not None:
             side.check_controller(c)
         elif c not in known:
             raise CampaignError(f"unknown controller {c!r}; choose from {', '.join(sorted(known))}")
-    base = Learning()
-    learning = Learning(
-        args.learn_minutes_per_span or base.minutes_per_span,
-        args.learn_iterations or base.iterations,
-        base.polish if args.learn_polish is None else args.learn_polish,
-    )
-    return Plan(
-        args.suite,
-        tuple(controllers),
-        args.seeds or tuple(range(per_class or defaults["seeds"])),
-        args.airframes or defaults["airframes"],
-        args.through,
-        args.campaign_seed,
-        learning,
-        spread,
-    )
+    return plan
 
 
 def _run(args, side=None) -> int:
