@@ -76,7 +76,10 @@ def test_spread_cells_are_paired_and_the_statistics_pool_the_class(tmp_path):
             assert mine["cells"] == 2 * len(mine["seeds"])
         assert c["controllers"]["mid"]["cells"] == 40
     assert "20 per class and airframe, spread over the class's scenarios" in (tmp_path / "report.md").read_text()
-    assert json.loads((tmp_path / "campaign.json").read_text())["spread"] == "class"
+    written = json.loads((tmp_path / "campaign.json").read_text())
+    assert written["spread"] == "class" and Plan.from_dict(written) == SPREAD
+    del written["spread"]  # a plan written before seeds could be spread per class
+    assert Plan.from_dict(written) == replace(SPREAD, spread="scenario")
 
 
 def test_spread_runs_resume_and_a_longer_range_reuses_the_shorter(tmp_path):
