@@ -125,8 +125,15 @@ def verdict(cls: dict) -> str:
     return text + "."
 
 
-def _seeds_of(c: dict, scenario: str) -> int:
-    return max((len(v["seeds"]) for v in c["per_scenario"][scenario].values()), default=0)
+def _by_controller(title: str, first: str, ctl: list[str]) -> list[str]:
+    """The title and header of a table with a column per controller."""
+    head = f"| {first} | " if first else "| | "
+    return ["", title, "", head + " | ".join(f"`{k}`" for k in ctl) + " |", "|---" * (len(ctl) + 1) + "|"]
+
+
+def _seeds_of(c: dict, scenario: str) -> str:
+    n = max((len(v["seeds"]) for v in c["per_scenario"][scenario].values()), default=0)
+    return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
 def markdown(summary: dict) -> str:
@@ -177,7 +184,7 @@ def markdown(summary: dict) -> str:
             f"## Class `{c['class']}`",
             "",
             f"{c['cells']} cells, {c['seeds']} seeds; scenarios: "
-            + ", ".join(f"`{s}` ({_seeds_of(c, s)} seeds)" for s in c["scenarios"])
+            + ", ".join(f"`{s}` ({_seeds_of(c, s)})" for s in c["scenarios"])
             + ".",
             "",
             "| controller | cells | failure rate [95 % CI] | median J [95 % CI] | IQR (q25-q75) "
@@ -210,23 +217,13 @@ def markdown(summary: dict) -> str:
                 + ".",
             ]
         if len(c["scenarios"]) > 1:
-            lines += [
-                "",
-                "Median J per scenario (its cells pooled over seeds and airframes):",
-                "",
-                "| scenario | " + " | ".join(f"`{k}`" for k in ctl) + " |",
-                "|---" * (len(ctl) + 1) + "|",
-            ]
+            lines += _by_controller(
+                "Median J per scenario (its cells pooled over seeds and airframes):", "scenario", ctl
+            )
             for sc in c["scenarios"]:
                 v = c["per_scenario"][sc]
                 lines.append(f"| `{sc}` | " + " | ".join(_j(v[k]["median"]) if k in v else "-" for k in ctl) + " |")
-        lines += [
-            "",
-            "Paired win rate of the row's controller against the column's:",
-            "",
-            "| | " + " | ".join(f"`{k}`" for k in ctl) + " |",
-            "|---" * (len(ctl) + 1) + "|",
-        ]
+        lines += _by_controller("Paired win rate of the row's controller against the column's:", "", ctl)
         for a in ctl:
             lines.append(
                 f"| `{a}` | " + " | ".join("-" if a == b else _pct(c["win_rate"][a][b]["rate"]) for b in ctl) + " |"
