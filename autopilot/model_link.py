@@ -129,7 +129,7 @@ def _digest_of(blob: bytes) -> str:
 class ModelValidator:
     """Decides whether a received bundle may replace the current model.
 
-    In order, the first failing check being the reason (README, "Model acceptance"): the bundle
+    In order, the first failing check being the reason (docs/learning-stage.md, "Model acceptance"): the bundle
     (hash, HMAC with a key, shapes, finite values), a revision newer than ``floor``, bounded
     values, coverage, drift at the envelope's trims and the current model's stored validation set
     (:func:`.learning.acceptance.offline_verdict`, the checks the learner applies too), the active

@@ -1,7 +1,7 @@
 """The vehicle's parameters: a typed table, range checks, and atomic persistence.
 
 Parameter names follow MAVLink's 16-character limit. Values are SI; the unit
-of each is in its spec (and in the README's parameter table).
+of each is in its spec (and in docs/reference/parameters.md, generated from the specs).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ CONTROLLERS = (
 EXTERNAL_CTRL_TYPE = -1  # CTRL_TYPE: the controller named at start (morph-autopilot --controller SPEC)
 
 SPECS = (
-    # default: the best of the paper benchmark (README, "The coordinated controller")
+    # default: the best of the paper benchmark (docs/controllers-overview.md, "Which controller to pick")
     ParamSpec(
         "CTRL_TYPE",
         CONTROLLERS.index("lqr_span_input"),

@@ -28,7 +28,8 @@ DEFAULT_MASS_SCALE = 0.10
 MAX_SCALE = 0.9  # a factor must stay positive: a sign flip is another aircraft, not a variant
 
 # Named cases: (coefficient -> (const factor, xi factor)), mass factor. The first three are the
-# perturbations measured on the nominal controllers before this existed (README, "Unknown aircraft").
+# perturbations measured on the nominal controllers before this existed (docs/controllers-overview.md,
+# "The unknown aircraft").
 CASES: dict[str, tuple[dict[str, tuple[float, float]], float, str]] = {
     "more-drag": (
         {"CD0": (1.3, 1.3), "CDa": (1.3, 1.3), "CDa2": (1.3, 1.3)},

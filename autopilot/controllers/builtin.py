@@ -1,7 +1,7 @@
 """The built-in controllers' factories: the one place vehicle parameters become controller settings.
 
 Each factory takes a :class:`~autopilot.controllers.registry.ControllerContext` and reads the parameters
-of its controller (README's parameter table, :data:`autopilot.params.SPECS`): the LQR_ weights for the
+of its controller (docs/reference/parameters.md, :data:`autopilot.params.SPECS`): the LQR_ weights for the
 fixed-span LQR, the GAME_ weights (the cost J's) for everything else, NASH_ for the game's solver, ADP_
 for the ADP. The controllers that fly the learned model take its trims with TRIM_SRC 1
 (:meth:`ControllerContext.model_trims`).

@@ -11,23 +11,24 @@ What is learned (``DaimlConfig.rows``, ``features``):
   of a real campaign the best linear basis of the truth drift leaves 0.0026 nRMSE with
   p = 5 and is exact with p = 6 for these three rows; a network has to find that basis,
   and spare features make it find a better one: the held-out error falls up to p = 10
-  and not beyond (a sweep over 4, 5, 6, 8, 10, 12; README, "The learning stage").
+  and not beyond (a sweep over 4, 5, 6, 8, 10, 12; docs/learning-stage.md, "Collecting
+  data and training", the feature width p).
 - preset ``paper``: the paper's architecture exactly, all five rows with p = 5 (a in
   R^25), with the paper's training constants (constant learning rate, ||a|| <= 10). There
   the best possible 5-feature basis leaves 0.24 nRMSE on the worst row.
 
-How the default trains (measured on a 6 x 5 min campaign, README): the gamma cap is off
-(the adapted a_k reached the cap and were scaled down, a systematic error of 0.1-0.3
-nRMSE), the learning rate falls from 3e-3 to 1e-5 (cosine), and the meta-training ends
-with ``polish_iterations`` full-batch L-BFGS steps in float64 (:func:`_polish`): Adam's
-batches stop improving near 0.02-0.03 nRMSE, the polish takes the held-out error below
-0.01. With the polish the adversarial weight alpha matters less than the spans differ
-(alpha 0.1: 0.0033-0.0049 per span, alpha 0: 0.0037-0.0064), so the paper's 0.1 stays. The polish and the
-final a_k use the span
-structure of the Table III fits, a_k = a0 + xi_k a1 (``span_structure`` "affine",
-:func:`adapt_line`): the six spans share one line of coefficients, which halved the
-held-out error where a span's last flight minutes left the states its own data covered
-(0.030 -> 0.014 worst, p = 6). The paper preset keeps one free a_k per span.
+How the default trains (measured on a 6 x 5 min campaign, docs/learning-stage.md,
+"Collecting data and training"): the gamma cap is off (the adapted a_k reached the cap and
+were scaled down, a systematic error of 0.1-0.3 nRMSE), the learning rate falls from 3e-3 to
+1e-5 (cosine), and the meta-training ends with ``polish_iterations`` full-batch L-BFGS steps
+in float64 (:func:`_polish`): Adam's batches stop improving near 0.02-0.03 nRMSE, the polish
+takes the held-out error below 0.01. With the polish the adversarial weight alpha matters
+less than the spans differ (alpha 0.1: 0.0033-0.0049 per span, alpha 0: 0.0037-0.0064), so
+the paper's 0.1 stays. The polish and the final a_k use the span structure of the Table III
+fits, a_k = a0 + xi_k a1 (``span_structure`` "affine", :func:`adapt_line`): the six spans
+share one line of coefficients, which halved the held-out error where a span's last flight
+minutes left the states its own data covered (0.030 -> 0.014 worst, p = 6). The paper preset
+keeps one free a_k per span.
 
 Decisions (DESIGN section 5):
 - inputs are normalized globally (mean/std); outputs only scaled (y / std),

@@ -31,7 +31,8 @@ from .model import LearnedModel, g_regressors, input_matrix
 
 ADAPT_FRACTION = 0.2
 ADAPT_COUNTS = (5, 10, 30, 100, 300, 1000)
-PRIOR_WEIGHT = 10.0  # lambda, in normalized output units per unit of ||a||^2 (README: a sweep)
+# lambda, in normalized output units per unit of ||a||^2 (docs/learning-stage.md, "The shipped model": a sweep)
+PRIOR_WEIGHT = 10.0
 _SPAN_TIKHONOV = 1e-6  # keeps xi determined when there are no samples at all
 
 

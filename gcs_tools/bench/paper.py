@@ -56,7 +56,8 @@ NO_CLIPPING = ("REF_MODE=0", "ERR_MAX_ALT=0", "ERR_MAX_SPD=0")  # the paper's: t
 COORDINATED = "csdre_manifold"
 PAPER_SAVING_VS_ADP_PCT = 25.35
 # Rows of the table, (row name: controller, NAME=VALUE parameters): one list for the bench, the campaigns and
-# the scenario flights. The ADP airframe variant takes its own best span weight (README, "The ADP baseline").
+# the scenario flights. The ADP airframe variant takes its own best span weight (docs/controllers-overview.md,
+# "The ADP baseline").
 ROWS = CONTROLLER_ROWS
 
 

@@ -364,7 +364,11 @@ def add_commands(sub, zenoh_parent) -> None:
     e = sub.add_parser("evaluate", help="score a bundle on recorded data (adapt early, score later)")
     e.add_argument("--bundle", default=None, metavar="BUNDLE", help="bundle file (default: the shipped one)")
     e.add_argument("--data", required=True, metavar="DIR", help="a dataset written by collect")
-    e.add_argument("--json", action="store_true", help="every score as JSON (keys: README, 'The learning stage')")
+    e.add_argument(
+        "--json",
+        action="store_true",
+        help="every score as JSON (keys: docs/learning-stage.md, 'Collecting data and training')",
+    )
     e.add_argument("--key-file", default=None, metavar="FILE", help="require a valid HMAC with this key")
     e.add_argument(
         "--airframe",

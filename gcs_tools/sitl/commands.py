@@ -189,7 +189,7 @@ def add_commands(sub) -> None:
         default=0,
         metavar="N",
         help=f"instance number 0..{MAX_INSTANCE}: adds N to every port and flies as system id N + 1 "
-        "(as ArduPilot's -I; see the README's ports table)",
+        "(as ArduPilot's -I; see docs/user-guide.md, 'Processes and links')",
     )
     s.add_argument(
         "--count",
