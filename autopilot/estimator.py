@@ -63,3 +63,7 @@ class PassThroughEstimator:
             flight_time_s=t + self._clock_offset_s,
         )
         return self.last
+
+    def span_now(self) -> float | None:
+        """The span ratio measured at the last step (None before the first)."""
+        return None if self.last is None else self.last.actuators.span_ratio

@@ -1,24 +1,23 @@
-"""The vehicle: the commander (arming, modes, pre-arm checks) and the control step over its parts.
+"""The vehicle: the commander (arming, modes) and the control step over its parts.
 
 As PX4 splits commander, navigator and the controllers, the vehicle is made of parts that each own one
-job and share :class:`~autopilot.status.VehicleStatus`:
+job and share :class:`~autopilot.status.VehicleStatus` (docs/architecture.md, "The vehicle and its parts"):
 
 - :class:`~autopilot.estimator.PassThroughEstimator`: the state from each sim-link step;
 - :class:`~autopilot.navigator.Navigator`: the targets of each mode, GUIDED changes, missions;
 - :class:`~autopilot.failsafe.Failsafes`: silent plant, silent ground station, non-finite state;
 - :class:`~autopilot.pipeline.StepPipeline`: reference shaping, the controller, excitation, saturation;
 - :class:`~autopilot.controller_slot.ControllerSlot`: which controller the pipeline flies;
+- :class:`~autopilot.actuator_guard.ActuatorGuard`: the actuator monitor, a stuck span's designs and probe;
+- :class:`~autopilot.arming.ArmingChecks`, :class:`~autopilot.sticks.Sticks`: the pre-arm checks, the sticks;
 - :class:`~autopilot.events.VehicleEvents`: what the vehicle says, queued for the loop to send.
 
-No sockets here. The loop (:mod:`autopilot.loop`) feeds sim-link steps and wall-clock ticks in and sends
-what comes out; GCS services call the command methods, which return a Result so every command gets an
-answer. The attributes ground stations are told about (``armed``, ``mode``, ``target``, ...) are read
-here and owned by the part named in each property.
+No sockets here: the loop feeds sim-link steps and wall-clock ticks in; GCS services call the command
+methods, each answering a Result; what ground stations read is owned by the part each property names.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 
@@ -28,13 +27,11 @@ from morph_core.airframe import Airframe
 from morph_core.gcs_wire import MODE_NAMES
 from morph_core.simlink import ActuatorCommand, SimState
 
-from .actuators import ActuatorMonitor
+from .actuator_guard import ActuatorGuard
+from .arming import ArmingChecks
 from .controller_slot import ControllerSlot
-from .controllers import (
-    Registration,
-    build_controller,  # noqa: F401  (the build path code written before the registry imports)
-)
-from .estimator import EstimatedState, PassThroughEstimator
+from .controllers import Registration, build_controller  # noqa: F401  (build_controller: re-exported for callers)
+from .estimator import PassThroughEstimator
 from .events import VehicleEvents
 from .failsafe import Failsafes
 from .mission import Home, MissionStore
@@ -43,6 +40,7 @@ from .params import ParamStore
 from .pipeline import Excitation, ReferenceShaper, Saturation, StepPipeline
 from .shaping import ReferenceSelect
 from .status import AUTO, GUIDED, LOITER, MANUAL, RTL, Result, VehicleStatus  # noqa: F401  (the mode numbers)
+from .sticks import Sticks
 
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 
@@ -71,20 +69,16 @@ class Vehicle:
         mode = int(params.get("INITIAL_MODE"))
         self.status = VehicleStatus(mode=mode if mode in MODE_NAMES else LOITER)
         self.estimator = PassThroughEstimator()
-        self.pipeline = StepPipeline(
-            None,
-            Saturation(params.get),
-            excitation=Excitation(params.get),
-            reference=reference if reference is not None else ReferenceSelect(params.get, airframe),
-        )
+        shaper = reference if reference is not None else ReferenceSelect(params.get, airframe)
+        self.pipeline = StepPipeline(None, Saturation(params.get), excitation=Excitation(params.get), reference=shaper)
         self.slot = ControllerSlot(
-            params, airframe, model, self.pipeline, self.events, external, span_now=self._span_now
+            params, airframe, model, self.pipeline, self.events, external, span_now=self.estimator.span_now
         )
-        self.actuators = ActuatorMonitor(params, self.events.say, self._hold_span)
+        self.actuators = ActuatorGuard(params, self.pipeline, self.events)
         self.nav = Navigator(params, missions, self.status, self.estimator, self.pipeline, self.events)
         self.failsafes = Failsafes(params, self.status, self.estimator, self.events, clock)
-        self.manual = ActuatorCommand(0.0, 0.0, math.nan)  # elevator rad, throttle %, span (NaN: hold)
-        self.pilot_input_heard = False  # a ground station has sent sticks (RC_CHANNELS reports them)
+        self.checks = ArmingChecks(params, self.status, self.failsafes, self.pipeline, missions, self.nav)
+        self.sticks = Sticks(params)
 
     # --- read by the services and the telemetry; owned by the parts ----------------------
     armed = property(lambda self: self.status.armed)
@@ -103,6 +97,8 @@ class Vehicle:
     mission_complete = property(lambda self: self.nav.mission_complete)
     plant_failsafe = property(lambda self: self.failsafes.plant_failsafe)
     gcs_failsafe = property(lambda self: self.failsafes.gcs_failsafe)
+    manual = property(lambda self: self.sticks.command)  # the last sticks, elevator rad and throttle %
+    pilot_input_heard = property(lambda self: self.sticks.heard)  # RC_CHANNELS reports them from then on
 
     # --- what the parts answer themselves, as the services and the loop call it ----------
     set_target = property(lambda self: self.nav.set_target)
@@ -115,6 +111,8 @@ class Vehicle:
     set_model = property(lambda self: self.slot.set_model)  # a new learned model, between two steps
     after_command = property(lambda self: self.pipeline.after_command)  # the command is out
     safe_command = property(lambda self: self.pipeline.hold)  # what to hold while the plant is silent
+    prearm_failure = property(lambda self: self.checks.failure)  # the first pre-arm check failing now, or ""
+    manual_input = property(lambda self: self.sticks.input)  # the pilot's sticks, as fractions of travel
 
     # --- commands (from GCS services) -------------------------------------
     def set_span(self, span: float | None) -> Result:
@@ -125,42 +123,12 @@ class Vehicle:
             self.actuators.span_pinned(span)
         return result
 
-    def _span_now(self) -> float | None:
-        s = self.estimator.last
-        return None if s is None else s.actuators.span_ratio
-
-    def _hold_span(self, span: float | None) -> None:
-        """The actuator monitor found the span stuck at ``span`` (None: it follows again)."""
-        why = self.pipeline.hold_span(span)
-        if why:
-            self.events.say(mavlink.MAV_SEVERITY_WARNING, f"no design for the span at {span:.2f}: {why}")
-
-    def prearm_failure(self) -> str:
-        """The first pre-arm check that fails now ("" if none), without side effects: the trim of the
-        mode's target is checked only when arming, since it may need a solve."""
-        if not self.params.get("ARMING_CHECK") or self.armed:
-            return ""
-        if not self.failsafes.plant_alive():
-            return "PreArm: no plant data"
-        if self.controller is None:
-            return f"PreArm: model missing ({self.slot.error})"
-        if self.mode == AUTO and len(self.missions.items) < 2:
-            return "PreArm: no mission for AUTO"
-        if self.mode != MANUAL and self.nav.mode_target(self.mode) is None:
-            return "PreArm: no target for this mode"
-        return ""
-
     def arm(self, force: bool = False) -> Result:
         if self.armed:
             return Result(True)
-        if self.params.get("ARMING_CHECK") and not force:
-            failure = self.prearm_failure()
-            if failure:
-                return Result(False, failure)
-            if self.mode != MANUAL:
-                ok = self.nav.set_target(self.nav.mode_target(self.mode))
-                if not ok.ok:
-                    return Result(False, f"PreArm: no trim for the target: {ok.reason}")
+        ok = self.checks.may_arm(force)
+        if not ok.ok:
+            return ok
         s = self.state
         if s is not None:
             self.status.home = Home(s.lat_deg, s.lon_deg, s.alt_m, s.heading_rad)
@@ -208,14 +176,6 @@ class Vehicle:
         """DO_REPOSITION (:meth:`Navigator.reposition`), switching to GUIDED with ``change_mode``."""
         return self.nav.reposition(lat_deg, lon_deg, alt_m, airspeed_m_s, change_mode, lambda: self.set_mode(GUIDED))
 
-    def manual_input(self, elevator_frac: float, throttle_frac: float) -> None:
-        """Pilot sticks: elevator in [-1, 1] (+ = nose down, as the servo), throttle in [0, 1]."""
-        self.pilot_input_heard = True
-        lim = self.params.get("ELEV_LIMIT")
-        self.manual = ActuatorCommand(
-            max(-1.0, min(1.0, elevator_frac)) * lim, max(0.0, min(1.0, throttle_frac)) * 100.0, self.manual.span_ratio
-        )
-
     # --- the control step ---------------------------------------------------
     def on_plant_message(self, now: float) -> None:
         self.failsafes.plant_heard(now, step=False)
@@ -234,24 +194,11 @@ class Vehicle:
             return None
         self.nav.follow(est)
         if self.mode == MANUAL:
-            return self.pipeline.saturate(self._manual_command(est))
-        self.actuators.observe(est.time_s, self.pipeline.last_command, est.actuators)
+            return self.pipeline.saturate(self.sticks.manual_command(est, self.nav.span_override))
+        self.actuators.observe(est)
         if not self.failsafes.state_finite(est.x):
             return self.pipeline.hold()
-        cmd = self.pipeline.step(est.x, est.time_s)
-        if self.actuators.probe is not None:  # the stuck span's probe: does it follow again?
-            cmd = self.pipeline.saturate(ActuatorCommand(cmd.elevator_rad, cmd.throttle_pct, self.actuators.probe))
-        return cmd
-
-    def _manual_command(self, est: EstimatedState) -> ActuatorCommand:
-        """The sticks; the span from the sticks, else the manual span command, else where it is."""
-        m, override = self.manual, self.nav.span_override
-        span = (
-            m.span_ratio
-            if math.isfinite(m.span_ratio)
-            else (override if override is not None else est.actuators.span_ratio)
-        )
-        return ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
+        return self.actuators.probing(self.pipeline.step(est.x, est.time_s))  # a stuck span's probe laid over
 
     # --- failsafes (wall clock) -------------------------------------------
     def check_failsafes(self, now: float, last_gcs_heartbeat: float | None) -> None:
