@@ -54,9 +54,9 @@ class ArmingChecks:
         failure = self.failure()
         if failure:
             return Result(False, failure)
-        mode = self.status.mode
-        if mode != MANUAL:
-            ok = self.nav.set_target(self.nav.mode_target(mode))
+        target = self.nav.mode_target(self.status.mode) if self.status.mode != MANUAL else None
+        if target is not None:  # not None outside MANUAL: failure() said so
+            ok = self.nav.set_target(target)
             if not ok.ok:
                 return Result(False, f"PreArm: no trim for the target: {ok.reason}")
         return Result(True)

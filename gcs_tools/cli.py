@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not getattr(args, "own_signals", False):
         signal.signal(signal.SIGTERM, _terminate)
-    return run_guarded("morph-gcs", args.func, args, show_traceback=args.traceback)
+    return run_guarded("morph-gcs", args.func, args, show_traceback=args.traceback, what=f"morph-gcs {args.command}")
 
 
 if __name__ == "__main__":

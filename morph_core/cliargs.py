@@ -16,8 +16,8 @@ import traceback
 from importlib import metadata
 
 from .errors import MorphError
+from .extras import DISTRIBUTION, missing_extra, needs_text
 
-DISTRIBUTION = "morph-sitl"
 EXIT_USAGE = 2
 EXIT_FAILED = 1
 
@@ -54,13 +54,15 @@ def add_traceback_flag(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def run_guarded(prog: str, fn, args, *, show_traceback: bool = False) -> int:
+def run_guarded(prog: str, fn, args, *, show_traceback: bool = False, what: str | None = None) -> int:
     """``fn(args)``, with every error turned into one line on stderr and a non-zero exit code.
 
     MorphError (the product's own, with a message a user can act on) exits 2,
     or its class's ``exit_code`` (a vehicle's refusal: 1); a file or socket
-    error exits 2 with the OS's reason; anything else is a bug and exits 1
-    with one line (and the traceback with ``--traceback``).
+    error exits 2 with the OS's reason; an optional extra that is not installed
+    (torch, matplotlib) exits 2 saying that ``what`` (default ``prog``) needs it
+    and how to install it; anything else is a bug and exits 1 with one line (and
+    the traceback with ``--traceback``).
     """
     try:
         return fn(args)
@@ -72,7 +74,11 @@ def run_guarded(prog: str, fn, args, *, show_traceback: bool = False) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:  # the last net: a bug, still one line
+    except Exception as exc:  # the last net: a bug, still one line; or an extra not installed
+        extra = missing_extra(exc) if isinstance(exc, ImportError) else None
+        if extra is not None:
+            print(f"{prog}: error: {needs_text(what or prog, extra)}", file=sys.stderr)
+            return EXIT_USAGE
         if show_traceback:
             traceback.print_exc()
         print(

@@ -34,3 +34,7 @@ class ControllerSpecError(ConfigurationError):
 
 class ModelUnusableError(MorphError):
     """A learned model is missing, or lacks what its consumer needs (a classifier, two spans, finite values)."""
+
+
+class MissingExtraError(MorphError):
+    """A command needs an optional extra (``learning``: torch; ``plots``: matplotlib) that is not installed."""

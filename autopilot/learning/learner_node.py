@@ -63,6 +63,7 @@ from morph_core.cliargs import (
     zenoh_endpoint,
 )
 from morph_core.errors import MorphError
+from morph_core.extras import require_extra
 
 from .. import DEFAULT_AIRFRAME, data_path
 from .bundle import BundleAuthError, BundleError, read_key, unpack_bundle
@@ -638,6 +639,7 @@ def _serve(args) -> set[int] | None:
 
 
 def _run(args) -> int:
+    require_extra("learning", "morph-learner")  # its retrains train with torch: say so at start, not minutes in
     if args.fleet and args.sysid:
         raise MorphError("give --sysid or --fleet, not both")
     key = read_key(args.key_file)

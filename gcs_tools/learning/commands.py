@@ -18,6 +18,7 @@ from morph_core.cliargs import (
     zenoh_endpoint,
 )
 from morph_core.errors import MorphError
+from morph_core.extras import require_extra
 
 DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
@@ -67,6 +68,7 @@ def _collect(args) -> int:
 
 
 def _train(args) -> int:
+    require_extra("learning", "morph-gcs train")
     from autopilot.learning.daiml import DaimlConfig
 
     from .train import report_markdown, train

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from autopilot.controllers import controller_spec
 from autopilot.params import CONTROLLERS
+from morph_core import extras
 from morph_core.cliargs import (
     mavlink_url,
     non_negative_int,
@@ -76,13 +77,17 @@ def _sitl(args) -> int:
     print(f"sitl: starting {len(vehicles)} vehicle(s), {mode}", flush=True)
     if args.speedup is None:
         print(f"sitl: {LOCKSTEP_NOTE}", flush=True)
+    learner = not args.no_learner
+    if learner and not extras.installed("learning"):  # the vehicles fly without it; say why it is off
+        learner = False
+        print(f"sitl: no learner: {extras.needs_text('morph-learner', 'learning')}", flush=True)
     with Fleet(
         vehicles,
         speedup=args.speedup,
         seed=args.seed,
         controller=args.controller,
         state_dir=args.state_dir,
-        learner=not args.no_learner,
+        learner=learner,
         zenoh_connect=args.zenoh_connect,
         router_listen=args.router_listen,
         tlog=args.tlog,
