@@ -478,3 +478,43 @@ def test_a_learner_that_stops_beating_then_goes_is_said_lost(design, shipped):
             link.close()
     said = [t for t in texts if t.startswith("learner")]
     assert said == ["learner connected", "learner not responding", "learner lost", "learner connected", "learner lost"]
+
+
+def test_a_restarted_peer_whose_old_token_is_removed_late_is_still_alive():
+    """Killed and restarted, a learner declares the same token key again; when the old token's removal
+    arrives after the new declaration, its heartbeats still say it is there (and it is lost once they stop)."""
+    import zenoh
+
+    from autopilot.learning.bus import HEARTBEAT_LOST_S, Keys, PeerWatch
+
+    class _Sub:
+        def undeclare(self):
+            pass
+
+    class _Session:
+        def liveliness(self):
+            return self
+
+        def declare_subscriber(self, *_args, **_kw):
+            return _Sub()
+
+    class _Sample:
+        def __init__(self, kind):
+            self.kind = kind
+
+    now = [0.0]
+    watch = PeerWatch(_Session(), Keys(1), "learner", clock=lambda: now[0])
+    watch._on_token(_Sample(zenoh.SampleKind.PUT))  # the first learner
+    watch._on_beat(None)
+    assert watch.state() == "alive"
+    now[0] = 10.0
+    watch._on_token(_Sample(zenoh.SampleKind.PUT))  # the second one, declared before ...
+    watch._on_beat(None)
+    watch._on_token(_Sample(zenoh.SampleKind.DELETE))  # ... the first one's removal arrives
+    assert watch.state() == "alive"
+    for k in range(1, 10):  # it keeps beating
+        now[0] = 10.0 + k
+        watch._on_beat(None)
+        assert watch.state() == "alive"
+    now[0] += HEARTBEAT_LOST_S + 0.1  # and stops
+    assert watch.state() == "absent"

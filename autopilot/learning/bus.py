@@ -359,10 +359,16 @@ class PeerWatch:
         self.last_beat = self._clock()
 
     def state(self, now: float | None = None) -> str:
-        """ "absent" (no token), "hung" (token but no heartbeat for HEARTBEAT_LOST_S) or "alive"."""
+        """ "absent" (no token and no recent heartbeat), "hung" (token but no heartbeat for HEARTBEAT_LOST_S)
+        or "alive".
+
+        A heartbeat heard within HEARTBEAT_LOST_S counts as presence even without the token: a peer killed
+        and restarted declares the same token key, and the old token's removal can reach us after the new
+        one's declaration (zenoh says so per route), which would leave a live peer "absent" for good."""
         now = self._clock() if now is None else now
         if not self.token:
-            return "absent"
+            beat_fresh = self.last_beat is not None and now - self.last_beat <= HEARTBEAT_LOST_S
+            return "alive" if beat_fresh else "absent"
         heard = max(t for t in (self.last_beat, self.token_since) if t is not None)
         if now - heard > HEARTBEAT_LOST_S:
             return "hung"
