@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from morph_core import kernels
 from morph_core.errors import ConfigurationError
 
 from .adp_basis import PolynomialBasis
@@ -111,6 +112,9 @@ class ActorCritic:
             raise AdpLearningError(f"weights must have {p} entries")
         self.info = np.eye(p) / gains.gamma0  # H = (eta_c Gamma)^-1
         self.iterations = 0
+        # compiled (MORPH_COMPILED): the Bellman errors and the laws in two kernel calls per iteration
+        self._tables = basis_tables(basis) if kernels.enabled() else None
+        self._gains = np.array([gains.kc, gains.ka2, gains.nu, gains.gamma_max])
 
     # --- the actor ------------------------------------------------------------------
     def actor(self, grad_va: np.ndarray, G: np.ndarray) -> np.ndarray:
@@ -123,6 +127,12 @@ class ActorCritic:
     def bellman(self, E: np.ndarray, F: np.ndarray, G: np.ndarray, discount: float = 0.0) -> BellmanBatch:
         """Bellman errors at errors E (M, n) with model values F (M, n), G (M, n, m); with a discount
         lambda > 0 those of the discounted problem, delta - lambda V."""
+        if self._tables is not None:  # the same numbers to rounding
+            from morph_core.kernels.adp import bellman
+
+            out = bellman(E, F, G, self.Wc, self.Wa, self.Q, self.R, self.R_inv, float(discount), *self._tables)
+            delta, omega, grads, grad_va, mu, edot = out
+            return BellmanBatch(delta, omega, grads, grad_va, G, mu, edot)
         grads = self.basis.gradients(E)  # (M, p, n)
         grad_va = grads.transpose(0, 2, 1) @ self.Wa  # (M, n)
         mu = self.actor(grad_va, G)
@@ -149,6 +159,17 @@ class ActorCritic:
         g = self.gains
         beta = g.beta if beta is None else beta
         ka1 = g.ka1 if ka1 is None else ka1
+        k = self.basis.p if active is None else active
+        if self._tables is not None:  # the same numbers to rounding
+            from morph_core.kernels.adp import update
+
+            b = batch
+            self.Wc, self.Wa, self.info = update(
+                b.delta, b.omega, b.grads, b.grad_va, b.G, self.Wc, self.Wa, self.info, self.R_inv,
+                bool(current), int(k), float(beta), float(ka1), self._gains,
+            )  # fmt: skip
+            self.iterations += 1
+            return
         c = np.full(len(batch.delta), 1.0 / max(len(batch.delta) - 1, 1))
         c[0] = 1.0 if current else 0.0
         om, delta = batch.omega, batch.delta
@@ -156,7 +177,6 @@ class ActorCritic:
         info = (1.0 - beta) * self.info + (om.T * wgt) @ om
         info[np.diag_indices_from(info)] += beta / g.gamma_max
         self.info = 0.5 * (info + info.T)
-        k = self.basis.p if active is None else active
         step = np.zeros(self.basis.p)
         step[:k] = np.linalg.solve(self.info[:k, :k], om[:, :k].T @ (wgt * delta))
         # the actor's cross term eta_c sum_i c_i G_sigma,i W_a omega_i^T W_c / (4 rho_i)
@@ -173,3 +193,17 @@ class ActorCritic:
 
     def weights_finite(self) -> bool:
         return bool(np.all(np.isfinite(self.Wc)) and np.all(np.isfinite(self.Wa)) and np.all(np.isfinite(self.info)))
+
+
+def basis_tables(basis: PolynomialBasis) -> tuple:
+    """The basis as the arrays of :mod:`morph_core.kernels.adp` (scale, table size, levels,
+    basis rows, gradient gather and coefficients)."""
+    levels = np.concatenate([np.stack([ks, parent, var], axis=1) for ks, parent, var in basis._levels])
+    return (
+        np.ascontiguousarray(basis.scale, dtype=float),
+        int(basis._n_table),
+        np.ascontiguousarray(levels, dtype=np.int64),
+        np.ascontiguousarray(basis._basis_rows, dtype=np.int64),
+        np.ascontiguousarray(basis._grad_index, dtype=np.int64),
+        np.ascontiguousarray(basis._grad_coef_scaled, dtype=float),
+    )
