@@ -113,3 +113,28 @@ def test_whole_flight_same_cost_and_counts(row, scenario):
     for key in ("iterations_total", "pre_iterations_done", "rejected_updates", "skipped_updates", "fallback_kinds"):
         assert a.stats[key] == b.stats[key], key
     assert a.stats["iterations_total"] >= 400  # the pre-convergence and the online steps were flown
+
+
+@pytest.mark.parametrize("kind", ["airframe", "learned"])
+def test_model_batch_to_rounding(recorded, kind):
+    """g(x) and the drift with its span column on the batch: the kernels against longitudinal's numpy."""
+    from autopilot import DEFAULT_AIRFRAME, data_path
+    from autopilot.controllers.adp_model import ErrorDynamics, make_model
+    from autopilot.learning.defaults import default_bundle_path
+    from autopilot.learning.model import LearnedModel
+    from gcs_tools.bench.paper import TARGET
+    from morph_core.airframe import load_airframe
+    from morph_core.trim import trim_level
+
+    af = load_airframe(data_path(DEFAULT_AIRFRAME))
+    learned = LearnedModel.from_file(default_bundle_path()) if kind == "learned" else None
+    trim = trim_level(af, TARGET.airspeed_m_s, TARGET.alt_m, 0.5)
+    dyns = []
+    for compiled in (False, True):
+        with kernels.forced(compiled):
+            dyns.append(ErrorDynamics.at_trim(make_model(kind, af, learned), trim))
+    assert (dyns[0].model._c is None) and (dyns[1].model._c is not None)
+    _close(dyns[0].A, dyns[1].A)
+    for E, _, _ in recorded[1]:
+        for u, v in zip(dyns[0].evaluate(E), dyns[1].evaluate(E)):
+            _close(u, v, 1e-12)

@@ -83,13 +83,27 @@ class AdpModel(Protocol):
         """d (f(x_n, xi) + g(x_n) u) / d x_n at one state: (5, 5)."""
 
 
+def _constants(af: Airframe) -> np.ndarray | None:
+    """The airframe as the physics kernels' constants when the compiled path is on, else None."""
+    if not kernels.enabled():
+        return None
+    from morph_core.kernels.physics import airframe_constants
+
+    return airframe_constants(af)
+
+
 def _complex_step_jacobian(fn, x_n: np.ndarray) -> np.ndarray:
     """d fn / d x at one state from one batched call of fn on x + i h e_j, exact to rounding."""
     X = x_n[None, :] + 1j * _COMPLEX_STEP * np.eye(len(x_n))
     return np.imag(fn(X)).T / _COMPLEX_STEP
 
 
-def _airframe_g(af: Airframe, X: np.ndarray) -> np.ndarray:
+def _airframe_g(af: Airframe, X: np.ndarray, constants: np.ndarray | None = None) -> np.ndarray:
+    """g(x) (M, 5, 2); with the airframe's kernel constants (compiled) for real states."""
+    if constants is not None and X.dtype == np.float64:
+        from morph_core.kernels.adp import control_matrix as g_kernel
+
+        return g_kernel(constants, np.ascontiguousarray(X))
     rows = control_matrix(af, tuple(X.T), lib=np)
     out = np.zeros((len(X), N_STATE, N_INPUT), dtype=X.dtype)
     for i, row in enumerate(rows):
@@ -105,6 +119,7 @@ class AirframeAdpModel:
 
     def __init__(self, airframe: Airframe):
         self.airframe = airframe
+        self._c = _constants(airframe)
 
     def drift(self, X: np.ndarray, xi: float) -> np.ndarray:
         return np.stack(derivatives(self.airframe, tuple(X.T), 0.0, 0.0, xi, lib=np), axis=-1)
@@ -115,6 +130,10 @@ class AirframeAdpModel:
     def drift_and_span_column(self, X: np.ndarray, xi: float) -> tuple[np.ndarray, np.ndarray]:
         # f is affine in xi (every fit is const + ... + xi * c_xi): f at xi = 0 and 1 give both,
         # exactly, in one evaluation of the stacked states.
+        if self._c is not None and X.dtype == np.float64 and np.ndim(xi) == 0:  # the same numbers to rounding
+            from morph_core.kernels.adp import airframe_drift
+
+            return airframe_drift(self._c, np.ascontiguousarray(X), float(xi))
         n = len(X)
         both = np.stack(
             derivatives(self.airframe, tuple(np.vstack([X, X]).T), 0.0, 0.0, np.repeat([0.0, 1.0], n), lib=np), axis=-1
@@ -123,7 +142,7 @@ class AirframeAdpModel:
         return f0 + xi * (f1 - f0), f1 - f0
 
     def control_matrix(self, X: np.ndarray) -> np.ndarray:
-        return _airframe_g(self.airframe, X)
+        return _airframe_g(self.airframe, X, self._c)
 
     def jacobian(self, x_n: np.ndarray, xi: float, u: np.ndarray) -> np.ndarray:
         return _complex_step_jacobian(lambda X: self.drift(X, xi) + self.control_matrix(X) @ u, x_n)
@@ -146,6 +165,7 @@ class LearnedAdpModel:
         # g(x_n): the model's learned g (the file's with its control-effectiveness residual, if it has one)
         scale = getattr(model, "control_airframe", None)
         self.airframe = scale(airframe) if callable(scale) else airframe
+        self._c = _constants(self.airframe)
         self._native = callable(getattr(model, "drift", None)) and callable(
             getattr(model, "drift_span_derivative", None)
         )
@@ -202,7 +222,7 @@ class LearnedAdpModel:
         return self._coef[xi]
 
     def control_matrix(self, X: np.ndarray) -> np.ndarray:
-        return _airframe_g(self.airframe, X)
+        return _airframe_g(self.airframe, X, self._c)
 
     def jacobian(self, x_n: np.ndarray, xi: float, u: np.ndarray) -> np.ndarray:
         J = _complex_step_jacobian(lambda X: self.control_matrix(X) @ u, x_n)  # the known g part

@@ -11,6 +11,11 @@ The same results to rounding: the monomials and their gradients are the same pro
 numpy's gathers (bit for bit); sums run in index order where numpy's products sum in BLAS's
 order; the solve is LAPACK's (``np.linalg.solve``, LU with partial pivoting, as numpy's).
 
+The model's airframe parts on a batch of states (``adp_model``): g(x) (:func:`control_matrix`,
+``longitudinal.control_matrix`` term by term) and the airframe model's drift and span column
+(:func:`airframe_drift`, the physics kernel's derivatives at xi = 0 and 1), with the airframe
+constants of :func:`.physics.airframe_constants`.
+
 Basis tables (:func:`basis_tables` in ``adp_learning``): ``levels`` (L x 3: monomial, parent,
 variable, in the order numpy builds them), ``basis_rows`` (p), ``grad_index`` and
 ``grad_coef`` (p x n, the coefficients already divided by the scales), ``scale`` (n).
@@ -18,8 +23,12 @@ variable, in the order numpy builds them), ``basis_rows`` (p), ``grad_index`` an
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
+
+from .physics import _C, _CLDE, _CMDE, _IY, _M, _S, _T, _atmosphere, _fit, derivatives
 
 
 @njit(cache=True, error_model="numpy")
@@ -170,3 +179,38 @@ def update(delta, omega, grads, grad_va, G, Wc, Wa, info, R_inv, current, k, bet
         d = -ka1 * (Wa[j] - Wc[j]) - ka2 * Wa[j] + kc * cross[j]
         Wa_new[j] = Wa[j] + (d if j < k else 0.0)
     return Wc_new, Wa_new, sym
+
+
+@njit(cache=True, error_model="numpy")
+def control_matrix(c, X):
+    """g(x) (M, 5, 2) of states X (M, 5): longitudinal.control_matrix, term by term."""
+    M = X.shape[0]
+    out = np.zeros((M, 5, 2))
+    m, T = c[_M], c[_T]
+    for s in range(M):
+        V, alpha, h = X[s, 0], X[s, 1], X[s, 4]
+        rho, sound = _atmosphere(c, h)
+        h_km = h / 1000.0
+        mach = V / sound
+        qbar_S = 0.5 * rho * V * V * c[_S]
+        out[s, 0, 1] = T * math.cos(alpha) / m
+        out[s, 1, 0] = -qbar_S * _fit(c, _CLDE, h_km, mach, 0.0) / (m * V)
+        out[s, 1, 1] = -T * math.sin(alpha) / (m * V)
+        out[s, 3, 0] = qbar_S * c[_C] * _fit(c, _CMDE, h_km, mach, 0.0) / c[_IY]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def airframe_drift(c, X, xi):
+    """f(x, xi) with zero inputs and d f / d xi = f(x, 1) - f(x, 0) (exact: f is affine in xi),
+    both (M, 5): AirframeAdpModel.drift_and_span_column."""
+    M = X.shape[0]
+    f = np.empty((M, 5))
+    d = np.empty((M, 5))
+    for s in range(M):
+        a = derivatives(c, X[s, 0], X[s, 1], X[s, 2], X[s, 3], X[s, 4], 0.0, 0.0, 0.0)
+        b = derivatives(c, X[s, 0], X[s, 1], X[s, 2], X[s, 3], X[s, 4], 0.0, 0.0, 1.0)
+        for i in range(5):
+            f[s, i] = a[i] + xi * (b[i] - a[i])
+            d[s, i] = b[i] - a[i]
+    return f, d
