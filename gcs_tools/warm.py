@@ -65,11 +65,13 @@ def _controllers() -> None:
     model = LearnedModel.from_file(default_bundle_path())
     x0 = (35.0, 0.1968, 0.1729, 0.0, 4990.0)
     with tempfile.TemporaryDirectory() as tmp:
-        for name in CONTROLLERS:
-            params = ParamStore(Path(tmp) / f"{name}.json")
+        for name, extra in [(n, ()) for n in CONTROLLERS] + [("adp", (("ADP_MODEL", 0),))]:  # + the airframe ADP
+            params = ParamStore(Path(tmp) / f"{name}{len(extra)}.json")
             params.set("CTRL_TYPE", CONTROLLERS.index(name))
             if name == "adp":
                 params.set("ADP_PRE", 2)  # the kernels, not the learning, are being warmed
+            for key, value in extra:
+                params.set(key, value)
             ctl = build_controller(params, trims, model)
             ctl.set_target(FlightTarget(40.0, 5000.0))
             for x in (x0, list(x0), np.array(x0)):
