@@ -141,7 +141,11 @@ def update(delta, omega, grads, grad_va, G, Wc, Wa, info, R_inv, current, k, bet
             acc += omega[s, j] * (wgt[s] * delta[s])
         rhs[j] = acc
     step = np.zeros(p)
-    step[:k] = np.linalg.solve(np.ascontiguousarray(sym[:k, :k]), rhs)
+    lhs = np.ascontiguousarray(sym[:k, :k])
+    if np.isfinite(lhs).all() and np.isfinite(rhs).all():
+        step[:k] = np.linalg.solve(lhs, rhs)
+    else:  # numba's solve refuses them; numpy's LAPACK returns NaN, which the safeguard then catches
+        step[:k] = np.nan
     # the actor's cross term kc sum_i c_i G_sigma,i W_a omega_i^T W_c / (4 rho_i)
     cross = np.zeros(p)
     gtv = np.empty(m)
