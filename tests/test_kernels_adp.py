@@ -138,3 +138,17 @@ def test_model_batch_to_rounding(recorded, kind):
     for E, _, _ in recorded[1]:
         for u, v in zip(dyns[0].evaluate(E), dyns[1].evaluate(E)):
             _close(u, v, 1e-12)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [[], ["t"], ["t", "nan", "adp", "paper"], ["t", "-1", "adp", "paper"], ["t", "1e12", "adp", "paper"],
+     ["t", "5", "adp", "paper", "0"], ["t", "5", "adp", "paper", "x"], ["t", "5", "nosuchrow", "paper"],
+     ["t", "5", "adp", "nosuchscenario"]],
+)  # fmt: skip
+def test_adp_cost_bad_arguments_exit_2(argv, capsys):
+    from gcs_tools.bench.adp_cost import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("adp_cost: ")

@@ -15,12 +15,31 @@ import json
 import sys
 import time
 
+USAGE = "usage: python -m gcs_tools.bench.adp_cost TAG SECONDS ROW[,ROW...] SCENARIO[,SCENARIO...] [REPEATS]"
+
 
 def main(argv: list[str]) -> int:
+    from morph_core.errors import MorphError
+
+    try:
+        return _run(argv)
+    except (IndexError, ValueError, MorphError) as exc:  # bad arguments: one line, exit 2
+        print(f"adp_cost: {exc or 'missing arguments'}; {USAGE}", file=sys.stderr)
+        return 2
+
+
+def _run(argv: list[str]) -> int:
+    import math
+
     from gcs_tools.scenarios import fly, load_scenario
+    from gcs_tools.scenarios.scenario import MAX_DURATION_S
 
     tag, seconds, rows, scenarios = argv[0], float(argv[1]), argv[2].split(","), argv[3].split(",")
     repeats = int(argv[4]) if len(argv) > 4 else 2
+    if not (math.isfinite(seconds) and 0 < seconds <= MAX_DURATION_S and 1 <= repeats <= 100):
+        raise ValueError(
+            f"SECONDS must be in (0, {MAX_DURATION_S:g}] and REPEATS in [1, 100], got {argv[1]!r}, {repeats}"
+        )
     for row in rows:
         fly(dataclasses.replace(load_scenario("paper"), duration_s=1.0), row, 0)
         for name in scenarios:
