@@ -43,6 +43,34 @@ def _monomials(E, scale, n_table, levels):
 
 
 @njit(cache=True, error_model="numpy")
+def _r_inv_gt(G, grad_va, R_inv, s, gtv, out):
+    """out = R^-1 G_s^T grad_va_s (m,) for batch row s; gtv is scratch (m,)."""
+    n, m = G.shape[1], G.shape[2]
+    for a in range(m):
+        acc = 0.0
+        for i in range(n):
+            acc += G[s, i, a] * grad_va[s, i]
+        gtv[a] = acc
+    for a in range(m):
+        acc = 0.0
+        for b in range(m):
+            acc += R_inv[a, b] * gtv[b]
+        out[a] = acc
+
+
+@njit(cache=True, error_model="numpy")
+def _quadratic(X, s, W):
+    """x_s^T W x_s for batch row s, as numpy's ((X @ W) * X).sum(axis=1)."""
+    out = 0.0
+    for i in range(X.shape[1]):
+        acc = 0.0
+        for k in range(X.shape[1]):
+            acc += X[s, k] * W[k, i]
+        out += acc * X[s, i]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
 def bellman(E, F, G, Wc, Wa, Q, R, R_inv, discount, scale, n_table, levels, basis_rows, grad_index, grad_coef):
     """delta (M,), omega (M, p), grads (M, p, n), grad_va (M, n), mu (M, m), edot (M, n):
     ``ActorCritic.bellman`` for errors E (M, n), model values F (M, n) and G (M, n, m)."""
@@ -57,22 +85,16 @@ def bellman(E, F, G, Wc, Wa, Q, R, R_inv, discount, scale, n_table, levels, basi
     omega = np.zeros((M, p))
     delta = np.empty(M)
     gtv = np.empty(m)
+    u = np.empty(m)
     for s in range(M):
         for j in range(p):
             for i in range(n):
                 gr = T[s, grad_index[j, i]] * grad_coef[j, i]
                 grads[s, j, i] = gr
                 grad_va[s, i] += gr * Wa[j]
+        _r_inv_gt(G, grad_va, R_inv, s, gtv, u)
         for a in range(m):
-            acc = 0.0
-            for i in range(n):
-                acc += G[s, i, a] * grad_va[s, i]
-            gtv[a] = acc
-        for a in range(m):
-            acc = 0.0
-            for b in range(m):
-                acc += gtv[b] * R_inv[a, b]
-            mu[s, a] = -0.5 * acc
+            mu[s, a] = -0.5 * u[a]
         for i in range(n):
             acc = 0.0
             for a in range(m):
@@ -86,22 +108,11 @@ def bellman(E, F, G, Wc, Wa, Q, R, R_inv, discount, scale, n_table, levels, basi
         if discount != 0.0:
             for j in range(p):
                 omega[s, j] = omega[s, j] - discount * T[s, basis_rows[j]]
-        r = 0.0
-        for i in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += E[s, k] * Q[k, i]
-            r += acc * E[s, i]
-        ru = 0.0
-        for a in range(m):
-            acc = 0.0
-            for b in range(m):
-                acc += mu[s, b] * R[b, a]
-            ru += acc * mu[s, a]
+        r = _quadratic(E, s, Q) + _quadratic(mu, s, R)
         v = 0.0
         for j in range(p):
             v += omega[s, j] * Wc[j]
-        delta[s] = v + (r + ru)
+        delta[s] = v + r
     return delta, omega, grads, grad_va, mu, edot
 
 
@@ -152,16 +163,7 @@ def update(delta, omega, grads, grad_va, G, Wc, Wa, info, R_inv, current, k, bet
     u = np.empty(m)
     v = np.empty(n)
     for s in range(M):
-        for a in range(m):
-            acc = 0.0
-            for i in range(n):
-                acc += G[s, i, a] * grad_va[s, i]
-            gtv[a] = acc
-        for a in range(m):
-            acc = 0.0
-            for b in range(m):
-                acc += R_inv[a, b] * gtv[b]
-            u[a] = acc
+        _r_inv_gt(G, grad_va, R_inv, s, gtv, u)
         for i in range(n):
             acc = 0.0
             for a in range(m):
