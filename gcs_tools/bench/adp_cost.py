@@ -4,9 +4,9 @@
 
 One JSON line per (row, scenario): the smallest ``time.process_time`` of ``REPEATS`` calls of
 ``fly`` (the whole call, with its set-up and the ADP's pre-convergence) at seed 0, the flight's J
-and the learner's iteration counts. A 1 s flight first loads the row's kernels. To measure another tree's code by the same loop, copy
-this file out of the package (its folder holds modules named like the top-level packages) and run
-the copy with ``PYTHONPATH=TREE``.
+and the learner's iteration counts. A 1 s flight first loads the row's kernels. To measure another
+tree's code by the same loop, copy this file out of the package (its folder holds modules named
+like the top-level packages) and run the copy with ``PYTHONPATH=TREE``.
 """
 
 from __future__ import annotations
