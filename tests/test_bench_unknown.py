@@ -153,7 +153,7 @@ def test_one_small_variant_end_to_end(tmp_path):
         0,
         rows=("lqr_fixed_span", "lqr_learned", "csdre_manifold"),
         through="inprocess",
-        minutes_per_span=0.75,
+        minutes_per_span=1.5,  # the envelope plan spreads a span's time over three altitude bands
         iterations=300,
         polish=20,
     )

@@ -55,7 +55,7 @@ import torch
 from torch import nn
 
 from .dataset import row_inputs
-from .model import DYNAMIC_ROWS, G_TERMS, LAYOUT_VERSION, g_regressors, input_matrix
+from .model import DYNAMIC_ROWS, G_RESIDUAL_LIMIT, G_TERMS, LAYOUT_VERSION, g_regressors, input_matrix
 
 N_STATE = 5
 PHI_HIDDEN = (64, 64, 32)
@@ -384,8 +384,22 @@ def train_daiml(
             ]
             a = np.stack([a_from_W(W) for W, _ in fits])
             c = None if Z64 is None else torch.stack([c for _, c in fits]).mean(0)  # one aircraft: their mean
-        if c is not None:
+        if c is not None and bool(torch.all(c.abs() < G_RESIDUAL_LIMIT)):
             g_res = c.numpy().astype(np.float64)
+        elif c is not None:
+            # the data do not identify the control effectiveness (too short, too little excitation): the
+            # model keeps the file's g, refitted without the residual, and the history says so
+            history.append({"g_residual_not_identified": c.numpy().astype(np.float64).tolist()})
+            if config.span_structure == "affine":
+                W0, W1, _ = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge, None)
+                a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
+                largest = float(np.linalg.norm(a, axis=1).max())
+                if config.gamma is not None and largest > config.gamma:
+                    a *= config.gamma / largest
+            else:
+                a = np.stack(
+                    [a_from_W(adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None)[0]) for k in range(n)]
+                )
         phi.to(DTYPE)
     result = DaimlResult(phi, h, None, norm, xi, a, g_res, history, config)
     if config.classifier_iterations > 0:
