@@ -231,11 +231,12 @@ def test_a_model_the_controller_cannot_use_is_refused_and_the_old_one_kept(trims
 def test_timed_mission_item_runs_on_flight_time_across_a_plant_restart(trims):
     """A 15 s NAV_LOITER_TIME with a plant restart after 5 s ends after 15 s of flight, not 20."""
     from pymavlink.dialects.v20 import ardupilotmega as M
+    from vehicle_doubles import trim_step
 
     from autopilot.events import Reached
     from autopilot.mission import MissionStore
     from autopilot.vehicle import AUTO, Vehicle
-    from morph_core.simlink import ActuatorCommand, PlantIdentity, SimState
+    from morph_core.simlink import PlantIdentity
 
     missions = MissionStore(None)
     missions.replace(
@@ -248,22 +249,7 @@ def test_timed_mission_item_runs_on_flight_time_across_a_plant_restart(trims):
     reached = []
 
     def step(run: int, t_s: float):
-        return SimState(
-            round(t_s * 1e6),
-            40.0,
-            0.1257,
-            0.1257,
-            0.0,
-            5000.0,
-            0.0,
-            47.4,
-            8.5,
-            (40.0, 0.0, 0.0),
-            (0.0, 0.0, -9.8),
-            35.0,
-            ActuatorCommand(-0.289, 42.62, 0.2),
-            plant=PlantIdentity(run, True),
-        )
+        return trim_step(round(t_s * 1e6), PlantIdentity(run, True))
 
     v.on_step(step(1, 0.0), time.monotonic())
     assert v.set_mode(AUTO).ok and v.arm().ok
@@ -284,11 +270,12 @@ def test_a_refused_first_mission_target_holds_the_state_instead_of_failing_every
     """A mission whose first target is refused (limits changed after the upload) while no target
     was ever active: the vehicle says so once and holds, it does not fail on every step."""
     from pymavlink.dialects.v20 import ardupilotmega as M
+    from vehicle_doubles import trim_step
 
     from autopilot.events import Text
     from autopilot.mission import MissionStore
     from autopilot.vehicle import AUTO, Vehicle
-    from morph_core.simlink import ActuatorCommand, PlantIdentity, SimState
+    from morph_core.simlink import PlantIdentity
 
     missions = MissionStore(None)
     missions.replace(
@@ -301,22 +288,7 @@ def test_a_refused_first_mission_target_holds_the_state_instead_of_failing_every
     v = Vehicle(trims.airframe, ParamStore(None), missions)
 
     def step(t_s: float):
-        return SimState(
-            round(t_s * 1e6),
-            40.0,
-            0.1257,
-            0.1257,
-            0.0,
-            5000.0,
-            0.0,
-            47.4,
-            8.5,
-            (40.0, 0.0, 0.0),
-            (0.0, 0.0, -9.8),
-            35.0,
-            ActuatorCommand(-0.289, 42.62, 0.2),
-            plant=PlantIdentity(1, True),
-        )
+        return trim_step(round(t_s * 1e6), PlantIdentity(1, True))
 
     v.on_step(step(0.0), time.monotonic())
     assert v.set_mode(AUTO).ok and v.arm(force=True).ok  # a forced arm sets no target before the mission

@@ -370,36 +370,15 @@ def train_daiml(
     with torch.no_grad():  # the final a_k (and c) in float64, from every training sample
         phi64 = phi.to(torch.float64)
         feats = [phi64(X[k].double()) for k in range(n)]
-        Z64 = None if Z is None else [z.double() for z in Z]
-        if config.span_structure == "affine":
-            W0, W1, c = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge, Z64)
-            a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
-            largest = float(np.linalg.norm(a, axis=1).max())
-            if config.gamma is not None and largest > config.gamma:
-                a *= config.gamma / largest  # the cap, with the a_k kept on one line
-        else:
-            fits = [
-                adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None if Z64 is None else Z64[k])
-                for k in range(n)
-            ]
-            a = np.stack([a_from_W(W) for W, _ in fits])
-            c = None if Z64 is None else torch.stack([c for _, c in fits]).mean(0)  # one aircraft: their mean
+        Ys = [Y[k].double() for k in range(n)]
+        a, c = _final_fit(feats, Ys, xi, config, None if Z is None else [z.double() for z in Z])
         if c is not None and bool(torch.all(c.abs() < G_RESIDUAL_LIMIT)):
             g_res = c.numpy().astype(np.float64)
         elif c is not None:
             # the data do not identify the control effectiveness (too short, too little excitation): the
             # model keeps the file's g, refitted without the residual, and the history says so
             history.append({"g_residual_not_identified": c.numpy().astype(np.float64).tolist()})
-            if config.span_structure == "affine":
-                W0, W1, _ = adapt_line(feats, [Y[k].double() for k in range(n)], xi, config.ridge, None)
-                a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
-                largest = float(np.linalg.norm(a, axis=1).max())
-                if config.gamma is not None and largest > config.gamma:
-                    a *= config.gamma / largest
-            else:
-                a = np.stack(
-                    [a_from_W(adapt(feats[k], Y[k].double(), config.ridge, config.gamma, None)[0]) for k in range(n)]
-                )
+            a, _ = _final_fit(feats, Ys, xi, config, None)
         phi.to(DTYPE)
     result = DaimlResult(phi, h, None, norm, xi, a, g_res, history, config)
     if config.classifier_iterations > 0:
@@ -409,6 +388,24 @@ def train_daiml(
     result.seconds = time.monotonic() - t0
     result.phase_seconds = phases
     return result
+
+
+def _final_fit(feats, Ys, xi, config: DaimlConfig, Zs):
+    """(a_k per span, c or None) in float64 from every training sample: the span line (capped with the a_k
+    kept on one line) or one fit per span (c their mean: one aircraft)."""
+    if config.span_structure == "affine":
+        W0, W1, c = adapt_line(feats, Ys, xi, config.ridge, Zs)
+        a = np.stack([a_from_W((W0 + float(x) * W1).numpy()) for x in xi])
+        largest = float(np.linalg.norm(a, axis=1).max())
+        if config.gamma is not None and largest > config.gamma:
+            a *= config.gamma / largest
+        return a, c
+    fits = [
+        adapt(f, y, config.ridge, config.gamma, None if Zs is None else Zs[k])
+        for k, (f, y) in enumerate(zip(feats, Ys))
+    ]
+    a = np.stack([a_from_W(W) for W, _ in fits])
+    return a, None if Zs is None else torch.stack([c for _, c in fits]).mean(0)
 
 
 class _SpectralCap(nn.Module):
