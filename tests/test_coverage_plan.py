@@ -131,3 +131,24 @@ def test_the_flyable_check_refuses_a_target_outside_the_models_data(shipped, des
     near = check(with_coverage(5000.0))
     assert near.passed, near.reason
     assert check(LearnedModel(meta, arrays)).passed
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("leg_s                 = { value = 8.0,", "leg_s                 = { value = nan,"),
+        ("leg_s                 = { value = 8.0,", "leg_s                 = { value = inf,"),
+        ("leg_s                 = { value = 8.0,", "leg_s                 = { value = -8.0,"),
+        ("leg_s                 = { value = 8.0,", 'leg_s                 = { value = "8",'),
+        ('unit = "min"', 'unit = "s"'),
+        ("share                 = { value = 0.5,", "share                 = { value = -0.5,"),
+        ("alt_min_m             = { value = 4800.0,", "alt_min_m             = { value = 5300.0,"),
+    ],
+)
+def test_a_plan_value_that_is_not_finite_out_of_range_or_mistyped_is_a_plan_error(tmp_path, old, new):
+    text = DEFAULT_PLAN.read_text()
+    assert old in text
+    p = tmp_path / "plan.toml"
+    p.write_text(text.replace(old, new, 1))
+    with pytest.raises(PlanError):
+        load_plan(p)
