@@ -177,9 +177,9 @@ class _TrimTable:
         self.airframe, self.xi = airframe, xi
         self._nodes: dict[tuple[int, int], tuple[float, float, float] | None] = {}
         self._cell: tuple[int, int] | None = None
-        self._corners: tuple = ()
+        self._corners: tuple[tuple[float, float, float] | None, ...] = ()
 
-    def _node(self, i: int, j: int):
+    def _node(self, i: int, j: int) -> tuple[float, float, float] | None:
         key = (i, j)
         if key not in self._nodes:
             try:
@@ -199,7 +199,8 @@ class _TrimTable:
         c00, c01, c10, c11 = self._corners
         if c00 is not None and c01 is not None and c10 is not None and c11 is not None:
             w00, w01, w10, w11 = (1 - sv) * (1 - sh), (1 - sv) * sh, sv * (1 - sh), sv * sh
-            return tuple(w00 * a + w01 * b + w10 * c + w11 * d for a, b, c, d in zip(c00, c01, c10, c11))
+            alpha, elev, thr = (w00 * a + w01 * b + w10 * c + w11 * d for a, b, c, d in zip(c00, c01, c10, c11))
+            return alpha, elev, thr
         good = [
             (c, w)
             for c, w in zip(self._corners, ((1 - sv) * (1 - sh), (1 - sv) * sh, sv * (1 - sh), sv * sh))
@@ -210,7 +211,8 @@ class _TrimTable:
         total = sum(w for _, w in good)
         if total <= 0:
             return good[0][0]
-        return tuple(sum(c[k] * w for c, w in good) / total for k in range(3))
+        alpha, elev, thr = (sum(c[k] * w for c, w in good) / total for k in range(3))
+        return alpha, elev, thr
 
 
 class TecsShaper:
@@ -220,7 +222,9 @@ class TecsShaper:
     def __init__(self, param: ParamGetter, airframe: Airframe):
         self.param, self.airframe = param, airframe
         self._tables: dict[float, _TrimTable] = {}
-        self._there: dict[tuple, tuple | None] = {}  # the target's point in a table
+        self._there: dict[
+            tuple[int, float, float], tuple[float, float, float] | None
+        ] = {}  # the target's point in a table
         self.sample: ReferenceSample | None = None  # the last step's demands (None before the first)
         self.restarts = 0
         self._reset()
@@ -264,6 +268,7 @@ class TecsShaper:
         self._t = t_s
         v_t, h_t = trim.airspeed_m_s, trim.alt_m
         sp, al = self._speed, self._alt
+        assert sp is not None and al is not None  # set with self._t above
         g = self.airframe.gravity_m_s2
         e_max = math.nan
         d_alpha = d_elev = d_thr = gamma_r = gamma_rate = 0.0
@@ -287,9 +292,11 @@ class TecsShaper:
             gamma_r = math.asin(max(-1.0, min(1.0, al.v / sp.r)))
             gamma_rate = ((al.v - climb_before) / dt / sp.r) if dt > 0 else 0.0
             # feed-forward: the demanded point's trim minus the target's, and the thrust of the energy rate
-            there = self._there.get((id(table), v_t, h_t), False)
-            if there is False:
-                there = self._there[(id(table), v_t, h_t)] = table.at(v_t, h_t)
+            key = (id(table), v_t, h_t)
+            if key in self._there:
+                there = self._there[key]
+            else:
+                there = self._there[key] = table.at(v_t, h_t)
             if here is not None and there is not None:  # here: before this step's advance (10 ms old)
                 d_alpha, d_elev, d_thr = here[0] - there[0], here[1] - there[1], here[2] - there[2]
             d_thr += m * (sp.v + g * math.sin(gamma_r)) / (per_pct * math.cos(trim.alpha_rad + d_alpha))

@@ -86,7 +86,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -220,7 +220,8 @@ class AdpController(ControllerBase):
         self._be_recent: deque[float] = deque(maxlen=_BE_WINDOW)
         self._pending: np.ndarray | None = None
         self._compiled = kernels.enabled()  # the actor's evaluation on the compiled kernel
-        self._actor_law = None  # (kernel, its buffer) of the current actor
+        # (kernel, its buffer) of the current actor
+        self._actor_law: tuple[Callable[[np.ndarray, np.ndarray], Sequence[float]], np.ndarray] | None = None
 
     # --- model and target -----------------------------------------------------
     def set_model(self, learned) -> None:
@@ -382,13 +383,14 @@ class AdpController(ControllerBase):
         scale = s.pre_points / s.points if pre else 1.0
         beta, ka1 = min(MAX_BETA, g.beta * scale), min(1.0, g.ka1 * scale)
         batch = None
+        assert self.learner is not None  # set_target makes it before any step or check runs
         for _ in range(n_iter):
             # the schedule's fraction: a zero start walks it, an LQR start is at the full radius at once
             f = (self.pre_done / s.pre_iterations if s.init == "zero" else 1.0) if pre else None
             E = exp.batch(e, f)
             F, G = self.dyn.evaluate(E)
             batch = self.learner.bellman(E, F, G, self._discount(f))
-            near = pre and f < NEAR_FRACTION
+            near = f is not None and f < NEAR_FRACTION  # f is None off pre-convergence
             self.learner.update(
                 batch,
                 current=not pre,
@@ -412,9 +414,11 @@ class AdpController(ControllerBase):
 
     def _weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ac = self.learner
+        assert ac is not None  # set_target makes it before any step or check runs
         return ac.Wc.copy(), ac.Wa.copy(), ac.info.copy()
 
     def _set_weights(self, w: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        assert self.learner is not None  # set_target makes it before any step or check runs
         self.learner.Wc, self.learner.Wa, self.learner.info = (a.copy() for a in w)
 
     def _record_be(self, be: float) -> None:
@@ -424,7 +428,8 @@ class AdpController(ControllerBase):
 
     def _weights_bounded(self) -> bool:
         ac = self.learner
-        return max(np.linalg.norm(ac.Wc), np.linalg.norm(ac.Wa)) <= self.settings.w_max
+        assert ac is not None  # set_target makes it before any step or check runs
+        return bool(max(np.linalg.norm(ac.Wc), np.linalg.norm(ac.Wa)) <= self.settings.w_max)
 
     def _safeguard(self, batch, e: np.ndarray) -> None:
         """Check the weights after an update and decide what flies the next command.
@@ -434,6 +439,7 @@ class AdpController(ControllerBase):
         as rejected; the restored actor flies), so learning cannot wander off to a
         non-stabilizing solution; before any actor has passed (a zero start), LQR flies."""
         ac = self.learner
+        assert ac is not None  # set_target makes it before any step or check runs
         bad = None
         if not ac.weights_finite():
             bad = "non_finite_weights"
@@ -465,18 +471,21 @@ class AdpController(ControllerBase):
 
     def _prepare_actor(self) -> None:
         """The actor for the command: e -> -1/2 R^-1 G^T grad V_a(e) as folded tensors."""
+        assert self.learner is not None  # set_target makes it before any step or check runs
         self._actor = self.basis.form(self.learner.Wa).times_gradient(-0.5 * self.learner.R_inv @ self._G_held.T)
         if self._compiled:
             from morph_core.kernels.command import polynomial, polynomial_buffer
 
             first = self._actor_law is None
-            self._actor_law = (polynomial, polynomial_buffer(self.x_e, self.u_e, self._actor.terms))
+            buffer = polynomial_buffer(self.x_e, self.u_e, self._actor.terms)
+            self._actor_law = (polynomial, buffer)
             if first:  # loaded here, not in a flight step
-                kernels.preload(polynomial, self._actor_law[1], self.x_e)
+                kernels.preload(polynomial, buffer, self.x_e)
 
     def _linearization_ok(self) -> bool:
         """The actor's linearization about the trim has every pole left of -margin."""
         ac = self.learner
+        assert ac is not None  # set_target makes it before any step or check runs
         if not (ac.weights_finite() and self._weights_bounded()):
             return False
         G0 = self.dyn.G0
@@ -493,6 +502,7 @@ class AdpController(ControllerBase):
         already decides, and a critic that is a Lyapunov function there only to within its fit
         would turn sensor noise into fallbacks."""
         ac = self.learner
+        assert ac is not None  # set_target makes it before any step or check runs
         if not np.abs(e / self.basis.scale).max() > NEAR_RADIUS:
             return True
         v_dot = float((batch.grads[0] @ batch.edot[0]) @ ac.Wc)

@@ -102,7 +102,7 @@ class PolynomialBasis:
     single gather from that table.
     """
 
-    def __init__(self, scale: Sequence[float], degree: int = 2):
+    def __init__(self, scale: Sequence[float] | np.ndarray, degree: int = 2):
         scale = np.asarray(scale, dtype=float)
         if scale.ndim != 1 or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
             raise BasisError(f"basis scales must be positive and finite, got {scale}")

@@ -35,8 +35,12 @@ CONTROLLER_PARAM_PREFIXES = (
 )
 
 
-def _weights(ctx: ControllerContext, q_names, r_names) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    return tuple(ctx.param(n) for n in q_names), tuple(ctx.param(n) for n in r_names)
+def _weights(
+    ctx: ControllerContext, q_names: tuple[str, str, str, str, str], r_names: tuple[str, str]
+) -> tuple[tuple[float, float, float, float, float], tuple[float, float]]:
+    q_v, q_alpha, q_theta, q_q, q_h = (ctx.param(n) for n in q_names)
+    r_elev, r_thr = (ctx.param(n) for n in r_names)
+    return (q_v, q_alpha, q_theta, q_q, q_h), (r_elev, r_thr)
 
 
 def lqr_fixed_span(ctx: ControllerContext):

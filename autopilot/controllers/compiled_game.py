@@ -66,12 +66,12 @@ class CompiledGame:
         self._Ku = e[o_ku : o_ku + N_U * N].reshape(N_U, N)
         self._Ka = e[o_ku + N_U * N : o_ku + (N_U + m_a) * N].reshape(m_a, N)
         self._finite = e[o_ku + (N_U + m_a) * N :]
-        self._in_buffer = None  # the (P_u, P_a) objects the buffer's P holds now
+        self._in_buffer: tuple[np.ndarray, np.ndarray] | None = None  # the (P_u, P_a) objects the buffer's P holds now
         self._template: GameProblem | None = None
         self._Q, self._R, self._Ra = Q, R, Ra
         k, b = self.kernel, self.nb
         x0 = np.ones(N)
-        self._loading = Preload(
+        self._loading: Preload | None = Preload(
             (_kg.step, (k.net, k.lay, x0, k.work, b.fb, b.ib, 1, 1, True, 1e-5, False, 1e-2, 4)),
             (_kg.cold, (b.fb, b.ib, m_a, 1, 1, 1e-5, False, 1e-2, 4)),
             (_kg.resume, (b.fb, b.ib, m_a)),

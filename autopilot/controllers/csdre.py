@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -195,7 +195,8 @@ class CsdreController(ControllerBase):
             from .compiled_game import CompiledGame
 
             self._compiled = CompiledGame(sdc, self.Q, self.R, self.Ra)
-        self._law = None
+        # (kernel, its buffer) of the compiled command at the current trim
+        self._law: tuple[Callable[..., tuple[float, float, float]], np.ndarray] | None = None
         self.solver.last = None
         self._last_good = None
         self._held = self._pending = None
@@ -244,10 +245,12 @@ class CsdreController(ControllerBase):
             from morph_core.kernels.command import game, game_buffer
 
             tr = sdc.trim
+            assert tr is not None  # set_trim_point above
             bias = tr.xi_e - sdc._xi_anchor if sdc.bias_removal else 0.0
-            self._law = (game, game_buffer(self.x_e, self.u_e, lin.trim.xi, sdc.manifold.line_coef, bias, tr.c_ref))
+            buffer = game_buffer(self.x_e, self.u_e, lin.trim.xi, sdc.manifold.line_coef, bias, tr.c_ref)
+            self._law = (game, buffer)
             K = np.ascontiguousarray(self.K_lqr)
-            Preload((game, (self._law[1], K, K[:1], True, self.x_e))).wait()  # loaded here, not in a flight step
+            Preload((game, (buffer, K, K[:1], True, self.x_e))).wait()  # loaded here, not in a flight step
         self._last_good = None  # gains of another trim are no fallback here
         self._held = self._pending = None
         self.retrims += 1
@@ -296,7 +299,7 @@ class CsdreController(ControllerBase):
         pt = self.sdc.at(x_n)
         if self.pinned is not None:
             if self._template_pinned is None:
-                self._template_pinned = GameProblem(pt.A, pt.Bu, np.zeros((5, 1)), self.Q, self.Q, self.R, [1.0])
+                self._template_pinned = GameProblem(pt.A, pt.Bu, np.zeros((5, 1)), self.Q, self.Q, self.R, np.ones(1))
             problem = self._template_pinned.with_dynamics(pt.A, pt.Bu, np.zeros((5, 1)))
             return self.solver.solve(
                 problem, self.budget_s if self.realtime else None, self.eps, max_iter=self.max_iter
@@ -307,7 +310,7 @@ class CsdreController(ControllerBase):
         if self._template is None:
             Qz = np.diag([*self.weights.q, self.weights.r_span])
             Rau = np.diag([0.0, self.own_throttle]) if self.own_throttle > 0 else None
-            self._template = GameProblem(Az, Buz, Baz, Qz, Qz, self.R, [self.r_v], Rau=Rau)
+            self._template = GameProblem(Az, Buz, Baz, Qz, Qz, self.R, np.array([self.r_v]), Rau=Rau)
         problem = self._template.with_dynamics(Az, Buz, Baz)
         return self.solver.solve(problem, self.budget_s if self.realtime else None, self.eps, max_iter=self.max_iter)
 
@@ -320,6 +323,7 @@ class CsdreController(ControllerBase):
             Ku, Ka, _ = self.gains(x_n)
             self._held, self._pending = (Ku, Ka), None
         dx = x_n - self.x_e
+        assert self.trim is not None  # set_target runs before the first command
         if self.pinned is not None or Ka is None or Ku.shape[1] == 5:  # pinned, or LQR's fallback: span held
             u = self.u_e - Ku[:, :5] @ dx
             span, v = self.span.position, 0.0
@@ -354,12 +358,14 @@ class CsdreController(ControllerBase):
             Ku, Ka, _ = self.gains(x_n)
             self._held, self._pending = (Ku, Ka), None
         if compiled:  # the same numbers to rounding
+            assert self._law is not None  # compiled says so
             fn, cb = self._law
             u0, u1, span = fn(cb, Ku, Ka if Ka is not None else Ku, Ka is not None, x_n)
             if math.isfinite(u0) and math.isfinite(u1) and math.isfinite(span):
                 return actuator_command(u0, u1, span)
             dx = x_n - self.x_e  # not finite: the code below counts the fallback and flies LQR
         u = self.u_e - Ku @ dx
+        assert self.trim is not None  # set_target runs before the first command
         span = self.trim.xi
         if Ka is not None:
             try:

@@ -100,6 +100,7 @@ class LqrFixedSpan(ControllerBase):
         return lin.trim
 
     def command(self, x: Sequence[float]) -> ActuatorCommand:
+        assert self.trim is not None  # set_target runs before the first command
         if self._law is not None:
             u0, u1, _ = self._law(x)
             return actuator_command(u0, u1, self.trim.xi)
@@ -188,6 +189,7 @@ class LqrSpanInput(ControllerBase):
         """The law's constant part this step: u_e, and the span state's share of the feedback."""
         if self.pinned is not None:
             return self.u_e
+        assert self.trim is not None  # set_target runs before the first command
         return np.append(self.u_e, 0.0) - self.K[:, 5] * (self.span.position - self.trim.xi)
 
     def command(self, x: Sequence[float]) -> ActuatorCommand:
@@ -215,6 +217,7 @@ class LqrSpanInput(ControllerBase):
     def _reduced(self, i: int, held: float, x) -> tuple[float, float, float]:
         """Input ``i`` on its limit ``held``; the other two from the gains designed without it."""
         self.reduced_steps[("elevator", "throttle")[i]] += 1
+        assert self.trim is not None  # set_target runs before the first command
         z = np.append(np.asarray(x, dtype=float) - self.x_e, self.span.position - self.trim.xi)
         other = -self.reduced[i] @ z
         free = 1 - i

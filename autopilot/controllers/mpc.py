@@ -162,6 +162,7 @@ class MpcController(ControllerBase):
         self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self.model_swaps += 1
         if lin is not None:
+            assert self.target is not None  # lin is only found for a target
             self._retarget(self.target, lin)
 
     def _linearization(self, trims: TrimSource, target: FlightTarget):
@@ -195,7 +196,9 @@ class MpcController(ControllerBase):
     def _reset_plan(self) -> None:
         self._plan: QpSolution | None = None  # the last good plan (deviations about the present trim)
         self._plan_age = 0  # control periods since it was solved
-        self._prepared = None  # the next instant's warm start, its model in the QP
+        self._prepared: tuple[np.ndarray, np.ndarray] | None = (
+            None  # the next instant's warm start, its model in the QP
+        )
         self._tick = 0  # the next command() solves
 
     # --- control step -----------------------------------------------------------
@@ -249,7 +252,7 @@ class MpcController(ControllerBase):
         dx0 = x - self.x_e
         du_prev = None if u_prev is None else u_prev - self.u_e
         soft = (s.airspeed_min_m_s - FLOOR_MARGIN_M_S - self.x_e[0], s.alpha_max_rad - self.x_e[1])
-        sol = None
+        sol: QpSolution | None = None
         try:
             if self._plan is not None:
                 warm = self._prepared if self._prepared is not None else self._prepare()
@@ -262,6 +265,7 @@ class MpcController(ControllerBase):
                 self.qp.set_model(*self._model_along(X[:N], U))
             for i in range(passes):
                 if i:  # again along the plan just found
+                    assert sol is not None  # the pass before solved
                     self.qp.set_model(*self._model_along(np.vstack([dx0, sol.X[1:N]]), sol.U))
                     warm = (sol.z, sol.y)
                 sol = self.qp.solve(
@@ -297,6 +301,7 @@ class MpcController(ControllerBase):
         stage is now; stages past its end repeat the last), the model linearized along that and written into
         the QP; returns the warm start. Needs no measurement, so :meth:`refresh` runs it a step early."""
         N, plan, k = self.settings.horizon, self._plan, self._plan_age + 1
+        assert plan is not None  # both callers check for a last good plan
         Xn = plan.X[np.minimum(np.arange(k, k + N), N)]
         Un = plan.U[np.minimum(np.arange(k, k + N), N - 1)]
         self.qp.set_model(*self._model_along(Xn, Un))

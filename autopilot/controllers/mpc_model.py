@@ -74,7 +74,7 @@ class LearnedDynamics:
             self._kernel = self._kernel_args()
             from .mpc_kernel import horizon
 
-            self._loading = kernels.Preload(
+            self._loading: kernels.Preload | None = kernels.Preload(
                 (
                     horizon,
                     self._kernel_call(

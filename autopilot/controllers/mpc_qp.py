@@ -185,7 +185,7 @@ class HorizonQp:
         self.l = np.full(self.m, -INFINITY)
         self.u = np.full(self.m, INFINITY)
         self.l[self.r_s :] = 0.0
-        self._budget = (None, None)
+        self._budget: tuple[int, float] | tuple[None, None] = (None, None)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self.P,

@@ -1023,7 +1023,7 @@ class OnlineNash:
         begin, the solver, then :meth:`finish` (or :meth:`failed`); a caller that runs its own
         (compiled) solver does the same three."""
         held = self.last is not None and self.last.Pu.shape == (n, n)
-        start = (self.last.Pu, self.last.Pa) if held else None
+        start = (self.last.Pu, self.last.Pa) if held and self.last is not None else None
         if start is None and self.seed is not None and self.seed[0].shape == (n, n):
             start = self.seed
         # A cold start's two CAREs alone take ~1 ms: cut off by a warm step's budget, it would

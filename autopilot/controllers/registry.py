@@ -241,6 +241,7 @@ def _load_file(path: Path, spec: str):
     if loaded is not None and getattr(loaded, "__file__", None) == str(path):
         return loaded  # resolved before (a launcher checks a spec, then passes it on)
     loader_spec = importlib.util.spec_from_file_location(name, path)
+    assert loader_spec is not None and loader_spec.loader is not None  # a .py file that exists
     module = importlib.util.module_from_spec(loader_spec)
     sys.modules[name] = module  # dataclasses and pickling look their module up by name
     try:

@@ -87,7 +87,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 
@@ -107,6 +107,9 @@ DEFAULT_NODES = 4
 DEFAULT_VARIANCE = 0.99
 DEFAULT_MAX_RANK = 3
 RANK_ONE_MIN_NORM = 1e-6  # normalized ||x|| below which the rank-one term is skipped
+
+# A state or input vector as callers pass it: a list, a tuple or an array (each is read into an array).
+Vector: TypeAlias = Sequence[float] | np.ndarray
 
 
 class SdcError(ModelUnusableError):
@@ -197,11 +200,11 @@ class SdcProvider(Protocol):
 
     m_a: int
 
-    def set_trim(self, x_e: Sequence[float], u_e: Sequence[float], xi_e: float) -> SdcTrim: ...
+    def set_trim(self, x_e: Vector, u_e: Vector, xi_e: float) -> SdcTrim: ...
 
-    def at(self, x_n: Sequence[float]) -> SdcPoint: ...
+    def at(self, x_n: Vector) -> SdcPoint: ...
 
-    def span_command(self, x_n: Sequence[float], delta: Sequence[float]) -> float: ...
+    def span_command(self, x_n: Vector, delta: Vector) -> float: ...
 
 
 def _xi_of(kind, c_k, xi_k, line_coef, c) -> float:
@@ -464,7 +467,7 @@ class SdcModel:
             )
         return self.model.a_at(xi)
 
-    def set_trim(self, x_e: Sequence[float], u_e: Sequence[float], xi_e: float) -> SdcTrim:
+    def set_trim(self, x_e: Vector, u_e: Vector, xi_e: float) -> SdcTrim:
         """Anchor the factorization at the airframe trim; computes a_e (see module docstring)."""
         x_e = _vector(x_e, N_STATE, "trim state x_e")
         u_e = _vector(u_e, N_INPUT, "trim inputs u_e")
@@ -528,7 +531,7 @@ class SdcModel:
 
     # ------------------------------------------------------------ per step
 
-    def at(self, x_n: Sequence[float]) -> SdcPoint:
+    def at(self, x_n: Vector) -> SdcPoint:
         """A(x), B_u(x), B_a(x) and F(x) at the estimated state x_n (SI).
 
         Uses work buffers of this object: not for concurrent calls from several threads.
@@ -596,7 +599,7 @@ class SdcModel:
         self._last_xn, self._last_p = xn, p
         return SdcPoint(x, A, Bu, Ba, F)
 
-    def checked_state(self, x_n: Sequence[float]) -> np.ndarray:
+    def checked_state(self, x_n: Vector) -> np.ndarray:
         """x_n as a new float array, or SdcError: 5 finite numbers, V > 0, inside the atmosphere fit."""
         try:
             xn = np.array(x_n, dtype=float)
@@ -622,7 +625,7 @@ class SdcModel:
         sin_w, vcos_w = float(self._w @ np.sin(gam)), float(self._w @ (V * np.cos(gam)))
         A[4] = (sin_w, -vcos_w, vcos_w, 0.0, 0.0)
 
-    def span_command(self, x_n: Sequence[float], delta: Sequence[float]) -> float:
+    def span_command(self, x_n: Vector, delta: Vector) -> float:
         """Span in [0, 1] for the morphing player's output ``delta`` (length m_a) at x_n.
 
         Manifold mode reads the span from delta alone (x_n is not used).
@@ -648,6 +651,7 @@ class SdcModel:
     def _projected_span(self, xn: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
         """The projection estimate for a_e + delta at x_n (features p), with bias removal if set."""
         tr = self.trim
+        assert tr is not None  # span_command, the only caller, checked it
         if self.model.span_map != "affine":  # piecewise map: the model's general estimator
             est = lambda a: self.model.span_estimate(xn, self.model.f(xn, a))
             xi = est(tr.a_e + delta)
@@ -661,7 +665,7 @@ class SdcModel:
         f = (self._pair[1] + delta.reshape(self._n_r, self._p)) @ p - self._a0_rows @ p
         return float(f @ d) / dd
 
-    def a_of(self, delta: Sequence[float]) -> np.ndarray:
+    def a_of(self, delta: Vector) -> np.ndarray:
         """The full a the morphing player asks for: a_e + delta (paper) or a_e + D delta (manifold)."""
         tr = self._require_trim()
         delta = _vector(delta, self.m_a, "morphing output delta")

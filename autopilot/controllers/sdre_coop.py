@@ -90,6 +90,7 @@ def solve_joint(
     cold = P is None
     if cold:
         P = _cold_start(problem)
+    assert P is not None  # the warm start's or the cold one
     iterations, status = 0, None
     while status is None:
         P_new = lyapunov_sym(problem.A - S @ P, Q + P @ S @ P)
