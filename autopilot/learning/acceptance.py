@@ -245,6 +245,7 @@ def check_validation(
         return Check()  # an older current bundle without one: nothing to score on
     if own is None:
         return Check("carries no validation set, and the current model has one (it must be copied forward)")
+    assert current is not None  # reference is the current model's set
     check = compare_errors(
         candidate,
         current,

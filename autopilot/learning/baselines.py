@@ -36,7 +36,7 @@ def train_regressor(datasets: list[dict], x_mean: np.ndarray, x_std: np.ndarray,
     X = [inputs(d["x"], d["xi"]) for d in datasets]
     Y = [torch.tensor(d["y"] / y_scale, dtype=DTYPE) for d in datasets]
     for _ in range(config.iterations):
-        loss = 0.0
+        loss = torch.zeros((), dtype=DTYPE)  # the spans' mean squared errors summed
         for k in range(len(X)):
             idx = torch.as_tensor(rng.choice(len(X[k]), min(config.B, len(X[k])), replace=False))
             loss = loss + ((net(X[k][idx]) - Y[k][idx]) ** 2).mean()

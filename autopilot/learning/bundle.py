@@ -33,7 +33,7 @@ from morph_core.errors import MorphError
 MAGIC = b"MORPHB1\n"
 FORMAT_VERSION = 1
 MAX_HEADER_BYTES = 1 << 20
-_DTYPES = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "int64": np.dtype("<i8")}
+_DTYPES: dict[str, np.dtype] = {"float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "int64": np.dtype("<i8")}
 
 
 MAX_REVISION = (1 << 63) - 1

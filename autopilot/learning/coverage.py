@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypeGuard
 
 import numpy as np
 
@@ -96,7 +97,7 @@ class Coverage:
         return cls(
             np.asarray(cells, dtype=float),
             np.asarray(counts, dtype=float),
-            tuple(float(v) for v in cell),
+            (float(cell[0]), float(cell[1]), float(cell[2]), float(cell[3])),
             float(reach),
             int(min_samples),
         )
@@ -170,5 +171,5 @@ def _index(pts: np.ndarray, cell) -> np.ndarray:
     return np.floor(pts[ok] / size + 0.5 - OFFSET).astype(np.int64)
 
 
-def _positive(v) -> bool:
+def _positive(v: object) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0

@@ -210,7 +210,11 @@ def adapt_line(feats, Ys, xi, ridge: float, Zs=None) -> tuple[torch.Tensor, torc
     # the ridge as in :func:`adapt` (on a sum of squares), so it weighs the same per sample
     ridge_n = ridge / (sum(len(f) for f in feats) / len(feats))
     G = ridge_n * torch.eye(2 * p, dtype=feats[0].dtype)
-    PY, PZ, ZZ, ZY = 0.0, 0.0, 0.0, 0.0
+    # the normal equations' blocks, summed over the spans (tensors from the first span on)
+    PY: torch.Tensor | float = 0.0
+    PZ: torch.Tensor | float = 0.0
+    ZZ: torch.Tensor | float = 0.0
+    ZY: torch.Tensor | float = 0.0
     for k, (f, y, x) in enumerate(zip(feats, Ys, xi)):
         z = torch.cat([f, float(x) * f], dim=1)
         G = G + z.T @ z / len(z)
@@ -325,7 +329,9 @@ def train_daiml(
         for opt, lr in ((opt_phi, config.lr_phi), (opt_h, config.lr_h)):
             for group in opt.param_groups:
                 group["lr"] = lr * schedule(it)
-        feats, labels, mse = [], [], 0.0
+        feats: list[torch.Tensor] = []
+        labels: list[torch.Tensor] = []
+        mse = torch.zeros((), dtype=DTYPE)  # the spans' mean squared errors summed (0-d, as each mean)
         for k in range(n):
             # a small span gets smaller batches (half each), never overlapping ones
             nk = len(X[k])
@@ -334,7 +340,7 @@ def train_daiml(
             ia, ib = idx[:ka], idx[ka:]
             W, c = adapt(phi(X[k][ia]), Y[k][ia], config.ridge, config.gamma, None if Z is None else Z[k][ia])
             fb = phi(X[k][ib])
-            pred = fb @ W if c is None else fb @ W + Z[k][ib] @ c
+            pred = fb @ W if c is None or Z is None else fb @ W + Z[k][ib] @ c  # c is None without Z
             mse = mse + ((pred - Y[k][ib]) ** 2).mean()
             feats.append(fb)
             labels.append(torch.full((len(ib),), k, dtype=torch.long))
@@ -405,7 +411,7 @@ def _final_fit(feats, Ys, xi, config: DaimlConfig, Zs):
         for k, (f, y) in enumerate(zip(feats, Ys))
     ]
     a = np.stack([a_from_W(W) for W, _ in fits])
-    return a, None if Zs is None else torch.stack([c for _, c in fits]).mean(0)
+    return a, None if Zs is None else torch.stack([c for _, c in fits if c is not None]).mean(0)
 
 
 class _SpectralCap(nn.Module):

@@ -119,7 +119,7 @@ def samples_from_flight(
     span = np.asarray(cols["span"], dtype=float)
     SF = np.column_stack([np.asarray(cols[c], dtype=float) for c in SPECIFIC_FORCE_COLUMNS]) if with_sf else None
     keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force", "u_sf") if with_sf else ())
-    out = {k: [] for k in keys}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     half = SG_WINDOW // 2
     for seg in _segments(t, dt):
         n = seg.stop - seg.start
@@ -144,6 +144,7 @@ def samples_from_flight(
         xdot_k = xdot[keep]
         y = xdot_k - np.einsum("mij,mj->mi", G, uk)
         if with_sf:
+            assert SF is not None  # read above with_sf
             sf = SF[seg][keep]
             ak = a[keep]  # the positions the accelerometer reading was taken with
             xdot_k[:, :2] = derivative_from_specific_force(airframe, xk, sf)

@@ -118,6 +118,7 @@ def adapt(
     H[:n_a, :n_a] = np.kron(np.eye(n_r), p.T @ p)
     b[:n_a] = (p.T @ Y).T.reshape(-1)
     if T:
+        assert Z is not None  # T > 0 only with Z
         for j in range(n_r):
             cross = p.T @ Z[:, j, :]  # (p, T)
             H[j * k : (j + 1) * k, n_a : n_a + T] += cross
@@ -188,6 +189,7 @@ def adapt_span_map(
         H[sl, sl] = G + weight * np.eye(K * k)
         b[sl] = D.T @ Y[:, j] + weight * th[j]
         if T:
+            assert Z is not None  # T > 0 only with Z
             cross = D.T @ Z[:, j, :]
             H[sl, -T:] += cross
             H[-T:, sl] += cross.T
@@ -278,7 +280,8 @@ def score_span(
     fit = adapt(model, early["x"], early["y"], U_e, airframe, weight=weight)
     out["nrmse"] = nrmse(fit.predict(model, late["x"], U_l, airframe), late["y"])
     out["g_residual"] = [float(v) for v in fit.c]
-    out["by_samples"] = []
+    by_samples: list[dict[str, object]] = []
+    out["by_samples"] = by_samples
     for n in counts:
         if n > len(early["t"]):
             break
@@ -286,7 +289,7 @@ def score_span(
         fit_n = adapt(
             model, early["x"][idx], early["y"][idx], None if U_e is None else U_e[idx], airframe, weight=weight
         )
-        out["by_samples"].append(
+        by_samples.append(
             {"adapt_samples": n, "nrmse": nrmse(fit_n.predict(model, late["x"], U_l, airframe), late["y"])}
         )
     ref = reference_predictor(model)

@@ -83,6 +83,7 @@ class SpanBuffers:
             self._load()
 
     def _path(self, k: int) -> Path:
+        assert self.directory is not None  # callers write files only with a directory
         return self.directory / f"flight_{span_key(float(self.bins[k]))}.csv"
 
     def _load(self) -> None:

@@ -437,8 +437,10 @@ class LearnerNode:
                 return
             request = {}
         iterations = request.get("iterations")
-        ok = isinstance(iterations, (int, float)) and not isinstance(iterations, bool) and 0 < iterations < 1e7
-        self._start_retrain(int(iterations) if ok else None)
+        if isinstance(iterations, (int, float)) and not isinstance(iterations, bool) and 0 < iterations < 1e7:
+            self._start_retrain(int(iterations))
+        else:
+            self._start_retrain(None)
 
     def _bad_batch(self, v: VehicleLearning, exc: Exception) -> None:
         self.bad_batches += 1
@@ -618,14 +620,15 @@ def _parser() -> argparse.ArgumentParser:
 def _endpoints(args) -> tuple[tuple[str, ...] | None, tuple[str, ...] | None]:
     """(listen, connect): the flags; without them a free loopback port and the running SITL's endpoints (its
     run file) or DEFAULT_CONNECT; with ``--zenoh-config``, None for what the config file says."""
+    connect: tuple[str, ...]
     if args.zenoh_config is not None or args.zenoh_connect:
         connect = (DEFAULT_CONNECT,)
     elif args.fleet:
         found = runfile.fleet_router()
         connect = (found,) if found else (DEFAULT_CONNECT,)
     else:
-        found = runfile.zenoh_endpoints(args.sysid[0] if args.sysid else None)
-        connect = tuple(found) if found else (DEFAULT_CONNECT,)
+        endpoints = runfile.zenoh_endpoints(args.sysid[0] if args.sysid else None)
+        connect = tuple(endpoints) if endpoints else (DEFAULT_CONNECT,)
     return session_endpoints(args, ("tcp/127.0.0.1:0",), connect)
 
 

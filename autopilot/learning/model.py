@@ -289,7 +289,7 @@ class LearnedModel:
         self.a0, self.a1 = coef[0], coef[1]
         #: how far the a_k lie off that line, relative to the spread they have along it
         self.line_residual = float(
-            np.linalg.norm(self._as - X @ coef) / max(np.linalg.norm(self._as - self._as.mean(0)), 1e-300)
+            np.linalg.norm(self._as - X @ coef) / max(float(np.linalg.norm(self._as - self._as.mean(0))), 1e-300)
         )
         self._rows = np.array(self.learned_rows)
 
