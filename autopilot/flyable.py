@@ -84,7 +84,7 @@ class ControllerCheck:
         try:
             with np.errstate(over="raise", invalid="raise", divide="raise", under="ignore"):
                 trim = ctrl.set_target(target)
-                x = np.array(trim.state, dtype=float)
+                x = trim.state  # a tuple, as the estimator's state in flight
                 why = ctrl.solve_check(x)
                 cmd = ctrl.command(x)
         except (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:

@@ -19,11 +19,13 @@ import logging
 import select
 import time
 from collections import deque
+from typing import Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.gcs_wire import statustext_chunks
+from morph_core.simlink import SimState
 
 from .events import Reached
 from .faults import FaultLog
@@ -45,6 +47,12 @@ GCS_DATAGRAMS_PER_READ = 8  # datagrams taken from one GCS socket per turn ...
 GCS_FRAMES_PER_READ = 32  # ... or fewer, once this many frames are parsed (a frame costs ~20 us)
 GCS_INBOX_CAP = 128  # parsed GCS messages waiting per link; beyond, dropped and counted
 _LATENCY_RING = 1 << 17
+
+
+class GcsService(Protocol):
+    """A service of GCS messages: ``handle`` answers True when the message was its own."""
+
+    def handle(self, link: Link, msg) -> bool: ...
 
 
 class Outbox:
@@ -102,7 +110,7 @@ class AutopilotLoop:
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
         self.commands = CommandService(vehicle, self.out, self.schedules, self.telemetry, system_id)
         self.signing = signing
-        services = [self.commands, self.params, self.missions]
+        services: list[GcsService] = [self.commands, self.params, self.missions]
         if signing is not None:
             signing.on_refused = lambda kind, text: self.faults.count(f"signing: {kind}", text)
             services.insert(0, SigningService(signing, self.out))
@@ -114,7 +122,7 @@ class AutopilotLoop:
         self.gaps = 0
         self._last_command_perf: float | None = None
         self.steps = 0
-        self._last_step = None
+        self._last_step: SimState | None = None
         self._awaiting_step = False
         self._stop = False
         self._next_heartbeat = 0.0

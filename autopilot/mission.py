@@ -199,7 +199,9 @@ class MissionRunner:
         self.announced = False  # "mission complete" told once
 
     def item_altitude_m(self, item: MissionItem) -> float:
-        return item_altitude_m(item, self.home.alt_m)
+        alt_m = item_altitude_m(item, self.home.alt_m)
+        assert alt_m is not None  # None only without a home altitude
+        return alt_m
 
     def update(self, t_s: float, alt_m: float, lat_deg: float, lon_deg: float) -> list[int]:
         """Advance through the items; returns the seqs reached in this call."""
@@ -232,6 +234,7 @@ class MissionRunner:
     def _done(self, item: MissionItem, t_s: float, alt_m: float, lat_deg: float, lon_deg: float) -> bool:
         if item.command == NAV_LOITER_TIME:
             hold = item.param1 if math.isfinite(item.param1) else 0.0
+            assert self._entered_s is not None  # update() enters the item before asking
             return t_s - self._entered_s >= hold
         if item.command != NAV_WAYPOINT:
             return True

@@ -210,7 +210,7 @@ class ModelValidator:
         if not static.passed:
             return Verdict(False, static.reason, digest, metrics=metrics)
         metrics["samples"] = n
-        if current is None or n < self.min_samples:
+        if current is None or samples is None or n < self.min_samples:  # no flight to compare on
             if armed:
                 return Verdict(
                     False,
@@ -265,8 +265,8 @@ class ModelLink:
         self.floor = max(revision_floor, read_bundle(blob).revision)
         self.floor_path = persist_path.with_name(FLOOR_FILE) if persist_path is not None else None
         self.writer = writer  # BackgroundWriter for the accepted bundle (None: write in place)
-        self.notices = NoticeThrottle(lambda severity, text: self.notify(severity, text))
         self.notify = notify
+        self.notices = NoticeThrottle(lambda severity, text: self.notify(severity, text))
         self._announcing: object | None = None  # the acceptance waiting for its bundle to reach the disk
         self.batch_steps = batch_steps
         self.describe = describe  # () -> metadata of each flight batch, asked once per batch
@@ -378,6 +378,7 @@ class ModelLink:
         if self.persist_path is None:
             return
         floor = json.dumps({"revision_floor": self.floor}).encode()
+        assert self.floor_path is not None  # beside persist_path
         if self.writer is not None:
             self.writer.submit(self.persist_path, self.blob)
             self.writer.submit(self.floor_path, floor)
@@ -398,6 +399,7 @@ class ModelLink:
             return None
         self.accepted += 1
         self._previous = (self.model, self.blob)
+        assert verdict.model is not None  # an accepted verdict carries its model
         self.model, self.blob = verdict.model, verdict.blob
         self.floor = max(self.floor, verdict.revision)
         self._persist()

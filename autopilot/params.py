@@ -440,6 +440,7 @@ class ParamStore:
         return len(self.specs)
 
     def _load(self) -> None:
+        assert self.path is not None  # loaded only from a file
         try:
             stored = json.loads(self.path.read_text())
         except (OSError, ValueError) as exc:

@@ -109,7 +109,7 @@ class Excitation:
     def __init__(self, param: ParamGetter):
         self.param = param
         self._slot: int | None = None
-        self._offsets = (0.0, 0.0)
+        self._offsets: tuple[float, float] | np.ndarray = (0.0, 0.0)
 
     def shape(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
         p = self.param

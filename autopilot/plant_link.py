@@ -106,6 +106,7 @@ class PlantLink:
 
     def _accept(self, step: SimState) -> bool:
         ident = step.plant
+        assert ident is not None  # StepAssembler completes a step only with the plant's identity
         if ident.run_id != self.run_id:
             if self.run_id is not None:
                 self.restarts += 1

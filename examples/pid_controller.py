@@ -53,6 +53,7 @@ class CascadedPd(ControllerBase):
 
     def command(self, x: Sequence[float]) -> ActuatorCommand:
         t = self.trim
+        assert t is not None  # the vehicle sets a target before the first command
         dh = x[H] - t.alt_m
         theta_sp = t.theta_rad + max(-THETA_SP_MAX_RAD, min(THETA_SP_MAX_RAD, -K_H * dh))
         self.steps += 1

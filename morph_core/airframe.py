@@ -114,7 +114,7 @@ _POSITIVE = {
 
 def airframe_from_dict(doc: dict) -> Airframe:
     """Build an :class:`Airframe` from a parsed TOML document, checking every unit."""
-    values: dict[str, object] = {"name": str(doc.get("name", "unnamed airframe"))}
+    values: dict[str, float] = {}
     for section, key, unit in _SCALARS:
         value = quantity(doc, section, key, unit, AirframeError)
         if key in _POSITIVE and value <= 0.0:
@@ -134,8 +134,7 @@ def airframe_from_dict(doc: dict) -> Airframe:
     unknown = set(doc.get("aero", {})) - set(AERO_COEFFICIENTS)
     if unknown:
         raise AirframeError(f"[aero] unknown coefficients: {sorted(unknown)}")
-    values["aero"] = aero
-    return Airframe(**values)
+    return Airframe(name=str(doc.get("name", "unnamed airframe")), aero=aero, **values)
 
 
 def load_airframe(path: str | Path) -> Airframe:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -84,8 +85,9 @@ class BackgroundWriter:
         self._serial = 0  # one number per submit, increasing
         self._latest: dict[Path, int] = {}  # path -> serial of its newest submit
         self._finished: dict[Path, tuple[int, str | None]] = {}  # path -> (serial, error) of its last write
-        self._waiting: list[tuple[Path, int, object]] = []  # (path, serial, callback), oldest first
-        self._due: list[tuple[object, str | None]] = []  # callbacks ready for deliver()
+        # (path, serial, callback), oldest first
+        self._waiting: list[tuple[Path, int, Callable[[str | None], object]]] = []
+        self._due: list[tuple[Callable[[str | None], object], str | None]] = []  # callbacks ready for deliver()
         self.on_error = on_error
         self.errors: list[str] = []
         self.writes = 0
@@ -102,7 +104,7 @@ class BackgroundWriter:
             self._latest[path] = self._serial
             self._cond.notify_all()
 
-    def when_written(self, path: str | Path, callback) -> None:
+    def when_written(self, path: str | Path, callback: Callable[[str | None], object]) -> None:
         """``callback(error)`` at the next :meth:`deliver` once what was submitted for ``path`` so far is
         written (``error`` None) or failed (``error`` the reason); at once due if nothing is pending."""
         path = Path(path)

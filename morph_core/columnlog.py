@@ -47,7 +47,7 @@ class ColumnLog:
             return
         data = np.array(self._rows, dtype=float).reshape(-1, len(self.columns))
         buf = io.BytesIO()
-        np.savez(buf, **{c: data[:, i] for i, c in enumerate(self.columns)})
+        np.savez(buf, allow_pickle=False, **{c: data[:, i] for i, c in enumerate(self.columns)})  # float columns
         write_atomic(self.path, buf.getvalue())
         self._rows = None
 

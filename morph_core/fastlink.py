@@ -29,12 +29,16 @@ from __future__ import annotations
 
 import struct
 from collections import namedtuple
+from collections.abc import Callable
 from operator import itemgetter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+_crc16: Callable[[bytes, int | None], int] | None
 try:
-    from fastcrc.crc16 import mcrf4xx as _crc16
+    from fastcrc.crc16 import mcrf4xx
+
+    _crc16 = mcrf4xx
 except Exception:  # pragma: no cover - fastcrc is a dependency; without it pymavlink does the work
     _crc16 = None
 
@@ -139,6 +143,7 @@ def frame(name: str, system_id: int, component_id: int, payload_values: tuple, s
         n -= 1
     head = bytes((MAGIC_V2, n, 0, 0, seq, system_id, component_id)) + s.header_tail
     body = head + payload[:n]
+    assert _crc16 is not None  # callers check available() first
     crc = _crc16(s.extra_byte, _crc16(body[1:], 0xFFFF))
     return body + _CRC.pack(crc)
 
@@ -158,9 +163,10 @@ def pack(name: str, system_id: int, component_id: int, fields: tuple, seq: int =
 
 def parse(data: bytes, max_frames: int) -> list | None:
     """The messages of a datagram of clean sim-link frames, or None (then pymavlink must judge it)."""
-    out = []
+    out: list[tuple] = []
     at, end = 0, len(data)
     crc16, by_id, new = _crc16, _BY_ID, tuple.__new__
+    assert crc16 is not None  # callers check available() first
     while at < end:
         if end - at < HEADER_LEN + CRC_LEN or data[at] != MAGIC_V2 or data[at + 2] != 0:
             return None  # MAVLink 1, signed (or unknown incompat flags), garbage, truncated

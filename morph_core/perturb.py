@@ -111,7 +111,7 @@ def perturb(
         factors = {k: (float(c), float(x)) for k, (c, x) in zip(AERO_COEFFICIENTS, draws)}
         mass_factor = float(rng.uniform(1.0 - mass_scale, 1.0 + mass_scale))
         how = f"seed {seed}, coefficients within +-{100 * scale:g} %, mass within +-{100 * mass_scale:g} %"
-    full = {k: tuple(factors.get(k, (1.0, 1.0))) for k in AERO_COEFFICIENTS}
+    full = {k: factors.get(k, (1.0, 1.0)) for k in AERO_COEFFICIENTS}
     return Variant(apply_factors(af, full, mass_factor, f"{af.name} [variant: {how}]"), full, mass_factor, how)
 
 

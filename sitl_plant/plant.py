@@ -214,6 +214,7 @@ class Plant:
         """The step in a wind: the inertial state through the air-relative forces, the wind held
         over the step (zero-order hold), then the wind moved on with the airspeed flown."""
         af, u, w = self.airframe, self.applied, self.wind_sample
+        assert w is not None and self.wind_model is not None  # step() comes here only with a wind
         de, dt_pct, xi, wx, wz = u.elevator_rad, u.throttle_pct, u.span_ratio, w.x_m_s, w.z_m_s
 
         def f(y):

@@ -239,6 +239,7 @@ class SimLinkServer:
                 self._report("bad_bytes", f"bad MAVLink data: {msg.reason}"[:80])
                 continue
             if not self._is_peer(addr, msg):
+                assert self.peer is not None  # anyone is a peer until one is pinned
                 self.stats.foreign_datagrams += 1
                 self._report(
                     "foreign",
@@ -326,9 +327,11 @@ class SimLinkServer:
 
     def _next_step_wall(self) -> float:
         n = self.plant.steps - self._steps0 + 1
+        assert self.speedup is not None  # real time only
         return self._clock0 + n * self.plant.settings.step_s / self.speedup
 
     def _due_steps(self, now: float) -> int:
+        assert self.speedup is not None  # real time only
         dt_wall = self.plant.settings.step_s / self.speedup
         due = int((now - self._clock0) / dt_wall) - (self.plant.steps - self._steps0)
         max_due = max(1, int(_MAX_LAG_S / dt_wall))

@@ -151,6 +151,7 @@ def dryden_parameters(alt_m: float, severity: str | Severity) -> DrydenParameter
     """sigma_u, sigma_w, L_u, L_w of MIL-F-8785C at ``alt_m`` above the ground for a severity."""
     sev = SEVERITIES[severity] if isinstance(severity, str) else severity
     h_ft = max(alt_m / FT_M, 10.0)
+    values: tuple[float, ...]
     if h_ft <= 1000.0:
         values = _low_altitude(h_ft, sev.wind_20ft_m_s)
     elif h_ft >= 2000.0:
@@ -307,7 +308,7 @@ _GUST_NUMBERS = {"amplitude_m_s": "m/s", "start_s": "s", "length_m": "m", "durat
 def _choice(doc: dict, section: str, key: str, options) -> str:
     item = entry(doc, section, key, "-", WindError)
     value = item.get("value")
-    if value not in options:
+    if not isinstance(value, str) or value not in options:
         raise WindError(f"[{section}] {key} must be one of {', '.join(options)}, got {value!r}")
     return value
 
@@ -442,6 +443,7 @@ class WindModel:
 
     def _draw(self) -> tuple[float, float, float]:
         if self._next + 3 > len(self._noise):
+            assert self._rng is not None  # drawn from only with turbulence
             self._noise, self._next = self._rng.standard_normal(_NOISE_BLOCK).tolist(), 0
         i = self._next
         self._next += 3
@@ -466,6 +468,7 @@ class WindModel:
                 if self._entry_m[k] is None and time_us >= g.start_us:
                     self._entry_m[k] = self.air_distance_m
                 entered = self._entry_m[k]
+                assert g.length_m is not None  # a gust has exactly one of duration_s and length_m
                 v = (
                     0.0
                     if entered is None
@@ -504,7 +507,7 @@ class WindModel:
         """What was flown: the Dryden sigma, L and L/V_a (``tau``) at the first step, their mean over
         the steps (time-weighted: every step is as long), min and max; the RMS of the logged u_g, w_g."""
         s = self.settings
-        out = {
+        out: dict[str, object] = {
             "name": s.name,
             "turbulence": s.turbulence,
             "steady_along_track_m_s": s.along_track_m_s,

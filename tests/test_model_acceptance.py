@@ -518,3 +518,12 @@ def test_a_restarted_peer_whose_old_token_is_removed_late_is_still_alive():
         assert watch.state() == "alive"
     now[0] += HEARTBEAT_LOST_S + 0.1  # and stops
     assert watch.state() == "absent"
+
+
+def test_without_flight_samples_a_validator_needing_none_accepts_on_the_ground(design, corpus):
+    # min_samples=0 and no recent flight: there is nothing to compare on, so no flight comparison
+    # (it used to hand None to the comparison, which raised)
+    current, model, _, good = corpus
+    v = ModelValidator(design, KEY, min_samples=0)
+    verdict = v.check(good, model, None, armed=False, floor=read_bundle(current).revision)
+    assert verdict.accepted and "without a flight comparison (0 samples)" in verdict.reason

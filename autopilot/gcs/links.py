@@ -100,6 +100,16 @@ class Link:
     def send_msg(self, msg) -> None:
         self.send(self.pack(msg))
 
+    # what each kind of link does with its sockets
+    def sockets(self) -> list[socket.socket]:
+        raise NotImplementedError
+
+    def read(self, sock: socket.socket, max_datagrams: int = 64, max_frames: int = 1 << 30) -> list:
+        raise NotImplementedError
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
     def _log(self, frame: bytes) -> None:
         if self.tlog is not None and frame:
             kept = loggable(frame)
@@ -138,7 +148,7 @@ class Link:
     def _read_datagrams(self, sock, max_datagrams: int, max_frames: int, on_sender=None) -> list:
         """Datagrams waiting on a UDP socket, parsed one by one, until ``max_datagrams`` of them or
         ``max_frames`` parsed frames (the last datagram may add up to MAX_FRAMES_PER_DATAGRAM more)."""
-        out = []
+        out: list = []
         for _ in range(max_datagrams):
             if len(out) >= max_frames:
                 return out
@@ -225,7 +235,7 @@ class UdpInLink(Link):
             untrusted = [a for a in self.peers if a not in self.trusted]
             if not untrusted and not admitted:
                 return
-            oldest = min(untrusted or self.peers, key=self.peers.get)
+            oldest = min(untrusted or self.peers, key=self.peers.__getitem__)
             del self.peers[oldest]
             self.trusted.discard(oldest)
         self.peers[addr] = time.monotonic()

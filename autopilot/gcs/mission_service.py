@@ -102,7 +102,7 @@ class FrameOrder:
         if record is not None and _behind(msg.get_seq(), record[0]) and msg.get_seq() < FRESH_NUMBERS:
             del self._acted[key]
         if len(self._beat) > 64:  # senders come and go: keep the table small
-            oldest = min(self._beat, key=self._beat.get)
+            oldest = min(self._beat, key=self._beat.__getitem__)
             del self._beat[oldest]
             self._acted.pop(oldest, None)
 
@@ -178,6 +178,7 @@ class MissionService:
 
     def _request_item(self) -> None:
         up = self.upload
+        assert up is not None  # called with an upload under way
         self.out.reply(up.link, M.MAVLink_mission_request_int_message(up.sysid, up.compid, up.next_seq, MISSION))
         up.deadline = self.clock() + ITEM_TIMEOUT_S
 

@@ -219,6 +219,7 @@ class Signing:
                 self.counts["allowed unsigned"] += 1
                 return True
             return self._refuse("unsigned", msg)
+        assert self.key is not None  # enabled: a key is set
         if not signature_ok(self.key, frame):
             return self._refuse("bad signature", msg)
         link_id, ts = signature_fields(frame)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterable
+from typing import TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -138,6 +140,9 @@ class Schedule:
         return min(active) if active else math.inf
 
 
+_Link = TypeVar("_Link")  # what the caller keys its links by
+
+
 class LinkSchedules:
     """One :class:`Schedule` per link, made with the default rates when the link is first asked for."""
 
@@ -150,9 +155,9 @@ class LinkSchedules:
             sched = self._by_link[link] = Schedule()
         return sched
 
-    def due(self, links, now: float) -> list[tuple[object, list[int]]]:
+    def due(self, links: Iterable[_Link], now: float) -> list[tuple[_Link, list[int]]]:
         """(link, message ids due on it) for every link with something due."""
-        out = []
+        out: list[tuple[_Link, list[int]]] = []
         for link in links:
             ids = self.for_link(link).due(now)
             if ids:
