@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from sitl_plant.recorder import ALL_COLUMNS, truth_columns_from_csv
 
 from .client.fly import FlightSummary, fly_mission
 from .client.gcs_client import LOST_AFTER_S, GcsClient, GcsError
+from .sitl.launch import AutopilotProcess, LearnerProcess, PlantProcess
 from .sitl.stack import Security, SitlStack
 
 READY_TIMEOUT_S = 15.0
@@ -83,17 +85,18 @@ class Sitl:
         seed: int = 0,
         speedup: float | None = None,
         learner: bool = False,
-        learner_args: list[str] = (),
+        learner_args: Sequence[str] = (),
         sysid: int = 1,
         ground_stations: bool = False,
-        plant_args: list[str] = (),
-        autopilot_args: list[str] = (),
+        plant_args: Sequence[str] = (),
+        autopilot_args: Sequence[str] = (),
         signing_key_file: str | Path | None = None,
         truth_log: str | Path | None = None,
         connect: bool = True,
     ):
-        self._tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
-        self.directory = Path(self._tmp.name)
+        tmp = tempfile.TemporaryDirectory(prefix="morph-api-")
+        self._tmp: tempfile.TemporaryDirectory[str] | None = tmp
+        self.directory = Path(tmp.name)
         self.truth_path = Path(truth_log) if truth_log is not None else self.directory / "truth.csv"
         self.controller = controller
         self._final_truth: dict[str, np.ndarray] | None = None
@@ -107,11 +110,12 @@ class Sitl:
                 signing_key_file = Path(signing_key_file)
                 key = read_key_file(signing_key_file)
             # a client that knows when the vehicle is gone: any wait raises VehicleLost then
+            gcs = []
             if connect:
                 self.client = GcsClient(
                     "udpin:127.0.0.1:0", target_system=sysid, signing_key=key, lost_after_s=LOST_AFTER_S
                 )
-            gcs = [f"udpout:127.0.0.1:{self.client.local_port}"] if connect else []
+                gcs = [f"udpout:127.0.0.1:{self.client.local_port}"]
             a_args = [a for name, value in (params or {}).items() for a in ("--param", f"{name}={value}")]
             self.stack = SitlStack(
                 sim_port=0,
@@ -128,7 +132,7 @@ class Sitl:
                 autopilot_args=[*a_args, *autopilot_args],
                 security=Security(signing_key_file=signing_key_file),
             )
-            if connect:
+            if self.client is not None:
                 self.client.wait_ready(READY_TIMEOUT_S)
         except BaseException:
             self.stop()
@@ -136,31 +140,44 @@ class Sitl:
 
     # --- the processes, and the flight --------------------------------------------------
     @property
-    def plant(self):
-        return self.stack.plant
+    def plant(self) -> PlantProcess:
+        return self._running().plant
 
     @property
-    def autopilot(self):
-        return self.stack.autopilot
+    def autopilot(self) -> AutopilotProcess:
+        return self._running().autopilot
 
     @property
-    def learner(self):
-        return self.stack.learner
+    def learner(self) -> LearnerProcess | None:
+        return self._running().learner
 
     @property
     def state_dir(self) -> Path:
-        return self.stack.state_dir
+        return self._running().state_dir
+
+    def _running(self) -> SitlStack:
+        """The processes, or an error once the block has ended (``stop()``)."""
+        if self.stack is None:
+            raise MorphError("this Sitl has stopped: its processes ended with its block")
+        return self.stack
+
+    def _gcs(self) -> GcsClient:
+        """The client, or an error saying why there is none."""
+        if self.client is None:
+            why = "has stopped" if self.stack is None else "was made with connect=False"
+            raise MorphError(f"this Sitl has no client: it {why}")
+        return self.client
 
     def restart_autopilot(self, autopilot_args: list[str] | None = None) -> None:
         """A new autopilot process on the same plant and state directory (``autopilot_args``: these extra
         flags instead of the ones given at start); the client waits until it is heard."""
-        self.stack.restart_autopilot(autopilot_args)
+        self._running().restart_autopilot(autopilot_args)
         if self.client is not None:
             self.client.wait_ready(READY_TIMEOUT_S)
 
     def guided_to(self, airspeed_m_s: float, alt_m: float) -> None:
         """GUIDED at this target (DO_CHANGE_SPEED, DO_CHANGE_ALTITUDE), then armed: the flight starts."""
-        g = self.client
+        g = self._gcs()
         g.set_mode("GUIDED")
         g.command(M.MAV_CMD_DO_CHANGE_SPEED, 0, airspeed_m_s)
         g.command(M.MAV_CMD_DO_CHANGE_ALTITUDE, alt_m)
@@ -168,8 +185,9 @@ class Sitl:
 
     def wait_plant_exit(self, poll_s: float = 0.05) -> None:
         """Until the plant has exited (``--max-steps``), the client's messages taken meanwhile."""
+        g = self._gcs()
         while self.plant.alive():
-            self.client.recv(None, poll_s)
+            g.recv(None, poll_s)
 
     def truth(self) -> dict[str, np.ndarray]:
         """The plant's truth log so far (after the block: all of it), one array per column."""
@@ -186,7 +204,7 @@ class Sitl:
         from .client.missionfile import load_mission
 
         items = load_mission(mission) if isinstance(mission, (str, Path)) else list(mission)
-        return fly_mission(self.client, items, timeout_s=timeout_s, log=log)
+        return fly_mission(self._gcs(), items, timeout_s=timeout_s, log=log)
 
     def fly_scenario(self, seconds: float | None = None, scenario="paper") -> ScenarioResult:
         """Fly a scenario on this SITL: its targets as the timed mission of :func:`gcs_tools.scenarios.fly`,
@@ -207,7 +225,7 @@ class Sitl:
         s = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         if seconds is not None:
             s = replace(s, duration_s=float(seconds))
-        g = self.client
+        g = self._gcs()
         hb = g.wait_heartbeat(5.0)
         start = self.truth()
         if hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED or len(start["time_s"]) > 1:
@@ -255,7 +273,7 @@ class Sitl:
 
     def _wait_vehicle_time(self, t_s: float) -> None:
         """Until ``t_s`` simulated seconds have flown since arming; an error if the clock stops moving."""
-        g = self.client
+        g = self._gcs()
         last, moved = -math.inf, time.monotonic()
         while True:
             msg = g.recv("ATTITUDE", 1.0)

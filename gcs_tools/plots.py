@@ -25,14 +25,20 @@ not overlap.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only; no display on SITL machines
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.rcsetup import cycler  # noqa: E402  (matplotlib.cycler, which its stubs do not name)
+
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
 
 FORMATS = ("png", "pdf", "svg")
 PNG_DPI = 300
@@ -56,13 +62,13 @@ TARGET_STYLE = {"color": "black", "ls": "--", "lw": 0.9, "alpha": 0.7}
 MARK_STYLE = {"color": "0.45", "ls": ":", "lw": 0.8}
 TRUTH_CLOCK = "truth time (s)"  # the plant's simulated time: the truth log's time_s
 VEHICLE_CLOCK = "vehicle time since arming (s)"  # the vehicle's time_boot_ms, from its first arming
-STYLE = {
+STYLE: dict[RcKeyType, object] = {
     "font.size": 8,
     "axes.labelsize": 8,
     "legend.fontsize": 7,
     "xtick.labelsize": 7,
     "ytick.labelsize": 7,
-    "axes.prop_cycle": matplotlib.cycler(color=PALETTE),
+    "axes.prop_cycle": cycler(color=PALETTE),
     "savefig.bbox": "tight",
     "pdf.fonttype": 42,
     "svg.fonttype": "none",
@@ -157,7 +163,7 @@ def plot_flight(
     path: str | Path,
     title: str | None = None,
     *,
-    marks: list[tuple[float, str]] = (),
+    marks: Sequence[tuple[float, str]] = (),
     targets: dict | None = None,
     formats=(),
 ) -> Path:

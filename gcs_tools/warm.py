@@ -17,7 +17,9 @@ import argparse
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 from morph_core.kernels import ENV_VAR, enabled, forced, requested
 
@@ -74,7 +76,8 @@ def _controllers() -> None:
                 params.set(key, value)
             ctl = build_controller(params, trims, model)
             ctl.set_target(FlightTarget(40.0, 5000.0))
-            for x in (x0, list(x0), np.array(x0)):
+            # an array is a sequence of floats at run time, one more input type the kernels compile for
+            for x in (x0, list(x0), cast(Sequence[float], np.array(x0))):
                 ctl.command(x)
                 ctl.refresh()
 

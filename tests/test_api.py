@@ -74,6 +74,11 @@ def test_an_exception_in_the_block_stops_everything_and_keeps_the_truth():
     truth = sitl.truth()
     assert len(truth["time_s"]) > 1 and np.isfinite(truth["alt_m"]).all()
     assert sitl.client is None and not sitl.directory.exists()
+    # what needs the processes says so, not an AttributeError on None
+    with pytest.raises(MorphError, match="has stopped"):
+        sitl.guided_to(20.0, 100.0)
+    with pytest.raises(MorphError, match="has stopped"):
+        _ = sitl.state_dir
 
 
 def test_a_signed_sitl_signs_both_ends(tmp_path):

@@ -79,7 +79,8 @@ def adapted_flight(
         learner=True,
         learner_args=["--adapt-every", str(adapt_every_s), "--retrain-every", "0"],
     ) as sitl:
-        g, keys = sitl.client, Keys(1)
+        g, stack, keys = sitl.client, sitl.stack, Keys(1)
+        assert g is not None and stack is not None  # a connected Sitl, inside its block
         g.lost_after_s = None  # a loaded machine stalls the real-time plant; the processes' liveness decides
 
         def on_status(sample):
@@ -93,7 +94,7 @@ def adapted_flight(
                 sitl.guided_to(paper.TARGET.airspeed_m_s, paper.TARGET.alt_m)
                 t0_ms = None
                 while pending:
-                    why = sitl.stack.dead()
+                    why = stack.dead()
                     if why:
                         raise MorphError(f"the adapted flight stopped: {why}")
                     g.recv(None, 0.2)
@@ -143,8 +144,8 @@ def run(
         "checkpoints_s": list(checkpoints_s),
         "trim": truth.as_dict(),
     }
-    with tempfile.TemporaryDirectory(prefix="morph-adapt-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="morph-adapt-") as tmp_name:
+        tmp = Path(tmp_name)
         plant_file = tmp / "airframe.toml"
         plant_file.write_text(airframe_toml(v))
         t0 = time.monotonic()
@@ -174,9 +175,9 @@ def run(
         ]
     if offline:
         log("  offline reference: a campaign on the same plant and training, as bench unknown")
-        with tempfile.TemporaryDirectory(prefix="morph-adapt-offline-") as tmp:
+        with tempfile.TemporaryDirectory(prefix="morph-adapt-offline-") as tmp_name:
             ref = unknown.run_variant(
-                variant, Path(tmp), 0, rows=("lqr_fixed_span", CONTROLLER), log=log, through="inprocess"
+                variant, Path(tmp_name), 0, rows=("lqr_fixed_span", CONTROLLER), log=log, through="inprocess"
             )
         c = ref.get("controllers", {}).get(CONTROLLER, {})
         out["offline"] = {k: c.get(k) for k in ("cost", "final_error", "settle_time_s", "saving_pct", "no_trim")}

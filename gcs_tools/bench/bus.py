@@ -36,6 +36,7 @@ from autopilot.flightlog import COLUMNS
 from autopilot.learning.bus import Keys, listening_locators, open_session, pack_flight_batch
 from autopilot.learning.defaults import default_bundle_path
 
+from ..learning.bus_tools import matching
 from ..learning.router_config import generate
 
 GOAL_SECURED_OVER_PLAIN = 2.0
@@ -117,7 +118,7 @@ def _measure(vehicle: zenoh.Session, learner: zenoh.Session, batches: int, queri
     querier = learner.declare_querier(keys.model_current, timeout=5.0)
     try:
         deadline = time.monotonic() + 10.0
-        while not (pub.matching_status.matching and querier.matching_status.matching):
+        while not (matching(pub) and matching(querier)):
             if time.monotonic() > deadline:
                 raise RuntimeError("the two ends never matched")
             time.sleep(0.02)
@@ -134,8 +135,8 @@ def _measure(vehicle: zenoh.Session, learner: zenoh.Session, batches: int, queri
         round_trip = []
         for i in range(queries + 2):
             t0 = time.perf_counter()
-            replies = [r for r in querier.get() if r.ok is not None]
-            if not replies or len(replies[0].ok.payload) != len(bundle):
+            replies = [r.ok for r in querier.get() if r.ok is not None]
+            if not replies or len(replies[0].payload) != len(bundle):
                 raise RuntimeError("model/current did not answer")
             if i >= 2:
                 round_trip.append(time.perf_counter() - t0)
@@ -193,18 +194,16 @@ def _zenoh_version() -> str:
 
 def run(batches: int = 300, queries: int = 100) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        results = {
-            "direct": _direct(batches, queries),
-            "router": _plain_router(batches, queries),
-            "secured": _secured_router(batches, queries, Path(tmp)),
-        }
+        direct, router = _direct(batches, queries), _plain_router(batches, queries)
+        secured = _secured_router(batches, queries, Path(tmp))
+        results = {"direct": direct, "router": router, "secured": secured}
     ratios = {}
-    if results["secured"] is not None:
+    if secured is not None:
         for what in ("flight_batch", "model_current"):
-            s = results["secured"][what]["median_ms"]
+            s = secured[what]["median_ms"]
             ratios[what] = {
-                "secured_over_router": s / results["router"][what]["median_ms"],
-                "secured_over_direct": s / results["direct"][what]["median_ms"],
+                "secured_over_router": s / router[what]["median_ms"],
+                "secured_over_direct": s / direct[what]["median_ms"],
             }
     return {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),

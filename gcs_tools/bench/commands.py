@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 
 from morph_core.cliargs import check_output_files, non_negative_int, positive_float, positive_int, unit_interval
 from morph_core.perturb import CASES
@@ -210,7 +211,7 @@ class Benchmark:
     module: str
     help: str
     options: tuple[str, ...]
-    run: Callable[[object, object], object]  # (module, args) -> result
+    run: Callable[[ModuleType, argparse.Namespace], object]  # (module, args) -> result
 
 
 def _run_paper(m, a, noise=None):
@@ -337,7 +338,7 @@ ALL = ("plant", "autopilot", "learning", "reliability", "bus", "signing", "paper
 TOP_LEVEL = ("paper", "unknown", "adapt")  # alone, these write their own documented shape at the top level
 
 
-def _module(name: str):
+def _module(name: str) -> ModuleType:
     return importlib.import_module(f"{__package__}.{BENCHMARKS[name].module}")
 
 
@@ -346,7 +347,8 @@ def _bench(args) -> int:
     names = ALL if args.which == "all" else (args.which,)
     if "unknown" in names:
         args.family = _module("unknown").check_family(args.family)  # every variant builds, before minutes of work
-    results, parts = {}, []
+    results: dict[str, object] = {}
+    parts: list[tuple[str, ModuleType]] = []
     for name in names:
         module = _module(name)
         results[name] = BENCHMARKS[name].run(module, args)
@@ -354,12 +356,13 @@ def _bench(args) -> int:
         if name == "paper" and args.which == "all" and args.noise == "none":  # make bench: both noise settings
             results["paper_noise"] = _run_paper(module, args, noise="paper")
             parts.append(("paper_noise", module))
+    report: object = results
     if args.which in TOP_LEVEL:
-        results = results[args.which]
-        md = _module(args.which).markdown(results)
+        report = results[args.which]
+        md = _module(args.which).markdown(report)
     else:
         md = "\n".join(module.markdown(results[key]) for key, module in parts)
-    for path, text in ((args.json, json.dumps(results, indent=2)), (args.markdown, md)):
+    for path, text in ((args.json, json.dumps(report, indent=2)), (args.markdown, md)):
         if path:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(text)

@@ -21,7 +21,7 @@ from autopilot.learning.bus import Keys
 from autopilot.learning.defaults import default_bundle_path
 from autopilot.model_link import FLOOR_FILE
 
-from ..learning.bus_tools import Bus, verdict
+from ..learning.bus_tools import Bus, matching, verdict
 from ..sitl.launch import AutopilotProcess, ChildError
 from .bundle_corpus import KINDS, VEHICLE_PARAMS, bad_bundles, good_bundle
 
@@ -67,7 +67,7 @@ class _Pusher:
     def push(self, blob: bytes, timeout_s: float = 30.0) -> dict:
         n = len(self.verdicts)
         deadline = time.monotonic() + timeout_s
-        while not self._pub.matching_status.matching and time.monotonic() < deadline:
+        while not matching(self._pub) and time.monotonic() < deadline:
             time.sleep(0.02)
         self._pub.put(blob)
         while len(self.verdicts) <= n and time.monotonic() < deadline:

@@ -45,7 +45,7 @@ def _load() -> float:
 def _in_process(seconds: float, log) -> dict:
     from ..scenarios import fly, load_scenario
 
-    out = {}
+    out: dict[str, dict[str, dict]] = {}
     for name in SCENARIOS:
         s = load_scenario(name)
         s = replace(s, duration_s=min(seconds, s.duration_s))
@@ -148,7 +148,8 @@ def _campaign_cost(in_process: dict) -> dict:
     side = scenario_side()
     plan = estimate(side, suite_plan(side, "full", controllers=("mpc",)))  # one controller's share
     simulated = plan["simulated_s"]
-    cpu, flown = {}, {}
+    cpu: dict[str, float] = {}
+    flown: dict[str, float] = {}
     for rows in in_process.values():
         for row, v in rows.items():
             cpu[row] = cpu.get(row, 0.0) + v["cpu_s"]
@@ -184,17 +185,18 @@ def run(seconds: float = 60.0, log=lambda line: None) -> dict:
         "seconds": seconds,
         "goal_p99_ms": GOAL_P99_MS,
     }
-    result["in_process"] = _in_process(seconds, log)
-    result["mavlink_lockstep"] = _mavlink(seconds, log)
-    result["real_time"] = _real_time(seconds, log)
-    result["campaign_cost"] = _campaign_cost(result["in_process"])
+    result["in_process"] = in_process = _in_process(seconds, log)
+    result["mavlink_lockstep"] = mavlink = _mavlink(seconds, log)
+    result["real_time"] = real_time = _real_time(seconds, log)
+    result["campaign_cost"] = _campaign_cost(in_process)
     p99 = {
-        "in_process_lockstep": max(v["mpc"]["step_ms"]["p99"] for v in result["in_process"].values()),
-        "mavlink_lockstep": result["mavlink_lockstep"]["mpc"]["latency_ms"]["p99"],
-        "real_time": result["real_time"]["mpc"]["latency_ms"]["p99"],
+        "in_process_lockstep": max(v["mpc"]["step_ms"]["p99"] for v in in_process.values()),
+        "mavlink_lockstep": mavlink["mpc"]["latency_ms"]["p99"],
+        "real_time": real_time["mpc"]["latency_ms"]["p99"],
     }
-    result["goals"] = {"p99_ms": p99, "p99_met": {k: v < GOAL_P99_MS for k, v in p99.items()}}
-    result["goals"].update(cpu_goals(result))
+    goals = {"p99_ms": p99, "p99_met": {k: v < GOAL_P99_MS for k, v in p99.items()}}
+    goals.update(cpu_goals(result))
+    result["goals"] = goals
     return result
 
 
@@ -425,6 +427,8 @@ def variants(
     ``duration_s`` shortens every flight (the scenario's own duration by default)."""
     from ..scenarios import fly, load_scenario
 
+    load_average = [_load()]
+    flights: list[dict] = []
     out = {
         "benchmark": "mpc variants",
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
@@ -433,8 +437,8 @@ def variants(
             "platform": platform.platform(terse=True),
             "python": platform.python_version(),
         },
-        "load_average": [_load()],
-        "flights": [],
+        "load_average": load_average,
+        "flights": flights,
     }
     for name, seeds in scenarios:
         base = load_scenario(name)
@@ -447,7 +451,7 @@ def variants(
                 log(f"variants: {name}, seed {seed}, {v}")
                 r = fly(s, "mpc" if v in VARIANTS else v, seed)
                 sol = r.stats.get("solver") or {}
-                out["flights"].append(
+                flights.append(
                     {
                         "scenario": name,
                         "seed": seed,
@@ -459,7 +463,7 @@ def variants(
                         "iterations_max": (r.stats.get("iterations") or {}).get("max"),
                     }
                 )
-    out["load_average"].append(_load())
+    load_average.append(_load())
     return out
 
 

@@ -79,7 +79,8 @@ def row_setup(row: str) -> tuple[str, tuple[str, ...]]:
 def noise_file(noise: str) -> Path | None:
     if noise not in NOISE:
         raise ValueError(f"noise must be one of {', '.join(NOISE)}, got {noise!r}")
-    return plant_data(NOISE[noise]) if NOISE[noise] else None
+    name = NOISE[noise]
+    return plant_data(name) if name else None
 
 
 def paper_scenario(
@@ -178,8 +179,8 @@ def fly_mavlink(
     from ..api import Sitl
 
     controller, extra = setup or row_setup(row)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
         truth_path, stats_path, plant_stats = tmp / "truth.csv", tmp / "autopilot.json", tmp / "plant.json"
         plant_args = ["--max-steps", str(int(round(seconds / DT_S))), "--stats-json", str(plant_stats)]
         if noise_file(noise):

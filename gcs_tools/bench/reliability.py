@@ -44,6 +44,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Required, TypedDict
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
@@ -542,14 +543,14 @@ def durable_acks(workdir: Path, kills: int = 50, seed: int = 7) -> dict:
                         ]
                         g.mission_upload(items)  # returns on the MISSION_ACK
                         _kill_after(ap)
-                        stored = _stored_mission(state)
+                        mission = _stored_mission(state)
                         rows.append(
                             {
                                 "kind": "mission upload",
                                 "acknowledged": k,
-                                "torn": stored is None,
-                                "stored": None if not stored else stored[-1].param1,
-                                "lost": stored is None or stored != [it.renumbered(i) for i, it in enumerate(items)],
+                                "torn": mission is None,
+                                "stored": None if not mission else mission[-1].param1,
+                                "lost": mission is None or mission != [it.renumbered(i) for i, it in enumerate(items)],
                             }
                         )
             finally:
@@ -589,6 +590,16 @@ def until_line(proc: subprocess.Popen, needle: str, timeout_s: float = 60.0) -> 
     return found.wait(timeout_s)
 
 
+class _LostRun(TypedDict, total=False):
+    """One run of :func:`vehicle_lost` (``exited_s`` only when the command got as far as the kill)."""
+
+    command: Required[str]
+    reported_s: Required[float | None]
+    exit: Required[int | None]
+    line: Required[str]
+    exited_s: float
+
+
 def vehicle_lost(workdir: Path, runs: int = 3) -> dict:
     """Wall seconds from a SIGKILL of the autopilot to ``watch``'s and ``fly``'s report of it (and their exit)."""
     long = [
@@ -598,7 +609,7 @@ def vehicle_lost(workdir: Path, runs: int = 3) -> dict:
     from ..client.missionfile import save_mission
 
     mission_path = save_mission(long, workdir / "long.waypoints")
-    rows = []
+    rows: list[_LostRun] = []
     for k in range(runs):
         for command, ready, argv in (
             ("watch", "LOITER", ["watch", "--rate", "5"]),
@@ -658,8 +669,8 @@ def vehicle_lost(workdir: Path, runs: int = 3) -> dict:
 
 
 def run(datagrams: int = 100_000) -> dict:
-    with tempfile.TemporaryDirectory(prefix="morph-reliability-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="morph-reliability-") as tmp_name:
+        tmp = Path(tmp_name)
         print("bench reliability: hostile datagrams on the GCS links", flush=True)
         gcs = hostile_gcs(tmp / "gcs", datagrams)
         print("bench reliability: hostile datagrams on the sim link, both ends", flush=True)

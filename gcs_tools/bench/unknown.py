@@ -182,7 +182,7 @@ def run_variant(
 
 
 def _summary(variants: list[dict], rows) -> dict:
-    out = {}
+    out: dict[str, dict] = {}
     for row in rows:
         flown = [v["controllers"][row] for v in variants if "controllers" in v and "cost" in v["controllers"][row]]
         refused = sum(1 for v in variants if "controllers" in v and "no_trim" in v["controllers"][row])

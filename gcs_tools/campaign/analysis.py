@@ -82,10 +82,11 @@ def analyse_class(
     }
     if rank:
         winner = rank[0]
-        out["winner"] = {"controller": winner, "median": per[winner]["median"], "median_ci": per[winner]["median_ci"]}
+        top = {"controller": winner, "median": per[winner]["median"], "median_ci": per[winner]["median_ci"]}
+        out["winner"] = top
         if len(rank) > 1:
             w = wins[winner][rank[1]]
-            out["winner"].update(
+            top.update(
                 {"runner_up": rank[1], "win_rate_vs_runner_up": w, "clear": bool(w["pairs"] and w["ci"][0] > 0.5)}
             )
     if baseline in per:

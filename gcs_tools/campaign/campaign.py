@@ -238,7 +238,7 @@ def _one_seed(side: FlightSide, tasks: list[Task], plan: Plan) -> list[str]:
 def _time_by(rows: list[dict]) -> dict:
     """Where the time goes: the flights' wall and CPU seconds in their workers, summed per controller and
     per class (stored cells count with the times of the run that flew them)."""
-    out = {"controller": {}, "class": {}}
+    out: dict[str, dict[str, dict]] = {"controller": {}, "class": {}}
     for r in rows:
         for what in ("controller", "class"):
             t = out[what].setdefault(r[what], {"cells": 0, "wall_s": 0.0, "cpu_s": 0.0})
@@ -330,7 +330,7 @@ def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
     tasks, model_jobs, _ = tasks_of(side, plan)
     per_class: dict[str, dict] = {}
     seeds: dict[str, set] = {}
-    sim = {}
+    sim: dict[str, float] = {}
     for t in tasks:
         d = side.duration_of(t.scenario)
         c = per_class.setdefault(t.cell.scenario_class, {"cells": 0, "simulated_s": 0.0})
@@ -355,14 +355,15 @@ def estimate(side: FlightSide, plan: Plan, timings: Path | None = None) -> dict:
         try:
             with open(timings, newline="") as fh:
                 rows = list(csv.DictReader(fh))
-            cpu, flown = {}, {}
+            cpu: dict[str, float] = {}
+            flown_s: dict[str, float] = {}
             for r in rows:
                 if r.get("cpu_s") and r.get("flown_s") not in (None, "", "nan"):
                     cpu[r["controller"]] = cpu.get(r["controller"], 0.0) + float(r["cpu_s"])
-                    flown[r["controller"]] = flown.get(r["controller"], 0.0) + float(r["flown_s"])
+                    flown_s[r["controller"]] = flown_s.get(r["controller"], 0.0) + float(r["flown_s"])
         except (OSError, KeyError, ValueError) as exc:
             raise CampaignError(f"{timings}: not a campaign's cells.csv with cpu_s ({exc})") from None
-        rate = {c: cpu[c] / flown[c] for c in cpu if flown[c] > 0}
+        rate = {c: cpu[c] / flown_s[c] for c in cpu if flown_s[c] > 0}
         per = {c: {"cpu_per_simulated_s": rate[c], "cpu_s": rate[c] * s} for c, s in sim.items() if c in rate}
         out["cpu_estimate"] = {
             "from": str(timings),

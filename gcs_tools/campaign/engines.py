@@ -87,7 +87,7 @@ class InProcess:
 
     name = "in-process"
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._done: list[Outcome] = []
         self.slots = 1
 
@@ -126,7 +126,7 @@ def _worker_main(conn) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx):
+    def __init__(self, ctx) -> None:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="campaign-worker")
         self.proc.start()

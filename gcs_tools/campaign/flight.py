@@ -12,14 +12,20 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 from .cells import NOMINAL, Task
 from .models import ModelJob, learn
 
+
 # Per shipped suite: seeds per scenario and airframe (unless its file says seeds_per_class), and the
 # airframes (None: each scenario its own).
-SUITE_DEFAULTS = {
+class SuiteDefaults(TypedDict):
+    seeds: int  # seeds per scenario
+    airframes: tuple[str, ...] | None  # None: the nominal airframe alone
+
+
+SUITE_DEFAULTS: dict[str, SuiteDefaults] = {
     "quick": {"seeds": 5, "airframes": None},
     "full": {"seeds": 20, "airframes": ("nominal", "more-drag", "less-lift", "weak-pitch", "seed:1")},
 }

@@ -60,8 +60,8 @@ def learn(job: ModelJob) -> dict:
 
     from ..bench.unknown import learn_model
 
-    with tempfile.TemporaryDirectory(prefix="morph-campaign-learn-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="morph-campaign-learn-") as tmp_name:
+        tmp = Path(tmp_name)
         plant_file = tmp / "airframe.toml"
         plant_file.write_text(job.airframe_toml)
         # the data campaign's seed: one per (variant, campaign seed), so variants do not share excitation;

@@ -9,6 +9,7 @@ PNG, and PDF/SVG on request.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import matplotlib
@@ -143,7 +144,7 @@ PANELS = (
 )
 
 
-def trajectories(flights: dict[str, dict], path: Path, title: str, formats=("png",)) -> list[Path]:
+def trajectories(flights: dict[str, Mapping], path: Path, title: str, formats=("png",)) -> list[Path]:
     """The truth-log columns of each controller's flight of one pairing (same scenario, seed, airframe)."""
     panels = [(k, label) for k, label in PANELS if any(k in cols for cols in flights.values())]
     fig, axes = plt.subplots(len(panels), 1, figsize=(7.5, 1.5 * len(panels)), sharex=True, squeeze=False)

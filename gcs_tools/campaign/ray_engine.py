@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import logging
 import os
 import tempfile
 from pathlib import Path
@@ -59,12 +60,12 @@ class RayEngine:
                     num_cpus=cpus,
                     include_dashboard=False,
                     runtime_env=env,
-                    logging_level="ERROR",
+                    logging_level=logging.ERROR,
                     _node_ip_address="127.0.0.1",
                     log_to_driver=False,
                 )
             else:
-                ray.init(address=address, runtime_env=env, logging_level="ERROR", log_to_driver=False)
+                ray.init(address=address, runtime_env=env, logging_level=logging.ERROR, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             raise CampaignError(f"--ray {address}: cannot start or join Ray: {exc}") from None
         self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))

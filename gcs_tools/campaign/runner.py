@@ -12,6 +12,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from .cells import Task
 from .models import ModelCache, ModelJob, learn
@@ -82,7 +83,7 @@ def run(
             f"store: {len(store.problems)} unusable entr{'y' if len(store.problems) == 1 else 'ies'} "
             f"(flown again): {store.problems[0]}" + (", ..." if len(store.problems) > 1 else "")
         )
-    paths: dict[str, object] = {SHIPPED: None}
+    paths: dict[str, Path | None] = {SHIPPED: None}
     blocked: dict[str, list[Task]] = {}
     ready: list[Task] = []
     for t in todo:
@@ -96,32 +97,32 @@ def run(
             ready.append(dataclasses.replace(t, model=paths[mid]))
         else:
             blocked.setdefault(mid, []).append(t)
-    jobs: list[tuple[str, object]] = []
+    jobs: list[str | Task] = []  # a model id to learn, or a task to fly
     for mid in blocked:
         if mid not in model_jobs or cache is None:
             raise ValueError(f"no way to learn model {mid!r}")
-        jobs.append(("learn", mid))
-    jobs += [("fly", t) for t in ready]
+        jobs.append(mid)
+    jobs += ready
     if blocked and progress is not None:
         progress.set_note(f"learning {len(blocked)} variant model{'s' if len(blocked) > 1 else ''}")
-    inflight: dict[int, tuple[str, object]] = {}
+    inflight: dict[int, str | Task] = {}
     counter = 0
     cap = 2 * engine.slots
     try:
         while jobs or inflight:
             while jobs and len(inflight) < cap:
-                kind, obj = jobs.pop(0)
+                obj = jobs.pop(0)
                 counter += 1
-                inflight[counter] = (kind, obj)
-                if kind == "learn":
+                inflight[counter] = obj
+                if isinstance(obj, str):
                     engine.submit(counter, learn, model_jobs[obj])
                 else:
                     engine.submit(counter, fly_job, FlyJob(fly, obj))
             for out in engine.collect(timeout_s=1.0):
-                kind, obj = inflight.pop(out.index)
+                obj = inflight.pop(out.index)
                 res.busy_s += out.wall_s
                 res.busy_cpu_s += out.cpu_s
-                if kind == "learn":
+                if isinstance(obj, str):
                     waiting = blocked.pop(obj)
                     job = model_jobs[obj]
                     if out.error is not None:
@@ -138,6 +139,7 @@ def run(
                             if progress is not None:
                                 progress.advance()
                     else:
+                        assert cache is not None  # a model is learned only with a cache to keep it (above)
                         path = cache.put(job, out.value)
                         res.models[obj] = {
                             "airframe": job.airframe,
@@ -148,7 +150,7 @@ def run(
                             "report": out.value["report"],
                         }
                         log(f"model for {job.airframe}: learned in {out.wall_s:.0f} s")
-                        jobs += [("fly", dataclasses.replace(t, model=path)) for t in waiting]
+                        jobs += [dataclasses.replace(t, model=path) for t in waiting]
                     if progress is not None:
                         progress.set_note(f"learning {len(blocked)} variant models" if blocked else "")
                     continue

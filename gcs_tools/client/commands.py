@@ -227,6 +227,7 @@ def _mission(args) -> int:
         _flyable(items, args.file, "upload")
     with client(args) as g:
         if args.action == "upload":
+            assert items is not None  # loaded above for an upload
             g.mission_upload(items)
             print(f"uploaded {len(items)} items from {args.file}")
         elif args.action == "download":

@@ -83,7 +83,7 @@ def final_targets(items: list[MissionItem], home_alt_m: float | None) -> tuple[f
             v = it.param2
         elif it.command == M.MAV_CMD_NAV_WAYPOINT:
             relative = it.frame in RELATIVE_ALT_FRAMES
-            h = None if relative and home_alt_m is None else it.z + (home_alt_m if relative else 0.0)
+            h = it.z if not relative else None if home_alt_m is None else it.z + home_alt_m
     return v, h
 
 
@@ -116,12 +116,14 @@ class MissionWatch:
         self.since = now  # when the watch began (arming)
         self.heard = now  # last message of any kind
         self.started = False  # seen armed in AUTO
-        self.armed = self.mode = None
+        self.armed: bool | None = None
+        self.mode: int | None = None
         self.vehicle_s: float | None = None
         self.clock_moved = now  # wall time the vehicle's clock last advanced
         self.current: int | None = None
         self.state: int | None = None
-        self.airspeed_m_s = self.alt_m = None
+        self.airspeed_m_s: float | None = None
+        self.alt_m: float | None = None
         self.last_text = ""
         self.done: set[int] = set()  # reached, with the vehicle time it happened
         self.announced: set[int] = set()  # MISSION_ITEM_REACHED seen (its time may still be on the way)
@@ -212,7 +214,7 @@ class MissionWatch:
         return f" (last message: {self.last_text!r})" if self.last_text else ""
 
     def _item_text(self) -> str:
-        it = self.items.get(self.current)
+        it = self.items.get(self.current) if self.current is not None else None
         return f"item {self.current}" + (f" ({command_name(it.command)})" if it is not None else "")
 
     def failure(self) -> str | None:
@@ -252,7 +254,7 @@ class MissionWatch:
         return None
 
     def _where(self) -> str:
-        parts = []
+        parts: list[str] = []
         if self.airspeed_m_s is not None:
             parts.append(f"V {self.airspeed_m_s:.1f} m/s")
         if self.alt_m is not None:
@@ -292,6 +294,7 @@ def fly_mission(
     g.set_mode("AUTO")
     armed_now = g.arm()
     if armed_now:
+        assert g.armed_boot_s is not None  # arm() sets it when it armed the vehicle
         epoch = g.armed_boot_s
     elif epoch is None:
         epoch = g.boot_time_s()
@@ -379,6 +382,7 @@ def _wait(
             cursor += 1
             if r.seq in watch.done or r.seq not in watch.expected:
                 continue
+            assert r.boot_s is not None  # the loop's condition
             t = r.boot_s - epoch
             watch.reached(r.seq, t)
             name = command_name(next((it.command for it in items if it.seq == r.seq), -1))
@@ -413,8 +417,11 @@ def mission_targets(
     or the flight time (``flight_time_s``, the vehicle's clock).
     """
     times = {r["seq"]: r[clock] for r in reached if r.get(clock) is not None}
-    entered = start_s
-    v_t, v, h_t, h = [], [], [], []
+    entered: float | None = start_s
+    v_t: list[float] = []
+    v: list[float] = []
+    h_t: list[float] = []
+    h: list[float] = []
     for it in items[1:]:
         if entered is None:
             break

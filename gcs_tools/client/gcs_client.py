@@ -131,7 +131,7 @@ class Reached:
     sim_s: float | None = None
 
 
-class ClockedSigning(M.MAVLinkSigning):
+class ClockedSigning(mavlink.MAVLinkSigning):
     """pymavlink's signing state with a timestamp never behind the wall clock.
 
     Every ``morph-gcs`` command is a new process on the same stream (link id,
@@ -189,7 +189,7 @@ class GcsClient:
         self.reached: list[Reached] = []  # every MISSION_ITEM_REACHED seen, with its clocks
         # the vehicle's time_boot_ms (s) when this client last armed it (see arm); None: not armed by us
         self.armed_boot_s: float | None = None
-        self.last: dict[str, object] = {}
+        self.last: dict[str, mavlink.MAVLink_message] = {}  # the newest of each type
         self.lost_after_s = lost_after_s
         self.heard_s: float | None = None  # monotonic time of the vehicle's last message (None: never)
         self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
@@ -287,8 +287,8 @@ class GcsClient:
 
     def check_alive(self) -> None:
         """Raise :class:`VehicleLost` if the vehicle, once heard, has gone silent (with ``lost_after_s``)."""
-        if self.lost_after_s is None or self.heartbeat_s is None:
-            return
+        if self.lost_after_s is None or self.heartbeat_s is None or self.heard_s is None:
+            return  # (a heartbeat heard is a message heard: heard_s is set with heartbeat_s)
         now = time.monotonic()
         silent, no_beat = now - self.heard_s, now - self.heartbeat_s
         if silent >= self.lost_after_s or no_beat >= HEARTBEAT_LOST_S:
@@ -623,7 +623,7 @@ class GcsClient:
                         msg.z,
                     )
         self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
-        return items
+        return [it for it in items if it is not None]  # all of them: the loop above fills every slot
 
     def mission_clear(self, retries: int = 3) -> None:
         self._may_request()

@@ -15,6 +15,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import zenoh
 
@@ -75,6 +76,12 @@ def verdict(payload: bytes, key: bytes | None) -> dict | None:
         return None
     doc.setdefault("reason", "")
     return doc
+
+
+def matching(entity: zenoh.Publisher | zenoh.Querier) -> bool:
+    """Whether a publisher or querier has a match now (zenoh's stub types ``matching_status`` as a bool; at
+    run time it is a MatchingStatus)."""
+    return cast(zenoh.MatchingStatus, entity.matching_status).matching
 
 
 def _wait_matching(entity, timeout_s: float, what: str) -> None:

@@ -53,7 +53,8 @@ def fly_sortie(
         plant_args=[*sortie.plant_args(), "--max-steps", str(steps), *plant],
         autopilot_args=["--flight-log", str(flight)],
     ) as sitl:
-        g = sitl.client
+        g, stack = sitl.client, sitl.stack
+        assert g is not None and stack is not None  # a connected Sitl, inside its block
         # lockstep: the vehicle falls silent whenever the plant does (its last step, or a loaded machine), so
         # the processes' own liveness decides, not the wall-clock silence
         g.lost_after_s = None
@@ -62,7 +63,7 @@ def fly_sortie(
         g.arm()
         last = -1
         while sitl.plant.alive():
-            why = sitl.stack.dead()
+            why = stack.dead()
             if why and sitl.plant.alive():
                 raise MorphError(f"span {xi:g}, {sortie.band} band: the flight stopped: {why}")
             g.recv(None, 0.2)

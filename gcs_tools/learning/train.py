@@ -131,6 +131,7 @@ def train(
     arrays.update(cov_arrays)
     model = LearnedModel(meta, arrays)
     val = validation_set(model)
+    assert val is not None  # the validation arrays were put in just above
     meta["validation"]["error"] = as_flown_error(
         model,
         val["x"],
@@ -198,7 +199,7 @@ def _compare(train_parts, held, norm, config: DaimlConfig, log) -> dict:
     from autopilot.learning.baselines import score_predictor, train_regressor
 
     out = {}
-    alternatives = [
+    alternatives: list[tuple[str, DaimlConfig, float | None]] = [
         (
             "paper_preset",
             DaimlConfig.preset("paper", iterations=config.iterations, seed=config.seed, classifier_iterations=0),

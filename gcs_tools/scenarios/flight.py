@@ -32,7 +32,7 @@ import math
 import tempfile
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
@@ -190,7 +190,8 @@ def fly(
         load_model(model)  # a missing or bad bundle fails here, in one line, both ways
     truth = load_plant_airframe(scenario.airframe)
     t0 = time.perf_counter()
-    head = dict(
+    result = partial(
+        FlightResult,
         scenario=scenario.name,
         scenario_class=scenario.scenario_class,
         controller=controller,
@@ -201,8 +202,7 @@ def fly(
     try:
         trims = truth_trims(scenario, truth)
     except TrimError as exc:
-        return FlightResult(
-            **head,
+        return result(
             metrics=empty_metrics(f"no trim: {exc}"),
             trajectory=None,
             stats={},
@@ -213,8 +213,7 @@ def fly(
     fn = _fly_inprocess if through == "inprocess" else _fly_mavlink
     cols, events, stats, step_ms, flight_wall = fn(scenario, params, external, seed, model, truth)
     metrics = extract(cols, scenario, trims, events, stats)
-    return FlightResult(
-        **head,
+    return result(
         metrics=metrics,
         trajectory=cols if trajectory else None,
         stats=stats,
@@ -252,9 +251,9 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     buf = np.full((n + 1, len(TRUTH_COLUMNS)), np.nan)
     buf[:, _W:] = 0.0  # the wind columns, zero in still air (as the log reader gives)
     buf[0, :7] = (0.0, *plant.state, plant.track_m)
-    windy = plant.wind_sample is not None
-    if windy:
-        w = plant.wind_sample
+    w = plant.wind_sample
+    windy = w is not None
+    if w is not None:
         buf[0, _W:] = (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
     if vehicle.controller is None:
         return _columns(buf[:1]), FlightEvents(f"no controller: {vehicle.slot.error}", 0.0), {}, {}, 0.0
@@ -278,6 +277,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
             except Exception as exc:  # the loop's own policy, counted below
                 control_error = control_error or f"{type(exc).__name__}: {exc}"
                 cmd = vehicle.safe_command()
+            assert cmd is not None  # armed above, and in process no GCS can disarm it
             plant.set_demand(cmd)
             vehicle.after_command()
             step_s[k - 1] = perf() - t_in
@@ -297,6 +297,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
             )
             if windy:
                 w = plant.wind_sample
+                assert w is not None  # a plant with a wind model samples it every step
                 buf[k, _W:] = (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
             s = plant.sample()
             refused = _refused(vehicle.events)
@@ -340,8 +341,8 @@ def _fly_mavlink(scenario: Scenario, params: dict, external, seed: int, model: P
     from ..client.gcs_client import GcsClient
     from ..sitl.stack import SitlStack
 
-    with tempfile.TemporaryDirectory(prefix="morph-scenario-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="morph-scenario-") as tmp_name:
+        tmp = Path(tmp_name)
         truth_path, stats_path, config = tmp / "truth.csv", tmp / "autopilot.json", tmp / "plant.toml"
         config.write_text(settings_text(scenario.plant))
         plant_args = [

@@ -139,7 +139,7 @@ def extract(
         else np.zeros(n - 1, dtype=bool)
     )
 
-    m = {
+    m: dict[str, float | str] = {  # numbers, and the failure's reason
         "J": J,
         "J_total": J + J_span_dev + J_span_rate,
         "J_span_dev": J_span_dev,
@@ -283,6 +283,6 @@ METRIC_KEYS = (
 
 def empty_metrics(reason: str) -> dict:
     """The metrics of a flight that could not start (every number NaN, nothing flown), failed for ``reason``."""
-    m = dict.fromkeys(METRIC_KEYS, math.nan)
+    m: dict[str, float | str] = dict.fromkeys(METRIC_KEYS, math.nan)
     m.update(flown_s=0.0, fallbacks=0, failure_reason=reason, failed=True)
     return m

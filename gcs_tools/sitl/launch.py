@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
+from typing import IO, NoReturn
 
 from morph_core.errors import MorphError
 
@@ -55,12 +56,15 @@ class Child:
             text=True,
             preexec_fn=_die_with_parent,
         )
+        assert self.proc.stdout is not None  # stdout=PIPE above
+        self._stdout: IO[str] = self.proc.stdout
         self._reader = None
         if piped:  # always drained: a child never blocks on a full stderr pipe
             self._reader = threading.Thread(target=self._read_stderr, name=f"{self.name} stderr", daemon=True)
             self._reader.start()
 
     def _read_stderr(self) -> None:
+        assert self.proc.stderr is not None  # this thread runs only when stderr is piped
         for line in self.proc.stderr:
             with self._lock:
                 self._kept.append(line)
@@ -76,7 +80,7 @@ class Child:
                 sys.stderr.flush()
                 self._echo = True
 
-    def _fail(self, line: str) -> None:
+    def _fail(self, line: str) -> NoReturn:
         code, err = self.stop()
         lines = [ln.strip() for ln in (err or "").splitlines() if ln.strip()]
         errors = [ln for ln in lines if "error" in ln.lower()]
@@ -141,7 +145,7 @@ class PlantProcess(Child):
 
     def __init__(self, *args: str, sim: str = "udpin:127.0.0.1:0", stderr=subprocess.PIPE):
         self._start([sys.executable, "-m", "sitl_plant.cli", "run", "--sim", sim, *args], stderr)
-        line = self.proc.stdout.readline()
+        line = self._stdout.readline()
         match = _LISTENING.search(line)
         if not match:
             self._fail(line)
@@ -175,7 +179,7 @@ class AutopilotProcess(Child):
         self.gcs_links: list[tuple[str, str | None]] = []
         self.zenoh_locators: list[str] = []
         while True:
-            line = self.proc.stdout.readline()
+            line = self._stdout.readline()
             match = _GCS_LINE.search(line)
             zmatch = _ZENOH_LINE.search(line)
             if match:
@@ -210,7 +214,7 @@ class LearnerProcess(Child):
         for endpoint in connect or ():
             argv += ["--zenoh-connect", endpoint]
         self._start([*argv, *args], stderr)
-        line = self.proc.stdout.readline()
+        line = self._stdout.readline()
         if "ready" not in line:
             self._fail(line)
         self.banner = line.strip()
@@ -226,7 +230,7 @@ class RouterProcess(Child):
     def __init__(self, listen: str = "tcp/127.0.0.1:0", stderr=subprocess.PIPE, *, config: Path | None = None):
         where = ["--config", str(config)] if config is not None else ["--listen", listen]
         self._start([sys.executable, "-m", "gcs_tools.cli", "router", *where], stderr)
-        line = self.proc.stdout.readline()
+        line = self._stdout.readline()
         match = _ROUTER_LINE.search(line)
         if not match:
             self._fail(line)

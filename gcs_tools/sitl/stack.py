@@ -5,12 +5,13 @@ from __future__ import annotations
 import subprocess
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.controllers import resolve
 
-from .launch import RELAY, AutopilotProcess, LearnerProcess, PlantProcess, RouterProcess, stop_all
+from .launch import RELAY, AutopilotProcess, Child, LearnerProcess, PlantProcess, RouterProcess, stop_all
 from .ports import VehiclePorts, client_url
 
 
@@ -81,14 +82,14 @@ class SitlStack:
         sim_port: int = 14560,
         speedup: float | None = None,
         seed: int = 0,
-        gcs: list[str] = (),
+        gcs: Sequence[str] = (),
         default_gcs: bool = True,
         controller: str | None = None,
         state_dir: Path | None = None,
-        plant_args: list[str] = (),
-        autopilot_args: list[str] = (),
+        plant_args: Sequence[str] = (),
+        autopilot_args: Sequence[str] = (),
         learner: bool = False,
-        learner_args: list[str] = (),
+        learner_args: Sequence[str] = (),
         quiet: bool = True,
         sysid: int | None = None,
         zenoh_listen: str | None = None,
@@ -104,7 +105,7 @@ class SitlStack:
         p_args = ["--seed", str(seed), *plant_args]
         if speedup is not None:
             p_args += ["--speedup", str(speedup)]
-        self.plant = self.autopilot = self.learner = None
+        self.learner: LearnerProcess | None = None
         a_args = [] if default_gcs else ["--no-default-gcs"]
         for url in gcs:
             a_args += ["--gcs", url]
@@ -116,16 +117,22 @@ class SitlStack:
             a_args += ["--zenoh-listen", zenoh_listen]
         a_args += security.autopilot_args()
         self._stderr, self._autopilot_args, self._extra_args = stderr, a_args, list(autopilot_args)
+        # plant and autopilot are set once both started (never None after __init__); a failure stops
+        # what did start
+        plant: PlantProcess | None = None
+        autopilot: AutopilotProcess | None = None
         try:
-            self.plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
-            self.autopilot = AutopilotProcess(self.plant.port, self.state_dir, *a_args, *autopilot_args, stderr=stderr)
+            plant = PlantProcess(*p_args, sim=f"udpin:127.0.0.1:{sim_port}", stderr=stderr)
+            autopilot = AutopilotProcess(plant.port, self.state_dir, *a_args, *autopilot_args, stderr=stderr)
             if learner:
                 sys_args = ["--sysid", str(sysid)] if sysid is not None else []
-                where = None if security.learner_config is not None else self.autopilot.zenoh_locators
+                where = None if security.learner_config is not None else autopilot.zenoh_locators
                 self.learner = LearnerProcess(where, *sys_args, *security.learner_args(), *learner_args, stderr=stderr)
         except BaseException:
-            self.stop()
+            self._stop(self.learner, autopilot, plant)
             raise
+        self.plant: PlantProcess = plant
+        self.autopilot: AutopilotProcess = autopilot
 
     @property
     def children(self):
@@ -156,7 +163,10 @@ class SitlStack:
             time.sleep(poll_s)
 
     def stop(self) -> None:
-        for child in (self.learner, self.autopilot, self.plant):
+        self._stop(self.learner, self.autopilot, self.plant)
+
+    def _stop(self, *children: Child | None) -> None:
+        for child in children:
             if child is not None:
                 child.stop()
         if self._tmp is not None:
@@ -198,11 +208,11 @@ class Fleet:
         controller: str | None = None,
         state_dir: Path | None = None,
         learner: bool = True,
-        learner_args: list[str] = (),
-        zenoh_connect: list[str] = (),
+        learner_args: Sequence[str] = (),
+        zenoh_connect: Sequence[str] = (),
         router_listen: str = "tcp/127.0.0.1:0",
-        plant_args: list[str] = (),
-        autopilot_args: list[str] = (),
+        plant_args: Sequence[str] = (),
+        autopilot_args: Sequence[str] = (),
         tlog: Path | None = None,
         truth_log: Path | None = None,
         flight_log: Path | None = None,
@@ -258,7 +268,7 @@ class Fleet:
                 )
             if learner:
                 serve = ["--fleet"] if many else ["--sysid", str(self.ports[0].sysid)]
-                where = connect or self.stacks[0].autopilot.zenoh_locators
+                where: list[str] | None = connect or self.stacks[0].autopilot.zenoh_locators
                 if security.learner_config is not None:
                     where = connect or None  # the config's own router
                 self.learner = LearnerProcess(where, *serve, *security.learner_args(), *learner_args, stderr=stderr)
