@@ -30,9 +30,9 @@ class ActuatorGuard:
         self.pipeline, self.events = pipeline, events
         self.monitor = ActuatorMonitor(params, events.say, self._hold_span)
 
-    def span_pinned(self, span: float | None) -> None:
-        """A command pinned the span at ``span`` (None: released); the monitor says so."""
-        self.monitor.span_pinned(span)
+    def span_pinned(self, xi: float | None) -> None:
+        """A command pinned the span at ξ = ``xi`` (None: released); the monitor says so."""
+        self.monitor.span_pinned(xi)
 
     def observe(self, est: EstimatedState) -> None:
         """One step: the command the last step sent against where the actuators were during it."""
@@ -46,8 +46,8 @@ class ActuatorGuard:
             return cmd
         return self.pipeline.saturate(ActuatorCommand(cmd.elevator_rad, cmd.throttle_pct, probe))
 
-    def _hold_span(self, span: float | None) -> None:
-        """The monitor found the span stuck at ``span`` (None: it follows again): the designs fly it there."""
-        why = self.pipeline.hold_span(span)
+    def _hold_span(self, xi: float | None) -> None:
+        """The monitor found the span stuck at ξ = ``xi`` (None: it follows again): the designs fly it there."""
+        why = self.pipeline.hold_span(xi)
         if why:
-            self.events.say(mavlink.MAV_SEVERITY_WARNING, f"no design for the span at {span:.2f}: {why}")
+            self.events.say(mavlink.MAV_SEVERITY_WARNING, f"no design for the span at {xi:.2f}: {why}")

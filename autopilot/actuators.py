@@ -137,7 +137,7 @@ class _Channel:
 class ActuatorMonitor:
     """The vehicle's monitor (module docstring). ``params`` is the vehicle's ParamStore (read: SPAN_RATE_MAX,
     SPAN_LAG; written: ACT_STATE, ACT_SPAN_HELD, ACT_SPAN_RATE), ``say(severity, text)`` queues a STATUSTEXT,
-    ``hold(span or None)`` makes the designs fly the span held there (or free again)."""
+    ``hold(xi or None)`` makes the designs fly the span held there (or free again)."""
 
     def __init__(self, params, say: Callable[[int, str], None], hold: Callable[[float | None], None]):
         self.params, self.say, self.hold = params, say, hold
@@ -201,19 +201,17 @@ class ActuatorMonitor:
         self._set("ACT_SPAN_HELD", -1.0 if held is None else round(held, 4))
 
     # --- the pin ----------------------------------------------------------------------
-    def span_pinned(self, span: float | None) -> None:
-        """A command pinned the span at ``span`` (None: released): said once, shown in ACT_STATE."""
-        if span == self.pinned:
+    def span_pinned(self, xi: float | None) -> None:
+        """A command pinned the span at ξ = ``xi`` (None: released): said once, shown in ACT_STATE."""
+        if xi == self.pinned:
             return
-        self.pinned = span
-        if span is None:
+        self.pinned = xi
+        if xi is None:
             self.state &= ~STATE_PINNED
             self.say(mavlink.MAV_SEVERITY_INFO, "Span released: the designs move it again")
         else:
             self.state |= STATE_PINNED
-            self.say(
-                mavlink.MAV_SEVERITY_NOTICE, f"Span pinned at {span:.2f}: elevator and throttle re-designed for it"
-            )
+            self.say(mavlink.MAV_SEVERITY_NOTICE, f"Span pinned at {xi:.2f}: elevator and throttle re-designed for it")
         self._publish()
 
     # --- every step -------------------------------------------------------------------
@@ -230,14 +228,14 @@ class ActuatorMonitor:
         for name, cmd, pos in (
             ("elevator", command.elevator_rad, measured.elevator_rad),
             ("throttle", command.throttle_pct, measured.throttle_pct),
-            ("span", command.span_ratio, measured.span_ratio),
+            ("span", command.xi, measured.xi),
         ):
             if not (math.isfinite(cmd) and math.isfinite(pos)):
                 continue  # a hostile or missing reading: judged again from the next one
             finding = self.channels[name].step(t_s, dt, cmd, pos)
             if finding is not None:
                 self._found(finding, cmd, t_s)
-        self._probe(t_s, measured.span_ratio)
+        self._probe(t_s, measured.xi)
 
     def _found(self, f: Finding, command: float, t_s: float) -> None:
         ch = self.channels[f.channel]
@@ -279,7 +277,7 @@ class ActuatorMonitor:
                 self._set("ACT_SPAN_RATE", round(rate, 4))  # the slot rebuilds the controller for it
                 self._publish()
 
-    def _probe(self, t_s: float, measured_span: float) -> None:
+    def _probe(self, t_s: float, xi_measured: float) -> None:
         """While the span is taken as stuck: every PROBE_EVERY_S a small step, and its answer."""
         if self.stuck is None or self._next_probe is None:
             return

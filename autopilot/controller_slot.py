@@ -37,10 +37,10 @@ class ControllerSlot:
         pipeline: StepPipeline,
         events: VehicleEvents,
         external: Registration | None = None,
-        span_now: Callable[[], float | None] = lambda: None,
+        xi_now: Callable[[], float | None] = lambda: None,
     ):
         self.params, self.pipeline, self.events, self.external = params, pipeline, events, external
-        self.span_now = span_now  # where the span is measured now (a design with the span as a state starts there)
+        self.xi_now = xi_now  # where the span is measured now (a design with the span as a state starts there)
         self.trims = TrimCache(airframe)
         self.model = model  # the learned model (LearnedModel) or None
         self.lockstep = True  # what the plant's steps say; controllers budget by it
@@ -58,7 +58,7 @@ class ControllerSlot:
     def rebuild(self) -> None:
         try:
             controller, why = (
-                build_controller(self.params, self.trims, self.model, self.external, span_now=self.span_now()),
+                build_controller(self.params, self.trims, self.model, self.external, xi_now=self.xi_now()),
                 "",
             )
         except MorphError as exc:

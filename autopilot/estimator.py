@@ -65,6 +65,6 @@ class PassThroughEstimator:
         )
         return self.last
 
-    def span_now(self) -> float | None:
-        """The span ratio measured at the last step (None before the first)."""
-        return None if self.last is None else self.last.actuators.span_ratio
+    def xi_now(self) -> float | None:
+        """The span ratio ξ measured at the last step (None before the first)."""
+        return None if self.last is None else self.last.actuators.xi

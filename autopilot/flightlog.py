@@ -46,10 +46,10 @@ def flight_row(step, cmd) -> tuple[float, ...]:
         *step.state,
         a.elevator_rad,
         a.throttle_pct,
-        a.span_ratio,
+        a.xi,
         cmd.elevator_rad,
         cmd.throttle_pct,
-        cmd.span_ratio,
+        cmd.xi,
         ax,
         az,
     )

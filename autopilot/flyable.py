@@ -96,6 +96,6 @@ class ControllerCheck:
             return Check(f"{ctrl.name} cannot fly it at {where}: the trim there, {outside}", metrics)
         if why:
             return Check(f"{ctrl.name} cannot solve its own problem at {where}: {why}", metrics)
-        if not all(map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))):
+        if not all(map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))):
             return Check(f"{ctrl.name} commands non-finite outputs at {where} with it", metrics)
         return Check(metrics=metrics)

@@ -45,7 +45,7 @@ class Navigator:
         self.params, self.missions, self.status = params, missions, status
         self.estimator, self.pipeline, self.events = estimator, pipeline, events
         self.guided: FlightTarget | None = None
-        self.span_override: float | None = None
+        self.xi_override: float | None = None
         self.runner: MissionRunner | None = None
         self.mission_current = 1
         self.mission_complete = False  # the last run reached its end: AUTO starts it again
@@ -67,8 +67,8 @@ class Navigator:
         why = target_problem(target.airspeed_m_s, target.alt_m, TargetLimits.from_params(self.params))
         if why:
             raise TrimError(why)
-        if target.span is None and self.span_override is not None:
-            target = replace(target, span=self.span_override)
+        if target.xi is None and self.xi_override is not None:
+            target = replace(target, xi=self.xi_override)
         return target
 
     def set_target(self, target: FlightTarget) -> Result:
@@ -195,13 +195,13 @@ class Navigator:
         base = self._change_base()
         if base is None:
             return Result(False, "no state yet")
-        return self._change(FlightTarget(airspeed_m_s, base.alt_m, base.span))
+        return self._change(FlightTarget(airspeed_m_s, base.alt_m, base.xi))
 
     def change_altitude(self, alt_m: float) -> Result:
         base = self._change_base()
         if base is None:
             return Result(False, "no state yet")
-        return self._change(FlightTarget(base.airspeed_m_s, alt_m, base.span))
+        return self._change(FlightTarget(base.airspeed_m_s, alt_m, base.xi))
 
     def _change(self, target: FlightTarget) -> Result:
         try:
@@ -238,7 +238,7 @@ class Navigator:
         target = FlightTarget(
             airspeed_m_s if airspeed_m_s is not None else base.airspeed_m_s,
             alt_m if alt_m is not None else base.alt_m,
-            base.span,
+            base.xi,
         )
         try:
             self.checked(target)
@@ -274,15 +274,15 @@ class Navigator:
             return None
         return max(0.0, home.along_track_m(*point) - home.along_track_m(s.lat_deg, s.lon_deg))
 
-    def set_span(self, span: float | None) -> Result:
-        """Manual span command (DO_SET_ACTUATOR); None releases it."""
-        if span is not None and not (math.isfinite(span) and 0.0 <= span <= 1.0):
+    def set_span(self, xi: float | None) -> Result:
+        """Manual span command (DO_SET_ACTUATOR) to ξ = ``xi``; None releases it."""
+        if xi is not None and not (math.isfinite(xi) and 0.0 <= xi <= 1.0):
             return Result(False, "span must be in [0, 1]")
-        old = self.span_override
-        self.span_override = span
+        old = self.xi_override
+        self.xi_override = xi
         if self.status.armed and self.target is not None and self.status.mode != MANUAL:
-            ok = self.set_target(replace(self.target, span=span))
+            ok = self.set_target(replace(self.target, xi=xi))
             if not ok.ok:
-                self.span_override = old
+                self.xi_override = old
                 return ok
         return Result(True)

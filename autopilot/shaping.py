@@ -268,7 +268,7 @@ class TecsShaper:
         e_max = math.nan
         d_alpha = d_elev = d_thr = gamma_r = gamma_rate = 0.0
         if not (sp.at(v_t) and al.at(h_t)):  # at rest on the target nothing below moves
-            table = self._table(target.span if target.span is not None else trim.xi)
+            table = self._table(target.xi if target.xi is not None else trim.xi)
             m, per_pct = self.airframe.mass_kg, self.airframe.thrust_per_pct_N
             # desired rates, then the energy the throttle can give at the demanded point
             v_rate = sp.desired_rate(v_t, lim.accel_max_m_s2, lim.accel_max_m_s2, lim.jerk_max_m_s3, dt)
@@ -335,7 +335,7 @@ class TecsShaper:
         e, t = cmd.elevator_rad + self._u_ff[0], cmd.throttle_pct + self._u_ff[1]
         lim = self._lim
         self._saturated = not (abs(e) < lim.elevator_limit_rad and lim.throttle_min_pct < t < lim.throttle_max_pct)
-        return ActuatorCommand(e, t, cmd.span_ratio)
+        return ActuatorCommand(e, t, cmd.xi)
 
 
 def _share_energy(e_speed: float, e_height: float, e_max: float, e_min: float, speed_share: float):

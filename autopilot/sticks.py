@@ -30,16 +30,12 @@ class Sticks:
         self.command = ActuatorCommand(
             max(-1.0, min(1.0, elevator_frac)) * lim,
             max(0.0, min(1.0, throttle_frac)) * 100.0,
-            self.command.span_ratio,
+            self.command.xi,
         )
 
-    def manual_command(self, est: EstimatedState, span_override: float | None) -> ActuatorCommand:
+    def manual_command(self, est: EstimatedState, xi_override: float | None) -> ActuatorCommand:
         """MANUAL's command (unsaturated): the sticks; the span from the sticks, else the manual span command
-        ``span_override``, else where it is."""
+        ``xi_override``, else where it is."""
         m = self.command
-        span = (
-            m.span_ratio
-            if math.isfinite(m.span_ratio)
-            else (span_override if span_override is not None else est.actuators.span_ratio)
-        )
-        return ActuatorCommand(m.elevator_rad, m.throttle_pct, span)
+        xi = m.xi if math.isfinite(m.xi) else (xi_override if xi_override is not None else est.actuators.xi)
+        return ActuatorCommand(m.elevator_rad, m.throttle_pct, xi)

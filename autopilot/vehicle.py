@@ -72,7 +72,7 @@ class Vehicle:
         shaper = reference if reference is not None else ReferenceSelect(params.get, airframe)
         self.pipeline = StepPipeline(None, Saturation(params.get), excitation=Excitation(params.get), reference=shaper)
         self.slot = ControllerSlot(
-            params, airframe, model, self.pipeline, self.events, external, span_now=self.estimator.span_now
+            params, airframe, model, self.pipeline, self.events, external, xi_now=self.estimator.xi_now
         )
         self.actuators = ActuatorGuard(params, self.pipeline, self.events)
         self.nav = Navigator(params, missions, self.status, self.estimator, self.pipeline, self.events)
@@ -91,7 +91,7 @@ class Vehicle:
     last_command = property(lambda self: self.pipeline.last_command)
     model = property(lambda self: self.slot.model)
     guided = property(lambda self: self.nav.guided)
-    span_override = property(lambda self: self.nav.span_override)
+    xi_override = property(lambda self: self.nav.xi_override)
     runner = property(lambda self: self.nav.runner)
     mission_current = property(lambda self: self.nav.mission_current)
     mission_complete = property(lambda self: self.nav.mission_complete)
@@ -115,12 +115,12 @@ class Vehicle:
     manual_input = property(lambda self: self.sticks.input)  # the pilot's sticks, as fractions of travel
 
     # --- commands (from GCS services) -------------------------------------
-    def set_span(self, span: float | None) -> Result:
-        """Manual span command (DO_SET_ACTUATOR, DO_SET_SERVO; None releases it): the navigator pins it in the
-        target, the designs fly it as it is, the actuator monitor says so."""
-        result = self.nav.set_span(span)
+    def set_span(self, xi: float | None) -> Result:
+        """Manual span command to ξ = ``xi`` (DO_SET_ACTUATOR, DO_SET_SERVO; None releases it): the navigator
+        pins it in the target, the designs fly it as it is, the actuator monitor says so."""
+        result = self.nav.set_span(xi)
         if result.ok:
-            self.actuators.span_pinned(span)
+            self.actuators.span_pinned(xi)
         return result
 
     def arm(self, force: bool = False) -> Result:
@@ -194,7 +194,7 @@ class Vehicle:
             return None
         self.nav.follow(est)
         if self.mode == MANUAL:
-            return self.pipeline.saturate(self.sticks.manual_command(est, self.nav.span_override))
+            return self.pipeline.saturate(self.sticks.manual_command(est, self.nav.xi_override))
         self.actuators.observe(est)
         if not self.failsafes.state_finite(est.x):
             return self.pipeline.hold()

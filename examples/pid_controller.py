@@ -13,7 +13,7 @@ The law, about the trim of the active target (x_e, u_e) on the autopilot's airfr
     theta_sp = theta_e - K_H (h - h_e), within +-THETA_SP_MAX_RAD of theta_e
     elevator = elevator_e + K_THETA (theta - theta_sp) + K_Q q        (+ elevator: nose down)
     throttle = throttle_e - K_V (V - V_e) - K_HV (h - h_e)
-    span     = the trim's (GAME_XI_E, or the span a target pins)
+    xi       = the trim's span ratio ξ (GAME_XI_E, or the ξ a target pins)
 
 The gains are hand-tuned on the paper's scenario; they are an example of the interface, not a design.
 """
@@ -43,11 +43,11 @@ class CascadedPd(ControllerBase):
 
     def __init__(self, context: ControllerContext):
         self.trims = context.trims  # the autopilot's airframe file: the feed-forward of every target
-        self.span = context.param("GAME_XI_E")
+        self.xi_e = context.param("GAME_XI_E")  # the span ratio ξ it holds
         self.steps = 0
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
-        xi = self.span if target.span is None else target.span
+        xi = self.xi_e if target.xi is None else target.xi
         self.trim = self.trims.get(target.airspeed_m_s, target.alt_m, xi).trim  # TrimError: the target is refused
         return self.trim
 

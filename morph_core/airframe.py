@@ -75,7 +75,7 @@ class Airframe:
     aero: dict[str, LinearFit]
 
     def span_m(self, xi: float) -> float:
-        """Wingspan for a morphing ratio xi in [0, 1] (paper's definition of xi_n)."""
+        """Wingspan (m) for a span ratio ξ, xi, in [0, 1] (paper's definition of xi_n)."""
         return self.span_min_m + xi * (self.span_max_m - self.span_min_m)
 
 

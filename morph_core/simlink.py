@@ -6,7 +6,7 @@ to and from SI units, and where the actuator index map is written down.
 Autopilot -> plant: ``HIL_ACTUATOR_CONTROLS``
     controls[ELEVATOR] in [-1, 1]  -> elevator = value * 0.7 rad
     controls[THROTTLE] in [0, 1]   -> throttle = value * 100 %
-    controls[SPAN]     in [0, 1]   -> morphing ratio xi (span command)
+    controls[SPAN]     in [0, 1]   -> the span ratio ξ, xi (the span command)
     flags bit 0 (HIL_LOCKSTEP_FLAG) marks lockstep; ``mode`` carries
     MAV_MODE_FLAG_SAFETY_ARMED when armed.
 
@@ -43,6 +43,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from . import fastlink, kernels
 from .geo import along_track_offset_m, offset_latlon_deg
+from .renamed import NOT_GIVEN, renamed_attribute, renamed_keyword
 from .wire_units import UINT16_MAX, clamp_int, cm_s_to_m_s, e7_to_deg, lat_e7, lon_e7, m_s_to_cm_s, m_to_mm, mm_to_m
 
 # --- actuator index map (HIL_ACTUATOR_CONTROLS.controls, ACTUATOR_OUTPUT_STATUS.actuator)
@@ -133,27 +134,50 @@ def parse_sim_datagram(mav: mavlink.MAVLink, data: bytes, max_frames: int = MAX_
     return parse_datagram(mav, data, max_frames)
 
 
+_set_field = object.__setattr__
+
+
 @dataclass(frozen=True)
 class ActuatorCommand:
-    """Actuator demand in SI units (elevator rad, throttle %, span ratio 0..1)."""
+    """Actuator demand in SI units: elevator (rad), throttle (%) and the span ratio ξ, ``xi`` (0..1 of the
+    span's travel).
+
+    ``span_ratio``, the former name of ``xi``, still works for one release as a keyword and as an attribute,
+    with a DeprecationWarning (:mod:`morph_core.renamed`). Equality, hashing and ``repr`` are the
+    dataclass's, over ``(elevator_rad, throttle_pct, xi)``."""
 
     elevator_rad: float
     throttle_pct: float
-    span_ratio: float
+    xi: float
+
+    def __init__(
+        self, elevator_rad: float, throttle_pct: float, xi: float = NOT_GIVEN, *, span_ratio: float = NOT_GIVEN
+    ) -> None:
+        if span_ratio is not NOT_GIVEN:
+            xi = renamed_keyword("ActuatorCommand", "span_ratio", "xi", xi, span_ratio)
+        elif xi is NOT_GIVEN:
+            raise TypeError("ActuatorCommand() missing 1 required argument: 'xi'")
+        # as the dataclass's own __init__ sets a frozen instance's fields (instances so made read their
+        # fields faster than ones filled through __dict__)
+        _set_field(self, "elevator_rad", elevator_rad)
+        _set_field(self, "throttle_pct", throttle_pct)
+        _set_field(self, "xi", xi)
+
+    span_ratio = renamed_attribute("ActuatorCommand", "span_ratio", "xi")
 
 
 _new_object = object.__new__
 
 
-def actuator_command(elevator_rad: float, throttle_pct: float, span_ratio: float) -> ActuatorCommand:
-    """``ActuatorCommand(elevator_rad, throttle_pct, span_ratio)``, equal in every way, for code
-    that makes one per physics step: it fills the instance directly instead of through the frozen
-    dataclass's three ``object.__setattr__`` calls (about 2.3x faster)."""
+def actuator_command(elevator_rad: float, throttle_pct: float, xi: float) -> ActuatorCommand:
+    """``ActuatorCommand(elevator_rad, throttle_pct, xi)``, equal in every way, for code that makes one
+    per physics step: it fills the instance directly instead of through ``__init__``'s three
+    ``object.__setattr__`` calls (about 2.2x faster)."""
     cmd = _new_object(ActuatorCommand)
     d = cmd.__dict__
     d["elevator_rad"] = elevator_rad
     d["throttle_pct"] = throttle_pct
-    d["span_ratio"] = span_ratio
+    d["xi"] = xi
     return cmd
 
 
@@ -172,7 +196,7 @@ def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *, 
     controls = [0.0] * N_CONTROLS
     controls[ELEVATOR] = cmd.elevator_rad / ELEVATOR_FULL_SCALE_RAD
     controls[THROTTLE] = cmd.throttle_pct / THROTTLE_FULL_SCALE_PCT
-    controls[SPAN] = cmd.span_ratio
+    controls[SPAN] = cmd.xi
     mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
     flags = HIL_LOCKSTEP_FLAG if lockstep else 0
     if _fast(mav):
@@ -188,7 +212,7 @@ def decode_command(msg) -> WireCommand:
     cmd = ActuatorCommand(
         elevator_rad=c[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
         throttle_pct=c[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
-        span_ratio=c[SPAN],
+        xi=c[SPAN],
     )
     return WireCommand(
         int(msg.time_usec),
@@ -308,7 +332,7 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
     actuator = [0.0] * 32
     actuator[ELEVATOR] = f32(a.elevator_rad / ELEVATOR_FULL_SCALE_RAD)
     actuator[THROTTLE] = f32(a.throttle_pct / THROTTLE_FULL_SCALE_PCT)
-    actuator[SPAN] = f32(a.span_ratio)
+    actuator[SPAN] = f32(a.xi)
     vn, ve, vd = s.vel_ned_m_s
     ax, ay, az = s.accel_body_m_s2
     milli_g = 1000.0 / _G0

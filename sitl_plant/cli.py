@@ -245,7 +245,7 @@ def _settings_from_args(args):
     s = load_settings(args.config)
     init = {f: getattr(args, f"init_{f}") for f in vars(s.initial)}
     initial = InitialState(**{k: (v if v is not None else getattr(s.initial, k)) for k, v in init.items()})
-    changes = {"initial": initial, "seed": args.seed, "span_fixed": args.xi_fixed}
+    changes = {"initial": initial, "seed": args.seed, "xi_fixed": args.xi_fixed}
     if args.step is not None:
         changes["step_s"] = args.step
     if args.span_rate is not None:

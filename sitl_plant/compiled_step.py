@@ -53,7 +53,7 @@ class CompiledStep:
 
     def __init__(self, plant):
         s = plant.settings
-        self.buf = new_buffer(plant.airframe, s.actuators, s.noise, s.span_fixed, s.step_s)
+        self.buf = new_buffer(plant.airframe, s.actuators, s.noise, s.xi_fixed, s.step_s)
         self.w = self.buf[B_WORK : B_WORK + N_WORK]
         self.draws = self.buf[B_DRAWS : B_DRAWS + DRAW_BLOCK * N_DRAWS]
         self.noisy = bool(plant._noisy)
@@ -84,11 +84,11 @@ class CompiledStep:
             self._state, self._track = plant.state, plant.track_m
         if plant.actuators is not self._pos:
             a = plant.actuators
-            w[W_POS], w[W_POS + 1], w[W_POS + 2] = a.elevator_rad, a.throttle_pct, a.span_ratio
+            w[W_POS], w[W_POS + 1], w[W_POS + 2] = a.elevator_rad, a.throttle_pct, a.xi
             self._pos = a
         if plant.demand is not self._demand:
             d = plant.demand
-            w[W_DEMAND], w[W_DEMAND + 1], w[W_DEMAND + 2] = d.elevator_rad, d.throttle_pct, d.span_ratio
+            w[W_DEMAND], w[W_DEMAND + 1], w[W_DEMAND + 2] = d.elevator_rad, d.throttle_pct, d.xi
             self._demand = d
 
     def step(self, plant) -> None:
@@ -131,7 +131,7 @@ class CompiledStep:
         u = plant.applied
         de = u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0
         thr = u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0
-        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, plant.track_m, de, thr, u.span_ratio)
+        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, plant.track_m, de, thr, u.xi)
         _, _, _, lat, lon, vn, ve, vd, ax, ay, az, ias = self.io.tolist()
         # SimState(...) equal in every way, filled directly instead of through the frozen dataclass's
         # fourteen object.__setattr__ calls (as actuator_command does)
@@ -149,7 +149,7 @@ class CompiledStep:
             vel_ned_m_s=(vn, ve, vd),
             accel_body_m_s2=(ax, ay, az),
             ind_airspeed_m_s=ias,
-            actuators=actuator_command(de, thr, u.span_ratio),
+            actuators=actuator_command(de, thr, u.xi),
             plant=None,
         )
         return out

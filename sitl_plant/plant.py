@@ -104,11 +104,11 @@ class Plant:
             _, _, theta, _, h = self.state
             self.wind_sample = w = self.wind_model.sample(0, h, theta)
             self._inertial = relative_state(self.state, -w.x_m_s, -w.z_m_s)
-        span0 = s.span_fixed if s.span_fixed is not None else s.initial.span
+        xi0 = s.xi_fixed if s.xi_fixed is not None else s.initial.span
         # Elevator and throttle start where the first command puts them.
-        self.actuators = ActuatorCommand(math.nan, math.nan, span0)
+        self.actuators = ActuatorCommand(math.nan, math.nan, xi0)
         self.applied = self.actuators
-        self.demand = ActuatorCommand(0.0, 0.0, span0)
+        self.demand = ActuatorCommand(0.0, 0.0, xi0)
         self._noisy = any(v > 0 for v in vars(s.noise).values())
         self._sensor_noise = (0.0,) * 5
         self._compiled = None
@@ -138,7 +138,7 @@ class Plant:
         for value, previous, lo, hi in (
             (cmd.elevator_rad, last.elevator_rad, -a.elevator_limit_rad, a.elevator_limit_rad),
             (cmd.throttle_pct, last.throttle_pct, a.throttle_min_pct, a.throttle_max_pct),
-            (cmd.span_ratio, last.span_ratio, 0.0, 1.0),
+            (cmd.xi, last.xi, 0.0, 1.0),
         ):
             if not math.isfinite(value):
                 nonfinite = True
@@ -168,13 +168,13 @@ class Plant:
             if math.isnan(pos.throttle_pct)
             else _lag(pos.throttle_pct, d.throttle_pct, a.throttle_lag_s, dt)
         )
-        if s.span_fixed is not None:
-            span = s.span_fixed
+        if s.xi_fixed is not None:
+            xi = s.xi_fixed
         else:
-            target = _lag(pos.span_ratio, d.span_ratio, a.span_lag_s, dt)
+            target = _lag(pos.xi, d.xi, a.span_lag_s, dt)
             max_move = a.span_rate_limit_per_s * dt
-            span = pos.span_ratio + min(max_move, max(-max_move, target - pos.span_ratio))
-        self.actuators = ActuatorCommand(elevator, throttle, span)
+            xi = pos.xi + min(max_move, max(-max_move, target - pos.xi))
+        self.actuators = ActuatorCommand(elevator, throttle, xi)
         if self._noisy:
             draws = self.rng.standard_normal(8)
             n = s.noise
@@ -182,7 +182,7 @@ class Plant:
             self.applied = ActuatorCommand(
                 min(a.elevator_limit_rad, max(-a.elevator_limit_rad, elevator + e_std * draws[0])),
                 min(a.throttle_max_pct, max(a.throttle_min_pct, throttle + t_std * draws[1])),
-                min(1.0, max(0.0, span + x_std * draws[2])),
+                min(1.0, max(0.0, xi + x_std * draws[2])),
             )
             self._sensor_noise = tuple(sd * w for sd, w in zip(n.sensor_std, draws[3:]))
         else:
@@ -199,7 +199,7 @@ class Plant:
             self._step_in_wind(dt)
             return
         af, u = self.airframe, self.applied
-        de, dt_pct, xi = u.elevator_rad, u.throttle_pct, u.span_ratio
+        de, dt_pct, xi = u.elevator_rad, u.throttle_pct, u.xi
 
         def f(y):
             d = derivatives(af, y[:5], de, dt_pct, xi)
@@ -214,7 +214,7 @@ class Plant:
         """The step in a wind: the inertial state through the air-relative forces, the wind held
         over the step (zero-order hold), then the wind moved on with the airspeed flown."""
         af, u, w = self.airframe, self.applied, self.wind_sample
-        de, dt_pct, xi, wx, wz = u.elevator_rad, u.throttle_pct, u.span_ratio, w.x_m_s, w.z_m_s
+        de, dt_pct, xi, wx, wz = u.elevator_rad, u.throttle_pct, u.xi, w.x_m_s, w.z_m_s
 
         def f(y):
             d = derivatives_in_wind(af, y[:5], de, dt_pct, xi, wx, wz)
@@ -281,7 +281,7 @@ class Plant:
             lat_deg=lat,
             lon_deg=lon,
             vel_ned_m_s=state_velocity_ned(V_k, theta - alpha_k, s.heading_rad),
-            accel_body_m_s2=specific_force_body(self.airframe, self.state, *known, u.span_ratio),
+            accel_body_m_s2=specific_force_body(self.airframe, self.state, *known, u.xi),
             ind_airspeed_m_s=indicated_airspeed_m_s(V, rho),
-            actuators=ActuatorCommand(known[0], known[1], u.span_ratio),
+            actuators=ActuatorCommand(known[0], known[1], u.xi),
         )

@@ -66,10 +66,10 @@ class TruthRecorder:
             track_m,
             applied.elevator_rad,
             applied.throttle_pct,
-            applied.span_ratio,
+            applied.xi,
             demand.elevator_rad,
             demand.throttle_pct,
-            demand.span_ratio,
+            demand.xi,
         )
         if self.wind:
             w = wind or WindSample(0.0, 0.0, 0.0, 0.0)

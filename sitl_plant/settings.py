@@ -73,7 +73,7 @@ class PlantSettings:
     home_lon_deg: float
     heading_rad: float
     seed: int = 0
-    span_fixed: float | None = None  # hold the span here, ignoring span commands
+    xi_fixed: float | None = None  # hold ξ here (a jammed span), ignoring span commands
 
     @property
     def step_us(self) -> int:
@@ -141,8 +141,8 @@ def validate(s: PlantSettings) -> PlantSettings:
     i = s.initial
     if i.airspeed_m_s <= 0 or not 0 <= i.alt_m < 11000 or not 0 <= i.span <= 1:
         raise SettingsError("initial state needs airspeed > 0, altitude in [0, 11000) m, span in [0, 1]")
-    if s.span_fixed is not None and not 0 <= s.span_fixed <= 1:
-        raise SettingsError(f"fixed span must be in [0, 1], got {s.span_fixed}")
+    if s.xi_fixed is not None and not 0 <= s.xi_fixed <= 1:
+        raise SettingsError(f"fixed span must be in [0, 1], got {s.xi_fixed}")
     if not -90 < s.home_lat_deg < 90 or not -180 <= s.home_lon_deg <= 180:
         raise SettingsError("home latitude/longitude out of range")
     if not isinstance(s.seed, int) or s.seed < 0:

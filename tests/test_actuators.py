@@ -142,7 +142,7 @@ def test_paper_flight_with_the_span_jammed_in_the_plant_is_found_and_flown():
         orig(self, params, lambda sev, text: (said.append((self._t, text)), say(sev, text)), hold)
 
     s = paper.paper_scenario("none", 60.0, span_jam=0.2)
-    assert s.span_fixed == 0.2
+    assert s.xi_fixed == 0.2
     try:
         A.ActuatorMonitor.__init__ = init
         r = fly(s, "lqr_span_input", 0)

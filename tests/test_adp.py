@@ -358,7 +358,7 @@ def test_the_controller_holds_the_trim_and_counts_nothing(trims):
     assert isinstance(ctl, Controller) and ctl.name == "adp"
     trim = ctl.set_target(TARGET)
     cmd = ctl.command(trim.state)
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx((*trim.inputs, 0.2), abs=1e-12)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.xi) == pytest.approx((*trim.inputs, 0.2), abs=1e-12)
     ctl.refresh()
     assert ctl.stats()["fallbacks"] == 0
 
@@ -381,7 +381,7 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
     assert ctl.fallbacks["non_finite_weights"] == 1
     assert np.array_equal(ctl.learner.Wa, good) and np.all(np.isfinite(ctl.learner.Wc))
     cmd = ctl.command(x)  # and the next command is LQR's
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.xi) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
     ctl.refresh()
     assert ctl.policy_ok  # a clean update: the actor flies again
     ctl.learner.Wc[:] = math.inf  # the critic too
@@ -389,7 +389,7 @@ def test_fallback_engages_on_injected_non_finite_weights(trims):
     assert ctl.fallbacks["non_finite_weights"] == 2 and np.all(np.isfinite(ctl.learner.Wc))
     assert not ctl.policy_ok
     cmd = cycle(ctl, x)
-    assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+    assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))
     assert ctl.policy_ok
 
 
@@ -400,8 +400,8 @@ def test_a_command_that_overflows_is_replaced(trims):
     cmd = ctl.command(x)  # the actor's cubic terms overflow; LQR's product does not
     assert ctl.fallbacks["non_finite_command"] == 1
     assert (cmd.elevator_rad, cmd.throttle_pct) == pytest.approx(lqr_command(ctl, x)[:2], rel=1e-12)
-    assert 0.0 <= cmd.span_ratio <= 1.0  # the span command stays within the travel
-    assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+    assert 0.0 <= cmd.xi <= 1.0  # the span command stays within the travel
+    assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))
 
 
 def test_fallback_engages_on_diverging_weights(trims):
@@ -421,7 +421,7 @@ def test_an_actor_that_does_not_stabilize_the_trim_is_not_flown(trims):
     assert not ctl.policy_ok
     cmd = cycle(ctl, x)
     assert ctl.fallbacks["unstable_linearization"] == 1
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.xi) == pytest.approx(lqr_command(ctl, x), rel=1e-12)
 
 
 def test_an_update_that_breaks_a_stable_actor_is_undone(trims):
@@ -448,7 +448,7 @@ def test_non_finite_states_give_finite_commands_and_no_learning(trims):
     ctl.set_target(TARGET)
     for bad in ([math.nan, 0.1, 0.1, 0.0, 5000.0], [40.0, math.inf, 0.1, 0.0, 5000.0]):
         cmd = cycle(ctl, bad)
-        assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+        assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))
     assert ctl.skipped_updates == 2 and ctl.learner.iterations == ctl.settings.pre_iterations
 
 
@@ -463,7 +463,7 @@ def test_same_states_give_bit_identical_commands_and_weights(trims):
         cmds = []
         for k in range(40):
             c = cycle(ctl, x + [-3.0 + 0.05 * k, 0.01, 0.0, 0.001 * k, -6.0])
-            cmds.append((c.elevator_rad, c.throttle_pct, c.span_ratio))
+            cmds.append((c.elevator_rad, c.throttle_pct, c.xi))
         runs.append((cmds, ctl.learner.Wc.copy(), ctl.learner.Wa.copy()))
     assert runs[0][0] == runs[1][0]
     assert np.array_equal(runs[0][1], runs[1][1]) and np.array_equal(runs[0][2], runs[1][2])
@@ -545,12 +545,12 @@ def fly(ctl, seconds=60.0):
     last_out = 0.0
     for k in range(round(seconds / 0.01)):
         cmd = cycle(ctl, plant.sample().state)
-        assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+        assert all(math.isfinite(v) for v in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))
         plant.set_demand(
             type(cmd)(
                 min(0.7, max(-0.7, cmd.elevator_rad)),
                 min(100.0, max(0.0, cmd.throttle_pct)),
-                min(1.0, max(0.0, cmd.span_ratio)),
+                min(1.0, max(0.0, cmd.xi)),
             )
         )
         plant.step()
@@ -603,7 +603,7 @@ def test_the_command_is_the_actor_of_the_method(trims):
     cycle(ctl, x)
     cmd = ctl.command(x)  # mu = -1/2 R^-1 G^T grad(sigma)^T W_a
     mu = ctl.learner.actor(ctl.basis.gradient_dot(x - ctl.x_e, ctl.learner.Wa), ctl._G_held)
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx(ctl.u_e + mu, rel=1e-12)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.xi) == pytest.approx(ctl.u_e + mu, rel=1e-12)
 
 
 def test_a_model_update_keeps_the_weights_and_learns_on(trims, learned):

@@ -62,7 +62,7 @@ def test_lqr_retrims_per_target_and_holds_its_span(trims):
     a = c.set_target(FlightTarget(40.0, 5000.0))
     b = c.set_target(FlightTarget(45.0, 5050.0))
     assert a.xi == b.xi == 0.2 and b.throttle_pct != a.throttle_pct
-    assert c.set_target(FlightTarget(40.0, 5000.0, span=0.6)).xi == 0.6
+    assert c.set_target(FlightTarget(40.0, 5000.0, xi=0.6)).xi == 0.6
 
 
 def test_param_checks_and_int_encodings(tmp_path):

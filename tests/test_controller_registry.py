@@ -74,9 +74,7 @@ def test_every_controller_implements_the_protocol(design, model, spec):
     x = np.array(trim.state)
     assert c.solve_check(x) == ""  # every controller solves at its own trim
     cmd = c.command(x)
-    assert isinstance(cmd, ActuatorCommand) and all(
-        map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
-    )
+    assert isinstance(cmd, ActuatorCommand) and all(map(math.isfinite, (cmd.elevator_rad, cmd.throttle_pct, cmd.xi)))
     assert c.refresh() is None
     stats = c.stats()
     assert isinstance(stats, dict) and stats["controller"] == c.name

@@ -115,14 +115,14 @@ def reference_lqr_gain(trims, params):
 
 
 def as_array(cmd: ActuatorCommand) -> np.ndarray:
-    return np.array([cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio])
+    return np.array([cmd.elevator_rad, cmd.throttle_pct, cmd.xi])
 
 
 def saturate(cmd: ActuatorCommand) -> ActuatorCommand:
     return ActuatorCommand(
         min(0.7, max(-0.7, cmd.elevator_rad)),
         min(100.0, max(0.0, cmd.throttle_pct)),
-        min(1.0, max(0.0, cmd.span_ratio)),
+        min(1.0, max(0.0, cmd.xi)),
     )
 
 
@@ -187,7 +187,7 @@ def test_each_controller_holds_the_trim(tmp_path, trims, model, name):
     # x = 0: u = u_e and, for the game, delta = 0 maps back to the span xi_e
     assert cmd.elevator_rad == pytest.approx(trim.inputs[0], abs=1e-12)
     assert cmd.throttle_pct == pytest.approx(trim.inputs[1], abs=1e-10)
-    assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-9)
+    assert cmd.xi == pytest.approx(XI_E, abs=1e-9)
     stats = ctl.stats()
     assert stats["controller"] == name and stats["fallbacks"] == 0
     if name.startswith("csdre"):
@@ -239,7 +239,7 @@ def test_failed_solve_without_good_gains_falls_back_to_lqr(tmp_path, trims, mode
         cmd = step(ctl, x)
         assert np.isfinite(as_array(cmd)).all()
         np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - K @ (x - x_e), rtol=1e-7, atol=1e-9)
-        assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-12)  # span held at xi_e
+        assert cmd.xi == pytest.approx(XI_E, abs=1e-12)  # span held at xi_e
         assert ctl.fallbacks == {"last_good": 0, "lqr": k, "non_finite_command": 0}
         assert ctl.solver.counters[kind] == k and ctl.solver.counters["usable"] == 0
     assert ctl.stats()["fallbacks"] == 3
@@ -269,8 +269,8 @@ def test_failed_solve_after_good_step_uses_last_good_gains(tmp_path, trims, mode
         assert np.isfinite(as_array(cmd)).all()
         dx = x - x_e
         np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - Ku @ dx, rtol=1e-12, atol=1e-12)
-        assert cmd.span_ratio == pytest.approx(ctl.sdc.span_command(x, -Ka @ dx), abs=1e-12)
-        assert cmd.span_ratio != pytest.approx(XI_E, abs=1e-6)  # the morphing player acts
+        assert cmd.xi == pytest.approx(ctl.sdc.span_command(x, -Ka @ dx), abs=1e-12)
+        assert cmd.xi != pytest.approx(XI_E, abs=1e-6)  # the morphing player acts
         assert ctl.fallbacks == {"last_good": k, "lqr": 0, "non_finite_command": 0}
 
     # gains of an earlier trim are no fallback: after a re-target only LQR is left
@@ -330,7 +330,7 @@ def test_non_finite_state_gives_a_finite_command(tmp_path, trims, model, mode, p
         assert np.isfinite(as_array(cmd)).all(), cmd
         # nothing is known about the state: the trim inputs and span are held
         np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e, rtol=0, atol=1e-12)
-        assert cmd.span_ratio == pytest.approx(XI_E, abs=1e-12)
+        assert cmd.xi == pytest.approx(XI_E, abs=1e-12)
 
     # first without any good gains (LQR fallback), then with them (last-good fallback)
     for x in bad_states:
@@ -348,7 +348,7 @@ def test_non_finite_state_gives_a_finite_command(tmp_path, trims, model, mode, p
     Ku, Ka = reference_nash_gains(ctl, params, mode, X_OFF)
     dx = X_OFF - np.array(trim.state)
     np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - Ku @ dx, rtol=1e-5)
-    assert cmd.span_ratio == pytest.approx(ctl.sdc.span_command(X_OFF, -Ka @ dx), abs=1e-5)
+    assert cmd.xi == pytest.approx(ctl.sdc.span_command(X_OFF, -Ka @ dx), abs=1e-5)
     assert ctl.fallbacks == {"last_good": 3, "lqr": 3, "non_finite_command": 6}
     assert ctl.solver.counters["cold_restarts"] == 0
 
@@ -490,7 +490,7 @@ def test_paper_scenario_csdre_beats_fixed_span_lqr(tmp_path, trims, model, airfr
     assert math.isfinite(J_lqr) and math.isfinite(J_game)
     assert J_game <= 0.7 * J_lqr, (J_game, J_lqr)
     assert game.stats()["fallbacks"] == 0
-    assert 0.0 <= act.span_ratio <= 1.0
+    assert 0.0 <= act.xi <= 1.0
 
 
 def test_manifold_weight_is_per_unit_of_span(tmp_path, trims, model):

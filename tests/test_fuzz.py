@@ -76,7 +76,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     loop._control(trim_step(t_us, identity), time.monotonic(), time.perf_counter())
     assert v.set_mode(15).ok and v.arm().ok
     params_before = dict(v.params.values)
-    target_before, span_before = v.target, v.span_override
+    target_before, xi_before = v.target, v.xi_override
     rates_before = dict(loop.schedules.for_link(link).interval_s)
     hostile = HostileGcs(seed=11)
     parser = new_mavlink(255, 190)
@@ -104,7 +104,7 @@ def test_every_handled_message_type_with_hostile_fields_in_process(loop_in_proce
     assert v.params.values == params_before
     assert v.missions.items == small_mission()
     assert v.armed and v.mode == 15, "a hostile frame disarmed the vehicle or changed its mode"
-    assert (v.target, v.span_override) == (target_before, span_before), "a hostile frame moved a target"
+    assert (v.target, v.xi_override) == (target_before, xi_before), "a hostile frame moved a target"
     assert loop.schedules.for_link(link).interval_s == rates_before, "a hostile frame changed a stream rate"
 
 
@@ -122,7 +122,7 @@ def test_command_int_forms_of_every_command(loop_in_process):
         ).pack(mav)
         for msg in link.parse(frame):
             loop._handle_gcs(link, msg)
-        assert v.span_override == pytest.approx(expected)
+        assert v.xi_override == pytest.approx(expected)
     frame = mav.command_int_encode(
         1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_CMD_DO_CHANGE_ALTITUDE, 0, 0, 30.0, 0, 0, 0, 0, 0, 0.0
     ).pack(mav)
@@ -438,6 +438,6 @@ def test_hostile_actuator_positions_from_the_plant_in_process(tmp_path, trims):
         sim = dataclasses.replace(base, time_us=t_us, actuators=ActuatorCommand(*pos))
         cmd = v.on_step(sim, k * 0.01)
         assert cmd is not None
-        assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio)), (k, cmd)
+        assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi)), (k, cmd)
     for name in ("ACT_STATE", "ACT_SPAN_HELD", "ACT_SPAN_RATE"):
         assert math.isfinite(v.params.get(name))

@@ -84,7 +84,7 @@ def _fly(ctl, plant, steps):
             ActuatorCommand(
                 min(0.7, max(-0.7, c.elevator_rad)),
                 min(100.0, max(0.0, c.throttle_pct)),
-                min(1.0, max(0.0, c.span_ratio)),
+                min(1.0, max(0.0, c.xi)),
             )
         )
         plant.step()

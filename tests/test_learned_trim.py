@@ -156,7 +156,7 @@ def test_a_target_the_learned_model_cannot_trim_is_flown_about_the_files_trim(tm
     assert v.controller.stats()["file_trim_targets"] == 1
     x_e = np.array(v.controller.trim.state)
     cmd = v.controller.command(x_e)
-    assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio))
+    assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi))
 
 
 @pytest.fixture(scope="module")

@@ -112,7 +112,7 @@ def test_the_span_position_is_the_plants_own_with_lags_and_a_slow_rate():
     xi = span_position(r.trajectory["cmd_span"], s)
     assert np.ptp(xi) > 0.2  # it moved
     assert np.array_equal(xi[1:], r.trajectory["span"][1:])  # and exactly as the plant did
-    jam = replace(s, plant=s.plant.with_changes(span_fixed=0.3))
+    jam = replace(s, plant=s.plant.with_changes(xi_fixed=0.3))
     assert (span_position(r.trajectory["cmd_span"], jam) == 0.3).all()
 
 

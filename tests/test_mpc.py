@@ -54,7 +54,7 @@ def mpc(airframe, model, **values) -> MpcController:
 
 def _cmd(ctl, x):
     c = ctl.command(x)
-    return c.elevator_rad, c.throttle_pct, c.span_ratio
+    return c.elevator_rad, c.throttle_pct, c.xi
 
 
 # --------------------------------------------------------------------------- the prediction model
@@ -167,7 +167,7 @@ def test_plan_follows_the_model_it_was_linearized_on(airframe, model):
 
 def test_a_pinned_span_is_held_in_the_whole_plan(airframe, model):
     ctl = mpc(airframe, model)
-    trim = ctl.set_target(FlightTarget(40.0, 5000.0, span=0.5))
+    trim = ctl.set_target(FlightTarget(40.0, 5000.0, xi=0.5))
     assert trim.xi == 0.5
     cmd = _cmd(ctl, X0)
     assert cmd[2] == 0.5

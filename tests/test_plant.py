@@ -73,10 +73,10 @@ def test_step_convergence_on_the_aircraft(airframe, settings):
 def test_commands_are_clamped_and_nan_holds_last_value(airframe, settings):
     p = Plant(airframe, settings)
     d = p.set_demand(ActuatorCommand(-2.0, 150.0, 0.5))
-    assert (d.elevator_rad, d.throttle_pct, d.span_ratio) == (-0.7, 100.0, 0.5)
+    assert (d.elevator_rad, d.throttle_pct, d.xi) == (-0.7, 100.0, 0.5)
     assert p.faults.out_of_range_commands == 1
     d = p.set_demand(ActuatorCommand(math.nan, math.inf, 0.4))
-    assert (d.elevator_rad, d.throttle_pct, d.span_ratio) == (-0.7, 100.0, 0.4)
+    assert (d.elevator_rad, d.throttle_pct, d.xi) == (-0.7, 100.0, 0.4)
     assert p.faults.nonfinite_commands == 1
 
 
@@ -85,14 +85,14 @@ def test_span_rate_limit(airframe, settings):
     p.set_demand(ActuatorCommand(-0.2, 40.0, 1.0))
     for _ in range(100):  # 1 s at 0.25/s
         p.step()
-    assert p.applied.span_ratio == pytest.approx(0.2 + 0.25, abs=1e-12)
+    assert p.applied.xi == pytest.approx(0.2 + 0.25, abs=1e-12)
 
 
 def test_fixed_span_ignores_span_commands(airframe, settings):
-    p = Plant(airframe, settings.with_changes(span_fixed=0.6))
+    p = Plant(airframe, settings.with_changes(xi_fixed=0.6))
     p.set_demand(ActuatorCommand(-0.2, 40.0, 0.0))
     p.step()
-    assert p.applied.span_ratio == 0.6
+    assert p.applied.xi == 0.6
 
 
 def test_first_order_lag(airframe, settings):
@@ -154,7 +154,7 @@ def test_ground_impact_is_reported(airframe, settings):
             p.step()
 
 
-@pytest.mark.parametrize("changes", [dict(step_s=0.0), dict(step_s=0.0100005), dict(span_fixed=1.5), dict(seed=-1)])
+@pytest.mark.parametrize("changes", [dict(step_s=0.0), dict(step_s=0.0100005), dict(xi_fixed=1.5), dict(seed=-1)])
 def test_bad_settings_are_refused(settings, changes):
     with pytest.raises(SettingsError):
         settings.with_changes(**changes)

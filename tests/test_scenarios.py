@@ -102,7 +102,7 @@ def test_the_plant_process_reads_back_exactly_the_scenario_settings(tmp_path):
     for name in ("slow-span-lag", "noise-30pct-variance", "speed-step-30-50"):
         s = load_scenario(name).plant
         f = _write(tmp_path, settings_text(s), f"{name}.toml")
-        assert load_settings(f) == replace(s, span_fixed=None)
+        assert load_settings(f) == replace(s, xi_fixed=None)
 
 
 def test_variants_are_written_once_and_read_as_airframes():

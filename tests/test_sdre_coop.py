@@ -51,7 +51,7 @@ def test_it_is_a_registered_controller_flown_by_the_vehicle(trims, model):
     assert isinstance(ctl, SdreCoop) and ctl.name == "sdre_coop"
     trim = ctl.set_target(TARGET)
     cmd = ctl.command(trim.state)
-    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio) == pytest.approx((*trim.inputs, 0.2), abs=1e-9)
+    assert (cmd.elevator_rad, cmd.throttle_pct, cmd.xi) == pytest.approx((*trim.inputs, 0.2), abs=1e-9)
 
 
 def test_the_solution_solves_the_joint_riccati_equation_and_is_the_care(trims, model):
@@ -99,7 +99,7 @@ def test_fallbacks_as_the_games(trims, model, pipeline):
     ctl.solver.solver = raise_solve  # no good gains yet: LQR at the trim, span held
     cmd = step(X0)
     np.testing.assert_allclose([cmd.elevator_rad, cmd.throttle_pct], u_e - ctl.K_lqr @ (X0 - x_e), rtol=1e-9)
-    assert cmd.span_ratio == pytest.approx(0.2) and ctl.fallbacks["lqr"] >= 1
+    assert cmd.xi == pytest.approx(0.2) and ctl.fallbacks["lqr"] >= 1
     ctl.set_target(TARGET)
     ctl.solver.solver = solve_joint
     step(X0)

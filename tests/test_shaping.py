@@ -32,7 +32,7 @@ def _params(**values) -> ParamStore:
 
 def _run(shaper: TecsShaper, x0, target: FlightTarget, seconds: float, follow: bool = True):
     """Demands over ``seconds``, the 'aircraft' following them exactly (state = the reference)."""
-    trim = trim_level(AF, target.airspeed_m_s, target.alt_m, 0.2 if target.span is None else target.span)
+    trim = trim_level(AF, target.airspeed_m_s, target.alt_m, 0.2 if target.xi is None else target.xi)
     x = list(x0)
     out = []
     for k in range(int(round(seconds / DT)) + 1):

@@ -230,7 +230,7 @@ def _snapshot(loop) -> tuple:
         list(v.missions.items),
         v.mission_current,
         v.target,
-        v.span_override,
+        v.xi_override,
         loop.missions.upload is not None,
     )
 

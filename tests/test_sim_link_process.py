@@ -172,7 +172,7 @@ def test_xi_fixed_and_initial_state_flags(plant_process):
         s0 = c.hello()
         assert s0.airspeed_m_s == pytest.approx(40.0) and s0.alt_m == pytest.approx(3000.0)
         s = c.step(ActuatorCommand(-0.2, 40.0, 0.0))
-        assert s.actuators.span_ratio == pytest.approx(0.8)
+        assert s.actuators.xi == pytest.approx(0.8)
 
 
 def test_bad_flags_give_errors_not_tracebacks():

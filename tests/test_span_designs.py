@@ -46,7 +46,7 @@ def spans(ctl, x, n):
     for _ in range(n):
         c = ctl.command(x)
         assert math.isfinite(c.elevator_rad) and math.isfinite(c.throttle_pct)
-        out.append(c.span_ratio)
+        out.append(c.xi)
     return np.array(out)
 
 
@@ -109,4 +109,4 @@ def test_outside_the_learned_models_domain_the_file_trim_is_flown(trims, model, 
     assert np.allclose(trim.state, file_trim.state) and np.allclose(trim.inputs, file_trim.inputs)
     assert ctl.stats()["file_trim_targets"] == 1
     c = ctl.command(np.asarray(trim.state))
-    assert all(map(math.isfinite, (c.elevator_rad, c.throttle_pct, c.span_ratio)))
+    assert all(map(math.isfinite, (c.elevator_rad, c.throttle_pct, c.xi)))

@@ -290,7 +290,7 @@ def test_without_wind_the_plant_integrates_eq_1_bit_for_bit(airframe, settings):
 
         def f(z, cmd=cmd):
             return (
-                *derivatives(airframe, z[:5], cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio),
+                *derivatives(airframe, z[:5], cmd.elevator_rad, cmd.throttle_pct, cmd.xi),
                 z[0] * math.cos(z[2] - z[1]),
             )
 

@@ -186,10 +186,10 @@ class AdpController(ControllerBase):
         learned=None,
         settings: AdpSettings = AdpSettings(),
         limits: ActuatorLimits = ActuatorLimits(),
-        span_now: float | None = None,
+        xi_now: float | None = None,
     ):
         self.realtime = False  # lockstep until the vehicle says otherwise (set_lockstep)
-        self.span = SpanCommand(settings.xi_e if span_now is None else span_now, limits)
+        self.span = SpanCommand(settings.xi_e if xi_now is None else xi_now, limits)
         slow = max(1.0, (REFERENCE_SPAN_RATE_PER_S / limits.span_rate_per_s) ** 2)
         self._R_free = np.diag([*settings.r, settings.r_span * slow])
         self._R_pinned = np.diag([*settings.r, PINNED_SPAN_WEIGHT])
@@ -234,7 +234,7 @@ class AdpController(ControllerBase):
         model = make_model("learned", trims.airframe, learned)
         lin = dyn = None
         if self.target is not None:
-            xi_e = self.settings.xi_e if self.target.span is None else self.target.span
+            xi_e = self.settings.xi_e if self.target.xi is None else self.target.xi
             lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # the new model's trim, if its own
             dyn = ErrorDynamics.at_trim(model, lin.trim)
         self.model, self.trims = model, trims
@@ -253,13 +253,13 @@ class AdpController(ControllerBase):
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         s = self.settings
-        xi_e = s.xi_e if target.span is None else target.span
+        xi_e = s.xi_e if target.xi is None else target.xi
         from ..learned_trim import trim_or_file
 
         lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m, xi_e)  # none: the file's
         self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
-        self.pinned = target.span
-        self.R = self._R_free if target.span is None else self._R_pinned
+        self.pinned = target.xi
+        self.R = self._R_free if target.xi is None else self._R_pinned
         if self.pinned is not None:
             self.span.hold(self.pinned)
         try:

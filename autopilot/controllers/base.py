@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from morph_core.errors import ConfigurationError
+from morph_core.renamed import NOT_GIVEN, renamed_attribute, renamed_keyword
 
 if TYPE_CHECKING:  # types only: importing the controller interface stays cheap (launchers resolve specs)
     from morph_core.simlink import ActuatorCommand
@@ -35,13 +36,26 @@ if TYPE_CHECKING:  # types only: importing the controller interface stays cheap 
 class FlightTarget:
     """What modes and missions ask for: an airspeed and an altitude (SI).
 
-    ``span`` pins the morphing ratio (manual span command); None lets the
-    controller choose (a fixed-span controller then uses its own setting).
+    ``xi`` pins the span ratio ξ (a manual span command, or a span found stuck); None lets the
+    controller choose (a fixed-span controller then uses its own setting). ``span``, the former name
+    of ``xi``, still works for one release as a keyword and as an attribute, with a DeprecationWarning.
     """
 
     airspeed_m_s: float
     alt_m: float
-    span: float | None = None
+    xi: float | None = None
+
+    def __init__(
+        self, airspeed_m_s: float, alt_m: float, xi: float | None = None, *, span: float | None = NOT_GIVEN
+    ) -> None:
+        if span is not NOT_GIVEN:
+            xi = renamed_keyword("FlightTarget", "span", "xi", NOT_GIVEN if xi is None else xi, span)
+        d = self.__dict__
+        d["airspeed_m_s"] = airspeed_m_s
+        d["alt_m"] = alt_m
+        d["xi"] = xi
+
+    span = renamed_attribute("FlightTarget", "span", "xi")
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,7 @@ def lqr_span_input(ctx: ControllerContext):
         ctx.param("GAME_XI_E"),
         ctx.limits,
         ctx.param("SPAN_RATE_W"),
-        ctx.span_now,
+        ctx.xi_now,
     )
 
 
@@ -75,7 +75,7 @@ def lqr_learned(ctx: ControllerContext):
         ctx.param("GAME_XI_E"),
         ctx.limits,
         ctx.param("SPAN_RATE_W"),
-        ctx.span_now,
+        ctx.xi_now,
     )
 
 
@@ -85,7 +85,7 @@ def _game_limits(ctx: ControllerContext) -> dict:
         span_state=bool(ctx.param("GAME_SPAN_STATE")),
         limits=ctx.limits,
         rate_w=ctx.param("SPAN_RATE_W"),
-        span_now=ctx.span_now,
+        span_now=ctx.xi_now,
     )
 
 
@@ -169,7 +169,7 @@ def adp(ctx: ControllerContext):
         seed=int(p("ADP_SEED")),
     )
     trims = ctx.model_trims() if p("ADP_MODEL") == 1 else ctx.trims
-    return AdpController(trims, ctx.model, settings, ctx.limits, ctx.span_now)
+    return AdpController(trims, ctx.model, settings, ctx.limits, ctx.xi_now)
 
 
 def mpc(ctx: ControllerContext):

@@ -86,7 +86,7 @@ class LqrFixedSpan(ControllerBase):
         self._law: AffineLaw | None = None
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
-        xi = self.span if target.span is None else target.span
+        xi = self.span if target.xi is None else target.xi
         lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi)
         key = (lin.trim.airspeed_m_s, lin.trim.alt_m, xi)
         if key not in self._gains:
@@ -119,7 +119,7 @@ class LqrSpanInput(ControllerBase):
 
     Limits of elevator and throttle: when the law's demand for one of them is beyond its travel, the other
     inputs fly the gains designed without it (``reduced``, solved once per target) while it sits on its limit.
-    A target that pins the span (``target.span``: a manual span command, or a span the vehicle found stuck) is
+    A target that pins the span (``target.xi``: a manual span command, or a span the vehicle found stuck) is
     flown by the fixed-span LQR of elevator and throttle at that span: the design for the input as it is."""
 
     name = "lqr_span_input"
@@ -133,7 +133,7 @@ class LqrSpanInput(ControllerBase):
         xi_e: float,
         limits: ActuatorLimits = ActuatorLimits(),
         rate_w: float = 20.0,
-        span_now: float | None = None,
+        xi_now: float | None = None,
     ):
         if len(q) != 5 or len(r) != 2 or min(q) < 0 or min(r) <= 0 or not r_span > 0 or not rate_w > 0:
             raise ConfigurationError(
@@ -144,7 +144,7 @@ class LqrSpanInput(ControllerBase):
         self.R = np.diag(r)
         self.Qz = np.diag([*q, r_span])
         self.Rz = np.diag([*r, rate_weight(limits, rate_w)])
-        self.span = SpanCommand(xi_e if span_now is None else span_now, limits)
+        self.span = SpanCommand(xi_e if xi_now is None else xi_now, limits)
         self.pinned: float | None = None
         self.trim: TrimPoint | None = None
         self.retrims = 0
@@ -157,14 +157,14 @@ class LqrSpanInput(ControllerBase):
         from ..learned_trim import trim_or_file
 
         lin, from_file = trim_or_file(
-            self.trims, target.airspeed_m_s, target.alt_m, self.xi_e if target.span is None else target.span
+            self.trims, target.airspeed_m_s, target.alt_m, self.xi_e if target.xi is None else target.xi
         )
         self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
         return lin
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         lin = self._linearization(target)
-        self.pinned = target.span
+        self.pinned = target.xi
         self.trim = lin.trim
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array(lin.trim.inputs)
@@ -252,11 +252,11 @@ class LqrLearned(LqrSpanInput):
         xi_e: float,
         limits: ActuatorLimits = ActuatorLimits(),
         rate_w: float = 20.0,
-        span_now: float | None = None,
+        xi_now: float | None = None,
     ):
         if trims.kind != "learned":
             raise ConfigurationError("lqr_learned flies the learned model's trim: give it a learned trim source")
-        super().__init__(trims, q, r, r_span, xi_e, limits, rate_w, span_now)
+        super().__init__(trims, q, r, r_span, xi_e, limits, rate_w, xi_now)
         self.model_swaps = 0
         self.target: FlightTarget | None = None
 
@@ -269,7 +269,7 @@ class LqrLearned(LqrSpanInput):
         """A new learned model between two steps: its trim and gains, or TrimError and the old one flies."""
         trims = self.trims.with_model(model)
         if self.target is not None:
-            xi = self.xi_e if self.target.span is None else self.target.span
+            xi = self.xi_e if self.target.xi is None else self.target.xi
             trims.get(self.target.airspeed_m_s, self.target.alt_m, xi)  # raises before anything changes
         self.trims = trims
         self.model_swaps += 1

@@ -15,7 +15,7 @@ the command is held in between: zero-order hold) the controller solves the quadr
 - constraints: every actuator's travel (ELEV_LIMIT, THR_MIN..THR_MAX, span 0..1, read at every solve, so
   the plan respects what the vehicle saturates to) and rate (MPC_ELEV_RATE, MPC_THR_RATE, MPC_SPAN_RATE;
   the span's default is the plant's 0.25 /s), hard; the airspeed floor AIRSPEED_MIN and the alpha ceiling
-  MPC_ALPHA_MAX, soft (MPC_SOFT_W); a pinned span (``FlightTarget.span``) is the span's travel shrunk to it;
+  MPC_ALPHA_MAX, soft (MPC_SOFT_W); a pinned span (``FlightTarget.xi``) is the span's travel shrunk to it;
 - OSQP warm-started from the last plan moved on by one stage (primal and dual); at most MPC_MAX_ITER ADMM
   iterations, in real time also MPC_BUDGET seconds of wall clock; in lockstep no clock is read, so a
   flight repeats exactly.
@@ -165,7 +165,7 @@ class MpcController(ControllerBase):
             self._retarget(self.target, lin)
 
     def _linearization(self, trims: TrimSource, target: FlightTarget):
-        xi = self.settings.xi_e if target.span is None else target.span
+        xi = self.settings.xi_e if target.xi is None else target.xi
         return trims.get(target.airspeed_m_s, target.alt_m, xi)
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
@@ -188,7 +188,7 @@ class MpcController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
-        self.span_pin = target.span
+        self.span_pin = target.xi
         self.retrims += 1
         self._reset_plan()
 

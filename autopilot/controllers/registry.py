@@ -50,8 +50,8 @@ class ControllerContext:
     ``param(name)`` reads a vehicle parameter (SI, :data:`autopilot.params.SPECS`); ``trims`` is the
     autopilot's airframe file's trim source; ``model`` the learned model (LearnedModel) or None;
     ``limits`` the actuators' travel and the span's rate and lag the designs take (:class:`ActuatorLimits`);
-    ``span_now`` the span's measured position when the controller is built (None: unknown, the design's trim
-    span), so a design that keeps the span as a state starts where the wing is. Outside controllers may read
+    ``xi_now`` the span ratio ξ measured when the controller is built (None: unknown, the design's trim
+    ξ), so a design that keeps the span as a state starts where the wing is. Outside controllers may read
     the parameters they share with the built-ins (the GAME_ weights, GAME_XI_E, ...) and ignore the rest.
     """
 
@@ -59,11 +59,11 @@ class ControllerContext:
     trims: TrimSource
     model: object | None = None
     limits: ActuatorLimits = field(default_factory=ActuatorLimits)
-    span_now: float | None = None
+    xi_now: float | None = None
 
     @classmethod
     def from_params(
-        cls, param: Callable[[str], float], airframe: Airframe | TrimSource, model=None, span_now: float | None = None
+        cls, param: Callable[[str], float], airframe: Airframe | TrimSource, model=None, xi_now: float | None = None
     ) -> ControllerContext:
         """The context of a vehicle with these parameters, this airframe (or its trim source) and model."""
         from morph_core.airframe import Airframe
@@ -71,9 +71,9 @@ class ControllerContext:
         from ..trim_cache import TrimCache
 
         trims = TrimCache(airframe) if isinstance(airframe, Airframe) else airframe
-        if span_now is not None and not (math.isfinite(span_now) and 0.0 <= span_now <= 1.0):
-            span_now = None  # a position the sensor cannot mean: the trim's span instead
-        return cls(param, trims, model, ActuatorLimits.from_params(param), span_now)
+        if xi_now is not None and not (math.isfinite(xi_now) and 0.0 <= xi_now <= 1.0):
+            xi_now = None  # a position the sensor cannot mean: the trim's ξ instead
+        return cls(param, trims, model, ActuatorLimits.from_params(param), xi_now)
 
     @property
     def airframe(self) -> Airframe:
@@ -291,8 +291,8 @@ def controller_spec(text: str) -> str:
 
 
 def build_controller(
-    params, trims: TrimSource, model=None, external: Registration | None = None, span_now: float | None = None
+    params, trims: TrimSource, model=None, external: Registration | None = None, xi_now: float | None = None
 ) -> Controller:
     """The CTRL_TYPE controller of a ParamStore (or anything with ``get``), on these trims and model, the span
-    measured at ``span_now`` (None: unknown)."""
-    return controller_for_params(ControllerContext.from_params(params.get, trims, model, span_now), external)
+    measured at ``xi_now`` (None: unknown)."""
+    return controller_for_params(ControllerContext.from_params(params.get, trims, model, xi_now), external)

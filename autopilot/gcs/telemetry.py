@@ -343,7 +343,7 @@ class TelemetryBuilder:
             a = s.actuators
             servos[ELEVATOR_SERVO - 1] = elevator_to_pwm(a.elevator_rad)
             servos[THROTTLE_SERVO - 1] = throttle_to_pwm(a.throttle_pct)
-            servos[SPAN_SERVO - 1] = span_to_pwm(a.span_ratio)
+            servos[SPAN_SERVO - 1] = span_to_pwm(a.xi)
         elif cmd is None:
             servos[THROTTLE_SERVO - 1] = throttle_to_pwm(0.0)
         return M.MAVLink_servo_output_raw_message(self.boot_us() & 0xFFFFFFFF, 0, *servos)

@@ -105,7 +105,7 @@ def lean_flight(row: str, noise: str = "none", seconds: float = 60.0, seed: int 
         # the vehicle's saturate(): non-finite channels to their safe values, then the limits
         e = c.elevator_rad if isfinite(c.elevator_rad) else 0.0
         t = c.throttle_pct if isfinite(c.throttle_pct) else thr_min
-        s = c.span_ratio if isfinite(c.span_ratio) else 0.2
+        s = c.xi if isfinite(c.xi) else 0.2
         set_demand(actuator_command(min(elev, max(-elev, e)), min(thr_max, max(thr_min, t)), min(1.0, max(0.0, s))))
         step()
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0

@@ -99,7 +99,7 @@ def paper_scenario(
     if span_jam is not None:
         if not 0.0 <= span_jam <= 1.0:
             raise ValueError(f"span_jam must be in [0, 1], got {span_jam!r}")
-        plant = plant.with_changes(span_fixed=float(span_jam))
+        plant = plant.with_changes(xi_fixed=float(span_jam))
     extra = tuple((p.split("=")[0], float(p.split("=")[1])) for p in params)
     s = replace(s, duration_s=seconds, plant=plant, vehicle_params=s.vehicle_params + extra)
     return s if plant_airframe is None else s.with_airframe(str(plant_airframe))

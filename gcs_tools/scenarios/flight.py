@@ -290,10 +290,10 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
                 plant.track_m,
                 a.elevator_rad,
                 a.throttle_pct,
-                a.span_ratio,
+                a.xi,
                 d.elevator_rad,
                 d.throttle_pct,
-                d.span_ratio,
+                d.xi,
             )
             if windy:
                 w = plant.wind_sample
@@ -354,8 +354,8 @@ def _fly_mavlink(scenario: Scenario, params: dict, external, seed: int, model: P
             "--max-steps",
             str(scenario.steps),
         ]
-        if scenario.span_fixed is not None:
-            plant_args += ["--xi-fixed", repr(scenario.span_fixed)]
+        if scenario.xi_fixed is not None:
+            plant_args += ["--xi-fixed", repr(scenario.xi_fixed)]
         wind = wind_file(scenario, tmp)
         if wind is not None:
             plant_args += ["--wind", str(wind)]  # a name, or a path (absolute: the plant runs elsewhere)

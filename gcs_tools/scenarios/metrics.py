@@ -65,8 +65,8 @@ def span_position(cmd_span: np.ndarray, scenario: Scenario) -> np.ndarray:
     step (rows 1..N): first-order lag (span_lag_s), then the rate limit, as the plant moves it."""
     p = scenario.plant
     n = len(cmd_span)
-    if p.span_fixed is not None:
-        return np.full(n, p.span_fixed)
+    if p.xi_fixed is not None:
+        return np.full(n, p.xi_fixed)
     a, dt = p.actuators, p.step_s
     gain = 1.0 - math.exp(-dt / a.span_lag_s) if a.span_lag_s > 0.0 else 1.0
     max_move = a.span_rate_limit_per_s * dt
@@ -135,7 +135,7 @@ def extract(
     moves = np.abs(np.diff(xi))
     on_rate = (
         (moves >= p.actuators.span_rate_limit_per_s * dt * (1.0 - 1e-9))
-        if p.span_fixed is None
+        if p.xi_fixed is None
         else np.zeros(n - 1, dtype=bool)
     )
 

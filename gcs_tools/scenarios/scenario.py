@@ -146,9 +146,9 @@ class Scenario:
         return replace(self, plant=self.plant.with_changes(initial=replace(start, **changes)))
 
     @property
-    def span_fixed(self) -> float | None:
+    def xi_fixed(self) -> float | None:
         """The jammed span (the plant ignores span commands), or None."""
-        return self.plant.span_fixed
+        return self.plant.xi_fixed
 
     def with_airframe(self, spec: str) -> Scenario:
         """The same scenario flown on another plant airframe (a campaign's variant cell)."""
@@ -189,7 +189,7 @@ def _plant_settings(doc: dict) -> PlantSettings:
         raise ScenarioError(str(exc)) from None
     if "fixed" in _table("[span]", doc.get("span", {}), ("fixed",)):
         try:
-            settings = settings.with_changes(span_fixed=quantity(doc, "span", "fixed", "-", ScenarioError))
+            settings = settings.with_changes(xi_fixed=quantity(doc, "span", "fixed", "-", ScenarioError))
         except SettingsError as exc:
             raise ScenarioError(f"[span] {exc}") from None
     return settings

@@ -147,7 +147,7 @@ def run_openloop(out: Path, duration_s: float) -> int:
     for state, _cmd in flight[:: max(1, (len(flight) - 1) // 12)]:
         print(
             f"{state.time_us / 1e6:6.1f} {state.airspeed_m_s:8.2f} {state.alpha_rad:7.4f} "
-            f"{state.theta_rad:7.4f} {state.q_rad_s:7.4f} {state.alt_m:8.1f} {state.actuators.span_ratio:5.2f}"
+            f"{state.theta_rad:7.4f} {state.q_rad_s:7.4f} {state.alt_m:8.1f} {state.actuators.xi:5.2f}"
         )
     print(f"wrote {log_path} ({len(truth['time_s'])} rows) and {png}")
     print("no controller flies here: the drift away from 40 m/s / 5000 m is the aircraft's own response")

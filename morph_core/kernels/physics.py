@@ -69,8 +69,8 @@ ACTUATOR_FIELDS = (
     "noise_q_rad_s",
     "noise_alt_m",
     "noisy",
-    "span_fixed",
-    "has_span_fixed",
+    "xi_fixed",
+    "has_xi_fixed",
     "step_s",
 )
 (
@@ -146,7 +146,7 @@ def airframe_constants(af: Airframe) -> np.ndarray:
     return np.array(c, dtype=np.float64)
 
 
-def actuator_constants(actuators, noise, span_fixed: float | None, step_s: float) -> np.ndarray:
+def actuator_constants(actuators, noise, xi_fixed: float | None, step_s: float) -> np.ndarray:
     """``actuators``/``noise``: the plant's ActuatorSettings and NoiseSettings (duck-typed: this
     package does not import the plant)."""
     a = [
@@ -163,18 +163,18 @@ def actuator_constants(actuators, noise, span_fixed: float | None, step_s: float
     noisy = any(v > 0 for v in vars(noise).values())
     a += [
         1.0 if noisy else 0.0,
-        0.0 if span_fixed is None else float(span_fixed),
-        0.0 if span_fixed is None else 1.0,
+        0.0 if xi_fixed is None else float(xi_fixed),
+        0.0 if xi_fixed is None else 1.0,
         float(step_s),
     ]
     return np.array(a, dtype=np.float64)
 
 
-def new_buffer(af: Airframe, actuators, noise, span_fixed: float | None, step_s: float) -> np.ndarray:
+def new_buffer(af: Airframe, actuators, noise, xi_fixed: float | None, step_s: float) -> np.ndarray:
     """The kernel's one buffer: constants filled in, work and draws zero."""
     buf = np.zeros(N_BUFFER)
     buf[B_AIRFRAME:B_ACTUATOR] = airframe_constants(af)
-    buf[B_ACTUATOR:B_WORK] = actuator_constants(actuators, noise, span_fixed, step_s)
+    buf[B_ACTUATOR:B_WORK] = actuator_constants(actuators, noise, xi_fixed, step_s)
     return buf
 
 
@@ -366,21 +366,21 @@ def step(buf, row):
     elevator = de if math.isnan(pe) else _lag(pe, de, a[_ELAG], dt)
     throttle = dtp if math.isnan(pt) else _lag(pt, dtp, a[_TLAG], dt)
     if a[_HAS_SFIX] > 0.0:
-        span = a[_SFIX]
+        xi = a[_SFIX]
     else:
         target = _lag(ps, dxi, a[_SLAG], dt)
         max_move = a[_SRATE] * dt
-        span = ps + _py_min(max_move, _py_max(-max_move, target - ps))
-    w[W_POS], w[W_POS + 1], w[W_POS + 2] = elevator, throttle, span
+        xi = ps + _py_min(max_move, _py_max(-max_move, target - ps))
+    w[W_POS], w[W_POS + 1], w[W_POS + 2] = elevator, throttle, xi
     if a[_NOISY] > 0.0:
         lim = a[_ELIM]
         ue = _py_min(lim, _py_max(-lim, elevator + a[_NE] * draws[0]))
         ut = _py_min(a[_TMAX], _py_max(a[_TMIN], throttle + a[_NT] * draws[1]))
-        ux = _py_min(1.0, _py_max(0.0, span + a[_NX] * draws[2]))
+        ux = _py_min(1.0, _py_max(0.0, xi + a[_NX] * draws[2]))
         for i in range(5):
             w[W_NOISE + i] = a[_NV + i] * draws[3 + i]
     else:
-        ue, ut, ux = elevator, throttle, span
+        ue, ut, ux = elevator, throttle, xi
     w[W_APPLIED], w[W_APPLIED + 1], w[W_APPLIED + 2] = ue, ut, ux
     y = W_Y
     n0, n1, n2, n3, n4, dtrack = rk4(c, w[y], w[y + 1], w[y + 2], w[y + 3], w[y + 4], ue, ut, ux, dt)
