@@ -38,11 +38,11 @@ from morph_core.simlink import ActuatorCommand
 from morph_core.trim import TrimPoint
 
 from .controllers import Controller, FlightTarget
-from .controllers.lqr import PAPER_SPAN
+from .controllers.lqr import PAPER_XI
 
 V, H = STATE_NAMES.index("V"), STATE_NAMES.index("h")
-#: the span ratio held when neither the command nor a trim gives one: the paper's trim span
-FALLBACK_SPAN = PAPER_SPAN
+#: the span ratio ξ held when neither the command nor a trim gives one: the paper's trim ξ
+FALLBACK_XI = PAPER_XI
 ParamGetter = Callable[[str], float]
 
 
@@ -121,13 +121,13 @@ class Excitation:
             rng = np.random.default_rng((int(p("EXC_SEED")), slot))
             self._slot, self._offsets = slot, rng.standard_normal(2)
         return ActuatorCommand(
-            cmd.elevator_rad + e_std * self._offsets[0], cmd.throttle_pct + t_std * self._offsets[1], cmd.span_ratio
+            cmd.elevator_rad + e_std * self._offsets[0], cmd.throttle_pct + t_std * self._offsets[1], cmd.xi
         )
 
 
 class Saturation:
     """Clip a demand to ELEV_LIMIT (rad), [THR_MIN, THR_MAX] (%) and span [0, 1], read at every step (a
-    parameter change applies at once); a non-finite channel becomes 0 rad, THR_MIN or :data:`FALLBACK_SPAN`."""
+    parameter change applies at once); a non-finite channel becomes 0 rad, THR_MIN or :data:`FALLBACK_XI`."""
 
     def __init__(self, param: ParamGetter):
         self.param = param
@@ -137,8 +137,8 @@ class Saturation:
         lim = p("ELEV_LIMIT")
         e = cmd.elevator_rad if math.isfinite(cmd.elevator_rad) else 0.0
         t = cmd.throttle_pct if math.isfinite(cmd.throttle_pct) else p("THR_MIN")
-        s = cmd.span_ratio if math.isfinite(cmd.span_ratio) else FALLBACK_SPAN
-        return ActuatorCommand(min(lim, max(-lim, e)), min(p("THR_MAX"), max(p("THR_MIN"), t)), min(1.0, max(0.0, s)))
+        xi = cmd.xi if math.isfinite(cmd.xi) else FALLBACK_XI
+        return ActuatorCommand(min(lim, max(-lim, e)), min(p("THR_MAX"), max(p("THR_MIN"), t)), min(1.0, max(0.0, xi)))
 
 
 class StepPipeline:
@@ -161,15 +161,15 @@ class StepPipeline:
         self.reference = reference if reference is not None else NoShaping()
         self.excitation = excitation if excitation is not None else NoShaping()
         self.target: FlightTarget | None = None
-        self.span_held: float | None = None
+        self.xi_held: float | None = None
         self.last_command: ActuatorCommand | None = None
 
     def designed_for(self, target: FlightTarget) -> FlightTarget:
         """The target as the controller is given it: with the span where the vehicle holds it (a span found
         stuck: the design for the input as it is), else as asked (a span pinned by a command included)."""
-        if self.span_held is None:
+        if self.xi_held is None:
             return target
-        return FlightTarget(target.airspeed_m_s, target.alt_m, self.span_held)
+        return FlightTarget(target.airspeed_m_s, target.alt_m, self.xi_held)
 
     def install(self, controller: Controller | None, unavailable: str = "") -> str:
         """Fly ``controller`` from now on, re-targeted at the active target: "" or why that failed."""
@@ -190,16 +190,16 @@ class StepPipeline:
         self.target = target
         return trim
 
-    def hold_span(self, span: float | None) -> str:
-        """The designs fly the span held at ``span`` (None: free again), re-targeted now: "" or why not (no trim
-        there: the controller keeps its design)."""
-        old, self.span_held = self.span_held, span
+    def hold_span(self, xi: float | None) -> str:
+        """The designs fly the span held at ξ = ``xi`` (None: free again), re-targeted now: "" or why not (no
+        trim there: the controller keeps its design)."""
+        old, self.xi_held = self.xi_held, xi
         if self.controller is None or self.target is None:
             return ""
         try:
             self.controller.set_target(self.designed_for(self.target))
         except TrimError as exc:
-            self.span_held = old
+            self.xi_held = old
             return str(exc)
         return ""
 
@@ -228,4 +228,4 @@ class StepPipeline:
             return self.saturate(ActuatorCommand(trim.elevator_rad, trim.throttle_pct, trim.xi))
         if self.last_command is not None:
             return self.last_command
-        return self.saturate(ActuatorCommand(0.0, self.saturation.param("THR_MIN"), FALLBACK_SPAN))
+        return self.saturate(ActuatorCommand(0.0, self.saturation.param("THR_MIN"), FALLBACK_XI))

@@ -12,10 +12,10 @@ class HoldTrim(ControllerBase):
     name = "hold_trim"
 
     def __init__(self, context):
-        self.trims, self.span = context.trims, context.param("GAME_XI_E")
+        self.trims, self.xi_e = context.trims, context.param("GAME_XI_E")
 
     def set_target(self, target):
-        self.trim = self.trims.get(target.airspeed_m_s, target.alt_m, self.span).trim
+        self.trim = self.trims.get(target.airspeed_m_s, target.alt_m, self.xi_e).trim
         return self.trim
 
     def command(self, x):

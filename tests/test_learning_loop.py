@@ -48,7 +48,7 @@ def shipped():
 def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[str, np.ndarray]:
     """An excited in-process flight under LQR at a fixed span, as flight-log columns."""
     plant = Plant(airframe, load_settings().with_changes(xi_fixed=span, seed=seed))
-    ctl = LqrFixedSpan(TrimCache(design), span=span)
+    ctl = LqrFixedSpan(TrimCache(design), xi=span)
     ctl.set_target(FlightTarget(40.0, 5000.0, span))
     rng = np.random.default_rng(seed)
     rows, offset = [], (0.0, 0.0)

@@ -64,7 +64,7 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
     if sensor_noise:
         settings = settings.with_changes(noise=replace(settings.noise, **sensor_noise))
     plant = Plant(airframe, settings.with_changes(xi_fixed=SPAN, seed=seed))
-    ctl = LqrFixedSpan(TrimCache(design), span=SPAN)
+    ctl = LqrFixedSpan(TrimCache(design), xi=SPAN)
     ctl.set_target(FlightTarget(40.0, 5000.0, SPAN))
     tx, rx = new_mavlink(1, 1), new_mavlink(1, 1)
     rng = np.random.default_rng(seed)

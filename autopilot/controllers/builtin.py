@@ -43,7 +43,7 @@ def lqr_fixed_span(ctx: ControllerContext):
     from .lqr import LqrFixedSpan, LqrWeights
 
     q, r = _weights(ctx, _LQR_Q, _LQR_R)
-    return LqrFixedSpan(ctx.trims, LqrWeights(q, r), span=ctx.param("LQR_XI"))
+    return LqrFixedSpan(ctx.trims, LqrWeights(q, r), xi=ctx.param("LQR_XI"))
 
 
 def lqr_span_input(ctx: ControllerContext):
@@ -85,7 +85,7 @@ def _game_limits(ctx: ControllerContext) -> dict:
         span_state=bool(ctx.param("GAME_SPAN_STATE")),
         limits=ctx.limits,
         rate_w=ctx.param("SPAN_RATE_W"),
-        span_now=ctx.xi_now,
+        xi_now=ctx.xi_now,
     )
 
 

@@ -40,7 +40,7 @@ input is limited the same way to what the wing can do, b_xi = Phi(x_n) d a / d x
 asks for drifts no span produces (DESIGN 8.7), so the design for the input as it is is the game over the span.
 GAME_SPAN_STATE 0 flies the static span of the paper (delta = -K_a x, the span from delta), for comparison.
 
-A target that pins the span (``target.span``: a manual span command or a span the vehicle found stuck) is
+A target that pins the span (``target.xi``: a manual span command or a span the vehicle found stuck) is
 flown by the flight player alone: the morphing player has no input left, and the flight player's SDRE at that
 span is the design for the input as it is.
 
@@ -114,7 +114,7 @@ class CsdreController(ControllerBase):
         span_state: bool = True,
         limits: ActuatorLimits = ActuatorLimits(),
         rate_w: float = 20.0,
-        span_now: float | None = None,
+        xi_now: float | None = None,
         own_throttle: float = 0.0,
     ):
         if model is None:
@@ -125,7 +125,7 @@ class CsdreController(ControllerBase):
         self.limits = limits
         self.r_v = rate_weight(limits, rate_w)
         self.own_throttle = float(own_throttle)
-        self.span = SpanCommand(xi_e if span_now is None else span_now, limits)
+        self.span = SpanCommand(xi_e if xi_now is None else xi_now, limits)
         self.pinned: float | None = None
         self.name = f"csdre_{mode}"
         self.mode = mode
@@ -173,7 +173,7 @@ class CsdreController(ControllerBase):
             model, trims.airframe, mode=self.mode, nodes=self.nodes, rank=rank, span_estimator=self.span_estimator
         )
         if retarget and self.target is not None:
-            xi_e = self.xi_e_default if self.target.span is None else self.target.span
+            xi_e = self.xi_e_default if self.target.xi is None else self.target.xi
             trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # raises if the new model has no trim here
         self.trims, self.sdc = trims, sdc
         self.Ra = np.full(self.sdc.m_a, self.weights.r_a)
@@ -208,7 +208,7 @@ class CsdreController(ControllerBase):
         (:func:`~autopilot.learned_trim.trim_or_file`, counted in ``file_trim_targets``)."""
         from ..learned_trim import trim_or_file
 
-        xi_e = self.xi_e_default if target.span is None else target.span
+        xi_e = self.xi_e_default if target.xi is None else target.xi
         lin, from_file = trim_or_file(trims, target.airspeed_m_s, target.alt_m, xi_e)
         if from_file:
             self.file_trim_targets = getattr(self, "file_trim_targets", 0) + 1
@@ -227,7 +227,7 @@ class CsdreController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array(lin.trim.inputs)
-        self.pinned = target.span
+        self.pinned = target.xi
         if self.pinned is not None:
             self.span.hold(self.pinned)
         if self.span_state and self.mode == "manifold":

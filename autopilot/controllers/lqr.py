@@ -22,7 +22,7 @@ from .span_state import SpanCommand, augment, rate_weight
 # The paper's fixed-span comparison (Section V).
 PAPER_Q = (200.0, 8000.0, 8000.0, 30000.0, 200.0)
 PAPER_R = (3000.0, 0.5)
-PAPER_SPAN = 0.2
+PAPER_XI = 0.2
 
 
 @dataclass(frozen=True)
@@ -73,10 +73,10 @@ class LqrFixedSpan(ControllerBase):
 
     name = "lqr_fixed_span"
 
-    def __init__(self, trims: TrimSource, weights: LqrWeights = LqrWeights(), span: float = PAPER_SPAN):
+    def __init__(self, trims: TrimSource, weights: LqrWeights = LqrWeights(), xi: float = PAPER_XI):
         self.trims = trims
         self.weights = weights
-        self.span = span
+        self.xi = xi  # the span ratio ξ it holds when the target pins none
         self.Q = np.diag(weights.q)
         self.R = np.diag(weights.r)
         self._gains: dict[tuple, np.ndarray] = {}
@@ -86,7 +86,7 @@ class LqrFixedSpan(ControllerBase):
         self._law: AffineLaw | None = None
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
-        xi = self.span if target.xi is None else target.xi
+        xi = self.xi if target.xi is None else target.xi
         lin = self.trims.get(target.airspeed_m_s, target.alt_m, xi)
         key = (lin.trim.airspeed_m_s, lin.trim.alt_m, xi)
         if key not in self._gains:
