@@ -62,8 +62,8 @@ def pwm_to_throttle(pwm_us: int) -> float:
     return pwm_to_lever(pwm_us) * 100.0
 
 
-def span_to_pwm(span: float) -> int:
-    return lever_to_pwm(span)
+def span_to_pwm(xi: float) -> int:
+    return lever_to_pwm(xi)
 
 
 def pwm_to_span(pwm_us: int) -> float:

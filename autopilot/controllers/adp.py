@@ -328,11 +328,11 @@ class AdpController(ControllerBase):
             u = self.u_e.tolist()
         return self._with_span(*u)
 
-    def _with_span(self, elevator: float, throttle: float, span: float) -> ActuatorCommand:
-        """The span moved towards the one asked for, within its rate and travel; held where it is pinned."""
+    def _with_span(self, elevator: float, throttle: float, xi: float) -> ActuatorCommand:
+        """The span moved towards the ξ asked for, within its rate and travel; held where it is pinned."""
         if self.pinned is not None:
             return actuator_command(elevator, throttle, self.pinned)
-        return actuator_command(elevator, throttle, self.span.step((span - self.span.position) / CONTROL_STEP_S))
+        return actuator_command(elevator, throttle, self.span.step((xi - self.span.position) / CONTROL_STEP_S))
 
     def refresh(self) -> None:
         """The command is out: learn (pre-convergence first, then online every ``every`` commands),

@@ -103,12 +103,12 @@ class MpcSettings:
         return np.array(self.q, dtype=float), np.array([*self.r, self.r_span], dtype=float)
 
 
-def travel(limits: ActuatorLimits, span: float | None) -> tuple[np.ndarray, np.ndarray]:
+def travel(limits: ActuatorLimits, xi: float | None) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) of [elevator, throttle, span] as the vehicle saturates them (crossed throttle limits: the
-    maximum, as the saturation gives it); a pinned ``span`` shrinks the span's travel to it."""
+    maximum, as the saturation gives it); a pinned ξ, ``xi``, shrinks the span's travel to it."""
     thr_hi = limits.throttle_max_pct
     thr_lo = min(limits.throttle_min_pct, thr_hi)
-    s_lo, s_hi = (limits.span_min, limits.span_max) if span is None else (span, span)
+    s_lo, s_hi = (limits.span_min, limits.span_max) if xi is None else (xi, xi)
     return (np.array([-limits.elevator_rad, thr_lo, s_lo]), np.array([limits.elevator_rad, thr_hi, s_hi]))
 
 
@@ -188,7 +188,7 @@ class MpcController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
-        self.span_pin = target.xi
+        self.xi_pin = target.xi
         self.retrims += 1
         self._reset_plan()
 
@@ -211,7 +211,7 @@ class MpcController(ControllerBase):
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lo, hi, rate per period), absolute units."""
-        lo, hi = travel(self.limits(), self.span_pin)
+        lo, hi = travel(self.limits(), self.xi_pin)
         return lo, hi, self.settings.rates * self.settings.dt_s
 
     def _control(self, x: np.ndarray) -> np.ndarray:

@@ -116,7 +116,7 @@ def samples_from_flight(
     act = np.column_stack(
         [np.asarray(cols["elevator_rad"], dtype=float), np.asarray(cols["throttle_pct"], dtype=float)]
     )
-    span = np.asarray(cols["span"], dtype=float)
+    xi = np.asarray(cols["span"], dtype=float)
     SF = np.column_stack([np.asarray(cols[c], dtype=float) for c in SPECIFIC_FORCE_COLUMNS]) if with_sf else None
     keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force", "u_sf") if with_sf else ())
     out = {k: [] for k in keys}
@@ -153,7 +153,7 @@ def samples_from_flight(
         out["t"].append(t[seg][keep])
         out["x"].append(xk)
         out["u"].append(uk)
-        out["xi"].append(span[seg][keep])
+        out["xi"].append(xi[seg][keep])
         out["xdot"].append(xdot_k)
         out["y"].append(y)
     if not out["t"]:

@@ -96,8 +96,8 @@ class SpanBuffers:
                 self._rings[k].extend(rows)
                 self.received[k] = len(rows)
 
-    def bin_of(self, span) -> np.ndarray:
-        return np.abs(np.asarray(span)[:, None] - self.bins[None, :]).argmin(axis=1)
+    def bin_of(self, xi) -> np.ndarray:
+        return np.abs(np.asarray(xi)[:, None] - self.bins[None, :]).argmin(axis=1)
 
     def add(self, cols: dict[str, np.ndarray]) -> np.ndarray:
         """Append a batch; returns how many rows went to each bin.

@@ -161,11 +161,11 @@ def _watch(args) -> int:
             if now < next_line or not (hb and hud and att):
                 continue
             next_line += 1.0 / args.rate
-            span = pwm_to_span(servo.servo5_raw) if servo else float("nan")
+            xi = pwm_to_span(servo.servo5_raw) if servo else float("nan")
             print(
                 f"{time.strftime('%H:%M:%S')} {att.time_boot_ms / 1000.0:10.1f} "
                 f"{MODE_NAMES.get(hb.custom_mode, '?'):>7} {'yes' if armed else 'no':>5} {hud.airspeed:8.2f} "
-                f"{hud.alt:9.1f} {att.pitch:7.4f} {span:5.2f}",
+                f"{hud.alt:9.1f} {att.pitch:7.4f} {xi:5.2f}",
                 flush=True,
             )
             n += 1

@@ -60,11 +60,11 @@ class FlightEvents:
     flown_s: float | None = None
 
 
-def span_position(cmd_span: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """The span actuator's position after each step (row 0 the initial span), from the span demand of each
-    step (rows 1..N): first-order lag (span_lag_s), then the rate limit, as the plant moves it."""
+def span_position(xi_cmd: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """The span actuator's position ξ after each step (row 0 the initial ξ), from the ξ demanded at each
+    step, ``xi_cmd`` (rows 1..N): first-order lag (span_lag_s), then the rate limit, as the plant moves it."""
     p = scenario.plant
-    n = len(cmd_span)
+    n = len(xi_cmd)
     if p.xi_fixed is not None:
         return np.full(n, p.xi_fixed)
     a, dt = p.actuators, p.step_s
@@ -72,7 +72,7 @@ def span_position(cmd_span: np.ndarray, scenario: Scenario) -> np.ndarray:
     max_move = a.span_rate_limit_per_s * dt
     out = np.empty(n)
     pos = out[0] = p.initial.span
-    for k, demand in enumerate(cmd_span[1:].tolist(), start=1):
+    for k, demand in enumerate(xi_cmd[1:].tolist(), start=1):
         target = pos + (demand - pos) * gain if gain != 1.0 else demand
         pos = pos + min(max_move, max(-max_move, target - pos))
         out[k] = pos
