@@ -1,7 +1,7 @@
 """Longitudinal equations of motion of the variable-span aircraft (paper eqs. 1-4).
 
 State x_n = [V, alpha, theta, q, h] (m/s, rad, rad, rad/s, m), inputs
-u_n = [delta_e, delta_t] (rad, %), morphing ratio xi in [0, 1].
+u_n = [delta_e, delta_t] (rad, %), the span ratio ξ, xi, in [0, 1].
 
     x_n' = f_n(x_n, xi) + g_n(x_n) u_n
 

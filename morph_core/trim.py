@@ -65,7 +65,7 @@ def _check_target(airspeed_m_s: float, alt_m: float, xi: float) -> None:
     if not 0.0 <= alt_m < 11000.0:
         raise TrimError(f"altitude {alt_m} m is outside the troposphere fit (0 to 11000 m)")
     if not 0.0 <= xi <= 1.0:
-        raise TrimError(f"morphing ratio xi must be in [0, 1], got {xi}")
+        raise TrimError(f"the span ratio xi must be in [0, 1], got {xi}")
 
 
 def _level_residual(af: Airframe, z, airspeed_m_s, alt_m, xi, lib):

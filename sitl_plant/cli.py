@@ -46,7 +46,7 @@ EXIT_USAGE, EXIT_DIVERGED = 2, 3
 def _target_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--airspeed", type=positive_float, required=True, metavar="M_S", help="airspeed, m/s")
     p.add_argument("--altitude", type=finite_float, required=True, metavar="M", help="altitude, m")
-    p.add_argument("--xi", type=unit_interval, required=True, help="morphing ratio xi in [0, 1]")
+    p.add_argument("--xi", type=unit_interval, required=True, help="the span ratio xi in [0, 1]")
     p.add_argument("--json", action="store_true", help="print JSON")
 
 

@@ -101,7 +101,7 @@ def add_commands(sub) -> None:
     )
     p.add_argument("--airspeed", type=positive_float, default=CHECK_TARGET[0], help="trim check: airspeed, m/s")
     p.add_argument("--altitude", type=non_negative_float, default=CHECK_TARGET[1], help="trim check: altitude, m")
-    p.add_argument("--xi", type=non_negative_float, default=CHECK_TARGET[2], help="trim check: span ratio")
+    p.add_argument("--xi", type=non_negative_float, default=CHECK_TARGET[2], help="trim check: the span ratio xi")
     p.add_argument("--json", action="store_true", help="print the factors and the trim check as JSON")
     p.set_defaults(func=_check_seed_or_case)
 
