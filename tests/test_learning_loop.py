@@ -45,11 +45,11 @@ def shipped():
     return blob, meta, arrays, LearnedModel(meta, arrays, digest)
 
 
-def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[str, np.ndarray]:
-    """An excited in-process flight under LQR at a fixed span, as flight-log columns."""
-    plant = Plant(airframe, load_settings().with_changes(xi_fixed=span, seed=seed))
-    ctl = LqrFixedSpan(TrimCache(design), xi=span)
-    ctl.set_target(FlightTarget(40.0, 5000.0, span))
+def fly(airframe, design, xi: float, seconds: float, seed: int = 0) -> dict[str, np.ndarray]:
+    """An excited in-process flight under LQR at a fixed span ratio ξ, as flight-log columns."""
+    plant = Plant(airframe, load_settings().with_changes(xi_fixed=xi, seed=seed))
+    ctl = LqrFixedSpan(TrimCache(design), xi=xi)
+    ctl.set_target(FlightTarget(40.0, 5000.0, xi))
     rng = np.random.default_rng(seed)
     rows, offset = [], (0.0, 0.0)
     for k in range(int(seconds * 100)):
@@ -57,7 +57,7 @@ def fly(airframe, design, span: float, seconds: float, seed: int = 0) -> dict[st
         if k % 50 == 0:
             offset = (rng.normal(0, 0.02), rng.normal(0, 5.0))
         c = ctl.command(s.state)
-        cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], span)
+        cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], xi)
         rows.append(flight_row(s, cmd))
         plant.set_demand(cmd)
         plant.step()

@@ -30,7 +30,7 @@ from morph_core.simlink import ActuatorCommand, decode_state, encode_state, new_
 from sitl_plant.plant import Plant
 from sitl_plant.settings import load_settings
 
-SPAN = 0.4
+XI = 0.4
 SENSOR_NOISE = dict(airspeed_m_s=0.1, alpha_rad=0.002, theta_rad=0.001, q_rad_s=0.002, alt_m=0.2)
 
 
@@ -63,9 +63,9 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
     settings = load_settings()
     if sensor_noise:
         settings = settings.with_changes(noise=replace(settings.noise, **sensor_noise))
-    plant = Plant(airframe, settings.with_changes(xi_fixed=SPAN, seed=seed))
-    ctl = LqrFixedSpan(TrimCache(design), xi=SPAN)
-    ctl.set_target(FlightTarget(40.0, 5000.0, SPAN))
+    plant = Plant(airframe, settings.with_changes(xi_fixed=XI, seed=seed))
+    ctl = LqrFixedSpan(TrimCache(design), xi=XI)
+    ctl.set_target(FlightTarget(40.0, 5000.0, XI))
     tx, rx = new_mavlink(1, 1), new_mavlink(1, 1)
     rng = np.random.default_rng(seed)
     rows, truth, offset = [], [], (0.0, 0.0)
@@ -75,9 +75,9 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
         if k % 50 == 0:
             offset = (rng.normal(0, 0.02), rng.normal(0, 5.0))
         if k % 1000 == 0:
-            ctl.set_target(FlightTarget(rng.uniform(36, 48), rng.uniform(4950, 5050), SPAN))
+            ctl.set_target(FlightTarget(rng.uniform(36, 48), rng.uniform(4950, 5050), XI))
         c = ctl.command(step.state)
-        cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], SPAN)
+        cmd = ActuatorCommand(c.elevator_rad + offset[0], c.throttle_pct + offset[1], XI)
         if k:  # the first sample has no actuator position yet
             rows.append(flight_row(step, cmd))
             if log is not None:
@@ -92,7 +92,7 @@ def recorded_flight(airframe, design, sensor_noise=None, steps=3000, seed=3, log
 def errors(airframe, cols, truth, measurement):
     s = samples_from_flight(cols, airframe, measurement=measurement)
     idx = np.searchsorted(cols["time_s"], s["t"])
-    f = np.array([drift(airframe, truth[i], SPAN) for i in idx])
+    f = np.array([drift(airframe, truth[i], XI) for i in idx])
     return np.sqrt(((s["y"] - f) ** 2).mean(0)) / f.std(0)
 
 
@@ -166,7 +166,7 @@ def write_dataset(directory, airframe, design, fmt=2):
     s = samples_from_flight(cols, airframe, measurement=meas)
     if fmt == 1:
         s.pop("specific_force", None)
-    save_span(directory, SPAN, s, {"minutes": 0.1, "seed": 3}, meas)
+    save_span(directory, XI, s, {"minutes": 0.1, "seed": 3}, meas)
     if fmt == 1:  # what a campaign recorded before the accelerometer columns looks like
         meta = json.loads((directory / "dataset.json").read_text())
         meta["format"] = 1

@@ -293,9 +293,9 @@ def test_do_set_servo_moves_the_span_on_servo_5_only(two_links):
         assert v.xi_override == pytest.approx(0.75)
     assert "DO_SET_SERVO: servo 2 is the elevator, driven by the autopilot" in a.texts()
     # MAVSDK's set_actuator sends its documented -1..1 unchanged: the same travel
-    for value, span in ((-1.0, 0.0), (0.0, 0.5), (0.5, 0.75), (1.0, 1.0)):
+    for value, xi in ((-1.0, 0.0), (0.0, 0.5), (0.5, 0.75), (1.0, 1.0)):
         assert command(a, loop, M.MAV_CMD_DO_SET_SERVO, 5, value) == M.MAV_RESULT_ACCEPTED
-        assert v.xi_override == pytest.approx(span)
+        assert v.xi_override == pytest.approx(xi)
 
 
 def test_do_reposition_checks_everything_before_it_changes_mode(two_links):
@@ -457,7 +457,7 @@ def test_hostile_frames_of_the_new_commands_change_nothing(two_links):
     loop, a, _ = two_links
     v = loop.v
     assert v.set_mode(15).ok and v.arm().ok
-    target, span = v.target, v.xi_override
+    target, xi = v.target, v.xi_override
     rates = dict(loop.schedules.for_link(a).interval_s)
     hostile = HostileGcs(seed=4)
     sent = 0
@@ -471,5 +471,5 @@ def test_hostile_frames_of_the_new_commands_change_nothing(two_links):
             loop._handle_gcs(a, parsed)
         sent += 1
     assert loop.faults.as_dict() == {}
-    assert (v.mode, v.armed, v.target, v.xi_override) == (15, True, target, span)
+    assert (v.mode, v.armed, v.target, v.xi_override) == (15, True, target, xi)
     assert loop.schedules.for_link(a).interval_s == rates
