@@ -1,8 +1,8 @@
 """Former names of public fields, kept for one release with a DeprecationWarning naming the new one.
 
 A dataclass whose field was renamed keeps the old name as a read-only property
-(:func:`renamed_attribute`) and takes the old keyword in its ``__init__`` (which calls
-:func:`warn_renamed`). The names and their release are listed in docs/development.md ("Names").
+(:func:`renamed_attribute`) and takes the old keyword in its ``__init__`` (through
+:func:`renamed_keyword`). The names and their release are listed in docs/development.md ("Names").
 """
 
 from __future__ import annotations

@@ -50,10 +50,9 @@ class FlightTarget:
     ) -> None:
         if span is not NOT_GIVEN:
             xi = renamed_keyword("FlightTarget", "span", "xi", NOT_GIVEN if xi is None else xi, span)
-        d = self.__dict__
-        d["airspeed_m_s"] = airspeed_m_s
-        d["alt_m"] = alt_m
-        d["xi"] = xi
+        object.__setattr__(self, "airspeed_m_s", airspeed_m_s)  # as the dataclass's __init__ sets a frozen one
+        object.__setattr__(self, "alt_m", alt_m)
+        object.__setattr__(self, "xi", xi)
 
     span = renamed_attribute("FlightTarget", "span", "xi")
 
