@@ -46,7 +46,7 @@ EXIT_USAGE, EXIT_DIVERGED = 2, 3
 def _target_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--airspeed", type=positive_float, required=True, metavar="M_S", help="airspeed, m/s")
     p.add_argument("--altitude", type=finite_float, required=True, metavar="M", help="altitude, m")
-    p.add_argument("--xi", type=unit_interval, required=True, help="morphing ratio xi in [0, 1]")
+    p.add_argument("--xi", type=unit_interval, required=True, help="the span ratio xi in [0, 1]")
     p.add_argument("--json", action="store_true", help="print JSON")
 
 
@@ -245,7 +245,7 @@ def _settings_from_args(args):
     s = load_settings(args.config)
     init = {f: getattr(args, f"init_{f}") for f in vars(s.initial)}
     initial = InitialState(**{k: (v if v is not None else getattr(s.initial, k)) for k, v in init.items()})
-    changes = {"initial": initial, "seed": args.seed, "span_fixed": args.xi_fixed}
+    changes = {"initial": initial, "seed": args.seed, "xi_fixed": args.xi_fixed}
     if args.step is not None:
         changes["step_s"] = args.step
     if args.span_rate is not None:

@@ -186,10 +186,10 @@ class AdpController(ControllerBase):
         learned=None,
         settings: AdpSettings = AdpSettings(),
         limits: ActuatorLimits = ActuatorLimits(),
-        span_now: float | None = None,
+        xi_now: float | None = None,
     ):
         self.realtime = False  # lockstep until the vehicle says otherwise (set_lockstep)
-        self.span = SpanCommand(settings.xi_e if span_now is None else span_now, limits)
+        self.span = SpanCommand(settings.xi_e if xi_now is None else xi_now, limits)
         slow = max(1.0, (REFERENCE_SPAN_RATE_PER_S / limits.span_rate_per_s) ** 2)
         self._R_free = np.diag([*settings.r, settings.r_span * slow])
         self._R_pinned = np.diag([*settings.r, PINNED_SPAN_WEIGHT])
@@ -235,7 +235,7 @@ class AdpController(ControllerBase):
         model = make_model("learned", trims.airframe, learned)
         lin = dyn = None
         if self.target is not None:
-            xi_e = self.settings.xi_e if self.target.span is None else self.target.span
+            xi_e = self.settings.xi_e if self.target.xi is None else self.target.xi
             lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # the new model's trim, if its own
             dyn = ErrorDynamics.at_trim(model, lin.trim)
         self.model, self.trims = model, trims
@@ -254,13 +254,13 @@ class AdpController(ControllerBase):
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
         s = self.settings
-        xi_e = s.xi_e if target.span is None else target.span
+        xi_e = s.xi_e if target.xi is None else target.xi
         from ..learned_trim import trim_or_file
 
         lin, from_file = trim_or_file(self.trims, target.airspeed_m_s, target.alt_m, xi_e)  # none: the file's
         self.file_trim_targets = getattr(self, "file_trim_targets", 0) + int(from_file)
-        self.pinned = target.span
-        self.R = self._R_free if target.span is None else self._R_pinned
+        self.pinned = target.xi
+        self.R = self._R_free if target.xi is None else self._R_pinned
         if self.pinned is not None:
             self.span.hold(self.pinned)
         try:
@@ -329,11 +329,11 @@ class AdpController(ControllerBase):
             u = self.u_e.tolist()
         return self._with_span(*u)
 
-    def _with_span(self, elevator: float, throttle: float, span: float) -> ActuatorCommand:
-        """The span moved towards the one asked for, within its rate and travel; held where it is pinned."""
+    def _with_span(self, elevator: float, throttle: float, xi: float) -> ActuatorCommand:
+        """The span moved towards the ξ asked for, within its rate and travel; held where it is pinned."""
         if self.pinned is not None:
             return actuator_command(elevator, throttle, self.pinned)
-        return actuator_command(elevator, throttle, self.span.step((span - self.span.position) / CONTROL_STEP_S))
+        return actuator_command(elevator, throttle, self.span.step((xi - self.span.position) / CONTROL_STEP_S))
 
     def refresh(self) -> None:
         """The command is out: learn (pre-convergence first, then online every ``every`` commands),

@@ -47,7 +47,7 @@ def lqr_fixed_span(ctx: ControllerContext):
     from .lqr import LqrFixedSpan, LqrWeights
 
     q, r = _weights(ctx, _LQR_Q, _LQR_R)
-    return LqrFixedSpan(ctx.trims, LqrWeights(q, r), span=ctx.param("LQR_XI"))
+    return LqrFixedSpan(ctx.trims, LqrWeights(q, r), xi=ctx.param("LQR_XI"))
 
 
 def lqr_span_input(ctx: ControllerContext):
@@ -62,7 +62,7 @@ def lqr_span_input(ctx: ControllerContext):
         ctx.param("GAME_XI_E"),
         ctx.limits,
         ctx.param("SPAN_RATE_W"),
-        ctx.span_now,
+        ctx.xi_now,
     )
 
 
@@ -79,7 +79,7 @@ def lqr_learned(ctx: ControllerContext):
         ctx.param("GAME_XI_E"),
         ctx.limits,
         ctx.param("SPAN_RATE_W"),
-        ctx.span_now,
+        ctx.xi_now,
     )
 
 
@@ -89,7 +89,7 @@ def _game_limits(ctx: ControllerContext) -> dict:
         span_state=bool(ctx.param("GAME_SPAN_STATE")),
         limits=ctx.limits,
         rate_w=ctx.param("SPAN_RATE_W"),
-        span_now=ctx.span_now,
+        xi_now=ctx.xi_now,
     )
 
 
@@ -173,7 +173,7 @@ def adp(ctx: ControllerContext):
         seed=int(p("ADP_SEED")),
     )
     trims = ctx.model_trims() if p("ADP_MODEL") == 1 else ctx.trims
-    return AdpController(trims, ctx.model, settings, ctx.limits, ctx.span_now)
+    return AdpController(trims, ctx.model, settings, ctx.limits, ctx.xi_now)
 
 
 def mpc(ctx: ControllerContext):

@@ -15,7 +15,7 @@ the command is held in between: zero-order hold) the controller solves the quadr
 - constraints: every actuator's travel (ELEV_LIMIT, THR_MIN..THR_MAX, span 0..1, read at every solve, so
   the plan respects what the vehicle saturates to) and rate (MPC_ELEV_RATE, MPC_THR_RATE, MPC_SPAN_RATE;
   the span's default is the plant's 0.25 /s), hard; the airspeed floor AIRSPEED_MIN and the alpha ceiling
-  MPC_ALPHA_MAX, soft (MPC_SOFT_W); a pinned span (``FlightTarget.span``) is the span's travel shrunk to it;
+  MPC_ALPHA_MAX, soft (MPC_SOFT_W); a pinned span (``FlightTarget.xi``) is the span's travel shrunk to it;
 - OSQP warm-started from the last plan moved on by one stage (primal and dual); at most MPC_MAX_ITER ADMM
   iterations, in real time also MPC_BUDGET seconds of wall clock; in lockstep no clock is read, so a
   flight repeats exactly.
@@ -103,12 +103,12 @@ class MpcSettings:
         return np.array(self.q, dtype=float), np.array([*self.r, self.r_span], dtype=float)
 
 
-def travel(limits: ActuatorLimits, span: float | None) -> tuple[np.ndarray, np.ndarray]:
+def travel(limits: ActuatorLimits, xi: float | None) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) of [elevator, throttle, span] as the vehicle saturates them (crossed throttle limits: the
-    maximum, as the saturation gives it); a pinned ``span`` shrinks the span's travel to it."""
+    maximum, as the saturation gives it); a pinned ξ, ``xi``, shrinks the span's travel to it."""
     thr_hi = limits.throttle_max_pct
     thr_lo = min(limits.throttle_min_pct, thr_hi)
-    s_lo, s_hi = (limits.span_min, limits.span_max) if span is None else (span, span)
+    s_lo, s_hi = (limits.span_min, limits.span_max) if xi is None else (xi, xi)
     return (np.array([-limits.elevator_rad, thr_lo, s_lo]), np.array([limits.elevator_rad, thr_hi, s_hi]))
 
 
@@ -166,7 +166,7 @@ class MpcController(ControllerBase):
             self._retarget(self.target, lin)
 
     def _linearization(self, trims: TrimSource, target: FlightTarget):
-        xi = self.settings.xi_e if target.span is None else target.span
+        xi = self.settings.xi_e if target.xi is None else target.xi
         return trims.get(target.airspeed_m_s, target.alt_m, xi)
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
@@ -189,7 +189,7 @@ class MpcController(ControllerBase):
         self.trim, self.target = lin.trim, target
         self.x_e = np.array(lin.trim.state)
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
-        self.span_pin = target.span
+        self.xi_pin = target.xi
         self.retrims += 1
         self._reset_plan()
 
@@ -214,7 +214,7 @@ class MpcController(ControllerBase):
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lo, hi, rate per period), absolute units."""
-        lo, hi = travel(self.limits(), self.span_pin)
+        lo, hi = travel(self.limits(), self.xi_pin)
         return lo, hi, self.settings.rates * self.settings.dt_s
 
     def _control(self, x: np.ndarray) -> np.ndarray:
