@@ -2,8 +2,9 @@
 
 :class:`~autopilot.actuators.ActuatorMonitor` judges whether the actuators follow their commands; this part
 gives it what it judges (each step's saturated command and the measured positions), carries out what it finds
-(the step pipeline re-targets the controller for a span held where it is stuck, or frees it again) and lays the
-stuck span's probe over the step's command. As PX4's ``failure_detector`` feeds the commander, it sits beside
+(the step pipeline re-targets the controller for a span held where it is stuck, or frees it again), takes the
+actuators' mean offset out of the step's command (:mod:`~autopilot.actuator_bias`, ACT_BIAS_TAU) and lays the
+stuck span's probe over it. As PX4's ``failure_detector`` feeds the commander, it sits beside
 the other parts of :class:`~autopilot.vehicle.Vehicle` and shares their ``pipeline`` and ``events``.
 
 Only simulated time enters: a lockstep flight repeats exactly.
@@ -15,7 +16,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.simlink import ActuatorCommand
 
-from .actuators import ActuatorMonitor
+from .actuator_bias import ActuatorBias
+from .actuators import STATE_ELEVATOR, STATE_PINNED, STATE_SLOW, STATE_STUCK, STATE_THROTTLE, ActuatorMonitor
 from .estimator import EstimatedState
 from .events import VehicleEvents
 from .params import ParamStore
@@ -29,6 +31,7 @@ class ActuatorGuard:
     def __init__(self, params: ParamStore, pipeline: StepPipeline, events: VehicleEvents):
         self.pipeline, self.events = pipeline, events
         self.monitor = ActuatorMonitor(params, events.say, self._hold_span)
+        self.bias = ActuatorBias(params.get)
 
     def span_pinned(self, span: float | None) -> None:
         """A command pinned the span at ``span`` (None: released); the monitor says so."""
@@ -36,15 +39,29 @@ class ActuatorGuard:
 
     def observe(self, est: EstimatedState) -> None:
         """One step: the command the last step sent against where the actuators were during it."""
-        self.monitor.observe(est.time_s, self.pipeline.last_command, est.actuators)
+        m = self.monitor
+        m.observe(est.time_s, self.pipeline.last_command, est.actuators)
+        faulty = {
+            name
+            for name, bits in (
+                ("span", STATE_PINNED | STATE_STUCK | STATE_SLOW),
+                ("elevator", STATE_ELEVATOR),
+                ("throttle", STATE_THROTTLE),
+            )
+            if m.state & bits
+        }
+        if m.probe is not None:
+            faulty.add("span")
+        self.bias.observe(est.time_s, {name: ch.model for name, ch in m.channels.items()}, est.actuators, faulty)
 
     def probing(self, cmd: ActuatorCommand) -> ActuatorCommand:
-        """``cmd``, or, while the stuck span's probe runs (does it follow again?), ``cmd`` with the probe's
-        span, saturated."""
+        """``cmd`` less the actuators' estimated offsets and, while the stuck span's probe runs (does it follow
+        again?), with the probe's span, saturated; ``cmd`` itself when neither applies."""
+        sent = self.bias.remove(cmd)
         probe = self.monitor.probe
-        if probe is None:
-            return cmd
-        return self.pipeline.saturate(ActuatorCommand(cmd.elevator_rad, cmd.throttle_pct, probe))
+        if probe is not None:
+            sent = ActuatorCommand(sent.elevator_rad, sent.throttle_pct, probe)
+        return cmd if sent is cmd else self.pipeline.saturate(sent)
 
     def _hold_span(self, span: float | None) -> None:
         """The monitor found the span stuck at ``span`` (None: it follows again): the designs fly it there."""

@@ -246,6 +246,15 @@ SPECS = (
         "1/s",
         "set by the vehicle: the span rate it measured when slower than SPAN_RATE_MAX (0: none)",
     ),
+    ParamSpec(
+        "ACT_BIAS_TAU",
+        5.0,
+        0.0,
+        120.0,
+        "s",
+        "actuators: time constant of the estimate of their mean offset from the commands (measured positions), "
+        "taken out of the command; 0: off",
+    ),
     ParamSpec("AIRSPEED_CRUISE", 40.0, 20.0, 100.0, "m/s", "cruise airspeed (RTL, AUTO default)"),
     ParamSpec("AIRSPEED_MIN", 30.0, 20.0, 100.0, "m/s", "lowest airspeed target accepted"),
     ParamSpec("AIRSPEED_MAX", 70.0, 20.0, 100.0, "m/s", "highest airspeed target accepted"),
@@ -292,6 +301,15 @@ SPECS = (
         1000.0,
         "s",
         "reference: time constant of the airspeed and altitude integrators on a target (0: off)",
+    ),
+    ParamSpec(
+        "TECS_UNDERSPD",
+        2.0,
+        0.0,
+        30.0,
+        "m/s",
+        "reference shaper's stall protection: below max(AIRSPEED_MIN, airspeed demand - this) the altitude error "
+        "below the demand yields to the airspeed, wholly at this much lower; 0: off",
     ),
     ParamSpec(
         "ERR_MAX_ALT",

@@ -24,7 +24,14 @@ clip. Here the target is reached through a **moving reference** the controller f
   span stuck away from the design's, an actuator bias);
 - **bounded errors**: the errors from the demands the controller sees are clipped to ERR_MAX_SPD and
   ERR_MAX_ALT, so a gust's large error is answered as one of that size (a linear law given a 30 m altitude
-  error in severe turbulence trades its airspeed down to the stall).
+  error in severe turbulence trades its airspeed down to the stall);
+- **stall protection** (TECS's underspeed: the airspeed wins over the height): a law holding its altitude in a
+  lasting downdraft pitches up and trades its airspeed down to the stall (severe turbulence: 14 m/s of sink for
+  seconds, the throttle already at 100 %). With the airspeed (low-passed over STALL_FILTER_S, so a passing
+  horizontal gust does not count) below V_p = max(AIRSPEED_MIN, V_r - TECS_UNDERSPD), a factor p rises
+  linearly to 1 at V_p - TECS_UNDERSPD, and the controller sees (1 - p) of an altitude error below the demand
+  (one above it unchanged): at p = 1 it is asked for no height at all, only for the airspeed, and the height
+  integrator holds. TECS_UNDERSPD = 0 turns it off.
 
 The controller sees x_c = x - x_r + x_e - I (x_e its own trim): the error from the moving reference, as if it
 were the error from its trim, and the pipeline adds the feed-forward u_r - u_e to its demand
@@ -73,6 +80,9 @@ RESTART_GAP_S = 1.0
 #: the least energy rate the demands keep (as a climb rate, m/s), so they reach every target even where the
 #: trim throttle leaves no headroom (the controller then lags them; the integrators wait for it)
 ENERGY_FLOOR_M_S = 0.25
+#: the low-pass of the airspeed the stall protection judges (s): longer than a gust's passing, shorter than the
+#: seconds a downdraft takes to bleed the airspeed away
+STALL_FILTER_S = 1.0
 #: a demand this close to its target, at a rate this small, has arrived (then it is set to the target)
 _ARRIVED = 1e-9
 
@@ -94,6 +104,8 @@ class ShaperLimits:
     elevator_limit_rad: float = 0.7
     err_max_v_m_s: float = 3.0
     err_max_h_m: float = 10.0
+    underspeed_m_s: float = 2.0
+    airspeed_min_m_s: float = 30.0
 
     @classmethod
     def from_params(cls, p: ParamGetter) -> ShaperLimits:
@@ -111,6 +123,8 @@ class ShaperLimits:
             p("ELEV_LIMIT"),
             p("ERR_MAX_SPD"),
             p("ERR_MAX_ALT"),
+            p("TECS_UNDERSPD"),
+            p("AIRSPEED_MIN"),
         )
 
 
@@ -121,7 +135,8 @@ class ReferenceSample:
     ``x_ref``: [V, alpha, theta, q, h] of the demanded point; ``u_ref``: its elevator and throttle (the
     controller's trim plus the feed-forward); ``airspeed_rate_m_s2``, ``climb_rate_m_s``: the demands' rates;
     ``energy_rate_w_kg`` their specific total energy rate and ``energy_rate_max_w_kg`` what the throttle allowed;
-    ``integrator``: (I_V m/s, I_h m); ``arrived``: both demands rest on the target."""
+    ``integrator``: (I_V m/s, I_h m); ``arrived``: both demands rest on the target; ``stall_protection``: the
+    factor p of the stall protection (0 off .. 1 the altitude error below the demand ignored)."""
 
     time_s: float
     x_ref: tuple[float, float, float, float, float]
@@ -132,6 +147,7 @@ class ReferenceSample:
     energy_rate_max_w_kg: float
     integrator: tuple[float, float]
     arrived: bool
+    stall_protection: float = 0.0
 
 
 class _Channel:
@@ -230,6 +246,7 @@ class TecsShaper:
         self._speed: _Channel | None = None
         self._alt: _Channel | None = None
         self._i_v = self._i_h = 0.0
+        self._v_filtered: float | None = None
         self._saturated = False
         self._u_ff = (0.0, 0.0)
         self._key = None
@@ -295,6 +312,7 @@ class TecsShaper:
             d_thr += m * (sp.v + g * math.sin(gamma_r)) / (per_pct * math.cos(trim.alpha_rad + d_alpha))
         alpha_r = trim.alpha_rad + d_alpha
         self._u_ff = (d_elev, d_thr)
+        protect = self._stall_protection(x[V], sp.r, dt, lim)
         # integral action on a demand at rest, unless the last command saturated (conditional integration)
         tau = lim.integrator_tau_s
         if tau > 0 and dt > 0 and not self._saturated:
@@ -302,7 +320,7 @@ class TecsShaper:
             if (e_v / INT_BAND_V_M_S) ** 2 + (e_h / INT_BAND_H_M) ** 2 < 1.0:
                 if sp.at(v_t):
                     self._i_v = max(-INT_MAX_V_M_S, min(INT_MAX_V_M_S, self._i_v + e_v * dt / tau))
-                if al.at(h_t):
+                if al.at(h_t) and protect == 0.0:
                     self._i_h = max(-INT_MAX_H_M, min(INT_MAX_H_M, self._i_h + e_h * dt / tau))
         elif tau <= 0:
             self._i_v = self._i_h = 0.0
@@ -317,6 +335,7 @@ class TecsShaper:
             e_max,
             (self._i_v, self._i_h),
             sp.at(v_t) and al.at(h_t),
+            protect,
         )
         # the errors from the demands, bounded (ERR_MAX_SPD, ERR_MAX_ALT): a gust's error is answered at most as
         # one of that size, so a linear law never trades the airspeed away for a large altitude error
@@ -325,7 +344,20 @@ class TecsShaper:
             e_v = max(-lim.err_max_v_m_s, min(lim.err_max_v_m_s, e_v))
         if lim.err_max_h_m > 0:
             e_h = max(-lim.err_max_h_m, min(lim.err_max_h_m, e_h))
+        if e_h < 0.0:  # below the demand: the climb it asks for yields to the airspeed (stall protection)
+            e_h *= 1.0 - protect
         return (v_t + e_v, x[ALPHA] - d_alpha, x[THETA] - d_alpha - gamma_r, x[Q] - gamma_rate, h_t + e_h)
+
+    def _stall_protection(self, airspeed_m_s: float, demand_m_s: float, dt: float, lim: ShaperLimits) -> float:
+        """The stall protection's factor p (module docstring) for the measured airspeed, the low-pass stepped."""
+        vf = self._v_filtered
+        vf = airspeed_m_s if vf is None else vf + dt / (STALL_FILTER_S + dt) * (airspeed_m_s - vf)
+        self._v_filtered = vf
+        band = lim.underspeed_m_s
+        if band <= 0:
+            return 0.0
+        start = max(lim.airspeed_min_m_s, demand_m_s - band)
+        return max(0.0, min(1.0, (start - vf) / band))
 
     def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
         """The controller's demand plus the reference's feed-forward; notes whether it saturates elevator or
