@@ -247,6 +247,7 @@ class TecsShaper:
         self._alt: _Channel | None = None
         self._i_v = self._i_h = 0.0
         self._v_filtered: float | None = None
+        self._throttle_high = self._underspeed = False
         self._saturated = False
         self._u_ff = (0.0, 0.0)
         self._key = None
@@ -357,7 +358,12 @@ class TecsShaper:
         if band <= 0:
             return 0.0
         start = max(lim.airspeed_min_m_s, demand_m_s - band)
-        return max(0.0, min(1.0, (start - vf) / band))
+        p = max(0.0, min(1.0, (start - vf) / band))
+        # TECS's underspeed: engaged when slow with the throttle beyond what the demands' energy budget leaves
+        # (trim + (1 - TECS_THR_MARGIN) of the headroom: the energy is short), held until the airspeed is back
+        # above V_p
+        self._underspeed = p > 0.0 and (self._underspeed or self._throttle_high)
+        return p if self._underspeed else 0.0
 
     def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
         """The controller's demand plus the reference's feed-forward; notes whether it saturates elevator or
@@ -367,6 +373,8 @@ class TecsShaper:
         e, t = cmd.elevator_rad + self._u_ff[0], cmd.throttle_pct + self._u_ff[1]
         lim = self._lim
         self._saturated = not (abs(e) < lim.elevator_limit_rad and lim.throttle_min_pct < t < lim.throttle_max_pct)
+        trim_thr = self.sample.u_ref[1]
+        self._throttle_high = t >= trim_thr + (1.0 - lim.throttle_margin) * (lim.throttle_max_pct - trim_thr)
         return ActuatorCommand(e, t, cmd.span_ratio)
 
 
