@@ -27,7 +27,7 @@ time constants). Only simulated time enters: a lockstep flight repeats exactly.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
 
 from morph_core.simlink import ActuatorCommand
 
@@ -47,10 +47,16 @@ class ActuatorBias:
         self.bias = {name: 0.0 for name in CHANNELS}
         self._t: float | None = None
 
-    def observe(self, t_s: float, expected: dict[str, float | None], measured: ActuatorCommand, faulty: set[str]):
+    def observe(
+        self,
+        t_s: float,
+        expected: Sequence[float | None],
+        measured: ActuatorCommand,
+        faulty: Collection[str] = (),
+    ) -> None:
         """One step at simulated time ``t_s``: where the actuators should be for the commands sent
-        (``expected``, per channel; None before the monitor's model has one) against where they were
-        (``measured``); ``faulty`` names the channels with a finding standing (their estimate is cleared)."""
+        (``expected``, elevator, throttle, span; None before the monitor's model has one) against where they
+        were (``measured``); ``faulty`` names the channels with a finding standing (their estimate is cleared)."""
         tau = self.param("ACT_BIAS_TAU")
         if tau <= 0 or not math.isfinite(t_s):
             self.reset()
@@ -60,12 +66,12 @@ class ActuatorBias:
         dt = 0.0 if self._t is None else t_s - self._t
         self._t = t_s
         a = dt / (tau + dt)
-        for name, y in zip(CHANNELS, (measured.elevator_rad, measured.throttle_pct, measured.span_ratio)):
-            m = expected.get(name)
+        bias = self.bias
+        for name, m, y in zip(CHANNELS, expected, (measured.elevator_rad, measured.throttle_pct, measured.span_ratio)):
             if name in faulty:
-                self.bias[name] = 0.0
+                bias[name] = 0.0
             elif m is not None and math.isfinite(y) and math.isfinite(m):  # a hostile reading is skipped
-                self.bias[name] += a * (y - m - self.bias[name])
+                bias[name] += a * (y - m - bias[name])
 
     def remove(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """``cmd`` less the estimated offsets (``cmd`` itself while they are all 0)."""

@@ -23,6 +23,13 @@ from .events import VehicleEvents
 from .params import ParamStore
 from .pipeline import StepPipeline
 
+#: the monitor's findings (ACT_STATE bits) that make a channel's offset a fault
+_FINDING_BITS = (
+    ("elevator", STATE_ELEVATOR),
+    ("throttle", STATE_THROTTLE),
+    ("span", STATE_PINNED | STATE_STUCK | STATE_SLOW),
+)
+
 
 class ActuatorGuard:
     """``monitor`` (reading and writing ACT_* of ``params``) over the commands of ``pipeline``, saying what it
@@ -41,18 +48,14 @@ class ActuatorGuard:
         """One step: the command the last step sent against where the actuators were during it."""
         m = self.monitor
         m.observe(est.time_s, self.pipeline.last_command, est.actuators)
-        faulty = {
-            name
-            for name, bits in (
-                ("span", STATE_PINNED | STATE_STUCK | STATE_SLOW),
-                ("elevator", STATE_ELEVATOR),
-                ("throttle", STATE_THROTTLE),
-            )
-            if m.state & bits
-        }
-        if m.probe is not None:
-            faulty.add("span")
-        self.bias.observe(est.time_s, {name: ch.model for name, ch in m.channels.items()}, est.actuators, faulty)
+        faulty: tuple[str, ...] = ()
+        if m.state or m.probe is not None:
+            faulty = tuple(name for name, bits in _FINDING_BITS if m.state & bits)
+            if m.probe is not None:
+                faulty += ("span",)
+        ch = m.channels
+        models = (ch["elevator"].model, ch["throttle"].model, ch["span"].model)
+        self.bias.observe(est.time_s, models, est.actuators, faulty)
 
     def probing(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """``cmd`` less the actuators' estimated offsets and, while the stuck span's probe runs (does it follow

@@ -308,8 +308,9 @@ SPECS = (
         0.0,
         30.0,
         "m/s",
-        "reference shaper's stall protection: below max(AIRSPEED_MIN, airspeed demand - this) the altitude error "
-        "below the demand yields to the airspeed, wholly at this much lower; 0: off",
+        "reference shaper's stall protection: below max(AIRSPEED_MIN, airspeed demand - this) with the throttle "
+        "beyond the demands' energy budget, the altitude error below the demand yields to the airspeed, wholly at "
+        "this much lower; 0: off",
     ),
     ParamSpec(
         "ERR_MAX_ALT",

@@ -28,10 +28,11 @@ clip. Here the target is reached through a **moving reference** the controller f
 - **stall protection** (TECS's underspeed: the airspeed wins over the height): a law holding its altitude in a
   lasting downdraft pitches up and trades its airspeed down to the stall (severe turbulence: 14 m/s of sink for
   seconds, the throttle already at 100 %). With the airspeed (low-passed over STALL_FILTER_S, so a passing
-  horizontal gust does not count) below V_p = max(AIRSPEED_MIN, V_r - TECS_UNDERSPD), a factor p rises
-  linearly to 1 at V_p - TECS_UNDERSPD, and the controller sees (1 - p) of an altitude error below the demand
-  (one above it unchanged): at p = 1 it is asked for no height at all, only for the airspeed, and the height
-  integrator holds. TECS_UNDERSPD = 0 turns it off.
+  horizontal gust does not count) below V_p = max(AIRSPEED_MIN, V_r - TECS_UNDERSPD) while the throttle demand
+  is beyond the demands' energy budget (trim + (1 - TECS_THR_MARGIN) of the headroom: no energy left to add;
+  held until the airspeed is back above V_p), a factor p rises linearly to 1 at V_p - TECS_UNDERSPD, and the
+  controller sees (1 - p) of an altitude error below the demand (one above it unchanged): at p = 1 it is asked
+  for no height at all, only for the airspeed, and the height integrator holds. TECS_UNDERSPD = 0 turns it off.
 
 The controller sees x_c = x - x_r + x_e - I (x_e its own trim): the error from the moving reference, as if it
 were the error from its trim, and the pipeline adds the feed-forward u_r - u_e to its demand

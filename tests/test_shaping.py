@@ -239,3 +239,48 @@ def test_integrators_leave_a_gusts_large_error_alone_and_the_seen_error_is_bound
         seen = shaper.shape(x, target, trim, k * DT)
     assert shaper.sample.integrator == (0.0, 0.0)
     assert seen[4] == 5000.0 - _params().get("ERR_MAX_ALT")  # answered as a 10 m error at most
+
+
+def test_stall_protection_gives_up_the_height_below_the_demand_for_the_airspeed():
+    """Slower than the demand by more than TECS_UNDERSPD (low-passed) with the throttle beyond the demands'
+    energy budget: the altitude error below the demand is seen less and less, and not at all a TECS_UNDERSPD
+    further down; one above the demand is seen as it is; with throttle to spare it is all seen."""
+    target, trim = FlightTarget(40.0, 5000.0), trim_level(AF, 40.0, 5000.0, 0.2)
+
+    def seen_after(v: float, dh: float, throttle_pct: float = 100.0, **params) -> tuple[float, float]:
+        shaper = TecsShaper(_params(**params).get, AF)
+        shaper.shape(trim.state, target, trim, 0.0)  # the demands at rest on the target
+        x = list(trim.state)
+        x[0], x[4] = v, 5000.0 + dh
+        for k in range(1, 1000):  # 10 s: the airspeed's low-pass has settled
+            seen = shaper.shape(x, target, trim, k * DT)
+            shaper.feed_forward(ActuatorCommand(trim.elevator_rad, throttle_pct, 0.2), k * DT)
+        return seen[4] - 5000.0, shaper.sample.stall_protection
+
+    band = _params().get("TECS_UNDERSPD")
+    assert seen_after(40.0 - 2.0 * band - 1.0, -30.0) == (pytest.approx(0.0, abs=1e-12), 1.0)
+    h, p = seen_after(40.0 - 1.5 * band, -30.0)
+    assert p == pytest.approx(0.5, abs=1e-3) and h == pytest.approx(-0.5 * _params().get("ERR_MAX_ALT"), rel=1e-3)
+    assert seen_after(40.0 - 0.5 * band, -30.0) == (-_params().get("ERR_MAX_ALT"), 0.0)
+    assert seen_after(40.0 - 2.0 * band - 1.0, 3.0)[0] == pytest.approx(3.0, abs=1e-9)  # above: dive on as asked
+    assert seen_after(40.0 - 2.0 * band - 1.0, -30.0, TECS_UNDERSPD=0.0) == (-_params().get("ERR_MAX_ALT"), 0.0)
+    assert seen_after(40.0 - 2.0 * band - 1.0, -30.0, throttle_pct=trim.throttle_pct) == (
+        -_params().get("ERR_MAX_ALT"),
+        0.0,
+    )
+
+
+@pytest.mark.slow
+def test_severe_turbulence_no_longer_stalls_the_fixed_span_lqr():
+    """A lasting downdraft (14 m/s for seconds, throttle at 100 %): holding the height traded the airspeed down
+    to alpha 0.39 rad (the model's 0.35 limit); the stall protection lets the height go first."""
+    from dataclasses import replace
+
+    from gcs_tools.scenarios import fly, load_scenario
+
+    s = load_scenario("turbulence-severe")
+    on = fly(s, "lqr_fixed_span", 0).metrics
+    off = fly(replace(s, vehicle_params=(("TECS_UNDERSPD", 0.0),)), "lqr_fixed_span", 0).metrics
+    assert not on["failed"], on["failure_reason"]
+    assert on["stall_margin_rad"] > 0.0
+    assert off["failed"] and off["failure_reason"].startswith("stall")
