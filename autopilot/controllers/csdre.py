@@ -95,6 +95,10 @@ class CsdreController(ControllerBase):
     """``csdre_paper`` or ``csdre_manifold`` behind the one controller interface."""
 
     uses_model = True
+    # the span-state step's compiled solve: the Nash game (False) or the joint equation (sdre_coop), taken while
+    # the solver is the compiled one it replaces
+    joint = False
+    _span_solver = staticmethod(solve_nash_compiled)
 
     def __init__(
         self,
@@ -195,6 +199,21 @@ class CsdreController(ControllerBase):
             from .compiled_game import CompiledGame
 
             self._compiled = CompiledGame(sdc, self.Q, self.R, self.Ra)
+        # the span-state design's step (game or joint equation) in one call; the numpy solver of the morphing
+        # player's own objective (Rau, which the kernel does not know) keeps the numpy path
+        self._span_compiled = None
+        if sdc.kernel is not None and self.span_state and self.own_throttle == 0:
+            from .compiled_game import CompiledSpanGame
+
+            self._span_compiled = CompiledSpanGame(
+                sdc,
+                np.diag([*self.weights.q, self.weights.r_span]),
+                self.R,
+                self.r_v,
+                float(sdc.manifold.line_coef[0]) if self.mode == "manifold" else None,
+                self._a1,
+                self.joint,
+            )
         self._law = None
         self.solver.last = None
         self._last_good = None
@@ -257,7 +276,16 @@ class CsdreController(ControllerBase):
     def gains(self, x_n: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
         """(K_u, K_a or None, source) for this state; source "nash", "last_good" or "lqr"."""
         try:
-            if self.span_state or self.pinned is not None:
+            if self.pinned is None and self._span_compiled is not None and self.solver.solver is self._span_solver:
+                self.sdc._require_trim()
+                sol = self._span_compiled.solve(
+                    self.solver,
+                    self.sdc.checked_state(x_n),
+                    self.budget_s if self.realtime else None,
+                    self.eps,
+                    self.max_iter,
+                )
+            elif self.span_state or self.pinned is not None:
                 sol = self._solve_span_game(x_n)
             elif self._compiled is not None and self.solver.solver is solve_nash_compiled:
                 self.sdc._require_trim()
@@ -319,6 +347,11 @@ class CsdreController(ControllerBase):
         else:
             Ku, Ka, _ = self.gains(x_n)
             self._held, self._pending = (Ku, Ka), None
+        compiled = self._span_compiled is not None and Ka is not None and self.pinned is None and Ku.shape[1] == 6
+        if compiled and x_n.shape == (5,):  # the same numbers to rounding, in one call
+            u0, u1, v = self._span_compiled.command(x_n, Ku, Ka, self.x_e, self.u_e, self.span.position - self.trim.xi)
+            if math.isfinite(u0) and math.isfinite(u1) and math.isfinite(v):
+                return actuator_command(u0, u1, self.span.step(v))
         dx = x_n - self.x_e
         if self.pinned is not None or Ka is None or Ku.shape[1] == 5:  # pinned, or LQR's fallback: span held
             u = self.u_e - Ku[:, :5] @ dx

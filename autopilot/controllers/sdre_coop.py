@@ -218,6 +218,9 @@ def solve_joint_compiled(
 class SdreCoop(CsdreController):
     """``sdre_coop`` behind the one controller interface (module docstring)."""
 
+    joint = True  # the span-state step's compiled solve is the joint equation's
+    _span_solver = staticmethod(solve_joint_compiled)
+
     def __init__(
         self,
         trims,
