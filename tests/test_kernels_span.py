@@ -199,3 +199,41 @@ def test_whole_flight_same_cost_and_counts_and_each_path_repeats(row):
         for key in ("solve_time_median_s", "solve_time_max_s"):
             s["solver"].pop(key, None)
     assert n.stats == c1.stats
+
+
+def test_the_first_sweeps_hurwitz_test_agrees_with_the_eigenvalues():
+    # Lyapunov's theorem with Q > 0: the first sweep's solution is positive definite exactly when A_c is Hurwitz;
+    # on random games and starts (stabilizing or not) the verdict, and then every iterate, are the eigenvalues'
+    from morph_core.kernels import nash as kn
+
+    rng = np.random.default_rng(7)
+    verdicts = set()
+    for trial in range(200):
+        n = 6
+        b = kn.Buffers(n)
+        A = rng.normal(size=(n, n)) + rng.uniform(-2.0, 1.0) * np.eye(n)
+        for l in range(2):
+            B = rng.normal(size=(n, 1 + l))
+            b.S[l] = B @ B.T
+            C = rng.normal(size=(n, n))
+            b.Q[l] = C @ C.T + 0.1 * np.eye(n)
+            C = rng.normal(size=(n, n))
+            b.P[l] = rng.uniform(0.0, 3.0) * (C @ C.T)
+        b.A[...] = A
+        start = b.P.copy()
+        out = []
+        for lyap in (0, 1):
+            b.P[...] = start
+            b.ist[:] = 0
+            b.fst[:] = 0.0
+            b.ist[kn.IST_MAX_ITER] = b.ist[kn.IST_LIMIT] = 5
+            b.ist[kn.IST_WAIT], b.ist[kn.IST_HAS_START], b.ist[kn.IST_LYAP_CHECK] = 4, 1, lyap
+            b.fst[kn.FST_EPS], b.fst[kn.FST_SWITCH], b.fst[kn.FST_NEWTON_THRESHOLD] = 1e-9, 1e-2, 1e-4
+            b.run()
+            out.append((int(b.ist[kn.IST_STATUS]), int(b.ist[kn.IST_ITERATIONS]), b.P.copy()))
+        (s0, i0, p0), (s1, i1, p1) = out
+        assert s0 == s1, trial
+        if s0 != kn.NEED_COLD:
+            assert i0 == i1 and np.array_equal(p0, p1, equal_nan=True), trial
+        verdicts.add(s0 == kn.NEED_COLD)
+    assert verdicts == {True, False}  # both kinds of start were met

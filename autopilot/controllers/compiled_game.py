@@ -216,8 +216,7 @@ class CompiledSpanGame(_OnlineSolve):
         self.sdc = sdc
         self.kernel = k = sdc.kernel
         self.joint = joint
-        self.nb = b = _ks.buffers(np.diag(R), r_v, slope, a1)
-        b.Q[0] = b.Q[1] = Qz
+        self.nb = b = _ks.buffers(Qz, np.diag(R), r_v, slope, a1)
         e = b.extra
         self._Ku = e[_ks.E_KU : _ks.E_KU + N_U * _ks.NZ].reshape(N_U, _ks.NZ)
         self._Ka = e[_ks.E_KA : _ks.E_KA + _ks.NZ].reshape(1, _ks.NZ)

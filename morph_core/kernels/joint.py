@@ -16,10 +16,10 @@ import math
 import numpy as np
 from numba import njit
 
-from .nash import _neg_lyap, lu_solve, lyapunov_table, max_real_eig
+from .nash import _neg_lyap, lu_solve, lyapunov_table, max_real_eig, positive_definite
 
 # status (returned by kleinman)
-RUNNING, CONVERGED, NON_FINITE, SINGULAR = range(4)
+RUNNING, CONVERGED, NON_FINITE, SINGULAR, NOT_HURWITZ = range(5)
 
 
 @njit(cache=True, error_model="numpy")
@@ -51,15 +51,20 @@ def hurwitz_margin(A, S, P, work):
 @njit(cache=True, error_model="numpy")
 def work_size(n):
     m = n * (n + 1) // 2
-    return 2 * n * n + (n + 1) * n + 2 * n + m * m + m + n * n
+    return 2 * n * n + (n + 1) * n + 2 * n + m * m + m + 2 * n * n
 
 
 @njit(cache=True, error_model="numpy")
-def kleinman(A, S, Q, P, table, iu, ju, work, limit, eps, out):
+def kleinman(A, S, Q, P, table, iu, ju, work, limit, eps, out, check=False):
     """At most ``limit`` Kleinman iterations from P (overwritten with each iterate). ``out`` gets
     [iterations done, the last relative step ||P_new - P||_F / max(1, ||P_new||_F)]. Returns the
     status: CONVERGED (step <= eps), NON_FINITE, SINGULAR (the Lyapunov system; the caller raises),
-    or RUNNING (``limit`` reached: the caller checks its deadline and budget)."""
+    or RUNNING (``limit`` reached: the caller checks its deadline and budget).
+
+    ``check`` (the caller's promise that Q is positive definite): P is a start not yet known to
+    stabilize, and the first iteration's Lyapunov equation is its test (Lyapunov's theorem: with
+    Q + P S P > 0 the solution is unique and positive definite exactly when A - S P is Hurwitz, as
+    :func:`hurwitz_margin` < 0 says); NOT_HURWITZ, with P untouched, when it fails."""
     n = A.shape[0]
     m = iu.size
     Ac = work[: n * n].reshape((n, n))
@@ -82,10 +87,15 @@ def kleinman(A, S, Q, P, table, iu, ju, work, limit, eps, out):
         _neg_lyap(Ac, table, M, 0, 0, 1.0)
         if not lu_solve(M, rhs):
             out[0] = done
-            return SINGULAR
+            return NOT_HURWITZ if check else SINGULAR  # singular: A - S P is not Hurwitz
         for c in range(m):
             Pn[iu[c], ju[c]] = rhs[c, 0]
             Pn[ju[c], iu[c]] = rhs[c, 0]
+        if check:
+            check = False
+            if not positive_definite(Pn, work[at + n * n : at + 2 * n * n].reshape((n, n))):
+                out[0] = done
+                return NOT_HURWITZ
         d2 = 0.0
         p2 = 0.0
         for i in range(n):

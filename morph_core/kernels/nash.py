@@ -43,8 +43,9 @@ from numba import njit
     IST_LIMIT,
     IST_PHASE,
     IST_HAS_START,
-) = range(12)
-N_IST = 12
+    IST_LYAP_CHECK,
+) = range(13)
+N_IST = 13
 # fst: tolerances and results (float64)
 FST_EPS, FST_SWITCH, FST_NEWTON_THRESHOLD, FST_STEP, FST_MAX_REAL_EIG = range(5)
 N_FST = 5
@@ -332,6 +333,27 @@ def max_real_eig(A, work, wr, wi):
     return best
 
 
+@njit(cache=True, error_model="numpy")
+def positive_definite(P, L):
+    """P (n x n, symmetric) is positive definite: its Cholesky factorization (into ``L``) has positive pivots.
+    False for a NaN anywhere."""
+    n = P.shape[0]
+    for j in range(n):
+        d = P[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            v = P[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / d
+    return True
+
+
 # --------------------------------------------------------------------------- the iteration's pieces
 
 
@@ -562,7 +584,13 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
 
     Phase 0 (a new solve): with a start pair (ist[IST_HAS_START]), check it (finite, A_c
     Hurwitz) or stop with NEED_COLD; without one, P is the cold start (the auxiliary CAREs,
-    solved by the caller). Phase 1: sweeps and Newton steps as nash.solve_nash, until
+    solved by the caller). With ist[IST_LYAP_CHECK] (the caller's promise that Q_u and Q_a are
+    positive definite) the Hurwitz test is the first sweep's own: its Lyapunov equation
+    A_c^T P + P A_c = -Y has Y_l = P_l S_l P_l + Q_l > 0, so (Lyapunov's theorem) A_c is Hurwitz
+    exactly when the solution is unique and positive definite for both players. The sweep is the
+    one the iteration takes next anyway, so this costs two 6 x 6 Cholesky tests instead of an
+    eigenvalue problem; a start that fails it stops with NEED_COLD as the eigenvalue test's would.
+    Phase 1: sweeps and Newton steps as nash.solve_nash, until
     converged, non-finite, max_iter, SINGULAR (a sweep's system; the caller raises), or
     ist[IST_LIMIT] iterations in this call: then it returns with status RUNNING, even at
     max_iter, and the caller decides (its deadline first, then max_iter, as solve_nash
@@ -596,6 +624,7 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
     wi = scratch[at + n : at + 2 * n]
     rhs1 = rhs[:m]
 
+    unchecked = False  # the start's Hurwitz test is the first sweep's (IST_LYAP_CHECK)
     if ist[IST_PHASE] == 0:
         if ist[IST_HAS_START]:
             for l in range(2):
@@ -605,9 +634,10 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
                             ist[IST_STATUS] = NEED_COLD
                             return
             evaluate(A, S, Q, P, Ac, Y, tmp)
-            if not max_real_eig(Ac, ew, wr, wi) < 0.0:
+            if not ist[IST_LYAP_CHECK] and not max_real_eig(Ac, ew, wr, wi) < 0.0:
                 ist[IST_STATUS] = NEED_COLD
                 return
+            unchecked = ist[IST_LYAP_CHECK] != 0
         else:
             evaluate(A, S, Q, P, Ac, Y, tmp)
         for c in range(m):
@@ -681,11 +711,17 @@ def iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch):
                 rhs1[c, 0] = Y[0, iu[c], ju[c]]
                 rhs1[c, 1] = Y[1, iu[c], ju[c]]
             if not lu_solve(M, rhs1):
-                ist[IST_STATUS] = SINGULAR
+                ist[IST_STATUS] = NEED_COLD if unchecked else SINGULAR  # singular: A_c is not Hurwitz
                 return
             for c in range(m):
                 xn[c, 0] = rhs1[c, 0]
                 xn[c, 1] = rhs1[c, 1]
+            if unchecked:
+                unchecked = False
+                _unvech(xn, iu, ju, Pn)
+                if not (positive_definite(Pn[0], tmp[0]) and positive_definite(Pn[1], tmp[1])):
+                    ist[IST_STATUS] = NEED_COLD
+                    return
             _unvech(xn, iu, ju, P)
             evaluate(A, S, Q, P, Ac, Y, tmp)
             step = _relative_step(xn, x, iu, ju)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from . import joint as _kj
@@ -39,6 +40,7 @@ from .nash import (
     IST_HAS_START,
     IST_ITERATIONS,
     IST_LIMIT,
+    IST_LYAP_CHECK,
     IST_MAX_ITER,
     IST_STATUS,
     MAX_ITER,
@@ -57,13 +59,14 @@ N = 5  # the aircraft's states
 NZ = 6  # the game's: z = [x; xi]
 N_U = 2
 _M = NZ * (NZ + 1) // 2
-JOINT_WORK = 2 * NZ * NZ + (NZ + 1) * NZ + 2 * NZ + _M * _M + _M + NZ * NZ  # joint.work_size(NZ)
+JOINT_WORK = 2 * NZ * NZ + (NZ + 1) * NZ + 2 * NZ + _M * _M + _M + 2 * NZ * NZ  # joint.work_size(NZ)
 
 E_RU = 0
 E_RV = 2
 E_KIND = 3
 E_SLOPE = 4
-E_GU = 5
+E_QPD = 5  # 1: Q_u and Q_a are positive definite (the start's Hurwitz test is then the first sweep's)
+E_GU = 6
 E_GA = E_GU + N_U * NZ
 E_KU = E_GA + NZ
 E_KA = E_KU + N_U * NZ
@@ -78,12 +81,18 @@ def extra_size(m_a: int) -> int:
     return E_A1 + m_a
 
 
-def buffers(r_u, r_v: float, slope: float | None, a1) -> _kn.Buffers:
-    """The Nash buffer of the span-state game with its constants: R_u's diagonal, r_v, and b_xi's map
-    (``slope``, d xi / d c of the manifold's span line, or ``a1``, d a / d xi of the paper's)."""
+def buffers(Qz, r_u, r_v: float, slope: float | None, a1) -> _kn.Buffers:
+    """The Nash buffer of the span-state game with its constants: Q_z (both players'), R_u's diagonal, r_v,
+    and b_xi's map (``slope``, d xi / d c of the manifold's span line, or ``a1``, d a / d xi of the paper's)."""
     m_a = 1 if a1 is None else len(a1)
     b = _kn.Buffers(NZ, extra=extra_size(m_a))
+    b.Q[0] = b.Q[1] = Qz
     e = b.extra
+    try:
+        np.linalg.cholesky(Qz)
+        e[E_QPD] = 1.0
+    except np.linalg.LinAlgError:  # a weight of 0: the eigenvalue test
+        e[E_QPD] = 0.0
     e[E_RU : E_RU + N_U] = r_u
     e[E_RV] = r_v
     if a1 is None:
@@ -180,6 +189,7 @@ def step(net, lay, xn, work, fb, ib, max_iter, limit, has_start, eps, newton, ne
     if not has_start:
         ist[IST_STATUS] = NEED_COLD
         return NEED_COLD
+    ist[IST_LYAP_CHECK] = 1 if fb[extra_offset(NZ) + E_QPD] == 1.0 else 0
     return _iterate(fb, ib)
 
 
@@ -240,7 +250,17 @@ def joint_step(net, lay, xn, work, fb, ib, max_iter, limit, has_start, eps):
         ist[i] = 0
     ist[IST_MAX_ITER], ist[IST_LIMIT], ist[IST_HAS_START] = max_iter, limit, 1 if has_start else 0
     fst[_kn.FST_EPS] = eps
-    if not has_start or not _kj.hurwitz_margin(A, Sj, P[0], jw) < 0.0:  # NaN (non-finite) fails
+    if not has_start:
+        ist[IST_STATUS] = NEED_COLD
+        return NEED_COLD
+    if fb[extra_offset(NZ) + E_QPD] == 1.0:  # the first iteration tests the start (kleinman's check)
+        ist[IST_LYAP_CHECK] = 1
+        for i in range(NZ):
+            for j in range(NZ):
+                if not math.isfinite(P[0, i, j]):
+                    ist[IST_STATUS] = NEED_COLD
+                    return NEED_COLD
+    elif not _kj.hurwitz_margin(A, Sj, P[0], jw) < 0.0:  # NaN (non-finite) fails
         ist[IST_STATUS] = NEED_COLD
         return NEED_COLD
     return joint_resume(fb, ib)
@@ -253,9 +273,13 @@ def joint_resume(fb, ib):
     with CONVERGED, NON_FINITE or MAX_ITER the margin and the gains are in the buffer."""
     A, Sj, Q, P, iu, ju, table, ist, fst, jw, out = _joint_views(fb, ib)
     left = ist[IST_MAX_ITER] - ist[IST_ITERATIONS]
-    code = _kj.kleinman(A, Sj, Q, P[0], table, iu, ju, jw, min(ist[IST_LIMIT], left), fst[_kn.FST_EPS], out)
+    check = ist[IST_LYAP_CHECK] != 0
+    ist[IST_LYAP_CHECK] = 0
+    code = _kj.kleinman(A, Sj, Q, P[0], table, iu, ju, jw, min(ist[IST_LIMIT], left), fst[_kn.FST_EPS], out, check)
     ist[IST_ITERATIONS] += int(out[0])
-    if code == _kj.SINGULAR:
+    if code == _kj.NOT_HURWITZ:
+        ist[IST_STATUS] = NEED_COLD
+    elif code == _kj.SINGULAR:
         ist[IST_STATUS] = SINGULAR
     elif code == _kj.NON_FINITE:
         ist[IST_STATUS] = NON_FINITE
@@ -265,7 +289,7 @@ def joint_resume(fb, ib):
         ist[IST_STATUS] = MAX_ITER  # without a deadline (one call for the whole budget); else the caller decides
     else:
         ist[IST_STATUS] = RUNNING
-    if ist[IST_STATUS] != RUNNING and ist[IST_STATUS] != SINGULAR:
+    if ist[IST_STATUS] != RUNNING and ist[IST_STATUS] != SINGULAR and ist[IST_STATUS] != NEED_COLD:
         joint_finish(fb, ib)
     return ist[IST_STATUS]
 
