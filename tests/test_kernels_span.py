@@ -88,7 +88,7 @@ def flight_states(setup):
         states.append(np.array(x, dtype=float))
         c = ctl.command(x)
         ctl.refresh()
-        plant.set_demand(ActuatorCommand(min(0.7, max(-0.7, c.elevator_rad)), c.throttle_pct, c.span_ratio))
+        plant.set_demand(ActuatorCommand(min(0.7, max(-0.7, c.elevator_rad)), c.throttle_pct, c.xi))
         plant.step()
     return [X0, *states[::10], *FAR]
 
