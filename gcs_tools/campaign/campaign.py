@@ -18,7 +18,7 @@ from . import analysis, plots, report, runner
 from .cells import CampaignError, Task, cell_key, fingerprint
 from .cells import plan as plan_cells
 from .flight import DEFAULT_SEEDS, SUITE_DEFAULTS, FlightSide, is_nominal
-from .models import Learning, ModelCache, ModelJob
+from .models import MODEL_SOURCES, Learning, ModelCache, ModelJob
 from .stats import N_BOOT
 from .store import CellStore
 
@@ -39,6 +39,7 @@ class Plan:
     campaign_seed: int = 0
     learning: Learning = field(default_factory=Learning)
     spread: str = "scenario"
+    model: str = "learned"  # a variant's model: learned from its flights, or its own equations (models.py)
 
     def as_dict(self) -> dict:
         return {
@@ -60,6 +61,7 @@ class Plan:
                 int(d["campaign_seed"]),
                 Learning(**d["learning"]),
                 str(d.get("spread", "scenario")),  # a plan written before seeds could be spread per class
+                str(d.get("model", "learned")),  # a plan written before the truth models
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CampaignError(f"{PLAN_FILE}: not a campaign plan ({exc})") from None
@@ -76,6 +78,7 @@ def suite_plan(
     through: str = "inprocess",
     campaign_seed: int = 0,
     learning: Learning | None = None,
+    model: str = "learned",
 ) -> Plan:
     """The plan of ``suite`` with what its file and :data:`.flight.SUITE_DEFAULTS` say, each overridden
     by the argument given (None: the suite's). A suite with ``seeds_per_class = N`` flies seeds 0..N-1
@@ -92,6 +95,7 @@ def suite_plan(
         campaign_seed,
         learning or Learning(),
         spread or ("class" if per_class else "scenario"),
+        model,
     )
 
 
@@ -99,6 +103,8 @@ def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJ
     """(tasks in plan order, model id -> how to learn it, task key -> model id for variant airframes)."""
     if plan.through not in ("inprocess", "mavlink"):
         raise CampaignError(f"through must be inprocess or mavlink, got {plan.through!r}")
+    if plan.model not in MODEL_SOURCES:
+        raise CampaignError(f"model must be one of {', '.join(MODEL_SOURCES)}, got {plan.model!r}")
     scenarios = side.load_suite(plan.suite)
     if not scenarios:
         raise CampaignError(f"suite {plan.suite!r} has no scenario")
@@ -126,7 +132,9 @@ def tasks_of(side: FlightSide, plan: Plan) -> tuple[list[Task], dict[str, ModelJ
         mid = runner.SHIPPED
         if not is_nominal(c.airframe):
             if c.airframe not in model_for:
-                job = ModelJob(c.airframe, side.airframe_toml(c.airframe), plan.campaign_seed, plan.learning)
+                job = ModelJob(
+                    c.airframe, side.airframe_toml(c.airframe), plan.campaign_seed, plan.learning, plan.model
+                )
                 model_for[c.airframe] = job.key()
                 model_jobs[job.key()] = job
             mid = model_for[c.airframe]

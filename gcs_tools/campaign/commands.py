@@ -17,6 +17,7 @@ from pathlib import Path
 from morph_core.cliargs import non_negative_int, positive_float, positive_int
 
 from .cells import SPREADS, CampaignError, parse_seeds
+from .models import MODEL_SOURCES
 
 PLOT = "plot"
 
@@ -136,6 +137,14 @@ def add_commands(sub) -> None:
         metavar="MIN",
         help="data per span for a variant model (default: bench unknown's)",
     )
+    p.add_argument(
+        "--model",
+        choices=MODEL_SOURCES,
+        default="learned",
+        help="what a variant airframe's model-based controllers fly: learned (default: a model learned "
+        "from the variant's flights) or truth (the same bundle fitted to the variant's own equations "
+        "without noise: the reference a learned model is judged against)",
+    )
     p.add_argument("--learn-iterations", type=positive_int, metavar="N", help="DAIML iterations for a variant model")
     p.add_argument("--learn-polish", type=non_negative_int, metavar="N", help="L-BFGS steps for a variant model")
     p.add_argument("--bootstrap", type=positive_int, metavar="N", help="bootstrap resamples per CI (default 2000)")
@@ -196,6 +205,7 @@ def _plan(args, side):
             args.learn_iterations or base.iterations,
             base.polish if args.learn_polish is None else args.learn_polish,
         ),
+        model=args.model,
     )
     known = set(side.controllers())
     for c in plan.controllers:  # a row, or (with the scenarios' side) any spec of the registry

@@ -63,14 +63,34 @@ def _fmt(v) -> str:
     return str(v)
 
 
+TRUTH = "truth"
+
+
+def _model_arg(text: str) -> str | Path:
+    return TRUTH if text == TRUTH else Path(text)
+
+
+def _truth_model(scenario, cache_dir: Path | None) -> Path:
+    """The truth model of the scenario's airframe (gcs_tools.campaign.models.truth_model), cached."""
+    import tempfile
+
+    from ..campaign.models import Learning, ModelCache, ModelJob, cached_model
+    from .airframes import plant_airframe
+
+    job = ModelJob(scenario.airframe, plant_airframe(scenario.airframe).read_text(), 0, Learning(), TRUTH)
+    cache = ModelCache(cache_dir or Path(tempfile.gettempdir()) / "morph-sitl-truth-models")
+    return cached_model(job, cache, log=lambda line: print(line, flush=True))
+
+
 def _fly(args) -> int:
     check_output_files(("--json", args.json))
     from .flight import fly
 
     rows = []
     for s in _scenarios(args):
+        model = _truth_model(s, args.model_cache) if args.model == TRUTH else args.model
         for controller in args.controller or ["lqr_span_input"]:
-            r = fly(s, controller, args.seed, through=args.through, model=args.model)
+            r = fly(s, controller, args.seed, through=args.through, model=model)
             m = r.metrics
             print(
                 f"{s.name} {controller} seed {args.seed} ({args.through}): J {_fmt(m['J'])}, J_total "
@@ -174,7 +194,21 @@ def add_commands(sub) -> None:
         default="inprocess",
         help="in process (default) or through the full MAVLink SITL in lockstep",
     )
-    fl.add_argument("--model", type=Path, default=None, help="learned model bundle (default: the shipped one)")
+    fl.add_argument(
+        "--model",
+        type=_model_arg,
+        default=None,
+        metavar="PATH|truth",
+        help="learned model bundle (default: the shipped one); truth: the scenario airframe's own equations "
+        "fitted into a bundle (built once, a few minutes, and cached: docs/campaigns.md)",
+    )
+    fl.add_argument(
+        "--model-cache",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --model truth: where the truth models are kept (default: the system's temporary folder)",
+    )
     fl.add_argument("--json", type=Path, default=None, metavar="PATH", help="write every flight's metrics here")
     fl.set_defaults(func=_fly)
     pa = ssub.add_parser("parity", help="fly cells in process and through MAVLink and compare their J")
