@@ -20,6 +20,7 @@ from .cells import SPREADS, CampaignError, parse_seeds
 from .models import MODEL_SOURCES
 
 PLOT = "plot"
+COMPARE = "compare"
 
 
 def _say(line: str) -> None:
@@ -59,10 +60,11 @@ def add_commands(sub) -> None:
     )
     p.add_argument(
         "suite",
-        metavar="SUITE|plot",
-        help="a shipped suite (quick, full) or a folder of scenario files; or the word plot, then the campaign folder",
+        metavar="SUITE|plot|compare",
+        help="a shipped suite (quick, full) or a folder of scenario files; or the word plot, then the campaign "
+        "folder; or the word compare, then a --model learned campaign's folder (and --against)",
     )
-    p.add_argument("folder", nargs="?", metavar="DIR", help="with plot: the campaign's --out folder")
+    p.add_argument("folder", nargs="?", metavar="DIR", help="with plot or compare: the campaign's --out folder")
     p.add_argument(
         "--out",
         type=Path,
@@ -167,6 +169,13 @@ def add_commands(sub) -> None:
         metavar="png,pdf,svg",
         help="figure formats besides the 300 dpi PNG",
     )
+    p.add_argument(
+        "--against",
+        type=Path,
+        metavar="DIR",
+        help="with compare: the --model truth campaign's folder (the same plan); writes the pairs, "
+        "summary and report into --out",
+    )
     g = p.add_argument_group("plot DIR: trajectories of one pairing (a cell's scenario, seed and airframe)")
     g.add_argument("--cell", metavar="KEY", help="the cell (the key column of cells.csv)")
     g.add_argument("--scenario", metavar="NAME", help="instead of --cell: the scenario ...")
@@ -222,6 +231,8 @@ def _run(args, side=None) -> int:
     side = side or scenario_side()
     if args.suite == PLOT:
         return _plot(args, side)
+    if args.suite == COMPARE:
+        return _compare(args)
     if args.folder is not None:
         raise CampaignError(f"unexpected {args.folder!r}: the campaign's folder is --out DIR")
     if args.estimate_from is not None and not args.dry_run:
@@ -291,6 +302,28 @@ def _dry_run(side, plan, args) -> int:
             print(f"  {c}: {v['cpu_s']:.0f} s ({v['cpu_per_simulated_s'] * 1e3:.1f} ms CPU per simulated s)")
         if est["controllers_without_timings"]:
             print(f"  no timings for: {', '.join(est['controllers_without_timings'])}")
+    return 0
+
+
+def _compare(args) -> int:
+    from .against_truth import compare
+
+    if args.folder is None or args.against is None or args.out is None:
+        raise CampaignError(
+            "campaign compare needs both folders and --out: "
+            "morph-gcs campaign compare LEARNED --against TRUTH --out DIR"
+        )
+    summary = compare(Path(args.folder), args.against, args.out)
+    for cls, entry in summary["classes"].items():
+        _say(f"{cls}: goal {'met' if entry['goal_met'] else 'not met'}")
+        for ctl, c in entry["controllers"].items():
+            _say(
+                f"  {ctl}: failed {c['failed_learned']} learned / {c['failed_truth']} truth of {c['cells']}, "
+                f"median J ratio {c['median_ratio']:.3f}"
+            )
+        if entry["same_flight"]:
+            _say(f"  the same flight on both (no model flown), not counted: {', '.join(entry['same_flight'])}")
+    _say(f"report {args.out / 'report.md'}")
     return 0
 
 

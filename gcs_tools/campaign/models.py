@@ -144,7 +144,10 @@ def truth_samples(airframe, xi: float, n: int, rng) -> dict | None:
         ]
     )
     u = np.column_stack(
-        [trim[:, 5] + rng.normal(0.0, s["elevator_rad"], n), np.clip(trim[:, 6] + rng.normal(0.0, s["throttle_pct"], n), 0.0, 100.0)]
+        [
+            trim[:, 5] + rng.normal(0.0, s["elevator_rad"], n),
+            np.clip(trim[:, 6] + rng.normal(0.0, s["throttle_pct"], n), 0.0, 100.0),
+        ]
     )
     xdot = np.column_stack(derivatives(airframe, tuple(x.T), u[:, 0], u[:, 1], xi, lib=np))
     g = control_matrix(design, tuple(x.T), lib=np)
