@@ -64,14 +64,16 @@ def test_a_plan_written_before_truth_models_is_a_learned_one():
     assert Plan.from_dict({**d, "model": "truth"}).model == "truth"
 
 
-HEADER = "scenario,class,seed,airframe,controller,J,failed,failure_reason\n"
-
-
 def _campaign(folder, model, rows):
+    from gcs_tools.campaign.cells import Cell
+    from gcs_tools.campaign.store import CellStore
+
     folder.mkdir(parents=True)
     (folder / "campaign.json").write_text(json.dumps({**Plan("s", ("a",), (0,)).as_dict(), "model": model}))
-    lines = [f"{s},{c},{seed},{a},{ctl},{j!r},{f},{r}" for s, c, seed, a, ctl, j, f, r in rows]
-    (folder / "cells.csv").write_text(HEADER + "\n".join(lines) + "\n")
+    store = CellStore(folder)
+    for k, (s, c, seed, a, ctl, j, f, r) in enumerate(rows):
+        store.put(f"k{k}", Cell(s, c, seed, a, ctl), {"J": j, "failed": f, "failure_reason": r})
+    (store.dir / "garbage.json").write_text("{nan")  # skipped, as the campaign would skip it
 
 
 @pytest.fixture
@@ -116,6 +118,7 @@ def test_compare_pairs_cells_counts_failures_and_names_the_same_flights(two):
     report = (two / "out" / "report.md").read_text()
     assert "## large: goal not met" in report and "## edge: goal met" in report and "`free`" in report
     rows = (two / "out" / "cells.csv").read_text().splitlines()
+    assert '"no trim: refused"' in rows[5]
     assert len(rows) == 8 and rows[0].startswith("scenario,class,seed,airframe,controller,J_learned,J_truth")
     json.loads((two / "out" / "summary.json").read_text())  # strict JSON: NaN written as null
 
@@ -125,7 +128,7 @@ def test_compare_pairs_cells_counts_failures_and_names_the_same_flights(two):
     [
         (["compare", "L", "--out", "O"], "--against"),
         (["compare", "T", "--against", "L", "--out", "O"], "--model learned campaign and a --model truth"),
-        (["compare", "L", "--against", "NONE", "--out", "O"], "not a finished campaign folder"),
+        (["compare", "L", "--against", "NONE", "--out", "O"], "not a campaign folder"),
     ],
 )
 def test_bad_compare_input_is_one_line_and_exit_2(two, capsys, argv, words):

@@ -1,7 +1,8 @@
 """A campaign flown on learned variant models against the same campaign on truth models, cell by cell.
 
-``morph-gcs campaign compare LEARNED --against TRUTH --out DIR`` reads two campaign folders with the same
-plan but for ``--model`` (learned, truth), pairs their cells (same scenario, seed, airframe and
+``morph-gcs campaign compare LEARNED --against TRUTH --out DIR`` reads the stores of two campaign folders
+with the same plan but for ``--model`` (learned, truth; finished or not: the cells flown so far), pairs
+their cells (same scenario, seed, airframe and
 controller: the same weather, the same aircraft, the same controller; only its model differs) and
 writes ``DIR/cells.csv`` (one row per pair), ``DIR/summary.json`` and ``DIR/report.md``: per class and
 controller the failures on each side, the median and the worst J ratio learned / truth, and the goal
@@ -14,7 +15,6 @@ counted. A cell that one side lacks (not flown yet, or another plan) is counted 
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import statistics
@@ -44,35 +44,43 @@ COLUMNS = (
 
 
 def _read(folder: Path) -> tuple[dict, dict]:
-    """(the plan of campaign.json, {pair: row of cells.csv})."""
+    """(the plan of campaign.json, {pair: row}) from the folder's store: every cell flown so far, so a
+    campaign still flying (or stopped) compares on what it has; an entry whose digest fails is skipped."""
+    from .cells import Cell
+    from .store import CellStore
+
     try:
         plan = json.loads((folder / "campaign.json").read_text())
-        with open(folder / "cells.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
     except (OSError, ValueError, UnicodeDecodeError) as exc:
-        raise CampaignError(f"{folder}: not a finished campaign folder ({exc})") from None
-    if not isinstance(plan, dict) or not rows or any(k not in rows[0] for k in (*PAIR, "class", "J", "failed")):
-        raise CampaignError(f"{folder}: campaign.json or cells.csv lacks the campaign's plan or columns")
-    return plan, {tuple(r[k] for k in PAIR): r for r in rows}
-
-
-def _j(row: dict) -> float:
-    try:
-        return float(row["J"])
-    except ValueError:
-        return math.nan
-
-
-def _failed(row: dict) -> bool:
-    return row["failed"].strip().lower() in ("true", "1")
+        raise CampaignError(f"{folder}: not a campaign folder ({exc})") from None
+    if not isinstance(plan, dict) or not (folder / "cells").is_dir():
+        raise CampaignError(f"{folder}: not a campaign folder (no plan or no cells/)")
+    store, rows = CellStore(folder), {}  # pair -> row: str keys, J float, failed bool
+    for path in sorted(store.dir.glob("*.json")):
+        try:
+            c = json.loads(path.read_bytes())["cell"]
+            cell = Cell(c["scenario"], c["scenario_class"], int(c["seed"]), c["airframe"], c["controller"])
+        except (OSError, ValueError, UnicodeDecodeError, KeyError, TypeError):
+            continue
+        entry = store.get(path.stem, cell)
+        if entry is None:
+            continue
+        m = entry["metrics"]
+        row: dict = {"scenario": cell.scenario, "class": cell.scenario_class, "seed": str(cell.seed)}
+        row.update(airframe=cell.airframe, controller=cell.controller)
+        row.update(J=float(m["J"]), failed=bool(m["failed"]), failure_reason=m["failure_reason"])
+        rows[tuple(row[k] for k in PAIR)] = row
+    if not rows:
+        raise CampaignError(f"{folder}: no cell flown yet")
+    return plan, rows
 
 
 def pairs(learned: dict, truth: dict) -> list[dict]:
     out = []
     for key in sorted(set(learned) & set(truth), key=lambda k: (k[0], int(k[1]), k[2], k[3])):
         lr, tr = learned[key], truth[key]
-        jl, jt = _j(lr), _j(tr)
-        fl, ft = _failed(lr), _failed(tr)
+        jl, jt = lr["J"], tr["J"]
+        fl, ft = lr["failed"], tr["failed"]
         ok = not fl and not ft and math.isfinite(jl) and math.isfinite(jt) and jt > 0
         out.append(
             {
