@@ -140,3 +140,11 @@ def test_bad_compare_input_is_one_line_and_exit_2(two, capsys, argv, words):
     code = run_guarded("morph-gcs", commands._run, args)
     err = capsys.readouterr().err
     assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_scenario_fly_takes_truth_or_a_bundle_path():
+    from pathlib import Path
+
+    from gcs_tools.scenarios.commands import TRUTH, _model_arg
+
+    assert _model_arg("truth") == TRUTH and _model_arg("m.morph") == Path("m.morph")
