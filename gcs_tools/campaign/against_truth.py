@@ -158,7 +158,7 @@ def summarize(rows: list[dict]) -> dict:
 def _fmt(v: float, pct: bool = False) -> str:
     if not math.isfinite(v):
         return "-"
-    return f"{v:.3f}" if not pct else f"{100 * (v - 1):+.1f} %"
+    return f"{v:.4f}" if not pct else f"{100 * (v - 1):+.2f} %"
 
 
 def report_markdown(summary: dict, learned_dir: Path, truth_dir: Path) -> str:
