@@ -24,6 +24,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.gcs_wire import statustext_chunks
+from morph_core.stepcpu import StepCpu
 
 from .events import Reached
 from .faults import FaultLog
@@ -114,6 +115,7 @@ class AutopilotLoop:
         self.gaps = 0
         self._last_command_perf: float | None = None
         self.steps = 0
+        self.cpu = StepCpu()  # the loop thread's CPU per control step (benchmarks)
         self._last_step = None
         self._awaiting_step = False
         self._stop = False
@@ -177,6 +179,9 @@ class AutopilotLoop:
             return
         self._send_command(cmd, step.time_us, now)
         t_out = time.perf_counter()
+        self.latency_s[self.steps % _LATENCY_RING] = t_out - t_in  # state in to command out, nothing after
+        self.steps += 1
+        self.cpu.tick(self.steps)
         if self._last_command_perf is not None:
             self.gap_s[self.gaps % _LATENCY_RING] = t_out - self._last_command_perf
             self.gaps += 1
@@ -185,8 +190,6 @@ class AutopilotLoop:
             self.faults.guard("flight log", self.flight_log.record, step, cmd)
         if self.model_link is not None:
             self.faults.guard("flight data", self.model_link.record, step, cmd)
-        self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
-        self.steps += 1
         self.faults.guard("controller refresh", self.v.after_command)
 
     def _kick(self) -> None:
@@ -365,6 +368,7 @@ class AutopilotLoop:
     def stats(self) -> dict:
         return {
             "latency": self.latency_stats(),
+            "loop_cpu": self.cpu.as_dict(),
             "command_gap": self.gap_stats(),
             "commands_sent": self.commands_sent,
             "sim_link": self.plant.stats(),

@@ -47,6 +47,7 @@ MESSAGES = (
     "HIL_ACTUATOR_CONTROLS",
 )
 MAGIC_V2 = 0xFD
+_MAGIC = bytes((MAGIC_V2,))
 HEADER_LEN = 10
 CRC_LEN = 2
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
@@ -67,6 +68,34 @@ class _FastBase(tuple):
 
     def get_srcComponent(self) -> int:
         return self[1]
+
+
+def _tuple_of(indices: list[int]):
+    """f -> (f[i] for i in indices) as a tuple, in one C call (itemgetter gives a bare value for one)."""
+    if not indices:
+        return lambda f: ()
+    if len(indices) == 1:
+        (i,) = indices
+        return lambda f: (f[i],)
+    return itemgetter(*indices)
+
+
+def _flattener(pack_order: list[tuple[int, int]]):
+    """fields (constructor order, arrays as sequences) -> the flat wire-order tuple, without a loop
+    per frame: the values before the type's array, its first n values (what pymavlink's ``pack``
+    takes), the values after it. The sim link's types have at most one array each."""
+    arrays = [k for k, (_, n) in enumerate(pack_order) if n]
+    if not arrays:
+        return _tuple_of([i for i, _ in pack_order])
+    if len(arrays) > 1:
+        raise ValueError("fastlink packs message types with at most one array field")
+    (k,) = arrays
+    head, (i, n), tail = (
+        _tuple_of([j for j, _ in pack_order[:k]]),
+        pack_order[k],
+        _tuple_of([j for j, _ in pack_order[k + 1 :]]),
+    )
+    return lambda f: (*head(f), *f[i][:n], *tail(f))
 
 
 class _Spec:
@@ -94,6 +123,7 @@ class _Spec:
         self.pack_order = []
         for name, n in zip(ordered, lengths):
             self.pack_order.append((self.fieldnames.index(name), n))
+        self.flatten = _flattener(self.pack_order)
         base = namedtuple(f"Fast_{self.name}", ["src_system", "src_component", *self.fieldnames])
         self.tuple = type(
             f"Fast{self.name.title().replace('_', '')}", (_FastBase, base), {"__slots__": (), "msgname": self.name}
@@ -129,31 +159,23 @@ def spec(name: str) -> _Spec:
     return _SPECS[name]
 
 
+def _frame(s: _Spec, system_id: int, component_id: int, payload_values, seq: int) -> bytes:
+    # MAVLink 2 strips the payload's trailing zeros, keeping one byte (pymavlink does it byte by byte)
+    payload = s.struct.pack(*payload_values).rstrip(b"\0") or b"\0"
+    body = bytes((len(payload), 0, 0, seq, system_id, component_id)) + s.header_tail + payload
+    return _MAGIC + body + _CRC.pack(_crc16(s.extra_byte, _crc16(body, 0xFFFF)))
+
+
 def frame(name: str, system_id: int, component_id: int, payload_values: tuple, seq: int = 0) -> bytes:
     """One unsigned MAVLink 2 frame of ``name`` from its payload values in pymavlink's pack order
     (the order of the pymavlink class's ``unpacker.pack`` arguments: wire order, arrays flattened)."""
-    s = _SPECS[name]
-    payload = s.struct.pack(*payload_values)
-    n = len(payload)
-    while n > 1 and payload[n - 1] == 0:  # MAVLink 2 strips trailing zeros, keeping one byte
-        n -= 1
-    head = bytes((MAGIC_V2, n, 0, 0, seq, system_id, component_id)) + s.header_tail
-    body = head + payload[:n]
-    crc = _crc16(s.extra_byte, _crc16(body[1:], 0xFFFF))
-    return body + _CRC.pack(crc)
+    return _frame(_SPECS[name], system_id, component_id, payload_values, seq)
 
 
 def pack(name: str, system_id: int, component_id: int, fields: tuple, seq: int = 0) -> bytes:
     """:func:`frame` from field values in the pymavlink constructor's order (arrays as sequences)."""
     s = _SPECS[name]
-    flat = []
-    for index, n in s.pack_order:
-        v = fields[index]
-        if n == 0:
-            flat.append(v)
-        else:
-            flat.extend(v[:n])
-    return frame(name, system_id, component_id, tuple(flat), seq)
+    return _frame(s, system_id, component_id, s.flatten(fields), seq)
 
 
 def parse(data: bytes, max_frames: int) -> list | None:

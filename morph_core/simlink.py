@@ -183,19 +183,18 @@ def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *, 
 
 
 def decode_command(msg) -> WireCommand:
-    """Unpack HIL_ACTUATOR_CONTROLS into SI units (no range checks here)."""
+    """Unpack HIL_ACTUATOR_CONTROLS into SI units (no range checks here). Once per step in the
+    plant: the frozen dataclasses are filled directly (as :func:`actuator_command` does)."""
     c = msg.controls
-    cmd = ActuatorCommand(
-        elevator_rad=c[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD,
-        throttle_pct=c[THROTTLE] * THROTTLE_FULL_SCALE_PCT,
-        span_ratio=c[SPAN],
-    )
-    return WireCommand(
-        int(msg.time_usec),
-        cmd,
+    cmd = actuator_command(c[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD, c[THROTTLE] * THROTTLE_FULL_SCALE_PCT, c[SPAN])
+    wire = _new_object(WireCommand)
+    wire.__dict__.update(
+        time_us=int(msg.time_usec),
+        command=cmd,
         armed=bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
         lockstep=bool(msg.flags & HIL_LOCKSTEP_FLAG),
     )
+    return wire
 
 
 @dataclass(frozen=True)
@@ -300,26 +299,17 @@ def sanitized(msg):
     return msg
 
 
-def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> list[bytes]:
-    """The step's messages, in wire order: ``identity`` (the plant's packed HEARTBEAT,
-    see :func:`encode_identity`, or b"" for a step that does not carry it), then the three
-    state messages (HIL_STATE_QUATERNION last)."""
-    a = s.actuators
-    actuator = [0.0] * 32
-    actuator[ELEVATOR] = f32(a.elevator_rad / ELEVATOR_FULL_SCALE_RAD)
-    actuator[THROTTLE] = f32(a.throttle_pct / THROTTLE_FULL_SCALE_PCT)
-    actuator[SPAN] = f32(a.span_ratio)
+_STATUS = mavlink.MAVLink_actuator_output_status_message
+_ACTUATOR_OUTPUTS = dict(zip(_STATUS.ordered_fieldnames, _STATUS.array_lengths))["actuator"]
+_UNUSED_OUTPUTS = (0.0,) * (_ACTUATOR_OUTPUTS - len(ACTUATOR_CHANNELS))
+_MILLI_G = 1000.0 / _G0
+
+
+def _state_ints(s: SimState) -> tuple[int, ...]:
+    """HIL_STATE_QUATERNION's integer fields, in wire order (lat .. zacc), through the wire units."""
     vn, ve, vd = s.vel_ned_m_s
     ax, ay, az = s.accel_body_m_s2
-    milli_g = 1000.0 / _G0
-    aoa = (s.time_us, f32(math.degrees(s.alpha_rad)), 0.0)
-    status = (s.time_us, ACTIVE_MASK, actuator)
-    hil = (
-        s.time_us,
-        [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)],
-        0.0,
-        f32(s.q_rad_s),
-        0.0,
+    return (
         lat_e7(s.lat_deg),
         lon_e7(s.lon_deg),
         m_to_mm(s.alt_m),
@@ -328,10 +318,67 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
         m_s_to_cm_s(vd),
         m_s_to_cm_s(s.ind_airspeed_m_s, 0, UINT16_MAX),
         m_s_to_cm_s(s.airspeed_m_s, 0, UINT16_MAX),
-        clamp_int(ax * milli_g, -32768, 32767),
-        clamp_int(ay * milli_g, -32768, 32767),
-        clamp_int(az * milli_g, -32768, 32767),
+        clamp_int(ax * _MILLI_G, -32768, 32767),
+        clamp_int(ay * _MILLI_G, -32768, 32767),
+        clamp_int(az * _MILLI_G, -32768, 32767),
     )
+
+
+def _fast_state_frames(mav: mavlink.MAVLink, s: SimState, ints: tuple[int, ...]) -> list[bytes] | None:
+    """The three state frames with the floats packed as they are: None when one is beyond float32
+    (struct refuses it), and :func:`encode_state` packs the :func:`f32` values instead. Every other
+    value packs to the same bytes either way, and the message tuples are built flat in wire order
+    (these three types have their fields in wire order already: ``tests/test_fastlink.py``)."""
+    a, t = s.actuators, s.time_us
+    sys_id, comp, seq = mav.srcSystem, mav.srcComponent, mav.seq
+    frame = fastlink.frame
+    try:
+        return [
+            frame("AOA_SSA", sys_id, comp, (t, math.degrees(s.alpha_rad), 0.0), seq),
+            frame(
+                "ACTUATOR_OUTPUT_STATUS",
+                sys_id,
+                comp,
+                (
+                    t,
+                    ACTIVE_MASK,
+                    a.elevator_rad / ELEVATOR_FULL_SCALE_RAD,
+                    a.throttle_pct / THROTTLE_FULL_SCALE_PCT,
+                    a.span_ratio,
+                    *_UNUSED_OUTPUTS,
+                ),
+                seq,
+            ),
+            frame(
+                "HIL_STATE_QUATERNION",
+                sys_id,
+                comp,
+                (t, *pitch_heading_quaternion(s.theta_rad, s.heading_rad), 0.0, s.q_rad_s, 0.0, *ints),
+                seq,
+            ),
+        ]
+    except OverflowError:  # a float beyond float32's range
+        return None
+
+
+def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> list[bytes]:
+    """The step's messages, in wire order: ``identity`` (the plant's packed HEARTBEAT,
+    see :func:`encode_identity`, or b"" for a step that does not carry it), then the three
+    state messages (HIL_STATE_QUATERNION last)."""
+    ints = _state_ints(s)
+    if _fast(mav):
+        frames = _fast_state_frames(mav, s, ints)
+        if frames is not None:
+            return [identity, *frames]
+    a = s.actuators
+    actuator = [0.0] * _ACTUATOR_OUTPUTS
+    actuator[ELEVATOR] = f32(a.elevator_rad / ELEVATOR_FULL_SCALE_RAD)
+    actuator[THROTTLE] = f32(a.throttle_pct / THROTTLE_FULL_SCALE_PCT)
+    actuator[SPAN] = f32(a.span_ratio)
+    aoa = (s.time_us, f32(math.degrees(s.alpha_rad)), 0.0)
+    status = (s.time_us, ACTIVE_MASK, actuator)
+    quaternion = [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)]
+    hil = (s.time_us, quaternion, 0.0, f32(s.q_rad_s), 0.0, *ints)
     if _fast(mav):
         sys_id, comp, seq = mav.srcSystem, mav.srcComponent, mav.seq
         return [
@@ -349,11 +396,14 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
 
 
 def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) -> SimState:
-    """SI state from one step's HIL_STATE_QUATERNION, AOA_SSA and ACTUATOR_OUTPUT_STATUS."""
+    """SI state from one step's HIL_STATE_QUATERNION, AOA_SSA and ACTUATOR_OUTPUT_STATUS. Once per
+    step in the autopilot: the SimState is filled directly, equal in every way to ``SimState(...)``
+    (its fourteen frozen ``object.__setattr__`` calls cost more than the decoding)."""
     theta, heading = quaternion_pitch_heading(*hil.attitude_quaternion)
     act = actuator_status.actuator
     g_per_milli = _G0 / 1000.0
-    return SimState(
+    state = _new_object(SimState)
+    state.__dict__.update(
         time_us=int(hil.time_usec),
         airspeed_m_s=cm_s_to_m_s(hil.true_airspeed),
         alpha_rad=math.radians(aoa.AOA),
@@ -366,11 +416,12 @@ def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) 
         vel_ned_m_s=(cm_s_to_m_s(hil.vx), cm_s_to_m_s(hil.vy), cm_s_to_m_s(hil.vz)),
         accel_body_m_s2=(hil.xacc * g_per_milli, hil.yacc * g_per_milli, hil.zacc * g_per_milli),
         ind_airspeed_m_s=cm_s_to_m_s(hil.ind_airspeed),
-        actuators=ActuatorCommand(
+        actuators=actuator_command(
             act[ELEVATOR] * ELEVATOR_FULL_SCALE_RAD, act[THROTTLE] * THROTTLE_FULL_SCALE_PCT, act[SPAN]
         ),
         plant=plant,
     )
+    return state
 
 
 def latlon_on_track(

@@ -35,7 +35,7 @@ import math
 import secrets
 import select
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -54,6 +54,7 @@ from morph_core.simlink import (
     new_mavlink,
     parse_sim_datagram,
 )
+from morph_core.stepcpu import StepCpu
 
 from .plant import Plant
 from .recorder import TruthRecorder
@@ -86,11 +87,14 @@ class LinkStats:
     physics_s: float = 0.0
     encode_s: float = 0.0
     send_s: float = 0.0
+    log_s: float = 0.0  # the truth log's rows (after each step's state is sent)
+    cpu: StepCpu = field(default_factory=StepCpu)  # the serve loop's CPU time per step, all of it
 
     def as_dict(self) -> dict:
         d = dict(vars(self))
-        busy = self.parse_s + self.physics_s + self.encode_s + self.send_s
+        busy = self.parse_s + self.physics_s + self.encode_s + self.send_s + self.log_s
         d["busy_s"] = busy
+        d["cpu"] = self.cpu.as_dict()
         d["busy_us_per_step"] = 1e6 * busy / self.steps_sent if self.steps_sent else None
         return d
 
@@ -195,10 +199,14 @@ class SimLinkServer:
         t0 = time.perf_counter()
         p = self.plant
         p.step()
-        if self.recorder is not None:
-            self.recorder.record(p.time_us, p.state, p.track_m, p.applied, p.demand, p.wind_sample)
         self.stats.physics_s += time.perf_counter() - t0
+        self.stats.cpu.tick(p.steps)
         self._send_state(identity=not self._identity_acked or p.steps % self._identity_every == 0)
+        if self.recorder is not None:
+            # after the state is out: the autopilot computes its command meanwhile
+            t1 = time.perf_counter()
+            self.recorder.record(p.time_us, p.state, p.track_m, p.applied, p.demand, p.wind_sample)
+            self.stats.log_s += time.perf_counter() - t1
 
     # --- input ----------------------------------------------------------
     def _release_silent_peer(self, now: float) -> None:
@@ -308,6 +316,12 @@ class SimLinkServer:
         """Run until :meth:`stop` (or ``max_steps`` physics steps: never one more, however fast they come)."""
         self.max_steps = max_steps
         self._next_heartbeat = time.monotonic()
+        if self.speedup is None:
+            self._serve_lockstep(max_steps)
+        else:
+            self._serve_realtime(max_steps)
+
+    def _serve_realtime(self, max_steps: int | None) -> None:
         while not self._stop and (max_steps is None or self.plant.steps < max_steps):
             now = time.monotonic()
             if now >= self._next_heartbeat:
@@ -323,6 +337,23 @@ class SimLinkServer:
                     continue
                 wait = min(wait, self._next_step_wall() - now)
             self._drain(wait)
+
+    def _serve_lockstep(self, max_steps: int | None) -> None:
+        """Lockstep: wait for a datagram (or the next 1 Hz identity), take one, answer it. Nothing but
+        the select waits, and one datagram per wake-up: no read that fails to end the turn."""
+        sock, wait, monotonic, plant = self.sock, select.select, time.monotonic, self.plant
+        while not self._stop and (max_steps is None or plant.steps < max_steps):
+            now = monotonic()
+            if now >= self._next_heartbeat:
+                self._heartbeat()
+                self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+            if not wait([sock], [], [], max(0.0, self._next_heartbeat - now))[0]:
+                continue
+            try:
+                data, addr = sock.recvfrom(65535)
+            except OSError:  # ICMP port unreachable from an earlier send, or nothing after all
+                continue
+            self._handle(data, addr)
 
     def _next_step_wall(self) -> float:
         n = self.plant.steps - self._steps0 + 1

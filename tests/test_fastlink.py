@@ -6,6 +6,7 @@ that stress the struct formats: NaN, +-inf, -0.0, float32 extremes, integer extr
 trailing zeros (which MAVLink 2 truncates). Hostile bytes must fall back to pymavlink.
 """
 
+import dataclasses
 import math
 import re
 import struct
@@ -20,6 +21,8 @@ from morph_core.simlink import (
     PlantIdentity,
     SimState,
     StepAssembler,
+    WireCommand,
+    decode_command,
     encode_command,
     encode_identity,
     encode_state,
@@ -141,6 +144,25 @@ def test_step_and_command_encoding_is_the_pymavlink_encoding(monkeypatch):
         assert mav.fast_codec
 
 
+def test_step_beyond_float32_and_off_the_wire_ranges_encodes_as_pymavlink(monkeypatch):
+    """The fast step packs floats unchecked and falls back to the float32-clamped values only when
+    struct refuses one: a state beyond float32, or beyond the integer fields, gives pymavlink's bytes."""
+    rng = np.random.default_rng(7)
+    big = [1e39, -1e39, math.inf, -math.inf, math.nan, 1e300, F32_MAX]
+    for i in range(200):
+        s = _state(rng)
+        value = big[i % len(big)]
+        field = ("alpha_rad", "q_rad_s", "theta_rad", "lat_deg", "alt_m", "airspeed_m_s", "heading_rad")[i % 7]
+        s = dataclasses.replace(s, **{field: value})
+        if i % 3 == 0:
+            s = dataclasses.replace(s, actuators=ActuatorCommand(value, -value, value))
+        mav = new_mavlink(1, 25)
+        fast_step = b"".join(encode_state(mav, s))
+        with monkeypatch.context() as m:
+            m.setattr(mav, "fast_codec", False)
+            assert b"".join(encode_state(mav, s)) == fast_step, (field, value)
+
+
 def test_step_decodes_the_same_through_either_parser(monkeypatch):
     rng = np.random.default_rng(4)
     for _ in range(200):
@@ -153,6 +175,26 @@ def test_step_decodes_the_same_through_either_parser(monkeypatch):
             slow = StepAssembler().feed(data)
         assert len(fast) == len(slow) == 1
         assert repr(fast[0]) == repr(slow[0]) and fast[0].plant == slow[0].plant  # repr: NaN-safe equality
+
+
+def test_decoded_steps_and_commands_are_what_their_constructors_build():
+    """decode_state and decode_command fill their frozen dataclasses directly: the objects must be
+    equal, hash and print as the constructor's, and stay frozen."""
+    rng = np.random.default_rng(8)
+    mav = new_mavlink(1, 25)
+    for _ in range(50):
+        s = _state(rng)
+        (step,) = StepAssembler().feed(b"".join(encode_state(mav, s, encode_identity(mav, PlantIdentity(3, True)))))
+        built = SimState(**{f.name: getattr(step, f.name) for f in dataclasses.fields(SimState)})
+        assert repr(step) == repr(built) and hash(step) == hash(built)
+        assert type(step.actuators) is ActuatorCommand and repr(step.actuators) == repr(built.actuators)
+        (msg,) = parse_sim_datagram(mav, encode_command(mav, s.time_us, s.actuators, armed=True, lockstep=True))
+        wire = decode_command(msg)
+        assert wire == WireCommand(**vars(wire)) and hash(wire) == hash(WireCommand(**vars(wire)))
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            step.alt_m = 0.0
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            wire.time_us = 0
 
 
 def test_a_step_without_its_heartbeat_takes_the_identity_last_heard():

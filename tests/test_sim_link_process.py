@@ -15,11 +15,13 @@ from pymavlink import mavutil
 from gcs_tools.sitl.simclient import SimClient
 from morph_core.errors import SimLinkError
 from morph_core.simlink import ActuatorCommand, encode_command, new_mavlink
+from sitl_plant import data_path
 from sitl_plant.recorder import load_truth_log
 
 pytestmark = pytest.mark.process
 
 TRIM = ActuatorCommand(-0.28904, 42.619, 0.2)
+NOISE_CONFIG = data_path("noise_paper.toml")  # seeded sensor and actuator noise: every row its own
 
 
 def test_pymavlink_script_gets_one_state_per_command(plant_process):
@@ -164,6 +166,26 @@ def test_truth_log(plant_process, tmp_path, suffix):
     assert log["time_s"][-1] == pytest.approx(1.2)
     assert log["V_m_s"][-1] == pytest.approx(states[-1].airspeed_m_s, abs=0.006)
     assert np.all(np.diff(log["time_s"]) > 0)
+
+
+def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process, tmp_path):
+    """The truth CSV is written per 100 rows (docs/performance.md): a plant killed by SIGKILL mid-flight
+    leaves every row up to the last multiple of 100, the same rows as a plant that stopped cleanly."""
+    logs = {}
+    for name in ("killed", "clean"):
+        path = tmp_path / f"{name}.csv"
+        plant = plant_process("--log", str(path), "--config", str(NOISE_CONFIG))
+        with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
+            for _ in range(250):  # 251 rows with the initial one
+                c.step(TRIM)
+            if name == "killed":
+                plant.proc.kill()
+                plant.proc.wait()
+        plant.stop()
+        logs[name] = path.read_bytes()
+    clean_rows = logs["clean"].split(b"\r\n")
+    assert len(clean_rows) == 1 + 251 + 1  # header, rows, the empty string after the last CRLF
+    assert logs["killed"] == b"\r\n".join(clean_rows[: 1 + 200]) + b"\r\n"
 
 
 def test_xi_fixed_and_initial_state_flags(plant_process):

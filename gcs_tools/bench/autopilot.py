@@ -37,6 +37,8 @@ IN_PROCESS_GOALS = {
     "csdre_manifold": 300.0,
 }
 LOCKSTEP_RUNS = (("lqr_fixed_span", "none", 80.0), ("csdre_manifold", "paper", 50.0))
+# the plant's own work per step, as its link statistics time it (the truth log's rows after the state is out)
+PLANT_PARTS = ("parse", "physics", "encode", "send", "log")
 PATHS = ("numpy", "compiled")
 
 
@@ -181,9 +183,7 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
             link = (r.get("plant_stats") or {}).get("link") or {}
             steps = max(link.get("steps_sent", 0), 1)
             per_step = 1e6 * r["wall_s"] / max(lat.get("steps", 1), 1)
-            plant_us = {
-                k: 1e6 * link[f"{k}_s"] / steps for k in ("parse", "physics", "encode", "send") if f"{k}_s" in link
-            }
+            plant_us = {k: 1e6 * link[f"{k}_s"] / steps for k in PLANT_PARTS if f"{k}_s" in link}
             out.append(
                 {
                     "path": name,
@@ -196,6 +196,10 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
                     "round_trip_us": per_step,
                     "plant_us": plant_us,
                     "autopilot_state_to_command_us": {"median": lat.get("median_us"), "p99": lat.get("p99_us")},
+                    "cpu_us_per_step": {
+                        "plant": (link.get("cpu") or {}).get("us_per_step"),
+                        "autopilot": (r.get("loop_cpu") or {}).get("us_per_step"),
+                    },
                     "identity_states": link.get("identity_states"),
                     "steps": lat.get("steps"),
                 }
@@ -271,21 +275,29 @@ def markdown(r: dict) -> str:
         )
     lines += [
         "",
-        "Lockstep round trip per step (us): the plant's own work (measured in the plant), the autopilot's "
-        "state in to command out (median), and the rest (UDP, wake-ups, the autopilot's work after the "
-        "command: the pipelined solve, logging, housekeeping).",
+        "Lockstep round trip per step (us, wall): the plant's own work (measured in the plant; its truth-log "
+        "row is written after the state is sent), the autopilot's state in to command out (median), and the "
+        "rest (UDP, wake-ups, the autopilot's work after the command: the pipelined solve, logging, "
+        "housekeeping). CPU per step: each process's loop thread between its first and last sampled step "
+        "(less sensitive to other load than wall time).",
         "",
-        "| run | path | round trip | plant parse | plant physics | plant encode | plant send "
-        "| autopilot state->command | rest | steps with the identity |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| run | path | round trip | plant parse | plant physics | plant encode | plant send | plant log "
+        "| autopilot state->command | rest | plant CPU | autopilot CPU | steps with the identity |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p in r["lockstep"]:
         pu = p["plant_us"]
         a = p["autopilot_state_to_command_us"]["median"] or 0.0
-        rest = p["round_trip_us"] - sum(pu.values()) - a
+        rest = p["round_trip_us"] - sum(v for k, v in pu.items() if k != "log") - a
+        cpu = p.get("cpu_us_per_step") or {}
         lines.append(
             f"| {p['row']}, noise {p['noise']} | {p['path']} | {p['round_trip_us']:.0f} | "
-            + " | ".join(f"{pu.get(k, float('nan')):.1f}" for k in ("parse", "physics", "encode", "send"))
-            + f" | {a:.1f} | {rest:.0f} | {p['identity_states']} of {p['steps']} |"
+            + " | ".join(f"{pu.get(k, float('nan')):.1f}" for k in PLANT_PARTS)
+            + f" | {a:.1f} | {rest:.0f} | {_us(cpu.get('plant'))} | {_us(cpu.get('autopilot'))} "
+            f"| {p['identity_states']} of {p['steps']} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _us(value) -> str:
+    return "-" if value is None else f"{value:.1f}"

@@ -211,6 +211,7 @@ def fly_mavlink(
         "stats": stats["controller"],
         "wall_s": wall,
         "latency_us": lat,
+        "loop_cpu": stats.get("loop_cpu"),
         "realtime_factor": seconds / wall,
         "plant_stats": plant,
         "step_time_ms": {
