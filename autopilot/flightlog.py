@@ -56,6 +56,9 @@ def flight_row(step, cmd) -> tuple[float, ...]:
 
 
 class FlightLog:
+    """``--flight-log``: a CSV is written 100 rows at a time (a crash, even ``kill -9``, leaves every row up
+    to the last multiple of 100: :mod:`morph_core.columnlog`), so a control step only appends its row."""
+
     def __init__(self, path):
         self._log = ColumnLog(path, COLUMNS)
 

@@ -124,6 +124,7 @@ class AutopilotLoop:
         self._next_housekeeping = 0.0
         self._last_resend = 0.0
         self._sockets: dict = {}
+        self._select_list: list = []
         self._refresh_sockets()
 
     @property
@@ -145,6 +146,7 @@ class AutopilotLoop:
         for link in self.links:
             for s in link.sockets():
                 self._sockets[s] = link
+        self._select_list = list(self._sockets)  # what every turn waits on, built when it changes
 
     # --- sim link -----------------------------------------------------------
     def _send_command(self, cmd, answering_time_us: int, now: float) -> None:
@@ -328,7 +330,7 @@ class AutopilotLoop:
                 wake = min(wake, deadline)
             timeout = 0.0 if self._gcs_pending() else max(0.0, wake - now)
             try:
-                readable, _, _ = select.select(list(self._sockets), [], [], timeout)
+                readable, _, _ = select.select(self._select_list, [], [], timeout)
             except (OSError, ValueError):  # a TCP client socket closed under us
                 self._refresh_sockets()
                 continue

@@ -137,7 +137,7 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="PATH",
-        help="truth log, .csv (written as it goes) or .npz (written at exit)",
+        help="truth log, .csv (written 100 rows at a time: a crash loses at most the last 99) or .npz (at exit)",
     )
     r.add_argument(
         "--max-steps", type=positive_int, default=None, metavar="N", help="exit after this many physics steps"

@@ -1,4 +1,5 @@
-"""Truth-trajectory log: CSV written as it goes (survives a crash), or npz at close.
+"""Truth-trajectory log: CSV written 100 rows at a time (a crash, even ``kill -9``, leaves every row up
+to the last multiple of 100: :mod:`morph_core.columnlog`), or npz at close.
 
 ``V_m_s`` and ``alpha_rad`` are the air-relative airspeed and angle of attack. A plant
 flying in a wind adds :data:`WIND_COLUMNS`: the total wind in earth axes (``wind_x_m_s``
