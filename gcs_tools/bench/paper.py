@@ -194,6 +194,8 @@ def fly_mavlink(
         with Sitl(
             controller=controller, seed=seed, plant_args=plant_args, autopilot_args=autopilot_args, truth_log=truth_path
         ) as sitl:
+            # a benchmark waits out a loaded machine (seconds without telemetry); loss has tests of its own
+            sitl.client.lost_after_s = None
             t0 = time.monotonic()
             sitl.guided_to(TARGET.airspeed_m_s, TARGET.alt_m)
             sitl.wait_plant_exit()  # the plant exits after --max-steps
