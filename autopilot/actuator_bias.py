@@ -78,6 +78,4 @@ class ActuatorBias:
         b = self.bias
         if b["elevator"] == 0.0 and b["throttle"] == 0.0 and b["span"] == 0.0:
             return cmd
-        return ActuatorCommand(
-            cmd.elevator_rad - b["elevator"], cmd.throttle_pct - b["throttle"], cmd.xi - b["span"]
-        )
+        return ActuatorCommand(cmd.elevator_rad - b["elevator"], cmd.throttle_pct - b["throttle"], cmd.xi - b["span"])

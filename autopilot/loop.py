@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.gcs_wire import statustext_chunks
 from morph_core.simlink import SimState
+from morph_core.stepcpu import StepCpu
 
 from .events import Reached
 from .faults import FaultLog
@@ -122,6 +123,7 @@ class AutopilotLoop:
         self.gaps = 0
         self._last_command_perf: float | None = None
         self.steps = 0
+        self.cpu = StepCpu()  # the loop thread's CPU per control step (benchmarks)
         self._last_step: SimState | None = None
         self._awaiting_step = False
         self._stop = False
@@ -130,6 +132,7 @@ class AutopilotLoop:
         self._next_housekeeping = 0.0
         self._last_resend = 0.0
         self._sockets: dict = {}
+        self._select_list: list = []
         self._refresh_sockets()
 
     @property
@@ -151,6 +154,7 @@ class AutopilotLoop:
         for link in self.links:
             for s in link.sockets():
                 self._sockets[s] = link
+        self._select_list = list(self._sockets)  # what every turn waits on, built when it changes
 
     # --- sim link -----------------------------------------------------------
     def _send_command(self, cmd, answering_time_us: int, now: float) -> None:
@@ -185,6 +189,9 @@ class AutopilotLoop:
             return
         self._send_command(cmd, step.time_us, now)
         t_out = time.perf_counter()
+        self.latency_s[self.steps % _LATENCY_RING] = t_out - t_in  # state in to command out, nothing after
+        self.steps += 1
+        self.cpu.tick(self.steps)
         if self._last_command_perf is not None:
             self.gap_s[self.gaps % _LATENCY_RING] = t_out - self._last_command_perf
             self.gaps += 1
@@ -193,8 +200,6 @@ class AutopilotLoop:
             self.faults.guard("flight log", self.flight_log.record, step, cmd)
         if self.model_link is not None:
             self.faults.guard("flight data", self.model_link.record, step, cmd)
-        self.latency_s[self.steps % _LATENCY_RING] = time.perf_counter() - t_in
-        self.steps += 1
         self.faults.guard("controller refresh", self.v.after_command)
 
     def _kick(self) -> None:
@@ -333,7 +338,7 @@ class AutopilotLoop:
                 wake = min(wake, deadline)
             timeout = 0.0 if self._gcs_pending() else max(0.0, wake - now)
             try:
-                readable, _, _ = select.select(list(self._sockets), [], [], timeout)
+                readable, _, _ = select.select(self._select_list, [], [], timeout)
             except (OSError, ValueError):  # a TCP client socket closed under us
                 self._refresh_sockets()
                 continue
@@ -373,6 +378,7 @@ class AutopilotLoop:
     def stats(self) -> dict:
         return {
             "latency": self.latency_stats(),
+            "loop_cpu": self.cpu.as_dict(),
             "command_gap": self.gap_stats(),
             "commands_sent": self.commands_sent,
             "sim_link": self.plant.stats(),

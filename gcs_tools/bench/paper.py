@@ -195,6 +195,8 @@ def fly_mavlink(
         with Sitl(
             controller=controller, seed=seed, plant_args=plant_args, autopilot_args=autopilot_args, truth_log=truth_path
         ) as sitl:
+            # a benchmark waits out a loaded machine (seconds without telemetry); loss has tests of its own
+            sitl.client.lost_after_s = None
             t0 = time.monotonic()
             sitl.guided_to(TARGET.airspeed_m_s, TARGET.alt_m)
             sitl.wait_plant_exit()  # the plant exits after --max-steps
@@ -212,6 +214,7 @@ def fly_mavlink(
         "stats": stats["controller"],
         "wall_s": wall,
         "latency_us": lat,
+        "loop_cpu": stats.get("loop_cpu"),
         "realtime_factor": seconds / wall,
         "plant_stats": plant,
         "step_time_ms": {
