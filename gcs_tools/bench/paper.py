@@ -196,6 +196,7 @@ def fly_mavlink(
             controller=controller, seed=seed, plant_args=plant_args, autopilot_args=autopilot_args, truth_log=truth_path
         ) as sitl:
             # a benchmark waits out a loaded machine (seconds without telemetry); loss has tests of its own
+            assert sitl.client is not None  # a Sitl connects its client unless told not to
             sitl.client.lost_after_s = None
             t0 = time.monotonic()
             sitl.guided_to(TARGET.airspeed_m_s, TARGET.alt_m)
