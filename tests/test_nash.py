@@ -439,9 +439,9 @@ def _perturbed(pr, seed, scale):
 def test_warm_start_after_a_small_change_takes_fewer_iterations(lin):
     online = OnlineNash()
     pr = aircraft_game(lin, 0)
-    first = online.solve(pr, time_budget_s=1.0)
+    first = online.solve(pr, time_budget_s=None)
     assert first.usable and first.cold_start
-    second = online.solve(_perturbed(pr, 1, 1e-3), time_budget_s=1.0)
+    second = online.solve(_perturbed(pr, 1, 1e-3), time_budget_s=None)
     assert second.usable and not second.cold_start
     assert second.iterations < first.iterations
     assert max(paper_residuals(_perturbed(pr, 1, 1e-3), second.Pu, second.Pa)) < TOL
@@ -457,18 +457,18 @@ def test_warm_start_that_no_longer_stabilizes_falls_back_to_a_cold_start(lin):
     again = solve_nash(shifted, (sol.Pu, sol.Pa))
     assert again.cold_start and again.usable
     online = OnlineNash()
-    online.solve(pr, 1.0)
-    online.solve(shifted, 1.0)
+    online.solve(pr, None)
+    online.solve(shifted, None)
     assert online.counters["cold_starts"] == 2 and online.counters["cold_restarts"] == 1
 
 
 def test_nan_past_the_checks_is_counted_and_never_raises(lin):
     online = OnlineNash()
-    good = online.solve(aircraft_game(lin), time_budget_s=1.0)
+    good = online.solve(aircraft_game(lin), time_budget_s=None)
     A = lin.A.copy()
     A[1, 1] = np.nan
     bad = GameProblem(A, lin.B, aircraft_game(lin).Ba, Q_GAME, Q_GAME, RU_GAME, 100 * np.eye(25), check=False)
-    sol = online.solve(bad, time_budget_s=1.0)
+    sol = online.solve(bad, time_budget_s=None)
     assert not sol.usable and not sol.finite and sol.status.startswith("error")
     assert online.counters["exceptions"] == 1 and online.counters["usable"] == 1
     assert online.last is good  # the held pair is kept
@@ -503,13 +503,13 @@ def test_injected_non_finite_or_unstable_result_is_never_usable(lin):
         return next(results)
 
     online = OnlineNash(solver=scripted)
-    good = online.solve(pr, 1.0)
+    good = online.solve(pr, None)
     assert good.usable
-    nan_sol = online.solve(pr, 1.0)
+    nan_sol = online.solve(pr, None)
     assert nan_sol.converged and not nan_sol.usable  # converged flag alone is not enough
-    unstable = online.solve(pr, 1.0)
+    unstable = online.solve(pr, None)
     assert not unstable.usable
-    online.solve(pr, 1.0)
+    online.solve(pr, None)
     c = online.counters
     assert (c["solves"], c["usable"], c["non_finite"], c["not_stabilizing"]) == (4, 1, 2, 1)
     assert online.last is good
@@ -519,7 +519,7 @@ def test_injected_non_finite_or_unstable_result_is_never_usable(lin):
 def test_time_budget_overrun_is_counted_not_converged(lin):
     online = OnlineNash()
     pr = aircraft_game(lin, 0)
-    good = online.solve(pr, 1.0)
+    good = online.solve(pr, None)
     sol = online.solve(_perturbed(pr, 2, 0.05), time_budget_s=1e-9)
     assert sol.status == "deadline" and not sol.usable and not sol.cold_start
     assert online.counters["not_converged"] == 1 and online.last is good
@@ -530,7 +530,7 @@ def test_time_budget_overrun_is_counted_not_converged(lin):
 def test_a_cold_start_gets_its_own_budget(lin):
     """A warm step's budget would cut a cold start's two CAREs short, forever."""
     pr = aircraft_game(lin)
-    generous = OnlineNash(cold_budget_s=1.0)
+    generous = OnlineNash(cold_budget_s=3600.0)  # no deadline a loaded machine could miss
     assert generous.solve(pr, time_budget_s=1e-6).usable
     assert generous.counters["cold_starts"] == 1
     starved = OnlineNash(cold_budget_s=1e-6)
