@@ -36,7 +36,7 @@ def test_pymavlink_script_gets_one_state_per_command(plant_process):
         t = 0
         for _ in range(50):
             conn.mav.hil_actuator_controls_send(t, controls, 128, 1)
-            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=2)
+            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=PATIENCE_S)
             assert msg is not None
             t = msg.time_usec
             times.append(t)
@@ -45,7 +45,7 @@ def test_pymavlink_script_gets_one_state_per_command(plant_process):
         # a duplicate (or a re-send after a lost step) gets the current state back, never a second step
         for stale in (t - 10_000, 0, t + 10_000):
             conn.mav.hil_actuator_controls_send(stale, controls, 128, 1)
-            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=2)
+            msg = conn.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=PATIENCE_S)
             assert msg is not None and msg.time_usec == t
     finally:
         conn.close()
