@@ -40,8 +40,10 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from morph_core import kernels
 from morph_core.simlink import ActuatorCommand
 
 STATE_PINNED, STATE_STUCK, STATE_SLOW, STATE_ELEVATOR, STATE_THROTTLE = 1, 2, 4, 8, 16
@@ -57,6 +59,7 @@ PROBE_EVERY_S = 10.0
 PROBE_S = 1.0
 PROBE_STEP = 0.05
 _SPAN_MID = 0.5
+_ATTR = {"elevator": "elevator_rad", "throttle": "throttle_pct", "span": "span_ratio"}
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,139 @@ class _Channel:
         return None
 
 
+_NAMES = ("elevator", "throttle", "span")
+
+
+class _PythonChannels:
+    """The three channels as :class:`_Channel` objects (``MORPH_COMPILED=0``)."""
+
+    def __init__(self, span_rate: float, span_lag: float):
+        self.by_name = {
+            "elevator": _Channel("elevator", math.inf, 0.0),
+            "throttle": _Channel("throttle", math.inf, 0.0),
+            "span": _Channel("span", span_rate, span_lag),
+        }
+        self._span = self.by_name["span"]
+
+    def reset(self, name: str | None = None) -> None:
+        """Channel ``name`` (None: every one) starts again."""
+        for ch in self.by_name.values() if name is None else (self.by_name[name],):
+            ch.reset()
+
+    def step(self, t_s: float, dt: float, command: ActuatorCommand, measured: ActuatorCommand) -> list[Finding]:
+        """The findings of this step, channel by channel (a non-finite pair is skipped: judged again from
+        the next one)."""
+        found = []
+        for ch, cmd, pos in zip(
+            self.by_name.values(),
+            (command.elevator_rad, command.throttle_pct, command.span_ratio),
+            (measured.elevator_rad, measured.throttle_pct, measured.span_ratio),
+        ):
+            if math.isfinite(cmd) and math.isfinite(pos):
+                finding = ch.step(t_s, dt, cmd, pos)
+                if finding is not None:
+                    found.append(finding)
+        return found
+
+    @property
+    def span_filtered(self) -> float | None:
+        return self._span.filtered
+
+    @property
+    def span_rate(self) -> float:
+        return self._span.rate
+
+    def set_span_model(self, rate: float, lag: float | None = None) -> None:
+        self._span.rate = rate
+        if lag is not None:
+            self._span.lag = lag
+
+
+class _CompiledChannels:
+    """The three channels on :mod:`morph_core.kernels.actuators`: one call per step, the same numbers."""
+
+    def __init__(self, span_rate: float, span_lag: float):
+        from morph_core.kernels import actuators as k
+
+        self.k = k
+        self.state = k.new_state(
+            (math.inf, math.inf, span_rate),
+            (0.0, 0.0, span_lag),
+            tuple(MOVE_MIN[n] for n in _NAMES),
+            tuple(GAP_MIN[n] for n in _NAMES),
+        )
+        self._dt_floor = 0.01
+        self.ring = k.new_ring(k.ring_capacity(WINDOW_S, self._dt_floor))
+        self.consts = np.array((WINDOW_S, FILTER_S, NOISE_S, SLOW_RATIO, CONFIRM_S, SLOW_CONFIRM_S))
+        self._span = 2 * k.N_CHANNEL
+        # loaded on a thread now, not in the first control step (kernels.Preload says why)
+        self._loading: kernels.Preload | None = kernels.Preload(
+            (k.observe, (self.state, self.ring, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self.consts))
+        )
+
+    def reset(self, name: str | None = None) -> None:
+        for i in range(3) if name is None else (_NAMES.index(name),):
+            self.k.reset_channel(self.state, i)
+
+    def step(self, t_s: float, dt: float, command: ActuatorCommand, measured: ActuatorCommand) -> list[Finding]:
+        if self._loading is not None:
+            self._loading.wait()
+            self._loading = None
+        if 0.0 < dt < self._dt_floor:  # a window of shorter steps holds more entries
+            self._dt_floor = dt
+            capacity = self.k.ring_capacity(WINDOW_S, dt)
+            if capacity > self.ring.shape[1]:
+                self.ring = self.k.grown_ring(self.state, self.ring, capacity)
+        n = self.k.observe(
+            self.state,
+            self.ring,
+            t_s,
+            dt,
+            command.elevator_rad,
+            command.throttle_pct,
+            command.span_ratio,
+            measured.elevator_rad,
+            measured.throttle_pct,
+            measured.span_ratio,
+            self.consts,
+        )
+        if not n:
+            return []
+        k, found = self.k, []
+        for i, name in enumerate(_NAMES):
+            o = k.B_OUT + i * k.N_OUT
+            kind = self.state[o + k.O_KIND]
+            if kind != k.KIND_NONE:
+                found.append(
+                    Finding(
+                        name,
+                        "stuck" if kind == k.KIND_STUCK else "slow",
+                        float(self.state[o + k.O_POSITION]),
+                        float(self.state[o + k.O_RATE]),
+                    )
+                )
+        return found
+
+    @property
+    def span_filtered(self) -> float | None:
+        v = float(self.state[self._span + self.k.C_FILTERED])
+        return None if math.isnan(v) else v
+
+    @property
+    def span_rate(self) -> float:
+        return float(self.state[self._span + self.k.C_RATE])
+
+    def set_span_model(self, rate: float, lag: float | None = None) -> None:
+        self.state[self._span + self.k.C_RATE] = rate
+        if lag is not None:
+            self.state[self._span + self.k.C_LAG] = lag
+
+
+def _channels(span_rate: float, span_lag: float) -> _PythonChannels | _CompiledChannels:
+    """The compiled bank, or the Python one (``MORPH_COMPILED=0``, no numba)."""
+    return (_CompiledChannels if kernels.enabled() else _PythonChannels)(span_rate, span_lag)
+
+
 class ActuatorMonitor:
     """The vehicle's monitor (module docstring). ``params`` is the vehicle's ParamStore (read: SPAN_RATE_MAX,
     SPAN_LAG; written: ACT_STATE, ACT_SPAN_HELD, ACT_SPAN_RATE), ``say(severity, text)`` queues a STATUSTEXT,
@@ -154,11 +290,7 @@ class ActuatorMonitor:
         p = self.params
         measured_rate = p.get("ACT_SPAN_RATE")
         rate = min(p.get("SPAN_RATE_MAX"), measured_rate) if measured_rate > 0 else p.get("SPAN_RATE_MAX")
-        self.channels = {
-            "elevator": _Channel("elevator", math.inf, 0.0),
-            "throttle": _Channel("throttle", math.inf, 0.0),
-            "span": _Channel("span", rate, p.get("SPAN_LAG")),
-        }
+        self.channels = _channels(rate, p.get("SPAN_LAG"))
         self.stuck: float | None = None
         self.state = STATE_PINNED if self.pinned is not None else 0
         self._t: float | None = None
@@ -188,11 +320,10 @@ class ActuatorMonitor:
                 self.hold(None)
             self.say(mavlink.MAV_SEVERITY_INFO, "Actuators: findings cleared, testing afresh")
         elif name in ("SPAN_RATE_MAX", "SPAN_LAG"):
-            ch = self.channels["span"]
-            ch.lag = self.params.get("SPAN_LAG")
             measured = self.params.get("ACT_SPAN_RATE")
-            ch.rate = (
-                min(self.params.get("SPAN_RATE_MAX"), measured) if measured > 0 else self.params.get("SPAN_RATE_MAX")
+            self.channels.set_span_model(
+                min(self.params.get("SPAN_RATE_MAX"), measured) if measured > 0 else self.params.get("SPAN_RATE_MAX"),
+                self.params.get("SPAN_LAG"),
             )
 
     def _publish(self) -> None:
@@ -223,24 +354,15 @@ class ActuatorMonitor:
         if command is None or not math.isfinite(t_s):
             return
         if self._t is not None and not 0.0 < t_s - self._t <= 1.0:  # a restart or a gap: start the models again
-            for ch in self.channels.values():
-                ch.reset()
+            self.channels.reset()
         dt = 0.0 if self._t is None else t_s - self._t
         self._t = t_s
-        for name, cmd, pos in (
-            ("elevator", command.elevator_rad, measured.elevator_rad),
-            ("throttle", command.throttle_pct, measured.throttle_pct),
-            ("span", command.span_ratio, measured.span_ratio),
-        ):
-            if not (math.isfinite(cmd) and math.isfinite(pos)):
-                continue  # a hostile or missing reading: judged again from the next one
-            finding = self.channels[name].step(t_s, dt, cmd, pos)
-            if finding is not None:
-                self._found(finding, cmd, t_s)
+        # a hostile or missing reading (not finite) is skipped: judged again from the next one
+        for finding in self.channels.step(t_s, dt, command, measured):
+            self._found(finding, getattr(command, _ATTR[finding.channel]), t_s)
         self._probe(t_s, measured.span_ratio)
 
     def _found(self, f: Finding, command: float, t_s: float) -> None:
-        ch = self.channels[f.channel]
         if f.channel != "span":
             bit = STATE_ELEVATOR if f.channel == "elevator" else STATE_THROTTLE
             if not self.state & bit:
@@ -263,19 +385,20 @@ class ActuatorMonitor:
             )
             self._publish()
             self.hold(f.position)
-            ch.reset()
+            self.channels.reset("span")
             self._next_probe = t_s + PROBE_EVERY_S
         elif f.kind == "slow" and self.stuck is None:
             rate = max(1e-3, f.rate_per_s)
-            if rate < 0.8 * ch.rate:
+            span_rate = self.channels.span_rate
+            if rate < 0.8 * span_rate:
                 self.state |= STATE_SLOW
                 self.findings.append(f)
                 self.say(
                     mavlink.MAV_SEVERITY_WARNING,
-                    f"Span slow: {rate:.3f} /s against {ch.rate:.3f} /s: the designs take {rate:.3f} /s",
+                    f"Span slow: {rate:.3f} /s against {span_rate:.3f} /s: the designs take {rate:.3f} /s",
                 )
-                ch.rate = rate
-                ch.reset()
+                self.channels.set_span_model(rate)
+                self.channels.reset("span")
                 self._set("ACT_SPAN_RATE", round(rate, 4))  # the slot rebuilds the controller for it
                 self._publish()
 
@@ -286,12 +409,11 @@ class ActuatorMonitor:
         if self.probe is None and t_s >= self._next_probe:
             self.probe = self.stuck + (PROBE_STEP if self.stuck <= _SPAN_MID else -PROBE_STEP)
             self._probe_end = t_s + PROBE_S
-            self._probe_from = (
-                self.channels["span"].filtered if self.channels["span"].filtered is not None else self.stuck
-            )
+            filtered = self.channels.span_filtered
+            self._probe_from = filtered if filtered is not None else self.stuck
             return
         if self.probe is not None and self._probe_end is not None and t_s >= self._probe_end:
-            moved = (self.channels["span"].filtered or self.stuck) - self._probe_from
+            moved = (self.channels.span_filtered or self.stuck) - self._probe_from
             asked = self.probe - self.stuck
             self.probe = None
             if math.isfinite(moved) and moved / asked >= 0.5:
@@ -300,7 +422,7 @@ class ActuatorMonitor:
                 self.say(mavlink.MAV_SEVERITY_INFO, "Span follows again: the designs move it again")
                 self._publish()
                 self.hold(None)
-                self.channels["span"].reset()
+                self.channels.reset("span")
                 self._next_probe = None
             else:
                 self._next_probe = t_s + PROBE_EVERY_S

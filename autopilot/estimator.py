@@ -36,6 +36,9 @@ class EstimatedState:
         return self.x[I_H]
 
 
+_new_object = object.__new__
+
+
 class PassThroughEstimator:
     def __init__(self) -> None:
         self.last: EstimatedState | None = None
@@ -50,8 +53,12 @@ class PassThroughEstimator:
             self.restarts += 1
             self._clock_offset_s = self.last.flight_time_s - t  # the flight clock goes on from where it was
         self._run_id = run
-        vn, ve, vd = s.vel_ned_m_s
-        self.last = EstimatedState(
+        vel = s.vel_ned_m_s
+        vn, ve, vd = vel
+        # EstimatedState(...) equal in every way, filled directly instead of through the frozen
+        # dataclass's ten object.__setattr__ calls (once per physics step)
+        est = _new_object(EstimatedState)
+        est.__dict__.update(
             time_s=t,
             x=s.state,
             lat_deg=s.lat_deg,
@@ -59,11 +66,12 @@ class PassThroughEstimator:
             heading_rad=s.heading_rad,
             ground_speed_m_s=(vn * vn + ve * ve) ** 0.5,
             climb_rate_m_s=-vd,
-            vel_ned_m_s=s.vel_ned_m_s,
+            vel_ned_m_s=vel,
             actuators=s.actuators,
             flight_time_s=t + self._clock_offset_s,
         )
-        return self.last
+        self.last = est
+        return est
 
     def span_now(self) -> float | None:
         """The span ratio measured at the last step (None before the first)."""

@@ -69,7 +69,10 @@ class Failsafes:
 
     def state_finite(self, x: Sequence[float]) -> bool:
         """Whether the controller may be given ``x``; the first of a run of bad states is said."""
-        if all(math.isfinite(v) for v in x):
+        for v in x:
+            if not math.isfinite(v):
+                break
+        else:
             self._bad_state = False
             return True
         if not self._bad_state:

@@ -171,7 +171,7 @@ class Navigator:
             self.events.reached(seq)
         self.mission_current = runner.current if not runner.finished else len(self.missions.items) - 1
         t, target = runner.targets, self.target
-        if target is None or (t.airspeed_m_s, t.alt_m) != (target.airspeed_m_s, target.alt_m):
+        if target is None or t.airspeed_m_s != target.airspeed_m_s or t.alt_m != target.alt_m:
             ok = self.set_target(FlightTarget(t.airspeed_m_s, t.alt_m))
             if not ok.ok:
                 self.events.say(mavlink.MAV_SEVERITY_ERROR, f"mission target refused: {ok.reason}")

@@ -34,7 +34,7 @@ import numpy as np
 
 from morph_core.errors import TrimError
 from morph_core.longitudinal import STATE_NAMES
-from morph_core.simlink import ActuatorCommand
+from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint
 
 from .controllers import Controller, FlightTarget
@@ -135,10 +135,18 @@ class Saturation:
     def apply(self, cmd: ActuatorCommand) -> ActuatorCommand:
         p = self.param
         lim = p("ELEV_LIMIT")
-        e = cmd.elevator_rad if math.isfinite(cmd.elevator_rad) else 0.0
-        t = cmd.throttle_pct if math.isfinite(cmd.throttle_pct) else p("THR_MIN")
-        s = cmd.span_ratio if math.isfinite(cmd.span_ratio) else FALLBACK_SPAN
-        return ActuatorCommand(min(lim, max(-lim, e)), min(p("THR_MAX"), max(p("THR_MIN"), t)), min(1.0, max(0.0, s)))
+        t_min = p("THR_MIN")
+        e, t, s = cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio
+        e = e if math.isfinite(e) else 0.0
+        t = t if math.isfinite(t) else t_min
+        s = s if math.isfinite(s) else FALLBACK_SPAN
+        # min(hi, max(lo, v)) written out with Python's rule (the first argument wins a tie, so a -0.0
+        # stays where it did): the same numbers without the calls
+        e = e if e > -lim else -lim
+        t = t if t > t_min else t_min
+        s = s if s > 0.0 else 0.0
+        t_max = p("THR_MAX")
+        return actuator_command(e if e < lim else lim, t if t < t_max else t_max, s if s < 1.0 else 1.0)
 
 
 class StepPipeline:

@@ -47,6 +47,19 @@ def _plant() -> None:
         for _ in range(3):
             plant.step()
             plant.sample()
+    _actuator_monitor()
+
+
+def _actuator_monitor() -> None:
+    """The vehicle's actuator monitor (its three channels' kernel)."""
+    from autopilot.actuators import ActuatorMonitor
+    from autopilot.params import ParamStore
+    from morph_core.simlink import ActuatorCommand
+
+    monitor = ActuatorMonitor(ParamStore(None), lambda severity, text: None, lambda span: None)
+    cmd = ActuatorCommand(-0.289, 42.6, 0.2)
+    for k in range(3):
+        monitor.observe(0.01 * k, cmd, cmd)
 
 
 def _controllers() -> None:

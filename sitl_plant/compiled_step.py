@@ -1,4 +1,5 @@
-"""The plant's step on the compiled kernel (:mod:`morph_core.kernels.physics`), bit for bit.
+"""The plant's step on the compiled kernels (:mod:`morph_core.kernels.physics`, in a wind
+:mod:`morph_core.kernels.wind`): bit for bit in still air, to rounding in a wind (``math.hypot``).
 
 :class:`CompiledStep` keeps the numbers the kernel works on in one float buffer and the
 plant's attributes (``state``, ``track_m``, ``actuators``, ``applied``) as the same values:
@@ -10,7 +11,12 @@ track) or object (actuators, demand) than the one it last wrote or read (so code
 Noise: the kernel is handed numpy's normal deviates, drawn from the plant's generator in
 blocks of ``DRAW_BLOCK`` steps; a block of k x 8 draws is the same stream as k draws of 8,
 so a seed gives the same applied positions and sensor noise as the step by step draws.
-(Only the generator's position after the flight differs: up to a block ahead.)
+(Only the generator's position after the flight differs: up to a block ahead.) The turbulence's
+deviates come from the wind model's own generator in its own blocks, as on the Python path.
+
+In a wind the buffer's state slots hold the inertial state (``Plant._inertial``) and the wind
+model's arrays the air-relative one (``Plant.state``) and the wind sample: one kernel call moves
+the actuators, integrates, moves the wind on and gives the air-relative state.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import math
 import numpy as np
 
 from morph_core.kernels import Preload
+from morph_core.kernels import wind as kw
 from morph_core.kernels.physics import (
     B_ACTUATOR,
     B_AIRFRAME,
@@ -34,12 +41,11 @@ from morph_core.kernels.physics import (
     N_WORK,
     W_APPLIED,
     W_DEMAND,
+    W_NEXT,
     W_NOISE,
     W_POS,
     W_Y,
-    airframe_constants,
     new_buffer,
-    rk4_in_wind,
     sensors,
     step,
 )
@@ -59,15 +65,20 @@ class CompiledStep:
         self.noisy = bool(plant._noisy)
         self._row = DRAW_BLOCK
         self._state = self._track = self._pos = self._demand = None  # what was last written or read
+        self.wind = plant.wind_model
         self._sync(plant)
         self.airframe_c = self.buf[B_AIRFRAME:B_ACTUATOR]
         self.io = np.zeros(N_IO)  # sensors(): the home and heading in, the outputs out
         self.io[IO_HOME_LAT], self.io[IO_HOME_LON], self.io[IO_HEADING] = s.home_lat_deg, s.home_lon_deg, s.heading_rad
         V, alpha, theta, q, h = plant.state  # on copies of the buffers holding the initial state
-        self._loading = Preload(
+        calls = [
             (step, (self.buf, 0)),
             (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.2)),
-        )
+        ]
+        if self.wind is not None:
+            wc, ws, gusts = self.wind.compiled
+            calls.append((kw.plant_step, (self.buf, 0, wc, ws, gusts, self.wind.noise, 0, V, h)))
+        self._loading = Preload(*calls)
 
     def loaded(self) -> None:
         """Wait until the kernel is loaded (the first step does; a real-time clock should start after)."""
@@ -78,10 +89,11 @@ class CompiledStep:
     def _sync(self, plant) -> None:
         """Reload what the plant holds now where it is not what this object last wrote or read."""
         w = self.w
-        if plant.state != self._state or plant.track_m != self._track:
-            w[W_Y : W_Y + 5] = plant.state
+        held = plant.state if plant.wind_model is None else plant._inertial  # what the state slots hold
+        if held != self._state or plant.track_m != self._track:
+            w[W_Y : W_Y + 5] = held
             w[W_Y + 5] = plant.track_m
-            self._state, self._track = plant.state, plant.track_m
+            self._state, self._track = held, plant.track_m
         if plant.actuators is not self._pos:
             a = plant.actuators
             w[W_POS], w[W_POS + 1], w[W_POS + 2] = a.elevator_rad, a.throttle_pct, a.span_ratio
@@ -104,7 +116,13 @@ class CompiledStep:
                 self._row = 0
             row = self._row
             self._row += 1
-        ok = step(self.buf, row)
+        wind = self.wind
+        if wind is None:
+            ok = step(self.buf, row)
+        else:
+            wind.refill()
+            wc, ws, gusts = wind.compiled
+            ok = kw.plant_step(self.buf, row, wc, ws, gusts, wind.noise, plant.steps, plant.state[0], plant.state[4])
         v = self.w.tolist()
         pos = actuator_command(v[W_POS], v[W_POS + 1], v[W_POS + 2])
         plant.actuators = self._pos = pos
@@ -114,15 +132,25 @@ class CompiledStep:
         else:
             plant.applied = pos
         if not ok:
-            raise diverged(plant.time_us, v[W_Y + 6 : W_Y + 12])
-        plant.state = self._state = tuple(v[W_Y : W_Y + 5])
-        plant.track_m = self._track = v[W_Y + 5]
+            raise diverged(plant.time_us, v[W_NEXT : W_NEXT + 6])
+        if wind is None:
+            plant.state = self._state = tuple(v[W_Y : W_Y + 5])
+            plant.track_m = self._track = v[W_Y + 5]
+        else:
+            y = v[W_NEXT : W_NEXT + 6]
+            vx, vz = wind.compiled[1][kw.WS_VELOCITY : kw.WS_VELOCITY + 2].tolist()
+            air = (math.hypot(vx, vz), y[2] - math.atan2(vz, vx), y[2], y[3], y[4])  # relative_state's
+            plant._check((*air, y[5]))
+            self.w[W_Y : W_Y + 6] = y
+            plant._inertial = self._state = tuple(y[:5])
+            plant.state, plant.track_m, plant.wind_sample = air, y[5], wind.last_sample()
+            self._track = y[5]
         plant.steps += 1
 
     def sample(self, plant) -> SimState:
         """``Plant.sample`` with its derived sensors (position, velocity, specific force, indicated
-        airspeed) from the kernel (:func:`morph_core.kernels.physics.sensors`), bit for bit. The plant
-        takes this path in still air only, where the inertial state is the air-relative one."""
+        airspeed) from the kernel (:func:`morph_core.kernels.physics.sensors`), bit for bit: the pitot
+        and the vane read the air-relative state, the velocity is the inertial one."""
         if self._loading is not None:
             self.loaded()
         s = plant.settings
@@ -131,7 +159,8 @@ class CompiledStep:
         u = plant.applied
         de = u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0
         thr = u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0
-        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, plant.track_m, de, thr, u.span_ratio)
+        V_k, alpha_k = (V, alpha) if self.wind is None else plant._inertial[:2]
+        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V_k, alpha_k, plant.track_m, de, thr, u.span_ratio)
         _, _, _, lat, lon, vn, ve, vd, ax, ay, az, ias = self.io.tolist()
         # SimState(...) equal in every way, filled directly instead of through the frozen dataclass's
         # fourteen object.__setattr__ calls (as actuator_command does)
@@ -153,29 +182,3 @@ class CompiledStep:
             plant=None,
         )
         return out
-
-
-class WindRk4:
-    """The RK4 step of a plant in a wind on the kernel (:func:`morph_core.kernels.physics.rk4_in_wind`):
-    the inertial state through the air-relative forces, the wind held over the step. The actuators
-    and the wind model (Dryden filters, gusts) stay the plant's Python."""
-
-    def __init__(self, airframe):
-        self.c = airframe_constants(airframe)
-        self.y = np.zeros(6)
-        self.out = np.zeros(6)
-        self._loading = Preload(
-            (
-                rk4_in_wind,
-                (self.c, np.array([40.0, 0.1, 0.1, 0.0, 5000.0, 0.0]), 0.0, 50.0, 0.2, 0.0, 0.0, 0.01, self.out),
-            )
-        )
-
-    def step(self, y, de, thr, xi, wx, wz, dt) -> tuple:
-        """y (V_k, alpha_k, theta, q, h, track) after one step of ``dt`` s."""
-        if self._loading is not None:
-            self._loading.wait()
-            self._loading = None
-        self.y[:] = y
-        rk4_in_wind(self.c, self.y, de, thr, xi, wx, wz, dt, self.out)
-        return tuple(self.out.tolist())

@@ -69,6 +69,16 @@ def rk4_step(f, y, h):
     return tuple(a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 
+def _accepted(value: float, previous: float, lo: float, hi: float) -> tuple[float, bool, bool]:
+    """A commanded channel as the plant takes it, whether it was not finite (``previous`` held), and
+    whether it was out of [lo, hi] (clamped)."""
+    if not math.isfinite(value):
+        return previous, True, False
+    if value < lo or value > hi:
+        return min(hi, max(lo, value)), False, True
+    return value, False, False
+
+
 def _lag(position: float, demand: float, tau_s: float, dt_s: float) -> float:
     if tau_s <= 0.0:
         return demand
@@ -97,7 +107,8 @@ class Plant:
         self.state = s.initial.state
         self.track_m = 0.0
         self.steps = 0
-        self.wind_model = None if self.wind is None else WindModel(self.wind, s.seed)
+        self._step_us = s.step_us  # settings are frozen: read once, not per step
+        self.wind_model = None if self.wind is None else WindModel(self.wind, s.seed, s.step_s)
         self.wind_sample: WindSample | None = None  # the wind now, held over the next step
         self._inertial = self.state  # [V_k, alpha_k, theta, q, h], kept in a wind only
         if self.wind_model is not None:
@@ -112,46 +123,32 @@ class Plant:
         self._noisy = any(v > 0 for v in vars(s.noise).values())
         self._sensor_noise = (0.0,) * 5
         self._compiled = None
-        self._wind_rk4 = None
-        # the same step on the compiled kernel (MORPH_COMPILED=0: the code below); it holds the
-        # still-air step only; in a wind the actuators and the wind model stay Python and the
-        # integration is compiled (sitl_plant.compiled_step.WindRk4)
+        # the same step on the compiled kernels (MORPH_COMPILED=0: the code below), in still air and
+        # in a wind (there with the wind model's own compiled state: one call per step)
         if kernels.enabled():
-            from .compiled_step import CompiledStep, WindRk4
+            from .compiled_step import CompiledStep
 
-            if self.wind_model is None:
-                self._compiled = CompiledStep(self)
-            else:
-                self._wind_rk4 = WindRk4(self.airframe)
+            self._compiled = CompiledStep(self)
 
     @property
     def time_us(self) -> int:
-        return self.steps * self.settings.step_us
+        return self.steps * self._step_us
 
     # --- commands -------------------------------------------------------
     def set_demand(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """Accept a command: non-finite channels hold their last value, the rest are clamped."""
         a = self.settings.actuators
-        last = self.demand
-        values = []
-        nonfinite = clamped = False
-        for value, previous, lo, hi in (
-            (cmd.elevator_rad, last.elevator_rad, -a.elevator_limit_rad, a.elevator_limit_rad),
-            (cmd.throttle_pct, last.throttle_pct, a.throttle_min_pct, a.throttle_max_pct),
-            (cmd.span_ratio, last.span_ratio, 0.0, 1.0),
-        ):
-            if not math.isfinite(value):
-                nonfinite = True
-                values.append(previous)
-            elif value < lo or value > hi:
-                clamped = True
-                values.append(min(hi, max(lo, value)))
-            else:
-                values.append(value)
-        if nonfinite or clamped:
-            self.faults.nonfinite_commands += nonfinite
-            self.faults.out_of_range_commands += clamped
-        self.demand = actuator_command(*values)  # ActuatorCommand(*values), made faster (once per step)
+        e, t, s = cmd.elevator_rad, cmd.throttle_pct, cmd.span_ratio
+        lim, t_min, t_max = a.elevator_limit_rad, a.throttle_min_pct, a.throttle_max_pct
+        # channel by channel, written out (once per step): a finite value in its range passes as it is
+        if not (-lim <= e <= lim and t_min <= t <= t_max and 0.0 <= s <= 1.0):
+            last = self.demand
+            e, bad_e, out_e = _accepted(e, last.elevator_rad, -lim, lim)
+            t, bad_t, out_t = _accepted(t, last.throttle_pct, t_min, t_max)
+            s, bad_s, out_s = _accepted(s, last.span_ratio, 0.0, 1.0)
+            self.faults.nonfinite_commands += bad_e or bad_t or bad_s
+            self.faults.out_of_range_commands += out_e or out_t or out_s
+        self.demand = actuator_command(e, t, s)  # ActuatorCommand(e, t, s), made faster
         return self.demand
 
     # --- physics --------------------------------------------------------
@@ -220,10 +217,7 @@ class Plant:
             d = derivatives_in_wind(af, y[:5], de, dt_pct, xi, wx, wz)
             return (*d, y[0] * math.cos(y[2] - y[1]))  # along-track ground distance
 
-        if self._wind_rk4 is not None:
-            y = self._wind_rk4.step((*self._inertial, self.track_m), de, dt_pct, xi, wx, wz, dt)
-        else:
-            y = rk4_step(f, (*self._inertial, self.track_m), dt)
+        y = rk4_step(f, (*self._inertial, self.track_m), dt)
         self._check(y)
         airspeed, alt = self.state[0], self.state[4]
         self.wind_model.advance(airspeed, alt, dt)
@@ -257,7 +251,7 @@ class Plant:
     def sample(self) -> SimState:
         """Sensor view of the current state (noise included) for the sim link: the pitot and the vane
         read the air-relative V and alpha, the GPS velocity is the inertial one."""
-        if self._compiled is not None:  # the same numbers from the kernel (still air)
+        if self._compiled is not None:  # the same numbers from the kernel
             return self._compiled.sample(self)
         s = self.settings
         V, alpha, theta, q, h = self.state

@@ -65,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from morph_core import kernels
 from morph_core.errors import MorphError
 from morph_core.quantities import entry, quantity, read_toml
 
@@ -412,6 +413,7 @@ def turbulence_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0x77696E64,)))
 
 
+_new_object = object.__new__
 _NOISE_BLOCK = 3 * 512  # normal draws fetched at a time (3 per physics step)
 _FLOWN = ("sigma_u_m_s", "sigma_w_m_s", "L_u_m", "L_w_m", "tau_u_s", "tau_w_s")
 
@@ -421,9 +423,14 @@ class WindModel:
 
     The plant calls :meth:`sample` for the wind at the current time, altitude and pitch (held over
     the next physics step), then :meth:`advance` once per step with the air-relative speed it flew.
+
+    Built where the compiled kernels are on (:mod:`morph_core.kernels`), its state lives in the arrays
+    of :mod:`morph_core.kernels.wind` (``compiled``), which the plant's compiled step in a wind moves
+    on in the same call as the physics; :meth:`sample`, :meth:`advance` and :meth:`stats` answer the
+    same either way (the same numbers, the same draws).
     """
 
-    def __init__(self, settings: WindSettings, seed: int):
+    def __init__(self, settings: WindSettings, seed: int, step_s: float = 0.01):
         self.settings = settings
         self.air_distance_m = 0.0  # air flown through, for gusts given by length
         self._entry_m: list[float | None] = [None] * len(settings.gusts)
@@ -439,6 +446,32 @@ class WindModel:
         self._steps = 0
         self._samples = 0
         self._square_sums = [0.0, 0.0]
+        self.compiled = None
+        if kernels.enabled():
+            from morph_core.kernels import wind as kw
+
+            sev = SEVERITIES[settings.turbulence] if settings.turbulence else None
+            curve = POE_SIGMA_FT_S[sev.exceedance] if sev is not None else (0.0,) * len(_POE_ALT_FT)
+            wc, ws, gusts = kw.new_arrays(settings, sev, _POE_ALT_FT, curve, step_s, int(round(step_s * 1e6)))
+            ws[kw.WS_ETA : kw.WS_ETA + 3] = self._eta
+            ws[kw.WS_NEXT] = self._next
+            self.kw, self.compiled = kw, (wc, ws, gusts)
+            self.noise = np.array(self._noise if self._noise else [0.0] * 3)
+
+    def refill(self) -> None:
+        """Compiled: keep three deviates ahead for the next step (the block drawn as the Python path does)."""
+        ws = self.compiled[1]
+        if self._rng is not None and ws[self.kw.WS_NEXT] + 3 > len(self.noise):
+            self.noise = self._rng.standard_normal(_NOISE_BLOCK)
+            ws[self.kw.WS_NEXT] = 0
+
+    def last_sample(self) -> WindSample:
+        """Compiled: the sample the kernel wrote last."""
+        o = self.kw.WS_SAMPLE
+        x, z, u, w = self.compiled[1][o : o + 4].tolist()
+        out = _new_object(WindSample)
+        out.__dict__.update(x_m_s=x, z_m_s=z, gust_u_m_s=u, gust_w_m_s=w)
+        return out
 
     def _draw(self) -> tuple[float, float, float]:
         if self._next + 3 > len(self._noise):
@@ -457,6 +490,10 @@ class WindModel:
 
     def sample(self, time_us: int, alt_m: float, theta_rad: float) -> WindSample:
         """The wind at this instant (call once per physics step, after :meth:`advance`)."""
+        if self.compiled is not None:
+            wc, ws, gusts = self.compiled
+            self.kw.sample(wc, ws, gusts, float(time_us), alt_m, theta_rad)
+            return self.last_sample()
         s = self.settings
         wx, wz = s.steady_x_m_s(alt_m), s.vertical_m_s
         for k, g in enumerate(s.gusts):
@@ -484,6 +521,11 @@ class WindModel:
 
     def advance(self, airspeed_m_s: float, alt_m: float, dt_s: float) -> None:
         """Move the gust states over one physics step flown at ``airspeed_m_s`` (air-relative)."""
+        if self.compiled is not None:
+            self.refill()
+            wc, ws, _ = self.compiled
+            self.kw.advance(wc, ws, self.noise, airspeed_m_s, alt_m, dt_s)
+            return
         self.air_distance_m += airspeed_m_s * dt_s
         p = self.parameters(alt_m)
         if p is None:
@@ -500,9 +542,22 @@ class WindModel:
             if value > self._high[i]:
                 self._high[i] = value
 
+    def _from_compiled(self) -> None:
+        """The compiled state's statistics into the attributes :meth:`stats` reads."""
+        kw, ws = self.kw, self.compiled[1].tolist()
+        f = len(_FLOWN)
+        self.air_distance_m = ws[kw.WS_AIR_M]
+        self._steps, self._samples = int(ws[kw.WS_STEPS]), int(ws[kw.WS_SAMPLES])
+        self._square_sums = [ws[kw.WS_SQ_U], ws[kw.WS_SQ_W]]
+        self._start = tuple(ws[kw.WS_START : kw.WS_START + f]) if ws[kw.WS_HAS_START] else None
+        self._sums = ws[kw.WS_SUMS : kw.WS_SUMS + f]
+        self._low, self._high = ws[kw.WS_LOW : kw.WS_LOW + f], ws[kw.WS_HIGH : kw.WS_HIGH + f]
+
     def stats(self) -> dict:
         """What was flown: the Dryden sigma, L and L/V_a (``tau``) at the first step, their mean over
         the steps (time-weighted: every step is as long), min and max; the RMS of the logged u_g, w_g."""
+        if self.compiled is not None:
+            self._from_compiled()
         s = self.settings
         out = {
             "name": s.name,

@@ -9,6 +9,7 @@ a small computation of their own.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +55,11 @@ def is_nominal(airframe: str) -> bool:
 
 
 def fly_scenario(task: Task) -> Mapping:
+    """The cell's metrics, and the median control step (ms) beside them (a timing, not a metric)."""
     from ..scenarios import fly
 
-    return fly(task.scenario, task.cell.controller, task.cell.seed, through=task.through, model=task.model).metrics
+    r = fly(task.scenario, task.cell.controller, task.cell.seed, through=task.through, model=task.model)
+    return {**r.metrics, "step_median_ms": r.step_time_ms.get("median", math.nan)}
 
 
 def fly_scenario_trajectory(task: Task) -> tuple[Mapping, Mapping]:

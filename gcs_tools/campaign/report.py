@@ -2,8 +2,9 @@
 
 ``cells.csv`` has one row per cell: the cell's columns first (scenario, class, seed, airframe,
 controller), then J, failed, failure_reason, then every other metric the flight function reports (in
-sorted order), then the flight's wall and CPU time in its worker (``wall_s``, ``cpu_s``: not metrics, they
-vary from run to run) and the store key (``key``, what ``campaign plot --cell`` takes). Floats are
+sorted order), then the flight's median control step (``step_median_ms``, from ``FlightResult.step_time_ms``;
+empty for cells stored without it) and its wall and CPU time in its worker (``wall_s``, ``cpu_s``): not
+metrics, they vary from run to run; then the store key (``key``, what ``campaign plot --cell`` takes). Floats are
 written by repr, so the table holds exactly the numbers that were computed; failures keep their J
 (often NaN). pandas reads it with ``read_csv``.
 """
@@ -46,7 +47,7 @@ def table_rows(tasks, result) -> list[dict]:
 
 
 def write_cells_csv(rows: list[dict], path: Path) -> list[str]:
-    last = ("wall_s", "cpu_s", "key")
+    last = ("step_median_ms", "wall_s", "cpu_s", "key")
     metrics = sorted({k for r in rows for k in r} - set(CELL_COLUMNS) - set(FIRST_METRICS) - set(last))
     columns = [*CELL_COLUMNS, *FIRST_METRICS, *metrics, *last]
     buf = io.StringIO()

@@ -9,6 +9,7 @@ learned first, on the same workers, while the cells that need none already fly.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -18,6 +19,20 @@ from .models import ModelCache, ModelJob, learn
 from .store import CellStore, clean_metrics
 
 SHIPPED = "shipped"
+#: what a flight function may report beside its metrics: timings (vary from run to run), kept with the
+#: cell's wall and CPU time and out of the metrics and their digest
+TIMING_KEYS = ("step_median_ms",)
+
+
+def _timing(value) -> float:
+    """A stored timing as a float (NaN for anything else: a store file is input)."""
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+
+
+def split_timing(value: Mapping) -> tuple[dict, dict]:
+    """A flight function's answer as (metrics, the timings of :data:`TIMING_KEYS` it holds)."""
+    metrics = dict(value)
+    return metrics, {k: metrics.pop(k) for k in TIMING_KEYS if k in metrics}
 
 
 @dataclass(frozen=True)
@@ -37,7 +52,7 @@ class RunResult:
     """What a run produced: metrics per task key (flown now or found stored), errors, counts, models."""
 
     metrics: dict[str, dict] = field(default_factory=dict)
-    timing: dict[str, dict] = field(default_factory=dict)  # key -> {"wall_s", "cpu_s"} of its flight
+    timing: dict[str, dict] = field(default_factory=dict)  # key -> {"wall_s", "cpu_s", TIMING_KEYS} of its flight
     errors: list[dict] = field(default_factory=list)
     store_problems: list[str] = field(default_factory=list)
     flown: int = 0
@@ -72,7 +87,11 @@ def run(
             todo.append(t)
             continue
         res.metrics[t.key] = entry["metrics"]
-        res.timing[t.key] = {"wall_s": entry.get("wall_s", 0.0), "cpu_s": entry.get("cpu_s", 0.0)}
+        res.timing[t.key] = {
+            "wall_s": entry.get("wall_s", 0.0),
+            "cpu_s": entry.get("cpu_s", 0.0),
+            **{k: _timing(entry[k]) for k in TIMING_KEYS if k in entry},
+        }
         res.skipped += 1
         if progress is not None:
             progress.skip()
@@ -156,9 +175,10 @@ def run(
                 if out.error is not None:
                     res.errors.append({"cell": task.cell.label(), "key": task.key, "error": out.error})
                 else:
-                    timing = {"wall_s": out.wall_s, "cpu_s": out.cpu_s}
-                    store.put(task.key, task.cell, out.value, timing)
-                    res.metrics[task.key] = out.value
+                    metrics, steps = split_timing(out.value)
+                    timing = {"wall_s": out.wall_s, "cpu_s": out.cpu_s, **steps}
+                    store.put(task.key, task.cell, metrics, timing)
+                    res.metrics[task.key] = metrics
                     res.timing[task.key] = timing
                     res.flown += 1
                 if progress is not None:

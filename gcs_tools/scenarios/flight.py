@@ -14,7 +14,7 @@ target's trim is its first step's, not the state's at arming), as a ground stati
 - ``inprocess``: the plant (:class:`sitl_plant.plant.Plant`) and the vehicle in one loop, no sockets:
   per physics step the vehicle's ``on_step`` (what the autopilot's loop calls for every sim-link
   step), the plant's ``set_demand`` and ``step``, then ``after_command`` (the pipelined solve); the
-  truth-log row written into a preallocated array.
+  truth-log row kept as a tuple, the rows made into one array after the flight.
 - ``mavlink``: ``sitl-plant`` and ``morph-autopilot`` in lockstep on free loopback ports
   (:class:`gcs_tools.sitl.stack.SitlStack`), the mission uploaded and the vehicle armed over MAVLink,
   the plant's truth log read back. The vehicle there sees the sim link's quantized sensors (1 cm/s
@@ -249,16 +249,14 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
         external=external,
     )
     n = scenario.steps
-    buf = np.full((n + 1, len(TRUTH_COLUMNS)), np.nan)
-    buf[:, _W:] = 0.0  # the wind columns, zero in still air (as the log reader gives)
-    buf[0, :7] = (0.0, *plant.state, plant.track_m)
     windy = plant.wind_sample is not None
-    if windy:
-        w = plant.wind_sample
-        buf[0, _W:] = (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
+    w = plant.wind_sample
+    # the truth-log rows as tuples (one per step, made into the array at the end); the wind columns
+    # zero in still air (as the log reader gives)
+    rows = [(0.0, *plant.state, plant.track_m, *(math.nan,) * (_W - 7), *(_wind(w) if windy else _CALM))]
     if vehicle.controller is None:
-        return _columns(buf[:1]), FlightEvents(f"no controller: {vehicle.slot.error}", 0.0), {}, {}, 0.0
-    step_s = np.empty(n)
+        return _columns(np.array(rows)), FlightEvents(f"no controller: {vehicle.slot.error}", 0.0), {}, {}, 0.0
+    step_s = [0.0] * n
     s = plant.sample()
     vehicle.on_step(s, 0.0)  # disarmed: the estimator has the state (the plant's hello)
     ok = vehicle.set_mode(AUTO)
@@ -269,44 +267,48 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     control_error = diverged = refused = ""
     k = 0
     perf = time.perf_counter
+    # bound once: the parts the loop calls never change during a flight
+    on_step, after_command, events = vehicle.on_step, vehicle.after_command, vehicle.events
+    set_demand, plant_step, sample, append = plant.set_demand, plant.step, plant.sample, rows.append
     t_flight = perf()
     try:
         for k in range(1, n + 1):
             t_in = perf()
             try:  # as the autopilot's loop: a failed step holds trim outputs
-                cmd = vehicle.on_step(s, clock[0])
+                cmd = on_step(s, clock[0])
             except Exception as exc:  # the loop's own policy, counted below
                 control_error = control_error or f"{type(exc).__name__}: {exc}"
                 cmd = vehicle.safe_command()
-            plant.set_demand(cmd)
-            vehicle.after_command()
+            set_demand(cmd)
+            after_command()
             step_s[k - 1] = perf() - t_in
-            plant.step()
-            clock[0] = plant.time_us / 1e6
+            plant_step()
+            clock[0] = t = plant.time_us / 1e6
             a, d = plant.applied, plant.demand
-            buf[k, :_W] = (
-                clock[0],
-                *plant.state,
-                plant.track_m,
-                a.elevator_rad,
-                a.throttle_pct,
-                a.span_ratio,
-                d.elevator_rad,
-                d.throttle_pct,
-                d.span_ratio,
+            append(
+                (
+                    t,
+                    *plant.state,
+                    plant.track_m,
+                    a.elevator_rad,
+                    a.throttle_pct,
+                    a.span_ratio,
+                    d.elevator_rad,
+                    d.throttle_pct,
+                    d.span_ratio,
+                    *(_wind(plant.wind_sample) if windy else _CALM),
+                )
             )
-            if windy:
-                w = plant.wind_sample
-                buf[k, _W:] = (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
-            s = plant.sample()
-            refused = _refused(vehicle.events)
-            if refused:  # a target it cannot trim: the rest would fly no scenario
-                break
+            s = sample()
+            if events:
+                refused = _refused(events)
+                if refused:  # a target it cannot trim: the rest would fly no scenario
+                    break
     except PlantDiverged as exc:
         diverged = str(exc)
         k -= 1
     flight_wall = perf() - t_flight
-    cols = _columns(buf[: k + 1])
+    cols = _columns(np.array(rows[: k + 1]))
     failure = (
         f"no trim: the vehicle refused a target ({refused})"
         if refused
@@ -316,7 +318,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
         if control_error
         else ""
     )
-    ms = step_s[:k] * 1e3
+    ms = np.array(step_s[:k]) * 1e3
     step_ms = (
         {
             "median": float(np.median(ms)),
@@ -327,6 +329,13 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
         else {}
     )
     return cols, FlightEvents(failure, cols["time_s"][-1]), vehicle.controller.stats(), step_ms, flight_wall
+
+
+_CALM = (0.0, 0.0, 0.0, 0.0)
+
+
+def _wind(w) -> tuple[float, float, float, float]:
+    return (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
 
 
 def _columns(rows: np.ndarray) -> dict[str, np.ndarray]:

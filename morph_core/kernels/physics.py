@@ -347,16 +347,10 @@ def _lag(position, demand, tau_s, dt_s):
 
 
 @njit(cache=True)
-def step(buf, row):
-    """One physics step on the buffer's work vector: actuators move towards the demand, noise is
-    applied (the draws of row ``row`` of the block: eight normal deviates; unread without
-    noise), RK4 integrates with the applied positions into the ``next_*`` slots.
-
-    Returns True when the next state is in the model's domain (finite, V > 0, h >= 0); then
-    it is also copied into the state slots. Otherwise the state slots keep the old state, as
-    the plant keeps its state when it raises.
-    """
-    c = buf[B_AIRFRAME:B_ACTUATOR]
+def move_actuators(buf, row):
+    """The actuators of one step on the buffer's work vector (Plant._move_actuators, term by term): the
+    positions move towards the demand, noise (row ``row`` of the block's draws) makes the applied
+    positions and the sensor noise. Returns the applied (elevator, throttle, span)."""
     a = buf[B_ACTUATOR:B_WORK]
     w = buf[B_WORK:B_DRAWS]
     draws = buf[B_DRAWS + row * N_DRAWS : B_DRAWS + (row + 1) * N_DRAWS]
@@ -382,6 +376,24 @@ def step(buf, row):
     else:
         ue, ut, ux = elevator, throttle, span
     w[W_APPLIED], w[W_APPLIED + 1], w[W_APPLIED + 2] = ue, ut, ux
+    return ue, ut, ux
+
+
+@njit(cache=True)
+def step(buf, row):
+    """One physics step on the buffer's work vector: actuators move towards the demand, noise is
+    applied (the draws of row ``row`` of the block: eight normal deviates; unread without
+    noise), RK4 integrates with the applied positions into the ``next_*`` slots.
+
+    Returns True when the next state is in the model's domain (finite, V > 0, h >= 0); then
+    it is also copied into the state slots. Otherwise the state slots keep the old state, as
+    the plant keeps its state when it raises.
+    """
+    c = buf[B_AIRFRAME:B_ACTUATOR]
+    a = buf[B_ACTUATOR:B_WORK]
+    w = buf[B_WORK:B_DRAWS]
+    ue, ut, ux = move_actuators(buf, row)
+    dt = a[_DT]
     y = W_Y
     n0, n1, n2, n3, n4, dtrack = rk4(c, w[y], w[y + 1], w[y + 2], w[y + 3], w[y + 4], ue, ut, ux, dt)
     n5 = w[y + 5] + dtrack
