@@ -149,8 +149,9 @@ def test_plant_step_is_bit_for_bit(noise):
 
 @pytest.mark.parametrize("wind", ["moderate", "shear", "headwind_gust"])
 def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
-    """In a wind the integration is compiled (the actuators and the wind model stay Python): the same to
-    rounding (numba's hypot may differ from CPython's in the last bit), each path repeats bit for bit."""
+    """In a wind the whole step is compiled (actuators, integration, the wind model): the same to
+    rounding (numba's hypot in the RK4 stages may differ from CPython's in the last bit), each path
+    repeats bit for bit."""
     from morph_core.airframe import load_airframe
     from morph_core.simlink import ActuatorCommand
     from sitl_plant import DEFAULT_AIRFRAME, data_path
@@ -170,7 +171,7 @@ def test_the_wind_step_to_rounding_and_each_path_repeats_exactly(wind):
     for compiled in (False, True, True):
         with kernels.forced(compiled):
             plant = Plant(af, load_settings(data_path("noise_paper.toml")).with_changes(seed=5), wind=load_wind(wind))
-        assert (plant._wind_rk4 is not None) == compiled and plant._compiled is None
+        assert (plant._compiled is not None) == compiled and (plant.wind_model.compiled is not None) == compiled
         rows = []
         for cmd in commands:
             plant.set_demand(cmd)
