@@ -162,6 +162,34 @@ def test_tidy_table_and_outputs(tmp_path):
     assert len(frame) == 60 and frame["failed"].dtype == bool and frame.loc[~frame["failed"], "J"].notna().all()
 
 
+def toy_fly_timed(task) -> dict:
+    """The toy flight, reporting a median control step beside its metrics (as the scenario flight does)."""
+    return {**toy_fly(task), "step_median_ms": 0.01 * (task.cell.seed + 1)}
+
+
+def test_the_step_time_is_a_column_beside_the_times_not_a_metric(tmp_path):
+    side = replace(toy_side(), fly=toy_fly_timed)
+    run_campaign(side, PLAN, tmp_path / "a", InProcess, formats=(), n_boot=50)
+    rows = _cells(tmp_path / "a")
+    assert list(rows[0])[-4:] == ["step_median_ms", "wall_s", "cpu_s", "key"]
+    assert {float(r["step_median_ms"]) for r in rows if r["seed"] == "2"} == {0.03}
+    stored = _metrics(tmp_path / "a")
+    assert all("step_median_ms" not in m for m in stored.values())  # nor in the digest: a timing varies
+    # the same cells without a step time: the same stored metrics, the column empty
+    run_campaign(toy_side(), PLAN, tmp_path / "b", InProcess, formats=(), n_boot=50)
+    assert _metrics(tmp_path / "b") == stored and {r["step_median_ms"] for r in _cells(tmp_path / "b")} == {""}
+    # a resumed campaign reads it back from the store; a hostile stored value is NaN, not a crash
+    entry = next((tmp_path / "a" / "cells").glob("*.json"))
+    doc = json.loads(entry.read_text())
+    doc["step_median_ms"] = "garbage"
+    entry.write_text(json.dumps(doc))
+    run_campaign(side, PLAN, tmp_path / "a", InProcess, formats=(), n_boot=50)
+    again = {r["key"]: r["step_median_ms"] for r in _cells(tmp_path / "a")}
+    assert again[entry.stem] == "nan" and {float(v) for k, v in again.items() if k != entry.stem} <= {
+        0.01 * (s + 1) for s in PLAN.seeds
+    }
+
+
 def test_resume_skips_stored_cells_and_reflies_broken_ones(tmp_path):
     first = run_campaign(toy_side(), PLAN, tmp_path, InProcess, formats=(), n_boot=100)
     before = _metrics(tmp_path)
