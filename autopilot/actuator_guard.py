@@ -53,9 +53,7 @@ class ActuatorGuard:
             faulty = tuple(name for name, bits in _FINDING_BITS if m.state & bits)
             if m.probe is not None:
                 faulty += ("span",)
-        ch = m.channels
-        models = (ch["elevator"].model, ch["throttle"].model, ch["span"].model)
-        self.bias.observe(est.time_s, models, est.actuators, faulty)
+        self.bias.observe(est.time_s, m.channels.models, est.actuators, faulty)
 
     def probing(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """``cmd`` less the actuators' estimated offsets and, while the stuck span's probe runs (does it follow
