@@ -66,6 +66,9 @@ class _OnlineSolve:
     nb: _kn.Buffers
     _in_buffer: tuple[np.ndarray, np.ndarray] | None
     _loading: Preload | None
+    _Ku: np.ndarray  # views of the kernel's work array: the gains and the finite flag the solve writes
+    _Ka: np.ndarray
+    _finite: np.ndarray
 
     def solve(
         self, online: OnlineNash, x_n: np.ndarray, time_budget_s: float | None, eps: float, max_iter: int
@@ -92,6 +95,30 @@ class _OnlineSolve:
 
     def _solve(self, online: OnlineNash, x_n, start, iterations, deadline, eps, t0) -> NashSolution:
         raise NotImplementedError
+
+    def _result(self, status: int, cold: bool, t0: float) -> NashSolution:
+        """The finished solve in the Nash buffer as a NashSolution (copies: the buffer moves on), held as the
+        pair the buffer now has."""
+        b = self.nb
+        ist = b.ist.tolist()
+        P = b.P.copy()
+        sol = _solution(
+            P[0],
+            P[1],
+            self._Ku.copy(),
+            self._Ka.copy(),
+            ist[_kn.IST_ITERATIONS],
+            ist[_kn.IST_NEWTON_STEPS],
+            status == _kn.CONVERGED,
+            cold,
+            float(b.fst[_kn.FST_MAX_REAL_EIG]),
+            _kn.STATUS_NAMES[status],
+            ist[_kn.IST_REJECTED],
+            time.perf_counter() - t0,
+            bool(self._finite[0]),
+        )
+        self._in_buffer = (sol.Pu, sol.Pa)
+        return sol
 
     def _load_start(self, start) -> bool:
         """Put the start pair in the buffer's P (unless it is there already); False without a usable one."""
@@ -183,25 +210,7 @@ class CompiledGame(_OnlineSolve):
             raise _solve_error()
         if self.sdc.mode == "paper":  # its span estimator reuses the features at x_n; manifold's does not
             self.sdc._last_xn, self.sdc._last_p = x_n, k.features.copy()
-        ist = b.ist.tolist()
-        P = b.P.copy()
-        sol = _solution(
-            P[0],
-            P[1],
-            self._Ku.copy(),
-            self._Ka.copy(),
-            ist[_kn.IST_ITERATIONS],
-            ist[_kn.IST_NEWTON_STEPS],
-            status == _kn.CONVERGED,
-            cold,
-            float(b.fst[_kn.FST_MAX_REAL_EIG]),
-            _kn.STATUS_NAMES[status],
-            ist[_kn.IST_REJECTED],
-            time.perf_counter() - t0,
-            bool(self._finite[0]),
-        )
-        self._in_buffer = (sol.Pu, sol.Pa)
-        return sol
+        return self._result(status, cold, t0)
 
 
 class CompiledSpanGame(_OnlineSolve):
@@ -289,22 +298,4 @@ class CompiledSpanGame(_OnlineSolve):
             finish(b.fb, b.ib)
         if status == _kn.SINGULAR:
             raise _solve_error()
-        it = ist.tolist()
-        P = b.P.copy()
-        sol = _solution(
-            P[0],
-            P[1],
-            self._Ku.copy(),
-            self._Ka.copy(),
-            it[_kn.IST_ITERATIONS],
-            it[_kn.IST_NEWTON_STEPS],
-            status == _kn.CONVERGED,
-            cold,
-            float(b.fst[_kn.FST_MAX_REAL_EIG]),
-            _kn.STATUS_NAMES[status],
-            it[_kn.IST_REJECTED],
-            time.perf_counter() - t0,
-            bool(self._finite[0]),
-        )
-        self._in_buffer = (sol.Pu, sol.Pa)
-        return sol
+        return self._result(status, cold, t0)
