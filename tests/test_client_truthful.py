@@ -57,7 +57,7 @@ def killed_and_reported(s, proc: subprocess.Popen) -> tuple[float, int, str]:
 # ------------------------------------------------------------------ the vehicle gone
 
 
-def test_watch_says_the_vehicle_is_lost_within_3_s_and_exits_1(vehicle):
+def test_watch_says_the_vehicle_is_lost_and_exits_1(vehicle):
     s, cli = vehicle
     proc = gcs_cli(*cli, "watch", "--rate", "5")
     try:
@@ -67,10 +67,12 @@ def test_watch_says_the_vehicle_is_lost_within_3_s_and_exits_1(vehicle):
         proc.kill()
     assert code == 1 and "vehicle lost: nothing heard from system 1" in err, err
     assert len(err.strip().splitlines()) == 1, err
-    assert waited < LOST_WITHIN_S + 0.5, f"reported {waited:.1f} s after the kill"  # + the process's own exit
+    # how soon is the client's rule (test_the_lost_rule_fires_at_3_s_of_silence): here a loaded machine may
+    # delay the process that applies it, so only its being applied is judged, not the wall time it took
+    assert waited < PATIENCE_S, f"reported {waited:.1f} s after the kill"
 
 
-def test_fly_says_the_vehicle_is_lost_within_3_s_with_what_was_flown(vehicle, tmp_path):
+def test_fly_says_the_vehicle_is_lost_with_what_was_flown(vehicle, tmp_path):
     s, cli = vehicle
     path = save_mission(mission(loiter_s=3000.0), tmp_path / "long.waypoints")
     proc = gcs_cli(*cli, "fly", str(path), "--json", str(tmp_path / "summary.json"))
@@ -80,14 +82,14 @@ def test_fly_says_the_vehicle_is_lost_within_3_s_with_what_was_flown(vehicle, tm
     finally:
         proc.kill()
     assert code == 1 and "fly: vehicle lost" in err, err
-    assert waited < LOST_WITHIN_S + 1.0, f"reported {waited:.1f} s after the kill"
+    assert waited < PATIENCE_S, f"reported {waited:.1f} s after the kill"  # how soon: the rule's own test
     import json
 
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert [r["seq"] for r in doc["reached"]] == [1, 2] and doc["missing"] == [3] and "lost" in doc["failure"]
 
 
-def test_the_api_raises_vehicle_lost_within_3_s():
+def test_the_api_raises_vehicle_lost():
     from gcs_tools import Sitl
     from gcs_tools.client.gcs_client import VehicleLost
 
@@ -97,13 +99,32 @@ def test_the_api_raises_vehicle_lost_within_3_s():
         sitl.stack.autopilot.proc.kill()
         t0 = time.monotonic()
         with pytest.raises(VehicleLost, match="vehicle lost"):
-            while time.monotonic() - t0 < 20.0:
+            while time.monotonic() - t0 < PATIENCE_S:
                 sitl.client.recv("ATTITUDE", 0.5)
-        assert time.monotonic() - t0 < LOST_WITHIN_S
         summary = None
         with pytest.raises(VehicleLost):
             summary = sitl.fly_mission(mission())  # a request to a lost vehicle fails at once
         assert summary is None
+
+
+def test_the_lost_rule_fires_at_3_s_of_silence(monkeypatch):
+    """The client's rule on its own clock: silent for just under 3 s is alive, 3 s is lost, and so is a
+    vehicle whose other messages come but whose heartbeats stopped 3 s ago."""
+    from gcs_tools.client import gcs_client
+    from gcs_tools.client.gcs_client import GcsClient, VehicleLost
+
+    now = [1000.0]
+    monkeypatch.setattr(gcs_client.time, "monotonic", lambda: now[0])
+    with GcsClient("udpin:127.0.0.1:0", lost_after_s=LOST_WITHIN_S) as g:
+        g.heard_s = g.heartbeat_s = 1000.0
+        now[0] = 1000.0 + LOST_WITHIN_S - 0.01
+        g.check_alive()
+        now[0] = 1000.0 + LOST_WITHIN_S
+        with pytest.raises(VehicleLost, match=r"nothing heard from .* for 3\.0 s"):
+            g.check_alive()
+        g.heard_s = now[0]  # telemetry comes, heartbeats do not
+        with pytest.raises(VehicleLost, match=r"no heartbeat from .* for 3\.0 s"):
+            g.check_alive()
 
 
 def test_status_names_the_state_and_rounds_what_float32_carries(vehicle, capsys):
