@@ -310,9 +310,12 @@ class AutopilotLoop:
         self.v.check_failsafes(now, self.last_gcs_heartbeat())
         self._send_events()
         if self.v.armed and self.v.plant_failsafe and now - self._last_resend >= FAILSAFE_RESEND_S:
-            # Hold safe outputs; in lockstep this also restarts a plant that came back.
-            t_us = self._last_step.time_us if self._last_step is not None else 0
-            self._send_command(self.v.safe_command(), t_us, now)
+            # Hold safe outputs; in lockstep this also restarts a plant that came back. A lockstep step
+            # still waiting for its command gets that command again instead: the plant would fly safe
+            # outputs sent in its place as the step's, and a slow machine would change the flight.
+            if not self.plant.resend_pending(now):
+                t_us = self._last_step.time_us if self._last_step is not None else 0
+                self._send_command(self.v.safe_command(), t_us, now)
             self._last_resend = now
 
     def _model_housekeeping(self, now: float) -> None:

@@ -134,6 +134,18 @@ class PlantLink:
             self._resends_of_pending = 0
             self._deadline_s = now + self.resend_timeout_s
 
+    def resend_pending(self, now: float) -> bool:
+        """Re-send the last command now if no newer step has come (lockstep only); False when there is none.
+
+        In lockstep the plant waits for this step's command: a different one sent in its place would be
+        flown as the step's, so a silent plant is prompted with the same command, never with another."""
+        if not self.lockstep or self._pending is None:
+            return False
+        self._send(self._pending)
+        self.resends += 1
+        self._retransmitted = True
+        return True
+
     def resend_due(self, now: float) -> None:
         """Re-send the last command if no newer step came in time (lockstep only)."""
         if self._pending is None or now < self._deadline_s:
