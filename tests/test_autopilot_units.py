@@ -111,7 +111,8 @@ def test_kill_9_during_writes_loses_nothing(tmp_path):
         os.kill(child.pid, signal.SIGKILL)
         child.wait()
         stored = json.loads(path.read_text())  # never half-written
-        assert 100.0 <= stored["LQR_Q_V"] < 1100.0
+        # only values off their default are stored: a kill just after the loop set 200 leaves none
+        assert 100.0 <= stored.get("LQR_Q_V", 200.0) < 1100.0
         assert ParamStore(path).get("LQR_Q_V") == stored["LQR_Q_V"]
     ParamStore(path)
     assert not [p for p in tmp_path.iterdir() if p.name != "p.json"], "temp files left behind after a reload"

@@ -335,10 +335,16 @@ def fly_mission(
     return summary
 
 
+HOME_REQUESTS = 3  # GET_HOME_POSITION requests after the streamed one did not come (each waits 3 s)
+
+
 def _home_alt_m(g: GcsClient) -> float:
     home = g.recv("HOME_POSITION", 5.0)
-    if home is None and g.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED:
-        home = g.recv("HOME_POSITION", 3.0)
+    for _ in range(HOME_REQUESTS):  # a lossy link can drop the answer as well as the stream
+        if home is not None:
+            break
+        if g.command(M.MAV_CMD_GET_HOME_POSITION) == M.MAV_RESULT_ACCEPTED:
+            home = g.recv("HOME_POSITION", 3.0)
     if home is None:
         raise GcsFailed("no HOME_POSITION from the vehicle")
     return mm_to_m(home.altitude)
