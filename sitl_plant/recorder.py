@@ -1,5 +1,7 @@
 """Truth-trajectory log: CSV written 100 rows at a time (a crash, even ``kill -9``, leaves every row up
-to the last multiple of 100: :mod:`morph_core.columnlog`), or npz at close.
+to the last multiple of 100: :mod:`morph_core.columnlog`), or npz at close. The server also writes
+the held rows every :data:`sitl_plant.server.LOG_FLUSH_PERIOD_S` of wall time in real time, and when a
+lockstep peer goes quiet that long, so a reader of a running plant's log is never further behind.
 
 ``V_m_s`` and ``alpha_rad`` are the air-relative airspeed and angle of attack. A plant
 flying in a wind adds :data:`WIND_COLUMNS`: the total wind in earth axes (``wind_x_m_s``
@@ -76,6 +78,14 @@ class TruthRecorder:
             w = wind or WindSample(0.0, 0.0, 0.0, 0.0)
             row += (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
         self._log.record(row)
+
+    @property
+    def held(self) -> int:
+        """Rows recorded and not yet in the file."""
+        return self._log.held
+
+    def flush(self) -> None:
+        self._log.flush()
 
     def close(self) -> None:
         self._log.close()

@@ -63,6 +63,7 @@ log = logging.getLogger("sitl_plant")
 
 HEARTBEAT_PERIOD_S = 1.0
 PEER_TIMEOUT_S = 3.0  # a pinned autopilot silent this long is let go (it sends at least 1 Hz while alive)
+LOG_FLUSH_PERIOD_S = 0.2  # held truth rows reach the file at least this often (wall), or when idle this long
 _MAX_LAG_S = 0.25  # real time: further behind than this, the plant skips ahead and counts it
 
 
@@ -136,6 +137,7 @@ class SimLinkServer:
         self._running = False
         self._stop = False
         self._next_heartbeat = 0.0
+        self._next_flush = 0.0
         if recorder is not None:  # the initial state; no actuator position before a command
             none = ActuatorCommand(math.nan, math.nan, math.nan)
             recorder.record(plant.time_us, plant.state, plant.track_m, none, none, plant.wind_sample)
@@ -322,12 +324,20 @@ class SimLinkServer:
         else:
             self._serve_realtime(max_steps)
 
+    def _flush_log(self, now: float) -> None:
+        """The held truth rows to the file: a file write, never a change to the flight."""
+        if self.recorder is not None and self.recorder.held:
+            self.recorder.flush()
+        self._next_flush = now + LOG_FLUSH_PERIOD_S
+
     def _serve_realtime(self, max_steps: int | None) -> None:
         while not self._stop and (max_steps is None or self.plant.steps < max_steps):
             now = time.monotonic()
             if now >= self._next_heartbeat:
                 self._heartbeat()
                 self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+            if now >= self._next_flush:
+                self._flush_log(now)
             wait = self._next_heartbeat - now
             if self._running:
                 due = self._due_steps(now)
@@ -341,14 +351,21 @@ class SimLinkServer:
 
     def _serve_lockstep(self, max_steps: int | None) -> None:
         """Lockstep: wait for a datagram (or the next 1 Hz identity), take one, answer it. Nothing but
-        the select waits, and one datagram per wake-up: no read that fails to end the turn."""
-        sock, wait, monotonic, plant = self.sock, select.select, time.monotonic, self.plant
+        the select waits, and one datagram per wake-up: no read that fails to end the turn. A peer
+        quiet for :data:`LOG_FLUSH_PERIOD_S` with truth rows held gets them written: the wall clock
+        decides when a file is written, never what is flown."""
+        sock, wait, monotonic, plant, recorder = self.sock, select.select, time.monotonic, self.plant, self.recorder
         while not self._stop and (max_steps is None or plant.steps < max_steps):
             now = monotonic()
             if now >= self._next_heartbeat:
                 self._heartbeat()
                 self._next_heartbeat = now + HEARTBEAT_PERIOD_S
-            if not wait([sock], [], [], max(0.0, self._next_heartbeat - now))[0]:
+            timeout = self._next_heartbeat - now
+            if recorder is not None and recorder.held:
+                timeout = min(timeout, LOG_FLUSH_PERIOD_S)
+            if not wait([sock], [], [], max(0.0, timeout))[0]:
+                if recorder is not None and recorder.held:
+                    recorder.flush()
                 continue
             try:
                 data, addr = sock.recvfrom(65535)

@@ -168,9 +168,15 @@ def test_truth_log(plant_process, tmp_path, suffix):
     assert np.all(np.diff(log["time_s"]) > 0)
 
 
+def _csv_rows(path) -> int:
+    """Whole data rows in a truth CSV now (the header not counted)."""
+    return max(0, path.read_bytes().count(b"\r\n") - 1)
+
+
 def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process, tmp_path):
     """The truth CSV is written per 100 rows (docs/performance.md): a plant killed by SIGKILL mid-flight
-    leaves every row up to the last multiple of 100, the same rows as a plant that stopped cleanly."""
+    leaves every row up to the last multiple of 100 (or all of them, if the peer's quiet moment before
+    the kill let the plant write the rest), the same rows as a plant that stopped cleanly."""
     logs = {}
     for name in ("killed", "clean"):
         path = tmp_path / f"{name}.csv"
@@ -185,7 +191,37 @@ def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process
         logs[name] = path.read_bytes()
     clean_rows = logs["clean"].split(b"\r\n")
     assert len(clean_rows) == 1 + 251 + 1  # header, rows, the empty string after the last CRLF
-    assert logs["killed"] == b"\r\n".join(clean_rows[: 1 + 200]) + b"\r\n"
+    assert logs["killed"] in (b"\r\n".join(clean_rows[: 1 + n]) + b"\r\n" for n in (200, 251))
+
+
+def test_a_quiet_lockstep_peer_finds_every_row_in_the_file(plant_process, tmp_path):
+    """Rows held for the next 100-row write reach the file once the peer is quiet for a moment, while
+    the plant runs on: a reader of a running plant's log sees up to the last step."""
+    path = tmp_path / "t.csv"
+    plant = plant_process("--log", str(path))
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
+        for _ in range(150):
+            c.step(TRIM)
+        deadline = time.monotonic() + PATIENCE_S
+        while _csv_rows(path) < 151 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _csv_rows(path) == 151  # the initial row and one per step, not only the first 100
+        assert plant.proc.poll() is None
+
+
+def test_a_real_time_plant_writes_its_log_while_it_flies(plant_process, tmp_path):
+    """In real time the held rows reach the file every LOG_FLUSH_PERIOD_S of wall time, not only per
+    100 rows: a reader sees a count of rows between the 100-row writes while the plant flies."""
+    path = tmp_path / "t.csv"
+    plant = plant_process("--log", str(path), "--speedup", "1")
+    seen = set()
+    with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
+        c.step(TRIM)  # starts the clock
+        deadline = time.monotonic() + PATIENCE_S
+        while not any(n > 1 and n % 100 for n in seen) and time.monotonic() < deadline:
+            seen.add(_csv_rows(path))
+            time.sleep(0.02)
+    assert any(n > 1 and n % 100 for n in seen), sorted(seen)
 
 
 def test_xi_fixed_and_initial_state_flags(plant_process):
