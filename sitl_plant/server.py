@@ -63,7 +63,7 @@ log = logging.getLogger("sitl_plant")
 
 HEARTBEAT_PERIOD_S = 1.0
 PEER_TIMEOUT_S = 3.0  # a pinned autopilot silent this long is let go (it sends at least 1 Hz while alive)
-LOG_FLUSH_PERIOD_S = 0.2  # held truth rows reach the file at least this often (wall), or when idle this long
+LOG_FLUSH_PERIOD_S = 0.2  # held truth rows reach the file at least this often (wall time)
 _MAX_LAG_S = 0.25  # real time: further behind than this, the plant skips ahead and counts it
 
 
@@ -326,7 +326,10 @@ class SimLinkServer:
 
     def _flush_log(self, now: float) -> None:
         """The held truth rows to the file: a file write, never a change to the flight."""
-        if self.recorder is not None and self.recorder.held:
+        if self.recorder is None:
+            self._next_flush = math.inf  # nothing to write: no wake-up for it
+            return
+        if self.recorder.held:
             self.recorder.flush()
         self._next_flush = now + LOG_FLUSH_PERIOD_S
 
@@ -338,7 +341,7 @@ class SimLinkServer:
                 self._next_heartbeat = now + HEARTBEAT_PERIOD_S
             if now >= self._next_flush:
                 self._flush_log(now)
-            wait = self._next_heartbeat - now
+            wait = min(self._next_heartbeat, self._next_flush) - now
             if self._running:
                 due = self._due_steps(now)
                 if due > 0:
@@ -351,21 +354,18 @@ class SimLinkServer:
 
     def _serve_lockstep(self, max_steps: int | None) -> None:
         """Lockstep: wait for a datagram (or the next 1 Hz identity), take one, answer it. Nothing but
-        the select waits, and one datagram per wake-up: no read that fails to end the turn. A peer
-        quiet for :data:`LOG_FLUSH_PERIOD_S` with truth rows held gets them written: the wall clock
-        decides when a file is written, never what is flown."""
-        sock, wait, monotonic, plant, recorder = self.sock, select.select, time.monotonic, self.plant, self.recorder
+        the select waits, and one datagram per wake-up: no read that fails to end the turn. Held
+        truth rows are written every :data:`LOG_FLUSH_PERIOD_S` of wall time, a quiet peer or not:
+        the wall clock decides when a file is written, never what is flown."""
+        sock, wait, monotonic, plant = self.sock, select.select, time.monotonic, self.plant
         while not self._stop and (max_steps is None or plant.steps < max_steps):
             now = monotonic()
             if now >= self._next_heartbeat:
                 self._heartbeat()
                 self._next_heartbeat = now + HEARTBEAT_PERIOD_S
-            timeout = self._next_heartbeat - now
-            if recorder is not None and recorder.held:
-                timeout = min(timeout, LOG_FLUSH_PERIOD_S)
-            if not wait([sock], [], [], max(0.0, timeout))[0]:
-                if recorder is not None and recorder.held:
-                    recorder.flush()
+            if now >= self._next_flush:
+                self._flush_log(now)
+            if not wait([sock], [], [], max(0.0, min(self._next_heartbeat, self._next_flush) - now))[0]:
                 continue
             try:
                 data, addr = sock.recvfrom(65535)

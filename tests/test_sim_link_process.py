@@ -175,8 +175,8 @@ def _csv_rows(path) -> int:
 
 def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process, tmp_path):
     """The truth CSV is written per 100 rows (docs/performance.md): a plant killed by SIGKILL mid-flight
-    leaves every row up to the last multiple of 100 (or all of them, if the peer's quiet moment before
-    the kill let the plant write the rest), the same rows as a plant that stopped cleanly."""
+    leaves every row up to the last multiple of 100 (or more, whole rows, if 0.2 s of wall time passed
+    and the plant wrote the rows it held), the same rows as a plant that stopped cleanly."""
     logs = {}
     for name in ("killed", "clean"):
         path = tmp_path / f"{name}.csv"
@@ -191,12 +191,12 @@ def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process
         logs[name] = path.read_bytes()
     clean_rows = logs["clean"].split(b"\r\n")
     assert len(clean_rows) == 1 + 251 + 1  # header, rows, the empty string after the last CRLF
-    assert logs["killed"] in (b"\r\n".join(clean_rows[: 1 + n]) + b"\r\n" for n in (200, 251))
+    assert logs["killed"] in (b"\r\n".join(clean_rows[: 1 + n]) + b"\r\n" for n in range(200, 252))
 
 
 def test_a_quiet_lockstep_peer_finds_every_row_in_the_file(plant_process, tmp_path):
-    """Rows held for the next 100-row write reach the file once the peer is quiet for a moment, while
-    the plant runs on: a reader of a running plant's log sees up to the last step."""
+    """Rows held for the next 100-row write reach the file within LOG_FLUSH_PERIOD_S of wall time,
+    while the plant runs on: a reader of a running plant's log sees up to the last step."""
     path = tmp_path / "t.csv"
     plant = plant_process("--log", str(path))
     with SimClient.from_endpoint(plant.endpoint, timeout_s=PATIENCE_S) as c:
