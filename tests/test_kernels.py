@@ -20,17 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recorded_states import FAR, X0
 
 from morph_core import kernels
 
 pytestmark = pytest.mark.skipif(not kernels.numba_available(), reason="numba not installed")
 
-X0 = np.array([35.0, 0.1968, 0.1729, 0.0, 4990.0])  # the paper scenario's x_n(0)
-FAR = [
-    np.array([25.0, 0.30, 0.50, 0.30, 4000.0]),
-    np.array([60.0, -0.05, -0.20, -0.40, 7000.0]),
-    np.array([40.0, 0.1257, 0.1257, 0.0, 5000.0]) + 1e-9,
-]
 
 
 @pytest.fixture(scope="module")

@@ -69,6 +69,7 @@ class _OnlineSolve:
     _Ku: np.ndarray  # views of the kernel's work array: the gains and the finite flag the solve writes
     _Ka: np.ndarray
     _finite: np.ndarray
+    _template: GameProblem | None
 
     def solve(
         self, online: OnlineNash, x_n: np.ndarray, time_budget_s: float | None, eps: float, max_iter: int
@@ -120,6 +121,28 @@ class _OnlineSolve:
         self._in_buffer = (sol.Pu, sol.Pa)
         return sol
 
+    def _run_paused(self, status: int, deadline, iterations: int, resume, finish) -> int:
+        """The kernel paused (after each iterate with a deadline, or at max_iter): resume it until it ends,
+        or end it here at the deadline or the iteration cap; the final status."""
+        ist = self.nb.ist
+        while status == _kn.RUNNING:
+            if deadline is not None and time.perf_counter() > deadline:
+                ist[_kn.IST_STATUS] = status = _kn.DEADLINE
+            elif ist[_kn.IST_ITERATIONS] >= iterations:
+                ist[_kn.IST_STATUS] = status = _kn.MAX_ITER
+            else:
+                status = resume()
+                continue
+            finish()
+        return status
+
+    def _problem(self, A, Bu, Ba, Q, R, Ra) -> GameProblem:
+        """A GameProblem of these dynamics: the weights are checked once, on the first; later ones share them."""
+        if self._template is None:
+            self._template = GameProblem(A, Bu, Ba, Q, Q, R, Ra)
+            return self._template
+        return self._template.with_dynamics(A, Bu, Ba)
+
     def _load_start(self, start) -> bool:
         """Put the start pair in the buffer's P (unless it is there already); False without a usable one."""
         held = self._in_buffer
@@ -170,10 +193,7 @@ class CompiledGame(_OnlineSolve):
         """The last step's game as a GameProblem (for the cold start's CAREs; weights checked once)."""
         k = self.kernel
         A, Bu, Ba = k.A.copy(), k.Bu.copy(), k.Ba.copy()
-        if self._template is None:
-            self._template = GameProblem(A, Bu, Ba, self._Q, self._Q, self._R, self._Ra)
-            return self._template
-        return self._template.with_dynamics(A, Bu, Ba)
+        return self._problem(A, Bu, Ba, self._Q, self._R, self._Ra)
 
     def _solve(self, online: OnlineNash, x_n, start, iterations, deadline, eps, t0) -> NashSolution:
         b, k = self.nb, self.kernel
@@ -197,15 +217,11 @@ class CompiledGame(_OnlineSolve):
         if cold:
             b.P[0], b.P[1] = auxiliary_start(self.problem())
             status = _kg.cold(b.fb, b.ib, self.m_a, iterations, limit, *settings)
-        while status == _kn.RUNNING:  # paused: after each iterate with a deadline, or at max_iter
-            if deadline is not None and time.perf_counter() > deadline:
-                b.ist[_kn.IST_STATUS] = status = _kn.DEADLINE
-            elif b.ist[_kn.IST_ITERATIONS] >= iterations:
-                b.ist[_kn.IST_STATUS] = status = _kn.MAX_ITER
-            else:
-                status = _kg.resume(b.fb, b.ib, self.m_a)
-                continue
-            _kg.finish(b.fb, b.ib, self.m_a)
+        if status == _kn.RUNNING:
+            m_a = self.m_a
+            status = self._run_paused(
+                status, deadline, iterations, lambda: _kg.resume(b.fb, b.ib, m_a), lambda: _kg.finish(b.fb, b.ib, m_a)
+            )
         if status == _kn.SINGULAR:
             raise _solve_error()
         if self.sdc.mode == "paper":  # its span estimator reuses the features at x_n; manifold's does not
@@ -260,16 +276,12 @@ class CompiledSpanGame(_OnlineSolve):
         Bu[:N] = k.Bu
         Ba = np.zeros((nz, 1))
         Ba[N, 0] = 1.0
-        if self._template is None:
-            self._template = GameProblem(A, Bu, Ba, self._Qz, self._Qz, self._R, np.array([self._r_v]))
-            return self._template
-        return self._template.with_dynamics(A, Bu, Ba)
+        return self._problem(A, Bu, Ba, self._Qz, self._R, np.array([self._r_v]))
 
     def _solve(self, online: OnlineNash, x_n, start, iterations, deadline, eps, t0) -> NashSolution:
         b, k = self.nb, self.kernel
         has_start = self._load_start(start)
         limit = 1 if deadline is not None else iterations
-        ist = b.ist
         if self.joint:
             status = _ks.joint_step(k.net, k.lay, x_n, k.work, b.fb, b.ib, iterations, limit, has_start, eps)
             cold = status == _kn.NEED_COLD
@@ -287,15 +299,10 @@ class CompiledSpanGame(_OnlineSolve):
                 b.P[0], b.P[1] = auxiliary_start(self.problem())
                 status = _ks.cold(b.fb, b.ib, iterations, limit, *settings)
             resume, finish = _ks.resume, _ks.finish
-        while status == _kn.RUNNING:  # paused: after each iterate with a deadline, or at max_iter
-            if deadline is not None and time.perf_counter() > deadline:
-                ist[_kn.IST_STATUS] = status = _kn.DEADLINE
-            elif ist[_kn.IST_ITERATIONS] >= iterations:
-                ist[_kn.IST_STATUS] = status = _kn.MAX_ITER
-            else:
-                status = resume(b.fb, b.ib)
-                continue
-            finish(b.fb, b.ib)
+        if status == _kn.RUNNING:
+            status = self._run_paused(
+                status, deadline, iterations, lambda: resume(b.fb, b.ib), lambda: finish(b.fb, b.ib)
+            )
         if status == _kn.SINGULAR:
             raise _solve_error()
         return self._result(status, cold, t0)
