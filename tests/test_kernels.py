@@ -27,7 +27,6 @@ from morph_core import kernels
 pytestmark = pytest.mark.skipif(not kernels.numba_available(), reason="numba not installed")
 
 
-
 @pytest.fixture(scope="module")
 def setup():
     from autopilot import DEFAULT_AIRFRAME, data_path
