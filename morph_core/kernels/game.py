@@ -73,6 +73,17 @@ def _gains(fb, P, m_a):
 
 
 @njit(cache=True, error_model="numpy")
+def symmetrize_pair(S, n):
+    """Both players' S = B R^-1 B' made exactly symmetric in place: (S + S') / 2 on the first n rows."""
+    for l in range(2):
+        for i in range(n):
+            for j in range(i + 1, n):
+                v = 0.5 * (S[l, i, j] + S[l, j, i])
+                S[l, i, j] = v
+                S[l, j, i] = v
+
+
+@njit(cache=True, error_model="numpy")
 def _begin(ist, fst, max_iter, limit, has_start, eps, newton, newton_switch, newton_after):
     """A new solve's counters and settings (what nash.solve_nash starts with)."""
     for i in range(ist.size):
@@ -117,12 +128,7 @@ def step(net, lay, xn, work, fb, ib, max_iter, limit, has_start, eps, newton, ne
                 sa += work[W_BA + i * m_a + c] * fb[o_ga + c * N + j]
             S[0, i, j] = su
             S[1, i, j] = sa
-    for l in range(2):
-        for i in range(N):
-            for j in range(i + 1, N):
-                v = 0.5 * (S[l, i, j] + S[l, j, i])
-                S[l, i, j] = v
-                S[l, j, i] = v
+    symmetrize_pair(S, N)
     iterate(A, S, Q, P, x, Ac, Y, iu, ju, table, ist, fst, scratch)
     if ist[IST_STATUS] != RUNNING:
         _gains(fb, P, m_a)

@@ -33,7 +33,7 @@ from numba import njit
 
 from . import joint as _kj
 from . import nash as _kn
-from .game import _begin
+from .game import _begin, symmetrize_pair
 from .nash import (
     CONVERGED,
     FST_MAX_REAL_EIG,
@@ -143,12 +143,7 @@ def _build(net, lay, xn, work, fb):
                 su += b * fb[e + E_GU + c * NZ + j]
             S[0, i, j] = su
             S[1, i, j] = (1.0 if i == N else 0.0) * fb[e + E_GA + j]
-    for l in range(2):
-        for i in range(NZ):
-            for j in range(i + 1, NZ):
-                v = 0.5 * (S[l, i, j] + S[l, j, i])
-                S[l, i, j] = v
-                S[l, j, i] = v
+    symmetrize_pair(S, NZ)
 
 
 @njit(cache=True, error_model="numpy")
