@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 
 # Test processes mostly wait on the plant, autopilot and learner processes they start: more workers
 # than cores keeps both cores busy (docs/development.md, "Parallel tests"). JOBS=0 runs in one process.
-JOBS ?= 3
+JOBS ?= 4
 XDIST = $(if $(filter 0,$(JOBS)),-p no:xdist,-n $(JOBS) --dist worksteal)
 
 test: venv
