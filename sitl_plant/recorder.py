@@ -1,7 +1,7 @@
-"""Truth-trajectory log: CSV written 100 rows at a time (a crash, even ``kill -9``, leaves every row up
-to the last multiple of 100: :mod:`morph_core.columnlog`), or npz at close. The server also writes
-the held rows every :data:`sitl_plant.server.LOG_FLUSH_PERIOD_S` of wall time (real time or lockstep),
-so a reader of a running plant's log is never further behind.
+"""Truth-trajectory log: CSV written 100 rows at a time (:mod:`morph_core.columnlog`) and, by the server,
+every :data:`sitl_plant.server.LOG_FLUSH_PERIOD_S` of wall time (real time or lockstep), so a crash, even
+``kill -9``, leaves whole rows and loses at most the last 99 and that much time of them, and a reader of a
+running plant's log is never further behind; or npz at close.
 
 ``V_m_s`` and ``alpha_rad`` are the air-relative airspeed and angle of attack. A plant
 flying in a wind adds :data:`WIND_COLUMNS`: the total wind in earth axes (``wind_x_m_s``

@@ -173,10 +173,10 @@ def _csv_rows(path) -> int:
     return max(0, path.read_bytes().count(b"\r\n") - 1)
 
 
-def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process, tmp_path):
-    """The truth CSV is written per 100 rows (docs/performance.md): a plant killed by SIGKILL mid-flight
-    leaves every row up to the last multiple of 100 (or more, whole rows, if 0.2 s of wall time passed
-    and the plant wrote the rows it held), the same rows as a plant that stopped cleanly."""
+def test_truth_log_after_kill_9_loses_at_most_the_last_99_rows(plant_process, tmp_path):
+    """The truth CSV is written per 100 rows, and every 0.2 s of wall time (docs/performance.md): a plant
+    killed by SIGKILL mid-flight leaves whole rows, the first ones of a plant that stopped cleanly, and
+    loses at most the last 99 (where the 0.2 s writes fall depends on the machine's speed)."""
     logs = {}
     for name in ("killed", "clean"):
         path = tmp_path / f"{name}.csv"
@@ -191,7 +191,7 @@ def test_truth_log_after_kill_9_has_every_row_up_to_the_last_flush(plant_process
         logs[name] = path.read_bytes()
     clean_rows = logs["clean"].split(b"\r\n")
     assert len(clean_rows) == 1 + 251 + 1  # header, rows, the empty string after the last CRLF
-    assert logs["killed"] in (b"\r\n".join(clean_rows[: 1 + n]) + b"\r\n" for n in range(200, 252))
+    assert logs["killed"] in (b"\r\n".join(clean_rows[: 1 + n]) + b"\r\n" for n in range(251 - 99, 252))
 
 
 def test_a_quiet_lockstep_peer_finds_every_row_in_the_file(plant_process, tmp_path):

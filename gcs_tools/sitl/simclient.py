@@ -20,11 +20,14 @@ CLIENT_COMPONENT_ID = 1
 
 @dataclass
 class SimClient:
-    """Connects to a plant at (host, port) and exchanges lockstep frames."""
+    """Connects to a plant at (host, port) and exchanges lockstep frames. ``timeout_s``: how long a wait for
+    a step may take before the plant counts as gone. A lockstep plant answers every command, so a slow
+    answer is a busy machine, not a lost step: the first step loads the compiled kernels, and on a loaded
+    machine that alone took over 2 s."""
 
     host: str
     port: int
-    timeout_s: float = 2.0
+    timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         self.sock = connected_udp(self.host, self.port, SimLinkError, f"the plant at {self.host}:{self.port}")
