@@ -46,11 +46,6 @@ class ColumnLog:
             if self._fh is not None and len(self._rows) >= self.flush_every:
                 self.flush()
 
-    @property
-    def held(self) -> int:
-        """CSV rows recorded and not yet in the file."""
-        return len(self._rows) if self._fh is not None and self._rows else 0
-
     def flush(self) -> None:
         """The held CSV rows to the file and the operating system, whole rows in one write."""
         if self._fh is None or not self._rows:

@@ -79,11 +79,6 @@ class TruthRecorder:
             row += (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s)
         self._log.record(row)
 
-    @property
-    def held(self) -> int:
-        """Rows recorded and not yet in the file."""
-        return self._log.held
-
     def flush(self) -> None:
         self._log.flush()
 

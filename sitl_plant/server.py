@@ -329,8 +329,7 @@ class SimLinkServer:
         if self.recorder is None:
             self._next_flush = math.inf  # nothing to write: no wake-up for it
             return
-        if self.recorder.held:
-            self.recorder.flush()
+        self.recorder.flush()  # nothing held: nothing written
         self._next_flush = now + LOG_FLUSH_PERIOD_S
 
     def _serve_realtime(self, max_steps: int | None) -> None:
