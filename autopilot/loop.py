@@ -43,6 +43,7 @@ log = logging.getLogger("autopilot")
 M = mavlink
 HOUSEKEEPING_PERIOD_S = 0.002
 FAILSAFE_RESEND_S = 0.5
+FLIGHT_LOG_WRITE_S = 0.2  # held --flight-log rows reach the file at least this often (wall time)
 GCS_MESSAGES_PER_TURN = 16  # GCS messages served between two looks at the sim link
 GCS_DATAGRAMS_PER_READ = 8  # datagrams taken from one GCS socket per turn ...
 GCS_FRAMES_PER_READ = 32  # ... or fewer, once this many frames are parsed (a frame costs ~20 us)
@@ -109,7 +110,9 @@ class AutopilotLoop:
         self.faults = FaultLog(lambda sev, text: self.out.statustext(sev, text))
         self.params = ParamService(vehicle.params, self.out)
         self.missions = MissionService(vehicle.missions, vehicle, self.out, time.monotonic)
-        self.commands = CommandService(vehicle, self.out, self.schedules, self.telemetry, system_id)
+        self.commands = CommandService(
+            vehicle, self.out, self.schedules, self.telemetry, system_id, self.missions.reached_record
+        )
         self.signing = signing
         services: list[GcsService] = [self.commands, self.params, self.missions]
         if signing is not None:
@@ -129,6 +132,7 @@ class AutopilotLoop:
         self._stop = False
         self._next_heartbeat = 0.0
         self._next_plant_hello = 0.0
+        self._next_log_write = 0.0
         self._next_housekeeping = 0.0
         self._last_resend = 0.0
         self._sockets: dict = {}
@@ -294,6 +298,10 @@ class AutopilotLoop:
         if now >= self._next_plant_hello:
             self.plant.hello()  # the plant answers with its current state
             self._next_plant_hello = now + 1.0
+        if self.flight_log is not None and now >= self._next_log_write:
+            # a file write, never a change to the flight: a reader (or a crash) is at most this far behind
+            self.faults.guard("flight log", self.flight_log.flush)
+            self._next_log_write = now + FLIGHT_LOG_WRITE_S
         built: dict[int, object] = {}  # each message built once per tick, sent on every link due
         for link, due in self.schedules.due(self.links, now):
             for msg_id in due:

@@ -89,6 +89,59 @@ def test_fly_says_the_vehicle_is_lost_with_what_was_flown(vehicle, tmp_path):
     assert [r["seq"] for r in doc["reached"]] == [1, 2] and doc["missing"] == [3] and "lost" in doc["failure"]
 
 
+class LostAnnouncements:
+    """A link that loses exactly what would make ``fly`` report a skip or a miss that did not happen:
+    item 1's MISSION_ITEM_REACHED, item 2's SIM_TIME_S, and item 3's (the last) MISSION_ITEM_REACHED."""
+
+    def __init__(self):
+        self.reached = self.sim_times = 0
+        self.dropped: list[str] = []
+
+    def __call__(self, data: bytes, toward_vehicle: bool):
+        from gcs_tools.bench.impair import DROP
+
+        kind = data[7] | data[8] << 8 | data[9] << 16 if len(data) >= 10 and data[0] == 0xFD else None
+        if toward_vehicle:
+            return None
+        if kind == M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
+            self.reached += 1
+            if self.reached in (1, 3):
+                self.dropped.append(f"MISSION_ITEM_REACHED {self.reached}")
+                return DROP
+        elif kind == M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            self.sim_times += 1
+            if self.sim_times == 2:
+                self.dropped.append("SIM_TIME_S 2")
+                return DROP
+        return None
+
+
+def test_announcements_the_link_lost_are_asked_for_and_reported_at_their_own_times(sitl):
+    """Not a skip, not a miss: ``fly`` asks the vehicle about every item it is past and has not heard
+    reached, and about one heard without its clocks, and reports each at the time the vehicle reached it."""
+    from gcs_tools.bench.impair import ImpairedLink, Impairment
+    from gcs_tools.client.fly import fly_mission
+    from gcs_tools.client.gcs_client import GcsClient
+
+    s = sitl("--gcs", "udpin:127.0.0.1:0", plant_args=TRIMMED)
+    rule, lines = LostAnnouncements(), []
+    with (
+        ImpairedLink(s.autopilot.listening_port(), Impairment(seed=1), rule=rule) as radio,
+        GcsClient(f"udpout:127.0.0.1:{radio.port}") as g,
+    ):
+        g.wait_ready(10.0)
+        summary = fly_mission(g, mission(loiter_s=2.0), timeout_s=120.0, log=lines.append)
+    assert rule.dropped == ["MISSION_ITEM_REACHED 1", "SIM_TIME_S 2", "MISSION_ITEM_REACHED 3"]
+    assert summary.failure is None and summary.missing == [], (summary.failure, lines)
+    assert [r["seq"] for r in summary.reached] == [1, 2, 3], lines
+    assert sum("asked again" in line for line in lines) == 3, lines
+    for r in summary.reached:  # the vehicle's own record, on a link that lost nothing
+        truth = s.client.reached_again(r["seq"])
+        assert truth is not None
+        assert r["truth_time_s"] == truth.sim_s
+        assert r["flight_time_s"] == pytest.approx(truth.boot_s - summary.flight_epoch_s, abs=1e-9)
+
+
 def test_the_api_raises_vehicle_lost():
     from gcs_tools import Sitl
     from gcs_tools.client.gcs_client import VehicleLost

@@ -91,8 +91,6 @@ def test_a_flight_that_goes_on_has_no_failure_and_says_where_it_is(watch):
     [
         ([hb("RTL"), text("GCS link lost: RTL")], "left AUTO for RTL"),
         ([text("Disarmed"), hb("AUTO", armed=False)], "disarmed (last message: 'Disarmed')"),
-        ([current(3)], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
-        ([current(3, M.MISSION_STATE_COMPLETE)], "complete, but items [1, 2, 3] were not reached"),
         (
             [
                 current(1),
@@ -112,6 +110,41 @@ def test_the_flight_ends_with_the_reason(watch, events, reason):
     for msg in events:
         watch.feed(msg)
     assert reason in watch.failure()
+
+
+@pytest.mark.parametrize(
+    "events,doubted,reason",
+    [
+        ([current(3)], [1, 2], "began the mission at item 3, not item 1: items [1, 2] will not be flown"),
+        (
+            [current(3, M.MISSION_STATE_COMPLETE)],
+            [1, 2, 3],
+            "complete, but items [1, 2, 3] were not reached (it did not restart the mission)",
+        ),
+        ([current(1), current(3)], [1, 2], "went on to item 3 without reaching items [1, 2]"),
+    ],
+)
+def test_items_the_vehicle_is_past_are_a_question_and_its_no_ends_the_flight(watch, events, doubted, reason):
+    """Past an item not heard reached is a skip or a lost MISSION_ITEM_REACHED: the vehicle is asked."""
+    flying(watch)
+    for msg in events:
+        watch.feed(msg)
+    assert watch.failure() is None and watch.doubted() == doubted
+    watch.not_reached(doubted)
+    assert reason in watch.failure() and watch.doubted() == []
+
+
+def test_items_the_vehicle_says_it_reached_are_no_longer_in_doubt(watch):
+    flying(watch)
+    watch.feed(current(3, M.MISSION_STATE_COMPLETE))
+    watch.reached(1, 0.5)
+    watch.feed(M.MAVLink_mission_item_reached_message(2))
+    assert watch.doubted() == [3]
+    watch.reached(3, 9.0)
+    watch.not_reached([])
+    assert watch.doubted() == [] and watch.failure() is None
+    watch.unanswered([2], "no COMMAND_ACK")
+    assert "no MISSION_ITEM_REACHED was heard for items [2], and asking it" in watch.failure()
 
 
 def test_one_late_mission_current_of_another_size_is_not_a_replaced_mission(watch):
@@ -253,3 +286,37 @@ def test_a_mission_flies_twice_and_a_stopped_plant_ends_fly_at_once(vehicle, tmp
     err = capsys.readouterr().err
     assert code == 1 and "clock has stood still for 4 s" in err, err
     assert waited < 60, f"fly waited {waited:.0f} s"
+
+
+def test_only_the_messages_right_behind_an_announcement_are_its_clocks():
+    """MISSION_ITEM_REACHED, SIM_TIME_S, SYSTEM_TIME come back to back; a lossy or reordering link may drop
+    or move them, and then the item has no clock (``fly`` asks the vehicle) rather than a wrong one."""
+    from types import SimpleNamespace
+
+    from gcs_tools.client.gcs_client import GcsClient
+
+    g = SimpleNamespace(reached=[], sends_sim_time=False)
+
+    def hear(*msgs):
+        for m in msgs:
+            GcsClient._clock_reached(g, m, m.get_type())
+
+    def sim(boot_ms, t_s):
+        return M.MAVLink_named_value_float_message(boot_ms, b"SIM_TIME_S", t_s)
+
+    def st(boot_ms):
+        return M.MAVLink_system_time_message(0, boot_ms)
+
+    reached = M.MAVLink_mission_item_reached_message
+    hear(reached(1), sim(2000, 1.5), st(2000), att(2.1))  # whole
+    hear(reached(2), st(4000), att(4.1))  # its SIM_TIME_S lost
+    hear(sim(6000, 5.5), reached(3), att(6.1), st(6200))  # its SIM_TIME_S moved ahead of it
+    hear(reached(4))  # nothing yet behind it
+    clocks = [(r.seq, r.boot_s, r.sim_s, r.settled, r.next_boot_s) for r in g.reached]
+    assert clocks == [
+        (1, 2.0, 1.5, True, 2.0),
+        (2, 4.0, None, True, 4.0),
+        (3, None, None, True, 6.2),
+        (4, None, None, False, None),
+    ]
+    assert g.sends_sim_time

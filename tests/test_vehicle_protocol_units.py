@@ -385,6 +385,38 @@ def test_each_item_reached_carries_the_plants_time_and_the_vehicles(two_links):
     assert [m.value for m in sim] == pytest.approx(reached_at, abs=1e-4)  # float32 seconds
 
 
+def test_a_ground_station_that_lost_an_announcement_can_ask_for_it_again(two_links):
+    """REQUEST_MESSAGE for MISSION_ITEM_REACHED, param2 the item: the announcement once more, with the
+    vehicle's clock at the event; DENIED for an item this run of the mission has not reached."""
+    loop, a, b = two_links
+    v = loop.v
+    v.missions.replace(flown_mission())
+    v.mission_replaced()
+    reach = M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED
+    assert command(a, loop, M.MAV_CMD_REQUEST_MESSAGE, reach, 1) == M.MAV_RESULT_DENIED  # no run yet
+    assert v.set_mode(10).ok and v.arm().ok
+    t_us = fly_to_the_end(loop, 0)
+    announced = a.of("NAMED_VALUE_FLOAT")
+    for k in range(1, 30):  # time goes on: the answer carries the event's clock, not the clock now
+        step(loop, t_us + k * 10_000, RUN)
+    assert loop.telemetry.system_time().time_boot_ms > announced[-1].time_boot_ms + 200
+    for seq, first in ((1, announced[0]), (2, announced[1])):
+        a.sent.clear(), b.sent.clear()
+        assert command(a, loop, M.MAV_CMD_REQUEST_MESSAGE, reach, seq) == M.MAV_RESULT_ACCEPTED
+        kinds = [m.get_type() for m in a.sent]
+        assert kinds == ["COMMAND_ACK", "MISSION_ITEM_REACHED", "NAMED_VALUE_FLOAT"], kinds
+        assert a.sent[1].seq == seq and not b.sent  # on the asking link only
+        assert (a.sent[2].time_boot_ms, a.sent[2].value) == (first.time_boot_ms, first.value)
+    a.sent.clear()
+    for bad in (0, 3, 2.5, -1, math.nan, math.inf, 1e30):
+        assert command(a, loop, M.MAV_CMD_REQUEST_MESSAGE, reach, bad) == M.MAV_RESULT_DENIED, bad
+        assert not a.of("MISSION_ITEM_REACHED")
+    assert "item 3 has not been reached in this run of the mission" in a.texts()
+    v.missions.replace(flown_mission())  # a new mission: what the last run reached is no answer for it
+    v.mission_replaced()
+    assert command(a, loop, M.MAV_CMD_REQUEST_MESSAGE, reach, 1) == M.MAV_RESULT_DENIED
+
+
 def test_arming_in_lockstep_says_the_flight_runs_faster_than_real_time(two_links):
     from autopilot.gcs.commands import LOCKSTEP_NOTICE
 

@@ -5,7 +5,11 @@ frame), so every handler serves both. Unused command params may be NaN:
 handlers read only the params they need, and check those. SET_MODE is
 answered with a COMMAND_ACK too, for command 11 (its message id), as
 ArduPilot answers it. Requested messages and stream-rate changes belong to
-the link the request came on.
+the link the request came on. A request for MISSION_ITEM_REACHED names the
+item in param2 and is answered with that item's announcement once more
+(MISSION_ITEM_REACHED, then SIM_TIME_S with the vehicle's clock at the
+event), or DENIED if the mission's current run has not reached it: how a
+ground station on a lossy link learns what it did not hear.
 """
 
 from __future__ import annotations
@@ -91,8 +95,10 @@ class CommandArgs:
 
 
 class CommandService:
-    def __init__(self, vehicle, outbox, schedules, telemetry, system_id: int):
+    def __init__(self, vehicle, outbox, schedules, telemetry, system_id: int, reached_record=None):
         self.v = vehicle
+        # seq -> the messages that announced mission item seq reached (MissionService.reached_record)
+        self.reached_record = reached_record
         self.out = outbox
         self.schedules = schedules  # LinkSchedules: each link's stream rates
         self.telemetry = telemetry
@@ -299,10 +305,22 @@ class CommandService:
         self._after.append(out)
         return ACCEPTED
 
-    def _request_message(self, msg) -> int:
+    def _request_message(self, msg) -> int | Result:
         if not _finite(msg.param1):
             return DENIED
+        if msg.param1 == M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED and self.reached_record is not None:
+            return self._reached_again(msg.param2)
         return self._send_msg(int(msg.param1))
+
+    def _reached_again(self, seq: float) -> int | Result:
+        """MISSION_ITEM_REACHED of item ``seq`` (param2) once more, with its SIM_TIME_S of the event."""
+        if not (_finite(seq) and seq == int(seq) and 0 <= seq <= 0xFFFF):
+            return Result(False, "MISSION_ITEM_REACHED request: param2 must be a mission item's number")
+        record = self.reached_record(int(seq))
+        if record is None:
+            return Result(False, f"item {int(seq)} has not been reached in this run of the mission")
+        self._after.extend(record)
+        return ACCEPTED
 
     def _set_interval(self, msg) -> int:
         if not (_finite(msg.param1) and _finite(msg.param2)):

@@ -130,6 +130,8 @@ class MissionService:
         self.order = FrameOrder(clock)
         self.stale = 0  # stale mission frames dropped
         self._stale_said: set[str] = set()
+        self._run = None  # the mission run (MissionRunner) whose reached items _reached holds
+        self._reached: dict[int, list] = {}  # seq -> the messages that announced it
 
     def handle(self, link, msg) -> bool:
         kind = msg.get_type()
@@ -387,8 +389,23 @@ class MissionService:
     def reached(self, seq: int) -> None:
         # Right after it: the plant's simulated time (the truth log's clock) and SYSTEM_TIME, whose
         # time_boot_ms is the vehicle's clock at the event.
-        self.out.broadcast(M.MAVLink_mission_item_reached_message(seq))
+        reached = M.MAVLink_mission_item_reached_message(seq)
+        self.out.broadcast(reached)
         sim = self.out.telemetry.sim_time()
         if sim is not None:
             self.out.broadcast(sim)
         self.out.broadcast(self.out.telemetry.system_time())
+        runner = self.vehicle.runner
+        if runner is not self._run:  # a new run of the mission: what the last one reached is gone
+            self._run, self._reached = runner, {}
+        if sim is not None:
+            self._reached[seq] = [reached, sim]
+
+    def reached_record(self, seq: int) -> list | None:
+        """The messages that announced item ``seq`` reached in the mission's current run, to send again:
+        MISSION_ITEM_REACHED and SIM_TIME_S, whose ``time_boot_ms`` is the vehicle's clock at the event.
+        None if this run has not reached it (or no run is flown). What a ground station that lost the
+        announcement asks for (MAV_CMD_REQUEST_MESSAGE, param2 = seq)."""
+        if self._run is None or self.vehicle.runner is not self._run:
+            return None
+        return self._reached.get(seq)

@@ -210,6 +210,9 @@ class HostileGcs:
             f["param2"] = r.choice((math.nan, math.inf, -math.inf, -5.0, -1e38))
         elif c in (M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_NAV_LOITER_UNLIM):
             f["command"] = M.MAV_CMD_REQUEST_MESSAGE  # mode changes are legitimate: not ours to send here
+        elif c == M.MAV_CMD_REQUEST_MESSAGE and r.random() < 0.5:
+            f["param1"] = float(M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED)  # param2: the item, hostile here
+            f["param2"] = r.choice((math.nan, math.inf, -math.inf, -1.0, 0.5, 1e38, 65536.0, 2.0, 7.0))
         elif c == M.MAV_CMD_DO_SET_SERVO:
             self._fix_set_servo(f)
         elif c == M.MAV_CMD_DO_REPOSITION:

@@ -8,6 +8,11 @@ mission's start, reported it complete with items missing, refused a target,
 had its mission cleared or replaced by someone else, or spent too long on
 one item).
 
+A lost datagram is not an event: an item heard reached without its clocks,
+or one the vehicle is past without having been heard reached, is asked for
+(:meth:`GcsClient.reached_again`); only the vehicle's own "not reached" makes
+a skip or a miss.
+
 Clocks, each named where it is printed:
 
 - **flight time**: the vehicle's clock (``time_boot_ms``) since this flight
@@ -31,7 +36,7 @@ from morph_core.gcs_wire import MODE_NAMES, MODES
 from morph_core.mission_item import RELATIVE_ALT_FRAMES, MissionItem
 from morph_core.wire_units import mm_to_m
 
-from .gcs_client import GcsClient, GcsError, GcsFailed, command_name
+from .gcs_client import GcsClient, GcsError, GcsFailed, GcsRefused, Reached, command_name
 
 NAV_ITEMS = {M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_DO_CHANGE_SPEED}
 ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED
@@ -126,8 +131,9 @@ class MissionWatch:
         self.alt_m: float | None = None
         self.last_text = ""
         self.done: set[int] = set()  # reached, with the vehicle time it happened
-        self.announced: set[int] = set()  # MISSION_ITEM_REACHED seen (its time may still be on the way)
-        self._current_since_start = False
+        self.announced: set[int] = set()  # MISSION_ITEM_REACHED seen (its clocks may still be on the way)
+        self._first_current: int | None = None  # the first MISSION_CURRENT's item since the start
+        self._complete_at_first = False  # ... said the mission was complete
         self.item_since_s: float | None = None  # vehicle time the current item began
         self._wrong_count = 0  # MISSION_CURRENTs in a row with another mission's size
         self._failure: str | None = None
@@ -187,17 +193,48 @@ class MissionWatch:
             )
         if not self.started or self._failure is not None:
             return
-        first, self._current_since_start = not self._current_since_start, True
-        unseen = [s for s in self.expected if s not in self.announced]
-        skipped = [s for s in self.expected if s < msg.seq]
-        if self.state == M.MISSION_STATE_COMPLETE and unseen:
-            self._failure = f"the vehicle reports the mission complete, but items {unseen} were not reached" + (
-                " (it did not restart the mission)" if first else ""
+        if self._first_current is None:
+            self._first_current = msg.seq
+            self._complete_at_first = self.state == M.MISSION_STATE_COMPLETE
+
+    def doubted(self) -> list[int]:
+        """Items the vehicle is past (its MISSION_CURRENT is beyond them or says the mission is complete,
+        or a later item was heard reached) that were not heard reached: a skip, or a MISSION_ITEM_REACHED
+        the link lost. Only the vehicle can tell which (:meth:`GcsClient.reached_again`); then
+        :meth:`reached` or :meth:`not_reached`."""
+        if self._failure is not None:
+            return []
+        heard = self.done | self.announced
+        flying = self._first_current is not None and self.current is not None  # since the start
+        complete = flying and self.state == M.MISSION_STATE_COMPLETE
+        past = max(heard, default=0)
+        if flying and self.current is not None:
+            past = max(past, self.current)
+        return [s for s in self.expected if s not in heard and (complete or s < past)]
+
+    def not_reached(self, seqs: list[int]) -> None:
+        """The vehicle says its mission's current run has not reached ``seqs``, which it is past."""
+        if self._failure is not None or not seqs:
+            return
+        if self.state == M.MISSION_STATE_COMPLETE:
+            self._failure = f"the vehicle reports the mission complete, but items {seqs} were not reached" + (
+                " (it did not restart the mission)" if self._complete_at_first else ""
             )
-        elif first and skipped and all(s in unseen for s in skipped):
+        elif self._first_current is not None and seqs[0] == self.expected[0] and seqs[-1] < self._first_current:
             self._failure = (
-                f"the vehicle began the mission at item {msg.seq}, not item {self.expected[0]}: "
-                f"items {skipped} will not be flown"
+                f"the vehicle began the mission at item {self._first_current}, not item {self.expected[0]}: "
+                f"items {seqs} will not be flown"
+            )
+        else:
+            self._failure = f"the vehicle went on to item {self.current} without reaching items {seqs}"
+
+    def unanswered(self, seqs: list[int], why: str) -> None:
+        """The vehicle is past ``seqs``, their MISSION_ITEM_REACHED were not heard, and asking failed."""
+        if self._failure is None and seqs:
+            where = "the mission complete" if self.state == M.MISSION_STATE_COMPLETE else f"at item {self.current}"
+            self._failure = (
+                f"the vehicle is {where}, but no MISSION_ITEM_REACHED was heard for items {seqs}, and asking "
+                f"it whether it reached them failed: {why}"
             )
 
     def reached(self, seq: int, vehicle_s: float | None) -> None:
@@ -365,6 +402,47 @@ def _wait(
     deadline = wall0 + timeout_s
     next_progress = wall0 + progress_s
     cursor, texts = 0, len(g.statustexts)
+    asked: set[int] = set()  # items the vehicle was asked about (once each)
+
+    def record(r: Reached, clock: str = "") -> None:
+        t = None if r.boot_s is None else r.boot_s - epoch
+        watch.reached(r.seq, t)
+        name = command_name(next((it.command for it in items if it.seq == r.seq), -1))
+        summary.reached.append({"seq": r.seq, "command": name, "flight_time_s": t, "truth_time_s": r.sim_s})
+        when = f"at flight time {t:.1f} s" if t is not None else "at a flight time not heard"
+        truth = f", truth time {r.sim_s:.1f} s" if r.sim_s is not None else ""
+        log(f"reached item {r.seq} ({name}) {when}{truth}{clock}")
+
+    def ask(seqs: list[int]) -> bool:
+        """Ask the vehicle about items heard without clocks, or past and not heard at all; True if any
+        turned out reached. Refusals and failures end the flight through the watch."""
+        denied, found = [], False
+        for seq in sorted(set(seqs)):
+            if seq in watch.done or seq in asked:
+                continue
+            asked.add(seq)
+            try:
+                again = g.reached_again(seq)
+            except GcsRefused as exc:  # a vehicle that cannot be asked
+                heard = next((r for r in g.reached if r.seq == seq), None)
+                if heard is None:
+                    watch.unanswered([seq], str(exc))
+                    continue
+                heard.boot_s = heard.boot_s if heard.boot_s is not None else heard.next_boot_s
+                record(heard, " (its clock: the vehicle's next SYSTEM_TIME)")
+                found = True
+                continue
+            except GcsFailed as exc:
+                watch.unanswered([seq], str(exc))
+                continue
+            if again is None:
+                denied.append(seq)
+            else:
+                record(again, " (asked again: the announcement was lost on the link)")
+                found = True
+        watch.not_reached(sorted(denied))
+        return found
+
     while watch.missing():
         now = time.monotonic()
         if now >= deadline:
@@ -383,18 +461,21 @@ def _wait(
         while texts < len(g.statustexts):  # whole texts: a long one comes in 50-byte chunks
             watch.said(g.statustexts[texts])
             texts += 1
-        while cursor < len(g.reached) and g.reached[cursor].boot_s is not None:
+        watch.announced.update(r.seq for r in g.reached[cursor:])  # some come while the client waits on another
+        if ask(watch.doubted()):  # first: items before one just heard are reported before it
+            next_progress = time.monotonic() + progress_s
+        unclocked: list[int] = []
+        while cursor < len(g.reached) and g.reached[cursor].settled:
             r = g.reached[cursor]
             cursor += 1
             if r.seq in watch.done or r.seq not in watch.expected:
                 continue
-            assert r.boot_s is not None  # the loop's condition
-            t = r.boot_s - epoch
-            watch.reached(r.seq, t)
-            name = command_name(next((it.command for it in items if it.seq == r.seq), -1))
-            summary.reached.append({"seq": r.seq, "command": name, "flight_time_s": t, "truth_time_s": r.sim_s})
-            truth = f", truth time {r.sim_s:.1f} s" if r.sim_s is not None else ""
-            log(f"reached item {r.seq} ({name}) at flight time {t:.1f} s{truth}")
+            if r.boot_s is None or (r.sim_s is None and g.sends_sim_time):
+                unclocked.append(r.seq)  # heard, but the clocks behind it were lost: ask for them
+                continue
+            record(r)
+            next_progress = time.monotonic() + progress_s
+        if ask(unclocked):
             next_progress = time.monotonic() + progress_s
         why = watch.failure() if watch.missing() else None
         if why:

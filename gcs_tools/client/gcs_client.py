@@ -122,13 +122,18 @@ def open_connection(url: str):
 
 @dataclass
 class Reached:
-    """A MISSION_ITEM_REACHED and the clocks of the messages that follow it: the vehicle's boot clock
-    (``boot_s``, from SYSTEM_TIME) and the plant's simulated time (``sim_s``, the truth log's clock,
-    from the NAMED_VALUE_FLOAT ``SIM_TIME_S``); None until they arrive (or from a vehicle without it)."""
+    """A MISSION_ITEM_REACHED and the clocks of the messages sent right behind it: the vehicle's boot
+    clock at the event (``boot_s``, from the NAMED_VALUE_FLOAT ``SIM_TIME_S``'s time_boot_ms or the
+    SYSTEM_TIME) and the plant's simulated time (``sim_s``, the truth log's clock, SIM_TIME_S's value).
+
+    ``settled`` once another message came after them: a clock still None then was lost (or the vehicle
+    sends none); ``next_boot_s`` is the first SYSTEM_TIME after the event, however late."""
 
     seq: int
     boot_s: float | None = None
     sim_s: float | None = None
+    settled: bool = False
+    next_boot_s: float | None = None
 
 
 class ClockedSigning(mavlink.MAVLinkSigning):
@@ -187,6 +192,7 @@ class GcsClient:
         self._chunks = StatustextAssembler()
         self._text_cursor = 0
         self.reached: list[Reached] = []  # every MISSION_ITEM_REACHED seen, with its clocks
+        self.sends_sim_time = False  # a SIM_TIME_S was heard: its MISSION_ITEM_REACHEDs come with one
         # the vehicle's time_boot_ms (s) when this client last armed it (see arm); None: not armed by us
         self.armed_boot_s: float | None = None
         self.last: dict[str, mavlink.MAVLink_message] = {}  # the newest of each type
@@ -274,16 +280,31 @@ class GcsClient:
             text = self._chunks.add(msg)
             if text is not None:
                 self.statustexts.append(text)
-        elif kind == "MISSION_ITEM_REACHED":
+        self._clock_reached(msg, kind)
+
+    def _clock_reached(self, msg, kind: str) -> None:
+        """The vehicle sends MISSION_ITEM_REACHED, SIM_TIME_S and SYSTEM_TIME back to back: only the
+        messages right behind a MISSION_ITEM_REACHED are its clocks (a lossy link may drop them)."""
+        last = self.reached[-1] if self.reached else None
+        if kind == "NAMED_VALUE_FLOAT" and msg.name == SIM_TIME_NAME:
+            self.sends_sim_time = True
+        if kind == "SYSTEM_TIME":
+            for r in reversed(self.reached):
+                if r.next_boot_s is not None:
+                    break
+                r.next_boot_s = msg.time_boot_ms / 1000.0
+        if last is not None and not last.settled:
+            if kind == "NAMED_VALUE_FLOAT" and msg.name == SIM_TIME_NAME and math.isfinite(msg.value):
+                last.sim_s, last.boot_s = float(msg.value), msg.time_boot_ms / 1000.0
+                return
+            if kind == "SYSTEM_TIME":
+                if last.boot_s is None:
+                    last.boot_s = msg.time_boot_ms / 1000.0
+                last.settled = True
+                return
+            last.settled = True
+        if kind == "MISSION_ITEM_REACHED":
             self.reached.append(Reached(msg.seq))
-        elif kind == "NAMED_VALUE_FLOAT" and msg.name == SIM_TIME_NAME and math.isfinite(msg.value):
-            for r in self.reached:
-                if r.sim_s is None:
-                    r.sim_s = float(msg.value)
-        elif kind == "SYSTEM_TIME":
-            for r in self.reached:
-                if r.boot_s is None:
-                    r.boot_s = msg.time_boot_ms / 1000.0
 
     def check_alive(self) -> None:
         """Raise :class:`VehicleLost` if the vehicle, once heard, has gone silent (with ``lost_after_s``)."""
@@ -429,6 +450,34 @@ class GcsClient:
             st = self.recv("SYSTEM_TIME", 1.0)
         self.armed_boot_s = st.time_boot_ms / 1000.0 if st is not None else self.boot_time_s()
         return True
+
+    def reached_again(self, seq: int, timeout_s: float = 1.5, attempts: int = 3) -> Reached | None:
+        """Ask the vehicle whether it reached mission item ``seq`` in the mission's current run, and when
+        (MAV_CMD_REQUEST_MESSAGE for MISSION_ITEM_REACHED, param2 = seq): the :class:`Reached` it sends
+        again, with the clocks of the event, or None if it says the run has not reached the item.
+
+        Raises :class:`GcsRefused` if the vehicle cannot be asked (it answers UNSUPPORTED), and
+        :class:`GcsFailed` if its answer does not arrive in ``attempts`` tries."""
+        for _ in range(attempts):
+            n = len(self.reached)
+            result = self.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED, seq)
+            if result == M.MAV_RESULT_DENIED:
+                return None
+            self._require(result, f"MISSION_ITEM_REACHED request for item {seq}", len(self.statustexts))
+            deadline = time.monotonic() + timeout_s
+            while (answer := self._answer(seq, n)) is None and time.monotonic() < deadline:
+                self.recv(None, min(0.2, max(deadline - time.monotonic(), 0.0)))
+            if answer is not None:
+                return answer
+        raise GcsFailed(
+            f"the vehicle accepted {attempts} requests for item {seq}'s MISSION_ITEM_REACHED, "
+            "but none of its answers arrived whole"
+        )
+
+    def _answer(self, seq: int, since: int) -> Reached | None:
+        """Item ``seq``'s announcement sent again, among those heard since ``self.reached[since]``: whole
+        (MISSION_ITEM_REACHED and SIM_TIME_S; without the second it has no clock), or None."""
+        return next((r for r in self.reached[since:] if r.seq == seq and r.settled and r.sim_s is not None), None)
 
     def boot_time_s(self) -> float:
         """The vehicle's clock now (time_boot_ms of a SYSTEM_TIME it sends on request), in s."""
