@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -237,6 +239,26 @@ class Bus:
 wait_for = eventually
 
 
+@contextmanager
+def reading(client):
+    """``client`` goes on reading its socket while the block waits on something else (a process that a
+    loaded machine starts slowly): unread, the socket's buffer fills with telemetry and the kernel drops
+    what the vehicle sends next, a one-off STATUSTEXT like "learner connected" with it."""
+    stop = threading.Event()
+
+    def pump() -> None:
+        while not stop.is_set():
+            client.recv(None, 0.2)
+
+    thread = threading.Thread(target=pump, name="read-while-waiting", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
 @pytest.fixture
 def loop(tmp_path):
     from gcs_tools import Sitl
@@ -248,7 +270,8 @@ def loop(tmp_path):
     started = []
 
     def learner(*args):
-        p = LearnerProcess(sitl.autopilot.zenoh_locators, "--adapt-every", "3", "--retrain-every", "0", *args)
+        with reading(sitl.client):
+            p = LearnerProcess(sitl.autopilot.zenoh_locators, "--adapt-every", "3", "--retrain-every", "0", *args)
         started.append(p)
         return p
 
