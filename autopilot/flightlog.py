@@ -56,14 +56,20 @@ def flight_row(step, cmd) -> tuple[float, ...]:
 
 
 class FlightLog:
-    """``--flight-log``: a CSV is written 100 rows at a time (a crash, even ``kill -9``, leaves every row up
-    to the last multiple of 100: :mod:`morph_core.columnlog`), so a control step only appends its row."""
+    """``--flight-log``: a CSV is written 100 rows at a time, and by :meth:`flush` whatever is held (the
+    loop's housekeeping calls it every :data:`autopilot.loop.FLIGHT_LOG_WRITE_S` of wall time). A crash,
+    even ``kill -9``, leaves whole rows (:mod:`morph_core.columnlog`) and loses at most the last 99 and
+    that much time of them; a control step only appends its row."""
 
     def __init__(self, path):
         self._log = ColumnLog(path, COLUMNS)
 
     def record(self, step, cmd) -> None:
         self._log.record(flight_row(step, cmd))
+
+    def flush(self) -> None:
+        """The rows held to the file now (nothing held: nothing written)."""
+        self._log.flush()
 
     def close(self) -> None:
         self._log.close()
