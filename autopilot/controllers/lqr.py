@@ -152,6 +152,7 @@ class LqrSpanInput(ControllerBase):
         self.reduced_steps = {"elevator": 0, "throttle": 0}
         self._compiled = AffineLaw.wanted()
         self._law: AffineLaw | None = None
+        self._u0_terms = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # (u_e, 0) and K's span column, set by set_target
 
     def _linearization(self, target: FlightTarget):
         """The target's linearization (a learned source without a trim there: the airframe file's, counted)."""
@@ -182,6 +183,9 @@ class LqrSpanInput(ControllerBase):
                 for i in (0, 1)
             }
         self._law = AffineLaw(self.x_e, self._u0(), self.K[:, :5]) if self._compiled else None
+        if self.pinned is None:  # _u0's numbers as floats: the compiled step writes them without numpy calls
+            k = self.K[:, 5]
+            self._u0_terms = (float(self.u_e[0]), float(self.u_e[1]), 0.0), (float(k[0]), float(k[1]), float(k[2]))
         self.retrims += 1
         return lin.trim
 
@@ -200,7 +204,12 @@ class LqrSpanInput(ControllerBase):
                 e, t = self.u_e - self.K @ (np.asarray(x, dtype=float) - self.x_e)
             return actuator_command(float(e), float(t), self.pinned)
         if self._law is not None:
-            self._law._cb[6:9] = self._u0()  # the span state moved: the law's constant part with it
+            # the span state moved: the law's constant part with it (_u0, the same operations on floats)
+            (a0, a1, a2), (k0, k1, k2) = self._u0_terms
+            assert self.trim is not None  # set_target runs before the first command
+            d = self.span.position - self.trim.xi
+            cb = self._law._cb
+            cb[6], cb[7], cb[8] = a0 - k0 * d, a1 - k1 * d, a2 - k2 * d
             e, t, v = self._law(x)
         else:
             e, t, v = self._u0() - self.K[:, :5] @ (np.asarray(x, dtype=float) - self.x_e)
