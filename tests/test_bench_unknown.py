@@ -111,8 +111,24 @@ def test_the_floor_goal_takes_the_worst_row_of_every_learned_variant():
     assert g["met"] and g["worst_ratio"] == {"a": 1.9, "b": 1.3}
     variants[1]["model"]["held_out_nrmse"]["per_row"]["q"]["ratio"] = 2.01
     assert not unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]["met"]
+    variants[1]["model"]["held_out_nrmse"]["per_row"]["q"]["ratio"] = None  # a zero floor: no error is within 2x
+    g = unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]
+    assert not g["met"] and g["worst_ratio"] == {"a": 1.9, "b": None}
+    json.dumps(g, allow_nan=False)  # strict JSON: no Infinity
     del variants[1]["model"]  # a variant without the floor cannot meet it
     assert not unknown.goals(variants, unknown._summary(variants, ("csdre_manifold",)))["held_out_within_floor"]["met"]
+
+
+def test_a_zero_floor_has_no_ratio_and_an_exact_model_over_it_is_one():
+    from autopilot.learning.evaluate import per_row_against_floor
+
+    def span(model, floor):
+        return {"nrmse": [model, 0.0, 0.0, 0.0, 0.0], "floor": {"nrmse": [floor, 0.0, 0.0, 0.0, 0.0]}}
+
+    rows = per_row_against_floor({0.2: span(0.02, 0.01), 0.8: span(0.03, 0.01)}, [0])
+    assert rows["V"] == {"adapted_max": 0.03, "floor_max": 0.01, "ratio": pytest.approx(3.0)}
+    assert per_row_against_floor({0.2: span(0.02, 0.0)}, [0])["V"]["ratio"] is None
+    assert per_row_against_floor({0.2: span(0.0, 0.0)}, [0])["V"]["ratio"] == 1.0
 
 
 @pytest.mark.parametrize("spec", ["nope", "seed:x", "seed:", ""])

@@ -381,16 +381,14 @@ def summarize(spans: dict, rows) -> dict:
 def per_row_against_floor(spans: dict, rows, names=("V", "alpha", "theta", "q", "h")) -> dict:
     """Per learned row: the adapted nRMSE's and the floor's max over spans, and their ratio (the model's
     error in units of what the measurement alone leaves: 1 is as good as the truth model scored on the
-    same samples)."""
+    same samples). A floor of zero (noise-free samples) has no ratio: None, unless the model is exact too
+    (1); JSON has no infinity to write."""
     out = {}
     for i in rows:
         adapted = max(s["nrmse"][i] for s in spans.values())
         floor = max(s["floor"]["nrmse"][i] for s in spans.values())
-        out[names[i]] = {
-            "adapted_max": float(adapted),
-            "floor_max": float(floor),
-            "ratio": float(adapted / floor) if floor > 0 else float("inf"),
-        }
+        ratio = float(adapted / floor) if floor > 0 else (1.0 if adapted == 0 else None)
+        out[names[i]] = {"adapted_max": float(adapted), "floor_max": float(floor), "ratio": ratio}
     return out
 
 

@@ -207,6 +207,12 @@ def _summary(variants: list[dict], rows) -> dict:
     return out
 
 
+def _worst_ratio(rows) -> float | None:
+    """The largest ratio to the floor over the rows; None if a row has none (its floor is zero)."""
+    ratios = [r["ratio"] for r in rows]
+    return None if any(r is None for r in ratios) else max(ratios)
+
+
 def goals(variants: list[dict], summary: dict) -> dict:
     learned = [v for v in variants if "controllers" in v]
     game = [v["controllers"].get(COORDINATED, {}) for v in learned]
@@ -219,14 +225,18 @@ def goals(variants: list[dict], summary: dict) -> dict:
     )
     s_game, s_lqrs = summary.get(COORDINATED, {}), summary.get("lqr_span_input", {})
     beats = "cost" in s_game and "cost" in s_lqrs and s_game["cost"]["median"] < s_lqrs["cost"]["median"]
-    ratios = {
-        v["variant"]: max(r["ratio"] for r in v["model"]["held_out_nrmse"]["per_row"].values())
+    ratios = {  # None: a row over a zero floor, which no error is within a multiple of
+        v["variant"]: _worst_ratio(v["model"]["held_out_nrmse"]["per_row"].values())
         for v in learned
         if (v.get("model") or {}).get("held_out_nrmse", {}).get("per_row")
     }
+    known = [r for r in ratios.values() if r is not None]
     return {
         "held_out_within_floor": {
-            "met": bool(ratios) and len(ratios) == len(learned) and max(ratios.values()) <= GOAL_FLOOR_RATIO,
+            "met": bool(ratios)
+            and len(ratios) == len(learned)
+            and len(known) == len(ratios)
+            and max(known) <= GOAL_FLOOR_RATIO,
             "goal": f"adapted held-out nRMSE <= {GOAL_FLOOR_RATIO:g} x the true-g floor on "
             "every learned row (max over spans)",
             "worst_ratio": ratios,
@@ -379,7 +389,8 @@ def markdown(r: dict) -> str:
     for v in r["variants"]:
         for row, e in ((v.get("model") or {}).get("held_out_nrmse", {}).get("per_row") or {}).items():
             lines.append(
-                f"| {v['variant']} | {row}' | {e['adapted_max']:.4f} | {e['floor_max']:.4f} | {e['ratio']:.2f} |"
+                f"| {v['variant']} | {row}' | {e['adapted_max']:.4f} | {e['floor_max']:.4f} | "
+                + (f"{e['ratio']:.2f} |" if e["ratio"] is not None else "none (zero floor) |")
             )
     g = r["goals"]
     if "held_out_within_floor" in g:
