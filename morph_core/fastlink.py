@@ -27,8 +27,8 @@ calls ``mav.send``, which is what advances pymavlink's counter).
 
 from __future__ import annotations
 
+import collections
 import struct
-from collections import namedtuple
 from collections.abc import Callable
 from operator import itemgetter
 
@@ -128,7 +128,9 @@ class _Spec:
         for name, n in zip(ordered, lengths):
             self.pack_order.append((self.fieldnames.index(name), n))
         self.flatten = _flattener(self.pack_order)
-        base = namedtuple(f"Fast_{self.name}", ["src_system", "src_component", *self.fieldnames])
+        # a type named at run time, one per message: mypy types namedtuple() only with a literal name
+        make: Callable[..., type] = collections.namedtuple
+        base = make(f"Fast_{self.name}", ["src_system", "src_component", *self.fieldnames])
         self.tuple = type(
             f"Fast{self.name.title().replace('_', '')}", (_FastBase, base), {"__slots__": (), "msgname": self.name}
         )

@@ -78,7 +78,7 @@ class CompiledStep:
         if self.wind is not None:
             wc, ws, gusts = self.wind.compiled
             calls.append((kw.plant_step, (self.buf, 0, wc, ws, gusts, self.wind.noise, 0, V, h)))
-        self._loading = Preload(*calls)
+        self._loading: Preload | None = Preload(*calls)
 
     def loaded(self) -> None:
         """Wait until the kernel is loaded (the first step does; a real-time clock should start after)."""

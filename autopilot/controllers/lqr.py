@@ -51,7 +51,8 @@ class AffineLaw:
         from morph_core.kernels.command import affine, affine_buffer
 
         self._fn, self._cb = affine, affine_buffer(x_e, u_0, K)
-        self._loading = kernels.Preload((affine, (self._cb, np.asarray(x_e, dtype=float))))  # not in a flight step
+        preload = (affine, (self._cb, np.asarray(x_e, dtype=float)))
+        self._loading: kernels.Preload | None = kernels.Preload(preload)  # not in a flight step
 
     @staticmethod
     def wanted() -> bool:

@@ -69,7 +69,7 @@ class LearnedDynamics:
         self._layers = model.phi_layers
         self._rows = np.array(model.learned_rows)
         self._kinematic = tuple(model.kinematic_rows)
-        self._kernel = None
+        self._kernel: tuple | None = None  # the compiled kernel's constant arguments (None: the numpy path)
         if kernels.enabled():
             self._kernel = self._kernel_args()
             from .mpc_kernel import horizon
@@ -110,6 +110,7 @@ class LearnedDynamics:
         )
 
     def _kernel_call(self, X, U, x_e, u_e, dt_s):
+        assert self._kernel is not None  # only the compiled path calls the kernel
         M = len(X)
         Phi, GB, d = np.empty((M, N_STATE, N_STATE)), np.empty((M, N_STATE, N_U)), np.empty((M, N_STATE))
         args = (

@@ -465,7 +465,8 @@ def _polish(phi: nn.Module, X, Y, xi, config: DaimlConfig, rng, Z=None) -> float
                 adapt(f, y, config.ridge, None, None if Zs is None else Zs[k])
                 for k, (f, y) in enumerate(zip(feats, Ys))
             ]
-        preds = [f @ W if c is None else f @ W + Zs[k] @ c for k, (f, (W, c)) in enumerate(zip(feats, fits))]
+        zs = Zs or []  # a residual c comes only with Z
+        preds = [f @ W if c is None else f @ W + zs[k] @ c for k, (f, (W, c)) in enumerate(zip(feats, fits))]
         return sum(((pr - y) ** 2).mean() for pr, y in zip(preds, Ys)) / len(Xs)
 
     def closure():

@@ -295,7 +295,8 @@ class LearnedModel:
 
     @staticmethod
     def _layers(arrays, prefix):
-        layers, i = [], 0
+        layers: list = []
+        i = 0
         while f"{prefix}.{i}.weight" in arrays:
             w, b = arrays[f"{prefix}.{i}.weight"], arrays.get(f"{prefix}.{i}.bias")
             if (

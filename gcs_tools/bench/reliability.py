@@ -579,6 +579,7 @@ def until_line(proc: subprocess.Popen, needle: str, timeout_s: float = 60.0) -> 
     found = threading.Event()
 
     def read():
+        assert proc.stdout is not None  # started with stdout=PIPE
         for line in proc.stdout:
             if needle in line:
                 found.set()

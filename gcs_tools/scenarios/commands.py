@@ -13,7 +13,7 @@ from morph_core.cliargs import check_output_files, non_negative_int
 def _scenarios(args):
     from .suites import load_scenario, load_suite, shipped_suites
 
-    out = []
+    out: list = []
     for item in args.what:
         if item in shipped_suites() or Path(item).is_dir():
             out.extend(load_suite(item))

@@ -83,7 +83,7 @@ class Preload:
         import numpy as np
 
         self._calls = [(k, tuple(a.copy() if isinstance(a, np.ndarray) else a for a in args)) for k, args in calls]
-        self._thread = threading.Thread(target=self._run, name="kernel-load", daemon=True)
+        self._thread: threading.Thread | None = threading.Thread(target=self._run, name="kernel-load", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
