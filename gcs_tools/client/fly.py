@@ -403,6 +403,7 @@ def _wait(
     next_progress = wall0 + progress_s
     cursor, texts = 0, len(g.statustexts)
     asked: set[int] = set()  # items the vehicle was asked about (once each)
+    held: dict[int, Reached] = {}  # items heard reached, not yet reported (an earlier one's clocks on the way)
 
     def record(r: Reached, clock: str = "") -> None:
         t = None if r.boot_s is None else r.boot_s - epoch
@@ -413,18 +414,28 @@ def _wait(
         truth = f", truth time {r.sim_s:.1f} s" if r.sim_s is not None else ""
         log(f"reached item {r.seq} ({name}) {when}{truth}{clock}")
 
-    def ask(seqs: list[int]) -> bool:
-        """Ask the vehicle about items heard without clocks, or past and not heard at all; True if any
-        turned out reached. Refusals and failures end the flight through the watch."""
+    def clocked(r: Reached) -> bool:
+        return r.boot_s is not None and (r.sim_s is not None or not g.sends_sim_time)
+
+    def report(todo: dict[int, Reached | None]) -> bool:
+        """Report the items of ``todo`` in their order: one heard with its clocks at once; one heard without
+        them (None: not heard at all, but the vehicle is past it) after asking the vehicle. True if any was
+        reached. Refusals and failures end the flight through the watch."""
         denied, found = [], False
-        for seq in sorted(set(seqs)):
-            if seq in watch.done or seq in asked:
+        for seq in sorted(todo):
+            heard = todo[seq]
+            if seq in watch.done:
+                continue
+            if heard is not None and clocked(heard):
+                record(heard)
+                found = True
+                continue
+            if seq in asked:
                 continue
             asked.add(seq)
             try:
                 again = g.reached_again(seq)
             except GcsRefused as exc:  # a vehicle that cannot be asked
-                heard = next((r for r in g.reached if r.seq == seq), None)
                 if heard is None:
                     watch.unanswered([seq], str(exc))
                     continue
@@ -440,7 +451,7 @@ def _wait(
             else:
                 record(again, " (asked again: the announcement was lost on the link)")
                 found = True
-        watch.not_reached(sorted(denied))
+        watch.not_reached(denied)
         return found
 
     while watch.missing():
@@ -462,20 +473,19 @@ def _wait(
             watch.said(g.statustexts[texts])
             texts += 1
         watch.announced.update(r.seq for r in g.reached[cursor:])  # some come while the client waits on another
-        if ask(watch.doubted()):  # first: items before one just heard are reported before it
-            next_progress = time.monotonic() + progress_s
-        unclocked: list[int] = []
         while cursor < len(g.reached) and g.reached[cursor].settled:
             r = g.reached[cursor]
             cursor += 1
-            if r.seq in watch.done or r.seq not in watch.expected:
+            if r.seq not in watch.expected or r.seq in watch.done:
                 continue
-            if r.boot_s is None or (r.sim_s is None and g.sends_sim_time):
-                unclocked.append(r.seq)  # heard, but the clocks behind it were lost: ask for them
-                continue
-            record(r)
-            next_progress = time.monotonic() + progress_s
-        if ask(unclocked):
+            before = held.get(r.seq)
+            if before is None or (clocked(r) and not clocked(before)):  # a copy with its clocks wins
+                held[r.seq] = r
+        # in item order, up to the first item whose clocks are still on the way: every item heard, and every
+        # item the vehicle is past without having been heard (a skip, or an announcement lost)
+        on_the_way = min((r.seq for r in g.reached[cursor:]), default=math.inf)
+        todo = {s: held.pop(s, None) for s in sorted({*held, *watch.doubted()}) if s < on_the_way}
+        if todo and report(todo):
             next_progress = time.monotonic() + progress_s
         why = watch.failure() if watch.missing() else None
         if why:
