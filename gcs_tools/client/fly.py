@@ -237,6 +237,10 @@ class MissionWatch:
                 f"it whether it reached them failed: {why}"
             )
 
+    def announced_meanwhile(self, seqs) -> None:
+        """MISSION_ITEM_REACHEDs the client took in while it waited on something else (feed saw none of them)."""
+        self.announced.update(seqs)
+
     def reached(self, seq: int, vehicle_s: float | None) -> None:
         self.done.add(seq)
         self.announced.add(seq)
@@ -405,8 +409,9 @@ def _wait(
     asked: set[int] = set()  # items the vehicle was asked about (once each)
     held: dict[int, Reached] = {}  # items heard reached, not yet reported (an earlier one's clocks on the way)
 
-    def record(r: Reached, clock: str = "") -> None:
-        t = None if r.boot_s is None else r.boot_s - epoch
+    def record(r: Reached, clock: str = "", boot_s: float | None = None) -> None:
+        boot_s = r.boot_s if boot_s is None else boot_s
+        t = None if boot_s is None else boot_s - epoch
         watch.reached(r.seq, t)
         name = command_name(next((it.command for it in items if it.seq == r.seq), -1))
         summary.reached.append({"seq": r.seq, "command": name, "flight_time_s": t, "truth_time_s": r.sim_s})
@@ -439,8 +444,8 @@ def _wait(
                 if heard is None:
                     watch.unanswered([seq], str(exc))
                     continue
-                heard.boot_s = heard.boot_s if heard.boot_s is not None else heard.next_boot_s
-                record(heard, " (its clock: the vehicle's next SYSTEM_TIME)")
+                boot_s = heard.boot_s if heard.boot_s is not None else heard.next_boot_s
+                record(heard, " (its clock: the vehicle's next SYSTEM_TIME)", boot_s)
                 found = True
                 continue
             except GcsFailed as exc:
@@ -472,7 +477,7 @@ def _wait(
         while texts < len(g.statustexts):  # whole texts: a long one comes in 50-byte chunks
             watch.said(g.statustexts[texts])
             texts += 1
-        watch.announced.update(r.seq for r in g.reached[cursor:])  # some come while the client waits on another
+        watch.announced_meanwhile(r.seq for r in g.reached[cursor:])
         while cursor < len(g.reached) and g.reached[cursor].settled:
             r = g.reached[cursor]
             cursor += 1
