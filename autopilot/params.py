@@ -309,8 +309,8 @@ SPECS = (
         30.0,
         "m/s",
         "reference shaper's stall protection: below max(AIRSPEED_MIN, airspeed demand - this) with the throttle "
-        "beyond the demands' energy budget, the altitude error below the demand yields to the airspeed, wholly at "
-        "this much lower; 0: off",
+        "beyond the demands' energy budget, or this much lower whatever the throttle, the altitude error below the "
+        "demand yields to the airspeed and the throttle opens towards THR_MAX, wholly at this much lower; 0: off",
     ),
     ParamSpec(
         "ERR_MAX_ALT",

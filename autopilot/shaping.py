@@ -28,11 +28,14 @@ clip. Here the target is reached through a **moving reference** the controller f
 - **stall protection** (TECS's underspeed: the airspeed wins over the height): a law holding its altitude in a
   lasting downdraft pitches up and trades its airspeed down to the stall (severe turbulence: 14 m/s of sink for
   seconds, the throttle already at 100 %). With the airspeed (low-passed over STALL_FILTER_S, so a passing
-  horizontal gust does not count) below V_p = max(AIRSPEED_MIN, V_r - TECS_UNDERSPD) while the throttle demand
-  is beyond the demands' energy budget (trim + (1 - TECS_THR_MARGIN) of the headroom: no energy left to add;
-  held until the airspeed is back above V_p), a factor p rises linearly to 1 at V_p - TECS_UNDERSPD, and the
-  controller sees (1 - p) of an altitude error below the demand (one above it unchanged): at p = 1 it is asked
-  for no height at all, only for the airspeed, and the height integrator holds. TECS_UNDERSPD = 0 turns it off.
+  horizontal gust does not count) below V_p = max(AIRSPEED_MIN, V_r - TECS_UNDERSPD), a factor p rises linearly
+  to 1 at V_p - TECS_UNDERSPD. The protection engages while the throttle demand is beyond the demands' energy
+  budget (trim + (1 - TECS_THR_MARGIN) of the headroom: no energy left to add), or once p reaches 1 whatever the
+  throttle (a law that sees clipped errors may hold a part throttle while its airspeed runs out), and holds until
+  the airspeed is back above V_p. Engaged, the controller sees (1 - p) of an altitude error below the demand (one
+  above it unchanged), the throttle demand goes the fraction p of the way to THR_MAX, and the height integrator
+  holds: at p = 1 the law is asked for no height at all, only for the airspeed, at full throttle, as TECS's
+  underspeed does. TECS_UNDERSPD = 0 turns it off.
 
 The controller sees x_c = x - x_r + x_e - I (x_e its own trim): the error from the moving reference, as if it
 were the error from its trim, and the pipeline adds the feed-forward u_r - u_e to its demand
@@ -368,9 +371,10 @@ class TecsShaper:
         start = max(lim.airspeed_min_m_s, demand_m_s - band)
         p = max(0.0, min(1.0, (start - vf) / band))
         # TECS's underspeed: engaged when slow with the throttle beyond what the demands' energy budget leaves
-        # (trim + (1 - TECS_THR_MARGIN) of the headroom: the energy is short), held until the airspeed is back
-        # above V_p
-        self._underspeed = p > 0.0 and (self._underspeed or self._throttle_high)
+        # (trim + (1 - TECS_THR_MARGIN) of the headroom: the energy is short), or at p = 1 whatever the throttle
+        # (a law that sees clipped errors may hold a part throttle while its airspeed runs out), held until the
+        # airspeed is back above V_p
+        self._underspeed = p > 0.0 and (self._underspeed or self._throttle_high or p >= 1.0)
         return p if self._underspeed else 0.0
 
     def feed_forward(self, cmd: ActuatorCommand, t_s: float) -> ActuatorCommand:
@@ -380,6 +384,9 @@ class TecsShaper:
             return cmd
         e, t = cmd.elevator_rad + self._u_ff[0], cmd.throttle_pct + self._u_ff[1]
         lim = self._lim
+        p = self.sample.stall_protection
+        if p > 0.0 and t < lim.throttle_max_pct:  # TECS's underspeed: the throttle goes to THR_MAX (at p = 1)
+            t += p * (lim.throttle_max_pct - t)
         self._saturated = not (abs(e) < lim.elevator_limit_rad and lim.throttle_min_pct < t < lim.throttle_max_pct)
         trim_thr = self.sample.u_ref[1]
         self._throttle_high = t >= trim_thr + (1.0 - lim.throttle_margin) * (lim.throttle_max_pct - trim_thr)

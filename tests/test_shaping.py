@@ -244,7 +244,8 @@ def test_integrators_leave_a_gusts_large_error_alone_and_the_seen_error_is_bound
 def test_stall_protection_gives_up_the_height_below_the_demand_for_the_airspeed():
     """Slower than the demand by more than TECS_UNDERSPD (low-passed) with the throttle beyond the demands'
     energy budget: the altitude error below the demand is seen less and less, and not at all a TECS_UNDERSPD
-    further down; one above the demand is seen as it is; with throttle to spare it is all seen."""
+    further down; one above the demand is seen as it is. With throttle to spare it is all seen, until the
+    airspeed is a whole TECS_UNDERSPD below the protection's start: there it engages whatever the throttle."""
     target, trim = FlightTarget(40.0, 5000.0), trim_level(AF, 40.0, 5000.0, 0.2)
 
     def seen_after(v: float, dh: float, throttle_pct: float = 100.0, **params) -> tuple[float, float]:
@@ -264,10 +265,40 @@ def test_stall_protection_gives_up_the_height_below_the_demand_for_the_airspeed(
     assert seen_after(40.0 - 0.5 * band, -30.0) == (-_params().get("ERR_MAX_ALT"), 0.0)
     assert seen_after(40.0 - 2.0 * band - 1.0, 3.0)[0] == pytest.approx(3.0, abs=1e-9)  # above: dive on as asked
     assert seen_after(40.0 - 2.0 * band - 1.0, -30.0, TECS_UNDERSPD=0.0) == (-_params().get("ERR_MAX_ALT"), 0.0)
+    assert seen_after(40.0 - 1.5 * band, -30.0, throttle_pct=trim.throttle_pct) == (-_params().get("ERR_MAX_ALT"), 0.0)
     assert seen_after(40.0 - 2.0 * band - 1.0, -30.0, throttle_pct=trim.throttle_pct) == (
-        -_params().get("ERR_MAX_ALT"),
-        0.0,
+        pytest.approx(0.0, abs=1e-12),
+        1.0,
     )
+
+
+def test_stall_protection_opens_the_throttle_by_its_factor():
+    """Engaged, the throttle demand goes the fraction p of the way to THR_MAX (all of it at p = 1); the elevator
+    and the span are the controller's, and without the protection the demand is the controller's plus the
+    feed-forward."""
+    target, trim = FlightTarget(40.0, 5000.0), trim_level(AF, 40.0, 5000.0, 0.2)
+    thr_max = _params().get("THR_MAX")
+    band = _params().get("TECS_UNDERSPD")
+
+    def demand_after(v: float, **params) -> tuple[ActuatorCommand, float]:
+        shaper = TecsShaper(_params(**params).get, AF)
+        shaper.shape(trim.state, target, trim, 0.0)
+        x = list(trim.state)
+        x[0], x[4] = v, 4970.0
+        cmd = ActuatorCommand(trim.elevator_rad, 90.0, 0.3)  # beyond the energy budget: the protection may engage
+        for k in range(1, 1000):
+            shaper.shape(x, target, trim, k * DT)
+            out = shaper.feed_forward(cmd, k * DT)
+        return out, shaper.sample.stall_protection
+
+    full, p = demand_after(40.0 - 2.0 * band - 1.0)
+    assert p == 1.0 and full.throttle_pct == thr_max
+    half, p = demand_after(40.0 - 1.5 * band)
+    assert p == pytest.approx(0.5, abs=1e-3)
+    off, p0 = demand_after(40.0 - 1.5 * band, TECS_UNDERSPD=0.0)
+    assert p0 == 0.0 and off.throttle_pct < thr_max
+    assert half.throttle_pct == pytest.approx(off.throttle_pct + p * (thr_max - off.throttle_pct), rel=1e-12)
+    assert (half.elevator_rad, half.xi) == (off.elevator_rad, off.xi) == (full.elevator_rad, full.xi)
 
 
 @pytest.mark.slow
@@ -284,3 +315,15 @@ def test_severe_turbulence_no_longer_stalls_the_fixed_span_lqr():
     assert not on["failed"], on["failure_reason"]
     assert on["stall_margin_rad"] > 0.0
     assert off["failed"] and off["failure_reason"].startswith("stall")
+
+
+@pytest.mark.slow
+def test_severe_turbulence_keeps_the_span_design_above_the_airspeed_floor():
+    """Seed 3: seconds at 34 m/s and 17 m low with a part throttle (the law sees clipped errors), then a
+    tailwind gust of 8 m/s: before the protection engaged whatever the throttle and opened it, the airspeed
+    fell to 28.7 m/s, more than 1 m/s below AIRSPEED_MIN."""
+    from gcs_tools.scenarios import fly, load_scenario
+
+    m = fly(load_scenario("turbulence-severe"), "lqr_span_input", 3).metrics
+    assert not m["failed"], m["failure_reason"]
+    assert m["min_airspeed_m_s"] > _params().get("AIRSPEED_MIN")
