@@ -304,6 +304,31 @@ def test_parameters_are_appended_with_units_and_the_design_is_checked(airframe, 
     assert MpcSettings(q=GAME_Q, r=(1500.0, 0.25), dt_s=0.05).substeps == 5
 
 
+def test_about_the_file_trim_the_models_drift_is_bent_to_hold_it(airframe, model):
+    """Where the learned model has no level trim (45 m/s at 8700 m: it needs alpha = 1.02 rad) the plan is about
+    the airframe file's trim, and the prediction's residual there is taken out: at the trim the model predicts
+    the trim, so a plan from the trim holds it; elsewhere it is the model's residual less that one."""
+    ctl = mpc(airframe, model)
+    far = FlightTarget(45.0, 8700.0)
+    trim = ctl.set_target(far)
+    assert ctl.stats()["file_trim_targets"] == 1
+    zero_x, zero_u = np.zeros((1, N_X)), np.zeros((1, N_U))
+    raw = LearnedDynamics(model, model.control_airframe(airframe)).along(
+        ctl.x_e[None], ctl.u_e[None], ctl.x_e, ctl.u_e, ctl.settings.dt_s
+    )[2][0]
+    assert np.abs(raw).max() > 1e-3  # the model alone would drift away from the file's trim
+    assert np.allclose(ctl._model_along(zero_x, zero_u)[2], 0.0, atol=1e-12)
+    off = np.array([[1.0, 0.01, 0.0, 0.0, 5.0]])
+    bent = ctl._model_along(off, zero_u)[2][0]
+    ctl._bend = None
+    assert np.allclose(bent, ctl._model_along(off, zero_u)[2][0] - raw, rtol=0, atol=1e-12)
+    ctl.set_target(far)
+    u = np.array(_cmd(ctl, np.asarray(trim.state)))
+    assert np.allclose(u, ctl.u_e, atol=1e-3)  # at the trim, the trim's inputs
+    ctl.set_target(TARGET)  # the model's own trim again: nothing bent
+    assert ctl._bend is None and ctl.stats()["file_trim_targets"] == 2  # both flights to the far target
+
+
 def test_a_new_model_retrims_and_the_plan_restarts(airframe, model):
     from autopilot.learning.bundle import unpack_bundle
 

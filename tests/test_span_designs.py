@@ -99,7 +99,7 @@ def test_the_two_objective_game_changes_the_morphing_players_design(trims, model
     assert abs(t1 - coop1.trim.inputs[1]) < abs(t0 - coop0.trim.inputs[1])  # the team spares the throttle
 
 
-@pytest.mark.parametrize("name", ("lqr_learned", "sdre_coop", "csdre_manifold", "csdre_paper", "adp"))
+@pytest.mark.parametrize("name", ("lqr_learned", "sdre_coop", "csdre_manifold", "csdre_paper", "adp", "mpc"))
 def test_outside_the_learned_models_domain_the_file_trim_is_flown(trims, model, name):
     """At 8700 m the shipped model has no level trim (it needs alpha = 1.02 rad): the learned-model controllers fly
     about the airframe file's trim instead of refusing the target, and count it."""

@@ -10,7 +10,8 @@ the command is held in between: zero-order hold) the controller solves the quadr
   ``COLD_PASSES`` times), discretized exactly for the hold (linear time-varying MPC);
 - the cost is J's (the GAME_ weights: Q_u on the state, R_u on elevator and throttle, the same as the
   benchmark's J) plus the span's weight MPC_R_SPAN (J does not charge the span; without a weight the
-  span's plan is not unique), about the learned model's own trim of the target;
+  span's plan is not unique), about the learned model's own trim of the target (where the model has none, the
+  airframe file's, with the model's drift bent to hold it: ``stats()["file_trim_targets"]``);
 - the terminal cost is the discrete LQR's Riccati solution at that trim (the same weights, the same hold);
 - constraints: every actuator's travel (ELEV_LIMIT, THR_MIN..THR_MAX, span 0..1, read at every solve, so
   the plan respects what the vehicle saturates to) and rate (MPC_ELEV_RATE, MPC_THR_RATE, MPC_SPAN_RATE;
@@ -147,6 +148,8 @@ class MpcController(ControllerBase):
         self._u_prev: np.ndarray | None = None  # the last command (absolute), for the rate constraints
         self._held: ActuatorCommand | None = None
         self._tick = 0
+        self.file_trim_targets = 0  # targets flown about the airframe file's trim (the model has none there)
+        self._bend: np.ndarray | None = None
         self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self._reset_plan()
 
@@ -158,23 +161,27 @@ class MpcController(ControllerBase):
     def set_model(self, model) -> None:
         """A new learned model between two steps: its trim and dynamics, or TrimError and the old one flies."""
         trims = self.trims.with_model(model)
-        lin = self._linearization(trims, self.target) if self.target is not None else None  # raises first
+        found = self._linearization(trims, self.target) if self.target is not None else None  # raises first
         self.trims, self.dynamics = trims, LearnedDynamics(model, model.control_airframe(trims.airframe))
         self.model_swaps += 1
-        if lin is not None:
-            assert self.target is not None  # lin is only found for a target
-            self._retarget(self.target, lin)
+        if found is not None:
+            assert self.target is not None  # a linearization is only found for a target
+            self._retarget(self.target, *found)
 
     def _linearization(self, trims: TrimSource, target: FlightTarget):
+        """(linearization, from_file): the learned model's trim of the target, or where it has none the airframe
+        file's (:func:`~autopilot.learned_trim.trim_or_file`), as the other learned-model controllers fly."""
+        from ..learned_trim import trim_or_file
+
         xi = self.settings.xi_e if target.xi is None else target.xi
-        return trims.get(target.airspeed_m_s, target.alt_m, xi)
+        return trim_or_file(trims, target.airspeed_m_s, target.alt_m, xi)
 
     def set_target(self, target: FlightTarget) -> TrimPoint:
-        lin = self._linearization(self.trims, target)
-        self._retarget(target, lin)
+        lin, from_file = self._linearization(self.trims, target)
+        self._retarget(target, lin, from_file)
         return lin.trim
 
-    def _retarget(self, target: FlightTarget, lin) -> None:
+    def _retarget(self, target: FlightTarget, lin, from_file: bool = False) -> None:
         s = self.settings
         A = lin.A[None]
         B = np.hstack([lin.B, lin.B_xi])[None]
@@ -191,6 +198,12 @@ class MpcController(ControllerBase):
         self.u_e = np.array([*lin.trim.inputs, lin.trim.xi])
         self.xi_pin = target.xi
         self.retrims += 1
+        # about the file's trim, where the learned model has no equilibrium, its drift is bent to hold it (as the
+        # other designs' TRIM_SRC 0): every stage's residual less the residual of one held step at the trim
+        self._bend = None
+        if from_file:
+            self.file_trim_targets += 1
+            self._bend = self._model_along(np.zeros((1, N_X)), np.zeros((1, N_U)))[2][0]
         self._reset_plan()
 
     def _reset_plan(self) -> None:
@@ -350,6 +363,9 @@ class MpcController(ControllerBase):
             out = self.dynamics.along(Xn + self.x_e, Un + self.u_e, self.x_e, self.u_e, self.settings.dt_s)
         if not all(np.isfinite(v).all() for v in out):
             raise FloatingPointError("the learned model is not finite along the horizon")
+        if self._bend is not None:
+            Phi, GB, d = out
+            return Phi, GB, d - self._bend
         return out
 
     # --- checks and statistics -------------------------------------------------------
@@ -381,6 +397,7 @@ class MpcController(ControllerBase):
             "controller": self.name,
             "retrims": self.retrims,
             "model_swaps": self.model_swaps,
+            "file_trim_targets": self.file_trim_targets,
             "fallbacks": sum(self.fallbacks.values()),
             "fallback_kinds": dict(self.fallbacks),
             "failures": dict(self.failures),
