@@ -91,26 +91,33 @@ def test_fly_says_the_vehicle_is_lost_with_what_was_flown(vehicle, tmp_path):
 
 class LostAnnouncements:
     """A link that loses exactly what would make ``fly`` report a skip or a miss that did not happen:
-    item 1's MISSION_ITEM_REACHED, item 2's SIM_TIME_S, and item 3's (the last) MISSION_ITEM_REACHED."""
+    item 1's MISSION_ITEM_REACHED, item 2's SIM_TIME_S, and item 3's (the last) MISSION_ITEM_REACHED, each the
+    first time it is sent. Told apart by the item in the message, not by its place among the link's messages:
+    an answer to ``fly``'s question about item 1 may come before item 2 is reached, or after."""
 
     def __init__(self):
-        self.reached = self.sim_times = 0
+        self.seen: set[int] = set()  # items whose first MISSION_ITEM_REACHED went by
+        self.clock_of: int | None = None  # the item whose announcement the next SIM_TIME_S belongs to
         self.dropped: list[str] = []
 
     def __call__(self, data: bytes, toward_vehicle: bool):
         from gcs_tools.bench.impair import DROP
 
-        kind = data[7] | data[8] << 8 | data[9] << 16 if len(data) >= 10 and data[0] == 0xFD else None
-        if toward_vehicle:
+        if toward_vehicle or len(data) < 10 or data[0] != 0xFD:
             return None
+        kind = data[7] | data[8] << 8 | data[9] << 16
         if kind == M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
-            self.reached += 1
-            if self.reached in (1, 3):
-                self.dropped.append(f"MISSION_ITEM_REACHED {self.reached}")
+            payload = data[10 : 10 + data[1]] + bytes(2)  # MAVLink 2 drops the payload's trailing zeros
+            item = payload[0] | payload[1] << 8
+            first = item not in self.seen
+            self.seen.add(item)
+            self.clock_of = item if first else None
+            if first and item in (1, 3):
+                self.dropped.append(f"MISSION_ITEM_REACHED {item}")
                 return DROP
         elif kind == M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
-            self.sim_times += 1
-            if self.sim_times == 2:
+            item, self.clock_of = self.clock_of, None
+            if item == 2:
                 self.dropped.append("SIM_TIME_S 2")
                 return DROP
         return None
