@@ -99,16 +99,20 @@ class LostAnnouncements:
         self.seen: set[int] = set()  # items whose first MISSION_ITEM_REACHED went by
         self.clock_of: int | None = None  # the item whose announcement the next SIM_TIME_S belongs to
         self.dropped: list[str] = []
+        self._codec = M.MAVLink(None)
 
     def __call__(self, data: bytes, toward_vehicle: bool):
         from gcs_tools.bench.impair import DROP
 
-        if toward_vehicle or len(data) < 10 or data[0] != 0xFD:
+        if toward_vehicle:
             return None
-        kind = data[7] | data[8] << 8 | data[9] << 16
+        try:
+            msg = self._codec.decode(bytearray(data))
+        except M.MAVError:
+            return None
+        kind = msg.get_msgId()
         if kind == M.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
-            payload = data[10 : 10 + data[1]] + bytes(2)  # MAVLink 2 drops the payload's trailing zeros
-            item = payload[0] | payload[1] << 8
+            item = msg.seq
             first = item not in self.seen
             self.seen.add(item)
             self.clock_of = item if first else None

@@ -489,7 +489,7 @@ def _wait(
         # in item order, up to the first item whose clocks are still on the way: every item heard, and every
         # item the vehicle is past without having been heard (a skip, or an announcement lost)
         on_the_way = min((r.seq for r in g.reached[cursor:]), default=math.inf)
-        todo = {s: held.pop(s, None) for s in sorted({*held, *watch.doubted()}) if s < on_the_way}
+        todo = {s: held.pop(s, None) for s in {*held, *watch.doubted()} if s < on_the_way}  # report() orders them
         if todo and report(todo):
             next_progress = time.monotonic() + progress_s
         why = watch.failure() if watch.missing() else None
