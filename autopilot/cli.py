@@ -22,12 +22,14 @@ from morph_core.cliargs import (
     check_output_files,
     describe_os_error,
     mavlink_url,
+    non_negative_int,
     run_guarded,
     system_id,
     zenoh_endpoint,
 )
 from morph_core.errors import MorphError
 from morph_core.signing import key_id, read_key_file
+from morph_core.spinwait import DEFAULT_BUDGET_US
 
 from . import DEFAULT_AIRFRAME, data_path
 from .controllers import resolve as resolve_controller
@@ -161,6 +163,14 @@ def _parser() -> argparse.ArgumentParser:
         help="zenoh router or peer to join, e.g. tcp/10.0.0.2:7447 (repeatable)",
     )
     ap.add_argument("--no-zenoh", action="store_true", help="no learning loop: no flight data out, no model updates in")
+    ap.add_argument(
+        "--spin-us",
+        type=non_negative_int,
+        default=DEFAULT_BUDGET_US,
+        metavar="US",
+        help=f"lockstep: poll for the plant's next step this long before sleeping (default {DEFAULT_BUDGET_US}; 0: "
+        "sleep at once, for many SITLs on few cores)",
+    )
     ap.add_argument("--stats-json", type=Path, default=None, help="write loop statistics here at exit")
     ap.add_argument("-v", "--verbose", action="store_true", help="log debug detail")
     add_traceback_flag(ap)
@@ -356,7 +366,16 @@ def _start(args, stack: ExitStack, writer: BackgroundWriter) -> _Started:
         # Updates are judged at the vehicle's own target.
         validator = make_validator(airframe, key, params, vehicle, external)
         model_link = open_model_link(args, stack, blob, model, key, validator, writer, floor, events, vehicle)
-    loop = AutopilotLoop(vehicle, links, args.sim, flight_log, model_link, system_id=args.sysid, signing=signing)
+    loop = AutopilotLoop(
+        vehicle,
+        links,
+        args.sim,
+        flight_log,
+        model_link,
+        system_id=args.sysid,
+        signing=signing,
+        spin_s=args.spin_us * 1e-6,
+    )
     stack.callback(loop.close)
     return _Started(loop, vehicle, model_link, links, signing, key, origin)
 

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from morph_core.gcs_wire import statustext_chunks
 from morph_core.simlink import SimState
+from morph_core.spinwait import DEFAULT_BUDGET_US, SpinWait
 from morph_core.stepcpu import StepCpu
 
 from .events import Reached
@@ -97,6 +98,7 @@ class AutopilotLoop:
         model_link=None,
         system_id: int = VEHICLE_SYSTEM_ID,
         signing: Signing | None = None,
+        spin_s: float = DEFAULT_BUDGET_US * 1e-6,
     ):
         self.v = vehicle
         self.system_id = system_id
@@ -104,6 +106,8 @@ class AutopilotLoop:
         self.model_link = model_link
         self.links = links
         self.plant = PlantLink(sim_url, system_id, VEHICLE_COMPONENT_ID)
+        # in lockstep, with a command out: poll for the plant's answer a while before blocking (morph_core.spinwait)
+        self.spin = SpinWait(spin_s)
         self.telemetry = TelemetryBuilder(vehicle)
         self.schedules = LinkSchedules()  # stream rates per link, as ArduPilot keeps them per channel
         self.out = Outbox(links, self.telemetry)
@@ -349,7 +353,9 @@ class AutopilotLoop:
                 wake = min(wake, deadline)
             timeout = 0.0 if self._gcs_pending() else max(0.0, wake - now)
             try:
-                readable, _, _ = select.select(self._select_list, [], [], timeout)
+                readable = self.spin.wait(self._readable) if timeout > 0.0 and self.plant.awaiting_step() else None
+                if readable is None:
+                    readable, _, _ = select.select(self._select_list, [], [], timeout)
             except (OSError, ValueError):  # a TCP client socket closed under us
                 self._refresh_sockets()
                 continue
@@ -360,6 +366,10 @@ class AutopilotLoop:
                 if link is not None:
                     self._pump_gcs(link, sock)
             self._serve_gcs()
+
+    def _readable(self) -> list:
+        """The sockets readable now, without waiting."""
+        return select.select(self._select_list, [], [], 0.0)[0]
 
     def latency_stats(self) -> dict:
         n = min(self.steps, _LATENCY_RING)
@@ -393,6 +403,7 @@ class AutopilotLoop:
             "command_gap": self.gap_stats(),
             "commands_sent": self.commands_sent,
             "sim_link": self.plant.stats(),
+            "spin": self.spin.stats(),
             "faults": self.faults.as_dict(),
             "not_for_us": self.not_for_us,
             "missions": self.missions.stats(),

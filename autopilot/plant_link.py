@@ -79,6 +79,10 @@ class PlantLink:
             self._rttvar = 0.75 * self._rttvar + 0.25 * abs(self._srtt - rtt)
             self._srtt = 0.875 * self._srtt + 0.125 * rtt
 
+    def awaiting_step(self) -> bool:
+        """In lockstep, a command is out and its step has not come yet: the plant answers it next."""
+        return self.lockstep and self._pending is not None
+
     def next_deadline(self) -> float | None:
         """When a re-send is due (monotonic seconds), or None."""
         return self._deadline_s if self._pending is not None else None

@@ -29,6 +29,7 @@ from morph_core.cliargs import (
     unit_interval,
 )
 from morph_core.errors import MorphError
+from morph_core.spinwait import DEFAULT_BUDGET_US
 from morph_core.trim import linearize, trim_level
 
 from . import DEFAULT_AIRFRAME, data_path
@@ -110,6 +111,14 @@ def _parser() -> argparse.ArgumentParser:
         help="span rate limit, 1/s (default from settings: 0.25)",
     )
     r.add_argument("--step", type=positive_float, default=None, metavar="S", help="physics step, s (default 0.01)")
+    r.add_argument(
+        "--spin-us",
+        type=non_negative_int,
+        default=DEFAULT_BUDGET_US,
+        metavar="US",
+        help=f"lockstep: poll for the next command this long before sleeping (default {DEFAULT_BUDGET_US}; 0: sleep "
+        "at once, for many SITLs on few cores)",
+    )
     r.add_argument(
         "--wind",
         default=None,
@@ -270,7 +279,9 @@ def _run(args, airframe) -> int:
     settings = _settings_from_args(args)
     plant = Plant(airframe, settings, wind=load_wind(args.wind) if args.wind is not None else None)
     recorder = TruthRecorder(args.log, wind=plant.wind is not None) if args.log else None
-    server = SimLinkServer(plant, args.sim, speedup=args.speedup, recorder=recorder, peer=_peer(args.peer))
+    server = SimLinkServer(
+        plant, args.sim, speedup=args.speedup, recorder=recorder, peer=_peer(args.peer), spin_s=args.spin_us * 1e-6
+    )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())
     wind = f", wind {plant.wind.name}" if plant.wind is not None else ""
@@ -295,6 +306,7 @@ def _run(args, airframe) -> int:
         "wall_time_s": wall,
         "faults": plant.faults.as_dict(),
         "link": server.stats.as_dict(),
+        "spin": server.spin.stats(),
         "wind": plant.wind_stats(),
     }
     if args.stats_json:

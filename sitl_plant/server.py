@@ -54,6 +54,7 @@ from morph_core.simlink import (
     new_mavlink,
     parse_sim_datagram,
 )
+from morph_core.spinwait import DEFAULT_BUDGET_US, SpinWait
 from morph_core.stepcpu import StepCpu
 
 from .plant import Plant
@@ -111,9 +112,12 @@ class SimLinkServer:
         speedup: float | None = None,
         recorder: TruthRecorder | None = None,
         peer: tuple[str, int] | None = None,
+        spin_s: float = DEFAULT_BUDGET_US * 1e-6,
     ):
         if speedup is not None and not (math.isfinite(speedup) and speedup > 0):
             raise SimLinkError(f"speedup must be a positive number, got {speedup}")
+        if not (math.isfinite(spin_s) and spin_s >= 0.0):
+            raise SimLinkError(f"the spin budget must be zero or more seconds, got {spin_s}")
         self.plant = plant
         self.speedup = speedup
         self.recorder = recorder
@@ -133,6 +137,8 @@ class SimLinkServer:
         self._last_command_us = -1
         self.max_steps: int | None = None
         self.stats = LinkStats()
+        # lockstep: poll for the next command a while before blocking (morph_core.spinwait)
+        self.spin = SpinWait(spin_s if speedup is None else 0.0)
         self._reported: set[str] = set()
         self._running = False
         self._stop = False
@@ -352,11 +358,19 @@ class SimLinkServer:
             self._drain(wait)
 
     def _serve_lockstep(self, max_steps: int | None) -> None:
-        """Lockstep: wait for a datagram (or the next 1 Hz identity), take one, answer it. Nothing but
-        the select waits, and one datagram per wake-up: no read that fails to end the turn. Held
-        truth rows are written every :data:`LOG_FLUSH_PERIOD_S` of wall time, a quiet peer or not:
-        the wall clock decides when a file is written, never what is flown."""
+        """Lockstep: wait for a datagram (or the next 1 Hz identity), take one, answer it. The wait
+        polls the socket for up to the spin budget, then blocks in the select; one datagram per turn:
+        no read that fails to end the turn. Held truth rows are written every
+        :data:`LOG_FLUSH_PERIOD_S` of wall time, a quiet peer or not: the wall clock decides when a
+        file is written, never what is flown."""
         sock, wait, monotonic, plant = self.sock, select.select, time.monotonic, self.plant
+
+        def poll():
+            try:
+                return sock.recvfrom(65535)
+            except OSError:  # nothing yet (the socket does not block), or an ICMP port unreachable
+                return None
+
         while not self._stop and (max_steps is None or plant.steps < max_steps):
             now = monotonic()
             if now >= self._next_heartbeat:
@@ -364,13 +378,14 @@ class SimLinkServer:
                 self._next_heartbeat = now + HEARTBEAT_PERIOD_S
             if now >= self._next_flush:
                 self._flush_log(now)
-            if not wait([sock], [], [], max(0.0, min(self._next_heartbeat, self._next_flush) - now))[0]:
-                continue
-            try:
-                data, addr = sock.recvfrom(65535)
-            except OSError:  # ICMP port unreachable from an earlier send, or nothing after all
-                continue
-            self._handle(data, addr)
+            got = self.spin.wait(poll)
+            if got is None:
+                if not wait([sock], [], [], max(0.0, min(self._next_heartbeat, self._next_flush) - now))[0]:
+                    continue
+                got = poll()
+                if got is None:  # an ICMP port unreachable from an earlier send, or nothing after all
+                    continue
+            self._handle(*got)
 
     def _next_step_wall(self) -> float:
         n = self.plant.steps - self._steps0 + 1

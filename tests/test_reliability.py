@@ -41,6 +41,19 @@ def test_lockstep_is_exact_beside_cpu_hogs(tmp_path):
     assert counts(idle) == counts(loaded)  # solves, cold starts, iterations: all but wall times
 
 
+def test_polling_for_the_peer_or_sleeping_flies_the_same_lockstep_flight(tmp_path):
+    """Both ends poll their socket a while before they sleep (morph_core.spinwait): how a process
+    waits changes no datagram it reads, so the truth log is the one of a flight that always sleeps."""
+    sleeping = lockstep_flight(tmp_path / "sleep", seconds=5.0, noise="paper", spin_us=0)
+    polling = lockstep_flight(tmp_path / "poll", seconds=5.0, noise="paper", spin_us=5000)
+    assert identical_logs(sleeping["columns"], polling["columns"])
+    for run, polled in ((sleeping, False), (polling, True)):
+        # the first wait always polls when there is a budget; a busy machine may make it rest afterwards
+        assert (run["stats"]["spin"]["spins"] > 0) is polled
+        assert (run["plant_stats"]["spin"]["spins"] > 0) is polled
+    assert polling["stats"]["spin"]["budget_us"] == 5000.0
+
+
 @pytest.mark.parametrize("attack", ["packed", "random"])
 def test_a_gcs_flood_does_not_change_a_real_time_flight(tmp_path, attack):
     r = realtime_flight(tmp_path / attack, attack, seconds=16.0)

@@ -94,11 +94,16 @@ def lockstep_flight(
     noise: str = "none",
     impairment: Impairment | None = None,
     hogs: int = 0,
+    spin_us: int | None = None,
 ) -> dict:
-    """The paper scenario (GUIDED to 40 m/s, 5000 m) in lockstep; truth columns, wall time, autopilot stats."""
+    """The paper scenario (GUIDED to 40 m/s, 5000 m) in lockstep; truth columns, wall time, autopilot stats
+    (``spin_us``: both processes' ``--spin-us``, their default when None)."""
     workdir.mkdir(parents=True, exist_ok=True)
     truth, stats = workdir / "truth.csv", workdir / "autopilot.json"
     plant_args = ["--seed", str(seed), "--log", str(truth), "--max-steps", str(int(round(seconds / 0.01)))]
+    plant_args += ["--stats-json", str(workdir / "plant.json")]
+    spin = [] if spin_us is None else ["--spin-us", str(spin_us)]
+    plant_args += spin
     if noise_file(noise):
         plant_args += ["--config", str(noise_file(noise))]
     burners = cpu_hogs(hogs)
@@ -116,6 +121,7 @@ def lockstep_flight(
                 str(stats),
                 "--param",
                 f"CTRL_TYPE={CONTROLLERS.index(controller)}",
+                *spin,
             ]
             for p in NO_CLIPPING:
                 args += ["--param", p]
@@ -135,10 +141,12 @@ def lockstep_flight(
         if proxy is not None:
             proxy.close()
     doc = json.loads(stats.read_text())
+    plant_stats = workdir / "plant.json"
     return {
         "columns": load_truth_log(truth),
         "wall_s": wall,
         "stats": doc,
+        "plant_stats": json.loads(plant_stats.read_text()) if plant_stats.exists() else None,
         "seconds": seconds,
         "impairment": proxy.counts.as_dict() if proxy else None,
     }
