@@ -32,7 +32,6 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from morph_core.airframe import Airframe
 from morph_core.atomic import write_atomic
@@ -120,6 +119,10 @@ def samples_from_flight(
     SF = np.column_stack([np.asarray(cols[c], dtype=float) for c in SPECIFIC_FORCE_COLUMNS]) if with_sf else None
     keys = ("t", "x", "u", "xi", "xdot", "y") + (("specific_force", "u_sf") if with_sf else ())
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    # scipy.signal costs ~1 s to import: the autopilot imports this module at start, and only a learner
+    # differentiates flight data
+    from scipy.signal import savgol_filter
+
     half = SG_WINDOW // 2
     for seg in _segments(t, dt):
         n = seg.stop - seg.start
