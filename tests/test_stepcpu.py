@@ -65,3 +65,45 @@ def test_the_breakdown_prints_cpu_and_log_columns_and_a_dash_where_a_tree_has_no
     # round trip, the plant's five parts, the autopilot's latency, the rest (the log is off the round trip)
     assert cells[2:10] == ["200", "5.0", "3.0", "10.0", "20.0", "4.0", "60.0", "102"]
     assert cells[10:12] == ["45.5", "-"]
+
+
+def test_the_breakdown_says_what_polling_gains_over_sleeping_per_row():
+    base = {
+        "row": "lqr_fixed_span",
+        "noise": "none",
+        "goal_realtime_factor": 80.0,
+        "round_trip_us": 200.0,
+        "plant_us": {},
+        "autopilot_state_to_command_us": {"median": 60.0},
+        "identity_states": 61,
+        "steps": 6001,
+    }
+    rows = [
+        {**base, "path": "numpy", "realtime_factor": 10.0},
+        {**base, "path": "compiled, sleeping", "realtime_factor": 20.0},
+        {**base, "path": "compiled", "realtime_factor": 30.0},
+        {**base, "row": "csdre_manifold", "noise": "paper", "path": "compiled", "realtime_factor": 30.0},
+    ]
+    r = {
+        "date": "2026-12-21 01:00:00",
+        "machine": {"cpus": 2, "python": "3.11", "load_average": [1.0, 1.0, 1.0]},
+        "plant_step": [
+            {
+                "path": p,
+                "realtime_factor": 1.0,
+                "realtime_factor_cpu": 1.0,
+                "us_per_step": 1.0,
+                "goal_realtime_factor": 5000.0,
+            }
+            for p in ("numpy", "compiled")
+        ],
+        "in_process": [],
+        "lockstep": rows,
+    }
+    text = markdown(r)
+    # the row without a sleeping run says nothing; compiled / numpy stays the two paths' ratio
+    assert "Polling before sleeping (the default) against sleeping at once, compiled: lqr_fixed_span 1.50x." in text
+    line = next(
+        l for l in text.splitlines() if l.startswith("| lqr_fixed_span, lockstep MAVLink") and "| compiled |" in l
+    )
+    assert line.rstrip().endswith("| 3.0 |")

@@ -40,6 +40,10 @@ LOCKSTEP_RUNS = (("lqr_fixed_span", "none", 80.0), ("csdre_manifold", "paper", 5
 # the plant's own work per step, as its link statistics time it (the truth log's rows after the state is out)
 PLANT_PARTS = ("parse", "physics", "encode", "send", "log")
 PATHS = ("numpy", "compiled")
+# lockstep also flies the compiled path with both processes sleeping at once in their waits
+# (--spin-us 0), beside the default that polls first (morph_core.spinwait); the numpy path sleeps, as before
+SLEEPING = "compiled, sleeping"
+LOCKSTEP_PATHS = (("numpy", 0), (SLEEPING, 0), ("compiled", None))
 
 
 @contextmanager
@@ -176,9 +180,9 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
     plant's own per-step breakdown and the autopilot's state-in to command-out latency."""
     out = []
     for row, noise, goal in runs:
-        for name in PATHS:
-            with _path(name):
-                r = fly_mavlink(row, noise, seconds)
+        for name, spin_us in LOCKSTEP_PATHS:
+            with _path("numpy" if name == "numpy" else "compiled"):
+                r = fly_mavlink(row, noise, seconds, spin_us=spin_us)
             lat = r["latency_us"]
             link = (r.get("plant_stats") or {}).get("link") or {}
             steps = max(link.get("steps_sent", 0), 1)
@@ -201,6 +205,7 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
                         "autopilot": (r.get("loop_cpu") or {}).get("us_per_step"),
                     },
                     "identity_states": link.get("identity_states"),
+                    "spin": {"plant": (r.get("plant_stats") or {}).get("spin"), "autopilot": r.get("spin")},
                     "steps": lat.get("steps"),
                 }
             )
@@ -267,7 +272,7 @@ def markdown(r: dict) -> str:
             f"{ratio:.1f} |"
         )
     for p in r["lockstep"]:
-        ratio = _ratio([q for q in r["lockstep"] if q["noise"] == p["noise"]], "row", p["row"])
+        ratio = _ratio([q for q in r["lockstep"] if q["noise"] == p["noise"] and q["path"] in PATHS], "row", p["row"])
         lines.append(
             f"| {p['row']}, lockstep MAVLink, noise {p['noise']} | {p['path']} | "
             f"{p['realtime_factor']:.1f} | - | {p['round_trip_us']:.0f} | {p['goal_realtime_factor']:.0f} | "
@@ -296,7 +301,23 @@ def markdown(r: dict) -> str:
             + f" | {a:.1f} | {rest:.0f} | {_us(cpu.get('plant'))} | {_us(cpu.get('autopilot'))} "
             f"| {p['identity_states']} of {p['steps']} |"
         )
+    polling = [
+        f"{p['row']} {p['realtime_factor'] / sleeping:.2f}x"
+        for p in r["lockstep"]
+        if p["path"] == "compiled"
+        and (sleeping := _factor(r["lockstep"], p["row"], p["noise"], SLEEPING)) == sleeping  # not NaN
+    ]
+    if polling:
+        said = ", ".join(polling)
+        lines += ["", f"Polling before sleeping (the default) against sleeping at once, compiled: {said}."]
     return "\n".join(lines) + "\n"
+
+
+def _factor(rows, row: str, noise: str, path: str) -> float:
+    return next(
+        (q["realtime_factor"] for q in rows if q["row"] == row and q["noise"] == noise and q["path"] == path),
+        float("nan"),
+    )
 
 
 def _us(value) -> str:

@@ -173,9 +173,11 @@ def fly_mavlink(
     setup=None,
     plant_airframe: Path | None = None,
     model: Path | None = None,
+    spin_us: int | None = None,
 ) -> dict:
     """Plant and autopilot processes in lockstep, GUIDED to the target, truth log from the plant
-    (``setup``, ``plant_airframe``, ``model``: as :func:`fly_inprocess`)."""
+    (``setup``, ``plant_airframe``, ``model``: as :func:`fly_inprocess`; ``spin_us``: both processes'
+    ``--spin-us``, their default when None)."""
     from ..api import Sitl
 
     controller, extra = setup or row_setup(row)
@@ -188,6 +190,9 @@ def fly_mavlink(
         if plant_airframe is not None:
             plant_args += ["--airframe", str(plant_airframe)]
         autopilot_args = ["--stats-json", str(stats_path)]
+        if spin_us is not None:
+            plant_args += ["--spin-us", str(spin_us)]
+            autopilot_args += ["--spin-us", str(spin_us)]
         if model is not None:
             autopilot_args += ["--model", str(model)]
         for p in (*NO_CLIPPING, *extra):
@@ -216,6 +221,7 @@ def fly_mavlink(
         "wall_s": wall,
         "latency_us": lat,
         "loop_cpu": stats.get("loop_cpu"),
+        "spin": stats.get("spin"),
         "realtime_factor": seconds / wall,
         "plant_stats": plant,
         "step_time_ms": {
