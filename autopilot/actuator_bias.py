@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Collection, Sequence
 
-from morph_core.simlink import ActuatorCommand
+from morph_core.simlink import ActuatorCommand, actuator_command
 
 CHANNELS = ("elevator", "throttle", "span")
 #: the estimate restarts after a gap in the simulated time longer than this (a plant restart, a disarmed spell)
@@ -78,4 +78,4 @@ class ActuatorBias:
         b = self.bias
         if b["elevator"] == 0.0 and b["throttle"] == 0.0 and b["span"] == 0.0:
             return cmd
-        return ActuatorCommand(cmd.elevator_rad - b["elevator"], cmd.throttle_pct - b["throttle"], cmd.xi - b["span"])
+        return actuator_command(cmd.elevator_rad - b["elevator"], cmd.throttle_pct - b["throttle"], cmd.xi - b["span"])

@@ -261,8 +261,8 @@ class _CompiledChannels:
     def models(self) -> tuple[float | None, float | None, float | None]:
         """Where each channel's model puts the actuator now (elevator, throttle, span; None before its first
         reading)."""
-        k, st = self.k, self.state
-        e, t, s = (float(st[i * k.N_CHANNEL + k.C_MODEL]) for i in range(3))
+        n, c, st = self.k.N_CHANNEL, self.k.C_MODEL, self.state
+        e, t, s = float(st[c]), float(st[n + c]), float(st[2 * n + c])
         return (None if math.isnan(e) else e, None if math.isnan(t) else t, None if math.isnan(s) else s)
 
     @property

@@ -51,12 +51,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from morph_core.airframe import Airframe
 from morph_core.errors import TrimError
 from morph_core.longitudinal import STATE_NAMES
-from morph_core.simlink import ActuatorCommand
+from morph_core.simlink import ActuatorCommand, actuator_command
 from morph_core.trim import TrimPoint, trim_level
 
 from .controllers import FlightTarget
@@ -113,23 +113,27 @@ class ShaperLimits:
 
     @classmethod
     def from_params(cls, p: ParamGetter) -> ShaperLimits:
-        return cls(
-            p("TECS_ACC_MAX"),
-            p("TECS_JERK_MAX"),
-            p("TECS_CLMB_MAX"),
-            p("TECS_SINK_MAX"),
-            p("TECS_VERT_ACC"),
-            p("TECS_SPDWEIGHT"),
-            p("TECS_THR_MARGIN"),
-            p("TECS_INT_TAU"),
-            p("THR_MIN"),
-            p("THR_MAX"),
-            p("ELEV_LIMIT"),
-            p("ERR_MAX_SPD"),
-            p("ERR_MAX_ALT"),
-            p("TECS_UNDERSPD"),
-            p("AIRSPEED_MIN"),
-        )
+        return cls(*(p(name) for name in LIMIT_PARAMS))
+
+
+# the parameters of ShaperLimits, in its fields' order
+LIMIT_PARAMS = (
+    "TECS_ACC_MAX",
+    "TECS_JERK_MAX",
+    "TECS_CLMB_MAX",
+    "TECS_SINK_MAX",
+    "TECS_VERT_ACC",
+    "TECS_SPDWEIGHT",
+    "TECS_THR_MARGIN",
+    "TECS_INT_TAU",
+    "THR_MIN",
+    "THR_MAX",
+    "ELEV_LIMIT",
+    "ERR_MAX_SPD",
+    "ERR_MAX_ALT",
+    "TECS_UNDERSPD",
+    "AIRSPEED_MIN",
+)
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,17 @@ class ReferenceSample:
     integrator: tuple[float, float]
     arrived: bool
     stall_protection: float = 0.0
+
+
+def reference_sample(*values) -> ReferenceSample:
+    """``ReferenceSample(*values)``, equal in every way, filled directly instead of through the frozen
+    dataclass's ``object.__setattr__`` per field (the shaper makes one per step)."""
+    sample = object.__new__(ReferenceSample)
+    sample.__dict__.update(zip(_SAMPLE_FIELDS, values, strict=True))
+    return sample
+
+
+_SAMPLE_FIELDS = tuple(f.name for f in fields(ReferenceSample))
 
 
 class _Channel:
@@ -247,6 +262,8 @@ class TecsShaper:
         ] = {}  # the target's point in a table
         self.sample: ReferenceSample | None = None  # the last step's demands (None before the first)
         self.restarts = 0
+        self._lim = ShaperLimits()
+        self._lim_values: tuple[float, ...] = ()
         self._reset()
 
     def _reset(self) -> None:
@@ -277,7 +294,7 @@ class TecsShaper:
     ) -> Sequence[float]:
         if trim is None or target is None or not math.isfinite(t_s) or not all(map(math.isfinite, x)):
             return x
-        self._lim = lim = ShaperLimits.from_params(self.param)
+        lim = self._limits()
         if self._t is None or t_s < self._t or t_s - self._t > RESTART_GAP_S:
             if self._t is not None:
                 self.restarts += 1
@@ -337,7 +354,7 @@ class TecsShaper:
         elif tau <= 0:
             self._i_v = self._i_h = 0.0
         x_ref = (sp.r, alpha_r, alpha_r + gamma_r, gamma_rate, al.r)
-        self.sample = ReferenceSample(
+        self.sample = reference_sample(
             t_s,
             x_ref,
             (trim.elevator_rad + d_elev, trim.throttle_pct + d_thr),
@@ -359,6 +376,13 @@ class TecsShaper:
         if e_h < 0.0:  # below the demand: the climb it asks for yields to the airspeed (stall protection)
             e_h *= 1.0 - protect
         return (v_t + e_v, x[ALPHA] - d_alpha, x[THETA] - d_alpha - gamma_r, x[Q] - gamma_rate, h_t + e_h)
+
+    def _limits(self) -> ShaperLimits:
+        """The parameters now (a change applies at once); a new ShaperLimits only when one changed."""
+        values = tuple(map(self.param, LIMIT_PARAMS))
+        if values != self._lim_values:
+            self._lim, self._lim_values = ShaperLimits(*values), values
+        return self._lim
 
     def _stall_protection(self, airspeed_m_s: float, demand_m_s: float, dt: float, lim: ShaperLimits) -> float:
         """The stall protection's factor p (module docstring) for the measured airspeed, the low-pass stepped."""
@@ -390,7 +414,7 @@ class TecsShaper:
         self._saturated = not (abs(e) < lim.elevator_limit_rad and lim.throttle_min_pct < t < lim.throttle_max_pct)
         trim_thr = self.sample.u_ref[1]
         self._throttle_high = t >= trim_thr + (1.0 - lim.throttle_margin) * (lim.throttle_max_pct - trim_thr)
-        return ActuatorCommand(e, t, cmd.xi)
+        return actuator_command(e, t, cmd.xi)
 
 
 def _share_energy(e_speed: float, e_height: float, e_max: float, e_min: float, speed_share: float):

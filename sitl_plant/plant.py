@@ -229,7 +229,7 @@ class Plant:
         self.steps += 1
 
     def _check(self, y) -> None:
-        if not all(math.isfinite(v) for v in y) or y[0] <= 0.0 or y[4] < 0.0:
+        if not all(map(math.isfinite, y)) or y[0] <= 0.0 or y[4] < 0.0:
             raise diverged(self.time_us, y)
 
     @property

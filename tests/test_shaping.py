@@ -14,7 +14,7 @@ from autopilot import data_path as autopilot_data
 from autopilot.controllers import FlightTarget
 from autopilot.params import ParamStore
 from autopilot.pipeline import ErrorClip, NoShaping
-from autopilot.shaping import INT_MAX_H_M, ReferenceSelect, TecsShaper, _share_energy
+from autopilot.shaping import INT_MAX_H_M, ReferenceSample, ReferenceSelect, TecsShaper, _share_energy, reference_sample
 from morph_core.airframe import load_airframe
 from morph_core.simlink import ActuatorCommand
 from morph_core.trim import trim_level
@@ -156,6 +156,37 @@ def test_hostile_inputs_leave_the_demands_alone():
     shaper.shape(x, target, trim, 5.0)
     shaper.shape(x, target, trim, 0.0)
     assert shaper.restarts == 2 and shaper.sample.x_ref[4] == x[4]
+
+
+def test_a_parameter_change_applies_at_the_next_step():
+    """The shaper keeps its limits between steps, and takes a changed parameter at once."""
+    p = _params()
+    shaper = TecsShaper(p.get, AF)
+    target = FlightTarget(40.0, 5000.0)
+    trim = trim_level(AF, 40.0, 5000.0, 0.2)
+    low = [40.0, trim.alpha_rad, trim.alpha_rad, 0.0, 4950.0]  # 50 m below: the demand climbs from here
+    shaper.shape(low, target, trim, 0.0)
+    seen = shaper.shape(low, target, trim, DT)
+    assert seen[4] == pytest.approx(5000.0, abs=1e-3)  # a demand that starts at the state: no error yet
+    p.set("TECS_CLMB_MAX", 1.0)
+    for k in range(2, 400):
+        shaper.shape(low, target, trim, k * DT)
+    assert shaper.sample.climb_rate_m_s == pytest.approx(1.0)  # the new climb limit, not the default 5 m/s
+    p.set("ERR_MAX_ALT", 2.0)
+    seen = shaper.shape(low, target, trim, 400 * DT)
+    assert seen[4] == pytest.approx(5000.0 - 2.0)  # the state's error from the demand, clipped at once
+
+
+def test_a_reference_sample_made_directly_is_the_dataclass_one():
+    values = (1.5, (40.0, 0.2, 0.2, 0.0, 5000.0), (-0.3, 42.0), 0.1, 2.0, 3.0, math.nan, (0.0, 1.0), False, 0.5)
+    made, built = reference_sample(*values), ReferenceSample(*values)
+    assert type(made) is ReferenceSample
+    assert repr(made) == repr(built)
+    assert made.x_ref == built.x_ref and made.stall_protection == 0.5
+    with pytest.raises(AttributeError):
+        made.time_s = 2.0  # frozen as the dataclass is
+    with pytest.raises(ValueError):
+        reference_sample(*values[:-1])  # every field, or none made
 
 
 def test_the_shaper_never_reads_the_wall_clock(monkeypatch):
