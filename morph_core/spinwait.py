@@ -12,9 +12,11 @@ Polling only pays while each process has a core of its own. On a machine busy wi
 it takes the core from the peer it waits for, so :class:`SpinWait` gives up by itself:
 
 - a poll that comes back late (more than ``preempted_s`` after the one before: the process was
-  descheduled) means the core is shared; the next ``rest_waits`` waits block at once;
-- ``misses_to_rest`` polls in a row that end without an answer (the peer takes longer than
-  ``budget_s``, or is not there) do the same.
+  descheduled) ends the wait's polling at once, and the wait blocks;
+- after ``misses_to_rest`` waits in a row whose polling ended so, or without an answer within
+  ``budget_s`` (the peer takes longer, or is not there), the next ``rest_waits`` waits block at
+  once. On an idle machine a poll comes back late now and then (another thread of the process, an
+  interrupt): one late poll is no reason to stop.
 
 It decides how the process waits, never what it reads: the same datagrams are taken in the same
 order as by a blocking wait, so a lockstep flight is the same with or without it.
@@ -77,11 +79,9 @@ class SpinWait:
                 self._misses = 0
                 return got
             now = clock()
-            if now - before > self.preempted_s:
-                self.preempted += 1
-                self._stop_for_a_while()
-                return None
-            if now >= end:
+            late = now - before > self.preempted_s
+            if late or now >= end:
+                self.preempted += late
                 self._misses += 1
                 if self._misses >= self.misses_to_rest:
                     self._stop_for_a_while()

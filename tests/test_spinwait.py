@@ -66,23 +66,29 @@ def test_an_answer_between_misses_starts_the_count_again():
     assert spin.stats()["rests"] == 0
 
 
-def test_a_late_poll_means_a_shared_core_and_it_rests_at_once():
+def test_a_late_poll_ends_the_polling_and_late_polls_in_a_row_make_it_rest():
     clock = Clock(1e-6)
-    spin = SpinWait(10e-3, clock=clock, preempted_s=300e-6, rest_waits=4)
+    spin = SpinWait(10e-3, clock=clock, preempted_s=300e-6, misses_to_rest=2, rest_waits=4)
     calls = []
 
     def descheduled():
         calls.append(1)
-        if len(calls) == 5:
+        if len(calls) % 5 == 0:
             clock.t += 2e-3  # the process lost its core for 2 ms
         return None
 
     assert spin.wait(descheduled) is None
     assert len(calls) == 5  # it stopped at the late poll, long before the budget
-    assert spin.stats()["preempted"] == 1
+    assert spin.stats()["preempted"] == 1 and spin.stats()["rests"] == 0  # once is no reason to stop
+    poll, _ = answers_after(1)
+    assert spin.wait(poll) == "datagram"  # and an answer starts the count again
+    calls.clear()
+    for _ in range(2):
+        assert spin.wait(descheduled) is None
+    assert len(calls) == 10 and spin.stats()["rests"] == 1  # twice in a row: it rests
     for _ in range(4):
         assert spin.wait(descheduled) is None
-    assert len(calls) == 5
+    assert len(calls) == 10
 
 
 @pytest.mark.parametrize("budget", [-1e-6, float("nan")])
