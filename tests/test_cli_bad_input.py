@@ -160,6 +160,7 @@ GCS_CASES = [
     (["sitl", "--instance", "8", "--count", "3"], "port rule"),
     (["sitl", "--count", "0"], "1 or more"),
     (["sitl", "--speedup", "0"], "greater than 0"),
+    (["sitl", "--spin-us", "-1"], "0 or more"),
     (["sitl", "--controller", "pid"], "unknown controller 'pid'"),
     (["sitl", "--controller", "no_such_module_x:Ctl"], "no module named 'no_such_module_x'"),
     (["sitl", "--controller", "{garbage}.py:Ctl"], "no file"),

@@ -19,10 +19,19 @@ from autopilot.learning.defaults import default_bundle_path
 from autopilot.learning.learner import Learner, LearnerConfig
 from autopilot.learning.learner_node import LearnerNode, Tally, pool_training_sets, sysid_of
 from gcs_tools.sitl.ports import InstanceError, client_url, fleet_ports, offset_port
-from gcs_tools.sitl.stack import Security
+from gcs_tools.sitl.stack import Security, fleet_spin_us
 from morph_core import runfile
+from morph_core.spinwait import DEFAULT_BUDGET_US
 
 # --- the port rule -----------------------------------------------------------------------
+
+
+def test_a_fleet_polls_only_while_every_process_can_have_a_core():
+    assert fleet_spin_us(1, cpus=2) == DEFAULT_BUDGET_US  # a plant and an autopilot on 2 cores
+    assert fleet_spin_us(2, cpus=2) == 0  # four processes would poll each other off the cores
+    assert fleet_spin_us(2, cpus=4) == DEFAULT_BUDGET_US
+    assert fleet_spin_us(3, cpus=4) == 0
+    assert fleet_spin_us(1, cpus=1) == 0
 
 
 def test_instance_n_adds_n_to_every_port_and_flies_as_system_n_plus_1():

@@ -21,6 +21,7 @@ from morph_core.cliargs import (
     zenoh_endpoint,
 )
 from morph_core.errors import MorphError
+from morph_core.spinwait import DEFAULT_BUDGET_US
 from sitl_plant.wind import is_wind_file, load_wind, shipped_winds
 
 from .ports import MAX_INSTANCE, SIM_PORT, ZENOH_LISTEN
@@ -96,6 +97,7 @@ def _sitl(args) -> int:
         plant_args=plant_args,
         quiet=False,
         security=security,
+        spin_us=args.spin_us,
     ) as fleet:
         described = fleet.describe()
         run_path = runfile.write_run_file(described, fleet.router.endpoint if fleet.router else None)
@@ -244,6 +246,14 @@ def add_commands(sub) -> None:
         metavar="NAME|FILE.toml",
         help=f"every plant flies through this wind: a shipped name ({', '.join(shipped_winds())}) "
         "or a wind TOML file (default: still air)",
+    )
+    s.add_argument(
+        "--spin-us",
+        type=non_negative_int,
+        default=None,
+        metavar="US",
+        help="lockstep: each process polls for the other's datagram this long before sleeping (default: "
+        f"{DEFAULT_BUDGET_US} while every process can have a core, 2 per vehicle; else 0)",
     )
     s.add_argument("--no-learner", action="store_true", help="do not start morph-learner")
     s.add_argument(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import tempfile
 import time
@@ -10,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.controllers import resolve
+from morph_core.spinwait import DEFAULT_BUDGET_US
 
 from .launch import RELAY, AutopilotProcess, Child, LearnerProcess, PlantProcess, RouterProcess, stop_all
 from .ports import VehiclePorts, client_url
@@ -187,6 +189,14 @@ def per_vehicle_path(path: Path | None, sysid: int, many: bool) -> Path | None:
     return path.with_name(f"{path.stem}-{sysid}{path.suffix}")
 
 
+def fleet_spin_us(vehicles: int, cpus: int | None = None) -> int:
+    """The lockstep poll budget for ``vehicles`` vehicles on this machine: the processes' default while
+    each of the 2 per vehicle can have a core, else 0 (sleep at once: polling would take the cores the
+    other vehicles need)."""
+    cpus = (os.cpu_count() or 1) if cpus is None else cpus
+    return DEFAULT_BUDGET_US if 2 * vehicles <= cpus else 0
+
+
 class Fleet:
     """Several vehicles on one machine, each a plant and an autopilot, with one learner for all.
 
@@ -218,9 +228,14 @@ class Fleet:
         flight_log: Path | None = None,
         quiet: bool = True,
         security: Security = Security(),
+        spin_us: int | None = None,
     ):
         self.ports = list(vehicles)
         many = len(self.ports) > 1
+        # lockstep: both processes of a vehicle poll for the other's datagram while every process can have
+        # a core of its own (morph_core.spinwait); more vehicles than that sleep at once, unless told
+        spin_us = fleet_spin_us(len(self.ports)) if spin_us is None else spin_us
+        spin = ["--spin-us", str(spin_us)]
         self._tmp = None
         if state_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="morph-sitl-")
@@ -244,8 +259,8 @@ class Fleet:
                     "flight_log": per_vehicle_path(flight_log, p.sysid, many),
                 }
                 self.logs.append(logs)
-                p_args = [*plant_args] + (["--log", str(logs["truth_log"])] if logs["truth_log"] else [])
-                a_args = [*joins, *(a for url in p.secure_gcs for a in ("--secure-gcs", url)), *autopilot_args]
+                p_args = [*spin, *plant_args] + (["--log", str(logs["truth_log"])] if logs["truth_log"] else [])
+                a_args = [*spin, *joins, *(a for url in p.secure_gcs for a in ("--secure-gcs", url)), *autopilot_args]
                 for flag, key in (("--tlog", "tlog"), ("--flight-log", "flight_log")):
                     if logs[key]:
                         a_args += [flag, str(logs[key])]
