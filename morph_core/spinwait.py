@@ -15,8 +15,10 @@ it takes the core from the peer it waits for, so :class:`SpinWait` gives up by i
   descheduled) ends the wait's polling at once, and the wait blocks;
 - after ``misses_to_rest`` waits in a row whose polling ended so, or without an answer within
   ``budget_s`` (the peer takes longer, or is not there), the next ``rest_waits`` waits block at
-  once. On an idle machine a poll comes back late now and then (another thread of the process, an
-  interrupt): one late poll is no reason to stop.
+  once; so do they after ``LATE_TO_REST`` late polls within ``WINDOW_WAITS`` waits, answered or
+  not (a core shared with other work, where the peer still answers in time now and then). On an
+  idle machine a poll comes back late about once in a thousand waits (another thread of the
+  process, an interrupt): that is no reason to stop.
 
 It decides how the process waits, never what it reads: the same datagrams are taken in the same
 order as by a blocking wait, so a lockstep flight is the same with or without it.
@@ -34,6 +36,9 @@ DEFAULT_BUDGET_US = 1000
 PREEMPTED_S = 300e-6
 REST_WAITS = 200
 MISSES_TO_REST = 4
+# late polls per window of waits that make it rest: an idle machine gives about one per thousand waits
+WINDOW_WAITS = 64
+LATE_TO_REST = 2
 
 
 class SpinWait:
@@ -61,6 +66,8 @@ class SpinWait:
         self.rests = 0  # times it stopped polling for rest_waits waits
         self._misses = 0
         self._rest = 0
+        self._window = 0  # waits that polled in this window
+        self._late = 0  # of them, the ones with a late poll
 
     def wait(self, poll: Callable[[], T]) -> T | None:
         if self.budget_s == 0.0:
@@ -69,27 +76,40 @@ class SpinWait:
             self._rest -= 1
             return None
         self.spins += 1
+        self._window += 1
         clock = self.clock
         before = clock()
         end = before + self.budget_s
         while True:
             got = poll()
+            now = clock()
+            late = now - before > self.preempted_s
+            if late:
+                self.preempted += 1
+                self._late += 1
             if got:
                 self.hits += 1
                 self._misses = 0
+                self._judge_window()
                 return got
-            now = clock()
-            late = now - before > self.preempted_s
             if late or now >= end:
-                self.preempted += late
                 self._misses += 1
                 if self._misses >= self.misses_to_rest:
                     self._stop_for_a_while()
+                else:
+                    self._judge_window()
                 return None
             before = now
 
+    def _judge_window(self) -> None:
+        """Rest once a window has seen LATE_TO_REST late polls (the core is shared, if not every time)."""
+        if self._late >= LATE_TO_REST:
+            self._stop_for_a_while()
+        elif self._window >= WINDOW_WAITS:
+            self._window = self._late = 0
+
     def _stop_for_a_while(self) -> None:
-        self._misses = 0
+        self._misses = self._window = self._late = 0
         self._rest = self.rest_waits
         self.rests += 1
 

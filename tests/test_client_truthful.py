@@ -61,7 +61,7 @@ def test_watch_says_the_vehicle_is_lost_and_exits_1(vehicle):
     s, cli = vehicle
     proc = gcs_cli(*cli, "watch", "--rate", "5")
     try:
-        assert until_line(proc, "LOITER")  # it shows the vehicle live
+        assert until_line(proc, "LOITER", PATIENCE_S)  # it shows the vehicle live
         waited, code, err = killed_and_reported(s, proc)
     finally:
         proc.kill()
@@ -77,7 +77,7 @@ def test_fly_says_the_vehicle_is_lost_with_what_was_flown(vehicle, tmp_path):
     path = save_mission(mission(loiter_s=3000.0), tmp_path / "long.waypoints")
     proc = gcs_cli(*cli, "fly", str(path), "--json", str(tmp_path / "summary.json"))
     try:
-        assert until_line(proc, "reached item 2")
+        assert until_line(proc, "reached item 2", PATIENCE_S)
         waited, code, err = killed_and_reported(s, proc)
     finally:
         proc.kill()
@@ -256,7 +256,7 @@ def test_limits_lowered_after_the_upload_end_fly_with_the_vehicles_reason(vehicl
     assert s.client.param_set("AIRSPEED_MAX", 70.0).value == 70.0
     proc = gcs_cli(*cli, "fly", str(path))
     try:
-        assert until_line(proc, "armed in AUTO")
+        assert until_line(proc, "armed in AUTO", PATIENCE_S)
         s.client.param_set("AIRSPEED_MAX", 50.0)  # during the climb: item 3's 60 m/s is met under it
         code = proc.wait(60.0)
         err = proc.stderr.read()
@@ -333,7 +333,7 @@ def test_ctrl_c_in_fly_says_the_vehicle_flies_on(vehicle, tmp_path):
     path = save_mission(mission(loiter_s=3000.0), tmp_path / "long.waypoints")
     proc = gcs_cli(*cli, "fly", str(path))
     try:
-        assert until_line(proc, "armed in AUTO")
+        assert until_line(proc, "armed in AUTO", PATIENCE_S)
         proc.send_signal(signal.SIGINT)
         code = proc.wait(PATIENCE_S)
         err = proc.stderr.read()

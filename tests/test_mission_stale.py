@@ -21,6 +21,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from gcs_tools.bench.impair import DROP, PARK, ImpairedLink, Impairment
@@ -74,7 +75,7 @@ def test_a_second_ground_station_on_fly_s_port_cannot_clear_its_flight(sitl, tmp
         text=True,
     )
     try:
-        assert until_line(fly, "armed in AUTO")
+        assert until_line(fly, "armed in AUTO", PATIENCE_S)
         # a bare command of another job, on the same default port
         assert main(["--connect", f"udpin:127.0.0.1:{port}", "--timeout", "5", "mission", "clear"]) == 2
         err = capsys.readouterr().err

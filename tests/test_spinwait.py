@@ -2,7 +2,7 @@
 
 import pytest
 
-from morph_core.spinwait import SpinWait
+from morph_core.spinwait import WINDOW_WAITS, SpinWait
 
 
 class Clock:
@@ -66,29 +66,48 @@ def test_an_answer_between_misses_starts_the_count_again():
     assert spin.stats()["rests"] == 0
 
 
-def test_a_late_poll_ends_the_polling_and_late_polls_in_a_row_make_it_rest():
-    clock = Clock(1e-6)
-    spin = SpinWait(10e-3, clock=clock, preempted_s=300e-6, misses_to_rest=2, rest_waits=4)
+def late_poll_every(clock: Clock, n: int, answer=None):
+    """A poll during which the process loses its core for 2 ms every n-th call."""
     calls = []
 
-    def descheduled():
+    def poll():
         calls.append(1)
-        if len(calls) % 5 == 0:
-            clock.t += 2e-3  # the process lost its core for 2 ms
+        if len(calls) % n == 0:
+            clock.t += 2e-3
+            return answer
         return None
 
+    return poll, calls
+
+
+def test_one_late_poll_ends_the_polling_and_a_second_in_the_window_makes_it_rest():
+    clock = Clock(1e-6)
+    spin = SpinWait(10e-3, clock=clock, preempted_s=300e-6, rest_waits=4)
+    descheduled, calls = late_poll_every(clock, 5)
     assert spin.wait(descheduled) is None
     assert len(calls) == 5  # it stopped at the late poll, long before the budget
     assert spin.stats()["preempted"] == 1 and spin.stats()["rests"] == 0  # once is no reason to stop
-    poll, _ = answers_after(1)
-    assert spin.wait(poll) == "datagram"  # and an answer starts the count again
-    calls.clear()
-    for _ in range(2):
-        assert spin.wait(descheduled) is None
-    assert len(calls) == 10 and spin.stats()["rests"] == 1  # twice in a row: it rests
+    for _ in range(10):  # answers in time in between: still polling
+        poll, _ = answers_after(1)
+        assert spin.wait(poll) == "datagram"
+    answered_late, late_calls = late_poll_every(clock, 3, answer="datagram")
+    assert spin.wait(answered_late) == "datagram"  # a late poll that answers still counts as late
+    assert spin.stats()["preempted"] == 2 and spin.stats()["rests"] == 1
     for _ in range(4):
         assert spin.wait(descheduled) is None
-    assert len(calls) == 10
+    assert len(calls) == 5  # resting: no poll
+
+
+def test_late_polls_further_apart_than_the_window_never_make_it_rest():
+    clock = Clock(1e-6)
+    spin = SpinWait(10e-3, clock=clock, preempted_s=300e-6, rest_waits=4)
+    for _ in range(5):
+        descheduled, _ = late_poll_every(clock, 2)
+        assert spin.wait(descheduled) is None
+        for _ in range(WINDOW_WAITS):
+            poll, _ = answers_after(0)
+            assert spin.wait(poll) == "datagram"
+    assert spin.stats()["preempted"] == 5 and spin.stats()["rests"] == 0
 
 
 @pytest.mark.parametrize("budget", [-1e-6, float("nan")])
