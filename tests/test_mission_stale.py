@@ -98,19 +98,23 @@ def _msgid(data: bytes) -> int | None:
 
 
 class LateClear:
-    """A lossy radio at its worst: the first MISSION_ACK back is lost, so the ground station
-    re-sends its CLEAR_ALL; that copy is parked (the link holds it) until the flight that follows is under way."""
+    """A lossy radio at its worst: every MISSION_ACK back is lost until the ground station has re-sent its
+    CLEAR_ALL; that copy is parked (the link holds it) until the flight that follows is under way.
+
+    Every ACK, not the first: the link's random part may duplicate the first CLEAR_ALL, and the vehicle answers
+    both copies; which datagrams it duplicates depends on how much telemetry went before, so on the machine's
+    speed."""
 
     def __init__(self):
-        self.clears = self.acks = 0
+        self.clears = self.acks_lost = 0
 
     def __call__(self, data: bytes, toward_vehicle: bool):
         kind = _msgid(data)
         if toward_vehicle and kind == M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL:
             self.clears += 1
             return PARK if self.clears == 2 else None
-        if not toward_vehicle and kind == M.MAVLINK_MSG_ID_MISSION_ACK and self.acks == 0:
-            self.acks += 1
+        if not toward_vehicle and kind == M.MAVLINK_MSG_ID_MISSION_ACK and self.clears < 2:
+            self.acks_lost += 1
             return DROP
         return None
 
@@ -130,8 +134,9 @@ def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_uplo
             GcsClient(f"udpout:127.0.0.1:{radio.port}", lost_after_s=LOST_AFTER_S) as g,
         ):
             g.wait_ready(10.0)
-            g.mission_clear(retries=8)  # ACK lost, re-sent (parked), re-sent again: acknowledged
-            assert rule.clears >= 3 and len(radio.parked) == 1
+            # ACKs lost, re-sent (parked), then acknowledged (an answer to the first copy, or to a third)
+            g.mission_clear(retries=8)
+            assert rule.acks_lost >= 1 and rule.clears >= 2 and len(radio.parked) == 1
             released = []
 
             def log(line):
