@@ -111,10 +111,6 @@ class ShaperLimits:
     underspeed_m_s: float = 2.0
     airspeed_min_m_s: float = 30.0
 
-    @classmethod
-    def from_params(cls, p: ParamGetter) -> ShaperLimits:
-        return cls(*(p(name) for name in LIMIT_PARAMS))
-
 
 # the parameters of ShaperLimits, in its fields' order
 LIMIT_PARAMS = (

@@ -301,23 +301,16 @@ def markdown(r: dict) -> str:
             + f" | {a:.1f} | {rest:.0f} | {_us(cpu.get('plant'))} | {_us(cpu.get('autopilot'))} "
             f"| {p['identity_states']} of {p['steps']} |"
         )
+    asleep = {(q["row"], q["noise"]): q["realtime_factor"] for q in r["lockstep"] if q["path"] == SLEEPING}
     polling = [
-        f"{p['row']} {p['realtime_factor'] / sleeping:.2f}x"
+        f"{p['row']} {p['realtime_factor'] / asleep[p['row'], p['noise']]:.2f}x"
         for p in r["lockstep"]
-        if p["path"] == "compiled"
-        and (sleeping := _factor(r["lockstep"], p["row"], p["noise"], SLEEPING)) == sleeping  # not NaN
+        if p["path"] == "compiled" and (p["row"], p["noise"]) in asleep
     ]
     if polling:
         said = ", ".join(polling)
         lines += ["", f"Polling before sleeping (the default) against sleeping at once, compiled: {said}."]
     return "\n".join(lines) + "\n"
-
-
-def _factor(rows, row: str, noise: str, path: str) -> float:
-    return next(
-        (q["realtime_factor"] for q in rows if q["row"] == row and q["noise"] == noise and q["path"] == path),
-        float("nan"),
-    )
 
 
 def _us(value) -> str:
