@@ -102,8 +102,9 @@ class LateClear:
     CLEAR_ALL; that copy is parked (the link holds it) until the flight that follows is under way.
 
     Every ACK, not the first: the link's random part may duplicate the first CLEAR_ALL, and the vehicle answers
-    both copies; which datagrams it duplicates depends on how much telemetry went before, so on the machine's
-    speed."""
+    both copies. The random part may also lose the first CLEAR_ALL after this rule counted it; then no ACK comes
+    to lose, and the re-send follows all the same. Which datagrams it touches depends on how much telemetry went
+    before, so on the machine's speed: the premise is the re-sent copy parked, not how the first went."""
 
     def __init__(self):
         self.clears = self.acks_lost = 0
@@ -134,9 +135,10 @@ def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_uplo
             GcsClient(f"udpout:127.0.0.1:{radio.port}", lost_after_s=LOST_AFTER_S) as g,
         ):
             g.wait_ready(10.0)
-            # ACKs lost, re-sent (parked), then acknowledged (an answer to the first copy, or to a third)
+            # the first copy or its ACK lost, re-sent (parked), then acknowledged (an answer to the first copy,
+            # or to a third)
             g.mission_clear(retries=8)
-            assert rule.acks_lost >= 1 and rule.clears >= 2 and len(radio.parked) == 1
+            assert rule.clears >= 2 and len(radio.parked) == 1
             released = []
 
             def log(line):

@@ -200,6 +200,10 @@ class GcsClient:
         self.heard_s: float | None = None  # monotonic time of the vehicle's last message (None: never)
         self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
         self.vehicle_signs = False  # a frame of the vehicle carried a signature
+        # copies of each command id sent and not answered yet (see command); a COMMAND_ACK answers one
+        self._unanswered: dict[int, int] = {}
+        self._awaiting: int | None = None  # the command id whose answer a call waits for
+        self.stale_acks = 0  # COMMAND_ACKs to copies of earlier calls, taken as nobody's answer
 
     def sign_with(self, key: bytes | None, accept_unsigned: bool = False) -> None:
         """Sign every frame with ``key`` from now on and take only frames signed with it (and, with
@@ -276,6 +280,10 @@ class GcsClient:
         if msg.get_header().incompat_flags & M.MAVLINK_IFLAG_SIGNED:
             self.vehicle_signs = True
         self.last[kind] = msg
+        if kind == "COMMAND_ACK" and self._unanswered.get(msg.command, 0) > 0:
+            self._unanswered[msg.command] -= 1
+            if msg.command != self._awaiting:
+                self.stale_acks += 1
         if kind == "STATUSTEXT":
             text = self._chunks.add(msg)
             if text is not None:
@@ -408,18 +416,48 @@ class GcsClient:
 
     # --- commands -------------------------------------------------------------
     def command(self, command: int, *params: float, retries: int = 3, timeout_s: float = 1.5) -> int:
-        """COMMAND_LONG with up to 7 params (NaN for the rest); returns the MAV_RESULT."""
+        """COMMAND_LONG with up to 7 params (NaN for the rest); returns the MAV_RESULT.
+
+        A COMMAND_ACK names the command, not the copy it answers: when an earlier call re-sent this
+        command, the answers to its other copies may still be on the way, and the first would pass for
+        this call's answer (an earlier ACCEPTED arm read as the answer to a disarm). So the call first
+        fences them off (:meth:`_fence`)."""
         self._may_request()
+        if self._unanswered.get(command, 0) > 0:
+            self._fence(command, timeout_s)
         p = list(params) + [math.nan] * (7 - len(params))
-        for attempt in range(retries + 1):
-            self.mav.command_long_send(self.ts, self.tc, command, attempt, *p)
-            ack = self.recv("COMMAND_ACK", timeout_s, cond=lambda m: m.command == command)
-            if ack is not None:
-                return ack.result
+        self._awaiting = command
+        try:
+            for attempt in range(retries + 1):
+                self._unanswered[command] = self._unanswered.get(command, 0) + 1
+                self.mav.command_long_send(self.ts, self.tc, command, attempt, *p)
+                ack = self.recv("COMMAND_ACK", timeout_s, cond=lambda m: m.command == command)
+                if ack is not None:
+                    return ack.result
+        finally:
+            self._awaiting = None
         raise GcsFailed(
             f"no COMMAND_ACK for {command_name(command)} from the vehicle (it answers every "
             f"command: is the link one way?)"
         )
+
+    def _fence(self, command: int, timeout_s: float) -> None:
+        """Drop the answers still owed to earlier copies of ``command``: send a TIMESYNC request (its ts1
+        our clock, by convention, which the answer echoes), which the vehicle answers in turn, after every
+        copy that reached it before; each COMMAND_ACK of ``command`` heard until the echo, or until every
+        copy is answered, is stale (:attr:`stale_acks`). A copy whose answer the link lost, or a vehicle
+        that does not answer TIMESYNC, ends the wait at ``timeout_s``; a link that reorders may still
+        deliver a stale answer after the echo."""
+        token = time.monotonic_ns()
+        self.mav.timesync_send(0, token)
+        self.recv(
+            None,
+            timeout_s,
+            cond=lambda m: (
+                self._unanswered[command] == 0 or (m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 == token)
+            ),
+        )
+        self._unanswered[command] = 0
 
     def _require(self, result: int, what: str, texts_before: int, hint: str = "") -> None:
         """Raise :class:`GcsRefused` unless ``result`` is ACCEPTED, with the vehicle's reason (its STATUSTEXT

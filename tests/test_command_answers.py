@@ -1,0 +1,117 @@
+"""A command's answer is its own: a COMMAND_ACK owed to a re-sent copy of an earlier call is not taken for
+the answer of the next call with the same command id.
+
+The vehicle here is a scripted peer on a loopback socket, so what it answers, and in which order, does not
+depend on the machine's speed: it holds its answer to an ``arm``'s first copy until the client has re-sent
+it (as a slow or loaded vehicle's late answer makes the client do), then answers both copies, the second
+one only when the next frame of the client arrives, so that the stale ACCEPTED reaches the client after its
+next request went out. The next command is a disarm in flight, which the vehicle refuses.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from gcs_tools.client.gcs_client import GcsClient
+
+ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
+RESEND_AFTER_S = 0.3  # the client's timeout per copy: the scripted vehicle waits for the re-send anyway
+
+
+class ScriptedVehicle(threading.Thread):
+    """System 1 on a loopback socket: one heartbeat, then answers as ``timesync`` and ``stale`` say.
+
+    ``stale``: "late" sends the answer to the arm's second copy when the client's next frame (after the
+    re-send) arrives, ahead of answering it; "lost" never sends it. ``timesync``: answer TIMESYNC requests."""
+
+    def __init__(self, client_port: int, stale: str = "late", timesync: bool = True):
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.dest = ("127.0.0.1", client_port)
+        self.mav = M.MAVLink(None, 1, 1)
+        self.parser = M.MAVLink(None, 1, 1)
+        self.parser.robust_parsing = True
+        self.stale, self.timesync = stale, timesync
+        self.arm_copies: list = []
+        self.owed = None  # the ACK of the arm's second copy, not sent yet
+        self.timesyncs = 0
+        self.done = threading.Event()
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.dest)
+
+    def ack(self, command: int, result: int):
+        return M.MAVLink_command_ack_message(command, result, 0, 0, 255, 190)
+
+    def run(self) -> None:
+        self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, 0, 0, 3, 3))
+        while not self.done.is_set():
+            try:
+                data = self.sock.recv(2048)
+            except TimeoutError:
+                continue
+            for msg in self.parser.parse_buffer(data) or []:
+                self.handle(msg)
+
+    def handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind not in ("COMMAND_LONG", "TIMESYNC"):
+            return  # the client's heartbeats
+        if self.owed is not None:
+            if self.stale == "late":
+                self.send(self.owed)  # answered in turn: the copy reached the vehicle before this frame
+            self.owed = None
+        if kind == "TIMESYNC":
+            self.timesyncs += 1
+            if self.timesync and msg.tc1 == 0:
+                self.send(M.MAVLink_timesync_message(123456789, msg.ts1))
+        elif msg.command == ARM and msg.param1 == 1.0:
+            self.arm_copies.append(msg)
+            if len(self.arm_copies) == 2:  # the re-send: both copies answered, the second one later
+                self.send(self.ack(ARM, M.MAV_RESULT_ACCEPTED))
+                self.owed = self.ack(ARM, M.MAV_RESULT_ACCEPTED)
+        elif msg.command == ARM:
+            self.send(self.ack(ARM, M.MAV_RESULT_DENIED))  # disarm in flight
+
+
+@pytest.fixture
+def scripted():
+    made = []
+
+    def start(**kw):
+        g = GcsClient("udpin:127.0.0.1:0")
+        v = ScriptedVehicle(g.local_port, **kw)
+        v.start()
+        made.append((g, v))
+        g.wait_heartbeat(5.0)
+        return g, v
+
+    yield start
+    for g, v in made:
+        v.done.set()
+        v.join(5.0)
+        v.sock.close()
+        g.close()
+
+
+@pytest.mark.parametrize(("stale", "timesync"), [("late", True), ("lost", True), ("late", False), ("lost", False)])
+def test_the_late_answer_to_a_re_sent_arm_is_not_the_answer_to_the_disarm_after_it(scripted, stale, timesync):
+    g, v = scripted(stale=stale, timesync=timesync)
+    assert g.command(ARM, 1, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_ACCEPTED
+    assert len(v.arm_copies) == 2 and [c.confirmation for c in v.arm_copies] == [0, 1]
+    assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
+    assert v.timesyncs == 1  # one fence, ahead of the disarm
+    assert g.stale_acks == (1 if stale == "late" else 0)
+
+
+def test_a_command_answered_at_once_sends_no_fence(scripted):
+    g, v = scripted()
+    assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
+    assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
+    assert v.timesyncs == 0 and g.stale_acks == 0
