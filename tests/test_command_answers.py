@@ -1,11 +1,14 @@
-"""A command's answer is its own: a COMMAND_ACK owed to a re-sent copy of an earlier call is not taken for
-the answer of the next call with the same command id.
+"""A request's answer is its own: a COMMAND_ACK owed to a re-sent copy of an earlier call is not taken for
+the answer of the next call with the same command id, nor a PARAM_VALUE owed to a re-sent read (or
+parameter list) for the echo of the next PARAM_SET of that parameter.
 
 The vehicle here is a scripted peer on a loopback socket, so what it answers, and in which order, does not
 depend on the machine's speed: it holds its answer to an ``arm``'s first copy until the client has re-sent
 it (as a slow or loaded vehicle's late answer makes the client do), then answers both copies, the second
 one only when the next frame of the client arrives, so that the stale ACCEPTED reaches the client after its
-next request went out. The next command is a disarm in flight, which the vehicle refuses.
+next request went out. The next command is a disarm in flight, which the vehicle refuses. The parameter
+cases go the same way: a read (or list) re-sent, its second answer (the old value) late, then a set the
+vehicle accepts.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from gcs_tools.client.gcs_client import GcsClient
 
 ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
+PARAM = "LQR_Q_V"
 RESEND_AFTER_S = 0.3  # the client's timeout per copy: the scripted vehicle waits for the re-send anyway
 
 
@@ -39,6 +43,8 @@ class ScriptedVehicle(threading.Thread):
         self.parser.robust_parsing = True
         self.stale, self.timesync = stale, timesync
         self.arm_copies: list = []
+        self.param_requests: list = []  # PARAM_REQUEST_READ and _LIST, as they came
+        self.value = 200.0
         self.owed = None  # the ACK of the arm's second copy, not sent yet
         self.timesyncs = 0
         self.done = threading.Event()
@@ -48,6 +54,9 @@ class ScriptedVehicle(threading.Thread):
 
     def ack(self, command: int, result: int):
         return M.MAVLink_command_ack_message(command, result, 0, 0, 255, 190)
+
+    def param_value(self):
+        return M.MAVLink_param_value_message(PARAM.encode(), self.value, M.MAV_PARAM_TYPE_REAL32, 1, 0)
 
     def run(self) -> None:
         self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, 0, 0, 3, 3))
@@ -61,7 +70,7 @@ class ScriptedVehicle(threading.Thread):
 
     def handle(self, msg) -> None:
         kind = msg.get_type()
-        if kind not in ("COMMAND_LONG", "TIMESYNC"):
+        if kind not in ("COMMAND_LONG", "TIMESYNC", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
             return  # the client's heartbeats
         if self.owed is not None:
             if self.stale == "late":
@@ -71,6 +80,16 @@ class ScriptedVehicle(threading.Thread):
             self.timesyncs += 1
             if self.timesync and msg.tc1 == 0:
                 self.send(M.MAVLink_timesync_message(123456789, msg.ts1))
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"):
+            self.param_requests.append(kind)
+            if len(self.param_requests) == 2:  # the first request re-sent: both answered, the second later
+                self.send(self.param_value())
+                self.owed = self.param_value()
+            elif len(self.param_requests) > 2:
+                self.send(self.param_value())
+        elif kind == "PARAM_SET":
+            self.value = msg.param_value
+            self.send(self.param_value())  # the echo: accepted
         elif msg.command == ARM and msg.param1 == 1.0:
             self.arm_copies.append(msg)
             if len(self.arm_copies) == 2:  # the re-send: both copies answered, the second one later
@@ -107,11 +126,23 @@ def test_the_late_answer_to_a_re_sent_arm_is_not_the_answer_to_the_disarm_after_
     assert len(v.arm_copies) == 2 and [c.confirmation for c in v.arm_copies] == [0, 1]
     assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
     assert v.timesyncs == 1  # one fence, ahead of the disarm
-    assert g.stale_acks == (1 if stale == "late" else 0)
+    assert g.stale_answers == (1 if stale == "late" else 0)
 
 
 def test_a_command_answered_at_once_sends_no_fence(scripted):
     g, v = scripted()
     assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
     assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
-    assert v.timesyncs == 0 and g.stale_acks == 0
+    assert v.timesyncs == 0 and g.stale_answers == 0
+
+
+@pytest.mark.parametrize("ask", ["read", "list"])
+def test_the_late_answer_to_a_re_sent_parameter_request_is_not_the_echo_of_the_set_after_it(scripted, ask):
+    g, v = scripted()
+    if ask == "read":
+        assert g.param_get(PARAM).value == 200.0
+    else:
+        assert set(g.param_list()) == {PARAM}
+    assert len(v.param_requests) == 2 and v.owed is not None
+    assert g.param_set(PARAM, 210.0).value == 210.0  # the vehicle's echo, not the old value still owed
+    assert v.timesyncs == 1 and g.stale_answers == 1

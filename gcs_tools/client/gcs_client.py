@@ -45,6 +45,9 @@ GCS_COMPONENT_ID = M.MAV_COMP_ID_MISSIONPLANNER
 LOST_AFTER_S = 2.0  # nothing at all from the vehicle this long (it streams ~40 messages/s): lost
 HEARTBEAT_LOST_S = 3.0  # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost, whatever else comes
 SIGNING_HINT = "the vehicle signs its frames: give --signing-key FILE"
+#: the answers a request is owed (the client books them, see GcsClient._ask); ANY_PARAM: any parameter's value
+_ANSWERS = ("COMMAND_ACK", "PARAM_VALUE")
+ANY_PARAM = ("PARAM_VALUE", None)
 EXIT_REFUSED = 1
 
 
@@ -200,10 +203,11 @@ class GcsClient:
         self.heard_s: float | None = None  # monotonic time of the vehicle's last message (None: never)
         self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
         self.vehicle_signs = False  # a frame of the vehicle carried a signature
-        # copies of each command id sent and not answered yet (see command); a COMMAND_ACK answers one
-        self._unanswered: dict[int, int] = {}
-        self._awaiting: int | None = None  # the command id whose answer a call waits for
-        self.stale_acks = 0  # COMMAND_ACKs to copies of earlier calls, taken as nobody's answer
+        # requests sent and not answered yet, by what answers them: ("COMMAND_ACK", command id) or
+        # ("PARAM_VALUE", name), and ANY_PARAM after a parameter list asked again (see _fence)
+        self._owed: dict[tuple[str, object], int] = {}
+        self._awaiting: tuple[str, object] | None = None  # the answer a call waits for
+        self.stale_answers = 0  # answers to copies sent by earlier calls, taken as nobody's answer
 
     def sign_with(self, key: bytes | None, accept_unsigned: bool = False) -> None:
         """Sign every frame with ``key`` from now on and take only frames signed with it (and, with
@@ -280,10 +284,15 @@ class GcsClient:
         if msg.get_header().incompat_flags & M.MAVLINK_IFLAG_SIGNED:
             self.vehicle_signs = True
         self.last[kind] = msg
-        if kind == "COMMAND_ACK" and self._unanswered.get(msg.command, 0) > 0:
-            self._unanswered[msg.command] -= 1
-            if msg.command != self._awaiting:
-                self.stale_acks += 1
+        if kind in _ANSWERS and self._owed:
+            key = (kind, msg.command if kind == "COMMAND_ACK" else msg.param_id)
+            owed = self._owed.get(key, 0)
+            if owed > 0:
+                self._owed[key] = owed - 1
+            listed = kind == "PARAM_VALUE" and ANY_PARAM in self._owed
+            awaited = self._awaiting == key or (kind == "PARAM_VALUE" and self._awaiting == ANY_PARAM)
+            if (owed > 0 or listed) and not awaited:
+                self.stale_answers += 1
         if kind == "STATUSTEXT":
             text = self._chunks.add(msg)
             if text is not None:
@@ -423,41 +432,55 @@ class GcsClient:
         this call's answer (an earlier ACCEPTED arm read as the answer to a disarm). So the call first
         fences them off (:meth:`_fence`)."""
         self._may_request()
-        if self._unanswered.get(command, 0) > 0:
-            self._fence(command, timeout_s)
         p = list(params) + [math.nan] * (7 - len(params))
-        self._awaiting = command
-        try:
-            for attempt in range(retries + 1):
-                self._unanswered[command] = self._unanswered.get(command, 0) + 1
-                self.mav.command_long_send(self.ts, self.tc, command, attempt, *p)
-                ack = self.recv("COMMAND_ACK", timeout_s, cond=lambda m: m.command == command)
-                if ack is not None:
-                    return ack.result
-        finally:
-            self._awaiting = None
+        send = lambda attempt: self.mav.command_long_send(self.ts, self.tc, command, attempt, *p)
+        ack = self._ask(("COMMAND_ACK", command), send, retries, timeout_s, lambda m: m.command == command)
+        if ack is not None:
+            return ack.result
         raise GcsFailed(
             f"no COMMAND_ACK for {command_name(command)} from the vehicle (it answers every "
             f"command: is the link one way?)"
         )
 
-    def _fence(self, command: int, timeout_s: float) -> None:
-        """Drop the answers still owed to earlier copies of ``command``: send a TIMESYNC request (its ts1
-        our clock, by convention, which the answer echoes), which the vehicle answers in turn, after every
-        copy that reached it before; each COMMAND_ACK of ``command`` heard until the echo, or until every
-        copy is answered, is stale (:attr:`stale_acks`). A copy whose answer the link lost, or a vehicle
+    def _ask(self, key: tuple[str, object], send, retries: int, timeout_s: float, cond):
+        """``send(attempt)`` up to ``retries`` + 1 times, ``timeout_s`` apart, until an answer of type key[0]
+        matching ``cond`` arrives (returned; None: none came). Each copy is booked as owed an answer under
+        ``key``; one still owed from an earlier call is fenced off first (:meth:`_fence`)."""
+        if self._owed.get(key, 0) > 0 or (key[0] == "PARAM_VALUE" and self._owed.get(ANY_PARAM, 0) > 0):
+            self._fence(key, timeout_s)
+        self._awaiting = key
+        try:
+            for attempt in range(retries + 1):
+                self._owed[key] = self._owed.get(key, 0) + 1
+                send(attempt)
+                answer = self.recv(key[0], timeout_s, cond=cond)
+                if answer is not None:
+                    return answer
+        finally:
+            self._awaiting = None
+        return None
+
+    def _fence(self, key: tuple[str, object], timeout_s: float) -> None:
+        """Drop the answers still owed to earlier requests of ``key``: send a TIMESYNC request (its ts1 our
+        clock, by convention, which the answer echoes), which the vehicle answers in turn, after every
+        request that reached it before; each answer of ``key`` heard until the echo, or until every request
+        is answered, is stale (:attr:`stale_answers`). A request whose answer the link lost, or a vehicle
         that does not answer TIMESYNC, ends the wait at ``timeout_s``; a link that reorders may still
         deliver a stale answer after the echo."""
         token = time.monotonic_ns()
         self.mav.timesync_send(0, token)
+        any_param = key[0] == "PARAM_VALUE" and self._owed.get(ANY_PARAM, 0) > 0
         self.recv(
             None,
             timeout_s,
             cond=lambda m: (
-                self._unanswered[command] == 0 or (m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 == token)
+                (self._owed.get(key, 0) == 0 and not any_param)
+                or (m.get_type() == "TIMESYNC" and m.tc1 != 0 and m.ts1 == token)
             ),
         )
-        self._unanswered[command] = 0
+        self._owed[key] = 0
+        if key[0] == "PARAM_VALUE":
+            self._owed.pop(ANY_PARAM, None)
 
     def _require(self, result: int, what: str, texts_before: int, hint: str = "") -> None:
         """Raise :class:`GcsRefused` unless ``result`` is ACCEPTED, with the vehicle's reason (its STATUSTEXT
@@ -561,10 +584,16 @@ class GcsClient:
     def param_list(self, timeout_s: float = 10.0) -> dict[str, ParamValue]:
         """All parameters; missing indices are re-requested one by one."""
         self._may_request()
+        self.mav.param_request_list_send(self.ts, self.tc)
+        self._awaiting = ANY_PARAM  # every value that comes is the list's
+        try:
+            return self._list(time.monotonic() + timeout_s)
+        finally:
+            self._awaiting = None
+
+    def _list(self, deadline: float) -> dict[str, ParamValue]:
         got: dict[int, ParamValue] = {}
         count = None
-        self.mav.param_request_list_send(self.ts, self.tc)
-        deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             msg = self.recv("PARAM_VALUE", 0.5)
             if msg is not None:
@@ -575,6 +604,7 @@ class GcsClient:
             if count is not None and len(got) >= count:
                 return {pv.name: pv for pv in sorted(got.values(), key=lambda p: p.index)}
             if msg is None:
+                self._owed[ANY_PARAM] = 1  # asked again: a late value of the list may pass for a later answer
                 if count is None:
                     self.mav.param_request_list_send(self.ts, self.tc)
                 else:
@@ -584,23 +614,23 @@ class GcsClient:
         raise GcsFailed(f"parameter list incomplete: {len(got)} of {count}")
 
     def param_get(self, name: str, retries: int = 3) -> ParamValue:
+        """The vehicle's value of ``name`` (an answer still owed to an earlier request is not taken for it)."""
         self._may_request()
-        for _ in range(retries + 1):
-            self.mav.param_request_read_send(self.ts, self.tc, name.encode(), -1)
-            msg = self.recv("PARAM_VALUE", 1.0, cond=lambda m: m.param_id == name)
-            if msg is not None:
-                return self._pv(msg)
-        raise GcsFailed(f"no value for parameter {name!r} (unknown to the vehicle?)")
+        send = lambda _: self.mav.param_request_read_send(self.ts, self.tc, name.encode(), -1)
+        msg = self._ask(("PARAM_VALUE", name), send, retries, 1.0, lambda m: m.param_id == name)
+        if msg is None:
+            raise GcsFailed(f"no value for parameter {name!r} (unknown to the vehicle?)")
+        return self._pv(msg)
 
     def param_set(self, name: str, value: float, retries: int = 3) -> ParamValue:
-        """Set and return the echoed value (unchanged if the vehicle refused it)."""
+        """Set and return the echoed value (unchanged if the vehicle refused it). The echo is this request's:
+        a value still owed to an earlier request of ``name`` (the old one) would read as a refusal."""
         ptype = self.param_get(name).type
-        for _ in range(retries + 1):
-            self.mav.param_set_send(self.ts, self.tc, name.encode(), float(value), ptype)
-            msg = self.recv("PARAM_VALUE", 1.0, cond=lambda m: m.param_id == name)
-            if msg is not None:
-                return self._pv(msg)
-        raise GcsFailed(f"no echo for parameter {name!r}")
+        send = lambda _: self.mav.param_set_send(self.ts, self.tc, name.encode(), float(value), ptype)
+        msg = self._ask(("PARAM_VALUE", name), send, retries, 1.0, lambda m: m.param_id == name)
+        if msg is None:
+            raise GcsFailed(f"no echo for parameter {name!r}")
+        return self._pv(msg)
 
     # --- missions --------------------------------------------------------------
     def mission_upload(self, items: list[MissionItem], timeout_s: float = 30.0) -> None:
