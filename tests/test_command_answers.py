@@ -13,6 +13,7 @@ vehicle accepts.
 
 from __future__ import annotations
 
+import random
 import socket
 import threading
 
@@ -30,9 +31,11 @@ class ScriptedVehicle(threading.Thread):
     """System 1 on a loopback socket: one heartbeat, then answers as ``timesync`` and ``stale`` say.
 
     ``stale``: "late" sends the answer to the arm's second copy when the client's next frame (after the
-    re-send) arrives, ahead of answering it; "lost" never sends it. ``timesync``: answer TIMESYNC requests."""
+    re-send) arrives, ahead of answering it; "lost" never sends it. ``timesync``: answer TIMESYNC requests.
+    ``hostile``: ahead of every answer, junk bytes and frames the client must not take for one (another
+    command's ACK, another parameter's value, a TIMESYNC request, an echo of another ts1, noise)."""
 
-    def __init__(self, client_port: int, stale: str = "late", timesync: bool = True):
+    def __init__(self, client_port: int, stale: str = "late", timesync: bool = True, hostile: bool = False):
         super().__init__(daemon=True)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -48,9 +51,28 @@ class ScriptedVehicle(threading.Thread):
         self.owed = None  # the ACK of the arm's second copy, not sent yet
         self.timesyncs = 0
         self.done = threading.Event()
+        self.hostile = random.Random(7) if hostile else None
 
     def send(self, msg) -> None:
+        if self.hostile is not None:
+            self._junk(self.hostile)
         self.sock.sendto(msg.pack(self.mav), self.dest)
+
+    def _junk(self, rng: random.Random) -> None:
+        frames = [
+            M.MAVLink_command_ack_message(ARM + 1, M.MAV_RESULT_FAILED, 0, 0, 255, 190),
+            M.MAVLink_command_ack_message(65535, 255, 255, -1, 0, 0),
+            M.MAVLink_param_value_message(b"NO_SUCH_PARAM", float("nan"), 255, 65535, 65535),
+            M.MAVLink_param_value_message(b"\xff\xfe" * 8, 1.0, M.MAV_PARAM_TYPE_REAL32, 0, 1),
+            M.MAVLink_timesync_message(0, 99),  # a request, not an answer
+            M.MAVLink_timesync_message(5, -1),  # an answer to nobody
+        ]
+        for f in frames:
+            self.sock.sendto(f.pack(self.mav), self.dest)
+        # noise without frame starts: pymavlink's parser keeps a cut frame's bytes across datagrams, so a start
+        # byte in it could swallow the answer behind it (a loss, which the re-sends answer, not this test's case)
+        noise = bytes(b for b in (rng.randrange(256) for _ in range(rng.randrange(1, 300))) if b not in (0xFD, 0xFE))
+        self.sock.sendto(noise, self.dest)
 
     def ack(self, command: int, result: int):
         return M.MAVLink_command_ack_message(command, result, 0, 0, 255, 190)
@@ -119,9 +141,18 @@ def scripted():
         g.close()
 
 
-@pytest.mark.parametrize(("stale", "timesync"), [("late", True), ("lost", True), ("late", False), ("lost", False)])
-def test_the_late_answer_to_a_re_sent_arm_is_not_the_answer_to_the_disarm_after_it(scripted, stale, timesync):
-    g, v = scripted(stale=stale, timesync=timesync)
+@pytest.mark.parametrize(
+    ("stale", "timesync", "hostile"),
+    [
+        ("late", True, False),
+        ("lost", True, False),
+        ("late", False, False),
+        ("lost", False, False),
+        ("late", True, True),
+    ],
+)
+def test_the_late_answer_to_a_re_sent_arm_is_not_the_answer_to_the_disarm_after_it(scripted, stale, timesync, hostile):
+    g, v = scripted(stale=stale, timesync=timesync, hostile=hostile)
     assert g.command(ARM, 1, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_ACCEPTED
     assert len(v.arm_copies) == 2 and [c.confirmation for c in v.arm_copies] == [0, 1]
     assert g.command(ARM, 0, 0, timeout_s=RESEND_AFTER_S) == M.MAV_RESULT_DENIED
@@ -136,9 +167,9 @@ def test_a_command_answered_at_once_sends_no_fence(scripted):
     assert v.timesyncs == 0 and g.stale_answers == 0
 
 
-@pytest.mark.parametrize("ask", ["read", "list"])
-def test_the_late_answer_to_a_re_sent_parameter_request_is_not_the_echo_of_the_set_after_it(scripted, ask):
-    g, v = scripted()
+@pytest.mark.parametrize(("ask", "hostile"), [("read", False), ("list", False), ("read", True)])
+def test_the_late_answer_to_a_re_sent_parameter_request_is_not_the_echo_of_the_set_after_it(scripted, ask, hostile):
+    g, v = scripted(hostile=hostile)
     if ask == "read":
         assert g.param_get(PARAM).value == 200.0
     else:
