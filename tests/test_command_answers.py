@@ -1,6 +1,7 @@
 """A request's answer is its own: a COMMAND_ACK owed to a re-sent copy of an earlier call is not taken for
 the answer of the next call with the same command id, nor a PARAM_VALUE owed to a re-sent read (or
-parameter list) for the echo of the next PARAM_SET of that parameter.
+parameter list) for the echo of the next PARAM_SET of that parameter, nor a MISSION_ACK owed to a re-sent
+MISSION_CLEAR_ALL for the answer to the next clear; and a clear the vehicle refused is reported refused.
 
 The vehicle here is a scripted peer on a loopback socket, so what it answers, and in which order, does not
 depend on the machine's speed: it holds its answer to an ``arm``'s first copy until the client has re-sent
@@ -20,7 +21,7 @@ import threading
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs_tools.client.gcs_client import GcsClient
+from gcs_tools.client.gcs_client import GcsClient, GcsRefused
 
 ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
 PARAM = "LQR_Q_V"
@@ -48,6 +49,8 @@ class ScriptedVehicle(threading.Thread):
         self.arm_copies: list = []
         self.param_requests: list = []  # PARAM_REQUEST_READ and _LIST, as they came
         self.value = 200.0
+        self.clears = 0
+        self.refuse_clear_from = 99  # the clears from this one on are refused (the store failed)
         self.owed = None  # the ACK of the arm's second copy, not sent yet
         self.timesyncs = 0
         self.done = threading.Event()
@@ -77,6 +80,10 @@ class ScriptedVehicle(threading.Thread):
     def ack(self, command: int, result: int):
         return M.MAVLink_command_ack_message(command, result, 0, 0, 255, 190)
 
+    @staticmethod
+    def mission_ack(msg):
+        return M.MAVLink_mission_ack_message(255, 190, M.MAV_MISSION_ACCEPTED, msg.mission_type)
+
     def param_value(self):
         return M.MAVLink_param_value_message(PARAM.encode(), self.value, M.MAV_PARAM_TYPE_REAL32, 1, 0)
 
@@ -92,7 +99,14 @@ class ScriptedVehicle(threading.Thread):
 
     def handle(self, msg) -> None:
         kind = msg.get_type()
-        if kind not in ("COMMAND_LONG", "TIMESYNC", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET"):
+        if kind not in (
+            "COMMAND_LONG",
+            "TIMESYNC",
+            "PARAM_REQUEST_READ",
+            "PARAM_REQUEST_LIST",
+            "PARAM_SET",
+            "MISSION_CLEAR_ALL",
+        ):
             return  # the client's heartbeats
         if self.owed is not None:
             if self.stale == "late":
@@ -105,18 +119,27 @@ class ScriptedVehicle(threading.Thread):
         elif kind in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"):
             self.param_requests.append(kind)
             if len(self.param_requests) == 2:  # the first request re-sent: both answered, the second later
+                self.owed = self.param_value()  # before the answer: the client may go on at once
                 self.send(self.param_value())
-                self.owed = self.param_value()
             elif len(self.param_requests) > 2:
                 self.send(self.param_value())
+        elif kind == "MISSION_CLEAR_ALL":
+            self.clears += 1
+            if self.clears >= self.refuse_clear_from:
+                text = "Mission not saved (No space left on device): mission unchanged"
+                self.send(M.MAVLink_statustext_message(M.MAV_SEVERITY_ERROR, text.encode()))
+                self.send(M.MAVLink_mission_ack_message(255, 190, M.MAV_MISSION_ERROR, msg.mission_type))
+            elif self.clears == 2:  # the first re-sent: both answered, the second later
+                self.owed = self.mission_ack(msg)  # before the answer: the client may go on at once
+                self.send(self.mission_ack(msg))
         elif kind == "PARAM_SET":
             self.value = msg.param_value
             self.send(self.param_value())  # the echo: accepted
         elif msg.command == ARM and msg.param1 == 1.0:
             self.arm_copies.append(msg)
             if len(self.arm_copies) == 2:  # the re-send: both copies answered, the second one later
+                self.owed = self.ack(ARM, M.MAV_RESULT_ACCEPTED)  # before the answer: the client may go on
                 self.send(self.ack(ARM, M.MAV_RESULT_ACCEPTED))
-                self.owed = self.ack(ARM, M.MAV_RESULT_ACCEPTED)
         elif msg.command == ARM:
             self.send(self.ack(ARM, M.MAV_RESULT_DENIED))  # disarm in flight
 
@@ -176,4 +199,21 @@ def test_the_late_answer_to_a_re_sent_parameter_request_is_not_the_echo_of_the_s
         assert set(g.param_list()) == {PARAM}
     assert len(v.param_requests) == 2 and v.owed is not None
     assert g.param_set(PARAM, 210.0).value == 210.0  # the vehicle's echo, not the old value still owed
+    assert v.timesyncs == 1 and g.stale_answers == 1
+
+
+def test_a_clear_the_vehicle_refused_is_reported_refused_with_its_reason(scripted):
+    g, v = scripted()
+    v.refuse_clear_from = 1
+    with pytest.raises(GcsRefused, match=r"mission clear refused: MAV_MISSION_ERROR \(Mission not saved"):
+        g.mission_clear()
+
+
+def test_the_late_answer_to_a_re_sent_clear_is_not_the_answer_to_the_clear_after_it(scripted):
+    g, v = scripted()
+    v.refuse_clear_from = 3  # the next clear, after the two copies of the first
+    g.mission_clear()
+    assert v.clears == 2 and v.owed is not None
+    with pytest.raises(GcsRefused, match="mission clear refused"):
+        g.mission_clear()
     assert v.timesyncs == 1 and g.stale_answers == 1

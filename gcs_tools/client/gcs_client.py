@@ -45,8 +45,9 @@ GCS_COMPONENT_ID = M.MAV_COMP_ID_MISSIONPLANNER
 LOST_AFTER_S = 2.0  # nothing at all from the vehicle this long (it streams ~40 messages/s): lost
 HEARTBEAT_LOST_S = 3.0  # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost, whatever else comes
 SIGNING_HINT = "the vehicle signs its frames: give --signing-key FILE"
-#: the answers a request is owed (the client books them, see GcsClient._ask); ANY_PARAM: any parameter's value
-_ANSWERS = ("COMMAND_ACK", "PARAM_VALUE")
+#: the answers a request is owed (the client books them, see GcsClient._ask), keyed by the command, the
+#: parameter or the mission type; ANY_PARAM: any parameter's value
+_ANSWERS = ("COMMAND_ACK", "PARAM_VALUE", "MISSION_ACK")
 ANY_PARAM = ("PARAM_VALUE", None)
 EXIT_REFUSED = 1
 
@@ -203,8 +204,9 @@ class GcsClient:
         self.heard_s: float | None = None  # monotonic time of the vehicle's last message (None: never)
         self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
         self.vehicle_signs = False  # a frame of the vehicle carried a signature
-        # requests sent and not answered yet, by what answers them: ("COMMAND_ACK", command id) or
-        # ("PARAM_VALUE", name), and ANY_PARAM after a parameter list asked again (see _fence)
+        # requests sent and not answered yet, by what answers them: ("COMMAND_ACK", command id),
+        # ("PARAM_VALUE", name) or ("MISSION_ACK", mission type), and ANY_PARAM after a parameter list asked
+        # again (see _fence)
         self._owed: dict[tuple[str, object], int] = {}
         self._awaiting: tuple[str, object] | None = None  # the answer a call waits for
         self.stale_answers = 0  # answers to copies sent by earlier calls, taken as nobody's answer
@@ -285,7 +287,7 @@ class GcsClient:
             self.vehicle_signs = True
         self.last[kind] = msg
         if kind in _ANSWERS and self._owed:
-            key = (kind, msg.command if kind == "COMMAND_ACK" else msg.param_id)
+            key = (kind, _answer_key(msg, kind))
             owed = self._owed.get(key, 0)
             if owed > 0:
                 self._owed[key] = owed - 1
@@ -635,8 +637,19 @@ class GcsClient:
     # --- missions --------------------------------------------------------------
     def mission_upload(self, items: list[MissionItem], timeout_s: float = 30.0) -> None:
         """Upload ``items``; a refusal raises :class:`GcsRefused` with the MISSION_ACK error and the vehicle's
-        reason (the STATUSTEXT it sends just before, e.g. a target outside its limits)."""
+        reason (the STATUSTEXT it sends just before, e.g. a target outside its limits). A MISSION_ACK still
+        owed to a clear that was re-sent is fenced off first (:meth:`_fence`)."""
         self._may_request()
+        key = ("MISSION_ACK", M.MAV_MISSION_TYPE_MISSION)
+        if self._owed.get(key, 0) > 0:
+            self._fence(key, 1.5)
+        self._awaiting = key
+        try:
+            self._upload(items, timeout_s)
+        finally:
+            self._awaiting = None
+
+    def _upload(self, items: list[MissionItem], timeout_s: float) -> None:
         n = len(items)
         texts_before = len(self.statustexts)
         deadline = time.monotonic() + timeout_s
@@ -654,18 +667,20 @@ class GcsClient:
                 if msg.type == M.MAV_MISSION_ACCEPTED and (last_sent == n - 1 or n == 0):
                     return
                 if msg.type != M.MAV_MISSION_ACCEPTED:
-                    result = M.enums["MAV_MISSION_RESULT"].get(msg.type)
-                    self.recv("STATUSTEXT", 0.2)  # its reason, if the two crossed on the way
-                    said = [t for t in self.statustexts[texts_before:] if t.startswith("Mission")]
-                    raise GcsRefused(
-                        f"mission upload refused: {result.name if result else msg.type}"
-                        + (f" ({said[-1]})" if said else "")
-                    )
+                    self._mission_refused("mission upload", msg, texts_before)
                 continue
             if 0 <= msg.seq < n:
                 self._send_item(items[msg.seq], msg.get_type() == "MISSION_REQUEST")
                 last_sent = max(last_sent, msg.seq)
         raise GcsFailed("mission upload timed out")
+
+    def _mission_refused(self, what: str, ack, texts_before: int) -> None:
+        """Raise :class:`GcsRefused` for a MISSION_ACK that is not ACCEPTED, with the vehicle's reason (its
+        STATUSTEXT since ``texts_before``)."""
+        result = M.enums["MAV_MISSION_RESULT"].get(ack.type)
+        self.recv("STATUSTEXT", 0.2)  # its reason, if the two crossed on the way
+        said = [t for t in self.statustexts[texts_before:] if t.startswith("Mission")]
+        raise GcsRefused(f"{what} refused: {result.name if result else ack.type}" + (f" ({said[-1]})" if said else ""))
 
     def _send_item(self, it: MissionItem, legacy: bool) -> None:
         if legacy:
@@ -743,12 +758,17 @@ class GcsClient:
         return [it for it in items if it is not None]  # all of them: the loop above fills every slot
 
     def mission_clear(self, retries: int = 3) -> None:
+        """MISSION_CLEAR_ALL; raises :class:`GcsRefused` with the vehicle's reason when its MISSION_ACK is not
+        ACCEPTED (the mission was not cleared: it could not store the empty one)."""
         self._may_request()
-        for _ in range(retries + 1):
-            self.mav.mission_clear_all_send(self.ts, self.tc, M.MAV_MISSION_TYPE_MISSION)
-            if self.recv("MISSION_ACK", 1.5) is not None:
-                return
-        raise GcsFailed("no MISSION_ACK for MISSION_CLEAR_ALL")
+        texts_before = len(self.statustexts)
+        mission = M.MAV_MISSION_TYPE_MISSION
+        send = lambda _: self.mav.mission_clear_all_send(self.ts, self.tc, mission)
+        ack = self._ask(("MISSION_ACK", mission), send, retries, 1.5, lambda m: m.mission_type == mission)
+        if ack is None:
+            raise GcsFailed("no MISSION_ACK for MISSION_CLEAR_ALL")
+        if ack.type != M.MAV_MISSION_ACCEPTED:
+            self._mission_refused("mission clear", ack, texts_before)
 
     def mission_set_current(self, seq: int, retries: int = 3) -> None:
         """MISSION_SET_CURRENT; the vehicle answers with MISSION_CURRENT showing ``seq``."""
@@ -758,6 +778,15 @@ class GcsClient:
             if self.recv("MISSION_CURRENT", 1.5, cond=lambda m: m.seq == seq) is not None:
                 return
         raise GcsFailed(f"the vehicle did not make mission item {seq} current")
+
+
+def _answer_key(msg, kind: str):
+    """What an answer of ``kind`` answers: the command, the parameter or the mission type."""
+    if kind == "COMMAND_ACK":
+        return msg.command
+    if kind == "PARAM_VALUE":
+        return msg.param_id
+    return msg.mission_type
 
 
 def command_name(command: int) -> str:
