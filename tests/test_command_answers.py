@@ -1,7 +1,8 @@
 """A request's answer is its own: a COMMAND_ACK owed to a re-sent copy of an earlier call is not taken for
 the answer of the next call with the same command id, nor a PARAM_VALUE owed to a re-sent read (or
 parameter list) for the echo of the next PARAM_SET of that parameter, nor a MISSION_ACK owed to a re-sent
-MISSION_CLEAR_ALL for the answer to the next clear; and a clear the vehicle refused is reported refused.
+MISSION_CLEAR_ALL for the answer to the next clear, nor a MISSION_COUNT owed to a re-sent download for the
+count of the next; and a clear the vehicle refused is reported refused.
 
 The vehicle here is a scripted peer on a loopback socket, so what it answers, and in which order, does not
 depend on the machine's speed: it holds its answer to an ``arm``'s first copy until the client has re-sent
@@ -21,7 +22,7 @@ import threading
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs_tools.client.gcs_client import GcsClient, GcsRefused
+from gcs_tools.client.gcs_client import GcsClient, GcsFailed, GcsRefused
 
 ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
 PARAM = "LQR_Q_V"
@@ -50,6 +51,8 @@ class ScriptedVehicle(threading.Thread):
         self.param_requests: list = []  # PARAM_REQUEST_READ and _LIST, as they came
         self.value = 200.0
         self.clears = 0
+        self.lists = 0
+        self.mission_count = 2  # items the vehicle says it holds (none are asked for in these tests)
         self.refuse_clear_from = 99  # the clears from this one on are refused (the store failed)
         self.owed = None  # the ACK of the arm's second copy, not sent yet
         self.timesyncs = 0
@@ -106,6 +109,7 @@ class ScriptedVehicle(threading.Thread):
             "PARAM_REQUEST_LIST",
             "PARAM_SET",
             "MISSION_CLEAR_ALL",
+            "MISSION_REQUEST_LIST",
         ):
             return  # the client's heartbeats
         if self.owed is not None:
@@ -123,6 +127,14 @@ class ScriptedVehicle(threading.Thread):
                 self.send(self.param_value())
             elif len(self.param_requests) > 2:
                 self.send(self.param_value())
+        elif kind == "MISSION_REQUEST_LIST":
+            self.lists += 1
+            count = M.MAVLink_mission_count_message(255, 190, self.mission_count, msg.mission_type)
+            if self.lists == 2:  # the first re-sent: both answered, the second later
+                self.owed = count  # before the answer: the client may go on at once
+                self.send(count)
+            elif self.lists > 2:
+                self.send(count)
         elif kind == "MISSION_CLEAR_ALL":
             self.clears += 1
             if self.clears >= self.refuse_clear_from:
@@ -216,4 +228,15 @@ def test_the_late_answer_to_a_re_sent_clear_is_not_the_answer_to_the_clear_after
     assert v.clears == 2 and v.owed is not None
     with pytest.raises(GcsRefused, match="mission clear refused"):
         g.mission_clear()
+    assert v.timesyncs == 1 and g.stale_answers == 1
+
+
+def test_the_late_count_of_a_re_sent_download_is_not_the_count_of_the_download_after_it(scripted):
+    g, v = scripted()
+    v.mission_count = 0
+    assert g.mission_download() == []
+    assert v.lists == 2 and v.owed is not None  # owed: the count 0, from before the upload below
+    v.mission_count = 1  # a mission uploaded meanwhile (by another ground station)
+    with pytest.raises(GcsFailed, match="timed out at item 0"):  # this vehicle holds no items to give
+        g.mission_download(timeout_s=1.0)
     assert v.timesyncs == 1 and g.stale_answers == 1

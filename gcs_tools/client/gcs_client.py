@@ -47,7 +47,7 @@ HEARTBEAT_LOST_S = 3.0  # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost,
 SIGNING_HINT = "the vehicle signs its frames: give --signing-key FILE"
 #: the answers a request is owed (the client books them, see GcsClient._ask), keyed by the command, the
 #: parameter or the mission type; ANY_PARAM: any parameter's value
-_ANSWERS = ("COMMAND_ACK", "PARAM_VALUE", "MISSION_ACK")
+_ANSWERS = ("COMMAND_ACK", "PARAM_VALUE", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT")
 ANY_PARAM = ("PARAM_VALUE", None)
 EXIT_REFUSED = 1
 
@@ -205,8 +205,8 @@ class GcsClient:
         self.heartbeat_s: float | None = None  # ... and of its last HEARTBEAT
         self.vehicle_signs = False  # a frame of the vehicle carried a signature
         # requests sent and not answered yet, by what answers them: ("COMMAND_ACK", command id),
-        # ("PARAM_VALUE", name) or ("MISSION_ACK", mission type), and ANY_PARAM after a parameter list asked
-        # again (see _fence)
+        # ("PARAM_VALUE", name), ("MISSION_ACK" or "MISSION_COUNT", mission type), ("MISSION_ITEM_INT", seq),
+        # and ANY_PARAM after a parameter list asked again (see _fence)
         self._owed: dict[tuple[str, object], int] = {}
         self._awaiting: tuple[str, object] | None = None  # the answer a call waits for
         self.stale_answers = 0  # answers to copies sent by earlier calls, taken as nobody's answer
@@ -722,40 +722,40 @@ class GcsClient:
             )
 
     def mission_download(self, timeout_s: float = 30.0) -> list[MissionItem]:
+        """The vehicle's mission. Its MISSION_COUNT and items are this download's: one still owed to an
+        earlier request that was re-sent (the mission before an upload) is fenced off first (:meth:`_fence`)."""
         self._may_request()
         deadline = time.monotonic() + timeout_s
-        count = None
-        while count is None and time.monotonic() < deadline:
-            self.mav.mission_request_list_send(self.ts, self.tc, M.MAV_MISSION_TYPE_MISSION)
-            msg = self.recv("MISSION_COUNT", 1.5)
-            if msg is not None:
-                count = msg.count
-        if count is None:
+        mission = M.MAV_MISSION_TYPE_MISSION
+        tries = lambda: max(0, math.ceil((deadline - time.monotonic()) / 1.5) - 1)  # re-sends left
+        send = lambda _: self.mav.mission_request_list_send(self.ts, self.tc, mission)
+        msg = self._ask(("MISSION_COUNT", mission), send, tries(), 1.5, lambda m: m.mission_type == mission)
+        if msg is None:
             raise GcsFailed("no MISSION_COUNT from the vehicle")
-        items: list[MissionItem | None] = [None] * count
-        for seq in range(count):
-            while items[seq] is None:
-                if time.monotonic() > deadline:
-                    raise GcsFailed(f"mission download timed out at item {seq}")
-                self.mav.mission_request_int_send(self.ts, self.tc, seq, M.MAV_MISSION_TYPE_MISSION)
-                msg = self.recv("MISSION_ITEM_INT", 1.5, cond=lambda m, s=seq: m.seq == s)
-                if msg is not None:
-                    items[seq] = MissionItem(
-                        msg.seq,
-                        msg.frame,
-                        msg.command,
-                        msg.current,
-                        msg.autocontinue,
-                        msg.param1,
-                        msg.param2,
-                        msg.param3,
-                        msg.param4,
-                        msg.x,
-                        msg.y,
-                        msg.z,
-                    )
-        self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
-        return [it for it in items if it is not None]  # all of them: the loop above fills every slot
+        items = []
+        for seq in range(msg.count):
+            ask = lambda _, s=seq: self.mav.mission_request_int_send(self.ts, self.tc, s, mission)
+            msg = self._ask(("MISSION_ITEM_INT", seq), ask, tries(), 1.5, lambda m, s=seq: m.seq == s)
+            if msg is None:
+                raise GcsFailed(f"mission download timed out at item {seq}")
+            items.append(
+                MissionItem(
+                    msg.seq,
+                    msg.frame,
+                    msg.command,
+                    msg.current,
+                    msg.autocontinue,
+                    msg.param1,
+                    msg.param2,
+                    msg.param3,
+                    msg.param4,
+                    msg.x,
+                    msg.y,
+                    msg.z,
+                )
+            )
+        self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, mission)
+        return items
 
     def mission_clear(self, retries: int = 3) -> None:
         """MISSION_CLEAR_ALL; raises :class:`GcsRefused` with the vehicle's reason when its MISSION_ACK is not
@@ -781,11 +781,14 @@ class GcsClient:
 
 
 def _answer_key(msg, kind: str):
-    """What an answer of ``kind`` answers: the command, the parameter or the mission type."""
+    """What an answer of ``kind`` answers: the command, the parameter, the item or (MISSION_ACK,
+    MISSION_COUNT) the mission type."""
     if kind == "COMMAND_ACK":
         return msg.command
     if kind == "PARAM_VALUE":
         return msg.param_id
+    if kind == "MISSION_ITEM_INT":
+        return msg.seq
     return msg.mission_type
 
 
