@@ -44,7 +44,20 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from . import fastlink, kernels
 from .geo import along_track_offset_m, offset_latlon_deg
 from .renamed import NOT_GIVEN, renamed_attribute, renamed_keyword
-from .wire_units import UINT16_MAX, clamp_int, cm_s_to_m_s, e7_to_deg, lat_e7, lon_e7, m_s_to_cm_s, m_to_mm, mm_to_m
+from .wire_units import (
+    DEG_E7,
+    INT16_MAX,
+    INT16_MIN,
+    INT32_MAX,
+    INT32_MIN,
+    LAT_E7_LIMIT,
+    LON_E7_LIMIT,
+    UINT16_MAX,
+    clamp_ints,
+    cm_s_to_m_s,
+    e7_to_deg,
+    mm_to_m,
+)
 
 # --- actuator index map (HIL_ACTUATOR_CONTROLS.controls, ACTUATOR_OUTPUT_STATUS.actuator)
 ACTUATOR_CHANNELS = ("elevator", "throttle", "span")
@@ -329,22 +342,33 @@ _UNUSED_OUTPUTS = (0.0,) * (_ACTUATOR_OUTPUTS - len(ACTUATOR_CHANNELS))
 _MILLI_G = 1000.0 / _G0
 
 
+# HIL_STATE_QUATERNION's integer fields' bounds, in wire order (lat .. zacc): degE7, mm, cm/s, mG
+_INT_LOWS = (-LAT_E7_LIMIT, -LON_E7_LIMIT, INT32_MIN, *(INT16_MIN,) * 3, 0, 0, *(INT16_MIN,) * 3)
+_INT_HIGHS = (LAT_E7_LIMIT, LON_E7_LIMIT, INT32_MAX, *(INT16_MAX,) * 3, UINT16_MAX, UINT16_MAX, *(INT16_MAX,) * 3)
+
+
 def _state_ints(s: SimState) -> tuple[int, ...]:
-    """HIL_STATE_QUATERNION's integer fields, in wire order (lat .. zacc), through the wire units."""
+    """HIL_STATE_QUATERNION's integer fields, in wire order (lat .. zacc), through the wire units
+    (lat_e7, lon_e7, m_to_mm, m_s_to_cm_s, clamp_int: the same products and bounds, in one call)."""
     vn, ve, vd = s.vel_ned_m_s
     ax, ay, az = s.accel_body_m_s2
-    return (
-        lat_e7(s.lat_deg),
-        lon_e7(s.lon_deg),
-        m_to_mm(s.alt_m),
-        m_s_to_cm_s(vn),
-        m_s_to_cm_s(ve),
-        m_s_to_cm_s(vd),
-        m_s_to_cm_s(s.ind_airspeed_m_s, 0, UINT16_MAX),
-        m_s_to_cm_s(s.airspeed_m_s, 0, UINT16_MAX),
-        clamp_int(ax * _MILLI_G, -32768, 32767),
-        clamp_int(ay * _MILLI_G, -32768, 32767),
-        clamp_int(az * _MILLI_G, -32768, 32767),
+    g = _MILLI_G
+    return clamp_ints(
+        (
+            s.lat_deg * DEG_E7,
+            s.lon_deg * DEG_E7,
+            s.alt_m * 1000.0,
+            vn * 100.0,
+            ve * 100.0,
+            vd * 100.0,
+            s.ind_airspeed_m_s * 100.0,
+            s.airspeed_m_s * 100.0,
+            ax * g,
+            ay * g,
+            az * g,
+        ),
+        _INT_LOWS,
+        _INT_HIGHS,
     )
 
 

@@ -24,6 +24,16 @@ def clamp_int(value: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(value))))
 
 
+def clamp_ints(values: tuple[float, ...], lows: tuple[int, ...], highs: tuple[int, ...]) -> tuple[int, ...]:
+    """:func:`clamp_int` of each value with its bounds: the same integers, without a call per value (a
+    sim-link state carries eleven, every step)."""
+    try:
+        rounded = [round(v) for v in values]
+    except (ValueError, OverflowError):  # a NaN or an infinity among them: each on its own
+        return tuple(clamp_int(v, lo, hi) for v, lo, hi in zip(values, lows, highs))
+    return tuple(lo if r < lo else hi if r > hi else r for r, lo, hi in zip(rounded, lows, highs))
+
+
 def deg_to_e7(deg: float) -> int:
     """Degrees to degE7, rounded, unclamped (a mission item's x/y in a global frame)."""
     return round(deg * DEG_E7)

@@ -29,3 +29,42 @@ def test_altitude_speed_and_heading_fields():
     assert w.heading_cdeg(math.radians(-90.0)) == 27000
     assert w.heading_deg(math.radians(359.9)) == 359  # clamped, not wrapped
     assert w.heading_cdeg(math.radians(359.999)) == 35999
+
+
+def test_clamp_ints_is_clamp_int_of_each_value():
+    import random
+
+    rng = random.Random(3)
+    special = [math.nan, math.inf, -math.inf, 0.5, 1.5, -0.5, -2.5, 2**31 + 0.4, -(2**31) - 7.0, 1e300, -0.0]
+    for _ in range(300):
+        n = rng.randrange(1, 12)
+        values = tuple(rng.choice(special) if rng.random() < 0.3 else rng.uniform(-1e10, 1e10) for _ in range(n))
+        lows = tuple(rng.choice([-32768, 0, -(2**31), -900_000_000]) for _ in range(n))
+        highs = tuple(rng.choice([32767, 65535, 2**31 - 1, 900_000_000]) for _ in range(n))
+        got = w.clamp_ints(values, lows, highs)
+        want = tuple(w.clamp_int(v, lo, hi) for v, lo, hi in zip(values, lows, highs))
+        assert got == want and all(type(g) is int for g in got), values
+
+
+def test_the_state_message_integers_are_the_wire_units_of_each_field():
+    from morph_core.simlink import _MILLI_G, ActuatorCommand, SimState, _state_ints
+
+    for v in (40.0, math.nan, 1e9, -1e9, math.inf, 12.345):
+        s = SimState(
+            1000, v, 0.1, 0.1, 0.0, v * 100.0, 0.0, v, -v, (v, -v, 0.25), (v, 0.0, -9.8), v / 2,
+            ActuatorCommand(0.0, 50.0, 0.2),
+        )  # fmt: skip
+        want = (
+            w.lat_e7(s.lat_deg),
+            w.lon_e7(s.lon_deg),
+            w.m_to_mm(s.alt_m),
+            w.m_s_to_cm_s(v),
+            w.m_s_to_cm_s(-v),
+            w.m_s_to_cm_s(0.25),
+            w.m_s_to_cm_s(s.ind_airspeed_m_s, 0, w.UINT16_MAX),
+            w.m_s_to_cm_s(s.airspeed_m_s, 0, w.UINT16_MAX),
+            w.clamp_int(v * _MILLI_G, -32768, 32767),
+            w.clamp_int(0.0, -32768, 32767),
+            w.clamp_int(-9.8 * _MILLI_G, -32768, 32767),
+        )
+        assert _state_ints(s) == want, v
