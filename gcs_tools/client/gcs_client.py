@@ -46,7 +46,7 @@ LOST_AFTER_S = 2.0  # nothing at all from the vehicle this long (it streams ~40 
 HEARTBEAT_LOST_S = 3.0  # no HEARTBEAT this long (1 Hz; MAVSDK's timeout): lost, whatever else comes
 SIGNING_HINT = "the vehicle signs its frames: give --signing-key FILE"
 #: the answers a request is owed (the client books them, see GcsClient._ask), keyed by the command, the
-#: parameter or the mission type; ANY_PARAM: any parameter's value
+#: parameter, the mission type or the mission item; ANY_PARAM: any parameter's value
 _ANSWERS = ("COMMAND_ACK", "PARAM_VALUE", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT")
 ANY_PARAM = ("PARAM_VALUE", None)
 EXIT_REFUSED = 1
@@ -732,8 +732,8 @@ class GcsClient:
         msg = self._ask(("MISSION_COUNT", mission), send, tries(), 1.5, lambda m: m.mission_type == mission)
         if msg is None:
             raise GcsFailed("no MISSION_COUNT from the vehicle")
-        items = []
-        for seq in range(msg.count):
+        count, items = msg.count, []
+        for seq in range(count):
             ask = lambda _, s=seq: self.mav.mission_request_int_send(self.ts, self.tc, s, mission)
             msg = self._ask(("MISSION_ITEM_INT", seq), ask, tries(), 1.5, lambda m, s=seq: m.seq == s)
             if msg is None:
