@@ -639,3 +639,52 @@ def test_in_real_time_a_new_target_is_never_one_long_stall(trims):
     assert realtime.pre_done == 0
     cycle(realtime, realtime.x_e)
     assert realtime.pre_done == REALTIME_PRE_ITERATIONS_PER_STEP
+
+
+def test_a_pre_convergence_taken_from_the_process_memo_flies_the_same_flight():
+    """A campaign worker flies many ADP cells of one target: the second takes the first's pre-convergence
+    from the memo, and flies bit for bit what it flies when it computes it."""
+    from autopilot.controllers import adp
+    from gcs_tools.scenarios.flight import fly
+    from gcs_tools.scenarios.suites import load_scenario
+
+    scenario = load_scenario("turbulence-moderate")
+    adp._PRE_MEMO.clear()
+    hits = adp.PRE_MEMO_HITS[0]
+    computed = fly(scenario, "adp", 3, trajectory=True)  # seed 3: a dispersed start, the same target
+    assert adp.PRE_MEMO_HITS[0] == hits and len(adp._PRE_MEMO) == 1
+    other = fly(scenario, "adp", 4, trajectory=True)
+    remembered = fly(scenario, "adp", 3, trajectory=True)
+    assert adp.PRE_MEMO_HITS[0] == hits + 2  # both later flights took it
+    assert other.trajectory["V_m_s"].tolist() != computed.trajectory["V_m_s"].tolist()  # another flight
+    for name, column in computed.trajectory.items():
+        assert np.array_equal(column, remembered.trajectory[name], equal_nan=True), name
+    wall = {"pre_convergence_s", "solver"}  # wall-clock figures
+    assert {k: v for k, v in computed.stats.items() if k not in wall} == {
+        k: v for k, v in remembered.stats.items() if k not in wall
+    }
+    assert computed.metrics == remembered.metrics or all(
+        (a == b) or (a != a and b != b) for a, b in zip(computed.metrics.values(), remembered.metrics.values())
+    )
+
+
+def test_a_pre_convergence_from_the_memo_leaves_the_controller_as_computing_it_does(trims):
+    from autopilot.controllers import adp
+
+    def made():
+        ctl = controller(trims)
+        ctl.set_target(TARGET)
+        return ctl
+
+    adp._PRE_MEMO.clear()
+    hits = adp.PRE_MEMO_HITS[0]
+    a, b = made(), made()
+    assert adp.PRE_MEMO_HITS[0] == hits + 1
+    for x, y in zip(a._weights(), b._weights()):
+        assert np.array_equal(x, y)
+    assert a.learner.iterations == b.learner.iterations > 0
+    assert a.pre_done == b.pre_done and a.iterations_total == b.iterations_total
+    assert a._be_first == b._be_first and list(a._be_recent) == list(b._be_recent)
+    for x, y in zip(a.pre_experience.snapshot(), b.pre_experience.snapshot()):
+        assert np.array_equal(x, y)
+    assert a.policy_ok == b.policy_ok and np.array_equal(a._G_held, b._G_held)

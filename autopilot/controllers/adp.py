@@ -127,6 +127,12 @@ _LEARN_ERRORS = (MorphError, ValueError, FloatingPointError, np.linalg.LinAlgErr
 REFERENCE_SPAN_RATE_PER_S = 0.25
 #: the span's weight when it is pinned: a span input no actor moves
 PINNED_SPAN_WEIGHT = 1e9
+#: the offline pre-convergences of fresh learners in this process, by everything they depend on (see
+#: AdpController._pre_converged): a campaign flies many cells of one target and model, one after another
+_PRE_MEMO: dict[tuple, tuple] = {}
+_PRE_MEMO_MAX = 64
+PRE_MEMO_HITS = [0]  # how many pre-convergences this process took from the memo
+
 FALLBACK_KINDS = (
     "unstable_linearization",
     "value_not_decreasing",
@@ -197,6 +203,7 @@ class AdpController(ControllerBase):
         self.trims = trims
         self.settings = settings
         self.model: AdpModel = make_model(settings.model, trims.airframe, learned)
+        self._model_of = (settings.model, trims.airframe, learned)  # what made self.model (the memo's key)
         self.basis = PolynomialBasis(ERROR_SCALE, settings.degree)
         self.Q = np.diag(settings.q)
         self.R = self._R_free
@@ -218,6 +225,7 @@ class AdpController(ControllerBase):
         self._update_s: deque[float] = deque(maxlen=_STAT_RING)
         self._be_first: list[float] = []
         self._be_recent: deque[float] = deque(maxlen=_BE_WINDOW)
+        self._be_log: list[float] | None = None  # the Bellman errors recorded, while a memo entry is made
         self._pending: np.ndarray | None = None
         self._compiled = kernels.enabled()  # the actor's evaluation on the compiled kernel
         # (kernel, its buffer) of the current actor
@@ -239,6 +247,7 @@ class AdpController(ControllerBase):
             lin = trims.get(self.target.airspeed_m_s, self.target.alt_m, xi_e)  # the new model's trim, if its own
             dyn = ErrorDynamics.at_trim(model, lin.trim)
         self.model, self.trims = model, trims
+        self._model_of = ("learned", trims.airframe, learned)
         if lin is not None and lin.trim != self.trim:  # trims from the learned model move with it
             self.K_lqr = lqr_gain(lin.A, np.hstack([lin.B, lin.B_xi]), self.Q, self.R)
             self.trim = lin.trim
@@ -356,7 +365,8 @@ class AdpController(ControllerBase):
         n_iter = (remaining if chunk == 0 else min(chunk, remaining)) if pre else s.iterations
         try:
             with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # the safeguard checks
-                batch = self._learn(e, pre, n_iter)
+                fresh = pre and chunk == 0 and self.pre_done == 0  # the whole pre-convergence, offline
+                batch = self._pre_converged(e, n_iter) if fresh else self._learn(e, pre, n_iter)
         except _LEARN_ERRORS as exc:
             if str(exc) != self.last_error:
                 log.warning("ADP update failed, back to the last good weights: %s", exc)
@@ -407,6 +417,50 @@ class AdpController(ControllerBase):
             batch = self.learner.bellman(e[None, :], F, G)
         return batch
 
+    def _pre_converged(self, e: np.ndarray, n_iter: int):
+        """:meth:`_learn` of a whole pre-convergence from a fresh learner, or, when this process did one with
+        the same inputs before, its outcome: the learner's weights and iteration count, the virtual
+        aircraft's state and the Bellman errors recorded, put back as the loop leaves them (the same
+        numbers: the loop depends on nothing else; ``tests/test_adp.py`` compares two flights bit for bit)."""
+        assert self.learner is not None  # set_target makes it before any step or check runs
+        ac, kind, airframe, learned = self.learner, *self._model_of
+        key = (
+            kernels.enabled(),
+            repr(self.settings),
+            kind,
+            id(airframe),
+            id(learned),
+            *(np.asarray(a, dtype=float).tobytes() for a in (self.dyn.x_e, self.dyn.u_e, ac.Q, ac.R, ac.Wc, ac.Wa)),
+            ac.info.tobytes(),
+            float(self.dyn.xi_e),
+            e.tobytes(),
+            n_iter,
+        )
+        hit = _PRE_MEMO.get(key)
+        if hit is None:
+            self._be_log = []
+            try:
+                batch = self._learn(e, True, n_iter)
+                logged = tuple(self._be_log)
+            finally:
+                self._be_log = None
+            if len(_PRE_MEMO) >= _PRE_MEMO_MAX:
+                _PRE_MEMO.pop(next(iter(_PRE_MEMO)))
+            # the airframe and the learned model ride along: alive, their ids in the key cannot be reused
+            _PRE_MEMO[key] = (self._weights(), ac.iterations, self.pre_experience.snapshot(), logged, airframe, learned)
+            return batch
+        weights, iterations, snap, logged = hit[:4]
+        self._set_weights(weights)
+        ac.iterations = iterations
+        self.pre_experience.restore(snap)
+        for be in logged:
+            self._record_be(be)
+        self.pre_done += n_iter
+        self.iterations_total += n_iter
+        PRE_MEMO_HITS[0] += 1
+        F, G = self.dyn.evaluate(e[None, :])  # as _learn ends a pre-convergence: the batch at the error
+        return self.learner.bellman(e[None, :], F, G)
+
     def _discount(self, f: float | None) -> float:
         if f is None or self.settings.init != "zero":
             return 0.0
@@ -422,6 +476,8 @@ class AdpController(ControllerBase):
         self.learner.Wc, self.learner.Wa, self.learner.info = (a.copy() for a in w)
 
     def _record_be(self, be: float) -> None:
+        if self._be_log is not None:
+            self._be_log.append(be)
         if len(self._be_first) < _BE_WINDOW:
             self._be_first.append(be)
         self._be_recent.append(be)

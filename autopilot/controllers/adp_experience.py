@@ -85,6 +85,14 @@ class Experience:
             z = np.abs(self.errors / self.scale).max(axis=1)
         self._start((self.age >= EPISODE_ITERATIONS) | ~np.isfinite(z) | (z > RESEED_BOUND), e, f)
 
+    def snapshot(self) -> tuple:
+        """Everything a flight of the virtual aircraft changes (the table is the seed's), for :meth:`restore`."""
+        return self.errors.copy(), self.age.copy(), self.row, self._started
+
+    def restore(self, snap: tuple) -> None:
+        errors, age, self.row, self._started = snap
+        self.errors, self.age = errors.copy(), age.copy()
+
     def _draw(self, k: int) -> np.ndarray:
         """The next k rows of the table of normal deviates."""
         if self.row + k > TABLE_ROWS:
