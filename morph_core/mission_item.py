@@ -53,6 +53,24 @@ class MissionItem:
         return replace(self, seq=seq)
 
     @classmethod
+    def from_item_int(cls, msg) -> MissionItem:
+        """From a MISSION_ITEM_INT (the wire's integer x/y as they are; the mission type left as the default)."""
+        return cls(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.current,
+            msg.autocontinue,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.x,
+            msg.y,
+            msg.z,
+        )
+
+    @classmethod
     def from_float_position(
         cls, seq: int, frame: int, command: int, params4, lat_or_x: float, lon_or_y: float, z: float, **kw
     ) -> MissionItem:

@@ -269,20 +269,7 @@ class MissionService:
                 current=msg.current,
                 autocontinue=msg.autocontinue,
             )
-        return MissionItem(
-            msg.seq,
-            msg.frame,
-            msg.command,
-            msg.current,
-            msg.autocontinue,
-            msg.param1,
-            msg.param2,
-            msg.param3,
-            msg.param4,
-            msg.x,
-            msg.y,
-            msg.z,
-        )
+        return MissionItem.from_item_int(msg)
 
     def _home_alt_m(self) -> float | None:
         """Where relative altitudes count from: home, or before arming (which sets home) where the vehicle is."""

@@ -738,22 +738,7 @@ class GcsClient:
             msg = self._ask(("MISSION_ITEM_INT", seq), ask, tries(), 1.5, lambda m, s=seq: m.seq == s)
             if msg is None:
                 raise GcsFailed(f"mission download timed out at item {seq}")
-            items.append(
-                MissionItem(
-                    msg.seq,
-                    msg.frame,
-                    msg.command,
-                    msg.current,
-                    msg.autocontinue,
-                    msg.param1,
-                    msg.param2,
-                    msg.param3,
-                    msg.param4,
-                    msg.x,
-                    msg.y,
-                    msg.z,
-                )
-            )
+            items.append(MissionItem.from_item_int(msg))
         self.mav.mission_ack_send(self.ts, self.tc, M.MAV_MISSION_ACCEPTED, mission)
         return items
 
