@@ -355,6 +355,35 @@ def test_frame_order_tells_a_frame_sent_before_the_newest_acted_on():
     assert not order.stale("link", frame(clear, 50)), "a record is forgotten after the window"
 
 
+def test_a_heartbeat_the_link_held_back_early_in_a_sender_s_life_does_not_forget_the_record():
+    """A ground station's first frames are all numbered below FRESH_NUMBERS, so a heartbeat a reordering link
+    held back behind the mission frame after it is low and behind the record, as a restart's first is. Taken
+    for a restart, it forgot the upload, and the CLEAR_ALL the link delayed (frame 4) then cleared the mission
+    mid-flight. The heartbeat before it tells them apart."""
+    clock = [0.0]
+    order = FrameOrder(lambda: clock[0], window_s=10.0)
+    clear = M.MAVLink_mission_clear_all_message(1, 1, 0)
+    set_current = M.MAVLink_mission_set_current_message(1, 1, 0)
+    order.heartbeat("link", frame(HEARTBEAT, 2))
+    clock[0] = 1.0
+    order.heartbeat("link", frame(HEARTBEAT, 9))
+    order.acted("link", frame(set_current, 15))  # sent after heartbeat 12, which the link held back
+    order.heartbeat("link", frame(HEARTBEAT, 12))
+    assert order.stale("link", frame(clear, 4)), "the delayed heartbeat forgot the upload"
+    order.heartbeat("link", frame(HEARTBEAT, 12))  # a copy of it, later still
+    assert order.stale("link", frame(clear, 4))
+    order.heartbeat("link", frame(HEARTBEAT, 9))  # a copy of the one before, later still: taken for a restart
+    assert order.stale("link", frame(clear, 4)), "a frame numbered before the supposed restart is still stale"
+    assert not order.stale("link", frame(clear, 10)), "at or after it, the restarted sender's"
+    clock[0] = 2.0
+    order.heartbeat("link", frame(HEARTBEAT, 0))  # the ground station started again
+    assert not order.stale("link", frame(clear, 4)), "a restart's frames are numbered afresh, not stale"
+    assert not order.stale("link", frame(clear, 1)) and not order.stale("link", frame(clear, 14))
+    order.acted("link", frame(clear, 4))
+    order.heartbeat("link", frame(HEARTBEAT, 1))  # its next heartbeat
+    assert order.stale("link", frame(clear, 3)), "the restarted sender's own record is followed"
+
+
 def test_a_stale_clear_cannot_undo_the_upload_that_followed_it(tmp_path, trims):
     """The cause a lossy link gives: MISSION_CLEAR_ALL re-sent while its ACK was on the way (frame 1), delayed
     past the upload that followed (frames 2..); arriving now, it was sent before frames already acted on."""

@@ -24,7 +24,8 @@ import pytest
 from conftest import PATIENCE_S
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from gcs_tools.bench.impair import DROP, PARK, ImpairedLink, Impairment
+from autopilot.gcs.mission_service import FRESH_NUMBERS
+from gcs_tools.bench.impair import DROP, HOLD, OVERTAKE, PARK, ImpairedLink, Impairment
 from gcs_tools.bench.reliability import cpu_hogs, until_line
 from gcs_tools.cli import main
 from gcs_tools.client.fly import fly_mission
@@ -124,10 +125,42 @@ class LateClear:
         return None
 
 
-def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_upload_that_followed(sitl, tmp_path):
+class LateClearBeatsHeld(LateClear):
+    """LateClear, and a reordering link: the heartbeats sent after the parked copy are held back until the
+    arming command has overtaken them, so they arrive after the upload and its MISSION_SET_CURRENT were acted
+    on (the vehicle answered the mode change queued behind them). Early in a ground station's life they are
+    numbered below FRESH_NUMBERS, so each arrives low and behind the vehicle's record, as a restart's first
+    heartbeat does. The vehicle once took such a one for a restart and forgot the upload, and the released
+    clear emptied the mission: the run with random impairment that showed it, reproduced."""
+
+    def __init__(self):
+        super().__init__()
+        self.beats_held: list[int] = []
+        self.overtaken = False
+
+    def __call__(self, data: bytes, toward_vehicle: bool):
+        verdict = super().__call__(data, toward_vehicle)
+        if verdict is not None or not toward_vehicle or self.clears < 2 or self.overtaken:
+            return verdict
+        kind = _msgid(data)
+        if kind == M.MAVLINK_MSG_ID_HEARTBEAT:
+            self.beats_held.append(data[4])  # its frame number
+            return HOLD
+        if kind == M.MAVLINK_MSG_ID_COMMAND_LONG:
+            msg = M.MAVLink(None).parse_char(data)
+            if msg is not None and msg.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.overtaken = True
+                return OVERTAKE
+        return None
+
+
+@pytest.mark.parametrize("rule_kind", [LateClear, LateClearBeatsHeld], ids=["late-clear", "and-beats-held"])
+def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_upload_that_followed(
+    sitl, tmp_path, rule_kind
+):
     stats = tmp_path / "autopilot.json"
     s = sitl("--gcs", "udpin:127.0.0.1:0", "--stats-json", str(stats), plant_args=TRIMMED)
-    rule = LateClear()
+    rule = rule_kind()
     hogs = cpu_hogs(1)  # loaded: the verdict must not depend on it
     try:
         with (
@@ -156,7 +189,29 @@ def test_a_clear_re_sent_and_delayed_on_a_lossy_loaded_link_cannot_undo_the_uplo
             h.kill()
             h.wait()
     assert released == [1], "the late CLEAR_ALL was not delivered during the flight"
+    if rule_kind is LateClearBeatsHeld:  # the premise: low heartbeats overtaken by the upload's last frame
+        assert rule.overtaken and rule.beats_held and max(rule.beats_held) < FRESH_NUMBERS, rule.beats_held
     assert summary.failure is None and summary.missing == [], summary.failure
     assert len(stored) == 4, "the stale CLEAR_ALL cleared the mission"
     s.autopilot.stop()
     assert json.loads(stats.read_text())["missions"]["stale_frames_dropped"] >= 1
+
+
+def test_the_link_delivers_what_it_held_right_after_the_datagram_that_overtook_it():
+    """HOLD and OVERTAKE, the lossy radio's one-place reordering, on loopback sockets."""
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(2.0)
+
+    def rule(data, toward):
+        return {b"a": HOLD, b"b": HOLD, b"c": OVERTAKE}.get(data)
+
+    with (
+        ImpairedLink(sink.getsockname()[1], Impairment(), rule=rule) as radio,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ground,
+    ):
+        for data in (b"a", b"b", b"x", b"c", b"y"):
+            ground.sendto(data, ("127.0.0.1", radio.port))
+        got = [sink.recv(64) for _ in range(5)]
+    sink.close()
+    assert got == [b"x", b"c", b"a", b"b", b"y"]

@@ -65,12 +65,22 @@ class FrameOrder:
     and below FRESH_NUMBERS) means the sender started again, which forgets the record; a script
     that sends no heartbeat, whose every run numbers from 0, is never judged. A record lives
     ``window_s``. With signing on, the signature's timestamp refuses such frames first.
+
+    Started again, or delayed: a sender's first frames are all numbered below FRESH_NUMBERS, so a
+    heartbeat the link held back behind a mission frame is low and behind the record, as a restart's
+    first heartbeat is. Two things tell them apart. A held-back heartbeat is numbered after the last
+    heartbeat heard (or is a copy of it) and changes nothing. One numbered behind that too starts a
+    new numbering from itself: frames at or after it are the restarted sender's and are not judged,
+    frames before it still are. So a copy the link delayed past the next heartbeat exempts only the
+    frames numbered between it and the record, not the whole record.
     """
 
     def __init__(self, clock, window_s: float = STALE_WINDOW_S, beat_s: float = 3.0):
         self.clock, self.window_s, self.beat_s = clock, window_s, beat_s
-        self._acted: dict[tuple, tuple[int, float]] = {}  # (link, address, sysid, compid) -> (seq, when)
-        self._beat: dict[tuple, float] = {}  # (link, address, sysid, compid) -> its last heartbeat
+        # (link, address, sysid, compid) -> (seq, when, the number a restart began at or None)
+        self._acted: dict[tuple, tuple[int, float, int | None]] = {}
+        # (link, address, sysid, compid) -> when its last heartbeat came, and that heartbeat's number
+        self._beat: dict[tuple, tuple[float, int]] = {}
 
     @staticmethod
     def _key(link, msg) -> tuple:
@@ -85,24 +95,37 @@ class FrameOrder:
         if self.clock() - record[1] > self.window_s:
             del self._acted[key]
             return False
-        return _behind(msg.get_seq(), record[0])
+        seq, _, restart = record
+        if restart is not None and not _behind(msg.get_seq(), restart):
+            return False  # numbered afresh by the restarted sender
+        return _behind(msg.get_seq(), seq)
 
     def acted(self, link, msg) -> None:
         key = self._key(link, msg)
         now = self.clock()
-        if now - self._beat.get(key, -self.beat_s - 1.0) <= self.beat_s:
-            self._acted[key] = (msg.get_seq(), now)
+        beat = self._beat.get(key)
+        if beat is not None and now - beat[0] <= self.beat_s:
+            self._acted[key] = (msg.get_seq(), now, None)
 
     def heartbeat(self, link, msg) -> None:
         key = self._key(link, msg)
-        self._beat[key] = self.clock()
+        seq = msg.get_seq()
+        last = self._beat.get(key)
+        self._beat[key] = (self.clock(), seq)
         record = self._acted.get(key)
-        # numbered afresh (behind the record, near 0): the sender started again. A heartbeat the link
-        # delayed is behind too, but numbered near the record, and leaves it in place.
-        if record is not None and _behind(msg.get_seq(), record[0]) and msg.get_seq() < FRESH_NUMBERS:
-            del self._acted[key]
+        # numbered afresh (behind the record, near 0, and behind the heartbeat before it): the sender
+        # started again from here. A heartbeat the link held back is behind the record too, but after
+        # the last one heard.
+        if (
+            record is not None
+            and seq < FRESH_NUMBERS
+            and _behind(seq, record[0])
+            and (last is None or _behind(seq, last[1]))
+            and (record[2] is None or _behind(seq, record[2]))
+        ):
+            self._acted[key] = (record[0], record[1], seq)
         if len(self._beat) > 64:  # senders come and go: keep the table small
-            oldest = min(self._beat, key=self._beat.__getitem__)
+            oldest = min(self._beat, key=lambda k: self._beat[k][0])
             del self._beat[oldest]
             self._acted.pop(oldest, None)
 

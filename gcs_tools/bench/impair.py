@@ -6,9 +6,10 @@ lossy sim link does to lockstep: the speed changes, the flight must not.
 Reordering delays a datagram by ``delay_s`` so that later ones overtake it.
 
 Between a ground station and the autopilot's ``udpin`` link it plays a lossy
-radio: ``rule`` picks datagrams to drop or to park (held back until
-:meth:`ImpairedLink.release_parked`), so a test can make one retransmission
-arrive late on purpose.
+radio: ``rule`` picks datagrams to drop, to park (held back until
+:meth:`ImpairedLink.release_parked`), or to hold until a later one has
+overtaken them, so a test can make one retransmission arrive late, or one
+heartbeat arrive after the frame sent after it, on purpose.
 """
 
 from __future__ import annotations
@@ -43,20 +44,23 @@ class Impairment:
     counts: ImpairCounts = field(default_factory=ImpairCounts)
 
 
-DROP, PARK = "drop", "park"
+DROP, PARK, HOLD, OVERTAKE = "drop", "park", "hold", "overtake"
 
 
 class ImpairedLink:
     """Forwards between one client (the latest that sent) and ``target``, impairing both directions.
 
     ``rule(data, toward_target)`` (optional) sees each datagram first: DROP loses it, PARK holds it
-    until :meth:`release_parked`, anything else leaves it to the random impairment."""
+    until :meth:`release_parked`, HOLD holds it until a datagram with OVERTAKE is sent (which then goes
+    first, and every one held right after it, in the order held), anything else leaves it to the random
+    impairment."""
 
     def __init__(self, target_port: int, impairment: Impairment, target_host: str = "127.0.0.1", rule=None):
         self.target = (target_host, target_port)
         self.imp = impairment
         self.rule = rule
         self.parked: list[tuple[bytes, socket.socket, tuple]] = []
+        self.held_back: list[tuple[bytes, socket.socket, tuple]] = []  # HOLD, until an OVERTAKE
         self._lock = threading.Lock()
         self.rng = random.Random(impairment.seed)
         self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -87,6 +91,16 @@ class ImpairedLink:
         if verdict == PARK:
             with self._lock:
                 self.parked.append((data, out, dest))
+            return
+        if verdict == HOLD:
+            self.held_back.append((data, out, dest))
+            return
+        if verdict == OVERTAKE:
+            c.passed += 1
+            self._send(out, data, dest)
+            held, self.held_back = self.held_back, []
+            for late, late_out, late_dest in held:
+                self._send(late_out, late, late_dest)
             return
         if r.random() < self.imp.loss:
             c.dropped += 1
