@@ -75,10 +75,11 @@ class ScriptedVehicle(threading.Thread):
         ]
         for f in frames:
             self.sock.sendto(f.pack(self.mav), self.dest)
-        # noise without frame starts: pymavlink's parser keeps a cut frame's bytes across datagrams, so a start
-        # byte in it could swallow the answer behind it (a loss, which the re-sends answer, not this test's case)
-        noise = bytes(b for b in (rng.randrange(256) for _ in range(rng.randrange(1, 300))) if b not in (0xFD, 0xFE))
-        self.sock.sendto(noise, self.dest)
+        # noise with frame starts in it, then a frame cut short: the datagram right behind, the answer, must
+        # still be read whole (the client parses each datagram from a clean parser)
+        self.sock.sendto(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))), self.dest)
+        whole = M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, 0, 0, 3, 3).pack(self.mav)
+        self.sock.sendto(whole[: rng.randrange(1, len(whole))], self.dest)
 
     def ack(self, command: int, result: int):
         return M.MAVLink_command_ack_message(command, result, 0, 0, 255, 190)

@@ -441,3 +441,30 @@ def test_hostile_actuator_positions_from_the_plant_in_process(tmp_path, trims):
         assert all(math.isfinite(c) for c in (cmd.elevator_rad, cmd.throttle_pct, cmd.xi)), (k, cmd)
     for name in ("ACT_STATE", "ACT_SPAN_HELD", "ACT_SPAN_RATE"):
         assert math.isfinite(v.params.get(name))
+
+
+def test_hostile_datagrams_from_the_vehicle_s_address_never_cost_the_client_the_frame_behind_them():
+    """Junk, damaged and cut frames, datagrams of hundreds of frames: each followed by a good heartbeat, which
+    the client must read whole, every time (each datagram is parsed from a clean parser)."""
+    from gcs_tools.client.gcs_client import GcsClient
+
+    hostile = HostileGcs(seed=11, sysid=1)
+    vehicle = M.MAVLink(None, 1, 1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock, GcsClient("udpin:127.0.0.1:0") as g:
+        dest = ("127.0.0.1", g.local_port)
+
+        def beat(n: int) -> None:
+            hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, 0, 100_000 + n, 3, 3)
+            sock.sendto(hb.pack(vehicle), dest)
+
+        beat(0)
+        g.wait_heartbeat(5.0)
+        kinds = {}
+        for n in range(1, 301):
+            data, kind = hostile.datagram(valid_share=0.2)
+            kinds[kind] = kinds.get(kind, 0) + 1
+            sock.sendto(data, dest)
+            beat(n)
+            got = g.recv("HEARTBEAT", 2.0, cond=lambda m, n=n: m.custom_mode == 100_000 + n)
+            assert got is not None, f"the heartbeat behind a {kind} datagram was lost ({n})"
+    assert kinds.get("damaged", 0) > 50 and kinds.get("junk", 0) > 50

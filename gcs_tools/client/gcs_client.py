@@ -38,6 +38,7 @@ from morph_core.errors import MorphError
 from morph_core.gcs_wire import MODES, SIM_TIME_NAME, StatustextAssembler
 from morph_core.mission_item import MissionItem
 from morph_core.signing import clock_ticks
+from morph_core.simlink import parse_datagram
 
 M = mavlink
 GCS_SYSTEM_ID = 255
@@ -121,7 +122,38 @@ def open_connection(url: str):
     if own is not None:
         conn.port.close()
         conn.port, conn.fd = own, own.fileno()
+    if isinstance(conn, mavutil.mavudp):
+        conn.recv_msg = _DatagramReader(conn)
     return conn
+
+
+class _DatagramReader:
+    """pymavlink's ``recv_msg`` for a UDP connection, one datagram at a time from a clean parser.
+
+    pymavlink's own keeps the bytes of a frame cut short at a datagram's end and reads the next datagram
+    as its rest, so one truncated datagram could swallow the good frame behind it. A frame never spans
+    datagrams: each is parsed whole (:func:`morph_core.simlink.parse_datagram`, signing checked as
+    before), and its frames are handed out in turn."""
+
+    def __init__(self, conn):
+        self.conn = conn
+        self.queue: list = []
+
+    def __call__(self):
+        conn = self.conn
+        if not self.queue:
+            data = conn.recv()
+            if not data:
+                return None
+            if conn.first_byte:
+                conn.auto_mavlink_version(data)
+            self.queue = parse_datagram(conn.mav, data)
+            self.queue.reverse()
+            if not self.queue:
+                return None
+        msg = self.queue.pop()
+        conn.post_message(msg)
+        return msg
 
 
 @dataclass
