@@ -70,6 +70,21 @@ class MissionItem:
             msg.z,
         )
 
+    def to_message(self, target_system: int, target_component: int, legacy: bool = False):
+        """The MISSION_ITEM_INT (``legacy``: the float MISSION_ITEM, x/y in degrees in global frames) that
+        sends this item to (target_system, target_component), as a mission of MAV_MISSION_TYPE_MISSION."""
+        fields = (self.seq, self.frame, self.command, self.current, self.autocontinue)
+        params = (self.param1, self.param2, self.param3, self.param4)
+        mission = mavlink.MAV_MISSION_TYPE_MISSION
+        if legacy:
+            x, y = self.float_position()
+            return mavlink.MAVLink_mission_item_message(
+                target_system, target_component, *fields, *params, x, y, self.z, mission
+            )
+        return mavlink.MAVLink_mission_item_int_message(
+            target_system, target_component, *fields, *params, self.x, self.y, self.z, mission
+        )
+
     @classmethod
     def from_float_position(
         cls, seq: int, frame: int, command: int, params4, lat_or_x: float, lon_or_y: float, z: float, **kw

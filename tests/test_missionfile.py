@@ -321,3 +321,20 @@ def test_save_renumbers_in_list_order(tmp_path):
     back = load_mission(save_mission(items, tmp_path / "m.waypoints"))
     assert [it.seq for it in back] == [0, 1, 2, 3, 4]
     assert back == SAMPLE_ITEMS
+
+
+def test_an_item_goes_on_the_wire_and_comes_back_bit_for_bit():
+    """MissionItem.to_message and from_item_int, through pymavlink's packing: the vehicle's download answer
+    and the client's upload are the one message."""
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    mav, parser = M.MAVLink(None, 1, 1), M.MAVLink(None)
+    for item in SAMPLE_ITEMS:
+        msg = parser.parse_char(item.to_message(255, 190).pack(mav))
+        assert msg.get_type() == "MISSION_ITEM_INT" and (msg.target_system, msg.target_component) == (255, 190)
+        assert bits(replace(MissionItem.from_item_int(msg), z=item.z)) == bits(item)
+        assert struct.pack("<f", msg.z) == struct.pack("<f", item.z)  # z travels as a float32
+        legacy = parser.parse_char(item.to_message(255, 190, legacy=True).pack(mav))
+        assert legacy.get_type() == "MISSION_ITEM" and legacy.mission_type == M.MAV_MISSION_TYPE_MISSION
+        f32 = struct.Struct("<ff")
+        assert f32.pack(legacy.x, legacy.y) == f32.pack(*item.float_position()), "degrees, as float32"

@@ -341,44 +341,7 @@ class MissionService:
             self._ack(link, msg, M.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return
         it = items[msg.seq]
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if msg.get_type() == "MISSION_REQUEST":
-            x, y = it.float_position()
-            out = M.MAVLink_mission_item_message(
-                sysid,
-                compid,
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                x,
-                y,
-                it.z,
-                MISSION,
-            )
-        else:
-            out = M.MAVLink_mission_item_int_message(
-                sysid,
-                compid,
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x,
-                it.y,
-                it.z,
-                MISSION,
-            )
+        out = it.to_message(msg.get_srcSystem(), msg.get_srcComponent(), legacy=msg.get_type() == "MISSION_REQUEST")
         self.out.reply(link, out)
 
     def _clear(self, link, msg) -> None:

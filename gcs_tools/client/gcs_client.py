@@ -715,43 +715,7 @@ class GcsClient:
         raise GcsRefused(f"{what} refused: {result.name if result else ack.type}" + (f" ({said[-1]})" if said else ""))
 
     def _send_item(self, it: MissionItem, legacy: bool) -> None:
-        if legacy:
-            x, y = it.float_position()
-            self.mav.mission_item_send(
-                self.ts,
-                self.tc,
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                x,
-                y,
-                it.z,
-                M.MAV_MISSION_TYPE_MISSION,
-            )
-        else:
-            self.mav.mission_item_int_send(
-                self.ts,
-                self.tc,
-                it.seq,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x,
-                it.y,
-                it.z,
-                M.MAV_MISSION_TYPE_MISSION,
-            )
+        self.mav.send(it.to_message(self.ts, self.tc, legacy))
 
     def mission_download(self, timeout_s: float = 30.0) -> list[MissionItem]:
         """The vehicle's mission. Its MISSION_COUNT and items are this download's: one still owed to an
