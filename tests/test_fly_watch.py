@@ -202,6 +202,71 @@ def test_one_item_may_take_its_timeout_plus_its_hold_time(watch):
     assert "item 3 (NAV_LOITER_TIME) not reached after 66 s" in watch.failure()
 
 
+class FastVehicle:
+    """A client double whose vehicle flies the whole mission, refusing item 1's airspeed on the way, while
+    ``fly`` still waits for the home position after arming (lockstep outruns a ground station's start)."""
+
+    def __init__(self, refusal_after_last: bool = False):
+        self.last: dict = {}
+        self.statustexts = ["Mission cleared: holding targets"]  # before the upload: not this flight's
+        self.reached: list = []
+        self.sends_sim_time = True
+        self.armed_boot_s = None
+        self.refusal_after_last = refusal_after_last
+        self.t = 10.0
+
+    def mission_upload(self, items):
+        self.statustexts.append(f"Mission: {len(items)} items stored")
+
+    def mission_set_current(self, seq):
+        pass
+
+    def set_mode(self, mode):
+        self.statustexts.append("Mode AUTO")
+
+    def boot_time_s(self):
+        return self.t
+
+    def arm(self):
+        self.armed_boot_s = self.t
+        self.statustexts.append("Armed in AUTO")
+        return True
+
+    def _fly_all(self):
+        from gcs_tools.client.gcs_client import Reached
+
+        refusal = "mission target refused: airspeed 44 m/s outside AIRSPEED_MIN..AIRSPEED_MAX (30..40 m/s)"
+        for it in ITEMS[1:]:
+            self.t += 5.0
+            self.reached.append(Reached(it.seq, boot_s=self.t, sim_s=self.t - 10.0, settled=True))
+            if it.seq == 1 and not self.refusal_after_last:
+                self.statustexts.append(refusal)
+        if self.refusal_after_last:
+            self.statustexts.append(refusal)
+        self.statustexts.append("Mission complete: holding last targets")
+
+    def recv(self, types=None, timeout_s=None, cond=None):
+        if types == "HOME_POSITION":
+            self._fly_all()  # all of it, before the home position comes
+            return M.MAVLink_home_position_message(0, 0, 4_990_000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+        return None
+
+    def reached_again(self, seq):
+        raise AssertionError("every item was heard with its clocks")
+
+
+@pytest.mark.parametrize("after_last", [False, True], ids=["while-starting", "after-the-last-item"])
+def test_a_target_the_vehicle_refused_fails_the_flight_whenever_it_came(after_last):
+    """A refusal heard before the wait began (lockstep flew the mission while fly waited for the home
+    position), or with the last item's announcement, was read past: fly reported every item reached and
+    exited 0 on a vehicle that had skipped a target."""
+    from gcs_tools.client.fly import fly_mission
+
+    summary = fly_mission(FastVehicle(after_last), ITEMS, timeout_s=5.0, log=lambda line: None)
+    assert summary.missing == [] and len(summary.reached) == 3
+    assert summary.failure is not None and "refused a target of the mission" in summary.failure, summary.failure
+
+
 def test_mission_targets_step_when_the_item_before_is_reached():
     reached = [{"seq": 1, "truth_time_s": 0.5}, {"seq": 2, "truth_time_s": 40.0}, {"seq": 3, "truth_time_s": 45.0}]
     targets = mission_targets(ITEMS, reached, home_alt_m=4990.0, end_s=60.0)

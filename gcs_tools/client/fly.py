@@ -137,6 +137,10 @@ class MissionWatch:
         self.item_since_s: float | None = None  # vehicle time the current item began
         self._wrong_count = 0  # MISSION_CURRENTs in a row with another mission's size
         self._failure: str | None = None
+        # what the vehicle said about the mission it flew (a target refused, the mission cleared): a failure
+        # even when every item was reached after it (the vehicle skips a target it refuses)
+        self.said_failure: str | None = None
+        self.texts_read = 0  # how many of the client's texts were read (fly_mission: from the upload's end)
 
     # --- input -------------------------------------------------------------------------
     def feed(self, msg) -> None:
@@ -171,13 +175,15 @@ class MissionWatch:
     def said(self, text: str) -> None:
         """A whole STATUSTEXT of the vehicle (chunks put together)."""
         self.last_text = text
-        if self._failure is None and text.startswith(REFUSED_TEXT):
-            self._failure = f"the vehicle refused a target of the mission: {text}"
-        elif self._failure is None and text.startswith(CLEARED_TEXT):
-            self._failure = (
+        if self.said_failure is None and text.startswith(REFUSED_TEXT):
+            self.said_failure = f"the vehicle refused a target of the mission: {text}"
+        elif self.said_failure is None and text.startswith(CLEARED_TEXT):
+            self.said_failure = (
                 "the vehicle's mission was cleared during the flight (not by this fly: another "
                 f"ground station on its link?): {text!r}"
             )
+        if self._failure is None:
+            self._failure = self.said_failure
 
     def _on_current(self, msg) -> None:
         if msg.seq != self.current and self.vehicle_s is not None:
@@ -331,6 +337,7 @@ def fly_mission(
     g.mission_upload(items)
     log(f"uploaded {len(items)} items")
     g.reached.clear()
+    texts_from = len(g.statustexts)  # the vehicle's texts from here on are this flight's (a refusal at arming too)
     g.mission_set_current(1)  # from the start, whatever the vehicle flew before
     g.set_mode("AUTO")
     armed_now = g.arm()
@@ -348,6 +355,7 @@ def fly_mission(
         item_timeout_s=item_timeout_s,
         flight_time=flight_time,
     )
+    watch.texts_read = texts_from
     home_alt = None
     try:  # from here the vehicle flies: Ctrl-C says so (FlightInterrupted)
         log("armed in AUTO" if armed_now else "flying in AUTO from item 1 (the vehicle was armed already)")
@@ -363,6 +371,10 @@ def fly_mission(
         hud = g.recv("VFR_HUD", 3.0) or g.last.get("VFR_HUD")
     except GcsFailed:
         hud = g.last.get("VFR_HUD")  # lost: the last values it sent
+    for text in g.statustexts[watch.texts_read :]:  # what came with the last items' announcements
+        watch.said(text)
+    if summary.failure is None:
+        summary.failure = watch.said_failure
     v_target, h_target = final_targets(items, home_alt)
     v_now, h_now = (hud.airspeed, hud.alt) if hud is not None else (math.nan, math.nan)
     summary.final = {
@@ -401,11 +413,14 @@ def _wait(
     progress_s: float,
     log,
 ) -> None:
-    """Until every item is reached or the watch names why the flight cannot complete (``summary.failure``)."""
+    """Until every item is reached or the watch names why the flight cannot complete (``summary.failure``).
+
+    The vehicle's texts are read from ``watch.texts_read`` on (from the upload's end): those that came while
+    the flight was being started (arming, the home position's wait) are the flight's too."""
     wall0 = time.monotonic()
     deadline = wall0 + timeout_s
     next_progress = wall0 + progress_s
-    cursor, texts = 0, len(g.statustexts)
+    cursor, texts = 0, watch.texts_read
     asked: set[int] = set()  # items the vehicle was asked about (once each)
     held: dict[int, Reached] = {}  # items heard reached, not yet reported (an earlier one's clocks on the way)
 
@@ -477,6 +492,7 @@ def _wait(
         while texts < len(g.statustexts):  # whole texts: a long one comes in 50-byte chunks
             watch.said(g.statustexts[texts])
             texts += 1
+        watch.texts_read = texts
         watch.announced_meanwhile(r.seq for r in g.reached[cursor:])
         while cursor < len(g.reached) and g.reached[cursor].settled:
             r = g.reached[cursor]
