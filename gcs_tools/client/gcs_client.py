@@ -715,6 +715,7 @@ class GcsClient:
         raise GcsRefused(f"{what} refused: {result.name if result else ack.type}" + (f" ({said[-1]})" if said else ""))
 
     def _send_item(self, it: MissionItem, legacy: bool) -> None:
+        assert self.ts is not None  # the upload's MISSION_COUNT went to it first
         self.mav.send(it.to_message(self.ts, self.tc, legacy))
 
     def mission_download(self, timeout_s: float = 30.0) -> list[MissionItem]:
