@@ -108,8 +108,8 @@ class LateClear:
     Only this rule impairs the link. With 5 % random loss, duplication and reordering beside it, the flight's
     verdict depended on chance and on the machine's speed (which datagrams the random part hit): once the
     flight could not get item 1's announcement back whole in three requests, once the vehicle held 0 items
-    after the release; both under load, neither reproduced alone. The client's lossy-link reporting has tests
-    of its own (test_client_truthful.py)."""
+    after the release (a defect of the vehicle's, now reproduced on purpose: LateClearBeatsHeld). The client's
+    lossy-link reporting has tests of its own (test_client_truthful.py)."""
 
     def __init__(self):
         self.clears = self.acks_lost = 0
