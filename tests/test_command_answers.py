@@ -241,3 +241,43 @@ def test_the_late_count_of_a_re_sent_download_is_not_the_count_of_the_download_a
     with pytest.raises(GcsFailed, match="timed out at item 0"):  # this vehicle holds no items to give
         g.mission_download(timeout_s=1.0)
     assert v.timesyncs == 1 and g.stale_answers == 1
+
+
+def test_status_shows_the_mode_of_the_newest_heartbeat_beside_the_telemetry_it_read(capsys):
+    """``status`` waits for fresh telemetry after it connects; the mode it prints beside it is the newest
+    heartbeat's, not the one it connected on (the vehicle changed mode in between)."""
+    import json
+
+    from gcs_tools.cli import main
+    from morph_core.gcs_wire import MODES
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(5.0)
+    mav = M.MAVLink(None, 1, 1)
+
+    def vehicle():
+        try:
+            _, client = sock.recvfrom(2048)  # the client's first frame: its heartbeat
+        except TimeoutError:
+            return
+        armed = M.MAV_MODE_FLAG_SAFETY_ARMED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        for msg in (
+            M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, armed, MODES["MANUAL"], 4, 3),
+            M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_GENERIC, armed, MODES["AUTO"], 4, 3),
+            M.MAVLink_vfr_hud_message(40.0, 40.0, 0, 50, 5000.0, 0.0),
+            M.MAVLink_attitude_message(1000, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0),
+            M.MAVLink_servo_output_raw_message(0, 0, 1500, 1500, 1500, 1500, 1200, 0, 0, 0),
+        ):
+            sock.sendto(msg.pack(mav), client)
+
+    t = threading.Thread(target=vehicle, daemon=True)
+    t.start()
+    try:
+        code = main(["--connect", f"udpout:127.0.0.1:{sock.getsockname()[1]}", "--timeout", "3", "status", "--json"])
+    finally:
+        t.join(5.0)
+        sock.close()
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert doc["mode"] == "AUTO" and doc["airspeed_m_s"] == 40.0, doc

@@ -96,9 +96,9 @@ def _status(args) -> int:
     from morph_core.gcs_wire import MODE_NAMES, pwm_to_span
 
     with client(args) as g:
-        hb = g.last["HEARTBEAT"]
         wait = min(args.timeout, STALE_AFTER_S)
         hud, att, servo = (_fresh(g, kind, wait) for kind in ("VFR_HUD", "ATTITUDE", "SERVO_OUTPUT_RAW"))
+        hb = g.last["HEARTBEAT"]  # the newest, heard while those came: the mode beside them, not the one at connect
         state = M.enums["MAV_STATE"].get(hb.system_status)
         doc = {
             "mode": MODE_NAMES.get(hb.custom_mode, str(hb.custom_mode)),
