@@ -205,8 +205,10 @@ def test_lossy_link_mission_upload_completes_and_flight_goes_on(tmp_path):
         ):
             g.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             g.wait_heartbeat(10.0)
-            g.set_mode("GUIDED")
-            g.arm()
+            # 20 % lost each way: a request and its answer get through 64 % of the time, so 4 copies fail 1.7 %
+            # of calls and 11 copies 1e-5 (the mission protocol's own retries are the test)
+            g.set_mode("GUIDED", retries=10)
+            g.arm(retries=10)
             items = small_mission() + [
                 MissionItem(3, M.MAV_FRAME_MISSION, M.MAV_CMD_NAV_LOITER_TIME, param1=float(i)) for i in range(7)
             ]

@@ -524,14 +524,15 @@ class GcsClient:
             name = M.enums["MAV_RESULT"][result].name if result in M.enums["MAV_RESULT"] else str(result)
             raise GcsRefused(f"{what} refused: {name}" + (f": {reason}" if reason else "") + hint)
 
-    def arm(self, force: bool = False) -> bool:
+    def arm(self, force: bool = False, retries: int = 3) -> bool:
         """Arm; True if this call armed it (False: the last heartbeat said it was armed already). The
         vehicle answers a real arming with a SYSTEM_TIME ahead of its ACK, which sets
-        :attr:`armed_boot_s` (the clock :meth:`flight_time_s` counts from)."""
+        :attr:`armed_boot_s` (the clock :meth:`flight_time_s` counts from). ``retries``: copies re-sent
+        when no answer comes (as :meth:`command`; a lossy link wants more)."""
         before, hb, n = self.last.get("SYSTEM_TIME"), self.last.get("HEARTBEAT"), len(self.statustexts)
         was_armed = hb is not None and bool(hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
         self._require(
-            self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0),
+            self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0, retries=retries),
             "arm",
             n,
             "" if force else " (--force skips the pre-arm checks)",
@@ -601,13 +602,16 @@ class GcsClient:
             raise GcsRefused("disarm refused: the vehicle is flying; give --force to disarm in flight")
         self._require(result, "disarm", n)
 
-    def set_mode(self, name: str) -> None:
+    def set_mode(self, name: str, retries: int = 3) -> None:
+        """DO_SET_MODE to ``name`` (MODES); GcsRefused with the vehicle's reason. ``retries`` as :meth:`arm`."""
         name = name.upper()
         if name not in MODES:
             raise GcsError(f"unknown mode {name!r}; modes: {', '.join(MODES)}")
         n = len(self.statustexts)
         self._require(
-            self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name]), f"mode {name}", n
+            self.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODES[name], retries=retries),
+            f"mode {name}",
+            n,
         )
 
     # --- parameters ------------------------------------------------------------
