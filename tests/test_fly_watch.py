@@ -376,12 +376,16 @@ def test_only_the_messages_right_behind_an_announcement_are_its_clocks():
     hear(reached(1), sim(2000, 1.5), st(2000), att(2.1))  # whole
     hear(reached(2), st(4000), att(4.1))  # its SIM_TIME_S lost
     hear(sim(6000, 5.5), reached(3), att(6.1), st(6200))  # its SIM_TIME_S moved ahead of it
+    # an answer to a question (no SYSTEM_TIME behind it), then the next event, whose MISSION_ITEM_REACHED was
+    # lost: that event's SIM_TIME_S is not the answer's
+    hear(reached(1), sim(2000, 1.5), sim(9000, 8.5), st(9000))
     hear(reached(4))  # nothing yet behind it
     clocks = [(r.seq, r.boot_s, r.sim_s, r.settled, r.next_boot_s) for r in g.reached]
     assert clocks == [
         (1, 2.0, 1.5, True, 2.0),
         (2, 4.0, None, True, 4.0),
         (3, None, None, True, 6.2),
+        (1, 2.0, 1.5, True, 9.0),
         (4, None, None, False, None),
     ]
     assert g.sends_sim_time

@@ -346,7 +346,12 @@ class GcsClient:
                 r.next_boot_s = msg.time_boot_ms / 1000.0
         if last is not None and not last.settled:
             if kind == "NAMED_VALUE_FLOAT" and msg.name == SIM_TIME_NAME and math.isfinite(msg.value):
-                last.sim_s, last.boot_s = float(msg.value), msg.time_boot_ms / 1000.0
+                if last.sim_s is None:
+                    last.sim_s, last.boot_s = float(msg.value), msg.time_boot_ms / 1000.0
+                    return
+                # a second one: an answer to a question (it has no SYSTEM_TIME behind it) followed by an
+                # event whose MISSION_ITEM_REACHED was lost; that event's clock is not this item's
+                last.settled = True
                 return
             if kind == "SYSTEM_TIME":
                 if last.boot_s is None:
