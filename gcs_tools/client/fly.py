@@ -172,6 +172,12 @@ class MissionWatch:
         elif kind == "MISSION_ITEM_REACHED":
             self.announced.add(msg.seq)
 
+    def read_texts(self, texts: list[str]) -> None:
+        """The client's whole texts (``GcsClient.statustexts``) from ``texts_read`` on, each once."""
+        for text in texts[self.texts_read :]:
+            self.said(text)
+        self.texts_read = max(self.texts_read, len(texts))
+
     def said(self, text: str) -> None:
         """A whole STATUSTEXT of the vehicle (chunks put together)."""
         self.last_text = text
@@ -371,8 +377,7 @@ def fly_mission(
         hud = g.recv("VFR_HUD", 3.0) or g.last.get("VFR_HUD")
     except GcsFailed:
         hud = g.last.get("VFR_HUD")  # lost: the last values it sent
-    for text in g.statustexts[watch.texts_read :]:  # what came with the last items' announcements
-        watch.said(text)
+    watch.read_texts(g.statustexts)  # what came with the last items' announcements
     if summary.failure is None:
         summary.failure = watch.said_failure
     v_target, h_target = final_targets(items, home_alt)
@@ -420,7 +425,7 @@ def _wait(
     wall0 = time.monotonic()
     deadline = wall0 + timeout_s
     next_progress = wall0 + progress_s
-    cursor, texts = 0, watch.texts_read
+    cursor = 0
     asked: set[int] = set()  # items the vehicle was asked about (once each)
     held: dict[int, Reached] = {}  # items heard reached, not yet reported (an earlier one's clocks on the way)
 
@@ -489,10 +494,7 @@ def _wait(
             break
         if msg is not None and msg.get_type() != "STATUSTEXT":
             watch.feed(msg)
-        while texts < len(g.statustexts):  # whole texts: a long one comes in 50-byte chunks
-            watch.said(g.statustexts[texts])
-            texts += 1
-        watch.texts_read = texts
+        watch.read_texts(g.statustexts)  # whole texts: a long one comes in 50-byte chunks
         watch.announced_meanwhile(r.seq for r in g.reached[cursor:])
         while cursor < len(g.reached) and g.reached[cursor].settled:
             r = g.reached[cursor]
