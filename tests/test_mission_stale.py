@@ -215,3 +215,4 @@ def test_the_link_delivers_what_it_held_right_after_the_datagram_that_overtook_i
         got = [sink.recv(64) for _ in range(5)]
     sink.close()
     assert got == [b"x", b"c", b"a", b"b", b"y"]
+    assert (radio.counts.passed, radio.counts.delayed, radio.counts.dropped) == (5, 2, 0)

@@ -99,6 +99,8 @@ class ImpairedLink:
             c.passed += 1
             self._send(out, data, dest)
             held, self.held_back = self.held_back, []
+            c.passed += len(held)
+            c.delayed += len(held)
             for late, late_out, late_dest in held:
                 self._send(late_out, late, late_dest)
             return
@@ -148,6 +150,8 @@ class ImpairedLink:
         """Send every parked datagram now (late); returns how many."""
         with self._lock:
             parked, self.parked = self.parked, []
+        self.imp.counts.passed += len(parked)
+        self.imp.counts.delayed += len(parked)
         for data, out, dest in parked:
             self._send(out, data, dest)
         return len(parked)
