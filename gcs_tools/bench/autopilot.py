@@ -25,7 +25,7 @@ from pathlib import Path
 
 from morph_core import kernels
 
-from .paper import TARGET, fly_mavlink, noise_file, row_setup
+from .paper import DT_S, TARGET, fly_mavlink, noise_file, row_setup
 
 GOAL_REALTIME_FACTOR = 20.0
 IN_PROCESS_ROWS = ("lqr_fixed_span", "lqr_span_input", "lqr_learned", "adp", "csdre_manifold")
@@ -186,7 +186,10 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
             lat = r["latency_us"]
             link = (r.get("plant_stats") or {}).get("link") or {}
             steps = max(link.get("steps_sent", 0), 1)
-            per_step = 1e6 * r["wall_s"] / max(lat.get("steps", 1), 1)
+            end_to_end = 1e6 * r["wall_s"] / max(lat.get("steps", 1), 1)
+            # the loop's pace: the plant's wall per step between its first and last sampled step, without
+            # the flight's start (arming, the first step's trims) and the plant's exit (end to end has them)
+            loop = (link.get("cpu") or {}).get("wall_us_per_step") or end_to_end
             plant_us = {k: 1e6 * link[f"{k}_s"] / steps for k in PLANT_PARTS if f"{k}_s" in link}
             out.append(
                 {
@@ -195,9 +198,11 @@ def lockstep(seconds: float = 60.0, runs=LOCKSTEP_RUNS) -> list[dict]:
                     "noise": noise,
                     "seconds": seconds,
                     "wall_s": r["wall_s"],
-                    "realtime_factor": r["realtime_factor"],
+                    "realtime_factor": 1e6 * DT_S / loop,
+                    "realtime_factor_end_to_end": r["realtime_factor"],
                     "goal_realtime_factor": goal,
-                    "round_trip_us": per_step,
+                    "round_trip_us": loop,
+                    "end_to_end_us_per_step": end_to_end,
                     "plant_us": plant_us,
                     "autopilot_state_to_command_us": {"median": lat.get("median_us"), "p99": lat.get("p99_us")},
                     "cpu_us_per_step": {
@@ -234,6 +239,7 @@ def run(sim_seconds: float = 60.0, controller: str = "lqr_fixed_span") -> dict:
         "sim_seconds": sim_seconds,
         "wall_seconds": ours["wall_s"],
         "realtime_factor": ours["realtime_factor"],
+        "realtime_factor_end_to_end": ours["realtime_factor_end_to_end"],
         "goal_realtime_factor": GOAL_REALTIME_FACTOR,
         "latency_us": ours["autopilot_state_to_command_us"],
         "plant_step": plant_step_rate(),
@@ -280,15 +286,19 @@ def markdown(r: dict) -> str:
         )
     lines += [
         "",
-        "Lockstep round trip per step (us, wall): the plant's own work (measured in the plant; its truth-log "
-        "row is written after the state is sent), the autopilot's state in to command out (median), and the "
-        "rest (UDP, wake-ups, the autopilot's work after the command: the pipelined solve, logging, "
-        "housekeeping). CPU per step: each process's loop thread between its first and last sampled step "
-        "(less sensitive to other load than wall time).",
+        "Lockstep round trip per step (us, wall; the loop's pace, the plant's wall per step between its first "
+        "and last sampled step, which is what the lockstep rows' x real time above is): the plant's own work "
+        "(measured in the plant; its truth-log row is written after the state is sent), the autopilot's state "
+        "in to command out (median), and the rest (UDP, wake-ups, the autopilot's work after the command: the "
+        "pipelined solve, logging, housekeeping). CPU per step: each process's loop thread between its first "
+        "and last sampled step (less sensitive to other load than wall time). End to end: simulated seconds "
+        "per wall second from the first command to the ground station (GUIDED, the targets, arming) to the "
+        "plant's exit, its fixed costs (the first step's trims, the plant's exit) in a short flight's count.",
         "",
         "| run | path | round trip | plant parse | plant physics | plant encode | plant send | plant log "
-        "| autopilot state->command | rest | plant CPU | autopilot CPU | steps with the identity |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| autopilot state->command | rest | plant CPU | autopilot CPU | steps with the identity "
+        "| x real time, end to end |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p in r["lockstep"]:
         pu = p["plant_us"]
@@ -299,7 +309,7 @@ def markdown(r: dict) -> str:
             f"| {p['row']}, noise {p['noise']} | {p['path']} | {p['round_trip_us']:.0f} | "
             + " | ".join(f"{pu.get(k, float('nan')):.1f}" for k in PLANT_PARTS)
             + f" | {a:.1f} | {rest:.0f} | {_us(cpu.get('plant'))} | {_us(cpu.get('autopilot'))} "
-            f"| {p['identity_states']} of {p['steps']} |"
+            f"| {p['identity_states']} of {p['steps']} | {_us(p.get('realtime_factor_end_to_end'))} |"
         )
     asleep = {(q["row"], q["noise"]): q["realtime_factor"] for q in r["lockstep"] if q["path"] == SLEEPING}
     polling = [
@@ -314,4 +324,5 @@ def markdown(r: dict) -> str:
 
 
 def _us(value) -> str:
+    """One decimal, or a dash where a run has no such figure."""
     return "-" if value is None else f"{value:.1f}"
