@@ -118,6 +118,31 @@ def _metrics(out: Path) -> dict:
     return {p.stem: json.loads(p.read_text())["metrics"] for p in (out / "cells").glob("*.json")}
 
 
+def _threads_of_a_worker(_) -> tuple[int, str | None, str]:
+    import numpy  # noqa: F401  (both bring their OpenBLAS, which starts its threads at import)
+    import scipy.linalg  # noqa: F401
+
+    return len(os.listdir("/proc/self/task")), os.environ.get("OPENBLAS_NUM_THREADS"), os.environ.get("HOME", "")
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc (Linux)")
+def test_a_pool_worker_has_one_thread_and_the_parent_keeps_its_environment(monkeypatch):
+    """OpenBLAS threads started at import spun beside the flight (and on the other worker's core)."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    pool = ProcessPool(1)
+    try:
+        pool.submit(0, _threads_of_a_worker, None)
+        done: list = []
+        while not done:
+            done = pool.collect(60.0)
+    finally:
+        pool.close()
+    assert done[0].error is None, done[0].error
+    assert done[0].value == (1, "1", os.environ.get("HOME", ""))
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and "OMP_NUM_THREADS" not in os.environ
+
+
 def test_pool_and_in_process_agree_bit_for_bit(tmp_path):
     a = run_campaign(toy_side(), PLAN, tmp_path / "a", InProcess, formats=(), n_boot=200)
     b = run_campaign(toy_side(), PLAN, tmp_path / "b", lambda: ProcessPool(2), formats=(), n_boot=200)

@@ -19,6 +19,7 @@ import signal
 import time
 import traceback
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any
@@ -26,6 +27,11 @@ from typing import Any
 from morph_core.errors import MorphError
 
 _THREADS_LIMITED = False
+# A worker's environment from its start: OpenBLAS (numpy's and scipy's each) otherwise starts a thread per core
+# at import, and :func:`limit_threads` later keeps them from working but not from existing. Those threads
+# spun on the other core after the few multithreaded calls a flight makes, about 0.1 s of CPU per 60 s
+# flight, and on two workers they took the other worker's core (docs/performance.md).
+ONE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class PoolError(MorphError):
@@ -129,9 +135,25 @@ class _Worker:
     def __init__(self, ctx) -> None:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="campaign-worker")
-        self.proc.start()
+        with _environment(ONE_THREAD_ENV):  # a spawned process starts with this process's environment
+            self.proc.start()
         child.close()
         self.job: int | None = None
+
+
+@contextmanager
+def _environment(values: dict[str, str]):
+    """``os.environ`` with ``values`` set, as it was after."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 class ProcessPool:

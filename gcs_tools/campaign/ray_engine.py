@@ -19,10 +19,8 @@ import tempfile
 from pathlib import Path
 
 from .cells import CampaignError
-from .engines import Outcome, execute
+from .engines import ONE_THREAD_ENV, Outcome, execute
 from .runner import FlyJob
-
-WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def _local_model(data: bytes) -> Path:
@@ -53,7 +51,7 @@ class RayEngine:
         except ImportError:
             raise CampaignError("--ray needs Ray: pip install 'morph-sitl[cluster]'") from None
         self._ray = ray
-        env = {"env_vars": WORKER_ENV}
+        env = {"env_vars": ONE_THREAD_ENV}
         try:
             if address == "local":
                 ray.init(
