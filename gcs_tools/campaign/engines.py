@@ -18,20 +18,16 @@ import os
 import signal
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any
 
 from morph_core.errors import MorphError
+from morph_core.threads import ONE_THREAD_ENV
 
 _THREADS_LIMITED = False
-# A worker's environment from its start: OpenBLAS (numpy's and scipy's each) otherwise starts a thread per core
-# at import, and :func:`limit_threads` later keeps them from working but not from existing. Those threads
-# spun on the other core after the few multithreaded calls a flight makes, about 0.1 s of CPU per 60 s
-# flight, and on two workers they took the other worker's core (docs/performance.md).
-ONE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class PoolError(MorphError):
@@ -135,14 +131,16 @@ class _Worker:
     def __init__(self, ctx) -> None:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="campaign-worker")
-        with _environment(ONE_THREAD_ENV):  # a spawned process starts with this process's environment
+        # a spawned process starts with this process's environment; a worker with OpenBLAS's threads had them
+        # spin beside its flights (morph_core.threads), whatever limit_threads says later
+        with _environment(ONE_THREAD_ENV):
             self.proc.start()
         child.close()
         self.job: int | None = None
 
 
 @contextmanager
-def _environment(values: dict[str, str]):
+def _environment(values: Mapping[str, str]):
     """``os.environ`` with ``values`` set, as it was after."""
     before = {k: os.environ.get(k) for k in values}
     os.environ.update(values)

@@ -18,8 +18,10 @@ import os
 import tempfile
 from pathlib import Path
 
+from morph_core.threads import ONE_THREAD_ENV
+
 from .cells import CampaignError
-from .engines import ONE_THREAD_ENV, Outcome, execute
+from .engines import Outcome, execute
 from .runner import FlyJob
 
 
@@ -51,7 +53,7 @@ class RayEngine:
         except ImportError:
             raise CampaignError("--ray needs Ray: pip install 'morph-sitl[cluster]'") from None
         self._ray = ray
-        env = {"env_vars": ONE_THREAD_ENV}
+        env = {"env_vars": dict(ONE_THREAD_ENV)}
         try:
             if address == "local":
                 ray.init(

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import IO, NoReturn
 
 from morph_core.errors import MorphError
+from morph_core.threads import one_thread_env
 
 _LISTENING = re.compile(r"listening on (udpin:\S+)")
 _GCS_LINE = re.compile(r"GCS link (\S+)(?: \(listening on (\S+)\))?")
@@ -43,7 +44,8 @@ class Child:
 
     name = "child"
 
-    def _start(self, argv: list[str], stderr) -> None:
+    def _start(self, argv: list[str], stderr, env: dict[str, str] | None = None) -> None:
+        """Start the child (``env``: its environment, default this process's)."""
         self._result: tuple[int, str] | None = None
         self._relay, self._echo = stderr == RELAY, False
         self._kept: collections.deque = collections.deque(maxlen=_KEPT_LINES)
@@ -55,6 +57,7 @@ class Child:
             stderr=subprocess.PIPE if piped else stderr,
             text=True,
             preexec_fn=_die_with_parent,
+            env=env,
         )
         assert self.proc.stdout is not None  # stdout=PIPE above
         self._stdout: IO[str] = self.proc.stdout
@@ -144,7 +147,9 @@ class PlantProcess(Child):
     name = "sitl-plant"
 
     def __init__(self, *args: str, sim: str = "udpin:127.0.0.1:0", stderr=subprocess.PIPE):
-        self._start([sys.executable, "-m", "sitl_plant.cli", "run", "--sim", sim, *args], stderr)
+        # one BLAS thread unless the caller's environment names a count: idle OpenBLAS threads spin on the
+        # core the lockstep peer polls on (morph_core.threads)
+        self._start([sys.executable, "-m", "sitl_plant.cli", "run", "--sim", sim, *args], stderr, one_thread_env())
         line = self._stdout.readline()
         match = _LISTENING.search(line)
         if not match:
@@ -175,6 +180,7 @@ class AutopilotProcess(Child):
                 *args,
             ],
             stderr,
+            one_thread_env(),  # as the plant's
         )
         self.gcs_links: list[tuple[str, str | None]] = []
         self.zenoh_locators: list[str] = []
