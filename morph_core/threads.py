@@ -1,11 +1,11 @@
 """One BLAS/OpenMP thread for the processes that fly: the environment they start with.
 
 numpy and scipy each bring an OpenBLAS that starts a thread per core when it is imported. A control
-loop's matrices are small, so the extra threads do almost no work, but after each call they do take part
-in they spin for a while on another core: beside a lockstep peer or a second campaign worker, that core
-is taken from a process that needs it. ``threadpoolctl`` can stop them from working once the process
-runs, not from existing; the environment at the start can. A process started with these values has
-no such threads.
+loop's matrices are small, yet one of those threads used about 0.1 s of CPU per 60 s flight, on another
+core, even under ``threadpoolctl``'s limit of one thread (docs/performance.md): beside a lockstep peer
+or a second campaign worker, that core is taken from a process that needs it. The limit at run time
+keeps the threads from working, not from existing; the environment at the start does. A process
+started with these values has no such threads.
 """
 
 from __future__ import annotations
