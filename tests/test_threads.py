@@ -1,6 +1,7 @@
 """The processes that fly start with one BLAS/OpenMP thread (``morph_core.threads``)."""
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -22,9 +23,8 @@ def test_the_plant_starts_with_one_blas_thread(monkeypatch):
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     with PlantProcess() as plant:
-        environ = dict(
-            item.split("=", 1) for item in open(f"/proc/{plant.proc.pid}/environ").read().split("\0") if "=" in item
-        )
+        raw = Path(f"/proc/{plant.proc.pid}/environ").read_text()
+    environ = dict(item.split("=", 1) for item in raw.split("\0") if "=" in item)
     # (its own threads, such as the kernels' loading, make a thread count no test of this: a campaign worker's
     # is, in tests/test_campaign.py)
     assert environ["OPENBLAS_NUM_THREADS"] == "1" and environ["OMP_NUM_THREADS"] == "1"
