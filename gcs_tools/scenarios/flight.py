@@ -82,7 +82,9 @@ class FlightResult:
     trajectory: dict[str, np.ndarray] | None  # truth-log columns (trajectory=True)
     stats: dict  # the controller's own counters (fallbacks, solver, ...)
     wall_s: float  # the whole call (MAVLink: with starting the processes)
-    flight_wall_s: float  # the flight alone, from arming to its last step
+    # the flight alone: in process its steps; MAVLink from arming to the plant's exit (its files and its
+    # interpreter's exit, ~0.1-0.4 s, included: bench autopilot reports the loop's pace without them)
+    flight_wall_s: float
     step_time_ms: dict  # median / p99 of the vehicle's control step
 
 
