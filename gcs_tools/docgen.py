@@ -16,11 +16,12 @@ import argparse
 import contextlib
 import importlib
 import math
-import os
 import re
 import sys
 import tomllib
 from pathlib import Path
+
+from morph_core.environment import environment
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI_PAGE = Path("docs/reference/cli.md")
@@ -42,21 +43,15 @@ def console_scripts(pyproject: Path = ROOT / "pyproject.toml") -> dict[str, str]
 @contextlib.contextmanager
 def _fixed_terminal(prog: str):
     """argparse reads the width from COLUMNS and the program name from argv[0]; pin both, colour off."""
-    saved_env = {k: os.environ.get(k) for k in ("COLUMNS", "LINES", "NO_COLOR", "PYTHON_COLORS")}
     saved_argv0 = sys.argv[0] if sys.argv else None
-    os.environ.update(COLUMNS=str(HELP_WIDTH), LINES="50", NO_COLOR="1", PYTHON_COLORS="0")
     if sys.argv:
         sys.argv[0] = prog
     else:
         sys.argv.append(prog)
     try:
-        yield
+        with environment({"COLUMNS": str(HELP_WIDTH), "LINES": "50", "NO_COLOR": "1", "PYTHON_COLORS": "0"}):
+            yield
     finally:
-        for key, value in saved_env.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
         if saved_argv0 is not None:
             sys.argv[0] = saved_argv0
 

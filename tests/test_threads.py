@@ -1,4 +1,4 @@
-"""The processes that fly start with one BLAS/OpenMP thread (``morph_core.threads``)."""
+"""The processes that fly start with one BLAS/OpenMP thread (``morph_core.threads``, ``.environment``)."""
 
 import os
 from pathlib import Path
@@ -28,3 +28,14 @@ def test_the_plant_starts_with_one_blas_thread(monkeypatch):
     # (its own threads, such as the kernels' loading, make a thread count no test of this: a campaign worker's
     # is, in tests/test_campaign.py)
     assert environ["OPENBLAS_NUM_THREADS"] == "1" and environ["OMP_NUM_THREADS"] == "1"
+
+
+def test_an_environment_for_a_while_and_as_it_was_after(monkeypatch):
+    from morph_core.environment import environment
+
+    monkeypatch.setenv("MORPH_TEST_KEPT", "before")
+    monkeypatch.delenv("MORPH_TEST_NEW", raising=False)
+    with pytest.raises(RuntimeError), environment({"MORPH_TEST_KEPT": "inside", "MORPH_TEST_NEW": "x"}):
+        assert os.environ["MORPH_TEST_KEPT"] == "inside" and os.environ["MORPH_TEST_NEW"] == "x"
+        raise RuntimeError  # an error inside restores it too
+    assert os.environ["MORPH_TEST_KEPT"] == "before" and "MORPH_TEST_NEW" not in os.environ

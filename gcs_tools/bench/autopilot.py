@@ -24,6 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from morph_core import kernels
+from morph_core.environment import environment
 
 from .paper import DT_S, TARGET, fly_mavlink, noise_file, row_setup
 
@@ -49,16 +50,8 @@ LOCKSTEP_PATHS = (("numpy", 0), (SLEEPING, 0), ("compiled", None))
 @contextmanager
 def _path(name: str):
     """Objects built and processes started inside take the given path (MORPH_COMPILED)."""
-    before = os.environ.get(kernels.ENV_VAR)
-    os.environ[kernels.ENV_VAR] = "1" if name == "compiled" else "0"
-    try:
-        with kernels.forced(name == "compiled"):
-            yield
-    finally:
-        if before is None:
-            os.environ.pop(kernels.ENV_VAR, None)
-        else:
-            os.environ[kernels.ENV_VAR] = before
+    with environment({kernels.ENV_VAR: "1" if name == "compiled" else "0"}), kernels.forced(name == "compiled"):
+        yield
 
 
 def _parts(row: str, noise: str, seed: int):

@@ -18,12 +18,12 @@ import os
 import signal
 import time
 import traceback
-from collections.abc import Callable, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any
 
+from morph_core.environment import environment
 from morph_core.errors import MorphError
 from morph_core.threads import ONE_THREAD_ENV
 
@@ -133,25 +133,10 @@ class _Worker:
         self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="campaign-worker")
         # a spawned process starts with this process's environment; a worker with OpenBLAS's threads had them
         # spin beside its flights (morph_core.threads), whatever limit_threads says later
-        with _environment(ONE_THREAD_ENV):
+        with environment(ONE_THREAD_ENV):
             self.proc.start()
         child.close()
         self.job: int | None = None
-
-
-@contextmanager
-def _environment(values: Mapping[str, str]):
-    """``os.environ`` with ``values`` set, as it was after."""
-    before = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 class ProcessPool:
