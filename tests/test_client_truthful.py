@@ -171,6 +171,22 @@ def test_the_api_raises_vehicle_lost():
         assert summary is None
 
 
+def test_the_vehicle_clock_is_asked_again_when_its_answer_is_lost(monkeypatch):
+    """After an ACK, the SYSTEM_TIME it promised can still be lost: asked again, not a failure (a lossy link's
+    arming); none in any attempt is one."""
+    from gcs_tools.client.gcs_client import GcsClient, GcsFailed
+
+    asked: list[int] = []
+    answers = [None, None, M.MAVLink_system_time_message(0, 4250)]
+    with GcsClient("udpin:127.0.0.1:0") as g:
+        monkeypatch.setattr(g, "command", lambda *a, **k: asked.append(a[1]) or M.MAV_RESULT_ACCEPTED)
+        monkeypatch.setattr(g, "recv", lambda kind, timeout_s: answers.pop(0) if answers else None)
+        assert g.boot_time_s() == 4.25
+        assert asked == [M.MAVLINK_MSG_ID_SYSTEM_TIME] * 3
+        with pytest.raises(GcsFailed, match="accepted 2 request"):
+            g.boot_time_s(attempts=2)
+
+
 def test_the_lost_rule_fires_at_3_s_of_silence(monkeypatch):
     """The client's rule on its own clock: silent for just under 3 s is alive, 3 s is lost, and so is a
     vehicle whose other messages come but whose heartbeats stopped 3 s ago."""

@@ -549,7 +549,7 @@ class GcsClient:
             # Sent just ahead of the ACK, but a reordering link may deliver it after, and a lossy one lose
             # it: then the next of the 5 Hz stream (flight time counts from up to 0.2 s wall after arming).
             st = self.recv("SYSTEM_TIME", 1.0)
-        self.armed_boot_s = st.time_boot_ms / 1000.0 if st is not None else self.boot_time_s()
+        self.armed_boot_s = st.time_boot_ms / 1000.0 if st is not None else self.boot_time_s(retries + 1)
         return True
 
     def reached_again(self, seq: int, timeout_s: float = 1.5, attempts: int = 3) -> Reached | None:
@@ -580,14 +580,19 @@ class GcsClient:
         (MISSION_ITEM_REACHED and SIM_TIME_S; without the second it has no clock), or None."""
         return next((r for r in self.reached[since:] if r.seq == seq and r.settled and r.sim_s is not None), None)
 
-    def boot_time_s(self) -> float:
-        """The vehicle's clock now (time_boot_ms of a SYSTEM_TIME it sends on request), in s."""
-        n = len(self.statustexts)
-        self._require(self.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME), "SYSTEM_TIME request", n)
-        st = self.recv("SYSTEM_TIME", 3.0)
-        if st is None:
-            raise GcsFailed("no SYSTEM_TIME from the vehicle after it accepted the request")
-        return st.time_boot_ms / 1000.0
+    def boot_time_s(self, attempts: int = 3) -> float:
+        """The vehicle's clock now (time_boot_ms of a SYSTEM_TIME it sends on request, or of its stream's
+        next one), in s. A lossy link may lose the answer after its ACK: the request is made up to
+        ``attempts`` times, each waiting up to 3 s."""
+        for _ in range(max(1, attempts)):
+            n = len(self.statustexts)
+            self._require(
+                self.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME), "SYSTEM_TIME request", n
+            )
+            st = self.recv("SYSTEM_TIME", 3.0)
+            if st is not None:
+                return st.time_boot_ms / 1000.0
+        raise GcsFailed(f"no SYSTEM_TIME from the vehicle after it accepted {max(1, attempts)} request(s) for one")
 
     def flight_time_s(self, time_boot_ms: int) -> float:
         """Simulated seconds since this client armed the vehicle, from a message's ``time_boot_ms``.
