@@ -36,7 +36,15 @@ def warm(log=print) -> float:
 
 def _plant() -> None:
     from morph_core.airframe import load_airframe
-    from morph_core.simlink import ActuatorCommand
+    from morph_core.simlink import (
+        PLANT_COMPONENT_ID,
+        PLANT_SYSTEM_ID,
+        ActuatorCommand,
+        PlantIdentity,
+        StepAssembler,
+        encode_identity,
+        new_mavlink,
+    )
     from sitl_plant import DEFAULT_AIRFRAME, data_path
     from sitl_plant.plant import Plant
     from sitl_plant.settings import load_settings
@@ -49,6 +57,10 @@ def _plant() -> None:
         for _ in range(3):
             plant.step()
             plant.sample()
+            mav = new_mavlink(PLANT_SYSTEM_ID, PLANT_COMPONENT_ID)
+            steps = StepAssembler()  # the state frames' kernels: the plant's encoder, the autopilot's decoder
+            steps.feed(encode_identity(mav, PlantIdentity(0, True)))
+            steps.feed(plant.state_datagram(mav))
     _actuator_monitor()
 
 

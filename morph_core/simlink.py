@@ -80,7 +80,7 @@ LOCKSTEP_BIT = 1 << RUN_ID_BITS  # HEARTBEAT.custom_mode bit 31: the plant runs 
 # dropped unparsed (parsing 5000 packed frames would take ~100 ms of the loop).
 MAX_FRAMES_PER_DATAGRAM = 64
 
-_G0 = 9.80665  # m/s^2 per g, for the milli-g acceleration fields
+STANDARD_GRAVITY_M_S2 = 9.80665  # m/s^2 per g, for the milli-g acceleration fields
 _RHO_SEA_LEVEL = 1.225  # kg/m^3, for indicated airspeed
 
 
@@ -129,7 +129,7 @@ def parse_datagram(mav: mavlink.MAVLink, data: bytes, max_frames: int = MAX_FRAM
     return out
 
 
-def _fast(mav: mavlink.MAVLink) -> bool:
+def fast_codec(mav: mavlink.MAVLink) -> bool:
     """The precompiled codec (:mod:`morph_core.fastlink`) may stand in for ``mav``: made by
     :func:`new_mavlink` with the fast path on, and neither signing nor checking signatures (the
     sim link never does). Any other codec object goes through pymavlink."""
@@ -140,7 +140,7 @@ def parse_sim_datagram(mav: mavlink.MAVLink, data: bytes, max_frames: int = MAX_
     """:func:`parse_datagram` for the sim link: a datagram of clean sim-link frames goes through the
     precompiled parser (the same messages, as :class:`fastlink.FastMessage` tuples), anything else
     through pymavlink, so hostile bytes are judged, counted and reported as before."""
-    if _fast(mav):
+    if fast_codec(mav):
         out = fastlink.parse(data, max_frames)
         if out is not None:
             return out
@@ -212,7 +212,7 @@ def encode_command(mav: mavlink.MAVLink, time_us: int, cmd: ActuatorCommand, *, 
     controls[SPAN] = cmd.xi
     mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
     flags = HIL_LOCKSTEP_FLAG if lockstep else 0
-    if _fast(mav):
+    if fast_codec(mav):
         return fastlink.pack(
             "HIL_ACTUATOR_CONTROLS", mav.srcSystem, mav.srcComponent, (int(time_us), controls, mode, flags), mav.seq
         )
@@ -260,7 +260,7 @@ def encode_identity(mav: mavlink.MAVLink, identity: PlantIdentity) -> bytes:
         mavlink.MAV_STATE_ACTIVE,
         3,
     )  # mavlink_version 3: heartbeat_encode's default
-    if _fast(mav):
+    if fast_codec(mav):
         return fastlink.pack("HEARTBEAT", mav.srcSystem, mav.srcComponent, fields, mav.seq)
     return mav.heartbeat_encode(*fields).pack(mav)
 
@@ -339,12 +339,12 @@ def sanitized(msg):
 _STATUS = mavlink.MAVLink_actuator_output_status_message
 _ACTUATOR_OUTPUTS = dict(zip(_STATUS.ordered_fieldnames, _STATUS.array_lengths))["actuator"]
 _UNUSED_OUTPUTS = (0.0,) * (_ACTUATOR_OUTPUTS - len(ACTUATOR_CHANNELS))
-_MILLI_G = 1000.0 / _G0
+MILLI_G_PER_M_S2 = 1000.0 / STANDARD_GRAVITY_M_S2
 
 
 # HIL_STATE_QUATERNION's integer fields' bounds, in wire order (lat .. zacc): degE7, mm, cm/s, mG
-_INT_LOWS = (-LAT_E7_LIMIT, -LON_E7_LIMIT, INT32_MIN, *(INT16_MIN,) * 3, 0, 0, *(INT16_MIN,) * 3)
-_INT_HIGHS = (LAT_E7_LIMIT, LON_E7_LIMIT, INT32_MAX, *(INT16_MAX,) * 3, UINT16_MAX, UINT16_MAX, *(INT16_MAX,) * 3)
+STATE_INT_LOWS = (-LAT_E7_LIMIT, -LON_E7_LIMIT, INT32_MIN, *(INT16_MIN,) * 3, 0, 0, *(INT16_MIN,) * 3)
+STATE_INT_HIGHS = (LAT_E7_LIMIT, LON_E7_LIMIT, INT32_MAX, *(INT16_MAX,) * 3, UINT16_MAX, UINT16_MAX, *(INT16_MAX,) * 3)
 
 
 def _state_ints(s: SimState) -> tuple[int, ...]:
@@ -352,7 +352,7 @@ def _state_ints(s: SimState) -> tuple[int, ...]:
     (lat_e7, lon_e7, m_to_mm, m_s_to_cm_s, clamp_int: the same products and bounds, in one call)."""
     vn, ve, vd = s.vel_ned_m_s
     ax, ay, az = s.accel_body_m_s2
-    g = _MILLI_G
+    g = MILLI_G_PER_M_S2
     return clamp_ints(
         (
             s.lat_deg * DEG_E7,
@@ -367,8 +367,8 @@ def _state_ints(s: SimState) -> tuple[int, ...]:
             ay * g,
             az * g,
         ),
-        _INT_LOWS,
-        _INT_HIGHS,
+        STATE_INT_LOWS,
+        STATE_INT_HIGHS,
     )
 
 
@@ -414,7 +414,7 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
     see :func:`encode_identity`, or b"" for a step that does not carry it), then the three
     state messages (HIL_STATE_QUATERNION last)."""
     ints = _state_ints(s)
-    if _fast(mav):
+    if fast_codec(mav):
         frames = _fast_state_frames(mav, s, ints)
         if frames is not None:
             return [identity, *frames]
@@ -427,7 +427,7 @@ def encode_state(mav: mavlink.MAVLink, s: SimState, identity: bytes = b"") -> li
     status = (s.time_us, ACTIVE_MASK, actuator)
     quaternion = [f32(c) for c in pitch_heading_quaternion(s.theta_rad, s.heading_rad)]
     hil = (s.time_us, quaternion, 0.0, f32(s.q_rad_s), 0.0, *ints)
-    if _fast(mav):
+    if fast_codec(mav):
         sys_id, comp, seq = mav.srcSystem, mav.srcComponent, mav.seq
         return [
             identity,
@@ -449,7 +449,7 @@ def decode_state(hil, aoa, actuator_status, plant: PlantIdentity | None = None) 
     (its fourteen frozen ``object.__setattr__`` calls cost more than the decoding)."""
     theta, heading = quaternion_pitch_heading(*hil.attitude_quaternion)
     act = actuator_status.actuator
-    g_per_milli = _G0 / 1000.0
+    g_per_milli = STANDARD_GRAVITY_M_S2 / 1000.0
     state = _new_object(SimState)
     state.__dict__.update(
         time_us=int(hil.time_usec),
@@ -505,11 +505,22 @@ class StepAssembler:
         self.incomplete_steps = 0  # a closing message without the rest of its step (or no identity yet)
         self.last_heartbeat = None
         self.identity: PlantIdentity | None = None
+        # a datagram of the three state frames alone (every step but those that carry the identity) in one
+        # kernel call, with the same SimState (morph_core.kernels.state_frames); anything else as below
+        self._decoder = None
+        if source is not None and fast_codec(self.mav) and kernels.enabled():
+            from .kernels.state_frames import StateDecoder
+
+            self._decoder = StateDecoder(source)
 
     def feed(self, data: bytes) -> list[SimState]:
         """Parse a datagram; return the steps it completed (usually zero or one)."""
-        steps = []
         self._pending.clear()  # a step never spans datagrams
+        if self._decoder is not None and self.identity is not None:
+            state = self._decoder.decode(data, self.identity)
+            if state is not None:
+                return [state]
+        steps = []
         for msg in parse_sim_datagram(self.mav, data):
             kind = msg.get_type()
             if kind == "BAD_DATA":

@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from morph_core.kernels import Preload
+from morph_core.kernels import state_frames as kf
 from morph_core.kernels import wind as kw
 from morph_core.kernels.physics import (
     B_ACTUATOR,
@@ -75,6 +76,11 @@ class CompiledStep:
             (step, (self.buf, 0)),
             (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.2)),
         ]
+        # the state frames (state_frames): the output and scratch arrays, reused every step
+        f = self.frames = kf.new_work()
+        self._frame_args = (f["out"], f["pay"], f["values"], f["slots"], f["heads"], f["bounds"])
+        sensed = (V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2)
+        calls.append((kf.plant_state, (*self._frame_args, 0, 1, 1, self.airframe_c, self.io, 0, *sensed)))
         if self.wind is not None:
             wc, ws, gusts = self.wind.compiled
             calls.append((kw.plant_step, (self.buf, 0, wc, ws, gusts, self.wind.noise, 0, V, h)))
@@ -182,3 +188,19 @@ class CompiledStep:
             plant=None,
         )
         return out
+
+    def state_frames(self, plant, seq: int, system_id: int, component_id: int) -> bytes:
+        """The three state frames of ``encode_state(mav, plant.sample())``, byte for byte, from one kernel
+        call (:mod:`morph_core.kernels.state_frames`): no SimState is built."""
+        if self._loading is not None:
+            self.loaded()
+        V, alpha, theta, q, h = plant.state
+        nV, na, nt, nq, nh = plant._sensor_noise
+        u = plant.applied
+        V_k, alpha_k = (V, alpha) if self.wind is None else plant._inertial[:2]
+        n = kf.plant_state(
+            *self._frame_args, seq, system_id, component_id, self.airframe_c, self.io, plant.time_us,
+            V, alpha, theta, q, h, V_k, alpha_k, plant.track_m, nV, na, nt, nq, nh,
+            u.elevator_rad, u.throttle_pct, u.xi,
+        )  # fmt: skip
+        return self.frames["out"][:n].tobytes()

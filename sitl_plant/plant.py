@@ -25,6 +25,8 @@ from morph_core.simlink import (
     ActuatorCommand,
     SimState,
     actuator_command,
+    encode_state,
+    fast_codec,
     indicated_airspeed_m_s,
     latlon_on_track,
     state_velocity_ned,
@@ -248,6 +250,14 @@ class Plant:
         V, alpha, theta, q, h = self.state
         nV, na, nt, nq, nh = self._sensor_noise
         return (V + nV, alpha + na, theta + nt, q + nq, h + nh)
+
+    def state_datagram(self, mav, identity: bytes = b"") -> bytes:
+        """The step's sim-link datagram: ``identity`` (a packed HEARTBEAT, or b"") then the three state frames,
+        byte for byte ``b"".join(encode_state(mav, self.sample(), identity))``; on the compiled path with the
+        precompiled codec, from one kernel call that builds no SimState."""
+        if self._compiled is not None and fast_codec(mav):
+            return identity + self._compiled.state_frames(self, mav.seq, mav.srcSystem, mav.srcComponent)
+        return b"".join(encode_state(mav, self.sample(), identity))
 
     def sample(self) -> SimState:
         """Sensor view of the current state (noise included) for the sim link: the pitot and the vane

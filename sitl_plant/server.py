@@ -50,7 +50,6 @@ from morph_core.simlink import (
     PlantIdentity,
     decode_command,
     encode_identity,
-    encode_state,
     new_mavlink,
     parse_sim_datagram,
 )
@@ -191,7 +190,7 @@ class SimLinkServer:
         # One datagram per step: MAVLink parsers take several frames per datagram,
         # and one syscall instead of four is most of the send cost.
         head = self._identity_frame if identity else b""
-        frames = b"".join(encode_state(self.mav, self.plant.sample(), head))
+        frames = self.plant.state_datagram(self.mav, head)
         self.stats.identity_states += identity
         t1 = time.perf_counter()
         self._send(frames, addr)

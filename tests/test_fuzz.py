@@ -384,8 +384,11 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
     hostile = HostilePlant(seed=13)
     mav = new_mavlink(1, 1)
     fast_asm, slow_asm = StepAssembler(), StepAssembler()
+    slow_asm._decoder = None  # the compiled state decoder (kernels.state_frames) on one side only
+    assert fast_asm._decoder is not None
     slow_parse = fastlink.parse
     identity = PlantIdentity(4, True)
+    decoded = 0
     for k in range(3000):
         kind = k % 3
         data = (
@@ -405,6 +408,8 @@ def test_hostile_sim_link_bytes_through_the_precompiled_parser():
         finally:
             fastlink.parse = slow_parse
         assert [repr(s) for s in fast_steps] == [repr(s) for s in slow_steps]
+        decoded += bool(fast_steps) and data[7] != 0  # a step without the identity in front
+    assert decoded > 300, "the compiled decoder took too few steps to be tested here"
     assert (fast_asm.bad_frames, fast_asm.foreign_frames, fast_asm.incomplete_steps) == (
         slow_asm.bad_frames,
         slow_asm.foreign_frames,

@@ -47,7 +47,7 @@ def test_clamp_ints_is_clamp_int_of_each_value():
 
 
 def test_the_state_message_integers_are_the_wire_units_of_each_field():
-    from morph_core.simlink import _MILLI_G, ActuatorCommand, SimState, _state_ints
+    from morph_core.simlink import MILLI_G_PER_M_S2, ActuatorCommand, SimState, _state_ints
 
     for v in (40.0, math.nan, 1e9, -1e9, math.inf, 12.345):
         s = SimState(
@@ -63,8 +63,8 @@ def test_the_state_message_integers_are_the_wire_units_of_each_field():
             w.m_s_to_cm_s(0.25),
             w.m_s_to_cm_s(s.ind_airspeed_m_s, 0, w.UINT16_MAX),
             w.m_s_to_cm_s(s.airspeed_m_s, 0, w.UINT16_MAX),
-            w.clamp_int(v * _MILLI_G, -32768, 32767),
+            w.clamp_int(v * MILLI_G_PER_M_S2, -32768, 32767),
             w.clamp_int(0.0, -32768, 32767),
-            w.clamp_int(-9.8 * _MILLI_G, -32768, 32767),
+            w.clamp_int(-9.8 * MILLI_G_PER_M_S2, -32768, 32767),
         )
         assert _state_ints(s) == want, v

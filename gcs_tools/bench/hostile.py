@@ -514,8 +514,10 @@ class HostilePlant:
             ind_airspeed_m_s=f(),
             actuators=ActuatorCommand(f(), f(), f()),
         )
-        frames = encode_state(self.mav, state, encode_identity(self.mav, identity or self.identity))
         r = self.rng
+        # half the steps carry the identity HEARTBEAT (the plant's first steps), half not (all the others)
+        head = encode_identity(self.mav, identity or self.identity) if r.random() < 0.5 else b""
+        frames = encode_state(self.mav, state, head)
         if r.random() < 0.2:  # an incomplete step: a piece left out
             del frames[r.randrange(len(frames) - 1)]
         return b"".join(frames)

@@ -6,7 +6,9 @@ What is compiled (each module says why it is written the way it is):
 - :mod:`.sdc`: the learned model's SDC factorization A(x), B_u, B_a, F at one state;
 - :mod:`.nash`: the Lyapunov / Newton iterations of the coupled Riccati equations;
 - :mod:`.command`: the LQR and ADP command evaluation.
-- :mod:`.adp`: the ADP learner's Bellman errors and update laws, and its model's airframe parts on a batch.
+- :mod:`.adp`: the ADP learner's Bellman errors and update laws, and its model's airframe parts on a batch;
+- :mod:`.state_frames`: the sim link's state frames of a plant step, packed (the plant) and decoded (the
+  autopilot), byte for byte the codec's.
 
 The switch: the environment variable ``MORPH_COMPILED`` (``1``, the default, or ``0`` for the
 numpy path). It is read when an object that can use a kernel is built (a plant, an SDC
