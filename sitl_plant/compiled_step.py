@@ -1,12 +1,12 @@
 """The plant's step on the compiled kernels (:mod:`morph_core.kernels.physics`, in a wind
 :mod:`morph_core.kernels.wind`): bit for bit in still air, to rounding in a wind (``math.hypot``).
 
-:class:`CompiledStep` keeps the numbers the kernel works on in one float buffer and the
-plant's attributes (``state``, ``track_m``, ``actuators``, ``applied``) as the same values:
-it reloads an attribute into the buffer only when the plant holds another value (state,
-track) or object (actuators, demand) than the one it last wrote or read (so code that sets
-``plant.state`` keeps working), and writes the results back as the plant's usual types
-(tuples of floats, :class:`ActuatorCommand`).
+:class:`CompiledStep` keeps the numbers the kernel works on in one float buffer, and the plant's
+attributes (``state``, ``track_m``, ``actuators``, ``applied``, the sensor noise, in a wind the inertial
+state and the wind sample) are held by it: ``Plant``'s properties read them, built from the buffer as the
+plant's usual types (tuples of floats, :class:`ActuatorCommand`) the first time one is read after a step,
+and write a value set from outside into the buffer at once (so code that sets ``plant.state`` keeps
+working). The demand is reloaded when the plant holds another object than the one last loaded.
 
 Noise: the kernel is handed numpy's normal deviates, drawn from the plant's generator in
 blocks of ``DRAW_BLOCK`` steps; a block of k x 8 draws is the same stream as k draws of 8,
@@ -50,13 +50,21 @@ from morph_core.kernels.physics import (
     sensors,
     step,
 )
-from morph_core.simlink import SimState, actuator_command
+from morph_core.simlink import ActuatorCommand, SimState, actuator_command
 
 from .plant import diverged
 
 
 class CompiledStep:
-    """One plant's physics step on the kernel: :meth:`step` does what ``Plant.step`` does."""
+    """One plant's physics step on the kernel: :meth:`step` does what ``Plant.step`` does.
+
+    The plant's attributes ``state``, ``track_m``, ``actuators``, ``applied``, ``_sensor_noise``,
+    ``_inertial`` and ``wind_sample`` are the values held here (``Plant``'s properties read and write
+    them): a value the kernel wrote is built as the plant's usual type (tuples of floats,
+    :class:`ActuatorCommand`, :class:`WindSample`) when it is first read after a step, from one
+    ``tolist`` of the work vector, and a value set from outside is written into the buffer at once, so
+    the next step starts from it. A step that nobody reads builds no Python object. In a wind the
+    air-relative state is built every step: the next one needs its airspeed and altitude."""
 
     def __init__(self, plant):
         s = plant.settings
@@ -65,9 +73,18 @@ class CompiledStep:
         self.draws = self.buf[B_DRAWS : B_DRAWS + DRAW_BLOCK * N_DRAWS]
         self.noisy = bool(plant._noisy)
         self._row = DRAW_BLOCK
-        self._state = self._track = self._pos = self._demand = None  # what was last written or read
         self.wind = plant.wind_model
-        self._sync(plant)
+        # the values held (None: the kernel's, not built since the last step), from the plant's initial ones
+        self._v: list[float] | None = None  # the work vector as floats, once per step when read
+        self.state = self.inertial = self.track = self.pos = self.applied = self.noise = None
+        self.wind_sample = plant.wind_sample
+        self.set_state(plant.state)
+        self.set_inertial(plant.inertial_state)
+        self.set_track(plant.track_m)
+        self.set_actuators(plant.actuators)
+        self.applied, self.noise = plant.applied, plant._sensor_noise
+        self._demand = None
+        self._load_demand(plant.demand)
         self.airframe_c = self.buf[B_AIRFRAME:B_ACTUATOR]
         self.io = np.zeros(N_IO)  # sensors(): the home and heading in, the outputs out
         self.io[IO_HOME_LAT], self.io[IO_HOME_LON], self.io[IO_HEADING] = s.home_lat_deg, s.home_lon_deg, s.heading_rad
@@ -92,29 +109,89 @@ class CompiledStep:
             self._loading.wait()
             self._loading = None
 
-    def _sync(self, plant) -> None:
-        """Reload what the plant holds now where it is not what this object last wrote or read."""
-        w = self.w
-        held = plant.state if plant.wind_model is None else plant._inertial  # what the state slots hold
-        if held != self._state or plant.track_m != self._track:
-            w[W_Y : W_Y + 5] = held
-            w[W_Y + 5] = plant.track_m
-            self._state, self._track = held, plant.track_m
-        if plant.actuators is not self._pos:
-            a = plant.actuators
-            w[W_POS], w[W_POS + 1], w[W_POS + 2] = a.elevator_rad, a.throttle_pct, a.xi
-            self._pos = a
-        if plant.demand is not self._demand:
-            d = plant.demand
-            w[W_DEMAND], w[W_DEMAND + 1], w[W_DEMAND + 2] = d.elevator_rad, d.throttle_pct, d.xi
-            self._demand = d
+    # --- the values held, as the plant's properties read and set them ---------------------------------
+    def _values(self) -> list[float]:
+        v = self._v
+        if v is None:
+            v = self._v = self.w.tolist()
+        return v
 
+    def get_state(self) -> tuple[float, float, float, float, float]:
+        if self.state is None:  # still air: the state slots
+            self.state = tuple(self._values()[W_Y : W_Y + 5])
+        return self.state
+
+    def set_state(self, value) -> None:
+        self.state = tuple(value)
+        if self.wind is None:  # in a wind the state slots hold the inertial state (set_inertial)
+            self.w[W_Y : W_Y + 5] = value
+            self._v = None
+
+    def get_inertial(self) -> tuple[float, float, float, float, float]:
+        return self.get_state() if self.wind is None else self.inertial
+
+    def set_inertial(self, value) -> None:
+        if self.wind is None:
+            self.set_state(value)
+            return
+        self.inertial = tuple(value)
+        self.w[W_Y : W_Y + 5] = value
+        self._v = None
+
+    def get_track(self) -> float:
+        if self.track is None:
+            self.track = self._values()[W_Y + 5]
+        return self.track
+
+    def set_track(self, value: float) -> None:
+        self.track = value
+        self.w[W_Y + 5] = value
+        self._v = None
+
+    def get_actuators(self) -> ActuatorCommand:
+        if self.pos is None:
+            v = self._values()
+            self.pos = actuator_command(v[W_POS], v[W_POS + 1], v[W_POS + 2])
+        return self.pos
+
+    def set_actuators(self, a: ActuatorCommand) -> None:
+        self.pos = a
+        w = self.w
+        w[W_POS], w[W_POS + 1], w[W_POS + 2] = a.elevator_rad, a.throttle_pct, a.xi
+        self._v = None
+
+    def get_applied(self) -> ActuatorCommand:
+        if self.applied is None:
+            if self.noisy:
+                v = self._values()
+                self.applied = actuator_command(v[W_APPLIED], v[W_APPLIED + 1], v[W_APPLIED + 2])
+            else:
+                self.applied = self.get_actuators()
+        return self.applied
+
+    def get_noise(self) -> tuple[float, float, float, float, float]:
+        if self.noise is None:
+            self.noise = tuple(self._values()[W_NOISE : W_NOISE + 5])
+        return self.noise
+
+    def get_wind_sample(self):
+        if self.wind_sample is None and self.wind is not None:
+            self.wind_sample = self.wind.last_sample()
+        return self.wind_sample
+
+    def _load_demand(self, d: ActuatorCommand) -> None:
+        w = self.w
+        w[W_DEMAND], w[W_DEMAND + 1], w[W_DEMAND + 2] = d.elevator_rad, d.throttle_pct, d.xi
+        self._demand = d
+
+    # --- the step -------------------------------------------------------------------------------------
     def step(self, plant) -> None:
         """Move the actuators (``plant.actuators``, ``applied``, the sensor noise), integrate, and
         set ``plant.state``, ``track_m`` and ``steps``; raise PlantDiverged outside the domain."""
         if self._loading is not None:
             self.loaded()
-        self._sync(plant)
+        if plant.demand is not self._demand:
+            self._load_demand(plant.demand)
         row = 0
         if self.noisy:
             if self._row >= DRAW_BLOCK:
@@ -128,29 +205,27 @@ class CompiledStep:
         else:
             wind.refill()
             wc, ws, gusts = wind.compiled
-            ok = kw.plant_step(self.buf, row, wc, ws, gusts, wind.noise, plant.steps, plant.state[0], plant.state[4])
-        v = self.w.tolist()
-        pos = actuator_command(v[W_POS], v[W_POS + 1], v[W_POS + 2])
-        plant.actuators = self._pos = pos
+            ok = kw.plant_step(self.buf, row, wc, ws, gusts, wind.noise, plant.steps, self.state[0], self.state[4])
+        # the actuators moved whatever the outcome: built when read
+        self._v = None
+        self.pos = self.applied = None
         if self.noisy:
-            plant.applied = actuator_command(v[W_APPLIED], v[W_APPLIED + 1], v[W_APPLIED + 2])
-            plant._sensor_noise = tuple(v[W_NOISE : W_NOISE + 5])
-        else:
-            plant.applied = pos
+            self.noise = None
         if not ok:
+            v = self._values()
             raise diverged(plant.time_us, v[W_NEXT : W_NEXT + 6])
         if wind is None:
-            plant.state = self._state = tuple(v[W_Y : W_Y + 5])
-            plant.track_m = self._track = v[W_Y + 5]
+            self.state = self.track = None
         else:
+            v = self._values()
             y = v[W_NEXT : W_NEXT + 6]
             vx, vz = wind.compiled[1][kw.WS_VELOCITY : kw.WS_VELOCITY + 2].tolist()
             air = (math.hypot(vx, vz), y[2] - math.atan2(vz, vx), y[2], y[3], y[4])  # relative_state's
             plant._check((*air, y[5]))
             self.w[W_Y : W_Y + 6] = y
-            plant._inertial = self._state = tuple(y[:5])
-            plant.state, plant.track_m, plant.wind_sample = air, y[5], wind.last_sample()
-            self._track = y[5]
+            v[W_Y : W_Y + 6] = y
+            self.inertial, self.state, self.track = tuple(y[:5]), air, y[5]
+            self.wind_sample = None
         plant.steps += 1
 
     def sample(self, plant) -> SimState:

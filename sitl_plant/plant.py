@@ -104,6 +104,7 @@ class Plant:
     faults: FaultCounters = field(default_factory=FaultCounters)
 
     def __post_init__(self) -> None:
+        self._compiled = None  # set last: until then the attributes below are plain ones
         s = self.settings
         self.rng = np.random.default_rng(s.seed)
         self.state = s.initial.state
@@ -111,7 +112,7 @@ class Plant:
         self.steps = 0
         self._step_us = s.step_us  # settings are frozen: read once, not per step
         self.wind_model = None if self.wind is None else WindModel(self.wind, s.seed, s.step_s)
-        self.wind_sample: WindSample | None = None  # the wind now, held over the next step
+        self.wind_sample = None
         self._inertial = self.state  # [V_k, alpha_k, theta, q, h], kept in a wind only
         if self.wind_model is not None:
             _, _, theta, _, h = self.state
@@ -124,7 +125,6 @@ class Plant:
         self.demand = ActuatorCommand(0.0, 0.0, xi0)
         self._noisy = any(v > 0 for v in vars(s.noise).values())
         self._sensor_noise = (0.0,) * 5
-        self._compiled = None
         # the same step on the compiled kernels (MORPH_COMPILED=0: the code below), in still air and
         # in a wind (there with the wind model's own compiled state: one call per step)
         if kernels.enabled():
@@ -135,6 +135,102 @@ class Plant:
     @property
     def time_us(self) -> int:
         return self.steps * self._step_us
+
+    # --- what the compiled step holds (CompiledStep: built when read, written through when set) ---------
+    @property
+    def state(self) -> tuple[float, float, float, float, float]:
+        c = self._compiled
+        if c is None:
+            return self._state
+        return c.state if c.state is not None else c.get_state()
+
+    @state.setter
+    def state(self, value) -> None:
+        if self._compiled is None:
+            self._state = value
+        else:
+            self._compiled.set_state(value)
+
+    @property
+    def _inertial(self) -> tuple[float, float, float, float, float]:
+        c = self._compiled
+        return self._inertial_state if c is None else c.get_inertial()
+
+    @_inertial.setter
+    def _inertial(self, value) -> None:
+        if self._compiled is None:
+            self._inertial_state = value
+        else:
+            self._compiled.set_inertial(value)
+
+    @property
+    def track_m(self) -> float:
+        c = self._compiled
+        if c is None:
+            return self._track_m
+        return c.track if c.track is not None else c.get_track()
+
+    @track_m.setter
+    def track_m(self, value: float) -> None:
+        if self._compiled is None:
+            self._track_m = value
+        else:
+            self._compiled.set_track(value)
+
+    @property
+    def actuators(self) -> ActuatorCommand:
+        c = self._compiled
+        if c is None:
+            return self._actuators
+        return c.pos if c.pos is not None else c.get_actuators()
+
+    @actuators.setter
+    def actuators(self, value: ActuatorCommand) -> None:
+        if self._compiled is None:
+            self._actuators = value
+        else:
+            self._compiled.set_actuators(value)
+
+    @property
+    def applied(self) -> ActuatorCommand:
+        c = self._compiled
+        if c is None:
+            return self._applied
+        return c.applied if c.applied is not None else c.get_applied()
+
+    @applied.setter
+    def applied(self, value: ActuatorCommand) -> None:  # until the next step
+        if self._compiled is None:
+            self._applied = value
+        else:
+            self._compiled.applied = value
+
+    @property
+    def _sensor_noise(self) -> tuple[float, float, float, float, float]:
+        c = self._compiled
+        if c is None:
+            return self._noise
+        return c.noise if c.noise is not None else c.get_noise()
+
+    @_sensor_noise.setter
+    def _sensor_noise(self, value) -> None:  # until the next step
+        if self._compiled is None:
+            self._noise = value
+        else:
+            self._compiled.noise = tuple(value)
+
+    @property
+    def wind_sample(self) -> WindSample | None:
+        """The wind now, held over the next step (None in still air)."""
+        c = self._compiled
+        return self._wind_sample if c is None else c.get_wind_sample()
+
+    @wind_sample.setter
+    def wind_sample(self, value: WindSample | None) -> None:
+        if self._compiled is None:
+            self._wind_sample = value
+        else:
+            self._compiled.wind_sample = value
 
     # --- commands -------------------------------------------------------
     def set_demand(self, cmd: ActuatorCommand) -> ActuatorCommand:
