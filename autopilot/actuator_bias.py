@@ -32,6 +32,7 @@ from collections.abc import Callable, Collection, Sequence
 from morph_core.simlink import ActuatorCommand, actuator_command
 
 CHANNELS = ("elevator", "throttle", "span")
+isfinite = math.isfinite
 #: the estimate restarts after a gap in the simulated time longer than this (a plant restart, a disarmed spell)
 RESTART_GAP_S = 1.0
 
@@ -67,11 +68,20 @@ class ActuatorBias:
         self._t = t_s
         a = dt / (tau + dt)
         bias = self.bias
-        for name, m, y in zip(CHANNELS, expected, (measured.elevator_rad, measured.throttle_pct, measured.xi)):
-            if name in faulty:
-                bias[name] = 0.0
-            elif m is not None and math.isfinite(y) and math.isfinite(m):  # a hostile reading is skipped
-                bias[name] += a * (y - m - bias[name])
+        m_e, m_t, m_s = expected
+        # channel by channel, written out (once per step); a hostile reading (not finite) is skipped
+        if faulty and "elevator" in faulty:
+            bias["elevator"] = 0.0
+        elif m_e is not None and isfinite(y := measured.elevator_rad) and isfinite(m_e):
+            bias["elevator"] += a * (y - m_e - bias["elevator"])
+        if faulty and "throttle" in faulty:
+            bias["throttle"] = 0.0
+        elif m_t is not None and isfinite(y := measured.throttle_pct) and isfinite(m_t):
+            bias["throttle"] += a * (y - m_t - bias["throttle"])
+        if faulty and "span" in faulty:
+            bias["span"] = 0.0
+        elif m_s is not None and isfinite(y := measured.xi) and isfinite(m_s):
+            bias["span"] += a * (y - m_s - bias["span"])
 
     def remove(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """``cmd`` less the estimated offsets (``cmd`` itself while they are all 0)."""

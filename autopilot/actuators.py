@@ -209,6 +209,7 @@ class _CompiledChannels:
         self.ring = k.new_ring(k.ring_capacity(WINDOW_S, self._dt_floor))
         self.consts = np.array((WINDOW_S, FILTER_S, NOISE_S, SLOW_RATIO, CONFIRM_S, SLOW_CONFIRM_S))
         self._span = 2 * k.N_CHANNEL
+        self._models = slice(k.C_MODEL, 3 * k.N_CHANNEL, k.N_CHANNEL)  # each channel's model slot
         # loaded on a thread now, not in the first control step (kernels.Preload says why)
         self._loading: kernels.Preload | None = kernels.Preload(
             (k.observe, (self.state, self.ring, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self.consts))
@@ -261,9 +262,8 @@ class _CompiledChannels:
     def models(self) -> tuple[float | None, float | None, float | None]:
         """Where each channel's model puts the actuator now (elevator, throttle, span; None before its first
         reading)."""
-        n, c, st = self.k.N_CHANNEL, self.k.C_MODEL, self.state
-        e, t, s = float(st[c]), float(st[n + c]), float(st[2 * n + c])
-        return (None if math.isnan(e) else e, None if math.isnan(t) else t, None if math.isnan(s) else s)
+        e, t, s = self.state[self._models].tolist()  # one view of the three channels' model slots
+        return (None if e != e else e, None if t != t else t, None if s != s else s)  # NaN: none yet
 
     @property
     def span_filtered(self) -> float | None:
@@ -373,7 +373,8 @@ class ActuatorMonitor:
         # a hostile or missing reading (not finite) is skipped: judged again from the next one
         for finding in self.channels.step(t_s, dt, command, measured):
             self._found(finding, getattr(command, _ATTR[finding.channel]), t_s)
-        self._probe(t_s, measured.xi)
+        if self.stuck is not None:  # the probe runs only while the span is taken as stuck
+            self._probe(t_s, measured.xi)
 
     def _found(self, f: Finding, command: float, t_s: float) -> None:
         if f.channel != "span":
