@@ -93,11 +93,9 @@ class CompiledStep:
             (step, (self.buf, 0)),
             (sensors, (self.airframe_c, self.io, V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.2)),
         ]
-        # the state frames (state_frames): the output and scratch arrays, reused every step
-        f = self.frames = kf.new_work()
-        self._frame_args = (f["out"], f["pay"], f["values"], f["slots"], f["heads"], f["bounds"])
-        sensed = (V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2)
-        calls.append((kf.plant_state, (*self._frame_args, 0, 1, 1, self.airframe_c, self.io, 0, *sensed)))
+        # the state frames (state_frames): made by the first state_frames call, or loaded ahead by frames_ready
+        self._frame_args: tuple | None = None
+        self._frames_loading: Preload | None = None
         if self.wind is not None:
             wc, ws, gusts = self.wind.compiled
             calls.append((kw.plant_step, (self.buf, 0, wc, ws, gusts, self.wind.noise, 0, V, h)))
@@ -228,6 +226,14 @@ class CompiledStep:
             self.wind_sample = None
         plant.steps += 1
 
+    def held(self, plant):
+        """The values the plant's properties give, built now (state, noise, applied, inertial state, track)."""
+        state = self.state if self.state is not None else self.get_state()
+        noise = self.noise if self.noise is not None else self.get_noise()
+        applied = self.applied if self.applied is not None else self.get_applied()
+        track = self.track if self.track is not None else self.get_track()
+        return state, noise, applied, (state if self.wind is None else self.inertial), track
+
     def sample(self, plant) -> SimState:
         """``Plant.sample`` with its derived sensors (position, velocity, specific force, indicated
         airspeed) from the kernel (:func:`morph_core.kernels.physics.sensors`), bit for bit: the pitot
@@ -235,13 +241,10 @@ class CompiledStep:
         if self._loading is not None:
             self.loaded()
         s = plant.settings
-        V, alpha, theta, q, h = plant.state
-        nV, na, nt, nq, nh = plant._sensor_noise
-        u = plant.applied
+        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held(plant)
         de = u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0
         thr = u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0
-        V_k, alpha_k = (V, alpha) if self.wind is None else plant._inertial[:2]
-        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, V_k, alpha_k, plant.track_m, de, thr, u.xi)
+        sensors(self.airframe_c, self.io, V, alpha, theta, q, h, inertial[0], inertial[1], track, de, thr, u.xi)
         _, _, _, lat, lon, vn, ve, vd, ax, ay, az, ias = self.io.tolist()
         # SimState(...) equal in every way, filled directly instead of through the frozen dataclass's
         # fourteen object.__setattr__ calls (as actuator_command does)
@@ -264,18 +267,30 @@ class CompiledStep:
         )
         return out
 
+    def frames_ready(self) -> None:
+        """Load the state frames' kernel on a thread now (a plant that sends its state: the server)."""
+        if self._frame_args is None:
+            f = kf.new_work()
+            self._frame_args = (f["out"], f["pay"], f["values"], f["slots"], f["heads"], f["bounds"])
+            V, alpha, theta, q, h = self.get_state()
+            sensed = (V, alpha, theta, q, h, V, alpha, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2)
+            call = (kf.plant_state, (*self._frame_args, 0, 1, 1, self.airframe_c, self.io, 0, *sensed))
+            self._frames_loading = Preload(call)
+
     def state_frames(self, plant, seq: int, system_id: int, component_id: int) -> bytes:
         """The three state frames of ``encode_state(mav, plant.sample())``, byte for byte, from one kernel
         call (:mod:`morph_core.kernels.state_frames`): no SimState is built."""
         if self._loading is not None:
             self.loaded()
-        V, alpha, theta, q, h = plant.state
-        nV, na, nt, nq, nh = plant._sensor_noise
-        u = plant.applied
-        V_k, alpha_k = (V, alpha) if self.wind is None else plant._inertial[:2]
+        if self._frame_args is None:
+            self.frames_ready()
+        if self._frames_loading is not None:
+            self._frames_loading.wait()
+            self._frames_loading = None
+        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held(plant)
         n = kf.plant_state(
             *self._frame_args, seq, system_id, component_id, self.airframe_c, self.io, plant.time_us,
-            V, alpha, theta, q, h, V_k, alpha_k, plant.track_m, nV, na, nt, nq, nh,
+            V, alpha, theta, q, h, inertial[0], inertial[1], track, nV, na, nt, nq, nh,
             u.elevator_rad, u.throttle_pct, u.xi,
         )  # fmt: skip
-        return self.frames["out"][:n].tobytes()
+        return self._frame_args[0][:n].tobytes()

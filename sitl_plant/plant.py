@@ -347,6 +347,20 @@ class Plant:
         nV, na, nt, nq, nh = self._sensor_noise
         return (V + nV, alpha + na, theta + nt, q + nq, h + nh)
 
+    def truth(self) -> tuple[int, tuple, float, ActuatorCommand, ActuatorCommand, WindSample | None]:
+        """This step's truth-log record: (time_us, state, track_m, applied, demand, wind_sample), in one call."""
+        c = self._compiled
+        if c is None:
+            return self.time_us, self._state, self._track_m, self._applied, self.demand, self._wind_sample
+        state, _, applied, _, track = c.held(self)
+        return self.steps * self._step_us, state, track, applied, self.demand, c.get_wind_sample()
+
+    def frames_ready(self) -> None:
+        """A plant that will send its state (the sim-link server): load the state frames' kernel now, on a
+        thread, not in the first step."""
+        if self._compiled is not None:
+            self._compiled.frames_ready()
+
     def state_datagram(self, mav, identity: bytes = b"") -> bytes:
         """The step's sim-link datagram: ``identity`` (a packed HEARTBEAT, or b"") then the three state frames,
         byte for byte ``b"".join(encode_state(mav, self.sample(), identity))``; on the compiled path with the

@@ -118,6 +118,7 @@ class SimLinkServer:
         if not (math.isfinite(spin_s) and spin_s >= 0.0):
             raise SimLinkError(f"the spin budget must be zero or more seconds, got {spin_s}")
         self.plant = plant
+        plant.frames_ready()
         self.speedup = speedup
         self.recorder = recorder
         host, port = parse_udpin(endpoint)
@@ -212,7 +213,7 @@ class SimLinkServer:
         if self.recorder is not None:
             # after the state is out: the autopilot computes its command meanwhile
             t1 = time.perf_counter()
-            self.recorder.record(p.time_us, p.state, p.track_m, p.applied, p.demand, p.wind_sample)
+            self.recorder.record(*p.truth())
             self.stats.log_s += time.perf_counter() - t1
 
     # --- input ----------------------------------------------------------

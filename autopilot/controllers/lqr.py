@@ -214,14 +214,15 @@ class LqrSpanInput(ControllerBase):
             e, t, v = self._law(x)
         else:
             e, t, v = self._u0() - self.K[:, :5] @ (np.asarray(x, dtype=float) - self.x_e)
+        # an input beyond its limit (elevator first, then throttle) holds it there, the others re-designed
         lim = self.limits
-        for i, value, lo, hi in (
-            (0, e, -lim.elevator_rad, lim.elevator_rad),
-            (1, t, lim.throttle_min_pct, lim.throttle_max_pct),
-        ):
-            if not lo <= value <= hi and math.isfinite(value):
-                e, t, v = self._reduced(i, min(hi, max(lo, value)), x)
-                break
+        hi = lim.elevator_rad
+        if not -hi <= e <= hi and math.isfinite(e):
+            e, t, v = self._reduced(0, min(hi, max(-hi, e)), x)
+        else:
+            lo, hi = lim.throttle_min_pct, lim.throttle_max_pct
+            if not lo <= t <= hi and math.isfinite(t):
+                e, t, v = self._reduced(1, min(hi, max(lo, t)), x)
         return actuator_command(float(e), float(t), self.span.step(float(v)))
 
     def _reduced(self, i: int, held: float, x) -> tuple[float, float, float]:

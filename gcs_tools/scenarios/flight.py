@@ -270,7 +270,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     perf = time.perf_counter
     # bound once: the parts the loop calls never change during a flight
     on_step, after_command, events = vehicle.on_step, vehicle.after_command, vehicle.events
-    set_demand, plant_step, sample, append = plant.set_demand, plant.step, plant.sample, rows.append
+    set_demand, plant_step, sample, truth, append = plant.set_demand, plant.step, plant.sample, plant.truth, rows.append
     t_flight = perf()
     try:
         for k in range(1, n + 1):
@@ -285,20 +285,20 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
             after_command()
             step_s[k - 1] = perf() - t_in
             plant_step()
-            clock[0] = t = plant.time_us / 1e6
-            a, d = plant.applied, plant.demand
+            t_us, state, track, a, d, w = truth()
+            clock[0] = t = t_us / 1e6
             append(
                 (
                     t,
-                    *plant.state,
-                    plant.track_m,
+                    *state,
+                    track,
                     a.elevator_rad,
                     a.throttle_pct,
                     a.xi,
                     d.elevator_rad,
                     d.throttle_pct,
                     d.xi,
-                    *(_wind(plant.wind_sample) if windy else _CALM),
+                    *(_wind(w) if windy else _CALM),
                 )
             )
             s = sample()
