@@ -167,6 +167,15 @@ class CompiledStep:
                 self.applied = self.get_actuators()
         return self.applied
 
+    def set_applied(self, a: ActuatorCommand) -> None:  # what sample() reports until the next step
+        self.applied = a
+
+    def set_noise(self, value) -> None:  # likewise
+        self.noise = tuple(value)
+
+    def set_wind_sample(self, value) -> None:
+        self.wind_sample = value
+
     def get_noise(self) -> tuple[float, float, float, float, float]:
         if self.noise is None:
             self.noise = tuple(self._values()[W_NOISE : W_NOISE + 5])
@@ -226,7 +235,7 @@ class CompiledStep:
             self.wind_sample = None
         plant.steps += 1
 
-    def held(self, plant):
+    def held(self):
         """The values the plant's properties give, built now (state, noise, applied, inertial state, track)."""
         state = self.state if self.state is not None else self.get_state()
         noise = self.noise if self.noise is not None else self.get_noise()
@@ -241,7 +250,7 @@ class CompiledStep:
         if self._loading is not None:
             self.loaded()
         s = plant.settings
-        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held(plant)
+        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held()
         de = u.elevator_rad if math.isfinite(u.elevator_rad) else 0.0
         thr = u.throttle_pct if math.isfinite(u.throttle_pct) else 0.0
         sensors(self.airframe_c, self.io, V, alpha, theta, q, h, inertial[0], inertial[1], track, de, thr, u.xi)
@@ -287,7 +296,7 @@ class CompiledStep:
         if self._frames_loading is not None:
             self._frames_loading.wait()
             self._frames_loading = None
-        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held(plant)
+        (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held()
         n = kf.plant_state(
             *self._frame_args, seq, system_id, component_id, self.airframe_c, self.io, plant.time_us,
             V, alpha, theta, q, h, inertial[0], inertial[1], track, nV, na, nt, nq, nh,

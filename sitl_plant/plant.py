@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from operator import methodcaller
 
 import numpy as np
 
@@ -87,6 +88,31 @@ def _lag(position: float, demand: float, tau_s: float, dt_s: float) -> float:
     return position + (demand - position) * (1.0 - math.exp(-dt_s / tau_s))
 
 
+class _Held:
+    """An attribute of the plant that its compiled step holds (:class:`~sitl_plant.compiled_step.CompiledStep`:
+    built from the kernel's buffer when first read after a step, written into it when set); without the
+    compiled step, a plain attribute."""
+
+    def __init__(self, getter: str, setter: str):
+        self.get, self.set = methodcaller(getter), setter
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.plain = "_plain" + name
+
+    def __get__(self, plant, owner=None):
+        if plant is None:
+            return self
+        c = plant._compiled
+        return plant.__dict__[self.plain] if c is None else self.get(c)
+
+    def __set__(self, plant, value) -> None:
+        c = plant._compiled
+        if c is None:
+            plant.__dict__[self.plain] = value
+        else:
+            getattr(c, self.set)(value)
+
+
 @dataclass
 class Plant:
     """Truth simulation of the aircraft. ``state`` is [V, alpha, theta, q, h] (SI), air-relative.
@@ -136,101 +162,14 @@ class Plant:
     def time_us(self) -> int:
         return self.steps * self._step_us
 
-    # --- what the compiled step holds (CompiledStep: built when read, written through when set) ---------
-    @property
-    def state(self) -> tuple[float, float, float, float, float]:
-        c = self._compiled
-        if c is None:
-            return self._state
-        return c.state if c.state is not None else c.get_state()
-
-    @state.setter
-    def state(self, value) -> None:
-        if self._compiled is None:
-            self._state = value
-        else:
-            self._compiled.set_state(value)
-
-    @property
-    def _inertial(self) -> tuple[float, float, float, float, float]:
-        c = self._compiled
-        return self._inertial_state if c is None else c.get_inertial()
-
-    @_inertial.setter
-    def _inertial(self, value) -> None:
-        if self._compiled is None:
-            self._inertial_state = value
-        else:
-            self._compiled.set_inertial(value)
-
-    @property
-    def track_m(self) -> float:
-        c = self._compiled
-        if c is None:
-            return self._track_m
-        return c.track if c.track is not None else c.get_track()
-
-    @track_m.setter
-    def track_m(self, value: float) -> None:
-        if self._compiled is None:
-            self._track_m = value
-        else:
-            self._compiled.set_track(value)
-
-    @property
-    def actuators(self) -> ActuatorCommand:
-        c = self._compiled
-        if c is None:
-            return self._actuators
-        return c.pos if c.pos is not None else c.get_actuators()
-
-    @actuators.setter
-    def actuators(self, value: ActuatorCommand) -> None:
-        if self._compiled is None:
-            self._actuators = value
-        else:
-            self._compiled.set_actuators(value)
-
-    @property
-    def applied(self) -> ActuatorCommand:
-        c = self._compiled
-        if c is None:
-            return self._applied
-        return c.applied if c.applied is not None else c.get_applied()
-
-    @applied.setter
-    def applied(self, value: ActuatorCommand) -> None:  # until the next step
-        if self._compiled is None:
-            self._applied = value
-        else:
-            self._compiled.applied = value
-
-    @property
-    def _sensor_noise(self) -> tuple[float, float, float, float, float]:
-        c = self._compiled
-        if c is None:
-            return self._noise
-        return c.noise if c.noise is not None else c.get_noise()
-
-    @_sensor_noise.setter
-    def _sensor_noise(self, value) -> None:  # until the next step
-        if self._compiled is None:
-            self._noise = value
-        else:
-            self._compiled.noise = tuple(value)
-
-    @property
-    def wind_sample(self) -> WindSample | None:
-        """The wind now, held over the next step (None in still air)."""
-        c = self._compiled
-        return self._wind_sample if c is None else c.get_wind_sample()
-
-    @wind_sample.setter
-    def wind_sample(self, value: WindSample | None) -> None:
-        if self._compiled is None:
-            self._wind_sample = value
-        else:
-            self._compiled.wind_sample = value
+    # --- what the compiled step holds (_Held: built when read, written through when set) ---------------
+    state = _Held("get_state", "set_state")
+    _inertial = _Held("get_inertial", "set_inertial")
+    track_m = _Held("get_track", "set_track")
+    actuators = _Held("get_actuators", "set_actuators")
+    applied = _Held("get_applied", "set_applied")  # set: until the next step
+    _sensor_noise = _Held("get_noise", "set_noise")  # set: until the next step
+    wind_sample = _Held("get_wind_sample", "set_wind_sample")  # the wind now, held over the next step
 
     # --- commands -------------------------------------------------------
     def set_demand(self, cmd: ActuatorCommand) -> ActuatorCommand:
@@ -343,16 +282,19 @@ class Plant:
     def sensed_state(self) -> tuple[float, float, float, float, float]:
         """``sample().state`` (the sensors' [V, alpha, theta, q, h]) without building the rest of the
         SimState: what an in-process flight feeds its controller every step (~0.3 instead of ~10 us)."""
-        V, alpha, theta, q, h = self.state
-        nV, na, nt, nq, nh = self._sensor_noise
+        c = self._compiled
+        if c is None:
+            (V, alpha, theta, q, h), (nV, na, nt, nq, nh) = self.state, self._sensor_noise
+        else:
+            (V, alpha, theta, q, h), (nV, na, nt, nq, nh) = c.get_state(), c.get_noise()
         return (V + nV, alpha + na, theta + nt, q + nq, h + nh)
 
     def truth(self) -> tuple[int, tuple, float, ActuatorCommand, ActuatorCommand, WindSample | None]:
         """This step's truth-log record: (time_us, state, track_m, applied, demand, wind_sample), in one call."""
         c = self._compiled
         if c is None:
-            return self.time_us, self._state, self._track_m, self._applied, self.demand, self._wind_sample
-        state, _, applied, _, track = c.held(self)
+            return self.time_us, self.state, self.track_m, self.applied, self.demand, self.wind_sample
+        state, _, applied, _, track = c.held()
         return self.steps * self._step_us, state, track, applied, self.demand, c.get_wind_sample()
 
     def frames_ready(self) -> None:
