@@ -115,9 +115,11 @@ class CompiledStep:
         return v
 
     def get_state(self) -> tuple[float, float, float, float, float]:
-        if self.state is None:  # still air: the state slots
-            self.state = tuple(self._values()[W_Y : W_Y + 5])
-        return self.state
+        state = self.state
+        if state is None:  # still air: the state slots
+            V, alpha, theta, q, h = self._values()[W_Y : W_Y + 5]
+            state = self.state = (V, alpha, theta, q, h)
+        return state
 
     def set_state(self, value) -> None:
         self.state = tuple(value)
@@ -126,7 +128,10 @@ class CompiledStep:
             self._v = None
 
     def get_inertial(self) -> tuple[float, float, float, float, float]:
-        return self.get_state() if self.wind is None else self.inertial
+        if self.wind is None:
+            return self.get_state()
+        assert self.inertial is not None  # in a wind always built
+        return self.inertial
 
     def set_inertial(self, value) -> None:
         if self.wind is None:
@@ -212,7 +217,9 @@ class CompiledStep:
         else:
             wind.refill()
             wc, ws, gusts = wind.compiled
-            ok = kw.plant_step(self.buf, row, wc, ws, gusts, wind.noise, plant.steps, self.state[0], self.state[4])
+            air = self.state  # in a wind always built: the step flies at its airspeed and altitude
+            assert air is not None
+            ok = kw.plant_step(self.buf, row, wc, ws, gusts, wind.noise, plant.steps, air[0], air[4])
         # the actuators moved whatever the outcome: built when read
         self._v = None
         self.pos = self.applied = None
@@ -296,10 +303,13 @@ class CompiledStep:
         if self._frames_loading is not None:
             self._frames_loading.wait()
             self._frames_loading = None
+        assert self._frame_args is not None  # frames_ready made them
+        out, pay, values, slots, heads, bounds = self._frame_args
         (V, alpha, theta, q, h), (nV, na, nt, nq, nh), u, inertial, track = self.held()
         n = kf.plant_state(
-            *self._frame_args, seq, system_id, component_id, self.airframe_c, self.io, plant.time_us,
+            out, pay, values, slots, heads, bounds, seq, system_id, component_id,
+            self.airframe_c, self.io, plant.time_us,
             V, alpha, theta, q, h, inertial[0], inertial[1], track, nV, na, nt, nq, nh,
             u.elevator_rad, u.throttle_pct, u.xi,
         )  # fmt: skip
-        return self._frame_args[0][:n].tobytes()
+        return out[:n].tobytes()

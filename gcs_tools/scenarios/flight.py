@@ -270,7 +270,13 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
     perf = time.perf_counter
     # bound once: the parts the loop calls never change during a flight
     on_step, after_command, events = vehicle.on_step, vehicle.after_command, vehicle.events
-    set_demand, plant_step, sample, truth, append = plant.set_demand, plant.step, plant.sample, plant.truth, rows.append
+    set_demand, plant_step, sample, record, append = (
+        plant.set_demand,
+        plant.step,
+        plant.sample,
+        plant.truth,
+        rows.append,
+    )
     t_flight = perf()
     try:
         for k in range(1, n + 1):
@@ -285,7 +291,7 @@ def _fly_inprocess(scenario: Scenario, params: dict, external, seed: int, model:
             after_command()
             step_s[k - 1] = perf() - t_in
             plant_step()
-            t_us, state, track, a, d, w = truth()
+            t_us, state, track, a, d, w = record()
             clock[0] = t = t_us / 1e6
             append(
                 (

@@ -322,7 +322,7 @@ def parse_state(data, src_sys, src_comp, slots, heads, read, pay, raw, out):
     for m in range(3):
         if end - at < HEADER_LEN + CRC_LEN or data[at] != _MAGIC or data[at + 2] != 0:
             return False
-        n = np.int64(data[at + 1])
+        n = int(data[at + 1])
         stop = at + HEADER_LEN + n
         if stop + CRC_LEN > end:
             return False
