@@ -256,3 +256,73 @@ def _parsed(data):
     from morph_core.simlink import parse_datagram
 
     return parse_datagram(new_mavlink(1, 1), data)
+
+
+# --------------------------------------------------------------------------- the plant that builds what is read
+
+
+def _readings(plant):
+    w = plant.wind_sample
+    return (
+        plant.time_us,
+        plant.state,
+        plant.inertial_state,
+        plant.track_m,
+        plant.actuators,
+        plant.applied,
+        plant._sensor_noise,
+        plant.sensed_state(),
+        None if w is None else (w.x_m_s, w.z_m_s, w.gust_u_m_s, w.gust_w_m_s),
+    )
+
+
+@pytest.mark.parametrize("wind,noise", [(None, True), ("moderate", True), (None, False)], ids=str)
+def test_a_plant_read_only_now_and_then_flies_as_one_read_every_step(wind, noise):
+    """The compiled plant builds its attributes when read: leaving them unread for many steps changes nothing,
+    and its truth record is what the attributes say, on both paths."""
+    from morph_core.airframe import load_airframe
+    from sitl_plant import DEFAULT_AIRFRAME, data_path
+    from sitl_plant.plant import Plant
+    from sitl_plant.settings import load_settings
+    from sitl_plant.wind import load_wind
+
+    settings = load_settings(data_path("noise_paper.toml") if noise else None).with_changes(seed=9)
+
+    def plant(compiled):
+        with kernels.forced(compiled):
+            return Plant(load_airframe(data_path(DEFAULT_AIRFRAME)), settings, wind=load_wind(wind) if wind else None)
+
+    every, seldom, numpy = plant(True), plant(True), plant(False)
+    assert every._compiled is not None and numpy._compiled is None
+    rng = np.random.default_rng(2)
+    for k in range(600):
+        cmd = ActuatorCommand(
+            -0.29 + 0.05 * rng.standard_normal(), 42 + 20 * rng.standard_normal(), 0.2 + 0.2 * k / 600
+        )
+        for p in (every, seldom, numpy):
+            p.set_demand(cmd)
+            p.step()
+        read = _readings(every)
+        assert every.truth() == (read[0], read[1], read[3], read[5], every.demand, every.wind_sample)
+        if k % 97 == 0:
+            assert _readings(seldom) == read
+    assert _readings(seldom) == _readings(every)
+    if wind is None:  # still air: the compiled path is the numpy one bit for bit (in a wind: to rounding)
+        assert _readings(numpy) == _readings(every)
+        assert numpy.truth() == every.truth()
+
+
+def test_a_value_set_from_outside_is_where_the_next_step_starts():
+    a, b = _plant(None, True), _plant(None, True)
+    for p in (a, b):
+        p.set_demand(ActuatorCommand(-0.3, 45.0, 0.4))
+        p.step()
+    state = (39.0, 0.13, 0.12, 0.01, 4990.0)
+    a.state, a.track_m, a.actuators = state, 12.5, ActuatorCommand(-0.31, 44.0, 0.35)
+    assert (a.state, a.track_m, a.actuators) == (state, 12.5, ActuatorCommand(-0.31, 44.0, 0.35))
+    a.step()
+    b.state, b.track_m, b.actuators = state, 12.5, ActuatorCommand(-0.31, 44.0, 0.35)
+    _ = b.applied, b._sensor_noise  # read before the step: the same flight
+    b.step()
+    assert _readings(a) == _readings(b)
+    assert a.state != state and a.track_m > 12.5
