@@ -244,11 +244,7 @@ class CompiledStep:
 
     def held(self):
         """The values the plant's properties give, built now (state, noise, applied, inertial state, track)."""
-        state = self.state if self.state is not None else self.get_state()
-        noise = self.noise if self.noise is not None else self.get_noise()
-        applied = self.applied if self.applied is not None else self.get_applied()
-        track = self.track if self.track is not None else self.get_track()
-        return state, noise, applied, (state if self.wind is None else self.inertial), track
+        return self.get_state(), self.get_noise(), self.get_applied(), self.get_inertial(), self.get_track()
 
     def sample(self, plant) -> SimState:
         """``Plant.sample`` with its derived sensors (position, velocity, specific force, indicated

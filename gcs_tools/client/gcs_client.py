@@ -584,7 +584,8 @@ class GcsClient:
         """The vehicle's clock now (time_boot_ms of a SYSTEM_TIME it sends on request, or of its stream's
         next one), in s. A lossy link may lose the answer after its ACK: the request is made up to
         ``attempts`` times, each waiting up to 3 s."""
-        for _ in range(max(1, attempts)):
+        attempts = max(1, attempts)
+        for _ in range(attempts):
             n = len(self.statustexts)
             self._require(
                 self.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME), "SYSTEM_TIME request", n
@@ -592,7 +593,7 @@ class GcsClient:
             st = self.recv("SYSTEM_TIME", 3.0)
             if st is not None:
                 return st.time_boot_ms / 1000.0
-        raise GcsFailed(f"no SYSTEM_TIME from the vehicle after it accepted {max(1, attempts)} request(s) for one")
+        raise GcsFailed(f"no SYSTEM_TIME from the vehicle after it accepted {attempts} request(s) for one")
 
     def flight_time_s(self, time_boot_ms: int) -> float:
         """Simulated seconds since this client armed the vehicle, from a message's ``time_boot_ms``.
